@@ -1,0 +1,55 @@
+"""The flags every ``nabrt`` command shares, turned into one :class:`~common.config.Config`.
+
+Like zenoh's own tools, every command that talks to Zenoh takes ``--connect``/``--listen``/
+``--mode``; every command takes ``--config FILE`` and repeated ``--cfg key=value``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from common.config import Config, ConfigError, load_config, parse_overrides
+
+__all__ = ["add_config_args", "add_zenoh_args", "config_from_args"]
+
+
+def add_config_args(parser: argparse.ArgumentParser) -> None:
+    """``--config FILE`` and ``--cfg key=value`` (repeatable)."""
+    group = parser.add_argument_group("configuration")
+    group.add_argument("--config", metavar="FILE", default=None,
+                       help="TOML configuration file (default: $NABRT_CONFIG, else built-in defaults)")
+    group.add_argument("--cfg", metavar="KEY=VALUE", action="append", default=[],
+                       help="override one configuration key, e.g. --cfg grid.horizon_s=2.5 (repeatable)")
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    """``--connect``, ``--listen`` and ``--mode``, as in zenoh-python's examples."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--connect", "-e", metavar="ENDPOINT", action="append", default=None,
+                       help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; env NABRT_ZENOH_CONNECT)")
+    group.add_argument("--listen", "-l", metavar="ENDPOINT", action="append", default=None,
+                       help="endpoint to listen on (repeatable; env NABRT_ZENOH_LISTEN)")
+    group.add_argument("--mode", "-m", choices=("client", "peer", "router"), default=None,
+                       help="zenoh session mode (env NABRT_ZENOH_MODE)")
+
+
+def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:
+    """Defaults ← file ← environment ← ``--cfg`` ← the dedicated flags (``--connect`` …) ← ``extra``."""
+    overrides: dict[str, Any] = parse_overrides(getattr(args, "cfg", None) or [])
+    if getattr(args, "connect", None):
+        overrides["zenoh.connect"] = list(args.connect)
+    if getattr(args, "listen", None):
+        overrides["zenoh.listen"] = list(args.listen)
+    if getattr(args, "mode", None):
+        overrides["zenoh.mode"] = args.mode
+    overrides.update(extra)
+    return load_config(getattr(args, "config", None), overrides)
+
+
+def exit_on_config_error(exc: ConfigError) -> int:
+    """Print a configuration error the way every command does and return the exit code 2."""
+    import sys
+
+    print(f"nabrt: configuration error: {exc}", file=sys.stderr)
+    return 2
