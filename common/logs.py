@@ -1,0 +1,570 @@
+"""Recorded traffic logs in the INTERACTION dataset's track format, and the pairs we verify.
+
+A log file is a CSV with one row per agent and timestamp. Columns are found by name, in any order
+(the TAF-BW k729 files use ``vx,vy,psi_rad,length,width,time,x,y`` order and add a ``time`` column);
+unknown columns are ignored. Required: ``track_id, timestamp_ms, agent_type, x, y``. Optional:
+``frame_id, vx, vy, psi_rad, length, width`` (INTERACTION pedestrian files have no heading or size).
+
+What the reader does, and why:
+
+- Every present value must be a finite number (integers for ids and timestamps); a bad row raises
+  :class:`LogError` naming the file and the line, never a half-loaded log.
+- ``agent_type`` is compared case-insensitively and stored lower-case (``"Car"`` -> ``"car"``).
+- Rows are sorted by time per track. Two rows of one track with the same timestamp (k733 has a few)
+  are merged by averaging their positions; the merge is reported in :attr:`Log.issues`.
+- Gaps: a step in a track longer than ``gap_factor`` times the log's nominal frame interval splits the
+  track into segments (:attr:`Track.segments`); speeds are never differenced across a gap, and
+  pair windows never span one. Gaps in the whole log (no agent at all) are in :attr:`Log.gaps_ms`.
+- Kinematics: speed and heading are derived from the positions by a local linear fit over
+  ``+-half_window_s`` (a smoothed derivative that does not lag), per segment. A car slower than
+  ``stationary_mps`` keeps the heading it last had while moving (or the first one it will have), since
+  the direction of position jitter means nothing. With ``kinematics="auto"`` (default) a track keeps
+  the file's ``vx, vy, psi_rad`` only when they agree with its positions: the 90th percentile of
+  ``|hypot(vx, vy) - v_derived|`` is at most ``max_speed_mismatch_mps`` (1.0), the 90th percentile of
+  the heading difference while moving faster than 2 m/s at most ``max_heading_mismatch_rad`` (0.3),
+  and no file speed exceeds ``max_plausible_mps`` (45); otherwise, or when a column is missing, the
+  derived values are used. :attr:`Track.kinematics` says which ("file" or "derived").
+  Measured on the shipped data: k733's file velocities fail this test (per-track 90th percentile of
+  the speed mismatch 2.6 m/s, file speeds up to 40.9 m/s), k729's pass it (at most 0.5 m/s).
+"""
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, NamedTuple, Sequence
+
+import numpy as np
+
+try:  # the wire type; a light stand-in with the same fields until common.messages exists
+    from common.messages import AgentState
+except ImportError:  # pragma: no cover - only while common/messages.py is missing
+
+    class AgentState(NamedTuple):  # type: ignore[no-redef]
+        track_id: int
+        x_m: float
+        y_m: float
+        psi_rad: float
+        v_mps: float
+        length_m: float
+        width_m: float
+        agent_type: str
+
+
+__all__ = [
+    "LogError", "Track", "Log", "PairSpec", "RecordingMeta", "VEHICLE_TYPES",
+    "load_log", "extract_pairs", "read_meta", "find_map", "map_origin", "wrap_angle",
+]
+
+#: agent types (lower case) that count as vehicles for pair extraction
+VEHICLE_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "motorcycle", "trailer"})
+
+REQUIRED_COLUMNS = ("track_id", "timestamp_ms", "agent_type", "x", "y")
+OPTIONAL_COLUMNS = ("frame_id", "vx", "vy", "psi_rad", "length", "width")
+INT_COLUMNS = frozenset({"track_id", "frame_id", "timestamp_ms"})
+
+#: default footprint (length_m, width_m) when a file has no size columns
+DEFAULT_SIZE_M = {"car": (4.5, 1.8), "pedestrian": (0.8, 0.8), "bicycle": (1.8, 0.6)}
+MAX_ROWS = 5_000_000
+
+
+class LogError(ValueError):
+    """A log or its metadata cannot be read; the message names the file (and line)."""
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles (rad) to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi if isinstance(a, np.ndarray) \
+        else (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class Track:
+    """One agent's trajectory: per-sample arrays sorted by time (ms, m, rad, m/s)."""
+
+    track_id: int
+    agent_type: str
+    t_ms: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    psi: np.ndarray
+    v: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    kinematics: str  # "file" or "derived"
+    segments: tuple[tuple[int, int], ...]  # [start, stop) index ranges without gaps
+
+    @property
+    def is_vehicle(self) -> bool:
+        return self.agent_type in VEHICLE_TYPES
+
+    @property
+    def t_start_ms(self) -> int:
+        return int(self.t_ms[0])
+
+    @property
+    def t_end_ms(self) -> int:
+        return int(self.t_ms[-1])
+
+    def __len__(self) -> int:
+        return int(self.t_ms.shape[0])
+
+
+class PairSpec(NamedTuple):
+    """An ordered (ego, other) pair and the window [t_start_ms, t_end_ms] in which it is verified."""
+
+    ego: int
+    other: int
+    t_start_ms: int
+    t_end_ms: int
+
+    @property
+    def duration_s(self) -> float:
+        return (self.t_end_ms - self.t_start_ms) / 1000.0
+
+
+@dataclass(frozen=True)
+class RecordingMeta:
+    """The meta_data.csv row of one log file (TAF-BW layout)."""
+
+    id: str
+    origin_lat: float
+    origin_lon: float
+    frame_rate_hz: float | None
+    location: str
+    extra: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Log:
+    """All tracks of one log file; frames are every timestamp at which any agent is present."""
+
+    name: str
+    path: Path
+    tracks: dict[int, Track]
+    timestamps_ms: np.ndarray
+    frame_interval_ms: int
+    gaps_ms: tuple[tuple[int, int], ...]
+    issues: tuple[str, ...]
+    _flat: dict[str, np.ndarray] = field(repr=False, compare=False)
+
+    def vehicles(self) -> list[Track]:
+        """Vehicle tracks (see VEHICLE_TYPES), in track-id order."""
+        return [self.tracks[k] for k in sorted(self.tracks) if self.tracks[k].is_vehicle]
+
+    def frame(self, t_ms: int) -> list[AgentState]:
+        """All agents present at log timestamp ``t_ms``, in track-id order."""
+        f = self._flat
+        lo = int(np.searchsorted(f["t"], t_ms, side="left"))
+        hi = int(np.searchsorted(f["t"], t_ms, side="right"))
+        if lo == hi:
+            raise LogError(f"{self.path}: no frame at t={t_ms} ms")
+        return [self._agent(i) for i in range(lo, hi)]
+
+    def frames(self) -> Iterator[tuple[int, int, list[AgentState]]]:
+        """Yield ``(seq, t_ms, agents)`` for every frame in time order (seq counts from 0)."""
+        f = self._flat
+        bounds = np.searchsorted(f["t"], self.timestamps_ms, side="left")
+        ends = np.append(bounds[1:], f["t"].shape[0])
+        for seq, (t, lo, hi) in enumerate(zip(self.timestamps_ms, bounds, ends)):
+            yield seq, int(t), [self._agent(i) for i in range(int(lo), int(hi))]
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.timestamps_ms[-1] - self.timestamps_ms[0]) / 1000.0
+
+    def _agent(self, i: int) -> AgentState:
+        f = self._flat
+        return AgentState(
+            track_id=int(f["id"][i]), x_m=float(f["x"][i]), y_m=float(f["y"][i]),
+            psi_rad=float(f["psi"][i]), v_mps=float(f["v"][i]), length_m=float(f["length"][i]),
+            width_m=float(f["width"][i]), agent_type=str(f["type"][i]))
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+
+
+def _parse_number(text: str, col: str, where: str) -> float:
+    try:
+        val = float(text)
+    except ValueError:
+        raise LogError(f"{where}: column {col!r}: not a number: {text!r}") from None
+    if not math.isfinite(val):
+        raise LogError(f"{where}: column {col!r}: not finite: {text!r}")
+    if col in INT_COLUMNS and val != int(val):
+        raise LogError(f"{where}: column {col!r}: not an integer: {text!r}")
+    return val
+
+
+def _read_rows(path: Path) -> tuple[dict[str, np.ndarray], list[str], set[str]]:
+    """Parse and validate every row; return column arrays, agent types per row, columns present."""
+    try:
+        fh = path.open("r", encoding="utf-8-sig", newline="")
+    except OSError as e:
+        raise LogError(f"{path}: cannot open: {e.strerror or e}") from None
+    with fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise LogError(f"{path}:1: empty file, expected a header") from None
+        except (csv.Error, UnicodeDecodeError) as e:
+            raise LogError(f"{path}:1: unreadable header: {e}") from None
+        names = [h.strip().lower() for h in header]
+        if len(set(names)) != len(names):
+            raise LogError(f"{path}:1: duplicate column names in header {header}")
+        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        if missing:
+            raise LogError(f"{path}:1: missing required column(s) {missing}; header is {header}")
+        wanted = [c for c in REQUIRED_COLUMNS + OPTIONAL_COLUMNS if c in names]
+        numeric = [c for c in wanted if c != "agent_type"]
+        idx = {c: names.index(c) for c in wanted}
+        cols: dict[str, list[float]] = {c: [] for c in numeric}
+        types: list[str] = []
+        try:
+            for row in reader:
+                line = reader.line_num
+                if not row or all(not cell.strip() for cell in row):
+                    continue  # blank line
+                where = f"{path}:{line}"
+                if len(row) != len(names):
+                    raise LogError(f"{where}: {len(row)} fields, header has {len(names)}")
+                for c in numeric:
+                    cols[c].append(_parse_number(row[idx[c]].strip(), c, where))
+                kind = row[idx["agent_type"]].strip().lower()
+                if not kind:
+                    raise LogError(f"{where}: column 'agent_type' is empty")
+                types.append(kind)
+                if len(types) > MAX_ROWS:
+                    raise LogError(f"{path}: more than {MAX_ROWS} rows")
+        except (csv.Error, UnicodeDecodeError) as e:
+            raise LogError(f"{path}:{reader.line_num}: unreadable row: {e}") from None
+    if not types:
+        raise LogError(f"{path}: no data rows")
+    arrays = {c: np.asarray(v, dtype=np.float64) for c, v in cols.items()}
+    for c in ("length", "width"):
+        if c in arrays and np.any(arrays[c] <= 0):
+            bad = int(np.argmax(arrays[c] <= 0))
+            raise LogError(f"{path}: column {c!r} must be > 0 (data row {bad + 1})")
+    return arrays, types, set(wanted)
+
+
+def _local_slope(t_s: np.ndarray, z: np.ndarray, half_window_s: float) -> np.ndarray:
+    """Slope of a least-squares line through the samples within +-half_window_s of each sample."""
+    n = t_s.shape[0]
+    if n < 2:
+        return np.zeros(n)
+    tc = t_s - t_s[0]
+    lo = np.searchsorted(tc, tc - half_window_s - 1e-9, side="left")
+    hi = np.searchsorted(tc, tc + half_window_s + 1e-9, side="right")
+    # cumulative sums with a leading zero: sum over [lo, hi) = c[hi] - c[lo]
+    def csum(a: np.ndarray) -> np.ndarray:
+        return np.concatenate(([0.0], np.cumsum(a)))
+    c1, ct, ctt, cz, ctz = csum(np.ones(n)), csum(tc), csum(tc * tc), csum(z), csum(tc * z)
+    k = c1[hi] - c1[lo]
+    st, stt, sz, stz = ct[hi] - ct[lo], ctt[hi] - ctt[lo], cz[hi] - cz[lo], ctz[hi] - ctz[lo]
+    den = k * stt - st * st
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = np.where((k >= 2) & (den > 1e-12), (k * stz - st * sz) / den, 0.0)
+    return slope
+
+
+def _hold_heading(psi: np.ndarray, moving: np.ndarray, fallback: float) -> np.ndarray:
+    """Heading where moving; elsewhere the last moving heading (the first one before any motion)."""
+    if not moving.any():
+        return np.full(psi.shape, fallback)
+    idx = np.where(moving, np.arange(psi.shape[0]), -1)
+    idx = np.maximum.accumulate(idx)
+    idx[idx < 0] = int(np.argmax(moving))
+    return psi[idx]
+
+
+def _segments(t_ms: np.ndarray, gap_ms: float) -> tuple[tuple[int, int], ...]:
+    cuts = np.nonzero(np.diff(t_ms) > gap_ms)[0] + 1
+    edges = [0, *cuts.tolist(), int(t_ms.shape[0])]
+    return tuple((edges[i], edges[i + 1]) for i in range(len(edges) - 1))
+
+
+def _derive(t_ms: np.ndarray, x: np.ndarray, y: np.ndarray, segs: Sequence[tuple[int, int]],
+            half_window_s: float, stationary_mps: float, fallback_psi: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Speed and heading from positions, per gap-free segment."""
+    v = np.zeros_like(x)
+    psi = np.zeros_like(x)
+    for a, b in segs:
+        t_s = t_ms[a:b] / 1000.0
+        vx = _local_slope(t_s, x[a:b], half_window_s)
+        vy = _local_slope(t_s, y[a:b], half_window_s)
+        v[a:b] = np.hypot(vx, vy)
+        moving = v[a:b] >= stationary_mps
+        psi[a:b] = _hold_heading(np.arctan2(vy, vx), moving, float(fallback_psi[a]))
+    return v, wrap_angle(psi)
+
+
+def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float = 0.5,
+             stationary_mps: float = 0.5, gap_factor: float = 2.5,
+             max_speed_mismatch_mps: float = 1.0, max_heading_mismatch_rad: float = 0.3,
+             max_plausible_mps: float = 45.0) -> Log:
+    """Read one INTERACTION-format track file (see the module docstring for every rule)."""
+    if kinematics not in ("auto", "file", "derive"):
+        raise ValueError(f"kinematics must be 'auto', 'file' or 'derive', not {kinematics!r}")
+    path = Path(path)
+    cols, types, present = _read_rows(path)
+    ids = cols["track_id"].astype(np.int64)
+    t_all = cols["timestamp_ms"].astype(np.int64)
+    issues: list[str] = []
+
+    # nominal frame interval: the most common positive step within tracks
+    order = np.lexsort((t_all, ids))
+    steps = np.diff(t_all[order])[np.diff(ids[order]) == 0]
+    steps = steps[steps > 0]
+    if steps.size:
+        vals, counts = np.unique(steps, return_counts=True)
+        frame_ms = int(vals[np.argmax(counts)])
+    else:
+        frame_ms = 100
+    gap_ms = gap_factor * frame_ms
+
+    has_vel = {"vx", "vy"} <= present
+    has_psi = "psi_rad" in present
+    tracks: dict[int, Track] = {}
+    for tid in np.unique(ids):
+        rows = order[ids[order] == tid]  # already time-sorted
+        kinds = {types[i] for i in rows}
+        if len(kinds) != 1:
+            raise LogError(f"{path}: track {int(tid)} has several agent types {sorted(kinds)}")
+        kind = kinds.pop()
+        t = t_all[rows]
+        uniq, first, cnt = np.unique(t, return_index=True, return_counts=True)
+        n_dup = int(np.sum(cnt - 1))
+
+        def per_sample(col: str, average: bool = False) -> np.ndarray:
+            vals = cols[col][rows]
+            if not average or n_dup == 0:
+                return vals[first]
+            return np.bincount(np.repeat(np.arange(uniq.size), cnt), weights=vals) / cnt
+
+        if n_dup:
+            issues.append(f"track {int(tid)}: {n_dup} duplicate timestamp(s) merged (positions averaged)")
+        x, y = per_sample("x", True), per_sample("y", True)
+        default_l, default_w = DEFAULT_SIZE_M.get(kind, DEFAULT_SIZE_M["car"])
+        length = per_sample("length") if "length" in present else np.full(uniq.size, default_l)
+        width = per_sample("width") if "width" in present else np.full(uniq.size, default_w)
+        segs = _segments(uniq, gap_ms)
+        if len(segs) > 1:
+            longest = float(np.max(np.diff(uniq))) / 1000.0
+            issues.append(f"track {int(tid)}: {len(segs) - 1} gap(s) in time (longest {longest:.1f} s); split")
+        psi_file = wrap_angle(per_sample("psi_rad")) if has_psi else np.zeros(uniq.size)
+        v_d, psi_d = _derive(uniq, x, y, segs, half_window_s, stationary_mps, psi_file)
+
+        use_file = has_vel and has_psi and kinematics != "derive"
+        if use_file and kinematics == "auto":
+            v_f = np.hypot(per_sample("vx"), per_sample("vy"))
+            moving = v_d > 2.0
+            speed_bad = np.percentile(np.abs(v_f - v_d), 90) > max_speed_mismatch_mps
+            head_bad = moving.any() and np.percentile(
+                np.abs(wrap_angle(psi_file[moving] - psi_d[moving])), 90) > max_heading_mismatch_rad
+            use_file = not (speed_bad or head_bad or np.max(v_f) > max_plausible_mps)
+        if use_file:
+            v, psi, source = np.hypot(per_sample("vx"), per_sample("vy")), psi_file, "file"
+        else:
+            v, psi, source = v_d, psi_d, "derived"
+        arrays = dict(t_ms=uniq, x=x, y=y, psi=np.asarray(psi, dtype=np.float64), v=v,
+                      length=length, width=width)
+        for a in arrays.values():
+            a.setflags(write=False)
+        tracks[int(tid)] = Track(track_id=int(tid), agent_type=kind, kinematics=source,
+                                 segments=segs, **arrays)
+
+    # flat, time-sorted table for frames
+    tids = sorted(tracks)
+    flat = {
+        "t": np.concatenate([tracks[k].t_ms for k in tids]),
+        "id": np.concatenate([np.full(len(tracks[k]), k, dtype=np.int64) for k in tids]),
+        "type": np.concatenate([np.full(len(tracks[k]), tracks[k].agent_type, dtype=object) for k in tids]),
+    }
+    for c in ("x", "y", "psi", "v", "length", "width"):
+        flat[c] = np.concatenate([getattr(tracks[k], c) for k in tids])
+    o = np.lexsort((flat["id"], flat["t"]))
+    flat = {k: v[o] for k, v in flat.items()}
+    stamps = np.unique(flat["t"])
+    d = np.diff(stamps)
+    gaps = tuple((int(stamps[i]), int(stamps[i + 1])) for i in np.nonzero(d > gap_ms)[0])
+    for a, b in gaps:
+        issues.append(f"no agent between {a} ms and {b} ms ({(b - a) / 1000:.1f} s gap in the log)")
+    stamps.setflags(write=False)
+    return Log(name=f"{path.parent.name}/{path.stem}", path=path, tracks=tracks, timestamps_ms=stamps,
+               frame_interval_ms=frame_ms, gaps_ms=gaps, issues=tuple(issues), _flat=flat)
+
+
+# --------------------------------------------------------------------------------------------
+# metadata and maps (TAF-BW / INTERACTION layout:
+#   <set>/recorded_trackfiles/<recording>/vehicle_tracks_NNN.csv, .../<recording>/meta_data.csv,
+#   <set>/maps/<recording>.osm)
+
+
+def read_meta(log_path: str | Path) -> RecordingMeta | None:
+    """The meta_data.csv row of a log file (matched by the file's number), or None if there is none."""
+    log_path = Path(log_path)
+    meta = log_path.parent / "meta_data.csv"
+    if not meta.is_file():
+        return None
+    num = log_path.stem.rsplit("_", 1)[-1]
+    with meta.open("r", encoding="utf-8-sig", newline="") as fh:
+        reader = csv.DictReader(fh)
+        if not reader.fieldnames or not {"id", "originLat", "originLon"} <= set(reader.fieldnames):
+            raise LogError(f"{meta}:1: needs columns id, originLat, originLon")
+        for row in reader:
+            if (row.get("id") or "").strip() != num:
+                continue
+            where = f"{meta}:{reader.line_num}"
+            lat = _parse_number((row["originLat"] or "").strip(), "originLat", where)
+            lon = _parse_number((row["originLon"] or "").strip(), "originLon", where)
+            if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+                raise LogError(f"{where}: origin ({lat}, {lon}) out of range")
+            rate_txt = (row.get("frameRate_hz") or "").strip()
+            rate = _parse_number(rate_txt, "frameRate_hz", where) if rate_txt else None
+            return RecordingMeta(id=num, origin_lat=lat, origin_lon=lon, frame_rate_hz=rate,
+                                 location=(row.get("locationId") or "").strip(),
+                                 extra={k: (v or "") for k, v in row.items() if k})
+    return None
+
+
+def map_origin(log_path: str | Path) -> tuple[float, float]:
+    """(lat, lon) origin of the log's metric frame: meta_data.csv, else (0, 0) as in INTERACTION."""
+    meta = read_meta(log_path)
+    return (meta.origin_lat, meta.origin_lon) if meta else (0.0, 0.0)
+
+
+def find_map(log_path: str | Path) -> Path | None:
+    """The Lanelet2 map of a log file (``<set>/maps/<recording>.osm``), or None."""
+    log_path = Path(log_path)
+    recording = log_path.parent.name
+    cand = log_path.parent.parent.parent / "maps" / f"{recording}.osm"
+    return cand if cand.is_file() else None
+
+
+# --------------------------------------------------------------------------------------------
+# pairs
+
+
+def _runs(mask: np.ndarray, t_ms: np.ndarray, gap_ms: float) -> list[tuple[int, int]]:
+    """Maximal [start, stop) index runs where mask holds and consecutive times are within gap_ms."""
+    out: list[tuple[int, int]] = []
+    start = None
+    for i in range(mask.shape[0]):
+        if mask[i] and start is not None and t_ms[i] - t_ms[i - 1] > gap_ms:
+            out.append((start, i))
+            start = i
+        elif mask[i] and start is None:
+            start = i
+        elif not mask[i] and start is not None:
+            out.append((start, i))
+            start = None
+    if start is not None:
+        out.append((start, mask.shape[0]))
+    return out
+
+
+def _point_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
+    """Distance (m) from a point (2,) to a polyline (N, 2)."""
+    if poly.shape[0] == 1:
+        return float(np.hypot(*(p - poly[0])))
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    L2 = np.sum(ab * ab, axis=1)
+    u = np.clip(np.sum((p - a) * ab, axis=1) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    q = a + u[:, None] * ab
+    return float(np.min(np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])))
+
+
+def _interacting(ta: Track, tb: Track, t0: int, t1: int, touch_m: float, time_gap_s: float,
+                 lookahead_s: float, approach_s: float) -> bool:
+    """The rule of extract_pairs(interacting=True) for one window [t0, t1]."""
+    lo, hi = t0 - lookahead_s * 1000, t1 + lookahead_s * 1000
+    ia = np.nonzero((ta.t_ms >= lo) & (ta.t_ms <= hi))[0]
+    ib = np.nonzero((tb.t_ms >= lo) & (tb.t_ms <= hi))[0]
+    if ia.size == 0 or ib.size == 0:
+        return False
+    pa = np.stack([ta.x[ia], ta.y[ia]], axis=1)
+    pb = np.stack([tb.x[ib], tb.y[ib]], axis=1)
+    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
+    dt = np.abs(ta.t_ms[ia][:, None] - tb.t_ms[ib][None, :]) / 1000.0
+    hit = (dist <= touch_m) & (dt <= time_gap_s)
+    if not hit.any():
+        return False
+    # the conflict point: the touching sample pair closest in time (then in space)
+    cand = np.argwhere(hit)
+    key = dt[hit] * 1000.0 + dist[hit]
+    i, j = cand[int(np.argmin(key))]
+    ti, tj = ta.t_ms[ia[i]], tb.t_ms[ib[j]]
+    # where was each car approach_s before reaching the conflict point?
+    ka = int(np.searchsorted(ta.t_ms, ti - approach_s * 1000, side="left"))
+    kb = int(np.searchsorted(tb.t_ms, tj - approach_s * 1000, side="left"))
+    path_a = np.stack([ta.x, ta.y], axis=1)
+    path_b = np.stack([tb.x, tb.y], axis=1)
+    da = _point_to_polyline(path_a[ka], path_b)
+    db = _point_to_polyline(path_b[kb], path_a)
+    return max(da, db) > touch_m
+
+
+def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego: int | None = None,
+                  min_overlap_s: float = 2.0, *, touch_m: float = 2.0, time_gap_s: float = 4.0,
+                  lookahead_s: float = 3.0, approach_s: float = 3.0) -> list[PairSpec]:
+    """Ordered (ego, other) vehicle pairs worth verifying, with the window in which to verify them.
+
+    Co-presence: both are vehicles (VEHICLE_TYPES, so no pedestrians or bicycles) and present at the
+    same log timestamps with centre distance <= ``range_m``; every maximal run of such timestamps
+    (never across a gap in either track) lasting at least ``min_overlap_s`` is one window
+    ``[t_start_ms, t_end_ms]``.
+
+    Interacting (``interacting=True``): within the window extended by ``lookahead_s`` on both sides,
+    (1) the paths touch: some position of one car lies within ``touch_m`` of some position of the
+    other, reached within ``time_gap_s`` of each other (a conflict point: both cars use the same
+    bit of road a few seconds apart); and (2) they arrive there on separate paths, i.e. it is a
+    crossing or a merge, not car following: at the conflict point closest in time, at least one
+    car's position ``approach_s`` before it lies farther than ``touch_m`` from the other car's
+    whole driven path. Cars queueing in one lane or driving side by side in adjacent lanes are not
+    interacting; crossings, merges and turns across oncoming traffic are.
+
+    Each unordered pair yields both orders unless ``ego`` is given (then only pairs with that ego).
+    The result is sorted by (t_start_ms, ego, other, t_end_ms): deterministic for a given log.
+    """
+    if range_m <= 0 or min_overlap_s < 0:
+        raise ValueError("range_m must be > 0 and min_overlap_s >= 0")
+    vehicles = log.vehicles()
+    if ego is not None and (ego not in log.tracks or not log.tracks[ego].is_vehicle):
+        raise LogError(f"{log.name}: ego {ego} is not a vehicle track of this log")
+    gap_ms = 2.5 * log.frame_interval_ms
+    out: list[PairSpec] = []
+    for ai, ta in enumerate(vehicles):
+        for tb in vehicles[ai + 1:]:
+            if ego is not None and ego not in (ta.track_id, tb.track_id):
+                continue
+            if ta.t_end_ms < tb.t_start_ms or tb.t_end_ms < ta.t_start_ms:
+                continue
+            common, ia, ib = np.intersect1d(ta.t_ms, tb.t_ms, assume_unique=True, return_indices=True)
+            if common.size == 0:
+                continue
+            near = np.hypot(ta.x[ia] - tb.x[ib], ta.y[ia] - tb.y[ib]) <= range_m
+            # a step that crosses a gap in either track breaks the run as well
+            seg_a = np.searchsorted([s for s, _ in ta.segments], ia, side="right")
+            seg_b = np.searchsorted([s for s, _ in tb.segments], ib, side="right")
+            seg_key = seg_a * 100_003 + seg_b
+            for s, e in _runs(near, common, gap_ms):
+                # split further where the segment of either track changes
+                cuts = [s, *(np.nonzero(np.diff(seg_key[s:e]) != 0)[0] + s + 1).tolist(), e]
+                for s2, e2 in zip(cuts[:-1], cuts[1:]):
+                    t0, t1 = int(common[s2]), int(common[e2 - 1])
+                    if (t1 - t0) / 1000.0 < min_overlap_s:
+                        continue
+                    if interacting and not _interacting(ta, tb, t0, t1, touch_m, time_gap_s,
+                                                        lookahead_s, approach_s):
+                        continue
+                    for e_id, o_id in ((ta.track_id, tb.track_id), (tb.track_id, ta.track_id)):
+                        if ego is None or e_id == ego:
+                            out.append(PairSpec(e_id, o_id, t0, t1))
+    out.sort(key=lambda p: (p.t_start_ms, p.ego, p.other, p.t_end_ms))
+    return out
