@@ -1,0 +1,372 @@
+"""The arbiter's decision for one (ego, other) pair at one step: three monitors, fail-safe.
+
+Pure logic shared by the distributed arbiter (``services/arbiter/service.py``) and the in-process
+pipeline (``services/pipeline.py``), so that one log gives the same verdicts either way.
+
+For each pair-step the arbiter forms the relative states (DESIGN.md §1) — the plain Cartesian one
+for the full BRT, the one in the human's predicted-path Frenet frame for the prediction-based and
+negotiation-aware BRTs — chooses the BRT entries of each monitor, looks them all up in one batch,
+and decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere else:
+
+* a monitor is "safe" only from a valid (finite, in-grid) lookup;
+* a missing, stale or invalid negotiation result falls back to the prediction-based BRT, a missing,
+  stale or invalid prediction to the full BRT; the monitor says ``degraded`` and why;
+* a state outside the grid is safe only where ``outside_grid_safe`` proves it from the physical
+  (Cartesian) distance and speeds, else it is a breach with reason ``"outside grid"``;
+* a failed lookup (exception, NaN, wrong shape) is a breach of every monitor it affects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from brt_cache.lattice import FULL, Lattice
+
+__all__ = [
+    "MONITORS",
+    "NO_LOOKUP_VALUE",
+    "to_verdict",
+    "PairStep",
+    "MonitorDecision",
+    "Decision",
+    "Arbiter",
+    "LookupFn",
+]
+
+MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
+
+#: The value a monitor reports when no valid lookup exists (messages carry finite numbers only):
+#: far below any real V, and always with ``breach=True`` and ``degraded=True``.
+NO_LOOKUP_VALUE = -1.0e9
+
+#: ``lookup(states (N,5) float32, entry_sets, set_index (N,) int32)`` → object with ``values (N,)``,
+#: ``gradients (N,5)``, ``in_grid (N,) bool``, ``entry_used (N,) int`` — brt_cache.lookup's contract,
+#: local (``BRTSet.lookup``) or remote (the reachability queryable).
+LookupFn = Callable[[np.ndarray, Sequence[tuple[str, ...]], np.ndarray], Any]
+
+
+@dataclass(frozen=True)
+class PairStep:
+    """Everything the arbiter needs for one pair at one step.
+
+    ``ego``/``other`` are ``(x_m, y_m, psi_rad, v_mps)``. ``prediction`` is any object with
+    ``path_xy (N,2)``, ``a_bound_mps2 (lo, hi)``, ``omega_bound_radps (lo, hi)``, ``degraded`` and
+    ``timestamp_ms`` (a ``common.messages.Prediction``), or ``None`` when none arrived in time.
+    ``negotiation`` likewise has ``entries``, ``degraded`` and ``timestamp_ms``, or is ``None``.
+    """
+
+    log: str
+    ego: int
+    other: int
+    seq: int
+    timestamp_ms: int
+    ego_state: tuple[float, float, float, float]
+    other_state: tuple[float, float, float, float]
+    prediction: Any = None
+    negotiation: Any = None
+    prediction_note: str = ""    # why the prediction is missing, if the caller knows (e.g. "timeout")
+    negotiation_note: str = ""
+
+
+@dataclass(frozen=True)
+class MonitorDecision:
+    """The fields of ``common.messages.MonitorVerdict``; ``value`` is NO_LOOKUP_VALUE when no valid lookup exists."""
+
+    monitor: str
+    value: float
+    breach: bool
+    entries: tuple[str, ...]
+    degraded: bool
+    reason: str
+    control: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The three monitors of one pair-step, in ``MONITORS`` order."""
+
+    step: PairStep
+    monitors: tuple[MonitorDecision, ...]
+
+
+@dataclass
+class _Plan:
+    """Which state row and entry set each monitor uses, and why it is degraded (if it is)."""
+
+    state_row: int = 0
+    entries: tuple[str, ...] = (FULL,)
+    reasons: list[str] = field(default_factory=list)
+    invalid: str = ""    # non-empty: no lookup possible, the monitor fails unsafe with this reason
+
+
+def _finite_state(s: Sequence[float]) -> bool:
+    try:
+        return len(s) == 4 and all(math.isfinite(float(v)) for v in s)
+    except (TypeError, ValueError):
+        return False
+
+
+def _prediction_problem(pred: Any, step: PairStep) -> str:
+    """Why a prediction cannot be used for this step ('' when it can)."""
+    try:
+        if int(pred.timestamp_ms) != int(step.timestamp_ms):
+            return f"stale prediction ({pred.timestamp_ms} ms for step at {step.timestamp_ms} ms)"
+        path = np.asarray(pred.path_xy, dtype=np.float64)
+        if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 2 or not np.isfinite(path).all():
+            return "invalid prediction path"
+        a_lo, a_hi = (float(v) for v in pred.a_bound_mps2)
+        w_lo, w_hi = (float(v) for v in pred.omega_bound_radps)
+        if not all(math.isfinite(v) for v in (a_lo, a_hi, w_lo, w_hi)) or a_lo > a_hi or w_lo > w_hi:
+            return "invalid prediction bounds"
+    except (AttributeError, TypeError, ValueError):
+        return "malformed prediction"
+    return ""
+
+
+def _negotiation_problem(nego: Any, step: PairStep, known: frozenset[str] | None) -> str:
+    try:
+        if int(nego.timestamp_ms) != int(step.timestamp_ms):
+            return f"stale negotiation ({nego.timestamp_ms} ms for step at {step.timestamp_ms} ms)"
+        entries = tuple(str(e) for e in nego.entries)
+    except (AttributeError, TypeError, ValueError):
+        return "malformed negotiation result"
+    if not entries:
+        return "negotiation result without entries"
+    if known is not None:
+        unknown = [e for e in entries if e not in known]
+        if unknown:
+            return f"negotiation entries not in the cache: {', '.join(unknown[:3])}"
+    return ""
+
+
+class Arbiter:
+    """Decides batches of pair-steps against one BRT cache (its lattice and entry ids).
+
+    ``lookup`` is the batched lookup (local ``BRTSet.lookup`` or the remote queryable);
+    ``outside_grid_safe(states (N,5), cfg) -> (N,) bool`` and ``safety_control(states, gradients,
+    cfg) -> (N,2)`` default to ``brt_cache.lookup``'s. ``known_entries`` (the cache's entry ids)
+    lets negotiation entries that the cache does not hold be rejected before the lookup.
+    """
+
+    def __init__(self, cfg: Any, lattice: Lattice | None = None, known_entries: Sequence[str] | None = None,
+                 outside_grid_safe: Callable[[np.ndarray, Any], np.ndarray] | None = None,
+                 safety_control: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None) -> None:
+        self.cfg = cfg
+        self.lattice = lattice or Lattice.from_config(cfg)
+        self.known = frozenset(known_entries) if known_entries is not None else None
+        if outside_grid_safe is None or safety_control is None:
+            from brt_cache import lookup as _lk  # the pure bound and control: no cache needed
+            outside_grid_safe = outside_grid_safe or _lk.outside_grid_safe
+            safety_control = safety_control or _lk.safety_control
+        self._outside_safe = outside_grid_safe
+        self._control = safety_control
+
+    # -- state and entry selection ------------------------------------------------------------
+    def _prediction_entries(self, pred: Any) -> tuple[str, ...]:
+        a_lo, a_hi = (float(v) for v in pred.a_bound_mps2)
+        w = max(abs(float(v)) for v in pred.omega_bound_radps)
+        return (self.lattice.round_outward(a_lo, a_hi, w),)
+
+    def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
+        """Relative states (appended to ``rows``) and entry sets of the three monitors."""
+        from common.frenet import FrenetPath, relative_state_frenet
+
+        plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
+        pred_reason = ""
+        frenet_row = -1
+        pred = step.prediction
+        if pred is None:
+            pred_reason = "no prediction" + (f" ({step.prediction_note})" if step.prediction_note else "")
+        else:
+            pred_reason = _prediction_problem(pred, step)
+        if not pred_reason:
+            try:
+                path = FrenetPath(np.asarray(pred.path_xy, dtype=np.float64))
+                s = np.asarray(relative_state_frenet(np.asarray(step.ego_state, dtype=np.float64),
+                                                     np.asarray(step.other_state, dtype=np.float64), path),
+                               dtype=np.float64).reshape(-1)
+                if s.shape != (5,) or not np.isfinite(s).all():
+                    pred_reason = "Frenet projection failed"
+                else:
+                    frenet_row = len(rows)
+                    rows.append(s)
+            except Exception as exc:  # a degenerate path must not take the other monitors down
+                pred_reason = f"Frenet projection failed: {type(exc).__name__}"
+        if pred_reason:
+            # DESIGN §2: missing prediction → the full BRT (Cartesian state), degraded.
+            pp = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
+            np_ = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
+            plans["prediction"], plans["negotiation"] = pp, np_
+            return plans
+        pred_entries = self._prediction_entries(pred)
+        pp = _Plan(state_row=frenet_row, entries=pred_entries)
+        if getattr(pred, "degraded", ""):
+            pp.reasons.append(f"prediction degraded: {pred.degraded}")
+        plans["prediction"] = pp
+
+        nego = step.negotiation
+        if nego is None:
+            nego_reason = "no negotiation result" + (f" ({step.negotiation_note})" if step.negotiation_note else "")
+        else:
+            nego_reason = _negotiation_problem(nego, step, self.known)
+        if nego_reason:
+            # DESIGN §2: missing/late negotiation → the prediction-based BRT, degraded.
+            plans["negotiation"] = _Plan(state_row=frenet_row, entries=pred_entries,
+                                         reasons=list(pp.reasons) + [nego_reason + " → prediction-based BRT"])
+        else:
+            npl = _Plan(state_row=frenet_row, entries=tuple(str(e) for e in nego.entries))
+            if getattr(nego, "degraded", ""):
+                npl.reasons.append(f"negotiation degraded: {nego.degraded}")
+            if getattr(pred, "degraded", ""):
+                npl.reasons.append(f"prediction degraded: {pred.degraded}")
+            plans["negotiation"] = npl
+        return plans
+
+    # -- the decision -------------------------------------------------------------------------
+    def decide(self, steps: Sequence[PairStep], lookup: LookupFn) -> list[Decision]:
+        """Decide every step with one batched lookup; never raises for a bad step or a failed lookup."""
+        rows: list[np.ndarray] = []
+        cart_rows: list[int] = []
+        all_plans: list[dict[str, _Plan] | None] = []
+        from common.frenet import relative_state_cartesian
+
+        for step in steps:
+            if not (_finite_state(step.ego_state) and _finite_state(step.other_state)):
+                all_plans.append(None)
+                cart_rows.append(-1)
+                continue
+            s = np.asarray(relative_state_cartesian(np.asarray(step.ego_state, dtype=np.float64),
+                                                    np.asarray(step.other_state, dtype=np.float64)),
+                           dtype=np.float64).reshape(-1)
+            if s.shape != (5,) or not np.isfinite(s).all():
+                all_plans.append(None)
+                cart_rows.append(-1)
+                continue
+            cart_rows.append(len(rows))
+            rows.append(s)
+            all_plans.append(self._plan_step(step, rows, cart_rows[-1]))
+
+        # One lookup: every (state row, entry set) the monitors need, deduplicated.
+        set_ids: dict[tuple[str, ...], int] = {}
+        q_index: dict[tuple[int, int], int] = {}
+        q_rows: list[int] = []
+        q_sets: list[int] = []
+        for plans in all_plans:
+            if plans is None:
+                continue
+            for name in MONITORS:
+                p = plans[name]
+                sid = set_ids.setdefault(p.entries, len(set_ids))
+                key = (p.state_row, sid)
+                if key not in q_index:
+                    q_index[key] = len(q_rows)
+                    q_rows.append(p.state_row)
+                    q_sets.append(sid)
+
+        values = grads = in_grid = used = None
+        lookup_error = ""
+        states = np.asarray([rows[r] for r in q_rows], dtype=np.float32).reshape(-1, 5)
+        entry_sets = [e for e, _ in sorted(set_ids.items(), key=lambda kv: kv[1])]
+        if q_rows:
+            try:
+                res = lookup(states, entry_sets, np.asarray(q_sets, dtype=np.int32))
+                values = np.asarray(res.values, dtype=np.float64).reshape(-1)
+                grads = np.asarray(res.gradients, dtype=np.float64).reshape(-1, 5)
+                in_grid = np.asarray(res.in_grid, dtype=bool).reshape(-1)
+                used = np.asarray(res.entry_used, dtype=np.int64).reshape(-1)
+                n = len(q_rows)
+                if values.shape != (n,) or grads.shape != (n, 5) or in_grid.shape != (n,) or used.shape != (n,):
+                    raise ValueError("lookup reply has the wrong shape")
+            except Exception as exc:
+                lookup_error = f"lookup failed: {type(exc).__name__}: {exc}"[:200]
+                values = grads = in_grid = used = None
+
+        outside_ok = np.zeros(len(q_rows), dtype=bool)
+        controls = np.zeros((len(q_rows), 2), dtype=np.float64)
+        if values is not None and len(q_rows):
+            # The bound is physical: always the Cartesian state of the pair (DESIGN §2).
+            cart_of_query = np.zeros((len(q_rows), 5), dtype=np.float64)
+            owner = {}
+            for i, plans in enumerate(all_plans):
+                if plans is None:
+                    continue
+                for name in MONITORS:
+                    owner[q_index[(plans[name].state_row, set_ids[plans[name].entries])]] = cart_rows[i]
+            for qi, cr in owner.items():
+                cart_of_query[qi] = rows[cr]
+            try:
+                outside_ok = np.asarray(self._outside_safe(cart_of_query, self.cfg), dtype=bool).reshape(-1)
+                if outside_ok.shape != (len(q_rows),):
+                    outside_ok = np.zeros(len(q_rows), dtype=bool)
+            except Exception:
+                outside_ok = np.zeros(len(q_rows), dtype=bool)
+            try:
+                ok = np.isfinite(grads).all(axis=1)
+                c = np.zeros((len(q_rows), 2))
+                if ok.any():
+                    c[ok] = np.asarray(self._control(states[ok].astype(np.float64), grads[ok], self.cfg),
+                                       dtype=np.float64).reshape(-1, 2)
+                controls = np.where(np.isfinite(c), c, 0.0)
+            except Exception:
+                controls = np.zeros((len(q_rows), 2))
+
+        out: list[Decision] = []
+        for step, plans in zip(steps, all_plans):
+            if plans is None:
+                mons = tuple(MonitorDecision(m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)",
+                                             (0.0, 0.0)) for m in MONITORS)
+                out.append(Decision(step, mons))
+                continue
+            mons = []
+            for name in MONITORS:
+                p = plans[name]
+                qi = q_index[(p.state_row, set_ids[p.entries])]
+                reasons = list(p.reasons)
+                if values is None:
+                    mons.append(MonitorDecision(name, NO_LOOKUP_VALUE, True, p.entries, True,
+                                                "; ".join(reasons + [lookup_error or "no lookup"]), (0.0, 0.0)))
+                    continue
+                v = float(values[qi])
+                control = (float(controls[qi, 0]), float(controls[qi, 1]))
+                u = int(used[qi])
+                entries_used = (p.entries[u],) if 0 <= u < len(p.entries) else p.entries
+                if not bool(in_grid[qi]):
+                    if bool(outside_ok[qi]):
+                        mons.append(MonitorDecision(name, v if math.isfinite(v) else NO_LOOKUP_VALUE, False, entries_used,
+                                                    bool(reasons), "; ".join(reasons + ["outside grid, proven safe by the distance bound"]),
+                                                    (0.0, 0.0)))
+                    else:
+                        mons.append(MonitorDecision(name, v if math.isfinite(v) else NO_LOOKUP_VALUE, True, entries_used, True,
+                                                    "; ".join(reasons + ["outside grid"]), (0.0, 0.0)))
+                    continue
+                if not math.isfinite(v):
+                    mons.append(MonitorDecision(name, NO_LOOKUP_VALUE, True, entries_used, True,
+                                                "; ".join(reasons + ["invalid lookup value"]), (0.0, 0.0)))
+                    continue
+                mons.append(MonitorDecision(name, v, v < 0.0, entries_used, bool(reasons), "; ".join(reasons), control))
+            out.append(Decision(step, tuple(mons)))
+        return out
+
+
+def decision_summary(decision: Decision) -> Mapping[str, Any]:
+    """A plain dict of one decision, for logs and debugging."""
+    return {m.monitor: {"value": m.value, "breach": m.breach, "entries": list(m.entries),
+                        "degraded": m.degraded, "reason": m.reason} for m in decision.monitors}
+
+
+def to_verdict(decision: Decision, run: str, latency_ms: Mapping[str, float], worker: str) -> Any:
+    """The wire ``Verdict`` of one decision (``common.messages``)."""
+    from common.messages import MonitorVerdict, Verdict
+
+    st = decision.step
+    mons = tuple(MonitorVerdict(monitor=m.monitor, value=float(m.value), breach=bool(m.breach),
+                                entries=tuple(m.entries), degraded=bool(m.degraded), reason=m.reason[:4000],
+                                control=(float(m.control[0]), float(m.control[1])))
+                 for m in decision.monitors)
+    return Verdict(run=run, log=st.log, ego=int(st.ego), other=int(st.other), seq=int(st.seq),
+                   timestamp_ms=int(st.timestamp_ms), monitors=mons,
+                   latency_ms={k: max(0.0, float(v)) for k, v in latency_ms.items()}, worker=worker)

@@ -1,0 +1,189 @@
+"""The in-process pipeline: replay → predictor → negotiation → arbiter in one process, no Zenoh.
+
+The same logic modules as the services (``services/replay/logic.py``, the predictor and negotiation
+stages, ``services/arbiter/logic.py``, ``services/verdicts/store.py``) with a local BRT lookup, so a
+log gives the same verdicts here as through the distributed stack. ``nabrt eval`` calls
+:func:`run_inprocess`.
+
+Stages are pluggable objects (``PredictionStage``/``NegotiationStage`` protocols below). A stage
+that is ``None`` or fails is *absent*, and the arbiter degrades per DESIGN.md §2 (no prediction →
+full BRT; no negotiation → prediction-based BRT) with the reason in every verdict — nothing is
+ever made up in their place.
+
+Example::
+
+    from common.config import load_config
+    from common.logs import load_log
+    from services.pipeline import run_inprocess, default_stages
+    cfg = load_config()
+    log = load_log("data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv")
+    pred, nego = default_stages(cfg)
+    result = run_inprocess(log, "auto", cfg, predictor=pred, negotiator=nego)
+    print(result.summary["monitors"]["negotiation"]["breaches"])
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+from services.arbiter.logic import Arbiter, PairStep, to_verdict
+from services.replay.logic import frames_of, load_pairs, plans_for_frame
+from services.verdicts.store import RunStore, pair_steps_of_frame
+
+__all__ = ["PredictionStage", "NegotiationStage", "PipelineResult", "run_inprocess", "default_stages",
+           "LocalLookup", "step_inputs"]
+
+_log = logging.getLogger("nabrt.pipeline")
+
+
+class PredictionStage(Protocol):
+    """Per frame: the ``Prediction`` of every requested track it can predict (others absent)."""
+
+    def step(self, frame: Any, tracks: Sequence[int]) -> Mapping[int, Any]: ...
+
+
+class NegotiationStage(Protocol):
+    """Per frame: the ``NegotiationResult`` of each present pair it can negotiate (others absent)."""
+
+    def step(self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Mapping[int, Any],
+             plans: Mapping[int, Any]) -> Mapping[tuple[int, int], Any]: ...
+
+
+@dataclass
+class PipelineResult:
+    """Verdicts in (seq, ego, other) order, the store (summary, history) and the summary dict."""
+
+    verdicts: list[Any]
+    store: RunStore
+    summary: dict[str, Any]
+
+
+class LocalLookup:
+    """``BRTSet.lookup`` as the arbiter's lookup callable (same contract as the remote queryable)."""
+
+    def __init__(self, brt: Any) -> None:
+        self.brt = brt
+
+    def __call__(self, states, entry_sets, set_index):
+        return self.brt.lookup(states, entry_sets, set_index)
+
+
+def open_local_brt(cfg: Any) -> Any:
+    """The configured BRT set, built on first use (``ensure_cache``) and memory-mapped."""
+    from brt_cache.cache import ensure_cache
+    from brt_cache.lookup import BRTSet
+
+    return BRTSet.open(ensure_cache(cfg, progress=False))
+
+
+def step_inputs(frame: Any, pairs_present: Sequence[tuple[int, int]], predictions: Mapping[int, Any],
+                negotiations: Mapping[tuple[int, int], Any], pred_note: str = "",
+                nego_note: str = "") -> list[PairStep]:
+    """The arbiter's ``PairStep``s of one frame (shared by the pipeline and the arbiter service)."""
+    by_id = {a.track_id: a for a in frame.agents}
+    out = []
+    for ego, other in pairs_present:
+        e, o = by_id[ego], by_id[other]
+        out.append(PairStep(log=frame.log, ego=ego, other=other, seq=frame.seq, timestamp_ms=frame.timestamp_ms,
+                            ego_state=(e.x_m, e.y_m, e.psi_rad, e.v_mps),
+                            other_state=(o.x_m, o.y_m, o.psi_rad, o.v_mps),
+                            prediction=predictions.get(other), negotiation=negotiations.get((ego, other)),
+                            prediction_note=pred_note, negotiation_note=nego_note))
+    return out
+
+
+def default_stages(cfg: Any) -> tuple[PredictionStage | None, NegotiationStage | None]:
+    """The shipped predictor and negotiation stages, or ``None`` for one that cannot be loaded."""
+    pred = nego = None
+    try:
+        from services.predictor.logic import PredictionStage as _P  # type: ignore[attr-defined]
+
+        pred = _P.from_config(cfg)
+    except Exception as exc:  # absent → the arbiter degrades, never fakes
+        _log.warning("predictor stage unavailable (%s: %s): prediction monitors fall back to the full BRT",
+                     type(exc).__name__, exc)
+    try:
+        from services.negotiation.logic import NegotiationStage as _N  # type: ignore[attr-defined]
+
+        nego = _N.from_config(cfg)
+    except Exception as exc:
+        _log.warning("negotiation stage unavailable (%s: %s): negotiation monitors fall back to the "
+                     "prediction-based BRT", type(exc).__name__, exc)
+    return pred, nego
+
+
+def run_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any, *,
+                  run: str = "inprocess", predictor: PredictionStage | None = None,
+                  negotiator: NegotiationStage | None = None, brt: Any = None,
+                  lookup: Callable | None = None, t_range_ms: tuple[int, int] | None = None,
+                  log_name: str | None = None, batch_frames: int = 1,
+                  progress: bool = False, on_verdict: Callable[[Any], None] | None = None) -> PipelineResult:
+    """Verify every pair-step of ``log`` in this process.
+
+    ``pairs``: ``"auto"``, ``"interacting"``, a pairs file, or a list of (ego, other).
+    ``brt``: an open ``BRTSet`` (default: the configured cache, built if missing); ``lookup``
+    overrides the lookup callable. ``t_range_ms`` keeps only frames in [t0, t1]. A stage that
+    raises on a frame is treated as absent for that frame (logged, verdicts degraded).
+    """
+    pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    if lookup is None:
+        brt = brt if brt is not None else open_local_brt(cfg)
+        lookup = LocalLookup(brt)
+    lattice = getattr(brt, "lattice", None) if brt is not None else None
+    known = list(getattr(brt, "entries", None) or []) or None if brt is not None else None
+    arbiter = Arbiter(cfg, lattice=lattice, known_entries=known)
+    frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
+    store = RunStore(run)
+    name = frames[0].log if frames else (log_name or getattr(log, "name", "log"))
+    store.on_control(name, "start", pair_list)
+    verdicts: list[Any] = []
+    it = frames
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(frames, desc="verify", unit="frame")
+    for frame in it:
+        present = pair_steps_of_frame((a.track_id for a in frame.agents), pair_list)
+        store.on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
+        if not present:
+            continue
+        t0 = time.perf_counter()
+        preds: Mapping[int, Any] = {}
+        pred_note = "predictor not running"
+        if predictor is not None:
+            try:
+                preds = predictor.step(frame, sorted({o for _, o in present}))
+                pred_note = ""
+            except Exception as exc:
+                _log.warning("predictor failed on seq %d: %s", frame.seq, exc)
+                preds, pred_note = {}, f"predictor failed: {type(exc).__name__}"
+        t1 = time.perf_counter()
+        negos: Mapping[tuple[int, int], Any] = {}
+        nego_note = "negotiation not running"
+        if negotiator is not None:
+            try:
+                plans = {p.track_id: p for p in plans_for_frame(log, frame, present, cfg)}
+                negos = negotiator.step(frame, present, preds, plans)
+                nego_note = ""
+            except Exception as exc:
+                _log.warning("negotiation failed on seq %d: %s", frame.seq, exc)
+                negos, nego_note = {}, f"negotiation failed: {type(exc).__name__}"
+        t2 = time.perf_counter()
+        steps = step_inputs(frame, present, preds, negos, pred_note, nego_note)
+        decisions = arbiter.decide(steps, lookup)
+        t3 = time.perf_counter()
+        per = 1000.0 / max(1, len(steps))
+        lat = {"prediction": (t1 - t0) * per, "negotiation": (t2 - t1) * per, "arbiter": (t3 - t2) * per,
+               "total": (t3 - t0) * per}
+        for d in decisions:
+            v = to_verdict(d, run, lat, "inprocess")
+            store.on_verdict(v)
+            verdicts.append(v)
+            if on_verdict is not None:
+                on_verdict(v)
+    store.on_control(name, "end", pair_list, n_frames=len(frames), last_seq=len(frames) - 1)
+    verdicts.sort(key=lambda v: (v.seq, v.ego, v.other))
+    return PipelineResult(verdicts=verdicts, store=store, summary=store.summary())

@@ -1,0 +1,226 @@
+"""The verdict store's pure part: what was expected, what arrived, and the per-run summary.
+
+Shared by the store queryable (``services/verdicts/service.py``), ``nabrt replay --wait`` and the
+in-process pipeline. A pair-step is *expected* when a frame of the run contains both tracks of a
+pair of the run's pair list (``RunControl`` start); it is *verified* when a ``Verdict`` for it
+arrived. ``missing`` = expected − verified; nothing is inferred from a verdict alone, so a step that
+was published but never verified always shows up as missing.
+
+Summary keys (``nabrt verdicts --summary``): ``run``, ``logs``, ``pairs``, ``steps`` (expected
+pair-steps), ``verified``, ``missing``, ``ended`` (every log's end marker seen), ``degraded`` (pair-
+steps with any degraded monitor), ``monitors`` = {name: {``verdicts``, ``breaches``, ``degraded``,
+``outside_grid``}}, and ``latency_ms`` = {stage: {``p50``, ``p99``, ``max``}}.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict, deque
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+__all__ = ["MONITORS", "RunStore", "VerdictStore", "pair_steps_of_frame", "pair_id", "parse_pair_id"]
+
+MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
+
+
+def pair_id(log: str, ego: int, other: int) -> str:
+    """``LOG/EGO/OTHER`` — the CLI and query form of a pair."""
+    return f"{log}/{int(ego)}/{int(other)}"
+
+
+def parse_pair_id(text: str) -> tuple[str, int, int]:
+    """Inverse of :func:`pair_id`; ``ValueError`` with a clear message otherwise."""
+    parts = text.strip().split("/")
+    if len(parts) != 3 or not parts[0]:
+        raise ValueError(f"pair must be LOG/EGO/OTHER, got {text!r}")
+    try:
+        ego, other = int(parts[1]), int(parts[2])
+    except ValueError:
+        raise ValueError(f"pair must be LOG/EGO/OTHER with integer track ids, got {text!r}") from None
+    if ego < 0 or other < 0 or ego == other:
+        raise ValueError(f"pair {text!r}: track ids must be distinct and non-negative")
+    return parts[0], ego, other
+
+
+def pair_steps_of_frame(track_ids: Iterable[int], pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The pairs of ``pairs`` whose two tracks are both present in a frame with ``track_ids``."""
+    present = set(int(t) for t in track_ids)
+    return [(int(e), int(o)) for e, o in pairs if int(e) in present and int(o) in present]
+
+
+@dataclass
+class _LogState:
+    pairs: tuple[tuple[int, int], ...] = ()
+    expected: dict[tuple[int, int], set[int]] = field(default_factory=dict)   # pair → seqs
+    verified: dict[tuple[int, int], dict[int, Any]] = field(default_factory=dict)  # pair → seq → Verdict
+    ended: bool = False
+    n_frames: int = 0
+    last_seq: int = -1
+    frames_seen: set[int] = field(default_factory=set)
+
+
+class RunStore:
+    """Everything known about one run: expectations from frames and pairs, verdicts as they arrive.
+
+    ``history`` keeps at most ``max_history`` verdicts per pair (oldest dropped from memory, but
+    counted): counts never depend on what is kept.
+    """
+
+    def __init__(self, run: str, max_history: int = 100_000) -> None:
+        self.run = run
+        self.max_history = max_history
+        self.logs: dict[str, _LogState] = {}
+        self.counts = {m: {"verdicts": 0, "breaches": 0, "degraded": 0, "outside_grid": 0} for m in MONITORS}
+        self.degraded_steps = 0
+        self.duplicates = 0
+        self.latencies: dict[str, deque] = {}
+        self.latest: dict[tuple[str, int, int], Any] = {}
+        self._history: dict[tuple[str, int, int], deque] = {}
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _log(self, log: str) -> _LogState:
+        return self.logs.setdefault(log, _LogState())
+
+    def on_control(self, log: str, kind: str, pairs: Sequence[tuple[int, int]], n_frames: int = 0,
+                   last_seq: int = -1) -> None:
+        """A RunControl: ``start`` sets the pair list, ``end`` marks the log as complete."""
+        st = self._log(log)
+        if kind == "start":
+            st.pairs = tuple((int(e), int(o)) for e, o in pairs)
+        elif kind == "end":
+            st.ended = True
+            st.n_frames, st.last_seq = int(n_frames), int(last_seq)
+            if pairs:
+                st.pairs = tuple((int(e), int(o)) for e, o in pairs)
+
+    def on_frame(self, log: str, seq: int, track_ids: Iterable[int]) -> int:
+        """Record the pair-steps a frame makes expected; returns how many (0 for a repeated frame)."""
+        st = self._log(log)
+        if seq in st.frames_seen:
+            return 0
+        st.frames_seen.add(int(seq))
+        n = 0
+        for pair in pair_steps_of_frame(track_ids, st.pairs):
+            st.expected.setdefault(pair, set()).add(int(seq))
+            n += 1
+        return n
+
+    def on_expected(self, log: str, pair: tuple[int, int], seq: int) -> None:
+        """Declare one expected pair-step directly (the in-process pipeline does this)."""
+        self._log(log).expected.setdefault((int(pair[0]), int(pair[1])), set()).add(int(seq))
+
+    def on_verdict(self, verdict: Any) -> bool:
+        """Store one Verdict; a repeated (pair, seq) replaces the earlier one without recounting."""
+        st = self._log(verdict.log)
+        pair = (int(verdict.ego), int(verdict.other))
+        seqs = st.verified.setdefault(pair, {})
+        key = (verdict.log, pair[0], pair[1])
+        repeated = verdict.seq in seqs
+        seqs[verdict.seq] = _Slim.of(verdict)
+        prev = self.latest.get(key)
+        if prev is None or verdict.seq >= prev.seq:
+            self.latest[key] = verdict
+        hist = self._history.setdefault(key, deque(maxlen=self.max_history))
+        hist.append(verdict)
+        if repeated:
+            self.duplicates += 1
+            return False
+        any_degraded = False
+        for m in verdict.monitors:
+            c = self.counts.get(m.monitor)
+            if c is None:
+                continue
+            c["verdicts"] += 1
+            c["breaches"] += int(bool(m.breach))
+            c["degraded"] += int(bool(m.degraded))
+            c["outside_grid"] += int("outside grid" in m.reason)
+            any_degraded |= bool(m.degraded)
+        self.degraded_steps += int(any_degraded)
+        for stage, ms in dict(verdict.latency_ms).items():
+            self.latencies.setdefault(stage, deque(maxlen=200_000)).append(float(ms))
+        return True
+
+    # -- queries ------------------------------------------------------------------------------
+    def expected_steps(self) -> int:
+        return sum(len(s) for st in self.logs.values() for s in st.expected.values())
+
+    def missing(self) -> list[tuple[str, int, int, int]]:
+        """(log, ego, other, seq) of every expected pair-step without a verdict."""
+        out = []
+        for log, st in self.logs.items():
+            for pair, seqs in st.expected.items():
+                got = st.verified.get(pair, {})
+                out.extend((log, pair[0], pair[1], s) for s in sorted(seqs) if s not in got)
+        return out
+
+    def missing_count(self) -> int:
+        n = 0
+        for st in self.logs.values():
+            for pair, seqs in st.expected.items():
+                got = st.verified.get(pair, {})
+                n += sum(1 for s in seqs if s not in got)
+        return n
+
+    def complete(self) -> bool:
+        """Every log ended, and every expected pair-step has its verdict."""
+        return bool(self.logs) and all(st.ended for st in self.logs.values()) and self.missing_count() == 0
+
+    def history(self, log: str, ego: int, other: int) -> list[Any]:
+        return list(self._history.get((log, int(ego), int(other)), ()))
+
+    def pairs(self) -> list[tuple[str, int, int]]:
+        return [(log, e, o) for log, st in self.logs.items() for e, o in st.pairs]
+
+    def summary(self) -> dict[str, Any]:
+        lat = {}
+        for stage, xs in self.latencies.items():
+            a = np.asarray(xs, dtype=np.float64)
+            if a.size:
+                lat[stage] = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                              "max": float(a.max()), "n": int(a.size)}
+        verified = sum(len(v) for st in self.logs.values() for v in st.verified.values())
+        return {
+            "run": self.run,
+            "logs": sorted(self.logs),
+            "pairs": sum(len(st.pairs) for st in self.logs.values()),
+            "steps": self.expected_steps(),
+            "verified": verified,
+            "missing": self.missing_count(),
+            "ended": bool(self.logs) and all(st.ended for st in self.logs.values()),
+            "degraded": self.degraded_steps,
+            "duplicates": self.duplicates,
+            "monitors": {m: dict(c) for m, c in self.counts.items()},
+            "latency_ms": lat,
+        }
+
+
+class _Slim:
+    """What the store keeps per verified step beyond the history (seq only, to test presence)."""
+
+    __slots__ = ("seq",)
+
+    def __init__(self, seq: int) -> None:
+        self.seq = seq
+
+    @classmethod
+    def of(cls, verdict: Any) -> "_Slim":
+        return cls(int(verdict.seq))
+
+
+class VerdictStore:
+    """Runs by id, the oldest forgotten beyond ``max_runs``."""
+
+    def __init__(self, max_runs: int = 64, max_history: int = 100_000) -> None:
+        self.max_runs = max_runs
+        self.max_history = max_history
+        self.runs: OrderedDict[str, RunStore] = OrderedDict()
+
+    def run(self, run: str, create: bool = True) -> RunStore | None:
+        st = self.runs.get(run)
+        if st is None and create:
+            st = self.runs[run] = RunStore(run, self.max_history)
+            while len(self.runs) > self.max_runs:
+                self.runs.popitem(last=False)
+        return st
