@@ -1,0 +1,244 @@
+"""The Zenoh key-expression layout (DESIGN.md §3) in one place, virtual shards and their owners.
+
+Every key is built here; no other module formats a key by hand. Key parts are validated: a
+part is a non-empty string (or a non-negative integer for track ids and shards) without
+``/ * $ # ?`` or whitespace. To build a subscription pattern, pass :data:`ANY` (``"*"``, one
+chunk) for a part, e.g. ``pred(run, shard, ANY, ANY)``; the ``*_all`` helpers give the
+usual ``**`` patterns.
+
+Work is split by virtual shards: ``shard_of(pair_key(log, ego, other), n_shards)`` (crc32,
+stable across processes, unlike ``hash()``), and a shard belongs to the live worker that
+ranks first under rendezvous (highest-random-weight) hashing: ``owner(shard, workers)``.
+When a worker leaves, only its shards move.
+
+Example::
+
+    from common import keys
+    shard = keys.shard_of(keys.pair_key("k733", 12, 17), 64)
+    keys.verdict("run1", shard, "k733", 12, 17)   # 'nabrt/run1/verdict/<shard>/k733/12/17'
+    keys.owner(shard, {"w1", "w2"})               # the worker that computes this pair
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import zlib
+from dataclasses import dataclass
+from typing import Iterable
+
+__all__ = [
+    "PREFIX", "ANY", "KeyPartError", "frames", "frames_all", "control", "plan", "plan_all", "pred",
+    "pred_all", "nego", "nego_all", "verdict", "verdict_all", "verdict_store", "verdict_store_key",
+    "lookup", "alive", "alive_all", "stats", "stats_all", "shard_of", "owner", "owned_shards",
+    "pair_key", "track_key", "check_part", "parse", "ParsedKey",
+]
+
+PREFIX = "nabrt"
+ANY = "*"
+_RESERVED_RUNS = frozenset({"brt"})  # 'nabrt/brt/...' holds the lookup queryables
+_BAD = re.compile(r"[/*$#?\s]")
+MAX_PART_LEN = 128
+
+
+class KeyPartError(ValueError):
+    """A key part is empty, too long or contains a character reserved by Zenoh key expressions."""
+
+
+def check_part(part: str | int, what: str = "key part", *, wildcard: bool = False) -> str:
+    """The part as a key chunk; ints (ids, shards) must be >= 0. ``ANY`` only if ``wildcard``."""
+    if isinstance(part, bool):
+        raise KeyPartError(f"{what}: expected a string or integer, got a bool")
+    if isinstance(part, int):
+        if part < 0:
+            raise KeyPartError(f"{what}: negative number {part}")
+        return str(part)
+    if not isinstance(part, str):
+        raise KeyPartError(f"{what}: expected a string or integer, got {type(part).__name__}")
+    if wildcard and part == ANY:
+        return part
+    if not part:
+        raise KeyPartError(f"{what}: empty")
+    if len(part) > MAX_PART_LEN:
+        raise KeyPartError(f"{what}: longer than {MAX_PART_LEN} characters")
+    if _BAD.search(part):
+        raise KeyPartError(f"{what}: {part!r} contains one of / * $ # ? or whitespace")
+    return part
+
+
+def _run(run: str) -> str:
+    r = check_part(run, "run")
+    if r in _RESERVED_RUNS:
+        raise KeyPartError(f"run: {run!r} is reserved")
+    return r
+
+
+def _parts(**named: str | int) -> list[str]:
+    return [check_part(v, k, wildcard=True) for k, v in named.items()]
+
+
+def frames(run: str, log: str) -> str:
+    """``nabrt/<run>/frames/<log>``: Frame messages of one log (congestion control BLOCK)."""
+    return "/".join([PREFIX, _run(run), "frames", *_parts(log=log)])
+
+
+def frames_all(run: str) -> str:
+    return f"{PREFIX}/{_run(run)}/frames/*"
+
+
+def control(run: str) -> str:
+    """``nabrt/<run>/control``: RunControl start/end markers."""
+    return f"{PREFIX}/{_run(run)}/control"
+
+
+def plan(run: str, shard: int | str, log: str, track: int | str) -> str:
+    """``nabrt/<run>/plan/<shard>/<log>/<track>``: the ego's own Plan."""
+    return "/".join([PREFIX, _run(run), "plan", *_parts(shard=shard, log=log, track=track)])
+
+
+def plan_all(run: str, shard: int | str = ANY) -> str:
+    return "/".join([PREFIX, _run(run), "plan", *_parts(shard=shard), "**"])
+
+
+def pred(run: str, shard: int | str, log: str, track: int | str) -> str:
+    """``nabrt/<run>/pred/<shard>/<log>/<track>``: Prediction of one track (shard of track_key)."""
+    return "/".join([PREFIX, _run(run), "pred", *_parts(shard=shard, log=log, track=track)])
+
+
+def pred_all(run: str, shard: int | str = ANY) -> str:
+    return "/".join([PREFIX, _run(run), "pred", *_parts(shard=shard), "**"])
+
+
+def nego(run: str, shard: int | str, log: str, ego: int | str, other: int | str) -> str:
+    """``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>``: NegotiationResult of one pair."""
+    return "/".join([PREFIX, _run(run), "nego", *_parts(shard=shard, log=log, ego=ego, other=other)])
+
+
+def nego_all(run: str, shard: int | str = ANY) -> str:
+    return "/".join([PREFIX, _run(run), "nego", *_parts(shard=shard), "**"])
+
+
+def verdict(run: str, shard: int | str, log: str, ego: int | str, other: int | str) -> str:
+    """``nabrt/<run>/verdict/<shard>/<log>/<ego>/<other>``: Verdict stream of one pair."""
+    return "/".join([PREFIX, _run(run), "verdict", *_parts(shard=shard, log=log, ego=ego, other=other)])
+
+
+def verdict_all(run: str, shard: int | str = ANY) -> str:
+    return "/".join([PREFIX, _run(run), "verdict", *_parts(shard=shard), "**"])
+
+
+def verdict_store(run: str) -> str:
+    """``nabrt/<run>/verdicts/**``: the key expression the verdict store's queryable declares."""
+    return f"{PREFIX}/{_run(run)}/verdicts/**"
+
+
+def verdict_store_key(run: str, *parts: str | int) -> str:
+    """A query key under the verdict store, e.g. ``verdict_store_key(run, "latest", log, ego, other)``."""
+    return "/".join([PREFIX, _run(run), "verdicts", *(check_part(p, "verdicts part", wildcard=True)
+                                                      for p in parts)])
+
+
+def lookup(cache_id: str) -> str:
+    """``nabrt/brt/<cache_id>/lookup``: the reachability lookup queryable of one BRT cache."""
+    return f"{PREFIX}/brt/{check_part(cache_id, 'cache_id', wildcard=True)}/lookup"
+
+
+def alive(service: str, worker: str) -> str:
+    """``@nabrt/alive/<service>/<worker>``: a worker's liveliness token."""
+    return "/".join(["@" + PREFIX, "alive", *_parts(service=service, worker=worker)])
+
+
+def alive_all(service: str = ANY) -> str:
+    """Liveliness pattern for every worker of ``service`` (or of every service)."""
+    return "/".join(["@" + PREFIX, "alive", *_parts(service=service), "*"])
+
+
+def stats(service: str, worker: str) -> str:
+    """``@nabrt/svc/<service>/<worker>/stats``: a worker's stats queryable."""
+    return "/".join(["@" + PREFIX, "svc", *_parts(service=service, worker=worker), "stats"])
+
+
+def stats_all(service: str = ANY) -> str:
+    return "/".join(["@" + PREFIX, "svc", *_parts(service=service), "*", "stats"])
+
+
+def pair_key(log: str, ego: int, other: int) -> str:
+    """Stable text key of an ordered (ego, other) pair of a log: the input to ``shard_of``."""
+    return f"{check_part(log, 'log')}/{check_part(ego, 'ego')}/{check_part(other, 'other')}"
+
+
+def track_key(log: str, track: int) -> str:
+    """Stable text key of one track of a log: the input to ``shard_of``."""
+    return f"{check_part(log, 'log')}/{check_part(track, 'track')}"
+
+
+def shard_of(key: str, n_shards: int) -> int:
+    """Virtual shard of ``key`` in ``[0, n_shards)``: crc32 of its UTF-8 bytes (stable everywhere)."""
+    if isinstance(n_shards, bool) or not isinstance(n_shards, int) or n_shards < 1:
+        raise ValueError(f"n_shards must be a positive integer, got {n_shards!r}")
+    if not isinstance(key, str):
+        raise TypeError(f"key must be a string, got {type(key).__name__}")
+    return zlib.crc32(key.encode("utf-8")) % n_shards
+
+
+def _weight(worker: str, shard: int) -> int:
+    h = hashlib.blake2b(f"{worker}\x00{shard}".encode("utf-8"), digest_size=8).digest()
+    return int.from_bytes(h, "big")
+
+
+def owner(shard: int, workers: Iterable[str]) -> str:
+    """The worker that owns ``shard``: highest blake2b weight of (worker, shard), ties by name.
+
+    Raises ValueError when ``workers`` is empty (nobody is alive to own it).
+    """
+    best: tuple[int, str] | None = None
+    for w in workers:
+        cand = (_weight(w, shard), w)
+        if best is None or cand > best:
+            best = cand
+    if best is None:
+        raise ValueError(f"no live workers to own shard {shard}")
+    return best[1]
+
+
+def owned_shards(worker: str, workers: Iterable[str], n_shards: int) -> frozenset[int]:
+    """All shards in ``[0, n_shards)`` that ``worker`` owns among ``workers`` (it is added if missing)."""
+    ws = set(workers) | {worker}
+    return frozenset(s for s in range(n_shards) if owner(s, ws) == worker)
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    """The parts of a stage key; fields a kind does not have are None."""
+
+    kind: str
+    run: str
+    shard: int | None = None
+    log: str | None = None
+    track: int | None = None
+    ego: int | None = None
+    other: int | None = None
+
+
+def _int(text: str, key: str) -> int:
+    if not text.isdigit():
+        raise KeyPartError(f"{key!r}: {text!r} is not a non-negative integer")
+    return int(text)
+
+
+def parse(key: str) -> ParsedKey:
+    """Split a concrete frames/control/plan/pred/nego/verdict key (e.g. a sample's key)."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != PREFIX:
+        raise KeyPartError(f"{key!r}: not a nabrt stage key")
+    run, kind, rest = parts[1], parts[2], parts[3:]
+    if kind == "frames" and len(rest) == 1:
+        return ParsedKey(kind, run, log=rest[0])
+    if kind == "control" and not rest:
+        return ParsedKey(kind, run)
+    if kind in ("plan", "pred") and len(rest) == 3:
+        return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], track=_int(rest[2], key))
+    if kind in ("nego", "verdict") and len(rest) == 4:
+        return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], ego=_int(rest[2], key),
+                         other=_int(rest[3], key))
+    raise KeyPartError(f"{key!r}: not a nabrt stage key")

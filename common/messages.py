@@ -1,0 +1,715 @@
+"""Versioned, strictly validated msgpack wire messages (docs/INTERFACES.md).
+
+Every message is a frozen dataclass. ``to_wire()`` gives msgpack bytes of a map
+``{"t": <type name>, "v": <version>, <field>: <value>, ...}``; ``Cls.from_wire(b)`` checks
+the tag and version and every field (types, finite numbers, array dtype and shape, string and
+list lengths, cross-field consistency) and raises :class:`MessageError` — and nothing else —
+for any input whatsoever. ``decode(b)`` dispatches on the tag, for services that receive
+several types on one key.
+
+Arrays travel as ``{"dtype": "f4"|"f8"|"i4"|"b1", "shape": [...], "bytes": <little-endian
+C-order buffer>}``; nothing is ever unpickled. Decoded arrays are read-only views of the
+received buffer (messages are immutable); constructing a message copies its arrays.
+
+Example::
+
+    from common.messages import Frame, AgentState, decode
+    a = AgentState(track_id=3, x_m=1.0, y_m=2.0, psi_rad=0.1, v_mps=5.0,
+                   length_m=4.5, width_m=1.8, agent_type="car")
+    f = Frame(run="r1", log="k733", seq=0, timestamp_ms=100, agents=(a,))
+    assert decode(f.to_wire()) == f
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import re
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Mapping
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "MessageError", "ErrorCode", "Message",
+    "AgentState", "Frame", "RunControl", "Plan", "Prediction", "NegotiationResult",
+    "LookupRequest", "LookupReply", "MonitorVerdict", "Verdict", "ErrorReply",
+    "MONITORS", "MESSAGE_TYPES", "MAX_MESSAGE_BYTES", "decode", "peek_type",
+]
+
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+"""Largest encoded message accepted or produced (a 1M-state lookup batch is about 20 MB)."""
+
+MAX_ID_LEN = 128
+MAX_TEXT_LEN = 4096
+MAX_AGENTS = 10_000
+MAX_PAIRS = 200_000
+MAX_LIST = 100_000
+MAX_ARRAY_ROWS = 4_000_000
+
+MONITORS: tuple[str, ...] = ("full", "prediction", "negotiation")
+
+_INT64_MIN = -(2**63)
+_INT64_MAX = 2**63 - 1
+_INT32_MAX = 2**31 - 1
+_ID_RE = re.compile(r"^[A-Za-z0-9_.:+\-=@,~]+$")
+
+
+class MessageError(ValueError):
+    """A message could not be built, encoded or decoded; the text says which field and why."""
+
+
+class ErrorCode(enum.IntEnum):
+    """Codes carried by :class:`ErrorReply` (HTTP-like on purpose)."""
+
+    BAD_REQUEST = 400
+    NOT_FOUND = 404
+    TIMEOUT = 408
+    INTERNAL = 500
+    UNAVAILABLE = 503
+
+
+# --------------------------------------------------------------------------------------
+# Field kinds: each normalises a Python value (``py``) and checks a decoded wire value
+# (``dec``); ``enc`` turns the normalised value into msgpack-able objects.
+
+
+class _Kind:
+    def py(self, v: Any, where: str) -> Any:
+        raise NotImplementedError
+
+    def enc(self, v: Any) -> Any:
+        return v
+
+    def dec(self, v: Any, where: str) -> Any:
+        return self.py(v, where)
+
+
+class _Int(_Kind):
+    def __init__(self, lo: int = _INT64_MIN, hi: int = _INT64_MAX) -> None:
+        self.lo, self.hi = lo, hi
+
+    def py(self, v: Any, where: str) -> int:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+            raise MessageError(f"{where}: expected an integer, got {type(v).__name__}")
+        v = int(v)
+        if not self.lo <= v <= self.hi:
+            raise MessageError(f"{where}: {v} outside [{self.lo}, {self.hi}]")
+        return v
+
+
+class _Float(_Kind):
+    def __init__(self, lo: float = -math.inf, hi: float = math.inf) -> None:
+        self.lo, self.hi = lo, hi
+
+    def py(self, v: Any, where: str) -> float:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise MessageError(f"{where}: expected a number, got {type(v).__name__}")
+        try:
+            f = float(v)
+        except OverflowError:
+            raise MessageError(f"{where}: number too large") from None
+        if not math.isfinite(f):
+            raise MessageError(f"{where}: must be finite, got {f}")
+        if not self.lo <= f <= self.hi:
+            raise MessageError(f"{where}: {f} outside [{self.lo}, {self.hi}]")
+        return f
+
+
+class _Bool(_Kind):
+    def py(self, v: Any, where: str) -> bool:
+        if not isinstance(v, (bool, np.bool_)):
+            raise MessageError(f"{where}: expected true or false, got {type(v).__name__}")
+        return bool(v)
+
+
+class _Str(_Kind):
+    def __init__(self, max_len: int = MAX_TEXT_LEN, *, min_len: int = 0, ident: bool = False,
+                 choices: tuple[str, ...] | None = None) -> None:
+        self.max_len, self.min_len, self.ident, self.choices = max_len, min_len, ident, choices
+
+    def py(self, v: Any, where: str) -> str:
+        if not isinstance(v, str):
+            raise MessageError(f"{where}: expected a string, got {type(v).__name__}")
+        if self.choices is not None and v not in self.choices:
+            raise MessageError(f"{where}: {v[:40]!r} is not one of {', '.join(self.choices)}")
+        if not self.min_len <= len(v) <= self.max_len:
+            raise MessageError(f"{where}: length {len(v)} outside [{self.min_len}, {self.max_len}]")
+        if self.ident and not _ID_RE.match(v):
+            raise MessageError(f"{where}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)")
+        return v
+
+
+class _Seq(_Kind):
+    """A tuple of items of one kind (on the wire, a msgpack array)."""
+
+    def __init__(self, item: _Kind, max_len: int = MAX_LIST, min_len: int = 0) -> None:
+        self.item, self.max_len, self.min_len = item, max_len, min_len
+
+    def _check_len(self, v: Any, where: str) -> None:
+        if not isinstance(v, (list, tuple)):
+            raise MessageError(f"{where}: expected a list, got {type(v).__name__}")
+        if not self.min_len <= len(v) <= self.max_len:
+            raise MessageError(f"{where}: {len(v)} items, allowed [{self.min_len}, {self.max_len}]")
+
+    def py(self, v: Any, where: str) -> tuple:
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        self._check_len(v, where)
+        return tuple(self.item.py(x, f"{where}[{i}]") for i, x in enumerate(v))
+
+    def enc(self, v: tuple) -> list:
+        return [self.item.enc(x) for x in v]
+
+    def dec(self, v: Any, where: str) -> tuple:
+        self._check_len(v, where)
+        return tuple(self.item.dec(x, f"{where}[{i}]") for i, x in enumerate(v))
+
+
+class _Interval(_Seq):
+    """``(lo, hi)`` of finite floats with lo <= hi."""
+
+    def __init__(self) -> None:
+        super().__init__(_Float(), max_len=2, min_len=2)
+
+    def _order(self, t: tuple, where: str) -> tuple:
+        if t[0] > t[1]:
+            raise MessageError(f"{where}: lower bound {t[0]} above upper bound {t[1]}")
+        return t
+
+    def py(self, v: Any, where: str) -> tuple:
+        return self._order(super().py(v, where), where)
+
+    def dec(self, v: Any, where: str) -> tuple:
+        return self._order(super().dec(v, where), where)
+
+
+class _FloatMap(_Kind):
+    """``dict[str, float]`` with short keys (on the wire, a msgpack map)."""
+
+    def __init__(self, max_len: int = 64, lo: float = -math.inf) -> None:
+        self.key, self.val, self.max_len = _Str(MAX_ID_LEN, min_len=1), _Float(lo=lo), max_len
+
+    def py(self, v: Any, where: str) -> dict:
+        if not isinstance(v, Mapping):
+            raise MessageError(f"{where}: expected a map, got {type(v).__name__}")
+        if len(v) > self.max_len:
+            raise MessageError(f"{where}: {len(v)} entries, at most {self.max_len}")
+        return {self.key.py(k, f"{where} key"): self.val.py(x, f"{where}[{k!r}]") for k, x in v.items()}
+
+    def enc(self, v: dict) -> dict:
+        return dict(v)
+
+
+class _Msg(_Kind):
+    """A nested message (on the wire, a map of its fields without the tag)."""
+
+    def __init__(self, cls: type) -> None:
+        self.cls = cls
+
+    def py(self, v: Any, where: str) -> Any:
+        if type(v) is not self.cls:
+            raise MessageError(f"{where}: expected {self.cls.__name__}, got {type(v).__name__}")
+        return v
+
+    def enc(self, v: Any) -> dict:
+        return v._to_obj()
+
+    def dec(self, v: Any, where: str) -> Any:
+        return self.cls._from_obj(v, where)
+
+
+_DTYPES: dict[str, np.dtype] = {
+    "f4": np.dtype("<f4"), "f8": np.dtype("<f8"), "i4": np.dtype("<i4"), "b1": np.dtype("|b1"),
+}
+_DTYPE_CODE = {dt: code for code, dt in _DTYPES.items()}
+
+
+class _Array(_Kind):
+    """A numpy array with allowed dtypes and a shape pattern (``None`` = any length)."""
+
+    def __init__(self, codes: tuple[str, ...], shape: tuple[int | None, ...]) -> None:
+        self.codes, self.shape = codes, shape
+        self.default = _DTYPES[codes[-1]]  # Python-side values are cast to this unless already allowed
+
+    def _check(self, a: np.ndarray, where: str) -> np.ndarray:
+        if a.ndim != len(self.shape):
+            raise MessageError(f"{where}: expected {len(self.shape)} dimensions, got shape {a.shape}")
+        for dim, want in zip(a.shape, self.shape):
+            if want is not None and dim != want:
+                raise MessageError(f"{where}: expected shape {self._pattern()}, got {a.shape}")
+        if a.shape and a.shape[0] > MAX_ARRAY_ROWS:
+            raise MessageError(f"{where}: {a.shape[0]} rows, at most {MAX_ARRAY_ROWS}")
+        if a.dtype.kind == "f" and a.size and not np.isfinite(a).all():
+            raise MessageError(f"{where}: contains NaN or infinity")
+        return a
+
+    def _pattern(self) -> str:
+        return "(" + ", ".join("N" if d is None else str(d) for d in self.shape) + ")"
+
+    def py(self, v: Any, where: str) -> np.ndarray:
+        try:
+            a = np.asarray(v)
+        except Exception as exc:  # ragged lists and the like
+            raise MessageError(f"{where}: not an array: {exc}") from None
+        target = next((dt for dt in (_DTYPES[c] for c in self.codes)
+                       if dt.kind == a.dtype.kind and dt.itemsize == a.dtype.itemsize), self.default)
+        kind = a.dtype.kind
+        if a.size:
+            if kind not in "biuf":
+                raise MessageError(f"{where}: dtype {a.dtype} cannot be used as {target}")
+            if target.kind == "b" and kind != "b":
+                raise MessageError(f"{where}: expected booleans, got {a.dtype}")
+            if target.kind == "i":
+                if kind == "f" and not (np.isfinite(a).all() and (a == np.round(a)).all()):
+                    raise MessageError(f"{where}: expected integers, got non-integral {a.dtype} values")
+                info = np.iinfo(target)
+                if kind != "b" and (a.min() < info.min or a.max() > info.max):
+                    raise MessageError(f"{where}: values outside the {target} range")
+        a = np.array(a, dtype=target, order="C", copy=True)
+        a.setflags(write=False)
+        return self._check(a, where)
+
+    def enc(self, v: np.ndarray) -> dict:
+        a = np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<") if v.dtype.kind != "b" else v.dtype)
+        return {"dtype": _DTYPE_CODE[a.dtype], "shape": list(a.shape), "bytes": a.tobytes()}
+
+    def dec(self, v: Any, where: str) -> np.ndarray:
+        if not isinstance(v, dict) or set(v) != {"dtype", "shape", "bytes"}:
+            raise MessageError(f"{where}: expected an array map with keys dtype, shape, bytes")
+        code, shape, buf = v["dtype"], v["shape"], v["bytes"]
+        if not isinstance(code, str) or code not in self.codes:
+            raise MessageError(f"{where}: dtype {code!r} not allowed (allowed: {', '.join(self.codes)})")
+        if (not isinstance(shape, list) or len(shape) != len(self.shape)
+                or not all(type(d) is int and 0 <= d <= MAX_MESSAGE_BYTES for d in shape)):
+            raise MessageError(f"{where}: bad shape {shape!r}, expected {self._pattern()}")
+        if not isinstance(buf, bytes):
+            raise MessageError(f"{where}: bytes must be binary, got {type(buf).__name__}")
+        dt = _DTYPES[code]
+        n = math.prod(shape)
+        if n * dt.itemsize != len(buf):
+            raise MessageError(f"{where}: {len(buf)} bytes do not match shape {tuple(shape)} of {code}")
+        if code == "b1" and buf.translate(None, b"\x00\x01"):
+            raise MessageError(f"{where}: boolean array holds values other than 0 and 1")
+        a = np.frombuffer(buf, dtype=dt).reshape(shape)  # read-only view; '<' is native here
+        return self._check(a, where)
+
+
+# --------------------------------------------------------------------------------------
+# Message base
+
+
+_REGISTRY: dict[str, type["Message"]] = {}
+
+_PACK_LIMITS = dict(
+    raw=False, strict_map_key=True, use_list=True,
+    max_bin_len=MAX_MESSAGE_BYTES, max_str_len=1024 * 1024, max_array_len=MAX_ARRAY_ROWS,
+    max_map_len=1024, max_ext_len=0,
+)
+
+
+def _unpack(data: Any) -> Any:
+    if hasattr(data, "to_bytes") and not isinstance(data, (bytes, bytearray, memoryview)):
+        data = data.to_bytes()  # zenoh.ZBytes
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"expected bytes, got {type(data).__name__}")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
+    if len(data) == 0:
+        raise MessageError("empty message")
+    try:
+        return msgpack.unpackb(data, **_PACK_LIMITS)
+    except Exception as exc:
+        raise MessageError(f"not a valid msgpack message: {type(exc).__name__}: {exc}") from None
+
+
+class Message:
+    """Base of all wire messages. Subclasses are frozen dataclasses declaring ``_kinds``."""
+
+    TYPE: ClassVar[str]
+    VERSION: ClassVar[int] = 1
+    _kinds: ClassVar[dict[str, _Kind]]
+
+    def __init_subclass__(cls, **kw: Any) -> None:
+        super().__init_subclass__(**kw)
+        cls.TYPE = cls.__name__
+        _REGISTRY[cls.TYPE] = cls
+
+    def __post_init__(self) -> None:
+        for name, kind in self._kinds.items():
+            object.__setattr__(self, name, kind.py(getattr(self, name), f"{self.TYPE}.{name}"))
+        self._validate()
+
+    def _validate(self) -> None:
+        """Cross-field checks (lengths that must agree, ranges between fields)."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for name in self._kinds:
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(a, np.ndarray):
+                if a.dtype != b.dtype or a.shape != b.shape or not np.array_equal(a, b):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]  # arrays make messages unhashable
+
+    # -- wire ---------------------------------------------------------------------------
+    def _to_obj(self) -> dict:
+        return {name: kind.enc(getattr(self, name)) for name, kind in self._kinds.items()}
+
+    @classmethod
+    def _from_obj(cls, obj: Any, where: str) -> "Message":
+        if not isinstance(obj, dict):
+            raise MessageError(f"{where}: expected a map, got {type(obj).__name__}")
+        missing = [n for n in cls._kinds if n not in obj]
+        if missing:
+            raise MessageError(f"{where}: missing field(s) {', '.join(missing)}")
+        if len(obj) != len(cls._kinds):
+            extra = sorted(str(k) for k in obj if k not in cls._kinds)
+            raise MessageError(f"{where}: unknown field(s) {', '.join(extra)[:200]}")
+        self = object.__new__(cls)
+        for name, kind in cls._kinds.items():
+            object.__setattr__(self, name, kind.dec(obj[name], f"{where}.{name}"))
+        self._validate()
+        return self
+
+    def to_wire(self) -> bytes:
+        """msgpack bytes ``{"t": TYPE, "v": VERSION, ...fields}``; raises MessageError if too large."""
+        obj = {"t": self.TYPE, "v": self.VERSION}
+        obj.update(self._to_obj())
+        try:
+            data = msgpack.packb(obj, use_bin_type=True)
+        except Exception as exc:
+            raise MessageError(f"{self.TYPE}: cannot encode: {exc}") from None
+        if len(data) > MAX_MESSAGE_BYTES:
+            raise MessageError(f"{self.TYPE}: {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
+        return data
+
+    @classmethod
+    def from_wire(cls, data: Any) -> "Message":
+        """Decode and validate; any failure is a MessageError naming the field."""
+        obj = _unpack(data)
+        try:
+            msg = _dispatch(obj)
+        except MessageError:
+            raise
+        except Exception as exc:  # belt and braces: nothing but MessageError escapes
+            raise MessageError(f"invalid message: {type(exc).__name__}: {exc}") from None
+        if cls is not Message and type(msg) is not cls:
+            raise MessageError(f"expected a {cls.TYPE} message, got {msg.TYPE}")
+        return msg
+
+
+def _dispatch(obj: Any) -> Message:
+    if not isinstance(obj, dict):
+        raise MessageError(f"message must be a map, got {type(obj).__name__}")
+    tag, version = obj.get("t"), obj.get("v")
+    if not isinstance(tag, str) or tag not in _REGISTRY:
+        raise MessageError(f"unknown message type {str(tag)[:40]!r}")
+    cls = _REGISTRY[tag]
+    if type(version) is not int or version != cls.VERSION:
+        raise MessageError(f"{tag}: unsupported version {str(version)[:20]!r} (this build reads {cls.VERSION})")
+    body = {k: v for k, v in obj.items() if k not in ("t", "v")}
+    return cls._from_obj(body, tag)
+
+
+def decode(data: Any) -> Message:
+    """Decode any known message type (dispatch on the tag); raises MessageError."""
+    return Message.from_wire(data)
+
+
+def peek_type(data: Any) -> str:
+    """The type tag of an encoded message without validating its fields; raises MessageError."""
+    obj = _unpack(data)
+    tag = obj.get("t") if isinstance(obj, dict) else None
+    if not isinstance(tag, str) or tag not in _REGISTRY:
+        raise MessageError(f"unknown message type {str(tag)[:40]!r}")
+    return tag
+
+
+# --------------------------------------------------------------------------------------
+# Message types (names and fields: docs/INTERFACES.md)
+
+_ID = _Str(MAX_ID_LEN, min_len=1, ident=True)
+_SHORT = _Str(MAX_ID_LEN)
+_TEXT = _Str(MAX_TEXT_LEN)
+_TRACK = _Int(0, _INT64_MAX)
+_SEQ = _Int(0, _INT64_MAX)
+_TIME_MS = _Int()
+_FLOATS = ("f4", "f8")
+
+
+def _same_rows(where: str, **arrays: np.ndarray) -> int:
+    rows = {name: a.shape[0] for name, a in arrays.items()}
+    if len(set(rows.values())) > 1:
+        raise MessageError(f"{where}: row counts differ: {rows}")
+    return next(iter(rows.values()))
+
+
+@dataclass(frozen=True, eq=False)
+class AgentState(Message):
+    """One agent at one instant: position in the map frame, heading (rad), speed (m/s), size."""
+
+    track_id: int
+    x_m: float
+    y_m: float
+    psi_rad: float
+    v_mps: float
+    length_m: float
+    width_m: float
+    agent_type: str
+
+    _kinds = {
+        "track_id": _TRACK, "x_m": _Float(), "y_m": _Float(), "psi_rad": _Float(),
+        "v_mps": _Float(lo=0.0), "length_m": _Float(lo=0.0), "width_m": _Float(lo=0.0),
+        "agent_type": _Str(32, min_len=1),
+    }
+
+
+@dataclass(frozen=True, eq=False)
+class Frame(Message):
+    """All agents of one log at one timestamp; ``seq`` counts frames of the log from 0."""
+
+    run: str
+    log: str
+    seq: int
+    timestamp_ms: int
+    agents: tuple[AgentState, ...]
+
+    _kinds = {"run": _ID, "log": _ID, "seq": _SEQ, "timestamp_ms": _TIME_MS,
+              "agents": _Seq(_Msg(AgentState), MAX_AGENTS)}
+
+    def _validate(self) -> None:
+        ids = [a.track_id for a in self.agents]
+        if len(set(ids)) != len(ids):
+            raise MessageError("Frame.agents: duplicate track_id")
+
+
+@dataclass(frozen=True, eq=False)
+class RunControl(Message):
+    """Start (with the pair list) or end marker of one log's replay in a run."""
+
+    run: str
+    log: str
+    kind: str
+    pairs: tuple[tuple[int, int], ...]
+    n_frames: int
+    last_seq: int
+
+    _kinds = {"run": _ID, "log": _ID, "kind": _Str(choices=("start", "end")),
+              "pairs": _Seq(_Seq(_TRACK, 2, 2), MAX_PAIRS), "n_frames": _Int(0),
+              "last_seq": _Int(-1)}
+
+    def _validate(self) -> None:
+        for i, (ego, other) in enumerate(self.pairs):
+            if ego == other:
+                raise MessageError(f"RunControl.pairs[{i}]: ego and other are the same track {ego}")
+
+
+def _check_path(tag: str, times_s: np.ndarray, path_xy: np.ndarray, speed_mps: np.ndarray) -> None:
+    n = _same_rows(tag, times_s=times_s, path_xy=path_xy, speed_mps=speed_mps)
+    if n == 0:
+        raise MessageError(f"{tag}: empty trajectory")
+    if n > 1 and np.any(np.diff(times_s) < 0):
+        raise MessageError(f"{tag}.times_s: time goes backwards")
+    if np.any(speed_mps < 0):
+        raise MessageError(f"{tag}.speed_mps: negative speed")
+
+
+@dataclass(frozen=True, eq=False)
+class Plan(Message):
+    """The ego's own plan (in replay: its logged motion over the negotiation horizon)."""
+
+    run: str
+    log: str
+    track_id: int
+    seq: int
+    timestamp_ms: int
+    times_s: np.ndarray
+    path_xy: np.ndarray
+    speed_mps: np.ndarray
+
+    _kinds = {"run": _ID, "log": _ID, "track_id": _TRACK, "seq": _SEQ, "timestamp_ms": _TIME_MS,
+              "times_s": _Array(_FLOATS, (None,)), "path_xy": _Array(_FLOATS, (None, 2)),
+              "speed_mps": _Array(_FLOATS, (None,))}
+
+    def _validate(self) -> None:
+        _check_path("Plan", self.times_s, self.path_xy, self.speed_mps)
+
+
+@dataclass(frozen=True, eq=False)
+class Prediction(Message):
+    """Predicted most-likely trajectory of one track and its widened control bounds."""
+
+    run: str
+    log: str
+    track_id: int
+    seq: int
+    timestamp_ms: int
+    times_s: np.ndarray
+    path_xy: np.ndarray
+    speed_mps: np.ndarray
+    a_bound_mps2: tuple[float, float]
+    omega_bound_radps: tuple[float, float]
+    model_version: str
+    margin_version: str
+    used_map: bool
+    degraded: str
+
+    _kinds = {"run": _ID, "log": _ID, "track_id": _TRACK, "seq": _SEQ, "timestamp_ms": _TIME_MS,
+              "times_s": _Array(_FLOATS, (None,)), "path_xy": _Array(_FLOATS, (None, 2)),
+              "speed_mps": _Array(_FLOATS, (None,)), "a_bound_mps2": _Interval(),
+              "omega_bound_radps": _Interval(), "model_version": _SHORT, "margin_version": _SHORT,
+              "used_map": _Bool(), "degraded": _TEXT}
+
+    def _validate(self) -> None:
+        _check_path("Prediction", self.times_s, self.path_xy, self.speed_mps)
+
+
+@dataclass(frozen=True, eq=False)
+class NegotiationResult(Message):
+    """Algorithm 1's output for one (ego, other) pair: kept controllers and the BRT entries."""
+
+    run: str
+    log: str
+    ego: int
+    other: int
+    seq: int
+    timestamp_ms: int
+    belief_leader: float
+    kept: tuple[int, ...]
+    kept_mass: float
+    entries: tuple[str, ...]
+    a_intervals: np.ndarray
+    degraded: str
+
+    _kinds = {"run": _ID, "log": _ID, "ego": _TRACK, "other": _TRACK, "seq": _SEQ,
+              "timestamp_ms": _TIME_MS, "belief_leader": _Float(0.0, 1.0),
+              "kept": _Seq(_Int(0, _INT32_MAX), MAX_LIST), "kept_mass": _Float(0.0, 1.0),
+              "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), MAX_LIST),
+              "a_intervals": _Array(_FLOATS, (None, 2)), "degraded": _TEXT}
+
+    def _validate(self) -> None:
+        if self.ego == self.other:
+            raise MessageError("NegotiationResult: ego and other are the same track")
+        if self.a_intervals.size and np.any(self.a_intervals[:, 0] > self.a_intervals[:, 1]):
+            raise MessageError("NegotiationResult.a_intervals: a lower bound is above its upper bound")
+
+
+@dataclass(frozen=True, eq=False)
+class LookupRequest(Message):
+    """A batch of relative states; state i is looked up in the union of entry_sets[set_index[i]]."""
+
+    cache_id: str
+    states: np.ndarray
+    entry_sets: tuple[tuple[str, ...], ...]
+    set_index: np.ndarray
+
+    _kinds = {"cache_id": _ID, "states": _Array(("f4",), (None, 5)),
+              "entry_sets": _Seq(_Seq(_Str(MAX_ID_LEN, min_len=1), 4096, 1), MAX_LIST),
+              "set_index": _Array(("i4",), (None,))}
+
+    def _validate(self) -> None:
+        _same_rows("LookupRequest", states=self.states, set_index=self.set_index)
+        if self.set_index.size and (self.set_index.min() < 0 or self.set_index.max() >= len(self.entry_sets)):
+            raise MessageError(f"LookupRequest.set_index: values must lie in [0, {len(self.entry_sets)})")
+
+
+@dataclass(frozen=True, eq=False)
+class LookupReply(Message):
+    """Values, gradients, in-grid flags and the minimising entry (index into its set) per state.
+
+    Rows outside the grid carry finite placeholder values and ``in_grid`` False.
+    """
+
+    cache_id: str
+    values: np.ndarray
+    gradients: np.ndarray
+    in_grid: np.ndarray
+    entry_used: np.ndarray
+
+    _kinds = {"cache_id": _ID, "values": _Array(_FLOATS, (None,)),
+              "gradients": _Array(_FLOATS, (None, 5)), "in_grid": _Array(("b1",), (None,)),
+              "entry_used": _Array(("i4",), (None,))}
+
+    def _validate(self) -> None:
+        _same_rows("LookupReply", values=self.values, gradients=self.gradients,
+                   in_grid=self.in_grid, entry_used=self.entry_used)
+        if self.entry_used.size and self.entry_used.min() < 0:
+            raise MessageError("LookupReply.entry_used: negative index")
+
+
+@dataclass(frozen=True, eq=False)
+class MonitorVerdict(Message):
+    """One monitor's judgement: value V(s), breach (V < 0 or unsafe fallback), safety control."""
+
+    monitor: str
+    value: float
+    breach: bool
+    entries: tuple[str, ...]
+    degraded: bool
+    reason: str
+    control: tuple[float, float]
+
+    _kinds = {"monitor": _Str(choices=MONITORS), "value": _Float(), "breach": _Bool(),
+              "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), 4096), "degraded": _Bool(),
+              "reason": _TEXT, "control": _Seq(_Float(), 2, 2)}
+
+
+@dataclass(frozen=True, eq=False)
+class Verdict(Message):
+    """The three monitors' verdicts for one (ego, other) pair at one frame."""
+
+    run: str
+    log: str
+    ego: int
+    other: int
+    seq: int
+    timestamp_ms: int
+    monitors: tuple[MonitorVerdict, ...]
+    latency_ms: dict[str, float]
+    worker: str
+
+    _kinds = {"run": _ID, "log": _ID, "ego": _TRACK, "other": _TRACK, "seq": _SEQ,
+              "timestamp_ms": _TIME_MS, "monitors": _Seq(_Msg(MonitorVerdict), len(MONITORS)),
+              "latency_ms": _FloatMap(64, lo=0.0), "worker": _ID}
+
+    def _validate(self) -> None:
+        if self.ego == self.other:
+            raise MessageError("Verdict: ego and other are the same track")
+        names = [m.monitor for m in self.monitors]
+        if len(set(names)) != len(names):
+            raise MessageError("Verdict.monitors: a monitor appears twice")
+
+    def monitor(self, name: str) -> MonitorVerdict | None:
+        """The verdict of monitor ``name`` ("full", "prediction", "negotiation"), if present."""
+        for m in self.monitors:
+            if m.monitor == name:
+                return m
+        return None
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorReply(Message):
+    """A queryable's failure: an :class:`ErrorCode`, a message, and what was asked."""
+
+    code: int
+    message: str
+    request: str
+
+    _kinds = {"code": _Int(100, 599), "message": _TEXT, "request": _TEXT}
+
+    def _validate(self) -> None:
+        try:
+            object.__setattr__(self, "code", ErrorCode(self.code))
+        except ValueError:
+            raise MessageError(f"ErrorReply.code: {self.code} is not one of "
+                               f"{', '.join(str(int(c)) for c in ErrorCode)}") from None
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = dict(_REGISTRY)

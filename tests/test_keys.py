@@ -1,0 +1,104 @@
+"""Key layout, part validation, crc32 shards and rendezvous ownership."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zlib
+from collections import Counter
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import keys
+
+
+def test_layout_matches_design():
+    assert keys.frames("r1", "k733") == "nabrt/r1/frames/k733"
+    assert keys.frames_all("r1") == "nabrt/r1/frames/*"
+    assert keys.control("r1") == "nabrt/r1/control"
+    assert keys.plan("r1", 3, "k733", 12) == "nabrt/r1/plan/3/k733/12"
+    assert keys.pred("r1", 3, "k733", 12) == "nabrt/r1/pred/3/k733/12"
+    assert keys.nego("r1", 3, "k733", 12, 17) == "nabrt/r1/nego/3/k733/12/17"
+    assert keys.verdict("r1", 3, "k733", 12, 17) == "nabrt/r1/verdict/3/k733/12/17"
+    assert keys.verdict_store("r1") == "nabrt/r1/verdicts/**"
+    assert keys.verdict_store_key("r1", "latest", "k733", 12, 17) == "nabrt/r1/verdicts/latest/k733/12/17"
+    assert keys.lookup("c0ffee") == "nabrt/brt/c0ffee/lookup"
+    assert keys.alive("predictor", "w1") == "@nabrt/alive/predictor/w1"
+    assert keys.alive_all("predictor") == "@nabrt/alive/predictor/*"
+    assert keys.stats("predictor", "w1") == "@nabrt/svc/predictor/w1/stats"
+    assert keys.stats_all() == "@nabrt/svc/*/*/stats"
+    assert keys.pred_all("r1", 5) == "nabrt/r1/pred/5/**"
+    assert keys.verdict_all("r1") == "nabrt/r1/verdict/*/**"
+    assert keys.pred("r1", keys.ANY, keys.ANY, keys.ANY) == "nabrt/r1/pred/*/*/*"
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "a*", "$x", "a#", "q?", "a b", "x" * 200, -1, True, 1.5, None])
+def test_bad_parts_refused(bad):
+    with pytest.raises(keys.KeyPartError):
+        keys.pred("r1", 0, bad, 1)
+    with pytest.raises(keys.KeyPartError):
+        keys.pair_key(bad, 1, 2)
+
+
+def test_reserved_run_and_no_wildcard_run():
+    with pytest.raises(keys.KeyPartError, match="reserved"):
+        keys.frames("brt", "x")
+    with pytest.raises(keys.KeyPartError):
+        keys.frames("*", "x")
+
+
+def test_parse_inverts_builders():
+    p = keys.parse(keys.nego("r1", 3, "k733", 12, 17))
+    assert (p.kind, p.run, p.shard, p.log, p.ego, p.other) == ("nego", "r1", 3, "k733", 12, 17)
+    p = keys.parse(keys.pred("r1", 4, "k733", 9))
+    assert (p.kind, p.shard, p.log, p.track) == ("pred", 4, "k733", 9)
+    assert keys.parse(keys.frames("r1", "k733")).log == "k733"
+    assert keys.parse(keys.control("r1")).kind == "control"
+    for bad in ["other/r1/frames/x", "nabrt/r1/pred/x/k/1", "nabrt/r1/nego/1/k/1", "nabrt/r1/unknown"]:
+        with pytest.raises(keys.KeyPartError):
+            keys.parse(bad)
+
+
+def test_shard_of_is_crc32_and_stable_across_processes():
+    k = keys.pair_key("k733", 12, 17)
+    assert k == "k733/12/17"
+    assert keys.shard_of(k, 64) == zlib.crc32(b"k733/12/17") % 64
+    out = subprocess.run([sys.executable, "-c",
+                          "from common import keys; print(keys.shard_of('k733/12/17', 64))"],
+                         capture_output=True, text=True, check=True, env={"PYTHONHASHSEED": "123"})
+    assert int(out.stdout) == keys.shard_of(k, 64)
+    with pytest.raises(ValueError):
+        keys.shard_of(k, 0)
+
+
+def test_shards_spread_evenly():
+    counts = Counter(keys.shard_of(keys.pair_key("log", e, o), 16) for e in range(60) for o in range(60) if e != o)
+    assert len(counts) == 16
+    assert max(counts.values()) < 1.3 * min(counts.values())
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.sets(st.text("abcdefgh0123", min_size=1, max_size=6), min_size=2, max_size=6), st.data())
+def test_rendezvous_moves_only_the_leavers_shards(workers, data):
+    leaver = data.draw(st.sampled_from(sorted(workers)))
+    before = {s: keys.owner(s, workers) for s in range(64)}
+    after = {s: keys.owner(s, workers - {leaver}) for s in range(64)}
+    for s in range(64):
+        if before[s] != leaver:
+            assert after[s] == before[s]
+        else:
+            assert after[s] != leaver
+    # order of the worker collection does not matter
+    assert all(keys.owner(s, sorted(workers, reverse=True)) == before[s] for s in range(64))
+
+
+def test_rendezvous_balance_and_owned_shards():
+    workers = [f"w{i}" for i in range(4)]
+    owned = [keys.owned_shards(w, workers, 1024) for w in workers]
+    assert sum(len(o) for o in owned) == 1024
+    assert frozenset().union(*owned) == frozenset(range(1024))
+    assert min(len(o) for o in owned) > 1024 / 4 * 0.75
+    with pytest.raises(ValueError, match="no live workers"):
+        keys.owner(0, [])

@@ -1,0 +1,191 @@
+"""Wire messages: round trips (hypothesis) and the validation of each rule."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+
+from common import messages as m
+try:
+    from tests.messages_helpers import STRATEGIES, examples
+except ImportError:  # tests/ itself on sys.path (pytest's default rootdir-less import)
+    from messages_helpers import STRATEGIES, examples
+
+FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _raw(msg: m.Message) -> dict:
+    return msgpack.unpackb(msg.to_wire(), raw=False)
+
+
+def _pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def test_every_type_has_a_strategy_and_an_example():
+    assert set(STRATEGIES) == set(m.MESSAGE_TYPES) == set(examples())
+    for name in ("AgentState", "Frame", "RunControl", "Plan", "Prediction", "NegotiationResult",
+                 "LookupRequest", "LookupReply", "MonitorVerdict", "Verdict", "ErrorReply"):
+        assert name in m.MESSAGE_TYPES
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_round_trip(name):
+    cls = m.MESSAGE_TYPES[name]
+
+    @FAST
+    @given(STRATEGIES[name])
+    def check(msg):
+        wire = msg.to_wire()
+        back = cls.from_wire(wire)
+        assert back == msg
+        assert m.decode(wire) == msg
+        assert back.to_wire() == wire  # canonical encoding
+        assert m.peek_type(wire) == name
+
+    check()
+
+
+def test_wire_layout_is_tagged_and_arrays_are_typed_maps():
+    raw = _raw(examples()["LookupRequest"])
+    assert raw["t"] == "LookupRequest" and raw["v"] == 1
+    assert raw["states"]["dtype"] == "f4" and raw["states"]["shape"] == [3, 5]
+    assert isinstance(raw["states"]["bytes"], bytes) and len(raw["states"]["bytes"]) == 60
+
+
+def test_decoded_arrays_are_read_only_and_constructed_ones_copied():
+    states = np.zeros((2, 5), np.float32)
+    req = m.LookupRequest(cache_id="c", states=states, entry_sets=(("full",),), set_index=[0, 0])
+    states[0, 0] = 9.0
+    assert req.states[0, 0] == 0.0
+    assert not req.states.flags.writeable
+    back = m.LookupRequest.from_wire(req.to_wire())
+    assert not back.states.flags.writeable
+    with pytest.raises(dataclass_frozen_error()):
+        back.cache_id = "x"  # type: ignore[misc]
+
+
+def dataclass_frozen_error():
+    import dataclasses
+    return dataclasses.FrozenInstanceError
+
+
+def test_python_side_casts_and_refusals():
+    req = m.LookupRequest(cache_id="c", states=[[0, 1, 2, 3, 4]], entry_sets=(("full",),), set_index=[0.0])
+    assert req.states.dtype == np.float32 and req.set_index.dtype == np.int32
+    with pytest.raises(m.MessageError, match="set_index"):
+        m.LookupRequest(cache_id="c", states=np.zeros((1, 5)), entry_sets=(("full",),), set_index=[0.5])
+    with pytest.raises(m.MessageError, match=r"set_index: values must lie"):
+        m.LookupRequest(cache_id="c", states=np.zeros((1, 5)), entry_sets=(("full",),), set_index=[1])
+    with pytest.raises(m.MessageError, match="row counts"):
+        m.LookupRequest(cache_id="c", states=np.zeros((2, 5)), entry_sets=(("full",),), set_index=[0])
+    with pytest.raises(m.MessageError, match="shape"):
+        m.LookupRequest(cache_id="c", states=np.zeros((2, 4)), entry_sets=(("full",),), set_index=[0, 0])
+    with pytest.raises(m.MessageError, match="NaN"):
+        m.LookupRequest(cache_id="c", states=np.full((1, 5), np.nan), entry_sets=(("full",),), set_index=[0])
+    with pytest.raises(m.MessageError, match="booleans"):
+        m.LookupReply(cache_id="c", values=[0.0], gradients=np.zeros((1, 5)), in_grid=[1], entry_used=[0])
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("x_m", math.nan, "finite"), ("x_m", math.inf, "finite"), ("v_mps", -1.0, "outside"),
+    ("track_id", -3, "outside"), ("track_id", True, "integer"), ("track_id", 1.0, "integer"),
+    ("agent_type", "", "length"), ("agent_type", 5, "string"), ("x_m", "1.0", "number"),
+])
+def test_agent_state_field_rules(field, value, match):
+    kw = dict(track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4.0, width_m=2.0, agent_type="car")
+    kw[field] = value
+    with pytest.raises(m.MessageError, match=match):
+        m.AgentState(**kw)
+
+
+def test_cross_field_rules():
+    ex = examples()
+    with pytest.raises(m.MessageError, match="duplicate track_id"):
+        m.Frame(run="r", log="l", seq=0, timestamp_ms=0, agents=(ex["AgentState"], ex["AgentState"]))
+    t = np.array([0.0, 1.0, 0.5])
+    with pytest.raises(m.MessageError, match="backwards"):
+        m.Plan(run="r", log="l", track_id=1, seq=0, timestamp_ms=0, times_s=t, path_xy=np.zeros((3, 2)),
+               speed_mps=np.zeros(3))
+    with pytest.raises(m.MessageError, match="lower bound"):
+        m.Prediction(**{**_fields(ex["Prediction"]), "a_bound_mps2": (1.0, -1.0)})
+    with pytest.raises(m.MessageError, match="same track"):
+        m.Verdict(**{**_fields(ex["Verdict"]), "other": 1})
+    mv = ex["MonitorVerdict"]
+    with pytest.raises(m.MessageError, match="twice"):
+        m.Verdict(**{**_fields(ex["Verdict"]), "monitors": (mv, mv)})
+    with pytest.raises(m.MessageError, match="monitor"):
+        m.MonitorVerdict(**{**_fields(mv), "monitor": "other"})
+    with pytest.raises(m.MessageError, match="identifier"):
+        m.Frame(run="a/b", log="l", seq=0, timestamp_ms=0, agents=())
+    with pytest.raises(m.MessageError, match="ErrorReply.code"):
+        m.ErrorReply(code=418, message="", request="")
+
+
+def _fields(msg: m.Message) -> dict:
+    return {name: getattr(msg, name) for name in msg._kinds}
+
+
+def test_wire_refusals_name_the_problem():
+    ex = examples()
+    frame = _raw(ex["Frame"])
+    cases = [
+        (b"", "empty"),
+        (b"\xc1", "msgpack"),
+        (_pack([1, 2]), "map"),
+        (_pack({**frame, "t": "Nope"}), "unknown message type"),
+        (_pack({**frame, "v": 2}), "version"),
+        (_pack({k: v for k, v in frame.items() if k != "seq"}), "missing field"),
+        (_pack({**frame, "extra": 1}), "unknown field"),
+        (_pack({**frame, "seq": "7"}), "Frame.seq"),
+        (_pack({**frame, "agents": [{**frame["agents"][0], "x_m": float("nan")}]}), r"Frame.agents\[0\].x_m"),
+        (ex["Frame"].to_wire() + b"\x00", "msgpack"),
+        (msgpack.packb(msgpack.ExtType(5, b"x")), "msgpack"),
+        (_pack({1: 2}), "msgpack"),  # strict_map_key
+    ]
+    req = _raw(ex["LookupRequest"])
+    bad_arrays = [
+        ({**req["states"], "dtype": "f8"}, "dtype"),
+        ({**req["states"], "dtype": "O"}, "dtype"),
+        ({**req["states"], "shape": [3, 4]}, "do not match|shape"),
+        ({**req["states"], "shape": [5, 3]}, "shape"),
+        ({**req["states"], "shape": [-1, 5]}, "shape"),
+        ({**req["states"], "bytes": req["states"]["bytes"][:-1]}, "do not match"),
+        ({**req["states"], "bytes": "text"}, "binary"),
+        (np.ones((3, 5)).tolist(), "array map"),
+    ]
+    for arr, match in bad_arrays:
+        cases.append((_pack({**req, "states": arr}), match))
+    rep = _raw(ex["LookupReply"])
+    cases.append((_pack({**rep, "in_grid": {**rep["in_grid"], "bytes": b"\x01\x02\x00"}}), "other than 0 and 1"))
+    nan = np.array([np.nan] * 3, np.float32)
+    cases.append((_pack({**rep, "values": {"dtype": "f4", "shape": [3], "bytes": nan.tobytes()}}), "NaN"))
+    for data, match in cases:
+        with pytest.raises(m.MessageError, match=match):
+            m.decode(data)
+    with pytest.raises(m.MessageError, match="expected a Frame"):
+        m.Frame.from_wire(ex["Verdict"].to_wire())
+    with pytest.raises(m.MessageError, match="expected bytes"):
+        m.decode("not bytes")  # type: ignore[arg-type]
+
+
+def test_size_limit(monkeypatch):
+    big = m.LookupRequest(cache_id="c", states=np.zeros((2000, 5), np.float32), entry_sets=(("full",),),
+                          set_index=np.zeros(2000, np.int32))
+    wire = big.to_wire()
+    monkeypatch.setattr(m, "MAX_MESSAGE_BYTES", 1000)
+    with pytest.raises(m.MessageError, match="exceeds"):
+        m.decode(wire)
+    with pytest.raises(m.MessageError, match="exceeds"):
+        big.to_wire()
+
+
+def test_error_code_values_match_interfaces():
+    assert {c.name: int(c) for c in m.ErrorCode} == {
+        "BAD_REQUEST": 400, "NOT_FOUND": 404, "TIMEOUT": 408, "INTERNAL": 500, "UNAVAILABLE": 503}
+    e = m.ErrorReply.from_wire(_pack({"t": "ErrorReply", "v": 1, "code": 503, "message": "m", "request": "r"}))
+    assert e.code is m.ErrorCode.UNAVAILABLE
