@@ -1,0 +1,254 @@
+"""Pure logic of the services: arbiter fail-safe decisions, verdict store, replay helpers."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from brt_cache.lattice import FULL, Lattice
+from common.config import load_config
+from services.arbiter.logic import MONITORS, NO_LOOKUP_VALUE, Arbiter, PairStep, to_verdict
+from services.replay.logic import ReplayError, Window, load_pairs, parse_speed, plan_for
+from services.verdicts.store import RunStore, pair_id, pair_steps_of_frame, parse_pair_id
+
+CFG = load_config(env={})
+
+
+class DiscLookup:
+    """A test double of the lookup contract: V = |(x, y)| - r(entry), grid |x| <= 15, |y| <= 10.
+
+    Each entry has its own radius so the test can see which entry set a monitor used.
+    """
+
+    def __init__(self, radius: dict[str, float], fail: Exception | None = None, nan: bool = False):
+        self.radius, self.fail, self.nan, self.calls = radius, fail, nan, []
+
+    def __call__(self, states, entry_sets, set_index):
+        self.calls.append((np.array(states), [tuple(e) for e in entry_sets], np.array(set_index)))
+        if self.fail is not None:
+            raise self.fail
+        d = np.hypot(states[:, 0], states[:, 1]).astype(np.float64)
+        vals, used = [], []
+        for i, si in enumerate(set_index):
+            rs = [self.radius.get(e, 0.0) for e in entry_sets[si]]
+            k = int(np.argmax(rs))
+            vals.append(d[i] - rs[k])
+            used.append(k)
+        vals = np.asarray(vals)
+        if self.nan:
+            vals[:] = np.nan
+        return SimpleNamespace(values=vals, gradients=np.tile([1.0, 0, 0, 0, 0], (len(vals), 1)),
+                               in_grid=(np.abs(states[:, 0]) <= 15) & (np.abs(states[:, 1]) <= 10),
+                               entry_used=np.asarray(used))
+
+
+def never_safe(states, cfg):
+    return np.zeros(len(states), dtype=bool)
+
+
+def always_safe(states, cfg):
+    return np.ones(len(states), dtype=bool)
+
+
+def zero_control(states, grads, cfg):
+    return np.tile([1.0, 0.0], (len(states), 1))
+
+
+def make_arbiter(outside=never_safe, known=None):
+    return Arbiter(CFG, Lattice.from_config(CFG), known_entries=known, outside_grid_safe=outside,
+                   safety_control=zero_control)
+
+
+def prediction(t_ms=1000, a=(-1.0, 0.5), w=(0.0, 0.0), degraded=""):
+    path = np.stack([np.linspace(0, 40, 30), np.zeros(30)], axis=1)
+    return SimpleNamespace(timestamp_ms=t_ms, path_xy=path, a_bound_mps2=a, omega_bound_radps=w, degraded=degraded)
+
+
+def negotiation(t_ms=1000, entries=("a-1.00:+0.00",), degraded=""):
+    return SimpleNamespace(timestamp_ms=t_ms, entries=entries, degraded=degraded)
+
+
+def step(ego=(0.0, 0.0, 0.0, 5.0), other=(8.0, 0.5, 0.0, 4.0), pred=None, nego=None, t_ms=1000):
+    return PairStep(log="L", ego=1, other=2, seq=3, timestamp_ms=t_ms, ego_state=ego, other_state=other,
+                    prediction=pred, negotiation=nego)
+
+
+RADII = {FULL: 10.0, "a-1.00:+1.00": 6.0, "a-1.00:+0.00": 4.0}
+
+
+def by_name(decision):
+    return {m.monitor: m for m in decision.monitors}
+
+
+def test_all_inputs_present_uses_each_monitors_own_entries():
+    lk = DiscLookup(RADII)
+    d = by_name(make_arbiter().decide([step(pred=prediction(), nego=negotiation())], lk)[0])
+    assert d["full"].entries == (FULL,)
+    # prediction bound [-1, 0.5] rounds outward onto the 1 m/s^2 lattice
+    assert d["prediction"].entries == ("a-1.00:+1.00",)
+    assert d["negotiation"].entries == ("a-1.00:+0.00",)
+    assert not any(m.degraded for m in d.values())
+    assert d["full"].breach and d["full"].value < 0          # inside the radius-10 disc
+    assert not d["negotiation"].breach and d["negotiation"].value > 0
+    assert len(lk.calls) == 1                                  # one batched lookup per decide
+
+
+def test_missing_negotiation_falls_back_to_prediction_brt_and_says_so():
+    d = by_name(make_arbiter().decide([step(pred=prediction(), nego=None)], DiscLookup(RADII))[0])
+    assert d["negotiation"].entries == d["prediction"].entries == ("a-1.00:+1.00",)
+    assert d["negotiation"].degraded and "prediction-based" in d["negotiation"].reason
+    assert d["negotiation"].value == pytest.approx(d["prediction"].value)
+    assert not d["prediction"].degraded
+
+
+def test_missing_prediction_falls_back_to_full_brt():
+    d = by_name(make_arbiter().decide([step(pred=None, nego=negotiation())], DiscLookup(RADII))[0])
+    for name in ("prediction", "negotiation"):
+        assert d[name].entries == (FULL,) and d[name].degraded and "full BRT" in d[name].reason
+        assert d[name].breach  # the full disc covers the other car
+
+
+@pytest.mark.parametrize("bad_pred", [
+    prediction(t_ms=900),                         # stale
+    prediction(a=(float("nan"), 1.0)),            # NaN bound
+    SimpleNamespace(timestamp_ms=1000),           # malformed
+    prediction(t_ms=1000, a=(1.0, -1.0)),         # inverted
+])
+def test_unusable_prediction_is_treated_as_missing(bad_pred):
+    d = by_name(make_arbiter().decide([step(pred=bad_pred, nego=negotiation())], DiscLookup(RADII))[0])
+    assert d["prediction"].entries == (FULL,) and d["prediction"].degraded
+
+
+def test_unknown_or_stale_negotiation_entries_fall_back():
+    arb = make_arbiter(known=list(RADII))
+    for nego in (negotiation(entries=("a+9.00:+9.50",)), negotiation(t_ms=1), negotiation(entries=())):
+        d = by_name(arb.decide([step(pred=prediction(), nego=nego)], DiscLookup(RADII))[0])
+        assert d["negotiation"].entries == ("a-1.00:+1.00",) and d["negotiation"].degraded
+
+
+def test_failed_lookup_is_unsafe_everywhere():
+    d = make_arbiter().decide([step(pred=prediction(), nego=negotiation())],
+                              DiscLookup(RADII, fail=TimeoutError("no reply")))[0]
+    for m in d.monitors:
+        assert m.breach and m.degraded and m.value == NO_LOOKUP_VALUE and "lookup failed" in m.reason
+
+
+def test_nan_lookup_value_is_unsafe():
+    d = make_arbiter().decide([step(pred=prediction(), nego=negotiation())], DiscLookup(RADII, nan=True))[0]
+    assert all(m.breach and "invalid lookup" in m.reason for m in d.monitors)
+
+
+def test_outside_grid_safe_only_with_proof():
+    far = step(other=(80.0, 0.0, 0.0, 4.0), pred=prediction(), nego=negotiation())
+    d = make_arbiter(outside=never_safe).decide([far], DiscLookup(RADII))[0]
+    assert all(m.breach and "outside grid" in m.reason for m in d.monitors)
+    d = make_arbiter(outside=always_safe).decide([far], DiscLookup(RADII))[0]
+    assert not any(m.breach for m in d.monitors)
+
+
+def test_non_finite_state_fails_unsafe_without_poisoning_the_batch():
+    good = step(other=(12.0, 0.0, 0.0, 4.0), pred=prediction(), nego=negotiation())
+    bad = step(other=(float("nan"), 0.0, 0.0, 4.0))
+    out = make_arbiter().decide([bad, good], DiscLookup(RADII))
+    assert all(m.breach for m in out[0].monitors)
+    assert not by_name(out[1])["negotiation"].breach
+
+
+def test_to_verdict_is_a_valid_wire_message():
+    from common.messages import Verdict
+
+    d = make_arbiter().decide([step(pred=None, nego=None)], DiscLookup(RADII, fail=RuntimeError("x")))[0]
+    v = to_verdict(d, "run1", {"total": 1.5}, "w0")
+    back = Verdict.from_wire(v.to_wire())
+    assert [m.monitor for m in back.monitors] == list(MONITORS)
+    assert all(m.breach for m in back.monitors)
+
+
+# -- verdict store ------------------------------------------------------------------------------
+
+def _verdict(seq, ego=1, other=2, breach=False, degraded=False, log="L"):
+    mons = tuple(SimpleNamespace(monitor=m, breach=breach, degraded=degraded, reason="") for m in MONITORS)
+    return SimpleNamespace(log=log, ego=ego, other=other, seq=seq, monitors=mons, latency_ms={"total": 2.0})
+
+
+def test_store_counts_expected_missing_and_duplicates():
+    st = RunStore("r")
+    st.on_control("L", "start", [(1, 2), (2, 1), (1, 3)])
+    assert st.on_frame("L", 0, [1, 2]) == 2
+    assert st.on_frame("L", 0, [1, 2]) == 0     # a repeated frame adds nothing
+    st.on_frame("L", 1, [1, 2, 3])
+    for seq, (e, o) in [(0, (1, 2)), (0, (2, 1)), (1, (1, 2))]:
+        st.on_verdict(_verdict(seq, e, o, breach=(seq == 1)))
+    st.on_verdict(_verdict(1, 1, 2, breach=True))  # duplicate
+    s = st.summary()
+    assert s["steps"] == 5 and s["missing"] == 2 and s["verified"] == 3 and s["duplicates"] == 1
+    assert s["monitors"]["full"] == {"verdicts": 3, "breaches": 1, "degraded": 0, "outside_grid": 0}
+    assert sorted(st.missing()) == [("L", 1, 3, 1), ("L", 2, 1, 1)]
+    assert not st.complete()
+    st.on_control("L", "end", [], n_frames=2, last_seq=1)
+    st.on_verdict(_verdict(1, 2, 1))
+    st.on_verdict(_verdict(1, 1, 3))
+    assert st.complete() and st.summary()["ended"]
+    assert [v.seq for v in st.history("L", 1, 2)] == [0, 1, 1]
+    assert st.latest[("L", 1, 2)].seq == 1
+
+
+def test_pair_ids_round_trip_and_reject_garbage():
+    assert parse_pair_id(pair_id("k729", 3, 4)) == ("k729", 3, 4)
+    for bad in ("k729/3", "k729/a/4", "/3/4", "k/3/3", "k/-1/2"):
+        with pytest.raises(ValueError):
+            parse_pair_id(bad)
+    assert pair_steps_of_frame([1, 2, 5], [(1, 2), (2, 5), (3, 1)]) == [(1, 2), (2, 5)]
+
+
+# -- replay -------------------------------------------------------------------------------------
+
+def test_parse_speed():
+    assert parse_speed("real") == 1.0 and math.isinf(parse_speed("max")) and parse_speed("4") == 4.0
+    for bad in ("fast", "0", "-2", "nan", "inf"):
+        with pytest.raises(ReplayError):
+            parse_speed(bad)
+
+
+def test_window_blocks_until_done():
+    import threading
+    import time
+
+    w = Window(4)
+    assert w.add(3)
+    assert not w.add(2, timeout_s=0.05)    # 5 > 4: would block
+    threading.Timer(0.05, w.done, args=(3,)).start()
+    t0 = time.monotonic()
+    assert w.add(2, timeout_s=2.0)
+    assert time.monotonic() - t0 >= 0.04
+    assert Window(1).add(10)                # one oversized frame goes through alone
+
+
+def test_pairs_file_parsing(tmp_path):
+    log = SimpleNamespace(tracks={1: None, 2: None, 3: None})
+    f = tmp_path / "p.txt"
+    f.write_text("# ego,other\n1,2\n2 3\n\n")
+    assert load_pairs(log, str(f), CFG) == [(1, 2), (2, 3)]
+    f.write_text("[[3, 1]]")
+    assert load_pairs(log, str(f), CFG) == [(3, 1)]
+    for bad in ("1,1\n", "1,9\n", "1,2,3\n", "x,y\n", "[[1]]"):
+        f.write_text(bad)
+        with pytest.raises(ReplayError):
+            load_pairs(log, str(f), CFG)
+    with pytest.raises(ReplayError):
+        load_pairs(log, str(tmp_path / "none.txt"), CFG)
+
+
+def test_plan_is_the_logged_future_and_stops_at_track_end():
+    t = np.arange(0, 3100, 100)
+    tr = SimpleNamespace(t_ms=t, x=t / 100.0, y=np.zeros_like(t, dtype=float), v=np.full(len(t), 10.0))
+    log = SimpleNamespace(tracks={7: tr})
+    times, xy, v = plan_for(log, 7, 1000, 2.0, 0.1)
+    assert len(times) == 21 and xy[0, 0] == pytest.approx(10.0) and xy[-1, 0] == pytest.approx(30.0)
+    times, xy, v = plan_for(log, 7, 2500, 2.0, 0.1)
+    assert times[-1] == pytest.approx(0.5)          # track ends at 3000 ms
+    assert plan_for(log, 7, 1050, 2.0, 0.1) is None  # no sample at that time
+    assert plan_for(log, 8, 1000, 2.0, 0.1) is None
