@@ -33,9 +33,12 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Iterator, NamedTuple, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from common.frenet import FrenetPath
 
 try:  # the wire type; a light stand-in with the same fields until common.messages exists
     from common.messages import AgentState
@@ -54,7 +57,7 @@ except ImportError:  # pragma: no cover - only while common/messages.py is missi
 
 __all__ = [
     "LogError", "Track", "Log", "PairSpec", "RecordingMeta", "VEHICLE_TYPES",
-    "load_log", "extract_pairs", "read_meta", "find_map", "map_origin", "wrap_angle",
+    "load_log", "extract_pairs", "driven_path", "read_meta", "find_map", "map_origin", "wrap_angle",
 ]
 
 #: agent types (lower case) that count as vehicles for pair extraction
@@ -67,6 +70,7 @@ INT_COLUMNS = frozenset({"track_id", "frame_id", "timestamp_ms"})
 #: default footprint (length_m, width_m) when a file has no size columns
 DEFAULT_SIZE_M = {"car": (4.5, 1.8), "pedestrian": (0.8, 0.8), "bicycle": (1.8, 0.6)}
 MAX_ROWS = 5_000_000
+MAX_TYPE_LEN = 32
 
 
 class LogError(ValueError):
@@ -234,8 +238,10 @@ def _read_rows(path: Path) -> tuple[dict[str, np.ndarray], list[str], set[str]]:
                 for c in numeric:
                     cols[c].append(_parse_number(row[idx[c]].strip(), c, where))
                 kind = row[idx["agent_type"]].strip().lower()
-                if not kind:
-                    raise LogError(f"{where}: column 'agent_type' is empty")
+                if not kind or len(kind) > MAX_TYPE_LEN:
+                    raise LogError(f"{where}: column 'agent_type' must have 1..{MAX_TYPE_LEN} characters")
+                if cols["track_id"][-1] < 0:
+                    raise LogError(f"{where}: column 'track_id' must be >= 0")
                 types.append(kind)
                 if len(types) > MAX_ROWS:
                     raise LogError(f"{path}: more than {MAX_ROWS} rows")
@@ -468,51 +474,94 @@ def _runs(mask: np.ndarray, t_ms: np.ndarray, gap_ms: float) -> list[tuple[int, 
     return out
 
 
-def _point_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
-    """Distance (m) from a point (2,) to a polyline (N, 2)."""
-    if poly.shape[0] == 1:
-        return float(np.hypot(*(p - poly[0])))
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    L2 = np.sum(ab * ab, axis=1)
-    u = np.clip(np.sum((p - a) * ab, axis=1) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    q = a + u[:, None] * ab
-    return float(np.min(np.hypot(q[:, 0] - p[0], q[:, 1] - p[1])))
+def driven_path(track: Track, spacing_m: float = 1.0) -> np.ndarray:
+    """The track's positions thinned to points at least ``spacing_m`` apart (N, 2).
+
+    Removes the jitter of a standing car so the path can carry a Frenet frame.
+    """
+    pts = np.stack([track.x, track.y], axis=1)
+    keep = [0]
+    last = pts[0]
+    for i in range(1, pts.shape[0]):
+        if np.hypot(*(pts[i] - last)) >= spacing_m:
+            keep.append(i)
+            last = pts[i]
+    return pts[keep]
 
 
-def _interacting(ta: Track, tb: Track, t0: int, t1: int, touch_m: float, time_gap_s: float,
-                 lookahead_s: float, approach_s: float) -> bool:
-    """The rule of extract_pairs(interacting=True) for one window [t0, t1]."""
-    lo, hi = t0 - lookahead_s * 1000, t1 + lookahead_s * 1000
-    ia = np.nonzero((ta.t_ms >= lo) & (ta.t_ms <= hi))[0]
-    ib = np.nonzero((tb.t_ms >= lo) & (tb.t_ms <= hi))[0]
-    if ia.size == 0 or ib.size == 0:
-        return False
-    pa = np.stack([ta.x[ia], ta.y[ia]], axis=1)
-    pb = np.stack([tb.x[ib], tb.y[ib]], axis=1)
-    dist = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
-    dt = np.abs(ta.t_ms[ia][:, None] - tb.t_ms[ib][None, :]) / 1000.0
-    hit = (dist <= touch_m) & (dt <= time_gap_s)
-    if not hit.any():
-        return False
-    # the conflict point: the touching sample pair closest in time (then in space)
-    cand = np.argwhere(hit)
-    key = dt[hit] * 1000.0 + dist[hit]
-    i, j = cand[int(np.argmin(key))]
-    ti, tj = ta.t_ms[ia[i]], tb.t_ms[ib[j]]
-    # where was each car approach_s before reaching the conflict point?
-    ka = int(np.searchsorted(ta.t_ms, ti - approach_s * 1000, side="left"))
-    kb = int(np.searchsorted(tb.t_ms, tj - approach_s * 1000, side="left"))
-    path_a = np.stack([ta.x, ta.y], axis=1)
-    path_b = np.stack([tb.x, tb.y], axis=1)
-    da = _point_to_polyline(path_a[ka], path_b)
-    db = _point_to_polyline(path_b[kb], path_a)
-    return max(da, db) > touch_m
+def _conflict_time(ta: Track, path_a: "FrenetPath", tb: Track, lo_ms: float, hi_ms: float,
+                   join_m: float, sep_m: float, join_s: float, approach_s: float,
+                   gap_ms: float) -> tuple[float, float] | None:
+    """Where and when b crosses or merges into a's driven path: (s_on_a_path_m, t_b_ms), or None."""
+    ib = np.nonzero((tb.t_ms >= lo_ms) & (tb.t_ms <= hi_ms))[0]
+    if ib.size < 2:
+        return None
+    s, d = path_a.project(tb.x[ib], tb.y[ib])
+    t = tb.t_ms[ib].astype(np.float64)
+    valid = (s >= 0.0) & (s <= path_a.length)
+    left, right = valid & (d >= sep_m), valid & (d <= -sep_m)
+    on = valid & (np.abs(d) <= join_m)
+    best: tuple[float, float] | None = None
+    # crossing: from one side (>= sep_m away) to the other within approach_s, inside a's extent
+    side = np.where(left, 1, np.where(right, -1, 0))
+    k_side = np.nonzero(side)[0]
+    for k1, k2 in zip(k_side[:-1], k_side[1:]):
+        if side[k1] != side[k2] and t[k2] - t[k1] <= approach_s * 1000 and valid[k1:k2 + 1].all():
+            w = d[k1] / (d[k1] - d[k2])  # linear interpolation to d = 0
+            cand = (s[k1] + w * (s[k2] - s[k1]), t[k1] + w * (t[k2] - t[k1]))
+            best = cand if best is None else best
+            break
+    # merge: from >= sep_m away onto the path (|d| <= join_m) and staying there for join_s
+    runs = _runs(on, t, gap_ms)
+    for r0, r1 in runs:
+        if t[r1 - 1] - t[r0] < join_s * 1000:
+            continue
+        before = np.nonzero((left | right)[:r0] & (t[:r0] >= t[r0] - approach_s * 1000))[0]
+        if before.size:
+            cand = (float(s[r0]), float(t[r0]))
+            if best is None or cand[1] < best[1]:
+                best = cand
+            break
+    return best
+
+
+def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "FrenetPath | None"],
+                 time_gap_s: float, lookahead_s: float, join_m: float, sep_m: float, join_s: float,
+                 approach_s: float, gap_ms: float) -> bool:
+    """The rule of extract_pairs(interacting=True) for one window [t0, t1] (see there)."""
+    lo, hi = t0 - lookahead_s * 1000.0, t1 + lookahead_s * 1000.0
+    for first, second in ((ta, tb), (tb, ta)):
+        path = paths[first.track_id]
+        if path is None:
+            continue
+        hit = _conflict_time(first, path, second, lo, hi, join_m, sep_m, join_s, approach_s, gap_ms)
+        if hit is None:
+            continue
+        s_star, t_second = hit
+        # when does `first` pass the conflict point on its own path?
+        s_first, _ = path.project(first.x, first.y)
+        reached = np.nonzero(s_first >= s_star)[0]
+        if reached.size and abs(float(first.t_ms[reached[0]]) - t_second) <= time_gap_s * 1000.0:
+            return True
+    return False
+
+
+def _path_or_none(track: Track, min_length_m: float) -> "FrenetPath | None":
+    from common.frenet import FrenetError, FrenetPath
+    pts = driven_path(track)
+    if pts.shape[0] < 2:
+        return None
+    try:
+        path = FrenetPath(pts)
+    except FrenetError:
+        return None
+    return path if path.length >= min_length_m else None
 
 
 def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego: int | None = None,
-                  min_overlap_s: float = 2.0, *, touch_m: float = 2.0, time_gap_s: float = 4.0,
-                  lookahead_s: float = 3.0, approach_s: float = 3.0) -> list[PairSpec]:
+                  min_overlap_s: float = 2.0, *, time_gap_s: float = 4.0, lookahead_s: float = 3.0,
+                  join_m: float = 1.0, sep_m: float = 2.0, join_s: float = 1.0,
+                  approach_s: float = 5.0, min_path_m: float = 5.0) -> list[PairSpec]:
     """Ordered (ego, other) vehicle pairs worth verifying, with the window in which to verify them.
 
     Co-presence: both are vehicles (VEHICLE_TYPES, so no pedestrians or bicycles) and present at the
@@ -520,14 +569,18 @@ def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego
     (never across a gap in either track) lasting at least ``min_overlap_s`` is one window
     ``[t_start_ms, t_end_ms]``.
 
-    Interacting (``interacting=True``): within the window extended by ``lookahead_s`` on both sides,
-    (1) the paths touch: some position of one car lies within ``touch_m`` of some position of the
-    other, reached within ``time_gap_s`` of each other (a conflict point: both cars use the same
-    bit of road a few seconds apart); and (2) they arrive there on separate paths, i.e. it is a
-    crossing or a merge, not car following: at the conflict point closest in time, at least one
-    car's position ``approach_s`` before it lies farther than ``touch_m`` from the other car's
-    whole driven path. Cars queueing in one lane or driving side by side in adjacent lanes are not
-    interacting; crossings, merges and turns across oncoming traffic are.
+    Interacting (``interacting=True``) means the paths cross or merge, close in time. Take car A's
+    whole driven path (its positions thinned to 1 m steps, at least ``min_path_m`` long) as a Frenet
+    frame and car B's positions within the window extended by ``lookahead_s`` on both sides, in
+    that frame, restricted to A's extent (0 <= s <= length):
+      * B *crosses* A's path if it goes from one side (d >= ``sep_m``) to the other
+        (d <= -``sep_m``) within ``approach_s``; the conflict point is where d = 0;
+      * B *merges* into A's path if it comes from ``sep_m`` or more to the side onto it
+        (|d| <= ``join_m``) within ``approach_s`` and stays there for ``join_s``; the conflict point
+        is where it first is on the path.
+    The pair interacts if, for A, B or for B, A, there is such a conflict point and A passes it within
+    ``time_gap_s`` of B. Car following (B on A's path all along), queueing in one lane, side-by-side
+    driving in adjacent lanes (never within ``join_m``) and diverging paths are not interactions.
 
     Each unordered pair yields both orders unless ``ego`` is given (then only pairs with that ego).
     The result is sorted by (t_start_ms, ego, other, t_end_ms): deterministic for a given log.
@@ -538,6 +591,7 @@ def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego
     if ego is not None and (ego not in log.tracks or not log.tracks[ego].is_vehicle):
         raise LogError(f"{log.name}: ego {ego} is not a vehicle track of this log")
     gap_ms = 2.5 * log.frame_interval_ms
+    paths: dict[int, "FrenetPath | None"] = {}
     out: list[PairSpec] = []
     for ai, ta in enumerate(vehicles):
         for tb in vehicles[ai + 1:]:
@@ -554,15 +608,18 @@ def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego
             seg_b = np.searchsorted([s for s, _ in tb.segments], ib, side="right")
             seg_key = seg_a * 100_003 + seg_b
             for s, e in _runs(near, common, gap_ms):
-                # split further where the segment of either track changes
                 cuts = [s, *(np.nonzero(np.diff(seg_key[s:e]) != 0)[0] + s + 1).tolist(), e]
                 for s2, e2 in zip(cuts[:-1], cuts[1:]):
                     t0, t1 = int(common[s2]), int(common[e2 - 1])
                     if (t1 - t0) / 1000.0 < min_overlap_s:
                         continue
-                    if interacting and not _interacting(ta, tb, t0, t1, touch_m, time_gap_s,
-                                                        lookahead_s, approach_s):
-                        continue
+                    if interacting:
+                        for tr in (ta, tb):
+                            if tr.track_id not in paths:
+                                paths[tr.track_id] = _path_or_none(tr, min_path_m)
+                        if not _interacting(ta, tb, t0, t1, paths, time_gap_s, lookahead_s, join_m,
+                                            sep_m, join_s, approach_s, gap_ms):
+                            continue
                     for e_id, o_id in ((ta.track_id, tb.track_id), (tb.track_id, ta.track_id)):
                         if ego is None or e_id == ego:
                             out.append(PairSpec(e_id, o_id, t0, t1))
