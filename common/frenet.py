@@ -1,0 +1,207 @@
+"""Frenet (curvilinear) frames along polyline paths, and the relative state of paper eq. 3.
+
+Why our own frame construction: the textbook "nearest point on the polyline" projection jumps at
+every vertex (points inside a bend flip to the next segment), so project/to_cartesian would not be
+inverse to each other and the relative state would jump as a car passes a vertex. Here each segment
+i is a quadrilateral strip bounded by the *vertex normals* (the bisectors of neighbouring segment
+normals, scaled to have unit component along each neighbouring segment normal). In segment
+coordinates (along t_i, along n_i) a point is
+
+    p = P_i + u h_i t_i + d (alpha(u) t_i + n_i),   alpha(u) = (1 - u) alpha_i + u alpha_{i+1},
+
+so d is exactly the perpendicular offset from the segment's line (left of the direction of travel
+positive), s = s_i + u h_i is arc length along the polyline, and the map (s, d) -> (x, y) is
+continuous across vertices and, for |d| below the local radius of curvature, one-to-one. Both
+directions are closed-form (u solves a linear equation). Beyond the ends the first and last
+segments extend as straight lines (alpha = 0 there), so s < 0 and s > length are valid.
+
+Heading along the path is interpolated linearly in angle between segment midpoints (continuous);
+curvature is its derivative (piecewise constant, 0 on the end half-segments and beyond).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FrenetError", "FrenetPath", "relative_state_cartesian", "relative_state_frenet",
+           "wrap_angle"]
+
+_CHUNK_ELEMS = 2_000_000  # queries x segments per block in project()
+
+
+class FrenetError(ValueError):
+    """A path or a state cannot be used (too few points, non-finite values, bad shapes)."""
+
+
+def wrap_angle(a: Any) -> np.ndarray:
+    """Wrap angles (rad) to [-pi, pi)."""
+    return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class FrenetPath:
+    """The Frenet frame of a polyline ``xy`` (N, 2), N >= 2 distinct consecutive points (m)."""
+
+    def __init__(self, xy: Any) -> None:
+        pts = np.asarray(xy, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            raise FrenetError(f"path must have shape (N, 2), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise FrenetError("path has non-finite coordinates")
+        # drop zero-length steps (repeated points of a stationary car)
+        keep = np.ones(pts.shape[0], dtype=bool)
+        if pts.shape[0] > 1:
+            keep[1:] = np.hypot(*np.diff(pts, axis=0).T) > 1e-6
+        pts = pts[keep]
+        if pts.shape[0] < 2:
+            raise FrenetError("path needs at least two distinct points")
+        seg = np.diff(pts, axis=0)
+        h = np.hypot(seg[:, 0], seg[:, 1])
+        t = seg / h[:, None]
+        n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+        # vertex normals: alpha_k such that the vertex normal is alpha t_i + n_i in segment i's frame.
+        # At interior vertex k between segments k-1 and k with turn angle theta (left positive), the
+        # bisector makes angle theta/2 with both normals: alpha_end(k-1) = -tan(theta/2) ... see
+        # _alphas(); at the two path ends alpha = 0 (straight extension).
+        theta = np.arctan2(t[:-1, 0] * t[1:, 1] - t[:-1, 1] * t[1:, 0],
+                           np.sum(t[:-1] * t[1:], axis=1))
+        if np.any(np.abs(theta) > np.pi * 0.95):
+            raise FrenetError("path reverses direction (a turn of more than 171 degrees)")
+        half = np.tan(theta / 2.0)
+        # in segment i (incoming to vertex i+1) the bisector normal is n_i - tan(theta/2) t_i;
+        # in segment i+1 (outgoing) it is n_{i+1} + tan(theta/2) t_{i+1}.
+        a_start = np.concatenate(([0.0], half))      # alpha at u = 0 of each segment
+        a_end = np.concatenate((-half, [0.0]))       # alpha at u = 1 of each segment
+        self._p = pts
+        self._t, self._n, self._h = t, n, h
+        self._a0, self._a1 = a_start, a_end
+        self._s = np.concatenate(([0.0], np.cumsum(h)))
+        self._psi_seg = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+        self._s_mid = self._s[:-1] + h / 2.0
+
+    # -- geometry ------------------------------------------------------------------------------
+    @property
+    def length(self) -> float:
+        """Arc length (m) from the first to the last point."""
+        return float(self._s[-1])
+
+    @property
+    def points(self) -> np.ndarray:
+        """The (deduplicated) polyline (N, 2)."""
+        return self._p.copy()
+
+    def _segment_of(self, s: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self._s, s, side="right") - 1, 0, self._h.shape[0] - 1)
+
+    def to_cartesian(self, s: Any, d: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) of arc length s and lateral offset d (m, left positive); broadcasts."""
+        s, d = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(d, dtype=np.float64))
+        i = self._segment_of(s)
+        u = (s - self._s[i]) / self._h[i]
+        alpha = (1.0 - u) * self._a0[i] + u * self._a1[i]
+        along = u * self._h[i] + d * alpha
+        x = self._p[i, 0] + along * self._t[i, 0] + d * self._n[i, 0]
+        y = self._p[i, 1] + along * self._t[i, 1] + d * self._n[i, 1]
+        return x, y
+
+    def project(self, x: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(s, d) of points (x, y) (m); broadcasts; the inverse of to_cartesian near the path."""
+        x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+        shape = x.shape
+        qx, qy = x.ravel(), y.ravel()
+        if not (np.all(np.isfinite(qx)) and np.all(np.isfinite(qy))):
+            raise FrenetError("project() got non-finite coordinates")
+        m = self._h.shape[0]
+        s_out = np.empty(qx.shape[0])
+        d_out = np.empty(qx.shape[0])
+        step = max(1, _CHUNK_ELEMS // m)
+        for lo in range(0, qx.shape[0], step):
+            s_out[lo:lo + step], d_out[lo:lo + step] = self._project_block(qx[lo:lo + step], qy[lo:lo + step])
+        return s_out.reshape(shape), d_out.reshape(shape)
+
+    def _project_block(self, qx: np.ndarray, qy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        px = qx[:, None] - self._p[None, :-1, 0]
+        py = qy[:, None] - self._p[None, :-1, 1]
+        pt = px * self._t[None, :, 0] + py * self._t[None, :, 1]
+        pn = px * self._n[None, :, 0] + py * self._n[None, :, 1]
+        den = self._h[None, :] + pn * (self._a1 - self._a0)[None, :]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (pt - pn * self._a0[None, :]) / den
+        ok = (den > 1e-9) & (u >= -1e-12) & (u <= 1.0 + 1e-12)
+        ok[:, 0] |= (den[:, 0] > 1e-9) & (u[:, 0] < 0.0)        # extension before the start
+        ok[:, -1] |= (den[:, -1] > 1e-9) & (u[:, -1] > 1.0)     # extension after the end
+        cost = np.where(ok, np.abs(pn), np.inf)
+        j = np.argmin(cost, axis=1)
+        rows = np.arange(qx.shape[0])
+        found = np.isfinite(cost[rows, j])
+        s = self._s[j] + u[rows, j] * self._h[j]
+        d = pn[rows, j]
+        if not np.all(found):  # far from a tight bend: fall back to the nearest point
+            miss = ~found
+            uc = np.clip(pt[miss] / self._h[None, :], 0.0, 1.0)
+            fx = px[miss] - uc * self._h[None, :] * self._t[None, :, 0]
+            fy = py[miss] - uc * self._h[None, :] * self._t[None, :, 1]
+            k = np.argmin(fx * fx + fy * fy, axis=1)
+            r = np.arange(k.shape[0])
+            s[miss] = self._s[k] + uc[r, k] * self._h[k]
+            d[miss] = pn[miss][r, k]
+        return s, d
+
+    def heading(self, s: Any) -> np.ndarray:
+        """Path heading (rad, wrapped) at arc length s, continuous in s."""
+        s = np.asarray(s, dtype=np.float64)
+        if self._h.shape[0] == 1:
+            return wrap_angle(np.full(s.shape, self._psi_seg[0]))
+        return wrap_angle(np.interp(s, self._s_mid, self._psi_seg))
+
+    def curvature(self, s: Any) -> np.ndarray:
+        """Curvature (1/m, left turn positive) at arc length s: d heading / ds."""
+        s = np.asarray(s, dtype=np.float64)
+        if self._h.shape[0] == 1:
+            return np.zeros(s.shape)
+        k = np.diff(self._psi_seg) / np.diff(self._s_mid)
+        i = np.searchsorted(self._s_mid, s, side="right") - 1
+        inside = (i >= 0) & (i < k.shape[0])
+        return np.where(inside, k[np.clip(i, 0, k.shape[0] - 1)], 0.0)
+
+
+def _as_states(a: Any, name: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.ndim == 0 or arr.shape[-1] != 4:
+        raise FrenetError(f"{name} must be (x, y, psi, v) with shape (..., 4), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise FrenetError(f"{name} has non-finite values")
+    return arr
+
+
+def relative_state_cartesian(ego: Any, other: Any) -> np.ndarray:
+    """s = (x_rel, y_rel, psi_rel, v_r, v_h) (paper eq. 3): ``other`` in the ego's body frame.
+
+    ``ego`` and ``other`` are (x, y, psi, v) in a common metric frame, shape (..., 4) (broadcast);
+    the result has shape (..., 5). x_rel is along the ego heading, y_rel to its left,
+    psi_rel = wrap(psi_other - psi_ego).
+    """
+    e, o = np.broadcast_arrays(_as_states(ego, "ego"), _as_states(other, "other"))
+    dx, dy = o[..., 0] - e[..., 0], o[..., 1] - e[..., 1]
+    c, sn = np.cos(e[..., 2]), np.sin(e[..., 2])
+    return np.stack([c * dx + sn * dy, -sn * dx + c * dy, wrap_angle(o[..., 2] - e[..., 2]),
+                     e[..., 3], o[..., 3]], axis=-1)
+
+
+def to_frenet_state(state: Any, path: FrenetPath) -> np.ndarray:
+    """(s, d, psi - path heading at s, v) of (x, y, psi, v) states, shape (..., 4)."""
+    st = _as_states(state, "state")
+    s, d = path.project(st[..., 0], st[..., 1])
+    return np.stack([s, d, wrap_angle(st[..., 2] - path.heading(s)), st[..., 3]], axis=-1)
+
+
+def relative_state_frenet(ego: Any, other: Any, path: FrenetPath) -> np.ndarray:
+    """Relative state in the curvilinear frame of ``path`` (the human's reference path).
+
+    Both cars become (s, d, heading relative to the path tangent, v); the path is then treated as
+    if it were straight (s along x, d along y) and relative_state_cartesian applied (DESIGN.md §1).
+    """
+    return relative_state_cartesian(to_frenet_state(ego, path), to_frenet_state(other, path))
+
+
+__all__.append("to_frenet_state")
