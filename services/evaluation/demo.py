@@ -1,0 +1,107 @@
+"""``nabrt demo``: the README's first command, end to end on a fresh machine.
+
+1. build (or reuse) the small BRT cache (``brt_cache``'s small profile, unless the configuration
+   names another grid);
+2. start the embedded router and the services (``services.launcher``) — or, with ``--inprocess``,
+   verify in this process through the same logic;
+3. replay a shipped real log — a TAF-BW k729 recording (real traffic at a signalised intersection in
+   Karlsruhe, CC BY-NC-SA 4.0, ``data/taf-bw/ATTRIBUTION.md``) — through them;
+4. print the verdict table per monitor and write the report (``nabrt eval``'s output).
+
+Progress is printed throughout; the timings of each phase are printed at the end and stored in the
+report's meta data.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "run_demo"]
+
+#: the shipped recording the demo replays, relative to the repository's data folder
+DEMO_LOG = "taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_011.csv"
+#: k729 has no pair that ``extract_pairs(interacting=True)`` calls a crossing or merge (cars queue
+#: and follow at this signalised intersection), so the demo verifies every pair that comes within
+#: ``pairs.range_m`` (``auto``): 6 ordered pairs in 12.5 s of traffic, one with touching boxes.
+DEMO_PAIRS = "auto"
+
+
+def demo_log_path() -> Path:
+    """The demo log inside the repository (``data/`` beside the packages)."""
+    root = Path(__file__).resolve().parents[2]
+    path = root / "data" / DEMO_LOG
+    if not path.is_file():
+        raise FileNotFoundError(f"demo log not found: {path} (the repository's data/ folder is missing)")
+    return path
+
+
+def _say(text: str) -> None:
+    print(f"[demo] {text}", file=sys.stderr, flush=True)
+
+
+def demo_config(cfg: Any) -> Any:
+    """The configuration with the small cache profile, unless the user chose a grid."""
+    try:
+        from brt_cache.cache import small_profile  # type: ignore[attr-defined]
+    except ImportError:
+        return cfg
+    return small_profile(cfg)
+
+
+def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = False,
+             closed_loop: bool = True) -> int:
+    """Run the demo; returns the exit code."""
+    from services.evaluation.evaluate import EvalError, print_table, run_evaluation
+
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    cfg = demo_config(cfg)
+    log_path = demo_log_path()
+    _say(f"log: {log_path.relative_to(log_path.parents[4])} (TAF-BW, CC BY-NC-SA 4.0)")
+
+    from brt_cache.cache import ensure_cache
+    from brt_cache.lookup import BRTSet
+
+    _say(f"BRT cache: grid {tuple(cfg.grid.shape)}, horizon {cfg.grid.horizon_s} s — building it if missing")
+    t = time.perf_counter()
+    brt = BRTSet.open(ensure_cache(cfg, progress=True))
+    timings["cache_s"] = time.perf_counter() - t
+    _say(f"BRT cache ready in {timings['cache_s']:.1f} s: {brt.cache_id}, {len(brt.entries)} entries")
+
+    mode = "inprocess" if inprocess else "services"
+    if mode == "services":
+        try:
+            from services.evaluation import stack  # noqa: F401
+        except ImportError as exc:
+            _say(f"the distributed stack is not available here ({exc}); verifying in process instead")
+            mode = "inprocess"
+    t = time.perf_counter()
+    try:
+        if mode == "services":
+            from services.evaluation.stack import RunningStack
+
+            _say("starting the embedded router and the services")
+            with RunningStack(cfg, progress=True) as st:
+                timings["stack_start_s"] = time.perf_counter() - t
+                summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="services",
+                                         closed_loop=closed_loop, progress=True, brt=brt,
+                                         verify_services=st.verify_log)
+        else:
+            _say("verifying in process (same logic as the services, no Zenoh)")
+            summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="inprocess",
+                                     closed_loop=closed_loop, progress=True, brt=brt)
+    except EvalError as exc:
+        _say(f"failed: {exc}")
+        return 1
+    timings["verify_and_report_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    print()
+    print_table(summary)
+    print()
+    for k, v in timings.items():
+        print(f"{k:>22}: {v:7.1f}")
+    print(f"report: {Path(out_dir) / 'report.md'}")
+    return 0

@@ -1,0 +1,219 @@
+"""``nabrt eval``'s work: logs in, summary.json / pairs.csv / report.md / figures out.
+
+One function, :func:`run_evaluation`, used by ``nabrt eval`` and ``nabrt demo``: load the logs,
+open (or build) the BRT cache, verify every pair with the three monitors — in this process or
+through the distributed stack — measure, optionally run the closed-loop counterfactual, draw the
+figures and write the report.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from services.evaluation.metrics import MONITORS
+from services.evaluation.report import build_summary, write_all
+
+__all__ = ["EvalError", "run_evaluation", "draw_figures", "pick_scene_pairs"]
+
+_log = logging.getLogger("nabrt.eval")
+
+
+class EvalError(RuntimeError):
+    """The evaluation cannot run (bad input path, no pair, stack unavailable), with the reason."""
+
+
+def _say(progress: bool, text: str) -> None:
+    if progress:
+        print(text, file=sys.stderr, flush=True)
+
+
+def load_logs(paths: Sequence[str | Path]) -> list[Any]:
+    """Each CSV as a ``common.logs.Log``; a missing or unreadable file is an :class:`EvalError`."""
+    from common.logs import LogError, load_log
+
+    logs = []
+    for p in paths:
+        path = Path(p)
+        if not path.is_file():
+            raise EvalError(f"--tracks: no such file: {path}")
+        try:
+            logs.append(load_log(path))
+        except LogError as exc:
+            raise EvalError(str(exc)) from None
+    names = [lg.name for lg in logs]
+    if len(set(names)) != len(names):
+        raise EvalError(f"--tracks: two logs share a name ({names}); give each log once")
+    return logs
+
+
+def pick_scene_pairs(results: Sequence[Any], k: int = 2) -> list[Any]:
+    """The pairs worth a Fig. 2: full-flagged but negotiation-safe first (the paper's example), then
+    the pairs flagged by every monitor with the smallest ground-truth TTC."""
+    diff = [r for r in results if r.monitors["full"].flagged and not r.monitors["negotiation"].flagged]
+    rest = sorted((r for r in results if r not in diff and r.monitors["full"].flagged),
+                  key=lambda r: (r.truth.min_ttc_s, r.truth.min_distance_m))
+    return (diff + rest)[:k]
+
+
+def _scene_times(r: Any, verdicts: Sequence[Any]) -> list[int]:
+    ts = [int(v.timestamp_ms) for v in verdicts]
+    picks = [r.monitors[m].first_breach_ms for m in MONITORS if r.monitors[m].first_breach_ms is not None]
+    ref = r.truth.first_contact_ms if r.truth.collided else r.truth.min_distance_ms
+    if ref is not None:
+        picks.append(ref)
+    picks = sorted(set(int(p) for p in picks if ts and ts[0] <= p <= ts[-1]))
+    if not picks:
+        picks = [ts[len(ts) // 2]] if ts else []
+    if len(picks) > 3:
+        picks = [picks[0], picks[len(picks) // 2], picks[-1]]
+    return picks
+
+
+def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[Any], cfg: Any, brt: Any,
+                 n_scenes: int = 2) -> list[str]:
+    """All report figures under ``out_dir/figures``; returns their paths relative to ``out_dir``."""
+    from services.evaluation import plots
+
+    if not plots.available():
+        summary.setdefault("notes", []).append("matplotlib is not installed: no figures were drawn.")
+        return []
+    figs = []
+    fdir = Path(out_dir) / "figures"
+    figs.append(plots.plot_breach_scatter(summary, fdir / "breach_scatter.png"))
+    try:
+        figs.append(plots.plot_controllers(cfg, fdir / "controllers.png"))
+    except Exception as exc:  # e.g. the negotiation package missing: say so, go on
+        summary.setdefault("notes", []).append(f"controller figure not drawn: {type(exc).__name__}: {exc}")
+    for run in runs:
+        for r in pick_scene_pairs(run.results, n_scenes):
+            tag = f"{run.name}_{r.ego}_{r.other}"
+            vs = run.verdicts[(r.ego, r.other)]
+            figs.append(plots.plot_scene(run.log, r.ego, r.other, _scene_times(r, vs), brt, vs,
+                                         run.predictions, run.negotiations, fdir / f"scene_{tag}.png"))
+            if run.negotiations:
+                figs.append(plots.plot_belief(r.ego, r.other, run.negotiations, fdir / f"belief_{tag}.png",
+                                              {m: r.monitors[m].first_breach_ms for m in MONITORS}))
+    return [str(Path(f).relative_to(out_dir)) for f in figs]
+
+
+def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, *, map_path: str | None = None,
+                   pairs: str = "interacting", mode: str = "inprocess", closed_loop: bool = False,
+                   progress: bool = True, t_range_ms: tuple[int, int] | None = None, figures: bool = True,
+                   stages: tuple[Any, Any] | None = None, brt: Any = None,
+                   verify_services: Callable[..., Any] | None = None) -> dict[str, Any]:
+    """Verify every pair of every log with the three monitors and write the report into ``out_dir``.
+
+    ``stages`` overrides ``services.pipeline.default_stages(cfg)``; ``brt`` an open ``BRTSet``.
+    ``mode="services"`` sends the logs through the distributed stack
+    (``services.evaluation.stack.verify_logs``) instead of the in-process pipeline.
+    """
+    if mode not in ("inprocess", "services"):
+        raise EvalError(f"--mode must be inprocess or services, got {mode!r}")
+    out = Path(out_dir)
+    t_start = time.perf_counter()
+    logs = load_logs(tracks)
+    if map_path is not None and not Path(map_path).is_file():
+        raise EvalError(f"--map: no such file: {map_path}")
+    _say(progress, f"nabrt eval: {len(logs)} log(s), pairs={pairs}, mode={mode}")
+    if brt is None:
+        from brt_cache.cache import ensure_cache
+        from brt_cache.lookup import BRTSet
+
+        _say(progress, "BRT cache: opening (building it on first use)")
+        brt = BRTSet.open(ensure_cache(cfg, progress=progress))
+    if stages is None:
+        from services.pipeline import default_stages
+
+        stages = default_stages(cfg)
+    predictor, negotiator = stages
+    _apply_map(predictor, map_path, logs)
+
+    from services.evaluation.runner import evaluate_log_inprocess
+
+    runs = []
+    for lg in logs:
+        _say(progress, f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s)")
+        if mode == "inprocess":
+            run = evaluate_log_inprocess(lg, pairs, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
+                                         t_range_ms=t_range_ms, progress=progress)
+        else:
+            if verify_services is None:
+                from services.evaluation.stack import verify_log_services as verify_services
+            run = verify_services(lg, pairs, cfg, t_range_ms=t_range_ms, progress=progress)
+        _say(progress, f"  {len(run.results)} pair(s) verified in {run.wall_s:.1f} s")
+        runs.append(run)
+    results = [r for run in runs for r in run.results]
+
+    cl_section = None
+    if closed_loop:
+        from services.arbiter.logic import Arbiter
+        from services.evaluation.closed_loop import closed_loop_for_run, summarise_closed_loop
+        from services.pipeline import LocalLookup
+
+        arbiter = Arbiter(cfg, lattice=brt.lattice, known_entries=list(brt.entries))
+        n = sum(len(run.results) for run in runs) * len(MONITORS)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n, desc="closed loop", unit="pair-monitor")
+        cl_pairs = []
+        for run in runs:
+            cl_pairs += closed_loop_for_run(run, cfg, arbiter, LocalLookup(brt), progress=bar)
+        if bar is not None:
+            bar.close()
+        cl_section = summarise_closed_loop(cl_pairs)
+        if mode == "services":
+            cl_section["notes"].append("Closed loop ran in process on the services' verdicts; predictions and "
+                                       "negotiation results came from the services' outputs.")
+
+    meta = {
+        "logs": [run.name for run in runs],
+        "tracks": [str(t) for t in tracks],
+        "map": map_path or "",
+        "pairs_mode": pairs,
+        "mode": mode,
+        "cache_id": getattr(brt, "cache_id", ""),
+        "t_range_ms": list(t_range_ms) if t_range_ms else None,
+        "verify_wall_s": round(sum(run.wall_s for run in runs), 2),
+        "predictor": "running" if predictor is not None else "absent (prediction/negotiation fall back)",
+        "negotiation": "running" if negotiator is not None else "absent (negotiation falls back)",
+    }
+    summary = build_summary(results, meta=meta, closed_loop=cl_section)
+    if figures:
+        _say(progress, "drawing figures")
+        summary["figures"] = draw_figures(out, summary, runs, cfg, brt)
+    summary["meta"]["total_wall_s"] = round(time.perf_counter() - t_start, 2)
+    paths = write_all(out, summary)
+    _say(progress, f"wrote {paths['summary']}, {paths['pairs']}, {paths['report']}")
+    return summary
+
+
+def _apply_map(predictor: Any, map_path: str | None, logs: Sequence[Any]) -> None:
+    """Give the predictor the lane map when it takes one (``set_map(path)``); else say it is unused."""
+    if map_path is None or predictor is None:
+        return
+    setter = getattr(predictor, "set_map", None)
+    if setter is None:
+        _log.warning("--map given but the predictor stage takes no map; it is not used")
+        return
+    setter(map_path)
+
+
+def print_table(summary: dict[str, Any], file: Any = None) -> None:
+    """The per-monitor verdict table on the terminal."""
+    f = file or sys.stdout
+    head = f"{'monitor':<12} {'pairs':>5} {'flagged':>7} {'rel.dist m':>10} {'rel.speed m/s':>13} {'min TTC s':>9}"
+    print(head, file=f)
+    print("-" * len(head), file=f)
+    fmt = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+    for m, s in summary["monitors"].items():
+        print(f"{m:<12} {s['pairs']:>5} {s['flagged']:>7} {fmt(s['mean_rel_distance_m']):>10} "
+              f"{fmt(s['mean_rel_speed_mps']):>13} {fmt(s['mean_min_ttc_s']):>9}", file=f)
+    for n in summary.get("notes", [])[:2]:
+        print(f"note: {n}", file=f)

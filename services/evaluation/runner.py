@@ -1,0 +1,104 @@
+"""The paper's experiment on any log: verify every pair with the three monitors, then measure.
+
+Both cars execute their logged motion (paper Sec. IV); each monitor's verdicts per pair-step come
+from the in-process pipeline (``services.pipeline.run_inprocess``) or from the distributed stack
+(``services.evaluation.stack``), and are turned into the per-pair results of
+``services.evaluation.metrics``. The stages are wrapped in :class:`Recorder` so that the
+predictions and negotiation results of the run are kept for the figures (BRT projections, belief)
+and for the closed-loop counterfactual, which must reuse exactly what the monitors saw.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from services.evaluation.metrics import PairResult, evaluate_pair
+
+__all__ = ["Recorder", "LogRun", "results_from_verdicts", "evaluate_log_inprocess", "group_verdicts"]
+
+_log = logging.getLogger("nabrt.eval")
+
+
+class Recorder:
+    """A pipeline stage that passes through to ``stage`` and keeps its outputs by timestamp (ms)."""
+
+    def __init__(self, stage: Any) -> None:
+        self.stage = stage
+        self.out: dict[int, dict[Any, Any]] = {}
+
+    def step(self, frame: Any, *args: Any) -> Mapping[Any, Any]:
+        res = self.stage.step(frame, *args)
+        self.out.setdefault(int(frame.timestamp_ms), {}).update(dict(res))
+        return res
+
+    def __getattr__(self, name: str) -> Any:  # anything else the pipeline asks of the stage
+        return getattr(self.stage, name)
+
+
+@dataclass
+class LogRun:
+    """One log's verification: verdicts per pair, the recorded stage outputs, the per-pair results."""
+
+    log: Any
+    name: str
+    pairs: list[tuple[int, int]]
+    verdicts: dict[tuple[int, int], list[Any]]
+    results: list[PairResult]
+    predictions: dict[int, dict[int, Any]] = field(default_factory=dict)
+    negotiations: dict[int, dict[tuple[int, int], Any]] = field(default_factory=dict)
+    wall_s: float = 0.0
+    pipeline_summary: dict[str, Any] = field(default_factory=dict)
+
+
+def group_verdicts(verdicts: Sequence[Any]) -> dict[tuple[int, int], list[Any]]:
+    """Verdicts per (ego, other), each list in timestamp order."""
+    out: dict[tuple[int, int], list[Any]] = defaultdict(list)
+    for v in verdicts:
+        out[(int(v.ego), int(v.other))].append(v)
+    for k in out:
+        out[k].sort(key=lambda v: (int(v.timestamp_ms), int(v.seq)))
+    return dict(out)
+
+
+def results_from_verdicts(log: Any, name: str, pairs: Sequence[tuple[int, int]],
+                          by_pair: Mapping[tuple[int, int], Sequence[Any]]) -> list[PairResult]:
+    """Per-pair results; the ground-truth window is the span of the pair's verified steps.
+
+    A pair with no verdict at all (never co-present in the replayed window) is left out: there is
+    nothing to measure.
+    """
+    out = []
+    for ego, other in pairs:
+        vs = by_pair.get((ego, other), [])
+        if not vs:
+            continue
+        t0, t1 = int(vs[0].timestamp_ms), int(vs[-1].timestamp_ms)
+        out.append(evaluate_pair(name, ego, other, log.tracks[ego], log.tracks[other], vs, t0, t1))
+    return out
+
+
+def evaluate_log_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any, *, brt: Any,
+                           predictor: Any, negotiator: Any, t_range_ms: tuple[int, int] | None = None,
+                           progress: bool = False, run: str = "eval") -> LogRun:
+    """Verify one log in this process (``services.pipeline.run_inprocess``) and measure it."""
+    from services.pipeline import run_inprocess
+    from services.replay.logic import load_pairs, safe_log_name
+
+    pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    rec_p = Recorder(predictor) if predictor is not None else None
+    rec_n = Recorder(negotiator) if negotiator is not None else None
+    t0 = time.perf_counter()
+    res = run_inprocess(log, pair_list, cfg, run=run, predictor=rec_p, negotiator=rec_n, brt=brt,
+                        t_range_ms=t_range_ms, progress=progress)
+    wall = time.perf_counter() - t0
+    name = safe_log_name(log.name)
+    by_pair = group_verdicts(res.verdicts)
+    results = results_from_verdicts(log, name, pair_list, by_pair)
+    return LogRun(log=log, name=name, pairs=pair_list, verdicts=by_pair, results=results,
+                  predictions=rec_p.out if rec_p else {}, negotiations=rec_n.out if rec_n else {},
+                  wall_s=wall, pipeline_summary=res.summary)
