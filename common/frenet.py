@@ -99,6 +99,7 @@ class FrenetPath:
         i = self._segment_of(s)
         u = (s - self._s[i]) / self._h[i]
         alpha = (1.0 - u) * self._a0[i] + u * self._a1[i]
+        alpha = np.where((u < 0.0) | (u > 1.0), 0.0, alpha)  # straight extensions beyond the ends
         along = u * self._h[i] + d * alpha
         x = self._p[i, 0] + along * self._t[i, 0] + d * self._n[i, 0]
         y = self._p[i, 1] + along * self._t[i, 1] + d * self._n[i, 1]
@@ -127,9 +128,14 @@ class FrenetPath:
         den = self._h[None, :] + pn * (self._a1 - self._a0)[None, :]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = (pt - pn * self._a0[None, :]) / den
-        ok = (den > 1e-9) & (u >= -1e-12) & (u <= 1.0 + 1e-12)
-        ok[:, 0] |= (den[:, 0] > 1e-9) & (u[:, 0] < 0.0)        # extension before the start
-        ok[:, -1] |= (den[:, -1] > 1e-9) & (u[:, -1] > 1.0)     # extension after the end
+        ok = (den > 1e-9) & (u >= 0.0) & (u <= 1.0)
+        # straight extensions beyond the ends (alpha = 0 there, so u = pt / h)
+        u_ext = pt[:, 0] / self._h[0]
+        before = u_ext < 0.0
+        u[before, 0], ok[before, 0] = u_ext[before], True
+        u_ext = pt[:, -1] / self._h[-1]
+        after = u_ext > 1.0
+        u[after, -1], ok[after, -1] = u_ext[after], True
         cost = np.where(ok, np.abs(pn), np.inf)
         j = np.argmin(cost, axis=1)
         rows = np.arange(qx.shape[0])

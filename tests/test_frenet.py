@@ -1,0 +1,220 @@
+"""Frenet frames and relative states: properties (hypothesis) and a few exact cases."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from common.frenet import (FrenetError, FrenetPath, relative_state_cartesian, relative_state_frenet,
+                           to_frenet_state, wrap_angle)
+
+SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
+
+
+@st.composite
+def smooth_paths(draw):
+    """Polylines without loops: 2..25 points, steps 0.5..6 m, turns <= 0.35 rad, total <= 100 deg."""
+    n = draw(st.integers(2, 25))
+    steps = np.array(draw(st.lists(st.floats(0.5, 6.0), min_size=n - 1, max_size=n - 1)))
+    turns = np.array(draw(st.lists(st.floats(-0.35, 0.35), min_size=n - 1, max_size=n - 1)))
+    turns[0] = 0.0
+    psi = draw(st.floats(-math.pi, math.pi)) + np.cumsum(turns)
+    if np.ptp(psi) > math.radians(100):
+        psi = psi[0] + (psi - psi[0]) * math.radians(100) / np.ptp(psi)
+    origin = np.array(draw(st.tuples(st.floats(-500, 500), st.floats(-500, 500))))
+    xy = np.vstack([origin, origin + np.cumsum(np.stack([steps * np.cos(psi), steps * np.sin(psi)], 1), 0)])
+    return xy
+
+
+def safe_offset(xy: np.ndarray) -> float:
+    """An offset well inside every segment strip of the path (no strip degenerates)."""
+    seg = np.diff(xy, axis=0)
+    h = np.hypot(seg[:, 0], seg[:, 1])
+    ang = np.arctan2(seg[:, 1], seg[:, 0])
+    theta = np.abs(wrap_angle(np.diff(ang)))
+    half = np.tan(theta / 2)
+    spread = np.concatenate(([0.0], half)) + np.concatenate((half, [0.0]))
+    with np.errstate(divide="ignore"):
+        lim = np.where(spread > 0, h / spread, np.inf)
+    return float(min(5.0, 0.4 * np.min(lim)))
+
+
+@SETTINGS
+@given(smooth_paths(), st.lists(st.tuples(st.floats(-0.2, 1.2), st.floats(-1, 1)), min_size=1, max_size=40))
+def test_round_trip_to_cartesian_then_project(xy, samples) -> None:
+    path = FrenetPath(xy)
+    dmax = safe_offset(xy)
+    s = np.array([a for a, _ in samples]) * path.length
+    d = np.array([b for _, b in samples]) * dmax
+    x, y = path.to_cartesian(s, d)
+    s2, d2 = path.project(x, y)
+    np.testing.assert_allclose(s2, s, atol=1e-7)
+    np.testing.assert_allclose(d2, d, atol=1e-7)
+
+
+@SETTINGS
+@given(smooth_paths(), st.lists(st.tuples(st.floats(0, 1), st.floats(-1, 1)), min_size=1, max_size=40))
+def test_round_trip_project_then_to_cartesian(xy, samples) -> None:
+    path = FrenetPath(xy)
+    dmax = safe_offset(xy)
+    # points scattered near the path (perturbed polyline points)
+    s0 = np.array([a for a, _ in samples]) * path.length
+    x0, y0 = path.to_cartesian(s0, 0.0)
+    ang = np.array([b for _, b in samples]) * math.pi
+    px, py = x0 + 0.5 * dmax * np.cos(ang), y0 + 0.5 * dmax * np.sin(ang)
+    s, d = path.project(px, py)
+    x, y = path.to_cartesian(s, d)
+    np.testing.assert_allclose(x, px, atol=1e-7)
+    np.testing.assert_allclose(y, py, atol=1e-7)
+    # the lateral offset is never larger than the distance to the nearest vertex
+    dist_v = np.min(np.hypot(px[:, None] - xy[None, :, 0], py[:, None] - xy[None, :, 1]), axis=1)
+    assert np.all(np.abs(d) <= dist_v + 1e-9)
+
+
+@st.composite
+def scenes(draw):
+    f = st.floats(-40, 40)
+    ang = st.floats(-math.pi, math.pi)
+    v = st.floats(0, 18)
+    ego = (draw(f), draw(f), draw(ang), draw(v))
+    other = (draw(f), draw(f), draw(ang), draw(v))
+    return np.array(ego), np.array(other)
+
+
+@SETTINGS
+@given(scenes(), st.floats(-math.pi, math.pi), st.floats(-1000, 1000), st.floats(-1000, 1000))
+def test_straight_path_equals_cartesian(scene, theta, px, py) -> None:
+    ego, other = scene
+    direction = np.array([math.cos(theta), math.sin(theta)])
+    start = np.array([px, py])
+    path = FrenetPath(np.stack([start, start + 150.0 * direction, start + 300.0 * direction]))
+    # a straight path is a rigid change of coordinates: the relative state must not change
+    got = relative_state_frenet(ego, other, path)
+    want = relative_state_cartesian(ego, other)
+    np.testing.assert_allclose(got[..., [0, 1, 3, 4]], want[..., [0, 1, 3, 4]], atol=1e-8)
+    assert abs(wrap_angle(got[2] - want[2])) < 1e-9
+    assert -math.pi <= got[2] < math.pi
+
+
+def rigid(states: np.ndarray, theta: float, tx: float, ty: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    out = states.copy()
+    out[..., 0] = c * states[..., 0] - s * states[..., 1] + tx
+    out[..., 1] = s * states[..., 0] + c * states[..., 1] + ty
+    out[..., 2] = wrap_angle(states[..., 2] + theta)
+    return out
+
+
+@SETTINGS
+@given(scenes(), smooth_paths(), st.floats(-math.pi, math.pi), st.floats(-300, 300), st.floats(-300, 300))
+def test_relative_states_invariant_under_rigid_motion(scene, xy, theta, tx, ty) -> None:
+    ego, other = scene
+    c, s = math.cos(theta), math.sin(theta)
+    xy2 = np.stack([c * xy[:, 0] - s * xy[:, 1] + tx, s * xy[:, 0] + c * xy[:, 1] + ty], axis=1)
+    a = relative_state_cartesian(ego, other)
+    b = relative_state_cartesian(rigid(ego, theta, tx, ty), rigid(other, theta, tx, ty))
+    np.testing.assert_allclose(b[[0, 1, 3, 4]], a[[0, 1, 3, 4]], atol=1e-7)
+    assert abs(wrap_angle(b[2] - a[2])) < 1e-9
+    # put the cars near the path so the Frenet frame is well defined
+    p1, p2 = FrenetPath(xy), FrenetPath(xy2)
+    e = ego.copy()
+    o = other.copy()
+    e[0], e[1] = p1.to_cartesian(0.3 * p1.length, 0.1 * ego[1] / 40 * safe_offset(xy))
+    o[0], o[1] = p1.to_cartesian(0.7 * p1.length, 0.1 * other[1] / 40 * safe_offset(xy))
+    fa = relative_state_frenet(e, o, p1)
+    fb = relative_state_frenet(rigid(e, theta, tx, ty), rigid(o, theta, tx, ty), p2)
+    np.testing.assert_allclose(fb[[0, 1, 3, 4]], fa[[0, 1, 3, 4]], atol=1e-6)
+    assert abs(wrap_angle(fb[2] - fa[2])) < 1e-6
+
+
+def test_relative_state_exact_and_vectorised() -> None:
+    ego = np.array([10.0, 5.0, math.pi / 2, 4.0])
+    other = np.array([8.0, 9.0, math.pi, 6.0])
+    s = relative_state_cartesian(ego, other)
+    # other is 4 m ahead (north) and 2 m to the left (west) of an ego facing north
+    np.testing.assert_allclose(s, [4.0, 2.0, math.pi / 2, 4.0, 6.0], atol=1e-12)
+    batch = relative_state_cartesian(np.stack([ego] * 3), np.stack([other] * 3))
+    assert batch.shape == (3, 5)
+    np.testing.assert_allclose(batch, np.stack([s] * 3))
+    assert relative_state_cartesian(ego, np.stack([other] * 7)).shape == (7, 5)  # broadcast
+    # psi_rel wraps to [-pi, pi)
+    w = relative_state_cartesian([0, 0, 3.0, 1], [1, 0, -3.0, 1])[2]
+    assert w == pytest.approx(2 * math.pi - 6.0)
+
+
+def test_frenet_state_on_a_circle() -> None:
+    r = 25.0
+    th = np.linspace(0, math.pi / 2, 200)
+    path = FrenetPath(np.stack([r * np.cos(th), r * np.sin(th)], 1))
+    assert path.length == pytest.approx(r * math.pi / 2, rel=1e-4)
+    mid = path.length / 2
+    assert float(path.curvature(mid)) == pytest.approx(1 / r, rel=1e-3)
+    assert float(path.heading(mid)) == pytest.approx(math.pi / 2 + math.pi / 4, abs=1e-3)
+    # a car on the circle's inner lane (2 m left) moving tangentially: d = 2, relative heading 0
+    ang = math.pi / 4
+    car = np.array([(r - 2) * math.cos(ang), (r - 2) * math.sin(ang), ang + math.pi / 2, 7.0])
+    f = to_frenet_state(car, path)
+    assert f[0] == pytest.approx(r * ang, rel=1e-3)
+    assert f[1] == pytest.approx(2.0, abs=1e-3)
+    assert f[2] == pytest.approx(0.0, abs=1e-2)
+    # two cars one behind the other on the curve look like a straight car-following scene
+    a = np.array([r * math.cos(0.3), r * math.sin(0.3), 0.3 + math.pi / 2, 5.0])
+    b = np.array([r * math.cos(0.5), r * math.sin(0.5), 0.5 + math.pi / 2, 6.0])
+    rel = relative_state_frenet(a, b, path)
+    np.testing.assert_allclose(rel, [r * 0.2, 0.0, 0.0, 5.0, 6.0], atol=2e-2)
+
+
+def test_ends_extend_linearly() -> None:
+    path = FrenetPath([[0, 0], [10, 0], [20, 5]])
+    s, d = path.project(np.array([-5.0, 30.0]), np.array([1.0, 10.0]))
+    assert s[0] == pytest.approx(-5.0) and d[0] == pytest.approx(1.0)
+    assert s[1] > path.length
+    x, y = path.to_cartesian(s, d)
+    np.testing.assert_allclose([x[1], y[1]], [30.0, 10.0], atol=1e-9)
+    assert float(path.curvature(-3.0)) == 0.0 and float(path.curvature(path.length + 3)) == 0.0
+    assert float(path.heading(-3.0)) == 0.0
+
+
+def test_continuity_across_a_vertex() -> None:
+    # a sharp 60 degree left turn: the frame must not jump when a point moves past the vertex
+    path = FrenetPath([[0, 0], [10, 0], [15, 5 * math.sqrt(3)]])
+    xs = np.linspace(8, 12, 401)
+    s, d = path.project(xs, np.full_like(xs, 1.5))  # inside the bend
+    assert np.max(np.abs(np.diff(s))) < 0.05 and np.max(np.abs(np.diff(d))) < 0.05
+    s, d = path.project(xs, np.full_like(xs, -1.5))  # outside
+    assert np.max(np.abs(np.diff(s))) < 0.05 and np.max(np.abs(np.diff(d))) < 0.05
+    h = path.heading(np.linspace(0, path.length, 500))
+    assert np.max(np.abs(np.diff(h))) < 0.05
+
+
+def test_bad_input() -> None:
+    with pytest.raises(FrenetError):
+        FrenetPath([[0, 0]])
+    with pytest.raises(FrenetError):
+        FrenetPath([[0, 0], [0, 0], [0, 0]])
+    with pytest.raises(FrenetError):
+        FrenetPath([[0, 0], [1, float("nan")]])
+    with pytest.raises(FrenetError):
+        FrenetPath(np.zeros((3, 3)))
+    with pytest.raises(FrenetError, match="reverses"):
+        FrenetPath([[0, 0], [10, 0], [0, 0.01]])
+    p = FrenetPath([[0, 0], [1, 0], [1, 0], [2, 0]])  # repeated points are dropped
+    assert p.points.shape == (3, 2)
+    with pytest.raises(FrenetError):
+        p.project(np.array([np.inf]), np.array([0.0]))
+    with pytest.raises(FrenetError):
+        relative_state_cartesian([0, 0, 0], [1, 1, 1, 1])
+    with pytest.raises(FrenetError):
+        relative_state_cartesian([0, 0, 0, float("nan")], [1, 1, 1, 1])
+
+
+def test_project_many_points_in_blocks() -> None:
+    th = np.linspace(0, 1.0, 3000)
+    path = FrenetPath(np.stack([100 * np.cos(th), 100 * np.sin(th)], 1))
+    s = np.linspace(0, path.length, 2000)
+    x, y = path.to_cartesian(s, 1.0)
+    s2, d2 = path.project(x, y)
+    np.testing.assert_allclose(s2, s, atol=1e-7)
+    np.testing.assert_allclose(d2, 1.0, atol=1e-7)
