@@ -1,0 +1,244 @@
+"""The base every nabrt service builds on: session, liveliness, stats, shards, shutdown.
+
+A service is a thin Zenoh shell around pure logic. Subclass :class:`Service`, declare
+subscribers and queryables in :meth:`Service.setup` through the ``self.subscribe`` /
+``self.queryable`` helpers (they validate, count and never crash), publish with
+``self.put``, and ask ``self.owns(shard)`` whether this worker computes a shard. The base
+class declares the liveliness token ``@nabrt/alive/<name>/<worker>``, answers
+``@nabrt/svc/<name>/<worker>/stats`` with JSON (requests, errors, processing time, last error,
+per endpoint, plus the service's own counters), tracks the live workers of its service and
+shuts down cleanly on SIGINT/SIGTERM.
+
+Example::
+
+    from common.service import Service
+    from common import keys, messages as msg
+
+    class Echo(Service):
+        def setup(self) -> None:
+            self.subscribe(keys.frames_all("run1"), self.on_frame, name="frames")
+
+        def on_frame(self, key: str, payload: bytes) -> None:
+            frame = msg.Frame.from_wire(payload)   # a MessageError is counted, not fatal
+            shard = keys.shard_of(keys.track_key(frame.log, 0), self.cfg.service.n_shards)
+            if self.owns(shard):
+                self.stats.incr("frames_owned")
+
+    def serve(cfg, worker=None) -> int:
+        return Echo(cfg, "echo", worker).run_forever()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import re
+import socket
+import threading
+import time
+from typing import Any, Callable
+
+import zenoh
+
+from common import keys
+from common import zenoh_runtime as zr
+from common.config import Config
+from common.messages import Message
+
+__all__ = ["Service", "default_worker_name"]
+
+log = logging.getLogger(__name__)
+
+
+def default_worker_name(name: str) -> str:
+    """``<name>-<host>-<pid>``, made key-safe: unique per process on a machine."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:40] or "host"
+    return f"{name}-{host}-{os.getpid()}"
+
+
+class Service:
+    """Base of a service worker. Lifecycle: ``start()`` → ``setup()`` … ``stop()``.
+
+    ``run_forever()`` starts, waits for SIGINT/SIGTERM (or :meth:`request_stop`), stops and
+    returns the exit code 0. Usable as a context manager (start/stop) in tests and in-process.
+    Pass ``session`` to share an existing session (it is then not closed by ``stop``).
+    """
+
+    def __init__(self, cfg: Config, name: str, worker: str | None = None, *,
+                 session: zenoh.Session | None = None) -> None:
+        self.cfg = cfg
+        self.name = keys.check_part(name, "service name")
+        self.worker = keys.check_part(worker or default_worker_name(name), "worker name")
+        self.stats = zr.Stats()
+        self.session: zenoh.Session = session  # type: ignore[assignment]
+        self._own_session = session is None
+        self._stop = threading.Event()
+        self._declared: list[Any] = []
+        self._token: Any = None
+        self._tracker: zr.LivenessTracker | None = None
+        self._started = False
+        self._owned: frozenset[int] = frozenset()
+        self._owned_lock = threading.Lock()
+
+    # -- hooks for subclasses ------------------------------------------------------------
+    def setup(self) -> None:
+        """Declare subscribers, queryables and publishers (called once the session is open)."""
+
+    def teardown(self) -> None:
+        """Release what ``setup`` acquired beyond the declared handlers (called by ``stop``)."""
+
+    def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
+        """The live worker set (and so this worker's shards) changed: take over or drop work."""
+
+    def extra_stats(self) -> dict[str, Any]:
+        """Service-specific figures merged into the stats reply."""
+        return {}
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> "Service":
+        """Open the session (waits for the router), declare stats and liveliness, run ``setup``."""
+        if self._started:
+            return self
+        if self.session is None:
+            self.session = zenoh.open(zr.zenoh_config(self.cfg))
+        self._started = True
+        self._recompute_owned(frozenset({self.worker}))
+        self._tracker = zr.LivenessTracker(self.session, self.name, on_change=self._workers_changed)
+        self._declared.append(zr.declare_safe_queryable(
+            self.session, keys.stats(self.name, self.worker), lambda req: self.stats_reply(),
+            None, name="stats"))
+        self.setup()
+        self._token = zr.declare_alive(self.session, self.name, self.worker)
+        log.info("service %s worker %s started", self.name, self.worker)
+        return self
+
+    def request_stop(self) -> None:
+        """Ask ``run_forever`` to return (thread-safe, callable from signal handlers)."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        """Leave (token first, so peers re-shard at once), undeclare everything, close the session."""
+        self._stop.set()
+        if not self._started:
+            return
+        self._started = False
+        for obj in [self._token, *reversed(self._declared)]:
+            if obj is not None:
+                with contextlib.suppress(Exception):
+                    obj.undeclare()
+        self._token = None
+        self._declared.clear()
+        if self._tracker is not None:
+            self._tracker.close()
+            self._tracker = None
+        try:
+            self.teardown()
+        except Exception:  # noqa: BLE001
+            log.exception("service %s: teardown failed", self.name)
+        if self._own_session and self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.close()
+            self.session = None  # type: ignore[assignment]
+        log.info("service %s worker %s stopped", self.name, self.worker)
+
+    def run_forever(self) -> int:
+        """Start, serve until SIGINT/SIGTERM or :meth:`request_stop`, stop; returns 0."""
+        previous = zr._install_stop_signals(self._stop)
+        try:
+            self.start()
+            while not self._stop.wait(0.5):
+                pass
+            return 0
+        finally:
+            self.stop()
+            zr._restore_signals(previous)
+
+    def __enter__(self) -> "Service":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # -- shards ----------------------------------------------------------------------------
+    def _recompute_owned(self, workers: frozenset[str]) -> frozenset[int]:
+        owned = keys.owned_shards(self.worker, workers, self.cfg.service.n_shards)
+        with self._owned_lock:
+            self._owned = owned
+        self.stats.set("owned_shards", len(owned))
+        self.stats.set("live_workers", len(workers | {self.worker}))
+        return owned
+
+    def _workers_changed(self, workers: frozenset[str]) -> None:
+        if not self._started:
+            return
+        live = workers | {self.worker}
+        owned = self._recompute_owned(live)
+        log.info("service %s: live workers %s; %d shards owned", self.name, sorted(live), len(owned))
+        self.on_workers_changed(live, owned)
+
+    def live_workers(self) -> frozenset[str]:
+        """The live workers of this service, this one included."""
+        seen = self._tracker.workers() if self._tracker is not None else frozenset()
+        return seen | {self.worker}
+
+    def owned_shards(self) -> frozenset[int]:
+        with self._owned_lock:
+            return self._owned
+
+    def owns(self, shard: int) -> bool:
+        """Whether this worker computes ``shard`` (rendezvous hashing over the live workers)."""
+        with self._owned_lock:
+            return shard in self._owned
+
+    def shard_of(self, key: str) -> int:
+        """``keys.shard_of(key, cfg.service.n_shards)``."""
+        return keys.shard_of(key, self.cfg.service.n_shards)
+
+    # -- declarations (undeclared by stop) ---------------------------------------------------
+    def subscribe(self, key: str, handler: Callable[[str, bytes], None], *, name: str | None = None) -> Any:
+        """A safe subscriber (see :func:`common.zenoh_runtime.declare_safe_subscriber`)."""
+        sub = zr.declare_safe_subscriber(self.session, key, handler, self.stats, name=name)
+        self._declared.append(sub)
+        return sub
+
+    def queryable(self, key: str, handler: Callable[[zr.Request], Any], *, name: str | None = None,
+                  complete: bool = False) -> Any:
+        """A safe queryable (see :func:`common.zenoh_runtime.declare_safe_queryable`)."""
+        q = zr.declare_safe_queryable(self.session, key, handler, self.stats, name=name, complete=complete)
+        self._declared.append(q)
+        return q
+
+    def publisher(self, key: str, qos: zr.QoS = zr.QOS_OUTPUT) -> Any:
+        """A declared publisher on ``key`` (cheaper than ``put`` for a stream on one key)."""
+        pub = self.session.declare_publisher(key, **qos.kwargs())
+        self._declared.append(pub)
+        return pub
+
+    def put(self, key: str, value: bytes | Message, qos: zr.QoS = zr.QOS_OUTPUT) -> None:
+        zr.put(self.session, key, value, qos)
+
+    def get_one(self, key: str, payload: bytes | Message | None = None, timeout_s: float | None = None,
+                *, expect: type[Message] | None = None, qos: zr.QoS = zr.QOS_QUERY) -> Any:
+        """:func:`common.zenoh_runtime.get_one`; ``timeout_s`` defaults to ``timeouts.query_ms``."""
+        t = timeout_s if timeout_s is not None else self.cfg.timeouts.query_ms / 1000.0
+        return zr.get_one(self.session, key, payload, t, expect=expect, qos=qos)
+
+    # -- stats -------------------------------------------------------------------------------
+    def stats_reply(self) -> dict[str, Any]:
+        """The JSON document the stats queryable answers with."""
+        snap = self.stats.snapshot()
+        snap.update(service=self.name, worker=self.worker, pid=os.getpid(), time_unix_s=time.time(),
+                    live_workers=sorted(self.live_workers()))
+        try:
+            extra = self.extra_stats()
+        except Exception as exc:  # noqa: BLE001
+            extra = {"extra_stats_error": f"{type(exc).__name__}: {exc}"}
+        snap.update(extra)
+        json.dumps(snap)  # fail here (INTERNAL reply) rather than send something unreadable
+        return snap
