@@ -1,0 +1,185 @@
+"""Finite acceleration controller sets Pi (paper Sec. III-B, "Implementation details").
+
+A controller is a second-order polynomial acceleration profile over the horizon T,
+``a(tau) = c0 + c1 tau + c2 tau^2`` for ``tau in [0, T]``.
+
+Why a *unit* set: the set must lie within the predictor's widened bound ``[lo, hi]`` (which
+changes every step) and within the physical limits. We sample once, deterministically
+(``negotiation.seed``), ``n`` profiles ``u(tau)`` whose values stay in ``[0, 1]`` over the whole
+horizon, and map them affinely, ``a = lo + (hi - lo) u``: an affine image of a quadratic is a
+quadratic, the range maps exactly, and the per-step cost is one multiply-add. The first
+controllers are canonical so the bound's extremes are always in the set:
+
+====  ==================================  ================================
+ idx  unit profile u(tau)                  in m/s^2
+====  ==================================  ================================
+ 0    0                                    constant ``lo`` (hardest braking)
+ 1    1                                    constant ``hi``
+ 2    1/2                                  constant midpoint
+ 3    tau / T                              ramp lo -> hi
+ 4    1 - tau / T                          ramp hi -> lo
+ 5    4 (tau/T - 1/2)^2                    hi -> lo (at T/2) -> hi
+ 6    1 - 4 (tau/T - 1/2)^2                lo -> hi (at T/2) -> lo
+ 7    (2/5 in [0,1]) constant              "keep speed" when the bound is [-5, 3] etc.
+====  ==================================  ================================
+
+The rest are drawn by rejection: values at tau = 0, T/2, T uniform in [0, 1], the quadratic
+through them kept only if its extremum over [0, T] stays within [0, 1] (so ``lo <= a(tau) <= hi``
+holds for every tau, not just on the sample grid).
+
+``ControllerSet.intervals()`` gives each controller's exact range ``[min a, max a]`` over
+[0, T] (closed form: ends and vertex); Algorithm 1 rounds those outward onto the BRT lattice.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ControllerSet", "unit_coefficients", "controller_set", "clip_bound", "BoundError",
+           "figure1_data", "N_CANONICAL"]
+
+N_CANONICAL = 8
+
+
+class BoundError(ValueError):
+    """An acceleration bound that is not finite or does not intersect the physical limits."""
+
+
+@functools.lru_cache(maxsize=16)
+def unit_coefficients(n: int, horizon_s: float, seed: int) -> np.ndarray:
+    """(n, 3) coefficients of unit profiles u(tau) in [0, 1] on [0, horizon_s] (cached, read-only)."""
+    if n < 2:
+        raise ValueError(f"a controller set needs at least 2 controllers, got {n}")
+    if not (horizon_s > 0 and math.isfinite(horizon_s)):
+        raise ValueError(f"horizon_s must be a positive number, got {horizon_s}")
+    T = float(horizon_s)
+    # canonical ones, written through their values at (0, T/2, T)
+    canon = [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (0.0, 0.5, 1.0), (1.0, 0.5, 0.0),
+             (1.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.625, 0.625, 0.625)]
+    rng = np.random.default_rng(seed)
+    vals = list(canon[:n])
+    while len(vals) < n:
+        cand = rng.uniform(0.0, 1.0, size=(4 * n, 3))
+        coef = _coef_from_values(cand, T)
+        lo, hi = _range(coef, T)
+        ok = (lo >= -1e-12) & (hi <= 1.0 + 1e-12)
+        vals.extend(map(tuple, cand[ok][: n - len(vals)]))
+    coef = _coef_from_values(np.asarray(vals, dtype=np.float64), T)
+    coef.setflags(write=False)
+    return coef
+
+
+def _coef_from_values(v: np.ndarray, T: float) -> np.ndarray:
+    """Quadratic through (0, v0), (T/2, v1), (T, v2) -> (c0, c1, c2)."""
+    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
+    c2 = 2.0 * (v0 - 2.0 * v1 + v2) / T**2
+    c1 = (v2 - v0) / T - c2 * T
+    return np.stack([v0, c1, c2], axis=1)
+
+
+def _range(coef: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact (min, max) of each quadratic over [0, T]: the ends and, when inside, the vertex."""
+    c0, c1, c2 = coef[:, 0], coef[:, 1], coef[:, 2]
+    a0 = c0
+    aT = c0 + c1 * T + c2 * T * T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tv = np.where(np.abs(c2) > 1e-15, -c1 / (2.0 * np.where(c2 == 0, 1.0, c2)), -1.0)
+    inside = (tv > 0) & (tv < T)
+    av = np.where(inside, c0 + c1 * tv + c2 * tv * tv, a0)
+    return np.minimum(np.minimum(a0, aT), av), np.maximum(np.maximum(a0, aT), av)
+
+
+def clip_bound(a_bound_mps2: tuple[float, float] | np.ndarray,
+               limits_mps2: tuple[float, float]) -> tuple[float, float]:
+    """The bound intersected with the physical limits; :class:`BoundError` when empty or not finite."""
+    try:
+        lo, hi = (float(a_bound_mps2[0]), float(a_bound_mps2[1]))
+    except (TypeError, IndexError, ValueError):
+        raise BoundError(f"acceleration bound must be (lo, hi), got {a_bound_mps2!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise BoundError(f"acceleration bound is not finite: ({lo}, {hi})")
+    if lo > hi:
+        raise BoundError(f"acceleration bound has lo > hi: ({lo}, {hi})")
+    plo, phi = float(limits_mps2[0]), float(limits_mps2[1])
+    lo2, hi2 = max(lo, plo), min(hi, phi)
+    if lo2 > hi2:
+        raise BoundError(f"acceleration bound ({lo:.2f}, {hi:.2f}) lies outside the physical limits "
+                         f"({plo:.2f}, {phi:.2f})")
+    return lo2, hi2
+
+
+@dataclass(frozen=True)
+class ControllerSet:
+    """``coeffs_mps2[k] = (c0, c1, c2)`` of controller k; profiles on the grid ``tau = 0, dt, ..., T``."""
+
+    coeffs_mps2: np.ndarray  # (K, 3)
+    horizon_s: float
+    dt_s: float
+    bound_mps2: tuple[float, float]
+
+    @property
+    def n(self) -> int:
+        return int(self.coeffs_mps2.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        """Number of dt steps in T (the grid has n_steps + 1 points)."""
+        return int(round(self.horizon_s / self.dt_s))
+
+    def times_s(self) -> np.ndarray:
+        return np.arange(self.n_steps + 1) * self.dt_s
+
+    def accel_at(self, tau_s: np.ndarray) -> np.ndarray:
+        """(K, len(tau)) accelerations at the given offsets (m/s^2)."""
+        tau = np.asarray(tau_s, dtype=np.float64)
+        c = self.coeffs_mps2
+        return c[:, :1] + c[:, 1:2] * tau[None, :] + c[:, 2:3] * (tau * tau)[None, :]
+
+    def profiles(self) -> np.ndarray:
+        """(K, n_steps + 1) accelerations on the time grid."""
+        return self.accel_at(self.times_s())
+
+    def intervals(self) -> np.ndarray:
+        """(K, 2) exact [min a, max a] of each controller over [0, T]."""
+        lo, hi = _range(self.coeffs_mps2, self.horizon_s)
+        return np.stack([lo, hi], axis=1)
+
+
+def controller_set(bound_mps2: tuple[float, float], n: int, horizon_s: float, dt_s: float,
+                   seed: int) -> ControllerSet:
+    """The unit set mapped onto ``[lo, hi]`` (already intersected with the physical limits)."""
+    lo, hi = float(bound_mps2[0]), float(bound_mps2[1])
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise BoundError(f"bad acceleration bound ({lo}, {hi})")
+    if not (0 < dt_s <= horizon_s):
+        raise ValueError(f"need 0 < dt_s <= horizon_s, got dt_s={dt_s}, horizon_s={horizon_s}")
+    u = unit_coefficients(int(n), float(horizon_s), int(seed))
+    coef = u * (hi - lo)
+    coef[:, 0] += lo
+    return ControllerSet(coef, float(horizon_s), float(dt_s), (lo, hi))
+
+
+def figure1_data(cfg: Any, bound_mps2: tuple[float, float] | None = None,
+                 n_times: int = 41) -> dict[str, Any]:
+    """The sampled human controller set on a time grid: the data of the paper's Fig. 1 (left).
+
+    ``bound_mps2`` defaults to the full human bound ``limits.a_h_mps2``.
+    """
+    neg = cfg.negotiation
+    bound = clip_bound(bound_mps2 if bound_mps2 is not None else cfg.limits.a_h_mps2, cfg.limits.a_h_mps2)
+    cs = controller_set(bound, neg.n_controllers, neg.horizon_s, neg.dt_s, neg.seed)
+    tau = np.linspace(0.0, neg.horizon_s, n_times)
+    return {
+        "times_s": tau.tolist(),
+        "accel_mps2": cs.accel_at(tau).round(5).tolist(),
+        "coeffs_mps2": cs.coeffs_mps2.round(6).tolist(),
+        "bound_mps2": list(bound),
+        "n_controllers": cs.n,
+        "seed": neg.seed,
+        "horizon_s": neg.horizon_s,
+    }

@@ -1,0 +1,428 @@
+"""The negotiation model's pure API: one step per (ego, other) pair (paper Sec. III-B, Alg. 1).
+
+Used unchanged by the in-process pipeline, the arbiter and the Zenoh service::
+
+    from services.negotiation.logic import (NegotiationModel, HumanInput, RobotPlan, Observation)
+
+    model = NegotiationModel(cfg)                 # weights: cfg.negotiation.weights (shipped card)
+    pair = model.new_pair()                       # PairNegotiation: belief b(leader) = 0.5
+    out = model.step(pair, timestamp_ms,
+                     HumanInput(path_xy, speed_mps, a_bound_mps2, omega_bound_radps,
+                                v0_mps=v_now, heading_rad=psi_now),
+                     RobotPlan(times_s, path_xy, speed_mps),
+                     Observation(t_ms, accel_mps2))   # the human's observed accelerations, last T s
+    out.belief_leader, out.kept, out.kept_mass, out.entries, out.a_intervals, out.degraded
+    msg = out.to_message(run, log, ego, other, seq, timestamp_ms)   # common.messages.NegotiationResult
+
+    outs = model.step_batch([(pair, timestamp_ms, human, plan, obs), ...])   # same, many pairs
+
+What one step does:
+
+1. The human controller set Pi_h: the unit set (:mod:`.controllers`) mapped onto the predictor's
+   widened bound intersected with ``limits.a_h_mps2``. The robot's Pi_r spans ``limits.a_r_mps2``.
+2. Rollouts along the paths (:mod:`.game`): the human from the start of its predicted path
+   (``HumanInput.path_xy[0]``, or the projection of ``position_xy`` when given) at ``v0_mps``
+   (default ``speed_mps[0]``); the robot's plan as given, and Pi_r from the plan's start.
+3. Follower (eqs. 5-6): P_f(pi_h) ∝ exp(beta Q_h(pi_h, plan)). Leader (eq. 7):
+   P_l(pi_h) ∝ exp(beta Q_h(pi_h, BR(pi_h))), BR(pi_h) = argmax over Pi_r of Q_r(pi_h, pi_r).
+4. Role inference (eqs. 8-9): the stored step whose horizon began at or after ``now - T`` (the
+   oldest such, so the longest observed window) is matched to the observations made since it
+   began: the closest of *its* controllers (eq. 9; "s_{t-1}" read as the state when the observed
+   window began, so the controller is one that could have produced the window); its probability
+   under each role updates b (eq. 8), kept within [floor, 1 - floor]. Fewer than two observations
+   in the window: no update. Then this step's P_f, P_l are stored for later updates.
+5. Algorithm 1: P(pi) = b_l P_l + b_f P_f; kept = the most probable controllers until their mass
+   >= ``negotiation.delta`` (minimal); each kept controller's exact range [min a, max a] over T
+   is rounded outward onto the BRT lattice (``Lattice.round_outward``, omega bound = max |omega|
+   of the prediction's bound); entries deduplicated in order of first use.
+
+Bad input (NaN, a path too short to carry a car, an empty plan, a bound outside the limits, time
+going backwards) gives ``degraded`` = the reason, ``kept = ()``, ``entries = ()`` — the arbiter then
+falls back to the prediction-based BRT (DESIGN.md §2) — and never raises nor touches the belief.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from brt_cache.lattice import FULL, Lattice
+from services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
+from services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
+from services.negotiation.game import (PathError, Polyline, Rollout, pair_interaction, plan_rollout,
+                                      speed_profiles)
+from services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features
+
+__all__ = ["NegotiationModel", "PairNegotiation", "NegotiationOut", "HumanInput", "RobotPlan",
+           "Observation", "GameOut", "MIN_OBSERVATIONS"]
+
+MIN_OBSERVATIONS = 2
+_MIN_PATH_POINTS = 2
+
+
+@dataclass(frozen=True)
+class HumanInput:
+    """What the first layer says about the human-driven car (helper D's PredictionOut fields)."""
+
+    path_xy: np.ndarray  # (N, 2) most-likely path, map frame, starting at (or near) the car
+    speed_mps: np.ndarray  # (N,) predicted speeds (only [0] is used, as v0, unless v0_mps is given)
+    a_bound_mps2: tuple[float, float]  # widened acceleration bound
+    omega_bound_radps: tuple[float, float]  # widened heading-rate bound (its max |.| picks entries)
+    v0_mps: float | None = None  # current speed (from the frame); default speed_mps[0]
+    heading_rad: float | None = None  # current heading: lets a stopped car's zero-length path work
+    position_xy: tuple[float, float] | None = None  # current position: start = its projection
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    """The ego's plan: positions and speeds at ``times_s`` seconds from now (common.messages.Plan)."""
+
+    times_s: np.ndarray
+    path_xy: np.ndarray
+    speed_mps: np.ndarray
+    heading_rad: float | None = None  # the ego's heading: direction of a standing plan
+
+
+@dataclass(frozen=True)
+class Observation:
+    """The human's observed accelerations: absolute times ``t_ms`` (J,), values ``accel_mps2`` (J,)."""
+
+    t_ms: np.ndarray
+    accel_mps2: np.ndarray
+
+    @classmethod
+    def uniform(cls, accel_mps2: Sequence[float], dt_s: float, end_ms: int) -> "Observation":
+        """Evenly spaced samples ending at ``end_ms`` (the last one observed now)."""
+        a = np.asarray(accel_mps2, dtype=np.float64)
+        t = end_ms - np.round(np.arange(a.size)[::-1] * dt_s * 1000.0)
+        return cls(t.astype(np.int64), a)
+
+    @classmethod
+    def empty(cls) -> "Observation":
+        return cls(np.zeros(0, dtype=np.int64), np.zeros(0))
+
+
+@dataclass(frozen=True)
+class GameOut:
+    """One evaluation of the game (no state): the human set and both role policies over it."""
+
+    controllers: ControllerSet
+    p_follower: np.ndarray  # (K,)
+    p_leader: np.ndarray  # (K,)
+    q_follower: np.ndarray  # (K,) beta Q_h(pi_h, plan)
+    q_leader: np.ndarray  # (K,) beta Q_h(pi_h, BR(pi_h))
+    best_response: np.ndarray  # (K,) robot controller index BR(pi_h)
+    robot_controllers: ControllerSet
+
+
+@dataclass(frozen=True)
+class NegotiationOut:
+    """One pair-step's result; ``to_message`` makes the wire ``NegotiationResult``."""
+
+    belief_leader: float
+    kept: tuple[int, ...]
+    kept_mass: float
+    entries: tuple[str, ...]
+    a_intervals: np.ndarray  # (len(kept), 2) exact [min a, max a] of each kept controller
+    degraded: str  # "" when fine, else why (then kept/entries are empty)
+    updated: bool = False  # whether this step's observations updated the belief
+    observed_index: int = -1  # eq. 9's matched controller (of the stored step), -1 if none
+    game: GameOut | None = field(default=None, repr=False)
+
+    def to_message(self, run: str, log: str, ego: int, other: int, seq: int, timestamp_ms: int) -> Any:
+        from common.messages import NegotiationResult
+
+        return NegotiationResult(run=run, log=log, ego=int(ego), other=int(other), seq=int(seq),
+                                 timestamp_ms=int(timestamp_ms),
+                                 belief_leader=float(min(max(self.belief_leader, 0.0), 1.0)),
+                                 kept=tuple(int(k) for k in self.kept),
+                                 kept_mass=float(min(max(self.kept_mass, 0.0), 1.0)),
+                                 entries=tuple(self.entries),
+                                 a_intervals=np.asarray(self.a_intervals, dtype=np.float64).reshape(-1, 2),
+                                 degraded=self.degraded)
+
+
+@dataclass
+class _Stored:
+    timestamp_ms: int
+    coeffs_mps2: np.ndarray
+    p_follower: np.ndarray
+    p_leader: np.ndarray
+
+
+@dataclass
+class PairNegotiation:
+    """Per-pair state: the belief b(leader) and the recent steps' policies (for eq. 9)."""
+
+    belief_leader: float = 0.5
+    history: collections.deque = field(default_factory=collections.deque)
+    last_timestamp_ms: int | None = None
+    n_steps: int = 0
+    n_updates: int = 0
+    n_degraded: int = 0
+    last_degraded: str = ""
+
+
+class NegotiationModel:
+    """Controller sets, rewards and Delta from the configuration; stateless across pairs."""
+
+    def __init__(self, cfg: Any, weights: RewardWeights | None = None) -> None:
+        self.cfg = cfg
+        neg = cfg.negotiation
+        self.n = int(neg.n_controllers)
+        self.horizon_s = float(neg.horizon_s)
+        self.dt_s = float(neg.dt_s)
+        self.n_steps = int(round(self.horizon_s / self.dt_s))
+        if abs(self.n_steps * self.dt_s - self.horizon_s) > 1e-6 or self.n_steps < 1:
+            raise ValueError(f"negotiation.horizon_s ({self.horizon_s}) must be a whole number of "
+                             f"negotiation.dt_s ({self.dt_s})")
+        self.delta = float(neg.delta)
+        self.floor = float(neg.belief_floor)
+        self.seed = int(neg.seed)
+        self.v_max = float(cfg.limits.v_max_mps)
+        self.a_h_limits = tuple(cfg.limits.a_h_mps2)
+        self.weights = weights if weights is not None else load_weights(cfg)
+        self.lattice = Lattice.from_config(cfg)
+        self._lattice_pts = np.asarray(self.lattice.a_points_mps2)
+        self._entry_cache: dict[tuple[int, float], str] = {}
+        self.robot_set = controller_set(tuple(cfg.limits.a_r_mps2), self.n, self.horizon_s, self.dt_s,
+                                        self.seed + 1)
+        self._robot_profiles = self.robot_set.profiles()
+
+    # ----------------------------------------------------------------- state
+    def new_pair(self) -> PairNegotiation:
+        """A pair's state with the uniform prior over {leader, follower}."""
+        return PairNegotiation()
+
+    # ----------------------------------------------------------------- the game (pure)
+    def human_set(self, a_bound_mps2: tuple[float, float]) -> ControllerSet:
+        """Pi_h within the widened bound and the physical limits."""
+        return controller_set(clip_bound(a_bound_mps2, self.a_h_limits), self.n, self.horizon_s,
+                              self.dt_s, self.seed)
+
+    def _human_start(self, human: HumanInput) -> tuple[Polyline, float, float]:
+        """(path, s0, v0) of the human; ``PathError`` on anything unusable."""
+        xy = np.asarray(human.path_xy, dtype=np.float64)
+        if xy.ndim != 2 or xy.shape[-1] != 2 or xy.shape[0] < _MIN_PATH_POINTS:
+            raise PathError(f"human path must be (N >= {_MIN_PATH_POINTS}, 2), got shape {xy.shape}")
+        heading = None if human.heading_rad is None else float(human.heading_rad)
+        path = Polyline.from_xy(xy, heading_rad=heading)
+        if human.v0_mps is not None:
+            v0 = float(human.v0_mps)
+        else:
+            sp = np.asarray(human.speed_mps, dtype=np.float64).reshape(-1)
+            if sp.size == 0:
+                raise PathError("human speed profile is empty and no v0_mps is given")
+            v0 = float(sp[0])
+        if not math.isfinite(v0) or v0 < -1e-6:
+            raise PathError(f"human speed must be finite and >= 0, got {v0}")
+        s0 = 0.0
+        if human.position_xy is not None:
+            p = np.asarray(human.position_xy, dtype=np.float64).reshape(2)
+            if not np.all(np.isfinite(p)):
+                raise PathError("human position is not finite")
+            s0 = path.project_s(p)
+        return path, s0, v0
+
+    def game(self, human: HumanInput, plan: RobotPlan) -> GameOut:
+        """Evaluate both role policies (raises ``PathError``/``BoundError`` on bad input)."""
+        out = self.games([(human, plan)])[0]
+        if isinstance(out, Exception):
+            raise out
+        return out
+
+    def games(self, items: Sequence[tuple[HumanInput, RobotPlan]]) -> list[GameOut | Exception]:
+        """The game for many pairs at once: rollouts and rewards vectorised across pairs.
+
+        Per item the result is a :class:`GameOut`, or the exception that its input raised.
+        """
+        w = self.weights
+        th_h, th_r = w.theta_human, w.theta_robot
+        results: list[GameOut | Exception] = [ValueError("not evaluated")] * len(items)
+        ok: list[tuple[int, ControllerSet, Polyline, float, float, Polyline, Rollout]] = []
+        for idx, (human, plan) in enumerate(items):
+            try:
+                cs = self.human_set(human.a_bound_mps2)
+                path_h, s0_h, v0_h = self._human_start(human)
+                plan_path, ro_plan = plan_rollout(plan.times_s, plan.path_xy, plan.speed_mps,
+                                                  self.n_steps, self.dt_s, self.v_max,
+                                                  heading_rad=plan.heading_rad)
+            except (PathError, BoundError, ValueError, TypeError, IndexError) as exc:
+                results[idx] = exc
+                continue
+            ok.append((idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan))
+        if not ok:
+            return results
+        B, K, M = len(ok), self.n, self.robot_set.n
+        prof_h = np.concatenate([it[1].profiles() for it in ok])  # (B K, N+1)
+        v0h = np.repeat([it[4] for it in ok], K)
+        v_h, s_h, a_h = speed_profiles(v0h, prof_h, self.dt_s, self.v_max)
+        prof_r = np.broadcast_to(self._robot_profiles[None], (B, M, self.n_steps + 1)).reshape(B * M, -1)
+        v0r = np.repeat([float(it[6].v[0, 0]) for it in ok], M)
+        v_r, s_r, a_r = speed_profiles(v0r, prof_r, self.dt_s, self.v_max)
+        own_h = (own_features(Rollout(v_h, a_h, s_h, s_h), self.horizon_s, self.dt_s)
+                 @ th_h[:OWN_FEATURES]).reshape(B, K)
+        own_r = (own_features(Rollout(v_r, a_r, s_r, s_r), self.horizon_s, self.dt_s)
+                 @ th_r[:OWN_FEATURES]).reshape(B, M)
+        s_h = s_h.reshape(B, K, -1)
+        s_r = s_r.reshape(B, M, -1)
+        rows = np.arange(K)
+        for b, (idx, cs, path_h, s0_h, _v0, plan_path, ro_plan) in enumerate(ok):
+            xy_h = path_h.positions(s_h[b] + s0_h)
+            xy_r = plan_path.positions(s_r[b] + float(ro_plan.s[0, 0]))
+            # the plan rides along as robot column M: one kernel call serves leader and follower
+            prox, coll = pair_interaction(xy_h, np.concatenate([xy_r, ro_plan.xy]), w.prox_radius_m,
+                                          w.collision_radius_m)
+            q_f = own_h[b] + th_h[3] * prox[:, M] + th_h[4] * coll[:, M]
+            q_r = own_r[b][None, :] + th_r[3] * prox[:, :M] + th_r[4] * coll[:, :M]
+            br = np.argmax(q_r, axis=1)
+            q_l = own_h[b] + th_h[3] * prox[rows, br] + th_h[4] * coll[rows, br]
+            results[idx] = GameOut(cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br,
+                                   self.robot_set)
+        return results
+
+    # ----------------------------------------------------------------- Algorithm 1
+    def select(self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float
+               ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
+        """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept)."""
+        kept, mass = algorithm1(p, self.delta)
+        iv = cs.intervals()[kept]
+        return tuple(int(k) for k in kept), mass, self.entries_for(iv, omega_max_radps), iv
+
+    def entries_for(self, intervals: np.ndarray, omega_max_radps: float) -> tuple[str, ...]:
+        """Cache entries for (K, 2) intervals, rounded outward, deduplicated in first-use order.
+
+        The lattice cell containing each interval is found vectorised; the id itself always comes
+        from ``Lattice.round_outward`` on the cell's ends, so the contract's rule decides.
+        """
+        pts = self._lattice_pts
+        eps = 1e-9
+        lo, hi = intervals[:, 0], intervals[:, 1]
+        outside = (lo < pts[0] - eps) | (hi > pts[-1] + eps) | ~np.isfinite(lo) | ~np.isfinite(hi)
+        i = np.clip(np.searchsorted(pts, lo + eps, side="right") - 1, 0, len(pts) - 1)
+        j = np.clip(np.searchsorted(pts, hi - eps, side="left"), 0, len(pts) - 1)
+        degenerate = j <= i
+        j = np.where(degenerate & (i + 1 < len(pts)), i + 1, j)
+        i = np.where(degenerate & (i + 1 >= len(pts)), j - 1, i)
+        key = np.where(outside, -1, i * len(pts) + j)
+        uniq, first = np.unique(key, return_index=True)
+        out: list[str] = []
+        for u in uniq[np.argsort(first)]:  # first-use order
+            if u < 0:
+                e = FULL
+            else:
+                ck = (int(u), float(omega_max_radps))
+                e = self._entry_cache.get(ck)
+                if e is None:
+                    a, b = divmod(int(u), len(pts))
+                    e = self.lattice.round_outward(float(pts[a]), float(pts[b]), omega_max_radps)
+                    if len(self._entry_cache) > 4096:
+                        self._entry_cache.clear()
+                    self._entry_cache[ck] = e
+            if e not in out:
+                out.append(e)
+        return tuple(out)
+
+    # ----------------------------------------------------------------- one pair-step
+    def step(self, pair: PairNegotiation, timestamp_ms: int, human: HumanInput, plan: RobotPlan,
+             observed: Observation | None = None) -> NegotiationOut:
+        """Update the pair's belief from the observations, then run the game and Algorithm 1."""
+        return self.step_batch([(pair, timestamp_ms, human, plan, observed)])[0]
+
+    def step_batch(self, items: Sequence[tuple[PairNegotiation, int, HumanInput, RobotPlan,
+                                               Observation | None]]) -> list[NegotiationOut]:
+        """Many pair-steps at once (the game vectorised across pairs); same results as ``step``.
+
+        A pair may appear once per batch (its steps must be in time order across batches).
+        """
+        outs: list[NegotiationOut | None] = [None] * len(items)
+        todo: list[tuple[int, int, float]] = []
+        for i, (pair, timestamp_ms, human, plan, _obs) in enumerate(items):
+            try:
+                ts = int(timestamp_ms)
+            except (TypeError, ValueError):
+                outs[i] = self._degraded(pair, f"bad timestamp {timestamp_ms!r}")
+                continue
+            if pair.last_timestamp_ms is not None and ts <= pair.last_timestamp_ms:
+                outs[i] = self._degraded(pair, f"time went backwards or repeated: {ts} ms after "
+                                               f"{pair.last_timestamp_ms} ms")
+                continue
+            try:
+                omega = _omega_max(human.omega_bound_radps)
+            except (ValueError, TypeError, AttributeError) as exc:
+                outs[i] = self._degraded(pair, f"bad input: {exc}")
+                continue
+            todo.append((i, ts, omega))
+        games = self.games([(items[i][2], items[i][3]) for i, _, _ in todo]) if todo else []
+        for (i, ts, omega), g in zip(todo, games):
+            pair, _, _, _, observed = items[i]
+            if isinstance(g, Exception):
+                outs[i] = self._degraded(pair, f"bad input: {g}")
+                continue
+            if not (np.all(np.isfinite(g.p_follower)) and np.all(np.isfinite(g.p_leader))):
+                outs[i] = self._degraded(pair, "policies are not finite (check the weights card)")
+                continue
+            updated, k_obs = self._update_belief(pair, ts, observed)
+            self._store(pair, ts, g)
+            b = pair.belief_leader
+            p = b * g.p_leader + (1.0 - b) * g.p_follower
+            kept, mass, entries, iv = self.select(p, g.controllers, omega)
+            pair.n_steps += 1
+            outs[i] = NegotiationOut(b, kept, mass, entries, iv, "", updated, k_obs, g)
+        return outs  # type: ignore[return-value]
+
+    # ----------------------------------------------------------------- internals
+    def _degraded(self, pair: PairNegotiation, reason: str) -> NegotiationOut:
+        pair.n_degraded += 1
+        pair.last_degraded = reason
+        return NegotiationOut(pair.belief_leader, (), 0.0, (), np.zeros((0, 2)), reason)
+
+    def _store(self, pair: PairNegotiation, ts: int, g: GameOut) -> None:
+        pair.history.append(_Stored(ts, g.controllers.coeffs_mps2, g.p_follower, g.p_leader))
+        pair.last_timestamp_ms = ts
+        horizon_ms = self.horizon_s * 1000.0
+        # keep what a later window can still start at: steps within the last T
+        while len(pair.history) > 1 and pair.history[0].timestamp_ms < ts - horizon_ms - 1e-6:
+            pair.history.popleft()
+
+    def _update_belief(self, pair: PairNegotiation, ts: int, observed: Observation | None
+                       ) -> tuple[bool, int]:
+        if observed is None or not pair.history:
+            return False, -1
+        t = np.asarray(observed.t_ms, dtype=np.float64).reshape(-1)
+        a = np.asarray(observed.accel_mps2, dtype=np.float64).reshape(-1)
+        if t.shape != a.shape or not (np.all(np.isfinite(t)) and np.all(np.isfinite(a))):
+            return False, -1
+        horizon_ms = self.horizon_s * 1000.0
+        start = None
+        for rec in pair.history:  # oldest first: the longest window still within T
+            if rec.timestamp_ms >= ts - horizon_ms - 1e-6:
+                start = rec
+                break
+        if start is None:
+            return False, -1
+        sel = (t >= start.timestamp_ms) & (t <= ts)
+        if int(sel.sum()) < MIN_OBSERVATIONS:
+            return False, -1
+        tau = (t[sel] - start.timestamp_ms) / 1000.0
+        c = start.coeffs_mps2
+        acc = c[:, :1] + c[:, 1:2] * tau[None, :] + c[:, 2:3] * (tau * tau)[None, :]
+        k = closest_controller(acc, a[sel])
+        pair.belief_leader = update_belief(pair.belief_leader, float(start.p_leader[k]),
+                                           float(start.p_follower[k]), self.floor)
+        pair.n_updates += 1
+        return True, k
+
+
+def _omega_max(bound: Any) -> float:
+    try:
+        lo, hi = float(bound[0]), float(bound[1])
+    except (TypeError, IndexError, ValueError):
+        raise ValueError(f"omega bound must be (lo, hi), got {bound!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise ValueError(f"omega bound must be finite with lo <= hi, got ({lo}, {hi})")
+    return max(abs(lo), abs(hi))
