@@ -1,0 +1,155 @@
+"""Displacement errors of the model against two physical baselines, and the bound's coverage.
+
+- ``constant_velocity``: the current speed and heading (the log's v, psi at t0) held.
+- ``constant_turn_rate``: CTRV — the current speed held and the heading rate estimated over the
+  last 0.5 s of the history (wrap(psi(t0) - psi(t0 - 0.5 s)) / 0.5 s) held.
+- ``model``: the most likely mode.
+
+ADE@k s is the mean Euclidean error over the steps in (0, k] s, FDE@k s the error at k s, both
+averaged over windows. ``bound_coverage`` is the fraction of true (smoothed) accelerations at
+t0 … t0 + horizon inside the window's D_a as the predictor reports it — the full bound for degraded
+windows, the widened model bound otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Mapping
+
+import numpy as np
+
+from services.predictor.dataset import Windows
+from services.predictor.features import Inputs, encode_histories, wrap_angle
+from services.predictor.margins import coverage, full_bound, widen
+
+__all__ = ["displacement_metrics", "baseline_cv", "baseline_ctrv", "evaluate_windows", "encode_windows",
+           "EVAL_HORIZONS_S"]
+
+log = logging.getLogger(__name__)
+EVAL_HORIZONS_S = (1, 2, 3)
+
+
+def displacement_metrics(pred_xy: np.ndarray, true_xy: np.ndarray, dt_s: float) -> dict[str, float]:
+    """``ade_1s, fde_1s, ade_2s, fde_2s, ade_3s, fde_3s`` (m) of (N, T, 2) against (N, T, 2)."""
+    err = np.linalg.norm(pred_xy - true_xy, axis=-1)
+    out: dict[str, float] = {}
+    for k in EVAL_HORIZONS_S:
+        n = int(round(k / dt_s))
+        if n > err.shape[1]:
+            continue
+        out[f"ade_{k}s"] = float(err[:, :n].mean()) if err.size else float("nan")
+        out[f"fde_{k}s"] = float(err[:, n - 1].mean()) if err.size else float("nan")
+    return out
+
+
+def baseline_cv(inputs: Inputs, steps: int, dt_s: float) -> np.ndarray:
+    """Constant velocity from each agent's current state: (N, steps, 2) map frame."""
+    t = np.arange(1, steps + 1) * dt_s
+    x0, y0, psi0 = inputs.anchor[:, 0:1], inputs.anchor[:, 1:2], inputs.anchor[:, 2:3]
+    v = inputs.v0[:, None]
+    return np.stack([x0 + v * np.cos(psi0) * t, y0 + v * np.sin(psi0) * t], -1)
+
+
+def baseline_ctrv(inputs: Inputs, steps: int, dt_s: float, window_s: float = 0.5) -> np.ndarray:
+    """Constant speed and turn rate (rate over the last ``window_s`` of the history)."""
+    k = int(round(window_s / dt_s))
+    dpsi = np.arctan2(inputs.hist[:, -1 - k, 3], inputs.hist[:, -1 - k, 2]).astype(np.float64)
+    omega = wrap_angle(-dpsi) / window_s  # dpsi is psi(t0-k) - psi(t0) in the agent frame
+    t = np.arange(1, steps + 1) * dt_s
+    x0, y0, psi0 = inputs.anchor[:, 0:1], inputs.anchor[:, 1:2], inputs.anchor[:, 2:3]
+    v = inputs.v0[:, None]
+    om = omega[:, None]
+    straight = np.abs(om) < 1e-4
+    om_safe = np.where(straight, 1.0, om)
+    psi_t = psi0 + om * t
+    x_turn = x0 + v / om_safe * (np.sin(psi_t) - np.sin(psi0))
+    y_turn = y0 - v / om_safe * (np.cos(psi_t) - np.cos(psi0))
+    x_str = x0 + v * np.cos(psi0) * t
+    y_str = y0 + v * np.sin(psi0) * t
+    return np.stack([np.where(straight, x_str, x_turn), np.where(straight, y_str, y_turn)], -1)
+
+
+def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
+    """Encode every window, each with its own log's map (or none), keeping the window order."""
+    if not maps:
+        return encode_histories(windows.histories, None)
+    names = np.array(windows.log_name, dtype=object)
+    parts: list[tuple[np.ndarray, Inputs]] = []
+    for name in dict.fromkeys(windows.log_name):
+        idx = np.nonzero(names == name)[0]
+        parts.append((idx, encode_histories([windows.histories[i] for i in idx], maps.get(name))))
+    n = len(windows)
+    first = parts[0][1]
+    out = Inputs(np.zeros((n,) + first.hist.shape[1:], np.float32), np.zeros((n,) + first.lanes.shape[1:], np.float32),
+                 np.zeros((n,) + first.lane_valid.shape[1:], np.float32), np.zeros(n, np.float32),
+                 np.zeros((n, 3)), np.zeros(n), np.zeros((n,) + first.hist_xy_map.shape[1:]), [""] * n)
+    for idx, inp in parts:
+        out.hist[idx] = inp.hist
+        out.lanes[idx] = inp.lanes
+        out.lane_valid[idx] = inp.lane_valid
+        out.map_flag[idx] = inp.map_flag
+        out.anchor[idx] = inp.anchor
+        out.v0[idx] = inp.v0
+        out.hist_xy_map[idx] = inp.hist_xy_map
+        for j, i in enumerate(idx):
+            out.reasons[i] = inp.reasons[j]
+    return out
+
+
+def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] | None = None,
+                     inputs: Inputs | None = None) -> dict[str, Any]:
+    """The ``nabrt predictor eval`` report for ``windows`` plus the details in ``"detail"``.
+
+    The report's keys are exactly ``model, constant_velocity, constant_turn_rate, bound_coverage,
+    agents`` (``agents`` = number of predicted agent-instants, i.e. windows); ``detail`` (popped by
+    the CLI before writing) holds coverage on non-degraded windows, degraded counts, map use and
+    the raw errors used for margins.
+    """
+    if inputs is None:
+        inputs = encode_windows(windows, maps)
+    dt = predictor.dt_s
+    steps = predictor.horizon_steps
+    future, _, _ = predictor.most_likely_xy(inputs)
+    _, accel_pred, omega_pred = predictor.kinematics(inputs, future)
+    lim = predictor.cfg.limits
+    d_a, _ = widen(accel_pred, predictor.margins, lim.a_h_mps2, lim.omega_h_max_radps)
+    degraded = np.array([bool(r) for r in inputs.reasons])
+    full_a, _ = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
+    d_a_reported = d_a.copy()
+    d_a_reported[degraded] = full_a
+    truth = windows.future_xy
+    report = {
+        "model": displacement_metrics(future, truth, dt),
+        "constant_velocity": displacement_metrics(baseline_cv(inputs, steps, dt), truth, dt),
+        "constant_turn_rate": displacement_metrics(baseline_ctrv(inputs, steps, dt), truth, dt),
+        "bound_coverage": coverage(windows.true_accel, d_a_reported),
+        "agents": int(len(windows)),
+    }
+    ok = ~degraded
+    moving = windows.true_speed >= 1.0
+    e_a = (windows.true_accel - accel_pred)[ok]
+    e_om = (windows.true_omega - omega_pred)[ok][moving[ok]]
+    width = d_a[ok, 1] - d_a[ok, 0]
+    report["detail"] = {
+        "tracks": int(len(set(zip(windows.log_name, windows.track_id.tolist())))),
+        "degraded": int(degraded.sum()),
+        "degraded_reasons": _count_reasons(inputs.reasons),
+        "coverage_non_degraded": coverage(windows.true_accel[ok], d_a[ok]) if ok.any() else float("nan"),
+        "median_a_bound_width_mps2": float(np.median(width)) if width.size else float("nan"),
+        "used_map": int((inputs.map_flag > 0).sum()),
+        "model_non_degraded": displacement_metrics(future[ok], truth[ok], dt) if ok.any() else {},
+        "constant_velocity_non_degraded": displacement_metrics(baseline_cv(inputs, steps, dt)[ok], truth[ok], dt)
+        if ok.any() else {},
+        "_e_a": e_a.ravel(),
+        "_e_omega": e_om.ravel(),
+    }
+    return report
+
+
+def _count_reasons(reasons: list[str]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for r in reasons:
+        for part in filter(None, (p.strip() for p in r.split(";"))):
+            key = part.split(" (")[0].split(":")[0]
+            counts[key] = counts.get(key, 0) + 1
+    return counts

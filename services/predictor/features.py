@@ -1,0 +1,331 @@
+"""Histories and model inputs of the learned predictor (pure numpy, no torch).
+
+One function builds a history, :func:`history_from_states`, from a track's recent samples: the
+Zenoh service calls it with the samples it buffered from streamed frames, the in-process pipeline
+with a :class:`common.logs.Track`'s arrays, so both feed the model the same numbers and get the same
+predictions. A history is resampled onto a fixed grid ending at ``t_now_ms`` (``history_s`` at
+``dt_s``); a missing grid sample stays NaN and is reported, never silently invented.
+
+Everything the model sees is in the agent's own frame at ``t_now``: origin at its position, x
+along its heading. Kinematics (speed, longitudinal acceleration, heading rate) are taken from
+Savitzky–Golay derivatives over ``SMOOTH_WINDOW`` samples, the same way for recorded truth and for
+predictions, because the TAF-BW tracks are noisy at 10 Hz (raw speed differences give tens of
+m/s^2) while a car's real acceleration is band-limited.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+__all__ = [
+    "History",
+    "history_from_states",
+    "history_from_track",
+    "Inputs",
+    "encode_histories",
+    "wrap_angle",
+    "to_agent_frame",
+    "from_agent_frame",
+    "smooth_kinematics",
+    "SMOOTH_WINDOW",
+    "CAR_TYPES",
+    "STATIONARY_MPS",
+    "N_LANES",
+    "LANE_POINTS",
+    "LANE_SPACING_M",
+    "HIST_FEATURES",
+]
+
+#: Samples of the Savitzky–Golay window (2.0 s at 10 Hz) used for every derivative.
+SMOOTH_WINDOW = 21
+#: Below this median speed over the last 0.5 s a car counts as stationary (any start is possible).
+STATIONARY_MPS = 0.5
+#: Agent types the model was trained on (TAF-BW and INTERACTION spell them differently).
+CAR_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "truck_bus"})
+#: Map input: this many candidate lane paths, each sampled at LANE_POINTS points LANE_SPACING_M apart.
+N_LANES = 3
+LANE_POINTS = 12
+LANE_SPACING_M = 4.0
+#: Per history step: x, y, cos(dpsi), sin(dpsi), v, valid.
+HIST_FEATURES = 6
+
+
+def wrap_angle(a: Any) -> Any:
+    """Wrap radians to [-pi, pi)."""
+    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True, eq=False)
+class History:
+    """The last ``history_s`` of one agent on a fixed grid ending at ``t_now_ms`` (oldest first).
+
+    ``x, y, psi, v`` have ``n_steps + 1`` entries; a missing or non-finite sample is NaN.
+    ``track_id`` and ``agent_type`` are carried for logging and the service; ``note`` says what
+    was wrong with the raw samples (for example time going backwards), empty when nothing.
+    """
+
+    t_now_ms: int
+    dt_s: float
+    x: np.ndarray
+    y: np.ndarray
+    psi: np.ndarray
+    v: np.ndarray
+    track_id: int = -1
+    agent_type: str = "Car"
+    note: str = ""
+
+    @property
+    def n_valid(self) -> int:
+        """Grid samples with finite x, y, psi and v."""
+        return int(np.sum(self._valid()))
+
+    def _valid(self) -> np.ndarray:
+        return np.isfinite(self.x) & np.isfinite(self.y) & np.isfinite(self.psi) & np.isfinite(self.v)
+
+
+def history_from_states(t_ms: Sequence[float] | np.ndarray, x: Sequence[float] | np.ndarray,
+                        y: Sequence[float] | np.ndarray, psi: Sequence[float] | np.ndarray,
+                        v: Sequence[float] | np.ndarray, *, t_now_ms: int | None = None,
+                        history_s: float = 1.0, dt_s: float = 0.1, track_id: int = -1,
+                        agent_type: str = "Car") -> History:
+    """Resample one agent's raw samples onto the history grid ending at ``t_now_ms``.
+
+    Grid time ``t_now - k*dt`` takes the sample within ``dt/4`` of it, else NaN. ``t_now_ms``
+    defaults to the latest sample. Never raises on bad values: mismatched lengths or unsorted
+    times give an all-NaN or partial history with ``note`` saying why, so the caller gets a
+    degraded (wide) prediction instead of a crash.
+    """
+    n_steps = int(round(history_s / dt_s))
+    dt_ms = dt_s * 1000.0
+    empty = np.full(n_steps + 1, np.nan)
+    note = ""
+    try:
+        arrays = [np.asarray(a, dtype=np.float64).reshape(-1) for a in (t_ms, x, y, psi, v)]
+    except (TypeError, ValueError):
+        arrays = []
+        note = "history samples are not numbers"
+    if arrays and len({a.shape[0] for a in arrays}) != 1:
+        arrays = []
+        note = "history arrays have different lengths"
+    if not arrays or arrays[0].shape[0] == 0:
+        t_now = int(t_now_ms) if t_now_ms is not None else 0
+        return History(t_now, dt_s, empty, empty.copy(), empty.copy(), empty.copy(), track_id,
+                       agent_type, note or "no samples")
+    t, xs, ys, ps, vs = arrays
+    finite_t = np.isfinite(t)
+    if not finite_t.all():
+        note = "non-finite timestamps dropped"
+        t, xs, ys, ps, vs = (a[finite_t] for a in (t, xs, ys, ps, vs))
+    if t.size and np.any(np.diff(t) <= 0):
+        note = (note + "; " if note else "") + "timestamps not increasing (sorted, duplicates dropped)"
+        order = np.argsort(t, kind="stable")
+        t, xs, ys, ps, vs = (a[order] for a in (t, xs, ys, ps, vs))
+        keep = np.concatenate([[True], np.diff(t) > 0]) if t.size else np.zeros(0, bool)
+        t, xs, ys, ps, vs = (a[keep] for a in (t, xs, ys, ps, vs))
+    if t.size == 0:
+        t_now = int(t_now_ms) if t_now_ms is not None else 0
+        return History(t_now, dt_s, empty, empty.copy(), empty.copy(), empty.copy(), track_id,
+                       agent_type, note or "no samples")
+    t_now = int(round(t[-1])) if t_now_ms is None else int(t_now_ms)
+    grid = t_now - dt_ms * np.arange(n_steps, -1, -1)
+    idx = np.clip(np.searchsorted(t, grid), 1, max(t.size - 1, 1))
+    best = np.where(np.abs(t[idx - 1] - grid) <= np.abs(t[np.minimum(idx, t.size - 1)] - grid),
+                    idx - 1, np.minimum(idx, t.size - 1))
+    hit = np.abs(t[best] - grid) <= dt_ms / 4.0
+    out = []
+    for a in (xs, ys, ps, vs):
+        col = np.where(hit, a[best], np.nan)
+        out.append(col)
+    return History(t_now, dt_s, out[0], out[1], wrap_angle(out[2]), out[3], track_id, agent_type,
+                   note)
+
+
+def history_from_track(track: Any, t_now_ms: int, *, history_s: float = 1.0,
+                       dt_s: float = 0.1) -> History:
+    """:func:`history_from_states` over a :class:`common.logs.Track` (the in-process pipeline)."""
+    t = np.asarray(track.t_ms)
+    hi = int(np.searchsorted(t, t_now_ms, side="right"))
+    lo = int(np.searchsorted(t, t_now_ms - history_s * 1000.0 - dt_s * 500.0, side="left"))
+    return history_from_states(t[lo:hi], track.x[lo:hi], track.y[lo:hi], track.psi[lo:hi],
+                               track.v[lo:hi], t_now_ms=t_now_ms, history_s=history_s, dt_s=dt_s,
+                               track_id=int(getattr(track, "track_id", -1)),
+                               agent_type=str(getattr(track, "agent_type", "Car")))
+
+
+def to_agent_frame(x: np.ndarray, y: np.ndarray, x0: np.ndarray, y0: np.ndarray,
+                   psi0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Map-frame points (..., T) into each agent's frame (origin (x0, y0), x along psi0)."""
+    c = np.cos(psi0)[..., None]
+    s = np.sin(psi0)[..., None]
+    dx = x - x0[..., None]
+    dy = y - y0[..., None]
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def from_agent_frame(u: np.ndarray, w: np.ndarray, x0: np.ndarray, y0: np.ndarray,
+                     psi0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`to_agent_frame`."""
+    c = np.cos(psi0)[..., None]
+    s = np.sin(psi0)[..., None]
+    return x0[..., None] + c * u - s * w, y0[..., None] + s * u + c * w
+
+
+@dataclass
+class Inputs:
+    """A batch of model inputs plus what is needed to map outputs back and judge the bound.
+
+    ``hist``: (N, n_steps+1, HIST_FEATURES) float32 in the agent frame; ``lanes``: (N, N_LANES,
+    LANE_POINTS, 2) float32, zeros where absent; ``lane_valid``: (N, N_LANES); ``map_flag``: (N,)
+    1 where map features were used. ``anchor``: (N, 3) x0, y0, psi0 in the map frame; ``v0``:
+    current speed; ``reasons``: per agent, why the bound must be the full one ('' if fine).
+    """
+
+    hist: np.ndarray
+    lanes: np.ndarray
+    lane_valid: np.ndarray
+    map_flag: np.ndarray
+    anchor: np.ndarray
+    v0: np.ndarray
+    hist_xy_map: np.ndarray
+    reasons: list[str] = field(default_factory=list)
+
+
+def _fill_history(h: History) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """NaN-free copies of a history: gaps are filled by constant-velocity extrapolation from the
+    nearest valid sample; the reasons list says what was filled (each reason widens the bound)."""
+    n = h.x.shape[0]
+    x, y, psi, v = h.x.copy(), h.y.copy(), h.psi.copy(), h.v.copy()
+    valid = h._valid()
+    reasons: list[str] = []
+    if h.note:
+        reasons.append(h.note)
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        reasons.append("no finite state in the history")
+        z = np.zeros(n)
+        return z, z.copy(), z.copy(), z.copy(), valid, reasons
+    if not valid[-1]:
+        reasons.append("current state missing or non-finite (last valid sample used)")
+    elif n_valid < n:
+        bad_values = any(np.isnan(a).any() and not np.isnan(a).all() for a in (h.x, h.y, h.psi, h.v))
+        missing = n - n_valid
+        reasons.append(f"short history: {n_valid} of {n} samples"
+                       + (" (non-finite values)" if bad_values else f" ({missing} missing)"))
+    idx = np.arange(n)
+    vi = idx[valid]
+    v_clip = np.clip(v, 0.0, None)
+    for k in idx[~valid]:
+        j = vi[np.argmin(np.abs(vi - k))]
+        dt = (k - j) * h.dt_s
+        x[k] = x[j] + v_clip[j] * math.cos(psi[j]) * dt
+        y[k] = y[j] + v_clip[j] * math.sin(psi[j]) * dt
+        psi[k] = psi[j]
+        v_clip[k] = v_clip[j]
+    if np.any(v[valid] < 0):
+        reasons.append("negative speed in the history (reversing?)")
+    return x, y, psi, v_clip, valid, reasons
+
+
+def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray,
+                    dt_s: float) -> list[str]:
+    """Stationary and reversing agents: the model's narrow bound would not be justified."""
+    reasons = []
+    k = max(1, min(len(v), int(round(0.5 / dt_s)) + 1))
+    if float(np.median(v[-k:])) < STATIONARY_MPS:
+        reasons.append(f"stationary (median speed {float(np.median(v[-k:])):.2f} m/s over 0.5 s)")
+        return reasons
+    dx = x[-1] - x[0]
+    dy = y[-1] - y[0]
+    along = dx * math.cos(psi[-1]) + dy * math.sin(psi[-1])
+    chord = math.hypot(dx, dy)
+    if chord > 0.5 and along < -0.5 * chord:
+        reasons.append(f"reversing (moved {chord:.1f} m against its heading)")
+    return reasons
+
+
+def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
+                     lane_radius_m: float = 6.0) -> Inputs:
+    """Batch of model inputs for ``histories``; map features when ``lane_map`` is given.
+
+    Agents that are not cars, or whose history is short, non-finite, stationary, reversing or
+    (with a map) far from every lane are still encoded — the model still gives a path — but carry
+    a reason, and the caller must then use the full bound.
+    """
+    from services.predictor import lanes as lane_features
+
+    n = len(histories)
+    steps = histories[0].x.shape[0] if n else 0
+    hist = np.zeros((n, steps, HIST_FEATURES), np.float32)
+    anchor = np.zeros((n, 3))
+    v0 = np.zeros(n)
+    hist_xy_map = np.zeros((n, steps, 2))
+    reasons: list[str] = []
+    for i, h in enumerate(histories):
+        if h.x.shape[0] != steps:
+            raise ValueError(f"history {i} has {h.x.shape[0]} samples, the batch {steps}")
+        x, y, psi, v, valid, why = _fill_history(h)
+        if str(h.agent_type).lower() not in CAR_TYPES:
+            why.append(f"agent type {h.agent_type!r} is not a car")
+        if valid.any():
+            why.extend(_motion_reasons(x, y, psi, v, h.dt_s))
+        anchor[i] = (x[-1], y[-1], psi[-1])
+        v0[i] = v[-1]
+        hist_xy_map[i, :, 0] = x
+        hist_xy_map[i, :, 1] = y
+        u, w = to_agent_frame(x[None], y[None], anchor[i:i + 1, 0], anchor[i:i + 1, 1], anchor[i:i + 1, 2])
+        dpsi = wrap_angle(psi - psi[-1])
+        hist[i, :, 0] = u[0]
+        hist[i, :, 1] = w[0]
+        hist[i, :, 2] = np.cos(dpsi)
+        hist[i, :, 3] = np.sin(dpsi)
+        hist[i, :, 4] = v
+        hist[i, :, 5] = valid.astype(np.float32)
+        reasons.append("; ".join(why))
+    lanes = np.zeros((n, N_LANES, LANE_POINTS, 2), np.float32)
+    lane_valid = np.zeros((n, N_LANES), np.float32)
+    map_flag = np.zeros(n, np.float32)
+    if lane_map is not None and n:
+        for i in range(n):
+            pts, ok = lane_features.candidate_lanes(lane_map, anchor[i, 0], anchor[i, 1], anchor[i, 2],
+                                                    radius_m=lane_radius_m)
+            if ok.any():
+                lanes[i] = pts
+                lane_valid[i] = ok
+                map_flag[i] = 1.0
+            elif not reasons[i]:
+                reasons[i] = f"off map: no lane within {lane_radius_m:.0f} m along its heading"
+            else:
+                reasons[i] += f"; off map: no lane within {lane_radius_m:.0f} m along its heading"
+    return Inputs(hist, lanes, lane_valid, map_flag, anchor, v0, hist_xy_map, reasons)
+
+
+def _savgol(a: np.ndarray, deriv: int, dt_s: float, axis: int = -1) -> np.ndarray:
+    from scipy.signal import savgol_filter
+
+    n = a.shape[axis]
+    window = min(SMOOTH_WINDOW, n if n % 2 == 1 else n - 1)
+    if window < 3:
+        if deriv == 0:
+            return a.copy()
+        return np.gradient(a, dt_s, axis=axis) if n > 1 else np.zeros_like(a)
+    return savgol_filter(a, window, 2, deriv=deriv, delta=dt_s, axis=axis, mode="interp")
+
+
+def smooth_kinematics(x: np.ndarray, y: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Speed (m/s), longitudinal acceleration (m/s^2) and heading rate (rad/s) along (..., T)
+    positions, from Savitzky–Golay derivatives. The heading rate is 0 where the speed is below
+    1 m/s (the tangent is undefined for a car that barely moves)."""
+    vx = _savgol(x, 1, dt_s)
+    vy = _savgol(y, 1, dt_s)
+    ax = _savgol(x, 2, dt_s)
+    ay = _savgol(y, 2, dt_s)
+    speed = np.hypot(vx, vy)
+    safe = np.maximum(speed, 1e-6)
+    a_long = (vx * ax + vy * ay) / safe
+    omega = (vx * ay - vy * ax) / np.maximum(speed, 1.0) ** 2
+    omega = np.where(speed < 1.0, 0.0, omega)
+    return speed, a_long, omega

@@ -1,0 +1,415 @@
+"""The predictor's pure logic: load the shipped (or a given) model and predict batches.
+
+Stable API (the arbiter, the in-process pipeline and the Zenoh service call only this)::
+
+    pred = Predictor.load(weights=None, cfg=None)       # shipped weights + their margins
+    h = history_from_track(track, t_now_ms, history_s=cfg.predictor.history_s, dt_s=cfg.predictor.dt_s)
+    outs = pred.predict([h, ...], lane_map=None)        # list[PredictionOut], same order
+
+A :class:`PredictionOut` holds the most-likely trajectory at ``times_s`` = 0, dt, …, horizon_s
+(``path_xy[0]`` is the current position), its speed profile, the widened bounds ``D_a`` and
+``D_omega`` (Frenet frame of the path), the model and margin versions, whether map features were
+used, and ``degraded``: empty when the bound comes from the model, otherwise why it is the full
+physical bound (short or non-finite history, stationary, reversing, not a car, off map, …).
+``reference_path(...)`` turns the path into the Frenet reference (smoothed, extended to cover the
+horizon); it takes only message fields, so a consumer of a ``Prediction`` message gets the same.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from common.config import Config, load_config
+from services.predictor.features import (History, Inputs, encode_histories, from_agent_frame,
+                                         history_from_states, history_from_track, smooth_kinematics)
+from services.predictor.margins import Margins, full_bound, widen
+
+__all__ = ["Predictor", "PredictionOut", "PredictionStage", "TrackBuffer", "reference_path", "monotone_path",
+           "to_message", "history_from_states", "history_from_track", "DEFAULT_WEIGHTS", "WeightsError"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "model.safetensors"
+
+
+class WeightsError(ValueError):
+    """A weights file is missing, malformed or does not match the configuration."""
+
+
+@dataclass(frozen=True, eq=False)
+class PredictionOut:
+    """One agent's prediction (map frame; seconds, metres, m/s, m/s^2, rad/s)."""
+
+    track_id: int
+    t_now_ms: int
+    times_s: np.ndarray          # (T+1,) 0 … horizon_s
+    path_xy: np.ndarray          # (T+1, 2) most-likely positions, path_xy[0] = current position
+    speed_mps: np.ndarray        # (T+1,) >= 0
+    a_bound_mps2: tuple[float, float]
+    omega_bound_radps: tuple[float, float]
+    model_version: str
+    margin_version: str
+    used_map: bool
+    degraded: str
+    mode_probs: np.ndarray       # (K,) probabilities of the modes (most likely first is not implied)
+    modes_xy: np.ndarray         # (K, T, 2) every mode's future positions
+    heading_rad: float = 0.0     # the agent's current heading (the path's initial direction)
+
+    @property
+    def is_degraded(self) -> bool:
+        return bool(self.degraded)
+
+
+def reference_path(path_xy: np.ndarray, speed_mps: np.ndarray, a_hi_mps2: float, horizon_s: float,
+                   v_max_mps: float = 18.0, min_length_m: float = 5.0,
+                   spacing_m: float = 1.0) -> np.ndarray:
+    """The Frenet reference of a prediction: the path smoothed and extended so that it covers the
+    distance the agent could travel within ``horizon_s`` under the bound (plus ``min_length_m``).
+
+    Smoothing: points closer than ``spacing_m / 4`` are merged and a 3-point moving average is
+    applied; extension: a straight line along the last direction of travel. Returns (M, 2) with
+    M >= 2 and strictly positive segment lengths, even for a stationary prediction.
+    """
+    p = np.asarray(path_xy, dtype=np.float64)
+    v0 = float(speed_mps[0]) if len(speed_mps) else 0.0
+    reach = min(v_max_mps * horizon_s, v0 * horizon_s + 0.5 * max(a_hi_mps2, 0.0) * horizon_s ** 2)
+    need = max(reach, 0.0) + min_length_m
+    keep = [p[0]]
+    for q in p[1:]:
+        if np.hypot(*(q - keep[-1])) >= spacing_m / 4:
+            keep.append(q)
+    pts = np.array(keep)
+    if len(pts) >= 3:
+        sm = pts.copy()
+        sm[1:-1] = (pts[:-2] + pts[1:-1] + pts[2:]) / 3.0
+        pts = sm
+    if len(pts) >= 2:
+        d = pts[-1] - pts[-2]
+        direction = d / max(np.hypot(*d), 1e-9)
+    else:
+        direction = None
+    seg = np.hypot(*np.diff(pts, axis=0).T) if len(pts) >= 2 else np.zeros(0)
+    length = float(seg.sum())
+    if direction is None:
+        # a stationary prediction: the heading of the path is unknown here; the caller's
+        # heading is not in the message, so use the x axis of the first point's frame
+        direction = np.array([1.0, 0.0])
+    extra = max(need - length, spacing_m)
+    n_ext = max(1, int(math.ceil(extra / spacing_m)))
+    ext = pts[-1] + direction[None, :] * (np.arange(1, n_ext + 1)[:, None] * (extra / n_ext))
+    return np.vstack([pts, ext])
+
+
+class Predictor:
+    """A loaded model with its margins, ready for batched prediction (thread-compatible, no state
+    between calls)."""
+
+    def __init__(self, net: Any, card: dict, margins: Margins, cfg: Config) -> None:
+        self.net = net
+        self.card = card
+        self.margins = margins
+        self.cfg = cfg
+        self.model_version = str(card.get("model_version", "unknown"))
+        self.margin_version = margins.version
+        spec = net.spec
+        self.history_steps = spec.history_steps
+        self.horizon_steps = spec.horizon_steps
+        self.dt_s = spec.dt_s
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def load(cls, weights: str | Path | None = None, cfg: Config | None = None) -> "Predictor":
+        """Weights from ``weights``, else ``cfg.predictor.weights``, else the shipped model.
+
+        The margins are re-derived from the card's stored validation errors at
+        ``cfg.predictor.margin_percentile`` (so a different percentile needs no retraining).
+        Raises :class:`WeightsError` when the file is missing, malformed, or its history, horizon
+        or time step differ from the configuration.
+        """
+        from safetensors import safe_open
+        from safetensors.torch import load_file
+
+        from services.predictor.margins import margins_from_errors
+        from services.predictor.model import ModelSpec, TrajectoryNet
+
+        cfg = cfg or load_config()
+        path = Path(weights or cfg.predictor.weights or DEFAULT_WEIGHTS).expanduser()
+        if not path.is_file():
+            raise WeightsError(f"predictor weights not found: {path}")
+        try:
+            with safe_open(str(path), framework="pt") as fh:
+                meta = fh.metadata() or {}
+            card = json.loads(meta["card"])
+            state = load_file(str(path))
+        except Exception as exc:  # safetensors raises several types for a bad file
+            raise WeightsError(f"{path}: not a predictor safetensors file ({exc})") from exc
+        errs = {k: state.pop(k) for k in list(state) if k.startswith("margin_errors.")}
+        spec = ModelSpec(**card["spec"])
+        want = (int(round(cfg.predictor.history_s / cfg.predictor.dt_s)) + 1,
+                int(round(cfg.predictor.horizon_s / cfg.predictor.dt_s)), cfg.predictor.dt_s)
+        have = (spec.history_steps, spec.horizon_steps, spec.dt_s)
+        if want[0] != have[0] or want[1] != have[1] or abs(want[2] - have[2]) > 1e-9:
+            raise WeightsError(f"{path}: trained for history {have[0]} steps, horizon {have[1]} steps, "
+                               f"dt {have[2]} s; the configuration asks for {want} — retrain with "
+                               "`nabrt predictor train` or use matching predictor.* settings")
+        net = TrajectoryNet(spec)
+        try:
+            net.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise WeightsError(f"{path}: weights do not fit the model: {exc}") from exc
+        net.eval()
+        p = cfg.predictor.margin_percentile
+        if "margin_errors.a" in errs and "margin_errors.omega" in errs:
+            margins = margins_from_errors(errs["margin_errors.a"].numpy(), errs["margin_errors.omega"].numpy(), p)
+        else:
+            margins = Margins.from_dict(card["margins"])
+        return cls(net, card, margins, cfg)
+
+    # ------------------------------------------------------------------ prediction
+    def run_model(self, inputs: Inputs) -> tuple[np.ndarray, np.ndarray]:
+        """Raw forward pass: (N, K, T, 2) agent-frame mode positions and (N, K) probabilities."""
+        import torch
+
+        if inputs.hist.shape[0] == 0:
+            k, t = self.net.spec.n_modes, self.horizon_steps
+            return np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32)
+        with torch.inference_mode():
+            modes, logits = self.net(torch.from_numpy(inputs.hist), torch.from_numpy(inputs.lanes),
+                                     torch.from_numpy(inputs.lane_valid), torch.from_numpy(inputs.map_flag))
+            probs = torch.softmax(logits, dim=-1)
+        return modes.numpy(), probs.numpy()
+
+    def most_likely_xy(self, inputs: Inputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Most-likely future positions in the map frame (N, T, 2), all modes (N, K, T, 2), probs."""
+        modes, probs = self.run_model(inputs)
+        n = modes.shape[0]
+        best = probs.argmax(axis=1) if n else np.zeros(0, int)
+        ml = modes[np.arange(n), best]
+        x, y = from_agent_frame(ml[..., 0].astype(np.float64), ml[..., 1].astype(np.float64),
+                                inputs.anchor[:, 0], inputs.anchor[:, 1], inputs.anchor[:, 2])
+        mx, my = from_agent_frame(modes[..., 0].astype(np.float64), modes[..., 1].astype(np.float64),
+                                  inputs.anchor[:, None, 0], inputs.anchor[:, None, 1],
+                                  inputs.anchor[:, None, 2])
+        return np.stack([x, y], -1), np.stack([mx, my], -1), probs
+
+    def kinematics(self, inputs: Inputs, future_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Speed, acceleration and heading rate (N, T+1) at t = 0 … horizon of predicted positions,
+        differentiated together with the history (the same filter as the recorded truth)."""
+        xy = np.concatenate([inputs.hist_xy_map, future_xy], axis=1)
+        speed, accel, omega = smooth_kinematics(xy[..., 0], xy[..., 1], self.dt_s)
+        h = inputs.hist_xy_map.shape[1] - 1
+        return speed[:, h:], accel[:, h:], omega[:, h:]
+
+    def predict(self, histories: Sequence[History], lane_map: Any = None) -> list[PredictionOut]:
+        """Batched prediction; never raises for bad histories (they come back degraded).
+
+        Raises ``ValueError`` only when a history's length does not match the model (a caller bug:
+        build histories with this predictor's ``history_s`` and ``dt_s``).
+        """
+        if not histories:
+            return []
+        for i, h in enumerate(histories):
+            if h.x.shape[0] != self.history_steps:
+                raise ValueError(f"history {i} has {h.x.shape[0]} samples; this model takes "
+                                 f"{self.history_steps} (history_s / dt_s + 1)")
+        inputs = encode_histories(histories, lane_map)
+        future, modes, probs = self.most_likely_xy(inputs)
+        speed, accel, _ = self.kinematics(inputs, future)
+        lim = self.cfg.limits
+        d_a, d_om = widen(accel, self.margins, lim.a_h_mps2, lim.omega_h_max_radps)
+        full_a, full_om = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
+        times = np.arange(self.horizon_steps + 1) * self.dt_s
+        outs: list[PredictionOut] = []
+        for i, h in enumerate(histories):
+            reason = inputs.reasons[i]
+            path = np.vstack([inputs.anchor[i, :2], future[i]])
+            sp = np.clip(np.nan_to_num(speed[i], nan=0.0), 0.0, lim.v_max_mps)
+            if not np.isfinite(path).all():
+                reason = (reason + "; " if reason else "") + "non-finite model output"
+                path = np.repeat(np.nan_to_num(inputs.anchor[i:i + 1, :2]), len(times), axis=0)
+                sp = np.zeros(len(times))
+            path = monotone_path(path, float(inputs.anchor[i, 2]))
+            if reason:
+                a_b, om_b = full_a, full_om
+                log.debug("track %s at %d ms: full bound (%s)", h.track_id, h.t_now_ms, reason)
+            else:
+                a_b = (float(d_a[i, 0]), float(d_a[i, 1]))
+                om_b = (float(d_om[i, 0]), float(d_om[i, 1]))
+            outs.append(PredictionOut(
+                track_id=int(h.track_id), t_now_ms=int(h.t_now_ms), times_s=times.copy(),
+                path_xy=path, speed_mps=sp, a_bound_mps2=a_b, omega_bound_radps=om_b,
+                model_version=self.model_version, margin_version=self.margin_version,
+                used_map=bool(inputs.map_flag[i] > 0), degraded=reason,
+                mode_probs=probs[i].copy(), modes_xy=modes[i], heading_rad=float(inputs.anchor[i, 2])))
+        return outs
+
+    def history(self, track: Any, t_now_ms: int) -> History:
+        """:func:`history_from_track` with this predictor's history length and time step."""
+        return history_from_track(track, t_now_ms, history_s=(self.history_steps - 1) * self.dt_s,
+                                  dt_s=self.dt_s)
+
+
+# ---------------------------------------------------------------------- streaming (service and pipeline)
+
+def monotone_path(path_xy: np.ndarray, psi0_rad: float, min_step_m: float = 0.02) -> np.ndarray:
+    """The time-aligned path made a valid Frenet reference: the future points get a 3-point moving
+    average, and a step shorter than ``min_step_m`` or turning back by more than 90 degrees is
+    replaced by a ``min_step_m`` step along the previous direction (initially the heading). A
+    stationary prediction thus becomes a short segment along the car's heading, never a point."""
+    p = np.asarray(path_xy, dtype=np.float64).copy()
+    if p.shape[0] >= 4:
+        q = p.copy()
+        q[1:-1] = (p[:-2] + p[1:-1] + p[2:]) / 3.0
+        q[1] = (p[0] + p[1] + p[2]) / 3.0
+        p = q
+    out = p.copy()
+    direction = np.array([math.cos(psi0_rad), math.sin(psi0_rad)])
+    for k in range(1, p.shape[0]):
+        d = p[k] - out[k - 1]
+        dist = float(np.hypot(*d))
+        if dist < min_step_m or float(d @ direction) < 0.0:
+            out[k] = out[k - 1] + min_step_m * direction
+        else:
+            out[k] = p[k]
+            direction = d / dist
+    return out
+
+
+class TrackBuffer:
+    """Recent samples of every (log, track) from streamed frames, for :func:`history_from_states`.
+
+    A sample older than or as old as the track's latest is rejected (time going backwards) and
+    counted; non-finite values are stored as NaN and surface as a degraded history. Samples older
+    than ``keep_s`` before the newest of their log are dropped, and so are tracks not seen for that
+    long.
+    """
+
+    def __init__(self, keep_s: float) -> None:
+        self.keep_ms = keep_s * 1000.0
+        self._data: dict[tuple[str, int], list[list[float]]] = {}
+        self._type: dict[tuple[str, int], str] = {}
+        self._latest: dict[str, int] = {}
+        self.rejected = 0
+
+    def add(self, log_name: str, track_id: int, t_ms: int, x: float, y: float, psi: float, v: float,
+            agent_type: str = "car") -> bool:
+        key = (log_name, int(track_id))
+        rows = self._data.setdefault(key, [])
+        if rows and t_ms <= rows[-1][0]:
+            self.rejected += 1
+            return False
+        def num(a: Any) -> float:
+            try:
+                f = float(a)
+            except (TypeError, ValueError):
+                return float("nan")
+            return f if math.isfinite(f) else float("nan")
+        rows.append([float(t_ms), num(x), num(y), num(psi), num(v)])
+        self._type[key] = str(agent_type)
+        if t_ms > self._latest.get(log_name, -1):
+            self._latest[log_name] = int(t_ms)
+        while rows and rows[0][0] < t_ms - self.keep_ms:
+            rows.pop(0)
+        return True
+
+    def add_frame(self, frame: Any) -> None:
+        """Every agent of a ``Frame`` message (or any object with ``log``, ``timestamp_ms``, ``agents``)."""
+        for a in frame.agents:
+            self.add(frame.log, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,
+                     a.agent_type)
+        self.prune(frame.log)
+
+    def prune(self, log_name: str) -> None:
+        latest = self._latest.get(log_name)
+        if latest is None:
+            return
+        stale = [k for k, rows in self._data.items()
+                 if k[0] == log_name and (not rows or rows[-1][0] < latest - self.keep_ms)]
+        for k in stale:
+            del self._data[k]
+            self._type.pop(k, None)
+
+    def drop_log(self, log_name: str) -> None:
+        for k in [k for k in self._data if k[0] == log_name]:
+            del self._data[k]
+            self._type.pop(k, None)
+        self._latest.pop(log_name, None)
+
+    def history(self, log_name: str, track_id: int, t_now_ms: int, history_s: float, dt_s: float) -> History:
+        key = (log_name, int(track_id))
+        rows = np.asarray(self._data.get(key, []), dtype=np.float64).reshape(-1, 5)
+        return history_from_states(rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4],
+                                   t_now_ms=int(t_now_ms), history_s=history_s, dt_s=dt_s,
+                                   track_id=int(track_id), agent_type=self._type.get(key, "car"))
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+def to_message(out: PredictionOut, run: str, log_name: str, seq: int, timestamp_ms: int) -> Any:
+    """The wire ``Prediction`` of one :class:`PredictionOut` (path made Frenet-valid)."""
+    from common.messages import Prediction
+
+    path = monotone_path(out.path_xy, out.heading_rad)
+    return Prediction(run=run, log=log_name, track_id=int(out.track_id), seq=int(seq),
+                      timestamp_ms=int(timestamp_ms), times_s=np.asarray(out.times_s, np.float64),
+                      path_xy=path, speed_mps=np.asarray(out.speed_mps, np.float64),
+                      a_bound_mps2=tuple(out.a_bound_mps2), omega_bound_radps=tuple(out.omega_bound_radps),
+                      model_version=out.model_version[:64], margin_version=out.margin_version[:64],
+                      used_map=bool(out.used_map), degraded=out.degraded)
+
+
+class PredictionStage:
+    """Frames in, ``Prediction`` messages out: what the Zenoh service runs and what the in-process
+    pipeline calls (``services.pipeline.PredictionStage`` protocol), so both predict identically.
+
+    ``lane_maps`` maps a log name to its ``LaneMap`` (or is one ``LaneMap`` for every log, or None).
+    """
+
+    def __init__(self, predictor: Predictor, lane_maps: Any = None, run: str = "inprocess") -> None:
+        self.predictor = predictor
+        self.lane_maps = lane_maps
+        self.run = run
+        self.history_s = (predictor.history_steps - 1) * predictor.dt_s
+        self.buffer = TrackBuffer(keep_s=self.history_s + 1.0)
+        self.counts = {"predicted": 0, "degraded": 0, "batches": 0}
+
+    @classmethod
+    def from_config(cls, cfg: Config, lane_maps: Any = None, run: str = "inprocess") -> "PredictionStage":
+        return cls(Predictor.load(None, cfg), lane_maps, run)
+
+    def _map_for(self, log_name: str) -> Any:
+        m = self.lane_maps
+        if m is None:
+            return None
+        if isinstance(m, dict):
+            return m.get(log_name)
+        return m
+
+    def observe(self, frame: Any) -> None:
+        """Buffer a frame's agents (every agent, so that a track's history is there when asked)."""
+        self.buffer.add_frame(frame)
+
+    def predict_tracks(self, log_name: str, t_now_ms: int, tracks: Sequence[int]) -> list[PredictionOut]:
+        hs = [self.buffer.history(log_name, t, t_now_ms, self.history_s, self.predictor.dt_s) for t in tracks]
+        outs = self.predictor.predict(hs, self._map_for(log_name)) if hs else []
+        self.counts["predicted"] += len(outs)
+        self.counts["degraded"] += sum(1 for o in outs if o.degraded)
+        self.counts["batches"] += 1 if outs else 0
+        return outs
+
+    def step(self, frame: Any, tracks: Sequence[int]) -> dict[int, Any]:
+        """Observe ``frame`` and return ``{track_id: Prediction}`` for the requested tracks present."""
+        self.observe(frame)
+        present = {a.track_id for a in frame.agents}
+        want = [int(t) for t in tracks if int(t) in present]
+        outs = self.predict_tracks(frame.log, int(frame.timestamp_ms), want)
+        run = getattr(frame, "run", self.run) or self.run
+        return {o.track_id: to_message(o, run, frame.log, frame.seq, frame.timestamp_ms) for o in outs}
