@@ -1,0 +1,273 @@
+"""zenoh_runtime and Service in one process: an embedded router and client sessions."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common import messages as m
+from common import zenoh_runtime as zr
+from common.config import load_config
+from common.service import Service, default_worker_name
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    ep = zr.free_endpoint()
+    return load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
+                                  "service.n_shards": 32})
+
+
+@pytest.fixture(scope="module")
+def router(cfg):
+    with zr.EmbeddedRouter(cfg) as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def sessions(cfg, router):
+    with zr.open_session(cfg) as a, zr.open_session(cfg) as b:
+        assert zr.wait_for_router(a, 5) and zr.wait_for_router(b, 5)
+        yield a, b
+
+
+def _cfg_json(conf: zenoh.Config, key: str):
+    return json.loads(conf.get_json(key))
+
+
+def test_config_from_nabrt_config(cfg):
+    ep = cfg.zenoh.connect[0]
+    client = zr.zenoh_config(cfg)
+    assert _cfg_json(client, "mode") == "client"
+    assert _cfg_json(client, "connect/endpoints") == [ep]
+    assert _cfg_json(client, "connect/timeout_ms") == -1
+    assert _cfg_json(client, "connect/retry")["period_init_ms"] == 50
+    assert _cfg_json(client, "scouting/multicast/enabled") is False
+    assert _cfg_json(client, "transport/link/tx/lease") == cfg.zenoh.lease_ms
+    router = zr.zenoh_config(cfg, "router")
+    assert _cfg_json(router, "listen/endpoints") == [ep]
+    assert _cfg_json(router, "connect/endpoints") == []  # never connects to itself
+    assert _cfg_json(zr.zenoh_config(cfg, wait_s=0.25), "connect/timeout_ms") == 250
+    with pytest.raises(ValueError):
+        zr.zenoh_config(cfg, "bogus")
+
+
+def test_qos_presets():
+    for q in (zr.QOS_STREAM, zr.QOS_OUTPUT, zr.QOS_VERDICT, zr.QOS_QUERY):
+        assert q.congestion_control == zenoh.CongestionControl.BLOCK
+        assert set(q.kwargs()) == {"congestion_control", "priority", "express"}
+    assert zr.QOS_CONTROL is zr.QOS_STREAM
+
+
+def test_unreachable_router_and_taken_port(cfg, router):
+    other = cfg.replace({"zenoh.connect": [zr.free_endpoint()]})
+    t0 = time.monotonic()
+    with pytest.raises(zr.RouterUnreachable):
+        with zr.open_session(other, wait_s=0.3):
+            pass
+    assert time.monotonic() - t0 < 5
+    with pytest.raises(zr.RouterUnreachable, match="cannot start a router"):
+        zr.EmbeddedRouter(cfg).open()
+
+
+def test_queryable_outcomes(sessions):
+    a, b = sessions
+    stats = zr.Stats()
+    release = threading.Event()
+
+    def handler(req: zr.Request):
+        if req.parameters == "boom":
+            raise RuntimeError("boom")
+        if req.parameters == "missing":
+            raise zr.ServiceError(m.ErrorCode.NOT_FOUND, "no such thing")
+        if req.parameters == "skip":
+            return None
+        if req.parameters == "slow":
+            release.wait(5)
+            return b"late"
+        if req.parameters == "json":
+            return {"n": 1}
+        return req.message(m.ErrorReply)  # echo an ErrorReply message
+
+    q = zr.declare_safe_queryable(a, "t/rt/q", handler, stats, name="q")
+    try:
+        time.sleep(0.2)
+        msg = m.ErrorReply(code=m.ErrorCode.TIMEOUT, message="x", request="y")
+        assert zr.get_one(b, "t/rt/q", msg, 2.0, expect=m.ErrorReply) == msg
+        assert json.loads(zr.get_one(b, "t/rt/q?json", None, 2.0)) == {"n": 1}
+        with pytest.raises(zr.RemoteError) as e:
+            zr.get_one(b, "t/rt/q?boom", None, 2.0)
+        assert e.value.code == m.ErrorCode.INTERNAL and "boom" in e.value.message
+        with pytest.raises(zr.RemoteError) as e:
+            zr.get_one(b, "t/rt/q?missing", None, 2.0)
+        assert e.value.code == m.ErrorCode.NOT_FOUND
+        with pytest.raises(zr.RemoteError) as e:
+            zr.get_one(b, "t/rt/q", b"\x00garbage", 2.0)
+        assert e.value.code == m.ErrorCode.BAD_REQUEST
+        with pytest.raises(zr.NoWorker):
+            zr.get_one(b, "t/rt/q?skip", None, 2.0)
+        with pytest.raises(zr.NoWorker):
+            zr.get_one(b, "t/rt/nobody", None, 2.0)
+        t0 = time.monotonic()
+        with pytest.raises(zr.QueryTimeout):
+            zr.get_one(b, "t/rt/q?slow", None, 0.5)
+        assert 0.4 < time.monotonic() - t0 < 2.0
+        release.set()
+        # finalised queries: a normal get returns as soon as the reply is in, not at the timeout
+        t0 = time.monotonic()
+        zr.get_one(b, "t/rt/q?json", None, 5.0)
+        assert time.monotonic() - t0 < 1.0
+        time.sleep(0.2)
+        snap = stats.snapshot()
+        assert snap["endpoints"]["q"]["requests"] >= 8
+        assert snap["errors"] == 3
+        assert "BAD_REQUEST" in snap["last_error"] or "INTERNAL" in snap["last_error"]
+    finally:
+        q.undeclare()
+
+
+def test_wildcard_queryable_replies_on_the_asked_key(sessions):
+    a, b = sessions
+    q = zr.declare_safe_queryable(a, "t/rt/w/*", lambda req: req.key.encode())
+    try:
+        time.sleep(0.2)
+        assert zr.get_one(b, "t/rt/w/abc", None, 2.0) == b"t/rt/w/abc"
+        ok, errors = zr.get_all(b, "t/rt/w/*", None, 2.0)
+        assert [payload for _, payload in ok] == [b"t/rt/w/*"] and errors == []
+    finally:
+        q.undeclare()
+
+
+def test_safe_subscriber_counts_bad_messages(sessions):
+    a, b = sessions
+    stats = zr.Stats()
+    got: list[m.Frame] = []
+    sub = zr.declare_safe_subscriber(b, "t/rt/frames", lambda k, p: got.append(m.Frame.from_wire(p)), stats,
+                                     name="frames")
+    try:
+        time.sleep(0.2)
+        frame = m.Frame(run="r", log="l", seq=1, timestamp_ms=100, agents=())
+        zr.put(a, "t/rt/frames", b"junk", zr.QOS_STREAM)
+        zr.put(a, "t/rt/frames", frame, zr.QOS_STREAM)
+        deadline = time.monotonic() + 3
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert got == [frame]
+        snap = stats.snapshot()["endpoints"]["frames"]
+        assert snap["requests"] == 2 and snap["errors"] == 1 and "BAD_REQUEST" in snap["last_error"]
+    finally:
+        sub.undeclare()
+
+
+def test_liveness_tracker(sessions):
+    a, b = sessions
+    changes: list[frozenset[str]] = []
+    tracker = zr.LivenessTracker(b, "lt", on_change=changes.append)
+    try:
+        t1 = zr.declare_alive(a, "lt", "w1")
+        t2 = zr.declare_alive(a, "lt", "w2")
+        other = zr.declare_alive(a, "other", "w3")
+        assert tracker.wait_for(lambda w: w == {"w1", "w2"}, 3)
+        t1.undeclare()
+        assert tracker.wait_for(lambda w: w == {"w2"}, 3)
+        assert changes[-1] == frozenset({"w2"})
+        # a tracker created later sees the tokens already there (liveliness history)
+        late = zr.LivenessTracker(b, "lt")
+        assert late.wait_for(lambda w: w == {"w2"}, 3)
+        late.close()
+        t2.undeclare()
+        other.undeclare()
+        assert tracker.wait_for(lambda w: not w, 3)
+    finally:
+        tracker.close()
+
+
+class _Counter(Service):
+    def setup(self) -> None:
+        self.changes: list[tuple[frozenset[str], frozenset[int]]] = []
+        self.queryable("t/rt/svc/" + self.worker, lambda req: self.worker, name="whoami")
+
+    def on_workers_changed(self, workers, owned) -> None:
+        self.changes.append((workers, owned))
+
+    def extra_stats(self):
+        return {"extra": 42}
+
+
+def test_service_shards_stats_and_stop(cfg, sessions):
+    _, client = sessions
+    s1 = _Counter(cfg, "counter", "w1").start()
+    s2 = _Counter(cfg, "counter", "w2").start()
+    try:
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not (s1.live_workers() == s2.live_workers() == {"w1", "w2"}):
+            time.sleep(0.05)
+        assert s1.live_workers() == {"w1", "w2"}
+        o1, o2 = s1.owned_shards(), s2.owned_shards()
+        assert o1 and o2 and not (o1 & o2) and (o1 | o2) == set(range(32))
+        assert all(s1.owns(s) == (keys.owner(s, {"w1", "w2"}) == "w1") for s in range(32))
+        assert zr.get_one(client, "t/rt/svc/w2", None, 2.0) == b"w2"
+        doc = json.loads(zr.get_one(client, keys.stats("counter", "w1"), None, 2.0))
+        assert doc["service"] == "counter" and doc["worker"] == "w1" and doc["extra"] == 42
+        assert doc["live_workers"] == ["w1", "w2"] and doc["counters"]["owned_shards"] == len(o1)
+        for key in ("requests", "errors", "processing_s", "last_error", "endpoints", "uptime_s"):
+            assert key in doc
+        s2.stop()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and len(s1.owned_shards()) != 32:
+            time.sleep(0.05)
+        assert s1.owned_shards() == set(range(32))  # w2's shards moved to w1
+        assert s1.changes[-1][0] == {"w1"}
+        with pytest.raises(zr.NoWorker):
+            zr.get_one(client, keys.stats("counter", "w2"), None, 1.0)
+    finally:
+        s1.stop()
+        s2.stop()
+
+
+def test_run_forever_returns_on_request_stop(cfg, router):
+    svc = _Counter(cfg, "counter", "w9")
+    codes: list[int] = []
+    t = threading.Thread(target=lambda: codes.append(svc.run_forever()))
+    t.start()
+    deadline = time.monotonic() + 5
+    while svc.session is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    svc.request_stop()
+    t.join(5)
+    assert codes == [0] and svc.session is None
+
+
+def test_default_worker_name_is_key_safe():
+    name = default_worker_name("predictor")
+    assert keys.alive("predictor", name).startswith("@nabrt/alive/predictor/predictor-")
+
+
+def test_lookup_message_through_zenoh(sessions):
+    """A realistic batch (4096 states) goes through a queryable and back intact."""
+    a, b = sessions
+    rng = np.random.default_rng(0)
+    req = m.LookupRequest(cache_id="c1", states=rng.normal(size=(4096, 5)).astype(np.float32),
+                          entry_sets=(("full",),), set_index=np.zeros(4096, np.int32))
+
+    def lookup(r: zr.Request) -> m.LookupReply:
+        q = r.message(m.LookupRequest)
+        n = q.states.shape[0]
+        return m.LookupReply(cache_id=q.cache_id, values=q.states[:, 0], gradients=q.states,
+                             in_grid=np.ones(n, bool), entry_used=np.zeros(n, np.int32))
+
+    q = zr.declare_safe_queryable(a, keys.lookup("c1"), lookup)
+    try:
+        time.sleep(0.2)
+        rep = zr.get_one(b, keys.lookup("c1"), req, 5.0, expect=m.LookupReply)
+        np.testing.assert_array_equal(rep.gradients, req.states)
+    finally:
+        q.undeclare()
