@@ -1,0 +1,142 @@
+"""``nabrt serve reachability``: the lookup queryable over the memory-mapped BRT cache.
+
+Key ``nabrt/brt/<cache-id>/lookup``. A query's payload is a ``LookupRequest`` (states, the entry
+set per state); the reply is a ``LookupReply`` (values, gradients, in-grid flags, the minimising
+entry) or an ``ErrorReply`` (400: malformed, wrong cache id, unknown entry, NaN, oversized batch;
+500: a bug). Several workers on one machine open the same files read-only through ``mmap``, so the
+kernel keeps one copy of the pages for all of them.
+
+Routing: Zenoh does not balance several queryables on one key (every one computes every query,
+NOTES.md), so a client may address one worker with the selector parameter ``w=<worker>``; the
+others finalise such a query at once without computing. A query without ``w`` is answered by all.
+``?info`` answers JSON ``{"cache_id", "entries", "worker", "max_batch"}`` without a payload.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+
+__all__ = ["LookupHandler", "ReachabilityService", "serve", "parse_params"]
+
+_log = logging.getLogger("nabrt.reachability")
+
+
+class LookupHandler:
+    """Validates and answers one lookup query against an open ``BRTSet`` (pure, testable)."""
+
+    def __init__(self, brt: Any, worker: str, max_batch: int) -> None:
+        self.brt = brt
+        self.worker = worker
+        self.max_batch = int(max_batch)
+        self.cache_id = str(brt.cache_id)
+        self.entries = frozenset(str(e) for e in brt.entries)
+
+    def info(self) -> bytes:
+        return json.dumps({"cache_id": self.cache_id, "entries": sorted(self.entries), "worker": self.worker,
+                           "max_batch": self.max_batch}).encode()
+
+    def answer(self, payload: bytes) -> bytes:
+        """LookupRequest bytes → LookupReply bytes; ``ValueError``/``MessageError`` for bad requests."""
+        from common.messages import LookupReply, LookupRequest
+
+        req = LookupRequest.from_wire(payload)
+        if req.cache_id != self.cache_id:
+            raise KeyError(f"cache {req.cache_id!r} is not served here (this worker serves {self.cache_id!r})")
+        n = int(req.states.shape[0])
+        if n > self.max_batch:
+            raise ValueError(f"batch of {n} states exceeds service.max_batch = {self.max_batch}")
+        unknown = sorted({e for s in req.entry_sets for e in s if e not in self.entries})
+        if unknown:
+            raise ValueError(f"unknown BRT entries: {', '.join(unknown[:5])}")
+        if n == 0:
+            z = np.zeros(0)
+            return LookupReply(cache_id=self.cache_id, values=z, gradients=np.zeros((0, 5)),
+                               in_grid=np.zeros(0, bool), entry_used=np.zeros(0, np.int32)).to_wire()
+        res = self.brt.lookup(np.asarray(req.states), [tuple(s) for s in req.entry_sets], np.asarray(req.set_index))
+        values = np.asarray(res.values, dtype=np.float32)
+        grads = np.asarray(res.gradients, dtype=np.float32)
+        in_grid = np.asarray(res.in_grid, dtype=bool)
+        bad = ~np.isfinite(values) | ~np.isfinite(grads).all(axis=1)
+        if bad.any():  # the wire carries finite numbers only: mark such rows as unusable (fail-safe)
+            values = np.where(bad, np.float32(-1e9), values)
+            grads = np.where(bad[:, None], np.float32(0.0), grads)
+            in_grid = in_grid & ~bad
+        return LookupReply(cache_id=self.cache_id, values=values, gradients=grads, in_grid=in_grid,
+                           entry_used=np.asarray(res.entry_used, dtype=np.int32)).to_wire()
+
+
+def open_brt(cfg: Any) -> Any:
+    """The configured BRT set (built on first use), memory-mapped."""
+    from brt_cache.cache import ensure_cache
+    from brt_cache.lookup import BRTSet
+
+    return BRTSet.open(ensure_cache(cfg, progress=False))
+
+
+def parse_params(text: str) -> dict[str, str]:
+    """Selector parameters ``a=1;b`` → ``{"a": "1", "b": ""}``."""
+    out: dict[str, str] = {}
+    for part in str(text or "").split(";"):
+        if not part:
+            continue
+        k, _, v = part.partition("=")
+        out[k] = v
+    return out
+
+
+class ReachabilityService:
+    """Builds the ``Service`` lazily so that importing this module needs no Zenoh."""
+
+    @staticmethod
+    def create(cfg: Any, worker: str | None, brt: Any = None, session: Any = None) -> Any:
+        from common import keys
+        from common.messages import ErrorCode, MessageError
+        from common.service import Service
+        from common.zenoh_runtime import ServiceError
+
+        class _Svc(Service):
+            def setup(self) -> None:
+                self.brt = brt if brt is not None else open_brt(self.cfg)
+                self.handler = LookupHandler(self.brt, self.worker, self.cfg.service.max_batch)
+                self.stats.set("entries", len(self.handler.entries))
+                self.queryable(keys.lookup(self.handler.cache_id), self.on_query, name="lookup")
+                _log.info("reachability %s serving %s (%d entries)", self.worker,
+                          keys.lookup(self.handler.cache_id), len(self.handler.entries))
+
+            def on_query(self, req: Any) -> bytes | None:
+                p = parse_params(req.parameters)
+                if "info" in p:
+                    return self.handler.info()
+                target = p.get("w")
+                if target and target != self.worker:
+                    return None  # addressed to another worker: finalise without computing
+                if req.payload is None:
+                    raise MessageError("lookup query without a LookupRequest payload")
+                try:
+                    out = self.handler.answer(req.payload)
+                except KeyError as exc:
+                    raise ServiceError(ErrorCode.NOT_FOUND, str(exc.args[0] if exc.args else exc)) from None
+                except ValueError as exc:
+                    if isinstance(exc, MessageError):
+                        raise
+                    self.stats.incr("bad_requests")
+                    raise ServiceError(ErrorCode.BAD_REQUEST, str(exc)) from None
+                self.stats.incr("lookups")
+                return out
+
+            def extra_stats(self) -> dict[str, Any]:
+                h = getattr(self, "handler", None)
+                return {"cache_id": h.cache_id if h else None}
+
+        return _Svc(cfg, "reachability", worker, session=session)
+
+
+def serve(cfg: Any, worker: str | None = None, brt: Any = None) -> int:
+    """Run one reachability worker until SIGINT/SIGTERM."""
+    return ReachabilityService.create(cfg, worker, brt).run_forever()

@@ -1,0 +1,257 @@
+"""``nabrt replay``: publish a log as a stream of frames (with sequence numbers), plans and markers.
+
+Order on the wire: ``RunControl(start)`` with the pair list on ``nabrt/<run>/control`` (also
+answered to late-joining services by a queryable on the same key), then per frame the ego ``Plan``s
+and the ``Frame`` (congestion control BLOCK), then ``RunControl(end)``.
+
+Nothing is dropped: at any speed a :class:`~services.replay.logic.Window` bounds the pair-steps
+published but not yet verified (the replay listens to the run's verdicts), so a slow pipeline slows
+the replay. When the router goes away, puts are lost without an error (NOTES.md): the replay
+notices (no router connected, or no verdict progress for ``stall_s``) and republishes every frame
+that still has unverified pair-steps once the router is back; the services treat a repeated frame
+as a request to finish what is missing. With ``wait`` it returns when every pair-step has its three
+verdicts, or reports exactly which are missing after ``max_resends`` fruitless resends.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from services.replay.logic import Pacer, Window, frames_of, plans_for_frame
+from services.verdicts.store import RunStore, pair_steps_of_frame
+
+__all__ = ["ReplayResult", "Replayer"]
+
+_log = logging.getLogger("nabrt.replay")
+
+
+@dataclass
+class ReplayResult:
+    """What happened: the summary (the store's if reachable, else the replay's own), latencies."""
+
+    summary: dict[str, Any]
+    complete: bool
+    resent_frames: int
+    frame_to_verdict_ms: list[float] = field(default_factory=list)
+    missing: list[tuple[str, int, int, int]] = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+class Replayer:
+    """Publishes one log into one run over an open session."""
+
+    def __init__(self, session: Any, cfg: Any, log: Any, run: str, pairs: Sequence[tuple[int, int]], *,
+                 speed: float = float("inf"), window: int = 2048, log_name: str | None = None,
+                 stall_s: float | None = None, max_resends: int = 5,
+                 t_range_ms: tuple[int, int] | None = None,
+                 progress: Callable[[int, int, int], None] | None = None) -> None:
+        from common import keys
+
+        self.session = session
+        self.cfg = cfg
+        self.log = log
+        self.run = keys.check_part(run, "run")
+        self.pairs = [(int(e), int(o)) for e, o in pairs]
+        self.speed = speed
+        self.frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
+        self.log_name = self.frames[0].log if self.frames else (log_name or "log")
+        self.window = Window(max(1, int(window)))
+        self.store = RunStore(run)
+        self.store.on_control(self.log_name, "start", self.pairs)
+        self.stall_s = stall_s if stall_s is not None else max(
+            5.0, 3.0 * (cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms + cfg.timeouts.lookup_ms) / 1000.0)
+        self.max_resends = max_resends
+        self.progress = progress
+        self._lock = threading.Lock()
+        self._published_at: dict[int, float] = {}
+        self._latencies: list[float] = []
+        self._verified = 0
+        self._last_progress = time.monotonic()
+        self._resent = 0
+        self._n_steps_of: dict[int, int] = {}
+        self._subs: list[Any] = []
+
+    # -- wire ---------------------------------------------------------------------------------
+    def _control(self, kind: str) -> Any:
+        from common.messages import RunControl
+
+        return RunControl(run=self.run, log=self.log_name, kind=kind, pairs=tuple(self.pairs),
+                          n_frames=len(self.frames), last_seq=len(self.frames) - 1)
+
+    def _on_verdict(self, sample: Any) -> None:
+        from common.messages import MessageError, Verdict
+
+        try:
+            v = Verdict.from_wire(sample.payload.to_bytes())
+        except MessageError:
+            return
+        if v.log != self.log_name:
+            return
+        now = time.monotonic()
+        with self._lock:
+            expected = v.seq in self._published_at and (v.ego, v.other) in self._pairset
+            if not expected:
+                return
+            new = self.store.on_verdict(v)
+            if new:
+                self._verified += 1
+                self._last_progress = now
+                self._latencies.append((now - self._published_at[v.seq]) * 1000.0)
+        if new:
+            self.window.done(1)
+
+    def _router_connected(self) -> bool:
+        try:
+            return bool(list(self.session.info.routers_zid())) or bool(list(self.session.info.peers_zid()))
+        except Exception:
+            return True
+
+    def _publish_frame(self, frame: Any) -> None:
+        from common import keys
+        from common import zenoh_runtime as zr
+
+        present = pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs)
+        for plan in plans_for_frame(self.log, frame, present, self.cfg):
+            shard = keys.shard_of(keys.track_key(frame.log, plan.track_id), self.cfg.service.n_shards)
+            zr.put(self.session, keys.plan(self.run, shard, frame.log, plan.track_id), plan, zr.QOS_OUTPUT)
+        zr.put(self.session, keys.frames(self.run, frame.log), frame, zr.QOS_STREAM)
+
+    # -- the replay ---------------------------------------------------------------------------
+    def run_replay(self, wait: bool = False, wait_timeout_s: float | None = None) -> ReplayResult:
+        from common import keys
+        from common import zenoh_runtime as zr
+
+        t_start = time.monotonic()
+        self._pairset = set(self.pairs)
+        start_msg = self._control("start")
+        self._subs.append(self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict))
+        self._subs.append(zr.declare_safe_queryable(self.session, keys.control(self.run),
+                                                    lambda req: start_msg, None, name="control"))
+        try:
+            time.sleep(0.05)  # let the subscriber declarations reach the router
+            zr.put(self.session, keys.control(self.run), start_msg, zr.QOS_CONTROL)
+            pacer = Pacer(self.speed)
+            total = len(self.frames)
+            for i, frame in enumerate(self.frames):
+                n = len(pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs))
+                self._n_steps_of[frame.seq] = n
+                pacer.wait(frame.timestamp_ms)
+                if n:
+                    while not self.window.add(n, timeout_s=0.25):
+                        self._heal_if_stalled()
+                with self._lock:
+                    self.store.on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
+                    self._published_at[frame.seq] = time.monotonic()
+                    if n and self._verified == 0 and i == 0:
+                        self._last_progress = time.monotonic()
+                self._publish_with_router(frame)
+                if self.progress is not None:
+                    self.progress(i + 1, total, self._verified)
+            zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
+            with self._lock:
+                self.store.on_control(self.log_name, "end", self.pairs, len(self.frames), len(self.frames) - 1)
+            complete = True
+            if wait:
+                complete = self._wait_all(wait_timeout_s)
+        finally:
+            for s in self._subs:
+                try:
+                    s.undeclare()
+                except Exception:
+                    pass
+        with self._lock:
+            summary = self.store.summary()
+            missing = self.store.missing()
+            lat = list(self._latencies)
+        summary["frame_to_verdict_ms"] = _pcts(lat)
+        summary["resent_frames"] = self._resent
+        return ReplayResult(summary=summary, complete=complete and not missing if wait else complete,
+                            resent_frames=self._resent, frame_to_verdict_ms=lat, missing=missing,
+                            wall_s=time.monotonic() - t_start)
+
+    def _publish_with_router(self, frame: Any) -> None:
+        if not self._router_connected():
+            _log.warning("router unreachable: pausing the replay until it is back")
+            while not self._router_connected():
+                time.sleep(0.05)
+            _log.warning("router back: resending unverified frames")
+            self._resend()
+        self._publish_frame(frame)
+
+    def _unverified_frames(self) -> list[int]:
+        with self._lock:
+            seqs = sorted({m[3] for m in self.store.missing()})
+        return seqs
+
+    def _resend(self) -> int:
+        seqs = self._unverified_frames()
+        by_seq = {f.seq: f for f in self.frames}
+        from common import keys
+        from common import zenoh_runtime as zr
+
+        zr.put(self.session, keys.control(self.run), self._control("start"), zr.QOS_CONTROL)
+        for s in seqs:
+            if s in by_seq:
+                self._publish_frame(by_seq[s])
+        self._resent += len(seqs)
+        with self._lock:
+            self._last_progress = time.monotonic()
+        if seqs:
+            _log.warning("resent %d frames with unverified pair-steps", len(seqs))
+        return len(seqs)
+
+    def _heal_if_stalled(self) -> None:
+        if not self._router_connected():
+            while not self._router_connected():
+                time.sleep(0.05)
+            time.sleep(0.2)  # let subscriptions come back through the new router session
+            self._resend()
+            return
+        with self._lock:
+            stalled = time.monotonic() - self._last_progress > self.stall_s
+        if stalled:
+            self._resend()
+
+    def _wait_all(self, timeout_s: float | None) -> bool:
+        from common import keys
+        from common import zenoh_runtime as zr
+
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        resends = 0
+        while True:
+            with self._lock:
+                done = self.store.missing_count() == 0
+            if done:
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            if not self._router_connected():
+                while not self._router_connected():
+                    time.sleep(0.05)
+                time.sleep(0.2)
+                self._resend()
+                zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
+                continue
+            with self._lock:
+                stalled = time.monotonic() - self._last_progress > self.stall_s
+            if stalled:
+                if resends >= self.max_resends:
+                    return False
+                resends += 1
+                self._resend()
+                zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
+            time.sleep(0.02)
+
+
+def _pcts(xs: list[float]) -> dict[str, float]:
+    if not xs:
+        return {}
+    a = np.asarray(xs)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}
