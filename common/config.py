@@ -190,6 +190,9 @@ class SolverConfig(_Section):
     cfl: float = _spec(0.75, lo=0.05, hi=1.0)
     device: str = _spec("auto", choices=("auto", "cpu", "cuda"))
     threads: int = _spec(0, lo=0, hi=1024, doc="torch CPU threads; 0 = torch default")
+    compile: str = _spec("auto", choices=("auto", "on", "off"),
+                         doc="torch.compile the solver step (auto: on for large solves; falls back to eager)")
+    memory_budget_gb: float = _spec(4.0, lo=0.1, hi=1024.0, doc="working memory of one solve; sets the batch chunk")
 
 
 @dataclass(frozen=True)

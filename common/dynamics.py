@@ -46,6 +46,8 @@ __all__ = [
     "worst_disturbance",
     "hamiltonian",
     "steering_max",
+    "steering_value",
+    "beta_max",
     "partial_max_magnitudes",
 ]
 
@@ -184,6 +186,12 @@ def state_jacobian(s: Any, u: Any, d: Any, car: Any) -> Any:
     return xp.stack([xp.stack(r, -1) for r in rows], -2)
 
 
+def beta_max(limits: RobotLimits, car: Any) -> float:
+    """Largest slip angle the steering limit allows."""
+    l_r, l_f = _car_lengths(car)
+    return _beta_max(limits, l_r, l_f)
+
+
 def _beta_max(limits: RobotLimits, l_r: float, l_f: float) -> float:
     return float(math.atan(l_r / (l_r + l_f) * math.tan(limits.delta_max_rad)))
 
@@ -201,6 +209,15 @@ def steering_max(A: Any, B: Any, beta_max: float) -> tuple[Any, Any]:
     b_int = xp.arctan2(A, xp.where(inside, B, xp.ones_like(B)))
     beta = xp.where(inside, b_int, beta_max * sign)
     return value, beta
+
+
+def steering_value(A: Any, B: Any, beta_max: float) -> Any:
+    """max over |beta| <= beta_max of A*sin(beta) + B*cos(beta) (value only; the solver's hot path)."""
+    xp = _xp(A)
+    sm, cm, tm = math.sin(beta_max), math.cos(beta_max), math.tan(beta_max)
+    absA = xp.abs(A)
+    inside = (B > 0) & (absA <= B * tm)
+    return xp.where(inside, xp.sqrt(A * A + B * B), B * cm + absA * sm)
 
 
 def _steer_coeffs(s: Any, p: Any, l_r: float) -> tuple[Any, Any]:
@@ -246,7 +263,7 @@ def hamiltonian(s: Any, grad: Any, limits: RobotLimits, bounds: HumanBounds, car
     psi, vr, vh = s[..., 2], s[..., 3], s[..., 4]
     p1, p2, p3, p4, p5 = (grad[..., i] for i in range(5))
     A, B = _steer_coeffs(s, grad, l_r)
-    steer, _ = steering_max(A, B, _beta_max(limits, l_r, l_f))
+    steer = steering_value(A, B, _beta_max(limits, l_r, l_f))
     rlo, rhi = saturated_accel_bounds(vr, limits.a_lo_mps2, limits.a_hi_mps2, v_max_mps)
     hlo, hhi = saturated_accel_bounds(vh, bounds.a_lo_mps2, bounds.a_hi_mps2, v_max_mps)
     zero = 0.0

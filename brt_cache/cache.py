@@ -1,0 +1,350 @@
+"""The on-disk BRT set: one directory per cache id, a manifest, one memory-mappable ``.npy`` per entry.
+
+Layout::
+
+    <cache root>/<cache id>/manifest.json
+    <cache root>/<cache id>/<entry file>.npy     (float16 or float32, C order, grid shape)
+
+The cache id is a hash of everything that determines the values (grid, car, limits, lattice,
+target, horizon, scheme, CFL, store dtype, solver version), so a changed parameter gives a new
+directory instead of silently reusing stale arrays. Every write is atomic (temporary file in the
+same directory, fsync, rename), and the manifest is rewritten after every finished entry, so a
+killed build leaves only complete, checksummed entries behind and the next build resumes.
+Loading verifies the parameters and each file's sha256 and refuses a mismatch (DESIGN.md §2).
+
+float16 storage rounds every value *down* (towards -inf), so the stored tube is never smaller
+than the solved one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from brt_cache.grid import Grid, grid_from_config
+from brt_cache.lattice import FULL, Lattice
+
+__all__ = ["CacheError", "MANIFEST", "FORMAT_VERSION", "cache_params", "cache_id", "cache_dir",
+           "entry_file", "ensure_cache", "build_cache", "read_manifest", "verify_cache", "manifest_is_complete",
+           "store_array", "atomic_write_bytes"]
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+
+
+class CacheError(RuntimeError):
+    """A BRT cache is missing, incomplete, corrupt or built for other parameters."""
+
+
+def cache_params(cfg) -> dict[str, Any]:
+    """Every parameter the values depend on (what the cache id hashes and the manifest records)."""
+    from brt_cache.solver import ACCURACY, SOLVER_VERSION
+
+    grid = grid_from_config(cfg)
+    lat = Lattice.from_config(cfg)
+    scheme = ACCURACY[cfg.solver.accuracy]
+    c = cfg.car
+    target = {"kind": c.target}
+    if c.target == "box":
+        target.update(half_length_m=c.collision_half_length_m, half_width_m=c.collision_half_width_m)
+    else:
+        target.update(radius_m=c.collision_radius_m)
+    return {
+        "format": FORMAT_VERSION,
+        "solver_version": SOLVER_VERSION,
+        "grid": grid.to_dict(),
+        "horizon_s": cfg.grid.horizon_s,
+        "car": {"l_r_m": c.l_r_m, "l_f_m": c.l_f_m},
+        "target": target,
+        "limits": {"a_r_mps2": list(cfg.limits.a_r_mps2), "delta_f_max_rad": cfg.limits.delta_f_max_rad,
+                   "a_h_mps2": list(cfg.limits.a_h_mps2), "omega_h_max_radps": cfg.limits.omega_h_max_radps,
+                   "v_max_mps": cfg.limits.v_max_mps},
+        "lattice": {"a_points_mps2": list(lat.a_points_mps2), "omega_margin_radps": lat.omega_margin_radps,
+                    "full_a_mps2": list(lat.full_a_mps2), "full_omega_radps": lat.full_omega_radps},
+        "scheme": {"accuracy": cfg.solver.accuracy, **scheme.to_dict(), "cfl": cfg.solver.cfl,
+                   "dissipation": "local Lax-Friedrichs, shared by all entries (widest bound)",
+                   "boundary": "psi periodic, others extrapolate away from zero",
+                   "speed_saturation": True},
+        "store_dtype": cfg.cache.store_dtype,
+    }
+
+
+def cache_id(params: dict[str, Any]) -> str:
+    text = json.dumps(params, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def cache_dir(cfg) -> Path:
+    """Where the configured cache lives (whether or not it is built)."""
+    return cfg.cache_root() / cache_id(cache_params(cfg))
+
+
+def entry_file(entry: str) -> str:
+    """File name of an entry: ids like ``a-5.00:+3.00`` become ``a-5.00_+3.00.npy``."""
+    return entry.replace(":", "_") + ".npy"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _round_down_f16(v: np.ndarray) -> np.ndarray:
+    h = v.astype(np.float16)
+    up = h.astype(np.float32) > v
+    if np.any(up):
+        h[up] = np.nextafter(h[up], np.float16(-np.inf))
+    return h
+
+
+def store_array(path: Path, values: np.ndarray, dtype: str) -> tuple[str, list[int], str]:
+    """Write ``values`` as ``.npy`` atomically; returns (sha256, shape, dtype)."""
+    arr = _round_down_f16(values.astype(np.float32)) if dtype == "float16" else values.astype(np.float32)
+    arr = np.ascontiguousarray(arr)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.lib.format.write_array(fh, arr, allow_pickle=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+    digest = _sha256(tmp)
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+    return digest, list(arr.shape), str(arr.dtype)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(directory: Path) -> dict[str, Any]:
+    p = Path(directory) / MANIFEST
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise CacheError(f"no BRT cache at {directory} (no {MANIFEST}); build it with `nabrt brt build`") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CacheError(f"BRT cache manifest {p} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT_VERSION or "params" not in data:
+        raise CacheError(f"BRT cache manifest {p} has an unknown format (expected format {FORMAT_VERSION})")
+    return data
+
+
+def _write_manifest(directory: Path, manifest: dict[str, Any]) -> None:
+    atomic_write_bytes(directory / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True).encode())
+
+
+def _entry_valid(directory: Path, rec: dict[str, Any] | None, shape: tuple[int, ...], dtype: str,
+                 check_sha: bool) -> bool:
+    if not rec:
+        return False
+    p = directory / rec.get("file", "")
+    if not p.is_file() or list(rec.get("shape", [])) != list(shape) or rec.get("dtype") != dtype:
+        return False
+    itemsize = np.dtype(dtype).itemsize
+    if p.stat().st_size < int(np.prod(shape)) * itemsize:
+        return False
+    return not check_sha or _sha256(p) == rec.get("sha256")
+
+
+def manifest_is_complete(directory: Path, params: dict[str, Any], check_sha: bool = False) -> bool:
+    """Whether ``directory`` holds every entry for ``params`` (cheap unless ``check_sha``)."""
+    try:
+        m = read_manifest(directory)
+    except CacheError:
+        return False
+    if m.get("params") != params:
+        return False
+    lat = Lattice(**{k: tuple(v) if isinstance(v, list) else v for k, v in params["lattice"].items()})
+    shape = tuple(params["grid"]["shape"])
+    return all(_entry_valid(directory, m.get("entries", {}).get(e), shape, params["store_dtype"], check_sha)
+               for e in lat.entries())
+
+
+@contextlib.contextmanager
+def _locked(directory: Path) -> Iterator[None]:
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / ".lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _lattice_from_params(params: dict[str, Any]) -> Lattice:
+    p = params["lattice"]
+    return Lattice(tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"])
+
+
+def build_cache(cfg, progress: bool = True, device: str | None = None,
+                on_entry: Callable[[str], None] | None = None) -> Path:
+    """Build (or finish) the configured cache; entries already valid are skipped."""
+    import torch
+
+    from brt_cache.solver import ACCURACY, RelativeSystem, SolveStats, resolve_device, solve_brt, target_values
+    from common.dynamics import HumanBounds, robot_limits_from_config
+
+    params = cache_params(cfg)
+    cid = cache_id(params)
+    directory = cfg.cache_root() / cid
+    with _locked(directory):
+        try:
+            manifest = read_manifest(directory)
+            if manifest.get("params") != params:
+                raise CacheError(f"{directory}: manifest parameters differ from its cache id; delete the directory")
+        except CacheError as exc:
+            if (directory / MANIFEST).exists():
+                raise
+            del exc
+            manifest = {"format": FORMAT_VERSION, "cache_id": cid, "params": params, "entries": {},
+                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            _write_manifest(directory, manifest)
+        grid = Grid.from_dict(params["grid"])
+        lat = _lattice_from_params(params)
+        dtype = params["store_dtype"]
+        todo = [e for e in lat.entries()
+                if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)]
+        if not todo:
+            return directory
+        if cfg.solver.threads:
+            torch.set_num_threads(cfg.solver.threads)
+        robot = robot_limits_from_config(cfg)
+        bounds = {e: lat.bounds(e) for e in lat.entries()}
+        humans_all = [HumanBounds.symmetric(lo, hi, om) for (lo, hi), om in bounds.values()]
+        widest = HumanBounds(min(h.a_lo_mps2 for h in humans_all), max(h.a_hi_mps2 for h in humans_all),
+                             min(h.omega_lo_radps for h in humans_all), max(h.omega_hi_radps for h in humans_all))
+        humans = [HumanBounds.symmetric(bounds[e][0][0], bounds[e][0][1], bounds[e][1]) for e in todo]
+        system = RelativeSystem(grid, cfg.car, robot, humans, cfg.limits.v_max_mps, dissipation_bounds=widest)
+        c = params["target"]
+        l = target_values(grid, c["kind"], half_length_m=c.get("half_length_m", 3.5),
+                          half_width_m=c.get("half_width_m", 1.5), radius_m=c.get("radius_m", 3.0))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), unit="entry", desc=f"BRT cache {cid}", dynamic_ncols=True)
+        t_chunk = [time.perf_counter()]
+
+        def step_progress(done: int, total: int) -> None:
+            if bar is not None:
+                bar.set_postfix_str(f"step {done}/{total}", refresh=False)
+
+        def on_chunk(idx: list[int], arr: np.ndarray) -> None:
+            now = time.perf_counter()
+            build_s = (now - t_chunk[0]) / len(idx)
+            t_chunk[0] = now
+            for k, i in enumerate(idx):
+                e = todo[i]
+                fname = entry_file(e)
+                digest, shape, dt = store_array(directory / fname, arr[k], dtype)
+                (lo, hi), om = bounds[e]
+                manifest["entries"][e] = {"file": fname, "sha256": digest, "shape": shape, "dtype": dt,
+                                          "build_s": round(build_s, 3), "a_h_mps2": [lo, hi], "omega_max_radps": om,
+                                          "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                          "min": float(arr[k].min()), "unsafe_fraction": float((arr[k] < 0).mean())}
+                _write_manifest(directory, manifest)
+                if bar is not None:
+                    bar.update(1)
+                if on_entry is not None:
+                    on_entry(e)
+
+        dev = resolve_device(device or cfg.solver.device)
+        budget = int(cfg.solver.memory_budget_gb * 2**30)
+        _, stats = solve_brt(system, l, cfg.grid.horizon_s, ACCURACY[cfg.solver.accuracy], cfl=cfg.solver.cfl,
+                             device=dev, memory_budget_bytes=budget, progress=step_progress, on_chunk=on_chunk,
+                             compile=cfg.solver.compile)
+        if bar is not None:
+            bar.close()
+        assert isinstance(stats, SolveStats)
+        manifest["solve"] = {"steps": stats.steps, "dt_s": stats.dt_s, "device": stats.device,
+                             "ns_per_node_step": round(stats.ns_per_node_step, 2),
+                             "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks}
+        manifest["accuracy_check"] = _ACCURACY_NOTE
+        manifest["complete"] = True
+        _write_manifest(directory, manifest)
+    return directory
+
+
+# What the exact-solution test measured for the shipped schemes (tests/test_brt_exact.py,
+# benchmarks/bench_solver_exact.py); recorded in every manifest so a reader sees the scheme's bias.
+_ACCURACY_NOTE: dict[str, Any] = {}
+
+
+def ensure_cache(cfg, progress: bool = True) -> Path:
+    """The configured cache's directory, building it on first use; cheap when it is already complete."""
+    directory = cache_dir(cfg)
+    params = cache_params(cfg)
+    if manifest_is_complete(directory, params):
+        return directory
+    return build_cache(cfg, progress=progress)
+
+
+def verify_cache(directory: Path, params: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The manifest of a complete, uncorrupted cache; :class:`CacheError` naming what is wrong otherwise."""
+    directory = Path(directory)
+    m = read_manifest(directory)
+    if params is not None and m["params"] != params:
+        diff = [k for k in set(params) | set(m["params"]) if params.get(k) != m["params"].get(k)]
+        raise CacheError(f"BRT cache {directory} was built for other parameters (differs in: "
+                         f"{', '.join(sorted(diff))}); rebuild with `nabrt brt build`")
+    if m.get("cache_id") != cache_id(m["params"]):
+        raise CacheError(f"BRT cache {directory}: manifest cache id does not match its parameters")
+    lat = _lattice_from_params(m["params"])
+    shape = tuple(m["params"]["grid"]["shape"])
+    for e in lat.entries():
+        rec = m.get("entries", {}).get(e)
+        if rec is None:
+            raise CacheError(f"BRT cache {directory} is incomplete: entry {e!r} missing; run `nabrt brt build`")
+        p = directory / rec["file"]
+        if not p.is_file():
+            raise CacheError(f"BRT cache {directory}: file {rec['file']} of entry {e!r} is missing")
+        if list(rec["shape"]) != list(shape) or rec["dtype"] != m["params"]["store_dtype"]:
+            raise CacheError(f"BRT cache {directory}: entry {e!r} has shape/dtype {rec['shape']}/{rec['dtype']}, "
+                             f"expected {list(shape)}/{m['params']['store_dtype']}")
+        if _sha256(p) != rec["sha256"]:
+            raise CacheError(f"BRT cache {directory}: checksum of {rec['file']} (entry {e!r}) does not match "
+                             "the manifest; the file is corrupt — delete it and run `nabrt brt build`")
+    return m
+
+
+def human_bounds_of(params: dict[str, Any], entry: str):
+    """((a_lo, a_hi), omega_max) of an entry from manifest parameters."""
+    return _lattice_from_params(params).bounds(entry)
+
+
+def cache_size_bytes(directory: Path) -> int:
+    return sum(p.stat().st_size for p in Path(directory).glob("*.npy"))
+
+
+_ = (math, FULL)

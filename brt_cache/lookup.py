@@ -1,0 +1,322 @@
+"""Batched lookup of BRT values and gradients in a memory-mapped cache.
+
+V at a state is the multilinear interpolant of the 2^5 surrounding nodes (psi wrapped onto the
+periodic grid), its gradient the interpolant's exact derivative. A union of entries is the
+minimum of their values (Algorithm 1), with the gradient of the minimising entry. The numpy path
+reads straight from the memory map (no copy; all workers on a machine share the page cache); the
+torch path copies the entries to a device once.
+
+States outside the grid are clamped onto it for the interpolation and reported with
+``in_grid=False``; whether such a state is safe is :func:`outside_grid_safe`'s call (DESIGN.md §2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
+from brt_cache.grid import Grid
+from brt_cache.lattice import Lattice
+
+__all__ = ["BRTSet", "LookupResult", "outside_grid_safe", "safety_control", "collision_size_m"]
+
+_EPS = 1e-6
+_CHUNK = 16384  # states per block: keeps the (block, 32) weight arrays in cache
+
+
+@dataclass(frozen=True)
+class LookupResult:
+    """``values`` (N,), ``gradients`` (N,5), ``in_grid`` (N,) bool, ``entry_used`` (N,) int32 (index into the set)."""
+
+    values: Any
+    gradients: Any
+    in_grid: Any
+    entry_used: Any
+
+
+class _Stencil:
+    """Cell indices and weights of a batch of states on a grid (shared by every entry)."""
+
+    def __init__(self, grid: Grid, states: np.ndarray) -> None:
+        n, d = states.shape
+        lo = np.asarray(grid.lo)
+        sp = np.asarray(grid.spacings)
+        shape = np.asarray(grid.shape)
+        pos = (states - lo) / sp
+        in_grid = np.ones(n, dtype=bool)
+        base = np.empty((n, d), dtype=np.int64)
+        frac = np.empty((n, d))
+        nxt = np.empty((n, d), dtype=np.int64)
+        for k in range(d):
+            p = pos[:, k]
+            if grid.periodic[k]:
+                p = np.mod(p, shape[k])
+                i = np.floor(p).astype(np.int64)
+                i = np.minimum(i, shape[k] - 1)
+                base[:, k] = i
+                nxt[:, k] = (i + 1) % shape[k]
+                frac[:, k] = p - i
+            else:
+                ok = (p >= -_EPS) & (p <= shape[k] - 1 + _EPS)
+                in_grid &= ok
+                p = np.clip(p, 0.0, shape[k] - 1)
+                i = np.minimum(np.floor(p).astype(np.int64), shape[k] - 2)
+                base[:, k] = i
+                nxt[:, k] = i + 1
+                frac[:, k] = p - i
+        in_grid &= np.all(np.isfinite(states), axis=1)
+        strides = np.array([int(np.prod(shape[k + 1:])) for k in range(d)], dtype=np.int64)
+        # corner c's bit k says whether dimension k takes the next node.
+        corners = (np.arange(2 ** d)[:, None] >> np.arange(d)[::-1][None, :]) & 1  # (32, d), last dim fastest
+        self.index = np.zeros((n, 2 ** d), dtype=np.int64)
+        w = np.ones((n, 2 ** d), dtype=np.float32)
+        dw = np.ones((d, n, 2 ** d), dtype=np.float32)
+        for k in range(d):
+            b = corners[:, k].astype(bool)
+            self.index += np.where(b[None, :], nxt[:, k:k + 1], base[:, k:k + 1]) * strides[k]
+            wk = np.where(b[None, :], frac[:, k:k + 1], 1.0 - frac[:, k:k + 1]).astype(np.float32)
+            dk = (np.where(b[None, :], 1.0, -1.0) / sp[k]).astype(np.float32)
+            for j in range(d):
+                dw[j] *= dk if j == k else wk
+            w *= wk
+        self.weights = w
+        self.dweights = np.ascontiguousarray(dw.transpose(1, 0, 2))  # (n, d, 32)
+        self.in_grid = in_grid
+
+
+class BRTSet:
+    """An opened, verified BRT cache: ``cache_id``, ``lattice``, ``entries`` (ids), ``grid``, ``manifest``."""
+
+    def __init__(self, directory: Path, manifest: dict[str, Any]) -> None:
+        self.directory = Path(directory)
+        self.manifest = manifest
+        self.params = manifest["params"]
+        self.cache_id: str = manifest["cache_id"]
+        p = self.params["lattice"]
+        self.lattice = Lattice(tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]),
+                               p["full_omega_radps"])
+        self.grid = Grid.from_dict(self.params["grid"])
+        self.entries: tuple[str, ...] = tuple(self.lattice.entries())
+        self._arrays: dict[str, np.ndarray] = {}
+        self._flat: dict[str, np.ndarray] = {}
+        for e in self.entries:
+            arr = np.load(self.directory / manifest["entries"][e]["file"], mmap_mode="r", allow_pickle=False)
+            if arr.shape != self.grid.shape:
+                raise CacheError(f"BRT cache {directory}: entry {e!r} has shape {arr.shape}, grid is {self.grid.shape}")
+            self._arrays[e] = arr
+            self._flat[e] = arr.reshape(-1)
+        self._torch: dict[tuple[str, str], Any] = {}
+
+    @classmethod
+    def open(cls, path_or_cfg: Any, verify: bool = True) -> "BRTSet":
+        """Open a cache directory (or the configured cache of a ``Config``), verifying checksums and parameters."""
+        if hasattr(path_or_cfg, "cache_root"):
+            directory = cache_dir(path_or_cfg)
+            params = cache_params(path_or_cfg)
+        else:
+            directory, params = Path(path_or_cfg), None
+        manifest = verify_cache(directory, params) if verify else _read(directory)
+        return cls(directory, manifest)
+
+    def values(self, entry: str) -> np.ndarray:
+        """The memory-mapped value array of one entry (read-only)."""
+        self._check_ids([entry])
+        return self._arrays[entry]
+
+    def _check_ids(self, ids: Sequence[str]) -> None:
+        for e in ids:
+            if e not in self._arrays:
+                raise KeyError(f"unknown BRT entry {e!r} in cache {self.cache_id}")
+
+    def lookup(self, states: np.ndarray, entry_sets: Sequence[Sequence[str]], set_index: np.ndarray | None = None
+               ) -> LookupResult:
+        """V and grad V of the union (minimum) of ``entry_sets[set_index[i]]`` at ``states[i]`` (numpy)."""
+        states = np.asarray(states, dtype=np.float64)
+        if states.ndim != 2 or states.shape[1] != self.grid.ndim:
+            raise ValueError(f"states must have shape (N, {self.grid.ndim}), got {states.shape}")
+        n = len(states)
+        sets = [tuple(s) for s in entry_sets]
+        if not sets or any(len(s) == 0 for s in sets):
+            raise ValueError("every entry set needs at least one entry")
+        for s in sets:
+            self._check_ids(s)
+        if set_index is None:
+            if len(sets) != 1:
+                raise ValueError("set_index is required with more than one entry set")
+            set_index = np.zeros(n, dtype=np.int32)
+        set_index = np.asarray(set_index)
+        if set_index.shape != (n,) or (n and (set_index.min() < 0 or set_index.max() >= len(sets))):
+            raise ValueError("set_index must have one index per state into entry_sets")
+        values = np.empty(n, dtype=np.float32)
+        grads = np.empty((n, self.grid.ndim), dtype=np.float32)
+        used = np.zeros(n, dtype=np.int32)
+        in_grid = np.empty(n, dtype=bool)
+        clean = np.where(np.isfinite(states), states, 0.0)
+        for a in range(0, n, _CHUNK):
+            b = min(n, a + _CHUNK)
+            self._lookup_chunk(clean[a:b], sets, set_index[a:b], values[a:b], grads[a:b], used[a:b], in_grid[a:b])
+        in_grid &= np.all(np.isfinite(states), axis=1)
+        return LookupResult(values, grads, in_grid, used)
+
+    def _lookup_chunk(self, states, sets, set_index, values, grads, used, in_grid) -> None:
+        st = _Stencil(self.grid, states)
+        in_grid[:] = st.in_grid
+        for k, ids in enumerate(sets):
+            rows = np.nonzero(set_index == k)[0] if len(sets) > 1 else slice(None)
+            idx = st.index[rows]
+            if len(idx) == 0:
+                continue
+            w = st.weights[rows]
+            best_v = None
+            best_c = None
+            best_e = np.zeros(len(idx), dtype=np.int32)
+            for j, e in enumerate(ids):
+                corner = self._flat[e][idx].astype(np.float32)  # (m, 32) gathered from the memory map
+                v = np.einsum("mc,mc->m", w, corner)
+                if best_v is None:
+                    best_v, best_c = v, corner
+                else:
+                    better = v < best_v
+                    if np.any(better):
+                        best_v = np.where(better, v, best_v)
+                        best_c[better] = corner[better]
+                        best_e[better] = j
+            values[rows] = best_v
+            grads[rows] = np.einsum("mdc,mc->md", st.dweights[rows], best_c)
+            used[rows] = best_e
+
+    def lookup_torch(self, states, entry_sets: Sequence[Sequence[str]], set_index=None, device: str = "cpu"
+                     ) -> LookupResult:
+        """The same as :meth:`lookup` in torch (entries copied to ``device`` once and kept)."""
+        import torch
+
+        dev = torch.device(device)
+        s = torch.as_tensor(states, dtype=torch.float64, device=dev)
+        if s.ndim != 2 or s.shape[1] != self.grid.ndim:
+            raise ValueError(f"states must have shape (N, {self.grid.ndim}), got {tuple(s.shape)}")
+        sets = [tuple(x) for x in entry_sets]
+        if not sets or any(len(x) == 0 for x in sets):
+            raise ValueError("every entry set needs at least one entry")
+        for x in sets:
+            self._check_ids(x)
+        n = s.shape[0]
+        if set_index is None:
+            if len(sets) != 1:
+                raise ValueError("set_index is required with more than one entry set")
+            set_index = torch.zeros(n, dtype=torch.int64, device=dev)
+        set_index = torch.as_tensor(set_index, device=dev).long()
+        if set_index.shape != (n,) or (n and (int(set_index.min()) < 0 or int(set_index.max()) >= len(sets))):
+            raise ValueError("set_index must have one index per state into entry_sets")
+        g = self.grid
+        d = g.ndim
+        lo = torch.tensor(g.lo, dtype=torch.float64, device=dev)
+        sp = torch.tensor(g.spacings, dtype=torch.float64, device=dev)
+        shape = torch.tensor(g.shape, dtype=torch.int64, device=dev)
+        finite = torch.isfinite(s).all(dim=1)
+        pos = (torch.where(torch.isfinite(s), s, torch.zeros_like(s)) - lo) / sp
+        in_grid = finite.clone()
+        base = torch.empty((n, d), dtype=torch.int64, device=dev)
+        nxt = torch.empty_like(base)
+        frac = torch.empty((n, d), dtype=torch.float64, device=dev)
+        for k in range(d):
+            p = pos[:, k]
+            if g.periodic[k]:
+                p = torch.remainder(p, g.shape[k])
+                i = torch.clamp(torch.floor(p).long(), max=g.shape[k] - 1)
+                base[:, k], nxt[:, k], frac[:, k] = i, (i + 1) % g.shape[k], p - i
+            else:
+                in_grid &= (p >= -_EPS) & (p <= g.shape[k] - 1 + _EPS)
+                p = torch.clamp(p, 0.0, g.shape[k] - 1)
+                i = torch.clamp(torch.floor(p).long(), max=g.shape[k] - 2)
+                base[:, k], nxt[:, k], frac[:, k] = i, i + 1, p - i
+        strides = [int(np.prod(g.shape[k + 1:])) for k in range(d)]
+        corners = (torch.arange(2 ** d, device=dev)[:, None] >> torch.arange(d - 1, -1, -1, device=dev)[None]) & 1
+        index = torch.zeros((n, 2 ** d), dtype=torch.int64, device=dev)
+        w = torch.ones((n, 2 ** d), dtype=torch.float32, device=dev)
+        dw = torch.ones((n, d, 2 ** d), dtype=torch.float32, device=dev)
+        for k in range(d):
+            b = corners[:, k].bool()[None]
+            index += torch.where(b, nxt[:, k:k + 1], base[:, k:k + 1]) * strides[k]
+            wk = torch.where(b, frac[:, k:k + 1], 1.0 - frac[:, k:k + 1]).float()
+            dk = torch.where(b, 1.0, -1.0).float() / float(sp[k])
+            for j in range(d):
+                dw[:, j] *= dk if j == k else wk
+            w *= wk
+        values = torch.empty(n, dtype=torch.float32, device=dev)
+        grads = torch.empty((n, d), dtype=torch.float32, device=dev)
+        used = torch.zeros(n, dtype=torch.int32, device=dev)
+        for k, ids in enumerate(sets):
+            rows = torch.nonzero(set_index == k).flatten()
+            if rows.numel() == 0:
+                continue
+            idx = index[rows]
+            best_v = best_c = None
+            best_e = torch.zeros(rows.numel(), dtype=torch.int32, device=dev)
+            for j, e in enumerate(ids):
+                corner = self._torch_flat(e, dev)[idx].float()
+                v = (w[rows] * corner).sum(1)
+                if best_v is None:
+                    best_v, best_c = v, corner
+                else:
+                    better = v < best_v
+                    best_v = torch.where(better, v, best_v)
+                    best_c = torch.where(better[:, None], corner, best_c)
+                    best_e = torch.where(better, torch.full_like(best_e, j), best_e)
+            values[rows] = best_v
+            grads[rows] = torch.einsum("mdc,mc->md", dw[rows], best_c)
+            used[rows] = best_e
+        return LookupResult(values, grads, in_grid, used)
+
+    def _torch_flat(self, entry: str, dev):
+        import torch
+
+        key = (entry, str(dev))
+        if key not in self._torch:
+            self._torch[key] = torch.from_numpy(np.array(self._flat[entry])).to(dev)
+        return self._torch[key]
+
+
+def _read(directory: Path) -> dict[str, Any]:
+    from brt_cache.cache import read_manifest
+
+    return read_manifest(Path(directory))
+
+
+def collision_size_m(cfg) -> float:
+    """Largest centre distance at which the collision set can be reached (box: its circumradius)."""
+    c = cfg.car
+    if c.target == "disc":
+        return float(c.collision_radius_m)
+    return float(math.hypot(c.collision_half_length_m, c.collision_half_width_m))
+
+
+def outside_grid_safe(states: np.ndarray, cfg) -> np.ndarray:
+    """DESIGN.md §2: True where the centre distance minus the collision size exceeds the most the two
+    cars can close within the horizon, each at its own speed with its maximal acceleration
+    (distance between the cars is frame-invariant, so each car's path length bounds the change).
+    Non-finite states are never safe.
+    """
+    s = np.asarray(states, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] != 5:
+        raise ValueError(f"states must have shape (N, 5), got {s.shape}")
+    T = float(cfg.grid.horizon_s)
+    a_r = max(float(cfg.limits.a_r_mps2[1]), 0.0)
+    a_h = max(float(cfg.limits.a_h_mps2[1]), 0.0)
+    with np.errstate(invalid="ignore"):
+        dist = np.hypot(s[:, 0], s[:, 1])
+        close = (np.abs(s[:, 3]) * T + 0.5 * a_r * T * T) + (np.abs(s[:, 4]) * T + 0.5 * a_h * T * T)
+        safe = dist - collision_size_m(cfg) > close
+    return safe & np.all(np.isfinite(s), axis=1)
+
+
+def safety_control(states: np.ndarray, gradients: np.ndarray, cfg) -> np.ndarray:
+    """The robot control (a_r, delta_f) maximising grad V · f (common.dynamics.optimal_control), (N,2)."""
+    from common.dynamics import optimal_control, robot_limits_from_config
+
+    return optimal_control(np.asarray(states, dtype=np.float64), np.asarray(gradients, dtype=np.float64),
+                           robot_limits_from_config(cfg), cfg.car, v_max_mps=cfg.limits.v_max_mps)
