@@ -75,14 +75,25 @@ class ErrorCode(enum.IntEnum):
 # (``dec``); ``enc`` turns the normalised value into msgpack-able objects.
 
 
+_Where = Any  # a str, or (parent, field name | list index) formatted only for an error
+
+
+def _w(where: _Where) -> str:
+    """The dotted path of a field, e.g. ``Frame.agents[3].x_m`` (built lazily: decoding is hot)."""
+    if isinstance(where, tuple):
+        parent, part = where
+        return f"{_w(parent)}[{part}]" if isinstance(part, int) else f"{_w(parent)}.{part}"
+    return str(where)
+
+
 class _Kind:
-    def py(self, v: Any, where: str) -> Any:
+    def py(self, v: Any, where: _Where) -> Any:
         raise NotImplementedError
 
     def enc(self, v: Any) -> Any:
         return v
 
-    def dec(self, v: Any, where: str) -> Any:
+    def dec(self, v: Any, where: _Where) -> Any:
         return self.py(v, where)
 
 
@@ -90,37 +101,47 @@ class _Int(_Kind):
     def __init__(self, lo: int = _INT64_MIN, hi: int = _INT64_MAX) -> None:
         self.lo, self.hi = lo, hi
 
-    def py(self, v: Any, where: str) -> int:
+    def py(self, v: Any, where: _Where) -> int:
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
-            raise MessageError(f"{where}: expected an integer, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected an integer, got {type(v).__name__}")
         v = int(v)
         if not self.lo <= v <= self.hi:
-            raise MessageError(f"{where}: {v} outside [{self.lo}, {self.hi}]")
+            raise MessageError(f"{_w(where)}: {v} outside [{self.lo}, {self.hi}]")
         return v
+
+    def dec(self, v: Any, where: _Where) -> int:
+        if type(v) is int and self.lo <= v <= self.hi:
+            return v
+        return self.py(v, where)
 
 
 class _Float(_Kind):
     def __init__(self, lo: float = -math.inf, hi: float = math.inf) -> None:
         self.lo, self.hi = lo, hi
 
-    def py(self, v: Any, where: str) -> float:
+    def py(self, v: Any, where: _Where) -> float:
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise MessageError(f"{where}: expected a number, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected a number, got {type(v).__name__}")
         try:
             f = float(v)
         except OverflowError:
-            raise MessageError(f"{where}: number too large") from None
+            raise MessageError(f"{_w(where)}: number too large") from None
         if not math.isfinite(f):
-            raise MessageError(f"{where}: must be finite, got {f}")
+            raise MessageError(f"{_w(where)}: must be finite, got {f}")
         if not self.lo <= f <= self.hi:
-            raise MessageError(f"{where}: {f} outside [{self.lo}, {self.hi}]")
+            raise MessageError(f"{_w(where)}: {f} outside [{self.lo}, {self.hi}]")
         return f
+
+    def dec(self, v: Any, where: _Where) -> float:
+        if type(v) is float and v - v == 0.0 and self.lo <= v <= self.hi:  # v - v is NaN for inf/NaN
+            return v
+        return self.py(v, where)
 
 
 class _Bool(_Kind):
-    def py(self, v: Any, where: str) -> bool:
+    def py(self, v: Any, where: _Where) -> bool:
         if not isinstance(v, (bool, np.bool_)):
-            raise MessageError(f"{where}: expected true or false, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected true or false, got {type(v).__name__}")
         return bool(v)
 
 
@@ -129,16 +150,22 @@ class _Str(_Kind):
                  choices: tuple[str, ...] | None = None) -> None:
         self.max_len, self.min_len, self.ident, self.choices = max_len, min_len, ident, choices
 
-    def py(self, v: Any, where: str) -> str:
+    def py(self, v: Any, where: _Where) -> str:
         if not isinstance(v, str):
-            raise MessageError(f"{where}: expected a string, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected a string, got {type(v).__name__}")
         if self.choices is not None and v not in self.choices:
-            raise MessageError(f"{where}: {v[:40]!r} is not one of {', '.join(self.choices)}")
+            raise MessageError(f"{_w(where)}: {v[:40]!r} is not one of {', '.join(self.choices)}")
         if not self.min_len <= len(v) <= self.max_len:
-            raise MessageError(f"{where}: length {len(v)} outside [{self.min_len}, {self.max_len}]")
+            raise MessageError(f"{_w(where)}: length {len(v)} outside [{self.min_len}, {self.max_len}]")
         if self.ident and not _ID_RE.match(v):
-            raise MessageError(f"{where}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)")
+            raise MessageError(f"{_w(where)}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)")
         return v
+
+    def dec(self, v: Any, where: _Where) -> str:
+        if (type(v) is str and self.choices is None and not self.ident
+                and self.min_len <= len(v) <= self.max_len):
+            return v
+        return self.py(v, where)
 
 
 class _Seq(_Kind):
@@ -147,24 +174,24 @@ class _Seq(_Kind):
     def __init__(self, item: _Kind, max_len: int = MAX_LIST, min_len: int = 0) -> None:
         self.item, self.max_len, self.min_len = item, max_len, min_len
 
-    def _check_len(self, v: Any, where: str) -> None:
+    def _check_len(self, v: Any, where: _Where) -> None:
         if not isinstance(v, (list, tuple)):
-            raise MessageError(f"{where}: expected a list, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected a list, got {type(v).__name__}")
         if not self.min_len <= len(v) <= self.max_len:
-            raise MessageError(f"{where}: {len(v)} items, allowed [{self.min_len}, {self.max_len}]")
+            raise MessageError(f"{_w(where)}: {len(v)} items, allowed [{self.min_len}, {self.max_len}]")
 
-    def py(self, v: Any, where: str) -> tuple:
+    def py(self, v: Any, where: _Where) -> tuple:
         if isinstance(v, np.ndarray):
             v = v.tolist()
         self._check_len(v, where)
-        return tuple(self.item.py(x, f"{where}[{i}]") for i, x in enumerate(v))
+        return tuple(self.item.py(x, (where, i)) for i, x in enumerate(v))
 
     def enc(self, v: tuple) -> list:
         return [self.item.enc(x) for x in v]
 
-    def dec(self, v: Any, where: str) -> tuple:
+    def dec(self, v: Any, where: _Where) -> tuple:
         self._check_len(v, where)
-        return tuple(self.item.dec(x, f"{where}[{i}]") for i, x in enumerate(v))
+        return tuple([self.item.dec(x, (where, i)) for i, x in enumerate(v)])
 
 
 class _Interval(_Seq):
@@ -173,15 +200,15 @@ class _Interval(_Seq):
     def __init__(self) -> None:
         super().__init__(_Float(), max_len=2, min_len=2)
 
-    def _order(self, t: tuple, where: str) -> tuple:
+    def _order(self, t: tuple, where: _Where) -> tuple:
         if t[0] > t[1]:
-            raise MessageError(f"{where}: lower bound {t[0]} above upper bound {t[1]}")
+            raise MessageError(f"{_w(where)}: lower bound {t[0]} above upper bound {t[1]}")
         return t
 
-    def py(self, v: Any, where: str) -> tuple:
+    def py(self, v: Any, where: _Where) -> tuple:
         return self._order(super().py(v, where), where)
 
-    def dec(self, v: Any, where: str) -> tuple:
+    def dec(self, v: Any, where: _Where) -> tuple:
         return self._order(super().dec(v, where), where)
 
 
@@ -191,12 +218,12 @@ class _FloatMap(_Kind):
     def __init__(self, max_len: int = 64, lo: float = -math.inf) -> None:
         self.key, self.val, self.max_len = _Str(MAX_ID_LEN, min_len=1), _Float(lo=lo), max_len
 
-    def py(self, v: Any, where: str) -> dict:
+    def py(self, v: Any, where: _Where) -> dict:
         if not isinstance(v, Mapping):
-            raise MessageError(f"{where}: expected a map, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected a map, got {type(v).__name__}")
         if len(v) > self.max_len:
-            raise MessageError(f"{where}: {len(v)} entries, at most {self.max_len}")
-        return {self.key.py(k, f"{where} key"): self.val.py(x, f"{where}[{k!r}]") for k, x in v.items()}
+            raise MessageError(f"{_w(where)}: {len(v)} entries, at most {self.max_len}")
+        return {self.key.py(k, f"{_w(where)} key"): self.val.py(x, f"{_w(where)}[{k!r}]") for k, x in v.items()}
 
     def enc(self, v: dict) -> dict:
         return dict(v)
@@ -208,15 +235,15 @@ class _Msg(_Kind):
     def __init__(self, cls: type) -> None:
         self.cls = cls
 
-    def py(self, v: Any, where: str) -> Any:
+    def py(self, v: Any, where: _Where) -> Any:
         if type(v) is not self.cls:
-            raise MessageError(f"{where}: expected {self.cls.__name__}, got {type(v).__name__}")
+            raise MessageError(f"{_w(where)}: expected {self.cls.__name__}, got {type(v).__name__}")
         return v
 
     def enc(self, v: Any) -> dict:
         return v._to_obj()
 
-    def dec(self, v: Any, where: str) -> Any:
+    def dec(self, v: Any, where: _Where) -> Any:
         return self.cls._from_obj(v, where)
 
 
@@ -233,40 +260,40 @@ class _Array(_Kind):
         self.codes, self.shape = codes, shape
         self.default = _DTYPES[codes[-1]]  # Python-side values are cast to this unless already allowed
 
-    def _check(self, a: np.ndarray, where: str) -> np.ndarray:
+    def _check(self, a: np.ndarray, where: _Where) -> np.ndarray:
         if a.ndim != len(self.shape):
-            raise MessageError(f"{where}: expected {len(self.shape)} dimensions, got shape {a.shape}")
+            raise MessageError(f"{_w(where)}: expected {len(self.shape)} dimensions, got shape {a.shape}")
         for dim, want in zip(a.shape, self.shape):
             if want is not None and dim != want:
-                raise MessageError(f"{where}: expected shape {self._pattern()}, got {a.shape}")
+                raise MessageError(f"{_w(where)}: expected shape {self._pattern()}, got {a.shape}")
         if a.shape and a.shape[0] > MAX_ARRAY_ROWS:
-            raise MessageError(f"{where}: {a.shape[0]} rows, at most {MAX_ARRAY_ROWS}")
+            raise MessageError(f"{_w(where)}: {a.shape[0]} rows, at most {MAX_ARRAY_ROWS}")
         if a.dtype.kind == "f" and a.size and not np.isfinite(a).all():
-            raise MessageError(f"{where}: contains NaN or infinity")
+            raise MessageError(f"{_w(where)}: contains NaN or infinity")
         return a
 
     def _pattern(self) -> str:
         return "(" + ", ".join("N" if d is None else str(d) for d in self.shape) + ")"
 
-    def py(self, v: Any, where: str) -> np.ndarray:
+    def py(self, v: Any, where: _Where) -> np.ndarray:
         try:
             a = np.asarray(v)
         except Exception as exc:  # ragged lists and the like
-            raise MessageError(f"{where}: not an array: {exc}") from None
+            raise MessageError(f"{_w(where)}: not an array: {exc}") from None
         target = next((dt for dt in (_DTYPES[c] for c in self.codes)
                        if dt.kind == a.dtype.kind and dt.itemsize == a.dtype.itemsize), self.default)
         kind = a.dtype.kind
         if a.size:
             if kind not in "biuf":
-                raise MessageError(f"{where}: dtype {a.dtype} cannot be used as {target}")
+                raise MessageError(f"{_w(where)}: dtype {a.dtype} cannot be used as {target}")
             if target.kind == "b" and kind != "b":
-                raise MessageError(f"{where}: expected booleans, got {a.dtype}")
+                raise MessageError(f"{_w(where)}: expected booleans, got {a.dtype}")
             if target.kind == "i":
                 if kind == "f" and not (np.isfinite(a).all() and (a == np.round(a)).all()):
-                    raise MessageError(f"{where}: expected integers, got non-integral {a.dtype} values")
+                    raise MessageError(f"{_w(where)}: expected integers, got non-integral {a.dtype} values")
                 info = np.iinfo(target)
                 if kind != "b" and (a.min() < info.min or a.max() > info.max):
-                    raise MessageError(f"{where}: values outside the {target} range")
+                    raise MessageError(f"{_w(where)}: values outside the {target} range")
         a = np.array(a, dtype=target, order="C", copy=True)
         a.setflags(write=False)
         return self._check(a, where)
@@ -275,23 +302,23 @@ class _Array(_Kind):
         a = np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<") if v.dtype.kind != "b" else v.dtype)
         return {"dtype": _DTYPE_CODE[a.dtype], "shape": list(a.shape), "bytes": a.tobytes()}
 
-    def dec(self, v: Any, where: str) -> np.ndarray:
+    def dec(self, v: Any, where: _Where) -> np.ndarray:
         if not isinstance(v, dict) or set(v) != {"dtype", "shape", "bytes"}:
-            raise MessageError(f"{where}: expected an array map with keys dtype, shape, bytes")
+            raise MessageError(f"{_w(where)}: expected an array map with keys dtype, shape, bytes")
         code, shape, buf = v["dtype"], v["shape"], v["bytes"]
         if not isinstance(code, str) or code not in self.codes:
-            raise MessageError(f"{where}: dtype {code!r} not allowed (allowed: {', '.join(self.codes)})")
+            raise MessageError(f"{_w(where)}: dtype {code!r} not allowed (allowed: {', '.join(self.codes)})")
         if (not isinstance(shape, list) or len(shape) != len(self.shape)
                 or not all(type(d) is int and 0 <= d <= MAX_MESSAGE_BYTES for d in shape)):
-            raise MessageError(f"{where}: bad shape {shape!r}, expected {self._pattern()}")
+            raise MessageError(f"{_w(where)}: bad shape {shape!r}, expected {self._pattern()}")
         if not isinstance(buf, bytes):
-            raise MessageError(f"{where}: bytes must be binary, got {type(buf).__name__}")
+            raise MessageError(f"{_w(where)}: bytes must be binary, got {type(buf).__name__}")
         dt = _DTYPES[code]
         n = math.prod(shape)
         if n * dt.itemsize != len(buf):
-            raise MessageError(f"{where}: {len(buf)} bytes do not match shape {tuple(shape)} of {code}")
+            raise MessageError(f"{_w(where)}: {len(buf)} bytes do not match shape {tuple(shape)} of {code}")
         if code == "b1" and buf.translate(None, b"\x00\x01"):
-            raise MessageError(f"{where}: boolean array holds values other than 0 and 1")
+            raise MessageError(f"{_w(where)}: boolean array holds values other than 0 and 1")
         a = np.frombuffer(buf, dtype=dt).reshape(shape)  # read-only view; '<' is native here
         return self._check(a, where)
 
@@ -363,18 +390,20 @@ class Message:
         return {name: kind.enc(getattr(self, name)) for name, kind in self._kinds.items()}
 
     @classmethod
-    def _from_obj(cls, obj: Any, where: str) -> "Message":
+    def _from_obj(cls, obj: Any, where: _Where) -> "Message":
         if not isinstance(obj, dict):
-            raise MessageError(f"{where}: expected a map, got {type(obj).__name__}")
-        missing = [n for n in cls._kinds if n not in obj]
-        if missing:
-            raise MessageError(f"{where}: missing field(s) {', '.join(missing)}")
-        if len(obj) != len(cls._kinds):
-            extra = sorted(str(k) for k in obj if k not in cls._kinds)
-            raise MessageError(f"{where}: unknown field(s) {', '.join(extra)[:200]}")
+            raise MessageError(f"{_w(where)}: expected a map, got {type(obj).__name__}")
+        kinds = cls._kinds
+        if obj.keys() != kinds.keys():
+            missing = [n for n in kinds if n not in obj]
+            if missing:
+                raise MessageError(f"{_w(where)}: missing field(s) {', '.join(missing)}")
+            extra = sorted(str(k) for k in obj if k not in kinds)
+            raise MessageError(f"{_w(where)}: unknown field(s) {', '.join(extra)[:200]}")
         self = object.__new__(cls)
-        for name, kind in cls._kinds.items():
-            object.__setattr__(self, name, kind.dec(obj[name], f"{where}.{name}"))
+        d = self.__dict__  # frozen dataclass without slots: fill its dict directly (hot path)
+        for name, kind in kinds.items():
+            d[name] = kind.dec(obj[name], (where, name))
         self._validate()
         return self
 
@@ -447,7 +476,7 @@ _FLOATS = ("f4", "f8")
 def _same_rows(where: str, **arrays: np.ndarray) -> int:
     rows = {name: a.shape[0] for name, a in arrays.items()}
     if len(set(rows.values())) > 1:
-        raise MessageError(f"{where}: row counts differ: {rows}")
+        raise MessageError(f"{_w(where)}: row counts differ: {rows}")
     return next(iter(rows.values()))
 
 

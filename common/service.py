@@ -79,8 +79,10 @@ class Service:
         self._token: Any = None
         self._tracker: zr.LivenessTracker | None = None
         self._started = False
+        self._ready = False  # setup() done: on_workers_changed may run
         self._owned: frozenset[int] = frozenset()
         self._owned_lock = threading.Lock()
+        self._last_live: frozenset[str] = frozenset()
 
     # -- hooks for subclasses ------------------------------------------------------------
     def setup(self) -> None:
@@ -90,7 +92,11 @@ class Service:
         """Release what ``setup`` acquired beyond the declared handlers (called by ``stop``)."""
 
     def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
-        """The live worker set (and so this worker's shards) changed: take over or drop work."""
+        """The live worker set (and so this worker's shards) changed: take over or drop work.
+
+        Called once right after ``setup`` with the current set, then on every change, on a
+        Zenoh callback thread (keep it short; hand heavy work to your own thread).
+        """
 
     def extra_stats(self) -> dict[str, Any]:
         """Service-specific figures merged into the stats reply."""
@@ -111,6 +117,9 @@ class Service:
             None, name="stats"))
         self.setup()
         self._token = zr.declare_alive(self.session, self.name, self.worker)
+        with self._owned_lock:
+            self._ready = True
+        self._workers_changed(self._tracker.workers(), force=True)
         log.info("service %s worker %s started", self.name, self.worker)
         return self
 
@@ -128,6 +137,7 @@ class Service:
         if not self._started:
             return
         self._started = False
+        self._ready = False
         for obj in [self._token, *reversed(self._declared)]:
             if obj is not None:
                 with contextlib.suppress(Exception):
@@ -174,13 +184,22 @@ class Service:
         self.stats.set("live_workers", len(workers | {self.worker}))
         return owned
 
-    def _workers_changed(self, workers: frozenset[str]) -> None:
+    def _workers_changed(self, workers: frozenset[str], force: bool = False) -> None:
         if not self._started:
             return
         live = workers | {self.worker}
+        before = self.owned_shards()
         owned = self._recompute_owned(live)
+        if not self._ready or (owned == before and not force and live == self._last_live):
+            self._last_live = live
+            return
+        self._last_live = live
         log.info("service %s: live workers %s; %d shards owned", self.name, sorted(live), len(owned))
-        self.on_workers_changed(live, owned)
+        try:
+            self.on_workers_changed(live, owned)
+        except Exception:  # noqa: BLE001 - a failing hook must not stop liveness tracking
+            log.exception("service %s: on_workers_changed failed", self.name)
+            self.stats.incr("on_workers_changed_errors")
 
     def live_workers(self) -> frozenset[str]:
         """The live workers of this service, this one included."""

@@ -196,7 +196,7 @@ class _Counter(Service):
         self.queryable("t/rt/svc/" + self.worker, lambda req: self.worker, name="whoami")
 
     def on_workers_changed(self, workers, owned) -> None:
-        self.changes.append((workers, owned))
+        self.changes.append((workers, owned))  # AttributeError (counted) if called before setup
 
     def extra_stats(self):
         return {"extra": 42}
@@ -211,6 +211,9 @@ def test_service_shards_stats_and_stop(cfg, sessions):
         while time.monotonic() < deadline and not (s1.live_workers() == s2.live_workers() == {"w1", "w2"}):
             time.sleep(0.05)
         assert s1.live_workers() == {"w1", "w2"}
+        assert s1.changes[0][0] >= {"w1"} and s1.changes[-1][0] == {"w1", "w2"}
+        assert s2.changes[-1][1] == s2.owned_shards()
+        assert s1.stats.get("on_workers_changed_errors") == 0 == s2.stats.get("on_workers_changed_errors")
         o1, o2 = s1.owned_shards(), s2.owned_shards()
         assert o1 and o2 and not (o1 & o2) and (o1 | o2) == set(range(32))
         assert all(s1.owns(s) == (keys.owner(s, {"w1", "w2"}) == "w1") for s in range(32))
