@@ -49,7 +49,8 @@ def algorithm1(p: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
 
     Returns (indices kept, in the order added; their mass). The prefix stops at the first index
     where the running mass is >= delta, so dropping any kept controller (the last one added is the
-    least likely) falls below delta: the set is minimal. With ``delta >= total mass`` (e.g. 1.0
+    least likely) falls below delta: the set is minimal. At least one controller is always kept
+    (as in the paper's loop, even for delta <= 0: an empty union would verify nothing). With ``delta >= total mass`` (e.g. 1.0
     and float round-off) every controller is kept, as the paper says for Delta = 1.
     """
     p = np.asarray(p, dtype=np.float64)

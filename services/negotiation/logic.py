@@ -251,7 +251,7 @@ class NegotiationModel:
                 plan_path, ro_plan = plan_rollout(plan.times_s, plan.path_xy, plan.speed_mps,
                                                   self.n_steps, self.dt_s, self.v_max,
                                                   heading_rad=plan.heading_rad)
-            except (PathError, BoundError, ValueError, TypeError, IndexError) as exc:
+            except (PathError, BoundError, ValueError, TypeError, IndexError, AttributeError) as exc:
                 results[idx] = exc
                 continue
             ok.append((idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan))

@@ -20,10 +20,12 @@ The quantal response is P(pi) ∝ exp(beta Q): only beta * w is identifiable fro
 stores ``w`` normalised to unit Euclidean norm (in the units above) and ``beta = |beta w|``.
 
 Defaults (``RewardWeights.defaults``, used when ``negotiation.weights = "defaults"`` or no card is
-shipped): progress +1, accel -0.5, jerk -0.02, proximity -10, collision -30 for both cars, with
-``negotiation.beta`` as beta. Why these: a 3 m/s^2 brake held for 2 s costs 3 (progress) + 4.5
-(accel) = 7.5, less than driving on into a car that stays within 5 m for half the horizon
-(proximity ~0.4 -> 4, plus collision 30): a follower yields, yet nobody brakes for no reason.
+shipped): progress +2, accel -2, jerk -0.1, proximity -40, collision -100 for both cars, R = 6 m,
+r_c = 3 m, with ``negotiation.beta`` as beta. Why these: alone on the road the best constant
+acceleration is +0.5 m/s^2 (progress ~ a T/2 against a^2), a 3 m/s^2 brake held for 2 s costs
+about 3 * 2 + 9 * 2 = 24, less than a car merging 2-4 m ahead costs a driver who keeps going
+(proximity ~0.7 -> 28, plus collision 100): a follower yields, yet nobody brakes for no reason.
+R = 6 m is about 0.5 s of headway at urban speeds.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ OWN_FEATURES = 3  # the first three depend on one car's rollout only
 CARD_FORMAT = "nabrt-negotiation-weights/1"
 SHIPPED_WEIGHTS = Path(__file__).with_name("weights") / "taf_bw_maxent.json"
 
-_DEFAULT_W = (1.0, -0.5, -0.02, -10.0, -30.0)
+_DEFAULT_W = (2.0, -2.0, -0.1, -40.0, -100.0)
+_DEFAULT_PROX_M = 6.0
+_DEFAULT_COLLISION_M = 3.0
 
 
 class WeightsError(ValueError):
@@ -60,8 +64,8 @@ class RewardWeights:
     human: np.ndarray
     robot: np.ndarray
     beta: float
-    prox_radius_m: float = 10.0
-    collision_radius_m: float = 3.0
+    prox_radius_m: float = _DEFAULT_PROX_M
+    collision_radius_m: float = _DEFAULT_COLLISION_M
     source: str = "defaults"
     card: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -108,8 +112,8 @@ class RewardWeights:
             robot = [float(d["robot"][f]) for f in FEATURES]
             params = d.get("feature_params", {})
             return cls(np.array(human), np.array(robot), float(d["beta"]),
-                       float(params.get("prox_radius_m", 10.0)),
-                       float(params.get("collision_radius_m", 3.0)), source=source, card=dict(d))
+                       float(params.get("prox_radius_m", _DEFAULT_PROX_M)),
+                       float(params.get("collision_radius_m", _DEFAULT_COLLISION_M)), source=source, card=dict(d))
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, WeightsError):
                 raise

@@ -1,0 +1,147 @@
+"""Controller sets, rollouts along paths and the interaction kernel (services/negotiation)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from common.config import load_config
+from services.negotiation.controllers import (BoundError, N_CANONICAL, clip_bound, controller_set,
+                                              figure1_data, unit_coefficients)
+from services.negotiation.game import (PathError, Polyline, pair_interaction, plan_rollout, rollout,
+                                       speed_profiles)
+from services.negotiation.rewards import RewardWeights, WeightsError, own_features
+
+
+def test_unit_set_deterministic_and_in_range() -> None:
+    a = unit_coefficients(200, 2.0, 0)
+    b = unit_coefficients(200, 2.0, 0)
+    c = unit_coefficients(200, 2.0, 1)
+    assert a.shape == (200, 3)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    cs = controller_set((0.0, 1.0), 200, 2.0, 0.1, 0)
+    dense = cs.accel_at(np.linspace(0.0, 2.0, 2001))
+    assert dense.min() >= -1e-9 and dense.max() <= 1.0 + 1e-9
+
+
+@given(lo=st.floats(-6.0, 2.0), width=st.floats(0.0, 6.0))
+@settings(max_examples=40, deadline=None)
+def test_controllers_stay_in_bound_and_include_extremes(lo: float, width: float) -> None:
+    hi = lo + width
+    cs = controller_set((lo, hi), 50, 2.0, 0.1, 3)
+    dense = cs.accel_at(np.linspace(0.0, 2.0, 401))
+    assert dense.min() >= lo - 1e-9 and dense.max() <= hi + 1e-9
+    # canonical 0 and 1 are the bound's constant extremes
+    np.testing.assert_allclose(cs.profiles()[0], lo, atol=1e-12)
+    np.testing.assert_allclose(cs.profiles()[1], hi, atol=1e-12)
+    iv = cs.intervals()
+    np.testing.assert_allclose(iv[:, 0], dense.min(axis=1), atol=1e-3 * max(width, 1e-3) + 1e-9)
+    np.testing.assert_allclose(iv[:, 1], dense.max(axis=1), atol=1e-3 * max(width, 1e-3) + 1e-9)
+    assert np.all(iv[:, 0] <= dense.min(axis=1) + 1e-12) and np.all(iv[:, 1] >= dense.max(axis=1) - 1e-12)
+
+
+def test_clip_bound_and_errors() -> None:
+    assert clip_bound((-8.0, 1.0), (-5.0, 3.0)) == (-5.0, 1.0)
+    for bad in [(1.0, 0.0), (math.nan, 1.0), (4.0, 6.0), "x", (1.0,)]:
+        with pytest.raises(BoundError):
+            clip_bound(bad, (-5.0, 3.0))
+
+
+def test_figure1_data() -> None:
+    cfg = load_config()
+    d = figure1_data(cfg)
+    a = np.asarray(d["accel_mps2"])
+    assert a.shape == (200, 41) and d["bound_mps2"] == [-5.0, 3.0]
+    assert a.min() >= -5.0 - 1e-6 and a.max() <= 3.0 + 1e-6
+    assert len(set(map(tuple, np.round(a, 3)))) > 190  # distinct profiles
+    assert N_CANONICAL < 200
+
+
+def test_speed_profiles_match_naive_clip() -> None:
+    rng = np.random.default_rng(0)
+    acc = rng.uniform(-6, 4, size=(300, 21))
+    v0 = rng.uniform(0, 18, size=300)
+    v, s, a = speed_profiles(v0, acc, 0.1, 18.0)
+    ref = np.empty_like(v)
+    ref[:, 0] = v0
+    for n in range(20):
+        ref[:, n + 1] = np.clip(ref[:, n] + acc[:, n] * 0.1, 0.0, 18.0)
+    np.testing.assert_allclose(v, ref, atol=1e-12)
+    np.testing.assert_allclose(s[:, 1:], np.cumsum(0.5 * (ref[:, 1:] + ref[:, :-1]) * 0.1, axis=1))
+    np.testing.assert_allclose(a, np.diff(ref, axis=1) / 0.1)
+
+
+def test_polyline_arc_length_and_extension() -> None:
+    # an L-shaped path: 10 m east then 10 m north, with a repeated vertex
+    p = Polyline.from_xy(np.array([[0, 0], [10, 0], [10, 0], [10, 10]], float))
+    assert p.length_m == pytest.approx(20.0)
+    np.testing.assert_allclose(p.positions(np.array([5.0, 15.0, 25.0, -2.0])),
+                               [[5, 0], [10, 5], [10, 15], [-2, 0]])
+    assert p.project_s(np.array([10.5, 4.0])) == pytest.approx(14.0)
+    with pytest.raises(PathError):
+        Polyline.from_xy(np.array([[1.0, 1.0], [1.0, 1.0]]))
+    q = Polyline.from_xy(np.array([[1.0, 1.0], [1.0, 1.0]]), heading_rad=math.pi / 2)
+    np.testing.assert_allclose(q.positions(np.array([2.0])), [[1.0, 3.0]])
+    with pytest.raises(PathError):
+        Polyline.from_xy(np.array([[0.0, 0.0], [math.nan, 1.0]]))
+
+
+def test_rollout_moves_along_path() -> None:
+    p = Polyline.from_xy(np.array([[0, 0], [100, 0]], float))
+    ro = rollout(p, 0.0, 10.0, np.array([[0.0] * 21, [-5.0] * 21]), 0.1, 18.0)
+    np.testing.assert_allclose(ro.xy[0, -1], [20.0, 0.0])
+    assert ro.v[1, -1] == 0.0 and ro.xy[1, -1, 0] == pytest.approx(10.0, abs=0.05)  # stops after 2 s
+
+
+def test_plan_rollout_times_and_extension() -> None:
+    t = np.linspace(0.0, 1.0, 11)  # a plan shorter than T continues at its end speed
+    xy = np.stack([5.0 * t, np.zeros_like(t)], axis=1)
+    poly, ro = plan_rollout(t, xy, np.full(11, 5.0), 20, 0.1, 18.0)
+    np.testing.assert_allclose(ro.xy[0, :, 0], 5.0 * np.arange(21) * 0.1, atol=1e-9)
+    for bad in [(t, xy[:5], np.full(11, 5.0)), (t[::-1], xy, np.full(11, 5.0)),
+                (t, xy, np.full(11, math.nan)), (t[:1], xy[:1], np.ones(1))]:
+        with pytest.raises(PathError):
+            plan_rollout(*bad, 20, 0.1, 18.0)
+    # a standing plan: never moves, its direction comes from the heading
+    _, ro2 = plan_rollout(t, np.zeros((11, 2)), np.zeros(11), 20, 0.1, 18.0, heading_rad=1.0)
+    np.testing.assert_allclose(ro2.xy[0], 0.0)
+
+
+def test_pair_interaction_matches_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    base = np.array([3000.0, -2000.0])  # map-frame offsets: float32 must still be exact enough
+    xh = base + np.cumsum(rng.normal(0, 1.0, size=(40, 21, 2)), axis=1)
+    xr = base + np.array([7.0, 0.0]) + np.cumsum(rng.normal(0, 1.0, size=(30, 21, 2)), axis=1)
+    xh[:, 0] = xh[0, 0]
+    xr[:, 0] = xr[0, 0]
+    prox, coll = pair_interaction(xh, xr, 6.0, 3.0)
+    d2 = ((xh[:, None, :, :] - xr[None, :, :, :]) ** 2).sum(-1)  # (K, M, N+1)
+    ref_prox = np.maximum(0.0, 1.0 - d2 / 36.0).mean(-1)
+    ref_coll = (d2.min(-1) <= 9.0).astype(float)
+    np.testing.assert_allclose(prox, ref_prox, atol=1e-4)
+    near = np.abs(np.sqrt(d2.min(-1)) - 3.0) < 1e-3  # float32 may flip exact ties only
+    assert np.array_equal(coll[~near], ref_coll[~near])
+    assert 0 < ref_coll.mean() < 1
+
+
+def test_own_features_and_weights_card(tmp_path) -> None:
+    p = Polyline.from_xy(np.array([[0, 0], [100, 0]], float))
+    ro = rollout(p, 0.0, 10.0, np.array([[1.0] * 21]), 0.1, 18.0)
+    f = own_features(ro, 2.0, 0.1)
+    assert f[0, 0] == pytest.approx(11.0, abs=1e-9) and f[0, 1] == pytest.approx(1.0)
+    assert f[0, 2] == pytest.approx(0.0, abs=1e-12)
+    w = RewardWeights.defaults(2.0)
+    back = RewardWeights.from_dict(w.to_dict())
+    np.testing.assert_array_equal(back.human, w.human)
+    assert back.beta == 2.0
+    for bad in [{}, {**w.to_dict(), "features": ["x"]}, {**w.to_dict(), "beta": "nan?"},
+                {**w.to_dict(), "human": {}}, {**w.to_dict(), "beta": -1.0}]:
+        with pytest.raises(WeightsError):
+            RewardWeights.from_dict(bad)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(WeightsError):
+        RewardWeights.load(tmp_path / "bad.json")
