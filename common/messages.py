@@ -337,10 +337,15 @@ _PACK_LIMITS = dict(
 
 
 def _unpack(data: Any) -> Any:
-    if hasattr(data, "to_bytes") and not isinstance(data, (bytes, bytearray, memoryview)):
-        data = data.to_bytes()  # zenoh.ZBytes
+    if type(data).__name__ == "ZBytes":  # zenoh payload, without importing zenoh here
+        try:
+            data = data.to_bytes()
+        except Exception as exc:
+            raise MessageError(f"cannot read the payload: {exc}") from None
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MessageError(f"expected bytes, got {type(data).__name__}")
+    if isinstance(data, memoryview):
+        data = data.tobytes()
     if len(data) > MAX_MESSAGE_BYTES:
         raise MessageError(f"message of {len(data)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
     if len(data) == 0:

@@ -58,7 +58,7 @@ from common.messages import ErrorCode, ErrorReply, Message, MessageError
 __all__ = [
     "QoS", "QOS_STREAM", "QOS_OUTPUT", "QOS_VERDICT", "QOS_CONTROL", "QOS_QUERY",
     "zenoh_config", "open_session", "RouterUnreachable", "wait_for_router", "run_router", "EmbeddedRouter",
-    "free_endpoint", "Stats", "Request", "ServiceError", "declare_safe_queryable",
+    "free_endpoint", "mp_context", "Stats", "Request", "ServiceError", "declare_safe_queryable",
     "declare_safe_subscriber", "QueryError", "NoWorker", "QueryTimeout", "RemoteError",
     "get_one", "get_all", "put", "declare_alive", "LivenessTracker",
 ]
@@ -111,7 +111,8 @@ def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
 
     client/peer: connect to ``cfg.zenoh.connect`` (waiting forever, retrying every
     ``retry_period_ms``), listen nowhere. router: listen on ``cfg.zenoh.listen`` and connect
-    to the other routers in ``cfg.zenoh.connect`` (its own listen endpoints are skipped).
+    to the other routers in ``cfg.zenoh.connect`` (its own listen endpoints are skipped), in
+    the background when they are not up yet.
     ``wait_s``: how long opening waits for the first connection (None: forever).
     """
     zc = cfg.zenoh
@@ -127,7 +128,12 @@ def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
     _ins(conf, "connect/endpoints", connect_eps)
     _ins(conf, "listen/endpoints", listen_eps)
     # wait for the other side forever and retry often: start order does not matter, restarts heal
-    _ins(conf, "connect/timeout_ms", -1 if wait_s is None else max(1, int(wait_s * 1000)))
+    if mode == "router":
+        # a router must not wait for the other routers: it tries for a moment, then serves its
+        # own clients and keeps connecting in the background (measured: timeout 0 never retries)
+        _ins(conf, "connect/timeout_ms", 500 if wait_s is None else max(1, int(wait_s * 1000)))
+    else:
+        _ins(conf, "connect/timeout_ms", -1 if wait_s is None else max(1, int(wait_s * 1000)))
     _ins(conf, "connect/exit_on_failure", False)
     retry = {"period_init_ms": zc.retry_period_ms, "period_max_ms": max(zc.retry_period_ms, 2 * zc.retry_period_ms),
              "period_increase_factor": 1.5}
@@ -176,6 +182,14 @@ def wait_for_router(session: zenoh.Session, timeout_s: float) -> bool:
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.02)
+
+
+def mp_context() -> Any:
+    """The multiprocessing context for processes that open sessions: ``spawn`` (a child forked
+    from a process with an open session took 3 s to open its own; NOTES.md)."""
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:

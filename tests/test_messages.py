@@ -169,8 +169,13 @@ def test_wire_refusals_name_the_problem():
             m.decode(data)
     with pytest.raises(m.MessageError, match="expected a Frame"):
         m.Frame.from_wire(ex["Verdict"].to_wire())
-    with pytest.raises(m.MessageError, match="expected bytes"):
-        m.decode("not bytes")  # type: ignore[arg-type]
+    for not_bytes in ("not bytes", 300, 5, None, [1], 1.5):
+        with pytest.raises(m.MessageError, match="expected bytes"):
+            m.decode(not_bytes)  # type: ignore[arg-type]
+    assert m.decode(memoryview(ex["Frame"].to_wire())) == ex["Frame"]
+    for deep in (b"\x91" * 100_000, b"\x81\xa1a" * 50_000, b"\xdd\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff"):
+        with pytest.raises(m.MessageError):
+            m.decode(deep)
 
 
 def test_size_limit(monkeypatch):

@@ -274,3 +274,26 @@ def test_lookup_message_through_zenoh(sessions):
         np.testing.assert_array_equal(rep.gradients, req.states)
     finally:
         q.undeclare()
+
+
+def test_routers_join_whatever_their_start_order(cfg):
+    """Multi-host shape: router 1 connects to router 2, which starts later; clients on each meet."""
+    e1, e2 = zr.free_endpoint(), zr.free_endpoint()
+    t0 = time.monotonic()
+    with zr.EmbeddedRouter(cfg, listen=[e1], connect=[e2]):
+        assert time.monotonic() - t0 < 3  # does not block on the missing router
+        time.sleep(0.5)
+        with zr.EmbeddedRouter(cfg, listen=[e2]), zr.open_session(cfg, connect=[e1]) as a, \
+                zr.open_session(cfg, connect=[e2]) as b:
+            q = zr.declare_safe_queryable(a, "t/rt/multi", lambda req: b"across")
+            try:
+                deadline = time.monotonic() + 10
+                answer = None
+                while answer is None and time.monotonic() < deadline:
+                    try:
+                        answer = zr.get_one(b, "t/rt/multi", None, 1.0)
+                    except zr.NoWorker:
+                        time.sleep(0.1)
+                assert answer == b"across"
+            finally:
+                q.undeclare()
