@@ -104,11 +104,17 @@ class Service:
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> "Service":
-        """Open the session (waits for the router), declare stats and liveliness, run ``setup``."""
+        """Open the session (waits for the router), declare stats and liveliness, run ``setup``.
+
+        Returns without starting if a stop is requested while it waits for the router.
+        """
         if self._started:
             return self
         if self.session is None:
-            self.session = zenoh.open(zr.zenoh_config(self.cfg))
+            session = zr.open_interruptible(self.cfg, self._stop)
+            if session is None:  # SIGINT/SIGTERM while waiting for the router
+                return self
+            self.session = session
         self._started = True
         self._recompute_owned(frozenset({self.worker}))
         self._tracker = zr.LivenessTracker(self.session, self.name, on_change=self._workers_changed)
@@ -158,7 +164,11 @@ class Service:
         log.info("service %s worker %s stopped", self.name, self.worker)
 
     def run_forever(self) -> int:
-        """Start, serve until SIGINT/SIGTERM or :meth:`request_stop`, stop; returns 0."""
+        """Start, serve until SIGINT/SIGTERM or :meth:`request_stop`, stop; returns 0.
+
+        The signal handlers are installed first, so a service still waiting for its router
+        also stops cleanly.
+        """
         previous = zr._install_stop_signals(self._stop)
         try:
             self.start()

@@ -57,7 +57,7 @@ from common.messages import ErrorCode, ErrorReply, Message, MessageError
 
 __all__ = [
     "QoS", "QOS_STREAM", "QOS_OUTPUT", "QOS_VERDICT", "QOS_CONTROL", "QOS_QUERY",
-    "zenoh_config", "open_session", "RouterUnreachable", "wait_for_router", "run_router", "EmbeddedRouter",
+    "zenoh_config", "open_session", "open_interruptible", "RouterUnreachable", "wait_for_router", "run_router", "EmbeddedRouter",
     "free_endpoint", "mp_context", "Stats", "Request", "ServiceError", "declare_safe_queryable",
     "declare_safe_subscriber", "QueryError", "NoWorker", "QueryTimeout", "RemoteError",
     "get_one", "get_all", "put", "declare_alive", "LivenessTracker",
@@ -166,6 +166,42 @@ def open_session(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
     finally:
         with contextlib.suppress(Exception):
             session.close()
+
+
+def open_interruptible(cfg: Config, stop: threading.Event, mode: str | None = None) -> zenoh.Session | None:
+    """Open a session (waiting for the router) unless ``stop`` is set first; then None.
+
+    ``zenoh.open`` cannot be interrupted by signals while it waits for a router, so it runs on
+    a helper thread; a session that opens after ``stop`` was set is closed at once.
+    """
+    conf = zenoh_config(cfg, mode)
+    box: dict[str, Any] = {}
+    done = threading.Event()
+
+    def opener() -> None:
+        try:
+            box["session"] = zenoh.open(conf)
+        except Exception as exc:  # noqa: BLE001
+            box["error"] = exc
+        done.set()
+        if stop.is_set() and "session" in box:
+            with contextlib.suppress(Exception):
+                box["session"].close()
+
+    threading.Thread(target=opener, name="zenoh-open", daemon=True).start()
+    while not done.wait(0.1):
+        if stop.is_set():
+            return None
+    if "error" in box:
+        err = box["error"]
+        if isinstance(err, zenoh.ZError):
+            raise RouterUnreachable(f"cannot open a zenoh session: {err}") from None
+        raise err
+    if stop.is_set():
+        with contextlib.suppress(Exception):
+            box["session"].close()
+        return None
+    return box["session"]
 
 
 class RouterUnreachable(ConnectionError):

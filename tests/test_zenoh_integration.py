@@ -128,6 +128,18 @@ def test_clients_started_before_the_router_connect_when_it_comes():
             p.stop()
 
 
+def test_service_waiting_for_its_router_stops_on_sigterm():
+    worker = Proc(script("worker", free_endpoint(), "C"))
+    try:
+        time.sleep(1.5)
+        assert worker.popen.poll() is None and "READY" not in worker.history
+        worker.signal(signal.SIGTERM)
+        assert worker.wait(5) == 0
+        assert "STOPPED" in worker.history
+    finally:
+        worker.stop()
+
+
 def test_router_refuses_a_taken_port():
     endpoint = free_endpoint()
     first = start_router(endpoint)

@@ -141,6 +141,7 @@ def _worker(endpoint: str, name: str) -> int:
         def setup(self) -> None:
             self.subscribe(STREAM_KEY, self.on_stream, name="stream")
             self.queryable(ECHO_KEY, self.on_echo, name="echo")
+            print("READY", flush=True)
 
         def on_stream(self, key: str, payload: bytes) -> None:
             self.stats.incr("received")
@@ -153,8 +154,6 @@ def _worker(endpoint: str, name: str) -> int:
             return f"{self.worker}:{text[::-1]}".encode()
 
     worker = Worker(_cfg(endpoint), SERVICE, name)
-    worker.start()
-    print("READY", flush=True)
     code = worker.run_forever()
     print("STOPPED", flush=True)
     return code
