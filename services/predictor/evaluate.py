@@ -20,7 +20,7 @@ import numpy as np
 
 from services.predictor.dataset import Windows
 from services.predictor.features import Inputs, encode_histories, wrap_angle
-from services.predictor.margins import coverage, full_bound, widen
+from services.predictor.margins import coverage, full_bound
 
 __all__ = ["displacement_metrics", "baseline_cv", "baseline_ctrv", "evaluate_windows", "encode_windows",
            "EVAL_HORIZONS_S"]
@@ -112,7 +112,7 @@ def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] |
     future, _, _ = predictor.most_likely_xy(inputs)
     _, accel_pred, omega_pred = predictor.kinematics(inputs, future)
     lim = predictor.cfg.limits
-    d_a, _ = widen(accel_pred, predictor.margins, lim.a_h_mps2, lim.omega_h_max_radps)
+    d_a, _, _ = predictor.bounds(accel_pred, inputs.map_flag > 0)
     degraded = np.array([bool(r) for r in inputs.reasons])
     full_a, _ = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
     d_a_reported = d_a.copy()

@@ -211,10 +211,7 @@ def _fill_history(h: History) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     if not valid[-1]:
         reasons.append("current state missing or non-finite (last valid sample used)")
     elif n_valid < n:
-        bad_values = any(np.isnan(a).any() and not np.isnan(a).all() for a in (h.x, h.y, h.psi, h.v))
-        missing = n - n_valid
-        reasons.append(f"short history: {n_valid} of {n} samples"
-                       + (" (non-finite values)" if bad_values else f" ({missing} missing)"))
+        reasons.append(f"short history: {n_valid} of {n} samples valid (missing or non-finite)")
     idx = np.arange(n)
     vi = idx[valid]
     v_clip = np.clip(v, 0.0, None)

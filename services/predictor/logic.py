@@ -111,10 +111,12 @@ class Predictor:
     """A loaded model with its margins, ready for batched prediction (thread-compatible, no state
     between calls)."""
 
-    def __init__(self, net: Any, card: dict, margins: Margins, cfg: Config) -> None:
+    def __init__(self, net: Any, card: dict, margins: Margins, cfg: Config,
+                 margins_map: Margins | None = None) -> None:
         self.net = net
         self.card = card
-        self.margins = margins
+        self.margins = margins                      # for predictions without map features
+        self.margins_map = margins_map or margins   # for predictions with map features
         self.cfg = cfg
         self.model_version = str(card.get("model_version", "unknown"))
         self.margin_version = margins.version
@@ -128,8 +130,9 @@ class Predictor:
     def load(cls, weights: str | Path | None = None, cfg: Config | None = None) -> "Predictor":
         """Weights from ``weights``, else ``cfg.predictor.weights``, else the shipped model.
 
-        The margins are re-derived from the card's stored validation errors at
-        ``cfg.predictor.margin_percentile`` (so a different percentile needs no retraining).
+        The margins are re-derived from the validation errors stored in the file at
+        ``cfg.predictor.margin_percentile`` (so a different percentile needs no retraining), one set
+        for predictions without map features and one for predictions with them.
         Raises :class:`WeightsError` when the file is missing, malformed, or its history, horizon
         or time step differ from the configuration.
         """
@@ -170,7 +173,25 @@ class Predictor:
             margins = margins_from_errors(errs["margin_errors.a"].numpy(), errs["margin_errors.omega"].numpy(), p)
         else:
             margins = Margins.from_dict(card["margins"])
-        return cls(net, card, margins, cfg)
+        margins_map = None
+        if "margin_errors.map_a" in errs and "margin_errors.map_omega" in errs:
+            margins_map = margins_from_errors(errs["margin_errors.map_a"].numpy(),
+                                              errs["margin_errors.map_omega"].numpy(), p)
+        return cls(net, card, margins, cfg, margins_map)
+
+    def bounds(self, accel_mps2: np.ndarray, used_map: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Widened (N, 2) D_a and D_omega of (N, T+1) predicted accelerations, each row with the
+        margins of its kind (with or without map features), and the margin version per row."""
+        lim = self.cfg.limits
+        d_a, d_om = widen(accel_mps2, self.margins, lim.a_h_mps2, lim.omega_h_max_radps)
+        versions = [self.margins.version] * len(d_a)
+        m = np.asarray(used_map, bool)
+        if m.any() and self.margins_map is not self.margins:
+            a2, o2 = widen(accel_mps2[m], self.margins_map, lim.a_h_mps2, lim.omega_h_max_radps)
+            d_a[m], d_om[m] = a2, o2
+            for i in np.nonzero(m)[0]:
+                versions[i] = self.margins_map.version
+        return d_a, d_om, versions
 
     # ------------------------------------------------------------------ prediction
     def run_model(self, inputs: Inputs) -> tuple[np.ndarray, np.ndarray]:
@@ -223,7 +244,7 @@ class Predictor:
         future, modes, probs = self.most_likely_xy(inputs)
         speed, accel, _ = self.kinematics(inputs, future)
         lim = self.cfg.limits
-        d_a, d_om = widen(accel, self.margins, lim.a_h_mps2, lim.omega_h_max_radps)
+        d_a, d_om, versions = self.bounds(accel, inputs.map_flag > 0)
         full_a, full_om = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
         times = np.arange(self.horizon_steps + 1) * self.dt_s
         outs: list[PredictionOut] = []
@@ -245,7 +266,7 @@ class Predictor:
             outs.append(PredictionOut(
                 track_id=int(h.track_id), t_now_ms=int(h.t_now_ms), times_s=times.copy(),
                 path_xy=path, speed_mps=sp, a_bound_mps2=a_b, omega_bound_radps=om_b,
-                model_version=self.model_version, margin_version=self.margin_version,
+                model_version=self.model_version, margin_version=versions[i],
                 used_map=bool(inputs.map_flag[i] > 0), degraded=reason,
                 mode_probs=probs[i].copy(), modes_xy=modes[i], heading_rad=float(inputs.anchor[i, 2])))
         return outs
@@ -354,10 +375,10 @@ class TrackBuffer:
 
 
 def to_message(out: PredictionOut, run: str, log_name: str, seq: int, timestamp_ms: int) -> Any:
-    """The wire ``Prediction`` of one :class:`PredictionOut` (path made Frenet-valid)."""
+    """The wire ``Prediction`` of one :class:`PredictionOut` (its path is already Frenet-valid)."""
     from common.messages import Prediction
 
-    path = monotone_path(out.path_xy, out.heading_rad)
+    path = np.asarray(out.path_xy, np.float64)
     return Prediction(run=run, log=log_name, track_id=int(out.track_id), seq=int(seq),
                       timestamp_ms=int(timestamp_ms), times_s=np.asarray(out.times_s, np.float64),
                       path_xy=path, speed_mps=np.asarray(out.speed_mps, np.float64),

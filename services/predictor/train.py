@@ -151,6 +151,13 @@ def _fit(net: Any, inputs: Inputs, targets: np.ndarray, settings: TrainSettings,
     return losses
 
 
+def _without_map(inp: Inputs) -> Inputs:
+    """The same windows encoded as if no map were given (off-map reasons come from the map: dropped)."""
+    reasons = ["; ".join(x.strip() for x in r.split(";") if x.strip() and "off map" not in x) for r in inp.reasons]
+    return Inputs(inp.hist, np.zeros_like(inp.lanes), np.zeros_like(inp.lane_valid), np.zeros_like(inp.map_flag),
+                  inp.anchor, inp.v0, inp.hist_xy_map, reasons)
+
+
 def _jsonable(report: dict[str, Any]) -> dict[str, Any]:
     d = dict(report)
     det = dict(d.pop("detail", {}))
@@ -220,22 +227,25 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     pred = Predictor(net, {"model_version": model_version}, zero, cfg)
     val_w = windows.subset(is_val)
     val_in = sub(inputs_all, is_val)
-    val0 = evaluate_windows(pred, val_w, inputs=val_in)
-    e_a, e_om = val0["detail"]["_e_a"], val0["detail"]["_e_omega"]
+    # errors without map features (what a map-less service sees) and with them (where a map is used)
+    val_plain = _without_map(val_in)
+    det = evaluate_windows(pred, val_w, inputs=val_plain)["detail"]
+    e_a, e_om = det["_e_a"], det["_e_omega"]
     margins = margins_from_errors(e_a, e_om, p.margin_percentile)
-    pred = Predictor(net, {"model_version": model_version}, margins, cfg)
+    margins_map = None
+    e_a_map = e_om_map = None
+    if maps:
+        used = val_in.map_flag > 0
+        det_m = evaluate_windows(pred, val_w.subset(used), inputs=sub(val_in, used))["detail"]
+        e_a_map, e_om_map = det_m["_e_a"], det_m["_e_omega"]
+        margins_map = margins_from_errors(e_a_map, e_om_map, p.margin_percentile)
+    pred = Predictor(net, {"model_version": model_version}, margins, cfg, margins_map)
     reports: dict[str, Any] = {}
     for name, mask in (("train", is_train), ("val", is_val)):
         w = windows.subset(mask)
         reports[name] = _jsonable(evaluate_windows(pred, w, inputs=sub(inputs_all, mask)))
         if maps:
-            no_map = sub(inputs_all, mask)
-            no_map = Inputs(no_map.hist, np.zeros_like(no_map.lanes), np.zeros_like(no_map.lane_valid),
-                            np.zeros_like(no_map.map_flag), no_map.anchor, no_map.v0, no_map.hist_xy_map,
-                            [r for r in no_map.reasons])
-            # the off-map reasons came from the map; without it they do not apply
-            no_map.reasons = [";".join(x for x in r.split(";") if "off map" not in x).strip("; ") for r in no_map.reasons]
-            reports[name + "_no_map"] = _jsonable(evaluate_windows(pred, w, inputs=no_map))
+            reports[name + "_no_map"] = _jsonable(evaluate_windows(pred, w, inputs=_without_map(sub(inputs_all, mask))))
     pct = [50.0, 80.0, 90.0, 95.0, 99.0]
     card = {
         "model_version": model_version,
@@ -255,6 +265,10 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
         "margins": margins.to_dict(),
         "margin_version": margins.version,
         "margins_by_percentile": {f"{q:g}": margins_from_errors(e_a, e_om, q).to_dict() for q in pct},
+        "margins_map": margins_map.to_dict() if margins_map else None,
+        "margin_version_map": margins_map.version if margins_map else None,
+        "margins_map_by_percentile": {f"{q:g}": margins_from_errors(e_a_map, e_om_map, q).to_dict() for q in pct}
+        if margins_map else None,
         "cpu_time_s": round(time.process_time() - t_start, 1),
         "wall_time_s": round(time.time() - wall_start, 1),
         "torch": torch.__version__,
@@ -264,6 +278,9 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     tensors = dict(state)
     tensors["margin_errors.a"] = torch.from_numpy(np.asarray(e_a, np.float32))
     tensors["margin_errors.omega"] = torch.from_numpy(np.asarray(e_om, np.float32))
+    if margins_map is not None:
+        tensors["margin_errors.map_a"] = torch.from_numpy(np.asarray(e_a_map, np.float32))
+        tensors["margin_errors.map_omega"] = torch.from_numpy(np.asarray(e_om_map, np.float32))
     tmp = out_path.with_name(out_path.name + f".tmp{os.getpid()}")
     save_file(tensors, str(tmp), metadata={"card": json.dumps(card, sort_keys=True)})
     os.chmod(tmp, 0o644)

@@ -1,0 +1,199 @@
+"""``nabrt serve predictor``: frames in, ``Prediction`` messages out, per owned track shard.
+
+Subscribes to every run's control markers and frames (``nabrt/*/control``, ``nabrt/*/frames/*``).
+Every worker buffers every agent's recent samples (so a track's history is there the moment its
+shard moves to this worker); for each frame it predicts, in one batch, the tracks whose virtual shard
+(crc32 of ``keys.track_key(log, track)``) it owns among the run's pairs' "other" cars (or every
+vehicle of the frame while the run's pair list is not known), and publishes each on
+``nabrt/<run>/pred/<shard>/<log>/<track>`` (DESIGN.md §3).
+
+The same functions as the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
+(``TrackBuffer.history`` → ``Predictor.predict`` → ``to_message``), so a log gives the same
+predictions through either.
+
+Takeover: the last frames of each log are kept for ``timeouts.prediction_ms``; when this worker gains
+shards, the tracks of those shards are predicted for the kept frames at once, so an arbiter still
+waiting for them gets them. Bad input (undecodable payloads, time going backwards, non-finite values)
+is counted in ``@nabrt/svc/predictor/<worker>/stats`` and never affects other tracks; a bad history
+gives a degraded prediction with the full bound.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from typing import Any, Callable
+
+from services.predictor.logic import Predictor, TrackBuffer, to_message
+
+__all__ = ["PredictorCore", "create_service", "serve"]
+
+_log = logging.getLogger("nabrt.predictor")
+
+
+class PredictorCore:
+    """The service's logic without Zenoh: feed it messages, it calls ``publish(key, Prediction)``."""
+
+    def __init__(self, cfg: Any, predictor: Predictor, owns: Callable[[int], bool],
+                 publish: Callable[[str, Any], None], stats: Any = None, lane_maps: Any = None) -> None:
+        from common.logs import VEHICLE_TYPES
+
+        self.cfg = cfg
+        self.predictor = predictor
+        self.owns = owns
+        self.publish = publish
+        self.stats = stats
+        self.lane_maps = lane_maps
+        self.vehicle_types = VEHICLE_TYPES
+        self.history_s = (predictor.history_steps - 1) * predictor.dt_s
+        self.buffer = TrackBuffer(keep_s=self.history_s + 2.0)
+        self.others: dict[tuple[str, str], frozenset[int]] = {}
+        self.recent: "OrderedDict[tuple[str, str], deque[tuple[float, Any]]]" = OrderedDict()
+        self.keep_recent_s = max(0.5, cfg.timeouts.prediction_ms / 1000.0)
+        self.lock = threading.Lock()
+        self.published: "OrderedDict[tuple[str, str, int, int], None]" = OrderedDict()
+
+    def _incr(self, name: str, n: float = 1) -> None:
+        if self.stats is not None:
+            self.stats.incr(name, n)
+
+    def _map_for(self, log_name: str) -> Any:
+        m = self.lane_maps
+        if m is None or isinstance(m, dict):
+            return None if m is None else m.get(log_name)
+        return m
+
+    @staticmethod
+    def _bkey(run: str, log_name: str) -> str:
+        return f"{run}\x00{log_name}"
+
+    def on_control(self, msg: Any) -> None:
+        with self.lock:
+            if msg.kind == "start" or msg.pairs:
+                self.others[(msg.run, msg.log)] = frozenset(int(o) for _, o in msg.pairs)
+            if msg.kind == "end":
+                self.others.pop((msg.run, msg.log), None)
+                self.buffer.drop_log(self._bkey(msg.run, msg.log))
+                self.recent.pop((msg.run, msg.log), None)
+
+    def _wanted(self, frame: Any, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
+        from common import keys
+
+        others = self.others.get((frame.run, frame.log))
+        out = []
+        for a in frame.agents:
+            if others is not None:
+                if a.track_id not in others:
+                    continue
+            elif a.agent_type not in self.vehicle_types:
+                continue
+            shard = keys.shard_of(keys.track_key(frame.log, a.track_id), self.cfg.service.n_shards)
+            if (only_shards is None and self.owns(shard)) or (only_shards is not None and shard in only_shards):
+                out.append((a.track_id, shard))
+        return out
+
+    def _predict(self, frame: Any, wanted: list[tuple[int, int]]) -> int:
+        from common import keys
+
+        bkey = self._bkey(frame.run, frame.log)
+        todo = [(t, sh) for t, sh in wanted if (frame.run, frame.log, t, frame.seq) not in self.published]
+        if not todo:
+            return 0
+        hs = [self.buffer.history(bkey, t, frame.timestamp_ms, self.history_s, self.predictor.dt_s)
+              for t, _ in todo]
+        t0 = time.perf_counter()
+        outs = self.predictor.predict(hs, self._map_for(frame.log))
+        self._incr("predict_ms", (time.perf_counter() - t0) * 1000.0)
+        self._incr("batches")
+        for (track, shard), out in zip(todo, outs):
+            msg = to_message(out, frame.run, frame.log, frame.seq, frame.timestamp_ms)
+            self.publish(keys.pred(frame.run, shard, frame.log, track), msg)
+            self.published[(frame.run, frame.log, track, frame.seq)] = None
+            self._incr("predictions")
+            if out.degraded:
+                self._incr("degraded")
+        while len(self.published) > 200_000:
+            self.published.popitem(last=False)
+        return len(outs)
+
+    def on_frame(self, frame: Any) -> int:
+        """Buffer the frame's agents; predict and publish the owned tracks. Returns how many."""
+        now = time.monotonic()
+        with self.lock:
+            bkey = self._bkey(frame.run, frame.log)
+            before = self.buffer.rejected
+            for a in frame.agents:
+                self.buffer.add(bkey, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,
+                                a.agent_type)
+            if self.buffer.rejected > before:
+                self._incr("samples_time_backwards", self.buffer.rejected - before)
+            self.buffer.prune(bkey)
+            rec = self.recent.setdefault((frame.run, frame.log), deque())
+            rec.append((now, frame))
+            while rec and rec[0][0] < now - self.keep_recent_s:
+                rec.popleft()
+            while len(self.recent) > 256:
+                self.recent.popitem(last=False)
+            self._incr("frames")
+            return self._predict(frame, self._wanted(frame))
+
+    def on_gained(self, shards: frozenset[int]) -> int:
+        """Shards newly owned: predict their tracks for the recently kept frames."""
+        if not shards:
+            return 0
+        n = 0
+        with self.lock:
+            for rec in list(self.recent.values()):
+                for _, frame in list(rec):
+                    n += self._predict(frame, self._wanted(frame, only_shards=shards))
+        if n:
+            self._incr("takeover_predictions", n)
+        return n
+
+
+def create_service(cfg: Any, worker: str | None = None, session: Any = None, predictor: Predictor | None = None,
+                   lane_maps: Any = None) -> Any:
+    """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
+    import torch
+
+    from common import keys, messages
+    from common import zenoh_runtime as zr
+    from common.service import Service
+
+    torch.set_num_threads(1)
+    pred = predictor or Predictor.load(None, cfg)
+
+    class _Svc(Service):
+        core: PredictorCore
+
+        def setup(self) -> None:
+            self._owned_before: frozenset[int] = frozenset()
+            self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
+            p = keys.PREFIX
+            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
+            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
+            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
+
+        def _publish(self, key: str, msg: Any) -> None:
+            zr.put(self.session, key, msg, zr.QOS_OUTPUT)
+
+        def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
+            gained = owned - self._owned_before
+            self._owned_before = owned
+            core = getattr(self, "core", None)
+            if core is not None and gained and len(gained) < self.cfg.service.n_shards:
+                threading.Thread(target=core.on_gained, args=(gained,), daemon=True,
+                                 name="predictor-takeover").start()
+
+        def extra_stats(self) -> dict[str, Any]:
+            return {"model_version": pred.model_version, "margin_version": pred.margin_version,
+                    "tracks_buffered": len(self.core.buffer) if hasattr(self, "core") else 0}
+
+    return _Svc(cfg, "predictor", worker, session=session)
+
+
+def serve(cfg: Any, worker: str | None = None) -> int:
+    """Run one predictor worker until SIGINT/SIGTERM (``nabrt serve predictor``)."""
+    return create_service(cfg, worker).run_forever()

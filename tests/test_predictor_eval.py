@@ -1,0 +1,65 @@
+"""`nabrt predictor eval` and the streaming stage: exact report keys, stage = direct prediction."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+from common.logs import load_log
+from services.cli import main
+from services.predictor.logic import Predictor, PredictionStage
+from predictor_helpers import K729_001, K729_003
+
+KEYS = {"ade_1s", "fde_1s", "ade_2s", "fde_2s", "ade_3s", "fde_3s"}
+
+
+def test_eval_cli_writes_exact_keys(tmp_path, capsys):
+    out = tmp_path / "ev.json"
+    rc = main(["predictor", "eval", "--tracks", str(K729_001), "--json", str(out)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert set(rep) == {"model", "constant_velocity", "constant_turn_rate", "bound_coverage", "agents"}
+    for k in ("model", "constant_velocity", "constant_turn_rate"):
+        assert set(rep[k]) == KEYS
+        assert all(np.isfinite(v) and v >= 0 for v in rep[k].values())
+        assert rep[k]["fde_3s"] >= rep[k]["fde_1s"]
+    assert 0.0 <= rep["bound_coverage"] <= 1.0
+    assert rep["agents"] > 0
+    assert json.loads(capsys.readouterr().out) == rep
+
+
+def test_eval_cli_bad_input(tmp_path):
+    assert main(["predictor", "eval", "--tracks", str(tmp_path / "none.csv"), "--json", str(tmp_path / "o")]) == 2
+    bad = tmp_path / "bad.csv"
+    bad.write_text("track_id,timestamp_ms\n1,x\n")
+    assert main(["predictor", "eval", "--tracks", str(bad), "--json", str(tmp_path / "o")]) == 2
+
+
+def test_stage_from_frames_equals_prediction_from_the_log():
+    """The service/pipeline path (frames buffered one by one) predicts exactly what the log's
+    arrays give through history_from_track."""
+    cfg = load_config()
+    pred = Predictor.load(None, cfg)
+    lg = load_log(K729_003)
+    stage = PredictionStage(pred)
+    from services.replay.logic import frames_of
+
+    frames = frames_of(lg, "t")
+    checked = 0
+    for frame in frames[:120]:
+        ids = [a.track_id for a in frame.agents if a.agent_type == "car"]
+        msgs = stage.step(frame, ids)
+        if frame.seq % 20 or not ids:
+            continue
+        direct = pred.predict([pred.history(lg.tracks[i], frame.timestamp_ms) for i in ids])
+        for o in direct:
+            m = msgs[o.track_id]
+            assert m.degraded == o.degraded
+            assert m.a_bound_mps2 == pytest.approx(o.a_bound_mps2, abs=1e-9)
+            np.testing.assert_allclose(m.path_xy, o.path_xy, atol=1e-9)
+            checked += 1
+    assert checked > 5
+    assert stage.counts["predicted"] > checked

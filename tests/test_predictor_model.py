@@ -1,0 +1,115 @@
+"""The trajectory model: shapes, determinism, the shipped weights, a training smoke run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import load_config
+from services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES, encode_histories
+from services.predictor.logic import DEFAULT_WEIGHTS, Predictor, WeightsError
+from services.predictor.model import ModelSpec, TrajectoryNet
+from predictor_helpers import K729_001, K729_003, straight_history
+
+
+def _batch(n: int, spec: ModelSpec):
+    g = torch.Generator().manual_seed(1)
+    hist = torch.randn(n, spec.history_steps, HIST_FEATURES, generator=g)
+    lanes = torch.randn(n, N_LANES, LANE_POINTS, 2, generator=g)
+    valid = (torch.rand(n, N_LANES, generator=g) > 0.5).float()
+    flag = (valid.sum(1) > 0).float()
+    return hist, lanes, valid, flag
+
+
+def test_shapes_and_modes():
+    spec = ModelSpec(n_modes=4)
+    net = TrajectoryNet(spec).eval()
+    modes, logits = net(*_batch(7, spec))
+    assert modes.shape == (7, 4, spec.horizon_steps, 2)
+    assert logits.shape == (7, 4)
+
+
+def test_same_seed_same_net_and_outputs():
+    spec = ModelSpec()
+    torch.manual_seed(3)
+    a = TrajectoryNet(spec).eval()
+    torch.manual_seed(3)
+    b = TrajectoryNet(spec).eval()
+    x = _batch(5, spec)
+    with torch.no_grad():
+        np.testing.assert_array_equal(a(*x)[0].numpy(), b(*x)[0].numpy())
+        # batching does not change a row's result (rows are independent)
+        np.testing.assert_allclose(a(*x)[0][2:3].numpy(), a(*(t[2:3] for t in x))[0].numpy(), atol=1e-5)
+
+
+def test_map_features_change_the_output():
+    spec = ModelSpec()
+    torch.manual_seed(0)
+    net = TrajectoryNet(spec).eval()
+    hist, lanes, valid, flag = _batch(3, spec)
+    with torch.no_grad():
+        with_map = net(hist, lanes, torch.ones_like(valid), torch.ones_like(flag))[0]
+        without = net(hist, torch.zeros_like(lanes), torch.zeros_like(valid), torch.zeros_like(flag))[0]
+    assert not torch.allclose(with_map, without)
+
+
+def test_shipped_weights_load_with_card_and_margins():
+    cfg = load_config()
+    pred = Predictor.load(None, cfg)
+    card = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert pred.model_version == card["model_version"]
+    assert card["split"]["unit"] == "vehicle"
+    for side in ("train", "val"):
+        assert set(card["metrics"][side]) >= {"model", "constant_velocity", "constant_turn_rate", "bound_coverage"}
+    m = pred.margins
+    assert m.percentile == cfg.predictor.margin_percentile
+    assert m.a_lo_margin_mps2 > 0 and m.a_hi_margin_mps2 > 0 and m.omega_margin_radps > 0
+    # a straight, steady car: path ahead along its heading, a bound from the model (not degraded)
+    out = pred.predict([straight_history(v_mps=8.0)])[0]
+    assert out.degraded == ""
+    assert out.path_xy.shape == (pred.horizon_steps + 1, 2)
+    assert out.path_xy[-1, 0] > 15.0 and abs(out.path_xy[-1, 1]) < 3.0
+    lo, hi = out.a_bound_mps2
+    assert cfg.limits.a_h_mps2[0] <= lo < hi <= cfg.limits.a_h_mps2[1]
+    assert (lo, hi) != tuple(cfg.limits.a_h_mps2)
+
+
+def test_weights_mismatch_is_a_clear_error(tmp_path):
+    cfg = load_config(overrides={"predictor.horizon_s": 2.0})
+    with pytest.raises(WeightsError, match="horizon"):
+        Predictor.load(None, cfg)
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a safetensors file")
+    with pytest.raises(WeightsError):
+        Predictor.load(bad, load_config())
+    with pytest.raises(WeightsError, match="not found"):
+        Predictor.load(tmp_path / "missing.safetensors", load_config())
+
+
+def test_training_smoke_is_reproducible(tmp_path):
+    from services.predictor.train import TrainSettings, train
+
+    cfg = load_config()
+    s = TrainSettings(epochs=2, batch=64, hidden=32, lane_hidden=16, threads=1)
+    logs = [K729_001, K729_003]
+    c1 = train(cfg, logs=logs, out=tmp_path / "a.safetensors", settings=s, progress=False, use_map=False)
+    c2 = train(cfg, logs=logs, out=tmp_path / "b.safetensors", settings=s, progress=False, use_map=False)
+    assert c1["model_version"] == c2["model_version"]
+    assert c1["loss_per_epoch"] == c2["loss_per_epoch"]
+    assert c1["data"]["windows"]["train"] > 0 and c1["data"]["windows"]["val"] > 0
+    pred = Predictor.load(tmp_path / "a.safetensors", cfg)
+    assert pred.model_version == c1["model_version"]
+    assert json.loads((tmp_path / "a.json").read_text())["margins"] == c1["margins"]
+    assert len(pred.predict([straight_history()])) == 1
+
+
+def test_encode_shapes():
+    inp = encode_histories([straight_history(), straight_history(v_mps=3.0)])
+    assert inp.hist.shape == (2, 11, HIST_FEATURES)
+    assert inp.lanes.shape == (2, N_LANES, LANE_POINTS, 2)
+    # agent frame: the current position is the origin, the past lies behind (negative x)
+    np.testing.assert_allclose(inp.hist[:, -1, :2], 0.0, atol=1e-6)
+    assert np.all(inp.hist[:, 0, 0] < 0)
