@@ -574,7 +574,16 @@ def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = 
     for reply in replies:
         if reply.ok is not None:
             raw = reply.ok.payload.to_bytes()
-            return expect.from_wire(raw) if expect is not None else raw
+            if expect is None:
+                return raw
+            try:
+                return expect.from_wire(raw)
+            except MessageError as not_expected:
+                try:  # an ErrorReply sent as a normal reply is still a remote error
+                    e = ErrorReply.from_wire(raw)
+                except MessageError:
+                    raise not_expected from None
+                raise RemoteError(e.code, e.message, e.request) from None
         err = _reply_error(reply.err, key)
         if first_error is None or isinstance(first_error, QueryTimeout):
             first_error = err

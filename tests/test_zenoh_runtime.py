@@ -114,6 +114,11 @@ def test_queryable_outcomes(sessions):
         assert e.value.code == m.ErrorCode.BAD_REQUEST
         with pytest.raises(zr.NoWorker):
             zr.get_one(b, "t/rt/q?skip", None, 2.0)
+        with pytest.raises(zr.RemoteError) as e:  # an ErrorReply as a normal reply, where a Frame was expected
+            zr.get_one(b, "t/rt/q", msg, 2.0, expect=m.Frame)
+        assert e.value.code == m.ErrorCode.TIMEOUT
+        with pytest.raises(m.MessageError, match="message must be a map|msgpack"):  # not the expected message
+            zr.get_one(b, "t/rt/q?json", None, 2.0, expect=m.Frame)
         with pytest.raises(zr.NoWorker):
             zr.get_one(b, "t/rt/nobody", None, 2.0)
         t0 = time.monotonic()
