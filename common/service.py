@@ -116,13 +116,18 @@ class Service:
                 return self
             self.session = session
         self._started = True
-        self._recompute_owned(frozenset({self.worker}))
-        self._tracker = zr.LivenessTracker(self.session, self.name, on_change=self._workers_changed)
-        self._declared.append(zr.declare_safe_queryable(
-            self.session, keys.stats(self.name, self.worker), lambda req: self.stats_reply(),
-            None, name="stats"))
-        self.setup()
-        self._token = zr.declare_alive(self.session, self.name, self.worker)
+        try:
+            self._recompute_owned(frozenset({self.worker}))
+            self._tracker = zr.LivenessTracker(self.session, self.name, on_change=self._workers_changed)
+            self._declared.append(zr.declare_safe_queryable(
+                self.session, keys.stats(self.name, self.worker), lambda req: self.stats_reply(),
+                None, name="stats"))
+            self.setup()
+            self._token = zr.declare_alive(self.session, self.name, self.worker)
+        except BaseException:
+            log.exception("service %s worker %s: start failed", self.name, self.worker)
+            self.stop()  # undeclare what was declared, close the session, then re-raise
+            raise
         with self._owned_lock:
             self._ready = True
         self._workers_changed(self._tracker.workers(), force=True)

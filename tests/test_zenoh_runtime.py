@@ -302,3 +302,21 @@ def test_routers_join_whatever_their_start_order(cfg):
                 assert answer == b"across"
             finally:
                 q.undeclare()
+
+
+def test_failing_setup_releases_everything(cfg, sessions):
+    _, client = sessions
+
+    class Broken(Service):
+        def setup(self) -> None:
+            self.queryable("t/rt/broken", lambda req: b"x", name="x")
+            raise RuntimeError("setup failed")
+
+    svc = Broken(cfg, "broken", "b1")
+    with pytest.raises(RuntimeError, match="setup failed"):
+        svc.start()
+    assert svc.session is None
+    with pytest.raises(zr.NoWorker):
+        zr.get_one(client, "t/rt/broken", None, 1.0)
+    with pytest.raises(zr.NoWorker):
+        zr.get_one(client, keys.stats("broken", "b1"), None, 1.0)
