@@ -25,7 +25,7 @@ from __future__ import annotations
 import enum
 import math
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
 import msgpack
