@@ -87,3 +87,61 @@ def verdicts_breaching(t_ms: np.ndarray, first_breach_ms: dict[str, int | None])
                     for m, tb in first_breach_ms.items())
         out.append(FakeVerdict(int(t), mvs))
     return out
+
+
+def decel_track(track_id: int, x0: float, y0: float, psi: float, v0_mps: float, decel_mps2: float,
+                t_brake_s: float, n_steps: int) -> SynthTrack:
+    """Constant speed until ``t_brake_s``, then braking at ``decel_mps2`` to a stop (held)."""
+    t = DT_MS * np.arange(n_steps) / 1000.0
+    v = np.where(t < t_brake_s, v0_mps, np.maximum(v0_mps - decel_mps2 * (t - t_brake_s), 0.0))
+    return straight_track(track_id, x0, y0, psi, v)
+
+
+def scenario_tracks(n_steps: int = 50) -> dict[str, list[SynthTrack]]:
+    """Three two-car logs with known answers (10 Hz, ``n_steps`` frames).
+
+    - ``collide``: the ego (1) drives at 10 m/s into a car (2) creeping at 1 m/s 30 m ahead in its
+      lane: contact at (30 - 4.6) / 9 = 2.8 s.
+    - ``far``: two cars (3, 4) side by side 9 m apart laterally, same direction and speed (4 m/s).
+    - ``yield``: the ego (5) crosses an intersection at 6 m/s along +x; the human (6) approaches
+      from the south at 8 m/s and brakes at 2 m/s^2 from 0.5 s on, stopping with its front about
+      6 m short of the ego's lane (a yielding human, as in the paper's Fig. 2).
+    """
+    collide = [straight_track(1, -30.0, 0.0, 0.0, np.full(n_steps, 10.0)),
+               straight_track(2, 0.0, 0.0, 0.0, np.full(n_steps, 1.0))]
+    far = [straight_track(3, 0.0, 0.0, 0.0, np.full(n_steps, 4.0)),
+           straight_track(4, 0.0, 9.0, 0.0, np.full(n_steps, 4.0))]
+    # human: 8 m/s for 0.5 s (4 m), then 16 m of braking: stops 20 m after the start, at y = -9.35
+    yld = [straight_track(5, -24.0, 0.0, 0.0, np.full(n_steps, 6.0)),
+           decel_track(6, 0.0, -29.35, math.pi / 2, 8.0, 2.0, 0.5, n_steps)]
+    return {"collide": collide, "far": far, "yield": yld}
+
+
+def shifted(tr: SynthTrack, dx: float, dy: float) -> SynthTrack:
+    return SynthTrack(tr.track_id, tr.t_ms, tr.x + dx, tr.y + dy, tr.psi, tr.v, tr.length, tr.width,
+                      tr.agent_type)
+
+
+def write_scenarios(root: Path) -> tuple[Path, Path]:
+    """All scenarios in one log, 1 km apart (so only the listed pairs meet), and its pairs file."""
+    tracks = []
+    pairs = []
+    for k, (_, trs) in enumerate(sorted(scenario_tracks().items())):
+        tracks += [shifted(t, 1000.0 * k, 0.0) for t in trs]
+        pairs.append((trs[0].track_id, trs[1].track_id))
+    log = write_interaction_csv(root / "synth" / "vehicle_tracks_000.csv", tracks)
+    pf = root / "pairs.txt"
+    pf.write_text("".join(f"{e},{o}\n" for e, o in pairs))
+    return log, pf
+
+
+def eval_config(cache_dir: Path, **extra):
+    """The small cache profile (brt_cache.profiles) in ``cache_dir``; omega margin widened to the
+    predictor's heading-rate margin so the lattice can hold its bound (see the report)."""
+    from brt_cache.profiles import small_overrides
+    from common.config import load_config
+
+    ov = small_overrides()
+    ov["cache.dir"] = str(cache_dir)
+    ov.update(extra)
+    return load_config(None, ov)

@@ -19,7 +19,7 @@ def _eval(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     try:
         summary = run_evaluation(args.tracks, cfg, args.out, map_path=args.map, pairs=args.pairs,
-                                 mode=args.mode, closed_loop=args.closed_loop, progress=True)
+                                 mode=args.verify_mode, closed_loop=args.closed_loop, progress=True)
     except EvalError as exc:
         print(f"nabrt eval: {exc}", file=sys.stderr)
         return 2
@@ -48,7 +48,7 @@ def register(sub) -> None:
     p.add_argument("--map", metavar="OSM", default=None, help="Lanelet2 map for the predictor (optional)")
     p.add_argument("--pairs", default="interacting", metavar="interacting|auto|FILE",
                    help="which pairs: interacting (default), auto (every pair in range) or a file of EGO,OTHER lines")
-    p.add_argument("--mode", choices=("inprocess", "services"), default="inprocess",
+    p.add_argument("--mode", dest="verify_mode", choices=("inprocess", "services"), default="inprocess",
                    help="verify in this process (default) or through the running services")
     p.add_argument("--closed-loop", action="store_true",
                    help="also run the closed-loop counterfactual (the ego follows each monitor's safety controller)")

@@ -9,7 +9,6 @@ figures and write the report.
 from __future__ import annotations
 
 import logging
-import math
 import sys
 import time
 from pathlib import Path
@@ -126,12 +125,10 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
 
         _say(progress, "BRT cache: opening (building it on first use)")
         brt = BRTSet.open(ensure_cache(cfg, progress=progress))
+    map_note = ""
     if stages is None:
-        from services.pipeline import default_stages
-
-        stages = default_stages(cfg)
+        stages, map_note = _default_stages(cfg, map_path, logs)
     predictor, negotiator = stages
-    _apply_map(predictor, map_path, logs)
 
     from services.evaluation.runner import evaluate_log_inprocess
 
@@ -176,6 +173,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
         "logs": [run.name for run in runs],
         "tracks": [str(t) for t in tracks],
         "map": map_path or "",
+        "map_note": map_note,
         "pairs_mode": pairs,
         "mode": mode,
         "cache_id": getattr(brt, "cache_id", ""),
@@ -194,15 +192,26 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
     return summary
 
 
-def _apply_map(predictor: Any, map_path: str | None, logs: Sequence[Any]) -> None:
-    """Give the predictor the lane map when it takes one (``set_map(path)``); else say it is unused."""
-    if map_path is None or predictor is None:
-        return
-    setter = getattr(predictor, "set_map", None)
-    if setter is None:
-        _log.warning("--map given but the predictor stage takes no map; it is not used")
-        return
-    setter(map_path)
+def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[tuple[Any, Any], str]:
+    """The shipped predictor and negotiation stages; with ``map_path`` the predictor gets the lane
+    map, projected with each log's own origin (``meta_data.csv``), so map features are used."""
+    from services.pipeline import default_stages
+
+    predictor, negotiator = default_stages(cfg)
+    if map_path is None:
+        return (predictor, negotiator), "no map given: the predictor runs without map features"
+    try:
+        from common.logs import map_origin
+        from common.maps import load_map
+        from services.predictor.logic import PredictionStage
+        from services.replay.logic import safe_log_name
+
+        maps = {safe_log_name(lg.name): load_map(map_path, origin=map_origin(lg.path)) for lg in logs}
+        predictor = PredictionStage.from_config(cfg, lane_maps=maps)
+        return (predictor, negotiator), f"map {map_path} used by the predictor"
+    except Exception as exc:  # the map only refines the prediction: go on without it, and say so
+        _log.warning("map %s not used: %s: %s", map_path, type(exc).__name__, exc)
+        return (predictor, negotiator), f"map {map_path} NOT used ({type(exc).__name__}: {exc})"
 
 
 def print_table(summary: dict[str, Any], file: Any = None) -> None:

@@ -39,6 +39,7 @@ __all__ = [
     "evaluate_pair",
     "summarise_monitors",
     "diagnostics",
+    "reason_categories",
 ]
 
 MONITORS: tuple[str, ...] = ("full", "prediction", "negotiation")
@@ -232,11 +233,28 @@ def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, oth
                 continue
             breach[mv.monitor] += int(bool(mv.breach))
             degraded[mv.monitor] += int(bool(mv.degraded))
-            if mv.reason:
-                reasons[mv.monitor][str(mv.reason)] += 1
+            for part in reason_categories(str(mv.reason)):
+                reasons[mv.monitor][part] += 1
     return PairResult(log_name, ego_id, other_id, truth, outcomes, steps=len(verdicts),
                       breach_steps=dict(breach), degraded_steps=dict(degraded),
                       reasons={m: dict(c) for m, c in reasons.items()})
+
+
+def reason_categories(reason: str) -> list[str]:
+    """A verdict reason cut into its clauses, each without its details (what follows ':' or '(')
+    so that counts aggregate: "prediction degraded: short history: 3 of 11 ...; outside grid" ->
+    ["prediction degraded", "outside grid"]."""
+    out = []
+    for part in reason.split(";"):
+        part = part.strip()
+        if not part:
+            continue
+        arrow = part.find("→")
+        tail = part[arrow:].strip() if arrow >= 0 else ""
+        head = part[:arrow] if arrow >= 0 else part
+        head = head.split(":")[0].split("(")[0].strip()
+        out.append(f"{head} {tail}".strip())
+    return out
 
 
 def _mean(xs: list[float]) -> float | None:
