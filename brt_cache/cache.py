@@ -210,8 +210,6 @@ def _lattice_from_params(params: dict[str, Any]) -> Lattice:
 def build_cache(cfg, progress: bool = True, device: str | None = None,
                 on_entry: Callable[[str], None] | None = None) -> Path:
     """Build (or finish) the configured cache; entries already valid are skipped."""
-    import torch
-
     from brt_cache.solver import ACCURACY, RelativeSystem, SolveStats, resolve_device, solve_brt, target_values
     from common.dynamics import HumanBounds, robot_limits_from_config
 
@@ -237,8 +235,6 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                 if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)]
         if not todo:
             return directory
-        if cfg.solver.threads:
-            torch.set_num_threads(cfg.solver.threads)
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
         humans_all = [HumanBounds.symmetric(lo, hi, om) for (lo, hi), om in bounds.values()]
@@ -283,7 +279,7 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         budget = int(cfg.solver.memory_budget_gb * 2**30)
         _, stats = solve_brt(system, l, cfg.grid.horizon_s, ACCURACY[cfg.solver.accuracy], cfl=cfg.solver.cfl,
                              device=dev, memory_budget_bytes=budget, progress=step_progress, on_chunk=on_chunk,
-                             compile=cfg.solver.compile)
+                             compile=cfg.solver.compile, threads=cfg.solver.threads)
         if bar is not None:
             bar.close()
         assert isinstance(stats, SolveStats)

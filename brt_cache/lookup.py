@@ -23,7 +23,7 @@ from brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
 from brt_cache.grid import Grid
 from brt_cache.lattice import Lattice
 
-__all__ = ["BRTSet", "LookupResult", "outside_grid_safe", "safety_control", "collision_size_m"]
+__all__ = ["BRTSet", "LookupResult", "interpolate", "outside_grid_safe", "safety_control", "collision_size_m"]
 
 _EPS = 1e-6
 _CHUNK = 16384  # states per block: keeps the (block, 32) weight arrays in cache
@@ -40,53 +40,71 @@ class LookupResult:
 
 
 class _Stencil:
-    """Cell indices and weights of a batch of states on a grid (shared by every entry)."""
+    """Cell corner indices and multilinear weights of a block of states (shared by every entry).
+
+    Corner-major layout, (2**d, n), so that every numpy loop runs over the states (long, contiguous
+    inner loops). Corner order: dimension 0 slowest. The gradient weights of dimension k are the
+    weights with that dimension's factor (1-f, f) replaced by (-1/dx, +1/dx).
+    """
 
     def __init__(self, grid: Grid, states: np.ndarray) -> None:
         n, d = states.shape
-        lo = np.asarray(grid.lo)
-        sp = np.asarray(grid.spacings)
-        shape = np.asarray(grid.shape)
-        pos = (states - lo) / sp
+        shape = grid.shape
         in_grid = np.ones(n, dtype=bool)
-        base = np.empty((n, d), dtype=np.int64)
-        frac = np.empty((n, d))
-        nxt = np.empty((n, d), dtype=np.int64)
+        strides = [int(np.prod(shape[k + 1:])) for k in range(d)]
+        idx = np.zeros((1, n), dtype=np.int64)
+        factors = []
         for k in range(d):
-            p = pos[:, k]
+            p = (states[:, k] - grid.lo[k]) * (1.0 / grid.spacings[k])
             if grid.periodic[k]:
                 p = np.mod(p, shape[k])
-                i = np.floor(p).astype(np.int64)
-                i = np.minimum(i, shape[k] - 1)
-                base[:, k] = i
-                nxt[:, k] = (i + 1) % shape[k]
-                frac[:, k] = p - i
+                i = np.minimum(p.astype(np.int64), shape[k] - 1)
+                j = i + 1
+                j[j == shape[k]] = 0
             else:
-                ok = (p >= -_EPS) & (p <= shape[k] - 1 + _EPS)
-                in_grid &= ok
-                p = np.clip(p, 0.0, shape[k] - 1)
-                i = np.minimum(np.floor(p).astype(np.int64), shape[k] - 2)
-                base[:, k] = i
-                nxt[:, k] = i + 1
-                frac[:, k] = p - i
-        in_grid &= np.all(np.isfinite(states), axis=1)
-        strides = np.array([int(np.prod(shape[k + 1:])) for k in range(d)], dtype=np.int64)
-        # corner c's bit k says whether dimension k takes the next node.
-        corners = (np.arange(2 ** d)[:, None] >> np.arange(d)[::-1][None, :]) & 1  # (32, d), last dim fastest
-        self.index = np.zeros((n, 2 ** d), dtype=np.int64)
-        w = np.ones((n, 2 ** d), dtype=np.float32)
-        dw = np.ones((d, n, 2 ** d), dtype=np.float32)
-        for k in range(d):
-            b = corners[:, k].astype(bool)
-            self.index += np.where(b[None, :], nxt[:, k:k + 1], base[:, k:k + 1]) * strides[k]
-            wk = np.where(b[None, :], frac[:, k:k + 1], 1.0 - frac[:, k:k + 1]).astype(np.float32)
-            dk = (np.where(b[None, :], 1.0, -1.0) / sp[k]).astype(np.float32)
-            for j in range(d):
-                dw[j] *= dk if j == k else wk
-            w *= wk
-        self.weights = w
-        self.dweights = np.ascontiguousarray(dw.transpose(1, 0, 2))  # (n, d, 32)
+                in_grid &= (p >= -_EPS) & (p <= shape[k] - 1 + _EPS)
+                np.clip(p, 0.0, shape[k] - 1, out=p)
+                i = np.minimum(p.astype(np.int64), shape[k] - 2)
+                j = i + 1
+            f = (p - i).astype(np.float32)
+            ik = np.stack([i * strides[k], j * strides[k]])  # (2, n)
+            idx = (idx[:, None, :] + ik[None, :, :]).reshape(-1, n)
+            factors.append(np.stack([1.0 - f, f]))
+        self.index = idx
+        self.factors = factors
+        self.inv_dx = [np.float32(1.0 / s) for s in grid.spacings]
+        self.weights = self._product(None)
         self.in_grid = in_grid
+
+    def _product(self, replace: int | None, rows=None) -> np.ndarray:
+        out = None
+        for k, wk in enumerate(self.factors):
+            if rows is not None:
+                wk = wk[:, rows]
+            if k == replace:
+                wk = np.broadcast_to(np.array([[-self.inv_dx[k]], [self.inv_dx[k]]], dtype=np.float32), wk.shape)
+            out = wk if out is None else (out[:, None, :] * wk[None, :, :]).reshape(-1, wk.shape[-1])
+        return out
+
+    def gradient(self, corners: np.ndarray, rows=None) -> np.ndarray:
+        """Exact gradient of the multilinear interpolant from corner values (2**d, m)."""
+        d = len(self.factors)
+        out = np.empty((corners.shape[1], d), dtype=np.float32)
+        for k in range(d):
+            out[:, k] = np.einsum("cm,cm->m", self._product(k, rows), corners)
+        return out
+
+
+def interpolate(grid: Grid, values: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Multilinear value, exact gradient of the interpolant and in-grid flag of one array at ``states`` (N, d)."""
+    states = np.asarray(states, dtype=np.float64)
+    flat = np.asarray(values).reshape(-1) if not isinstance(values, np.memmap) else values.reshape(-1)
+    if values.shape != grid.shape:
+        raise ValueError(f"values shape {values.shape} does not match the grid {grid.shape}")
+    st = _Stencil(grid, np.where(np.isfinite(states), states, 0.0))
+    corner = np.take(flat, st.index).astype(np.float32, copy=False)
+    v = np.einsum("cm,cm->m", st.weights, corner)
+    return v, st.gradient(corner), st.in_grid & np.all(np.isfinite(states), axis=1)
 
 
 class BRTSet:
@@ -167,27 +185,29 @@ class BRTSet:
         st = _Stencil(self.grid, states)
         in_grid[:] = st.in_grid
         for k, ids in enumerate(sets):
-            rows = np.nonzero(set_index == k)[0] if len(sets) > 1 else slice(None)
-            idx = st.index[rows]
-            if len(idx) == 0:
-                continue
-            w = st.weights[rows]
-            best_v = None
-            best_c = None
-            best_e = np.zeros(len(idx), dtype=np.int32)
+            if len(sets) > 1:
+                rows = np.nonzero(set_index == k)[0]
+                if len(rows) == 0:
+                    continue
+                idx, w = st.index[:, rows], st.weights[:, rows]
+            else:
+                rows = slice(None)
+                idx, w = st.index, st.weights
+            best_v = best_c = None
+            best_e = np.zeros(idx.shape[1], dtype=np.int32)
             for j, e in enumerate(ids):
-                corner = self._flat[e][idx].astype(np.float32)  # (m, 32) gathered from the memory map
-                v = np.einsum("mc,mc->m", w, corner)
+                corner = np.take(self._flat[e], idx).astype(np.float32, copy=False)  # from the memory map
+                v = np.einsum("cm,cm->m", w, corner)
                 if best_v is None:
                     best_v, best_c = v, corner
                 else:
                     better = v < best_v
                     if np.any(better):
-                        best_v = np.where(better, v, best_v)
-                        best_c[better] = corner[better]
+                        np.copyto(best_v, v, where=better)
+                        np.copyto(best_c, corner, where=better[None, :])
                         best_e[better] = j
             values[rows] = best_v
-            grads[rows] = np.einsum("mdc,mc->md", st.dweights[rows], best_c)
+            grads[rows] = st.gradient(best_c, None if isinstance(rows, slice) else rows)
             used[rows] = best_e
 
     def lookup_torch(self, states, entry_sets: Sequence[Sequence[str]], set_index=None, device: str = "cpu"

@@ -19,6 +19,7 @@ def small_overrides() -> dict[str, Any]:
         "cache.a_lattice_step_mps2": 2.0,
         "solver.accuracy": "low",
         "solver.compile": "off",
+        "solver.threads": 1,
     }
 
 

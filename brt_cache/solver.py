@@ -366,7 +366,7 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
               memory_budget_bytes: int | None = None, batch_size: int | None = None,
               progress: Callable[[int, int], None] | None = None,
               on_chunk: Callable[[list[int], np.ndarray], None] | None = None,
-              compile: str = "auto") -> tuple[np.ndarray | None, SolveStats]:
+              compile: str = "auto", threads: int = 0) -> tuple[np.ndarray | None, SolveStats]:
     """Solve the BRT of every batch member from ``target`` (l on the grid) over ``horizon_s``.
 
     Returns (values of shape (B, *grid.shape) as float32 — or ``None`` when ``on_chunk`` takes each
@@ -375,8 +375,22 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
     ``progress(done_steps, total_steps)`` is called after each step of each chunk. ``compile``:
     ``"on"`` runs the right-hand side through ``torch.compile`` (fused loops, several times faster
     on CPU), ``"auto"`` does so when the solve is large enough to repay the compile time, and any
-    compile failure falls back to eager mode with a warning.
+    compile failure falls back to eager mode with a warning. ``threads`` > 0 sets torch's CPU
+    threads for the solve only (restored afterwards; on a shared, loaded machine 1 thread can be
+    several times faster than 2 contended ones).
     """
+    old_threads = torch.get_num_threads()
+    if threads > 0:
+        torch.set_num_threads(threads)
+    try:
+        return _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_bytes, batch_size,
+                      progress, on_chunk, compile)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_bytes, batch_size, progress,
+           on_chunk, compile):
     if not (horizon_s > 0 and math.isfinite(horizon_s)):
         raise ValueError(f"horizon must be positive, got {horizon_s}")
     grid = system.grid

@@ -1,0 +1,39 @@
+"""Shared helpers of the brt_cache tests: a tiny configuration and its cache, built once per session."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.config import load_config
+
+TINY = {
+    "grid.shape": [9, 9, 8, 5, 5],
+    "cache.a_lattice_step_mps2": 4.0,
+    "solver.accuracy": "low",
+    "solver.compile": "off",
+    "solver.threads": 1,
+}
+
+
+def tiny_config(root, **extra):
+    """A configuration with the tiny grid whose cache lives under ``root``."""
+    return load_config(env={}, overrides={**TINY, "cache.dir": str(root), **extra})
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(tmp_path_factory):
+    """(cfg, directory) of a built tiny cache (float32 storage)."""
+    from brt_cache.cache import ensure_cache
+
+    root = tmp_path_factory.mktemp("brt_tiny")
+    cfg = tiny_config(root, **{"cache.store_dtype": "float32"})
+    return cfg, ensure_cache(cfg, progress=False)
+
+
+def random_states(rng: np.random.Generator, n: int, cfg) -> np.ndarray:
+    ex, ey, vm = cfg.grid.extent_x_m, cfg.grid.extent_y_m, cfg.limits.v_max_mps
+    return np.stack([rng.uniform(-ex, ex, n), rng.uniform(-ey, ey, n), rng.uniform(-math.pi, math.pi, n),
+                     rng.uniform(0, vm, n), rng.uniform(0, vm, n)], -1)

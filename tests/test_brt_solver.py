@@ -1,0 +1,116 @@
+"""Properties of the level-set solver on small grids (each solve takes well under a second)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from brt_cache.grid import Grid, relative_grid
+from brt_cache.solver import ACCURACY, Air3D, RelativeSystem, Scheme, solve_brt, target_values
+from common.config import load_config
+from common.dynamics import HumanBounds, RobotLimits, robot_limits_from_config
+
+CFG = load_config(env={})
+ROBOT = robot_limits_from_config(CFG)
+GRID = relative_grid((11, 9, 8, 5, 5), 15.0, 10.0, 18.0)
+L_BOX = target_values(GRID, "box")
+
+
+def _solve(humans, horizon=1.0, scheme="low", grid=GRID, target=None, robot=ROBOT, widest=None, **kw):
+    system = RelativeSystem(grid, CFG.car, robot, humans, 18.0, dissipation_bounds=widest)
+    V, stats = solve_brt(system, L_BOX if target is None else target, horizon, ACCURACY[scheme]
+                         if isinstance(scheme, str) else scheme, threads=1, compile="off", **kw)
+    return V, stats
+
+
+@pytest.mark.parametrize("scheme", ["low", "medium", "high"])
+def test_value_never_exceeds_target_and_stays_finite(scheme):
+    V, stats = _solve([HumanBounds.symmetric(-5, 3, 0.5)], scheme=scheme)
+    assert np.all(np.isfinite(V))
+    assert np.all(V <= L_BOX[None] + 1e-5)
+    assert (V < 0).sum() > (L_BOX < 0).sum()  # the tube grew beyond the target
+    assert V.min() >= L_BOX.min() - (1e-4 if scheme == "low" else 0.5)  # speed saturation: no runaway
+    assert stats.steps > 10
+
+
+def test_narrower_human_bound_gives_a_nested_tube():
+    wide = HumanBounds.symmetric(-5, 3, 0.5)
+    narrow = [HumanBounds.symmetric(-1, 1, 0.15), HumanBounds.symmetric(-5, -1, 0.15)]
+    V, _ = _solve([wide] + narrow, horizon=1.5)
+    for k in (1, 2):
+        d = V[k] - V[0]
+        # The LF scheme is monotone in the interior, so nesting is exact there; the extrapolating
+        # boundary (not monotone) leaves tiny violations on the outermost nodes only, never a sign flip.
+        assert d[1:-1, 1:-1, :, 1:-1, 1:-1].min() >= -1e-5
+        assert d.min() >= -5e-3
+        assert not np.any((V[k] < 0) & (V[0] >= 0))
+    assert (V[1] < 0).sum() < (V[0] < 0).sum()
+
+
+def test_tube_grows_with_horizon():
+    h = [HumanBounds.symmetric(-5, 3, 0.5)]
+    V1, _ = _solve(h, horizon=0.5)
+    V2, _ = _solve(h, horizon=1.0)
+    assert np.all(V2 <= V1 + 1e-5)
+    assert (V2 < 0).sum() > (V1 < 0).sum()
+
+
+def test_mirror_symmetry_for_symmetric_bounds():
+    V, _ = _solve([HumanBounds.symmetric(-5, 3, 0.5)], horizon=1.0)
+    V = V[0]
+    # y -> -y is index reversal (symmetric nodes); psi -> -psi maps index i to (-i) mod n on [-pi, pi).
+    n = GRID.shape[2]
+    mirrored = V[:, ::-1][:, :, (-np.arange(n)) % n]
+    assert np.max(np.abs(mirrored - V)) < 2e-4
+
+
+def test_batch_equals_one_at_a_time_with_shared_dissipation():
+    hs = [HumanBounds.symmetric(-5, 3, 0.5), HumanBounds.symmetric(-1, 3, 0.15)]
+    Vb, _ = _solve(hs, horizon=0.6)
+    widest = HumanBounds.symmetric(-5, 3, 0.5)
+    Vb_chunks, stats = _solve(hs, horizon=0.6, batch_size=1)
+    assert stats.batch_chunks == 2
+    V1, _ = _solve([hs[1]], horizon=0.6, widest=widest)
+    assert np.max(np.abs(Vb[1] - V1[0])) < 1e-5
+    assert np.max(np.abs(Vb - Vb_chunks)) < 1e-5
+
+
+def test_on_chunk_streams_every_member():
+    hs = [HumanBounds.symmetric(-5, 3, 0.5), HumanBounds.symmetric(-1, 3, 0.15), HumanBounds.symmetric(-5, 0, 0.1)]
+    got = {}
+    out, _ = _solve(hs, horizon=0.3, batch_size=2, on_chunk=lambda idx, arr: got.update(zip(idx, arr)))
+    assert out is None and sorted(got) == [0, 1, 2]
+    ref, _ = _solve(hs, horizon=0.3)
+    assert all(np.allclose(got[i], ref[i], atol=1e-6) for i in range(3))
+
+
+def test_bad_inputs_are_refused():
+    with pytest.raises(ValueError):
+        Scheme("weno9", 3)
+    with pytest.raises(ValueError):
+        _solve([HumanBounds.symmetric(-5, 3, 0.5)], horizon=-1.0)
+    with pytest.raises(ValueError):
+        _solve([HumanBounds.symmetric(-5, 3, 0.5)], target=np.zeros((3, 3, 3, 3, 3)))
+    with pytest.raises(ValueError):
+        target_values(GRID, "triangle")
+    with pytest.raises(ValueError):
+        RelativeSystem(GRID, CFG.car, ROBOT, [], 18.0)
+
+
+def test_air3d_tube_contains_target_and_is_symmetric():
+    g = Grid((-6.0, -10.0, 0.0), (20.0, 10.0, 2 * np.pi), (25, 25, 16), (False, False, True))
+    l = np.sqrt(g.states()[..., 0] ** 2 + g.states()[..., 1] ** 2) - 5.0
+    V, _ = solve_brt(Air3D(g), l, 1.0, ACCURACY["high"], threads=1, compile="off")
+    V = V[0]
+    assert np.all(V <= l + 1e-5)
+    assert (V < 0).sum() > (l < 0).sum()
+    n = g.shape[2]
+    mirrored = V[:, ::-1][:, :, (-np.arange(n)) % n]
+    assert np.max(np.abs(mirrored - V)) < 1e-3
+
+
+def test_zero_steering_robot_cannot_turn():
+    """With delta_max = 0 the robot's steering term vanishes: H is then the human's and a_r's only."""
+    rob = RobotLimits(-5.0, 3.0, 0.0)
+    V, _ = _solve([HumanBounds.symmetric(0, 0, 0.0)], horizon=0.5, robot=rob)
+    assert np.all(np.isfinite(V)) and np.all(V <= L_BOX + 1e-5)
