@@ -232,8 +232,10 @@ def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray
     """Stationary and reversing agents: the model's narrow bound would not be justified."""
     reasons = []
     k = max(1, min(len(v), int(round(0.5 / dt_s)) + 1))
-    if float(np.median(v[-k:])) < STATIONARY_MPS:
-        reasons.append(f"stationary (median speed {float(np.median(v[-k:])):.2f} m/s over 0.5 s)")
+    last = sorted(v[-k:].tolist())
+    med = last[k // 2] if k % 2 else 0.5 * (last[k // 2 - 1] + last[k // 2])
+    if med < STATIONARY_MPS:
+        reasons.append(f"stationary (median speed {med:.2f} m/s over 0.5 s)")
         return reasons
     dx = x[-1] - x[0]
     dy = y[-1] - y[0]
@@ -300,10 +302,33 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     return Inputs(hist, lanes, lane_valid, map_flag, anchor, v0, hist_xy_map, reasons)
 
 
+_SG_MATRICES: dict[tuple[int, int, float], np.ndarray] = {}
+
+
+def _savgol_matrix(n: int, deriv: int, dt_s: float) -> np.ndarray:
+    """The (n, n) linear operator of scipy's savgol_filter (mode 'interp') on length-n rows:
+    the filter is linear, so filtering the identity gives it once and a matmul applies it."""
+    from scipy.signal import savgol_filter
+
+    key = (n, deriv, float(dt_s))
+    m = _SG_MATRICES.get(key)
+    if m is None:
+        window = min(SMOOTH_WINDOW, n if n % 2 == 1 else n - 1)
+        m = savgol_filter(np.eye(n), window, 2, deriv=deriv, delta=dt_s, axis=0, mode="interp")
+        if len(_SG_MATRICES) > 64:
+            _SG_MATRICES.clear()
+        _SG_MATRICES[key] = m
+    return m
+
+
 def _savgol(a: np.ndarray, deriv: int, dt_s: float, axis: int = -1) -> np.ndarray:
     from scipy.signal import savgol_filter
 
     n = a.shape[axis]
+    if axis in (-1, a.ndim - 1) and 3 <= n <= 128 and a.ndim >= 1:
+        window = min(SMOOTH_WINDOW, n if n % 2 == 1 else n - 1)
+        if window >= 3:
+            return a @ _savgol_matrix(n, deriv, dt_s).T
     window = min(SMOOTH_WINDOW, n if n % 2 == 1 else n - 1)
     if window < 3:
         if deriv == 0:

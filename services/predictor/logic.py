@@ -32,6 +32,7 @@ from services.predictor.features import (History, Inputs, encode_histories, from
 from services.predictor.margins import Margins, full_bound, widen
 
 __all__ = ["Predictor", "PredictionOut", "PredictionStage", "TrackBuffer", "reference_path", "monotone_path",
+           "monotone_paths",
            "to_message", "history_from_states", "history_from_track", "DEFAULT_WEIGHTS", "WeightsError"]
 
 log = logging.getLogger(__name__)
@@ -247,16 +248,21 @@ class Predictor:
         d_a, d_om, versions = self.bounds(accel, inputs.map_flag > 0)
         full_a, full_om = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
         times = np.arange(self.horizon_steps + 1) * self.dt_s
+        paths = np.concatenate([inputs.anchor[:, None, :2], future], axis=1)
+        bad_out = ~np.isfinite(paths).all(axis=(1, 2)) | ~np.isfinite(speed).all(axis=1)
+        if bad_out.any():
+            paths[bad_out] = np.nan_to_num(inputs.anchor[bad_out, None, :2])
+            speed = speed.copy()
+            speed[bad_out] = 0.0
+        paths = monotone_paths(paths, np.nan_to_num(inputs.anchor[:, 2]))
+        speeds = np.clip(speed, 0.0, lim.v_max_mps)
         outs: list[PredictionOut] = []
         for i, h in enumerate(histories):
             reason = inputs.reasons[i]
-            path = np.vstack([inputs.anchor[i, :2], future[i]])
-            sp = np.clip(np.nan_to_num(speed[i], nan=0.0), 0.0, lim.v_max_mps)
-            if not np.isfinite(path).all():
+            if bad_out[i]:
                 reason = (reason + "; " if reason else "") + "non-finite model output"
-                path = np.repeat(np.nan_to_num(inputs.anchor[i:i + 1, :2]), len(times), axis=0)
-                sp = np.zeros(len(times))
-            path = monotone_path(path, float(inputs.anchor[i, 2]))
+            path = paths[i]
+            sp = speeds[i]
             if reason:
                 a_b, om_b = full_a, full_om
                 log.debug("track %s at %d ms: full bound (%s)", h.track_id, h.t_now_ms, reason)
@@ -279,28 +285,35 @@ class Predictor:
 
 # ---------------------------------------------------------------------- streaming (service and pipeline)
 
-def monotone_path(path_xy: np.ndarray, psi0_rad: float, min_step_m: float = 0.02) -> np.ndarray:
-    """The time-aligned path made a valid Frenet reference: the future points get a 3-point moving
-    average, and a step shorter than ``min_step_m`` or turning back by more than 90 degrees is
-    replaced by a ``min_step_m`` step along the previous direction (initially the heading). A
-    stationary prediction thus becomes a short segment along the car's heading, never a point."""
-    p = np.asarray(path_xy, dtype=np.float64).copy()
-    if p.shape[0] >= 4:
+def monotone_paths(paths_xy: np.ndarray, psi0_rad: np.ndarray, min_step_m: float = 0.02) -> np.ndarray:
+    """Time-aligned paths (N, T, 2) made valid Frenet references, vectorised over N: the future
+    points get a 3-point moving average, and a step shorter than ``min_step_m`` or turning back
+    (negative along the previous direction) is replaced by a ``min_step_m`` step along the previous
+    direction (initially the heading). A stationary prediction thus becomes a short segment along
+    the car's heading, never a point."""
+    p = np.asarray(paths_xy, dtype=np.float64).copy()
+    n, t = p.shape[0], p.shape[1]
+    if t >= 4:
         q = p.copy()
-        q[1:-1] = (p[:-2] + p[1:-1] + p[2:]) / 3.0
-        q[1] = (p[0] + p[1] + p[2]) / 3.0
+        q[:, 1:-1] = (p[:, :-2] + p[:, 1:-1] + p[:, 2:]) / 3.0
         p = q
     out = p.copy()
-    direction = np.array([math.cos(psi0_rad), math.sin(psi0_rad)])
-    for k in range(1, p.shape[0]):
-        d = p[k] - out[k - 1]
-        dist = float(np.hypot(*d))
-        if dist < min_step_m or float(d @ direction) < 0.0:
-            out[k] = out[k - 1] + min_step_m * direction
-        else:
-            out[k] = p[k]
-            direction = d / dist
+    psi0 = np.asarray(psi0_rad, dtype=np.float64).reshape(n)
+    direction = np.stack([np.cos(psi0), np.sin(psi0)], -1)
+    for k in range(1, t):
+        d = p[:, k] - out[:, k - 1]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        bad = (dist < min_step_m) | ((d * direction).sum(-1) < 0.0)
+        step = np.where(bad[:, None], out[:, k - 1] + min_step_m * direction, p[:, k])
+        out[:, k] = step
+        new_dir = d / np.maximum(dist, 1e-12)[:, None]
+        direction = np.where(bad[:, None], direction, new_dir)
     return out
+
+
+def monotone_path(path_xy: np.ndarray, psi0_rad: float, min_step_m: float = 0.02) -> np.ndarray:
+    """:func:`monotone_paths` for one (T, 2) path."""
+    return monotone_paths(np.asarray(path_xy, dtype=np.float64)[None], np.array([psi0_rad]), min_step_m)[0]
 
 
 class TrackBuffer:

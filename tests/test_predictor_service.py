@@ -1,0 +1,144 @@
+"""The predictor service: owned shards only, pair filter, bad input counted, takeover, real Zenoh."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import keys
+from common.config import load_config
+from common.logs import load_log
+from common.messages import Prediction, RunControl
+from services.predictor.logic import Predictor
+from services.predictor.service import PredictorCore
+from predictor_helpers import K733
+
+
+class _Stats:
+    def __init__(self):
+        self.c = {}
+
+    def incr(self, k, n=1):
+        self.c[k] = self.c.get(k, 0) + n
+
+
+@pytest.fixture(scope="module")
+def pred():
+    return Predictor.load(None, load_config())
+
+
+_FRAMES: list = []
+
+
+def _frames(n=15):
+    """n consecutive frames of k733 with several cars (loaded once)."""
+    from services.replay.logic import frames_of
+
+    if not _FRAMES:
+        _FRAMES.extend(frames_of(load_log(K733), "r1", t_range_ms=(20000, 21400)))
+    return _FRAMES[:n]
+
+
+def test_core_predicts_owned_others_only(pred):
+    cfg = load_config(overrides={"service.n_shards": 8})
+    out = []
+    frames = _frames()
+    ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
+    other = ids[0]
+    owned = {keys.shard_of(keys.track_key(frames[0].log, other), 8)}
+    core = PredictorCore(cfg, pred, lambda s: s in owned, lambda k, m: out.append((k, m)), _Stats())
+    core.on_control(RunControl(run="r1", log=frames[0].log, kind="start", pairs=((ids[-1], other),),
+                               n_frames=len(frames), last_seq=len(frames) - 1))
+    for f in frames:
+        core.on_frame(f)
+    assert out, "no prediction published"
+    for k, m in out:
+        assert isinstance(m, Prediction) and m.track_id == other
+        assert k == keys.pred("r1", next(iter(owned)), m.log, other)
+        Prediction.from_wire(m.to_wire())
+    assert [m.seq for _, m in out] == sorted(m.seq for _, m in out)
+    # nothing owned → nothing published; the history is still buffered for a takeover
+    out.clear()
+    core.owns = lambda s: False
+    core.on_frame(frames[-1])
+    assert not out
+
+
+def test_core_counts_time_backwards_and_takes_over(pred):
+    cfg = load_config(overrides={"service.n_shards": 4, "timeouts.prediction_ms": 5000})
+    out = []
+    stats = _Stats()
+    core = PredictorCore(cfg, pred, lambda s: False, lambda k, m: out.append(m), stats)
+    frames = _frames(12)
+    for f in frames:
+        core.on_frame(f)
+    core.on_frame(frames[3])  # an old frame again: every sample is rejected, counted
+    assert stats.c.get("samples_time_backwards", 0) >= len(frames[3].agents)
+    assert not out
+    n = core.on_gained(frozenset(range(4)))
+    assert n > 0 and out
+    assert stats.c["takeover_predictions"] == n
+    # nothing predicted twice for the same (track, seq)
+    assert core.on_gained(frozenset(range(4))) == 0
+
+
+def test_bad_frame_values_give_degraded_prediction(pred):
+    cfg = load_config(overrides={"service.n_shards": 1})
+    out = []
+    core = PredictorCore(cfg, pred, lambda s: True, lambda k, m: out.append(m), _Stats())
+    from types import SimpleNamespace as NS
+
+    # the wire rejects NaN already; the core must survive it anyway (duck-typed frames in-process)
+    for seq in range(11):
+        x = float("nan") if seq == 5 else seq * 0.8
+        core.on_frame(NS(run="r", log="L", seq=seq, timestamp_ms=seq * 100,
+                         agents=(NS(track_id=7, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),)))
+    assert out[-1].degraded and out[-1].a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
+
+
+def test_service_over_real_zenoh(pred):
+    from common import zenoh_runtime as zr
+    from services.predictor.service import create_service
+
+    ep = zr.free_endpoint()
+    cfg = load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
+                                 "service.n_shards": 8})
+    frames = _frames(15)
+    got: list[Prediction] = []
+    lock = threading.Lock()
+    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as client:
+        assert zr.wait_for_router(client, 5)
+
+        def on_pred(sample):
+            with lock:
+                got.append(Prediction.from_wire(sample.payload.to_bytes()))
+
+        sub = client.declare_subscriber(keys.pred_all("r1"), on_pred)
+        svc = create_service(cfg, "p1", predictor=pred)
+        with svc:
+            live = zr.LivenessTracker(client, "predictor")
+            assert live.wait_for(lambda w: "p1" in w, 5)
+            ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
+            zr.put(client, keys.control("r1"), RunControl(run="r1", log=frames[0].log, kind="start",
+                                                          pairs=((ids[0], ids[1]),), n_frames=15, last_seq=14),
+                   zr.QOS_STREAM)
+            time.sleep(0.2)
+            for f in frames:
+                zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
+            deadline = time.monotonic() + 10
+            want = sum(1 for f in frames if ids[1] in {a.track_id for a in f.agents})
+            while time.monotonic() < deadline:
+                with lock:
+                    if len(got) >= want:
+                        break
+                time.sleep(0.05)
+            stats = svc.stats_reply()
+            live.close()
+        sub.undeclare()
+    assert want > 0 and len(got) == want
+    assert {m.track_id for m in got} == {ids[1]}
+    assert stats["model_version"] == pred.model_version
+    assert np.all(np.isfinite(got[-1].path_xy))
