@@ -43,3 +43,23 @@ def test_widen_and_coverage():
     truth = np.array([[0.0, 1.6, -1.5], [2.0, 2.0, 2.0], [0.0, 0.0, 0.0]])
     assert coverage(truth, d_a) == pytest.approx(8 / 9)
     assert m.version == Margins(95, 1.0, 0.5, 0.2, 10, 10).version != Margins(95, 1.1, 0.5, 0.2, 10, 10).version
+
+
+def test_frenet_heading_rate_error_ignores_timing_but_not_turns():
+    from services.predictor.evaluate import frenet_heading_rate_error
+
+    r, v, dt = 20.0, 8.0, 0.1
+    t = np.arange(31) * dt
+    om = v / r
+    arc = lambda tt: np.stack([r * np.sin(om * tt), r * (1 - np.cos(om * tt))], -1)  # noqa: E731
+    pred_path = arc(t)[None]
+    speed = np.full((1, 31), v)
+    omega = np.full((1, 31), om)
+    # the human drives the same arc 0.4 s behind the prediction: same path, no Frenet heading rate
+    true_xy = arc(np.clip(t - 0.4, 0, None))[None]
+    e = frenet_heading_rate_error(pred_path, speed, omega, true_xy, speed, omega)
+    assert np.abs(e[0, 1:25]).max() < 0.02
+    # the prediction goes straight, the human turns: the whole heading rate is error
+    straight = np.stack([v * t, 0 * t], -1)[None]
+    e2 = frenet_heading_rate_error(straight, speed, np.zeros((1, 31)), arc(t)[None], speed, omega)
+    np.testing.assert_allclose(e2[0], om, atol=1e-9)

@@ -69,6 +69,43 @@ def baseline_ctrv(inputs: Inputs, steps: int, dt_s: float, window_s: float = 0.5
     return np.stack([np.where(straight, x_str, x_turn), np.where(straight, y_str, y_turn)], -1)
 
 
+def frenet_heading_rate_error(path_xy: np.ndarray, speed_pred: np.ndarray, omega_pred: np.ndarray,
+                              true_xy: np.ndarray, true_speed: np.ndarray, true_omega: np.ndarray) -> np.ndarray:
+    """The human's heading rate in the Frenet frame of the predicted path, (N, T+1).
+
+    In that frame the nominal heading rate is 0; what is left is ``omega_true(t) - kappa(s(t)) *
+    v_true(t)``, with ``s(t)`` the arc length of the true position projected onto the predicted path
+    (a polyline through path_xy, straight beyond its ends, where kappa = 0) and ``kappa`` the path's
+    curvature there (the predicted heading rate over the predicted speed, at least 1 m/s). Unlike a
+    time-aligned ``omega_true - omega_pred`` this does not count a turn taken a little earlier or later
+    along the same path as heading-rate error: the Frenet lookup does not see it either.
+    """
+    p = np.asarray(path_xy, dtype=np.float64)
+    n, t1 = p.shape[0], p.shape[1]
+    seg = p[:, 1:] - p[:, :-1]                                    # (N, T, 2)
+    seg_len = np.hypot(seg[..., 0], seg[..., 1])
+    cum = np.concatenate([np.zeros((n, 1)), np.cumsum(seg_len, axis=1)], axis=1)  # (N, T+1)
+    kappa_pts = omega_pred / np.maximum(speed_pred, 1.0)          # (N, T+1) at the path points
+    q = np.asarray(true_xy, dtype=np.float64)                     # (N, T+1, 2)
+    rel = q[:, :, None, :] - p[:, None, :-1, :]                   # (N, T+1, T, 2)
+    l2 = np.maximum(seg_len ** 2, 1e-12)[:, None, :]
+    u_raw = (rel * seg[:, None]).sum(-1) / l2
+    u = np.clip(u_raw, 0.0, 1.0)
+    closest = p[:, None, :-1, :] + u[..., None] * seg[:, None]
+    dist = np.hypot(*(q[:, :, None, :] - closest).transpose(3, 0, 1, 2))
+    j = np.argmin(dist, axis=2)                                   # (N, T+1) nearest segment
+    rows = np.arange(n)[:, None]
+    uj = u[rows, np.arange(t1)[None, :], j]
+    uj_raw = u_raw[rows, np.arange(t1)[None, :], j]
+    s_true = cum[rows, j] + uj * seg_len[rows, j]
+    kappa = np.empty_like(s_true)
+    for i in range(n):
+        kappa[i] = np.interp(s_true[i], cum[i], kappa_pts[i])
+    beyond = ((j == t1 - 2) & (uj_raw > 1.0)) | ((j == 0) & (uj_raw < 0.0))
+    kappa[beyond] = 0.0
+    return true_omega - kappa * true_speed
+
+
 def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
     """Encode every window, each with its own log's map (or none), keeping the window order."""
     if not maps:
@@ -110,7 +147,7 @@ def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] |
     dt = predictor.dt_s
     steps = predictor.horizon_steps
     future, _, _ = predictor.most_likely_xy(inputs)
-    _, accel_pred, omega_pred = predictor.kinematics(inputs, future)
+    speed_pred, accel_pred, omega_pred = predictor.kinematics(inputs, future)
     lim = predictor.cfg.limits
     d_a, _, _ = predictor.bounds(accel_pred, inputs.map_flag > 0)
     degraded = np.array([bool(r) for r in inputs.reasons])
@@ -128,7 +165,14 @@ def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] |
     ok = ~degraded
     moving = windows.true_speed >= 1.0
     e_a = (windows.true_accel - accel_pred)[ok]
-    e_om = (windows.true_omega - omega_pred)[ok][moving[ok]]
+    if ok.any():
+        path = np.concatenate([inputs.anchor[ok, None, :2], future[ok]], axis=1)
+        true_xy = np.concatenate([inputs.hist_xy_map[ok, -1:, :], windows.future_xy[ok]], axis=1)
+        e_frenet = frenet_heading_rate_error(path, speed_pred[ok], omega_pred[ok], true_xy,
+                                             windows.true_speed[ok], windows.true_omega[ok])
+        e_om = e_frenet[moving[ok]]
+    else:
+        e_om = np.zeros(0)
     width = d_a[ok, 1] - d_a[ok, 0]
     report["detail"] = {
         "tracks": int(len(set(zip(windows.log_name, windows.track_id.tolist())))),

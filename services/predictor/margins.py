@@ -1,9 +1,9 @@
 """Safety margins from the predictor's own errors (paper Sec. III-A, DESIGN.md §1).
 
 On held-out data the errors e_a(t) = a_true(t) - a_pred(t) (longitudinal acceleration) and
-e_omega(t) = omega_true(t) - omega_pred(t) (heading rate, i.e. the heading rate relative to the
-predicted path, which is what is left of omega in its Frenet frame) are collected over every step
-of the horizon. With percentile p:
+e_omega(t) = omega_true(t) - kappa(s(t)) v_true(t) (the heading rate the human has in the Frenet frame
+of the predicted path, where the nominal one is 0; ``evaluate.frenet_heading_rate_error``) are
+collected over every step of the horizon. With percentile p:
 
 - ``a_hi_margin = max(0, P_p(e_a))`` and ``a_lo_margin = max(0, -P_(100-p)(e_a))`` (one tail each);
 - ``omega_margin = P_p(|e_omega|)`` over steps where the true speed is at least 1 m/s (the heading
