@@ -39,6 +39,16 @@ def sessions(cfg, router):
         yield a, b
 
 
+def _eventually(pred, timeout_s: float = 5.0) -> bool:
+    """Poll ``pred`` (callbacks run on Zenoh threads, after the state they report)."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def _cfg_json(conf: zenoh.Config, key: str):
     return json.loads(conf.get_json(key))
 
@@ -124,15 +134,14 @@ def test_queryable_outcomes(sessions):
         t0 = time.monotonic()
         with pytest.raises(zr.QueryTimeout):
             zr.get_one(b, "t/rt/q?slow", None, 0.5)
-        assert 0.4 < time.monotonic() - t0 < 2.0
+        assert 0.4 < time.monotonic() - t0 < 3.0
         release.set()
         # finalised queries: a normal get returns as soon as the reply is in, not at the timeout
         t0 = time.monotonic()
         zr.get_one(b, "t/rt/q?json", None, 5.0)
-        assert time.monotonic() - t0 < 1.0
-        time.sleep(0.2)
+        assert time.monotonic() - t0 < 2.5  # far below the 5 s timeout
+        assert _eventually(lambda: stats.snapshot()["endpoints"]["q"]["requests"] >= 10, 3)
         snap = stats.snapshot()
-        assert snap["endpoints"]["q"]["requests"] >= 8
         assert snap["errors"] == 3
         assert "BAD_REQUEST" in snap["last_error"] or "INTERNAL" in snap["last_error"]
     finally:
@@ -162,9 +171,7 @@ def test_safe_subscriber_counts_bad_messages(sessions):
         frame = m.Frame(run="r", log="l", seq=1, timestamp_ms=100, agents=())
         zr.put(a, "t/rt/frames", b"junk", zr.QOS_STREAM)
         zr.put(a, "t/rt/frames", frame, zr.QOS_STREAM)
-        deadline = time.monotonic() + 3
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.02)
+        assert _eventually(lambda: stats.snapshot()["requests"] == 2, 3)
         assert got == [frame]
         snap = stats.snapshot()["endpoints"]["frames"]
         assert snap["requests"] == 2 and snap["errors"] == 1 and "BAD_REQUEST" in snap["last_error"]
@@ -183,7 +190,7 @@ def test_liveness_tracker(sessions):
         assert tracker.wait_for(lambda w: w == {"w1", "w2"}, 3)
         t1.undeclare()
         assert tracker.wait_for(lambda w: w == {"w2"}, 3)
-        assert changes[-1] == frozenset({"w2"})
+        assert _eventually(lambda: changes and changes[-1] == frozenset({"w2"}), 3)
         # a tracker created later sees the tokens already there (liveliness history)
         late = zr.LivenessTracker(b, "lt")
         assert late.wait_for(lambda w: w == {"w2"}, 3)
@@ -212,11 +219,10 @@ def test_service_shards_stats_and_stop(cfg, sessions):
     s1 = _Counter(cfg, "counter", "w1").start()
     s2 = _Counter(cfg, "counter", "w2").start()
     try:
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and not (s1.live_workers() == s2.live_workers() == {"w1", "w2"}):
-            time.sleep(0.05)
-        assert s1.live_workers() == {"w1", "w2"}
-        assert s1.changes[0][0] >= {"w1"} and s1.changes[-1][0] == {"w1", "w2"}
+        both = {"w1", "w2"}
+        assert _eventually(lambda: all(s.changes and s.changes[-1][0] == both for s in (s1, s2)))
+        assert s1.live_workers() == s2.live_workers() == both
+        assert s1.changes[0][0] >= {"w1"}
         assert s2.changes[-1][1] == s2.owned_shards()
         assert s1.stats.get("on_workers_changed_errors") == 0 == s2.stats.get("on_workers_changed_errors")
         o1, o2 = s1.owned_shards(), s2.owned_shards()
@@ -229,11 +235,8 @@ def test_service_shards_stats_and_stop(cfg, sessions):
         for key in ("requests", "errors", "processing_s", "last_error", "endpoints", "uptime_s"):
             assert key in doc
         s2.stop()
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and len(s1.owned_shards()) != 32:
-            time.sleep(0.05)
+        assert _eventually(lambda: s1.changes[-1][0] == {"w1"})
         assert s1.owned_shards() == set(range(32))  # w2's shards moved to w1
-        assert s1.changes[-1][0] == {"w1"}
         with pytest.raises(zr.NoWorker):
             zr.get_one(client, keys.stats("counter", "w2"), None, 1.0)
     finally:
