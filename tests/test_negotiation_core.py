@@ -145,3 +145,21 @@ def test_own_features_and_weights_card(tmp_path) -> None:
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(WeightsError):
         RewardWeights.load(tmp_path / "bad.json")
+
+
+def test_pair_interaction_pruning_is_exact() -> None:
+    """Sets that are near each other only at some times and for some controllers (the pruned paths)."""
+    rng = np.random.default_rng(5)
+    t = np.arange(21) * 0.1
+    v = rng.uniform(0.0, 15.0, size=(60, 1))
+    xh = np.stack([v * t, np.zeros((60, 21))], axis=-1)  # along +x from 0
+    vr = rng.uniform(0.0, 15.0, size=(50, 1))
+    xr = np.stack([np.full((50, 21), 12.0), -25.0 + vr * t], axis=-1)  # crossing at x = 12
+    prox, coll = pair_interaction(xh, xr, 6.0, 3.0)
+    d2 = ((xh[:, None] - xr[None]) ** 2).sum(-1)
+    np.testing.assert_allclose(prox, np.maximum(0.0, 1.0 - d2 / 36.0).mean(-1), atol=1e-5)
+    ref = d2.min(-1) <= 9.0
+    near = np.abs(np.sqrt(d2.min(-1)) - 3.0) < 1e-3
+    assert np.array_equal(coll.astype(bool)[~near], ref[~near]) and 0 < ref.mean() < 0.5
+    far = pair_interaction(xh, xr + np.array([500.0, 0.0]), 6.0, 3.0)
+    assert not far[0].any() and not far[1].any()

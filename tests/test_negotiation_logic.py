@@ -100,7 +100,7 @@ def test_algorithm1_mass_and_minimality(p: list[float], delta: float) -> None:
         return
     # minimal: dropping any kept controller falls below delta
     for k in kept:
-        assert arr[kept].sum() - arr[k] < delta
+        assert arr[kept].sum() - arr[k] < delta + 1e-12  # (float round-off at delta = 1)
     # and it took the most probable ones
     if len(kept) < len(arr):
         rest = np.setdiff1d(np.arange(len(arr)), kept)

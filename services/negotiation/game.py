@@ -23,6 +23,7 @@ import numpy as np
 __all__ = ["PathError", "Polyline", "rollout", "Rollout", "pair_interaction", "plan_rollout"]
 
 _MIN_SEG_M = 1e-6
+_EXTEND_M = 1e5  # beyond a path, positions continue straight this far (a car covers < 100 m in T)
 
 
 class PathError(ValueError):
@@ -65,17 +66,21 @@ class Polyline:
 
     def positions(self, s: np.ndarray) -> np.ndarray:
         """(..., 2) positions at arc lengths ``s`` (any shape), linear beyond both ends."""
-        s = np.asarray(s, dtype=np.float64)
-        x = np.interp(s, self.s, self.xy[:, 0])
-        y = np.interp(s, self.s, self.xy[:, 1])
-        # extension along the end tangents
-        d0 = (self.xy[1] - self.xy[0]) / (self.s[1] - self.s[0])
-        d1 = (self.xy[-1] - self.xy[-2]) / (self.s[-1] - self.s[-2])
-        before = np.minimum(s - self.s[0], 0.0)
-        after = np.maximum(s - self.s[-1], 0.0)
-        x = x + before * d0[0] + after * d1[0]
-        y = y + before * d0[1] + after * d1[1]
-        return np.stack([x, y], axis=-1)
+        z = np.interp(np.asarray(s, dtype=np.float64), *self._extended())
+        return np.stack([z.real, z.imag], axis=-1)
+
+    def _extended(self) -> tuple[np.ndarray, np.ndarray]:
+        """Arc lengths and complex vertices with the end tangents continued for _EXTEND_M: one
+        complex ``np.interp`` then gives x and y, inside and beyond the path, in a single pass."""
+        ext = self.__dict__.get("_ext")
+        if ext is None:
+            d0 = (self.xy[1] - self.xy[0]) / (self.s[1] - self.s[0])
+            d1 = (self.xy[-1] - self.xy[-2]) / (self.s[-1] - self.s[-2])
+            pts = np.concatenate([[self.xy[0] - _EXTEND_M * d0], self.xy, [self.xy[-1] + _EXTEND_M * d1]])
+            ss = np.concatenate([[self.s[0] - _EXTEND_M], self.s, [self.s[-1] + _EXTEND_M]])
+            ext = (ss, pts[:, 0] + 1j * pts[:, 1])
+            object.__setattr__(self, "_ext", ext)
+        return ext
 
     def project_s(self, p: np.ndarray) -> float:
         """Arc length of the path point closest to ``p`` (2,)."""
@@ -104,28 +109,36 @@ def speed_profiles(v0_mps: np.ndarray, accel_mps2: np.ndarray, dt_s: float, v_ma
     """Speeds (R, N+1), arc lengths from the start (R, N+1) and effective accelerations (R, N).
 
     Rows are independent rollouts (any mix of cars and pairs), each from its own ``v0_mps[r]``.
-    ``v_{n+1} = clip(v_n + a_n dt, 0, v_max)`` with only the lower clip active is a reflection at
-    0: ``v = S - min(0, running min of S)`` with S the unclipped sum (exact, a single pass); the
-    rare rows that then exceed v_max are redone with the two-sided clip step by step.
     """
     acc = np.asarray(accel_mps2, dtype=np.float64)
-    R, n1 = acc.shape
-    v0 = np.clip(np.broadcast_to(np.asarray(v0_mps, dtype=np.float64), (R,)), 0.0, v_max_mps)
-    S = np.empty((R, n1))
-    S[:, 0] = v0
-    np.cumsum(acc[:, :-1] * dt_s, axis=1, out=S[:, 1:])
-    S[:, 1:] += v0[:, None]
-    v = S - np.minimum(np.minimum.accumulate(S, axis=1), 0.0)
-    over = np.nonzero(v.max(axis=1) > v_max_mps)[0]
-    if over.size:
-        vo = v[over]
-        vo[:, 0] = v0[over]
-        for i in range(n1 - 1):
-            vo[:, i + 1] = np.minimum(np.maximum(vo[:, i] + acc[over, i] * dt_s, 0.0), v_max_mps)
-        v[over] = vo
-    s = np.zeros((R, n1))
-    np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * dt_s, axis=1, out=s[:, 1:])
-    return v, s, np.diff(v, axis=1) / dt_s
+    v, s, a = speed_profiles_tm(np.broadcast_to(np.asarray(v0_mps, dtype=np.float64), acc.shape[:1]),
+                                acc.T, dt_s, v_max_mps)
+    return v.T, s.T, a.T
+
+
+def speed_profiles_tm(v0_mps: np.ndarray, accel_tm: np.ndarray, dt_s: float, v_max_mps: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Time-major :func:`speed_profiles`: ``accel_tm`` (N+1, R) -> v, s (N+1, R), a (N, R).
+
+    Time-major because every step of the clipped recurrence is then one vector operation over all
+    rollouts of all pairs at once, on contiguous memory.
+    """
+    n1, R = accel_tm.shape
+    v = np.empty((n1, R))
+    np.clip(v0_mps, 0.0, v_max_mps, out=v[0])
+    adt = accel_tm[:-1] * dt_s
+    for n in range(n1 - 1):
+        x = np.add(v[n], adt[n], out=v[n + 1])
+        np.maximum(x, 0.0, out=x)
+        np.minimum(x, v_max_mps, out=x)
+    s = np.empty((n1, R))
+    s[0] = 0.0
+    mid = v[1:] + v[:-1]
+    mid *= 0.5 * dt_s
+    np.cumsum(mid, axis=0, out=s[1:])
+    a = np.diff(v, axis=0)
+    a *= 1.0 / dt_s
+    return v, s, a
 
 
 def rollout(path: Polyline, s0_m: float, v0_mps: float, accel_mps2: np.ndarray, dt_s: float,
@@ -181,44 +194,91 @@ def plan_rollout(times_s: np.ndarray, path_xy: np.ndarray, speed_mps: np.ndarray
 
 def pair_interaction(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
                      collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Interaction features of every (human k, robot m) rollout pair, (K, M) each.
+    """Interaction features of every (human k, robot m) rollout pair, (K, M) each, as float64.
 
     proximity = mean over the grid times of ``max(0, 1 - d^2 / R^2)`` (R = ``prox_radius_m``);
     collision = 1 if the centres come within ``collision_radius_m`` (< R) at any grid time, else 0.
+    """
+    prox, coll = interaction_features(xy_h, xy_r, prox_radius_m, collision_radius_m)
+    return prox.astype(np.float64), coll.astype(np.float64)
+
+
+def interaction_features(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
+                         collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(proximity float32 (K, M), collision bool (K, M)) of rollouts ``xy_h`` (K, N+1, 2) and
+    ``xy_r`` (M, N+1, 2); see :func:`pair_interaction` and :func:`interaction_features_tm`."""
+    return interaction_features_tm(np.swapaxes(np.asarray(xy_h), 0, 1), np.swapaxes(np.asarray(xy_r), 0, 1),
+                                   prox_radius_m, collision_radius_m)
+
+
+def interaction_features_tm(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
+                            collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Time-major kernel: ``xy_h`` (N+1, K, 2), ``xy_r`` (N+1, M, 2) -> (prox, coll), (K, M) each.
 
     Why it is fast: per time, ``R^2 - d^2 = (R^2 - |p_h|^2) + 2 p_h . p_r - |p_r|^2`` is one matrix
     product of augmented vectors ``[2x_h, 2y_h, R^2 - |p_h|^2, 1] . [x_r, y_r, 1, -|p_r|^2]``; the
     (K, M) slab stays in cache while it is hinged, max-ed and summed in place. float32 on coordinates
-    centred at the human's start keeps centimetres. Time 0 is the same for every pair (each set
-    starts at one point) and is added once.
+    centred at the human's start keeps centimetres. Times (and rows, columns) that bounding boxes
+    prove to be farther apart than R are skipped: they add exactly nothing. Time 0 is the same for
+    every pair (each set starts at one point) and is added once.
     """
     xy_h = np.asarray(xy_h, dtype=np.float64)
     xy_r = np.asarray(xy_r, dtype=np.float64)
-    origin = xy_h[0, 0].copy()
-    ph = (np.swapaxes(xy_h[:, 1:], 0, 1) - origin).astype(np.float32)  # (N, K, 2)
-    pr = (np.swapaxes(xy_r[:, 1:], 0, 1) - origin).astype(np.float32)  # (N, M, 2)
-    n, K, _ = ph.shape
-    M = pr.shape[1]
+    ox, oy = float(xy_h[0, 0, 0]), float(xy_h[0, 0, 1])
+    # separate contiguous x and y planes (N, K): reductions over K are then fast
+    hx = (xy_h[1:, :, 0] - ox).astype(np.float32)
+    hy = (xy_h[1:, :, 1] - oy).astype(np.float32)
+    rx = (xy_r[1:, :, 0] - ox).astype(np.float32)
+    ry = (xy_r[1:, :, 1] - oy).astype(np.float32)
+    n, K = hx.shape
+    M = rx.shape[1]
     R2 = np.float32(prox_radius_m * prox_radius_m)
     A = np.empty((n, K, 4), np.float32)
-    A[..., :2] = 2.0 * ph
-    A[..., 2] = R2 - (ph * ph).sum(-1)
+    A[..., 0] = 2.0 * hx
+    A[..., 1] = 2.0 * hy
+    A[..., 2] = R2 - (hx * hx + hy * hy)
     A[..., 3] = 1.0
     B = np.empty((n, 4, M), np.float32)
-    B[:, 0] = pr[..., 0]
-    B[:, 1] = pr[..., 1]
+    B[:, 0] = rx
+    B[:, 1] = ry
     B[:, 2] = 1.0
-    B[:, 3] = -(pr * pr).sum(-1)
+    B[:, 3] = -(rx * rx + ry * ry)
     acc = np.zeros((K, M), np.float32)
     qmax = np.zeros((K, M), np.float32)  # max over time of the hinge (collision needs > 0 only)
-    q = np.empty((K, M), np.float32)
-    for t in range(n):
-        np.matmul(A[t], B[t], out=q)
-        np.maximum(q, 0.0, out=q)
-        np.maximum(qmax, q, out=qmax)
-        acc += q
+    # exact pruning: a time at which the two sets' bounding boxes are R apart adds nothing; within
+    # an active time only the rows (cols) within R of the other set's box can contribute
+    hx0, hx1, hy0, hy1 = hx.min(1), hx.max(1), hy.min(1), hy.max(1)  # (N,)
+    rx0, rx1, ry0, ry1 = rx.min(1), rx.max(1), ry.min(1), ry.max(1)
+    gx = np.maximum(0.0, np.maximum(rx0 - hx1, hx0 - rx1))
+    gy = np.maximum(0.0, np.maximum(ry0 - hy1, hy0 - ry1))
+    active = np.nonzero(gx * gx + gy * gy < R2)[0]
+    if active.size:
+        q = np.empty((K, M), np.float32)
+        zero = np.zeros((K, M), np.float32)  # array-array maximum is ~2x faster than with a scalar
+        ga = np.maximum(0.0, np.maximum(rx0[active, None] - hx[active], hx[active] - rx1[active, None]))
+        gb = np.maximum(0.0, np.maximum(ry0[active, None] - hy[active], hy[active] - ry1[active, None]))
+        row_ok = ga * ga + gb * gb < R2  # (n_active, K)
+        ga = np.maximum(0.0, np.maximum(hx0[active, None] - rx[active], rx[active] - hx1[active, None]))
+        gb = np.maximum(0.0, np.maximum(hy0[active, None] - ry[active], ry[active] - hy1[active, None]))
+        col_ok = ga * ga + gb * gb < R2  # (n_active, M)
+        n_rows, n_cols = np.count_nonzero(row_ok, axis=1), np.count_nonzero(col_ok, axis=1)
+        for i, t in enumerate(active):
+            if n_rows[i] * n_cols[i] > 0.4 * K * M:
+                np.matmul(A[t], B[t], out=q)
+                np.maximum(q, zero, out=q)
+                np.maximum(qmax, q, out=qmax)
+                acc += q
+            elif n_rows[i] and n_cols[i]:
+                rows, cols = np.nonzero(row_ok[i])[0], np.nonzero(col_ok[i])[0]
+                sub = A[t, rows] @ B[t][:, cols]
+                np.maximum(sub, 0.0, out=sub)
+                ix = np.ix_(rows, cols)
+                acc[ix] += sub
+                qmax[ix] = np.maximum(qmax[ix], sub)
     d0 = xy_h[0, 0] - xy_r[0, 0]
-    q0 = max(float(R2) - float(d0 @ d0), 0.0)
-    prox = (acc.astype(np.float64) + q0) / (float(R2) * (n + 1))
-    coll = (np.maximum(qmax, np.float32(q0)) >= R2 - np.float32(collision_radius_m**2)).astype(np.float64)
-    return prox, coll
+    q0 = np.float32(max(float(R2) - float(d0 @ d0), 0.0))
+    if q0 > 0:
+        acc += q0
+        np.maximum(qmax, q0, out=qmax)
+    acc *= np.float32(1.0 / (float(R2) * (n + 1)))
+    return acc, qmax >= R2 - np.float32(collision_radius_m**2)

@@ -53,9 +53,9 @@ import numpy as np
 from brt_cache.lattice import FULL, Lattice
 from services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
 from services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
-from services.negotiation.game import (PathError, Polyline, Rollout, pair_interaction, plan_rollout,
-                                      speed_profiles)
-from services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features
+from services.negotiation.game import (PathError, Polyline, Rollout, interaction_features_tm,
+                                      plan_rollout, speed_profiles_tm)
+from services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features_tm
 
 __all__ = ["NegotiationModel", "PairNegotiation", "NegotiationOut", "HumanInput", "RobotPlan",
            "Observation", "GameOut", "MIN_OBSERVATIONS"]
@@ -191,7 +191,9 @@ class NegotiationModel:
         self._entry_cache: dict[tuple[int, float], str] = {}
         self.robot_set = controller_set(tuple(cfg.limits.a_r_mps2), self.n, self.horizon_s, self.dt_s,
                                         self.seed + 1)
-        self._robot_profiles = self.robot_set.profiles()
+        self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
+        unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
+        self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
 
     # ----------------------------------------------------------------- state
     def new_pair(self) -> PairNegotiation:
@@ -257,28 +259,35 @@ class NegotiationModel:
             ok.append((idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan))
         if not ok:
             return results
-        B, K, M = len(ok), self.n, self.robot_set.n
-        prof_h = np.concatenate([it[1].profiles() for it in ok])  # (B K, N+1)
+        B, K, M, n1 = len(ok), self.n, self.robot_set.n, self.n_steps + 1
+        # every pair's human set is the unit set mapped onto its bound: (N+1, B, K), time-major
+        lo = np.array([it[1].bound_mps2[0] for it in ok])
+        width = np.array([it[1].bound_mps2[1] for it in ok]) - lo
+        prof_h = self._unit_tm[:, None, :] * width[None, :, None]
+        prof_h += lo[None, :, None]
         v0h = np.repeat([it[4] for it in ok], K)
-        v_h, s_h, a_h = speed_profiles(v0h, prof_h, self.dt_s, self.v_max)
-        prof_r = np.broadcast_to(self._robot_profiles[None], (B, M, self.n_steps + 1)).reshape(B * M, -1)
+        v_h, s_h, a_h = speed_profiles_tm(v0h, prof_h.reshape(n1, B * K), self.dt_s, self.v_max)
+        prof_r = np.broadcast_to(self._robot_tm[:, None, :], (n1, B, M)).reshape(n1, B * M)
         v0r = np.repeat([float(it[6].v[0, 0]) for it in ok], M)
-        v_r, s_r, a_r = speed_profiles(v0r, prof_r, self.dt_s, self.v_max)
-        own_h = (own_features(Rollout(v_h, a_h, s_h, s_h), self.horizon_s, self.dt_s)
-                 @ th_h[:OWN_FEATURES]).reshape(B, K)
-        own_r = (own_features(Rollout(v_r, a_r, s_r, s_r), self.horizon_s, self.dt_s)
-                 @ th_r[:OWN_FEATURES]).reshape(B, M)
-        s_h = s_h.reshape(B, K, -1)
-        s_r = s_r.reshape(B, M, -1)
+        v_r, s_r, a_r = speed_profiles_tm(v0r, prof_r, self.dt_s, self.v_max)
+        own_h = (own_features_tm(v_h, s_h, a_h, self.horizon_s, self.dt_s) @ th_h[:OWN_FEATURES]).reshape(B, K)
+        own_r32 = (own_features_tm(v_r, s_r, a_r, self.horizon_s, self.dt_s)
+                   @ th_r[:OWN_FEATURES]).reshape(B, M).astype(np.float32)
+        s_h = s_h.reshape(n1, B, K)
+        s_r = s_r.reshape(n1, B, M)
         rows = np.arange(K)
         for b, (idx, cs, path_h, s0_h, _v0, plan_path, ro_plan) in enumerate(ok):
-            xy_h = path_h.positions(s_h[b] + s0_h)
-            xy_r = plan_path.positions(s_r[b] + float(ro_plan.s[0, 0]))
+            xy_h = path_h.positions(s_h[:, b] + s0_h)  # (N+1, K, 2)
+            xy_r = plan_path.positions(s_r[:, b] + float(ro_plan.s[0, 0]))  # (N+1, M, 2)
             # the plan rides along as robot column M: one kernel call serves leader and follower
-            prox, coll = pair_interaction(xy_h, np.concatenate([xy_r, ro_plan.xy]), w.prox_radius_m,
-                                          w.collision_radius_m)
+            prox, coll = interaction_features_tm(
+                xy_h, np.concatenate([xy_r, np.swapaxes(ro_plan.xy, 0, 1)], axis=1), w.prox_radius_m,
+                w.collision_radius_m)
             q_f = own_h[b] + th_h[3] * prox[:, M] + th_h[4] * coll[:, M]
-            q_r = own_r[b][None, :] + th_r[3] * prox[:, :M] + th_r[4] * coll[:, :M]
+            # robot: Q_r = own_r + th_r . (prox, coll), in float32 and in place
+            q_r = prox[:, :M] * np.float32(th_r[3])
+            q_r += own_r32[b][None, :]
+            np.add(q_r, np.float32(th_r[4]), out=q_r, where=coll[:, :M])
             br = np.argmax(q_r, axis=1)
             q_l = own_h[b] + th_h[3] * prox[rows, br] + th_h[4] * coll[rows, br]
             results[idx] = GameOut(cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br,

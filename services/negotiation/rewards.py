@@ -40,7 +40,7 @@ import numpy as np
 
 from services.negotiation.game import Rollout
 
-__all__ = ["FEATURES", "OWN_FEATURES", "RewardWeights", "WeightsError", "own_features",
+__all__ = ["FEATURES", "OWN_FEATURES", "RewardWeights", "WeightsError", "own_features", "own_features_tm",
            "load_weights", "SHIPPED_WEIGHTS", "CARD_FORMAT"]
 
 FEATURES = ("progress", "accel", "jerk", "proximity", "collision")
@@ -155,6 +155,21 @@ def load_weights(cfg: Any) -> RewardWeights:
     if SHIPPED_WEIGHTS.exists():
         return RewardWeights.load(SHIPPED_WEIGHTS)
     return RewardWeights.defaults(cfg.negotiation.beta)
+
+
+def own_features_tm(v_tm: np.ndarray, s_tm: np.ndarray, a_tm: np.ndarray, horizon_s: float,
+                    dt_s: float) -> np.ndarray:
+    """(R, 3) progress, accel, jerk from time-major rollouts (v, s (N+1, R); a (N, R))."""
+    out = np.empty((s_tm.shape[1], 3))
+    np.subtract(s_tm[-1], s_tm[0], out=out[:, 0])
+    out[:, 0] /= horizon_s
+    out[:, 1] = np.einsum("nr,nr->r", a_tm, a_tm) / a_tm.shape[0]
+    if a_tm.shape[0] > 1:
+        j = np.diff(a_tm, axis=0)
+        out[:, 2] = np.einsum("nr,nr->r", j, j) / (j.shape[0] * dt_s * dt_s)
+    else:
+        out[:, 2] = 0.0
+    return out
 
 
 def own_features(ro: Rollout, horizon_s: float, dt_s: float) -> np.ndarray:

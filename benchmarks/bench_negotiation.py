@@ -1,0 +1,148 @@
+"""Negotiation pair-steps on one CPU core: one at a time, and batched over pairs.
+
+A pair-step is ``NegotiationModel.step``: belief update (eq. 8-9), the 200-controller human set,
+rollouts along both paths, the follower (200 x plan) and the leader (200 x 200 robot best
+responses, 20-step rollouts), Algorithm 1 and the cache entries. Inputs are real: every window of
+the k733 recording's interacting pairs (stride 0.5 s): the human's logged next 3 s as its
+"predicted" path (bound: the logged accelerations +-1 m/s^2), the ego's logged next 2 s as the
+robot's plan, the human's logged accelerations of the last 2 s as observations. Each pair's steps
+run in time order. The process is pinned to one core and BLAS to one thread.
+
+    .venv/bin/python benchmarks/bench_negotiation.py [--runs 5] [--batch 64] \
+        [--json benchmarks/results/negotiation.json]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _items(cfg, max_items: int):
+    import numpy as np
+
+    from common.logs import extract_pairs, load_log
+    from services.negotiation.logic import HumanInput, Observation, RobotPlan
+
+    log = load_log(REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv",
+                   half_window_s=1.0)
+    seqs = []  # per pair: list of (t_ms, human, plan, obs)
+    for pair in extract_pairs(log, interacting=True):
+        h, r = log.tracks[pair.other], log.tracks[pair.ego]
+        steps = []
+        for t0 in range(pair.t_start_ms, pair.t_end_ms - 2000 + 1, 500):
+            ih = np.nonzero((h.t_ms >= t0) & (h.t_ms <= t0 + 3000))[0]
+            ir = np.nonzero((r.t_ms >= t0) & (r.t_ms <= t0 + 2000))[0]
+            io = np.nonzero((h.t_ms >= t0 - 2000) & (h.t_ms <= t0))[0]
+            if len(ih) < 21 or len(ir) < 21 or len(io) < 3:
+                continue
+            a = np.gradient(h.v, h.t_ms / 1000.0)
+            lo, hi = float(a[ih].min()) - 1.0, float(a[ih].max()) + 1.0
+            human = HumanInput(np.stack([h.x[ih], h.y[ih]], 1), h.v[ih], (lo, hi), (-0.1, 0.1),
+                               v0_mps=float(h.v[ih[0]]), heading_rad=float(h.psi[ih[0]]))
+            plan = RobotPlan((r.t_ms[ir] - t0) / 1000.0, np.stack([r.x[ir], r.y[ir]], 1), r.v[ir],
+                             heading_rad=float(r.psi[ir[0]]))
+            steps.append((t0, human, plan, Observation(h.t_ms[io], a[io])))
+        if steps:
+            seqs.append(steps)
+    n = sum(len(s) for s in seqs)
+    return seqs, n
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5, help="repetitions of the whole input set")
+    ap.add_argument("--batch", type=int, default=64, help="pairs per batched call")
+    ap.add_argument("--cpu", type=int, default=None, help="core to pin to (default: the first allowed)")
+    ap.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "negotiation.json"))
+    args = ap.parse_args()
+
+    allowed = sorted(os.sched_getaffinity(0))
+    cpu = args.cpu if args.cpu is not None else allowed[0]
+    os.sched_setaffinity(0, {cpu})
+
+    import numpy as np
+
+    from common.config import load_config
+    from services.negotiation.logic import NegotiationModel
+
+    cfg = load_config()
+    model = NegotiationModel(cfg)
+    seqs, n_items = _items(cfg, 10_000)
+    print(f"{len(seqs)} pairs, {n_items} pair-steps from k733 (weights: {model.weights.source})")
+
+    # --- one pair-step at a time
+    single_ms: list[float] = []
+    degraded = 0
+    for run in range(args.runs + 1):
+        for steps in seqs:
+            pair = model.new_pair()
+            for t0, human, plan, obs in steps:
+                t = time.perf_counter()
+                out = model.step(pair, t0 + run, human, plan, obs)
+                dt = (time.perf_counter() - t) * 1000.0
+                if run:  # run 0 warms up
+                    single_ms.append(dt)
+                    degraded += bool(out.degraded)
+    single_med = statistics.median(single_ms)
+    p90 = float(np.percentile(single_ms, 90))
+    print(f"single pair-step: median {single_med:.2f} ms, p90 {p90:.2f} ms over {len(single_ms)} "
+          f"({degraded} degraded)")
+
+    # --- batched: B pairs advance one step per call
+    B = args.batch
+    flat = [s for steps in seqs for s in steps]
+    per_batch_s: list[float] = []
+    for run in range(args.runs + 1):
+        pairs = [model.new_pair() for _ in range(B)]
+        for start in range(0, len(flat) - B + 1, B):
+            chunk = flat[start:start + B]
+            items = [(pairs[i], 10_000_000 * run + start + 1, h, p, o) for i, (_, h, p, o) in enumerate(chunk)]
+            t = time.perf_counter()
+            model.step_batch(items)
+            dt = time.perf_counter() - t
+            if run:
+                per_batch_s.append(dt)
+    batch_med = statistics.median(per_batch_s)
+    rate = B / batch_med
+    print(f"batched (B={B}): median {batch_med * 1000:.1f} ms per call = {rate:.0f} pair-steps/s on one core "
+          f"({batch_med / B * 1000:.2f} ms per pair-step) over {len(per_batch_s)} calls")
+
+    res = {
+        "benchmark": "negotiation pair-step",
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "python": platform.python_version(), "numpy": np.__version__, "pinned_cpu": cpu,
+                    "os_cpu_count": os.cpu_count(), "load_avg_1m": os.getloadavg()[0]},
+        "config": {"n_controllers": cfg.negotiation.n_controllers, "horizon_s": cfg.negotiation.horizon_s,
+                   "dt_s": cfg.negotiation.dt_s, "weights": model.weights.source},
+        "inputs": {"pairs": len(seqs), "pair_steps": n_items, "source": "k733 interacting pairs"},
+        "runs": args.runs,
+        "single": {"median_ms": round(single_med, 3), "p90_ms": round(p90, 3), "n": len(single_ms),
+                   "degraded": degraded},
+        "batched": {"batch": B, "median_call_ms": round(batch_med * 1000, 2),
+                    "pair_steps_per_s": round(rate, 1), "ms_per_pair_step": round(batch_med / B * 1000, 3),
+                    "n_calls": len(per_batch_s)},
+        "targets": {"single_ms_max": 5.0, "batched_pair_steps_per_s_min": 500},
+    }
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
