@@ -94,7 +94,7 @@ def test_router_restart_heals_clients():
         # clean shutdown on SIGTERM: exit code 0, token gone at once
         worker.signal(signal.SIGTERM)
         assert worker.wait(10) == 0
-        assert "STOPPED" in worker.history
+        worker.expect("STOPPED", 5)
         _until(driver, "live", "LIVE", lambda a: a == "LIVE ", 5)
         assert driver.send("get y", "GET") == "GET NoWorker"
         assert driver.send("quit", "QUIT") == "QUIT"
@@ -135,7 +135,7 @@ def test_service_waiting_for_its_router_stops_on_sigterm():
         assert worker.popen.poll() is None and "READY" not in worker.history
         worker.signal(signal.SIGTERM)
         assert worker.wait(5) == 0
-        assert "STOPPED" in worker.history
+        worker.expect("STOPPED", 5)
     finally:
         worker.stop()
 
@@ -147,7 +147,7 @@ def test_router_refuses_a_taken_port():
         second = Proc([sys.executable, "-m", "services.cli", "router", "--listen", endpoint])
         try:
             assert second.wait(20) == 1
-            assert any("cannot start a router" in line for line in second.history)
+            assert "cannot start a router" in second.expect("nabrt router:", 5)
         finally:
             second.stop()
     finally:

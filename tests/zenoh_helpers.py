@@ -65,6 +65,8 @@ class Proc:
             try:
                 line = self.lines.get(timeout=min(left, 0.2))
             except queue.Empty:
+                if self.popen.poll() is not None:
+                    self._reader.join(2.0)  # the last lines may still be on their way
                 if self.popen.poll() is not None and self.lines.empty():
                     raise RuntimeError(f"{self.argv[:4]} exited with {self.popen.returncode} before "
                                        f"{prefix!r}; output: {self.history[-20:]}") from None
