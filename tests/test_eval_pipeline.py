@@ -131,3 +131,22 @@ def test_cli_eval_bad_input(tmp_path, capsys):
 
     assert main(["eval", "--tracks", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.integration
+def test_services_and_inprocess_give_the_same_summary(evaluated, tmp_path):
+    """A shipped real log (TAF-BW k729, 5.7 s, 6 pairs) through the real stack and in process."""
+    from pathlib import Path
+
+    from services.evaluation.evaluate import run_evaluation
+
+    log = Path(__file__).resolve().parents[1] / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_019.csv"
+    out = {}
+    for mode in ("inprocess", "services"):
+        out[mode] = run_evaluation([log], evaluated["cfg"], tmp_path / mode, pairs="auto", mode=mode,
+                                   progress=False, figures=False, brt=evaluated["brt"])
+    a, b = out["inprocess"], out["services"]
+    assert a["monitors"]["full"]["pairs"] == 6
+    assert a["monitors"] == b["monitors"]
+    assert a["pairs"] == b["pairs"]
+    assert a["diagnostics"] == b["diagnostics"]

@@ -8,6 +8,7 @@ figures and write the report.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import time
@@ -126,24 +127,34 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
         _say(progress, "BRT cache: opening (building it on first use)")
         brt = BRTSet.open(ensure_cache(cfg, progress=progress))
     map_note = ""
-    if stages is None:
+    if stages is None and mode == "inprocess":
         stages, map_note = _default_stages(cfg, map_path, logs)
+    elif stages is None:
+        stages = (None, None)
+        map_note = "services mode: the predictor service runs with its own configuration (no --map)"
     predictor, negotiator = stages
 
     from services.evaluation.runner import evaluate_log_inprocess
 
     runs = []
-    for lg in logs:
-        _say(progress, f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s)")
-        if mode == "inprocess":
-            run = evaluate_log_inprocess(lg, pairs, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
-                                         t_range_ms=t_range_ms, progress=progress)
-        else:
-            if verify_services is None:
-                from services.evaluation.stack import verify_log_services as verify_services
-            run = verify_services(lg, pairs, cfg, t_range_ms=t_range_ms, progress=progress)
-        _say(progress, f"  {len(run.results)} pair(s) verified in {run.wall_s:.1f} s")
-        runs.append(run)
+    with contextlib.ExitStack() as stack:
+        if mode == "services" and verify_services is None:
+            from services.evaluation.stack import RunningStack, StackError
+
+            _say(progress, "starting the embedded router and the services")
+            try:
+                verify_services = stack.enter_context(RunningStack(cfg, progress=progress)).verify_log
+            except (StackError, OSError) as exc:
+                raise EvalError(f"the services did not start: {exc}") from None
+        for lg in logs:
+            _say(progress, f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s)")
+            if mode == "inprocess":
+                run = evaluate_log_inprocess(lg, pairs, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
+                                             t_range_ms=t_range_ms, progress=progress)
+            else:
+                run = verify_services(lg, pairs, cfg, t_range_ms=t_range_ms, progress=progress)
+            _say(progress, f"  {len(run.results)} pair(s) verified in {run.wall_s:.1f} s")
+            runs.append(run)
     results = [r for run in runs for r in run.results]
 
     cl_section = None
@@ -179,8 +190,8 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
         "cache_id": getattr(brt, "cache_id", ""),
         "t_range_ms": list(t_range_ms) if t_range_ms else None,
         "verify_wall_s": round(sum(run.wall_s for run in runs), 2),
-        "predictor": "running" if predictor is not None else "absent (prediction/negotiation fall back)",
-        "negotiation": "running" if negotiator is not None else "absent (negotiation falls back)",
+        "predictor": _stage_state(mode, predictor, runs, "predictions"),
+        "negotiation": _stage_state(mode, negotiator, runs, "negotiations"),
     }
     summary = build_summary(results, meta=meta, closed_loop=cl_section)
     if figures:
@@ -190,6 +201,13 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
     paths = write_all(out, summary)
     _say(progress, f"wrote {paths['summary']}, {paths['pairs']}, {paths['report']}")
     return summary
+
+
+def _stage_state(mode: str, stage: Any, runs: Sequence[Any], attr: str) -> str:
+    """'running' when the stage produced outputs (services) or was loaded (in process)."""
+    if mode == "services":
+        return "running" if any(getattr(r, attr) for r in runs) else "no outputs seen"
+    return "running" if stage is not None else "absent (its monitors fall back)"
 
 
 def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[tuple[Any, Any], str]:
