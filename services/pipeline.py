@@ -149,6 +149,13 @@ def run_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any, *,
         present = pair_steps_of_frame((a.track_id for a in frame.agents), pair_list)
         store.on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
         if not present:
+            # the stages still see every frame (their histories must match the services')
+            for stage, args in ((predictor, (frame, [])), (negotiator, (frame, [], {}, {}))):
+                if stage is not None:
+                    try:
+                        stage.step(*args)
+                    except Exception as exc:
+                        _log.warning("stage failed on seq %d: %s", frame.seq, exc)
             continue
         t0 = time.perf_counter()
         preds: Mapping[int, Any] = {}

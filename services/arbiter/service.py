@@ -20,7 +20,6 @@ in the stats (``@nabrt/svc/arbiter/<worker>/stats``) and dropped; it never affec
 
 from __future__ import annotations
 
-import heapq
 import logging
 import threading
 import time
@@ -160,7 +159,7 @@ class ArbiterCore:
     """All of the arbiter's state and decisions, driven by the Zenoh callbacks (or by tests)."""
 
     def __init__(self, cfg: Any, worker: str, lookup: Any, publish: Any, stats: Any,
-                 arbiter: Arbiter | None = None) -> None:
+                 arbiter: Arbiter | None = None, stage_alive: dict[str, Any] | None = None) -> None:
         self.cfg = cfg
         self.worker = worker
         self.lookup = lookup
@@ -172,7 +171,15 @@ class ArbiterCore:
         self.nego_timeout_s = cfg.timeouts.negotiation_ms / 1000.0
         self.runs: OrderedDict[str, _RunState] = OrderedDict()
         self.pending: dict[tuple[str, str, int, int, int], _Pending] = {}
-        self._heap: list[tuple[float, tuple]] = []
+        self._ready_keys: set[tuple] = set()
+        # "predictor"/"negotiation" → callable telling whether any worker of that stage is alive:
+        # with none alive there is nothing to wait for, and the step degrades at once.
+        self.stage_alive = stage_alive or {}
+        self._next_scan_s = 0.0
+        # (run, log) → (monotonic time of the latest arrival, highest seq seen): a stage that is
+        # behind but progressing is waited for; one that stopped is not (its deadline runs out).
+        self._pred_progress: dict[tuple[str, str], tuple[float, int]] = {}
+        self._nego_progress: dict[tuple[str, str], tuple[float, int]] = {}
         self.workers: frozenset[str] = frozenset({worker})
         self.owned: frozenset[int] = self._owned(self.workers)
         self.lock = threading.RLock()
@@ -253,7 +260,11 @@ class ArbiterCore:
             frames = rs.frames.setdefault(frame.log, OrderedDict())
             if frame.seq in frames:
                 # a resend (replay after a router outage): recompute what is not verified yet
+                # The replay resends only frames whose verdicts it has not seen (e.g. lost while the
+                # router was down), so recompute even the steps this worker thinks are done.
                 self.stats.incr("repeated_frames")
+                for ego, other in rs.pairs.get(frame.log, ()):
+                    rs.verified.discard((frame.log, ego, other, frame.seq))
                 self._add_pending(frame.run, rs, frames[frame.seq], now)
                 self.wake.set()
                 return
@@ -296,7 +307,9 @@ class ArbiterCore:
                 p.pred_at_s = now
                 p.nego_deadline_s = now + self.nego_timeout_s
             self.pending[key] = p
-            heapq.heappush(self._heap, (p.pred_deadline_s, key))
+            if pred is not None and (frame.log, ego, other, frame.seq) in rs.negos:
+                p.nego_at_s = now
+                self._ready_keys.add(key)
             n += 1
         return n
 
@@ -316,7 +329,10 @@ class ArbiterCore:
                 if p is not None and p.pred_at_s is None:
                     p.pred_at_s = now
                     p.nego_deadline_s = now + self.nego_timeout_s
-                    heapq.heappush(self._heap, (p.nego_deadline_s, (msg.run, msg.log, ego, other, msg.seq)))
+                    if (msg.log, ego, other, msg.seq) in rs.negos:
+                        self._ready_keys.add((msg.run, msg.log, ego, other, msg.seq))
+            prog = self._pred_progress.get((msg.run, msg.log))
+            self._pred_progress[(msg.run, msg.log)] = (now, max(msg.seq, prog[1] if prog else -1))
         self.wake.set()
 
     def on_negotiation(self, msg: Any) -> None:
@@ -328,9 +344,14 @@ class ArbiterCore:
                 self.stats.incr("negotiations_unknown_pair")
                 raise _rejected(f"negotiation result for unknown pair {msg.log}/{msg.ego}/{msg.other}")
             rs.negos[(msg.log, msg.ego, msg.other, msg.seq)] = msg
-            p = self.pending.get((msg.run, msg.log, msg.ego, msg.other, msg.seq))
+            key = (msg.run, msg.log, msg.ego, msg.other, msg.seq)
+            p = self.pending.get(key)
             if p is not None:
                 p.nego_at_s = now
+                if (msg.log, msg.other, msg.seq) in rs.preds:
+                    self._ready_keys.add(key)
+            prog = self._nego_progress.get((msg.run, msg.log))
+            self._nego_progress[(msg.run, msg.log)] = (now, max(msg.seq, prog[1] if prog else -1))
         self.wake.set()
 
     def on_verdict(self, msg: Any) -> None:
@@ -362,22 +383,56 @@ class ArbiterCore:
                 rs.arrived.pop((log, s), None)
 
     # -- decisions ----------------------------------------------------------------------------
+    def _deadlines(self, key: tuple, p: _Pending) -> tuple[float, float | None]:
+        """Effective deadlines: extended while the stage is behind this step but still progressing."""
+        pred_alive = self.stage_alive.get("predictor", lambda: True)()
+        nego_alive = self.stage_alive.get("negotiation", lambda: True)()
+        if not pred_alive:
+            return p.arrived_s, p.pred_at_s if p.pred_at_s is not None else p.arrived_s
+        pd = p.pred_deadline_s
+        prog = self._pred_progress.get((key[0], key[1]))
+        if prog is not None and prog[1] < p.seq:
+            pd = max(pd, prog[0] + self.pred_timeout_s)
+        nd = p.nego_deadline_s
+        if nd is not None and not nego_alive:
+            return pd, p.pred_at_s
+        if nd is not None:
+            prog = self._nego_progress.get((key[0], key[1]))
+            if prog is not None and prog[1] < p.seq:
+                nd = max(nd, prog[0] + self.nego_timeout_s)
+        return pd, nd
+
     def _ready(self, now: float) -> list[tuple]:
-        ready = []
-        for key, p in self.pending.items():
-            rs = self.runs.get(key[0])
-            if rs is None:
-                continue
-            have_pred = (p.log, p.other, p.seq) in rs.preds
-            have_nego = (p.log, p.ego, p.other, p.seq) in rs.negos
-            if have_pred and have_nego:
-                ready.append(key)
-            elif not have_pred and now >= p.pred_deadline_s:
-                ready.append(key)
-            elif have_pred and p.nego_deadline_s is not None and now >= p.nego_deadline_s:
-                ready.append(key)
-        ready.sort(key=lambda k: (k[0], k[1], k[4], k[2], k[3]))
-        return ready[: self.max_steps_per_batch]
+        """Steps with all inputs, plus (on a scan) those whose deadlines passed; oldest first."""
+        ready = [k for k in self._ready_keys if k in self.pending]
+        self._ready_keys.clear()
+        if now >= self._next_scan_s:
+            nxt = now + 0.05
+            for key, p in self.pending.items():
+                rs = self.runs.get(key[0])
+                if rs is None:
+                    continue
+                have_pred = (p.log, p.other, p.seq) in rs.preds
+                have_nego = (p.log, p.ego, p.other, p.seq) in rs.negos
+                pd, nd = self._deadlines(key, p)
+                if have_pred and have_nego:
+                    ready.append(key)
+                elif not have_pred:
+                    if now >= pd:
+                        ready.append(key)
+                    else:
+                        nxt = min(nxt, pd)
+                elif nd is not None:
+                    if now >= nd:
+                        ready.append(key)
+                    else:
+                        nxt = min(nxt, nd)
+            self._next_scan_s = nxt
+        ready = sorted(set(ready), key=lambda k: (k[0], k[1], k[4], k[2], k[3]))
+        if len(ready) > self.max_steps_per_batch:
+            self._ready_keys.update(ready[self.max_steps_per_batch:])
+            ready = ready[: self.max_steps_per_batch]
+        return ready
 
     def step_once(self) -> int:
         """Decide and publish every step that is ready now; returns how many."""
@@ -404,8 +459,10 @@ class ArbiterCore:
                 negos = {(e, o): rs.negos.get((log, e, o, seq)) for e, o in pairs}
                 negos = {k2: v for k2, v in negos.items() if v is not None}
                 pend = [self.pending.pop(k) for k in ks]
-                pred_note = f"not received within {self.cfg.timeouts.prediction_ms} ms"
-                nego_note = f"not received within {self.cfg.timeouts.negotiation_ms} ms"
+                pred_note = (f"not received within {self.cfg.timeouts.prediction_ms} ms"
+                             if self.stage_alive.get("predictor", lambda: True)() else "predictor not running")
+                nego_note = (f"not received within {self.cfg.timeouts.negotiation_ms} ms"
+                             if self.stage_alive.get("negotiation", lambda: True)() else "negotiation not running")
                 work.append((run, frame, pairs, preds, negos, pend, pred_note, nego_note))
         steps, meta = [], []
         for run, frame, pairs, preds, negos, pend, pn, nn in work:
@@ -442,10 +499,11 @@ class ArbiterCore:
         return len(steps)
 
     def next_deadline(self) -> float | None:
+        """When the next deadline scan is due (monotonic seconds)."""
         with self.lock:
-            while self._heap and self._heap[0][1] not in self.pending:
-                heapq.heappop(self._heap)
-            return self._heap[0][0] if self._heap else None
+            if self._ready_keys:
+                return time.monotonic()
+            return self._next_scan_s if self.pending else None
 
 
 class _TimedLookup:
@@ -472,7 +530,9 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
 
         def setup(self) -> None:
             self.lookup = RemoteLookup(self.session, self.cfg)
-            self.core = ArbiterCore(self.cfg, self.worker, self.lookup, self._publish, self.stats)
+            self.stage_live = {name: zr.LivenessTracker(self.session, name) for name in ("predictor", "negotiation")}
+            alive = {name: (lambda t=t: bool(t.workers())) for name, t in self.stage_live.items()}
+            self.core = ArbiterCore(self.cfg, self.worker, self.lookup, self._publish, self.stats, stage_alive=alive)
             p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
             self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
@@ -517,6 +577,8 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
             lk = getattr(self, "lookup", None)
             if lk is not None:
                 lk.live.close()
+            for t in getattr(self, "stage_live", {}).values():
+                t.close()
 
         def extra_stats(self) -> dict[str, Any]:
             core = getattr(self, "core", None)

@@ -153,6 +153,11 @@ class Replayer:
                 self._publish_with_router(frame)
                 if self.progress is not None:
                     self.progress(i + 1, total, self._verified)
+            # The end marker follows the run's last verdicts when they come within stall_s: services
+            # may release a log's state on it while earlier frames still sit in their queues.
+            drain_until = time.monotonic() + self.stall_s
+            while self.window.in_flight > 0 and time.monotonic() < drain_until:
+                time.sleep(0.01)
             zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
             with self._lock:
                 self.store.on_control(self.log_name, "end", self.pairs, len(self.frames), len(self.frames) - 1)

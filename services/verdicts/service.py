@@ -126,7 +126,10 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
                 self.stats.incr("verdicts_unknown_pair")
                 raise messages.MessageError(str(exc)) from None
 
-        def _on_query(self, req: Any) -> bytes:
+        def _on_query(self, req: Any) -> bytes | None:
+            parts = req.key.split("/")
+            if len(parts) < 4 or parts[2] != "verdicts" or "*" in req.key:
+                return None  # a wildcard query aimed elsewhere (e.g. nabrt/brt/*/lookup) intersects ours
             try:
                 return self.core.answer(req.key, req.parameters)
             except KeyError as exc:
