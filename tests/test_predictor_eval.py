@@ -47,12 +47,13 @@ def test_stage_from_frames_equals_prediction_from_the_log():
     stage = PredictionStage(pred)
     from services.replay.logic import frames_of
 
-    frames = frames_of(lg, "t")
+    t0 = int(lg.timestamps_ms[0])
+    frames = frames_of(lg, "t", t_range_ms=(t0, t0 + 6000))
     checked = 0
-    for frame in frames[:120]:
+    for frame in frames:
         ids = [a.track_id for a in frame.agents if a.agent_type == "car"]
         msgs = stage.step(frame, ids)
-        if frame.seq % 20 or not ids:
+        if frame.seq % 10 or not ids:
             continue
         direct = pred.predict([pred.history(lg.tracks[i], frame.timestamp_ms) for i in ids])
         for o in direct:

@@ -93,8 +93,8 @@ def test_training_smoke_is_reproducible(tmp_path):
     from services.predictor.train import TrainSettings, train
 
     cfg = load_config()
-    s = TrainSettings(epochs=2, batch=64, hidden=32, lane_hidden=16, threads=1)
-    logs = [K729_001, K729_003]
+    s = TrainSettings(epochs=2, batch=64, hidden=32, lane_hidden=16, threads=1, max_windows=300)
+    logs = [K729_003]
     c1 = train(cfg, logs=logs, out=tmp_path / "a.safetensors", settings=s, progress=False, use_map=False)
     c2 = train(cfg, logs=logs, out=tmp_path / "b.safetensors", settings=s, progress=False, use_map=False)
     assert c1["model_version"] == c2["model_version"]

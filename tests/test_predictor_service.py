@@ -142,3 +142,47 @@ def test_service_over_real_zenoh(pred):
     assert {m.track_id for m in got} == {ids[1]}
     assert stats["model_version"] == pred.model_version
     assert np.all(np.isfinite(got[-1].path_xy))
+
+
+@pytest.mark.integration
+def test_nabrt_serve_predictor_process():
+    """`nabrt serve predictor` as a real process behind a real router: frames in, predictions out,
+    SIGTERM → exit code 0."""
+    import signal
+    import sys
+
+    from common import zenoh_runtime as zr
+    from zenoh_helpers import Proc, start_router
+
+    ep = zr.free_endpoint()
+    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.retry_period_ms": 50, "service.n_shards": 4})
+    frames = _frames(12)
+    router = start_router(ep)
+    worker = None
+    got: list[Prediction] = []
+    try:
+        worker = Proc([sys.executable, "-m", "services.cli", "serve", "predictor", "--worker", "pw1",
+                       "--connect", ep, "--cfg", "service.n_shards=4", "--cfg", "zenoh.retry_period_ms=50"],
+                      env={"NABRT_CONFIG": ""})
+        with zr.open_session(cfg) as client:
+            assert zr.wait_for_router(client, 10)
+            sub = client.declare_subscriber(keys.pred_all("r1"),
+                                            lambda s: got.append(Prediction.from_wire(s.payload.to_bytes())))
+            live = zr.LivenessTracker(client, "predictor")
+            assert live.wait_for(lambda w: "pw1" in w, 60), worker.history[-20:]
+            time.sleep(0.3)
+            for f in frames:
+                zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
+            want = sum(1 for f in frames for a in f.agents if a.agent_type == "car")
+            deadline = time.monotonic() + 20
+            while len(got) < want and time.monotonic() < deadline:
+                time.sleep(0.05)
+            live.close()
+            sub.undeclare()
+        assert len(got) == want, (len(got), want, worker.history[-20:])
+        worker.signal(signal.SIGTERM)
+        assert worker.wait(20) == 0
+    finally:
+        if worker is not None:
+            worker.stop()
+        router.stop()
