@@ -54,13 +54,20 @@ def _cases():
         "garbage": (history_from_states(t, ["a"] * 11, y, psi, v), "not numbers"),
         "backwards": (history_from_states(t[::-1], x[::-1], y, psi, v), "not increasing"),
         "pedestrian": (straight_history(v_mps=1.5, agent_type="pedestrian"), "not a car"),
+        "huge_position": (history_from_states(t, x * 1e300, y, psi, v), "implausible position"),
+        "huge_speed": (history_from_states(t, x, y, psi, np.full(11, 1e30)), "implausible speed"),
+        "teleport": (history_from_states(t, np.r_[x[:5], 500.0 + x[5:]], y, psi, v), "implausible jump"),
     }
 
 
 @pytest.mark.parametrize("name", sorted(_cases()))
 def test_bad_history_gives_full_bound_and_reason(pred, name):
+    import warnings
+
     h, word = _cases()[name]
-    out = pred.predict([h])[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no overflow or invalid-value on the way either
+        out = pred.predict([h])[0]
     _assert_full(out, word)
 
 

@@ -44,6 +44,10 @@ __all__ = [
 SMOOTH_WINDOW = 21
 #: Below this median speed over the last 0.5 s a car counts as stationary (any start is possible).
 STATIONARY_MPS = 0.5
+#: Faster than this (speed or position steps) is a tracking error, not a car (common.logs uses 45 too).
+PLAUSIBLE_MPS = 45.0
+#: Coordinates beyond this (m) are not a map frame of a recording.
+MAX_COORD_M = 1.0e7
 #: Agent types the model was trained on (TAF-BW and INTERACTION spell them differently).
 CAR_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "truck_bus"})
 #: Map input: this many candidate lane paths, each sampled at LANE_POINTS points LANE_SPACING_M apart.
@@ -229,8 +233,16 @@ def _fill_history(h: History) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
 
 def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray,
                     dt_s: float) -> list[str]:
-    """Stationary and reversing agents: the model's narrow bound would not be justified."""
+    """Implausible, stationary and reversing agents: the model's narrow bound would not be justified."""
     reasons = []
+    if max(float(np.max(np.abs(x))), float(np.max(np.abs(y)))) > MAX_COORD_M:
+        return [f"implausible position (|x| or |y| above {MAX_COORD_M:.0e} m)"]
+    if float(np.max(v)) > PLAUSIBLE_MPS:
+        return [f"implausible speed {float(np.max(v)):.3g} m/s"]
+    if len(x) > 1:
+        jump = float(np.max(np.hypot(np.diff(x), np.diff(y)))) / dt_s
+        if jump > PLAUSIBLE_MPS:
+            return [f"implausible jump ({jump:.3g} m/s between samples)"]
     k = max(1, min(len(v), int(round(0.5 / dt_s)) + 1))
     last = sorted(v[-k:].tolist())
     med = last[k // 2] if k % 2 else 0.5 * (last[k // 2 - 1] + last[k // 2])
@@ -270,7 +282,13 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
         if str(h.agent_type).lower() not in CAR_TYPES:
             why.append(f"agent type {h.agent_type!r} is not a car")
         if valid.any():
-            why.extend(_motion_reasons(x, y, psi, v, h.dt_s))
+            motion = _motion_reasons(x, y, psi, v, h.dt_s)
+            why.extend(motion)
+            if motion and motion[0].startswith("implausible position"):
+                x = np.zeros_like(x) + np.clip(x[-1], -MAX_COORD_M, MAX_COORD_M)
+                y = np.zeros_like(y) + np.clip(y[-1], -MAX_COORD_M, MAX_COORD_M)
+            if motion and motion[0].startswith("implausible speed"):
+                v = np.clip(v, 0.0, PLAUSIBLE_MPS)
         anchor[i] = (x[-1], y[-1], psi[-1])
         v0[i] = v[-1]
         hist_xy_map[i, :, 0] = x
