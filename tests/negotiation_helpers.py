@@ -59,3 +59,42 @@ def simulate_role(model: NegotiationModel, scen: Merge, role: str, rng: np.rando
         assert not out.degraded, out.degraded
         beliefs.append(out.belief_leader)
     return beliefs, k
+
+
+def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
+    """Real inputs from the k733 recording: (pairs, [(frame, {other: Prediction}, {ego: Plan})]).
+
+    The "prediction" of each other car is its logged next 3 s with its logged acceleration range
+    widened by 1 m/s^2 (a stand-in for the learned predictor, whose output has the same fields);
+    the plans are the replay's (the ego's logged next T s).
+    """
+    from common.logs import load_log
+    from common.messages import Prediction
+    from services.replay.logic import frames_of, load_pairs, plans_for_frame
+    from services.verdicts.store import pair_steps_of_frame
+
+    from pathlib import Path
+
+    log = load_log(Path(__file__).resolve().parents[1]
+                   / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv")
+    pairs = load_pairs(log, "interacting", cfg)
+    out = []
+    for frame in frames_of(log, run, t_range_ms=t_range_ms):
+        present = pair_steps_of_frame((a.track_id for a in frame.agents), pairs)
+        preds = {}
+        for other in sorted({o for _, o in present}):
+            tr = log.tracks[other]
+            idx = np.nonzero((tr.t_ms >= frame.timestamp_ms) & (tr.t_ms <= frame.timestamp_ms + 3000))[0]
+            if idx.size < 2:
+                continue
+            a = np.gradient(tr.v, tr.t_ms / 1000.0)[idx]
+            preds[other] = Prediction(run=run, log=frame.log, track_id=other, seq=frame.seq,
+                                      timestamp_ms=frame.timestamp_ms,
+                                      times_s=(tr.t_ms[idx] - frame.timestamp_ms) / 1000.0,
+                                      path_xy=np.stack([tr.x[idx], tr.y[idx]], axis=1), speed_mps=tr.v[idx],
+                                      a_bound_mps2=(float(a.min()) - 1.0, float(a.max()) + 1.0),
+                                      omega_bound_radps=(-0.1, 0.1), model_version="logged-future",
+                                      margin_version="none", used_map=False, degraded="")
+        plans = {p.track_id: p for p in plans_for_frame(log, frame, present, cfg)}
+        out.append((frame, preds, plans))
+    return pairs, out

@@ -58,7 +58,8 @@ from services.negotiation.game import (PathError, Polyline, Rollout, interaction
 from services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features_tm
 
 __all__ = ["NegotiationModel", "PairNegotiation", "NegotiationOut", "HumanInput", "RobotPlan",
-           "Observation", "GameOut", "MIN_OBSERVATIONS"]
+           "Observation", "GameOut", "MIN_OBSERVATIONS", "NegotiationStage", "SpeedHistory",
+           "inputs_from_messages", "log_key"]
 
 MIN_OBSERVATIONS = 2
 _MIN_PATH_POINTS = 2
@@ -435,3 +436,174 @@ def _omega_max(bound: Any) -> float:
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
         raise ValueError(f"omega bound must be finite with lo <= hi, got ({lo}, {hi})")
     return max(abs(lo), abs(hi))
+
+
+# --------------------------------------------------------------------------------------------
+# frames and messages in, NegotiationResult out: the pipeline stage and the service's core
+
+
+def log_key(frame: Any) -> str:
+    """Speeds and beliefs are kept per (run, log): two runs of one log never mix."""
+    return f"{getattr(frame, 'run', '') or ''}\x00{frame.log}"
+
+
+class SpeedHistory:
+    """Recent speeds of every track of every log (from frames), and the accelerations they imply.
+
+    Accelerations are causal two-step differences, ``(v_i - v_{i-2}) / (t_i - t_{i-2})`` placed at
+    the middle time: less noisy than one-step differences, and never looking ahead.
+    """
+
+    def __init__(self, keep_s: float) -> None:
+        self.keep_ms = keep_s * 1000.0
+        self._data: dict[tuple[str, int], collections.deque] = {}
+        self.rejected = 0
+
+    def add(self, log: str, track: int, t_ms: int, v_mps: float) -> None:
+        dq = self._data.setdefault((log, int(track)), collections.deque())
+        if dq and t_ms <= dq[-1][0]:
+            if t_ms < dq[-1][0]:
+                self.rejected += 1
+            return
+        if not math.isfinite(v_mps):
+            self.rejected += 1
+            return
+        dq.append((int(t_ms), float(v_mps)))
+        while dq and dq[0][0] < t_ms - self.keep_ms:
+            dq.popleft()
+
+    def add_frame(self, frame: Any) -> None:
+        lk = log_key(frame)
+        for a in frame.agents:
+            self.add(lk, a.track_id, int(frame.timestamp_ms), float(a.v_mps))
+
+    def drop_log(self, log: str) -> None:
+        for key in [k for k in self._data if k[0] == log]:
+            del self._data[key]
+
+    def prune(self, now_ms: int, log: str | None = None) -> None:
+        """Forget tracks not seen within ``keep_s`` (of one log, or of all)."""
+        for key in [k for k, dq in self._data.items()
+                    if (log is None or k[0] == log) and (not dq or dq[-1][0] < now_ms - self.keep_ms)]:
+            del self._data[key]
+
+    def observation(self, log: str, track: int, t_now_ms: int, window_s: float) -> Observation:
+        dq = self._data.get((log, int(track)))
+        if not dq or len(dq) < 3:
+            return Observation.empty()
+        t = np.fromiter((s[0] for s in dq), dtype=np.float64, count=len(dq))
+        v = np.fromiter((s[1] for s in dq), dtype=np.float64, count=len(dq))
+        keep = (t <= t_now_ms) & (t >= t_now_ms - window_s * 1000.0 - 250.0)
+        t, v = t[keep], v[keep]
+        if t.size < 3:
+            return Observation.empty()
+        a = (v[2:] - v[:-2]) / ((t[2:] - t[:-2]) / 1000.0)
+        tm = 0.5 * (t[2:] + t[:-2])
+        sel = tm >= t_now_ms - window_s * 1000.0
+        return Observation(tm[sel], a[sel])
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+def inputs_from_messages(frame: Any, ego: int, other: int, prediction: Any, plan: Any
+                         ) -> tuple[HumanInput, RobotPlan]:
+    """HumanInput/RobotPlan from the wire ``Prediction`` of ``other`` and ``Plan`` of ``ego``.
+
+    The current speed, heading and position come from the frame (they are measured; the
+    prediction's first sample is a model output). Raises ``ValueError`` if a car is not in the frame.
+    """
+    agents = {a.track_id: a for a in frame.agents}
+    if other not in agents or ego not in agents:
+        raise ValueError(f"pair ({ego}, {other}) is not in frame {frame.seq}")
+    h, r = agents[other], agents[ego]
+    human = HumanInput(np.asarray(prediction.path_xy), np.asarray(prediction.speed_mps),
+                       tuple(prediction.a_bound_mps2), tuple(prediction.omega_bound_radps),
+                       v0_mps=float(h.v_mps), heading_rad=float(h.psi_rad),
+                       position_xy=(float(h.x_m), float(h.y_m)))
+    robot = RobotPlan(np.asarray(plan.times_s), np.asarray(plan.path_xy), np.asarray(plan.speed_mps),
+                      heading_rad=float(r.psi_rad))
+    return human, robot
+
+
+class NegotiationStage:
+    """Frames, predictions and plans in, ``NegotiationResult`` messages out.
+
+    What the Zenoh service runs and what the in-process pipeline calls
+    (``services.pipeline.NegotiationStage`` protocol), so both negotiate identically. Feed it every
+    frame (``step`` with no pairs still records the speeds); pairs keep their belief across frames.
+    A pair whose prediction or plan is missing gets a degraded result saying so (no entries: the
+    arbiter falls back to the prediction-based BRT).
+    """
+
+    def __init__(self, model: NegotiationModel, run: str = "inprocess", max_pairs: int = 100_000) -> None:
+        self.model = model
+        self.run = run
+        self.history = SpeedHistory(keep_s=model.horizon_s + 1.0)
+        self.pairs: "collections.OrderedDict[tuple[str, int, int], PairNegotiation]" = collections.OrderedDict()
+        self.max_pairs = max_pairs
+        self.counts = {"steps": 0, "degraded": 0, "updates": 0}
+
+    @classmethod
+    def from_config(cls, cfg: Any, run: str = "inprocess") -> "NegotiationStage":
+        return cls(NegotiationModel(cfg), run)
+
+    def pair_state(self, log: str, ego: int, other: int) -> PairNegotiation:
+        key = (log, int(ego), int(other))
+        st = self.pairs.get(key)
+        if st is None:
+            st = self.pairs[key] = self.model.new_pair()
+            while len(self.pairs) > self.max_pairs:
+                self.pairs.popitem(last=False)
+        else:
+            self.pairs.move_to_end(key)
+        return st
+
+    def observe(self, frame: Any) -> None:
+        self.history.add_frame(frame)
+
+    def end_log(self, log: str, run: str = "") -> None:
+        """A log ended: forget its speeds and pairs (``log``/``run`` as in the frames)."""
+        lk = f"{run}\x00{log}"
+        self.history.drop_log(lk)
+        for key in [k for k in self.pairs if k[0] == lk]:
+            del self.pairs[key]
+
+    def negotiate(self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
+                  ) -> dict[tuple[int, int], tuple[NegotiationOut, Any]]:
+        """(NegotiationOut, NegotiationResult) per pair; the frame must have been observed."""
+        items, keys_, out = [], [], {}
+        for ego, other in pairs:
+            ego, other = int(ego), int(other)
+            pair = self.pair_state(log_key(frame), ego, other)
+            pred, plan = predictions.get(other), plans.get(ego)
+            if pred is None or plan is None:
+                missing = "prediction of the other car" if pred is None else "plan of the ego"
+                res = self.model._degraded(pair, f"no {missing} for this step")
+                out[(ego, other)] = (res, None)
+                continue
+            try:
+                human, robot = inputs_from_messages(frame, ego, other, pred, plan)
+            except (ValueError, TypeError, AttributeError) as exc:
+                out[(ego, other)] = (self.model._degraded(pair, f"bad input: {exc}"), None)
+                continue
+            obs = self.history.observation(log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s)
+            items.append((pair, int(frame.timestamp_ms), human, robot, obs))
+            keys_.append((ego, other))
+        for k, res in zip(keys_, self.model.step_batch(items)):
+            out[k] = (res, None)
+        for (ego, other), (res, _) in list(out.items()):
+            self.counts["steps"] += 1
+            self.counts["degraded"] += bool(res.degraded)
+            self.counts["updates"] += bool(res.updated)
+            out[(ego, other)] = (res, res.to_message(frame.run, frame.log, ego, other, frame.seq,
+                                                     frame.timestamp_ms))
+        return out
+
+    def step(self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
+             ) -> dict[tuple[int, int], Any]:
+        """The pipeline's protocol: observe the frame, then one ``NegotiationResult`` per pair."""
+        self.observe(frame)
+        if not pairs:
+            return {}
+        return {k: msg for k, (_, msg) in self.negotiate(frame, pairs, predictions, plans).items()}

@@ -1,0 +1,245 @@
+"""``nabrt serve negotiation``: frames, predictions and plans in, ``NegotiationResult`` out.
+
+Subscribes to every run's control markers (``nabrt/*/control``: the pair list), frames
+(``nabrt/*/frames/*``: the observed controls), predictions (``nabrt/*/pred/**``) and the egos' plans
+(``nabrt/*/plan/**``). Work is split by virtual shard of the *pair* (crc32 of
+``keys.pair_key(log, ego, other)``, rendezvous-hashed over the live negotiation workers); a worker
+keeps the belief b(leader) of each pair it owns and publishes each step's result on
+``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>`` (DESIGN.md §3).
+
+A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
+sequence number are all here (in any order); the steps of a frame are computed in one batch
+(:meth:`NegotiationModel.step_batch`). The logic is :class:`~services.negotiation.logic.NegotiationStage`,
+the same object the in-process pipeline calls, so a log gives the same results through either.
+
+Every worker records every track's speeds and buffers the recent frames, predictions and plans
+(``negotiation.horizon_s`` + 1 s), whether it owns them or not. When it gains shards (a worker died
+or left), it replays the buffered steps of those pairs in time order to rebuild their beliefs and
+publishes the latest; a repeated frame (the replay resending after an outage) republishes the
+results already computed for it, without touching the belief. Bad input is counted in
+``@nabrt/svc/negotiation/<worker>/stats`` and never affects other pairs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from typing import Any, Callable
+
+from services.negotiation.logic import NegotiationModel, NegotiationStage, log_key
+
+__all__ = ["NegotiationCore", "create_service", "serve"]
+
+_log = logging.getLogger("nabrt.negotiation")
+
+_MAX_LOGS = 256
+_MAX_RESULTS = 200_000
+
+
+class NegotiationCore:
+    """The service without Zenoh: feed it messages, it calls ``publish(key, NegotiationResult)``."""
+
+    def __init__(self, cfg: Any, model: NegotiationModel, owns: Callable[[int], bool],
+                 publish: Callable[[str, Any], None], stats: Any = None) -> None:
+        self.cfg = cfg
+        self.stage = NegotiationStage(model)
+        self.owns = owns
+        self.publish = publish
+        self.stats = stats
+        self.keep_ms = (model.horizon_s + 1.0) * 1000.0
+        self.lock = threading.RLock()
+        self.pairs: dict[tuple[str, str], tuple[tuple[int, int], ...]] = {}
+        # per (run, log): seq -> frame / {track: Prediction} / {track: Plan}, recent only
+        self.frames: "OrderedDict[tuple[str, str], OrderedDict[int, Any]]" = OrderedDict()
+        self.preds: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
+        self.plans: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
+        self.results: "OrderedDict[tuple[str, str, int, int, int], Any]" = OrderedDict()
+
+    # -- helpers -----------------------------------------------------------------------------
+    def _incr(self, name: str, n: float = 1) -> None:
+        if self.stats is not None:
+            self.stats.incr(name, n)
+
+    def shard(self, log: str, ego: int, other: int) -> int:
+        from common import keys
+
+        return keys.shard_of(keys.pair_key(log, ego, other), self.cfg.service.n_shards)
+
+    def _prune(self, rl: tuple[str, str], now_ms: int) -> None:
+        fr = self.frames.get(rl)
+        if fr is not None:
+            while fr and next(iter(fr.values())).timestamp_ms < now_ms - self.keep_ms:
+                fr.popitem(last=False)
+        if fr:
+            oldest = next(iter(fr))
+            for store in (self.preds.get(rl), self.plans.get(rl)):
+                for seq in [s for s in (store or ()) if s < oldest]:
+                    del store[seq]
+        while len(self.frames) > _MAX_LOGS:
+            old, _ = self.frames.popitem(last=False)
+            self.preds.pop(old, None)
+            self.plans.pop(old, None)
+        while len(self.results) > _MAX_RESULTS:
+            self.results.popitem(last=False)
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_control(self, msg: Any) -> None:
+        rl = (msg.run, msg.log)
+        with self.lock:
+            if msg.kind == "start" or msg.pairs:
+                self.pairs[rl] = tuple((int(e), int(o)) for e, o in msg.pairs)
+            if msg.kind == "end":
+                self.pairs.pop(rl, None)
+                self.frames.pop(rl, None)
+                self.preds.pop(rl, None)
+                self.plans.pop(rl, None)
+                self.stage.end_log(msg.log, msg.run)
+
+    def on_frame(self, frame: Any) -> int:
+        """Record the frame; run the owned pair-steps whose inputs are complete. Returns how many."""
+        rl = (frame.run, frame.log)
+        with self.lock:
+            fr = self.frames.setdefault(rl, OrderedDict())
+            self.frames.move_to_end(rl)
+            repeated = frame.seq in fr
+            if repeated:
+                self._incr("frames_repeated")
+            else:
+                if fr and frame.timestamp_ms <= next(reversed(fr.values())).timestamp_ms:
+                    self._incr("frames_out_of_order")
+                fr[frame.seq] = frame
+                self.stage.observe(frame)
+            self._incr("frames")
+            n = self._run_ready(rl, frame.seq, republish=repeated)
+            self._prune(rl, int(frame.timestamp_ms))
+            return n
+
+    def on_prediction(self, msg: Any) -> int:
+        rl = (msg.run, msg.log)
+        with self.lock:
+            self.preds.setdefault(rl, {}).setdefault(int(msg.seq), {})[int(msg.track_id)] = msg
+            self._incr("predictions")
+            return self._run_ready(rl, int(msg.seq))
+
+    def on_plan(self, msg: Any) -> int:
+        rl = (msg.run, msg.log)
+        with self.lock:
+            self.plans.setdefault(rl, {}).setdefault(int(msg.seq), {})[int(msg.track_id)] = msg
+            self._incr("plans")
+            return self._run_ready(rl, int(msg.seq))
+
+    # -- work ----------------------------------------------------------------------------------
+    def _ready(self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
+               ) -> list[tuple[int, int]]:
+        frame = self.frames.get(rl, {}).get(seq)
+        pairs = self.pairs.get(rl)
+        if frame is None or not pairs:
+            return []
+        present = {a.track_id for a in frame.agents}
+        preds = self.preds.get(rl, {}).get(seq, {})
+        plans = self.plans.get(rl, {}).get(seq, {})
+        out = []
+        for ego, other in pairs:
+            if ego not in present or other not in present or other not in preds or ego not in plans:
+                continue
+            if (rl[0], rl[1], seq, ego, other) in self.results:
+                continue
+            sh = self.shard(rl[1], ego, other)
+            if (only_shards is None and self.owns(sh)) or (only_shards is not None and sh in only_shards):
+                out.append((ego, other))
+        return out
+
+    def _run_ready(self, rl: tuple[str, str], seq: int, republish: bool = False,
+                   only_shards: frozenset[int] | None = None, publish: bool = True) -> int:
+        from common import keys
+
+        if republish:
+            for (run, log, s, ego, other), msg in list(self.results.items()):
+                if (run, log, s) == (rl[0], rl[1], seq) and self.owns(self.shard(log, ego, other)):
+                    self.publish(keys.nego(run, self.shard(log, ego, other), log, ego, other), msg)
+                    self._incr("republished")
+        todo = self._ready(rl, seq, only_shards)
+        if not todo:
+            return 0
+        frame = self.frames[rl][seq]
+        t0 = time.perf_counter()
+        outs = self.stage.negotiate(frame, todo, self.preds[rl][seq], self.plans[rl][seq])
+        self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
+        self._incr("batches")
+        for (ego, other), (res, msg) in outs.items():
+            self.results[(rl[0], rl[1], seq, ego, other)] = msg
+            self._incr("results")
+            if res.degraded:
+                self._incr("degraded")
+            if publish:
+                self.publish(keys.nego(rl[0], self.shard(rl[1], ego, other), rl[1], ego, other), msg)
+        return len(outs)
+
+    def on_gained(self, shards: frozenset[int]) -> int:
+        """Shards newly owned: replay their buffered steps in order (beliefs), publish the latest."""
+        if not shards:
+            return 0
+        n = 0
+        with self.lock:
+            for rl, fr in list(self.frames.items()):
+                seqs = list(fr)
+                for i, seq in enumerate(seqs):
+                    n += self._run_ready(rl, seq, only_shards=shards, publish=(i == len(seqs) - 1))
+        if n:
+            self._incr("takeover_steps", n)
+        return n
+
+    def buffered(self) -> dict[str, int]:
+        with self.lock:
+            return {"logs": len(self.frames), "pairs_with_belief": len(self.stage.pairs),
+                    "tracks_with_speeds": len(self.stage.history), "results_kept": len(self.results)}
+
+
+def create_service(cfg: Any, worker: str | None = None, session: Any = None,
+                   model: NegotiationModel | None = None) -> Any:
+    """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
+    from common import keys, messages
+    from common import zenoh_runtime as zr
+    from common.service import Service
+
+    mdl = model or NegotiationModel(cfg)
+
+    class _Svc(Service):
+        core: NegotiationCore
+
+        def setup(self) -> None:
+            self._owned_before: frozenset[int] = frozenset()
+            self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats)
+            p = keys.PREFIX
+            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
+            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
+            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
+            self.subscribe(f"{p}/*/pred/**", dec(messages.Prediction, self.core.on_prediction),
+                           name="predictions")
+            self.subscribe(f"{p}/*/plan/**", dec(messages.Plan, self.core.on_plan), name="plans")
+
+        def _publish(self, key: str, msg: Any) -> None:
+            zr.put(self.session, key, msg, zr.QOS_OUTPUT)
+
+        def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
+            gained = owned - self._owned_before
+            self._owned_before = owned
+            core = getattr(self, "core", None)
+            if core is not None and gained and len(gained) < self.cfg.service.n_shards:
+                threading.Thread(target=core.on_gained, args=(gained,), daemon=True,
+                                 name="negotiation-takeover").start()
+
+        def extra_stats(self) -> dict[str, Any]:
+            out = {"weights": mdl.weights.source, "n_controllers": mdl.n, "delta": mdl.delta}
+            if hasattr(self, "core"):
+                out.update(self.core.buffered())
+            return out
+
+    return _Svc(cfg, "negotiation", worker, session=session)
+
+
+def serve(cfg: Any, worker: str | None = None) -> int:
+    """Run one negotiation worker until SIGINT/SIGTERM (``nabrt serve negotiation``)."""
+    return create_service(cfg, worker).run_forever()

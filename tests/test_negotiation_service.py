@@ -1,0 +1,153 @@
+"""The negotiation service: its Zenoh-free core (sharding, ordering, takeover, repeats) and a real
+Zenoh round trip through an embedded router."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from common import keys
+from common import messages as m
+from common.config import load_config
+from services.negotiation.logic import NegotiationModel, NegotiationStage
+from services.negotiation.rewards import RewardWeights
+from services.negotiation.service import NegotiationCore
+
+from negotiation_helpers import k733_stream
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = load_config(overrides={"service.n_shards": 16})
+    model = NegotiationModel(cfg, weights=RewardWeights.defaults(1.0))
+    pairs, stream = k733_stream(cfg, t_range_ms=(110000, 114000))
+    assert pairs and sum(len(p) for _, p, _ in stream) > 20
+    return cfg, model, pairs, stream
+
+
+def _control(run, log, pairs, kind="start"):
+    return m.RunControl(run=run, log=log, kind=kind, pairs=tuple(pairs), n_frames=0, last_seq=0)
+
+
+def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
+    cfg, model, pairs, stream = setup
+    log = stream[0][0].log
+    # reference: the pipeline's stage, in order
+    ref_stage = NegotiationStage(model, "r1")
+    ref = {}
+    for frame, preds, plans in stream:
+        present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
+        for k, msg in ref_stage.step(frame, present, preds, plans).items():
+            if not ("no prediction" in msg.degraded or "no plan" in msg.degraded):
+                ref[(frame.seq, *k)] = msg
+    # two workers splitting the shards, messages of each step in a scrambled order
+    got: dict = {}
+    def publisher(name):
+        def pub(key, msg):
+            assert key == keys.nego("r1", keys.shard_of(keys.pair_key(log, msg.ego, msg.other), 16), log,
+                                    msg.ego, msg.other)
+            assert (msg.seq, msg.ego, msg.other) not in got, "published twice"
+            got[(msg.seq, msg.ego, msg.other)] = (name, msg)
+        return pub
+    cores = [NegotiationCore(cfg, model, (lambda s, r=r: s % 2 == r), publisher(f"w{r}")) for r in (0, 1)]
+    for c in cores:
+        c.on_control(_control("r1", log, pairs))
+    rng = np.random.default_rng(0)
+    for frame, preds, plans in stream:
+        msgs = [("frame", frame)] + [("pred", p) for p in preds.values()] + [("plan", p) for p in plans.values()]
+        for i in rng.permutation(len(msgs)):
+            kind, msg = msgs[i]
+            for c in cores:
+                {"frame": c.on_frame, "pred": c.on_prediction, "plan": c.on_plan}[kind](msg)
+    assert set(got) == set(ref)
+    for k, (worker, msg) in got.items():
+        shard = keys.shard_of(keys.pair_key(log, k[1], k[2]), 16)
+        assert worker == f"w{shard % 2}"
+        r = ref[k]
+        assert msg.kept == r.kept and msg.entries == r.entries and msg.belief_leader == r.belief_leader
+    assert any(msg.belief_leader != 0.5 for _, msg in got.values())  # beliefs did move
+
+
+def test_core_takeover_and_repeated_frames(setup) -> None:
+    cfg, model, pairs, stream = setup
+    log = stream[0][0].log
+    pub_a, pub_b = [], []
+    owned_b = {"shards": frozenset()}
+    a = NegotiationCore(cfg, model, lambda s: True, lambda k, msg: pub_a.append(msg))
+    b = NegotiationCore(cfg, model, lambda s: s in owned_b["shards"], lambda k, msg: pub_b.append(msg))
+    for c in (a, b):
+        c.on_control(_control("r1", log, pairs))
+    half = len(stream) // 2
+    for frame, preds, plans in stream[:half]:
+        for c in (a, b):
+            for p in preds.values():
+                c.on_prediction(p)
+            for p in plans.values():
+                c.on_plan(p)
+            c.on_frame(frame)
+    assert pub_a and not pub_b
+    # a repeated frame republishes what was computed, without recomputing (beliefs unchanged)
+    n_before = len(pub_a)
+    beliefs = {k: v.belief_leader for k, v in a.stage.pairs.items()}
+    last = stream[half - 1][0]
+    a.on_frame(last)
+    again = pub_a[n_before:]
+    assert again and all(msg.seq == last.seq for msg in again)
+    assert {k: v.belief_leader for k, v in a.stage.pairs.items()} == beliefs
+    # worker a dies; b gains every shard and rebuilds the beliefs from its buffers
+    owned_b["shards"] = frozenset(range(16))
+    n = b.on_gained(owned_b["shards"])
+    assert n > 0 and pub_b and all(msg.seq == last.seq for msg in pub_b)
+    latest_a = {(msg.ego, msg.other): msg for msg in pub_a if msg.seq == last.seq}
+    for msg in pub_b:
+        ra = latest_a[(msg.ego, msg.other)]
+        assert msg.kept == ra.kept and abs(msg.belief_leader - ra.belief_leader) < 1e-12
+    # the control end marker forgets the log
+    b.on_control(_control("r1", log, pairs, kind="end"))
+    assert b.buffered()["logs"] == 0 and b.buffered()["pairs_with_belief"] == 0
+
+
+def test_service_over_zenoh(setup) -> None:
+    from common import zenoh_runtime as zr
+    from services.negotiation.service import create_service
+
+    _, model, pairs, stream = setup
+    ep = zr.free_endpoint()
+    cfg = load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
+                                 "service.n_shards": 16})
+    log = stream[0][0].log
+    received: list = []
+    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as client:
+        assert zr.wait_for_router(client, 5)
+        sub = client.declare_subscriber(keys.nego_all("r1"),
+                                        lambda s: received.append(m.NegotiationResult.from_wire(s.payload.to_bytes())))
+        svc = create_service(cfg, "neg-test", model=model).start()
+        try:
+            time.sleep(0.5)  # let the subscriptions propagate
+            zr.put(client, keys.control("r1"), _control("r1", log, pairs), zr.QOS_OUTPUT)
+            zr.put(client, keys.frames("r1", log), b"\x00garbage", zr.QOS_STREAM)  # counted, not fatal
+            n_expected = 0
+            for frame, preds, plans in stream[:10]:
+                for p in plans.values():
+                    zr.put(client, keys.plan("r1", 0, log, p.track_id), p, zr.QOS_OUTPUT)
+                for p in preds.values():
+                    zr.put(client, keys.pred("r1", 0, log, p.track_id), p, zr.QOS_OUTPUT)
+                zr.put(client, keys.frames("r1", log), frame, zr.QOS_STREAM)
+                n_expected += sum(1 for e, o in pairs if o in preds and e in plans)
+            deadline = time.monotonic() + 20
+            while len(received) < n_expected and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert len(received) == n_expected and n_expected > 0
+            assert all(r.run == "r1" and r.log == log for r in received)
+            import json
+            doc = json.loads(zr.get_one(client, keys.stats("negotiation", "neg-test"), None, 3.0))
+            assert doc["counters"]["results"] == n_expected
+            assert doc["errors"] >= 1  # the garbage frame
+            assert doc["weights"] == "defaults"
+        finally:
+            svc.stop()
+            sub.undeclare()
