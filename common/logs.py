@@ -16,16 +16,20 @@ What the reader does, and why:
   track into segments (:attr:`Track.segments`); speeds are never differenced across a gap, and
   pair windows never span one. Gaps in the whole log (no agent at all) are in :attr:`Log.gaps_ms`.
 - Kinematics: speed and heading are derived from the positions by a local linear fit over
-  ``+-half_window_s`` (a smoothed derivative that does not lag), per segment. A car slower than
+  ``+-half_window_s`` (1 s: a smoothed derivative that does not lag), per segment. A car slower than
   ``stationary_mps`` keeps the heading it last had while moving (or the first one it will have), since
-  the direction of position jitter means nothing. With ``kinematics="auto"`` (default) a track keeps
-  the file's ``vx, vy, psi_rad`` only when they agree with its positions: the 90th percentile of
-  ``|hypot(vx, vy) - v_derived|`` is at most ``max_speed_mismatch_mps`` (1.0), the 90th percentile of
-  the heading difference while moving faster than 2 m/s at most ``max_heading_mismatch_rad`` (0.3),
-  and no file speed exceeds ``max_plausible_mps`` (45); otherwise, or when a column is missing, the
-  derived values are used. :attr:`Track.kinematics` says which ("file" or "derived").
-  Measured on the shipped data: k733's file velocities fail this test (per-track 90th percentile of
-  the speed mismatch 2.6 m/s, file speeds up to 40.9 m/s), k729's pass it (at most 0.5 m/s).
+  the direction of position jitter means nothing. With ``kinematics="auto"`` (default) a log keeps
+  the file's ``vx, vy, psi_rad`` only when they agree with the positions for every vehicle track:
+  the 90th percentile of ``|hypot(vx, vy) - v_derived|`` is at most ``max_speed_mismatch_mps``
+  (1.0), the 90th percentile of the heading difference while moving faster than 2 m/s at most
+  ``max_heading_mismatch_rad`` (0.3), and no file speed exceeds ``max_plausible_mps`` (45);
+  otherwise, or when a column is missing, every track of the log uses the derived values (one
+  source per log, so all its tracks are smoothed alike). ``"file"`` / ``"derive"`` force either.
+  :attr:`Track.kinematics` says which was used. Measured on the shipped data: k733's file
+  velocities fail (file speeds up to 40.9 m/s; 129 of 132 tracks disagree), and 55 of the 150 k729
+  vehicle tracks disagree (so 15 of the 25 k729 files, 127 of 150 tracks, are derived); the
+  INTERACTION sample keeps its file values. With the 1 s window the derived accelerations of k733 have 1st/99th percentiles of
+  -4.6/5.0 m/s^2 (-9.6/10.3 with 0.5 s: the positions are noisy) and its speeds stay below 20 m/s.
 """
 from __future__ import annotations
 
@@ -309,7 +313,7 @@ def _derive(t_ms: np.ndarray, x: np.ndarray, y: np.ndarray, segs: Sequence[tuple
     return v, wrap_angle(psi)
 
 
-def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float = 0.5,
+def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float = 1.0,
              stationary_mps: float = 0.5, gap_factor: float = 2.5,
              max_speed_mismatch_mps: float = 1.0, max_heading_mismatch_rad: float = 0.3,
              max_plausible_mps: float = 45.0) -> Log:
@@ -336,6 +340,8 @@ def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float
     has_vel = {"vx", "vy"} <= present
     has_psi = "psi_rad" in present
     tracks: dict[int, Track] = {}
+    pending: dict[int, tuple] = {}
+    inconsistent: list[int] = []
     for tid in np.unique(ids):
         rows = order[ids[order] == tid]  # already time-sorted
         kinds = {types[i] for i in rows}
@@ -365,24 +371,31 @@ def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float
         psi_file = wrap_angle(per_sample("psi_rad")) if has_psi else np.zeros(uniq.size)
         v_d, psi_d = _derive(uniq, x, y, segs, half_window_s, stationary_mps, psi_file)
 
-        use_file = has_vel and has_psi and kinematics != "derive"
-        if use_file and kinematics == "auto":
-            v_f = np.hypot(per_sample("vx"), per_sample("vy"))
+        file_ok = has_vel and has_psi and kinematics != "derive"
+        v_f = np.hypot(per_sample("vx"), per_sample("vy")) if has_vel else v_d
+        if file_ok and kinematics == "auto" and kind in VEHICLE_TYPES:
             moving = v_d > 2.0
             speed_bad = np.percentile(np.abs(v_f - v_d), 90) > max_speed_mismatch_mps
             head_bad = moving.any() and np.percentile(
                 np.abs(wrap_angle(psi_file[moving] - psi_d[moving])), 90) > max_heading_mismatch_rad
-            use_file = not (speed_bad or head_bad or np.max(v_f) > max_plausible_mps)
-        if use_file:
-            v, psi, source = np.hypot(per_sample("vx"), per_sample("vy")), psi_file, "file"
-        else:
-            v, psi, source = v_d, psi_d, "derived"
-        arrays = dict(t_ms=uniq, x=x, y=y, psi=np.asarray(psi, dtype=np.float64), v=v,
-                      length=length, width=width)
+            if speed_bad or head_bad or np.max(v_f) > max_plausible_mps:
+                inconsistent.append(int(tid))
+        pending[int(tid)] = (kind, segs, dict(t_ms=uniq, x=x, y=y, length=length, width=width),
+                             (v_f, psi_file), (v_d, psi_d))
+
+    # one source for the whole log, so that all its tracks are smoothed alike
+    use_file = has_vel and has_psi and kinematics != "derive" and not inconsistent
+    if inconsistent:
+        issues.append(f"file vx/vy/psi_rad disagree with the positions for {len(inconsistent)} of "
+                      f"{sum(k in VEHICLE_TYPES for k, *_ in pending.values())} vehicle tracks "
+                      f"(e.g. track {inconsistent[0]}); speed and heading derived from positions")
+    for tid, (kind, segs, arrays, from_file, derived) in pending.items():
+        v, psi = from_file if use_file else derived
+        arrays.update(psi=np.asarray(psi, dtype=np.float64), v=np.asarray(v, dtype=np.float64))
         for a in arrays.values():
             a.setflags(write=False)
-        tracks[int(tid)] = Track(track_id=int(tid), agent_type=kind, kinematics=source,
-                                 segments=segs, **arrays)
+        tracks[tid] = Track(track_id=tid, agent_type=kind, kinematics="file" if use_file else "derived",
+                            segments=segs, **arrays)
 
     # flat, time-sorted table for frames
     tids = sorted(tracks)

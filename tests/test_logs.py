@@ -102,8 +102,8 @@ def test_k729_derived_matches_positions() -> None:
 
 def test_k733_file_velocities_rejected(k733) -> None:
     # k733's vx/vy reach 40 m/s and disagree with the positions: most tracks must be derived
-    derived = sum(tr.kinematics == "derived" for tr in k733.vehicles())
-    assert derived > 0.8 * len(k733.vehicles())
+    assert all(tr.kinematics == "derived" for tr in k733.tracks.values())
+    assert any("disagree with the positions for 129 of 132" in s for s in k733.issues)
     file_log = load_log(K733, kinematics="file")
     assert max(float(tr.v.max()) for tr in file_log.vehicles()) > 30.0
     assert any("duplicate timestamp" in s for s in k733.issues)
@@ -215,6 +215,19 @@ def test_column_order_and_case(tmp_path: Path) -> None:
         np.testing.assert_array_equal(getattr(ta, f), getattr(tb, f))
     assert ta.kinematics == "file"
     np.testing.assert_allclose(ta.v, 5.0)
+
+
+def test_one_inconsistent_track_derives_the_whole_log(tmp_path: Path) -> None:
+    good = straight_rows(1, 0, 0, 8, 0, 40)
+    bad = straight_rows(2, 0, 10, 8, 0, 40)
+    for r in bad:
+        r[6] = 3.0  # vx says 3 m/s, the positions say 8 m/s
+    log = load_log(write_csv(tmp_path / "mixed.csv", good + bad))
+    assert {t.kinematics for t in log.tracks.values()} == {"derived"}
+    np.testing.assert_allclose(log.tracks[2].v, 8.0, atol=1e-6)
+    assert any("1 of 2 vehicle tracks (e.g. track 2)" in s for s in log.issues)
+    assert {t.kinematics for t in load_log(tmp_path / "mixed.csv", kinematics="file").tracks.values()} == {"file"}
+    assert load_log(write_csv(tmp_path / "good.csv", good)).tracks[1].kinematics == "file"
 
 
 def test_derived_kinematics_without_velocity_columns(tmp_path: Path) -> None:
