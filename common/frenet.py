@@ -20,6 +20,7 @@ curvature is its derivative (piecewise constant, 0 on the end half-segments and 
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -78,6 +79,37 @@ class FrenetPath:
         self._s = np.concatenate(([0.0], np.cumsum(h)))
         self._psi_seg = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
         self._s_mid = self._s[:-1] + h / 2.0
+
+    @classmethod
+    def robust(cls, xy: Any, psi_rad: float, *, min_length_m: float = 1.0, spacing_m: float = 0.25,
+               max_turn_rad: float = 2.0, straight_length_m: float = 20.0) -> "FrenetPath":
+        """A frame for a predicted or recorded path that may be degenerate (e.g. a standing car).
+
+        Points closer than ``spacing_m`` to the last kept one are dropped (jitter), the path is cut
+        at the first turn sharper than ``max_turn_rad``, and if what is left is shorter than
+        ``min_length_m`` the frame is the straight line from the first point along ``psi_rad`` (then
+        the Frenet relative state equals the Cartesian one, as it should for a car that stands).
+        """
+        pts = np.asarray(xy, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 1:
+            raise FrenetError(f"path must have shape (N, 2) with N >= 1, got {pts.shape}")
+        if not (np.all(np.isfinite(pts)) and np.isfinite(psi_rad)):
+            raise FrenetError("path or heading has non-finite values")
+        keep = [pts[0]]
+        for p in pts[1:]:
+            if np.hypot(*(p - keep[-1])) >= spacing_m:
+                if len(keep) >= 2:
+                    a, b = keep[-1] - keep[-2], p - keep[-1]
+                    turn = abs(math.atan2(a[0] * b[1] - a[1] * b[0], a[0] * b[0] + a[1] * b[1]))
+                    if turn > max_turn_rad:
+                        break
+                keep.append(p)
+        kept = np.array(keep)
+        length = float(np.sum(np.hypot(*np.diff(kept, axis=0).T))) if kept.shape[0] > 1 else 0.0
+        if length < min_length_m:
+            direction = np.array([math.cos(psi_rad), math.sin(psi_rad)])
+            kept = np.stack([pts[0], pts[0] + straight_length_m * direction])
+        return cls(kept)
 
     # -- geometry ------------------------------------------------------------------------------
     @property

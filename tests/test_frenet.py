@@ -218,3 +218,28 @@ def test_project_many_points_in_blocks() -> None:
     s2, d2 = path.project(x, y)
     np.testing.assert_allclose(s2, s, atol=1e-7)
     np.testing.assert_allclose(d2, 1.0, atol=1e-7)
+
+
+def test_robust_path_for_degenerate_predictions() -> None:
+    # a standing car: all points equal -> straight frame along its heading, Frenet = Cartesian
+    stand = FrenetPath.robust(np.full((20, 2), [5.0, -3.0]), psi_rad=0.7)
+    ego = np.array([0.0, 0.0, 0.2, 4.0])
+    other = np.array([5.0, -3.0, 0.7, 0.0])
+    np.testing.assert_allclose(relative_state_frenet(ego, other, stand), relative_state_cartesian(ego, other),
+                               atol=1e-9)
+    with pytest.raises(FrenetError):
+        FrenetPath(np.full((20, 2), [5.0, -3.0]))
+    # jitter and a reversal at the end are cleaned up; a good path is kept as it is
+    rng = np.random.default_rng(0)
+    xs = np.linspace(0, 20, 41)
+    noisy = np.stack([xs, 0.01 * rng.standard_normal(41)], 1)
+    noisy = np.vstack([noisy, [[19.0, 0.0], [18.0, 0.0]]])
+    p = FrenetPath.robust(noisy, psi_rad=0.0)
+    assert p.length == pytest.approx(20.0, abs=0.1)
+    np.testing.assert_allclose(p.heading(np.linspace(0, 20, 9)), 0.0, atol=0.1)
+    good = np.stack([xs, 0.05 * xs ** 1.5], 1)
+    np.testing.assert_allclose(FrenetPath.robust(good, 0.0).points, FrenetPath(good).points)
+    with pytest.raises(FrenetError):
+        FrenetPath.robust(np.array([[0.0, np.nan]]), 0.0)
+    with pytest.raises(FrenetError):
+        FrenetPath.robust(np.zeros((3, 3)), 0.0)
