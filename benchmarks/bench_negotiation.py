@@ -6,7 +6,10 @@ responses, 20-step rollouts), Algorithm 1 and the cache entries. Inputs are real
 the k733 recording's interacting pairs (stride 0.5 s): the human's logged next 3 s as its
 "predicted" path (bound: the logged accelerations +-1 m/s^2), the ego's logged next 2 s as the
 robot's plan, the human's logged accelerations of the last 2 s as observations. Each pair's steps
-run in time order. The process is pinned to one core and BLAS to one thread.
+run in time order. A second, worst-case set is synthetic: a robot merging 1-5 m in front of the
+human at 8-13 m/s, where every time slab of the 200 x 200 interaction is active (no pruning helps).
+The process is pinned to one core and BLAS to one thread; both wall-clock and process CPU time are
+reported (on a shared machine the CPU time is the per-core figure; wall includes waiting for it).
 
     .venv/bin/python benchmarks/bench_negotiation.py [--runs 5] [--batch 64] \
         [--json benchmarks/results/negotiation.json]
@@ -62,6 +65,26 @@ def _items(cfg, max_items: int):
     return seqs, n
 
 
+def _merges(model, n: int):
+    """Synthetic worst case: one step each of n merges (robot 1-5 m ahead, merging over 1.5 s)."""
+    import numpy as np
+
+    from services.negotiation.logic import HumanInput, Observation, RobotPlan
+
+    rng = np.random.default_rng(0)
+    tau = np.arange(model.n_steps + 1) * model.dt_s
+    seqs = []
+    for _ in range(n):
+        dx, vh, vr = rng.uniform(1, 5), rng.uniform(8, 13), rng.uniform(8, 13)
+        xs = np.linspace(0.0, 40.0, 41)
+        human = HumanInput(np.stack([xs, np.zeros_like(xs)], 1), np.full(41, vh), (-5.0, 3.0), (-0.1, 0.1),
+                           v0_mps=vh, heading_rad=0.0)
+        plan = RobotPlan(tau, np.stack([dx + vr * tau, 3.5 * np.clip(1 - tau / 1.5, 0, 1)], 1),
+                         np.full(tau.size, vr), heading_rad=0.0)
+        seqs.append([(0, human, plan, Observation.empty())])
+    return seqs
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5, help="repetitions of the whole input set")
@@ -84,42 +107,53 @@ def main() -> int:
     seqs, n_items = _items(cfg, 10_000)
     print(f"{len(seqs)} pairs, {n_items} pair-steps from k733 (weights: {model.weights.source})")
 
-    # --- one pair-step at a time
-    single_ms: list[float] = []
-    degraded = 0
-    for run in range(args.runs + 1):
-        for steps in seqs:
-            pair = model.new_pair()
-            for t0, human, plan, obs in steps:
-                t = time.perf_counter()
-                out = model.step(pair, t0 + run, human, plan, obs)
-                dt = (time.perf_counter() - t) * 1000.0
-                if run:  # run 0 warms up
-                    single_ms.append(dt)
-                    degraded += bool(out.degraded)
-    single_med = statistics.median(single_ms)
-    p90 = float(np.percentile(single_ms, 90))
-    print(f"single pair-step: median {single_med:.2f} ms, p90 {p90:.2f} ms over {len(single_ms)} "
-          f"({degraded} degraded)")
+    def measure(seqs, label):
+        single_ms, single_cpu_ms, degraded = [], [], 0
+        for run in range(args.runs + 1):
+            for steps in seqs:
+                pair = model.new_pair()
+                for t0, human, plan, obs in steps:
+                    c, t = time.process_time(), time.perf_counter()
+                    out = model.step(pair, t0 + run, human, plan, obs)
+                    dt, dc = (time.perf_counter() - t) * 1000.0, (time.process_time() - c) * 1000.0
+                    if run:  # run 0 warms up
+                        single_ms.append(dt)
+                        single_cpu_ms.append(dc)
+                        degraded += bool(out.degraded)
+        flat = [s for steps in seqs for s in steps]
+        B = min(args.batch, len(flat))
+        per_batch, per_batch_cpu = [], []
+        for run in range(args.runs + 1):
+            pairs = [model.new_pair() for _ in range(B)]
+            for start in range(0, len(flat) - B + 1, B):
+                items = [(pairs[i], 10_000_000 * run + start + 1, h, p, o)
+                         for i, (_, h, p, o) in enumerate(flat[start:start + B])]
+                c, t = time.process_time(), time.perf_counter()
+                model.step_batch(items)
+                if run:
+                    per_batch.append(time.perf_counter() - t)
+                    per_batch_cpu.append(time.process_time() - c)
+        r = {
+            "single": {"median_ms": round(statistics.median(single_ms), 3),
+                       "p90_ms": round(float(np.percentile(single_ms, 90)), 3),
+                       "median_cpu_ms": round(statistics.median(single_cpu_ms), 3),
+                       "n": len(single_ms), "degraded": degraded},
+            "batched": {"batch": B, "median_call_ms": round(statistics.median(per_batch) * 1000, 2),
+                        "pair_steps_per_s_wall": round(B / statistics.median(per_batch), 1),
+                        "pair_steps_per_s_cpu": round(B / statistics.median(per_batch_cpu), 1),
+                        "cpu_ms_per_pair_step": round(statistics.median(per_batch_cpu) / B * 1000, 3),
+                        "n_calls": len(per_batch)},
+        }
+        print(f"[{label}] single pair-step: median {r['single']['median_ms']:.2f} ms wall, "
+              f"{r['single']['median_cpu_ms']:.2f} ms CPU (p90 wall {r['single']['p90_ms']:.2f}) over "
+              f"{len(single_ms)} ({degraded} degraded)")
+        print(f"[{label}] batched (B={B}): {r['batched']['pair_steps_per_s_cpu']:.0f} pair-steps per CPU-second "
+              f"({r['batched']['cpu_ms_per_pair_step']:.2f} ms CPU each), "
+              f"{r['batched']['pair_steps_per_s_wall']:.0f} per wall-second, over {len(per_batch)} calls")
+        return r
 
-    # --- batched: B pairs advance one step per call
-    B = args.batch
-    flat = [s for steps in seqs for s in steps]
-    per_batch_s: list[float] = []
-    for run in range(args.runs + 1):
-        pairs = [model.new_pair() for _ in range(B)]
-        for start in range(0, len(flat) - B + 1, B):
-            chunk = flat[start:start + B]
-            items = [(pairs[i], 10_000_000 * run + start + 1, h, p, o) for i, (_, h, p, o) in enumerate(chunk)]
-            t = time.perf_counter()
-            model.step_batch(items)
-            dt = time.perf_counter() - t
-            if run:
-                per_batch_s.append(dt)
-    batch_med = statistics.median(per_batch_s)
-    rate = B / batch_med
-    print(f"batched (B={B}): median {batch_med * 1000:.1f} ms per call = {rate:.0f} pair-steps/s on one core "
-          f"({batch_med / B * 1000:.2f} ms per pair-step) over {len(per_batch_s)} calls")
+    real = measure(seqs, "k733")
+    synth = measure(_merges(model, 64), "dense merges")
 
     res = {
         "benchmark": "negotiation pair-step",
@@ -130,11 +164,8 @@ def main() -> int:
                    "dt_s": cfg.negotiation.dt_s, "weights": model.weights.source},
         "inputs": {"pairs": len(seqs), "pair_steps": n_items, "source": "k733 interacting pairs"},
         "runs": args.runs,
-        "single": {"median_ms": round(single_med, 3), "p90_ms": round(p90, 3), "n": len(single_ms),
-                   "degraded": degraded},
-        "batched": {"batch": B, "median_call_ms": round(batch_med * 1000, 2),
-                    "pair_steps_per_s": round(rate, 1), "ms_per_pair_step": round(batch_med / B * 1000, 3),
-                    "n_calls": len(per_batch_s)},
+        "k733": real,
+        "dense_merges": synth,
         "targets": {"single_ms_max": 5.0, "batched_pair_steps_per_s_min": 500},
     }
     out = Path(args.json)

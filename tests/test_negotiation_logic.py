@@ -205,3 +205,12 @@ def test_observation_window_and_batch_equals_step(model: NegotiationModel) -> No
     assert hist[0] >= 1000 + 100 * 24 - 2000 and hist[-1] == 1000 + 100 * 24
     # a human braking hard in front of a merging robot is read as a follower
     assert pairs_a[0].belief_leader < 0.1
+
+
+def test_fast_interval_path_equals_exact(model: NegotiationModel) -> None:
+    cs = model.human_set((-3.7, 1.2))
+    p = np.random.default_rng(2).dirichlet(np.ones(cs.n))
+    a = model.select(p, cs, 0.1)
+    b = model._select_human(p, cs, 0.1)
+    assert a[0] == b[0] and a[2] == b[2]
+    np.testing.assert_allclose(a[3], b[3], atol=1e-12)

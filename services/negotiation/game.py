@@ -66,8 +66,12 @@ class Polyline:
 
     def positions(self, s: np.ndarray) -> np.ndarray:
         """(..., 2) positions at arc lengths ``s`` (any shape), linear beyond both ends."""
-        z = np.interp(np.asarray(s, dtype=np.float64), *self._extended())
+        z = self.positions_complex(s)
         return np.stack([z.real, z.imag], axis=-1)
+
+    def positions_complex(self, s: np.ndarray) -> np.ndarray:
+        """Positions ``x + i y`` at arc lengths ``s`` (any shape), linear beyond both ends."""
+        return np.interp(np.asarray(s, dtype=np.float64), *self._extended())
 
     def _extended(self) -> tuple[np.ndarray, np.ndarray]:
         """Arc lengths and complex vertices with the end tangents continued for _EXTEND_M: one
@@ -207,13 +211,16 @@ def interaction_features(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: floa
                          collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
     """(proximity float32 (K, M), collision bool (K, M)) of rollouts ``xy_h`` (K, N+1, 2) and
     ``xy_r`` (M, N+1, 2); see :func:`pair_interaction` and :func:`interaction_features_tm`."""
-    return interaction_features_tm(np.swapaxes(np.asarray(xy_h), 0, 1), np.swapaxes(np.asarray(xy_r), 0, 1),
+    zh = np.asarray(xy_h, dtype=np.float64)
+    zr = np.asarray(xy_r, dtype=np.float64)
+    return interaction_features_tm((zh[..., 0] + 1j * zh[..., 1]).T, (zr[..., 0] + 1j * zr[..., 1]).T,
                                    prox_radius_m, collision_radius_m)
 
 
-def interaction_features_tm(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
+def interaction_features_tm(z_h: np.ndarray, z_r: np.ndarray, prox_radius_m: float,
                             collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Time-major kernel: ``xy_h`` (N+1, K, 2), ``xy_r`` (N+1, M, 2) -> (prox, coll), (K, M) each.
+    """Time-major kernel on complex positions ``x + i y``: ``z_h`` (N+1, K), ``z_r`` (N+1, M)
+    -> (proximity float32 (K, M), collision bool (K, M)).
 
     Why it is fast: per time, ``R^2 - d^2 = (R^2 - |p_h|^2) + 2 p_h . p_r - |p_r|^2`` is one matrix
     product of augmented vectors ``[2x_h, 2y_h, R^2 - |p_h|^2, 1] . [x_r, y_r, 1, -|p_r|^2]``; the
@@ -222,27 +229,17 @@ def interaction_features_tm(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: f
     prove to be farther apart than R are skipped: they add exactly nothing. Time 0 is the same for
     every pair (each set starts at one point) and is added once.
     """
-    xy_h = np.asarray(xy_h, dtype=np.float64)
-    xy_r = np.asarray(xy_r, dtype=np.float64)
-    ox, oy = float(xy_h[0, 0, 0]), float(xy_h[0, 0, 1])
+    z_h = np.asarray(z_h)
+    z_r = np.asarray(z_r)
+    o = complex(z_h[0, 0])
+    dh = z_h[1:] - o
+    dr = z_r[1:] - o
     # separate contiguous x and y planes (N, K): reductions over K are then fast
-    hx = (xy_h[1:, :, 0] - ox).astype(np.float32)
-    hy = (xy_h[1:, :, 1] - oy).astype(np.float32)
-    rx = (xy_r[1:, :, 0] - ox).astype(np.float32)
-    ry = (xy_r[1:, :, 1] - oy).astype(np.float32)
+    hx, hy = dh.real.astype(np.float32), dh.imag.astype(np.float32)
+    rx, ry = dr.real.astype(np.float32), dr.imag.astype(np.float32)
     n, K = hx.shape
     M = rx.shape[1]
     R2 = np.float32(prox_radius_m * prox_radius_m)
-    A = np.empty((n, K, 4), np.float32)
-    A[..., 0] = 2.0 * hx
-    A[..., 1] = 2.0 * hy
-    A[..., 2] = R2 - (hx * hx + hy * hy)
-    A[..., 3] = 1.0
-    B = np.empty((n, 4, M), np.float32)
-    B[:, 0] = rx
-    B[:, 1] = ry
-    B[:, 2] = 1.0
-    B[:, 3] = -(rx * rx + ry * ry)
     acc = np.zeros((K, M), np.float32)
     qmax = np.zeros((K, M), np.float32)  # max over time of the hinge (collision needs > 0 only)
     # exact pruning: a time at which the two sets' bounding boxes are R apart adds nothing; within
@@ -253,30 +250,43 @@ def interaction_features_tm(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: f
     gy = np.maximum(0.0, np.maximum(ry0 - hy1, hy0 - ry1))
     active = np.nonzero(gx * gx + gy * gy < R2)[0]
     if active.size:
-        q = np.empty((K, M), np.float32)
-        zero = np.zeros((K, M), np.float32)  # array-array maximum is ~2x faster than with a scalar
-        ga = np.maximum(0.0, np.maximum(rx0[active, None] - hx[active], hx[active] - rx1[active, None]))
-        gb = np.maximum(0.0, np.maximum(ry0[active, None] - hy[active], hy[active] - ry1[active, None]))
+        ax, ay, bx, by = hx[active], hy[active], rx[active], ry[active]
+        A = np.empty((active.size, K, 4), np.float32)
+        A[..., 0] = 2.0 * ax
+        A[..., 1] = 2.0 * ay
+        A[..., 2] = R2 - (ax * ax + ay * ay)
+        A[..., 3] = 1.0
+        B = np.empty((active.size, 4, M), np.float32)
+        B[:, 0] = bx
+        B[:, 1] = by
+        B[:, 2] = 1.0
+        B[:, 3] = -(bx * bx + by * by)
+        ga = np.maximum(0.0, np.maximum(rx0[active, None] - ax, ax - rx1[active, None]))
+        gb = np.maximum(0.0, np.maximum(ry0[active, None] - ay, ay - ry1[active, None]))
         row_ok = ga * ga + gb * gb < R2  # (n_active, K)
-        ga = np.maximum(0.0, np.maximum(hx0[active, None] - rx[active], rx[active] - hx1[active, None]))
-        gb = np.maximum(0.0, np.maximum(hy0[active, None] - ry[active], ry[active] - hy1[active, None]))
+        ga = np.maximum(0.0, np.maximum(hx0[active, None] - bx, bx - hx1[active, None]))
+        gb = np.maximum(0.0, np.maximum(hy0[active, None] - by, by - hy1[active, None]))
         col_ok = ga * ga + gb * gb < R2  # (n_active, M)
         n_rows, n_cols = np.count_nonzero(row_ok, axis=1), np.count_nonzero(col_ok, axis=1)
-        for i, t in enumerate(active):
+        q = zero = None
+        for i in range(active.size):
             if n_rows[i] * n_cols[i] > 0.4 * K * M:
-                np.matmul(A[t], B[t], out=q)
+                if q is None:
+                    q = np.empty((K, M), np.float32)
+                    zero = np.zeros((K, M), np.float32)  # array-array maximum: ~2x a scalar one
+                np.matmul(A[i], B[i], out=q)
                 np.maximum(q, zero, out=q)
                 np.maximum(qmax, q, out=qmax)
                 acc += q
             elif n_rows[i] and n_cols[i]:
                 rows, cols = np.nonzero(row_ok[i])[0], np.nonzero(col_ok[i])[0]
-                sub = A[t, rows] @ B[t][:, cols]
+                sub = A[i, rows] @ B[i][:, cols]
                 np.maximum(sub, 0.0, out=sub)
                 ix = np.ix_(rows, cols)
                 acc[ix] += sub
                 qmax[ix] = np.maximum(qmax[ix], sub)
-    d0 = xy_h[0, 0] - xy_r[0, 0]
-    q0 = np.float32(max(float(R2) - float(d0 @ d0), 0.0))
+    d0 = complex(z_h[0, 0]) - complex(z_r[0, 0])
+    q0 = np.float32(max(float(R2) - abs(d0) ** 2, 0.0))
     if q0 > 0:
         acc += q0
         np.maximum(qmax, q0, out=qmax)

@@ -195,6 +195,7 @@ class NegotiationModel:
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
         self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
+        self._unit_iv = unit.intervals()  # (K, 2) exact ranges of u over [0, T]
 
     # ----------------------------------------------------------------- state
     def new_pair(self) -> PairNegotiation:
@@ -278,12 +279,12 @@ class NegotiationModel:
         s_r = s_r.reshape(n1, B, M)
         rows = np.arange(K)
         for b, (idx, cs, path_h, s0_h, _v0, plan_path, ro_plan) in enumerate(ok):
-            xy_h = path_h.positions(s_h[:, b] + s0_h)  # (N+1, K, 2)
-            xy_r = plan_path.positions(s_r[:, b] + float(ro_plan.s[0, 0]))  # (N+1, M, 2)
+            z_h = path_h.positions_complex(s_h[:, b] + s0_h)  # (N+1, K), x + i y
+            z_r = np.empty((n1, M + 1), np.complex128)
+            z_r[:, :M] = plan_path.positions_complex(s_r[:, b] + float(ro_plan.s[0, 0]))
+            z_r[:, M] = ro_plan.xy[0, :, 0] + 1j * ro_plan.xy[0, :, 1]
             # the plan rides along as robot column M: one kernel call serves leader and follower
-            prox, coll = interaction_features_tm(
-                xy_h, np.concatenate([xy_r, np.swapaxes(ro_plan.xy, 0, 1)], axis=1), w.prox_radius_m,
-                w.collision_radius_m)
+            prox, coll = interaction_features_tm(z_h, z_r, w.prox_radius_m, w.collision_radius_m)
             q_f = own_h[b] + th_h[3] * prox[:, M] + th_h[4] * coll[:, M]
             # robot: Q_r = own_r + th_r . (prox, coll), in float32 and in place
             q_r = prox[:, :M] * np.float32(th_r[3])
@@ -301,7 +302,15 @@ class NegotiationModel:
         """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept)."""
         kept, mass = algorithm1(p, self.delta)
         iv = cs.intervals()[kept]
-        return tuple(int(k) for k in kept), mass, self.entries_for(iv, omega_max_radps), iv
+        return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
+
+    def _select_human(self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float
+                      ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
+        """``select`` for a set made by ``human_set``: its ranges are the unit set's, mapped."""
+        kept, mass = algorithm1(p, self.delta)
+        lo, hi = cs.bound_mps2
+        iv = lo + (hi - lo) * self._unit_iv[kept]
+        return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
 
     def entries_for(self, intervals: np.ndarray, omega_max_radps: float) -> tuple[str, ...]:
         """Cache entries for (K, 2) intervals, rounded outward, deduplicated in first-use order.
@@ -380,7 +389,7 @@ class NegotiationModel:
             self._store(pair, ts, g)
             b = pair.belief_leader
             p = b * g.p_leader + (1.0 - b) * g.p_follower
-            kept, mass, entries, iv = self.select(p, g.controllers, omega)
+            kept, mass, entries, iv = self._select_human(p, g.controllers, omega)
             pair.n_steps += 1
             outs[i] = NegotiationOut(b, kept, mass, entries, iv, "", updated, k_obs, g)
         return outs  # type: ignore[return-value]
