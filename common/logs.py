@@ -502,40 +502,37 @@ def driven_path(track: Track, spacing_m: float = 1.0) -> np.ndarray:
     return pts[keep]
 
 
-def _conflict_time(ta: Track, path_a: "FrenetPath", tb: Track, lo_ms: float, hi_ms: float,
-                   join_m: float, sep_m: float, join_s: float, approach_s: float,
-                   gap_ms: float) -> tuple[float, float] | None:
-    """Where and when b crosses or merges into a's driven path: (s_on_a_path_m, t_b_ms), or None."""
+def _conflict_points(path_a: "FrenetPath", tb: Track, lo_ms: float, hi_ms: float, join_m: float,
+                     sep_m: float, join_s: float, approach_s: float,
+                     gap_ms: float) -> list[tuple[float, float]]:
+    """Where and when b crosses or merges into a's driven path: [(s_on_a_path_m, t_b_ms), ...]."""
     ib = np.nonzero((tb.t_ms >= lo_ms) & (tb.t_ms <= hi_ms))[0]
     if ib.size < 2:
-        return None
+        return []
     s, d = path_a.project(tb.x[ib], tb.y[ib])
     t = tb.t_ms[ib].astype(np.float64)
     valid = (s >= 0.0) & (s <= path_a.length)
-    left, right = valid & (d >= sep_m), valid & (d <= -sep_m)
-    on = valid & (np.abs(d) <= join_m)
-    best: tuple[float, float] | None = None
-    # crossing: from one side (>= sep_m away) to the other within approach_s, inside a's extent
-    side = np.where(left, 1, np.where(right, -1, 0))
-    k_side = np.nonzero(side)[0]
-    for k1, k2 in zip(k_side[:-1], k_side[1:]):
-        if side[k1] != side[k2] and t[k2] - t[k1] <= approach_s * 1000 and valid[k1:k2 + 1].all():
-            w = d[k1] / (d[k1] - d[k2])  # linear interpolation to d = 0
-            cand = (s[k1] + w * (s[k2] - s[k1]), t[k1] + w * (t[k2] - t[k1]))
-            best = cand if best is None else best
-            break
-    # merge: from >= sep_m away onto the path (|d| <= join_m) and staying there for join_s
-    runs = _runs(on, t, gap_ms)
-    for r0, r1 in runs:
-        if t[r1 - 1] - t[r0] < join_s * 1000:
+    hold_ms, approach_ms = join_s * 1000.0, approach_s * 1000.0
+
+    def held(mask: np.ndarray) -> list[tuple[int, int]]:
+        return [(a, b) for a, b in _runs(mask, t, gap_ms) if t[b - 1] - t[a] >= hold_ms]
+
+    sides = sorted([(a, b, 1) for a, b in held(valid & (d >= sep_m))]
+                   + [(a, b, -1) for a, b in held(valid & (d <= -sep_m))])
+    out: list[tuple[float, float]] = []
+    # crossing: held on one side, then held on the other, the switch within approach_s
+    for (a1, b1, side1), (a2, b2, side2) in zip(sides[:-1], sides[1:]):
+        if side1 == side2 or t[a2] - t[b1 - 1] > approach_ms or not valid[b1 - 1:a2 + 1].all():
             continue
-        before = np.nonzero((left | right)[:r0] & (t[:r0] >= t[r0] - approach_s * 1000))[0]
-        if before.size:
-            cand = (float(s[r0]), float(t[r0]))
-            if best is None or cand[1] < best[1]:
-                best = cand
-            break
-    return best
+        seg = np.arange(b1 - 1, a2 + 1)
+        j = int(seg[np.argmax(np.sign(d[seg]) != side1)])  # first sample past d = 0
+        w = d[j - 1] / (d[j - 1] - d[j])
+        out.append((float(s[j - 1] + w * (s[j] - s[j - 1])), float(t[j - 1] + w * (t[j] - t[j - 1]))))
+    # merge: held beside the path, then onto it (|d| <= join_m) and held there
+    for r0, _ in held(valid & (np.abs(d) <= join_m)):
+        if any(b <= r0 and t[r0] - t[b - 1] <= approach_ms for _, b, _ in sides):
+            out.append((float(s[r0]), float(t[r0])))
+    return out
 
 
 def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "FrenetPath | None"],
@@ -547,15 +544,15 @@ def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "Frene
         path = paths[first.track_id]
         if path is None:
             continue
-        hit = _conflict_time(first, path, second, lo, hi, join_m, sep_m, join_s, approach_s, gap_ms)
-        if hit is None:
-            continue
-        s_star, t_second = hit
-        # when does `first` pass the conflict point on its own path?
-        s_first, _ = path.project(first.x, first.y)
-        reached = np.nonzero(s_first >= s_star)[0]
-        if reached.size and abs(float(first.t_ms[reached[0]]) - t_second) <= time_gap_s * 1000.0:
-            return True
+        s_first = None
+        for s_star, t_second in _conflict_points(path, second, lo, hi, join_m, sep_m, join_s,
+                                                 approach_s, gap_ms):
+            # when does `first` pass the conflict point on its own path?
+            if s_first is None:
+                s_first, _ = path.project(first.x, first.y)
+            reached = np.nonzero(s_first >= s_star)[0]
+            if reached.size and abs(float(first.t_ms[reached[0]]) - t_second) <= time_gap_s * 1000.0:
+                return True
     return False
 
 
@@ -573,7 +570,7 @@ def _path_or_none(track: Track, min_length_m: float) -> "FrenetPath | None":
 
 def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego: int | None = None,
                   min_overlap_s: float = 2.0, *, time_gap_s: float = 4.0, lookahead_s: float = 3.0,
-                  join_m: float = 1.0, sep_m: float = 2.0, join_s: float = 1.0,
+                  join_m: float = 1.0, sep_m: float = 2.0, join_s: float = 0.5,
                   approach_s: float = 5.0, min_path_m: float = 5.0) -> list[PairSpec]:
     """Ordered (ego, other) vehicle pairs worth verifying, with the window in which to verify them.
 
@@ -586,11 +583,14 @@ def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego
     whole driven path (its positions thinned to 1 m steps, at least ``min_path_m`` long) as a Frenet
     frame and car B's positions within the window extended by ``lookahead_s`` on both sides, in
     that frame, restricted to A's extent (0 <= s <= length):
-      * B *crosses* A's path if it goes from one side (d >= ``sep_m``) to the other
-        (d <= -``sep_m``) within ``approach_s``; the conflict point is where d = 0;
-      * B *merges* into A's path if it comes from ``sep_m`` or more to the side onto it
-        (|d| <= ``join_m``) within ``approach_s`` and stays there for ``join_s``; the conflict point
-        is where it first is on the path.
+      * B *crosses* A's path if it stays on one side (d >= ``sep_m``) for ``join_s``, then on the
+        other (d <= -``sep_m``) for ``join_s``, switching within ``approach_s``; the conflict point
+        is where d = 0;
+      * B *merges* into A's path if it stays ``sep_m`` or more to the side for ``join_s``, then
+        within ``approach_s`` comes onto it (|d| <= ``join_m``) and stays there for ``join_s``; the
+        conflict point is where it first is on the path.
+    (Holding each state for ``join_s`` keeps tracking artefacts, such as hooks where a track starts
+    at the border of the sensor view, from counting.)
     The pair interacts if, for A, B or for B, A, there is such a conflict point and A passes it within
     ``time_gap_s`` of B. Car following (B on A's path all along), queueing in one lane, side-by-side
     driving in adjacent lanes (never within ``join_m``) and diverging paths are not interactions.

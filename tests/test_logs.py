@@ -20,7 +20,7 @@ ALL_FILES = [K733, *K729, SAMPLE]
 
 # golden pair counts on k733 with the default rule (range 30 m, min overlap 2 s); a change in the
 # reader or the rule must show up here and be looked at
-K733_INTERACTING = 36
+K733_INTERACTING = 34
 K733_ALL = 922
 
 HEADER = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad",
@@ -182,12 +182,17 @@ def test_interacting_rule_on_synthetic_scenes(tmp_path: Path) -> None:
     # 3 follows 1 on the same line 20 m behind; 4 drives beside 1 in the next lane (3.5 m left)
     follow = straight_rows(1, -30, 0, 10, 0, 60) + straight_rows(3, -50, 0, 10, 0, 60) \
         + straight_rows(4, -30, 3.5, 10, 0, 60)
-    # 5 merges from the next lane into 1's lane behind it
-    merge = straight_rows(1, -30, 0, 10, 0, 60)
+    # 5 merges from the next lane into 1's lane 20 m ahead of it (1 passes there 2 s later)
+    merge = straight_rows(1, -60, 0, 10, 0, 90)
     merge += [[5, i, i * 100, "Car", -40 + i, 3.5 * max(0.0, 1 - i / 25) if i < 25 else 0.0,
                10, 0, 0, 4.5, 1.8] for i in range(60)]
     # 6 crosses the same road 20 s later (never near 1 in time) -> no pair at all
     late = straight_rows(1, -30, 0, 10, 0, 60) + straight_rows(6, 0, -25, 0, 10, 60, t0_ms=20_000)
+
+    # 7 follows 1, whose track starts with a 0.3 s hook 3 m to the side (a tracking artefact)
+    hook = straight_rows(1, -30, 0, 10, 0, 60) + straight_rows(7, -50, 0, 10, 0, 60)
+    for r in hook[0:3]:
+        r[5] = 3.0
 
     def pairs(rows, name, **kw):
         return extract_pairs(load_log(write_csv(tmp_path / f"{name}.csv", rows)), **kw)
@@ -199,6 +204,8 @@ def test_interacting_rule_on_synthetic_scenes(tmp_path: Path) -> None:
         {(1, 3), (3, 1), (1, 4), (4, 1), (3, 4), (4, 3)}
     assert {(p.ego, p.other) for p in pairs(merge, "merge")} == {(1, 5), (5, 1)}
     assert pairs(late, "late", interacting=False) == []
+    assert pairs(hook, "hook") == []
+    assert len(pairs(hook, "hook2", join_s=0.1)) == 2  # without the hold time it would count
     only = pairs(cross, "cross2", ego=2)
     assert only == [PairSpec(2, 1, only[0].t_start_ms, only[0].t_end_ms)]
 
