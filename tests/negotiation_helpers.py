@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -61,6 +62,9 @@ def simulate_role(model: NegotiationModel, scen: Merge, role: str, rng: np.rando
     return beliefs, k
 
 
+K733 = Path(__file__).resolve().parents[1] / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
+
+
 def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     """Real inputs from the k733 recording: (pairs, [(frame, {other: Prediction}, {ego: Plan})]).
 
@@ -73,10 +77,7 @@ def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     from services.replay.logic import frames_of, load_pairs, plans_for_frame
     from services.verdicts.store import pair_steps_of_frame
 
-    from pathlib import Path
-
-    log = load_log(Path(__file__).resolve().parents[1]
-                   / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv")
+    log = load_log(K733)
     pairs = load_pairs(log, "interacting", cfg)
     out = []
     for frame in frames_of(log, run, t_range_ms=t_range_ms):

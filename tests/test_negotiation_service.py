@@ -24,9 +24,25 @@ pytestmark = pytest.mark.timeout(120)
 def setup():
     cfg = load_config(overrides={"service.n_shards": 16})
     model = NegotiationModel(cfg, weights=RewardWeights.defaults(1.0))
-    pairs, stream = k733_stream(cfg, t_range_ms=(110000, 114000))
+    pairs, stream = _moving_window(cfg, model)
     assert pairs and sum(len(p) for _, p, _ in stream) > 20
     return cfg, model, pairs, stream
+
+
+def _moving_window(cfg, model):
+    """The first 4 s window (at an interacting pair's start) in which some belief moves."""
+    from common.logs import extract_pairs, load_log
+    from negotiation_helpers import K733
+
+    starts = sorted({p.t_start_ms for p in extract_pairs(load_log(K733), interacting=True)})
+    for t0 in starts:
+        pairs, stream = k733_stream(cfg, t_range_ms=(t0, t0 + 4000))
+        stage = NegotiationStage(model, "r1")
+        for frame, preds, plans in stream:
+            present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
+            if any(msg.belief_leader != 0.5 for msg in stage.step(frame, present, preds, plans).values()):
+                return pairs, stream
+    raise AssertionError("no k733 window where a belief moves")
 
 
 def _control(run, log, pairs, kind="start"):
