@@ -67,12 +67,13 @@ def test_k733_median_distance_under_2m_and_origin_matters(backend: str, k733_log
 
 
 @pytest.mark.skipif(not lanelet2_available(), reason="lanelet2 does not import here")
-@pytest.mark.parametrize("rec", sorted(LANES))
-def test_backends_agree(rec: str) -> None:
-    log_path = K733_LOG if rec.startswith("k733") else K729_LOG
+@pytest.mark.parametrize("osm,log_path", [(TAF / "maps" / "k733_2018-05-02.osm", K733_LOG),
+                                          (TAF / "maps" / "k729_2022-03-16.osm", K729_LOG),
+                                          (SAMPLE_MAP, SAMPLE_LOG)], ids=["k733", "k729", "sample"])
+def test_backends_agree(osm: Path, log_path: Path) -> None:
     origin = map_origin(log_path)
-    a = load_map(TAF / "maps" / f"{rec}.osm", origin, backend="lanelet2")
-    b = load_map(TAF / "maps" / f"{rec}.osm", origin, backend="osm")
+    a = load_map(osm, origin, backend="lanelet2")
+    b = load_map(osm, origin, backend="osm")
     assert set(a.lanes) == set(b.lanes)
     for k in a.lanes:
         la, lb = a.lanes[k], b.lanes[k]
