@@ -230,6 +230,7 @@ def _read_rows(path: Path) -> tuple[dict[str, np.ndarray], list[str], set[str]]:
         numeric = [c for c in wanted if c != "agent_type"]
         idx = {c: names.index(c) for c in wanted}
         cols: dict[str, list[float]] = {c: [] for c in numeric}
+        sizes = [c for c in ("length", "width") if c in cols]
         types: list[str] = []
         try:
             for row in reader:
@@ -246,6 +247,9 @@ def _read_rows(path: Path) -> tuple[dict[str, np.ndarray], list[str], set[str]]:
                     raise LogError(f"{where}: column 'agent_type' must have 1..{MAX_TYPE_LEN} characters")
                 if cols["track_id"][-1] < 0:
                     raise LogError(f"{where}: column 'track_id' must be >= 0")
+                for c in sizes:
+                    if cols[c][-1] <= 0:
+                        raise LogError(f"{where}: column {c!r} must be > 0")
                 types.append(kind)
                 if len(types) > MAX_ROWS:
                     raise LogError(f"{path}: more than {MAX_ROWS} rows")
@@ -254,10 +258,6 @@ def _read_rows(path: Path) -> tuple[dict[str, np.ndarray], list[str], set[str]]:
     if not types:
         raise LogError(f"{path}: no data rows")
     arrays = {c: np.asarray(v, dtype=np.float64) for c, v in cols.items()}
-    for c in ("length", "width"):
-        if c in arrays and np.any(arrays[c] <= 0):
-            bad = int(np.argmax(arrays[c] <= 0))
-            raise LogError(f"{path}: column {c!r} must be > 0 (data row {bad + 1})")
     return arrays, types, set(wanted)
 
 

@@ -291,6 +291,7 @@ BAD_CASES = [
     ("empty type", 5, lambda r: r.__setitem__(3, " "), r"'agent_type'"),
     ("short row", 4, lambda r: r.pop(), r"10 fields, header has 11"),
     ("empty time", 3, lambda r: r.__setitem__(2, ""), r"column 'timestamp_ms'"),
+    ("zero width", 6, lambda r: r.__setitem__(10, "0"), r"column 'width' must be > 0"),
 ]
 
 
