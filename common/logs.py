@@ -342,8 +342,10 @@ def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float
     tracks: dict[int, Track] = {}
     pending: dict[int, tuple] = {}
     inconsistent: list[int] = []
-    for tid in np.unique(ids):
-        rows = order[ids[order] == tid]  # already time-sorted
+    sorted_ids = ids[order]
+    bounds = np.flatnonzero(np.diff(sorted_ids)) + 1
+    for rows in np.split(order, bounds):  # one block per track, already time-sorted
+        tid = ids[rows[0]]
         kinds = {types[i] for i in rows}
         if len(kinds) != 1:
             raise LogError(f"{path}: track {int(tid)} has several agent types {sorted(kinds)}")
