@@ -104,16 +104,17 @@ def scenario_tracks(n_steps: int = 50) -> dict[str, list[SynthTrack]]:
       lane: contact at (30 - 4.6) / 9 = 2.8 s.
     - ``far``: two cars (3, 4) side by side 9 m apart laterally, same direction and speed (4 m/s).
     - ``yield``: the ego (5) crosses an intersection at 6 m/s along +x; the human (6) approaches
-      from the south at 8 m/s and brakes at 2 m/s^2 from 0.5 s on, stopping with its front about
-      6 m short of the ego's lane (a yielding human, as in the paper's Fig. 2).
+      from the south at 7 m/s and brakes at 5 m/s^2 from 1 s on, stopping with its front about
+      5 m short of the ego's lane (a yielding human, as in the paper's Fig. 2).
     """
     collide = [straight_track(1, -30.0, 0.0, 0.0, np.full(n_steps, 10.0)),
                straight_track(2, 0.0, 0.0, 0.0, np.full(n_steps, 1.0))]
     far = [straight_track(3, 0.0, 0.0, 0.0, np.full(n_steps, 4.0)),
            straight_track(4, 0.0, 9.0, 0.0, np.full(n_steps, 4.0))]
-    # human: 8 m/s for 0.5 s (4 m), then 16 m of braking: stops 20 m after the start, at y = -9.35
-    yld = [straight_track(5, -24.0, 0.0, 0.0, np.full(n_steps, 6.0)),
-           decel_track(6, 0.0, -29.35, math.pi / 2, 8.0, 2.0, 0.5, n_steps)]
+    # human: 7 m/s, braking at 5 m/s^2 from 1.0 s (4.9 m), stops at y = -8.1 (front 4.75 m short of the
+    # ego's lane); the ego appears at 1.5 s, so the predictor and the role inference have history
+    yld = [straight_track(5, -14.0, 0.0, 0.0, np.full(n_steps - 15, 6.0), t0_ms=1500),
+           decel_track(6, 0.0, -20.0, math.pi / 2, 7.0, 5.0, 1.0, n_steps)]
     return {"collide": collide, "far": far, "yield": yld}
 
 

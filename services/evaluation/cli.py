@@ -32,9 +32,12 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from services.evaluation.demo import run_demo
+    from common.config import load_config, parse_overrides
+    from services.evaluation.demo import demo_overrides, run_demo
 
-    cfg = config_from_args(args)
+    overrides = demo_overrides()
+    overrides.update(parse_overrides(args.cfg or []))
+    cfg = load_config(args.config, overrides)
     return run_demo(cfg, out_dir=args.out, inprocess=args.inprocess, closed_loop=not args.no_closed_loop)
 
 

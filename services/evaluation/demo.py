@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "run_demo"]
+__all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "demo_overrides", "run_demo", "print_pairs"]
 
 #: the shipped recording the demo replays, relative to the repository's data folder
 DEMO_LOG = "taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_011.csv"
@@ -42,13 +42,31 @@ def _say(text: str) -> None:
     print(f"[demo] {text}", file=sys.stderr, flush=True)
 
 
-def demo_config(cfg: Any) -> Any:
-    """The configuration with the small cache profile, unless the user chose a grid."""
-    try:
-        from brt_cache.cache import small_profile  # type: ignore[attr-defined]
-    except ImportError:
-        return cfg
-    return small_profile(cfg)
+#: the predictor's p95 heading-rate margin is 0.39 rad/s (services/predictor/weights/model.json);
+#: a lattice whose BRTs allow only |omega_h| <= 0.15 cannot hold that bound, so every prediction
+#: would round out to the full BRT and the three monitors could not differ. The demo's lattice
+#: therefore allows |omega_h| <= 0.45 rad/s (the predictor's bound measured 0.407 rad/s).
+DEMO_OMEGA_MARGIN_RADPS = 0.45
+
+
+def demo_overrides() -> dict[str, Any]:
+    """The small cache profile (``brt_cache.profiles``) plus the demo's omega margin; a user's
+    ``--cfg`` applies on top."""
+    from brt_cache.profiles import small_overrides
+
+    ov = dict(small_overrides())
+    ov["cache.omega_margin_radps"] = DEMO_OMEGA_MARGIN_RADPS
+    return ov
+
+
+def print_pairs(summary: dict[str, Any]) -> None:
+    """One line per pair: ground truth and each monitor's first breach."""
+    print(f"{'ego':>6} {'other':>6} {'min TTC s':>9} {'min dist m':>10} {'contact':>7}  first breach (ms): "
+          "full / prediction / negotiation")
+    for p in summary["pairs"]:
+        ttc = "inf" if p["min_ttc_s"] is None else f"{p['min_ttc_s']:.2f}"
+        fb = " / ".join("–" if not m["flagged"] else str(m["first_breach_ms"]) for m in p["monitors"].values())
+        print(f"{p['ego']:>6} {p['other']:>6} {ttc:>9} {p['min_distance_m']:>10.2f} {'yes' if p['collided'] else 'no':>7}  {fb}")
 
 
 def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = False,
@@ -58,7 +76,6 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    cfg = demo_config(cfg)
     log_path = demo_log_path()
     _say(f"log: {log_path.relative_to(log_path.parents[4])} (TAF-BW, CC BY-NC-SA 4.0)")
 
@@ -84,6 +101,7 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
             from services.evaluation.stack import RunningStack
 
             _say("starting the embedded router and the services")
+
             with RunningStack(cfg, progress=True) as st:
                 timings["stack_start_s"] = time.perf_counter() - t
                 summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="services",
@@ -93,13 +111,14 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
             _say("verifying in process (same logic as the services, no Zenoh)")
             summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="inprocess",
                                      closed_loop=closed_loop, progress=True, brt=brt)
-    except EvalError as exc:
-        _say(f"failed: {exc}")
+    except (EvalError, RuntimeError, OSError) as exc:
+        _say(f"failed: {type(exc).__name__}: {exc}")
         return 1
     timings["verify_and_report_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     print()
     print_table(summary)
+    print_pairs(summary)
     print()
     for k, v in timings.items():
         print(f"{k:>22}: {v:7.1f}")

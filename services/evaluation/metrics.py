@@ -94,6 +94,8 @@ class PairResult:
     breach_steps: Mapping[str, int] = field(default_factory=dict)
     degraded_steps: Mapping[str, int] = field(default_factory=dict)
     reasons: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    #: first breach that is not the outside-grid fail-safe (the BRT itself, or a failed lookup)
+    first_grid_breach_ms: Mapping[str, int | None] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The ``"pairs"`` entry of summary.json (SCHEMA.md)."""
@@ -225,6 +227,7 @@ def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, oth
     truth = pair_ground_truth(ego, other, t_start_ms, t_end_ms)
     outcomes = monitor_outcomes(ego, other, truth, verdicts, monitors)
     breach = Counter()
+    grid_breach = {m: None for m in monitors}
     degraded = Counter()
     reasons: dict[str, Counter] = {m: Counter() for m in monitors}
     for v in verdicts:
@@ -232,12 +235,14 @@ def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, oth
             if mv.monitor not in reasons:
                 continue
             breach[mv.monitor] += int(bool(mv.breach))
+            if mv.breach and "outside grid" not in str(mv.reason) and grid_breach[mv.monitor] is None:
+                grid_breach[mv.monitor] = int(v.timestamp_ms)
             degraded[mv.monitor] += int(bool(mv.degraded))
             for part in reason_categories(str(mv.reason)):
                 reasons[mv.monitor][part] += 1
     return PairResult(log_name, ego_id, other_id, truth, outcomes, steps=len(verdicts),
                       breach_steps=dict(breach), degraded_steps=dict(degraded),
-                      reasons={m: dict(c) for m, c in reasons.items()})
+                      reasons={m: dict(c) for m, c in reasons.items()}, first_grid_breach_ms=grid_breach)
 
 
 def reason_categories(reason: str) -> list[str]:
@@ -297,6 +302,7 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
             "breach_steps": int(sum(r.breach_steps.get(name, 0) for r in results)),
             "degraded_steps": int(sum(r.degraded_steps.get(name, 0) for r in results)),
             "reasons": dict(reasons.most_common()),
+            "flagged_inside_grid": sum(1 for r in results if r.first_grid_breach_ms.get(name) is not None),
             "flagged_with_finite_ttc": sum(1 for r in flagged if math.isfinite(r.truth.min_ttc_s)),
             "collided_pairs": len(collided),
             "collided_not_flagged": [[r.log, r.ego, r.other] for r in collided

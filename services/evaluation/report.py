@@ -61,6 +61,14 @@ def _commentary(results: Sequence[PairResult], order: Mapping[str, Any],
                 f"the others in the human path's Frenet frame), from '{b}' falling back to a wider BRT "
                 f"when degraded ({deg} degraded step(s) of {diag[b]['steps']}), or from a different "
                 f"first-breach step.")
+    inside = {m: diag[m]["flagged_inside_grid"] for m in c}
+    outside_steps = {m: diag[m]["reasons"].get("outside grid", 0) for m in c}
+    if any(outside_steps.values()):
+        notes.append(
+            "Breaches from the outside-grid fail-safe (a state beyond the BRT grid that the distance bound "
+            f"cannot prove safe; it is the same for every monitor): {outside_steps['full']} step(s). "
+            "Counting only breaches inside the grid (the BRT itself), the flagged pairs are: "
+            + ", ".join(f"{m} {inside[m]}" for m in c) + ".")
     n = len(results)
     collided = sum(1 for r in results if r.truth.collided)
     danger = sum(1 for r in results if math.isfinite(r.truth.min_ttc_s) and r.truth.min_ttc_s < 2.0)
@@ -185,10 +193,12 @@ def write_report_md(path: Path, summary: Mapping[str, Any]) -> None:
     diag = summary.get("diagnostics", {})
     if diag:
         lines += ["", "## Verdict diagnostics", "",
-                  "| monitor | steps | breach steps | degraded steps | top reasons |", "|---|---|---|---|---|"]
+                  "| monitor | steps | breach steps | degraded steps | pairs flagged inside the grid | top reasons |",
+                  "|---|---|---|---|---|---|"]
         for m, d in diag.items():
             top = "; ".join(f"{k}: {v}" for k, v in list(d["reasons"].items())[:3]) or "–"
-            lines.append(f"| {m} | {d['steps']} | {d['breach_steps']} | {d['degraded_steps']} | {top} |")
+            lines.append(f"| {m} | {d['steps']} | {d['breach_steps']} | {d['degraded_steps']} | "
+                         f"{d.get('flagged_inside_grid', '–')} | {top} |")
     lines += ["", "## Pairs", ""]
     for m in MONITORS:
         lines += [f"### {m}", "",

@@ -49,6 +49,9 @@ def config_cli_args(cfg: Any) -> list[str]:
     return out
 
 
+#: stage deadline of an offline evaluation through the services (ms)
+OFFLINE_DEADLINE_MS = 60_000
+
 #: services whose absence the arbiter survives (DESIGN.md §2: it degrades, with the reason)
 OPTIONAL_SERVICES = frozenset({"predictor", "negotiation"})
 
@@ -80,8 +83,10 @@ class RunningStack:
     """Router + one worker per service, for the duration of a ``with`` block."""
 
     def __init__(self, cfg: Any, workers: int = 1, progress: bool = True, start_timeout_s: float = 120.0,
-                 replay_timeout_s: float = 600.0, keep_logs: bool = False) -> None:
+                 replay_timeout_s: float = 600.0, keep_logs: bool = False, embedded_router: bool = True) -> None:
         self.keep_logs = keep_logs
+        self.embedded_router = embedded_router
+        self._router: Any = None
         self.base_cfg = cfg
         self.workers = int(workers)
         self.progress = progress
@@ -103,9 +108,25 @@ class RunningStack:
         from services.launcher import SERVICES, start_stack
 
         ep = zr.free_endpoint()
-        self.cfg = self.base_cfg.replace({"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.mode": "client"})
+        # An evaluation is offline: the arbiter must wait for every stage as long as it takes (the
+        # real-time deadlines would turn a slow machine into degraded verdicts, and the services' answer
+        # would then differ from the in-process one). Stage liveness still ends a wait for a dead stage.
+        t = self.base_cfg.timeouts
+        self.cfg = self.base_cfg.replace({
+            "zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.mode": "client",
+            "timeouts.prediction_ms": max(t.prediction_ms, OFFLINE_DEADLINE_MS),
+            "timeouts.negotiation_ms": max(t.negotiation_ms, OFFLINE_DEADLINE_MS),
+            "timeouts.lookup_ms": max(t.lookup_ms, OFFLINE_DEADLINE_MS)})
         self.state_dir = Path(tempfile.mkdtemp(prefix="nabrt-stack-"))
-        state = start_stack(self.state_dir, self.workers, None, ep, config_cli_args(self.cfg))
+        if self.embedded_router:  # the router is a router-mode session inside this process
+            self._router = zr.EmbeddedRouter(self.cfg, listen=[ep]).open()
+            self._say(f"embedded router listening on {ep}")
+        try:
+            state = start_stack(self.state_dir, self.workers, ep if self.embedded_router else None, ep,
+                                config_cli_args(self.cfg))
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
         self._started = True
         try:
             self._session = zenoh.open(zr.zenoh_config(self.cfg, "client", wait_s=30.0))
@@ -152,6 +173,10 @@ class RunningStack:
             except Exception as e:  # never leave processes behind silently
                 _log.error("stopping the stack in %s failed: %s", self.state_dir, e)
             self._started = False
+        if self._router is not None:
+            self._router.close()
+            self._router = None
+        if self.state_dir is not None:
             if not self.keep_logs:
                 shutil.rmtree(self.state_dir, ignore_errors=True)
 
@@ -215,10 +240,21 @@ class RunningStack:
         if not result.complete:
             raise StackError(f"replay of {log.name} incomplete: {len(result.missing)} pair-steps without verdicts")
         name = rep.log_name
+        # The verdict store is the source; it is read until it holds every verdict the replay saw
+        # arrive (the store receives them over the same bus, possibly a little later).
         by_pair: dict[tuple[int, int], list[Any]] = {}
+        expected = {pr: len(rep.store.history(name, *pr)) for pr in pair_list}
         with VerdictClient(self.cfg, session=self._session) as client:
             for ego, other in pair_list:
-                vs = client.history(run, pair_id(name, ego, other))
+                vs: list[Any] = []
+                for _ in range(50):
+                    vs = client.history(run, pair_id(name, ego, other))
+                    if len(vs) >= expected[(ego, other)]:
+                        break
+                    time.sleep(0.1)
+                if len(vs) < expected[(ego, other)]:
+                    raise StackError(f"verdict store holds {len(vs)} of {expected[(ego, other)]} verdicts of "
+                                     f"{pair_id(name, ego, other)}")
                 if vs:
                     by_pair[(ego, other)] = sorted(vs, key=lambda v: (int(v.timestamp_ms), int(v.seq)))
         wall = time.perf_counter() - t0
