@@ -118,10 +118,13 @@ def test_inprocess_pipeline_gives_the_same_verdicts(stack):
         from services.predictor.logic import PredictionStage
 
         pred = PredictionStage.from_config(cfg)
+    nego = None
     if STAGES_AVAILABLE["negotiation"]:
-        pytest.skip("negotiation service present: the in-process negotiation stage is compared in its own test")
+        from services.negotiation.logic import NegotiationStage
+
+        nego = NegotiationStage.from_config(cfg)
     log = load_log(LOG_007)
-    res = run_inprocess(log, "auto", cfg, run="inproc", predictor=pred, negotiator=None,
+    res = run_inprocess(log, "auto", cfg, run="inproc", predictor=pred, negotiator=nego,
                         brt=BRTSet.open(ensure_cache(cfg, progress=False)))
     with VerdictClient(cfg, session=session) as c:
         dist = {}
@@ -135,9 +138,17 @@ def test_inprocess_pipeline_gives_the_same_verdicts(stack):
             for a, b in zip(v.monitors, d.monitors):
                 if a.reason != b.reason or a.breach != b.breach:
                     print("MISMATCH", v.ego, v.other, v.seq, a.monitor, "|", a.reason, "|", b.reason, "|", d.worker)
+    # A negotiation result the distributed negotiation service did not deliver in time makes that
+    # monitor fall back (fail-safe); such steps are compared on the other two monitors only, and
+    # must stay rare.
+    late = [k for k, d in dist.items() if "no negotiation result" in d.monitor("negotiation").reason]
+    if nego is not None:
+        assert len(late) <= 0.05 * len(dist), late
     for v in res.verdicts:
         d = dist[(v.ego, v.other, v.seq)]
         for a, b in zip(v.monitors, d.monitors):
+            if a.monitor == "negotiation" and nego is not None and (v.ego, v.other, v.seq) in late:
+                continue
             assert (a.monitor, a.breach, a.entries) == (b.monitor, b.breach, b.entries), (v.seq, a, b)
             assert a.degraded == b.degraded
             assert a.value == pytest.approx(b.value, abs=1e-4)

@@ -38,6 +38,7 @@ __all__ = ["RemoteLookup", "ArbiterCore", "Rejected", "serve", "create_service"]
 _log = logging.getLogger("nabrt.arbiter")
 
 _MIN_FRAMES_KEPT = 512
+_MAX_FRAMES_KEPT = 50_000   # per log: beyond this even frames with unverified steps are dropped
 
 
 def _rejected(message: str) -> Exception:
@@ -152,6 +153,7 @@ class _RunState:
     preds: dict[tuple[str, int, int], Any] = field(default_factory=dict)       # (log, track, seq)
     negos: dict[tuple[str, int, int, int], Any] = field(default_factory=dict)  # (log, ego, other, seq)
     verified: set[tuple[str, int, int, int]] = field(default_factory=set)
+    unverified: dict[tuple[str, int], int] = field(default_factory=dict)        # (log, seq) → steps left
     early: dict[str, list[Any]] = field(default_factory=dict)                  # frames before the pair list
 
 
@@ -186,6 +188,14 @@ class ArbiterCore:
         self.wake = threading.Event()
         self.max_steps_per_batch = max(1, int(cfg.service.max_batch) // 3)
         self._shard_cache: dict[tuple[str, int, int], int] = {}
+
+    @staticmethod
+    def _mark_verified(rs: _RunState, log: str, ego: int, other: int, seq: int) -> None:
+        key = (log, ego, other, seq)
+        if key not in rs.verified:
+            rs.verified.add(key)
+            if (log, seq) in rs.unverified:
+                rs.unverified[(log, seq)] -= 1
 
     # -- ownership ----------------------------------------------------------------------------
     def _owned(self, workers: frozenset[str]) -> frozenset[int]:
@@ -264,14 +274,22 @@ class ArbiterCore:
                 # router was down), so recompute even the steps this worker thinks are done.
                 self.stats.incr("repeated_frames")
                 for ego, other in rs.pairs.get(frame.log, ()):
-                    rs.verified.discard((frame.log, ego, other, frame.seq))
+                    if (frame.log, ego, other, frame.seq) in rs.verified:
+                        rs.verified.discard((frame.log, ego, other, frame.seq))
+                        rs.unverified[(frame.log, frame.seq)] = rs.unverified.get((frame.log, frame.seq), 0) + 1
                 self._add_pending(frame.run, rs, frames[frame.seq], now)
                 self.wake.set()
                 return
             last_seq = next(reversed(frames)) if frames else -1
-            if frames and frame.seq < last_seq and frame.seq < next(iter(frames)):
-                self.stats.incr("frames_stale")
-                raise _rejected(f"stale frame seq {frame.seq} of {frame.log} (buffer starts at {next(iter(frames))})")
+            if frames and frame.seq < next(iter(frames)):
+                # Older than the buffer: a resend of a pruned frame is fine if its time fits the
+                # sequence; one whose time does not is stale or forged.
+                first = frames[next(iter(frames))]
+                if frame.timestamp_ms >= first.timestamp_ms:
+                    self.stats.incr("frames_stale")
+                    raise _rejected(f"stale frame seq {frame.seq} of {frame.log} at {frame.timestamp_ms} ms: the "
+                                    f"buffer starts at seq {first.seq}, {first.timestamp_ms} ms")
+                self.stats.incr("frames_older_than_buffer")
             if frames and frame.seq > last_seq and frame.timestamp_ms < rs.last_t_ms.get(frame.log, frame.timestamp_ms):
                 self.stats.incr("frames_time_backwards")
                 raise _rejected(f"time goes backwards in {frame.log}: seq {frame.seq} at "
@@ -285,6 +303,10 @@ class ArbiterCore:
                 frames.clear()
                 frames.update(items)
             rs.arrived[(frame.log, frame.seq)] = now
+            ids = {a.track_id for a in frame.agents}
+            rs.unverified[(frame.log, frame.seq)] = sum(
+                1 for e, o in rs.pairs.get(frame.log, ()) if e in ids and o in ids
+                and (frame.log, e, o, frame.seq) not in rs.verified)
             self._add_pending(frame.run, rs, frame, now)
             self._prune(rs, frame.log)
         self.wake.set()
@@ -307,6 +329,7 @@ class ArbiterCore:
                 p.pred_at_s = now
                 p.nego_deadline_s = now + self.nego_timeout_s
             self.pending[key] = p
+            self._next_scan_s = 0.0  # a stage that is down makes it ready at once: scan on the next turn
             if pred is not None and (frame.log, ego, other, frame.seq) in rs.negos:
                 p.nego_at_s = now
                 self._ready_keys.add(key)
@@ -358,7 +381,7 @@ class ArbiterCore:
         """Another worker's (or our own) verdict: the step needs no recomputation."""
         with self.lock:
             rs = self._run(msg.run)
-            rs.verified.add((msg.log, msg.ego, msg.other, msg.seq))
+            self._mark_verified(rs, msg.log, msg.ego, msg.other, msg.seq)
             if msg.worker != self.worker:
                 self.pending.pop((msg.run, msg.log, msg.ego, msg.other, msg.seq), None)
 
@@ -371,6 +394,8 @@ class ArbiterCore:
             seq, f = next(iter(frames.items()))
             if last_t - f.timestamp_ms <= keep_ms:
                 break
+            if rs.unverified.get((log, seq), 0) > 0 and len(frames) <= _MAX_FRAMES_KEPT:
+                break  # its steps may still have to be taken over: keep it
             frames.popitem(last=False)
             dropped.append(seq)
         if dropped:
@@ -381,6 +406,7 @@ class ArbiterCore:
             rs.verified = {k for k in rs.verified if not (k[0] == log and k[3] <= cut)}
             for s in dropped:
                 rs.arrived.pop((log, s), None)
+                rs.unverified.pop((log, s), None)
 
     # -- decisions ----------------------------------------------------------------------------
     def _deadlines(self, key: tuple, p: _Pending) -> tuple[float, float | None]:
@@ -492,7 +518,7 @@ class ArbiterCore:
                 with self.lock:
                     rs = self.runs.get(run)
                     if rs is not None:
-                        rs.verified.add((p.log, p.ego, p.other, p.seq))
+                        self._mark_verified(rs, p.log, p.ego, p.other, p.seq)
                 self.stats.incr("verdicts_published")
             except Exception as exc:
                 self.stats.record("publish", 0.0, f"cannot publish verdict: {type(exc).__name__}: {exc}")

@@ -5,8 +5,8 @@ answered to late-joining services by a queryable on the same key), then per fram
 and the ``Frame`` (congestion control BLOCK), then ``RunControl(end)``.
 
 Nothing is dropped: at any speed a :class:`~services.replay.logic.Window` bounds the pair-steps
-published but not yet verified (the replay listens to the run's verdicts), so a slow pipeline slows
-the replay. When the router goes away, puts are lost without an error (NOTES.md): the replay
+published but not yet verified (the replay listens to the run's verdicts), and ``frames_ahead``
+bounds the frames with unverified steps, so a slow pipeline slows the replay. When the router goes away, puts are lost without an error (NOTES.md): the replay
 notices (no router connected, or no verdict progress for ``stall_s``) and republishes every frame
 that still has unverified pair-steps once the router is back; the services treat a repeated frame
 as a request to finish what is missing. With ``wait`` it returns when every pair-step has its three
@@ -47,7 +47,8 @@ class Replayer:
     """Publishes one log into one run over an open session."""
 
     def __init__(self, session: Any, cfg: Any, log: Any, run: str, pairs: Sequence[tuple[int, int]], *,
-                 speed: float = float("inf"), window: int = 2048, log_name: str | None = None,
+                 speed: float = float("inf"), window: int = 2048, frames_ahead: int = 20,
+                 log_name: str | None = None,
                  stall_s: float | None = None, max_resends: int = 5,
                  t_range_ms: tuple[int, int] | None = None,
                  progress: Callable[[int, int, int], None] | None = None) -> None:
@@ -62,6 +63,11 @@ class Replayer:
         self.frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
         self.log_name = self.frames[0].log if self.frames else (log_name or "log")
         self.window = Window(max(1, int(window)))
+        # Frames whose pair-steps are not all verified yet, at most ``frames_ahead`` (log time runs
+        # at most that many frames ahead of the slowest stage, whose buffers are in log time).
+        self.frames_ahead = max(1, int(frames_ahead))
+        self._remaining: dict[int, int] = {}
+        self._cv = threading.Condition(threading.Lock())
         self.store = RunStore(run)
         self.store.on_control(self.log_name, "start", self.pairs)
         self.stall_s = stall_s if stall_s is not None else max(
@@ -104,6 +110,13 @@ class Replayer:
                 self._last_progress = now
                 self._latencies.append((now - self._published_at[v.seq]) * 1000.0)
         if new:
+            with self._cv:
+                left = self._remaining.get(v.seq, 0) - 1
+                if left <= 0:
+                    self._remaining.pop(v.seq, None)
+                else:
+                    self._remaining[v.seq] = left
+                self._cv.notify_all()
             self.window.done(1)
 
     def _router_connected(self) -> bool:
@@ -144,6 +157,13 @@ class Replayer:
                 pacer.wait(frame.timestamp_ms)
                 if n:
                     while not self.window.add(n, timeout_s=0.25):
+                        self._heal_if_stalled()
+                    while True:
+                        with self._cv:
+                            if len(self._remaining) < self.frames_ahead:
+                                self._remaining[frame.seq] = n
+                                break
+                            self._cv.wait(0.25)
                         self._heal_if_stalled()
                 with self._lock:
                     self.store.on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
