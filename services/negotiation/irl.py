@@ -255,7 +255,9 @@ def fit_card(cfg: Any, paths: Sequence[str | Path], out_path: str | Path | None 
             "pairs": "extract_pairs(interacting=True, range_m=%g, min_overlap_s=%g), both orders"
                      % (cfg.pairs.range_m, cfg.pairs.min_overlap_s),
             "window_s": cfg.negotiation.horizon_s, "stride_s": stride_s,
+            "logs_with_demos": sorted({d.log for d in demos}),
             "n_demos": len(demos), "n_train": len(train), "n_test": len(test),
+            "n_test_tracks": len({(d.log, d.human) for d in test}),
             "n_human_tracks": len({(d.log, d.human) for d in demos}),
             "split": f"held out: crc32('log/track') % {test_mod} == 0 (by human track)",
             "controllers": f"{K} over limits.a_h_mps2 {list(cfg.limits.a_h_mps2)}, seed {cfg.negotiation.seed}",
