@@ -163,3 +163,17 @@ def test_pair_interaction_pruning_is_exact() -> None:
     assert np.array_equal(coll.astype(bool)[~near], ref[~near]) and 0 < ref.mean() < 0.5
     far = pair_interaction(xh, xr + np.array([500.0, 0.0]), 6.0, 3.0)
     assert not far[0].any() and not far[1].any()
+
+
+def test_polyline_agrees_with_common_frenet() -> None:
+    """The game's arc-length interpolation is the project's Frenet frame at d = 0 (one complex
+    interp instead of the general s, d mapping, for speed), extensions included."""
+    from common.frenet import FrenetPath
+
+    rng = np.random.default_rng(4)
+    xy = np.cumsum(rng.normal(0.0, 1.0, size=(30, 2)) + [1.5, 0.3], axis=0)
+    fp, pl = FrenetPath(xy), Polyline.from_xy(xy)
+    s = rng.uniform(-10.0, fp.length + 10.0, size=500)
+    x, y = fp.to_cartesian(s, np.zeros_like(s))
+    np.testing.assert_allclose(pl.positions(s), np.stack([x, y], axis=1), atol=1e-9)
+    assert pl.length_m == pytest.approx(fp.length)
