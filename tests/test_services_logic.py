@@ -196,6 +196,15 @@ def test_store_counts_expected_missing_and_duplicates():
     assert st.latest[("L", 1, 2)].seq == 1
 
 
+def test_store_counts_frames_that_arrive_before_the_start_marker():
+    st = RunStore("r")
+    st.on_frame("L", 0, [1, 2])
+    st.on_frame("L", 1, [1, 2])
+    assert st.expected_steps() == 0
+    st.on_control("L", "start", [(1, 2)])
+    assert st.expected_steps() == 2 and st.missing_count() == 2
+
+
 def test_pair_ids_round_trip_and_reject_garbage():
     assert parse_pair_id(pair_id("k729", 3, 4)) == ("k729", 3, 4)
     for bad in ("k729/3", "k729/a/4", "/3/4", "k/3/3", "k/-1/2"):

@@ -580,9 +580,29 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
             if core is not None:
                 core.on_workers(workers)
 
+        def _fetch_missing_pairs(self) -> None:
+            """Frames of a log whose start marker this worker missed (it joined late): ask the replay."""
+            with self.core.lock:
+                runs = [run for run, rs in self.core.runs.items() if rs.early]
+            for run in runs:
+                try:
+                    ok, _ = zr.get_all(self.session, keys.control(run), None, 1.0)
+                except Exception:  # noqa: BLE001 - best effort; the frames stay buffered
+                    continue
+                for _, payload in ok:
+                    try:
+                        self.core.on_control(messages.RunControl.from_wire(payload))
+                    except messages.MessageError:
+                        self.stats.incr("control_replies_rejected")
+
         def _loop(self) -> None:
             core = self.core
+            last_fetch = 0.0
             while not self.stopping:
+                if time.monotonic() - last_fetch > 0.5:
+                    last_fetch = time.monotonic()
+                    if any(rs.early for rs in list(core.runs.values())):
+                        self._fetch_missing_pairs()
                 try:
                     n = core.step_once()
                 except Exception:  # noqa: BLE001 - keep deciding the other pairs

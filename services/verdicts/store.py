@@ -58,7 +58,7 @@ class _LogState:
     ended: bool = False
     n_frames: int = 0
     last_seq: int = -1
-    frames_seen: set[int] = field(default_factory=set)
+    frames_seen: dict[int, tuple[int, ...]] = field(default_factory=dict)  # seq → track ids
 
 
 class RunStore:
@@ -87,20 +87,26 @@ class RunStore:
                    last_seq: int = -1) -> None:
         """A RunControl: ``start`` sets the pair list, ``end`` marks the log as complete."""
         st = self._log(log)
-        if kind == "start":
-            st.pairs = tuple((int(e), int(o)) for e, o in pairs)
-        elif kind == "end":
+        new_pairs = tuple((int(e), int(o)) for e, o in pairs) if (kind == "start" or pairs) else None
+        if kind == "end":
             st.ended = True
             st.n_frames, st.last_seq = int(n_frames), int(last_seq)
-            if pairs:
-                st.pairs = tuple((int(e), int(o)) for e, o in pairs)
+        if new_pairs is not None and new_pairs != st.pairs:
+            # frames may have arrived before the marker (separate subscriber threads): count them now
+            st.pairs = new_pairs
+            st.expected = {}
+            for seq, ids in st.frames_seen.items():
+                for pair in pair_steps_of_frame(ids, st.pairs):
+                    st.expected.setdefault(pair, set()).add(seq)
 
     def on_frame(self, log: str, seq: int, track_ids: Iterable[int]) -> int:
         """Record the pair-steps a frame makes expected; returns how many (0 for a repeated frame)."""
         st = self._log(log)
         if seq in st.frames_seen:
             return 0
-        st.frames_seen.add(int(seq))
+        ids = tuple(int(t) for t in track_ids)
+        st.frames_seen[int(seq)] = ids
+        track_ids = ids
         n = 0
         for pair in pair_steps_of_frame(track_ids, st.pairs):
             st.expected.setdefault(pair, set()).add(int(seq))
