@@ -33,10 +33,11 @@ def register(sub) -> None:
                    help="train on these track files instead (repeatable)")
     t.add_argument("--out", metavar="FILE", default=None,
                    help="output .safetensors (default: services/predictor/weights/model.safetensors)")
-    t.add_argument("--epochs", type=int, default=40)
+    t.add_argument("--epochs", type=int, default=60)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machines)")
     t.add_argument("--modes", type=int, default=3, help="trajectory modes (default 3)")
+    t.add_argument("--hidden", type=int, default=192, help="width of the trunk (default 192)")
     t.add_argument("--max-windows", type=int, default=None, help="subsample windows (smoke runs)")
     t.add_argument("--no-map", action="store_true", help="train without map features")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -68,7 +69,7 @@ def _train(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     settings = TrainSettings(epochs=args.epochs, seed=args.seed, threads=args.threads, n_modes=args.modes,
-                             max_windows=args.max_windows)
+                             hidden=args.hidden, max_windows=args.max_windows)
     try:
         card = train(cfg, logs=paths, out=args.out, settings=settings, progress=not args.no_progress,
                      use_map=not args.no_map)

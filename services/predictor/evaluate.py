@@ -1,9 +1,14 @@
 """Displacement errors of the model against two physical baselines, and the bound's coverage.
 
-- ``constant_velocity``: the current speed and heading (the log's v, psi at t0) held.
-- ``constant_turn_rate``: CTRV — the current speed held and the heading rate estimated over the
-  last 0.5 s of the history (wrap(psi(t0) - psi(t0 - 0.5 s)) / 0.5 s) held.
+- ``constant_velocity``: the current speed and heading held.
+- ``constant_turn_rate``: CTRV — the current speed and heading rate held.
 - ``model``: the most likely mode.
+
+All three see the same thing: the last ``history_s`` of positions. The current speed, heading and
+heading rate are causal estimates from them (a quadratic Savitzky–Golay fit over the history window,
+evaluated at t0; features.encode_histories), not the log's v and psi, which ``common.logs`` may
+smooth with samples after t0 (a centred window) — using those would let every predictor peek at the
+future.
 
 ADE@k s is the mean Euclidean error over the steps in (0, k] s, FDE@k s the error at k s, both
 averaged over windows. ``bound_coverage`` is the fraction of true (smoothed) accelerations at
@@ -50,11 +55,14 @@ def baseline_cv(inputs: Inputs, steps: int, dt_s: float) -> np.ndarray:
     return np.stack([x0 + v * np.cos(psi0) * t, y0 + v * np.sin(psi0) * t], -1)
 
 
-def baseline_ctrv(inputs: Inputs, steps: int, dt_s: float, window_s: float = 0.5) -> np.ndarray:
-    """Constant speed and turn rate (rate over the last ``window_s`` of the history)."""
-    k = int(round(window_s / dt_s))
-    dpsi = np.arctan2(inputs.hist[:, -1 - k, 3], inputs.hist[:, -1 - k, 2]).astype(np.float64)
-    omega = wrap_angle(-dpsi) / window_s  # dpsi is psi(t0-k) - psi(t0) in the agent frame
+def baseline_ctrv(inputs: Inputs, steps: int, dt_s: float) -> np.ndarray:
+    """Constant speed and turn rate (the causal heading rate at t0, ``inputs.omega0``)."""
+    if inputs.omega0 is not None:
+        omega = np.asarray(inputs.omega0, dtype=np.float64)
+    else:  # heading change over the last 0.5 s of the history features
+        k = int(round(0.5 / dt_s))
+        dpsi = np.arctan2(inputs.hist[:, -1 - k, 3], inputs.hist[:, -1 - k, 2]).astype(np.float64)
+        omega = wrap_angle(-dpsi) / 0.5
     t = np.arange(1, steps + 1) * dt_s
     x0, y0, psi0 = inputs.anchor[:, 0:1], inputs.anchor[:, 1:2], inputs.anchor[:, 2:3]
     v = inputs.v0[:, None]
@@ -119,7 +127,8 @@ def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
     first = parts[0][1]
     out = Inputs(np.zeros((n,) + first.hist.shape[1:], np.float32), np.zeros((n,) + first.lanes.shape[1:], np.float32),
                  np.zeros((n,) + first.lane_valid.shape[1:], np.float32), np.zeros(n, np.float32),
-                 np.zeros((n, 3)), np.zeros(n), np.zeros((n,) + first.hist_xy_map.shape[1:]), [""] * n)
+                 np.zeros((n, 3)), np.zeros(n), np.zeros((n,) + first.hist_xy_map.shape[1:]), [""] * n,
+                 np.zeros(n))
     for idx, inp in parts:
         out.hist[idx] = inp.hist
         out.lanes[idx] = inp.lanes
@@ -128,6 +137,7 @@ def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
         out.anchor[idx] = inp.anchor
         out.v0[idx] = inp.v0
         out.hist_xy_map[idx] = inp.hist_xy_map
+        out.omega0[idx] = inp.omega0
         for j, i in enumerate(idx):
             out.reasons[i] = inp.reasons[j]
     return out

@@ -44,6 +44,8 @@ __all__ = [
 SMOOTH_WINDOW = 21
 #: Below this median speed over the last 0.5 s a car counts as stationary (any start is possible).
 STATIONARY_MPS = 0.5
+#: Positions in the straight-line fit that gives the current velocity (0.4 s at 10 Hz).
+RECENT_SAMPLES = 5
 #: Faster than this (speed or position steps) is a tracking error, not a car (common.logs uses 45 too).
 PLAUSIBLE_MPS = 45.0
 #: Coordinates beyond this (m) are not a map frame of a recording.
@@ -196,6 +198,7 @@ class Inputs:
     v0: np.ndarray
     hist_xy_map: np.ndarray
     reasons: list[str] = field(default_factory=list)
+    omega0: np.ndarray | None = None   # (N,) causal heading rate at t_now (rad/s), for CTRV
 
 
 def _fill_history(h: History) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
@@ -231,10 +234,17 @@ def _fill_history(h: History) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     return x, y, psi, v_clip, valid, reasons
 
 
-def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray,
-                    dt_s: float) -> list[str]:
-    """Implausible, stationary and reversing agents: the model's narrow bound would not be justified."""
-    reasons = []
+def _line_velocity(z: np.ndarray, dt_s: float) -> np.ndarray:
+    """Slope (per second) of a least-squares line through each row of equally spaced samples."""
+    k = z.shape[-1]
+    if k < 2:
+        return np.zeros(z.shape[:-1])
+    tt = (np.arange(k) - (k - 1) / 2.0) * dt_s
+    return (z * tt).sum(-1) / float((tt ** 2).sum())
+
+
+def _plausibility_reasons(x: np.ndarray, y: np.ndarray, v: np.ndarray, dt_s: float) -> list[str]:
+    """Values no car has: a tracking or input error (the bound must be the full one)."""
     if max(float(np.max(np.abs(x))), float(np.max(np.abs(y)))) > MAX_COORD_M:
         return [f"implausible position (|x| or |y| above {MAX_COORD_M:.0e} m)"]
     if float(np.max(v)) > PLAUSIBLE_MPS:
@@ -243,6 +253,13 @@ def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray
         jump = float(np.max(np.hypot(np.diff(x), np.diff(y)))) / dt_s
         if jump > PLAUSIBLE_MPS:
             return [f"implausible jump ({jump:.3g} m/s between samples)"]
+    return []
+
+
+def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray,
+                    dt_s: float) -> list[str]:
+    """Stationary and reversing agents (``v``: causal speed; ``psi``: the reported heading)."""
+    reasons = []
     k = max(1, min(len(v), int(round(0.5 / dt_s)) + 1))
     last = sorted(v[-k:].tolist())
     med = last[k // 2] if k % 2 else 0.5 * (last[k // 2 - 1] + last[k // 2])
@@ -271,10 +288,13 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     n = len(histories)
     steps = histories[0].x.shape[0] if n else 0
     hist = np.zeros((n, steps, HIST_FEATURES), np.float32)
-    anchor = np.zeros((n, 3))
-    v0 = np.zeros(n)
-    hist_xy_map = np.zeros((n, steps, 2))
-    reasons: list[str] = []
+    xs = np.zeros((n, steps))
+    ys = np.zeros((n, steps))
+    psi_log = np.zeros((n, steps))
+    v_log = np.zeros((n, steps))
+    valid_all = np.zeros((n, steps), bool)
+    whys: list[list[str]] = []
+    dt_s = histories[0].dt_s if n else 0.1
     for i, h in enumerate(histories):
         if h.x.shape[0] != steps:
             raise ValueError(f"history {i} has {h.x.shape[0]} samples, the batch {steps}")
@@ -282,25 +302,59 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
         if str(h.agent_type).lower() not in CAR_TYPES:
             why.append(f"agent type {h.agent_type!r} is not a car")
         if valid.any():
-            motion = _motion_reasons(x, y, psi, v, h.dt_s)
-            why.extend(motion)
-            if motion and motion[0].startswith("implausible position"):
+            bad = _plausibility_reasons(x, y, v, h.dt_s)
+            why.extend(bad)
+            if bad and bad[0].startswith("implausible position"):
                 x = np.zeros_like(x) + np.clip(x[-1], -MAX_COORD_M, MAX_COORD_M)
                 y = np.zeros_like(y) + np.clip(y[-1], -MAX_COORD_M, MAX_COORD_M)
-            if motion and motion[0].startswith("implausible speed"):
+            if bad and bad[0].startswith("implausible speed"):
                 v = np.clip(v, 0.0, PLAUSIBLE_MPS)
-        anchor[i] = (x[-1], y[-1], psi[-1])
-        v0[i] = v[-1]
-        hist_xy_map[i, :, 0] = x
-        hist_xy_map[i, :, 1] = y
-        u, w = to_agent_frame(x[None], y[None], anchor[i:i + 1, 0], anchor[i:i + 1, 1], anchor[i:i + 1, 2])
-        dpsi = wrap_angle(psi - psi[-1])
-        hist[i, :, 0] = u[0]
-        hist[i, :, 1] = w[0]
-        hist[i, :, 2] = np.cos(dpsi)
-        hist[i, :, 3] = np.sin(dpsi)
-        hist[i, :, 4] = v
-        hist[i, :, 5] = valid.astype(np.float32)
+            if bad and bad[0].startswith("implausible jump"):
+                x = np.zeros_like(x) + x[-1]
+                y = np.zeros_like(y) + y[-1]
+        xs[i], ys[i], psi_log[i], v_log[i], valid_all[i] = x, y, psi, v, valid
+        whys.append(why)
+    # causal kinematics: Savitzky–Golay derivatives over the history window only (the log's own
+    # v and psi may be smoothed with future samples, so the model and the baselines do not use them,
+    # except the heading of a car slower than 1 m/s, where motion says nothing about it)
+    if n:
+        vx, vy = _savgol(xs, 1, dt_s), _savgol(ys, 1, dt_s)
+        ax, ay = _savgol(xs, 2, dt_s), _savgol(ys, 2, dt_s)
+    else:
+        vx = vy = ax = ay = np.zeros((0, steps))
+    speed = np.hypot(vx, vy)
+    moving = speed >= 1.0
+    psi_c = np.where(moving, np.arctan2(vy, vx), psi_log)
+    # the current state: velocity of a straight-line fit over the last RECENT_SAMPLES positions (the
+    # best causal constant-velocity estimate on TAF-BW among 2…11 samples, linear or quadratic)
+    k = min(RECENT_SAMPLES, steps)
+    rvx, rvy = _line_velocity(xs[:, steps - k:], dt_s), _line_velocity(ys[:, steps - k:], dt_s)
+    v0 = np.hypot(rvx, rvy)
+    psi0 = np.where(v0 >= 1.0, np.arctan2(rvy, rvx), psi_log[:, -1] if n else np.zeros(0))
+    if steps >= 2 * k:
+        evx = _line_velocity(xs[:, steps - 2 * k:steps - k], dt_s)
+        evy = _line_velocity(ys[:, steps - 2 * k:steps - k], dt_s)
+        ok = (v0 >= 1.0) & (np.hypot(evx, evy) >= 1.0)
+        omega0 = np.where(ok, wrap_angle(psi0 - np.arctan2(evy, evx)) / (k * dt_s), 0.0)
+    else:
+        omega0 = np.zeros(n)
+    anchor = np.stack([xs[:, -1], ys[:, -1], psi0], -1) if n else np.zeros((0, 3))
+    hist_xy_map = np.stack([xs, ys], -1)
+    reasons: list[str] = []
+    if n:
+        u, w = to_agent_frame(xs, ys, anchor[:, 0], anchor[:, 1], anchor[:, 2])
+        dpsi = wrap_angle(psi_c - anchor[:, 2:3])
+        hist[:, :, 0] = u
+        hist[:, :, 1] = w
+        hist[:, :, 2] = np.cos(dpsi)
+        hist[:, :, 3] = np.sin(dpsi)
+        hist[:, :, 4] = speed
+        hist[:, -1, 4] = v0
+        hist[:, :, 5] = valid_all
+    for i in range(n):
+        why = whys[i]
+        if valid_all[i].any() and not any(r.startswith("implausible") for r in why):
+            why.extend(_motion_reasons(xs[i], ys[i], psi_log[i], speed[i], dt_s))
         reasons.append("; ".join(why))
     lanes = np.zeros((n, N_LANES, LANE_POINTS, 2), np.float32)
     lane_valid = np.zeros((n, N_LANES), np.float32)
@@ -317,7 +371,7 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
                 reasons[i] = f"off map: no lane within {lane_radius_m:.0f} m along its heading"
             else:
                 reasons[i] += f"; off map: no lane within {lane_radius_m:.0f} m along its heading"
-    return Inputs(hist, lanes, lane_valid, map_flag, anchor, v0, hist_xy_map, reasons)
+    return Inputs(hist, lanes, lane_valid, map_flag, anchor, v0, hist_xy_map, reasons, omega0)
 
 
 _SG_MATRICES: dict[tuple[int, int, float], np.ndarray] = {}

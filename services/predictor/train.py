@@ -35,8 +35,8 @@ log = logging.getLogger(__name__)
 class TrainSettings:
     """Hyper-parameters (recorded in the card)."""
 
-    def __init__(self, *, epochs: int = 40, batch: int = 256, lr: float = 2e-3, weight_decay: float = 1e-5,
-                 n_modes: int = 3, hidden: int = 128, lane_hidden: int = 64, seed: int = 0,
+    def __init__(self, *, epochs: int = 60, batch: int = 256, lr: float = 2e-3, weight_decay: float = 1e-5,
+                 n_modes: int = 3, hidden: int = 192, lane_hidden: int = 64, seed: int = 0,
                  map_dropout: float = 0.33, mirror: float = 0.5, threads: int = 1,
                  max_windows: int | None = None, stride: int = 1, ml_weight: float = 1.0) -> None:
         self.epochs, self.batch, self.lr, self.weight_decay = epochs, batch, lr, weight_decay
@@ -151,11 +151,47 @@ def _fit(net: Any, inputs: Inputs, targets: np.ndarray, settings: TrainSettings,
     return losses
 
 
+def _crossfit_coverage(net: Any, model_version: str, cfg: Config, val_w: Windows, val_in: Inputs,
+                       sub: Any) -> dict[str, Any]:
+    """Held-out coverage of the margins (no map): the validation vehicles are halved by crc32, the
+    margins fit on one half and the coverage measured on the other, both ways. The coverage on the
+    whole validation split is in-sample for the margins; this is the honest estimate."""
+    import zlib
+
+    from services.predictor.dataset import recording_of
+    from services.predictor.evaluate import evaluate_windows
+    from services.predictor.logic import Predictor
+    from services.predictor.margins import Margins, margins_from_errors
+
+    half = np.array([zlib.crc32(f"{recording_of(n)}:{int(t)}:half".encode()) % 2 for n, t in
+                     zip(val_w.log_name, val_w.track_id)])
+    p = cfg.predictor
+    zero = Margins(p.margin_percentile, 0.0, 0.0, 0.0, 0, 0)
+    out: dict[str, Any] = {"percentile": p.margin_percentile}
+    for fit, test in ((0, 1), (1, 0)):
+        mf, mt = half == fit, half == test
+        if not mf.any() or not mt.any():
+            continue
+        det = evaluate_windows(Predictor(net, {"model_version": model_version}, zero, cfg), val_w.subset(mf),
+                               inputs=sub(val_in, mf))["detail"]
+        try:
+            m = margins_from_errors(det["_e_a"], det["_e_omega"], p.margin_percentile)
+        except ValueError:
+            continue
+        rep = evaluate_windows(Predictor(net, {"model_version": model_version}, m, cfg), val_w.subset(mt),
+                               inputs=sub(val_in, mt))
+        out[f"fit_{fit}_test_{test}"] = {"windows_fit": int(mf.sum()), "windows_test": int(mt.sum()),
+                                         "bound_coverage": rep["bound_coverage"],
+                                         "coverage_non_degraded": rep["detail"]["coverage_non_degraded"],
+                                         "margins": m.to_dict()}
+    return out
+
+
 def _without_map(inp: Inputs) -> Inputs:
     """The same windows encoded as if no map were given (off-map reasons come from the map: dropped)."""
     reasons = ["; ".join(x.strip() for x in r.split(";") if x.strip() and "off map" not in x) for r in inp.reasons]
     return Inputs(inp.hist, np.zeros_like(inp.lanes), np.zeros_like(inp.lane_valid), np.zeros_like(inp.map_flag),
-                  inp.anchor, inp.v0, inp.hist_xy_map, reasons)
+                  inp.anchor, inp.v0, inp.hist_xy_map, reasons, inp.omega0)
 
 
 def _jsonable(report: dict[str, Any]) -> dict[str, Any]:
@@ -209,7 +245,8 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     def sub(inp: Inputs, m: np.ndarray) -> Inputs:
         idx = np.nonzero(m)[0]
         return Inputs(inp.hist[idx], inp.lanes[idx], inp.lane_valid[idx], inp.map_flag[idx], inp.anchor[idx],
-                      inp.v0[idx], inp.hist_xy_map[idx], [inp.reasons[i] for i in idx])
+                      inp.v0[idx], inp.hist_xy_map[idx], [inp.reasons[i] for i in idx],
+                      None if inp.omega0 is None else inp.omega0[idx])
 
     tr_in = sub(inputs_all, is_train)
     targets = _to_agent_targets(tr_in, windows.future_xy[is_train])
@@ -240,6 +277,7 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
         e_a_map, e_om_map = det_m["_e_a"], det_m["_e_omega"]
         margins_map = margins_from_errors(e_a_map, e_om_map, p.margin_percentile)
     pred = Predictor(net, {"model_version": model_version}, margins, cfg, margins_map)
+    crossfit = _crossfit_coverage(net, model_version, cfg, val_w, val_plain, sub)
     reports: dict[str, Any] = {}
     for name, mask in (("train", is_train), ("val", is_val)):
         w = windows.subset(mask)
@@ -265,6 +303,7 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
         "margins": margins.to_dict(),
         "margin_version": margins.version,
         "margins_by_percentile": {f"{q:g}": margins_from_errors(e_a, e_om, q).to_dict() for q in pct},
+        "margin_crossfit": crossfit,
         "margins_map": margins_map.to_dict() if margins_map else None,
         "margin_version_map": margins_map.version if margins_map else None,
         "margins_map_by_percentile": {f"{q:g}": margins_from_errors(e_a_map, e_om_map, q).to_dict() for q in pct}
