@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +66,13 @@ def simulate_role(model: NegotiationModel, scen: Merge, role: str, rng: np.rando
 K733 = Path(__file__).resolve().parents[1] / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
 
 
+@functools.lru_cache(maxsize=1)
+def k733_log():
+    from common.logs import load_log
+
+    return load_log(K733)
+
+
 def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     """Real inputs from the k733 recording: (pairs, [(frame, {other: Prediction}, {ego: Plan})]).
 
@@ -72,12 +80,11 @@ def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     widened by 1 m/s^2 (a stand-in for the learned predictor, whose output has the same fields);
     the plans are the replay's (the ego's logged next T s).
     """
-    from common.logs import load_log
     from common.messages import Prediction
     from services.replay.logic import frames_of, load_pairs, plans_for_frame
     from services.verdicts.store import pair_steps_of_frame
 
-    log = load_log(K733)
+    log = k733_log()
     pairs = load_pairs(log, "interacting", cfg)
     out = []
     for frame in frames_of(log, run, t_range_ms=t_range_ms):

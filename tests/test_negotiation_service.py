@@ -31,11 +31,13 @@ def setup():
 
 def _moving_window(cfg, model):
     """The first 4 s window (at an interacting pair's start) in which some belief moves."""
-    from common.logs import extract_pairs, load_log
-    from negotiation_helpers import K733
+    from common.logs import extract_pairs
+    from negotiation_helpers import k733_log
 
-    starts = sorted({p.t_start_ms for p in extract_pairs(load_log(K733), interacting=True)})
-    for t0 in starts:
+    specs = extract_pairs(k733_log(), interacting=True)
+    # longest pair windows first: most likely to hold a real negotiation
+    starts = [p.t_start_ms for p in sorted(specs, key=lambda p: p.t_start_ms - p.t_end_ms)]
+    for t0 in dict.fromkeys(starts):
         pairs, stream = k733_stream(cfg, t_range_ms=(t0, t0 + 4000))
         stage = NegotiationStage(model, "r1")
         for frame, preds, plans in stream:

@@ -149,8 +149,11 @@ class NegotiationOut:
 
 @dataclass
 class _Stored:
+    """One past step, compactly: the set is the unit set on ``bound_mps2`` (regenerated for eq. 9),
+    the policies in float32 (about 1.6 kB per step)."""
+
     timestamp_ms: int
-    coeffs_mps2: np.ndarray
+    bound_mps2: tuple[float, float]
     p_follower: np.ndarray
     p_leader: np.ndarray
 
@@ -401,7 +404,8 @@ class NegotiationModel:
         return NegotiationOut(pair.belief_leader, (), 0.0, (), np.zeros((0, 2)), reason)
 
     def _store(self, pair: PairNegotiation, ts: int, g: GameOut) -> None:
-        pair.history.append(_Stored(ts, g.controllers.coeffs_mps2, g.p_follower, g.p_leader))
+        pair.history.append(_Stored(ts, g.controllers.bound_mps2, g.p_follower.astype(np.float32),
+                                    g.p_leader.astype(np.float32)))
         pair.last_timestamp_ms = ts
         horizon_ms = self.horizon_s * 1000.0
         # keep what a later window can still start at: steps within the last T
@@ -428,7 +432,7 @@ class NegotiationModel:
         if int(sel.sum()) < MIN_OBSERVATIONS:
             return False, -1
         tau = (t[sel] - start.timestamp_ms) / 1000.0
-        c = start.coeffs_mps2
+        c = controller_set(start.bound_mps2, self.n, self.horizon_s, self.dt_s, self.seed).coeffs_mps2
         acc = c[:, :1] + c[:, 1:2] * tau[None, :] + c[:, 2:3] * (tau * tau)[None, :]
         k = closest_controller(acc, a[sel])
         pair.belief_leader = update_belief(pair.belief_leader, float(start.p_leader[k]),

@@ -35,7 +35,6 @@ __all__ = ["NegotiationCore", "create_service", "serve"]
 _log = logging.getLogger("nabrt.negotiation")
 
 _MAX_LOGS = 256
-_MAX_RESULTS = 200_000
 
 
 class NegotiationCore:
@@ -55,7 +54,8 @@ class NegotiationCore:
         self.frames: "OrderedDict[tuple[str, str], OrderedDict[int, Any]]" = OrderedDict()
         self.preds: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
         self.plans: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
-        self.results: "OrderedDict[tuple[str, str, int, int, int], Any]" = OrderedDict()
+        # per (run, log): seq -> {(ego, other): NegotiationResult}, recent only (for repeated frames)
+        self.results: dict[tuple[str, str], "OrderedDict[int, dict[tuple[int, int], Any]]"] = {}
 
     # -- helpers -----------------------------------------------------------------------------
     def _incr(self, name: str, n: float = 1) -> None:
@@ -77,12 +77,14 @@ class NegotiationCore:
             for store in (self.preds.get(rl), self.plans.get(rl)):
                 for seq in [s for s in (store or ()) if s < oldest]:
                     del store[seq]
+            res = self.results.get(rl)
+            while res and next(iter(res)) < oldest:
+                res.popitem(last=False)
         while len(self.frames) > _MAX_LOGS:
             old, _ = self.frames.popitem(last=False)
             self.preds.pop(old, None)
             self.plans.pop(old, None)
-        while len(self.results) > _MAX_RESULTS:
-            self.results.popitem(last=False)
+            self.results.pop(old, None)
 
     # -- inputs ------------------------------------------------------------------------------
     def on_control(self, msg: Any) -> None:
@@ -95,6 +97,7 @@ class NegotiationCore:
                 self.frames.pop(rl, None)
                 self.preds.pop(rl, None)
                 self.plans.pop(rl, None)
+                self.results.pop(rl, None)
                 self.stage.end_log(msg.log, msg.run)
 
     def on_frame(self, frame: Any) -> int:
@@ -144,7 +147,7 @@ class NegotiationCore:
         for ego, other in pairs:
             if ego not in present or other not in present or other not in preds or ego not in plans:
                 continue
-            if (rl[0], rl[1], seq, ego, other) in self.results:
+            if (ego, other) in self.results.get(rl, {}).get(seq, ()):
                 continue
             sh = self.shard(rl[1], ego, other)
             if (only_shards is None and self.owns(sh)) or (only_shards is not None and sh in only_shards):
@@ -156,9 +159,10 @@ class NegotiationCore:
         from common import keys
 
         if republish:
-            for (run, log, s, ego, other), msg in list(self.results.items()):
-                if (run, log, s) == (rl[0], rl[1], seq) and self.owns(self.shard(log, ego, other)):
-                    self.publish(keys.nego(run, self.shard(log, ego, other), log, ego, other), msg)
+            for (ego, other), msg in self.results.get(rl, {}).get(seq, {}).items():
+                shard = self.shard(rl[1], ego, other)
+                if self.owns(shard):
+                    self.publish(keys.nego(rl[0], shard, rl[1], ego, other), msg)
                     self._incr("republished")
         todo = self._ready(rl, seq, only_shards)
         if not todo:
@@ -169,7 +173,7 @@ class NegotiationCore:
         self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
         self._incr("batches")
         for (ego, other), (res, msg) in outs.items():
-            self.results[(rl[0], rl[1], seq, ego, other)] = msg
+            self.results.setdefault(rl, OrderedDict()).setdefault(seq, {})[(ego, other)] = msg
             self._incr("results")
             if res.degraded:
                 self._incr("degraded")
@@ -194,7 +198,7 @@ class NegotiationCore:
     def buffered(self) -> dict[str, int]:
         with self.lock:
             return {"logs": len(self.frames), "pairs_with_belief": len(self.stage.pairs),
-                    "tracks_with_speeds": len(self.stage.history), "results_kept": len(self.results)}
+                    "tracks_with_speeds": len(self.stage.history), "results_kept": sum(len(v) for r in self.results.values() for v in r.values())}
 
 
 def create_service(cfg: Any, worker: str | None = None, session: Any = None,
