@@ -60,7 +60,7 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
     for frame, preds, plans in stream:
         present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
         for k, msg in ref_stage.step(frame, present, preds, plans).items():
-            if not ("no prediction" in msg.degraded or "no plan" in msg.degraded):
+            if "no prediction" not in msg.degraded:  # (the service waits for predictions)
                 ref[(frame.seq, *k)] = msg
     # two workers splitting the shards, messages of each step in a scrambled order
     got: dict = {}
@@ -76,11 +76,16 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
         c.on_control(_control("r1", log, pairs))
     rng = np.random.default_rng(0)
     for frame, preds, plans in stream:
-        msgs = [("frame", frame)] + [("pred", p) for p in preds.values()] + [("plan", p) for p in plans.values()]
+        # plans come before their frame (replay order, higher priority); frame and predictions in
+        # any order
+        for p in plans.values():
+            for c in cores:
+                c.on_plan(p)
+        msgs = [("frame", frame)] + [("pred", p) for p in preds.values()]
         for i in rng.permutation(len(msgs)):
             kind, msg = msgs[i]
             for c in cores:
-                {"frame": c.on_frame, "pred": c.on_prediction, "plan": c.on_plan}[kind](msg)
+                {"frame": c.on_frame, "pred": c.on_prediction}[kind](msg)
     assert set(got) == set(ref)
     for k, (worker, msg) in got.items():
         shard = keys.shard_of(keys.pair_key(log, k[1], k[2]), 16)
@@ -155,7 +160,8 @@ def test_service_over_zenoh(setup) -> None:
                 for p in preds.values():
                     zr.put(client, keys.pred("r1", 0, log, p.track_id), p, zr.QOS_OUTPUT)
                 zr.put(client, keys.frames("r1", log), frame, zr.QOS_STREAM)
-                n_expected += sum(1 for e, o in pairs if o in preds and e in plans)
+                present = {a.track_id for a in frame.agents}
+                n_expected += sum(1 for e, o in pairs if o in preds and e in present)
             deadline = time.monotonic() + 20
             while len(received) < n_expected and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -169,3 +175,21 @@ def test_service_over_zenoh(setup) -> None:
         finally:
             svc.stop()
             sub.undeclare()
+
+
+def test_core_missing_plan_gives_degraded_result_like_the_pipeline(setup) -> None:
+    cfg, model, pairs, stream = setup
+    frame, preds, _ = stream[3]
+    got = []
+    core = NegotiationCore(cfg, model, lambda s: True, lambda k, msg: got.append(msg))
+    core.on_control(_control("r1", frame.log, pairs))
+    for p in preds.values():
+        core.on_prediction(p)
+    assert not got  # nothing before the frame
+    core.on_frame(frame)
+    present = {a.track_id for a in frame.agents}
+    want = [(e, o) for e, o in pairs if o in preds and e in present]
+    assert len(got) == len(want) > 0
+    assert all(msg.degraded.startswith("no plan") and msg.entries == () for msg in got)
+    ref = NegotiationStage(model, "r1").step(frame, want, preds, {})
+    assert {k: v.degraded for k, v in ref.items()} == {(msg.ego, msg.other): msg.degraded for msg in got}

@@ -7,8 +7,10 @@ Subscribes to every run's control markers (``nabrt/*/control``: the pair list), 
 keeps the belief b(leader) of each pair it owns and publishes each step's result on
 ``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>`` (DESIGN.md §3).
 
-A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
-sequence number are all here (in any order); the steps of a frame are computed in one batch
+A pair-step runs as soon as its frame and the other car's prediction for that sequence number are
+here (in either order), with the ego's plan if there is one (plans are published before their frame,
+at a higher priority; an ego at the end of its log has none, and the step's result is then degraded,
+exactly as in the pipeline); the steps of a frame are computed in one batch
 (:meth:`NegotiationModel.step_batch`). The logic is :class:`~services.negotiation.logic.NegotiationStage`,
 the same object the in-process pipeline calls, so a log gives the same results through either.
 
@@ -145,7 +147,9 @@ class NegotiationCore:
         plans = self.plans.get(rl, {}).get(seq, {})
         out = []
         for ego, other in pairs:
-            if ego not in present or other not in present or other not in preds or ego not in plans:
+            # a missing plan is final once the frame is here (the replay puts a frame's plans first,
+            # at a higher priority): such a step gets a degraded result, as in the pipeline
+            if ego not in present or other not in present or other not in preds:
                 continue
             if (ego, other) in self.results.get(rl, {}).get(seq, ()):
                 continue
