@@ -173,7 +173,8 @@ class NegotiationCore:
             return 0
         frame = self.frames[rl][seq]
         t0 = time.perf_counter()
-        outs = self.stage.negotiate(frame, todo, self.preds[rl][seq], self.plans[rl][seq])
+        outs = self.stage.negotiate(frame, todo, self.preds.get(rl, {}).get(seq, {}),
+                                    self.plans.get(rl, {}).get(seq, {}))
         self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
         self._incr("batches")
         for (ego, other), (res, msg) in outs.items():
