@@ -286,15 +286,44 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         manifest["solve"] = {"steps": stats.steps, "dt_s": stats.dt_s, "device": stats.device,
                              "ns_per_node_step": round(stats.ns_per_node_step, 2),
                              "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks}
-        manifest["accuracy_check"] = _ACCURACY_NOTE
+        if "accuracy_check" not in manifest:
+            manifest["accuracy_check"] = _accuracy_check(cfg, params, dev)
         manifest["complete"] = True
         _write_manifest(directory, manifest)
     return directory
 
 
-# What the exact-solution test measured for the shipped schemes (tests/test_brt_exact.py,
-# benchmarks/bench_solver_exact.py); recorded in every manifest so a reader sees the scheme's bias.
-_ACCURACY_NOTE: dict[str, Any] = {}
+# What benchmarks/bench_solver_exact.py measured (zero bounds, disc r = 3 m, x, y in [-15, 15],
+# psi 8 and speeds 5 nodes, horizon 2 s; this 2-core CPU, December 2026). "clear" leaves out
+# nodes on the exact zero level set (|V_exact| < 1% of the spacing), where a sign is meaningless.
+# Every manifest carries this table beside the check run on its own grid.
+EXACT_TABLE: dict[str, Any] = {
+    "command": "benchmarks/bench_solver_exact.py --shapes '21,21,8,5,5;31,31,8,5,5;41,41,8,5,5' --accuracies low,high",
+    "columns": ["spacing_xy_m", "sign_disagreement", "tube_size_ratio_clear", "missed_clear_unsafe_fraction"],
+    "low": [[1.5, 0.0205, 0.829, 0.1707], [1.0, 0.0119, 0.917, 0.0828], [0.75, 0.0068, 0.959, 0.0405]],
+    "high": [[1.5, 0.0144, 0.994, 0.0084], [1.0, 0.0095, 1.000, 0.0023], [0.75, 0.0074, 1.004, 0.0002]],
+    "order_mean_interior_error": {"low": 0.93, "high": 1.45},
+    "hj_reachability_0.7.0_31x31x15x9x9": {"low_sign_disagreement": 0.018, "very_high_sign_disagreement": 0.003,
+                                           "low_tube_shrink_at_1m": 0.16},
+}
+
+
+def _accuracy_check(cfg, params: dict[str, Any], device) -> dict[str, Any]:
+    """The exact-solution check on this cache's own grid and scheme (one zero-bound solve)."""
+    from brt_cache.exact import exact_check
+
+    g = params["grid"]
+    t = params["target"]
+    try:
+        own = exact_check(tuple(g["shape"]), cfg.solver.accuracy, horizon_s=cfg.grid.horizon_s,
+                          extent_m=cfg.grid.extent_x_m, extent_y_m=cfg.grid.extent_y_m,
+                          v_max_mps=cfg.limits.v_max_mps, target=t["kind"], radius_m=t.get("radius_m", 3.0),
+                          half_length_m=t.get("half_length_m", 3.5), half_width_m=t.get("half_width_m", 1.5),
+                          compile=cfg.solver.compile, threads=cfg.solver.threads, device=str(device),
+                          car=(cfg.car.l_r_m, cfg.car.l_f_m), cfl=cfg.solver.cfl)
+    except Exception as exc:  # noqa: BLE001 - the check documents; it must not lose a finished build
+        own = {"error": f"{type(exc).__name__}: {exc}"}
+    return {"this_grid": own, "reference_table": EXACT_TABLE}
 
 
 def ensure_cache(cfg, progress: bool = True) -> Path:

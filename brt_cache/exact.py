@@ -40,20 +40,22 @@ def exact_advection_value(grid: Grid, horizon_s: float, target: str = "disc", ra
 
 def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 15.0, v_max_mps: float = 18.0,
                 target: str = "disc", radius_m: float = 3.0, compile: str = "auto", threads: int = 0,
-                device: str = "cpu", car: Any = (1.738, 1.058)) -> dict[str, Any]:
+                device: str = "cpu", car: Any = (1.738, 1.058), extent_y_m: float | None = None,
+                half_length_m: float = 3.5, half_width_m: float = 1.5, cfl: float = 0.75) -> dict[str, Any]:
     """Solve the zero-bound problem and compare with the exact value: sign disagreement, tube size, errors."""
     from brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
 
     class _Car:
         l_r_m, l_f_m = car
 
-    grid = relative_grid(shape, extent_m, extent_m, v_max_mps)
-    l = target_values(grid, target, radius_m=radius_m)
+    grid = relative_grid(shape, extent_m, extent_m if extent_y_m is None else extent_y_m, v_max_mps)
+    l = target_values(grid, target, radius_m=radius_m, half_length_m=half_length_m, half_width_m=half_width_m)
     system = RelativeSystem(grid, _Car, RobotLimits(0.0, 0.0, 0.0), [HumanBounds(0.0, 0.0, 0.0, 0.0)], v_max_mps)
     t0 = time.perf_counter()
-    V, stats = solve_brt(system, l, horizon_s, ACCURACY[accuracy], compile=compile, threads=threads, device=device)
+    V, stats = solve_brt(system, l, horizon_s, ACCURACY[accuracy], compile=compile, threads=threads, device=device,
+                         cfl=cfl)
     V = V[0]
-    ex = exact_advection_value(grid, horizon_s, target, radius_m)
+    ex = exact_advection_value(grid, horizon_s, target, radius_m, half_length_m, half_width_m, n_samples=801)
     err = np.abs(V - ex)
     inner = err[2:-2, 2:-2]  # away from the extrapolated x, y boundary
     n_ex = int((ex < 0).sum())
@@ -63,7 +65,7 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
     band = 0.01 * grid.spacings[0]
     clear_in, clear_out = ex < -band, ex > band
     return {
-        "shape": list(shape), "accuracy": accuracy, "spacing_xy_m": grid.spacings[0],
+        "shape": list(shape), "accuracy": accuracy, "spacing_xy_m": grid.spacings[0], "target": target,
         "sign_disagreement": float(((V < 0) != (ex < 0)).mean()),
         "tube_size_ratio": n_v / max(1, n_ex),  # < 1: the numerical tube is smaller than the exact one
         "missed_unsafe_fraction": float(((V >= 0) & (ex < 0)).sum() / max(1, n_ex)),

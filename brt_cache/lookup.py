@@ -193,19 +193,31 @@ class BRTSet:
             else:
                 rows = slice(None)
                 idx, w = st.index, st.weights
-            best_v = best_c = None
-            best_e = np.zeros(idx.shape[1], dtype=np.int32)
+            m = idx.shape[1]
+            best_v = None
+            best_e = np.zeros(m, dtype=np.int32)
+            buf = np.empty(idx.shape, dtype=np.float32)
             for j, e in enumerate(ids):
-                corner = np.take(self._flat[e], idx).astype(np.float32, copy=False)  # from the memory map
-                v = np.einsum("cm,cm->m", w, corner)
+                flat = self._flat[e]
+                if flat.dtype == np.float32:
+                    np.take(flat, idx, out=buf)  # gathered straight from the memory map
+                else:
+                    buf[...] = np.take(flat, idx)
+                v = np.einsum("cm,cm->m", w, buf)
                 if best_v is None:
-                    best_v, best_c = v, corner
+                    best_v = v
                 else:
                     better = v < best_v
-                    if np.any(better):
-                        np.copyto(best_v, v, where=better)
-                        np.copyto(best_c, corner, where=better[None, :])
-                        best_e[better] = j
+                    np.copyto(best_v, v, where=better)
+                    best_e[better] = j
+            # corners of the minimising entry only, for its gradient (one more gather in total)
+            best_c = np.empty(idx.shape, dtype=np.float32)
+            if len(ids) == 1:
+                best_c[...] = buf
+            else:
+                for j in np.unique(best_e):
+                    sel = best_e == j
+                    best_c[:, sel] = np.take(self._flat[ids[j]], idx[:, sel])
             values[rows] = best_v
             grads[rows] = st.gradient(best_c, None if isinstance(rows, slice) else rows)
             used[rows] = best_e

@@ -309,9 +309,12 @@ def _one_sided(V: torch.Tensor, dim: int, dx: float, periodic: bool, space: str)
         right = Dp - 0.5 * _minabs(E0, Ep)
     else:  # weno3
         cen = (D0 + Dp) * 0.5
-        s_m = (Em * Em + WENO_EPS) ** 2
-        s_0 = (E0 * E0 + WENO_EPS) ** 2
-        s_p = (Ep * Ep + WENO_EPS) ** 2
+        s_m = Em * Em + WENO_EPS
+        s_m = s_m * s_m
+        s_0 = E0 * E0 + WENO_EPS
+        s_0 = s_0 * s_0
+        s_p = Ep * Ep + WENO_EPS
+        s_p = s_p * s_p
         # left: (1/3) on the upwind stencil (3 D_{i-1/2} - D_{i-3/2})/2, (2/3) on the central one.
         wl_up = s_0 / (s_0 + 2.0 * s_m)  # = (1/3)/s_m / ((1/3)/s_m + (2/3)/s_0)
         left = cen + wl_up * ((1.5 * D0 - 0.5 * Dm) - cen)

@@ -175,7 +175,9 @@ class GridConfig(_Section):
     """The BRT grid over s = (x_rel, y_rel, psi_rel, v_r, v_h) and its horizon."""
 
     _section = "grid"
-    shape: tuple[int, int, int, int, int] = _spec((41, 31, 24, 13, 13), lo=3, hi=1024, length=5)
+    # 1.5 m x 1.43 m spacing with WENO3/RK3 ("high"): the exact-solution test puts that tube within 1%
+    # of the exact one (first order at 1 m is 8% smaller); see brt_cache/cache.py EXACT_TABLE.
+    shape: tuple[int, int, int, int, int] = _spec((21, 15, 16, 9, 9), lo=3, hi=1024, length=5)
     extent_x_m: float = _spec(15.0, lo=1.0, hi=200.0, doc="x_rel in [-extent, extent]")
     extent_y_m: float = _spec(10.0, lo=1.0, hi=200.0, doc="y_rel in [-extent, extent]")
     horizon_s: float = _spec(2.0, lo=0.1, hi=10.0)

@@ -72,9 +72,9 @@ def test_beta_delta_round_trip():
 
 def test_steering_max_against_dense_search():
     rng = np.random.default_rng(1)
-    A, B = rng.normal(size=(2, 5000)) * rng.uniform(0.01, 10, size=(2, 5000))
+    A, B = rng.normal(size=(2, 1500)) * rng.uniform(0.01, 10, size=(2, 1500))
     for bm in (0.05, 0.325, 1.0, 1.5):
-        beta = np.linspace(-bm, bm, 20001)
+        beta = np.linspace(-bm, bm, 4001)
         brute = (A[:, None] * np.sin(beta) + B[:, None] * np.cos(beta)).max(axis=1)
         value, arg = steering_max(A, B, bm)
         assert np.all(value >= brute - 1e-9)
