@@ -146,3 +146,13 @@ def eval_config(cache_dir: Path, **extra):
     ov["cache.dir"] = str(cache_dir)
     ov.update(extra)
     return load_config(None, ov)
+
+
+#: the evaluation tests' cache profile: small grid, coarse lattice (4 entries), omega margin covering
+#: the predictor's heading-rate bound (0.407 rad/s)
+TEST_CACHE_OVERRIDES = {"cache.omega_margin_radps": 0.45, "cache.a_lattice_step_mps2": 4.0}
+
+
+def shared_cache_dir(tmp_path_factory) -> Path:
+    """One BRT cache folder for every evaluation test module of a session (built once)."""
+    return tmp_path_factory.getbasetemp() / "eval-brt"

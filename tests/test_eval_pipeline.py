@@ -12,22 +12,9 @@ import logging
 
 import pytest
 
-from eval_helpers import eval_config, write_scenarios
+from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, shared_cache_dir, write_scenarios
 
 pytestmark = pytest.mark.slow
-
-OMEGA = 0.45  # covers the predictor's heading-rate bound (0.407 rad/s)
-
-
-def _negotiations_of(cfg, brt, log, pairs):
-    """The recorded negotiation results of the yielding pair (a second, in-process run of that pair)."""
-    from common.logs import load_log
-    from services.evaluation.runner import evaluate_log_inprocess
-    from services.pipeline import default_stages
-
-    pred, nego = default_stages(cfg)
-    run = evaluate_log_inprocess(load_log(log), [(5, 6)], cfg, brt=brt, predictor=pred, negotiator=nego)
-    return run.negotiations
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +24,15 @@ def evaluated(tmp_path_factory):
     from services.evaluation.evaluate import run_evaluation
 
     root = tmp_path_factory.mktemp("eval")
-    cfg = eval_config(root / "brt", **{"cache.omega_margin_radps": OMEGA, "cache.a_lattice_step_mps2": 4.0})
+    cfg = eval_config(shared_cache_dir(tmp_path_factory), **TEST_CACHE_OVERRIDES)
     brt = BRTSet.open(ensure_cache(cfg, progress=False))
     log, pairs = write_scenarios(root)
     out = root / "out"
-    summary = run_evaluation([log], cfg, out, pairs=str(pairs), closed_loop=True, progress=False, brt=brt)
+    runs: list = []
+    summary = run_evaluation([log], cfg, out, pairs=str(pairs), closed_loop=True, progress=False, brt=brt,
+                             keep_runs=runs)
     by = {(p["ego"], p["other"]): p for p in summary["pairs"]}
-    negotiations = _negotiations_of(cfg, brt, log, pairs)
+    negotiations = runs[0].negotiations
     return {"summary": summary, "negotiations": negotiations, "by": by, "out": out, "cfg": cfg, "brt": brt, "log": log, "pairs": pairs,
             "root": root}
 
@@ -155,22 +144,3 @@ def test_cli_eval_bad_input(tmp_path, capsys):
 
     assert main(["eval", "--tracks", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
-
-
-@pytest.mark.integration
-def test_services_and_inprocess_give_the_same_summary(evaluated, tmp_path):
-    """A shipped real log (TAF-BW k729, 5.7 s, 6 pairs) through the real stack and in process."""
-    from pathlib import Path
-
-    from services.evaluation.evaluate import run_evaluation
-
-    log = Path(__file__).resolve().parents[1] / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_019.csv"
-    out = {}
-    for mode in ("inprocess", "services"):
-        out[mode] = run_evaluation([log], evaluated["cfg"], tmp_path / mode, pairs="auto", mode=mode,
-                                   progress=False, figures=False, brt=evaluated["brt"])
-    a, b = out["inprocess"], out["services"]
-    assert a["monitors"]["full"]["pairs"] == 6
-    assert a["monitors"] == b["monitors"]
-    assert a["pairs"] == b["pairs"]
-    assert a["diagnostics"] == b["diagnostics"]

@@ -105,12 +105,14 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
                    pairs: str = "interacting", mode: str = "inprocess", closed_loop: bool = False,
                    progress: bool = True, t_range_ms: tuple[int, int] | None = None, figures: bool = True,
                    stages: tuple[Any, Any] | None = None, brt: Any = None,
-                   verify_services: Callable[..., Any] | None = None) -> dict[str, Any]:
+                   verify_services: Callable[..., Any] | None = None,
+                   keep_runs: list | None = None) -> dict[str, Any]:
     """Verify every pair of every log with the three monitors and write the report into ``out_dir``.
 
     ``stages`` overrides ``services.pipeline.default_stages(cfg)``; ``brt`` an open ``BRTSet``.
     ``mode="services"`` sends the logs through the distributed stack
-    (``services.evaluation.stack.verify_logs``) instead of the in-process pipeline.
+    (``services.evaluation.stack.RunningStack``) instead of the in-process pipeline. ``keep_runs``, when
+    given, receives each log's ``runner.LogRun`` (verdicts, recorded stage outputs).
     """
     if mode not in ("inprocess", "services"):
         raise EvalError(f"--mode must be inprocess or services, got {mode!r}")
@@ -156,6 +158,8 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
             _say(progress, f"  {len(run.results)} pair(s) verified in {run.wall_s:.1f} s")
             runs.append(run)
     results = [r for run in runs for r in run.results]
+    if keep_runs is not None:
+        keep_runs.extend(runs)
 
     cl_section = None
     if closed_loop:

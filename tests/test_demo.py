@@ -1,0 +1,56 @@
+"""`nabrt demo` end to end: the shipped k729 log through the embedded router and the real services.
+
+The demo builds its cache on first use; here it is pointed at the evaluation tests' shared small
+cache (same parameters via --cfg), so the test measures the demo, not the solver.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from eval_helpers import TEST_CACHE_OVERRIDES, shared_cache_dir
+
+pytestmark = [pytest.mark.slow, pytest.mark.integration]
+
+
+def _cfg_flags(cache_dir):
+    flags = ["--cfg", f"cache.dir={cache_dir}"]
+    for k, v in TEST_CACHE_OVERRIDES.items():
+        flags += ["--cfg", f"{k}={v}"]
+    return flags
+
+
+def test_demo_services_end_to_end(tmp_path_factory, tmp_path, capsys):
+    from services.cli import main
+
+    out = tmp_path / "demo"
+    rc = main(["demo", "--out", str(out), "--no-closed-loop", *_cfg_flags(shared_cache_dir(tmp_path_factory))])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err[-3000:]
+    # the per-monitor verdict table and the phase timings are printed
+    for name in ("full", "prediction", "negotiation"):
+        assert f"\n{name}" in captured.out
+    assert "total_s" in captured.out
+    assert "embedded router listening" in captured.err and "arbiter up" in captured.err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["meta"]["mode"] == "services"
+    assert s["meta"]["logs"] == ["k729_2022-03-16_vehicle_tracks_011"]
+    assert s["monitors"]["full"]["pairs"] == 6
+    assert s["meta"]["predictor"] == "running"
+    assert (out / "report.md").stat().st_size > 1000
+    assert (out / "figures" / "breach_scatter.png").stat().st_size > 5000
+
+    # --mode services (the demo) and --mode inprocess give the same summary on this shipped log
+    from common.config import load_config
+    from services.evaluation.demo import demo_log_path, demo_overrides
+    from services.evaluation.evaluate import run_evaluation
+
+    ov = demo_overrides()
+    ov.update({"cache.dir": str(shared_cache_dir(tmp_path_factory)), **TEST_CACHE_OVERRIDES})
+    ip = run_evaluation([demo_log_path()], load_config(None, ov), tmp_path / "ip", pairs="auto",
+                        mode="inprocess", progress=False, figures=False)
+    assert ip["monitors"] == s["monitors"]
+    assert ip["pairs"] == s["pairs"]
+    assert ip["diagnostics"] == s["diagnostics"]
