@@ -214,3 +214,11 @@ def test_fast_interval_path_equals_exact(model: NegotiationModel) -> None:
     b = model._select_human(p, cs, 0.1)
     assert a[0] == b[0] and a[2] == b[2]
     np.testing.assert_allclose(a[3], b[3], atol=1e-12)
+
+
+def test_same_pair_twice_in_a_batch_is_refused(model: NegotiationModel) -> None:
+    scen = Merge()
+    pair = model.new_pair()
+    h, p = scen.human(0.0, 10.0), scen.plan(0.0)
+    a, b = model.step_batch([(pair, 100, h, p, None), (pair, 200, h, p, None)])
+    assert a.degraded == "" and "twice" in b.degraded and pair.last_timestamp_ms == 100

@@ -363,7 +363,12 @@ class NegotiationModel:
         """
         outs: list[NegotiationOut | None] = [None] * len(items)
         todo: list[tuple[int, int, float]] = []
+        seen: set[int] = set()
         for i, (pair, timestamp_ms, human, plan, _obs) in enumerate(items):
+            if id(pair) in seen:
+                outs[i] = self._degraded(pair, "pair appears twice in one batch")
+                continue
+            seen.add(id(pair))
             try:
                 ts = int(timestamp_ms)
             except (TypeError, ValueError):
