@@ -143,6 +143,8 @@ def main() -> int:
                 row["float16"] = _float16_cost(Vn, shape)
                 print(f"float16 storage: {row['float16']}", flush=True)
             results[acc] = row
+            with open(args.json, "w") as fh:  # partial results survive an interrupted run
+                json.dump(results, fh, indent=1)
         if args.batch_test > 1:
             B = args.batch_test
             one = _run("nabrt", shape, "low", f"{tmp}/b1.npy", batch=1, compile_mode=args.compile)
