@@ -125,3 +125,15 @@ def test_history_resampling_on_the_grid():
     assert h2.n_valid == 10
     h3 = history_from_states(t + 40, t / 100, t * 0, t * 0, t * 0 + 1, t_now_ms=1000)
     assert h3.n_valid == 0
+
+
+def test_prediction_uses_positions_not_the_logs_smoothed_state(pred):
+    """The log's v and psi may be smoothed with later samples (a centred window): a moving car's
+    prediction must depend only on its past positions, not on them."""
+    h = straight_history(v_mps=8.0, psi=0.3)
+    other = history_from_states(np.arange(11) * 100.0, h.x, h.y, h.psi + 0.2, h.v * 0.7)
+    a, b = pred.predict([h])[0], pred.predict([other])[0]
+    np.testing.assert_allclose(a.path_xy, b.path_xy, atol=1e-6)
+    assert a.a_bound_mps2 == pytest.approx(b.a_bound_mps2)
+    # and the heading it infers is the direction of motion
+    assert a.heading_rad == pytest.approx(0.3, abs=1e-6)
