@@ -16,7 +16,6 @@ not installed; :func:`available` says whether it is.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
