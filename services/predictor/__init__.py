@@ -11,5 +11,6 @@
 - ``logic``: ``Predictor.load`` / ``Predictor.predict`` and the streaming ``PredictionStage``.
 - ``service``: ``serve(cfg, worker)`` for ``nabrt serve predictor``.
 
-Torch is imported only by ``model``, ``train`` and ``logic.Predictor.load``.
+Torch is imported lazily (model, training, loading, inference): importing ``cli``, ``logic`` or
+``features`` does not import it.
 """
