@@ -39,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 K733 = REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
-K729_013 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_013.csv"
+K729_004 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_004.csv"
 
 
 def profile_overrides(name: str) -> dict:
@@ -141,12 +141,19 @@ def main() -> int:
     ap.add_argument("--profile", default="small", choices=("small", "tiny", "default"))
     ap.add_argument("--cache-dir", default=None, help="cache.dir (default: a temporary directory)")
     ap.add_argument("--workers", default="1,2", help="workers per service for the throughput runs")
-    ap.add_argument("--throughput-log", default=str(K729_013))
+    ap.add_argument("--throughput-log", default=str(K729_004))
+    ap.add_argument("--core-too", action="store_true",
+                    help="also measure throughput without the predictor and negotiation stages (degraded)")
     ap.add_argument("--copies", type=int, default=8, help="concurrent copies of the k733 window (latency)")
     ap.add_argument("--window-s", type=float, default=20.0, help="length of the k733 window replayed (latency)")
     ap.add_argument("--latency-workers", type=int, default=2)
     ap.add_argument("--out", default=str(REPO / "benchmarks/results/bench_services.json"))
     ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--latency-core", action="store_true",
+                    help="latency run without the predictor and negotiation stages (degraded verdicts)")
+    ap.add_argument("--lease-ms", type=int, default=10000,
+                    help="zenoh.lease_ms: an overloaded 2-core machine misses short leases and re-shards")
     args = ap.parse_args()
 
     import zenoh
@@ -173,19 +180,24 @@ def main() -> int:
                     "profile": args.profile, "cache_dir": str(cache_dir), "cache_ready_s": build_s,
                     "stages_running": stages, "throughput": [], "latency": None}
 
-    def run_stack(workers: int, name: str):
+    def run_stack(workers: int, name: str, services=services):
         ep = zr.free_endpoint()
         cfg_path = tmp / f"{name}.toml"
         write_toml(cfg_path, {**over, "zenoh.connect": [ep], "zenoh.listen": [ep], "timeouts.prediction_ms": 5000,
-                              "timeouts.negotiation_ms": 5000, "timeouts.lookup_ms": 5000})
-        cfg, _ = start(tmp / name, workers, cfg_path, services)
+                              "timeouts.negotiation_ms": 5000, "timeouts.lookup_ms": 5000,
+                              "zenoh.lease_ms": args.lease_ms})
+        cfg, _ = start(tmp / name, workers, cfg_path, list(services))
         session = zenoh.open(zr.zenoh_config(cfg, "client", wait_s=30))
         wait_ready(session, services, workers)
         return cfg, session
 
-    for w in [int(x) for x in args.workers.split(",") if x]:
-        name = f"tp{w}"
-        cfg, session = run_stack(w, name)
+    variants = [] if args.skip_throughput else [(int(x), True) for x in args.workers.split(",") if x]
+    if args.core_too and not args.skip_throughput:
+        variants += [(int(x), False) for x in args.workers.split(",") if x]
+    for w, with_stages in variants:
+        name = f"tp{w}{'' if with_stages else 'core'}"
+        svc = services if with_stages else ["reachability", "verdicts", "arbiter"]
+        cfg, session = run_stack(w, name, svc)
         try:
             log = load_log(args.throughput_log)
             pairs = load_pairs(log, "auto", cfg)
@@ -193,7 +205,7 @@ def main() -> int:
                                     1, math.inf, None, name)
             r = res[0]
             verified = r.summary["verified"]
-            entry = {"workers_per_service": w, "log": Path(args.throughput_log).name, "pairs": len(pairs),
+            entry = {"workers_per_service": w, "services": svc, "log": Path(args.throughput_log).name, "pairs": len(pairs),
                      "pair_steps": r.summary["steps"], "verified": verified, "missing": len(r.missing),
                      "wall_s": wall, "pair_steps_per_s": verified / wall if wall > 0 else None,
                      "frame_to_verdict_ms": pcts(r.frame_to_verdict_ms)}
@@ -207,7 +219,8 @@ def main() -> int:
 
     if not args.skip_latency:
         name = "lat"
-        cfg, session = run_stack(args.latency_workers, name)
+        lat_services = ["reachability", "verdicts", "arbiter"] if args.latency_core else services
+        cfg, session = run_stack(args.latency_workers, name, lat_services)
         try:
             log = load_log(K733)
             t_first = int(log.timestamps_ms[0]) + 60_000
@@ -220,7 +233,7 @@ def main() -> int:
             lat = [x for r in res for x in r.frame_to_verdict_ms]
             steps = sum(r.summary["steps"] for r in res)
             n_frames = len(res[0].frame_to_verdict_ms) and max(1, int(args.window_s * 10))
-            entry = {"workers_per_service": args.latency_workers, "copies": args.copies,
+            entry = {"workers_per_service": args.latency_workers, "services": lat_services, "copies": args.copies,
                      "window_s": args.window_s, "pairs_per_copy": len(pairs), "pair_steps": steps,
                      "concurrent_pairs_per_frame_mean": steps / max(1, n_frames),
                      "missing": sum(len(r.missing) for r in res), "wall_s": wall,
@@ -235,6 +248,7 @@ def main() -> int:
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    result["args"] = vars(args)
     out.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
     return 0
