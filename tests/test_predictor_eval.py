@@ -64,3 +64,22 @@ def test_stage_from_frames_equals_prediction_from_the_log():
             checked += 1
     assert checked > 5
     assert stage.counts["predicted"] > checked
+
+
+def test_stage_with_lane_maps_says_it_used_the_map():
+    from services.predictor.logic import lane_maps_for_logs
+    from services.replay.logic import frames_of
+
+    cfg = load_config()
+    pred = Predictor.load(None, cfg)
+    lg = load_log(K729_003)
+    maps = lane_maps_for_logs([K729_003])
+    with_map, without = PredictionStage(pred, maps), PredictionStage(pred)
+    t0 = int(lg.timestamps_ms[0])
+    used = []
+    for frame in frames_of(lg, "t", t_range_ms=(t0, t0 + 3000)):
+        ids = [a.track_id for a in frame.agents if a.agent_type == "car"]
+        a, b = with_map.step(frame, ids), without.step(frame, ids)
+        used += [m.used_map for m in a.values()]
+        assert not any(m.used_map for m in b.values())
+    assert any(used)

@@ -32,7 +32,7 @@ from services.predictor.features import (History, Inputs, encode_histories, from
 from services.predictor.margins import Margins, full_bound, widen
 
 __all__ = ["Predictor", "PredictionOut", "PredictionStage", "TrackBuffer", "reference_path", "monotone_path",
-           "monotone_paths",
+           "monotone_paths", "lane_maps_for_logs",
            "to_message", "history_from_states", "history_from_track", "DEFAULT_WEIGHTS", "WeightsError"]
 
 log = logging.getLogger(__name__)
@@ -447,3 +447,27 @@ class PredictionStage:
         outs = self.predict_tracks(frame.log, int(frame.timestamp_ms), want)
         run = getattr(frame, "run", self.run) or self.run
         return {o.track_id: to_message(o, run, frame.log, frame.seq, frame.timestamp_ms) for o in outs}
+
+
+def lane_maps_for_logs(paths: Sequence[str | Path]) -> dict[str, Any]:
+    """``{frame log name: LaneMap}`` for track files whose map lies beside them
+    (``common.maps.load_map_for_log``), keyed the way replay names a log in its frames, so that
+    ``PredictionStage(predictor, lane_maps_for_logs(paths))`` and ``create_service(..., lane_maps=...)``
+    use map features. Logs without a map (or whose map fails to load) are left out: predicted
+    without map features, not degraded."""
+    from common.maps import load_map_for_log
+    from services.replay.logic import safe_log_name
+
+    out: dict[str, Any] = {}
+    for p in paths:
+        p = Path(p)
+        try:
+            m = load_map_for_log(p)
+        except Exception as exc:  # a broken map means no map features for that log
+            log.warning("map of %s not used: %s", p, exc)
+            continue
+        if m is not None:
+            name = f"{p.parent.name}/{p.stem}"
+            out[safe_log_name(name)] = m
+            out[name] = m
+    return out
