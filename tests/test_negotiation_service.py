@@ -60,7 +60,7 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
     for frame, preds, plans in stream:
         present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
         for k, msg in ref_stage.step(frame, present, preds, plans).items():
-            if "no prediction" not in msg.degraded:  # (the service waits for predictions)
+            if not msg.degraded.startswith(("no prediction", "no plan")):  # the service waits for them
                 ref[(frame.seq, *k)] = msg
     # two workers splitting the shards, messages of each step in a scrambled order
     got: dict = {}
@@ -161,7 +161,7 @@ def test_service_over_zenoh(setup) -> None:
                     zr.put(client, keys.pred("r1", 0, log, p.track_id), p, zr.QOS_OUTPUT)
                 zr.put(client, keys.frames("r1", log), frame, zr.QOS_STREAM)
                 present = {a.track_id for a in frame.agents}
-                n_expected += sum(1 for e, o in pairs if o in preds and e in present)
+                n_expected += sum(1 for e, o in pairs if o in preds and e in plans and e in present)
             deadline = time.monotonic() + 20
             while len(received) < n_expected and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -177,19 +177,19 @@ def test_service_over_zenoh(setup) -> None:
             sub.undeclare()
 
 
-def test_core_missing_plan_gives_degraded_result_like_the_pipeline(setup) -> None:
+def test_core_waits_for_the_plan(setup) -> None:
+    """Zenoh does not order a plan before its frame: a step without its plan waits for it."""
     cfg, model, pairs, stream = setup
-    frame, preds, _ = stream[3]
+    frame, preds, plans = stream[3]
     got = []
     core = NegotiationCore(cfg, model, lambda s: True, lambda k, msg: got.append(msg))
     core.on_control(_control("r1", frame.log, pairs))
     for p in preds.values():
         core.on_prediction(p)
-    assert not got  # nothing before the frame
     core.on_frame(frame)
-    present = {a.track_id for a in frame.agents}
-    want = [(e, o) for e, o in pairs if o in preds and e in present]
-    assert len(got) == len(want) > 0
-    assert all(msg.degraded.startswith("no plan") and msg.entries == () for msg in got)
-    ref = NegotiationStage(model, "r1").step(frame, want, preds, {})
-    assert {k: v.degraded for k, v in ref.items()} == {(msg.ego, msg.other): msg.degraded for msg in got}
+    assert not got  # no plans yet
+    for p in plans.values():
+        core.on_plan(p)
+    want = {(e, o) for e, o in pairs if o in preds and e in plans}
+    assert {(msg.ego, msg.other) for msg in got} == want and want
+    assert all(msg.degraded == "" for msg in got)

@@ -7,10 +7,11 @@ Subscribes to every run's control markers (``nabrt/*/control``: the pair list), 
 keeps the belief b(leader) of each pair it owns and publishes each step's result on
 ``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>`` (DESIGN.md §3).
 
-A pair-step runs as soon as its frame and the other car's prediction for that sequence number are
-here (in either order), with the ego's plan if there is one (plans are published before their frame,
-at a higher priority; an ego at the end of its log has none, and the step's result is then degraded,
-exactly as in the pipeline); the steps of a frame are computed in one batch
+A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
+sequence number are all here (in any order); a step that never gets all three (an ego at the end of
+its log has no plan) gets no result, and the arbiter's deadline falls back to the prediction-based
+BRT (the pipeline, which knows no plan will come, says so in a degraded result instead). The steps
+of a frame are computed in one batch
 (:meth:`NegotiationModel.step_batch`). The logic is :class:`~services.negotiation.logic.NegotiationStage`,
 the same object the in-process pipeline calls, so a log gives the same results through either.
 
@@ -147,9 +148,11 @@ class NegotiationCore:
         plans = self.plans.get(rl, {}).get(seq, {})
         out = []
         for ego, other in pairs:
-            # a missing plan is final once the frame is here (the replay puts a frame's plans first,
-            # at a higher priority): such a step gets a degraded result, as in the pipeline
-            if ego not in present or other not in present or other not in preds:
+            # all three inputs are needed: Zenoh does not order a plan before its frame (measured in
+            # the stack test: a plan arrived after its frame and prediction), so a step without a
+            # plan waits; if none ever comes (an ego at the end of its log), the arbiter's deadline
+            # falls back to the prediction-based BRT
+            if ego not in present or other not in present or other not in preds or ego not in plans:
                 continue
             if (ego, other) in self.results.get(rl, {}).get(seq, ()):
                 continue
