@@ -187,6 +187,13 @@ def _crossfit_coverage(net: Any, model_version: str, cfg: Config, val_w: Windows
     return out
 
 
+def _repo_relative(path: Path) -> str:
+    """A path relative to the repository root when it lies inside it (the card stays portable)."""
+    root = Path(__file__).resolve().parents[2]
+    p = Path(path).resolve()
+    return str(p.relative_to(root)) if p.is_relative_to(root) else str(path)
+
+
 def _without_map(inp: Inputs) -> Inputs:
     """The same windows encoded as if no map were given (off-map reasons come from the map: dropped)."""
     reasons = ["; ".join(x.strip() for x in r.split(";") if x.strip() and "off map" not in x) for r in inp.reasons]
@@ -288,9 +295,8 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     card = {
         "model_version": model_version,
         "spec": spec.to_dict(),
-        "data": {"logs": [str(pp.relative_to(Path.cwd())) if pp.is_absolute() and pp.is_relative_to(Path.cwd())
-                          else str(pp) for pp in paths],
-                 "maps": sorted({str(getattr(m, "path", "")) or k for k, m in maps.items()}),
+        "data": {"logs": [_repo_relative(pp) for pp in paths],
+                 "maps": sorted({_repo_relative(Path(getattr(m, "path", k))) for k, m in maps.items()}),
                  "windows": {"train": int(is_train.sum()), "val": int(is_val.sum())},
                  "licence": "TAF-BW, CC BY-NC-SA 4.0 (data/taf-bw/ATTRIBUTION.md)"},
         "split": {"unit": "vehicle", "rule": "crc32('<recording>:<track_id>') % 5 == 0 -> val",
