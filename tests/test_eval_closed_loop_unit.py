@@ -20,6 +20,11 @@ def test_straight_and_braking_saturates_at_zero():
     assert s[3] == 0.0 and a == pytest.approx(-2.0)  # only the braking that can act is counted
     s, a = bicycle_step(np.array([0, 0, 0, 17.9]), 3.0, 0.0, 0.1, L_R, L_F, 18.0)
     assert s[3] == 18.0
+    # a logged speed above v_max is kept (no phantom braking), but cannot grow
+    s, a = bicycle_step(np.array([0, 0, 0, 20.0]), 3.0, 0.0, 0.1, L_R, L_F, 18.0)
+    assert s[3] == 20.0 and a == 0.0
+    s, a = bicycle_step(np.array([0, 0, 0, 20.0]), -5.0, 0.0, 0.1, L_R, L_F, 18.0)
+    assert s[3] == pytest.approx(19.5) and a == pytest.approx(-5.0)
 
 
 def test_constant_steering_follows_the_bicycle_circle():

@@ -62,7 +62,11 @@ def bicycle_step(state: np.ndarray, a_mps2: float, delta_f_rad: float, dt_s: flo
 
     x, y, psi, v = (float(s) for s in state)
     beta = float(beta_from_delta(delta_f_rad, l_r_m, l_f_m))
-    v_new = min(max(v + a_mps2 * dt_s, 0.0), v_max_mps)
+    # saturation as in the BRT's dynamics: no speed below 0, no acceleration beyond v_max (a logged
+    # speed above v_max is kept, not clipped: clipping would count as a phantom hard braking)
+    v_new = max(v + a_mps2 * dt_s, 0.0)
+    if a_mps2 > 0.0:
+        v_new = min(v_new, max(v, v_max_mps))
     x += v * math.cos(psi + beta) * dt_s
     y += v * math.sin(psi + beta) * dt_s
     psi += v / l_r_m * math.sin(beta) * dt_s
