@@ -36,6 +36,7 @@ def _worker(which: str, shape: tuple[int, ...], accuracy: str, out: str, batch: 
         V, info = hj_solve_relative(shape, PROBLEM["horizon_s"], PROBLEM["extent_m"], PROBLEM["v_max"],
                                     PROBLEM["radius_m"], accuracy)
         steps = None
+        compile_s = None
         np.save(out, V.astype(np.float32))
     else:
         from brt_cache.grid import relative_grid
@@ -51,9 +52,10 @@ def _worker(which: str, shape: tuple[int, ...], accuracy: str, out: str, batch: 
         V, stats = solve_brt(system, target_values(g, "disc", radius_m=PROBLEM["radius_m"]), PROBLEM["horizon_s"],
                              ACCURACY[accuracy], compile=compile_mode)
         steps = stats.steps
+        compile_s = stats.compile_s
         np.save(out, V[0])
     wall = time.perf_counter() - t0
-    print(json.dumps({"wall_s": wall, "steps": steps,
+    print(json.dumps({"wall_s": wall, "steps": steps, "compile_s": compile_s,
                       "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))
 
 

@@ -337,6 +337,7 @@ class SolveStats:
     ns_per_node_step: float
     device: str
     batch_chunks: int
+    compile_s: float = 0.0  # time spent in torch.compile (included in wall_s)
 
 
 def estimate_bytes_per_entry(grid: Grid, scheme: Scheme, itemsize: int = 4) -> int:
@@ -427,11 +428,14 @@ def _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_
     done = 0
     work = grid.n_nodes * B * n_steps * scheme.rk
     use_compile = compile == "on" or (compile == "auto" and work > _COMPILE_MIN_WORK)
+    compile_s = 0.0
     for idx in chunks:
         sub = system.select(idx)
         sub.build(dev, dtype)
         V = torch.as_tensor(target, dtype=dtype, device=dev).unsqueeze(0).repeat(len(idx), *([1] * grid.ndim))
+        tc = time.perf_counter()
         rhs = _make_rhs(sub, alphas, dxs, grid.periodic, scheme.space, use_compile, V)
+        compile_s += time.perf_counter() - tc if use_compile else 0.0
         t = 0.0
         for _ in range(n_steps):
             h = min(dt, horizon_s - t)
@@ -453,7 +457,7 @@ def _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_
     wall = time.perf_counter() - t0
     stats = SolveStats(steps=n_steps, dt_s=dt, wall_s=wall,
                        ns_per_node_step=wall * 1e9 / (grid.n_nodes * B * max(1, n_steps)),
-                       device=str(dev), batch_chunks=len(chunks))
+                       device=str(dev), batch_chunks=len(chunks), compile_s=compile_s)
     return out, stats
 
 
