@@ -237,6 +237,8 @@ def main() -> int:
                      "window_s": args.window_s, "pairs_per_copy": len(pairs), "pair_steps": steps,
                      "concurrent_pairs_per_frame_mean": steps / max(1, n_frames),
                      "missing": sum(len(r.missing) for r in res), "wall_s": wall,
+                     "per_copy": [{"complete": r.complete, "missing": len(r.missing), "resent_frames": r.resent_frames,
+                                   "reason": r.reason, "wall_s": r.wall_s} for r in res],
                      "frame_to_verdict_ms": pcts(lat)}
             time.sleep(0.5)
             entry.update(stage_latencies(session, cfg, name))

@@ -41,6 +41,7 @@ class ReplayResult:
     frame_to_verdict_ms: list[float] = field(default_factory=list)
     missing: list[tuple[str, int, int, int]] = field(default_factory=list)
     wall_s: float = 0.0
+    reason: str = ""       # why the wait ended without every verdict ("" when complete)
 
 
 class Replayer:
@@ -82,6 +83,7 @@ class Replayer:
         self._resent = 0
         self._n_steps_of: dict[int, int] = {}
         self._subs: list[Any] = []
+        self._reason = ""
 
     # -- wire ---------------------------------------------------------------------------------
     def _control(self, kind: str) -> Any:
@@ -255,6 +257,7 @@ class Replayer:
             if done:
                 return True
             if deadline is not None and time.monotonic() > deadline:
+                self._reason = f"wait timed out after {timeout_s} s"
                 return False
             if not self._router_connected():
                 while not self._router_connected():
@@ -267,6 +270,7 @@ class Replayer:
                 stalled = time.monotonic() - self._last_progress > self.stall_s
             if stalled:
                 if resends >= self.max_resends:
+                    self._reason = f"no progress after {resends} resends"
                     return False
                 resends += 1
                 self._resend()
