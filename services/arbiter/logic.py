@@ -234,15 +234,16 @@ class Arbiter:
         all_plans: list[dict[str, _Plan] | None] = []
         from common.frenet import relative_state_cartesian
 
-        for step in steps:
-            if not (_finite_state(step.ego_state) and _finite_state(step.other_state)):
-                all_plans.append(None)
-                cart_rows.append(-1)
-                continue
-            s = np.asarray(relative_state_cartesian(np.asarray(step.ego_state, dtype=np.float64),
-                                                    np.asarray(step.other_state, dtype=np.float64)),
-                           dtype=np.float64).reshape(-1)
-            if s.shape != (5,) or not np.isfinite(s).all():
+        finite = [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps]
+        cart = np.zeros((len(steps), 5))
+        if any(finite):  # one vectorised call for every valid step
+            idx = [i for i, f in enumerate(finite) if f]
+            cart[idx] = np.asarray(relative_state_cartesian(
+                np.asarray([steps[i].ego_state for i in idx], dtype=np.float64),
+                np.asarray([steps[i].other_state for i in idx], dtype=np.float64)), dtype=np.float64)
+        for i, step in enumerate(steps):
+            s = cart[i]
+            if not finite[i] or not np.isfinite(s).all():
                 all_plans.append(None)
                 cart_rows.append(-1)
                 continue

@@ -155,6 +155,27 @@ class _RunState:
     verified: set[tuple[str, int, int, int]] = field(default_factory=set)
     unverified: dict[tuple[str, int], int] = field(default_factory=dict)        # (log, seq) → steps left
     early: dict[str, list[Any]] = field(default_factory=dict)                  # frames before the pair list
+    by_ego: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → ego → others
+    by_other: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → other → egos
+    pairset: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict)
+
+    def set_pairs(self, log: str, pairs: tuple[tuple[int, int], ...]) -> None:
+        self.pairs[log] = pairs
+        be: dict[int, list[int]] = {}
+        bo: dict[int, list[int]] = {}
+        for e, o in pairs:
+            be.setdefault(e, []).append(o)
+            bo.setdefault(o, []).append(e)
+        self.by_ego[log] = {k: tuple(v) for k, v in be.items()}
+        self.by_other[log] = {k: tuple(v) for k, v in bo.items()}
+        self.pairset[log] = frozenset(pairs)
+
+    def present(self, log: str, ids: set[int]) -> list[tuple[int, int]]:
+        """The run's pairs of ``log`` whose two tracks are both in ``ids`` (pair list order not kept)."""
+        be = self.by_ego.get(log)
+        if not be:
+            return []
+        return [(e, o) for e in ids if e in be for o in be[e] if o in ids]
 
 
 class ArbiterCore:
@@ -250,7 +271,7 @@ class ArbiterCore:
         with self.lock:
             rs = self._run(msg.run)
             if msg.kind == "start" or (msg.pairs and msg.log not in rs.pairs):
-                rs.pairs[msg.log] = tuple((int(e), int(o)) for e, o in msg.pairs)
+                rs.set_pairs(msg.log, tuple((int(e), int(o)) for e, o in msg.pairs))
                 early = rs.early.pop(msg.log, [])
             else:
                 early = []
@@ -273,7 +294,7 @@ class ArbiterCore:
                 # The replay resends only frames whose verdicts it has not seen (e.g. lost while the
                 # router was down), so recompute even the steps this worker thinks are done.
                 self.stats.incr("repeated_frames")
-                for ego, other in rs.pairs.get(frame.log, ()):
+                for ego, other in rs.present(frame.log, {a.track_id for a in frame.agents}):
                     if (frame.log, ego, other, frame.seq) in rs.verified:
                         rs.verified.discard((frame.log, ego, other, frame.seq))
                         rs.unverified[(frame.log, frame.seq)] = rs.unverified.get((frame.log, frame.seq), 0) + 1
@@ -305,8 +326,7 @@ class ArbiterCore:
             rs.arrived[(frame.log, frame.seq)] = now
             ids = {a.track_id for a in frame.agents}
             rs.unverified[(frame.log, frame.seq)] = sum(
-                1 for e, o in rs.pairs.get(frame.log, ()) if e in ids and o in ids
-                and (frame.log, e, o, frame.seq) not in rs.verified)
+                1 for e, o in rs.present(frame.log, ids) if (frame.log, e, o, frame.seq) not in rs.verified)
             self._add_pending(frame.run, rs, frame, now)
             self._prune(rs, frame.log)
         self.wake.set()
@@ -314,9 +334,7 @@ class ArbiterCore:
     def _add_pending(self, run: str, rs: _RunState, frame: Any, now: float, only: frozenset[int] | None = None) -> int:
         ids = {a.track_id for a in frame.agents}
         n = 0
-        for ego, other in rs.pairs.get(frame.log, ()):
-            if ego not in ids or other not in ids:
-                continue
+        for ego, other in sorted(rs.present(frame.log, ids)):
             sh = self.shard(frame.log, ego, other)
             if sh not in self.owned or (only is not None and sh not in only):
                 continue
@@ -341,13 +359,12 @@ class ArbiterCore:
         with self.lock:
             rs = self._run(msg.run)
             pairs = rs.pairs.get(msg.log)
-            if pairs is not None and not any(o == msg.track_id for _, o in pairs):
+            if pairs is not None and msg.track_id not in rs.by_other.get(msg.log, {}):
                 self.stats.incr("predictions_unknown_track")
                 raise _rejected(f"prediction for track {msg.track_id} of {msg.log}, which is no pair's other car")
             rs.preds[(msg.log, msg.track_id, msg.seq)] = msg
-            for ego, other in (rs.pairs.get(msg.log) or ()):
-                if other != msg.track_id:
-                    continue
+            other = msg.track_id
+            for ego in rs.by_other.get(msg.log, {}).get(other, ()):
                 p = self.pending.get((msg.run, msg.log, ego, other, msg.seq))
                 if p is not None and p.pred_at_s is None:
                     p.pred_at_s = now
@@ -363,7 +380,7 @@ class ArbiterCore:
         with self.lock:
             rs = self._run(msg.run)
             pairs = rs.pairs.get(msg.log)
-            if pairs is not None and (msg.ego, msg.other) not in pairs:
+            if pairs is not None and (msg.ego, msg.other) not in rs.pairset.get(msg.log, ()):
                 self.stats.incr("negotiations_unknown_pair")
                 raise _rejected(f"negotiation result for unknown pair {msg.log}/{msg.ego}/{msg.other}")
             rs.negos[(msg.log, msg.ego, msg.other, msg.seq)] = msg
