@@ -143,3 +143,20 @@ def test_cli_eval_bad_input(tmp_path, capsys):
 
     assert main(["eval", "--tracks", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_cli_eval_bad_pairs_fail_before_any_cache_build(tmp_path, capsys):
+    from services.cli import main
+
+    log = tmp_path / "l" / "vehicle_tracks_000.csv"
+    from eval_helpers import scenario_tracks, write_interaction_csv
+
+    write_interaction_csv(log, scenario_tracks()["far"])
+    bad = tmp_path / "pairs.txt"
+    bad.write_text("3,99\n")
+    argv = ["eval", "--tracks", str(log), "--out", str(tmp_path / "o"), "--cfg", f"cache.dir={tmp_path / 'nocache'}"]
+    assert main(argv + ["--pairs", str(bad)]) == 2
+    assert "names a track the log does not have" in capsys.readouterr().err
+    assert main(argv + ["--pairs", "bogus"]) == 2
+    assert "neither auto, interacting nor a file" in capsys.readouterr().err
+    assert not (tmp_path / "nocache").exists()

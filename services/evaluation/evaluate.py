@@ -122,6 +122,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
     if map_path is not None and not Path(map_path).is_file():
         raise EvalError(f"--map: no such file: {map_path}")
     _say(progress, f"nabrt eval: {len(logs)} log(s), pairs={pairs}, mode={mode}")
+    pair_lists = _resolve_pairs(logs, pairs, cfg)  # bad pairs input fails here, before any cache build
     if brt is None:
         from brt_cache.cache import ensure_cache
         from brt_cache.lookup import BRTSet
@@ -148,13 +149,13 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
                 verify_services = stack.enter_context(RunningStack(cfg, progress=progress)).verify_log
             except (StackError, OSError) as exc:
                 raise EvalError(f"the services did not start: {exc}") from None
-        for lg in logs:
-            _say(progress, f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s)")
+        for lg, pl in zip(logs, pair_lists):
+            _say(progress, f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s, {len(pl)} pairs)")
             if mode == "inprocess":
-                run = evaluate_log_inprocess(lg, pairs, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
+                run = evaluate_log_inprocess(lg, pl, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
                                              t_range_ms=t_range_ms, progress=progress)
             else:
-                run = verify_services(lg, pairs, cfg, t_range_ms=t_range_ms, progress=progress)
+                run = verify_services(lg, pl, cfg, t_range_ms=t_range_ms, progress=progress)
             _say(progress, f"  {len(run.results)} pair(s) verified in {run.wall_s:.1f} s")
             runs.append(run)
     results = [r for run in runs for r in run.results]
@@ -205,6 +206,19 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
     paths = write_all(out, summary)
     _say(progress, f"wrote {paths['summary']}, {paths['pairs']}, {paths['report']}")
     return summary
+
+
+def _resolve_pairs(logs: Sequence[Any], pairs: str, cfg: Any) -> list[list[tuple[int, int]]]:
+    """Each log's (ego, other) list for ``--pairs``; a bad spec or file is an :class:`EvalError`."""
+    from services.replay.logic import ReplayError, load_pairs
+
+    out = []
+    for lg in logs:
+        try:
+            out.append(load_pairs(lg, pairs, cfg))
+        except (ReplayError, OSError, ValueError) as exc:
+            raise EvalError(f"--pairs for {lg.name}: {exc}") from None
+    return out
 
 
 def _stage_state(mode: str, stage: Any, runs: Sequence[Any], attr: str) -> str:
