@@ -26,6 +26,7 @@ __all__ = ["available", "plot_breach_scatter", "plot_controllers", "plot_scene",
 
 _COLORS = {"full": "tab:red", "prediction": "tab:orange", "negotiation": "tab:green"}
 _MARKERS = {"full": "s", "prediction": "^", "negotiation": "o"}
+_SIZES = {"full": 70, "prediction": 40, "negotiation": 16}  # nested sizes: coinciding points stay visible
 
 
 def available() -> bool:
@@ -58,7 +59,7 @@ def plot_breach_scatter(summary: Mapping[str, Any], path: Path) -> Path:
         label = f"{name} ({n} flagged)"
         if pts:
             d, s = zip(*pts)
-            ax.scatter(d, s, c=_COLORS[name], marker=_MARKERS[name], alpha=0.75, label=label)
+            ax.scatter(d, s, c=_COLORS[name], marker=_MARKERS[name], s=_SIZES[name], alpha=0.8, label=label)
         else:
             ax.scatter([], [], c=_COLORS[name], marker=_MARKERS[name], label=label)
     ax.set_xlabel("relative distance at first breach (m)")
