@@ -25,7 +25,8 @@ __all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "demo_overrides", "run_dem
 DEMO_LOG = "taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_011.csv"
 #: k729 has no pair that ``extract_pairs(interacting=True)`` calls a crossing or merge (cars queue
 #: and follow at this signalised intersection), so the demo verifies every pair that comes within
-#: ``pairs.range_m`` (``auto``): 6 ordered pairs in 12.5 s of traffic, one with touching boxes.
+#: ``pairs.range_m`` (``auto``): 6 ordered pairs in 12.5 s of traffic, one of them (both orders) with
+#: touching boxes (a track that starts on top of a standing car).
 DEMO_PAIRS = "auto"
 
 
