@@ -59,7 +59,7 @@ def _worker(which: str, shape: tuple[int, ...], accuracy: str, out: str, batch: 
                       "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))
 
 
-def _run(which, shape, accuracy, out, batch=1, compile_mode="on") -> dict:
+def _run(which, shape, accuracy, out, batch=1, compile_mode="auto") -> dict:
     cmd = [sys.executable, __file__, "--worker", which, "--shape", ",".join(map(str, shape)), "--accuracy", accuracy,
            "--out", out, "--batch", str(batch), "--compile", compile_mode]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
@@ -112,7 +112,7 @@ def main() -> int:
     ap.add_argument("--out")
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--batch-test", type=int, default=4, help="entries for the batched vs one-at-a-time run (0: skip)")
-    ap.add_argument("--compile", default="on", choices=("auto", "on", "off"))
+    ap.add_argument("--compile", default="auto", choices=("auto", "on", "off"))
     ap.add_argument("--json", default="bench_solver.json")
     args = ap.parse_args()
     shape = tuple(int(v) for v in args.shape.split(","))
@@ -131,7 +131,8 @@ def main() -> int:
                 r = _run(which, shape, acc, f"{tmp}/{which}_{acc}.npy", compile_mode=args.compile)
                 r["ns_per_node_step"] = r["wall_s"] * 1e9 / (nodes * steps)
                 row[which] = r
-                print(f"{acc:5s} {which:6s} wall {r['wall_s']:.1f} s  {r['ns_per_node_step']:.0f} ns/node-step "
+                print(f"{acc:5s} {which:6s} wall {r['wall_s']:.1f} s (compile {r.get('compile_s')}) "
+                      f"{r['ns_per_node_step']:.0f} ns/node-step "
                       f"(steps {steps}, RK{rk})  peak RSS {r['peak_rss_gb']:.2f} GB", flush=True)
             Vn, Vh = np.load(f"{tmp}/nabrt_{acc}.npy"), np.load(f"{tmp}/hj_{acc}.npy")
             d = np.abs(Vn - Vh)
