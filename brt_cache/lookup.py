@@ -175,8 +175,9 @@ class BRTSet:
         used = np.zeros(n, dtype=np.int32)
         in_grid = np.empty(n, dtype=bool)
         clean = np.where(np.isfinite(states), states, 0.0)
-        for a in range(0, n, _CHUNK):
-            b = min(n, a + _CHUNK)
+        chunk = max(1024, min(_CHUNK, (1 << 22) // max(1, max(len(s) for s in sets))))
+        for a in range(0, n, chunk):
+            b = min(n, a + chunk)
             self._lookup_chunk(clean[a:b], sets, set_index[a:b], values[a:b], grads[a:b], used[a:b], in_grid[a:b])
         in_grid &= np.all(np.isfinite(states), axis=1)
         return LookupResult(values, grads, in_grid, used)
@@ -196,28 +197,22 @@ class BRTSet:
             m = idx.shape[1]
             best_v = None
             best_e = np.zeros(m, dtype=np.int32)
-            buf = np.empty(idx.shape, dtype=np.float32)
+            corners = np.empty((len(ids),) + idx.shape, dtype=np.float32)  # every entry's corners
             for j, e in enumerate(ids):
                 flat = self._flat[e]
                 if flat.dtype == np.float32:
-                    np.take(flat, idx, out=buf)  # gathered straight from the memory map
+                    np.take(flat, idx, out=corners[j])  # gathered straight from the memory map
                 else:
-                    buf[...] = np.take(flat, idx)
-                v = np.einsum("cm,cm->m", w, buf)
+                    corners[j] = np.take(flat, idx)
+                v = np.einsum("cm,cm->m", w, corners[j])
                 if best_v is None:
                     best_v = v
                 else:
                     better = v < best_v
                     np.copyto(best_v, v, where=better)
                     best_e[better] = j
-            # corners of the minimising entry only, for its gradient (one more gather in total)
-            best_c = np.empty(idx.shape, dtype=np.float32)
-            if len(ids) == 1:
-                best_c[...] = buf
-            else:
-                for j in np.unique(best_e):
-                    sel = best_e == j
-                    best_c[:, sel] = np.take(self._flat[ids[j]], idx[:, sel])
+            # the minimiser's corners, for its gradient
+            best_c = corners[0] if len(ids) == 1 else corners[best_e, :, np.arange(m)].T
             values[rows] = best_v
             grads[rows] = st.gradient(best_c, None if isinstance(rows, slice) else rows)
             used[rows] = best_e
