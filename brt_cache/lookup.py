@@ -87,11 +87,25 @@ class _Stencil:
         return out
 
     def gradient(self, corners: np.ndarray, rows=None) -> np.ndarray:
-        """Exact gradient of the multilinear interpolant from corner values (2**d, m)."""
-        d = len(self.factors)
-        out = np.empty((corners.shape[1], d), dtype=np.float32)
+        """Exact gradient of the multilinear interpolant from corner values (2**d, m).
+
+        For dimension k: the corner differences along k, weighted by the product of the other
+        dimensions' factors (prefix and suffix products, shared by all k), over dx_k.
+        """
+        f = [wk if rows is None else wk[:, rows] for wk in self.factors]
+        d = len(f)
+        m = corners.shape[1]
+        prefix = [np.ones((1, m), dtype=np.float32)]
+        for k in range(d - 1):
+            prefix.append((prefix[-1][:, None, :] * f[k][None, :, :]).reshape(-1, m))
+        suffix = [np.ones((1, m), dtype=np.float32)] * d
+        for k in range(d - 1, 0, -1):
+            suffix[k - 1] = (f[k][:, None, :] * suffix[k][None, :, :]).reshape(-1, m)
+        out = np.empty((m, d), dtype=np.float32)
         for k in range(d):
-            out[:, k] = np.einsum("cm,cm->m", self._product(k, rows), corners)
+            C = corners.reshape(2 ** k, 2, 2 ** (d - 1 - k), m)
+            diff = C[:, 1] - C[:, 0]
+            out[:, k] = np.einsum("am,bm,abm->m", prefix[k], suffix[k], diff, optimize=False) * self.inv_dx[k]
         return out
 
 
