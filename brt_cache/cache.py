@@ -51,17 +51,13 @@ class CacheError(RuntimeError):
 
 def cache_params(cfg) -> dict[str, Any]:
     """Every parameter the values depend on (what the cache id hashes and the manifest records)."""
-    from brt_cache.solver import ACCURACY, SOLVER_VERSION
+    from brt_cache.solver import ACCURACY, SOLVER_VERSION, target_spec
 
     grid = grid_from_config(cfg)
     lat = Lattice.from_config(cfg)
     scheme = ACCURACY[cfg.solver.accuracy]
     c = cfg.car
-    target = {"kind": c.target}
-    if c.target == "box":
-        target.update(half_length_m=c.collision_half_length_m, half_width_m=c.collision_half_width_m)
-    else:
-        target.update(radius_m=c.collision_radius_m)
+    target = target_spec(c)
     return {
         "format": FORMAT_VERSION,
         "solver_version": SOLVER_VERSION,
@@ -71,7 +67,7 @@ def cache_params(cfg) -> dict[str, Any]:
         "target": target,
         "limits": {"a_r_mps2": list(cfg.limits.a_r_mps2), "delta_f_max_rad": cfg.limits.delta_f_max_rad,
                    "a_h_mps2": list(cfg.limits.a_h_mps2), "omega_h_max_radps": cfg.limits.omega_h_max_radps,
-                   "v_max_mps": cfg.limits.v_max_mps},
+                   "v_max_mps": cfg.limits.v_max_mps, "a_lat_max_mps2": cfg.limits.a_lat_max_mps2},
         "lattice": {"a_points_mps2": list(lat.a_points_mps2), "omega_margin_radps": lat.omega_margin_radps,
                     "full_a_mps2": list(lat.full_a_mps2), "full_omega_radps": lat.full_omega_radps},
         "scheme": {"accuracy": cfg.solver.accuracy, **scheme.to_dict(), "cfl": cfg.solver.cfl,
@@ -243,8 +239,7 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         humans = [HumanBounds.symmetric(bounds[e][0][0], bounds[e][0][1], bounds[e][1]) for e in todo]
         system = RelativeSystem(grid, cfg.car, robot, humans, cfg.limits.v_max_mps, dissipation_bounds=widest)
         c = params["target"]
-        l = target_values(grid, c["kind"], half_length_m=c.get("half_length_m", 3.5),
-                          half_width_m=c.get("half_width_m", 1.5), radius_m=c.get("radius_m", 3.0))
+        l = target_values(grid, **c)
         bar = None
         if progress:
             from tqdm import tqdm

@@ -58,6 +58,8 @@ def register(sub) -> None:
     s.add_argument("--delta-f", type=_pair, help="robot steering LO,HI rad (symmetric)")
     s.add_argument("--a-h", type=_pair, help="human acceleration LO,HI m/s^2")
     s.add_argument("--omega-h", type=_pair, help="human yaw rate LO,HI rad/s")
+    s.add_argument("--a-lat-max", type=float,
+                   help="robot lateral-acceleration limit m/s^2, 0 = none (default limits.a_lat_max_mps2)")
     s.add_argument("--accuracy", choices=("low", "medium", "high"), help="low: first order/RK1; medium: ENO2/RK2; "
                    "high: WENO3/RK3 (default solver.accuracy)")
     s.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default solver.device")
@@ -94,7 +96,7 @@ def _solve(args) -> int:
     import numpy as np
 
     from brt_cache.grid import relative_grid
-    from brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
+    from brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_spec, target_values
     from common.dynamics import HumanBounds, RobotLimits
 
     cfg = config_from_args(args)
@@ -121,7 +123,8 @@ def _solve(args) -> int:
         print("nabrt brt solve: --radius must be positive", file=sys.stderr)
         return 2
     try:
-        robot = RobotLimits(a_r[0], a_r[1], delta_max)
+        a_lat = cfg.limits.a_lat_max_mps2 if args.a_lat_max is None else args.a_lat_max
+        robot = RobotLimits(a_r[0], a_r[1], delta_max, a_lat)
         human = HumanBounds(a_h[0], a_h[1], om[0], om[1])
         grid = relative_grid(shape, ex, ey, v_max)
     except ValueError as exc:
@@ -130,9 +133,7 @@ def _solve(args) -> int:
     if args.radius is not None:
         l = target_values(grid, "disc", radius_m=args.radius)
     else:
-        c = cfg.car
-        l = target_values(grid, c.target, half_length_m=c.collision_half_length_m,
-                          half_width_m=c.collision_half_width_m, radius_m=c.collision_radius_m)
+        l = target_values(grid, **target_spec(cfg.car))
     accuracy = args.accuracy or cfg.solver.accuracy
     system = RelativeSystem(grid, cfg.car, robot, [human], v_max)
     try:

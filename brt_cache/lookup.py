@@ -329,11 +329,11 @@ def _read(directory: Path) -> dict[str, Any]:
 
 
 def collision_size_m(cfg) -> float:
-    """Largest centre distance at which the collision set can be reached (box: its circumradius)."""
-    c = cfg.car
-    if c.target == "disc":
-        return float(c.collision_radius_m)
-    return float(math.hypot(c.collision_half_length_m, c.collision_half_width_m))
+    """Largest centre distance at which the collision set can be reached (cars: the sum of the two
+    boxes' half-diagonals; box: its circumradius; disc: its radius)."""
+    from brt_cache.solver import target_reach_m, target_spec
+
+    return target_reach_m(target_spec(cfg.car))
 
 
 def outside_grid_safe(states: np.ndarray, cfg) -> np.ndarray:

@@ -155,7 +155,13 @@ class CarConfig(_Section):
     collision_half_length_m: float = _spec(3.5, lo=0.1, hi=20.0, doc="collision box half-extent along ego x")
     collision_half_width_m: float = _spec(1.5, lo=0.1, hi=20.0, doc="collision box half-extent along ego y")
     collision_radius_m: float = _spec(3.0, lo=0.1, hi=20.0, doc="radius of the disc target (cross-checks)")
-    target: str = _spec("box", choices=("box", "disc"), doc="collision set shape")
+    length_m: float = _spec(4.6, lo=0.5, hi=30.0, doc="ego box length (cars target)")
+    width_m: float = _spec(2.1, lo=0.5, hi=5.0, doc="ego box width (cars target)")
+    other_length_m: float = _spec(4.6, lo=0.5, hi=30.0, doc="other car's box length (cars target)")
+    other_width_m: float = _spec(2.1, lo=0.5, hi=5.0, doc="other car's box width (cars target)")
+    target: str = _spec("cars", choices=("cars", "box", "disc"),
+                        doc="collision set: cars = the two boxes touch (exact, psi-dependent); "
+                            "box = Li et al.'s |x|<=3.5, |y|<=1.5; disc = cross-checks")
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,8 @@ class LimitsConfig(_Section):
     a_h_mps2: tuple[float, float] = _spec((-5.0, 3.0), lo=-20.0, hi=20.0, length=2, ordered=True)
     omega_h_max_radps: float = _spec(math.pi / 6, lo=0.0, hi=3.0)
     v_max_mps: float = _spec(18.0, lo=1.0, hi=60.0, doc="speeds are saturated to [0, v_max]")
+    a_lat_max_mps2: float = _spec(5.0, lo=0.0, hi=50.0,
+                                  doc="robot lateral-acceleration (friction) limit; 0 = none (paper's model)")
 
 
 @dataclass(frozen=True)
@@ -204,7 +212,9 @@ class CacheConfig(_Section):
     _section = "cache"
     dir: str = _spec("", doc="cache root; empty = $NABRT_HOME/brt or ~/.cache/nabrt/brt")
     a_lattice_step_mps2: float = _spec(1.0, lo=0.05, hi=10.0, doc="spacing of interval ends")
-    omega_margin_radps: float = _spec(0.15, lo=0.0, hi=3.0, doc="|omega_h| bound of lattice BRTs")
+    omega_margin_radps: float = _spec(0.5, lo=0.0, hi=3.0,
+                                      doc="|omega_h| bound of lattice BRTs: at least the predictor's "
+                                          "heading-rate margin (95th pct: 0.495 without map, 0.342 with)")
     store_dtype: str = _spec("float16", choices=("float16", "float32"))
 
 

@@ -48,23 +48,34 @@ __all__ = [
     "steering_max",
     "steering_value",
     "beta_max",
+    "beta_max_at",
     "partial_max_magnitudes",
 ]
 
 
 @dataclass(frozen=True)
 class RobotLimits:
-    """Robot control box: a_r in [a_lo, a_hi] m/s^2, |delta_f| <= delta_max rad."""
+    """Robot control box: a_r in [a_lo, a_hi] m/s^2, |delta_f| <= delta_max rad.
+
+    ``a_lat_max_mps2`` > 0 also bounds the lateral acceleration v_r^2 sin(beta)/l_r of the
+    kinematic bicycle (a friction limit): |sin beta| <= a_lat_max*l_r/v_r^2, so the steering bound
+    shrinks with speed. Without it the model lets the robot swerve at 1.8 rad/s at 10 m/s (about
+    18 m/s^2 laterally), which no car can, and the BRT then says almost every state is escapable.
+    0 disables it (the plain model of the paper and of the hj_reachability cross-checks).
+    """
 
     a_lo_mps2: float
     a_hi_mps2: float
     delta_max_rad: float
+    a_lat_max_mps2: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.a_lo_mps2 <= self.a_hi_mps2):
             raise ValueError(f"robot acceleration bound must be ordered, got [{self.a_lo_mps2}, {self.a_hi_mps2}]")
         if not (0.0 <= self.delta_max_rad < math.pi / 2):
             raise ValueError(f"delta_max_rad must be in [0, pi/2), got {self.delta_max_rad}")
+        if not (self.a_lat_max_mps2 >= 0.0 and math.isfinite(self.a_lat_max_mps2)):
+            raise ValueError(f"a_lat_max_mps2 must be finite and >= 0, got {self.a_lat_max_mps2}")
 
 
 @dataclass(frozen=True)
@@ -112,7 +123,8 @@ def delta_from_beta(beta: Any, l_r: float, l_f: float) -> Any:
 def robot_limits_from_config(cfg) -> RobotLimits:
     """The robot's control box from ``limits.*``."""
     lo, hi = cfg.limits.a_r_mps2
-    return RobotLimits(float(lo), float(hi), float(cfg.limits.delta_f_max_rad))
+    return RobotLimits(float(lo), float(hi), float(cfg.limits.delta_f_max_rad),
+                       float(cfg.limits.a_lat_max_mps2))
 
 
 def human_bounds_full(cfg) -> HumanBounds:
@@ -196,10 +208,33 @@ def _beta_max(limits: RobotLimits, l_r: float, l_f: float) -> float:
     return float(math.atan(l_r / (l_r + l_f) * math.tan(limits.delta_max_rad)))
 
 
-def steering_max(A: Any, B: Any, beta_max: float) -> tuple[Any, Any]:
-    """(max, argmax) over |beta| <= beta_max of A*sin(beta) + B*cos(beta), exactly (module docstring)."""
+def beta_max_at(v_r: Any, limits: RobotLimits, car: Any) -> Any:
+    """Slip-angle bound at robot speed ``v_r`` (array like ``v_r``): the steering limit, tightened by
+    the lateral-acceleration limit |v_r^2 sin(beta)/l_r| <= a_lat_max where that is set."""
+    l_r, l_f = _car_lengths(car)
+    bm = _beta_max(limits, l_r, l_f)
+    xp = _xp(v_r)
+    if limits.a_lat_max_mps2 <= 0.0:
+        return xp.zeros_like(v_r) + bm
+    v2 = v_r * v_r
+    cap = limits.a_lat_max_mps2 * l_r / xp.where(v2 > 1e-12, v2, xp.ones_like(v2) * 1e-12)
+    sin_b = xp.where(cap < math.sin(bm), cap, xp.zeros_like(cap) + math.sin(bm))
+    return xp.arcsin(sin_b)
+
+
+def _trig(bm: Any) -> tuple[Any, Any, Any]:
+    if isinstance(bm, (int, float)):
+        return math.sin(bm), math.cos(bm), math.tan(bm)
+    xp = _xp(bm)
+    return xp.sin(bm), xp.cos(bm), xp.tan(bm)
+
+
+def steering_max(A: Any, B: Any, beta_max: Any) -> tuple[Any, Any]:
+    """(max, argmax) over |beta| <= beta_max of A*sin(beta) + B*cos(beta), exactly (module docstring).
+
+    ``beta_max`` is a scalar or an array broadcasting with ``A`` (a speed-dependent bound)."""
     xp = _xp(A)
-    sm, cm, tm = math.sin(beta_max), math.cos(beta_max), math.tan(beta_max)
+    sm, cm, tm = _trig(beta_max)
     absA = xp.abs(A)
     inside = (B > 0) & (absA <= B * tm)
     interior = xp.sqrt(A * A + B * B)
@@ -211,10 +246,10 @@ def steering_max(A: Any, B: Any, beta_max: float) -> tuple[Any, Any]:
     return value, beta
 
 
-def steering_value(A: Any, B: Any, beta_max: float) -> Any:
+def steering_value(A: Any, B: Any, beta_max: Any) -> Any:
     """max over |beta| <= beta_max of A*sin(beta) + B*cos(beta) (value only; the solver's hot path)."""
     xp = _xp(A)
-    sm, cm, tm = math.sin(beta_max), math.cos(beta_max), math.tan(beta_max)
+    sm, cm, tm = _trig(beta_max)
     absA = xp.abs(A)
     inside = (B > 0) & (absA <= B * tm)
     return xp.where(inside, xp.sqrt(A * A + B * B), B * cm + absA * sm)
@@ -237,7 +272,7 @@ def optimal_control(s: Any, grad: Any, limits: RobotLimits, car: Any, v_max_mps:
     xp = _xp(s)
     l_r, l_f = _car_lengths(car)
     A, B = _steer_coeffs(s, grad, l_r)
-    _, beta = steering_max(A, B, _beta_max(limits, l_r, l_f))
+    _, beta = steering_max(A, B, beta_max_at(s[..., 3], limits, car))
     lo, hi = saturated_accel_bounds(s[..., 3], limits.a_lo_mps2, limits.a_hi_mps2, v_max_mps)
     p4 = grad[..., 3]
     a = xp.where(p4 >= 0, xp.zeros_like(p4) + hi, xp.zeros_like(p4) + lo)
@@ -263,7 +298,7 @@ def hamiltonian(s: Any, grad: Any, limits: RobotLimits, bounds: HumanBounds, car
     psi, vr, vh = s[..., 2], s[..., 3], s[..., 4]
     p1, p2, p3, p4, p5 = (grad[..., i] for i in range(5))
     A, B = _steer_coeffs(s, grad, l_r)
-    steer = steering_value(A, B, _beta_max(limits, l_r, l_f))
+    steer = steering_value(A, B, beta_max_at(vr, limits, car))
     rlo, rhi = saturated_accel_bounds(vr, limits.a_lo_mps2, limits.a_hi_mps2, v_max_mps)
     hlo, hhi = saturated_accel_bounds(vh, bounds.a_lo_mps2, bounds.a_hi_mps2, v_max_mps)
     zero = 0.0
@@ -283,9 +318,9 @@ def partial_max_magnitudes(s: Any, limits: RobotLimits, bounds: HumanBounds, car
     """
     xp = _xp(s)
     l_r, l_f = _car_lengths(car)
-    bm = _beta_max(limits, l_r, l_f)
-    sm, cm = math.sin(bm), math.cos(bm)
     x, y, psi, vr, vh = (s[..., i] for i in range(5))
+    bm = beta_max_at(vr, limits, car)
+    sm, cm, _ = _trig(bm)
     # v_r*(c*sin(b) - cos(b)), c = y/l_r, sweeps [v_r*g_min, v_r*g_max] as b sweeps the range:
     # g_max at an end (|c|*sin(b_max) - cos(b_max)); g_min = -hypot(1, c) at b = -atan(c) if that is
     # inside, else the other end.

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from brt_cache.grid import relative_grid
-from brt_cache.lookup import BRTSet, interpolate, outside_grid_safe, safety_control
+from brt_cache.lookup import BRTSet, collision_size_m, interpolate, outside_grid_safe, safety_control
 from brt_helpers import random_states, tiny_cache  # noqa: F401  (fixture)
 from common.config import load_config
 from common.dynamics import optimal_control, robot_limits_from_config
@@ -141,7 +141,8 @@ def test_outside_grid_bound():
     safe = outside_grid_safe(s, cfg)
     assert safe.tolist() == [True, False, False, True]
     # the bound is tight at the edge: distance - size == the most the cars close
-    size = math.hypot(3.5, 1.5)
+    size = collision_size_m(cfg)
+    assert size == pytest.approx(math.hypot(4.6, 2.1))  # the two default 4.6 m x 2.1 m boxes
     close = 2 * (10.0 * T + 0.5 * 3.0 * T * T)
     edge = np.array([[size + close - 1e-6, 0, 0, 10.0, 10.0], [size + close + 1e-6, 0, 0, 10.0, 10.0]])
     assert outside_grid_safe(edge, cfg).tolist() == [False, True]

@@ -24,6 +24,7 @@ from common.dynamics import (
     relative_dynamics,
     robot_limits_from_config,
     state_jacobian,
+    beta_max_at,
     steering_max,
     worst_disturbance,
 )
@@ -50,10 +51,20 @@ def _control_samples(lim: RobotLimits, hum: HumanBounds, n_delta: int = 801):
     return U, D
 
 
-def _brute_hamiltonian(s, p, U, D):
+def _at_state(U: np.ndarray, s_i: np.ndarray, lim: RobotLimits = LIM) -> np.ndarray:
+    """The sampled robot controls with steering rescaled into the bound at this state's speed
+    (the lateral-acceleration limit makes it speed-dependent)."""
+    d_max = float(delta_from_beta(beta_max_at(np.float64(s_i[3]), lim, CAR), CAR.l_r_m, CAR.l_f_m))
+    out = U.copy()
+    out[:, 1] *= d_max / lim.delta_max_rad if lim.delta_max_rad > 0 else 0.0
+    return out
+
+
+def _brute_hamiltonian(s, p, U0, D):
     """max over sampled u of min over sampled d of p·f, for each state."""
     out = np.empty(len(s))
     for i in range(len(s)):
+        U = _at_state(U0, s[i])
         si = np.broadcast_to(s[i], (len(U), len(D), 5))
         f = relative_dynamics(si, np.broadcast_to(U[:, None, :], si.shape[:2] + (2,)),
                               np.broadcast_to(D[None, :, :], si.shape[:2] + (2,)), CAR)
@@ -114,7 +125,8 @@ def test_optimal_pair_is_a_saddle():
     d = worst_disturbance(s, p, HUM)
     h = hamiltonian(s, p, LIM, HUM, CAR)
     for i in range(len(s)):
-        fu = relative_dynamics(np.broadcast_to(s[i], (len(U), 5)), U, np.broadcast_to(d[i], (len(U), 2)), CAR)
+        Ui = _at_state(U, s[i])
+        fu = relative_dynamics(np.broadcast_to(s[i], (len(U), 5)), Ui, np.broadcast_to(d[i], (len(U), 2)), CAR)
         fd = relative_dynamics(np.broadcast_to(s[i], (len(D), 5)), np.broadcast_to(u[i], (len(D), 2)), D, CAR)
         assert (fu @ p[i]).max() <= h[i] + 1e-9
         assert (fd @ p[i]).min() >= h[i] - 1e-9
@@ -156,7 +168,8 @@ def test_partial_max_magnitudes_bound_every_control_tightly():
     alpha = partial_max_magnitudes(s, LIM, HUM, CAR)
     for i in range(len(s)):
         si = np.broadcast_to(s[i], (len(U), len(D), 5))
-        f = relative_dynamics(si, np.broadcast_to(U[:, None, :], si.shape[:2] + (2,)),
+        Ui = _at_state(U, s[i])
+        f = relative_dynamics(si, np.broadcast_to(Ui[:, None, :], si.shape[:2] + (2,)),
                               np.broadcast_to(D[None, :, :], si.shape[:2] + (2,)), CAR)
         m = np.abs(f).reshape(-1, 5).max(axis=0)
         assert np.all(alpha[i] >= m - 1e-9)
@@ -197,3 +210,22 @@ def test_bad_limits_are_refused():
         RobotLimits(-1.0, 1.0, 2.0)
     with pytest.raises(ValueError):
         HumanBounds(0.0, 1.0, 0.5, -0.5)
+
+
+def test_lateral_acceleration_limit_bounds_the_optimal_steering():
+    """|v_r^2 sin(beta)/l_r| <= a_lat_max for the optimal control; a_lat_max = 0 is the plain model."""
+    rng = np.random.default_rng(7)
+    s = _states(rng, 500)
+    p = rng.normal(size=(500, 5))
+    u = optimal_control(s, p, LIM, CAR)
+    beta = beta_from_delta(u[:, 1], CAR.l_r_m, CAR.l_f_m)
+    a_lat = s[:, 3] ** 2 * np.abs(np.sin(beta)) / CAR.l_r_m
+    assert LIM.a_lat_max_mps2 > 0
+    assert np.all(a_lat <= LIM.a_lat_max_mps2 + 1e-9)
+    plain = RobotLimits(LIM.a_lo_mps2, LIM.a_hi_mps2, LIM.delta_max_rad)
+    bm = beta_max_at(s[:, 3], plain, CAR)
+    assert np.allclose(bm, beta_from_delta(LIM.delta_max_rad, CAR.l_r_m, CAR.l_f_m))
+    # at walking pace the steering limit binds, at speed the friction limit
+    slow, fast = beta_max_at(np.array([1.0, 15.0]), LIM, CAR)
+    assert slow == pytest.approx(beta_from_delta(LIM.delta_max_rad, CAR.l_r_m, CAR.l_f_m))
+    assert math.sin(fast) == pytest.approx(LIM.a_lat_max_mps2 * CAR.l_r_m / 15.0 ** 2)
