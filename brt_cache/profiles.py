@@ -1,8 +1,9 @@
 """Named configuration profiles of the BRT cache.
 
-``small``: a coarse grid and a 2 m/s^2 lattice that builds in seconds on a laptop CPU — for the
-tests and the demo. Its numbers are not the shipped cache's accuracy (see the manifest's
-``accuracy_check``); use the default profile for real verification.
+``small``: the default grid and scheme (21x15x16x9x9, WENO3/RK3) with a coarser 2 m/s^2 lattice
+(11 entries instead of 37), so it builds in a few minutes on a 2-core CPU — for the demo and the
+end-to-end tests. A first-order coarse grid builds faster but its tube is far too small (a stopped
+car 8 m ahead of an ego at 10 m/s came out safe), so no profile trades the scheme away.
 """
 
 from __future__ import annotations
@@ -13,13 +14,11 @@ __all__ = ["small_overrides", "PROFILES"]
 
 
 def small_overrides() -> dict[str, Any]:
-    """Config overrides of the small cache profile (tests, demo)."""
+    """Config overrides of the small cache profile (demo, end-to-end tests)."""
     return {
-        "grid.shape": [17, 13, 10, 7, 7],
         "cache.a_lattice_step_mps2": 2.0,
-        "solver.accuracy": "low",
+        "solver.accuracy": "high",
         "solver.compile": "off",
-        "solver.threads": 1,
     }
 
 

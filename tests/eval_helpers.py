@@ -148,9 +148,9 @@ def eval_config(cache_dir: Path, **extra):
     return load_config(None, ov)
 
 
-#: the evaluation tests' cache profile: small grid, coarse lattice (4 entries), omega margin covering
-#: the predictor's heading-rate bound (0.407 rad/s)
-TEST_CACHE_OVERRIDES = {"cache.omega_margin_radps": 0.45, "cache.a_lattice_step_mps2": 4.0}
+#: the evaluation tests' cache profile: the small profile with a coarser lattice (4 entries); the
+#: omega margin is the configured default, above the predictor's heading-rate margin
+TEST_CACHE_OVERRIDES = {"cache.a_lattice_step_mps2": 4.0}
 
 
 def shared_cache_dir(tmp_path_factory) -> Path:

@@ -43,21 +43,13 @@ def _say(text: str) -> None:
     print(f"[demo] {text}", file=sys.stderr, flush=True)
 
 
-#: the predictor's p95 heading-rate margin is 0.39 rad/s (services/predictor/weights/model.json);
-#: a lattice whose BRTs allow only |omega_h| <= 0.15 cannot hold that bound, so every prediction
-#: would round out to the full BRT and the three monitors could not differ. The demo's lattice
-#: therefore allows |omega_h| <= 0.45 rad/s (the predictor's bound measured 0.407 rad/s).
-DEMO_OMEGA_MARGIN_RADPS = 0.45
-
-
 def demo_overrides() -> dict[str, Any]:
-    """The small cache profile (``brt_cache.profiles``) plus the demo's omega margin; a user's
-    ``--cfg`` applies on top."""
+    """The small cache profile (``brt_cache.profiles``); a user's ``--cfg`` applies on top. The
+    lattice's omega margin is the configured default (``cache.omega_margin_radps``, above the
+    predictor's measured heading-rate margin), so predictions map onto lattice entries."""
     from brt_cache.profiles import small_overrides
 
-    ov = dict(small_overrides())
-    ov["cache.omega_margin_radps"] = DEMO_OMEGA_MARGIN_RADPS
-    return ov
+    return dict(small_overrides())
 
 
 def print_pairs(summary: dict[str, Any]) -> None:
