@@ -18,7 +18,7 @@ def small_overrides() -> dict[str, Any]:
     return {
         "cache.a_lattice_step_mps2": 2.0,
         "solver.accuracy": "high",
-        "solver.compile": "off",
+        "solver.compile": "auto",
     }
 
 

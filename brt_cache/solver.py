@@ -524,8 +524,8 @@ def _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_
     return out, stats
 
 
-# Eager node-stage evaluations above which "auto" compiles (eager ~60 ns, compile ~30 s cold).
-_COMPILE_MIN_WORK = 2e9
+# Node-stage evaluations above which "auto" compiles (31x31x15x9x9 WENO3: 103 s eager, 35 s compiled incl. 14 s compile).
+_COMPILE_MIN_WORK = 5e8  # break-even measured near 2e8: compiled ~20 ns vs eager ~96 ns per node-stage, 14 s cold compile
 
 log = logging.getLogger(__name__)
 

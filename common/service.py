@@ -81,6 +81,7 @@ class Service:
         self._started = False
         self._ready = False  # setup() done: on_workers_changed may run
         self._owned: frozenset[int] = frozenset()
+        self._owned_notified: frozenset[int] = frozenset()  # owned shards as of the last hook call
         self._owned_lock = threading.Lock()
         self._last_live: frozenset[str] = frozenset()
 
@@ -97,6 +98,11 @@ class Service:
         Called once right after ``setup`` with the current set, then on every change, on a
         Zenoh callback thread (keep it short; hand heavy work to your own thread).
         """
+
+    def on_shards_gained(self, gained: frozenset[int]) -> None:
+        """Shards this worker took over from a departed one (never the whole set at once, which
+        is a start or a router restart): recompute their unfinished work from buffered input.
+        Runs on its own daemon thread, so it may be slow."""
 
     def extra_stats(self) -> dict[str, Any]:
         """Service-specific figures merged into the stats reply."""
@@ -215,6 +221,18 @@ class Service:
         except Exception:  # noqa: BLE001 - a failing hook must not stop liveness tracking
             log.exception("service %s: on_workers_changed failed", self.name)
             self.stats.incr("on_workers_changed_errors")
+        gained = owned - self._owned_notified
+        self._owned_notified = owned
+        if gained and len(gained) < self.cfg.service.n_shards:
+            threading.Thread(target=self._run_shards_gained, args=(gained,), daemon=True,
+                             name=f"{self.name}-takeover").start()
+
+    def _run_shards_gained(self, gained: frozenset[int]) -> None:
+        try:
+            self.on_shards_gained(gained)
+        except Exception:  # noqa: BLE001 - a failing takeover is counted, the worker goes on
+            log.exception("service %s: on_shards_gained failed", self.name)
+            self.stats.incr("on_shards_gained_errors")
 
     def live_workers(self) -> frozenset[str]:
         """The live workers of this service, this one included."""

@@ -228,11 +228,23 @@ def mp_context() -> Any:
     return multiprocessing.get_context("spawn")
 
 
+_HANDED_OUT_PORTS: set[int] = set()
+
+
 def free_endpoint(host: str = "127.0.0.1") -> str:
-    """``tcp/<host>:<port>`` with a port that is free now (for tests and the in-process demo)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
+    """``tcp/<host>:<port>`` with a port that is free now (for tests and the in-process demo).
+
+    A port is never handed out twice by one process: clients of an earlier, stopped router keep
+    retrying their old endpoint, and a new router on that port would adopt them (a leftover worker
+    then takes a share of the shards)."""
+    for _ in range(1000):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind((host, 0))
+            port = s.getsockname()[1]
+        if port not in _HANDED_OUT_PORTS:
+            _HANDED_OUT_PORTS.add(port)
+            return f"tcp/{host}:{port}"
+    raise RuntimeError("no fresh free port found")
 
 
 class EmbeddedRouter:

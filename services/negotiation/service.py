@@ -222,7 +222,6 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
         core: NegotiationCore
 
         def setup(self) -> None:
-            self._owned_before: frozenset[int] = frozenset()
             self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats)
             p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
@@ -233,15 +232,12 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
             self.subscribe(f"{p}/*/plan/**", dec(messages.Plan, self.core.on_plan), name="plans")
 
         def _publish(self, key: str, msg: Any) -> None:
-            zr.put(self.session, key, msg, zr.QOS_OUTPUT)
+            self.put(key, msg, zr.QOS_OUTPUT)
 
-        def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
-            gained = owned - self._owned_before
-            self._owned_before = owned
+        def on_shards_gained(self, gained: frozenset[int]) -> None:
             core = getattr(self, "core", None)
-            if core is not None and gained and len(gained) < self.cfg.service.n_shards:
-                threading.Thread(target=core.on_gained, args=(gained,), daemon=True,
-                                 name="negotiation-takeover").start()
+            if core is not None:
+                core.on_gained(gained)
 
         def extra_stats(self) -> dict[str, Any]:
             out = {"weights": mdl.weights.source, "n_controllers": mdl.n, "delta": mdl.delta}

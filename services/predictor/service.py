@@ -169,7 +169,6 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
         core: PredictorCore
 
         def setup(self) -> None:
-            self._owned_before: frozenset[int] = frozenset()
             self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
             p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
@@ -177,15 +176,12 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
             self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
 
         def _publish(self, key: str, msg: Any) -> None:
-            zr.put(self.session, key, msg, zr.QOS_OUTPUT)
+            self.put(key, msg, zr.QOS_OUTPUT)
 
-        def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
-            gained = owned - self._owned_before
-            self._owned_before = owned
+        def on_shards_gained(self, gained: frozenset[int]) -> None:
             core = getattr(self, "core", None)
-            if core is not None and gained and len(gained) < self.cfg.service.n_shards:
-                threading.Thread(target=core.on_gained, args=(gained,), daemon=True,
-                                 name="predictor-takeover").start()
+            if core is not None:
+                core.on_gained(gained)
 
         def extra_stats(self) -> dict[str, Any]:
             return {"model_version": pred.model_version, "margin_version": pred.margin_version,
