@@ -44,25 +44,36 @@ import numpy as np
 if TYPE_CHECKING:
     from common.frenet import FrenetPath
 
-try:  # the wire type; a light stand-in with the same fields until common.messages exists
-    from common.messages import AgentState
-except ImportError:  # pragma: no cover - only while common/messages.py is missing
-
-    class AgentState(NamedTuple):  # type: ignore[no-redef]
-        track_id: int
-        x_m: float
-        y_m: float
-        psi_rad: float
-        v_mps: float
-        length_m: float
-        width_m: float
-        agent_type: str
-
+from common.messages import AgentState
 
 __all__ = [
     "LogError", "Track", "Log", "PairSpec", "RecordingMeta", "VEHICLE_TYPES",
     "load_log", "extract_pairs", "driven_path", "read_meta", "find_map", "map_origin", "wrap_angle",
+    "shipped_logs", "track_files",
 ]
+
+#: the repository's copy of the TAF-BW recordings (training, tests, the demo)
+SHIPPED_DATA = Path(__file__).resolve().parents[1] / "data" / "taf-bw"
+
+
+def shipped_logs(root: str | Path | None = None) -> list[Path]:
+    """Every ``recorded_trackfiles/*/vehicle_tracks_*.csv`` under ``root`` (default: the repository's
+    TAF-BW copy); for another layout, every CSV under it except ``meta_data.csv``."""
+    base = Path(root) if root else SHIPPED_DATA
+    files = sorted(base.glob("recorded_trackfiles/*/vehicle_tracks_*.csv"))
+    if not files:
+        files = [f for f in sorted(base.glob("**/*.csv")) if f.name != "meta_data.csv"]
+    return files
+
+
+def track_files(tracks: Sequence[str | Path] | None, root: str | Path | None = None) -> list[Path]:
+    """The track files a command works on: ``tracks`` if given, else :func:`shipped_logs` of ``root``;
+    ``LogError`` naming what is missing."""
+    paths = [Path(p) for p in tracks] if tracks else shipped_logs(root)
+    missing = [p for p in paths if not p.is_file()]
+    if missing or not paths:
+        raise LogError(f"no such track file(s): {', '.join(map(str, missing)) or (root or SHIPPED_DATA)}")
+    return paths
 
 #: agent types (lower case) that count as vehicles for pair extraction
 VEHICLE_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "motorcycle", "trailer"})

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.config import load_config
-from services.negotiation.cli import default_logs
+from common.logs import shipped_logs as default_logs
 from services.negotiation.controllers import controller_set
 from services.negotiation.irl import (build_dataset, features_for, fit_maxent, log_likelihood, split_demos,
                                       stack)

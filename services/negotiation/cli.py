@@ -17,15 +17,7 @@ from pathlib import Path
 
 from common.cli_args import add_config_args, config_from_args
 
-__all__ = ["register", "default_logs"]
-
-_REPO = Path(__file__).resolve().parents[2]
-
-
-def default_logs(root: str | Path | None = None) -> list[Path]:
-    """Every ``recorded_trackfiles/*/vehicle_tracks_*.csv`` under ``root`` (default data/taf-bw)."""
-    base = Path(root) if root else _REPO / "data" / "taf-bw"
-    return sorted(base.glob("recorded_trackfiles/*/vehicle_tracks_*.csv"))
+__all__ = ["register"]
 
 
 def register(sub) -> None:
@@ -78,11 +70,12 @@ def _fit(args: argparse.Namespace) -> int:
     from services.negotiation.irl import fit_card
     from services.negotiation.rewards import SHIPPED_WEIGHTS
 
-    paths = [Path(p) for p in args.tracks] if args.tracks else default_logs(args.data)
-    missing = [p for p in paths if not p.is_file()]
-    if missing or not paths:
-        print(f"nabrt negotiation fit: no such track file(s): {', '.join(map(str, missing)) or args.data}",
-              file=sys.stderr)
+    from common.logs import LogError, track_files
+
+    try:
+        paths = track_files(args.tracks, args.data)
+    except LogError as exc:
+        print(f"nabrt negotiation fit: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else SHIPPED_WEIGHTS
     try:

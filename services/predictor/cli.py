@@ -59,14 +59,13 @@ def register(sub) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from services.predictor.dataset import default_logs
+    from common.logs import LogError, track_files
     from services.predictor.train import TrainSettings, train
 
-    paths = [Path(p) for p in args.tracks] if args.tracks else default_logs(args.data)
-    missing = [p for p in paths if not p.is_file()]
-    if missing or not paths:
-        print(f"nabrt predictor train: no such track file(s): {', '.join(map(str, missing)) or args.data}",
-              file=sys.stderr)
+    try:
+        paths = track_files(args.tracks, args.data)
+    except LogError as exc:
+        print(f"nabrt predictor train: {exc}", file=sys.stderr)
         return 2
     settings = TrainSettings(epochs=args.epochs, seed=args.seed, threads=args.threads, n_modes=args.modes,
                              hidden=args.hidden, max_windows=args.max_windows)

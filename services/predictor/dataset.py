@@ -26,7 +26,7 @@ import numpy as np
 
 from services.predictor.features import History, history_from_states, smooth_kinematics
 
-__all__ = ["Windows", "split_of", "windows_from_log", "concat_windows", "default_logs", "VAL_MODULUS"]
+__all__ = ["Windows", "split_of", "windows_from_log", "concat_windows", "VAL_MODULUS"]
 
 VAL_MODULUS = 5
 
@@ -120,18 +120,6 @@ def concat_windows(parts: Sequence[Windows]) -> Windows:
         np.concatenate([p.true_omega for p in parts]), [n for p in parts for n in p.log_name],
         np.concatenate([p.track_id for p in parts]), np.concatenate([p.t0_ms for p in parts]),
         np.concatenate([p.split for p in parts]))
-
-
-def default_logs(root: str | Path | None = None) -> list[Path]:
-    """The repository's TAF-BW track files (``data/taf-bw/recorded_trackfiles/*/vehicle_tracks_*.csv``)."""
-    if root is None:
-        root = Path(__file__).resolve().parents[2] / "data" / "taf-bw"
-    root = Path(root)
-    files = sorted(root.glob("recorded_trackfiles/*/vehicle_tracks_*.csv"))
-    if not files:
-        files = sorted(root.glob("**/*.csv"))
-        files = [f for f in files if f.name != "meta_data.csv"]
-    return files
 
 
 def iter_logs(paths: Iterable[str | Path]) -> Iterable[Any]:

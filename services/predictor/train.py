@@ -24,7 +24,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from common.config import Config
-from services.predictor.dataset import (Windows, concat_windows, default_logs, windows_from_log)
+from common.logs import shipped_logs
+from services.predictor.dataset import (Windows, concat_windows, windows_from_log)
 from services.predictor.features import Inputs
 
 __all__ = ["train", "load_maps", "build_windows", "TrainSettings"]
@@ -228,7 +229,7 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     torch.set_num_threads(max(1, settings.threads))
     t_start = time.process_time()
     wall_start = time.time()
-    paths = [Path(p) for p in (logs or default_logs())]
+    paths = [Path(p) for p in (logs or shipped_logs())]
     if not paths:
         raise FileNotFoundError("no track files to train on")
     windows, loaded = build_windows(paths, cfg, stride=settings.stride)
