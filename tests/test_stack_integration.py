@@ -403,3 +403,62 @@ def test_up_and_down(tmp_path, services_brt):
     for pid in pids:
         assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split(")")[-1].split()[0] == "Z"
     assert not (state / "processes.json").exists()
+
+
+@pytest.mark.slow
+def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
+    """An arbiter worker hangs past its lease (SIGSTOP) mid-replay and comes back: its shards move to
+    the other worker and back while frames it never received are still pending there. Every pair-step
+    must still get its verdicts without the replay resending anything (max_resends=0, long stall_s):
+    before the handover watch, the survivor dropped those pending steps when the shards moved back."""
+    from common import zenoh_runtime as zr
+    from common.logs import load_log
+
+    ep = free_endpoint()
+    st = Stack(tmp_path, services_brt)
+    try:
+        # stages that are alive but never answer keep each step pending for prediction_ms
+        cfg_path = st.config("main", [ep], [ep], **{"timeouts.prediction_ms": 1500, "timeouts.negotiation_ms": 300,
+                                                    "timeouts.lookup_ms": 2000, "zenoh.lease_ms": 1000})
+        st.router("router", cfg_path, ep)
+        for svc, name in (("reachability", "reachability-0"), ("verdicts", "verdicts-0"), ("arbiter", "arbiter-0"),
+                          ("arbiter", "arbiter-1")):
+            st.worker(svc, name, cfg_path)
+        cfg = load_cfg(cfg_path)
+        session = client_session(cfg)
+        tokens = [zr.declare_alive(session, "predictor", "silent"), zr.declare_alive(session, "negotiation", "silent")]
+        try:
+            wait_workers(session, {"reachability": {"reachability-0"}, "verdicts": {"verdicts-0"},
+                                   "arbiter": {"arbiter-0", "arbiter-1"}}, 60, st)
+            log = load_log(LOG_007)
+            vehicles = [t.track_id for t in log.vehicles()]
+            pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
+            stopped = threading.Event()
+
+            def on_progress(i, total, verified):
+                if i == 30 and not stopped.is_set():
+                    stopped.set()
+
+                    def hang() -> None:
+                        os.killpg(st.procs["arbiter-1"].pid, signal.SIGSTOP)
+                        time.sleep(2.5)
+                        os.killpg(st.procs["arbiter-1"].pid, signal.SIGCONT)
+                    threading.Thread(target=hang, daemon=True).start()
+
+            res = replay_inprocess(session, cfg, LOG_007, "reshard1", pairs=pairs, speed=1.0, progress=on_progress,
+                                   wait_timeout_s=15.0, stall_s=15.0, max_resends=0)
+            assert stopped.is_set()
+            assert res.resent_frames == 0
+            assert res.complete and not res.missing, (res.reason, res.missing[:10])
+            assert res.summary["missing"] == 0 and res.summary["steps"] > 100, res.summary
+            for m in ("full", "prediction", "negotiation"):
+                assert res.summary["monitors"][m]["verdicts"] == res.summary["steps"]
+            arb = stats_of(session, "arbiter")
+            assert arb["arbiter-0"]["counters"].get("pending_handed_over", 0) > 0, arb  # the re-shard happened
+            assert arb["arbiter-0"]["counters"].get("workers_changes", 0) >= 2, arb
+        finally:
+            for t in tokens:
+                t.undeclare()
+            session.close()
+    finally:
+        st.close()

@@ -209,6 +209,13 @@ class ArbiterCore:
         self.wake = threading.Event()
         self.max_steps_per_batch = max(1, int(cfg.service.max_batch) // 3)
         self._shard_cache: dict[tuple[str, int, int], int] = {}
+        # Steps of shards this worker lost while they were pending: the new owner may lack their
+        # frame (it was disconnected when the frame went out, which is why its shards had moved
+        # here), so they are watched until a verdict is seen, and decided here if none comes
+        # within the handover grace. key -> (pending step, monotonic deadline)
+        self.handed_over: dict[tuple[str, str, int, int, int], tuple[_Pending, float]] = {}
+        self.handover_s = (cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms
+                           + cfg.timeouts.lookup_ms) / 1000.0
 
     @staticmethod
     def _mark_verified(rs: _RunState, log: str, ego: int, other: int, seq: int) -> None:
@@ -242,11 +249,24 @@ class ArbiterCore:
             self.owned = self._owned(workers)
             gained = self.owned - old
             lost = old - self.owned
-            for key in [k for k, p in self.pending.items() if self.shard(p.log, p.ego, p.other) in lost]:
-                del self.pending[key]
+            now = time.monotonic()
+            moved = [k for k, p in self.pending.items() if self.shard(p.log, p.ego, p.other) in lost]
+            for key in moved:
+                p = self.pending.pop(key)
+                # the new owner has until the step's own deadlines (from its arrival) plus the
+                # grace; a verdict from anyone before then ends the watch
+                self.handed_over[key] = (p, max(now, p.arrived_s) + self.handover_s)
+            back = [k for k in self.handed_over if self.shard(k[1], k[2], k[3]) in gained]
+            for key in back:
+                p, _ = self.handed_over.pop(key)
+                self.pending.setdefault(key, p)
+            if moved:
+                self.stats.incr("pending_handed_over", len(moved))
+                _log.info("%s lost %d shards: watching %d pending steps until their verdicts are seen",
+                          self.worker, len(lost), len(moved))
+            self.stats.incr("workers_changes")
             n = 0
             if gained:
-                now = time.monotonic()
                 for run, rs in self.runs.items():
                     for log, frames in rs.frames.items():
                         for seq, frame in frames.items():
@@ -399,8 +419,10 @@ class ArbiterCore:
         with self.lock:
             rs = self._run(msg.run)
             self._mark_verified(rs, msg.log, msg.ego, msg.other, msg.seq)
+            key = (msg.run, msg.log, msg.ego, msg.other, msg.seq)
+            self.handed_over.pop(key, None)
             if msg.worker != self.worker:
-                self.pending.pop((msg.run, msg.log, msg.ego, msg.other, msg.seq), None)
+                self.pending.pop(key, None)
 
     def _prune(self, rs: _RunState, log: str) -> None:
         frames = rs.frames[log]
@@ -451,6 +473,8 @@ class ArbiterCore:
         self._ready_keys.clear()
         if now >= self._next_scan_s:
             nxt = now + 0.05
+            if self.handed_over:
+                self._reclaim_handed_over(now)
             for key, p in self.pending.items():
                 rs = self.runs.get(key[0])
                 if rs is None:
@@ -476,6 +500,33 @@ class ArbiterCore:
             self._ready_keys.update(ready[self.max_steps_per_batch:])
             ready = ready[: self.max_steps_per_batch]
         return ready
+
+    def _reclaim_handed_over(self, now: float) -> None:
+        """Decide here the handed-over steps that got no verdict from their new owner in time."""
+        expired = [k for k, (_, dl) in self.handed_over.items() if now >= dl]
+        n = 0
+        for key in expired:
+            p, _ = self.handed_over.pop(key)
+            rs = self.runs.get(key[0])
+            if rs is None or key[1:] in rs.verified or key in self.pending:
+                continue
+            if rs.frames.get(p.log, {}).get(p.seq) is None:
+                self.stats.incr("handover_no_frame")
+                continue
+            # inputs that came while it was watched did not touch it: its deadlines are over
+            p.pred_deadline_s = min(p.pred_deadline_s, now)
+            if p.pred_at_s is None and (p.log, p.other, p.seq) in rs.preds:
+                p.pred_at_s = now
+            if p.pred_at_s is not None:
+                p.nego_deadline_s = min(p.nego_deadline_s if p.nego_deadline_s is not None else now, now)
+            if p.nego_at_s is None and (p.log, p.ego, p.other, p.seq) in rs.negos:
+                p.nego_at_s = now
+            self.pending[key] = p
+            n += 1
+        if n:
+            self.stats.incr("handover_reclaimed", n)
+            _log.warning("%s: %d handed-over steps got no verdict within %.1f s: deciding them here",
+                         self.worker, n, self.handover_s)
 
     def step_once(self) -> int:
         """Decide and publish every step that is ready now; returns how many."""

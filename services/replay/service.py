@@ -200,7 +200,7 @@ class Replayer:
         summary["resent_frames"] = self._resent
         return ReplayResult(summary=summary, complete=complete and not missing if wait else complete,
                             resent_frames=self._resent, frame_to_verdict_ms=lat, missing=missing,
-                            wall_s=time.monotonic() - t_start)
+                            wall_s=time.monotonic() - t_start, reason=self._reason)
 
     def _publish_with_router(self, frame: Any) -> None:
         if not self._router_connected():
@@ -230,7 +230,10 @@ class Replayer:
         with self._lock:
             self._last_progress = time.monotonic()
         if seqs:
-            _log.warning("resent %d frames with unverified pair-steps", len(seqs))
+            with self._lock:
+                miss = self.store.missing()
+            _log.warning("resent %d frames with unverified pair-steps (%d steps, e.g. %s)", len(seqs), len(miss),
+                         miss[:5])
         return len(seqs)
 
     def _heal_if_stalled(self) -> None:
