@@ -62,10 +62,14 @@ def test_yielding_human_is_inferred_a_follower(evaluated):
     assert beliefs[0] >= 0.3 and min(beliefs) < 0.1, beliefs
 
 
-@pytest.mark.xfail(strict=True, reason="measured: on the small test cache every breach of this scene comes from "
-                   "the outside-grid fail-safe (identical for all monitors); the in-grid full BRT stays positive "
-                   "(V >= 1.8 even 0.02 m from contact in a tuning run), so the paper's full-but-not-negotiation "
-                   "case cannot show. strict: this test fails loudly once the BRT has the resolution to show it.")
+@pytest.mark.xfail(strict=True, reason="measured (session 2): the negotiation layer does not narrow this "
+                   "human's bound. Its controllers are sampled inside the predictor's bound, which for this "
+                   "braking car is about [-2.8, +3.0] m/s^2 (a car that stops has zero acceleration after, plus "
+                   "the 2.4 m/s^2 p95 margin), and even with the belief at 0.02 (follower) the kept 90 % mass "
+                   "holds 30-160 controllers of which at most 12 % stay below -1 m/s^2 (shipped IRL card; the "
+                   "hand-set defaults card: 0-19 %), so the union's entries include the predictor's own entry "
+                   "and negotiation == prediction. Scene variants with an in-grid full-BRT breach behave the "
+                   "same. strict: this test fails loudly once the negotiation layer narrows the bound.")
 def test_yielding_human_full_but_not_negotiation(evaluated):
     p = evaluated["by"][(5, 6)]
     assert p["monitors"]["full"]["flagged"]

@@ -45,11 +45,11 @@ class DiscLookup:
                                entry_used=np.asarray(used))
 
 
-def never_safe(states, cfg):
+def never_safe(states, cfg, a_h_max):
     return np.zeros(len(states), dtype=bool)
 
 
-def always_safe(states, cfg):
+def always_safe(states, cfg, a_h_max):
     return np.ones(len(states), dtype=bool)
 
 
@@ -147,6 +147,27 @@ def test_outside_grid_safe_only_with_proof():
     assert all(m.breach and "outside grid" in m.reason for m in d.monitors)
     d = make_arbiter(outside=always_safe).decide([far], DiscLookup(RADII))[0]
     assert not any(m.breach for m in d.monitors)
+
+
+def test_outside_grid_bound_uses_each_monitors_human_bound():
+    """The real bound: a human 21 m ahead closing at 7 m/s cannot be proven harmless under the full
+    bound (it may accelerate), but it can under a negotiation entry that says it brakes."""
+    seen = []
+
+    def record(states, cfg, a_h_max):
+        from brt_cache.fallback import outside_grid_safe
+
+        seen.append(np.array(a_h_max))
+        return outside_grid_safe(states, cfg, a_h_max)
+
+    human = (0.0, -21.0, math.pi / 2, 7.0)  # south of the ego, heading north at 7 m/s
+    st = step(ego=(0.0, 0.0, 0.0, 6.0), other=human,
+              pred=prediction(a=(-4.5, 2.5)), nego=negotiation(entries=("a-5.00:-2.00",)))
+    d = by_name(make_arbiter(outside=record).decide([st], DiscLookup(RADII))[0])
+    assert d["full"].breach and "outside grid" in d["full"].reason
+    assert not d["negotiation"].breach and "proven safe" in d["negotiation"].reason
+    tops = sorted(set(np.concatenate(seen).round(6)))
+    assert tops == [-2.0, 3.0]  # the negotiation entry's top and the physical limit (prediction → full)
 
 
 def test_non_finite_state_fails_unsafe_without_poisoning_the_batch():

@@ -11,8 +11,9 @@ and decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere e
 * a monitor is "safe" only from a valid (finite, in-grid) lookup;
 * a missing, stale or invalid negotiation result falls back to the prediction-based BRT, a missing,
   stale or invalid prediction to the full BRT; the monitor says ``degraded`` and why;
-* a state outside the grid is safe only where ``outside_grid_safe`` proves it from the physical
-  (Cartesian) distance and speeds, else it is a breach with reason ``"outside grid"``;
+* a state outside the grid is safe only where ``brt_cache.fallback.outside_grid_safe`` proves it
+  from the physical (Cartesian) distance and speeds, for a human within the monitor's own
+  acceleration bound (the top of its entries), else it is a breach with reason ``"outside grid"``;
 * a failed lookup (exception, NaN, wrong shape) is a breach of every monitor it affects.
 """
 
@@ -147,25 +148,34 @@ class Arbiter:
     """Decides batches of pair-steps against one BRT cache (its lattice and entry ids).
 
     ``lookup`` is the batched lookup (local ``BRTSet.lookup`` or the remote queryable);
-    ``outside_grid_safe(states (N,5), cfg) -> (N,) bool`` and ``safety_control(states, gradients,
-    cfg) -> (N,2)`` default to ``brt_cache.lookup``'s. ``known_entries`` (the cache's entry ids)
+    ``outside_grid_safe(states (N,5), cfg, a_h_max_mps2 (N,)) -> (N,) bool`` and
+    ``safety_control(states, gradients, cfg) -> (N,2)`` default to ``brt_cache.fallback``'s and
+    ``brt_cache.lookup``'s. ``known_entries`` (the cache's entry ids)
     lets negotiation entries that the cache does not hold be rejected before the lookup.
     """
 
     def __init__(self, cfg: Any, lattice: Lattice | None = None, known_entries: Sequence[str] | None = None,
-                 outside_grid_safe: Callable[[np.ndarray, Any], np.ndarray] | None = None,
+                 outside_grid_safe: Callable[[np.ndarray, Any, np.ndarray], np.ndarray] | None = None,
                  safety_control: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None) -> None:
         self.cfg = cfg
         self.lattice = lattice or Lattice.from_config(cfg)
         self.known = frozenset(known_entries) if known_entries is not None else None
-        if outside_grid_safe is None or safety_control is None:
-            from brt_cache import lookup as _lk  # the pure bound and control: no cache needed
-            outside_grid_safe = outside_grid_safe or _lk.outside_grid_safe
-            safety_control = safety_control or _lk.safety_control
+        if outside_grid_safe is None:
+            from brt_cache.fallback import outside_grid_safe  # the pure bound: no cache needed
+        if safety_control is None:
+            from brt_cache.lookup import safety_control
         self._outside_safe = outside_grid_safe
         self._control = safety_control
 
     # -- state and entry selection ------------------------------------------------------------
+    def _a_h_max(self, entries: tuple[str, ...]) -> float:
+        """The top of the human acceleration bound that a union of entries assumes (NaN: unknown id,
+        which the bound then never calls safe)."""
+        try:
+            return max(self.lattice.bounds(e)[0][1] for e in entries)
+        except ValueError:
+            return math.nan
+
     def _prediction_entries(self, pred: Any) -> tuple[str, ...]:
         a_lo, a_hi = (float(v) for v in pred.a_bound_mps2)
         w = max(abs(float(v)) for v in pred.omega_bound_radps)
@@ -289,8 +299,11 @@ class Arbiter:
         outside_ok = np.zeros(len(q_rows), dtype=bool)
         controls = np.zeros((len(q_rows), 2), dtype=np.float64)
         if values is not None and len(q_rows):
-            # The bound is physical: always the Cartesian state of the pair (DESIGN §2).
+            # The bound is physical: always the Cartesian state of the pair (DESIGN §2), with the
+            # human's acceleration capped by the top of the entries the monitor looked up.
             cart_of_query = np.zeros((len(q_rows), 5), dtype=np.float64)
+            set_a_max = np.array([self._a_h_max(e) for e in entry_sets], dtype=np.float64)
+            a_h_max = set_a_max[np.asarray(q_sets, dtype=np.int64)]
             owner = {}
             for i, plans in enumerate(all_plans):
                 if plans is None:
@@ -300,7 +313,7 @@ class Arbiter:
             for qi, cr in owner.items():
                 cart_of_query[qi] = rows[cr]
             try:
-                outside_ok = np.asarray(self._outside_safe(cart_of_query, self.cfg), dtype=bool).reshape(-1)
+                outside_ok = np.asarray(self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool).reshape(-1)
                 if outside_ok.shape != (len(q_rows),):
                     outside_ok = np.zeros(len(q_rows), dtype=bool)
             except Exception:

@@ -1,0 +1,88 @@
+"""The outside-grid distance bound (brt_cache.fallback): path lengths and the proof's edge."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from brt_cache.fallback import collision_size_m, outside_grid_safe, saturated_path_m
+from common.config import load_config
+
+CFG = load_config(env={})
+T = CFG.grid.horizon_s
+V_MAX = CFG.limits.v_max_mps
+
+
+def test_path_lengths_by_hand():
+    assert saturated_path_m(10.0, 0.0, 2.0, 18.0) == pytest.approx(20.0)
+    assert saturated_path_m(10.0, 3.0, 2.0, 18.0) == pytest.approx(26.0)  # 10*2 + 1.5*4
+    assert saturated_path_m(16.0, 3.0, 2.0, 18.0) == pytest.approx(16 * 2 / 3 + 1.5 * 4 / 9 + 18 * 4 / 3)
+    assert saturated_path_m(6.0, -5.0, 2.0, 18.0) == pytest.approx(3.6)  # stops after 1.2 s
+    assert saturated_path_m(12.0, -5.0, 2.0, 18.0) == pytest.approx(14.0)  # still moving at 2 s
+    assert saturated_path_m(0.0, -5.0, 2.0, 18.0) == 0.0
+    assert saturated_path_m(25.0, 0.0, 2.0, 18.0) == pytest.approx(36.0)  # speeds saturate at v_max
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.0, V_MAX), st.floats(-8.0, 8.0), st.floats(0.1, 5.0))
+def test_path_matches_a_fine_integration(v0, a, horizon):
+    n = 20000
+    dt = horizon / n
+    v, s = v0, 0.0
+    for _ in range(n):  # exact per step: the speed is piecewise linear, clipped
+        v1 = min(max(v + a * dt, 0.0), V_MAX)
+        s += 0.5 * (v + v1) * dt
+        v = v1
+    assert saturated_path_m(v0, a, horizon, V_MAX) == pytest.approx(s, abs=1e-3)
+
+
+def test_edge_of_the_proof_and_the_human_bound():
+    size = collision_size_m(CFG)
+    assert size == pytest.approx(math.hypot(4.6, 2.1))  # the two default 4.6 m x 2.1 m boxes
+    brake = saturated_path_m(10.0, CFG.limits.a_r_mps2[0], T, V_MAX)
+    human = saturated_path_m(8.0, CFG.limits.a_h_mps2[1], T, V_MAX)
+    d = size + brake + human
+    s = np.array([[d - 1e-6, 0, 0, 10.0, 8.0], [d + 1e-6, 0, 0, 10.0, 8.0]])
+    assert outside_grid_safe(s, CFG).tolist() == [False, True]
+    # a human that must brake (top of its bound -2 m/s^2) covers less: the nearer state is proven
+    slow = saturated_path_m(8.0, -2.0, T, V_MAX)
+    near = np.array([[0.0, size + brake + slow + 0.01, 0, 10.0, 8.0]])
+    assert not outside_grid_safe(near, CFG)[0]
+    assert outside_grid_safe(near, CFG, a_h_max_mps2=-2.0)[0]
+
+
+def test_non_finite_is_never_safe_and_shapes_are_checked():
+    s = np.array([[np.inf, 0, 0, 0, 0], [500.0, 0, 0, np.nan, 0], [500.0, 0, 0, 1, 1]])
+    assert outside_grid_safe(s, CFG).tolist() == [False, False, True]
+    assert outside_grid_safe(s[2:], CFG, a_h_max_mps2=np.array([np.nan])).tolist() == [False]
+    with pytest.raises(ValueError, match="shape"):
+        outside_grid_safe(np.zeros((3, 4)), CFG)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.0, 60.0), st.floats(0.0, 2 * math.pi), st.floats(0.0, V_MAX), st.floats(0.0, V_MAX),
+       st.floats(0.0, 2 * math.pi))
+def test_a_proven_state_never_collides_when_the_robot_brakes(dist, bearing, v_r, v_h, heading):
+    """Sampled human inputs within the full bound against a braking robot: a state the bound calls
+    safe keeps the centres farther apart than the collision size for the whole horizon."""
+    s = np.array([[dist * math.cos(bearing), dist * math.sin(bearing), heading, v_r, v_h]])
+    if not outside_grid_safe(s, CFG)[0]:
+        return
+    rng = np.random.default_rng(0)
+    dt, n = 0.05, int(round(T / 0.05))
+    a_lo, a_hi = CFG.limits.a_h_mps2
+    w = CFG.limits.omega_h_max_radps
+    for _ in range(20):
+        pr, pv, vr = np.zeros(2), np.array(s[0, :2]), v_r
+        ph, vh = heading, v_h
+        for _k in range(n):
+            vr = max(vr + CFG.limits.a_r_mps2[0] * dt, 0.0)
+            pr = pr + vr * dt * np.array([1.0, 0.0])
+            vh = min(max(vh + rng.uniform(a_lo, a_hi) * dt, 0.0), V_MAX)
+            ph += rng.uniform(-w, w) * dt
+            pv = pv + vh * dt * np.array([math.cos(ph), math.sin(ph)])
+            assert np.hypot(*(pv - pr)) > collision_size_m(CFG) - 1e-6
