@@ -128,6 +128,26 @@ def stage_latencies(session, cfg, run: str) -> dict:
             "monitors": s["monitors"], "stage_latency_ms": s["latency_ms"]}
 
 
+def service_counters(session, services: list[str]) -> dict:
+    """Per service, the workers' counters summed (re-shards, handovers, errors) from the stats queryables."""
+    from common import keys
+    from common.zenoh_runtime import get_all
+
+    out: dict = {}
+    for svc in services:
+        ok, _ = get_all(session, keys.stats_all(svc), None, 5.0)
+        tot: dict = {"workers": 0, "errors": 0}
+        for _, payload in ok:
+            doc = json.loads(payload)
+            tot["workers"] += 1
+            tot["errors"] += int(doc.get("errors", 0))
+            for k, v in doc.get("counters", {}).items():
+                if isinstance(v, (int, float)) and k not in ("owned_shards", "live_workers", "arbiter_workers"):
+                    tot[k] = tot.get(k, 0) + v
+        out[svc] = tot
+    return out
+
+
 def pcts(xs) -> dict:
     a = np.asarray(xs, dtype=float)
     if not a.size:
@@ -176,7 +196,7 @@ def main() -> int:
     stages = stages_available()
     services = ["reachability", "verdicts", *stages, "arbiter"]
     result: dict = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                                "python": platform.python_version()},
+                                "python": platform.python_version(), "loadavg_start": os.getloadavg()},
                     "profile": args.profile, "cache_dir": str(cache_dir), "cache_ready_s": build_s,
                     "stages_running": stages, "throughput": [], "latency": None}
 
@@ -211,6 +231,7 @@ def main() -> int:
                      "frame_to_verdict_ms": pcts(r.frame_to_verdict_ms)}
             time.sleep(0.5)
             entry.update(stage_latencies(session, cfg, name))
+            entry["counters"] = service_counters(session, svc)
             result["throughput"].append(entry)
             print(json.dumps({"throughput": entry}), flush=True)
         finally:
@@ -242,12 +263,14 @@ def main() -> int:
                      "frame_to_verdict_ms": pcts(lat)}
             time.sleep(0.5)
             entry.update(stage_latencies(session, cfg, name))
+            entry["counters"] = service_counters(session, lat_services)
             result["latency"] = entry
             print(json.dumps({"latency": entry}), flush=True)
         finally:
             session.close()
             stop_stack(tmp / name)
 
+    result["machine"]["loadavg_end"] = os.getloadavg()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result["args"] = vars(args)

@@ -36,7 +36,7 @@ __all__ = [
 
 PREFIX = "nabrt"
 ANY = "*"
-_RESERVED_RUNS = frozenset({"brt"})  # 'nabrt/brt/...' holds the lookup queryables
+_RESERVED_RUNS = frozenset({"brt"})  # held back: the lookup queryables lived at 'nabrt/brt/...' before
 _BAD = re.compile(r"[/*$#?\s]")
 MAX_PART_LEN = 128
 
@@ -139,8 +139,12 @@ def verdict_store_key(run: str, *parts: str | int) -> str:
 
 
 def lookup(cache_id: str) -> str:
-    """``nabrt/brt/<cache_id>/lookup``: the reachability lookup queryable of one BRT cache."""
-    return f"{PREFIX}/brt/{check_part(cache_id, 'cache_id', wildcard=True)}/lookup"
+    """``@nabrt/brt/<cache_id>/lookup``: the reachability lookup queryable of one BRT cache.
+
+    The leading ``@nabrt`` is a verbatim chunk (no wildcard matches it), so no run key pattern
+    (``nabrt/*/verdicts/**``, ``nabrt/**``) can reach the lookup queryables, nor a lookup query
+    (``@nabrt/brt/*/lookup``) the verdict store."""
+    return f"@{PREFIX}/brt/{check_part(cache_id, 'cache_id', wildcard=True)}/lookup"
 
 
 def alive(service: str, worker: str) -> str:

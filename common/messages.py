@@ -120,6 +120,11 @@ class _Float(_Kind):
         self.lo, self.hi = lo, hi
 
     def py(self, v: Any, where: _Where) -> float:
+        t = type(v)
+        if t is float or t is np.float64:  # hot path (building messages): no error text, no isinstance chain
+            f = float(v)
+            if f - f == 0.0 and self.lo <= f <= self.hi:  # f - f is NaN for inf/NaN
+                return f
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
             raise MessageError(f"{_w(where)}: expected a number, got {type(v).__name__}")
         try:
@@ -151,21 +156,33 @@ class _Str(_Kind):
         self.max_len, self.min_len, self.ident, self.choices = max_len, min_len, ident, choices
 
     def py(self, v: Any, where: _Where) -> str:
+        if type(v) is str and self.min_len <= len(v) <= self.max_len:  # hot path
+            if self.choices is not None:
+                if v in self.choices:
+                    return v
+            elif not self.ident or v in _IDS_SEEN:
+                return v
         if not isinstance(v, str):
             raise MessageError(f"{_w(where)}: expected a string, got {type(v).__name__}")
         if self.choices is not None and v not in self.choices:
             raise MessageError(f"{_w(where)}: {v[:40]!r} is not one of {', '.join(self.choices)}")
         if not self.min_len <= len(v) <= self.max_len:
             raise MessageError(f"{_w(where)}: length {len(v)} outside [{self.min_len}, {self.max_len}]")
-        if self.ident and not _ID_RE.match(v):
-            raise MessageError(f"{_w(where)}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)")
+        if self.ident:
+            if not _ID_RE.match(v):
+                raise MessageError(f"{_w(where)}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)")
+            if len(_IDS_SEEN) >= _IDS_SEEN_MAX:
+                _IDS_SEEN.clear()
+            _IDS_SEEN.add(v)
         return v
 
     def dec(self, v: Any, where: _Where) -> str:
-        if (type(v) is str and self.choices is None and not self.ident
-                and self.min_len <= len(v) <= self.max_len):
-            return v
         return self.py(v, where)
+
+
+# Identifiers (run, log, worker names) repeat in every message: each is checked against _ID_RE once.
+_IDS_SEEN: set[str] = set()
+_IDS_SEEN_MAX = 100_000
 
 
 class _Seq(_Kind):
@@ -173,6 +190,7 @@ class _Seq(_Kind):
 
     def __init__(self, item: _Kind, max_len: int = MAX_LIST, min_len: int = 0) -> None:
         self.item, self.max_len, self.min_len = item, max_len, min_len
+        self._plain = type(item).enc is _Kind.enc  # items encode as themselves: enc is list(v)
 
     def _check_len(self, v: Any, where: _Where) -> None:
         if not isinstance(v, (list, tuple)):
@@ -184,9 +202,12 @@ class _Seq(_Kind):
         if isinstance(v, np.ndarray):
             v = v.tolist()
         self._check_len(v, where)
-        return tuple(self.item.py(x, (where, i)) for i, x in enumerate(v))
+        py = self.item.py
+        return tuple([py(x, (where, i)) for i, x in enumerate(v)])
 
     def enc(self, v: tuple) -> list:
+        if self._plain:
+            return list(v)
         return [self.item.enc(x) for x in v]
 
     def dec(self, v: Any, where: _Where) -> tuple:
@@ -219,6 +240,21 @@ class _FloatMap(_Kind):
         self.key, self.val, self.max_len = _Str(MAX_ID_LEN, min_len=1), _Float(lo=lo), max_len
 
     def py(self, v: Any, where: _Where) -> dict:
+        if type(v) is dict and len(v) <= self.max_len:  # hot path: short str keys, finite floats in range
+            key, val = self.key, self.val
+            out = {}
+            for k, x in v.items():
+                if type(k) is not str or not key.min_len <= len(k) <= key.max_len:
+                    break
+                t = type(x)
+                if t is not float and t is not np.float64:
+                    break
+                f = float(x)
+                if not (f - f == 0.0 and val.lo <= f <= val.hi):
+                    break
+                out[k] = f
+            else:
+                return out
         if not isinstance(v, Mapping):
             raise MessageError(f"{_w(where)}: expected a map, got {type(v).__name__}")
         if len(v) > self.max_len:
@@ -369,8 +405,10 @@ class Message:
         _REGISTRY[cls.TYPE] = cls
 
     def __post_init__(self) -> None:
+        d = self.__dict__  # frozen dataclass without slots: normalise in place (hot path)
+        tag = self.TYPE
         for name, kind in self._kinds.items():
-            object.__setattr__(self, name, kind.py(getattr(self, name), f"{self.TYPE}.{name}"))
+            d[name] = kind.py(d[name], (tag, name))  # the error path is formatted only when raised
         self._validate()
 
     def _validate(self) -> None:

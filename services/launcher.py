@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 __all__ = ["SERVICES", "start_stack", "stop_stack", "read_state", "spawn_worker", "spawn_router",
-           "stop_pids", "default_state_dir"]
+           "stop_pids", "default_state_dir", "worker_env"]
 
 #: every service ``nabrt up`` starts, in start order (the lookup first: the arbiter needs it)
 SERVICES: tuple[str, ...] = ("reachability", "verdicts", "predictor", "negotiation", "arbiter")
@@ -42,7 +42,21 @@ def _python() -> str:
     return sys.executable
 
 
+_ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a service process: ``env`` (default: ours) with BLAS/OpenMP at one thread
+    unless set. Every worker is one process per core's share; BLAS threads of a dozen processes on
+    a few cores only contend (the negotiation stage is mostly small matrix products)."""
+    out = dict(os.environ if env is None else env)
+    for var in _ONE_THREAD:
+        out.setdefault(var, "1")
+    return out
+
+
 def _spawn(argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    env = worker_env(env)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     fh = open(log_path, "ab", buffering=0)
     try:

@@ -193,3 +193,41 @@ def test_core_waits_for_the_plan(setup) -> None:
     want = {(e, o) for e, o in pairs if o in preds and e in plans}
     assert {(msg.ego, msg.other) for msg in got} == want and want
     assert all(msg.degraded == "" for msg in got)
+
+
+def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
+    """The service's deferred mode: inputs only record, flush() runs each frame's ready pairs in one
+    batch; the results equal the pipeline stage's, in fewer step_batch calls than eager mode."""
+    cfg, model, pairs, stream = setup
+    log = stream[0][0].log
+    ref_stage = NegotiationStage(model, "r1")
+    ref = {}
+    for frame, preds, plans in stream:
+        present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
+        for k, msg in ref_stage.step(frame, present, preds, plans).items():
+            if not msg.degraded.startswith(("no prediction", "no plan")):
+                ref[(frame.seq, *k)] = msg
+    from common.zenoh_runtime import Stats
+
+    outs = {}
+    stats = {}
+    for defer in (False, True):
+        got: dict = {}
+        st = stats[defer] = Stats()
+        core = NegotiationCore(cfg, model, lambda s: True, lambda key, msg, got=got: got.setdefault(
+            (msg.seq, msg.ego, msg.other), msg), st, defer=defer)
+        core.on_control(_control("r1", log, pairs))
+        for frame, preds, plans in stream:
+            core.on_frame(frame)
+            for p in plans.values():
+                core.on_plan(p)
+            for p in preds.values():
+                core.on_prediction(p)
+            if defer:
+                assert not got or max(k[0] for k in got) < frame.seq  # nothing runs before the flush
+                core.flush()
+        outs[defer] = got
+    assert set(outs[True]) == set(outs[False]) == set(ref)
+    for k, msg in outs[True].items():
+        assert msg.kept == ref[k].kept and msg.entries == ref[k].entries and msg.belief_leader == ref[k].belief_leader
+    assert stats[True].get("batches") < stats[False].get("batches")

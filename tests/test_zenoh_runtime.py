@@ -323,3 +323,15 @@ def test_failing_setup_releases_everything(cfg, sessions):
         zr.get_one(client, "t/rt/broken", None, 1.0)
     with pytest.raises(zr.NoWorker):
         zr.get_one(client, keys.stats("broken", "b1"), None, 1.0)
+
+
+def test_lookup_keys_are_disjoint_from_every_run_key():
+    """A query over the runs' verdict stores (or anything under nabrt/) never reaches a lookup queryable,
+    and a lookup query never reaches the verdict store."""
+    from common import keys
+
+    lookup_any, lookup_one = zenoh.KeyExpr(keys.lookup("*")), zenoh.KeyExpr(keys.lookup("c0ffee"))
+    for pattern in ("nabrt/*/verdicts/**", "nabrt/**", "nabrt/*/*/*", keys.verdict_store("r1"), "*/*/*/*"):
+        ke = zenoh.KeyExpr(pattern)
+        assert not ke.intersects(lookup_any) and not ke.intersects(lookup_one), pattern
+    assert lookup_any.intersects(lookup_one)

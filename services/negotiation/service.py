@@ -10,9 +10,11 @@ keeps the belief b(leader) of each pair it owns and publishes each step's result
 A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
 sequence number are all here (in any order); a step that never gets all three (an ego at the end of
 its log has no plan) gets no result, and the arbiter's deadline falls back to the prediction-based
-BRT (the pipeline, which knows no plan will come, says so in a degraded result instead). The steps
-of a frame are computed in one batch
-(:meth:`NegotiationModel.step_batch`). The logic is :class:`~services.negotiation.logic.NegotiationStage`,
+BRT (the pipeline, which knows no plan will come, says so in a degraded result instead). The
+subscribers only decode and queue; one thread records the queued inputs in arrival order and then
+runs, per frame, every pair-step that became ready in one batch (:meth:`NegotiationModel.step_batch`),
+so that the pairs completed by several predictions of a frame share one call, and a slow negotiation
+never holds up Zenoh's receive path. The logic is :class:`~services.negotiation.logic.NegotiationStage`,
 the same object the in-process pipeline calls, so a log gives the same results through either.
 
 Every worker records every track's speeds and buffers the recent frames, predictions and plans
@@ -26,6 +28,7 @@ results already computed for it, without touching the belief. Bad input is count
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections import OrderedDict
@@ -44,8 +47,13 @@ class NegotiationCore:
     """The service without Zenoh: feed it messages, it calls ``publish(key, NegotiationResult)``."""
 
     def __init__(self, cfg: Any, model: NegotiationModel, owns: Callable[[int], bool],
-                 publish: Callable[[str, Any], None], stats: Any = None) -> None:
+                 publish: Callable[[str, Any], None], stats: Any = None, *, defer: bool = False) -> None:
         self.cfg = cfg
+        # defer: inputs only record and mark their step dirty; flush() then runs each dirty frame's
+        # ready pairs in one batch (the service flushes after draining what has queued up, so the
+        # pairs completed by several predictions of one frame share a step_batch call)
+        self.defer = defer
+        self._dirty: dict[tuple[str, str], set[int]] = {}
         self.stage = NegotiationStage(model)
         self.owns = owns
         self.publish = publish
@@ -118,7 +126,13 @@ class NegotiationCore:
                 fr[frame.seq] = frame
                 self.stage.observe(frame)
             self._incr("frames")
-            n = self._run_ready(rl, frame.seq, republish=repeated)
+            if self.defer:
+                if repeated:
+                    self._republish(rl, frame.seq)
+                self._mark(rl, frame.seq)
+                n = 0
+            else:
+                n = self._run_ready(rl, frame.seq, republish=repeated)
             self._prune(rl, int(frame.timestamp_ms))
             return n
 
@@ -127,16 +141,40 @@ class NegotiationCore:
         with self.lock:
             self.preds.setdefault(rl, {}).setdefault(int(msg.seq), {})[int(msg.track_id)] = msg
             self._incr("predictions")
-            return self._run_ready(rl, int(msg.seq))
+            return self._mark(rl, int(msg.seq)) if self.defer else self._run_ready(rl, int(msg.seq))
 
     def on_plan(self, msg: Any) -> int:
         rl = (msg.run, msg.log)
         with self.lock:
             self.plans.setdefault(rl, {}).setdefault(int(msg.seq), {})[int(msg.track_id)] = msg
             self._incr("plans")
-            return self._run_ready(rl, int(msg.seq))
+            return self._mark(rl, int(msg.seq)) if self.defer else self._run_ready(rl, int(msg.seq))
 
     # -- work ----------------------------------------------------------------------------------
+    def _mark(self, rl: tuple[str, str], seq: int) -> int:
+        self._dirty.setdefault(rl, set()).add(seq)
+        return 0
+
+    def flush(self) -> int:
+        """Deferred mode: run the ready pairs of every dirty step, one batch per frame, in seq order."""
+        n = 0
+        with self.lock:
+            dirty, self._dirty = self._dirty, {}
+            for rl, seqs in dirty.items():
+                if rl in self.frames:
+                    for seq in sorted(seqs):
+                        n += self._run_ready(rl, seq)
+        return n
+
+    def _republish(self, rl: tuple[str, str], seq: int) -> None:
+        from common import keys
+
+        for (ego, other), msg in self.results.get(rl, {}).get(seq, {}).items():
+            shard = self.shard(rl[1], ego, other)
+            if self.owns(shard):
+                self.publish(keys.nego(rl[0], shard, rl[1], ego, other), msg)
+                self._incr("republished")
+
     def _ready(self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
                ) -> list[tuple[int, int]]:
         frame = self.frames.get(rl, {}).get(seq)
@@ -166,11 +204,7 @@ class NegotiationCore:
         from common import keys
 
         if republish:
-            for (ego, other), msg in self.results.get(rl, {}).get(seq, {}).items():
-                shard = self.shard(rl[1], ego, other)
-                if self.owns(shard):
-                    self.publish(keys.nego(rl[0], shard, rl[1], ego, other), msg)
-                    self._incr("republished")
+            self._republish(rl, seq)
         todo = self._ready(rl, seq, only_shards)
         if not todo:
             return 0
@@ -222,14 +256,59 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
         core: NegotiationCore
 
         def setup(self) -> None:
-            self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats)
+            self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats, defer=True)
+            # Subscribers only decode (bad input is counted there) and queue; one thread records the
+            # inputs in arrival order and negotiates what became ready. A slow negotiation thus never
+            # blocks Zenoh's receive path (a blocked link misses its lease and drops the session:
+            # re-sharding and lost messages under overload); the replay's window bounds the queue.
+            self._queue: queue.SimpleQueue = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._work, name="negotiation-work", daemon=True)
+            self._thread.start()
             p = keys.PREFIX
-            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
-            self.subscribe(f"{p}/*/pred/**", dec(messages.Prediction, self.core.on_prediction),
+            dec = lambda cls, fn, name: (lambda key, payload: self._queue.put((name, fn, cls.from_wire(payload))))  # noqa: E731
+            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control, "control"),
+                           name="control")
+            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame, "frames"), name="frames")
+            self.subscribe(f"{p}/*/pred/**", dec(messages.Prediction, self.core.on_prediction, "predictions"),
                            name="predictions")
-            self.subscribe(f"{p}/*/plan/**", dec(messages.Plan, self.core.on_plan), name="plans")
+            self.subscribe(f"{p}/*/plan/**", dec(messages.Plan, self.core.on_plan, "plans"), name="plans")
+
+        def _work(self) -> None:
+            q = self._queue
+            while not self.stopping:
+                try:
+                    item = q.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                t_end = time.monotonic() + 0.02
+                while item is not None:  # record what has queued up (bounded), then negotiate it
+                    self._handle(*item)
+                    if time.monotonic() > t_end:
+                        break
+                    try:
+                        item = q.get_nowait()
+                    except queue.Empty:
+                        item = None
+                try:
+                    self.core.flush()
+                except Exception:  # noqa: BLE001 - counted; the next inputs go on
+                    _log.exception("negotiation: batch failed")
+                    self.stats.incr("batch_errors")
+
+        def _handle(self, name: str, fn: Callable[[Any], Any], msg: Any) -> None:
+            t0 = time.perf_counter()
+            try:
+                fn(msg)
+            except messages.MessageError as exc:
+                self.stats.record(name + "_input", time.perf_counter() - t0, f"BAD_REQUEST: {exc}")
+            except Exception as exc:  # noqa: BLE001 - one bad input never stops the others
+                _log.exception("negotiation: %s input failed", name)
+                self.stats.record(name + "_input", time.perf_counter() - t0, f"INTERNAL: {type(exc).__name__}: {exc}")
+
+        def teardown(self) -> None:
+            t = getattr(self, "_thread", None)
+            if t is not None:
+                t.join(timeout=5.0)
 
         def _publish(self, key: str, msg: Any) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)
@@ -243,6 +322,8 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
             out = {"weights": mdl.weights.source, "n_controllers": mdl.n, "delta": mdl.delta}
             if hasattr(self, "core"):
                 out.update(self.core.buffered())
+            if hasattr(self, "_queue"):
+                out["queued_inputs"] = self._queue.qsize()
             return out
 
     return _Svc(cfg, "negotiation", worker, session=session)

@@ -1,7 +1,7 @@
 """``nabrt serve reachability``: the lookup queryable over the memory-mapped BRT cache.
 
-Key ``nabrt/brt/<cache-id>/lookup``. A query's payload is a ``LookupRequest`` (states, the entry
-set per state); the reply is a ``LookupReply`` (values, gradients, in-grid flags, the minimising
+Key ``@nabrt/brt/<cache-id>/lookup`` (a verbatim first chunk: no run-key wildcard reaches it). A
+query's payload is a ``LookupRequest`` (states, the entry set per state); the reply is a ``LookupReply`` (values, gradients, in-grid flags, the minimising
 entry) or an ``ErrorReply`` (400: malformed, wrong cache id, unknown entry, NaN, oversized batch;
 500: a bug). Several workers on one machine open the same files read-only through ``mmap``, so the
 kernel keeps one copy of the pages for all of them.

@@ -129,7 +129,7 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
         def _on_query(self, req: Any) -> bytes | None:
             parts = req.key.split("/")
             if len(parts) < 4 or parts[2] != "verdicts" or "*" in req.key:
-                return None  # a wildcard query aimed elsewhere (e.g. nabrt/brt/*/lookup) intersects ours
+                return None  # a wildcard query over several runs' stores (e.g. nabrt/*/verdicts/**)
             try:
                 return self.core.answer(req.key, req.parameters)
             except KeyError as exc:
