@@ -34,6 +34,7 @@ import contextlib
 import json
 import logging
 import os
+import queue
 import re
 import socket
 import threading
@@ -84,6 +85,8 @@ class Service:
         self._owned_notified: frozenset[int] = frozenset()  # owned shards as of the last hook call
         self._owned_lock = threading.Lock()
         self._last_live: frozenset[str] = frozenset()
+        self._work: queue.SimpleQueue | None = None   # inputs of queued subscribers, in arrival order
+        self._work_thread: threading.Thread | None = None
 
     # -- hooks for subclasses ------------------------------------------------------------
     def setup(self) -> None:
@@ -107,6 +110,10 @@ class Service:
     def extra_stats(self) -> dict[str, Any]:
         """Service-specific figures merged into the stats reply."""
         return {}
+
+    def after_queued_batch(self) -> None:
+        """Called on the work thread after each burst of queued inputs (see ``subscribe(queued=True)``):
+        e.g. compute, in one batch, what those inputs made ready."""
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> "Service":
@@ -161,6 +168,9 @@ class Service:
                     obj.undeclare()
         self._token = None
         self._declared.clear()
+        if self._work_thread is not None:
+            self._work_thread.join(timeout=5.0)
+            self._work_thread = None
         if self._tracker is not None:
             self._tracker.close()
             self._tracker = None
@@ -253,11 +263,72 @@ class Service:
         return keys.shard_of(key, self.cfg.service.n_shards)
 
     # -- declarations (undeclared by stop) ---------------------------------------------------
-    def subscribe(self, key: str, handler: Callable[[str, bytes], None], *, name: str | None = None) -> Any:
-        """A safe subscriber (see :func:`common.zenoh_runtime.declare_safe_subscriber`)."""
-        sub = zr.declare_safe_subscriber(self.session, key, handler, self.stats, name=name)
+    def subscribe(self, key: str, handler: Callable[[str, bytes], None], *, name: str | None = None,
+                  queued: bool = False) -> Any:
+        """A safe subscriber (see :func:`common.zenoh_runtime.declare_safe_subscriber`).
+
+        ``queued``: the sample is only queued on Zenoh's thread; the service's one work thread runs
+        ``handler`` (the queued subscribers' inputs in the order they were queued, each subscriber's
+        in its own arrival order; errors counted the same way)
+        and calls :meth:`after_queued_batch` after each burst. Use it for handlers that may be slow:
+        a handler that blocks holds up the session's receive path, and a link that reads nothing
+        misses its lease, so the router drops the session (liveliness lost, shards moved, messages
+        in flight lost). The queue is unbounded; upstream backpressure (the replay's window) bounds it.
+        """
+        endpoint = name or key
+        if queued:
+            if self._work is None:
+                self._work = queue.SimpleQueue()
+                self._work_thread = threading.Thread(target=self._work_loop, name=f"{self.name}-work", daemon=True)
+                self._work_thread.start()
+            work = self._work
+
+            def enqueue(k: str, payload: bytes) -> None:
+                work.put((endpoint, handler, k, payload))
+
+            sub = zr.declare_safe_subscriber(self.session, key, enqueue, zr.Stats(), name=endpoint)
+        else:
+            sub = zr.declare_safe_subscriber(self.session, key, handler, self.stats, name=name)
         self._declared.append(sub)
         return sub
+
+    def _work_loop(self) -> None:
+        work = self._work
+        assert work is not None
+        while not self._stop.is_set():
+            try:
+                item = work.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            burst_end = time.monotonic() + 0.02
+            while item is not None:  # what has queued up (at most ~20 ms of it), then one batch hook
+                self._run_queued(*item)
+                if time.monotonic() > burst_end:
+                    break
+                try:
+                    item = work.get_nowait()
+                except queue.Empty:
+                    item = None
+            try:
+                self.after_queued_batch()
+            except Exception:  # noqa: BLE001 - counted; the next inputs go on
+                log.exception("service %s: after_queued_batch failed", self.name)
+                self.stats.incr("after_queued_batch_errors")
+
+    def _run_queued(self, endpoint: str, handler: Callable[[str, bytes], None], key: str, payload: bytes) -> None:
+        from common.messages import MessageError
+
+        started = time.perf_counter()
+        error: str | None = None
+        try:
+            handler(key, payload)
+        except MessageError as exc:
+            error = f"BAD_REQUEST: {exc}"
+            log.warning("subscriber %s: rejected a sample on %s: %s", endpoint, key, exc)
+        except Exception as exc:  # noqa: BLE001 - one bad input never stops the others
+            error = f"INTERNAL: {type(exc).__name__}: {exc}"
+            log.exception("subscriber %s: handler failed", endpoint)
+        self.stats.record(endpoint, time.perf_counter() - started, error)
 
     def queryable(self, key: str, handler: Callable[[zr.Request], Any], *, name: str | None = None,
                   complete: bool = False) -> Any:
@@ -287,6 +358,8 @@ class Service:
         snap = self.stats.snapshot()
         snap.update(service=self.name, worker=self.worker, pid=os.getpid(), time_unix_s=time.time(),
                     live_workers=sorted(self.live_workers()))
+        if self._work is not None:
+            snap["queued_inputs"] = self._work.qsize()
         try:
             extra = self.extra_stats()
         except Exception as exc:  # noqa: BLE001

@@ -335,3 +335,47 @@ def test_lookup_keys_are_disjoint_from_every_run_key():
         ke = zenoh.KeyExpr(pattern)
         assert not ke.intersects(lookup_any) and not ke.intersects(lookup_one), pattern
     assert lookup_any.intersects(lookup_one)
+
+
+class _Queued(Service):
+    """Queued subscribers: handlers on the service's work thread, a batch hook after each burst."""
+
+    def setup(self) -> None:
+        self.seen: list[tuple[str, bytes, str]] = []
+        self.batches = 0
+        self.gate = threading.Event()
+        self.subscribe("t/rtq/a", self.on_a, name="a", queued=True)
+        self.subscribe("t/rtq/b", self.on_a, name="b", queued=True)
+
+    def on_a(self, key: str, payload: bytes) -> None:
+        self.gate.wait(5.0)  # a slow handler: Zenoh's threads must not wait for it
+        if payload == b"bad":
+            raise m.MessageError("bad input")
+        self.seen.append((key, payload, threading.current_thread().name))
+
+    def after_queued_batch(self) -> None:
+        self.batches += 1
+
+
+def test_queued_subscribers_keep_order_count_errors_and_batch(cfg, sessions):
+    _, client = sessions
+    s = _Queued(cfg, "queued", "w1").start()
+    try:
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        for i in range(50):
+            zr.put(client, "t/rtq/a" if i % 2 else "t/rtq/b", b"bad" if i == 7 else str(i).encode())
+        assert _eventually(lambda: json.loads(zr.get_one(client, keys.stats("queued", "w1"), None, 2.0))
+                           .get("queued_inputs", 0) >= 40, 5.0)  # queued while the handler is held up
+        assert time.monotonic() - t0 < 4.0
+        s.gate.set()
+        assert _eventually(lambda: len(s.seen) == 49)
+        for key, parity in (("t/rtq/a", 1), ("t/rtq/b", 0)):  # each subscriber's samples in order
+            assert [int(p) for k, p, _ in s.seen if k == key] == [i for i in range(50) if i % 2 == parity and i != 7]
+        assert {t for _, _, t in s.seen} == {"queued-work"}
+        assert s.batches >= 1
+        doc = json.loads(zr.get_one(client, keys.stats("queued", "w1"), None, 2.0))
+        assert doc["endpoints"]["a"]["errors"] == 1 and "bad input" in doc["endpoints"]["a"]["last_error"]
+        assert doc["endpoints"]["a"]["requests"] + doc["endpoints"]["b"]["requests"] == 50
+    finally:
+        s.stop()

@@ -28,7 +28,6 @@ results already computed for it, without touching the belief. Bad input is count
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import OrderedDict
@@ -256,59 +255,21 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
         core: NegotiationCore
 
         def setup(self) -> None:
+            # queued subscribers: one thread records the inputs in arrival order, and after each burst
+            # negotiates, one batch per frame, what they made ready (flush); Zenoh's receive path
+            # never waits for a negotiation
             self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats, defer=True)
-            # Subscribers only decode (bad input is counted there) and queue; one thread records the
-            # inputs in arrival order and negotiates what became ready. A slow negotiation thus never
-            # blocks Zenoh's receive path (a blocked link misses its lease and drops the session:
-            # re-sharding and lost messages under overload); the replay's window bounds the queue.
-            self._queue: queue.SimpleQueue = queue.SimpleQueue()
-            self._thread = threading.Thread(target=self._work, name="negotiation-work", daemon=True)
-            self._thread.start()
             p = keys.PREFIX
-            dec = lambda cls, fn, name: (lambda key, payload: self._queue.put((name, fn, cls.from_wire(payload))))  # noqa: E731
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control, "control"),
-                           name="control")
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame, "frames"), name="frames")
-            self.subscribe(f"{p}/*/pred/**", dec(messages.Prediction, self.core.on_prediction, "predictions"),
-                           name="predictions")
-            self.subscribe(f"{p}/*/plan/**", dec(messages.Plan, self.core.on_plan, "plans"), name="plans")
+            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
+            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control",
+                           queued=True)
+            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames", queued=True)
+            self.subscribe(f"{p}/*/pred/**", dec(messages.Prediction, self.core.on_prediction),
+                           name="predictions", queued=True)
+            self.subscribe(f"{p}/*/plan/**", dec(messages.Plan, self.core.on_plan), name="plans", queued=True)
 
-        def _work(self) -> None:
-            q = self._queue
-            while not self.stopping:
-                try:
-                    item = q.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                t_end = time.monotonic() + 0.02
-                while item is not None:  # record what has queued up (bounded), then negotiate it
-                    self._handle(*item)
-                    if time.monotonic() > t_end:
-                        break
-                    try:
-                        item = q.get_nowait()
-                    except queue.Empty:
-                        item = None
-                try:
-                    self.core.flush()
-                except Exception:  # noqa: BLE001 - counted; the next inputs go on
-                    _log.exception("negotiation: batch failed")
-                    self.stats.incr("batch_errors")
-
-        def _handle(self, name: str, fn: Callable[[Any], Any], msg: Any) -> None:
-            t0 = time.perf_counter()
-            try:
-                fn(msg)
-            except messages.MessageError as exc:
-                self.stats.record(name + "_input", time.perf_counter() - t0, f"BAD_REQUEST: {exc}")
-            except Exception as exc:  # noqa: BLE001 - one bad input never stops the others
-                _log.exception("negotiation: %s input failed", name)
-                self.stats.record(name + "_input", time.perf_counter() - t0, f"INTERNAL: {type(exc).__name__}: {exc}")
-
-        def teardown(self) -> None:
-            t = getattr(self, "_thread", None)
-            if t is not None:
-                t.join(timeout=5.0)
+        def after_queued_batch(self) -> None:
+            self.core.flush()
 
         def _publish(self, key: str, msg: Any) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)
@@ -322,8 +283,6 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
             out = {"weights": mdl.weights.source, "n_controllers": mdl.n, "delta": mdl.delta}
             if hasattr(self, "core"):
                 out.update(self.core.buffered())
-            if hasattr(self, "_queue"):
-                out["queued_inputs"] = self._queue.qsize()
             return out
 
     return _Svc(cfg, "negotiation", worker, session=session)

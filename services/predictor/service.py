@@ -172,8 +172,10 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
             self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
             p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
+            # queued: inference runs on the service's work thread, never on Zenoh's receive path
+            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control",
+                           queued=True)
+            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames", queued=True)
 
         def _publish(self, key: str, msg: Any) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)
