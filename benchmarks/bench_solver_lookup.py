@@ -1,10 +1,12 @@
-"""Lookup throughput: value and gradient of the union of 8 entries, batched, on one core.
+"""Lookup throughput: value and gradient of the union of 1 and of 8 entries, batched, on one thread.
 
 Builds (or reuses) the small-profile cache under a temporary NABRT_HOME unless ``--cache`` names
-one, then times ``BRTSet.lookup`` on uniformly random in-grid states. Prints the median over
-``--runs`` and writes JSON.
+one, then times ``BRTSet.lookup`` on uniformly random in-grid states. numba, numpy (BLAS/OpenMP) and
+torch run on one thread. The first call (numba compiling the kernel, or loading it from its on-disk
+cache) is timed on its own; ``--fresh-numba-cache`` points numba at an empty cache directory so that
+it measures a real compile. Prints the median over ``--runs`` with the load average and writes JSON.
 
-    .venv/bin/python benchmarks/bench_solver_lookup.py --json bench_solver_lookup.json
+    .venv/bin/python benchmarks/bench_solver_lookup.py --cache DIR --runs 7 --json OUT.json
 """
 
 from __future__ import annotations
@@ -14,25 +16,33 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-
-import numpy as np  # noqa: E402
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[_var] = "1"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cache", help="a cache directory (default: build the small profile in a temp dir)")
     ap.add_argument("--states", type=int, default=1_000_000)
-    ap.add_argument("--entries", type=int, default=8)
-    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--entries", default="1,8", help="union sizes to time, comma-separated")
+    ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--fresh-numba-cache", action="store_true", help="compile the kernel from scratch")
     ap.add_argument("--json", default="bench_solver_lookup.json")
     args = ap.parse_args()
+    if args.fresh_numba_cache:
+        os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="nabrt_numba_")
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    t_import = time.perf_counter()
     from brt_cache.lookup import BRTSet
 
-    tmp = None
+    import_s = time.perf_counter() - t_import
     if args.cache:
         brt = BRTSet.open(args.cache)
     else:
@@ -47,20 +57,33 @@ def main() -> int:
     rng = np.random.default_rng(0)
     n = args.states
     states = np.stack([rng.uniform(g.lo[k], g.hi[k], n) for k in range(5)], 1)
-    ids = brt.entries[: args.entries]
-    brt.lookup(states[:1000], [ids])
-    times = []
-    for _ in range(args.runs):
-        t0 = time.perf_counter()
-        r = brt.lookup(states, [ids])
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
-    out = {"machine": platform.platform(), "cache": str(brt.directory), "grid": list(g.shape),
-           "store_dtype": brt.params["store_dtype"], "states": n, "entries_in_union": len(ids), "runs": args.runs,
-           "times_s": times, "median_s": med, "M_states_per_s": n / med / 1e6, "load_avg": os.getloadavg(),
-           "in_grid_fraction": float(r.in_grid.mean())}
-    print(f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
-          f"{out['M_states_per_s']:.2f} M states/s (load avg {os.getloadavg()[0]:.1f})")
+    sizes = [int(x) for x in args.entries.split(",")]
+    t0 = time.perf_counter()
+    brt.lookup(states[:1000], [brt.entries[: max(sizes)]])
+    first_call_s = time.perf_counter() - t0
+    print(f"import {import_s:.2f} s, first call {first_call_s:.2f} s "
+          f"({'fresh numba cache: compile' if args.fresh_numba_cache else 'compile or numba cache load'})")
+    results = []
+    for m in sizes:
+        ids = brt.entries[:m]
+        times = []
+        for _ in range(args.runs):
+            t = time.perf_counter()
+            r = brt.lookup(states, [ids])
+            times.append(time.perf_counter() - t)
+        med = statistics.median(times)
+        load = os.getloadavg()
+        results.append({"entries_in_union": len(ids), "times_s": times, "median_s": med,
+                        "M_states_per_s": n / med / 1e6, "load_avg_after": load,
+                        "in_grid_fraction": float(r.in_grid.mean())})
+        print(f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
+              f"{n / med / 1e6:.2f} M states/s (load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
+    impl = "numba kernel" if hasattr(sys.modules["brt_cache.lookup"], "_lookup_kernel") else "numpy"
+    out = {"machine": platform.platform(), "cpu_count": os.cpu_count(), "implementation": impl,
+           "cache": str(brt.directory), "grid": list(g.shape), "cache_entries": len(brt.entries),
+           "store_dtype": brt.params["store_dtype"], "states": n, "runs": args.runs, "threads": 1,
+           "import_s": import_s, "first_call_s": first_call_s, "fresh_numba_cache": args.fresh_numba_cache,
+           "results": results}
     with open(args.json, "w") as fh:
         json.dump(out, fh, indent=1)
     print(f"wrote {args.json}")

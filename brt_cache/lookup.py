@@ -2,12 +2,15 @@
 
 V at a state is the multilinear interpolant of the 2^5 surrounding nodes (psi wrapped onto the
 periodic grid), its gradient the interpolant's exact derivative. A union of entries is the
-minimum of their values (Algorithm 1), with the gradient of the minimising entry. The numpy path
-reads straight from the memory map (no copy; all workers on a machine share the page cache); the
-torch path copies the entries to a device once.
+minimum of their values (Algorithm 1), with the gradient of the minimising entry (the first of
+equal minima). The CPU path is one compiled kernel (numba, cached on disk) that reads straight from
+the memory maps (no copy; all workers on a machine share the page cache): per state it computes
+the cell, the 32 corner offsets and weights once, gathers every entry of the state's set with them,
+and differentiates only the minimiser. The torch path copies the entries to a device once.
 
 States outside the grid are clamped onto it for the interpolation and reported with
 ``in_grid=False``; whether such a state is safe is :func:`outside_grid_safe`'s call (DESIGN.md §2).
+Non-finite states are looked up at 0 in each non-finite coordinate and reported ``in_grid=False``.
 """
 
 from __future__ import annotations
@@ -17,7 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+import numba
 import numpy as np
+from llvmlite import ir
+from numba import types as nbt
+from numba.extending import intrinsic, overload
 
 from brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
 from brt_cache.grid import Grid
@@ -25,8 +32,9 @@ from brt_cache.lattice import Lattice
 
 __all__ = ["BRTSet", "LookupResult", "interpolate", "outside_grid_safe", "safety_control", "collision_size_m"]
 
-_EPS = 1e-6
-_CHUNK = 16384  # states per block: keeps the (block, 32) weight arrays in cache
+_EPS = 1e-6  # in index units: how far beyond a clamped dimension's ends a state still counts as in the grid
+_NDIM = 5  # the kernel is written for the 5-D relative grid (2**5 corners)
+_BLOCK = 65536  # states sorted by cell together (their rows and results stay in the outer caches)
 
 
 @dataclass(frozen=True)
@@ -39,86 +47,275 @@ class LookupResult:
     entry_used: Any
 
 
-class _Stencil:
-    """Cell corner indices and multilinear weights of a block of states (shared by every entry).
+# --- the compiled kernel -------------------------------------------------------------------------
+# Entries are handed to the kernel as the addresses of their (memory-mapped) data, so one call can
+# read any of them without a container the kernel would have to unpack per access; the caller keeps
+# the arrays alive and has checked their size against the grid. float16 data travels as its uint16
+# bits and is widened by the hardware conversion (exact for every float16, inf and nan included).
 
-    Corner-major layout, (2**d, n), so that every numpy loop runs over the states (long, contiguous
-    inner loops). Corner order: dimension 0 slowest. The gradient weights of dimension k are the
-    weights with that dimension's factor (1-f, f) replaced by (-1/dx, +1/dx).
-    """
 
-    def __init__(self, grid: Grid, states: np.ndarray) -> None:
-        n, d = states.shape
-        shape = grid.shape
-        in_grid = np.ones(n, dtype=bool)
-        strides = [int(np.prod(shape[k + 1:])) for k in range(d)]
-        idx = np.zeros((1, n), dtype=np.int64)
-        factors = []
-        for k in range(d):
-            p = (states[:, k] - grid.lo[k]) * (1.0 / grid.spacings[k])
-            if grid.periodic[k]:
-                p = np.mod(p, shape[k])
-                i = np.minimum(p.astype(np.int64), shape[k] - 1)
-                j = i + 1
-                j[j == shape[k]] = 0
-            else:
-                in_grid &= (p >= -_EPS) & (p <= shape[k] - 1 + _EPS)
-                np.clip(p, 0.0, shape[k] - 1, out=p)
-                i = np.minimum(p.astype(np.int64), shape[k] - 2)
-                j = i + 1
-            f = (p - i).astype(np.float32)
-            ik = np.stack([i * strides[k], j * strides[k]])  # (2, n)
-            idx = (idx[:, None, :] + ik[None, :, :]).reshape(-1, n)
-            factors.append(np.stack([1.0 - f, f]))
-        self.index = idx
-        self.factors = factors
-        self.inv_dx = [np.float32(1.0 / s) for s in grid.spacings]
-        self.weights = self._product(None)
-        self.in_grid = in_grid
+@intrinsic
+def _half_to_f32(typingctx, bits):
+    if not (isinstance(bits, nbt.Integer) and bits.bitwidth == 16):
+        return None
 
-    def _product(self, replace: int | None, rows=None) -> np.ndarray:
-        out = None
-        for k, wk in enumerate(self.factors):
-            if rows is not None:
-                wk = wk[:, rows]
-            if k == replace:
-                wk = np.broadcast_to(np.array([[-self.inv_dx[k]], [self.inv_dx[k]]], dtype=np.float32), wk.shape)
-            out = wk if out is None else (out[:, None, :] * wk[None, :, :]).reshape(-1, wk.shape[-1])
-        return out
+    def codegen(context, builder, signature, args):
+        return builder.fpext(builder.bitcast(args[0], ir.HalfType()), ir.FloatType())
 
-    def gradient(self, corners: np.ndarray, rows=None) -> np.ndarray:
-        """Exact gradient of the multilinear interpolant from corner values (2**d, m).
+    return nbt.float32(bits), codegen
 
-        For dimension k: the corner differences along k, weighted by the product of the other
-        dimensions' factors (prefix and suffix products, shared by all k), over dx_k.
-        """
-        f = [wk if rows is None else wk[:, rows] for wk in self.factors]
-        d = len(f)
-        m = corners.shape[1]
-        prefix = [np.ones((1, m), dtype=np.float32)]
-        for k in range(d - 1):
-            prefix.append((prefix[-1][:, None, :] * f[k][None, :, :]).reshape(-1, m))
-        suffix = [np.ones((1, m), dtype=np.float32)] * d
-        for k in range(d - 1, 0, -1):
-            suffix[k - 1] = (f[k][:, None, :] * suffix[k][None, :, :]).reshape(-1, m)
-        out = np.empty((m, d), dtype=np.float32)
-        for k in range(d):
-            C = corners.reshape(2 ** k, 2, 2 ** (d - 1 - k), m)
-            diff = C[:, 1] - C[:, 0]
-            out[:, k] = np.einsum("am,bm,abm->m", prefix[k], suffix[k], diff, optimize=False) * self.inv_dx[k]
-        return out
+
+@intrinsic
+def _data_pointer(typingctx, address, like):
+    """A typed pointer (element type of the array ``like``) to the integer ``address``."""
+    ptr = nbt.CPointer(like.dtype)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(ptr))
+
+    return ptr(address, like), codegen
+
+
+def _load(data, i):  # pragma: no cover - replaced by the overload inside compiled code
+    raise NotImplementedError
+
+
+@overload(_load, inline="always")
+def _load_impl(data, i):
+    if data.dtype == nbt.uint16:
+        return lambda data, i: _half_to_f32(data[i])
+    if data.dtype == nbt.float32:
+        return lambda data, i: data[i]
+    return None
+
+
+@numba.njit(inline="always")
+def _axis(x, lo, inv_dx, n, periodic, stride):
+    """Offsets of the lower and upper node along one dimension, the fraction, and whether x is inside."""
+    p = (x - lo) * inv_dx
+    inside = True
+    if periodic:
+        p = p % n
+        if not (p >= 0.0 and p <= n):  # inf % n: nothing to wrap
+            p = 0.0
+            inside = False
+        i0 = min(int(p), n - 1)
+        i1 = i0 + 1
+        if i1 == n:
+            i1 = 0
+    else:
+        inside = p >= -_EPS and p <= n - 1 + _EPS
+        p = min(max(p, 0.0), n - 1.0)
+        i0 = min(int(p), n - 2)
+        i1 = i0 + 1
+    return i0 * stride, i1 * stride, p - i0, inside
+
+
+@numba.njit(inline="always")
+def _finite_or_zero(x):
+    return x if math.isfinite(x) else 0.0
+
+
+@numba.njit(inline="always")
+def _reduce(v, g, m, f):
+    """One level of the lerp tree: v[q] = lerp(v[2q], v[2q+1]), g[q] = v[2q+1] - v[2q]."""
+    for q in range(m):
+        a = v[2 * q]
+        b = v[2 * q + 1]
+        g[q] = b - a
+        v[q] = a + f * (b - a)
+
+
+@numba.njit(inline="always")
+def _lerp(g, m, f):
+    for q in range(m):
+        a = g[2 * q]
+        g[q] = a + f * (g[2 * q + 1] - a)
+
+
+@numba.njit(cache=True, nogil=True)
+def _visit_order(states, lo, inv_dx, shape, block):
+    """The order in which the kernel visits the states: within each block of ``block`` states, sorted
+    (counting sort, stable) by their (x, y) cell, so that consecutive lookups read the same few
+    kilobytes of every entry instead of jumping across all of them. Only the speed depends on it."""
+    n = states.shape[0]
+    n0 = shape[0]
+    n1 = shape[1]
+    order = np.empty(n, np.int64)
+    key = np.empty(min(n, block), np.int64)
+    count = np.empty(n0 * n1 + 1, np.int64)
+    for a in range(0, n, block):
+        b = min(n, a + block)
+        count[:] = 0
+        for i in range(a, b):
+            p0 = (states[i, 0] - lo[0]) * inv_dx[0]
+            p1 = (states[i, 1] - lo[1]) * inv_dx[1]
+            k0 = int(min(max(p0, 0.0), n0 - 1.0)) if math.isfinite(p0) else 0
+            k1 = int(min(max(p1, 0.0), n1 - 1.0)) if math.isfinite(p1) else 0
+            k = k0 * n1 + k1
+            key[i - a] = k
+            count[k + 1] += 1
+        for k in range(n0 * n1):
+            count[k + 1] += count[k]
+        for i in range(a, b):
+            k = key[i - a]
+            order[a + count[k]] = i
+            count[k] += 1
+    return order
+
+
+@numba.njit(cache=True, nogil=True)
+def _lookup_kernel(states, order, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries, set_index,
+                   values, grads, used, in_grid):
+    """Union lookup of ``states[order]`` (N,5); the entries of set s are
+    ``set_entries[set_start[s]:set_start[s+1]]`` (positions in ``addresses``). Corner order: dimension 0 slowest."""
+    s3 = shape[4]
+    s2 = s3 * shape[3]
+    s1 = s2 * shape[2]
+    s0 = s1 * shape[1]
+    idx = np.empty(32, np.int64)
+    w = np.empty(32, np.float32)
+    v = np.empty(32, np.float32)
+    g0 = np.empty(1, np.float32)
+    g1 = np.empty(2, np.float32)
+    g2 = np.empty(4, np.float32)
+    g3 = np.empty(8, np.float32)
+    g4 = np.empty(16, np.float32)
+    for t in range(order.shape[0]):
+        i = order[t]
+        x0, x1, x2, x3, x4 = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4]
+        finite = (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and math.isfinite(x3)
+                  and math.isfinite(x4))
+        if not finite:
+            x0, x1, x2 = _finite_or_zero(x0), _finite_or_zero(x1), _finite_or_zero(x2)
+            x3, x4 = _finite_or_zero(x3), _finite_or_zero(x4)
+        a00, a01, f0, ok0 = _axis(x0, lo[0], inv_dx[0], shape[0], periodic[0], s0)
+        a10, a11, f1, ok1 = _axis(x1, lo[1], inv_dx[1], shape[1], periodic[1], s1)
+        a20, a21, f2, ok2 = _axis(x2, lo[2], inv_dx[2], shape[2], periodic[2], s2)
+        a30, a31, f3, ok3 = _axis(x3, lo[3], inv_dx[3], shape[3], periodic[3], s3)
+        a40, a41, f4, ok4 = _axis(x4, lo[4], inv_dx[4], shape[4], periodic[4], 1)
+        in_grid[i] = finite and ok0 and ok1 and ok2 and ok3 and ok4
+        F0, F1, F2, F3, F4 = np.float32(f0), np.float32(f1), np.float32(f2), np.float32(f3), np.float32(f4)
+        c = 0
+        for b0 in range(2):
+            i_0 = a01 if b0 else a00
+            w_0 = F0 if b0 else np.float32(1.0) - F0
+            for b1 in range(2):
+                i_1 = i_0 + (a11 if b1 else a10)
+                w_1 = w_0 * (F1 if b1 else np.float32(1.0) - F1)
+                for b2 in range(2):
+                    i_2 = i_1 + (a21 if b2 else a20)
+                    w_2 = w_1 * (F2 if b2 else np.float32(1.0) - F2)
+                    for b3 in range(2):
+                        i_3 = i_2 + (a31 if b3 else a30)
+                        w_3 = w_2 * (F3 if b3 else np.float32(1.0) - F3)
+                        idx[c] = i_3 + a40
+                        w[c] = w_3 * (np.float32(1.0) - F4)
+                        idx[c + 1] = i_3 + a41
+                        w[c + 1] = w_3 * F4
+                        c += 2
+        j0 = set_start[set_index[i]]
+        j1 = set_start[set_index[i] + 1]
+        best = np.float32(0.0)
+        best_j = j0
+        for j in range(j0, j1):
+            data = _data_pointer(addresses[set_entries[j]], like)
+            acc0 = np.float32(0.0)
+            acc1 = np.float32(0.0)
+            acc2 = np.float32(0.0)
+            acc3 = np.float32(0.0)
+            for c in range(0, 32, 4):  # four independent sums: the loads overlap
+                acc0 += w[c] * _load(data, idx[c])
+                acc1 += w[c + 1] * _load(data, idx[c + 1])
+                acc2 += w[c + 2] * _load(data, idx[c + 2])
+                acc3 += w[c + 3] * _load(data, idx[c + 3])
+            val = (acc0 + acc1) + (acc2 + acc3)
+            if j == j0 or val < best:
+                best = val
+                best_j = j
+        values[i] = best
+        used[i] = best_j - j0
+        # the minimiser's exact gradient: forward mode through the lerp tree, last dimension first
+        data = _data_pointer(addresses[set_entries[best_j]], like)
+        for c in range(32):
+            v[c] = _load(data, idx[c])
+        _reduce(v, g4, 16, F4)
+        _lerp(g4, 8, F3)
+        _reduce(v, g3, 8, F3)
+        _lerp(g4, 4, F2)
+        _lerp(g3, 4, F2)
+        _reduce(v, g2, 4, F2)
+        _lerp(g4, 2, F1)
+        _lerp(g3, 2, F1)
+        _lerp(g2, 2, F1)
+        _reduce(v, g1, 2, F1)
+        _lerp(g4, 1, F0)
+        _lerp(g3, 1, F0)
+        _lerp(g2, 1, F0)
+        _lerp(g1, 1, F0)
+        _reduce(v, g0, 1, F0)
+        grads[i, 0] = g0[0] * inv_dx[0]
+        grads[i, 1] = g1[0] * inv_dx[1]
+        grads[i, 2] = g2[0] * inv_dx[2]
+        grads[i, 3] = g3[0] * inv_dx[3]
+        grads[i, 4] = g4[0] * inv_dx[4]
+
+
+class _Flat:
+    """The kernel's view of a set of equally typed arrays on one grid: their flat data and addresses."""
+
+    def __init__(self, grid: Grid, arrays: Sequence[np.ndarray]) -> None:
+        if grid.ndim != _NDIM:
+            raise ValueError(f"the lookup kernel needs a {_NDIM}-D grid, got {grid.ndim}-D")
+        flats = []
+        for a in arrays:
+            if a.shape != grid.shape:
+                raise ValueError(f"values shape {a.shape} does not match the grid {grid.shape}")
+            if a.dtype not in (np.float16, np.float32) or not a.flags.c_contiguous:
+                a = np.ascontiguousarray(a, dtype=np.float32)  # only for in-memory arrays (interpolate)
+            flat = np.asarray(a).reshape(-1)  # a view of the memory map, never a copy
+            flats.append(flat.view(np.uint16) if flat.dtype == np.float16 else flat)
+        if len({f.dtype for f in flats}) != 1:
+            raise ValueError("all arrays of one lookup must have the same dtype")
+        self.flats = flats  # keeps the mapped data alive while the addresses are in use
+        self.addresses = np.array([f.ctypes.data for f in flats], dtype=np.int64)
+        self.like = np.empty(0, dtype=flats[0].dtype)
+        self.lo = np.array(grid.lo, dtype=np.float64)
+        self.inv_dx = np.array([1.0 / s for s in grid.spacings], dtype=np.float64)
+        self.shape = np.array(grid.shape, dtype=np.int64)
+        self.periodic = np.array(grid.periodic, dtype=np.bool_)
+
+    def run(self, states: np.ndarray, set_start: np.ndarray, set_entries: np.ndarray, set_index: np.ndarray
+            ) -> LookupResult:
+        n = len(states)
+        values = np.empty(n, dtype=np.float32)
+        grads = np.empty((n, _NDIM), dtype=np.float32)
+        used = np.empty(n, dtype=np.int32)
+        in_grid = np.empty(n, dtype=np.bool_)
+        states = np.require(states, np.float64, ["C", "W"])
+        order = _visit_order(states, self.lo, self.inv_dx, self.shape, _BLOCK)
+        _lookup_kernel(states, order, self.lo, self.inv_dx, self.shape, self.periodic, self.addresses, self.like,
+                       set_start, set_entries, set_index, values, grads, used, in_grid)
+        return LookupResult(values, grads, in_grid, used)
 
 
 def interpolate(grid: Grid, values: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multilinear value, exact gradient of the interpolant and in-grid flag of one array at ``states`` (N, d)."""
     states = np.asarray(states, dtype=np.float64)
-    flat = np.asarray(values).reshape(-1) if not isinstance(values, np.memmap) else values.reshape(-1)
-    if values.shape != grid.shape:
-        raise ValueError(f"values shape {values.shape} does not match the grid {grid.shape}")
-    st = _Stencil(grid, np.where(np.isfinite(states), states, 0.0))
-    corner = np.take(flat, st.index).astype(np.float32, copy=False)
-    v = np.einsum("cm,cm->m", st.weights, corner)
-    return v, st.gradient(corner), st.in_grid & np.all(np.isfinite(states), axis=1)
+    if states.ndim != 2 or states.shape[1] != grid.ndim:
+        raise ValueError(f"states must have shape (N, {grid.ndim}), got {states.shape}")
+    values = values if isinstance(values, np.ndarray) else np.asarray(values)
+    n = len(states)
+    r = _Flat(grid, [values]).run(states, np.array([0, 1], dtype=np.int64), np.zeros(1, dtype=np.int64),
+                                  np.zeros(n, dtype=np.int64))
+    return r.values, r.gradients, r.in_grid
+
+
+def _check_sets(entry_sets: Sequence[Sequence[str]]) -> list[tuple[str, ...]]:
+    sets = [tuple(s) for s in entry_sets]
+    if not sets or any(len(s) == 0 for s in sets):
+        raise ValueError("every entry set needs at least one entry")
+    return sets
 
 
 class BRTSet:
@@ -140,8 +337,15 @@ class BRTSet:
             arr = np.load(self.directory / manifest["entries"][e]["file"], mmap_mode="r", allow_pickle=False)
             if arr.shape != self.grid.shape:
                 raise CacheError(f"BRT cache {directory}: entry {e!r} has shape {arr.shape}, grid is {self.grid.shape}")
+            if arr.dtype not in (np.float16, np.float32) or not arr.flags.c_contiguous:
+                raise CacheError(f"BRT cache {directory}: entry {e!r} is {arr.dtype}, "
+                                 f"{'' if arr.flags.c_contiguous else 'not C-ordered, '}expected float16 or float32")
             self._arrays[e] = arr
             self._flat[e] = arr.reshape(-1)
+        if len({a.dtype for a in self._arrays.values()}) > 1:
+            raise CacheError(f"BRT cache {directory}: entries of more than one dtype")
+        self._position = {e: k for k, e in enumerate(self.entries)}
+        self._kernel_view = _Flat(self.grid, [self._arrays[e] for e in self.entries])
         self._torch: dict[tuple[str, str], Any] = {}
 
     @classmethod
@@ -172,64 +376,23 @@ class BRTSet:
         if states.ndim != 2 or states.shape[1] != self.grid.ndim:
             raise ValueError(f"states must have shape (N, {self.grid.ndim}), got {states.shape}")
         n = len(states)
-        sets = [tuple(s) for s in entry_sets]
-        if not sets or any(len(s) == 0 for s in sets):
-            raise ValueError("every entry set needs at least one entry")
+        sets = _check_sets(entry_sets)
         for s in sets:
             self._check_ids(s)
         if set_index is None:
             if len(sets) != 1:
                 raise ValueError("set_index is required with more than one entry set")
-            set_index = np.zeros(n, dtype=np.int32)
+            set_index = np.zeros(n, dtype=np.int64)
         set_index = np.asarray(set_index)
         if set_index.shape != (n,) or (n and (set_index.min() < 0 or set_index.max() >= len(sets))):
             raise ValueError("set_index must have one index per state into entry_sets")
-        values = np.empty(n, dtype=np.float32)
-        grads = np.empty((n, self.grid.ndim), dtype=np.float32)
-        used = np.zeros(n, dtype=np.int32)
-        in_grid = np.empty(n, dtype=bool)
-        clean = np.where(np.isfinite(states), states, 0.0)
-        chunk = max(1024, min(_CHUNK, (1 << 22) // max(1, max(len(s) for s in sets))))
-        for a in range(0, n, chunk):
-            b = min(n, a + chunk)
-            self._lookup_chunk(clean[a:b], sets, set_index[a:b], values[a:b], grads[a:b], used[a:b], in_grid[a:b])
-        in_grid &= np.all(np.isfinite(states), axis=1)
-        return LookupResult(values, grads, in_grid, used)
-
-    def _lookup_chunk(self, states, sets, set_index, values, grads, used, in_grid) -> None:
-        st = _Stencil(self.grid, states)
-        in_grid[:] = st.in_grid
-        for k, ids in enumerate(sets):
-            if len(sets) > 1:
-                rows = np.nonzero(set_index == k)[0]
-                if len(rows) == 0:
-                    continue
-                idx, w = st.index[:, rows], st.weights[:, rows]
-            else:
-                rows = slice(None)
-                idx, w = st.index, st.weights
-            m = idx.shape[1]
-            best_v = None
-            best_e = np.zeros(m, dtype=np.int32)
-            corners = np.empty((len(ids),) + idx.shape, dtype=np.float32)  # every entry's corners
-            for j, e in enumerate(ids):
-                flat = self._flat[e]
-                if flat.dtype == np.float32:
-                    np.take(flat, idx, out=corners[j])  # gathered straight from the memory map
-                else:
-                    corners[j] = np.take(flat, idx)
-                v = np.einsum("cm,cm->m", w, corners[j])
-                if best_v is None:
-                    best_v = v
-                else:
-                    better = v < best_v
-                    np.copyto(best_v, v, where=better)
-                    best_e[better] = j
-            # the minimiser's corners, for its gradient
-            best_c = corners[0] if len(ids) == 1 else corners[best_e, :, np.arange(m)].T
-            values[rows] = best_v
-            grads[rows] = st.gradient(best_c, None if isinstance(rows, slice) else rows)
-            used[rows] = best_e
+        as_int = set_index.astype(np.int64)
+        if not np.array_equal(as_int, set_index):
+            raise ValueError("set_index must hold integers")
+        set_start = np.zeros(len(sets) + 1, dtype=np.int64)
+        set_start[1:] = np.cumsum([len(s) for s in sets])
+        set_entries = np.array([self._position[e] for s in sets for e in s], dtype=np.int64)
+        return self._kernel_view.run(states, set_start, set_entries, as_int)
 
     def lookup_torch(self, states, entry_sets: Sequence[Sequence[str]], set_index=None, device: str = "cpu"
                      ) -> LookupResult:
@@ -240,9 +403,7 @@ class BRTSet:
         s = torch.as_tensor(states, dtype=torch.float64, device=dev)
         if s.ndim != 2 or s.shape[1] != self.grid.ndim:
             raise ValueError(f"states must have shape (N, {self.grid.ndim}), got {tuple(s.shape)}")
-        sets = [tuple(x) for x in entry_sets]
-        if not sets or any(len(x) == 0 for x in sets):
-            raise ValueError("every entry set needs at least one entry")
+        sets = _check_sets(entry_sets)
         for x in sets:
             self._check_ids(x)
         n = s.shape[0]

@@ -1,20 +1,202 @@
-"""Lookup: interpolation at nodes and on linear functions, unions, psi wrapping, the out-of-grid bound."""
+"""Lookup: the compiled kernel against a plain numpy statement of the semantics (random states, psi
+wrap, out-of-grid, non-finite states, several entry sets, ties, float16 and float32 storage),
+interpolation at nodes and on linear functions, unions, the out-of-grid bound."""
 
 from __future__ import annotations
 
+import itertools
+import json
 import math
+import shutil
 
 import numpy as np
 import pytest
 import torch
 
-from brt_cache.grid import relative_grid
+import brt_cache.lookup as lookup_module
+from brt_cache.grid import Grid, relative_grid
 from brt_cache.lookup import BRTSet, collision_size_m, interpolate, outside_grid_safe, safety_control
 from brt_helpers import random_states, tiny_cache  # noqa: F401  (fixture)
 from common.config import load_config
 from common.dynamics import optimal_control, robot_limits_from_config
 
 GRID = relative_grid((7, 6, 8, 5, 4), 15.0, 10.0, 18.0)
+
+
+def reference(grid: Grid, arrays, states, sets, set_index):
+    """The lookup semantics written out plainly (float64, one corner at a time): (values, grads, in_grid,
+    entry_used, gap), gap being how far the runner-up entry is above the minimum (inf for one entry)."""
+    s = np.asarray(states, dtype=np.float64)
+    finite = np.all(np.isfinite(s), axis=1)
+    s = np.where(np.isfinite(s), s, 0.0)
+    n, d = s.shape
+    lo_i, hi_i, frac = [], [], []
+    in_grid = finite.copy()
+    for k in range(d):
+        m = grid.shape[k]
+        p = (s[:, k] - grid.lo[k]) * (1.0 / grid.spacings[k])
+        if grid.periodic[k]:
+            p = np.mod(p, m)
+            i = np.minimum(np.floor(p).astype(np.int64), m - 1)
+            j = (i + 1) % m
+        else:
+            in_grid &= (p >= -1e-6) & (p <= m - 1 + 1e-6)
+            p = np.clip(p, 0.0, m - 1)
+            i = np.minimum(np.floor(p).astype(np.int64), m - 2)
+            j = i + 1
+        lo_i.append(i)
+        hi_i.append(j)
+        frac.append(p - i)
+    vals = np.zeros((len(arrays), n))
+    grads = np.zeros((len(arrays), n, d))
+    for bits in itertools.product((0, 1), repeat=d):
+        node = tuple(hi_i[k] if b else lo_i[k] for k, b in enumerate(bits))
+        fac = [frac[k] if b else 1.0 - frac[k] for k, b in enumerate(bits)]
+        for e, a in enumerate(arrays):
+            c = np.asarray(a, dtype=np.float64)[node]
+            vals[e] += np.prod(fac, axis=0) * c
+            for k in range(d):
+                dk = (1.0 if bits[k] else -1.0) / grid.spacings[k]
+                grads[e, :, k] += np.prod([np.full(n, dk) if q == k else fac[q] for q in range(d)], axis=0) * c
+    out_v, out_g = np.empty(n), np.empty((n, d))
+    used, gap = np.zeros(n, dtype=np.int64), np.full(n, np.inf)
+    for k, ids in enumerate(sets):
+        rows = np.nonzero(set_index == k)[0]
+        v = vals[list(ids)][:, rows]
+        best = np.argmin(v, axis=0)  # the first of equal minima
+        out_v[rows] = v[best, np.arange(len(rows))]
+        out_g[rows] = grads[list(ids)][:, rows][best, np.arange(len(rows))]
+        used[rows] = best
+        if len(ids) > 1:
+            gap[rows] = np.sort(v, axis=0)[1] - out_v[rows]
+    return out_v, out_g, in_grid, used, gap
+
+
+def hard_states(rng, grid: Grid, n: int) -> np.ndarray:
+    """Uniform states over the grid and 10% beyond it, psi over several turns, plus nodes, the exact
+    ends, states just inside and outside the 1e-6 tolerance, and non-finite coordinates."""
+    lo, hi = np.array(grid.lo), np.array(grid.hi)
+    s = lo + rng.uniform(-0.1, 1.1, (n, 5)) * (hi - lo)
+    s[:, 2] = rng.uniform(-4 * math.pi, 4 * math.pi, n)
+    q = n // 8
+    nodes = np.stack([rng.integers(0, m, q) for m in grid.shape], 1)
+    s[:q] = lo + nodes * np.array(grid.spacings)
+    dx = np.array(grid.spacings)
+    for r, (k, side, eps) in enumerate(itertools.product((0, 1, 3, 4), (0, 1), (0.0, 5e-7, 2e-6))):
+        row = s[q + r]
+        row[k] = (hi[k] + eps * dx[k]) if side else (lo[k] - eps * dx[k])
+    bad = rng.integers(q + 40, n, n // 50)
+    s[bad, rng.integers(0, 5, len(bad))] = rng.choice([np.nan, np.inf, -np.inf], len(bad))
+    return s
+
+
+def assert_matches_reference(r, ref, v_tol=2e-5):
+    v, g, ok, used, gap = ref
+    scale = max(1.0, float(np.abs(v).max()))
+    np.testing.assert_allclose(r.values, v, rtol=0, atol=v_tol * scale)
+    assert np.array_equal(r.in_grid, ok)
+    clear = gap > 1e-3 * scale  # a float32 sum may rank near-equal minima either way
+    assert clear.mean() > 0.5
+    assert np.array_equal(r.entry_used[clear], used[clear])
+    np.testing.assert_allclose(r.gradients[clear], g[clear], rtol=1e-4, atol=1e-4 * np.abs(g).max())
+
+
+@pytest.fixture(scope="module")
+def f16_cache(tiny_cache, tmp_path_factory):
+    """A float16 copy of the tiny cache with random values, entry 1 an exact copy of entry 0 (ties)."""
+    _, src = tiny_cache
+    manifest = json.loads((src / "manifest.json").read_text())
+    d = tmp_path_factory.mktemp("brt_f16")
+    rng = np.random.default_rng(11)
+    shape = tuple(manifest["params"]["grid"]["shape"])
+    names = sorted(manifest["entries"])
+    first = None
+    for k, e in enumerate(names):
+        rec = manifest["entries"][e]
+        a = (rng.normal(size=shape) * 3.0).astype(np.float16) if k != 1 else first
+        first = a if k == 0 else first
+        np.save(d / rec["file"], a)
+        rec["dtype"] = "float16"
+    shutil.copy(src / "manifest.json", d / "manifest.json")
+    return BRTSet(d, manifest), names
+
+
+def test_kernel_matches_the_reference_semantics(tiny_cache, f16_cache):
+    rng = np.random.default_rng(7)
+    for brt in (BRTSet.open(tiny_cache[1]), f16_cache[0]):
+        ids = brt.entries
+        sets = [ids[:3], (ids[2],), ids, (ids[1], ids[0])]
+        s = hard_states(rng, brt.grid, 4000)
+        idx = rng.integers(0, len(sets), len(s)).astype(np.int32)
+        r = brt.lookup(s, sets, idx)
+        arrays = [np.asarray(brt.values(e), dtype=np.float32) for e in ids]
+        pos = [[ids.index(e) for e in x] for x in sets]
+        assert_matches_reference(r, reference(brt.grid, arrays, s, pos, idx))
+        assert r.values.dtype == np.float32 and r.gradients.dtype == np.float32
+        assert r.in_grid.dtype == np.bool_ and r.entry_used.dtype == np.int32
+        assert np.all(np.isfinite(r.values)) and np.all(np.isfinite(r.gradients))
+
+
+def test_ties_go_to_the_first_entry(f16_cache):
+    brt, names = f16_cache
+    twin_a, twin_b = names[0], names[1]  # equal arrays
+    s = random_states(np.random.default_rng(8), 2000, load_config(env={}))
+    sets = [(twin_a, twin_b), (twin_b, twin_a), ("full", "full"), (twin_b, twin_a, twin_b)]
+    idx = np.arange(2000) % 4
+    r = brt.lookup(s, sets, idx)
+    assert np.all(r.entry_used == 0)
+    for k, ids in enumerate(sets):
+        one = brt.lookup(s[idx == k], [ids[:1]])
+        assert np.array_equal(r.values[idx == k], one.values) and np.array_equal(r.gradients[idx == k], one.gradients)
+
+
+def test_results_do_not_depend_on_the_visit_order(tiny_cache, monkeypatch):
+    brt = BRTSet.open(tiny_cache[1])
+    s = hard_states(np.random.default_rng(9), brt.grid, 5000)
+    sets = [brt.entries[:4], ("full",)]
+    idx = np.arange(5000) % 2
+    a = brt.lookup(s, sets, idx)
+    monkeypatch.setattr(lookup_module, "_BLOCK", 1)  # no reordering at all
+    b = brt.lookup(s, sets, idx)
+    for x, y in zip((a.values, a.gradients, a.in_grid, a.entry_used), (b.values, b.gradients, b.in_grid, b.entry_used)):
+        assert np.array_equal(x, y)
+    kv = brt._kernel_view
+    order = lookup_module._visit_order(np.ascontiguousarray(s), kv.lo, kv.inv_dx, kv.shape, 1024)
+    assert np.array_equal(np.sort(order), np.arange(5000))
+
+
+def test_lookup_reads_the_memory_maps_without_copying(f16_cache):
+    brt, _ = f16_cache
+    for k, e in enumerate(brt.entries):
+        mm = brt.values(e)
+        assert isinstance(mm, np.memmap)
+        view = brt._kernel_view.flats[k]
+        assert np.shares_memory(view, mm) and view.ctypes.data == mm.ctypes.data
+
+
+def test_huge_and_non_finite_states_never_crash(tiny_cache):
+    brt = BRTSet.open(tiny_cache[1])
+    # psi whose index overflows to inf cannot be wrapped (not in the grid); any other finite psi wraps
+    s = np.array([[0.0, 0.0, 1.7e308, 5.0, 5.0], [0.0, 0.0, -1.7e308, 5.0, 5.0], [1e308, -1e308, 0.0, 1e308, -1e308],
+                  [np.inf, np.nan, -np.inf, np.nan, np.inf], [0.0, 0.0, 1e17, 5.0, 5.0], [0.0, 0.0, -1e300, 5.0, 5.0]])
+    r = brt.lookup(s, [brt.entries])
+    assert r.in_grid.tolist() == [False, False, False, False, True, True]
+    assert np.all(np.isfinite(r.values)) and np.all(np.isfinite(r.gradients))
+    empty = brt.lookup(np.zeros((0, 5)), [("full",)])
+    assert empty.values.shape == (0,) and empty.gradients.shape == (0, 5)
+
+
+def test_interpolate_float16_at_nodes_and_against_the_reference():
+    rng = np.random.default_rng(10)
+    f = (rng.normal(size=GRID.shape) * 5).astype(np.float16)
+    nodes = GRID.states().reshape(-1, 5)
+    v, _, ok = interpolate(GRID, f, nodes)
+    assert ok.all() and np.array_equal(v, f.astype(np.float32).reshape(-1))
+    s = hard_states(rng, GRID, 3000)
+    v, g, ok = interpolate(GRID, f, s)
+    ref = reference(GRID, [f.astype(np.float32)], s, [[0]], np.zeros(len(s), dtype=np.int64))
+    assert_matches_reference(type("R", (), {"values": v, "gradients": g, "in_grid": ok,
+                                            "entry_used": np.zeros(len(s), dtype=np.int32)}), ref)
 
 
 def test_lookup_at_nodes_returns_node_values(tiny_cache):
@@ -130,6 +312,14 @@ def test_bad_lookup_requests_are_refused(tiny_cache):
         brt.lookup(s, [("full",), ("full",)], np.array([0, 1, 2]))
     with pytest.raises(ValueError):
         brt.lookup(s, [()])
+    with pytest.raises(ValueError):
+        brt.lookup(s, [("full",), ("full",)])  # several sets need set_index
+    with pytest.raises(ValueError):
+        brt.lookup(s, [("full",), ("full",)], np.array([0.0, 0.5, 1.0]))
+    with pytest.raises(ValueError):
+        brt.lookup(s, [("full",)], np.zeros(2, dtype=np.int32))
+    with pytest.raises(ValueError):
+        interpolate(brt.grid, np.zeros((3, 3, 3, 3, 3), dtype=np.float32), s)
 
 
 def test_outside_grid_bound():
