@@ -47,8 +47,7 @@ class StoreCore:
     def on_verdict(self, msg: Any) -> None:
         with self.lock:
             rs = self.store.run(msg.run)
-            known = {p for st in rs.logs.values() for p in st.pairs}
-            if msg.log in rs.logs and known and (msg.ego, msg.other) not in known:
+            if not rs.knows_pair(msg.log, msg.ego, msg.other):  # O(1): this was a set of every pair per verdict
                 raise ValueError(f"verdict for unknown pair {pair_id(msg.log, msg.ego, msg.other)}")
             rs.on_verdict(msg)
 

@@ -53,6 +53,7 @@ def pair_steps_of_frame(track_ids: Iterable[int], pairs: Sequence[tuple[int, int
 @dataclass
 class _LogState:
     pairs: tuple[tuple[int, int], ...] = ()
+    pairset: frozenset[tuple[int, int]] = frozenset()
     expected: dict[tuple[int, int], set[int]] = field(default_factory=dict)   # pair → seqs
     verified: dict[tuple[int, int], dict[int, Any]] = field(default_factory=dict)  # pair → seq → Verdict
     ended: bool = False
@@ -94,6 +95,7 @@ class RunStore:
         if new_pairs is not None and new_pairs != st.pairs:
             # frames may have arrived before the marker (separate subscriber threads): count them now
             st.pairs = new_pairs
+            st.pairset = frozenset(new_pairs)
             st.expected = {}
             for seq, ids in st.frames_seen.items():
                 for pair in pair_steps_of_frame(ids, st.pairs):
@@ -175,6 +177,11 @@ class RunStore:
 
     def history(self, log: str, ego: int, other: int) -> list[Any]:
         return list(self._history.get((log, int(ego), int(other)), ()))
+
+    def knows_pair(self, log: str, ego: int, other: int) -> bool:
+        """Whether (ego, other) is a pair of ``log``'s pair list (True while the list is not known)."""
+        st = self.logs.get(log)
+        return st is None or not st.pairs or (int(ego), int(other)) in st.pairset
 
     def pairs(self) -> list[tuple[str, int, int]]:
         return [(log, e, o) for log, st in self.logs.items() for e, o in st.pairs]
