@@ -119,12 +119,19 @@ def replay_many(session_factory, cfg, log, pairs, copies: int, speed: float, t_r
     return results, wall
 
 
-def stage_latencies(session, cfg, run: str) -> dict:
+def stage_latencies(session, cfg, run: str, steps: int, wait_s: float = 30.0) -> dict:
+    """The verdict store's summary of the run (its own view: what it received), once it has caught
+    up with the replay's ``steps`` (queued inputs) or after ``wait_s``."""
     from services.verdicts.client import VerdictClient
 
+    deadline = time.monotonic() + wait_s
     with VerdictClient(cfg, session=session) as c:
-        s = c.summary(run)
-    return {"summary_steps": s["steps"], "missing": s["missing"], "degraded_steps": s["degraded"],
+        while True:
+            s = c.summary(run)
+            if (s["steps"] >= steps and s["missing"] == 0) or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+    return {"store_steps": s["steps"], "store_missing": s["missing"], "degraded_steps": s["degraded"],
             "monitors": s["monitors"], "stage_latency_ms": s["latency_ms"]}
 
 
@@ -229,8 +236,7 @@ def main() -> int:
                      "pair_steps": r.summary["steps"], "verified": verified, "missing": len(r.missing),
                      "wall_s": wall, "pair_steps_per_s": verified / wall if wall > 0 else None,
                      "frame_to_verdict_ms": pcts(r.frame_to_verdict_ms)}
-            time.sleep(0.5)
-            entry.update(stage_latencies(session, cfg, name))
+            entry.update(stage_latencies(session, cfg, name, r.summary["steps"]))
             entry["counters"] = service_counters(session, svc)
             result["throughput"].append(entry)
             print(json.dumps({"throughput": entry}), flush=True)
@@ -261,8 +267,7 @@ def main() -> int:
                      "per_copy": [{"complete": r.complete, "missing": len(r.missing), "resent_frames": r.resent_frames,
                                    "reason": r.reason, "wall_s": r.wall_s} for r in res],
                      "frame_to_verdict_ms": pcts(lat)}
-            time.sleep(0.5)
-            entry.update(stage_latencies(session, cfg, name))
+            entry.update(stage_latencies(session, cfg, name, steps))
             entry["counters"] = service_counters(session, lat_services)
             result["latency"] = entry
             print(json.dumps({"latency": entry}), flush=True)

@@ -113,9 +113,13 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
             self.core = StoreCore()
             p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
-            self.subscribe(f"{p}/*/verdict/**", dec(messages.Verdict, self._on_verdict), name="verdicts")
+            # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
+            # path busy under load lost its session (and every frame and verdict in flight)
+            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control",
+                           queued=True)
+            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames", queued=True)
+            self.subscribe(f"{p}/*/verdict/**", dec(messages.Verdict, self._on_verdict), name="verdicts",
+                           queued=True)
             self.queryable(f"{p}/*/verdicts/**", self._on_query, name="store")
 
         def _on_verdict(self, msg: Any) -> None:
