@@ -76,6 +76,45 @@ def _data_pointer(typingctx, address, like):
     return ptr(address, like), codegen
 
 
+@intrinsic
+def _corner_dot(typingctx, data, idx, w):
+    """sum_c w[c] * data[idx[c]] over the 32 corners as vector code. The last dimension's two nodes
+    are adjacent (it is not periodic), so each corner pair (idx[2q], idx[2q] + 1) is one load; the 32
+    values are widened and multiplied at once and summed as a tree."""
+    if not (isinstance(data, nbt.CPointer) and data.dtype in (nbt.uint16, nbt.float32)):
+        return None
+    half = data.dtype == nbt.uint16
+
+    def codegen(context, builder, signature, args):
+        ptr, idx_arr, w_arr = args
+        idx_data = context.make_array(signature.args[1])(context, builder, idx_arr).data
+        w_data = context.make_array(signature.args[2])(context, builder, w_arr).data
+        i32, i64 = ir.IntType(32), ir.IntType(64)
+        pair_t = ir.IntType(32 if half else 64)
+        f32x32 = ir.VectorType(ir.FloatType(), 32)
+        pairs = ir.Constant(ir.VectorType(pair_t, 16), ir.Undefined)
+        for q in range(16):
+            k = builder.load(builder.gep(idx_data, [ir.Constant(i64, 2 * q)]), typ=i64)
+            at = builder.bitcast(builder.gep(ptr, [k]), pair_t.as_pointer())
+            pairs = builder.insert_element(pairs, builder.load(at, align=2 if half else 4, typ=pair_t),
+                                           ir.Constant(i32, q))
+        if half:
+            vals = builder.fpext(builder.bitcast(pairs, ir.VectorType(ir.HalfType(), 32)), f32x32)
+        else:
+            vals = builder.bitcast(pairs, f32x32)
+        weights = builder.load(builder.bitcast(w_data, f32x32.as_pointer()), align=4, typ=f32x32)
+        v = builder.fmul(vals, weights)
+        width = 32
+        while width > 1:
+            width //= 2
+            lo = builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(i32, width), list(range(width))))
+            hi = builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(i32, width), list(range(width, 2 * width))))
+            v = builder.fadd(lo, hi)
+        return builder.extract_element(v, ir.Constant(i32, 0))
+
+    return nbt.float32(data, idx, w), codegen
+
+
 def _load(data, i):  # pragma: no cover - replaced by the overload inside compiled code
     raise NotImplementedError
 
@@ -219,17 +258,7 @@ def _lookup_kernel(states, order, lo, inv_dx, shape, periodic, addresses, like, 
         best = np.float32(0.0)
         best_j = j0
         for j in range(j0, j1):
-            data = _data_pointer(addresses[set_entries[j]], like)
-            acc0 = np.float32(0.0)
-            acc1 = np.float32(0.0)
-            acc2 = np.float32(0.0)
-            acc3 = np.float32(0.0)
-            for c in range(0, 32, 4):  # four independent sums: the loads overlap
-                acc0 += w[c] * _load(data, idx[c])
-                acc1 += w[c + 1] * _load(data, idx[c + 1])
-                acc2 += w[c + 2] * _load(data, idx[c + 2])
-                acc3 += w[c + 3] * _load(data, idx[c + 3])
-            val = (acc0 + acc1) + (acc2 + acc3)
+            val = _corner_dot(_data_pointer(addresses[set_entries[j]], like), idx, w)
             if j == j0 or val < best:
                 best = val
                 best_j = j
@@ -265,8 +294,9 @@ class _Flat:
     """The kernel's view of a set of equally typed arrays on one grid: their flat data and addresses."""
 
     def __init__(self, grid: Grid, arrays: Sequence[np.ndarray]) -> None:
-        if grid.ndim != _NDIM:
-            raise ValueError(f"the lookup kernel needs a {_NDIM}-D grid, got {grid.ndim}-D")
+        if grid.ndim != _NDIM or grid.periodic[-1]:
+            raise ValueError(f"the lookup kernel needs a {_NDIM}-D grid whose last dimension is not periodic, "
+                             f"got {grid.ndim}-D, periodic {grid.periodic}")
         flats = []
         for a in arrays:
             if a.shape != grid.shape:

@@ -320,6 +320,9 @@ def test_bad_lookup_requests_are_refused(tiny_cache):
         brt.lookup(s, [("full",)], np.zeros(2, dtype=np.int32))
     with pytest.raises(ValueError):
         interpolate(brt.grid, np.zeros((3, 3, 3, 3, 3), dtype=np.float32), s)
+    wrapped_last = Grid(GRID.lo, GRID.hi, GRID.shape, (False, False, True, False, True))
+    with pytest.raises(ValueError):
+        interpolate(wrapped_last, np.zeros(GRID.shape, dtype=np.float32), s)
 
 
 def test_outside_grid_bound():
