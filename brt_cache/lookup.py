@@ -5,8 +5,10 @@ periodic grid), its gradient the interpolant's exact derivative. A union of entr
 minimum of their values (Algorithm 1), with the gradient of the minimising entry (the first of
 equal minima). The CPU path is one compiled kernel (numba, cached on disk) that reads straight from
 the memory maps (no copy; all workers on a machine share the page cache): per state it computes
-the cell, the 32 corner offsets and weights once, gathers every entry of the state's set with them,
-and differentiates only the minimiser. The torch path copies the entries to a device once.
+the cell, the 32 corner offsets and weights once, sums every entry of the state's set with them
+(vector code), and differentiates only the minimiser. Large batches are visited in blocks sorted by
+(x, y) cell, so that consecutive states read the same few kilobytes of each entry; the order does
+not change any result. The torch path copies the entries to a device once.
 
 States outside the grid are clamped onto it for the interpolation and reported with
 ``in_grid=False``; whether such a state is safe is :func:`outside_grid_safe`'s call (DESIGN.md §2).
@@ -34,7 +36,7 @@ __all__ = ["BRTSet", "LookupResult", "interpolate", "outside_grid_safe", "safety
 
 _EPS = 1e-6  # in index units: how far beyond a clamped dimension's ends a state still counts as in the grid
 _NDIM = 5  # the kernel is written for the 5-D relative grid (2**5 corners)
-_BLOCK = 65536  # states sorted by cell together (their rows and results stay in the outer caches)
+_BLOCK = 65536  # states sorted by cell together: more reuse of the entries' cache lines per block
 
 
 @dataclass(frozen=True)
@@ -203,10 +205,10 @@ def _visit_order(states, lo, inv_dx, shape, block):
     return order
 
 
-@numba.njit(cache=True, nogil=True)
-def _lookup_kernel(states, order, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries, set_index,
-                   values, grads, used, in_grid):
-    """Union lookup of ``states[order]`` (N,5); the entries of set s are
+@numba.njit(nogil=True)
+def _lookup_rows(states, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries, set_index,
+                 values, grads, used, in_grid):
+    """Union lookup of ``states`` (N,5), row by row; the entries of set s are
     ``set_entries[set_start[s]:set_start[s+1]]`` (positions in ``addresses``). Corner order: dimension 0 slowest."""
     s3 = shape[4]
     s2 = s3 * shape[3]
@@ -220,8 +222,7 @@ def _lookup_kernel(states, order, lo, inv_dx, shape, periodic, addresses, like, 
     g2 = np.empty(4, np.float32)
     g3 = np.empty(8, np.float32)
     g4 = np.empty(16, np.float32)
-    for t in range(order.shape[0]):
-        i = order[t]
+    for i in range(states.shape[0]):
         x0, x1, x2, x3, x4 = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4]
         finite = (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and math.isfinite(x3)
                   and math.isfinite(x4))
@@ -290,6 +291,38 @@ def _lookup_kernel(states, order, lo, inv_dx, shape, periodic, addresses, like, 
         grads[i, 4] = g4[0] * inv_dx[4]
 
 
+@numba.njit(cache=True, nogil=True)
+def _lookup_kernel(states, order, block, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries,
+                   set_index, values, grads, used, in_grid):
+    """:func:`_lookup_rows` over ``states`` in visit ``order``, a block at a time: the block's rows are
+    gathered into small buffers, looked up in order and scattered back (tight loops whose cache misses
+    overlap, instead of one miss per row inside the long lookup)."""
+    n = states.shape[0]
+    m = min(n, block)
+    b_states = np.empty((m, states.shape[1]), np.float64)
+    b_set = np.empty(m, np.int64)
+    b_values = np.empty(m, np.float32)
+    b_grads = np.empty((m, grads.shape[1]), np.float32)
+    b_used = np.empty(m, np.int32)
+    b_in = np.empty(m, np.bool_)
+    for a in range(0, n, block):
+        k = min(n, a + block) - a
+        for t in range(k):
+            i = order[a + t]
+            for d in range(states.shape[1]):
+                b_states[t, d] = states[i, d]
+            b_set[t] = set_index[i]
+        _lookup_rows(b_states[:k], lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries, b_set[:k],
+                     b_values[:k], b_grads[:k], b_used[:k], b_in[:k])
+        for t in range(k):
+            i = order[a + t]
+            values[i] = b_values[t]
+            for d in range(grads.shape[1]):
+                grads[i, d] = b_grads[t, d]
+            used[i] = b_used[t]
+            in_grid[i] = b_in[t]
+
+
 class _Flat:
     """The kernel's view of a set of equally typed arrays on one grid: their flat data and addresses."""
 
@@ -324,8 +357,8 @@ class _Flat:
         in_grid = np.empty(n, dtype=np.bool_)
         states = np.require(states, np.float64, ["C", "W"])
         order = _visit_order(states, self.lo, self.inv_dx, self.shape, _BLOCK)
-        _lookup_kernel(states, order, self.lo, self.inv_dx, self.shape, self.periodic, self.addresses, self.like,
-                       set_start, set_entries, set_index, values, grads, used, in_grid)
+        _lookup_kernel(states, order, _BLOCK, self.lo, self.inv_dx, self.shape, self.periodic, self.addresses,
+                       self.like, set_start, set_entries, set_index, values, grads, used, in_grid)
         return LookupResult(values, grads, in_grid, used)
 
 
