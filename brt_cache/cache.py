@@ -28,7 +28,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -303,19 +303,39 @@ EXACT_TABLE: dict[str, Any] = {
 }
 
 
+#: the accuracy check's x, y half-extents at most: its error depends on the spacing and scheme, not on
+#: how far the domain reaches, and a smaller domain keeps the check a fraction of the build
+_CHECK_EXTENT_M = (15.0, 10.0)
+
+
+def _check_grid(shape: Sequence[int], extent_x_m: float, extent_y_m: float) -> tuple[tuple[int, ...], float, float]:
+    """(shape, extent_x, extent_y) of the accuracy check: the cache's spacing on at most ±15 m x ±10 m."""
+    out = list(shape)
+    ext = []
+    for k, (e, cap) in enumerate(zip((extent_x_m, extent_y_m), _CHECK_EXTENT_M)):
+        dx = 2.0 * e / (shape[k] - 1)
+        if e > cap + 1e-9:
+            out[k] = max(3, int(round(2.0 * cap / dx)) + 1)
+            e = 0.5 * dx * (out[k] - 1)
+        ext.append(e)
+    return tuple(out), ext[0], ext[1]
+
+
 def _accuracy_check(cfg, params: dict[str, Any], device) -> dict[str, Any]:
-    """The exact-solution check on this cache's own grid and scheme (one zero-bound solve)."""
+    """The exact-solution check with this cache's spacing and scheme (one zero-bound solve)."""
     from brt_cache.exact import exact_check
 
     g = params["grid"]
     t = params["target"]
+    shape, ex, ey = _check_grid(tuple(g["shape"]), cfg.grid.extent_x_m, cfg.grid.extent_y_m)
     try:
-        own = exact_check(tuple(g["shape"]), cfg.solver.accuracy, horizon_s=cfg.grid.horizon_s,
-                          extent_m=cfg.grid.extent_x_m, extent_y_m=cfg.grid.extent_y_m,
+        own = exact_check(shape, cfg.solver.accuracy, horizon_s=cfg.grid.horizon_s,
+                          extent_m=ex, extent_y_m=ey,
                           v_max_mps=cfg.limits.v_max_mps, target=t["kind"], radius_m=t.get("radius_m", 3.0),
                           half_length_m=t.get("half_length_m", 3.5), half_width_m=t.get("half_width_m", 1.5),
                           compile=cfg.solver.compile, threads=cfg.solver.threads, device=str(device),
                           car=(cfg.car.l_r_m, cfg.car.l_f_m), cfl=cfg.solver.cfl)
+        own["extent_xy_m"] = [ex, ey]
     except Exception as exc:  # noqa: BLE001 - the check documents; it must not lose a finished build
         own = {"error": f"{type(exc).__name__}: {exc}"}
     return {"this_grid": own, "reference_table": EXACT_TABLE}

@@ -189,3 +189,13 @@ def test_small_profile_is_a_valid_configuration():
     cfg = load_config(env={}, overrides=small_overrides())
     assert cfg.solver.accuracy in ("low", "medium", "high")
     assert len(Lattice.from_config(cfg).entries()) <= 12
+
+
+def test_accuracy_check_keeps_the_spacing_on_a_smaller_domain():
+    from brt_cache.cache import _check_grid
+
+    shape, ex, ey = _check_grid((41, 29, 16, 9, 9), 30.0, 20.0)
+    assert shape == (21, 15, 16, 9, 9) and (ex, ey) == (15.0, 10.0)  # 1.5 m x 1.43 m, as the cache
+    assert _check_grid((21, 15, 16, 9, 9), 15.0, 10.0) == ((21, 15, 16, 9, 9), 15.0, 10.0)  # small: itself
+    shape, ex, ey = _check_grid((61, 41, 8, 5, 5), 30.0, 20.0)
+    assert 2 * ex / (shape[0] - 1) == pytest.approx(1.0) and 2 * ey / (shape[1] - 1) == pytest.approx(1.0)
