@@ -4,7 +4,9 @@ Builds (or reuses) the small-profile cache under a temporary NABRT_HOME unless `
 one, then times ``BRTSet.lookup`` on uniformly random in-grid states. numba, numpy (BLAS/OpenMP) and
 torch run on one thread. The first call (numba compiling the kernel, or loading it from its on-disk
 cache) is timed on its own; ``--fresh-numba-cache`` points numba at an empty cache directory so that
-it measures a real compile. Prints the median over ``--runs`` with the load average and writes JSON.
+it measures a real compile. Prints the median over ``--runs`` of the wall time and of the process's
+CPU time (on a shared machine the wall time also counts the time other jobs hold the core) with the
+load average, and writes JSON.
 
     .venv/bin/python benchmarks/bench_solver_lookup.py --cache DIR --runs 7 --json OUT.json
 """
@@ -58,31 +60,35 @@ def main() -> int:
     n = args.states
     states = np.stack([rng.uniform(g.lo[k], g.hi[k], n) for k in range(5)], 1)
     sizes = [int(x) for x in args.entries.split(",")]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     brt.lookup(states[:1000], [brt.entries[: max(sizes)]])
-    first_call_s = time.perf_counter() - t0
-    print(f"import {import_s:.2f} s, first call {first_call_s:.2f} s "
+    first_call_s, first_call_cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    print(f"import {import_s:.2f} s, first call {first_call_s:.2f} s ({first_call_cpu_s:.2f} s CPU) "
           f"({'fresh numba cache: compile' if args.fresh_numba_cache else 'compile or numba cache load'})")
     results = []
     for m in sizes:
         ids = brt.entries[:m]
-        times = []
+        times, cpu = [], []
         for _ in range(args.runs):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             r = brt.lookup(states, [ids])
             times.append(time.perf_counter() - t)
-        med = statistics.median(times)
+            cpu.append(time.process_time() - c)
+        med, med_cpu = statistics.median(times), statistics.median(cpu)
         load = os.getloadavg()
         results.append({"entries_in_union": len(ids), "times_s": times, "median_s": med,
-                        "M_states_per_s": n / med / 1e6, "load_avg_after": load,
+                        "M_states_per_s": n / med / 1e6, "cpu_times_s": cpu, "median_cpu_s": med_cpu,
+                        "M_states_per_cpu_s": n / med_cpu / 1e6, "load_avg_after": load,
                         "in_grid_fraction": float(r.in_grid.mean())})
         print(f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
-              f"{n / med / 1e6:.2f} M states/s (load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
+              f"{n / med / 1e6:.2f} M states/s, {n / med_cpu / 1e6:.2f} M per CPU second "
+              f"(load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
     impl = "numba kernel" if hasattr(sys.modules["brt_cache.lookup"], "_lookup_kernel") else "numpy"
     out = {"machine": platform.platform(), "cpu_count": os.cpu_count(), "implementation": impl,
            "cache": str(brt.directory), "grid": list(g.shape), "cache_entries": len(brt.entries),
            "store_dtype": brt.params["store_dtype"], "states": n, "runs": args.runs, "threads": 1,
-           "import_s": import_s, "first_call_s": first_call_s, "fresh_numba_cache": args.fresh_numba_cache,
+           "import_s": import_s, "first_call_s": first_call_s, "first_call_cpu_s": first_call_cpu_s,
+           "fresh_numba_cache": args.fresh_numba_cache,
            "results": results}
     with open(args.json, "w") as fh:
         json.dump(out, fh, indent=1)
