@@ -17,6 +17,7 @@ Non-finite states are looked up at 0 in each non-finite coordinate and reported 
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,8 @@ from brt_cache.grid import Grid
 from brt_cache.lattice import Lattice
 
 __all__ = ["BRTSet", "LookupResult", "interpolate", "outside_grid_safe", "safety_control", "collision_size_m"]
+
+log = logging.getLogger(__name__)
 
 _EPS = 1e-6  # in index units: how far beyond a clamped dimension's ends a state still counts as in the grid
 _NDIM = 5  # the kernel is written for the 5-D relative grid (2**5 corners)
@@ -54,6 +57,17 @@ class LookupResult:
 # read any of them without a container the kernel would have to unpack per access; the caller keeps
 # the arrays alive and has checked their size against the grid. float16 data travels as its uint16
 # bits and is widened by the hardware conversion (exact for every float16, inf and nan included).
+
+
+def _compiled(fn):
+    """``numba.njit`` with the machine code kept in numba's on-disk cache (compiled once per machine);
+    where no cache directory is writable (read-only install, no home), compiled once per process."""
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
+        log.warning("BRT lookup kernel %s is compiled without a disk cache (%s); set NUMBA_CACHE_DIR",
+                    fn.__name__, exc)
+        return numba.njit(nogil=True)(fn)
 
 
 @intrinsic
@@ -174,7 +188,7 @@ def _lerp(g, m, f):
         g[q] = a + f * (g[2 * q + 1] - a)
 
 
-@numba.njit(cache=True, nogil=True)
+@_compiled
 def _visit_order(states, lo, inv_dx, shape, block):
     """The order in which the kernel visits the states: within each block of ``block`` states, sorted
     (counting sort, stable) by their (x, y) cell, so that consecutive lookups read the same few
@@ -291,7 +305,7 @@ def _lookup_rows(states, lo, inv_dx, shape, periodic, addresses, like, set_start
         grads[i, 4] = g4[0] * inv_dx[4]
 
 
-@numba.njit(cache=True, nogil=True)
+@_compiled
 def _lookup_kernel(states, order, block, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries,
                    set_index, values, grads, used, in_grid):
     """:func:`_lookup_rows` over ``states`` in visit ``order``, a block at a time: the block's rows are
