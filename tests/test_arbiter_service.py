@@ -32,6 +32,21 @@ def _core(cfg, brt, worker):
     return core, out
 
 
+def _run_of_every_pair():
+    """The k729 log 007 as frames of run "r", every ordered pair of its vehicles, and the start marker."""
+    from common.logs import load_log
+    from common.messages import RunControl
+    from services.replay.logic import frames_of
+
+    log = load_log(LOG_007)
+    vehicles = [t.track_id for t in log.vehicles()]
+    pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
+    frames = frames_of(log, "r")
+    ctl = RunControl(run="r", log=frames[0].log, kind="start", pairs=tuple(pairs), n_frames=len(frames),
+                     last_seq=len(frames) - 1)
+    return frames, pairs, ctl
+
+
 def _drain(core, until_s: float = 0.0) -> None:
     end = time.monotonic() + until_s
     while True:
@@ -46,18 +61,10 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
     """wb drops off (liveliness lost), wa takes its shards and buffers frames wb never receives;
     wb comes back before wa decided them. wa must not drop those steps: no verdict from wb comes,
     so wa decides them after the handover grace."""
-    from common.logs import load_log
-    from common.messages import RunControl
-    from services.replay.logic import frames_of
     from services.verdicts.store import pair_steps_of_frame
 
     cfg, brt = brt_cfg
-    log = load_log(LOG_007)
-    vehicles = [t.track_id for t in log.vehicles()]
-    pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
-    frames = frames_of(log, "r")
-    ctl = RunControl(run="r", log=frames[0].log, kind="start", pairs=tuple(pairs), n_frames=len(frames),
-                     last_seq=len(frames) - 1)
+    frames, pairs, ctl = _run_of_every_pair()
     a, out_a = _core(cfg, brt, "wa")
     b, out_b = _core(cfg, brt, "wb")
     for core in (a, b):
@@ -89,17 +96,8 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
 
 
 def test_a_verdict_from_the_new_owner_ends_the_watch(brt_cfg):
-    from common.logs import load_log
-    from common.messages import RunControl
-    from services.replay.logic import frames_of
-
     cfg, brt = brt_cfg
-    log = load_log(LOG_007)
-    vehicles = [t.track_id for t in log.vehicles()]
-    pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
-    frames = frames_of(log, "r")
-    ctl = RunControl(run="r", log=frames[0].log, kind="start", pairs=tuple(pairs), n_frames=len(frames),
-                     last_seq=len(frames) - 1)
+    frames, pairs, ctl = _run_of_every_pair()
     a, out_a = _core(cfg, brt, "wa")
     b, out_b = _core(cfg, brt, "wb")
     a.on_control(ctl)

@@ -105,9 +105,22 @@ class ReachabilityService:
                 self.brt = brt if brt is not None else open_brt(self.cfg)
                 self.handler = LookupHandler(self.brt, self.worker, self.cfg.service.max_batch)
                 self.stats.set("entries", len(self.handler.entries))
+                self._warm_up()
                 self.queryable(keys.lookup(self.handler.cache_id), self.on_query, name="lookup")
                 _log.info("reachability %s serving %s (%d entries)", self.worker,
                           keys.lookup(self.handler.cache_id), len(self.handler.entries))
+
+            def _warm_up(self) -> None:
+                """One tiny lookup before the worker shows up alive, so that one-off costs (the
+                lookup kernel's compilation, first page faults) are not paid by a real query."""
+                t0 = time.perf_counter()
+                try:
+                    ents = list(self.handler.entries)
+                    self.brt.lookup(np.zeros((2, 5), np.float32), [tuple(ents[:1]), tuple(ents)],
+                                    np.array([0, 1], np.int64))
+                except Exception:  # noqa: BLE001 - a failing warm-up is no reason not to serve
+                    _log.exception("reachability %s: warm-up lookup failed", self.worker)
+                self.stats.set("warm_up_ms", (time.perf_counter() - t0) * 1000.0)
 
             def on_query(self, req: Any) -> bytes | None:
                 p = parse_params(req.parameters)
