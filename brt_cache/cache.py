@@ -179,7 +179,7 @@ def manifest_is_complete(directory: Path, params: dict[str, Any], check_sha: boo
         m = read_manifest(directory)
     except CacheError:
         return False
-    if m.get("params") != params:
+    if m.get("params") != params or not m.get("complete"):
         return False
     lat = Lattice(**{k: tuple(v) if isinstance(v, list) else v for k, v in params["lattice"].items()})
     shape = tuple(params["grid"]["shape"])
@@ -230,6 +230,8 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         todo = [e for e in lat.entries()
                 if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)]
         if not todo:
+            if not manifest.get("complete"):  # killed after its last entry: finish the manifest
+                _finish_manifest(directory, manifest, cfg, params, resolve_device(device or cfg.solver.device))
             return directory
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
@@ -281,11 +283,16 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         manifest["solve"] = {"steps": stats.steps, "dt_s": stats.dt_s, "device": stats.device,
                              "ns_per_node_step": round(stats.ns_per_node_step, 2),
                              "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks}
-        if "accuracy_check" not in manifest:
-            manifest["accuracy_check"] = _accuracy_check(cfg, params, dev)
-        manifest["complete"] = True
-        _write_manifest(directory, manifest)
+        _finish_manifest(directory, manifest, cfg, params, dev)
     return directory
+
+
+def _finish_manifest(directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device) -> None:
+    """Every entry is written: add the accuracy check (once) and mark the manifest complete."""
+    if "accuracy_check" not in manifest:
+        manifest["accuracy_check"] = _accuracy_check(cfg, params, device)
+    manifest["complete"] = True
+    _write_manifest(directory, manifest)
 
 
 # What benchmarks/bench_solver_exact.py measured (zero bounds, disc r = 3 m, x, y in [-15, 15],
@@ -328,10 +335,13 @@ def _accuracy_check(cfg, params: dict[str, Any], device) -> dict[str, Any]:
     g = params["grid"]
     t = params["target"]
     shape, ex, ey = _check_grid(tuple(g["shape"]), cfg.grid.extent_x_m, cfg.grid.extent_y_m)
+    # the closed form exists for the disc and the box; the two-car target (psi-dependent octagon)
+    # is checked as the disc of the reference table: the check measures the scheme at this spacing
+    kind = t["kind"] if t["kind"] in ("disc", "box") else "disc"
     try:
         own = exact_check(shape, cfg.solver.accuracy, horizon_s=cfg.grid.horizon_s,
                           extent_m=ex, extent_y_m=ey,
-                          v_max_mps=cfg.limits.v_max_mps, target=t["kind"], radius_m=t.get("radius_m", 3.0),
+                          v_max_mps=cfg.limits.v_max_mps, target=kind, radius_m=t.get("radius_m", 3.0),
                           half_length_m=t.get("half_length_m", 3.5), half_width_m=t.get("half_width_m", 1.5),
                           compile=cfg.solver.compile, threads=cfg.solver.threads, device=str(device),
                           car=(cfg.car.l_r_m, cfg.car.l_f_m), cfl=cfg.solver.cfl)

@@ -199,3 +199,22 @@ def test_accuracy_check_keeps_the_spacing_on_a_smaller_domain():
     assert _check_grid((21, 15, 16, 9, 9), 15.0, 10.0) == ((21, 15, 16, 9, 9), 15.0, 10.0)  # small: itself
     shape, ex, ey = _check_grid((61, 41, 8, 5, 5), 30.0, 20.0)
     assert 2 * ex / (shape[0] - 1) == pytest.approx(1.0) and 2 * ey / (shape[1] - 1) == pytest.approx(1.0)
+
+
+def test_a_build_killed_after_its_last_entry_finishes_its_manifest(tmp_path):
+    """Entries all written, manifest not yet complete (killed during the accuracy check): the next
+    ensure_cache adds the check and the flag without solving any entry again."""
+    from brt_cache.cache import _write_manifest
+
+    cfg = tiny_config(tmp_path)
+    d = ensure_cache(cfg, progress=False)
+    m = read_manifest(d)
+    check = m["accuracy_check"]["this_grid"]
+    assert check["target"] == "disc" and "error" not in check  # the closed form the check needs
+    del m["complete"], m["accuracy_check"]
+    _write_manifest(d, m)
+    before = {p.name: p.stat().st_mtime_ns for p in d.glob("*.npy")}
+    assert ensure_cache(cfg, progress=False) == d
+    m = read_manifest(d)
+    assert m["complete"] is True and "accuracy_check" in m
+    assert {p.name: p.stat().st_mtime_ns for p in d.glob("*.npy")} == before
