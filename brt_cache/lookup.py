@@ -11,7 +11,8 @@ the cell, the 32 corner offsets and weights once, sums every entry of the state'
 not change any result. The torch path copies the entries to a device once.
 
 States outside the grid are clamped onto it for the interpolation and reported with
-``in_grid=False``; whether such a state is safe is :func:`outside_grid_safe`'s call (DESIGN.md §2).
+``in_grid=False``; whether such a state is safe is ``brt_cache.fallback.outside_grid_safe``'s call
+(DESIGN.md §2).
 Non-finite states are looked up at 0 in each non-finite coordinate and reported ``in_grid=False``.
 """
 
@@ -33,7 +34,7 @@ from brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
 from brt_cache.grid import Grid
 from brt_cache.lattice import Lattice
 
-__all__ = ["BRTSet", "LookupResult", "interpolate", "outside_grid_safe", "safety_control", "collision_size_m"]
+__all__ = ["BRTSet", "LookupResult", "interpolate", "safety_control"]
 
 log = logging.getLogger(__name__)
 
@@ -564,33 +565,6 @@ def _read(directory: Path) -> dict[str, Any]:
     from brt_cache.cache import read_manifest
 
     return read_manifest(Path(directory))
-
-
-def collision_size_m(cfg) -> float:
-    """Largest centre distance at which the collision set can be reached (cars: the sum of the two
-    boxes' half-diagonals; box: its circumradius; disc: its radius)."""
-    from brt_cache.solver import target_reach_m, target_spec
-
-    return target_reach_m(target_spec(cfg.car))
-
-
-def outside_grid_safe(states: np.ndarray, cfg) -> np.ndarray:
-    """DESIGN.md §2: True where the centre distance minus the collision size exceeds the most the two
-    cars can close within the horizon, each at its own speed with its maximal acceleration
-    (distance between the cars is frame-invariant, so each car's path length bounds the change).
-    Non-finite states are never safe.
-    """
-    s = np.asarray(states, dtype=np.float64)
-    if s.ndim != 2 or s.shape[1] != 5:
-        raise ValueError(f"states must have shape (N, 5), got {s.shape}")
-    T = float(cfg.grid.horizon_s)
-    a_r = max(float(cfg.limits.a_r_mps2[1]), 0.0)
-    a_h = max(float(cfg.limits.a_h_mps2[1]), 0.0)
-    with np.errstate(invalid="ignore"):
-        dist = np.hypot(s[:, 0], s[:, 1])
-        close = (np.abs(s[:, 3]) * T + 0.5 * a_r * T * T) + (np.abs(s[:, 4]) * T + 0.5 * a_h * T * T)
-        safe = dist - collision_size_m(cfg) > close
-    return safe & np.all(np.isfinite(s), axis=1)
 
 
 def safety_control(states: np.ndarray, gradients: np.ndarray, cfg) -> np.ndarray:

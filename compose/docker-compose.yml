@@ -23,6 +23,8 @@ x-nabrt: &nabrt
     NABRT_ZENOH_MODE: client
     NABRT_ZENOH_CONNECT: "tcp/router:7447"
     NABRT_HOME: /var/lib/nabrt
+    # the compiled BRT lookup kernel (numba) is cached here, so a restarted worker does not recompile
+    NUMBA_CACHE_DIR: /var/lib/nabrt/numba
     NABRT_SERVICE_N_SHARDS: "64"
     NABRT_TIMEOUTS_PREDICTION_MS: "1000"
     NABRT_TIMEOUTS_NEGOTIATION_MS: "1000"

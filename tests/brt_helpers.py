@@ -11,6 +11,8 @@ from common.config import load_config
 
 TINY = {
     "grid.shape": [9, 9, 8, 5, 5],
+    "grid.extent_x_m": 15.0,  # the tests' states and expectations are written for this domain
+    "grid.extent_y_m": 10.0,
     "cache.a_lattice_step_mps2": 4.0,
     "solver.accuracy": "low",
     "solver.compile": "off",

@@ -55,6 +55,13 @@ def test_edge_of_the_proof_and_the_human_bound():
     assert outside_grid_safe(near, CFG, a_h_max_mps2=-2.0)[0]
 
 
+def test_far_and_slow_is_proven_near_and_fast_is_not():
+    far_slow = [60.0, 0.0, 0.0, 1.0, 1.0]
+    near_fast = [20.0, 0.0, math.pi, 18.0, 18.0]  # head-on at 36 m/s: even an emergency stop is too long
+    s = np.array([far_slow, near_fast, [0.0, 200.0, 0.0, 30.0, 30.0]])
+    assert outside_grid_safe(s, CFG).tolist() == [True, False, True]
+
+
 def test_non_finite_is_never_safe_and_shapes_are_checked():
     s = np.array([[np.inf, 0, 0, 0, 0], [500.0, 0, 0, np.nan, 0], [500.0, 0, 0, 1, 1]])
     assert outside_grid_safe(s, CFG).tolist() == [False, False, True]

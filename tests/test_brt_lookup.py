@@ -15,8 +15,8 @@ import torch
 
 import brt_cache.lookup as lookup_module
 from brt_cache.grid import Grid, relative_grid
-from brt_cache.lookup import BRTSet, collision_size_m, interpolate, outside_grid_safe, safety_control
-from brt_helpers import random_states, tiny_cache  # noqa: F401  (fixture)
+from brt_cache.lookup import BRTSet, interpolate, safety_control
+from brt_helpers import TINY, random_states, tiny_cache  # noqa: F401  (fixture)
 from common.config import load_config
 from common.dynamics import optimal_control, robot_limits_from_config
 
@@ -140,7 +140,7 @@ def test_kernel_matches_the_reference_semantics(tiny_cache, f16_cache):
 def test_ties_go_to_the_first_entry(f16_cache):
     brt, names = f16_cache
     twin_a, twin_b = names[0], names[1]  # equal arrays
-    s = random_states(np.random.default_rng(8), 2000, load_config(env={}))
+    s = random_states(np.random.default_rng(8), 2000, load_config(env={}, overrides=TINY))
     sets = [(twin_a, twin_b), (twin_b, twin_a), ("full", "full"), (twin_b, twin_a, twin_b)]
     idx = np.arange(2000) % 4
     r = brt.lookup(s, sets, idx)
@@ -215,7 +215,7 @@ def test_interpolation_is_exact_on_linear_functions():
     c[2] = 0.0
     s = GRID.states()
     f = (s @ c).astype(np.float32) + 1.5
-    q = random_states(rng, 2000, load_config(env={}))
+    q = random_states(rng, 2000, load_config(env={}, overrides=TINY))
     v, g, ok = interpolate(GRID, f, q)
     assert ok.all()
     assert np.allclose(v, q @ c + 1.5, atol=1e-4)
@@ -232,7 +232,7 @@ def test_interpolation_is_exact_on_linear_functions():
 def test_gradient_matches_finite_differences_of_the_interpolant():
     rng = np.random.default_rng(1)
     f = rng.normal(size=GRID.shape).astype(np.float32)
-    q = random_states(rng, 500, load_config(env={}))
+    q = random_states(rng, 500, load_config(env={}, overrides=TINY))
     q[:, [0, 1, 3, 4]] *= 0.9  # stay inside the grid for the +-eps probes
     q[:, 3:] += 0.5
     _, g, _ = interpolate(GRID, f, q)
@@ -323,22 +323,6 @@ def test_bad_lookup_requests_are_refused(tiny_cache):
     wrapped_last = Grid(GRID.lo, GRID.hi, GRID.shape, (False, False, True, False, True))
     with pytest.raises(ValueError):
         interpolate(wrapped_last, np.zeros(GRID.shape, dtype=np.float32), s)
-
-
-def test_outside_grid_bound():
-    cfg = load_config(env={})
-    T = cfg.grid.horizon_s
-    far_slow = [60.0, 0.0, 0.0, 1.0, 1.0]
-    near_fast = [20.0, 0.0, math.pi, 18.0, 18.0]
-    s = np.array([far_slow, near_fast, [np.inf, 0, 0, 0, 0], [0.0, 200.0, 0.0, 30.0, 30.0]])
-    safe = outside_grid_safe(s, cfg)
-    assert safe.tolist() == [True, False, False, True]
-    # the bound is tight at the edge: distance - size == the most the cars close
-    size = collision_size_m(cfg)
-    assert size == pytest.approx(math.hypot(4.6, 2.1))  # the two default 4.6 m x 2.1 m boxes
-    close = 2 * (10.0 * T + 0.5 * 3.0 * T * T)
-    edge = np.array([[size + close - 1e-6, 0, 0, 10.0, 10.0], [size + close + 1e-6, 0, 0, 10.0, 10.0]])
-    assert outside_grid_safe(edge, cfg).tolist() == [False, True]
 
 
 def test_safety_control_is_the_maximiser(tiny_cache):
