@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 _EPS = 1e-6  # in index units: how far beyond a clamped dimension's ends a state still counts as in the grid
 _NDIM = 5  # the kernel is written for the 5-D relative grid (2**5 corners)
-_BLOCK = 65536  # states sorted by cell together: more reuse of the entries' cache lines per block
+_BLOCK = 262144  # states sorted by cell together: more reuse of the entries' cache lines per block
 
 
 @dataclass(frozen=True)
