@@ -31,11 +31,10 @@ def _shape(text: str) -> tuple[int, ...]:
 
 
 def _profile_overrides(args) -> dict:
-    if getattr(args, "profile", "default") == "small":
-        from brt_cache.profiles import small_overrides
+    from brt_cache.profiles import PROFILES
 
-        return small_overrides()
-    return {}
+    make = PROFILES.get(getattr(args, "profile", "default"))
+    return make() if make is not None else {}
 
 
 def register(sub) -> None:
@@ -72,8 +71,8 @@ def register(sub) -> None:
                         description="Build every lattice entry and the full-bound BRT of the configured cache; "
                                     "valid entries are skipped, so a killed build resumes.")
     b.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default solver.device")
-    b.add_argument("--profile", choices=("default", "small"), default="default",
-                   help="small: the coarse test/demo cache (brt_cache.profiles)")
+    b.add_argument("--profile", choices=("default", "small", "demo"), default="default",
+                   help="small: 2 m/s^2 lattice (11 entries); demo: 4 m/s^2 (4 entries) — brt_cache.profiles")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(b)
     b.set_defaults(func=_build)
@@ -82,7 +81,7 @@ def register(sub) -> None:
                         description="Print the cache directory, its parameters and entries. Without --path, "
                                     "the configured cache.")
     i.add_argument("--path", help="a cache directory (default: the configured cache)")
-    i.add_argument("--profile", choices=("default", "small"), default="default")
+    i.add_argument("--profile", choices=("default", "small", "demo"), default="default")
     i.add_argument("--verify", action="store_true", help="also verify every checksum")
     i.add_argument("--json", action="store_true", help="print the manifest as JSON")
     add_config_args(i)

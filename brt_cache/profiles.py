@@ -1,8 +1,9 @@
 """Named configuration profiles of the BRT cache.
 
-``small``: the default grid and scheme (21x15x16x9x9, WENO3/RK3) with a coarser 2 m/s^2 lattice
-(11 entries instead of 37), so it builds in a few minutes on a 2-core CPU — for the demo and the
-end-to-end tests. A first-order coarse grid builds faster but its tube is far too small (a stopped
+``small``: the default grid and scheme (41x29x16x9x9 over ±30 x ±20 m, WENO3/RK3) with a coarser
+2 m/s^2 lattice (11 entries instead of 37): about 12 minutes on a 2-core CPU — for evaluations.
+``demo``: the same with a 4 m/s^2 lattice (4 entries: [-5, -1], [-1, 3], [-5, 3] and full), a few
+minutes — what ``nabrt demo`` and the end-to-end tests build. A first-order coarse grid builds faster but its tube is far too small (a stopped
 car 8 m ahead of an ego at 10 m/s came out safe), so no profile trades the scheme away.
 """
 
@@ -10,11 +11,11 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["small_overrides", "PROFILES"]
+__all__ = ["small_overrides", "demo_overrides", "PROFILES"]
 
 
 def small_overrides() -> dict[str, Any]:
-    """Config overrides of the small cache profile (demo, end-to-end tests)."""
+    """Config overrides of the small cache profile (evaluations on a 2-core machine)."""
     return {
         "cache.a_lattice_step_mps2": 2.0,
         "solver.accuracy": "high",
@@ -22,4 +23,9 @@ def small_overrides() -> dict[str, Any]:
     }
 
 
-PROFILES = {"small": small_overrides}
+def demo_overrides() -> dict[str, Any]:
+    """Config overrides of the demo cache profile (``nabrt demo``, end-to-end tests)."""
+    return {**small_overrides(), "cache.a_lattice_step_mps2": 4.0}
+
+
+PROFILES = {"small": small_overrides, "demo": demo_overrides}

@@ -185,9 +185,12 @@ class GridConfig(_Section):
     _section = "grid"
     # 1.5 m x 1.43 m spacing with WENO3/RK3 ("high"): the exact-solution test puts that tube within 1%
     # of the exact one (first order at 1 m is 8% smaller); see brt_cache/cache.py EXACT_TABLE.
-    shape: tuple[int, int, int, int, int] = _spec((21, 15, 16, 9, 9), lo=3, hi=1024, length=5)
-    extent_x_m: float = _spec(15.0, lo=1.0, hi=200.0, doc="x_rel in [-extent, extent]")
-    extent_y_m: float = _spec(10.0, lo=1.0, hi=200.0, doc="y_rel in [-extent, extent]")
+    # ±30 m x ±20 m: on the shipped k733 log 99.2% of the interacting pair-steps (96.1% of all pairs
+    # within 30 m) fall inside, against 66% (48%) for ±15 x ±10, so the outside-grid fail-safe is rare
+    # (DESIGN.md §2); same spacing as before, 3.8x the nodes.
+    shape: tuple[int, int, int, int, int] = _spec((41, 29, 16, 9, 9), lo=3, hi=1024, length=5)
+    extent_x_m: float = _spec(30.0, lo=1.0, hi=200.0, doc="x_rel in [-extent, extent]")
+    extent_y_m: float = _spec(20.0, lo=1.0, hi=200.0, doc="y_rel in [-extent, extent]")
     horizon_s: float = _spec(2.0, lo=0.1, hi=10.0)
 
 

@@ -103,18 +103,19 @@ def scenario_tracks(n_steps: int = 50) -> dict[str, list[SynthTrack]]:
     - ``collide``: the ego (1) drives at 10 m/s into a car (2) creeping at 1 m/s 30 m ahead in its
       lane: contact at (30 - 4.6) / 9 = 2.8 s.
     - ``far``: two cars (3, 4) side by side 9 m apart laterally, same direction and speed (4 m/s).
-    - ``yield``: the ego (5) crosses an intersection at 6 m/s along +x; the human (6) approaches
-      from the south at 7 m/s and brakes at 5 m/s^2 from 1 s on, stopping with its front about
-      5 m short of the ego's lane (a yielding human, as in the paper's Fig. 2).
+    - ``yield``: the ego (5) crosses an intersection at 5 m/s along +x (its centre at x = 0 at 2.5 s);
+      the human (6) approaches from the south at 10 m/s, brakes at 5 m/s^2 from 0.3 s on and stops
+      with its front 1.5 m short of the ego's lane (a yielding human, as in the paper's Fig. 2). With
+      the full bound it could have kept going: the full BRT flags it inside the grid from 1.0 s on.
     """
     collide = [straight_track(1, -30.0, 0.0, 0.0, np.full(n_steps, 10.0)),
                straight_track(2, 0.0, 0.0, 0.0, np.full(n_steps, 1.0))]
     far = [straight_track(3, 0.0, 0.0, 0.0, np.full(n_steps, 4.0)),
            straight_track(4, 0.0, 9.0, 0.0, np.full(n_steps, 4.0))]
-    # human: 7 m/s, braking at 5 m/s^2 from 1.0 s (4.9 m), stops at y = -8.1 (front 4.75 m short of the
-    # ego's lane); the ego appears at 1.5 s, so the predictor and the role inference have history
-    yld = [straight_track(5, -14.0, 0.0, 0.0, np.full(n_steps - 15, 6.0), t0_ms=1500),
-           decel_track(6, 0.0, -20.0, math.pi / 2, 7.0, 5.0, 1.0, n_steps)]
+    # human: 10 m/s, braking at 5 m/s^2 from 0.3 s (3 m, then 10 m to a stop) to y = -4.85, its front
+    # 1.5 m short of the ego's side (y = -1.05); both cars are inside the BRT grid from the start
+    yld = [straight_track(5, -12.5, 0.0, 0.0, np.full(n_steps, 5.0)),
+           decel_track(6, 0.0, -17.85, math.pi / 2, 10.0, 5.0, 0.3, n_steps)]
     return {"collide": collide, "far": far, "yield": yld}
 
 
@@ -137,20 +138,19 @@ def write_scenarios(root: Path) -> tuple[Path, Path]:
 
 
 def eval_config(cache_dir: Path, **extra):
-    """The small cache profile (brt_cache.profiles) in ``cache_dir``; omega margin widened to the
-    predictor's heading-rate margin so the lattice can hold its bound (see the report)."""
-    from brt_cache.profiles import small_overrides
+    """The demo cache profile (brt_cache.profiles: 4 entries) in ``cache_dir``, so a test session and
+    ``nabrt demo`` build the same cache."""
+    from brt_cache.profiles import demo_overrides
     from common.config import load_config
 
-    ov = small_overrides()
+    ov = demo_overrides()
     ov["cache.dir"] = str(cache_dir)
     ov.update(extra)
     return load_config(None, ov)
 
 
-#: the evaluation tests' cache profile: the small profile with a coarser lattice (4 entries); the
-#: omega margin is the configured default, above the predictor's heading-rate margin
-TEST_CACHE_OVERRIDES = {"cache.a_lattice_step_mps2": 4.0}
+#: extra overrides of the evaluation tests' cache (none: the demo profile as it is)
+TEST_CACHE_OVERRIDES: dict = {}
 
 
 def shared_cache_dir(tmp_path_factory) -> Path:

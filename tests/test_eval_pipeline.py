@@ -55,21 +55,22 @@ def test_yielding_human_is_inferred_a_follower(evaluated):
     """The negotiation layer sees the braking human as the follower (belief in 'leader' falls)."""
     assert evaluated["summary"]["meta"]["negotiation"] == "running"
     p = evaluated["by"][(5, 6)]
-    assert not p["collided"] and p["min_distance_m"] > 4.0
+    assert not p["collided"] and p["min_distance_m"] > 1.0
     assert p["monitors"]["full"]["flagged"]
+    assert p["monitors"]["full"]["first_breach_ms"] >= 800  # inside the grid, after the braking began
     beliefs = [n[(5, 6)].belief_leader for t, n in sorted(evaluated["negotiations"].items()) if (5, 6) in n]
     assert len(beliefs) > 10
     assert beliefs[0] >= 0.3 and min(beliefs) < 0.1, beliefs
 
 
 @pytest.mark.xfail(strict=True, reason="measured (session 2): the negotiation layer does not narrow this "
-                   "human's bound. Its controllers are sampled inside the predictor's bound, which for this "
-                   "braking car is about [-2.8, +3.0] m/s^2 (a car that stops has zero acceleration after, plus "
-                   "the 2.4 m/s^2 p95 margin), and even with the belief at 0.02 (follower) the kept 90 % mass "
-                   "holds 30-160 controllers of which at most 12 % stay below -1 m/s^2 (shipped IRL card; the "
-                   "hand-set defaults card: 0-19 %), so the union's entries include the predictor's own entry "
-                   "and negotiation == prediction. Scene variants with an in-grid full-BRT breach behave the "
-                   "same. strict: this test fails loudly once the negotiation layer narrows the bound.")
+                   "human's bound. Its controllers are sampled inside the predictor's bound, about [-2.9, +3.0] "
+                   "m/s^2 for this braking car (a car that will stop has zero acceleration after, plus the "
+                   "2.4 m/s^2 p95 margin); with the belief at 0.02 (follower) the kept 90% mass still holds "
+                   "100-150 controllers, at most 9% of them below -1 m/s^2 (the follower best-responds to "
+                   "the ego's plan by slowing mildly and passing behind it), so the union includes the "
+                   "predictor's own entry and negotiation == prediction. strict: it fails loudly once the "
+                   "negotiation layer narrows the bound.")
 def test_yielding_human_full_but_not_negotiation(evaluated):
     p = evaluated["by"][(5, 6)]
     assert p["monitors"]["full"]["flagged"]

@@ -1,6 +1,6 @@
 """``nabrt demo``: the README's first command, end to end on a fresh machine.
 
-1. build (or reuse) the small BRT cache (``brt_cache``'s small profile, unless the configuration
+1. build (or reuse) the small BRT cache (``brt_cache``'s demo profile, unless the configuration
    names another grid);
 2. start the embedded router and the services (``services.launcher``) — or, with ``--inprocess``,
    verify in this process through the same logic;
@@ -44,12 +44,13 @@ def _say(text: str) -> None:
 
 
 def demo_overrides() -> dict[str, Any]:
-    """The small cache profile (``brt_cache.profiles``); a user's ``--cfg`` applies on top. The
-    lattice's omega margin is the configured default (``cache.omega_margin_radps``, above the
-    predictor's measured heading-rate margin), so predictions map onto lattice entries."""
-    from brt_cache.profiles import small_overrides
+    """The demo cache profile (``brt_cache.profiles``: 4 entries, a few minutes to build); a user's
+    ``--cfg`` applies on top. The lattice's omega margin is the configured default
+    (``cache.omega_margin_radps``, above the predictor's measured heading-rate margin), so
+    predictions map onto lattice entries."""
+    from brt_cache.profiles import demo_overrides
 
-    return dict(small_overrides())
+    return dict(demo_overrides())
 
 
 def print_pairs(summary: dict[str, Any]) -> None:
