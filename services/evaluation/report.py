@@ -66,7 +66,8 @@ def _commentary(results: Sequence[PairResult], order: Mapping[str, Any],
     if any(outside_steps.values()):
         notes.append(
             "Breaches from the outside-grid fail-safe (a state beyond the BRT grid that the distance bound "
-            f"cannot prove safe; it is the same for every monitor): {outside_steps['full']} step(s). "
+            "cannot prove safe for the monitor's own human bound): "
+            + ", ".join(f"{m} {outside_steps[m]}" for m in c) + " step(s). "
             "Counting only breaches inside the grid (the BRT itself), the flagged pairs are: "
             + ", ".join(f"{m} {inside[m]}" for m in c) + ".")
     n = len(results)
