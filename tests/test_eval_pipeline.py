@@ -64,10 +64,10 @@ def test_yielding_human_is_inferred_a_follower(evaluated):
 
 
 @pytest.mark.xfail(strict=True, reason="measured (session 2): the negotiation layer does not narrow this "
-                   "human's bound. Its controllers are sampled inside the predictor's bound, about [-2.9, +3.0] "
+                   "human's bound. Its controllers are sampled inside the predictor's bound, about [-3.3, +3.0] "
                    "m/s^2 for this braking car (a car that will stop has zero acceleration after, plus the "
                    "2.4 m/s^2 p95 margin); with the belief at 0.02 (follower) the kept 90% mass still holds "
-                   "100-150 controllers, at most 9% of them below -1 m/s^2 (the follower best-responds to "
+                   "31-72 controllers, at most 6% of them below -1 m/s^2 (the follower best-responds to "
                    "the ego's plan by slowing mildly and passing behind it), so the union includes the "
                    "predictor's own entry and negotiation == prediction. strict: it fails loudly once the "
                    "negotiation layer narrows the bound.")
