@@ -302,7 +302,7 @@ class Service:
                 continue
             burst_end = time.monotonic() + 0.02
             while item is not None:  # what has queued up (at most ~20 ms of it), then one batch hook
-                self._run_queued(*item)
+                zr.run_sample_handler(*item, self.stats)
                 if time.monotonic() > burst_end:
                     break
                 try:
@@ -314,21 +314,6 @@ class Service:
             except Exception:  # noqa: BLE001 - counted; the next inputs go on
                 log.exception("service %s: after_queued_batch failed", self.name)
                 self.stats.incr("after_queued_batch_errors")
-
-    def _run_queued(self, endpoint: str, handler: Callable[[str, bytes], None], key: str, payload: bytes) -> None:
-        from common.messages import MessageError
-
-        started = time.perf_counter()
-        error: str | None = None
-        try:
-            handler(key, payload)
-        except MessageError as exc:
-            error = f"BAD_REQUEST: {exc}"
-            log.warning("subscriber %s: rejected a sample on %s: %s", endpoint, key, exc)
-        except Exception as exc:  # noqa: BLE001 - one bad input never stops the others
-            error = f"INTERNAL: {type(exc).__name__}: {exc}"
-            log.exception("subscriber %s: handler failed", endpoint)
-        self.stats.record(endpoint, time.perf_counter() - started, error)
 
     def queryable(self, key: str, handler: Callable[[zr.Request], Any], *, name: str | None = None,
                   complete: bool = False) -> Any:

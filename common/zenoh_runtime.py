@@ -59,7 +59,7 @@ __all__ = [
     "QoS", "QOS_STREAM", "QOS_OUTPUT", "QOS_VERDICT", "QOS_CONTROL", "QOS_QUERY",
     "zenoh_config", "open_session", "open_interruptible", "RouterUnreachable", "wait_for_router", "run_router", "EmbeddedRouter",
     "free_endpoint", "mp_context", "Stats", "Request", "ServiceError", "declare_safe_queryable",
-    "declare_safe_subscriber", "QueryError", "NoWorker", "QueryTimeout", "RemoteError",
+    "declare_safe_subscriber", "run_sample_handler", "QueryError", "NoWorker", "QueryTimeout", "RemoteError",
     "get_one", "get_all", "put", "declare_alive", "LivenessTracker",
 ]
 
@@ -496,21 +496,28 @@ def declare_safe_subscriber(session: zenoh.Session, key: str, handler: Callable[
     stats = stats if stats is not None else Stats()
 
     def on_sample(sample: zenoh.Sample) -> None:
-        started = time.perf_counter()
-        error: str | None = None
-        try:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
-            handler(str(sample.key_expr), sample.payload.to_bytes())
-        except MessageError as exc:
-            error = f"BAD_REQUEST: {exc}"
-            log.warning("subscriber %s: rejected a sample on %s: %s", key, sample.key_expr, exc)
-        except Exception as exc:  # noqa: BLE001
-            error = f"INTERNAL: {type(exc).__name__}: {exc}"
-            log.exception("subscriber %s: handler failed", key)
-        stats.record(endpoint, time.perf_counter() - started, error)
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        run_sample_handler(endpoint, handler, str(sample.key_expr), sample.payload.to_bytes(), stats)
 
     return session.declare_subscriber(key, on_sample)
+
+
+def run_sample_handler(endpoint: str, handler: Callable[[str, bytes], None], key: str, payload: bytes,
+                       stats: Stats) -> None:
+    """``handler(key, payload)`` with the subscribers' error policy: a ``MessageError`` is counted as
+    ``BAD_REQUEST`` and logged at WARNING, anything else as ``INTERNAL`` with a traceback; never raises."""
+    started = time.perf_counter()
+    error: str | None = None
+    try:
+        handler(key, payload)
+    except MessageError as exc:
+        error = f"BAD_REQUEST: {exc}"
+        log.warning("subscriber %s: rejected a sample on %s: %s", endpoint, key, exc)
+    except Exception as exc:  # noqa: BLE001 - one bad input never stops the others
+        error = f"INTERNAL: {type(exc).__name__}: {exc}"
+        log.exception("subscriber %s: handler failed", endpoint)
+    stats.record(endpoint, time.perf_counter() - started, error)
 
 
 # --------------------------------------------------------------------------------------

@@ -47,6 +47,19 @@ def _moving_window(cfg, model):
     raise AssertionError("no k733 window where a belief moves")
 
 
+def _stage_reference(model, pairs, stream) -> dict:
+    """The pipeline stage's results, in order, keyed (seq, ego, other); results the service would wait
+    for (no prediction or plan yet) are left out."""
+    stage = NegotiationStage(model, "r1")
+    ref = {}
+    for frame, preds, plans in stream:
+        present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
+        for k, msg in stage.step(frame, present, preds, plans).items():
+            if not msg.degraded.startswith(("no prediction", "no plan")):
+                ref[(frame.seq, *k)] = msg
+    return ref
+
+
 def _control(run, log, pairs, kind="start"):
     return m.RunControl(run=run, log=log, kind=kind, pairs=tuple(pairs), n_frames=0, last_seq=0)
 
@@ -54,14 +67,7 @@ def _control(run, log, pairs, kind="start"):
 def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
     cfg, model, pairs, stream = setup
     log = stream[0][0].log
-    # reference: the pipeline's stage, in order
-    ref_stage = NegotiationStage(model, "r1")
-    ref = {}
-    for frame, preds, plans in stream:
-        present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
-        for k, msg in ref_stage.step(frame, present, preds, plans).items():
-            if not msg.degraded.startswith(("no prediction", "no plan")):  # the service waits for them
-                ref[(frame.seq, *k)] = msg
+    ref = _stage_reference(model, pairs, stream)  # the pipeline's stage, in order
     # two workers splitting the shards, messages of each step in a scrambled order
     got: dict = {}
     def publisher(name):
@@ -200,13 +206,7 @@ def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
     batch; the results equal the pipeline stage's, in fewer step_batch calls than eager mode."""
     cfg, model, pairs, stream = setup
     log = stream[0][0].log
-    ref_stage = NegotiationStage(model, "r1")
-    ref = {}
-    for frame, preds, plans in stream:
-        present = [(e, o) for e, o in pairs if {e, o} <= {a.track_id for a in frame.agents}]
-        for k, msg in ref_stage.step(frame, present, preds, plans).items():
-            if not msg.degraded.startswith(("no prediction", "no plan")):
-                ref[(frame.seq, *k)] = msg
+    ref = _stage_reference(model, pairs, stream)
     from common.zenoh_runtime import Stats
 
     outs = {}
