@@ -44,6 +44,51 @@ def test_controllers_stay_in_bound_and_include_extremes(lo: float, width: float)
     assert np.all(iv[:, 0] <= dense.min(axis=1) + 1e-12) and np.all(iv[:, 1] >= dense.max(axis=1) - 1e-12)
 
 
+@given(lo=st.floats(-5.0, 0.5), width=st.floats(0.0, 6.0), v0=st.floats(0.0, 8.0))
+@settings(max_examples=40, deadline=None)
+def test_acting_intervals_hold_every_command_that_moves_the_car(lo: float, width: float, v0: float) -> None:
+    """A fine simulation of the clipped speed: wherever the command acts (the car moves, or a positive
+    command starts it), it lies in the acting interval; where the car stands, lo <= 0 (the BRT's speed
+    box then keeps it standing); never wider than the whole range."""
+    cs = controller_set((lo, lo + width), 60, 2.0, 0.1, 5)
+    act, whole = cs.acting_intervals(v0), cs.intervals()
+    dt = 1e-4
+    tau = np.arange(0.0, 2.0 + dt / 2, dt)
+    a = cs.accel_at(tau)  # (K, G)
+    v = np.full(cs.n, v0)
+    moved = np.zeros_like(a, dtype=bool)
+    for i in range(tau.size):
+        moved[:, i] = (v > 0.0) | (a[:, i] > 0.0)
+        v = np.maximum(v + a[:, i] * dt, 0.0)
+    tol = 1e-6
+    for k in range(cs.n):
+        ak = a[k, moved[k]]
+        if ak.size:
+            assert act[k, 0] <= ak.min() + tol and ak.max() <= act[k, 1] + tol, (k, act[k], ak.min(), ak.max())
+        if not moved[k].all():
+            assert act[k, 0] <= tol
+    assert np.all(act[:, 1] <= whole[:, 1] + 1e-12) and np.all(act[:, 0] >= np.minimum(whole[:, 0], 0.0) - 1e-12)
+
+
+def test_acting_interval_of_a_stop() -> None:
+    """Braking to a stop under a command that eases off: only the braking part counts."""
+    from services.negotiation.controllers import ControllerSet
+
+    T = 2.0
+    # a(tau) = -3 + 1.5 tau (from -3 to 0 over T), from 1.5 m/s: stops at tau ~= 0.59 s, then stands
+    cs = ControllerSet(np.array([[-3.0, 1.5, 0.0], [-3.0, 1.5, 0.0], [-3.0, 3.0, 0.0]]), T, 0.1, (-3.0, 3.0))
+    act = cs.acting_intervals(1.5)
+    t_stop = 2.0 - math.sqrt(4.0 - 2.0)  # 1.5 - 3 t + 0.75 t^2 = 0
+    assert act[0, 0] == pytest.approx(-3.0)
+    assert -3.0 + 1.5 * t_stop <= act[0, 1] <= -3.0 + 1.5 * (t_stop + 0.01)
+    # the third starts again at tau = 1 s (command > 0 after the stop): the rest of the horizon counts
+    assert act[2, 1] == pytest.approx(3.0) and act[2, 0] == pytest.approx(-3.0)
+    # a car that never stops: the whole range
+    np.testing.assert_allclose(cs.acting_intervals(20.0), cs.intervals())
+    # a standing car under a braking command: that command, in the BRT's terms "stays standing"
+    np.testing.assert_allclose(cs.acting_intervals(0.0)[0], [-3.0, -3.0])
+
+
 def test_clip_bound_and_errors() -> None:
     assert clip_bound((-8.0, 1.0), (-5.0, 3.0)) == (-5.0, 1.0)
     for bad in [(1.0, 0.0), (math.nan, 1.0), (4.0, 6.0), "x", (1.0,)]:

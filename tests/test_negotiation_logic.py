@@ -207,13 +207,16 @@ def test_observation_window_and_batch_equals_step(model: NegotiationModel) -> No
     assert pairs_a[0].belief_leader < 0.1
 
 
-def test_fast_interval_path_equals_exact(model: NegotiationModel) -> None:
+def test_kept_intervals_are_acting_ranges(model: NegotiationModel) -> None:
+    """``select`` with the human's speed gives each kept controller's acting range (never wider)."""
     cs = model.human_set((-3.7, 1.2))
     p = np.random.default_rng(2).dirichlet(np.ones(cs.n))
-    a = model.select(p, cs, 0.1)
-    b = model._select_human(p, cs, 0.1)
-    assert a[0] == b[0] and a[2] == b[2]
-    np.testing.assert_allclose(a[3], b[3], atol=1e-12)
+    whole = model.select(p, cs, 0.1)
+    acting = model.select(p, cs, 0.1, v0_mps=1.0)
+    assert whole[0] == acting[0]
+    np.testing.assert_allclose(acting[3], cs.acting_intervals(1.0, np.array(acting[0])))
+    assert np.all(acting[3][:, 1] <= whole[3][:, 1] + 1e-12)
+    assert np.any(acting[3][:, 1] < whole[3][:, 1] - 0.1)  # some stop within T from 1 m/s
 
 
 def test_same_pair_twice_in_a_batch_is_refused(model: NegotiationModel) -> None:

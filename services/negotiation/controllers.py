@@ -44,6 +44,7 @@ __all__ = ["ControllerSet", "unit_coefficients", "controller_set", "clip_bound",
            "figure1_data", "N_CANONICAL"]
 
 N_CANONICAL = 8
+_STOP_GRID = 401  # time points over T that place a stop and a start again (5 ms at T = 2 s)
 
 
 class BoundError(ValueError):
@@ -83,15 +84,21 @@ def _coef_from_values(v: np.ndarray, T: float) -> np.ndarray:
 
 
 def _range(coef: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact (min, max) of each quadratic over [0, T]: the ends and, when inside, the vertex."""
+    """Exact (min, max) of each quadratic over [0, T]."""
+    n = len(coef)
+    return _range_on(coef, np.zeros(n), np.full(n, float(T)))
+
+
+def _range_on(coef: np.ndarray, t0: np.ndarray, t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact (min, max) of each quadratic over its own [t0, t1] (ends and, when inside, the vertex)."""
     c0, c1, c2 = coef[:, 0], coef[:, 1], coef[:, 2]
-    a0 = c0
-    aT = c0 + c1 * T + c2 * T * T
+    a0 = c0 + c1 * t0 + c2 * t0 * t0
+    a1 = c0 + c1 * t1 + c2 * t1 * t1
     with np.errstate(divide="ignore", invalid="ignore"):
-        tv = np.where(np.abs(c2) > 1e-15, -c1 / (2.0 * np.where(c2 == 0, 1.0, c2)), -1.0)
-    inside = (tv > 0) & (tv < T)
+        tv = np.where(np.abs(c2) > 1e-15, -c1 / (2.0 * np.where(c2 == 0, 1.0, c2)), t0)
+    inside = (tv > t0) & (tv < t1)
     av = np.where(inside, c0 + c1 * tv + c2 * tv * tv, a0)
-    return np.minimum(np.minimum(a0, aT), av), np.maximum(np.maximum(a0, aT), av)
+    return np.minimum(np.minimum(a0, a1), av), np.maximum(np.maximum(a0, a1), av)
 
 
 def clip_bound(a_bound_mps2: tuple[float, float] | np.ndarray,
@@ -147,6 +154,43 @@ class ControllerSet:
     def intervals(self) -> np.ndarray:
         """(K, 2) exact [min a, max a] of each controller over [0, T]."""
         lo, hi = _range(self.coeffs_mps2, self.horizon_s)
+        return np.stack([lo, hi], axis=1)
+
+    def acting_intervals(self, v0_mps: float, rows: np.ndarray | None = None) -> np.ndarray:
+        """(K, 2) the range of each controller's acceleration over the times it acts on the car.
+
+        A car that has come to a stop under a braking command stays stopped whatever that command
+        is, and so does the BRT's human at v_h = 0 (the speed box saturates a_h at 0 from below,
+        ``common.dynamics.saturated_accel_bounds``) for any bound with ``lo <= 0``. So only the
+        times when the car moves, or a positive command starts it again, need to lie inside the
+        BRT's bound: [0, tau_stop] and, from the first positive command after the stop, [tau_go, T]
+        (the whole rest, so a car that starts again and brakes again is covered). Where the car
+        stands for a while, ``lo`` is at most 0. ``intervals`` when the car never stops.
+
+        Sound on both sides of the grid: ``tau_stop`` is the first grid time (``_STOP_GRID``
+        points) at which the exact speed ``v0 + c0 tau + c1 tau^2/2 + c2 tau^3/3`` is <= 0, which
+        is at or after the true stop; ``tau_go`` is one grid step before the first grid time
+        after it with a positive command, at or before the true one. ``rows`` picks controllers.
+        """
+        coef = self.coeffs_mps2 if rows is None else self.coeffs_mps2[np.asarray(rows, dtype=np.int64)]
+        T = self.horizon_s
+        v0 = max(float(v0_mps), 0.0)
+        tau = np.linspace(0.0, T, _STOP_GRID)
+        c0, c1, c2 = coef[:, :1], coef[:, 1:2], coef[:, 2:3]
+        speed = v0 + tau * (c0 + tau * (c1 / 2.0 + tau * c2 / 3.0))  # (K, G), before any stop
+        accel = c0 + tau * (c1 + tau * c2)
+        stopped = speed <= 0.0
+        i_stop = np.where(stopped.any(axis=1), stopped.argmax(axis=1), _STOP_GRID - 1)
+        t_stop = tau[i_stop]
+        after = (np.arange(_STOP_GRID)[None, :] >= i_stop[:, None]) & (accel > 0.0)
+        has_go = after.any(axis=1)
+        t_go = np.where(has_go, tau[np.maximum(after.argmax(axis=1) - 1, 0)], T)
+        lo, hi = _range_on(coef, np.zeros(len(coef)), t_stop)
+        lo_go, hi_go = _range_on(coef, t_go, np.full(len(coef), T))
+        lo = np.where(has_go, np.minimum(lo, lo_go), lo)
+        hi = np.where(has_go, np.maximum(hi, hi_go), hi)
+        stands = t_go > t_stop + 1e-12  # some time at rest under a braking command
+        lo = np.where(stands, np.minimum(lo, 0.0), lo)
         return np.stack([lo, hi], axis=1)
 
 

@@ -32,9 +32,11 @@ What one step does:
    under each role updates b (eq. 8), kept within [floor, 1 - floor]. Fewer than two observations
    in the window: no update. Then this step's P_f, P_l are stored for later updates.
 5. Algorithm 1: P(pi) = b_l P_l + b_f P_f; kept = the most probable controllers until their mass
-   >= ``negotiation.delta`` (minimal); each kept controller's exact range [min a, max a] over T
-   is rounded outward onto the BRT lattice (``Lattice.round_outward``, omega bound = max |omega|
-   of the prediction's bound); entries deduplicated in order of first use.
+   >= ``negotiation.delta`` (minimal); each kept controller's acting range — [min a, max a] over
+   the times its command moves the car (``ControllerSet.acting_intervals``: a car stopped under a
+   braking command stays stopped, in the rollout and in the BRT's speed box alike) — is rounded
+   outward onto the BRT lattice (``Lattice.round_outward``, omega bound = max |omega| of the
+   prediction's bound); entries deduplicated in order of first use.
 
 Bad input (NaN, a path too short to carry a car, an empty plan, a bound outside the limits, time
 going backwards) gives ``degraded`` = the reason, ``kept = ()``, ``entries = ()`` — the arbiter then
@@ -118,6 +120,7 @@ class GameOut:
     q_leader: np.ndarray  # (K,) beta Q_h(pi_h, BR(pi_h))
     best_response: np.ndarray  # (K,) robot controller index BR(pi_h)
     robot_controllers: ControllerSet
+    human_v0_mps: float = 0.0  # the human's speed at the start of its rollouts
 
 
 @dataclass(frozen=True)
@@ -128,7 +131,7 @@ class NegotiationOut:
     kept: tuple[int, ...]
     kept_mass: float
     entries: tuple[str, ...]
-    a_intervals: np.ndarray  # (len(kept), 2) exact [min a, max a] of each kept controller
+    a_intervals: np.ndarray  # (len(kept), 2) each kept controller's acting range (step 5)
     degraded: str  # "" when fine, else why (then kept/entries are empty)
     updated: bool = False  # whether this step's observations updated the belief
     observed_index: int = -1  # eq. 9's matched controller (of the stored step), -1 if none
@@ -198,7 +201,6 @@ class NegotiationModel:
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
         self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
-        self._unit_iv = unit.intervals()  # (K, 2) exact ranges of u over [0, T]
 
     # ----------------------------------------------------------------- state
     def new_pair(self) -> PairNegotiation:
@@ -281,7 +283,7 @@ class NegotiationModel:
         s_h = s_h.reshape(n1, B, K)
         s_r = s_r.reshape(n1, B, M)
         rows = np.arange(K)
-        for b, (idx, cs, path_h, s0_h, _v0, plan_path, ro_plan) in enumerate(ok):
+        for b, (idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan) in enumerate(ok):
             z_h = path_h.positions_complex(s_h[:, b] + s0_h)  # (N+1, K), x + i y
             z_r = np.empty((n1, M + 1), np.complex128)
             z_r[:, :M] = plan_path.positions_complex(s_r[:, b] + float(ro_plan.s[0, 0]))
@@ -296,23 +298,20 @@ class NegotiationModel:
             br = np.argmax(q_r, axis=1)
             q_l = own_h[b] + th_h[3] * prox[rows, br] + th_h[4] * coll[rows, br]
             results[idx] = GameOut(cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br,
-                                   self.robot_set)
+                                   self.robot_set, float(v0_h))
         return results
 
     # ----------------------------------------------------------------- Algorithm 1
-    def select(self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float
+    def select(self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None = None
                ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
-        """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept)."""
-        kept, mass = algorithm1(p, self.delta)
-        iv = cs.intervals()[kept]
-        return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
+        """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept).
 
-    def _select_human(self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float
-                      ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
-        """``select`` for a set made by ``human_set``: its ranges are the unit set's, mapped."""
+        With the human's speed ``v0_mps`` a kept controller's interval is its acting range
+        (``ControllerSet.acting_intervals``: what it commands while the car moves), else its
+        whole range over T.
+        """
         kept, mass = algorithm1(p, self.delta)
-        lo, hi = cs.bound_mps2
-        iv = lo + (hi - lo) * self._unit_iv[kept]
+        iv = cs.intervals()[kept] if v0_mps is None else cs.acting_intervals(v0_mps, kept)
         return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
 
     def entries_for(self, intervals: np.ndarray, omega_max_radps: float) -> tuple[str, ...]:
@@ -397,7 +396,7 @@ class NegotiationModel:
             self._store(pair, ts, g)
             b = pair.belief_leader
             p = b * g.p_leader + (1.0 - b) * g.p_follower
-            kept, mass, entries, iv = self._select_human(p, g.controllers, omega)
+            kept, mass, entries, iv = self.select(p, g.controllers, omega, g.human_v0_mps)
             pair.n_steps += 1
             outs[i] = NegotiationOut(b, kept, mass, entries, iv, "", updated, k_obs, g)
         return outs  # type: ignore[return-value]
