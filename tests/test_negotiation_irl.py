@@ -13,7 +13,7 @@ import pytest
 from common.config import load_config
 from common.logs import shipped_logs as default_logs
 from services.negotiation.controllers import controller_set
-from services.negotiation.irl import (build_dataset, features_for, fit_maxent, log_likelihood, split_demos,
+from services.negotiation.irl import (COLLISION_THETA, build_dataset, features_for, fit_maxent, log_likelihood, split_demos,
                                       stack)
 from services.negotiation.rewards import FEATURES, SHIPPED_WEIGHTS, RewardWeights, load_weights
 
@@ -73,6 +73,26 @@ def test_fit_gradient_and_errors() -> None:
     phis[..., 2] = 7.0
     fit, _ = fit_maxent(phis, ks)
     assert abs(fit[2]) < 1e-6
+
+
+def test_fixed_weight_is_held_and_the_rest_fit_around_it() -> None:
+    """A feature held out of the fit keeps its theta; the others are still recovered, and on the
+    shipped recordings holding the collision weight costs no likelihood (the data cannot see it)."""
+    theta = np.array([2.0, -1.0, -0.1, -20.0, -10.0])
+    phis, ks = _synthetic_demos(theta, 300, 4, seed=0)
+    fit, info = fit_maxent(phis, ks, l2=1e-4, fixed={4: -10.0})
+    assert fit[4] == pytest.approx(-10.0) and info["fixed"] == {"collision": -10.0}
+    assert np.all(np.abs(fit[:4] - theta[:4]) / np.abs(theta[:4]) < 0.2), fit
+    free, _ = fit_maxent(phis, ks, l2=1e-4)
+    assert log_likelihood(free, phis, ks) >= log_likelihood(fit, phis, ks) - 1e-6  # fewer free parameters
+    card = json.loads(SHIPPED_WEIGHTS.read_text())
+    assert card["fit"]["fixed"] == {"collision": COLLISION_THETA}
+    demos = build_dataset(default_logs(), load_config(), stride_s=card["data"]["stride_s"])
+    phi, k = stack(demos)
+    learned, _ = fit_maxent(phi, k, l2=card["fit"]["l2"])
+    held, _ = fit_maxent(phi, k, l2=card["fit"]["l2"], fixed={4: COLLISION_THETA})
+    print("collision theta learned", learned[4], "held", held[4])
+    assert abs(log_likelihood(held, phi, k) - log_likelihood(learned, phi, k)) < 0.05
 
 
 def test_shipped_card_beats_defaults_on_held_out_tracks() -> None:

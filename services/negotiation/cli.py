@@ -43,6 +43,11 @@ def register(sub) -> None:
                    help="use every co-present vehicle pair, not only interacting ones")
     f.add_argument("--test-mod", type=int, default=3, help="hold out tracks with crc32 %% N == 0 (default 3)")
     f.add_argument("--l2", type=float, default=1e-3, help="ridge on standardised features (default 1e-3)")
+    f.add_argument("--collision-theta", type=float, default=None, metavar="THETA",
+                   help="theta of the collision feature, held out of the fit (default: irl.COLLISION_THETA, "
+                        "-50: the data cannot identify it)")
+    f.add_argument("--learn-collision", action="store_true",
+                   help="learn the collision weight with the others instead of holding it")
     add_config_args(f)
     f.set_defaults(func=_fit)
 
@@ -67,7 +72,7 @@ def register(sub) -> None:
 
 def _fit(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from services.negotiation.irl import fit_card
+    from services.negotiation.irl import COLLISION_THETA, fit_card
     from services.negotiation.rewards import SHIPPED_WEIGHTS
 
     from common.logs import LogError, track_files
@@ -79,8 +84,10 @@ def _fit(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else SHIPPED_WEIGHTS
     try:
+        collision = (None if args.learn_collision
+                     else COLLISION_THETA if args.collision_theta is None else args.collision_theta)
         card = fit_card(cfg, paths, out, stride_s=args.stride_s, test_mod=args.test_mod, l2=args.l2,
-                        smooth_s=args.smooth_s, interacting=not args.all_pairs)
+                        smooth_s=args.smooth_s, interacting=not args.all_pairs, collision_theta=collision)
     except (ValueError, OSError) as exc:
         print(f"nabrt negotiation fit: {exc}", file=sys.stderr)
         return 2

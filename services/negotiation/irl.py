@@ -15,6 +15,14 @@ and theta maximises the (convex) log-likelihood with a small ridge on standardis
 (L-BFGS with the exact gradient ``Phi_i[k_i] - E_P[Phi_i]``). The card stores w = theta / |theta|
 and beta = |theta|; the robot's weights are the same (the recorded "robots" are human drivers).
 
+The collision weight is not learned: no recorded window collides, and the colliding candidates are
+the ones that come closest, so proximity already gives them almost no probability and the likelihood
+is flat in the collision weight (on the TAF-BW demonstrations, train log-likelihood -632.021 at the
+fitted theta = -1.33 and -632.017 at -10, -50 or -1000). The fit leaves it wherever it starts, and
+a near-zero value lets a follower "pass" the robot through a collision whenever that is shorter than
+waiting near it. So it is held at ``COLLISION_THETA`` (a collision costs more than any proximity,
+whose theta is about -36): a driver does not choose to crash. ``collision_theta=None`` learns it.
+
 Windows are dropped when the human stands still throughout (a queue at a red light says nothing
 about these features) or when either car's samples do not cover the window without a gap.
 Train/test split: by the human's track (crc32 of ``log/track`` modulo ``test_mod``), so the held-out
@@ -27,7 +35,7 @@ import math
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -35,10 +43,12 @@ from services.negotiation.controllers import controller_set
 from services.negotiation.game import PathError, Polyline, pair_interaction, rollout, speed_profiles
 from services.negotiation.rewards import FEATURES, RewardWeights, own_features
 
-__all__ = ["Demo", "demos_from_log", "features_for", "build_dataset", "split_demos", "fit_maxent", "log_likelihood",
+__all__ = ["COLLISION_THETA", "Demo", "demos_from_log", "features_for", "build_dataset", "split_demos", "fit_maxent", "log_likelihood",
            "fit_card", "stack"]
 
 _STANDING_MPS = 0.5
+#: theta (beta * w) of the collision feature, held out of the fit (see the module docstring)
+COLLISION_THETA = -50.0
 _MIN_PATH_M = 1.0
 
 
@@ -192,8 +202,12 @@ def log_likelihood(theta: np.ndarray, phis: np.ndarray, ks: np.ndarray) -> float
     return float((q[np.arange(len(ks)), ks] - lse).sum())
 
 
-def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3) -> tuple[np.ndarray, dict[str, Any]]:
-    """theta maximising the log-likelihood (+ ridge ``l2`` * D on standardised features)."""
+def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3,
+               fixed: Mapping[int, float] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    """theta maximising the log-likelihood (+ ridge ``l2`` * D on standardised features).
+
+    ``fixed`` maps feature indices to theta values held out of the fit (no ridge on them).
+    """
     from scipy.optimize import minimize
 
     D, K, F = phis.shape
@@ -204,6 +218,17 @@ def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3) -> tuple[np.n
     z = phis / scale  # standardised features
     rows = np.arange(D)
     demo = z[rows, ks]  # (D, F)
+    fixed = dict(fixed or {})
+    free = np.array([f not in fixed for f in range(F)])
+    t_fixed = np.zeros(F)
+    for f, val in fixed.items():
+        t_fixed[f] = float(val) * scale[f]
+
+    def nll_free(x: np.ndarray) -> tuple[float, np.ndarray]:
+        t = t_fixed.copy()
+        t[free] = x
+        val, grad = nll(t)
+        return val - 0.5 * l2 * D * float(t_fixed @ t_fixed), grad[free]
 
     def nll(t: np.ndarray) -> tuple[float, np.ndarray]:
         q = z @ t
@@ -216,17 +241,26 @@ def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3) -> tuple[np.n
         grad = -(demo - np.einsum("dk,dkf->df", p, z)).sum(axis=0) + l2 * D * t
         return float(val), grad
 
-    res = minimize(nll, np.zeros(F), jac=True, method="L-BFGS-B", options={"maxiter": 500})
-    theta = res.x / scale
-    return theta, {"converged": bool(res.success), "iterations": int(res.nit),
-                   "message": str(res.message), "l2": l2}
+    res = minimize(nll_free, np.zeros(int(free.sum())), jac=True, method="L-BFGS-B",
+                   options={"maxiter": 500})
+    t = t_fixed.copy()
+    t[free] = res.x
+    theta = t / scale
+    info: dict[str, Any] = {"converged": bool(res.success), "iterations": int(res.nit),
+                            "message": str(res.message), "l2": l2}
+    if fixed:
+        info["fixed"] = {FEATURES[f]: float(v) for f, v in sorted(fixed.items())}
+    return theta, info
 
 
 def fit_card(cfg: Any, paths: Sequence[str | Path], out_path: str | Path | None = None,
              stride_s: float = 0.5, test_mod: int = 3, l2: float = 1e-3,
              data_label: str = "", match: str = "accel", smooth_s: float = 1.0,
-             interacting: bool = True) -> dict[str, Any]:
-    """Build the dataset, fit, evaluate on held-out tracks and (optionally) write the card JSON."""
+             interacting: bool = True, collision_theta: float | None = COLLISION_THETA) -> dict[str, Any]:
+    """Build the dataset, fit, evaluate on held-out tracks and (optionally) write the card JSON.
+
+    ``collision_theta``: the collision feature's theta, held out of the fit; ``None`` learns it.
+    """
     import json
 
     demos = build_dataset(paths, cfg, stride_s=stride_s, match=match, smooth_s=smooth_s,
@@ -236,7 +270,8 @@ def fit_card(cfg: Any, paths: Sequence[str | Path], out_path: str | Path | None 
         raise ValueError(f"need demonstrations in both splits (train {len(train)}, test {len(test)})")
     phi_tr, k_tr = stack(train)
     phi_te, k_te = stack(test)
-    theta, info = fit_maxent(phi_tr, k_tr, l2=l2)
+    fixed = {} if collision_theta is None else {FEATURES.index("collision"): float(collision_theta)}
+    theta, info = fit_maxent(phi_tr, k_tr, l2=l2, fixed=fixed)
     beta = float(np.linalg.norm(theta))
     w = theta / beta if beta > 0 else theta
     defaults = RewardWeights.defaults(cfg.negotiation.beta)
