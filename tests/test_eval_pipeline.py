@@ -32,7 +32,7 @@ def evaluated(tmp_path_factory):
                              keep_runs=runs)
     by = {(p["ego"], p["other"]): p for p in summary["pairs"]}
     negotiations = runs[0].negotiations
-    return {"summary": summary, "negotiations": negotiations, "by": by, "out": out, "cfg": cfg, "brt": brt, "log": log, "pairs": pairs,
+    return {"summary": summary, "negotiations": negotiations, "verdicts": runs[0].verdicts, "by": by, "out": out, "cfg": cfg, "brt": brt, "log": log, "pairs": pairs,
             "root": root}
 
 
@@ -63,14 +63,28 @@ def test_yielding_human_is_inferred_a_follower(evaluated):
     assert beliefs[0] >= 0.3 and min(beliefs) < 0.1, beliefs
 
 
-@pytest.mark.xfail(strict=True, reason="measured (session 2): the negotiation layer does not narrow this "
-                   "human's bound. Its controllers are sampled inside the predictor's bound, about [-3.3, +3.0] "
-                   "m/s^2 for this braking car (a car that will stop has zero acceleration after, plus the "
-                   "2.4 m/s^2 p95 margin); with the belief at 0.02 (follower) the kept 90% mass still holds "
-                   "31-72 controllers, at most 6% of them below -1 m/s^2 (the follower best-responds to "
-                   "the ego's plan by slowing mildly and passing behind it), so the union includes the "
-                   "predictor's own entry and negotiation == prediction. strict: it fails loudly once the "
-                   "negotiation layer narrows the bound.")
+def test_negotiation_narrows_where_only_hard_braking_avoids_the_ego(evaluated):
+    """While the follower's only non-colliding choice is to keep braking hard, the negotiation-aware
+    BRT is a braking-only entry, clear of a breach where the full BRT is breached (at 1.1 s)."""
+    key = next(k for k in evaluated["verdicts"] if tuple(k)[-2:] == (5, 6))
+    narrowed = []
+    for v in evaluated["verdicts"][key]:
+        m = {x.monitor: x for x in v.monitors}
+        neg, pred, full = m["negotiation"], m["prediction"], m["full"]
+        if full.breach and not neg.reason and neg.value > pred.value + 1.0:
+            assert all(e.startswith("a-") and e.endswith(":-1.00") for e in neg.entries), neg.entries
+            narrowed.append(v.timestamp_ms)
+    assert narrowed, "the negotiation layer never narrowed the yielding human's bound below the predictor's"
+
+
+@pytest.mark.xfail(strict=True, reason="measured (session 3, collision weight held, acting intervals): the "
+                   "belief is 0.02 (follower) from 0.5 s; at 1.1 s the follower's only non-colliding choice is the "
+                   "hardest braking (kept 1 controller, mass 0.98) and the negotiation-aware value is +2.08 where the "
+                   "full BRT is breached (-0.03) and prediction is +0.08; but from 1.2 s on, 75-86% of the mass is on "
+                   "controllers that slow down (to 1-2 m/s, -2 to -3 m/s^2) and speed up again (to +2.3 m/s^2) as "
+                   "the ego clears, within the 2 s horizon. An interval over T cannot say 'only later', so they "
+                   "round to [-5, +3], the predictor's own entry, and the pair is flagged from 1.3 s like prediction. "
+                   "strict: it fails loudly once the negotiation layer narrows the bound for the whole pair.")
 def test_yielding_human_full_but_not_negotiation(evaluated):
     p = evaluated["by"][(5, 6)]
     assert p["monitors"]["full"]["flagged"]
