@@ -231,6 +231,9 @@ class PredictorConfig(_Section):
     dt_s: float = _spec(0.1, lo=0.01, hi=1.0)
     margin_percentile: float = _spec(95.0, lo=50.0, hi=100.0)
     weights: str = _spec("", doc="safetensors file; empty = the shipped model")
+    maps_from: str = _spec("", doc="dataset root: the predictor service uses the map of every log under "
+                                   "it (maps/<recording>.osm, origin from meta_data.csv); empty = no map "
+                                   "features")
 
 
 @dataclass(frozen=True)

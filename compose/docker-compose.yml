@@ -52,6 +52,10 @@ services:
   predictor:
     <<: *nabrt
     command: ["nabrt", "serve", "predictor"]
+    environment:
+      <<: *env
+      # map features for every log under the mounted dataset (maps/<recording>.osm beside its logs)
+      NABRT_PREDICTOR_MAPS_FROM: /data/taf-bw
     deploy: {replicas: 2}
 
   negotiation:

@@ -44,13 +44,16 @@ def test_demo_services_end_to_end(tmp_path_factory, tmp_path, capsys):
 
     # --mode services (the demo) and --mode inprocess give the same summary on this shipped log
     from common.config import load_config
-    from services.evaluation.demo import demo_log_path, demo_overrides
+    from services.evaluation.demo import demo_log_path, demo_map_path, demo_overrides
     from services.evaluation.evaluate import run_evaluation
 
+    # both with the recording's map: the predictor service loads it through predictor.maps_from
+    assert s["meta"]["map_note"].startswith(f"map {demo_map_path()} used by the predictor service"), s["meta"]
     ov = demo_overrides()
     ov.update({"cache.dir": str(shared_cache_dir(tmp_path_factory)), **TEST_CACHE_OVERRIDES})
     ip = run_evaluation([demo_log_path()], load_config(None, ov), tmp_path / "ip", pairs="auto",
-                        mode="inprocess", progress=False, figures=False)
+                        mode="inprocess", map_path=str(demo_map_path()), progress=False, figures=False)
+    assert ip["meta"]["map_note"] == f"map {demo_map_path()} used by the predictor"
     assert ip["monitors"] == s["monitors"]
     assert ip["pairs"] == s["pairs"]
     assert ip["diagnostics"] == s["diagnostics"]

@@ -83,3 +83,35 @@ def test_stage_with_lane_maps_says_it_used_the_map():
         used += [m.used_map for m in a.values()]
         assert not any(m.used_map for m in b.values())
     assert any(used)
+
+
+def test_maps_from_config_loads_every_log_map_or_refuses_a_bad_root(tmp_path):
+    from services.predictor.logic import lane_maps_from_config, lane_maps_for_logs
+
+    assert lane_maps_from_config(load_config()) is None  # unset: no map features
+    root = K729_003.parents[2]
+    maps = lane_maps_from_config(load_config(None, {"predictor.maps_from": str(root)}))
+    assert maps is not None and "k729_2022-03-16_vehicle_tracks_003" in maps
+    assert "k733_2018-05-02_vehicle_tracks_000" in maps
+    # the same map and origin as loading it for the one log
+    one = lane_maps_for_logs([K729_003])["k729_2022-03-16_vehicle_tracks_003"]
+    got = maps["k729_2022-03-16_vehicle_tracks_003"]
+    assert type(got) is type(one) and len(got.lanes) == len(one.lanes)
+    for bad in (tmp_path / "missing", tmp_path):
+        with pytest.raises(ValueError, match="predictor.maps_from: no track files"):
+            lane_maps_from_config(load_config(None, {"predictor.maps_from": str(bad)}))
+
+
+def test_services_mode_map_note_and_config():
+    from common.logs import find_map
+    from services.evaluation.evaluate import _services_map
+
+    cfg = load_config()
+    lg = load_log(K729_003)
+    osm = find_map(K729_003)
+    got, note = _services_map(cfg, str(osm), [lg])
+    assert got.predictor.maps_from == str(K729_003.resolve().parents[2]) and "used by the predictor service" in note
+    k733 = find_map(K729_003.parents[1] / "k733_2018-05-02" / "vehicle_tracks_000.csv")
+    got, note = _services_map(cfg, str(k733), [lg])  # another recording's map: not what the service would use
+    assert got is cfg and "NOT used" in note
+    assert _services_map(cfg, None, [lg])[0] is cfg

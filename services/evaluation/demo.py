@@ -5,7 +5,8 @@
 2. start the embedded router and the services (``services.launcher``) — or, with ``--inprocess``,
    verify in this process through the same logic;
 3. replay a shipped real log — a TAF-BW k729 recording (real traffic at a signalised intersection in
-   Karlsruhe, CC BY-NC-SA 4.0, ``data/taf-bw/ATTRIBUTION.md``) — through them;
+   Karlsruhe, CC BY-NC-SA 4.0, ``data/taf-bw/ATTRIBUTION.md``) — through them, the predictor with
+   the recording's Lanelet2 map;
 4. print the verdict table per monitor and write the report (``nabrt eval``'s output).
 
 Progress is printed throughout; the timings of each phase are printed at the end and stored in the
@@ -19,7 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "demo_overrides", "run_demo", "print_pairs"]
+__all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "demo_map_path", "demo_overrides", "run_demo",
+           "print_pairs"]
 
 #: the shipped recording the demo replays, relative to the repository's data folder
 DEMO_LOG = "taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_011.csv"
@@ -37,6 +39,16 @@ def demo_log_path() -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"demo log not found: {path} (the repository's data/ folder is missing)")
     return path
+
+
+def demo_map_path() -> Path:
+    """The Lanelet2 map of the demo log (``data/taf-bw/maps/``)."""
+    from common.logs import find_map
+
+    found = find_map(demo_log_path())
+    if found is None:
+        raise FileNotFoundError(f"the map of the demo log is missing (beside {demo_log_path()})")
+    return found
 
 
 def _say(text: str) -> None:
@@ -82,6 +94,7 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
     timings["cache_s"] = time.perf_counter() - t
     _say(f"BRT cache ready in {timings['cache_s']:.1f} s: {brt.cache_id}, {len(brt.entries)} entries")
 
+    map_path = demo_map_path()
     mode = "inprocess" if inprocess else "services"
     if mode == "services":
         try:
@@ -95,16 +108,18 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
             from services.evaluation.stack import RunningStack
 
             _say("starting the embedded router and the services")
-
-            with RunningStack(cfg, progress=True) as st:
+            # the predictor service loads the maps beside the shipped logs (the same map and origin
+            # as the in-process predictor gets from map_path)
+            svc_cfg = cfg.replace({"predictor.maps_from": str(log_path.parents[2])})
+            with RunningStack(svc_cfg, progress=True) as st:
                 timings["stack_start_s"] = time.perf_counter() - t
-                summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="services",
-                                         closed_loop=closed_loop, progress=True, brt=brt,
-                                         verify_services=st.verify_log)
+                summary = run_evaluation([log_path], svc_cfg, out_dir, pairs=DEMO_PAIRS, mode="services",
+                                         map_path=str(map_path), closed_loop=closed_loop, progress=True,
+                                         brt=brt, verify_services=st.verify_log)
         else:
             _say("verifying in process (same logic as the services, no Zenoh)")
             summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="inprocess",
-                                     closed_loop=closed_loop, progress=True, brt=brt)
+                                     map_path=str(map_path), closed_loop=closed_loop, progress=True, brt=brt)
     except (EvalError, RuntimeError, OSError) as exc:
         _say(f"failed: {type(exc).__name__}: {exc}")
         return 1

@@ -134,7 +134,12 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
         stages, map_note = _default_stages(cfg, map_path, logs)
     elif stages is None:
         stages = (None, None)
-        map_note = "services mode: the predictor service runs with its own configuration (no --map)"
+        wanted, map_note = _services_map(cfg, map_path, logs)
+        if verify_services is None:
+            cfg = wanted  # the stack started below gets predictor.maps_from
+        elif wanted.predictor.maps_from != cfg.predictor.maps_from:
+            map_note = (f"map {map_path} NOT used: the running services have predictor.maps_from="
+                        f"{cfg.predictor.maps_from!r}, not {wanted.predictor.maps_from!r}")
     predictor, negotiator = stages
 
     from services.evaluation.runner import evaluate_log_inprocess
@@ -248,6 +253,28 @@ def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tupl
     except Exception as exc:  # the map only refines the prediction: go on without it, and say so
         _log.warning("map %s not used: %s: %s", map_path, type(exc).__name__, exc)
         return (predictor, negotiator), f"map {map_path} NOT used ({type(exc).__name__}: {exc})"
+
+
+def _services_map(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[Any, str]:
+    """The services' configuration for ``map_path`` and a note: where it is the map beside every log
+    in a dataset layout, ``predictor.maps_from`` = that dataset's root, so the predictor service uses
+    the same map (and origin) as the in-process predictor would."""
+    if map_path is None:
+        return cfg, "no map given: the predictor runs without map features"
+    from common.logs import find_map
+
+    roots = set()
+    for lg in logs:
+        found = find_map(lg.path)
+        if found is None or not Path(found).samefile(map_path):
+            return cfg, (f"map {map_path} NOT used: the predictor service finds maps beside the logs "
+                         f"(<set>/maps/<recording>.osm), and {lg.path} has "
+                         f"{'none' if found is None else found}")
+        roots.add(str(Path(lg.path).resolve().parents[2]))
+    if len(roots) != 1:
+        return cfg, f"map {map_path} NOT used: the logs come from {len(roots)} dataset roots"
+    root = roots.pop()
+    return cfg.replace({"predictor.maps_from": root}), f"map {map_path} used by the predictor service (maps of {root})"
 
 
 def print_table(summary: dict[str, Any], file: Any = None) -> None:

@@ -449,6 +449,22 @@ class PredictionStage:
         return {o.track_id: to_message(o, run, frame.log, frame.seq, frame.timestamp_ms) for o in outs}
 
 
+def lane_maps_from_config(cfg: Any) -> dict[str, Any] | None:
+    """``predictor.maps_from``: the maps of every log under that dataset root (``None`` when unset).
+
+    ``ValueError`` when the root holds no track files, so a mistyped path stops the service at start
+    instead of silently predicting without map features."""
+    root = str(cfg.predictor.maps_from)
+    if not root:
+        return None
+    from common.logs import shipped_logs
+
+    paths = shipped_logs(root) if Path(root).is_dir() else []
+    if not paths:
+        raise ValueError(f"predictor.maps_from: no track files under {root!r}")
+    return lane_maps_for_logs(paths)
+
+
 def lane_maps_for_logs(paths: Sequence[str | Path]) -> dict[str, Any]:
     """``{frame log name: LaneMap}`` for track files whose map lies beside them
     (``common.maps.load_map_for_log``), keyed the way replay names a log in its frames, so that

@@ -164,6 +164,10 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
 
     torch.set_num_threads(1)
     pred = predictor or Predictor.load(None, cfg)
+    if lane_maps is None:
+        from services.predictor.logic import lane_maps_from_config
+
+        lane_maps = lane_maps_from_config(cfg)
 
     class _Svc(Service):
         core: PredictorCore
