@@ -167,6 +167,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--profile", default="small", choices=("small", "tiny", "default"))
     ap.add_argument("--cache-dir", default=None, help="cache.dir (default: a temporary directory)")
+    ap.add_argument("--cfg", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra configuration override on top of the profile (JSON values; repeatable)")
     ap.add_argument("--workers", default="1,2", help="workers per service for the throughput runs")
     ap.add_argument("--throughput-log", default=str(K729_004))
     ap.add_argument("--core-too", action="store_true",
@@ -194,6 +196,12 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="nabrt_bench_"))
     cache_dir = Path(args.cache_dir) if args.cache_dir else tmp / "brt"
     over = profile_overrides(args.profile)
+    for item in args.cfg:
+        key, _, text = item.partition("=")
+        try:
+            over[key] = json.loads(text)
+        except json.JSONDecodeError:
+            over[key] = text
     over["cache.dir"] = str(cache_dir)
     from brt_cache.cache import ensure_cache
 
@@ -204,7 +212,7 @@ def main() -> int:
     services = ["reachability", "verdicts", *stages, "arbiter"]
     result: dict = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                 "python": platform.python_version(), "loadavg_start": os.getloadavg()},
-                    "profile": args.profile, "cache_dir": str(cache_dir), "cache_ready_s": build_s,
+                    "profile": args.profile, "cfg": args.cfg, "cache_dir": str(cache_dir), "cache_ready_s": build_s,
                     "stages_running": stages, "throughput": [], "latency": None}
 
     def run_stack(workers: int, name: str, services=services):
