@@ -100,6 +100,10 @@ def test_summary_files_and_ordering(evaluated):
     assert {(int(r["ego"]), int(r["other"])) for r in rows} == {(1, 2), (3, 4), (5, 6)}
     md = (out / "report.md").read_text()
     assert "## Monitors" in md and "## Closed-loop counterfactual" in md
+    nn = s["negotiation_narrowing"]  # the yielding pair narrows at least once (see the test above)
+    assert nn["steps_compared"] == nn["same"] + nn["narrower"] + nn["not_narrower"] > 0
+    assert nn["upper_end_below_prediction"] >= 1 and nn["kept_controllers"]["median"] >= 1
+    assert "## Negotiation layer against the predictor" in md
 
 
 def test_figures_exist_with_axes(evaluated):

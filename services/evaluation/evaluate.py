@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from services.evaluation.metrics import MONITORS
+from services.evaluation.metrics import negotiation_narrowing
 from services.evaluation.report import build_summary, write_all
 
 __all__ = ["EvalError", "run_evaluation", "draw_figures", "pick_scene_pairs"]
@@ -204,6 +205,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
         "negotiation": _stage_state(mode, negotiator, runs, "negotiations"),
     }
     summary = build_summary(results, meta=meta, closed_loop=cl_section)
+    summary["negotiation_narrowing"] = negotiation_narrowing(runs, tuple(cfg.limits.a_h_mps2))
     if figures:
         _say(progress, "drawing figures")
         summary["figures"] = draw_figures(out, summary, runs, cfg, brt)

@@ -312,3 +312,54 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
                                       and r.monitors[name].lead_time_s <= 0],
         }
     return out
+
+
+def negotiation_narrowing(runs: Iterable[Any], full_a_mps2: tuple[float, float]) -> dict[str, Any]:
+    """How much the negotiation layer narrowed the human's bound beyond the predictor's.
+
+    Over every pair-step of ``runs`` (``runner.LogRun``) where both monitors had a valid lookup: the
+    negotiation union equal to the prediction's entry, narrower (its acceleration hull), or not; how
+    often its upper end (what decides whether the human can reach the ego) lies below the
+    prediction's; and how many controllers Algorithm 1 kept.
+    """
+    from brt_cache.lattice import parse_entry_id
+
+    def hull(entries: Iterable[str]) -> tuple[float, float]:
+        lo, hi = math.inf, -math.inf
+        for e in entries:
+            b = parse_entry_id(e) or full_a_mps2
+            lo, hi = min(lo, b[0]), max(hi, b[1])
+        return lo, hi
+
+    counts: Counter = Counter()
+    below, kept = 0, []
+    for r in runs:
+        for key, verdicts in r.verdicts.items():
+            pair = tuple(key)[-2:]
+            for v in verdicts:
+                m = {x.monitor: x for x in v.monitors}
+                p, n = m.get("prediction"), m.get("negotiation")
+                if p is None or n is None or p.reason or n.reason:
+                    counts["not_compared"] += 1
+                    continue
+                (lp, hp), (ln, hn) = hull(p.entries), hull(n.entries)
+                if set(p.entries) == set(n.entries):
+                    counts["same"] += 1
+                elif hn - ln < hp - lp - 1e-9:
+                    counts["narrower"] += 1
+                else:
+                    counts["not_narrower"] += 1
+                below += hn < hp - 1e-9
+                out = r.negotiations.get(v.timestamp_ms, {}).get(pair)
+                if out is not None and len(out.kept):
+                    kept.append(len(out.kept))
+    compared = counts["same"] + counts["narrower"] + counts["not_narrower"]
+    return {
+        "steps_compared": compared,
+        "steps_not_compared": counts["not_compared"],
+        "same": counts["same"], "narrower": counts["narrower"], "not_narrower": counts["not_narrower"],
+        "upper_end_below_prediction": below,
+        "upper_end_below_prediction_share": _num(below / compared) if compared else None,
+        "kept_controllers": ({"median": float(np.median(kept)), "p10": float(np.percentile(kept, 10)),
+                              "p90": float(np.percentile(kept, 90))} if kept else None),
+    }

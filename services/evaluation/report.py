@@ -200,6 +200,17 @@ def write_report_md(path: Path, summary: Mapping[str, Any]) -> None:
             top = "; ".join(f"{k}: {v}" for k, v in list(d["reasons"].items())[:3]) or "–"
             lines.append(f"| {m} | {d['steps']} | {d['breach_steps']} | {d['degraded_steps']} | "
                          f"{d.get('flagged_inside_grid', '–')} | {top} |")
+    nn = summary.get("negotiation_narrowing")
+    if nn and nn.get("steps_compared"):
+        kc = nn.get("kept_controllers") or {}
+        lines += ["", "## Negotiation layer against the predictor", "",
+                  f"Of {nn['steps_compared']} pair-steps where both monitors had a valid lookup, the "
+                  f"negotiation-aware union was the prediction's entry in {nn['same']}, narrower in "
+                  f"{nn['narrower']} and not narrower in {nn['not_narrower']}; its upper acceleration end "
+                  f"(what decides whether the human can reach the ego) was below the prediction's in "
+                  f"{nn['upper_end_below_prediction']}. Algorithm 1 kept a median of "
+                  f"{_fmt(kc.get('median'), '.0f')} controllers (p10 {_fmt(kc.get('p10'), '.0f')}, "
+                  f"p90 {_fmt(kc.get('p90'), '.0f')})."]
     lines += ["", "## Pairs", ""]
     for m in MONITORS:
         lines += [f"### {m}", "",
