@@ -44,7 +44,7 @@ __all__ = ["ControllerSet", "unit_coefficients", "controller_set", "clip_bound",
            "figure1_data", "N_CANONICAL"]
 
 N_CANONICAL = 8
-_STOP_GRID = 401  # time points over T that place a stop and a start again (5 ms at T = 2 s)
+_STOP_GRID = 201  # time points over T that place a stop and a start again (10 ms at T = 2 s)
 
 
 class BoundError(ValueError):
@@ -175,22 +175,29 @@ class ControllerSet:
         coef = self.coeffs_mps2 if rows is None else self.coeffs_mps2[np.asarray(rows, dtype=np.int64)]
         T = self.horizon_s
         v0 = max(float(v0_mps), 0.0)
+        n = len(coef)
+        lo, hi = _range_on(coef, np.zeros(n), np.full(n, T))
+        # speed(tau) >= v0 + tau min(a): a controller with v0 + T min(a) > 0 never stops (its whole range)
+        may_stop = np.nonzero(v0 + T * np.minimum(lo, 0.0) <= 0.0)[0]
+        if may_stop.size == 0:
+            return np.stack([lo, hi], axis=1)
+        c = coef[may_stop]
         tau = np.linspace(0.0, T, _STOP_GRID)
-        c0, c1, c2 = coef[:, :1], coef[:, 1:2], coef[:, 2:3]
-        speed = v0 + tau * (c0 + tau * (c1 / 2.0 + tau * c2 / 3.0))  # (K, G), before any stop
-        accel = c0 + tau * (c1 + tau * c2)
+        c0, c1, c2 = c[:, :1], c[:, 1:2], c[:, 2:3]
+        speed = v0 + tau * (c0 + tau * (c1 / 2.0 + tau * c2 / 3.0))  # (S, G), before any stop
         stopped = speed <= 0.0
         i_stop = np.where(stopped.any(axis=1), stopped.argmax(axis=1), _STOP_GRID - 1)
         t_stop = tau[i_stop]
-        after = (np.arange(_STOP_GRID)[None, :] >= i_stop[:, None]) & (accel > 0.0)
+        after = (np.arange(_STOP_GRID)[None, :] >= i_stop[:, None]) & ((c0 + tau * (c1 + tau * c2)) > 0.0)
         has_go = after.any(axis=1)
         t_go = np.where(has_go, tau[np.maximum(after.argmax(axis=1) - 1, 0)], T)
-        lo, hi = _range_on(coef, np.zeros(len(coef)), t_stop)
-        lo_go, hi_go = _range_on(coef, t_go, np.full(len(coef), T))
-        lo = np.where(has_go, np.minimum(lo, lo_go), lo)
-        hi = np.where(has_go, np.maximum(hi, hi_go), hi)
+        slo, shi = _range_on(c, np.zeros(len(c)), t_stop)
+        lo_go, hi_go = _range_on(c, t_go, np.full(len(c), T))
+        slo = np.where(has_go, np.minimum(slo, lo_go), slo)
+        shi = np.where(has_go, np.maximum(shi, hi_go), shi)
         stands = t_go > t_stop + 1e-12  # some time at rest under a braking command
-        lo = np.where(stands, np.minimum(lo, 0.0), lo)
+        lo[may_stop] = np.where(stands, np.minimum(slo, 0.0), slo)
+        hi[may_stop] = shi
         return np.stack([lo, hi], axis=1)
 
 
