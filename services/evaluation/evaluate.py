@@ -15,11 +15,12 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from services.evaluation.metrics import MONITORS
-from services.evaluation.metrics import negotiation_narrowing
+from services.evaluation.metrics import MONITORS, negotiation_narrowing
 from services.evaluation.report import build_summary, write_all
 
 __all__ = ["EvalError", "run_evaluation", "draw_figures", "pick_scene_pairs"]
+
+_NO_MAP_NOTE = "no map given: the predictor runs without map features"
 
 _log = logging.getLogger("nabrt.eval")
 
@@ -205,7 +206,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
         "negotiation": _stage_state(mode, negotiator, runs, "negotiations"),
     }
     summary = build_summary(results, meta=meta, closed_loop=cl_section)
-    summary["negotiation_narrowing"] = negotiation_narrowing(runs, tuple(cfg.limits.a_h_mps2))
+    summary["negotiation_narrowing"] = negotiation_narrowing(runs, brt.lattice)
     if figures:
         _say(progress, "drawing figures")
         summary["figures"] = draw_figures(out, summary, runs, cfg, brt)
@@ -242,7 +243,7 @@ def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tupl
 
     predictor, negotiator = default_stages(cfg)
     if map_path is None:
-        return (predictor, negotiator), "no map given: the predictor runs without map features"
+        return (predictor, negotiator), _NO_MAP_NOTE
     try:
         from common.logs import map_origin
         from common.maps import load_map
@@ -262,7 +263,7 @@ def _services_map(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[
     in a dataset layout, ``predictor.maps_from`` = that dataset's root, so the predictor service uses
     the same map (and origin) as the in-process predictor would."""
     if map_path is None:
-        return cfg, "no map given: the predictor runs without map features"
+        return cfg, _NO_MAP_NOTE
     from common.logs import find_map
 
     roots = set()

@@ -314,22 +314,19 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
     return out
 
 
-def negotiation_narrowing(runs: Iterable[Any], full_a_mps2: tuple[float, float]) -> dict[str, Any]:
+def negotiation_narrowing(runs: Iterable[Any], lattice: Any) -> dict[str, Any]:
     """How much the negotiation layer narrowed the human's bound beyond the predictor's.
 
     Over every pair-step of ``runs`` (``runner.LogRun``) where both monitors had a valid lookup: the
     negotiation union equal to the prediction's entry, narrower (its acceleration hull), or not; how
     often its upper end (what decides whether the human can reach the ego) lies below the
-    prediction's; and how many controllers Algorithm 1 kept.
+    prediction's; and how many controllers Algorithm 1 kept. ``lattice``: the cache's
+    ``brt_cache.lattice.Lattice``, which says what bound each entry id stands for.
     """
-    from brt_cache.lattice import parse_entry_id
 
     def hull(entries: Iterable[str]) -> tuple[float, float]:
-        lo, hi = math.inf, -math.inf
-        for e in entries:
-            b = parse_entry_id(e) or full_a_mps2
-            lo, hi = min(lo, b[0]), max(hi, b[1])
-        return lo, hi
+        bounds = [lattice.bounds(e)[0] for e in entries]
+        return min(b[0] for b in bounds), max(b[1] for b in bounds)
 
     counts: Counter = Counter()
     below, kept = 0, []
@@ -339,7 +336,7 @@ def negotiation_narrowing(runs: Iterable[Any], full_a_mps2: tuple[float, float])
             for v in verdicts:
                 m = {x.monitor: x for x in v.monitors}
                 p, n = m.get("prediction"), m.get("negotiation")
-                if p is None or n is None or p.reason or n.reason:
+                if p is None or n is None or p.reason or n.reason or not (p.entries and n.entries):
                     counts["not_compared"] += 1
                     continue
                 (lp, hp), (ln, hn) = hull(p.entries), hull(n.entries)

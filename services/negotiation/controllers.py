@@ -175,8 +175,7 @@ class ControllerSet:
         coef = self.coeffs_mps2 if rows is None else self.coeffs_mps2[np.asarray(rows, dtype=np.int64)]
         T = self.horizon_s
         v0 = max(float(v0_mps), 0.0)
-        n = len(coef)
-        lo, hi = _range_on(coef, np.zeros(n), np.full(n, T))
+        lo, hi = _range(coef, T)
         # speed(tau) >= v0 + tau min(a): a controller with v0 + T min(a) > 0 never stops (its whole range)
         may_stop = np.nonzero(v0 + T * np.minimum(lo, 0.0) <= 0.0)[0]
         if may_stop.size == 0:

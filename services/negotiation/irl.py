@@ -224,24 +224,21 @@ def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3,
     for f, val in fixed.items():
         t_fixed[f] = float(val) * scale[f]
 
-    def nll_free(x: np.ndarray) -> tuple[float, np.ndarray]:
+    def nll(x: np.ndarray) -> tuple[float, np.ndarray]:
+        """Negative log-likelihood and gradient in the free coordinates (ridge on them only)."""
         t = t_fixed.copy()
         t[free] = x
-        val, grad = nll(t)
-        return val - 0.5 * l2 * D * float(t_fixed @ t_fixed), grad[free]
-
-    def nll(t: np.ndarray) -> tuple[float, np.ndarray]:
         q = z @ t
         qmax = q.max(axis=1, keepdims=True)
         e = np.exp(q - qmax)
         s = e.sum(axis=1, keepdims=True)
         p = e / s
         lse = np.log(s[:, 0]) + qmax[:, 0]
-        val = -(q[rows, ks] - lse).sum() + 0.5 * l2 * D * float(t @ t)
-        grad = -(demo - np.einsum("dk,dkf->df", p, z)).sum(axis=0) + l2 * D * t
+        val = -(q[rows, ks] - lse).sum() + 0.5 * l2 * D * float(x @ x)
+        grad = -(demo - np.einsum("dk,dkf->df", p, z)).sum(axis=0)[free] + l2 * D * x
         return float(val), grad
 
-    res = minimize(nll_free, np.zeros(int(free.sum())), jac=True, method="L-BFGS-B",
+    res = minimize(nll, np.zeros(int(free.sum())), jac=True, method="L-BFGS-B",
                    options={"maxiter": 500})
     t = t_fixed.copy()
     t[free] = res.x
