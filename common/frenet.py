@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FrenetError", "FrenetPath", "relative_state_cartesian", "relative_state_frenet",
-           "wrap_angle"]
+__all__ = ["FrenetError", "FrenetPath", "prediction_frame", "relative_state_cartesian",
+           "relative_state_frenet", "wrap_angle"]
 
 _CHUNK_ELEMS = 2_000_000  # queries x segments per block in project()
 
@@ -201,6 +201,26 @@ class FrenetPath:
         i = np.searchsorted(self._s_mid, s, side="right") - 1
         inside = (i >= 0) & (i < k.shape[0])
         return np.where(inside, k[np.clip(i, 0, k.shape[0] - 1)], 0.0)
+
+
+#: the predicted path's frame (``prediction_frame``): points closer than this are merged, and a
+#: path shorter than ``PREDICTION_MIN_LENGTH_M`` (a car that crawls or stops within the horizon)
+#: becomes the straight line along the car's heading. Why: a stopping car's predicted points are
+#: centimetres apart and wiggle, and a polyline with centimetre segments turning by tenths of a
+#: radian has radii of curvature far below the ego's lateral offset, where the Frenet map is not
+#: one-to-one; measured on a synthetic yield (benchmarks/yield_scan.py), the raw path put the ego
+#: 1.7 m off its Cartesian place for one step (a false breach), 0.25 m spacing left heading errors
+#: up to 0.26 rad, 1 m spacing with a 2 m minimum none. Curves of real lanes (radii >= 10 m) keep
+#: their shape at 1 m spacing.
+PREDICTION_SPACING_M = 1.0
+PREDICTION_MIN_LENGTH_M = 2.0
+
+
+def prediction_frame(path_xy: Any, heading_rad: float) -> FrenetPath:
+    """The Frenet frame of a predicted path for the lookup (``FrenetPath.robust`` with the
+    ``PREDICTION_*`` settings); ``heading_rad`` is the car's own, used when the path is too short."""
+    return FrenetPath.robust(path_xy, heading_rad, min_length_m=PREDICTION_MIN_LENGTH_M,
+                             spacing_m=PREDICTION_SPACING_M)
 
 
 def _as_states(a: Any, name: str) -> np.ndarray:

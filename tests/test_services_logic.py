@@ -141,6 +141,47 @@ def test_nan_lookup_value_is_unsafe():
     assert all(m.breach and "invalid lookup" in m.reason for m in d.monitors)
 
 
+def _query_state(lk, entries):
+    """The state row the lookup saw for an entry set (the first query that used it)."""
+    states, sets, index = lk.calls[0]
+    return states[list(index).index(sets.index(tuple(entries)))]
+
+
+def test_monitor_whose_entries_come_to_full_is_the_full_monitor():
+    """A prediction whose omega bound exceeds the lattice margin maps to the full BRT, and a negotiation
+    union holding "full" is the full tube: both take the Cartesian state, whatever the path's frame."""
+    arc = np.linspace(0.0, 1.2, 40)  # a curved predicted path: its frame differs from the Cartesian one
+    curved = np.stack([20.0 * np.sin(arc), 20.0 * (1.0 - np.cos(arc))], axis=1)
+    pred = prediction(w=(-1.0, 1.0))
+    pred.path_xy = curved
+    lk = DiscLookup(RADII)
+    d = by_name(make_arbiter().decide([step(other=(3.0, 0.5, 0.3, 4.0), pred=pred,
+                                            nego=negotiation(entries=("a-1.00:+0.00", FULL)))], lk)[0])
+    for name in ("prediction", "negotiation"):
+        assert d[name].entries == (FULL,)
+        assert d[name].value == d["full"].value and d[name].breach == d["full"].breach
+    assert len(lk.calls[0][0]) == 1  # the three monitors made one query
+
+
+def test_a_stopping_cars_jittery_prediction_gives_its_cartesian_state():
+    """Measured (benchmarks/yield_scan.py): a car stopping 4.85 m south of the ego's lane, predicted as
+    centimetre steps that wiggle, once put the ego 1.7 m off its place in the path's frame (a false
+    breach). The lookup's frame now merges such steps, so a straight scene keeps its geometry."""
+    y = np.arange(-4.85, -3.05, 0.04)
+    x = -0.05 * (y - y[0]) / (y[-1] - y[0]) + 0.02 * np.sin(np.arange(y.size) * 2.1)
+    pred = prediction(a=(-4.1, 2.6), w=(-0.3, 0.3))
+    pred.path_xy = np.stack([x, y], axis=1)
+    ego, other = (-5.75, 0.0, 0.0, 3.5), (0.0, -4.85, math.pi / 2, 0.98)
+    lk = DiscLookup(RADII)
+    d = by_name(make_arbiter().decide([step(ego=ego, other=other, pred=pred)], lk)[0])
+    from common.frenet import relative_state_cartesian
+
+    cart = relative_state_cartesian(np.asarray(ego), np.asarray(other))
+    frenet = _query_state(lk, d["prediction"].entries)
+    assert d["prediction"].entries != (FULL,)
+    np.testing.assert_allclose(frenet[:3], cart[:3], atol=0.05)
+
+
 def test_outside_grid_safe_only_with_proof():
     far = step(other=(80.0, 0.0, 0.0, 4.0), pred=prediction(), nego=negotiation())
     d = make_arbiter(outside=never_safe).decide([far], DiscLookup(RADII))[0]

@@ -4,9 +4,10 @@ Pure logic shared by the distributed arbiter (``services/arbiter/service.py``) a
 pipeline (``services/pipeline.py``), so that one log gives the same verdicts either way.
 
 For each pair-step the arbiter forms the relative states (DESIGN.md §1) — the plain Cartesian one
-for the full BRT, the one in the human's predicted-path Frenet frame for the prediction-based and
-negotiation-aware BRTs — chooses the BRT entries of each monitor, looks them all up in one batch,
-and decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere else:
+for the full BRT, the one in the human's predicted-path Frenet frame (``common.frenet.prediction_frame``)
+for the prediction-based and negotiation-aware BRTs, unless their entries come to the full BRT, which
+is always looked up at the Cartesian state (``lookup_entries``) — chooses the BRT entries of each
+monitor, looks them all up in one batch, and decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere else:
 
 * a monitor is "safe" only from a valid (finite, in-grid) lookup;
 * a missing, stale or invalid negotiation result falls back to the prediction-based BRT, a missing,
@@ -31,6 +32,7 @@ __all__ = [
     "MONITORS",
     "NO_LOOKUP_VALUE",
     "to_verdict",
+    "lookup_entries",
     "PairStep",
     "MonitorDecision",
     "Decision",
@@ -144,6 +146,20 @@ def _negotiation_problem(nego: Any, step: PairStep, known: frozenset[str] | None
     return ""
 
 
+def lookup_entries(entries: Sequence[str]) -> tuple[tuple[str, ...], bool]:
+    """A monitor's entry union as looked up, and whether at the predicted path's Frenet state.
+
+    A union that holds ``"full"`` is the full BRT's tube (it contains every lattice entry's), and
+    the full BRT is the Cartesian monitor's: its omega bound lets the human leave the path, so the
+    path's frame does not apply. So a monitor whose entries come to ``"full"`` gives exactly the
+    full monitor's verdict; lattice entries (omega within the margin) take the Frenet state.
+    """
+    entries = tuple(str(e) for e in entries)
+    if FULL in entries:
+        return (FULL,), False
+    return entries, True
+
+
 class Arbiter:
     """Decides batches of pair-steps against one BRT cache (its lattice and entry ids).
 
@@ -183,7 +199,7 @@ class Arbiter:
 
     def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
         """Relative states (appended to ``rows``) and entry sets of the three monitors."""
-        from common.frenet import FrenetPath, relative_state_frenet
+        from common.frenet import prediction_frame, relative_state_frenet
 
         plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
         pred_reason = ""
@@ -195,7 +211,7 @@ class Arbiter:
             pred_reason = _prediction_problem(pred, step)
         if not pred_reason:
             try:
-                path = FrenetPath(np.asarray(pred.path_xy, dtype=np.float64))
+                path = prediction_frame(np.asarray(pred.path_xy, dtype=np.float64), float(step.other_state[2]))
                 s = np.asarray(relative_state_frenet(np.asarray(step.ego_state, dtype=np.float64),
                                                      np.asarray(step.other_state, dtype=np.float64), path),
                                dtype=np.float64).reshape(-1)
@@ -212,8 +228,8 @@ class Arbiter:
             np_ = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
             plans["prediction"], plans["negotiation"] = pp, np_
             return plans
-        pred_entries = self._prediction_entries(pred)
-        pp = _Plan(state_row=frenet_row, entries=pred_entries)
+        pred_entries, frenet = lookup_entries(self._prediction_entries(pred))
+        pp = _Plan(state_row=frenet_row if frenet else cart_row, entries=pred_entries)
         if getattr(pred, "degraded", ""):
             pp.reasons.append(f"prediction degraded: {pred.degraded}")
         plans["prediction"] = pp
@@ -225,10 +241,11 @@ class Arbiter:
             nego_reason = _negotiation_problem(nego, step, self.known)
         if nego_reason:
             # DESIGN §2: missing/late negotiation → the prediction-based BRT, degraded.
-            plans["negotiation"] = _Plan(state_row=frenet_row, entries=pred_entries,
+            plans["negotiation"] = _Plan(state_row=pp.state_row, entries=pred_entries,
                                          reasons=list(pp.reasons) + [nego_reason + " → prediction-based BRT"])
         else:
-            npl = _Plan(state_row=frenet_row, entries=tuple(str(e) for e in nego.entries))
+            nego_entries, frenet = lookup_entries(nego.entries)
+            npl = _Plan(state_row=frenet_row if frenet else cart_row, entries=nego_entries)
             if getattr(nego, "degraded", ""):
                 npl.reasons.append(f"negotiation degraded: {nego.degraded}")
             if getattr(pred, "degraded", ""):

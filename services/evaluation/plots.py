@@ -104,21 +104,23 @@ def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: An
     Missing prediction: every monitor uses the full BRT in the Cartesian frame; missing
     negotiation: the negotiation monitor uses the prediction-based entry (DESIGN.md §2).
     """
+    from services.arbiter.logic import lookup_entries
+
     if monitor == "full" or prediction is None:
         return ("full",), False
     a_lo, a_hi = (float(v) for v in prediction.a_bound_mps2)
     w = max(abs(float(v)) for v in prediction.omega_bound_radps)
     pred_entry = (lattice.round_outward(a_lo, a_hi, w),)
     if monitor == "prediction" or negotiation is None or not tuple(negotiation.entries):
-        return pred_entry, True
-    return tuple(str(e) for e in negotiation.entries), True
+        return lookup_entries(pred_entry)
+    return lookup_entries(negotiation.entries)
 
 
 def brt_projection(brt: Any, monitor: str, ego_state: Sequence[float], other_state: Sequence[float],
                    prediction: Any, negotiation: Any, half_width_m: float = 16.0,
                    n: int = 81) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World-frame grid (X, Y) of candidate other-car positions and V there (NaN outside the grid)."""
-    from common.frenet import FrenetPath, relative_state_cartesian, relative_state_frenet
+    from common.frenet import prediction_frame, relative_state_cartesian, relative_state_frenet
 
     ex, ey = float(ego_state[0]), float(ego_state[1])
     xs = np.linspace(ex - half_width_m, ex + half_width_m, n)
@@ -130,7 +132,7 @@ def brt_projection(brt: Any, monitor: str, ego_state: Sequence[float], other_sta
     egos = np.broadcast_to(np.asarray(ego_state[:4], dtype=np.float64), (m, 4)).copy()
     entries, frenet = monitor_entries(monitor, prediction, negotiation, brt.lattice)
     if frenet:
-        path = FrenetPath(np.asarray(prediction.path_xy, dtype=np.float64))
+        path = prediction_frame(np.asarray(prediction.path_xy, dtype=np.float64), float(other_state[2]))
         states = np.asarray(relative_state_frenet(egos, others, path), dtype=np.float64)
     else:
         states = np.asarray(relative_state_cartesian(egos, others), dtype=np.float64)
