@@ -77,14 +77,13 @@ def test_negotiation_narrows_where_only_hard_braking_avoids_the_ego(evaluated):
     assert narrowed, "the negotiation layer never narrowed the yielding human's bound below the predictor's"
 
 
-@pytest.mark.xfail(strict=True, reason="measured (session 3, collision weight held, acting intervals): the "
-                   "belief is 0.02 (follower) from 0.5 s; at 1.1 s the follower's only non-colliding choice is the "
-                   "hardest braking (kept 1 controller, mass 0.98) and the negotiation-aware value is +2.08 where the "
-                   "full BRT is breached (-0.03) and prediction is +0.08; but from 1.2 s on, 75-86% of the mass is on "
-                   "controllers that slow down (to 1-2 m/s, -2 to -3 m/s^2) and speed up again (to +2.3 m/s^2) as "
-                   "the ego clears, within the 2 s horizon. An interval over T cannot say 'only later', so they "
-                   "round to [-5, +3], the predictor's own entry, and the pair is flagged from 1.3 s like prediction. "
-                   "strict: it fails loudly once the negotiation layer narrows the bound for the whole pair.")
+@pytest.mark.xfail(strict=True, reason="measured, not met by the paper's interval bounds: at 1.1 s the "
+                   "follower's only non-colliding choice is the hardest braking and the negotiation-aware value "
+                   "is +2.08 where the full BRT is breached (-0.03; the test above), but from 1.2 s 75-86% of the "
+                   "follower's mass is on controllers that slow down and speed up again as the ego clears, their "
+                   "union rounds to the predictor's entry, and the pair is flagged from 1.3 s like prediction. "
+                   "benchmarks/yield_scan.py: 0 of 156 yielding scenes cleared with a margin (demo and 2 m/s^2 "
+                   "lattices); why, in services/evaluation/RESULTS.md. strict: it fails loudly once this changes.")
 def test_yielding_human_full_but_not_negotiation(evaluated):
     p = evaluated["by"][(5, 6)]
     assert p["monitors"]["full"]["flagged"]
