@@ -90,6 +90,30 @@ def test_yielding_human_full_but_not_negotiation(evaluated):
     assert not p["monitors"]["negotiation"]["flagged"], p["monitors"]["negotiation"]
 
 
+
+def test_yield_scan_bookkeeping_agrees_with_the_evaluation(evaluated):
+    """benchmarks/yield_scan.py reads a scene's verdict stream as the evaluation does (same first
+    breaches), and counts the step at which the negotiation layer narrowed."""
+    import importlib.util
+    from pathlib import Path
+
+    from services.evaluation.synthetic import YieldScene
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "yield_scan.py"
+    spec = importlib.util.spec_from_file_location("yield_scan", path)
+    scan = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scan)
+    key = next(k for k in evaluated["verdicts"] if tuple(k)[-2:] == (5, 6))
+    row = scan.scene_row(YieldScene(), evaluated["verdicts"][key], margin=0.25)
+    pair = evaluated["by"][(5, 6)]
+    for m in scan.MONITORS:
+        assert row[m]["flagged"] == pair["monitors"][m]["flagged"]
+        assert row[m]["first_breach_ms"] == pair["monitors"][m]["first_breach_ms"]
+    assert row["steps_narrowed"] >= 1 and row["full"]["min_value"] < 0
+    summary = scan.summarize([row], margin=0.25)
+    assert summary["scenes"] == 1 and summary["flagged"]["full"] == 1
+    assert summary["full_flagged_negotiation_not"] == int(not row["negotiation"]["flagged"])
+
 def test_summary_files_and_ordering(evaluated):
     out = evaluated["out"]
     s = json.loads((out / "summary.json").read_text())
