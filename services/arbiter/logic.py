@@ -4,10 +4,11 @@ Pure logic shared by the distributed arbiter (``services/arbiter/service.py``) a
 pipeline (``services/pipeline.py``), so that one log gives the same verdicts either way.
 
 For each pair-step the arbiter forms the relative states (DESIGN.md §1) — the plain Cartesian one
-for the full BRT, the one in the human's predicted-path Frenet frame (``common.frenet.prediction_frame``)
-for the prediction-based and negotiation-aware BRTs, unless their entries come to the full BRT, which
-is always looked up at the Cartesian state (``lookup_entries``) — chooses the BRT entries of each
-monitor, looks them all up in one batch, and decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere else:
+for the full BRT, the one in the human's predicted-path Frenet frame
+(``common.frenet.prediction_frame``) for the prediction-based and negotiation-aware BRTs, unless
+their entries come to the full BRT, which is always looked up at the Cartesian state
+(``lookup_entries``) — chooses the BRT entries of each monitor, looks them all up in one batch, and
+decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere else:
 
 * a monitor is "safe" only from a valid (finite, in-grid) lookup;
 * a missing, stale or invalid negotiation result falls back to the prediction-based BRT, a missing,
@@ -211,7 +212,8 @@ class Arbiter:
             pred_reason = _prediction_problem(pred, step)
         if not pred_reason:
             try:
-                path = prediction_frame(np.asarray(pred.path_xy, dtype=np.float64), float(step.other_state[2]))
+                path = prediction_frame(np.asarray(pred.path_xy, dtype=np.float64),
+                                        float(step.other_state[2]))
                 s = np.asarray(relative_state_frenet(np.asarray(step.ego_state, dtype=np.float64),
                                                      np.asarray(step.other_state, dtype=np.float64), path),
                                dtype=np.float64).reshape(-1)
