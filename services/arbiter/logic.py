@@ -34,6 +34,7 @@ __all__ = [
     "NO_LOOKUP_VALUE",
     "to_verdict",
     "lookup_entries",
+    "prediction_entries",
     "PairStep",
     "MonitorDecision",
     "Decision",
@@ -147,6 +148,13 @@ def _negotiation_problem(nego: Any, step: PairStep, known: frozenset[str] | None
     return ""
 
 
+def prediction_entries(pred: Any, lattice: Lattice) -> tuple[str, ...]:
+    """The prediction-based monitor's entry: the prediction's bound rounded outward onto the lattice."""
+    a_lo, a_hi = (float(v) for v in pred.a_bound_mps2)
+    w = max(abs(float(v)) for v in pred.omega_bound_radps)
+    return (lattice.round_outward(a_lo, a_hi, w),)
+
+
 def lookup_entries(entries: Sequence[str]) -> tuple[tuple[str, ...], bool]:
     """A monitor's entry union as looked up, and whether at the predicted path's Frenet state.
 
@@ -193,10 +201,6 @@ class Arbiter:
         except ValueError:
             return math.nan
 
-    def _prediction_entries(self, pred: Any) -> tuple[str, ...]:
-        a_lo, a_hi = (float(v) for v in pred.a_bound_mps2)
-        w = max(abs(float(v)) for v in pred.omega_bound_radps)
-        return (self.lattice.round_outward(a_lo, a_hi, w),)
 
     def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
         """Relative states (appended to ``rows``) and entry sets of the three monitors."""
@@ -230,7 +234,7 @@ class Arbiter:
             np_ = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
             plans["prediction"], plans["negotiation"] = pp, np_
             return plans
-        pred_entries, frenet = lookup_entries(self._prediction_entries(pred))
+        pred_entries, frenet = lookup_entries(prediction_entries(pred, self.lattice))
         pp = _Plan(state_row=frenet_row if frenet else cart_row, entries=pred_entries)
         if getattr(pred, "degraded", ""):
             pp.reasons.append(f"prediction degraded: {pred.degraded}")

@@ -104,15 +104,12 @@ def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: An
     Missing prediction: every monitor uses the full BRT in the Cartesian frame; missing
     negotiation: the negotiation monitor uses the prediction-based entry (DESIGN.md §2).
     """
-    from services.arbiter.logic import lookup_entries
+    from services.arbiter.logic import lookup_entries, prediction_entries
 
     if monitor == "full" or prediction is None:
         return ("full",), False
-    a_lo, a_hi = (float(v) for v in prediction.a_bound_mps2)
-    w = max(abs(float(v)) for v in prediction.omega_bound_radps)
-    pred_entry = (lattice.round_outward(a_lo, a_hi, w),)
     if monitor == "prediction" or negotiation is None or not tuple(negotiation.entries):
-        return lookup_entries(pred_entry)
+        return lookup_entries(prediction_entries(prediction, lattice))
     return lookup_entries(negotiation.entries)
 
 
