@@ -37,8 +37,8 @@ sys.path.insert(0, str(REPO))
 def _items(cfg, max_items: int):
     import numpy as np
 
-    from common.logs import extract_pairs, load_log
-    from services.negotiation.logic import HumanInput, Observation, RobotPlan
+    from nabrt.common.logs import extract_pairs, load_log
+    from nabrt.services.negotiation.logic import HumanInput, Observation, RobotPlan
 
     log = load_log(REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv",
                    half_window_s=1.0)
@@ -69,7 +69,7 @@ def _merges(model, n: int):
     """Synthetic worst case: one step each of n merges (robot 1-5 m ahead, merging over 1.5 s)."""
     import numpy as np
 
-    from services.negotiation.logic import HumanInput, Observation, RobotPlan
+    from nabrt.services.negotiation.logic import HumanInput, Observation, RobotPlan
 
     rng = np.random.default_rng(0)
     tau = np.arange(model.n_steps + 1) * model.dt_s
@@ -99,8 +99,8 @@ def main() -> int:
 
     import numpy as np
 
-    from common.config import load_config
-    from services.negotiation.logic import NegotiationModel
+    from nabrt.common.config import load_config
+    from nabrt.services.negotiation.logic import NegotiationModel
 
     cfg = load_config()
     model = NegotiationModel(cfg)

@@ -33,11 +33,11 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from common.config import load_config
-    from common.logs import load_log
-    from common.maps import load_map_for_log
-    from services.predictor.dataset import windows_from_log
-    from services.predictor.logic import Predictor
+    from nabrt.common.config import load_config
+    from nabrt.common.logs import load_log
+    from nabrt.common.maps import load_map_for_log
+    from nabrt.services.predictor.dataset import windows_from_log
+    from nabrt.services.predictor.logic import Predictor
 
     cfg = load_config()
     log_path = REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"

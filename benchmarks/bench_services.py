@@ -44,7 +44,7 @@ K729_004 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_track
 
 def profile_overrides(name: str) -> dict:
     if name == "small":
-        from brt_cache.profiles import small_overrides
+        from nabrt.brt_cache.profiles import small_overrides
 
         return dict(small_overrides())
     if name == "tiny":
@@ -74,9 +74,9 @@ def stages_available() -> list[str]:
 
 
 def start(state: Path, workers: int, cfg_path: Path, services: list[str]):
-    from services.launcher import start_stack
+    from nabrt.services.launcher import start_stack
 
-    from common.config import load_config
+    from nabrt.common.config import load_config
 
     cfg = load_config(cfg_path, env={})
     st = start_stack(state, workers, None, cfg.zenoh.listen[0], ["--config", str(cfg_path)], services=services)
@@ -84,7 +84,7 @@ def start(state: Path, workers: int, cfg_path: Path, services: list[str]):
 
 
 def wait_ready(session, services: list[str], workers: int, timeout_s: float = 300.0) -> None:
-    from common.zenoh_runtime import LivenessTracker
+    from nabrt.common.zenoh_runtime import LivenessTracker
 
     for svc in services:
         t = LivenessTracker(session, svc)
@@ -96,7 +96,7 @@ def wait_ready(session, services: list[str], workers: int, timeout_s: float = 30
 
 def replay_many(session_factory, cfg, log, pairs, copies: int, speed: float, t_range_ms, run: str):
     """Replay ``copies`` copies of ``log`` at once; returns (results, wall_s)."""
-    from services.replay.service import Replayer
+    from nabrt.services.replay.service import Replayer
 
     results = [None] * copies
     sessions = [session_factory() for _ in range(copies)]
@@ -122,7 +122,7 @@ def replay_many(session_factory, cfg, log, pairs, copies: int, speed: float, t_r
 def stage_latencies(session, cfg, run: str, steps: int, wait_s: float = 30.0) -> dict:
     """The verdict store's summary of the run (its own view: what it received), once it has caught
     up with the replay's ``steps`` (queued inputs) or after ``wait_s``."""
-    from services.verdicts.client import VerdictClient
+    from nabrt.services.verdicts.client import VerdictClient
 
     deadline = time.monotonic() + wait_s
     with VerdictClient(cfg, session=session) as c:
@@ -137,8 +137,8 @@ def stage_latencies(session, cfg, run: str, steps: int, wait_s: float = 30.0) ->
 
 def service_counters(session, services: list[str]) -> dict:
     """Per service, the workers' counters summed (re-shards, handovers, errors) from the stats queryables."""
-    from common import keys
-    from common.zenoh_runtime import get_all
+    from nabrt.common import keys
+    from nabrt.common.zenoh_runtime import get_all
 
     out: dict = {}
     for svc in services:
@@ -187,11 +187,11 @@ def main() -> int:
 
     import zenoh
 
-    from common import zenoh_runtime as zr
-    from common.config import load_config
-    from common.logs import load_log
-    from services.launcher import stop_stack
-    from services.replay.logic import load_pairs
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+    from nabrt.common.logs import load_log
+    from nabrt.services.launcher import stop_stack
+    from nabrt.services.replay.logic import load_pairs
 
     tmp = Path(tempfile.mkdtemp(prefix="nabrt_bench_"))
     cache_dir = Path(args.cache_dir) if args.cache_dir else tmp / "brt"
@@ -203,7 +203,7 @@ def main() -> int:
         except json.JSONDecodeError:
             over[key] = text
     over["cache.dir"] = str(cache_dir)
-    from brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.cache import ensure_cache
 
     t0 = time.monotonic()
     ensure_cache(load_config(env={}, overrides=over), progress=True)

@@ -31,7 +31,7 @@ PROBLEM = dict(horizon_s=2.0, extent_m=15.0, v_max=18.0, radius_m=3.0)
 def _worker(which: str, shape: tuple[int, ...], accuracy: str, out: str, batch: int, compile_mode: str) -> None:
     t0 = time.perf_counter()
     if which == "hj":
-        from brt_cache.hj_reference import hj_solve_relative
+        from nabrt.brt_cache.hj_reference import hj_solve_relative
 
         V, info = hj_solve_relative(shape, PROBLEM["horizon_s"], PROBLEM["extent_m"], PROBLEM["v_max"],
                                     PROBLEM["radius_m"], accuracy)
@@ -39,9 +39,9 @@ def _worker(which: str, shape: tuple[int, ...], accuracy: str, out: str, batch: 
         compile_s = None
         np.save(out, V.astype(np.float32))
     else:
-        from brt_cache.grid import relative_grid
-        from brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
-        from common.dynamics import HumanBounds, RobotLimits
+        from nabrt.brt_cache.grid import relative_grid
+        from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
+        from nabrt.common.dynamics import HumanBounds, RobotLimits
 
         class Car:
             l_r_m, l_f_m = 1.738, 1.058
@@ -70,9 +70,9 @@ def _run(which, shape, accuracy, out, batch=1, compile_mode="auto") -> dict:
 
 
 def _steps_of(shape, accuracy) -> int:
-    from brt_cache.grid import relative_grid
-    from brt_cache.solver import RelativeSystem
-    from common.dynamics import HumanBounds, RobotLimits
+    from nabrt.brt_cache.grid import relative_grid
+    from nabrt.brt_cache.solver import RelativeSystem
+    from nabrt.common.dynamics import HumanBounds, RobotLimits
 
     class Car:
         l_r_m, l_f_m = 1.738, 1.058
@@ -84,9 +84,9 @@ def _steps_of(shape, accuracy) -> int:
 
 
 def _float16_cost(V: np.ndarray, shape) -> dict:
-    from brt_cache.cache import _round_down_f16
-    from brt_cache.grid import relative_grid
-    from brt_cache.lookup import interpolate
+    from nabrt.brt_cache.cache import _round_down_f16
+    from nabrt.brt_cache.grid import relative_grid
+    from nabrt.brt_cache.lookup import interpolate
 
     h = _round_down_f16(V)
     g = relative_grid(shape, PROBLEM["extent_m"], PROBLEM["extent_m"], PROBLEM["v_max"])

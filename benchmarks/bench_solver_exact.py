@@ -13,7 +13,7 @@ import math
 import platform
 import time
 
-from brt_cache.exact import exact_check
+from nabrt.brt_cache.exact import exact_check
 
 
 def main() -> int:

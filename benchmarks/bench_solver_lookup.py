@@ -42,15 +42,15 @@ def main() -> int:
 
     torch.set_num_threads(1)
     t_import = time.perf_counter()
-    from brt_cache.lookup import BRTSet
+    from nabrt.brt_cache.lookup import BRTSet
 
     import_s = time.perf_counter() - t_import
     if args.cache:
         brt = BRTSet.open(args.cache)
     else:
-        from brt_cache.cache import ensure_cache
-        from brt_cache.profiles import small_overrides
-        from common.config import load_config
+        from nabrt.brt_cache.cache import ensure_cache
+        from nabrt.brt_cache.profiles import small_overrides
+        from nabrt.common.config import load_config
 
         tmp = tempfile.mkdtemp(prefix="nabrt_bench_")
         cfg = load_config(env={}, overrides={**small_overrides(), "cache.dir": tmp})
@@ -83,7 +83,7 @@ def main() -> int:
         print(f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
               f"{n / med / 1e6:.2f} M states/s, {n / med_cpu / 1e6:.2f} M per CPU second "
               f"(load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
-    impl = "numba kernel" if hasattr(sys.modules["brt_cache.lookup"], "_lookup_kernel") else "numpy"
+    impl = "numba kernel" if hasattr(sys.modules["nabrt.brt_cache.lookup"], "_lookup_kernel") else "numpy"
     out = {"machine": platform.platform(), "cpu_count": os.cpu_count(), "implementation": impl,
            "cache": str(brt.directory), "grid": list(g.shape), "cache_entries": len(brt.entries),
            "store_dtype": brt.params["store_dtype"], "states": n, "runs": args.runs, "threads": 1,

@@ -12,11 +12,11 @@ import json
 
 import numpy as np
 
-from brt_cache.fallback import outside_grid_safe
-from common.config import load_config
-from common.frenet import relative_state_cartesian
-from common.logs import load_log
-from services.replay.logic import load_pairs
+from nabrt.brt_cache.fallback import outside_grid_safe
+from nabrt.common.config import load_config
+from nabrt.common.frenet import relative_state_cartesian
+from nabrt.common.logs import load_log
+from nabrt.services.replay.logic import load_pairs
 
 EXTENTS_M = ((15.0, 10.0), (20.0, 15.0), (25.0, 15.0), (30.0, 20.0))
 

@@ -18,11 +18,11 @@ import json
 import tempfile
 from pathlib import Path
 
-from brt_cache.cache import ensure_cache
-from brt_cache.lookup import BRTSet
-from brt_cache.profiles import PROFILES
-from common.config import load_config
-from services.evaluation.evaluate import run_evaluation
+from nabrt.brt_cache.cache import ensure_cache
+from nabrt.brt_cache.lookup import BRTSet
+from nabrt.brt_cache.profiles import PROFILES
+from nabrt.common.config import load_config
+from nabrt.services.evaluation.evaluate import run_evaluation
 
 
 def main() -> int:

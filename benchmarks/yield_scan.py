@@ -23,12 +23,12 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from brt_cache.cache import ensure_cache
-from brt_cache.lookup import BRTSet
-from brt_cache.profiles import PROFILES
-from common.config import load_config
-from services.evaluation.evaluate import run_evaluation
-from services.evaluation.synthetic import YieldScene, write_scenes
+from nabrt.brt_cache.cache import ensure_cache
+from nabrt.brt_cache.lookup import BRTSet
+from nabrt.brt_cache.profiles import PROFILES
+from nabrt.common.config import load_config
+from nabrt.services.evaluation.evaluate import run_evaluation
+from nabrt.services.evaluation.synthetic import YieldScene, write_scenes
 
 MONITORS = ("full", "prediction", "negotiation")
 

@@ -32,8 +32,8 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from brt_cache.grid import Grid, grid_from_config
-from brt_cache.lattice import FULL, Lattice
+from nabrt.brt_cache.grid import Grid, grid_from_config
+from nabrt.brt_cache.lattice import FULL, Lattice
 
 __all__ = ["CacheError", "MANIFEST", "FORMAT_VERSION", "cache_params", "cache_id", "cache_dir",
            "entry_file", "ensure_cache", "build_cache", "read_manifest", "verify_cache", "manifest_is_complete",
@@ -51,7 +51,7 @@ class CacheError(RuntimeError):
 
 def cache_params(cfg) -> dict[str, Any]:
     """Every parameter the values depend on (what the cache id hashes and the manifest records)."""
-    from brt_cache.solver import ACCURACY, SOLVER_VERSION, target_spec
+    from nabrt.brt_cache.solver import ACCURACY, SOLVER_VERSION, target_spec
 
     grid = grid_from_config(cfg)
     lat = Lattice.from_config(cfg)
@@ -206,8 +206,8 @@ def _lattice_from_params(params: dict[str, Any]) -> Lattice:
 def build_cache(cfg, progress: bool = True, device: str | None = None,
                 on_entry: Callable[[str], None] | None = None) -> Path:
     """Build (or finish) the configured cache; entries already valid are skipped."""
-    from brt_cache.solver import ACCURACY, RelativeSystem, SolveStats, resolve_device, solve_brt, target_values
-    from common.dynamics import HumanBounds, robot_limits_from_config
+    from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, SolveStats, resolve_device, solve_brt, target_values
+    from nabrt.common.dynamics import HumanBounds, robot_limits_from_config
 
     params = cache_params(cfg)
     cid = cache_id(params)
@@ -330,7 +330,7 @@ def _check_grid(shape: Sequence[int], extent_x_m: float, extent_y_m: float) -> t
 
 def _accuracy_check(cfg, params: dict[str, Any], device) -> dict[str, Any]:
     """The exact-solution check with this cache's spacing and scheme (one zero-bound solve)."""
-    from brt_cache.exact import exact_check
+    from nabrt.brt_cache.exact import exact_check
 
     g = params["grid"]
     t = params["target"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.cli_args import add_config_args, config_from_args
+from nabrt.common.cli_args import add_config_args, config_from_args
 
 __all__ = ["register"]
 
@@ -31,7 +31,7 @@ def _shape(text: str) -> tuple[int, ...]:
 
 
 def _profile_overrides(args) -> dict:
-    from brt_cache.profiles import PROFILES
+    from nabrt.brt_cache.profiles import PROFILES
 
     make = PROFILES.get(getattr(args, "profile", "default"))
     return make() if make is not None else {}
@@ -94,9 +94,9 @@ def _solve(args) -> int:
 
     import numpy as np
 
-    from brt_cache.grid import relative_grid
-    from brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_spec, target_values
-    from common.dynamics import HumanBounds, RobotLimits
+    from nabrt.brt_cache.grid import relative_grid
+    from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_spec, target_values
+    from nabrt.common.dynamics import HumanBounds, RobotLimits
 
     cfg = config_from_args(args)
     shape = args.shape or cfg.grid.shape
@@ -156,7 +156,7 @@ def _solve(args) -> int:
 def _build(args) -> int:
     import time
 
-    from brt_cache.cache import build_cache, cache_size_bytes, read_manifest
+    from nabrt.brt_cache.cache import build_cache, cache_size_bytes, read_manifest
 
     cfg = config_from_args(args, **_profile_overrides(args))
     t0 = time.perf_counter()
@@ -175,7 +175,7 @@ def _info(args) -> int:
     import json
     from pathlib import Path
 
-    from brt_cache.cache import CacheError, cache_dir, cache_size_bytes, read_manifest, verify_cache
+    from nabrt.brt_cache.cache import CacheError, cache_dir, cache_size_bytes, read_manifest, verify_cache
 
     cfg = config_from_args(args, **_profile_overrides(args))
     d = Path(args.path) if args.path else cache_dir(cfg)

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from brt_cache.grid import Grid, relative_grid
-from common.dynamics import HumanBounds, RobotLimits
+from nabrt.brt_cache.grid import Grid, relative_grid
+from nabrt.common.dynamics import HumanBounds, RobotLimits
 
 __all__ = ["exact_advection_value", "exact_check"]
 
@@ -43,7 +43,7 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
                 device: str = "cpu", car: Any = (1.738, 1.058), extent_y_m: float | None = None,
                 half_length_m: float = 3.5, half_width_m: float = 1.5, cfl: float = 0.75) -> dict[str, Any]:
     """Solve the zero-bound problem and compare with the exact value: sign disagreement, tube size, errors."""
-    from brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
+    from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
 
     class _Car:
         l_r_m, l_f_m = car

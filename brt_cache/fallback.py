@@ -29,7 +29,7 @@ __all__ = ["collision_size_m", "saturated_path_m", "outside_grid_safe"]
 def collision_size_m(cfg: Any) -> float:
     """Largest centre distance at which the collision set can be reached (cars: the sum of the two
     boxes' half-diagonals; box: its circumradius; disc: its radius)."""
-    from brt_cache.solver import target_reach_m, target_spec
+    from nabrt.brt_cache.solver import target_reach_m, target_spec
 
     return target_reach_m(target_spec(cfg.car))
 

@@ -30,9 +30,9 @@ from llvmlite import ir
 from numba import types as nbt
 from numba.extending import intrinsic, overload
 
-from brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
-from brt_cache.grid import Grid
-from brt_cache.lattice import Lattice
+from nabrt.brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
+from nabrt.brt_cache.grid import Grid
+from nabrt.brt_cache.lattice import Lattice
 
 __all__ = ["BRTSet", "LookupResult", "interpolate", "safety_control"]
 
@@ -562,14 +562,14 @@ class BRTSet:
 
 
 def _read(directory: Path) -> dict[str, Any]:
-    from brt_cache.cache import read_manifest
+    from nabrt.brt_cache.cache import read_manifest
 
     return read_manifest(Path(directory))
 
 
 def safety_control(states: np.ndarray, gradients: np.ndarray, cfg) -> np.ndarray:
     """The robot control (a_r, delta_f) maximising grad V · f (common.dynamics.optimal_control), (N,2)."""
-    from common.dynamics import optimal_control, robot_limits_from_config
+    from nabrt.common.dynamics import optimal_control, robot_limits_from_config
 
     return optimal_control(np.asarray(states, dtype=np.float64), np.asarray(gradients, dtype=np.float64),
                            robot_limits_from_config(cfg), cfg.car, v_max_mps=cfg.limits.v_max_mps)

@@ -32,8 +32,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from brt_cache.grid import Grid
-from common.dynamics import (
+from nabrt.brt_cache.grid import Grid
+from nabrt.common.dynamics import (
     HumanBounds,
     RobotLimits,
     beta_max_at,

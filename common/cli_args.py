@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from common.config import Config, ConfigError, load_config, parse_overrides
+from nabrt.common.config import Config, ConfigError, load_config, parse_overrides
 
 __all__ = ["add_config_args", "add_zenoh_args", "config_from_args"]
 

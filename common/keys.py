@@ -13,7 +13,7 @@ When a worker leaves, only its shards move.
 
 Example::
 
-    from common import keys
+    from nabrt.common import keys
     shard = keys.shard_of(keys.pair_key("k733", 12, 17), 64)
     keys.verdict("run1", shard, "k733", 12, 17)   # 'nabrt/run1/verdict/<shard>/k733/12/17'
     keys.owner(shard, {"w1", "w2"})               # the worker that computes this pair

@@ -42,9 +42,9 @@ from typing import TYPE_CHECKING, Iterator, NamedTuple, Sequence
 import numpy as np
 
 if TYPE_CHECKING:
-    from common.frenet import FrenetPath
+    from nabrt.common.frenet import FrenetPath
 
-from common.messages import AgentState
+from nabrt.common.messages import AgentState
 
 __all__ = [
     "LogError", "Track", "Log", "PairSpec", "RecordingMeta", "VEHICLE_TYPES",
@@ -570,7 +570,7 @@ def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "Frene
 
 
 def _path_or_none(track: Track, min_length_m: float) -> "FrenetPath | None":
-    from common.frenet import FrenetError, FrenetPath
+    from nabrt.common.frenet import FrenetError, FrenetPath
     pts = driven_path(track)
     if pts.shape[0] < 2:
         return None

@@ -404,7 +404,7 @@ def load_map(osm_path: str | Path, origin: tuple[float, float] | None = None, *,
 
 def load_map_for_log(log_path: str | Path, *, backend: str = "auto") -> LaneMap | None:
     """The map of a log file in the log's frame (origin from meta_data.csv), or None if it has none."""
-    from common.logs import find_map, map_origin
+    from nabrt.common.logs import find_map, map_origin
 
     osm = find_map(log_path)
     return None if osm is None else load_map(osm, map_origin(log_path), backend=backend)

@@ -13,7 +13,7 @@ received buffer (messages are immutable); constructing a message copies its arra
 
 Example::
 
-    from common.messages import Frame, AgentState, decode
+    from nabrt.common.messages import Frame, AgentState, decode
     a = AgentState(track_id=3, x_m=1.0, y_m=2.0, psi_rad=0.1, v_mps=5.0,
                    length_m=4.5, width_m=1.8, agent_type="car")
     f = Frame(run="r1", log="k733", seq=0, timestamp_ms=100, agents=(a,))

@@ -11,8 +11,8 @@ shuts down cleanly on SIGINT/SIGTERM.
 
 Example::
 
-    from common.service import Service
-    from common import keys, messages as msg
+    from nabrt.common.service import Service
+    from nabrt.common import keys, messages as msg
 
     class Echo(Service):
         def setup(self) -> None:
@@ -43,10 +43,10 @@ from typing import Any, Callable
 
 import zenoh
 
-from common import keys
-from common import zenoh_runtime as zr
-from common.config import Config
-from common.messages import Message
+from nabrt.common import keys
+from nabrt.common import zenoh_runtime as zr
+from nabrt.common.config import Config
+from nabrt.common.messages import Message
 
 __all__ = ["Service", "default_worker_name"]
 

@@ -21,8 +21,8 @@ behaviour (``../shared/NOTES.md`` has the measured facts behind each choice):
 
 Example::
 
-    from common.config import load_config
-    from common import keys, messages as msg, zenoh_runtime as zr
+    from nabrt.common.config import load_config
+    from nabrt.common import keys, messages as msg, zenoh_runtime as zr
 
     cfg = load_config()
     with zr.open_session(cfg) as session:
@@ -51,9 +51,9 @@ from typing import Any, Callable, Iterable, Iterator
 
 import zenoh
 
-from common import keys
-from common.config import Config
-from common.messages import ErrorCode, ErrorReply, Message, MessageError
+from nabrt.common import keys
+from nabrt.common.config import Config
+from nabrt.common.messages import ErrorCode, ErrorReply, Message, MessageError
 
 __all__ = [
     "QoS", "QOS_STREAM", "QOS_OUTPUT", "QOS_VERDICT", "QOS_CONTROL", "QOS_QUERY",

@@ -13,18 +13,18 @@ import logging
 import sys
 from typing import Sequence
 
-from common.config import ConfigError
+from nabrt.common.config import ConfigError
 
 __all__ = ["main", "build_parser"]
 
 # (module, what it registers) in the order ``nabrt --help`` lists them.
 _AREAS: tuple[tuple[str, str], ...] = (
-    ("services.router.cli", "router"),
-    ("brt_cache.cli", "brt"),
-    ("services.predictor.cli", "predictor"),
-    ("services.negotiation.cli", "negotiation"),
-    ("services.stack_cli", "serve, up, down, replay, verdicts"),
-    ("services.evaluation.cli", "eval, demo"),
+    ("nabrt.services.router.cli", "router"),
+    ("nabrt.brt_cache.cli", "brt"),
+    ("nabrt.services.predictor.cli", "predictor"),
+    ("nabrt.services.negotiation.cli", "negotiation"),
+    ("nabrt.services.stack_cli", "serve, up, down, replay, verdicts"),
+    ("nabrt.services.evaluation.cli", "eval, demo"),
 )
 
 

@@ -30,7 +30,7 @@ __all__ = ["SERVICES", "start_stack", "stop_stack", "read_state", "spawn_worker"
 #: every service ``nabrt up`` starts, in start order (the lookup first: the arbiter needs it)
 SERVICES: tuple[str, ...] = ("reachability", "verdicts", "predictor", "negotiation", "arbiter")
 
-_MARK = "services.cli"
+_MARK = "nabrt"
 
 
 def default_state_dir(cfg: Any) -> Path:

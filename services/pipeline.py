@@ -12,9 +12,9 @@ ever made up in their place.
 
 Example::
 
-    from common.config import load_config
-    from common.logs import load_log
-    from services.pipeline import run_inprocess, default_stages
+    from nabrt.common.config import load_config
+    from nabrt.common.logs import load_log
+    from nabrt.services.pipeline import run_inprocess, default_stages
     cfg = load_config()
     log = load_log("data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv")
     pred, nego = default_stages(cfg)
@@ -29,9 +29,9 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
-from services.arbiter.logic import Arbiter, PairStep, to_verdict
-from services.replay.logic import frames_of, load_pairs, plans_for_frame
-from services.verdicts.store import RunStore, pair_steps_of_frame
+from nabrt.services.arbiter.logic import Arbiter, PairStep, to_verdict
+from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
+from nabrt.services.verdicts.store import RunStore, pair_steps_of_frame
 
 __all__ = ["PredictionStage", "NegotiationStage", "PipelineResult", "run_inprocess", "default_stages",
            "LocalLookup", "step_inputs"]
@@ -73,8 +73,8 @@ class LocalLookup:
 
 def open_local_brt(cfg: Any) -> Any:
     """The configured BRT set, built on first use (``ensure_cache``) and memory-mapped."""
-    from brt_cache.cache import ensure_cache
-    from brt_cache.lookup import BRTSet
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
 
     return BRTSet.open(ensure_cache(cfg, progress=False))
 
@@ -99,14 +99,14 @@ def default_stages(cfg: Any) -> tuple[PredictionStage | None, NegotiationStage |
     """The shipped predictor and negotiation stages, or ``None`` for one that cannot be loaded."""
     pred = nego = None
     try:
-        from services.predictor.logic import PredictionStage as _P  # type: ignore[attr-defined]
+        from nabrt.services.predictor.logic import PredictionStage as _P  # type: ignore[attr-defined]
 
         pred = _P.from_config(cfg)
     except Exception as exc:  # absent → the arbiter degrades, never fakes
         _log.warning("predictor stage unavailable (%s: %s): prediction monitors fall back to the full BRT",
                      type(exc).__name__, exc)
     try:
-        from services.negotiation.logic import NegotiationStage as _N  # type: ignore[attr-defined]
+        from nabrt.services.negotiation.logic import NegotiationStage as _N  # type: ignore[attr-defined]
 
         nego = _N.from_config(cfg)
     except Exception as exc:

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from common.cli_args import add_config_args, add_zenoh_args, config_from_args
+from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
 
 __all__ = ["register", "SERVE_CHOICES"]
 
@@ -87,7 +87,7 @@ def _err(msg: str, code: int = 2) -> int:
 def _serve(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if args.worker is not None:
-        from common import keys
+        from nabrt.common import keys
 
         try:
             keys.check_part(args.worker, "worker")
@@ -95,26 +95,26 @@ def _serve(args: argparse.Namespace) -> int:
             return _err(str(exc))
     name = args.service
     if name == "router":
-        from common.zenoh_runtime import RouterUnreachable, run_router
+        from nabrt.common.zenoh_runtime import RouterUnreachable, run_router
 
         try:
             return run_router(cfg)
         except RouterUnreachable as exc:
             return _err(str(exc), 1)
     if name == "reachability":
-        from services.reachability.service import serve
+        from nabrt.services.reachability.service import serve
     elif name == "arbiter":
-        from services.arbiter.service import serve
+        from nabrt.services.arbiter.service import serve
     elif name == "verdicts":
-        from services.verdicts.service import serve
+        from nabrt.services.verdicts.service import serve
     elif name == "predictor":
         try:
-            from services.predictor.service import serve
+            from nabrt.services.predictor.service import serve
         except ImportError as exc:
             return _err(f"the predictor service is not available: {exc}", 1)
     else:
         try:
-            from services.negotiation.service import serve
+            from nabrt.services.negotiation.service import serve
         except ImportError as exc:
             return _err(f"the negotiation service is not available: {exc}", 1)
     return int(serve(cfg, args.worker) or 0)
@@ -132,13 +132,13 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
 
 
 def _state_dir(args: argparse.Namespace, cfg: Any) -> Path:
-    from services.launcher import default_state_dir
+    from nabrt.services.launcher import default_state_dir
 
     return Path(args.state_dir).expanduser() if args.state_dir else default_state_dir(cfg)
 
 
 def _up(args: argparse.Namespace) -> int:
-    from services.launcher import start_stack
+    from nabrt.services.launcher import start_stack
 
     cfg = config_from_args(args)
     if args.workers < 1 or args.workers > 64:
@@ -160,7 +160,7 @@ def _up(args: argparse.Namespace) -> int:
 
 
 def _down(args: argparse.Namespace) -> int:
-    from services.launcher import stop_stack
+    from nabrt.services.launcher import stop_stack
 
     cfg = config_from_args(args)
     state_dir = _state_dir(args, cfg)
@@ -178,15 +178,15 @@ def _down(args: argparse.Namespace) -> int:
 # -- replay -----------------------------------------------------------------------------------
 
 def _replay(args: argparse.Namespace) -> int:
-    from common.logs import LogError, load_log
-    from services.replay.logic import ReplayError, load_pairs, parse_speed
+    from nabrt.common.logs import LogError, load_log
+    from nabrt.services.replay.logic import ReplayError, load_pairs, parse_speed
 
     cfg = config_from_args(args)
     try:
         speed = parse_speed(args.speed)
     except ReplayError as exc:
         return _err(str(exc))
-    from common import keys
+    from nabrt.common import keys
 
     try:
         keys.check_part(args.run, "run")
@@ -198,7 +198,7 @@ def _replay(args: argparse.Namespace) -> int:
         return _err(f"cannot read {args.log}: {exc}", 1)
     if args.map is not None:
         try:
-            from common.maps import load_map
+            from nabrt.common.maps import load_map
 
             load_map(args.map)
         except Exception as exc:
@@ -209,8 +209,8 @@ def _replay(args: argparse.Namespace) -> int:
         return _err(str(exc))
     import zenoh
 
-    from common import zenoh_runtime as zr
-    from services.replay.service import Replayer
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.replay.service import Replayer
 
     try:
         session = zenoh.open(zr.zenoh_config(cfg, "client" if cfg.zenoh.mode == "router" else None, wait_s=10.0))
@@ -241,7 +241,7 @@ def _replay(args: argparse.Namespace) -> int:
     if args.wait:
         store_summary = None
         try:
-            from services.verdicts.client import VerdictClient
+            from nabrt.services.verdicts.client import VerdictClient
 
             with VerdictClient(cfg, session=session) as c:
                 import time as _t
@@ -283,9 +283,9 @@ def _verdict_line(v: Any) -> str:
 def _verdicts(args: argparse.Namespace) -> int:
     import time
 
-    from common import zenoh_runtime as zr
-    from services.verdicts.client import VerdictClient
-    from services.verdicts.store import parse_pair_id
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.verdicts.client import VerdictClient
+    from nabrt.services.verdicts.store import parse_pair_id
 
     cfg = config_from_args(args)
     if args.pair is not None:

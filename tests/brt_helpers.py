@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from common.config import load_config
+from nabrt.common.config import load_config
 
 TINY = {
     "grid.shape": [9, 9, 8, 5, 5],
@@ -28,7 +28,7 @@ def tiny_config(root, **extra):
 @pytest.fixture(scope="session")
 def tiny_cache(tmp_path_factory):
     """(cfg, directory) of a built tiny cache (float32 storage)."""
-    from brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.cache import ensure_cache
 
     root = tmp_path_factory.mktemp("brt_tiny")
     cfg = tiny_config(root, **{"cache.store_dtype": "float32"})

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.evaluation.synthetic import (DT_MS, SynthTrack, YieldScene, decel_track,  # noqa: F401
+from nabrt.services.evaluation.synthetic import (DT_MS, SynthTrack, YieldScene, decel_track,  # noqa: F401
                                            straight_track, write_interaction_csv, write_scenes)
 
 
@@ -70,8 +70,8 @@ def write_scenarios(root: Path) -> tuple[Path, Path]:
 def eval_config(cache_dir: Path, **extra):
     """The demo cache profile (brt_cache.profiles: 4 entries) in ``cache_dir``, so a test session and
     ``nabrt demo`` build the same cache."""
-    from brt_cache.profiles import demo_overrides
-    from common.config import load_config
+    from nabrt.brt_cache.profiles import demo_overrides
+    from nabrt.common.config import load_config
 
     ov = demo_overrides()
     ov["cache.dir"] = str(cache_dir)

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common import messages as m
+from nabrt.common import messages as m
 
 ident = st.text(alphabet="abcXYZ019_.:+-=@,~", min_size=1, max_size=20)
 text = st.text(max_size=50)

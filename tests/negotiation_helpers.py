@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.negotiation.game import speed_profiles
-from services.negotiation.logic import HumanInput, NegotiationModel, Observation, RobotPlan
+from nabrt.services.negotiation.game import speed_profiles
+from nabrt.services.negotiation.logic import HumanInput, NegotiationModel, Observation, RobotPlan
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ K733 = Path(__file__).resolve().parents[1] / "data/taf-bw/recorded_trackfiles/k7
 
 @functools.lru_cache(maxsize=1)
 def k733_log():
-    from common.logs import load_log
+    from nabrt.common.logs import load_log
 
     return load_log(K733)
 
@@ -80,9 +80,9 @@ def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     widened by 1 m/s^2 (a stand-in for the learned predictor, whose output has the same fields);
     the plans are the replay's (the ego's logged next T s).
     """
-    from common.messages import Prediction
-    from services.replay.logic import frames_of, load_pairs, plans_for_frame
-    from services.verdicts.store import pair_steps_of_frame
+    from nabrt.common.messages import Prediction
+    from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
+    from nabrt.services.verdicts.store import pair_steps_of_frame
 
     log = k733_log()
     pairs = load_pairs(log, "interacting", cfg)

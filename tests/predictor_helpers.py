@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.predictor.features import history_from_states
+from nabrt.services.predictor.features import history_from_states
 
 ROOT = Path(__file__).resolve().parents[1]
 K729_001 = ROOT / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_001.csv"
@@ -17,7 +17,7 @@ K733 = ROOT / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_00
 
 def k729_map():
     """The real Lanelet2 map of the k729 recording, in its logs' frame."""
-    from common.maps import load_map_for_log
+    from nabrt.common.maps import load_map_for_log
 
     return load_map_for_log(K729_003)
 

@@ -23,7 +23,7 @@ LOG_007 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks
 LOG_001 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_001.csv"
 
 STAGES_AVAILABLE = {}
-for _name, _mod in (("predictor", "services.predictor.service"), ("negotiation", "services.negotiation.service")):
+for _name, _mod in (("predictor", "nabrt.services.predictor.service"), ("negotiation", "nabrt.services.negotiation.service")):
     try:
         __import__(_mod)
         STAGES_AVAILABLE[_name] = True
@@ -32,7 +32,7 @@ for _name, _mod in (("predictor", "services.predictor.service"), ("negotiation",
 
 
 def free_endpoint() -> str:
-    from common.zenoh_runtime import free_endpoint as fe
+    from nabrt.common.zenoh_runtime import free_endpoint as fe
 
     return fe()
 
@@ -46,8 +46,8 @@ def tiny_overrides() -> dict[str, Any]:
 @pytest.fixture(scope="session")
 def services_brt(tmp_path_factory):
     """The directory holding the tiny BRT cache the services tests use (built once)."""
-    from brt_cache.cache import ensure_cache
-    from common.config import load_config
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.common.config import load_config
 
     root = tmp_path_factory.mktemp("services_brt")
     cfg = load_config(env={}, overrides={**tiny_overrides(), "cache.dir": str(root)})
@@ -77,7 +77,7 @@ def write_config(path: Path, cache_dir: Path, connect: Sequence[str], listen: Se
 
 
 def load_cfg(path: Path):
-    from common.config import load_config
+    from nabrt.common.config import load_config
 
     return load_config(path, env={})
 
@@ -103,7 +103,7 @@ class Stack:
         env = dict(os.environ)
         env.pop("NABRT_CONFIG", None)
         env["PYTHONUNBUFFERED"] = "1"
-        p = subprocess.Popen([sys.executable, "-m", "services.cli", "--log-level", "WARNING", *argv],
+        p = subprocess.Popen([sys.executable, "-m", "nabrt", "--log-level", "WARNING", *argv],
                              stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=str(REPO),
                              start_new_session=True, env=env)
         fh.close()
@@ -161,14 +161,14 @@ class Stack:
 def client_session(cfg):
     import zenoh
 
-    from common import zenoh_runtime as zr
+    from nabrt.common import zenoh_runtime as zr
 
     return zenoh.open(zr.zenoh_config(cfg, "client", wait_s=15.0))
 
 
 def wait_workers(session, expected: dict[str, set[str]], timeout_s: float = 60.0, stack: Stack | None = None) -> None:
     """Block until every named worker's liveliness token is visible."""
-    from common.zenoh_runtime import LivenessTracker
+    from nabrt.common.zenoh_runtime import LivenessTracker
 
     trackers = {svc: LivenessTracker(session, svc) for svc in expected}
     try:
@@ -187,8 +187,8 @@ def wait_workers(session, expected: dict[str, set[str]], timeout_s: float = 60.0
 
 
 def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
-    from common import keys
-    from common import zenoh_runtime as zr
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
 
     ok, _ = zr.get_all(session, keys.stats_all(service), None, timeout_s)
     return {k.split("/")[3]: json.loads(p) for k, p in ok}
@@ -197,9 +197,9 @@ def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
 def replay_inprocess(session, cfg, log_path: Path, run: str, pairs: str | list = "auto", speed: float = float("inf"),
                      wait_timeout_s: float = 90.0, progress=None, **kw):
     """Run a Replayer in this process (returns its ReplayResult)."""
-    from common.logs import load_log
-    from services.replay.logic import load_pairs
-    from services.replay.service import Replayer
+    from nabrt.common.logs import load_log
+    from nabrt.services.replay.logic import load_pairs
+    from nabrt.services.replay.service import Replayer
 
     log = load_log(log_path)
     pl = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else pairs

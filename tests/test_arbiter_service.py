@@ -11,9 +11,9 @@ from services_helpers import LOG_007, services_brt, tiny_overrides  # noqa: F401
 
 @pytest.fixture(scope="module")
 def brt_cfg(services_brt):
-    from brt_cache.cache import ensure_cache
-    from brt_cache.lookup import BRTSet
-    from common.config import load_config
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.config import load_config
 
     cfg = load_config(env={}, overrides={**tiny_overrides(), "cache.dir": str(services_brt),
                                           "service.n_shards": 16, "timeouts.prediction_ms": 50,
@@ -22,8 +22,8 @@ def brt_cfg(services_brt):
 
 
 def _core(cfg, brt, worker):
-    from common.zenoh_runtime import Stats
-    from services.arbiter.service import ArbiterCore
+    from nabrt.common.zenoh_runtime import Stats
+    from nabrt.services.arbiter.service import ArbiterCore
 
     out = []
     # the stages are "alive" but silent: every step waits for its prediction deadline
@@ -34,9 +34,9 @@ def _core(cfg, brt, worker):
 
 def _run_of_every_pair():
     """The k729 log 007 as frames of run "r", every ordered pair of its vehicles, and the start marker."""
-    from common.logs import load_log
-    from common.messages import RunControl
-    from services.replay.logic import frames_of
+    from nabrt.common.logs import load_log
+    from nabrt.common.messages import RunControl
+    from nabrt.services.replay.logic import frames_of
 
     log = load_log(LOG_007)
     vehicles = [t.track_id for t in log.vehicles()]
@@ -61,7 +61,7 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
     """wb drops off (liveliness lost), wa takes its shards and buffers frames wb never receives;
     wb comes back before wa decided them. wa must not drop those steps: no verdict from wb comes,
     so wa decides them after the handover grace."""
-    from services.verdicts.store import pair_steps_of_frame
+    from nabrt.services.verdicts.store import pair_steps_of_frame
 
     cfg, brt = brt_cfg
     frames, pairs, ctl = _run_of_every_pair()

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from brt_cache.cache import (
+from nabrt.brt_cache.cache import (
     CacheError,
     build_cache,
     cache_dir,
@@ -24,9 +24,9 @@ from brt_cache.cache import (
     store_array,
     verify_cache,
 )
-from brt_cache.lattice import Lattice
-from brt_cache.lookup import BRTSet
-from brt_cache.profiles import small_overrides
+from nabrt.brt_cache.lattice import Lattice
+from nabrt.brt_cache.lookup import BRTSet
+from nabrt.brt_cache.profiles import small_overrides
 from brt_helpers import TINY, tiny_cache, tiny_config  # noqa: F401  (fixture)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -184,7 +184,7 @@ def test_killed_build_process_resumes(tmp_path):
 
 
 def test_small_profile_is_a_valid_configuration():
-    from common.config import load_config
+    from nabrt.common.config import load_config
 
     cfg = load_config(env={}, overrides=small_overrides())
     assert cfg.solver.accuracy in ("low", "medium", "high")
@@ -192,7 +192,7 @@ def test_small_profile_is_a_valid_configuration():
 
 
 def test_accuracy_check_keeps_the_spacing_on_a_smaller_domain():
-    from brt_cache.cache import _check_grid
+    from nabrt.brt_cache.cache import _check_grid
 
     shape, ex, ey = _check_grid((41, 29, 16, 9, 9), 30.0, 20.0)
     assert shape == (21, 15, 16, 9, 9) and (ex, ey) == (15.0, 10.0)  # 1.5 m x 1.43 m, as the cache
@@ -204,7 +204,7 @@ def test_accuracy_check_keeps_the_spacing_on_a_smaller_domain():
 def test_a_build_killed_after_its_last_entry_finishes_its_manifest(tmp_path):
     """Entries all written, manifest not yet complete (killed during the accuracy check): the next
     ensure_cache adds the check and the flag without solving any entry again."""
-    from brt_cache.cache import _write_manifest
+    from nabrt.brt_cache.cache import _write_manifest
 
     cfg = tiny_config(tmp_path)
     d = ensure_cache(cfg, progress=False)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.cli import main
+from nabrt.services.cli import main
 
 TINY_CFG = ["--cfg", "grid.shape=9,9,8,5,5", "--cfg", "cache.a_lattice_step_mps2=4", "--cfg", "solver.accuracy=low",
             "--cfg", "solver.compile=off", "--cfg", "solver.threads=1"]

@@ -9,11 +9,11 @@ import pytest
 
 pytest.importorskip("hj_reachability")
 
-from brt_cache.grid import Grid, relative_grid  # noqa: E402
-from brt_cache.hj_reference import hj_solve_air3d, hj_solve_relative  # noqa: E402
-from brt_cache.solver import ACCURACY, Air3D, RelativeSystem, solve_brt, target_values  # noqa: E402
-from common.config import load_config  # noqa: E402
-from common.dynamics import HumanBounds, RobotLimits  # noqa: E402
+from nabrt.brt_cache.grid import Grid, relative_grid  # noqa: E402
+from nabrt.brt_cache.hj_reference import hj_solve_air3d, hj_solve_relative  # noqa: E402
+from nabrt.brt_cache.solver import ACCURACY, Air3D, RelativeSystem, solve_brt, target_values  # noqa: E402
+from nabrt.common.config import load_config  # noqa: E402
+from nabrt.common.dynamics import HumanBounds, RobotLimits  # noqa: E402
 
 pytestmark = pytest.mark.crosscheck
 

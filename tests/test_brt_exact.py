@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brt_cache.exact import exact_advection_value, exact_check
-from brt_cache.grid import relative_grid
+from nabrt.brt_cache.exact import exact_advection_value, exact_check
+from nabrt.brt_cache.grid import relative_grid
 
 
 def test_exact_value_is_the_minimum_along_the_straight_motion():

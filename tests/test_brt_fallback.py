@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from brt_cache.fallback import collision_size_m, outside_grid_safe, saturated_path_m
-from common.config import load_config
+from nabrt.brt_cache.fallback import collision_size_m, outside_grid_safe, saturated_path_m
+from nabrt.common.config import load_config
 
 CFG = load_config(env={})
 T = CFG.grid.horizon_s

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import torch
 
-import brt_cache.lookup as lookup_module
-from brt_cache.grid import Grid, relative_grid
-from brt_cache.lookup import BRTSet, interpolate, safety_control
+import nabrt.brt_cache.lookup as lookup_module
+
+from nabrt.brt_cache.grid import Grid, relative_grid
+from nabrt.brt_cache.lookup import BRTSet, interpolate, safety_control
 from brt_helpers import TINY, random_states, tiny_cache  # noqa: F401  (fixture)
-from common.config import load_config
-from common.dynamics import optimal_control, robot_limits_from_config
+from nabrt.common.config import load_config
+from nabrt.common.dynamics import optimal_control, robot_limits_from_config
 
 GRID = relative_grid((7, 6, 8, 5, 4), 15.0, 10.0, 18.0)
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from brt_cache.grid import Grid, relative_grid
-from brt_cache.solver import ACCURACY, Air3D, RelativeSystem, Scheme, solve_brt, target_values
-from common.config import load_config
-from common.dynamics import HumanBounds, RobotLimits, robot_limits_from_config
+from nabrt.brt_cache.grid import Grid, relative_grid
+from nabrt.brt_cache.solver import ACCURACY, Air3D, RelativeSystem, Scheme, solve_brt, target_values
+from nabrt.common.config import load_config
+from nabrt.common.dynamics import HumanBounds, RobotLimits, robot_limits_from_config
 
 CFG = load_config(env={})
 ROBOT = robot_limits_from_config(CFG)

@@ -7,14 +7,14 @@ import sys
 
 import pytest
 
-from services.cli import build_parser
+from nabrt.services.cli import build_parser
 
 SUBCOMMANDS = ["router", "brt", "predictor", "negotiation", "serve", "up", "down", "replay",
                "verdicts", "eval", "demo"]
 
 
 def test_help_lists_every_subcommand():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "--help"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "nabrt", "--help"], capture_output=True,
                          text=True, timeout=60, check=True).stdout
     for name in SUBCOMMANDS:
         assert name in out

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from common.cli_args import add_config_args, add_zenoh_args, config_from_args
-from common.config import Config, ConfigError, config_keys, load_config
+from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
+from nabrt.common.config import Config, ConfigError, config_keys, load_config
 
 
 def test_defaults_match_design():

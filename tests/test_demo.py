@@ -23,7 +23,7 @@ def _cfg_flags(cache_dir):
 
 
 def test_demo_services_end_to_end(tmp_path_factory, tmp_path, capsys):
-    from services.cli import main
+    from nabrt.services.cli import main
 
     out = tmp_path / "demo"
     rc = main(["demo", "--out", str(out), "--no-closed-loop", *_cfg_flags(shared_cache_dir(tmp_path_factory))])
@@ -43,9 +43,9 @@ def test_demo_services_end_to_end(tmp_path_factory, tmp_path, capsys):
     assert (out / "figures" / "breach_scatter.png").stat().st_size > 5000
 
     # --mode services (the demo) and --mode inprocess give the same summary on this shipped log
-    from common.config import load_config
-    from services.evaluation.demo import demo_log_path, demo_map_path, demo_overrides
-    from services.evaluation.evaluate import run_evaluation
+    from nabrt.common.config import load_config
+    from nabrt.services.evaluation.demo import demo_log_path, demo_map_path, demo_overrides
+    from nabrt.services.evaluation.evaluate import run_evaluation
 
     # both with the recording's map: the predictor service loads it through predictor.maps_from
     assert s["meta"]["map_note"].startswith(f"map {demo_map_path()} used by the predictor service"), s["meta"]

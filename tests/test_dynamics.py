@@ -11,8 +11,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config import load_config
-from common.dynamics import (
+from nabrt.common.config import load_config
+from nabrt.common.dynamics import (
     HumanBounds,
     RobotLimits,
     beta_from_delta,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from services.evaluation.closed_loop import bicycle_step, summarise_closed_loop
+from nabrt.services.evaluation.closed_loop import bicycle_step, summarise_closed_loop
 
 L_R, L_F = 1.738, 1.058
 

@@ -18,9 +18,9 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
-    from brt_cache.cache import ensure_cache
-    from brt_cache.lookup import BRTSet
-    from services.evaluation.evaluate import run_evaluation
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.services.evaluation.evaluate import run_evaluation
 
     root = tmp_path_factory.mktemp("eval")
     cfg = eval_config(shared_cache_dir(tmp_path_factory), **TEST_CACHE_OVERRIDES)
@@ -97,7 +97,7 @@ def test_yield_scan_bookkeeping_agrees_with_the_evaluation(evaluated):
     import importlib.util
     from pathlib import Path
 
-    from services.evaluation.synthetic import YieldScene
+    from nabrt.services.evaluation.synthetic import YieldScene
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "yield_scan.py"
     spec = importlib.util.spec_from_file_location("yield_scan", path)
@@ -150,7 +150,7 @@ def test_figure_axes_labels(evaluated):
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    from services.evaluation import plots
+    from nabrt.services.evaluation import plots
 
     out = evaluated["root"] / "figs"
     captured = {}
@@ -185,14 +185,14 @@ def test_closed_loop_section(evaluated):
 
 
 def test_cli_eval_bad_input(tmp_path, capsys):
-    from services.cli import main
+    from nabrt.services.cli import main
 
     assert main(["eval", "--tracks", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
 
 
 def test_cli_eval_bad_pairs_fail_before_any_cache_build(tmp_path, capsys):
-    from services.cli import main
+    from nabrt.services.cli import main
 
     log = tmp_path / "l" / "vehicle_tracks_000.csv"
     from eval_helpers import scenario_tracks, write_interaction_csv

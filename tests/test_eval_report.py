@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from services.evaluation.metrics import evaluate_pair, pair_ground_truth
-from services.evaluation.report import build_summary, load_summary, write_all
+from nabrt.services.evaluation.metrics import evaluate_pair, pair_ground_truth
+from nabrt.services.evaluation.report import build_summary, load_summary, write_all
 
 from eval_helpers import straight_track, verdicts_breaching
 

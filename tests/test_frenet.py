@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from common.frenet import (FrenetError, FrenetPath, relative_state_cartesian, relative_state_frenet,
+from nabrt.common.frenet import (FrenetError, FrenetPath, relative_state_cartesian, relative_state_frenet,
                            to_frenet_state, wrap_angle)
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import keys
+from nabrt.common import keys
 
 
 def test_layout_matches_design():

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.logs import (LogError, PairSpec, driven_path, extract_pairs, find_map, load_log,
+from nabrt.common.logs import (LogError, PairSpec, driven_path, extract_pairs, find_map, load_log,
                          map_origin, read_meta)
 
 DATA = Path(__file__).resolve().parents[1] / "data"

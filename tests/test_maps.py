@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import maps
-from common.logs import load_log, map_origin
-from common.maps import MapError, lanelet2_available, load_map, load_map_for_log, utm_project
+from nabrt.common import maps
+from nabrt.common.logs import load_log, map_origin
+from nabrt.common.maps import MapError, lanelet2_available, load_map, load_map_for_log, utm_project
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TAF = DATA / "taf-bw"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-from common import messages as m
+from nabrt.common import messages as m
 try:
     from tests.messages_helpers import STRATEGIES, examples
 except ImportError:  # tests/ itself on sys.path (pytest's default rootdir-less import)

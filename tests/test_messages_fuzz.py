@@ -9,7 +9,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import messages as m
+from nabrt.common import messages as m
 try:
     from tests.messages_helpers import examples
 except ImportError:  # tests/ itself on sys.path (pytest's default rootdir-less import)

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from common.config import load_config
-from services.negotiation.controllers import (BoundError, N_CANONICAL, clip_bound, controller_set,
+from nabrt.common.config import load_config
+from nabrt.services.negotiation.controllers import (BoundError, N_CANONICAL, clip_bound, controller_set,
                                               figure1_data, unit_coefficients)
-from services.negotiation.game import (PathError, Polyline, pair_interaction, plan_rollout, rollout,
+from nabrt.services.negotiation.game import (PathError, Polyline, pair_interaction, plan_rollout, rollout,
                                        speed_profiles)
-from services.negotiation.rewards import RewardWeights, WeightsError, own_features
+from nabrt.services.negotiation.rewards import RewardWeights, WeightsError, own_features
 
 
 def test_unit_set_deterministic_and_in_range() -> None:
@@ -72,7 +72,7 @@ def test_acting_intervals_hold_every_command_that_moves_the_car(lo: float, width
 
 def test_acting_interval_of_a_stop() -> None:
     """Braking to a stop under a command that eases off: only the braking part counts."""
-    from services.negotiation.controllers import ControllerSet
+    from nabrt.services.negotiation.controllers import ControllerSet
 
     T = 2.0
     # a(tau) = -3 + 1.5 tau (from -3 to 0 over T), from 1.5 m/s: stops at tau ~= 0.59 s, then stands
@@ -213,7 +213,7 @@ def test_pair_interaction_pruning_is_exact() -> None:
 def test_polyline_agrees_with_common_frenet() -> None:
     """The game's arc-length interpolation is the project's Frenet frame at d = 0 (one complex
     interp instead of the general s, d mapping, for speed), extensions included."""
-    from common.frenet import FrenetPath
+    from nabrt.common.frenet import FrenetPath
 
     rng = np.random.default_rng(4)
     xy = np.cumsum(rng.normal(0.0, 1.0, size=(30, 2)) + [1.5, 0.3], axis=0)

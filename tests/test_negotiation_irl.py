@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import load_config
-from common.logs import shipped_logs as default_logs
-from services.negotiation.controllers import controller_set
-from services.negotiation.irl import (COLLISION_THETA, build_dataset, features_for, fit_maxent, log_likelihood, split_demos,
+from nabrt.common.config import load_config
+from nabrt.common.logs import shipped_logs as default_logs
+from nabrt.services.negotiation.controllers import controller_set
+from nabrt.services.negotiation.irl import (COLLISION_THETA, build_dataset, features_for, fit_maxent, log_likelihood, split_demos,
                                       stack)
-from services.negotiation.rewards import FEATURES, SHIPPED_WEIGHTS, RewardWeights, load_weights
+from nabrt.services.negotiation.rewards import FEATURES, SHIPPED_WEIGHTS, RewardWeights, load_weights
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -119,7 +119,7 @@ def test_shipped_card_beats_defaults_on_held_out_tracks() -> None:
 def test_cli_fit_info_controllers(tmp_path: Path) -> None:
     out = tmp_path / "card.json"
     tracks = default_logs()[-1]  # k733: the interacting pairs
-    run = lambda *a: subprocess.run([sys.executable, "-m", "services.cli", "negotiation", *a],
+    run = lambda *a: subprocess.run([sys.executable, "-m", "nabrt", "negotiation", *a],
                                     capture_output=True, text=True, cwd=REPO, timeout=120)
     r = run("fit", "--tracks", str(tracks), "--out", str(out), "--stride-s", "1.0")
     assert r.returncode == 0, r.stderr

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from brt_cache.lattice import FULL, Lattice, parse_entry_id
-from common.config import load_config
-from services.negotiation.belief import algorithm1, update_belief
-from services.negotiation.logic import HumanInput, NegotiationModel, Observation, RobotPlan
-from services.negotiation.rewards import RewardWeights
+from nabrt.brt_cache.lattice import FULL, Lattice, parse_entry_id
+from nabrt.common.config import load_config
+from nabrt.services.negotiation.belief import algorithm1, update_belief
+from nabrt.services.negotiation.logic import HumanInput, NegotiationModel, Observation, RobotPlan
+from nabrt.services.negotiation.rewards import RewardWeights
 
 from negotiation_helpers import Merge, simulate_role
 

@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from common import keys
-from common import messages as m
-from common.config import load_config
-from services.negotiation.logic import NegotiationModel, NegotiationStage
-from services.negotiation.rewards import RewardWeights
-from services.negotiation.service import NegotiationCore
+from nabrt.common import keys
+from nabrt.common import messages as m
+from nabrt.common.config import load_config
+from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
+from nabrt.services.negotiation.rewards import RewardWeights
+from nabrt.services.negotiation.service import NegotiationCore
 
 from negotiation_helpers import k733_stream
 
@@ -31,7 +31,7 @@ def setup():
 
 def _moving_window(cfg, model):
     """The first 4 s window (at an interacting pair's start) in which some belief moves."""
-    from common.logs import extract_pairs
+    from nabrt.common.logs import extract_pairs
     from negotiation_helpers import k733_log
 
     specs = extract_pairs(k733_log(), interacting=True)
@@ -141,8 +141,8 @@ def test_core_takeover_and_repeated_frames(setup) -> None:
 
 
 def test_service_over_zenoh(setup) -> None:
-    from common import zenoh_runtime as zr
-    from services.negotiation.service import create_service
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.negotiation.service import create_service
 
     _, model, pairs, stream = setup
     ep = zr.free_endpoint()
@@ -207,7 +207,7 @@ def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
     cfg, model, pairs, stream = setup
     log = stream[0][0].log
     ref = _stage_reference(model, pairs, stream)
-    from common.zenoh_runtime import Stats
+    from nabrt.common.zenoh_runtime import Stats
 
     outs = {}
     stats = {}

@@ -15,9 +15,9 @@ __all__ = ["services_brt"]
 
 @pytest.fixture(scope="module")
 def brt_cfg(services_brt):
-    from brt_cache.cache import ensure_cache
-    from brt_cache.lookup import BRTSet
-    from common.config import load_config
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.config import load_config
 
     cfg = load_config(env={}, overrides={**tiny_overrides(), "cache.dir": str(services_brt),
                                           "service.n_shards": 16})
@@ -26,13 +26,13 @@ def brt_cfg(services_brt):
 
 @pytest.fixture(scope="module")
 def log007():
-    from common.logs import load_log
+    from nabrt.common.logs import load_log
 
     return load_log(LOG_007)
 
 
 def test_pipeline_without_stages_degrades_and_never_fakes(brt_cfg, log007):
-    from services.pipeline import run_inprocess
+    from nabrt.services.pipeline import run_inprocess
 
     cfg, brt = brt_cfg
     res = run_inprocess(log007, "auto", cfg, brt=brt)
@@ -56,7 +56,7 @@ class _Failing:
 
 
 def test_a_failing_stage_is_absent_for_that_frame(brt_cfg, log007):
-    from services.pipeline import run_inprocess
+    from nabrt.services.pipeline import run_inprocess
 
     cfg, brt = brt_cfg
     res = run_inprocess(log007, "auto", cfg, brt=brt, predictor=_Failing(), negotiator=_Failing())
@@ -65,9 +65,9 @@ def test_a_failing_stage_is_absent_for_that_frame(brt_cfg, log007):
 
 
 def test_pipeline_with_the_real_predictor_uses_prediction_entries(brt_cfg, log007):
-    pytest.importorskip("services.predictor.logic")
-    from services.pipeline import run_inprocess
-    from services.predictor.logic import PredictionStage
+    pytest.importorskip("nabrt.services.predictor.logic")
+    from nabrt.services.pipeline import run_inprocess
+    from nabrt.services.predictor.logic import PredictionStage
 
     cfg, brt = brt_cfg
     res = run_inprocess(log007, "auto", cfg, brt=brt, predictor=PredictionStage.from_config(cfg))
@@ -93,8 +93,8 @@ class _Lookup:
 
 
 def _core(cfg, brt, worker="w0"):
-    from common.zenoh_runtime import Stats
-    from services.arbiter.service import ArbiterCore
+    from nabrt.common.zenoh_runtime import Stats
+    from nabrt.services.arbiter.service import ArbiterCore
 
     out = []
     core = ArbiterCore(cfg, worker, _Lookup(brt), lambda run, shard, v: out.append(v), Stats(),
@@ -103,7 +103,7 @@ def _core(cfg, brt, worker="w0"):
 
 
 def _frames(log, run="r"):
-    from services.replay.logic import frames_of
+    from nabrt.services.replay.logic import frames_of
 
     return frames_of(log, run)
 
@@ -118,8 +118,8 @@ def _drain(core):
 
 
 def test_core_verifies_every_owned_step_once(brt_cfg, log007):
-    from common.messages import RunControl
-    from services.replay.logic import load_pairs
+    from nabrt.common.messages import RunControl
+    from nabrt.services.replay.logic import load_pairs
 
     cfg, brt = brt_cfg
     core, out = _core(cfg, brt)
@@ -140,9 +140,9 @@ def test_core_verifies_every_owned_step_once(brt_cfg, log007):
 
 
 def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
-    from common import keys as K
-    from common.messages import RunControl
-    from services.replay.logic import load_pairs
+    from nabrt.common import keys as K
+    from nabrt.common.messages import RunControl
+    from nabrt.services.replay.logic import load_pairs
 
     cfg, brt = brt_cfg
     pairs = load_pairs(log007, "auto", cfg)
@@ -175,7 +175,7 @@ def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
         a.on_frame(f)
     _drain(a)
     got = {(v.ego, v.other, v.seq) for v in out_a} | b_steps
-    from services.verdicts.store import pair_steps_of_frame
+    from nabrt.services.verdicts.store import pair_steps_of_frame
 
     want = {(e, o, f.seq) for f in frames for e, o in pair_steps_of_frame([x.track_id for x in f.agents], pairs)}
     assert got == want
@@ -200,7 +200,7 @@ def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
 
 
 def test_core_rejects_stale_backwards_and_unknown(brt_cfg, log007):
-    from common.messages import AgentState, Frame, MessageError, NegotiationResult, RunControl
+    from nabrt.common.messages import AgentState, Frame, MessageError, NegotiationResult, RunControl
 
     cfg, brt = brt_cfg
     core, out = _core(cfg, brt)
@@ -231,9 +231,9 @@ def test_core_rejects_stale_backwards_and_unknown(brt_cfg, log007):
 
 
 def test_core_lookup_failure_fails_unsafe(brt_cfg):
-    from common.messages import AgentState, Frame, RunControl
-    from common.zenoh_runtime import Stats
-    from services.arbiter.service import ArbiterCore
+    from nabrt.common.messages import AgentState, Frame, RunControl
+    from nabrt.common.zenoh_runtime import Stats
+    from nabrt.services.arbiter.service import ArbiterCore
 
     cfg, brt = brt_cfg
     out = []

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from common.config import load_config
-from common.logs import load_log
-from services.cli import main
-from services.predictor.logic import Predictor, PredictionStage
+from nabrt.common.config import load_config
+from nabrt.common.logs import load_log
+from nabrt.services.cli import main
+from nabrt.services.predictor.logic import Predictor, PredictionStage
 from predictor_helpers import K729_001, K729_003
 
 KEYS = {"ade_1s", "fde_1s", "ade_2s", "fde_2s", "ade_3s", "fde_3s"}
@@ -45,7 +45,7 @@ def test_stage_from_frames_equals_prediction_from_the_log():
     pred = Predictor.load(None, cfg)
     lg = load_log(K729_003)
     stage = PredictionStage(pred)
-    from services.replay.logic import frames_of
+    from nabrt.services.replay.logic import frames_of
 
     t0 = int(lg.timestamps_ms[0])
     frames = frames_of(lg, "t", t_range_ms=(t0, t0 + 6000))
@@ -67,8 +67,8 @@ def test_stage_from_frames_equals_prediction_from_the_log():
 
 
 def test_stage_with_lane_maps_says_it_used_the_map():
-    from services.predictor.logic import lane_maps_for_logs
-    from services.replay.logic import frames_of
+    from nabrt.services.predictor.logic import lane_maps_for_logs
+    from nabrt.services.replay.logic import frames_of
 
     cfg = load_config()
     pred = Predictor.load(None, cfg)
@@ -86,7 +86,7 @@ def test_stage_with_lane_maps_says_it_used_the_map():
 
 
 def test_maps_from_config_loads_every_log_map_or_refuses_a_bad_root(tmp_path):
-    from services.predictor.logic import lane_maps_from_config, lane_maps_for_logs
+    from nabrt.services.predictor.logic import lane_maps_from_config, lane_maps_for_logs
 
     assert lane_maps_from_config(load_config()) is None  # unset: no map features
     root = K729_003.parents[2]
@@ -103,8 +103,8 @@ def test_maps_from_config_loads_every_log_map_or_refuses_a_bad_root(tmp_path):
 
 
 def test_services_mode_map_note_and_config():
-    from common.logs import find_map
-    from services.evaluation.evaluate import _services_map
+    from nabrt.common.logs import find_map
+    from nabrt.services.evaluation.evaluate import _services_map
 
     cfg = load_config()
     lg = load_log(K729_003)

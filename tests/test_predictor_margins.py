@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from services.predictor.margins import Margins, coverage, margins_from_errors, widen
+from nabrt.services.predictor.margins import Margins, coverage, margins_from_errors, widen
 
 
 @settings(max_examples=40, deadline=None)
@@ -46,7 +46,7 @@ def test_widen_and_coverage():
 
 
 def test_frenet_heading_rate_error_ignores_timing_but_not_turns():
-    from services.predictor.evaluate import frenet_heading_rate_error
+    from nabrt.services.predictor.evaluate import frenet_heading_rate_error
 
     r, v, dt = 20.0, 8.0, 0.1
     t = np.arange(31) * dt

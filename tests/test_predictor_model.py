@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import load_config
-from services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES, encode_histories
-from services.predictor.logic import DEFAULT_WEIGHTS, Predictor, WeightsError
-from services.predictor.model import ModelSpec, TrajectoryNet
+from nabrt.common.config import load_config
+from nabrt.services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES, encode_histories
+from nabrt.services.predictor.logic import DEFAULT_WEIGHTS, Predictor, WeightsError
+from nabrt.services.predictor.model import ModelSpec, TrajectoryNet
 from predictor_helpers import K729_001, K729_003, straight_history
 
 
@@ -90,7 +90,7 @@ def test_weights_mismatch_is_a_clear_error(tmp_path):
 
 
 def test_training_smoke_is_reproducible(tmp_path):
-    from services.predictor.train import TrainSettings, train
+    from nabrt.services.predictor.train import TrainSettings, train
 
     cfg = load_config()
     s = TrainSettings(epochs=2, batch=64, hidden=32, lane_hidden=16, threads=1, max_windows=300)

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from common.config import load_config
-from services.predictor.features import history_from_states
-from services.predictor.logic import Predictor, monotone_path, reference_path
+from nabrt.common.config import load_config
+from nabrt.services.predictor.features import history_from_states
+from nabrt.services.predictor.logic import Predictor, monotone_path, reference_path
 from predictor_helpers import K729_003, k729_map, straight_history
 
 CFG = load_config()
@@ -84,7 +84,7 @@ def test_bad_rows_do_not_poison_good_ones(pred):
 
 
 def test_off_map_agent_is_degraded_on_map_is_not(pred):
-    from common.logs import load_log
+    from nabrt.common.logs import load_log
 
     lane_map = k729_map()
     lg = load_log(K729_003)
@@ -105,7 +105,7 @@ def test_off_map_agent_is_degraded_on_map_is_not(pred):
 
 
 def test_paths_are_valid_frenet_references(pred):
-    from common.frenet import FrenetPath
+    from nabrt.common.frenet import FrenetPath
 
     for h, _ in _cases().values():
         out = pred.predict([h])[0]

@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from common import keys
-from common.config import load_config
-from common.logs import load_log
-from common.messages import Prediction, RunControl
-from services.predictor.logic import Predictor
-from services.predictor.service import PredictorCore
+from nabrt.common import keys
+from nabrt.common.config import load_config
+from nabrt.common.logs import load_log
+from nabrt.common.messages import Prediction, RunControl
+from nabrt.services.predictor.logic import Predictor
+from nabrt.services.predictor.service import PredictorCore
 from predictor_helpers import K733
 
 
@@ -35,7 +35,7 @@ _FRAMES: list = []
 
 def _frames(n=15):
     """n consecutive frames of k733 with several cars (loaded once)."""
-    from services.replay.logic import frames_of
+    from nabrt.services.replay.logic import frames_of
 
     if not _FRAMES:
         _FRAMES.extend(frames_of(load_log(K733), "r1", t_range_ms=(20000, 21400)))
@@ -100,8 +100,8 @@ def test_bad_frame_values_give_degraded_prediction(pred):
 
 
 def test_service_over_real_zenoh(pred):
-    from common import zenoh_runtime as zr
-    from services.predictor.service import create_service
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.predictor.service import create_service
 
     ep = zr.free_endpoint()
     cfg = load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
@@ -151,7 +151,7 @@ def test_nabrt_serve_predictor_process():
     import signal
     import sys
 
-    from common import zenoh_runtime as zr
+    from nabrt.common import zenoh_runtime as zr
     from zenoh_helpers import Proc, start_router
 
     ep = zr.free_endpoint()
@@ -161,7 +161,7 @@ def test_nabrt_serve_predictor_process():
     worker = None
     got: list[Prediction] = []
     try:
-        worker = Proc([sys.executable, "-m", "services.cli", "serve", "predictor", "--worker", "pw1",
+        worker = Proc([sys.executable, "-m", "nabrt", "serve", "predictor", "--worker", "pw1",
                        "--connect", ep, "--cfg", "service.n_shards=4", "--cfg", "zenoh.retry_period_ms=50"],
                       env={"NABRT_CONFIG": ""})
         with zr.open_session(cfg) as client:

@@ -8,11 +8,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from brt_cache.lattice import FULL, Lattice
-from common.config import load_config
-from services.arbiter.logic import MONITORS, NO_LOOKUP_VALUE, Arbiter, PairStep, to_verdict
-from services.replay.logic import ReplayError, Window, load_pairs, parse_speed, plan_for
-from services.verdicts.store import RunStore, pair_id, pair_steps_of_frame, parse_pair_id
+from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.common.config import load_config
+from nabrt.services.arbiter.logic import MONITORS, NO_LOOKUP_VALUE, Arbiter, PairStep, to_verdict
+from nabrt.services.replay.logic import ReplayError, Window, load_pairs, parse_speed, plan_for
+from nabrt.services.verdicts.store import RunStore, pair_id, pair_steps_of_frame, parse_pair_id
 
 CFG = load_config(env={})
 
@@ -174,7 +174,7 @@ def test_a_stopping_cars_jittery_prediction_gives_its_cartesian_state():
     ego, other = (-5.75, 0.0, 0.0, 3.5), (0.0, -4.85, math.pi / 2, 0.98)
     lk = DiscLookup(RADII)
     d = by_name(make_arbiter().decide([step(ego=ego, other=other, pred=pred)], lk)[0])
-    from common.frenet import relative_state_cartesian
+    from nabrt.common.frenet import relative_state_cartesian
 
     cart = relative_state_cartesian(np.asarray(ego), np.asarray(other))
     frenet = _query_state(lk, d["prediction"].entries)
@@ -196,7 +196,7 @@ def test_outside_grid_bound_uses_each_monitors_human_bound():
     seen = []
 
     def record(states, cfg, a_h_max):
-        from brt_cache.fallback import outside_grid_safe
+        from nabrt.brt_cache.fallback import outside_grid_safe
 
         seen.append(np.array(a_h_max))
         return outside_grid_safe(states, cfg, a_h_max)
@@ -220,7 +220,7 @@ def test_non_finite_state_fails_unsafe_without_poisoning_the_batch():
 
 
 def test_to_verdict_is_a_valid_wire_message():
-    from common.messages import Verdict
+    from nabrt.common.messages import Verdict
 
     d = make_arbiter().decide([step(pred=None, nego=None)], DiscLookup(RADII, fail=RuntimeError("x")))[0]
     v = to_verdict(d, "run1", {"total": 1.5}, "w0")

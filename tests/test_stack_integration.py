@@ -29,9 +29,9 @@ WORKERS = {"reachability": 2, "arbiter": 2, "verdicts": 1, "predictor": N_PRED, 
 
 
 def expected_steps(cfg, log_path, pairs="auto") -> int:
-    from common.logs import load_log
-    from services.replay.logic import frames_of, load_pairs
-    from services.verdicts.store import pair_steps_of_frame
+    from nabrt.common.logs import load_log
+    from nabrt.services.replay.logic import frames_of, load_pairs
+    from nabrt.services.verdicts.store import pair_steps_of_frame
 
     log = load_log(log_path)
     pl = load_pairs(log, pairs, cfg)
@@ -76,7 +76,7 @@ def test_replay_cli_nothing_lost_and_query_from_another_process(stack):
     st, cfg, cfg_path, session, ep = stack
     steps = expected_steps(cfg, LOG_007)
     assert steps > 50
-    out = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(LOG_007), "--run", "cli1",
+    out = subprocess.run([sys.executable, "-m", "nabrt", "replay", str(LOG_007), "--run", "cli1",
                           "--speed", "max", "--pairs", "auto", "--wait", "--config", str(cfg_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -84,22 +84,22 @@ def test_replay_cli_nothing_lost_and_query_from_another_process(stack):
     check_complete(summary, steps)
     assert summary["pairs"] > 0 and summary["ended"]
     # a second process asks the store
-    out = subprocess.run([sys.executable, "-m", "services.cli", "verdicts", "--run", "cli1", "--summary",
+    out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--summary",
                           "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     s2 = json.loads(out.stdout)
     check_complete(s2, steps)
-    from services.verdicts.client import VerdictClient
+    from nabrt.services.verdicts.client import VerdictClient
 
     with VerdictClient(cfg, session=session) as c:
         pair = c.pairs("cli1")[0]
         hist = c.history("cli1", pair)
         assert hist and [v.seq for v in hist] == sorted(v.seq for v in hist)
         assert c.latest("cli1", pair).seq == hist[-1].seq
-    out = subprocess.run([sys.executable, "-m", "services.cli", "verdicts", "--run", "cli1", "--pair", pair,
+    out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--pair", pair,
                           "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and len(out.stdout.strip().splitlines()) == len(hist)
-    out = subprocess.run([sys.executable, "-m", "services.cli", "verdicts", "--run", "nosuchrun", "--summary",
+    out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "nosuchrun", "--summary",
                           "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "not known" in out.stderr
 
@@ -107,20 +107,20 @@ def test_replay_cli_nothing_lost_and_query_from_another_process(stack):
 def test_inprocess_pipeline_gives_the_same_verdicts(stack):
     """One logic, two shells: run_inprocess on the same log equals what the services published."""
     st, cfg, cfg_path, session, ep = stack
-    from brt_cache.lookup import BRTSet
-    from brt_cache.cache import ensure_cache
-    from common.logs import load_log
-    from services.pipeline import run_inprocess
-    from services.verdicts.client import VerdictClient
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.common.logs import load_log
+    from nabrt.services.pipeline import run_inprocess
+    from nabrt.services.verdicts.client import VerdictClient
 
     pred = None
     if STAGES_AVAILABLE["predictor"]:
-        from services.predictor.logic import PredictionStage
+        from nabrt.services.predictor.logic import PredictionStage
 
         pred = PredictionStage.from_config(cfg)
     nego = None
     if STAGES_AVAILABLE["negotiation"]:
-        from services.negotiation.logic import NegotiationStage
+        from nabrt.services.negotiation.logic import NegotiationStage
 
         nego = NegotiationStage.from_config(cfg)
     log = load_log(LOG_007)
@@ -201,9 +201,9 @@ def test_router_killed_and_restarted_mid_replay(stack):
 
 def test_bad_input_is_rejected_counted_and_harmless(stack):
     st, cfg, cfg_path, session, ep = stack
-    from common import keys
-    from common import zenoh_runtime as zr
-    from common.messages import (AgentState, Frame, LookupRequest, NegotiationResult, Prediction, RunControl,
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.messages import (AgentState, Frame, LookupRequest, NegotiationResult, Prediction, RunControl,
                                  MAX_MESSAGE_BYTES)
 
     rng = np.random.default_rng(7)
@@ -291,7 +291,7 @@ def test_failsafe_predictor_stopped_falls_back_to_full_brt(stack):
         res = replay_inprocess(session, cfg, LOG_001, "nopred", speed=float("inf"))
         assert res.complete
         check_complete(res.summary, steps)
-        from services.verdicts.client import VerdictClient
+        from nabrt.services.verdicts.client import VerdictClient
 
         with VerdictClient(cfg, session=session) as c:
             for pair in c.pairs("nopred"):
@@ -319,7 +319,7 @@ def test_failsafe_negotiation_missing_falls_back_to_prediction_brt(stack):
         time.sleep(0.5)
         res = replay_inprocess(session, cfg, LOG_001, "nonego", speed=float("inf"))
         assert res.complete
-        from services.verdicts.client import VerdictClient
+        from nabrt.services.verdicts.client import VerdictClient
 
         n_pred_used = 0
         with VerdictClient(cfg, session=session) as c:
@@ -357,7 +357,7 @@ def test_two_routers_replay_on_one_side_verified_on_the_other(tmp_path, services
             assert res.complete
             check_complete(res.summary, steps)
             workers = set()
-            from services.verdicts.client import VerdictClient
+            from nabrt.services.verdicts.client import VerdictClient
 
             with VerdictClient(cfg, session=session) as c:
                 for pair in c.pairs("tworouters"):
@@ -376,7 +376,7 @@ def test_up_and_down(tmp_path, services_brt):
     cfg_path = write_config(tmp_path / "c.toml", services_brt, [ep], [ep])
     state = tmp_path / "state"
     env = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
-    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--workers", "1", "--state-dir", str(state),
+    out = subprocess.run([sys.executable, "-m", "nabrt", "up", "--workers", "1", "--state-dir", str(state),
                           "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60, env=env)
     assert out.returncode == 0, out.stderr
     doc = json.loads((state / "processes.json").read_text())
@@ -392,11 +392,11 @@ def test_up_and_down(tmp_path, services_brt):
                                    "verdicts": {"verdicts-0"}}, 60)
         finally:
             session.close()
-        out2 = subprocess.run([sys.executable, "-m", "services.cli", "up", "--state-dir", str(state),
+        out2 = subprocess.run([sys.executable, "-m", "nabrt", "up", "--state-dir", str(state),
                                "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
         assert out2.returncode == 1 and "nabrt down" in out2.stderr
     finally:
-        out = subprocess.run([sys.executable, "-m", "services.cli", "down", "--state-dir", str(state)],
+        out = subprocess.run([sys.executable, "-m", "nabrt", "down", "--state-dir", str(state)],
                              cwd=REPO, capture_output=True, text=True, timeout=60, env=env)
     assert out.returncode == 0, out.stderr
     time.sleep(0.3)
@@ -411,8 +411,8 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
     the other worker and back while frames it never received are still pending there. Every pair-step
     must still get its verdicts without the replay resending anything (max_resends=0, long stall_s):
     before the handover watch, the survivor dropped those pending steps when the shards moved back."""
-    from common import zenoh_runtime as zr
-    from common.logs import load_log
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.logs import load_log
 
     ep = free_endpoint()
     st = Stack(tmp_path, services_brt)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from common.logs import load_log
-from services.evaluation.synthetic import (CAR_LENGTH_M, CAR_WIDTH_M, SCENE_SPACING_M, YieldScene,
+from nabrt.common.logs import load_log
+from nabrt.services.evaluation.synthetic import (CAR_LENGTH_M, CAR_WIDTH_M, SCENE_SPACING_M, YieldScene,
                                            straight_track, write_scenes)
 
 

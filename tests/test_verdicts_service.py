@@ -6,8 +6,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from services.verdicts.service import StoreCore
-from services.verdicts.store import MONITORS
+from nabrt.services.verdicts.service import StoreCore
+from nabrt.services.verdicts.store import MONITORS
 
 
 def _verdict(log, ego, other, seq=0, run="r"):

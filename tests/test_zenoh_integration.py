@@ -13,7 +13,7 @@ import time
 
 import pytest
 
-from common.zenoh_runtime import free_endpoint
+from nabrt.common.zenoh_runtime import free_endpoint
 
 try:
     from tests.zenoh_helpers import Proc, script, start_router
@@ -144,7 +144,7 @@ def test_router_refuses_a_taken_port():
     endpoint = free_endpoint()
     first = start_router(endpoint)
     try:
-        second = Proc([sys.executable, "-m", "services.cli", "router", "--listen", endpoint])
+        second = Proc([sys.executable, "-m", "nabrt", "router", "--listen", endpoint])
         try:
             assert second.wait(20) == 1
             assert "cannot start a router" in second.expect("nabrt router:", 5)

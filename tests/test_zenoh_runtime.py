@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import keys
-from common import messages as m
-from common import zenoh_runtime as zr
-from common.config import load_config
-from common.service import Service, default_worker_name
+from nabrt.common import keys
+from nabrt.common import messages as m
+from nabrt.common import zenoh_runtime as zr
+from nabrt.common.config import load_config
+from nabrt.common.service import Service, default_worker_name
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -328,7 +328,7 @@ def test_failing_setup_releases_everything(cfg, sessions):
 def test_lookup_keys_are_disjoint_from_every_run_key():
     """A query over the runs' verdict stores (or anything under nabrt/) never reaches a lookup queryable,
     and a lookup query never reaches the verdict store."""
-    from common import keys
+    from nabrt.common import keys
 
     lookup_any, lookup_one = zenoh.KeyExpr(keys.lookup("*")), zenoh.KeyExpr(keys.lookup("c0ffee"))
     for pattern in ("nabrt/*/verdicts/**", "nabrt/**", "nabrt/*/*/*", keys.verdict_store("r1"), "*/*/*/*"):

@@ -112,7 +112,7 @@ class Proc:
 
 def start_router(endpoint: str, timeout_s: float = 15.0) -> Proc:
     """``nabrt router --listen ENDPOINT`` as a child; returns once it listens."""
-    proc = Proc([sys.executable, "-m", "services.cli", "--log-level", "WARNING", "router", "--listen", endpoint])
+    proc = Proc([sys.executable, "-m", "nabrt", "--log-level", "WARNING", "router", "--listen", endpoint])
     try:
         proc.expect("nabrt router: listening on", timeout_s)
     except BaseException:
@@ -130,14 +130,14 @@ def script(role: str, *args: str) -> list[str]:
 
 
 def _cfg(endpoint: str):
-    from common.config import load_config
+    from nabrt.common.config import load_config
 
     return load_config(overrides={"zenoh.connect": [endpoint], "zenoh.listen": [endpoint],
                                   "zenoh.retry_period_ms": 50, "service.n_shards": 16})
 
 
 def _worker(endpoint: str, name: str) -> int:
-    from common.service import Service
+    from nabrt.common.service import Service
 
     class Worker(Service):
         def setup(self) -> None:
@@ -162,8 +162,8 @@ def _worker(endpoint: str, name: str) -> int:
 
 
 def _driver(endpoint: str) -> int:
-    from common import keys
-    from common import zenoh_runtime as zr
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
 
     cfg = _cfg(endpoint)
     with zr.open_session(cfg) as session:

@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from brt_cache.lattice import FULL, Lattice
+from nabrt.brt_cache.lattice import FULL, Lattice
 
 __all__ = [
     "MONITORS",
@@ -186,9 +186,9 @@ class Arbiter:
         self.lattice = lattice or Lattice.from_config(cfg)
         self.known = frozenset(known_entries) if known_entries is not None else None
         if outside_grid_safe is None:
-            from brt_cache.fallback import outside_grid_safe  # the pure bound: no cache needed
+            from nabrt.brt_cache.fallback import outside_grid_safe  # the pure bound: no cache needed
         if safety_control is None:
-            from brt_cache.lookup import safety_control
+            from nabrt.brt_cache.lookup import safety_control
         self._outside_safe = outside_grid_safe
         self._control = safety_control
 
@@ -204,7 +204,7 @@ class Arbiter:
 
     def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
         """Relative states (appended to ``rows``) and entry sets of the three monitors."""
-        from common.frenet import prediction_frame, relative_state_frenet
+        from nabrt.common.frenet import prediction_frame, relative_state_frenet
 
         plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
         pred_reason = ""
@@ -265,7 +265,7 @@ class Arbiter:
         rows: list[np.ndarray] = []
         cart_rows: list[int] = []
         all_plans: list[dict[str, _Plan] | None] = []
-        from common.frenet import relative_state_cartesian
+        from nabrt.common.frenet import relative_state_cartesian
 
         finite = [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps]
         cart = np.zeros((len(steps), 5))
@@ -397,7 +397,7 @@ def decision_summary(decision: Decision) -> Mapping[str, Any]:
 
 def to_verdict(decision: Decision, run: str, latency_ms: Mapping[str, float], worker: str) -> Any:
     """The wire ``Verdict`` of one decision (``common.messages``)."""
-    from common.messages import MonitorVerdict, Verdict
+    from nabrt.common.messages import MonitorVerdict, Verdict
 
     st = decision.step
     mons = tuple(MonitorVerdict(monitor=m.monitor, value=float(m.value), breach=bool(m.breach),

@@ -30,8 +30,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from services.arbiter.logic import Arbiter, to_verdict
-from services.pipeline import step_inputs
+from nabrt.services.arbiter.logic import Arbiter, to_verdict
+from nabrt.services.pipeline import step_inputs
 
 __all__ = ["RemoteLookup", "ArbiterCore", "Rejected", "serve", "create_service"]
 
@@ -43,13 +43,13 @@ _MAX_FRAMES_KEPT = 50_000   # per log: beyond this even frames with unverified s
 
 def _rejected(message: str) -> Exception:
     """Bad input the core refuses: a MessageError, so the safe subscriber counts it as an error."""
-    from common.messages import MessageError
+    from nabrt.common.messages import MessageError
 
     return Rejected(message) if Rejected is not None else MessageError(message)
 
 
 try:
-    from common.messages import MessageError as _ME
+    from nabrt.common.messages import MessageError as _ME
 
     class Rejected(_ME):
         """Input that decodes but cannot be used (stale, time going backwards, unknown pair)."""
@@ -72,7 +72,7 @@ class RemoteLookup:
         self.timeout_s = cfg.timeouts.lookup_ms / 1000.0
         self.max_batch = int(cfg.service.max_batch)
         self.entries: list[str] | None = None
-        from common.zenoh_runtime import LivenessTracker
+        from nabrt.common.zenoh_runtime import LivenessTracker
 
         self.live = LivenessTracker(session, "reachability")
         self._rr = 0
@@ -81,8 +81,8 @@ class RemoteLookup:
         """The cache id served by the reachability workers (``?info``)."""
         import json
 
-        from common import keys
-        from common.zenoh_runtime import NoWorker, get_all
+        from nabrt.common import keys
+        from nabrt.common.zenoh_runtime import NoWorker, get_all
 
         replies, errors = get_all(self.session, keys.lookup("*") + "?info", None, self.timeout_s)
         if not replies:
@@ -94,9 +94,9 @@ class RemoteLookup:
         return self.cache_id
 
     def __call__(self, states: np.ndarray, entry_sets: Sequence[tuple[str, ...]], set_index: np.ndarray):
-        from common import keys
-        from common.messages import LookupReply, LookupRequest
-        from common.zenoh_runtime import NoWorker, get_one
+        from nabrt.common import keys
+        from nabrt.common.messages import LookupReply, LookupRequest
+        from nabrt.common.zenoh_runtime import NoWorker, get_one
 
         if self.cache_id is None:
             self.discover()
@@ -227,7 +227,7 @@ class ArbiterCore:
 
     # -- ownership ----------------------------------------------------------------------------
     def _owned(self, workers: frozenset[str]) -> frozenset[int]:
-        from common import keys
+        from nabrt.common import keys
 
         return keys.owned_shards(self.worker, workers, self.n_shards)
 
@@ -235,7 +235,7 @@ class ArbiterCore:
         k = (log, ego, other)
         s = self._shard_cache.get(k)
         if s is None:
-            from common import keys
+            from nabrt.common import keys
 
             s = self._shard_cache[k] = keys.shard_of(keys.pair_key(log, ego, other), self.n_shards)
         return s
@@ -615,9 +615,9 @@ class _TimedLookup:
 
 def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> Any:
     """The arbiter as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
-    from common import keys, messages
-    from common import zenoh_runtime as zr
-    from common.service import Service
+    from nabrt.common import keys, messages
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.service import Service
 
     class _Svc(Service):
         core: ArbiterCore

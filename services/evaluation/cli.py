@@ -10,11 +10,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.cli_args import add_config_args, config_from_args
+from nabrt.common.cli_args import add_config_args, config_from_args
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from services.evaluation.evaluate import EvalError, print_table, run_evaluation
+    from nabrt.services.evaluation.evaluate import EvalError, print_table, run_evaluation
 
     cfg = config_from_args(args)
     try:
@@ -32,8 +32,8 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from common.config import load_config, parse_overrides
-    from services.evaluation.demo import demo_overrides, run_demo
+    from nabrt.common.config import load_config, parse_overrides
+    from nabrt.services.evaluation.demo import demo_overrides, run_demo
 
     overrides = demo_overrides()
     overrides.update(parse_overrides(args.cfg or []))

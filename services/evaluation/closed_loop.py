@@ -28,8 +28,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from services.evaluation.metrics import MONITORS
-from services.evaluation.ttc import box_distance, boxes_overlap
+from nabrt.services.evaluation.metrics import MONITORS
+from nabrt.services.evaluation.ttc import box_distance, boxes_overlap
 
 __all__ = ["ClosedLoopOutcome", "bicycle_step", "simulate_takeover", "closed_loop_for_run",
            "summarise_closed_loop"]
@@ -58,7 +58,7 @@ def bicycle_step(state: np.ndarray, a_mps2: float, delta_f_rad: float, dt_s: flo
                  l_f_m: float, v_max_mps: float) -> tuple[np.ndarray, float]:
     """One Euler step of the kinematic bicycle (centre-of-mass reference); returns the new
     ``(x, y, psi, v)`` and the acceleration that actually acted (after speed saturation)."""
-    from common.dynamics import beta_from_delta
+    from nabrt.common.dynamics import beta_from_delta
 
     x, y, psi, v = (float(s) for s in state)
     beta = float(beta_from_delta(delta_f_rad, l_r_m, l_f_m))
@@ -83,7 +83,7 @@ def simulate_takeover(log: Any, ego: int, other: int, monitor: str, takeover_ms:
                       negotiations: Mapping[int, Mapping[tuple[int, int], Any]], log_name: str,
                       substeps: int = 5) -> ClosedLoopOutcome:
     """The ego under ``monitor``'s safety controller from ``takeover_ms`` to ``t_end_ms``."""
-    from services.arbiter.logic import PairStep
+    from nabrt.services.arbiter.logic import PairStep
 
     te, to = log.tracks[ego], log.tracks[other]
     t_all = np.intersect1d(np.asarray(te.t_ms), np.asarray(to.t_ms))

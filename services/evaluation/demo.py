@@ -43,7 +43,7 @@ def demo_log_path() -> Path:
 
 def demo_map_path() -> Path:
     """The Lanelet2 map of the demo log (``data/taf-bw/maps/``)."""
-    from common.logs import find_map
+    from nabrt.common.logs import find_map
 
     found = find_map(demo_log_path())
     if found is None:
@@ -60,7 +60,7 @@ def demo_overrides() -> dict[str, Any]:
     ``--cfg`` applies on top. The lattice's omega margin is the configured default
     (``cache.omega_margin_radps``, above the predictor's measured heading-rate margin), so
     predictions map onto lattice entries."""
-    from brt_cache.profiles import demo_overrides
+    from nabrt.brt_cache.profiles import demo_overrides
 
     return dict(demo_overrides())
 
@@ -78,15 +78,15 @@ def print_pairs(summary: dict[str, Any]) -> None:
 def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = False,
              closed_loop: bool = True) -> int:
     """Run the demo; returns the exit code."""
-    from services.evaluation.evaluate import EvalError, print_table, run_evaluation
+    from nabrt.services.evaluation.evaluate import EvalError, print_table, run_evaluation
 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     log_path = demo_log_path()
     _say(f"log: {log_path.relative_to(log_path.parents[4])} (TAF-BW, CC BY-NC-SA 4.0)")
 
-    from brt_cache.cache import ensure_cache
-    from brt_cache.lookup import BRTSet
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
 
     _say(f"BRT cache: grid {tuple(cfg.grid.shape)}, horizon {cfg.grid.horizon_s} s — building it if missing")
     t = time.perf_counter()
@@ -98,14 +98,14 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
     mode = "inprocess" if inprocess else "services"
     if mode == "services":
         try:
-            from services.evaluation import stack  # noqa: F401
+            from nabrt.services.evaluation import stack  # noqa: F401
         except ImportError as exc:
             _say(f"the distributed stack is not available here ({exc}); verifying in process instead")
             mode = "inprocess"
     t = time.perf_counter()
     try:
         if mode == "services":
-            from services.evaluation.stack import RunningStack
+            from nabrt.services.evaluation.stack import RunningStack
 
             _say("starting the embedded router and the services")
             # the predictor service loads the maps beside the shipped logs (the same map and origin

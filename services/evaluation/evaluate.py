@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from services.evaluation.metrics import MONITORS, negotiation_narrowing
-from services.evaluation.report import build_summary, write_all
+from nabrt.services.evaluation.metrics import MONITORS, negotiation_narrowing
+from nabrt.services.evaluation.report import build_summary, write_all
 
 __all__ = ["EvalError", "run_evaluation", "draw_figures", "pick_scene_pairs"]
 
@@ -36,7 +36,7 @@ def _say(progress: bool, text: str) -> None:
 
 def load_logs(paths: Sequence[str | Path]) -> list[Any]:
     """Each CSV as a ``common.logs.Log``; a missing or unreadable file is an :class:`EvalError`."""
-    from common.logs import LogError, load_log
+    from nabrt.common.logs import LogError, load_log
 
     logs = []
     for p in paths:
@@ -79,7 +79,7 @@ def _scene_times(r: Any, verdicts: Sequence[Any]) -> list[int]:
 def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[Any], cfg: Any, brt: Any,
                  n_scenes: int = 2) -> list[str]:
     """All report figures under ``out_dir/figures``; returns their paths relative to ``out_dir``."""
-    from services.evaluation import plots
+    from nabrt.services.evaluation import plots
 
     if not plots.available():
         summary.setdefault("notes", []).append("matplotlib is not installed: no figures were drawn.")
@@ -126,8 +126,8 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
     _say(progress, f"nabrt eval: {len(logs)} log(s), pairs={pairs}, mode={mode}")
     pair_lists = _resolve_pairs(logs, pairs, cfg)  # bad pairs input fails here, before any cache build
     if brt is None:
-        from brt_cache.cache import ensure_cache
-        from brt_cache.lookup import BRTSet
+        from nabrt.brt_cache.cache import ensure_cache
+        from nabrt.brt_cache.lookup import BRTSet
 
         _say(progress, "BRT cache: opening (building it on first use)")
         brt = BRTSet.open(ensure_cache(cfg, progress=progress))
@@ -144,12 +144,12 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
                         f"{cfg.predictor.maps_from!r}, not {wanted.predictor.maps_from!r}")
     predictor, negotiator = stages
 
-    from services.evaluation.runner import evaluate_log_inprocess
+    from nabrt.services.evaluation.runner import evaluate_log_inprocess
 
     runs = []
     with contextlib.ExitStack() as stack:
         if mode == "services" and verify_services is None:
-            from services.evaluation.stack import RunningStack, StackError
+            from nabrt.services.evaluation.stack import RunningStack, StackError
 
             _say(progress, "starting the embedded router and the services")
             try:
@@ -171,9 +171,9 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
 
     cl_section = None
     if closed_loop:
-        from services.arbiter.logic import Arbiter
-        from services.evaluation.closed_loop import closed_loop_for_run, summarise_closed_loop
-        from services.pipeline import LocalLookup
+        from nabrt.services.arbiter.logic import Arbiter
+        from nabrt.services.evaluation.closed_loop import closed_loop_for_run, summarise_closed_loop
+        from nabrt.services.pipeline import LocalLookup
 
         arbiter = Arbiter(cfg, lattice=brt.lattice, known_entries=list(brt.entries))
         n = sum(len(run.results) for run in runs) * len(MONITORS)
@@ -218,7 +218,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
 
 def _resolve_pairs(logs: Sequence[Any], pairs: str, cfg: Any) -> list[list[tuple[int, int]]]:
     """Each log's (ego, other) list for ``--pairs``; a bad spec or file is an :class:`EvalError`."""
-    from services.replay.logic import ReplayError, load_pairs
+    from nabrt.services.replay.logic import ReplayError, load_pairs
 
     out = []
     for lg in logs:
@@ -239,16 +239,16 @@ def _stage_state(mode: str, stage: Any, runs: Sequence[Any], attr: str) -> str:
 def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[tuple[Any, Any], str]:
     """The shipped predictor and negotiation stages; with ``map_path`` the predictor gets the lane
     map, projected with each log's own origin (``meta_data.csv``), so map features are used."""
-    from services.pipeline import default_stages
+    from nabrt.services.pipeline import default_stages
 
     predictor, negotiator = default_stages(cfg)
     if map_path is None:
         return (predictor, negotiator), _NO_MAP_NOTE
     try:
-        from common.logs import map_origin
-        from common.maps import load_map
-        from services.predictor.logic import PredictionStage
-        from services.replay.logic import safe_log_name
+        from nabrt.common.logs import map_origin
+        from nabrt.common.maps import load_map
+        from nabrt.services.predictor.logic import PredictionStage
+        from nabrt.services.replay.logic import safe_log_name
 
         maps = {safe_log_name(lg.name): load_map(map_path, origin=map_origin(lg.path)) for lg in logs}
         predictor = PredictionStage.from_config(cfg, lane_maps=maps)
@@ -264,7 +264,7 @@ def _services_map(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[
     the same map (and origin) as the in-process predictor would."""
     if map_path is None:
         return cfg, _NO_MAP_NOTE
-    from common.logs import find_map
+    from nabrt.common.logs import find_map
 
     roots = set()
     for lg in logs:

@@ -25,7 +25,7 @@ from typing import Any, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
+from nabrt.services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
 
 __all__ = [
     "MONITORS",

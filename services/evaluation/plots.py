@@ -76,7 +76,7 @@ def plot_breach_scatter(summary: Mapping[str, Any], path: Path) -> Path:
 
 def plot_controllers(cfg: Any, path: Path, bound_mps2: tuple[float, float] | None = None) -> Path:
     """Fig. 1-left: the sampled acceleration controllers a(tau) = c0 + c1 tau + c2 tau^2."""
-    from services.negotiation.controllers import figure1_data
+    from nabrt.services.negotiation.controllers import figure1_data
 
     data = figure1_data(cfg, bound_mps2)
     plt = _pyplot()
@@ -104,7 +104,7 @@ def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: An
     Missing prediction: every monitor uses the full BRT in the Cartesian frame; missing
     negotiation: the negotiation monitor uses the prediction-based entry (DESIGN.md §2).
     """
-    from services.arbiter.logic import lookup_entries, prediction_entries
+    from nabrt.services.arbiter.logic import lookup_entries, prediction_entries
 
     if monitor == "full" or prediction is None:
         return ("full",), False
@@ -117,7 +117,7 @@ def brt_projection(brt: Any, monitor: str, ego_state: Sequence[float], other_sta
                    prediction: Any, negotiation: Any, half_width_m: float = 16.0,
                    n: int = 81) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World-frame grid (X, Y) of candidate other-car positions and V there (NaN outside the grid)."""
-    from common.frenet import prediction_frame, relative_state_cartesian, relative_state_frenet
+    from nabrt.common.frenet import prediction_frame, relative_state_cartesian, relative_state_frenet
 
     ex, ey = float(ego_state[0]), float(ego_state[1])
     xs = np.linspace(ex - half_width_m, ex + half_width_m, n)
@@ -141,7 +141,7 @@ def brt_projection(brt: Any, monitor: str, ego_state: Sequence[float], other_sta
 
 
 def _box(ax, x, y, psi, length, width, color, label=None):
-    from services.evaluation.ttc import box_corners
+    from nabrt.services.evaluation.ttc import box_corners
 
     c = box_corners(x, y, psi, length, width)[0]
     c = np.vstack([c, c[:1]])

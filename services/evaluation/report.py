@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from services.evaluation.metrics import MONITORS, PairResult, diagnostics, summarise_monitors
+from nabrt.services.evaluation.metrics import MONITORS, PairResult, diagnostics, summarise_monitors
 
 __all__ = ["SCHEMA_VERSION", "build_summary", "ordering_check", "write_summary", "write_pairs_csv",
            "write_report_md", "write_all", "load_summary"]

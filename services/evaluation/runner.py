@@ -16,7 +16,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
-from services.evaluation.metrics import PairResult, evaluate_pair
+from nabrt.services.evaluation.metrics import PairResult, evaluate_pair
 
 __all__ = ["Recorder", "LogRun", "results_from_verdicts", "evaluate_log_inprocess", "group_verdicts"]
 
@@ -85,8 +85,8 @@ def evaluate_log_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg
                            predictor: Any, negotiator: Any, t_range_ms: tuple[int, int] | None = None,
                            progress: bool = False, run: str = "eval") -> LogRun:
     """Verify one log in this process (``services.pipeline.run_inprocess``) and measure it."""
-    from services.pipeline import run_inprocess
-    from services.replay.logic import load_pairs, safe_log_name
+    from nabrt.services.pipeline import run_inprocess
+    from nabrt.services.replay.logic import load_pairs, safe_log_name
 
     pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
     rec_p = Recorder(predictor) if predictor is not None else None

@@ -36,7 +36,7 @@ class StackError(RuntimeError):
 
 def config_cli_args(cfg: Any) -> list[str]:
     """``--cfg key=value`` for every configuration key whose value differs from the defaults."""
-    from common.config import Config
+    from nabrt.common.config import Config
 
     ours, base = cfg.to_dict(), Config().to_dict()
     out: list[str] = []
@@ -104,8 +104,8 @@ class RunningStack:
     def __enter__(self) -> "RunningStack":
         import zenoh
 
-        from common import zenoh_runtime as zr
-        from services.launcher import SERVICES, start_stack
+        from nabrt.common import zenoh_runtime as zr
+        from nabrt.services.launcher import SERVICES, start_stack
 
         ep = zr.free_endpoint()
         # An evaluation is offline: the arbiter must wait for every stage as long as it takes (the
@@ -159,7 +159,7 @@ class RunningStack:
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        from services.launcher import stop_stack
+        from nabrt.services.launcher import stop_stack
 
         if self._session is not None:
             try:
@@ -183,13 +183,13 @@ class RunningStack:
     def verify_log(self, log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any = None,
                    t_range_ms: tuple[int, int] | None = None, progress: bool = False) -> Any:
         """Replay ``log`` through the stack and return a ``runner.LogRun`` of its verdicts."""
-        from common import keys
-        from common.messages import MessageError, NegotiationResult, Prediction
-        from services.evaluation.runner import LogRun, results_from_verdicts
-        from services.replay.logic import load_pairs
-        from services.replay.service import Replayer
-        from services.verdicts.client import VerdictClient
-        from services.verdicts.store import pair_id
+        from nabrt.common import keys
+        from nabrt.common.messages import MessageError, NegotiationResult, Prediction
+        from nabrt.services.evaluation.runner import LogRun, results_from_verdicts
+        from nabrt.services.replay.logic import load_pairs
+        from nabrt.services.replay.service import Replayer
+        from nabrt.services.verdicts.client import VerdictClient
+        from nabrt.services.verdicts.store import pair_id
 
         if self._session is None:
             raise StackError("the stack is not running")

@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from common.cli_args import add_config_args, config_from_args
+from nabrt.common.cli_args import add_config_args, config_from_args
 
 __all__ = ["register"]
 
@@ -72,10 +72,10 @@ def register(sub) -> None:
 
 def _fit(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from services.negotiation.irl import COLLISION_THETA, fit_card
-    from services.negotiation.rewards import SHIPPED_WEIGHTS
+    from nabrt.services.negotiation.irl import COLLISION_THETA, fit_card
+    from nabrt.services.negotiation.rewards import SHIPPED_WEIGHTS
 
-    from common.logs import LogError, track_files
+    from nabrt.common.logs import LogError, track_files
 
     try:
         paths = track_files(args.tracks, args.data)
@@ -99,8 +99,8 @@ def _fit(args: argparse.Namespace) -> int:
 
 def _info(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from services.negotiation.controllers import controller_set
-    from services.negotiation.rewards import WeightsError, load_weights
+    from nabrt.services.negotiation.controllers import controller_set
+    from nabrt.services.negotiation.rewards import WeightsError, load_weights
 
     try:
         w = load_weights(cfg)
@@ -125,7 +125,7 @@ def _info(args: argparse.Namespace) -> int:
 
 def _controllers(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from services.negotiation.controllers import BoundError, figure1_data
+    from nabrt.services.negotiation.controllers import BoundError, figure1_data
 
     bound = None
     if args.bound:
@@ -166,7 +166,7 @@ def _demo(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     import numpy as np
 
-    from services.negotiation.logic import HumanInput, NegotiationModel, RobotPlan
+    from nabrt.services.negotiation.logic import HumanInput, NegotiationModel, RobotPlan
 
     model = NegotiationModel(cfg)
     v = args.speed_mps

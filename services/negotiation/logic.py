@@ -2,7 +2,7 @@
 
 Used unchanged by the in-process pipeline, the arbiter and the Zenoh service::
 
-    from services.negotiation.logic import (NegotiationModel, HumanInput, RobotPlan, Observation)
+    from nabrt.services.negotiation.logic import (NegotiationModel, HumanInput, RobotPlan, Observation)
 
     model = NegotiationModel(cfg)                 # weights: cfg.negotiation.weights (shipped card)
     pair = model.new_pair()                       # PairNegotiation: belief b(leader) = 0.5
@@ -52,12 +52,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from brt_cache.lattice import FULL, Lattice
-from services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
-from services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
-from services.negotiation.game import (PathError, Polyline, Rollout, interaction_features_tm,
+from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
+from nabrt.services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
+from nabrt.services.negotiation.game import (PathError, Polyline, Rollout, interaction_features_tm,
                                       plan_rollout, speed_profiles_tm)
-from services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features_tm
+from nabrt.services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features_tm
 
 __all__ = ["NegotiationModel", "PairNegotiation", "NegotiationOut", "HumanInput", "RobotPlan",
            "Observation", "GameOut", "MIN_OBSERVATIONS", "NegotiationStage", "SpeedHistory",
@@ -138,7 +138,7 @@ class NegotiationOut:
     game: GameOut | None = field(default=None, repr=False)
 
     def to_message(self, run: str, log: str, ego: int, other: int, seq: int, timestamp_ms: int) -> Any:
-        from common.messages import NegotiationResult
+        from nabrt.common.messages import NegotiationResult
 
         return NegotiationResult(run=run, log=log, ego=int(ego), other=int(other), seq=int(seq),
                                  timestamp_ms=int(timestamp_ms),

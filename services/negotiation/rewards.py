@@ -38,7 +38,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from services.negotiation.game import Rollout
+from nabrt.services.negotiation.game import Rollout
 
 __all__ = ["FEATURES", "OWN_FEATURES", "RewardWeights", "WeightsError", "own_features", "own_features_tm",
            "load_weights", "SHIPPED_WEIGHTS", "CARD_FORMAT"]

@@ -33,7 +33,7 @@ import time
 from collections import OrderedDict
 from typing import Any, Callable
 
-from services.negotiation.logic import NegotiationModel, NegotiationStage, log_key
+from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage, log_key
 
 __all__ = ["NegotiationCore", "create_service", "serve"]
 
@@ -73,7 +73,7 @@ class NegotiationCore:
             self.stats.incr(name, n)
 
     def shard(self, log: str, ego: int, other: int) -> int:
-        from common import keys
+        from nabrt.common import keys
 
         return keys.shard_of(keys.pair_key(log, ego, other), self.cfg.service.n_shards)
 
@@ -166,7 +166,7 @@ class NegotiationCore:
         return n
 
     def _republish(self, rl: tuple[str, str], seq: int) -> None:
-        from common import keys
+        from nabrt.common import keys
 
         for (ego, other), msg in self.results.get(rl, {}).get(seq, {}).items():
             shard = self.shard(rl[1], ego, other)
@@ -200,7 +200,7 @@ class NegotiationCore:
 
     def _run_ready(self, rl: tuple[str, str], seq: int, republish: bool = False,
                    only_shards: frozenset[int] | None = None, publish: bool = True) -> int:
-        from common import keys
+        from nabrt.common import keys
 
         if republish:
             self._republish(rl, seq)
@@ -245,9 +245,9 @@ class NegotiationCore:
 def create_service(cfg: Any, worker: str | None = None, session: Any = None,
                    model: NegotiationModel | None = None) -> Any:
     """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
-    from common import keys, messages
-    from common import zenoh_runtime as zr
-    from common.service import Service
+    from nabrt.common import keys, messages
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.service import Service
 
     mdl = model or NegotiationModel(cfg)
 

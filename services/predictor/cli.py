@@ -11,7 +11,7 @@ import logging
 import sys
 from pathlib import Path
 
-from common.cli_args import add_config_args, config_from_args
+from nabrt.common.cli_args import add_config_args, config_from_args
 
 __all__ = ["register"]
 
@@ -59,8 +59,8 @@ def register(sub) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from common.logs import LogError, track_files
-    from services.predictor.train import TrainSettings, train
+    from nabrt.common.logs import LogError, track_files
+    from nabrt.services.predictor.train import TrainSettings, train
 
     try:
         paths = track_files(args.tracks, args.data)
@@ -85,10 +85,10 @@ def _train(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from common.logs import LogError, load_log, map_origin
-    from services.predictor.dataset import recording_of, windows_from_log
-    from services.predictor.evaluate import evaluate_windows
-    from services.predictor.logic import Predictor, WeightsError
+    from nabrt.common.logs import LogError, load_log, map_origin
+    from nabrt.services.predictor.dataset import recording_of, windows_from_log
+    from nabrt.services.predictor.evaluate import evaluate_windows
+    from nabrt.services.predictor.logic import Predictor, WeightsError
 
     try:
         lg = load_log(args.tracks)
@@ -98,7 +98,7 @@ def _eval(args: argparse.Namespace) -> int:
     lane_map = None
     if args.map:
         try:
-            from common.maps import load_map
+            from nabrt.common.maps import load_map
         except ImportError:
             print("nabrt predictor eval: --map needs common.maps, which is not installed", file=sys.stderr)
             return 2

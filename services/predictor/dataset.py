@@ -24,7 +24,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from services.predictor.features import History, history_from_states, smooth_kinematics
+from nabrt.services.predictor.features import History, history_from_states, smooth_kinematics
 
 __all__ = ["Windows", "split_of", "windows_from_log", "concat_windows", "VAL_MODULUS"]
 
@@ -123,7 +123,7 @@ def concat_windows(parts: Sequence[Windows]) -> Windows:
 
 
 def iter_logs(paths: Iterable[str | Path]) -> Iterable[Any]:
-    from common.logs import load_log
+    from nabrt.common.logs import load_log
 
     for p in paths:
         yield load_log(p)

@@ -23,9 +23,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from services.predictor.dataset import Windows
-from services.predictor.features import Inputs, encode_histories, wrap_angle
-from services.predictor.margins import coverage, full_bound
+from nabrt.services.predictor.dataset import Windows
+from nabrt.services.predictor.features import Inputs, encode_histories, wrap_angle
+from nabrt.services.predictor.margins import coverage, full_bound
 
 __all__ = ["displacement_metrics", "baseline_cv", "baseline_ctrv", "evaluate_windows", "encode_windows",
            "EVAL_HORIZONS_S"]

@@ -283,7 +283,7 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     (with a map) far from every lane are still encoded — the model still gives a path — but carry
     a reason, and the caller must then use the full bound.
     """
-    from services.predictor import lanes as lane_features
+    from nabrt.services.predictor import lanes as lane_features
 
     n = len(histories)
     steps = histories[0].x.shape[0] if n else 0

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from services.predictor.features import LANE_POINTS, LANE_SPACING_M, N_LANES
+from nabrt.services.predictor.features import LANE_POINTS, LANE_SPACING_M, N_LANES
 
 __all__ = ["candidate_lanes"]
 

@@ -26,10 +26,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from common.config import Config, load_config
-from services.predictor.features import (History, Inputs, encode_histories, from_agent_frame,
+from nabrt.common.config import Config, load_config
+from nabrt.services.predictor.features import (History, Inputs, encode_histories, from_agent_frame,
                                          history_from_states, history_from_track, smooth_kinematics)
-from services.predictor.margins import Margins, full_bound, widen
+from nabrt.services.predictor.margins import Margins, full_bound, widen
 
 __all__ = ["Predictor", "PredictionOut", "PredictionStage", "TrackBuffer", "reference_path", "monotone_path",
            "monotone_paths", "lane_maps_for_logs",
@@ -140,8 +140,8 @@ class Predictor:
         from safetensors import safe_open
         from safetensors.torch import load_file
 
-        from services.predictor.margins import margins_from_errors
-        from services.predictor.model import ModelSpec, TrajectoryNet
+        from nabrt.services.predictor.margins import margins_from_errors
+        from nabrt.services.predictor.model import ModelSpec, TrajectoryNet
 
         cfg = cfg or load_config()
         path = Path(weights or cfg.predictor.weights or DEFAULT_WEIGHTS).expanduser()
@@ -389,7 +389,7 @@ class TrackBuffer:
 
 def to_message(out: PredictionOut, run: str, log_name: str, seq: int, timestamp_ms: int) -> Any:
     """The wire ``Prediction`` of one :class:`PredictionOut` (its path is already Frenet-valid)."""
-    from common.messages import Prediction
+    from nabrt.common.messages import Prediction
 
     path = np.asarray(out.path_xy, np.float64)
     return Prediction(run=run, log=log_name, track_id=int(out.track_id), seq=int(seq),
@@ -457,7 +457,7 @@ def lane_maps_from_config(cfg: Any) -> dict[str, Any] | None:
     root = str(cfg.predictor.maps_from)
     if not root:
         return None
-    from common.logs import shipped_logs
+    from nabrt.common.logs import shipped_logs
 
     paths = shipped_logs(root) if Path(root).is_dir() else []
     if not paths:
@@ -471,8 +471,8 @@ def lane_maps_for_logs(paths: Sequence[str | Path]) -> dict[str, Any]:
     ``PredictionStage(predictor, lane_maps_for_logs(paths))`` and ``create_service(..., lane_maps=...)``
     use map features. Logs without a map (or whose map fails to load) are left out: predicted
     without map features, not degraded."""
-    from common.maps import load_map_for_log
-    from services.replay.logic import safe_log_name
+    from nabrt.common.maps import load_map_for_log
+    from nabrt.services.replay.logic import safe_log_name
 
     out: dict[str, Any] = {}
     for p in paths:

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES
+from nabrt.services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES
 
 __all__ = ["ModelSpec", "TrajectoryNet"]
 

@@ -26,7 +26,7 @@ import time
 from collections import OrderedDict, deque
 from typing import Any, Callable
 
-from services.predictor.logic import Predictor, TrackBuffer, to_message
+from nabrt.services.predictor.logic import Predictor, TrackBuffer, to_message
 
 __all__ = ["PredictorCore", "create_service", "serve"]
 
@@ -38,7 +38,7 @@ class PredictorCore:
 
     def __init__(self, cfg: Any, predictor: Predictor, owns: Callable[[int], bool],
                  publish: Callable[[str, Any], None], stats: Any = None, lane_maps: Any = None) -> None:
-        from common.logs import VEHICLE_TYPES
+        from nabrt.common.logs import VEHICLE_TYPES
 
         self.cfg = cfg
         self.predictor = predictor
@@ -79,7 +79,7 @@ class PredictorCore:
                 self.recent.pop((msg.run, msg.log), None)
 
     def _wanted(self, frame: Any, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
-        from common import keys
+        from nabrt.common import keys
 
         others = self.others.get((frame.run, frame.log))
         out = []
@@ -95,7 +95,7 @@ class PredictorCore:
         return out
 
     def _predict(self, frame: Any, wanted: list[tuple[int, int]]) -> int:
-        from common import keys
+        from nabrt.common import keys
 
         bkey = self._bkey(frame.run, frame.log)
         todo = [(t, sh) for t, sh in wanted if (frame.run, frame.log, t, frame.seq) not in self.published]
@@ -158,14 +158,14 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
     """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     import torch
 
-    from common import keys, messages
-    from common import zenoh_runtime as zr
-    from common.service import Service
+    from nabrt.common import keys, messages
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.service import Service
 
     torch.set_num_threads(1)
     pred = predictor or Predictor.load(None, cfg)
     if lane_maps is None:
-        from services.predictor.logic import lane_maps_from_config
+        from nabrt.services.predictor.logic import lane_maps_from_config
 
         lane_maps = lane_maps_from_config(cfg)
 

@@ -23,10 +23,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from common.config import Config
-from common.logs import shipped_logs
-from services.predictor.dataset import (Windows, concat_windows, windows_from_log)
-from services.predictor.features import Inputs
+from nabrt.common.config import Config
+from nabrt.common.logs import shipped_logs
+from nabrt.services.predictor.dataset import (Windows, concat_windows, windows_from_log)
+from nabrt.services.predictor.features import Inputs
 
 __all__ = ["train", "load_maps", "build_windows", "TrainSettings"]
 
@@ -52,11 +52,11 @@ class TrainSettings:
 def load_maps(paths: Sequence[str | Path], logs: Sequence[Any]) -> dict[str, Any]:
     """``{log.name: LaneMap}`` for the logs whose map is found beside them (``common.logs.find_map``)."""
     try:
-        from common.maps import load_map
+        from nabrt.common.maps import load_map
     except ImportError:
         log.warning("common.maps is not available: training without map features")
         return {}
-    from common.logs import find_map, map_origin
+    from nabrt.common.logs import find_map, map_origin
 
     out: dict[str, Any] = {}
     cache: dict[str, Any] = {}
@@ -79,7 +79,7 @@ def load_maps(paths: Sequence[str | Path], logs: Sequence[Any]) -> dict[str, Any
 
 def build_windows(paths: Sequence[str | Path], cfg: Config, stride: int = 1) -> tuple[Windows, list[Any]]:
     """All windows of the given logs and the loaded logs."""
-    from common.logs import load_log
+    from nabrt.common.logs import load_log
 
     logs = [load_log(p) for p in paths]
     p = cfg.predictor
@@ -88,7 +88,7 @@ def build_windows(paths: Sequence[str | Path], cfg: Config, stride: int = 1) -> 
 
 
 def _to_agent_targets(inputs: Inputs, future_xy: np.ndarray) -> np.ndarray:
-    from services.predictor.features import to_agent_frame
+    from nabrt.services.predictor.features import to_agent_frame
 
     u, w = to_agent_frame(future_xy[..., 0], future_xy[..., 1], inputs.anchor[:, 0], inputs.anchor[:, 1],
                           inputs.anchor[:, 2])
@@ -159,10 +159,10 @@ def _crossfit_coverage(net: Any, model_version: str, cfg: Config, val_w: Windows
     whole validation split is in-sample for the margins; this is the honest estimate."""
     import zlib
 
-    from services.predictor.dataset import recording_of
-    from services.predictor.evaluate import evaluate_windows
-    from services.predictor.logic import Predictor
-    from services.predictor.margins import Margins, margins_from_errors
+    from nabrt.services.predictor.dataset import recording_of
+    from nabrt.services.predictor.evaluate import evaluate_windows
+    from nabrt.services.predictor.logic import Predictor
+    from nabrt.services.predictor.margins import Margins, margins_from_errors
 
     half = np.array([zlib.crc32(f"{recording_of(n)}:{int(t)}:half".encode()) % 2 for n, t in
                      zip(val_w.log_name, val_w.track_id)])
@@ -218,10 +218,10 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     import torch
     from safetensors.torch import save_file
 
-    from services.predictor.evaluate import encode_windows, evaluate_windows
-    from services.predictor.logic import DEFAULT_WEIGHTS, Predictor
-    from services.predictor.margins import margins_from_errors
-    from services.predictor.model import ModelSpec, TrajectoryNet
+    from nabrt.services.predictor.evaluate import encode_windows, evaluate_windows
+    from nabrt.services.predictor.logic import DEFAULT_WEIGHTS, Predictor
+    from nabrt.services.predictor.margins import margins_from_errors
+    from nabrt.services.predictor.model import ModelSpec, TrajectoryNet
 
     settings = settings or TrainSettings()
     torch.manual_seed(settings.seed)
@@ -266,7 +266,7 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     state = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
     model_version = "traj-mlp-" + hashlib.sha256(b"".join(v.numpy().tobytes() for v in state.values())).hexdigest()[:10]
     # provisional predictor (no margins yet) to measure errors on the validation split
-    from services.predictor.margins import Margins
+    from nabrt.services.predictor.margins import Margins
 
     zero = Margins(p.margin_percentile, 0.0, 0.0, 0.0, 0, 0)
     pred = Predictor(net, {"model_version": model_version}, zero, cfg)

@@ -43,7 +43,7 @@ class LookupHandler:
 
     def answer(self, payload: bytes) -> bytes:
         """LookupRequest bytes → LookupReply bytes; ``ValueError``/``MessageError`` for bad requests."""
-        from common.messages import LookupReply, LookupRequest
+        from nabrt.common.messages import LookupReply, LookupRequest
 
         req = LookupRequest.from_wire(payload)
         if req.cache_id != self.cache_id:
@@ -73,8 +73,8 @@ class LookupHandler:
 
 def open_brt(cfg: Any) -> Any:
     """The configured BRT set (built on first use), memory-mapped."""
-    from brt_cache.cache import ensure_cache
-    from brt_cache.lookup import BRTSet
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
 
     return BRTSet.open(ensure_cache(cfg, progress=False))
 
@@ -95,10 +95,10 @@ class ReachabilityService:
 
     @staticmethod
     def create(cfg: Any, worker: str | None, brt: Any = None, session: Any = None) -> Any:
-        from common import keys
-        from common.messages import ErrorCode, MessageError
-        from common.service import Service
-        from common.zenoh_runtime import ServiceError
+        from nabrt.common import keys
+        from nabrt.common.messages import ErrorCode, MessageError
+        from nabrt.common.service import Service
+        from nabrt.common.zenoh_runtime import ServiceError
 
         class _Svc(Service):
             def setup(self) -> None:

@@ -27,7 +27,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from services.verdicts.store import pair_steps_of_frame
+from nabrt.services.verdicts.store import pair_steps_of_frame
 
 __all__ = ["load_pairs", "frames_of", "plan_for", "plans_for_frame", "Pacer", "Window", "parse_speed",
            "safe_log_name", "ReplayError"]
@@ -64,7 +64,7 @@ def parse_speed(text: str) -> float:
 def load_pairs(log: Any, spec: str, cfg: Any) -> list[tuple[int, int]]:
     """The ordered (ego, other) pairs of ``log`` for ``--pairs auto|interacting|FILE``."""
     if spec in ("auto", "interacting"):
-        from common.logs import extract_pairs
+        from nabrt.common.logs import extract_pairs
 
         specs = extract_pairs(log, range_m=cfg.pairs.range_m, interacting=(spec == "interacting"),
                               min_overlap_s=cfg.pairs.min_overlap_s)
@@ -105,7 +105,7 @@ def load_pairs(log: Any, spec: str, cfg: Any) -> list[tuple[int, int]]:
 
 
 def _agent_msg(a: Any) -> Any:
-    from common.messages import AgentState
+    from nabrt.common.messages import AgentState
 
     if isinstance(a, AgentState):
         return a
@@ -120,7 +120,7 @@ def _agent_msg(a: Any) -> Any:
 def frames_of(log: Any, run: str, log_name: str | None = None,
               t_range_ms: tuple[int, int] | None = None) -> list[Any]:
     """Every frame of ``log`` as a ``common.messages.Frame`` (seq from 0 after the time filter)."""
-    from common.messages import Frame
+    from nabrt.common.messages import Frame
 
     name = safe_log_name(log_name or log.name)
     out = []
@@ -160,7 +160,7 @@ def plan_for(log: Any, track_id: int, t_ms: int, horizon_s: float, dt_s: float) 
 
 def plans_for_frame(log: Any, frame: Any, pairs: Sequence[tuple[int, int]], cfg: Any) -> list[Any]:
     """The ego ``Plan`` messages of a frame: one per ego of a pair present in it."""
-    from common.messages import Plan
+    from nabrt.common.messages import Plan
 
     egos = sorted({e for e, _ in pair_steps_of_frame((a.track_id for a in frame.agents), pairs)})
     out = []

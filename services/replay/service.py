@@ -23,8 +23,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from services.replay.logic import Pacer, Window, frames_of, plans_for_frame
-from services.verdicts.store import RunStore, pair_steps_of_frame
+from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
+from nabrt.services.verdicts.store import RunStore, pair_steps_of_frame
 
 __all__ = ["ReplayResult", "Replayer"]
 
@@ -53,7 +53,7 @@ class Replayer:
                  stall_s: float | None = None, max_resends: int = 5,
                  t_range_ms: tuple[int, int] | None = None,
                  progress: Callable[[int, int, int], None] | None = None) -> None:
-        from common import keys
+        from nabrt.common import keys
 
         self.session = session
         self.cfg = cfg
@@ -87,13 +87,13 @@ class Replayer:
 
     # -- wire ---------------------------------------------------------------------------------
     def _control(self, kind: str) -> Any:
-        from common.messages import RunControl
+        from nabrt.common.messages import RunControl
 
         return RunControl(run=self.run, log=self.log_name, kind=kind, pairs=tuple(self.pairs),
                           n_frames=len(self.frames), last_seq=len(self.frames) - 1)
 
     def _on_verdict(self, sample: Any) -> None:
-        from common.messages import MessageError, Verdict
+        from nabrt.common.messages import MessageError, Verdict
 
         try:
             v = Verdict.from_wire(sample.payload.to_bytes())
@@ -128,8 +128,8 @@ class Replayer:
             return True
 
     def _publish_frame(self, frame: Any) -> None:
-        from common import keys
-        from common import zenoh_runtime as zr
+        from nabrt.common import keys
+        from nabrt.common import zenoh_runtime as zr
 
         present = pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs)
         for plan in plans_for_frame(self.log, frame, present, self.cfg):
@@ -139,8 +139,8 @@ class Replayer:
 
     # -- the replay ---------------------------------------------------------------------------
     def run_replay(self, wait: bool = False, wait_timeout_s: float | None = None) -> ReplayResult:
-        from common import keys
-        from common import zenoh_runtime as zr
+        from nabrt.common import keys
+        from nabrt.common import zenoh_runtime as zr
 
         t_start = time.monotonic()
         self._pairset = set(self.pairs)
@@ -219,8 +219,8 @@ class Replayer:
     def _resend(self) -> int:
         seqs = self._unverified_frames()
         by_seq = {f.seq: f for f in self.frames}
-        from common import keys
-        from common import zenoh_runtime as zr
+        from nabrt.common import keys
+        from nabrt.common import zenoh_runtime as zr
 
         zr.put(self.session, keys.control(self.run), self._control("start"), zr.QOS_CONTROL)
         for s in seqs:
@@ -249,8 +249,8 @@ class Replayer:
             self._resend()
 
     def _wait_all(self, timeout_s: float | None) -> bool:
-        from common import keys
-        from common import zenoh_runtime as zr
+        from nabrt.common import keys
+        from nabrt.common import zenoh_runtime as zr
 
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         resends = 0

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from common.cli_args import add_config_args, add_zenoh_args, config_from_args
+from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
 
 
 def register(sub) -> None:
@@ -23,7 +23,7 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from common.zenoh_runtime import RouterUnreachable, run_router
+    from nabrt.common.zenoh_runtime import RouterUnreachable, run_router
 
     try:
         return run_router(cfg)

@@ -2,8 +2,8 @@
 
 Example::
 
-    from common.config import load_config
-    from services.verdicts.client import VerdictClient
+    from nabrt.common.config import load_config
+    from nabrt.services.verdicts.client import VerdictClient
     with VerdictClient(load_config()) as c:
         print(c.summary("run1")["missing"])
         for v in c.history("run1", "k729_7/3/4"):
@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from typing import Any, Callable
 
-from services.verdicts.store import parse_pair_id
+from nabrt.services.verdicts.store import parse_pair_id
 
 __all__ = ["VerdictClient"]
 
@@ -30,7 +30,7 @@ class VerdictClient:
         if session is None:
             import zenoh
 
-            from common import zenoh_runtime as zr
+            from nabrt.common import zenoh_runtime as zr
 
             try:
                 session = zenoh.open(zr.zenoh_config(cfg, wait_s=wait_s))
@@ -58,7 +58,7 @@ class VerdictClient:
                 pass
 
     def _all(self, key: str) -> list[bytes]:
-        from common import zenoh_runtime as zr
+        from nabrt.common import zenoh_runtime as zr
 
         ok, errors = zr.get_all(self.session, key, None, self.timeout_s)
         if not ok:
@@ -69,25 +69,25 @@ class VerdictClient:
 
     def summary(self, run: str) -> dict[str, Any]:
         """The run's summary; with several store replicas, the most complete one."""
-        from common import keys
+        from nabrt.common import keys
 
         docs = [json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "summary"))]
         return max(docs, key=lambda d: (d.get("verified", 0), d.get("steps", 0)))
 
     def pairs(self, run: str) -> list[str]:
-        from common import keys
+        from nabrt.common import keys
 
         return max((json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "pairs"))), key=len)
 
     def missing(self, run: str, limit: int = 10_000) -> dict[str, Any]:
-        from common import keys
+        from nabrt.common import keys
 
         docs = [json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "missing") + f"?limit={int(limit)}")]
         return min(docs, key=lambda d: d["count"])
 
     def latest(self, run: str, pair: str) -> Any:
-        from common import keys
-        from common.messages import Verdict
+        from nabrt.common import keys
+        from nabrt.common.messages import Verdict
 
         log, ego, other = parse_pair_id(pair)
         vs = [Verdict.from_wire(b) for b in self._all(keys.verdict_store_key(run, "latest", log, ego, other))]
@@ -96,8 +96,8 @@ class VerdictClient:
     def history(self, run: str, pair: str, since: int = -1) -> list[Any]:
         import msgpack
 
-        from common import keys
-        from common.messages import MessageError, Verdict
+        from nabrt.common import keys
+        from nabrt.common.messages import MessageError, Verdict
 
         log, ego, other = parse_pair_id(pair)
         best: list[Any] = []
@@ -115,8 +115,8 @@ class VerdictClient:
 
     def follow(self, run: str, callback: Callable[[Any], None], pair: str | None = None) -> Any:
         """Call ``callback(verdict)`` for every new verdict of the run (or one pair); returns the subscriber."""
-        from common import keys
-        from common.messages import MessageError, Verdict
+        from nabrt.common import keys
+        from nabrt.common.messages import MessageError, Verdict
 
         if pair is not None:
             log, ego, other = parse_pair_id(pair)

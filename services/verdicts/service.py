@@ -22,7 +22,7 @@ import logging
 import threading
 from typing import Any
 
-from services.verdicts.store import VerdictStore, pair_id
+from nabrt.services.verdicts.store import VerdictStore, pair_id
 
 __all__ = ["StoreCore", "create_service", "serve"]
 
@@ -103,10 +103,10 @@ def _int_param(params: dict, name: str, default: int) -> int:
 
 def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> Any:
     """The store as a ``common.service.Service``."""
-    from common import keys, messages
-    from common.messages import ErrorCode
-    from common.service import Service
-    from common.zenoh_runtime import ServiceError
+    from nabrt.common import keys, messages
+    from nabrt.common.messages import ErrorCode
+    from nabrt.common.service import Service
+    from nabrt.common.zenoh_runtime import ServiceError
 
     class _Svc(Service):
         def setup(self) -> None:
