@@ -23,17 +23,15 @@ import fcntl
 import hashlib
 import json
 import logging
-import math
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
 from nabrt.brt_cache.grid import Grid, grid_from_config
-from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.brt_cache.lattice import Lattice
 
 __all__ = ["CacheError", "MANIFEST", "FORMAT_VERSION", "cache_params", "cache_id", "cache_dir",
            "entry_file", "ensure_cache", "build_cache", "read_manifest", "verify_cache", "manifest_is_complete",
@@ -388,13 +386,5 @@ def verify_cache(directory: Path, params: dict[str, Any] | None = None) -> dict[
     return m
 
 
-def human_bounds_of(params: dict[str, Any], entry: str):
-    """((a_lo, a_hi), omega_max) of an entry from manifest parameters."""
-    return _lattice_from_params(params).bounds(entry)
-
-
 def cache_size_bytes(directory: Path) -> int:
     return sum(p.stat().st_size for p in Path(directory).glob("*.npy"))
-
-
-_ = (math, FULL)

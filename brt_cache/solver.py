@@ -62,10 +62,6 @@ class Scheme:
         if self.rk not in (1, 2, 3):
             raise ValueError(f"Runge–Kutta order must be 1, 2 or 3, got {self.rk}")
 
-    @property
-    def pad(self) -> int:
-        return 1 if self.space == "first" else 2
-
     def to_dict(self) -> dict:
         return {"space": self.space, "rk": self.rk}
 

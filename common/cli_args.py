@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from nabrt.common.config import Config, ConfigError, load_config, parse_overrides
+from nabrt.common.config import Config, load_config, parse_overrides
 
 __all__ = ["add_config_args", "add_zenoh_args", "config_from_args"]
 
@@ -45,11 +45,3 @@ def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:
         overrides["zenoh.mode"] = args.mode
     overrides.update(extra)
     return load_config(getattr(args, "config", None), overrides)
-
-
-def exit_on_config_error(exc: ConfigError) -> int:
-    """Print a configuration error the way every command does and return the exit code 2."""
-    import sys
-
-    print(f"nabrt: configuration error: {exc}", file=sys.stderr)
-    return 2

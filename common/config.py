@@ -325,7 +325,7 @@ class Config:
     service: ServiceConfig = field(default_factory=ServiceConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        """Plain nested dict (tuples as lists), e.g. for manifests and ``nabrt --print-config``."""
+        """Plain nested dict (tuples as lists), e.g. for manifests."""
         out: dict[str, dict[str, Any]] = {}
         for name in _SECTIONS:
             section = getattr(self, name)

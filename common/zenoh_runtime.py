@@ -276,10 +276,6 @@ class EmbeddedRouter:
                 self.session.close()
             self.session = None
 
-    def client_config(self) -> Config:
-        """``cfg`` with ``zenoh.connect`` pointing at this router."""
-        return self.cfg.replace({"zenoh.connect": list(self.endpoints)})
-
     def __enter__(self) -> "EmbeddedRouter":
         return self.open()
 

@@ -389,12 +389,6 @@ class Arbiter:
         return out
 
 
-def decision_summary(decision: Decision) -> Mapping[str, Any]:
-    """A plain dict of one decision, for logs and debugging."""
-    return {m.monitor: {"value": m.value, "breach": m.breach, "entries": list(m.entries),
-                        "degraded": m.degraded, "reason": m.reason} for m in decision.monitors}
-
-
 def to_verdict(decision: Decision, run: str, latency_ms: Mapping[str, float], worker: str) -> Any:
     """The wire ``Verdict`` of one decision (``common.messages``)."""
     from nabrt.common.messages import MonitorVerdict, Verdict

@@ -33,7 +33,7 @@ import time
 from collections import OrderedDict
 from typing import Any, Callable
 
-from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage, log_key
+from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
 
 __all__ = ["NegotiationCore", "create_service", "serve"]
 

@@ -19,8 +19,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -120,10 +119,3 @@ def concat_windows(parts: Sequence[Windows]) -> Windows:
         np.concatenate([p.true_omega for p in parts]), [n for p in parts for n in p.log_name],
         np.concatenate([p.track_id for p in parts]), np.concatenate([p.t0_ms for p in parts]),
         np.concatenate([p.split for p in parts]))
-
-
-def iter_logs(paths: Iterable[str | Path]) -> Iterable[Any]:
-    from nabrt.common.logs import load_log
-
-    for p in paths:
-        yield load_log(p)

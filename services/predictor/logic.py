@@ -63,10 +63,6 @@ class PredictionOut:
     modes_xy: np.ndarray         # (K, T, 2) every mode's future positions
     heading_rad: float = 0.0     # the agent's current heading (the path's initial direction)
 
-    @property
-    def is_degraded(self) -> bool:
-        return bool(self.degraded)
-
 
 def reference_path(path_xy: np.ndarray, speed_mps: np.ndarray, a_hi_mps2: float, horizon_s: float,
                    v_max_mps: float = 18.0, min_length_m: float = 5.0,

@@ -21,9 +21,8 @@ import json
 import math
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -223,10 +222,4 @@ class Window:
     def done(self, k: int = 1) -> None:
         with self._cv:
             self.in_flight = max(0, self.in_flight - k)
-            self._cv.notify_all()
-
-    def set_in_flight(self, n: int) -> None:
-        """Resynchronise from an authoritative count (the store's missing steps)."""
-        with self._cv:
-            self.in_flight = max(0, int(n))
             self._cv.notify_all()

@@ -115,10 +115,6 @@ class RunStore:
             n += 1
         return n
 
-    def on_expected(self, log: str, pair: tuple[int, int], seq: int) -> None:
-        """Declare one expected pair-step directly (the in-process pipeline does this)."""
-        self._log(log).expected.setdefault((int(pair[0]), int(pair[1])), set()).add(int(seq))
-
     def on_verdict(self, verdict: Any) -> bool:
         """Store one Verdict; a repeated (pair, seq) replaces the earlier one without recounting."""
         st = self._log(verdict.log)
