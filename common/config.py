@@ -408,8 +408,9 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
 
 
 def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[str] | Mapping[str, Any] = (),
-                env: Mapping[str, str] | None = None) -> Config:
-    """Defaults ← TOML file (``path`` or ``$NABRT_CONFIG``) ← ``NABRT_*`` environment ← overrides."""
+                env: Mapping[str, str] | None = None, *, profile: Mapping[str, Any] | None = None) -> Config:
+    """Defaults ← TOML file (``path`` or ``$NABRT_CONFIG``) ← ``profile`` (a named cache profile's
+    values, ``brt_cache.profiles``) ← ``NABRT_*`` environment ← overrides."""
     env = os.environ if env is None else env
     cfg = Config()
     path = path or env.get("NABRT_CONFIG") or None
@@ -422,6 +423,8 @@ def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {p}: {exc}") from None
         cfg = _apply(cfg, _flatten_toml(data, str(p)), source=str(p))
+    if profile:
+        cfg = _apply(cfg, profile, source="profile")
     env_values = {}
     for key in config_keys():
         name = _env_name(key)

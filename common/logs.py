@@ -45,6 +45,7 @@ if TYPE_CHECKING:
     from nabrt.common.frenet import FrenetPath
 
 from nabrt.common.messages import AgentState
+from nabrt.common.paths import TAF_BW
 
 __all__ = [
     "LogError", "Track", "Log", "PairSpec", "RecordingMeta", "VEHICLE_TYPES",
@@ -53,7 +54,7 @@ __all__ = [
 ]
 
 #: the repository's copy of the TAF-BW recordings (training, tests, the demo)
-SHIPPED_DATA = Path(__file__).resolve().parents[1] / "data" / "taf-bw"
+SHIPPED_DATA = TAF_BW
 
 
 def shipped_logs(root: str | Path | None = None) -> list[Path]:

@@ -14,6 +14,7 @@ import sys
 from typing import Sequence
 
 from nabrt.common.config import ConfigError
+from nabrt.common.version import __version__
 
 __all__ = ["main", "build_parser"]
 
@@ -34,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Negotiation-aware backward-reachability safety verification (HJ BRTs, a learned "
                     "predictor and a game-theoretic negotiation model) as Zenoh microservices.",
     )
+    parser.add_argument("--version", action="version", version=f"nabrt {__version__}")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                         help="logging level (default INFO)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

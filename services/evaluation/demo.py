@@ -33,11 +33,12 @@ DEMO_PAIRS = "auto"
 
 
 def demo_log_path() -> Path:
-    """The demo log inside the repository (``data/`` beside the packages)."""
-    root = Path(__file__).resolve().parents[2]
-    path = root / "data" / DEMO_LOG
+    """The demo log in the shipped data (``nabrt.common.paths.DATA_ROOT``)."""
+    from nabrt.common.paths import DATA_ROOT
+
+    path = DATA_ROOT / DEMO_LOG
     if not path.is_file():
-        raise FileNotFoundError(f"demo log not found: {path} (the repository's data/ folder is missing)")
+        raise FileNotFoundError(f"demo log not found: {path} (the shipped data folder is missing)")
     return path
 
 
