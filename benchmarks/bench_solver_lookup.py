@@ -83,7 +83,7 @@ def main() -> int:
         print(f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
               f"{n / med / 1e6:.2f} M states/s, {n / med_cpu / 1e6:.2f} M per CPU second "
               f"(load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
-    impl = "numba kernel" if hasattr(sys.modules["nabrt.brt_cache.lookup"], "_lookup_kernel") else "numpy"
+    impl = "numba kernel" if hasattr(sys.modules["nabrt.brt_cache.lookup_kernel"], "_lookup_kernel") else "numpy"
     out = {"machine": platform.platform(), "cpu_count": os.cpu_count(), "implementation": impl,
            "cache": str(brt.directory), "grid": list(g.shape), "cache_entries": len(brt.entries),
            "store_dtype": brt.params["store_dtype"], "states": n, "runs": args.runs, "threads": 1,

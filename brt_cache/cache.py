@@ -25,17 +25,30 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
-
 from nabrt.brt_cache.grid import Grid, grid_from_config
 from nabrt.brt_cache.lattice import Lattice
 
-__all__ = ["CacheError", "MANIFEST", "FORMAT_VERSION", "cache_params", "cache_id", "cache_dir",
-           "entry_file", "ensure_cache", "build_cache", "read_manifest", "verify_cache", "manifest_is_complete",
-           "store_array", "atomic_write_bytes"]
+__all__ = [
+    "FORMAT_VERSION",
+    "MANIFEST",
+    "CacheError",
+    "atomic_write_bytes",
+    "build_cache",
+    "cache_dir",
+    "cache_id",
+    "cache_params",
+    "ensure_cache",
+    "entry_file",
+    "manifest_is_complete",
+    "read_manifest",
+    "store_array",
+    "verify_cache",
+]
 
 log = logging.getLogger(__name__)
 
@@ -204,7 +217,14 @@ def _lattice_from_params(params: dict[str, Any]) -> Lattice:
 def build_cache(cfg, progress: bool = True, device: str | None = None,
                 on_entry: Callable[[str], None] | None = None) -> Path:
     """Build (or finish) the configured cache; entries already valid are skipped."""
-    from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, SolveStats, resolve_device, solve_brt, target_values
+    from nabrt.brt_cache.solver import (
+        ACCURACY,
+        RelativeSystem,
+        SolveStats,
+        resolve_device,
+        solve_brt,
+        target_values,
+    )
     from nabrt.common.dynamics import HumanBounds, robot_limits_from_config
 
     params = cache_params(cfg)
@@ -320,7 +340,7 @@ def _check_grid(shape: Sequence[int], extent_x_m: float, extent_y_m: float) -> t
     for k, (e, cap) in enumerate(zip((extent_x_m, extent_y_m), _CHECK_EXTENT_M)):
         dx = 2.0 * e / (shape[k] - 1)
         if e > cap + 1e-9:
-            out[k] = max(3, int(round(2.0 * cap / dx)) + 1)
+            out[k] = max(3, round(2.0 * cap / dx) + 1)
             e = 0.5 * dx * (out[k] - 1)
         ext.append(e)
     return tuple(out), ext[0], ext[1]

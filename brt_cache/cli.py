@@ -93,9 +93,14 @@ def _solve(args) -> int:
     import time
 
     import numpy as np
-
     from nabrt.brt_cache.grid import relative_grid
-    from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_spec, target_values
+    from nabrt.brt_cache.solver import (
+        ACCURACY,
+        RelativeSystem,
+        solve_brt,
+        target_spec,
+        target_values,
+    )
     from nabrt.common.dynamics import HumanBounds, RobotLimits
 
     cfg = config_from_args(args)
@@ -175,7 +180,13 @@ def _info(args) -> int:
     import json
     from pathlib import Path
 
-    from nabrt.brt_cache.cache import CacheError, cache_dir, cache_size_bytes, read_manifest, verify_cache
+    from nabrt.brt_cache.cache import (
+        CacheError,
+        cache_dir,
+        cache_size_bytes,
+        read_manifest,
+        verify_cache,
+    )
 
     cfg = config_from_args(args, **_profile_overrides(args))
     d = Path(args.path) if args.path else cache_dir(cfg)

@@ -11,7 +11,6 @@ import time
 from typing import Any
 
 import numpy as np
-
 from nabrt.brt_cache.grid import Grid, relative_grid
 from nabrt.common.dynamics import HumanBounds, RobotLimits
 
@@ -43,7 +42,12 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
                 device: str = "cpu", car: Any = (1.738, 1.058), extent_y_m: float | None = None,
                 half_length_m: float = 3.5, half_width_m: float = 1.5, cfl: float = 0.75) -> dict[str, Any]:
     """Solve the zero-bound problem and compare with the exact value: sign disagreement, tube size, errors."""
-    from nabrt.brt_cache.solver import ACCURACY, RelativeSystem, solve_brt, target_values
+    from nabrt.brt_cache.solver import (
+        ACCURACY,
+        RelativeSystem,
+        solve_brt,
+        target_values,
+    )
 
     class _Car:
         l_r_m, l_f_m = car

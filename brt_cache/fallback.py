@@ -23,13 +23,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["collision_size_m", "saturated_path_m", "outside_grid_safe"]
+__all__ = ["collision_size_m", "outside_grid_safe", "saturated_path_m"]
 
 
 def collision_size_m(cfg: Any) -> float:
     """Largest centre distance at which the collision set can be reached (cars: the sum of the two
     boxes' half-diagonals; box: its circumradius; disc: its radius)."""
-    from nabrt.brt_cache.solver import target_reach_m, target_spec
+    from nabrt.brt_cache.targets import target_reach_m, target_spec
 
     return target_reach_m(target_spec(cfg.car))
 

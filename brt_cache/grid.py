@@ -65,7 +65,7 @@ class Grid:
                 "periodic": list(self.periodic)}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Grid":
+    def from_dict(cls, d: dict) -> Grid:
         return cls(tuple(d["lo"]), tuple(d["hi"]), tuple(d["shape"]), tuple(d["periodic"]))
 
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RelativeDynamicsHJ", "hj_solve_relative", "hj_solve_air3d"]
+__all__ = ["RelativeDynamicsHJ", "hj_solve_air3d", "hj_solve_relative"]
 
 
 def _import():

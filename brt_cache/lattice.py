@@ -13,6 +13,7 @@ contains the interval's own: never less conservative. Anything the lattice canno
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -56,16 +57,16 @@ class Lattice:
 
     def __post_init__(self) -> None:
         pts = tuple(float(p) for p in self.a_points_mps2)
-        if len(pts) < 2 or any(b <= a for a, b in zip(pts, pts[1:])):
+        if len(pts) < 2 or any(b <= a for a, b in itertools.pairwise(pts)):
             raise ValueError(f"lattice points must be at least two ascending values, got {pts}")
         object.__setattr__(self, "a_points_mps2", pts)
 
     @classmethod
-    def from_config(cls, cfg) -> "Lattice":
+    def from_config(cls, cfg) -> Lattice:
         """Points from ``limits.a_h_mps2`` at ``cache.a_lattice_step_mps2`` spacing (both ends kept)."""
         lo, hi = cfg.limits.a_h_mps2
         step = cfg.cache.a_lattice_step_mps2
-        n = int(math.floor((hi - lo) / step + _EPS))
+        n = math.floor((hi - lo) / step + _EPS)
         pts = [lo + i * step for i in range(n + 1)]
         if hi - pts[-1] > _EPS:
             pts.append(hi)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["small_overrides", "demo_overrides", "PROFILES"]
+__all__ = ["PROFILES", "demo_overrides", "small_overrides"]
 
 
 def small_overrides() -> dict[str, Any]:

@@ -151,8 +151,8 @@ def test_killed_build_process_resumes(tmp_path):
     cfg = tiny_config(tmp_path, **{"grid.shape": [11, 9, 8, 5, 5]})
     d = cache_dir(cfg)
     over = {**TINY, "grid.shape": [11, 9, 8, 5, 5], "cache.dir": str(tmp_path)}
-    code = ("import sys, json; from common.config import load_config; from brt_cache.solver import solve_brt;"
-            "import brt_cache.cache as c;"
+    code = ("import sys, json; from nabrt.common.config import load_config;"
+            "import nabrt.brt_cache.cache as c;"
             f"cfg = load_config(env={{}}, overrides=json.loads({json.dumps(json.dumps(over))}));"
             # the solve streams one entry per chunk; slow it down so the kill lands mid-build
             "import time; orig = c._write_manifest\n"

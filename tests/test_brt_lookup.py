@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-import nabrt.brt_cache.lookup as lookup_module
+import nabrt.brt_cache.lookup_kernel as lookup_module
 
 from nabrt.brt_cache.grid import Grid, relative_grid
 from nabrt.brt_cache.lookup import BRTSet, interpolate, safety_control

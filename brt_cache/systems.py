@@ -1,0 +1,199 @@
+"""The differential games the solver integrates: their Hamiltonian and Lax–Friedrichs dissipation.
+
+A :class:`System` holds, for one grid, the tensors its Hamiltonian needs (built once on a device),
+the Hamiltonian of a batch of gradients and the dissipation coefficients alpha_i(s) >= max |f_i|
+shared by the batch. :class:`RelativeSystem` is the 5-D relative car model (paper eq. 3) with speeds
+saturated at the box, one batch member per human bound; :class:`Air3D` the classic 3-D game, used
+to cross-check against hj_reachability on a second system. The closed-form optima come from
+``nabrt.common.dynamics``, so the safety controller applies exactly the control the BRT assumed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import torch
+from nabrt.brt_cache.grid import Grid
+from nabrt.common.dynamics import (
+    HumanBounds,
+    RobotLimits,
+    beta_max_at,
+    partial_max_magnitudes,
+    saturated_accel_bounds,
+)
+
+__all__ = ["Air3D", "CarGeometry", "RelativeSystem", "System", "compress_constant_axes", "grid_coordinates"]
+
+
+class CarGeometry(Protocol):
+    """What the model needs of a car: the rear and front axle distances from the centre of mass."""
+
+    l_r_m: float
+    l_f_m: float
+
+
+class System:
+    """A dynamical game on a grid: batch of Hamiltonians and shared dissipation (torch, on a device)."""
+
+    grid: Grid
+    batch: int
+
+    def build(self, device: torch.device, dtype: torch.dtype) -> None:
+        raise NotImplementedError
+
+    def hamiltonian(self, p: Sequence[torch.Tensor]) -> torch.Tensor:
+        """H at every node for gradients ``p[i]`` of shape (B, *grid.shape)."""
+        raise NotImplementedError
+
+    def dissipation(self) -> list[np.ndarray]:
+        """alpha_i(s) >= max |f_i| over the controls, one float64 array per dimension broadcastable to the grid."""
+        raise NotImplementedError
+
+    def select(self, indices: Sequence[int]) -> System:
+        """The same system restricted to some batch members (the dissipation stays shared)."""
+        raise NotImplementedError
+
+
+def grid_coordinates(grid: Grid, device: torch.device, dtype: torch.dtype) -> list[torch.Tensor]:
+    """The grid's coordinate vectors as tensors shaped to broadcast over (B, *grid.shape)."""
+    out = []
+    for d, c in enumerate(grid.coordinate_vectors()):
+        shape = [1] * (grid.ndim + 1)
+        shape[d + 1] = len(c)
+        out.append(torch.as_tensor(c, dtype=dtype, device=device).reshape(shape))
+    return out
+
+
+def compress_constant_axes(a: np.ndarray) -> np.ndarray:
+    """Reduce an array along every axis on which it is constant (exactly), keeping broadcastability."""
+    for d in range(a.ndim):
+        if a.shape[d] > 1 and np.all(a == a.take([0], axis=d)):
+            a = a.take([0], axis=d)
+    return a
+
+
+class RelativeSystem(System):
+    """The relative car dynamics (paper eq. 3) for a batch of human bounds.
+
+    ``dissipation_bounds`` is the (widest) human bound whose magnitudes set the shared
+    Lax–Friedrichs coefficients; by default the union of the batch's bounds.
+    """
+
+    def __init__(self, grid: Grid, car: CarGeometry, robot: RobotLimits, humans: Sequence[HumanBounds], v_max_mps: float,
+                 dissipation_bounds: HumanBounds | None = None) -> None:
+        if grid.ndim != 5:
+            raise ValueError("RelativeSystem needs a 5-D grid")
+        if not humans:
+            raise ValueError("need at least one human bound")
+        self.grid = grid
+        self.car = car
+        self.robot = robot
+        self.humans = list(humans)
+        self.batch = len(self.humans)
+        self.v_max_mps = float(v_max_mps)
+        if dissipation_bounds is None:
+            dissipation_bounds = HumanBounds(min(h.a_lo_mps2 for h in humans), max(h.a_hi_mps2 for h in humans),
+                                             min(h.omega_lo_radps for h in humans),
+                                             max(h.omega_hi_radps for h in humans))
+        self.dissipation_bounds = dissipation_bounds
+        self._built = False
+
+    def select(self, indices: Sequence[int]) -> RelativeSystem:
+        return RelativeSystem(self.grid, self.car, self.robot, [self.humans[i] for i in indices], self.v_max_mps,
+                              self.dissipation_bounds)
+
+    def build(self, device: torch.device, dtype: torch.dtype) -> None:
+        g = self.grid
+        x, y, psi, vr, vh = grid_coordinates(g, device, dtype)
+        self.x, self.y, self.vr = x, y, vr
+        self.vh_cos = vh * torch.cos(psi)
+        self.vh_sin = vh * torch.sin(psi)
+        self.inv_lr = 1.0 / float(self.car.l_r_m)
+        vr64 = g.coordinate_vectors()[3]
+        # The steering bound may shrink with v_r (lateral-acceleration limit): one value per v_r node.
+        bm = beta_max_at(vr64, self.robot, self.car)
+        self.sm, self.cm, self.tm = (torch.as_tensor(f(bm), dtype=dtype, device=device).reshape(1, 1, 1, 1, -1, 1)
+                                     for f in (np.sin, np.cos, np.tan))
+        vh64 = g.coordinate_vectors()[4]
+        rlo, rhi = saturated_accel_bounds(vr64, self.robot.a_lo_mps2, self.robot.a_hi_mps2, self.v_max_mps)
+        self.r_lo = torch.as_tensor(rlo, dtype=dtype, device=device).reshape(1, 1, 1, 1, -1, 1)
+        self.r_hi = torch.as_tensor(rhi, dtype=dtype, device=device).reshape(1, 1, 1, 1, -1, 1)
+        hlo, hhi = [], []
+        for h in self.humans:
+            lo, hi = saturated_accel_bounds(vh64, h.a_lo_mps2, h.a_hi_mps2, self.v_max_mps)
+            hlo.append(lo)
+            hhi.append(hi)
+        B = self.batch
+        self.h_lo = torch.as_tensor(np.stack(hlo), dtype=dtype, device=device).reshape(B, 1, 1, 1, 1, -1)
+        self.h_hi = torch.as_tensor(np.stack(hhi), dtype=dtype, device=device).reshape(B, 1, 1, 1, 1, -1)
+        self.om_lo = torch.as_tensor([h.omega_lo_radps for h in self.humans], dtype=dtype,
+                                     device=device).reshape(B, 1, 1, 1, 1, 1)
+        self.om_hi = torch.as_tensor([h.omega_hi_radps for h in self.humans], dtype=dtype,
+                                     device=device).reshape(B, 1, 1, 1, 1, 1)
+        self._built = True
+
+    def hamiltonian(self, p: Sequence[torch.Tensor]) -> torch.Tensor:
+        p1, p2, p3, p4, p5 = p
+        # Steering: v_r * max_beta (A sin beta + B cos beta), closed form (common.dynamics.steering_value).
+        A = p1 * self.y
+        A.sub_(p2 * self.x).sub_(p3).mul_(self.inv_lr).sub_(p2)
+        Bc = -p1
+        absA = A.abs_()
+        inside = (Bc > 0) & (absA <= Bc * self.tm)
+        steer = torch.where(inside, torch.sqrt(absA * absA + Bc * Bc), Bc * self.cm + absA * self.sm)
+        H = steer.mul_(self.vr)
+        H.addcmul_(p1, self.vh_cos).addcmul_(p2, self.vh_sin)
+        H.addcmul_(p4, torch.where(p4 > 0, self.r_hi, self.r_lo))
+        H.addcmul_(p5, torch.where(p5 > 0, self.h_lo, self.h_hi))
+        H.addcmul_(p3, torch.where(p3 > 0, self.om_lo, self.om_hi))
+        return H
+
+    def dissipation(self) -> list[np.ndarray]:
+        g = self.grid
+        cv = g.coordinate_vectors()
+        out = []
+        # alpha_i depends on few coordinates; evaluate on the full grid in slabs of x to bound memory.
+        full = []
+        for i0 in range(len(cv[0])):
+            s = np.stack(np.meshgrid(cv[0][i0:i0 + 1], *cv[1:], indexing="ij"), -1)
+            full.append(partial_max_magnitudes(s, self.robot, self.dissipation_bounds, self.car, self.v_max_mps))
+        alpha = np.concatenate(full, axis=0)
+        for d in range(5):
+            out.append(compress_constant_axes(alpha[..., d]))
+        return out
+
+
+class Air3D(System):
+    """Air3D (Mitchell 2005): evader a (controls omega_a, maximises), pursuer b (omega_b, disturbance).
+
+    dx = -v_a + v_b cos(psi) + omega_a*y, dy = v_b sin(psi) - omega_a*x, dpsi = omega_b - omega_a.
+    """
+
+    def __init__(self, grid: Grid, v_a: float = 5.0, v_b: float = 5.0, omega_a_max: float = 1.0,
+                 omega_b_max: float = 1.0) -> None:
+        self.grid = grid
+        self.batch = 1
+        self.v_a, self.v_b, self.wa, self.wb = v_a, v_b, omega_a_max, omega_b_max
+
+    def select(self, indices: Sequence[int]) -> Air3D:
+        return self
+
+    def build(self, device: torch.device, dtype: torch.dtype) -> None:
+        self.x, self.y, psi = grid_coordinates(self.grid, device, dtype)
+        self.fx = -self.v_a + self.v_b * torch.cos(psi)
+        self.fy = self.v_b * torch.sin(psi)
+
+    def hamiltonian(self, p: Sequence[torch.Tensor]) -> torch.Tensor:
+        p1, p2, p3 = p
+        lever = p1 * self.y - p2 * self.x - p3
+        return p1 * self.fx + p2 * self.fy + self.wa * lever.abs() - self.wb * p3.abs()
+
+    def dissipation(self) -> list[np.ndarray]:
+        x, y, psi = np.meshgrid(*self.grid.coordinate_vectors(), indexing="ij")
+        ax = np.abs(-self.v_a + self.v_b * np.cos(psi)) + self.wa * np.abs(y)
+        ay = np.abs(self.v_b * np.sin(psi)) + self.wa * np.abs(x)
+        ap = np.full(x.shape, self.wa + self.wb)
+        return [compress_constant_axes(a) for a in (ax, ay, ap)]
+
