@@ -27,10 +27,9 @@ from nabrt.brt_cache.cache import ensure_cache
 from nabrt.brt_cache.lookup import BRTSet
 from nabrt.brt_cache.profiles import PROFILES
 from nabrt.common.config import load_config
+from nabrt.common.identity import MONITORS
 from nabrt.services.evaluation.evaluate import run_evaluation
 from nabrt.services.evaluation.synthetic import YieldScene, write_scenes
-
-MONITORS = ("full", "prediction", "negotiation")
 
 
 def scan_scenes(args: argparse.Namespace, cfg: Any) -> list[YieldScene]:

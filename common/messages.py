@@ -31,6 +31,8 @@ from typing import Any, ClassVar, Mapping
 import msgpack
 import numpy as np
 
+from nabrt.common.identity import MONITORS
+
 __all__ = [
     "MessageError", "ErrorCode", "Message",
     "AgentState", "Frame", "RunControl", "Plan", "Prediction", "NegotiationResult",
@@ -48,7 +50,6 @@ MAX_PAIRS = 200_000
 MAX_LIST = 100_000
 MAX_ARRAY_ROWS = 4_000_000
 
-MONITORS: tuple[str, ...] = ("full", "prediction", "negotiation")
 
 _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1

@@ -29,9 +29,10 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Protocol, Sequence
 
+from nabrt.common.identity import pair_steps_of_frame
 from nabrt.services.arbiter.logic import Arbiter, PairStep, to_verdict
 from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
-from nabrt.services.verdicts.store import RunStore, pair_steps_of_frame
+from nabrt.services.verdicts.store import RunStore
 
 __all__ = ["PredictionStage", "NegotiationStage", "PipelineResult", "run_inprocess", "default_stages",
            "LocalLookup", "step_inputs"]

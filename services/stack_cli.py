@@ -284,8 +284,8 @@ def _verdicts(args: argparse.Namespace) -> int:
     import time
 
     from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.identity import parse_pair_id
     from nabrt.services.verdicts.client import VerdictClient
-    from nabrt.services.verdicts.store import parse_pair_id
 
     cfg = config_from_args(args)
     if args.pair is not None:

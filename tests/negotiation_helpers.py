@@ -80,9 +80,9 @@ def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     widened by 1 m/s^2 (a stand-in for the learned predictor, whose output has the same fields);
     the plans are the replay's (the ego's logged next T s).
     """
+    from nabrt.common.identity import pair_steps_of_frame
     from nabrt.common.messages import Prediction
     from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
-    from nabrt.services.verdicts.store import pair_steps_of_frame
 
     log = k733_log()
     pairs = load_pairs(log, "interacting", cfg)

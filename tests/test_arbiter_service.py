@@ -61,7 +61,7 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
     """wb drops off (liveliness lost), wa takes its shards and buffers frames wb never receives;
     wb comes back before wa decided them. wa must not drop those steps: no verdict from wb comes,
     so wa decides them after the handover grace."""
-    from nabrt.services.verdicts.store import pair_steps_of_frame
+    from nabrt.common.identity import pair_steps_of_frame
 
     cfg, brt = brt_cfg
     frames, pairs, ctl = _run_of_every_pair()

@@ -175,7 +175,7 @@ def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
         a.on_frame(f)
     _drain(a)
     got = {(v.ego, v.other, v.seq) for v in out_a} | b_steps
-    from nabrt.services.verdicts.store import pair_steps_of_frame
+    from nabrt.common.identity import pair_steps_of_frame
 
     want = {(e, o, f.seq) for f in frames for e, o in pair_steps_of_frame([x.track_id for x in f.agents], pairs)}
     assert got == want

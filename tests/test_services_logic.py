@@ -12,7 +12,8 @@ from nabrt.brt_cache.lattice import FULL, Lattice
 from nabrt.common.config import load_config
 from nabrt.services.arbiter.logic import MONITORS, NO_LOOKUP_VALUE, Arbiter, PairStep, to_verdict
 from nabrt.services.replay.logic import ReplayError, Window, load_pairs, parse_speed, plan_for
-from nabrt.services.verdicts.store import RunStore, pair_id, pair_steps_of_frame, parse_pair_id
+from nabrt.common.identity import pair_id, pair_steps_of_frame, parse_pair_id
+from nabrt.services.verdicts.store import RunStore
 
 CFG = load_config(env={})
 
@@ -273,6 +274,19 @@ def test_pair_ids_round_trip_and_reject_garbage():
         with pytest.raises(ValueError):
             parse_pair_id(bad)
     assert pair_steps_of_frame([1, 2, 5], [(1, 2), (2, 5), (3, 1)]) == [(1, 2), (2, 5)]
+
+
+def test_log_names_are_key_parts_and_run_keys_keep_runs_apart():
+    from nabrt.common import keys
+    from nabrt.common.identity import run_log_key, safe_log_name
+
+    for raw in ("vehicle tracks/000.csv", "k733*", "", "a" * 300, "ok_name-1.csv"):
+        name = safe_log_name(raw)
+        assert keys.check_part(name, "log") == name
+    assert safe_log_name("ok_name-1.csv") == "ok_name-1.csv"
+    assert safe_log_name("a b/c") == "a_b_c" and safe_log_name("") == "log"
+    assert len({run_log_key("r1", "L"), run_log_key("r2", "L"), run_log_key("r1", "L2")}) == 3
+    assert run_log_key("", "L") != run_log_key("r", "L")
 
 
 # -- replay -------------------------------------------------------------------------------------

@@ -29,9 +29,9 @@ WORKERS = {"reachability": 2, "arbiter": 2, "verdicts": 1, "predictor": N_PRED, 
 
 
 def expected_steps(cfg, log_path, pairs="auto") -> int:
+    from nabrt.common.identity import pair_steps_of_frame
     from nabrt.common.logs import load_log
     from nabrt.services.replay.logic import frames_of, load_pairs
-    from nabrt.services.verdicts.store import pair_steps_of_frame
 
     log = load_log(log_path)
     pl = load_pairs(log, pairs, cfg)

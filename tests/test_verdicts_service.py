@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import pytest
 
 from nabrt.services.verdicts.service import StoreCore
-from nabrt.services.verdicts.store import MONITORS
+from nabrt.common.identity import MONITORS
 
 
 def _verdict(log, ego, other, seq=0, run="r"):

@@ -28,6 +28,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.common.identity import MONITORS
 
 __all__ = [
     "MONITORS",
@@ -42,7 +43,6 @@ __all__ = [
     "LookupFn",
 ]
 
-MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
 
 #: The value a monitor reports when no valid lookup exists (messages carry finite numbers only):
 #: far below any real V, and always with ``breach=True`` and ``degraded=True``.

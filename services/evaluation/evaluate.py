@@ -245,10 +245,10 @@ def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tupl
     if map_path is None:
         return (predictor, negotiator), _NO_MAP_NOTE
     try:
+        from nabrt.common.identity import safe_log_name
         from nabrt.common.logs import map_origin
         from nabrt.common.maps import load_map
         from nabrt.services.predictor.logic import PredictionStage
-        from nabrt.services.replay.logic import safe_log_name
 
         maps = {safe_log_name(lg.name): load_map(map_path, origin=map_origin(lg.path)) for lg in logs}
         predictor = PredictionStage.from_config(cfg, lane_maps=maps)

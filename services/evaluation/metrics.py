@@ -25,6 +25,7 @@ from typing import Any, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from nabrt.common.identity import MONITORS
 from nabrt.services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
 
 __all__ = [
@@ -42,7 +43,6 @@ __all__ = [
     "reason_categories",
 ]
 
-MONITORS: tuple[str, ...] = ("full", "prediction", "negotiation")
 
 
 class TrackLike(Protocol):

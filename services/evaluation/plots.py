@@ -21,6 +21,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from nabrt.common.identity import MONITORS
+
 __all__ = ["available", "plot_breach_scatter", "plot_controllers", "plot_scene", "plot_belief",
            "brt_projection", "monitor_entries"]
 
@@ -51,7 +53,7 @@ def plot_breach_scatter(summary: Mapping[str, Any], path: Path) -> Path:
     """Fig. 1-right: each flagged pair at its first breach, one marker style per monitor."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
-    for name in ("full", "prediction", "negotiation"):
+    for name in MONITORS:
         pts = [(p["monitors"][name]["rel_distance_m"], p["monitors"][name]["rel_speed_mps"])
                for p in summary["pairs"] if p["monitors"][name]["flagged"]
                and p["monitors"][name]["rel_distance_m"] is not None]
@@ -151,7 +153,7 @@ def _box(ax, x, y, psi, length, width, color, label=None):
 def plot_scene(log: Any, ego: int, other: int, timestamps_ms: Sequence[int], brt: Any,
                verdicts: Sequence[Any], predictions: Mapping[int, Mapping[int, Any]],
                negotiations: Mapping[int, Mapping[tuple[int, int], Any]], path: Path,
-               monitors: Sequence[str] = ("full", "prediction", "negotiation")) -> Path:
+               monitors: Sequence[str] = MONITORS) -> Path:
     """Fig. 2: rows are monitors, columns timestamps; the BRT (V < 0) shaded, its zero level drawn."""
     plt = _pyplot()
     te, to = log.tracks[ego], log.tracks[other]

@@ -85,8 +85,9 @@ def evaluate_log_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg
                            predictor: Any, negotiator: Any, t_range_ms: tuple[int, int] | None = None,
                            progress: bool = False, run: str = "eval") -> LogRun:
     """Verify one log in this process (``services.pipeline.run_inprocess``) and measure it."""
+    from nabrt.common.identity import safe_log_name
     from nabrt.services.pipeline import run_inprocess
-    from nabrt.services.replay.logic import load_pairs, safe_log_name
+    from nabrt.services.replay.logic import load_pairs
 
     pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
     rec_p = Recorder(predictor) if predictor is not None else None

@@ -184,12 +184,12 @@ class RunningStack:
                    t_range_ms: tuple[int, int] | None = None, progress: bool = False) -> Any:
         """Replay ``log`` through the stack and return a ``runner.LogRun`` of its verdicts."""
         from nabrt.common import keys
+        from nabrt.common.identity import pair_id
         from nabrt.common.messages import MessageError, NegotiationResult, Prediction
         from nabrt.services.evaluation.runner import LogRun, results_from_verdicts
         from nabrt.services.replay.logic import load_pairs
         from nabrt.services.replay.service import Replayer
         from nabrt.services.verdicts.client import VerdictClient
-        from nabrt.services.verdicts.store import pair_id
 
         if self._session is None:
             raise StackError("the stack is not running")

@@ -53,6 +53,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.common.identity import run_log_key
 from nabrt.services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
 from nabrt.services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
 from nabrt.services.negotiation.game import (PathError, Polyline, Rollout, interaction_features_tm,
@@ -461,7 +462,7 @@ def _omega_max(bound: Any) -> float:
 
 def log_key(frame: Any) -> str:
     """Speeds and beliefs are kept per (run, log): two runs of one log never mix."""
-    return f"{getattr(frame, 'run', '') or ''}\x00{frame.log}"
+    return run_log_key(getattr(frame, "run", "") or "", frame.log)
 
 
 class SpeedHistory:
@@ -581,7 +582,7 @@ class NegotiationStage:
 
     def end_log(self, log: str, run: str = "") -> None:
         """A log ended: forget its speeds and pairs (``log``/``run`` as in the frames)."""
-        lk = f"{run}\x00{log}"
+        lk = run_log_key(run, log)
         self.history.drop_log(lk)
         for key in [k for k in self.pairs if k[0] == lk]:
             del self.pairs[key]

@@ -467,8 +467,8 @@ def lane_maps_for_logs(paths: Sequence[str | Path]) -> dict[str, Any]:
     ``PredictionStage(predictor, lane_maps_for_logs(paths))`` and ``create_service(..., lane_maps=...)``
     use map features. Logs without a map (or whose map fails to load) are left out: predicted
     without map features, not degraded."""
+    from nabrt.common.identity import safe_log_name
     from nabrt.common.maps import load_map_for_log
-    from nabrt.services.replay.logic import safe_log_name
 
     out: dict[str, Any] = {}
     for p in paths:

@@ -26,6 +26,7 @@ import time
 from collections import OrderedDict, deque
 from typing import Any, Callable
 
+from nabrt.common.identity import run_log_key
 from nabrt.services.predictor.logic import Predictor, TrackBuffer, to_message
 
 __all__ = ["PredictorCore", "create_service", "serve"]
@@ -65,17 +66,13 @@ class PredictorCore:
             return None if m is None else m.get(log_name)
         return m
 
-    @staticmethod
-    def _bkey(run: str, log_name: str) -> str:
-        return f"{run}\x00{log_name}"
-
     def on_control(self, msg: Any) -> None:
         with self.lock:
             if msg.kind == "start" or msg.pairs:
                 self.others[(msg.run, msg.log)] = frozenset(int(o) for _, o in msg.pairs)
             if msg.kind == "end":
                 self.others.pop((msg.run, msg.log), None)
-                self.buffer.drop_log(self._bkey(msg.run, msg.log))
+                self.buffer.drop_log(run_log_key(msg.run, msg.log))
                 self.recent.pop((msg.run, msg.log), None)
 
     def _wanted(self, frame: Any, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
@@ -97,7 +94,7 @@ class PredictorCore:
     def _predict(self, frame: Any, wanted: list[tuple[int, int]]) -> int:
         from nabrt.common import keys
 
-        bkey = self._bkey(frame.run, frame.log)
+        bkey = run_log_key(frame.run, frame.log)
         todo = [(t, sh) for t, sh in wanted if (frame.run, frame.log, t, frame.seq) not in self.published]
         if not todo:
             return 0
@@ -122,7 +119,7 @@ class PredictorCore:
         """Buffer the frame's agents; predict and publish the owned tracks. Returns how many."""
         now = time.monotonic()
         with self.lock:
-            bkey = self._bkey(frame.run, frame.log)
+            bkey = run_log_key(frame.run, frame.log)
             before = self.buffer.rejected
             for a in frame.agents:
                 self.buffer.add(bkey, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,

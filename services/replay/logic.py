@@ -26,22 +26,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from nabrt.services.verdicts.store import pair_steps_of_frame
+from nabrt.common.identity import pair_steps_of_frame, safe_log_name
 
 __all__ = ["load_pairs", "frames_of", "plan_for", "plans_for_frame", "Pacer", "Window", "parse_speed",
-           "safe_log_name", "ReplayError"]
+           "ReplayError"]
 
 
 class ReplayError(ValueError):
     """Bad replay input (pairs file, speed, log) with a clear message."""
-
-
-def safe_log_name(name: str) -> str:
-    """A log name usable as a key part: anything outside [A-Za-z0-9_.:+-=@,~] becomes '_'."""
-    import re
-
-    out = re.sub(r"[^A-Za-z0-9_.:+\-=@,~]", "_", str(name))[:128]
-    return out or "log"
 
 
 def parse_speed(text: str) -> float:

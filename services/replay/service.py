@@ -24,7 +24,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
-from nabrt.services.verdicts.store import RunStore, pair_steps_of_frame
+from nabrt.common.identity import pair_steps_of_frame
+from nabrt.services.verdicts.store import RunStore
 
 __all__ = ["ReplayResult", "Replayer"]
 

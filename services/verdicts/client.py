@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from typing import Any, Callable
 
-from nabrt.services.verdicts.store import parse_pair_id
+from nabrt.common.identity import parse_pair_id
 
 __all__ = ["VerdictClient"]
 

@@ -22,7 +22,8 @@ import logging
 import threading
 from typing import Any
 
-from nabrt.services.verdicts.store import VerdictStore, pair_id
+from nabrt.common.identity import pair_id
+from nabrt.services.verdicts.store import VerdictStore
 
 __all__ = ["StoreCore", "create_service", "serve"]
 

@@ -20,34 +20,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-__all__ = ["MONITORS", "RunStore", "VerdictStore", "pair_steps_of_frame", "pair_id", "parse_pair_id"]
+from nabrt.common.identity import MONITORS, pair_steps_of_frame
 
-MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
-
-
-def pair_id(log: str, ego: int, other: int) -> str:
-    """``LOG/EGO/OTHER`` — the CLI and query form of a pair."""
-    return f"{log}/{int(ego)}/{int(other)}"
-
-
-def parse_pair_id(text: str) -> tuple[str, int, int]:
-    """Inverse of :func:`pair_id`; ``ValueError`` with a clear message otherwise."""
-    parts = text.strip().split("/")
-    if len(parts) != 3 or not parts[0]:
-        raise ValueError(f"pair must be LOG/EGO/OTHER, got {text!r}")
-    try:
-        ego, other = int(parts[1]), int(parts[2])
-    except ValueError:
-        raise ValueError(f"pair must be LOG/EGO/OTHER with integer track ids, got {text!r}") from None
-    if ego < 0 or other < 0 or ego == other:
-        raise ValueError(f"pair {text!r}: track ids must be distinct and non-negative")
-    return parts[0], ego, other
-
-
-def pair_steps_of_frame(track_ids: Iterable[int], pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
-    """The pairs of ``pairs`` whose two tracks are both present in a frame with ``track_ids``."""
-    present = set(int(t) for t in track_ids)
-    return [(int(e), int(o)) for e, o in pairs if int(e) in present and int(o) in present]
+__all__ = ["RunStore", "VerdictStore"]
 
 
 @dataclass
