@@ -47,6 +47,7 @@ from nabrt.common import keys
 from nabrt.common import zenoh_runtime as zr
 from nabrt.common.config import Config
 from nabrt.common.messages import Message
+from nabrt.common.zenoh_runtime.router import install_stop_signals, restore_signals
 
 __all__ = ["Service", "default_worker_name"]
 
@@ -190,7 +191,7 @@ class Service:
         The signal handlers are installed first, so a service still waiting for its router
         also stops cleanly.
         """
-        previous = zr._install_stop_signals(self._stop)
+        previous = install_stop_signals(self._stop)
         try:
             self.start()
             while not self._stop.wait(0.5):
@@ -198,7 +199,7 @@ class Service:
             return 0
         finally:
             self.stop()
-            zr._restore_signals(previous)
+            restore_signals(previous)
 
     def __enter__(self) -> "Service":
         return self.start()
