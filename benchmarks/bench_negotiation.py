@@ -37,7 +37,8 @@ sys.path.insert(0, str(REPO))
 def _items(cfg, max_items: int):
     import numpy as np
 
-    from nabrt.common.logs import extract_pairs, load_log
+    from nabrt.common.logs import load_log
+    from nabrt.common.pairs import extract_pairs
     from nabrt.services.negotiation.logic import HumanInput, Observation, RobotPlan
 
     log = load_log(REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv",

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nabrt.common.logs import (LogError, PairSpec, driven_path, extract_pairs, find_map, load_log,
-                         map_origin, read_meta)
+from nabrt.common.logs import LogError, find_map, load_log, map_origin, read_meta
+from nabrt.common.pairs import PairSpec, driven_path, extract_pairs
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 TAF = DATA / "taf-bw" / "recorded_trackfiles"

@@ -31,7 +31,7 @@ def setup():
 
 def _moving_window(cfg, model):
     """The first 4 s window (at an interacting pair's start) in which some belief moves."""
-    from nabrt.common.logs import extract_pairs
+    from nabrt.common.pairs import extract_pairs
     from negotiation_helpers import k733_log
 
     specs = extract_pairs(k733_log(), interacting=True)

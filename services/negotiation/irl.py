@@ -83,7 +83,7 @@ def _window(track: Any, t0_ms: int, n1: int, dt_ms: int) -> np.ndarray | None:
 def demos_from_log(log: Any, cfg: Any, stride_s: float = 0.5, pairs: Iterable[Any] | None = None,
                    weights: RewardWeights | None = None, match: str = "accel") -> list[Demo]:
     """Demonstrations of every interacting pair of ``log`` (a ``common.logs.Log``)."""
-    from nabrt.common.logs import extract_pairs
+    from nabrt.common.pairs import extract_pairs
 
     neg = cfg.negotiation
     w = weights or RewardWeights.defaults(neg.beta)
@@ -165,7 +165,8 @@ def features_for(path_xy: np.ndarray, v0_mps: float, other_xy: np.ndarray, profi
 def build_dataset(paths: Sequence[str | Path], cfg: Any, stride_s: float = 0.5,
                   match: str = "accel", smooth_s: float = 1.0, interacting: bool = True) -> list[Demo]:
     """Demonstrations of every log file in ``paths`` (logs without interacting pairs add none)."""
-    from nabrt.common.logs import extract_pairs, load_log
+    from nabrt.common.logs import load_log
+    from nabrt.common.pairs import extract_pairs
 
     demos: list[Demo] = []
     for p in paths:

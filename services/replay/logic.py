@@ -55,7 +55,7 @@ def parse_speed(text: str) -> float:
 def load_pairs(log: Any, spec: str, cfg: Any) -> list[tuple[int, int]]:
     """The ordered (ego, other) pairs of ``log`` for ``--pairs auto|interacting|FILE``."""
     if spec in ("auto", "interacting"):
-        from nabrt.common.logs import extract_pairs
+        from nabrt.common.pairs import extract_pairs
 
         specs = extract_pairs(log, range_m=cfg.pairs.range_m, interacting=(spec == "interacting"),
                               min_overlap_s=cfg.pairs.min_overlap_s)
