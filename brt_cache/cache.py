@@ -10,7 +10,7 @@ target, horizon, scheme, CFL, store dtype, solver version), so a changed paramet
 directory instead of silently reusing stale arrays. Every write is atomic (temporary file in the
 same directory, fsync, rename), and the manifest is rewritten after every finished entry, so a
 killed build leaves only complete, checksummed entries behind and the next build resumes.
-Loading verifies the parameters and each file's sha256 and refuses a mismatch (DESIGN.md §2).
+Loading verifies the parameters and each file's sha256 and refuses a mismatch (docs/DESIGN.md §2).
 
 float16 storage rounds every value *down* (towards -inf), so the stored tube is never smaller
 than the solved one.

@@ -46,8 +46,8 @@ def register(sub) -> None:
 
     s = bsub.add_parser("solve", help="solve one BRT and write V at tau = -horizon as float32 .npy",
                         description="Solve one BRT of the relative car dynamics. Omitted flags come from the "
-                                    "configuration (DESIGN.md §1 defaults). Nodes are placed as hj_reachability "
-                                    "places them (both ends on x, y, speeds; psi in [-pi, pi) periodic).")
+                                    "configuration (docs/DESIGN.md §1.1 defaults). Nodes are placed as "
+                                    "hj_reachability places them (both ends on x, y, speeds; psi in [-pi, pi) periodic).")
     s.add_argument("--shape", type=_shape, help="grid nodes, e.g. 31,31,15,9,9 (default grid.shape)")
     s.add_argument("--horizon", type=float, help="horizon in seconds (default grid.horizon_s)")
     s.add_argument("--extent-xy", type=float, help="x_rel and y_rel in [-E, E] (default grid.extent_x_m/extent_y_m)")

@@ -1,4 +1,4 @@
-"""What can be proven about a state the BRT grid does not cover (DESIGN.md §2).
+"""What can be proven about a state the BRT grid does not cover (docs/DESIGN.md §2).
 
 Outside the grid there is no value to look up, so a state is safe only where a bound proves that
 no human input within the monitor's bound can bring the two boxes into contact within the horizon.
@@ -13,8 +13,9 @@ at the top of the monitor's acceleration bound (the physical limit for the full 
 entries' upper end for the prediction-based and negotiation-aware BRTs, which assume exactly that
 bound inside the grid too). Speeds saturate at [0, v_max] as in the solver.
 
-This is tighter than letting both cars close at full acceleration (the DESIGN.md wording) and still a
-proof: a state it calls safe is outside the BRT of the monitor's own model.
+This is tighter than letting both cars close at full acceleration (the first design's wording;
+docs/DESIGN.md §2 states this bound) and still a proof: a state it calls safe is outside the BRT of
+the monitor's own model.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ Entries are named by string ids that travel on the wire and key the manifest:
   the baseline monitor's BRT and the fail-safe fallback of every other monitor;
 * ``"a{lo:+.2f}:{hi:+.2f}"`` — a_h in [lo, hi] with ``|omega_h| <= omega_margin_radps``.
 
-An interval is rounded *outward* onto the lattice (DESIGN.md §1), so the entry's BRT always
+An interval is rounded *outward* onto the lattice (docs/DESIGN.md §1.6), so the entry's BRT always
 contains the interval's own: never less conservative. Anything the lattice cannot cover
 (an interval beyond the lattice, or an omega bound above the lattice margin) maps to ``"full"``.
 """

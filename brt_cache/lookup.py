@@ -4,7 +4,7 @@ A union of entries is the minimum of their values (Algorithm 1), with the gradie
 minimising entry. The CPU path is the compiled kernel of ``lookup_kernel`` reading straight from
 the memory maps; the torch path copies the entries to a device once. States outside the grid are
 clamped onto it and reported with ``in_grid=False``; whether such a state is safe is
-``brt_cache.fallback.outside_grid_safe``'s call (DESIGN.md §2).
+``brt_cache.fallback.outside_grid_safe``'s call (docs/DESIGN.md §2).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """One typed, frozen configuration for every nabrt tool and service.
 
-Sources, later ones winning: built-in defaults (DESIGN.md §1), a TOML file, ``NABRT_*``
+Sources, later ones winning: built-in defaults (docs/DESIGN.md §1), a TOML file, ``NABRT_*``
 environment variables, ``--cfg key=value`` overrides. A key is ``section.field`` (for
 example ``grid.shape`` or ``zenoh.connect``); its environment variable is ``NABRT_`` followed
 by the key upper-cased with the dot replaced by ``_`` (``NABRT_ZENOH_CONNECT``).
@@ -187,7 +187,7 @@ class GridConfig(_Section):
     # of the exact one (first order at 1 m is 8% smaller); see brt_cache/cache.py EXACT_TABLE.
     # ±30 m x ±20 m: on the shipped k733 log 99.2% of the interacting pair-steps (96.1% of all pairs
     # within 30 m) fall inside, against 66% (48%) for ±15 x ±10, so the outside-grid fail-safe is rare
-    # (DESIGN.md §2); same spacing as before, 3.8x the nodes.
+    # (docs/DESIGN.md §2, §1.8); same spacing as before, 3.8x the nodes.
     shape: tuple[int, int, int, int, int] = _spec((41, 29, 16, 9, 9), lo=3, hi=1024, length=5)
     extent_x_m: float = _spec(30.0, lo=1.0, hi=200.0, doc="x_rel in [-extent, extent]")
     extent_y_m: float = _spec(20.0, lo=1.0, hi=200.0, doc="y_rel in [-extent, extent]")

@@ -20,7 +20,7 @@ On |b| <= b_max < pi/2 its maximum is at b = phi when phi lies inside (B > 0 and
 B*cos(b_max) + |A|*sin(b_max). This is exact (the only interior critical points are phi, the
 maximum, and phi + pi, the minimum) and needs no trigonometry per state.
 
-Speeds are saturated at the box [0, v_max] (DESIGN.md §1): at v >= v_max an acceleration acts as
+Speeds are saturated at the box [0, v_max] (docs/DESIGN.md §1.1): at v >= v_max an acceleration acts as
 min(a, 0), at v <= 0 as max(a, 0), so a speed never leaves the box. Pass ``v_max_mps`` to apply it.
 """
 

@@ -257,7 +257,7 @@ def relative_state_frenet(ego: Any, other: Any, path: FrenetPath) -> np.ndarray:
     """Relative state in the curvilinear frame of ``path`` (the human's reference path).
 
     Both cars become (s, d, heading relative to the path tangent, v); the path is then treated as
-    if it were straight (s along x, d along y) and relative_state_cartesian applied (DESIGN.md §1).
+    if it were straight (s along x, d along y) and relative_state_cartesian applied (docs/DESIGN.md §1.7).
     """
     return relative_state_cartesian(to_frenet_state(ego, path), to_frenet_state(other, path))
 

@@ -1,4 +1,4 @@
-"""The Zenoh key-expression layout (DESIGN.md §3) in one place, virtual shards and their owners.
+"""The Zenoh key-expression layout (docs/DESIGN.md §3.2) in one place, virtual shards and their owners.
 
 Every key is built here; no other module formats a key by hand. Key parts are validated: a
 part is a non-empty string (or a non-negative integer for track ids and shards) without

@@ -6,7 +6,7 @@ log gives the same verdicts here as through the distributed stack. ``nabrt eval`
 :func:`run_inprocess`.
 
 Stages are pluggable objects (``PredictionStage``/``NegotiationStage`` protocols below). A stage
-that is ``None`` or fails is *absent*, and the arbiter degrades per DESIGN.md §2 (no prediction →
+that is ``None`` or fails is *absent*, and the arbiter degrades per docs/DESIGN.md §2 (no prediction →
 full BRT; no negotiation → prediction-based BRT) with the reason in every verdict — nothing is
 ever made up in their place.
 

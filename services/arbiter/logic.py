@@ -3,12 +3,12 @@
 Pure logic shared by the distributed arbiter (``services/arbiter/service.py``) and the in-process
 pipeline (``services/pipeline.py``), so that one log gives the same verdicts either way.
 
-For each pair-step the arbiter forms the relative states (DESIGN.md §1) — the plain Cartesian one
+For each pair-step the arbiter forms the relative states (docs/DESIGN.md §1.7) — the plain Cartesian one
 for the full BRT, the one in the human's predicted-path Frenet frame
 (``common.frenet.prediction_frame``) for the prediction-based and negotiation-aware BRTs, unless
 their entries come to the full BRT, which is always looked up at the Cartesian state
 (``lookup_entries``) — chooses the BRT entries of each monitor, looks them all up in one batch, and
-decides. The fail-safe rules of DESIGN.md §2 are applied here and nowhere else:
+decides. The fail-safe rules of docs/DESIGN.md §2 are applied here and nowhere else:
 
 * a monitor is "safe" only from a valid (finite, in-grid) lookup;
 * a missing, stale or invalid negotiation result falls back to the prediction-based BRT, a missing,
@@ -229,7 +229,7 @@ class Arbiter:
             except Exception as exc:  # a degenerate path must not take the other monitors down
                 pred_reason = f"Frenet projection failed: {type(exc).__name__}"
         if pred_reason:
-            # DESIGN §2: missing prediction → the full BRT (Cartesian state), degraded.
+            # docs/DESIGN.md §2: missing prediction → the full BRT (Cartesian state), degraded.
             pp = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
             np_ = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
             plans["prediction"], plans["negotiation"] = pp, np_
@@ -246,7 +246,7 @@ class Arbiter:
         else:
             nego_reason = _negotiation_problem(nego, step, self.known)
         if nego_reason:
-            # DESIGN §2: missing/late negotiation → the prediction-based BRT, degraded.
+            # docs/DESIGN.md §2: missing/late negotiation → the prediction-based BRT, degraded.
             plans["negotiation"] = _Plan(state_row=pp.state_row, entries=pred_entries,
                                          reasons=list(pp.reasons) + [nego_reason + " → prediction-based BRT"])
         else:
@@ -322,7 +322,7 @@ class Arbiter:
         outside_ok = np.zeros(len(q_rows), dtype=bool)
         controls = np.zeros((len(q_rows), 2), dtype=np.float64)
         if values is not None and len(q_rows):
-            # The bound is physical: always the Cartesian state of the pair (DESIGN §2), with the
+            # The bound is physical: always the Cartesian state of the pair (docs/DESIGN.md §2), with the
             # human's acceleration capped by the top of the entries the monitor looked up.
             cart_of_query = np.zeros((len(q_rows), 5), dtype=np.float64)
             set_a_max = np.array([self._a_h_max(e) for e in entry_sets], dtype=np.float64)

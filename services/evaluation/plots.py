@@ -104,7 +104,7 @@ def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: An
     """The BRT entries a monitor uses and whether it is in the Frenet frame (the arbiter's rule).
 
     Missing prediction: every monitor uses the full BRT in the Cartesian frame; missing
-    negotiation: the negotiation monitor uses the prediction-based entry (DESIGN.md §2).
+    negotiation: the negotiation monitor uses the prediction-based entry (docs/DESIGN.md §2).
     """
     from nabrt.services.arbiter.logic import lookup_entries, prediction_entries
 

@@ -52,7 +52,7 @@ def config_cli_args(cfg: Any) -> list[str]:
 #: stage deadline of an offline evaluation through the services (ms)
 OFFLINE_DEADLINE_MS = 60_000
 
-#: services whose absence the arbiter survives (DESIGN.md §2: it degrades, with the reason)
+#: services whose absence the arbiter survives (docs/DESIGN.md §2: it degrades, with the reason)
 OPTIONAL_SERVICES = frozenset({"predictor", "negotiation"})
 
 

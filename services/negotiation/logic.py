@@ -40,7 +40,7 @@ What one step does:
 
 Bad input (NaN, a path too short to carry a car, an empty plan, a bound outside the limits, time
 going backwards) gives ``degraded`` = the reason, ``kept = ()``, ``entries = ()`` — the arbiter then
-falls back to the prediction-based BRT (DESIGN.md §2) — and never raises nor touches the belief.
+falls back to the prediction-based BRT (docs/DESIGN.md §2) — and never raises nor touches the belief.
 """
 
 from __future__ import annotations

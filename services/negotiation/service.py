@@ -5,7 +5,7 @@ Subscribes to every run's control markers (``nabrt/*/control``: the pair list), 
 (``nabrt/*/plan/**``). Work is split by virtual shard of the *pair* (crc32 of
 ``keys.pair_key(log, ego, other)``, rendezvous-hashed over the live negotiation workers); a worker
 keeps the belief b(leader) of each pair it owns and publishes each step's result on
-``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>`` (DESIGN.md §3).
+``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>`` (docs/DESIGN.md §3.2).
 
 A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
 sequence number are all here (in any order); a step that never gets all three (an ego at the end of

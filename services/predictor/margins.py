@@ -1,4 +1,4 @@
-"""Safety margins from the predictor's own errors (paper Sec. III-A, DESIGN.md §1).
+"""Safety margins from the predictor's own errors (paper Sec. III-A, docs/DESIGN.md §1.4).
 
 On held-out data the errors e_a(t) = a_true(t) - a_pred(t) (longitudinal acceleration) and
 e_omega(t) = omega_true(t) - kappa(s(t)) v_true(t) (the heading rate the human has in the Frenet frame

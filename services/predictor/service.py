@@ -5,7 +5,7 @@ Every worker buffers every agent's recent samples (so a track's history is there
 shard moves to this worker); for each frame it predicts, in one batch, the tracks whose virtual shard
 (crc32 of ``keys.track_key(log, track)``) it owns among the run's pairs' "other" cars (or every
 vehicle of the frame while the run's pair list is not known), and publishes each on
-``nabrt/<run>/pred/<shard>/<log>/<track>`` (DESIGN.md §3).
+``nabrt/<run>/pred/<shard>/<log>/<track>`` (docs/DESIGN.md §3.2).
 
 The same functions as the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
 (``TrackBuffer.history`` → ``Predictor.predict`` → ``to_message``), so a log gives the same
