@@ -1,8 +1,9 @@
 """Helpers of the services/stack integration tests: a real stack of processes on loopback.
 
 A :class:`Stack` starts the embedded router and service workers as separate processes (``python -m
-services.cli serve ...``) on free loopback ports with a TOML configuration that points at a tiny
-BRT cache (``tests/brt_helpers.TINY``, built once per session), and always cleans up.
+nabrt serve ...``, through ``services.launcher.Stack``) on free loopback ports with a TOML
+configuration that points at a tiny BRT cache (``tests/brt_helpers.TINY``, built once per session),
+and always cleans up.
 """
 
 from __future__ import annotations
@@ -11,8 +12,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -23,7 +22,8 @@ LOG_007 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks
 LOG_001 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_001.csv"
 
 STAGES_AVAILABLE = {}
-for _name, _mod in (("predictor", "nabrt.services.predictor.service"), ("negotiation", "nabrt.services.negotiation.service")):
+for _name, _mod in (("predictor", "nabrt.services.predictor.service"),
+                    ("negotiation", "nabrt.services.negotiation.service")):
     try:
         __import__(_mod)
         STAGES_AVAILABLE[_name] = True
@@ -83,79 +83,50 @@ def load_cfg(path: Path):
 
 
 class Stack:
-    """Router(s) and workers as real processes; ``close()`` stops them all."""
+    """Router(s) and workers as real processes (``services.launcher.Stack``), each started with its own
+    TOML configuration; ``close()`` stops them all."""
 
     def __init__(self, tmp: Path, cache_dir: Path) -> None:
+        from nabrt.services.launcher import Stack as Processes
+
         self.tmp = Path(tmp)
         self.cache_dir = cache_dir
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.logs: dict[str, Path] = {}
         self.configs: dict[str, Path] = {}
+        env = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
+        env["PYTHONUNBUFFERED"] = "1"
+        self.processes = Processes(self.tmp, global_args=["--log-level", "WARNING"], env=env, cwd=REPO)
 
-    def config(self, name: str, connect: Sequence[str], listen: Sequence[str] | None = None, **extra: Any) -> Path:
+    @property
+    def procs(self) -> dict[str, subprocess.Popen]:
+        return self.processes.procs
+
+    @property
+    def logs(self) -> dict[str, Path]:
+        return self.processes.logs
+
+    def config(self, name: str, connect: Sequence[str], listen: Sequence[str] | None = None,
+               **extra: Any) -> Path:
         p = write_config(self.tmp / f"{name}.toml", self.cache_dir, connect, listen, **extra)
         self.configs[name] = p
         return p
 
-    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
-        log = self.tmp / f"{name}.log"
-        fh = open(log, "ab")
-        env = dict(os.environ)
-        env.pop("NABRT_CONFIG", None)
-        env["PYTHONUNBUFFERED"] = "1"
-        p = subprocess.Popen([sys.executable, "-m", "nabrt", "--log-level", "WARNING", *argv],
-                             stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=str(REPO),
-                             start_new_session=True, env=env)
-        fh.close()
-        self.procs[name] = p
-        self.logs[name] = log
-        return p
-
     def router(self, name: str, config: Path, listen: str, connect: Iterable[str] = ()) -> subprocess.Popen:
-        argv = ["serve", "router", "--config", str(config), "--listen", listen]
-        for c in connect:
-            argv += ["--connect", c]
-        return self._spawn(name, argv)
+        return self.processes.router(listen, list(connect), ["--config", str(config)], name=name)
 
     def worker(self, service: str, worker: str, config: Path) -> subprocess.Popen:
-        return self._spawn(worker, ["serve", service, "--worker", worker, "--config", str(config)])
+        return self.processes.worker(service, worker, (), ["--config", str(config)])
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
-        p = self.procs[name]
-        try:
-            os.killpg(p.pid, sig)
-        except ProcessLookupError:
-            pass
-        p.wait(timeout=10)
+        self.processes.kill(name, sig)
 
     def log_text(self, name: str) -> str:
-        try:
-            return self.logs[name].read_text(errors="replace")
-        except OSError:
-            return ""
+        return self.processes.log_text(name)
 
     def check_running(self) -> None:
-        dead = {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
-        assert not dead, f"processes exited: {dead}\n" + "\n".join(
-            f"--- {n}\n{self.log_text(n)[-2000:]}" for n in dead)
+        self.processes.check_running()
 
     def close(self) -> None:
-        for name, p in list(self.procs.items()):
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        deadline = time.monotonic() + 8
-        for p in self.procs.values():
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout=5)
+        self.processes.stop()
 
 
 def client_session(cfg):
@@ -166,24 +137,14 @@ def client_session(cfg):
     return zenoh.open(zr.zenoh_config(cfg, "client", wait_s=15.0))
 
 
-def wait_workers(session, expected: dict[str, set[str]], timeout_s: float = 60.0, stack: Stack | None = None) -> None:
-    """Block until every named worker's liveliness token is visible."""
-    from nabrt.common.zenoh_runtime import LivenessTracker
+def wait_workers(session, expected: dict[str, set[str]], timeout_s: float = 60.0,
+                 stack: Stack | None = None) -> None:
+    """Block until every named worker's liveliness token is visible (``launcher.Stack.wait_alive``: fails
+    at once, with the end of its log, when every worker of a service this stack started has exited)."""
+    from nabrt.services.launcher import Stack as Processes
 
-    trackers = {svc: LivenessTracker(session, svc) for svc in expected}
-    try:
-        deadline = time.monotonic() + timeout_s
-        for svc, want in expected.items():
-            left = max(0.1, deadline - time.monotonic())
-            ok = trackers[svc].wait_for(lambda ws, want=want: want <= ws, left)
-            if not ok:
-                if stack is not None:
-                    stack.check_running()
-                raise AssertionError(f"workers of {svc} not alive after {timeout_s} s: "
-                                     f"{sorted(trackers[svc].workers())} vs {sorted(want)}")
-    finally:
-        for t in trackers.values():
-            t.close()
+    processes = stack.processes if stack is not None else Processes(Path("."))  # no processes: tokens only
+    processes.wait_alive(session, expected, timeout_s)
 
 
 def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
@@ -194,8 +155,8 @@ def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
     return {k.split("/")[3]: json.loads(p) for k, p in ok}
 
 
-def replay_inprocess(session, cfg, log_path: Path, run: str, pairs: str | list = "auto", speed: float = float("inf"),
-                     wait_timeout_s: float = 90.0, progress=None, **kw):
+def replay_inprocess(session, cfg, log_path: Path, run: str, pairs: str | list = "auto",
+                     speed: float = float("inf"), wait_timeout_s: float = 90.0, progress=None, **kw):
     """Run a Replayer in this process (returns its ReplayResult)."""
     from nabrt.common.logs import load_log
     from nabrt.services.replay.logic import load_pairs

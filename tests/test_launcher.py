@@ -1,0 +1,87 @@
+"""services.launcher: the one stack manager (processes, liveliness, logs on failure, stopping)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from nabrt.services.launcher import Stack, StackError, pid_alive, read_state, stop_stack
+
+pytestmark = pytest.mark.integration
+
+
+def test_pid_alive_reaps_an_exited_child_and_knows_a_running_one():
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert pid_alive(p.pid)
+    finally:
+        p.kill()
+    deadline = time.monotonic() + 30
+    while pid_alive(p.pid):  # the zombie is reaped by pid_alive itself
+        assert time.monotonic() < deadline, "a killed child still reads as alive"
+        time.sleep(0.05)
+    assert not pid_alive(p.pid)
+    assert pid_alive(os.getpid())
+
+
+def test_a_worker_that_exits_fails_the_wait_at_once_with_its_log(tmp_path):
+    """A service whose every worker has exited is not waited for until the deadline: the error comes as
+    soon as the process is gone and carries the end of its log."""
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+
+    ep = zr.free_endpoint()
+    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50})
+    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as session, Stack(tmp_path) as stack:
+        stack.worker("verdicts", "verdicts-0", [ep], ["--cfg", "nosuch.key=1"])
+        with pytest.raises(StackError, match="verdicts-0") as e:
+            stack.wait_alive(session, {"verdicts": {"verdicts-0"}}, timeout_s=300)
+        assert "every worker exited" in str(e.value) and "unknown config key" in str(e.value)
+        assert stack.exited() == {"verdicts-0": 2}
+        with pytest.raises(StackError, match="processes exited"):
+            stack.check_running()
+        # an optional service that does not come up is reported, not raised
+        assert stack.wait_alive(session, {"verdicts": {"verdicts-0"}}, 300, optional={"verdicts"}) == ["verdicts"]
+
+
+def test_started_worker_is_alive_restartable_and_stopped(tmp_path):
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+
+    ep = zr.free_endpoint()
+    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50})
+    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as session:
+        stack = Stack(tmp_path / "logs")
+        try:
+            ups: list[str] = []
+            stack.worker("verdicts", "verdicts-0", [ep])
+            assert stack.wait_alive(session, {"verdicts": ["verdicts-0"]}, 300,
+                                    on_up=lambda s, dt: ups.append(s)) == []
+            assert ups == ["verdicts"]
+            with pytest.raises(StackError, match="still running"):
+                stack.worker("verdicts", "verdicts-0", [ep])
+            assert stack.kill("verdicts-0") != 0  # SIGKILL
+            stack.worker("verdicts", "verdicts-0", [ep])  # the same name again, appending to its log
+            stack.wait_alive(session, {"verdicts": ["verdicts-0"]}, 300)
+            state = stack.state(ep)
+            assert state["router"] is None and [w["worker"] for w in state["services"]["verdicts"]] == ["verdicts-0"]
+        finally:
+            result = stack.stop()
+        assert result == {"verdicts-0": "stopped"}  # SIGTERM sufficed
+        assert stack.exited() == {"verdicts-0": 0}
+        assert (tmp_path / "logs" / "verdicts-0.log").exists()
+
+
+def test_stop_stack_refuses_a_missing_or_bad_state_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no stack was started"):
+        stop_stack(tmp_path)
+    (tmp_path / "processes.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a processes.json"):
+        read_state(tmp_path)
+    (tmp_path / "processes.json").write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_state(tmp_path)
