@@ -31,7 +31,8 @@ __all__ = [
     "PREFIX", "ANY", "KeyPartError", "frames", "frames_all", "control", "plan", "plan_all", "pred",
     "pred_all", "nego", "nego_all", "verdict", "verdict_all", "verdict_store", "verdict_store_key",
     "lookup", "alive", "alive_all", "stats", "stats_all", "shard_of", "owner", "owned_shards",
-    "pair_key", "track_key", "check_part", "parse", "ParsedKey",
+    "pair_key", "track_key", "check_part", "parse", "ParsedKey", "all_runs", "selector", "parse_params",
+    "StoreQuery", "parse_store_query",
 ]
 
 PREFIX = "nabrt"
@@ -138,6 +139,21 @@ def verdict_store_key(run: str, *parts: str | int) -> str:
                                                       for p in parts)])
 
 
+_ALL_RUNS = {"control": "control", "frames": "frames/*", "plan": "plan/**", "pred": "pred/**",
+             "nego": "nego/**", "verdict": "verdict/**", "verdicts": "verdicts/**"}
+
+
+def all_runs(kind: str) -> str:
+    """The subscription (or queryable) pattern of one kind of key over every run, as the services
+    declare it: ``all_runs("frames")`` = ``nabrt/*/frames/*``, ``all_runs("pred")`` =
+    ``nabrt/*/pred/**``, ``all_runs("control")`` = ``nabrt/*/control``, ``all_runs("verdicts")`` =
+    the verdict store's ``nabrt/*/verdicts/**``."""
+    tail = _ALL_RUNS.get(kind)
+    if tail is None:
+        raise KeyPartError(f"kind: {kind!r} is not one of {', '.join(_ALL_RUNS)}")
+    return f"{PREFIX}/{ANY}/{tail}"
+
+
 def lookup(cache_id: str) -> str:
     """``@nabrt/brt/<cache_id>/lookup``: the reachability lookup queryable of one BRT cache.
 
@@ -164,6 +180,42 @@ def stats(service: str, worker: str) -> str:
 
 def stats_all(service: str = ANY) -> str:
     return "/".join(["@" + PREFIX, "svc", *_parts(service=service), "*", "stats"])
+
+
+_PARAM_NAME = re.compile(r"^[A-Za-z0-9_.:+\-@,~]+$")
+_PARAM_VALUE = re.compile(r"^[A-Za-z0-9_.:+\-=@,~]+$")
+
+
+def selector(key: str, **params: str | int | None) -> str:
+    """``key?a=1;b``: a key expression with Zenoh selector parameters (a ``None`` value gives the bare
+    name, e.g. ``selector(lookup("*"), info=None)`` = ``@nabrt/brt/*/lookup?info``). Names and values
+    are restricted to ``[A-Za-z0-9_.:+-@,~]`` (values may also hold ``=``; no ``; ? &`` or whitespace);
+    no parameter gives ``key``."""
+    out = []
+    for name, value in params.items():
+        if not _PARAM_NAME.match(name):
+            raise KeyPartError(f"selector parameter name {name!r}")
+        if value is None:
+            out.append(name)
+            continue
+        if isinstance(value, bool) or not isinstance(value, (str, int)):
+            raise KeyPartError(f"selector parameter {name}: expected a string or integer, got {value!r}")
+        text = str(value)
+        if not _PARAM_VALUE.match(text):
+            raise KeyPartError(f"selector parameter {name}: {text!r} contains a reserved character")
+        out.append(f"{name}={text}")
+    return f"{key}?{';'.join(out)}" if out else key
+
+
+def parse_params(text: str | None) -> dict[str, str]:
+    """Selector parameters ``a=1;b`` → ``{"a": "1", "b": ""}`` (the inverse of :func:`selector`)."""
+    out: dict[str, str] = {}
+    for part in str(text or "").split(";"):
+        if not part:
+            continue
+        k, _, v = part.partition("=")
+        out[k] = v
+    return out
 
 
 def pair_key(log: str, ego: int, other: int) -> str:
@@ -246,3 +298,21 @@ def parse(key: str) -> ParsedKey:
         return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], ego=_int(rest[2], key),
                          other=_int(rest[3], key))
     raise KeyPartError(f"{key!r}: not a nabrt stage key")
+
+
+@dataclass(frozen=True)
+class StoreQuery:
+    """A concrete verdict store query key ``nabrt/<run>/verdicts/<what>[/<rest>...]``."""
+
+    run: str
+    what: str
+    rest: tuple[str, ...]
+
+
+def parse_store_query(key: str) -> StoreQuery | None:
+    """Split a verdict store query key; ``None`` when ``key`` is not one (too short, another kind, or
+    a wildcard over several runs' stores such as ``nabrt/*/verdicts/**``)."""
+    parts = str(key).split("/")
+    if len(parts) < 4 or parts[0] != PREFIX or parts[2] != "verdicts" or ANY in str(key):
+        return None
+    return StoreQuery(parts[1], parts[3], tuple(parts[4:]))

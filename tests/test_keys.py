@@ -34,6 +34,35 @@ def test_layout_matches_design():
     assert keys.pred("r1", keys.ANY, keys.ANY, keys.ANY) == "nabrt/r1/pred/*/*/*"
 
 
+def test_every_run_patterns_and_selectors():
+    assert keys.all_runs("control") == "nabrt/*/control"
+    assert keys.all_runs("frames") == "nabrt/*/frames/*"
+    for kind in ("plan", "pred", "nego", "verdict", "verdicts"):
+        assert keys.all_runs(kind) == f"nabrt/*/{kind}/**"
+    with pytest.raises(keys.KeyPartError):
+        keys.all_runs("lookup")
+    assert keys.selector(keys.lookup(keys.ANY), info=None) == "@nabrt/brt/*/lookup?info"
+    assert keys.selector("k", w="arbiter-h-12") == "k?w=arbiter-h-12"
+    assert keys.selector("k", since=-1, limit=5) == "k?since=-1;limit=5"
+    assert keys.selector("k") == "k"
+    for bad in ({"w": "a;b"}, {"w": "a b"}, {"w": ""}, {"w": True}, {"w": 1.5}, {"a=b": "1"}):
+        with pytest.raises(keys.KeyPartError):
+            keys.selector("k", **bad)
+    assert keys.parse_params("since=-1;limit=5;info") == {"since": "-1", "limit": "5", "info": ""}
+    assert keys.parse_params(None) == {} and keys.parse_params("") == {}
+    sel = keys.selector("k", w="x=y", info=None)
+    assert keys.parse_params(sel.partition("?")[2]) == {"w": "x=y", "info": ""}
+
+
+def test_store_queries_parse_and_wildcards_are_not_queries():
+    q = keys.parse_store_query(keys.verdict_store_key("r1", "history", "k733", 12, 17))
+    assert q == keys.StoreQuery("r1", "history", ("k733", "12", "17"))
+    assert keys.parse_store_query(keys.verdict_store_key("r1", "summary")).rest == ()
+    for bad in ("nabrt/*/verdicts/**", "nabrt/r1/verdicts", "nabrt/r1/verdict/0/k/1/2", "x/r1/verdicts/summary",
+                keys.verdict_store_key("r1", keys.ANY)):
+        assert keys.parse_store_query(bad) is None, bad
+
+
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "$x", "a#", "q?", "a b", "x" * 200, -1, True, 1.5, None])
 def test_bad_parts_refused(bad):
     with pytest.raises(keys.KeyPartError):

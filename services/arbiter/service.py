@@ -84,7 +84,8 @@ class RemoteLookup:
         from nabrt.common import keys
         from nabrt.common.zenoh_runtime import NoWorker, get_all
 
-        replies, errors = get_all(self.session, keys.lookup("*") + "?info", None, self.timeout_s)
+        replies, errors = get_all(self.session, keys.selector(keys.lookup(keys.ANY), info=None), None,
+                                  self.timeout_s)
         if not replies:
             raise errors[0] if errors else NoWorker("no reachability worker answers")
         infos = [json.loads(r.decode()) for _, r in replies]
@@ -113,8 +114,8 @@ class RemoteLookup:
             if workers:
                 self._rr = (self._rr + 1) % len(workers)
                 try:
-                    data = get_one(self.session, f"{key}?w={workers[self._rr]}", req, self.timeout_s)
-                except NoWorker:
+                    data = get_one(self.session, keys.selector(key, w=workers[self._rr]), req, self.timeout_s)
+                except (NoWorker, keys.KeyPartError):  # gone, or a name no selector can carry
                     data = None
             if data is None:
                 data = get_one(self.session, key, req, self.timeout_s)
@@ -627,14 +628,15 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
             self.stage_live = {name: zr.LivenessTracker(self.session, name) for name in ("predictor", "negotiation")}
             alive = {name: (lambda t=t: bool(t.workers())) for name, t in self.stage_live.items()}
             self.core = ArbiterCore(self.cfg, self.worker, self.lookup, self._publish, self.stats, stage_alive=alive)
-            p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control")
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames")
-            self.subscribe(f"{p}/*/pred/**", dec(messages.Prediction, self.core.on_prediction), name="predictions")
-            self.subscribe(f"{p}/*/nego/**", dec(messages.NegotiationResult, self.core.on_negotiation),
+            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control), name="control")
+            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames")
+            self.subscribe(keys.all_runs("pred"), dec(messages.Prediction, self.core.on_prediction),
+                           name="predictions")
+            self.subscribe(keys.all_runs("nego"), dec(messages.NegotiationResult, self.core.on_negotiation),
                            name="negotiations")
-            self.subscribe(f"{p}/*/verdict/**", dec(messages.Verdict, self.core.on_verdict), name="verdicts_seen")
+            self.subscribe(keys.all_runs("verdict"), dec(messages.Verdict, self.core.on_verdict),
+                           name="verdicts_seen")
             self.core.on_workers(self.live_workers())
             self._thread = threading.Thread(target=self._loop, name="arbiter-decide", daemon=True)
             self._thread.start()

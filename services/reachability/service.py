@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from nabrt.common.keys import parse_params
+
 
 __all__ = ["LookupHandler", "ReachabilityService", "serve", "parse_params"]
 
@@ -77,17 +79,6 @@ def open_brt(cfg: Any) -> Any:
     from nabrt.brt_cache.lookup import BRTSet
 
     return BRTSet.open(ensure_cache(cfg, progress=False))
-
-
-def parse_params(text: str) -> dict[str, str]:
-    """Selector parameters ``a=1;b`` → ``{"a": "1", "b": ""}``."""
-    out: dict[str, str] = {}
-    for part in str(text or "").split(";"):
-        if not part:
-            continue
-        k, _, v = part.partition("=")
-        out[k] = v
-    return out
 
 
 class ReachabilityService:

@@ -82,7 +82,8 @@ class VerdictClient:
     def missing(self, run: str, limit: int = 10_000) -> dict[str, Any]:
         from nabrt.common import keys
 
-        docs = [json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "missing") + f"?limit={int(limit)}")]
+        key = keys.selector(keys.verdict_store_key(run, "missing"), limit=int(limit))
+        docs = [json.loads(b.decode()) for b in self._all(key)]
         return min(docs, key=lambda d: d["count"])
 
     def latest(self, run: str, pair: str) -> Any:
@@ -101,7 +102,8 @@ class VerdictClient:
 
         log, ego, other = parse_pair_id(pair)
         best: list[Any] = []
-        for b in self._all(keys.verdict_store_key(run, "history", log, ego, other) + f"?since={int(since)}"):
+        for b in self._all(keys.selector(keys.verdict_store_key(run, "history", log, ego, other),
+                                                  since=int(since))):
             try:
                 items = msgpack.unpackb(b, raw=False)
             except Exception as exc:

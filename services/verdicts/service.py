@@ -22,6 +22,7 @@ import logging
 import threading
 from typing import Any
 
+from nabrt.common import keys
 from nabrt.common.identity import pair_id
 from nabrt.services.verdicts.store import VerdictStore
 
@@ -56,11 +57,11 @@ class StoreCore:
         """The reply bytes for a store query key; KeyError (404) or ValueError (400)."""
         import msgpack
 
-        parts = key.split("/")
-        if len(parts) < 4 or parts[2] != "verdicts":
+        q = keys.parse_store_query(key)
+        if q is None:
             raise ValueError(f"not a verdict store key: {key!r}")
-        run, what, rest = parts[1], parts[3], parts[4:]
-        params = dict(p.partition("=")[::2] for p in parameters.split(";") if p)
+        run, what, rest = q.run, q.what, list(q.rest)
+        params = keys.parse_params(parameters)
         with self.lock:
             rs = self.store.run(run, create=False)
             if rs is None:
@@ -104,7 +105,7 @@ def _int_param(params: dict, name: str, default: int) -> int:
 
 def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> Any:
     """The store as a ``common.service.Service``."""
-    from nabrt.common import keys, messages
+    from nabrt.common import messages
     from nabrt.common.messages import ErrorCode
     from nabrt.common.service import Service
     from nabrt.common.zenoh_runtime import ServiceError
@@ -112,16 +113,16 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
     class _Svc(Service):
         def setup(self) -> None:
             self.core = StoreCore()
-            p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
             # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
             # path busy under load lost its session (and every frame and verdict in flight)
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control",
+            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control),
+                           name="control", queued=True)
+            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames",
                            queued=True)
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames", queued=True)
-            self.subscribe(f"{p}/*/verdict/**", dec(messages.Verdict, self._on_verdict), name="verdicts",
+            self.subscribe(keys.all_runs("verdict"), dec(messages.Verdict, self._on_verdict), name="verdicts",
                            queued=True)
-            self.queryable(f"{p}/*/verdicts/**", self._on_query, name="store")
+            self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
 
         def _on_verdict(self, msg: Any) -> None:
             try:
@@ -131,8 +132,7 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
                 raise messages.MessageError(str(exc)) from None
 
         def _on_query(self, req: Any) -> bytes | None:
-            parts = req.key.split("/")
-            if len(parts) < 4 or parts[2] != "verdicts" or "*" in req.key:
+            if keys.parse_store_query(req.key) is None:
                 return None  # a wildcard query over several runs' stores (e.g. nabrt/*/verdicts/**)
             try:
                 return self.core.answer(req.key, req.parameters)
