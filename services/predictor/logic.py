@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from nabrt.common.config import Config, load_config
+from nabrt.common.identity import run_log_key
 from nabrt.services.predictor.features import (History, Inputs, encode_histories, from_agent_frame,
                                          history_from_states, history_from_track, smooth_kinematics)
 from nabrt.services.predictor.margins import Margins, full_bound, widen
@@ -349,12 +350,14 @@ class TrackBuffer:
             rows.pop(0)
         return True
 
-    def add_frame(self, frame: Any) -> None:
-        """Every agent of a ``Frame`` message (or any object with ``log``, ``timestamp_ms``, ``agents``)."""
+    def add_frame(self, frame: Any, key: str | None = None) -> None:
+        """Every agent of a ``Frame`` message (or any object with ``log``, ``timestamp_ms``, ``agents``),
+        buffered under ``key`` (default: the frame's log name)."""
+        name = frame.log if key is None else key
         for a in frame.agents:
-            self.add(frame.log, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,
+            self.add(name, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,
                      a.agent_type)
-        self.prune(frame.log)
+        self.prune(name)
 
     def prune(self, log_name: str) -> None:
         latest = self._latest.get(log_name)
@@ -401,14 +404,19 @@ class PredictionStage:
     pipeline calls (``services.pipeline.PredictionStage`` protocol), so both predict identically.
 
     ``lane_maps`` maps a log name to its ``LaneMap`` (or is one ``LaneMap`` for every log, or None).
+    Samples are buffered per (run, log) (``identity.run_log_key``; a frame without a run counts as
+    ``run``), so two runs of one log never mix. ``keep_s`` is how long samples are kept beyond the
+    history (default 1 s); a caller that predicts for older frames (the service's takeover) keeps
+    more.
     """
 
-    def __init__(self, predictor: Predictor, lane_maps: Any = None, run: str = "inprocess") -> None:
+    def __init__(self, predictor: Predictor, lane_maps: Any = None, run: str = "inprocess",
+                 keep_s: float = 1.0) -> None:
         self.predictor = predictor
         self.lane_maps = lane_maps
         self.run = run
         self.history_s = (predictor.history_steps - 1) * predictor.dt_s
-        self.buffer = TrackBuffer(keep_s=self.history_s + 1.0)
+        self.buffer = TrackBuffer(keep_s=self.history_s + keep_s)
         self.counts = {"predicted": 0, "degraded": 0, "batches": 0}
 
     @classmethod
@@ -423,26 +431,43 @@ class PredictionStage:
             return m.get(log_name)
         return m
 
-    def observe(self, frame: Any) -> None:
-        """Buffer a frame's agents (every agent, so that a track's history is there when asked)."""
-        self.buffer.add_frame(frame)
+    def run_of(self, frame: Any) -> str:
+        """The run a frame belongs to (``self.run`` for a frame without one)."""
+        return getattr(frame, "run", self.run) or self.run
 
-    def predict_tracks(self, log_name: str, t_now_ms: int, tracks: Sequence[int]) -> list[PredictionOut]:
-        hs = [self.buffer.history(log_name, t, t_now_ms, self.history_s, self.predictor.dt_s) for t in tracks]
-        outs = self.predictor.predict(hs, self._map_for(log_name)) if hs else []
+    def observe(self, frame: Any) -> int:
+        """Buffer a frame's agents (every agent, so that a track's history is there when asked);
+        returns how many samples were rejected (time going backwards)."""
+        before = self.buffer.rejected
+        self.buffer.add_frame(frame, key=run_log_key(self.run_of(frame), frame.log))
+        return self.buffer.rejected - before
+
+    def predict_frame(self, frame: Any, tracks: Sequence[int]) -> list[PredictionOut]:
+        """The predictions of ``tracks`` at ``frame``'s time from the buffered samples, one batch
+        (the frame must have been observed; it may be older than the latest one)."""
+        key = run_log_key(self.run_of(frame), frame.log)
+        t_now_ms = int(frame.timestamp_ms)
+        hs = [self.buffer.history(key, t, t_now_ms, self.history_s, self.predictor.dt_s) for t in tracks]
+        outs = self.predictor.predict(hs, self._map_for(frame.log)) if hs else []
         self.counts["predicted"] += len(outs)
         self.counts["degraded"] += sum(1 for o in outs if o.degraded)
         self.counts["batches"] += 1 if outs else 0
         return outs
+
+    def message(self, out: PredictionOut, frame: Any) -> Any:
+        """The wire ``Prediction`` of ``out``, predicted at ``frame``."""
+        return to_message(out, self.run_of(frame), frame.log, frame.seq, frame.timestamp_ms)
+
+    def drop_log(self, run: str, log_name: str) -> None:
+        """A log of a run ended: forget its samples."""
+        self.buffer.drop_log(run_log_key(run, log_name))
 
     def step(self, frame: Any, tracks: Sequence[int]) -> dict[int, Any]:
         """Observe ``frame`` and return ``{track_id: Prediction}`` for the requested tracks present."""
         self.observe(frame)
         present = {a.track_id for a in frame.agents}
         want = [int(t) for t in tracks if int(t) in present]
-        outs = self.predict_tracks(frame.log, int(frame.timestamp_ms), want)
-        run = getattr(frame, "run", self.run) or self.run
-        return {o.track_id: to_message(o, run, frame.log, frame.seq, frame.timestamp_ms) for o in outs}
+        return {o.track_id: self.message(o, frame) for o in self.predict_frame(frame, want)}
 
 
 def lane_maps_from_config(cfg: Any) -> dict[str, Any] | None:

@@ -7,9 +7,8 @@ shard moves to this worker); for each frame it predicts, in one batch, the track
 vehicle of the frame while the run's pair list is not known), and publishes each on
 ``nabrt/<run>/pred/<shard>/<log>/<track>`` (docs/DESIGN.md §3.2).
 
-The same functions as the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
-(``TrackBuffer.history`` → ``Predictor.predict`` → ``to_message``), so a log gives the same
-predictions through either.
+The core wraps the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
+(``observe`` → ``predict_frame`` → ``message``), so a log gives the same predictions through either.
 
 Takeover: the last frames of each log are kept for ``timeouts.prediction_ms``; when this worker gains
 shards, the tracks of those shards are predicted for the kept frames at once, so an arbiter still
@@ -24,10 +23,11 @@ import logging
 import threading
 import time
 from collections import OrderedDict, deque
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
-from nabrt.common.identity import run_log_key
-from nabrt.services.predictor.logic import Predictor, TrackBuffer, to_message
+from nabrt.common import keys
+from nabrt.services.predictor.logic import PredictionStage, Predictor, TrackBuffer
 
 __all__ = ["PredictorCore", "create_service", "serve"]
 
@@ -35,7 +35,11 @@ _log = logging.getLogger("nabrt.predictor")
 
 
 class PredictorCore:
-    """The service's logic without Zenoh: feed it messages, it calls ``publish(key, Prediction)``."""
+    """The service's logic without Zenoh: feed it messages, it calls ``publish(key, Prediction)``.
+
+    It wraps a :class:`~services.predictor.logic.PredictionStage` (the in-process pipeline's
+    stage): the stage buffers every agent and predicts; the core adds what only a sharded worker
+    needs (which tracks it owns, the recent frames for a takeover, nothing published twice)."""
 
     def __init__(self, cfg: Any, predictor: Predictor, owns: Callable[[int], bool],
                  publish: Callable[[str, Any], None], stats: Any = None, lane_maps: Any = None) -> None:
@@ -46,25 +50,27 @@ class PredictorCore:
         self.owns = owns
         self.publish = publish
         self.stats = stats
-        self.lane_maps = lane_maps
         self.vehicle_types = VEHICLE_TYPES
-        self.history_s = (predictor.history_steps - 1) * predictor.dt_s
-        self.buffer = TrackBuffer(keep_s=self.history_s + 2.0)
-        self.others: dict[tuple[str, str], frozenset[int]] = {}
-        self.recent: "OrderedDict[tuple[str, str], deque[tuple[float, Any]]]" = OrderedDict()
         self.keep_recent_s = max(0.5, cfg.timeouts.prediction_ms / 1000.0)
+        # samples are kept long enough for the oldest kept frame's history (a takeover predicts it)
+        self.stage = PredictionStage(predictor, lane_maps, run="", keep_s=max(2.0, self.keep_recent_s + 1.0))
+        self.others: dict[tuple[str, str], frozenset[int]] = {}
+        self.recent: OrderedDict[tuple[str, str], deque[tuple[float, Any]]] = OrderedDict()
         self.lock = threading.Lock()
-        self.published: "OrderedDict[tuple[str, str, int, int], None]" = OrderedDict()
+        self.published: OrderedDict[tuple[str, str, int, int], None] = OrderedDict()
+
+    @property
+    def buffer(self) -> TrackBuffer:
+        """The stage's sample buffer (every agent of every (run, log))."""
+        return self.stage.buffer
+
+    @property
+    def lane_maps(self) -> Any:
+        return self.stage.lane_maps
 
     def _incr(self, name: str, n: float = 1) -> None:
         if self.stats is not None:
             self.stats.incr(name, n)
-
-    def _map_for(self, log_name: str) -> Any:
-        m = self.lane_maps
-        if m is None or isinstance(m, dict):
-            return None if m is None else m.get(log_name)
-        return m
 
     def on_control(self, msg: Any) -> None:
         with self.lock:
@@ -72,12 +78,10 @@ class PredictorCore:
                 self.others[(msg.run, msg.log)] = frozenset(int(o) for _, o in msg.pairs)
             if msg.kind == "end":
                 self.others.pop((msg.run, msg.log), None)
-                self.buffer.drop_log(run_log_key(msg.run, msg.log))
+                self.stage.drop_log(msg.run, msg.log)
                 self.recent.pop((msg.run, msg.log), None)
 
     def _wanted(self, frame: Any, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
-        from nabrt.common import keys
-
         others = self.others.get((frame.run, frame.log))
         out = []
         for a in frame.agents:
@@ -92,21 +96,15 @@ class PredictorCore:
         return out
 
     def _predict(self, frame: Any, wanted: list[tuple[int, int]]) -> int:
-        from nabrt.common import keys
-
-        bkey = run_log_key(frame.run, frame.log)
         todo = [(t, sh) for t, sh in wanted if (frame.run, frame.log, t, frame.seq) not in self.published]
         if not todo:
             return 0
-        hs = [self.buffer.history(bkey, t, frame.timestamp_ms, self.history_s, self.predictor.dt_s)
-              for t, _ in todo]
         t0 = time.perf_counter()
-        outs = self.predictor.predict(hs, self._map_for(frame.log))
+        outs = self.stage.predict_frame(frame, [t for t, _ in todo])
         self._incr("predict_ms", (time.perf_counter() - t0) * 1000.0)
         self._incr("batches")
-        for (track, shard), out in zip(todo, outs):
-            msg = to_message(out, frame.run, frame.log, frame.seq, frame.timestamp_ms)
-            self.publish(keys.pred(frame.run, shard, frame.log, track), msg)
+        for (track, shard), out in zip(todo, outs, strict=True):
+            self.publish(keys.pred(frame.run, shard, frame.log, track), self.stage.message(out, frame))
             self.published[(frame.run, frame.log, track, frame.seq)] = None
             self._incr("predictions")
             if out.degraded:
@@ -119,14 +117,9 @@ class PredictorCore:
         """Buffer the frame's agents; predict and publish the owned tracks. Returns how many."""
         now = time.monotonic()
         with self.lock:
-            bkey = run_log_key(frame.run, frame.log)
-            before = self.buffer.rejected
-            for a in frame.agents:
-                self.buffer.add(bkey, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,
-                                a.agent_type)
-            if self.buffer.rejected > before:
-                self._incr("samples_time_backwards", self.buffer.rejected - before)
-            self.buffer.prune(bkey)
+            rejected = self.stage.observe(frame)
+            if rejected:
+                self._incr("samples_time_backwards", rejected)
             rec = self.recent.setdefault((frame.run, frame.log), deque())
             rec.append((now, frame))
             while rec and rec[0][0] < now - self.keep_recent_s:
@@ -155,7 +148,7 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
     """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     import torch
 
-    from nabrt.common import keys, messages
+    from nabrt.common import messages
     from nabrt.common import zenoh_runtime as zr
     from nabrt.common.service import Service
 
@@ -171,12 +164,12 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
 
         def setup(self) -> None:
             self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
-            p = keys.PREFIX
             dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
             # queued: inference runs on the service's work thread, never on Zenoh's receive path
-            self.subscribe(f"{p}/*/control", dec(messages.RunControl, self.core.on_control), name="control",
+            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control),
+                           name="control", queued=True)
+            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames",
                            queued=True)
-            self.subscribe(f"{p}/*/frames/*", dec(messages.Frame, self.core.on_frame), name="frames", queued=True)
 
         def _publish(self, key: str, msg: Any) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)
