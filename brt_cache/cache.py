@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from nabrt.brt_cache.grid import Grid, grid_from_config
 from nabrt.brt_cache.lattice import Lattice
 
@@ -221,6 +222,7 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         ACCURACY,
         RelativeSystem,
         SolveStats,
+        estimate_bytes_per_entry,
         resolve_device,
         solve_brt,
         target_values,
@@ -259,17 +261,22 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         humans = [HumanBounds.symmetric(bounds[e][0][0], bounds[e][0][1], bounds[e][1]) for e in todo]
         system = RelativeSystem(grid, cfg.car, robot, humans, cfg.limits.v_max_mps, dissipation_bounds=widest)
         c = params["target"]
-        l = target_values(grid, **c)
+        l_target = target_values(grid, **c)
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(todo), unit="entry", desc=f"BRT cache {cid}", dynamic_ncols=True)
+            # entries as the unit, advanced by fractions of an entry at every step: tqdm's rate and
+            # remaining time are then per entry and for the whole build
+            bar = tqdm(total=len(todo), unit="entry", desc=f"BRT cache {cid}", dynamic_ncols=True,
+                       bar_format="{l_bar}{bar}| {n:.2f}/{total} entries [{elapsed}<{remaining}, {rate_fmt}{postfix}]")
         t_chunk = [time.perf_counter()]
+        written = [0]
 
         def step_progress(done: int, total: int) -> None:
             if bar is not None:
-                bar.set_postfix_str(f"step {done}/{total}", refresh=False)
+                bar.update(len(todo) * done / total - bar.n)
+                bar.set_postfix_str(f"step {done}/{total}, {written[0]} written", refresh=False)
 
         def on_chunk(idx: list[int], arr: np.ndarray) -> None:
             now = time.perf_counter()
@@ -285,24 +292,34 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                                           "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                           "min": float(arr[k].min()), "unsafe_fraction": float((arr[k] < 0).mean())}
                 _write_manifest(directory, manifest)
-                if bar is not None:
-                    bar.update(1)
+                written[0] += 1
                 if on_entry is not None:
                     on_entry(e)
 
         dev = resolve_device(device or cfg.solver.device)
         budget = int(cfg.solver.memory_budget_gb * 2**30)
-        _, stats = solve_brt(system, l, cfg.grid.horizon_s, ACCURACY[cfg.solver.accuracy], cfl=cfg.solver.cfl,
+        scheme = ACCURACY[cfg.solver.accuracy]
+        # Chunks of at most _BUILD_CHUNK entries: a killed build keeps every finished chunk. All chunks
+        # share the widest bound's dissipation, so chunking does not change any value.
+        chunk = min(_BUILD_CHUNK, max(1, budget // max(1, estimate_bytes_per_entry(grid, scheme, backend="fused"))))
+        _, stats = solve_brt(system, l_target, cfg.grid.horizon_s, scheme, cfl=cfg.solver.cfl,
                              device=dev, memory_budget_bytes=budget, progress=step_progress, on_chunk=on_chunk,
-                             compile=cfg.solver.compile, threads=cfg.solver.threads)
+                             compile=cfg.solver.compile, threads=cfg.solver.threads,
+                             batch_size=chunk if dev.type == "cpu" else None)
         if bar is not None:
             bar.close()
         assert isinstance(stats, SolveStats)
         manifest["solve"] = {"steps": stats.steps, "dt_s": stats.dt_s, "device": stats.device,
                              "ns_per_node_step": round(stats.ns_per_node_step, 2),
-                             "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks}
+                             "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks,
+                             "backend": stats.backend, "threads": stats.threads}
         _finish_manifest(directory, manifest, cfg, params, dev)
     return directory
+
+
+#: entries solved together at most by a CPU build (the fused kernel gains nothing from larger batches;
+#: smaller chunks make a killed build lose less)
+_BUILD_CHUNK = 4
 
 
 def _finish_manifest(directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device) -> None:

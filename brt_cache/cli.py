@@ -62,7 +62,9 @@ def register(sub) -> None:
     s.add_argument("--accuracy", choices=("low", "medium", "high"), help="low: first order/RK1; medium: ENO2/RK2; "
                    "high: WENO3/RK3 (default solver.accuracy)")
     s.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default solver.device")
-    s.add_argument("--compile", choices=("auto", "on", "off"), help="torch.compile the step (default solver.compile)")
+    s.add_argument("--compile", choices=("auto", "on", "off"),
+                   help="torch.compile the step of the torch path (CUDA; systems without a fused kernel); the CPU "
+                        "default is the fused compiled kernel, which this does not change (default solver.compile)")
     s.add_argument("--out", required=True, help="output .npy file")
     add_config_args(s)
     s.set_defaults(func=_solve)
@@ -93,6 +95,7 @@ def _solve(args) -> int:
     import time
 
     import numpy as np
+
     from nabrt.brt_cache.grid import relative_grid
     from nabrt.brt_cache.solver import (
         ACCURACY,
@@ -135,13 +138,13 @@ def _solve(args) -> int:
         print(f"nabrt brt solve: {exc}", file=sys.stderr)
         return 2
     if args.radius is not None:
-        l = target_values(grid, "disc", radius_m=args.radius)
+        l_target = target_values(grid, "disc", radius_m=args.radius)
     else:
-        l = target_values(grid, **target_spec(cfg.car))
+        l_target = target_values(grid, **target_spec(cfg.car))
     accuracy = args.accuracy or cfg.solver.accuracy
     system = RelativeSystem(grid, cfg.car, robot, [human], v_max)
     try:
-        V, stats = solve_brt(system, l, horizon, ACCURACY[accuracy], cfl=cfg.solver.cfl,
+        V, stats = solve_brt(system, l_target, horizon, ACCURACY[accuracy], cfl=cfg.solver.cfl,
                              device=args.device or cfg.solver.device, compile=args.compile or cfg.solver.compile,
                              threads=cfg.solver.threads, memory_budget_bytes=int(cfg.solver.memory_budget_gb * 2**30))
     except RuntimeError as exc:
@@ -151,7 +154,8 @@ def _solve(args) -> int:
     np.save(args.out, V[0].astype(np.float32), allow_pickle=False)
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     print(f"grid {'x'.join(map(str, grid.shape))} ({grid.n_nodes} nodes), accuracy {accuracy}, device {stats.device}")
-    print(f"steps {stats.steps} (dt {stats.dt_s:.5f} s), wall {stats.wall_s:.2f} s, "
+    print(f"backend {stats.backend}{f' ({stats.threads} threads)' if stats.threads else ''}, "
+          f"steps {stats.steps} (dt {stats.dt_s:.5f} s), wall {stats.wall_s:.2f} s, "
           f"{stats.ns_per_node_step:.1f} ns per node-step, peak RSS {rss_gb:.2f} GB")
     print(f"unsafe fraction {(V[0] < 0).mean():.4f}, min V {V[0].min():.3f}; wrote {args.out} "
           f"({time.perf_counter() - t0:.2f} s)")

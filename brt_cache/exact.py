@@ -11,6 +11,7 @@ import time
 from typing import Any
 
 import numpy as np
+
 from nabrt.brt_cache.grid import Grid, relative_grid
 from nabrt.common.dynamics import HumanBounds, RobotLimits
 
@@ -53,10 +54,10 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
         l_r_m, l_f_m = car
 
     grid = relative_grid(shape, extent_m, extent_m if extent_y_m is None else extent_y_m, v_max_mps)
-    l = target_values(grid, target, radius_m=radius_m, half_length_m=half_length_m, half_width_m=half_width_m)
+    l_target = target_values(grid, target, radius_m=radius_m, half_length_m=half_length_m, half_width_m=half_width_m)
     system = RelativeSystem(grid, _Car, RobotLimits(0.0, 0.0, 0.0), [HumanBounds(0.0, 0.0, 0.0, 0.0)], v_max_mps)
     t0 = time.perf_counter()
-    V, stats = solve_brt(system, l, horizon_s, ACCURACY[accuracy], compile=compile, threads=threads, device=device,
+    V, stats = solve_brt(system, l_target, horizon_s, ACCURACY[accuracy], compile=compile, threads=threads, device=device,
                          cfl=cfl)
     V = V[0]
     ex = exact_advection_value(grid, horizon_s, target, radius_m, half_length_m, half_width_m, n_samples=801)

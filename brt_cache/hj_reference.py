@@ -95,11 +95,11 @@ def hj_solve_relative(shape, horizon_s: float, extent_m: float, v_max: float, ra
     lo = np.array([-extent_m, -extent_m, -math.pi, 0.0, 0.0])
     hi = np.array([extent_m, extent_m, math.pi, v_max, v_max])
     grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(hj.sets.Box(lo, hi), tuple(shape), periodic_dims=2)
-    l = jnp.linalg.norm(grid.states[..., :2], axis=-1) - radius_m
+    l_target = jnp.linalg.norm(grid.states[..., :2], axis=-1) - radius_m
     dyn = RelativeDynamicsHJ(l_r, l_f, a_r, delta_max, a_h, omega_h, v_max)
     settings = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
     t0 = time.perf_counter()
-    V = hj.solve(settings, dyn, grid, np.array([0.0, -horizon_s]), l, progress_bar=False)[-1]
+    V = hj.solve(settings, dyn, grid, np.array([0.0, -horizon_s]), l_target, progress_bar=False)[-1]
     V = np.asarray(jax.block_until_ready(V))
     return V, {"wall_s": time.perf_counter() - t0}
 
@@ -110,7 +110,7 @@ def hj_solve_air3d(shape, horizon_s: float, accuracy: str, lo=(-6.0, -10.0, 0.0)
     hj, jnp = _import()
     grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(hj.sets.Box(np.array(lo), np.array(hi)),
                                                                    tuple(shape), periodic_dims=2)
-    l = jnp.linalg.norm(grid.states[..., :2], axis=-1) - radius_m
+    l_target = jnp.linalg.norm(grid.states[..., :2], axis=-1) - radius_m
     settings = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
-    return np.asarray(hj.solve(settings, hj.systems.Air3d(), grid, np.array([0.0, -horizon_s]), l,
+    return np.asarray(hj.solve(settings, hj.systems.Air3d(), grid, np.array([0.0, -horizon_s]), l_target,
                                progress_bar=False)[-1])

@@ -21,11 +21,12 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
 from nabrt.brt_cache.finite_differences import one_sided
 from nabrt.brt_cache.grid import Grid
 from nabrt.brt_cache.systems import Air3D, RelativeSystem, System
@@ -93,7 +94,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-
 # ---------------------------------------------------------------------------------------------
 # the solve
 
@@ -107,16 +107,26 @@ class SolveStats:
     device: str
     batch_chunks: int
     compile_s: float = 0.0  # time spent in torch.compile (included in wall_s)
+    backend: str = "torch"  # "fused" (the compiled CPU kernel of fused_kernel.py) or "torch"
+    threads: int = 0  # CPU threads the fused kernel ran with at the end (0: not the fused path)
 
 
-def estimate_bytes_per_entry(grid: Grid, scheme: Scheme, itemsize: int = 4) -> int:
-    """Working memory of one batch member (measured layout: values, RK stages, gradients, temporaries)."""
+#: the solver's backends: "auto" picks "fused" on the CPU for systems that have a fused kernel
+BACKENDS = ("auto", "fused", "torch")
+
+
+def estimate_bytes_per_entry(grid: Grid, scheme: Scheme, itemsize: int = 4, backend: str = "torch") -> int:
+    """Working memory of one batch member (measured layout: values, RK stages, gradients, temporaries).
+    The fused kernel holds only the values and one (RK1) or two (RK2, RK3) stage buffers."""
     n = grid.n_nodes
+    if backend == "fused":
+        return (2 if scheme.rk == 1 else 3) * n * itemsize
     per = {"first": 14, "eno2": 20, "weno3": 24}[scheme.space] + 2 * (scheme.rk - 1)
     return per * n * itemsize
 
 
-def _rhs(system: System, V: torch.Tensor, alphas: list[torch.Tensor], dxs, periodic, space) -> torch.Tensor:
+def _rhs(system: System, V: torch.Tensor, alphas: list[torch.Tensor], dxs: Sequence[float],
+         periodic: Sequence[bool], space: str) -> torch.Tensor:
     """min(0, H_LF(V)) at every node (the BRT time derivative in tau = -t)."""
     grads = []
     diss = None
@@ -139,37 +149,56 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
               memory_budget_bytes: int | None = None, batch_size: int | None = None,
               progress: Callable[[int, int], None] | None = None,
               on_chunk: Callable[[list[int], np.ndarray], None] | None = None,
-              compile: str = "auto", threads: int = 0) -> tuple[np.ndarray | None, SolveStats]:
+              compile: str = "auto", threads: int = 0, backend: str = "auto") -> tuple[np.ndarray | None, SolveStats]:
     """Solve the BRT of every batch member from ``target`` (l on the grid) over ``horizon_s``.
 
     Returns (values of shape (B, *grid.shape) as float32 — or ``None`` when ``on_chunk`` takes each
     chunk of batch members as it finishes — and stats). Members are solved in chunks of
     ``batch_size`` (default: as many as ``memory_budget_bytes`` allows, default 4 GiB).
-    ``progress(done_steps, total_steps)`` is called after each step of each chunk. ``compile``:
-    ``"on"`` runs the right-hand side through ``torch.compile`` (fused loops, several times faster
-    on CPU), ``"auto"`` does so when the solve is large enough to repay the compile time, and any
-    compile failure falls back to eager mode with a warning. ``threads`` > 0 sets torch's CPU
-    threads for the solve only (restored afterwards; on a shared, loaded machine 1 thread can be
-    several times faster than 2 contended ones).
+    ``progress(done_steps, total_steps)`` is called after each step of each chunk.
+
+    ``backend``: ``"auto"`` (the default) runs the fused CPU kernel (``fused_kernel``: one compiled
+    pass per Runge–Kutta stage, float32, in place) when the device is the CPU, the dtype float32 and
+    the system has one (the relative car model), else torch; ``"fused"`` insists (a clear error
+    where it cannot), ``"torch"`` forces the torch path. ``compile`` concerns the torch path only:
+    ``"on"`` runs its right-hand side through ``torch.compile``, ``"auto"`` does so when the solve is
+    large enough to repay the compile time, and a compile failure falls back to eager mode with a
+    warning. ``threads`` > 0 sets the CPU threads for the solve only (restored afterwards); 0 lets
+    the fused path choose between one thread and all by timing its own steps (re-checked as it
+    goes: on a shared, loaded machine one thread can beat two contended ones), and torch use its
+    default.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown solver backend {backend!r} ({', '.join(BACKENDS)})")
+    if not (horizon_s > 0 and math.isfinite(horizon_s)):
+        raise ValueError(f"horizon must be positive, got {horizon_s}")
+    if tuple(target.shape) != system.grid.shape:
+        raise ValueError(f"target shape {target.shape} does not match the grid {system.grid.shape}")
+    dev = resolve_device(device) if isinstance(device, str) else device
+    fused_ok = dev.type == "cpu" and dtype == torch.float32 and system.grid.ndim == 5 and _has_fused(system)
+    if backend == "fused" and not fused_ok:
+        raise RuntimeError(f"the fused solver kernel needs the CPU, float32 and a system with a fused kernel "
+                           f"(got device {dev}, {dtype}, {type(system).__name__}); use backend 'torch'")
+    if backend == "fused" or (backend == "auto" and fused_ok):
+        return _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress,
+                            on_chunk, threads)
     old_threads = torch.get_num_threads()
     if threads > 0:
         torch.set_num_threads(threads)
     try:
-        return _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_bytes, batch_size,
+        return _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_bytes, batch_size,
                       progress, on_chunk, compile)
     finally:
         torch.set_num_threads(old_threads)
 
 
-def _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_bytes, batch_size, progress,
-           on_chunk, compile):
-    if not (horizon_s > 0 and math.isfinite(horizon_s)):
-        raise ValueError(f"horizon must be positive, got {horizon_s}")
+def _has_fused(system: System) -> bool:
+    return type(system).fused_tables is not System.fused_tables
+
+
+def _time_step(system: System, horizon_s: float, cfl: float) -> tuple[list[np.ndarray], float, int]:
+    """(dissipation arrays, dt, number of steps): dt = cfl / max_s sum_i alpha_i(s) / dx_i."""
     grid = system.grid
-    if tuple(target.shape) != grid.shape:
-        raise ValueError(f"target shape {target.shape} does not match the grid {grid.shape}")
-    dev = resolve_device(device) if isinstance(device, str) else device
     alphas64 = system.dissipation()
     dxs = grid.spacings
     rate = sum(np.broadcast_to(a, grid.shape) / dx for a, dx in zip(alphas64, dxs)) if grid.n_nodes < 5e6 else None
@@ -184,12 +213,132 @@ def _solve(system, target, horizon_s, scheme, cfl, device, dtype, memory_budget_
     else:
         rate_max = float(np.max(rate))
     dt = cfl / rate_max if rate_max > 0 else horizon_s
-    n_steps = math.ceil(horizon_s / dt - 1e-9)
-    B = system.batch
+    return alphas64, dt, math.ceil(horizon_s / dt - 1e-9)
+
+
+def _chunks(B: int, grid: Grid, scheme: Scheme, memory_budget_bytes: int | None, batch_size: int | None,
+            backend: str) -> list[list[int]]:
     if batch_size is None:
         budget = memory_budget_bytes or 4 * 2**30
-        batch_size = max(1, min(B, budget // max(1, estimate_bytes_per_entry(grid, scheme))))
-    chunks = [list(range(i, min(B, i + batch_size))) for i in range(0, B, batch_size)]
+        batch_size = max(1, min(B, budget // max(1, estimate_bytes_per_entry(grid, scheme, backend=backend))))
+    return [list(range(i, min(B, i + batch_size))) for i in range(0, B, batch_size)]
+
+
+#: Runge–Kutta stages as (c_base, c_new): stage = c_base * V + c_new * (src + h L(src)) (Shu–Osher)
+_RK_STAGES = {1: ((0.0, 1.0),), 2: ((0.0, 1.0), (0.5, 0.5)), 3: ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0))}
+_PROBE_EVERY = 64  # steps between two timings of one thread against all (fused path, threads = 0)
+
+
+def _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress, on_chunk,
+                 threads):
+    from nabrt.brt_cache import fused_kernel as fk
+
+    grid = system.grid
+    alphas64, dt, n_steps = _time_step(system, horizon_s, cfl)
+    tables = system.fused_tables(alphas64)
+    B = system.batch
+    chunks = _chunks(B, grid, scheme, memory_budget_bytes, batch_size, "fused")
+    out = None if on_chunk is not None else np.empty((B,) + grid.shape, dtype=np.float32)
+    space = fk.SPACE_CODES[scheme.space]
+    stages = _RK_STAGES[scheme.rk]
+    most = fk.max_threads()
+    choice = ThreadChoice(most) if threads <= 0 else None
+    old = fk.set_threads(threads if threads > 0 else most)
+    t0 = time.perf_counter()
+    total = n_steps * len(chunks)
+    done = 0
+    try:
+        for idx in chunks:
+            sub = tables.select(idx)
+            V = np.empty((len(idx),) + grid.shape, dtype=np.float32)
+            V[:] = target
+            work = [np.empty_like(V) for _ in range(min(2, len(stages)))]
+            t = 0.0
+            for _ in range(n_steps):
+                h = min(dt, horizon_s - t)
+                if h <= 0:
+                    break
+                if choice is not None:
+                    fk.set_threads(choice.next_threads())
+                ts = time.perf_counter()
+                V = _fused_rk_step(fk, V, work, h, space, stages, grid, sub)
+                if choice is not None:
+                    choice.record(time.perf_counter() - ts)
+                t += h
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+            if on_chunk is not None:
+                on_chunk(idx, V)
+            else:
+                out[idx[0]:idx[-1] + 1] = V
+            del V, work
+        used = choice.current if choice is not None else threads
+    finally:
+        fk.set_threads(old)
+    wall = time.perf_counter() - t0
+    stats = SolveStats(steps=n_steps, dt_s=dt, wall_s=wall,
+                       ns_per_node_step=wall * 1e9 / (grid.n_nodes * B * max(1, n_steps)),
+                       device="cpu", batch_chunks=len(chunks), backend="fused", threads=used)
+    return out, stats
+
+
+def _fused_rk_step(fk, V: np.ndarray, work: list[np.ndarray], h: float, space: int,
+                   stages: tuple[tuple[float, float], ...], grid: Grid, tables) -> np.ndarray:
+    """One TVD RK step with the fused kernel; returns the array holding the new values (V or a work buffer)."""
+    dxs, periodic = grid.spacings, grid.periodic
+    a = work[0]
+    fk.fused_stage(V, V, a, 0.0, 1.0, h, space, dxs, periodic, tables)  # a = V + h L(V)
+    if len(stages) == 1:
+        work[0] = V
+        return a
+    if len(stages) == 2:
+        fk.fused_stage(a, V, V, 0.5, 0.5, h, space, dxs, periodic, tables)  # V = V/2 + (a + h L(a))/2
+        return V
+    b = work[1]
+    fk.fused_stage(a, V, b, 0.75, 0.25, h, space, dxs, periodic, tables)
+    fk.fused_stage(b, V, V, 1.0 / 3.0, 2.0 / 3.0, h, space, dxs, periodic, tables)
+    return V
+
+
+class ThreadChoice:
+    """Chooses the fused kernel's thread count by timing its own steps: the first steps alternate
+    one thread and ``most``, then the faster runs, and every ``_PROBE_EVERY`` steps each count is
+    timed again (the load of a shared machine changes). Each timed step is a real step."""
+
+    def __init__(self, most: int) -> None:
+        self.most = max(1, most)
+        self.current = self.most
+        self._step = 0
+        self._probe: list[int] = []
+        self._times: dict[int, float] = {}
+        self._pending: int | None = None
+        if self.most > 1:
+            self._probe = [self.most, 1, self.most, 1]  # the first of each warms caches; the second counts
+
+    def next_threads(self) -> int:
+        if not self._probe and self.most > 1 and self._step and self._step % _PROBE_EVERY == 0:
+            self._probe = [1, self.most] if self.current == self.most else [self.most, 1]
+            self._times = {}
+        self._pending = self._probe.pop(0) if self._probe else None
+        return self._pending if self._pending is not None else self.current
+
+    def record(self, seconds: float) -> None:
+        self._step += 1
+        if self._pending is None:
+            return
+        self._times[self._pending] = seconds  # the later timing of a count replaces the earlier
+        if not self._probe and len(self._times) == 2:
+            self.current = min(self._times, key=self._times.__getitem__)
+
+
+def _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_bytes, batch_size, progress,
+           on_chunk, compile):
+    grid = system.grid
+    alphas64, dt, n_steps = _time_step(system, horizon_s, cfl)
+    dxs = grid.spacings
+    B = system.batch
+    chunks = _chunks(B, grid, scheme, memory_budget_bytes, batch_size, "torch")
     alphas = [torch.as_tensor(a[None], dtype=dtype, device=dev) for a in alphas64]
     out = None if on_chunk is not None else np.empty((B,) + grid.shape, dtype=np.float32)
     t0 = time.perf_counter()

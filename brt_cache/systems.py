@@ -15,6 +15,8 @@ from typing import Protocol
 
 import numpy as np
 import torch
+
+from nabrt.brt_cache.fused_kernel import FusedTables
 from nabrt.brt_cache.grid import Grid
 from nabrt.common.dynamics import (
     HumanBounds,
@@ -54,6 +56,10 @@ class System:
     def select(self, indices: Sequence[int]) -> System:
         """The same system restricted to some batch members (the dissipation stays shared)."""
         raise NotImplementedError
+
+    def fused_tables(self, alphas: Sequence[np.ndarray]) -> FusedTables | None:
+        """The coefficients of the fused CPU kernel (``fused_kernel``), or None where it has none."""
+        return None
 
 
 def grid_coordinates(grid: Grid, device: torch.device, dtype: torch.dtype) -> list[torch.Tensor]:
@@ -149,6 +155,34 @@ class RelativeSystem(System):
         H.addcmul_(p5, torch.where(p5 > 0, self.h_lo, self.h_hi))
         H.addcmul_(p3, torch.where(p3 > 0, self.om_lo, self.om_hi))
         return H
+
+    def fused_tables(self, alphas: Sequence[np.ndarray]) -> FusedTables:
+        """The kernel's float32 tables, the same quantities :meth:`build` puts in tensors; ``alphas``
+        are :meth:`dissipation`'s arrays (shared by the batch)."""
+        g = self.grid
+        f32 = np.float32
+        x, y, psi, vr, vh = (np.asarray(c, dtype=f32) for c in g.coordinate_vectors())
+        vr64, vh64 = g.coordinate_vectors()[3], g.coordinate_vectors()[4]
+        bm = beta_max_at(vr64, self.robot, self.car)
+        rlo, rhi = saturated_accel_bounds(vr64, self.robot.a_lo_mps2, self.robot.a_hi_mps2, self.v_max_mps)
+        hb = [saturated_accel_bounds(vh64, h.a_lo_mps2, h.a_hi_mps2, self.v_max_mps) for h in self.humans]
+        n3, n4 = g.shape[3], g.shape[4]
+        expanded = []
+        for a in alphas:
+            a = np.asarray(a)
+            if a.ndim != 5:
+                raise ValueError(f"dissipation arrays must be 5-D, got shape {a.shape}")
+            expanded.append(np.ascontiguousarray(np.broadcast_to(a, a.shape[:3] + (n3, n4)), dtype=f32))
+
+        def c(v: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(v, dtype=f32)
+
+        return FusedTables(
+            x=x, y=y, vr=vr, vh_cos=c(vh[None, :] * np.cos(psi)[:, None]), vh_sin=c(vh[None, :] * np.sin(psi)[:, None]),
+            sm=c(np.sin(bm)), cm=c(np.cos(bm)), tm=c(np.tan(bm)), r_lo=c(rlo), r_hi=c(rhi),
+            h_lo=c(np.stack([lo for lo, _ in hb])), h_hi=c(np.stack([hi for _, hi in hb])),
+            om_lo=c([h.omega_lo_radps for h in self.humans]), om_hi=c([h.omega_hi_radps for h in self.humans]),
+            inv_lr=1.0 / float(self.car.l_r_m), alphas=tuple(expanded))
 
     def dissipation(self) -> list[np.ndarray]:
         g = self.grid

@@ -99,11 +99,11 @@ def test_bad_inputs_are_refused():
 
 def test_air3d_tube_contains_target_and_is_symmetric():
     g = Grid((-6.0, -10.0, 0.0), (20.0, 10.0, 2 * np.pi), (25, 25, 16), (False, False, True))
-    l = np.sqrt(g.states()[..., 0] ** 2 + g.states()[..., 1] ** 2) - 5.0
-    V, _ = solve_brt(Air3D(g), l, 1.0, ACCURACY["high"], threads=1, compile="off")
+    l_target = np.sqrt(g.states()[..., 0] ** 2 + g.states()[..., 1] ** 2) - 5.0
+    V, _ = solve_brt(Air3D(g), l_target, 1.0, ACCURACY["high"], threads=1, compile="off")
     V = V[0]
-    assert np.all(V <= l + 1e-5)
-    assert (V < 0).sum() > (l < 0).sum()
+    assert np.all(V <= l_target + 1e-5)
+    assert (V < 0).sum() > (l_target < 0).sum()
     n = g.shape[2]
     mirrored = V[:, ::-1][:, :, (-np.arange(n)) % n]
     assert np.max(np.abs(mirrored - V)) < 1e-3
@@ -114,3 +114,67 @@ def test_zero_steering_robot_cannot_turn():
     rob = RobotLimits(-5.0, 3.0, 0.0)
     V, _ = _solve([HumanBounds.symmetric(0, 0, 0.0)], horizon=0.5, robot=rob)
     assert np.all(np.isfinite(V)) and np.all(V <= L_BOX + 1e-5)
+
+
+# --- the fused CPU kernel (the default backend on the CPU) against the torch path ------------------
+
+
+@pytest.mark.parametrize("scheme", ["low", "medium", "high"])
+def test_fused_kernel_equals_torch_path(scheme):
+    """Same scheme, same batch (with the lateral-acceleration limit and periodic psi): the fused
+    kernel and the torch path agree to float32 rounding over a whole solve."""
+    robot = RobotLimits(ROBOT.a_lo_mps2, ROBOT.a_hi_mps2, ROBOT.delta_max_rad, 4.0)
+    hs = [HumanBounds.symmetric(-5, 3, 0.5), HumanBounds(-1.0, 2.0, -0.1, 0.3)]
+    Vf, sf = _solve(hs, horizon=0.5, scheme=scheme, robot=robot, backend="fused")
+    Vt, st = _solve(hs, horizon=0.5, scheme=scheme, robot=robot, backend="torch")
+    assert (sf.backend, st.backend) == ("fused", "torch") and sf.steps == st.steps
+    assert np.max(np.abs(Vf - Vt)) < 2e-5 * max(1.0, float(np.max(np.abs(Vt))))
+    assert np.mean((Vf < 0) != (Vt < 0)) == 0.0
+
+
+def test_fused_is_the_default_on_the_cpu_and_torch_elsewhere():
+    _, stats = _solve([HumanBounds.symmetric(-5, 3, 0.5)], horizon=0.2)
+    assert stats.backend == "fused" and stats.threads == 1
+    g = Grid(lo=(-5.0, -5.0, -np.pi), hi=(5.0, 5.0, np.pi), shape=(9, 9, 8), periodic=(False, False, True))
+    _, s3 = solve_brt(Air3D(g), target_values(g, "disc", radius_m=1.0), 0.2, ACCURACY["low"], threads=1)
+    assert s3.backend == "torch"
+    with pytest.raises(RuntimeError, match="fused"):
+        solve_brt(Air3D(g), target_values(g, "disc", radius_m=1.0), 0.2, ACCURACY["low"], backend="fused")
+    with pytest.raises(ValueError, match="backend"):
+        _solve([HumanBounds.symmetric(-5, 3, 0.5)], backend="numpy")
+
+
+def test_fused_stage_refuses_bad_arrays():
+    from nabrt.brt_cache.fused_kernel import fused_stage
+
+    system = RelativeSystem(GRID, CFG.car, ROBOT, [HumanBounds.symmetric(-5, 3, 0.5)], 18.0)
+    tables = system.fused_tables(system.dissipation())
+    V = np.ascontiguousarray(L_BOX[None], dtype=np.float32)
+    with pytest.raises(ValueError, match="source"):
+        fused_stage(V, V, V, 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic, tables)
+    with pytest.raises(TypeError):
+        fused_stage(V.astype(np.float64), V, np.empty_like(V), 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic,
+                    tables)
+    with pytest.raises(ValueError, match="members"):
+        two = np.ascontiguousarray(np.repeat(V, 2, axis=0))
+        fused_stage(two, two, np.empty_like(two), 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic, tables)
+
+
+def test_thread_choice_times_both_counts_and_keeps_the_faster():
+    from nabrt.brt_cache import solver
+
+    c = solver.ThreadChoice(2)
+    seen = []
+    for k in range(4):  # the probe: 2, 1, 2, 1 (the second timing of each counts)
+        seen.append(c.next_threads())
+        c.record({2: 1.0, 1: 0.5}[seen[-1]] if k >= 2 else 9.0)
+    assert seen == [2, 1, 2, 1] and c.current == 1
+    for _ in range(solver._PROBE_EVERY - 4):
+        assert c.next_threads() == 1
+        c.record(0.5)
+    assert c.next_threads() == 2  # re-probe: the other count first
+    c.record(0.2)
+    assert c.next_threads() == 1
+    c.record(0.5)
+    assert c.current == 2 and c.next_threads() == 2
+    assert solver.ThreadChoice(1).next_threads() == 1
