@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from nabrt.brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
 from nabrt.brt_cache.grid import Grid
 from nabrt.brt_cache.lattice import Lattice

@@ -26,9 +26,10 @@ from typing import Any
 import numba
 import numpy as np
 from llvmlite import ir
-from nabrt.brt_cache.grid import Grid
 from numba import types as nbt
 from numba.extending import intrinsic, overload
+
+from nabrt.brt_cache.grid import Grid
 
 __all__ = ["EPS_INDEX", "KernelView", "LookupResult", "interpolate"]
 

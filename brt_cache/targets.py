@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from nabrt.brt_cache.grid import Grid
 
 __all__ = ["car_pair_signed_distance", "target_reach_m", "target_spec", "target_values"]
