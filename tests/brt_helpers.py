@@ -1,11 +1,11 @@
-"""Shared helpers of the brt_cache tests: a tiny configuration and its cache, built once per session."""
+"""Shared helpers of the brt_cache tests: a tiny configuration (its cache, built once per session, is the
+``tiny_cache`` fixture of conftest.py)."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
-import pytest
 
 from nabrt.common.config import load_config
 
@@ -23,16 +23,6 @@ TINY = {
 def tiny_config(root, **extra):
     """A configuration with the tiny grid whose cache lives under ``root``."""
     return load_config(env={}, overrides={**TINY, "cache.dir": str(root), **extra})
-
-
-@pytest.fixture(scope="session")
-def tiny_cache(tmp_path_factory):
-    """(cfg, directory) of a built tiny cache (float32 storage)."""
-    from nabrt.brt_cache.cache import ensure_cache
-
-    root = tmp_path_factory.mktemp("brt_tiny")
-    cfg = tiny_config(root, **{"cache.store_dtype": "float32"})
-    return cfg, ensure_cache(cfg, progress=False)
 
 
 def random_states(rng: np.random.Generator, n: int, cfg) -> np.ndarray:

@@ -12,10 +12,9 @@ import json
 import os
 import signal
 import subprocess
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
-
-import pytest
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 LOG_007 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_007.csv"
@@ -41,18 +40,6 @@ def tiny_overrides() -> dict[str, Any]:
     from brt_helpers import TINY
 
     return dict(TINY)
-
-
-@pytest.fixture(scope="session")
-def services_brt(tmp_path_factory):
-    """The directory holding the tiny BRT cache the services tests use (built once)."""
-    from nabrt.brt_cache.cache import ensure_cache
-    from nabrt.common.config import load_config
-
-    root = tmp_path_factory.mktemp("services_brt")
-    cfg = load_config(env={}, overrides={**tiny_overrides(), "cache.dir": str(root)})
-    ensure_cache(cfg, progress=False)
-    return root
 
 
 def write_config(path: Path, cache_dir: Path, connect: Sequence[str], listen: Sequence[str] | None = None,

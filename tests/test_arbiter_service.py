@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from services_helpers import LOG_007, services_brt, tiny_overrides  # noqa: F401  (fixture)
+from services_helpers import LOG_007, tiny_overrides
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def brt_cfg(services_brt):
 
 def _core(cfg, brt, worker):
     from nabrt.common.zenoh_runtime import Stats
-    from nabrt.services.arbiter.service import ArbiterCore
+    from nabrt.services.arbiter.scheduling import ArbiterCore
 
     out = []
     # the stages are "alive" but silent: every step waits for its prediction deadline

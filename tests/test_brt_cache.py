@@ -27,7 +27,7 @@ from nabrt.brt_cache.cache import (
 from nabrt.brt_cache.lattice import Lattice
 from nabrt.brt_cache.lookup import BRTSet
 from nabrt.brt_cache.profiles import small_overrides
-from brt_helpers import TINY, tiny_cache, tiny_config  # noqa: F401  (fixture)
+from brt_helpers import TINY, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,7 +17,7 @@ import nabrt.brt_cache.lookup_kernel as lookup_module
 
 from nabrt.brt_cache.grid import Grid, relative_grid
 from nabrt.brt_cache.lookup import BRTSet, interpolate, safety_control
-from brt_helpers import TINY, random_states, tiny_cache  # noqa: F401  (fixture)
+from brt_helpers import TINY, random_states
 from nabrt.common.config import load_config
 from nabrt.common.dynamics import optimal_control, robot_limits_from_config
 

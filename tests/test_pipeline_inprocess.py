@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from services_helpers import LOG_007, services_brt, tiny_overrides  # noqa: F401  (fixture)
+from services_helpers import LOG_007, tiny_overrides
 
 __all__ = ["services_brt"]
 
@@ -94,7 +94,7 @@ class _Lookup:
 
 def _core(cfg, brt, worker="w0"):
     from nabrt.common.zenoh_runtime import Stats
-    from nabrt.services.arbiter.service import ArbiterCore
+    from nabrt.services.arbiter.scheduling import ArbiterCore
 
     out = []
     core = ArbiterCore(cfg, worker, _Lookup(brt), lambda run, shard, v: out.append(v), Stats(),
@@ -233,7 +233,7 @@ def test_core_rejects_stale_backwards_and_unknown(brt_cfg, log007):
 def test_core_lookup_failure_fails_unsafe(brt_cfg):
     from nabrt.common.messages import AgentState, Frame, RunControl
     from nabrt.common.zenoh_runtime import Stats
-    from nabrt.services.arbiter.service import ArbiterCore
+    from nabrt.services.arbiter.scheduling import ArbiterCore
 
     cfg, brt = brt_cfg
     out = []

@@ -16,12 +16,9 @@ import numpy as np
 import pytest
 
 from services_helpers import (LOG_001, LOG_007, REPO, STAGES_AVAILABLE, Stack, client_session,
-                                    free_endpoint, load_cfg, replay_inprocess, services_brt, stats_of,
-                                    wait_workers)
+                                    free_endpoint, load_cfg, replay_inprocess, stats_of, wait_workers)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
-
-__all__ = ["services_brt"]  # the fixture, re-exported for pytest
 
 N_PRED = 2 if STAGES_AVAILABLE["predictor"] else 0
 N_NEGO = 1 if STAGES_AVAILABLE["negotiation"] else 0

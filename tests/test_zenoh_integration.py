@@ -20,7 +20,7 @@ try:
 except ImportError:  # tests/ itself on sys.path
     from zenoh_helpers import Proc, script, start_router
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]  # a hang guard; waits poll
 
 
 def _until(proc: Proc, command: str, prefix: str, ok, timeout_s: float) -> str:
@@ -28,7 +28,7 @@ def _until(proc: Proc, command: str, prefix: str, ok, timeout_s: float) -> str:
     deadline = time.monotonic() + timeout_s
     answer = ""
     while time.monotonic() < deadline:
-        answer = proc.send(command, prefix, timeout_s=5.0)
+        answer = proc.send(command, prefix, timeout_s=30.0)
         if ok(answer):
             return answer
         time.sleep(0.1)
@@ -60,14 +60,14 @@ def test_router_restart_heals_clients():
         procs.append(worker)
         driver = Proc(script("driver", endpoint), stdin=True)
         procs.append(driver)
-        worker.expect("READY", 20)
-        driver.expect("READY", 20)
+        worker.expect("READY", 120)  # a fresh interpreter; expect fails at once if it exits
+        driver.expect("READY", 120)
 
         # across processes: liveliness, queryable, pub/sub, error replies, stats
-        _until(driver, "live", "LIVE", lambda a: a == "LIVE A", 10)
-        assert _until(driver, "get hello", "GET", lambda a: a != "GET NoWorker", 10) == "GET A:olleh"
+        _until(driver, "live", "LIVE", lambda a: a == "LIVE A", 60)
+        assert _until(driver, "get hello", "GET", lambda a: a != "GET NoWorker", 60) == "GET A:olleh"
         assert driver.send("get fail", "GET") == "GET RemoteError 500"
-        _put_until_received(driver, worker, "m1", 10)
+        _put_until_received(driver, worker, "m1", 60)
         stats = json.loads(driver.send("stats A", "STATS").split(" ", 1)[1])
         assert stats["service"] == "itest" and stats["worker"] == "A"
         assert stats["endpoints"]["echo"]["requests"] >= 2 and stats["endpoints"]["echo"]["errors"] >= 1
@@ -76,8 +76,8 @@ def test_router_restart_heals_clients():
 
         # kill the router hard: the driver sees no worker and no live tokens
         router.signal(signal.SIGKILL)
-        router.wait(5)
-        _until(driver, "live", "LIVE", lambda a: a == "LIVE ", 10)
+        router.wait(30)
+        _until(driver, "live", "LIVE", lambda a: a == "LIVE ", 60)
         assert driver.send("get x", "GET") in ("GET NoWorker", "GET QueryTimeout")
 
         # restart on the same port: everything comes back without restarting the clients
@@ -93,14 +93,14 @@ def test_router_restart_heals_clients():
 
         # clean shutdown on SIGTERM: exit code 0, token gone at once
         worker.signal(signal.SIGTERM)
-        assert worker.wait(10) == 0
+        assert worker.wait(60) == 0
         worker.expect("STOPPED", 5)
         _until(driver, "live", "LIVE", lambda a: a == "LIVE ", 5)
         assert driver.send("get y", "GET") == "GET NoWorker"
         assert driver.send("quit", "QUIT") == "QUIT"
-        assert driver.wait(10) == 0
+        assert driver.wait(60) == 0
         router2.signal(signal.SIGINT)
-        assert router2.wait(10) == 0
+        assert router2.wait(60) == 0
     finally:
         for p in reversed(procs):
             p.stop()
@@ -112,17 +112,17 @@ def test_clients_started_before_the_router_connect_when_it_comes():
     try:
         worker = Proc(script("worker", endpoint, "B"))
         procs.append(worker)
-        time.sleep(1.0)
+        time.sleep(1.0)  # the scenario itself: a while with no router, in which the worker must keep waiting
         with pytest.raises(TimeoutError):
             worker.expect("READY", 0.5)  # waiting for the router, not failing
         assert worker.popen.poll() is None
         router = start_router(endpoint)
         procs.append(router)
-        worker.expect("READY", 20)
+        worker.expect("READY", 120)
         driver = Proc(script("driver", endpoint), stdin=True)
         procs.append(driver)
-        driver.expect("READY", 20)
-        assert _until(driver, "get abc", "GET", lambda a: a != "GET NoWorker", 10) == "GET B:cba"
+        driver.expect("READY", 120)
+        assert _until(driver, "get abc", "GET", lambda a: a != "GET NoWorker", 60) == "GET B:cba"
     finally:
         for p in reversed(procs):
             p.stop()
@@ -131,10 +131,10 @@ def test_clients_started_before_the_router_connect_when_it_comes():
 def test_service_waiting_for_its_router_stops_on_sigterm():
     worker = Proc(script("worker", free_endpoint(), "C"))
     try:
-        time.sleep(1.5)
+        time.sleep(1.5)  # the scenario itself: the worker waits for a router that never comes
         assert worker.popen.poll() is None and "READY" not in worker.history
         worker.signal(signal.SIGTERM)
-        assert worker.wait(5) == 0
+        assert worker.wait(60) == 0
         worker.expect("STOPPED", 5)
     finally:
         worker.stop()
@@ -146,7 +146,7 @@ def test_router_refuses_a_taken_port():
     try:
         second = Proc([sys.executable, "-m", "nabrt", "router", "--listen", endpoint])
         try:
-            assert second.wait(20) == 1
+            assert second.wait(120) == 1
             assert "cannot start a router" in second.expect("nabrt router:", 5)
         finally:
             second.stop()

@@ -13,17 +13,15 @@ import zenoh
 from nabrt.common import keys
 from nabrt.common import messages as m
 from nabrt.common import zenoh_runtime as zr
-from nabrt.common.config import load_config
 from nabrt.common.service import Service, default_worker_name
+from wait_helpers import wait_queryable, wait_subscribed, wait_until
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(300)  # a hang guard; the waits below poll with their own deadlines
 
 
 @pytest.fixture(scope="module")
-def cfg():
-    ep = zr.free_endpoint()
-    return load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
-                                  "service.n_shards": 32})
+def cfg(loopback_cfg):
+    return loopback_cfg(**{"service.n_shards": 32})
 
 
 @pytest.fixture(scope="module")
@@ -39,13 +37,12 @@ def sessions(cfg, router):
         yield a, b
 
 
-def _eventually(pred, timeout_s: float = 5.0) -> bool:
+def _eventually(pred, timeout_s: float = 60.0) -> bool:
     """Poll ``pred`` (callbacks run on Zenoh threads, after the state they report)."""
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
+    try:
+        wait_until(pred, timeout_s)
+    except AssertionError:
+        return False
     return True
 
 
@@ -109,7 +106,7 @@ def test_queryable_outcomes(sessions):
 
     q = zr.declare_safe_queryable(a, "t/rt/q", handler, stats, name="q")
     try:
-        time.sleep(0.2)
+        wait_queryable(b, "t/rt/q")
         msg = m.ErrorReply(code=m.ErrorCode.TIMEOUT, message="x", request="y")
         assert zr.get_one(b, "t/rt/q", msg, 2.0, expect=m.ErrorReply) == msg
         assert json.loads(zr.get_one(b, "t/rt/q?json", None, 2.0)) == {"n": 1}
@@ -140,7 +137,7 @@ def test_queryable_outcomes(sessions):
         t0 = time.monotonic()
         zr.get_one(b, "t/rt/q?json", None, 5.0)
         assert time.monotonic() - t0 < 2.5  # far below the 5 s timeout
-        assert _eventually(lambda: stats.snapshot()["endpoints"]["q"]["requests"] >= 10, 3)
+        assert _eventually(lambda: stats.snapshot()["endpoints"]["q"]["requests"] >= 10)
         snap = stats.snapshot()
         assert snap["errors"] == 3
         assert "BAD_REQUEST" in snap["last_error"] or "INTERNAL" in snap["last_error"]
@@ -152,7 +149,7 @@ def test_wildcard_queryable_replies_on_the_asked_key(sessions):
     a, b = sessions
     q = zr.declare_safe_queryable(a, "t/rt/w/*", lambda req: req.key.encode())
     try:
-        time.sleep(0.2)
+        wait_queryable(b, "t/rt/w/abc")
         assert zr.get_one(b, "t/rt/w/abc", None, 2.0) == b"t/rt/w/abc"
         ok, errors = zr.get_all(b, "t/rt/w/*", None, 2.0)
         assert [payload for _, payload in ok] == [b"t/rt/w/*"] and errors == []
@@ -167,11 +164,11 @@ def test_safe_subscriber_counts_bad_messages(sessions):
     sub = zr.declare_safe_subscriber(b, "t/rt/frames", lambda k, p: got.append(m.Frame.from_wire(p)), stats,
                                      name="frames")
     try:
-        time.sleep(0.2)
+        wait_subscribed(a, "t/rt/frames")
         frame = m.Frame(run="r", log="l", seq=1, timestamp_ms=100, agents=())
         zr.put(a, "t/rt/frames", b"junk", zr.QOS_STREAM)
         zr.put(a, "t/rt/frames", frame, zr.QOS_STREAM)
-        assert _eventually(lambda: stats.snapshot()["requests"] == 2, 3)
+        assert _eventually(lambda: stats.snapshot()["requests"] == 2)
         assert got == [frame]
         snap = stats.snapshot()["endpoints"]["frames"]
         assert snap["requests"] == 2 and snap["errors"] == 1 and "BAD_REQUEST" in snap["last_error"]
@@ -190,7 +187,7 @@ def test_liveness_tracker(sessions):
         assert tracker.wait_for(lambda w: w == {"w1", "w2"}, 3)
         t1.undeclare()
         assert tracker.wait_for(lambda w: w == {"w2"}, 3)
-        assert _eventually(lambda: changes and changes[-1] == frozenset({"w2"}), 3)
+        assert _eventually(lambda: changes and changes[-1] == frozenset({"w2"}))
         # a tracker created later sees the tokens already there (liveliness history)
         late = zr.LivenessTracker(b, "lt")
         assert late.wait_for(lambda w: w == {"w2"}, 3)
@@ -249,11 +246,9 @@ def test_run_forever_returns_on_request_stop(cfg, router):
     codes: list[int] = []
     t = threading.Thread(target=lambda: codes.append(svc.run_forever()))
     t.start()
-    deadline = time.monotonic() + 5
-    while svc.session is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: svc.session is not None, what="the service's session")
     svc.request_stop()
-    t.join(5)
+    t.join(60)
     assert codes == [0] and svc.session is None
 
 
@@ -277,7 +272,7 @@ def test_lookup_message_through_zenoh(sessions):
 
     q = zr.declare_safe_queryable(a, keys.lookup("c1"), lookup)
     try:
-        time.sleep(0.2)
+        wait_queryable(b, keys.lookup("c1"))
         rep = zr.get_one(b, keys.lookup("c1"), req, 5.0, expect=m.LookupReply)
         np.testing.assert_array_equal(rep.gradients, req.states)
     finally:
@@ -290,12 +285,12 @@ def test_routers_join_whatever_their_start_order(cfg):
     t0 = time.monotonic()
     with zr.EmbeddedRouter(cfg, listen=[e1], connect=[e2]):
         assert time.monotonic() - t0 < 3  # does not block on the missing router
-        time.sleep(0.5)
+        time.sleep(0.5)  # the scenario itself: router 1 retries its connect before router 2 exists
         with zr.EmbeddedRouter(cfg, listen=[e2]), zr.open_session(cfg, connect=[e1]) as a, \
                 zr.open_session(cfg, connect=[e2]) as b:
             q = zr.declare_safe_queryable(a, "t/rt/multi", lambda req: b"across")
             try:
-                deadline = time.monotonic() + 10
+                deadline = time.monotonic() + 60
                 answer = None
                 while answer is None and time.monotonic() < deadline:
                     try:
@@ -361,7 +356,8 @@ def test_queued_subscribers_keep_order_count_errors_and_batch(cfg, sessions):
     _, client = sessions
     s = _Queued(cfg, "queued", "w1").start()
     try:
-        time.sleep(0.2)
+        wait_subscribed(client, "t/rtq/a")
+        wait_subscribed(client, "t/rtq/b")
         t0 = time.monotonic()
         for i in range(50):
             zr.put(client, "t/rtq/a" if i % 2 else "t/rtq/b", b"bad" if i == 7 else str(i).encode())

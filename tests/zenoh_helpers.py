@@ -2,7 +2,7 @@
 
 As a library (imported by tests): :class:`Proc` starts a program in its own process group,
 collects its stdout lines on a thread and lets a test ``expect`` a line with a timeout;
-``start_router`` starts ``nabrt router`` (``python -m services.cli router``) on an endpoint.
+``start_router`` starts ``nabrt router`` (``python -m nabrt router``) on an endpoint.
 
 As a script (run by tests as a subprocess, always spawned fresh, never forked)::
 
@@ -74,7 +74,7 @@ class Proc:
             if line.startswith(prefix):
                 return line
 
-    def send(self, command: str, answer_prefix: str, timeout_s: float = 10.0) -> str:
+    def send(self, command: str, answer_prefix: str, timeout_s: float = 30.0) -> str:
         """Write one command line to stdin and return its answer line."""
         assert self.popen.stdin is not None
         self.popen.stdin.write(command + "\n")
@@ -110,7 +110,7 @@ class Proc:
                     pass
 
 
-def start_router(endpoint: str, timeout_s: float = 15.0) -> Proc:
+def start_router(endpoint: str, timeout_s: float = 120.0) -> Proc:
     """``nabrt router --listen ENDPOINT`` as a child; returns once it listens."""
     proc = Proc([sys.executable, "-m", "nabrt", "--log-level", "WARNING", "router", "--listen", endpoint])
     try:
