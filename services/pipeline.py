@@ -26,11 +26,12 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Protocol, Sequence
+from typing import Any, Protocol
 
 from nabrt.common.identity import pair_steps_of_frame
-from nabrt.services.arbiter.logic import Arbiter, PairStep, to_verdict
+from nabrt.services.arbiter.logic import Arbiter, step_inputs, to_verdict
 from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
 from nabrt.services.verdicts.store import RunStore
 
@@ -78,22 +79,6 @@ def open_local_brt(cfg: Any) -> Any:
     from nabrt.brt_cache.lookup import BRTSet
 
     return BRTSet.open(ensure_cache(cfg, progress=False))
-
-
-def step_inputs(frame: Any, pairs_present: Sequence[tuple[int, int]], predictions: Mapping[int, Any],
-                negotiations: Mapping[tuple[int, int], Any], pred_note: str = "",
-                nego_note: str = "") -> list[PairStep]:
-    """The arbiter's ``PairStep``s of one frame (shared by the pipeline and the arbiter service)."""
-    by_id = {a.track_id: a for a in frame.agents}
-    out = []
-    for ego, other in pairs_present:
-        e, o = by_id[ego], by_id[other]
-        out.append(PairStep(log=frame.log, ego=ego, other=other, seq=frame.seq, timestamp_ms=frame.timestamp_ms,
-                            ego_state=(e.x_m, e.y_m, e.psi_rad, e.v_mps),
-                            other_state=(o.x_m, o.y_m, o.psi_rad, o.v_mps),
-                            prediction=predictions.get(other), negotiation=negotiations.get((ego, other)),
-                            prediction_note=pred_note, negotiation_note=nego_note))
-    return out
 
 
 def default_stages(cfg: Any) -> tuple[PredictionStage | None, NegotiationStage | None]:

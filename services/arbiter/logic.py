@@ -22,8 +22,9 @@ decides. The fail-safe rules of docs/DESIGN.md §2 are applied here and nowhere 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -41,6 +42,7 @@ __all__ = [
     "Decision",
     "Arbiter",
     "LookupFn",
+    "step_inputs",
 ]
 
 
@@ -401,3 +403,21 @@ def to_verdict(decision: Decision, run: str, latency_ms: Mapping[str, float], wo
     return Verdict(run=run, log=st.log, ego=int(st.ego), other=int(st.other), seq=int(st.seq),
                    timestamp_ms=int(st.timestamp_ms), monitors=mons,
                    latency_ms={k: max(0.0, float(v)) for k, v in latency_ms.items()}, worker=worker)
+
+
+def step_inputs(frame: Any, pairs_present: Sequence[tuple[int, int]], predictions: Mapping[int, Any],
+                negotiations: Mapping[tuple[int, int], Any], pred_note: str = "",
+                nego_note: str = "") -> list[PairStep]:
+    """The ``PairStep``s of one frame: each present pair's states from the frame, the other car's
+    prediction and the pair's negotiation result (absent ones ``None``, with the note saying why).
+    The in-process pipeline and the arbiter service build their steps with this."""
+    by_id = {a.track_id: a for a in frame.agents}
+    out = []
+    for ego, other in pairs_present:
+        e, o = by_id[ego], by_id[other]
+        out.append(PairStep(log=frame.log, ego=ego, other=other, seq=frame.seq, timestamp_ms=frame.timestamp_ms,
+                            ego_state=(e.x_m, e.y_m, e.psi_rad, e.v_mps),
+                            other_state=(o.x_m, o.y_m, o.psi_rad, o.v_mps),
+                            prediction=predictions.get(other), negotiation=negotiations.get((ego, other)),
+                            prediction_note=pred_note, negotiation_note=nego_note))
+    return out

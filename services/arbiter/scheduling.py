@@ -1,0 +1,561 @@
+"""The arbiter's scheduling, without Zenoh: pending steps, deadlines, handover, pruning.
+
+:class:`ArbiterCore` holds every run's recent frames, predictions and negotiation results and the
+*pending steps* of the pairs this worker owns; the shell (``services/arbiter/service.py``) feeds it
+the messages it receives, the live arbiter workers and a clock tick, and it publishes verdicts
+through the callable it was given. Nothing here touches the network: tests drive it with plain
+messages and a fake clock.
+
+* A frame makes one pending step per pair of the run's pair list whose two tracks it contains and
+  whose virtual shard (crc32 of ``keys.pair_key``) this worker owns (rendezvous over the live
+  workers, ``keys.owned_shards``). Frames that come before the run's pair list wait (``early``).
+* A step is *ready* when its prediction and negotiation result are there, or when their deadlines
+  pass: ``timeouts.prediction_ms`` from the frame's arrival, ``timeouts.negotiation_ms`` from the
+  prediction's. A stage that is behind this step but still progressing extends the deadline; a stage
+  with no live worker is not waited for. The fail-safe rules (``logic.Arbiter``) then degrade what is
+  missing. Ready steps are decided in batches (at most ``service.max_batch // 3`` steps), with one
+  lookup call.
+* Handover: when the live set changes, the unverified buffered steps of newly owned shards are
+  recomputed; pending steps of lost shards are watched until someone's verdict is seen, and decided
+  here if none comes within the grace (prediction + negotiation + lookup timeouts).
+* Pruning: frames older than ``service.frame_buffer_s`` (beyond the newest 512) are dropped with
+  their inputs, unless some of their steps are still unverified (up to 50 000 frames per log).
+* Bad input (time going backwards, stale frames, unknown pairs or tracks) raises :class:`Rejected`
+  and is counted; it never affects other pairs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from nabrt.common import keys
+from nabrt.common.config import Config
+from nabrt.common.messages import Frame, MessageError, NegotiationResult, Prediction, RunControl, Verdict
+from nabrt.services.arbiter.logic import Arbiter, LookupFn, step_inputs, to_verdict
+
+__all__ = ["ArbiterCore", "PendingStep", "Publish", "Rejected", "RunState", "StatsSink"]
+
+_log = logging.getLogger("nabrt.arbiter")
+
+_MIN_FRAMES_KEPT = 512
+_MAX_FRAMES_KEPT = 50_000   # per log: beyond this even frames with unverified steps are dropped
+
+#: ``publish(run, shard, verdict)``: send one verdict (the shell puts it on ``keys.verdict``).
+Publish = Callable[[str, int, Verdict], None]
+
+
+class StatsSink(Protocol):
+    """What the core counts into (``zenoh_runtime.Stats`` in the service)."""
+
+    def incr(self, name: str, n: float = 1) -> None: ...
+
+    def set(self, name: str, value: float) -> None: ...
+
+    def record(self, endpoint: str, elapsed_s: float, error: str | None = None) -> None: ...
+
+
+class Rejected(MessageError):
+    """Input that decodes but cannot be used (stale, time going backwards, unknown pair)."""
+
+
+@dataclass
+class PendingStep:
+    log: str
+    ego: int
+    other: int
+    seq: int
+    arrived_s: float
+    pred_deadline_s: float
+    nego_deadline_s: float | None = None   # set once the prediction arrived
+    pred_at_s: float | None = None
+    nego_at_s: float | None = None
+
+
+@dataclass
+class RunState:
+    pairs: dict[str, tuple[tuple[int, int], ...]] = field(default_factory=dict)
+    frames: dict[str, OrderedDict[int, Frame]] = field(default_factory=dict)
+    arrived: dict[tuple[str, int], float] = field(default_factory=dict)
+    last_t_ms: dict[str, int] = field(default_factory=dict)
+    preds: dict[tuple[str, int, int], Prediction] = field(default_factory=dict)       # (log, track, seq)
+    # (log, ego, other, seq)
+    negos: dict[tuple[str, int, int, int], NegotiationResult] = field(default_factory=dict)
+    verified: set[tuple[str, int, int, int]] = field(default_factory=set)
+    unverified: dict[tuple[str, int], int] = field(default_factory=dict)        # (log, seq) → steps left
+    early: dict[str, list[Frame]] = field(default_factory=dict)                # frames before the pair list
+    by_ego: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → ego → others
+    by_other: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → other → egos
+    pairset: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict)
+
+    def set_pairs(self, log: str, pairs: tuple[tuple[int, int], ...]) -> None:
+        self.pairs[log] = pairs
+        be: dict[int, list[int]] = {}
+        bo: dict[int, list[int]] = {}
+        for e, o in pairs:
+            be.setdefault(e, []).append(o)
+            bo.setdefault(o, []).append(e)
+        self.by_ego[log] = {k: tuple(v) for k, v in be.items()}
+        self.by_other[log] = {k: tuple(v) for k, v in bo.items()}
+        self.pairset[log] = frozenset(pairs)
+
+    def present(self, log: str, ids: set[int]) -> list[tuple[int, int]]:
+        """The run's pairs of ``log`` whose two tracks are both in ``ids`` (pair list order not kept)."""
+        be = self.by_ego.get(log)
+        if not be:
+            return []
+        return [(e, o) for e in ids if e in be for o in be[e] if o in ids]
+
+
+class ArbiterCore:
+    """All of the arbiter's state and decisions, driven by the shell's callbacks (or by tests).
+
+    ``lookup`` is the BRT lookup callable (``BRTSet.lookup``'s contract), ``publish(run, shard,
+    verdict)`` sends a verdict, ``stats`` counts what happens. ``stage_alive`` maps "predictor" and
+    "negotiation" to a callable telling whether any worker of that stage is alive (absent: alive).
+    ``clock`` gives monotonic seconds (deadlines, arrival times, the latencies in the verdicts).
+    """
+
+    def __init__(self, cfg: Config, worker: str, lookup: LookupFn, publish: Publish, stats: StatsSink,
+                 arbiter: Arbiter | None = None, stage_alive: Mapping[str, Callable[[], bool]] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = cfg
+        self.worker = worker
+        self.lookup = lookup
+        self.publish = publish          # publish(run, shard, verdict) -> None
+        self.stats = stats
+        self.clock = clock
+        self.arbiter = arbiter or Arbiter(cfg)
+        self.n_shards = int(cfg.service.n_shards)
+        self.pred_timeout_s = cfg.timeouts.prediction_ms / 1000.0
+        self.nego_timeout_s = cfg.timeouts.negotiation_ms / 1000.0
+        self.runs: OrderedDict[str, RunState] = OrderedDict()
+        self.pending: dict[tuple[str, str, int, int, int], PendingStep] = {}
+        self._ready_keys: set[tuple] = set()
+        # "predictor"/"negotiation" → callable telling whether any worker of that stage is alive:
+        # with none alive there is nothing to wait for, and the step degrades at once.
+        self.stage_alive: Mapping[str, Callable[[], bool]] = stage_alive or {}
+        self._next_scan_s = 0.0
+        # (run, log) → (monotonic time of the latest arrival, highest seq seen): a stage that is
+        # behind but progressing is waited for; one that stopped is not (its deadline runs out).
+        self._pred_progress: dict[tuple[str, str], tuple[float, int]] = {}
+        self._nego_progress: dict[tuple[str, str], tuple[float, int]] = {}
+        self.workers: frozenset[str] = frozenset({worker})
+        self.owned: frozenset[int] = self._owned(self.workers)
+        self.lock = threading.RLock()
+        self.wake = threading.Event()
+        self.max_steps_per_batch = max(1, int(cfg.service.max_batch) // 3)
+        self._shard_cache: dict[tuple[str, int, int], int] = {}
+        # Steps of shards this worker lost while they were pending: the new owner may lack their
+        # frame (it was disconnected when the frame went out, which is why its shards had moved
+        # here), so they are watched until a verdict is seen, and decided here if none comes
+        # within the handover grace. key -> (pending step, monotonic deadline)
+        self.handed_over: dict[tuple[str, str, int, int, int], tuple[PendingStep, float]] = {}
+        self.handover_s = (cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms
+                           + cfg.timeouts.lookup_ms) / 1000.0
+
+    def _alive(self, stage: str) -> bool:
+        """Whether any worker of ``stage`` is alive (a stage nobody reports on counts as alive)."""
+        probe = self.stage_alive.get(stage)
+        return True if probe is None else bool(probe())
+
+    @staticmethod
+    def _mark_verified(rs: RunState, log: str, ego: int, other: int, seq: int) -> None:
+        key = (log, ego, other, seq)
+        if key not in rs.verified:
+            rs.verified.add(key)
+            if (log, seq) in rs.unverified:
+                rs.unverified[(log, seq)] -= 1
+
+    # -- ownership ----------------------------------------------------------------------------
+    def _owned(self, workers: frozenset[str]) -> frozenset[int]:
+        return keys.owned_shards(self.worker, workers, self.n_shards)
+
+    def shard(self, log: str, ego: int, other: int) -> int:
+        k = (log, ego, other)
+        s = self._shard_cache.get(k)
+        if s is None:
+            s = self._shard_cache[k] = keys.shard_of(keys.pair_key(log, ego, other), self.n_shards)
+        return s
+
+    def on_workers(self, workers: frozenset[str]) -> None:
+        """Live set changed: recompute ownership; take over unverified buffered steps of new shards."""
+        workers = frozenset(workers) | {self.worker}
+        with self.lock:
+            old = self.owned
+            self.workers = workers
+            self.owned = self._owned(workers)
+            gained = self.owned - old
+            lost = old - self.owned
+            now = self.clock()
+            moved = [k for k, p in self.pending.items() if self.shard(p.log, p.ego, p.other) in lost]
+            for key in moved:
+                p = self.pending.pop(key)
+                # the new owner has until the step's own deadlines (from its arrival) plus the
+                # grace; a verdict from anyone before then ends the watch
+                self.handed_over[key] = (p, max(now, p.arrived_s) + self.handover_s)
+            back = [k for k in self.handed_over if self.shard(k[1], k[2], k[3]) in gained]
+            for key in back:
+                p, _ = self.handed_over.pop(key)
+                self.pending.setdefault(key, p)
+            if moved:
+                self.stats.incr("pending_handed_over", len(moved))
+                _log.info("%s lost %d shards: watching %d pending steps until their verdicts are seen",
+                          self.worker, len(lost), len(moved))
+            self.stats.incr("workers_changes")
+            n = 0
+            if gained:
+                for run, rs in self.runs.items():
+                    for frames in rs.frames.values():
+                        for frame in frames.values():
+                            n += self._add_pending(run, rs, frame, now, only=gained)
+            self.stats.set("arbiter_workers", len(workers))
+            self.stats.set("owned_shards", len(self.owned))
+            if n:
+                self.stats.incr("takeover_steps", n)
+                _log.info("%s took over %d shards, recomputing %d unverified steps", self.worker,
+                          len(gained), n)
+        self.wake.set()
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _run(self, run: str) -> RunState:
+        rs = self.runs.get(run)
+        if rs is None:
+            rs = self.runs[run] = RunState()
+            while len(self.runs) > 32:
+                self.runs.popitem(last=False)
+        return rs
+
+    def on_control(self, msg: RunControl) -> None:
+        with self.lock:
+            rs = self._run(msg.run)
+            if msg.kind == "start" or (msg.pairs and msg.log not in rs.pairs):
+                rs.set_pairs(msg.log, tuple((int(e), int(o)) for e, o in msg.pairs))
+                early = rs.early.pop(msg.log, [])
+            else:
+                early = []
+        for f in early:
+            self.on_frame(f)
+
+    def on_frame(self, frame: Frame) -> None:
+        now = self.clock()
+        with self.lock:
+            rs = self._run(frame.run)
+            if frame.log not in rs.pairs:
+                early = rs.early.setdefault(frame.log, [])
+                if len(early) < 10_000:
+                    early.append(frame)
+                self.stats.incr("frames_before_pairs")
+                return
+            frames = rs.frames.setdefault(frame.log, OrderedDict())
+            if frame.seq in frames:
+                # a resend (replay after a router outage): recompute what is not verified yet
+                # The replay resends only frames whose verdicts it has not seen (e.g. lost while the
+                # router was down), so recompute even the steps this worker thinks are done.
+                self.stats.incr("repeated_frames")
+                for ego, other in rs.present(frame.log, {a.track_id for a in frame.agents}):
+                    if (frame.log, ego, other, frame.seq) in rs.verified:
+                        rs.verified.discard((frame.log, ego, other, frame.seq))
+                        fk = (frame.log, frame.seq)
+                        rs.unverified[fk] = rs.unverified.get(fk, 0) + 1
+                self._add_pending(frame.run, rs, frames[frame.seq], now)
+                self.wake.set()
+                return
+            last_seq = next(reversed(frames)) if frames else -1
+            if frames and frame.seq < next(iter(frames)):
+                # Older than the buffer: a resend of a pruned frame is fine if its time fits the
+                # sequence; one whose time does not is stale or forged.
+                first = frames[next(iter(frames))]
+                if frame.timestamp_ms >= first.timestamp_ms:
+                    self.stats.incr("frames_stale")
+                    raise Rejected(f"stale frame seq {frame.seq} of {frame.log} at {frame.timestamp_ms} ms: "
+                                   f"the buffer starts at seq {first.seq}, {first.timestamp_ms} ms")
+                self.stats.incr("frames_older_than_buffer")
+            last_t = rs.last_t_ms.get(frame.log, frame.timestamp_ms)
+            if frames and frame.seq > last_seq and frame.timestamp_ms < last_t:
+                self.stats.incr("frames_time_backwards")
+                raise Rejected(f"time goes backwards in {frame.log}: seq {frame.seq} at "
+                                f"{frame.timestamp_ms} ms after {rs.last_t_ms[frame.log]} ms")
+            frames[frame.seq] = frame
+            if frame.seq >= last_seq:
+                rs.last_t_ms[frame.log] = frame.timestamp_ms
+            else:
+                # out of order but inside the buffer: keep seq order
+                items = sorted(frames.items())
+                frames.clear()
+                frames.update(items)
+            rs.arrived[(frame.log, frame.seq)] = now
+            ids = {a.track_id for a in frame.agents}
+            rs.unverified[(frame.log, frame.seq)] = sum(
+                1 for e, o in rs.present(frame.log, ids) if (frame.log, e, o, frame.seq) not in rs.verified)
+            self._add_pending(frame.run, rs, frame, now)
+            self._prune(rs, frame.log)
+        self.wake.set()
+
+    def _add_pending(self, run: str, rs: RunState, frame: Frame, now: float,
+                     only: frozenset[int] | None = None) -> int:
+        ids = {a.track_id for a in frame.agents}
+        n = 0
+        for ego, other in sorted(rs.present(frame.log, ids)):
+            sh = self.shard(frame.log, ego, other)
+            if sh not in self.owned or (only is not None and sh not in only):
+                continue
+            key = (run, frame.log, ego, other, frame.seq)
+            if key[1:] in rs.verified or key in self.pending:
+                continue
+            p = PendingStep(frame.log, ego, other, frame.seq, now, now + self.pred_timeout_s)
+            pred = rs.preds.get((frame.log, other, frame.seq))
+            if pred is not None:
+                p.pred_at_s = now
+                p.nego_deadline_s = now + self.nego_timeout_s
+            self.pending[key] = p
+            self._next_scan_s = 0.0  # a stage that is down makes it ready at once: scan on the next turn
+            if pred is not None and (frame.log, ego, other, frame.seq) in rs.negos:
+                p.nego_at_s = now
+                self._ready_keys.add(key)
+            n += 1
+        return n
+
+    def on_prediction(self, msg: Prediction) -> None:
+        now = self.clock()
+        with self.lock:
+            rs = self._run(msg.run)
+            pairs = rs.pairs.get(msg.log)
+            if pairs is not None and msg.track_id not in rs.by_other.get(msg.log, {}):
+                self.stats.incr("predictions_unknown_track")
+                raise Rejected(f"prediction for track {msg.track_id} of {msg.log}, which is no pair's "
+                               "other car")
+            rs.preds[(msg.log, msg.track_id, msg.seq)] = msg
+            other = msg.track_id
+            for ego in rs.by_other.get(msg.log, {}).get(other, ()):
+                p = self.pending.get((msg.run, msg.log, ego, other, msg.seq))
+                if p is not None and p.pred_at_s is None:
+                    p.pred_at_s = now
+                    p.nego_deadline_s = now + self.nego_timeout_s
+                    if (msg.log, ego, other, msg.seq) in rs.negos:
+                        self._ready_keys.add((msg.run, msg.log, ego, other, msg.seq))
+            prog = self._pred_progress.get((msg.run, msg.log))
+            self._pred_progress[(msg.run, msg.log)] = (now, max(msg.seq, prog[1] if prog else -1))
+        self.wake.set()
+
+    def on_negotiation(self, msg: NegotiationResult) -> None:
+        now = self.clock()
+        with self.lock:
+            rs = self._run(msg.run)
+            pairs = rs.pairs.get(msg.log)
+            if pairs is not None and (msg.ego, msg.other) not in rs.pairset.get(msg.log, ()):
+                self.stats.incr("negotiations_unknown_pair")
+                raise Rejected(f"negotiation result for unknown pair {msg.log}/{msg.ego}/{msg.other}")
+            rs.negos[(msg.log, msg.ego, msg.other, msg.seq)] = msg
+            key = (msg.run, msg.log, msg.ego, msg.other, msg.seq)
+            p = self.pending.get(key)
+            if p is not None:
+                p.nego_at_s = now
+                if (msg.log, msg.other, msg.seq) in rs.preds:
+                    self._ready_keys.add(key)
+            prog = self._nego_progress.get((msg.run, msg.log))
+            self._nego_progress[(msg.run, msg.log)] = (now, max(msg.seq, prog[1] if prog else -1))
+        self.wake.set()
+
+    def on_verdict(self, msg: Verdict) -> None:
+        """Another worker's (or our own) verdict: the step needs no recomputation."""
+        with self.lock:
+            rs = self._run(msg.run)
+            self._mark_verified(rs, msg.log, msg.ego, msg.other, msg.seq)
+            key = (msg.run, msg.log, msg.ego, msg.other, msg.seq)
+            self.handed_over.pop(key, None)
+            if msg.worker != self.worker:
+                self.pending.pop(key, None)
+
+    def _prune(self, rs: RunState, log: str) -> None:
+        frames = rs.frames[log]
+        keep_ms = self.cfg.service.frame_buffer_s * 1000.0
+        last_t = rs.last_t_ms.get(log, 0)
+        dropped = []
+        while len(frames) > _MIN_FRAMES_KEPT:
+            seq, f = next(iter(frames.items()))
+            if last_t - f.timestamp_ms <= keep_ms:
+                break
+            if rs.unverified.get((log, seq), 0) > 0 and len(frames) <= _MAX_FRAMES_KEPT:
+                break  # its steps may still have to be taken over: keep it
+            frames.popitem(last=False)
+            dropped.append(seq)
+        if dropped:
+            cut = dropped[-1]
+            for d in (rs.preds, rs.negos):
+                for k in [k for k in d if k[0] == log and k[-1] <= cut]:
+                    del d[k]
+            rs.verified = {k for k in rs.verified if not (k[0] == log and k[3] <= cut)}
+            for s in dropped:
+                rs.arrived.pop((log, s), None)
+                rs.unverified.pop((log, s), None)
+
+    # -- decisions ----------------------------------------------------------------------------
+    def _deadlines(self, key: tuple, p: PendingStep) -> tuple[float, float | None]:
+        """Effective deadlines: extended while the stage is behind this step but still progressing."""
+        pred_alive = self._alive("predictor")
+        nego_alive = self._alive("negotiation")
+        if not pred_alive:
+            return p.arrived_s, p.pred_at_s if p.pred_at_s is not None else p.arrived_s
+        pd = p.pred_deadline_s
+        prog = self._pred_progress.get((key[0], key[1]))
+        if prog is not None and prog[1] < p.seq:
+            pd = max(pd, prog[0] + self.pred_timeout_s)
+        nd = p.nego_deadline_s
+        if nd is not None and not nego_alive:
+            return pd, p.pred_at_s
+        if nd is not None:
+            prog = self._nego_progress.get((key[0], key[1]))
+            if prog is not None and prog[1] < p.seq:
+                nd = max(nd, prog[0] + self.nego_timeout_s)
+        return pd, nd
+
+    def _ready(self, now: float) -> list[tuple]:
+        """Steps with all inputs, plus (on a scan) those whose deadlines passed; oldest first."""
+        ready = [k for k in self._ready_keys if k in self.pending]
+        self._ready_keys.clear()
+        if now >= self._next_scan_s:
+            nxt = now + 0.05
+            if self.handed_over:
+                self._reclaim_handed_over(now)
+            for key, p in self.pending.items():
+                rs = self.runs.get(key[0])
+                if rs is None:
+                    continue
+                have_pred = (p.log, p.other, p.seq) in rs.preds
+                have_nego = (p.log, p.ego, p.other, p.seq) in rs.negos
+                pd, nd = self._deadlines(key, p)
+                if have_pred and have_nego:
+                    ready.append(key)
+                elif not have_pred:
+                    if now >= pd:
+                        ready.append(key)
+                    else:
+                        nxt = min(nxt, pd)
+                elif nd is not None:
+                    if now >= nd:
+                        ready.append(key)
+                    else:
+                        nxt = min(nxt, nd)
+            self._next_scan_s = nxt
+        ready = sorted(set(ready), key=lambda k: (k[0], k[1], k[4], k[2], k[3]))
+        if len(ready) > self.max_steps_per_batch:
+            self._ready_keys.update(ready[self.max_steps_per_batch:])
+            ready = ready[: self.max_steps_per_batch]
+        return ready
+
+    def _reclaim_handed_over(self, now: float) -> None:
+        """Decide here the handed-over steps that got no verdict from their new owner in time."""
+        expired = [k for k, (_, dl) in self.handed_over.items() if now >= dl]
+        n = 0
+        for key in expired:
+            p, _ = self.handed_over.pop(key)
+            rs = self.runs.get(key[0])
+            if rs is None or key[1:] in rs.verified or key in self.pending:
+                continue
+            if rs.frames.get(p.log, {}).get(p.seq) is None:
+                self.stats.incr("handover_no_frame")
+                continue
+            # inputs that came while it was watched did not touch it: its deadlines are over
+            p.pred_deadline_s = min(p.pred_deadline_s, now)
+            if p.pred_at_s is None and (p.log, p.other, p.seq) in rs.preds:
+                p.pred_at_s = now
+            if p.pred_at_s is not None:
+                p.nego_deadline_s = min(p.nego_deadline_s if p.nego_deadline_s is not None else now, now)
+            if p.nego_at_s is None and (p.log, p.ego, p.other, p.seq) in rs.negos:
+                p.nego_at_s = now
+            self.pending[key] = p
+            n += 1
+        if n:
+            self.stats.incr("handover_reclaimed", n)
+            _log.warning("%s: %d handed-over steps got no verdict within %.1f s: deciding them here",
+                         self.worker, n, self.handover_s)
+
+    def step_once(self) -> int:
+        """Decide and publish every step that is ready now; returns how many."""
+        now = self.clock()
+        with self.lock:
+            keys_ready = self._ready(now)
+            if not keys_ready:
+                return 0
+            groups: dict[tuple[str, str, int], list[tuple]] = {}
+            for k in keys_ready:
+                groups.setdefault((k[0], k[1], k[4]), []).append(k)
+            work = []
+            for (run, log, seq), ks in groups.items():
+                rs = self.runs[run]
+                frame = rs.frames.get(log, {}).get(seq)
+                if frame is None:
+                    for k in ks:
+                        self.pending.pop(k, None)
+                    self.stats.incr("steps_dropped_no_frame", len(ks))
+                    continue
+                pairs = [(k[2], k[3]) for k in ks]
+                preds = {o: rs.preds.get((log, o, seq)) for _, o in pairs}
+                preds = {o: p for o, p in preds.items() if p is not None}
+                negos = {(e, o): rs.negos.get((log, e, o, seq)) for e, o in pairs}
+                negos = {k2: v for k2, v in negos.items() if v is not None}
+                pend = [self.pending.pop(k) for k in ks]
+                pred_note = (f"not received within {self.cfg.timeouts.prediction_ms} ms"
+                             if self._alive("predictor") else "predictor not running")
+                nego_note = (f"not received within {self.cfg.timeouts.negotiation_ms} ms"
+                             if self._alive("negotiation") else "negotiation not running")
+                work.append((run, frame, pairs, preds, negos, pend, pred_note, nego_note))
+        steps, meta = [], []
+        for run, frame, pairs, preds, negos, pend, pn, nn in work:
+            ss = step_inputs(frame, pairs, preds, negos, pn, nn)
+            steps.extend(ss)
+            meta.extend((run, p) for p in pend)
+        if not steps:
+            return 0
+        t0 = time.perf_counter()
+        timed = _TimedLookup(self.lookup)
+        decisions = self.arbiter.decide(steps, timed)
+        t1 = time.perf_counter()
+        per_lookup_ms = timed.ms
+        decide_ms = (t1 - t0) * 1000.0 - per_lookup_ms
+        for d, (run, p) in zip(decisions, meta):
+            done = self.clock()
+            lat = {"lookup": per_lookup_ms, "arbiter": max(0.0, decide_ms),
+                   "wait": max(0.0, (done - p.arrived_s) * 1000.0 - (t1 - t0) * 1000.0),
+                   "total": (done - p.arrived_s) * 1000.0}
+            if p.pred_at_s is not None:
+                lat["prediction"] = max(0.0, (p.pred_at_s - p.arrived_s) * 1000.0)
+            if p.nego_at_s is not None:
+                lat["negotiation"] = max(0.0, (p.nego_at_s - p.arrived_s) * 1000.0)
+            try:
+                v = to_verdict(d, run, lat, self.worker)
+                self.publish(run, self.shard(p.log, p.ego, p.other), v)
+                with self.lock:
+                    rs = self.runs.get(run)
+                    if rs is not None:
+                        self._mark_verified(rs, p.log, p.ego, p.other, p.seq)
+                self.stats.incr("verdicts_published")
+            except Exception as exc:
+                self.stats.record("publish", 0.0, f"cannot publish verdict: {type(exc).__name__}: {exc}")
+        return len(steps)
+
+    def next_deadline(self) -> float | None:
+        """When the next deadline scan is due (monotonic seconds)."""
+        with self.lock:
+            if self._ready_keys:
+                return self.clock()
+            return self._next_scan_s if self.pending else None
+
+
+class _TimedLookup:
+    def __init__(self, inner: LookupFn) -> None:
+        self.inner = inner
+        self.ms = 0.0
+
+    def __call__(self, *a: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return self.inner(*a)
+        finally:
+            self.ms += (time.perf_counter() - t0) * 1000.0
