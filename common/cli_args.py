@@ -1,12 +1,14 @@
 """The flags every ``nabrt`` command shares, turned into one :class:`~common.config.Config`.
 
 Like zenoh's own tools, every command that talks to Zenoh takes ``--connect``/``--listen``/
-``--mode``; every command takes ``--config FILE`` and repeated ``--cfg key=value``.
+``--mode`` and ``-c/--zenoh-config FILE`` (zenoh's own JSON5 configuration: the base under
+nabrt's zenoh keys); every command takes ``--config FILE`` and repeated ``--cfg key=value``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from typing import Any
 
 from nabrt.common.config import Config, load_config, parse_overrides
@@ -32,10 +34,18 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
                        help="endpoint to listen on (repeatable; env NABRT_ZENOH_LISTEN)")
     group.add_argument("--mode", "-m", choices=("client", "peer", "router"), default=None,
                        help="zenoh session mode (env NABRT_ZENOH_MODE)")
+    group.add_argument("--zenoh-config", "-c", metavar="FILE", default=None,
+                       help="zenoh's own configuration file (JSON5, as zenoh's tools take it; e.g. TLS "
+                            "certificates and access control): the base, with nabrt's zenoh keys (mode, "
+                            "endpoints, timeouts, scouting, lease) inserted on top (config key "
+                            "zenoh.config_file; env NABRT_ZENOH_CONFIG_FILE)")
 
 
 def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:
-    """Defaults ← file ← environment ← ``--cfg`` ← the dedicated flags (``--connect`` …) ← ``extra``."""
+    """Defaults ← file ← environment ← ``--cfg`` ← the dedicated flags (``--connect`` …) ← ``extra``.
+
+    A zenoh configuration file (``-c`` or ``zenoh.config_file``) is checked here: a missing or
+    malformed one raises :class:`~common.config.ConfigError` naming it."""
     overrides: dict[str, Any] = parse_overrides(getattr(args, "cfg", None) or [])
     if getattr(args, "connect", None):
         overrides["zenoh.connect"] = list(args.connect)
@@ -43,5 +53,13 @@ def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:
         overrides["zenoh.listen"] = list(args.listen)
     if getattr(args, "mode", None):
         overrides["zenoh.mode"] = args.mode
+    if getattr(args, "zenoh_config", None):
+        # absolute, so that workers started from another directory find it too
+        overrides["zenoh.config_file"] = os.path.abspath(args.zenoh_config)
     overrides.update(extra)
-    return load_config(getattr(args, "config", None), overrides)
+    cfg = load_config(getattr(args, "config", None), overrides)
+    if cfg.zenoh.config_file:
+        from nabrt.common.zenoh_runtime.session import load_zenoh_file  # zenoh only when it is used
+
+        load_zenoh_file(cfg.zenoh.config_file)  # a bad file fails here, in one line, naming it
+    return cfg

@@ -270,6 +270,10 @@ class ZenohConfig(_Section):
     listen: tuple[str, ...] = _spec((DEFAULT_ROUTER_ENDPOINT,), doc="router listen endpoints")
     retry_period_ms: int = _spec(100, lo=10, hi=60000)
     lease_ms: int = _spec(2000, lo=500, hi=60000)
+    config_file: str = _spec("", doc="zenoh's own configuration file (JSON5/JSON/YAML, as zenoh's tools take "
+                                     "it, e.g. TLS and access control): the base under nabrt's own zenoh keys "
+                                     "(mode, endpoints, connect/listen timeouts and retry, scouting, lease); "
+                                     "empty = none")
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,7 @@ from nabrt.common.zenoh_runtime.router import (
 from nabrt.common.zenoh_runtime.session import (
     RouterUnreachable,
     free_endpoint,
+    load_zenoh_file,
     mp_context,
     open_interruptible,
     open_session,
@@ -90,6 +91,7 @@ __all__ = [
     "QOS_CONTROL",
     "QOS_QUERY",
     "zenoh_config",
+    "load_zenoh_file",
     "open_session",
     "open_interruptible",
     "RouterUnreachable",

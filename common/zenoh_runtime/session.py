@@ -4,17 +4,50 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import re
 import socket
 import threading
 import time
-from typing import Any, Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from typing import Any
 
 import zenoh
-from nabrt.common.config import Config
+
+from nabrt.common.config import Config, ConfigError
 
 
 def _ins(conf: zenoh.Config, key: str, value: Any) -> None:
     conf.insert_json5(key, json.dumps(value))
+
+
+_RUST_AT = re.compile(r"\s+at\s+\S+\.rs:\d+\.?\s*$")
+_PEST_AT = re.compile(r"-->\s*(\d+):(\d+)")
+_PEST_MSG = re.compile(r"^\s*=\s*(.+)$", re.M)
+_JSON_MSG = re.compile(r'msg:\s*"(.*?)",\s*location:\s*Some\(Location\s*\{\s*line:\s*(\d+),\s*column:\s*(\d+)')
+
+
+def _zenoh_error_line(text: str) -> str:
+    """One line out of a zenoh config error (no Rust source path, no multi-line caret art)."""
+    text = _RUST_AT.sub("", text.strip())
+    if (at := _PEST_AT.search(text)) and (msg := _PEST_MSG.findall(text)):
+        return f"line {at.group(1)}, column {at.group(2)}: {msg[-1].strip()}"
+    if m := _JSON_MSG.search(text):
+        return f"line {m.group(2)}, column {m.group(3)}: {m.group(1)}"
+    return " ".join(text.split())
+
+
+def load_zenoh_file(path: str | os.PathLike[str]) -> zenoh.Config:
+    """zenoh's own configuration file (``.json5``, ``.json`` or ``.yaml``, as zenoh's tools take
+    it) as a zenoh.Config; :class:`~common.config.ConfigError` naming the file, in one line, when
+    it is missing or zenoh refuses it (syntax, unknown key, bad value)."""
+    p = os.fspath(path)
+    if not os.path.isfile(p):
+        raise ConfigError(f"zenoh config file {p}: does not exist")
+    try:
+        return zenoh.Config.from_file(p)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh config file {p}: {_zenoh_error_line(str(exc))}") from None
 
 
 def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str] | None = None,
@@ -26,6 +59,9 @@ def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
     to the other routers in ``cfg.zenoh.connect`` (its own listen endpoints are skipped), in
     the background when they are not up yet.
     ``wait_s``: how long opening waits for the first connection (None: forever).
+
+    ``cfg.zenoh.config_file`` (``-c``), when set, is the base: every key below is inserted on top
+    of it (nabrt's keys win), every other key of the file (TLS, access control, ...) stays.
     """
     zc = cfg.zenoh
     mode = mode or zc.mode
@@ -35,7 +71,7 @@ def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
     connect_eps = list(connect) if connect is not None else list(zc.connect)
     if mode == "router":
         connect_eps = [e for e in connect_eps if e not in listen_eps]
-    conf = zenoh.Config()
+    conf = load_zenoh_file(zc.config_file) if zc.config_file else zenoh.Config()
     _ins(conf, "mode", mode)
     _ins(conf, "connect/endpoints", connect_eps)
     _ins(conf, "listen/endpoints", listen_eps)
