@@ -21,6 +21,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from nabrt.services.predictor.lanes import LANE_POINTS, LANE_SPACING_M, N_LANES, candidate_lanes
+
 __all__ = [
     "History",
     "history_from_states",
@@ -52,10 +54,6 @@ PLAUSIBLE_MPS = 45.0
 MAX_COORD_M = 1.0e7
 #: Agent types the model was trained on (TAF-BW and INTERACTION spell them differently).
 CAR_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "truck_bus"})
-#: Map input: this many candidate lane paths, each sampled at LANE_POINTS points LANE_SPACING_M apart.
-N_LANES = 3
-LANE_POINTS = 12
-LANE_SPACING_M = 4.0
 #: Per history step: x, y, cos(dpsi), sin(dpsi), v, valid.
 HIST_FEATURES = 6
 
@@ -283,8 +281,6 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     (with a map) far from every lane are still encoded — the model still gives a path — but carry
     a reason, and the caller must then use the full bound.
     """
-    from nabrt.services.predictor import lanes as lane_features
-
     n = len(histories)
     steps = histories[0].x.shape[0] if n else 0
     hist = np.zeros((n, steps, HIST_FEATURES), np.float32)
@@ -361,8 +357,8 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     map_flag = np.zeros(n, np.float32)
     if lane_map is not None and n:
         for i in range(n):
-            pts, ok = lane_features.candidate_lanes(lane_map, anchor[i, 0], anchor[i, 1], anchor[i, 2],
-                                                    radius_m=lane_radius_m)
+            pts, ok = candidate_lanes(lane_map, anchor[i, 0], anchor[i, 1], anchor[i, 2],
+                                      radius_m=lane_radius_m)
             if ok.any():
                 lanes[i] = pts
                 lane_valid[i] = ok

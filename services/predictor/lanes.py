@@ -15,9 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from nabrt.services.predictor.features import LANE_POINTS, LANE_SPACING_M, N_LANES
+__all__ = ["candidate_lanes", "N_LANES", "LANE_POINTS", "LANE_SPACING_M"]
 
-__all__ = ["candidate_lanes"]
+#: Map input: this many candidate lane paths, each sampled at LANE_POINTS points LANE_SPACING_M apart
+#: (the model's input shape; ``features`` and ``model`` take them from here).
+N_LANES = 3
+LANE_POINTS = 12
+LANE_SPACING_M = 4.0
 
 
 def _resample(poly: np.ndarray, s0: float, cum: np.ndarray) -> np.ndarray:
