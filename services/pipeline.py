@@ -1,7 +1,7 @@
 """The in-process pipeline: replay → predictor → negotiation → arbiter in one process, no Zenoh.
 
 The same logic modules as the services (``services/replay/logic.py``, the predictor and negotiation
-stages, ``services/arbiter/logic.py``, ``services/verdicts/store.py``) with a local BRT lookup, so a
+stages, ``services/arbiter/logic.py``, ``common/run_store.py``) with a local BRT lookup, so a
 log gives the same verdicts here as through the distributed stack. ``nabrt eval`` calls
 :func:`run_inprocess`.
 
@@ -31,9 +31,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from nabrt.common.identity import pair_steps_of_frame
+from nabrt.common.run_store import RunStore
 from nabrt.services.arbiter.logic import Arbiter, step_inputs, to_verdict
 from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
-from nabrt.services.verdicts.store import RunStore
 
 __all__ = ["PredictionStage", "NegotiationStage", "PipelineResult", "run_inprocess", "default_stages",
            "LocalLookup", "step_inputs"]

@@ -10,10 +10,10 @@ import pytest
 
 from nabrt.brt_cache.lattice import FULL, Lattice
 from nabrt.common.config import load_config
+from nabrt.common.identity import pair_id, pair_steps_of_frame, parse_pair_id
+from nabrt.common.run_store import RunStore
 from nabrt.services.arbiter.logic import MONITORS, NO_LOOKUP_VALUE, Arbiter, PairStep, to_verdict
 from nabrt.services.replay.logic import ReplayError, Window, load_pairs, parse_speed, plan_for
-from nabrt.common.identity import pair_id, pair_steps_of_frame, parse_pair_id
-from nabrt.services.verdicts.store import RunStore
 
 CFG = load_config(env={})
 

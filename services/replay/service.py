@@ -23,9 +23,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
 from nabrt.common.identity import pair_steps_of_frame
-from nabrt.services.verdicts.store import RunStore
+from nabrt.common.run_store import RunStore
+from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
 
 __all__ = ["ReplayResult", "Replayer"]
 

@@ -4,7 +4,7 @@ It listens to every run's control markers, frames (to know which pair-steps are 
 verdicts, and keeps them in :class:`services.verdicts.store.VerdictStore`. Queries (``<run>`` any
 run id; replies are JSON unless said otherwise):
 
-- ``nabrt/<run>/verdicts/summary`` — the per-run summary (``services/verdicts/store.py``);
+- ``nabrt/<run>/verdicts/summary`` — the per-run summary (``common/run_store.py``);
 - ``nabrt/<run>/verdicts/latest/<log>/<ego>/<other>`` — the latest ``Verdict`` (wire bytes);
 - ``nabrt/<run>/verdicts/history/<log>/<ego>/<other>[?since=SEQ]`` — msgpack list of ``Verdict``
   wire bytes, in arrival order;
