@@ -246,9 +246,14 @@ def _replay(args: argparse.Namespace) -> int:
             with VerdictClient(cfg, session=session) as c:
                 import time as _t
 
-                for _ in range(50):
+                # the store receives the verdicts over the same bus, possibly later (much later on a busy
+                # machine): one generous deadline, not a fixed number of tries
+                store_deadline = _t.monotonic() + 60.0
+                while True:
                     store_summary = c.summary(args.run)
                     if store_summary.get("missing", 1) == 0 and store_summary.get("ended"):
+                        break
+                    if _t.monotonic() > store_deadline:
                         break
                     _t.sleep(0.1)
         except Exception as exc:

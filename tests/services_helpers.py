@@ -143,7 +143,7 @@ def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
 
 
 def replay_inprocess(session, cfg, log_path: Path, run: str, pairs: str | list = "auto",
-                     speed: float = float("inf"), wait_timeout_s: float = 90.0, progress=None, **kw):
+                     speed: float = float("inf"), wait_timeout_s: float = 300.0, progress=None, **kw):
     """Run a Replayer in this process (returns its ReplayResult)."""
     from nabrt.common.logs import load_log
     from nabrt.services.replay.logic import load_pairs

@@ -17,8 +17,14 @@ import pytest
 
 from services_helpers import (LOG_001, LOG_007, REPO, STAGES_AVAILABLE, Stack, client_session,
                                     free_endpoint, load_cfg, replay_inprocess, stats_of, wait_workers)
+from wait_helpers import wait_until
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+# the per-test limit (pyproject: 600 s) is a hang guard; the waits below poll with their own deadlines
+pytestmark = pytest.mark.integration
+
+#: deadline of a wait for processes to start (fresh interpreters: long on a loaded machine); a wait
+#: ends at once, with the process's log, when the process exits
+START_S = 300
 
 N_PRED = 2 if STAGES_AVAILABLE["predictor"] else 0
 N_NEGO = 1 if STAGES_AVAILABLE["negotiation"] else 0
@@ -48,7 +54,7 @@ def stack(tmp_path_factory, services_brt):
     cfg = load_cfg(cfg_path)
     session = client_session(cfg)
     try:
-        wait_workers(session, {s: {f"{s}-{i}" for i in range(n)} for s, n in WORKERS.items() if n}, 90, st)
+        wait_workers(session, {s: {f"{s}-{i}" for i in range(n)} for s, n in WORKERS.items() if n}, START_S, st)
         yield st, cfg, cfg_path, session, ep
     finally:
         try:
@@ -59,7 +65,18 @@ def stack(tmp_path_factory, services_brt):
 
 def respawn(st, session, svc, worker, cfg_path):
     st.worker(svc, worker, cfg_path)
-    wait_workers(session, {svc: {worker}}, 60, st)
+    wait_workers(session, {svc: {worker}}, START_S, st)
+
+
+def wait_gone(session, service: str, workers: list[str]) -> None:
+    """Until none of ``workers`` shows a liveliness token (the arbiter then treats the stage as absent)."""
+    from nabrt.common.zenoh_runtime import LivenessTracker
+
+    tracker = LivenessTracker(session, service)
+    try:
+        assert tracker.wait_for(lambda ws: not set(workers) & ws, 120), sorted(tracker.workers())
+    finally:
+        tracker.close()
 
 
 def check_complete(summary, steps):
@@ -69,20 +86,27 @@ def check_complete(summary, steps):
         assert summary["monitors"][m]["verdicts"] == steps, (m, summary)
 
 
-def test_replay_cli_nothing_lost_and_query_from_another_process(stack):
+@pytest.fixture(scope="module")
+def cli_run(stack):
+    """LOG_007 replayed into run "cli1" by ``nabrt replay --wait`` (once for the tests that read it)."""
+    st, cfg, cfg_path, session, ep = stack
+    return subprocess.run([sys.executable, "-m", "nabrt", "replay", str(LOG_007), "--run", "cli1",
+                           "--speed", "max", "--pairs", "auto", "--wait", "--config", str(cfg_path)],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
+
+
+def test_replay_cli_nothing_lost_and_query_from_another_process(stack, cli_run):
     st, cfg, cfg_path, session, ep = stack
     steps = expected_steps(cfg, LOG_007)
     assert steps > 50
-    out = subprocess.run([sys.executable, "-m", "nabrt", "replay", str(LOG_007), "--run", "cli1",
-                          "--speed", "max", "--pairs", "auto", "--wait", "--config", str(cfg_path)],
-                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    out = cli_run
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads(out.stdout[out.stdout.index("{"):])
     check_complete(summary, steps)
     assert summary["pairs"] > 0 and summary["ended"]
     # a second process asks the store
     out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--summary",
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     s2 = json.loads(out.stdout)
     check_complete(s2, steps)
@@ -94,16 +118,17 @@ def test_replay_cli_nothing_lost_and_query_from_another_process(stack):
         assert hist and [v.seq for v in hist] == sorted(v.seq for v in hist)
         assert c.latest("cli1", pair).seq == hist[-1].seq
     out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--pair", pair,
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and len(out.stdout.strip().splitlines()) == len(hist)
     out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "nosuchrun", "--summary",
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 1 and "not known" in out.stderr
 
 
-def test_inprocess_pipeline_gives_the_same_verdicts(stack):
+def test_inprocess_pipeline_gives_the_same_verdicts(stack, cli_run):
     """One logic, two shells: run_inprocess on the same log equals what the services published."""
     st, cfg, cfg_path, session, ep = stack
+    assert cli_run.returncode == 0, cli_run.stderr[-3000:]
     from nabrt.brt_cache.lookup import BRTSet
     from nabrt.brt_cache.cache import ensure_cache
     from nabrt.common.logs import load_log
@@ -186,7 +211,7 @@ def test_router_killed_and_restarted_mid_replay(stack):
         if not done.is_set() and verified > 10:
             done.set()
             st.kill("router", signal.SIGKILL)
-            time.sleep(1.0)
+            time.sleep(1.0)  # the scenario itself: an outage of the router, then a restart on its port
             st.router("router", cfg_path, ep)
 
     res = replay_inprocess(session, cfg, LOG_007, "router1", speed=4.0, progress=on_progress, stall_s=4.0)
@@ -223,7 +248,15 @@ def test_bad_input_is_rejected_counted_and_harmless(stack):
     # a valid run whose frames then go backwards in time, and stale steps
     zr.put(session, keys.control("bad2"), RunControl(run="bad2", log="L", kind="start", pairs=((1, 2),),
                                                       n_frames=3, last_seq=2))
-    time.sleep(0.2)
+
+    def store_knows_bad2() -> bool:
+        try:
+            zr.get_one(session, keys.verdict_store_key("bad2", "summary"), None, 3.0)
+            return True
+        except zr.RemoteError:  # 404 until the store has the run's start
+            return False
+
+    wait_until(store_knows_bad2, what="the verdict store to know run bad2")
     b = AgentState(track_id=2, x_m=5.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2, agent_type="car")
     for seq, t in ((600, 60_000), (601, 59_000)):
         zr.put(session, keys.frames("bad2", "L"), Frame(run="bad2", log="L", seq=seq, timestamp_ms=t, agents=(a, b)))
@@ -231,8 +264,16 @@ def test_bad_input_is_rejected_counted_and_harmless(stack):
     zr.put(session, keys.nego("bad2", 0, "L", 7, 8), NegotiationResult(
         run="bad2", log="L", ego=7, other=8, seq=0, timestamp_ms=0, belief_leader=0.5, kept=(), kept_mass=1.0,
         entries=("full",), a_intervals=np.zeros((0, 2)), degraded=""))
-    time.sleep(1.0)
-    after = {s: sum(w["errors"] for w in stats_of(session, s).values()) for s in ("arbiter", "verdicts")}
+
+    def errors_counted() -> dict[str, int] | None:
+        now = {s: sum(w["errors"] for w in stats_of(session, s).values()) for s in ("arbiter", "verdicts")}
+        enough = now["arbiter"] >= before["arbiter"] + 2 * len(garbage) and now["verdicts"] > before["verdicts"]
+        return now if enough else None
+
+    try:
+        after = wait_until(errors_counted, what="the services to count the bad input")
+    except AssertionError:
+        after = {s: sum(w["errors"] for w in stats_of(session, s).values()) for s in ("arbiter", "verdicts")}
     assert after["arbiter"] >= before["arbiter"] + 2 * len(garbage)
     assert after["verdicts"] > before["verdicts"]
     # queryables: bad lookups get error replies with codes
@@ -284,7 +325,7 @@ def test_failsafe_predictor_stopped_falls_back_to_full_brt(stack):
     for p in preds:
         st.kill(p, signal.SIGTERM)
     try:
-        time.sleep(0.5)
+        wait_gone(session, "predictor", preds)
         res = replay_inprocess(session, cfg, LOG_001, "nopred", speed=float("inf"))
         assert res.complete
         check_complete(res.summary, steps)
@@ -313,7 +354,7 @@ def test_failsafe_negotiation_missing_falls_back_to_prediction_brt(stack):
     for n in negos:
         st.kill(n, signal.SIGTERM)
     try:
-        time.sleep(0.5)
+        wait_gone(session, "negotiation", negos)
         res = replay_inprocess(session, cfg, LOG_001, "nonego", speed=float("inf"))
         assert res.complete
         from nabrt.services.verdicts.client import VerdictClient
@@ -348,7 +389,7 @@ def test_two_routers_replay_on_one_side_verified_on_the_other(tmp_path, services
         session = client_session(cfg)
         try:
             wait_workers(session, {"reachability": {"reachability-b"}, "arbiter": {"arbiter-a", "arbiter-b"},
-                                   "verdicts": {"verdicts-b"}}, 60, st)
+                                   "verdicts": {"verdicts-b"}}, START_S, st)
             steps = expected_steps(cfg, LOG_001)
             res = replay_inprocess(session, cfg, LOG_001, "tworouters", speed=float("inf"))
             assert res.complete
@@ -374,7 +415,7 @@ def test_up_and_down(tmp_path, services_brt):
     state = tmp_path / "state"
     env = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
     out = subprocess.run([sys.executable, "-m", "nabrt", "up", "--workers", "1", "--state-dir", str(state),
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60, env=env)
+                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr
     doc = json.loads((state / "processes.json").read_text())
     pids = [doc["router"]] + [w["pid"] for ws in doc["services"].values() for w in ws]
@@ -386,19 +427,20 @@ def test_up_and_down(tmp_path, services_brt):
         session = client_session(cfg)
         try:
             wait_workers(session, {"reachability": {"reachability-0"}, "arbiter": {"arbiter-0"},
-                                   "verdicts": {"verdicts-0"}}, 60)
+                                   "verdicts": {"verdicts-0"}}, START_S)
         finally:
             session.close()
         out2 = subprocess.run([sys.executable, "-m", "nabrt", "up", "--state-dir", str(state),
-                               "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+                               "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
         assert out2.returncode == 1 and "nabrt down" in out2.stderr
     finally:
         out = subprocess.run([sys.executable, "-m", "nabrt", "down", "--state-dir", str(state)],
-                             cwd=REPO, capture_output=True, text=True, timeout=60, env=env)
+                             cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr
-    time.sleep(0.3)
-    for pid in pids:
-        assert not os.path.exists(f"/proc/{pid}") or open(f"/proc/{pid}/stat").read().split(")")[-1].split()[0] == "Z"
+    from nabrt.services.launcher import pid_alive
+
+    # down waited for every process to exit; init may take a moment to reap them
+    wait_until(lambda: not any(pid_alive(p) for p in pids), 60, f"the stack's processes {pids} to be gone")
     assert not (state / "processes.json").exists()
 
 
@@ -426,7 +468,7 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
         tokens = [zr.declare_alive(session, "predictor", "silent"), zr.declare_alive(session, "negotiation", "silent")]
         try:
             wait_workers(session, {"reachability": {"reachability-0"}, "verdicts": {"verdicts-0"},
-                                   "arbiter": {"arbiter-0", "arbiter-1"}}, 60, st)
+                                   "arbiter": {"arbiter-0", "arbiter-1"}}, START_S, st)
             log = load_log(LOG_007)
             vehicles = [t.track_id for t in log.vehicles()]
             pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
@@ -438,12 +480,12 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
 
                     def hang() -> None:
                         os.killpg(st.procs["arbiter-1"].pid, signal.SIGSTOP)
-                        time.sleep(2.5)
+                        time.sleep(2.5)  # the scenario itself: a hang past the 1 s lease
                         os.killpg(st.procs["arbiter-1"].pid, signal.SIGCONT)
                     threading.Thread(target=hang, daemon=True).start()
 
             res = replay_inprocess(session, cfg, LOG_007, "reshard1", pairs=pairs, speed=1.0, progress=on_progress,
-                                   wait_timeout_s=15.0, stall_s=15.0, max_resends=0)
+                                   wait_timeout_s=120.0, stall_s=15.0, max_resends=0)
             assert stopped.is_set()
             assert res.resent_frames == 0
             assert res.complete and not res.missing, (res.reason, res.missing[:10])
