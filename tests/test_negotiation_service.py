@@ -3,8 +3,6 @@ Zenoh round trip through an embedded router."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -16,8 +14,9 @@ from nabrt.services.negotiation.rewards import RewardWeights
 from nabrt.services.negotiation.service import NegotiationCore
 
 from negotiation_helpers import k733_stream
+from wait_helpers import wait_subscribed, wait_until
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(600)  # a hang guard; the Zenoh round trip polls with its own deadline
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +155,11 @@ def test_service_over_zenoh(setup) -> None:
                                         lambda s: received.append(m.NegotiationResult.from_wire(s.payload.to_bytes())))
         svc = create_service(cfg, "neg-test", model=model).start()
         try:
-            time.sleep(0.5)  # let the subscriptions propagate
+            # the service's subscriptions known to the client, and the client's results subscriber to it
+            for key in (keys.control("r1"), keys.frames("r1", log), keys.plan("r1", 0, log, pairs[0][0]),
+                        keys.pred("r1", 0, log, pairs[0][1])):
+                wait_subscribed(client, key)
+            wait_subscribed(svc.session, keys.nego("r1", 0, log, *pairs[0]))
             zr.put(client, keys.control("r1"), _control("r1", log, pairs), zr.QOS_OUTPUT)
             zr.put(client, keys.frames("r1", log), b"\x00garbage", zr.QOS_STREAM)  # counted, not fatal
             n_expected = 0
@@ -168,9 +171,7 @@ def test_service_over_zenoh(setup) -> None:
                 zr.put(client, keys.frames("r1", log), frame, zr.QOS_STREAM)
                 present = {a.track_id for a in frame.agents}
                 n_expected += sum(1 for e, o in pairs if o in preds and e in plans and e in present)
-            deadline = time.monotonic() + 20
-            while len(received) < n_expected and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_until(lambda: len(received) >= n_expected, what=f"{n_expected} negotiation results")
             assert len(received) == n_expected and n_expected > 0
             assert all(r.run == "r1" and r.log == log for r in received)
             import json

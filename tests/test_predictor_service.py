@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -15,6 +14,7 @@ from nabrt.common.messages import Prediction, RunControl
 from nabrt.services.predictor.logic import Predictor
 from nabrt.services.predictor.service import PredictorCore
 from predictor_helpers import K733
+from wait_helpers import wait_subscribed, wait_until
 
 
 class _Stats:
@@ -120,21 +120,21 @@ def test_service_over_real_zenoh(pred):
         svc = create_service(cfg, "p1", predictor=pred)
         with svc:
             live = zr.LivenessTracker(client, "predictor")
-            assert live.wait_for(lambda w: "p1" in w, 5)
+            assert live.wait_for(lambda w: "p1" in w, 60)
             ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
             zr.put(client, keys.control("r1"), RunControl(run="r1", log=frames[0].log, kind="start",
                                                           pairs=((ids[0], ids[1]),), n_frames=15, last_seq=14),
                    zr.QOS_STREAM)
-            time.sleep(0.2)
+            wait_until(lambda: ("r1", frames[0].log) in svc.core.others, what="the run's pairs at the service")
             for f in frames:
                 zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
-            deadline = time.monotonic() + 10
             want = sum(1 for f in frames if ids[1] in {a.track_id for a in f.agents})
-            while time.monotonic() < deadline:
+
+            def arrived() -> bool:
                 with lock:
-                    if len(got) >= want:
-                        break
-                time.sleep(0.05)
+                    return len(got) >= want
+
+            wait_until(arrived, what=f"{want} predictions")
             stats = svc.stats_reply()
             live.close()
         sub.undeclare()
@@ -169,19 +169,17 @@ def test_nabrt_serve_predictor_process():
             sub = client.declare_subscriber(keys.pred_all("r1"),
                                             lambda s: got.append(Prediction.from_wire(s.payload.to_bytes())))
             live = zr.LivenessTracker(client, "predictor")
-            assert live.wait_for(lambda w: "pw1" in w, 60), worker.history[-20:]
-            time.sleep(0.3)
+            assert live.wait_for(lambda w: "pw1" in w, 300), worker.history[-20:]
+            wait_subscribed(client, keys.frames("r1", frames[0].log))
             for f in frames:
                 zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
             want = sum(1 for f in frames for a in f.agents if a.agent_type == "car")
-            deadline = time.monotonic() + 20
-            while len(got) < want and time.monotonic() < deadline:
-                time.sleep(0.05)
+            wait_until(lambda: len(got) >= want, what=f"{want} predictions from the process")
             live.close()
             sub.undeclare()
         assert len(got) == want, (len(got), want, worker.history[-20:])
         worker.signal(signal.SIGTERM)
-        assert worker.wait(20) == 0
+        assert worker.wait(60) == 0
     finally:
         if worker is not None:
             worker.stop()
