@@ -23,18 +23,23 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Sequence
 
-__all__ = ["MONITORS", "pair_id", "pair_steps_of_frame", "parse_pair_id", "run_log_key", "safe_log_name"]
+__all__ = ["ID_CHARS", "MAX_ID_LEN", "MONITORS", "pair_id", "pair_steps_of_frame", "parse_pair_id",
+           "run_log_key", "safe_log_name"]
 
 MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
 
-_UNSAFE_LOG_CHARS = re.compile(r"[^A-Za-z0-9_.:+\-=@,~]")
-MAX_LOG_NAME = 128
+#: The characters of an identifier (run, log, cache id, worker name) as a regex class body, and its
+#: longest length: ``common.messages`` checks identifiers against these, ``safe_log_name`` makes one.
+ID_CHARS = r"A-Za-z0-9_.:+\-=@,~"
+MAX_ID_LEN = 128
+
+_UNSAFE_LOG_CHARS = re.compile(rf"[^{ID_CHARS}]")
 
 
 def safe_log_name(name: str) -> str:
     """A log name usable as a key part: anything outside [A-Za-z0-9_.:+-=@,~] becomes '_'
     (at most 128 characters; an empty name becomes ``log``)."""
-    out = _UNSAFE_LOG_CHARS.sub("_", str(name))[:MAX_LOG_NAME]
+    out = _UNSAFE_LOG_CHARS.sub("_", str(name))[:MAX_ID_LEN]
     return out or "log"
 
 

@@ -31,7 +31,7 @@ from typing import Any, ClassVar, Mapping
 import msgpack
 import numpy as np
 
-from nabrt.common.identity import MONITORS
+from nabrt.common.identity import ID_CHARS, MAX_ID_LEN, MONITORS
 
 __all__ = [
     "MessageError", "ErrorCode", "Message",
@@ -43,7 +43,6 @@ __all__ = [
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 """Largest encoded message accepted or produced (a 1M-state lookup batch is about 20 MB)."""
 
-MAX_ID_LEN = 128
 MAX_TEXT_LEN = 4096
 MAX_AGENTS = 10_000
 MAX_PAIRS = 200_000
@@ -54,7 +53,7 @@ MAX_ARRAY_ROWS = 4_000_000
 _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 _INT32_MAX = 2**31 - 1
-_ID_RE = re.compile(r"^[A-Za-z0-9_.:+\-=@,~]+$")
+_ID_RE = re.compile(rf"^[{ID_CHARS}]+$")
 
 
 class MessageError(ValueError):

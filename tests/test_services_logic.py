@@ -277,12 +277,15 @@ def test_pair_ids_round_trip_and_reject_garbage():
 
 
 def test_log_names_are_key_parts_and_run_keys_keep_runs_apart():
-    from nabrt.common import keys
-    from nabrt.common.identity import run_log_key, safe_log_name
+    import re
 
-    for raw in ("vehicle tracks/000.csv", "k733*", "", "a" * 300, "ok_name-1.csv"):
+    from nabrt.common import keys
+    from nabrt.common.identity import ID_CHARS, MAX_ID_LEN, run_log_key, safe_log_name
+
+    for raw in ("vehicle tracks/000.csv", "k733*", "", "a" * 300, "ok_name-1.csv", "ü;x?y#z"):
         name = safe_log_name(raw)
-        assert keys.check_part(name, "log") == name
+        assert keys.check_part(name, "log") == name          # a key part
+        assert re.fullmatch(rf"[{ID_CHARS}]{{1,{MAX_ID_LEN}}}", name)  # and a message identifier
     assert safe_log_name("ok_name-1.csv") == "ok_name-1.csv"
     assert safe_log_name("a b/c") == "a_b_c" and safe_log_name("") == "log"
     assert len({run_log_key("r1", "L"), run_log_key("r2", "L"), run_log_key("r1", "L2")}) == 3
