@@ -21,6 +21,7 @@ __all__ = ["main", "build_parser"]
 # (module, what it registers) in the order ``nabrt --help`` lists them.
 _AREAS: tuple[tuple[str, str], ...] = (
     ("nabrt.services.router.cli", "router"),
+    ("nabrt.common.security_cli", "security"),
     ("nabrt.brt_cache.cli", "brt"),
     ("nabrt.services.predictor.cli", "predictor"),
     ("nabrt.services.negotiation.cli", "negotiation"),
