@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -63,6 +64,23 @@ class FusedTables:
     inv_lr: float
     alphas: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
+    @cached_property
+    def plane_tables(self) -> tuple[np.ndarray, ...]:
+        """The same coefficients laid out per plane node e = i3 * n4 + i4, so that the kernel's
+        Hamiltonian is one contiguous loop over a plane: vr, sm, cm, tm, r_lo, r_hi (m,), vh_cos,
+        vh_sin (n2 * m,), h_lo, h_hi (B * m,), and the v_h dissipation transposed to e' = i4 * n3 + i3."""
+        n3, n4 = len(self.vr), self.vh_cos.shape[1]
+
+        def per_vr(v: np.ndarray) -> np.ndarray:
+            return np.ascontiguousarray(np.repeat(v.astype(np.float32), n4))
+
+        def per_vh(v: np.ndarray) -> np.ndarray:  # (k, n4) -> (k * n3 * n4,)
+            return np.ascontiguousarray(np.broadcast_to(v[:, None, :], (v.shape[0], n3, n4)), np.float32).reshape(-1)
+
+        a4t = np.ascontiguousarray(np.swapaxes(self.alphas[4], 3, 4), np.float32)
+        return (per_vr(self.vr), per_vr(self.sm), per_vr(self.cm), per_vr(self.tm), per_vr(self.r_lo),
+                per_vr(self.r_hi), per_vh(self.vh_cos), per_vh(self.vh_sin), per_vh(self.h_lo), per_vh(self.h_hi), a4t)
+
     def select(self, indices: list[int]) -> FusedTables:
         """The tables of some batch members (the dissipation stays shared)."""
         idx = np.asarray(indices, dtype=np.int64)
@@ -88,11 +106,11 @@ def set_threads(threads: int) -> int:
 def _jit(**kw):
     def wrap(fn):
         try:
-            return numba.njit(cache=True, nogil=True, **kw)(fn)
+            return numba.njit(cache=True, nogil=True, error_model="numpy", **kw)(fn)
         except RuntimeError as exc:  # no writable cache directory: compile once per process
             log.warning("solver kernel %s is compiled without a disk cache (%s); set NUMBA_CACHE_DIR",
                         fn.__name__, exc)
-            return numba.njit(nogil=True, **kw)(fn)
+            return numba.njit(nogil=True, error_model="numpy", **kw)(fn)
     return wrap
 
 
@@ -109,48 +127,74 @@ def _sign(v):
 def _line(q0, o0, q1, o1, q2, o2, q3, o3, q4, o4, n, inv_dx, space, al, oal, pm, opm, diss, odiss, first):
     """Derivatives along one dimension for ``n`` nodes whose stencil values (offsets -2..2) are
     ``q_k[o_k + e]``: the mean of p-, p+ into ``pm[opm + e]`` and alpha * (p+ - p-) added to
-    ``diss[odiss + e]`` (stored when ``first``)."""
-    half = _F32(0.5)
+    ``diss[odiss + e]`` (stored when ``first``). The loops index views from 0 (no negative-index
+    wrap-around in the loop body, so the compiler vectorises them)."""
     if space == 0:
-        for e in range(n):
-            c = q2[o2 + e]
-            left = (c - q1[o1 + e]) * inv_dx
-            right = (q3[o3 + e] - c) * inv_dx
-            pm[opm + e] = (left + right) * half
-            j = (right - left) * al[oal + e]
-            diss[odiss + e] = j if first else diss[odiss + e] + j
-        return
+        _line_first(q1[o1:o1 + n], q2[o2:o2 + n], q3[o3:o3 + n], n, inv_dx, al[oal:oal + n], pm[opm:opm + n],
+                    diss[odiss:odiss + n], first)
+    elif space == 1:
+        _line_eno2(q0[o0:o0 + n], q1[o1:o1 + n], q2[o2:o2 + n], q3[o3:o3 + n], q4[o4:o4 + n], n, inv_dx,
+                   al[oal:oal + n], pm[opm:opm + n], diss[odiss:odiss + n], first)
+    else:
+        _line_weno3(q0[o0:o0 + n], q1[o1:o1 + n], q2[o2:o2 + n], q3[o3:o3 + n], q4[o4:o4 + n], n, inv_dx,
+                    al[oal:oal + n], pm[opm:opm + n], diss[odiss:odiss + n], first)
+
+
+@numba.njit(inline="always")
+def _line_first(vm1, v0, vp1, n, inv_dx, al, pm, diss, first):
+    half = _F32(0.5)
     for e in range(n):
-        vm2 = q0[o0 + e]
-        vm1 = q1[o1 + e]
-        v0 = q2[o2 + e]
-        vp1 = q3[o3 + e]
-        vp2 = q4[o4 + e]
-        dm = (vm1 - vm2) * inv_dx
-        d0 = (v0 - vm1) * inv_dx
-        dp = (vp1 - v0) * inv_dx
-        dpp = (vp2 - vp1) * inv_dx
+        c = v0[e]
+        left = (c - vm1[e]) * inv_dx
+        right = (vp1[e] - c) * inv_dx
+        pm[e] = (left + right) * half
+        j = (right - left) * al[e]
+        diss[e] = j if first else diss[e] + j
+
+
+@numba.njit(inline="always")
+def _line_eno2(vm2, vm1, v0, vp1, vp2, n, inv_dx, al, pm, diss, first):
+    half = _F32(0.5)
+    for e in range(n):
+        dm = (vm1[e] - vm2[e]) * inv_dx
+        d0 = (v0[e] - vm1[e]) * inv_dx
+        dp = (vp1[e] - v0[e]) * inv_dx
+        dpp = (vp2[e] - vp1[e]) * inv_dx
         em = d0 - dm
         e0 = dp - d0
         ep = dpp - dp
-        if space == 1:  # ENO2: the smaller second difference
-            left = d0 + half * (em if abs(em) < abs(e0) else e0)
-            right = dp - half * (e0 if abs(e0) < abs(ep) else ep)
-        else:  # WENO3
-            cen = (d0 + dp) * half
-            s_m = em * em + _WENO_EPS
-            s_m = s_m * s_m
-            s_0 = e0 * e0 + _WENO_EPS
-            s_0 = s_0 * s_0
-            s_p = ep * ep + _WENO_EPS
-            s_p = s_p * s_p
-            wl = s_0 / (s_0 + _F32(2.0) * s_m)
-            left = cen + wl * ((_F32(1.5) * d0 - half * dm) - cen)
-            wr = s_0 / (s_0 + _F32(2.0) * s_p)
-            right = cen + wr * ((_F32(1.5) * dp - half * dpp) - cen)
-        pm[opm + e] = (left + right) * half
-        j = (right - left) * al[oal + e]
-        diss[odiss + e] = j if first else diss[odiss + e] + j
+        left = d0 + half * (em if abs(em) < abs(e0) else e0)  # ENO2: the smaller second difference
+        right = dp - half * (e0 if abs(e0) < abs(ep) else ep)
+        pm[e] = (left + right) * half
+        j = (right - left) * al[e]
+        diss[e] = j if first else diss[e] + j
+
+
+@numba.njit(inline="always")
+def _line_weno3(vm2, vm1, v0, vp1, vp2, n, inv_dx, al, pm, diss, first):
+    half = _F32(0.5)
+    for e in range(n):
+        dm = (vm1[e] - vm2[e]) * inv_dx
+        d0 = (v0[e] - vm1[e]) * inv_dx
+        dp = (vp1[e] - v0[e]) * inv_dx
+        dpp = (vp2[e] - vp1[e]) * inv_dx
+        em = d0 - dm
+        e0 = dp - d0
+        ep = dpp - dp
+        cen = (d0 + dp) * half
+        s_m = em * em + _WENO_EPS
+        s_m = s_m * s_m
+        s_0 = e0 * e0 + _WENO_EPS
+        s_0 = s_0 * s_0
+        s_p = ep * ep + _WENO_EPS
+        s_p = s_p * s_p
+        wl = s_0 / (s_0 + _F32(2.0) * s_m)
+        left = cen + wl * ((_F32(1.5) * d0 - half * dm) - cen)
+        wr = s_0 / (s_0 + _F32(2.0) * s_p)
+        right = cen + wr * ((_F32(1.5) * dp - half * dpp) - cen)
+        pm[e] = (left + right) * half
+        j = (right - left) * al[e]
+        diss[e] = j if first else diss[e] + j
 
 
 @numba.njit(inline="always")
@@ -163,71 +207,70 @@ def _ghost_plane(src, o_end, o_next, j, m, out, o_out):
 
 
 @numba.njit(inline="always")
-def _fill_padded(src, o, n3, n4, periodic3, periodic4, pad):
-    """The (v_r, v_h) plane at ``src[o:]`` with two ghost nodes on each side of both axes (row stride n4 + 4)."""
-    w = n4 + 4
-    for i3 in range(n3):
-        r = (i3 + 2) * w
-        for i4 in range(n4):
-            pad[r + 2 + i4] = src[o + i3 * n4 + i4]
-        for k in range(1, 3):
-            if periodic4:
-                pad[r + 2 - k] = pad[r + 2 + n4 - k]
-                pad[r + 1 + n4 + k] = pad[r + 1 + k]
-            else:
-                a = pad[r + 2]
-                pad[r + 2 - k] = a + _F32(k) * (_sign(a) * abs(pad[r + 3] - a))
-                b = pad[r + 1 + n4]
-                pad[r + 1 + n4 + k] = b + _F32(k) * (_sign(b) * abs(b - pad[r + n4]))
+def _extend_rows(ext, rows, cols, periodic):
+    """Two ghost rows above and below the ``rows`` x ``cols`` block stored from row 2 of ``ext``."""
     for k in range(1, 3):
-        top = (2 - k) * w
-        bottom = (1 + n3 + k) * w
-        for c in range(2, n4 + 2):
-            if periodic3:
-                pad[top + c] = pad[(2 + n3 - k) * w + c]
-                pad[bottom + c] = pad[(1 + k) * w + c]
-            else:
-                a = pad[2 * w + c]
-                pad[top + c] = a + _F32(k) * (_sign(a) * abs(pad[3 * w + c] - a))
-                b = pad[(1 + n3) * w + c]
-                pad[bottom + c] = b + _F32(k) * (_sign(b) * abs(b - pad[n3 * w + c]))
+        top = (2 - k) * cols
+        bottom = (1 + rows + k) * cols
+        if periodic:
+            for c in range(cols):
+                ext[top + c] = ext[(2 + rows - k) * cols + c]
+                ext[bottom + c] = ext[(1 + k) * cols + c]
+        else:
+            fk = _F32(k)
+            for c in range(cols):
+                a = ext[2 * cols + c]
+                ext[top + c] = a + fk * (_sign(a) * abs(ext[3 * cols + c] - a))
+                b = ext[(1 + rows) * cols + c]
+                ext[bottom + c] = b + fk * (_sign(b) * abs(b - ext[rows * cols + c]))
+
+
+@numba.njit(inline="always")
+def _alpha_offset(ash, d, i0, i1, i2):
+    return (((i0 if ash[d, 0] > 1 else 0) * ash[d, 1] + (i1 if ash[d, 1] > 1 else 0)) * ash[d, 2]
+            + (i2 if ash[d, 2] > 1 else 0))
 
 
 @_jit(parallel=True)
-def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, periodic, x, y, vr, vh_cos, vh_sin,
-                  sm, cm, tm, r_lo, r_hi, h_lo, h_hi, om_lo, om_hi, inv_lr, a0, a1, a2, a3, a4, ash):
+def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, periodic, x, y, vr, sm, cm, tm, r_lo,
+                  r_hi, vh_cos, vh_sin, h_lo, h_hi, om_lo, om_hi, inv_lr, a0, a1, a2, a3, a4t, ash):
     """One stage over every node of every member: ``out = c_base*base + c_new*(src + h*min(0, H_LF(src)))``.
-    Arrays are flat float32 (C order of (B, n0, n1, n2, n3, n4)); ``ash`` (5, 3) holds each alpha's
-    compressed extents over (x, y, psi). ``out`` may be ``base`` (read at the same node only), never ``src``."""
+    Arrays are flat float32 (C order of (B, n0, n1, n2, n3, n4)); the coefficient arrays are
+    ``FusedTables.plane_tables``; ``ash`` (5, 3) holds each alpha's compressed extents over (x, y, psi).
+    ``out`` may be ``base`` (read at the same node only), never ``src``."""
     nb, n0, n1, n2, n3, n4 = shape[0], shape[1], shape[2], shape[3], shape[4], shape[5]
     m = n3 * n4
     s2 = m
     s1 = n2 * s2
     s0 = n1 * s1
     sb = n0 * s0
-    w = n4 + 4
     for row in prange(nb * n0 * n1):
         b = row // (n0 * n1)
         i0 = (row // n1) % n0
         i1 = row % n1
-        pad = np.empty((n3 + 4) * w, np.float32)
+        ext3 = np.empty((n3 + 4) * n4, np.float32)  # the plane with ghost rows along v_r
+        ext4 = np.empty((n4 + 4) * n3, np.float32)  # the plane transposed, with ghost rows along v_h
         ghost = np.empty(4 * m, np.float32)
         pm = np.empty(5 * m, np.float32)
         diss = np.empty(m, np.float32)
+        pm4t = np.empty(m, np.float32)
+        diss4t = np.empty(m, np.float32)
         offs = np.empty(5, np.int64)
         use_ghost = np.zeros(5, np.bool_)
         xs = x[i0]
         ys = y[i1]
+        omlo = om_lo[b]
+        omhi = om_hi[b]
         for i2 in range(n2):
             o = b * sb + i0 * s0 + i1 * s1 + i2 * s2
             # dimensions 0, 1, 2: stencils of whole planes (direct, wrapped, or ghost planes)
             for d in range(3):
                 if d == 0:
-                    i, n, st = i0, n0, s0
+                    i, n, st, al = i0, n0, s0, a0
                 elif d == 1:
-                    i, n, st = i1, n1, s1
+                    i, n, st, al = i1, n1, s1, a1
                 else:
-                    i, n, st = i2, n2, s2
+                    i, n, st, al = i2, n2, s2, a2
                 base_o = o - i * st  # offset of this line's node 0
                 ng = 0
                 for k in range(5):
@@ -248,71 +291,52 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
                         offs[k] = ng * m
                         use_ghost[k] = True
                         ng += 1
-                if d == 0:
-                    al, oal = a0, ((i0 if ash[0, 0] > 1 else 0) * ash[0, 1] + (i1 if ash[0, 1] > 1 else 0)) \
-                        * ash[0, 2] + (i2 if ash[0, 2] > 1 else 0)
-                elif d == 1:
-                    al, oal = a1, ((i0 if ash[1, 0] > 1 else 0) * ash[1, 1] + (i1 if ash[1, 1] > 1 else 0)) \
-                        * ash[1, 2] + (i2 if ash[1, 2] > 1 else 0)
-                else:
-                    al, oal = a2, ((i0 if ash[2, 0] > 1 else 0) * ash[2, 1] + (i1 if ash[2, 1] > 1 else 0)) \
-                        * ash[2, 2] + (i2 if ash[2, 2] > 1 else 0)
                 q0 = ghost if use_ghost[0] else src
                 q1 = ghost if use_ghost[1] else src
-                q2 = src
                 q3 = ghost if use_ghost[3] else src
                 q4 = ghost if use_ghost[4] else src
-                _line(q0, offs[0], q1, offs[1], q2, offs[2], q3, offs[3], q4, offs[4], m, inv_dx[d], space,
-                      al, oal * m, pm, d * m, diss, 0, d == 0)
-            # dimensions 3, 4: stencils inside the padded plane, one v_r row at a time
-            _fill_padded(src, o, n3, n4, periodic[3], periodic[4], pad)
-            oa3 = (((i0 if ash[3, 0] > 1 else 0) * ash[3, 1] + (i1 if ash[3, 1] > 1 else 0)) * ash[3, 2]
-                   + (i2 if ash[3, 2] > 1 else 0)) * m
-            oa4 = (((i0 if ash[4, 0] > 1 else 0) * ash[4, 1] + (i1 if ash[4, 1] > 1 else 0)) * ash[4, 2]
-                   + (i2 if ash[4, 2] > 1 else 0)) * m
+                _line(q0, offs[0], q1, offs[1], src, offs[2], q3, offs[3], q4, offs[4], m, inv_dx[d], space,
+                      al, _alpha_offset(ash, d, i0, i1, i2) * m, pm, d * m, diss, 0, d == 0)
+            # dimension 3 (v_r, stride n4 in the plane): the plane with ghost rows, one loop over it
+            for e in range(m):
+                ext3[2 * n4 + e] = src[o + e]
+            _extend_rows(ext3, n3, n4, periodic[3])
+            _line(ext3, 0, ext3, n4, ext3, 2 * n4, ext3, 3 * n4, ext3, 4 * n4, m, inv_dx[3], space,
+                  a3, _alpha_offset(ash, 3, i0, i1, i2) * m, pm, 3 * m, diss, 0, False)
+            # dimension 4 (v_h, contiguous): the same on the transposed plane, transposed back
             for i3 in range(n3):
-                r = (i3 + 2) * w + 2
-                _line(pad, r - 2 * w, pad, r - w, pad, r, pad, r + w, pad, r + 2 * w, n4, inv_dx[3], space,
-                      a3, oa3 + i3 * n4, pm, 3 * m + i3 * n4, diss, i3 * n4, False)
-                _line(pad, r - 2, pad, r - 1, pad, r, pad, r + 1, pad, r + 2, n4, inv_dx[4], space,
-                      a4, oa4 + i3 * n4, pm, 4 * m + i3 * n4, diss, i3 * n4, False)
-            # the Hamiltonian, dissipation, min(0, .) and the stage update
-            omlo = om_lo[b]
-            omhi = om_hi[b]
-            for i3 in range(n3):
-                vr_ = vr[i3]
-                sm_ = sm[i3]
-                cm_ = cm[i3]
-                tm_ = tm[i3]
-                rlo = r_lo[i3]
-                rhi = r_hi[i3]
                 for i4 in range(n4):
-                    e = i3 * n4 + i4
-                    p1 = pm[e]
-                    p2 = pm[m + e]
-                    p3 = pm[2 * m + e]
-                    p4 = pm[3 * m + e]
-                    p5 = pm[4 * m + e]
-                    a = (p1 * ys - p2 * xs - p3) * inv_lr - p2
-                    bc = -p1
-                    absa = abs(a)
-                    if bc > 0 and absa <= bc * tm_:
-                        steer = np.sqrt(absa * absa + bc * bc)
-                    else:
-                        steer = bc * cm_ + absa * sm_
-                    ham = steer * vr_ + p1 * vh_cos[i2 * n4 + i4] + p2 * vh_sin[i2 * n4 + i4]
-                    ham += p4 * (rhi if p4 > 0 else rlo)
-                    ham += p5 * (h_lo[b * n4 + i4] if p5 > 0 else h_hi[b * n4 + i4])
-                    ham += p3 * (omlo if p3 > 0 else omhi)
-                    lval = ham + _F32(0.5) * diss[e]
-                    if lval > 0:
-                        lval = _F32(0.0)
-                    v = src[o + e] + h * lval
-                    if c_base != 0:
-                        v = c_base * base[o + e] + c_new * v
-                    elif c_new != 1:
-                        v = c_new * v
-                    out[o + e] = v
+                    ext4[(i4 + 2) * n3 + i3] = src[o + i3 * n4 + i4]
+            _extend_rows(ext4, n4, n3, periodic[4])
+            _line(ext4, 0, ext4, n3, ext4, 2 * n3, ext4, 3 * n3, ext4, 4 * n3, m, inv_dx[4], space,
+                  a4t, _alpha_offset(ash, 4, i0, i1, i2) * m, pm4t, 0, diss4t, 0, True)
+            for i3 in range(n3):
+                for i4 in range(n4):
+                    pm[4 * m + i3 * n4 + i4] = pm4t[i4 * n3 + i3]
+                    diss[i3 * n4 + i4] += diss4t[i4 * n3 + i3]
+            # the Hamiltonian, dissipation, min(0, .) and the stage update: one loop over the plane
+            ov = i2 * m
+            ob = b * m
+            for e in range(m):
+                p1 = pm[e]
+                p2 = pm[m + e]
+                p3 = pm[2 * m + e]
+                p4 = pm[3 * m + e]
+                p5 = pm[4 * m + e]
+                a = (p1 * ys - p2 * xs - p3) * inv_lr - p2
+                bc = -p1
+                absa = abs(a)
+                inside = (bc > 0) & (absa <= bc * tm[e])
+                s_in = np.sqrt(absa * absa + bc * bc)
+                s_out = bc * cm[e] + absa * sm[e]
+                steer = s_in if inside else s_out
+                ham = steer * vr[e] + p1 * vh_cos[ov + e] + p2 * vh_sin[ov + e]
+                ham += p4 * (r_hi[e] if p4 > 0 else r_lo[e])
+                ham += p5 * (h_lo[ob + e] if p5 > 0 else h_hi[ob + e])
+                ham += p3 * (omlo if p3 > 0 else omhi)
+                lval = ham + _F32(0.5) * diss[e]
+                lval = lval if lval < 0 else _F32(0.0)
+                out[o + e] = c_base * base[o + e] + c_new * (src[o + e] + h * lval)
 
 
 def fused_stage(src: np.ndarray, base: np.ndarray, out: np.ndarray, c_base: float, c_new: float, h: float,
@@ -332,8 +356,8 @@ def fused_stage(src: np.ndarray, base: np.ndarray, out: np.ndarray, c_base: floa
     ash = np.array([a.shape[:3] for a in tables.alphas], dtype=np.int64)
     inv_dx = np.array([1.0 / d for d in dxs], dtype=np.float32)
     t = tables
+    vr, sm, cm, tm, r_lo, r_hi, vh_cos, vh_sin, h_lo, h_hi, a4t = t.plane_tables
     _stage_kernel(src.reshape(-1), base.reshape(-1), out.reshape(-1), _F32(c_base), _F32(c_new), _F32(h),
-                  int(space), shape, inv_dx, np.array(periodic, dtype=np.bool_), t.x, t.y, t.vr,
-                  t.vh_cos.reshape(-1), t.vh_sin.reshape(-1), t.sm, t.cm, t.tm, t.r_lo, t.r_hi,
-                  t.h_lo.reshape(-1), t.h_hi.reshape(-1), t.om_lo, t.om_hi, _F32(t.inv_lr),
-                  *(a.reshape(-1) for a in t.alphas), ash)
+                  int(space), shape, inv_dx, np.array(periodic, dtype=np.bool_), t.x, t.y, vr, sm, cm, tm, r_lo,
+                  r_hi, vh_cos, vh_sin, h_lo, h_hi, t.om_lo, t.om_hi, _F32(t.inv_lr),
+                  *(a.reshape(-1) for a in t.alphas[:4]), a4t.reshape(-1), ash)
