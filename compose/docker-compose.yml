@@ -11,7 +11,9 @@
 # Each replica needs a distinct worker id: the default, <service>-<hostname>-<pid>, is unique per
 # container. The BRT cache is built once into the shared volume (the first reachability replica
 # builds it; the others wait on the cache lock) and memory-mapped by every reachability replica.
-# See compose/MULTI_HOST.md for several machines (routers connected to each other).
+# See compose/MULTI_HOST.md for several machines (routers connected to each other), and
+# compose/docker-compose.secure.yml for TLS with client certificates and access control:
+#   docker compose -f compose/docker-compose.yml -f compose/docker-compose.secure.yml up
 
 x-nabrt: &nabrt
   image: nabrt:latest
@@ -41,8 +43,11 @@ services:
       context: ..
       dockerfile: compose/Dockerfile
     restart: unless-stopped
+    # 0.0.0.0 inside the container is the compose network; the plain port is published on the
+    # Docker host's loopback only. To reach it from other machines use TLS and access control:
+    # compose/docker-compose.secure.yml and compose/MULTI_HOST.md.
     command: ["nabrt", "serve", "router", "--listen", "tcp/0.0.0.0:7447"]
-    ports: ["7447:7447"]
+    ports: ["127.0.0.1:7447:7447"]
 
   reachability:
     <<: *nabrt
