@@ -1,7 +1,8 @@
 """Identities, in one place: the monitor names, log names, (run, log) keys, pair ids, pair-steps.
 
 * ``MONITORS``: the three monitors of every verdict, in verdict order.
-* ``safe_log_name(name)``: the name a log goes by in frames, keys and the verdict store (replay, the
+* ``log_name_of(path)``: a track file's log name (``<recording>/<stem>``, ``Log.name``), and
+  ``safe_log_name(name)``: the name a log goes by in frames, keys and the verdict store (replay, the
   in-process pipeline and the predictor's map table all name a log this way).
 * ``run_log_key(run, log)``: the key of a log's per-run state (histories, beliefs): two runs of one
   log never mix.
@@ -22,9 +23,10 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Sequence
+from pathlib import PurePath
 
-__all__ = ["ID_CHARS", "MAX_ID_LEN", "MONITORS", "pair_id", "pair_steps_of_frame", "parse_pair_id",
-           "run_log_key", "safe_log_name"]
+__all__ = ["ID_CHARS", "MAX_ID_LEN", "MONITORS", "log_name_of", "pair_id", "pair_steps_of_frame",
+           "parse_pair_id", "run_log_key", "safe_log_name"]
 
 MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
 
@@ -34,6 +36,13 @@ ID_CHARS = r"A-Za-z0-9_.:+\-=@,~"
 MAX_ID_LEN = 128
 
 _UNSAFE_LOG_CHARS = re.compile(rf"[^{ID_CHARS}]")
+
+
+def log_name_of(path: str | PurePath) -> str:
+    """The name of a track file's log, ``<recording folder>/<file stem>`` (``Log.name``); as a key part
+    it is ``safe_log_name(log_name_of(path))``."""
+    p = PurePath(path)
+    return f"{p.parent.name}/{p.stem}"
 
 
 def safe_log_name(name: str) -> str:

@@ -42,6 +42,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from nabrt.common.identity import log_name_of
 from nabrt.common.messages import AgentState
 from nabrt.common.paths import TAF_BW
 
@@ -413,7 +414,7 @@ def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float
     for a, b in gaps:
         issues.append(f"no agent between {a} ms and {b} ms ({(b - a) / 1000:.1f} s gap in the log)")
     stamps.setflags(write=False)
-    return Log(name=f"{path.parent.name}/{path.stem}", path=path, tracks=tracks, timestamps_ms=stamps,
+    return Log(name=log_name_of(path), path=path, tracks=tracks, timestamps_ms=stamps,
                frame_interval_ms=frame_ms, gaps_ms=gaps, issues=tuple(issues), _flat=flat)
 
 

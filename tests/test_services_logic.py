@@ -280,7 +280,7 @@ def test_log_names_are_key_parts_and_run_keys_keep_runs_apart():
     import re
 
     from nabrt.common import keys
-    from nabrt.common.identity import ID_CHARS, MAX_ID_LEN, run_log_key, safe_log_name
+    from nabrt.common.identity import ID_CHARS, MAX_ID_LEN, log_name_of, run_log_key, safe_log_name
 
     for raw in ("vehicle tracks/000.csv", "k733*", "", "a" * 300, "ok_name-1.csv", "ü;x?y#z"):
         name = safe_log_name(raw)
@@ -290,6 +290,8 @@ def test_log_names_are_key_parts_and_run_keys_keep_runs_apart():
     assert safe_log_name("a b/c") == "a_b_c" and safe_log_name("") == "log"
     assert len({run_log_key("r1", "L"), run_log_key("r2", "L"), run_log_key("r1", "L2")}) == 3
     assert run_log_key("", "L") != run_log_key("r", "L")
+    assert log_name_of("data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv") == \
+        "k733_2018-05-02/vehicle_tracks_000"
 
 
 # -- replay -------------------------------------------------------------------------------------

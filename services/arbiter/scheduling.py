@@ -36,6 +36,7 @@ from typing import Any, Protocol
 
 from nabrt.common import keys
 from nabrt.common.config import Config
+from nabrt.common.identity import pair_id
 from nabrt.common.messages import Frame, MessageError, NegotiationResult, Prediction, RunControl, Verdict
 from nabrt.services.arbiter.logic import Arbiter, LookupFn, step_inputs, to_verdict
 
@@ -350,7 +351,7 @@ class ArbiterCore:
             pairs = rs.pairs.get(msg.log)
             if pairs is not None and (msg.ego, msg.other) not in rs.pairset.get(msg.log, ()):
                 self.stats.incr("negotiations_unknown_pair")
-                raise Rejected(f"negotiation result for unknown pair {msg.log}/{msg.ego}/{msg.other}")
+                raise Rejected(f"negotiation result for unknown pair {pair_id(msg.log, msg.ego, msg.other)}")
             rs.negos[(msg.log, msg.ego, msg.other, msg.seq)] = msg
             key = (msg.run, msg.log, msg.ego, msg.other, msg.seq)
             p = self.pending.get(key)

@@ -492,7 +492,7 @@ def lane_maps_for_logs(paths: Sequence[str | Path]) -> dict[str, Any]:
     ``PredictionStage(predictor, lane_maps_for_logs(paths))`` and ``create_service(..., lane_maps=...)``
     use map features. Logs without a map (or whose map fails to load) are left out: predicted
     without map features, not degraded."""
-    from nabrt.common.identity import safe_log_name
+    from nabrt.common.identity import log_name_of, safe_log_name
     from nabrt.common.maps import load_map_for_log
 
     out: dict[str, Any] = {}
@@ -504,7 +504,7 @@ def lane_maps_for_logs(paths: Sequence[str | Path]) -> dict[str, Any]:
             log.warning("map of %s not used: %s", p, exc)
             continue
         if m is not None:
-            name = f"{p.parent.name}/{p.stem}"
+            name = log_name_of(p)
             out[safe_log_name(name)] = m
             out[name] = m
     return out
