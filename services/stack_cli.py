@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
+from nabrt.common.identity import pair_id
 
 __all__ = ["register", "SERVE_CHOICES"]
 
@@ -266,7 +267,8 @@ def _replay(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
         if result.missing:
             print(f"nabrt replay: {len(result.missing)} pair-steps still without verdicts, e.g. "
-                  + ", ".join(f"{l}/{e}/{o}@{s}" for l, e, o, s in result.missing[:10]), file=sys.stderr)
+                  + ", ".join(f"{pair_id(lg, e, o)}@{s}" for lg, e, o, s in result.missing[:10]),
+                  file=sys.stderr)
     else:
         print(f"nabrt replay: published {len(rep.frames)} frames of {rep.log_name} into run {args.run} "
               f"({len(pairs)} pairs, {summary['steps']} pair-steps)")
@@ -282,7 +284,7 @@ def _replay(args: argparse.Namespace) -> int:
 def _verdict_line(v: Any) -> str:
     mons = " ".join(f"{m.monitor}={'BREACH' if m.breach else 'safe'}({m.value:+.3f}"
                     f"{', degraded: ' + m.reason if m.degraded else ''})" for m in v.monitors)
-    return f"{v.log}/{v.ego}/{v.other} seq={v.seq} t={v.timestamp_ms}ms {mons}"
+    return f"{pair_id(v.log, v.ego, v.other)} seq={v.seq} t={v.timestamp_ms}ms {mons}"
 
 
 def _verdicts(args: argparse.Namespace) -> int:
