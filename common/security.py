@@ -32,7 +32,8 @@ state dir (or a role not listed) gets nothing.
 
 Wiring (phase B): ``path = write_zenoh_config(state_dir, "arbiter-0")`` then run the worker
 with ``-c path`` (or ``cfg.replace({"zenoh.config_file": str(path)})``) and ``tls/`` endpoints
-(:func:`tls_endpoint`); :func:`zenoh_overrides` gives the same settings as ``{key: value}``.
+(:func:`tls_endpoint`); :func:`secure_config` does both to a Config; :func:`zenoh_overrides`
+gives the same settings as ``{key: value}``.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from nabrt.common import keys
+from nabrt.common.config import Config
 
 __all__ = [
     "ROLES",
@@ -71,6 +73,7 @@ __all__ = [
     "zenoh_overrides",
     "write_zenoh_config",
     "tls_endpoint",
+    "secure_config",
 ]
 
 ROLES: tuple[str, ...] = ("router", "replay", "predictor", "negotiation", "arbiter", "reachability",
@@ -468,3 +471,13 @@ def tls_endpoint(endpoint: str) -> str:
     if not sep or not rest or proto not in ("tcp", "tls"):
         raise SecurityError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
     return f"tls/{rest}"
+
+
+def secure_config(cfg: Config, state_dir: str | os.PathLike[str], identity: str) -> Config:
+    """``cfg`` for a process running as ``identity``: ``zenoh.config_file`` set to its
+    :func:`write_zenoh_config` file and every ``tcp/`` endpoint of ``zenoh.connect`` and
+    ``zenoh.listen`` made ``tls/`` (the one call ``nabrt up --secure`` needs per process)."""
+    path = write_zenoh_config(state_dir, identity)
+    return cfg.replace({"zenoh.config_file": str(path),
+                        "zenoh.connect": [tls_endpoint(e) for e in cfg.zenoh.connect],
+                        "zenoh.listen": [tls_endpoint(e) for e in cfg.zenoh.listen]})

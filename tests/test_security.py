@@ -180,3 +180,15 @@ def test_cli_init_and_config(tmp_path: Path) -> None:
     out = subprocess.run([*run, "init", "--state-dir", str(root), "--identities", "boss"], cwd=REPO,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and out.stderr.startswith("nabrt security: identity 'boss'")
+
+
+def test_secure_config_sets_the_file_and_tls_endpoints(tmp_path: Path) -> None:
+    from nabrt.common.config import load_config
+
+    state = sec.init_state(tmp_path / "s", ["arbiter-0"])
+    cfg = load_config(env={}, overrides={"zenoh.connect": ["tcp/127.0.0.1:7001"], "zenoh.listen": ["tcp/127.0.0.1:7001"]})
+    out = sec.secure_config(cfg, state.root, "arbiter-0")
+    assert out.zenoh.config_file == str(state.root / "zenoh" / "arbiter-0.json5")
+    assert out.zenoh.connect == ("tls/127.0.0.1:7001",) and out.zenoh.listen == ("tls/127.0.0.1:7001",)
+    assert json.loads(load_zenoh_file(out.zenoh.config_file).get_json("transport/link/tls/connect_certificate")) \
+        == str(state.identity("arbiter-0").cert)
