@@ -18,11 +18,14 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nabrt.common.identity import MONITORS, pair_steps_of_frame
+
+if TYPE_CHECKING:
+    from nabrt.common.messages import Verdict
 
 __all__ = ["RunStore"]
 
@@ -54,7 +57,7 @@ class RunStore:
         self.degraded_steps = 0
         self.duplicates = 0
         self.latencies: dict[str, deque] = {}
-        self.latest: dict[tuple[str, int, int], Any] = {}
+        self.latest: dict[tuple[str, int, int], Verdict] = {}
         self._history: dict[tuple[str, int, int], deque] = {}
 
     # -- inputs -------------------------------------------------------------------------------
@@ -92,7 +95,7 @@ class RunStore:
             n += 1
         return n
 
-    def on_verdict(self, verdict: Any) -> bool:
+    def on_verdict(self, verdict: Verdict) -> bool:
         """Store one Verdict; a repeated (pair, seq) replaces the earlier one without recounting."""
         st = self._log(verdict.log)
         pair = (int(verdict.ego), int(verdict.other))
@@ -148,7 +151,7 @@ class RunStore:
         """Every log ended, and every expected pair-step has its verdict."""
         return bool(self.logs) and all(st.ended for st in self.logs.values()) and self.missing_count() == 0
 
-    def history(self, log: str, ego: int, other: int) -> list[Any]:
+    def history(self, log: str, ego: int, other: int) -> list[Verdict]:
         return list(self._history.get((log, int(ego), int(other)), ()))
 
     def knows_pair(self, log: str, ego: int, other: int) -> bool:
@@ -191,5 +194,5 @@ class _Slim:
         self.seq = seq
 
     @classmethod
-    def of(cls, verdict: Any) -> _Slim:
+    def of(cls, verdict: Verdict) -> _Slim:
         return cls(int(verdict.seq))

@@ -24,11 +24,16 @@ import threading
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
+from nabrt.common.config import Config
+from nabrt.common.messages import Frame, Prediction, RunControl
 from nabrt.services.predictor.logic import PredictionStage, Predictor, TrackBuffer
 
+if TYPE_CHECKING:
+    from nabrt.common.maps import LaneMap
+    from nabrt.common.service import Service
 __all__ = ["PredictorCore", "create_service", "serve"]
 
 _log = logging.getLogger("nabrt.predictor")
@@ -41,8 +46,9 @@ class PredictorCore:
     stage): the stage buffers every agent and predicts; the core adds what only a sharded worker
     needs (which tracks it owns, the recent frames for a takeover, nothing published twice)."""
 
-    def __init__(self, cfg: Any, predictor: Predictor, owns: Callable[[int], bool],
-                 publish: Callable[[str, Any], None], stats: Any = None, lane_maps: Any = None) -> None:
+    def __init__(self, cfg: Config, predictor: Predictor, owns: Callable[[int], bool],
+                 publish: Callable[[str, Prediction], None], stats: Any = None,
+                 lane_maps: dict[str, LaneMap] | LaneMap | None = None) -> None:
         from nabrt.common.logs import VEHICLE_TYPES
 
         self.cfg = cfg
@@ -55,7 +61,7 @@ class PredictorCore:
         # samples are kept long enough for the oldest kept frame's history (a takeover predicts it)
         self.stage = PredictionStage(predictor, lane_maps, run="", keep_s=max(2.0, self.keep_recent_s + 1.0))
         self.others: dict[tuple[str, str], frozenset[int]] = {}
-        self.recent: OrderedDict[tuple[str, str], deque[tuple[float, Any]]] = OrderedDict()
+        self.recent: OrderedDict[tuple[str, str], deque[tuple[float, Frame]]] = OrderedDict()
         self.lock = threading.Lock()
         self.published: OrderedDict[tuple[str, str, int, int], None] = OrderedDict()
 
@@ -65,14 +71,14 @@ class PredictorCore:
         return self.stage.buffer
 
     @property
-    def lane_maps(self) -> Any:
+    def lane_maps(self) -> dict[str, LaneMap] | LaneMap | None:
         return self.stage.lane_maps
 
     def _incr(self, name: str, n: float = 1) -> None:
         if self.stats is not None:
             self.stats.incr(name, n)
 
-    def on_control(self, msg: Any) -> None:
+    def on_control(self, msg: RunControl) -> None:
         with self.lock:
             if msg.kind == "start" or msg.pairs:
                 self.others[(msg.run, msg.log)] = frozenset(int(o) for _, o in msg.pairs)
@@ -81,7 +87,7 @@ class PredictorCore:
                 self.stage.drop_log(msg.run, msg.log)
                 self.recent.pop((msg.run, msg.log), None)
 
-    def _wanted(self, frame: Any, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
+    def _wanted(self, frame: Frame, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
         others = self.others.get((frame.run, frame.log))
         out = []
         for a in frame.agents:
@@ -95,7 +101,7 @@ class PredictorCore:
                 out.append((a.track_id, shard))
         return out
 
-    def _predict(self, frame: Any, wanted: list[tuple[int, int]]) -> int:
+    def _predict(self, frame: Frame, wanted: list[tuple[int, int]]) -> int:
         todo = [(t, sh) for t, sh in wanted if (frame.run, frame.log, t, frame.seq) not in self.published]
         if not todo:
             return 0
@@ -113,7 +119,7 @@ class PredictorCore:
             self.published.popitem(last=False)
         return len(outs)
 
-    def on_frame(self, frame: Any) -> int:
+    def on_frame(self, frame: Frame) -> int:
         """Buffer the frame's agents; predict and publish the owned tracks. Returns how many."""
         now = time.monotonic()
         with self.lock:
@@ -143,8 +149,9 @@ class PredictorCore:
         return n
 
 
-def create_service(cfg: Any, worker: str | None = None, session: Any = None, predictor: Predictor | None = None,
-                   lane_maps: Any = None) -> Any:
+def create_service(cfg: Config, worker: str | None = None, session: Any = None,
+                   predictor: Predictor | None = None,
+                   lane_maps: dict[str, LaneMap] | LaneMap | None = None) -> Service:
     """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     import torch
 
@@ -171,7 +178,7 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
             self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames",
                            queued=True)
 
-        def _publish(self, key: str, msg: Any) -> None:
+        def _publish(self, key: str, msg: Prediction) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)
 
         def on_shards_gained(self, gained: frozenset[int]) -> None:
@@ -186,6 +193,6 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None, pre
     return _Svc(cfg, "predictor", worker, session=session)
 
 
-def serve(cfg: Any, worker: str | None = None) -> int:
+def serve(cfg: Config, worker: str | None = None) -> int:
     """Run one predictor worker until SIGINT/SIGTERM (``nabrt serve predictor``)."""
     return create_service(cfg, worker).run_forever()

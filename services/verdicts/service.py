@@ -20,11 +20,16 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
+from nabrt.common.config import Config
 from nabrt.common.identity import pair_id
 from nabrt.services.verdicts.store import VerdictStore
+
+if TYPE_CHECKING:
+    from nabrt.common.messages import Frame, RunControl, Verdict
+    from nabrt.common.service import Service
 
 __all__ = ["StoreCore", "create_service", "serve"]
 
@@ -38,15 +43,15 @@ class StoreCore:
         self.store = VerdictStore(max_runs=max_runs)
         self.lock = threading.Lock()
 
-    def on_control(self, msg: Any) -> None:
+    def on_control(self, msg: RunControl) -> None:
         with self.lock:
             self.store.run(msg.run).on_control(msg.log, msg.kind, msg.pairs, msg.n_frames, msg.last_seq)
 
-    def on_frame(self, msg: Any) -> None:
+    def on_frame(self, msg: Frame) -> None:
         with self.lock:
             self.store.run(msg.run).on_frame(msg.log, msg.seq, (a.track_id for a in msg.agents))
 
-    def on_verdict(self, msg: Any) -> None:
+    def on_verdict(self, msg: Verdict) -> None:
         with self.lock:
             rs = self.store.run(msg.run)
             if not rs.knows_pair(msg.log, msg.ego, msg.other):  # O(1): this was a set of every pair per verdict
@@ -103,7 +108,7 @@ def _int_param(params: dict, name: str, default: int) -> int:
         raise ValueError(f"parameter {name} must be an integer, got {params[name]!r}") from None
 
 
-def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> Any:
+def create_service(cfg: Config, worker: str | None = None, session: Any = None) -> Service:
     """The store as a ``common.service.Service``."""
     from nabrt.common import messages
     from nabrt.common.messages import ErrorCode
@@ -124,7 +129,7 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
                            queued=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
 
-        def _on_verdict(self, msg: Any) -> None:
+        def _on_verdict(self, msg: Verdict) -> None:
             try:
                 self.core.on_verdict(msg)
             except ValueError as exc:
@@ -148,6 +153,6 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None) -> 
     return _Svc(cfg, "verdicts", worker, session=session)
 
 
-def serve(cfg: Any, worker: str | None = None) -> int:
+def serve(cfg: Config, worker: str | None = None) -> int:
     """Run one verdict store worker until SIGINT/SIGTERM."""
     return create_service(cfg, worker).run_forever()
