@@ -1,8 +1,8 @@
 """Shared fixtures and markers of the test suite.
 
-- ``python -m pytest -q`` runs everything; ``-m "not slow"`` is the quick loop (no test over about
-  half a minute on an idle two-core machine); ``-m "not integration"`` leaves out every test that
-  starts processes or a Zenoh router.
+- ``python -m pytest -q`` runs everything; ``-m "not slow"`` is the quick loop (a few minutes: no
+  test over about ten seconds); ``-m "not integration"`` leaves out every test that runs a Zenoh
+  router or service processes.
 - ``--reverse`` runs the collected tests in reverse order: a test that passes only after another one
   reads state it did not create (``python -m pytest --reverse tests/test_x.py``).
 - The tiny BRT caches are built once per session and shared: ``tiny_cache`` (float32 storage, the
@@ -24,8 +24,9 @@ if TYPE_CHECKING:
     from nabrt.common.config import Config
 
 MARKERS = (
-    "slow: takes more than about half a minute on an idle two-core machine (deselect with -m 'not slow')",
-    "integration: starts real processes or a Zenoh router (services, stacks, the demo)",
+    "slow: over about ten seconds on a two-core machine, or shares a fixture that is (the stack tests); "
+    "-m 'not slow' is the quick loop",
+    "integration: runs a Zenoh router or service processes (services, stacks, the demo)",
     "crosscheck: needs the crosscheck extra (hj-reachability, jax)",
 )
 
@@ -78,7 +79,8 @@ def loopback_cfg() -> Callable[..., Config]:
 
     def make(**overrides: Any) -> Config:
         ep = free_endpoint()
-        base = {"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50, "service.n_shards": 16}
+        base = {"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
+                "service.n_shards": 16}
         return load_config(env={}, overrides={**base, **overrides})
 
     return make

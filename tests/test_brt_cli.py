@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from nabrt.services.cli import main
 
@@ -10,6 +11,7 @@ TINY_CFG = ["--cfg", "grid.shape=9,9,8,5,5", "--cfg", "cache.a_lattice_step_mps2
             "--cfg", "solver.compile=off", "--cfg", "solver.threads=1"]
 
 
+@pytest.mark.slow
 def test_brt_solve_writes_the_value_array(tmp_path, capsys):
     out = tmp_path / "V.npy"
     rc = main(["brt", "solve", "--shape", "9,9,7,5,5", "--horizon", "0.5", "--extent-xy", "15", "--v-max", "18",

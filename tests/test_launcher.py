@@ -5,11 +5,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 import pytest
 
 from nabrt.services.launcher import Stack, StackError, pid_alive, read_state, stop_stack
+from wait_helpers import wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -20,22 +20,18 @@ def test_pid_alive_reaps_an_exited_child_and_knows_a_running_one():
         assert pid_alive(p.pid)
     finally:
         p.kill()
-    deadline = time.monotonic() + 30
-    while pid_alive(p.pid):  # the zombie is reaped by pid_alive itself
-        assert time.monotonic() < deadline, "a killed child still reads as alive"
-        time.sleep(0.05)
+    wait_until(lambda: not pid_alive(p.pid), what="the killed child to read as gone")  # pid_alive reaps it
     assert not pid_alive(p.pid)
     assert pid_alive(os.getpid())
 
 
-def test_a_worker_that_exits_fails_the_wait_at_once_with_its_log(tmp_path):
+def test_a_worker_that_exits_fails_the_wait_at_once_with_its_log(tmp_path, loopback_cfg):
     """A service whose every worker has exited is not waited for until the deadline: the error comes as
     soon as the process is gone and carries the end of its log."""
     from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.config import load_config
 
-    ep = zr.free_endpoint()
-    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50})
+    cfg = loopback_cfg()
+    ep = cfg.zenoh.listen[0]
     with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as session, Stack(tmp_path) as stack:
         stack.worker("verdicts", "verdicts-0", [ep], ["--cfg", "nosuch.key=1"])
         with pytest.raises(StackError, match="verdicts-0") as e:
@@ -45,15 +41,15 @@ def test_a_worker_that_exits_fails_the_wait_at_once_with_its_log(tmp_path):
         with pytest.raises(StackError, match="processes exited"):
             stack.check_running()
         # an optional service that does not come up is reported, not raised
-        assert stack.wait_alive(session, {"verdicts": {"verdicts-0"}}, 300, optional={"verdicts"}) == ["verdicts"]
+        missing = stack.wait_alive(session, {"verdicts": {"verdicts-0"}}, 300, optional={"verdicts"})
+        assert missing == ["verdicts"]
 
 
-def test_started_worker_is_alive_restartable_and_stopped(tmp_path):
+def test_started_worker_is_alive_restartable_and_stopped(tmp_path, loopback_cfg):
     from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.config import load_config
 
-    ep = zr.free_endpoint()
-    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50})
+    cfg = loopback_cfg()
+    ep = cfg.zenoh.listen[0]
     with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as session:
         stack = Stack(tmp_path / "logs")
         try:
@@ -68,7 +64,8 @@ def test_started_worker_is_alive_restartable_and_stopped(tmp_path):
             stack.worker("verdicts", "verdicts-0", [ep])  # the same name again, appending to its log
             stack.wait_alive(session, {"verdicts": ["verdicts-0"]}, 300)
             state = stack.state(ep)
-            assert state["router"] is None and [w["worker"] for w in state["services"]["verdicts"]] == ["verdicts-0"]
+            assert state["router"] is None
+            assert [w["worker"] for w in state["services"]["verdicts"]] == ["verdicts-0"]
         finally:
             result = stack.stop()
         assert result == {"verdicts-0": "stopped"}  # SIGTERM sufficed

@@ -139,6 +139,7 @@ def test_core_takeover_and_repeated_frames(setup) -> None:
     assert b.buffered()["logs"] == 0 and b.buffered()["pairs_with_belief"] == 0
 
 
+@pytest.mark.integration
 def test_service_over_zenoh(setup) -> None:
     from nabrt.common import zenoh_runtime as zr
     from nabrt.services.negotiation.service import create_service

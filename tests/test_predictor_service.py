@@ -99,6 +99,7 @@ def test_bad_frame_values_give_degraded_prediction(pred):
     assert out[-1].degraded and out[-1].a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
 
 
+@pytest.mark.integration
 def test_service_over_real_zenoh(pred):
     from nabrt.common import zenoh_runtime as zr
     from nabrt.services.predictor.service import create_service

@@ -19,8 +19,9 @@ from services_helpers import (LOG_001, LOG_007, REPO, STAGES_AVAILABLE, Stack, c
                                     free_endpoint, load_cfg, replay_inprocess, stats_of, wait_workers)
 from wait_helpers import wait_until
 
-# the per-test limit (pyproject: 600 s) is a hang guard; the waits below poll with their own deadlines
-pytestmark = pytest.mark.integration
+# slow: a stack of a dozen processes and replays of real logs (each test 3-15 s, the stack ~10 s to start).
+# The per-test limit (pyproject: 600 s) is a hang guard; the waits below poll with their own deadlines.
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 #: deadline of a wait for processes to start (fresh interpreters: long on a loaded machine); a wait
 #: ends at once, with the process's log, when the process exits
@@ -444,7 +445,6 @@ def test_up_and_down(tmp_path, services_brt):
     assert not (state / "processes.json").exists()
 
 
-@pytest.mark.slow
 def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
     """An arbiter worker hangs past its lease (SIGSTOP) mid-replay and comes back: its shards move to
     the other worker and back while frames it never received are still pending there. Every pair-step

@@ -16,7 +16,7 @@ from nabrt.common import zenoh_runtime as zr
 from nabrt.common.service import Service, default_worker_name
 from wait_helpers import wait_queryable, wait_subscribed, wait_until
 
-pytestmark = pytest.mark.timeout(300)  # a hang guard; the waits below poll with their own deadlines
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]  # a hang guard; the waits poll
 
 
 @pytest.fixture(scope="module")
