@@ -123,7 +123,7 @@ def _sign(v):
     return _F32(0.0)
 
 
-@numba.njit(inline="always")
+@numba.njit(nogil=True, error_model="numpy", cache=True)
 def _line(q0, o0, q1, o1, q2, o2, q3, o3, q4, o4, n, inv_dx, space, al, oal, pm, opm, diss, odiss, first):
     """Derivatives along one dimension for ``n`` nodes whose stencil values (offsets -2..2) are
     ``q_k[o_k + e]``: the mean of p-, p+ into ``pm[opm + e]`` and alpha * (p+ - p-) added to
