@@ -5,9 +5,10 @@
   router or service processes.
 - ``--reverse`` runs the collected tests in reverse order: a test that passes only after another one
   reads state it did not create (``python -m pytest --reverse tests/test_x.py``).
-- The tiny BRT caches are built once per session and shared: ``tiny_cache`` (float32 storage, the
-  brt_cache tests), ``services_brt`` (the services and pipeline tests); ``loopback_cfg`` makes a
-  configuration on a fresh loopback endpoint. Waiting for a condition: ``wait_helpers.wait_until``.
+- The BRT caches are built once per session and shared: ``tiny_cache`` (float32 storage, the
+  brt_cache tests), ``services_brt`` (the services and pipeline tests), ``eval_brt_dir`` (the demo
+  profile: the evaluation and demo tests); ``loopback_cfg`` makes a configuration on a fresh
+  loopback endpoint. Waiting for a condition: ``wait_helpers.wait_until``.
 
 Each fixture creates what it returns; a test never relies on another test having run first.
 """
@@ -67,6 +68,19 @@ def services_brt(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     root = tmp_path_factory.mktemp("services_brt")
     ensure_cache(tiny_config(root), progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def eval_brt_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder of the demo-profile BRT cache of the evaluation and demo tests, built once here (the
+    longest build of the suite), so no test's time depends on whether another one ran first."""
+    from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, shared_cache_dir
+
+    from nabrt.brt_cache.cache import ensure_cache
+
+    root = shared_cache_dir(tmp_path_factory)
+    ensure_cache(eval_config(root, **TEST_CACHE_OVERRIDES), progress=False)
     return root
 
 

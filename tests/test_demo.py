@@ -10,9 +10,12 @@ import json
 
 import pytest
 
-from eval_helpers import TEST_CACHE_OVERRIDES, shared_cache_dir
+from eval_helpers import TEST_CACHE_OVERRIDES
 
-pytestmark = [pytest.mark.slow, pytest.mark.integration]
+# The limit is a hang guard for a loaded machine (at load 11-13 this test once passed 600 s): the
+# demo's own waits are progress-based (a service whose workers exit fails the start at once, the replay
+# resends on a stall and gives up after a few), so only a true hang runs into it.
+pytestmark = [pytest.mark.slow, pytest.mark.integration, pytest.mark.timeout(3600)]
 
 
 def _cfg_flags(cache_dir):
@@ -22,11 +25,11 @@ def _cfg_flags(cache_dir):
     return flags
 
 
-def test_demo_services_end_to_end(tmp_path_factory, tmp_path, capsys):
+def test_demo_services_end_to_end(eval_brt_dir, tmp_path, capsys):
     from nabrt.services.cli import main
 
     out = tmp_path / "demo"
-    rc = main(["demo", "--out", str(out), "--no-closed-loop", *_cfg_flags(shared_cache_dir(tmp_path_factory))])
+    rc = main(["demo", "--out", str(out), "--no-closed-loop", *_cfg_flags(eval_brt_dir)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err[-3000:]
     # the per-monitor verdict table and the phase timings are printed
@@ -50,7 +53,7 @@ def test_demo_services_end_to_end(tmp_path_factory, tmp_path, capsys):
     # both with the recording's map: the predictor service loads it through predictor.maps_from
     assert s["meta"]["map_note"].startswith(f"map {demo_map_path()} used by the predictor service"), s["meta"]
     ov = demo_overrides()
-    ov.update({"cache.dir": str(shared_cache_dir(tmp_path_factory)), **TEST_CACHE_OVERRIDES})
+    ov.update({"cache.dir": str(eval_brt_dir), **TEST_CACHE_OVERRIDES})
     ip = run_evaluation([demo_log_path()], load_config(None, ov), tmp_path / "ip", pairs="auto",
                         mode="inprocess", map_path=str(demo_map_path()), progress=False, figures=False)
     assert ip["meta"]["map_note"] == f"map {demo_map_path()} used by the predictor"

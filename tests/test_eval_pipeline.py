@@ -11,19 +11,19 @@ import json
 
 import pytest
 
-from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, shared_cache_dir, write_scenarios
+from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, write_scenarios
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]  # a hang guard for a loaded machine
 
 
 @pytest.fixture(scope="module")
-def evaluated(tmp_path_factory):
+def evaluated(tmp_path_factory, eval_brt_dir):
     from nabrt.brt_cache.cache import ensure_cache
     from nabrt.brt_cache.lookup import BRTSet
     from nabrt.services.evaluation.evaluate import run_evaluation
 
     root = tmp_path_factory.mktemp("eval")
-    cfg = eval_config(shared_cache_dir(tmp_path_factory), **TEST_CACHE_OVERRIDES)
+    cfg = eval_config(eval_brt_dir, **TEST_CACHE_OVERRIDES)
     brt = BRTSet.open(ensure_cache(cfg, progress=False))
     log, pairs = write_scenarios(root)
     out = root / "out"

@@ -69,10 +69,14 @@ OPTIONAL_SERVICES = frozenset({"predictor", "negotiation"})
 
 
 class RunningStack:
-    """Router + one worker per service, for the duration of a ``with`` block."""
+    """Router + one worker per service, for the duration of a ``with`` block.
+
+    ``start_timeout_s`` guards against a hung start, not a slow one: a service whose workers have all
+    exited fails the start at once (with its log), so the deadline can be generous for a loaded machine
+    (five fresh interpreters importing torch)."""
 
     def __init__(self, cfg: Config, workers: int = 1, progress: bool = True,
-                 start_timeout_s: float = 120.0, replay_timeout_s: float = 600.0, keep_logs: bool = False,
+                 start_timeout_s: float = 600.0, replay_timeout_s: float = 600.0, keep_logs: bool = False,
                  embedded_router: bool = True) -> None:
         self.keep_logs = keep_logs
         self.embedded_router = embedded_router
