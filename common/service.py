@@ -39,7 +39,7 @@ import re
 import socket
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, TypeVar
 
 import zenoh
 
@@ -48,6 +48,8 @@ from nabrt.common import zenoh_runtime as zr
 from nabrt.common.config import Config
 from nabrt.common.messages import Message
 from nabrt.common.zenoh_runtime.router import install_stop_signals, restore_signals
+
+M = TypeVar("M", bound=Message)
 
 __all__ = ["Service", "default_worker_name"]
 
@@ -315,6 +317,16 @@ class Service:
             except Exception:  # noqa: BLE001 - counted; the next inputs go on
                 log.exception("service %s: after_queued_batch failed", self.name)
                 self.stats.incr("after_queued_batch_errors")
+
+    def subscribe_messages(self, key: str, cls: type[M], handler: Callable[[M], object], *,
+                           name: str | None = None, queued: bool = False) -> Any:
+        """:meth:`subscribe` to ``key`` with each payload decoded as ``cls`` first (``cls.from_wire``:
+        a payload that does not decode raises ``MessageError``, counted as bad input) and handed to
+        ``handler``."""
+        def decoded(_key: str, payload: bytes) -> None:
+            handler(cls.from_wire(payload))
+
+        return self.subscribe(key, decoded, name=name, queued=queued)
 
     def queryable(self, key: str, handler: Callable[[zr.Request], Any], *, name: str | None = None,
                   complete: bool = False) -> Any:

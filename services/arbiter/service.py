@@ -125,16 +125,16 @@ def create_service(cfg: Config, worker: str | None = None, session: Any = None) 
             alive = {name: (lambda t=t: bool(t.workers())) for name, t in self.stage_live.items()}
             self.core = ArbiterCore(self.cfg, self.worker, self.lookup, self._publish, self.stats,
                                     stage_alive=alive)
-            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
-            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control),
-                           name="control")
-            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames")
-            self.subscribe(keys.all_runs("pred"), dec(messages.Prediction, self.core.on_prediction),
-                           name="predictions")
-            self.subscribe(keys.all_runs("nego"), dec(messages.NegotiationResult, self.core.on_negotiation),
-                           name="negotiations")
-            self.subscribe(keys.all_runs("verdict"), dec(messages.Verdict, self.core.on_verdict),
-                           name="verdicts_seen")
+            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
+                                    name="control")
+            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
+                                    name="frames")
+            self.subscribe_messages(keys.all_runs("pred"), messages.Prediction, self.core.on_prediction,
+                                    name="predictions")
+            self.subscribe_messages(keys.all_runs("nego"), messages.NegotiationResult,
+                                    self.core.on_negotiation, name="negotiations")
+            self.subscribe_messages(keys.all_runs("verdict"), messages.Verdict, self.core.on_verdict,
+                                    name="verdicts_seen")
             self.core.on_workers(self.live_workers())
             self._thread = threading.Thread(target=self._loop, name="arbiter-decide", daemon=True)
             self._thread.start()

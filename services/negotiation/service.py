@@ -259,14 +259,14 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
             # negotiates, one batch per frame, what they made ready (flush); Zenoh's receive path
             # never waits for a negotiation
             self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats, defer=True)
-            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
-            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control),
-                           name="control", queued=True)
-            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames",
-                           queued=True)
-            self.subscribe(keys.all_runs("pred"), dec(messages.Prediction, self.core.on_prediction),
-                           name="predictions", queued=True)
-            self.subscribe(keys.all_runs("plan"), dec(messages.Plan, self.core.on_plan), name="plans", queued=True)
+            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
+                                    name="control", queued=True)
+            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
+                                    name="frames", queued=True)
+            self.subscribe_messages(keys.all_runs("pred"), messages.Prediction, self.core.on_prediction,
+                                    name="predictions", queued=True)
+            self.subscribe_messages(keys.all_runs("plan"), messages.Plan, self.core.on_plan,
+                                    name="plans", queued=True)
 
         def after_queued_batch(self) -> None:
             self.core.flush()

@@ -97,7 +97,7 @@ class PredictorCore:
             elif a.agent_type not in self.vehicle_types:
                 continue
             shard = keys.shard_of(keys.track_key(frame.log, a.track_id), self.cfg.service.n_shards)
-            if (only_shards is None and self.owns(shard)) or (only_shards is not None and shard in only_shards):
+            if (self.owns(shard) if only_shards is None else shard in only_shards):
                 out.append((a.track_id, shard))
         return out
 
@@ -171,12 +171,11 @@ def create_service(cfg: Config, worker: str | None = None, session: Any = None,
 
         def setup(self) -> None:
             self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
-            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
             # queued: inference runs on the service's work thread, never on Zenoh's receive path
-            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control),
-                           name="control", queued=True)
-            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames",
-                           queued=True)
+            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
+                                    name="control", queued=True)
+            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
+                                    name="frames", queued=True)
 
         def _publish(self, key: str, msg: Prediction) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)

@@ -118,15 +118,14 @@ def create_service(cfg: Config, worker: str | None = None, session: Any = None) 
     class _Svc(Service):
         def setup(self) -> None:
             self.core = StoreCore()
-            dec = lambda cls, fn: (lambda key, payload: fn(cls.from_wire(payload)))  # noqa: E731
             # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
             # path busy under load lost its session (and every frame and verdict in flight)
-            self.subscribe(keys.all_runs("control"), dec(messages.RunControl, self.core.on_control),
-                           name="control", queued=True)
-            self.subscribe(keys.all_runs("frames"), dec(messages.Frame, self.core.on_frame), name="frames",
-                           queued=True)
-            self.subscribe(keys.all_runs("verdict"), dec(messages.Verdict, self._on_verdict), name="verdicts",
-                           queued=True)
+            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
+                                    name="control", queued=True)
+            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
+                                    name="frames", queued=True)
+            self.subscribe_messages(keys.all_runs("verdict"), messages.Verdict, self._on_verdict,
+                                    name="verdicts", queued=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
 
         def _on_verdict(self, msg: Verdict) -> None:
