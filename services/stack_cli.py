@@ -17,9 +17,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
+    from nabrt.common.messages import Verdict
 from nabrt.common.identity import pair_id
 
 __all__ = ["register", "SERVE_CHOICES"]
@@ -27,7 +31,7 @@ __all__ = ["register", "SERVE_CHOICES"]
 SERVE_CHOICES = ("reachability", "arbiter", "verdicts", "predictor", "negotiation", "router")
 
 
-def register(sub: Any) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("serve", help="Run one service worker",
                        description="Run one worker of a service until SIGINT/SIGTERM.")
     p.add_argument("service", choices=SERVE_CHOICES, help="which service")
@@ -132,7 +136,7 @@ def _passthrough(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _state_dir(args: argparse.Namespace, cfg: Any) -> Path:
+def _state_dir(args: argparse.Namespace, cfg: Config) -> Path:
     from nabrt.services.launcher import default_state_dir
 
     return Path(args.state_dir).expanduser() if args.state_dir else default_state_dir(cfg)
@@ -281,7 +285,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 # -- verdicts ---------------------------------------------------------------------------------
 
-def _verdict_line(v: Any) -> str:
+def _verdict_line(v: Verdict) -> str:
     mons = " ".join(f"{m.monitor}={'BREACH' if m.breach else 'safe'}({m.value:+.3f}"
                     f"{', degraded: ' + m.reason if m.degraded else ''})" for m in v.monitors)
     return f"{pair_id(v.log, v.ego, v.other)} seq={v.seq} t={v.timestamp_ms}ms {mons}"

@@ -33,11 +33,17 @@ def wait_until(predicate: Callable[[], T], timeout_s: float = GENEROUS_S, what: 
         time.sleep(interval_s)
 
 
+def _matching(entity: zenoh.Publisher | zenoh.Querier) -> bool:
+    # zenoh 1.10 returns a MatchingStatus (``.matching``), its stubs say bool (NOTES.md)
+    status = entity.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 def wait_subscribed(session: zenoh.Session, key: str, timeout_s: float = GENEROUS_S) -> None:
     """Until a subscriber matching ``key`` is known to ``session`` (a put from it reaches one)."""
     pub = session.declare_publisher(key)
     try:
-        wait_until(lambda: pub.matching_status.matching, timeout_s, f"a subscriber on {key}")
+        wait_until(lambda: _matching(pub), timeout_s, f"a subscriber on {key}")
     finally:
         pub.undeclare()
 
@@ -46,6 +52,6 @@ def wait_queryable(session: zenoh.Session, key: str, timeout_s: float = GENEROUS
     """Until a queryable matching ``key`` is known to ``session`` (a get from it reaches one)."""
     querier = session.declare_querier(key)
     try:
-        wait_until(lambda: querier.matching_status.matching, timeout_s, f"a queryable on {key}")
+        wait_until(lambda: _matching(querier), timeout_s, f"a queryable on {key}")
     finally:
         querier.undeclare()
