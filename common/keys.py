@@ -24,8 +24,8 @@ from __future__ import annotations
 import hashlib
 import re
 import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 __all__ = [
     "PREFIX", "ANY", "KeyPartError", "frames", "frames_all", "control", "plan", "plan_all", "pred",
@@ -238,7 +238,7 @@ def shard_of(key: str, n_shards: int) -> int:
 
 
 def _weight(worker: str, shard: int) -> int:
-    h = hashlib.blake2b(f"{worker}\x00{shard}".encode("utf-8"), digest_size=8).digest()
+    h = hashlib.blake2b(f"{worker}\x00{shard}".encode(), digest_size=8).digest()
     return int.from_bytes(h, "big")
 
 

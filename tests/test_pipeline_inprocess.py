@@ -3,14 +3,10 @@ without Zenoh: ownership, takeover from the buffer, bad and stale input, resends
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
 from services_helpers import LOG_007, tiny_overrides
-
-__all__ = ["services_brt"]
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +136,6 @@ def test_core_verifies_every_owned_step_once(brt_cfg, log007):
 
 
 def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
-    from nabrt.common import keys as K
     from nabrt.common.messages import RunControl
     from nabrt.services.replay.logic import load_pairs
 
@@ -167,7 +162,6 @@ def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
         a.on_verdict(v)
     # wb dies: wa takes its shards and recomputes what wb had left unverified (here: nothing of the
     # first half, since wb finished it) plus everything from now on
-    n_b = len(out_b)
     b_steps = {(v.ego, v.other, v.seq) for v in out_b}
     a.on_workers(frozenset({"wa"}))
     assert a.owned == set(range(16))

@@ -6,8 +6,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from nabrt.services.verdicts.service import StoreCore
 from nabrt.common.identity import MONITORS
+from nabrt.services.verdicts.service import StoreCore
 
 
 def _verdict(log, ego, other, seq=0, run="r"):

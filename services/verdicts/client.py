@@ -13,7 +13,8 @@ Example::
 from __future__ import annotations
 
 import json
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from nabrt.common.identity import parse_pair_id
 
@@ -39,7 +40,7 @@ class VerdictClient:
         self.session = session
         self._subs: list[Any] = []
 
-    def __enter__(self) -> "VerdictClient":
+    def __enter__(self) -> VerdictClient:
         return self
 
     def __exit__(self, *exc: Any) -> None:
