@@ -285,3 +285,39 @@ def test_summary_command(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "sumo_merge" in out and "total" in out
     assert main(["scenarios", "summary", str(tmp_path / "nowhere")]) == 2
+
+
+# ----------------------------------------------------------------------------- the shipped set
+
+SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "sumo-scenarios"
+
+
+def test_shipped_set_meets_its_counts_and_loads():
+    from nabrt.common.maps import load_map_for_log
+
+    doc = json.loads((SHIPPED / "truth.json").read_text())
+    total = summarize(doc)["total"]
+    assert total == doc["counts"]
+    assert total["conflicts"] >= 200 and total["yield_resolved"] >= 150
+    assert total["collisions"] >= 10 and total["collision_resolved"] >= 10
+    logs = sorted(SHIPPED.glob("recorded_trackfiles/*/vehicle_tracks_*.csv"))
+    assert {f"{p.parent.name}/{p.stem}" for p in logs} == set(doc["logs"])
+    for path in logs:
+        log = load_log(path, kinematics="file")
+        lane_map = load_map_for_log(path, backend="osm")
+        xs = np.concatenate([t.x[::10] for t in log.vehicles()])  # every second of every car
+        ys = np.concatenate([t.y[::10] for t in log.vehicles()])
+        psi = np.concatenate([t.psi[::10] for t in log.vehicles()])
+        assert np.median(lane_map.distance_to_centerlines(xs, ys, psi)) < 0.5
+        assert set(doc["logs"][log.name]["tracks"]) == {str(k) for k in log.tracks}
+
+
+def test_shipped_truth_follows_from_the_track_files():
+    doc = json.loads((SHIPPED / "truth.json").read_text())
+    name = "sumo_intersection/vehicle_tracks_001"
+    log = load_log(SHIPPED / "recorded_trackfiles" / f"{name}.csv", kinematics="file")
+    again = extract_truth(list(log.tracks.values()))
+    shipped = doc["logs"][name]
+    assert [(c["tracks"], c["first"]) for c in again["conflicts"]] == [(c["tracks"], c["first"])
+                                                                       for c in shipped["conflicts"]]
+    assert again["counts"]["conflicts"] == shipped["counts"]["conflicts"]

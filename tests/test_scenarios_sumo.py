@@ -155,3 +155,13 @@ def test_eval_runs_on_a_generated_log(generated, tmp_path):
     assert main(args) == 0
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert {(p["ego"], p["other"]) for p in summary["pairs"]} == {(a, b), (b, a)}
+
+
+def test_shipped_set_is_what_its_command_makes(tmp_path):
+    """data/sumo-scenarios/README.md's command for the merge kind, one log: the same bytes as shipped."""
+    shipped = Path(__file__).resolve().parents[1] / "data" / "sumo-scenarios"
+    doc = generate(GenerateOptions(kinds=("merge",), logs=1, seconds=90.0, seed=14, out=tmp_path), progress=False)
+    for rel in ("recorded_trackfiles/sumo_merge/vehicle_tracks_000.csv", "maps/sumo_merge.osm"):
+        assert (tmp_path / rel).read_bytes() == (shipped / rel).read_bytes(), rel
+    shipped_truth = json.loads((shipped / "truth.json").read_text())["logs"]["sumo_merge/vehicle_tracks_000"]
+    assert doc["logs"]["sumo_merge/vehicle_tracks_000"] == shipped_truth

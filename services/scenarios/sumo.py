@@ -17,14 +17,16 @@ __all__ = ["SumoError", "sumo_home", "sumo_version", "binary", "netconvert", "si
 STEP_S = 0.1  # 10 Hz, the INTERACTION frame rate
 
 #: the simulation options every run uses (collisions are kept in the log: ``warn`` leaves both
-#: vehicles in the simulation, ``stoptime`` holds them at the contact for 3 s)
+#: vehicles in the simulation, ``stoptime`` holds them at the contact for 3 s; a vehicle blocked for
+#: 40 s, a deadlock, is removed rather than teleported)
 SUMO_OPTIONS: tuple[str, ...] = (
     "--step-length", f"{STEP_S}",
     "--collision.action", "warn",
     "--collision.check-junctions", "true",
     "--collision.stoptime", "3",
     "--collision.mingap-factor", "0",
-    "--time-to-teleport", "-1",
+    "--time-to-teleport", "40",
+    "--time-to-teleport.remove", "true",
     "--default.action-step-length", f"{STEP_S}",
     "--threads", "1",
     "--no-step-log", "true",

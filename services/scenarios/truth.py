@@ -20,8 +20,8 @@ every threshold is a field of :class:`TruthRules`. The rules (also in ``SCENARIO
   minimum (the samples just before it within ``plateau_mps`` of v_min: a car that stood waiting for
   several cars is compared with its speed before it stopped, so it yields to each). Y yielded when it
   dropped by at least ``min_drop_mps`` to at most ``ratio`` v_ref (or below ``stop_mps``: stopped),
-  no other car but X was ahead on Y's path within ``leader_m`` of Y's front at the minimum (else Y
-  was queued behind that car), and the slowing mattered: driving on at its speed at the yield's
+  no other car but X was ahead on Y's path within ``leader_m`` of Y's front and short of the point at
+  the minimum (else Y was queued behind that car), and the slowing mattered: driving on at its speed at the yield's
   start, Y would have reached the point no later than t_X + ``cf_margin_s``. The yield starts at
   the last sample before the slow stretch with v >= v_ref - 0.1 (v_ref - v_min) and ends at the first
   sample after it with v >= v_min + 0.5 (v_ref - v_min), or when Y reaches the point.
@@ -34,6 +34,7 @@ every threshold is a field of :class:`TruthRules`. The rules (also in ``SCENARIO
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
@@ -227,8 +228,9 @@ def _sample_at(track: TrackLike, t_ms: int) -> int | None:
 
 
 def _leader_ahead(y: TrackLike, py: Path, i: int, others: Sequence[TrackLike], exclude: int,
-                  rules: TruthRules) -> bool:
-    """Whether another car (not ``exclude``) is on Y's path ahead of Y's front within leader_m at sample i."""
+                  rules: TruthRules, s_star: float = math.inf) -> bool:
+    """Whether another car (not ``exclude``) is on Y's path ahead of Y's front within leader_m, and before
+    the conflict point ``s_star``, at sample i (a car Y queues behind)."""
     t = int(y.t_ms[i])
     s_front = float(py.s_track[i]) + 0.5 * float(y.length[i])
     for z in others:
@@ -241,7 +243,7 @@ def _leader_ahead(y: TrackLike, py: Path, i: int, others: Sequence[TrackLike], e
         if dist > 1.5 * rules.join_m:
             continue
         s_rear = float(py.s[int(k)]) - 0.5 * float(z.length[j])
-        if s_front - 0.5 < s_rear <= s_front + rules.leader_m:
+        if s_front - 0.5 < s_rear <= min(s_front + rules.leader_m, s_star):
             return True
     return False
 
@@ -272,7 +274,7 @@ def find_yield(conflict: Conflict, tracks: dict[int, TrackLike], paths: dict[int
     drop = v_ref - v_min
     if drop < rules.min_drop_mps or not (v_min <= rules.stop_mps or v_min <= rules.ratio * v_ref):
         return None
-    if _leader_ahead(y, py, i_min, list(tracks.values()), x_id, rules):
+    if _leader_ahead(y, py, i_min, list(tracks.values()), x_id, rules, s_star):
         return None
     i_s = i_0
     while i_s > ref[0] and v[i_s] < v_ref - 0.1 * drop:
