@@ -69,7 +69,7 @@ def test_load_config_profile_env_and_overrides_layer_in_order(monkeypatch: pytes
     monkeypatch.setenv("NABRT_CACHE_A_LATTICE_STEP_MPS2", "2.0")
     cfg = nabrt.load_config(profile="demo")
     assert cfg.cache.a_lattice_step_mps2 == 2.0           # the environment overrides the profile
-    cfg = nabrt.load_config({"cache.a_lattice_step_mps2": 1.0}, profile="demo")
+    cfg = nabrt.load_config(overrides={"cache.a_lattice_step_mps2": 1.0}, profile="demo")
     assert cfg.cache.a_lattice_step_mps2 == 1.0           # explicit overrides win
     monkeypatch.delenv("NABRT_CACHE_A_LATTICE_STEP_MPS2")
     assert nabrt.load_config(profile="demo").cache.a_lattice_step_mps2 == 4.0
@@ -81,7 +81,7 @@ def test_open_cache_without_build_refuses_a_missing_cache(tmp_path: Path) -> Non
     import nabrt
     from nabrt.brt_cache.cache import CacheError
 
-    cfg = nabrt.load_config({**TINY, "cache.dir": str(tmp_path)})
+    cfg = nabrt.load_config(overrides={**TINY, "cache.dir": str(tmp_path)})
     with pytest.raises(CacheError, match="nabrt brt build"):
         nabrt.open_cache(cfg, build=False)
 
