@@ -35,7 +35,7 @@ def _sumo(args: argparse.Namespace) -> int:
         doc = generate(GenerateOptions(kinds=kinds, logs=args.logs, seconds=args.seconds, seed=args.seed,
                                        out=Path(args.out), warmup_s=args.warmup, demand_scale=args.demand_scale,
                                        keep_sumo=args.keep_sumo))
-    except (SumoError, ValueError) as exc:
+    except (SumoError, ValueError, OSError) as exc:
         print(f"nabrt scenarios sumo: {exc}", file=sys.stderr)
         return 2
     _print_summary(summarize(doc))

@@ -79,7 +79,7 @@ def _sumo_collisions(path: Path, ids: dict[str, int], warmup_s: float, seconds: 
             continue
         out.append({"t_ms": int(round((c.time_s - warmup_s) * 1000)), "collider": a, "victim": b,
                     "type": c.kind, "lane": c.lane})
-    # SUMO reports a contact once per step while it lasts: keep the first report of a pair per second
+    # SUMO may report a lasting contact again: keep the first report of a pair within 5 s
     kept: list[dict[str, Any]] = []
     for c in sorted(out, key=lambda c: (c["t_ms"], c["collider"], c["victim"])):
         pair = {c["collider"], c["victim"]}
