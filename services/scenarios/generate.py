@@ -142,8 +142,9 @@ def _one_log(kind: str, index: int, opts: GenerateOptions, net_file: Path, work:
 
 def generate(opts: GenerateOptions, progress: bool = True) -> dict[str, Any]:
     """Simulate and write every log of ``opts`` (layout in the module docstring); returns truth.json's data."""
-    from nabrt.services.scenarios.sumo import sumo_version
+    from nabrt.services.scenarios.sumo import sumo_home, sumo_version
 
+    sumo_home()  # SumoError before anything is written when the sim extra is missing
     for k in opts.kinds:
         if k not in KINDS:
             raise ValueError(f"unknown scenario kind {k!r}; expected one of {', '.join(KINDS)}")
