@@ -34,6 +34,7 @@ __all__ = [
     "ZenohConfig",
     "TimeoutsConfig",
     "ServiceConfig",
+    "VerdictsConfig",
     "Config",
     "load_config",
     "config_keys",
@@ -297,6 +298,26 @@ class ServiceConfig(_Section):
     max_batch: int = _spec(4096, lo=1, hi=1_000_000)
 
 
+@dataclass(frozen=True)
+class VerdictsConfig(_Section):
+    """The verdict store's database and its trust rule (services/verdicts)."""
+
+    _section = "verdicts"
+    dir: str = _spec("", doc="one SQLite file per run (<run>.sqlite, WAL); empty = $NABRT_HOME/verdicts or "
+                             "~/.cache/nabrt/verdicts (beside the cache root)")
+    durable: bool = _spec(True, doc="false = keep verdicts in memory only (lost when the store stops)")
+    commit_ms: int = _spec(200, lo=0, hi=60000, doc="at most this long between a verdict's arrival and its "
+                                                    "commit (a kill -9 loses at most that much)")
+    trust: str = _spec("live_arbiter", choices=("live_arbiter", "any"),
+                       doc="live_arbiter: a verdict whose worker is not a live arbiter (liveliness) is "
+                           "rejected (rejected_untrusted); any = every verdict is kept")
+    trust_grace_s: float = _spec(10.0, lo=0.0, hi=3600.0,
+                                 doc="an arbiter stays trusted this long after its liveliness token went "
+                                     "(its last verdicts may still be on the way)")
+    hold_s: float = _spec(3.0, lo=0.0, hi=600.0,
+                          doc="a verdict of a worker not (yet) seen alive waits this long for its token")
+
+
 _SECTIONS: dict[str, type] = {
     "car": CarConfig,
     "limits": LimitsConfig,
@@ -309,6 +330,7 @@ _SECTIONS: dict[str, type] = {
     "zenoh": ZenohConfig,
     "timeouts": TimeoutsConfig,
     "service": ServiceConfig,
+    "verdicts": VerdictsConfig,
 }
 
 
@@ -327,6 +349,7 @@ class Config:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     timeouts: TimeoutsConfig = field(default_factory=TimeoutsConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    verdicts: VerdictsConfig = field(default_factory=VerdictsConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (tuples as lists), e.g. for manifests."""
@@ -349,6 +372,13 @@ class Config:
         if home:
             return Path(home).expanduser() / "brt"
         return Path.home() / ".cache" / "nabrt" / "brt"
+
+    def verdicts_root(self) -> Path:
+        """Where the verdict store's databases live (``verdicts.dir``, else ``<cache root>/../verdicts``:
+        ``$NABRT_HOME/verdicts`` or ``~/.cache/nabrt/verdicts``)."""
+        if self.verdicts.dir:
+            return Path(self.verdicts.dir).expanduser()
+        return self.cache_root().parent / "verdicts"
 
 
 def config_keys() -> dict[str, tuple[type, Any, Mapping[str, Any]]]:

@@ -32,7 +32,7 @@ __all__ = [
     "pred_all", "nego", "nego_all", "verdict", "verdict_all", "verdict_store", "verdict_store_key",
     "lookup", "alive", "alive_all", "stats", "stats_all", "shard_of", "owner", "owned_shards",
     "pair_key", "track_key", "check_part", "parse", "ParsedKey", "all_runs", "selector", "parse_params",
-    "StoreQuery", "parse_store_query",
+    "StoreQuery", "parse_store_query", "claim", "verdict_runs",
 ]
 
 PREFIX = "nabrt"
@@ -139,7 +139,19 @@ def verdict_store_key(run: str, *parts: str | int) -> str:
                                                       for p in parts)])
 
 
-_ALL_RUNS = {"control": "control", "frames": "frames/*", "plan": "plan/**", "pred": "pred/**",
+def claim(run: str) -> str:
+    """``nabrt/<run>/claim``: the verdict store's claim queryable, asked by a replay before it publishes
+    (``?log=LOG;mode=new|overwrite|append;id=ID``; JSON reply ``{"granted": ..., "reason": ...}``).
+    Outside ``nabrt/<run>/verdicts/**`` so that the access rules can keep readers from it."""
+    return f"{PREFIX}/{_run(run)}/claim"
+
+
+def verdict_runs() -> str:
+    """``@nabrt/verdicts/runs``: the verdict store's list of the runs it holds (JSON)."""
+    return f"@{PREFIX}/verdicts/runs"
+
+
+_ALL_RUNS = {"control": "control", "claim": "claim", "frames": "frames/*", "plan": "plan/**", "pred": "pred/**",
              "nego": "nego/**", "verdict": "verdict/**", "verdicts": "verdicts/**"}
 
 

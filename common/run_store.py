@@ -10,7 +10,8 @@ was published but never verified always shows up as missing.
 Summary keys (``nabrt verdicts --summary``): ``run``, ``logs``, ``pairs``, ``steps`` (expected
 pair-steps), ``verified``, ``missing``, ``ended`` (every log's end marker seen), ``degraded`` (pair-
 steps with any degraded monitor), ``monitors`` = {name: {``verdicts``, ``breaches``, ``degraded``,
-``outside_grid``}}, and ``latency_ms`` = {stage: {``p50``, ``p99``, ``max``}}.
+``outside_grid``}}, ``latency_ms`` = {stage: {``p50``, ``p99``, ``max``}}, and
+``rejected_untrusted`` (verdicts the verdict store ignored: their worker was not a live arbiter).
 """
 
 from __future__ import annotations
@@ -59,10 +60,16 @@ class RunStore:
         self.latencies: dict[str, deque] = {}
         self.latest: dict[tuple[str, int, int], Verdict] = {}
         self._history: dict[tuple[str, int, int], deque] = {}
+        self.claims: dict[str, str] = {}   # log -> id of the replay that claimed it (verdict store)
+        self.rejected_untrusted = 0
 
     # -- inputs -------------------------------------------------------------------------------
     def _log(self, log: str) -> _LogState:
         return self.logs.setdefault(log, _LogState())
+
+    def add_log(self, log: str) -> None:
+        """Know ``log`` as part of the run before any marker or frame of it (a verdict store claim)."""
+        self._log(log)
 
     def on_control(self, log: str, kind: str, pairs: Sequence[tuple[int, int]], n_frames: int = 0,
                    last_seq: int = -1) -> None:
@@ -180,6 +187,7 @@ class RunStore:
             "ended": bool(self.logs) and all(st.ended for st in self.logs.values()),
             "degraded": self.degraded_steps,
             "duplicates": self.duplicates,
+            "rejected_untrusted": self.rejected_untrusted,
             "monitors": {m: dict(c) for m, c in self.counts.items()},
             "latency_ms": lat,
         }

@@ -11,6 +11,10 @@ notices (no router connected, or no verdict progress for ``stall_s``) and republ
 that still has unverified pair-steps once the router is back; the services treat a repeated frame
 as a request to finish what is missing. With ``wait`` it returns when every pair-step has its three
 verdicts, or reports exactly which are missing after ``max_resends`` fruitless resends.
+
+Before anything is published the replay claims its log at the verdict store
+(``services.verdicts.client.claim_run`` with ``mode`` new, overwrite or append): a run id the store
+already holds is refused (``RunClaimRefused``) unless ``mode`` says otherwise.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -54,13 +59,17 @@ class Replayer:
                  log_name: str | None = None,
                  stall_s: float | None = None, max_resends: int = 5,
                  t_range_ms: tuple[int, int] | None = None,
-                 progress: Callable[[int, int, int], None] | None = None) -> None:
+                 progress: Callable[[int, int, int], None] | None = None, mode: str = "new") -> None:
         from nabrt.common import keys
 
         self.session = session
         self.cfg = cfg
         self.log = log
         self.run = keys.check_part(run, "run")
+        if mode not in ("new", "overwrite", "append"):
+            raise ValueError(f"mode must be new, overwrite or append, got {mode!r}")
+        self.mode = mode   # the verdict store's claim (services/verdicts/client.claim_run)
+        self.claim_id = uuid.uuid4().hex[:16]
         self.pairs = [(int(e), int(o)) for e, o in pairs]
         self.speed = speed
         self.frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
@@ -143,8 +152,12 @@ class Replayer:
     def run_replay(self, wait: bool = False, wait_timeout_s: float | None = None) -> ReplayResult:
         from nabrt.common import keys
         from nabrt.common import zenoh_runtime as zr
+        from nabrt.services.verdicts.client import claim_run
 
         t_start = time.monotonic()
+        # refused (RunClaimRefused) when the store holds the run and mode does not allow adding to it
+        if claim_run(self.session, self.cfg, self.run, self.log_name, self.mode, self.claim_id) is None:
+            _log.warning("no verdict store answered the claim of run %s: the run id is not checked", self.run)
         self._pairset = set(self.pairs)
         start_msg = self._control("start")
         self._subs.append(self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict))

@@ -8,17 +8,132 @@ Example::
         print(c.summary("run1")["missing"])
         for v in c.history("run1", "k729_7/3/4"):
             print(v.seq, [m.breach for m in v.monitors])
+        c.export("run1", "run1.csv")      # one row per (log, ego, other, seq); .parquet needs pyarrow
+        print([r["run"] for r in c.runs()])
+
+A replay claims its log before publishing (:func:`claim_run`; ``services/replay/service.py`` does it):
+``mode="new"`` is refused by a store that already holds the run, ``"append"`` adds another log (a log
+already in the run is refused), ``"overwrite"`` drops what the run held.
 """
 
 from __future__ import annotations
 
+import csv
 import json
+import os
+import uuid
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
-from nabrt.common.identity import parse_pair_id
+from nabrt.common.identity import MONITORS, parse_pair_id
 
-__all__ = ["VerdictClient"]
+__all__ = ["VerdictClient", "RunClaimRefused", "ExportError", "claim_run", "export_rows", "write_export",
+           "check_export_path",
+           "EXPORT_COLUMNS"]
+
+#: the columns of ``export`` (CSV header, parquet schema), one row per (log, ego, other, seq)
+EXPORT_COLUMNS: tuple[str, ...] = ("run", "log", "ego", "other", "seq", "timestamp_ms", "worker") + tuple(
+    f"{m}_{f}" for m in MONITORS for f in ("value", "breach", "degraded", "reason"))
+
+
+class RunClaimRefused(RuntimeError):
+    """The verdict store refused a replay's claim of a log in a run (a used run id, a repeated log)."""
+
+    def __init__(self, run: str, log: str, mode: str, reason: str) -> None:
+        super().__init__(f"run {run!r}: {reason}")
+        self.run, self.log, self.mode, self.reason = run, log, mode, reason
+
+
+class ExportError(RuntimeError):
+    """An export cannot be written (unknown format, pyarrow missing for parquet, an unwritable file)."""
+
+
+def claim_run(session: Any, cfg: Any, run: str, log: str, mode: str = "new", claim_id: str | None = None,
+              timeout_s: float | None = None) -> dict[str, Any] | None:
+    """Claim ``log`` of ``run`` at every verdict store before publishing it (``nabrt/<run>/claim``).
+
+    Returns the store's granted reply, or None when no store answers (nothing holds the run to check
+    against). Raises :class:`RunClaimRefused` when a store refuses, ValueError for a bad mode, and the
+    query's error (``common.zenoh_runtime.QueryError``) when the stores only answered with errors.
+    """
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
+
+    if mode not in ("new", "overwrite", "append"):
+        raise ValueError(f"mode must be new, overwrite or append, got {mode!r}")
+    cid = claim_id or uuid.uuid4().hex[:16]
+    t = timeout_s if timeout_s is not None else cfg.timeouts.query_ms / 1000.0
+    ok, errors = zr.get_all(session, keys.selector(keys.claim(run), log=log, mode=mode, id=cid), None, t)
+    if not ok:
+        if errors:
+            raise errors[0]
+        return None
+    docs = [json.loads(p.decode()) for _, p in ok]
+    for d in docs:
+        if not d.get("granted"):
+            raise RunClaimRefused(run, log, mode, str(d.get("reason") or "refused"))
+    return docs[0]
+
+
+def export_rows(run: str, verdicts: list[Any]) -> list[dict[str, Any]]:
+    """One row per (log, ego, other, seq): the last verdict that arrived for it, every monitor's
+    value, breach, degraded and reason (empty cells for a monitor the verdict lacks)."""
+    last: dict[tuple[str, int, int, int], Any] = {}
+    for v in verdicts:
+        last[(v.log, int(v.ego), int(v.other), int(v.seq))] = v
+    rows = []
+    for k in sorted(last):
+        v = last[k]
+        row: dict[str, Any] = {"run": run, "log": v.log, "ego": int(v.ego), "other": int(v.other),
+                               "seq": int(v.seq), "timestamp_ms": int(v.timestamp_ms), "worker": v.worker}
+        for m in MONITORS:
+            mv = v.monitor(m)
+            row[f"{m}_value"] = float(mv.value) if mv is not None else None
+            row[f"{m}_breach"] = bool(mv.breach) if mv is not None else None
+            row[f"{m}_degraded"] = bool(mv.degraded) if mv is not None else None
+            row[f"{m}_reason"] = mv.reason if mv is not None else None
+        rows.append(row)
+    return rows
+
+
+def check_export_path(path: str | os.PathLike[str]) -> str:
+    """The export format of ``path`` (``csv`` or ``parquet``); ExportError for another suffix, or for
+    parquet when pyarrow is not installed."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".csv", ".parquet"):
+        raise ExportError(f"{path}: export format is chosen by the suffix: .csv or .parquet")
+    if suffix == ".parquet":
+        try:
+            import pyarrow  # type: ignore[import-not-found, unused-ignore]  # noqa: F401
+        except ImportError:
+            raise ExportError("parquet export needs pyarrow, which is not installed (pip install pyarrow); "
+                              "CSV works without it (--export FILE.csv)") from None
+    return suffix[1:]
+
+
+def write_export(rows: list[dict[str, Any]], path: str | os.PathLike[str]) -> Path:
+    """Write export rows as CSV (``.csv``) or parquet (``.parquet``, needs pyarrow)."""
+    p = Path(path)
+    if check_export_path(p) == "parquet":
+        import pyarrow as pa  # type: ignore[import-not-found, unused-ignore]
+        import pyarrow.parquet as pq  # type: ignore[import-not-found, unused-ignore]
+
+        table = pa.Table.from_pylist(rows) if rows else pa.table({c: [] for c in EXPORT_COLUMNS})
+        try:
+            pq.write_table(table, str(p))
+        except OSError as exc:
+            raise ExportError(f"cannot write {p}: {exc}") from None
+        return p
+    try:
+        with p.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(EXPORT_COLUMNS))
+            w.writeheader()
+            for row in rows:
+                w.writerow({k: ("" if val is None else val) for k, val in row.items()})
+    except OSError as exc:
+        raise ExportError(f"cannot write {p}: {exc}") from None
+    return p
 
 
 class VerdictClient:
@@ -115,6 +230,30 @@ class VerdictClient:
             if len(vs) > len(best):
                 best = vs
         return best
+
+    def runs(self) -> list[dict[str, Any]]:
+        """Every run the stores hold (``@nabrt/verdicts/runs``), with counts; per run the most complete
+        replica's entry, sorted by run id."""
+        from nabrt.common import keys
+
+        best: dict[str, dict[str, Any]] = {}
+        for b in self._all(keys.verdict_runs()):
+            for r in json.loads(b.decode()).get("runs", []):
+                old = best.get(r["run"])
+                if old is None or r.get("verdicts", 0) > old.get("verdicts", 0):
+                    best[r["run"]] = r
+        return [best[k] for k in sorted(best)]
+
+    def export(self, run: str, path: str | os.PathLike[str]) -> int:
+        """Write the run's verdicts to ``path`` (.csv, or .parquet with pyarrow): one row per (log, ego,
+        other, seq) with every monitor's value, breach, degraded and reason; returns the row count."""
+        check_export_path(path)
+        verdicts: list[Any] = []
+        for p in self.pairs(run):
+            verdicts.extend(self.history(run, p))
+        rows = export_rows(run, verdicts)
+        write_export(rows, path)
+        return len(rows)
 
     def follow(self, run: str, callback: Callable[[Any], None], pair: str | None = None) -> Any:
         """Call ``callback(verdict)`` for every new verdict of the run (or one pair); returns the subscriber."""

@@ -1,18 +1,32 @@
 """``nabrt serve verdicts``: the verdict store, a queryable at ``nabrt/<run>/verdicts/**``.
 
 It listens to every run's control markers, frames (to know which pair-steps are expected) and
-verdicts, and keeps them in :class:`services.verdicts.store.VerdictStore`. Queries (``<run>`` any
-run id; replies are JSON unless said otherwise):
+verdicts, and keeps them in :class:`services.verdicts.store.VerdictStore`, written through to one
+SQLite file per run (``services/verdicts/db.py``; ``verdicts.dir``, committed at most
+``verdicts.commit_ms`` after arrival), so a new store process answers for earlier runs. Queries
+(``<run>`` any run id; replies are JSON unless said otherwise):
 
 - ``nabrt/<run>/verdicts/summary`` — the per-run summary (``common/run_store.py``);
 - ``nabrt/<run>/verdicts/latest/<log>/<ego>/<other>`` — the latest ``Verdict`` (wire bytes);
 - ``nabrt/<run>/verdicts/history/<log>/<ego>/<other>[?since=SEQ]`` — msgpack list of ``Verdict``
   wire bytes, in arrival order;
 - ``nabrt/<run>/verdicts/pairs`` — the run's pairs as ``LOG/EGO/OTHER``;
-- ``nabrt/<run>/verdicts/missing[?limit=N]`` — expected pair-steps without a verdict.
+- ``nabrt/<run>/verdicts/missing[?limit=N]`` — expected pair-steps without a verdict;
+- ``nabrt/<run>/claim?log=LOG;mode=new|overwrite|append;id=ID`` — a replay claims a log of a run
+  before it publishes: ``{"granted": bool, "reason": str, "run", "log", "mode", "logs"}``. ``new``
+  is refused when the run holds any log of another claim, ``append`` when it holds this log, and
+  ``overwrite`` drops the run's earlier logs and verdicts first; the same ``id`` is always granted
+  again (retries, replicas sharing a directory);
+- ``@nabrt/verdicts/runs`` — ``{"runs": [{"run", "logs", "verdicts", "frames", "ended", ...}]}``.
 
 An unknown run or pair is NOT_FOUND (404), a malformed key or parameter BAD_REQUEST (400). Several
 store workers may run: each keeps everything (replicas), and a client takes the most complete reply.
+
+Trust rule (``verdicts.trust = "live_arbiter"``): a verdict whose ``worker`` is not a live arbiter
+(liveliness ``@nabrt/alive/arbiter/<worker>``; still trusted ``verdicts.trust_grace_s`` after its
+token went) is held up to ``verdicts.hold_s`` for its token, then ignored and counted as the run's
+``rejected_untrusted``. It keeps a client that merely names a worker out; with access control
+(``common/security.py``) the router already drops verdicts of non-arbiter identities.
 """
 
 from __future__ import annotations
@@ -20,43 +34,155 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
+from collections import deque
 from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_id
+from nabrt.services.verdicts.db import VerdictDB
 from nabrt.services.verdicts.store import VerdictStore
 
 if TYPE_CHECKING:
     from nabrt.common.messages import Frame, RunControl, Verdict
+    from nabrt.common.run_store import RunStore
     from nabrt.common.service import Service
+    from nabrt.common.zenoh_runtime import Request
 
-__all__ = ["StoreCore", "create_service", "serve"]
+__all__ = ["CLAIM_MODES", "StoreCore", "TrustGate", "create_service", "serve"]
 
 _log = logging.getLogger("nabrt.verdicts")
+
+CLAIM_MODES = ("new", "overwrite", "append")
+MAX_HELD = 100_000   # verdicts waiting for their worker's token; beyond it they are rejected at once
 
 
 class StoreCore:
     """The store and its query answers, independent of Zenoh (thread-safe)."""
 
-    def __init__(self, max_runs: int = 64) -> None:
-        self.store = VerdictStore(max_runs=max_runs)
+    def __init__(self, max_runs: int = 64, db: VerdictDB | None = None) -> None:
+        self.store = VerdictStore(max_runs=max_runs, db=db)
         self.lock = threading.Lock()
 
     def on_control(self, msg: RunControl) -> None:
         with self.lock:
             self.store.run(msg.run).on_control(msg.log, msg.kind, msg.pairs, msg.n_frames, msg.last_seq)
+            f = self.store.file(msg.run)
+            if f is not None:
+                pairs = msg.pairs if (msg.kind == "start" or msg.pairs) else None
+                f.control(msg.log, msg.kind, pairs, msg.n_frames, msg.last_seq)
 
     def on_frame(self, msg: Frame) -> None:
         with self.lock:
-            self.store.run(msg.run).on_frame(msg.log, msg.seq, (a.track_id for a in msg.agents))
+            rs = self.store.run(msg.run)
+            ids = tuple(a.track_id for a in msg.agents)
+            st = rs.logs.get(msg.log)
+            if st is not None and msg.seq in st.frames_seen:
+                return
+            rs.on_frame(msg.log, msg.seq, ids)
+            f = self.store.file(msg.run)
+            if f is not None:
+                f.frame(msg.log, msg.seq, ids)
 
-    def on_verdict(self, msg: Verdict) -> None:
+    def on_verdict(self, msg: Verdict, wire: bytes | None = None) -> None:
         with self.lock:
             rs = self.store.run(msg.run)
             if not rs.knows_pair(msg.log, msg.ego, msg.other):  # O(1): this was a set of every pair per verdict
                 raise ValueError(f"verdict for unknown pair {pair_id(msg.log, msg.ego, msg.other)}")
             rs.on_verdict(msg)
+            f = self.store.file(msg.run)
+            if f is not None:
+                f.verdict(msg, wire if wire is not None else msg.to_wire())
+
+    def reject_untrusted(self, msg: Verdict) -> None:
+        """Count a verdict the trust rule ignored (against its run, when the store knows the run)."""
+        with self.lock:
+            rs = self.store.run(msg.run, create=False)
+            if rs is None:
+                return  # a forged verdict does not create a run
+            rs.rejected_untrusted += 1
+            f = self.store.file(msg.run)
+            if f is not None:
+                f.rejected()
+
+    def flush_if_due(self, commit_ms: float) -> int:
+        """Commit the database when its oldest uncommitted write is ``commit_ms`` old; returns writes committed."""
+        with self.lock:
+            n, age = self.store.pending_writes()
+            if n and age * 1000.0 >= commit_ms:
+                return self.store.flush()
+        return 0
+
+    def flush(self) -> int:
+        with self.lock:
+            return self.store.flush()
+
+    def close(self) -> None:
+        with self.lock:
+            self.store.close()
+
+    # -- claims and the run list ---------------------------------------------------------------
+    def claim(self, run: str, log: str, mode: str, claim_id: str) -> dict[str, Any]:
+        """A replay's claim of ``log`` in ``run`` (see the module doc); the reply document."""
+        keys.check_part(run, "run")
+        keys.check_part(log, "log")
+        keys.check_part(claim_id, "claim id")
+        if mode not in CLAIM_MODES:
+            raise ValueError(f"claim mode must be one of {', '.join(CLAIM_MODES)}, got {mode!r}")
+        with self.lock:
+            rs = self.store.run(run, create=False)
+            reason = ""
+            if rs is not None and rs.claims.get(log) != claim_id:
+                held = sorted(lg for lg in rs.logs if rs.claims.get(lg) != claim_id)
+                n = _stored_verdicts(rs)
+                if mode == "new" and held:
+                    reason = (f"run {run!r} already holds {len(held)} log(s) ({', '.join(held[:5])}) with {n} "
+                              "verdicts: choose another run id, or --overwrite to replace them, or --append "
+                              "to add another log")
+                elif mode == "append" and log in rs.logs:
+                    reason = (f"log {log!r} is already part of run {run!r} ({n} verdicts in the run): a log "
+                              "is counted once; --overwrite replaces the run")
+                elif mode == "overwrite" and held:
+                    _log.warning("run %s: overwritten by claim %s (dropped logs %s, %d verdicts)", run, claim_id,
+                                 held, n)
+                    rs = self.store.reset(run)
+            if reason:
+                return {"granted": False, "reason": reason, "run": run, "log": log, "mode": mode,
+                        "logs": sorted(rs.logs) if rs is not None else []}
+            if rs is None:
+                rs = self.store.run(run)
+                assert rs is not None
+            rs.claims[log] = claim_id
+            rs.add_log(log)
+            f = self.store.file(run)
+            if f is not None:
+                f.claim(log, claim_id, mode)
+            return {"granted": True, "reason": "", "run": run, "log": log, "mode": mode, "logs": sorted(rs.logs)}
+
+    def runs_list(self) -> list[dict[str, Any]]:
+        """Every run the store holds, with counts (files are counted, not read back)."""
+        out = []
+        with self.lock:
+            for run in self.store.known_runs():
+                rs = self.store.runs.get(run)
+                if rs is not None:
+                    sm = rs.summary()
+                    out.append({"run": run, "logs": sm["logs"], "verdicts": _stored_verdicts(rs),
+                                "frames": sum(len(st.frames_seen) for st in rs.logs.values()),
+                                "steps": sm["steps"], "verified": sm["verified"], "missing": sm["missing"],
+                                "ended": sm["ended"], "rejected_untrusted": sm["rejected_untrusted"]})
+                    continue
+                assert self.store.db is not None
+                f = self.store.db.open(run)
+                try:
+                    counts = f.counts()
+                    rows = f.logs()
+                finally:
+                    f.close()
+                out.append({"run": run, **counts, "logs": [r.log for r in rows],
+                            "ended": bool(rows) and all(r.ended for r in rows)})
+        return out
 
     def answer(self, key: str, parameters: str) -> bytes:
         """The reply bytes for a store query key; KeyError (404) or ValueError (400)."""
@@ -99,7 +225,11 @@ class StoreCore:
         raise ValueError(f"unknown verdict store query {key!r} (summary, pairs, missing, latest/L/E/O, history/L/E/O)")
 
 
-def _int_param(params: dict, name: str, default: int) -> int:
+def _stored_verdicts(rs: RunStore) -> int:
+    return sum(len(v) for st in rs.logs.values() for v in st.verified.values()) + rs.duplicates
+
+
+def _int_param(params: dict[str, str], name: str, default: int) -> int:
     if name not in params:
         return default
     try:
@@ -108,34 +238,135 @@ def _int_param(params: dict, name: str, default: int) -> int:
         raise ValueError(f"parameter {name} must be an integer, got {params[name]!r}") from None
 
 
+class TrustGate:
+    """Which workers' verdicts the store accepts: live arbiters, and those gone less than ``grace_s`` ago."""
+
+    def __init__(self, grace_s: float) -> None:
+        self.grace_s = float(grace_s)
+        self._lock = threading.Lock()
+        self._alive: frozenset[str] = frozenset()
+        self._gone: dict[str, float] = {}
+
+    def update(self, workers: frozenset[str], now: float | None = None) -> None:
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            for w in self._alive - workers:
+                self._gone[w] = t
+            for w in workers:
+                self._gone.pop(w, None)
+            self._alive = frozenset(workers)
+
+    def trusted(self, worker: str, now: float | None = None) -> bool:
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            if worker in self._alive:
+                return True
+            gone = self._gone.get(worker)
+            return gone is not None and t - gone <= self.grace_s
+
+
 def create_service(cfg: Config, worker: str | None = None, session: Any = None) -> Service:
     """The store as a ``common.service.Service``."""
     from nabrt.common import messages
+    from nabrt.common import zenoh_runtime as zr
     from nabrt.common.messages import ErrorCode
     from nabrt.common.service import Service
     from nabrt.common.zenoh_runtime import ServiceError
 
+    vc = cfg.verdicts
+
     class _Svc(Service):
         def setup(self) -> None:
-            self.core = StoreCore()
+            db = VerdictDB(cfg.verdicts_root()) if vc.durable else None
+            self.core = StoreCore(db=db)
+            self.gate = TrustGate(vc.trust_grace_s)
+            self._held: deque[tuple[float, Verdict, bytes]] = deque()
+            self._held_lock = threading.Lock()
+            self._arbiters: zr.LivenessTracker | None = None
+            if vc.trust == "live_arbiter":
+                self._arbiters = zr.LivenessTracker(self.session, "arbiter", on_change=self.gate.update)
+                self.gate.update(self._arbiters.workers())
             # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
             # path busy under load lost its session (and every frame and verdict in flight)
             self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
                                     name="control", queued=True)
             self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
                                     name="frames", queued=True)
-            self.subscribe_messages(keys.all_runs("verdict"), messages.Verdict, self._on_verdict,
-                                    name="verdicts", queued=True)
+            self.subscribe(keys.all_runs("verdict"), self._on_verdict, name="verdicts", queued=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
+            self.queryable(keys.all_runs("claim"), self._on_claim, name="claim")
+            self.queryable(keys.verdict_runs(), self._on_runs, name="runs")
+            self._house = threading.Thread(target=self._housekeeping, name="verdicts-housekeeping", daemon=True)
+            self._house.start()
+            if db is not None:
+                _log.info("verdict store %s: databases in %s", self.worker, db.root)
 
-        def _on_verdict(self, msg: Verdict) -> None:
+        def _on_verdict(self, _key: str, payload: bytes) -> None:
+            msg = messages.Verdict.from_wire(payload)
+            if self._arbiters is not None and not self.gate.trusted(msg.worker):
+                with self._held_lock:
+                    if len(self._held) < MAX_HELD:
+                        self._held.append((time.monotonic() + vc.hold_s, msg, payload))
+                        return
+                self._reject(msg)
+                return
+            self._store(msg, payload)
+
+        def _store(self, msg: Verdict, payload: bytes) -> None:
             try:
-                self.core.on_verdict(msg)
+                self.core.on_verdict(msg, payload)
             except ValueError as exc:
                 self.stats.incr("verdicts_unknown_pair")
                 raise messages.MessageError(str(exc)) from None
 
-        def _on_query(self, req: Any) -> bytes | None:
+        def _reject(self, msg: Verdict) -> None:
+            self.stats.incr("rejected_untrusted")
+            _log.warning("verdict of %s in run %s from %r ignored: not a live arbiter",
+                         pair_id(msg.log, msg.ego, msg.other), msg.run, msg.worker)
+            self.core.reject_untrusted(msg)
+
+        def _release_held(self) -> None:
+            now = time.monotonic()
+            with self._held_lock:
+                items = list(self._held)
+                self._held.clear()
+            keep = []
+            for deadline, msg, payload in items:
+                if self.gate.trusted(msg.worker, now):
+                    try:
+                        self._store(msg, payload)
+                    except messages.MessageError:
+                        pass
+                elif now >= deadline:
+                    self._reject(msg)
+                else:
+                    keep.append((deadline, msg, payload))
+            if keep:
+                with self._held_lock:
+                    self._held.extendleft(reversed(keep))
+            self.stats.set("held_verdicts", len(keep))
+
+        def _housekeeping(self) -> None:
+            while not self.stopping:
+                try:
+                    if self._held:
+                        self._release_held()
+                    self.core.flush_if_due(vc.commit_ms)
+                except Exception:  # noqa: BLE001 - counted; the store goes on
+                    _log.exception("verdict store housekeeping failed")
+                    self.stats.incr("housekeeping_errors")
+                self._stop.wait(min(0.05, max(vc.commit_ms / 1000.0, 0.005)))
+
+        def after_queued_batch(self) -> None:
+            self.core.flush_if_due(vc.commit_ms)
+
+        def teardown(self) -> None:
+            if self._arbiters is not None:
+                self._arbiters.close()
+            self._house.join(timeout=5.0)
+            self.core.close()
+
+        def _on_query(self, req: Request) -> bytes | None:
             if keys.parse_store_query(req.key) is None:
                 return None  # a wildcard query over several runs' stores (e.g. nabrt/*/verdicts/**)
             try:
@@ -145,9 +376,32 @@ def create_service(cfg: Config, worker: str | None = None, session: Any = None) 
             except ValueError as exc:
                 raise ServiceError(ErrorCode.BAD_REQUEST, str(exc)) from None
 
+        def _on_claim(self, req: Request) -> bytes | None:
+            parts = str(req.key).split("/")
+            if len(parts) != 3 or keys.ANY in str(req.key):
+                return None
+            params = keys.parse_params(req.parameters)
+            for name in ("log", "mode", "id"):
+                if not params.get(name):
+                    raise ServiceError(ErrorCode.BAD_REQUEST, f"claim needs ?log=LOG;mode=MODE;id=ID ({name} missing)")
+            try:
+                doc = self.core.claim(parts[1], params["log"], params["mode"], params["id"])
+            except ValueError as exc:
+                raise ServiceError(ErrorCode.BAD_REQUEST, str(exc)) from None
+            if not doc["granted"]:
+                self.stats.incr("claims_refused")
+            return json.dumps(doc).encode()
+
+        def _on_runs(self, req: Request) -> bytes:
+            return json.dumps({"runs": self.core.runs_list(), "worker": self.worker}).encode()
+
         def extra_stats(self) -> dict[str, Any]:
             core = getattr(self, "core", None)
-            return {"runs": list(core.store.runs)} if core else {}
+            if core is None:
+                return {}
+            db = core.store.db
+            return {"runs": list(core.store.runs), "db_dir": str(db.root) if db is not None else None,
+                    "trust": vc.trust}
 
     return _Svc(cfg, "verdicts", worker, session=session)
 
