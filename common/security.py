@@ -26,8 +26,9 @@ messages its clients send it (``ingress``); what a router sends to a client (``e
 allowed, since a client receives only what its allowed declarations (subscribers, queries)
 asked for. Routers allow each other everything (each router filters its own clients). The
 rights of each role are :data:`ROLE_RIGHTS`: only arbiters put verdicts, only the replay puts
-frames, plans and run markers, each service puts only its own stage's outputs, and a reader
-may only query the verdict store and subscribe to verdicts. An identity whose CN is not in the
+frames, plans and run markers (and claims runs at the verdict store, ``nabrt/*/claim``), each
+service puts only its own stage's outputs, and a reader may only query the verdict store (and its
+run list) and subscribe to verdicts. An identity whose CN is not in the
 state dir (or a role not listed) gets nothing.
 
 Wiring (phase B): ``path = write_zenoh_config(state_dir, "arbiter-0")`` then run the worker
@@ -107,7 +108,7 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
         (_PUT, (keys.all_runs("frames"), keys.all_runs("plan"), keys.all_runs("control"))),
         (_SERVE, (keys.all_runs("control"),)),
         (_SUB, (keys.all_runs("verdict"),)),
-        (_GET, (keys.all_runs("verdicts"),)),
+        (_GET, (keys.all_runs("verdicts"), keys.all_runs("claim"), keys.verdict_runs())),
     ),
     "predictor": _RUNTIME + (
         (_PUT, (keys.all_runs("pred"),)),
@@ -129,11 +130,11 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
     ),
     "verdicts": _RUNTIME + (
         (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("verdict"))),
-        (_SERVE, (keys.all_runs("verdicts"),)),
+        (_SERVE, (keys.all_runs("verdicts"), keys.all_runs("claim"), keys.verdict_runs())),
     ),
     "reader": (
         (_SUB, (keys.all_runs("verdict"),)),
-        (_GET, (keys.all_runs("verdicts"),)),
+        (_GET, (keys.all_runs("verdicts"), keys.verdict_runs())),
     ),
 }
 

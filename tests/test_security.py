@@ -155,7 +155,10 @@ def test_access_rules_per_role(tmp_path: Path) -> None:
     assert puts["replay"] == {"nabrt/*/frames/*", "nabrt/*/plan/**", "nabrt/*/control"}
     assert puts["predictor"] == {"nabrt/*/pred/**"} and puts["negotiation"] == {"nabrt/*/nego/**"}
     assert puts["reachability"] == set() and puts["verdicts"] == set() and puts["reader"] == set()
-    assert ingress("reader") == {("declare_subscriber", "nabrt/*/verdict/**"), ("query", "nabrt/*/verdicts/**")}
+    assert ingress("reader") == {("declare_subscriber", "nabrt/*/verdict/**"), ("query", "nabrt/*/verdicts/**"),
+                                 ("query", "@nabrt/verdicts/runs")}
+    assert ("query", "nabrt/*/claim") in ingress("replay")            # only the replay claims runs
+    assert ("declare_queryable", "nabrt/*/claim") in ingress("verdicts")
     assert ("declare_queryable", "nabrt/*/verdicts/**") in ingress("verdicts")
     assert ("declare_queryable", "@nabrt/brt/*/lookup") in ingress("reachability")
 
