@@ -6,7 +6,8 @@
   given) and N workers of every service, each its own process and log; ``nabrt down`` stops them.
 - ``nabrt replay LOG.csv [--map OSM] --run ID [--speed real|max|<factor>]
   [--pairs auto|interacting|FILE] [--wait]`` publishes a log; ``--wait`` prints the summary.
-- ``nabrt verdicts --run ID [--pair LOG/EGO/OTHER] [--follow] [--summary]`` queries the store.
+- ``nabrt verdicts --run ID [--pair LOG/EGO/OTHER] [--follow] [--summary] [--export FILE.csv|.parquet]``
+  queries the store; ``nabrt verdicts --list`` lists the runs it holds.
 
 Zenoh and torch are imported inside the handlers only.
 """
@@ -73,7 +74,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = sub.add_parser("verdicts", help="Query verdicts of a run",
                        description="Query the verdict store from any process.")
-    p.add_argument("--run", required=True, metavar="ID")
+    p.add_argument("--run", default=None, metavar="ID", help="the run (required unless --list)")
+    p.add_argument("--list", action="store_true", help="list the runs the store holds, with counts")
+    p.add_argument("--export", metavar="FILE.csv|FILE.parquet", default=None,
+                   help="write the run's verdicts, one row per (log, ego, other, seq) with every monitor's "
+                        "value, breach, degraded and reason (parquet needs pyarrow)")
     p.add_argument("--pair", metavar="LOG/EGO/OTHER", default=None, help="one pair's verdict history")
     p.add_argument("--follow", action="store_true", help="keep printing new verdicts until interrupted")
     p.add_argument("--summary", action="store_true", help="print the run's summary as JSON")
@@ -296,13 +301,22 @@ def _verdicts(args: argparse.Namespace) -> int:
 
     from nabrt.common import zenoh_runtime as zr
     from nabrt.common.identity import parse_pair_id
-    from nabrt.services.verdicts.client import VerdictClient
+    from nabrt.services.verdicts.client import ExportError, VerdictClient, check_export_path
 
     cfg = config_from_args(args)
+    if args.run is None and not args.list:
+        return _err("verdicts: --run ID is required (or --list)")
     if args.pair is not None:
         try:
             parse_pair_id(args.pair)
         except ValueError as exc:
+            return _err(str(exc))
+    if args.export is not None:
+        if args.run is None:
+            return _err("verdicts: --export needs --run ID")
+        try:
+            check_export_path(args.export)
+        except ExportError as exc:
             return _err(str(exc))
     try:
         client = VerdictClient(cfg)
@@ -310,6 +324,22 @@ def _verdicts(args: argparse.Namespace) -> int:
         return _err(str(exc), 1)
     with client:
         try:
+            if args.list:
+                runs = client.runs()
+                for r in runs:
+                    print(f"{r['run']}: {len(r['logs'])} log(s), {r.get('verdicts', 0)} verdicts"
+                          f"{', ended' if r.get('ended') else ''}"
+                          f"{', ' + str(r['rejected_untrusted']) + ' rejected' if r.get('rejected_untrusted') else ''}"
+                          f" ({', '.join(r['logs'][:3])}{', ...' if len(r['logs']) > 3 else ''})")
+                if not runs:
+                    print("no runs")
+                if args.run is None:
+                    return 0
+            assert args.run is not None
+            if args.export is not None:
+                n = client.export(args.run, args.export)
+                print(f"nabrt verdicts: {n} rows of run {args.run} written to {args.export}", file=sys.stderr)
+                return 0
             if args.summary:
                 print(json.dumps(client.summary(args.run), indent=2))
                 if not args.follow:
@@ -328,6 +358,8 @@ def _verdicts(args: argparse.Namespace) -> int:
         except zr.RemoteError as exc:
             return _err(f"the verdict store says: {exc.message}", 1)
         except zr.QueryError as exc:
+            return _err(str(exc), 1)
+        except ExportError as exc:
             return _err(str(exc), 1)
         if args.follow:
             client.follow(args.run, lambda v: print(_verdict_line(v), flush=True), pair=args.pair)
