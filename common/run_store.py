@@ -139,7 +139,7 @@ class RunStore:
 
     def missing(self) -> list[tuple[str, int, int, int]]:
         """(log, ego, other, seq) of every expected pair-step without a verdict."""
-        out = []
+        out: list[tuple[str, int, int, int]] = []
         for log, st in self.logs.items():
             for pair, seqs in st.expected.items():
                 got = st.verified.get(pair, {})

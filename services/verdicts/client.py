@@ -207,7 +207,8 @@ class VerdictClient:
         from nabrt.common.messages import Verdict
 
         log, ego, other = parse_pair_id(pair)
-        vs = [Verdict.from_wire(b) for b in self._all(keys.verdict_store_key(run, "latest", log, ego, other))]
+        vs = [v for b in self._all(keys.verdict_store_key(run, "latest", log, ego, other))
+              if isinstance(v := Verdict.from_wire(b), Verdict)]
         return max(vs, key=lambda v: v.seq)
 
     def history(self, run: str, pair: str, since: int = -1) -> list[Any]:

@@ -219,6 +219,8 @@ class RunDB:
                 v = Verdict.from_wire(bytes(wire))
             except MessageError as exc:
                 raise DBError(f"{self.path}: a stored verdict does not decode ({exc})") from None
+            if not isinstance(v, Verdict):
+                raise DBError(f"{self.path}: a stored row is a {type(v).__name__}, not a Verdict")
             rs.on_verdict(v)
             n += 1
         for r in rows:

@@ -65,9 +65,14 @@ class StoreCore:
         self.store = VerdictStore(max_runs=max_runs, db=db)
         self.lock = threading.Lock()
 
+    def _run(self, run: str) -> RunStore:
+        rs = self.store.run(run)
+        assert rs is not None  # create=True always gives one
+        return rs
+
     def on_control(self, msg: RunControl) -> None:
         with self.lock:
-            self.store.run(msg.run).on_control(msg.log, msg.kind, msg.pairs, msg.n_frames, msg.last_seq)
+            self._run(msg.run).on_control(msg.log, msg.kind, msg.pairs, msg.n_frames, msg.last_seq)
             f = self.store.file(msg.run)
             if f is not None:
                 pairs = msg.pairs if (msg.kind == "start" or msg.pairs) else None
@@ -75,7 +80,7 @@ class StoreCore:
 
     def on_frame(self, msg: Frame) -> None:
         with self.lock:
-            rs = self.store.run(msg.run)
+            rs = self._run(msg.run)
             ids = tuple(a.track_id for a in msg.agents)
             st = rs.logs.get(msg.log)
             if st is not None and msg.seq in st.frames_seen:
@@ -87,7 +92,7 @@ class StoreCore:
 
     def on_verdict(self, msg: Verdict, wire: bytes | None = None) -> None:
         with self.lock:
-            rs = self.store.run(msg.run)
+            rs = self._run(msg.run)
             if not rs.knows_pair(msg.log, msg.ego, msg.other):  # O(1): this was a set of every pair per verdict
                 raise ValueError(f"verdict for unknown pair {pair_id(msg.log, msg.ego, msg.other)}")
             rs.on_verdict(msg)
@@ -151,8 +156,7 @@ class StoreCore:
                 return {"granted": False, "reason": reason, "run": run, "log": log, "mode": mode,
                         "logs": sorted(rs.logs) if rs is not None else []}
             if rs is None:
-                rs = self.store.run(run)
-                assert rs is not None
+                rs = self._run(run)
             rs.claims[log] = claim_id
             rs.add_log(log)
             f = self.store.file(run)
@@ -303,6 +307,8 @@ def create_service(cfg: Config, worker: str | None = None, session: Any = None) 
 
         def _on_verdict(self, _key: str, payload: bytes) -> None:
             msg = messages.Verdict.from_wire(payload)
+            if not isinstance(msg, messages.Verdict):
+                raise messages.MessageError(f"not a Verdict: {type(msg).__name__}")
             if self._arbiters is not None and not self.gate.trusted(msg.worker):
                 with self._held_lock:
                     if len(self._held) < MAX_HELD:
