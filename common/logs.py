@@ -38,7 +38,7 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator, Protocol, Sequence
 
 import numpy as np
 
@@ -47,7 +47,7 @@ from nabrt.common.messages import AgentState
 from nabrt.common.paths import TAF_BW
 
 __all__ = [
-    "LogError", "Track", "Log", "RecordingMeta", "VEHICLE_TYPES",
+    "LogError", "Track", "TrackLike", "Log", "RecordingMeta", "VEHICLE_TYPES",
     "load_log", "read_meta", "find_map", "map_origin", "wrap_angle",
     "shipped_logs", "track_files",
 ]
@@ -96,6 +96,19 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles (rad) to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi if isinstance(a, np.ndarray) \
         else (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class TrackLike(Protocol):
+    """The per-step arrays of a track that measurements need (``Track`` has them; so do hand-built
+    tracks in tests and the scenario truth)."""
+
+    t_ms: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    psi: np.ndarray
+    v: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
 
 
 @dataclass(frozen=True)

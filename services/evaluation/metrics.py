@@ -21,16 +21,16 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping, Protocol, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from nabrt.common.identity import MONITORS
+from nabrt.common.logs import TrackLike
 from nabrt.services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
 
 __all__ = [
     "MONITORS",
-    "TrackLike",
     "PairTruth",
     "MonitorOutcome",
     "PairResult",
@@ -43,18 +43,6 @@ __all__ = [
     "reason_categories",
 ]
 
-
-
-class TrackLike(Protocol):
-    """What we need of ``common.logs.Track``: per-step numpy arrays."""
-
-    t_ms: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    psi: np.ndarray
-    v: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -42,19 +42,16 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial import cKDTree
 
+from nabrt.common import logs
+
 __all__ = ["TruthRules", "TrackLike", "Path", "Conflict", "Yield", "CollisionEvent", "driven_path",
            "find_conflicts", "find_yield", "find_collisions", "footprints_overlap", "extract_truth"]
 
 
-class TrackLike(Protocol):
+class TrackLike(logs.TrackLike, Protocol):
+    """A track with its id (``common.logs.Track`` and hand-built tracks in the tests)."""
+
     track_id: int
-    t_ms: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    psi: np.ndarray
-    v: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
 
 
 @dataclass(frozen=True)
