@@ -216,14 +216,16 @@ def _lattice_from_params(params: dict[str, Any]) -> Lattice:
 
 
 def build_cache(cfg, progress: bool = True, device: str | None = None,
-                on_entry: Callable[[str], None] | None = None) -> Path:
-    """Build (or finish) the configured cache; entries already valid are skipped."""
+                on_entry: Callable[[str], None] | None = None, backend: str = "auto") -> Path:
+    """Build (or finish) the configured cache; entries already valid are skipped. ``backend`` is
+    ``solve_brt``'s (``auto``: the fused CPU kernel on the CPU); the values do not depend on it beyond
+    float32 rounding, so it is not a cache parameter."""
     from nabrt.brt_cache.solver import (
         ACCURACY,
         RelativeSystem,
         SolveStats,
+        device_kind,
         estimate_bytes_per_entry,
-        resolve_device,
         solve_brt,
         target_values,
     )
@@ -251,7 +253,7 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                 if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)]
         if not todo:
             if not manifest.get("complete"):  # killed after its last entry: finish the manifest
-                _finish_manifest(directory, manifest, cfg, params, resolve_device(device or cfg.solver.device))
+                _finish_manifest(directory, manifest, cfg, params, device or cfg.solver.device, backend)
             return directory
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
@@ -296,7 +298,7 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                 if on_entry is not None:
                     on_entry(e)
 
-        dev = resolve_device(device or cfg.solver.device)
+        dev = device or cfg.solver.device
         budget = int(cfg.solver.memory_budget_gb * 2**30)
         scheme = ACCURACY[cfg.solver.accuracy]
         # Chunks of at most _BUILD_CHUNK entries: a killed build keeps every finished chunk. All chunks
@@ -304,8 +306,8 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         chunk = min(_BUILD_CHUNK, max(1, budget // max(1, estimate_bytes_per_entry(grid, scheme, backend="fused"))))
         _, stats = solve_brt(system, l_target, cfg.grid.horizon_s, scheme, cfl=cfg.solver.cfl,
                              device=dev, memory_budget_bytes=budget, progress=step_progress, on_chunk=on_chunk,
-                             compile=cfg.solver.compile, threads=cfg.solver.threads,
-                             batch_size=chunk if dev.type == "cpu" else None)
+                             compile=cfg.solver.compile, threads=cfg.solver.threads, backend=backend,
+                             batch_size=chunk if device_kind(dev) == "cpu" else None)
         if bar is not None:
             bar.close()
         assert isinstance(stats, SolveStats)
@@ -313,19 +315,21 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                              "ns_per_node_step": round(stats.ns_per_node_step, 2),
                              "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks,
                              "backend": stats.backend, "threads": stats.threads}
-        _finish_manifest(directory, manifest, cfg, params, dev)
+        _finish_manifest(directory, manifest, cfg, params, dev, backend)
     return directory
 
 
-#: entries solved together at most by a CPU build (the fused kernel gains nothing from larger batches;
-#: smaller chunks make a killed build lose less)
-_BUILD_CHUNK = 4
+#: entries solved together at most by a CPU build: the fused kernel gains nothing from a batch (4 entries of
+#: 25x25x13x9x9 at first order: 13.0 s batched, 2.5 s each alone; benchmarks/bench_solver.py, load ~2), and
+#: one entry per chunk makes a killed build lose at most one entry. The dissipation stays the lattice's.
+_BUILD_CHUNK = 1
 
 
-def _finish_manifest(directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device) -> None:
+def _finish_manifest(directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device,
+                     backend: str = "auto") -> None:
     """Every entry is written: add the accuracy check (once) and mark the manifest complete."""
     if "accuracy_check" not in manifest:
-        manifest["accuracy_check"] = _accuracy_check(cfg, params, device)
+        manifest["accuracy_check"] = _accuracy_check(cfg, params, device, backend)
     manifest["complete"] = True
     _write_manifest(directory, manifest)
 
@@ -363,7 +367,7 @@ def _check_grid(shape: Sequence[int], extent_x_m: float, extent_y_m: float) -> t
     return tuple(out), ext[0], ext[1]
 
 
-def _accuracy_check(cfg, params: dict[str, Any], device) -> dict[str, Any]:
+def _accuracy_check(cfg, params: dict[str, Any], device, backend: str = "auto") -> dict[str, Any]:
     """The exact-solution check with this cache's spacing and scheme (one zero-bound solve)."""
     from nabrt.brt_cache.exact import exact_check
 
@@ -378,7 +382,7 @@ def _accuracy_check(cfg, params: dict[str, Any], device) -> dict[str, Any]:
                           extent_m=ex, extent_y_m=ey,
                           v_max_mps=cfg.limits.v_max_mps, target=kind, radius_m=t.get("radius_m", 3.0),
                           half_length_m=t.get("half_length_m", 3.5), half_width_m=t.get("half_width_m", 1.5),
-                          compile=cfg.solver.compile, threads=cfg.solver.threads, device=str(device),
+                          compile=cfg.solver.compile, threads=cfg.solver.threads, device=str(device), backend=backend,
                           car=(cfg.car.l_r_m, cfg.car.l_f_m), cfl=cfg.solver.cfl)
         own["extent_xy_m"] = [ex, ey]
     except Exception as exc:  # noqa: BLE001 - the check documents; it must not lose a finished build

@@ -41,7 +41,8 @@ def exact_advection_value(grid: Grid, horizon_s: float, target: str = "disc", ra
 def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 15.0, v_max_mps: float = 18.0,
                 target: str = "disc", radius_m: float = 3.0, compile: str = "auto", threads: int = 0,
                 device: str = "cpu", car: Any = (1.738, 1.058), extent_y_m: float | None = None,
-                half_length_m: float = 3.5, half_width_m: float = 1.5, cfl: float = 0.75) -> dict[str, Any]:
+                half_length_m: float = 3.5, half_width_m: float = 1.5, cfl: float = 0.75,
+                backend: str = "auto") -> dict[str, Any]:
     """Solve the zero-bound problem and compare with the exact value: sign disagreement, tube size, errors."""
     from nabrt.brt_cache.solver import (
         ACCURACY,
@@ -58,7 +59,7 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
     system = RelativeSystem(grid, _Car, RobotLimits(0.0, 0.0, 0.0), [HumanBounds(0.0, 0.0, 0.0, 0.0)], v_max_mps)
     t0 = time.perf_counter()
     V, stats = solve_brt(system, l_target, horizon_s, ACCURACY[accuracy], compile=compile, threads=threads, device=device,
-                         cfl=cfl)
+                         cfl=cfl, backend=backend)
     V = V[0]
     ex = exact_advection_value(grid, horizon_s, target, radius_m, half_length_m, half_width_m, n_samples=801)
     err = np.abs(V - ex)
@@ -79,7 +80,7 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
         "tube_size_ratio_clear": float(((V < 0) & ~(~clear_in & ~clear_out)).sum() / max(1, int(clear_in.sum()))),
         "max_abs_error": float(err.max()), "mean_abs_error": float(err.mean()),
         "max_abs_error_interior": float(inner.max()), "mean_abs_error_interior": float(inner.mean()),
-        "steps": stats.steps, "wall_s": round(time.perf_counter() - t0, 2), "ns_per_node_step": stats.ns_per_node_step,
+        "steps": stats.steps, "backend": stats.backend, "wall_s": round(time.perf_counter() - t0, 2), "ns_per_node_step": stats.ns_per_node_step,
     }
 
 

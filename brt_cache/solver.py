@@ -20,14 +20,17 @@ from __future__ import annotations
 
 import logging
 import math
+import re
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from importlib.util import find_spec
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from nabrt.brt_cache.finite_differences import one_sided
 from nabrt.brt_cache.grid import Grid
 from nabrt.brt_cache.systems import Air3D, RelativeSystem, System
 from nabrt.brt_cache.targets import (
@@ -36,10 +39,13 @@ from nabrt.brt_cache.targets import (
     target_spec,
     target_values,
 )
-from nabrt.brt_cache.time_integration import rk_step
+
+if TYPE_CHECKING:
+    import torch
 
 # The systems and targets are re-exported: code written against ``solver`` keeps working.
 __all__ = [
+    "device_kind",
     "ACCURACY",
     "SOLVER_VERSION",
     "Air3D",
@@ -86,12 +92,40 @@ ACCURACY: dict[str, Scheme] = {
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` → CUDA if available else CPU; ``cuda`` without a GPU is a clear error."""
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("device 'cuda' requested but torch sees no CUDA device (torch "
                            f"{torch.__version__}); use --device cpu")
     return torch.device(name)
+
+
+def device_kind(device: str | torch.device) -> str:
+    """"cpu" or "cuda" for a device name or object, importing torch only where it must: a CPU-only
+    torch build (no CUDA in ``torch/version.py``) makes "auto" the CPU without loading torch (seconds
+    of a command's start); every other case asks torch (``resolve_device``)."""
+    if not isinstance(device, str):
+        return device.type
+    if device == "cpu":
+        return "cpu"
+    if device == "auto" and "torch" not in sys.modules and not _torch_build_has_gpu():
+        return "cpu"
+    return resolve_device(device).type
+
+
+def _torch_build_has_gpu() -> bool:
+    """Whether the installed torch was built with CUDA or ROCm, read from its version file (True when unsure)."""
+    try:
+        spec = find_spec("torch")
+        if spec is None or spec.origin is None:
+            return True
+        text = (Path(spec.origin).parent / "version.py").read_text()
+    except (OSError, ValueError, ImportError):
+        return True
+    none = [re.search(rf"^{k}\s*(:[^=]*)?=\s*None\s*$", text, re.M) is not None for k in ("cuda", "hip")]
+    return not all(none)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,6 +162,8 @@ def estimate_bytes_per_entry(grid: Grid, scheme: Scheme, itemsize: int = 4, back
 def _rhs(system: System, V: torch.Tensor, alphas: list[torch.Tensor], dxs: Sequence[float],
          periodic: Sequence[bool], space: str) -> torch.Tensor:
     """min(0, H_LF(V)) at every node (the BRT time derivative in tau = -t)."""
+    from nabrt.brt_cache.finite_differences import one_sided
+
     grads = []
     diss = None
     for d in range(len(dxs)):
@@ -145,7 +181,7 @@ def _rhs(system: System, V: torch.Tensor, alphas: list[torch.Tensor], dxs: Seque
 
 
 def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Scheme, *, cfl: float = 0.75,
-              device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+              device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
               memory_budget_bytes: int | None = None, batch_size: int | None = None,
               progress: Callable[[int, int], None] | None = None,
               on_chunk: Callable[[list[int], np.ndarray], None] | None = None,
@@ -166,7 +202,9 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
     warning. ``threads`` > 0 sets the CPU threads for the solve only (restored afterwards); 0 lets
     the fused path choose between one thread and all by timing its own steps (re-checked as it
     goes: on a shared, loaded machine one thread can beat two contended ones), and torch use its
-    default.
+    default. ``dtype``: the torch path's (default float32; the fused kernel runs in float32 only).
+    The CUDA path is the torch path; where no GPU is lent it is tested on the CPU only (the same
+    code with ``backend="torch"``), not on a GPU.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown solver backend {backend!r} ({', '.join(BACKENDS)})")
@@ -174,14 +212,19 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
         raise ValueError(f"horizon must be positive, got {horizon_s}")
     if tuple(target.shape) != system.grid.shape:
         raise ValueError(f"target shape {target.shape} does not match the grid {system.grid.shape}")
-    dev = resolve_device(device) if isinstance(device, str) else device
-    fused_ok = dev.type == "cpu" and dtype == torch.float32 and system.grid.ndim == 5 and _has_fused(system)
+    kind = device_kind(device)
+    f32 = dtype is None or str(dtype) == "torch.float32"
+    fused_ok = kind == "cpu" and f32 and system.grid.ndim == 5 and _has_fused(system)
     if backend == "fused" and not fused_ok:
         raise RuntimeError(f"the fused solver kernel needs the CPU, float32 and a system with a fused kernel "
-                           f"(got device {dev}, {dtype}, {type(system).__name__}); use backend 'torch'")
+                           f"(got device {kind}, {dtype or 'float32'}, {type(system).__name__}); use backend 'torch'")
     if backend == "fused" or (backend == "auto" and fused_ok):
         return _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress,
                             on_chunk, threads)
+    import torch
+
+    dev = resolve_device(device) if isinstance(device, str) else device
+    dtype = torch.float32 if dtype is None else dtype
     old_threads = torch.get_num_threads()
     if threads > 0:
         torch.set_num_threads(threads)
@@ -334,6 +377,10 @@ class ThreadChoice:
 
 def _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_bytes, batch_size, progress,
            on_chunk, compile):
+    import torch
+
+    from nabrt.brt_cache.time_integration import rk_step
+
     grid = system.grid
     alphas64, dt, n_steps = _time_step(system, horizon_s, cfl)
     dxs = grid.spacings
@@ -386,6 +433,8 @@ log = logging.getLogger(__name__)
 
 
 def _make_rhs(system, alphas, dxs, periodic, space, use_compile: bool, V_example: torch.Tensor):
+    import torch
+
     def eager(V):
         return _rhs(system, V, alphas, dxs, periodic, space)
 

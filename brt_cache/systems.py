@@ -11,10 +11,9 @@ to cross-check against hj_reachability on a second system. The closed-form optim
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-import torch
 
 from nabrt.brt_cache.fused_kernel import FusedTables
 from nabrt.brt_cache.grid import Grid
@@ -25,6 +24,9 @@ from nabrt.common.dynamics import (
     partial_max_magnitudes,
     saturated_accel_bounds,
 )
+
+if TYPE_CHECKING:  # torch is imported where a tensor is built: the fused CPU path runs without it
+    import torch
 
 __all__ = ["Air3D", "CarGeometry", "RelativeSystem", "System", "compress_constant_axes", "grid_coordinates"]
 
@@ -64,6 +66,8 @@ class System:
 
 def grid_coordinates(grid: Grid, device: torch.device, dtype: torch.dtype) -> list[torch.Tensor]:
     """The grid's coordinate vectors as tensors shaped to broadcast over (B, *grid.shape)."""
+    import torch
+
     out = []
     for d, c in enumerate(grid.coordinate_vectors()):
         shape = [1] * (grid.ndim + 1)
@@ -111,6 +115,8 @@ class RelativeSystem(System):
                               self.dissipation_bounds)
 
     def build(self, device: torch.device, dtype: torch.dtype) -> None:
+        import torch
+
         g = self.grid
         x, y, psi, vr, vh = grid_coordinates(g, device, dtype)
         self.x, self.y, self.vr = x, y, vr
@@ -141,6 +147,8 @@ class RelativeSystem(System):
         self._built = True
 
     def hamiltonian(self, p: Sequence[torch.Tensor]) -> torch.Tensor:
+        import torch
+
         p1, p2, p3, p4, p5 = p
         # Steering: v_r * max_beta (A sin beta + B cos beta), closed form (common.dynamics.steering_value).
         A = p1 * self.y
@@ -215,6 +223,8 @@ class Air3D(System):
         return self
 
     def build(self, device: torch.device, dtype: torch.dtype) -> None:
+        import torch
+
         self.x, self.y, psi = grid_coordinates(self.grid, device, dtype)
         self.fx = -self.v_a + self.v_b * torch.cos(psi)
         self.fy = self.v_b * torch.sin(psi)

@@ -5,10 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from nabrt.brt_cache.cache import build_cache, cache_dir, read_manifest
 from nabrt.brt_cache.grid import Grid, relative_grid
 from nabrt.brt_cache.solver import ACCURACY, Air3D, RelativeSystem, Scheme, solve_brt, target_values
 from nabrt.common.config import load_config
 from nabrt.common.dynamics import HumanBounds, RobotLimits, robot_limits_from_config
+
+from brt_helpers import tiny_config
 
 CFG = load_config(env={})
 ROBOT = robot_limits_from_config(CFG)
@@ -178,3 +181,17 @@ def test_thread_choice_times_both_counts_and_keeps_the_faster():
     c.record(0.5)
     assert c.current == 2 and c.next_threads() == 2
     assert solver.ThreadChoice(1).next_threads() == 1
+
+
+def test_cache_built_by_either_backend_holds_the_same_values(tmp_path):
+    """The build's backend is not a cache parameter: both give the same id and the same tubes."""
+    a = tiny_config(tmp_path / "fused", **{"cache.store_dtype": "float32"})
+    b = tiny_config(tmp_path / "torch", **{"cache.store_dtype": "float32"})
+    assert cache_dir(a).name == cache_dir(b).name
+    da, db = build_cache(a, progress=False), build_cache(b, progress=False, backend="torch")
+    ma, mb = read_manifest(da), read_manifest(db)
+    assert (ma["solve"]["backend"], mb["solve"]["backend"]) == ("fused", "torch")
+    assert ma["accuracy_check"]["this_grid"]["backend"] == "fused"
+    for e, rec in ma["entries"].items():
+        va, vb = np.load(da / rec["file"]), np.load(db / mb["entries"][e]["file"])
+        assert np.max(np.abs(va - vb)) < 1e-4 and np.array_equal(va < 0, vb < 0)
