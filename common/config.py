@@ -383,7 +383,7 @@ class Config:
 
 def config_keys() -> dict[str, tuple[type, Any, Mapping[str, Any]]]:
     """Every ``section.field`` key with its section class, default and allowed-range metadata."""
-    keys = {}
+    keys: dict[str, tuple[type, Any, Mapping[str, Any]]] = {}
     for name, cls in _SECTIONS.items():
         for f in fields(cls):
             keys[f"{name}.{f.name}"] = (cls, f.default, f.metadata)

@@ -38,7 +38,7 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence
+from typing import Iterator, Protocol, Sequence, overload
 
 import numpy as np
 
@@ -92,6 +92,10 @@ class LogError(ValueError):
     """A log or its metadata cannot be read; the message names the file (and line)."""
 
 
+@overload
+def wrap_angle(a: np.ndarray) -> np.ndarray: ...
+@overload
+def wrap_angle(a: float) -> float: ...
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles (rad) to [-pi, pi)."""
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi if isinstance(a, np.ndarray) \

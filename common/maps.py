@@ -301,7 +301,7 @@ def _load_osm_xml(path: Path, origin: tuple[float, float], vehicle_only: bool) -
         subtype = tags.get("subtype") or "road"
         if vehicle_only and subtype not in VEHICLE_SUBTYPES:
             continue
-        members = {m.attrib.get("role"): m.attrib.get("ref") for m in rel.iter("member")
+        members = {m.attrib.get("role"): m.attrib.get("ref", "") for m in rel.iter("member")
                    if m.attrib.get("type") == "way"}
         try:
             left_w, right_w = ways[int(members["left"])], ways[int(members["right"])]

@@ -26,7 +26,7 @@ import enum
 import math
 import re
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, Self, cast
 
 import msgpack
 import numpy as np
@@ -268,7 +268,7 @@ class _FloatMap(_Kind):
 class _Msg(_Kind):
     """A nested message (on the wire, a map of its fields without the tag)."""
 
-    def __init__(self, cls: type) -> None:
+    def __init__(self, cls: type[Message]) -> None:
         self.cls = cls
 
     def py(self, v: Any, where: _Where) -> Any:
@@ -433,7 +433,7 @@ class Message:
         return {name: kind.enc(getattr(self, name)) for name, kind in self._kinds.items()}
 
     @classmethod
-    def _from_obj(cls, obj: Any, where: _Where) -> "Message":
+    def _from_obj(cls, obj: Any, where: _Where) -> Self:
         if not isinstance(obj, dict):
             raise MessageError(f"{_w(where)}: expected a map, got {type(obj).__name__}")
         kinds = cls._kinds
@@ -463,7 +463,7 @@ class Message:
         return data
 
     @classmethod
-    def from_wire(cls, data: Any) -> "Message":
+    def from_wire(cls, data: Any) -> Self:
         """Decode and validate; any failure is a MessageError naming the field."""
         obj = _unpack(data)
         try:
@@ -474,7 +474,7 @@ class Message:
             raise MessageError(f"invalid message: {type(exc).__name__}: {exc}") from None
         if cls is not Message and type(msg) is not cls:
             raise MessageError(f"expected a {cls.TYPE} message, got {msg.TYPE}")
-        return msg
+        return cast(Self, msg)  # checked just above: msg is a cls (or cls is Message)
 
 
 def _dispatch(obj: Any) -> Message:

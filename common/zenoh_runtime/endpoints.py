@@ -6,7 +6,7 @@ import json
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Callable, TypeVar
 
 import zenoh
 from nabrt.common.messages import ErrorCode, ErrorReply, Message, MessageError
@@ -23,6 +23,8 @@ class ServiceError(Exception):
         self.code = ErrorCode(code)
         self.message = message
 
+_M = TypeVar("_M", bound=Message)
+
 
 @dataclass(frozen=True)
 class Request:
@@ -32,7 +34,7 @@ class Request:
     parameters: str
     payload: bytes | None
 
-    def message(self, cls: type[Message]) -> Any:
+    def message(self, cls: type[_M]) -> _M:
         """The payload decoded as ``cls``; MessageError (→ BAD_REQUEST reply) when it is not one."""
         if self.payload is None:
             raise MessageError(f"request on {self.key} carries no payload (expected {cls.__name__})")

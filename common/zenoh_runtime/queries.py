@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar, overload
 
 import zenoh
 from nabrt.common.messages import ErrorCode, ErrorReply, Message, MessageError
 from nabrt.common.zenoh_runtime.qos import QOS_OUTPUT, QOS_QUERY, QoS
+
+_M = TypeVar("_M", bound=Message)
 
 
 class QueryError(RuntimeError):
@@ -62,8 +64,14 @@ def get_all(session: zenoh.Session, key: str, payload: bytes | Message | None = 
     return ok, errors
 
 
+@overload
 def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
-            *, expect: type[Message] | None = None, qos: QoS = QOS_QUERY) -> Any:
+            *, expect: None = None, qos: QoS = QOS_QUERY) -> bytes: ...
+@overload
+def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
+            *, expect: type[_M], qos: QoS = QOS_QUERY) -> _M: ...
+def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
+            *, expect: type[Message] | None = None, qos: QoS = QOS_QUERY) -> bytes | Message:
     """The first good reply to a get on ``key`` (bytes, or an ``expect`` message).
 
     Raises :class:`NoWorker` when nothing answers, :class:`QueryTimeout` when something

@@ -188,9 +188,12 @@ class Arbiter:
         self.lattice = lattice or Lattice.from_config(cfg)
         self.known = frozenset(known_entries) if known_entries is not None else None
         if outside_grid_safe is None:
-            from nabrt.brt_cache.fallback import outside_grid_safe  # the pure bound: no cache needed
+            # the pure bound: no cache needed
+            from nabrt.brt_cache.fallback import outside_grid_safe as default_bound
+            outside_grid_safe = default_bound
         if safety_control is None:
-            from nabrt.brt_cache.lookup import safety_control
+            from nabrt.brt_cache.lookup import safety_control as default_control
+            safety_control = default_control
         self._outside_safe = outside_grid_safe
         self._control = safety_control
 
@@ -303,7 +306,10 @@ class Arbiter:
                     q_rows.append(p.state_row)
                     q_sets.append(sid)
 
-        values = grads = in_grid = used = None
+        values: np.ndarray | None = None
+        grads: np.ndarray = np.zeros((0, 5))  # grads, in_grid, used: read only where values is not None
+        in_grid: np.ndarray = np.zeros(0, dtype=bool)
+        used: np.ndarray = np.zeros(0, dtype=np.int64)
         lookup_error = ""
         states = np.asarray([rows[r] for r in q_rows], dtype=np.float32).reshape(-1, 5)
         entry_sets = [e for e, _ in sorted(set_ids.items(), key=lambda kv: kv[1])]
@@ -319,7 +325,7 @@ class Arbiter:
                     raise ValueError("lookup reply has the wrong shape")
             except Exception as exc:
                 lookup_error = f"lookup failed: {type(exc).__name__}: {exc}"[:200]
-                values = grads = in_grid = used = None
+                values = None
 
         outside_ok = np.zeros(len(q_rows), dtype=bool)
         controls = np.zeros((len(q_rows), 2), dtype=np.float64)
@@ -356,11 +362,11 @@ class Arbiter:
         out: list[Decision] = []
         for step, plans in zip(steps, all_plans):
             if plans is None:
-                mons = tuple(MonitorDecision(m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)",
-                                             (0.0, 0.0)) for m in MONITORS)
-                out.append(Decision(step, mons))
+                invalid = tuple(MonitorDecision(m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)",
+                                                (0.0, 0.0)) for m in MONITORS)
+                out.append(Decision(step, invalid))
                 continue
-            mons = []
+            mons: list[MonitorDecision] = []
             for name in MONITORS:
                 p = plans[name]
                 qi = q_index[(p.state_row, set_ids[p.entries])]

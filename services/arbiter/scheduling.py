@@ -38,7 +38,7 @@ from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_id
 from nabrt.common.messages import Frame, MessageError, NegotiationResult, Prediction, RunControl, Verdict
-from nabrt.services.arbiter.logic import Arbiter, LookupFn, step_inputs, to_verdict
+from nabrt.services.arbiter.logic import Arbiter, LookupFn, PairStep, step_inputs, to_verdict
 
 __all__ = ["ArbiterCore", "PendingStep", "Publish", "Rejected", "RunState", "StatsSink"]
 
@@ -104,6 +104,11 @@ class RunState:
         self.by_ego[log] = {k: tuple(v) for k, v in be.items()}
         self.by_other[log] = {k: tuple(v) for k, v in bo.items()}
         self.pairset[log] = frozenset(pairs)
+
+    def frame(self, log: str, seq: int) -> Frame | None:
+        """The frame ``seq`` of ``log`` if it is still kept."""
+        frames = self.frames.get(log)
+        return frames.get(seq) if frames is not None else None
 
     def present(self, log: str, ids: set[int]) -> list[tuple[int, int]]:
         """The run's pairs of ``log`` whose two tracks are both in ``ids`` (pair list order not kept)."""
@@ -388,9 +393,10 @@ class ArbiterCore:
             dropped.append(seq)
         if dropped:
             cut = dropped[-1]
-            for d in (rs.preds, rs.negos):
-                for k in [k for k in d if k[0] == log and k[-1] <= cut]:
-                    del d[k]
+            for kp in [k for k in rs.preds if k[0] == log and k[-1] <= cut]:
+                del rs.preds[kp]
+            for kn in [k for k in rs.negos if k[0] == log and k[-1] <= cut]:
+                del rs.negos[kn]
             rs.verified = {k for k in rs.verified if not (k[0] == log and k[3] <= cut)}
             for s in dropped:
                 rs.arrived.pop((log, s), None)
@@ -459,7 +465,7 @@ class ArbiterCore:
             rs = self.runs.get(key[0])
             if rs is None or key[1:] in rs.verified or key in self.pending:
                 continue
-            if rs.frames.get(p.log, {}).get(p.seq) is None:
+            if rs.frame(p.log, p.seq) is None:
                 self.stats.incr("handover_no_frame")
                 continue
             # inputs that came while it was watched did not touch it: its deadlines are over
@@ -490,7 +496,7 @@ class ArbiterCore:
             work = []
             for (run, log, seq), ks in groups.items():
                 rs = self.runs[run]
-                frame = rs.frames.get(log, {}).get(seq)
+                frame = rs.frame(log, seq)
                 if frame is None:
                     for k in ks:
                         self.pending.pop(k, None)
@@ -507,7 +513,8 @@ class ArbiterCore:
                 nego_note = (f"not received within {self.cfg.timeouts.negotiation_ms} ms"
                              if self._alive("negotiation") else "negotiation not running")
                 work.append((run, frame, pairs, preds, negos, pend, pred_note, nego_note))
-        steps, meta = [], []
+        steps: list[PairStep] = []
+        meta: list[tuple[str, PendingStep]] = []
         for run, frame, pairs, preds, negos, pend, pn, nn in work:
             ss = step_inputs(frame, pairs, preds, negos, pn, nn)
             steps.extend(ss)
@@ -533,9 +540,9 @@ class ArbiterCore:
                 v = to_verdict(d, run, lat, self.worker)
                 self.publish(run, self.shard(p.log, p.ego, p.other), v)
                 with self.lock:
-                    rs = self.runs.get(run)
-                    if rs is not None:
-                        self._mark_verified(rs, p.log, p.ego, p.other, p.seq)
+                    live = self.runs.get(run)
+                    if live is not None:
+                        self._mark_verified(live, p.log, p.ego, p.other, p.seq)
                 self.stats.incr("verdicts_published")
             except Exception as exc:
                 self.stats.record("publish", 0.0, f"cannot publish verdict: {type(exc).__name__}: {exc}")

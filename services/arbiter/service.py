@@ -30,6 +30,8 @@ from nabrt.common.config import Config
 from nabrt.services.arbiter.scheduling import ArbiterCore, Rejected
 
 if TYPE_CHECKING:
+    import zenoh
+
     from nabrt.common.service import Service
 
 __all__ = ["RemoteLookup", "ArbiterCore", "Rejected", "serve", "create_service"]
@@ -45,7 +47,7 @@ class RemoteLookup:
     arbiter turns it into unsafe verdicts.
     """
 
-    def __init__(self, session: Any, cfg: Config, cache_id: str | None = None) -> None:
+    def __init__(self, session: zenoh.Session, cfg: Config, cache_id: str | None = None) -> None:
         self.session = session
         self.cfg = cfg
         self.cache_id = cache_id
@@ -76,17 +78,16 @@ class RemoteLookup:
         from nabrt.common.messages import LookupReply, LookupRequest
         from nabrt.common.zenoh_runtime import NoWorker, get_one
 
-        if self.cache_id is None:
-            self.discover()
+        cache_id = self.cache_id if self.cache_id is not None else self.discover()
         n = len(states)
         parts = []
         for lo in range(0, n, self.max_batch):
             hi = min(n, lo + self.max_batch)
-            req = LookupRequest(cache_id=self.cache_id, states=np.asarray(states[lo:hi], dtype=np.float32),
+            req = LookupRequest(cache_id=cache_id, states=np.asarray(states[lo:hi], dtype=np.float32),
                                 entry_sets=tuple(tuple(s) for s in entry_sets),
                                 set_index=np.asarray(set_index[lo:hi], dtype=np.int32)).to_wire()
             workers = sorted(self.live.workers())
-            key = keys.lookup(self.cache_id)
+            key = keys.lookup(cache_id)
             data = None
             if workers:
                 self._rr = (self._rr + 1) % len(workers)
@@ -109,7 +110,7 @@ class RemoteLookup:
                                entry_used=np.concatenate([p.entry_used for p in parts]))
 
 
-def create_service(cfg: Config, worker: str | None = None, session: Any = None) -> Service:
+def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None) -> Service:
     """The arbiter as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     from nabrt.common import messages
     from nabrt.common import zenoh_runtime as zr
