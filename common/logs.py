@@ -104,15 +104,22 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
 
 class TrackLike(Protocol):
     """The per-step arrays of a track that measurements need (``Track`` has them; so do hand-built
-    tracks in tests and the scenario truth)."""
+    tracks in tests and the scenario truth). Read-only members, so frozen dataclasses have them too."""
 
-    t_ms: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    psi: np.ndarray
-    v: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
+    @property
+    def t_ms(self) -> np.ndarray: ...
+    @property
+    def x(self) -> np.ndarray: ...
+    @property
+    def y(self) -> np.ndarray: ...
+    @property
+    def psi(self) -> np.ndarray: ...
+    @property
+    def v(self) -> np.ndarray: ...
+    @property
+    def length(self) -> np.ndarray: ...
+    @property
+    def width(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.common.config import Config
 from nabrt.common.identity import MONITORS
 
 __all__ = [
@@ -181,7 +182,7 @@ class Arbiter:
     lets negotiation entries that the cache does not hold be rejected before the lookup.
     """
 
-    def __init__(self, cfg: Any, lattice: Lattice | None = None, known_entries: Sequence[str] | None = None,
+    def __init__(self, cfg: Config, lattice: Lattice | None = None, known_entries: Sequence[str] | None = None,
                  outside_grid_safe: Callable[[np.ndarray, Any, np.ndarray], np.ndarray] | None = None,
                  safety_control: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None) -> None:
         self.cfg = cfg

@@ -24,12 +24,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from nabrt.common.config import Config
 from nabrt.services.evaluation.metrics import MONITORS
 from nabrt.services.evaluation.ttc import box_distance, boxes_overlap
+
+if TYPE_CHECKING:
+    from nabrt.common.logs import Log
+    from nabrt.services.arbiter.logic import Arbiter, LookupFn
+    from nabrt.services.evaluation.runner import LogRun
 
 __all__ = ["ClosedLoopOutcome", "bicycle_step", "simulate_takeover", "closed_loop_for_run",
            "summarise_closed_loop"]
@@ -78,8 +84,8 @@ def _path_length(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.sum(np.hypot(np.diff(x), np.diff(y)))) if x.size > 1 else 0.0
 
 
-def simulate_takeover(log: Any, ego: int, other: int, monitor: str, takeover_ms: int, t_end_ms: int,
-                      cfg: Any, arbiter: Any, lookup: Any, predictions: Mapping[int, Mapping[int, Any]],
+def simulate_takeover(log: Log, ego: int, other: int, monitor: str, takeover_ms: int, t_end_ms: int,
+                      cfg: Config, arbiter: Arbiter, lookup: LookupFn, predictions: Mapping[int, Mapping[int, Any]],
                       negotiations: Mapping[int, Mapping[tuple[int, int], Any]], log_name: str,
                       substeps: int = 5) -> ClosedLoopOutcome:
     """The ego under ``monitor``'s safety controller from ``takeover_ms`` to ``t_end_ms``."""
@@ -108,7 +114,7 @@ def simulate_takeover(log: Any, ego: int, other: int, monitor: str, takeover_ms:
         if k + 1 >= ts.size:
             break
         step = PairStep(log=log_name, ego=ego, other=other, seq=k, timestamp_ms=int(t),
-                        ego_state=tuple(float(s) for s in sim), other_state=o,
+                        ego_state=(float(sim[0]), float(sim[1]), float(sim[2]), float(sim[3])), other_state=o,
                         prediction=predictions.get(int(t), {}).get(other),
                         negotiation=negotiations.get(int(t), {}).get((ego, other)))
         dec = arbiter.decide([step], lookup)[0]
@@ -126,7 +132,7 @@ def simulate_takeover(log: Any, ego: int, other: int, monitor: str, takeover_ms:
     return ClosedLoopOutcome(True, int(takeover_ms), contact, min_d, logged - simulated, hardest, int(ts.size))
 
 
-def closed_loop_for_run(run: Any, cfg: Any, arbiter: Any, lookup: Any,
+def closed_loop_for_run(run: LogRun, cfg: Config, arbiter: Arbiter, lookup: LookupFn,
                         progress: Any = None) -> list[dict[str, Any]]:
     """Every pair of a :class:`services.evaluation.runner.LogRun` under every monitor's controller."""
     out = []
@@ -139,6 +145,7 @@ def closed_loop_for_run(run: Any, cfg: Any, arbiter: Any, lookup: Any,
             if not m.flagged:
                 mons[name] = ClosedLoopOutcome(False)
             else:
+                assert m.first_breach_ms is not None  # a flagged monitor has its first breach
                 mons[name] = simulate_takeover(run.log, r.ego, r.other, name, int(m.first_breach_ms), t_end,
                                                cfg, arbiter, lookup, run.predictions, run.negotiations, run.name)
             if progress is not None:

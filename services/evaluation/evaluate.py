@@ -13,10 +13,18 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
+from nabrt.common.config import Config
 from nabrt.services.evaluation.metrics import MONITORS, negotiation_narrowing
 from nabrt.services.evaluation.report import build_summary, write_all
+
+if TYPE_CHECKING:
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.logs import Log
+    from nabrt.common.messages import Verdict
+    from nabrt.services.evaluation.metrics import PairResult
+    from nabrt.services.evaluation.runner import LogRun
 
 __all__ = ["EvalError", "run_evaluation", "draw_figures", "pick_scene_pairs"]
 
@@ -34,7 +42,7 @@ def _say(progress: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-def load_logs(paths: Sequence[str | Path]) -> list[Any]:
+def load_logs(paths: Sequence[str | Path]) -> list[Log]:
     """Each CSV as a ``common.logs.Log``; a missing or unreadable file is an :class:`EvalError`."""
     from nabrt.common.logs import LogError, load_log
 
@@ -53,7 +61,7 @@ def load_logs(paths: Sequence[str | Path]) -> list[Any]:
     return logs
 
 
-def pick_scene_pairs(results: Sequence[Any], k: int = 2) -> list[Any]:
+def pick_scene_pairs(results: Sequence[PairResult], k: int = 2) -> list[PairResult]:
     """The pairs worth a Fig. 2: full-flagged but negotiation-safe first (the paper's example), then
     the pairs flagged by every monitor with the smallest ground-truth TTC."""
     diff = [r for r in results if r.monitors["full"].flagged and not r.monitors["negotiation"].flagged]
@@ -62,13 +70,13 @@ def pick_scene_pairs(results: Sequence[Any], k: int = 2) -> list[Any]:
     return (diff + rest)[:k]
 
 
-def _scene_times(r: Any, verdicts: Sequence[Any]) -> list[int]:
+def _scene_times(r: PairResult, verdicts: Sequence[Verdict]) -> list[int]:
     ts = [int(v.timestamp_ms) for v in verdicts]
-    picks = [r.monitors[m].first_breach_ms for m in MONITORS if r.monitors[m].first_breach_ms is not None]
+    candidates = [t for m in MONITORS if (t := r.monitors[m].first_breach_ms) is not None]
     ref = r.truth.first_contact_ms if r.truth.collided else r.truth.min_distance_ms
     if ref is not None:
-        picks.append(ref)
-    picks = sorted(set(int(p) for p in picks if ts and ts[0] <= p <= ts[-1]))
+        candidates.append(ref)
+    picks = sorted(set(int(p) for p in candidates if ts and ts[0] <= p <= ts[-1]))
     if not picks:
         picks = [ts[len(ts) // 2]] if ts else []
     if len(picks) > 3:
@@ -76,7 +84,7 @@ def _scene_times(r: Any, verdicts: Sequence[Any]) -> list[int]:
     return picks
 
 
-def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[Any], cfg: Any, brt: Any,
+def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[LogRun], cfg: Config, brt: BRTSet,
                  n_scenes: int = 2) -> list[str]:
     """All report figures under ``out_dir/figures``; returns their paths relative to ``out_dir``."""
     from nabrt.services.evaluation import plots
@@ -103,10 +111,10 @@ def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[Any], cf
     return [str(Path(f).relative_to(out_dir)) for f in figs]
 
 
-def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, *, map_path: str | None = None,
+def run_evaluation(tracks: Sequence[str | Path], cfg: Config, out_dir: str | Path, *, map_path: str | None = None,
                    pairs: str = "interacting", mode: str = "inprocess", closed_loop: bool = False,
                    progress: bool = True, t_range_ms: tuple[int, int] | None = None, figures: bool = True,
-                   stages: tuple[Any, Any] | None = None, brt: Any = None,
+                   stages: tuple[Any, Any] | None = None, brt: BRTSet | None = None,
                    verify_services: Callable[..., Any] | None = None,
                    keep_runs: list | None = None) -> dict[str, Any]:
     """Verify every pair of every log with the three monitors and write the report into ``out_dir``.
@@ -162,6 +170,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
                 run = evaluate_log_inprocess(lg, pl, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
                                              t_range_ms=t_range_ms, progress=progress)
             else:
+                assert verify_services is not None  # mode "services": given, or the stack's, set above
                 run = verify_services(lg, pl, cfg, t_range_ms=t_range_ms, progress=progress)
             _say(progress, f"  {len(run.results)} pair(s) verified in {run.wall_s:.1f} s")
             runs.append(run)
@@ -216,7 +225,7 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Any, out_dir: str | Path, 
     return summary
 
 
-def _resolve_pairs(logs: Sequence[Any], pairs: str, cfg: Any) -> list[list[tuple[int, int]]]:
+def _resolve_pairs(logs: Sequence[Log], pairs: str, cfg: Config) -> list[list[tuple[int, int]]]:
     """Each log's (ego, other) list for ``--pairs``; a bad spec or file is an :class:`EvalError`."""
     from nabrt.services.replay.logic import ReplayError, load_pairs
 
@@ -229,14 +238,14 @@ def _resolve_pairs(logs: Sequence[Any], pairs: str, cfg: Any) -> list[list[tuple
     return out
 
 
-def _stage_state(mode: str, stage: Any, runs: Sequence[Any], attr: str) -> str:
+def _stage_state(mode: str, stage: Any, runs: Sequence[LogRun], attr: str) -> str:
     """'running' when the stage produced outputs (services) or was loaded (in process)."""
     if mode == "services":
         return "running" if any(getattr(r, attr) for r in runs) else "no outputs seen"
     return "running" if stage is not None else "absent (its monitors fall back)"
 
 
-def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[tuple[Any, Any], str]:
+def _default_stages(cfg: Config, map_path: str | None, logs: Sequence[Log]) -> tuple[tuple[Any, Any], str]:
     """The shipped predictor and negotiation stages; with ``map_path`` the predictor gets the lane
     map, projected with each log's own origin (``meta_data.csv``), so map features are used."""
     from nabrt.services.pipeline import default_stages
@@ -258,7 +267,7 @@ def _default_stages(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tupl
         return (predictor, negotiator), f"map {map_path} NOT used ({type(exc).__name__}: {exc})"
 
 
-def _services_map(cfg: Any, map_path: str | None, logs: Sequence[Any]) -> tuple[Any, str]:
+def _services_map(cfg: Config, map_path: str | None, logs: Sequence[Log]) -> tuple[Config, str]:
     """The services' configuration for ``map_path`` and a note: where it is the map beside every log
     in a dataset layout, ``predictor.maps_from`` = that dataset's root, so the predictor service uses
     the same map (and origin) as the in-process predictor would."""

@@ -21,13 +21,16 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from nabrt.common.identity import MONITORS
 from nabrt.common.logs import TrackLike
 from nabrt.services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
+
+if TYPE_CHECKING:
+    from nabrt.common.messages import Verdict
 
 __all__ = [
     "MONITORS",
@@ -178,18 +181,19 @@ def relative_measures(ego: TrackLike, other: TrackLike, t_ms: int) -> tuple[floa
     return dist, math.hypot(dvx, dvy)
 
 
-def _first_breaches(verdicts: Iterable[Any], monitors: Sequence[str]) -> dict[str, int | None]:
+def _first_breaches(verdicts: Iterable[Verdict], monitors: Sequence[str]) -> dict[str, int | None]:
     first: dict[str, int | None] = {m: None for m in monitors}
     for v in verdicts:
         for mv in v.monitors:
             if mv.monitor in first and mv.breach:
                 t = int(v.timestamp_ms)
-                if first[mv.monitor] is None or t < first[mv.monitor]:
+                seen = first[mv.monitor]
+                if seen is None or t < seen:
                     first[mv.monitor] = t
     return first
 
 
-def monitor_outcomes(ego: TrackLike, other: TrackLike, truth: PairTruth, verdicts: Sequence[Any],
+def monitor_outcomes(ego: TrackLike, other: TrackLike, truth: PairTruth, verdicts: Sequence[Verdict],
                      monitors: Sequence[str] = MONITORS) -> dict[str, MonitorOutcome]:
     """Each monitor's flag, first breach and the relative measures and lead time there."""
     out: dict[str, MonitorOutcome] = {}
@@ -205,7 +209,7 @@ def monitor_outcomes(ego: TrackLike, other: TrackLike, truth: PairTruth, verdict
 
 
 def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, other: TrackLike,
-                  verdicts: Sequence[Any], t_start_ms: int | None = None,
+                  verdicts: Sequence[Verdict], t_start_ms: int | None = None,
                   t_end_ms: int | None = None, monitors: Sequence[str] = MONITORS) -> PairResult:
     """Ground truth plus per-monitor outcomes and diagnostics for one pair's verdicts.
 
@@ -214,9 +218,9 @@ def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, oth
     """
     truth = pair_ground_truth(ego, other, t_start_ms, t_end_ms)
     outcomes = monitor_outcomes(ego, other, truth, verdicts, monitors)
-    breach = Counter()
-    grid_breach = {m: None for m in monitors}
-    degraded = Counter()
+    breach: Counter[str] = Counter()
+    grid_breach: dict[str, int | None] = {m: None for m in monitors}
+    degraded: Counter[str] = Counter()
     reasons: dict[str, Counter] = {m: Counter() for m in monitors}
     for v in verdicts:
         for mv in v.monitors:
@@ -250,9 +254,9 @@ def reason_categories(reason: str) -> list[str]:
     return out
 
 
-def _mean(xs: list[float]) -> float | None:
-    xs = [x for x in xs if x is not None and math.isfinite(x)]
-    return float(np.mean(xs)) if xs else None
+def _mean(xs: Sequence[float | None]) -> float | None:
+    kept = [x for x in xs if x is not None and math.isfinite(x)]
+    return float(np.mean(kept)) if kept else None
 
 
 def summarise_monitors(results: Sequence[PairResult],
@@ -280,7 +284,7 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
     """How the verdicts came about: steps, breach and degraded steps, reasons, contacts missed."""
     out: dict[str, Any] = {}
     for name in monitors:
-        reasons = Counter()
+        reasons: Counter[str] = Counter()
         for r in results:
             reasons.update(r.reasons.get(name, {}))
         flagged = [r for r in results if r.monitors.get(name) and r.monitors[name].flagged]
@@ -296,8 +300,8 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
             "collided_not_flagged": [[r.log, r.ego, r.other] for r in collided
                                      if not r.monitors[name].flagged],
             "flagged_after_contact": [[r.log, r.ego, r.other] for r in flagged if r.truth.collided
-                                      and r.monitors[name].lead_time_s is not None
-                                      and r.monitors[name].lead_time_s <= 0],
+                                      and (lead := r.monitors[name].lead_time_s) is not None
+                                      and lead <= 0],
         }
     return out
 

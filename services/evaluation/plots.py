@@ -17,11 +17,17 @@ not installed; :func:`available` says whether it is.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from nabrt.common.config import Config
 from nabrt.common.identity import MONITORS
+
+if TYPE_CHECKING:
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.logs import Log
+    from nabrt.common.messages import Verdict
 
 __all__ = ["available", "plot_breach_scatter", "plot_controllers", "plot_scene", "plot_belief",
            "brt_projection", "monitor_entries"]
@@ -76,7 +82,7 @@ def plot_breach_scatter(summary: Mapping[str, Any], path: Path) -> Path:
     return path
 
 
-def plot_controllers(cfg: Any, path: Path, bound_mps2: tuple[float, float] | None = None) -> Path:
+def plot_controllers(cfg: Config, path: Path, bound_mps2: tuple[float, float] | None = None) -> Path:
     """Fig. 1-left: the sampled acceleration controllers a(tau) = c0 + c1 tau + c2 tau^2."""
     from nabrt.services.negotiation.controllers import figure1_data
 
@@ -115,7 +121,7 @@ def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: An
     return lookup_entries(negotiation.entries)
 
 
-def brt_projection(brt: Any, monitor: str, ego_state: Sequence[float], other_state: Sequence[float],
+def brt_projection(brt: BRTSet, monitor: str, ego_state: Sequence[float], other_state: Sequence[float],
                    prediction: Any, negotiation: Any, half_width_m: float = 16.0,
                    n: int = 81) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World-frame grid (X, Y) of candidate other-car positions and V there (NaN outside the grid)."""
@@ -150,8 +156,8 @@ def _box(ax, x, y, psi, length, width, color, label=None):
     ax.fill(c[:, 0], c[:, 1], color=color, alpha=0.6, label=label)
 
 
-def plot_scene(log: Any, ego: int, other: int, timestamps_ms: Sequence[int], brt: Any,
-               verdicts: Sequence[Any], predictions: Mapping[int, Mapping[int, Any]],
+def plot_scene(log: Log, ego: int, other: int, timestamps_ms: Sequence[int], brt: BRTSet,
+               verdicts: Sequence[Verdict], predictions: Mapping[int, Mapping[int, Any]],
                negotiations: Mapping[int, Mapping[tuple[int, int], Any]], path: Path,
                monitors: Sequence[str] = MONITORS) -> Path:
     """Fig. 2: rows are monitors, columns timestamps; the BRT (V < 0) shaded, its zero level drawn."""
@@ -219,9 +225,9 @@ def plot_belief(ego: int, other: int, negotiations: Mapping[int, Mapping[tuple[i
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     ax.plot(ts, bel, color="tab:green", label="b(leader)")
     ax.plot(ts, kept, color="tab:gray", ls="--", label="kept mass")
-    for name, t in (first_breach_ms or {}).items():
-        if t is not None:
-            ax.axvline(t / 1000.0, color=_COLORS.get(name, "k"), lw=0.8, ls=":", label=f"{name} first breach")
+    for name, t_breach in (first_breach_ms or {}).items():
+        if t_breach is not None:
+            ax.axvline(t_breach / 1000.0, color=_COLORS.get(name, "k"), lw=0.8, ls=":", label=f"{name} first breach")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("probability")

@@ -82,7 +82,7 @@ def belief_series(negotiations: Mapping[int, Mapping[tuple[int, int], Any]], ego
     out = []
     for t in sorted(negotiations):
         res = negotiations[t].get((ego, other))
-        if res is None or getattr(res, "degraded", ""):
+        if res is None or getattr(res, "degraded", False):
             continue
         b = float(res.belief_leader)
         if math.isfinite(b):

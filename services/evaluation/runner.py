@@ -14,9 +14,15 @@ import logging
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
+from nabrt.common.config import Config
 from nabrt.services.evaluation.metrics import PairResult, evaluate_pair
+
+if TYPE_CHECKING:
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.logs import Log
+    from nabrt.common.messages import Verdict
 
 __all__ = ["Recorder", "LogRun", "results_from_verdicts", "evaluate_log_inprocess", "group_verdicts"]
 
@@ -43,10 +49,10 @@ class Recorder:
 class LogRun:
     """One log's verification: verdicts per pair, the recorded stage outputs, the per-pair results."""
 
-    log: Any
+    log: Log
     name: str
     pairs: list[tuple[int, int]]
-    verdicts: dict[tuple[int, int], list[Any]]
+    verdicts: dict[tuple[int, int], list[Verdict]]
     results: list[PairResult]
     predictions: dict[int, dict[int, Any]] = field(default_factory=dict)
     negotiations: dict[int, dict[tuple[int, int], Any]] = field(default_factory=dict)
@@ -54,9 +60,9 @@ class LogRun:
     pipeline_summary: dict[str, Any] = field(default_factory=dict)
 
 
-def group_verdicts(verdicts: Sequence[Any]) -> dict[tuple[int, int], list[Any]]:
+def group_verdicts(verdicts: Sequence[Verdict]) -> dict[tuple[int, int], list[Verdict]]:
     """Verdicts per (ego, other), each list in timestamp order."""
-    out: dict[tuple[int, int], list[Any]] = defaultdict(list)
+    out: dict[tuple[int, int], list[Verdict]] = defaultdict(list)
     for v in verdicts:
         out[(int(v.ego), int(v.other))].append(v)
     for k in out:
@@ -64,8 +70,8 @@ def group_verdicts(verdicts: Sequence[Any]) -> dict[tuple[int, int], list[Any]]:
     return dict(out)
 
 
-def results_from_verdicts(log: Any, name: str, pairs: Sequence[tuple[int, int]],
-                          by_pair: Mapping[tuple[int, int], Sequence[Any]]) -> list[PairResult]:
+def results_from_verdicts(log: Log, name: str, pairs: Sequence[tuple[int, int]],
+                          by_pair: Mapping[tuple[int, int], Sequence[Verdict]]) -> list[PairResult]:
     """Per-pair results; the ground-truth window is the span of the pair's verified steps.
 
     A pair with no verdict at all (never co-present in the replayed window) is left out: there is
@@ -81,7 +87,7 @@ def results_from_verdicts(log: Any, name: str, pairs: Sequence[tuple[int, int]],
     return out
 
 
-def evaluate_log_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any, *, brt: Any,
+def evaluate_log_inprocess(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config, *, brt: BRTSet,
                            predictor: Any, negotiator: Any, t_range_ms: tuple[int, int] | None = None,
                            progress: bool = False, run: str = "eval") -> LogRun:
     """Verify one log in this process (``services.pipeline.run_inprocess``) and measure it."""

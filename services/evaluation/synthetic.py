@@ -39,8 +39,9 @@ class SynthTrack:
     y: np.ndarray
     psi: np.ndarray
     v: np.ndarray
-    length: np.ndarray = field(default=None)  # type: ignore[assignment]
-    width: np.ndarray = field(default=None)  # type: ignore[assignment]
+    # None only until __post_init__ fills in the car's size (so the fields are arrays, as TrackLike wants)
+    length: np.ndarray = field(default=None)  # type: ignore[arg-type]
+    width: np.ndarray = field(default=None)  # type: ignore[arg-type]
     agent_type: str = "car"
 
     def __post_init__(self) -> None:

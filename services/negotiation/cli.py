@@ -108,7 +108,7 @@ def _info(args: argparse.Namespace) -> int:
         print(f"nabrt negotiation info: {exc}", file=sys.stderr)
         return 2
     neg = cfg.negotiation
-    rs = controller_set(tuple(cfg.limits.a_r_mps2), neg.n_controllers, neg.horizon_s, neg.dt_s, neg.seed + 1)
+    rs = controller_set(cfg.limits.a_r_mps2, neg.n_controllers, neg.horizon_s, neg.dt_s, neg.seed + 1)
     out = {
         "weights_source": w.source,
         "weights": w.to_dict(),
@@ -181,6 +181,9 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"nabrt negotiation demo: degraded: {out.degraded}", file=sys.stderr)
         return 1
     g = out.game
+    if g is None:  # not degraded, so the game was played
+        print("nabrt negotiation demo: no game output", file=sys.stderr)
+        return 1
     mean_a = g.controllers.profiles().mean(axis=1)
     print(json.dumps({
         "weights": model.weights.source,

@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from nabrt.common.config import Config
+
 __all__ = ["ControllerSet", "unit_coefficients", "controller_set", "clip_bound", "BoundError",
            "figure1_data", "N_CANONICAL"]
 
@@ -214,7 +216,7 @@ def controller_set(bound_mps2: tuple[float, float], n: int, horizon_s: float, dt
     return ControllerSet(coef, float(horizon_s), float(dt_s), (lo, hi))
 
 
-def figure1_data(cfg: Any, bound_mps2: tuple[float, float] | None = None,
+def figure1_data(cfg: Config, bound_mps2: tuple[float, float] | None = None,
                  n_times: int = 41) -> dict[str, Any]:
     """The sampled human controller set on a time grid: the data of the paper's Fig. 1 (left).
 

@@ -271,7 +271,7 @@ def interaction_features_tm(z_h: np.ndarray, z_r: np.ndarray, prox_radius_m: flo
         q = zero = None
         for i in range(active.size):
             if n_rows[i] * n_cols[i] > 0.4 * K * M:
-                if q is None:
+                if q is None or zero is None:  # both set together, on first use
                     q = np.empty((K, M), np.float32)
                     zero = np.zeros((K, M), np.float32)  # array-array maximum: ~2x a scalar one
                 np.matmul(A[i], B[i], out=q)

@@ -39,6 +39,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from nabrt.common.config import Config
 from nabrt.services.negotiation.controllers import controller_set
 from nabrt.services.negotiation.game import PathError, Polyline, pair_interaction, rollout, speed_profiles
 from nabrt.services.negotiation.rewards import FEATURES, RewardWeights, own_features
@@ -80,7 +81,7 @@ def _window(track: Any, t0_ms: int, n1: int, dt_ms: int) -> np.ndarray | None:
     return None
 
 
-def demos_from_log(log: Any, cfg: Any, stride_s: float = 0.5, pairs: Iterable[Any] | None = None,
+def demos_from_log(log: Any, cfg: Config, stride_s: float = 0.5, pairs: Iterable[Any] | None = None,
                    weights: RewardWeights | None = None, match: str = "accel") -> list[Demo]:
     """Demonstrations of every interacting pair of ``log`` (a ``common.logs.Log``)."""
     from nabrt.common.pairs import extract_pairs
@@ -92,7 +93,7 @@ def demos_from_log(log: Any, cfg: Any, stride_s: float = 0.5, pairs: Iterable[An
     if dt_ms % max(int(log.frame_interval_ms), 1) != 0:
         raise ValueError(f"{log.name}: negotiation.dt_s ({neg.dt_s}) is not a multiple of the log's "
                          f"frame interval ({log.frame_interval_ms} ms)")
-    cs = controller_set(tuple(cfg.limits.a_h_mps2), neg.n_controllers, neg.horizon_s, neg.dt_s, neg.seed)
+    cs = controller_set(cfg.limits.a_h_mps2, neg.n_controllers, neg.horizon_s, neg.dt_s, neg.seed)
     prof = cs.profiles()
     if pairs is None:
         pairs = extract_pairs(log, range_m=cfg.pairs.range_m, interacting=True,
@@ -111,7 +112,7 @@ def demos_from_log(log: Any, cfg: Any, stride_s: float = 0.5, pairs: Iterable[An
 
 
 def _demo(hum: Any, rob: Any, t0: int, n_steps: int, dt_ms: int, cs: Any, prof: np.ndarray,
-          w: RewardWeights, cfg: Any, match: str) -> tuple[np.ndarray, int, float] | None:
+          w: RewardWeights, cfg: Config, match: str) -> tuple[np.ndarray, int, float] | None:
     n1 = n_steps + 1
     ih, ir = _window(hum, t0, n1, dt_ms), _window(rob, t0, n1, dt_ms)
     if ih is None or ir is None:
@@ -140,7 +141,7 @@ def _demo(hum: Any, rob: Any, t0: int, n_steps: int, dt_ms: int, cs: Any, prof: 
 
 
 def features_for(path_xy: np.ndarray, v0_mps: float, other_xy: np.ndarray, profiles: np.ndarray,
-                 cfg: Any, weights: RewardWeights, heading_rad: float | None = None) -> np.ndarray:
+                 cfg: Config, weights: RewardWeights, heading_rad: float | None = None) -> np.ndarray:
     """Phi (K, F): every controller profile rolled out along ``path_xy`` from ``v0_mps`` against
     the other car's positions ``other_xy`` (N+1, 2) on the same time grid.
 
@@ -162,7 +163,7 @@ def features_for(path_xy: np.ndarray, v0_mps: float, other_xy: np.ndarray, profi
     return np.concatenate([own, prox, coll], axis=1)
 
 
-def build_dataset(paths: Sequence[str | Path], cfg: Any, stride_s: float = 0.5,
+def build_dataset(paths: Sequence[str | Path], cfg: Config, stride_s: float = 0.5,
                   match: str = "accel", smooth_s: float = 1.0, interacting: bool = True) -> list[Demo]:
     """Demonstrations of every log file in ``paths`` (logs without interacting pairs add none)."""
     from nabrt.common.logs import load_log
@@ -179,7 +180,8 @@ def build_dataset(paths: Sequence[str | Path], cfg: Any, stride_s: float = 0.5,
 
 def split_demos(demos: Sequence[Demo], test_mod: int = 3) -> tuple[list[Demo], list[Demo]]:
     """(train, test): a demo is held out when crc32("log/human") % test_mod == 0."""
-    train, test = [], []
+    train: list[Demo] = []
+    test: list[Demo] = []
     for d in demos:
         key = f"{d.log}/{d.human}".encode()
         (test if zlib.crc32(key) % test_mod == 0 else train).append(d)
@@ -251,7 +253,7 @@ def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3,
     return theta, info
 
 
-def fit_card(cfg: Any, paths: Sequence[str | Path], out_path: str | Path | None = None,
+def fit_card(cfg: Config, paths: Sequence[str | Path], out_path: str | Path | None = None,
              stride_s: float = 0.5, test_mod: int = 3, l2: float = 1e-3,
              data_label: str = "", match: str = "accel", smooth_s: float = 1.0,
              interacting: bool = True, collision_theta: float | None = COLLISION_THETA) -> dict[str, Any]:

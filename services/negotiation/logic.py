@@ -53,6 +53,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.common.config import Config
 from nabrt.common.identity import run_log_key
 from nabrt.services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
 from nabrt.services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
@@ -178,7 +179,7 @@ class PairNegotiation:
 class NegotiationModel:
     """Controller sets, rewards and Delta from the configuration; stateless across pairs."""
 
-    def __init__(self, cfg: Any, weights: RewardWeights | None = None) -> None:
+    def __init__(self, cfg: Config, weights: RewardWeights | None = None) -> None:
         self.cfg = cfg
         neg = cfg.negotiation
         self.n = int(neg.n_controllers)
@@ -192,12 +193,13 @@ class NegotiationModel:
         self.floor = float(neg.belief_floor)
         self.seed = int(neg.seed)
         self.v_max = float(cfg.limits.v_max_mps)
-        self.a_h_limits = tuple(cfg.limits.a_h_mps2)
+        a_h = cfg.limits.a_h_mps2
+        self.a_h_limits: tuple[float, float] = (a_h[0], a_h[1])
         self.weights = weights if weights is not None else load_weights(cfg)
         self.lattice = Lattice.from_config(cfg)
         self._lattice_pts = np.asarray(self.lattice.a_points_mps2)
         self._entry_cache: dict[tuple[int, float], str] = {}
-        self.robot_set = controller_set(tuple(cfg.limits.a_r_mps2), self.n, self.horizon_s, self.dt_s,
+        self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s,
                                         self.seed + 1)
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
@@ -333,6 +335,7 @@ class NegotiationModel:
         key = np.where(outside, -1, i * len(pts) + j)
         uniq, first = np.unique(key, return_index=True)
         out: list[str] = []
+        e: str | None
         for u in uniq[np.argsort(first)]:  # first-use order
             if u < 0:
                 e = FULL
@@ -563,7 +566,7 @@ class NegotiationStage:
         self.counts = {"steps": 0, "degraded": 0, "updates": 0}
 
     @classmethod
-    def from_config(cls, cfg: Any, run: str = "inprocess") -> "NegotiationStage":
+    def from_config(cls, cfg: Config, run: str = "inprocess") -> "NegotiationStage":
         return cls(NegotiationModel(cfg), run)
 
     def pair_state(self, log: str, ego: int, other: int) -> PairNegotiation:

@@ -38,6 +38,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from nabrt.common.config import Config
 from nabrt.services.negotiation.game import Rollout
 
 __all__ = ["FEATURES", "OWN_FEATURES", "RewardWeights", "WeightsError", "own_features", "own_features_tm",
@@ -145,7 +146,7 @@ class RewardWeights:
         return cls.from_dict(data, source=str(p))
 
 
-def load_weights(cfg: Any) -> RewardWeights:
+def load_weights(cfg: Config) -> RewardWeights:
     """``negotiation.weights``: a card path; ``"defaults"``; or empty = the shipped card if present."""
     name = cfg.negotiation.weights
     if name == "defaults":

@@ -33,6 +33,7 @@ import time
 from collections import OrderedDict
 from typing import Any, Callable
 
+from nabrt.common.config import Config
 from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
 
 __all__ = ["NegotiationCore", "create_service", "serve"]
@@ -45,7 +46,7 @@ _MAX_LOGS = 256
 class NegotiationCore:
     """The service without Zenoh: feed it messages, it calls ``publish(key, NegotiationResult)``."""
 
-    def __init__(self, cfg: Any, model: NegotiationModel, owns: Callable[[int], bool],
+    def __init__(self, cfg: Config, model: NegotiationModel, owns: Callable[[int], bool],
                  publish: Callable[[str, Any], None], stats: Any = None, *, defer: bool = False) -> None:
         self.cfg = cfg
         # defer: inputs only record and mark their step dirty; flush() then runs each dirty frame's
@@ -85,7 +86,9 @@ class NegotiationCore:
         if fr:
             oldest = next(iter(fr))
             for store in (self.preds.get(rl), self.plans.get(rl)):
-                for seq in [s for s in (store or ()) if s < oldest]:
+                if store is None:
+                    continue
+                for seq in [s for s in store if s < oldest]:
                     del store[seq]
             res = self.results.get(rl)
             while res and next(iter(res)) < oldest:
@@ -165,10 +168,15 @@ class NegotiationCore:
                         n += self._run_ready(rl, seq)
         return n
 
+    def _results_at(self, rl: tuple[str, str], seq: int) -> dict[tuple[int, int], Any]:
+        """The results of step ``seq`` of ``rl`` so far ((ego, other) -> message; empty if none)."""
+        res = self.results.get(rl)
+        return res.get(seq, {}) if res is not None else {}
+
     def _republish(self, rl: tuple[str, str], seq: int) -> None:
         from nabrt.common import keys
 
-        for (ego, other), msg in self.results.get(rl, {}).get(seq, {}).items():
+        for (ego, other), msg in self._results_at(rl, seq).items():
             shard = self.shard(rl[1], ego, other)
             if self.owns(shard):
                 self.publish(keys.nego(rl[0], shard, rl[1], ego, other), msg)
@@ -176,7 +184,8 @@ class NegotiationCore:
 
     def _ready(self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
                ) -> list[tuple[int, int]]:
-        frame = self.frames.get(rl, {}).get(seq)
+        frames = self.frames.get(rl)
+        frame = frames.get(seq) if frames is not None else None
         pairs = self.pairs.get(rl)
         if frame is None or not pairs:
             return []
@@ -191,7 +200,7 @@ class NegotiationCore:
             # falls back to the prediction-based BRT
             if ego not in present or other not in present or other not in preds or ego not in plans:
                 continue
-            if (ego, other) in self.results.get(rl, {}).get(seq, ()):
+            if (ego, other) in self._results_at(rl, seq):
                 continue
             sh = self.shard(rl[1], ego, other)
             if (only_shards is None and self.owns(sh)) or (only_shards is not None and sh in only_shards):
@@ -242,7 +251,7 @@ class NegotiationCore:
                     "tracks_with_speeds": len(self.stage.history), "results_kept": sum(len(v) for r in self.results.values() for v in r.values())}
 
 
-def create_service(cfg: Any, worker: str | None = None, session: Any = None,
+def create_service(cfg: Config, worker: str | None = None, session: Any = None,
                    model: NegotiationModel | None = None) -> Any:
     """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     from nabrt.common import keys, messages
@@ -288,6 +297,6 @@ def create_service(cfg: Any, worker: str | None = None, session: Any = None,
     return _Svc(cfg, "negotiation", worker, session=session)
 
 
-def serve(cfg: Any, worker: str | None = None) -> int:
+def serve(cfg: Config, worker: str | None = None) -> int:
     """Run one negotiation worker until SIGINT/SIGTERM (``nabrt serve negotiation``)."""
     return create_service(cfg, worker).run_forever()

@@ -394,7 +394,7 @@ def to_message(out: PredictionOut, run: str, log_name: str, seq: int, timestamp_
     return Prediction(run=run, log=log_name, track_id=int(out.track_id), seq=int(seq),
                       timestamp_ms=int(timestamp_ms), times_s=np.asarray(out.times_s, np.float64),
                       path_xy=path, speed_mps=np.asarray(out.speed_mps, np.float64),
-                      a_bound_mps2=tuple(out.a_bound_mps2), omega_bound_radps=tuple(out.omega_bound_radps),
+                      a_bound_mps2=out.a_bound_mps2, omega_bound_radps=out.omega_bound_radps,
                       model_version=out.model_version[:64], margin_version=out.margin_version[:64],
                       used_map=bool(out.used_map), degraded=out.degraded)
 
@@ -470,7 +470,7 @@ class PredictionStage:
         return {o.track_id: self.message(o, frame) for o in self.predict_frame(frame, want)}
 
 
-def lane_maps_from_config(cfg: Any) -> dict[str, Any] | None:
+def lane_maps_from_config(cfg: Config) -> dict[str, Any] | None:
     """``predictor.maps_from``: the maps of every log under that dataset root (``None`` when unset).
 
     ``ValueError`` when the root holds no track files, so a mistyped path stops the service at start

@@ -51,7 +51,8 @@ __all__ = ["TruthRules", "TrackLike", "Path", "Conflict", "Yield", "CollisionEve
 class TrackLike(logs.TrackLike, Protocol):
     """A track with its id (``common.logs.Track`` and hand-built tracks in the tests)."""
 
-    track_id: int
+    @property
+    def track_id(self) -> int: ...
 
 
 @dataclass(frozen=True)
