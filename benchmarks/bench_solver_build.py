@@ -29,10 +29,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--profile", choices=("default", "small", "demo"), default="demo")
     ap.add_argument("--backend", choices=("auto", "torch"), default="auto")
+    ap.add_argument("--threads", type=int, default=None, help="solver.threads (default: the configuration's, 0 = chosen)")
     ap.add_argument("--estimate-entries", type=int, default=37, help="entries of the profile to estimate (default 37)")
     ap.add_argument("--json", default="bench_solver_build.json")
     args = ap.parse_args()
     overrides = PROFILES[args.profile]() if args.profile in PROFILES else {}
+    if args.threads is not None:
+        overrides["solver.threads"] = args.threads
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config(env={}, overrides={**overrides, "cache.dir": tmp})
         load0 = os.getloadavg()

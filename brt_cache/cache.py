@@ -295,6 +295,8 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                                           "min": float(arr[k].min()), "unsafe_fraction": float((arr[k] < 0).mean())}
                 _write_manifest(directory, manifest)
                 written[0] += 1
+                if bar is not None:
+                    bar.set_postfix_str(f"{written[0]} written")
                 if on_entry is not None:
                     on_entry(e)
 

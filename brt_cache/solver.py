@@ -11,6 +11,12 @@ upwind one-sided derivatives p-/p+ (``finite_differences``), TVD Runge–Kutta o
 time, because alpha depends on the state only). The games are in ``systems``, the targets in
 ``targets``.
 
+Two backends compute the same scheme. On the CPU the default is ``fused_kernel``: one compiled
+pass over the grid per Runge–Kutta stage (derivatives, dissipation, Hamiltonian and update fused,
+float32, vectorised, threads chosen by timing), about 10–20 times faster than hj_reachability
+0.7.0 here (benchmarks/bench_solver.py). The torch path (``finite_differences``,
+``time_integration``, optionally ``torch.compile``) serves CUDA and systems without a fused kernel.
+
 A *batch* of value functions (one per human bound of a lattice) is solved together on one grid.
 Their dissipation alpha is shared — computed for the widest bound of the whole lattice — so a
 narrower bound's BRT stays inside the wider one's (NOTES.md: per-entry dissipation broke nesting).
@@ -270,6 +276,7 @@ def _chunks(B: int, grid: Grid, scheme: Scheme, memory_budget_bytes: int | None,
 #: Runge–Kutta stages as (c_base, c_new): stage = c_base * V + c_new * (src + h L(src)) (Shu–Osher)
 _RK_STAGES = {1: ((0.0, 1.0),), 2: ((0.0, 1.0), (0.5, 0.5)), 3: ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0))}
 _PROBE_EVERY = 64  # steps between two timings of one thread against all (fused path, threads = 0)
+_ONE_THREAD_MARGIN = 0.85  # one thread is chosen only when its step takes less than this fraction of all's
 
 
 def _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress, on_chunk,
@@ -346,8 +353,11 @@ def _fused_rk_step(fk, V: np.ndarray, work: list[np.ndarray], h: float, space: i
 
 class ThreadChoice:
     """Chooses the fused kernel's thread count by timing its own steps: the first steps alternate
-    one thread and ``most``, then the faster runs, and every ``_PROBE_EVERY`` steps each count is
-    timed again (the load of a shared machine changes). Each timed step is a real step."""
+    ``most`` threads and one, then the faster runs, and every ``_PROBE_EVERY`` steps both are timed
+    again (the load of a shared machine changes). Each count is timed twice and its faster step
+    counts; one thread wins only if clearly faster (by ``_ONE_THREAD_MARGIN``): single timings are
+    noisy, and on the demo build a noise-driven switch to one thread doubled the time (72.6 s against
+    36.9 s with two, load ~2). Every timed step is a real step."""
 
     def __init__(self, most: int) -> None:
         self.most = max(1, most)
@@ -357,11 +367,11 @@ class ThreadChoice:
         self._times: dict[int, float] = {}
         self._pending: int | None = None
         if self.most > 1:
-            self._probe = [self.most, 1, self.most, 1]  # the first of each warms caches; the second counts
+            self._probe = [self.most, 1, self.most, 1]
 
     def next_threads(self) -> int:
         if not self._probe and self.most > 1 and self._step and self._step % _PROBE_EVERY == 0:
-            self._probe = [1, self.most] if self.current == self.most else [self.most, 1]
+            self._probe = [1, self.most, 1, self.most]
             self._times = {}
         self._pending = self._probe.pop(0) if self._probe else None
         return self._pending if self._pending is not None else self.current
@@ -370,9 +380,11 @@ class ThreadChoice:
         self._step += 1
         if self._pending is None:
             return
-        self._times[self._pending] = seconds  # the later timing of a count replaces the earlier
+        k = self._pending
+        self._times[k] = min(seconds, self._times.get(k, float("inf")))
         if not self._probe and len(self._times) == 2:
-            self.current = min(self._times, key=self._times.__getitem__)
+            one, most = self._times[1], self._times[self.most]
+            self.current = 1 if one < _ONE_THREAD_MARGIN * most else self.most
 
 
 def _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_bytes, batch_size, progress,

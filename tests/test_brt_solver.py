@@ -166,20 +166,22 @@ def test_fused_stage_refuses_bad_arrays():
 def test_thread_choice_times_both_counts_and_keeps_the_faster():
     from nabrt.brt_cache import solver
 
+    def feed(c, timings):
+        seen = []
+        for _ in range(4):
+            seen.append(c.next_threads())
+            c.record(timings[seen[-1]].pop(0))
+        return seen
+
     c = solver.ThreadChoice(2)
-    seen = []
-    for k in range(4):  # the probe: 2, 1, 2, 1 (the second timing of each counts)
-        seen.append(c.next_threads())
-        c.record({2: 1.0, 1: 0.5}[seen[-1]] if k >= 2 else 9.0)
-    assert seen == [2, 1, 2, 1] and c.current == 1
+    # the probe: 2, 1, 2, 1; each count's faster step counts (the first 2-thread step loads the kernel)
+    assert feed(c, {2: [9.0, 1.0], 1: [0.5, 0.8]}) == [2, 1, 2, 1] and c.current == 1
     for _ in range(solver._PROBE_EVERY - 4):
         assert c.next_threads() == 1
         c.record(0.5)
-    assert c.next_threads() == 2  # re-probe: the other count first
-    c.record(0.2)
-    assert c.next_threads() == 1
-    c.record(0.5)
-    assert c.current == 2 and c.next_threads() == 2
+    # re-probe: one thread only marginally faster (within the margin) -> all threads
+    assert feed(c, {2: [0.52, 0.5], 1: [0.47, 0.48]}) == [1, 2, 1, 2] and c.current == 2
+    assert c.next_threads() == 2
     assert solver.ThreadChoice(1).next_threads() == 1
 
 
