@@ -28,12 +28,18 @@ import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
+from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
 from nabrt.common.run_store import RunStore
 from nabrt.services.arbiter.logic import Arbiter, step_inputs, to_verdict
 from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
+
+if TYPE_CHECKING:
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.logs import Log
+    from nabrt.common.messages import Verdict
 
 __all__ = ["PredictionStage", "NegotiationStage", "PipelineResult", "run_inprocess", "default_stages",
            "LocalLookup", "step_inputs"]
@@ -58,7 +64,7 @@ class NegotiationStage(Protocol):
 class PipelineResult:
     """Verdicts in (seq, ego, other) order, the store (summary, history) and the summary dict."""
 
-    verdicts: list[Any]
+    verdicts: list[Verdict]
     store: RunStore
     summary: dict[str, Any]
 
@@ -66,14 +72,14 @@ class PipelineResult:
 class LocalLookup:
     """``BRTSet.lookup`` as the arbiter's lookup callable (same contract as the remote queryable)."""
 
-    def __init__(self, brt: Any) -> None:
+    def __init__(self, brt: BRTSet) -> None:
         self.brt = brt
 
     def __call__(self, states, entry_sets, set_index):
         return self.brt.lookup(states, entry_sets, set_index)
 
 
-def open_local_brt(cfg: Any) -> Any:
+def open_local_brt(cfg: Config) -> BRTSet:
     """The configured BRT set, built on first use (``ensure_cache``) and memory-mapped."""
     from nabrt.brt_cache.cache import ensure_cache
     from nabrt.brt_cache.lookup import BRTSet
@@ -81,18 +87,18 @@ def open_local_brt(cfg: Any) -> Any:
     return BRTSet.open(ensure_cache(cfg, progress=False))
 
 
-def default_stages(cfg: Any) -> tuple[PredictionStage | None, NegotiationStage | None]:
+def default_stages(cfg: Config) -> tuple[PredictionStage | None, NegotiationStage | None]:
     """The shipped predictor and negotiation stages, or ``None`` for one that cannot be loaded."""
     pred = nego = None
     try:
-        from nabrt.services.predictor.logic import PredictionStage as _P  # type: ignore[attr-defined]
+        from nabrt.services.predictor.logic import PredictionStage as _P
 
         pred = _P.from_config(cfg)
     except Exception as exc:  # absent → the arbiter degrades, never fakes
         _log.warning("predictor stage unavailable (%s: %s): prediction monitors fall back to the full BRT",
                      type(exc).__name__, exc)
     try:
-        from nabrt.services.negotiation.logic import NegotiationStage as _N  # type: ignore[attr-defined]
+        from nabrt.services.negotiation.logic import NegotiationStage as _N
 
         nego = _N.from_config(cfg)
     except Exception as exc:
@@ -101,12 +107,12 @@ def default_stages(cfg: Any) -> tuple[PredictionStage | None, NegotiationStage |
     return pred, nego
 
 
-def run_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any, *,
+def run_inprocess(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config, *,
                   run: str = "inprocess", predictor: PredictionStage | None = None,
-                  negotiator: NegotiationStage | None = None, brt: Any = None,
+                  negotiator: NegotiationStage | None = None, brt: BRTSet | None = None,
                   lookup: Callable | None = None, t_range_ms: tuple[int, int] | None = None,
                   log_name: str | None = None, batch_frames: int = 1,
-                  progress: bool = False, on_verdict: Callable[[Any], None] | None = None) -> PipelineResult:
+                  progress: bool = False, on_verdict: Callable[[Verdict], None] | None = None) -> PipelineResult:
     """Verify every pair-step of ``log`` in this process.
 
     ``pairs``: ``"auto"``, ``"interacting"``, a pairs file, or a list of (ego, other).
@@ -123,9 +129,9 @@ def run_inprocess(log: Any, pairs: str | Sequence[tuple[int, int]], cfg: Any, *,
     arbiter = Arbiter(cfg, lattice=lattice, known_entries=known)
     frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
     store = RunStore(run)
-    name = frames[0].log if frames else (log_name or getattr(log, "name", "log"))
+    name = frames[0].log if frames else (log_name or str(getattr(log, "name", "log")))
     store.on_control(name, "start", pair_list)
-    verdicts: list[Any] = []
+    verdicts: list[Verdict] = []
     it = frames
     if progress:
         from tqdm import tqdm

@@ -125,10 +125,11 @@ def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
         parts.append((idx, encode_histories([windows.histories[i] for i in idx], maps.get(name))))
     n = len(windows)
     first = parts[0][1]
+    omega0 = np.zeros(n)
     out = Inputs(np.zeros((n,) + first.hist.shape[1:], np.float32), np.zeros((n,) + first.lanes.shape[1:], np.float32),
                  np.zeros((n,) + first.lane_valid.shape[1:], np.float32), np.zeros(n, np.float32),
                  np.zeros((n, 3)), np.zeros(n), np.zeros((n,) + first.hist_xy_map.shape[1:]), [""] * n,
-                 np.zeros(n))
+                 omega0)
     for idx, inp in parts:
         out.hist[idx] = inp.hist
         out.lanes[idx] = inp.lanes
@@ -137,7 +138,7 @@ def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
         out.anchor[idx] = inp.anchor
         out.v0[idx] = inp.v0
         out.hist_xy_map[idx] = inp.hist_xy_map
-        out.omega0[idx] = inp.omega0
+        omega0[idx] = inp.omega0
         for j, i in enumerate(idx):
             out.reasons[i] = inp.reasons[j]
     return out

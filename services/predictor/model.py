@@ -43,6 +43,7 @@ class TrajectoryNet(nn.Module):
 
     POS_SCALE_M = 20.0
     SPEED_SCALE_MPS = 10.0
+    t_s: torch.Tensor  # (horizon_steps,) registered as a buffer in __init__
 
     def __init__(self, spec: ModelSpec) -> None:
         super().__init__()

@@ -314,7 +314,7 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
         "margins_map": margins_map.to_dict() if margins_map else None,
         "margin_version_map": margins_map.version if margins_map else None,
         "margins_map_by_percentile": {f"{q:g}": margins_from_errors(e_a_map, e_om_map, q).to_dict() for q in pct}
-        if margins_map else None,
+        if margins_map and e_a_map is not None and e_om_map is not None else None,
         "cpu_time_s": round(time.process_time() - t_start, 1),
         "wall_time_s": round(time.time() - wall_start, 1),
         "torch": torch.__version__,

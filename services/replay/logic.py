@@ -23,11 +23,16 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame, safe_log_name
+
+if TYPE_CHECKING:
+    from nabrt.common.logs import Log
+    from nabrt.common.messages import Frame, Plan
 
 __all__ = ["load_pairs", "frames_of", "plan_for", "plans_for_frame", "Pacer", "Window", "parse_speed",
            "ReplayError"]
@@ -53,7 +58,7 @@ def parse_speed(text: str) -> float:
     return f
 
 
-def load_pairs(log: Any, spec: str, cfg: Any) -> list[tuple[int, int]]:
+def load_pairs(log: Log, spec: str, cfg: Config) -> list[tuple[int, int]]:
     """The ordered (ego, other) pairs of ``log`` for ``--pairs auto|interacting|FILE``."""
     if spec in ("auto", "interacting"):
         from nabrt.common.pairs import extract_pairs
@@ -109,8 +114,8 @@ def _agent_msg(a: Any) -> Any:
                       agent_type=str(get("agent_type")) or "car")
 
 
-def frames_of(log: Any, run: str, log_name: str | None = None,
-              t_range_ms: tuple[int, int] | None = None) -> list[Any]:
+def frames_of(log: Log, run: str, log_name: str | None = None,
+              t_range_ms: tuple[int, int] | None = None) -> list[Frame]:
     """Every frame of ``log`` as a ``common.messages.Frame`` (seq from 0 after the time filter)."""
     from nabrt.common.messages import Frame
 
@@ -126,7 +131,7 @@ def frames_of(log: Any, run: str, log_name: str | None = None,
     return out
 
 
-def plan_for(log: Any, track_id: int, t_ms: int, horizon_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def plan_for(log: Log, track_id: int, t_ms: int, horizon_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(times_s, path_xy, speed_mps) of a track's logged motion from ``t_ms`` over ``horizon_s``.
 
     ``None`` when the track has no sample at ``t_ms``. The plan stops where the track ends.
@@ -150,7 +155,7 @@ def plan_for(log: Any, track_id: int, t_ms: int, horizon_s: float, dt_s: float) 
     return times_s, np.stack([x, y], axis=1), v
 
 
-def plans_for_frame(log: Any, frame: Any, pairs: Sequence[tuple[int, int]], cfg: Any) -> list[Any]:
+def plans_for_frame(log: Log, frame: Frame, pairs: Sequence[tuple[int, int]], cfg: Config) -> list[Plan]:
     """The ego ``Plan`` messages of a frame: one per ego of a pair present in it."""
     from nabrt.common.messages import Plan
 
@@ -178,10 +183,11 @@ class Pacer:
         if not math.isfinite(self.speed):
             return
         now = time.monotonic()
-        if self._t0_wall is None:
+        t0_wall, t0_log = self._t0_wall, self._t0_log
+        if t0_wall is None or t0_log is None:  # set together, on the first frame
             self._t0_wall, self._t0_log = now, int(timestamp_ms)
             return
-        due = self._t0_wall + (int(timestamp_ms) - int(self._t0_log)) / 1000.0 / self.speed
+        due = t0_wall + (int(timestamp_ms) - t0_log) / 1000.0 / self.speed
         if due > now:
             time.sleep(due - now)
 

@@ -25,13 +25,19 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
 from nabrt.common.run_store import RunStore
 from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from nabrt.common.logs import Log
 
 __all__ = ["ReplayResult", "Replayer"]
 
@@ -54,7 +60,7 @@ class ReplayResult:
 class Replayer:
     """Publishes one log into one run over an open session."""
 
-    def __init__(self, session: Any, cfg: Any, log: Any, run: str, pairs: Sequence[tuple[int, int]], *,
+    def __init__(self, session: zenoh.Session, cfg: Config, log: Log, run: str, pairs: Sequence[tuple[int, int]], *,
                  speed: float = float("inf"), window: int = 2048, frames_ahead: int = 20,
                  log_name: str | None = None,
                  stall_s: float | None = None, max_resends: int = 5,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -153,7 +154,7 @@ def write_tracks_csv(path: str | Path, tracks: list[Trajectory]) -> Path:
     return path
 
 
-def write_meta_csv(path: str | Path, rows: list[dict[str, str]]) -> Path:
+def write_meta_csv(path: str | Path, rows: Sequence[Mapping[str, object]]) -> Path:
     """``meta_data.csv`` in the TAF-BW layout (``id, frameRate_hz, locationId, ..., originLat, originLon``)."""
     cols = ["id", "frameRate_hz", "locationId", "speedLimit_kmh", "duration", "originLat", "originLon",
             "simulated", "simulator", "seed"]

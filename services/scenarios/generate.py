@@ -81,11 +81,11 @@ def _sumo_collisions(path: Path, ids: dict[str, int], warmup_s: float, seconds: 
                     "type": c.kind, "lane": c.lane})
     # SUMO may report a lasting contact again: keep the first report of a pair within 5 s
     kept: list[dict[str, Any]] = []
-    for c in sorted(out, key=lambda c: (c["t_ms"], c["collider"], c["victim"])):
-        pair = {c["collider"], c["victim"]}
-        if any({k["collider"], k["victim"]} == pair and c["t_ms"] - k["t_ms"] <= 5000 for k in kept):
+    for rec in sorted(out, key=lambda c: (c["t_ms"], c["collider"], c["victim"])):
+        pair = {rec["collider"], rec["victim"]}
+        if any({k["collider"], k["victim"]} == pair and rec["t_ms"] - k["t_ms"] <= 5000 for k in kept):
             continue
-        kept.append(c)
+        kept.append(rec)
     return kept
 
 

@@ -65,7 +65,8 @@ def _cross(kind: str, arms: tuple[str, ...], arm_m: float, major_vph: float, min
         prio, speed = (3, 13.89) if a in major else (1, 11.11)
         edges.append(Edge(f"{a}_in", a, "C", prio, speed))
         edges.append(Edge(f"{a}_out", "C", a, prio, speed))
-    routes, demand = {}, {}
+    routes: dict[str, tuple[str, ...]] = {}
+    demand: dict[str, float] = {}
     for a in arms:
         flow = major_vph if a in major else minor_vph
         dests = [b for b in arms if b != a]
@@ -113,7 +114,7 @@ def _merge(main_vph: float = 560.0, ramp_vph: float = 360.0) -> Network:
              Node("R", -90.0 * math.cos(ang), -90.0 * math.sin(ang), "dead_end"))
     edges = (Edge("main_in", "A", "M", 3, 16.67), Edge("ramp_in", "R", "M", 1, 13.89),
              Edge("main_out", "M", "B", 3, 16.67))
-    routes = {"main": ("main_in", "main_out"), "ramp": ("ramp_in", "main_out")}
+    routes: dict[str, tuple[str, ...]] = {"main": ("main_in", "main_out"), "ramp": ("ramp_in", "main_out")}
     return Network("merge", nodes, edges, routes, {"main": main_vph, "ramp": ramp_vph})
 
 
