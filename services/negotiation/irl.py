@@ -35,7 +35,7 @@ import math
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from nabrt.common.config import Config
 from nabrt.services.negotiation.controllers import controller_set
 from nabrt.services.negotiation.game import PathError, Polyline, pair_interaction, rollout, speed_profiles
 from nabrt.services.negotiation.rewards import FEATURES, RewardWeights, own_features
+
+if TYPE_CHECKING:
+    from nabrt.common.logs import Log
 
 __all__ = ["COLLISION_THETA", "Demo", "demos_from_log", "features_for", "build_dataset", "split_demos", "fit_maxent", "log_likelihood",
            "fit_card", "stack"]
@@ -81,7 +84,7 @@ def _window(track: Any, t0_ms: int, n1: int, dt_ms: int) -> np.ndarray | None:
     return None
 
 
-def demos_from_log(log: Any, cfg: Config, stride_s: float = 0.5, pairs: Iterable[Any] | None = None,
+def demos_from_log(log: Log, cfg: Config, stride_s: float = 0.5, pairs: Iterable[Any] | None = None,
                    weights: RewardWeights | None = None, match: str = "accel") -> list[Demo]:
     """Demonstrations of every interacting pair of ``log`` (a ``common.logs.Log``)."""
     from nabrt.common.pairs import extract_pairs

@@ -31,10 +31,13 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from nabrt.common.config import Config
 from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
+
+if TYPE_CHECKING:
+    import zenoh
 
 __all__ = ["NegotiationCore", "create_service", "serve"]
 
@@ -251,7 +254,7 @@ class NegotiationCore:
                     "tracks_with_speeds": len(self.stage.history), "results_kept": sum(len(v) for r in self.results.values() for v in r.values())}
 
 
-def create_service(cfg: Config, worker: str | None = None, session: Any = None,
+def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None,
                    model: NegotiationModel | None = None) -> Any:
     """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     from nabrt.common import keys, messages

@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from nabrt.services.predictor.features import History, history_from_states, smooth_kinematics
+
+if TYPE_CHECKING:
+    from nabrt.common.logs import Log
 
 __all__ = ["Windows", "split_of", "windows_from_log", "concat_windows", "VAL_MODULUS"]
 
@@ -65,7 +68,7 @@ class Windows:
                        self.track_id[idx], self.t0_ms[idx], self.split[idx])
 
 
-def windows_from_log(log: Any, history_s: float, horizon_s: float, dt_s: float, *,
+def windows_from_log(log: Log, history_s: float, horizon_s: float, dt_s: float, *,
                      stride: int = 1, vehicles_only: bool = True) -> Windows:
     """Every window of every (vehicle) track of one :class:`common.logs.Log`, every ``stride`` steps."""
     h_steps = int(round(history_s / dt_s))

@@ -32,8 +32,12 @@ from nabrt.common.messages import Frame, Prediction, RunControl
 from nabrt.services.predictor.logic import PredictionStage, Predictor, TrackBuffer
 
 if TYPE_CHECKING:
+    import zenoh
+
     from nabrt.common.maps import LaneMap
     from nabrt.common.service import Service
+
+
 __all__ = ["PredictorCore", "create_service", "serve"]
 
 _log = logging.getLogger("nabrt.predictor")
@@ -149,7 +153,7 @@ class PredictorCore:
         return n
 
 
-def create_service(cfg: Config, worker: str | None = None, session: Any = None,
+def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None,
                    predictor: Predictor | None = None,
                    lane_maps: dict[str, LaneMap] | LaneMap | None = None) -> Service:
     """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""

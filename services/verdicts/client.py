@@ -24,10 +24,13 @@ import os
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common.config import Config
 from nabrt.common.identity import MONITORS, parse_pair_id
+
+if TYPE_CHECKING:
+    import zenoh
 
 __all__ = ["VerdictClient", "RunClaimRefused", "ExportError", "claim_run", "export_rows", "write_export",
            "check_export_path",
@@ -50,7 +53,7 @@ class ExportError(RuntimeError):
     """An export cannot be written (unknown format, pyarrow missing for parquet, an unwritable file)."""
 
 
-def claim_run(session: Any, cfg: Config, run: str, log: str, mode: str = "new", claim_id: str | None = None,
+def claim_run(session: zenoh.Session, cfg: Config, run: str, log: str, mode: str = "new", claim_id: str | None = None,
               timeout_s: float | None = None) -> dict[str, Any] | None:
     """Claim ``log`` of ``run`` at every verdict store before publishing it (``nabrt/<run>/claim``).
 
@@ -140,7 +143,7 @@ def write_export(rows: list[dict[str, Any]], path: str | os.PathLike[str]) -> Pa
 class VerdictClient:
     """Queries against ``nabrt/<run>/verdicts/**``; errors are ``common.zenoh_runtime`` QueryErrors."""
 
-    def __init__(self, cfg: Config, session: Any = None, timeout_s: float | None = None, wait_s: float = 10.0) -> None:
+    def __init__(self, cfg: Config, session: zenoh.Session | None = None, timeout_s: float | None = None, wait_s: float = 10.0) -> None:
         self.cfg = cfg
         self.timeout_s = timeout_s if timeout_s is not None else cfg.timeouts.query_ms / 1000.0
         self._own = session is None

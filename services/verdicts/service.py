@@ -45,6 +45,8 @@ from nabrt.services.verdicts.db import VerdictDB
 from nabrt.services.verdicts.store import VerdictStore
 
 if TYPE_CHECKING:
+    import zenoh
+
     from nabrt.common.messages import Frame, RunControl, Verdict
     from nabrt.common.run_store import RunStore
     from nabrt.common.service import Service
@@ -269,7 +271,7 @@ class TrustGate:
             return gone is not None and t - gone <= self.grace_s
 
 
-def create_service(cfg: Config, worker: str | None = None, session: Any = None) -> Service:
+def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None) -> Service:
     """The store as a ``common.service.Service``."""
     from nabrt.common import messages
     from nabrt.common import zenoh_runtime as zr
