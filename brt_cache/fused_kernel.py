@@ -65,21 +65,29 @@ class FusedTables:
     alphas: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
     @cached_property
-    def plane_tables(self) -> tuple[np.ndarray, ...]:
-        """The same coefficients laid out per plane node e = i3 * n4 + i4, so that the kernel's
-        Hamiltonian is one contiguous loop over a plane: vr, sm, cm, tm, r_lo, r_hi (m,), vh_cos,
-        vh_sin (n2 * m,), h_lo, h_hi (B * m,), and the v_h dissipation transposed to e' = i4 * n3 + i3."""
-        n3, n4 = len(self.vr), self.vh_cos.shape[1]
+    def row_tables(self) -> tuple[np.ndarray, ...]:
+        """The same coefficients laid out per node of a row e = (i2 * n3 + i3) * n4 + i4 (a row: all
+        nodes at fixed (b, x, y), contiguous), so that the kernel's Hamiltonian is one loop over a row:
+        vr, sm, cm, tm, r_lo, r_hi, vh_cos, vh_sin (n2 * m,), h_lo, h_hi (B * n2 * m,); the x, y and psi
+        dissipation expanded over psi (a row's coefficients contiguous), and the v_h dissipation
+        transposed to e' = i4 * n3 + i3 within a plane."""
+        n2, n3, n4 = self.vh_cos.shape[0], len(self.vr), self.vh_cos.shape[1]
 
         def per_vr(v: np.ndarray) -> np.ndarray:
-            return np.ascontiguousarray(np.repeat(v.astype(np.float32), n4))
+            return np.ascontiguousarray(np.broadcast_to(v[None, :, None], (n2, n3, n4)), np.float32).reshape(-1)
 
-        def per_vh(v: np.ndarray) -> np.ndarray:  # (k, n4) -> (k * n3 * n4,)
-            return np.ascontiguousarray(np.broadcast_to(v[:, None, :], (v.shape[0], n3, n4)), np.float32).reshape(-1)
+        def per_psi_vh(v: np.ndarray) -> np.ndarray:  # (k, n4) or (n2, n4) -> (k * n2 * n3 * n4,)
+            return np.ascontiguousarray(np.broadcast_to(v[:, None, None, :], (v.shape[0], n2, n3, n4)),
+                                        np.float32).reshape(-1)
 
+        vh_cos = np.ascontiguousarray(np.broadcast_to(self.vh_cos[:, None, :], (n2, n3, n4)), np.float32).reshape(-1)
+        vh_sin = np.ascontiguousarray(np.broadcast_to(self.vh_sin[:, None, :], (n2, n3, n4)), np.float32).reshape(-1)
+        over_psi = tuple(np.ascontiguousarray(np.broadcast_to(a, a.shape[:2] + (n2, n3, n4)), np.float32)
+                         for a in self.alphas[:3])
         a4t = np.ascontiguousarray(np.swapaxes(self.alphas[4], 3, 4), np.float32)
         return (per_vr(self.vr), per_vr(self.sm), per_vr(self.cm), per_vr(self.tm), per_vr(self.r_lo),
-                per_vr(self.r_hi), per_vh(self.vh_cos), per_vh(self.vh_sin), per_vh(self.h_lo), per_vh(self.h_hi), a4t)
+                per_vr(self.r_hi), vh_cos, vh_sin, per_psi_vh(self.h_lo), per_psi_vh(self.h_hi),
+                *over_psi, np.ascontiguousarray(self.alphas[3], np.float32), a4t)
 
     def select(self, indices: list[int]) -> FusedTables:
         """The tables of some batch members (the dissipation stays shared)."""
@@ -236,107 +244,124 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
                   r_hi, vh_cos, vh_sin, h_lo, h_hi, om_lo, om_hi, inv_lr, a0, a1, a2, a3, a4t, ash):
     """One stage over every node of every member: ``out = c_base*base + c_new*(src + h*min(0, H_LF(src)))``.
     Arrays are flat float32 (C order of (B, n0, n1, n2, n3, n4)); the coefficient arrays are
-    ``FusedTables.plane_tables``; ``ash`` (5, 3) holds each alpha's compressed extents over (x, y, psi).
-    ``out`` may be ``base`` (read at the same node only), never ``src``."""
+    ``FusedTables.row_tables``; ``ash`` (5, 3) holds each alpha's extents over (x, y, psi).
+    ``out`` may be ``base`` (read at the same node only), never ``src``.
+
+    A thread takes a row (fixed b, x, y: n2 * n3 * n4 contiguous nodes): the x and y stencils are
+    whole neighbouring rows (ghost rows beyond the ends), the psi stencils a copy of the row with two
+    planes wrapped (or ghost planes) on each side, the v_r and v_h ones per (v_r, v_h) plane; the
+    Hamiltonian and the update one loop over the row."""
     nb, n0, n1, n2, n3, n4 = shape[0], shape[1], shape[2], shape[3], shape[4], shape[5]
     m = n3 * n4
-    s2 = m
-    s1 = n2 * s2
+    L = n2 * m
+    s1 = L
     s0 = n1 * s1
     sb = n0 * s0
     for row in prange(nb * n0 * n1):
         b = row // (n0 * n1)
         i0 = (row // n1) % n0
         i1 = row % n1
-        ext3 = np.empty((n3 + 4) * n4, np.float32)  # the plane with ghost rows along v_r
-        ext4 = np.empty((n4 + 4) * n3, np.float32)  # the plane transposed, with ghost rows along v_h
-        ghost = np.empty(4 * m, np.float32)
-        pm = np.empty(5 * m, np.float32)
-        diss = np.empty(m, np.float32)
+        ghost = np.empty(4 * L, np.float32)
+        ext2 = np.empty((n2 + 4) * m, np.float32)  # the row with two planes on each side along psi
+        ext3 = np.empty((n3 + 4) * n4, np.float32)  # a plane with ghost rows along v_r
+        ext4 = np.empty((n4 + 4) * n3, np.float32)  # a plane transposed, with ghost rows along v_h
+        pm = np.empty(5 * L, np.float32)
+        diss = np.empty(L, np.float32)
         pm4t = np.empty(m, np.float32)
         diss4t = np.empty(m, np.float32)
         offs = np.empty(5, np.int64)
         use_ghost = np.zeros(5, np.bool_)
-        xs = x[i0]
-        ys = y[i1]
-        omlo = om_lo[b]
-        omhi = om_hi[b]
-        for i2 in range(n2):
-            o = b * sb + i0 * s0 + i1 * s1 + i2 * s2
-            # dimensions 0, 1, 2: stencils of whole planes (direct, wrapped, or ghost planes)
-            for d in range(3):
-                if d == 0:
-                    i, n, st, al = i0, n0, s0, a0
-                elif d == 1:
-                    i, n, st, al = i1, n1, s1, a1
+        o = b * sb + i0 * s0 + i1 * s1
+        # dimensions 0, 1: stencils of whole rows (direct, wrapped, or ghost rows)
+        for d in range(2):
+            if d == 0:
+                i, n, st, al = i0, n0, s0, a0
+            else:
+                i, n, st, al = i1, n1, s1, a1
+            base_o = o - i * st  # offset of this line's node 0
+            ng = 0
+            for k in range(5):
+                j = i + k - 2
+                use_ghost[k] = False
+                if space == 0 and (k == 0 or k == 4):
+                    offs[k] = o  # not read at first order
+                elif 0 <= j < n:
+                    offs[k] = base_o + j * st
+                elif periodic[d]:
+                    offs[k] = base_o + (j % n) * st
                 else:
-                    i, n, st, al = i2, n2, s2, a2
-                base_o = o - i * st  # offset of this line's node 0
-                ng = 0
-                for k in range(5):
-                    j = i + k - 2
-                    use_ghost[k] = False
-                    if space == 0 and (k == 0 or k == 4):
-                        offs[k] = o  # not read at first order
-                    elif 0 <= j < n:
-                        offs[k] = base_o + j * st
-                    elif periodic[d]:
-                        offs[k] = base_o + (j % n) * st
+                    if j < 0:
+                        _ghost_plane(src, base_o, base_o + st, -j, L, ghost, ng * L)
                     else:
-                        if j < 0:
-                            _ghost_plane(src, base_o, base_o + st, -j, m, ghost, ng * m)
-                        else:
-                            _ghost_plane(src, base_o + (n - 1) * st, base_o + (n - 2) * st, j - n + 1, m, ghost,
-                                         ng * m)
-                        offs[k] = ng * m
-                        use_ghost[k] = True
-                        ng += 1
-                q0 = ghost if use_ghost[0] else src
-                q1 = ghost if use_ghost[1] else src
-                q3 = ghost if use_ghost[3] else src
-                q4 = ghost if use_ghost[4] else src
-                _line(q0, offs[0], q1, offs[1], src, offs[2], q3, offs[3], q4, offs[4], m, inv_dx[d], space,
-                      al, _alpha_offset(ash, d, i0, i1, i2) * m, pm, d * m, diss, 0, d == 0)
+                        _ghost_plane(src, base_o + (n - 1) * st, base_o + (n - 2) * st, j - n + 1, L, ghost, ng * L)
+                    offs[k] = ng * L
+                    use_ghost[k] = True
+                    ng += 1
+            q0 = ghost if use_ghost[0] else src
+            q1 = ghost if use_ghost[1] else src
+            q3 = ghost if use_ghost[3] else src
+            q4 = ghost if use_ghost[4] else src
+            _line(q0, offs[0], q1, offs[1], src, offs[2], q3, offs[3], q4, offs[4], L, inv_dx[d], space,
+                  al, _alpha_offset(ash, d, i0, i1, 0) * m, pm, d * L, diss, 0, d == 0)
+        # dimension 2 (psi, stride m in the row): the row with two planes on each side, one loop
+        for e in range(L):
+            ext2[2 * m + e] = src[o + e]
+        if periodic[2]:
+            for e in range(2 * m):
+                ext2[e] = ext2[n2 * m + e]
+                ext2[(n2 + 2) * m + e] = ext2[2 * m + e]
+        else:
+            for k in range(1, 3):
+                _ghost_plane(ext2, 2 * m, 3 * m, k, m, ext2, (2 - k) * m)
+                _ghost_plane(ext2, (n2 + 1) * m, n2 * m, k, m, ext2, (n2 + 1 + k) * m)
+        _line(ext2, 0, ext2, m, ext2, 2 * m, ext2, 3 * m, ext2, 4 * m, L, inv_dx[2], space,
+              a2, _alpha_offset(ash, 2, i0, i1, 0) * m, pm, 2 * L, diss, 0, False)
+        for i2 in range(n2):
+            op = o + i2 * m
+            r2 = i2 * m
             # dimension 3 (v_r, stride n4 in the plane): the plane with ghost rows, one loop over it
             for e in range(m):
-                ext3[2 * n4 + e] = src[o + e]
+                ext3[2 * n4 + e] = src[op + e]
             _extend_rows(ext3, n3, n4, periodic[3])
             _line(ext3, 0, ext3, n4, ext3, 2 * n4, ext3, 3 * n4, ext3, 4 * n4, m, inv_dx[3], space,
-                  a3, _alpha_offset(ash, 3, i0, i1, i2) * m, pm, 3 * m, diss, 0, False)
+                  a3, _alpha_offset(ash, 3, i0, i1, i2) * m, pm, 3 * L + r2, diss, r2, False)
             # dimension 4 (v_h, contiguous): the same on the transposed plane, transposed back
             for i3 in range(n3):
                 for i4 in range(n4):
-                    ext4[(i4 + 2) * n3 + i3] = src[o + i3 * n4 + i4]
+                    ext4[(i4 + 2) * n3 + i3] = src[op + i3 * n4 + i4]
             _extend_rows(ext4, n4, n3, periodic[4])
             _line(ext4, 0, ext4, n3, ext4, 2 * n3, ext4, 3 * n3, ext4, 4 * n3, m, inv_dx[4], space,
                   a4t, _alpha_offset(ash, 4, i0, i1, i2) * m, pm4t, 0, diss4t, 0, True)
             for i3 in range(n3):
                 for i4 in range(n4):
-                    pm[4 * m + i3 * n4 + i4] = pm4t[i4 * n3 + i3]
-                    diss[i3 * n4 + i4] += diss4t[i4 * n3 + i3]
-            # the Hamiltonian, dissipation, min(0, .) and the stage update: one loop over the plane
-            ov = i2 * m
-            ob = b * m
-            for e in range(m):
-                p1 = pm[e]
-                p2 = pm[m + e]
-                p3 = pm[2 * m + e]
-                p4 = pm[3 * m + e]
-                p5 = pm[4 * m + e]
-                a = (p1 * ys - p2 * xs - p3) * inv_lr - p2
-                bc = -p1
-                absa = abs(a)
-                inside = (bc > 0) & (absa <= bc * tm[e])
-                s_in = np.sqrt(absa * absa + bc * bc)
-                s_out = bc * cm[e] + absa * sm[e]
-                steer = s_in if inside else s_out
-                ham = steer * vr[e] + p1 * vh_cos[ov + e] + p2 * vh_sin[ov + e]
-                ham += p4 * (r_hi[e] if p4 > 0 else r_lo[e])
-                ham += p5 * (h_lo[ob + e] if p5 > 0 else h_hi[ob + e])
-                ham += p3 * (omlo if p3 > 0 else omhi)
-                lval = ham + _F32(0.5) * diss[e]
-                lval = lval if lval < 0 else _F32(0.0)
-                out[o + e] = c_base * base[o + e] + c_new * (src[o + e] + h * lval)
+                    pm[4 * L + r2 + i3 * n4 + i4] = pm4t[i4 * n3 + i3]
+                    diss[r2 + i3 * n4 + i4] += diss4t[i4 * n3 + i3]
+        # the Hamiltonian, dissipation, min(0, .) and the stage update: one loop over the row
+        xs = x[i0]
+        ys = y[i1]
+        omlo = om_lo[b]
+        omhi = om_hi[b]
+        ob = b * L
+        for e in range(L):
+            p1 = pm[e]
+            p2 = pm[L + e]
+            p3 = pm[2 * L + e]
+            p4 = pm[3 * L + e]
+            p5 = pm[4 * L + e]
+            a = (p1 * ys - p2 * xs - p3) * inv_lr - p2
+            bc = -p1
+            absa = abs(a)
+            inside = (bc > 0) & (absa <= bc * tm[e])
+            s_in = np.sqrt(absa * absa + bc * bc)
+            s_out = bc * cm[e] + absa * sm[e]
+            steer = s_in if inside else s_out
+            ham = steer * vr[e] + p1 * vh_cos[e] + p2 * vh_sin[e]
+            ham += p4 * (r_hi[e] if p4 > 0 else r_lo[e])
+            ham += p5 * (h_lo[ob + e] if p5 > 0 else h_hi[ob + e])
+            ham += p3 * (omlo if p3 > 0 else omhi)
+            lval = ham + _F32(0.5) * diss[e]
+            lval = lval if lval < 0 else _F32(0.0)
+            out[o + e] = c_base * base[o + e] + c_new * (src[o + e] + h * lval)
 
 
 def fused_stage(src: np.ndarray, base: np.ndarray, out: np.ndarray, c_base: float, c_new: float, h: float,
@@ -353,11 +378,11 @@ def fused_stage(src: np.ndarray, base: np.ndarray, out: np.ndarray, c_base: floa
     if src.shape[0] != len(tables.om_lo):
         raise ValueError(f"{src.shape[0]} value arrays but tables for {len(tables.om_lo)} members")
     shape = np.array(src.shape, dtype=np.int64)
-    ash = np.array([a.shape[:3] for a in tables.alphas], dtype=np.int64)
-    inv_dx = np.array([1.0 / d for d in dxs], dtype=np.float32)
     t = tables
-    vr, sm, cm, tm, r_lo, r_hi, vh_cos, vh_sin, h_lo, h_hi, a4t = t.plane_tables
+    vr, sm, cm, tm, r_lo, r_hi, vh_cos, vh_sin, h_lo, h_hi, a0, a1, a2, a3, a4t = t.row_tables
+    ash = np.array([a.shape[:3] for a in (a0, a1, a2, a3, a4t)], dtype=np.int64)
+    inv_dx = np.array([1.0 / d for d in dxs], dtype=np.float32)
     _stage_kernel(src.reshape(-1), base.reshape(-1), out.reshape(-1), _F32(c_base), _F32(c_new), _F32(h),
                   int(space), shape, inv_dx, np.array(periodic, dtype=np.bool_), t.x, t.y, vr, sm, cm, tm, r_lo,
-                  r_hi, vh_cos, vh_sin, h_lo, h_hi, t.om_lo, t.om_hi, _F32(t.inv_lr),
-                  *(a.reshape(-1) for a in t.alphas[:4]), a4t.reshape(-1), ash)
+                  r_hi, vh_cos, vh_sin, h_lo, h_hi, t.om_lo, t.om_hi, _F32(t.inv_lr), a0.reshape(-1), a1.reshape(-1),
+                  a2.reshape(-1), a3.reshape(-1), a4t.reshape(-1), ash)
