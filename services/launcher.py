@@ -17,18 +17,35 @@ started (SIGTERM to the process group, then SIGKILL) when its ``with`` block end
 ``nabrt down`` (:func:`stop_stack`) sends SIGTERM to every process listed there (services first,
 then the router), waits, and SIGKILLs what is left; a pid whose command line is not ours (reused
 pid) is left alone.
+
+What ``nabrt up`` starts is described by a :class:`StackSpec` (written to ``DIR/stack.json``).
+With ``--restart`` the ``nabrt up`` process does not start the stack itself: it starts ``nabrt
+supervise --state-dir DIR`` detached (its own session, log ``DIR/logs/supervisor.log``), which
+starts the stack (:func:`start_stack`) and runs a :class:`Supervisor`: a worker that exits is
+started again after a back-off (1 s, doubling to 30 s; back to 1 s once it has run 60 s), and
+``processes.json`` is rewritten with the new pid, ``"supervisor": pid`` and ``"restarts": {worker:
+n}`` (``nabrt status`` reports them). ``nabrt down`` stops the supervisor first (SIGTERM: it stops
+restarting and stops its processes), then whatever is still listed.
+
+With ``--secure`` (:attr:`StackSpec.secure`) the state dir also holds a CA and one certificate
+per process (``common.security.init_state``: ``router``, ``replay``, ``reader`` and every worker
+id); the router listens on ``tls/`` with client certificates required and access control, and
+every worker connects with its own identity's configuration (``-c DIR/zenoh/<id>.json5``).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Collection, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
@@ -37,13 +54,16 @@ if TYPE_CHECKING:
 
     from nabrt.common.config import Config
 
-__all__ = ["SERVICES", "Stack", "StackError", "default_state_dir", "pid_alive", "read_state", "start_stack",
-           "stop_pids", "stop_stack", "worker_env"]
+__all__ = ["SERVICES", "Stack", "StackError", "StackSpec", "Supervisor", "default_state_dir", "endpoint_in_use",
+           "pid_alive", "read_spec", "read_state", "services_without_workers", "start_stack", "stop_pids",
+           "stop_stack", "worker_env", "write_state"]
 
 #: every service ``nabrt up`` starts, in start order (the lookup first: the arbiter needs it)
 SERVICES: tuple[str, ...] = ("reachability", "verdicts", "predictor", "negotiation", "arbiter")
 
 _MARK = "nabrt"
+
+_log = logging.getLogger("nabrt.launcher")
 
 
 class StackError(RuntimeError):
@@ -122,6 +142,7 @@ class _Proc:
     service: str  # "router" for a router
     popen: subprocess.Popen[bytes]
     log: Path
+    argv: list[str] = field(default_factory=list)
 
 
 class Stack:
@@ -153,8 +174,13 @@ class Stack:
             popen = subprocess.Popen([sys.executable, "-m", _MARK, *self.global_args, *argv],
                                      stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      start_new_session=True, env=self.env, cwd=self.cwd, close_fds=True)
-        self._procs[name] = _Proc(name, service, popen, log)
+        self._procs[name] = _Proc(name, service, popen, log, list(argv))
         return popen
+
+    def restart(self, name: str) -> subprocess.Popen[bytes]:
+        """Start ``name`` again with the arguments it was started with (it must have exited)."""
+        p = self._procs[name]
+        return self._spawn(name, p.service, p.argv)
 
     def router(self, listen: str, connect: Sequence[str] = (), extra_args: Sequence[str] = (),
                name: str = "router") -> subprocess.Popen[bytes]:
@@ -323,15 +349,114 @@ class Stack:
                 "services": services, "started_unix_s": time.time()}
 
 
-def start_stack(state_dir: Path, workers: int, router: str | None, listen: str,
-                extra_args: Sequence[str] = (), services: Sequence[str] = SERVICES,
-                env: Mapping[str, str] | None = None) -> dict[str, Any]:
-    """Start the router (unless ``router`` is given) and every service; write processes.json.
+def endpoint_in_use(endpoint: str) -> str | None:
+    """Why ``endpoint`` (``tcp/``, ``tls/`` or ``udp/HOST:PORT``) cannot be listened on now, or None.
 
-    The processes outlive this call (``nabrt down`` stops them); if starting one fails, those already
-    started are stopped."""
-    state_dir = Path(state_dir)
-    state_dir.mkdir(parents=True, exist_ok=True)
+    A bind test (SO_REUSEADDR, as a router's listener: a port in TIME_WAIT is free, one another
+    process listens on is not). Other protocols are not checked (None)."""
+    proto, sep, rest = str(endpoint).partition("/")
+    if not sep or proto not in ("tcp", "tls", "udp", "quic"):
+        return None
+    host, _, port_s = rest.rpartition(":")
+    host = host.strip("[]")
+    try:
+        port = int(port_s.split("#")[0])
+    except ValueError:
+        return f"{endpoint}: no port number"
+    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
+    try:
+        infos = socket.getaddrinfo(host or None, port, type=kind)
+    except socket.gaierror as exc:
+        return f"{endpoint}: cannot resolve {host!r} ({exc})"
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, kind) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(addr)
+        except OSError as exc:
+            return f"{endpoint} is in use or cannot be bound ({exc.strerror or exc})"
+    return None
+
+
+def services_without_workers(session: zenoh.Session, services: Sequence[str] = SERVICES,
+                             wait_s: float = 1.0) -> list[str]:
+    """The services in ``services`` that show no liveliness token (no live worker) within ``wait_s``."""
+    from nabrt.common.zenoh_runtime import LivenessTracker
+
+    trackers = {s: LivenessTracker(session, s) for s in services}
+    try:
+        deadline = time.monotonic() + wait_s
+        for tr in trackers.values():
+            tr.wait_for(bool, max(0.0, deadline - time.monotonic()))
+        return [s for s, tr in trackers.items() if not tr.workers()]
+    finally:
+        for tr in trackers.values():
+            tr.close()
+
+
+@dataclass
+class StackSpec:
+    """What ``nabrt up`` starts (``DIR/stack.json``): ``workers`` per service, the router to listen on
+    (``listen``) unless ``router`` names one to join, ``extra_args`` of every process (``--config``,
+    ``--cfg``), ``global_args`` before their subcommand (``--log-level``, ``--log-json``)."""
+
+    state_dir: Path
+    workers: int = 1
+    router: str | None = None
+    listen: str = "tcp/127.0.0.1:7447"
+    extra_args: list[str] = field(default_factory=list)
+    global_args: list[str] = field(default_factory=list)
+    services: tuple[str, ...] = SERVICES
+    secure: bool = False
+    restart: bool = False
+
+    @property
+    def endpoint(self) -> str:
+        """The endpoint the workers connect to (``tls/`` when secure)."""
+        from nabrt.common.security import tls_endpoint
+
+        ep = self.router or self.listen
+        return tls_endpoint(ep) if self.secure else ep
+
+    def worker_ids(self) -> dict[str, list[str]]:
+        return {s: [f"{s}-{i}" for i in range(self.workers)] for s in self.services}
+
+    def identities(self) -> list[str]:
+        """Every certificate a secured stack needs (the router's only when it starts one)."""
+        out = [] if self.router else ["router"]
+        out += ["replay", "reader"]
+        for ids in self.worker_ids().values():
+            out += ids
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {"state_dir": str(self.state_dir), "workers": self.workers, "router": self.router,
+                "listen": self.listen, "extra_args": list(self.extra_args), "global_args": list(self.global_args),
+                "services": list(self.services), "secure": self.secure, "restart": self.restart}
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> StackSpec:
+        try:
+            return cls(state_dir=Path(doc["state_dir"]), workers=int(doc["workers"]), router=doc.get("router"),
+                       listen=str(doc["listen"]), extra_args=[str(a) for a in doc.get("extra_args", [])],
+                       global_args=[str(a) for a in doc.get("global_args", [])],
+                       services=tuple(str(x) for x in doc.get("services", SERVICES)),
+                       secure=bool(doc.get("secure", False)), restart=bool(doc.get("restart", False)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a stack.json written by nabrt up ({exc})") from None
+
+
+def read_spec(state_dir: Path) -> StackSpec:
+    path = Path(state_dir) / "stack.json"
+    try:
+        return StackSpec.from_json(json.loads(path.read_text()))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} does not exist: no stack was started with this --state-dir") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+
+
+def _refuse_running(state_dir: Path) -> None:
     path = state_dir / "processes.json"
     if path.exists():
         old = read_state(state_dir)
@@ -339,20 +464,128 @@ def start_stack(state_dir: Path, workers: int, router: str | None, listen: str,
         if alive:
             raise RuntimeError(f"{path} lists running processes {alive}: run `nabrt down --state-dir "
                                f"{state_dir}` first")
-    stack = Stack(state_dir / "logs", env=env)
-    endpoint = router or listen
+
+
+def write_state(state_dir: Path, state: Mapping[str, Any]) -> None:
+    """``processes.json``, atomically (a reader never sees half a file)."""
+    path = Path(state_dir) / "processes.json"
+    tmp = path.with_suffix(f".json.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(state, indent=2))
+    os.replace(tmp, path)
+
+
+def _launch(spec: StackSpec, env: Mapping[str, str] | None) -> Stack:
+    """Start the processes of ``spec`` (a Stack; on failure those started are stopped)."""
+    state_dir = Path(spec.state_dir)
+    stack = Stack(state_dir / "logs", global_args=spec.global_args, env=env)
+    endpoint = spec.endpoint
     try:
-        if router is None:
-            stack.router(listen, extra_args=extra_args)
-        stack.start_services(endpoint, workers, extra_args, services)
-        state = stack.state(endpoint)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(state, indent=2))
-        os.replace(tmp, path)
+        if spec.secure:
+            from nabrt.common.security import init_state, write_zenoh_config
+
+            init_state(state_dir, spec.identities())
+            if spec.router is None:
+                path = write_zenoh_config(state_dir, "router")
+                stack.router(endpoint, extra_args=[*spec.extra_args, "-c", str(path)])
+            for service, ids in spec.worker_ids().items():
+                for wid in ids:
+                    path = write_zenoh_config(state_dir, wid)
+                    stack.worker(service, wid, [endpoint], [*spec.extra_args, "-c", str(path)])
+        else:
+            if spec.router is None:
+                stack.router(spec.listen, extra_args=spec.extra_args)
+            stack.start_services(endpoint, spec.workers, spec.extra_args, spec.services)
+    except BaseException:
+        stack.stop()
+        raise
+    return stack
+
+
+def start_stack(spec: StackSpec | Path, workers: int = 1, router: str | None = None,
+                listen: str = "tcp/127.0.0.1:7447", extra_args: Sequence[str] = (),
+                services: Sequence[str] = SERVICES, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Start the router (unless ``spec.router`` is given) and every service; write stack.json and
+    processes.json. ``spec`` may also be a state dir, with the rest as arguments.
+
+    The processes outlive this call (``nabrt down`` stops them); if starting one fails, those already
+    started are stopped. A listen endpoint that is in use is refused before anything starts."""
+    if not isinstance(spec, StackSpec):
+        spec = StackSpec(Path(spec), workers, router, listen, list(extra_args), services=tuple(services))
+    state_dir = Path(spec.state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _refuse_running(state_dir)
+    if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
+        raise RuntimeError(f"cannot start the router: {why}; another stack or router may be running "
+                           f"(give another --listen, or --router to join it)")
+    (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
+    stack = _launch(spec, env)
+    try:
+        state = stack.state(spec.endpoint)
+        write_state(state_dir, state)
     except BaseException:
         stack.stop()
         raise
     return state
+
+
+#: restart back-off of the supervisor: first delay, cap, and the run time after which it resets (s)
+BACKOFF_S = (1.0, 30.0, 60.0)
+
+
+class Supervisor:
+    """Restarts the exited workers of ``stack`` with back-off and keeps ``processes.json`` current.
+
+    :meth:`run` loops until ``stop`` is set, then stops the stack. Routers are restarted too."""
+
+    def __init__(self, stack: Stack, spec: StackSpec, backoff_s: tuple[float, float, float] = BACKOFF_S,
+                 poll_s: float = 0.2) -> None:
+        self.stack = stack
+        self.spec = spec
+        self.first_s, self.max_s, self.reset_after_s = backoff_s
+        self.poll_s = poll_s
+        self.restarts: dict[str, int] = {}
+        self._delay: dict[str, float] = {}
+        self._due: dict[str, float] = {}
+        self._started_at: dict[str, float] = {n: time.monotonic() for n in stack.procs}
+        self._argv: dict[str, tuple[str, list[str]]] = {}
+
+    def write(self) -> None:
+        state = self.stack.state(self.spec.endpoint)
+        state["supervisor"] = os.getpid()
+        state["restarts"] = dict(self.restarts)
+        write_state(self.spec.state_dir, state)
+
+    def step(self) -> list[str]:
+        """One look: schedule exited processes, start those that are due; returns the names started."""
+        now = time.monotonic()
+        started = []
+        for name, rc in self.stack.exited().items():
+            if name not in self._due:
+                ran = now - self._started_at.get(name, now)
+                delay = self.first_s if ran >= self.reset_after_s else min(
+                    self.max_s, self._delay.get(name, self.first_s / 2) * 2)
+                self._delay[name] = delay
+                self._due[name] = now + delay
+                _log.warning("%s exited (code %s) after %.1f s; restarting in %.1f s", name, rc, ran, delay)
+                continue
+            if now >= self._due[name]:
+                self.stack.restart(name)
+                del self._due[name]
+                self._started_at[name] = now
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                started.append(name)
+                _log.warning("%s restarted (restart %d)", name, self.restarts[name])
+        if started:
+            self.write()
+        return started
+
+    def run(self, stop: threading.Event) -> None:
+        self.write()
+        try:
+            while not stop.wait(self.poll_s):
+                self.step()
+        finally:
+            self.stack.stop()
 
 
 def read_state(state_dir: Path) -> dict[str, Any]:
@@ -373,6 +606,8 @@ def _all_pids(state: dict[str, Any]) -> list[int]:
     pids = [int(w["pid"]) for ws in state.get("services", {}).values() for w in ws if "pid" in w]
     if state.get("router"):
         pids.append(int(state["router"]))
+    if state.get("supervisor"):
+        pids.append(int(state["supervisor"]))
     return pids
 
 
@@ -412,10 +647,16 @@ def stop_pids(pids: Sequence[int], timeout_s: float = 10.0) -> dict[int, str]:
 
 
 def stop_stack(state_dir: Path, timeout_s: float = 10.0) -> dict[str, Any]:
-    """Stop every process of processes.json (services, then the router); remove the file."""
+    """Stop the supervisor (if any: it stops its processes), then every process of processes.json
+    still running (services, then the router); remove the file."""
     state = read_state(state_dir)
+    out: dict[str, Any] = {}
+    if state.get("supervisor"):
+        out["supervisor"] = stop_pids([int(state["supervisor"])], timeout_s + 5.0)
+        if (Path(state_dir) / "processes.json").exists():
+            state = read_state(state_dir)  # the pids of workers it restarted since
     services = [int(w["pid"]) for ws in state.get("services", {}).values() for w in ws]
-    out: dict[str, Any] = {"services": stop_pids(services, timeout_s)}
+    out["services"] = stop_pids(services, timeout_s)
     if state.get("router"):
         out["router"] = stop_pids([int(state["router"])], timeout_s)
     (Path(state_dir) / "processes.json").unlink(missing_ok=True)

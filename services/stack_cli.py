@@ -44,20 +44,53 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = sub.add_parser("up", help="Start the router and every service",
                        description="Start the router (unless --router is given) and N workers of every "
-                                   "service, each its own process with its own log; writes DIR/processes.json.")
+                                   "service, each its own process with its own log; writes DIR/processes.json "
+                                   "and waits until every worker is alive. The global --log-level reaches "
+                                   "the workers.")
     p.add_argument("--workers", type=int, default=1, metavar="N", help="workers per service (default 1)")
     p.add_argument("--router", metavar="ENDPOINT", default=None,
                    help="connect to this router instead of starting one (e.g. tcp/10.0.0.5:7447)")
     p.add_argument("--state-dir", metavar="DIR", default=None,
                    help="where processes.json and the logs go (default $NABRT_HOME/stack or ~/.cache/nabrt/stack)")
+    p.add_argument("--restart", action="store_true",
+                   help="supervise the workers: a detached `nabrt supervise` restarts one that exits, with "
+                        "back-off (1 s doubling to 30 s); restarts show in `nabrt status`")
+    p.add_argument("--secure", action="store_true",
+                   help="TLS with client certificates and access control: a CA and one certificate per process "
+                        "in DIR (router, replay, reader, every worker); replay/verdicts/status then take "
+                        "--state-dir DIR")
+    p.add_argument("--verdicts-dir", metavar="DIR", default=None,
+                   help="the verdict store's databases (default DIR/verdicts of the state dir, unless "
+                        "verdicts.dir is configured): kept across down/up")
+    p.add_argument("--log-json", action="store_true", help="workers log JSON lines")
+    p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
+                   help="how long to wait for every worker to be alive (default 600; 0: do not wait)")
     add_config_args(p)
     p.set_defaults(func=_up)
+
+    p = sub.add_parser("supervise", help="Run a stack in the foreground, restarting workers that exit",
+                       description="Start the stack described by DIR/stack.json (written by nabrt up) and "
+                                   "restart every worker that exits, with back-off, until SIGTERM/SIGINT; "
+                                   "`nabrt up --restart` runs it detached.")
+    p.add_argument("--state-dir", metavar="DIR", required=True, help="as given to nabrt up")
+    p.set_defaults(func=_supervise)
 
     p = sub.add_parser("down", help="Stop a stack started by nabrt up",
                        description="Stop every process listed in DIR/processes.json (SIGTERM, then SIGKILL).")
     p.add_argument("--state-dir", metavar="DIR", default=None, help="as given to nabrt up")
     add_config_args(p)
     p.set_defaults(func=_down)
+
+    p = sub.add_parser("status", help="What a stack runs: router, workers, shards, restarts, cache, runs",
+                       description="Ask the router (liveliness, the workers' stats queryables) and the verdict "
+                                   "store; with --state-dir also the processes nabrt up started and their restarts.")
+    p.add_argument("--state-dir", metavar="DIR", default=None,
+                   help="a nabrt up state dir: its router endpoint and (if secured) the replay identity")
+    p.add_argument("--secure", action="store_true", help="use the state dir's certificates (also detected)")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    add_config_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=_status)
 
     p = sub.add_parser("replay", help="Publish a log as a stream of frames",
                        description="Publish a log's frames, the ego plans and the pair list into a run.")
@@ -68,6 +101,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--pairs", default="auto", metavar="auto|interacting|FILE",
                    help="which pairs to verify (default auto: every pair that comes within pairs.range_m)")
     p.add_argument("--wait", action="store_true", help="return when every step has its verdicts; print the summary")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="with --wait: give up after S seconds of waiting (exit 1, naming services without workers)")
+    claim = p.add_mutually_exclusive_group()
+    claim.add_argument("--overwrite", action="store_true", help="replace a run id the verdict store already holds")
+    claim.add_argument("--append", action="store_true", help="add this log to a run the verdict store holds")
+    _add_state_args(p)
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_replay)
@@ -82,12 +121,25 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--pair", metavar="LOG/EGO/OTHER", default=None, help="one pair's verdict history")
     p.add_argument("--follow", action="store_true", help="keep printing new verdicts until interrupted")
     p.add_argument("--summary", action="store_true", help="print the run's summary as JSON")
+    _add_state_args(p)
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_verdicts)
 
 
+def _add_state_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--state-dir", metavar="DIR", default=None,
+                   help="a nabrt up state dir: connect to its router (unless --connect) and, when it holds "
+                        "certificates (nabrt up --secure), present this command's identity")
+    p.add_argument("--secure", action="store_true",
+                   help="require the state dir's certificates (default: used when the state dir has them)")
+
+
 def _err(msg: str, code: int = 2) -> int:
+    import re
+
+    # zenoh's errors end in the Rust source location ("... Timeout! at /root/.cargo/.../x.rs:388."): not for users
+    msg = re.sub(r"\s+at \S+\.rs:\d+\.?", "", msg)
     print(f"nabrt: {msg}", file=sys.stderr)
     return code
 
@@ -147,25 +199,207 @@ def _state_dir(args: argparse.Namespace, cfg: Config) -> Path:
     return Path(args.state_dir).expanduser() if args.state_dir else default_state_dir(cfg)
 
 
+def _stack_cfg(args: argparse.Namespace, cfg: Config, identity: str) -> Config:
+    """``cfg`` for a command talking to a ``nabrt up`` stack: its router endpoint from
+    ``--state-dir``'s processes.json (unless ``--connect`` was given) and, when the state dir holds
+    certificates (or ``--secure``), the TLS configuration of ``identity``. Raises ConfigError."""
+    from nabrt.common.config import ConfigError
+
+    if getattr(args, "state_dir", None) is None and not getattr(args, "secure", False):
+        return cfg
+    state_dir = _state_dir(args, cfg)
+    procs = state_dir / "processes.json"
+    if not getattr(args, "connect", None) and procs.exists():
+        from nabrt.services.launcher import read_state
+
+        try:
+            ep = read_state(state_dir).get("router_endpoint")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        if ep:
+            cfg = cfg.replace({"zenoh.connect": [str(ep)]})
+    if (state_dir / "ca.pem").exists():
+        from nabrt.common.security import SecurityError, secure_config
+
+        try:
+            return secure_config(cfg, state_dir, identity)
+        except SecurityError as exc:
+            raise ConfigError(f"--state-dir {state_dir}: {exc}") from None
+    if getattr(args, "secure", False):
+        raise ConfigError(f"--secure: {state_dir} holds no certificates (ca.pem); was it started with "
+                          "`nabrt up --secure`?")
+    return cfg
+
+
+def _default_verdicts_dir(args: argparse.Namespace, cfg: Config, state_dir: Path) -> list[str]:
+    if args.verdicts_dir:
+        return ["--cfg", f"verdicts.dir={Path(args.verdicts_dir).expanduser().resolve()}"]
+    if cfg.verdicts.dir:
+        return []  # configured: the workers read the same configuration
+    return ["--cfg", f"verdicts.dir={(state_dir / 'verdicts').resolve()}"]
+
+
 def _up(args: argparse.Namespace) -> int:
-    from nabrt.services.launcher import start_stack
+    from nabrt.services.launcher import StackSpec, start_stack
 
     cfg = config_from_args(args)
     if args.workers < 1 or args.workers > 64:
         return _err(f"--workers must be in [1, 64], got {args.workers}")
     if args.router is not None and not args.router.startswith(("tcp/", "udp/", "quic/", "tls/", "unixsock-stream/")):
         return _err(f"--router must be a zenoh endpoint like tcp/HOST:PORT, got {args.router!r}")
-    state_dir = _state_dir(args, cfg)
+    if args.secure and args.router is not None and not args.router.startswith(("tcp/", "tls/")):
+        return _err(f"--secure needs a tcp/ or tls/ --router endpoint, got {args.router!r}")
+    state_dir = _state_dir(args, cfg).resolve()
     listen = cfg.zenoh.listen[0] if cfg.zenoh.listen else cfg.zenoh.connect[0]
+    global_args = ["--log-level", str(getattr(args, "log_level", "INFO") or "INFO")]
+    if args.log_json or getattr(args, "log_json_global", False):
+        global_args.append("--log-json")
+    spec = StackSpec(state_dir, args.workers, args.router, listen,
+                     _passthrough(args) + _default_verdicts_dir(args, cfg, state_dir), global_args,
+                     secure=args.secure, restart=args.restart)
     try:
-        state = start_stack(state_dir, args.workers, args.router, listen, _passthrough(args))
-    except (RuntimeError, OSError) as exc:
-        return _err(str(exc), 1)
+        if args.restart:
+            state = _start_supervisor(spec)
+        else:
+            state = start_stack(spec)
+    except (RuntimeError, OSError, ValueError) as exc:
+        return _err(str(exc).splitlines()[0] if str(exc) else repr(exc), 1)
     n = sum(len(v) for v in state["services"].values())
-    where = args.router or f"router pid {state['router']} on {listen}"
-    print(f"nabrt up: {n} workers ({args.workers} per service) connected to {where}")
+    where = args.router or f"router pid {state['router']} on {spec.endpoint}"
+    print(f"nabrt up: {n} workers ({args.workers} per service) connected to {where}"
+          + (" (TLS, client certificates, access control)" if args.secure else "")
+          + (f"; supervisor pid {state['supervisor']} restarts workers" if state.get("supervisor") else ""))
     print(f"  processes: {state_dir / 'processes.json'}")
     print(f"  logs:      {state_dir / 'logs'}")
+    if args.start_timeout > 0:
+        why = _wait_stack_alive(cfg, spec, args.start_timeout)
+        if why is not None:
+            from nabrt.services.launcher import stop_stack
+
+            print(f"nabrt up: {why}", file=sys.stderr)
+            stop_stack(state_dir)
+            print("nabrt up: stopped what was started", file=sys.stderr)
+            return 1
+    return 0
+
+
+def _start_supervisor(spec: object) -> dict[str, object]:
+    """Write stack.json, start ``nabrt supervise`` detached, return processes.json once it wrote it."""
+    import subprocess
+    import time
+
+    from nabrt.services.launcher import StackSpec, _refuse_running, endpoint_in_use, read_state, worker_env
+
+    assert isinstance(spec, StackSpec)
+    state_dir = Path(spec.state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _refuse_running(state_dir)
+    if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
+        raise RuntimeError(f"cannot start the router: {why}; another stack or router may be running "
+                           f"(give another --listen, or --router to join it)")
+    (state_dir / "processes.json").unlink(missing_ok=True)
+    (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
+    log = state_dir / "logs" / "supervisor.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab", buffering=0) as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "nabrt", *spec.global_args, "supervise", "--state-dir",
+                                 str(state_dir)], stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True, env=worker_env(), close_fds=True)
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        if (state_dir / "processes.json").exists():
+            state = read_state(state_dir)
+            if state.get("supervisor") == proc.pid:
+                return state
+        if proc.poll() is not None:
+            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["(empty log)"]
+            raise RuntimeError(f"the supervisor exited (code {proc.returncode}): {tail[0]} (log {log})")
+        time.sleep(0.05)
+    raise RuntimeError(f"the supervisor wrote no processes.json within 120 s (log {log})")
+
+
+#: services whose absence the arbiter survives (its monitors degrade): ``nabrt up`` warns, not fails
+_OPTIONAL = frozenset({"predictor", "negotiation"})
+
+
+def _wait_stack_alive(cfg: Config, spec: object, timeout_s: float) -> str | None:
+    """None once every worker of ``spec`` is alive, else one line naming what did not come up. A service
+    whose workers all exited (and no supervisor restarts them) fails at once; an optional one warns."""
+    import time
+
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.launcher import StackSpec, _tail_of, pid_alive, read_state
+
+    assert isinstance(spec, StackSpec)
+    ccfg = cfg.replace({"zenoh.connect": [spec.endpoint]})
+    if spec.secure:
+        from nabrt.common.security import secure_config
+
+        ccfg = secure_config(ccfg, spec.state_dir, "replay")
+    want = {s: set(ids) for s, ids in spec.worker_ids().items()}
+    t0 = time.monotonic()
+    try:
+        with zr.open_session(ccfg, "client", wait_s=30.0) as session:
+            trackers = {s: zr.LivenessTracker(session, s) for s in want}
+            try:
+                while True:
+                    pending = {s: ids - trackers[s].workers() for s, ids in want.items()}
+                    pending = {s: ids for s, ids in pending.items() if ids}
+                    for s in [s for s in want if s not in pending]:
+                        print(f"  {s} up ({time.monotonic() - t0:.1f} s)", flush=True)
+                        del want[s]
+                    if not pending:
+                        return None
+                    try:
+                        state = read_state(spec.state_dir)
+                    except (FileNotFoundError, ValueError):
+                        state = {}
+                    pids = {str(w["worker"]): int(w["pid"]) for ws in state.get("services", {}).values() for w in ws}
+                    for s, ids in pending.items():
+                        if state.get("supervisor") or not all(w in pids and not pid_alive(pids[w]) for w in ids):
+                            continue
+                        w = sorted(ids)[0]
+                        tail = _tail_of(Path(spec.state_dir) / "logs" / f"{w}.log", 1)
+                        if s in _OPTIONAL:
+                            print(f"nabrt up: warning: {s} did not come up ({w} exited: {tail}); its monitors "
+                                  "degrade (fail-safe)", file=sys.stderr)
+                            del want[s]
+                            continue
+                        return f"service {s} did not come up: {w} exited; its log ends: {tail}"
+                    if time.monotonic() - t0 > timeout_s:
+                        return (f"not alive within {timeout_s:.0f} s: "
+                                + ", ".join(f"{s} ({', '.join(sorted(ids))})" for s, ids in pending.items()
+                                            if s in want))
+                    time.sleep(0.25)
+            finally:
+                for tr in trackers.values():
+                    tr.close()
+    except zr.RouterUnreachable as exc:
+        return f"the router does not answer: {(str(exc).splitlines() or [''])[0]}"
+
+
+def _supervise(args: argparse.Namespace) -> int:
+    import os
+    import threading
+
+    from nabrt.common.zenoh_runtime.router import install_stop_signals, restore_signals
+    from nabrt.services.launcher import Supervisor, _launch, read_spec
+
+    try:
+        spec = read_spec(Path(args.state_dir).expanduser())
+    except (FileNotFoundError, ValueError) as exc:
+        return _err(str(exc), 1)
+    stop = threading.Event()
+    previous = install_stop_signals(stop)
+    try:
+        stack = _launch(spec, None)
+        sup = Supervisor(stack, spec)
+        print(f"nabrt supervise: pid {os.getpid()} supervising {len(stack.procs)} processes", flush=True)
+        sup.run(stop)
+    except (RuntimeError, OSError) as exc:
+        return _err(str(exc), 1)
+    finally:
+        restore_signals(previous)
     return 0
 
 
@@ -181,8 +415,122 @@ def _down(args: argparse.Namespace) -> int:
     n = len(out.get("services", {}))
     killed = [p for p, s in out.get("services", {}).items() if s == "killed"]
     print(f"nabrt down: stopped {n} workers" + (f" ({len(killed)} needed SIGKILL)" if killed else "")
-          + (" and the router" if "router" in out else ""))
+          + (" and the router" if "router" in out else "") + (" and the supervisor" if "supervisor" in out else ""))
     return 0
+
+
+# -- status -----------------------------------------------------------------------------------
+
+def _status(args: argparse.Namespace) -> int:
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.launcher import SERVICES, pid_alive, read_state
+
+    cfg = _stack_cfg(args, config_from_args(args), "replay")
+    doc: dict[str, object] = {"router": {"endpoints": list(cfg.zenoh.connect), "reachable": False}}
+    restarts: dict[str, int] = {}
+    pids: dict[str, int] = {}
+    if args.state_dir is not None:
+        state_dir = _state_dir(args, cfg)
+        try:
+            state = read_state(state_dir)
+        except (FileNotFoundError, ValueError) as exc:
+            state = {}
+            doc["state_dir_error"] = str(exc)
+        restarts = {str(k): int(v) for k, v in (state.get("restarts") or {}).items()}
+        pids = {str(w["worker"]): int(w["pid"]) for ws in state.get("services", {}).values() for w in ws}
+        doc["supervisor"] = state.get("supervisor")
+        doc["secure"] = (state_dir / "ca.pem").exists()
+    doc["cache"] = _cache_state(cfg)
+    services: dict[str, dict[str, object]] = {}
+    try:
+        with zr.open_session(cfg, "client", wait_s=5.0) as session:
+            doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": zr.wait_for_router(session, 3.0)}
+            from nabrt.common.zenoh_runtime import LivenessTracker
+
+            for svc in SERVICES:
+                tr = LivenessTracker(session, svc)
+                tr.wait_for(bool, 0.5)
+                live = sorted(tr.workers())
+                tr.close()
+                stats: dict[str, dict[str, object]] = {}
+                ok, _ = zr.get_all(session, keys.stats_all(svc), None, 3.0)
+                for k, payload in ok:
+                    try:
+                        stats[k.split("/")[3]] = json.loads(payload)
+                    except (ValueError, IndexError):
+                        continue
+                workers = {}
+                for w in sorted(set(live) | {n for n in pids if n.startswith(f"{svc}-")}):
+                    st = stats.get(w, {})
+                    counters = st.get("counters")
+                    shards = counters.get("owned_shards") if isinstance(counters, dict) else None
+                    entry: dict[str, object] = {"alive": w in live, "owned_shards": shards,
+                                                "restarts": restarts.get(w, 0)}
+                    if w in pids:
+                        entry["pid"] = pids[w]
+                        entry["running"] = pid_alive(pids[w])
+                    if svc == "reachability" and st.get("cache_id"):
+                        entry["cache_id"] = st.get("cache_id")
+                    workers[w] = entry
+                services[svc] = {"live": len(live), "workers": workers}
+            try:
+                from nabrt.services.verdicts.client import VerdictClient
+
+                with VerdictClient(cfg, session=session) as client:
+                    doc["runs"] = client.runs()
+            except zr.QueryError as exc:
+                doc["runs_error"] = str(exc)
+    except zr.RouterUnreachable as exc:
+        doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": False, "error": str(exc).splitlines()[0]}
+    doc["services"] = services
+    if args.json:
+        print(json.dumps(doc, indent=2, default=str))
+    else:
+        _print_status(doc)
+    return 0 if isinstance(doc["router"], dict) and doc["router"].get("reachable") else 1
+
+
+def _cache_state(cfg: Config) -> dict[str, object]:
+    from nabrt.brt_cache.cache import CacheError, cache_dir, cache_params, manifest_is_complete
+
+    try:
+        d = cache_dir(cfg)
+        return {"id": d.name, "dir": str(d), "complete": manifest_is_complete(d, cache_params(cfg))}
+    except (CacheError, OSError, ValueError) as exc:
+        return {"error": str(exc)}
+
+
+def _print_status(doc: dict[str, object]) -> None:
+    r = doc["router"]
+    assert isinstance(r, dict)
+    print(f"router {', '.join(r['endpoints'])}: {'reachable' if r.get('reachable') else 'NOT reachable'}"
+          + (f" ({r['error']})" if r.get("error") else ""))
+    if doc.get("supervisor"):
+        print(f"supervisor pid {doc['supervisor']}")
+    services = doc.get("services") or {}
+    assert isinstance(services, dict)
+    for svc, info in services.items():
+        workers = info["workers"]
+        parts = []
+        for w, e in workers.items():
+            bits = ["alive" if e["alive"] else "NOT alive"]
+            if e.get("owned_shards") is not None:
+                bits.append(f"{e['owned_shards']} shards")
+            if e.get("restarts"):
+                bits.append(f"{e['restarts']} restarts")
+            parts.append(f"{w} ({', '.join(bits)})")
+        print(f"{svc}: {info['live']} live" + (": " + "; ".join(parts) if parts else ""))
+    c = doc.get("cache")
+    if isinstance(c, dict):
+        print(f"cache {c.get('id')}: {'complete' if c.get('complete') else 'NOT complete'} ({c.get('dir')})"
+              if "id" in c else f"cache: {c.get('error')}")
+    runs = doc.get("runs")
+    if isinstance(runs, list):
+        print(f"runs: {len(runs)}" + "".join(f"\n  {x['run']}: {x.get('verdicts', 0)} verdicts"
+                                             f"{', ended' if x.get('ended') else ''}" for x in runs))
+    elif doc.get("runs_error"):
+        print(f"runs: no verdict store answers ({doc['runs_error']})")
 
 
 # -- replay -----------------------------------------------------------------------------------
@@ -217,16 +565,27 @@ def _replay(args: argparse.Namespace) -> int:
         pairs = load_pairs(log, args.pairs, cfg)
     except (ReplayError, OSError) as exc:
         return _err(str(exc))
+    if args.timeout is not None and (not args.wait or args.timeout <= 0):
+        return _err("--timeout S needs --wait and S > 0")
+    cfg = _stack_cfg(args, cfg, "replay")
     import zenoh
 
     from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.launcher import services_without_workers
     from nabrt.services.replay.service import Replayer
+    from nabrt.services.verdicts.client import RunClaimRefused
 
     try:
         session = zenoh.open(zr.zenoh_config(cfg, "client" if cfg.zenoh.mode == "router" else None, wait_s=10.0))
     except zenoh.ZError as exc:
-        return _err(f"cannot reach a router at {', '.join(cfg.zenoh.connect)}: {exc}", 1)
+        return _err(f"cannot reach a router at {', '.join(cfg.zenoh.connect)}: {(str(exc).splitlines() or [''])[0]}", 1)
+    mode = "overwrite" if args.overwrite else "append" if args.append else "new"
+    absent = services_without_workers(session, wait_s=1.0)
+    if absent:
+        print(f"nabrt replay: warning: no live worker of {', '.join(absent)}: its monitors degrade or get no "
+              "verdicts", file=sys.stderr)
     bar = None
+    failed = False
     try:
         from tqdm import tqdm
 
@@ -234,19 +593,60 @@ def _replay(args: argparse.Namespace) -> int:
     except Exception:
         bar = None
 
+    import threading
+    import time as _time
+
+    seen = {"t": _time.monotonic(), "i": 0, "total": 1}
+
     def progress(i: int, total: int, verified: int) -> None:
+        seen.update(t=_time.monotonic(), i=i, total=total)
         if bar is not None:
             bar.total = total
             bar.n = i
             bar.set_postfix(verified=verified, refresh=False)
             bar.refresh()
 
+    rep = Replayer(session, cfg, log, args.run, pairs, speed=speed, progress=progress, mode=mode)
+    box: dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            box["result"] = rep.run_replay(wait=args.wait, wait_timeout_s=args.timeout)
+        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+            box["error"] = exc
+
+    # --timeout bounds each wait: S seconds without a frame going out (the replay's window is full of
+    # frames nobody verifies), then S seconds for the last verdicts (run_replay's own wait)
+    worker = threading.Thread(target=run, name="replay", daemon=True)
+    worker.start()
     try:
-        rep = Replayer(session, cfg, log, args.run, pairs, speed=speed, progress=progress)
-        result = rep.run_replay(wait=args.wait)
+        while worker.is_alive():
+            worker.join(0.2)
+            if (args.timeout is not None and worker.is_alive() and seen["i"] < seen["total"]
+                    and _time.monotonic() - seen["t"] > args.timeout):
+                dead = services_without_workers(session, wait_s=1.0)
+                print(f"nabrt replay: FAILED run {args.run}: no frame could go out for {args.timeout:g} s "
+                      f"({seen['i']} of {seen['total']} frames published, their pair-steps unverified); "
+                      + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"),
+                      file=sys.stderr, flush=True)
+                return 1
     finally:
         if bar is not None:
             bar.close()
+    if isinstance(box.get("error"), RunClaimRefused):
+        exc = box["error"]
+        assert isinstance(exc, RunClaimRefused)
+        session.close()
+        flags = "" if "--overwrite" in exc.reason else "; --overwrite replaces the run, --append adds this log to it"
+        return _err(f"replay refused: run {exc.run!r}, log {exc.log}: {exc.reason}{flags}", 1)
+    if "error" in box:
+        err = box["error"]
+        assert isinstance(err, BaseException)
+        raise err
+    result = box["result"]
+    from nabrt.services.replay.service import ReplayResult
+
+    assert isinstance(result, ReplayResult)
     summary = result.summary
     if args.wait:
         store_summary = None
@@ -258,7 +658,7 @@ def _replay(args: argparse.Namespace) -> int:
 
                 # the store receives the verdicts over the same bus, possibly later (much later on a busy
                 # machine): one generous deadline, not a fixed number of tries
-                store_deadline = _t.monotonic() + 60.0
+                store_deadline = _t.monotonic() + (60.0 if result.complete else 0.0)
                 while True:
                     store_summary = c.summary(args.run)
                     if store_summary.get("missing", 1) == 0 and store_summary.get("ended"):
@@ -274,6 +674,16 @@ def _replay(args: argparse.Namespace) -> int:
             store_summary["resent_frames"] = summary.get("resent_frames", 0)
             summary = store_summary
         print(json.dumps(summary, indent=2))
+        dead = services_without_workers(session, wait_s=1.0)
+        failed = not result.complete or (bool(dead) and int(summary.get("degraded", 0) or 0) > 0)
+        if failed:
+            steps = int(result.summary.get("steps", 0) or 0)
+            what = (f"{len(result.missing)} of {steps} pair-steps without verdicts"
+                    + (f" ({result.reason})" if result.reason else "")) if not result.complete else \
+                f"{summary.get('degraded')} of {steps} pair-steps degraded"
+            print(f"nabrt replay: FAILED run {args.run}: {what}; "
+                  + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"),
+                  file=sys.stderr)
         if result.missing:
             print(f"nabrt replay: {len(result.missing)} pair-steps still without verdicts, e.g. "
                   + ", ".join(f"{pair_id(lg, e, o)}@{s}" for lg, e, o, s in result.missing[:10]),
@@ -285,7 +695,7 @@ def _replay(args: argparse.Namespace) -> int:
         session.close()
     except Exception:
         pass
-    return 0 if (not args.wait or result.complete) else 1
+    return 0 if (not args.wait or not failed) else 1
 
 
 # -- verdicts ---------------------------------------------------------------------------------
@@ -318,6 +728,7 @@ def _verdicts(args: argparse.Namespace) -> int:
             check_export_path(args.export)
         except ExportError as exc:
             return _err(str(exc))
+    cfg = _stack_cfg(args, cfg, "reader")
     try:
         client = VerdictClient(cfg)
     except zr.RouterUnreachable as exc:

@@ -15,6 +15,7 @@ from nabrt.common.cli_args import add_config_args, config_from_args
 
 def _eval(args: argparse.Namespace) -> int:
     from nabrt.services.evaluation.evaluate import EvalError, print_table, run_evaluation
+    from nabrt.services.launcher import StackError
 
     cfg = config_from_args(args)
     try:
@@ -26,6 +27,12 @@ def _eval(args: argparse.Namespace) -> int:
     except ValueError as exc:  # bad pairs file, bad log content: named by the reader
         print(f"nabrt eval: {exc}", file=sys.stderr)
         return 2
+    except StackError as exc:  # an infrastructure failure of --mode services: a headline, then the details
+        head, _, rest = str(exc).partition("\n")
+        print(f"nabrt eval: FAILED: {head}", file=sys.stderr)
+        if rest:
+            print(rest, file=sys.stderr)
+        return 1
     print_table(summary)
     print(f"report: {args.out}/report.md")
     return 0

@@ -210,8 +210,12 @@ class RunningStack:
             if bar is not None:
                 bar.close()
         if not result.complete:
-            raise StackError(f"replay of {log.name} incomplete: {len(result.missing)} pair-steps without "
-                             "verdicts")
+            from nabrt.services.launcher import services_without_workers
+
+            dead = services_without_workers(self._session, wait_s=1.0)
+            raise StackError(f"replay of {log.name} incomplete: {len(result.missing)} pair-steps without verdicts"
+                             + (f" ({result.reason})" if result.reason else "") + "; "
+                             + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"))
         name = rep.log_name
         # The verdict store is the source; it is read until it holds every verdict the replay saw
         # arrive (the store receives them over the same bus, possibly a little later; on a busy machine
