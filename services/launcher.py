@@ -55,7 +55,7 @@ if TYPE_CHECKING:
     from nabrt.common.config import Config
 
 __all__ = ["SERVICES", "Stack", "StackError", "StackSpec", "Supervisor", "default_state_dir", "endpoint_in_use",
-           "pid_alive", "read_spec", "read_state", "services_without_workers", "start_stack", "stop_pids",
+           "pid_alive", "read_spec", "refused_endpoints", "read_state", "services_without_workers", "start_stack", "stop_pids",
            "stop_stack", "worker_env", "write_state"]
 
 #: every service ``nabrt up`` starts, in start order (the lookup first: the arbiter needs it)
@@ -376,6 +376,30 @@ def endpoint_in_use(endpoint: str) -> str | None:
         except OSError as exc:
             return f"{endpoint} is in use or cannot be bound ({exc.strerror or exc})"
     return None
+
+
+def refused_endpoints(endpoints: Sequence[str], timeout_s: float = 1.0) -> list[str]:
+    """The ``tcp/``/``tls/`` endpoints of ``endpoints`` that refuse a TCP connection now (nothing listens):
+    a quick check before a command waits seconds for zenoh's own connect timeout. An endpoint that
+    cannot be checked (another protocol, no answer within ``timeout_s``) is not listed."""
+    out = []
+    for ep in endpoints:
+        proto, sep, rest = str(ep).partition("/")
+        host, _, port_s = rest.rpartition(":")
+        if not sep or proto not in ("tcp", "tls"):
+            continue
+        try:
+            port = int(port_s.split("#")[0])
+        except ValueError:
+            continue
+        try:
+            with socket.create_connection((host.strip("[]"), port), timeout=timeout_s):
+                pass
+        except ConnectionRefusedError:
+            out.append(str(ep))
+        except OSError:
+            continue
+    return out
 
 
 def services_without_workers(session: zenoh.Session, services: Sequence[str] = SERVICES,

@@ -135,11 +135,27 @@ def _add_state_args(p: argparse.ArgumentParser) -> None:
                    help="require the state dir's certificates (default: used when the state dir has them)")
 
 
-def _err(msg: str, code: int = 2) -> int:
+def _clean(msg: str) -> str:
+    """``msg`` without zenoh's Rust source location ("... Timeout! at /root/.cargo/.../x.rs:388.")."""
     import re
 
-    # zenoh's errors end in the Rust source location ("... Timeout! at /root/.cargo/.../x.rs:388."): not for users
-    msg = re.sub(r"\s+at \S+\.rs:\d+\.?", "", msg)
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", msg)
+
+
+def _refused(cfg: Config) -> str | None:
+    """One line when nothing listens on any of the client's connect endpoints (checked in ~ms, instead
+    of zenoh's connect timeout), else None."""
+    from nabrt.services.launcher import refused_endpoints
+
+    eps = list(cfg.zenoh.connect)
+    if cfg.zenoh.mode != "peer" and eps and len(refused_endpoints(eps)) == len(eps):
+        return (f"no router at {', '.join(eps)} (connection refused): is the stack up (`nabrt up`), or give "
+                "--connect / --state-dir")
+    return None
+
+
+def _err(msg: str, code: int = 2) -> int:
+    msg = _clean(msg)
     print(f"nabrt: {msg}", file=sys.stderr)
     return code
 
@@ -444,6 +460,8 @@ def _status(args: argparse.Namespace) -> int:
     doc["cache"] = _cache_state(cfg)
     services: dict[str, dict[str, object]] = {}
     try:
+        if (why := _refused(cfg)) is not None:
+            raise zr.RouterUnreachable(why)
         with zr.open_session(cfg, "client", wait_s=5.0) as session:
             doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": zr.wait_for_router(session, 3.0)}
             from nabrt.common.zenoh_runtime import LivenessTracker
@@ -482,7 +500,8 @@ def _status(args: argparse.Namespace) -> int:
             except zr.QueryError as exc:
                 doc["runs_error"] = str(exc)
     except zr.RouterUnreachable as exc:
-        doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": False, "error": str(exc).splitlines()[0]}
+        doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": False,
+                         "error": _clean(str(exc).splitlines()[0])}
     doc["services"] = services
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
@@ -568,6 +587,8 @@ def _replay(args: argparse.Namespace) -> int:
     if args.timeout is not None and (not args.wait or args.timeout <= 0):
         return _err("--timeout S needs --wait and S > 0")
     cfg = _stack_cfg(args, cfg, "replay")
+    if (why := _refused(cfg)) is not None:
+        return _err(why, 1)
     import zenoh
 
     from nabrt.common import zenoh_runtime as zr
@@ -729,6 +750,8 @@ def _verdicts(args: argparse.Namespace) -> int:
         except ExportError as exc:
             return _err(str(exc))
     cfg = _stack_cfg(args, cfg, "reader")
+    if (why := _refused(cfg)) is not None:
+        return _err(why, 1)
     try:
         client = VerdictClient(cfg)
     except zr.RouterUnreachable as exc:

@@ -9,7 +9,7 @@ import pytest
 
 from nabrt.services.cli import build_parser
 
-SUBCOMMANDS = ["router", "brt", "predictor", "negotiation", "serve", "up", "down", "replay",
+SUBCOMMANDS = ["router", "brt", "predictor", "negotiation", "serve", "up", "supervise", "down", "status", "replay",
                "verdicts", "eval", "demo"]
 
 

@@ -82,3 +82,56 @@ def test_stop_stack_refuses_a_missing_or_bad_state_file(tmp_path):
     (tmp_path / "processes.json").write_text("{")
     with pytest.raises(ValueError, match="not valid JSON"):
         read_state(tmp_path)
+
+
+def test_endpoint_in_use_sees_a_listening_port():
+    import socket
+
+    from nabrt.services.launcher import endpoint_in_use
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        port = sock.getsockname()[1]
+        assert "in use" in (endpoint_in_use(f"tcp/127.0.0.1:{port}") or "")
+        assert "in use" in (endpoint_in_use(f"tls/127.0.0.1:{port}") or "")
+    assert endpoint_in_use(f"tcp/127.0.0.1:{port}") is None  # closed: free again
+    assert endpoint_in_use("unixsock-stream//tmp/x") is None  # not checked
+    assert "no port" in (endpoint_in_use("tcp/127.0.0.1:x") or "")
+
+
+def test_supervisor_restarts_an_exiting_worker_with_back_off(tmp_path):
+    """A worker that exits at once (a bad configuration key) is started again after 0.2, 0.4, 0.8 s:
+    the delays double; processes.json lists the latest pid, the supervisor and the restarts."""
+    import json
+    import threading
+    import time
+
+    from nabrt.services.launcher import StackSpec, Supervisor
+
+    spec = StackSpec(tmp_path, 1, router="tcp/127.0.0.1:9", services=("verdicts",))
+    stack = Stack(tmp_path / "logs")
+    stack.worker("verdicts", "verdicts-0", [spec.endpoint], ["--cfg", "nosuch.key=1"])
+    sup = Supervisor(stack, spec, backoff_s=(0.2, 5.0, 60.0), poll_s=0.02)
+    stop = threading.Event()
+    starts: list[float] = []
+    orig = stack.restart
+
+    def restart(name):
+        starts.append(time.monotonic())
+        return orig(name)
+
+    stack.restart = restart  # type: ignore[method-assign]
+    t = threading.Thread(target=sup.run, args=(stop,), daemon=True)
+    t.start()
+    try:
+        wait_until(lambda: len(starts) >= 3, 120, "three restarts")
+    finally:
+        stop.set()
+        t.join(30)
+    assert sup.restarts["verdicts-0"] >= 3
+    assert sup._delay["verdicts-0"] >= 0.8
+    doc = json.loads((tmp_path / "processes.json").read_text())
+    assert doc["supervisor"] == os.getpid() and doc["restarts"]["verdicts-0"] >= 3
+    assert doc["services"]["verdicts"][0]["pid"] == stack.procs["verdicts-0"].pid
+    assert stack.exited()  # run() stopped the stack on the way out

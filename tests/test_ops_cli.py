@@ -1,0 +1,70 @@
+"""Failures a user meets end in one line, not a traceback (issue 16): an unreachable --connect (at
+once, not after zenoh's connect timeout), a closed output pipe, a bad BRT cache."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+from services_helpers import REPO, free_endpoint
+
+
+def run(code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+
+
+def test_unreachable_connect_is_one_line_at_once():
+    ep = free_endpoint()  # nothing listens there
+    for argv in (["verdicts", "--list"], ["replay", "data/taf-bw/recorded_trackfiles/k729_2022-03-16/"
+                                          "vehicle_tracks_007.csv", "--run", "x"]):
+        t0 = time.monotonic()
+        out = subprocess.run([sys.executable, "-m", "nabrt", *argv, "--connect", ep], cwd=REPO, capture_output=True,
+                             text=True, timeout=120)
+        took = time.monotonic() - t0
+        assert out.returncode == 1, out.stderr
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and ep in lines[0] and "connection refused" in lines[0], out.stderr
+        assert took < 8.0, took  # zenoh's own connect timeout alone is 10 s
+
+
+def test_broken_pipe_ends_in_one_line():
+    # a handler whose output pipe closed (`nabrt verdicts ... | head`): main() turns it into one line
+    code = ("import os, sys\n"
+            "from nabrt.services import cli, stack_cli\n"
+            "def closed(args):\n"
+            "    raise BrokenPipeError(32, 'Broken pipe')\n"
+            "stack_cli._down = closed\n"
+            "sys.exit(cli.main(['down', '--state-dir', '/nonexistent']))\n")
+    out = run(code)
+    assert out.returncode == 141
+    assert out.stderr.strip().splitlines() == ["nabrt: output closed by the reader (broken pipe)"], out.stderr
+
+
+def test_cache_error_and_unreachable_router_end_in_one_line():
+    for exc, expect in (("CacheError('entry full.npy: sha256 mismatch')", "BRT cache: entry full.npy"),
+                        ("RouterUnreachable('cannot open a zenoh client session\\nmore')",
+                         "cannot open a zenoh client session")):
+        code = ("import sys\n"
+                "from nabrt.brt_cache.cache import CacheError\n"
+                "from nabrt.common.zenoh_runtime.session import RouterUnreachable\n"
+                "from nabrt.services import cli, stack_cli\n"
+                "def fails(args):\n"
+                f"    raise {exc}\n"
+                "stack_cli._down = fails\n"
+                "sys.exit(cli.main(['down', '--state-dir', '/nonexistent']))\n")
+        out = run(code)
+        assert out.returncode == 1, out.stderr
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("nabrt: ") and expect in lines[0], out.stderr
+
+
+def test_a_bug_still_shows_its_traceback():
+    code = ("import sys\n"
+            "from nabrt.services import cli, stack_cli\n"
+            "def fails(args):\n"
+            "    raise ZeroDivisionError('a bug')\n"
+            "stack_cli._down = fails\n"
+            "sys.exit(cli.main(['down', '--state-dir', '/nonexistent']))\n")
+    out = run(code)
+    assert out.returncode == 1 and "Traceback" in out.stderr and "ZeroDivisionError" in out.stderr
