@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from nabrt.common.messages import Verdict
 from nabrt.common.identity import pair_id
 
-__all__ = ["register", "SERVE_CHOICES"]
+__all__ = ["register", "SERVE_CHOICES", "add_cache_args", "cache_notice", "profile_cli_args", "profile_overrides"]
 
 SERVE_CHOICES = ("reachability", "arbiter", "verdicts", "predictor", "negotiation", "router")
 
@@ -38,6 +38,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("service", choices=SERVE_CHOICES, help="which service")
     p.add_argument("--worker", metavar="ID", default=None,
                    help="worker id (default <service>-<host>-<pid>); shards are spread over live ids")
+    add_cache_args(p)
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_serve)
@@ -65,6 +66,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--log-json", action="store_true", help="workers log JSON lines")
     p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
                    help="how long to wait for every worker to be alive (default 600; 0: do not wait)")
+    add_cache_args(p)
     add_config_args(p)
     p.set_defaults(func=_up)
 
@@ -127,6 +129,63 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=_verdicts)
 
 
+def add_cache_args(p: argparse.ArgumentParser) -> None:
+    """``--profile`` and ``--no-build`` of a command that opens (or has a worker open) the BRT cache."""
+    p.add_argument("--profile", choices=("default", "small", "demo"), default="default",
+                   help="BRT cache profile (brt_cache.profiles): default 37 entries, small 11, demo 4; "
+                        "--cfg keys win over it")
+    p.add_argument("--no-build", action="store_true",
+                   help="refuse to start when the cache is not built (and print the command that builds it)")
+
+
+def profile_overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The ``--profile``'s config values, less those the command line sets with ``--cfg``."""
+    from nabrt.brt_cache.profiles import PROFILES
+    from nabrt.common.config import parse_overrides
+
+    make = PROFILES.get(getattr(args, "profile", None) or "default")
+    if make is None:
+        return {}
+    mine = parse_overrides(getattr(args, "cfg", None) or [])
+    return {k: v for k, v in make().items() if k not in mine}
+
+
+def profile_cli_args(args: argparse.Namespace) -> list[str]:
+    """:func:`profile_overrides` as ``--cfg key=value`` for the workers."""
+    out: list[str] = []
+    for k, v in profile_overrides(args).items():
+        out += ["--cfg", f"{k}={v if isinstance(v, str) else json.dumps(v)}"]
+    return out
+
+
+def cache_notice(cfg: Config, args: argparse.Namespace) -> tuple[bool, str] | None:
+    """None when the configured BRT cache is complete; else ``(refuse, text)``: what will be built
+    (profile, entries, estimated disk) or, with ``--no-build``, a refusal with the command to build it."""
+    from math import prod
+
+    from nabrt.brt_cache.cache import cache_dir, cache_params, manifest_is_complete
+    from nabrt.brt_cache.lattice import Lattice
+
+    d = cache_dir(cfg)
+    if manifest_is_complete(d, cache_params(cfg)):
+        return None
+    profile = getattr(args, "profile", None) or "default"
+    entries = len(Lattice.from_config(cfg).entries())
+    per = 2 if cfg.cache.store_dtype == "float16" else 4
+    mib = prod(cfg.grid.shape) * entries * per / 2**20
+    what = (f"the BRT cache {d.name} (profile {profile}: {entries} entries, grid "
+            f"{'x'.join(map(str, cfg.grid.shape))}, about {mib:.1f} MiB in {d.parent}) is not built")
+    build = "nabrt brt build" + (f" --profile {profile}" if profile != "default" else "")
+    if getattr(args, "config", None):
+        build += f" --config {args.config}"
+    for c in getattr(args, "cfg", None) or []:
+        build += f" --cfg {c}"
+    if getattr(args, "no_build", False):
+        return True, f"{what}; build it first with `{build}`"
+    return False, (f"{what}; building it now (profile demo: a few minutes, small: ~12 min, default: "
+                   f"about an hour on 2 cores; --no-build refuses instead, `{build}` builds it alone)")
+
+
 def _add_state_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-dir", metavar="DIR", default=None,
                    help="a nabrt up state dir: connect to its router (unless --connect) and, when it holds "
@@ -163,7 +222,7 @@ def _err(msg: str, code: int = 2) -> int:
 # -- serve ------------------------------------------------------------------------------------
 
 def _serve(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
+    cfg = config_from_args(args, **profile_overrides(args))
     if args.worker is not None:
         from nabrt.common import keys
 
@@ -181,6 +240,14 @@ def _serve(args: argparse.Namespace) -> int:
             return _err(str(exc), 1)
     if name == "reachability":
         from nabrt.services.reachability.service import serve
+
+        notice = cache_notice(cfg, args)
+        if notice is not None:
+            refuse, text = notice
+            print(f"nabrt serve reachability: {text}" + ("" if refuse else "; the worker shows up alive once it "
+                                                         "is open"), file=sys.stderr, flush=True)
+            if refuse:
+                return 1
     elif name == "arbiter":
         from nabrt.services.arbiter.service import serve
     elif name == "verdicts":
@@ -258,7 +325,7 @@ def _default_verdicts_dir(args: argparse.Namespace, cfg: Config, state_dir: Path
 def _up(args: argparse.Namespace) -> int:
     from nabrt.services.launcher import StackSpec, start_stack
 
-    cfg = config_from_args(args)
+    cfg = config_from_args(args, **profile_overrides(args))
     if args.workers < 1 or args.workers > 64:
         return _err(f"--workers must be in [1, 64], got {args.workers}")
     if args.router is not None and not args.router.startswith(("tcp/", "udp/", "quic/", "tls/", "unixsock-stream/")):
@@ -270,8 +337,16 @@ def _up(args: argparse.Namespace) -> int:
     global_args = ["--log-level", str(getattr(args, "log_level", "INFO") or "INFO")]
     if args.log_json or getattr(args, "log_json_global", False):
         global_args.append("--log-json")
+    notice = cache_notice(cfg, args) if "reachability" in StackSpec(state_dir).services else None
+    if notice is not None:
+        refuse, text = notice
+        print(f"nabrt up: {text}" + ("" if refuse else "; the reachability worker builds it and shows up alive "
+                                     "once it is open"), file=sys.stderr, flush=True)
+        if refuse:
+            return 1
     spec = StackSpec(state_dir, args.workers, args.router, listen,
-                     _passthrough(args) + _default_verdicts_dir(args, cfg, state_dir), global_args,
+                     profile_cli_args(args) + _passthrough(args) + _default_verdicts_dir(args, cfg, state_dir),
+                     global_args,
                      secure=args.secure, restart=args.restart)
     try:
         if args.restart:

@@ -16,8 +16,15 @@ from nabrt.common.cli_args import add_config_args, config_from_args
 def _eval(args: argparse.Namespace) -> int:
     from nabrt.services.evaluation.evaluate import EvalError, print_table, run_evaluation
     from nabrt.services.launcher import StackError
+    from nabrt.services.stack_cli import cache_notice, profile_overrides
 
-    cfg = config_from_args(args)
+    cfg = config_from_args(args, **profile_overrides(args))
+    notice = cache_notice(cfg, args)
+    if notice is not None:
+        refuse, text = notice
+        print(f"nabrt eval: {text}", file=sys.stderr, flush=True)
+        if refuse:
+            return 1
     try:
         summary = run_evaluation(args.tracks, cfg, args.out, map_path=args.map, pairs=args.pairs,
                                  mode=args.verify_mode, closed_loop=args.closed_loop, progress=True)
@@ -63,6 +70,9 @@ def register(sub) -> None:
     p.add_argument("--closed-loop", action="store_true",
                    help="also run the closed-loop counterfactual (the ego follows each monitor's safety controller)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    from nabrt.services.stack_cli import add_cache_args
+
+    add_cache_args(p)
     add_config_args(p)
     p.set_defaults(func=_eval)
 
