@@ -272,7 +272,7 @@ class Stack:
                 up = all_exited = False
                 while True:
                     left = deadline - time.monotonic()
-                    if trackers[service].wait_for(lambda ws, want=want: want <= ws, max(0.0, min(0.5, left))):
+                    if trackers[service].wait_for(want.issubset, max(0.0, min(0.5, left))):
                         up = True
                         break
                     all_exited = bool(mine) and all(p.popen.poll() is not None for p in mine)

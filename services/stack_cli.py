@@ -18,11 +18,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from nabrt.common.config import Config
     from nabrt.common.messages import Verdict
 from nabrt.common.identity import pair_id
@@ -238,6 +240,7 @@ def _serve(args: argparse.Namespace) -> int:
             return run_router(cfg)
         except RouterUnreachable as exc:
             return _err(str(exc), 1)
+    serve: Callable[..., int]
     if name == "reachability":
         from nabrt.services.reachability.service import serve
 
@@ -374,7 +377,7 @@ def _up(args: argparse.Namespace) -> int:
     return 0
 
 
-def _start_supervisor(spec: object) -> dict[str, object]:
+def _start_supervisor(spec: object) -> dict[str, Any]:
     """Write stack.json, start ``nabrt supervise`` detached, return processes.json once it wrote it."""
     import subprocess
     import time
@@ -729,12 +732,11 @@ def _replay(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
-    if isinstance(box.get("error"), RunClaimRefused):
-        exc = box["error"]
-        assert isinstance(exc, RunClaimRefused)
+    refused = box.get("error")
+    if isinstance(refused, RunClaimRefused):
         session.close()
-        flags = "" if "--overwrite" in exc.reason else "; --overwrite replaces the run, --append adds this log to it"
-        return _err(f"replay refused: run {exc.run!r}, log {exc.log}: {exc.reason}{flags}", 1)
+        flags = "" if "--overwrite" in refused.reason else "; --overwrite replaces the run, --append adds this log to it"
+        return _err(f"replay refused: run {refused.run!r}, log {refused.log}: {refused.reason}{flags}", 1)
     if "error" in box:
         err = box["error"]
         assert isinstance(err, BaseException)
