@@ -19,6 +19,18 @@ def _eval(args: argparse.Namespace) -> int:
     from nabrt.services.stack_cli import cache_notice, profile_overrides
 
     cfg = config_from_args(args, **profile_overrides(args))
+    if args.map is not None:
+        from nabrt.common.logs import LogError
+        from nabrt.common.maps import MapError
+        from nabrt.services.stack_cli import map_warnings
+
+        for track in args.tracks:
+            try:
+                for warning in map_warnings(track, args.map):
+                    print(f"nabrt eval: warning: {warning}", file=sys.stderr)
+            except (MapError, LogError, OSError) as exc:
+                print(f"nabrt eval: {exc}", file=sys.stderr)
+                return 2
     notice = cache_notice(cfg, args)
     if notice is not None:
         refuse, text = notice
