@@ -7,9 +7,9 @@ import subprocess
 import sys
 
 import pytest
+from wait_helpers import wait_until
 
 from nabrt.services.launcher import Stack, StackError, pid_alive, read_state, stop_stack
-from wait_helpers import wait_until
 
 pytestmark = pytest.mark.integration
 

@@ -9,9 +9,9 @@ import subprocess
 import sys
 
 import pytest
+from wait_helpers import wait_until
 
 from services_helpers import LOG_007, REPO, write_config
-from wait_helpers import wait_until
 
 ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
 

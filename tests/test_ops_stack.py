@@ -13,9 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from wait_helpers import wait_until
 
 from services_helpers import LOG_001, LOG_007, REPO, free_endpoint, write_config
-from wait_helpers import wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
