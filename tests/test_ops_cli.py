@@ -68,3 +68,24 @@ def test_a_bug_still_shows_its_traceback():
             "sys.exit(cli.main(['down', '--state-dir', '/nonexistent']))\n")
     out = run(code)
     assert out.returncode == 1 and "Traceback" in out.stderr and "ZeroDivisionError" in out.stderr
+
+
+def test_eval_services_failure_is_a_headline(tmp_path):
+    """``eval --mode services``: a StackError (a dead service, an incomplete replay) is a FAILED headline
+    and exit 1, the details after it (here run_evaluation is replaced by one that fails that way)."""
+    code = ("import sys\n"
+            "from nabrt.services import cli\n"
+            "from nabrt.services.evaluation import evaluate\n"
+            "from nabrt.services.launcher import StackError\n"
+            "def fails(*a, **k):\n"
+            "    raise StackError('replay of x incomplete: 3 pair-steps without verdicts; no live worker of: "
+            "arbiter\\n--- arbiter-0 log ends')\n"
+            "evaluate.run_evaluation = fails\n"
+            f"sys.exit(cli.main(['eval', '--tracks', 'x.csv', '--out', {str(tmp_path / 'ev')!r}, '--mode', 'services',"
+            f" '--cfg', 'cache.dir={tmp_path / 'none'}']))\n")
+    out = run(code)
+    assert out.returncode == 1, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if "FAILED" in ln]
+    assert lines == ["nabrt eval: FAILED: replay of x incomplete: 3 pair-steps without verdicts; no live worker of: "
+                     "arbiter"], out.stderr
+    assert "--- arbiter-0 log ends" in out.stderr

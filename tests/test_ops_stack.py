@@ -86,12 +86,23 @@ def test_claims_timeout_status_and_verdicts_that_survive_down_up(tmp_path, stack
         assert kept.returncode == 0, kept.stderr
         assert json.loads(kept.stdout)["verified"] == both["verified"]
 
+        # no lookup worker: every verdict arrives, degraded (lookup failed): still a failure, named
+        reach = json.loads((state / "processes.json").read_text())["services"]["reachability"][0]["pid"]
+        os.kill(int(reach), signal.SIGKILL)
+        nolookup = nabrt("replay", str(LOG_007), "--run", "r2", "--speed", "max", "--wait", "--timeout", "60",
+                         "--state-dir", str(state), "--config", c)
+        assert nolookup.returncode == 1
+        head = [ln for ln in nolookup.stderr.splitlines() if "FAILED" in ln]
+        assert len(head) == 1 and "degraded" in head[0] and "no live worker of: reachability" in head[0], \
+            nolookup.stderr[-3000:]
+        assert summary_of(nolookup)["missing"] == 0
+
         os.kill(arbiter_pid(state), signal.SIGKILL)
-        dead = nabrt("replay", str(LOG_007), "--run", "r2", "--speed", "max", "--wait", "--timeout", "30",
+        dead = nabrt("replay", str(LOG_007), "--run", "r3", "--speed", "max", "--wait", "--timeout", "30",
                      "--state-dir", str(state), "--config", c)
         assert dead.returncode == 1
         head = [ln for ln in dead.stderr.splitlines() if "FAILED" in ln]
-        assert len(head) == 1 and "no live worker of: arbiter" in head[0], dead.stderr[-3000:]
+        assert len(head) == 1 and "no live worker of: reachability, arbiter" in head[0], dead.stderr[-3000:]
     finally:
         down = nabrt("down", "--state-dir", str(state))
     assert down.returncode == 0, down.stderr
