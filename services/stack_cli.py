@@ -642,6 +642,8 @@ def _print_status(doc: dict[str, object]) -> None:
     assert isinstance(r, dict)
     print(f"router {', '.join(r['endpoints'])}: {'reachable' if r.get('reachable') else 'NOT reachable'}"
           + (f" ({r['error']})" if r.get("error") else ""))
+    if doc.get("state_dir_error"):
+        print(f"state dir: {doc['state_dir_error']}")
     if doc.get("supervisor"):
         print(f"supervisor pid {doc['supervisor']}")
     services = doc.get("services") or {}
