@@ -41,8 +41,9 @@ def _items(cfg, max_items: int):
     from nabrt.common.pairs import extract_pairs
     from nabrt.services.negotiation.logic import HumanInput, Observation, RobotPlan
 
-    log = load_log(REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv",
-                   half_window_s=1.0)
+    log = load_log(
+        REPO / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv", half_window_s=1.0
+    )
     seqs = []  # per pair: list of (t_ms, human, plan, obs)
     for pair in extract_pairs(log, interacting=True):
         h, r = log.tracks[pair.other], log.tracks[pair.ego]
@@ -55,10 +56,20 @@ def _items(cfg, max_items: int):
                 continue
             a = np.gradient(h.v, h.t_ms / 1000.0)
             lo, hi = float(a[ih].min()) - 1.0, float(a[ih].max()) + 1.0
-            human = HumanInput(np.stack([h.x[ih], h.y[ih]], 1), h.v[ih], (lo, hi), (-0.1, 0.1),
-                               v0_mps=float(h.v[ih[0]]), heading_rad=float(h.psi[ih[0]]))
-            plan = RobotPlan((r.t_ms[ir] - t0) / 1000.0, np.stack([r.x[ir], r.y[ir]], 1), r.v[ir],
-                             heading_rad=float(r.psi[ir[0]]))
+            human = HumanInput(
+                np.stack([h.x[ih], h.y[ih]], 1),
+                h.v[ih],
+                (lo, hi),
+                (-0.1, 0.1),
+                v0_mps=float(h.v[ih[0]]),
+                heading_rad=float(h.psi[ih[0]]),
+            )
+            plan = RobotPlan(
+                (r.t_ms[ir] - t0) / 1000.0,
+                np.stack([r.x[ir], r.y[ir]], 1),
+                r.v[ir],
+                heading_rad=float(r.psi[ir[0]]),
+            )
             steps.append((t0, human, plan, Observation(h.t_ms[io], a[io])))
         if steps:
             seqs.append(steps)
@@ -78,10 +89,20 @@ def _merges(model, n: int):
     for _ in range(n):
         dx, vh, vr = rng.uniform(1, 5), rng.uniform(8, 13), rng.uniform(8, 13)
         xs = np.linspace(0.0, 40.0, 41)
-        human = HumanInput(np.stack([xs, np.zeros_like(xs)], 1), np.full(41, vh), (-5.0, 3.0), (-0.1, 0.1),
-                           v0_mps=vh, heading_rad=0.0)
-        plan = RobotPlan(tau, np.stack([dx + vr * tau, 3.5 * np.clip(1 - tau / 1.5, 0, 1)], 1),
-                         np.full(tau.size, vr), heading_rad=0.0)
+        human = HumanInput(
+            np.stack([xs, np.zeros_like(xs)], 1),
+            np.full(41, vh),
+            (-5.0, 3.0),
+            (-0.1, 0.1),
+            v0_mps=vh,
+            heading_rad=0.0,
+        )
+        plan = RobotPlan(
+            tau,
+            np.stack([dx + vr * tau, 3.5 * np.clip(1 - tau / 1.5, 0, 1)], 1),
+            np.full(tau.size, vr),
+            heading_rad=0.0,
+        )
         seqs.append([(0, human, plan, Observation.empty())])
     return seqs
 
@@ -127,30 +148,42 @@ def main() -> int:
         for run in range(args.runs + 1):
             pairs = [model.new_pair() for _ in range(B)]
             for start in range(0, len(flat) - B + 1, B):
-                items = [(pairs[i], 10_000_000 * run + start + 1, h, p, o)
-                         for i, (_, h, p, o) in enumerate(flat[start:start + B])]
+                items = [
+                    (pairs[i], 10_000_000 * run + start + 1, h, p, o)
+                    for i, (_, h, p, o) in enumerate(flat[start : start + B])
+                ]
                 c, t = time.process_time(), time.perf_counter()
                 model.step_batch(items)
                 if run:
                     per_batch.append(time.perf_counter() - t)
                     per_batch_cpu.append(time.process_time() - c)
         r = {
-            "single": {"median_ms": round(statistics.median(single_ms), 3),
-                       "p90_ms": round(float(np.percentile(single_ms, 90)), 3),
-                       "median_cpu_ms": round(statistics.median(single_cpu_ms), 3),
-                       "n": len(single_ms), "degraded": degraded},
-            "batched": {"batch": B, "median_call_ms": round(statistics.median(per_batch) * 1000, 2),
-                        "pair_steps_per_s_wall": round(B / statistics.median(per_batch), 1),
-                        "pair_steps_per_s_cpu": round(B / statistics.median(per_batch_cpu), 1),
-                        "cpu_ms_per_pair_step": round(statistics.median(per_batch_cpu) / B * 1000, 3),
-                        "n_calls": len(per_batch)},
+            "single": {
+                "median_ms": round(statistics.median(single_ms), 3),
+                "p90_ms": round(float(np.percentile(single_ms, 90)), 3),
+                "median_cpu_ms": round(statistics.median(single_cpu_ms), 3),
+                "n": len(single_ms),
+                "degraded": degraded,
+            },
+            "batched": {
+                "batch": B,
+                "median_call_ms": round(statistics.median(per_batch) * 1000, 2),
+                "pair_steps_per_s_wall": round(B / statistics.median(per_batch), 1),
+                "pair_steps_per_s_cpu": round(B / statistics.median(per_batch_cpu), 1),
+                "cpu_ms_per_pair_step": round(statistics.median(per_batch_cpu) / B * 1000, 3),
+                "n_calls": len(per_batch),
+            },
         }
-        print(f"[{label}] single pair-step: median {r['single']['median_ms']:.2f} ms wall, "
-              f"{r['single']['median_cpu_ms']:.2f} ms CPU (p90 wall {r['single']['p90_ms']:.2f}) over "
-              f"{len(single_ms)} ({degraded} degraded)")
-        print(f"[{label}] batched (B={B}): {r['batched']['pair_steps_per_s_cpu']:.0f} pair-steps per CPU-second "
-              f"({r['batched']['cpu_ms_per_pair_step']:.2f} ms CPU each), "
-              f"{r['batched']['pair_steps_per_s_wall']:.0f} per wall-second, over {len(per_batch)} calls")
+        print(
+            f"[{label}] single pair-step: median {r['single']['median_ms']:.2f} ms wall, "
+            f"{r['single']['median_cpu_ms']:.2f} ms CPU (p90 wall {r['single']['p90_ms']:.2f}) over "
+            f"{len(single_ms)} ({degraded} degraded)"
+        )
+        print(
+            f"[{label}] batched (B={B}): {r['batched']['pair_steps_per_s_cpu']:.0f} pair-steps per CPU-second "
+            f"({r['batched']['cpu_ms_per_pair_step']:.2f} ms CPU each), "
+            f"{r['batched']['pair_steps_per_s_wall']:.0f} per wall-second, over {len(per_batch)} calls"
+        )
         return r
 
     real = measure(seqs, "k733")
@@ -158,11 +191,21 @@ def main() -> int:
 
     res = {
         "benchmark": "negotiation pair-step",
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "python": platform.python_version(), "numpy": np.__version__, "pinned_cpu": cpu,
-                    "os_cpu_count": os.cpu_count(), "load_avg_1m": os.getloadavg()[0]},
-        "config": {"n_controllers": cfg.negotiation.n_controllers, "horizon_s": cfg.negotiation.horizon_s,
-                   "dt_s": cfg.negotiation.dt_s, "weights": model.weights.source},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "pinned_cpu": cpu,
+            "os_cpu_count": os.cpu_count(),
+            "load_avg_1m": os.getloadavg()[0],
+        },
+        "config": {
+            "n_controllers": cfg.negotiation.n_controllers,
+            "horizon_s": cfg.negotiation.horizon_s,
+            "dt_s": cfg.negotiation.dt_s,
+            "weights": model.weights.source,
+        },
         "inputs": {"pairs": len(seqs), "pair_steps": n_items, "source": "k733 interacting pairs"},
         "runs": args.runs,
         "k733": real,

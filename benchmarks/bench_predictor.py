@@ -58,15 +58,32 @@ def main() -> int:
                 pred.predict(batch, m)
                 times.append(time.perf_counter() - t0)
             med = statistics.median(times)
-            row = {"batch": n, "map": use_map, "median_s": med, "agents_per_s": n / med,
-                   "min_s": min(times), "max_s": max(times), "runs": args.runs}
+            row = {
+                "batch": n,
+                "map": use_map,
+                "median_s": med,
+                "agents_per_s": n / med,
+                "min_s": min(times),
+                "max_s": max(times),
+                "runs": args.runs,
+            }
             results.append(row)
-            print(f"map={'yes' if use_map else 'no ':3s} batch={n:5d}  median {med * 1000:9.2f} ms  "
-                  f"{n / med:9.0f} agents/s  (runs {args.runs}, min {min(times) * 1000:.2f} ms)")
-    out = {"benchmark": "predictor_batched_inference", "torch_threads": torch.get_num_threads(),
-           "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                       "python": platform.python_version(), "torch": torch.__version__},
-           "model_version": pred.model_version, "results": results}
+            print(
+                f"map={'yes' if use_map else 'no ':3s} batch={n:5d}  median {med * 1000:9.2f} ms  "
+                f"{n / med:9.0f} agents/s  (runs {args.runs}, min {min(times) * 1000:.2f} ms)"
+            )
+    out = {
+        "benchmark": "predictor_batched_inference",
+        "torch_threads": torch.get_num_threads(),
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+        },
+        "model_version": pred.model_version,
+        "results": results,
+    }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.json}")

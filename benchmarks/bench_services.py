@@ -26,7 +26,6 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import threading
@@ -48,8 +47,12 @@ def profile_overrides(name: str) -> dict:
 
         return dict(small_overrides())
     if name == "tiny":
-        return {"grid.shape": [9, 9, 8, 5, 5], "cache.a_lattice_step_mps2": 4.0, "solver.accuracy": "low",
-                "solver.compile": "off"}
+        return {
+            "grid.shape": [9, 9, 8, 5, 5],
+            "cache.a_lattice_step_mps2": 4.0,
+            "solver.accuracy": "low",
+            "solver.compile": "off",
+        }
     return {}
 
 
@@ -58,8 +61,12 @@ def write_toml(path: Path, over: dict) -> None:
     for k, v in over.items():
         s, f = k.split(".", 1)
         sections.setdefault(s, {})[f] = v
-    path.write_text("".join(f"[{s}]\n" + "".join(f"{f} = {json.dumps(v)}\n" for f, v in vals.items())
-                            for s, vals in sections.items()))
+    path.write_text(
+        "".join(
+            f"[{s}]\n" + "".join(f"{f} = {json.dumps(v)}\n" for f, v in vals.items())
+            for s, vals in sections.items()
+        )
+    )
 
 
 def stages_available() -> list[str]:
@@ -74,12 +81,13 @@ def stages_available() -> list[str]:
 
 
 def start(state: Path, workers: int, cfg_path: Path, services: list[str]):
+    from nabrt.common.config import load_config
     from nabrt.services.launcher import start_stack
 
-    from nabrt.common.config import load_config
-
     cfg = load_config(cfg_path, env={})
-    st = start_stack(state, workers, None, cfg.zenoh.listen[0], ["--config", str(cfg_path)], services=services)
+    st = start_stack(
+        state, workers, None, cfg.zenoh.listen[0], ["--config", str(cfg_path)], services=services
+    )
     return cfg, st
 
 
@@ -103,8 +111,18 @@ def replay_many(session_factory, cfg, log, pairs, copies: int, speed: float, t_r
 
     def one(i: int) -> None:
         name = f"{log.name[:100]}_c{i}"
-        rep = Replayer(sessions[i], cfg, log, run, pairs, speed=speed, log_name=name, t_range_ms=t_range_ms,
-                       window=4096, stall_s=60.0)
+        rep = Replayer(
+            sessions[i],
+            cfg,
+            log,
+            run,
+            pairs,
+            speed=speed,
+            log_name=name,
+            t_range_ms=t_range_ms,
+            window=4096,
+            stall_s=60.0,
+        )
         results[i] = rep.run_replay(wait=True, wait_timeout_s=900)
 
     t0 = time.monotonic()
@@ -131,8 +149,13 @@ def stage_latencies(session, cfg, run: str, steps: int, wait_s: float = 30.0) ->
             if (s["steps"] >= steps and s["missing"] == 0) or time.monotonic() > deadline:
                 break
             time.sleep(0.5)
-    return {"store_steps": s["steps"], "store_missing": s["missing"], "degraded_steps": s["degraded"],
-            "monitors": s["monitors"], "stage_latency_ms": s["latency_ms"]}
+    return {
+        "store_steps": s["steps"],
+        "store_missing": s["missing"],
+        "degraded_steps": s["degraded"],
+        "monitors": s["monitors"],
+        "stage_latency_ms": s["latency_ms"],
+    }
 
 
 def service_counters(session, services: list[str]) -> dict:
@@ -149,7 +172,11 @@ def service_counters(session, services: list[str]) -> dict:
             tot["workers"] += 1
             tot["errors"] += int(doc.get("errors", 0))
             for k, v in doc.get("counters", {}).items():
-                if isinstance(v, (int, float)) and k not in ("owned_shards", "live_workers", "arbiter_workers"):
+                if isinstance(v, (int, float)) and k not in (
+                    "owned_shards",
+                    "live_workers",
+                    "arbiter_workers",
+                ):
                     tot[k] = tot.get(k, 0) + v
         out[svc] = tot
     return out
@@ -159,30 +186,51 @@ def pcts(xs) -> dict:
     a = np.asarray(xs, dtype=float)
     if not a.size:
         return {}
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--profile", default="small", choices=("small", "tiny", "default"))
     ap.add_argument("--cache-dir", default=None, help="cache.dir (default: a temporary directory)")
-    ap.add_argument("--cfg", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra configuration override on top of the profile (JSON values; repeatable)")
+    ap.add_argument(
+        "--cfg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra configuration override on top of the profile (JSON values; repeatable)",
+    )
     ap.add_argument("--workers", default="1,2", help="workers per service for the throughput runs")
     ap.add_argument("--throughput-log", default=str(K729_004))
-    ap.add_argument("--core-too", action="store_true",
-                    help="also measure throughput without the predictor and negotiation stages (degraded)")
+    ap.add_argument(
+        "--core-too",
+        action="store_true",
+        help="also measure throughput without the predictor and negotiation stages (degraded)",
+    )
     ap.add_argument("--copies", type=int, default=8, help="concurrent copies of the k733 window (latency)")
-    ap.add_argument("--window-s", type=float, default=20.0, help="length of the k733 window replayed (latency)")
+    ap.add_argument(
+        "--window-s", type=float, default=20.0, help="length of the k733 window replayed (latency)"
+    )
     ap.add_argument("--latency-workers", type=int, default=2)
     ap.add_argument("--out", default=str(REPO / "benchmarks/results/bench_services.json"))
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
-    ap.add_argument("--latency-core", action="store_true",
-                    help="latency run without the predictor and negotiation stages (degraded verdicts)")
-    ap.add_argument("--lease-ms", type=int, default=10000,
-                    help="zenoh.lease_ms: an overloaded 2-core machine misses short leases and re-shards")
+    ap.add_argument(
+        "--latency-core",
+        action="store_true",
+        help="latency run without the predictor and negotiation stages (degraded verdicts)",
+    )
+    ap.add_argument(
+        "--lease-ms",
+        type=int,
+        default=10000,
+        help="zenoh.lease_ms: an overloaded 2-core machine misses short leases and re-shards",
+    )
     args = ap.parse_args()
 
     import zenoh
@@ -210,17 +258,37 @@ def main() -> int:
     build_s = time.monotonic() - t0
     stages = stages_available()
     services = ["reachability", "verdicts", *stages, "arbiter"]
-    result: dict = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                                "python": platform.python_version(), "loadavg_start": os.getloadavg()},
-                    "profile": args.profile, "cfg": args.cfg, "cache_dir": str(cache_dir), "cache_ready_s": build_s,
-                    "stages_running": stages, "throughput": [], "latency": None}
+    result: dict = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "loadavg_start": os.getloadavg(),
+        },
+        "profile": args.profile,
+        "cfg": args.cfg,
+        "cache_dir": str(cache_dir),
+        "cache_ready_s": build_s,
+        "stages_running": stages,
+        "throughput": [],
+        "latency": None,
+    }
 
     def run_stack(workers: int, name: str, services=services):
         ep = zr.free_endpoint()
         cfg_path = tmp / f"{name}.toml"
-        write_toml(cfg_path, {**over, "zenoh.connect": [ep], "zenoh.listen": [ep], "timeouts.prediction_ms": 5000,
-                              "timeouts.negotiation_ms": 5000, "timeouts.lookup_ms": 5000,
-                              "zenoh.lease_ms": args.lease_ms})
+        write_toml(
+            cfg_path,
+            {
+                **over,
+                "zenoh.connect": [ep],
+                "zenoh.listen": [ep],
+                "timeouts.prediction_ms": 5000,
+                "timeouts.negotiation_ms": 5000,
+                "timeouts.lookup_ms": 5000,
+                "zenoh.lease_ms": args.lease_ms,
+            },
+        )
         cfg, _ = start(tmp / name, workers, cfg_path, list(services))
         session = zenoh.open(zr.zenoh_config(cfg, "client", wait_s=30))
         wait_ready(session, services, workers)
@@ -236,14 +304,30 @@ def main() -> int:
         try:
             log = load_log(args.throughput_log)
             pairs = load_pairs(log, "auto", cfg)
-            res, wall = replay_many(lambda: zenoh.open(zr.zenoh_config(cfg, "client", wait_s=30)), cfg, log, pairs,
-                                    1, math.inf, None, name)
+            res, wall = replay_many(
+                lambda cfg=cfg: zenoh.open(zr.zenoh_config(cfg, "client", wait_s=30)),
+                cfg,
+                log,
+                pairs,
+                1,
+                math.inf,
+                None,
+                name,
+            )
             r = res[0]
             verified = r.summary["verified"]
-            entry = {"workers_per_service": w, "services": svc, "log": Path(args.throughput_log).name, "pairs": len(pairs),
-                     "pair_steps": r.summary["steps"], "verified": verified, "missing": len(r.missing),
-                     "wall_s": wall, "pair_steps_per_s": verified / wall if wall > 0 else None,
-                     "frame_to_verdict_ms": pcts(r.frame_to_verdict_ms)}
+            entry = {
+                "workers_per_service": w,
+                "services": svc,
+                "log": Path(args.throughput_log).name,
+                "pairs": len(pairs),
+                "pair_steps": r.summary["steps"],
+                "verified": verified,
+                "missing": len(r.missing),
+                "wall_s": wall,
+                "pair_steps_per_s": verified / wall if wall > 0 else None,
+                "frame_to_verdict_ms": pcts(r.frame_to_verdict_ms),
+            }
             entry.update(stage_latencies(session, cfg, name, r.summary["steps"]))
             entry["counters"] = service_counters(session, svc)
             result["throughput"].append(entry)
@@ -261,20 +345,45 @@ def main() -> int:
             t_first = int(log.timestamps_ms[0]) + 60_000
             t_range = (t_first, t_first + int(args.window_s * 1000))
             vehicles = [t.track_id for t in log.vehicles()]
-            present = {t.track_id for t in log.vehicles() if t.t_start_ms <= t_range[1] and t.t_end_ms >= t_range[0]}
+            present = {
+                t.track_id for t in log.vehicles() if t.t_start_ms <= t_range[1] and t.t_end_ms >= t_range[0]
+            }
             pairs = [(a, b) for a in vehicles for b in vehicles if a != b and a in present and b in present]
-            res, wall = replay_many(lambda: zenoh.open(zr.zenoh_config(cfg, "client", wait_s=30)), cfg, log, pairs,
-                                    args.copies, 1.0, t_range, name)
+            res, wall = replay_many(
+                lambda: zenoh.open(zr.zenoh_config(cfg, "client", wait_s=30)),
+                cfg,
+                log,
+                pairs,
+                args.copies,
+                1.0,
+                t_range,
+                name,
+            )
             lat = [x for r in res for x in r.frame_to_verdict_ms]
             steps = sum(r.summary["steps"] for r in res)
             n_frames = len(res[0].frame_to_verdict_ms) and max(1, int(args.window_s * 10))
-            entry = {"workers_per_service": args.latency_workers, "services": lat_services, "copies": args.copies,
-                     "window_s": args.window_s, "pairs_per_copy": len(pairs), "pair_steps": steps,
-                     "concurrent_pairs_per_frame_mean": steps / max(1, n_frames),
-                     "missing": sum(len(r.missing) for r in res), "wall_s": wall,
-                     "per_copy": [{"complete": r.complete, "missing": len(r.missing), "resent_frames": r.resent_frames,
-                                   "reason": r.reason, "wall_s": r.wall_s} for r in res],
-                     "frame_to_verdict_ms": pcts(lat)}
+            entry = {
+                "workers_per_service": args.latency_workers,
+                "services": lat_services,
+                "copies": args.copies,
+                "window_s": args.window_s,
+                "pairs_per_copy": len(pairs),
+                "pair_steps": steps,
+                "concurrent_pairs_per_frame_mean": steps / max(1, n_frames),
+                "missing": sum(len(r.missing) for r in res),
+                "wall_s": wall,
+                "per_copy": [
+                    {
+                        "complete": r.complete,
+                        "missing": len(r.missing),
+                        "resent_frames": r.resent_frames,
+                        "reason": r.reason,
+                        "wall_s": r.wall_s,
+                    }
+                    for r in res
+                ],
+                "frame_to_verdict_ms": pcts(lat),
+            }
             entry.update(stage_latencies(session, cfg, name, steps))
             entry["counters"] = service_counters(session, lat_services)
             result["latency"] = entry

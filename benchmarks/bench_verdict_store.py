@@ -17,11 +17,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from verdicts_helpers import PAIRS, control, frame, verdict  # noqa: E402
+from verdicts_helpers import PAIRS, control, frame, verdict
 
-from nabrt.common import messages as m  # noqa: E402
-from nabrt.services.verdicts.db import VerdictDB  # noqa: E402
-from nabrt.services.verdicts.service import StoreCore  # noqa: E402
+from nabrt.common import messages as m
+from nabrt.services.verdicts.db import VerdictDB
+from nabrt.services.verdicts.service import StoreCore
 
 
 def messages(n_verdicts: int) -> list[m.Message]:
@@ -32,7 +32,9 @@ def messages(n_verdicts: int) -> list[m.Message]:
     return out
 
 
-def run(core: StoreCore, msgs: list[m.Message], wires: dict[int, bytes], commit: str, commit_ms: float) -> float:
+def run(
+    core: StoreCore, msgs: list[m.Message], wires: dict[int, bytes], commit: str, commit_ms: float
+) -> float:
     t0 = time.perf_counter()
     for i, msg in enumerate(msgs):
         if isinstance(msg, m.Verdict):
@@ -64,8 +66,12 @@ def main() -> int:
             wall = run(core, msgs, wires, commit, args.commit_ms)
             size = sum(p.stat().st_size for p in Path(tmp).iterdir())
             core.close()
-        out[name] = {"verdicts": n, "wall_s": round(wall, 3), "verdicts_per_s": round(n / wall),
-                     "bytes_on_disk": size}
+        out[name] = {
+            "verdicts": n,
+            "wall_s": round(wall, 3),
+            "verdicts_per_s": round(n / wall),
+            "bytes_on_disk": size,
+        }
         print(f"{name:20s} {n / wall:10.0f} verdicts/s  ({wall:.2f} s, {size / 1e6:.1f} MB on disk)")
     print(json.dumps(out))
     return 0

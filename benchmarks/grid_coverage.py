@@ -49,9 +49,16 @@ def main() -> int:
         proven = outside_grid_safe(s, cfg) if len(s) else np.zeros(0, bool)
         for ex, ey in EXTENTS_M:
             inside = (np.abs(s[:, 0]) <= ex) & (np.abs(s[:, 1]) <= ey)
-            rows.append({"log": path, "pairs": args.pairs, "pair_steps": int(len(s)), "extent_m": [ex, ey],
-                         "inside": float(inside.mean()) if len(s) else None,
-                         "outside_unproven": float((~inside & ~proven).mean()) if len(s) else None})
+            rows.append(
+                {
+                    "log": path,
+                    "pairs": args.pairs,
+                    "pair_steps": int(len(s)),
+                    "extent_m": [ex, ey],
+                    "inside": float(inside.mean()) if len(s) else None,
+                    "outside_unproven": float((~inside & ~proven).mean()) if len(s) else None,
+                }
+            )
     print(json.dumps(rows, indent=1))
     return 0
 

@@ -44,12 +44,26 @@ def main() -> int:
     brt = BRTSet.open(ensure_cache(cfg, progress=True))
     runs: list = []
     with tempfile.TemporaryDirectory() as tmp:
-        summary = run_evaluation(args.tracks, cfg, Path(tmp), map_path=args.map, pairs=args.pairs,
-                                 progress=False, brt=brt, keep_runs=runs, figures=False)
-    out = {"tracks": args.tracks, "map": args.map, "pairs": args.pairs, "profile": args.profile,
-           "weights": args.weights or "shipped",
-           "flagged": {k: v["flagged"] for k, v in summary["monitors"].items()},
-           **summary["negotiation_narrowing"]}
+        summary = run_evaluation(
+            args.tracks,
+            cfg,
+            Path(tmp),
+            map_path=args.map,
+            pairs=args.pairs,
+            progress=False,
+            brt=brt,
+            keep_runs=runs,
+            figures=False,
+        )
+    out = {
+        "tracks": args.tracks,
+        "map": args.map,
+        "pairs": args.pairs,
+        "profile": args.profile,
+        "weights": args.weights or "shipped",
+        "flagged": {k: v["flagged"] for k, v in summary["monitors"].items()},
+        **summary["negotiation_narrowing"],
+    }
     text = json.dumps(out, indent=1)
     print(text)
     if args.json:

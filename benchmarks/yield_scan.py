@@ -35,8 +35,9 @@ from nabrt.services.evaluation.synthetic import YieldScene, write_scenes
 def scan_scenes(args: argparse.Namespace, cfg: Any) -> list[YieldScene]:
     """The grid of scenes whose human starts inside the BRT grid (the fail-safe would decide the rest)."""
     scenes = []
-    for v_h, dec, t_b, gap, v_r, x0 in itertools.product(args.human_speeds, args.decels, args.brake_at,
-                                                          args.gaps, args.ego_speeds, args.ego_x0):
+    for v_h, dec, t_b, gap, v_r, x0 in itertools.product(
+        args.human_speeds, args.decels, args.brake_at, args.gaps, args.ego_speeds, args.ego_x0
+    ):
         sc = YieldScene(v_h, dec, t_b, gap, v_r, x0)
         if abs(sc.human_y0_m) < cfg.grid.extent_y_m - 0.5 and abs(x0) < cfg.grid.extent_x_m - 0.5:
             scenes.append(sc)
@@ -60,8 +61,11 @@ def scene_row(scene: YieldScene, verdicts: list, margin: float) -> dict[str, Any
         narrowed += bool(not neg.reason and not pred.reason and neg.value > pred.value + margin)
     row: dict[str, Any] = {"scene": asdict(scene), "steps": len(verdicts), "steps_narrowed": narrowed}
     for m in MONITORS:
-        row[m] = {"flagged": first[m] is not None, "first_breach_ms": first[m],
-                  "min_value": None if mins[m] is None else round(float(mins[m]), 3)}
+        row[m] = {
+            "flagged": first[m] is not None,
+            "first_breach_ms": first[m],
+            "min_value": None if mins[m] is None else round(float(mins[m]), 3),
+        }
     p, n = mins["prediction"], mins["negotiation"]
     row["negotiation_minus_prediction"] = None if p is None or n is None else round(float(n - p), 3)
     return row
@@ -72,20 +76,27 @@ def summarize(rows: list[dict[str, Any]], margin: float) -> dict[str, Any]:
     cleared = [r for r in full if not r["negotiation"]["flagged"]]
     robust = [r for r in cleared if (r["negotiation"]["min_value"] or 0.0) >= margin]
     gains = [r["negotiation_minus_prediction"] for r in rows if r["negotiation_minus_prediction"] is not None]
-    return {"scenes": len(rows), "flagged": {m: sum(r[m]["flagged"] for r in rows) for m in MONITORS},
-            "full_flagged_negotiation_not": len(cleared),
-            "full_flagged_negotiation_not_with_margin": len(robust),
-            "full_flagged_prediction_not": sum(not r["prediction"]["flagged"] for r in full),
-            # a narrower bound's BRT lies inside the full one, so these come from the frames (Frenet vs Cartesian)
-            "prediction_flagged_full_not": sum(r["prediction"]["flagged"] and not r["full"]["flagged"] for r in rows),
-            "max_negotiation_minus_prediction_min_value": max(gains) if gains else None,
-            "scenes_with_a_narrowed_step": sum(r["steps_narrowed"] > 0 for r in rows)}
+    return {
+        "scenes": len(rows),
+        "flagged": {m: sum(r[m]["flagged"] for r in rows) for m in MONITORS},
+        "full_flagged_negotiation_not": len(cleared),
+        "full_flagged_negotiation_not_with_margin": len(robust),
+        "full_flagged_prediction_not": sum(not r["prediction"]["flagged"] for r in full),
+        # a narrower bound's BRT lies inside the full one, so these come from the frames (Frenet vs Cartesian)
+        "prediction_flagged_full_not": sum(
+            r["prediction"]["flagged"] and not r["full"]["flagged"] for r in rows
+        ),
+        "max_negotiation_minus_prediction_min_value": max(gains) if gains else None,
+        "scenes_with_a_narrowed_step": sum(r["steps_narrowed"] > 0 for r in rows),
+    }
 
 
 def _fmt(row: dict[str, Any]) -> str:
     s = row["scene"]
-    head = (f"vh {s['human_speed_mps']:4.1f} dec {s['decel_mps2']:3.1f} tb {s['brake_at_s']:3.1f} "
-            f"gap {s['stop_gap_m']:3.1f} | vr {s['ego_speed_mps']:4.1f} x0 {s['ego_x0_m']:6.1f} |")
+    head = (
+        f"vh {s['human_speed_mps']:4.1f} dec {s['decel_mps2']:3.1f} tb {s['brake_at_s']:3.1f} "
+        f"gap {s['stop_gap_m']:3.1f} | vr {s['ego_speed_mps']:4.1f} x0 {s['ego_x0_m']:6.1f} |"
+    )
     cells = []
     for m in MONITORS:
         r = row[m]
@@ -106,8 +117,12 @@ def main() -> int:
     ap.add_argument("--ego-speeds", type=float, nargs="+", default=[2.0, 3.5, 5.0, 7.0])
     ap.add_argument("--ego-x0", type=float, nargs="+", default=[-15.0, -11.0, -7.0])
     ap.add_argument("--steps", type=int, default=50, help="frames per scene (10 Hz)")
-    ap.add_argument("--margin", type=float, default=0.25,
-                    help="a clearance below this minimal value counts as a knife edge (m)")
+    ap.add_argument(
+        "--margin",
+        type=float,
+        default=0.25,
+        help="a clearance below this minimal value counts as a knife edge (m)",
+    )
     ap.add_argument("--json", default="", help="also write the result here")
     args = ap.parse_args()
     ov = PROFILES[args.profile]()
@@ -123,17 +138,32 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         ids = [(2 * k + 1, 2 * k + 2) for k in range(len(scenes))]
-        log, pairs = write_scenes(root / "yield_scan" / "vehicle_tracks_000.csv",
-                                  [sc.tracks(e, o, args.steps) for sc, (e, o) in zip(scenes, ids)])
+        log, pairs = write_scenes(
+            root / "yield_scan" / "vehicle_tracks_000.csv",
+            [sc.tracks(e, o, args.steps) for sc, (e, o) in zip(scenes, ids)],
+        )
         pairs_file = root / "pairs.txt"
         pairs_file.write_text("".join(f"{e},{o}\n" for e, o in pairs))
-        run_evaluation([log], cfg, root / "out", pairs=str(pairs_file), progress=False, brt=brt,
-                       keep_runs=runs, figures=False)
+        run_evaluation(
+            [log],
+            cfg,
+            root / "out",
+            pairs=str(pairs_file),
+            progress=False,
+            brt=brt,
+            keep_runs=runs,
+            figures=False,
+        )
     by_pair = {tuple(k)[-2:]: v for k, v in runs[0].verdicts.items()}
     rows = [scene_row(sc, by_pair[p], args.margin) for sc, p in zip(scenes, ids)]
-    out = {"profile": args.profile, "margin_m": args.margin, "steps": args.steps,
-           "seconds": round(time.perf_counter() - t0, 1), "summary": summarize(rows, args.margin),
-           "scenes": rows}
+    out = {
+        "profile": args.profile,
+        "margin_m": args.margin,
+        "steps": args.steps,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "summary": summarize(rows, args.margin),
+        "scenes": rows,
+    }
     for row in rows:
         print(_fmt(row))
     text = json.dumps(out, indent=1)

@@ -19,26 +19,57 @@ __all__ = ["add_config_args", "add_zenoh_args", "config_from_args"]
 def add_config_args(parser: argparse.ArgumentParser) -> None:
     """``--config FILE`` and ``--cfg key=value`` (repeatable)."""
     group = parser.add_argument_group("configuration")
-    group.add_argument("--config", metavar="FILE", default=None,
-                       help="TOML configuration file (default: $NABRT_CONFIG, else built-in defaults)")
-    group.add_argument("--cfg", metavar="KEY=VALUE", action="append", default=[],
-                       help="override one configuration key, e.g. --cfg grid.horizon_s=2.5 (repeatable)")
+    group.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="TOML configuration file (default: $NABRT_CONFIG, else built-in defaults)",
+    )
+    group.add_argument(
+        "--cfg",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        help="override one configuration key, e.g. --cfg grid.horizon_s=2.5 (repeatable)",
+    )
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """``--connect``, ``--listen`` and ``--mode``, as in zenoh-python's examples."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--connect", "-e", metavar="ENDPOINT", action="append", default=None,
-                       help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; env NABRT_ZENOH_CONNECT)")
-    group.add_argument("--listen", "-l", metavar="ENDPOINT", action="append", default=None,
-                       help="endpoint to listen on (repeatable; env NABRT_ZENOH_LISTEN)")
-    group.add_argument("--mode", "-m", choices=("client", "peer", "router"), default=None,
-                       help="zenoh session mode (env NABRT_ZENOH_MODE)")
-    group.add_argument("--zenoh-config", "-c", metavar="FILE", default=None,
-                       help="zenoh's own configuration file (JSON5, as zenoh's tools take it; e.g. TLS "
-                            "certificates and access control): the base, with nabrt's zenoh keys (mode, "
-                            "endpoints, timeouts, scouting, lease) inserted on top (config key "
-                            "zenoh.config_file; env NABRT_ZENOH_CONFIG_FILE)")
+    group.add_argument(
+        "--connect",
+        "-e",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; env NABRT_ZENOH_CONNECT)",
+    )
+    group.add_argument(
+        "--listen",
+        "-l",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help="endpoint to listen on (repeatable; env NABRT_ZENOH_LISTEN)",
+    )
+    group.add_argument(
+        "--mode",
+        "-m",
+        choices=("client", "peer", "router"),
+        default=None,
+        help="zenoh session mode (env NABRT_ZENOH_MODE)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        "-c",
+        metavar="FILE",
+        default=None,
+        help="zenoh's own configuration file (JSON5, as zenoh's tools take it; e.g. TLS "
+        "certificates and access control): the base, with nabrt's zenoh keys (mode, "
+        "endpoints, timeouts, scouting, lease) inserted on top (config key "
+        "zenoh.config_file; env NABRT_ZENOH_CONFIG_FILE)",
+    )
 
 
 def config_from_args(args: argparse.Namespace, **extra: Any) -> Config:

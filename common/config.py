@@ -17,9 +17,10 @@ import dataclasses
 import math
 import os
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 __all__ = [
     "ConfigError",
@@ -48,12 +49,25 @@ class ConfigError(ValueError):
     """A configuration value is missing, malformed or out of range."""
 
 
-def _spec(default: Any, *, lo: float | None = None, hi: float | None = None,
-          choices: Sequence[Any] | None = None, doc: str = "", length: int | None = None,
-          ordered: bool = False) -> Any:
+def _spec(
+    default: Any,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    choices: Sequence[Any] | None = None,
+    doc: str = "",
+    length: int | None = None,
+    ordered: bool = False,
+) -> Any:
     """A dataclass field carrying its allowed range for validation and ``--help`` text."""
-    meta = {"lo": lo, "hi": hi, "choices": tuple(choices) if choices else None, "doc": doc,
-            "length": length, "ordered": ordered}
+    meta = {
+        "lo": lo,
+        "hi": hi,
+        "choices": tuple(choices) if choices else None,
+        "doc": doc,
+        "length": length,
+        "ordered": ordered,
+    }
     if isinstance(default, (list, tuple)):
         return field(default=tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -117,7 +131,9 @@ def _coerce_scalar(key: str, value: Any, default: Any, meta: Mapping[str, Any], 
             try:
                 value = int(value)
             except ValueError:
-                raise ConfigError(f"config key {key!r}: expected an integer ({allowed}), got {value!r}") from None
+                raise ConfigError(
+                    f"config key {key!r}: expected an integer ({allowed}), got {value!r}"
+                ) from None
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
                 value = int(value)
@@ -128,7 +144,9 @@ def _coerce_scalar(key: str, value: Any, default: Any, meta: Mapping[str, Any], 
             try:
                 value = float(value)
             except ValueError:
-                raise ConfigError(f"config key {key!r}: expected a number ({allowed}), got {value!r}") from None
+                raise ConfigError(
+                    f"config key {key!r}: expected a number ({allowed}), got {value!r}"
+                ) from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"config key {key!r}: expected a number ({allowed}), got {value!r}")
         value = float(value)
@@ -160,9 +178,12 @@ class CarConfig(_Section):
     width_m: float = _spec(2.1, lo=0.5, hi=5.0, doc="ego box width (cars target)")
     other_length_m: float = _spec(4.6, lo=0.5, hi=30.0, doc="other car's box length (cars target)")
     other_width_m: float = _spec(2.1, lo=0.5, hi=5.0, doc="other car's box width (cars target)")
-    target: str = _spec("cars", choices=("cars", "box", "disc"),
-                        doc="collision set: cars = the two boxes touch (exact, psi-dependent); "
-                            "box = Li et al.'s |x|<=3.5, |y|<=1.5; disc = cross-checks")
+    target: str = _spec(
+        "cars",
+        choices=("cars", "box", "disc"),
+        doc="collision set: cars = the two boxes touch (exact, psi-dependent); "
+        "box = Li et al.'s |x|<=3.5, |y|<=1.5; disc = cross-checks",
+    )
 
 
 @dataclass(frozen=True)
@@ -175,8 +196,9 @@ class LimitsConfig(_Section):
     a_h_mps2: tuple[float, float] = _spec((-5.0, 3.0), lo=-20.0, hi=20.0, length=2, ordered=True)
     omega_h_max_radps: float = _spec(math.pi / 6, lo=0.0, hi=3.0)
     v_max_mps: float = _spec(18.0, lo=1.0, hi=60.0, doc="speeds are saturated to [0, v_max]")
-    a_lat_max_mps2: float = _spec(5.0, lo=0.0, hi=50.0,
-                                  doc="robot lateral-acceleration (friction) limit; 0 = none (paper's model)")
+    a_lat_max_mps2: float = _spec(
+        5.0, lo=0.0, hi=50.0, doc="robot lateral-acceleration (friction) limit; 0 = none (paper's model)"
+    )
 
 
 @dataclass(frozen=True)
@@ -204,9 +226,14 @@ class SolverConfig(_Section):
     cfl: float = _spec(0.75, lo=0.05, hi=1.0)
     device: str = _spec("auto", choices=("auto", "cpu", "cuda"))
     threads: int = _spec(0, lo=0, hi=1024, doc="torch CPU threads; 0 = torch default")
-    compile: str = _spec("auto", choices=("auto", "on", "off"),
-                         doc="torch.compile the solver step (auto: on for large solves; falls back to eager)")
-    memory_budget_gb: float = _spec(4.0, lo=0.1, hi=1024.0, doc="working memory of one solve; sets the batch chunk")
+    compile: str = _spec(
+        "auto",
+        choices=("auto", "on", "off"),
+        doc="torch.compile the solver step (auto: on for large solves; falls back to eager)",
+    )
+    memory_budget_gb: float = _spec(
+        4.0, lo=0.1, hi=1024.0, doc="working memory of one solve; sets the batch chunk"
+    )
 
 
 @dataclass(frozen=True)
@@ -216,9 +243,13 @@ class CacheConfig(_Section):
     _section = "cache"
     dir: str = _spec("", doc="cache root; empty = $NABRT_HOME/brt or ~/.cache/nabrt/brt")
     a_lattice_step_mps2: float = _spec(1.0, lo=0.05, hi=10.0, doc="spacing of interval ends")
-    omega_margin_radps: float = _spec(0.5, lo=0.0, hi=3.0,
-                                      doc="|omega_h| bound of lattice BRTs: at least the predictor's "
-                                          "heading-rate margin (95th pct: 0.495 without map, 0.342 with)")
+    omega_margin_radps: float = _spec(
+        0.5,
+        lo=0.0,
+        hi=3.0,
+        doc="|omega_h| bound of lattice BRTs: at least the predictor's "
+        "heading-rate margin (95th pct: 0.495 without map, 0.342 with)",
+    )
     store_dtype: str = _spec("float16", choices=("float16", "float32"))
 
 
@@ -232,9 +263,12 @@ class PredictorConfig(_Section):
     dt_s: float = _spec(0.1, lo=0.01, hi=1.0)
     margin_percentile: float = _spec(95.0, lo=50.0, hi=100.0)
     weights: str = _spec("", doc="safetensors file; empty = the shipped model")
-    maps_from: str = _spec("", doc="dataset root: the predictor service uses the map of every log under "
-                                   "it (maps/<recording>.osm, origin from meta_data.csv); empty = no map "
-                                   "features")
+    maps_from: str = _spec(
+        "",
+        doc="dataset root: the predictor service uses the map of every log under "
+        "it (maps/<recording>.osm, origin from meta_data.csv); empty = no map "
+        "features",
+    )
 
 
 @dataclass(frozen=True)
@@ -271,10 +305,13 @@ class ZenohConfig(_Section):
     listen: tuple[str, ...] = _spec((DEFAULT_ROUTER_ENDPOINT,), doc="router listen endpoints")
     retry_period_ms: int = _spec(100, lo=10, hi=60000)
     lease_ms: int = _spec(2000, lo=500, hi=60000)
-    config_file: str = _spec("", doc="zenoh's own configuration file (JSON5/JSON/YAML, as zenoh's tools take "
-                                     "it, e.g. TLS and access control): the base under nabrt's own zenoh keys "
-                                     "(mode, endpoints, connect/listen timeouts and retry, scouting, lease); "
-                                     "empty = none")
+    config_file: str = _spec(
+        "",
+        doc="zenoh's own configuration file (JSON5/JSON/YAML, as zenoh's tools take "
+        "it, e.g. TLS and access control): the base under nabrt's own zenoh keys "
+        "(mode, endpoints, connect/listen timeouts and retry, scouting, lease); "
+        "empty = none",
+    )
 
 
 @dataclass(frozen=True)
@@ -303,19 +340,35 @@ class VerdictsConfig(_Section):
     """The verdict store's database and its trust rule (services/verdicts)."""
 
     _section = "verdicts"
-    dir: str = _spec("", doc="one SQLite file per run (<run>.sqlite, WAL); empty = $NABRT_HOME/verdicts or "
-                             "~/.cache/nabrt/verdicts (beside the cache root)")
+    dir: str = _spec(
+        "",
+        doc="one SQLite file per run (<run>.sqlite, WAL); empty = $NABRT_HOME/verdicts or "
+        "~/.cache/nabrt/verdicts (beside the cache root)",
+    )
     durable: bool = _spec(True, doc="false = keep verdicts in memory only (lost when the store stops)")
-    commit_ms: int = _spec(200, lo=0, hi=60000, doc="at most this long between a verdict's arrival and its "
-                                                    "commit (a kill -9 loses at most that much)")
-    trust: str = _spec("live_arbiter", choices=("live_arbiter", "any"),
-                       doc="live_arbiter: a verdict whose worker is not a live arbiter (liveliness) is "
-                           "rejected (rejected_untrusted); any = every verdict is kept")
-    trust_grace_s: float = _spec(10.0, lo=0.0, hi=3600.0,
-                                 doc="an arbiter stays trusted this long after its liveliness token went "
-                                     "(its last verdicts may still be on the way)")
-    hold_s: float = _spec(3.0, lo=0.0, hi=600.0,
-                          doc="a verdict of a worker not (yet) seen alive waits this long for its token")
+    commit_ms: int = _spec(
+        200,
+        lo=0,
+        hi=60000,
+        doc="at most this long between a verdict's arrival and its "
+        "commit (a kill -9 loses at most that much)",
+    )
+    trust: str = _spec(
+        "live_arbiter",
+        choices=("live_arbiter", "any"),
+        doc="live_arbiter: a verdict whose worker is not a live arbiter (liveliness) is "
+        "rejected (rejected_untrusted); any = every verdict is kept",
+    )
+    trust_grace_s: float = _spec(
+        10.0,
+        lo=0.0,
+        hi=3600.0,
+        doc="an arbiter stays trusted this long after its liveliness token went "
+        "(its last verdicts may still be on the way)",
+    )
+    hold_s: float = _spec(
+        3.0, lo=0.0, hi=600.0, doc="a verdict of a worker not (yet) seen alive waits this long for its token"
+    )
 
 
 _SECTIONS: dict[str, type] = {
@@ -356,11 +409,13 @@ class Config:
         out: dict[str, dict[str, Any]] = {}
         for name in _SECTIONS:
             section = getattr(self, name)
-            out[name] = {f.name: (list(v) if isinstance(v := getattr(section, f.name), tuple) else v)
-                         for f in fields(section)}
+            out[name] = {
+                f.name: (list(v) if isinstance(v := getattr(section, f.name), tuple) else v)
+                for f in fields(section)
+            }
         return out
 
-    def replace(self, overrides: Mapping[str, Any]) -> "Config":
+    def replace(self, overrides: Mapping[str, Any]) -> Config:
         """A copy with ``{"section.field": value}`` overrides applied and validated."""
         return _apply(self, overrides, source="override")
 
@@ -441,8 +496,13 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def load_config(path: str | os.PathLike[str] | None = None, overrides: Sequence[str] | Mapping[str, Any] = (),
-                env: Mapping[str, str] | None = None, *, profile: Mapping[str, Any] | None = None) -> Config:
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    overrides: Sequence[str] | Mapping[str, Any] = (),
+    env: Mapping[str, str] | None = None,
+    *,
+    profile: Mapping[str, Any] | None = None,
+) -> Config:
     """Defaults ← TOML file (``path`` or ``$NABRT_CONFIG``) ← ``profile`` (a named cache profile's
     values, ``brt_cache.profiles``) ← ``NABRT_*`` environment ← overrides."""
     env = os.environ if env is None else env

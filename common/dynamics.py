@@ -71,7 +71,9 @@ class RobotLimits:
 
     def __post_init__(self) -> None:
         if not (self.a_lo_mps2 <= self.a_hi_mps2):
-            raise ValueError(f"robot acceleration bound must be ordered, got [{self.a_lo_mps2}, {self.a_hi_mps2}]")
+            raise ValueError(
+                f"robot acceleration bound must be ordered, got [{self.a_lo_mps2}, {self.a_hi_mps2}]"
+            )
         if not (0.0 <= self.delta_max_rad < math.pi / 2):
             raise ValueError(f"delta_max_rad must be in [0, pi/2), got {self.delta_max_rad}")
         if not (self.a_lat_max_mps2 >= 0.0 and math.isfinite(self.a_lat_max_mps2)):
@@ -92,7 +94,7 @@ class HumanBounds:
             raise ValueError(f"human bounds must be ordered, got {self}")
 
     @classmethod
-    def symmetric(cls, a_lo: float, a_hi: float, omega_max: float) -> "HumanBounds":
+    def symmetric(cls, a_lo: float, a_hi: float, omega_max: float) -> HumanBounds:
         return cls(float(a_lo), float(a_hi), -float(omega_max), float(omega_max))
 
 
@@ -123,8 +125,9 @@ def delta_from_beta(beta: Any, l_r: float, l_f: float) -> Any:
 def robot_limits_from_config(cfg) -> RobotLimits:
     """The robot's control box from ``limits.*``."""
     lo, hi = cfg.limits.a_r_mps2
-    return RobotLimits(float(lo), float(hi), float(cfg.limits.delta_f_max_rad),
-                       float(cfg.limits.a_lat_max_mps2))
+    return RobotLimits(
+        float(lo), float(hi), float(cfg.limits.delta_f_max_rad), float(cfg.limits.a_lat_max_mps2)
+    )
 
 
 def human_bounds_full(cfg) -> HumanBounds:
@@ -290,8 +293,9 @@ def worst_disturbance(s: Any, grad: Any, bounds: HumanBounds, v_max_mps: float |
     return xp.stack([a, om], -1)
 
 
-def hamiltonian(s: Any, grad: Any, limits: RobotLimits, bounds: HumanBounds, car: Any,
-                v_max_mps: float | None = None) -> Any:
+def hamiltonian(
+    s: Any, grad: Any, limits: RobotLimits, bounds: HumanBounds, car: Any, v_max_mps: float | None = None
+) -> Any:
     """H(s, p) = max_u min_d p·f(s, u, d) (separable, so max-min = min-max), shape (...)."""
     xp = _xp(s)
     l_r, l_f = _car_lengths(car)
@@ -304,12 +308,15 @@ def hamiltonian(s: Any, grad: Any, limits: RobotLimits, bounds: HumanBounds, car
     zero = 0.0
     robot_a = rhi * xp.clip(p4, zero, None) + rlo * xp.clip(p4, None, zero)
     human_a = hlo * xp.clip(p5, zero, None) + hhi * xp.clip(p5, None, zero)
-    human_om = bounds.omega_lo_radps * xp.clip(p3, zero, None) + bounds.omega_hi_radps * xp.clip(p3, None, zero)
-    return (vh * (p1 * xp.cos(psi) + p2 * xp.sin(psi)) + vr * steer + robot_a + human_a + human_om)
+    human_om = bounds.omega_lo_radps * xp.clip(p3, zero, None) + bounds.omega_hi_radps * xp.clip(
+        p3, None, zero
+    )
+    return vh * (p1 * xp.cos(psi) + p2 * xp.sin(psi)) + vr * steer + robot_a + human_a + human_om
 
 
-def partial_max_magnitudes(s: Any, limits: RobotLimits, bounds: HumanBounds, car: Any,
-                           v_max_mps: float | None = None) -> Any:
+def partial_max_magnitudes(
+    s: Any, limits: RobotLimits, bounds: HumanBounds, car: Any, v_max_mps: float | None = None
+) -> Any:
     """Per state, max over all controls of |f_i| (...,5): the local Lax–Friedrichs coefficients.
 
     Exact for every component (the maximum is attained): each f_i is a sum of a term that sweeps an
@@ -328,8 +335,15 @@ def partial_max_magnitudes(s: Any, limits: RobotLimits, bounds: HumanBounds, car
     g_min = xp.where(xp.arctan(c) <= bm, -xp.sqrt(1 + c * c), -c * sm - cm)
     g_max = c * sm - cm
     hx = vh * xp.cos(psi)
-    ax = xp.maximum(xp.abs(vr * g_min + hx), xp.abs(vr * g_max + hx)) if xp is np else \
-        xp.where(xp.abs(vr * g_min + hx) > xp.abs(vr * g_max + hx), xp.abs(vr * g_min + hx), xp.abs(vr * g_max + hx))
+    ax = (
+        xp.maximum(xp.abs(vr * g_min + hx), xp.abs(vr * g_max + hx))
+        if xp is np
+        else xp.where(
+            xp.abs(vr * g_min + hx) > xp.abs(vr * g_max + hx),
+            xp.abs(vr * g_min + hx),
+            xp.abs(vr * g_max + hx),
+        )
+    )
     # dy: -v_r*(x/l_r + 1)*sin(b) sweeps a symmetric interval.
     ay = vr * xp.abs(x / l_r + 1.0) * sm + vh * xp.abs(xp.sin(psi))
     turn = vr * sm / l_r

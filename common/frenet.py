@@ -18,6 +18,7 @@ segments extend as straight lines (alpha = 0 there), so s < 0 and s > length are
 Heading along the path is interpolated linearly in angle between segment midpoints (continuous);
 curvature is its derivative (piecewise constant, 0 on the end half-segments and beyond).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,8 +26,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FrenetError", "FrenetPath", "prediction_frame", "relative_state_cartesian",
-           "relative_state_frenet", "wrap_angle"]
+__all__ = [
+    "FrenetError",
+    "FrenetPath",
+    "prediction_frame",
+    "relative_state_cartesian",
+    "relative_state_frenet",
+    "wrap_angle",
+]
 
 _CHUNK_ELEMS = 2_000_000  # queries x segments per block in project()
 
@@ -64,15 +71,14 @@ class FrenetPath:
         # At interior vertex k between segments k-1 and k with turn angle theta (left positive), the
         # bisector makes angle theta/2 with both normals: alpha_end(k-1) = -tan(theta/2) ... see
         # _alphas(); at the two path ends alpha = 0 (straight extension).
-        theta = np.arctan2(t[:-1, 0] * t[1:, 1] - t[:-1, 1] * t[1:, 0],
-                           np.sum(t[:-1] * t[1:], axis=1))
+        theta = np.arctan2(t[:-1, 0] * t[1:, 1] - t[:-1, 1] * t[1:, 0], np.sum(t[:-1] * t[1:], axis=1))
         if np.any(np.abs(theta) > np.pi * 0.95):
             raise FrenetError("path reverses direction (a turn of more than 171 degrees)")
         half = np.tan(theta / 2.0)
         # in segment i (incoming to vertex i+1) the bisector normal is n_i - tan(theta/2) t_i;
         # in segment i+1 (outgoing) it is n_{i+1} + tan(theta/2) t_{i+1}.
-        a_start = np.concatenate(([0.0], half))      # alpha at u = 0 of each segment
-        a_end = np.concatenate((-half, [0.0]))       # alpha at u = 1 of each segment
+        a_start = np.concatenate(([0.0], half))  # alpha at u = 0 of each segment
+        a_end = np.concatenate((-half, [0.0]))  # alpha at u = 1 of each segment
         self._p = pts
         self._t, self._n, self._h = t, n, h
         self._a0, self._a1 = a_start, a_end
@@ -81,8 +87,16 @@ class FrenetPath:
         self._s_mid = self._s[:-1] + h / 2.0
 
     @classmethod
-    def robust(cls, xy: Any, psi_rad: float, *, min_length_m: float = 1.0, spacing_m: float = 0.25,
-               max_turn_rad: float = 2.0, straight_length_m: float = 20.0) -> "FrenetPath":
+    def robust(
+        cls,
+        xy: Any,
+        psi_rad: float,
+        *,
+        min_length_m: float = 1.0,
+        spacing_m: float = 0.25,
+        max_turn_rad: float = 2.0,
+        straight_length_m: float = 20.0,
+    ) -> FrenetPath:
         """A frame for a predicted or recorded path that may be degenerate (e.g. a standing car).
 
         Points closer than ``spacing_m`` to the last kept one are dropped (jitter), the path is cut
@@ -149,7 +163,9 @@ class FrenetPath:
         d_out = np.empty(qx.shape[0])
         step = max(1, _CHUNK_ELEMS // m)
         for lo in range(0, qx.shape[0], step):
-            s_out[lo:lo + step], d_out[lo:lo + step] = self._project_block(qx[lo:lo + step], qy[lo:lo + step])
+            s_out[lo : lo + step], d_out[lo : lo + step] = self._project_block(
+                qx[lo : lo + step], qy[lo : lo + step]
+            )
         return s_out.reshape(shape), d_out.reshape(shape)
 
     def _project_block(self, qx: np.ndarray, qy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -219,8 +235,9 @@ PREDICTION_MIN_LENGTH_M = 2.0
 def prediction_frame(path_xy: Any, heading_rad: float) -> FrenetPath:
     """The Frenet frame of a predicted path for the lookup (``FrenetPath.robust`` with the
     ``PREDICTION_*`` settings); ``heading_rad`` is the car's own, used when the path is too short."""
-    return FrenetPath.robust(path_xy, heading_rad, min_length_m=PREDICTION_MIN_LENGTH_M,
-                             spacing_m=PREDICTION_SPACING_M)
+    return FrenetPath.robust(
+        path_xy, heading_rad, min_length_m=PREDICTION_MIN_LENGTH_M, spacing_m=PREDICTION_SPACING_M
+    )
 
 
 def _as_states(a: Any, name: str) -> np.ndarray:
@@ -242,8 +259,10 @@ def relative_state_cartesian(ego: Any, other: Any) -> np.ndarray:
     e, o = np.broadcast_arrays(_as_states(ego, "ego"), _as_states(other, "other"))
     dx, dy = o[..., 0] - e[..., 0], o[..., 1] - e[..., 1]
     c, sn = np.cos(e[..., 2]), np.sin(e[..., 2])
-    return np.stack([c * dx + sn * dy, -sn * dx + c * dy, wrap_angle(o[..., 2] - e[..., 2]),
-                     e[..., 3], o[..., 3]], axis=-1)
+    return np.stack(
+        [c * dx + sn * dy, -sn * dx + c * dy, wrap_angle(o[..., 2] - e[..., 2]), e[..., 3], o[..., 3]],
+        axis=-1,
+    )
 
 
 def to_frenet_state(state: Any, path: FrenetPath) -> np.ndarray:

@@ -25,8 +25,17 @@ import re
 from collections.abc import Iterable, Sequence
 from pathlib import PurePath
 
-__all__ = ["ID_CHARS", "MAX_ID_LEN", "MONITORS", "log_name_of", "pair_id", "pair_steps_of_frame",
-           "parse_pair_id", "run_log_key", "safe_log_name"]
+__all__ = [
+    "ID_CHARS",
+    "MAX_ID_LEN",
+    "MONITORS",
+    "log_name_of",
+    "pair_id",
+    "pair_steps_of_frame",
+    "parse_pair_id",
+    "run_log_key",
+    "safe_log_name",
+]
 
 MONITORS: tuple[str, str, str] = ("full", "prediction", "negotiation")
 

@@ -28,11 +28,42 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 __all__ = [
-    "PREFIX", "ANY", "KeyPartError", "frames", "frames_all", "control", "plan", "plan_all", "pred",
-    "pred_all", "nego", "nego_all", "verdict", "verdict_all", "verdict_store", "verdict_store_key",
-    "lookup", "alive", "alive_all", "stats", "stats_all", "shard_of", "owner", "owned_shards",
-    "pair_key", "track_key", "check_part", "parse", "ParsedKey", "all_runs", "selector", "parse_params",
-    "StoreQuery", "parse_store_query", "claim", "verdict_runs",
+    "PREFIX",
+    "ANY",
+    "KeyPartError",
+    "frames",
+    "frames_all",
+    "control",
+    "plan",
+    "plan_all",
+    "pred",
+    "pred_all",
+    "nego",
+    "nego_all",
+    "verdict",
+    "verdict_all",
+    "verdict_store",
+    "verdict_store_key",
+    "lookup",
+    "alive",
+    "alive_all",
+    "stats",
+    "stats_all",
+    "shard_of",
+    "owner",
+    "owned_shards",
+    "pair_key",
+    "track_key",
+    "check_part",
+    "parse",
+    "ParsedKey",
+    "all_runs",
+    "selector",
+    "parse_params",
+    "StoreQuery",
+    "parse_store_query",
+    "claim",
+    "verdict_runs",
 ]
 
 PREFIX = "nabrt"
@@ -135,8 +166,9 @@ def verdict_store(run: str) -> str:
 
 def verdict_store_key(run: str, *parts: str | int) -> str:
     """A query key under the verdict store, e.g. ``verdict_store_key(run, "latest", log, ego, other)``."""
-    return "/".join([PREFIX, _run(run), "verdicts", *(check_part(p, "verdicts part", wildcard=True)
-                                                      for p in parts)])
+    return "/".join(
+        [PREFIX, _run(run), "verdicts", *(check_part(p, "verdicts part", wildcard=True) for p in parts)]
+    )
 
 
 def claim(run: str) -> str:
@@ -151,8 +183,16 @@ def verdict_runs() -> str:
     return f"@{PREFIX}/verdicts/runs"
 
 
-_ALL_RUNS = {"control": "control", "claim": "claim", "frames": "frames/*", "plan": "plan/**", "pred": "pred/**",
-             "nego": "nego/**", "verdict": "verdict/**", "verdicts": "verdicts/**"}
+_ALL_RUNS = {
+    "control": "control",
+    "claim": "claim",
+    "frames": "frames/*",
+    "plan": "plan/**",
+    "pred": "pred/**",
+    "nego": "nego/**",
+    "verdict": "verdict/**",
+    "verdicts": "verdicts/**",
+}
 
 
 def all_runs(kind: str) -> str:
@@ -307,8 +347,9 @@ def parse(key: str) -> ParsedKey:
     if kind in ("plan", "pred") and len(rest) == 3:
         return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], track=_int(rest[2], key))
     if kind in ("nego", "verdict") and len(rest) == 4:
-        return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], ego=_int(rest[2], key),
-                         other=_int(rest[3], key))
+        return ParsedKey(
+            kind, run, shard=_int(rest[0], key), log=rest[1], ego=_int(rest[2], key), other=_int(rest[3], key)
+        )
     raise KeyPartError(f"{key!r}: not a nabrt stage key")
 
 

@@ -32,13 +32,15 @@ What the reader does, and why:
   INTERACTION sample keeps its file values. With the 1 s window the derived accelerations of k733 have 1st/99th percentiles of
   -4.6/5.0 m/s^2 (-9.6/10.3 with 0.5 s: the positions are noisy) and its speeds stay below 20 m/s.
 """
+
 from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence, overload
+from typing import Protocol, overload
 
 import numpy as np
 
@@ -47,9 +49,19 @@ from nabrt.common.messages import AgentState
 from nabrt.common.paths import TAF_BW
 
 __all__ = [
-    "LogError", "Track", "TrackLike", "Log", "RecordingMeta", "VEHICLE_TYPES",
-    "load_log", "read_meta", "find_map", "map_origin", "wrap_angle",
-    "shipped_logs", "track_files",
+    "LogError",
+    "Track",
+    "TrackLike",
+    "Log",
+    "RecordingMeta",
+    "VEHICLE_TYPES",
+    "load_log",
+    "read_meta",
+    "find_map",
+    "map_origin",
+    "wrap_angle",
+    "shipped_logs",
+    "track_files",
 ]
 
 #: the repository's copy of the TAF-BW recordings (training, tests, the demo)
@@ -75,6 +87,7 @@ def track_files(tracks: Sequence[str | Path] | None, root: str | Path | None = N
         raise LogError(f"no such track file(s): {', '.join(map(str, missing)) or (root or SHIPPED_DATA)}")
     return paths
 
+
 #: agent types (lower case) that count as vehicles for pair extraction
 VEHICLE_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "motorcycle", "trailer"})
 
@@ -98,8 +111,11 @@ def wrap_angle(a: np.ndarray) -> np.ndarray: ...
 def wrap_angle(a: float) -> float: ...
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles (rad) to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi if isinstance(a, np.ndarray) \
+    return (
+        (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+        if isinstance(a, np.ndarray)
         else (a + math.pi) % (2.0 * math.pi) - math.pi
+    )
 
 
 class TrackLike(Protocol):
@@ -207,9 +223,15 @@ class Log:
     def _agent(self, i: int) -> AgentState:
         f = self._flat
         return AgentState(
-            track_id=int(f["id"][i]), x_m=float(f["x"][i]), y_m=float(f["y"][i]),
-            psi_rad=float(f["psi"][i]), v_mps=float(f["v"][i]), length_m=float(f["length"][i]),
-            width_m=float(f["width"][i]), agent_type=str(f["type"][i]))
+            track_id=int(f["id"][i]),
+            x_m=float(f["x"][i]),
+            y_m=float(f["y"][i]),
+            psi_rad=float(f["psi"][i]),
+            v_mps=float(f["v"][i]),
+            length_m=float(f["length"][i]),
+            width_m=float(f["width"][i]),
+            agent_type=str(f["type"][i]),
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,9 +313,11 @@ def _local_slope(t_s: np.ndarray, z: np.ndarray, half_window_s: float) -> np.nda
     tc = t_s - t_s[0]
     lo = np.searchsorted(tc, tc - half_window_s - 1e-9, side="left")
     hi = np.searchsorted(tc, tc + half_window_s + 1e-9, side="right")
+
     # cumulative sums with a leading zero: sum over [lo, hi) = c[hi] - c[lo]
     def csum(a: np.ndarray) -> np.ndarray:
         return np.concatenate(([0.0], np.cumsum(a)))
+
     c1, ct, ctt, cz, ctz = csum(np.ones(n)), csum(tc), csum(tc * tc), csum(z), csum(tc * z)
     k = c1[hi] - c1[lo]
     st, stt, sz, stz = ct[hi] - ct[lo], ctt[hi] - ctt[lo], cz[hi] - cz[lo], ctz[hi] - ctz[lo]
@@ -319,9 +343,15 @@ def _segments(t_ms: np.ndarray, gap_ms: float) -> tuple[tuple[int, int], ...]:
     return tuple((edges[i], edges[i + 1]) for i in range(len(edges) - 1))
 
 
-def _derive(t_ms: np.ndarray, x: np.ndarray, y: np.ndarray, segs: Sequence[tuple[int, int]],
-            half_window_s: float, stationary_mps: float, fallback_psi: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
+def _derive(
+    t_ms: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    segs: Sequence[tuple[int, int]],
+    half_window_s: float,
+    stationary_mps: float,
+    fallback_psi: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Speed and heading from positions, per gap-free segment."""
     v = np.zeros_like(x)
     psi = np.zeros_like(x)
@@ -335,10 +365,26 @@ def _derive(t_ms: np.ndarray, x: np.ndarray, y: np.ndarray, segs: Sequence[tuple
     return v, wrap_angle(psi)
 
 
-def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float = 1.0,
-             stationary_mps: float = 0.5, gap_factor: float = 2.5,
-             max_speed_mismatch_mps: float = 1.0, max_heading_mismatch_rad: float = 0.3,
-             max_plausible_mps: float = 45.0) -> Log:
+def _per_timestamp(
+    values: np.ndarray, first: np.ndarray, counts: np.ndarray, average: bool = False
+) -> np.ndarray:
+    """One value per unique timestamp: the first row's, or (``average``) the mean of the rows sharing it."""
+    if not average or bool(np.all(counts == 1)):
+        return values[first]
+    return np.bincount(np.repeat(np.arange(counts.size), counts), weights=values) / counts
+
+
+def load_log(
+    path: str | Path,
+    *,
+    kinematics: str = "auto",
+    half_window_s: float = 1.0,
+    stationary_mps: float = 0.5,
+    gap_factor: float = 2.5,
+    max_speed_mismatch_mps: float = 1.0,
+    max_heading_mismatch_rad: float = 0.3,
+    max_plausible_mps: float = 45.0,
+) -> Log:
     """Read one INTERACTION-format track file (see the module docstring for every rule)."""
     if kinematics not in ("auto", "file", "derive"):
         raise ValueError(f"kinematics must be 'auto', 'file' or 'derive', not {kinematics!r}")
@@ -376,50 +422,80 @@ def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float
         uniq, first, cnt = np.unique(t, return_index=True, return_counts=True)
         n_dup = int(np.sum(cnt - 1))
 
-        def per_sample(col: str, average: bool = False) -> np.ndarray:
-            vals = cols[col][rows]
-            if not average or n_dup == 0:
-                return vals[first]
-            return np.bincount(np.repeat(np.arange(uniq.size), cnt), weights=vals) / cnt
-
         if n_dup:
             issues.append(f"track {int(tid)}: {n_dup} duplicate timestamp(s) merged (positions averaged)")
-        x, y = per_sample("x", True), per_sample("y", True)
+        x, y = (
+            _per_timestamp(cols["x"][rows], first, cnt, True),
+            _per_timestamp(cols["y"][rows], first, cnt, True),
+        )
         default_l, default_w = DEFAULT_SIZE_M.get(kind, DEFAULT_SIZE_M["car"])
-        length = per_sample("length") if "length" in present else np.full(uniq.size, default_l)
-        width = per_sample("width") if "width" in present else np.full(uniq.size, default_w)
+        length = (
+            _per_timestamp(cols["length"][rows], first, cnt)
+            if "length" in present
+            else np.full(uniq.size, default_l)
+        )
+        width = (
+            _per_timestamp(cols["width"][rows], first, cnt)
+            if "width" in present
+            else np.full(uniq.size, default_w)
+        )
         segs = _segments(uniq, gap_ms)
         if len(segs) > 1:
             longest = float(np.max(np.diff(uniq))) / 1000.0
-            issues.append(f"track {int(tid)}: {len(segs) - 1} gap(s) in time (longest {longest:.1f} s); split")
-        psi_file = wrap_angle(per_sample("psi_rad")) if has_psi else np.zeros(uniq.size)
+            issues.append(
+                f"track {int(tid)}: {len(segs) - 1} gap(s) in time (longest {longest:.1f} s); split"
+            )
+        psi_file = (
+            wrap_angle(_per_timestamp(cols["psi_rad"][rows], first, cnt)) if has_psi else np.zeros(uniq.size)
+        )
         v_d, psi_d = _derive(uniq, x, y, segs, half_window_s, stationary_mps, psi_file)
 
         file_ok = has_vel and has_psi and kinematics != "derive"
-        v_f = np.hypot(per_sample("vx"), per_sample("vy")) if has_vel else v_d
+        v_f = (
+            np.hypot(
+                _per_timestamp(cols["vx"][rows], first, cnt), _per_timestamp(cols["vy"][rows], first, cnt)
+            )
+            if has_vel
+            else v_d
+        )
         if file_ok and kinematics == "auto" and kind in VEHICLE_TYPES:
             moving = v_d > 2.0
             speed_bad = np.percentile(np.abs(v_f - v_d), 90) > max_speed_mismatch_mps
-            head_bad = moving.any() and np.percentile(
-                np.abs(wrap_angle(psi_file[moving] - psi_d[moving])), 90) > max_heading_mismatch_rad
+            head_bad = (
+                moving.any()
+                and np.percentile(np.abs(wrap_angle(psi_file[moving] - psi_d[moving])), 90)
+                > max_heading_mismatch_rad
+            )
             if speed_bad or head_bad or np.max(v_f) > max_plausible_mps:
                 inconsistent.append(int(tid))
-        pending[int(tid)] = (kind, segs, dict(t_ms=uniq, x=x, y=y, length=length, width=width),
-                             (v_f, psi_file), (v_d, psi_d))
+        pending[int(tid)] = (
+            kind,
+            segs,
+            dict(t_ms=uniq, x=x, y=y, length=length, width=width),
+            (v_f, psi_file),
+            (v_d, psi_d),
+        )
 
     # one source for the whole log, so that all its tracks are smoothed alike
     use_file = has_vel and has_psi and kinematics != "derive" and not inconsistent
     if inconsistent:
-        issues.append(f"file vx/vy/psi_rad disagree with the positions for {len(inconsistent)} of "
-                      f"{sum(k in VEHICLE_TYPES for k, *_ in pending.values())} vehicle tracks "
-                      f"(e.g. track {inconsistent[0]}); speed and heading derived from positions")
+        issues.append(
+            f"file vx/vy/psi_rad disagree with the positions for {len(inconsistent)} of "
+            f"{sum(k in VEHICLE_TYPES for k, *_ in pending.values())} vehicle tracks "
+            f"(e.g. track {inconsistent[0]}); speed and heading derived from positions"
+        )
     for tid, (kind, segs, arrays, from_file, derived) in pending.items():
         v, psi = from_file if use_file else derived
         arrays.update(psi=np.asarray(psi, dtype=np.float64), v=np.asarray(v, dtype=np.float64))
         for a in arrays.values():
             a.setflags(write=False)
-        tracks[tid] = Track(track_id=tid, agent_type=kind, kinematics="file" if use_file else "derived",
-                            segments=segs, **arrays)
+        tracks[tid] = Track(
+            track_id=tid,
+            agent_type=kind,
+            kinematics="file" if use_file else "derived",
+            segments=segs,
+            **arrays,
+        )
 
     # flat, time-sorted table for frames
     tids = sorted(tracks)
@@ -438,8 +514,16 @@ def load_log(path: str | Path, *, kinematics: str = "auto", half_window_s: float
     for a, b in gaps:
         issues.append(f"no agent between {a} ms and {b} ms ({(b - a) / 1000:.1f} s gap in the log)")
     stamps.setflags(write=False)
-    return Log(name=log_name_of(path), path=path, tracks=tracks, timestamps_ms=stamps,
-               frame_interval_ms=frame_ms, gaps_ms=gaps, issues=tuple(issues), _flat=flat)
+    return Log(
+        name=log_name_of(path),
+        path=path,
+        tracks=tracks,
+        timestamps_ms=stamps,
+        frame_interval_ms=frame_ms,
+        gaps_ms=gaps,
+        issues=tuple(issues),
+        _flat=flat,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -469,9 +553,14 @@ def read_meta(log_path: str | Path) -> RecordingMeta | None:
                 raise LogError(f"{where}: origin ({lat}, {lon}) out of range")
             rate_txt = (row.get("frameRate_hz") or "").strip()
             rate = _parse_number(rate_txt, "frameRate_hz", where) if rate_txt else None
-            return RecordingMeta(id=num, origin_lat=lat, origin_lon=lon, frame_rate_hz=rate,
-                                 location=(row.get("locationId") or "").strip(),
-                                 extra={k: (v or "") for k, v in row.items() if k})
+            return RecordingMeta(
+                id=num,
+                origin_lat=lat,
+                origin_lon=lon,
+                frame_rate_hz=rate,
+                location=(row.get("locationId") or "").strip(),
+                extra={k: (v or "") for k, v in row.items() if k},
+            )
     return None
 
 

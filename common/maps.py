@@ -14,6 +14,7 @@ The origin is the recording's ``originLat/originLon`` (``common.logs.map_origin`
 TAF-BW logs' x, y are the map's x, y. INTERACTION maps use the origin (0, 0).
 ``backend="auto"`` uses lanelet2 when it imports, else the XML reader.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,17 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-__all__ = ["MapError", "Lane", "LaneMatch", "LaneMap", "load_map", "load_map_for_log",
-           "utm_project", "lanelet2_available", "VEHICLE_SUBTYPES"]
+__all__ = [
+    "MapError",
+    "Lane",
+    "LaneMatch",
+    "LaneMap",
+    "load_map",
+    "load_map_for_log",
+    "utm_project",
+    "lanelet2_available",
+    "VEHICLE_SUBTYPES",
+]
 
 #: lanelet subtypes a car drives on (Lanelet2 default subtype is "road")
 VEHICLE_SUBTYPES = frozenset({"road", "highway", "play_street", "emergency_lane", "bus_lane"})
@@ -40,7 +50,7 @@ class MapError(ValueError):
 def lanelet2_available() -> bool:
     """Whether the lanelet2 package imports here."""
     try:
-        import lanelet2  # noqa: F401
+        import lanelet2
         import lanelet2.io  # noqa: F401
     except Exception:  # ImportError, or a broken binary wheel
         return False
@@ -71,13 +81,23 @@ def _tm_forward(lat_deg: np.ndarray, lon_deg: np.ndarray, lon0_deg: float) -> tu
     c = ep2 * cos * cos
     a = cos * lam
     e4, e6 = e2 * e2, e2 * e2 * e2
-    m = _A * ((1 - e2 / 4 - 3 * e4 / 64 - 5 * e6 / 256) * phi
-              - (3 * e2 / 8 + 3 * e4 / 32 + 45 * e6 / 1024) * np.sin(2 * phi)
-              + (15 * e4 / 256 + 45 * e6 / 1024) * np.sin(4 * phi)
-              - (35 * e6 / 3072) * np.sin(6 * phi))
-    x = _K0 * n * (a + (1 - t + c) * a ** 3 / 6 + (5 - 18 * t + t * t + 72 * c - 58 * ep2) * a ** 5 / 120)
-    y = _K0 * (m + n * tan * (a * a / 2 + (5 - t + 9 * c + 4 * c * c) * a ** 4 / 24
-                              + (61 - 58 * t + t * t + 600 * c - 330 * ep2) * a ** 6 / 720))
+    m = _A * (
+        (1 - e2 / 4 - 3 * e4 / 64 - 5 * e6 / 256) * phi
+        - (3 * e2 / 8 + 3 * e4 / 32 + 45 * e6 / 1024) * np.sin(2 * phi)
+        + (15 * e4 / 256 + 45 * e6 / 1024) * np.sin(4 * phi)
+        - (35 * e6 / 3072) * np.sin(6 * phi)
+    )
+    x = _K0 * n * (a + (1 - t + c) * a**3 / 6 + (5 - 18 * t + t * t + 72 * c - 58 * ep2) * a**5 / 120)
+    y = _K0 * (
+        m
+        + n
+        * tan
+        * (
+            a * a / 2
+            + (5 - t + 9 * c + 4 * c * c) * a**4 / 24
+            + (61 - 58 * t + t * t + 600 * c - 330 * ep2) * a**6 / 720
+        )
+    )
     return x, y
 
 
@@ -85,12 +105,15 @@ def utm_project(lat_deg: Any, lon_deg: Any, origin: tuple[float, float]) -> tupl
     """Metric (x east, y north) of lat/lon in the UTM zone of ``origin``, relative to the origin."""
     lat0, lon0 = origin
     zone_lon0 = (_utm_zone(lon0) - 1) * 6 - 180 + 3
-    x, y = _tm_forward(np.asarray(lat_deg, dtype=np.float64), np.asarray(lon_deg, dtype=np.float64), zone_lon0)
+    x, y = _tm_forward(
+        np.asarray(lat_deg, dtype=np.float64), np.asarray(lon_deg, dtype=np.float64), zone_lon0
+    )
     x0, y0 = _tm_forward(np.array(lat0, dtype=np.float64), np.array(lon0, dtype=np.float64), zone_lon0)
     return x - x0, y - y0
 
 
 # -------------------------------------------------------------------------------- the map
+
 
 @dataclass(frozen=True)
 class Lane:
@@ -160,8 +183,9 @@ class LaneMap:
         dist = np.hypot(px - u * dx, py - u * dy)
         return {"dist": dist, "s": sg["s0"][None, :] + u * L}
 
-    def distance_to_centerlines(self, x: Any, y: Any, psi: Any = None,
-                                max_heading_diff_rad: float = math.pi / 4) -> np.ndarray:
+    def distance_to_centerlines(
+        self, x: Any, y: Any, psi: Any = None, max_heading_diff_rad: float = math.pi / 4
+    ) -> np.ndarray:
         """Distance (m) from each point to the nearest centerline of any lane; vectorised.
 
         With headings ``psi`` (rad), only centerline segments whose direction is within
@@ -174,16 +198,23 @@ class LaneMap:
         out = np.empty(x.shape[0])
         step = max(1, 2_000_000 // max(1, self._seg["ax"].shape[0]))
         for lo in range(0, x.shape[0], step):
-            dist = self._nearest(x[lo:lo + step], y[lo:lo + step])["dist"]
+            dist = self._nearest(x[lo : lo + step], y[lo : lo + step])["dist"]
             if h is not None:
-                diff = np.abs((self._seg["psi"][None, :] - h[lo:lo + step, None] + math.pi)
-                              % (2 * math.pi) - math.pi)
+                diff = np.abs(
+                    (self._seg["psi"][None, :] - h[lo : lo + step, None] + math.pi) % (2 * math.pi) - math.pi
+                )
                 dist = np.where(diff <= max_heading_diff_rad, dist, np.inf)
-            out[lo:lo + step] = np.min(dist, axis=1)
+            out[lo : lo + step] = np.min(dist, axis=1)
         return out
 
-    def lanes_near(self, x: float, y: float, psi: float | None = None, radius: float = 3.0,
-                   max_heading_diff_rad: float = math.pi / 3) -> list[LaneMatch]:
+    def lanes_near(
+        self,
+        x: float,
+        y: float,
+        psi: float | None = None,
+        radius: float = 3.0,
+        max_heading_diff_rad: float = math.pi / 3,
+    ) -> list[LaneMatch]:
         """Lanes whose centerline passes within ``radius`` (m) of (x, y), nearest first.
 
         With a heading ``psi`` (rad), lanes whose direction there differs by more than
@@ -265,6 +296,7 @@ def _centerline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
 
 # -------------------------------------------------------------------------------- backends
 
+
 def _load_osm_xml(path: Path, origin: tuple[float, float], vehicle_only: bool) -> dict[int, Lane]:
     if path.stat().st_size > MAX_MAP_BYTES:
         raise MapError(f"{path}: larger than {MAX_MAP_BYTES} bytes")
@@ -301,8 +333,11 @@ def _load_osm_xml(path: Path, origin: tuple[float, float], vehicle_only: bool) -
         subtype = tags.get("subtype") or "road"
         if vehicle_only and subtype not in VEHICLE_SUBTYPES:
             continue
-        members = {m.attrib.get("role"): m.attrib.get("ref", "") for m in rel.iter("member")
-                   if m.attrib.get("type") == "way"}
+        members = {
+            m.attrib.get("role"): m.attrib.get("ref", "")
+            for m in rel.iter("member")
+            if m.attrib.get("type") == "way"
+        }
         try:
             left_w, right_w = ways[int(members["left"])], ways[int(members["right"])]
         except (KeyError, TypeError, ValueError):
@@ -338,8 +373,9 @@ def _load_osm_xml(path: Path, origin: tuple[float, float], vehicle_only: bool) -
     for rid, (lw, rw, subtype) in raw.items():
         left = np.array([node_xy[n] for n in lw])
         right = np.array([node_xy[n] for n in rw])
-        lanes[rid] = Lane(rid, _centerline(left, right), left, right, subtype, succ[rid],
-                          tuple(sorted(pred[rid])))
+        lanes[rid] = Lane(
+            rid, _centerline(left, right), left, right, subtype, succ[rid], tuple(sorted(pred[rid]))
+        )
     return lanes
 
 
@@ -355,8 +391,9 @@ def _load_lanelet2(path: Path, origin: tuple[float, float], vehicle_only: bool) 
         raise MapError(f"{path}: lanelet2 cannot load it: {e}") from None
     if len(lmap.laneletLayer) == 0 and errors:
         raise MapError(f"{path}: lanelet2: {errors[0]}")
-    rules = lanelet2.traffic_rules.create(lanelet2.traffic_rules.Locations.Germany,
-                                          lanelet2.traffic_rules.Participants.Vehicle)
+    rules = lanelet2.traffic_rules.create(
+        lanelet2.traffic_rules.Locations.Germany, lanelet2.traffic_rules.Participants.Vehicle
+    )
     graph = lanelet2.routing.RoutingGraph(lmap, rules)
     lanes = {}
     for ll in lmap.laneletLayer:
@@ -366,14 +403,25 @@ def _load_lanelet2(path: Path, origin: tuple[float, float], vehicle_only: bool) 
         cl = np.array([(p.x, p.y) for p in ll.centerline], dtype=np.float64)
         left = np.array([(p.x, p.y) for p in ll.leftBound], dtype=np.float64)
         right = np.array([(p.x, p.y) for p in ll.rightBound], dtype=np.float64)
-        lanes[int(ll.id)] = Lane(int(ll.id), cl, left, right, subtype,
-                                 tuple(sorted(int(n.id) for n in graph.following(ll))),
-                                 tuple(sorted(int(n.id) for n in graph.previous(ll))))
+        lanes[int(ll.id)] = Lane(
+            int(ll.id),
+            cl,
+            left,
+            right,
+            subtype,
+            tuple(sorted(int(n.id) for n in graph.following(ll))),
+            tuple(sorted(int(n.id) for n in graph.previous(ll))),
+        )
     return lanes
 
 
-def load_map(osm_path: str | Path, origin: tuple[float, float] | None = None, *,
-             backend: str = "auto", vehicle_only: bool = True) -> LaneMap:
+def load_map(
+    osm_path: str | Path,
+    origin: tuple[float, float] | None = None,
+    *,
+    backend: str = "auto",
+    vehicle_only: bool = True,
+) -> LaneMap:
     """Read a Lanelet2 OSM map; ``origin`` is (lat, lon) of the metric frame (default (0, 0))."""
     path = Path(osm_path)
     if not path.is_file():
@@ -391,9 +439,14 @@ def load_map(osm_path: str | Path, origin: tuple[float, float] | None = None, *,
         raise ValueError(f"backend must be 'auto', 'lanelet2' or 'osm', not {backend!r}")
     lanes = {k: v for k, v in lanes.items() if v.centerline.shape[0] >= 2}
     keep = set(lanes)  # neighbours only among the lanes kept
-    lanes = {k: replace(v, successors=tuple(n for n in v.successors if n in keep),
-                        predecessors=tuple(n for n in v.predecessors if n in keep))
-             for k, v in lanes.items()}
+    lanes = {
+        k: replace(
+            v,
+            successors=tuple(n for n in v.successors if n in keep),
+            predecessors=tuple(n for n in v.predecessors if n in keep),
+        )
+        for k, v in lanes.items()
+    }
     if not lanes:
         raise MapError(f"{path}: no lanelets")
     for lane in lanes.values():

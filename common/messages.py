@@ -25,8 +25,9 @@ from __future__ import annotations
 import enum
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Self, cast
+from typing import Any, ClassVar, Self, cast
 
 import msgpack
 import numpy as np
@@ -34,10 +35,25 @@ import numpy as np
 from nabrt.common.identity import ID_CHARS, MAX_ID_LEN, MONITORS
 
 __all__ = [
-    "MessageError", "ErrorCode", "Message",
-    "AgentState", "Frame", "RunControl", "Plan", "Prediction", "NegotiationResult",
-    "LookupRequest", "LookupReply", "MonitorVerdict", "Verdict", "ErrorReply",
-    "MONITORS", "MESSAGE_TYPES", "MAX_MESSAGE_BYTES", "decode", "peek_type",
+    "MessageError",
+    "ErrorCode",
+    "Message",
+    "AgentState",
+    "Frame",
+    "RunControl",
+    "Plan",
+    "Prediction",
+    "NegotiationResult",
+    "LookupRequest",
+    "LookupReply",
+    "MonitorVerdict",
+    "Verdict",
+    "ErrorReply",
+    "MONITORS",
+    "MESSAGE_TYPES",
+    "MAX_MESSAGE_BYTES",
+    "decode",
+    "peek_type",
 ]
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
@@ -151,8 +167,14 @@ class _Bool(_Kind):
 
 
 class _Str(_Kind):
-    def __init__(self, max_len: int = MAX_TEXT_LEN, *, min_len: int = 0, ident: bool = False,
-                 choices: tuple[str, ...] | None = None) -> None:
+    def __init__(
+        self,
+        max_len: int = MAX_TEXT_LEN,
+        *,
+        min_len: int = 0,
+        ident: bool = False,
+        choices: tuple[str, ...] | None = None,
+    ) -> None:
         self.max_len, self.min_len, self.ident, self.choices = max_len, min_len, ident, choices
 
     def py(self, v: Any, where: _Where) -> str:
@@ -170,7 +192,9 @@ class _Str(_Kind):
             raise MessageError(f"{_w(where)}: length {len(v)} outside [{self.min_len}, {self.max_len}]")
         if self.ident:
             if not _ID_RE.match(v):
-                raise MessageError(f"{_w(where)}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)")
+                raise MessageError(
+                    f"{_w(where)}: {v[:40]!r} is not an identifier (letters, digits, _.:+-=@,~)"
+                )
             if len(_IDS_SEEN) >= _IDS_SEEN_MAX:
                 _IDS_SEEN.clear()
             _IDS_SEEN.add(v)
@@ -259,7 +283,9 @@ class _FloatMap(_Kind):
             raise MessageError(f"{_w(where)}: expected a map, got {type(v).__name__}")
         if len(v) > self.max_len:
             raise MessageError(f"{_w(where)}: {len(v)} entries, at most {self.max_len}")
-        return {self.key.py(k, f"{_w(where)} key"): self.val.py(x, f"{_w(where)}[{k!r}]") for k, x in v.items()}
+        return {
+            self.key.py(k, f"{_w(where)} key"): self.val.py(x, f"{_w(where)}[{k!r}]") for k, x in v.items()
+        }
 
     def enc(self, v: dict) -> dict:
         return dict(v)
@@ -284,7 +310,10 @@ class _Msg(_Kind):
 
 
 _DTYPES: dict[str, np.dtype] = {
-    "f4": np.dtype("<f4"), "f8": np.dtype("<f8"), "i4": np.dtype("<i4"), "b1": np.dtype("|b1"),
+    "f4": np.dtype("<f4"),
+    "f8": np.dtype("<f8"),
+    "i4": np.dtype("<i4"),
+    "b1": np.dtype("|b1"),
 }
 _DTYPE_CODE = {dt: code for code, dt in _DTYPES.items()}
 
@@ -316,8 +345,14 @@ class _Array(_Kind):
             a = np.asarray(v)
         except Exception as exc:  # ragged lists and the like
             raise MessageError(f"{_w(where)}: not an array: {exc}") from None
-        target = next((dt for dt in (_DTYPES[c] for c in self.codes)
-                       if dt.kind == a.dtype.kind and dt.itemsize == a.dtype.itemsize), self.default)
+        target = next(
+            (
+                dt
+                for dt in (_DTYPES[c] for c in self.codes)
+                if dt.kind == a.dtype.kind and dt.itemsize == a.dtype.itemsize
+            ),
+            self.default,
+        )
         kind = a.dtype.kind
         if a.size:
             if kind not in "biuf":
@@ -344,8 +379,11 @@ class _Array(_Kind):
         code, shape, buf = v["dtype"], v["shape"], v["bytes"]
         if not isinstance(code, str) or code not in self.codes:
             raise MessageError(f"{_w(where)}: dtype {code!r} not allowed (allowed: {', '.join(self.codes)})")
-        if (not isinstance(shape, list) or len(shape) != len(self.shape)
-                or not all(type(d) is int and 0 <= d <= MAX_MESSAGE_BYTES for d in shape)):
+        if (
+            not isinstance(shape, list)
+            or len(shape) != len(self.shape)
+            or not all(type(d) is int and 0 <= d <= MAX_MESSAGE_BYTES for d in shape)
+        ):
             raise MessageError(f"{_w(where)}: bad shape {shape!r}, expected {self._pattern()}")
         if not isinstance(buf, bytes):
             raise MessageError(f"{_w(where)}: bytes must be binary, got {type(buf).__name__}")
@@ -363,12 +401,17 @@ class _Array(_Kind):
 # Message base
 
 
-_REGISTRY: dict[str, type["Message"]] = {}
+_REGISTRY: dict[str, type[Message]] = {}
 
 _PACK_LIMITS = dict(
-    raw=False, strict_map_key=True, use_list=True,
-    max_bin_len=MAX_MESSAGE_BYTES, max_str_len=1024 * 1024, max_array_len=MAX_ARRAY_ROWS,
-    max_map_len=1024, max_ext_len=0,
+    raw=False,
+    strict_map_key=True,
+    use_list=True,
+    max_bin_len=MAX_MESSAGE_BYTES,
+    max_str_len=1024 * 1024,
+    max_array_len=MAX_ARRAY_ROWS,
+    max_map_len=1024,
+    max_ext_len=0,
 )
 
 
@@ -485,7 +528,9 @@ def _dispatch(obj: Any) -> Message:
         raise MessageError(f"unknown message type {str(tag)[:40]!r}")
     cls = _REGISTRY[tag]
     if type(version) is not int or version != cls.VERSION:
-        raise MessageError(f"{tag}: unsupported version {str(version)[:20]!r} (this build reads {cls.VERSION})")
+        raise MessageError(
+            f"{tag}: unsupported version {str(version)[:20]!r} (this build reads {cls.VERSION})"
+        )
     body = {k: v for k, v in obj.items() if k not in ("t", "v")}
     return cls._from_obj(body, tag)
 
@@ -537,8 +582,13 @@ class AgentState(Message):
     agent_type: str
 
     _kinds = {
-        "track_id": _TRACK, "x_m": _Float(), "y_m": _Float(), "psi_rad": _Float(),
-        "v_mps": _Float(lo=0.0), "length_m": _Float(lo=0.0), "width_m": _Float(lo=0.0),
+        "track_id": _TRACK,
+        "x_m": _Float(),
+        "y_m": _Float(),
+        "psi_rad": _Float(),
+        "v_mps": _Float(lo=0.0),
+        "length_m": _Float(lo=0.0),
+        "width_m": _Float(lo=0.0),
         "agent_type": _Str(32, min_len=1),
     }
 
@@ -553,8 +603,13 @@ class Frame(Message):
     timestamp_ms: int
     agents: tuple[AgentState, ...]
 
-    _kinds = {"run": _ID, "log": _ID, "seq": _SEQ, "timestamp_ms": _TIME_MS,
-              "agents": _Seq(_Msg(AgentState), MAX_AGENTS)}
+    _kinds = {
+        "run": _ID,
+        "log": _ID,
+        "seq": _SEQ,
+        "timestamp_ms": _TIME_MS,
+        "agents": _Seq(_Msg(AgentState), MAX_AGENTS),
+    }
 
     def _validate(self) -> None:
         ids = [a.track_id for a in self.agents]
@@ -573,9 +628,14 @@ class RunControl(Message):
     n_frames: int
     last_seq: int
 
-    _kinds = {"run": _ID, "log": _ID, "kind": _Str(choices=("start", "end")),
-              "pairs": _Seq(_Seq(_TRACK, 2, 2), MAX_PAIRS), "n_frames": _Int(0),
-              "last_seq": _Int(-1)}
+    _kinds = {
+        "run": _ID,
+        "log": _ID,
+        "kind": _Str(choices=("start", "end")),
+        "pairs": _Seq(_Seq(_TRACK, 2, 2), MAX_PAIRS),
+        "n_frames": _Int(0),
+        "last_seq": _Int(-1),
+    }
 
     def _validate(self) -> None:
         for i, (ego, other) in enumerate(self.pairs):
@@ -606,9 +666,16 @@ class Plan(Message):
     path_xy: np.ndarray
     speed_mps: np.ndarray
 
-    _kinds = {"run": _ID, "log": _ID, "track_id": _TRACK, "seq": _SEQ, "timestamp_ms": _TIME_MS,
-              "times_s": _Array(_FLOATS, (None,)), "path_xy": _Array(_FLOATS, (None, 2)),
-              "speed_mps": _Array(_FLOATS, (None,))}
+    _kinds = {
+        "run": _ID,
+        "log": _ID,
+        "track_id": _TRACK,
+        "seq": _SEQ,
+        "timestamp_ms": _TIME_MS,
+        "times_s": _Array(_FLOATS, (None,)),
+        "path_xy": _Array(_FLOATS, (None, 2)),
+        "speed_mps": _Array(_FLOATS, (None,)),
+    }
 
     def _validate(self) -> None:
         _check_path("Plan", self.times_s, self.path_xy, self.speed_mps)
@@ -633,11 +700,22 @@ class Prediction(Message):
     used_map: bool
     degraded: str
 
-    _kinds = {"run": _ID, "log": _ID, "track_id": _TRACK, "seq": _SEQ, "timestamp_ms": _TIME_MS,
-              "times_s": _Array(_FLOATS, (None,)), "path_xy": _Array(_FLOATS, (None, 2)),
-              "speed_mps": _Array(_FLOATS, (None,)), "a_bound_mps2": _Interval(),
-              "omega_bound_radps": _Interval(), "model_version": _SHORT, "margin_version": _SHORT,
-              "used_map": _Bool(), "degraded": _TEXT}
+    _kinds = {
+        "run": _ID,
+        "log": _ID,
+        "track_id": _TRACK,
+        "seq": _SEQ,
+        "timestamp_ms": _TIME_MS,
+        "times_s": _Array(_FLOATS, (None,)),
+        "path_xy": _Array(_FLOATS, (None, 2)),
+        "speed_mps": _Array(_FLOATS, (None,)),
+        "a_bound_mps2": _Interval(),
+        "omega_bound_radps": _Interval(),
+        "model_version": _SHORT,
+        "margin_version": _SHORT,
+        "used_map": _Bool(),
+        "degraded": _TEXT,
+    }
 
     def _validate(self) -> None:
         _check_path("Prediction", self.times_s, self.path_xy, self.speed_mps)
@@ -660,11 +738,20 @@ class NegotiationResult(Message):
     a_intervals: np.ndarray
     degraded: str
 
-    _kinds = {"run": _ID, "log": _ID, "ego": _TRACK, "other": _TRACK, "seq": _SEQ,
-              "timestamp_ms": _TIME_MS, "belief_leader": _Float(0.0, 1.0),
-              "kept": _Seq(_Int(0, _INT32_MAX), MAX_LIST), "kept_mass": _Float(0.0, 1.0),
-              "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), MAX_LIST),
-              "a_intervals": _Array(_FLOATS, (None, 2)), "degraded": _TEXT}
+    _kinds = {
+        "run": _ID,
+        "log": _ID,
+        "ego": _TRACK,
+        "other": _TRACK,
+        "seq": _SEQ,
+        "timestamp_ms": _TIME_MS,
+        "belief_leader": _Float(0.0, 1.0),
+        "kept": _Seq(_Int(0, _INT32_MAX), MAX_LIST),
+        "kept_mass": _Float(0.0, 1.0),
+        "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), MAX_LIST),
+        "a_intervals": _Array(_FLOATS, (None, 2)),
+        "degraded": _TEXT,
+    }
 
     def _validate(self) -> None:
         if self.ego == self.other:
@@ -682,9 +769,12 @@ class LookupRequest(Message):
     entry_sets: tuple[tuple[str, ...], ...]
     set_index: np.ndarray
 
-    _kinds = {"cache_id": _ID, "states": _Array(("f4",), (None, 5)),
-              "entry_sets": _Seq(_Seq(_Str(MAX_ID_LEN, min_len=1), 4096, 1), MAX_LIST),
-              "set_index": _Array(("i4",), (None,))}
+    _kinds = {
+        "cache_id": _ID,
+        "states": _Array(("f4",), (None, 5)),
+        "entry_sets": _Seq(_Seq(_Str(MAX_ID_LEN, min_len=1), 4096, 1), MAX_LIST),
+        "set_index": _Array(("i4",), (None,)),
+    }
 
     def _validate(self) -> None:
         _same_rows("LookupRequest", states=self.states, set_index=self.set_index)
@@ -705,13 +795,22 @@ class LookupReply(Message):
     in_grid: np.ndarray
     entry_used: np.ndarray
 
-    _kinds = {"cache_id": _ID, "values": _Array(_FLOATS, (None,)),
-              "gradients": _Array(_FLOATS, (None, 5)), "in_grid": _Array(("b1",), (None,)),
-              "entry_used": _Array(("i4",), (None,))}
+    _kinds = {
+        "cache_id": _ID,
+        "values": _Array(_FLOATS, (None,)),
+        "gradients": _Array(_FLOATS, (None, 5)),
+        "in_grid": _Array(("b1",), (None,)),
+        "entry_used": _Array(("i4",), (None,)),
+    }
 
     def _validate(self) -> None:
-        _same_rows("LookupReply", values=self.values, gradients=self.gradients,
-                   in_grid=self.in_grid, entry_used=self.entry_used)
+        _same_rows(
+            "LookupReply",
+            values=self.values,
+            gradients=self.gradients,
+            in_grid=self.in_grid,
+            entry_used=self.entry_used,
+        )
         if self.entry_used.size and self.entry_used.min() < 0:
             raise MessageError("LookupReply.entry_used: negative index")
 
@@ -728,9 +827,15 @@ class MonitorVerdict(Message):
     reason: str
     control: tuple[float, float]
 
-    _kinds = {"monitor": _Str(choices=MONITORS), "value": _Float(), "breach": _Bool(),
-              "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), 4096), "degraded": _Bool(),
-              "reason": _TEXT, "control": _Seq(_Float(), 2, 2)}
+    _kinds = {
+        "monitor": _Str(choices=MONITORS),
+        "value": _Float(),
+        "breach": _Bool(),
+        "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), 4096),
+        "degraded": _Bool(),
+        "reason": _TEXT,
+        "control": _Seq(_Float(), 2, 2),
+    }
 
 
 @dataclass(frozen=True, eq=False)
@@ -747,9 +852,17 @@ class Verdict(Message):
     latency_ms: dict[str, float]
     worker: str
 
-    _kinds = {"run": _ID, "log": _ID, "ego": _TRACK, "other": _TRACK, "seq": _SEQ,
-              "timestamp_ms": _TIME_MS, "monitors": _Seq(_Msg(MonitorVerdict), len(MONITORS)),
-              "latency_ms": _FloatMap(64, lo=0.0), "worker": _ID}
+    _kinds = {
+        "run": _ID,
+        "log": _ID,
+        "ego": _TRACK,
+        "other": _TRACK,
+        "seq": _SEQ,
+        "timestamp_ms": _TIME_MS,
+        "monitors": _Seq(_Msg(MonitorVerdict), len(MONITORS)),
+        "latency_ms": _FloatMap(64, lo=0.0),
+        "worker": _ID,
+    }
 
     def _validate(self) -> None:
         if self.ego == self.other:
@@ -780,8 +893,9 @@ class ErrorReply(Message):
         try:
             object.__setattr__(self, "code", ErrorCode(self.code))
         except ValueError:
-            raise MessageError(f"ErrorReply.code: {self.code} is not one of "
-                               f"{', '.join(str(int(c)) for c in ErrorCode)}") from None
+            raise MessageError(
+                f"ErrorReply.code: {self.code} is not one of {', '.join(str(int(c)) for c in ErrorCode)}"
+            ) from None
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = dict(_REGISTRY)

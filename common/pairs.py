@@ -65,9 +65,17 @@ def driven_path(track: Track, spacing_m: float = 1.0) -> np.ndarray:
     return pts[keep]
 
 
-def _conflict_points(path_a: "FrenetPath", tb: Track, lo_ms: float, hi_ms: float, join_m: float,
-                     sep_m: float, join_s: float, approach_s: float,
-                     gap_ms: float) -> list[tuple[float, float]]:
+def _conflict_points(
+    path_a: FrenetPath,
+    tb: Track,
+    lo_ms: float,
+    hi_ms: float,
+    join_m: float,
+    sep_m: float,
+    join_s: float,
+    approach_s: float,
+    gap_ms: float,
+) -> list[tuple[float, float]]:
     """Where and when b crosses or merges into a's driven path: [(s_on_a_path_m, t_b_ms), ...]."""
     ib = np.nonzero((tb.t_ms >= lo_ms) & (tb.t_ms <= hi_ms))[0]
     if ib.size < 2:
@@ -80,12 +88,14 @@ def _conflict_points(path_a: "FrenetPath", tb: Track, lo_ms: float, hi_ms: float
     def held(mask: np.ndarray) -> list[tuple[int, int]]:
         return [(a, b) for a, b in _runs(mask, t, gap_ms) if t[b - 1] - t[a] >= hold_ms]
 
-    sides = sorted([(a, b, 1) for a, b in held(valid & (d >= sep_m))]
-                   + [(a, b, -1) for a, b in held(valid & (d <= -sep_m))])
+    sides = sorted(
+        [(a, b, 1) for a, b in held(valid & (d >= sep_m))]
+        + [(a, b, -1) for a, b in held(valid & (d <= -sep_m))]
+    )
     out: list[tuple[float, float]] = []
     # crossing: held on one side, then held on the other, the switch within approach_s
-    for (a1, b1, side1), (a2, b2, side2) in zip(sides[:-1], sides[1:]):
-        if side1 == side2 or t[a2] - t[b1 - 1] > approach_ms or not valid[b1 - 1:a2 + 1].all():
+    for (_a1, b1, side1), (a2, _b2, side2) in zip(sides[:-1], sides[1:]):
+        if side1 == side2 or t[a2] - t[b1 - 1] > approach_ms or not valid[b1 - 1 : a2 + 1].all():
             continue
         seg = np.arange(b1 - 1, a2 + 1)
         j = int(seg[np.argmax(np.sign(d[seg]) != side1)])  # first sample past d = 0
@@ -98,9 +108,20 @@ def _conflict_points(path_a: "FrenetPath", tb: Track, lo_ms: float, hi_ms: float
     return out
 
 
-def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "FrenetPath | None"],
-                 time_gap_s: float, lookahead_s: float, join_m: float, sep_m: float, join_s: float,
-                 approach_s: float, gap_ms: float) -> bool:
+def _interacting(
+    ta: Track,
+    tb: Track,
+    t0: int,
+    t1: int,
+    paths: dict[int, FrenetPath | None],
+    time_gap_s: float,
+    lookahead_s: float,
+    join_m: float,
+    sep_m: float,
+    join_s: float,
+    approach_s: float,
+    gap_ms: float,
+) -> bool:
     """The rule of extract_pairs(interacting=True) for one window [t0, t1] (see there)."""
     lo, hi = t0 - lookahead_s * 1000.0, t1 + lookahead_s * 1000.0
     for first, second in ((ta, tb), (tb, ta)):
@@ -108,8 +129,9 @@ def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "Frene
         if path is None:
             continue
         s_first = None
-        for s_star, t_second in _conflict_points(path, second, lo, hi, join_m, sep_m, join_s,
-                                                 approach_s, gap_ms):
+        for s_star, t_second in _conflict_points(
+            path, second, lo, hi, join_m, sep_m, join_s, approach_s, gap_ms
+        ):
             # when does `first` pass the conflict point on its own path?
             if s_first is None:
                 s_first, _ = path.project(first.x, first.y)
@@ -119,8 +141,9 @@ def _interacting(ta: Track, tb: Track, t0: int, t1: int, paths: dict[int, "Frene
     return False
 
 
-def _path_or_none(track: Track, min_length_m: float) -> "FrenetPath | None":
+def _path_or_none(track: Track, min_length_m: float) -> FrenetPath | None:
     from nabrt.common.frenet import FrenetError, FrenetPath
+
     pts = driven_path(track)
     if pts.shape[0] < 2:
         return None
@@ -131,10 +154,21 @@ def _path_or_none(track: Track, min_length_m: float) -> "FrenetPath | None":
     return path if path.length >= min_length_m else None
 
 
-def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego: int | None = None,
-                  min_overlap_s: float = 2.0, *, time_gap_s: float = 4.0, lookahead_s: float = 3.0,
-                  join_m: float = 1.0, sep_m: float = 2.0, join_s: float = 0.5,
-                  approach_s: float = 5.0, min_path_m: float = 5.0) -> list[PairSpec]:
+def extract_pairs(
+    log: Log,
+    range_m: float = 30.0,
+    interacting: bool = True,
+    ego: int | None = None,
+    min_overlap_s: float = 2.0,
+    *,
+    time_gap_s: float = 4.0,
+    lookahead_s: float = 3.0,
+    join_m: float = 1.0,
+    sep_m: float = 2.0,
+    join_s: float = 0.5,
+    approach_s: float = 5.0,
+    min_path_m: float = 5.0,
+) -> list[PairSpec]:
     """Ordered (ego, other) vehicle pairs worth verifying, with the window in which to verify them.
 
     Co-presence: both are vehicles (VEHICLE_TYPES, so no pedestrians or bicycles) and present at the
@@ -167,10 +201,10 @@ def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego
     if ego is not None and (ego not in log.tracks or not log.tracks[ego].is_vehicle):
         raise LogError(f"{log.name}: ego {ego} is not a vehicle track of this log")
     gap_ms = 2.5 * log.frame_interval_ms
-    paths: dict[int, "FrenetPath | None"] = {}
+    paths: dict[int, FrenetPath | None] = {}
     out: list[PairSpec] = []
     for ai, ta in enumerate(vehicles):
-        for tb in vehicles[ai + 1:]:
+        for tb in vehicles[ai + 1 :]:
             if ego is not None and ego not in (ta.track_id, tb.track_id):
                 continue
             if ta.t_end_ms < tb.t_start_ms or tb.t_end_ms < ta.t_start_ms:
@@ -193,8 +227,20 @@ def extract_pairs(log: Log, range_m: float = 30.0, interacting: bool = True, ego
                         for tr in (ta, tb):
                             if tr.track_id not in paths:
                                 paths[tr.track_id] = _path_or_none(tr, min_path_m)
-                        if not _interacting(ta, tb, t0, t1, paths, time_gap_s, lookahead_s, join_m,
-                                            sep_m, join_s, approach_s, gap_ms):
+                        if not _interacting(
+                            ta,
+                            tb,
+                            t0,
+                            t1,
+                            paths,
+                            time_gap_s,
+                            lookahead_s,
+                            join_m,
+                            sep_m,
+                            join_s,
+                            approach_s,
+                            gap_ms,
+                        ):
                             continue
                     for e_id, o_id in ((ta.track_id, tb.track_id), (tb.track_id, ta.track_id)):
                         if ego is None or e_id == ego:

@@ -35,7 +35,7 @@ __all__ = ["RunStore"]
 class _LogState:
     pairs: tuple[tuple[int, int], ...] = ()
     pairset: frozenset[tuple[int, int]] = frozenset()
-    expected: dict[tuple[int, int], set[int]] = field(default_factory=dict)   # pair → seqs
+    expected: dict[tuple[int, int], set[int]] = field(default_factory=dict)  # pair → seqs
     verified: dict[tuple[int, int], dict[int, Any]] = field(default_factory=dict)  # pair → seq → Verdict
     ended: bool = False
     n_frames: int = 0
@@ -60,7 +60,7 @@ class RunStore:
         self.latencies: dict[str, deque] = {}
         self.latest: dict[tuple[str, int, int], Verdict] = {}
         self._history: dict[tuple[str, int, int], deque] = {}
-        self.claims: dict[str, str] = {}   # log -> id of the replay that claimed it (verdict store)
+        self.claims: dict[str, str] = {}  # log -> id of the replay that claimed it (verdict store)
         self.rejected_untrusted = 0
 
     # -- inputs -------------------------------------------------------------------------------
@@ -71,8 +71,9 @@ class RunStore:
         """Know ``log`` as part of the run before any marker or frame of it (a verdict store claim)."""
         self._log(log)
 
-    def on_control(self, log: str, kind: str, pairs: Sequence[tuple[int, int]], n_frames: int = 0,
-                   last_seq: int = -1) -> None:
+    def on_control(
+        self, log: str, kind: str, pairs: Sequence[tuple[int, int]], n_frames: int = 0, last_seq: int = -1
+    ) -> None:
         """A RunControl: ``start`` sets the pair list, ``end`` marks the log as complete."""
         st = self._log(log)
         new_pairs = tuple((int(e), int(o)) for e, o in pairs) if (kind == "start" or pairs) else None
@@ -174,8 +175,12 @@ class RunStore:
         for stage, xs in self.latencies.items():
             a = np.asarray(xs, dtype=np.float64)
             if a.size:
-                lat[stage] = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-                              "max": float(a.max()), "n": int(a.size)}
+                lat[stage] = {
+                    "p50": float(np.percentile(a, 50)),
+                    "p99": float(np.percentile(a, 99)),
+                    "max": float(a.max()),
+                    "n": int(a.size),
+                }
         verified = sum(len(v) for st in self.logs.values() for v in st.verified.values())
         return {
             "run": self.run,

@@ -77,8 +77,16 @@ __all__ = [
     "secure_config",
 ]
 
-ROLES: tuple[str, ...] = ("router", "replay", "predictor", "negotiation", "arbiter", "reachability",
-                          "verdicts", "reader")
+ROLES: tuple[str, ...] = (
+    "router",
+    "replay",
+    "predictor",
+    "negotiation",
+    "arbiter",
+    "reachability",
+    "verdicts",
+    "reader",
+)
 DEFAULT_HOSTS: tuple[str, ...] = ("localhost", "127.0.0.1")
 CA_DAYS = 3650
 LEAF_DAYS = 825
@@ -104,31 +112,44 @@ _GET = ("query",)
 _SERVE = ("declare_queryable", "reply")
 
 ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
-    "replay": _RUNTIME + (
+    "replay": _RUNTIME
+    + (
         (_PUT, (keys.all_runs("frames"), keys.all_runs("plan"), keys.all_runs("control"))),
         (_SERVE, (keys.all_runs("control"),)),
         (_SUB, (keys.all_runs("verdict"),)),
         (_GET, (keys.all_runs("verdicts"), keys.all_runs("claim"), keys.verdict_runs())),
     ),
-    "predictor": _RUNTIME + (
+    "predictor": _RUNTIME
+    + (
         (_PUT, (keys.all_runs("pred"),)),
         (_SUB, (keys.all_runs("frames"), keys.all_runs("control"))),
     ),
-    "negotiation": _RUNTIME + (
+    "negotiation": _RUNTIME
+    + (
         (_PUT, (keys.all_runs("nego"),)),
-        (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("pred"),
-                keys.all_runs("plan"))),
+        (
+            _SUB,
+            (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("pred"), keys.all_runs("plan")),
+        ),
     ),
-    "arbiter": _RUNTIME + (
+    "arbiter": _RUNTIME
+    + (
         (_PUT, (keys.all_runs("verdict"),)),
-        (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("pred"),
-                keys.all_runs("nego"), keys.all_runs("verdict"))),
+        (
+            _SUB,
+            (
+                keys.all_runs("frames"),
+                keys.all_runs("control"),
+                keys.all_runs("pred"),
+                keys.all_runs("nego"),
+                keys.all_runs("verdict"),
+            ),
+        ),
         (_GET, (keys.lookup(keys.ANY), keys.all_runs("control"))),
     ),
-    "reachability": _RUNTIME + (
-        (_SERVE, (keys.lookup(keys.ANY),)),
-    ),
-    "verdicts": _RUNTIME + (
+    "reachability": _RUNTIME + ((_SERVE, (keys.lookup(keys.ANY),)),),
+    "verdicts": _RUNTIME
+    + (
         (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("verdict"))),
         (_SERVE, (keys.all_runs("verdicts"), keys.all_runs("claim"), keys.verdict_runs())),
     ),
@@ -142,12 +163,15 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
 def role_of(identity: str) -> str:
     """The role an identity name starts with (``arbiter-0`` → ``arbiter``); SecurityError if none."""
     if not isinstance(identity, str) or not _NAME.match(identity):
-        raise SecurityError(f"identity {identity!r}: expected lower-case letters, digits, '-', '_' "
-                            f"or '.', starting with a letter (at most 63 characters)")
+        raise SecurityError(
+            f"identity {identity!r}: expected lower-case letters, digits, '-', '_' "
+            f"or '.', starting with a letter (at most 63 characters)"
+        )
     head = identity.split("-", 1)[0]
     if head not in ROLES:
-        raise SecurityError(f"identity {identity!r}: must start with a role ({', '.join(ROLES)}), "
-                            f"e.g. arbiter-0")
+        raise SecurityError(
+            f"identity {identity!r}: must start with a role ({', '.join(ROLES)}), e.g. arbiter-0"
+        )
     return head
 
 
@@ -175,8 +199,10 @@ class SecurityState:
     def identity(self, name: str) -> Identity:
         if name not in self.identities:
             known = ", ".join(sorted(self.identities)) or "none"
-            raise SecurityError(f"{self.root}: no certificate for identity {name!r} (issued: {known}); "
-                                f"run `nabrt security init --state-dir {self.root} --identities {name}`")
+            raise SecurityError(
+                f"{self.root}: no certificate for identity {name!r} (issued: {known}); "
+                f"run `nabrt security init --state-dir {self.root} --identities {name}`"
+            )
         return self.identities[name]
 
     def names(self, role: str) -> list[str]:
@@ -203,8 +229,9 @@ def _write_public(path: Path, data: bytes) -> None:
 
 
 def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _load_key(path: Path) -> ec.EllipticCurvePrivateKey:
@@ -241,19 +268,39 @@ def _ensure_ca(root: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey
         if _same_key(cert, key) and _valid_now(cert):
             return cert, key, False
     key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "nabrt CA"),
-                      x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nabrt")])
+    name = x509.Name(
+        [
+            x509.NameAttribute(NameOID.COMMON_NAME, "nabrt CA"),
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nabrt"),
+        ]
+    )
     now = _now()
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - _dt.timedelta(minutes=5)).not_valid_after(now + _dt.timedelta(days=CA_DAYS))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                         content_commitment=False, key_encipherment=False,
-                                         data_encipherment=False, key_agreement=False,
-                                         encipher_only=False, decipher_only=False), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-            .sign(key, hashes.SHA256()))
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - _dt.timedelta(minutes=5))
+        .not_valid_after(now + _dt.timedelta(days=CA_DAYS))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+        .sign(key, hashes.SHA256())
+    )
     _write_private(key_p, _key_pem(key))
     _write_public(cert_p, cert.public_bytes(serialization.Encoding.PEM))
     return cert, key, True
@@ -292,27 +339,50 @@ def _leaf_ok(cert_p: Path, key_p: Path, name: str, ca: x509.Certificate, hosts: 
     return set(_san_entries(hosts)) <= set(san)
 
 
-def _issue(root: Path, name: str, ca: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey,
-           hosts: Sequence[str]) -> None:
+def _issue(
+    root: Path, name: str, ca: x509.Certificate, ca_key: ec.EllipticCurvePrivateKey, hosts: Sequence[str]
+) -> None:
     key = ec.generate_private_key(ec.SECP256R1())
     now = _now()
-    builder = (x509.CertificateBuilder()
-               .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name),
-                                        x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nabrt")]))
-               .issuer_name(ca.subject).public_key(key.public_key())
-               .serial_number(x509.random_serial_number())
-               .not_valid_before(now - _dt.timedelta(minutes=5))
-               .not_valid_after(min(now + _dt.timedelta(days=LEAF_DAYS), ca.not_valid_after_utc))
-               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-               .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=False, crl_sign=False,
-                                            content_commitment=False, key_encipherment=False,
-                                            data_encipherment=False, key_agreement=False,
-                                            encipher_only=False, decipher_only=False), critical=True)
-               # a router is a server to its clients and a client of the other routers
-               .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                     ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
-               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()),
-                              critical=False))
+    builder = (
+        x509.CertificateBuilder()
+        .subject_name(
+            x509.Name(
+                [
+                    x509.NameAttribute(NameOID.COMMON_NAME, name),
+                    x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nabrt"),
+                ]
+            )
+        )
+        .issuer_name(ca.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - _dt.timedelta(minutes=5))
+        .not_valid_after(min(now + _dt.timedelta(days=LEAF_DAYS), ca.not_valid_after_utc))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=False,
+                crl_sign=False,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        # a router is a server to its clients and a client of the other routers
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+            critical=False,
+        )
+        .add_extension(
+            x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False
+        )
+    )
     if hosts:
         builder = builder.add_extension(x509.SubjectAlternativeName(_san_entries(hosts)), critical=False)
     cert = builder.sign(ca_key, hashes.SHA256())
@@ -321,8 +391,9 @@ def _issue(root: Path, name: str, ca: x509.Certificate, ca_key: ec.EllipticCurve
     _write_public(ids / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM))
 
 
-def init_state(state_dir: str | os.PathLike[str], identities: Iterable[str], *,
-               hosts: Sequence[str] = ()) -> SecurityState:
+def init_state(
+    state_dir: str | os.PathLike[str], identities: Iterable[str], *, hosts: Sequence[str] = ()
+) -> SecurityState:
     """Create (or complete) the state dir: a CA and a certificate for every identity in
     ``identities`` (names start with a role, :func:`role_of`). Valid existing files are kept;
     a CA that is replaced (invalid or expiring) invalidates and reissues every identity.
@@ -340,7 +411,9 @@ def init_state(state_dir: str | os.PathLike[str], identities: Iterable[str], *,
     ca, ca_key, _ = _ensure_ca(root)
     for n in names:
         leaf_hosts = tuple(dict.fromkeys((*DEFAULT_HOSTS, *hosts))) if role_of(n) == "router" else ()
-        if not _leaf_ok(root / "identities" / f"{n}.pem", root / "identities" / f"{n}.key", n, ca, leaf_hosts):
+        if not _leaf_ok(
+            root / "identities" / f"{n}.pem", root / "identities" / f"{n}.key", n, ca, leaf_hosts
+        ):
             _issue(root, n, ca, ca_key, leaf_hosts)
     return load_state(root)
 
@@ -350,8 +423,10 @@ def load_state(state_dir: str | os.PathLike[str]) -> SecurityState:
     root = Path(state_dir).expanduser()
     ca_cert = root / "ca.pem"
     if not ca_cert.exists():
-        raise SecurityError(f"{root}: no certificate authority (ca.pem); run "
-                            f"`nabrt security init --state-dir {root} --identities ...`")
+        raise SecurityError(
+            f"{root}: no certificate authority (ca.pem); run "
+            f"`nabrt security init --state-dir {root} --identities ...`"
+        )
     found: dict[str, Identity] = {}
     for pem in sorted((root / "identities").glob("*.pem")):
         name = pem.stem
@@ -370,12 +445,40 @@ def load_state(state_dir: str | os.PathLike[str]) -> SecurityState:
 def access_control(state: SecurityState) -> dict[str, Any]:
     """The routers' ``access_control`` section for every identity issued in ``state``."""
     rules: list[dict[str, Any]] = [
-        {"id": "egress", "permission": "allow", "flows": ["egress"], "key_exprs": ["**", "@nabrt/**"],
-         "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
-                      "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]},
-        {"id": "router", "permission": "allow", "flows": ["ingress"], "key_exprs": ["**", "@nabrt/**"],
-         "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
-                      "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]},
+        {
+            "id": "egress",
+            "permission": "allow",
+            "flows": ["egress"],
+            "key_exprs": ["**", "@nabrt/**"],
+            "messages": [
+                "put",
+                "delete",
+                "declare_subscriber",
+                "query",
+                "declare_queryable",
+                "reply",
+                "liveliness_token",
+                "declare_liveliness_subscriber",
+                "liveliness_query",
+            ],
+        },
+        {
+            "id": "router",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "key_exprs": ["**", "@nabrt/**"],
+            "messages": [
+                "put",
+                "delete",
+                "declare_subscriber",
+                "query",
+                "declare_queryable",
+                "reply",
+                "liveliness_token",
+                "declare_liveliness_subscriber",
+                "liveliness_query",
+            ],
+        },
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -390,12 +493,24 @@ def access_control(state: SecurityState) -> dict[str, Any]:
         ids = ["egress"]
         for i, (messages, key_exprs) in enumerate(ROLE_RIGHTS[role]):
             rid = f"{role}-{i}"
-            rules.append({"id": rid, "permission": "allow", "flows": ["ingress"], "messages": list(messages),
-                          "key_exprs": list(key_exprs)})
+            rules.append(
+                {
+                    "id": rid,
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": list(messages),
+                    "key_exprs": list(key_exprs),
+                }
+            )
             ids.append(rid)
         policies.append({"id": role, "rules": ids, "subjects": [role]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def _tls(state: SecurityState, ident: Identity, *, server: bool) -> dict[str, Any]:
@@ -419,8 +534,10 @@ def router_fragment(state: SecurityState, identity: str) -> dict[str, Any]:
     ident = state.identity(identity)
     if ident.role != "router":
         raise SecurityError(f"identity {identity!r} is a {ident.role}, not a router")
-    return {"transport": {"link": {"tls": _tls(state, ident, server=True)}},
-            "access_control": access_control(state)}
+    return {
+        "transport": {"link": {"tls": _tls(state, ident, server=True)}},
+        "access_control": access_control(state),
+    }
 
 
 def client_fragment(state: SecurityState, identity: str) -> dict[str, Any]:
@@ -479,6 +596,10 @@ def secure_config(cfg: Config, state_dir: str | os.PathLike[str], identity: str)
     :func:`write_zenoh_config` file and every ``tcp/`` endpoint of ``zenoh.connect`` and
     ``zenoh.listen`` made ``tls/`` (the one call ``nabrt up --secure`` needs per process)."""
     path = write_zenoh_config(state_dir, identity)
-    return cfg.replace({"zenoh.config_file": str(path),
-                        "zenoh.connect": [tls_endpoint(e) for e in cfg.zenoh.connect],
-                        "zenoh.listen": [tls_endpoint(e) for e in cfg.zenoh.listen]})
+    return cfg.replace(
+        {
+            "zenoh.config_file": str(path),
+            "zenoh.connect": [tls_endpoint(e) for e in cfg.zenoh.connect],
+            "zenoh.listen": [tls_endpoint(e) for e in cfg.zenoh.listen],
+        }
+    )

@@ -15,21 +15,32 @@ from typing import Any
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("security", help="Certificates, TLS and access control for a secured stack",
-                       description="Create a CA and per-identity certificates in a state dir and the "
-                                   "zenoh configuration (TLS with client certificates, access control) "
-                                   "for each identity; see compose/MULTI_HOST.md.")
+    p = sub.add_parser(
+        "security",
+        help="Certificates, TLS and access control for a secured stack",
+        description="Create a CA and per-identity certificates in a state dir and the "
+        "zenoh configuration (TLS with client certificates, access control) "
+        "for each identity; see compose/MULTI_HOST.md.",
+    )
     ss = p.add_subparsers(dest="security_command", metavar="ACTION")
     ss.required = True
-    i = ss.add_parser("init", help="create or complete the CA, certificates and zenoh config files",
-                      description="Idempotent: valid existing keys and certificates are kept. Identity "
-                                  "names start with their role (router, replay, predictor, negotiation, "
-                                  "arbiter, reachability, verdicts, reader), e.g. arbiter-0, router-hosta.")
+    i = ss.add_parser(
+        "init",
+        help="create or complete the CA, certificates and zenoh config files",
+        description="Idempotent: valid existing keys and certificates are kept. Identity "
+        "names start with their role (router, replay, predictor, negotiation, "
+        "arbiter, reachability, verdicts, reader), e.g. arbiter-0, router-hosta.",
+    )
     i.add_argument("--state-dir", required=True, metavar="DIR", help="where the CA, keys and files go")
     i.add_argument("--identities", nargs="+", required=True, metavar="NAME", help="identities to issue")
-    i.add_argument("--host", action="append", default=[], metavar="HOST",
-                   help="extra host name or IP address for router certificates (besides localhost and "
-                        "127.0.0.1; repeatable), e.g. the name other hosts connect to")
+    i.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        metavar="HOST",
+        help="extra host name or IP address for router certificates (besides localhost and "
+        "127.0.0.1; repeatable), e.g. the name other hosts connect to",
+    )
     i.set_defaults(func=_init)
     c = ss.add_parser("config", help="write one identity's zenoh config file and print its path")
     c.add_argument("--state-dir", required=True, metavar="DIR")
@@ -48,8 +59,10 @@ def _init(args: argparse.Namespace) -> int:
     except security.SecurityError as exc:
         print(f"nabrt security: {exc}", file=sys.stderr)
         return 2
-    print(f"CA: {state.ca_cert}  (restart the routers after issuing identities: their access "
-          f"control lists every identity issued)")
+    print(
+        f"CA: {state.ca_cert}  (restart the routers after issuing identities: their access "
+        f"control lists every identity issued)"
+    )
     return 0
 
 

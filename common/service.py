@@ -39,7 +39,8 @@ import re
 import socket
 import threading
 import time
-from typing import Any, Callable, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -70,8 +71,9 @@ class Service:
     Pass ``session`` to share an existing session (it is then not closed by ``stop``).
     """
 
-    def __init__(self, cfg: Config, name: str, worker: str | None = None, *,
-                 session: zenoh.Session | None = None) -> None:
+    def __init__(
+        self, cfg: Config, name: str, worker: str | None = None, *, session: zenoh.Session | None = None
+    ) -> None:
         self.cfg = cfg
         self.name = keys.check_part(name, "service name")
         self.worker = keys.check_part(worker or default_worker_name(name), "worker name")
@@ -88,7 +90,7 @@ class Service:
         self._owned_notified: frozenset[int] = frozenset()  # owned shards as of the last hook call
         self._owned_lock = threading.Lock()
         self._last_live: frozenset[str] = frozenset()
-        self._work: queue.SimpleQueue | None = None   # inputs of queued subscribers, in arrival order
+        self._work: queue.SimpleQueue | None = None  # inputs of queued subscribers, in arrival order
         self._work_thread: threading.Thread | None = None
 
     # -- hooks for subclasses ------------------------------------------------------------
@@ -119,7 +121,7 @@ class Service:
         e.g. compute, in one batch, what those inputs made ready."""
 
     # -- lifecycle -------------------------------------------------------------------------
-    def start(self) -> "Service":
+    def start(self) -> Service:
         """Open the session (waits for the router), declare stats and liveliness, run ``setup``.
 
         Returns without starting if a stop is requested while it waits for the router.
@@ -135,9 +137,15 @@ class Service:
         try:
             self._recompute_owned(frozenset({self.worker}))
             self._tracker = zr.LivenessTracker(self.session, self.name, on_change=self._workers_changed)
-            self._declared.append(zr.declare_safe_queryable(
-                self.session, keys.stats(self.name, self.worker), lambda req: self.stats_reply(),
-                None, name="stats"))
+            self._declared.append(
+                zr.declare_safe_queryable(
+                    self.session,
+                    keys.stats(self.name, self.worker),
+                    lambda req: self.stats_reply(),
+                    None,
+                    name="stats",
+                )
+            )
             self.setup()
             self._token = zr.declare_alive(self.session, self.name, self.worker)
         except BaseException:
@@ -179,7 +187,7 @@ class Service:
             self._tracker = None
         try:
             self.teardown()
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.exception("service %s: teardown failed", self.name)
         if self._own_session and self.session is not None:
             with contextlib.suppress(Exception):
@@ -203,7 +211,7 @@ class Service:
             self.stop()
             restore_signals(previous)
 
-    def __enter__(self) -> "Service":
+    def __enter__(self) -> Service:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -231,19 +239,20 @@ class Service:
         log.info("service %s: live workers %s; %d shards owned", self.name, sorted(live), len(owned))
         try:
             self.on_workers_changed(live, owned)
-        except Exception:  # noqa: BLE001 - a failing hook must not stop liveness tracking
+        except Exception:
             log.exception("service %s: on_workers_changed failed", self.name)
             self.stats.incr("on_workers_changed_errors")
         gained = owned - self._owned_notified
         self._owned_notified = owned
         if gained and len(gained) < self.cfg.service.n_shards:
-            threading.Thread(target=self._run_shards_gained, args=(gained,), daemon=True,
-                             name=f"{self.name}-takeover").start()
+            threading.Thread(
+                target=self._run_shards_gained, args=(gained,), daemon=True, name=f"{self.name}-takeover"
+            ).start()
 
     def _run_shards_gained(self, gained: frozenset[int]) -> None:
         try:
             self.on_shards_gained(gained)
-        except Exception:  # noqa: BLE001 - a failing takeover is counted, the worker goes on
+        except Exception:
             log.exception("service %s: on_shards_gained failed", self.name)
             self.stats.incr("on_shards_gained_errors")
 
@@ -266,8 +275,14 @@ class Service:
         return keys.shard_of(key, self.cfg.service.n_shards)
 
     # -- declarations (undeclared by stop) ---------------------------------------------------
-    def subscribe(self, key: str, handler: Callable[[str, bytes], None], *, name: str | None = None,
-                  queued: bool = False) -> Any:
+    def subscribe(
+        self,
+        key: str,
+        handler: Callable[[str, bytes], None],
+        *,
+        name: str | None = None,
+        queued: bool = False,
+    ) -> Any:
         """A safe subscriber (see :func:`common.zenoh_runtime.declare_safe_subscriber`).
 
         ``queued``: the sample is only queued on Zenoh's thread; the service's one work thread runs
@@ -282,7 +297,9 @@ class Service:
         if queued:
             if self._work is None:
                 self._work = queue.SimpleQueue()
-                self._work_thread = threading.Thread(target=self._work_loop, name=f"{self.name}-work", daemon=True)
+                self._work_thread = threading.Thread(
+                    target=self._work_loop, name=f"{self.name}-work", daemon=True
+                )
                 self._work_thread.start()
             work = self._work
 
@@ -314,22 +331,36 @@ class Service:
                     item = None
             try:
                 self.after_queued_batch()
-            except Exception:  # noqa: BLE001 - counted; the next inputs go on
+            except Exception:
                 log.exception("service %s: after_queued_batch failed", self.name)
                 self.stats.incr("after_queued_batch_errors")
 
-    def subscribe_messages(self, key: str, cls: type[M], handler: Callable[[M], object], *,
-                           name: str | None = None, queued: bool = False) -> Any:
+    def subscribe_messages(
+        self,
+        key: str,
+        cls: type[M],
+        handler: Callable[[M], object],
+        *,
+        name: str | None = None,
+        queued: bool = False,
+    ) -> Any:
         """:meth:`subscribe` to ``key`` with each payload decoded as ``cls`` first (``cls.from_wire``:
         a payload that does not decode raises ``MessageError``, counted as bad input) and handed to
         ``handler``."""
+
         def decoded(_key: str, payload: bytes) -> None:
             handler(cls.from_wire(payload))
 
         return self.subscribe(key, decoded, name=name, queued=queued)
 
-    def queryable(self, key: str, handler: Callable[[zr.Request], Any], *, name: str | None = None,
-                  complete: bool = False) -> Any:
+    def queryable(
+        self,
+        key: str,
+        handler: Callable[[zr.Request], Any],
+        *,
+        name: str | None = None,
+        complete: bool = False,
+    ) -> Any:
         """A safe queryable (see :func:`common.zenoh_runtime.declare_safe_queryable`)."""
         q = zr.declare_safe_queryable(self.session, key, handler, self.stats, name=name, complete=complete)
         self._declared.append(q)
@@ -344,8 +375,15 @@ class Service:
     def put(self, key: str, value: bytes | Message, qos: zr.QoS = zr.QOS_OUTPUT) -> None:
         zr.put(self.session, key, value, qos)
 
-    def get_one(self, key: str, payload: bytes | Message | None = None, timeout_s: float | None = None,
-                *, expect: type[Message] | None = None, qos: zr.QoS = zr.QOS_QUERY) -> Any:
+    def get_one(
+        self,
+        key: str,
+        payload: bytes | Message | None = None,
+        timeout_s: float | None = None,
+        *,
+        expect: type[Message] | None = None,
+        qos: zr.QoS = zr.QOS_QUERY,
+    ) -> Any:
         """:func:`common.zenoh_runtime.get_one`; ``timeout_s`` defaults to ``timeouts.query_ms``."""
         t = timeout_s if timeout_s is not None else self.cfg.timeouts.query_ms / 1000.0
         return zr.get_one(self.session, key, payload, t, expect=expect, qos=qos)
@@ -354,13 +392,18 @@ class Service:
     def stats_reply(self) -> dict[str, Any]:
         """The JSON document the stats queryable answers with."""
         snap = self.stats.snapshot()
-        snap.update(service=self.name, worker=self.worker, pid=os.getpid(), time_unix_s=time.time(),
-                    live_workers=sorted(self.live_workers()))
+        snap.update(
+            service=self.name,
+            worker=self.worker,
+            pid=os.getpid(),
+            time_unix_s=time.time(),
+            live_workers=sorted(self.live_workers()),
+        )
         if self._work is not None:
             snap["queued_inputs"] = self._work.qsize()
         try:
             extra = self.extra_stats()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             extra = {"extra_stats_error": f"{type(exc).__name__}: {exc}"}
         snap.update(extra)
         json.dumps(snap)  # fail here (INTERNAL reply) rather than send something unreadable

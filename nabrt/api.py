@@ -37,8 +37,12 @@ __all__ = [
 ]
 
 
-def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | Sequence[str] = (),
-                *, profile: str | None = None) -> Config:
+def load_config(
+    path: str | Path | None = None,
+    overrides: Mapping[str, Any] | Sequence[str] = (),
+    *,
+    profile: str | None = None,
+) -> Config:
     """The configuration the CLI would use: defaults <- TOML ``path`` (or ``$NABRT_CONFIG``) <- the
     cache ``profile`` (``demo``: 4 BRTs, minutes to build; ``small``: 11) <- ``NABRT_*`` environment
     <- ``overrides`` (``{"negotiation.delta": 0.8}`` or ``["negotiation.delta=0.8"]``)."""
@@ -47,7 +51,9 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | S
         if profile not in PROFILES:
             raise ConfigError(f"unknown profile {profile!r} (default, {', '.join(sorted(PROFILES))})")
         values = PROFILES[profile]()
-    return _load_config(path, overrides if isinstance(overrides, Mapping) else list(overrides), profile=values)
+    return _load_config(
+        path, overrides if isinstance(overrides, Mapping) else list(overrides), profile=values
+    )
 
 
 def open_cache(cfg: Config, *, build: bool = True, progress: bool = False) -> BRTSet:
@@ -69,11 +75,20 @@ def demo_log() -> tuple[Path, Path]:
     return demo_log_path(), demo_map_path()
 
 
-def verify_log(tracks: str | Path | Sequence[str | Path], cfg: Config | None = None, *,
-               out_dir: str | Path | None = None, map_path: str | Path | None = None,
-               pairs: str = "interacting", mode: str = "inprocess", closed_loop: bool = False,
-               t_range_ms: tuple[int, int] | None = None, figures: bool = False,
-               progress: bool = False, brt: BRTSet | None = None) -> dict[str, Any]:
+def verify_log(
+    tracks: str | Path | Sequence[str | Path],
+    cfg: Config | None = None,
+    *,
+    out_dir: str | Path | None = None,
+    map_path: str | Path | None = None,
+    pairs: str = "interacting",
+    mode: str = "inprocess",
+    closed_loop: bool = False,
+    t_range_ms: tuple[int, int] | None = None,
+    figures: bool = False,
+    progress: bool = False,
+    brt: BRTSet | None = None,
+) -> dict[str, Any]:
     """Verify every (ego, other) pair of one or more logs with the three monitors, as ``nabrt eval``
     does, and return the same summary (``summary.json``'s content).
 
@@ -86,15 +101,28 @@ def verify_log(tracks: str | Path | Sequence[str | Path], cfg: Config | None = N
     cfg = cfg if cfg is not None else load_config()
     paths = [tracks] if isinstance(tracks, (str, Path)) else list(tracks)
     with contextlib.ExitStack() as stack:
-        out = Path(out_dir) if out_dir is not None else Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        return run_evaluation(paths, cfg, out, map_path=str(map_path) if map_path is not None else None,
-                              pairs=pairs, mode=mode, closed_loop=closed_loop, progress=progress,
-                              t_range_ms=t_range_ms, figures=figures, brt=brt)
+        out = (
+            Path(out_dir) if out_dir is not None else Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        )
+        return run_evaluation(
+            paths,
+            cfg,
+            out,
+            map_path=str(map_path) if map_path is not None else None,
+            pairs=pairs,
+            mode=mode,
+            closed_loop=closed_loop,
+            progress=progress,
+            t_range_ms=t_range_ms,
+            figures=figures,
+            brt=brt,
+        )
 
 
 @contextlib.contextmanager
-def connect(cfg: Config | None = None, *, endpoints: Sequence[str] | None = None,
-            wait_s: float = 10.0) -> Iterator[zenoh.Session]:
+def connect(
+    cfg: Config | None = None, *, endpoints: Sequence[str] | None = None, wait_s: float = 10.0
+) -> Iterator[zenoh.Session]:
     """A Zenoh client session to a running stack (``nabrt up``), closed on exit. ``endpoints``
     default to ``cfg.zenoh.connect``; :class:`~nabrt.common.zenoh_runtime.RouterUnreachable` after
     ``wait_s`` seconds without a router."""
@@ -105,9 +133,17 @@ def connect(cfg: Config | None = None, *, endpoints: Sequence[str] | None = None
         yield session
 
 
-def replay_log(session: zenoh.Session, cfg: Config, tracks: str | Path, run: str, *,
-               pairs: str | Sequence[tuple[int, int]] = "auto", speed: float = math.inf,
-               wait: bool = True, t_range_ms: tuple[int, int] | None = None) -> ReplayResult:
+def replay_log(
+    session: zenoh.Session,
+    cfg: Config,
+    tracks: str | Path,
+    run: str,
+    *,
+    pairs: str | Sequence[tuple[int, int]] = "auto",
+    speed: float = math.inf,
+    wait: bool = True,
+    t_range_ms: tuple[int, int] | None = None,
+) -> ReplayResult:
     """Publish one log into ``run`` of the stack behind ``session``, as ``nabrt replay`` does.
 
     ``pairs`` is ``auto``, ``interacting``, a pairs file or explicit (ego, other) tuples; ``speed`` a
@@ -119,6 +155,8 @@ def replay_log(session: zenoh.Session, cfg: Config, tracks: str | Path, run: str
     from nabrt.services.replay.service import Replayer
 
     log = load_log(tracks)
-    pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    pair_list = (
+        load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    )
     replayer = Replayer(session, cfg, log, run, pair_list, speed=speed, t_range_ms=t_range_ms)
     return replayer.run_replay(wait=wait)

@@ -37,13 +37,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nabrt",
         description="Negotiation-aware backward-reachability safety verification (HJ BRTs, a learned "
-                    "predictor and a game-theoretic negotiation model) as Zenoh microservices.",
+        "predictor and a game-theoretic negotiation model) as Zenoh microservices.",
     )
     parser.add_argument("--version", action="version", version=f"nabrt {__version__}")
-    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-                        help="logging level (default INFO; nabrt up passes it to the workers)")
-    parser.add_argument("--log-json", dest="log_json_global", action="store_true",
-                        help="log JSON lines ({time, level, logger, message}) instead of text")
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="logging level (default INFO; nabrt up passes it to the workers)",
+    )
+    parser.add_argument(
+        "--log-json",
+        dest="log_json_global",
+        action="store_true",
+        help="log JSON lines ({time, level, logger, message}) instead of text",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for module_name, _ in _AREAS:
@@ -55,8 +63,13 @@ class JsonLogFormatter(logging.Formatter):
     """One JSON object per record: ``{"time", "level", "logger", "message"}`` (+ ``"exc"``)."""
 
     def format(self, record: logging.LogRecord) -> str:
-        doc = {"time": round(record.created, 3), "level": record.levelname, "logger": record.name,
-               "message": record.getMessage(), "pid": record.process}
+        doc = {
+            "time": round(record.created, 3),
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+            "pid": record.process,
+        }
         if record.exc_info:
             doc["exc"] = self.formatException(record.exc_info)
         return json.dumps(doc)
@@ -64,8 +77,11 @@ class JsonLogFormatter(logging.Formatter):
 
 def _setup_logging(level: str, as_json: bool) -> None:
     handler = logging.StreamHandler()
-    handler.setFormatter(JsonLogFormatter() if as_json else
-                         logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setFormatter(
+        JsonLogFormatter()
+        if as_json
+        else logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+    )
     logging.basicConfig(level=getattr(logging, level), handlers=[handler])
 
 
@@ -106,8 +122,10 @@ def _known_failure(exc: Exception) -> str | None:
     from nabrt.common.zenoh_runtime.session import RouterUnreachable
 
     if isinstance(exc, CacheError):
-        return (f"BRT cache: {_first_line(exc)} (check it with `nabrt brt info --verify`, rebuild it with "
-                "`nabrt brt build`)")
+        return (
+            f"BRT cache: {_first_line(exc)} (check it with `nabrt brt info --verify`, rebuild it with "
+            "`nabrt brt build`)"
+        )
     if isinstance(exc, RouterUnreachable):
         return _first_line(exc)
     return None

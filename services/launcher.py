@@ -54,9 +54,25 @@ if TYPE_CHECKING:
 
     from nabrt.common.config import Config
 
-__all__ = ["SERVICES", "Stack", "StackError", "StackSpec", "Supervisor", "default_state_dir", "endpoint_in_use",
-           "pid_alive", "read_spec", "refused_endpoints", "read_state", "services_without_workers", "start_stack", "stop_pids",
-           "stop_stack", "worker_env", "write_state"]
+__all__ = [
+    "SERVICES",
+    "Stack",
+    "StackError",
+    "StackSpec",
+    "Supervisor",
+    "default_state_dir",
+    "endpoint_in_use",
+    "pid_alive",
+    "read_spec",
+    "refused_endpoints",
+    "read_state",
+    "services_without_workers",
+    "start_stack",
+    "stop_pids",
+    "stop_stack",
+    "worker_env",
+    "write_state",
+]
 
 #: every service ``nabrt up`` starts, in start order (the lookup first: the arbiter needs it)
 SERVICES: tuple[str, ...] = ("reachability", "verdicts", "predictor", "negotiation", "arbiter")
@@ -153,8 +169,14 @@ class Stack:
     ``cwd`` their working directory. A name started again (after it was killed) appends to its log.
     """
 
-    def __init__(self, log_dir: Path, *, global_args: Sequence[str] = (),
-                 env: Mapping[str, str] | None = None, cwd: Path | None = None) -> None:
+    def __init__(
+        self,
+        log_dir: Path,
+        *,
+        global_args: Sequence[str] = (),
+        env: Mapping[str, str] | None = None,
+        cwd: Path | None = None,
+    ) -> None:
         self.log_dir = Path(log_dir)
         self.global_args = list(global_args)
         self.env = worker_env(env)
@@ -166,14 +188,22 @@ class Stack:
     def _spawn(self, name: str, service: str, argv: list[str]) -> subprocess.Popen[bytes]:
         old = self._procs.get(name)
         if old is not None and old.popen.poll() is None:
-            raise StackError(f"{name} is still running (pid {old.popen.pid}); kill it before starting it "
-                             "again")
+            raise StackError(
+                f"{name} is still running (pid {old.popen.pid}); kill it before starting it again"
+            )
         log = self.log_dir / f"{name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         with open(log, "ab", buffering=0) as fh:
-            popen = subprocess.Popen([sys.executable, "-m", _MARK, *self.global_args, *argv],
-                                     stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     start_new_session=True, env=self.env, cwd=self.cwd, close_fds=True)
+            popen = subprocess.Popen(
+                [sys.executable, "-m", _MARK, *self.global_args, *argv],
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                env=self.env,
+                cwd=self.cwd,
+                close_fds=True,
+            )
         self._procs[name] = _Proc(name, service, popen, log, list(argv))
         return popen
 
@@ -182,16 +212,18 @@ class Stack:
         p = self._procs[name]
         return self._spawn(name, p.service, p.argv)
 
-    def router(self, listen: str, connect: Sequence[str] = (), extra_args: Sequence[str] = (),
-               name: str = "router") -> subprocess.Popen[bytes]:
+    def router(
+        self, listen: str, connect: Sequence[str] = (), extra_args: Sequence[str] = (), name: str = "router"
+    ) -> subprocess.Popen[bytes]:
         """The embedded router listening on ``listen`` (optionally connected to other routers)."""
         argv = ["serve", "router", "--listen", listen, *extra_args]
         for c in connect:
             argv += ["--connect", c]
         return self._spawn(name, "router", argv)
 
-    def worker(self, service: str, worker: str, connect: Sequence[str] = (),
-               extra_args: Sequence[str] = ()) -> subprocess.Popen[bytes]:
+    def worker(
+        self, service: str, worker: str, connect: Sequence[str] = (), extra_args: Sequence[str] = ()
+    ) -> subprocess.Popen[bytes]:
         """One client-mode worker ``worker`` of ``service``; it connects to ``connect`` (default: the
         configuration's ``zenoh.connect``, which ``extra_args`` may set)."""
         argv = ["serve", service, "--worker", worker, "--mode", "client", *extra_args]
@@ -199,8 +231,9 @@ class Stack:
             argv += ["--connect", c]
         return self._spawn(worker, service, argv)
 
-    def start_services(self, endpoint: str, workers: int, extra_args: Sequence[str] = (),
-                       services: Sequence[str] = SERVICES) -> dict[str, set[str]]:
+    def start_services(
+        self, endpoint: str, workers: int, extra_args: Sequence[str] = (), services: Sequence[str] = SERVICES
+    ) -> dict[str, set[str]]:
         """``workers`` workers ``<service>-<i>`` of every service, connected to ``endpoint``; returns the
         worker ids per service (what :meth:`wait_alive` expects)."""
         out: dict[str, set[str]] = {}
@@ -247,12 +280,20 @@ class Stack:
         """Raise :class:`StackError` (with the end of their logs) if any process has exited."""
         dead = self.exited()
         if dead:
-            raise StackError(f"processes exited: {dead}\n" + "\n".join(
-                f"--- {n} ({self._procs[n].log})\n{self.tail(n, lines)}" for n in dead))
+            raise StackError(
+                f"processes exited: {dead}\n"
+                + "\n".join(f"--- {n} ({self._procs[n].log})\n{self.tail(n, lines)}" for n in dead)
+            )
 
-    def wait_alive(self, session: zenoh.Session, expected: Mapping[str, Collection[str]], timeout_s: float,
-                   *, optional: Collection[str] = (),
-                   on_up: Callable[[str, float], None] | None = None) -> list[str]:
+    def wait_alive(
+        self,
+        session: zenoh.Session,
+        expected: Mapping[str, Collection[str]],
+        timeout_s: float,
+        *,
+        optional: Collection[str] = (),
+        on_up: Callable[[str, float], None] | None = None,
+    ) -> list[str]:
         """Block until every worker id in ``expected[service]`` shows its liveliness token.
 
         One deadline ``timeout_s`` for all; a service whose workers (those this stack started) have all
@@ -287,10 +328,14 @@ class Stack:
                     continue
                 why = "every worker exited" if all_exited else f"not within {timeout_s:.0f} s"
                 seen = sorted(trackers[service].workers())
-                ends = "\n".join(f"--- {p.name} (exit code {p.popen.poll()}, {p.log}) ends:\n"
-                                  f"{_tail_of(p.log, 12)}" for p in mine)
-                raise StackError(f"service {service!r} did not come up ({why}): live {seen}, expected "
-                                 f"{sorted(want)}\n{ends}")
+                ends = "\n".join(
+                    f"--- {p.name} (exit code {p.popen.poll()}, {p.log}) ends:\n{_tail_of(p.log, 12)}"
+                    for p in mine
+                )
+                raise StackError(
+                    f"service {service!r} did not come up ({why}): live {seen}, expected "
+                    f"{sorted(want)}\n{ends}"
+                )
         finally:
             for tr in trackers.values():
                 tr.close()
@@ -307,8 +352,10 @@ class Stack:
     def stop(self, timeout_s: float = 8.0, names: Sequence[str] | None = None) -> dict[str, str]:
         """SIGTERM every process (workers before routers), wait up to ``timeout_s`` for all, SIGKILL what
         is left. Returns ``{name: "stopped" | "killed" | "not running"}``."""
-        order = sorted((self._procs[n] for n in (names if names is not None else list(self._procs))),
-                       key=lambda p: p.service == "router")
+        order = sorted(
+            (self._procs[n] for n in (names if names is not None else list(self._procs))),
+            key=lambda p: p.service == "router",
+        )
         result: dict[str, str] = {}
         live = []
         for p in order:
@@ -345,8 +392,12 @@ class Stack:
             if p.service != "router":
                 entry = {"worker": p.name, "pid": p.popen.pid, "log": str(p.log)}
                 services.setdefault(p.service, []).append(entry)
-        return {"router": routers[0].popen.pid if routers else None, "router_endpoint": router_endpoint,
-                "services": services, "started_unix_s": time.time()}
+        return {
+            "router": routers[0].popen.pid if routers else None,
+            "router_endpoint": router_endpoint,
+            "services": services,
+            "started_unix_s": time.time(),
+        }
 
 
 def endpoint_in_use(endpoint: str) -> str | None:
@@ -402,8 +453,9 @@ def refused_endpoints(endpoints: Sequence[str], timeout_s: float = 1.0) -> list[
     return out
 
 
-def services_without_workers(session: zenoh.Session, services: Sequence[str] = SERVICES,
-                             wait_s: float = 1.0) -> list[str]:
+def services_without_workers(
+    session: zenoh.Session, services: Sequence[str] = SERVICES, wait_s: float = 1.0
+) -> list[str]:
     """The services in ``services`` that show no liveliness token (no live worker) within ``wait_s``."""
     from nabrt.common.zenoh_runtime import LivenessTracker
 
@@ -454,18 +506,32 @@ class StackSpec:
         return out
 
     def to_json(self) -> dict[str, Any]:
-        return {"state_dir": str(self.state_dir), "workers": self.workers, "router": self.router,
-                "listen": self.listen, "extra_args": list(self.extra_args), "global_args": list(self.global_args),
-                "services": list(self.services), "secure": self.secure, "restart": self.restart}
+        return {
+            "state_dir": str(self.state_dir),
+            "workers": self.workers,
+            "router": self.router,
+            "listen": self.listen,
+            "extra_args": list(self.extra_args),
+            "global_args": list(self.global_args),
+            "services": list(self.services),
+            "secure": self.secure,
+            "restart": self.restart,
+        }
 
     @classmethod
     def from_json(cls, doc: Mapping[str, Any]) -> StackSpec:
         try:
-            return cls(state_dir=Path(doc["state_dir"]), workers=int(doc["workers"]), router=doc.get("router"),
-                       listen=str(doc["listen"]), extra_args=[str(a) for a in doc.get("extra_args", [])],
-                       global_args=[str(a) for a in doc.get("global_args", [])],
-                       services=tuple(str(x) for x in doc.get("services", SERVICES)),
-                       secure=bool(doc.get("secure", False)), restart=bool(doc.get("restart", False)))
+            return cls(
+                state_dir=Path(doc["state_dir"]),
+                workers=int(doc["workers"]),
+                router=doc.get("router"),
+                listen=str(doc["listen"]),
+                extra_args=[str(a) for a in doc.get("extra_args", [])],
+                global_args=[str(a) for a in doc.get("global_args", [])],
+                services=tuple(str(x) for x in doc.get("services", SERVICES)),
+                secure=bool(doc.get("secure", False)),
+                restart=bool(doc.get("restart", False)),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"not a stack.json written by nabrt up ({exc})") from None
 
@@ -475,7 +541,9 @@ def read_spec(state_dir: Path) -> StackSpec:
     try:
         return StackSpec.from_json(json.loads(path.read_text()))
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path} does not exist: no stack was started with this --state-dir") from None
+        raise FileNotFoundError(
+            f"{path} does not exist: no stack was started with this --state-dir"
+        ) from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
 
@@ -486,8 +554,9 @@ def _refuse_running(state_dir: Path) -> None:
         old = read_state(state_dir)
         alive = [p for p in _all_pids(old) if _is_ours(p)]
         if alive:
-            raise RuntimeError(f"{path} lists running processes {alive}: run `nabrt down --state-dir "
-                               f"{state_dir}` first")
+            raise RuntimeError(
+                f"{path} lists running processes {alive}: run `nabrt down --state-dir {state_dir}` first"
+            )
 
 
 def write_state(state_dir: Path, state: Mapping[str, Any]) -> None:
@@ -525,9 +594,15 @@ def _launch(spec: StackSpec, env: Mapping[str, str] | None) -> Stack:
     return stack
 
 
-def start_stack(spec: StackSpec | Path, workers: int = 1, router: str | None = None,
-                listen: str = "tcp/127.0.0.1:7447", extra_args: Sequence[str] = (),
-                services: Sequence[str] = SERVICES, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+def start_stack(
+    spec: StackSpec | Path,
+    workers: int = 1,
+    router: str | None = None,
+    listen: str = "tcp/127.0.0.1:7447",
+    extra_args: Sequence[str] = (),
+    services: Sequence[str] = SERVICES,
+    env: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
     """Start the router (unless ``spec.router`` is given) and every service; write stack.json and
     processes.json. ``spec`` may also be a state dir, with the rest as arguments.
 
@@ -539,8 +614,10 @@ def start_stack(spec: StackSpec | Path, workers: int = 1, router: str | None = N
     state_dir.mkdir(parents=True, exist_ok=True)
     _refuse_running(state_dir)
     if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
-        raise RuntimeError(f"cannot start the router: {why}; another stack or router may be running "
-                           f"(give another --listen, or --router to join it)")
+        raise RuntimeError(
+            f"cannot start the router: {why}; another stack or router may be running "
+            f"(give another --listen, or --router to join it)"
+        )
     (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
     stack = _launch(spec, env)
     try:
@@ -561,8 +638,13 @@ class Supervisor:
 
     :meth:`run` loops until ``stop`` is set, then stops the stack. Routers are restarted too."""
 
-    def __init__(self, stack: Stack, spec: StackSpec, backoff_s: tuple[float, float, float] = BACKOFF_S,
-                 poll_s: float = 0.2) -> None:
+    def __init__(
+        self,
+        stack: Stack,
+        spec: StackSpec,
+        backoff_s: tuple[float, float, float] = BACKOFF_S,
+        poll_s: float = 0.2,
+    ) -> None:
         self.stack = stack
         self.spec = spec
         self.first_s, self.max_s, self.reset_after_s = backoff_s
@@ -586,8 +668,11 @@ class Supervisor:
         for name, rc in self.stack.exited().items():
             if name not in self._due:
                 ran = now - self._started_at.get(name, now)
-                delay = self.first_s if ran >= self.reset_after_s else min(
-                    self.max_s, self._delay.get(name, self.first_s / 2) * 2)
+                delay = (
+                    self.first_s
+                    if ran >= self.reset_after_s
+                    else min(self.max_s, self._delay.get(name, self.first_s / 2) * 2)
+                )
                 self._delay[name] = delay
                 self._due[name] = now + delay
                 _log.warning("%s exited (code %s) after %.1f s; restarting in %.1f s", name, rc, ran, delay)
@@ -617,12 +702,13 @@ def read_state(state_dir: Path) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path} does not exist: no stack was started with this --state-dir") \
-            from None
+        raise FileNotFoundError(
+            f"{path} does not exist: no stack was started with this --state-dir"
+        ) from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict) or not isinstance(data.get("services", {}), dict):
-        raise ValueError(f"{path}: not a processes.json written by nabrt up")  # noqa: TRY004 (bad file content)
+        raise ValueError(f"{path}: not a processes.json written by nabrt up")
     return data
 
 

@@ -41,8 +41,15 @@ if TYPE_CHECKING:
     from nabrt.common.logs import Log
     from nabrt.common.messages import Verdict
 
-__all__ = ["PredictionStage", "NegotiationStage", "PipelineResult", "run_inprocess", "default_stages",
-           "LocalLookup", "step_inputs"]
+__all__ = [
+    "PredictionStage",
+    "NegotiationStage",
+    "PipelineResult",
+    "run_inprocess",
+    "default_stages",
+    "LocalLookup",
+    "step_inputs",
+]
 
 _log = logging.getLogger("nabrt.pipeline")
 
@@ -56,8 +63,13 @@ class PredictionStage(Protocol):
 class NegotiationStage(Protocol):
     """Per frame: the ``NegotiationResult`` of each present pair it can negotiate (others absent)."""
 
-    def step(self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Mapping[int, Any],
-             plans: Mapping[int, Any]) -> Mapping[tuple[int, int], Any]: ...
+    def step(
+        self,
+        frame: Any,
+        pairs: Sequence[tuple[int, int]],
+        predictions: Mapping[int, Any],
+        plans: Mapping[int, Any],
+    ) -> Mapping[tuple[int, int], Any]: ...
 
 
 @dataclass
@@ -95,24 +107,41 @@ def default_stages(cfg: Config) -> tuple[PredictionStage | None, NegotiationStag
 
         pred = _P.from_config(cfg)
     except Exception as exc:  # absent → the arbiter degrades, never fakes
-        _log.warning("predictor stage unavailable (%s: %s): prediction monitors fall back to the full BRT",
-                     type(exc).__name__, exc)
+        _log.warning(
+            "predictor stage unavailable (%s: %s): prediction monitors fall back to the full BRT",
+            type(exc).__name__,
+            exc,
+        )
     try:
         from nabrt.services.negotiation.logic import NegotiationStage as _N
 
         nego = _N.from_config(cfg)
     except Exception as exc:
-        _log.warning("negotiation stage unavailable (%s: %s): negotiation monitors fall back to the "
-                     "prediction-based BRT", type(exc).__name__, exc)
+        _log.warning(
+            "negotiation stage unavailable (%s: %s): negotiation monitors fall back to the "
+            "prediction-based BRT",
+            type(exc).__name__,
+            exc,
+        )
     return pred, nego
 
 
-def run_inprocess(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config, *,
-                  run: str = "inprocess", predictor: PredictionStage | None = None,
-                  negotiator: NegotiationStage | None = None, brt: BRTSet | None = None,
-                  lookup: Callable | None = None, t_range_ms: tuple[int, int] | None = None,
-                  log_name: str | None = None, batch_frames: int = 1,
-                  progress: bool = False, on_verdict: Callable[[Verdict], None] | None = None) -> PipelineResult:
+def run_inprocess(
+    log: Log,
+    pairs: str | Sequence[tuple[int, int]],
+    cfg: Config,
+    *,
+    run: str = "inprocess",
+    predictor: PredictionStage | None = None,
+    negotiator: NegotiationStage | None = None,
+    brt: BRTSet | None = None,
+    lookup: Callable | None = None,
+    t_range_ms: tuple[int, int] | None = None,
+    log_name: str | None = None,
+    batch_frames: int = 1,
+    progress: bool = False,
+    on_verdict: Callable[[Verdict], None] | None = None,
+) -> PipelineResult:
     """Verify every pair-step of ``log`` in this process.
 
     ``pairs``: ``"auto"``, ``"interacting"``, a pairs file, or a list of (ego, other).
@@ -120,7 +149,9 @@ def run_inprocess(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config,
     overrides the lookup callable. ``t_range_ms`` keeps only frames in [t0, t1]. A stage that
     raises on a frame is treated as absent for that frame (logged, verdicts degraded).
     """
-    pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    pair_list = (
+        load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    )
     if lookup is None:
         brt = brt if brt is not None else open_local_brt(cfg)
         lookup = LocalLookup(brt)
@@ -175,8 +206,12 @@ def run_inprocess(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config,
         decisions = arbiter.decide(steps, lookup)
         t3 = time.perf_counter()
         per = 1000.0 / max(1, len(steps))
-        lat = {"prediction": (t1 - t0) * per, "negotiation": (t2 - t1) * per, "arbiter": (t3 - t2) * per,
-               "total": (t3 - t0) * per}
+        lat = {
+            "prediction": (t1 - t0) * per,
+            "negotiation": (t2 - t1) * per,
+            "arbiter": (t3 - t2) * per,
+            "total": (t3 - t0) * per,
+        }
         for d in decisions:
             v = to_verdict(d, run, lat, "inprocess")
             store.on_verdict(v)

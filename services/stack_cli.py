@@ -29,99 +29,176 @@ if TYPE_CHECKING:
     from nabrt.common.messages import Verdict
 from nabrt.common.identity import pair_id
 
-__all__ = ["register", "SERVE_CHOICES", "add_cache_args", "cache_notice", "map_warnings", "profile_cli_args", "profile_overrides"]
+__all__ = [
+    "register",
+    "SERVE_CHOICES",
+    "add_cache_args",
+    "cache_notice",
+    "map_warnings",
+    "profile_cli_args",
+    "profile_overrides",
+]
 
 SERVE_CHOICES = ("reachability", "arbiter", "verdicts", "predictor", "negotiation", "router")
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    p = sub.add_parser("serve", help="Run one service worker",
-                       description="Run one worker of a service until SIGINT/SIGTERM.")
+    p = sub.add_parser(
+        "serve",
+        help="Run one service worker",
+        description="Run one worker of a service until SIGINT/SIGTERM.",
+    )
     p.add_argument("service", choices=SERVE_CHOICES, help="which service")
-    p.add_argument("--worker", metavar="ID", default=None,
-                   help="worker id (default <service>-<host>-<pid>); shards are spread over live ids")
+    p.add_argument(
+        "--worker",
+        metavar="ID",
+        default=None,
+        help="worker id (default <service>-<host>-<pid>); shards are spread over live ids",
+    )
     add_cache_args(p)
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_serve)
 
-    p = sub.add_parser("up", help="Start the router and every service",
-                       description="Start the router (unless --router is given) and N workers of every "
-                                   "service, each its own process with its own log; writes DIR/processes.json "
-                                   "and waits until every worker is alive. The global --log-level reaches "
-                                   "the workers.")
+    p = sub.add_parser(
+        "up",
+        help="Start the router and every service",
+        description="Start the router (unless --router is given) and N workers of every "
+        "service, each its own process with its own log; writes DIR/processes.json "
+        "and waits until every worker is alive. The global --log-level reaches "
+        "the workers.",
+    )
     p.add_argument("--workers", type=int, default=1, metavar="N", help="workers per service (default 1)")
-    p.add_argument("--router", metavar="ENDPOINT", default=None,
-                   help="connect to this router instead of starting one (e.g. tcp/10.0.0.5:7447)")
-    p.add_argument("--state-dir", metavar="DIR", default=None,
-                   help="where processes.json and the logs go (default $NABRT_HOME/stack or ~/.cache/nabrt/stack)")
-    p.add_argument("--restart", action="store_true",
-                   help="supervise the workers: a detached `nabrt supervise` restarts one that exits, with "
-                        "back-off (1 s doubling to 30 s); restarts show in `nabrt status`")
-    p.add_argument("--secure", action="store_true",
-                   help="TLS with client certificates and access control: a CA and one certificate per process "
-                        "in DIR (router, replay, reader, every worker); replay/verdicts/status then take "
-                        "--state-dir DIR")
-    p.add_argument("--verdicts-dir", metavar="DIR", default=None,
-                   help="the verdict store's databases (default DIR/verdicts of the state dir, unless "
-                        "verdicts.dir is configured): kept across down/up")
+    p.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        default=None,
+        help="connect to this router instead of starting one (e.g. tcp/10.0.0.5:7447)",
+    )
+    p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        default=None,
+        help="where processes.json and the logs go (default $NABRT_HOME/stack or ~/.cache/nabrt/stack)",
+    )
+    p.add_argument(
+        "--restart",
+        action="store_true",
+        help="supervise the workers: a detached `nabrt supervise` restarts one that exits, with "
+        "back-off (1 s doubling to 30 s); restarts show in `nabrt status`",
+    )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="TLS with client certificates and access control: a CA and one certificate per process "
+        "in DIR (router, replay, reader, every worker); replay/verdicts/status then take "
+        "--state-dir DIR",
+    )
+    p.add_argument(
+        "--verdicts-dir",
+        metavar="DIR",
+        default=None,
+        help="the verdict store's databases (default DIR/verdicts of the state dir, unless "
+        "verdicts.dir is configured): kept across down/up",
+    )
     p.add_argument("--log-json", action="store_true", help="workers log JSON lines")
-    p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
-                   help="how long to wait for every worker to be alive (default 600; 0: do not wait)")
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="how long to wait for every worker to be alive (default 600; 0: do not wait)",
+    )
     add_cache_args(p)
     add_config_args(p)
     p.set_defaults(func=_up)
 
-    p = sub.add_parser("supervise", help="Run a stack in the foreground, restarting workers that exit",
-                       description="Start the stack described by DIR/stack.json (written by nabrt up) and "
-                                   "restart every worker that exits, with back-off, until SIGTERM/SIGINT; "
-                                   "`nabrt up --restart` runs it detached.")
+    p = sub.add_parser(
+        "supervise",
+        help="Run a stack in the foreground, restarting workers that exit",
+        description="Start the stack described by DIR/stack.json (written by nabrt up) and "
+        "restart every worker that exits, with back-off, until SIGTERM/SIGINT; "
+        "`nabrt up --restart` runs it detached.",
+    )
     p.add_argument("--state-dir", metavar="DIR", required=True, help="as given to nabrt up")
     p.set_defaults(func=_supervise)
 
-    p = sub.add_parser("down", help="Stop a stack started by nabrt up",
-                       description="Stop every process listed in DIR/processes.json (SIGTERM, then SIGKILL).")
+    p = sub.add_parser(
+        "down",
+        help="Stop a stack started by nabrt up",
+        description="Stop every process listed in DIR/processes.json (SIGTERM, then SIGKILL).",
+    )
     p.add_argument("--state-dir", metavar="DIR", default=None, help="as given to nabrt up")
     add_config_args(p)
     p.set_defaults(func=_down)
 
-    p = sub.add_parser("status", help="What a stack runs: router, workers, shards, restarts, cache, runs",
-                       description="Ask the router (liveliness, the workers' stats queryables) and the verdict "
-                                   "store; with --state-dir also the processes nabrt up started and their restarts.")
-    p.add_argument("--state-dir", metavar="DIR", default=None,
-                   help="a nabrt up state dir: its router endpoint and (if secured) the replay identity")
+    p = sub.add_parser(
+        "status",
+        help="What a stack runs: router, workers, shards, restarts, cache, runs",
+        description="Ask the router (liveliness, the workers' stats queryables) and the verdict "
+        "store; with --state-dir also the processes nabrt up started and their restarts.",
+    )
+    p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        default=None,
+        help="a nabrt up state dir: its router endpoint and (if secured) the replay identity",
+    )
     p.add_argument("--secure", action="store_true", help="use the state dir's certificates (also detected)")
     p.add_argument("--json", action="store_true", help="print one JSON document")
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_status)
 
-    p = sub.add_parser("replay", help="Publish a log as a stream of frames",
-                       description="Publish a log's frames, the ego plans and the pair list into a run.")
+    p = sub.add_parser(
+        "replay",
+        help="Publish a log as a stream of frames",
+        description="Publish a log's frames, the ego plans and the pair list into a run.",
+    )
     p.add_argument("log", metavar="LOG.csv", help="INTERACTION-format track file")
-    p.add_argument("--map", metavar="OSM", default=None, help="Lanelet2 map of the log (checked; services use their own)")
+    p.add_argument(
+        "--map", metavar="OSM", default=None, help="Lanelet2 map of the log (checked; services use their own)"
+    )
     p.add_argument("--run", required=True, metavar="ID", help="run id (key part)")
     p.add_argument("--speed", default="real", metavar="real|max|FACTOR", help="replay speed (default real)")
-    p.add_argument("--pairs", default="auto", metavar="auto|interacting|FILE",
-                   help="which pairs to verify (default auto: every pair that comes within pairs.range_m)")
-    p.add_argument("--wait", action="store_true", help="return when every step has its verdicts; print the summary")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="with --wait: give up after S seconds of waiting (exit 1, naming services without workers)")
+    p.add_argument(
+        "--pairs",
+        default="auto",
+        metavar="auto|interacting|FILE",
+        help="which pairs to verify (default auto: every pair that comes within pairs.range_m)",
+    )
+    p.add_argument(
+        "--wait", action="store_true", help="return when every step has its verdicts; print the summary"
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="with --wait: give up after S seconds of waiting (exit 1, naming services without workers)",
+    )
     claim = p.add_mutually_exclusive_group()
-    claim.add_argument("--overwrite", action="store_true", help="replace a run id the verdict store already holds")
+    claim.add_argument(
+        "--overwrite", action="store_true", help="replace a run id the verdict store already holds"
+    )
     claim.add_argument("--append", action="store_true", help="add this log to a run the verdict store holds")
     _add_state_args(p)
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_replay)
 
-    p = sub.add_parser("verdicts", help="Query verdicts of a run",
-                       description="Query the verdict store from any process.")
+    p = sub.add_parser(
+        "verdicts", help="Query verdicts of a run", description="Query the verdict store from any process."
+    )
     p.add_argument("--run", default=None, metavar="ID", help="the run (required unless --list)")
     p.add_argument("--list", action="store_true", help="list the runs the store holds, with counts")
-    p.add_argument("--export", metavar="FILE.csv|FILE.parquet", default=None,
-                   help="write the run's verdicts, one row per (log, ego, other, seq) with every monitor's "
-                        "value, breach, degraded and reason (parquet needs pyarrow)")
+    p.add_argument(
+        "--export",
+        metavar="FILE.csv|FILE.parquet",
+        default=None,
+        help="write the run's verdicts, one row per (log, ego, other, seq) with every monitor's "
+        "value, breach, degraded and reason (parquet needs pyarrow)",
+    )
     p.add_argument("--pair", metavar="LOG/EGO/OTHER", default=None, help="one pair's verdict history")
     p.add_argument("--follow", action="store_true", help="keep printing new verdicts until interrupted")
     p.add_argument("--summary", action="store_true", help="print the run's summary as JSON")
@@ -133,11 +210,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def add_cache_args(p: argparse.ArgumentParser) -> None:
     """``--profile`` and ``--no-build`` of a command that opens (or has a worker open) the BRT cache."""
-    p.add_argument("--profile", choices=("default", "small", "demo"), default="default",
-                   help="BRT cache profile (brt_cache.profiles): default 37 entries, small 11, demo 4; "
-                        "--cfg keys win over it")
-    p.add_argument("--no-build", action="store_true",
-                   help="refuse to start when the cache is not built (and print the command that builds it)")
+    p.add_argument(
+        "--profile",
+        choices=("default", "small", "demo"),
+        default="default",
+        help="BRT cache profile (brt_cache.profiles): default 37 entries, small 11, demo 4; "
+        "--cfg keys win over it",
+    )
+    p.add_argument(
+        "--no-build",
+        action="store_true",
+        help="refuse to start when the cache is not built (and print the command that builds it)",
+    )
 
 
 def profile_overrides(args: argparse.Namespace) -> dict[str, object]:
@@ -175,8 +259,10 @@ def cache_notice(cfg: Config, args: argparse.Namespace) -> tuple[bool, str] | No
     entries = len(Lattice.from_config(cfg).entries())
     per = 2 if cfg.cache.store_dtype == "float16" else 4
     mib = prod(cfg.grid.shape) * entries * per / 2**20
-    what = (f"the BRT cache {d.name} (profile {profile}: {entries} entries, grid "
-            f"{'x'.join(map(str, cfg.grid.shape))}, about {mib:.1f} MiB in {d.parent}) is not built")
+    what = (
+        f"the BRT cache {d.name} (profile {profile}: {entries} entries, grid "
+        f"{'x'.join(map(str, cfg.grid.shape))}, about {mib:.1f} MiB in {d.parent}) is not built"
+    )
     build = "nabrt brt build" + (f" --profile {profile}" if profile != "default" else "")
     if getattr(args, "config", None):
         build += f" --config {args.config}"
@@ -184,8 +270,10 @@ def cache_notice(cfg: Config, args: argparse.Namespace) -> tuple[bool, str] | No
         build += f" --cfg {c}"
     if getattr(args, "no_build", False):
         return True, f"{what}; build it first with `{build}`"
-    return False, (f"{what}; building it now (profile demo: a few minutes, small: ~12 min, default: "
-                   f"about an hour on 2 cores; --no-build refuses instead, `{build}` builds it alone)")
+    return False, (
+        f"{what}; building it now (profile demo: a few minutes, small: ~12 min, default: "
+        f"about an hour on 2 cores; --no-build refuses instead, `{build}` builds it alone)"
+    )
 
 
 #: median distance (m) of a log's vehicle positions to the nearest lane centreline above which a map
@@ -206,8 +294,10 @@ def map_warnings(log_path: str | Path, map_path: str | Path, max_points: int = 4
     out = []
     log_path = Path(log_path)
     if read_meta(log_path) is None:
-        out.append(f"{log_path} has no meta_data.csv beside it: its origin defaulted to (0, 0) (lat, lon), so "
-                   f"the map is projected as if the log's frame were centred there")
+        out.append(
+            f"{log_path} has no meta_data.csv beside it: its origin defaulted to (0, 0) (lat, lon), so "
+            f"the map is projected as if the log's frame were centred there"
+        )
     lane_map = load_map(map_path, map_origin(log_path))
     log = load_log(log_path)
     xs = [np.asarray(t.x, dtype=np.float64) for t in log.vehicles()]
@@ -221,18 +311,27 @@ def map_warnings(log_path: str | Path, map_path: str | Path, max_points: int = 4
     d = lane_map.distance_to_centerlines(x, y)
     med, p90 = float(np.median(d)), float(np.percentile(d, 90))
     if med > MAP_MISMATCH_M:
-        out.append(f"map {map_path} does not match {log_path.name}: the median distance of its vehicle positions "
-                   f"to the nearest lane centreline is {med:.1f} m (90th percentile {p90:.1f} m, {x.size} "
-                   f"positions; above {MAP_MISMATCH_M:g} m): predictions fall back to the full bound (off map)")
+        out.append(
+            f"map {map_path} does not match {log_path.name}: the median distance of its vehicle positions "
+            f"to the nearest lane centreline is {med:.1f} m (90th percentile {p90:.1f} m, {x.size} "
+            f"positions; above {MAP_MISMATCH_M:g} m): predictions fall back to the full bound (off map)"
+        )
     return out
 
 
 def _add_state_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--state-dir", metavar="DIR", default=None,
-                   help="a nabrt up state dir: connect to its router (unless --connect) and, when it holds "
-                        "certificates (nabrt up --secure), present this command's identity")
-    p.add_argument("--secure", action="store_true",
-                   help="require the state dir's certificates (default: used when the state dir has them)")
+    p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        default=None,
+        help="a nabrt up state dir: connect to its router (unless --connect) and, when it holds "
+        "certificates (nabrt up --secure), present this command's identity",
+    )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="require the state dir's certificates (default: used when the state dir has them)",
+    )
 
 
 def _clean(msg: str) -> str:
@@ -249,8 +348,10 @@ def _refused(cfg: Config) -> str | None:
 
     eps = list(cfg.zenoh.connect)
     if cfg.zenoh.mode != "peer" and eps and len(refused_endpoints(eps)) == len(eps):
-        return (f"no router at {', '.join(eps)} (connection refused): is the stack up (`nabrt up`), or give "
-                "--connect / --state-dir")
+        return (
+            f"no router at {', '.join(eps)} (connection refused): is the stack up (`nabrt up`), or give "
+            "--connect / --state-dir"
+        )
     return None
 
 
@@ -261,6 +362,7 @@ def _err(msg: str, code: int = 2) -> int:
 
 
 # -- serve ------------------------------------------------------------------------------------
+
 
 def _serve(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, **profile_overrides(args))
@@ -286,8 +388,12 @@ def _serve(args: argparse.Namespace) -> int:
         notice = cache_notice(cfg, args)
         if notice is not None:
             refuse, text = notice
-            print(f"nabrt serve reachability: {text}" + ("" if refuse else "; the worker shows up alive once it "
-                                                         "is open"), file=sys.stderr, flush=True)
+            print(
+                f"nabrt serve reachability: {text}"
+                + ("" if refuse else "; the worker shows up alive once it is open"),
+                file=sys.stderr,
+                flush=True,
+            )
             if refuse:
                 return 1
     elif name == "arbiter":
@@ -308,6 +414,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 # -- up / down --------------------------------------------------------------------------------
+
 
 def _passthrough(args: argparse.Namespace) -> list[str]:
     out = []
@@ -351,8 +458,9 @@ def _stack_cfg(args: argparse.Namespace, cfg: Config, identity: str) -> Config:
         except SecurityError as exc:
             raise ConfigError(f"--state-dir {state_dir}: {exc}") from None
     if getattr(args, "secure", False):
-        raise ConfigError(f"--secure: {state_dir} holds no certificates (ca.pem); was it started with "
-                          "`nabrt up --secure`?")
+        raise ConfigError(
+            f"--secure: {state_dir} holds no certificates (ca.pem); was it started with `nabrt up --secure`?"
+        )
     return cfg
 
 
@@ -370,7 +478,9 @@ def _up(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, **profile_overrides(args))
     if args.workers < 1 or args.workers > 64:
         return _err(f"--workers must be in [1, 64], got {args.workers}")
-    if args.router is not None and not args.router.startswith(("tcp/", "udp/", "quic/", "tls/", "unixsock-stream/")):
+    if args.router is not None and not args.router.startswith(
+        ("tcp/", "udp/", "quic/", "tls/", "unixsock-stream/")
+    ):
         return _err(f"--router must be a zenoh endpoint like tcp/HOST:PORT, got {args.router!r}")
     if args.secure and args.router is not None and not args.router.startswith(("tcp/", "tls/")):
         return _err(f"--secure needs a tcp/ or tls/ --router endpoint, got {args.router!r}")
@@ -382,14 +492,24 @@ def _up(args: argparse.Namespace) -> int:
     notice = cache_notice(cfg, args) if "reachability" in StackSpec(state_dir).services else None
     if notice is not None:
         refuse, text = notice
-        print(f"nabrt up: {text}" + ("" if refuse else "; the reachability worker builds it and shows up alive "
-                                     "once it is open"), file=sys.stderr, flush=True)
+        print(
+            f"nabrt up: {text}"
+            + ("" if refuse else "; the reachability worker builds it and shows up alive once it is open"),
+            file=sys.stderr,
+            flush=True,
+        )
         if refuse:
             return 1
-    spec = StackSpec(state_dir, args.workers, args.router, listen,
-                     profile_cli_args(args) + _passthrough(args) + _default_verdicts_dir(args, cfg, state_dir),
-                     global_args,
-                     secure=args.secure, restart=args.restart)
+    spec = StackSpec(
+        state_dir,
+        args.workers,
+        args.router,
+        listen,
+        profile_cli_args(args) + _passthrough(args) + _default_verdicts_dir(args, cfg, state_dir),
+        global_args,
+        secure=args.secure,
+        restart=args.restart,
+    )
     try:
         if args.restart:
             state = _start_supervisor(spec)
@@ -399,9 +519,11 @@ def _up(args: argparse.Namespace) -> int:
         return _err(str(exc).splitlines()[0] if str(exc) else repr(exc), 1)
     n = sum(len(v) for v in state["services"].values())
     where = args.router or f"router pid {state['router']} on {spec.endpoint}"
-    print(f"nabrt up: {n} workers ({args.workers} per service) connected to {where}"
-          + (" (TLS, client certificates, access control)" if args.secure else "")
-          + (f"; supervisor pid {state['supervisor']} restarts workers" if state.get("supervisor") else ""))
+    print(
+        f"nabrt up: {n} workers ({args.workers} per service) connected to {where}"
+        + (" (TLS, client certificates, access control)" if args.secure else "")
+        + (f"; supervisor pid {state['supervisor']} restarts workers" if state.get("supervisor") else "")
+    )
     print(f"  processes: {state_dir / 'processes.json'}")
     print(f"  logs:      {state_dir / 'logs'}")
     if args.start_timeout > 0:
@@ -428,16 +550,24 @@ def _start_supervisor(spec: object) -> dict[str, Any]:
     state_dir.mkdir(parents=True, exist_ok=True)
     _refuse_running(state_dir)
     if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
-        raise RuntimeError(f"cannot start the router: {why}; another stack or router may be running "
-                           f"(give another --listen, or --router to join it)")
+        raise RuntimeError(
+            f"cannot start the router: {why}; another stack or router may be running "
+            f"(give another --listen, or --router to join it)"
+        )
     (state_dir / "processes.json").unlink(missing_ok=True)
     (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
     log = state_dir / "logs" / "supervisor.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "ab", buffering=0) as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "nabrt", *spec.global_args, "supervise", "--state-dir",
-                                 str(state_dir)], stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, env=worker_env(), close_fds=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "nabrt", *spec.global_args, "supervise", "--state-dir", str(state_dir)],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=worker_env(),
+            close_fds=True,
+        )
     deadline = time.monotonic() + 120.0
     while time.monotonic() < deadline:
         if (state_dir / "processes.json").exists():
@@ -487,22 +617,31 @@ def _wait_stack_alive(cfg: Config, spec: object, timeout_s: float) -> str | None
                         state = read_state(spec.state_dir)
                     except (FileNotFoundError, ValueError):
                         state = {}
-                    pids = {str(w["worker"]): int(w["pid"]) for ws in state.get("services", {}).values() for w in ws}
+                    pids = {
+                        str(w["worker"]): int(w["pid"])
+                        for ws in state.get("services", {}).values()
+                        for w in ws
+                    }
                     for s, ids in pending.items():
-                        if state.get("supervisor") or not all(w in pids and not pid_alive(pids[w]) for w in ids):
+                        if state.get("supervisor") or not all(
+                            w in pids and not pid_alive(pids[w]) for w in ids
+                        ):
                             continue
                         w = sorted(ids)[0]
                         tail = _tail_of(Path(spec.state_dir) / "logs" / f"{w}.log", 1)
                         if s in _OPTIONAL:
-                            print(f"nabrt up: warning: {s} did not come up ({w} exited: {tail}); its monitors "
-                                  "degrade (fail-safe)", file=sys.stderr)
+                            print(
+                                f"nabrt up: warning: {s} did not come up ({w} exited: {tail}); its monitors "
+                                "degrade (fail-safe)",
+                                file=sys.stderr,
+                            )
                             del want[s]
                             continue
                         return f"service {s} did not come up: {w} exited; its log ends: {tail}"
                     if time.monotonic() - t0 > timeout_s:
-                        return (f"not alive within {timeout_s:.0f} s: "
-                                + ", ".join(f"{s} ({', '.join(sorted(ids))})" for s, ids in pending.items()
-                                            if s in want))
+                        return f"not alive within {timeout_s:.0f} s: " + ", ".join(
+                            f"{s} ({', '.join(sorted(ids))})" for s, ids in pending.items() if s in want
+                        )
                     time.sleep(0.25)
             finally:
                 for tr in trackers.values():
@@ -547,12 +686,17 @@ def _down(args: argparse.Namespace) -> int:
         return _err(str(exc), 1)
     n = len(out.get("services", {}))
     killed = [p for p, s in out.get("services", {}).items() if s == "killed"]
-    print(f"nabrt down: stopped {n} workers" + (f" ({len(killed)} needed SIGKILL)" if killed else "")
-          + (" and the router" if "router" in out else "") + (" and the supervisor" if "supervisor" in out else ""))
+    print(
+        f"nabrt down: stopped {n} workers"
+        + (f" ({len(killed)} needed SIGKILL)" if killed else "")
+        + (" and the router" if "router" in out else "")
+        + (" and the supervisor" if "supervisor" in out else "")
+    )
     return 0
 
 
 # -- status -----------------------------------------------------------------------------------
+
 
 def _status(args: argparse.Namespace) -> int:
     from nabrt.common import keys
@@ -580,7 +724,10 @@ def _status(args: argparse.Namespace) -> int:
         if (why := _refused(cfg)) is not None:
             raise zr.RouterUnreachable(why)
         with zr.open_session(cfg, "client", wait_s=5.0) as session:
-            doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": zr.wait_for_router(session, 3.0)}
+            doc["router"] = {
+                "endpoints": list(cfg.zenoh.connect),
+                "reachable": zr.wait_for_router(session, 3.0),
+            }
             from nabrt.common.zenoh_runtime import LivenessTracker
 
             for svc in SERVICES:
@@ -600,8 +747,11 @@ def _status(args: argparse.Namespace) -> int:
                     st = stats.get(w, {})
                     counters = st.get("counters")
                     shards = counters.get("owned_shards") if isinstance(counters, dict) else None
-                    entry: dict[str, object] = {"alive": w in live, "owned_shards": shards,
-                                                "restarts": restarts.get(w, 0)}
+                    entry: dict[str, object] = {
+                        "alive": w in live,
+                        "owned_shards": shards,
+                        "restarts": restarts.get(w, 0),
+                    }
                     if w in pids:
                         entry["pid"] = pids[w]
                         entry["running"] = pid_alive(pids[w])
@@ -617,8 +767,11 @@ def _status(args: argparse.Namespace) -> int:
             except zr.QueryError as exc:
                 doc["runs_error"] = str(exc)
     except zr.RouterUnreachable as exc:
-        doc["router"] = {"endpoints": list(cfg.zenoh.connect), "reachable": False,
-                         "error": _clean(str(exc).splitlines()[0])}
+        doc["router"] = {
+            "endpoints": list(cfg.zenoh.connect),
+            "reachable": False,
+            "error": _clean(str(exc).splitlines()[0]),
+        }
     doc["services"] = services
     if args.json:
         print(json.dumps(doc, indent=2, default=str))
@@ -640,8 +793,10 @@ def _cache_state(cfg: Config) -> dict[str, object]:
 def _print_status(doc: dict[str, object]) -> None:
     r = doc["router"]
     assert isinstance(r, dict)
-    print(f"router {', '.join(r['endpoints'])}: {'reachable' if r.get('reachable') else 'NOT reachable'}"
-          + (f" ({r['error']})" if r.get("error") else ""))
+    print(
+        f"router {', '.join(r['endpoints'])}: {'reachable' if r.get('reachable') else 'NOT reachable'}"
+        + (f" ({r['error']})" if r.get("error") else "")
+    )
     if doc.get("state_dir_error"):
         print(f"state dir: {doc['state_dir_error']}")
     if doc.get("supervisor"):
@@ -661,17 +816,26 @@ def _print_status(doc: dict[str, object]) -> None:
         print(f"{svc}: {info['live']} live" + (": " + "; ".join(parts) if parts else ""))
     c = doc.get("cache")
     if isinstance(c, dict):
-        print(f"cache {c.get('id')}: {'complete' if c.get('complete') else 'NOT complete'} ({c.get('dir')})"
-              if "id" in c else f"cache: {c.get('error')}")
+        print(
+            f"cache {c.get('id')}: {'complete' if c.get('complete') else 'NOT complete'} ({c.get('dir')})"
+            if "id" in c
+            else f"cache: {c.get('error')}"
+        )
     runs = doc.get("runs")
     if isinstance(runs, list):
-        print(f"runs: {len(runs)}" + "".join(f"\n  {x['run']}: {x.get('verdicts', 0)} verdicts"
-                                             f"{', ended' if x.get('ended') else ''}" for x in runs))
+        print(
+            f"runs: {len(runs)}"
+            + "".join(
+                f"\n  {x['run']}: {x.get('verdicts', 0)} verdicts{', ended' if x.get('ended') else ''}"
+                for x in runs
+            )
+        )
     elif doc.get("runs_error"):
         print(f"runs: no verdict store answers ({doc['runs_error']})")
 
 
 # -- replay -----------------------------------------------------------------------------------
+
 
 def _replay(args: argparse.Namespace) -> int:
     from nabrt.common.logs import LogError, load_log
@@ -715,14 +879,22 @@ def _replay(args: argparse.Namespace) -> int:
     from nabrt.services.verdicts.client import RunClaimRefused
 
     try:
-        session = zenoh.open(zr.zenoh_config(cfg, "client" if cfg.zenoh.mode == "router" else None, wait_s=10.0))
+        session = zenoh.open(
+            zr.zenoh_config(cfg, "client" if cfg.zenoh.mode == "router" else None, wait_s=10.0)
+        )
     except zenoh.ZError as exc:
-        return _err(f"cannot reach a router at {', '.join(cfg.zenoh.connect)}: {(str(exc).splitlines() or [''])[0]}", 1)
+        return _err(
+            f"cannot reach a router at {', '.join(cfg.zenoh.connect)}: {(str(exc).splitlines() or [''])[0]}",
+            1,
+        )
     mode = "overwrite" if args.overwrite else "append" if args.append else "new"
     absent = services_without_workers(session, wait_s=1.0)
     if absent:
-        print(f"nabrt replay: warning: no live worker of {', '.join(absent)}: its monitors degrade or get no "
-              "verdicts", file=sys.stderr)
+        print(
+            f"nabrt replay: warning: no live worker of {', '.join(absent)}: its monitors degrade or get no "
+            "verdicts",
+            file=sys.stderr,
+        )
     bar = None
     failed = False
     try:
@@ -751,7 +923,7 @@ def _replay(args: argparse.Namespace) -> int:
     def run() -> None:
         try:
             box["result"] = rep.run_replay(wait=args.wait, wait_timeout_s=args.timeout)
-        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+        except BaseException as exc:
             box["error"] = exc
 
     # --timeout bounds each wait: S seconds without a frame going out (the replay's window is full of
@@ -761,13 +933,22 @@ def _replay(args: argparse.Namespace) -> int:
     try:
         while worker.is_alive():
             worker.join(0.2)
-            if (args.timeout is not None and worker.is_alive() and seen["i"] < seen["total"]
-                    and _time.monotonic() - seen["t"] > args.timeout):
+            if (
+                args.timeout is not None
+                and worker.is_alive()
+                and seen["i"] < seen["total"]
+                and _time.monotonic() - seen["t"] > args.timeout
+            ):
                 dead = services_without_workers(session, wait_s=1.0)
-                print(f"nabrt replay: FAILED run {args.run}: no frame could go out for {args.timeout:g} s "
-                      f"({seen['i']} of {seen['total']} frames published, their pair-steps unverified); "
-                      + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"),
-                      file=sys.stderr, flush=True)
+                print(
+                    f"nabrt replay: FAILED run {args.run}: no frame could go out for {args.timeout:g} s "
+                    f"({seen['i']} of {seen['total']} frames published, their pair-steps unverified); "
+                    + (
+                        f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"
+                    ),
+                    file=sys.stderr,
+                    flush=True,
+                )
                 return 1
     finally:
         if bar is not None:
@@ -775,7 +956,11 @@ def _replay(args: argparse.Namespace) -> int:
     refused = box.get("error")
     if isinstance(refused, RunClaimRefused):
         session.close()
-        flags = "" if "--overwrite" in refused.reason else "; --overwrite replaces the run, --append adds this log to it"
+        flags = (
+            ""
+            if "--overwrite" in refused.reason
+            else "; --overwrite replaces the run, --append adds this log to it"
+        )
         return _err(f"replay refused: run {refused.run!r}, log {refused.log}: {refused.reason}{flags}", 1)
     if "error" in box:
         err = box["error"]
@@ -805,8 +990,10 @@ def _replay(args: argparse.Namespace) -> int:
                         break
                     _t.sleep(0.1)
         except Exception as exc:
-            print(f"nabrt replay: verdict store not reachable ({exc}); printing the replay's own count",
-                  file=sys.stderr)
+            print(
+                f"nabrt replay: verdict store not reachable ({exc}); printing the replay's own count",
+                file=sys.stderr,
+            )
         if store_summary is not None:
             store_summary["frame_to_verdict_ms"] = summary.get("frame_to_verdict_ms", {})
             store_summary["resent_frames"] = summary.get("resent_frames", 0)
@@ -816,19 +1003,30 @@ def _replay(args: argparse.Namespace) -> int:
         failed = not result.complete or (bool(dead) and int(summary.get("degraded", 0) or 0) > 0)
         if failed:
             steps = int(result.summary.get("steps", 0) or 0)
-            what = (f"{len(result.missing)} of {steps} pair-steps without verdicts"
-                    + (f" ({result.reason})" if result.reason else "")) if not result.complete else \
-                f"{summary.get('degraded')} of {steps} pair-steps degraded"
-            print(f"nabrt replay: FAILED run {args.run}: {what}; "
-                  + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"),
-                  file=sys.stderr)
+            what = (
+                (
+                    f"{len(result.missing)} of {steps} pair-steps without verdicts"
+                    + (f" ({result.reason})" if result.reason else "")
+                )
+                if not result.complete
+                else f"{summary.get('degraded')} of {steps} pair-steps degraded"
+            )
+            print(
+                f"nabrt replay: FAILED run {args.run}: {what}; "
+                + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"),
+                file=sys.stderr,
+            )
         if result.missing:
-            print(f"nabrt replay: {len(result.missing)} pair-steps still without verdicts, e.g. "
-                  + ", ".join(f"{pair_id(lg, e, o)}@{s}" for lg, e, o, s in result.missing[:10]),
-                  file=sys.stderr)
+            print(
+                f"nabrt replay: {len(result.missing)} pair-steps still without verdicts, e.g. "
+                + ", ".join(f"{pair_id(lg, e, o)}@{s}" for lg, e, o, s in result.missing[:10]),
+                file=sys.stderr,
+            )
     else:
-        print(f"nabrt replay: published {len(rep.frames)} frames of {rep.log_name} into run {args.run} "
-              f"({len(pairs)} pairs, {summary['steps']} pair-steps)")
+        print(
+            f"nabrt replay: published {len(rep.frames)} frames of {rep.log_name} into run {args.run} "
+            f"({len(pairs)} pairs, {summary['steps']} pair-steps)"
+        )
     try:
         session.close()
     except Exception:
@@ -838,9 +1036,13 @@ def _replay(args: argparse.Namespace) -> int:
 
 # -- verdicts ---------------------------------------------------------------------------------
 
+
 def _verdict_line(v: Verdict) -> str:
-    mons = " ".join(f"{m.monitor}={'BREACH' if m.breach else 'safe'}({m.value:+.3f}"
-                    f"{', degraded: ' + m.reason if m.degraded else ''})" for m in v.monitors)
+    mons = " ".join(
+        f"{m.monitor}={'BREACH' if m.breach else 'safe'}({m.value:+.3f}"
+        f"{', degraded: ' + m.reason if m.degraded else ''})"
+        for m in v.monitors
+    )
     return f"{pair_id(v.log, v.ego, v.other)} seq={v.seq} t={v.timestamp_ms}ms {mons}"
 
 
@@ -878,10 +1080,12 @@ def _verdicts(args: argparse.Namespace) -> int:
             if args.list:
                 runs = client.runs()
                 for r in runs:
-                    print(f"{r['run']}: {len(r['logs'])} log(s), {r.get('verdicts', 0)} verdicts"
-                          f"{', ended' if r.get('ended') else ''}"
-                          f"{', ' + str(r['rejected_untrusted']) + ' rejected' if r.get('rejected_untrusted') else ''}"
-                          f" ({', '.join(r['logs'][:3])}{', ...' if len(r['logs']) > 3 else ''})")
+                    print(
+                        f"{r['run']}: {len(r['logs'])} log(s), {r.get('verdicts', 0)} verdicts"
+                        f"{', ended' if r.get('ended') else ''}"
+                        f"{', ' + str(r['rejected_untrusted']) + ' rejected' if r.get('rejected_untrusted') else ''}"
+                        f" ({', '.join(r['logs'][:3])}{', ...' if len(r['logs']) > 3 else ''})"
+                    )
                 if not runs:
                     print("no runs")
                 if args.run is None:

@@ -33,8 +33,12 @@ MARKERS = (
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
-    parser.addoption("--reverse", action="store_true", default=False,
-                     help="run the collected tests in reverse order (finds order dependence)")
+    parser.addoption(
+        "--reverse",
+        action="store_true",
+        default=False,
+        help="run the collected tests in reverse order (finds order dependence)",
+    )
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -50,9 +54,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture(scope="session")
 def tiny_cache(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path]:
     """(cfg, directory) of a built tiny cache (``brt_helpers.TINY``, float32 storage)."""
-    from brt_helpers import tiny_config
-
     from nabrt.brt_cache.cache import ensure_cache
+
+    from brt_helpers import tiny_config
 
     root = tmp_path_factory.mktemp("brt_tiny")
     cfg = tiny_config(root, **{"cache.store_dtype": "float32"})
@@ -62,9 +66,9 @@ def tiny_cache(tmp_path_factory: pytest.TempPathFactory) -> tuple[Config, Path]:
 @pytest.fixture(scope="session")
 def services_brt(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The directory holding the tiny BRT cache (default storage) the services tests use."""
-    from brt_helpers import tiny_config
-
     from nabrt.brt_cache.cache import ensure_cache
+
+    from brt_helpers import tiny_config
 
     root = tmp_path_factory.mktemp("services_brt")
     ensure_cache(tiny_config(root), progress=False)
@@ -75,9 +79,9 @@ def services_brt(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def eval_brt_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The folder of the demo-profile BRT cache of the evaluation and demo tests, built once here (the
     longest build of the suite), so no test's time depends on whether another one ran first."""
-    from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, shared_cache_dir
-
     from nabrt.brt_cache.cache import ensure_cache
+
+    from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, shared_cache_dir
 
     root = shared_cache_dir(tmp_path_factory)
     ensure_cache(eval_config(root, **TEST_CACHE_OVERRIDES), progress=False)
@@ -93,8 +97,12 @@ def loopback_cfg() -> Callable[..., Config]:
 
     def make(**overrides: Any) -> Config:
         ep = free_endpoint()
-        base = {"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
-                "service.n_shards": 16}
+        base = {
+            "zenoh.connect": [ep],
+            "zenoh.listen": [ep],
+            "zenoh.retry_period_ms": 50,
+            "service.n_shards": 16,
+        }
         return load_config(env={}, overrides={**base, **overrides})
 
     return make

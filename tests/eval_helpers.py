@@ -7,8 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from nabrt.services.evaluation.synthetic import (DT_MS, SynthTrack, YieldScene, decel_track,  # noqa: F401
-                                           straight_track, write_interaction_csv, write_scenes)
+from nabrt.services.evaluation.synthetic import (  # noqa: F401
+    DT_MS,
+    SynthTrack,
+    YieldScene,
+    decel_track,
+    straight_track,
+    write_interaction_csv,
+    write_scenes,
+)
 
 
 @dataclass(frozen=True)
@@ -30,9 +37,15 @@ def verdicts_breaching(t_ms: np.ndarray, first_breach_ms: dict[str, int | None])
     """Verdicts at ``t_ms`` where each monitor breaches from its given time on (None: never)."""
     out = []
     for t in t_ms:
-        mvs = tuple(FakeMV(m, tb is not None and t >= tb, -1.0 if tb is not None and t >= tb else 1.0,
-                           reason="" if tb is None or t < tb else "breach")
-                    for m, tb in first_breach_ms.items())
+        mvs = tuple(
+            FakeMV(
+                m,
+                tb is not None and t >= tb,
+                -1.0 if tb is not None and t >= tb else 1.0,
+                reason="" if tb is None or t < tb else "breach",
+            )
+            for m, tb in first_breach_ms.items()
+        )
         out.append(FakeVerdict(int(t), mvs))
     return out
 
@@ -48,10 +61,14 @@ def scenario_tracks(n_steps: int = 50) -> dict[str, list[SynthTrack]]:
       with its front 1.5 m short of the ego's lane (a yielding human, as in the paper's Fig. 2). With
       the full bound it could have kept going: the full BRT flags it inside the grid from 1.0 s on.
     """
-    collide = [straight_track(1, -30.0, 0.0, 0.0, np.full(n_steps, 10.0)),
-               straight_track(2, 0.0, 0.0, 0.0, np.full(n_steps, 1.0))]
-    far = [straight_track(3, 0.0, 0.0, 0.0, np.full(n_steps, 4.0)),
-           straight_track(4, 0.0, 9.0, 0.0, np.full(n_steps, 4.0))]
+    collide = [
+        straight_track(1, -30.0, 0.0, 0.0, np.full(n_steps, 10.0)),
+        straight_track(2, 0.0, 0.0, 0.0, np.full(n_steps, 1.0)),
+    ]
+    far = [
+        straight_track(3, 0.0, 0.0, 0.0, np.full(n_steps, 4.0)),
+        straight_track(4, 0.0, 9.0, 0.0, np.full(n_steps, 4.0)),
+    ]
     # human: 10 m/s, braking at 5 m/s^2 from 0.3 s (3 m, then 10 m to a stop) to y = -4.85, its front
     # 1.5 m short of the ego's side (y = -1.05); both cars are inside the BRT grid from the start
     yld = YieldScene().tracks(5, 6, n_steps)
@@ -60,8 +77,9 @@ def scenario_tracks(n_steps: int = 50) -> dict[str, list[SynthTrack]]:
 
 def write_scenarios(root: Path) -> tuple[Path, Path]:
     """All scenarios in one log, 1 km apart (so only the listed pairs meet), and its pairs file."""
-    log, pairs = write_scenes(root / "synth" / "vehicle_tracks_000.csv",
-                              [trs for _, trs in sorted(scenario_tracks().items())])
+    log, pairs = write_scenes(
+        root / "synth" / "vehicle_tracks_000.csv", [trs for _, trs in sorted(scenario_tracks().items())]
+    )
     pf = root / "pairs.txt"
     pf.write_text("".join(f"{e},{o}\n" for e, o in pairs))
     return log, pf

@@ -28,23 +28,38 @@ def farray(shape, dtype=np.float64):
     return hnp.arrays(dtype, shape, elements=st.floats(-1e6, 1e6, width=32 if dtype == np.float32 else 64))
 
 
-agent = st.builds(m.AgentState, track_id=track, x_m=finite, y_m=finite, psi_rad=finite, v_mps=nonneg,
-                  length_m=nonneg, width_m=nonneg, agent_type=st.text(min_size=1, max_size=10))
+agent = st.builds(
+    m.AgentState,
+    track_id=track,
+    x_m=finite,
+    y_m=finite,
+    psi_rad=finite,
+    v_mps=nonneg,
+    length_m=nonneg,
+    width_m=nonneg,
+    agent_type=st.text(min_size=1, max_size=10),
+)
 
 
 @st.composite
 def frame(draw):
     agents = draw(st.lists(agent, max_size=6, unique_by=lambda a: a.track_id))
-    return m.Frame(run=draw(ident), log=draw(ident), seq=draw(seq), timestamp_ms=draw(time_ms),
-                   agents=tuple(agents))
+    return m.Frame(
+        run=draw(ident), log=draw(ident), seq=draw(seq), timestamp_ms=draw(time_ms), agents=tuple(agents)
+    )
 
 
 @st.composite
 def run_control(draw):
     pairs = draw(st.lists(st.tuples(track, track).filter(lambda p: p[0] != p[1]), max_size=8))
-    return m.RunControl(run=draw(ident), log=draw(ident), kind=draw(st.sampled_from(["start", "end"])),
-                        pairs=tuple(pairs), n_frames=draw(st.integers(0, 10**9)),
-                        last_seq=draw(st.integers(-1, 10**9)))
+    return m.RunControl(
+        run=draw(ident),
+        log=draw(ident),
+        kind=draw(st.sampled_from(["start", "end"])),
+        pairs=tuple(pairs),
+        n_frames=draw(st.integers(0, 10**9)),
+        last_seq=draw(st.integers(-1, 10**9)),
+    )
 
 
 @st.composite
@@ -58,18 +73,37 @@ def path(draw):
 @st.composite
 def plan(draw):
     t, xy, v = draw(path())
-    return m.Plan(run=draw(ident), log=draw(ident), track_id=draw(track), seq=draw(seq),
-                  timestamp_ms=draw(time_ms), times_s=t, path_xy=xy, speed_mps=v)
+    return m.Plan(
+        run=draw(ident),
+        log=draw(ident),
+        track_id=draw(track),
+        seq=draw(seq),
+        timestamp_ms=draw(time_ms),
+        times_s=t,
+        path_xy=xy,
+        speed_mps=v,
+    )
 
 
 @st.composite
 def prediction(draw):
     t, xy, v = draw(path())
-    return m.Prediction(run=draw(ident), log=draw(ident), track_id=draw(track), seq=draw(seq),
-                        timestamp_ms=draw(time_ms), times_s=t, path_xy=xy, speed_mps=v,
-                        a_bound_mps2=draw(interval()), omega_bound_radps=draw(interval()),
-                        model_version=draw(text), margin_version=draw(text), used_map=draw(st.booleans()),
-                        degraded=draw(text))
+    return m.Prediction(
+        run=draw(ident),
+        log=draw(ident),
+        track_id=draw(track),
+        seq=draw(seq),
+        timestamp_ms=draw(time_ms),
+        times_s=t,
+        path_xy=xy,
+        speed_mps=v,
+        a_bound_mps2=draw(interval()),
+        omega_bound_radps=draw(interval()),
+        model_version=draw(text),
+        margin_version=draw(text),
+        used_map=draw(st.booleans()),
+        degraded=draw(text),
+    )
 
 
 @st.composite
@@ -78,11 +112,20 @@ def negotiation(draw):
     other = draw(track.filter(lambda o: o != ego))
     k = draw(st.integers(0, 6))
     a = np.sort(draw(farray((k, 2))), axis=1)
-    return m.NegotiationResult(run=draw(ident), log=draw(ident), ego=ego, other=other, seq=draw(seq),
-                               timestamp_ms=draw(time_ms), belief_leader=draw(unit),
-                               kept=tuple(draw(st.lists(st.integers(0, 5000), max_size=6))),
-                               kept_mass=draw(unit), entries=tuple(draw(st.lists(ident, max_size=4))),
-                               a_intervals=a, degraded=draw(text))
+    return m.NegotiationResult(
+        run=draw(ident),
+        log=draw(ident),
+        ego=ego,
+        other=other,
+        seq=draw(seq),
+        timestamp_ms=draw(time_ms),
+        belief_leader=draw(unit),
+        kept=tuple(draw(st.lists(st.integers(0, 5000), max_size=6))),
+        kept_mass=draw(unit),
+        entries=tuple(draw(st.lists(ident, max_size=4))),
+        a_intervals=a,
+        degraded=draw(text),
+    )
 
 
 @st.composite
@@ -90,23 +133,34 @@ def lookup_request(draw):
     n = draw(st.integers(0, 10))
     sets = draw(st.lists(st.lists(ident, min_size=1, max_size=3).map(tuple), min_size=1, max_size=4))
     idx = draw(hnp.arrays(np.int32, (n,), elements=st.integers(0, len(sets) - 1)))
-    return m.LookupRequest(cache_id=draw(ident), states=draw(farray((n, 5), np.float32)),
-                           entry_sets=tuple(sets), set_index=idx)
+    return m.LookupRequest(
+        cache_id=draw(ident), states=draw(farray((n, 5), np.float32)), entry_sets=tuple(sets), set_index=idx
+    )
 
 
 @st.composite
 def lookup_reply(draw):
     n = draw(st.integers(0, 10))
     dtype = draw(st.sampled_from([np.float32, np.float64]))
-    return m.LookupReply(cache_id=draw(ident), values=draw(farray((n,), dtype)),
-                         gradients=draw(farray((n, 5), dtype)),
-                         in_grid=draw(hnp.arrays(np.bool_, (n,))),
-                         entry_used=draw(hnp.arrays(np.int32, (n,), elements=st.integers(0, 100))))
+    return m.LookupReply(
+        cache_id=draw(ident),
+        values=draw(farray((n,), dtype)),
+        gradients=draw(farray((n, 5), dtype)),
+        in_grid=draw(hnp.arrays(np.bool_, (n,))),
+        entry_used=draw(hnp.arrays(np.int32, (n,), elements=st.integers(0, 100))),
+    )
 
 
-monitor_verdict = st.builds(m.MonitorVerdict, monitor=st.sampled_from(m.MONITORS), value=finite,
-                            breach=st.booleans(), entries=st.lists(ident, max_size=3).map(tuple),
-                            degraded=st.booleans(), reason=text, control=st.tuples(finite, finite))
+monitor_verdict = st.builds(
+    m.MonitorVerdict,
+    monitor=st.sampled_from(m.MONITORS),
+    value=finite,
+    breach=st.booleans(),
+    entries=st.lists(ident, max_size=3).map(tuple),
+    degraded=st.booleans(),
+    reason=text,
+    control=st.tuples(finite, finite),
+)
 
 
 @st.composite
@@ -115,56 +169,119 @@ def verdict(draw):
     other = draw(track.filter(lambda o: o != ego))
     mons = draw(st.lists(monitor_verdict, max_size=3, unique_by=lambda v: v.monitor))
     lat = draw(st.dictionaries(st.text(min_size=1, max_size=8), nonneg, max_size=4))
-    return m.Verdict(run=draw(ident), log=draw(ident), ego=ego, other=other, seq=draw(seq),
-                     timestamp_ms=draw(time_ms), monitors=tuple(mons), latency_ms=lat, worker=draw(ident))
+    return m.Verdict(
+        run=draw(ident),
+        log=draw(ident),
+        ego=ego,
+        other=other,
+        seq=draw(seq),
+        timestamp_ms=draw(time_ms),
+        monitors=tuple(mons),
+        latency_ms=lat,
+        worker=draw(ident),
+    )
 
 
 error_reply = st.builds(m.ErrorReply, code=st.sampled_from(list(m.ErrorCode)), message=text, request=text)
 
 STRATEGIES = {
-    "AgentState": agent, "Frame": frame(), "RunControl": run_control(), "Plan": plan(),
-    "Prediction": prediction(), "NegotiationResult": negotiation(), "LookupRequest": lookup_request(),
-    "LookupReply": lookup_reply(), "MonitorVerdict": monitor_verdict, "Verdict": verdict(),
+    "AgentState": agent,
+    "Frame": frame(),
+    "RunControl": run_control(),
+    "Plan": plan(),
+    "Prediction": prediction(),
+    "NegotiationResult": negotiation(),
+    "LookupRequest": lookup_request(),
+    "LookupReply": lookup_reply(),
+    "MonitorVerdict": monitor_verdict,
+    "Verdict": verdict(),
     "ErrorReply": error_reply,
 }
 
 
 def examples() -> dict[str, m.Message]:
     """One fixed, valid instance of every message type."""
-    a1 = m.AgentState(track_id=1, x_m=1.0, y_m=2.0, psi_rad=0.5, v_mps=3.0, length_m=4.5, width_m=1.8,
-                      agent_type="car")
-    a2 = m.AgentState(track_id=2, x_m=-1.0, y_m=5.0, psi_rad=-0.5, v_mps=0.0, length_m=4.0, width_m=1.7,
-                      agent_type="truck")
+    a1 = m.AgentState(
+        track_id=1, x_m=1.0, y_m=2.0, psi_rad=0.5, v_mps=3.0, length_m=4.5, width_m=1.8, agent_type="car"
+    )
+    a2 = m.AgentState(
+        track_id=2, x_m=-1.0, y_m=5.0, psi_rad=-0.5, v_mps=0.0, length_m=4.0, width_m=1.7, agent_type="truck"
+    )
     t = np.linspace(0.0, 2.0, 5)
     xy = np.stack([t * 3.0, t * 0.5], axis=1)
     v = np.full(5, 3.0)
-    mv = m.MonitorVerdict(monitor="negotiation", value=-0.2, breach=True, entries=("a-1.00:+1.00",),
-                          degraded=False, reason="", control=(-5.0, 0.1))
+    mv = m.MonitorVerdict(
+        monitor="negotiation",
+        value=-0.2,
+        breach=True,
+        entries=("a-1.00:+1.00",),
+        degraded=False,
+        reason="",
+        control=(-5.0, 0.1),
+    )
     return {
         "AgentState": a1,
         "Frame": m.Frame(run="r1", log="k733_2018", seq=7, timestamp_ms=700, agents=(a1, a2)),
-        "RunControl": m.RunControl(run="r1", log="k733_2018", kind="start", pairs=((1, 2), (2, 1)),
-                                   n_frames=100, last_seq=-1),
-        "Plan": m.Plan(run="r1", log="k733_2018", track_id=1, seq=7, timestamp_ms=700, times_s=t,
-                       path_xy=xy, speed_mps=v),
-        "Prediction": m.Prediction(run="r1", log="k733_2018", track_id=2, seq=7, timestamp_ms=700,
-                                   times_s=t, path_xy=xy, speed_mps=v, a_bound_mps2=(-1.0, 0.5),
-                                   omega_bound_radps=(0.0, 0.0), model_version="m1", margin_version="q95",
-                                   used_map=True, degraded=""),
-        "NegotiationResult": m.NegotiationResult(run="r1", log="k733_2018", ego=1, other=2, seq=7,
-                                                 timestamp_ms=700, belief_leader=0.3, kept=(3, 9),
-                                                 kept_mass=0.92, entries=("a-1.00:+1.00",),
-                                                 a_intervals=np.array([[-1.0, 0.2], [-0.5, 1.0]]),
-                                                 degraded=""),
-        "LookupRequest": m.LookupRequest(cache_id="c0ffee", states=np.ones((3, 5), np.float32),
-                                         entry_sets=(("full",), ("a-1.00:+1.00", "full")),
-                                         set_index=np.array([0, 1, 1], np.int32)),
-        "LookupReply": m.LookupReply(cache_id="c0ffee", values=np.array([0.5, -0.1, 2.0], np.float32),
-                                     gradients=np.ones((3, 5), np.float32),
-                                     in_grid=np.array([True, True, False]),
-                                     entry_used=np.array([0, 1, 0], np.int32)),
+        "RunControl": m.RunControl(
+            run="r1", log="k733_2018", kind="start", pairs=((1, 2), (2, 1)), n_frames=100, last_seq=-1
+        ),
+        "Plan": m.Plan(
+            run="r1", log="k733_2018", track_id=1, seq=7, timestamp_ms=700, times_s=t, path_xy=xy, speed_mps=v
+        ),
+        "Prediction": m.Prediction(
+            run="r1",
+            log="k733_2018",
+            track_id=2,
+            seq=7,
+            timestamp_ms=700,
+            times_s=t,
+            path_xy=xy,
+            speed_mps=v,
+            a_bound_mps2=(-1.0, 0.5),
+            omega_bound_radps=(0.0, 0.0),
+            model_version="m1",
+            margin_version="q95",
+            used_map=True,
+            degraded="",
+        ),
+        "NegotiationResult": m.NegotiationResult(
+            run="r1",
+            log="k733_2018",
+            ego=1,
+            other=2,
+            seq=7,
+            timestamp_ms=700,
+            belief_leader=0.3,
+            kept=(3, 9),
+            kept_mass=0.92,
+            entries=("a-1.00:+1.00",),
+            a_intervals=np.array([[-1.0, 0.2], [-0.5, 1.0]]),
+            degraded="",
+        ),
+        "LookupRequest": m.LookupRequest(
+            cache_id="c0ffee",
+            states=np.ones((3, 5), np.float32),
+            entry_sets=(("full",), ("a-1.00:+1.00", "full")),
+            set_index=np.array([0, 1, 1], np.int32),
+        ),
+        "LookupReply": m.LookupReply(
+            cache_id="c0ffee",
+            values=np.array([0.5, -0.1, 2.0], np.float32),
+            gradients=np.ones((3, 5), np.float32),
+            in_grid=np.array([True, True, False]),
+            entry_used=np.array([0, 1, 0], np.int32),
+        ),
         "MonitorVerdict": mv,
-        "Verdict": m.Verdict(run="r1", log="k733_2018", ego=1, other=2, seq=7, timestamp_ms=700,
-                             monitors=(mv,), latency_ms={"total": 3.5}, worker="arbiter-1"),
+        "Verdict": m.Verdict(
+            run="r1",
+            log="k733_2018",
+            ego=1,
+            other=2,
+            seq=7,
+            timestamp_ms=700,
+            monitors=(mv,),
+            latency_ms={"total": 3.5},
+            worker="arbiter-1",
+        ),
         "ErrorReply": m.ErrorReply(code=m.ErrorCode.NOT_FOUND, message="no such cache", request="lookup"),
     }

@@ -36,12 +36,24 @@ class Merge:
 
     def human(self, x_now_m: float, v_now_mps: float, bound=(-5.0, 3.0)) -> HumanInput:
         xs = x_now_m + np.linspace(0.0, 40.0, 41)
-        return HumanInput(np.stack([xs, np.zeros_like(xs)], axis=1), np.full(41, v_now_mps), bound,
-                          (-0.1, 0.1), v0_mps=v_now_mps, heading_rad=0.0)
+        return HumanInput(
+            np.stack([xs, np.zeros_like(xs)], axis=1),
+            np.full(41, v_now_mps),
+            bound,
+            (-0.1, 0.1),
+            v0_mps=v_now_mps,
+            heading_rad=0.0,
+        )
 
 
-def simulate_role(model: NegotiationModel, scen: Merge, role: str, rng: np.random.Generator,
-                  noise_mps2: float = 0.05, steps: int = 20) -> tuple[list[float], int]:
+def simulate_role(
+    model: NegotiationModel,
+    scen: Merge,
+    role: str,
+    rng: np.random.Generator,
+    noise_mps2: float = 0.05,
+    steps: int = 20,
+) -> tuple[list[float], int]:
     """The human draws one controller from ``role``'s policy at t = 0 and drives it; the model
     steps every dt with the observations so far. Returns (belief in the leader per step, k drawn)."""
     dt = model.dt_s
@@ -50,7 +62,7 @@ def simulate_role(model: NegotiationModel, scen: Merge, role: str, rng: np.rando
     assert not out0.degraded, out0.degraded
     p = out0.game.p_leader if role == "leader" else out0.game.p_follower
     k = int(rng.choice(p.size, p=p))
-    prof = out0.game.controllers.profiles()[k:k + 1]
+    prof = out0.game.controllers.profiles()[k : k + 1]
     v, s, a_eff = speed_profiles(np.array([scen.v_h_mps]), prof, dt, model.v_max)
     obs_a = np.concatenate([a_eff[0], a_eff[0, -1:]]) + rng.normal(0.0, noise_mps2, prof.shape[1])
     beliefs = [pair.belief_leader]
@@ -63,7 +75,10 @@ def simulate_role(model: NegotiationModel, scen: Merge, role: str, rng: np.rando
     return beliefs, k
 
 
-K733 = Path(__file__).resolve().parents[1] / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
+K733 = (
+    Path(__file__).resolve().parents[1]
+    / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
+)
 
 
 @functools.lru_cache(maxsize=1)
@@ -96,13 +111,22 @@ def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
             if idx.size < 2:
                 continue
             a = np.gradient(tr.v, tr.t_ms / 1000.0)[idx]
-            preds[other] = Prediction(run=run, log=frame.log, track_id=other, seq=frame.seq,
-                                      timestamp_ms=frame.timestamp_ms,
-                                      times_s=(tr.t_ms[idx] - frame.timestamp_ms) / 1000.0,
-                                      path_xy=np.stack([tr.x[idx], tr.y[idx]], axis=1), speed_mps=tr.v[idx],
-                                      a_bound_mps2=(float(a.min()) - 1.0, float(a.max()) + 1.0),
-                                      omega_bound_radps=(-0.1, 0.1), model_version="logged-future",
-                                      margin_version="none", used_map=False, degraded="")
+            preds[other] = Prediction(
+                run=run,
+                log=frame.log,
+                track_id=other,
+                seq=frame.seq,
+                timestamp_ms=frame.timestamp_ms,
+                times_s=(tr.t_ms[idx] - frame.timestamp_ms) / 1000.0,
+                path_xy=np.stack([tr.x[idx], tr.y[idx]], axis=1),
+                speed_mps=tr.v[idx],
+                a_bound_mps2=(float(a.min()) - 1.0, float(a.max()) + 1.0),
+                omega_bound_radps=(-0.1, 0.1),
+                model_version="logged-future",
+                margin_version="none",
+                used_map=False,
+                degraded="",
+            )
         plans = {p.track_id: p for p in plans_for_frame(log, frame, present, cfg)}
         out.append((frame, preds, plans))
     return pairs, out

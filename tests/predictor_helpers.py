@@ -22,12 +22,29 @@ def k729_map():
     return load_map_for_log(K729_003)
 
 
-def straight_history(v_mps: float = 8.0, psi: float = 0.0, n: int = 11, dt_s: float = 0.1,
-                     x0: float = 0.0, y0: float = 0.0, track_id: int = 1, agent_type: str = "car"):
+def straight_history(
+    v_mps: float = 8.0,
+    psi: float = 0.0,
+    n: int = 11,
+    dt_s: float = 0.1,
+    x0: float = 0.0,
+    y0: float = 0.0,
+    track_id: int = 1,
+    agent_type: str = "car",
+):
     """A car driving straight at constant speed, ending at (x0, y0) at t = 1000 ms."""
     t = 1000.0 - dt_s * 1000.0 * np.arange(n - 1, -1, -1)
     back = (np.arange(n - 1, -1, -1)) * dt_s * v_mps
     x = x0 - back * math.cos(psi)
     y = y0 - back * math.sin(psi)
-    return history_from_states(t, x, y, np.full(n, psi), np.full(n, v_mps), history_s=(n - 1) * dt_s,
-                               dt_s=dt_s, track_id=track_id, agent_type=agent_type)
+    return history_from_states(
+        t,
+        x,
+        y,
+        np.full(n, psi),
+        np.full(n, v_mps),
+        history_s=(n - 1) * dt_s,
+        dt_s=dt_s,
+        track_id=track_id,
+        agent_type=agent_type,
+    )

@@ -21,8 +21,10 @@ LOG_007 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks
 LOG_001 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_001.csv"
 
 STAGES_AVAILABLE = {}
-for _name, _mod in (("predictor", "nabrt.services.predictor.service"),
-                    ("negotiation", "nabrt.services.negotiation.service")):
+for _name, _mod in (
+    ("predictor", "nabrt.services.predictor.service"),
+    ("negotiation", "nabrt.services.negotiation.service"),
+):
     try:
         __import__(_mod)
         STAGES_AVAILABLE[_name] = True
@@ -42,13 +44,22 @@ def tiny_overrides() -> dict[str, Any]:
     return dict(TINY)
 
 
-def write_config(path: Path, cache_dir: Path, connect: Sequence[str], listen: Sequence[str] | None = None,
-                 **extra: Any) -> Path:
+def write_config(
+    path: Path, cache_dir: Path, connect: Sequence[str], listen: Sequence[str] | None = None, **extra: Any
+) -> Path:
     """A TOML configuration for the stack's processes."""
-    over = {**tiny_overrides(), "cache.dir": str(cache_dir), "zenoh.connect": list(connect),
-            "zenoh.listen": list(listen or connect), "timeouts.prediction_ms": 8000,
-            "timeouts.negotiation_ms": 8000, "timeouts.lookup_ms": 3000, "zenoh.retry_period_ms": 50,
-            "zenoh.lease_ms": 1000, "service.n_shards": 16}
+    over = {
+        **tiny_overrides(),
+        "cache.dir": str(cache_dir),
+        "zenoh.connect": list(connect),
+        "zenoh.listen": list(listen or connect),
+        "timeouts.prediction_ms": 8000,
+        "timeouts.negotiation_ms": 8000,
+        "timeouts.lookup_ms": 3000,
+        "zenoh.retry_period_ms": 50,
+        "zenoh.lease_ms": 1000,
+        "service.n_shards": 16,
+    }
     over.update(extra)
     sections: dict[str, dict[str, Any]] = {}
     for k, v in over.items():
@@ -91,8 +102,9 @@ class Stack:
     def logs(self) -> dict[str, Path]:
         return self.processes.logs
 
-    def config(self, name: str, connect: Sequence[str], listen: Sequence[str] | None = None,
-               **extra: Any) -> Path:
+    def config(
+        self, name: str, connect: Sequence[str], listen: Sequence[str] | None = None, **extra: Any
+    ) -> Path:
         p = write_config(self.tmp / f"{name}.toml", self.cache_dir, connect, listen, **extra)
         self.configs[name] = p
         return p
@@ -124,8 +136,9 @@ def client_session(cfg):
     return zenoh.open(zr.zenoh_config(cfg, "client", wait_s=15.0))
 
 
-def wait_workers(session, expected: dict[str, set[str]], timeout_s: float = 60.0,
-                 stack: Stack | None = None) -> None:
+def wait_workers(
+    session, expected: dict[str, set[str]], timeout_s: float = 60.0, stack: Stack | None = None
+) -> None:
     """Block until every named worker's liveliness token is visible (``launcher.Stack.wait_alive``: fails
     at once, with the end of its log, when every worker of a service this stack started has exited)."""
     from nabrt.services.launcher import Stack as Processes
@@ -142,8 +155,17 @@ def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
     return {k.split("/")[3]: json.loads(p) for k, p in ok}
 
 
-def replay_inprocess(session, cfg, log_path: Path, run: str, pairs: str | list = "auto",
-                     speed: float = float("inf"), wait_timeout_s: float = 300.0, progress=None, **kw):
+def replay_inprocess(
+    session,
+    cfg,
+    log_path: Path,
+    run: str,
+    pairs: str | list = "auto",
+    speed: float = float("inf"),
+    wait_timeout_s: float = 300.0,
+    progress=None,
+    **kw,
+):
     """Run a Replayer in this process (returns its ReplayResult)."""
     from nabrt.common.logs import load_log
     from nabrt.services.replay.logic import load_pairs

@@ -15,9 +15,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from brt_helpers import TINY
 
 from nabrt.common.zenoh_runtime import free_endpoint
+
+from brt_helpers import TINY
 
 REPO = Path(__file__).resolve().parents[1]
 API_PAGE = REPO / "docs" / "API.md"
@@ -40,13 +41,16 @@ def _env(home: Path, **extra: str) -> dict[str, str]:
 
 
 def _run_python(code: str, env: dict[str, str], timeout_s: float) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout_s)
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout_s
+    )
 
 
 def test_import_is_light_and_versioned() -> None:
-    code = ("import sys, nabrt; print(nabrt.__version__); "
-            "print(any(m in sys.modules for m in ('torch', 'zenoh')))")
+    code = (
+        "import sys, nabrt; print(nabrt.__version__); "
+        "print(any(m in sys.modules for m in ('torch', 'zenoh')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     version, heavy = out.stdout.split()
@@ -68,9 +72,9 @@ def test_load_config_profile_env_and_overrides_layer_in_order(monkeypatch: pytes
     monkeypatch.delenv("NABRT_CONFIG", raising=False)
     monkeypatch.setenv("NABRT_CACHE_A_LATTICE_STEP_MPS2", "2.0")
     cfg = nabrt.load_config(profile="demo")
-    assert cfg.cache.a_lattice_step_mps2 == 2.0           # the environment overrides the profile
+    assert cfg.cache.a_lattice_step_mps2 == 2.0  # the environment overrides the profile
     cfg = nabrt.load_config(overrides={"cache.a_lattice_step_mps2": 1.0}, profile="demo")
-    assert cfg.cache.a_lattice_step_mps2 == 1.0           # explicit overrides win
+    assert cfg.cache.a_lattice_step_mps2 == 1.0  # explicit overrides win
     monkeypatch.delenv("NABRT_CACHE_A_LATTICE_STEP_MPS2")
     assert nabrt.load_config(profile="demo").cache.a_lattice_step_mps2 == 4.0
     with pytest.raises(nabrt.ConfigError, match="unknown profile 'huge'"):
@@ -98,20 +102,35 @@ def test_in_process_example_runs_as_written(tmp_path: Path) -> None:
 @pytest.mark.integration
 def test_stack_example_runs_as_written_against_nabrt_up(tmp_path: Path) -> None:
     endpoint = free_endpoint()
-    env = _env(tmp_path, NABRT_ZENOH_CONNECT=json.dumps([endpoint]), NABRT_ZENOH_LISTEN=json.dumps([endpoint]))
+    env = _env(
+        tmp_path, NABRT_ZENOH_CONNECT=json.dumps([endpoint]), NABRT_ZENOH_LISTEN=json.dumps([endpoint])
+    )
     state = tmp_path / "stack"
     nabrt_cli = [sys.executable, "-m", "nabrt"]
-    build = subprocess.run([*nabrt_cli, "brt", "build"], env=env, cwd=REPO, capture_output=True, text=True,
-                           timeout=900)
+    build = subprocess.run(
+        [*nabrt_cli, "brt", "build"], env=env, cwd=REPO, capture_output=True, text=True, timeout=900
+    )
     assert build.returncode == 0, build.stderr[-3000:]
-    up = subprocess.run([*nabrt_cli, "up", "--state-dir", str(state)], env=env, cwd=REPO, capture_output=True,
-                        text=True, timeout=120)
+    up = subprocess.run(
+        [*nabrt_cli, "up", "--state-dir", str(state)],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert up.returncode == 0, up.stderr
     try:
         out = _run_python(_examples()[1], env, timeout_s=600)
         assert out.returncode == 0, out.stderr[-3000:] + "\n" + out.stdout[-2000:]
         assert "complete: True" in out.stdout and "missing: 0" in out.stdout
     finally:
-        down = subprocess.run([*nabrt_cli, "down", "--state-dir", str(state)], env=env, cwd=REPO,
-                              capture_output=True, text=True, timeout=120)
+        down = subprocess.run(
+            [*nabrt_cli, "down", "--state-dir", str(state)],
+            env=env,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert down.returncode == 0, down.stderr

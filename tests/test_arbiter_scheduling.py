@@ -64,14 +64,26 @@ class RecordingArbiter:
         self.batches += 1
         lookup(np.zeros((len(steps), 5), np.float32), [("full",)], np.zeros(len(steps), np.int32))
         self.steps.extend(steps)
-        return [Decision(s, tuple(MonitorDecision(m, 1.0, False, ("full",), False, "", (0.0, 0.0))
-                                  for m in MONITORS)) for s in steps]
+        return [
+            Decision(
+                s, tuple(MonitorDecision(m, 1.0, False, ("full",), False, "", (0.0, 0.0)) for m in MONITORS)
+            )
+            for s in steps
+        ]
 
 
 def _cfg(**over):
-    return load_config(env={}, overrides={"service.n_shards": 16, "timeouts.prediction_ms": PRED_MS,
-                                          "timeouts.negotiation_ms": NEGO_MS, "timeouts.lookup_ms": LOOKUP_MS,
-                                          "service.frame_buffer_s": 1.0, **over})
+    return load_config(
+        env={},
+        overrides={
+            "service.n_shards": 16,
+            "timeouts.prediction_ms": PRED_MS,
+            "timeouts.negotiation_ms": NEGO_MS,
+            "timeouts.lookup_ms": LOOKUP_MS,
+            "service.frame_buffer_s": 1.0,
+            **over,
+        },
+    )
 
 
 def _core(worker="w", alive=True, cfg=None):
@@ -80,20 +92,33 @@ def _core(worker="w", alive=True, cfg=None):
     arb = RecordingArbiter()
     lookups: list = []
     probe = (lambda: True) if alive else (lambda: False)
-    core = ArbiterCore(cfg or _cfg(), worker, lambda *a: lookups.append(a),
-                       lambda run, shard, v: out.append((shard, v)), Stats(), arbiter=arb,
-                       stage_alive={"predictor": probe, "negotiation": probe}, clock=clock)
+    core = ArbiterCore(
+        cfg or _cfg(),
+        worker,
+        lambda *a: lookups.append(a),
+        lambda run, shard, v: out.append((shard, v)),
+        Stats(),
+        arbiter=arb,
+        stage_alive={"predictor": probe, "negotiation": probe},
+        clock=clock,
+    )
     return SimpleNamespace(core=core, clock=clock, out=out, arb=arb, lookups=lookups)
 
 
 def _agent(tid, x=0.0):
-    return AgentState(track_id=tid, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4.0, width_m=2.0,
-                      agent_type="car")
+    return AgentState(
+        track_id=tid, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4.0, width_m=2.0, agent_type="car"
+    )
 
 
 def _frame(seq, ids=(1, 2), t_ms=None, run="r", log="L"):
-    return Frame(run=run, log=log, seq=seq, timestamp_ms=seq * 100 if t_ms is None else t_ms,
-                 agents=tuple(_agent(t, 10.0 * t) for t in ids))
+    return Frame(
+        run=run,
+        log=log,
+        seq=seq,
+        timestamp_ms=seq * 100 if t_ms is None else t_ms,
+        agents=tuple(_agent(t, 10.0 * t) for t in ids),
+    )
 
 
 def _start(pairs=((1, 2),), run="r", log="L"):
@@ -113,9 +138,11 @@ def _decided(h):
 
 
 def test_scheduling_imports_without_zenoh():
-    code = ("import sys, nabrt.services.arbiter.scheduling; "
-            "bad = [m for m in sys.modules if m.split('.')[0] == 'zenoh' or "
-            "m.startswith('nabrt.common.zenoh_runtime')]; assert not bad, bad")
+    code = (
+        "import sys, nabrt.services.arbiter.scheduling; "
+        "bad = [m for m in sys.modules if m.split('.')[0] == 'zenoh' or "
+        "m.startswith('nabrt.common.zenoh_runtime')]; assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
@@ -126,7 +153,7 @@ def test_a_step_with_both_inputs_is_decided_at_once_and_published_on_its_shard()
     h.core.on_prediction(_pred(2, 0))
     h.core.on_negotiation(_nego(1, 2, 0))
     assert h.core.step_once() == 1
-    (shard, v), = h.out
+    ((shard, v),) = h.out
     assert shard == keys.shard_of(keys.pair_key("L", 1, 2), 16) and (v.ego, v.other, v.seq) == (1, 2, 0)
     step = h.arb.steps[0]
     assert step.prediction is not None and step.negotiation is not None
@@ -156,7 +183,7 @@ def test_the_negotiation_deadline_runs_from_the_predictions_arrival():
     h.core.on_frame(_frame(0))
     h.clock.advance(0.08)
     h.core.on_prediction(_pred(2, 0))
-    h.clock.advance(NEGO_MS / 1000 - 0.001)   # past the prediction deadline, not the negotiation's
+    h.clock.advance(NEGO_MS / 1000 - 0.001)  # past the prediction deadline, not the negotiation's
     assert h.core.step_once() == 0
     h.clock.advance(0.002)
     assert h.core.step_once() == 1
@@ -183,10 +210,10 @@ def test_a_stage_behind_but_progressing_extends_the_deadline():
     h.core.on_frame(_frame(0))
     h.core.on_frame(_frame(1))
     h.clock.advance(0.09)
-    h.core.on_prediction(_pred(2, 0))        # the predictor is at seq 0: seq 1 waits until 0.09 + 0.1
-    h.clock.advance(0.06)                     # 0.15: seq 1's own deadline (0.1) has passed
+    h.core.on_prediction(_pred(2, 0))  # the predictor is at seq 0: seq 1 waits until 0.09 + 0.1
+    h.clock.advance(0.06)  # 0.15: seq 1's own deadline (0.1) has passed
     assert h.core.step_once() == 0
-    h.clock.advance(0.05)                     # 0.20
+    h.clock.advance(0.05)  # 0.20
     assert h.core.step_once() == 1 and _decided(h) == [(1, 2, 1)]
     h.core.on_negotiation(_nego(1, 2, 0))
     assert h.core.step_once() == 1 and _decided(h)[-1] == (1, 2, 0)
@@ -225,8 +252,8 @@ def test_lost_shards_are_watched_and_reclaimed_after_the_grace():
     h = _core("wa")
     h.core.on_control(_start(pairs))
     h.core.on_frame(_frame(0, ids))
-    assert len(h.core.pending) == len(pairs)          # alone: wa owns every shard
-    h.core.on_workers(frozenset({"wa", "wb"}))         # wb joins: its shards leave wa while pending
+    assert len(h.core.pending) == len(pairs)  # alone: wa owns every shard
+    h.core.on_workers(frozenset({"wa", "wb"}))  # wb joins: its shards leave wa while pending
     watched = set(h.core.handed_over)
     assert watched and len(h.core.pending) == len(pairs) - len(watched)
     assert h.core.stats.get("pending_handed_over") == len(watched)
@@ -236,8 +263,8 @@ def test_lost_shards_are_watched_and_reclaimed_after_the_grace():
     h.core.on_verdict(_verdict(step, "wb"))
     assert first not in h.core.handed_over
     h.clock.advance(PRED_MS / 1000 + 0.01)
-    assert h.core.step_once() == len(pairs) - len(watched)    # wa's own steps, at their deadline
-    assert h.core.step_once() == 0                            # the watched ones wait for the grace
+    assert h.core.step_once() == len(pairs) - len(watched)  # wa's own steps, at their deadline
+    assert h.core.step_once() == 0  # the watched ones wait for the grace
     h.clock.advance(h.core.handover_s)
     assert h.core.step_once() == len(watched) - 1
     assert h.core.stats.get("handover_reclaimed") == len(watched) - 1 and not h.core.handed_over
@@ -254,7 +281,7 @@ def test_gained_shards_recompute_the_buffered_unverified_steps():
         h.core.on_frame(_frame(seq, ids))
     mine = len(h.core.pending)
     assert 0 < mine < 3 * len(pairs)
-    h.core.on_workers(frozenset({"wa"}))               # wb is gone: its shards come to wa
+    h.core.on_workers(frozenset({"wa"}))  # wb is gone: its shards come to wa
     assert h.core.stats.get("takeover_steps") == 3 * len(pairs) - mine
     h.clock.advance(PRED_MS / 1000 + 0.01)
     while h.core.step_once():
@@ -279,12 +306,12 @@ def test_bad_input_is_rejected_and_counted():
     assert isinstance(err.value, MessageError) and "time goes backwards" in str(err.value)
     assert h.core.stats.get("frames_time_backwards") == 1
     with pytest.raises(Rejected):
-        h.core.on_prediction(_pred(1, 0))                # track 1 is no pair's other car
+        h.core.on_prediction(_pred(1, 0))  # track 1 is no pair's other car
     with pytest.raises(Rejected):
-        h.core.on_negotiation(_nego(2, 1, 0))            # (2, 1) is not a pair of the run
+        h.core.on_negotiation(_nego(2, 1, 0))  # (2, 1) is not a pair of the run
     assert h.core.stats.get("predictions_unknown_track") == 1
     assert h.core.stats.get("negotiations_unknown_pair") == 1
-    assert len(h.core.pending) == 1                       # the good step is untouched
+    assert len(h.core.pending) == 1  # the good step is untouched
 
 
 def test_pruning_keeps_unverified_frames_and_drops_old_verified_ones():
@@ -301,7 +328,7 @@ def test_pruning_keeps_unverified_frames_and_drops_old_verified_ones():
     for seq in range(n):
         h.core.on_frame(_frame(seq))
     rs = h.core.runs["r"]
-    assert len(rs.frames["L"]) == n                      # nothing verified: every frame is kept
+    assert len(rs.frames["L"]) == n  # nothing verified: every frame is kept
     for seq in range(n):
         step = _steps_of(h, seq)[0]
         h.core.on_verdict(_verdict(step, owner))
@@ -313,4 +340,4 @@ def test_pruning_keeps_unverified_frames_and_drops_old_verified_ones():
     with pytest.raises(Rejected):
         h.core.on_frame(_frame(3, t_ms=(n + 1) * 100))
     assert h.core.stats.get("frames_stale") == 1
-    assert not h.out                                      # wa never owned the pair
+    assert not h.out  # wa never owned the pair

@@ -15,9 +15,17 @@ def brt_cfg(services_brt):
     from nabrt.brt_cache.lookup import BRTSet
     from nabrt.common.config import load_config
 
-    cfg = load_config(env={}, overrides={**tiny_overrides(), "cache.dir": str(services_brt),
-                                          "service.n_shards": 16, "timeouts.prediction_ms": 50,
-                                          "timeouts.negotiation_ms": 50, "timeouts.lookup_ms": 100})
+    cfg = load_config(
+        env={},
+        overrides={
+            **tiny_overrides(),
+            "cache.dir": str(services_brt),
+            "service.n_shards": 16,
+            "timeouts.prediction_ms": 50,
+            "timeouts.negotiation_ms": 50,
+            "timeouts.lookup_ms": 100,
+        },
+    )
     return cfg, BRTSet.open(ensure_cache(cfg, progress=False))
 
 
@@ -27,8 +35,14 @@ def _core(cfg, brt, worker):
 
     out = []
     # the stages are "alive" but silent: every step waits for its prediction deadline
-    core = ArbiterCore(cfg, worker, lambda s, e, i: brt.lookup(s, e, i), lambda run, shard, v: out.append(v),
-                       Stats(), stage_alive={"predictor": lambda: True, "negotiation": lambda: True})
+    core = ArbiterCore(
+        cfg,
+        worker,
+        lambda s, e, i: brt.lookup(s, e, i),
+        lambda run, shard, v: out.append(v),
+        Stats(),
+        stage_alive={"predictor": lambda: True, "negotiation": lambda: True},
+    )
     return core, out
 
 
@@ -42,8 +56,14 @@ def _run_of_every_pair():
     vehicles = [t.track_id for t in log.vehicles()]
     pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
     frames = frames_of(log, "r")
-    ctl = RunControl(run="r", log=frames[0].log, kind="start", pairs=tuple(pairs), n_frames=len(frames),
-                     last_seq=len(frames) - 1)
+    ctl = RunControl(
+        run="r",
+        log=frames[0].log,
+        kind="start",
+        pairs=tuple(pairs),
+        n_frames=len(frames),
+        last_seq=len(frames) - 1,
+    )
     return frames, pairs, ctl
 
 
@@ -90,7 +110,9 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
     assert a.stats.get("pending_handed_over") > 0
     _drain(a, a.handover_s + 0.3)
     got = {(v.ego, v.other, v.seq) for v in out_a + out_b}
-    want = {(e, o, f.seq) for f in frames for e, o in pair_steps_of_frame([x.track_id for x in f.agents], pairs)}
+    want = {
+        (e, o, f.seq) for f in frames for e, o in pair_steps_of_frame([x.track_id for x in f.agents], pairs)
+    }
     assert got == want
     assert a.stats.get("handover_reclaimed") > 0 and not a.handed_over
 
@@ -102,7 +124,7 @@ def test_a_verdict_from_the_new_owner_ends_the_watch(brt_cfg):
     b, out_b = _core(cfg, brt, "wb")
     a.on_control(ctl)
     b.on_control(ctl)
-    a.on_workers(frozenset({"wa"}))      # wa alone: owns every shard
+    a.on_workers(frozenset({"wa"}))  # wa alone: owns every shard
     for f in frames:
         a.on_frame(f)
         b.on_frame(f)

@@ -9,13 +9,27 @@ import pytest
 
 from nabrt.services.cli import build_parser
 
-SUBCOMMANDS = ["router", "brt", "predictor", "negotiation", "serve", "up", "supervise", "down", "status", "replay",
-               "verdicts", "eval", "demo"]
+SUBCOMMANDS = [
+    "router",
+    "brt",
+    "predictor",
+    "negotiation",
+    "serve",
+    "up",
+    "supervise",
+    "down",
+    "status",
+    "replay",
+    "verdicts",
+    "eval",
+    "demo",
+]
 
 
 def test_help_lists_every_subcommand():
-    out = subprocess.run([sys.executable, "-m", "nabrt", "--help"], capture_output=True,
-                         text=True, timeout=60, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "nabrt", "--help"], capture_output=True, text=True, timeout=60, check=True
+    ).stdout
     for name in SUBCOMMANDS:
         assert name in out
 

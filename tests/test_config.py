@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 
 import pytest
@@ -37,16 +38,19 @@ def test_layering_file_env_override(tmp_path):
     assert cfg2.grid.horizon_s == 1.5  # --cfg beats env
 
 
-@pytest.mark.parametrize("item, fragment", [
-    ("grid.horizon_s=-1", "grid.horizon_s"),
-    ("grid.shape=21,21,11", "5 values"),
-    ("limits.a_h_mps2=3,-5", "ascending"),
-    ("solver.accuracy=ultra", "one of"),
-    ("negotiation.delta=nan", "negotiation.delta"),
-    ("negotiation.n_controllers=abc", "integer"),
-    ("grid.bogus=1", "unknown config key"),
-    ("noequals", "key=value"),
-])
+@pytest.mark.parametrize(
+    "item, fragment",
+    [
+        ("grid.horizon_s=-1", "grid.horizon_s"),
+        ("grid.shape=21,21,11", "5 values"),
+        ("limits.a_h_mps2=3,-5", "ascending"),
+        ("solver.accuracy=ultra", "one of"),
+        ("negotiation.delta=nan", "negotiation.delta"),
+        ("negotiation.n_controllers=abc", "integer"),
+        ("grid.bogus=1", "unknown config key"),
+        ("noequals", "key=value"),
+    ],
+)
 def test_bad_values_are_refused_with_the_key(item, fragment):
     with pytest.raises(ConfigError, match=fragment):
         load_config(overrides=[item], env={})
@@ -67,7 +71,7 @@ def test_bad_file_and_section(tmp_path):
 
 def test_frozen_and_round_trip():
     cfg = Config()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.grid.horizon_s = 1.0  # type: ignore[misc]
     flat = {f"{s}.{k}": v for s, sec in cfg.to_dict().items() for k, v in sec.items()}
     assert set(flat) == set(config_keys())

@@ -54,8 +54,16 @@ def test_demo_services_end_to_end(eval_brt_dir, tmp_path, capsys):
     assert s["meta"]["map_note"].startswith(f"map {demo_map_path()} used by the predictor service"), s["meta"]
     ov = demo_overrides()
     ov.update({"cache.dir": str(eval_brt_dir), **TEST_CACHE_OVERRIDES})
-    ip = run_evaluation([demo_log_path()], load_config(None, ov), tmp_path / "ip", pairs="auto",
-                        mode="inprocess", map_path=str(demo_map_path()), progress=False, figures=False)
+    ip = run_evaluation(
+        [demo_log_path()],
+        load_config(None, ov),
+        tmp_path / "ip",
+        pairs="auto",
+        mode="inprocess",
+        map_path=str(demo_map_path()),
+        progress=False,
+        figures=False,
+    )
     assert ip["meta"]["map_note"] == f"map {demo_map_path()} used by the predictor"
     assert ip["monitors"] == s["monitors"]
     assert ip["pairs"] == s["pairs"]

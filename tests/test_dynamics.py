@@ -16,6 +16,7 @@ from nabrt.common.dynamics import (
     HumanBounds,
     RobotLimits,
     beta_from_delta,
+    beta_max_at,
     delta_from_beta,
     hamiltonian,
     human_bounds_full,
@@ -24,7 +25,6 @@ from nabrt.common.dynamics import (
     relative_dynamics,
     robot_limits_from_config,
     state_jacobian,
-    beta_max_at,
     steering_max,
     worst_disturbance,
 )
@@ -37,8 +37,16 @@ VMAX = CFG.limits.v_max_mps
 
 
 def _states(rng: np.random.Generator, n: int) -> np.ndarray:
-    return np.stack([rng.uniform(-15, 15, n), rng.uniform(-10, 10, n), rng.uniform(-math.pi, math.pi, n),
-                     rng.uniform(0.5, 17.5, n), rng.uniform(0.5, 17.5, n)], -1)
+    return np.stack(
+        [
+            rng.uniform(-15, 15, n),
+            rng.uniform(-10, 10, n),
+            rng.uniform(-math.pi, math.pi, n),
+            rng.uniform(0.5, 17.5, n),
+            rng.uniform(0.5, 17.5, n),
+        ],
+        -1,
+    )
 
 
 def _control_samples(lim: RobotLimits, hum: HumanBounds, n_delta: int = 801):
@@ -66,8 +74,12 @@ def _brute_hamiltonian(s, p, U0, D):
     for i in range(len(s)):
         U = _at_state(U0, s[i])
         si = np.broadcast_to(s[i], (len(U), len(D), 5))
-        f = relative_dynamics(si, np.broadcast_to(U[:, None, :], si.shape[:2] + (2,)),
-                              np.broadcast_to(D[None, :, :], si.shape[:2] + (2,)), CAR)
+        f = relative_dynamics(
+            si,
+            np.broadcast_to(U[:, None, :], si.shape[:2] + (2,)),
+            np.broadcast_to(D[None, :, :], si.shape[:2] + (2,)),
+            CAR,
+        )
         val = f @ p[i]
         out[i] = val.min(axis=1).max()
     return out
@@ -105,8 +117,8 @@ def test_hamiltonian_matches_brute_force(seed):
     brute = _brute_hamiltonian(s, p, U, D)
     h = hamiltonian(s, p, LIM, HUM, CAR)
     scale = np.abs(p).sum(axis=1) * 20
-    assert np.all(h >= brute - 1e-9 * scale)          # closed form is never beaten by a sample
-    assert np.all(h - brute <= 2e-4 * scale)          # and the samples come close to it
+    assert np.all(h >= brute - 1e-9 * scale)  # closed form is never beaten by a sample
+    assert np.all(h - brute <= 2e-4 * scale)  # and the samples come close to it
     u = optimal_control(s, p, LIM, CAR)
     d = worst_disturbance(s, p, HUM)
     f = relative_dynamics(s, u, d, CAR)
@@ -126,7 +138,9 @@ def test_optimal_pair_is_a_saddle():
     h = hamiltonian(s, p, LIM, HUM, CAR)
     for i in range(len(s)):
         Ui = _at_state(U, s[i])
-        fu = relative_dynamics(np.broadcast_to(s[i], (len(U), 5)), Ui, np.broadcast_to(d[i], (len(U), 2)), CAR)
+        fu = relative_dynamics(
+            np.broadcast_to(s[i], (len(U), 5)), Ui, np.broadcast_to(d[i], (len(U), 2)), CAR
+        )
         fd = relative_dynamics(np.broadcast_to(s[i], (len(D), 5)), np.broadcast_to(u[i], (len(D), 2)), D, CAR)
         assert (fu @ p[i]).max() <= h[i] + 1e-9
         assert (fd @ p[i]).min() >= h[i] - 1e-9
@@ -169,8 +183,12 @@ def test_partial_max_magnitudes_bound_every_control_tightly():
     for i in range(len(s)):
         si = np.broadcast_to(s[i], (len(U), len(D), 5))
         Ui = _at_state(U, s[i])
-        f = relative_dynamics(si, np.broadcast_to(Ui[:, None, :], si.shape[:2] + (2,)),
-                              np.broadcast_to(D[None, :, :], si.shape[:2] + (2,)), CAR)
+        f = relative_dynamics(
+            si,
+            np.broadcast_to(Ui[:, None, :], si.shape[:2] + (2,)),
+            np.broadcast_to(D[None, :, :], si.shape[:2] + (2,)),
+            CAR,
+        )
         m = np.abs(f).reshape(-1, 5).max(axis=0)
         assert np.all(alpha[i] >= m - 1e-9)
         assert np.all(alpha[i] - m <= 1e-3 * (1 + m))
@@ -196,10 +214,12 @@ def test_torch_matches_numpy(vals):
     s = np.array([vals[0], vals[1], vals[2] / 6, abs(vals[3]), abs(vals[4])], dtype=np.float64)[None]
     p = np.array(vals[5:10], dtype=np.float64)[None]
     st_, pt = torch.from_numpy(s), torch.from_numpy(p)
-    for fn in (lambda a, b: hamiltonian(a, b, LIM, HUM, CAR, VMAX),
-               lambda a, b: optimal_control(a, b, LIM, CAR, VMAX),
-               lambda a, b: worst_disturbance(a, b, HUM, VMAX),
-               lambda a, b: partial_max_magnitudes(a, LIM, HUM, CAR, VMAX)):
+    for fn in (
+        lambda a, b: hamiltonian(a, b, LIM, HUM, CAR, VMAX),
+        lambda a, b: optimal_control(a, b, LIM, CAR, VMAX),
+        lambda a, b: worst_disturbance(a, b, HUM, VMAX),
+        lambda a, b: partial_max_magnitudes(a, LIM, HUM, CAR, VMAX),
+    ):
         assert np.allclose(fn(st_, pt).numpy(), fn(s, p), atol=1e-9)
 
 
@@ -228,4 +248,4 @@ def test_lateral_acceleration_limit_bounds_the_optimal_steering():
     # at walking pace the steering limit binds, at speed the friction limit
     slow, fast = beta_max_at(np.array([1.0, 15.0]), LIM, CAR)
     assert slow == pytest.approx(beta_from_delta(LIM.delta_max_rad, CAR.l_r_m, CAR.l_f_m))
-    assert math.sin(fast) == pytest.approx(LIM.a_lat_max_mps2 * CAR.l_r_m / 15.0 ** 2)
+    assert math.sin(fast) == pytest.approx(LIM.a_lat_max_mps2 * CAR.l_r_m / 15.0**2)

@@ -45,21 +45,49 @@ def test_constant_steering_follows_the_bicycle_circle():
 
 
 def test_summary_counts():
-    mk = lambda over, contact, lost, brake: {"overridden": over, "takeover_ms": 0 if over else None,  # noqa: E731
-                                             "contact": contact, "min_distance_m": 1.0,
-                                             "progress_lost_m": lost, "hardest_braking_mps2": brake}
+    def mk(over, contact, lost, brake):
+        return {
+            "overridden": over,
+            "takeover_ms": 0 if over else None,
+            "contact": contact,
+            "min_distance_m": 1.0,
+            "progress_lost_m": lost,
+            "hardest_braking_mps2": brake,
+        }
+
     pairs = [
-        {"log": "l", "ego": 1, "other": 2, "log_contact": True,
-         "monitors": {"full": mk(True, False, 5.0, 4.0), "prediction": mk(True, True, 1.0, 1.0),
-                      "negotiation": mk(False, False, None, None)}},
-        {"log": "l", "ego": 3, "other": 4, "log_contact": False,
-         "monitors": {"full": mk(True, False, 3.0, 5.0), "prediction": mk(False, False, None, None),
-                      "negotiation": mk(False, False, None, None)}},
+        {
+            "log": "l",
+            "ego": 1,
+            "other": 2,
+            "log_contact": True,
+            "monitors": {
+                "full": mk(True, False, 5.0, 4.0),
+                "prediction": mk(True, True, 1.0, 1.0),
+                "negotiation": mk(False, False, None, None),
+            },
+        },
+        {
+            "log": "l",
+            "ego": 3,
+            "other": 4,
+            "log_contact": False,
+            "monitors": {
+                "full": mk(True, False, 3.0, 5.0),
+                "prediction": mk(False, False, None, None),
+                "negotiation": mk(False, False, None, None),
+            },
+        },
     ]
     s = summarise_closed_loop(pairs)
-    assert s["monitors"]["full"] == {"overridden": 2, "contact_avoided": 2, "log_contacts": 1,
-                                     "log_contacts_avoided": 1, "mean_progress_lost_m": 4.0,
-                                     "hardest_braking_mps2": 5.0}
+    assert s["monitors"]["full"] == {
+        "overridden": 2,
+        "contact_avoided": 2,
+        "log_contacts": 1,
+        "log_contacts_avoided": 1,
+        "mean_progress_lost_m": 4.0,
+        "hardest_braking_mps2": 5.0,
+    }
     assert s["monitors"]["prediction"]["log_contacts_avoided"] == 0
     assert s["monitors"]["negotiation"]["mean_progress_lost_m"] is None
     assert "log_contact" not in s["pairs"][0]

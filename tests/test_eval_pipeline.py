@@ -28,12 +28,23 @@ def evaluated(tmp_path_factory, eval_brt_dir):
     log, pairs = write_scenarios(root)
     out = root / "out"
     runs: list = []
-    summary = run_evaluation([log], cfg, out, pairs=str(pairs), closed_loop=True, progress=False, brt=brt,
-                             keep_runs=runs)
+    summary = run_evaluation(
+        [log], cfg, out, pairs=str(pairs), closed_loop=True, progress=False, brt=brt, keep_runs=runs
+    )
     by = {(p["ego"], p["other"]): p for p in summary["pairs"]}
     negotiations = runs[0].negotiations
-    return {"summary": summary, "negotiations": negotiations, "verdicts": runs[0].verdicts, "by": by, "out": out, "cfg": cfg, "brt": brt, "log": log, "pairs": pairs,
-            "root": root}
+    return {
+        "summary": summary,
+        "negotiations": negotiations,
+        "verdicts": runs[0].verdicts,
+        "by": by,
+        "out": out,
+        "cfg": cfg,
+        "brt": brt,
+        "log": log,
+        "pairs": pairs,
+        "root": root,
+    }
 
 
 def test_colliding_pair_flagged_by_all_before_contact(evaluated):
@@ -77,18 +88,20 @@ def test_negotiation_narrows_where_only_hard_braking_avoids_the_ego(evaluated):
     assert narrowed, "the negotiation layer never narrowed the yielding human's bound below the predictor's"
 
 
-@pytest.mark.xfail(strict=True, reason="measured, not met by the paper's interval bounds: at 1.1 s the "
-                   "follower's only non-colliding choice is the hardest braking and the negotiation-aware value "
-                   "is +2.08 where the full BRT is breached (-0.03; the test above), but from 1.2 s 75-86% of the "
-                   "follower's mass is on controllers that slow down and speed up again as the ego clears, their "
-                   "union rounds to the predictor's entry, and the pair is flagged from 1.3 s like prediction. "
-                   "benchmarks/yield_scan.py: 0 of 156 yielding scenes cleared with a margin (demo and 2 m/s^2 "
-                   "lattices); why, in services/evaluation/RESULTS.md. strict: it fails loudly once this changes.")
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured, not met by the paper's interval bounds: at 1.1 s the "
+    "follower's only non-colliding choice is the hardest braking and the negotiation-aware value "
+    "is +2.08 where the full BRT is breached (-0.03; the test above), but from 1.2 s 75-86% of the "
+    "follower's mass is on controllers that slow down and speed up again as the ego clears, their "
+    "union rounds to the predictor's entry, and the pair is flagged from 1.3 s like prediction. "
+    "benchmarks/yield_scan.py: 0 of 156 yielding scenes cleared with a margin (demo and 2 m/s^2 "
+    "lattices); why, in services/evaluation/RESULTS.md. strict: it fails loudly once this changes.",
+)
 def test_yielding_human_full_but_not_negotiation(evaluated):
     p = evaluated["by"][(5, 6)]
     assert p["monitors"]["full"]["flagged"]
     assert not p["monitors"]["negotiation"]["flagged"], p["monitors"]["negotiation"]
-
 
 
 def test_yield_scan_bookkeeping_agrees_with_the_evaluation(evaluated):
@@ -113,6 +126,7 @@ def test_yield_scan_bookkeeping_agrees_with_the_evaluation(evaluated):
     summary = scan.summarize([row], margin=0.25)
     assert summary["scenes"] == 1 and summary["flagged"]["full"] == 1
     assert summary["full_flagged_negotiation_not"] == int(not row["negotiation"]["flagged"])
+
 
 def test_summary_files_and_ordering(evaluated):
     out = evaluated["out"]
@@ -200,7 +214,15 @@ def test_cli_eval_bad_pairs_fail_before_any_cache_build(tmp_path, capsys):
     write_interaction_csv(log, scenario_tracks()["far"])
     bad = tmp_path / "pairs.txt"
     bad.write_text("3,99\n")
-    argv = ["eval", "--tracks", str(log), "--out", str(tmp_path / "o"), "--cfg", f"cache.dir={tmp_path / 'nocache'}"]
+    argv = [
+        "eval",
+        "--tracks",
+        str(log),
+        "--out",
+        str(tmp_path / "o"),
+        "--cfg",
+        f"cache.dir={tmp_path / 'nocache'}",
+    ]
     assert main(argv + ["--pairs", str(bad)]) == 2
     assert "names a track the log does not have" in capsys.readouterr().err
     assert main(argv + ["--pairs", "bogus"]) == 2

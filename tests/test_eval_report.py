@@ -75,12 +75,19 @@ def test_summary_schema_and_files(tmp_path):
     assert summary["monitors"]["prediction"]["flagged"] == 1
     # mean of finite min TTCs of flagged pairs: only the head-on pair's 0.0
     assert summary["monitors"]["full"]["mean_min_ttc_s"] == 0.0
-    assert summary["monitors"]["full"]["mean_rel_distance_m"] == pytest.approx((52.0 + math.hypot(8, 9)) / 2, abs=1e-3)
+    assert summary["monitors"]["full"]["mean_rel_distance_m"] == pytest.approx(
+        (52.0 + math.hypot(8, 9)) / 2, abs=1e-3
+    )
     p = summary["pairs"][1]
     assert set(p) == {"log", "ego", "other", "min_ttc_s", "min_distance_m", "collided", "monitors"}
     assert p["min_ttc_s"] is None  # infinite TTC is null in JSON
-    assert set(p["monitors"]["full"]) == {"flagged", "first_breach_ms", "rel_distance_m", "rel_speed_mps",
-                                          "lead_time_s"}
+    assert set(p["monitors"]["full"]) == {
+        "flagged",
+        "first_breach_ms",
+        "rel_distance_m",
+        "rel_speed_mps",
+        "lead_time_s",
+    }
     assert summary["ordering"]["holds"] is True
     paths = write_all(tmp_path, summary)
     back = load_summary(paths["summary"])

@@ -1,14 +1,22 @@
 """Frenet frames and relative states: properties (hypothesis) and a few exact cases."""
+
 from __future__ import annotations
 
 import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from nabrt.common.frenet import (FrenetError, FrenetPath, relative_state_cartesian, relative_state_frenet,
-                           to_frenet_state, wrap_angle)
+from nabrt.common.frenet import (
+    FrenetError,
+    FrenetPath,
+    relative_state_cartesian,
+    relative_state_frenet,
+    to_frenet_state,
+    wrap_angle,
+)
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
 
@@ -225,8 +233,9 @@ def test_robust_path_for_degenerate_predictions() -> None:
     stand = FrenetPath.robust(np.full((20, 2), [5.0, -3.0]), psi_rad=0.7)
     ego = np.array([0.0, 0.0, 0.2, 4.0])
     other = np.array([5.0, -3.0, 0.7, 0.0])
-    np.testing.assert_allclose(relative_state_frenet(ego, other, stand), relative_state_cartesian(ego, other),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        relative_state_frenet(ego, other, stand), relative_state_cartesian(ego, other), atol=1e-9
+    )
     with pytest.raises(FrenetError):
         FrenetPath(np.full((20, 2), [5.0, -3.0]))
     # jitter and a reversal at the end are cleaned up; a good path is kept as it is
@@ -237,7 +246,7 @@ def test_robust_path_for_degenerate_predictions() -> None:
     p = FrenetPath.robust(noisy, psi_rad=0.0)
     assert p.length == pytest.approx(20.0, abs=0.1)
     np.testing.assert_allclose(p.heading(np.linspace(0, 20, 9)), 0.0, atol=0.1)
-    good = np.stack([xs, 0.05 * xs ** 1.5], 1)
+    good = np.stack([xs, 0.05 * xs**1.5], 1)
     np.testing.assert_allclose(FrenetPath.robust(good, 0.0).points, FrenetPath(good).points)
     with pytest.raises(FrenetError):
         FrenetPath.robust(np.array([[0.0, np.nan]]), 0.0)

@@ -58,8 +58,13 @@ def test_store_queries_parse_and_wildcards_are_not_queries():
     q = keys.parse_store_query(keys.verdict_store_key("r1", "history", "k733", 12, 17))
     assert q == keys.StoreQuery("r1", "history", ("k733", "12", "17"))
     assert keys.parse_store_query(keys.verdict_store_key("r1", "summary")).rest == ()
-    for bad in ("nabrt/*/verdicts/**", "nabrt/r1/verdicts", "nabrt/r1/verdict/0/k/1/2", "x/r1/verdicts/summary",
-                keys.verdict_store_key("r1", keys.ANY)):
+    for bad in (
+        "nabrt/*/verdicts/**",
+        "nabrt/r1/verdicts",
+        "nabrt/r1/verdict/0/k/1/2",
+        "x/r1/verdicts/summary",
+        keys.verdict_store_key("r1", keys.ANY),
+    ):
         assert keys.parse_store_query(bad) is None, bad
 
 
@@ -94,16 +99,22 @@ def test_shard_of_is_crc32_and_stable_across_processes():
     k = keys.pair_key("k733", 12, 17)
     assert k == "k733/12/17"
     assert keys.shard_of(k, 64) == zlib.crc32(b"k733/12/17") % 64
-    out = subprocess.run([sys.executable, "-c",
-                          "from common import keys; print(keys.shard_of('k733/12/17', 64))"],
-                         capture_output=True, text=True, check=True, env={"PYTHONHASHSEED": "123"})
+    out = subprocess.run(
+        [sys.executable, "-c", "from common import keys; print(keys.shard_of('k733/12/17', 64))"],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={"PYTHONHASHSEED": "123"},
+    )
     assert int(out.stdout) == keys.shard_of(k, 64)
     with pytest.raises(ValueError):
         keys.shard_of(k, 0)
 
 
 def test_shards_spread_evenly():
-    counts = Counter(keys.shard_of(keys.pair_key("log", e, o), 16) for e in range(60) for o in range(60) if e != o)
+    counts = Counter(
+        keys.shard_of(keys.pair_key("log", e, o), 16) for e in range(60) for o in range(60) if e != o
+    )
     assert len(counts) == 16
     assert max(counts.values()) < 1.3 * min(counts.values())
 

@@ -55,8 +55,12 @@ def test_started_worker_is_alive_restartable_and_stopped(tmp_path, loopback_cfg)
         try:
             ups: list[str] = []
             stack.worker("verdicts", "verdicts-0", [ep])
-            assert stack.wait_alive(session, {"verdicts": ["verdicts-0"]}, 300,
-                                    on_up=lambda s, dt: ups.append(s)) == []
+            assert (
+                stack.wait_alive(
+                    session, {"verdicts": ["verdicts-0"]}, 300, on_up=lambda s, dt: ups.append(s)
+                )
+                == []
+            )
             assert ups == ["verdicts"]
             with pytest.raises(StackError, match="still running"):
                 stack.worker("verdicts", "verdicts-0", [ep])

@@ -28,8 +28,8 @@ LAYERS = (("nabrt.common", 0), ("nabrt.data", 0), ("nabrt.brt_cache", 1), ("nabr
 
 @dataclass(frozen=True)
 class Import:
-    source: str   # importing module
-    target: str   # imported module (the most specific module of the tree it names)
+    source: str  # importing module
+    target: str  # imported module (the most specific module of the tree it names)
     line: int
 
 
@@ -100,9 +100,9 @@ def imports_of(module: str, path: Path, modules: dict[str, Path]) -> list[Import
             for alias in node.names:
                 sub = f"{base}.{alias.name}"
                 if alias.name != "*" and sub in modules:
-                    add(sub, node.lineno)       # from pkg import module
+                    add(sub, node.lineno)  # from pkg import module
                 else:
-                    add(base, node.lineno)      # from module import name
+                    add(base, node.lineno)  # from module import name
     return out
 
 
@@ -114,7 +114,7 @@ def import_graph(root: Path = ROOT) -> tuple[dict[str, Path], list[Import]]:
 
 def layer_of(module: str) -> int:
     if module in FACE or not any(module == p or module.startswith(p + ".") for p, _ in LAYERS):
-        return 3 if module in FACE else -1   # -1: the package face's helpers (nabrt._version, ...)
+        return 3 if module in FACE else -1  # -1: the package face's helpers (nabrt._version, ...)
     return max(lvl for p, lvl in LAYERS if module == p or module.startswith(p + "."))
 
 
@@ -216,8 +216,13 @@ def graph() -> tuple[dict[str, Path], list[Import]]:
 
 def test_the_walk_sees_the_tree(graph: tuple[dict[str, Path], list[Import]]) -> None:
     modules, imports = graph
-    for name in ("nabrt", "nabrt.common.keys", "nabrt.brt_cache", "nabrt.services.arbiter.service",
-                 "nabrt.services.pipeline"):
+    for name in (
+        "nabrt",
+        "nabrt.common.keys",
+        "nabrt.brt_cache",
+        "nabrt.services.arbiter.service",
+        "nabrt.services.pipeline",
+    ):
         assert name in modules, name
     assert modules["nabrt.common.keys"] == ROOT / "common" / "keys.py"
     # a lazy import inside a function is seen (the arbiter shell builds its service that way)
@@ -229,22 +234,25 @@ def test_the_walk_sees_the_tree(graph: tuple[dict[str, Path], list[Import]]) -> 
 
 
 def test_the_walk_reads_lazy_and_relative_imports(tmp_path: Path) -> None:
-    (tmp_path / "pyproject.toml").write_text('[tool.setuptools]\npackage-dir = { "nabrt" = "face", '
-                                             '"nabrt.common" = "low", "nabrt.services" = "high" }\n')
+    (tmp_path / "pyproject.toml").write_text(
+        '[tool.setuptools]\npackage-dir = { "nabrt" = "face", '
+        '"nabrt.common" = "low", "nabrt.services" = "high" }\n'
+    )
     for folder in ("face", "low", "high", "high/svc"):
         (tmp_path / folder).mkdir()
         (tmp_path / folder / "__init__.py").write_text("")
     (tmp_path / "low" / "a.py").write_text("def f():\n    from nabrt.services.svc import b\n")
-    (tmp_path / "high" / "svc" / "b.py").write_text("from . import c\nfrom .c import x\n"
-                                                     "from .. import top\nimport nabrt.common.a\n")
+    (tmp_path / "high" / "svc" / "b.py").write_text(
+        "from . import c\nfrom .c import x\nfrom .. import top\nimport nabrt.common.a\n"
+    )
     (tmp_path / "high" / "svc" / "c.py").write_text("x = 1\n")
     (tmp_path / "high" / "top.py").write_text("")
     modules, imports = import_graph(tmp_path)
     assert modules["nabrt.common.a"] == tmp_path / "low" / "a.py"
     pairs = {(i.source, i.target) for i in imports}
-    assert ("nabrt.common.a", "nabrt.services.svc.b") in pairs          # lazy, upward
-    assert ("nabrt.services.svc.b", "nabrt.services.svc.c") in pairs    # from . import c / from .c import x
-    assert ("nabrt.services.svc.b", "nabrt.services.top") in pairs      # from .. import top
+    assert ("nabrt.common.a", "nabrt.services.svc.b") in pairs  # lazy, upward
+    assert ("nabrt.services.svc.b", "nabrt.services.svc.c") in pairs  # from . import c / from .c import x
+    assert ("nabrt.services.svc.b", "nabrt.services.top") in pairs  # from .. import top
     assert ("nabrt.services.svc.b", "nabrt.common.a") in pairs
     cycles = find_cycles(set(modules), cycle_edges(imports))
     assert cycles == [["nabrt.common.a", "nabrt.services.svc.b"]]
@@ -284,7 +292,11 @@ def test_no_service_imports_another_services_shell(graph: tuple[dict[str, Path],
     bad = []
     for imp in imports:
         src_pkg, dst_pkg = _service_package(imp.source, modules), _service_package(imp.target, modules)
-        if (src_pkg is not None and dst_pkg is not None and src_pkg != dst_pkg
-                and imp.target.endswith(".service")):
+        if (
+            src_pkg is not None
+            and dst_pkg is not None
+            and src_pkg != dst_pkg
+            and imp.target.endswith(".service")
+        ):
             bad.append(f"{imp.source}:{imp.line} imports {imp.target}")
     assert not bad, "\n".join(bad)

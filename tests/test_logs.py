@@ -1,4 +1,5 @@
 """Log reader and pair extraction on the shipped recordings and on small synthetic files."""
+
 from __future__ import annotations
 
 import csv
@@ -15,7 +16,13 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 TAF = DATA / "taf-bw" / "recorded_trackfiles"
 K733 = TAF / "k733_2018-05-02" / "vehicle_tracks_000.csv"
 K729 = sorted((TAF / "k729_2022-03-16").glob("vehicle_tracks_*.csv"))
-SAMPLE = DATA / "interaction-format-sample" / "recorded_trackfiles" / ".TestScenarioForScripts" / "vehicle_tracks_000.csv"
+SAMPLE = (
+    DATA
+    / "interaction-format-sample"
+    / "recorded_trackfiles"
+    / ".TestScenarioForScripts"
+    / "vehicle_tracks_000.csv"
+)
 ALL_FILES = [K733, *K729, SAMPLE]
 
 # golden pair counts on k733 with the default rule (range 30 m, min overlap 2 s); a change in the
@@ -23,8 +30,19 @@ ALL_FILES = [K733, *K729, SAMPLE]
 K733_INTERACTING = 34
 K733_ALL = 922
 
-HEADER = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad",
-          "length", "width"]
+HEADER = [
+    "track_id",
+    "frame_id",
+    "timestamp_ms",
+    "agent_type",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "psi_rad",
+    "length",
+    "width",
+]
 
 
 @pytest.fixture(scope="module")
@@ -40,14 +58,38 @@ def write_csv(path: Path, rows: list[list], header: list[str] = HEADER) -> Path:
     return path
 
 
-def straight_rows(tid: int, x0: float, y0: float, vx: float, vy: float, n: int, t0_ms: int = 0,
-                  kind: str = "Car", dt_ms: int = 100) -> list[list]:
+def straight_rows(
+    tid: int,
+    x0: float,
+    y0: float,
+    vx: float,
+    vy: float,
+    n: int,
+    t0_ms: int = 0,
+    kind: str = "Car",
+    dt_ms: int = 100,
+) -> list[list]:
     psi = math.atan2(vy, vx)
-    return [[tid, i, t0_ms + i * dt_ms, kind, x0 + vx * i * dt_ms / 1000, y0 + vy * i * dt_ms / 1000,
-             vx, vy, psi, 4.5, 1.8] for i in range(n)]
+    return [
+        [
+            tid,
+            i,
+            t0_ms + i * dt_ms,
+            kind,
+            x0 + vx * i * dt_ms / 1000,
+            y0 + vy * i * dt_ms / 1000,
+            vx,
+            vy,
+            psi,
+            4.5,
+            1.8,
+        ]
+        for i in range(n)
+    ]
 
 
 # ---------------------------------------------------------------- shipped data
+
 
 @pytest.mark.parametrize("path", ALL_FILES, ids=lambda p: f"{p.parent.name}/{p.stem}")
 def test_every_shipped_file_loads(path: Path) -> None:
@@ -81,7 +123,9 @@ def test_k729_columns_by_name_and_types() -> None:
 
 @pytest.mark.parametrize("mode", ["auto", "derive"])
 def test_speeds_plausible(mode: str, k733) -> None:
-    logs = [load_log(p, kinematics=mode) for p in K729] + [k733 if mode == "auto" else load_log(K733, kinematics=mode)]
+    logs = [load_log(p, kinematics=mode) for p in K729] + [
+        k733 if mode == "auto" else load_log(K733, kinematics=mode)
+    ]
     vmax = max(float(tr.v.max()) for log in logs for tr in log.vehicles())
     assert vmax <= 30.0
     moving = np.concatenate([tr.v for log in logs for tr in log.vehicles()])
@@ -133,6 +177,7 @@ def test_bad_meta_is_named(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------- pairs on k733
 
+
 def test_k733_pairs_golden_and_stable(k733) -> None:
     pairs = extract_pairs(k733)
     again = extract_pairs(load_log(K733))
@@ -176,16 +221,22 @@ def test_no_pedestrian_pairs() -> None:
 
 # ---------------------------------------------------------------- synthetic scenes
 
+
 def test_interacting_rule_on_synthetic_scenes(tmp_path: Path) -> None:
     # 1 drives east on y = 0; 2 drives north across it, reaching the crossing 0.5 s after 1
     cross = straight_rows(1, -30, 0, 10, 0, 60) + straight_rows(2, 3.5, -25, 0, 10, 60, kind="car")
     # 3 follows 1 on the same line 20 m behind; 4 drives beside 1 in the next lane (3.5 m left)
-    follow = straight_rows(1, -30, 0, 10, 0, 60) + straight_rows(3, -50, 0, 10, 0, 60) \
+    follow = (
+        straight_rows(1, -30, 0, 10, 0, 60)
+        + straight_rows(3, -50, 0, 10, 0, 60)
         + straight_rows(4, -30, 3.5, 10, 0, 60)
+    )
     # 5 merges from the next lane into 1's lane 20 m ahead of it (1 passes there 2 s later)
     merge = straight_rows(1, -60, 0, 10, 0, 90)
-    merge += [[5, i, i * 100, "Car", -40 + i, 3.5 * max(0.0, 1 - i / 25) if i < 25 else 0.0,
-               10, 0, 0, 4.5, 1.8] for i in range(60)]
+    merge += [
+        [5, i, i * 100, "Car", -40 + i, 3.5 * max(0.0, 1 - i / 25) if i < 25 else 0.0, 10, 0, 0, 4.5, 1.8]
+        for i in range(60)
+    ]
     # 6 crosses the same road 20 s later (never near 1 in time) -> no pair at all
     late = straight_rows(1, -30, 0, 10, 0, 60) + straight_rows(6, 0, -25, 0, 10, 60, t0_ms=20_000)
 
@@ -200,8 +251,14 @@ def test_interacting_rule_on_synthetic_scenes(tmp_path: Path) -> None:
     got = pairs(cross, "cross")
     assert {(p.ego, p.other) for p in got} == {(1, 2), (2, 1)}
     assert pairs(follow, "follow") == []
-    assert {(p.ego, p.other) for p in pairs(follow, "follow2", interacting=False)} == \
-        {(1, 3), (3, 1), (1, 4), (4, 1), (3, 4), (4, 3)}
+    assert {(p.ego, p.other) for p in pairs(follow, "follow2", interacting=False)} == {
+        (1, 3),
+        (3, 1),
+        (1, 4),
+        (4, 1),
+        (3, 4),
+        (4, 3),
+    }
     assert {(p.ego, p.other) for p in pairs(merge, "merge")} == {(1, 5), (5, 1)}
     assert pairs(late, "late", interacting=False) == []
     assert pairs(hook, "hook") == []
@@ -233,7 +290,9 @@ def test_one_inconsistent_track_derives_the_whole_log(tmp_path: Path) -> None:
     assert {t.kinematics for t in log.tracks.values()} == {"derived"}
     np.testing.assert_allclose(log.tracks[2].v, 8.0, atol=1e-6)
     assert any("1 of 2 vehicle tracks (e.g. track 2)" in s for s in log.issues)
-    assert {t.kinematics for t in load_log(tmp_path / "mixed.csv", kinematics="file").tracks.values()} == {"file"}
+    assert {t.kinematics for t in load_log(tmp_path / "mixed.csv", kinematics="file").tracks.values()} == {
+        "file"
+    }
     assert load_log(write_csv(tmp_path / "good.csv", good)).tracks[1].kinematics == "file"
 
 
@@ -242,11 +301,15 @@ def test_derived_kinematics_without_velocity_columns(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
     w = 8.0 / 20.0
     t = np.arange(0, 100) * 0.1
-    rows = [[1, i, int(round(ti * 1000)), "car", 20 * math.cos(w * ti), 20 * math.sin(w * ti)]
-            for i, ti in enumerate(t)]
+    rows = [
+        [1, i, int(round(ti * 1000)), "car", 20 * math.cos(w * ti), 20 * math.sin(w * ti)]
+        for i, ti in enumerate(t)
+    ]
     xe, ye = rows[-1][4], rows[-1][5]
-    rows += [[1, 100 + i, 10_000 + 100 * i, "car", xe + rng.normal(0, 0.02), ye + rng.normal(0, 0.02)]
-             for i in range(30)]
+    rows += [
+        [1, 100 + i, 10_000 + 100 * i, "car", xe + rng.normal(0, 0.02), ye + rng.normal(0, 0.02)]
+        for i in range(30)
+    ]
     log = load_log(write_csv(tmp_path / "c.csv", rows, HEADER[:6]))
     tr = log.tracks[1]
     assert tr.kinematics == "derived"
@@ -278,7 +341,11 @@ def test_gaps_split_and_duplicates_merged(tmp_path: Path) -> None:
     d = load_log(tmp_path / "g.csv", kinematics="derive").tracks[1]
     assert np.max(d.v) < 12.0
     # pair windows do not span the gap
-    spans = [(p.t_start_ms, p.t_end_ms) for p in extract_pairs(log, interacting=False, min_overlap_s=1.0) if p.ego == 1]
+    spans = [
+        (p.t_start_ms, p.t_end_ms)
+        for p in extract_pairs(log, interacting=False, min_overlap_s=1.0)
+        if p.ego == 1
+    ]
     assert spans == [(0, 1900), (5000, 6900)]
 
 
@@ -305,8 +372,11 @@ def test_malformed_rows_name_file_and_line(tmp_path: Path, label, line, mutate, 
 
 
 def test_missing_column_empty_and_absent_files(tmp_path: Path) -> None:
-    path = write_csv(tmp_path / "nox.csv", [r[:4] + r[5:] for r in straight_rows(1, 0, 0, 5, 0, 3)],
-                     HEADER[:4] + HEADER[5:])
+    path = write_csv(
+        tmp_path / "nox.csv",
+        [r[:4] + r[5:] for r in straight_rows(1, 0, 0, 5, 0, 3)],
+        HEADER[:4] + HEADER[5:],
+    )
     with pytest.raises(LogError, match=r"nox\.csv:1: missing required column\(s\) \['x'\]"):
         load_log(path)
     (tmp_path / "empty.csv").write_text("")
@@ -321,15 +391,21 @@ def test_missing_column_empty_and_absent_files(tmp_path: Path) -> None:
     with pytest.raises(LogError):
         load_log(tmp_path / "bin.csv")
     with pytest.raises(LogError, match="several agent types"):
-        load_log(write_csv(tmp_path / "types.csv", straight_rows(1, 0, 0, 1, 0, 2) +
-                           straight_rows(1, 0, 0, 1, 0, 2, t0_ms=1000, kind="pedestrian")))
+        load_log(
+            write_csv(
+                tmp_path / "types.csv",
+                straight_rows(1, 0, 0, 1, 0, 2)
+                + straight_rows(1, 0, 0, 1, 0, 2, t0_ms=1000, kind="pedestrian"),
+            )
+        )
 
 
 def test_frame_lookup(k733) -> None:
     t = int(k733.timestamps_ms[100])
     agents = k733.frame(t)
-    assert agents and all(k733.tracks[a.track_id].t_ms[np.searchsorted(k733.tracks[a.track_id].t_ms, t)] == t
-                          for a in agents)
+    assert agents and all(
+        k733.tracks[a.track_id].t_ms[np.searchsorted(k733.tracks[a.track_id].t_ms, t)] == t for a in agents
+    )
     with pytest.raises(LogError, match="no frame"):
         k733.frame(t + 1)
 

@@ -1,4 +1,5 @@
 """Lanelet2 maps through both backends, and the recorded cars against them."""
+
 from __future__ import annotations
 
 import math
@@ -20,8 +21,12 @@ SAMPLE_DIR = DATA / "interaction-format-sample"
 SAMPLE_MAP = SAMPLE_DIR / "maps" / ".TestScenarioForScripts.osm"
 SAMPLE_LOG = SAMPLE_DIR / "recorded_trackfiles" / ".TestScenarioForScripts" / "vehicle_tracks_000.csv"
 
-BACKENDS = ["osm", pytest.param("lanelet2", marks=pytest.mark.skipif(
-    not lanelet2_available(), reason="lanelet2 does not import here"))]
+BACKENDS = [
+    "osm",
+    pytest.param(
+        "lanelet2", marks=pytest.mark.skipif(not lanelet2_available(), reason="lanelet2 does not import here")
+    ),
+]
 # vehicle lanelets per map (k729 also has 37 crosswalk, walkway and bike lanelets)
 LANES = {"k733_2018-05-02": 38, "k729_2022-03-16": 32}
 
@@ -67,9 +72,15 @@ def test_k733_median_distance_under_2m_and_origin_matters(backend: str, k733_log
 
 
 @pytest.mark.skipif(not lanelet2_available(), reason="lanelet2 does not import here")
-@pytest.mark.parametrize("osm,log_path", [(TAF / "maps" / "k733_2018-05-02.osm", K733_LOG),
-                                          (TAF / "maps" / "k729_2022-03-16.osm", K729_LOG),
-                                          (SAMPLE_MAP, SAMPLE_LOG)], ids=["k733", "k729", "sample"])
+@pytest.mark.parametrize(
+    "osm,log_path",
+    [
+        (TAF / "maps" / "k733_2018-05-02.osm", K733_LOG),
+        (TAF / "maps" / "k729_2022-03-16.osm", K729_LOG),
+        (SAMPLE_MAP, SAMPLE_LOG),
+    ],
+    ids=["k733", "k729", "sample"],
+)
 def test_backends_agree(osm: Path, log_path: Path) -> None:
     origin = map_origin(log_path)
     a = load_map(osm, origin, backend="lanelet2")
@@ -148,8 +159,9 @@ def test_lanes_near_successors_and_chains(backend: str, k733_log) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_non_vehicle_lanelets_kept_on_request(backend: str) -> None:
-    full = load_map(TAF / "maps" / "k729_2022-03-16.osm", map_origin(K729_LOG), backend=backend,
-                    vehicle_only=False)
+    full = load_map(
+        TAF / "maps" / "k729_2022-03-16.osm", map_origin(K729_LOG), backend=backend, vehicle_only=False
+    )
     assert len(full.lanes) == 69
     assert {"crosswalk", "walkway", "bikelane"} <= {lane.subtype for lane in full.lanes.values()}
 
@@ -191,7 +203,8 @@ def test_bad_maps(tmp_path: Path) -> None:
     (tmp_path / "nobound.osm").write_text(
         "<osm><node id='1' lat='0' lon='0'/><node id='2' lat='0' lon='0.001'/>"
         "<way id='10'><nd ref='1'/><nd ref='2'/></way>"
-        "<relation id='20'><member type='way' ref='10' role='left'/><tag k='type' v='lanelet'/></relation></osm>")
+        "<relation id='20'><member type='way' ref='10' role='left'/><tag k='type' v='lanelet'/></relation></osm>"
+    )
     with pytest.raises(MapError, match="lanelet 20 lacks"):
         load_map(tmp_path / "nobound.osm", backend="osm")
     (tmp_path / "badnode.osm").write_text("<osm><node id='1' lat='x' lon='0'/></osm>")

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 
 from nabrt.common import messages as m
+
 try:
     from tests.messages_helpers import STRATEGIES, examples
 except ImportError:  # tests/ itself on sys.path (pytest's default rootdir-less import)
@@ -28,8 +29,19 @@ def _pack(obj) -> bytes:
 
 def test_every_type_has_a_strategy_and_an_example():
     assert set(STRATEGIES) == set(m.MESSAGE_TYPES) == set(examples())
-    for name in ("AgentState", "Frame", "RunControl", "Plan", "Prediction", "NegotiationResult",
-                 "LookupRequest", "LookupReply", "MonitorVerdict", "Verdict", "ErrorReply"):
+    for name in (
+        "AgentState",
+        "Frame",
+        "RunControl",
+        "Plan",
+        "Prediction",
+        "NegotiationResult",
+        "LookupRequest",
+        "LookupReply",
+        "MonitorVerdict",
+        "Verdict",
+        "ErrorReply",
+    ):
         assert name in m.MESSAGE_TYPES
 
 
@@ -71,6 +83,7 @@ def test_decoded_arrays_are_read_only_and_constructed_ones_copied():
 
 def dataclass_frozen_error():
     import dataclasses
+
     return dataclasses.FrozenInstanceError
 
 
@@ -91,13 +104,24 @@ def test_python_side_casts_and_refusals():
         m.LookupReply(cache_id="c", values=[0.0], gradients=np.zeros((1, 5)), in_grid=[1], entry_used=[0])
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("x_m", math.nan, "finite"), ("x_m", math.inf, "finite"), ("v_mps", -1.0, "outside"),
-    ("track_id", -3, "outside"), ("track_id", True, "integer"), ("track_id", 1.0, "integer"),
-    ("agent_type", "", "length"), ("agent_type", 5, "string"), ("x_m", "1.0", "number"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("x_m", math.nan, "finite"),
+        ("x_m", math.inf, "finite"),
+        ("v_mps", -1.0, "outside"),
+        ("track_id", -3, "outside"),
+        ("track_id", True, "integer"),
+        ("track_id", 1.0, "integer"),
+        ("agent_type", "", "length"),
+        ("agent_type", 5, "string"),
+        ("x_m", "1.0", "number"),
+    ],
+)
 def test_agent_state_field_rules(field, value, match):
-    kw = dict(track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4.0, width_m=2.0, agent_type="car")
+    kw = dict(
+        track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4.0, width_m=2.0, agent_type="car"
+    )
     kw[field] = value
     with pytest.raises(m.MessageError, match=match):
         m.AgentState(**kw)
@@ -109,8 +133,16 @@ def test_cross_field_rules():
         m.Frame(run="r", log="l", seq=0, timestamp_ms=0, agents=(ex["AgentState"], ex["AgentState"]))
     t = np.array([0.0, 1.0, 0.5])
     with pytest.raises(m.MessageError, match="backwards"):
-        m.Plan(run="r", log="l", track_id=1, seq=0, timestamp_ms=0, times_s=t, path_xy=np.zeros((3, 2)),
-               speed_mps=np.zeros(3))
+        m.Plan(
+            run="r",
+            log="l",
+            track_id=1,
+            seq=0,
+            timestamp_ms=0,
+            times_s=t,
+            path_xy=np.zeros((3, 2)),
+            speed_mps=np.zeros(3),
+        )
     with pytest.raises(m.MessageError, match="lower bound"):
         m.Prediction(**{**_fields(ex["Prediction"]), "a_bound_mps2": (1.0, -1.0)})
     with pytest.raises(m.MessageError, match="same track"):
@@ -161,7 +193,9 @@ def test_wire_refusals_name_the_problem():
     for arr, match in bad_arrays:
         cases.append((_pack({**req, "states": arr}), match))
     rep = _raw(ex["LookupReply"])
-    cases.append((_pack({**rep, "in_grid": {**rep["in_grid"], "bytes": b"\x01\x02\x00"}}), "other than 0 and 1"))
+    cases.append(
+        (_pack({**rep, "in_grid": {**rep["in_grid"], "bytes": b"\x01\x02\x00"}}), "other than 0 and 1")
+    )
     nan = np.array([np.nan] * 3, np.float32)
     cases.append((_pack({**rep, "values": {"dtype": "f4", "shape": [3], "bytes": nan.tobytes()}}), "NaN"))
     for data, match in cases:
@@ -179,8 +213,12 @@ def test_wire_refusals_name_the_problem():
 
 
 def test_size_limit(monkeypatch):
-    big = m.LookupRequest(cache_id="c", states=np.zeros((2000, 5), np.float32), entry_sets=(("full",),),
-                          set_index=np.zeros(2000, np.int32))
+    big = m.LookupRequest(
+        cache_id="c",
+        states=np.zeros((2000, 5), np.float32),
+        entry_sets=(("full",),),
+        set_index=np.zeros(2000, np.int32),
+    )
     wire = big.to_wire()
     monkeypatch.setattr(m, "MAX_MESSAGE_BYTES", 1000)
     with pytest.raises(m.MessageError, match="exceeds"):
@@ -191,6 +229,13 @@ def test_size_limit(monkeypatch):
 
 def test_error_code_values_match_interfaces():
     assert {c.name: int(c) for c in m.ErrorCode} == {
-        "BAD_REQUEST": 400, "NOT_FOUND": 404, "TIMEOUT": 408, "INTERNAL": 500, "UNAVAILABLE": 503}
-    e = m.ErrorReply.from_wire(_pack({"t": "ErrorReply", "v": 1, "code": 503, "message": "m", "request": "r"}))
+        "BAD_REQUEST": 400,
+        "NOT_FOUND": 404,
+        "TIMEOUT": 408,
+        "INTERNAL": 500,
+        "UNAVAILABLE": 503,
+    }
+    e = m.ErrorReply.from_wire(
+        _pack({"t": "ErrorReply", "v": 1, "code": 503, "message": "m", "request": "r"})
+    )
     assert e.code is m.ErrorCode.UNAVAILABLE

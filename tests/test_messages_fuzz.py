@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from nabrt.common import messages as m
+
 try:
     from tests.messages_helpers import examples
 except ImportError:  # tests/ itself on sys.path (pytest's default rootdir-less import)
@@ -21,17 +22,45 @@ N_PER_TYPE = 10_000
 def _random_value(rng: random.Random, depth: int = 0):
     r = rng.random()
     if depth > 3 or r < 0.5:
-        return rng.choice([
-            None, True, False, 0, -1, 2**63 - 1, -(2**63), 2**64 - 1, rng.randint(-10**6, 10**6),
-            rng.uniform(-1e9, 1e9), float("nan"), float("inf"), -float("inf"), 1e308, "", "x",
-            "a/b*", "full", "start", "\u00e9" * rng.randint(0, 5), b"", rng.randbytes(rng.randint(0, 40)),
-            "f4", "i4", "b1", [], {}, rng.randint(0, 10),
-        ])
+        return rng.choice(
+            [
+                None,
+                True,
+                False,
+                0,
+                -1,
+                2**63 - 1,
+                -(2**63),
+                2**64 - 1,
+                rng.randint(-(10**6), 10**6),
+                rng.uniform(-1e9, 1e9),
+                float("nan"),
+                float("inf"),
+                -float("inf"),
+                1e308,
+                "",
+                "x",
+                "a/b*",
+                "full",
+                "start",
+                "\u00e9" * rng.randint(0, 5),
+                b"",
+                rng.randbytes(rng.randint(0, 40)),
+                "f4",
+                "i4",
+                "b1",
+                [],
+                {},
+                rng.randint(0, 10),
+            ]
+        )
     if r < 0.75:
         return [_random_value(rng, depth + 1) for _ in range(rng.randint(0, 4))]
     keys = ["t", "v", "dtype", "shape", "bytes", "x_m", "seq", "run", "agents", "kind", "code"]
-    return {rng.choice(keys) if rng.random() < 0.7 else str(rng.random()): _random_value(rng, depth + 1)
-            for _ in range(rng.randint(0, 4))}
+    return {
+        rng.choice(keys) if rng.random() < 0.7 else str(rng.random()): _random_value(rng, depth + 1)
+        for _ in range(rng.randint(0, 4))
+    }
 
 
 def _mutate_obj(rng: random.Random, obj):
@@ -76,7 +105,7 @@ def _mutate_bytes(rng: random.Random, data: bytes) -> bytes:
         if op < 0.4 and b:
             b[rng.randrange(len(b))] = rng.randrange(256)
         elif op < 0.6 and b:
-            del b[rng.randrange(len(b)):]
+            del b[rng.randrange(len(b)) :]
         elif op < 0.8:
             b.insert(rng.randrange(len(b) + 1), rng.randrange(256))
         elif b:
@@ -102,12 +131,18 @@ def _inputs(rng: random.Random, msg: m.Message, n: int):
                 yield wire[: i % len(wire)]
         elif k == 2:
             try:
-                yield msgpack.packb({"t": msg.TYPE, "v": 1, **(_random_value(rng) if rng.random() < 0.5 else {})},
-                                    use_bin_type=True)
+                yield msgpack.packb(
+                    {"t": msg.TYPE, "v": 1, **(_random_value(rng) if rng.random() < 0.5 else {})},
+                    use_bin_type=True,
+                )
             except (OverflowError, ValueError, TypeError):
                 yield rng.randbytes(8)
         else:
-            yield rng.randbytes(rng.randint(0, 64)) if rng.random() < 0.5 else _mutate_bytes(rng, _mutate_bytes(rng, wire))
+            yield (
+                rng.randbytes(rng.randint(0, 64))
+                if rng.random() < 0.5
+                else _mutate_bytes(rng, _mutate_bytes(rng, wire))
+            )
 
 
 @pytest.mark.parametrize("name", sorted(m.MESSAGE_TYPES))

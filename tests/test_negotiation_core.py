@@ -6,13 +6,26 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nabrt.common.config import load_config
-from nabrt.services.negotiation.controllers import (BoundError, N_CANONICAL, clip_bound, controller_set,
-                                              figure1_data, unit_coefficients)
-from nabrt.services.negotiation.game import (PathError, Polyline, pair_interaction, plan_rollout, rollout,
-                                       speed_profiles)
+from nabrt.services.negotiation.controllers import (
+    N_CANONICAL,
+    BoundError,
+    clip_bound,
+    controller_set,
+    figure1_data,
+    unit_coefficients,
+)
+from nabrt.services.negotiation.game import (
+    PathError,
+    Polyline,
+    pair_interaction,
+    plan_rollout,
+    rollout,
+    speed_profiles,
+)
 from nabrt.services.negotiation.rewards import RewardWeights, WeightsError, own_features
 
 
@@ -64,10 +77,17 @@ def test_acting_intervals_hold_every_command_that_moves_the_car(lo: float, width
     for k in range(cs.n):
         ak = a[k, moved[k]]
         if ak.size:
-            assert act[k, 0] <= ak.min() + tol and ak.max() <= act[k, 1] + tol, (k, act[k], ak.min(), ak.max())
+            assert act[k, 0] <= ak.min() + tol and ak.max() <= act[k, 1] + tol, (
+                k,
+                act[k],
+                ak.min(),
+                ak.max(),
+            )
         if not moved[k].all():
             assert act[k, 0] <= tol
-    assert np.all(act[:, 1] <= whole[:, 1] + 1e-12) and np.all(act[:, 0] >= np.minimum(whole[:, 0], 0.0) - 1e-12)
+    assert np.all(act[:, 1] <= whole[:, 1] + 1e-12) and np.all(
+        act[:, 0] >= np.minimum(whole[:, 0], 0.0) - 1e-12
+    )
 
 
 def test_acting_interval_of_a_stop() -> None:
@@ -124,8 +144,9 @@ def test_polyline_arc_length_and_extension() -> None:
     # an L-shaped path: 10 m east then 10 m north, with a repeated vertex
     p = Polyline.from_xy(np.array([[0, 0], [10, 0], [10, 0], [10, 10]], float))
     assert p.length_m == pytest.approx(20.0)
-    np.testing.assert_allclose(p.positions(np.array([5.0, 15.0, 25.0, -2.0])),
-                               [[5, 0], [10, 5], [10, 15], [-2, 0]])
+    np.testing.assert_allclose(
+        p.positions(np.array([5.0, 15.0, 25.0, -2.0])), [[5, 0], [10, 5], [10, 15], [-2, 0]]
+    )
     assert p.project_s(np.array([10.5, 4.0])) == pytest.approx(14.0)
     with pytest.raises(PathError):
         Polyline.from_xy(np.array([[1.0, 1.0], [1.0, 1.0]]))
@@ -147,8 +168,12 @@ def test_plan_rollout_times_and_extension() -> None:
     xy = np.stack([5.0 * t, np.zeros_like(t)], axis=1)
     poly, ro = plan_rollout(t, xy, np.full(11, 5.0), 20, 0.1, 18.0)
     np.testing.assert_allclose(ro.xy[0, :, 0], 5.0 * np.arange(21) * 0.1, atol=1e-9)
-    for bad in [(t, xy[:5], np.full(11, 5.0)), (t[::-1], xy, np.full(11, 5.0)),
-                (t, xy, np.full(11, math.nan)), (t[:1], xy[:1], np.ones(1))]:
+    for bad in [
+        (t, xy[:5], np.full(11, 5.0)),
+        (t[::-1], xy, np.full(11, 5.0)),
+        (t, xy, np.full(11, math.nan)),
+        (t[:1], xy[:1], np.ones(1)),
+    ]:
         with pytest.raises(PathError):
             plan_rollout(*bad, 20, 0.1, 18.0)
     # a standing plan: never moves, its direction comes from the heading
@@ -183,8 +208,13 @@ def test_own_features_and_weights_card(tmp_path) -> None:
     back = RewardWeights.from_dict(w.to_dict())
     np.testing.assert_array_equal(back.human, w.human)
     assert back.beta == 2.0
-    for bad in [{}, {**w.to_dict(), "features": ["x"]}, {**w.to_dict(), "beta": "nan?"},
-                {**w.to_dict(), "human": {}}, {**w.to_dict(), "beta": -1.0}]:
+    for bad in [
+        {},
+        {**w.to_dict(), "features": ["x"]},
+        {**w.to_dict(), "beta": "nan?"},
+        {**w.to_dict(), "human": {}},
+        {**w.to_dict(), "beta": -1.0},
+    ]:
         with pytest.raises(WeightsError):
             RewardWeights.from_dict(bad)
     (tmp_path / "bad.json").write_text("{not json")

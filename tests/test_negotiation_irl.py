@@ -13,8 +13,15 @@ import pytest
 from nabrt.common.config import load_config
 from nabrt.common.logs import shipped_logs as default_logs
 from nabrt.services.negotiation.controllers import controller_set
-from nabrt.services.negotiation.irl import (COLLISION_THETA, build_dataset, features_for, fit_maxent, log_likelihood, split_demos,
-                                      stack)
+from nabrt.services.negotiation.irl import (
+    COLLISION_THETA,
+    build_dataset,
+    features_for,
+    fit_maxent,
+    log_likelihood,
+    split_demos,
+    stack,
+)
 from nabrt.services.negotiation.rewards import FEATURES, SHIPPED_WEIGHTS, RewardWeights, load_weights
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,8 +114,10 @@ def test_shipped_card_beats_defaults_on_held_out_tracks() -> None:
     ll_learned = log_likelihood(w.theta_human, phi, ks) / len(ks)
     ll_default = log_likelihood(RewardWeights.defaults(cfg.negotiation.beta).theta_human, phi, ks) / len(ks)
     ll_uniform = -np.log(phi.shape[1])
-    print(f"held-out {len(ks)} demos: log-likelihood per demo learned {ll_learned:.3f}, "
-          f"defaults {ll_default:.3f}, uniform {ll_uniform:.3f}")
+    print(
+        f"held-out {len(ks)} demos: log-likelihood per demo learned {ll_learned:.3f}, "
+        f"defaults {ll_default:.3f}, uniform {ll_uniform:.3f}"
+    )
     assert ll_learned > ll_default and ll_learned > ll_uniform
     # (the card records the same figure for the data it was fit on; the log reader may have moved on)
     print("card says", card["log_likelihood"]["test"])
@@ -119,8 +128,16 @@ def test_shipped_card_beats_defaults_on_held_out_tracks() -> None:
 def test_cli_fit_info_controllers(tmp_path: Path) -> None:
     out = tmp_path / "card.json"
     tracks = default_logs()[-1]  # k733: the interacting pairs
-    run = lambda *a: subprocess.run([sys.executable, "-m", "nabrt", "negotiation", *a],
-                                    capture_output=True, text=True, cwd=REPO, timeout=120)
+
+    def run(*a: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "nabrt", "negotiation", *a],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=120,
+        )
+
     r = run("fit", "--tracks", str(tracks), "--out", str(out), "--stride-s", "1.0")
     assert r.returncode == 0, r.stderr
     card = json.loads(out.read_text())

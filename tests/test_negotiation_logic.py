@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nabrt.brt_cache.lattice import FULL, Lattice, parse_entry_id
 from nabrt.common.config import load_config
@@ -43,8 +44,10 @@ def test_merge_ahead_follower_brakes_leader_does_not(model: NegotiationModel, dx
     drop_f = _mean_accel(base.p_follower, prof) - _mean_accel(g.p_follower, prof)
     drop_l = _mean_accel(base.p_leader, prof) - _mean_accel(g.p_leader, prof)
     brake_f, brake_l = _brake_mass(g.p_follower, prof), _brake_mass(g.p_leader, prof)
-    print(f"dx {dx_m}: E[a] drop follower {drop_f:.2f} leader {drop_l:.2f}; "
-          f"P(brake) follower {brake_f:.2f} leader {brake_l:.2f}")
+    print(
+        f"dx {dx_m}: E[a] drop follower {drop_f:.2f} leader {drop_l:.2f}; "
+        f"P(brake) follower {brake_f:.2f} leader {brake_l:.2f}"
+    )
     assert drop_f > 0.75 and brake_f > 0.4  # the follower shifts to braking ...
     assert drop_l < 0.6 * drop_f and brake_l < 0.5 * brake_f  # ... the leader does not, or far less
     assert _mean_accel(g.p_leader, prof) > _mean_accel(g.p_follower, prof) + 0.5
@@ -58,8 +61,9 @@ def test_belief_reaches_true_role_within_2s(model: NegotiationModel) -> None:
     tried = 0
     while len(hits["leader"]) < 20:
         tried += 1
-        scen = Merge(dx_m=rng.uniform(1.0, 5.0), v_h_mps=rng.uniform(8.0, 13.0),
-                     v_r_mps=rng.uniform(8.0, 13.0))
+        scen = Merge(
+            dx_m=rng.uniform(1.0, 5.0), v_h_mps=rng.uniform(8.0, 13.0), v_r_mps=rng.uniform(8.0, 13.0)
+        )
         g = model.game(scen.human(0.0, scen.v_h_mps), scen.plan(0.0))
         if np.minimum(g.p_leader, g.p_follower).sum() > 0.2:
             continue
@@ -125,9 +129,12 @@ def test_step_outputs_and_entries_are_conservative(model: NegotiationModel) -> N
         elo, ehi = parse_entry_id(next(iter(ids)))
         assert elo <= lo + 1e-9 and ehi >= hi - 1e-9
     # omega above the lattice margin: the only safe entry is the full BRT
-    out2 = model.step(model.new_pair(), 1000, HumanInput(**{**scen.human(0.0, 10.0).__dict__,
-                                                           "omega_bound_radps": (-1.0, 1.0)}),
-                      scen.plan(0.0))
+    out2 = model.step(
+        model.new_pair(),
+        1000,
+        HumanInput(**{**scen.human(0.0, 10.0).__dict__, "omega_bound_radps": (-1.0, 1.0)}),
+        scen.plan(0.0),
+    )
     assert out2.entries == (FULL,)
     msg = out.to_message("run1", "log1", 3, 4, 7, 1000)
     back = type(msg).from_wire(msg.to_wire())
@@ -192,8 +199,9 @@ def test_observation_window_and_batch_equals_step(model: NegotiationModel) -> No
     for j in range(25):
         t_ms = 1000 + 100 * j
         obs = Observation.uniform(obs_a[: min(j + 1, 21)], 0.1, t_ms)
-        items = [(pairs_b[i], t_ms, scen.human(10.0 * j * 0.1, 10.0), scen.plan(j * 0.1), obs)
-                 for i in range(3)]
+        items = [
+            (pairs_b[i], t_ms, scen.human(10.0 * j * 0.1, 10.0), scen.plan(j * 0.1), obs) for i in range(3)
+        ]
         outs_b.append(model.step_batch(items))
         outs_a.append([model.step(pairs_a[i], *items[i][1:]) for i in range(3)])
     for ra, rb in zip(outs_a, outs_b):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from wait_helpers import wait_subscribed, wait_until
 
 from nabrt.common import keys
 from nabrt.common import messages as m
@@ -14,7 +15,6 @@ from nabrt.services.negotiation.rewards import RewardWeights
 from nabrt.services.negotiation.service import NegotiationCore
 
 from negotiation_helpers import k733_stream
-from wait_helpers import wait_subscribed, wait_until
 
 pytestmark = pytest.mark.timeout(600)  # a hang guard; the Zenoh round trip polls with its own deadline
 
@@ -31,6 +31,7 @@ def setup():
 def _moving_window(cfg, model):
     """The first 4 s window (at an interacting pair's start) in which some belief moves."""
     from nabrt.common.pairs import extract_pairs
+
     from negotiation_helpers import k733_log
 
     specs = extract_pairs(k733_log(), interacting=True)
@@ -69,13 +70,17 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
     ref = _stage_reference(model, pairs, stream)  # the pipeline's stage, in order
     # two workers splitting the shards, messages of each step in a scrambled order
     got: dict = {}
+
     def publisher(name):
         def pub(key, msg):
-            assert key == keys.nego("r1", keys.shard_of(keys.pair_key(log, msg.ego, msg.other), 16), log,
-                                    msg.ego, msg.other)
+            assert key == keys.nego(
+                "r1", keys.shard_of(keys.pair_key(log, msg.ego, msg.other), 16), log, msg.ego, msg.other
+            )
             assert (msg.seq, msg.ego, msg.other) not in got, "published twice"
             got[(msg.seq, msg.ego, msg.other)] = (name, msg)
+
         return pub
+
     cores = [NegotiationCore(cfg, model, (lambda s, r=r: s % 2 == r), publisher(f"w{r}")) for r in (0, 1)]
     for c in cores:
         c.on_control(_control("r1", log, pairs))
@@ -146,19 +151,31 @@ def test_service_over_zenoh(setup) -> None:
 
     _, model, pairs, stream = setup
     ep = zr.free_endpoint()
-    cfg = load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
-                                 "service.n_shards": 16})
+    cfg = load_config(
+        overrides={
+            "zenoh.connect": [ep],
+            "zenoh.listen": [ep],
+            "zenoh.retry_period_ms": 50,
+            "service.n_shards": 16,
+        }
+    )
     log = stream[0][0].log
     received: list = []
     with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as client:
         assert zr.wait_for_router(client, 5)
-        sub = client.declare_subscriber(keys.nego_all("r1"),
-                                        lambda s: received.append(m.NegotiationResult.from_wire(s.payload.to_bytes())))
+        sub = client.declare_subscriber(
+            keys.nego_all("r1"),
+            lambda s: received.append(m.NegotiationResult.from_wire(s.payload.to_bytes())),
+        )
         svc = create_service(cfg, "neg-test", model=model).start()
         try:
             # the service's subscriptions known to the client, and the client's results subscriber to it
-            for key in (keys.control("r1"), keys.frames("r1", log), keys.plan("r1", 0, log, pairs[0][0]),
-                        keys.pred("r1", 0, log, pairs[0][1])):
+            for key in (
+                keys.control("r1"),
+                keys.frames("r1", log),
+                keys.plan("r1", 0, log, pairs[0][0]),
+                keys.pred("r1", 0, log, pairs[0][1]),
+            ):
                 wait_subscribed(client, key)
             wait_subscribed(svc.session, keys.nego("r1", 0, log, *pairs[0]))
             zr.put(client, keys.control("r1"), _control("r1", log, pairs), zr.QOS_OUTPUT)
@@ -176,6 +193,7 @@ def test_service_over_zenoh(setup) -> None:
             assert len(received) == n_expected and n_expected > 0
             assert all(r.run == "r1" and r.log == log for r in received)
             import json
+
             doc = json.loads(zr.get_one(client, keys.stats("negotiation", "neg-test"), None, 3.0))
             assert doc["counters"]["results"] == n_expected
             assert doc["errors"] >= 1  # the garbage frame
@@ -216,8 +234,14 @@ def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
     for defer in (False, True):
         got: dict = {}
         st = stats[defer] = Stats()
-        core = NegotiationCore(cfg, model, lambda s: True, lambda key, msg, got=got: got.setdefault(
-            (msg.seq, msg.ego, msg.other), msg), st, defer=defer)
+        core = NegotiationCore(
+            cfg,
+            model,
+            lambda s: True,
+            lambda key, msg, got=got: got.setdefault((msg.seq, msg.ego, msg.other), msg),
+            st,
+            defer=defer,
+        )
         core.on_control(_control("r1", log, pairs))
         for frame, preds, plans in stream:
             core.on_frame(frame)
@@ -231,5 +255,9 @@ def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
         outs[defer] = got
     assert set(outs[True]) == set(outs[False]) == set(ref)
     for k, msg in outs[True].items():
-        assert msg.kept == ref[k].kept and msg.entries == ref[k].entries and msg.belief_leader == ref[k].belief_leader
+        assert (
+            msg.kept == ref[k].kept
+            and msg.entries == ref[k].entries
+            and msg.belief_leader == ref[k].belief_leader
+        )
     assert stats[True].get("batches") < stats[False].get("batches")

@@ -17,22 +17,41 @@ ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
 
 
 def nabrt(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "nabrt", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=120, env=ENV)
+    return subprocess.run(
+        [sys.executable, "-m", "nabrt", *args], cwd=REPO, capture_output=True, text=True, timeout=120, env=ENV
+    )
 
 
 def test_no_build_refuses_with_the_build_command(tmp_path):
     empty = tmp_path / "nocache"
-    up = nabrt("up", "--no-build", "--profile", "demo", "--state-dir", str(tmp_path / "s"), "--cfg",
-               f"cache.dir={empty}")
+    up = nabrt(
+        "up",
+        "--no-build",
+        "--profile",
+        "demo",
+        "--state-dir",
+        str(tmp_path / "s"),
+        "--cfg",
+        f"cache.dir={empty}",
+    )
     assert up.returncode == 1
     lines = up.stderr.strip().splitlines()
     assert len(lines) == 1, up.stderr
     assert "profile demo: 4 entries" in lines[0] and "MiB" in lines[0]
     assert f"nabrt brt build --profile demo --cfg cache.dir={empty}" in lines[0]
     assert not (tmp_path / "s" / "processes.json").exists()
-    ev = nabrt("eval", "--tracks", str(LOG_007), "--out", str(tmp_path / "ev"), "--no-build", "--profile", "small",
-               "--cfg", f"cache.dir={empty}")
+    ev = nabrt(
+        "eval",
+        "--tracks",
+        str(LOG_007),
+        "--out",
+        str(tmp_path / "ev"),
+        "--no-build",
+        "--profile",
+        "small",
+        "--cfg",
+        f"cache.dir={empty}",
+    )
     assert ev.returncode == 1 and "profile small: 11 entries" in ev.stderr, ev.stderr
     assert not (tmp_path / "ev").exists()
     serve = nabrt("serve", "reachability", "--no-build", "--cfg", f"cache.dir={empty}")
@@ -57,12 +76,17 @@ def test_reachability_is_alive_only_once_its_cache_is_open(tmp_path, loopback_cf
     complete_when_alive: list[bool] = []
     with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as session, Stack(tmp_path / "logs", env=ENV) as stack:
         tracker = zr.LivenessTracker(
-            session, "reachability",
-            on_change=lambda ws: complete_when_alive.append(manifest_is_complete(d, cache_params(cfg))))
+            session,
+            "reachability",
+            on_change=lambda ws: complete_when_alive.append(manifest_is_complete(d, cache_params(cfg))),
+        )
         try:
             stack.worker("reachability", "reachability-0", [ep], ["--config", str(path)])
-            wait_until(lambda: "reachability-0" in tracker.workers() or bool(stack.exited()), 300,
-                       "the reachability worker to come up")
+            wait_until(
+                lambda: "reachability-0" in tracker.workers() or bool(stack.exited()),
+                300,
+                "the reachability worker to come up",
+            )
             assert not stack.exited(), stack.tail("reachability-0", 20)
         finally:
             tracker.close()

@@ -37,12 +37,49 @@ def test_a_log_without_meta_data_warns_of_the_default_origin(tmp_path):
 
 
 def test_replay_and_eval_print_the_warnings(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "nabrt", "replay", str(LOG_007), "--map", str(MAP_733), "--run", "m1",
-                          "--connect", free_endpoint()], cwd=REPO, capture_output=True, text=True, timeout=120, env=ENV)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "replay",
+            str(LOG_007),
+            "--map",
+            str(MAP_733),
+            "--run",
+            "m1",
+            "--connect",
+            free_endpoint(),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+    )
     assert out.returncode == 1  # no router there; the warning comes first
     assert "nabrt replay: warning: map" in out.stderr and "does not match" in out.stderr, out.stderr
-    out = subprocess.run([sys.executable, "-m", "nabrt", "eval", "--tracks", str(LOG_007), "--map", str(MAP_733),
-                          "--out", str(tmp_path / "ev"), "--no-build", "--cfg", f"cache.dir={tmp_path / 'none'}"],
-                         cwd=REPO, capture_output=True, text=True, timeout=120, env=ENV)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "eval",
+            "--tracks",
+            str(LOG_007),
+            "--map",
+            str(MAP_733),
+            "--out",
+            str(tmp_path / "ev"),
+            "--no-build",
+            "--cfg",
+            f"cache.dir={tmp_path / 'none'}",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=ENV,
+    )
     assert out.returncode == 1, out.stderr  # --no-build: the cache is not there
     assert "nabrt eval: warning: map" in out.stderr and "does not match" in out.stderr, out.stderr

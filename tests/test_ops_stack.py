@@ -23,8 +23,14 @@ ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
 
 
 def nabrt(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "nabrt", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env=ENV)
+    return subprocess.run(
+        [sys.executable, "-m", "nabrt", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ENV,
+    )
 
 
 def arbiter_pid(state: Path) -> int:
@@ -32,15 +38,20 @@ def arbiter_pid(state: Path) -> int:
 
 
 def summary_of(out: subprocess.CompletedProcess[str]) -> dict:
-    return json.loads(out.stdout[out.stdout.index("{"):])
+    return json.loads(out.stdout[out.stdout.index("{") :])
 
 
 @pytest.fixture
 def stack_cfg(tmp_path, services_brt):
     ep = free_endpoint()
     # short stage deadlines: the replay resends unverified frames after 3 x their sum (15 s)
-    return write_config(tmp_path / "c.toml", services_brt, [ep], [ep], **{
-        "timeouts.prediction_ms": 1500, "timeouts.negotiation_ms": 1500, "timeouts.lookup_ms": 2000})
+    return write_config(
+        tmp_path / "c.toml",
+        services_brt,
+        [ep],
+        [ep],
+        **{"timeouts.prediction_ms": 1500, "timeouts.negotiation_ms": 1500, "timeouts.lookup_ms": 2000},
+    )
 
 
 def test_claims_timeout_status_and_verdicts_that_survive_down_up(tmp_path, stack_cfg):
@@ -52,18 +63,54 @@ def test_claims_timeout_status_and_verdicts_that_survive_down_up(tmp_path, stack
         docs = [json.loads(ln) for ln in log_lines if ln.startswith("{")]
         assert docs and {"time", "level", "logger", "message"} <= set(docs[0]), log_lines[:5]
 
-        first = nabrt("replay", str(LOG_007), "--run", "r1", "--speed", "max", "--wait", "--state-dir", str(state),
-                      "--config", c)
+        first = nabrt(
+            "replay",
+            str(LOG_007),
+            "--run",
+            "r1",
+            "--speed",
+            "max",
+            "--wait",
+            "--state-dir",
+            str(state),
+            "--config",
+            c,
+        )
         assert first.returncode == 0, first.stderr[-3000:]
         steps = summary_of(first)["steps"]
         assert steps > 50 and summary_of(first)["missing"] == 0
-        again = nabrt("replay", str(LOG_007), "--run", "r1", "--speed", "max", "--wait", "--state-dir", str(state),
-                      "--config", c)
+        again = nabrt(
+            "replay",
+            str(LOG_007),
+            "--run",
+            "r1",
+            "--speed",
+            "max",
+            "--wait",
+            "--state-dir",
+            str(state),
+            "--config",
+            c,
+        )
         assert again.returncode == 1
         err = [ln for ln in again.stderr.splitlines() if ln.startswith("nabrt:")]
-        assert len(err) == 1 and "'r1'" in err[0] and "--overwrite" in err[0] and "--append" in err[0], again.stderr
-        more = nabrt("replay", str(LOG_001), "--run", "r1", "--speed", "max", "--wait", "--append", "--state-dir",
-                     str(state), "--config", c)
+        assert len(err) == 1 and "'r1'" in err[0] and "--overwrite" in err[0] and "--append" in err[0], (
+            again.stderr
+        )
+        more = nabrt(
+            "replay",
+            str(LOG_001),
+            "--run",
+            "r1",
+            "--speed",
+            "max",
+            "--wait",
+            "--append",
+            "--state-dir",
+            str(state),
+            "--config",
+            c,
+        )
         assert more.returncode == 0, more.stderr[-3000:]
         both = summary_of(more)
         assert len(both["logs"]) == 2 and both["missing"] == 0 and both["steps"] > steps, both
@@ -89,17 +136,44 @@ def test_claims_timeout_status_and_verdicts_that_survive_down_up(tmp_path, stack
         # no lookup worker: every verdict arrives, degraded (lookup failed): still a failure, named
         reach = json.loads((state / "processes.json").read_text())["services"]["reachability"][0]["pid"]
         os.kill(int(reach), signal.SIGKILL)
-        nolookup = nabrt("replay", str(LOG_007), "--run", "r2", "--speed", "max", "--wait", "--timeout", "60",
-                         "--state-dir", str(state), "--config", c)
+        nolookup = nabrt(
+            "replay",
+            str(LOG_007),
+            "--run",
+            "r2",
+            "--speed",
+            "max",
+            "--wait",
+            "--timeout",
+            "60",
+            "--state-dir",
+            str(state),
+            "--config",
+            c,
+        )
         assert nolookup.returncode == 1
         head = [ln for ln in nolookup.stderr.splitlines() if "FAILED" in ln]
-        assert len(head) == 1 and "degraded" in head[0] and "no live worker of: reachability" in head[0], \
+        assert len(head) == 1 and "degraded" in head[0] and "no live worker of: reachability" in head[0], (
             nolookup.stderr[-3000:]
+        )
         assert summary_of(nolookup)["missing"] == 0
 
         os.kill(arbiter_pid(state), signal.SIGKILL)
-        dead = nabrt("replay", str(LOG_007), "--run", "r3", "--speed", "max", "--wait", "--timeout", "30",
-                     "--state-dir", str(state), "--config", c)
+        dead = nabrt(
+            "replay",
+            str(LOG_007),
+            "--run",
+            "r3",
+            "--speed",
+            "max",
+            "--wait",
+            "--timeout",
+            "30",
+            "--state-dir",
+            str(state),
+            "--config",
+            c,
+        )
         assert dead.returncode == 1
         head = [ln for ln in dead.stderr.splitlines() if "FAILED" in ln]
         assert len(head) == 1 and "no live worker of: reachability, arbiter" in head[0], dead.stderr[-3000:]
@@ -115,9 +189,31 @@ def test_restart_brings_a_killed_arbiter_back_and_the_replay_completes(tmp_path,
     try:
         doc = json.loads((state / "processes.json").read_text())
         assert doc["supervisor"]
-        replay = subprocess.Popen([sys.executable, "-m", "nabrt", "replay", str(LOG_007), "--run", "k1", "--speed",
-                                   "1", "--wait", "--timeout", "120", "--state-dir", str(state), "--config", c],
-                                  cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        replay = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "nabrt",
+                "replay",
+                str(LOG_007),
+                "--run",
+                "k1",
+                "--speed",
+                "1",
+                "--wait",
+                "--timeout",
+                "120",
+                "--state-dir",
+                str(state),
+                "--config",
+                c,
+            ],
+            cwd=REPO,
+            env=ENV,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             from nabrt.common import zenoh_runtime as zr
             from nabrt.common.config import load_config
@@ -139,7 +235,7 @@ def test_restart_brings_a_killed_arbiter_back_and_the_replay_completes(tmp_path,
             if replay.poll() is None:
                 replay.kill()
         assert replay.returncode == 0, err[-3000:]
-        s = json.loads(out[out.index("{"):])
+        s = json.loads(out[out.index("{") :])
         assert s["missing"] == 0 and s["verified"] == s["steps"] > 50, s
         status = json.loads(nabrt("status", "--json", "--state-dir", str(state), "--config", c).stdout)
         assert status["services"]["arbiter"]["workers"]["arbiter-0"]["restarts"] >= 1, status
@@ -161,8 +257,21 @@ def test_secure_stack_replays_and_the_reader_reads(tmp_path, stack_cfg):
         endpoint = json.loads((state / "processes.json").read_text())["router_endpoint"]
         assert endpoint.startswith("tls/127.0.0.1:")
         assert (state / "ca.pem").exists() and (state / "identities" / "arbiter-0.pem").exists()
-        rep = nabrt("replay", str(LOG_007), "--run", "s1", "--speed", "max", "--wait", "--timeout", "120",
-                    "--state-dir", str(state), "--config", c)
+        rep = nabrt(
+            "replay",
+            str(LOG_007),
+            "--run",
+            "s1",
+            "--speed",
+            "max",
+            "--wait",
+            "--timeout",
+            "120",
+            "--state-dir",
+            str(state),
+            "--config",
+            c,
+        )
         assert rep.returncode == 0, rep.stderr[-3000:]
         steps = summary_of(rep)["steps"]
         read = nabrt("verdicts", "--run", "s1", "--summary", "--state-dir", str(state), "--config", c)

@@ -15,8 +15,9 @@ def brt_cfg(services_brt):
     from nabrt.brt_cache.lookup import BRTSet
     from nabrt.common.config import load_config
 
-    cfg = load_config(env={}, overrides={**tiny_overrides(), "cache.dir": str(services_brt),
-                                          "service.n_shards": 16})
+    cfg = load_config(
+        env={}, overrides={**tiny_overrides(), "cache.dir": str(services_brt), "service.n_shards": 16}
+    )
     return cfg, BRTSet.open(ensure_cache(cfg, progress=False))
 
 
@@ -67,7 +68,9 @@ def test_pipeline_with_the_real_predictor_uses_prediction_entries(brt_cfg, log00
 
     cfg, brt = brt_cfg
     res = run_inprocess(log007, "auto", cfg, brt=brt, predictor=PredictionStage.from_config(cfg))
-    used = [v.monitor("prediction") for v in res.verdicts if "→ full BRT" not in v.monitor("prediction").reason]
+    used = [
+        v.monitor("prediction") for v in res.verdicts if "→ full BRT" not in v.monitor("prediction").reason
+    ]
     assert used, "no step used a prediction"
     for m in used:
         assert all(e in brt.entries for e in m.entries)
@@ -78,6 +81,7 @@ def test_pipeline_with_the_real_predictor_uses_prediction_entries(brt_cfg, log00
 
 
 # -- the arbiter core, no Zenoh ----------------------------------------------------------------
+
 
 class _Lookup:
     def __init__(self, brt):
@@ -93,8 +97,14 @@ def _core(cfg, brt, worker="w0"):
     from nabrt.services.arbiter.scheduling import ArbiterCore
 
     out = []
-    core = ArbiterCore(cfg, worker, _Lookup(brt), lambda run, shard, v: out.append(v), Stats(),
-                       stage_alive={"predictor": lambda: False, "negotiation": lambda: False})
+    core = ArbiterCore(
+        cfg,
+        worker,
+        _Lookup(brt),
+        lambda run, shard, v: out.append(v),
+        Stats(),
+        stage_alive={"predictor": lambda: False, "negotiation": lambda: False},
+    )
     return core, out
 
 
@@ -121,8 +131,16 @@ def test_core_verifies_every_owned_step_once(brt_cfg, log007):
     core, out = _core(cfg, brt)
     pairs = load_pairs(log007, "auto", cfg)
     frames = _frames(log007)
-    core.on_control(RunControl(run="r", log=frames[0].log, kind="start", pairs=tuple(pairs), n_frames=len(frames),
-                               last_seq=len(frames) - 1))
+    core.on_control(
+        RunControl(
+            run="r",
+            log=frames[0].log,
+            kind="start",
+            pairs=tuple(pairs),
+            n_frames=len(frames),
+            last_seq=len(frames) - 1,
+        )
+    )
     for f in frames:
         core.on_frame(f)
     _drain(core)
@@ -142,8 +160,14 @@ def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
     cfg, brt = brt_cfg
     pairs = load_pairs(log007, "auto", cfg)
     frames = _frames(log007)
-    ctl = RunControl(run="r", log=frames[0].log, kind="start", pairs=tuple(pairs), n_frames=len(frames),
-                     last_seq=len(frames) - 1)
+    ctl = RunControl(
+        run="r",
+        log=frames[0].log,
+        kind="start",
+        pairs=tuple(pairs),
+        n_frames=len(frames),
+        last_seq=len(frames) - 1,
+    )
     a, out_a = _core(cfg, brt, "wa")
     b, out_b = _core(cfg, brt, "wb")
     for core in (a, b):
@@ -171,20 +195,30 @@ def test_core_takeover_recomputes_unverified_buffered_steps(brt_cfg, log007):
     got = {(v.ego, v.other, v.seq) for v in out_a} | b_steps
     from nabrt.common.identity import pair_steps_of_frame
 
-    want = {(e, o, f.seq) for f in frames for e, o in pair_steps_of_frame([x.track_id for x in f.agents], pairs)}
+    want = {
+        (e, o, f.seq) for f in frames for e, o in pair_steps_of_frame([x.track_id for x in f.agents], pairs)
+    }
     assert got == want
     # now a worker that dies before finishing: its buffered steps are redone by the survivor
     c, out_c = _core(cfg, brt, "wc")
     d, out_d = _core(cfg, brt, "wd")
     for core in (c, d):
         core.on_workers(frozenset({"wc", "wd"}))
-        core.on_control(RunControl(run="r2", log=frames[0].log, kind="start", pairs=tuple(pairs),
-                                   n_frames=len(frames), last_seq=len(frames) - 1))
+        core.on_control(
+            RunControl(
+                run="r2",
+                log=frames[0].log,
+                kind="start",
+                pairs=tuple(pairs),
+                n_frames=len(frames),
+                last_seq=len(frames) - 1,
+            )
+        )
     frames2 = _frames(log007, "r2")
     for f in frames2:
         c.on_frame(f)
         d.on_frame(f)
-    _drain(c)            # wd never decides anything, then dies
+    _drain(c)  # wd never decides anything, then dies
     for v in out_c:
         c.on_verdict(v)
     c.on_workers(frozenset({"wc"}))
@@ -199,15 +233,32 @@ def test_core_rejects_stale_backwards_and_unknown(brt_cfg, log007):
     cfg, brt = brt_cfg
     core, out = _core(cfg, brt)
     core.on_control(RunControl(run="r", log="L", kind="start", pairs=((1, 2),), n_frames=0, last_seq=-1))
-    a = AgentState(track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4, width_m=2, agent_type="car")
-    b = AgentState(track_id=2, x_m=6.0, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4, width_m=2, agent_type="car")
+    a = AgentState(
+        track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4, width_m=2, agent_type="car"
+    )
+    b = AgentState(
+        track_id=2, x_m=6.0, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4, width_m=2, agent_type="car"
+    )
     core.on_frame(Frame(run="r", log="L", seq=10, timestamp_ms=1000, agents=(a, b)))
     with pytest.raises(MessageError):
         core.on_frame(Frame(run="r", log="L", seq=11, timestamp_ms=900, agents=(a, b)))  # time backwards
     with pytest.raises(MessageError):
-        core.on_negotiation(NegotiationResult(run="r", log="L", ego=5, other=6, seq=10, timestamp_ms=1000,
-                                              belief_leader=0.5, kept=(), kept_mass=1.0, entries=("full",),
-                                              a_intervals=np.zeros((0, 2)), degraded=""))
+        core.on_negotiation(
+            NegotiationResult(
+                run="r",
+                log="L",
+                ego=5,
+                other=6,
+                seq=10,
+                timestamp_ms=1000,
+                belief_leader=0.5,
+                kept=(),
+                kept_mass=1.0,
+                entries=("full",),
+                a_intervals=np.zeros((0, 2)),
+                degraded="",
+            )
+        )
     _drain(core)
     assert [(v.ego, v.other, v.seq) for v in out] == [(1, 2, 10)]
     assert core.stats.get("frames_time_backwards") == 1 and core.stats.get("negotiations_unknown_pair") == 1
@@ -235,11 +286,23 @@ def test_core_lookup_failure_fails_unsafe(brt_cfg):
     def broken(*a):
         raise TimeoutError("no reachability worker")
 
-    core = ArbiterCore(cfg, "w", broken, lambda r, s, v: out.append(v), Stats(),
-                       stage_alive={"predictor": lambda: False, "negotiation": lambda: False})
+    core = ArbiterCore(
+        cfg,
+        "w",
+        broken,
+        lambda r, s, v: out.append(v),
+        Stats(),
+        stage_alive={"predictor": lambda: False, "negotiation": lambda: False},
+    )
     core.on_control(RunControl(run="r", log="L", kind="start", pairs=((1, 2),), n_frames=0, last_seq=-1))
-    a = AgentState(track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4, width_m=2, agent_type="car")
-    b = AgentState(track_id=2, x_m=60.0, y_m=0.0, psi_rad=0.0, v_mps=0.0, length_m=4, width_m=2, agent_type="car")
+    a = AgentState(
+        track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=5.0, length_m=4, width_m=2, agent_type="car"
+    )
+    b = AgentState(
+        track_id=2, x_m=60.0, y_m=0.0, psi_rad=0.0, v_mps=0.0, length_m=4, width_m=2, agent_type="car"
+    )
     core.on_frame(Frame(run="r", log="L", seq=0, timestamp_ms=0, agents=(a, b)))
     _drain(core)
-    assert len(out) == 1 and all(m.breach and m.degraded and "lookup failed" in m.reason for m in out[0].monitors)
+    assert len(out) == 1 and all(
+        m.breach and m.degraded and "lookup failed" in m.reason for m in out[0].monitors
+    )

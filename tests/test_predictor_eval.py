@@ -10,7 +10,8 @@ import pytest
 from nabrt.common.config import load_config
 from nabrt.common.logs import load_log
 from nabrt.services.cli import main
-from nabrt.services.predictor.logic import Predictor, PredictionStage
+from nabrt.services.predictor.logic import PredictionStage, Predictor
+
 from predictor_helpers import K729_001, K729_003
 
 KEYS = {"ade_1s", "fde_1s", "ade_2s", "fde_2s", "ade_3s", "fde_3s"}
@@ -32,7 +33,10 @@ def test_eval_cli_writes_exact_keys(tmp_path, capsys):
 
 
 def test_eval_cli_bad_input(tmp_path):
-    assert main(["predictor", "eval", "--tracks", str(tmp_path / "none.csv"), "--json", str(tmp_path / "o")]) == 2
+    assert (
+        main(["predictor", "eval", "--tracks", str(tmp_path / "none.csv"), "--json", str(tmp_path / "o")])
+        == 2
+    )
     bad = tmp_path / "bad.csv"
     bad.write_text("track_id,timestamp_ms\n1,x\n")
     assert main(["predictor", "eval", "--tracks", str(bad), "--json", str(tmp_path / "o")]) == 2
@@ -86,7 +90,7 @@ def test_stage_with_lane_maps_says_it_used_the_map():
 
 
 def test_maps_from_config_loads_every_log_map_or_refuses_a_bad_root(tmp_path):
-    from nabrt.services.predictor.logic import lane_maps_from_config, lane_maps_for_logs
+    from nabrt.services.predictor.logic import lane_maps_for_logs, lane_maps_from_config
 
     assert lane_maps_from_config(load_config()) is None  # unset: no map features
     root = K729_003.parents[2]
@@ -110,7 +114,10 @@ def test_services_mode_map_note_and_config():
     lg = load_log(K729_003)
     osm = find_map(K729_003)
     got, note = _services_map(cfg, str(osm), [lg])
-    assert got.predictor.maps_from == str(K729_003.resolve().parents[2]) and "used by the predictor service" in note
+    assert (
+        got.predictor.maps_from == str(K729_003.resolve().parents[2])
+        and "used by the predictor service" in note
+    )
     k733 = find_map(K729_003.parents[1] / "k733_2018-05-02" / "vehicle_tracks_000.csv")
     got, note = _services_map(cfg, str(k733), [lg])  # another recording's map: not what the service would use
     assert got is cfg and "NOT used" in note

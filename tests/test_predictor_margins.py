@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nabrt.services.predictor.margins import Margins, coverage, margins_from_errors, widen
 
@@ -22,7 +23,7 @@ def test_margins_monotone_in_percentile(errs, p, dp):
 
 
 def test_tails_are_separate():
-    e = np.r_[np.zeros(90), np.full(10, 2.0)]   # only positive errors
+    e = np.r_[np.zeros(90), np.full(10, 2.0)]  # only positive errors
     m = margins_from_errors(e, e, 95)
     assert m.a_hi_margin_mps2 == pytest.approx(2.0)
     assert m.a_lo_margin_mps2 == 0.0
@@ -37,12 +38,14 @@ def test_widen_and_coverage():
     a = np.array([[0.0, 1.0, -0.5], [2.9, 2.9, 2.9], [np.nan, 0.0, 0.0]])
     d_a, d_om = widen(a, m, (-5.0, 3.0), 0.5)
     np.testing.assert_allclose(d_a[0], [-1.5, 1.5])
-    np.testing.assert_allclose(d_a[1], [1.9, 3.0])      # clipped at the physical limit
-    np.testing.assert_allclose(d_a[2], [-5.0, 3.0])     # non-finite prediction → full bound
+    np.testing.assert_allclose(d_a[1], [1.9, 3.0])  # clipped at the physical limit
+    np.testing.assert_allclose(d_a[2], [-5.0, 3.0])  # non-finite prediction → full bound
     np.testing.assert_allclose(d_om, [[-0.2, 0.2]] * 3)
     truth = np.array([[0.0, 1.6, -1.5], [2.0, 2.0, 2.0], [0.0, 0.0, 0.0]])
     assert coverage(truth, d_a) == pytest.approx(8 / 9)
-    assert m.version == Margins(95, 1.0, 0.5, 0.2, 10, 10).version != Margins(95, 1.1, 0.5, 0.2, 10, 10).version
+    assert (
+        m.version == Margins(95, 1.0, 0.5, 0.2, 10, 10).version != Margins(95, 1.1, 0.5, 0.2, 10, 10).version
+    )
 
 
 def test_frenet_heading_rate_error_ignores_timing_but_not_turns():

@@ -12,7 +12,8 @@ from nabrt.common.config import load_config
 from nabrt.services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES, encode_histories
 from nabrt.services.predictor.logic import DEFAULT_WEIGHTS, Predictor, WeightsError
 from nabrt.services.predictor.model import ModelSpec, TrajectoryNet
-from predictor_helpers import K729_001, K729_003, straight_history
+
+from predictor_helpers import K729_003, straight_history
 
 
 def _batch(n: int, spec: ModelSpec):
@@ -63,7 +64,12 @@ def test_shipped_weights_load_with_card_and_margins():
     assert pred.model_version == card["model_version"]
     assert card["split"]["unit"] == "vehicle"
     for side in ("train", "val"):
-        assert set(card["metrics"][side]) >= {"model", "constant_velocity", "constant_turn_rate", "bound_coverage"}
+        assert set(card["metrics"][side]) >= {
+            "model",
+            "constant_velocity",
+            "constant_turn_rate",
+            "bound_coverage",
+        }
     m = pred.margins
     assert m.percentile == cfg.predictor.margin_percentile
     assert m.a_lo_margin_mps2 > 0 and m.a_hi_margin_mps2 > 0 and m.omega_margin_radps > 0

@@ -10,6 +10,7 @@ import pytest
 from nabrt.common.config import load_config
 from nabrt.services.predictor.features import history_from_states
 from nabrt.services.predictor.logic import Predictor, monotone_path, reference_path
+
 from predictor_helpers import K729_003, k729_map, straight_history
 
 CFG = load_config()
@@ -46,8 +47,10 @@ def _cases():
         "short": (history_from_states(t[-3:], x[-3:], y[-3:], psi[-3:], v[-3:]), "short history"),
         "nan": (history_from_states(t, nan_x, y, psi, v), "non-finite"),
         "nan_current": (history_from_states(t, x, y, psi, np.r_[v[:-1], np.inf]), "current state"),
-        "stationary": (history_from_states(t, np.zeros(11) + 0.01 * np.sin(np.arange(11)), y, psi,
-                                           np.full(11, 0.05)), "stationary"),
+        "stationary": (
+            history_from_states(t, np.zeros(11) + 0.01 * np.sin(np.arange(11)), y, psi, np.full(11, 0.05)),
+            "stationary",
+        ),
         "reversing": (history_from_states(t, -np.arange(11) * 0.3, y, psi, np.full(11, 3.0)), "reversing"),
         "empty": (history_from_states([], [], [], [], []), "no"),
         "mismatched": (history_from_states(t, x[:5], y, psi, v), "different lengths"),

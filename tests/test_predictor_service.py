@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 import pytest
+from wait_helpers import wait_subscribed, wait_until
 
 from nabrt.common import keys
 from nabrt.common.config import load_config
@@ -13,8 +14,8 @@ from nabrt.common.logs import load_log
 from nabrt.common.messages import Prediction, RunControl
 from nabrt.services.predictor.logic import Predictor
 from nabrt.services.predictor.service import PredictorCore
+
 from predictor_helpers import K733
-from wait_helpers import wait_subscribed, wait_until
 
 
 class _Stats:
@@ -50,8 +51,16 @@ def test_core_predicts_owned_others_only(pred):
     other = ids[0]
     owned = {keys.shard_of(keys.track_key(frames[0].log, other), 8)}
     core = PredictorCore(cfg, pred, lambda s: s in owned, lambda k, m: out.append((k, m)), _Stats())
-    core.on_control(RunControl(run="r1", log=frames[0].log, kind="start", pairs=((ids[-1], other),),
-                               n_frames=len(frames), last_seq=len(frames) - 1))
+    core.on_control(
+        RunControl(
+            run="r1",
+            log=frames[0].log,
+            kind="start",
+            pairs=((ids[-1], other),),
+            n_frames=len(frames),
+            last_seq=len(frames) - 1,
+        )
+    )
     for f in frames:
         core.on_frame(f)
     assert out, "no prediction published"
@@ -94,8 +103,15 @@ def test_bad_frame_values_give_degraded_prediction(pred):
     # the wire rejects NaN already; the core must survive it anyway (duck-typed frames in-process)
     for seq in range(11):
         x = float("nan") if seq == 5 else seq * 0.8
-        core.on_frame(NS(run="r", log="L", seq=seq, timestamp_ms=seq * 100,
-                         agents=(NS(track_id=7, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),)))
+        core.on_frame(
+            NS(
+                run="r",
+                log="L",
+                seq=seq,
+                timestamp_ms=seq * 100,
+                agents=(NS(track_id=7, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),),
+            )
+        )
     assert out[-1].degraded and out[-1].a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
 
 
@@ -105,8 +121,14 @@ def test_service_over_real_zenoh(pred):
     from nabrt.services.predictor.service import create_service
 
     ep = zr.free_endpoint()
-    cfg = load_config(overrides={"zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.retry_period_ms": 50,
-                                 "service.n_shards": 8})
+    cfg = load_config(
+        overrides={
+            "zenoh.connect": [ep],
+            "zenoh.listen": [ep],
+            "zenoh.retry_period_ms": 50,
+            "service.n_shards": 8,
+        }
+    )
     frames = _frames(15)
     got: list[Prediction] = []
     lock = threading.Lock()
@@ -123,10 +145,22 @@ def test_service_over_real_zenoh(pred):
             live = zr.LivenessTracker(client, "predictor")
             assert live.wait_for(lambda w: "p1" in w, 60)
             ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
-            zr.put(client, keys.control("r1"), RunControl(run="r1", log=frames[0].log, kind="start",
-                                                          pairs=((ids[0], ids[1]),), n_frames=15, last_seq=14),
-                   zr.QOS_STREAM)
-            wait_until(lambda: ("r1", frames[0].log) in svc.core.others, what="the run's pairs at the service")
+            zr.put(
+                client,
+                keys.control("r1"),
+                RunControl(
+                    run="r1",
+                    log=frames[0].log,
+                    kind="start",
+                    pairs=((ids[0], ids[1]),),
+                    n_frames=15,
+                    last_seq=14,
+                ),
+                zr.QOS_STREAM,
+            )
+            wait_until(
+                lambda: ("r1", frames[0].log) in svc.core.others, what="the run's pairs at the service"
+            )
             for f in frames:
                 zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
             want = sum(1 for f in frames if ids[1] in {a.track_id for a in f.agents})
@@ -153,22 +187,41 @@ def test_nabrt_serve_predictor_process():
     import sys
 
     from nabrt.common import zenoh_runtime as zr
+
     from zenoh_helpers import Proc, start_router
 
     ep = zr.free_endpoint()
-    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.retry_period_ms": 50, "service.n_shards": 4})
+    cfg = load_config(
+        env={}, overrides={"zenoh.connect": [ep], "zenoh.retry_period_ms": 50, "service.n_shards": 4}
+    )
     frames = _frames(12)
     router = start_router(ep)
     worker = None
     got: list[Prediction] = []
     try:
-        worker = Proc([sys.executable, "-m", "nabrt", "serve", "predictor", "--worker", "pw1",
-                       "--connect", ep, "--cfg", "service.n_shards=4", "--cfg", "zenoh.retry_period_ms=50"],
-                      env={"NABRT_CONFIG": ""})
+        worker = Proc(
+            [
+                sys.executable,
+                "-m",
+                "nabrt",
+                "serve",
+                "predictor",
+                "--worker",
+                "pw1",
+                "--connect",
+                ep,
+                "--cfg",
+                "service.n_shards=4",
+                "--cfg",
+                "zenoh.retry_period_ms=50",
+            ],
+            env={"NABRT_CONFIG": ""},
+        )
         with zr.open_session(cfg) as client:
             assert zr.wait_for_router(client, 10)
-            sub = client.declare_subscriber(keys.pred_all("r1"),
-                                            lambda s: got.append(Prediction.from_wire(s.payload.to_bytes())))
+            sub = client.declare_subscriber(
+                keys.pred_all("r1"), lambda s: got.append(Prediction.from_wire(s.payload.to_bytes()))
+            )
             live = zr.LivenessTracker(client, "predictor")
             assert live.wait_for(lambda w: "pw1" in w, 300), worker.history[-20:]
             wait_subscribed(client, keys.frames("r1", frames[0].log))

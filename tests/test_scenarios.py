@@ -84,12 +84,18 @@ def test_collision_resolves_the_conflict():
 
 def test_passes_without_conflict():
     # crossing paths 10 s apart, a follower in the same lane, side by side in adjacent lanes
-    apart = [straight_track(1, -30.0, 0.0, 0.0, np.full(60, 10.0)),
-             straight_track(2, 0.0, -130.0, math.pi / 2, np.full(160, 10.0))]
-    follow = [straight_track(3, 0.0, 0.0, 0.0, np.full(60, 10.0)),
-              straight_track(4, -15.0, 0.0, 0.0, np.full(60, 10.0))]
-    side = [straight_track(5, 0.0, 0.0, 0.0, np.full(60, 10.0)),
-            straight_track(6, 0.0, 3.5, 0.0, np.full(60, 10.0))]
+    apart = [
+        straight_track(1, -30.0, 0.0, 0.0, np.full(60, 10.0)),
+        straight_track(2, 0.0, -130.0, math.pi / 2, np.full(160, 10.0)),
+    ]
+    follow = [
+        straight_track(3, 0.0, 0.0, 0.0, np.full(60, 10.0)),
+        straight_track(4, -15.0, 0.0, 0.0, np.full(60, 10.0)),
+    ]
+    side = [
+        straight_track(5, 0.0, 0.0, 0.0, np.full(60, 10.0)),
+        straight_track(6, 0.0, 3.5, 0.0, np.full(60, 10.0)),
+    ]
     for tracks in (apart, follow, side):
         truth = extract_truth(tracks)
         assert truth["conflicts"] == [] and truth["yields"] == [] and truth["collisions"] == []
@@ -109,8 +115,14 @@ def test_merge_is_a_merge():
     main = straight_track(1, -40.0, 0.0, 0.0, np.full(80, 10.0))
     # the ramp car reaches y = 0 at x = 0 at 4 s, then drives on along the main road
     ramp_in = straight_track(2, -40.0 * math.cos(ang), -40.0 * math.sin(ang), ang, np.full(41, 10.0))
-    ramp = type(ramp_in)(2, np.arange(80) * 100, np.concatenate([ramp_in.x, np.arange(1, 40) * 1.0]),
-                         np.concatenate([ramp_in.y, np.zeros(39)]), np.zeros(80), np.full(80, 10.0))
+    ramp = type(ramp_in)(
+        2,
+        np.arange(80) * 100,
+        np.concatenate([ramp_in.x, np.arange(1, 40) * 1.0]),
+        np.concatenate([ramp_in.y, np.zeros(39)]),
+        np.zeros(80),
+        np.full(80, 10.0),
+    )
     (c,) = find_conflicts([main, ramp], TruthRules(time_gap_s=5.0))
     assert c.kind == "merge"
 
@@ -118,7 +130,9 @@ def test_merge_is_a_merge():
 def test_footprint_overlap_and_truth_input_checks():
     def rect(x, y, psi, length=4.0, width=2.0):
         from nabrt.services.scenarios.truth import _corners
+
         return _corners(np.array([x]), np.array([y]), np.array([psi]), np.array([length]), np.array([width]))
+
     assert footprints_overlap(rect(0, 0, 0), rect(3.9, 0, 0))[0]
     assert not footprints_overlap(rect(0, 0, 0), rect(4.1, 0, 0))[0]
     assert not footprints_overlap(rect(0, 0, 0), rect(3.0, 2.2, math.pi / 2 * 0))[0]
@@ -134,17 +148,20 @@ def test_footprint_overlap_and_truth_input_checks():
 
 # ----------------------------------------------------------------------------- the map writer
 
+
 def _arc(cx, cy, r, a0, a1, n=12):
     a = np.linspace(a0, a1, n)
     return np.stack([cx + r * np.cos(a), cy + r * np.sin(a)], axis=1)
 
 
 def _lanes():
-    return [LaneGeom("A", np.array([[0.0, 0.0], [30.0, 0.0], [50.0, 0.0]]), 3.2),
-            LaneGeom("B", _arc(50.0, 10.0, 10.0, -math.pi / 2, 0.0), 3.2),  # a left turn
-            LaneGeom("C", np.array([[50.0, 0.0], [80.0, 0.0]]), 3.5),
-            LaneGeom("D", np.array([[80.0, 0.0], [80.2, 0.0]]), 3.5),  # too short: contracted
-            LaneGeom("E", np.array([[80.2, 0.0], [120.0, 0.0]]), 3.5)]
+    return [
+        LaneGeom("A", np.array([[0.0, 0.0], [30.0, 0.0], [50.0, 0.0]]), 3.2),
+        LaneGeom("B", _arc(50.0, 10.0, 10.0, -math.pi / 2, 0.0), 3.2),  # a left turn
+        LaneGeom("C", np.array([[50.0, 0.0], [80.0, 0.0]]), 3.5),
+        LaneGeom("D", np.array([[80.0, 0.0], [80.2, 0.0]]), 3.5),  # too short: contracted
+        LaneGeom("E", np.array([[80.2, 0.0], [120.0, 0.0]]), 3.5),
+    ]
 
 
 @pytest.mark.parametrize("backend", ["osm", "lanelet2"])
@@ -155,8 +172,10 @@ def test_lanelet_map_connected_and_bounds_valid(tmp_path, backend):
     osm = tmp_path / "m.osm"
     osm.write_text(to_osm_xml(build, origin))
     lane_map = load_map(osm, origin, backend=backend)
-    ids = {r.find("tag[@k='sumo:lane']").attrib["v"]: int(r.attrib["id"])
-           for r in ET.parse(osm).getroot().iter("relation")}
+    ids = {
+        r.find("tag[@k='sumo:lane']").attrib["v"]: int(r.attrib["id"])
+        for r in ET.parse(osm).getroot().iter("relation")
+    }
     assert set(lane_map.successors(ids["A"])) == {ids["B"], ids["C"]}
     assert lane_map.successors(ids["C"]) == (ids["E"],)
     assert lane_map.successors(ids["B"]) == () and lane_map.predecessors(ids["A"]) == ()
@@ -179,8 +198,13 @@ def test_bound_problems_and_writer_errors():
     with pytest.raises(ValueError, match="unknown lane"):
         build_lanelets(_lanes()[:1], [("A", "Z")])
     with pytest.raises(ValueError, match="apart"):
-        build_lanelets([LaneGeom("A", np.array([[0.0, 0.0], [10.0, 0.0]]), 3.2),
-                        LaneGeom("B", np.array([[20.0, 0.0], [30.0, 0.0]]), 3.2)], [("A", "B")])
+        build_lanelets(
+            [
+                LaneGeom("A", np.array([[0.0, 0.0], [10.0, 0.0]]), 3.2),
+                LaneGeom("B", np.array([[20.0, 0.0], [30.0, 0.0]]), 3.2),
+            ],
+            [("A", "B")],
+        )
     with pytest.raises(ValueError, match="width"):
         build_lanelets([LaneGeom("A", np.array([[0.0, 0.0], [10.0, 0.0]]), 0.0)], [])
 
@@ -224,11 +248,15 @@ def test_fcd_to_interaction_tracks(tmp_path):
     log = load_log(path, kinematics="file")
     assert log.frame_interval_ms == 100 and sorted(log.tracks) == [1, 2]
     assert np.allclose(log.tracks[1].v, 5.0, atol=0.01) and np.allclose(log.tracks[2].length, 5.0)
-    assert path.read_text().splitlines()[0] == "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
+    assert (
+        path.read_text().splitlines()[0]
+        == "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
+    )
 
 
 def test_fcd_errors(tmp_path):
     from nabrt.services.scenarios.convert import ConvertError
+
     bad = tmp_path / "bad.xml"
     bad.write_text("<fcd-export><timestep time='x'>")
     with pytest.raises(ConvertError, match="bad.xml"):
@@ -240,6 +268,7 @@ def test_fcd_errors(tmp_path):
 
 
 # ----------------------------------------------------------------------------- drivers, networks, CLI
+
 
 def test_drivers_deterministic_and_bounded():
     net = network("intersection")
@@ -264,7 +293,10 @@ def test_networks_are_plain_xml_with_routes_on_their_edges():
     for kind in KINDS:
         net = network(kind)
         nodes = {n.attrib["id"] for n in ET.fromstring(nodes_xml(net)).iter("node")}
-        edges = {e.attrib["id"]: (e.attrib["from"], e.attrib["to"]) for e in ET.fromstring(edges_xml(net)).iter("edge")}
+        edges = {
+            e.attrib["id"]: (e.attrib["from"], e.attrib["to"])
+            for e in ET.fromstring(edges_xml(net)).iter("edge")
+        }
         assert {n for ft in edges.values() for n in ft} <= nodes
         for route in net.routes.values():  # consecutive edges meet at a node
             assert all(edges[a][1] == edges[b][0] for a, b in zip(route[:-1], route[1:]))
@@ -274,13 +306,19 @@ def test_networks_are_plain_xml_with_routes_on_their_edges():
 
 
 def test_summary_command(tmp_path, capsys):
-    doc = {"format": 1, "logs": {
-        "sumo_merge/vehicle_tracks_000": {"counts": {"tracks": 5, "conflicts": 3, "yield_resolved": 2,
-                                                     "collisions": 1}},
-        "sumo_merge/vehicle_tracks_001": {"counts": {"tracks": 4, "conflicts": 1, "yield_resolved": 1}}}}
+    doc = {
+        "format": 1,
+        "logs": {
+            "sumo_merge/vehicle_tracks_000": {
+                "counts": {"tracks": 5, "conflicts": 3, "yield_resolved": 2, "collisions": 1}
+            },
+            "sumo_merge/vehicle_tracks_001": {"counts": {"tracks": 4, "conflicts": 1, "yield_resolved": 1}},
+        },
+    }
     assert summarize(doc)["total"]["conflicts"] == 4
     (tmp_path / "truth.json").write_text(json.dumps(doc))
     from nabrt.services.cli import main
+
     assert main(["scenarios", "summary", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "sumo_merge" in out and "total" in out
@@ -318,6 +356,7 @@ def test_shipped_truth_follows_from_the_track_files():
     log = load_log(SHIPPED / "recorded_trackfiles" / f"{name}.csv", kinematics="file")
     again = extract_truth(list(log.tracks.values()))
     shipped = doc["logs"][name]
-    assert [(c["tracks"], c["first"]) for c in again["conflicts"]] == [(c["tracks"], c["first"])
-                                                                       for c in shipped["conflicts"]]
+    assert [(c["tracks"], c["first"]) for c in again["conflicts"]] == [
+        (c["tracks"], c["first"]) for c in shipped["conflicts"]
+    ]
     assert again["counts"]["conflicts"] == shipped["counts"]["conflicts"]

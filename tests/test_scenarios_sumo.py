@@ -14,22 +14,25 @@ import pytest
 
 pytest.importorskip("sumo", reason="needs the sim extra: pip install -e '.[sim]'")
 
-from nabrt.common.frenet import FrenetPath  # noqa: E402
-from nabrt.common.logs import load_log  # noqa: E402
-from nabrt.common.maps import load_map_for_log  # noqa: E402
-from nabrt.services.scenarios.drivers import DRIVER_CLASSES  # noqa: E402
-from nabrt.services.scenarios.generate import GenerateOptions, generate, scenario_name  # noqa: E402
-from nabrt.services.scenarios.lanelet_map import MIN_LANE_M, bound_problems  # noqa: E402
-from nabrt.services.scenarios.networks import KINDS  # noqa: E402
-from nabrt.services.scenarios.sumonet import parse_net  # noqa: E402
-from nabrt.services.scenarios.truth import extract_truth  # noqa: E402
+from nabrt.common.frenet import FrenetPath
+from nabrt.common.logs import load_log
+from nabrt.common.maps import load_map_for_log
+from nabrt.services.scenarios.drivers import DRIVER_CLASSES
+from nabrt.services.scenarios.generate import GenerateOptions, generate, scenario_name
+from nabrt.services.scenarios.lanelet_map import MIN_LANE_M, bound_problems
+from nabrt.services.scenarios.networks import KINDS
+from nabrt.services.scenarios.sumonet import parse_net
+from nabrt.services.scenarios.truth import extract_truth
 
 SHORT = {"logs": 1, "seconds": 20.0, "seed": 3, "warmup_s": 15.0}
 
 
 def _checksums(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and "sumo" not in p.relative_to(root).parts[:1]}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and "sumo" not in p.relative_to(root).parts[:1]
+    }
 
 
 @pytest.fixture(scope="module")
@@ -68,15 +71,20 @@ def test_logs_and_maps_load_with_the_project_readers(generated):
             assert np.median(lane_map.distance_to_centerlines(xs, ys, psi)) < 0.5, (scen, backend)
             for lane in lane_map.lanes.values():
                 assert bound_problems(lane.left, lane.right, lane.centerline) == [], (scen, lane.id)
-            ids = {r.find("tag[@k='sumo:lane']").attrib["v"]: int(r.attrib["id"])
-                   for r in ET.parse(lane_map.path).getroot().iter("relation")}
+            ids = {
+                r.find("tag[@k='sumo:lane']").attrib["v"]: int(r.attrib["id"])
+                for r in ET.parse(lane_map.path).getroot().iter("relation")
+            }
             for a, b in links.links:  # every SUMO connection is a successor (short lanes are contracted)
                 if a in ids and b in ids:
                     assert ids[b] in lane_map.successors(ids[a]), (scen, backend, a, b)
                 else:
                     short = [k for k in (a, b) if k not in ids]
-                    assert all(links.lanes[k].shape.shape[0] >= 2 and np.sum(np.hypot(*np.diff(
-                        links.lanes[k].shape, axis=0).T)) < MIN_LANE_M for k in short)
+                    assert all(
+                        links.lanes[k].shape.shape[0] >= 2
+                        and np.sum(np.hypot(*np.diff(links.lanes[k].shape, axis=0).T)) < MIN_LANE_M
+                        for k in short
+                    )
 
 
 def test_predictor_features_and_frenet_paths_on_the_map(generated):
@@ -104,7 +112,8 @@ def test_predictor_features_and_frenet_paths_on_the_map(generated):
 def test_truth_matches_the_track_files(generated):
     doc = json.loads((generated["a"] / "truth.json").read_text())
     assert doc["rules"]["time_gap_s"] == 5.0 and set(doc["logs"]) == {
-        f"{scenario_name(k)}/vehicle_tracks_000" for k in KINDS}
+        f"{scenario_name(k)}/vehicle_tracks_000" for k in KINDS
+    }
     assert sum(log["counts"]["conflicts"] for log in doc["logs"].values()) > 0
     for name, truth in doc["logs"].items():
         log = load_log(generated["a"] / "recorded_trackfiles" / f"{name}.csv", kinematics="file")
@@ -117,8 +126,9 @@ def test_truth_matches_the_track_files(generated):
             assert y["start_ms"] <= y["end_ms"]
         again = extract_truth(list(log.tracks.values()))  # from the file alone
         assert [c["tracks"] for c in again["conflicts"]] == [c["tracks"] for c in truth["conflicts"]]
-        assert again["collisions"] == [{k: v for k, v in c.items() if k != "sumo_type"}
-                                       for c in truth["collisions"]]
+        assert again["collisions"] == [
+            {k: v for k, v in c.items() if k != "sumo_type"} for c in truth["collisions"]
+        ]
 
 
 def test_cli_refuses_bad_arguments(tmp_path, capsys):
@@ -127,10 +137,29 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["scenarios", "sumo", "--kind", "motorway", "--seed", "1", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
-        main(["scenarios", "sumo", "--kind", "merge", "--seconds", "0", "--seed", "1", "--out", str(tmp_path)])
+        main(
+            ["scenarios", "sumo", "--kind", "merge", "--seconds", "0", "--seed", "1", "--out", str(tmp_path)]
+        )
     (tmp_path / "truth.json").write_text("{not json")
-    assert main(["scenarios", "sumo", "--kind", "merge", "--seconds", "5", "--warmup", "0", "--seed", "1",
-                 "--out", str(tmp_path)]) == 2
+    assert (
+        main(
+            [
+                "scenarios",
+                "sumo",
+                "--kind",
+                "merge",
+                "--seconds",
+                "5",
+                "--warmup",
+                "0",
+                "--seed",
+                "1",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     assert "not JSON" in capsys.readouterr().err
 
 
@@ -144,12 +173,27 @@ def test_eval_runs_on_a_generated_log(generated, tmp_path):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(f"{a},{b}\n{b},{a}\n")
     scen = name.split("/")[0]
-    tiny = ["grid.shape=[9,9,8,5,5]", "grid.extent_x_m=15.0", "grid.extent_y_m=10.0",
-            "cache.a_lattice_step_mps2=4.0", "solver.accuracy=low", "solver.compile=off", "solver.threads=1",
-            f"cache.dir={tmp_path / 'cache'}"]
-    args = ["eval", "--tracks", str(generated["a"] / "recorded_trackfiles" / f"{name}.csv"),
-            "--map", str(generated["a"] / "maps" / f"{scen}.osm"), "--pairs", str(pairs),
-            "--out", str(tmp_path / "out")]
+    tiny = [
+        "grid.shape=[9,9,8,5,5]",
+        "grid.extent_x_m=15.0",
+        "grid.extent_y_m=10.0",
+        "cache.a_lattice_step_mps2=4.0",
+        "solver.accuracy=low",
+        "solver.compile=off",
+        "solver.threads=1",
+        f"cache.dir={tmp_path / 'cache'}",
+    ]
+    args = [
+        "eval",
+        "--tracks",
+        str(generated["a"] / "recorded_trackfiles" / f"{name}.csv"),
+        "--map",
+        str(generated["a"] / "maps" / f"{scen}.osm"),
+        "--pairs",
+        str(pairs),
+        "--out",
+        str(tmp_path / "out"),
+    ]
     for kv in tiny:
         args += ["--cfg", kv]
     assert main(args) == 0
@@ -160,7 +204,9 @@ def test_eval_runs_on_a_generated_log(generated, tmp_path):
 def test_shipped_set_is_what_its_command_makes(tmp_path):
     """data/sumo-scenarios/README.md's command for the merge kind, one log: the same bytes as shipped."""
     shipped = Path(__file__).resolve().parents[1] / "data" / "sumo-scenarios"
-    doc = generate(GenerateOptions(kinds=("merge",), logs=1, seconds=90.0, seed=14, out=tmp_path), progress=False)
+    doc = generate(
+        GenerateOptions(kinds=("merge",), logs=1, seconds=90.0, seed=14, out=tmp_path), progress=False
+    )
     for rel in ("recorded_trackfiles/sumo_merge/vehicle_tracks_000.csv", "maps/sumo_merge.osm"):
         assert (tmp_path / rel).read_bytes() == (shipped / rel).read_bytes(), rel
     shipped_truth = json.loads((shipped / "truth.json").read_text())["logs"]["sumo_merge/vehicle_tracks_000"]

@@ -21,8 +21,17 @@ from nabrt.common import security as sec
 from nabrt.common.zenoh_runtime import load_zenoh_file
 
 REPO = Path(__file__).resolve().parents[1]
-IDS = ["router-a", "replay", "predictor-0", "negotiation-0", "arbiter-0", "arbiter-1", "reachability-0",
-       "verdicts-0", "reader"]
+IDS = [
+    "router-a",
+    "replay",
+    "predictor-0",
+    "negotiation-0",
+    "arbiter-0",
+    "arbiter-1",
+    "reachability-0",
+    "verdicts-0",
+    "reader",
+]
 
 
 def _cert(path: Path) -> x509.Certificate:
@@ -46,8 +55,10 @@ def test_init_issues_a_ca_and_one_p256_certificate_per_identity(tmp_path: Path) 
     router = _cert(state.identity("router-a").cert)
     san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "hosta.example"}
-    assert set(san.get_values_for_type(x509.IPAddress)) == {ipaddress.ip_address("127.0.0.1"),
-                                                            ipaddress.ip_address("10.0.0.5")}
+    assert set(san.get_values_for_type(x509.IPAddress)) == {
+        ipaddress.ip_address("127.0.0.1"),
+        ipaddress.ip_address("10.0.0.5"),
+    }
 
 
 def test_init_is_idempotent_and_reissues_what_is_invalid(tmp_path: Path) -> None:
@@ -67,7 +78,9 @@ def test_init_is_idempotent_and_reissues_what_is_invalid(tmp_path: Path) -> None
     sec.init_state(root, ["router-a", "arbiter-0", "reader"])
     ca = _cert(root / "ca.pem")
     _cert(root / "identities" / "arbiter-0.pem").verify_directly_issued_by(ca)
-    assert (root / "identities" / "arbiter-0.pem").read_bytes() != other.identity("arbiter-0").cert.read_bytes()
+    assert (root / "identities" / "arbiter-0.pem").read_bytes() != other.identity(
+        "arbiter-0"
+    ).cert.read_bytes()
     assert (root / "identities" / "reader.pem").read_bytes() != before["reader.pem"]
     assert (root / "identities" / "router-a.pem").read_bytes() == before["router-a.pem"]
 
@@ -78,14 +91,23 @@ def test_an_expiring_ca_is_replaced_and_every_identity_reissued(tmp_path: Path) 
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "nabrt CA")])
     now = dt.datetime.now(dt.UTC)
-    short = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-             .serial_number(1).not_valid_before(now - dt.timedelta(days=1))
-             .not_valid_after(now + dt.timedelta(days=2))
-             .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-             .sign(key, hashes.SHA256()))
+    short = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(1)
+        .not_valid_before(now - dt.timedelta(days=1))
+        .not_valid_after(now + dt.timedelta(days=2))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .sign(key, hashes.SHA256())
+    )
     (root / "ca.pem").write_bytes(short.public_bytes(serialization.Encoding.PEM))
-    (root / "ca.key").write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                    serialization.NoEncryption()))
+    (root / "ca.key").write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
+    )
     state = sec.init_state(root, ["arbiter-0"])
     ca = _cert(state.ca_cert)
     assert ca.not_valid_after_utc > now + dt.timedelta(days=365)
@@ -155,9 +177,12 @@ def test_access_rules_per_role(tmp_path: Path) -> None:
     assert puts["replay"] == {"nabrt/*/frames/*", "nabrt/*/plan/**", "nabrt/*/control"}
     assert puts["predictor"] == {"nabrt/*/pred/**"} and puts["negotiation"] == {"nabrt/*/nego/**"}
     assert puts["reachability"] == set() and puts["verdicts"] == set() and puts["reader"] == set()
-    assert ingress("reader") == {("declare_subscriber", "nabrt/*/verdict/**"), ("query", "nabrt/*/verdicts/**"),
-                                 ("query", "@nabrt/verdicts/runs")}
-    assert ("query", "nabrt/*/claim") in ingress("replay")            # only the replay claims runs
+    assert ingress("reader") == {
+        ("declare_subscriber", "nabrt/*/verdict/**"),
+        ("query", "nabrt/*/verdicts/**"),
+        ("query", "@nabrt/verdicts/runs"),
+    }
+    assert ("query", "nabrt/*/claim") in ingress("replay")  # only the replay claims runs
     assert ("declare_queryable", "nabrt/*/claim") in ingress("verdicts")
     assert ("declare_queryable", "nabrt/*/verdicts/**") in ingress("verdicts")
     assert ("declare_queryable", "@nabrt/brt/*/lookup") in ingress("reachability")
@@ -173,15 +198,30 @@ def test_tls_endpoint() -> None:
 def test_cli_init_and_config(tmp_path: Path) -> None:
     root = tmp_path / "s"
     run = [sys.executable, "-m", "nabrt", "security"]
-    out = subprocess.run([*run, "init", "--state-dir", str(root), "--identities", "router-a", "arbiter-0",
-                          "--host", "hosta"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [*run, "init", "--state-dir", str(root), "--identities", "router-a", "arbiter-0", "--host", "hosta"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert (root / "zenoh" / "router-a.json5").exists() and (root / "zenoh" / "arbiter-0.json5").exists()
-    out = subprocess.run([*run, "config", "--state-dir", str(root), "--identity", "arbiter-0"], cwd=REPO,
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [*run, "config", "--state-dir", str(root), "--identity", "arbiter-0"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0 and out.stdout.strip() == str(root / "zenoh" / "arbiter-0.json5")
-    out = subprocess.run([*run, "init", "--state-dir", str(root), "--identities", "boss"], cwd=REPO,
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [*run, "init", "--state-dir", str(root), "--identities", "boss"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2 and out.stderr.startswith("nabrt security: identity 'boss'")
 
 
@@ -189,9 +229,12 @@ def test_secure_config_sets_the_file_and_tls_endpoints(tmp_path: Path) -> None:
     from nabrt.common.config import load_config
 
     state = sec.init_state(tmp_path / "s", ["arbiter-0"])
-    cfg = load_config(env={}, overrides={"zenoh.connect": ["tcp/127.0.0.1:7001"], "zenoh.listen": ["tcp/127.0.0.1:7001"]})
+    cfg = load_config(
+        env={}, overrides={"zenoh.connect": ["tcp/127.0.0.1:7001"], "zenoh.listen": ["tcp/127.0.0.1:7001"]}
+    )
     out = sec.secure_config(cfg, state.root, "arbiter-0")
     assert out.zenoh.config_file == str(state.root / "zenoh" / "arbiter-0.json5")
     assert out.zenoh.connect == ("tls/127.0.0.1:7001",) and out.zenoh.listen == ("tls/127.0.0.1:7001",)
-    assert json.loads(load_zenoh_file(out.zenoh.config_file).get_json("transport/link/tls/connect_certificate")) \
-        == str(state.identity("arbiter-0").cert)
+    assert json.loads(
+        load_zenoh_file(out.zenoh.config_file).get_json("transport/link/tls/connect_certificate")
+    ) == str(state.identity("arbiter-0").cert)

@@ -46,7 +46,7 @@ class Fabric:
             overrides["zenoh.config_file"] = str(sec.write_zenoh_config(self.root, identity))
         return load_config(env={}, overrides=overrides)
 
-    def session(self, identity: str, ep: str | None = None):  # noqa: ANN201
+    def session(self, identity: str, ep: str | None = None):
         return open_session(self.cfg(identity, ep or self.ep_a), "client", wait_s=10)
 
 
@@ -56,14 +56,28 @@ def fabric(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fabric]:
     sec.init_state(root, IDS)
     ep_a, ep_b = sec.tls_endpoint(free_endpoint()), sec.tls_endpoint(free_endpoint())
     fab = Fabric(root, ep_a, ep_b)
-    router_a = Proc([sys.executable, "-m", "nabrt", "--log-level", "WARNING", "router", "-c",
-                     str(sec.write_zenoh_config(root, "router-a")), "--listen", ep_a])
+    router_a = Proc(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "--log-level",
+            "WARNING",
+            "router",
+            "-c",
+            str(sec.write_zenoh_config(root, "router-a")),
+            "--listen",
+            ep_a,
+        ]
+    )
     try:
         router_a.expect("nabrt router: listening on", 60)
         b_cfg = fab.cfg("router-b", ep_a, **{"zenoh.listen": [ep_b]})
         with EmbeddedRouter(b_cfg, listen=[ep_b], connect=[ep_a]) as router_b:
             assert router_b.session is not None
-            wait_until(lambda: list(router_b.session.info.routers_zid()), 30, "router B joined router A over TLS")
+            wait_until(
+                lambda: list(router_b.session.info.routers_zid()), 30, "router B joined router A over TLS"
+            )
             sec.init_state(root, ["arbiter-late"])  # signed by the CA after the routers started
             yield fab
     finally:
@@ -87,8 +101,9 @@ def test_pubsub_crosses_two_routers_joined_over_mtls(fabric: Fabric) -> None:
 
 
 @pytest.mark.parametrize("who", ["no-tls", "ca-only", "foreign-ca"])
-def test_a_client_without_a_valid_certificate_cannot_open_a_session(fabric: Fabric, tmp_path: Path,
-                                                                     who: str) -> None:
+def test_a_client_without_a_valid_certificate_cannot_open_a_session(
+    fabric: Fabric, tmp_path: Path, who: str
+) -> None:
     if who == "no-tls":
         cfg = fabric.cfg(None, fabric.ep_a)
     else:
@@ -96,8 +111,11 @@ def test_a_client_without_a_valid_certificate_cannot_open_a_session(fabric: Fabr
         tls: dict[str, object] = {"root_ca_certificate": str(fabric.root / "ca.pem")}
         if who == "foreign-ca":  # a well-formed certificate named like an arbiter, from another CA
             other = sec.init_state(tmp_path / "other", ["arbiter-0"])
-            tls |= {"connect_certificate": str(other.identity("arbiter-0").cert),
-                    "connect_private_key": str(other.identity("arbiter-0").key), "enable_mtls": True}
+            tls |= {
+                "connect_certificate": str(other.identity("arbiter-0").cert),
+                "connect_private_key": str(other.identity("arbiter-0").key),
+                "enable_mtls": True,
+            }
         path.write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
         cfg = load_config(env={}, overrides={"zenoh.connect": [fabric.ep_a], "zenoh.config_file": str(path)})
     t0 = time.monotonic()
@@ -111,8 +129,11 @@ def test_a_client_without_a_valid_certificate_cannot_open_a_session(fabric: Fabr
 
 @pytest.mark.parametrize("forger", ["predictor-0", "reader", "replay", "arbiter-late"])
 def test_only_arbiters_get_a_verdict_to_a_subscriber(fabric: Fabric, forger: str) -> None:
-    with fabric.session("verdicts-0", fabric.ep_b) as store, fabric.session(forger) as bad, \
-            fabric.session("arbiter-0") as arb:
+    with (
+        fabric.session("verdicts-0", fabric.ep_b) as store,
+        fabric.session(forger) as bad,
+        fabric.session("arbiter-0") as arb,
+    ):
         got, sub = _collect(store, keys.all_runs("verdict"))
         wait_subscribed(arb, VERDICT)
         bad.put(VERDICT, b"forged-safe")
@@ -128,10 +149,15 @@ def test_only_arbiters_get_a_verdict_to_a_subscriber(fabric: Fabric, forger: str
 
 
 def test_a_reader_queries_the_store_and_reads_verdicts_but_cannot_publish_frames_or_markers(
-        fabric: Fabric) -> None:
-    with fabric.session("verdicts-0", fabric.ep_b) as store, fabric.session("reader") as reader, \
-            fabric.session("replay") as replay, fabric.session("predictor-0", fabric.ep_b) as pred, \
-            fabric.session("arbiter-0") as arb:
+    fabric: Fabric,
+) -> None:
+    with (
+        fabric.session("verdicts-0", fabric.ep_b) as store,
+        fabric.session("reader") as reader,
+        fabric.session("replay") as replay,
+        fabric.session("predictor-0", fabric.ep_b) as pred,
+        fabric.session("arbiter-0") as arb,
+    ):
 
         def answer(query: zenoh.Query) -> None:
             with query:
@@ -161,6 +187,7 @@ def test_a_reader_queries_the_store_and_reads_verdicts_but_cannot_publish_frames
         assert frames == [(FRAMES, b"frame")] and control == [(CONTROL, b"start")]
         # nor may a reader subscribe to frames, or serve the store's key
         peek, psub = _collect(reader, keys.all_runs("frames"))
+
         def fake_answer(query: zenoh.Query) -> None:
             with query:
                 query.reply(query.key_expr, b"fake")
@@ -171,10 +198,18 @@ def test_a_reader_queries_the_store_and_reads_verdicts_but_cannot_publish_frames
         wait_until(lambda: len(frames) == 2, 10, "the second frame")
         time.sleep(QUIET_S)
         assert peek == []
-        wait_until(lambda: [r for r in replay.get(summary, timeout=5) if r.ok is not None], 10,
-                   "the store answering the replay")  # the replay may query the store
-        r2 = [r.ok.payload.to_bytes() for r in replay.get(keys.verdict_store_key("r2", "summary"), timeout=2,
-                                                           target=zenoh.QueryTarget.ALL) if r.ok is not None]
+        wait_until(
+            lambda: [r for r in replay.get(summary, timeout=5) if r.ok is not None],
+            10,
+            "the store answering the replay",
+        )  # the replay may query the store
+        r2 = [
+            r.ok.payload.to_bytes()
+            for r in replay.get(
+                keys.verdict_store_key("r2", "summary"), timeout=2, target=zenoh.QueryTarget.ALL
+            )
+            if r.ok is not None
+        ]
         assert r2 == [b"summary of nabrt/r2/verdicts/summary"]  # the store's answer, not the reader's
         for s in (queryable, vsub, fsub, csub, psub, fake):
             s.undeclare()

@@ -41,9 +41,12 @@ class DiscLookup:
         vals = np.asarray(vals)
         if self.nan:
             vals[:] = np.nan
-        return SimpleNamespace(values=vals, gradients=np.tile([1.0, 0, 0, 0, 0], (len(vals), 1)),
-                               in_grid=(np.abs(states[:, 0]) <= 15) & (np.abs(states[:, 1]) <= 10),
-                               entry_used=np.asarray(used))
+        return SimpleNamespace(
+            values=vals,
+            gradients=np.tile([1.0, 0, 0, 0, 0], (len(vals), 1)),
+            in_grid=(np.abs(states[:, 0]) <= 15) & (np.abs(states[:, 1]) <= 10),
+            entry_used=np.asarray(used),
+        )
 
 
 def never_safe(states, cfg, a_h_max):
@@ -59,13 +62,20 @@ def zero_control(states, grads, cfg):
 
 
 def make_arbiter(outside=never_safe, known=None):
-    return Arbiter(CFG, Lattice.from_config(CFG), known_entries=known, outside_grid_safe=outside,
-                   safety_control=zero_control)
+    return Arbiter(
+        CFG,
+        Lattice.from_config(CFG),
+        known_entries=known,
+        outside_grid_safe=outside,
+        safety_control=zero_control,
+    )
 
 
 def prediction(t_ms=1000, a=(-1.0, 0.5), w=(0.0, 0.0), degraded=""):
     path = np.stack([np.linspace(0, 40, 30), np.zeros(30)], axis=1)
-    return SimpleNamespace(timestamp_ms=t_ms, path_xy=path, a_bound_mps2=a, omega_bound_radps=w, degraded=degraded)
+    return SimpleNamespace(
+        timestamp_ms=t_ms, path_xy=path, a_bound_mps2=a, omega_bound_radps=w, degraded=degraded
+    )
 
 
 def negotiation(t_ms=1000, entries=("a-1.00:+0.00",), degraded=""):
@@ -73,8 +83,17 @@ def negotiation(t_ms=1000, entries=("a-1.00:+0.00",), degraded=""):
 
 
 def step(ego=(0.0, 0.0, 0.0, 5.0), other=(8.0, 0.5, 0.0, 4.0), pred=None, nego=None, t_ms=1000):
-    return PairStep(log="L", ego=1, other=2, seq=3, timestamp_ms=t_ms, ego_state=ego, other_state=other,
-                    prediction=pred, negotiation=nego)
+    return PairStep(
+        log="L",
+        ego=1,
+        other=2,
+        seq=3,
+        timestamp_ms=t_ms,
+        ego_state=ego,
+        other_state=other,
+        prediction=pred,
+        negotiation=nego,
+    )
 
 
 RADII = {FULL: 10.0, "a-1.00:+1.00": 6.0, "a-1.00:+0.00": 4.0}
@@ -92,9 +111,9 @@ def test_all_inputs_present_uses_each_monitors_own_entries():
     assert d["prediction"].entries == ("a-1.00:+1.00",)
     assert d["negotiation"].entries == ("a-1.00:+0.00",)
     assert not any(m.degraded for m in d.values())
-    assert d["full"].breach and d["full"].value < 0          # inside the radius-10 disc
+    assert d["full"].breach and d["full"].value < 0  # inside the radius-10 disc
     assert not d["negotiation"].breach and d["negotiation"].value > 0
-    assert len(lk.calls) == 1                                  # one batched lookup per decide
+    assert len(lk.calls) == 1  # one batched lookup per decide
 
 
 def test_missing_negotiation_falls_back_to_prediction_brt_and_says_so():
@@ -112,12 +131,15 @@ def test_missing_prediction_falls_back_to_full_brt():
         assert d[name].breach  # the full disc covers the other car
 
 
-@pytest.mark.parametrize("bad_pred", [
-    prediction(t_ms=900),                         # stale
-    prediction(a=(float("nan"), 1.0)),            # NaN bound
-    SimpleNamespace(timestamp_ms=1000),           # malformed
-    prediction(t_ms=1000, a=(1.0, -1.0)),         # inverted
-])
+@pytest.mark.parametrize(
+    "bad_pred",
+    [
+        prediction(t_ms=900),  # stale
+        prediction(a=(float("nan"), 1.0)),  # NaN bound
+        SimpleNamespace(timestamp_ms=1000),  # malformed
+        prediction(t_ms=1000, a=(1.0, -1.0)),  # inverted
+    ],
+)
 def test_unusable_prediction_is_treated_as_missing(bad_pred):
     d = by_name(make_arbiter().decide([step(pred=bad_pred, nego=negotiation())], DiscLookup(RADII))[0])
     assert d["prediction"].entries == (FULL,) and d["prediction"].degraded
@@ -131,8 +153,9 @@ def test_unknown_or_stale_negotiation_entries_fall_back():
 
 
 def test_failed_lookup_is_unsafe_everywhere():
-    d = make_arbiter().decide([step(pred=prediction(), nego=negotiation())],
-                              DiscLookup(RADII, fail=TimeoutError("no reply")))[0]
+    d = make_arbiter().decide(
+        [step(pred=prediction(), nego=negotiation())], DiscLookup(RADII, fail=TimeoutError("no reply"))
+    )[0]
     for m in d.monitors:
         assert m.breach and m.degraded and m.value == NO_LOOKUP_VALUE and "lookup failed" in m.reason
 
@@ -156,8 +179,12 @@ def test_monitor_whose_entries_come_to_full_is_the_full_monitor():
     pred = prediction(w=(-1.0, 1.0))
     pred.path_xy = curved
     lk = DiscLookup(RADII)
-    d = by_name(make_arbiter().decide([step(other=(3.0, 0.5, 0.3, 4.0), pred=pred,
-                                            nego=negotiation(entries=("a-1.00:+0.00", FULL)))], lk)[0])
+    d = by_name(
+        make_arbiter().decide(
+            [step(other=(3.0, 0.5, 0.3, 4.0), pred=pred, nego=negotiation(entries=("a-1.00:+0.00", FULL)))],
+            lk,
+        )[0]
+    )
     for name in ("prediction", "negotiation"):
         assert d[name].entries == (FULL,)
         assert d[name].value == d["full"].value and d[name].breach == d["full"].breach
@@ -203,8 +230,12 @@ def test_outside_grid_bound_uses_each_monitors_human_bound():
         return outside_grid_safe(states, cfg, a_h_max)
 
     human = (0.0, -21.0, math.pi / 2, 7.0)  # south of the ego, heading north at 7 m/s
-    st = step(ego=(0.0, 0.0, 0.0, 6.0), other=human,
-              pred=prediction(a=(-4.5, 2.5)), nego=negotiation(entries=("a-5.00:-2.00",)))
+    st = step(
+        ego=(0.0, 0.0, 0.0, 6.0),
+        other=human,
+        pred=prediction(a=(-4.5, 2.5)),
+        nego=negotiation(entries=("a-5.00:-2.00",)),
+    )
     d = by_name(make_arbiter(outside=record).decide([st], DiscLookup(RADII))[0])
     assert d["full"].breach and "outside grid" in d["full"].reason
     assert not d["negotiation"].breach and "proven safe" in d["negotiation"].reason
@@ -232,6 +263,7 @@ def test_to_verdict_is_a_valid_wire_message():
 
 # -- verdict store ------------------------------------------------------------------------------
 
+
 def _verdict(seq, ego=1, other=2, breach=False, degraded=False, log="L"):
     mons = tuple(SimpleNamespace(monitor=m, breach=breach, degraded=degraded, reason="") for m in MONITORS)
     return SimpleNamespace(log=log, ego=ego, other=other, seq=seq, monitors=mons, latency_ms={"total": 2.0})
@@ -241,7 +273,7 @@ def test_store_counts_expected_missing_and_duplicates():
     st = RunStore("r")
     st.on_control("L", "start", [(1, 2), (2, 1), (1, 3)])
     assert st.on_frame("L", 0, [1, 2]) == 2
-    assert st.on_frame("L", 0, [1, 2]) == 0     # a repeated frame adds nothing
+    assert st.on_frame("L", 0, [1, 2]) == 0  # a repeated frame adds nothing
     st.on_frame("L", 1, [1, 2, 3])
     for seq, (e, o) in [(0, (1, 2)), (0, (2, 1)), (1, (1, 2))]:
         st.on_verdict(_verdict(seq, e, o, breach=(seq == 1)))
@@ -284,17 +316,20 @@ def test_log_names_are_key_parts_and_run_keys_keep_runs_apart():
 
     for raw in ("vehicle tracks/000.csv", "k733*", "", "a" * 300, "ok_name-1.csv", "ü;x?y#z"):
         name = safe_log_name(raw)
-        assert keys.check_part(name, "log") == name          # a key part
+        assert keys.check_part(name, "log") == name  # a key part
         assert re.fullmatch(rf"[{ID_CHARS}]{{1,{MAX_ID_LEN}}}", name)  # and a message identifier
     assert safe_log_name("ok_name-1.csv") == "ok_name-1.csv"
     assert safe_log_name("a b/c") == "a_b_c" and safe_log_name("") == "log"
     assert len({run_log_key("r1", "L"), run_log_key("r2", "L"), run_log_key("r1", "L2")}) == 3
     assert run_log_key("", "L") != run_log_key("r", "L")
-    assert log_name_of("data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv") == \
-        "k733_2018-05-02/vehicle_tracks_000"
+    assert (
+        log_name_of("data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv")
+        == "k733_2018-05-02/vehicle_tracks_000"
+    )
 
 
 # -- replay -------------------------------------------------------------------------------------
+
 
 def test_parse_speed():
     assert parse_speed("real") == 1.0 and math.isinf(parse_speed("max")) and parse_speed("4") == 4.0
@@ -309,12 +344,12 @@ def test_window_blocks_until_done():
 
     w = Window(4)
     assert w.add(3)
-    assert not w.add(2, timeout_s=0.05)    # 5 > 4: would block
+    assert not w.add(2, timeout_s=0.05)  # 5 > 4: would block
     threading.Timer(0.05, w.done, args=(3,)).start()
     t0 = time.monotonic()
     assert w.add(2, timeout_s=2.0)
     assert time.monotonic() - t0 >= 0.04
-    assert Window(1).add(10)                # one oversized frame goes through alone
+    assert Window(1).add(10)  # one oversized frame goes through alone
 
 
 def test_pairs_file_parsing(tmp_path):
@@ -339,6 +374,6 @@ def test_plan_is_the_logged_future_and_stops_at_track_end():
     times, xy, v = plan_for(log, 7, 1000, 2.0, 0.1)
     assert len(times) == 21 and xy[0, 0] == pytest.approx(10.0) and xy[-1, 0] == pytest.approx(30.0)
     times, xy, v = plan_for(log, 7, 2500, 2.0, 0.1)
-    assert times[-1] == pytest.approx(0.5)          # track ends at 3000 ms
+    assert times[-1] == pytest.approx(0.5)  # track ends at 3000 ms
     assert plan_for(log, 7, 1050, 2.0, 0.1) is None  # no sample at that time
     assert plan_for(log, 8, 1000, 2.0, 0.1) is None

@@ -14,10 +14,21 @@ import time
 import msgpack
 import numpy as np
 import pytest
-
-from services_helpers import (LOG_001, LOG_007, REPO, STAGES_AVAILABLE, Stack, client_session,
-                                    free_endpoint, load_cfg, replay_inprocess, stats_of, wait_workers)
 from wait_helpers import wait_until
+
+from services_helpers import (
+    LOG_001,
+    LOG_007,
+    REPO,
+    STAGES_AVAILABLE,
+    Stack,
+    client_session,
+    free_endpoint,
+    load_cfg,
+    replay_inprocess,
+    stats_of,
+    wait_workers,
+)
 
 # slow: a stack of a dozen processes and replays of real logs (each test 3-15 s, the stack ~10 s to start).
 # The per-test limit (pyproject: 600 s) is a hang guard; the waits below poll with their own deadlines.
@@ -55,7 +66,9 @@ def stack(tmp_path_factory, services_brt):
     cfg = load_cfg(cfg_path)
     session = client_session(cfg)
     try:
-        wait_workers(session, {s: {f"{s}-{i}" for i in range(n)} for s, n in WORKERS.items() if n}, START_S, st)
+        wait_workers(
+            session, {s: {f"{s}-{i}" for i in range(n)} for s, n in WORKERS.items() if n}, START_S, st
+        )
         yield st, cfg, cfg_path, session, ep
     finally:
         try:
@@ -91,9 +104,28 @@ def check_complete(summary, steps):
 def cli_run(stack):
     """LOG_007 replayed into run "cli1" by ``nabrt replay --wait`` (once for the tests that read it)."""
     st, cfg, cfg_path, session, ep = stack
-    return subprocess.run([sys.executable, "-m", "nabrt", "replay", str(LOG_007), "--run", "cli1",
-                           "--speed", "max", "--pairs", "auto", "--wait", "--config", str(cfg_path)],
-                          cwd=REPO, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "replay",
+            str(LOG_007),
+            "--run",
+            "cli1",
+            "--speed",
+            "max",
+            "--pairs",
+            "auto",
+            "--wait",
+            "--config",
+            str(cfg_path),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_replay_cli_nothing_lost_and_query_from_another_process(stack, cli_run):
@@ -102,12 +134,17 @@ def test_replay_cli_nothing_lost_and_query_from_another_process(stack, cli_run):
     assert steps > 50
     out = cli_run
     assert out.returncode == 0, out.stderr[-3000:]
-    summary = json.loads(out.stdout[out.stdout.index("{"):])
+    summary = json.loads(out.stdout[out.stdout.index("{") :])
     check_complete(summary, steps)
     assert summary["pairs"] > 0 and summary["ended"]
     # a second process asks the store
-    out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--summary",
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--summary", "--config", str(cfg_path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     s2 = json.loads(out.stdout)
     check_complete(s2, steps)
@@ -118,11 +155,42 @@ def test_replay_cli_nothing_lost_and_query_from_another_process(stack, cli_run):
         hist = c.history("cli1", pair)
         assert hist and [v.seq for v in hist] == sorted(v.seq for v in hist)
         assert c.latest("cli1", pair).seq == hist[-1].seq
-    out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "cli1", "--pair", pair,
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "verdicts",
+            "--run",
+            "cli1",
+            "--pair",
+            pair,
+            "--config",
+            str(cfg_path),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0 and len(out.stdout.strip().splitlines()) == len(hist)
-    out = subprocess.run([sys.executable, "-m", "nabrt", "verdicts", "--run", "nosuchrun", "--summary",
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "verdicts",
+            "--run",
+            "nosuchrun",
+            "--summary",
+            "--config",
+            str(cfg_path),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 1 and "not known" in out.stderr
 
 
@@ -130,8 +198,8 @@ def test_inprocess_pipeline_gives_the_same_verdicts(stack, cli_run):
     """One logic, two shells: run_inprocess on the same log equals what the services published."""
     st, cfg, cfg_path, session, ep = stack
     assert cli_run.returncode == 0, cli_run.stderr[-3000:]
-    from nabrt.brt_cache.lookup import BRTSet
     from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
     from nabrt.common.logs import load_log
     from nabrt.services.pipeline import run_inprocess
     from nabrt.services.verdicts.client import VerdictClient
@@ -147,8 +215,15 @@ def test_inprocess_pipeline_gives_the_same_verdicts(stack, cli_run):
 
         nego = NegotiationStage.from_config(cfg)
     log = load_log(LOG_007)
-    res = run_inprocess(log, "auto", cfg, run="inproc", predictor=pred, negotiator=nego,
-                        brt=BRTSet.open(ensure_cache(cfg, progress=False)))
+    res = run_inprocess(
+        log,
+        "auto",
+        cfg,
+        run="inproc",
+        predictor=pred,
+        negotiator=nego,
+        brt=BRTSet.open(ensure_cache(cfg, progress=False)),
+    )
     with VerdictClient(cfg, session=session) as c:
         dist = {}
         for p in c.pairs("cli1"):
@@ -160,7 +235,19 @@ def test_inprocess_pipeline_gives_the_same_verdicts(stack, cli_run):
             d = dist[(v.ego, v.other, v.seq)]
             for a, b in zip(v.monitors, d.monitors):
                 if a.reason != b.reason or a.breach != b.breach:
-                    print("MISMATCH", v.ego, v.other, v.seq, a.monitor, "|", a.reason, "|", b.reason, "|", d.worker)
+                    print(
+                        "MISMATCH",
+                        v.ego,
+                        v.other,
+                        v.seq,
+                        a.monitor,
+                        "|",
+                        a.reason,
+                        "|",
+                        b.reason,
+                        "|",
+                        d.worker,
+                    )
     # A negotiation result the distributed negotiation service did not deliver in time makes that
     # monitor fall back (fail-safe); such steps are compared on the other two monitors only, and
     # must stay rare.
@@ -226,29 +313,59 @@ def test_bad_input_is_rejected_counted_and_harmless(stack):
     st, cfg, cfg_path, session, ep = stack
     from nabrt.common import keys
     from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.messages import (AgentState, Frame, LookupRequest, NegotiationResult, Prediction, RunControl,
-                                 MAX_MESSAGE_BYTES)
+    from nabrt.common.messages import (
+        AgentState,
+        Frame,
+        LookupRequest,
+        MessageError,
+        NegotiationResult,
+        RunControl,
+    )
 
     rng = np.random.default_rng(7)
     before = {s: sum(w["errors"] for w in stats_of(session, s).values()) for s in ("arbiter", "verdicts")}
-    garbage = [b"", b"\xc1", rng.bytes(64), msgpack.packb({"t": "Frame", "v": 1, "run": "x"}),
-               msgpack.packb({"t": "Frame", "v": 99}), msgpack.packb([1, 2, 3])]
+    garbage = [
+        b"",
+        b"\xc1",
+        rng.bytes(64),
+        msgpack.packb({"t": "Frame", "v": 1, "run": "x"}),
+        msgpack.packb({"t": "Frame", "v": 99}),
+        msgpack.packb([1, 2, 3]),
+    ]
     for g in garbage:
-        for key in ("nabrt/bad1/frames/L", "nabrt/bad1/control", "nabrt/bad1/pred/0/L/1",
-                    "nabrt/bad1/nego/0/L/1/2", "nabrt/bad1/verdict/0/L/1/2"):
+        for key in (
+            "nabrt/bad1/frames/L",
+            "nabrt/bad1/control",
+            "nabrt/bad1/pred/0/L/1",
+            "nabrt/bad1/nego/0/L/1/2",
+            "nabrt/bad1/verdict/0/L/1/2",
+        ):
             zr.put(session, key, g)
     # NaN cannot even be encoded: the message layer refuses it before the wire
-    with pytest.raises(Exception):
-        AgentState(track_id=1, x_m=float("nan"), y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2,
-                   agent_type="car")
+    with pytest.raises(MessageError):
+        AgentState(
+            track_id=1,
+            x_m=float("nan"),
+            y_m=0.0,
+            psi_rad=0.0,
+            v_mps=1.0,
+            length_m=4,
+            width_m=2,
+            agent_type="car",
+        )
     # a NaN smuggled in raw msgpack is rejected by the services
-    a = AgentState(track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2, agent_type="car")
+    a = AgentState(
+        track_id=1, x_m=0.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2, agent_type="car"
+    )
     raw = msgpack.unpackb(Frame(run="bad1", log="L", seq=0, timestamp_ms=0, agents=(a,)).to_wire())
     raw["agents"][0]["x_m"] = float("nan")
     zr.put(session, "nabrt/bad1/frames/L", msgpack.packb(raw))
     # a valid run whose frames then go backwards in time, and stale steps
-    zr.put(session, keys.control("bad2"), RunControl(run="bad2", log="L", kind="start", pairs=((1, 2),),
-                                                      n_frames=3, last_seq=2))
+    zr.put(
+        session,
+        keys.control("bad2"),
+        RunControl(run="bad2", log="L", kind="start", pairs=((1, 2),), n_frames=3, last_seq=2),
+    )
 
     def store_knows_bad2() -> bool:
         try:
@@ -258,17 +375,40 @@ def test_bad_input_is_rejected_counted_and_harmless(stack):
             return False
 
     wait_until(store_knows_bad2, what="the verdict store to know run bad2")
-    b = AgentState(track_id=2, x_m=5.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2, agent_type="car")
+    b = AgentState(
+        track_id=2, x_m=5.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2, agent_type="car"
+    )
     for seq, t in ((600, 60_000), (601, 59_000)):
-        zr.put(session, keys.frames("bad2", "L"), Frame(run="bad2", log="L", seq=seq, timestamp_ms=t, agents=(a, b)))
+        zr.put(
+            session,
+            keys.frames("bad2", "L"),
+            Frame(run="bad2", log="L", seq=seq, timestamp_ms=t, agents=(a, b)),
+        )
     # a negotiation result for a pair the run does not have
-    zr.put(session, keys.nego("bad2", 0, "L", 7, 8), NegotiationResult(
-        run="bad2", log="L", ego=7, other=8, seq=0, timestamp_ms=0, belief_leader=0.5, kept=(), kept_mass=1.0,
-        entries=("full",), a_intervals=np.zeros((0, 2)), degraded=""))
+    zr.put(
+        session,
+        keys.nego("bad2", 0, "L", 7, 8),
+        NegotiationResult(
+            run="bad2",
+            log="L",
+            ego=7,
+            other=8,
+            seq=0,
+            timestamp_ms=0,
+            belief_leader=0.5,
+            kept=(),
+            kept_mass=1.0,
+            entries=("full",),
+            a_intervals=np.zeros((0, 2)),
+            degraded="",
+        ),
+    )
 
     def errors_counted() -> dict[str, int] | None:
         now = {s: sum(w["errors"] for w in stats_of(session, s).values()) for s in ("arbiter", "verdicts")}
-        enough = now["arbiter"] >= before["arbiter"] + 2 * len(garbage) and now["verdicts"] > before["verdicts"]
+        enough = (
+            now["arbiter"] >= before["arbiter"] + 2 * len(garbage) and now["verdicts"] > before["verdicts"]
+        )
         return now if enough else None
 
     try:
@@ -287,27 +427,53 @@ def test_bad_input_is_rejected_counted_and_harmless(stack):
         assert e.value.code == code
     good_states = np.zeros((3, 5), np.float32)
     bad_cases = [
-        (LookupRequest(cache_id=cache_id, states=good_states, entry_sets=(("nosuch",),),
-                       set_index=np.zeros(3, np.int32)), 400),
-        (LookupRequest(cache_id="other0", states=good_states, entry_sets=(("full",),),
-                       set_index=np.zeros(3, np.int32)), 404),
-        (LookupRequest(cache_id=cache_id, states=np.zeros((cfg.service.max_batch + 1, 5), np.float32),
-                       entry_sets=(("full",),), set_index=np.zeros(cfg.service.max_batch + 1, np.int32)), 400),
+        (
+            LookupRequest(
+                cache_id=cache_id,
+                states=good_states,
+                entry_sets=(("nosuch",),),
+                set_index=np.zeros(3, np.int32),
+            ),
+            400,
+        ),
+        (
+            LookupRequest(
+                cache_id="other0",
+                states=good_states,
+                entry_sets=(("full",),),
+                set_index=np.zeros(3, np.int32),
+            ),
+            404,
+        ),
+        (
+            LookupRequest(
+                cache_id=cache_id,
+                states=np.zeros((cfg.service.max_batch + 1, 5), np.float32),
+                entry_sets=(("full",),),
+                set_index=np.zeros(cfg.service.max_batch + 1, np.int32),
+            ),
+            400,
+        ),
     ]
     for req, code in bad_cases:
         with pytest.raises(zr.RemoteError) as e:
             zr.get_one(session, lk, req, 3.0)
         assert e.value.code == code, (req, e.value)
-    raw = msgpack.unpackb(LookupRequest(cache_id=cache_id, states=good_states, entry_sets=(("full",),),
-                                        set_index=np.zeros(3, np.int32)).to_wire())
+    raw = msgpack.unpackb(
+        LookupRequest(
+            cache_id=cache_id, states=good_states, entry_sets=(("full",),), set_index=np.zeros(3, np.int32)
+        ).to_wire()
+    )
     raw["states"]["bytes"] = np.full((3, 5), np.nan, np.float32).tobytes()
     with pytest.raises(zr.RemoteError) as e:
         zr.get_one(session, lk, msgpack.packb(raw), 3.0)
     assert e.value.code == 400
-    for key, code in ((keys.verdict_store_key("bad2", "latest", "L", "x", "2"), 400),
-                      (keys.verdict_store_key("bad2", "nonsense"), 400),
-                      (keys.verdict_store_key("nosuch", "summary"), 404),
-                      (keys.verdict_store_key("bad2", "latest", "L", 2, 1), 404)):
+    for key, code in (
+        (keys.verdict_store_key("bad2", "latest", "L", "x", "2"), 400),
+        (keys.verdict_store_key("bad2", "nonsense"), 400),
+        (keys.verdict_store_key("nosuch", "summary"), 404),
+        (keys.verdict_store_key("bad2", "latest", "L", 2, 1), 404),
+    ):
         with pytest.raises(zr.RemoteError) as e:
             zr.get_one(session, key, None, 3.0)
         assert e.value.code == code, key
@@ -389,8 +555,16 @@ def test_two_routers_replay_on_one_side_verified_on_the_other(tmp_path, services
         cfg = load_cfg(cfg_a)
         session = client_session(cfg)
         try:
-            wait_workers(session, {"reachability": {"reachability-b"}, "arbiter": {"arbiter-a", "arbiter-b"},
-                                   "verdicts": {"verdicts-b"}}, START_S, st)
+            wait_workers(
+                session,
+                {
+                    "reachability": {"reachability-b"},
+                    "arbiter": {"arbiter-a", "arbiter-b"},
+                    "verdicts": {"verdicts-b"},
+                },
+                START_S,
+                st,
+            )
             steps = expected_steps(cfg, LOG_001)
             res = replay_inprocess(session, cfg, LOG_001, "tworouters", speed=float("inf"))
             assert res.complete
@@ -415,8 +589,25 @@ def test_up_and_down(tmp_path, services_brt):
     cfg_path = write_config(tmp_path / "c.toml", services_brt, [ep], [ep])
     state = tmp_path / "state"
     env = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
-    out = subprocess.run([sys.executable, "-m", "nabrt", "up", "--workers", "1", "--state-dir", str(state),
-                          "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nabrt",
+            "up",
+            "--workers",
+            "1",
+            "--state-dir",
+            str(state),
+            "--config",
+            str(cfg_path),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert out.returncode == 0, out.stderr
     doc = json.loads((state / "processes.json").read_text())
     pids = [doc["router"]] + [w["pid"] for ws in doc["services"].values() for w in ws]
@@ -427,16 +618,30 @@ def test_up_and_down(tmp_path, services_brt):
         cfg = load_cfg(cfg_path)
         session = client_session(cfg)
         try:
-            wait_workers(session, {"reachability": {"reachability-0"}, "arbiter": {"arbiter-0"},
-                                   "verdicts": {"verdicts-0"}}, START_S)
+            wait_workers(
+                session,
+                {"reachability": {"reachability-0"}, "arbiter": {"arbiter-0"}, "verdicts": {"verdicts-0"}},
+                START_S,
+            )
         finally:
             session.close()
-        out2 = subprocess.run([sys.executable, "-m", "nabrt", "up", "--state-dir", str(state),
-                               "--config", str(cfg_path)], cwd=REPO, capture_output=True, text=True, timeout=300)
+        out2 = subprocess.run(
+            [sys.executable, "-m", "nabrt", "up", "--state-dir", str(state), "--config", str(cfg_path)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out2.returncode == 1 and "nabrt down" in out2.stderr
     finally:
-        out = subprocess.run([sys.executable, "-m", "nabrt", "down", "--state-dir", str(state)],
-                             cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+        out = subprocess.run(
+            [sys.executable, "-m", "nabrt", "down", "--state-dir", str(state)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
     assert out.returncode == 0, out.stderr
     from nabrt.services.launcher import pid_alive
 
@@ -457,18 +662,42 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
     st = Stack(tmp_path, services_brt)
     try:
         # stages that are alive but never answer keep each step pending for prediction_ms
-        cfg_path = st.config("main", [ep], [ep], **{"timeouts.prediction_ms": 1500, "timeouts.negotiation_ms": 300,
-                                                    "timeouts.lookup_ms": 2000, "zenoh.lease_ms": 1000})
+        cfg_path = st.config(
+            "main",
+            [ep],
+            [ep],
+            **{
+                "timeouts.prediction_ms": 1500,
+                "timeouts.negotiation_ms": 300,
+                "timeouts.lookup_ms": 2000,
+                "zenoh.lease_ms": 1000,
+            },
+        )
         st.router("router", cfg_path, ep)
-        for svc, name in (("reachability", "reachability-0"), ("verdicts", "verdicts-0"), ("arbiter", "arbiter-0"),
-                          ("arbiter", "arbiter-1")):
+        for svc, name in (
+            ("reachability", "reachability-0"),
+            ("verdicts", "verdicts-0"),
+            ("arbiter", "arbiter-0"),
+            ("arbiter", "arbiter-1"),
+        ):
             st.worker(svc, name, cfg_path)
         cfg = load_cfg(cfg_path)
         session = client_session(cfg)
-        tokens = [zr.declare_alive(session, "predictor", "silent"), zr.declare_alive(session, "negotiation", "silent")]
+        tokens = [
+            zr.declare_alive(session, "predictor", "silent"),
+            zr.declare_alive(session, "negotiation", "silent"),
+        ]
         try:
-            wait_workers(session, {"reachability": {"reachability-0"}, "verdicts": {"verdicts-0"},
-                                   "arbiter": {"arbiter-0", "arbiter-1"}}, START_S, st)
+            wait_workers(
+                session,
+                {
+                    "reachability": {"reachability-0"},
+                    "verdicts": {"verdicts-0"},
+                    "arbiter": {"arbiter-0", "arbiter-1"},
+                },
+                START_S,
+                st,
+            )
             log = load_log(LOG_007)
             vehicles = [t.track_id for t in log.vehicles()]
             pairs = [(a, b) for a in vehicles for b in vehicles if a != b]
@@ -482,10 +711,21 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
                         os.killpg(st.procs["arbiter-1"].pid, signal.SIGSTOP)
                         time.sleep(2.5)  # the scenario itself: a hang past the 1 s lease
                         os.killpg(st.procs["arbiter-1"].pid, signal.SIGCONT)
+
                     threading.Thread(target=hang, daemon=True).start()
 
-            res = replay_inprocess(session, cfg, LOG_007, "reshard1", pairs=pairs, speed=1.0, progress=on_progress,
-                                   wait_timeout_s=120.0, stall_s=15.0, max_resends=0)
+            res = replay_inprocess(
+                session,
+                cfg,
+                LOG_007,
+                "reshard1",
+                pairs=pairs,
+                speed=1.0,
+                progress=on_progress,
+                wait_timeout_s=120.0,
+                stall_s=15.0,
+                max_resends=0,
+            )
             assert stopped.is_set()
             assert res.resent_frames == 0
             assert res.complete and not res.missing, (res.reason, res.missing[:10])
@@ -493,7 +733,9 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
             for m in ("full", "prediction", "negotiation"):
                 assert res.summary["monitors"][m]["verdicts"] == res.summary["steps"]
             arb = stats_of(session, "arbiter")
-            assert arb["arbiter-0"]["counters"].get("pending_handed_over", 0) > 0, arb  # the re-shard happened
+            assert arb["arbiter-0"]["counters"].get("pending_handed_over", 0) > 0, (
+                arb
+            )  # the re-shard happened
             assert arb["arbiter-0"]["counters"].get("workers_changes", 0) >= 2, arb
         finally:
             for t in tokens:

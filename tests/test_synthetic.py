@@ -8,11 +8,19 @@ import numpy as np
 import pytest
 
 from nabrt.common.logs import load_log
-from nabrt.services.evaluation.synthetic import (CAR_LENGTH_M, CAR_WIDTH_M, SCENE_SPACING_M, YieldScene,
-                                           straight_track, write_scenes)
+from nabrt.services.evaluation.synthetic import (
+    CAR_LENGTH_M,
+    CAR_WIDTH_M,
+    SCENE_SPACING_M,
+    YieldScene,
+    straight_track,
+    write_scenes,
+)
 
 
-@pytest.mark.parametrize("v_h,dec,t_b,gap", [(10.0, 5.0, 0.3, 1.5), (6.0, 3.0, 0.8, 5.0), (12.0, 4.0, 0.0, 0.0)])
+@pytest.mark.parametrize(
+    "v_h,dec,t_b,gap", [(10.0, 5.0, 0.3, 1.5), (6.0, 3.0, 0.8, 5.0), (12.0, 4.0, 0.0, 0.0)]
+)
 def test_yielding_human_stops_its_front_gap_short_of_the_ego(v_h, dec, t_b, gap):
     sc = YieldScene(human_speed_mps=v_h, decel_mps2=dec, brake_at_s=t_b, stop_gap_m=gap)
     n = int(math.ceil((t_b + v_h / dec) * 10)) + 20
@@ -25,8 +33,16 @@ def test_yielding_human_stops_its_front_gap_short_of_the_ego(v_h, dec, t_b, gap)
     assert ego.x[10] - ego.x[0] == pytest.approx(sc.ego_speed_mps * 1.0)
 
 
-@pytest.mark.parametrize("bad", [dict(human_speed_mps=0.0), dict(decel_mps2=-1.0), dict(stop_gap_m=-0.5),
-                                 dict(brake_at_s=float("nan")), dict(ego_speed_mps=-1.0)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(human_speed_mps=0.0),
+        dict(decel_mps2=-1.0),
+        dict(stop_gap_m=-0.5),
+        dict(brake_at_s=float("nan")),
+        dict(ego_speed_mps=-1.0),
+    ],
+)
 def test_yielding_scene_rejects_nonsense(bad):
     with pytest.raises(ValueError):
         YieldScene(**bad)

@@ -63,17 +63,41 @@ def test_vectorised_matches_brute_force():
     """Exact TTC equals the first overlap found by fine time stepping (random seeded scenes)."""
     rng = np.random.default_rng(3)
     n = 200
-    ego = (rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(-np.pi, np.pi, n),
-           rng.uniform(0, 15, n), rng.uniform(3.5, 5, n), rng.uniform(1.6, 2.2, n))
-    oth = (rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(-np.pi, np.pi, n),
-           rng.uniform(0, 15, n), rng.uniform(3.5, 5, n), rng.uniform(1.6, 2.2, n))
+    ego = (
+        rng.uniform(-20, 20, n),
+        rng.uniform(-20, 20, n),
+        rng.uniform(-np.pi, np.pi, n),
+        rng.uniform(0, 15, n),
+        rng.uniform(3.5, 5, n),
+        rng.uniform(1.6, 2.2, n),
+    )
+    oth = (
+        rng.uniform(-20, 20, n),
+        rng.uniform(-20, 20, n),
+        rng.uniform(-np.pi, np.pi, n),
+        rng.uniform(0, 15, n),
+        rng.uniform(3.5, 5, n),
+        rng.uniform(1.6, 2.2, n),
+    )
     t = ttc_const_velocity(ego, oth, horizon_s=6.0)
     dt = 1e-3
     ts = np.arange(0, 6.0 + dt, dt)
     first = np.full(n, np.inf)
     for tk in ts[::-1]:
-        a = (ego[0] + ego[3] * np.cos(ego[2]) * tk, ego[1] + ego[3] * np.sin(ego[2]) * tk, ego[2], ego[4], ego[5])
-        b = (oth[0] + oth[3] * np.cos(oth[2]) * tk, oth[1] + oth[3] * np.sin(oth[2]) * tk, oth[2], oth[4], oth[5])
+        a = (
+            ego[0] + ego[3] * np.cos(ego[2]) * tk,
+            ego[1] + ego[3] * np.sin(ego[2]) * tk,
+            ego[2],
+            ego[4],
+            ego[5],
+        )
+        b = (
+            oth[0] + oth[3] * np.cos(oth[2]) * tk,
+            oth[1] + oth[3] * np.sin(oth[2]) * tk,
+            oth[2],
+            oth[4],
+            oth[5],
+        )
         first = np.where(boxes_overlap(a, b), tk, first)
     hit = np.isfinite(first)
     assert hit.sum() > 10 and (~hit).sum() > 10  # both kinds of case are exercised

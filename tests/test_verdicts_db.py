@@ -30,18 +30,22 @@ def feed(core: StoreCore, msgs: list[m.Message]) -> None:
 
 def answers(core: StoreCore, run: str) -> dict[str, object]:
     hist = msgpack.unpackb(core.answer(f"nabrt/{run}/verdicts/history/A/1/2", ""), raw=False)
-    return {"summary": json.loads(core.answer(f"nabrt/{run}/verdicts/summary", "")),
-            "pairs": json.loads(core.answer(f"nabrt/{run}/verdicts/pairs", "")),
-            "missing": json.loads(core.answer(f"nabrt/{run}/verdicts/missing", "")),
-            "history": [m.Verdict.from_wire(b).seq for b in hist]}
+    return {
+        "summary": json.loads(core.answer(f"nabrt/{run}/verdicts/summary", "")),
+        "pairs": json.loads(core.answer(f"nabrt/{run}/verdicts/pairs", "")),
+        "missing": json.loads(core.answer(f"nabrt/{run}/verdicts/missing", "")),
+        "history": [m.Verdict.from_wire(b).seq for b in hist],
+    }
 
 
 def test_a_new_store_on_the_same_directory_answers_as_the_first(tmp_path):
     core = StoreCore(db=VerdictDB(tmp_path))
     msgs = run_messages("r1", "A", n_frames=6)
     feed(core, msgs[:-1])
-    core.on_frame(frame("r1", "A", 6))          # expected, never verified: one missing step per pair
-    core.on_verdict(verdict("r1", "A", 1, 2, 3, total_ms=9.0))  # a recomputed step: a duplicate, in the history
+    core.on_frame(frame("r1", "A", 6))  # expected, never verified: one missing step per pair
+    core.on_verdict(
+        verdict("r1", "A", 1, 2, 3, total_ms=9.0)
+    )  # a recomputed step: a duplicate, in the history
     feed(core, msgs[-1:])
     before = answers(core, "r1")
     core.close()
@@ -60,7 +64,7 @@ def test_a_new_store_on_the_same_directory_answers_as_the_first(tmp_path):
 def test_uncommitted_writes_are_only_what_the_last_batch_held(tmp_path):
     core = StoreCore(db=VerdictDB(tmp_path))
     feed(core, run_messages("r1", "A", n_frames=3))
-    assert core.flush_if_due(60_000) == 0          # not due yet
+    assert core.flush_if_due(60_000) == 0  # not due yet
     assert core.store.pending_writes()[0] > 0
     assert core.flush_if_due(0) > 0
     assert core.store.pending_writes()[0] == 0
@@ -84,17 +88,26 @@ def test_a_file_of_another_run_or_not_sqlite_is_refused(tmp_path):
 def test_claims_new_append_overwrite(tmp_path):
     core = StoreCore(db=VerdictDB(tmp_path))
     assert core.claim("r1", "A", "new", "c1")["granted"]
-    assert core.claim("r1", "A", "new", "c1")["granted"]          # the same claim again: a retry
+    assert core.claim("r1", "A", "new", "c1")["granted"]  # the same claim again: a retry
     feed(core, run_messages("r1", "A", n_frames=4))
     refused = core.claim("r1", "A", "new", "c2")
-    assert not refused["granted"] and "already holds 1 log" in refused["reason"] and "--overwrite" in refused["reason"]
-    assert not core.claim("r1", "B", "new", "c3")["granted"]       # another log, but mode new
+    assert (
+        not refused["granted"]
+        and "already holds 1 log" in refused["reason"]
+        and "--overwrite" in refused["reason"]
+    )
+    assert not core.claim("r1", "B", "new", "c3")["granted"]  # another log, but mode new
     rep = core.claim("r1", "A", "append", "c4")
     assert not rep["granted"] and "already part of run" in rep["reason"]
     assert core.claim("r1", "B", "append", "c5")["granted"]
     feed(core, run_messages("r1", "B", n_frames=3))
     sm = json.loads(core.answer("nabrt/r1/verdicts/summary", ""))
-    assert sm["logs"] == ["A", "B"] and sm["steps"] == 2 * (4 + 3) and sm["verified"] == 14 and sm["missing"] == 0
+    assert (
+        sm["logs"] == ["A", "B"]
+        and sm["steps"] == 2 * (4 + 3)
+        and sm["verified"] == 14
+        and sm["missing"] == 0
+    )
     assert sm["duplicates"] == 0
 
     # overwrite drops both logs: the run holds only the new one, counted from zero
@@ -105,8 +118,8 @@ def test_claims_new_append_overwrite(tmp_path):
     again = StoreCore(db=VerdictDB(tmp_path))
     sm = json.loads(again.answer("nabrt/r1/verdicts/summary", ""))
     assert sm["logs"] == ["A"] and sm["verified"] == 4 and sm["duplicates"] == 0
-    assert not again.claim("r1", "A", "new", "c7")["granted"]      # still refused after a restart
-    assert again.claim("r1", "A", "new", "c6")["granted"]          # its own claim id is known from the file
+    assert not again.claim("r1", "A", "new", "c7")["granted"]  # still refused after a restart
+    assert again.claim("r1", "A", "new", "c6")["granted"]  # its own claim id is known from the file
     with pytest.raises(ValueError, match="claim mode"):
         again.claim("r1", "A", "merge", "c8")
 
@@ -129,7 +142,7 @@ def test_runs_list_counts_runs_in_memory_and_on_disk(tmp_path):
     core = StoreCore(db=VerdictDB(tmp_path))
     feed(core, run_messages("r1", "A", n_frames=3))
     core.reject_untrusted(verdict("r1", "A", 1, 2, 0, worker="mallory"))
-    core.reject_untrusted(verdict("nosuch", "A", 1, 2, 0))   # no run is created by a forgery
+    core.reject_untrusted(verdict("nosuch", "A", 1, 2, 0))  # no run is created by a forgery
     core.close()
     fresh = StoreCore(db=VerdictDB(tmp_path))
     feed(fresh, run_messages("r2", "A", n_frames=2))
@@ -153,14 +166,17 @@ def test_trust_gate_live_and_grace():
     assert not g.trusted("arbiter-0", now=0.0)
     g.update(frozenset({"arbiter-0"}), now=1.0)
     assert g.trusted("arbiter-0", now=2.0) and not g.trusted("arbiter-1", now=2.0)
-    g.update(frozenset(), now=10.0)                     # its token went
-    assert g.trusted("arbiter-0", now=14.9)             # its last verdicts may still be on the way
+    g.update(frozenset(), now=10.0)  # its token went
+    assert g.trusted("arbiter-0", now=14.9)  # its last verdicts may still be on the way
     assert not g.trusted("arbiter-0", now=15.1)
 
 
 def test_export_rows_and_csv(tmp_path):
-    vs = [verdict("r1", "A", 1, 2, 1), verdict("r1", "A", 1, 2, 0, breach=True),
-          verdict("r1", "A", 1, 2, 1, breach=True, worker="arbiter-1")]   # a repeat of seq 1: the last wins
+    vs = [
+        verdict("r1", "A", 1, 2, 1),
+        verdict("r1", "A", 1, 2, 0, breach=True),
+        verdict("r1", "A", 1, 2, 1, breach=True, worker="arbiter-1"),
+    ]  # a repeat of seq 1: the last wins
     rows = export_rows("r1", vs)
     assert [(r["seq"], r["worker"]) for r in rows] == [(0, "arbiter-0"), (1, "arbiter-1")]
     assert rows[1]["full_breach"] is True and rows[1]["full_value"] == -1.0

@@ -12,7 +12,9 @@ from nabrt.services.verdicts.service import StoreCore
 
 def _verdict(log, ego, other, seq=0, run="r"):
     mons = tuple(SimpleNamespace(monitor=m, breach=False, degraded=False, reason="") for m in MONITORS)
-    return SimpleNamespace(run=run, log=log, ego=ego, other=other, seq=seq, monitors=mons, latency_ms={"total": 1.0})
+    return SimpleNamespace(
+        run=run, log=log, ego=ego, other=other, seq=seq, monitors=mons, latency_ms={"total": 1.0}
+    )
 
 
 def test_store_core_checks_the_pair_against_its_own_log():

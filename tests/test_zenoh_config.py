@@ -33,17 +33,22 @@ def _write(tmp_path: Path, name: str, text: str) -> Path:
 
 
 def test_file_keys_nabrt_does_not_set_take_effect_and_nabrt_keys_win(tmp_path: Path) -> None:
-    path = _write(tmp_path, "z.json5", """{
+    path = _write(
+        tmp_path,
+        "z.json5",
+        """{
         // zenoh's JSON5: comments and trailing commas
         mode: "peer",
         scouting: { delay: 345, },
         queries_default_timeout: 4321,
         transport: { link: { tx: { lease: 60000 } } },
         connect: { endpoints: ["tcp/127.0.0.1:1"] },
-    }""")
+    }""",
+    )
     ep = free_endpoint()
-    cfg = load_config(env={}, overrides={"zenoh.config_file": str(path), "zenoh.connect": [ep],
-                                         "zenoh.lease_ms": 2500})
+    cfg = load_config(
+        env={}, overrides={"zenoh.config_file": str(path), "zenoh.connect": [ep], "zenoh.lease_ms": 2500}
+    )
     conf = zenoh_config(cfg, "client")
     assert _get(conf, "scouting/delay") == 345
     assert _get(conf, "queries_default_timeout") == 4321
@@ -54,12 +59,15 @@ def test_file_keys_nabrt_does_not_set_take_effect_and_nabrt_keys_win(tmp_path: P
     assert _get(without, "scouting/delay") != 345
 
 
-@pytest.mark.parametrize(("text", "name", "expect"), [
-    ('{ mode: "client", scouting: { multicast: { enabled: false, } \n', "syntax.json5", "line 1, column"),
-    ("{ no_such_key: 3 }", "unknown.json5", "unknown field `no_such_key`"),
-    ('{ transport: { link: { tx: { lease: "long" } } } }', "type.json5", "line 1, column"),
-    ("{}", "conf.txt", "Unsupported file type"),
-])
+@pytest.mark.parametrize(
+    ("text", "name", "expect"),
+    [
+        ('{ mode: "client", scouting: { multicast: { enabled: false, } \n', "syntax.json5", "line 1, column"),
+        ("{ no_such_key: 3 }", "unknown.json5", "unknown field `no_such_key`"),
+        ('{ transport: { link: { tx: { lease: "long" } } } }', "type.json5", "line 1, column"),
+        ("{}", "conf.txt", "Unsupported file type"),
+    ],
+)
 def test_a_bad_file_is_one_line_naming_it(tmp_path: Path, text: str, name: str, expect: str) -> None:
     path = _write(tmp_path, name, text)
     with pytest.raises(ConfigError) as err:
@@ -96,8 +104,13 @@ def test_flag_env_and_toml_set_the_key(tmp_path: Path, monkeypatch: pytest.Monke
 
 def test_cli_refuses_a_bad_file_in_one_line(tmp_path: Path) -> None:
     bad = _write(tmp_path, "bad.json5", '{ mode: "router",\n  listen: { endpoints: [ }\n}\n')
-    proc = subprocess.run([sys.executable, "-m", "nabrt", "router", "-c", str(bad), "--listen", free_endpoint()],
-                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "nabrt", "router", "-c", str(bad), "--listen", free_endpoint()],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -108,22 +121,42 @@ def test_cli_refuses_a_bad_file_in_one_line(tmp_path: Path) -> None:
 def test_a_router_process_applies_the_files_access_control(tmp_path: Path) -> None:
     """``nabrt router -c FILE`` (a real process) enforces the file's access_control: a put on a
     denied key does not reach a subscriber, a put on another key does."""
-    acl = _write(tmp_path, "acl.json5", json.dumps({"access_control": {
-        "enabled": True, "default_permission": "allow",
-        "rules": [{"id": "no-verdicts", "permission": "deny", "flows": ["ingress"], "messages": ["put"],
-                   "key_exprs": ["nabrt/*/verdict/**"]}],
-        "subjects": [{"id": "everyone"}],
-        "policies": [{"rules": ["no-verdicts"], "subjects": ["everyone"]}]}}))
+    acl = _write(
+        tmp_path,
+        "acl.json5",
+        json.dumps(
+            {
+                "access_control": {
+                    "enabled": True,
+                    "default_permission": "allow",
+                    "rules": [
+                        {
+                            "id": "no-verdicts",
+                            "permission": "deny",
+                            "flows": ["ingress"],
+                            "messages": ["put"],
+                            "key_exprs": ["nabrt/*/verdict/**"],
+                        }
+                    ],
+                    "subjects": [{"id": "everyone"}],
+                    "policies": [{"rules": ["no-verdicts"], "subjects": ["everyone"]}],
+                }
+            }
+        ),
+    )
     ep = free_endpoint()
-    router = Proc([sys.executable, "-m", "nabrt", "--log-level", "WARNING", "router", "-c", str(acl),
-                   "--listen", ep])
+    router = Proc(
+        [sys.executable, "-m", "nabrt", "--log-level", "WARNING", "router", "-c", str(acl), "--listen", ep]
+    )
     try:
         router.expect("nabrt router: listening on", 60)
         cfg = load_config(env={}, overrides={"zenoh.connect": [ep]})
         with open_session(cfg, wait_s=10) as sub_s, open_session(cfg, wait_s=10) as pub_s:
             got: list[str] = []
-            subs = [sub_s.declare_subscriber(k, lambda s: got.append(str(s.key_expr)))
-                    for k in ("nabrt/*/verdict/**", "nabrt/*/frames/*")]
+            subs = [
+                sub_s.declare_subscriber(k, lambda s: got.append(str(s.key_expr)))
+                for k in ("nabrt/*/verdict/**", "nabrt/*/frames/*")
+            ]
             wait_subscribed(pub_s, "nabrt/r1/frames/l")
             wait_subscribed(pub_s, "nabrt/r1/verdict/0/l/1/2")  # the forged put would reach it
             pub_s.put("nabrt/r1/verdict/0/l/1/2", b"forged")

@@ -7,8 +7,8 @@ the same port, and the clients recover by themselves (subscriber, queryable, liv
 from __future__ import annotations
 
 import json
-import sys
 import signal
+import sys
 import time
 
 import pytest

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from wait_helpers import wait_queryable, wait_subscribed, wait_until
 
 from nabrt.common import keys
 from nabrt.common import messages as m
 from nabrt.common import zenoh_runtime as zr
 from nabrt.common.service import Service, default_worker_name
-from wait_helpers import wait_queryable, wait_subscribed, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]  # a hang guard; the waits poll
 
@@ -121,7 +121,9 @@ def test_queryable_outcomes(sessions):
         assert e.value.code == m.ErrorCode.BAD_REQUEST
         with pytest.raises(zr.NoWorker):
             zr.get_one(b, "t/rt/q?skip", None, 2.0)
-        with pytest.raises(zr.RemoteError) as e:  # an ErrorReply as a normal reply, where a Frame was expected
+        with pytest.raises(
+            zr.RemoteError
+        ) as e:  # an ErrorReply as a normal reply, where a Frame was expected
             zr.get_one(b, "t/rt/q", msg, 2.0, expect=m.Frame)
         assert e.value.code == m.ErrorCode.TIMEOUT
         with pytest.raises(m.MessageError, match="message must be a map|msgpack"):  # not the expected message
@@ -161,8 +163,9 @@ def test_safe_subscriber_counts_bad_messages(sessions):
     a, b = sessions
     stats = zr.Stats()
     got: list[m.Frame] = []
-    sub = zr.declare_safe_subscriber(b, "t/rt/frames", lambda k, p: got.append(m.Frame.from_wire(p)), stats,
-                                     name="frames")
+    sub = zr.declare_safe_subscriber(
+        b, "t/rt/frames", lambda k, p: got.append(m.Frame.from_wire(p)), stats, name="frames"
+    )
     try:
         wait_subscribed(a, "t/rt/frames")
         frame = m.Frame(run="r", log="l", seq=1, timestamp_ms=100, agents=())
@@ -261,14 +264,23 @@ def test_lookup_message_through_zenoh(sessions):
     """A realistic batch (4096 states) goes through a queryable and back intact."""
     a, b = sessions
     rng = np.random.default_rng(0)
-    req = m.LookupRequest(cache_id="c1", states=rng.normal(size=(4096, 5)).astype(np.float32),
-                          entry_sets=(("full",),), set_index=np.zeros(4096, np.int32))
+    req = m.LookupRequest(
+        cache_id="c1",
+        states=rng.normal(size=(4096, 5)).astype(np.float32),
+        entry_sets=(("full",),),
+        set_index=np.zeros(4096, np.int32),
+    )
 
     def lookup(r: zr.Request) -> m.LookupReply:
         q = r.message(m.LookupRequest)
         n = q.states.shape[0]
-        return m.LookupReply(cache_id=q.cache_id, values=q.states[:, 0], gradients=q.states,
-                             in_grid=np.ones(n, bool), entry_used=np.zeros(n, np.int32))
+        return m.LookupReply(
+            cache_id=q.cache_id,
+            values=q.states[:, 0],
+            gradients=q.states,
+            in_grid=np.ones(n, bool),
+            entry_used=np.zeros(n, np.int32),
+        )
 
     q = zr.declare_safe_queryable(a, keys.lookup("c1"), lookup)
     try:
@@ -286,8 +298,11 @@ def test_routers_join_whatever_their_start_order(cfg):
     with zr.EmbeddedRouter(cfg, listen=[e1], connect=[e2]):
         assert time.monotonic() - t0 < 3  # does not block on the missing router
         time.sleep(0.5)  # the scenario itself: router 1 retries its connect before router 2 exists
-        with zr.EmbeddedRouter(cfg, listen=[e2]), zr.open_session(cfg, connect=[e1]) as a, \
-                zr.open_session(cfg, connect=[e2]) as b:
+        with (
+            zr.EmbeddedRouter(cfg, listen=[e2]),
+            zr.open_session(cfg, connect=[e1]) as a,
+            zr.open_session(cfg, connect=[e2]) as b,
+        ):
             q = zr.declare_safe_queryable(a, "t/rt/multi", lambda req: b"across")
             try:
                 deadline = time.monotonic() + 60
@@ -361,13 +376,20 @@ def test_queued_subscribers_keep_order_count_errors_and_batch(cfg, sessions):
         t0 = time.monotonic()
         for i in range(50):
             zr.put(client, "t/rtq/a" if i % 2 else "t/rtq/b", b"bad" if i == 7 else str(i).encode())
-        assert _eventually(lambda: json.loads(zr.get_one(client, keys.stats("queued", "w1"), None, 2.0))
-                           .get("queued_inputs", 0) >= 40, 5.0)  # queued while the handler is held up
+        assert _eventually(
+            lambda: (
+                json.loads(zr.get_one(client, keys.stats("queued", "w1"), None, 2.0)).get("queued_inputs", 0)
+                >= 40
+            ),
+            5.0,
+        )  # queued while the handler is held up
         assert time.monotonic() - t0 < 4.0
         s.gate.set()
         assert _eventually(lambda: len(s.seen) == 49)
         for key, parity in (("t/rtq/a", 1), ("t/rtq/b", 0)):  # each subscriber's samples in order
-            assert [int(p) for k, p, _ in s.seen if k == key] == [i for i in range(50) if i % 2 == parity and i != 7]
+            assert [int(p) for k, p, _ in s.seen if k == key] == [
+                i for i in range(50) if i % 2 == parity and i != 7
+            ]
         assert {t for _, _, t in s.seen} == {"queued-work"}
         assert s.batches >= 1
         doc = json.loads(zr.get_one(client, keys.stats("queued", "w1"), None, 2.0))

@@ -19,8 +19,12 @@ T = TypeVar("T")
 GENEROUS_S = 60.0
 
 
-def wait_until(predicate: Callable[[], T], timeout_s: float = GENEROUS_S, what: str = "the condition",
-               interval_s: float = 0.02) -> T:
+def wait_until(
+    predicate: Callable[[], T],
+    timeout_s: float = GENEROUS_S,
+    what: str = "the condition",
+    interval_s: float = 0.02,
+) -> T:
     """Poll ``predicate()`` until it returns a truthy value (returned) or ``timeout_s`` passes
     (``AssertionError`` naming ``what``). The predicate is always tried once more at the deadline."""
     deadline = time.monotonic() + timeout_s

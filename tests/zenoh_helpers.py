@@ -23,8 +23,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 REPO = Path(__file__).resolve().parent.parent
 SERVICE = "itest"
@@ -35,13 +35,22 @@ ECHO_KEY = "nabrt-test/echo"
 class Proc:
     """A child process in its own process group with line-buffered stdout collected on a thread."""
 
-    def __init__(self, argv: Sequence[str], *, stdin: bool = False, env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, argv: Sequence[str], *, stdin: bool = False, env: dict[str, str] | None = None
+    ) -> None:
         full_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         self.argv = list(argv)
         self.popen = subprocess.Popen(
-            self.argv, cwd=REPO, env=full_env, text=True, bufsize=1, start_new_session=True,
-            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT)
+            self.argv,
+            cwd=REPO,
+            env=full_env,
+            text=True,
+            bufsize=1,
+            start_new_session=True,
+            stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         self.lines: queue.Queue[str] = queue.Queue()
         self.history: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -60,16 +69,20 @@ class Proc:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise TimeoutError(f"{self.argv[:4]}: no line starting with {prefix!r} within {timeout_s} s; "
-                                   f"output so far: {self.history[-20:]}")
+                raise TimeoutError(
+                    f"{self.argv[:4]}: no line starting with {prefix!r} within {timeout_s} s; "
+                    f"output so far: {self.history[-20:]}"
+                )
             try:
                 line = self.lines.get(timeout=min(left, 0.2))
             except queue.Empty:
                 if self.popen.poll() is not None:
                     self._reader.join(2.0)  # the last lines may still be on their way
                 if self.popen.poll() is not None and self.lines.empty():
-                    raise RuntimeError(f"{self.argv[:4]} exited with {self.popen.returncode} before "
-                                       f"{prefix!r}; output: {self.history[-20:]}") from None
+                    raise RuntimeError(
+                        f"{self.argv[:4]} exited with {self.popen.returncode} before "
+                        f"{prefix!r}; output: {self.history[-20:]}"
+                    ) from None
                 continue
             if line.startswith(prefix):
                 return line
@@ -132,8 +145,14 @@ def script(role: str, *args: str) -> list[str]:
 def _cfg(endpoint: str):
     from nabrt.common.config import load_config
 
-    return load_config(overrides={"zenoh.connect": [endpoint], "zenoh.listen": [endpoint],
-                                  "zenoh.retry_period_ms": 50, "service.n_shards": 16})
+    return load_config(
+        overrides={
+            "zenoh.connect": [endpoint],
+            "zenoh.listen": [endpoint],
+            "zenoh.retry_period_ms": 50,
+            "service.n_shards": 16,
+        }
+    )
 
 
 def _worker(endpoint: str, name: str) -> int:
@@ -196,7 +215,7 @@ def _driver(endpoint: str) -> int:
                     break
                 else:
                     print(f"ERROR unknown command {cmd!r}", flush=True)
-            except Exception as exc:  # noqa: BLE001 - report, keep serving the test
+            except Exception as exc:
                 print(f"ERROR {type(exc).__name__}: {exc}", flush=True)
         tracker.close()
     return 0

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, TypeVar
+from typing import TypeVar
 
 import zenoh
+
 from nabrt.common.messages import ErrorCode, ErrorReply, Message, MessageError
 from nabrt.common.zenoh_runtime.stats import Stats
 
@@ -22,6 +24,7 @@ class ServiceError(Exception):
         super().__init__(message)
         self.code = ErrorCode(code)
         self.message = message
+
 
 _M = TypeVar("_M", bound=Message)
 
@@ -62,9 +65,15 @@ def _has_wild(key: str) -> bool:
     return "*" in key or "$" in key
 
 
-def declare_safe_queryable(session: zenoh.Session, key: str, handler: Callable[[Request], _Reply],
-                           stats: Stats | None = None, *, name: str | None = None,
-                           complete: bool = False) -> zenoh.Queryable:
+def declare_safe_queryable(
+    session: zenoh.Session,
+    key: str,
+    handler: Callable[[Request], _Reply],
+    stats: Stats | None = None,
+    *,
+    name: str | None = None,
+    complete: bool = False,
+) -> zenoh.Queryable:
     """Declare a queryable on ``key`` that never leaves a query unanswered or unfinalised.
 
     ``handler(request)`` returns a Message, bytes, str, a JSON-able dict, or None (no reply:
@@ -89,7 +98,7 @@ def declare_safe_queryable(session: zenoh.Session, key: str, handler: Callable[[
                 if data is not None:
                     reply_key = qkey if not _has_wild(qkey) or _has_wild(key) else key
                     query.reply(reply_key, data)
-            except Exception as exc:  # noqa: BLE001 - every failure becomes an error reply
+            except Exception as exc:
                 if isinstance(exc, MessageError):
                     code = ErrorCode.BAD_REQUEST
                 elif isinstance(exc, ServiceError):
@@ -99,18 +108,25 @@ def declare_safe_queryable(session: zenoh.Session, key: str, handler: Callable[[
                     log.exception("queryable %s: handler failed", key)
                 error = f"{code.name}: {type(exc).__name__}: {exc}"
                 try:
-                    err = ErrorReply(code=code, message=f"{type(exc).__name__}: {exc}"[:4000],
-                                     request=endpoint[:4000])
+                    err = ErrorReply(
+                        code=code, message=f"{type(exc).__name__}: {exc}"[:4000], request=endpoint[:4000]
+                    )
                     query.reply_err(err.to_wire())
-                except Exception:  # noqa: BLE001 - the reply itself failed (session closing)
+                except Exception:
                     log.debug("queryable %s: could not send the error reply", key, exc_info=True)
         stats.record(endpoint, time.perf_counter() - started, error)
 
     return session.declare_queryable(key, on_query, complete=complete)
 
 
-def declare_safe_subscriber(session: zenoh.Session, key: str, handler: Callable[[str, bytes], None],
-                            stats: Stats | None = None, *, name: str | None = None) -> zenoh.Subscriber:
+def declare_safe_subscriber(
+    session: zenoh.Session,
+    key: str,
+    handler: Callable[[str, bytes], None],
+    stats: Stats | None = None,
+    *,
+    name: str | None = None,
+) -> zenoh.Subscriber:
     """Subscribe ``handler(key, payload)`` to ``key``; exceptions are counted, logged, never fatal.
 
     A :class:`~common.messages.MessageError` (bad input) is counted as an error with the
@@ -128,8 +144,9 @@ def declare_safe_subscriber(session: zenoh.Session, key: str, handler: Callable[
     return session.declare_subscriber(key, on_sample)
 
 
-def run_sample_handler(endpoint: str, handler: Callable[[str, bytes], None], key: str, payload: bytes,
-                       stats: Stats) -> None:
+def run_sample_handler(
+    endpoint: str, handler: Callable[[str, bytes], None], key: str, payload: bytes, stats: Stats
+) -> None:
     """``handler(key, payload)`` with the subscribers' error policy: a ``MessageError`` is counted as
     ``BAD_REQUEST`` and logged at WARNING, anything else as ``INTERNAL`` with a traceback; never raises."""
     started = time.perf_counter()
@@ -139,7 +156,7 @@ def run_sample_handler(endpoint: str, handler: Callable[[str, bytes], None], key
     except MessageError as exc:
         error = f"BAD_REQUEST: {exc}"
         log.warning("subscriber %s: rejected a sample on %s: %s", endpoint, key, exc)
-    except Exception as exc:  # noqa: BLE001 - one bad input never stops the others
+    except Exception as exc:
         error = f"INTERNAL: {type(exc).__name__}: {exc}"
         log.exception("subscriber %s: handler failed", endpoint)
     stats.record(endpoint, time.perf_counter() - started, error)

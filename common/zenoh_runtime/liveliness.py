@@ -6,9 +6,10 @@ import contextlib
 import logging
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import zenoh
+
 from nabrt.common import keys
 
 log = logging.getLogger("nabrt.common.zenoh_runtime")
@@ -27,14 +28,16 @@ class LivenessTracker:
     come back.
     """
 
-    def __init__(self, session: zenoh.Session, service: str,
-                 on_change: Callable[[frozenset[str]], None] | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, service: str, on_change: Callable[[frozenset[str]], None] | None = None
+    ) -> None:
         self.service = keys.check_part(service, "service")
         self._on_change = on_change
         self._lock = threading.Condition()
         self._workers: set[str] = set()
-        self._sub = session.liveliness().declare_subscriber(keys.alive_all(self.service), self._on_sample,
-                                                           history=True)
+        self._sub = session.liveliness().declare_subscriber(
+            keys.alive_all(self.service), self._on_sample, history=True
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         worker = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -49,7 +52,7 @@ class LivenessTracker:
         if after != before and self._on_change is not None:
             try:
                 self._on_change(after)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 log.exception("liveness %s: on_change failed", self.service)
 
     def workers(self) -> frozenset[str]:

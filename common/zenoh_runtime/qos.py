@@ -19,8 +19,11 @@ class QoS:
 
     def kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``session.put`` / ``declare_publisher`` / ``session.get``."""
-        return {"congestion_control": self.congestion_control, "priority": self.priority,
-                "express": self.express}
+        return {
+            "congestion_control": self.congestion_control,
+            "priority": self.priority,
+            "express": self.express,
+        }
 
 
 QOS_STREAM = QoS("stream", zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA)

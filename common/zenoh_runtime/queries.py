@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any, TypeVar, overload
 
 import zenoh
+
 from nabrt.common.messages import ErrorCode, ErrorReply, Message, MessageError
 from nabrt.common.zenoh_runtime.qos import QOS_OUTPUT, QOS_QUERY, QoS
 
@@ -46,14 +47,26 @@ def _reply_error(err: Any, key: str) -> QueryError:
     return RemoteError(ErrorCode.UNAVAILABLE, text[:500])
 
 
-def get_all(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
-            *, qos: QoS = QOS_QUERY) -> tuple[list[tuple[str, bytes]], list[QueryError]]:
+def get_all(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | Message | None = None,
+    timeout_s: float = 5.0,
+    *,
+    qos: QoS = QOS_QUERY,
+) -> tuple[list[tuple[str, bytes]], list[QueryError]]:
     """Every reply to a get within ``timeout_s``: ``([(key, payload), ...], [errors])``."""
     if timeout_s <= 0:
         raise ValueError("timeout_s must be positive")
     data = payload.to_wire() if isinstance(payload, Message) else payload
-    replies = session.get(key, payload=data, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
-                          consolidation=zenoh.ConsolidationMode.NONE, **qos.kwargs())
+    replies = session.get(
+        key,
+        payload=data,
+        timeout=timeout_s,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        **qos.kwargs(),
+    )
     ok: list[tuple[str, bytes]] = []
     errors: list[QueryError] = []
     for reply in replies:
@@ -65,13 +78,34 @@ def get_all(session: zenoh.Session, key: str, payload: bytes | Message | None = 
 
 
 @overload
-def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
-            *, expect: None = None, qos: QoS = QOS_QUERY) -> bytes: ...
+def get_one(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | Message | None = None,
+    timeout_s: float = 5.0,
+    *,
+    expect: None = None,
+    qos: QoS = QOS_QUERY,
+) -> bytes: ...
 @overload
-def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
-            *, expect: type[_M], qos: QoS = QOS_QUERY) -> _M: ...
-def get_one(session: zenoh.Session, key: str, payload: bytes | Message | None = None, timeout_s: float = 5.0,
-            *, expect: type[Message] | None = None, qos: QoS = QOS_QUERY) -> bytes | Message:
+def get_one(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | Message | None = None,
+    timeout_s: float = 5.0,
+    *,
+    expect: type[_M],
+    qos: QoS = QOS_QUERY,
+) -> _M: ...
+def get_one(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | Message | None = None,
+    timeout_s: float = 5.0,
+    *,
+    expect: type[Message] | None = None,
+    qos: QoS = QOS_QUERY,
+) -> bytes | Message:
     """The first good reply to a get on ``key`` (bytes, or an ``expect`` message).
 
     Raises :class:`NoWorker` when nothing answers, :class:`QueryTimeout` when something

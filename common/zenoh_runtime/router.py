@@ -6,9 +6,11 @@ import contextlib
 import logging
 import signal
 import threading
-from typing import Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import zenoh
+
 from nabrt.common.config import Config
 from nabrt.common.zenoh_runtime.session import RouterUnreachable, zenoh_config
 
@@ -21,20 +23,24 @@ class EmbeddedRouter:
     ``listen`` defaults to ``cfg.zenoh.listen``; ``endpoints`` says where clients connect.
     """
 
-    def __init__(self, cfg: Config, listen: Iterable[str] | None = None,
-                 connect: Iterable[str] | None = None) -> None:
+    def __init__(
+        self, cfg: Config, listen: Iterable[str] | None = None, connect: Iterable[str] | None = None
+    ) -> None:
         self.cfg = cfg
         self.endpoints: tuple[str, ...] = tuple(listen) if listen is not None else tuple(cfg.zenoh.listen)
         self._connect = connect
         self.session: zenoh.Session | None = None
 
-    def open(self) -> "EmbeddedRouter":
+    def open(self) -> EmbeddedRouter:
         if self.session is None:
             try:
-                self.session = zenoh.open(zenoh_config(self.cfg, "router", listen=self.endpoints,
-                                                       connect=self._connect))
+                self.session = zenoh.open(
+                    zenoh_config(self.cfg, "router", listen=self.endpoints, connect=self._connect)
+                )
             except zenoh.ZError as exc:
-                raise RouterUnreachable(f"cannot start a router on {', '.join(self.endpoints)}: {exc}") from None
+                raise RouterUnreachable(
+                    f"cannot start a router on {', '.join(self.endpoints)}: {exc}"
+                ) from None
             log.info("embedded zenoh router listening on %s", ", ".join(self.endpoints))
         return self
 
@@ -44,14 +50,16 @@ class EmbeddedRouter:
                 self.session.close()
             self.session = None
 
-    def __enter__(self) -> "EmbeddedRouter":
+    def __enter__(self) -> EmbeddedRouter:
         return self.open()
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
 
-def run_router(cfg: Config, *, stop: threading.Event | None = None, ready: Callable[[], None] | None = None) -> int:
+def run_router(
+    cfg: Config, *, stop: threading.Event | None = None, ready: Callable[[], None] | None = None
+) -> int:
     """Run a router on ``cfg.zenoh.listen`` until SIGINT/SIGTERM (or ``stop`` is set); returns 0.
 
     Prints ``nabrt router: listening on <endpoints>`` on stdout once it listens.

@@ -24,7 +24,9 @@ def _ins(conf: zenoh.Config, key: str, value: Any) -> None:
 _RUST_AT = re.compile(r"\s+at\s+\S+\.rs:\d+\.?\s*$")
 _PEST_AT = re.compile(r"-->\s*(\d+):(\d+)")
 _PEST_MSG = re.compile(r"^\s*=\s*(.+)$", re.M)
-_JSON_MSG = re.compile(r'msg:\s*"(.*?)",\s*location:\s*Some\(Location\s*\{\s*line:\s*(\d+),\s*column:\s*(\d+)')
+_JSON_MSG = re.compile(
+    r'msg:\s*"(.*?)",\s*location:\s*Some\(Location\s*\{\s*line:\s*(\d+),\s*column:\s*(\d+)'
+)
 
 
 def _zenoh_error_line(text: str) -> str:
@@ -50,8 +52,14 @@ def load_zenoh_file(path: str | os.PathLike[str]) -> zenoh.Config:
         raise ConfigError(f"zenoh config file {p}: {_zenoh_error_line(str(exc))}") from None
 
 
-def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str] | None = None,
-                 listen: Iterable[str] | None = None, wait_s: float | None = None) -> zenoh.Config:
+def zenoh_config(
+    cfg: Config,
+    mode: str | None = None,
+    *,
+    connect: Iterable[str] | None = None,
+    listen: Iterable[str] | None = None,
+    wait_s: float | None = None,
+) -> zenoh.Config:
     """A zenoh.Config for ``mode`` (default ``cfg.zenoh.mode``) from the nabrt configuration.
 
     client/peer: connect to ``cfg.zenoh.connect`` (waiting forever, retrying every
@@ -83,8 +91,11 @@ def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
     else:
         _ins(conf, "connect/timeout_ms", -1 if wait_s is None else max(1, int(wait_s * 1000)))
     _ins(conf, "connect/exit_on_failure", False)
-    retry = {"period_init_ms": zc.retry_period_ms, "period_max_ms": max(zc.retry_period_ms, 2 * zc.retry_period_ms),
-             "period_increase_factor": 1.5}
+    retry = {
+        "period_init_ms": zc.retry_period_ms,
+        "period_max_ms": max(zc.retry_period_ms, 2 * zc.retry_period_ms),
+        "period_increase_factor": 1.5,
+    }
     _ins(conf, "connect/retry", retry)
     _ins(conf, "listen/retry", retry)
     _ins(conf, "listen/timeout_ms", 0)
@@ -96,8 +107,14 @@ def zenoh_config(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
 
 
 @contextlib.contextmanager
-def open_session(cfg: Config, mode: str | None = None, *, connect: Iterable[str] | None = None,
-                 listen: Iterable[str] | None = None, wait_s: float | None = None) -> Iterator[zenoh.Session]:
+def open_session(
+    cfg: Config,
+    mode: str | None = None,
+    *,
+    connect: Iterable[str] | None = None,
+    listen: Iterable[str] | None = None,
+    wait_s: float | None = None,
+) -> Iterator[zenoh.Session]:
     """A session for ``cfg`` (see :func:`zenoh_config`), closed on exit.
 
     Opening a client blocks until a router is reachable: forever by default (services: start
@@ -108,7 +125,9 @@ def open_session(cfg: Config, mode: str | None = None, *, connect: Iterable[str]
         session = zenoh.open(zenoh_config(cfg, mode, connect=connect, listen=listen, wait_s=wait_s))
     except zenoh.ZError as exc:
         where = ", ".join(connect if connect is not None else cfg.zenoh.connect)
-        raise RouterUnreachable(f"cannot open a zenoh {mode or cfg.zenoh.mode} session (connect {where}): {exc}") from None
+        raise RouterUnreachable(
+            f"cannot open a zenoh {mode or cfg.zenoh.mode} session (connect {where}): {exc}"
+        ) from None
     try:
         yield session
     finally:
@@ -129,7 +148,7 @@ def open_interruptible(cfg: Config, stop: threading.Event, mode: str | None = No
     def opener() -> None:
         try:
             box["session"] = zenoh.open(conf)
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             box["error"] = exc
         done.set()
         if stop.is_set() and "session" in box:

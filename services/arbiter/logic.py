@@ -76,7 +76,7 @@ class PairStep:
     other_state: tuple[float, float, float, float]
     prediction: Any = None
     negotiation: Any = None
-    prediction_note: str = ""    # why the prediction is missing, if the caller knows (e.g. "timeout")
+    prediction_note: str = ""  # why the prediction is missing, if the caller knows (e.g. "timeout")
     negotiation_note: str = ""
 
 
@@ -108,7 +108,7 @@ class _Plan:
     state_row: int = 0
     entries: tuple[str, ...] = (FULL,)
     reasons: list[str] = field(default_factory=list)
-    invalid: str = ""    # non-empty: no lookup possible, the monitor fails unsafe with this reason
+    invalid: str = ""  # non-empty: no lookup possible, the monitor fails unsafe with this reason
 
 
 def _finite_state(s: Sequence[float]) -> bool:
@@ -182,18 +182,25 @@ class Arbiter:
     lets negotiation entries that the cache does not hold be rejected before the lookup.
     """
 
-    def __init__(self, cfg: Config, lattice: Lattice | None = None, known_entries: Sequence[str] | None = None,
-                 outside_grid_safe: Callable[[np.ndarray, Any, np.ndarray], np.ndarray] | None = None,
-                 safety_control: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        lattice: Lattice | None = None,
+        known_entries: Sequence[str] | None = None,
+        outside_grid_safe: Callable[[np.ndarray, Any, np.ndarray], np.ndarray] | None = None,
+        safety_control: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.lattice = lattice or Lattice.from_config(cfg)
         self.known = frozenset(known_entries) if known_entries is not None else None
         if outside_grid_safe is None:
             # the pure bound: no cache needed
             from nabrt.brt_cache.fallback import outside_grid_safe as default_bound
+
             outside_grid_safe = default_bound
         if safety_control is None:
             from nabrt.brt_cache.lookup import safety_control as default_control
+
             safety_control = default_control
         self._outside_safe = outside_grid_safe
         self._control = safety_control
@@ -206,7 +213,6 @@ class Arbiter:
             return max(self.lattice.bounds(e)[0][1] for e in entries)
         except ValueError:
             return math.nan
-
 
     def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
         """Relative states (appended to ``rows``) and entry sets of the three monitors."""
@@ -222,11 +228,17 @@ class Arbiter:
             pred_reason = _prediction_problem(pred, step)
         if not pred_reason:
             try:
-                path = prediction_frame(np.asarray(pred.path_xy, dtype=np.float64),
-                                        float(step.other_state[2]))
-                s = np.asarray(relative_state_frenet(np.asarray(step.ego_state, dtype=np.float64),
-                                                     np.asarray(step.other_state, dtype=np.float64), path),
-                               dtype=np.float64).reshape(-1)
+                path = prediction_frame(
+                    np.asarray(pred.path_xy, dtype=np.float64), float(step.other_state[2])
+                )
+                s = np.asarray(
+                    relative_state_frenet(
+                        np.asarray(step.ego_state, dtype=np.float64),
+                        np.asarray(step.other_state, dtype=np.float64),
+                        path,
+                    ),
+                    dtype=np.float64,
+                ).reshape(-1)
                 if s.shape != (5,) or not np.isfinite(s).all():
                     pred_reason = "Frenet projection failed"
                 else:
@@ -248,13 +260,18 @@ class Arbiter:
 
         nego = step.negotiation
         if nego is None:
-            nego_reason = "no negotiation result" + (f" ({step.negotiation_note})" if step.negotiation_note else "")
+            nego_reason = "no negotiation result" + (
+                f" ({step.negotiation_note})" if step.negotiation_note else ""
+            )
         else:
             nego_reason = _negotiation_problem(nego, step, self.known)
         if nego_reason:
             # docs/DESIGN.md §2: missing/late negotiation → the prediction-based BRT, degraded.
-            plans["negotiation"] = _Plan(state_row=pp.state_row, entries=pred_entries,
-                                         reasons=list(pp.reasons) + [nego_reason + " → prediction-based BRT"])
+            plans["negotiation"] = _Plan(
+                state_row=pp.state_row,
+                entries=pred_entries,
+                reasons=list(pp.reasons) + [nego_reason + " → prediction-based BRT"],
+            )
         else:
             nego_entries, frenet = lookup_entries(nego.entries)
             npl = _Plan(state_row=frenet_row if frenet else cart_row, entries=nego_entries)
@@ -277,9 +294,13 @@ class Arbiter:
         cart = np.zeros((len(steps), 5))
         if any(finite):  # one vectorised call for every valid step
             idx = [i for i, f in enumerate(finite) if f]
-            cart[idx] = np.asarray(relative_state_cartesian(
-                np.asarray([steps[i].ego_state for i in idx], dtype=np.float64),
-                np.asarray([steps[i].other_state for i in idx], dtype=np.float64)), dtype=np.float64)
+            cart[idx] = np.asarray(
+                relative_state_cartesian(
+                    np.asarray([steps[i].ego_state for i in idx], dtype=np.float64),
+                    np.asarray([steps[i].other_state for i in idx], dtype=np.float64),
+                ),
+                dtype=np.float64,
+            )
         for i, step in enumerate(steps):
             s = cart[i]
             if not finite[i] or not np.isfinite(s).all():
@@ -322,7 +343,12 @@ class Arbiter:
                 in_grid = np.asarray(res.in_grid, dtype=bool).reshape(-1)
                 used = np.asarray(res.entry_used, dtype=np.int64).reshape(-1)
                 n = len(q_rows)
-                if values.shape != (n,) or grads.shape != (n, 5) or in_grid.shape != (n,) or used.shape != (n,):
+                if (
+                    values.shape != (n,)
+                    or grads.shape != (n, 5)
+                    or in_grid.shape != (n,)
+                    or used.shape != (n,)
+                ):
                     raise ValueError("lookup reply has the wrong shape")
             except Exception as exc:
                 lookup_error = f"lookup failed: {type(exc).__name__}: {exc}"[:200]
@@ -345,7 +371,9 @@ class Arbiter:
             for qi, cr in owner.items():
                 cart_of_query[qi] = rows[cr]
             try:
-                outside_ok = np.asarray(self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool).reshape(-1)
+                outside_ok = np.asarray(
+                    self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool
+                ).reshape(-1)
                 if outside_ok.shape != (len(q_rows),):
                     outside_ok = np.zeros(len(q_rows), dtype=bool)
             except Exception:
@@ -354,8 +382,9 @@ class Arbiter:
                 ok = np.isfinite(grads).all(axis=1)
                 c = np.zeros((len(q_rows), 2))
                 if ok.any():
-                    c[ok] = np.asarray(self._control(states[ok].astype(np.float64), grads[ok], self.cfg),
-                                       dtype=np.float64).reshape(-1, 2)
+                    c[ok] = np.asarray(
+                        self._control(states[ok].astype(np.float64), grads[ok], self.cfg), dtype=np.float64
+                    ).reshape(-1, 2)
                 controls = np.where(np.isfinite(c), c, 0.0)
             except Exception:
                 controls = np.zeros((len(q_rows), 2))
@@ -363,8 +392,12 @@ class Arbiter:
         out: list[Decision] = []
         for step, plans in zip(steps, all_plans):
             if plans is None:
-                invalid = tuple(MonitorDecision(m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)",
-                                                (0.0, 0.0)) for m in MONITORS)
+                invalid = tuple(
+                    MonitorDecision(
+                        m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)", (0.0, 0.0)
+                    )
+                    for m in MONITORS
+                )
                 out.append(Decision(step, invalid))
                 continue
             mons: list[MonitorDecision] = []
@@ -373,8 +406,17 @@ class Arbiter:
                 qi = q_index[(p.state_row, set_ids[p.entries])]
                 reasons = list(p.reasons)
                 if values is None:
-                    mons.append(MonitorDecision(name, NO_LOOKUP_VALUE, True, p.entries, True,
-                                                "; ".join(reasons + [lookup_error or "no lookup"]), (0.0, 0.0)))
+                    mons.append(
+                        MonitorDecision(
+                            name,
+                            NO_LOOKUP_VALUE,
+                            True,
+                            p.entries,
+                            True,
+                            "; ".join(reasons + [lookup_error or "no lookup"]),
+                            (0.0, 0.0),
+                        )
+                    )
                     continue
                 v = float(values[qi])
                 control = (float(controls[qi, 0]), float(controls[qi, 1]))
@@ -382,18 +424,48 @@ class Arbiter:
                 entries_used = (p.entries[u],) if 0 <= u < len(p.entries) else p.entries
                 if not bool(in_grid[qi]):
                     if bool(outside_ok[qi]):
-                        mons.append(MonitorDecision(name, v if math.isfinite(v) else NO_LOOKUP_VALUE, False, entries_used,
-                                                    bool(reasons), "; ".join(reasons + ["outside grid, proven safe by the distance bound"]),
-                                                    (0.0, 0.0)))
+                        mons.append(
+                            MonitorDecision(
+                                name,
+                                v if math.isfinite(v) else NO_LOOKUP_VALUE,
+                                False,
+                                entries_used,
+                                bool(reasons),
+                                "; ".join(reasons + ["outside grid, proven safe by the distance bound"]),
+                                (0.0, 0.0),
+                            )
+                        )
                     else:
-                        mons.append(MonitorDecision(name, v if math.isfinite(v) else NO_LOOKUP_VALUE, True, entries_used, True,
-                                                    "; ".join(reasons + ["outside grid"]), (0.0, 0.0)))
+                        mons.append(
+                            MonitorDecision(
+                                name,
+                                v if math.isfinite(v) else NO_LOOKUP_VALUE,
+                                True,
+                                entries_used,
+                                True,
+                                "; ".join(reasons + ["outside grid"]),
+                                (0.0, 0.0),
+                            )
+                        )
                     continue
                 if not math.isfinite(v):
-                    mons.append(MonitorDecision(name, NO_LOOKUP_VALUE, True, entries_used, True,
-                                                "; ".join(reasons + ["invalid lookup value"]), (0.0, 0.0)))
+                    mons.append(
+                        MonitorDecision(
+                            name,
+                            NO_LOOKUP_VALUE,
+                            True,
+                            entries_used,
+                            True,
+                            "; ".join(reasons + ["invalid lookup value"]),
+                            (0.0, 0.0),
+                        )
+                    )
                     continue
-                mons.append(MonitorDecision(name, v, v < 0.0, entries_used, bool(reasons), "; ".join(reasons), control))
+                mons.append(
+                    MonitorDecision(
+                        name, v, v < 0.0, entries_used, bool(reasons), "; ".join(reasons), control
+                    )
+                )
             out.append(Decision(step, tuple(mons)))
         return out
 
@@ -403,18 +475,39 @@ def to_verdict(decision: Decision, run: str, latency_ms: Mapping[str, float], wo
     from nabrt.common.messages import MonitorVerdict, Verdict
 
     st = decision.step
-    mons = tuple(MonitorVerdict(monitor=m.monitor, value=float(m.value), breach=bool(m.breach),
-                                entries=tuple(m.entries), degraded=bool(m.degraded), reason=m.reason[:4000],
-                                control=(float(m.control[0]), float(m.control[1])))
-                 for m in decision.monitors)
-    return Verdict(run=run, log=st.log, ego=int(st.ego), other=int(st.other), seq=int(st.seq),
-                   timestamp_ms=int(st.timestamp_ms), monitors=mons,
-                   latency_ms={k: max(0.0, float(v)) for k, v in latency_ms.items()}, worker=worker)
+    mons = tuple(
+        MonitorVerdict(
+            monitor=m.monitor,
+            value=float(m.value),
+            breach=bool(m.breach),
+            entries=tuple(m.entries),
+            degraded=bool(m.degraded),
+            reason=m.reason[:4000],
+            control=(float(m.control[0]), float(m.control[1])),
+        )
+        for m in decision.monitors
+    )
+    return Verdict(
+        run=run,
+        log=st.log,
+        ego=int(st.ego),
+        other=int(st.other),
+        seq=int(st.seq),
+        timestamp_ms=int(st.timestamp_ms),
+        monitors=mons,
+        latency_ms={k: max(0.0, float(v)) for k, v in latency_ms.items()},
+        worker=worker,
+    )
 
 
-def step_inputs(frame: Any, pairs_present: Sequence[tuple[int, int]], predictions: Mapping[int, Any],
-                negotiations: Mapping[tuple[int, int], Any], pred_note: str = "",
-                nego_note: str = "") -> list[PairStep]:
+def step_inputs(
+    frame: Any,
+    pairs_present: Sequence[tuple[int, int]],
+    predictions: Mapping[int, Any],
+    negotiations: Mapping[tuple[int, int], Any],
+    pred_note: str = "",
+    nego_note: str = "",
+) -> list[PairStep]:
     """The ``PairStep``s of one frame: each present pair's states from the frame, the other car's
     prediction and the pair's negotiation result (absent ones ``None``, with the note saying why).
     The in-process pipeline and the arbiter service build their steps with this."""
@@ -422,9 +515,19 @@ def step_inputs(frame: Any, pairs_present: Sequence[tuple[int, int]], prediction
     out = []
     for ego, other in pairs_present:
         e, o = by_id[ego], by_id[other]
-        out.append(PairStep(log=frame.log, ego=ego, other=other, seq=frame.seq, timestamp_ms=frame.timestamp_ms,
-                            ego_state=(e.x_m, e.y_m, e.psi_rad, e.v_mps),
-                            other_state=(o.x_m, o.y_m, o.psi_rad, o.v_mps),
-                            prediction=predictions.get(other), negotiation=negotiations.get((ego, other)),
-                            prediction_note=pred_note, negotiation_note=nego_note))
+        out.append(
+            PairStep(
+                log=frame.log,
+                ego=ego,
+                other=other,
+                seq=frame.seq,
+                timestamp_ms=frame.timestamp_ms,
+                ego_state=(e.x_m, e.y_m, e.psi_rad, e.v_mps),
+                other_state=(o.x_m, o.y_m, o.psi_rad, o.v_mps),
+                prediction=predictions.get(other),
+                negotiation=negotiations.get((ego, other)),
+                prediction_note=pred_note,
+                negotiation_note=nego_note,
+            )
+        )
     return out

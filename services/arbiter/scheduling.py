@@ -45,7 +45,7 @@ __all__ = ["ArbiterCore", "PendingStep", "Publish", "Rejected", "RunState", "Sta
 _log = logging.getLogger("nabrt.arbiter")
 
 _MIN_FRAMES_KEPT = 512
-_MAX_FRAMES_KEPT = 50_000   # per log: beyond this even frames with unverified steps are dropped
+_MAX_FRAMES_KEPT = 50_000  # per log: beyond this even frames with unverified steps are dropped
 
 #: ``publish(run, shard, verdict)``: send one verdict (the shell puts it on ``keys.verdict``).
 Publish = Callable[[str, int, Verdict], None]
@@ -73,7 +73,7 @@ class PendingStep:
     seq: int
     arrived_s: float
     pred_deadline_s: float
-    nego_deadline_s: float | None = None   # set once the prediction arrived
+    nego_deadline_s: float | None = None  # set once the prediction arrived
     pred_at_s: float | None = None
     nego_at_s: float | None = None
 
@@ -84,12 +84,12 @@ class RunState:
     frames: dict[str, OrderedDict[int, Frame]] = field(default_factory=dict)
     arrived: dict[tuple[str, int], float] = field(default_factory=dict)
     last_t_ms: dict[str, int] = field(default_factory=dict)
-    preds: dict[tuple[str, int, int], Prediction] = field(default_factory=dict)       # (log, track, seq)
+    preds: dict[tuple[str, int, int], Prediction] = field(default_factory=dict)  # (log, track, seq)
     # (log, ego, other, seq)
     negos: dict[tuple[str, int, int, int], NegotiationResult] = field(default_factory=dict)
     verified: set[tuple[str, int, int, int]] = field(default_factory=set)
-    unverified: dict[tuple[str, int], int] = field(default_factory=dict)        # (log, seq) → steps left
-    early: dict[str, list[Frame]] = field(default_factory=dict)                # frames before the pair list
+    unverified: dict[tuple[str, int], int] = field(default_factory=dict)  # (log, seq) → steps left
+    early: dict[str, list[Frame]] = field(default_factory=dict)  # frames before the pair list
     by_ego: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → ego → others
     by_other: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → other → egos
     pairset: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict)
@@ -127,13 +127,21 @@ class ArbiterCore:
     ``clock`` gives monotonic seconds (deadlines, arrival times, the latencies in the verdicts).
     """
 
-    def __init__(self, cfg: Config, worker: str, lookup: LookupFn, publish: Publish, stats: StatsSink,
-                 arbiter: Arbiter | None = None, stage_alive: Mapping[str, Callable[[], bool]] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        worker: str,
+        lookup: LookupFn,
+        publish: Publish,
+        stats: StatsSink,
+        arbiter: Arbiter | None = None,
+        stage_alive: Mapping[str, Callable[[], bool]] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.cfg = cfg
         self.worker = worker
         self.lookup = lookup
-        self.publish = publish          # publish(run, shard, verdict) -> None
+        self.publish = publish  # publish(run, shard, verdict) -> None
         self.stats = stats
         self.clock = clock
         self.arbiter = arbiter or Arbiter(cfg)
@@ -162,8 +170,9 @@ class ArbiterCore:
         # here), so they are watched until a verdict is seen, and decided here if none comes
         # within the handover grace. key -> (pending step, monotonic deadline)
         self.handed_over: dict[tuple[str, str, int, int, int], tuple[PendingStep, float]] = {}
-        self.handover_s = (cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms
-                           + cfg.timeouts.lookup_ms) / 1000.0
+        self.handover_s = (
+            cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms + cfg.timeouts.lookup_ms
+        ) / 1000.0
 
     def _alive(self, stage: str) -> bool:
         """Whether any worker of ``stage`` is alive (a stage nobody reports on counts as alive)."""
@@ -211,8 +220,12 @@ class ArbiterCore:
                 self.pending.setdefault(key, p)
             if moved:
                 self.stats.incr("pending_handed_over", len(moved))
-                _log.info("%s lost %d shards: watching %d pending steps until their verdicts are seen",
-                          self.worker, len(lost), len(moved))
+                _log.info(
+                    "%s lost %d shards: watching %d pending steps until their verdicts are seen",
+                    self.worker,
+                    len(lost),
+                    len(moved),
+                )
             self.stats.incr("workers_changes")
             n = 0
             if gained:
@@ -224,8 +237,9 @@ class ArbiterCore:
             self.stats.set("owned_shards", len(self.owned))
             if n:
                 self.stats.incr("takeover_steps", n)
-                _log.info("%s took over %d shards, recomputing %d unverified steps", self.worker,
-                          len(gained), n)
+                _log.info(
+                    "%s took over %d shards, recomputing %d unverified steps", self.worker, len(gained), n
+                )
         self.wake.set()
 
     # -- inputs -------------------------------------------------------------------------------
@@ -279,14 +293,18 @@ class ArbiterCore:
                 first = frames[next(iter(frames))]
                 if frame.timestamp_ms >= first.timestamp_ms:
                     self.stats.incr("frames_stale")
-                    raise Rejected(f"stale frame seq {frame.seq} of {frame.log} at {frame.timestamp_ms} ms: "
-                                   f"the buffer starts at seq {first.seq}, {first.timestamp_ms} ms")
+                    raise Rejected(
+                        f"stale frame seq {frame.seq} of {frame.log} at {frame.timestamp_ms} ms: "
+                        f"the buffer starts at seq {first.seq}, {first.timestamp_ms} ms"
+                    )
                 self.stats.incr("frames_older_than_buffer")
             last_t = rs.last_t_ms.get(frame.log, frame.timestamp_ms)
             if frames and frame.seq > last_seq and frame.timestamp_ms < last_t:
                 self.stats.incr("frames_time_backwards")
-                raise Rejected(f"time goes backwards in {frame.log}: seq {frame.seq} at "
-                                f"{frame.timestamp_ms} ms after {rs.last_t_ms[frame.log]} ms")
+                raise Rejected(
+                    f"time goes backwards in {frame.log}: seq {frame.seq} at "
+                    f"{frame.timestamp_ms} ms after {rs.last_t_ms[frame.log]} ms"
+                )
             frames[frame.seq] = frame
             if frame.seq >= last_seq:
                 rs.last_t_ms[frame.log] = frame.timestamp_ms
@@ -298,13 +316,15 @@ class ArbiterCore:
             rs.arrived[(frame.log, frame.seq)] = now
             ids = {a.track_id for a in frame.agents}
             rs.unverified[(frame.log, frame.seq)] = sum(
-                1 for e, o in rs.present(frame.log, ids) if (frame.log, e, o, frame.seq) not in rs.verified)
+                1 for e, o in rs.present(frame.log, ids) if (frame.log, e, o, frame.seq) not in rs.verified
+            )
             self._add_pending(frame.run, rs, frame, now)
             self._prune(rs, frame.log)
         self.wake.set()
 
-    def _add_pending(self, run: str, rs: RunState, frame: Frame, now: float,
-                     only: frozenset[int] | None = None) -> int:
+    def _add_pending(
+        self, run: str, rs: RunState, frame: Frame, now: float, only: frozenset[int] | None = None
+    ) -> int:
         ids = {a.track_id for a in frame.agents}
         n = 0
         for ego, other in sorted(rs.present(frame.log, ids)):
@@ -334,8 +354,9 @@ class ArbiterCore:
             pairs = rs.pairs.get(msg.log)
             if pairs is not None and msg.track_id not in rs.by_other.get(msg.log, {}):
                 self.stats.incr("predictions_unknown_track")
-                raise Rejected(f"prediction for track {msg.track_id} of {msg.log}, which is no pair's "
-                               "other car")
+                raise Rejected(
+                    f"prediction for track {msg.track_id} of {msg.log}, which is no pair's other car"
+                )
             rs.preds[(msg.log, msg.track_id, msg.seq)] = msg
             other = msg.track_id
             for ego in rs.by_other.get(msg.log, {}).get(other, ()):
@@ -452,7 +473,7 @@ class ArbiterCore:
             self._next_scan_s = nxt
         ready = sorted(set(ready), key=lambda k: (k[0], k[1], k[4], k[2], k[3]))
         if len(ready) > self.max_steps_per_batch:
-            self._ready_keys.update(ready[self.max_steps_per_batch:])
+            self._ready_keys.update(ready[self.max_steps_per_batch :])
             ready = ready[: self.max_steps_per_batch]
         return ready
 
@@ -480,8 +501,12 @@ class ArbiterCore:
             n += 1
         if n:
             self.stats.incr("handover_reclaimed", n)
-            _log.warning("%s: %d handed-over steps got no verdict within %.1f s: deciding them here",
-                         self.worker, n, self.handover_s)
+            _log.warning(
+                "%s: %d handed-over steps got no verdict within %.1f s: deciding them here",
+                self.worker,
+                n,
+                self.handover_s,
+            )
 
     def step_once(self) -> int:
         """Decide and publish every step that is ready now; returns how many."""
@@ -508,10 +533,16 @@ class ArbiterCore:
                 negos = {(e, o): rs.negos.get((log, e, o, seq)) for e, o in pairs}
                 negos = {k2: v for k2, v in negos.items() if v is not None}
                 pend = [self.pending.pop(k) for k in ks]
-                pred_note = (f"not received within {self.cfg.timeouts.prediction_ms} ms"
-                             if self._alive("predictor") else "predictor not running")
-                nego_note = (f"not received within {self.cfg.timeouts.negotiation_ms} ms"
-                             if self._alive("negotiation") else "negotiation not running")
+                pred_note = (
+                    f"not received within {self.cfg.timeouts.prediction_ms} ms"
+                    if self._alive("predictor")
+                    else "predictor not running"
+                )
+                nego_note = (
+                    f"not received within {self.cfg.timeouts.negotiation_ms} ms"
+                    if self._alive("negotiation")
+                    else "negotiation not running"
+                )
                 work.append((run, frame, pairs, preds, negos, pend, pred_note, nego_note))
         steps: list[PairStep] = []
         meta: list[tuple[str, PendingStep]] = []
@@ -529,9 +560,12 @@ class ArbiterCore:
         decide_ms = (t1 - t0) * 1000.0 - per_lookup_ms
         for d, (run, p) in zip(decisions, meta):
             done = self.clock()
-            lat = {"lookup": per_lookup_ms, "arbiter": max(0.0, decide_ms),
-                   "wait": max(0.0, (done - p.arrived_s) * 1000.0 - (t1 - t0) * 1000.0),
-                   "total": (done - p.arrived_s) * 1000.0}
+            lat = {
+                "lookup": per_lookup_ms,
+                "arbiter": max(0.0, decide_ms),
+                "wait": max(0.0, (done - p.arrived_s) * 1000.0 - (t1 - t0) * 1000.0),
+                "total": (done - p.arrived_s) * 1000.0,
+            }
             if p.pred_at_s is not None:
                 lat["prediction"] = max(0.0, (p.pred_at_s - p.arrived_s) * 1000.0)
             if p.nego_at_s is not None:

@@ -63,8 +63,9 @@ class RemoteLookup:
         """The cache id served by the reachability workers (``?info``)."""
         from nabrt.common.zenoh_runtime import NoWorker, get_all
 
-        replies, errors = get_all(self.session, keys.selector(keys.lookup(keys.ANY), info=None), None,
-                                  self.timeout_s)
+        replies, errors = get_all(
+            self.session, keys.selector(keys.lookup(keys.ANY), info=None), None, self.timeout_s
+        )
         if not replies:
             raise errors[0] if errors else NoWorker("no reachability worker answers")
         infos = [json.loads(r.decode()) for _, r in replies]
@@ -73,8 +74,9 @@ class RemoteLookup:
         self.max_batch = min(self.max_batch, int(infos[0].get("max_batch", self.max_batch)))
         return self.cache_id
 
-    def __call__(self, states: np.ndarray, entry_sets: Sequence[tuple[str, ...]],
-                 set_index: np.ndarray) -> SimpleNamespace:
+    def __call__(
+        self, states: np.ndarray, entry_sets: Sequence[tuple[str, ...]], set_index: np.ndarray
+    ) -> SimpleNamespace:
         from nabrt.common.messages import LookupReply, LookupRequest
         from nabrt.common.zenoh_runtime import NoWorker, get_one
 
@@ -83,9 +85,12 @@ class RemoteLookup:
         parts = []
         for lo in range(0, n, self.max_batch):
             hi = min(n, lo + self.max_batch)
-            req = LookupRequest(cache_id=cache_id, states=np.asarray(states[lo:hi], dtype=np.float32),
-                                entry_sets=tuple(tuple(s) for s in entry_sets),
-                                set_index=np.asarray(set_index[lo:hi], dtype=np.int32)).to_wire()
+            req = LookupRequest(
+                cache_id=cache_id,
+                states=np.asarray(states[lo:hi], dtype=np.float32),
+                entry_sets=tuple(tuple(s) for s in entry_sets),
+                set_index=np.asarray(set_index[lo:hi], dtype=np.int32),
+            ).to_wire()
             workers = sorted(self.live.workers())
             key = keys.lookup(cache_id)
             data = None
@@ -102,12 +107,18 @@ class RemoteLookup:
                 raise ValueError("lookup reply has the wrong number of rows")
             parts.append(rep)
         if not parts:
-            return SimpleNamespace(values=np.zeros(0), gradients=np.zeros((0, 5)), in_grid=np.zeros(0, bool),
-                                   entry_used=np.zeros(0, np.int64))
-        return SimpleNamespace(values=np.concatenate([p.values for p in parts]),
-                               gradients=np.concatenate([p.gradients for p in parts]),
-                               in_grid=np.concatenate([p.in_grid for p in parts]),
-                               entry_used=np.concatenate([p.entry_used for p in parts]))
+            return SimpleNamespace(
+                values=np.zeros(0),
+                gradients=np.zeros((0, 5)),
+                in_grid=np.zeros(0, bool),
+                entry_used=np.zeros(0, np.int64),
+            )
+        return SimpleNamespace(
+            values=np.concatenate([p.values for p in parts]),
+            gradients=np.concatenate([p.gradients for p in parts]),
+            in_grid=np.concatenate([p.in_grid for p in parts]),
+            entry_used=np.concatenate([p.entry_used for p in parts]),
+        )
 
 
 def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None) -> Service:
@@ -121,28 +132,42 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
 
         def setup(self) -> None:
             self.lookup = RemoteLookup(self.session, self.cfg)
-            self.stage_live = {name: zr.LivenessTracker(self.session, name)
-                               for name in ("predictor", "negotiation")}
+            self.stage_live = {
+                name: zr.LivenessTracker(self.session, name) for name in ("predictor", "negotiation")
+            }
             alive = {name: (lambda t=t: bool(t.workers())) for name, t in self.stage_live.items()}
-            self.core = ArbiterCore(self.cfg, self.worker, self.lookup, self._publish, self.stats,
-                                    stage_alive=alive)
-            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
-                                    name="control")
-            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
-                                    name="frames")
-            self.subscribe_messages(keys.all_runs("pred"), messages.Prediction, self.core.on_prediction,
-                                    name="predictions")
-            self.subscribe_messages(keys.all_runs("nego"), messages.NegotiationResult,
-                                    self.core.on_negotiation, name="negotiations")
-            self.subscribe_messages(keys.all_runs("verdict"), messages.Verdict, self.core.on_verdict,
-                                    name="verdicts_seen")
+            self.core = ArbiterCore(
+                self.cfg, self.worker, self.lookup, self._publish, self.stats, stage_alive=alive
+            )
+            self.subscribe_messages(
+                keys.all_runs("control"), messages.RunControl, self.core.on_control, name="control"
+            )
+            self.subscribe_messages(
+                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames"
+            )
+            self.subscribe_messages(
+                keys.all_runs("pred"), messages.Prediction, self.core.on_prediction, name="predictions"
+            )
+            self.subscribe_messages(
+                keys.all_runs("nego"),
+                messages.NegotiationResult,
+                self.core.on_negotiation,
+                name="negotiations",
+            )
+            self.subscribe_messages(
+                keys.all_runs("verdict"), messages.Verdict, self.core.on_verdict, name="verdicts_seen"
+            )
             self.core.on_workers(self.live_workers())
             self._thread = threading.Thread(target=self._loop, name="arbiter-decide", daemon=True)
             self._thread.start()
 
         def _publish(self, run: str, shard: int, verdict: messages.Verdict) -> None:
-            zr.put(self.session, keys.verdict(run, shard, verdict.log, verdict.ego, verdict.other), verdict,
-                   zr.QOS_VERDICT)
+            zr.put(
+                self.session,
+                keys.verdict(run, shard, verdict.log, verdict.ego, verdict.other),
+                verdict,
+                zr.QOS_VERDICT,
+            )
 
         def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
             core = getattr(self, "core", None)
@@ -156,7 +181,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             for run in runs:
                 try:
                     ok, _ = zr.get_all(self.session, keys.control(run), None, 1.0)
-                except Exception:  # noqa: BLE001 - best effort; the frames stay buffered
+                except Exception:
                     continue
                 for _, payload in ok:
                     try:
@@ -174,7 +199,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                         self._fetch_missing_pairs()
                 try:
                     n = core.step_once()
-                except Exception:  # noqa: BLE001 - keep deciding the other pairs
+                except Exception:
                     _log.exception("arbiter step failed")
                     n = 0
                 if n:

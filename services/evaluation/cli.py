@@ -38,8 +38,16 @@ def _eval(args: argparse.Namespace) -> int:
         if refuse:
             return 1
     try:
-        summary = run_evaluation(args.tracks, cfg, args.out, map_path=args.map, pairs=args.pairs,
-                                 mode=args.verify_mode, closed_loop=args.closed_loop, progress=True)
+        summary = run_evaluation(
+            args.tracks,
+            cfg,
+            args.out,
+            map_path=args.map,
+            pairs=args.pairs,
+            mode=args.verify_mode,
+            closed_loop=args.closed_loop,
+            progress=True,
+        )
     except EvalError as exc:
         print(f"nabrt eval: {exc}", file=sys.stderr)
         return 2
@@ -68,19 +76,34 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("eval", help="Run the paper's experiment on logs and write a report",
-                       description="Verify every (ego, other) pair of INTERACTION-format logs with the full, "
-                                   "prediction-based and negotiation-aware BRTs (both cars execute their logged "
-                                   "motion) and write DIR/summary.json, DIR/pairs.csv, DIR/report.md and figures. "
-                                   "Schema: services/evaluation/SCHEMA.md.")
+    p = sub.add_parser(
+        "eval",
+        help="Run the paper's experiment on logs and write a report",
+        description="Verify every (ego, other) pair of INTERACTION-format logs with the full, "
+        "prediction-based and negotiation-aware BRTs (both cars execute their logged "
+        "motion) and write DIR/summary.json, DIR/pairs.csv, DIR/report.md and figures. "
+        "Schema: services/evaluation/SCHEMA.md.",
+    )
     p.add_argument("--tracks", nargs="+", required=True, metavar="CSV", help="INTERACTION-format track files")
     p.add_argument("--map", metavar="OSM", default=None, help="Lanelet2 map for the predictor (optional)")
-    p.add_argument("--pairs", default="interacting", metavar="interacting|auto|FILE",
-                   help="which pairs: interacting (default), auto (every pair in range) or a file of EGO,OTHER lines")
-    p.add_argument("--mode", dest="verify_mode", choices=("inprocess", "services"), default="inprocess",
-                   help="verify in this process (default) or through the running services")
-    p.add_argument("--closed-loop", action="store_true",
-                   help="also run the closed-loop counterfactual (the ego follows each monitor's safety controller)")
+    p.add_argument(
+        "--pairs",
+        default="interacting",
+        metavar="interacting|auto|FILE",
+        help="which pairs: interacting (default), auto (every pair in range) or a file of EGO,OTHER lines",
+    )
+    p.add_argument(
+        "--mode",
+        dest="verify_mode",
+        choices=("inprocess", "services"),
+        default="inprocess",
+        help="verify in this process (default) or through the running services",
+    )
+    p.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help="also run the closed-loop counterfactual (the ego follows each monitor's safety controller)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     from nabrt.services.stack_cli import add_cache_args
 
@@ -88,13 +111,17 @@ def register(sub) -> None:
     add_config_args(p)
     p.set_defaults(func=_eval)
 
-    d = sub.add_parser("demo", help="Build a small cache, start the stack, replay a real log, report",
-                       description="On a fresh machine: build (or reuse) the small BRT cache, start the embedded "
-                                   "router and the services, replay a shipped real log (TAF-BW k729) through them, "
-                                   "print the verdict table per monitor and write the report.")
+    d = sub.add_parser(
+        "demo",
+        help="Build a small cache, start the stack, replay a real log, report",
+        description="On a fresh machine: build (or reuse) the small BRT cache, start the embedded "
+        "router and the services, replay a shipped real log (TAF-BW k729) through them, "
+        "print the verdict table per monitor and write the report.",
+    )
     d.add_argument("--out", default="nabrt-demo", metavar="DIR", help="report folder (default ./nabrt-demo)")
-    d.add_argument("--inprocess", action="store_true",
-                   help="verify in this process instead of through the services")
+    d.add_argument(
+        "--inprocess", action="store_true", help="verify in this process instead of through the services"
+    )
     d.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop counterfactual")
     add_config_args(d)
     d.set_defaults(func=_demo)

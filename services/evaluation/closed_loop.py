@@ -23,8 +23,9 @@ deceleration applied, m/s^2, >= 0).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,8 +38,13 @@ if TYPE_CHECKING:
     from nabrt.services.arbiter.logic import Arbiter, LookupFn
     from nabrt.services.evaluation.runner import LogRun
 
-__all__ = ["ClosedLoopOutcome", "bicycle_step", "simulate_takeover", "closed_loop_for_run",
-           "summarise_closed_loop"]
+__all__ = [
+    "ClosedLoopOutcome",
+    "bicycle_step",
+    "simulate_takeover",
+    "closed_loop_for_run",
+    "summarise_closed_loop",
+]
 
 
 @dataclass(frozen=True)
@@ -55,13 +61,25 @@ class ClosedLoopOutcome:
 
     def to_json(self) -> dict[str, Any]:
         r = lambda x: None if x is None or not math.isfinite(x) else round(float(x), 4)  # noqa: E731
-        return {"overridden": self.overridden, "takeover_ms": self.takeover_ms, "contact": self.contact,
-                "min_distance_m": r(self.min_distance_m), "progress_lost_m": r(self.progress_lost_m),
-                "hardest_braking_mps2": r(self.hardest_braking_mps2)}
+        return {
+            "overridden": self.overridden,
+            "takeover_ms": self.takeover_ms,
+            "contact": self.contact,
+            "min_distance_m": r(self.min_distance_m),
+            "progress_lost_m": r(self.progress_lost_m),
+            "hardest_braking_mps2": r(self.hardest_braking_mps2),
+        }
 
 
-def bicycle_step(state: np.ndarray, a_mps2: float, delta_f_rad: float, dt_s: float, l_r_m: float,
-                 l_f_m: float, v_max_mps: float) -> tuple[np.ndarray, float]:
+def bicycle_step(
+    state: np.ndarray,
+    a_mps2: float,
+    delta_f_rad: float,
+    dt_s: float,
+    l_r_m: float,
+    l_f_m: float,
+    v_max_mps: float,
+) -> tuple[np.ndarray, float]:
     """One Euler step of the kinematic bicycle (centre-of-mass reference); returns the new
     ``(x, y, psi, v)`` and the acceleration that actually acted (after speed saturation)."""
     from nabrt.common.dynamics import beta_from_delta
@@ -84,10 +102,21 @@ def _path_length(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.sum(np.hypot(np.diff(x), np.diff(y)))) if x.size > 1 else 0.0
 
 
-def simulate_takeover(log: Log, ego: int, other: int, monitor: str, takeover_ms: int, t_end_ms: int,
-                      cfg: Config, arbiter: Arbiter, lookup: LookupFn, predictions: Mapping[int, Mapping[int, Any]],
-                      negotiations: Mapping[int, Mapping[tuple[int, int], Any]], log_name: str,
-                      substeps: int = 5) -> ClosedLoopOutcome:
+def simulate_takeover(
+    log: Log,
+    ego: int,
+    other: int,
+    monitor: str,
+    takeover_ms: int,
+    t_end_ms: int,
+    cfg: Config,
+    arbiter: Arbiter,
+    lookup: LookupFn,
+    predictions: Mapping[int, Mapping[int, Any]],
+    negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
+    log_name: str,
+    substeps: int = 5,
+) -> ClosedLoopOutcome:
     """The ego under ``monitor``'s safety controller from ``takeover_ms`` to ``t_end_ms``."""
     from nabrt.services.arbiter.logic import PairStep
 
@@ -113,10 +142,17 @@ def simulate_takeover(log: Log, ego: int, other: int, monitor: str, takeover_ms:
         min_d = min(min_d, float(box_distance(a, b)[0]))
         if k + 1 >= ts.size:
             break
-        step = PairStep(log=log_name, ego=ego, other=other, seq=k, timestamp_ms=int(t),
-                        ego_state=(float(sim[0]), float(sim[1]), float(sim[2]), float(sim[3])), other_state=o,
-                        prediction=predictions.get(int(t), {}).get(other),
-                        negotiation=negotiations.get(int(t), {}).get((ego, other)))
+        step = PairStep(
+            log=log_name,
+            ego=ego,
+            other=other,
+            seq=k,
+            timestamp_ms=int(t),
+            ego_state=(float(sim[0]), float(sim[1]), float(sim[2]), float(sim[3])),
+            other_state=o,
+            prediction=predictions.get(int(t), {}).get(other),
+            negotiation=negotiations.get(int(t), {}).get((ego, other)),
+        )
         dec = arbiter.decide([step], lookup)[0]
         mv = next(m for m in dec.monitors if m.monitor == monitor)
         a_cmd, delta = (float(mv.control[0]), float(mv.control[1]))
@@ -127,13 +163,16 @@ def simulate_takeover(log: Log, ego: int, other: int, monitor: str, takeover_ms:
         xs.append(sim[0])
         ys.append(sim[1])
     j0, j1 = int(np.searchsorted(te.t_ms, ts[0])), int(np.searchsorted(te.t_ms, ts[-1]))
-    logged = _path_length(np.asarray(te.x[j0:j1 + 1]), np.asarray(te.y[j0:j1 + 1]))
+    logged = _path_length(np.asarray(te.x[j0 : j1 + 1]), np.asarray(te.y[j0 : j1 + 1]))
     simulated = _path_length(np.asarray(xs), np.asarray(ys))
-    return ClosedLoopOutcome(True, int(takeover_ms), contact, min_d, logged - simulated, hardest, int(ts.size))
+    return ClosedLoopOutcome(
+        True, int(takeover_ms), contact, min_d, logged - simulated, hardest, int(ts.size)
+    )
 
 
-def closed_loop_for_run(run: LogRun, cfg: Config, arbiter: Arbiter, lookup: LookupFn,
-                        progress: Any = None) -> list[dict[str, Any]]:
+def closed_loop_for_run(
+    run: LogRun, cfg: Config, arbiter: Arbiter, lookup: LookupFn, progress: Any = None
+) -> list[dict[str, Any]]:
     """Every pair of a :class:`services.evaluation.runner.LogRun` under every monitor's controller."""
     out = []
     for r in run.results:
@@ -146,12 +185,31 @@ def closed_loop_for_run(run: LogRun, cfg: Config, arbiter: Arbiter, lookup: Look
                 mons[name] = ClosedLoopOutcome(False)
             else:
                 assert m.first_breach_ms is not None  # a flagged monitor has its first breach
-                mons[name] = simulate_takeover(run.log, r.ego, r.other, name, int(m.first_breach_ms), t_end,
-                                               cfg, arbiter, lookup, run.predictions, run.negotiations, run.name)
+                mons[name] = simulate_takeover(
+                    run.log,
+                    r.ego,
+                    r.other,
+                    name,
+                    int(m.first_breach_ms),
+                    t_end,
+                    cfg,
+                    arbiter,
+                    lookup,
+                    run.predictions,
+                    run.negotiations,
+                    run.name,
+                )
             if progress is not None:
                 progress.update(1)
-        out.append({"log": r.log, "ego": r.ego, "other": r.other, "log_contact": bool(r.truth.collided),
-                    "monitors": {k: v.to_json() for k, v in mons.items()}})
+        out.append(
+            {
+                "log": r.log,
+                "ego": r.ego,
+                "other": r.other,
+                "log_contact": bool(r.truth.collided),
+                "monitors": {k: v.to_json() for k, v in mons.items()},
+            }
+        )
     return out
 
 
@@ -160,23 +218,34 @@ def summarise_closed_loop(pairs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     monitors = {}
     for name in MONITORS:
         over = [p for p in pairs if p["monitors"][name]["overridden"]]
-        lost = [p["monitors"][name]["progress_lost_m"] for p in over
-                if p["monitors"][name]["progress_lost_m"] is not None]
-        brake = [p["monitors"][name]["hardest_braking_mps2"] for p in over
-                 if p["monitors"][name]["hardest_braking_mps2"] is not None]
+        lost = [
+            p["monitors"][name]["progress_lost_m"]
+            for p in over
+            if p["monitors"][name]["progress_lost_m"] is not None
+        ]
+        brake = [
+            p["monitors"][name]["hardest_braking_mps2"]
+            for p in over
+            if p["monitors"][name]["hardest_braking_mps2"] is not None
+        ]
         log_contacts = [p for p in pairs if p["log_contact"]]
         monitors[name] = {
             "overridden": len(over),
             "contact_avoided": sum(1 for p in over if not p["monitors"][name]["contact"]),
             "log_contacts": len(log_contacts),
-            "log_contacts_avoided": sum(1 for p in log_contacts if p["monitors"][name]["overridden"]
-                                        and not p["monitors"][name]["contact"]),
+            "log_contacts_avoided": sum(
+                1
+                for p in log_contacts
+                if p["monitors"][name]["overridden"] and not p["monitors"][name]["contact"]
+            ),
             "mean_progress_lost_m": round(float(np.mean(lost)), 4) if lost else None,
             "hardest_braking_mps2": round(float(np.max(brake)), 4) if brake else None,
         }
-    notes = ["The negotiation results after the take-over are those of the open-loop run (computed "
-             "with the ego's logged plan); predictions are exact, since the other car replays its log.",
-             "Where the arbiter gives no control (outside the grid or no valid lookup) the ego keeps its "
-             "speed and heading for that step."]
+    notes = [
+        "The negotiation results after the take-over are those of the open-loop run (computed "
+        "with the ego's logged plan); predictions are exact, since the other car replays its log.",
+        "Where the arbiter gives no control (outside the grid or no valid lookup) the ego keeps its "
+        "speed and heading for that step.",
+    ]
     clean = [{k: v for k, v in p.items() if k != "log_contact"} for p in pairs]
     return {"monitors": monitors, "pairs": clean, "notes": notes}

@@ -20,8 +20,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEMO_LOG", "DEMO_PAIRS", "demo_log_path", "demo_map_path", "demo_overrides", "run_demo",
-           "print_pairs"]
+__all__ = [
+    "DEMO_LOG",
+    "DEMO_PAIRS",
+    "demo_log_path",
+    "demo_map_path",
+    "demo_overrides",
+    "run_demo",
+    "print_pairs",
+]
 
 #: the shipped recording the demo replays, relative to the repository's data folder
 DEMO_LOG = "taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_011.csv"
@@ -68,16 +75,23 @@ def demo_overrides() -> dict[str, Any]:
 
 def print_pairs(summary: dict[str, Any]) -> None:
     """One line per pair: ground truth and each monitor's first breach."""
-    print(f"{'ego':>6} {'other':>6} {'min TTC s':>9} {'min dist m':>10} {'contact':>7}  first breach (ms): "
-          "full / prediction / negotiation")
+    print(
+        f"{'ego':>6} {'other':>6} {'min TTC s':>9} {'min dist m':>10} {'contact':>7}  first breach (ms): "
+        "full / prediction / negotiation"
+    )
     for p in summary["pairs"]:
         ttc = "inf" if p["min_ttc_s"] is None else f"{p['min_ttc_s']:.2f}"
-        fb = " / ".join("–" if not m["flagged"] else str(m["first_breach_ms"]) for m in p["monitors"].values())
-        print(f"{p['ego']:>6} {p['other']:>6} {ttc:>9} {p['min_distance_m']:>10.2f} {'yes' if p['collided'] else 'no':>7}  {fb}")
+        fb = " / ".join(
+            "–" if not m["flagged"] else str(m["first_breach_ms"]) for m in p["monitors"].values()
+        )
+        print(
+            f"{p['ego']:>6} {p['other']:>6} {ttc:>9} {p['min_distance_m']:>10.2f} {'yes' if p['collided'] else 'no':>7}  {fb}"
+        )
 
 
-def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = False,
-             closed_loop: bool = True) -> int:
+def run_demo(
+    cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = False, closed_loop: bool = True
+) -> int:
     """Run the demo; returns the exit code."""
     from nabrt.services.evaluation.evaluate import EvalError, print_table, run_evaluation
 
@@ -114,13 +128,31 @@ def run_demo(cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = Fal
             svc_cfg = cfg.replace({"predictor.maps_from": str(log_path.parents[2])})
             with RunningStack(svc_cfg, progress=True) as st:
                 timings["stack_start_s"] = time.perf_counter() - t
-                summary = run_evaluation([log_path], svc_cfg, out_dir, pairs=DEMO_PAIRS, mode="services",
-                                         map_path=str(map_path), closed_loop=closed_loop, progress=True,
-                                         brt=brt, verify_services=st.verify_log)
+                summary = run_evaluation(
+                    [log_path],
+                    svc_cfg,
+                    out_dir,
+                    pairs=DEMO_PAIRS,
+                    mode="services",
+                    map_path=str(map_path),
+                    closed_loop=closed_loop,
+                    progress=True,
+                    brt=brt,
+                    verify_services=st.verify_log,
+                )
         else:
             _say("verifying in process (same logic as the services, no Zenoh)")
-            summary = run_evaluation([log_path], cfg, out_dir, pairs=DEMO_PAIRS, mode="inprocess",
-                                     map_path=str(map_path), closed_loop=closed_loop, progress=True, brt=brt)
+            summary = run_evaluation(
+                [log_path],
+                cfg,
+                out_dir,
+                pairs=DEMO_PAIRS,
+                mode="inprocess",
+                map_path=str(map_path),
+                closed_loop=closed_loop,
+                progress=True,
+                brt=brt,
+            )
     except (EvalError, RuntimeError, OSError) as exc:
         _say(f"failed: {type(exc).__name__}: {exc}")
         return 1

@@ -12,8 +12,9 @@ import contextlib
 import logging
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common.config import Config
 from nabrt.services.evaluation.metrics import MONITORS, negotiation_narrowing
@@ -65,8 +66,10 @@ def pick_scene_pairs(results: Sequence[PairResult], k: int = 2) -> list[PairResu
     """The pairs worth a Fig. 2: full-flagged but negotiation-safe first (the paper's example), then
     the pairs flagged by every monitor with the smallest ground-truth TTC."""
     diff = [r for r in results if r.monitors["full"].flagged and not r.monitors["negotiation"].flagged]
-    rest = sorted((r for r in results if r not in diff and r.monitors["full"].flagged),
-                  key=lambda r: (r.truth.min_ttc_s, r.truth.min_distance_m))
+    rest = sorted(
+        (r for r in results if r not in diff and r.monitors["full"].flagged),
+        key=lambda r: (r.truth.min_ttc_s, r.truth.min_distance_m),
+    )
     return (diff + rest)[:k]
 
 
@@ -84,8 +87,14 @@ def _scene_times(r: PairResult, verdicts: Sequence[Verdict]) -> list[int]:
     return picks
 
 
-def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[LogRun], cfg: Config, brt: BRTSet,
-                 n_scenes: int = 2) -> list[str]:
+def draw_figures(
+    out_dir: Path,
+    summary: dict[str, Any],
+    runs: Sequence[LogRun],
+    cfg: Config,
+    brt: BRTSet,
+    n_scenes: int = 2,
+) -> list[str]:
     """All report figures under ``out_dir/figures``; returns their paths relative to ``out_dir``."""
     from nabrt.services.evaluation import plots
 
@@ -103,20 +112,49 @@ def draw_figures(out_dir: Path, summary: dict[str, Any], runs: Sequence[LogRun],
         for r in pick_scene_pairs(run.results, n_scenes):
             tag = f"{run.name}_{r.ego}_{r.other}"
             vs = run.verdicts[(r.ego, r.other)]
-            figs.append(plots.plot_scene(run.log, r.ego, r.other, _scene_times(r, vs), brt, vs,
-                                         run.predictions, run.negotiations, fdir / f"scene_{tag}.png"))
+            figs.append(
+                plots.plot_scene(
+                    run.log,
+                    r.ego,
+                    r.other,
+                    _scene_times(r, vs),
+                    brt,
+                    vs,
+                    run.predictions,
+                    run.negotiations,
+                    fdir / f"scene_{tag}.png",
+                )
+            )
             if run.negotiations:
-                figs.append(plots.plot_belief(r.ego, r.other, run.negotiations, fdir / f"belief_{tag}.png",
-                                              {m: r.monitors[m].first_breach_ms for m in MONITORS}))
+                figs.append(
+                    plots.plot_belief(
+                        r.ego,
+                        r.other,
+                        run.negotiations,
+                        fdir / f"belief_{tag}.png",
+                        {m: r.monitors[m].first_breach_ms for m in MONITORS},
+                    )
+                )
     return [str(Path(f).relative_to(out_dir)) for f in figs]
 
 
-def run_evaluation(tracks: Sequence[str | Path], cfg: Config, out_dir: str | Path, *, map_path: str | None = None,
-                   pairs: str = "interacting", mode: str = "inprocess", closed_loop: bool = False,
-                   progress: bool = True, t_range_ms: tuple[int, int] | None = None, figures: bool = True,
-                   stages: tuple[Any, Any] | None = None, brt: BRTSet | None = None,
-                   verify_services: Callable[..., Any] | None = None,
-                   keep_runs: list | None = None) -> dict[str, Any]:
+def run_evaluation(
+    tracks: Sequence[str | Path],
+    cfg: Config,
+    out_dir: str | Path,
+    *,
+    map_path: str | None = None,
+    pairs: str = "interacting",
+    mode: str = "inprocess",
+    closed_loop: bool = False,
+    progress: bool = True,
+    t_range_ms: tuple[int, int] | None = None,
+    figures: bool = True,
+    stages: tuple[Any, Any] | None = None,
+    brt: BRTSet | None = None,
+    verify_services: Callable[..., Any] | None = None,
+    keep_runs: list | None = None,
+) -> dict[str, Any]:
     """Verify every pair of every log with the three monitors and write the report into ``out_dir``.
 
     ``stages`` overrides ``services.pipeline.default_stages(cfg)``; ``brt`` an open ``BRTSet``.
@@ -148,8 +186,10 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Config, out_dir: str | Pat
         if verify_services is None:
             cfg = wanted  # the stack started below gets predictor.maps_from
         elif wanted.predictor.maps_from != cfg.predictor.maps_from:
-            map_note = (f"map {map_path} NOT used: the running services have predictor.maps_from="
-                        f"{cfg.predictor.maps_from!r}, not {wanted.predictor.maps_from!r}")
+            map_note = (
+                f"map {map_path} NOT used: the running services have predictor.maps_from="
+                f"{cfg.predictor.maps_from!r}, not {wanted.predictor.maps_from!r}"
+            )
     predictor, negotiator = stages
 
     from nabrt.services.evaluation.runner import evaluate_log_inprocess
@@ -165,10 +205,21 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Config, out_dir: str | Pat
             except (StackError, OSError) as exc:
                 raise EvalError(f"the services did not start: {exc}") from None
         for lg, pl in zip(logs, pair_lists):
-            _say(progress, f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s, {len(pl)} pairs)")
+            _say(
+                progress,
+                f"verifying {lg.name} ({len(lg.tracks)} tracks, {lg.duration_s:.1f} s, {len(pl)} pairs)",
+            )
             if mode == "inprocess":
-                run = evaluate_log_inprocess(lg, pl, cfg, brt=brt, predictor=predictor, negotiator=negotiator,
-                                             t_range_ms=t_range_ms, progress=progress)
+                run = evaluate_log_inprocess(
+                    lg,
+                    pl,
+                    cfg,
+                    brt=brt,
+                    predictor=predictor,
+                    negotiator=negotiator,
+                    t_range_ms=t_range_ms,
+                    progress=progress,
+                )
             else:
                 assert verify_services is not None  # mode "services": given, or the stack's, set above
                 run = verify_services(lg, pl, cfg, t_range_ms=t_range_ms, progress=progress)
@@ -198,8 +249,10 @@ def run_evaluation(tracks: Sequence[str | Path], cfg: Config, out_dir: str | Pat
             bar.close()
         cl_section = summarise_closed_loop(cl_pairs)
         if mode == "services":
-            cl_section["notes"].append("Closed loop ran in process on the services' verdicts; predictions and "
-                                       "negotiation results came from the services' outputs.")
+            cl_section["notes"].append(
+                "Closed loop ran in process on the services' verdicts; predictions and "
+                "negotiation results came from the services' outputs."
+            )
 
     meta = {
         "logs": [run.name for run in runs],
@@ -279,14 +332,18 @@ def _services_map(cfg: Config, map_path: str | None, logs: Sequence[Log]) -> tup
     for lg in logs:
         found = find_map(lg.path)
         if found is None or not Path(found).samefile(map_path):
-            return cfg, (f"map {map_path} NOT used: the predictor service finds maps beside the logs "
-                         f"(<set>/maps/<recording>.osm), and {lg.path} has "
-                         f"{'none' if found is None else found}")
+            return cfg, (
+                f"map {map_path} NOT used: the predictor service finds maps beside the logs "
+                f"(<set>/maps/<recording>.osm), and {lg.path} has "
+                f"{'none' if found is None else found}"
+            )
         roots.add(str(Path(lg.path).resolve().parents[2]))
     if len(roots) != 1:
         return cfg, f"map {map_path} NOT used: the logs come from {len(roots)} dataset roots"
     root = roots.pop()
-    return cfg.replace({"predictor.maps_from": root}), f"map {map_path} used by the predictor service (maps of {root})"
+    return cfg.replace(
+        {"predictor.maps_from": root}
+    ), f"map {map_path} used by the predictor service (maps of {root})"
 
 
 def print_table(summary: dict[str, Any], file: Any = None) -> None:
@@ -297,7 +354,10 @@ def print_table(summary: dict[str, Any], file: Any = None) -> None:
     print("-" * len(head), file=f)
     fmt = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
     for m, s in summary["monitors"].items():
-        print(f"{m:<12} {s['pairs']:>5} {s['flagged']:>7} {fmt(s['mean_rel_distance_m']):>10} "
-              f"{fmt(s['mean_rel_speed_mps']):>13} {fmt(s['mean_min_ttc_s']):>9}", file=f)
+        print(
+            f"{m:<12} {s['pairs']:>5} {s['flagged']:>7} {fmt(s['mean_rel_distance_m']):>10} "
+            f"{fmt(s['mean_rel_speed_mps']):>13} {fmt(s['mean_min_ttc_s']):>9}",
+            file=f,
+        )
     for n in summary.get("notes", [])[:2]:
         print(f"note: {n}", file=f)

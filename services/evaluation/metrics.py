@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -45,7 +46,6 @@ __all__ = [
     "diagnostics",
     "reason_categories",
 ]
-
 
 
 @dataclass(frozen=True)
@@ -97,13 +97,16 @@ class PairResult:
             "min_ttc_s": _num(self.truth.min_ttc_s),
             "min_distance_m": _num(self.truth.min_distance_m),
             "collided": bool(self.truth.collided),
-            "monitors": {name: {
-                "flagged": bool(m.flagged),
-                "first_breach_ms": None if m.first_breach_ms is None else int(m.first_breach_ms),
-                "rel_distance_m": _num(m.rel_distance_m),
-                "rel_speed_mps": _num(m.rel_speed_mps),
-                "lead_time_s": _num(m.lead_time_s),
-            } for name, m in self.monitors.items()},
+            "monitors": {
+                name: {
+                    "flagged": bool(m.flagged),
+                    "first_breach_ms": None if m.first_breach_ms is None else int(m.first_breach_ms),
+                    "rel_distance_m": _num(m.rel_distance_m),
+                    "rel_speed_mps": _num(m.rel_speed_mps),
+                    "lead_time_s": _num(m.lead_time_s),
+                }
+                for name, m in self.monitors.items()
+            },
         }
 
 
@@ -114,8 +117,9 @@ def _num(x: float | None, ndigits: int = 4) -> float | None:
     return round(float(x), ndigits)
 
 
-def align_tracks(ego: TrackLike, other: TrackLike, t_start_ms: int | None = None,
-                 t_end_ms: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def align_tracks(
+    ego: TrackLike, other: TrackLike, t_start_ms: int | None = None, t_end_ms: int | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Timestamps both tracks share inside the window, and the index of each in either track."""
     te = np.asarray(ego.t_ms, dtype=np.int64)
     to = np.asarray(other.t_ms, dtype=np.int64)
@@ -129,17 +133,29 @@ def align_tracks(ego: TrackLike, other: TrackLike, t_start_ms: int | None = None
 
 
 def _boxes(tr: TrackLike, idx: np.ndarray) -> tuple:
-    return (np.asarray(tr.x)[idx], np.asarray(tr.y)[idx], np.asarray(tr.psi)[idx],
-            np.asarray(tr.length)[idx], np.asarray(tr.width)[idx])
+    return (
+        np.asarray(tr.x)[idx],
+        np.asarray(tr.y)[idx],
+        np.asarray(tr.psi)[idx],
+        np.asarray(tr.length)[idx],
+        np.asarray(tr.width)[idx],
+    )
 
 
 def _movers(tr: TrackLike, idx: np.ndarray) -> tuple:
-    return (np.asarray(tr.x)[idx], np.asarray(tr.y)[idx], np.asarray(tr.psi)[idx],
-            np.asarray(tr.v)[idx], np.asarray(tr.length)[idx], np.asarray(tr.width)[idx])
+    return (
+        np.asarray(tr.x)[idx],
+        np.asarray(tr.y)[idx],
+        np.asarray(tr.psi)[idx],
+        np.asarray(tr.v)[idx],
+        np.asarray(tr.length)[idx],
+        np.asarray(tr.width)[idx],
+    )
 
 
-def pair_ground_truth(ego: TrackLike, other: TrackLike, t_start_ms: int | None = None,
-                      t_end_ms: int | None = None) -> PairTruth:
+def pair_ground_truth(
+    ego: TrackLike, other: TrackLike, t_start_ms: int | None = None, t_end_ms: int | None = None
+) -> PairTruth:
     """Minimal TTC, minimal box distance and contact over the shared timestamps of the window."""
     t, ie, io = align_tracks(ego, other, t_start_ms, t_end_ms)
     if t.size == 0:
@@ -193,8 +209,13 @@ def _first_breaches(verdicts: Iterable[Verdict], monitors: Sequence[str]) -> dic
     return first
 
 
-def monitor_outcomes(ego: TrackLike, other: TrackLike, truth: PairTruth, verdicts: Sequence[Verdict],
-                     monitors: Sequence[str] = MONITORS) -> dict[str, MonitorOutcome]:
+def monitor_outcomes(
+    ego: TrackLike,
+    other: TrackLike,
+    truth: PairTruth,
+    verdicts: Sequence[Verdict],
+    monitors: Sequence[str] = MONITORS,
+) -> dict[str, MonitorOutcome]:
     """Each monitor's flag, first breach and the relative measures and lead time there."""
     out: dict[str, MonitorOutcome] = {}
     reference_ms = truth.first_contact_ms if truth.collided else truth.min_distance_ms
@@ -208,9 +229,17 @@ def monitor_outcomes(ego: TrackLike, other: TrackLike, truth: PairTruth, verdict
     return out
 
 
-def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, other: TrackLike,
-                  verdicts: Sequence[Verdict], t_start_ms: int | None = None,
-                  t_end_ms: int | None = None, monitors: Sequence[str] = MONITORS) -> PairResult:
+def evaluate_pair(
+    log_name: str,
+    ego_id: int,
+    other_id: int,
+    ego: TrackLike,
+    other: TrackLike,
+    verdicts: Sequence[Verdict],
+    t_start_ms: int | None = None,
+    t_end_ms: int | None = None,
+    monitors: Sequence[str] = MONITORS,
+) -> PairResult:
     """Ground truth plus per-monitor outcomes and diagnostics for one pair's verdicts.
 
     ``verdicts`` are ``common.messages.Verdict`` (anything with ``timestamp_ms`` and ``monitors``
@@ -232,9 +261,18 @@ def evaluate_pair(log_name: str, ego_id: int, other_id: int, ego: TrackLike, oth
             degraded[mv.monitor] += int(bool(mv.degraded))
             for part in reason_categories(str(mv.reason)):
                 reasons[mv.monitor][part] += 1
-    return PairResult(log_name, ego_id, other_id, truth, outcomes, steps=len(verdicts),
-                      breach_steps=dict(breach), degraded_steps=dict(degraded),
-                      reasons={m: dict(c) for m, c in reasons.items()}, first_grid_breach_ms=grid_breach)
+    return PairResult(
+        log_name,
+        ego_id,
+        other_id,
+        truth,
+        outcomes,
+        steps=len(verdicts),
+        breach_steps=dict(breach),
+        degraded_steps=dict(degraded),
+        reasons={m: dict(c) for m, c in reasons.items()},
+        first_grid_breach_ms=grid_breach,
+    )
 
 
 def reason_categories(reason: str) -> list[str]:
@@ -259,8 +297,9 @@ def _mean(xs: Sequence[float | None]) -> float | None:
     return float(np.mean(kept)) if kept else None
 
 
-def summarise_monitors(results: Sequence[PairResult],
-                       monitors: Sequence[str] = MONITORS) -> dict[str, dict[str, Any]]:
+def summarise_monitors(
+    results: Sequence[PairResult], monitors: Sequence[str] = MONITORS
+) -> dict[str, dict[str, Any]]:
     """The ``"monitors"`` section of summary.json.
 
     ``mean_min_ttc_s`` averages the finite minimal TTCs of the flagged pairs (a flagged pair whose
@@ -297,11 +336,14 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
             "flagged_inside_grid": sum(1 for r in results if r.first_grid_breach_ms.get(name) is not None),
             "flagged_with_finite_ttc": sum(1 for r in flagged if math.isfinite(r.truth.min_ttc_s)),
             "collided_pairs": len(collided),
-            "collided_not_flagged": [[r.log, r.ego, r.other] for r in collided
-                                     if not r.monitors[name].flagged],
-            "flagged_after_contact": [[r.log, r.ego, r.other] for r in flagged if r.truth.collided
-                                      and (lead := r.monitors[name].lead_time_s) is not None
-                                      and lead <= 0],
+            "collided_not_flagged": [
+                [r.log, r.ego, r.other] for r in collided if not r.monitors[name].flagged
+            ],
+            "flagged_after_contact": [
+                [r.log, r.ego, r.other]
+                for r in flagged
+                if r.truth.collided and (lead := r.monitors[name].lead_time_s) is not None and lead <= 0
+            ],
         }
     return out
 
@@ -346,9 +388,18 @@ def negotiation_narrowing(runs: Iterable[Any], lattice: Any) -> dict[str, Any]:
     return {
         "steps_compared": compared,
         "steps_not_compared": counts["not_compared"],
-        "same": counts["same"], "narrower": counts["narrower"], "not_narrower": counts["not_narrower"],
+        "same": counts["same"],
+        "narrower": counts["narrower"],
+        "not_narrower": counts["not_narrower"],
         "upper_end_below_prediction": below,
         "upper_end_below_prediction_share": _num(below / compared) if compared else None,
-        "kept_controllers": ({"median": float(np.median(kept)), "p10": float(np.percentile(kept, 10)),
-                              "p90": float(np.percentile(kept, 90))} if kept else None),
+        "kept_controllers": (
+            {
+                "median": float(np.median(kept)),
+                "p10": float(np.percentile(kept, 10)),
+                "p90": float(np.percentile(kept, 90)),
+            }
+            if kept
+            else None
+        ),
     }

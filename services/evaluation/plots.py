@@ -16,8 +16,9 @@ not installed; :func:`available` says whether it is.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,8 +30,15 @@ if TYPE_CHECKING:
     from nabrt.common.logs import Log
     from nabrt.common.messages import Verdict
 
-__all__ = ["available", "plot_breach_scatter", "plot_controllers", "plot_scene", "plot_belief",
-           "brt_projection", "monitor_entries"]
+__all__ = [
+    "available",
+    "plot_breach_scatter",
+    "plot_controllers",
+    "plot_scene",
+    "plot_belief",
+    "brt_projection",
+    "monitor_entries",
+]
 
 _COLORS = {"full": "tab:red", "prediction": "tab:orange", "negotiation": "tab:green"}
 _MARKERS = {"full": "s", "prediction": "^", "negotiation": "o"}
@@ -60,9 +68,11 @@ def plot_breach_scatter(summary: Mapping[str, Any], path: Path) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
     for name in MONITORS:
-        pts = [(p["monitors"][name]["rel_distance_m"], p["monitors"][name]["rel_speed_mps"])
-               for p in summary["pairs"] if p["monitors"][name]["flagged"]
-               and p["monitors"][name]["rel_distance_m"] is not None]
+        pts = [
+            (p["monitors"][name]["rel_distance_m"], p["monitors"][name]["rel_speed_mps"])
+            for p in summary["pairs"]
+            if p["monitors"][name]["flagged"] and p["monitors"][name]["rel_distance_m"] is not None
+        ]
         n = summary["monitors"][name]["flagged"]
         label = f"{name} ({n} flagged)"
         if pts:
@@ -106,7 +116,9 @@ def plot_controllers(cfg: Config, path: Path, bound_mps2: tuple[float, float] | 
     return path
 
 
-def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: Any) -> tuple[tuple[str, ...], bool]:
+def monitor_entries(
+    monitor: str, prediction: Any, negotiation: Any, lattice: Any
+) -> tuple[tuple[str, ...], bool]:
     """The BRT entries a monitor uses and whether it is in the Frenet frame (the arbiter's rule).
 
     Missing prediction: every monitor uses the full BRT in the Cartesian frame; missing
@@ -121,9 +133,16 @@ def monitor_entries(monitor: str, prediction: Any, negotiation: Any, lattice: An
     return lookup_entries(negotiation.entries)
 
 
-def brt_projection(brt: BRTSet, monitor: str, ego_state: Sequence[float], other_state: Sequence[float],
-                   prediction: Any, negotiation: Any, half_width_m: float = 16.0,
-                   n: int = 81) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def brt_projection(
+    brt: BRTSet,
+    monitor: str,
+    ego_state: Sequence[float],
+    other_state: Sequence[float],
+    prediction: Any,
+    negotiation: Any,
+    half_width_m: float = 16.0,
+    n: int = 81,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World-frame grid (X, Y) of candidate other-car positions and V there (NaN outside the grid)."""
     from nabrt.common.frenet import prediction_frame, relative_state_cartesian, relative_state_frenet
 
@@ -132,8 +151,9 @@ def brt_projection(brt: BRTSet, monitor: str, ego_state: Sequence[float], other_
     ys = np.linspace(ey - half_width_m, ey + half_width_m, n)
     X, Y = np.meshgrid(xs, ys)
     m = X.size
-    others = np.stack([X.ravel(), Y.ravel(), np.full(m, float(other_state[2])),
-                       np.full(m, float(other_state[3]))], axis=1)
+    others = np.stack(
+        [X.ravel(), Y.ravel(), np.full(m, float(other_state[2])), np.full(m, float(other_state[3]))], axis=1
+    )
     egos = np.broadcast_to(np.asarray(ego_state[:4], dtype=np.float64), (m, 4)).copy()
     entries, frenet = monitor_entries(monitor, prediction, negotiation, brt.lattice)
     if frenet:
@@ -156,17 +176,28 @@ def _box(ax, x, y, psi, length, width, color, label=None):
     ax.fill(c[:, 0], c[:, 1], color=color, alpha=0.6, label=label)
 
 
-def plot_scene(log: Log, ego: int, other: int, timestamps_ms: Sequence[int], brt: BRTSet,
-               verdicts: Sequence[Verdict], predictions: Mapping[int, Mapping[int, Any]],
-               negotiations: Mapping[int, Mapping[tuple[int, int], Any]], path: Path,
-               monitors: Sequence[str] = MONITORS) -> Path:
+def plot_scene(
+    log: Log,
+    ego: int,
+    other: int,
+    timestamps_ms: Sequence[int],
+    brt: BRTSet,
+    verdicts: Sequence[Verdict],
+    predictions: Mapping[int, Mapping[int, Any]],
+    negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
+    path: Path,
+    monitors: Sequence[str] = MONITORS,
+) -> Path:
     """Fig. 2: rows are monitors, columns timestamps; the BRT (V < 0) shaded, its zero level drawn."""
     plt = _pyplot()
     te, to = log.tracks[ego], log.tracks[other]
     by_t = {int(v.timestamp_ms): v for v in verdicts}
-    fig, axes = plt.subplots(len(monitors), len(timestamps_ms), figsize=(3.6 * len(timestamps_ms),
-                                                                          3.4 * len(monitors)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(monitors),
+        len(timestamps_ms),
+        figsize=(3.6 * len(timestamps_ms), 3.4 * len(monitors)),
+        squeeze=False,
+    )
     for col, t in enumerate(timestamps_ms):
         ie = int(np.searchsorted(te.t_ms, t))
         io = int(np.searchsorted(to.t_ms, t))
@@ -179,10 +210,22 @@ def plot_scene(log: Log, ego: int, other: int, timestamps_ms: Sequence[int], brt
             try:
                 X, Y, V = brt_projection(brt, name, es, os_, pred, nego)
                 if np.isfinite(V).any() and np.nanmin(V) < 0:
-                    ax.contourf(X, Y, np.where(np.isnan(V), 1.0, V), levels=[-1e9, 0.0], colors=[_COLORS[name]],
-                                alpha=0.25)
-                    ax.contour(X, Y, np.where(np.isnan(V), 1.0, V), levels=[0.0], colors=[_COLORS[name]],
-                               linewidths=1.2)
+                    ax.contourf(
+                        X,
+                        Y,
+                        np.where(np.isnan(V), 1.0, V),
+                        levels=[-1e9, 0.0],
+                        colors=[_COLORS[name]],
+                        alpha=0.25,
+                    )
+                    ax.contour(
+                        X,
+                        Y,
+                        np.where(np.isnan(V), 1.0, V),
+                        levels=[0.0],
+                        colors=[_COLORS[name]],
+                        linewidths=1.2,
+                    )
             except Exception as exc:  # a figure must not take the evaluation down
                 ax.text(0.02, 0.02, f"no BRT: {type(exc).__name__}", transform=ax.transAxes, fontsize=7)
             ax.plot(te.x, te.y, color="tab:blue", lw=0.6, alpha=0.5)
@@ -210,8 +253,13 @@ def plot_scene(log: Log, ego: int, other: int, timestamps_ms: Sequence[int], brt
     return path
 
 
-def plot_belief(ego: int, other: int, negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
-                path: Path, first_breach_ms: Mapping[str, int | None] | None = None) -> Path:
+def plot_belief(
+    ego: int,
+    other: int,
+    negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
+    path: Path,
+    first_breach_ms: Mapping[str, int | None] | None = None,
+) -> Path:
     """The belief b(leader) and the kept probability mass per step of one pair."""
     plt = _pyplot()
     ts, bel, kept = [], [], []
@@ -227,7 +275,9 @@ def plot_belief(ego: int, other: int, negotiations: Mapping[int, Mapping[tuple[i
     ax.plot(ts, kept, color="tab:gray", ls="--", label="kept mass")
     for name, t_breach in (first_breach_ms or {}).items():
         if t_breach is not None:
-            ax.axvline(t_breach / 1000.0, color=_COLORS.get(name, "k"), lw=0.8, ls=":", label=f"{name} first breach")
+            ax.axvline(
+                t_breach / 1000.0, color=_COLORS.get(name, "k"), lw=0.8, ls=":", label=f"{name} first breach"
+            )
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("probability")

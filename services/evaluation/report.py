@@ -12,13 +12,22 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from nabrt.services.evaluation.metrics import MONITORS, PairResult, diagnostics, summarise_monitors
 
-__all__ = ["SCHEMA_VERSION", "build_summary", "ordering_check", "write_summary", "write_pairs_csv",
-           "write_report_md", "write_all", "load_summary"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "build_summary",
+    "ordering_check",
+    "write_summary",
+    "write_pairs_csv",
+    "write_report_md",
+    "write_all",
+    "load_summary",
+]
 
 SCHEMA_VERSION = 1
 
@@ -33,13 +42,15 @@ def ordering_check(results: Sequence[PairResult], monitors: Sequence[str] = MONI
     holds = all(counts[a] >= counts[b] for a, b in zip(monitors, monitors[1:]))
     exceptions = {}
     for a, b in zip(monitors, monitors[1:]):
-        exceptions[f"{b}_not_{a}"] = [[r.log, r.ego, r.other] for r in results
-                                       if r.monitors[b].flagged and not r.monitors[a].flagged]
+        exceptions[f"{b}_not_{a}"] = [
+            [r.log, r.ego, r.other] for r in results if r.monitors[b].flagged and not r.monitors[a].flagged
+        ]
     return {"counts": counts, "holds": bool(holds), "exceptions": exceptions}
 
 
-def _commentary(results: Sequence[PairResult], order: Mapping[str, Any],
-                diag: Mapping[str, Any]) -> list[str]:
+def _commentary(
+    results: Sequence[PairResult], order: Mapping[str, Any], diag: Mapping[str, Any]
+) -> list[str]:
     """Plain statements derived from the results (never canned conclusions)."""
     notes: list[str] = []
     c = order["counts"]
@@ -60,21 +71,27 @@ def _commentary(results: Sequence[PairResult], order: Mapping[str, Any],
                 f"from the frames differing (the full BRT is looked up in the Cartesian relative state, "
                 f"the others in the human path's Frenet frame), from '{b}' falling back to a wider BRT "
                 f"when degraded ({deg} degraded step(s) of {diag[b]['steps']}), or from a different "
-                f"first-breach step.")
+                f"first-breach step."
+            )
     inside = {m: diag[m]["flagged_inside_grid"] for m in c}
     outside_steps = {m: diag[m]["reasons"].get("outside grid", 0) for m in c}
     if any(outside_steps.values()):
         notes.append(
             "Breaches from the outside-grid fail-safe (a state beyond the BRT grid that the distance bound "
             "cannot prove safe for the monitor's own human bound): "
-            + ", ".join(f"{m} {outside_steps[m]}" for m in c) + " step(s). "
+            + ", ".join(f"{m} {outside_steps[m]}" for m in c)
+            + " step(s). "
             "Counting only breaches inside the grid (the BRT itself), the flagged pairs are: "
-            + ", ".join(f"{m} {inside[m]}" for m in c) + ".")
+            + ", ".join(f"{m} {inside[m]}" for m in c)
+            + "."
+        )
     n = len(results)
     collided = sum(1 for r in results if r.truth.collided)
     danger = sum(1 for r in results if math.isfinite(r.truth.min_ttc_s) and r.truth.min_ttc_s < 2.0)
-    notes.append(f"{n} pair(s); {collided} with box contact in the log; {danger} with a ground-truth "
-                 f"minimal TTC under 2 s (the paper's threshold for a dangerous interaction).")
+    notes.append(
+        f"{n} pair(s); {collided} with box contact in the log; {danger} with a ground-truth "
+        f"minimal TTC under 2 s (the paper's threshold for a dangerous interaction)."
+    )
     for m in c:
         missed = diag[m]["collided_not_flagged"]
         late = diag[m]["flagged_after_contact"]
@@ -89,9 +106,12 @@ def _commentary(results: Sequence[PairResult], order: Mapping[str, Any],
     return notes
 
 
-def build_summary(results: Sequence[PairResult], meta: Mapping[str, Any] | None = None,
-                  closed_loop: Mapping[str, Any] | None = None,
-                  figures: Sequence[str] = ()) -> dict[str, Any]:
+def build_summary(
+    results: Sequence[PairResult],
+    meta: Mapping[str, Any] | None = None,
+    closed_loop: Mapping[str, Any] | None = None,
+    figures: Sequence[str] = (),
+) -> dict[str, Any]:
     """The summary.json document (SCHEMA.md)."""
     diag = diagnostics(results)
     order = ordering_check(results)
@@ -151,8 +171,14 @@ def write_pairs_csv(path: Path, summary: Mapping[str, Any]) -> None:
         w = csv.writer(f)
         w.writerow(cols)
         for p in summary["pairs"]:
-            row = [p["log"], p["ego"], p["other"], _cell(p["min_ttc_s"]), _cell(p["min_distance_m"]),
-                   int(p["collided"])]
+            row = [
+                p["log"],
+                p["ego"],
+                p["other"],
+                _cell(p["min_ttc_s"]),
+                _cell(p["min_distance_m"]),
+                int(p["collided"]),
+            ]
             for m in MONITORS:
                 mm = p["monitors"][m]
                 row += [int(mm["flagged"]) if f == "flagged" else _cell(mm[f]) for f in PAIR_FIELDS]
@@ -179,63 +205,91 @@ def write_report_md(path: Path, summary: Mapping[str, Any]) -> None:
     lines = ["# nabrt evaluation report", ""]
     if meta:
         lines += ["| | |", "|---|---|"]
-        lines += [f"| {k} | {v if not isinstance(v, (list, tuple)) else ', '.join(map(str, v))} |"
-                  for k, v in meta.items()]
+        lines += [
+            f"| {k} | {v if not isinstance(v, (list, tuple)) else ', '.join(map(str, v))} |"
+            for k, v in meta.items()
+        ]
         lines.append("")
-    lines += ["## Monitors (paper Sec. IV)", "",
-              "| monitor | pairs | flagged | mean rel. distance at first breach (m) | "
-              "mean rel. speed at first breach (m/s) | mean ground-truth min TTC of flagged (s) |",
-              "|---|---|---|---|---|---|"]
+    lines += [
+        "## Monitors (paper Sec. IV)",
+        "",
+        "| monitor | pairs | flagged | mean rel. distance at first breach (m) | "
+        "mean rel. speed at first breach (m/s) | mean ground-truth min TTC of flagged (s) |",
+        "|---|---|---|---|---|---|",
+    ]
     for m, s in summary["monitors"].items():
-        lines.append(f"| {m} | {s['pairs']} | {s['flagged']} | {_fmt(s['mean_rel_distance_m'])} | "
-                     f"{_fmt(s['mean_rel_speed_mps'])} | {_fmt(s['mean_min_ttc_s'])} |")
+        lines.append(
+            f"| {m} | {s['pairs']} | {s['flagged']} | {_fmt(s['mean_rel_distance_m'])} | "
+            f"{_fmt(s['mean_rel_speed_mps'])} | {_fmt(s['mean_min_ttc_s'])} |"
+        )
     lines += ["", "## Commentary", ""]
     lines += [f"- {n}" for n in summary.get("notes", [])]
     diag = summary.get("diagnostics", {})
     if diag:
-        lines += ["", "## Verdict diagnostics", "",
-                  "| monitor | steps | breach steps | degraded steps | pairs flagged inside the grid | top reasons |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Verdict diagnostics",
+            "",
+            "| monitor | steps | breach steps | degraded steps | pairs flagged inside the grid | top reasons |",
+            "|---|---|---|---|---|---|",
+        ]
         for m, d in diag.items():
             top = "; ".join(f"{k}: {v}" for k, v in list(d["reasons"].items())[:3]) or "–"
-            lines.append(f"| {m} | {d['steps']} | {d['breach_steps']} | {d['degraded_steps']} | "
-                         f"{d.get('flagged_inside_grid', '–')} | {top} |")
+            lines.append(
+                f"| {m} | {d['steps']} | {d['breach_steps']} | {d['degraded_steps']} | "
+                f"{d.get('flagged_inside_grid', '–')} | {top} |"
+            )
     nn = summary.get("negotiation_narrowing")
     if nn and nn.get("steps_compared"):
         kc = nn.get("kept_controllers") or {}
-        lines += ["", "## Negotiation layer against the predictor", "",
-                  f"Of {nn['steps_compared']} pair-steps where both monitors had a valid lookup, the "
-                  f"negotiation-aware union was the prediction's entry in {nn['same']}, narrower in "
-                  f"{nn['narrower']} and not narrower in {nn['not_narrower']}; its upper acceleration end "
-                  f"(what decides whether the human can reach the ego) was below the prediction's in "
-                  f"{nn['upper_end_below_prediction']}. Algorithm 1 kept a median of "
-                  f"{_fmt(kc.get('median'), '.0f')} controllers (p10 {_fmt(kc.get('p10'), '.0f')}, "
-                  f"p90 {_fmt(kc.get('p90'), '.0f')})."]
+        lines += [
+            "",
+            "## Negotiation layer against the predictor",
+            "",
+            f"Of {nn['steps_compared']} pair-steps where both monitors had a valid lookup, the "
+            f"negotiation-aware union was the prediction's entry in {nn['same']}, narrower in "
+            f"{nn['narrower']} and not narrower in {nn['not_narrower']}; its upper acceleration end "
+            f"(what decides whether the human can reach the ego) was below the prediction's in "
+            f"{nn['upper_end_below_prediction']}. Algorithm 1 kept a median of "
+            f"{_fmt(kc.get('median'), '.0f')} controllers (p10 {_fmt(kc.get('p10'), '.0f')}, "
+            f"p90 {_fmt(kc.get('p90'), '.0f')}).",
+        ]
     lines += ["", "## Pairs", ""]
     for m in MONITORS:
-        lines += [f"### {m}", "",
-                  "| log | ego | other | min TTC (s) | min dist (m) | contact | flagged | first breach (ms) | "
-                  "rel. dist (m) | rel. speed (m/s) | lead time (s) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"### {m}",
+            "",
+            "| log | ego | other | min TTC (s) | min dist (m) | contact | flagged | first breach (ms) | "
+            "rel. dist (m) | rel. speed (m/s) | lead time (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for p in summary["pairs"]:
             mm = p["monitors"][m]
             lines.append(
                 f"| {p['log']} | {p['ego']} | {p['other']} | {_fmt(p['min_ttc_s'])} | "
                 f"{_fmt(p['min_distance_m'])} | {_fmt(p['collided'])} | {_fmt(mm['flagged'])} | "
                 f"{_fmt(mm['first_breach_ms'], 'd')} | {_fmt(mm['rel_distance_m'])} | "
-                f"{_fmt(mm['rel_speed_mps'])} | {_fmt(mm['lead_time_s'])} |")
+                f"{_fmt(mm['rel_speed_mps'])} | {_fmt(mm['lead_time_s'])} |"
+            )
         lines.append("")
     cl = summary.get("closed_loop")
     if cl:
-        lines += ["## Closed-loop counterfactual", "",
-                  "From each monitor's first breach on, the ego follows the safety controller (kinematic "
-                  "bicycle, maximising control from the BRT gradient) while the other car replays its log.",
-                  "", "| monitor | pairs taken over | contact avoided | contact in the log, avoided | "
-                  "mean progress lost (m) | hardest braking (m/s^2) |", "|---|---|---|---|---|---|"]
+        lines += [
+            "## Closed-loop counterfactual",
+            "",
+            "From each monitor's first breach on, the ego follows the safety controller (kinematic "
+            "bicycle, maximising control from the BRT gradient) while the other car replays its log.",
+            "",
+            "| monitor | pairs taken over | contact avoided | contact in the log, avoided | "
+            "mean progress lost (m) | hardest braking (m/s^2) |",
+            "|---|---|---|---|---|---|",
+        ]
         for m, s in cl.get("monitors", {}).items():
-            lines.append(f"| {m} | {s['overridden']} | {s['contact_avoided']} | "
-                         f"{s['log_contacts_avoided']}/{s['log_contacts']} | "
-                         f"{_fmt(s['mean_progress_lost_m'])} | {_fmt(s['hardest_braking_mps2'])} |")
+            lines.append(
+                f"| {m} | {s['overridden']} | {s['contact_avoided']} | "
+                f"{s['log_contacts_avoided']}/{s['log_contacts']} | "
+                f"{_fmt(s['mean_progress_lost_m'])} | {_fmt(s['hardest_braking_mps2'])} |"
+            )
         for n in cl.get("notes", []):
             lines.append(f"\n- {n}")
         lines.append("")

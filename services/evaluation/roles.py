@@ -74,8 +74,9 @@ def role_cases(truth_log: Mapping[str, Any]) -> list[RoleCase]:
     return out
 
 
-def belief_series(negotiations: Mapping[int, Mapping[tuple[int, int], Any]], ego: int, other: int
-                  ) -> list[tuple[int, float]]:
+def belief_series(
+    negotiations: Mapping[int, Mapping[tuple[int, int], Any]], ego: int, other: int
+) -> list[tuple[int, float]]:
     """(timestamp_ms, belief_leader) of one pair, in time order, from an evaluation's recorded
     negotiation outputs (``LogRun.negotiations``: timestamp -> {(ego, other): result}); degraded
     results are left out."""
@@ -104,29 +105,44 @@ def score_case(case: RoleCase, series: Sequence[tuple[int, float]], threshold: f
         while k > 0 and ok[k - 1]:
             k -= 1
         settled = pts[k][0]
-    return RoleScore(case, len(pts), bool(ok[-1]), float(ok.mean()), settled,
-                     None if settled is None else (case.decide_ms - settled) / 1000.0,
-                     None if settled is None else (settled - case.start_ms) / 1000.0)
+    return RoleScore(
+        case,
+        len(pts),
+        bool(ok[-1]),
+        float(ok.mean()),
+        settled,
+        None if settled is None else (case.decide_ms - settled) / 1000.0,
+        None if settled is None else (settled - case.start_ms) / 1000.0,
+    )
 
 
-def role_metric(truth_log: Mapping[str, Any], negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
-                threshold: float = 0.5) -> dict[str, Any]:
+def role_metric(
+    truth_log: Mapping[str, Any],
+    negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
+    threshold: float = 0.5,
+) -> dict[str, Any]:
     """Scores of every case of one log and their summary per role: cases, scored, correct at the pass
     (count and share of the scored), mean share of correct steps, median lead and delay (s) of the
     settled cases."""
-    scores = [score_case(c, belief_series(negotiations, c.ego, c.other), threshold) for c in role_cases(truth_log)]
+    scores = [
+        score_case(c, belief_series(negotiations, c.ego, c.other), threshold) for c in role_cases(truth_log)
+    ]
     summary: dict[str, Any] = {}
     for role in ("leader", "follower", "all"):
         sel = [s for s in scores if role == "all" or s.case.role == role]
         scored = [s for s in sel if s.n_steps]
         settled = [s for s in scored if s.settled_ms is not None]
         summary[role] = {
-            "cases": len(sel), "scored": len(scored),
+            "cases": len(sel),
+            "scored": len(scored),
             "correct_at_pass": sum(bool(s.correct_at_pass) for s in scored),
             "correct_share": (sum(bool(s.correct_at_pass) for s in scored) / len(scored)) if scored else None,
             "mean_share_correct": float(np.mean([s.share_correct for s in scored])) if scored else None,
             "median_lead_s": float(np.median([s.lead_s for s in settled])) if settled else None,
             "median_delay_s": float(np.median([s.delay_s for s in settled])) if settled else None,
         }
-    return {"threshold": threshold, "summary": summary,
-            "cases": [{**asdict(s.case), **{k: v for k, v in asdict(s).items() if k != "case"}} for s in scores]}
+    return {
+        "threshold": threshold,
+        "summary": summary,
+        "cases": [{**asdict(s.case), **{k: v for k, v in asdict(s).items() if k != "case"}} for s in scores],
+    }

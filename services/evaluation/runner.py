@@ -13,8 +13,9 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common.config import Config
 from nabrt.services.evaluation.metrics import PairResult, evaluate_pair
@@ -70,8 +71,12 @@ def group_verdicts(verdicts: Sequence[Verdict]) -> dict[tuple[int, int], list[Ve
     return dict(out)
 
 
-def results_from_verdicts(log: Log, name: str, pairs: Sequence[tuple[int, int]],
-                          by_pair: Mapping[tuple[int, int], Sequence[Verdict]]) -> list[PairResult]:
+def results_from_verdicts(
+    log: Log,
+    name: str,
+    pairs: Sequence[tuple[int, int]],
+    by_pair: Mapping[tuple[int, int], Sequence[Verdict]],
+) -> list[PairResult]:
     """Per-pair results; the ground-truth window is the span of the pair's verified steps.
 
     A pair with no verdict at all (never co-present in the replayed window) is left out: there is
@@ -87,24 +92,52 @@ def results_from_verdicts(log: Log, name: str, pairs: Sequence[tuple[int, int]],
     return out
 
 
-def evaluate_log_inprocess(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config, *, brt: BRTSet,
-                           predictor: Any, negotiator: Any, t_range_ms: tuple[int, int] | None = None,
-                           progress: bool = False, run: str = "eval") -> LogRun:
+def evaluate_log_inprocess(
+    log: Log,
+    pairs: str | Sequence[tuple[int, int]],
+    cfg: Config,
+    *,
+    brt: BRTSet,
+    predictor: Any,
+    negotiator: Any,
+    t_range_ms: tuple[int, int] | None = None,
+    progress: bool = False,
+    run: str = "eval",
+) -> LogRun:
     """Verify one log in this process (``services.pipeline.run_inprocess``) and measure it."""
     from nabrt.common.identity import safe_log_name
     from nabrt.services.pipeline import run_inprocess
     from nabrt.services.replay.logic import load_pairs
 
-    pair_list = load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    pair_list = (
+        load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    )
     rec_p = Recorder(predictor) if predictor is not None else None
     rec_n = Recorder(negotiator) if negotiator is not None else None
     t0 = time.perf_counter()
-    res = run_inprocess(log, pair_list, cfg, run=run, predictor=rec_p, negotiator=rec_n, brt=brt,
-                        t_range_ms=t_range_ms, progress=progress)
+    res = run_inprocess(
+        log,
+        pair_list,
+        cfg,
+        run=run,
+        predictor=rec_p,
+        negotiator=rec_n,
+        brt=brt,
+        t_range_ms=t_range_ms,
+        progress=progress,
+    )
     wall = time.perf_counter() - t0
     name = safe_log_name(log.name)
     by_pair = group_verdicts(res.verdicts)
     results = results_from_verdicts(log, name, pair_list, by_pair)
-    return LogRun(log=log, name=name, pairs=pair_list, verdicts=by_pair, results=results,
-                  predictions=rec_p.out if rec_p else {}, negotiations=rec_n.out if rec_n else {},
-                  wall_s=wall, pipeline_summary=res.summary)
+    return LogRun(
+        log=log,
+        name=name,
+        pairs=pair_list,
+        verdicts=by_pair,
+        results=results,
+        predictions=rec_p.out if rec_p else {},
+        negotiations=rec_n.out if rec_n else {},
+        wall_s=wall,
+        pipeline_summary=res.summary,
+    )

@@ -75,9 +75,16 @@ class RunningStack:
     exited fails the start at once (with its log), so the deadline can be generous for a loaded machine
     (five fresh interpreters importing torch)."""
 
-    def __init__(self, cfg: Config, workers: int = 1, progress: bool = True,
-                 start_timeout_s: float = 600.0, replay_timeout_s: float = 600.0, keep_logs: bool = False,
-                 embedded_router: bool = True) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        workers: int = 1,
+        progress: bool = True,
+        start_timeout_s: float = 600.0,
+        replay_timeout_s: float = 600.0,
+        keep_logs: bool = False,
+        embedded_router: bool = True,
+    ) -> None:
         self.keep_logs = keep_logs
         self.embedded_router = embedded_router
         self._router: EmbeddedRouter | None = None
@@ -106,11 +113,16 @@ class RunningStack:
         # real-time deadlines would turn a slow machine into degraded verdicts, and the services' answer
         # would then differ from the in-process one). Stage liveness still ends a wait for a dead stage.
         t = self.base_cfg.timeouts
-        self.cfg = self.base_cfg.replace({
-            "zenoh.connect": [ep], "zenoh.listen": [ep], "zenoh.mode": "client",
-            "timeouts.prediction_ms": max(t.prediction_ms, OFFLINE_DEADLINE_MS),
-            "timeouts.negotiation_ms": max(t.negotiation_ms, OFFLINE_DEADLINE_MS),
-            "timeouts.lookup_ms": max(t.lookup_ms, OFFLINE_DEADLINE_MS)})
+        self.cfg = self.base_cfg.replace(
+            {
+                "zenoh.connect": [ep],
+                "zenoh.listen": [ep],
+                "zenoh.mode": "client",
+                "timeouts.prediction_ms": max(t.prediction_ms, OFFLINE_DEADLINE_MS),
+                "timeouts.negotiation_ms": max(t.negotiation_ms, OFFLINE_DEADLINE_MS),
+                "timeouts.lookup_ms": max(t.lookup_ms, OFFLINE_DEADLINE_MS),
+            }
+        )
         self.state_dir = Path(tempfile.mkdtemp(prefix="nabrt-stack-"))
         try:
             if self.embedded_router:  # the router is a router-mode session inside this process
@@ -122,12 +134,18 @@ class RunningStack:
                 self.stack.router(ep, extra_args=args)
             expected = self.stack.start_services(ep, self.workers, args)
             self._session = zenoh.open(zr.zenoh_config(self.cfg, "client", wait_s=30.0))
-            self.missing = self.stack.wait_alive(self._session, {s: expected[s] for s in SERVICES},
-                                                 self.start_timeout_s, optional=OPTIONAL_SERVICES,
-                                                 on_up=lambda s, dt: self._say(f"{s} up ({dt:.1f} s)"))
+            self.missing = self.stack.wait_alive(
+                self._session,
+                {s: expected[s] for s in SERVICES},
+                self.start_timeout_s,
+                optional=OPTIONAL_SERVICES,
+                on_up=lambda s, dt: self._say(f"{s} up ({dt:.1f} s)"),
+            )
             for s in self.missing:
-                self._say(f"{s} did NOT come up; its monitors degrade (fail-safe). Its log ends:\n"
-                          f"{self.stack.tail(f'{s}-0', 3)}")
+                self._say(
+                    f"{s} did NOT come up; its monitors degrade (fail-safe). Its log ends:\n"
+                    f"{self.stack.tail(f'{s}-0', 3)}"
+                )
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -141,7 +159,7 @@ class RunningStack:
         if self.stack is not None:
             try:
                 self.stack.stop()
-            except Exception as e:  # noqa: BLE001 - never leave processes behind silently
+            except Exception as e:
                 _log.error("stopping the stack in %s failed: %s", self.state_dir, e)
             self.stack = None
         if self._router is not None:
@@ -150,8 +168,14 @@ class RunningStack:
         if self.state_dir is not None and not self.keep_logs:
             shutil.rmtree(self.state_dir, ignore_errors=True)
 
-    def verify_log(self, log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config | None = None,
-                   t_range_ms: tuple[int, int] | None = None, progress: bool = False) -> LogRun:
+    def verify_log(
+        self,
+        log: Log,
+        pairs: str | Sequence[tuple[int, int]],
+        cfg: Config | None = None,
+        t_range_ms: tuple[int, int] | None = None,
+        progress: bool = False,
+    ) -> LogRun:
         """Replay ``log`` through the stack and return a ``runner.LogRun`` of its verdicts."""
         from nabrt.common import keys
         from nabrt.common.identity import pair_id
@@ -163,8 +187,11 @@ class RunningStack:
 
         if self._session is None:
             raise StackError("the stack is not running")
-        pair_list = (load_pairs(log, pairs, self.cfg) if isinstance(pairs, str)
-                     else [(int(e), int(o)) for e, o in pairs])
+        pair_list = (
+            load_pairs(log, pairs, self.cfg)
+            if isinstance(pairs, str)
+            else [(int(e), int(o)) for e, o in pairs]
+        )
         run = "eval" + uuid.uuid4().hex[:8]
         preds: dict[int, dict[int, Prediction]] = {}
         negos: dict[int, dict[tuple[int, int], NegotiationResult]] = {}
@@ -186,8 +213,10 @@ class RunningStack:
             with lock:
                 negos.setdefault(int(n.timestamp_ms), {})[(int(n.ego), int(n.other))] = n
 
-        subs = [self._session.declare_subscriber(keys.pred_all(run), on_pred),
-                self._session.declare_subscriber(keys.nego_all(run), on_nego)]
+        subs = [
+            self._session.declare_subscriber(keys.pred_all(run), on_pred),
+            self._session.declare_subscriber(keys.nego_all(run), on_nego),
+        ]
         bar = None
         if progress:
             from tqdm import tqdm
@@ -203,8 +232,9 @@ class RunningStack:
 
         t0 = time.perf_counter()
         try:
-            rep = Replayer(self._session, self.cfg, log, run, pair_list, t_range_ms=t_range_ms,
-                           progress=on_progress)
+            rep = Replayer(
+                self._session, self.cfg, log, run, pair_list, t_range_ms=t_range_ms, progress=on_progress
+            )
             result = rep.run_replay(wait=True, wait_timeout_s=self.replay_timeout_s)
         finally:
             if bar is not None:
@@ -213,9 +243,12 @@ class RunningStack:
             from nabrt.services.launcher import services_without_workers
 
             dead = services_without_workers(self._session, wait_s=1.0)
-            raise StackError(f"replay of {log.name} incomplete: {len(result.missing)} pair-steps without verdicts"
-                             + (f" ({result.reason})" if result.reason else "") + "; "
-                             + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"))
+            raise StackError(
+                f"replay of {log.name} incomplete: {len(result.missing)} pair-steps without verdicts"
+                + (f" ({result.reason})" if result.reason else "")
+                + "; "
+                + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker")
+            )
         name = rep.log_name
         # The verdict store is the source; it is read until it holds every verdict the replay saw
         # arrive (the store receives them over the same bus, possibly a little later; on a busy machine
@@ -231,8 +264,10 @@ class RunningStack:
                         break
                     time.sleep(0.1)
                 if len(vs) < expected[(ego, other)]:
-                    raise StackError(f"verdict store holds {len(vs)} of {expected[(ego, other)]} verdicts of "
-                                     f"{pair_id(name, ego, other)} after {STORE_WAIT_S:.0f} s")
+                    raise StackError(
+                        f"verdict store holds {len(vs)} of {expected[(ego, other)]} verdicts of "
+                        f"{pair_id(name, ego, other)} after {STORE_WAIT_S:.0f} s"
+                    )
                 if vs:
                     by_pair[(ego, other)] = sorted(vs, key=lambda v: (int(v.timestamp_ms), int(v.seq)))
         wall = time.perf_counter() - t0
@@ -241,12 +276,26 @@ class RunningStack:
             with contextlib.suppress(Exception):
                 s.undeclare()
         results = results_from_verdicts(log, name, pair_list, by_pair)
-        return LogRun(log=log, name=name, pairs=pair_list, verdicts=by_pair, results=results,
-                      predictions=preds, negotiations=negos, wall_s=wall, pipeline_summary=result.summary)
+        return LogRun(
+            log=log,
+            name=name,
+            pairs=pair_list,
+            verdicts=by_pair,
+            results=results,
+            predictions=preds,
+            negotiations=negos,
+            wall_s=wall,
+            pipeline_summary=result.summary,
+        )
 
 
-def verify_log_services(log: Log, pairs: str | Sequence[tuple[int, int]], cfg: Config,
-                        t_range_ms: tuple[int, int] | None = None, progress: bool = False) -> LogRun:
+def verify_log_services(
+    log: Log,
+    pairs: str | Sequence[tuple[int, int]],
+    cfg: Config,
+    t_range_ms: tuple[int, int] | None = None,
+    progress: bool = False,
+) -> LogRun:
     """One log through a stack started for it (``nabrt eval --mode services`` without a running one)."""
     with RunningStack(cfg, progress=progress) as st:
         return st.verify_log(log, pairs, cfg, t_range_ms=t_range_ms, progress=progress)

@@ -13,14 +13,23 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
-__all__ = ["DT_MS", "SynthTrack", "straight_track", "decel_track", "shifted", "write_interaction_csv",
-           "YieldScene", "write_scenes", "SCENE_SPACING_M"]
+__all__ = [
+    "DT_MS",
+    "SynthTrack",
+    "straight_track",
+    "decel_track",
+    "shifted",
+    "write_interaction_csv",
+    "YieldScene",
+    "write_scenes",
+    "SCENE_SPACING_M",
+]
 
 DT_MS = 100
 CAR_LENGTH_M = 4.6
@@ -52,18 +61,26 @@ class SynthTrack:
             self.width = np.full(n, CAR_WIDTH_M)
 
 
-def straight_track(track_id: int, x0: float, y0: float, psi: float, speeds_mps: np.ndarray,
-                   t0_ms: int = 0) -> SynthTrack:
+def straight_track(
+    track_id: int, x0: float, y0: float, psi: float, speeds_mps: np.ndarray, t0_ms: int = 0
+) -> SynthTrack:
     """A car moving along heading ``psi`` with the given per-step speeds (integrated at 10 Hz)."""
     v = np.asarray(speeds_mps, dtype=float)
     s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT_MS / 1000.0)])
     t = t0_ms + DT_MS * np.arange(v.size, dtype=np.int64)
-    return SynthTrack(track_id, t, x0 + s * math.cos(psi), y0 + s * math.sin(psi),
-                      np.full(v.size, psi), v)
+    return SynthTrack(track_id, t, x0 + s * math.cos(psi), y0 + s * math.sin(psi), np.full(v.size, psi), v)
 
 
-def decel_track(track_id: int, x0: float, y0: float, psi: float, v0_mps: float, decel_mps2: float,
-                t_brake_s: float, n_steps: int) -> SynthTrack:
+def decel_track(
+    track_id: int,
+    x0: float,
+    y0: float,
+    psi: float,
+    v0_mps: float,
+    decel_mps2: float,
+    t_brake_s: float,
+    n_steps: int,
+) -> SynthTrack:
     """Constant speed until ``t_brake_s``, then braking at ``decel_mps2`` to a stop (held)."""
     t = DT_MS * np.arange(n_steps) / 1000.0
     v = np.where(t < t_brake_s, v0_mps, np.maximum(v0_mps - decel_mps2 * (t - t_brake_s), 0.0))
@@ -71,8 +88,9 @@ def decel_track(track_id: int, x0: float, y0: float, psi: float, v0_mps: float, 
 
 
 def shifted(tr: SynthTrack, dx: float, dy: float) -> SynthTrack:
-    return SynthTrack(tr.track_id, tr.t_ms, tr.x + dx, tr.y + dy, tr.psi, tr.v, tr.length, tr.width,
-                      tr.agent_type)
+    return SynthTrack(
+        tr.track_id, tr.t_ms, tr.x + dx, tr.y + dy, tr.psi, tr.v, tr.length, tr.width, tr.agent_type
+    )
 
 
 def write_interaction_csv(path: Path, tracks: Sequence[SynthTrack]) -> Path:
@@ -80,15 +98,39 @@ def write_interaction_csv(path: Path, tracks: Sequence[SynthTrack]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy",
-                    "psi_rad", "length", "width"])
+        w.writerow(
+            [
+                "track_id",
+                "frame_id",
+                "timestamp_ms",
+                "agent_type",
+                "x",
+                "y",
+                "vx",
+                "vy",
+                "psi_rad",
+                "length",
+                "width",
+            ]
+        )
         rows = []
         for tr in tracks:
             for k in range(tr.t_ms.size):
-                rows.append([tr.track_id, int(tr.t_ms[k] // DT_MS) + 1, int(tr.t_ms[k]), tr.agent_type,
-                             f"{tr.x[k]:.4f}", f"{tr.y[k]:.4f}",
-                             f"{tr.v[k] * math.cos(tr.psi[k]):.4f}", f"{tr.v[k] * math.sin(tr.psi[k]):.4f}",
-                             f"{tr.psi[k]:.5f}", f"{tr.length[k]:.2f}", f"{tr.width[k]:.2f}"])
+                rows.append(
+                    [
+                        tr.track_id,
+                        int(tr.t_ms[k] // DT_MS) + 1,
+                        int(tr.t_ms[k]),
+                        tr.agent_type,
+                        f"{tr.x[k]:.4f}",
+                        f"{tr.y[k]:.4f}",
+                        f"{tr.v[k] * math.cos(tr.psi[k]):.4f}",
+                        f"{tr.v[k] * math.sin(tr.psi[k]):.4f}",
+                        f"{tr.psi[k]:.5f}",
+                        f"{tr.length[k]:.2f}",
+                        f"{tr.width[k]:.2f}",
+                    ]
+                )
         rows.sort(key=lambda r: (r[2], r[0]))
         w.writerows(rows)
     return path
@@ -110,8 +152,10 @@ class YieldScene:
         if not all(math.isfinite(v) for v in vals.values()):
             raise ValueError(f"a yielding scene needs finite parameters, got {vals}")
         if self.human_speed_mps <= 0 or self.decel_mps2 <= 0 or self.brake_at_s < 0 or self.stop_gap_m < 0:
-            raise ValueError(f"a yielding human moves, brakes (decel > 0) from t >= 0 and stops short "
-                             f"(gap >= 0), got {vals}")
+            raise ValueError(
+                f"a yielding human moves, brakes (decel > 0) from t >= 0 and stops short "
+                f"(gap >= 0), got {vals}"
+            )
         if self.ego_speed_mps < 0:
             raise ValueError(f"ego speed must be >= 0, got {self.ego_speed_mps}")
 
@@ -127,9 +171,19 @@ class YieldScene:
 
     def tracks(self, ego_id: int, human_id: int, n_steps: int = 50) -> list[SynthTrack]:
         """[ego, human] over ``n_steps`` frames at 10 Hz."""
-        return [straight_track(ego_id, self.ego_x0_m, 0.0, 0.0, np.full(n_steps, self.ego_speed_mps)),
-                decel_track(human_id, 0.0, self.human_y0_m, math.pi / 2, self.human_speed_mps,
-                            self.decel_mps2, self.brake_at_s, n_steps)]
+        return [
+            straight_track(ego_id, self.ego_x0_m, 0.0, 0.0, np.full(n_steps, self.ego_speed_mps)),
+            decel_track(
+                human_id,
+                0.0,
+                self.human_y0_m,
+                math.pi / 2,
+                self.human_speed_mps,
+                self.decel_mps2,
+                self.brake_at_s,
+                n_steps,
+            ),
+        ]
 
 
 def write_scenes(path: Path, scenes: Iterable[Sequence[SynthTrack]]) -> tuple[Path, list[tuple[int, int]]]:

@@ -38,8 +38,9 @@ def _check_finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name} must be finite")
 
 
-def box_corners(x: np.ndarray, y: np.ndarray, psi: np.ndarray, length: np.ndarray,
-                width: np.ndarray) -> np.ndarray:
+def box_corners(
+    x: np.ndarray, y: np.ndarray, psi: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> np.ndarray:
     """Corners (N, 4, 2) of oriented rectangles, counter-clockwise from front-left."""
     x, y, psi, length, width = _arr(x, y, psi, length, width)
     c, s = np.cos(psi), np.sin(psi)
@@ -82,8 +83,10 @@ def ttc_const_velocity(ego: tuple, other: tuple, horizon_s: float = np.inf) -> n
     speed in m/s along the heading, box length and width in m; each entry scalar or (N,).
     """
     xa, ya, pa, va, la, wa, xb, yb, pb, vb, lb, wb = _arr(*ego, *other)
-    for name, arr in (("ego", np.stack([xa, ya, pa, va, la, wa])),
-                      ("other", np.stack([xb, yb, pb, vb, lb, wb]))):
+    for name, arr in (
+        ("ego", np.stack([xa, ya, pa, va, la, wa])),
+        ("other", np.stack([xb, yb, pb, vb, lb, wb])),
+    ):
         _check_finite(name, arr)
     if np.any(la <= 0) or np.any(wa <= 0) or np.any(lb <= 0) or np.any(wb <= 0):
         raise ValueError("box length and width must be positive")

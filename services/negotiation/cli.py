@@ -21,33 +21,67 @@ __all__ = ["register"]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("negotiation", help="Fit and inspect the game-theoretic negotiation model",
-                       description="The negotiation model (paper Sec. III-B): reward fit by maximum-"
-                                   "entropy IRL, controller sets, a demo step.")
+    p = sub.add_parser(
+        "negotiation",
+        help="Fit and inspect the game-theoretic negotiation model",
+        description="The negotiation model (paper Sec. III-B): reward fit by maximum-"
+        "entropy IRL, controller sets, a demo step.",
+    )
     nsub = p.add_subparsers(dest="negotiation_command", metavar="ACTION")
     nsub.required = True
 
-    f = nsub.add_parser("fit", help="learn reward weights and beta from recorded interacting pairs",
-                        description="Maximum-entropy IRL on TAF-BW windows (interacting pairs, both orders); "
-                                    "held-out tracks by crc32; writes the weights card.")
-    f.add_argument("--data", metavar="DIR", default=None,
-                   help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw)")
-    f.add_argument("--tracks", metavar="CSV", action="append", default=None,
-                   help="fit on these track files instead (repeatable)")
-    f.add_argument("--out", metavar="FILE", default=None,
-                   help="card to write (default: services/negotiation/weights/taf_bw_maxent.json)")
+    f = nsub.add_parser(
+        "fit",
+        help="learn reward weights and beta from recorded interacting pairs",
+        description="Maximum-entropy IRL on TAF-BW windows (interacting pairs, both orders); "
+        "held-out tracks by crc32; writes the weights card.",
+    )
+    f.add_argument(
+        "--data",
+        metavar="DIR",
+        default=None,
+        help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw)",
+    )
+    f.add_argument(
+        "--tracks",
+        metavar="CSV",
+        action="append",
+        default=None,
+        help="fit on these track files instead (repeatable)",
+    )
+    f.add_argument(
+        "--out",
+        metavar="FILE",
+        default=None,
+        help="card to write (default: services/negotiation/weights/taf_bw_maxent.json)",
+    )
     f.add_argument("--stride-s", type=float, default=0.5, help="window start spacing (default 0.5 s)")
-    f.add_argument("--smooth-s", type=float, default=1.0,
-                   help="half-window of the speed smoothing used to derive accelerations (default 1.0 s)")
-    f.add_argument("--all-pairs", action="store_true",
-                   help="use every co-present vehicle pair, not only interacting ones")
+    f.add_argument(
+        "--smooth-s",
+        type=float,
+        default=1.0,
+        help="half-window of the speed smoothing used to derive accelerations (default 1.0 s)",
+    )
+    f.add_argument(
+        "--all-pairs",
+        action="store_true",
+        help="use every co-present vehicle pair, not only interacting ones",
+    )
     f.add_argument("--test-mod", type=int, default=3, help="hold out tracks with crc32 %% N == 0 (default 3)")
     f.add_argument("--l2", type=float, default=1e-3, help="ridge on standardised features (default 1e-3)")
-    f.add_argument("--collision-theta", type=float, default=None, metavar="THETA",
-                   help="theta of the collision feature, held out of the fit (default: irl.COLLISION_THETA, "
-                        "-50: the data cannot identify it)")
-    f.add_argument("--learn-collision", action="store_true",
-                   help="learn the collision weight with the others instead of holding it")
+    f.add_argument(
+        "--collision-theta",
+        type=float,
+        default=None,
+        metavar="THETA",
+        help="theta of the collision feature, held out of the fit (default: irl.COLLISION_THETA, "
+        "-50: the data cannot identify it)",
+    )
+    f.add_argument(
+        "--learn-collision",
+        action="store_true",
+        help="learn the collision weight with the others instead of holding it",
+    )
     add_config_args(f)
     f.set_defaults(func=_fit)
 
@@ -58,8 +92,12 @@ def register(sub) -> None:
     c = nsub.add_parser("controllers", help="the human controller set on a time grid (Fig. 1, left)")
     c.add_argument("--out", metavar="JSON", required=True, help="write the profiles here")
     c.add_argument("--png", metavar="PNG", default=None, help="also plot them (needs matplotlib)")
-    c.add_argument("--bound", metavar="LO,HI", default=None,
-                   help="acceleration bound in m/s^2 (default: limits.a_h_mps2)")
+    c.add_argument(
+        "--bound",
+        metavar="LO,HI",
+        default=None,
+        help="acceleration bound in m/s^2 (default: limits.a_h_mps2)",
+    )
     add_config_args(c)
     c.set_defaults(func=_controllers)
 
@@ -72,10 +110,9 @@ def register(sub) -> None:
 
 def _fit(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    from nabrt.common.logs import LogError, track_files
     from nabrt.services.negotiation.irl import COLLISION_THETA, fit_card
     from nabrt.services.negotiation.rewards import SHIPPED_WEIGHTS
-
-    from nabrt.common.logs import LogError, track_files
 
     try:
         paths = track_files(args.tracks, args.data)
@@ -84,16 +121,40 @@ def _fit(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else SHIPPED_WEIGHTS
     try:
-        collision = (None if args.learn_collision
-                     else COLLISION_THETA if args.collision_theta is None else args.collision_theta)
-        card = fit_card(cfg, paths, out, stride_s=args.stride_s, test_mod=args.test_mod, l2=args.l2,
-                        smooth_s=args.smooth_s, interacting=not args.all_pairs, collision_theta=collision)
+        collision = (
+            None
+            if args.learn_collision
+            else COLLISION_THETA
+            if args.collision_theta is None
+            else args.collision_theta
+        )
+        card = fit_card(
+            cfg,
+            paths,
+            out,
+            stride_s=args.stride_s,
+            test_mod=args.test_mod,
+            l2=args.l2,
+            smooth_s=args.smooth_s,
+            interacting=not args.all_pairs,
+            collision_theta=collision,
+        )
     except (ValueError, OSError) as exc:
         print(f"nabrt negotiation fit: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({"out": str(out), "human": card["human"], "beta": card["beta"],
-                      "n_train": card["data"]["n_train"], "n_test": card["data"]["n_test"],
-                      "log_likelihood": card["log_likelihood"]}, indent=2))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "human": card["human"],
+                "beta": card["beta"],
+                "n_train": card["data"]["n_train"],
+                "n_test": card["data"]["n_test"],
+                "log_likelihood": card["log_likelihood"],
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
@@ -113,11 +174,17 @@ def _info(args: argparse.Namespace) -> int:
         "weights_source": w.source,
         "weights": w.to_dict(),
         "card": {k: v for k, v in w.card.items() if k in ("data", "fit", "log_likelihood")},
-        "controllers": {"n": neg.n_controllers, "horizon_s": neg.horizon_s, "dt_s": neg.dt_s,
-                        "seed": neg.seed, "human": "unit set mapped onto the predicted bound ∩ "
-                        f"limits.a_h_mps2 {list(cfg.limits.a_h_mps2)}",
-                        "robot_bound_mps2": list(rs.bound_mps2)},
-        "delta": neg.delta, "belief_floor": neg.belief_floor,
+        "controllers": {
+            "n": neg.n_controllers,
+            "horizon_s": neg.horizon_s,
+            "dt_s": neg.dt_s,
+            "seed": neg.seed,
+            "human": "unit set mapped onto the predicted bound ∩ "
+            f"limits.a_h_mps2 {list(cfg.limits.a_h_mps2)}",
+            "robot_bound_mps2": list(rs.bound_mps2),
+        },
+        "delta": neg.delta,
+        "belief_floor": neg.belief_floor,
     }
     print(json.dumps(out, indent=2))
     return 0
@@ -133,7 +200,9 @@ def _controllers(args: argparse.Namespace) -> int:
             lo, hi = (float(v) for v in args.bound.split(","))
             bound = (lo, hi)
         except ValueError:
-            print(f"nabrt negotiation controllers: --bound expects LO,HI, got {args.bound!r}", file=sys.stderr)
+            print(
+                f"nabrt negotiation controllers: --bound expects LO,HI, got {args.bound!r}", file=sys.stderr
+            )
             return 2
     try:
         data = figure1_data(cfg, bound)
@@ -171,11 +240,13 @@ def _demo(args: argparse.Namespace) -> int:
     model = NegotiationModel(cfg)
     v = args.speed_mps
     xs = np.linspace(0.0, 40.0, 41)
-    human = HumanInput(np.stack([xs, np.zeros_like(xs)], axis=1), np.full(41, v), (-5.0, 3.0), (-0.1, 0.1),
-                       v0_mps=v)
+    human = HumanInput(
+        np.stack([xs, np.zeros_like(xs)], axis=1), np.full(41, v), (-5.0, 3.0), (-0.1, 0.1), v0_mps=v
+    )
     tau = np.arange(model.n_steps + 1) * model.dt_s
-    plan = RobotPlan(tau, np.stack([args.dx_m + v * tau, 3.5 * np.clip(1 - tau / 1.5, 0, 1)], axis=1),
-                     np.full(tau.size, v))
+    plan = RobotPlan(
+        tau, np.stack([args.dx_m + v * tau, 3.5 * np.clip(1 - tau / 1.5, 0, 1)], axis=1), np.full(tau.size, v)
+    )
     out = model.step(model.new_pair(), 0, human, plan)
     if out.degraded:
         print(f"nabrt negotiation demo: degraded: {out.degraded}", file=sys.stderr)
@@ -185,11 +256,20 @@ def _demo(args: argparse.Namespace) -> int:
         print("nabrt negotiation demo: no game output", file=sys.stderr)
         return 1
     mean_a = g.controllers.profiles().mean(axis=1)
-    print(json.dumps({
-        "weights": model.weights.source,
-        "expected_mean_accel_mps2": {"follower": float(g.p_follower @ mean_a),
-                                     "leader": float(g.p_leader @ mean_a)},
-        "belief_leader": out.belief_leader, "kept": len(out.kept), "kept_mass": out.kept_mass,
-        "entries": list(out.entries),
-    }, indent=2))
+    print(
+        json.dumps(
+            {
+                "weights": model.weights.source,
+                "expected_mean_accel_mps2": {
+                    "follower": float(g.p_follower @ mean_a),
+                    "leader": float(g.p_leader @ mean_a),
+                },
+                "belief_leader": out.belief_leader,
+                "kept": len(out.kept),
+                "kept_mass": out.kept_mass,
+                "entries": list(out.entries),
+            },
+            indent=2,
+        )
+    )
     return 0

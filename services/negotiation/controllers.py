@@ -42,8 +42,15 @@ import numpy as np
 
 from nabrt.common.config import Config
 
-__all__ = ["ControllerSet", "unit_coefficients", "controller_set", "clip_bound", "BoundError",
-           "figure1_data", "N_CANONICAL"]
+__all__ = [
+    "ControllerSet",
+    "unit_coefficients",
+    "controller_set",
+    "clip_bound",
+    "BoundError",
+    "figure1_data",
+    "N_CANONICAL",
+]
 
 N_CANONICAL = 8
 _STOP_GRID = 201  # time points over T that place a stop and a start again (10 ms at T = 2 s)
@@ -62,8 +69,16 @@ def unit_coefficients(n: int, horizon_s: float, seed: int) -> np.ndarray:
         raise ValueError(f"horizon_s must be a positive number, got {horizon_s}")
     T = float(horizon_s)
     # canonical ones, written through their values at (0, T/2, T)
-    canon = [(0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (0.0, 0.5, 1.0), (1.0, 0.5, 0.0),
-             (1.0, 0.0, 1.0), (0.0, 1.0, 0.0), (0.625, 0.625, 0.625)]
+    canon = [
+        (0.0, 0.0, 0.0),
+        (1.0, 1.0, 1.0),
+        (0.5, 0.5, 0.5),
+        (0.0, 0.5, 1.0),
+        (1.0, 0.5, 0.0),
+        (1.0, 0.0, 1.0),
+        (0.0, 1.0, 0.0),
+        (0.625, 0.625, 0.625),
+    ]
     rng = np.random.default_rng(seed)
     vals = list(canon[:n])
     while len(vals) < n:
@@ -103,8 +118,9 @@ def _range_on(coef: np.ndarray, t0: np.ndarray, t1: np.ndarray) -> tuple[np.ndar
     return np.minimum(np.minimum(a0, a1), av), np.maximum(np.maximum(a0, a1), av)
 
 
-def clip_bound(a_bound_mps2: tuple[float, float] | np.ndarray,
-               limits_mps2: tuple[float, float]) -> tuple[float, float]:
+def clip_bound(
+    a_bound_mps2: tuple[float, float] | np.ndarray, limits_mps2: tuple[float, float]
+) -> tuple[float, float]:
     """The bound intersected with the physical limits; :class:`BoundError` when empty or not finite."""
     try:
         lo, hi = (float(a_bound_mps2[0]), float(a_bound_mps2[1]))
@@ -117,8 +133,9 @@ def clip_bound(a_bound_mps2: tuple[float, float] | np.ndarray,
     plo, phi = float(limits_mps2[0]), float(limits_mps2[1])
     lo2, hi2 = max(lo, plo), min(hi, phi)
     if lo2 > hi2:
-        raise BoundError(f"acceleration bound ({lo:.2f}, {hi:.2f}) lies outside the physical limits "
-                         f"({plo:.2f}, {phi:.2f})")
+        raise BoundError(
+            f"acceleration bound ({lo:.2f}, {hi:.2f}) lies outside the physical limits ({plo:.2f}, {phi:.2f})"
+        )
     return lo2, hi2
 
 
@@ -202,8 +219,9 @@ class ControllerSet:
         return np.stack([lo, hi], axis=1)
 
 
-def controller_set(bound_mps2: tuple[float, float], n: int, horizon_s: float, dt_s: float,
-                   seed: int) -> ControllerSet:
+def controller_set(
+    bound_mps2: tuple[float, float], n: int, horizon_s: float, dt_s: float, seed: int
+) -> ControllerSet:
     """The unit set mapped onto ``[lo, hi]`` (already intersected with the physical limits)."""
     lo, hi = float(bound_mps2[0]), float(bound_mps2[1])
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
@@ -216,8 +234,9 @@ def controller_set(bound_mps2: tuple[float, float], n: int, horizon_s: float, dt
     return ControllerSet(coef, float(horizon_s), float(dt_s), (lo, hi))
 
 
-def figure1_data(cfg: Config, bound_mps2: tuple[float, float] | None = None,
-                 n_times: int = 41) -> dict[str, Any]:
+def figure1_data(
+    cfg: Config, bound_mps2: tuple[float, float] | None = None, n_times: int = 41
+) -> dict[str, Any]:
     """The sampled human controller set on a time grid: the data of the paper's Fig. 1 (left).
 
     ``bound_mps2`` defaults to the full human bound ``limits.a_h_mps2``.

@@ -38,8 +38,7 @@ class Polyline:
     s: np.ndarray
 
     @classmethod
-    def from_xy(cls, xy: np.ndarray, heading_rad: float | None = None,
-                min_length_m: float = 0.0) -> "Polyline":
+    def from_xy(cls, xy: np.ndarray, heading_rad: float | None = None, min_length_m: float = 0.0) -> Polyline:
         """Drop repeated points; a path with no length needs ``heading_rad`` (a stopped car)."""
         xy = np.asarray(xy, dtype=np.float64)
         if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < 1:
@@ -108,20 +107,23 @@ class Rollout:
     xy: np.ndarray
 
 
-def speed_profiles(v0_mps: np.ndarray, accel_mps2: np.ndarray, dt_s: float, v_max_mps: float
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def speed_profiles(
+    v0_mps: np.ndarray, accel_mps2: np.ndarray, dt_s: float, v_max_mps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Speeds (R, N+1), arc lengths from the start (R, N+1) and effective accelerations (R, N).
 
     Rows are independent rollouts (any mix of cars and pairs), each from its own ``v0_mps[r]``.
     """
     acc = np.asarray(accel_mps2, dtype=np.float64)
-    v, s, a = speed_profiles_tm(np.broadcast_to(np.asarray(v0_mps, dtype=np.float64), acc.shape[:1]),
-                                acc.T, dt_s, v_max_mps)
+    v, s, a = speed_profiles_tm(
+        np.broadcast_to(np.asarray(v0_mps, dtype=np.float64), acc.shape[:1]), acc.T, dt_s, v_max_mps
+    )
     return v.T, s.T, a.T
 
 
-def speed_profiles_tm(v0_mps: np.ndarray, accel_tm: np.ndarray, dt_s: float, v_max_mps: float
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def speed_profiles_tm(
+    v0_mps: np.ndarray, accel_tm: np.ndarray, dt_s: float, v_max_mps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Time-major :func:`speed_profiles`: ``accel_tm`` (N+1, R) -> v, s (N+1, R), a (N, R).
 
     Time-major because every step of the clipped recurrence is then one vector operation over all
@@ -145,17 +147,24 @@ def speed_profiles_tm(v0_mps: np.ndarray, accel_tm: np.ndarray, dt_s: float, v_m
     return v, s, a
 
 
-def rollout(path: Polyline, s0_m: float, v0_mps: float, accel_mps2: np.ndarray, dt_s: float,
-            v_max_mps: float) -> Rollout:
+def rollout(
+    path: Polyline, s0_m: float, v0_mps: float, accel_mps2: np.ndarray, dt_s: float, v_max_mps: float
+) -> Rollout:
     """Roll out every acceleration profile (K, N+1) from (s0, v0) along ``path``."""
     v, s, a = speed_profiles(np.full(np.shape(accel_mps2)[0], float(v0_mps)), accel_mps2, dt_s, v_max_mps)
     s = s + s0_m
     return Rollout(v=v, a=a, s=s, xy=path.positions(s))
 
 
-def plan_rollout(times_s: np.ndarray, path_xy: np.ndarray, speed_mps: np.ndarray, n_steps: int,
-                 dt_s: float, v_max_mps: float, heading_rad: float | None = None
-                 ) -> tuple[Polyline, Rollout]:
+def plan_rollout(
+    times_s: np.ndarray,
+    path_xy: np.ndarray,
+    speed_mps: np.ndarray,
+    n_steps: int,
+    dt_s: float,
+    v_max_mps: float,
+    heading_rad: float | None = None,
+) -> tuple[Polyline, Rollout]:
     """The robot's plan as one rollout on the game's time grid, and the plan's path.
 
     The plan gives positions and speeds at ``times_s`` (seconds from now). Its arc length over time
@@ -191,13 +200,18 @@ def plan_rollout(times_s: np.ndarray, path_xy: np.ndarray, speed_mps: np.ndarray
         s_grid = s_grid + np.minimum(tau - t[0], 0.0) * sp[0] + np.maximum(tau - t[-1], 0.0) * sp[-1]
     tau = np.arange(n_steps + 1) * dt_s
     v_grid = np.clip(np.interp(tau, t, sp), 0.0, v_max_mps)
-    ro = Rollout(v=v_grid[None, :], a=(np.diff(v_grid) / dt_s)[None, :], s=s_grid[None, :],
-                 xy=poly.positions(s_grid)[None, :, :])
+    ro = Rollout(
+        v=v_grid[None, :],
+        a=(np.diff(v_grid) / dt_s)[None, :],
+        s=s_grid[None, :],
+        xy=poly.positions(s_grid)[None, :, :],
+    )
     return poly, ro
 
 
-def pair_interaction(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
-                     collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+def pair_interaction(
+    xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float, collision_radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Interaction features of every (human k, robot m) rollout pair, (K, M) each, as float64.
 
     proximity = mean over the grid times of ``max(0, 1 - d^2 / R^2)`` (R = ``prox_radius_m``);
@@ -207,18 +221,21 @@ def pair_interaction(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
     return prox.astype(np.float64), coll.astype(np.float64)
 
 
-def interaction_features(xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float,
-                         collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+def interaction_features(
+    xy_h: np.ndarray, xy_r: np.ndarray, prox_radius_m: float, collision_radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(proximity float32 (K, M), collision bool (K, M)) of rollouts ``xy_h`` (K, N+1, 2) and
     ``xy_r`` (M, N+1, 2); see :func:`pair_interaction` and :func:`interaction_features_tm`."""
     zh = np.asarray(xy_h, dtype=np.float64)
     zr = np.asarray(xy_r, dtype=np.float64)
-    return interaction_features_tm((zh[..., 0] + 1j * zh[..., 1]).T, (zr[..., 0] + 1j * zr[..., 1]).T,
-                                   prox_radius_m, collision_radius_m)
+    return interaction_features_tm(
+        (zh[..., 0] + 1j * zh[..., 1]).T, (zr[..., 0] + 1j * zr[..., 1]).T, prox_radius_m, collision_radius_m
+    )
 
 
-def interaction_features_tm(z_h: np.ndarray, z_r: np.ndarray, prox_radius_m: float,
-                            collision_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+def interaction_features_tm(
+    z_h: np.ndarray, z_r: np.ndarray, prox_radius_m: float, collision_radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Time-major kernel on complex positions ``x + i y``: ``z_h`` (N+1, K), ``z_r`` (N+1, M)
     -> (proximity float32 (K, M), collision bool (K, M)).
 

@@ -33,9 +33,10 @@ from __future__ import annotations
 
 import math
 import zlib
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,8 +48,18 @@ from nabrt.services.negotiation.rewards import FEATURES, RewardWeights, own_feat
 if TYPE_CHECKING:
     from nabrt.common.logs import Log
 
-__all__ = ["COLLISION_THETA", "Demo", "demos_from_log", "features_for", "build_dataset", "split_demos", "fit_maxent", "log_likelihood",
-           "fit_card", "stack"]
+__all__ = [
+    "COLLISION_THETA",
+    "Demo",
+    "demos_from_log",
+    "features_for",
+    "build_dataset",
+    "split_demos",
+    "fit_maxent",
+    "log_likelihood",
+    "fit_card",
+    "stack",
+]
 
 _STANDING_MPS = 0.5
 #: theta (beta * w) of the collision feature, held out of the fit (see the module docstring)
@@ -84,8 +95,14 @@ def _window(track: Any, t0_ms: int, n1: int, dt_ms: int) -> np.ndarray | None:
     return None
 
 
-def demos_from_log(log: Log, cfg: Config, stride_s: float = 0.5, pairs: Iterable[Any] | None = None,
-                   weights: RewardWeights | None = None, match: str = "accel") -> list[Demo]:
+def demos_from_log(
+    log: Log,
+    cfg: Config,
+    stride_s: float = 0.5,
+    pairs: Iterable[Any] | None = None,
+    weights: RewardWeights | None = None,
+    match: str = "accel",
+) -> list[Demo]:
     """Demonstrations of every interacting pair of ``log`` (a ``common.logs.Log``)."""
     from nabrt.common.pairs import extract_pairs
 
@@ -94,13 +111,16 @@ def demos_from_log(log: Log, cfg: Config, stride_s: float = 0.5, pairs: Iterable
     n_steps = int(round(neg.horizon_s / neg.dt_s))
     dt_ms = int(round(neg.dt_s * 1000))
     if dt_ms % max(int(log.frame_interval_ms), 1) != 0:
-        raise ValueError(f"{log.name}: negotiation.dt_s ({neg.dt_s}) is not a multiple of the log's "
-                         f"frame interval ({log.frame_interval_ms} ms)")
+        raise ValueError(
+            f"{log.name}: negotiation.dt_s ({neg.dt_s}) is not a multiple of the log's "
+            f"frame interval ({log.frame_interval_ms} ms)"
+        )
     cs = controller_set(cfg.limits.a_h_mps2, neg.n_controllers, neg.horizon_s, neg.dt_s, neg.seed)
     prof = cs.profiles()
     if pairs is None:
-        pairs = extract_pairs(log, range_m=cfg.pairs.range_m, interacting=True,
-                              min_overlap_s=cfg.pairs.min_overlap_s)
+        pairs = extract_pairs(
+            log, range_m=cfg.pairs.range_m, interacting=True, min_overlap_s=cfg.pairs.min_overlap_s
+        )
     stride_ms = max(int(round(stride_s * 1000)), dt_ms)
     out: list[Demo] = []
     for pair in pairs:
@@ -114,8 +134,18 @@ def demos_from_log(log: Log, cfg: Config, stride_s: float = 0.5, pairs: Iterable
     return out
 
 
-def _demo(hum: Any, rob: Any, t0: int, n_steps: int, dt_ms: int, cs: Any, prof: np.ndarray,
-          w: RewardWeights, cfg: Config, match: str) -> tuple[np.ndarray, int, float] | None:
+def _demo(
+    hum: Any,
+    rob: Any,
+    t0: int,
+    n_steps: int,
+    dt_ms: int,
+    cs: Any,
+    prof: np.ndarray,
+    w: RewardWeights,
+    cfg: Config,
+    match: str,
+) -> tuple[np.ndarray, int, float] | None:
     n1 = n_steps + 1
     ih, ir = _window(hum, t0, n1, dt_ms), _window(rob, t0, n1, dt_ms)
     if ih is None or ir is None:
@@ -126,8 +156,8 @@ def _demo(hum: Any, rob: Any, t0: int, n_steps: int, dt_ms: int, cs: Any, prof: 
     dt = dt_ms / 1000.0
     # observed accelerations: the derivative of the (smoothed) speed over the window
     lo, hi = max(ih[0] - 1, 0), min(ih[-1] + 1, len(hum.v) - 1)
-    a_all = np.gradient(hum.v[lo:hi + 1], hum.t_ms[lo:hi + 1] / 1000.0)
-    a_obs = a_all[ih[0] - lo: ih[0] - lo + n1]
+    a_all = np.gradient(hum.v[lo : hi + 1], hum.t_ms[lo : hi + 1] / 1000.0)
+    a_obs = a_all[ih[0] - lo : ih[0] - lo + n1]
     dist = ((prof - a_obs[None, :]) ** 2).sum(axis=1)
     if match == "speed":
         vk, _, _ = speed_profiles(np.full(prof.shape[0], float(v[0])), prof, dt, cfg.limits.v_max_mps)
@@ -143,8 +173,15 @@ def _demo(hum: Any, rob: Any, t0: int, n_steps: int, dt_ms: int, cs: Any, prof: 
     return phi, k, float(math.sqrt(dist[k] / n1))
 
 
-def features_for(path_xy: np.ndarray, v0_mps: float, other_xy: np.ndarray, profiles: np.ndarray,
-                 cfg: Config, weights: RewardWeights, heading_rad: float | None = None) -> np.ndarray:
+def features_for(
+    path_xy: np.ndarray,
+    v0_mps: float,
+    other_xy: np.ndarray,
+    profiles: np.ndarray,
+    cfg: Config,
+    weights: RewardWeights,
+    heading_rad: float | None = None,
+) -> np.ndarray:
     """Phi (K, F): every controller profile rolled out along ``path_xy`` from ``v0_mps`` against
     the other car's positions ``other_xy`` (N+1, 2) on the same time grid.
 
@@ -161,13 +198,20 @@ def features_for(path_xy: np.ndarray, v0_mps: float, other_xy: np.ndarray, profi
         path = Polyline.from_xy(xy)
     ro = rollout(path, 0.0, v0_mps, profiles, dt, cfg.limits.v_max_mps)
     own = own_features(ro, cfg.negotiation.horizon_s, dt)
-    prox, coll = pair_interaction(ro.xy, np.asarray(other_xy, dtype=np.float64)[None],
-                                  weights.prox_radius_m, weights.collision_radius_m)
+    prox, coll = pair_interaction(
+        ro.xy, np.asarray(other_xy, dtype=np.float64)[None], weights.prox_radius_m, weights.collision_radius_m
+    )
     return np.concatenate([own, prox, coll], axis=1)
 
 
-def build_dataset(paths: Sequence[str | Path], cfg: Config, stride_s: float = 0.5,
-                  match: str = "accel", smooth_s: float = 1.0, interacting: bool = True) -> list[Demo]:
+def build_dataset(
+    paths: Sequence[str | Path],
+    cfg: Config,
+    stride_s: float = 0.5,
+    match: str = "accel",
+    smooth_s: float = 1.0,
+    interacting: bool = True,
+) -> list[Demo]:
     """Demonstrations of every log file in ``paths`` (logs without interacting pairs add none)."""
     from nabrt.common.logs import load_log
     from nabrt.common.pairs import extract_pairs
@@ -175,8 +219,9 @@ def build_dataset(paths: Sequence[str | Path], cfg: Config, stride_s: float = 0.
     demos: list[Demo] = []
     for p in paths:
         log = load_log(p, half_window_s=smooth_s)
-        pairs = extract_pairs(log, range_m=cfg.pairs.range_m, interacting=interacting,
-                              min_overlap_s=cfg.pairs.min_overlap_s)
+        pairs = extract_pairs(
+            log, range_m=cfg.pairs.range_m, interacting=interacting, min_overlap_s=cfg.pairs.min_overlap_s
+        )
         demos.extend(demos_from_log(log, cfg, stride_s=stride_s, pairs=pairs, match=match))
     return demos
 
@@ -208,8 +253,9 @@ def log_likelihood(theta: np.ndarray, phis: np.ndarray, ks: np.ndarray) -> float
     return float((q[np.arange(len(ks)), ks] - lse).sum())
 
 
-def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3,
-               fixed: Mapping[int, float] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def fit_maxent(
+    phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3, fixed: Mapping[int, float] | None = None
+) -> tuple[np.ndarray, dict[str, Any]]:
     """theta maximising the log-likelihood (+ ridge ``l2`` * D on standardised features).
 
     ``fixed`` maps feature indices to theta values held out of the fit (no ridge on them).
@@ -244,30 +290,43 @@ def fit_maxent(phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3,
         grad = -(demo - np.einsum("dk,dkf->df", p, z)).sum(axis=0)[free] + l2 * D * x
         return float(val), grad
 
-    res = minimize(nll, np.zeros(int(free.sum())), jac=True, method="L-BFGS-B",
-                   options={"maxiter": 500})
+    res = minimize(nll, np.zeros(int(free.sum())), jac=True, method="L-BFGS-B", options={"maxiter": 500})
     t = t_fixed.copy()
     t[free] = res.x
     theta = t / scale
-    info: dict[str, Any] = {"converged": bool(res.success), "iterations": int(res.nit),
-                            "message": str(res.message), "l2": l2}
+    info: dict[str, Any] = {
+        "converged": bool(res.success),
+        "iterations": int(res.nit),
+        "message": str(res.message),
+        "l2": l2,
+    }
     if fixed:
         info["fixed"] = {FEATURES[f]: float(v) for f, v in sorted(fixed.items())}
     return theta, info
 
 
-def fit_card(cfg: Config, paths: Sequence[str | Path], out_path: str | Path | None = None,
-             stride_s: float = 0.5, test_mod: int = 3, l2: float = 1e-3,
-             data_label: str = "", match: str = "accel", smooth_s: float = 1.0,
-             interacting: bool = True, collision_theta: float | None = COLLISION_THETA) -> dict[str, Any]:
+def fit_card(
+    cfg: Config,
+    paths: Sequence[str | Path],
+    out_path: str | Path | None = None,
+    stride_s: float = 0.5,
+    test_mod: int = 3,
+    l2: float = 1e-3,
+    data_label: str = "",
+    match: str = "accel",
+    smooth_s: float = 1.0,
+    interacting: bool = True,
+    collision_theta: float | None = COLLISION_THETA,
+) -> dict[str, Any]:
     """Build the dataset, fit, evaluate on held-out tracks and (optionally) write the card JSON.
 
     ``collision_theta``: the collision feature's theta, held out of the fit; ``None`` learns it.
     """
     import json
 
-    demos = build_dataset(paths, cfg, stride_s=stride_s, match=match, smooth_s=smooth_s,
-                          interacting=interacting)
+    demos = build_dataset(
+        paths, cfg, stride_s=stride_s, match=match, smooth_s=smooth_s, interacting=interacting
+    )
     train, test = split_demos(demos, test_mod)
     if not train or not test:
         raise ValueError(f"need demonstrations in both splits (train {len(train)}, test {len(test)})")
@@ -278,8 +337,9 @@ def fit_card(cfg: Config, paths: Sequence[str | Path], out_path: str | Path | No
     beta = float(np.linalg.norm(theta))
     w = theta / beta if beta > 0 else theta
     defaults = RewardWeights.defaults(cfg.negotiation.beta)
-    learned = RewardWeights(w, w.copy(), beta, defaults.prox_radius_m, defaults.collision_radius_m,
-                            source="fit")
+    learned = RewardWeights(
+        w, w.copy(), beta, defaults.prox_radius_m, defaults.collision_radius_m, source="fit"
+    )
     K = phi_tr.shape[1]
 
     def ll(th: np.ndarray, phis: np.ndarray, ks: np.ndarray) -> dict[str, float]:
@@ -290,24 +350,37 @@ def fit_card(cfg: Config, paths: Sequence[str | Path], out_path: str | Path | No
         data={
             "source": data_label or "TAF-BW (data/taf-bw, CC BY-NC-SA 4.0; see ATTRIBUTION.md)",
             "files": [str(Path(p).as_posix()).split("data/")[-1] for p in paths],
-            "pairs": "extract_pairs(interacting=True, range_m=%g, min_overlap_s=%g), both orders"
-                     % (cfg.pairs.range_m, cfg.pairs.min_overlap_s),
-            "window_s": cfg.negotiation.horizon_s, "stride_s": stride_s,
+            "pairs": f"extract_pairs(interacting=True, range_m={cfg.pairs.range_m:g}, "
+            f"min_overlap_s={cfg.pairs.min_overlap_s:g}), both orders",
+            "window_s": cfg.negotiation.horizon_s,
+            "stride_s": stride_s,
             "logs_with_demos": sorted({d.log for d in demos}),
-            "n_demos": len(demos), "n_train": len(train), "n_test": len(test),
+            "n_demos": len(demos),
+            "n_train": len(train),
+            "n_test": len(test),
             "n_test_tracks": len({(d.log, d.human) for d in test}),
             "n_human_tracks": len({(d.log, d.human) for d in demos}),
             "split": f"held out: crc32('log/track') % {test_mod} == 0 (by human track)",
             "controllers": f"{K} over limits.a_h_mps2 {list(cfg.limits.a_h_mps2)}, seed {cfg.negotiation.seed}",
             "demo_match_rms_mps2_median": round(float(np.median([d.rms_mps2 for d in demos])), 4),
         },
-        fit={**info, "method": "maximum-entropy IRL over the discrete controller set (L-BFGS)",
-             "theta": [float(t) for t in theta], "robot": "same weights as the human"},
+        fit={
+            **info,
+            "method": "maximum-entropy IRL over the discrete controller set (L-BFGS)",
+            "theta": [float(t) for t in theta],
+            "robot": "same weights as the human",
+        },
         log_likelihood={
-            "train": {"learned": ll(theta, phi_tr, k_tr), "defaults": ll(defaults.theta_human, phi_tr, k_tr),
-                      "uniform": ll(np.zeros(len(FEATURES)), phi_tr, k_tr)},
-            "test": {"learned": ll(theta, phi_te, k_te), "defaults": ll(defaults.theta_human, phi_te, k_te),
-                     "uniform": ll(np.zeros(len(FEATURES)), phi_te, k_te)},
+            "train": {
+                "learned": ll(theta, phi_tr, k_tr),
+                "defaults": ll(defaults.theta_human, phi_tr, k_tr),
+                "uniform": ll(np.zeros(len(FEATURES)), phi_tr, k_tr),
+            },
+            "test": {
+                "learned": ll(theta, phi_te, k_te),
+                "defaults": ll(defaults.theta_human, phi_te, k_te),
+                "uniform": ll(np.zeros(len(FEATURES)), phi_te, k_te),
+            },
         },
     )
     if out_path is not None:

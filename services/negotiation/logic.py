@@ -47,8 +47,9 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -57,13 +58,30 @@ from nabrt.common.config import Config
 from nabrt.common.identity import run_log_key
 from nabrt.services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
 from nabrt.services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
-from nabrt.services.negotiation.game import (PathError, Polyline, Rollout, interaction_features_tm,
-                                      plan_rollout, speed_profiles_tm)
+from nabrt.services.negotiation.game import (
+    PathError,
+    Polyline,
+    Rollout,
+    interaction_features_tm,
+    plan_rollout,
+    speed_profiles_tm,
+)
 from nabrt.services.negotiation.rewards import OWN_FEATURES, RewardWeights, load_weights, own_features_tm
 
-__all__ = ["NegotiationModel", "PairNegotiation", "NegotiationOut", "HumanInput", "RobotPlan",
-           "Observation", "GameOut", "MIN_OBSERVATIONS", "NegotiationStage", "SpeedHistory",
-           "inputs_from_messages", "log_key"]
+__all__ = [
+    "NegotiationModel",
+    "PairNegotiation",
+    "NegotiationOut",
+    "HumanInput",
+    "RobotPlan",
+    "Observation",
+    "GameOut",
+    "MIN_OBSERVATIONS",
+    "NegotiationStage",
+    "SpeedHistory",
+    "inputs_from_messages",
+    "log_key",
+]
 
 MIN_OBSERVATIONS = 2
 _MIN_PATH_POINTS = 2
@@ -100,14 +118,14 @@ class Observation:
     accel_mps2: np.ndarray
 
     @classmethod
-    def uniform(cls, accel_mps2: Sequence[float], dt_s: float, end_ms: int) -> "Observation":
+    def uniform(cls, accel_mps2: Sequence[float], dt_s: float, end_ms: int) -> Observation:
         """Evenly spaced samples ending at ``end_ms`` (the last one observed now)."""
         a = np.asarray(accel_mps2, dtype=np.float64)
         t = end_ms - np.round(np.arange(a.size)[::-1] * dt_s * 1000.0)
         return cls(t.astype(np.int64), a)
 
     @classmethod
-    def empty(cls) -> "Observation":
+    def empty(cls) -> Observation:
         return cls(np.zeros(0, dtype=np.int64), np.zeros(0))
 
 
@@ -142,14 +160,20 @@ class NegotiationOut:
     def to_message(self, run: str, log: str, ego: int, other: int, seq: int, timestamp_ms: int) -> Any:
         from nabrt.common.messages import NegotiationResult
 
-        return NegotiationResult(run=run, log=log, ego=int(ego), other=int(other), seq=int(seq),
-                                 timestamp_ms=int(timestamp_ms),
-                                 belief_leader=float(min(max(self.belief_leader, 0.0), 1.0)),
-                                 kept=tuple(int(k) for k in self.kept),
-                                 kept_mass=float(min(max(self.kept_mass, 0.0), 1.0)),
-                                 entries=tuple(self.entries),
-                                 a_intervals=np.asarray(self.a_intervals, dtype=np.float64).reshape(-1, 2),
-                                 degraded=self.degraded)
+        return NegotiationResult(
+            run=run,
+            log=log,
+            ego=int(ego),
+            other=int(other),
+            seq=int(seq),
+            timestamp_ms=int(timestamp_ms),
+            belief_leader=float(min(max(self.belief_leader, 0.0), 1.0)),
+            kept=tuple(int(k) for k in self.kept),
+            kept_mass=float(min(max(self.kept_mass, 0.0), 1.0)),
+            entries=tuple(self.entries),
+            a_intervals=np.asarray(self.a_intervals, dtype=np.float64).reshape(-1, 2),
+            degraded=self.degraded,
+        )
 
 
 @dataclass
@@ -187,8 +211,10 @@ class NegotiationModel:
         self.dt_s = float(neg.dt_s)
         self.n_steps = int(round(self.horizon_s / self.dt_s))
         if abs(self.n_steps * self.dt_s - self.horizon_s) > 1e-6 or self.n_steps < 1:
-            raise ValueError(f"negotiation.horizon_s ({self.horizon_s}) must be a whole number of "
-                             f"negotiation.dt_s ({self.dt_s})")
+            raise ValueError(
+                f"negotiation.horizon_s ({self.horizon_s}) must be a whole number of "
+                f"negotiation.dt_s ({self.dt_s})"
+            )
         self.delta = float(neg.delta)
         self.floor = float(neg.belief_floor)
         self.seed = int(neg.seed)
@@ -199,8 +225,7 @@ class NegotiationModel:
         self.lattice = Lattice.from_config(cfg)
         self._lattice_pts = np.asarray(self.lattice.a_points_mps2)
         self._entry_cache: dict[tuple[int, float], str] = {}
-        self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s,
-                                        self.seed + 1)
+        self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s, self.seed + 1)
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
         self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
@@ -213,8 +238,9 @@ class NegotiationModel:
     # ----------------------------------------------------------------- the game (pure)
     def human_set(self, a_bound_mps2: tuple[float, float]) -> ControllerSet:
         """Pi_h within the widened bound and the physical limits."""
-        return controller_set(clip_bound(a_bound_mps2, self.a_h_limits), self.n, self.horizon_s,
-                              self.dt_s, self.seed)
+        return controller_set(
+            clip_bound(a_bound_mps2, self.a_h_limits), self.n, self.horizon_s, self.dt_s, self.seed
+        )
 
     def _human_start(self, human: HumanInput) -> tuple[Polyline, float, float]:
         """(path, s0, v0) of the human; ``PathError`` on anything unusable."""
@@ -260,9 +286,15 @@ class NegotiationModel:
             try:
                 cs = self.human_set(human.a_bound_mps2)
                 path_h, s0_h, v0_h = self._human_start(human)
-                plan_path, ro_plan = plan_rollout(plan.times_s, plan.path_xy, plan.speed_mps,
-                                                  self.n_steps, self.dt_s, self.v_max,
-                                                  heading_rad=plan.heading_rad)
+                plan_path, ro_plan = plan_rollout(
+                    plan.times_s,
+                    plan.path_xy,
+                    plan.speed_mps,
+                    self.n_steps,
+                    self.dt_s,
+                    self.v_max,
+                    heading_rad=plan.heading_rad,
+                )
             except (PathError, BoundError, ValueError, TypeError, IndexError, AttributeError) as exc:
                 results[idx] = exc
                 continue
@@ -280,9 +312,14 @@ class NegotiationModel:
         prof_r = np.broadcast_to(self._robot_tm[:, None, :], (n1, B, M)).reshape(n1, B * M)
         v0r = np.repeat([float(it[6].v[0, 0]) for it in ok], M)
         v_r, s_r, a_r = speed_profiles_tm(v0r, prof_r, self.dt_s, self.v_max)
-        own_h = (own_features_tm(v_h, s_h, a_h, self.horizon_s, self.dt_s) @ th_h[:OWN_FEATURES]).reshape(B, K)
-        own_r32 = (own_features_tm(v_r, s_r, a_r, self.horizon_s, self.dt_s)
-                   @ th_r[:OWN_FEATURES]).reshape(B, M).astype(np.float32)
+        own_h = (own_features_tm(v_h, s_h, a_h, self.horizon_s, self.dt_s) @ th_h[:OWN_FEATURES]).reshape(
+            B, K
+        )
+        own_r32 = (
+            (own_features_tm(v_r, s_r, a_r, self.horizon_s, self.dt_s) @ th_r[:OWN_FEATURES])
+            .reshape(B, M)
+            .astype(np.float32)
+        )
         s_h = s_h.reshape(n1, B, K)
         s_r = s_r.reshape(n1, B, M)
         rows = np.arange(K)
@@ -300,13 +337,15 @@ class NegotiationModel:
             q_r += coll[:, :M].astype(np.float32) * np.float32(th_r[4])  # (3x faster than where=)
             br = np.argmax(q_r, axis=1)
             q_l = own_h[b] + th_h[3] * prox[rows, br] + th_h[4] * coll[rows, br]
-            results[idx] = GameOut(cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br,
-                                   self.robot_set, float(v0_h))
+            results[idx] = GameOut(
+                cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br, self.robot_set, float(v0_h)
+            )
         return results
 
     # ----------------------------------------------------------------- Algorithm 1
-    def select(self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None = None
-               ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
+    def select(
+        self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None = None
+    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
         """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept).
 
         With the human's speed ``v0_mps`` a kept controller's interval is its acting range
@@ -353,13 +392,20 @@ class NegotiationModel:
         return tuple(out)
 
     # ----------------------------------------------------------------- one pair-step
-    def step(self, pair: PairNegotiation, timestamp_ms: int, human: HumanInput, plan: RobotPlan,
-             observed: Observation | None = None) -> NegotiationOut:
+    def step(
+        self,
+        pair: PairNegotiation,
+        timestamp_ms: int,
+        human: HumanInput,
+        plan: RobotPlan,
+        observed: Observation | None = None,
+    ) -> NegotiationOut:
         """Update the pair's belief from the observations, then run the game and Algorithm 1."""
         return self.step_batch([(pair, timestamp_ms, human, plan, observed)])[0]
 
-    def step_batch(self, items: Sequence[tuple[PairNegotiation, int, HumanInput, RobotPlan,
-                                               Observation | None]]) -> list[NegotiationOut]:
+    def step_batch(
+        self, items: Sequence[tuple[PairNegotiation, int, HumanInput, RobotPlan, Observation | None]]
+    ) -> list[NegotiationOut]:
         """Many pair-steps at once (the game vectorised across pairs); same results as ``step``.
 
         A pair may appear once per batch (its steps must be in time order across batches).
@@ -367,7 +413,7 @@ class NegotiationModel:
         outs: list[NegotiationOut | None] = [None] * len(items)
         todo: list[tuple[int, int, float]] = []
         seen: set[int] = set()
-        for i, (pair, timestamp_ms, human, plan, _obs) in enumerate(items):
+        for i, (pair, timestamp_ms, human, _plan, _obs) in enumerate(items):
             if id(pair) in seen:
                 outs[i] = self._degraded(pair, "pair appears twice in one batch")
                 continue
@@ -378,8 +424,9 @@ class NegotiationModel:
                 outs[i] = self._degraded(pair, f"bad timestamp {timestamp_ms!r}")
                 continue
             if pair.last_timestamp_ms is not None and ts <= pair.last_timestamp_ms:
-                outs[i] = self._degraded(pair, f"time went backwards or repeated: {ts} ms after "
-                                               f"{pair.last_timestamp_ms} ms")
+                outs[i] = self._degraded(
+                    pair, f"time went backwards or repeated: {ts} ms after {pair.last_timestamp_ms} ms"
+                )
                 continue
             try:
                 omega = _omega_max(human.omega_bound_radps)
@@ -412,16 +459,20 @@ class NegotiationModel:
         return NegotiationOut(pair.belief_leader, (), 0.0, (), np.zeros((0, 2)), reason)
 
     def _store(self, pair: PairNegotiation, ts: int, g: GameOut) -> None:
-        pair.history.append(_Stored(ts, g.controllers.bound_mps2, g.p_follower.astype(np.float32),
-                                    g.p_leader.astype(np.float32)))
+        pair.history.append(
+            _Stored(
+                ts, g.controllers.bound_mps2, g.p_follower.astype(np.float32), g.p_leader.astype(np.float32)
+            )
+        )
         pair.last_timestamp_ms = ts
         horizon_ms = self.horizon_s * 1000.0
         # keep what a later window can still start at: steps within the last T
         while len(pair.history) > 1 and pair.history[0].timestamp_ms < ts - horizon_ms - 1e-6:
             pair.history.popleft()
 
-    def _update_belief(self, pair: PairNegotiation, ts: int, observed: Observation | None
-                       ) -> tuple[bool, int]:
+    def _update_belief(
+        self, pair: PairNegotiation, ts: int, observed: Observation | None
+    ) -> tuple[bool, int]:
         if observed is None or not pair.history:
             return False, -1
         t = np.asarray(observed.t_ms, dtype=np.float64).reshape(-1)
@@ -443,8 +494,9 @@ class NegotiationModel:
         c = controller_set(start.bound_mps2, self.n, self.horizon_s, self.dt_s, self.seed).coeffs_mps2
         acc = c[:, :1] + c[:, 1:2] * tau[None, :] + c[:, 2:3] * (tau * tau)[None, :]
         k = closest_controller(acc, a[sel])
-        pair.belief_leader = update_belief(pair.belief_leader, float(start.p_leader[k]),
-                                           float(start.p_follower[k]), self.floor)
+        pair.belief_leader = update_belief(
+            pair.belief_leader, float(start.p_leader[k]), float(start.p_follower[k]), self.floor
+        )
         pair.n_updates += 1
         return True, k
 
@@ -504,8 +556,11 @@ class SpeedHistory:
 
     def prune(self, now_ms: int, log: str | None = None) -> None:
         """Forget tracks not seen within ``keep_s`` (of one log, or of all)."""
-        for key in [k for k, dq in self._data.items()
-                    if (log is None or k[0] == log) and (not dq or dq[-1][0] < now_ms - self.keep_ms)]:
+        for key in [
+            k
+            for k, dq in self._data.items()
+            if (log is None or k[0] == log) and (not dq or dq[-1][0] < now_ms - self.keep_ms)
+        ]:
             del self._data[key]
 
     def observation(self, log: str, track: int, t_now_ms: int, window_s: float) -> Observation:
@@ -527,8 +582,9 @@ class SpeedHistory:
         return len(self._data)
 
 
-def inputs_from_messages(frame: Any, ego: int, other: int, prediction: Any, plan: Any
-                         ) -> tuple[HumanInput, RobotPlan]:
+def inputs_from_messages(
+    frame: Any, ego: int, other: int, prediction: Any, plan: Any
+) -> tuple[HumanInput, RobotPlan]:
     """HumanInput/RobotPlan from the wire ``Prediction`` of ``other`` and ``Plan`` of ``ego``.
 
     The current speed, heading and position come from the frame (they are measured; the
@@ -538,12 +594,21 @@ def inputs_from_messages(frame: Any, ego: int, other: int, prediction: Any, plan
     if other not in agents or ego not in agents:
         raise ValueError(f"pair ({ego}, {other}) is not in frame {frame.seq}")
     h, r = agents[other], agents[ego]
-    human = HumanInput(np.asarray(prediction.path_xy), np.asarray(prediction.speed_mps),
-                       tuple(prediction.a_bound_mps2), tuple(prediction.omega_bound_radps),
-                       v0_mps=float(h.v_mps), heading_rad=float(h.psi_rad),
-                       position_xy=(float(h.x_m), float(h.y_m)))
-    robot = RobotPlan(np.asarray(plan.times_s), np.asarray(plan.path_xy), np.asarray(plan.speed_mps),
-                      heading_rad=float(r.psi_rad))
+    human = HumanInput(
+        np.asarray(prediction.path_xy),
+        np.asarray(prediction.speed_mps),
+        tuple(prediction.a_bound_mps2),
+        tuple(prediction.omega_bound_radps),
+        v0_mps=float(h.v_mps),
+        heading_rad=float(h.psi_rad),
+        position_xy=(float(h.x_m), float(h.y_m)),
+    )
+    robot = RobotPlan(
+        np.asarray(plan.times_s),
+        np.asarray(plan.path_xy),
+        np.asarray(plan.speed_mps),
+        heading_rad=float(r.psi_rad),
+    )
     return human, robot
 
 
@@ -561,12 +626,12 @@ class NegotiationStage:
         self.model = model
         self.run = run
         self.history = SpeedHistory(keep_s=model.horizon_s + 1.0)
-        self.pairs: "collections.OrderedDict[tuple[str, int, int], PairNegotiation]" = collections.OrderedDict()
+        self.pairs: collections.OrderedDict[tuple[str, int, int], PairNegotiation] = collections.OrderedDict()
         self.max_pairs = max_pairs
         self.counts = {"steps": 0, "degraded": 0, "updates": 0}
 
     @classmethod
-    def from_config(cls, cfg: Config, run: str = "inprocess") -> "NegotiationStage":
+    def from_config(cls, cfg: Config, run: str = "inprocess") -> NegotiationStage:
         return cls(NegotiationModel(cfg), run)
 
     def pair_state(self, log: str, ego: int, other: int) -> PairNegotiation:
@@ -590,8 +655,9 @@ class NegotiationStage:
         for key in [k for k in self.pairs if k[0] == lk]:
             del self.pairs[key]
 
-    def negotiate(self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
-                  ) -> dict[tuple[int, int], tuple[NegotiationOut, Any]]:
+    def negotiate(
+        self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
+    ) -> dict[tuple[int, int], tuple[NegotiationOut, Any]]:
         """(NegotiationOut, NegotiationResult) per pair; the frame must have been observed."""
         items, keys_, out = [], [], {}
         for ego, other in pairs:
@@ -608,7 +674,9 @@ class NegotiationStage:
             except (ValueError, TypeError, AttributeError) as exc:
                 out[(ego, other)] = (self.model._degraded(pair, f"bad input: {exc}"), None)
                 continue
-            obs = self.history.observation(log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s)
+            obs = self.history.observation(
+                log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s
+            )
             items.append((pair, int(frame.timestamp_ms), human, robot, obs))
             keys_.append((ego, other))
         for k, res in zip(keys_, self.model.step_batch(items)):
@@ -617,12 +685,15 @@ class NegotiationStage:
             self.counts["steps"] += 1
             self.counts["degraded"] += bool(res.degraded)
             self.counts["updates"] += bool(res.updated)
-            out[(ego, other)] = (res, res.to_message(frame.run, frame.log, ego, other, frame.seq,
-                                                     frame.timestamp_ms))
+            out[(ego, other)] = (
+                res,
+                res.to_message(frame.run, frame.log, ego, other, frame.seq, frame.timestamp_ms),
+            )
         return out
 
-    def step(self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
-             ) -> dict[tuple[int, int], Any]:
+    def step(
+        self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
+    ) -> dict[tuple[int, int], Any]:
         """The pipeline's protocol: observe the frame, then one ``NegotiationResult`` per pair."""
         self.observe(frame)
         if not pairs:

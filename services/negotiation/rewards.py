@@ -32,17 +32,27 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from nabrt.common.config import Config
 from nabrt.services.negotiation.game import Rollout
 
-__all__ = ["FEATURES", "OWN_FEATURES", "RewardWeights", "WeightsError", "own_features", "own_features_tm",
-           "load_weights", "SHIPPED_WEIGHTS", "CARD_FORMAT"]
+__all__ = [
+    "FEATURES",
+    "OWN_FEATURES",
+    "RewardWeights",
+    "WeightsError",
+    "own_features",
+    "own_features_tm",
+    "load_weights",
+    "SHIPPED_WEIGHTS",
+    "CARD_FORMAT",
+]
 
 FEATURES = ("progress", "accel", "jerk", "proximity", "collision")
 OWN_FEATURES = 3  # the first three depend on one car's rollout only
@@ -85,7 +95,7 @@ class RewardWeights:
             raise WeightsError("need 0 < collision_radius_m < prox_radius_m")
 
     @classmethod
-    def defaults(cls, beta: float = 1.0) -> "RewardWeights":
+    def defaults(cls, beta: float = 1.0) -> RewardWeights:
         w = np.array(_DEFAULT_W)
         return cls(w, w.copy(), float(beta), source="defaults")
 
@@ -99,7 +109,7 @@ class RewardWeights:
         return self.beta * self.robot
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], source: str = "card") -> "RewardWeights":
+    def from_dict(cls, d: Mapping[str, Any], source: str = "card") -> RewardWeights:
         """Parse a card (see ``to_dict``); every error is a :class:`WeightsError`."""
         if not isinstance(d, Mapping):
             raise WeightsError("weights card must be a JSON object")
@@ -112,9 +122,15 @@ class RewardWeights:
             human = [float(d["human"][f]) for f in FEATURES]
             robot = [float(d["robot"][f]) for f in FEATURES]
             params = d.get("feature_params", {})
-            return cls(np.array(human), np.array(robot), float(d["beta"]),
-                       float(params.get("prox_radius_m", _DEFAULT_PROX_M)),
-                       float(params.get("collision_radius_m", _DEFAULT_COLLISION_M)), source=source, card=dict(d))
+            return cls(
+                np.array(human),
+                np.array(robot),
+                float(d["beta"]),
+                float(params.get("prox_radius_m", _DEFAULT_PROX_M)),
+                float(params.get("collision_radius_m", _DEFAULT_COLLISION_M)),
+                source=source,
+                card=dict(d),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, WeightsError):
                 raise
@@ -128,14 +144,16 @@ class RewardWeights:
             "human": {f: float(w) for f, w in zip(FEATURES, self.human)},
             "robot": {f: float(w) for f, w in zip(FEATURES, self.robot)},
             "beta": self.beta,
-            "feature_params": {"prox_radius_m": self.prox_radius_m,
-                               "collision_radius_m": self.collision_radius_m},
+            "feature_params": {
+                "prox_radius_m": self.prox_radius_m,
+                "collision_radius_m": self.collision_radius_m,
+            },
         }
         out.update(extra)
         return out
 
     @classmethod
-    def load(cls, path: str | Path) -> "RewardWeights":
+    def load(cls, path: str | Path) -> RewardWeights:
         p = Path(path)
         try:
             data = json.loads(p.read_text())
@@ -158,8 +176,9 @@ def load_weights(cfg: Config) -> RewardWeights:
     return RewardWeights.defaults(cfg.negotiation.beta)
 
 
-def own_features_tm(v_tm: np.ndarray, s_tm: np.ndarray, a_tm: np.ndarray, horizon_s: float,
-                    dt_s: float) -> np.ndarray:
+def own_features_tm(
+    v_tm: np.ndarray, s_tm: np.ndarray, a_tm: np.ndarray, horizon_s: float, dt_s: float
+) -> np.ndarray:
     """(R, 3) progress, accel, jerk from time-major rollouts (v, s (N+1, R); a (N, R))."""
     out = np.empty((s_tm.shape[1], 3))
     np.subtract(s_tm[-1], s_tm[0], out=out[:, 0])

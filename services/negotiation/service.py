@@ -31,7 +31,8 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common.config import Config
 from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
@@ -49,8 +50,16 @@ _MAX_LOGS = 256
 class NegotiationCore:
     """The service without Zenoh: feed it messages, it calls ``publish(key, NegotiationResult)``."""
 
-    def __init__(self, cfg: Config, model: NegotiationModel, owns: Callable[[int], bool],
-                 publish: Callable[[str, Any], None], stats: Any = None, *, defer: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        model: NegotiationModel,
+        owns: Callable[[int], bool],
+        publish: Callable[[str, Any], None],
+        stats: Any = None,
+        *,
+        defer: bool = False,
+    ) -> None:
         self.cfg = cfg
         # defer: inputs only record and mark their step dirty; flush() then runs each dirty frame's
         # ready pairs in one batch (the service flushes after draining what has queued up, so the
@@ -65,11 +74,11 @@ class NegotiationCore:
         self.lock = threading.RLock()
         self.pairs: dict[tuple[str, str], tuple[tuple[int, int], ...]] = {}
         # per (run, log): seq -> frame / {track: Prediction} / {track: Plan}, recent only
-        self.frames: "OrderedDict[tuple[str, str], OrderedDict[int, Any]]" = OrderedDict()
+        self.frames: OrderedDict[tuple[str, str], OrderedDict[int, Any]] = OrderedDict()
         self.preds: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
         self.plans: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
         # per (run, log): seq -> {(ego, other): NegotiationResult}, recent only (for repeated frames)
-        self.results: dict[tuple[str, str], "OrderedDict[int, dict[tuple[int, int], Any]]"] = {}
+        self.results: dict[tuple[str, str], OrderedDict[int, dict[tuple[int, int], Any]]] = {}
 
     # -- helpers -----------------------------------------------------------------------------
     def _incr(self, name: str, n: float = 1) -> None:
@@ -185,8 +194,9 @@ class NegotiationCore:
                 self.publish(keys.nego(rl[0], shard, rl[1], ego, other), msg)
                 self._incr("republished")
 
-    def _ready(self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
-               ) -> list[tuple[int, int]]:
+    def _ready(
+        self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
+    ) -> list[tuple[int, int]]:
         frames = self.frames.get(rl)
         frame = frames.get(seq) if frames is not None else None
         pairs = self.pairs.get(rl)
@@ -210,8 +220,14 @@ class NegotiationCore:
                 out.append((ego, other))
         return out
 
-    def _run_ready(self, rl: tuple[str, str], seq: int, republish: bool = False,
-                   only_shards: frozenset[int] | None = None, publish: bool = True) -> int:
+    def _run_ready(
+        self,
+        rl: tuple[str, str],
+        seq: int,
+        republish: bool = False,
+        only_shards: frozenset[int] | None = None,
+        publish: bool = True,
+    ) -> int:
         from nabrt.common import keys
 
         if republish:
@@ -221,8 +237,9 @@ class NegotiationCore:
             return 0
         frame = self.frames[rl][seq]
         t0 = time.perf_counter()
-        outs = self.stage.negotiate(frame, todo, self.preds.get(rl, {}).get(seq, {}),
-                                    self.plans.get(rl, {}).get(seq, {}))
+        outs = self.stage.negotiate(
+            frame, todo, self.preds.get(rl, {}).get(seq, {}), self.plans.get(rl, {}).get(seq, {})
+        )
         self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
         self._incr("batches")
         for (ego, other), (res, msg) in outs.items():
@@ -250,12 +267,20 @@ class NegotiationCore:
 
     def buffered(self) -> dict[str, int]:
         with self.lock:
-            return {"logs": len(self.frames), "pairs_with_belief": len(self.stage.pairs),
-                    "tracks_with_speeds": len(self.stage.history), "results_kept": sum(len(v) for r in self.results.values() for v in r.values())}
+            return {
+                "logs": len(self.frames),
+                "pairs_with_belief": len(self.stage.pairs),
+                "tracks_with_speeds": len(self.stage.history),
+                "results_kept": sum(len(v) for r in self.results.values() for v in r.values()),
+            }
 
 
-def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None,
-                   model: NegotiationModel | None = None) -> Any:
+def create_service(
+    cfg: Config,
+    worker: str | None = None,
+    session: zenoh.Session | None = None,
+    model: NegotiationModel | None = None,
+) -> Any:
     """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     from nabrt.common import keys, messages
     from nabrt.common import zenoh_runtime as zr
@@ -271,14 +296,26 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             # negotiates, one batch per frame, what they made ready (flush); Zenoh's receive path
             # never waits for a negotiation
             self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats, defer=True)
-            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
-                                    name="control", queued=True)
-            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
-                                    name="frames", queued=True)
-            self.subscribe_messages(keys.all_runs("pred"), messages.Prediction, self.core.on_prediction,
-                                    name="predictions", queued=True)
-            self.subscribe_messages(keys.all_runs("plan"), messages.Plan, self.core.on_plan,
-                                    name="plans", queued=True)
+            self.subscribe_messages(
+                keys.all_runs("control"),
+                messages.RunControl,
+                self.core.on_control,
+                name="control",
+                queued=True,
+            )
+            self.subscribe_messages(
+                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames", queued=True
+            )
+            self.subscribe_messages(
+                keys.all_runs("pred"),
+                messages.Prediction,
+                self.core.on_prediction,
+                name="predictions",
+                queued=True,
+            )
+            self.subscribe_messages(
+                keys.all_runs("plan"), messages.Plan, self.core.on_plan, name="plans", queued=True
+            )
 
         def after_queued_batch(self) -> None:
             self.core.flush()

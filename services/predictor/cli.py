@@ -19,20 +19,39 @@ log = logging.getLogger("nabrt.predictor")
 
 
 def register(sub) -> None:
-    p = sub.add_parser("predictor", help="Train and evaluate the learned trajectory predictor",
-                       description="Train and evaluate the learned trajectory predictor (paper Sec. III-A).")
+    p = sub.add_parser(
+        "predictor",
+        help="Train and evaluate the learned trajectory predictor",
+        description="Train and evaluate the learned trajectory predictor (paper Sec. III-A).",
+    )
     psub = p.add_subparsers(dest="predictor_command", metavar="ACTION")
     psub.required = True
 
-    t = psub.add_parser("train", help="train on the TAF-BW recordings and write safetensors + card",
-                        description="Train the model (seeded; split by vehicle, crc32) and write the weights "
-                                    "with a JSON card; by default over the shipped model.")
-    t.add_argument("--data", metavar="DIR", default=None,
-                   help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw)")
-    t.add_argument("--tracks", metavar="CSV", action="append", default=None,
-                   help="train on these track files instead (repeatable)")
-    t.add_argument("--out", metavar="FILE", default=None,
-                   help="output .safetensors (default: services/predictor/weights/model.safetensors)")
+    t = psub.add_parser(
+        "train",
+        help="train on the TAF-BW recordings and write safetensors + card",
+        description="Train the model (seeded; split by vehicle, crc32) and write the weights "
+        "with a JSON card; by default over the shipped model.",
+    )
+    t.add_argument(
+        "--data",
+        metavar="DIR",
+        default=None,
+        help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw)",
+    )
+    t.add_argument(
+        "--tracks",
+        metavar="CSV",
+        action="append",
+        default=None,
+        help="train on these track files instead (repeatable)",
+    )
+    t.add_argument(
+        "--out",
+        metavar="FILE",
+        default=None,
+        help="output .safetensors (default: services/predictor/weights/model.safetensors)",
+    )
     t.add_argument("--epochs", type=int, default=60)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machines)")
@@ -44,15 +63,24 @@ def register(sub) -> None:
     add_config_args(t)
     t.set_defaults(func=_train)
 
-    e = psub.add_parser("eval", help="ADE/FDE against constant velocity and CTRV, bound coverage",
-                        description="Evaluate on one track file; prints and writes {model, constant_velocity, "
-                                    "constant_turn_rate, bound_coverage, agents}.")
+    e = psub.add_parser(
+        "eval",
+        help="ADE/FDE against constant velocity and CTRV, bound coverage",
+        description="Evaluate on one track file; prints and writes {model, constant_velocity, "
+        "constant_turn_rate, bound_coverage, agents}.",
+    )
     e.add_argument("--tracks", metavar="CSV", required=True, help="INTERACTION-format track file")
     e.add_argument("--map", metavar="OSM", default=None, help="Lanelet2 map (origin from meta_data.csv)")
     e.add_argument("--json", metavar="OUT", required=True, help="write the report here")
-    e.add_argument("--weights", metavar="FILE", default=None, help="model (default: predictor.weights / shipped)")
-    e.add_argument("--split", choices=("all", "train", "val"), default="all",
-                   help="only windows of this side of the training split (default all)")
+    e.add_argument(
+        "--weights", metavar="FILE", default=None, help="model (default: predictor.weights / shipped)"
+    )
+    e.add_argument(
+        "--split",
+        choices=("all", "train", "val"),
+        default="all",
+        help="only windows of this side of the training split (default all)",
+    )
     add_config_args(e)
     e.set_defaults(func=_eval)
 
@@ -67,19 +95,44 @@ def _train(args: argparse.Namespace) -> int:
     except LogError as exc:
         print(f"nabrt predictor train: {exc}", file=sys.stderr)
         return 2
-    settings = TrainSettings(epochs=args.epochs, seed=args.seed, threads=args.threads, n_modes=args.modes,
-                             hidden=args.hidden, max_windows=args.max_windows)
+    settings = TrainSettings(
+        epochs=args.epochs,
+        seed=args.seed,
+        threads=args.threads,
+        n_modes=args.modes,
+        hidden=args.hidden,
+        max_windows=args.max_windows,
+    )
     try:
-        card = train(cfg, logs=paths, out=args.out, settings=settings, progress=not args.no_progress,
-                     use_map=not args.no_map)
+        card = train(
+            cfg,
+            logs=paths,
+            out=args.out,
+            settings=settings,
+            progress=not args.no_progress,
+            use_map=not args.no_map,
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"nabrt predictor train: {exc}", file=sys.stderr)
         return 2
-    summary = {s: {k: card["metrics"][s][k] for k in ("model", "constant_velocity", "constant_turn_rate",
-                                                       "bound_coverage", "agents")}
-               for s in card["metrics"]}
-    print(json.dumps({"model_version": card["model_version"], "margins": card["margins"], "metrics": summary,
-                      "cpu_time_s": card["cpu_time_s"]}, indent=2))
+    summary = {
+        s: {
+            k: card["metrics"][s][k]
+            for k in ("model", "constant_velocity", "constant_turn_rate", "bound_coverage", "agents")
+        }
+        for s in card["metrics"]
+    }
+    print(
+        json.dumps(
+            {
+                "model_version": card["model_version"],
+                "margins": card["margins"],
+                "metrics": summary,
+                "cpu_time_s": card["cpu_time_s"],
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
@@ -117,17 +170,30 @@ def _eval(args: argparse.Namespace) -> int:
     if args.split != "all":
         w = w.subset(w.split == args.split)
     if len(w) == 0:
-        print(f"nabrt predictor eval: {args.tracks} has no window of {p.history_s} s history + "
-              f"{p.horizon_s} s future (split {args.split})", file=sys.stderr)
+        print(
+            f"nabrt predictor eval: {args.tracks} has no window of {p.history_s} s history + "
+            f"{p.horizon_s} s future (split {args.split})",
+            file=sys.stderr,
+        )
         return 2
     report = evaluate_windows(pred, w, {lg.name: lane_map} if lane_map is not None else None)
     detail = report.pop("detail")
     print(json.dumps(report, indent=2))
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-    log.info("%s (%s, split %s): %d windows of %d tracks, map %s (used for %d), %d degraded %s; coverage on "
-             "non-degraded %.3f; median D_a width %.2f m/s^2", lg.name, recording_of(lg.name), args.split,
-             report["agents"], detail["tracks"], "given" if lane_map is not None else "none", detail["used_map"],
-             detail["degraded"], detail["degraded_reasons"], detail["coverage_non_degraded"],
-             detail["median_a_bound_width_mps2"])
+    log.info(
+        "%s (%s, split %s): %d windows of %d tracks, map %s (used for %d), %d degraded %s; coverage on "
+        "non-degraded %.3f; median D_a width %.2f m/s^2",
+        lg.name,
+        recording_of(lg.name),
+        args.split,
+        report["agents"],
+        detail["tracks"],
+        "given" if lane_map is not None else "none",
+        detail["used_map"],
+        detail["degraded"],
+        detail["degraded_reasons"],
+        detail["coverage_non_degraded"],
+        detail["median_a_bound_width_mps2"],
+    )
     return 0

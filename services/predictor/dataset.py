@@ -18,8 +18,9 @@ Python's hash).
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,27 +50,36 @@ class Windows:
     """N windows: histories plus future truth (map frame)."""
 
     histories: list[History]
-    future_xy: np.ndarray      # (N, T, 2) recorded positions at t0 + dt … t0 + horizon
-    true_speed: np.ndarray     # (N, T+1) at t0 … t0 + horizon
-    true_accel: np.ndarray     # (N, T+1)
-    true_omega: np.ndarray     # (N, T+1)
+    future_xy: np.ndarray  # (N, T, 2) recorded positions at t0 + dt … t0 + horizon
+    true_speed: np.ndarray  # (N, T+1) at t0 … t0 + horizon
+    true_accel: np.ndarray  # (N, T+1)
+    true_omega: np.ndarray  # (N, T+1)
     log_name: list[str]
-    track_id: np.ndarray       # (N,)
-    t0_ms: np.ndarray          # (N,)
-    split: np.ndarray          # (N,) "train" / "val"
+    track_id: np.ndarray  # (N,)
+    t0_ms: np.ndarray  # (N,)
+    split: np.ndarray  # (N,) "train" / "val"
 
     def __len__(self) -> int:
         return len(self.histories)
 
-    def subset(self, mask: np.ndarray) -> "Windows":
+    def subset(self, mask: np.ndarray) -> Windows:
         idx = np.nonzero(mask)[0]
-        return Windows([self.histories[i] for i in idx], self.future_xy[idx], self.true_speed[idx],
-                       self.true_accel[idx], self.true_omega[idx], [self.log_name[i] for i in idx],
-                       self.track_id[idx], self.t0_ms[idx], self.split[idx])
+        return Windows(
+            [self.histories[i] for i in idx],
+            self.future_xy[idx],
+            self.true_speed[idx],
+            self.true_accel[idx],
+            self.true_omega[idx],
+            [self.log_name[i] for i in idx],
+            self.track_id[idx],
+            self.t0_ms[idx],
+            self.split[idx],
+        )
 
 
-def windows_from_log(log: Log, history_s: float, horizon_s: float, dt_s: float, *,
-                     stride: int = 1, vehicles_only: bool = True) -> Windows:
+def windows_from_log(
+    log: Log, history_s: float, horizon_s: float, dt_s: float, *, stride: int = 1, vehicles_only: bool = True
+) -> Windows:
     """Every window of every (vehicle) track of one :class:`common.logs.Log`, every ``stride`` steps."""
     h_steps = int(round(history_s / dt_s))
     f_steps = int(round(horizon_s / dt_s))
@@ -94,21 +104,40 @@ def windows_from_log(log: Log, history_s: float, horizon_s: float, dt_s: float, 
                 if abs((t[i + f_steps] - t[i]) - f_steps * dt_ms) > dt_ms / 2:
                     continue
                 lo = i - h_steps
-                hs.append(history_from_states(t[lo:i + 1], x[lo:i + 1], y[lo:i + 1], tr.psi[a + lo:a + i + 1],
-                                              tr.v[a + lo:a + i + 1], t_now_ms=int(t[i]), history_s=history_s,
-                                              dt_s=dt_s, track_id=tr.track_id, agent_type=tr.agent_type))
-                fut.append(np.stack([x[i + 1:i + f_steps + 1], y[i + 1:i + f_steps + 1]], -1))
-                spd.append(speed[i:i + f_steps + 1])
-                acc.append(accel[i:i + f_steps + 1])
-                om.append(omega[i:i + f_steps + 1])
+                hs.append(
+                    history_from_states(
+                        t[lo : i + 1],
+                        x[lo : i + 1],
+                        y[lo : i + 1],
+                        tr.psi[a + lo : a + i + 1],
+                        tr.v[a + lo : a + i + 1],
+                        t_now_ms=int(t[i]),
+                        history_s=history_s,
+                        dt_s=dt_s,
+                        track_id=tr.track_id,
+                        agent_type=tr.agent_type,
+                    )
+                )
+                fut.append(np.stack([x[i + 1 : i + f_steps + 1], y[i + 1 : i + f_steps + 1]], -1))
+                spd.append(speed[i : i + f_steps + 1])
+                acc.append(accel[i : i + f_steps + 1])
+                om.append(omega[i : i + f_steps + 1])
                 names.append(log.name)
                 tids.append(tr.track_id)
                 t0s.append(int(t[i]))
                 splits.append(split_of(rec, tr.track_id))
     t1 = f_steps + 1
-    return Windows(hs, np.array(fut).reshape(-1, f_steps, 2), np.array(spd).reshape(-1, t1),
-                   np.array(acc).reshape(-1, t1), np.array(om).reshape(-1, t1), names,
-                   np.array(tids, dtype=np.int64), np.array(t0s, dtype=np.int64), np.array(splits, dtype=object))
+    return Windows(
+        hs,
+        np.array(fut).reshape(-1, f_steps, 2),
+        np.array(spd).reshape(-1, t1),
+        np.array(acc).reshape(-1, t1),
+        np.array(om).reshape(-1, t1),
+        names,
+        np.array(tids, dtype=np.int64),
+        np.array(t0s, dtype=np.int64),
+        np.array(splits, dtype=object),
+    )
 
 
 def concat_windows(parts: Sequence[Windows]) -> Windows:
@@ -117,8 +146,13 @@ def concat_windows(parts: Sequence[Windows]) -> Windows:
     if not parts:
         raise ValueError("no windows: the logs have no track long enough for history + horizon")
     return Windows(
-        [h for p in parts for h in p.histories], np.concatenate([p.future_xy for p in parts]),
-        np.concatenate([p.true_speed for p in parts]), np.concatenate([p.true_accel for p in parts]),
-        np.concatenate([p.true_omega for p in parts]), [n for p in parts for n in p.log_name],
-        np.concatenate([p.track_id for p in parts]), np.concatenate([p.t0_ms for p in parts]),
-        np.concatenate([p.split for p in parts]))
+        [h for p in parts for h in p.histories],
+        np.concatenate([p.future_xy for p in parts]),
+        np.concatenate([p.true_speed for p in parts]),
+        np.concatenate([p.true_accel for p in parts]),
+        np.concatenate([p.true_omega for p in parts]),
+        [n for p in parts for n in p.log_name],
+        np.concatenate([p.track_id for p in parts]),
+        np.concatenate([p.t0_ms for p in parts]),
+        np.concatenate([p.split for p in parts]),
+    )

@@ -19,7 +19,8 @@ windows, the widened model bound otherwise.
 from __future__ import annotations
 
 import logging
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -27,8 +28,14 @@ from nabrt.services.predictor.dataset import Windows
 from nabrt.services.predictor.features import Inputs, encode_histories, wrap_angle
 from nabrt.services.predictor.margins import coverage, full_bound
 
-__all__ = ["displacement_metrics", "baseline_cv", "baseline_ctrv", "evaluate_windows", "encode_windows",
-           "EVAL_HORIZONS_S"]
+__all__ = [
+    "displacement_metrics",
+    "baseline_cv",
+    "baseline_ctrv",
+    "evaluate_windows",
+    "encode_windows",
+    "EVAL_HORIZONS_S",
+]
 
 log = logging.getLogger(__name__)
 EVAL_HORIZONS_S = (1, 2, 3)
@@ -77,8 +84,14 @@ def baseline_ctrv(inputs: Inputs, steps: int, dt_s: float) -> np.ndarray:
     return np.stack([np.where(straight, x_str, x_turn), np.where(straight, y_str, y_turn)], -1)
 
 
-def frenet_heading_rate_error(path_xy: np.ndarray, speed_pred: np.ndarray, omega_pred: np.ndarray,
-                              true_xy: np.ndarray, true_speed: np.ndarray, true_omega: np.ndarray) -> np.ndarray:
+def frenet_heading_rate_error(
+    path_xy: np.ndarray,
+    speed_pred: np.ndarray,
+    omega_pred: np.ndarray,
+    true_xy: np.ndarray,
+    true_speed: np.ndarray,
+    true_omega: np.ndarray,
+) -> np.ndarray:
     """The human's heading rate in the Frenet frame of the predicted path, (N, T+1).
 
     In that frame the nominal heading rate is 0; what is left is ``omega_true(t) - kappa(s(t)) *
@@ -90,18 +103,18 @@ def frenet_heading_rate_error(path_xy: np.ndarray, speed_pred: np.ndarray, omega
     """
     p = np.asarray(path_xy, dtype=np.float64)
     n, t1 = p.shape[0], p.shape[1]
-    seg = p[:, 1:] - p[:, :-1]                                    # (N, T, 2)
+    seg = p[:, 1:] - p[:, :-1]  # (N, T, 2)
     seg_len = np.hypot(seg[..., 0], seg[..., 1])
     cum = np.concatenate([np.zeros((n, 1)), np.cumsum(seg_len, axis=1)], axis=1)  # (N, T+1)
-    kappa_pts = omega_pred / np.maximum(speed_pred, 1.0)          # (N, T+1) at the path points
-    q = np.asarray(true_xy, dtype=np.float64)                     # (N, T+1, 2)
-    rel = q[:, :, None, :] - p[:, None, :-1, :]                   # (N, T+1, T, 2)
-    l2 = np.maximum(seg_len ** 2, 1e-12)[:, None, :]
+    kappa_pts = omega_pred / np.maximum(speed_pred, 1.0)  # (N, T+1) at the path points
+    q = np.asarray(true_xy, dtype=np.float64)  # (N, T+1, 2)
+    rel = q[:, :, None, :] - p[:, None, :-1, :]  # (N, T+1, T, 2)
+    l2 = np.maximum(seg_len**2, 1e-12)[:, None, :]
     u_raw = (rel * seg[:, None]).sum(-1) / l2
     u = np.clip(u_raw, 0.0, 1.0)
     closest = p[:, None, :-1, :] + u[..., None] * seg[:, None]
     dist = np.hypot(*(q[:, :, None, :] - closest).transpose(3, 0, 1, 2))
-    j = np.argmin(dist, axis=2)                                   # (N, T+1) nearest segment
+    j = np.argmin(dist, axis=2)  # (N, T+1) nearest segment
     rows = np.arange(n)[:, None]
     uj = u[rows, np.arange(t1)[None, :], j]
     uj_raw = u_raw[rows, np.arange(t1)[None, :], j]
@@ -126,10 +139,17 @@ def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
     n = len(windows)
     first = parts[0][1]
     omega0 = np.zeros(n)
-    out = Inputs(np.zeros((n,) + first.hist.shape[1:], np.float32), np.zeros((n,) + first.lanes.shape[1:], np.float32),
-                 np.zeros((n,) + first.lane_valid.shape[1:], np.float32), np.zeros(n, np.float32),
-                 np.zeros((n, 3)), np.zeros(n), np.zeros((n,) + first.hist_xy_map.shape[1:]), [""] * n,
-                 omega0)
+    out = Inputs(
+        np.zeros((n,) + first.hist.shape[1:], np.float32),
+        np.zeros((n,) + first.lanes.shape[1:], np.float32),
+        np.zeros((n,) + first.lane_valid.shape[1:], np.float32),
+        np.zeros(n, np.float32),
+        np.zeros((n, 3)),
+        np.zeros(n),
+        np.zeros((n,) + first.hist_xy_map.shape[1:]),
+        [""] * n,
+        omega0,
+    )
     for idx, inp in parts:
         out.hist[idx] = inp.hist
         out.lanes[idx] = inp.lanes
@@ -144,8 +164,9 @@ def encode_windows(windows: Windows, maps: Mapping[str, Any] | None) -> Inputs:
     return out
 
 
-def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] | None = None,
-                     inputs: Inputs | None = None) -> dict[str, Any]:
+def evaluate_windows(
+    predictor: Any, windows: Windows, maps: Mapping[str, Any] | None = None, inputs: Inputs | None = None
+) -> dict[str, Any]:
     """The ``nabrt predictor eval`` report for ``windows`` plus the details in ``"detail"``.
 
     The report's keys are exactly ``model, constant_velocity, constant_turn_rate, bound_coverage,
@@ -179,8 +200,9 @@ def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] |
     if ok.any():
         path = np.concatenate([inputs.anchor[ok, None, :2], future[ok]], axis=1)
         true_xy = np.concatenate([inputs.hist_xy_map[ok, -1:, :], windows.future_xy[ok]], axis=1)
-        e_frenet = frenet_heading_rate_error(path, speed_pred[ok], omega_pred[ok], true_xy,
-                                             windows.true_speed[ok], windows.true_omega[ok])
+        e_frenet = frenet_heading_rate_error(
+            path, speed_pred[ok], omega_pred[ok], true_xy, windows.true_speed[ok], windows.true_omega[ok]
+        )
         e_om = e_frenet[moving[ok]]
     else:
         e_om = np.zeros(0)
@@ -193,8 +215,11 @@ def evaluate_windows(predictor: Any, windows: Windows, maps: Mapping[str, Any] |
         "median_a_bound_width_mps2": float(np.median(width)) if width.size else float("nan"),
         "used_map": int((inputs.map_flag > 0).sum()),
         "model_non_degraded": displacement_metrics(future[ok], truth[ok], dt) if ok.any() else {},
-        "constant_velocity_non_degraded": displacement_metrics(baseline_cv(inputs, steps, dt)[ok], truth[ok], dt)
-        if ok.any() else {},
+        "constant_velocity_non_degraded": displacement_metrics(
+            baseline_cv(inputs, steps, dt)[ok], truth[ok], dt
+        )
+        if ok.any()
+        else {},
         "_e_a": e_a.ravel(),
         "_e_omega": e_om.ravel(),
     }

@@ -16,8 +16,9 @@ m/s^2) while a car's real acceleration is band-limited.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -91,11 +92,19 @@ class History:
         return np.isfinite(self.x) & np.isfinite(self.y) & np.isfinite(self.psi) & np.isfinite(self.v)
 
 
-def history_from_states(t_ms: Sequence[float] | np.ndarray, x: Sequence[float] | np.ndarray,
-                        y: Sequence[float] | np.ndarray, psi: Sequence[float] | np.ndarray,
-                        v: Sequence[float] | np.ndarray, *, t_now_ms: int | None = None,
-                        history_s: float = 1.0, dt_s: float = 0.1, track_id: int = -1,
-                        agent_type: str = "Car") -> History:
+def history_from_states(
+    t_ms: Sequence[float] | np.ndarray,
+    x: Sequence[float] | np.ndarray,
+    y: Sequence[float] | np.ndarray,
+    psi: Sequence[float] | np.ndarray,
+    v: Sequence[float] | np.ndarray,
+    *,
+    t_now_ms: int | None = None,
+    history_s: float = 1.0,
+    dt_s: float = 0.1,
+    track_id: int = -1,
+    agent_type: str = "Car",
+) -> History:
     """Resample one agent's raw samples onto the history grid ending at ``t_now_ms``.
 
     Grid time ``t_now - k*dt`` takes the sample within ``dt/4`` of it, else NaN. ``t_now_ms``
@@ -117,8 +126,17 @@ def history_from_states(t_ms: Sequence[float] | np.ndarray, x: Sequence[float] |
         note = "history arrays have different lengths"
     if not arrays or arrays[0].shape[0] == 0:
         t_now = int(t_now_ms) if t_now_ms is not None else 0
-        return History(t_now, dt_s, empty, empty.copy(), empty.copy(), empty.copy(), track_id,
-                       agent_type, note or "no samples")
+        return History(
+            t_now,
+            dt_s,
+            empty,
+            empty.copy(),
+            empty.copy(),
+            empty.copy(),
+            track_id,
+            agent_type,
+            note or "no samples",
+        )
     t, xs, ys, ps, vs = arrays
     finite_t = np.isfinite(t)
     if not finite_t.all():
@@ -132,36 +150,55 @@ def history_from_states(t_ms: Sequence[float] | np.ndarray, x: Sequence[float] |
         t, xs, ys, ps, vs = (a[keep] for a in (t, xs, ys, ps, vs))
     if t.size == 0:
         t_now = int(t_now_ms) if t_now_ms is not None else 0
-        return History(t_now, dt_s, empty, empty.copy(), empty.copy(), empty.copy(), track_id,
-                       agent_type, note or "no samples")
+        return History(
+            t_now,
+            dt_s,
+            empty,
+            empty.copy(),
+            empty.copy(),
+            empty.copy(),
+            track_id,
+            agent_type,
+            note or "no samples",
+        )
     t_now = int(round(t[-1])) if t_now_ms is None else int(t_now_ms)
     grid = t_now - dt_ms * np.arange(n_steps, -1, -1)
     idx = np.clip(np.searchsorted(t, grid), 1, max(t.size - 1, 1))
-    best = np.where(np.abs(t[idx - 1] - grid) <= np.abs(t[np.minimum(idx, t.size - 1)] - grid),
-                    idx - 1, np.minimum(idx, t.size - 1))
+    best = np.where(
+        np.abs(t[idx - 1] - grid) <= np.abs(t[np.minimum(idx, t.size - 1)] - grid),
+        idx - 1,
+        np.minimum(idx, t.size - 1),
+    )
     hit = np.abs(t[best] - grid) <= dt_ms / 4.0
     out = []
     for a in (xs, ys, ps, vs):
         col = np.where(hit, a[best], np.nan)
         out.append(col)
-    return History(t_now, dt_s, out[0], out[1], wrap_angle(out[2]), out[3], track_id, agent_type,
-                   note)
+    return History(t_now, dt_s, out[0], out[1], wrap_angle(out[2]), out[3], track_id, agent_type, note)
 
 
-def history_from_track(track: Any, t_now_ms: int, *, history_s: float = 1.0,
-                       dt_s: float = 0.1) -> History:
+def history_from_track(track: Any, t_now_ms: int, *, history_s: float = 1.0, dt_s: float = 0.1) -> History:
     """:func:`history_from_states` over a :class:`common.logs.Track` (the in-process pipeline)."""
     t = np.asarray(track.t_ms)
     hi = int(np.searchsorted(t, t_now_ms, side="right"))
     lo = int(np.searchsorted(t, t_now_ms - history_s * 1000.0 - dt_s * 500.0, side="left"))
-    return history_from_states(t[lo:hi], track.x[lo:hi], track.y[lo:hi], track.psi[lo:hi],
-                               track.v[lo:hi], t_now_ms=t_now_ms, history_s=history_s, dt_s=dt_s,
-                               track_id=int(getattr(track, "track_id", -1)),
-                               agent_type=str(getattr(track, "agent_type", "Car")))
+    return history_from_states(
+        t[lo:hi],
+        track.x[lo:hi],
+        track.y[lo:hi],
+        track.psi[lo:hi],
+        track.v[lo:hi],
+        t_now_ms=t_now_ms,
+        history_s=history_s,
+        dt_s=dt_s,
+        track_id=int(getattr(track, "track_id", -1)),
+        agent_type=str(getattr(track, "agent_type", "Car")),
+    )
 
 
-def to_agent_frame(x: np.ndarray, y: np.ndarray, x0: np.ndarray, y0: np.ndarray,
-                   psi0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def to_agent_frame(
+    x: np.ndarray, y: np.ndarray, x0: np.ndarray, y0: np.ndarray, psi0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Map-frame points (..., T) into each agent's frame (origin (x0, y0), x along psi0)."""
     c = np.cos(psi0)[..., None]
     s = np.sin(psi0)[..., None]
@@ -170,8 +207,9 @@ def to_agent_frame(x: np.ndarray, y: np.ndarray, x0: np.ndarray, y0: np.ndarray,
     return c * dx + s * dy, -s * dx + c * dy
 
 
-def from_agent_frame(u: np.ndarray, w: np.ndarray, x0: np.ndarray, y0: np.ndarray,
-                     psi0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def from_agent_frame(
+    u: np.ndarray, w: np.ndarray, x0: np.ndarray, y0: np.ndarray, psi0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of :func:`to_agent_frame`."""
     c = np.cos(psi0)[..., None]
     s = np.sin(psi0)[..., None]
@@ -196,7 +234,7 @@ class Inputs:
     v0: np.ndarray
     hist_xy_map: np.ndarray
     reasons: list[str] = field(default_factory=list)
-    omega0: np.ndarray | None = None   # (N,) causal heading rate at t_now (rad/s), for CTRV
+    omega0: np.ndarray | None = None  # (N,) causal heading rate at t_now (rad/s), for CTRV
 
 
 def _fill_history(h: History) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]]:
@@ -238,7 +276,7 @@ def _line_velocity(z: np.ndarray, dt_s: float) -> np.ndarray:
     if k < 2:
         return np.zeros(z.shape[:-1])
     tt = (np.arange(k) - (k - 1) / 2.0) * dt_s
-    return (z * tt).sum(-1) / float((tt ** 2).sum())
+    return (z * tt).sum(-1) / float((tt**2).sum())
 
 
 def _plausibility_reasons(x: np.ndarray, y: np.ndarray, v: np.ndarray, dt_s: float) -> list[str]:
@@ -254,8 +292,7 @@ def _plausibility_reasons(x: np.ndarray, y: np.ndarray, v: np.ndarray, dt_s: flo
     return []
 
 
-def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray,
-                    dt_s: float) -> list[str]:
+def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray, dt_s: float) -> list[str]:
     """Stationary and reversing agents (``v``: causal speed; ``psi``: the reported heading)."""
     reasons = []
     k = max(1, min(len(v), int(round(0.5 / dt_s)) + 1))
@@ -273,8 +310,9 @@ def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray
     return reasons
 
 
-def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
-                     lane_radius_m: float = 6.0) -> Inputs:
+def encode_histories(
+    histories: Sequence[History], lane_map: Any = None, *, lane_radius_m: float = 6.0
+) -> Inputs:
     """Batch of model inputs for ``histories``; map features when ``lane_map`` is given.
 
     Agents that are not cars, or whose history is short, non-finite, stationary, reversing or
@@ -315,21 +353,20 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     # except the heading of a car slower than 1 m/s, where motion says nothing about it)
     if n:
         vx, vy = _savgol(xs, 1, dt_s), _savgol(ys, 1, dt_s)
-        ax, ay = _savgol(xs, 2, dt_s), _savgol(ys, 2, dt_s)
     else:
-        vx = vy = ax = ay = np.zeros((0, steps))
+        vx = vy = np.zeros((0, steps))
     speed = np.hypot(vx, vy)
     moving = speed >= 1.0
     psi_c = np.where(moving, np.arctan2(vy, vx), psi_log)
     # the current state: velocity of a straight-line fit over the last RECENT_SAMPLES positions (the
     # best causal constant-velocity estimate on TAF-BW among 2…11 samples, linear or quadratic)
     k = min(RECENT_SAMPLES, steps)
-    rvx, rvy = _line_velocity(xs[:, steps - k:], dt_s), _line_velocity(ys[:, steps - k:], dt_s)
+    rvx, rvy = _line_velocity(xs[:, steps - k :], dt_s), _line_velocity(ys[:, steps - k :], dt_s)
     v0 = np.hypot(rvx, rvy)
     psi0 = np.where(v0 >= 1.0, np.arctan2(rvy, rvx), psi_log[:, -1] if n else np.zeros(0))
     if steps >= 2 * k:
-        evx = _line_velocity(xs[:, steps - 2 * k:steps - k], dt_s)
-        evy = _line_velocity(ys[:, steps - 2 * k:steps - k], dt_s)
+        evx = _line_velocity(xs[:, steps - 2 * k : steps - k], dt_s)
+        evy = _line_velocity(ys[:, steps - 2 * k : steps - k], dt_s)
         ok = (v0 >= 1.0) & (np.hypot(evx, evy) >= 1.0)
         omega0 = np.where(ok, wrap_angle(psi0 - np.arctan2(evy, evx)) / (k * dt_s), 0.0)
     else:
@@ -357,8 +394,9 @@ def encode_histories(histories: Sequence[History], lane_map: Any = None, *,
     map_flag = np.zeros(n, np.float32)
     if lane_map is not None and n:
         for i in range(n):
-            pts, ok = candidate_lanes(lane_map, anchor[i, 0], anchor[i, 1], anchor[i, 2],
-                                      radius_m=lane_radius_m)
+            pts, ok = candidate_lanes(
+                lane_map, anchor[i, 0], anchor[i, 1], anchor[i, 2], radius_m=lane_radius_m
+            )
             if ok.any():
                 lanes[i] = pts
                 lane_valid[i] = ok

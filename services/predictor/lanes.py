@@ -64,8 +64,9 @@ def _branches(lane_map: Any, lane_id: int) -> list[tuple[np.ndarray, np.ndarray]
     return cache[lane_id]
 
 
-def candidate_lanes(lane_map: Any, x: float, y: float, psi: float, *,
-                    radius_m: float = 6.0, max_lanes: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def candidate_lanes(
+    lane_map: Any, x: float, y: float, psi: float, *, radius_m: float = 6.0, max_lanes: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     """(N_LANES, LANE_POINTS, 2) candidate lane paths in the agent frame and their (N_LANES,)
     validity flags; all-invalid when no lane is near (the agent is off the map).
 

@@ -20,21 +20,41 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from nabrt.common.config import Config, load_config
 from nabrt.common.identity import run_log_key
-from nabrt.services.predictor.features import (History, Inputs, encode_histories, from_agent_frame,
-                                         history_from_states, history_from_track, smooth_kinematics)
+from nabrt.services.predictor.features import (
+    History,
+    Inputs,
+    encode_histories,
+    from_agent_frame,
+    history_from_states,
+    history_from_track,
+    smooth_kinematics,
+)
 from nabrt.services.predictor.margins import Margins, full_bound, widen
 
-__all__ = ["Predictor", "PredictionOut", "PredictionStage", "TrackBuffer", "reference_path", "monotone_path",
-           "monotone_paths", "lane_maps_for_logs",
-           "to_message", "history_from_states", "history_from_track", "DEFAULT_WEIGHTS", "WeightsError"]
+__all__ = [
+    "Predictor",
+    "PredictionOut",
+    "PredictionStage",
+    "TrackBuffer",
+    "reference_path",
+    "monotone_path",
+    "monotone_paths",
+    "lane_maps_for_logs",
+    "to_message",
+    "history_from_states",
+    "history_from_track",
+    "DEFAULT_WEIGHTS",
+    "WeightsError",
+]
 
 log = logging.getLogger(__name__)
 
@@ -51,23 +71,29 @@ class PredictionOut:
 
     track_id: int
     t_now_ms: int
-    times_s: np.ndarray          # (T+1,) 0 … horizon_s
-    path_xy: np.ndarray          # (T+1, 2) most-likely positions, path_xy[0] = current position
-    speed_mps: np.ndarray        # (T+1,) >= 0
+    times_s: np.ndarray  # (T+1,) 0 … horizon_s
+    path_xy: np.ndarray  # (T+1, 2) most-likely positions, path_xy[0] = current position
+    speed_mps: np.ndarray  # (T+1,) >= 0
     a_bound_mps2: tuple[float, float]
     omega_bound_radps: tuple[float, float]
     model_version: str
     margin_version: str
     used_map: bool
     degraded: str
-    mode_probs: np.ndarray       # (K,) probabilities of the modes (most likely first is not implied)
-    modes_xy: np.ndarray         # (K, T, 2) every mode's future positions
-    heading_rad: float = 0.0     # the agent's current heading (the path's initial direction)
+    mode_probs: np.ndarray  # (K,) probabilities of the modes (most likely first is not implied)
+    modes_xy: np.ndarray  # (K, T, 2) every mode's future positions
+    heading_rad: float = 0.0  # the agent's current heading (the path's initial direction)
 
 
-def reference_path(path_xy: np.ndarray, speed_mps: np.ndarray, a_hi_mps2: float, horizon_s: float,
-                   v_max_mps: float = 18.0, min_length_m: float = 5.0,
-                   spacing_m: float = 1.0) -> np.ndarray:
+def reference_path(
+    path_xy: np.ndarray,
+    speed_mps: np.ndarray,
+    a_hi_mps2: float,
+    horizon_s: float,
+    v_max_mps: float = 18.0,
+    min_length_m: float = 5.0,
+    spacing_m: float = 1.0,
+) -> np.ndarray:
     """The Frenet reference of a prediction: the path smoothed and extended so that it covers the
     distance the agent could travel within ``horizon_s`` under the bound (plus ``min_length_m``).
 
@@ -77,7 +103,7 @@ def reference_path(path_xy: np.ndarray, speed_mps: np.ndarray, a_hi_mps2: float,
     """
     p = np.asarray(path_xy, dtype=np.float64)
     v0 = float(speed_mps[0]) if len(speed_mps) else 0.0
-    reach = min(v_max_mps * horizon_s, v0 * horizon_s + 0.5 * max(a_hi_mps2, 0.0) * horizon_s ** 2)
+    reach = min(v_max_mps * horizon_s, v0 * horizon_s + 0.5 * max(a_hi_mps2, 0.0) * horizon_s**2)
     need = max(reach, 0.0) + min_length_m
     keep = [p[0]]
     for q in p[1:]:
@@ -109,12 +135,13 @@ class Predictor:
     """A loaded model with its margins, ready for batched prediction (thread-compatible, no state
     between calls)."""
 
-    def __init__(self, net: Any, card: dict, margins: Margins, cfg: Config,
-                 margins_map: Margins | None = None) -> None:
+    def __init__(
+        self, net: Any, card: dict, margins: Margins, cfg: Config, margins_map: Margins | None = None
+    ) -> None:
         self.net = net
         self.card = card
-        self.margins = margins                      # for predictions without map features
-        self.margins_map = margins_map or margins   # for predictions with map features
+        self.margins = margins  # for predictions without map features
+        self.margins_map = margins_map or margins  # for predictions with map features
         self.cfg = cfg
         self.model_version = str(card.get("model_version", "unknown"))
         self.margin_version = margins.version
@@ -125,7 +152,7 @@ class Predictor:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, weights: str | Path | None = None, cfg: Config | None = None) -> "Predictor":
+    def load(cls, weights: str | Path | None = None, cfg: Config | None = None) -> Predictor:
         """Weights from ``weights``, else ``cfg.predictor.weights``, else the shipped model.
 
         The margins are re-derived from the validation errors stored in the file at
@@ -153,13 +180,18 @@ class Predictor:
             raise WeightsError(f"{path}: not a predictor safetensors file ({exc})") from exc
         errs = {k: state.pop(k) for k in list(state) if k.startswith("margin_errors.")}
         spec = ModelSpec(**card["spec"])
-        want = (int(round(cfg.predictor.history_s / cfg.predictor.dt_s)) + 1,
-                int(round(cfg.predictor.horizon_s / cfg.predictor.dt_s)), cfg.predictor.dt_s)
+        want = (
+            int(round(cfg.predictor.history_s / cfg.predictor.dt_s)) + 1,
+            int(round(cfg.predictor.horizon_s / cfg.predictor.dt_s)),
+            cfg.predictor.dt_s,
+        )
         have = (spec.history_steps, spec.horizon_steps, spec.dt_s)
         if want[0] != have[0] or want[1] != have[1] or abs(want[2] - have[2]) > 1e-9:
-            raise WeightsError(f"{path}: trained for history {have[0]} steps, horizon {have[1]} steps, "
-                               f"dt {have[2]} s; the configuration asks for {want} — retrain with "
-                               "`nabrt predictor train` or use matching predictor.* settings")
+            raise WeightsError(
+                f"{path}: trained for history {have[0]} steps, horizon {have[1]} steps, "
+                f"dt {have[2]} s; the configuration asks for {want} — retrain with "
+                "`nabrt predictor train` or use matching predictor.* settings"
+            )
         net = TrajectoryNet(spec)
         try:
             net.load_state_dict(state, strict=True)
@@ -168,16 +200,21 @@ class Predictor:
         net.eval()
         p = cfg.predictor.margin_percentile
         if "margin_errors.a" in errs and "margin_errors.omega" in errs:
-            margins = margins_from_errors(errs["margin_errors.a"].numpy(), errs["margin_errors.omega"].numpy(), p)
+            margins = margins_from_errors(
+                errs["margin_errors.a"].numpy(), errs["margin_errors.omega"].numpy(), p
+            )
         else:
             margins = Margins.from_dict(card["margins"])
         margins_map = None
         if "margin_errors.map_a" in errs and "margin_errors.map_omega" in errs:
-            margins_map = margins_from_errors(errs["margin_errors.map_a"].numpy(),
-                                              errs["margin_errors.map_omega"].numpy(), p)
+            margins_map = margins_from_errors(
+                errs["margin_errors.map_a"].numpy(), errs["margin_errors.map_omega"].numpy(), p
+            )
         return cls(net, card, margins, cfg, margins_map)
 
-    def bounds(self, accel_mps2: np.ndarray, used_map: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    def bounds(
+        self, accel_mps2: np.ndarray, used_map: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Widened (N, 2) D_a and D_omega of (N, T+1) predicted accelerations, each row with the
         margins of its kind (with or without map features), and the margin version per row."""
         lim = self.cfg.limits
@@ -200,8 +237,12 @@ class Predictor:
             k, t = self.net.spec.n_modes, self.horizon_steps
             return np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32)
         with torch.inference_mode():
-            modes, logits = self.net(torch.from_numpy(inputs.hist), torch.from_numpy(inputs.lanes),
-                                     torch.from_numpy(inputs.lane_valid), torch.from_numpy(inputs.map_flag))
+            modes, logits = self.net(
+                torch.from_numpy(inputs.hist),
+                torch.from_numpy(inputs.lanes),
+                torch.from_numpy(inputs.lane_valid),
+                torch.from_numpy(inputs.map_flag),
+            )
             probs = torch.softmax(logits, dim=-1)
         return modes.numpy(), probs.numpy()
 
@@ -211,11 +252,20 @@ class Predictor:
         n = modes.shape[0]
         best = probs.argmax(axis=1) if n else np.zeros(0, int)
         ml = modes[np.arange(n), best]
-        x, y = from_agent_frame(ml[..., 0].astype(np.float64), ml[..., 1].astype(np.float64),
-                                inputs.anchor[:, 0], inputs.anchor[:, 1], inputs.anchor[:, 2])
-        mx, my = from_agent_frame(modes[..., 0].astype(np.float64), modes[..., 1].astype(np.float64),
-                                  inputs.anchor[:, None, 0], inputs.anchor[:, None, 1],
-                                  inputs.anchor[:, None, 2])
+        x, y = from_agent_frame(
+            ml[..., 0].astype(np.float64),
+            ml[..., 1].astype(np.float64),
+            inputs.anchor[:, 0],
+            inputs.anchor[:, 1],
+            inputs.anchor[:, 2],
+        )
+        mx, my = from_agent_frame(
+            modes[..., 0].astype(np.float64),
+            modes[..., 1].astype(np.float64),
+            inputs.anchor[:, None, 0],
+            inputs.anchor[:, None, 1],
+            inputs.anchor[:, None, 2],
+        )
         return np.stack([x, y], -1), np.stack([mx, my], -1), probs
 
     def kinematics(self, inputs: Inputs, future_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -236,8 +286,10 @@ class Predictor:
             return []
         for i, h in enumerate(histories):
             if h.x.shape[0] != self.history_steps:
-                raise ValueError(f"history {i} has {h.x.shape[0]} samples; this model takes "
-                                 f"{self.history_steps} (history_s / dt_s + 1)")
+                raise ValueError(
+                    f"history {i} has {h.x.shape[0]} samples; this model takes "
+                    f"{self.history_steps} (history_s / dt_s + 1)"
+                )
         inputs = encode_histories(histories, lane_map)
         future, modes, probs = self.most_likely_xy(inputs)
         speed, accel, _ = self.kinematics(inputs, future)
@@ -266,21 +318,35 @@ class Predictor:
             else:
                 a_b = (float(d_a[i, 0]), float(d_a[i, 1]))
                 om_b = (float(d_om[i, 0]), float(d_om[i, 1]))
-            outs.append(PredictionOut(
-                track_id=int(h.track_id), t_now_ms=int(h.t_now_ms), times_s=times.copy(),
-                path_xy=path, speed_mps=sp, a_bound_mps2=a_b, omega_bound_radps=om_b,
-                model_version=self.model_version, margin_version=versions[i],
-                used_map=bool(inputs.map_flag[i] > 0), degraded=reason,
-                mode_probs=probs[i].copy(), modes_xy=modes[i], heading_rad=float(inputs.anchor[i, 2])))
+            outs.append(
+                PredictionOut(
+                    track_id=int(h.track_id),
+                    t_now_ms=int(h.t_now_ms),
+                    times_s=times.copy(),
+                    path_xy=path,
+                    speed_mps=sp,
+                    a_bound_mps2=a_b,
+                    omega_bound_radps=om_b,
+                    model_version=self.model_version,
+                    margin_version=versions[i],
+                    used_map=bool(inputs.map_flag[i] > 0),
+                    degraded=reason,
+                    mode_probs=probs[i].copy(),
+                    modes_xy=modes[i],
+                    heading_rad=float(inputs.anchor[i, 2]),
+                )
+            )
         return outs
 
     def history(self, track: Any, t_now_ms: int) -> History:
         """:func:`history_from_track` with this predictor's history length and time step."""
-        return history_from_track(track, t_now_ms, history_s=(self.history_steps - 1) * self.dt_s,
-                                  dt_s=self.dt_s)
+        return history_from_track(
+            track, t_now_ms, history_s=(self.history_steps - 1) * self.dt_s, dt_s=self.dt_s
+        )
 
 
 # ---------------------------------------------------------------------- streaming (service and pipeline)
+
 
 def monotone_paths(paths_xy: np.ndarray, psi0_rad: np.ndarray, min_step_m: float = 0.02) -> np.ndarray:
     """Time-aligned paths (N, T, 2) made valid Frenet references, vectorised over N: the future
@@ -329,19 +395,30 @@ class TrackBuffer:
         self._latest: dict[str, int] = {}
         self.rejected = 0
 
-    def add(self, log_name: str, track_id: int, t_ms: int, x: float, y: float, psi: float, v: float,
-            agent_type: str = "car") -> bool:
+    def add(
+        self,
+        log_name: str,
+        track_id: int,
+        t_ms: int,
+        x: float,
+        y: float,
+        psi: float,
+        v: float,
+        agent_type: str = "car",
+    ) -> bool:
         key = (log_name, int(track_id))
         rows = self._data.setdefault(key, [])
         if rows and t_ms <= rows[-1][0]:
             self.rejected += 1
             return False
+
         def num(a: Any) -> float:
             try:
                 f = float(a)
             except (TypeError, ValueError):
                 return float("nan")
             return f if math.isfinite(f) else float("nan")
+
         rows.append([float(t_ms), num(x), num(y), num(psi), num(v)])
         self._type[key] = str(agent_type)
         if t_ms > self._latest.get(log_name, -1):
@@ -355,16 +432,20 @@ class TrackBuffer:
         buffered under ``key`` (default: the frame's log name)."""
         name = frame.log if key is None else key
         for a in frame.agents:
-            self.add(name, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps,
-                     a.agent_type)
+            self.add(
+                name, a.track_id, int(frame.timestamp_ms), a.x_m, a.y_m, a.psi_rad, a.v_mps, a.agent_type
+            )
         self.prune(name)
 
     def prune(self, log_name: str) -> None:
         latest = self._latest.get(log_name)
         if latest is None:
             return
-        stale = [k for k, rows in self._data.items()
-                 if k[0] == log_name and (not rows or rows[-1][0] < latest - self.keep_ms)]
+        stale = [
+            k
+            for k, rows in self._data.items()
+            if k[0] == log_name and (not rows or rows[-1][0] < latest - self.keep_ms)
+        ]
         for k in stale:
             del self._data[k]
             self._type.pop(k, None)
@@ -378,9 +459,18 @@ class TrackBuffer:
     def history(self, log_name: str, track_id: int, t_now_ms: int, history_s: float, dt_s: float) -> History:
         key = (log_name, int(track_id))
         rows = np.asarray(self._data.get(key, []), dtype=np.float64).reshape(-1, 5)
-        return history_from_states(rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4],
-                                   t_now_ms=int(t_now_ms), history_s=history_s, dt_s=dt_s,
-                                   track_id=int(track_id), agent_type=self._type.get(key, "car"))
+        return history_from_states(
+            rows[:, 0],
+            rows[:, 1],
+            rows[:, 2],
+            rows[:, 3],
+            rows[:, 4],
+            t_now_ms=int(t_now_ms),
+            history_s=history_s,
+            dt_s=dt_s,
+            track_id=int(track_id),
+            agent_type=self._type.get(key, "car"),
+        )
 
     def __len__(self) -> int:
         return len(self._data)
@@ -391,12 +481,22 @@ def to_message(out: PredictionOut, run: str, log_name: str, seq: int, timestamp_
     from nabrt.common.messages import Prediction
 
     path = np.asarray(out.path_xy, np.float64)
-    return Prediction(run=run, log=log_name, track_id=int(out.track_id), seq=int(seq),
-                      timestamp_ms=int(timestamp_ms), times_s=np.asarray(out.times_s, np.float64),
-                      path_xy=path, speed_mps=np.asarray(out.speed_mps, np.float64),
-                      a_bound_mps2=out.a_bound_mps2, omega_bound_radps=out.omega_bound_radps,
-                      model_version=out.model_version[:64], margin_version=out.margin_version[:64],
-                      used_map=bool(out.used_map), degraded=out.degraded)
+    return Prediction(
+        run=run,
+        log=log_name,
+        track_id=int(out.track_id),
+        seq=int(seq),
+        timestamp_ms=int(timestamp_ms),
+        times_s=np.asarray(out.times_s, np.float64),
+        path_xy=path,
+        speed_mps=np.asarray(out.speed_mps, np.float64),
+        a_bound_mps2=out.a_bound_mps2,
+        omega_bound_radps=out.omega_bound_radps,
+        model_version=out.model_version[:64],
+        margin_version=out.margin_version[:64],
+        used_map=bool(out.used_map),
+        degraded=out.degraded,
+    )
 
 
 class PredictionStage:
@@ -410,8 +510,9 @@ class PredictionStage:
     more.
     """
 
-    def __init__(self, predictor: Predictor, lane_maps: Any = None, run: str = "inprocess",
-                 keep_s: float = 1.0) -> None:
+    def __init__(
+        self, predictor: Predictor, lane_maps: Any = None, run: str = "inprocess", keep_s: float = 1.0
+    ) -> None:
         self.predictor = predictor
         self.lane_maps = lane_maps
         self.run = run
@@ -420,7 +521,7 @@ class PredictionStage:
         self.counts = {"predicted": 0, "degraded": 0, "batches": 0}
 
     @classmethod
-    def from_config(cls, cfg: Config, lane_maps: Any = None, run: str = "inprocess") -> "PredictionStage":
+    def from_config(cls, cfg: Config, lane_maps: Any = None, run: str = "inprocess") -> PredictionStage:
         return cls(Predictor.load(None, cfg), lane_maps, run)
 
     def _map_for(self, log_name: str) -> Any:

@@ -40,7 +40,7 @@ class Margins:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Margins":
+    def from_dict(cls, d: dict) -> Margins:
         return cls(**{k: d[k] for k in cls.__dataclass_fields__})
 
     @property
@@ -66,13 +66,19 @@ def margins_from_errors(e_a: np.ndarray, e_omega: np.ndarray, percentile: float)
     return Margins(float(percentile), lo, hi, om, int(e_a.size), int(e_omega.size))
 
 
-def full_bound(a_limits_mps2: tuple[float, float], omega_max_radps: float) -> tuple[tuple[float, float], tuple[float, float]]:
+def full_bound(
+    a_limits_mps2: tuple[float, float], omega_max_radps: float
+) -> tuple[tuple[float, float], tuple[float, float]]:
     """The conservative bound: the whole physical human control set."""
-    return (float(a_limits_mps2[0]), float(a_limits_mps2[1])), (-float(omega_max_radps), float(omega_max_radps))
+    return (float(a_limits_mps2[0]), float(a_limits_mps2[1])), (
+        -float(omega_max_radps),
+        float(omega_max_radps),
+    )
 
 
-def widen(a_pred_mps2: np.ndarray, margins: Margins, a_limits_mps2: tuple[float, float],
-          omega_max_radps: float) -> tuple[np.ndarray, np.ndarray]:
+def widen(
+    a_pred_mps2: np.ndarray, margins: Margins, a_limits_mps2: tuple[float, float], omega_max_radps: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-prediction bounds from (N, T) predicted accelerations: (N, 2) D_a and (N, 2) D_omega.
 
     A row with a non-finite prediction gets the full bound (never a narrow one from bad numbers).

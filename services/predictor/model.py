@@ -50,12 +50,16 @@ class TrajectoryNet(nn.Module):
         self.spec = spec
         hist_in = spec.history_steps * HIST_FEATURES
         self.lane_enc = nn.Sequential(
-            nn.Linear(LANE_POINTS * 2 + 1, spec.lane_hidden), nn.ReLU(),
-            nn.Linear(spec.lane_hidden, spec.lane_hidden), nn.ReLU(),
+            nn.Linear(LANE_POINTS * 2 + 1, spec.lane_hidden),
+            nn.ReLU(),
+            nn.Linear(spec.lane_hidden, spec.lane_hidden),
+            nn.ReLU(),
         )
         self.trunk = nn.Sequential(
-            nn.Linear(hist_in + spec.lane_hidden + 1, spec.hidden), nn.ReLU(),
-            nn.Linear(spec.hidden, spec.hidden), nn.ReLU(),
+            nn.Linear(hist_in + spec.lane_hidden + 1, spec.hidden),
+            nn.ReLU(),
+            nn.Linear(spec.hidden, spec.hidden),
+            nn.ReLU(),
         )
         self.traj_head = nn.Linear(spec.hidden, spec.n_modes * spec.horizon_steps * 2)
         self.logit_head = nn.Linear(spec.hidden, spec.n_modes)
@@ -65,14 +69,16 @@ class TrajectoryNet(nn.Module):
         t = torch.arange(1, spec.horizon_steps + 1, dtype=torch.float32) * spec.dt_s
         self.register_buffer("t_s", t, persistent=False)
 
-    def forward(self, hist: torch.Tensor, lanes: torch.Tensor, lane_valid: torch.Tensor,
-                map_flag: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, hist: torch.Tensor, lanes: torch.Tensor, lane_valid: torch.Tensor, map_flag: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         n = hist.shape[0]
         h = hist.clone()
         h[..., 0:2] = h[..., 0:2] / self.POS_SCALE_M
         h[..., 4] = h[..., 4] / self.SPEED_SCALE_MPS
-        lane_in = torch.cat([lanes.reshape(n, N_LANES, LANE_POINTS * 2) / self.POS_SCALE_M,
-                             lane_valid[..., None]], dim=-1)
+        lane_in = torch.cat(
+            [lanes.reshape(n, N_LANES, LANE_POINTS * 2) / self.POS_SCALE_M, lane_valid[..., None]], dim=-1
+        )
         lane_code = self.lane_enc(lane_in) * lane_valid[..., None]
         lane_pool = lane_code.max(dim=1).values
         z = self.trunk(torch.cat([h.reshape(n, -1), lane_pool, map_flag[:, None]], dim=-1))

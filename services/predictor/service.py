@@ -50,9 +50,15 @@ class PredictorCore:
     stage): the stage buffers every agent and predicts; the core adds what only a sharded worker
     needs (which tracks it owns, the recent frames for a takeover, nothing published twice)."""
 
-    def __init__(self, cfg: Config, predictor: Predictor, owns: Callable[[int], bool],
-                 publish: Callable[[str, Prediction], None], stats: Any = None,
-                 lane_maps: dict[str, LaneMap] | LaneMap | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        predictor: Predictor,
+        owns: Callable[[int], bool],
+        publish: Callable[[str, Prediction], None],
+        stats: Any = None,
+        lane_maps: dict[str, LaneMap] | LaneMap | None = None,
+    ) -> None:
         from nabrt.common.logs import VEHICLE_TYPES
 
         self.cfg = cfg
@@ -101,7 +107,7 @@ class PredictorCore:
             elif a.agent_type not in self.vehicle_types:
                 continue
             shard = keys.shard_of(keys.track_key(frame.log, a.track_id), self.cfg.service.n_shards)
-            if (self.owns(shard) if only_shards is None else shard in only_shards):
+            if self.owns(shard) if only_shards is None else shard in only_shards:
                 out.append((a.track_id, shard))
         return out
 
@@ -153,9 +159,13 @@ class PredictorCore:
         return n
 
 
-def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None,
-                   predictor: Predictor | None = None,
-                   lane_maps: dict[str, LaneMap] | LaneMap | None = None) -> Service:
+def create_service(
+    cfg: Config,
+    worker: str | None = None,
+    session: zenoh.Session | None = None,
+    predictor: Predictor | None = None,
+    lane_maps: dict[str, LaneMap] | LaneMap | None = None,
+) -> Service:
     """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     import torch
 
@@ -176,10 +186,16 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
         def setup(self) -> None:
             self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
             # queued: inference runs on the service's work thread, never on Zenoh's receive path
-            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
-                                    name="control", queued=True)
-            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
-                                    name="frames", queued=True)
+            self.subscribe_messages(
+                keys.all_runs("control"),
+                messages.RunControl,
+                self.core.on_control,
+                name="control",
+                queued=True,
+            )
+            self.subscribe_messages(
+                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames", queued=True
+            )
 
         def _publish(self, key: str, msg: Prediction) -> None:
             self.put(key, msg, zr.QOS_OUTPUT)
@@ -190,8 +206,11 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 core.on_gained(gained)
 
         def extra_stats(self) -> dict[str, Any]:
-            return {"model_version": pred.model_version, "margin_version": pred.margin_version,
-                    "tracks_buffered": len(self.core.buffer) if hasattr(self, "core") else 0}
+            return {
+                "model_version": pred.model_version,
+                "margin_version": pred.margin_version,
+                "tracks_buffered": len(self.core.buffer) if hasattr(self, "core") else 0,
+            }
 
     return _Svc(cfg, "predictor", worker, session=session)
 

@@ -18,14 +18,15 @@ import json
 import logging
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from nabrt.common.config import Config
 from nabrt.common.logs import shipped_logs
-from nabrt.services.predictor.dataset import (Windows, concat_windows, windows_from_log)
+from nabrt.services.predictor.dataset import Windows, concat_windows, windows_from_log
 from nabrt.services.predictor.features import Inputs
 
 __all__ = ["train", "load_maps", "build_windows", "TrainSettings"]
@@ -36,10 +37,24 @@ log = logging.getLogger(__name__)
 class TrainSettings:
     """Hyper-parameters (recorded in the card)."""
 
-    def __init__(self, *, epochs: int = 60, batch: int = 256, lr: float = 2e-3, weight_decay: float = 1e-5,
-                 n_modes: int = 3, hidden: int = 192, lane_hidden: int = 64, seed: int = 0,
-                 map_dropout: float = 0.33, mirror: float = 0.5, threads: int = 1,
-                 max_windows: int | None = None, stride: int = 1, ml_weight: float = 1.0) -> None:
+    def __init__(
+        self,
+        *,
+        epochs: int = 60,
+        batch: int = 256,
+        lr: float = 2e-3,
+        weight_decay: float = 1e-5,
+        n_modes: int = 3,
+        hidden: int = 192,
+        lane_hidden: int = 64,
+        seed: int = 0,
+        map_dropout: float = 0.33,
+        mirror: float = 0.5,
+        threads: int = 1,
+        max_windows: int | None = None,
+        stride: int = 1,
+        ml_weight: float = 1.0,
+    ) -> None:
         self.epochs, self.batch, self.lr, self.weight_decay = epochs, batch, lr, weight_decay
         self.n_modes, self.hidden, self.lane_hidden, self.seed = n_modes, hidden, lane_hidden, seed
         self.map_dropout, self.mirror, self.threads = map_dropout, mirror, threads
@@ -90,12 +105,15 @@ def build_windows(paths: Sequence[str | Path], cfg: Config, stride: int = 1) -> 
 def _to_agent_targets(inputs: Inputs, future_xy: np.ndarray) -> np.ndarray:
     from nabrt.services.predictor.features import to_agent_frame
 
-    u, w = to_agent_frame(future_xy[..., 0], future_xy[..., 1], inputs.anchor[:, 0], inputs.anchor[:, 1],
-                          inputs.anchor[:, 2])
+    u, w = to_agent_frame(
+        future_xy[..., 0], future_xy[..., 1], inputs.anchor[:, 0], inputs.anchor[:, 1], inputs.anchor[:, 2]
+    )
     return np.stack([u, w], -1).astype(np.float32)
 
 
-def _fit(net: Any, inputs: Inputs, targets: np.ndarray, settings: TrainSettings, progress: bool) -> list[float]:
+def _fit(
+    net: Any, inputs: Inputs, targets: np.ndarray, settings: TrainSettings, progress: bool
+) -> list[float]:
     import torch
     from tqdm import tqdm
 
@@ -115,8 +133,14 @@ def _fit(net: Any, inputs: Inputs, targets: np.ndarray, settings: TrainSettings,
         perm = torch.randperm(n, generator=g)
         total, count = 0.0, 0
         for start in range(0, n, settings.batch):
-            idx = perm[start:start + settings.batch]
-            h, ln, lv, mf, y = hist[idx].clone(), lanes[idx].clone(), lane_valid[idx].clone(), map_flag[idx].clone(), tgt[idx].clone()
+            idx = perm[start : start + settings.batch]
+            h, ln, lv, mf, y = (
+                hist[idx].clone(),
+                lanes[idx].clone(),
+                lane_valid[idx].clone(),
+                map_flag[idx].clone(),
+                tgt[idx].clone(),
+            )
             b = idx.shape[0]
             flip = torch.rand(b, generator=g) < settings.mirror
             sign = torch.where(flip, -1.0, 1.0)
@@ -152,8 +176,9 @@ def _fit(net: Any, inputs: Inputs, targets: np.ndarray, settings: TrainSettings,
     return losses
 
 
-def _crossfit_coverage(net: Any, model_version: str, cfg: Config, val_w: Windows, val_in: Inputs,
-                       sub: Any) -> dict[str, Any]:
+def _crossfit_coverage(
+    net: Any, model_version: str, cfg: Config, val_w: Windows, val_in: Inputs, sub: Any
+) -> dict[str, Any]:
     """Held-out coverage of the margins (no map): the validation vehicles are halved by crc32, the
     margins fit on one half and the coverage measured on the other, both ways. The coverage on the
     whole validation split is in-sample for the margins; this is the honest estimate."""
@@ -164,8 +189,12 @@ def _crossfit_coverage(net: Any, model_version: str, cfg: Config, val_w: Windows
     from nabrt.services.predictor.logic import Predictor
     from nabrt.services.predictor.margins import Margins, margins_from_errors
 
-    half = np.array([zlib.crc32(f"{recording_of(n)}:{int(t)}:half".encode()) % 2 for n, t in
-                     zip(val_w.log_name, val_w.track_id)])
+    half = np.array(
+        [
+            zlib.crc32(f"{recording_of(n)}:{int(t)}:half".encode()) % 2
+            for n, t in zip(val_w.log_name, val_w.track_id)
+        ]
+    )
     p = cfg.predictor
     zero = Margins(p.margin_percentile, 0.0, 0.0, 0.0, 0, 0)
     out: dict[str, Any] = {"percentile": p.margin_percentile}
@@ -173,18 +202,25 @@ def _crossfit_coverage(net: Any, model_version: str, cfg: Config, val_w: Windows
         mf, mt = half == fit, half == test
         if not mf.any() or not mt.any():
             continue
-        det = evaluate_windows(Predictor(net, {"model_version": model_version}, zero, cfg), val_w.subset(mf),
-                               inputs=sub(val_in, mf))["detail"]
+        det = evaluate_windows(
+            Predictor(net, {"model_version": model_version}, zero, cfg),
+            val_w.subset(mf),
+            inputs=sub(val_in, mf),
+        )["detail"]
         try:
             m = margins_from_errors(det["_e_a"], det["_e_omega"], p.margin_percentile)
         except ValueError:
             continue
-        rep = evaluate_windows(Predictor(net, {"model_version": model_version}, m, cfg), val_w.subset(mt),
-                               inputs=sub(val_in, mt))
-        out[f"fit_{fit}_test_{test}"] = {"windows_fit": int(mf.sum()), "windows_test": int(mt.sum()),
-                                         "bound_coverage": rep["bound_coverage"],
-                                         "coverage_non_degraded": rep["detail"]["coverage_non_degraded"],
-                                         "margins": m.to_dict()}
+        rep = evaluate_windows(
+            Predictor(net, {"model_version": model_version}, m, cfg), val_w.subset(mt), inputs=sub(val_in, mt)
+        )
+        out[f"fit_{fit}_test_{test}"] = {
+            "windows_fit": int(mf.sum()),
+            "windows_test": int(mt.sum()),
+            "bound_coverage": rep["bound_coverage"],
+            "coverage_non_degraded": rep["detail"]["coverage_non_degraded"],
+            "margins": m.to_dict(),
+        }
     return out
 
 
@@ -197,9 +233,20 @@ def _repo_relative(path: Path) -> str:
 
 def _without_map(inp: Inputs) -> Inputs:
     """The same windows encoded as if no map were given (off-map reasons come from the map: dropped)."""
-    reasons = ["; ".join(x.strip() for x in r.split(";") if x.strip() and "off map" not in x) for r in inp.reasons]
-    return Inputs(inp.hist, np.zeros_like(inp.lanes), np.zeros_like(inp.lane_valid), np.zeros_like(inp.map_flag),
-                  inp.anchor, inp.v0, inp.hist_xy_map, reasons, inp.omega0)
+    reasons = [
+        "; ".join(x.strip() for x in r.split(";") if x.strip() and "off map" not in x) for r in inp.reasons
+    ]
+    return Inputs(
+        inp.hist,
+        np.zeros_like(inp.lanes),
+        np.zeros_like(inp.lane_valid),
+        np.zeros_like(inp.map_flag),
+        inp.anchor,
+        inp.v0,
+        inp.hist_xy_map,
+        reasons,
+        inp.omega0,
+    )
 
 
 def _jsonable(report: dict[str, Any]) -> dict[str, Any]:
@@ -211,8 +258,15 @@ def _jsonable(report: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
-def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | Path | None = None,
-          settings: TrainSettings | None = None, progress: bool = True, use_map: bool = True) -> dict[str, Any]:
+def train(
+    cfg: Config,
+    *,
+    logs: Sequence[str | Path] | None = None,
+    out: str | Path | None = None,
+    settings: TrainSettings | None = None,
+    progress: bool = True,
+    use_map: bool = True,
+) -> dict[str, Any]:
     """Train on ``logs`` (default: the repository's TAF-BW files), write ``out`` (safetensors with
     the card in its metadata, plus ``<out>.json``), return the card."""
     import torch
@@ -245,26 +299,45 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
     if not is_train.any() or not is_val.any():
         raise ValueError("the split left one side empty: give more tracks")
     p = cfg.predictor
-    spec = ModelSpec(history_steps=int(round(p.history_s / p.dt_s)) + 1,
-                     horizon_steps=int(round(p.horizon_s / p.dt_s)), dt_s=p.dt_s,
-                     n_modes=settings.n_modes, hidden=settings.hidden, lane_hidden=settings.lane_hidden)
+    spec = ModelSpec(
+        history_steps=int(round(p.history_s / p.dt_s)) + 1,
+        horizon_steps=int(round(p.horizon_s / p.dt_s)),
+        dt_s=p.dt_s,
+        n_modes=settings.n_modes,
+        hidden=settings.hidden,
+        lane_hidden=settings.lane_hidden,
+    )
     net = TrajectoryNet(spec)
 
     def sub(inp: Inputs, m: np.ndarray) -> Inputs:
         idx = np.nonzero(m)[0]
-        return Inputs(inp.hist[idx], inp.lanes[idx], inp.lane_valid[idx], inp.map_flag[idx], inp.anchor[idx],
-                      inp.v0[idx], inp.hist_xy_map[idx], [inp.reasons[i] for i in idx],
-                      None if inp.omega0 is None else inp.omega0[idx])
+        return Inputs(
+            inp.hist[idx],
+            inp.lanes[idx],
+            inp.lane_valid[idx],
+            inp.map_flag[idx],
+            inp.anchor[idx],
+            inp.v0[idx],
+            inp.hist_xy_map[idx],
+            [inp.reasons[i] for i in idx],
+            None if inp.omega0 is None else inp.omega0[idx],
+        )
 
     tr_in = sub(inputs_all, is_train)
     targets = _to_agent_targets(tr_in, windows.future_xy[is_train])
-    log.info("training on %d windows (%d validation), map features for %d logs", int(is_train.sum()),
-             int(is_val.sum()), len(maps))
+    log.info(
+        "training on %d windows (%d validation), map features for %d logs",
+        int(is_train.sum()),
+        int(is_val.sum()),
+        len(maps),
+    )
     losses = _fit(net, tr_in, targets, settings, progress)
     net.eval()
 
     state = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
-    model_version = "traj-mlp-" + hashlib.sha256(b"".join(v.numpy().tobytes() for v in state.values())).hexdigest()[:10]
+    model_version = (
+        "traj-mlp-" + hashlib.sha256(b"".join(v.numpy().tobytes() for v in state.values())).hexdigest()[:10]
+    )
     # provisional predictor (no margins yet) to measure errors on the validation split
     from nabrt.services.predictor.margins import Margins
 
@@ -291,19 +364,26 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
         w = windows.subset(mask)
         reports[name] = _jsonable(evaluate_windows(pred, w, inputs=sub(inputs_all, mask)))
         if maps:
-            reports[name + "_no_map"] = _jsonable(evaluate_windows(pred, w, inputs=_without_map(sub(inputs_all, mask))))
+            reports[name + "_no_map"] = _jsonable(
+                evaluate_windows(pred, w, inputs=_without_map(sub(inputs_all, mask)))
+            )
     pct = [50.0, 80.0, 90.0, 95.0, 99.0]
     card = {
         "model_version": model_version,
         "spec": spec.to_dict(),
-        "data": {"logs": [_repo_relative(pp) for pp in paths],
-                 "maps": sorted({_repo_relative(Path(getattr(m, "path", k))) for k, m in maps.items()}),
-                 "windows": {"train": int(is_train.sum()), "val": int(is_val.sum())},
-                 "licence": "TAF-BW, CC BY-NC-SA 4.0 (data/taf-bw/ATTRIBUTION.md)"},
-        "split": {"unit": "vehicle", "rule": "crc32('<recording>:<track_id>') % 5 == 0 -> val",
-                  "why": "two intersections, one of them a single file: a recording split would leave one "
-                         "intersection out or give a tiny validation set; hashing vehicles keeps each "
-                         "track on one side and both intersections on both sides"},
+        "data": {
+            "logs": [_repo_relative(pp) for pp in paths],
+            "maps": sorted({_repo_relative(Path(getattr(m, "path", k))) for k, m in maps.items()}),
+            "windows": {"train": int(is_train.sum()), "val": int(is_val.sum())},
+            "licence": "TAF-BW, CC BY-NC-SA 4.0 (data/taf-bw/ATTRIBUTION.md)",
+        },
+        "split": {
+            "unit": "vehicle",
+            "rule": "crc32('<recording>:<track_id>') % 5 == 0 -> val",
+            "why": "two intersections, one of them a single file: a recording split would leave one "
+            "intersection out or give a tiny validation set; hashing vehicles keeps each "
+            "track on one side and both intersections on both sides",
+        },
         "hyper_parameters": settings.to_dict(),
         "loss_per_epoch": [round(x, 5) for x in losses],
         "metrics": reports,
@@ -313,8 +393,11 @@ def train(cfg: Config, *, logs: Sequence[str | Path] | None = None, out: str | P
         "margin_crossfit": crossfit,
         "margins_map": margins_map.to_dict() if margins_map else None,
         "margin_version_map": margins_map.version if margins_map else None,
-        "margins_map_by_percentile": {f"{q:g}": margins_from_errors(e_a_map, e_om_map, q).to_dict() for q in pct}
-        if margins_map and e_a_map is not None and e_om_map is not None else None,
+        "margins_map_by_percentile": {
+            f"{q:g}": margins_from_errors(e_a_map, e_om_map, q).to_dict() for q in pct
+        }
+        if margins_map and e_a_map is not None and e_om_map is not None
+        else None,
         "cpu_time_s": round(time.process_time() - t_start, 1),
         "wall_time_s": round(time.time() - wall_start, 1),
         "torch": torch.__version__,

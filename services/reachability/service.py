@@ -23,7 +23,6 @@ import numpy as np
 
 from nabrt.common.keys import parse_params
 
-
 __all__ = ["LookupHandler", "ReachabilityService", "serve", "parse_params"]
 
 _log = logging.getLogger("nabrt.reachability")
@@ -40,8 +39,14 @@ class LookupHandler:
         self.entries = frozenset(str(e) for e in brt.entries)
 
     def info(self) -> bytes:
-        return json.dumps({"cache_id": self.cache_id, "entries": sorted(self.entries), "worker": self.worker,
-                           "max_batch": self.max_batch}).encode()
+        return json.dumps(
+            {
+                "cache_id": self.cache_id,
+                "entries": sorted(self.entries),
+                "worker": self.worker,
+                "max_batch": self.max_batch,
+            }
+        ).encode()
 
     def answer(self, payload: bytes) -> bytes:
         """LookupRequest bytes → LookupReply bytes; ``ValueError``/``MessageError`` for bad requests."""
@@ -49,7 +54,9 @@ class LookupHandler:
 
         req = LookupRequest.from_wire(payload)
         if req.cache_id != self.cache_id:
-            raise KeyError(f"cache {req.cache_id!r} is not served here (this worker serves {self.cache_id!r})")
+            raise KeyError(
+                f"cache {req.cache_id!r} is not served here (this worker serves {self.cache_id!r})"
+            )
         n = int(req.states.shape[0])
         if n > self.max_batch:
             raise ValueError(f"batch of {n} states exceeds service.max_batch = {self.max_batch}")
@@ -58,9 +65,16 @@ class LookupHandler:
             raise ValueError(f"unknown BRT entries: {', '.join(unknown[:5])}")
         if n == 0:
             z = np.zeros(0)
-            return LookupReply(cache_id=self.cache_id, values=z, gradients=np.zeros((0, 5)),
-                               in_grid=np.zeros(0, bool), entry_used=np.zeros(0, np.int32)).to_wire()
-        res = self.brt.lookup(np.asarray(req.states), [tuple(s) for s in req.entry_sets], np.asarray(req.set_index))
+            return LookupReply(
+                cache_id=self.cache_id,
+                values=z,
+                gradients=np.zeros((0, 5)),
+                in_grid=np.zeros(0, bool),
+                entry_used=np.zeros(0, np.int32),
+            ).to_wire()
+        res = self.brt.lookup(
+            np.asarray(req.states), [tuple(s) for s in req.entry_sets], np.asarray(req.set_index)
+        )
         values = np.asarray(res.values, dtype=np.float32)
         grads = np.asarray(res.gradients, dtype=np.float32)
         in_grid = np.asarray(res.in_grid, dtype=bool)
@@ -69,8 +83,13 @@ class LookupHandler:
             values = np.where(bad, np.float32(-1e9), values)
             grads = np.where(bad[:, None], np.float32(0.0), grads)
             in_grid = in_grid & ~bad
-        return LookupReply(cache_id=self.cache_id, values=values, gradients=grads, in_grid=in_grid,
-                           entry_used=np.asarray(res.entry_used, dtype=np.int32)).to_wire()
+        return LookupReply(
+            cache_id=self.cache_id,
+            values=values,
+            gradients=grads,
+            in_grid=in_grid,
+            entry_used=np.asarray(res.entry_used, dtype=np.int32),
+        ).to_wire()
 
 
 def open_brt(cfg: Any) -> Any:
@@ -98,8 +117,12 @@ class ReachabilityService:
                 self.stats.set("entries", len(self.handler.entries))
                 self._warm_up()
                 self.queryable(keys.lookup(self.handler.cache_id), self.on_query, name="lookup")
-                _log.info("reachability %s serving %s (%d entries)", self.worker,
-                          keys.lookup(self.handler.cache_id), len(self.handler.entries))
+                _log.info(
+                    "reachability %s serving %s (%d entries)",
+                    self.worker,
+                    keys.lookup(self.handler.cache_id),
+                    len(self.handler.entries),
+                )
 
             def _warm_up(self) -> None:
                 """One tiny lookup before the worker shows up alive, so that one-off costs (the
@@ -107,9 +130,12 @@ class ReachabilityService:
                 t0 = time.perf_counter()
                 try:
                     ents = list(self.handler.entries)
-                    self.brt.lookup(np.zeros((2, 5), np.float32), [tuple(ents[:1]), tuple(ents)],
-                                    np.array([0, 1], np.int64))
-                except Exception:  # noqa: BLE001 - a failing warm-up is no reason not to serve
+                    self.brt.lookup(
+                        np.zeros((2, 5), np.float32),
+                        [tuple(ents[:1]), tuple(ents)],
+                        np.array([0, 1], np.int64),
+                    )
+                except Exception:
                     _log.exception("reachability %s: warm-up lookup failed", self.worker)
                 self.stats.set("warm_up_ms", (time.perf_counter() - t0) * 1000.0)
 

@@ -34,8 +34,16 @@ if TYPE_CHECKING:
     from nabrt.common.logs import Log
     from nabrt.common.messages import Frame, Plan
 
-__all__ = ["load_pairs", "frames_of", "plan_for", "plans_for_frame", "Pacer", "Window", "parse_speed",
-           "ReplayError"]
+__all__ = [
+    "load_pairs",
+    "frames_of",
+    "plan_for",
+    "plans_for_frame",
+    "Pacer",
+    "Window",
+    "parse_speed",
+    "ReplayError",
+]
 
 
 class ReplayError(ValueError):
@@ -63,8 +71,12 @@ def load_pairs(log: Log, spec: str, cfg: Config) -> list[tuple[int, int]]:
     if spec in ("auto", "interacting"):
         from nabrt.common.pairs import extract_pairs
 
-        specs = extract_pairs(log, range_m=cfg.pairs.range_m, interacting=(spec == "interacting"),
-                              min_overlap_s=cfg.pairs.min_overlap_s)
+        specs = extract_pairs(
+            log,
+            range_m=cfg.pairs.range_m,
+            interacting=(spec == "interacting"),
+            min_overlap_s=cfg.pairs.min_overlap_s,
+        )
         out = [(int(p.ego), int(p.other)) for p in specs]
         return sorted(set(out))
     path = Path(spec)
@@ -84,7 +96,9 @@ def load_pairs(log: Log, spec: str, cfg: Config) -> list[tuple[int, int]]:
                 line = line.split("#", 1)[0].strip()
                 if not line:
                     continue
-                parts = [p for p in line.replace(";", ",").replace("\t", ",").replace(" ", ",").split(",") if p]
+                parts = [
+                    p for p in line.replace(";", ",").replace("\t", ",").replace(" ", ",").split(",") if p
+                ]
                 if len(parts) != 2:
                     raise ReplayError(f"{path}:{n}: expected EGO,OTHER, got {line!r}")
                 pairs.append((int(parts[0]), int(parts[1])))
@@ -107,15 +121,21 @@ def _agent_msg(a: Any) -> Any:
     if isinstance(a, AgentState):
         return a
     get = lambda *names: next(getattr(a, n) for n in names if hasattr(a, n))  # noqa: E731
-    return AgentState(track_id=int(get("track_id")), x_m=float(get("x_m", "x")), y_m=float(get("y_m", "y")),
-                      psi_rad=float(get("psi_rad", "psi")), v_mps=max(0.0, float(get("v_mps", "v"))),
-                      length_m=max(0.0, float(get("length_m", "length"))),
-                      width_m=max(0.0, float(get("width_m", "width"))),
-                      agent_type=str(get("agent_type")) or "car")
+    return AgentState(
+        track_id=int(get("track_id")),
+        x_m=float(get("x_m", "x")),
+        y_m=float(get("y_m", "y")),
+        psi_rad=float(get("psi_rad", "psi")),
+        v_mps=max(0.0, float(get("v_mps", "v"))),
+        length_m=max(0.0, float(get("length_m", "length"))),
+        width_m=max(0.0, float(get("width_m", "width"))),
+        agent_type=str(get("agent_type")) or "car",
+    )
 
 
-def frames_of(log: Log, run: str, log_name: str | None = None,
-              t_range_ms: tuple[int, int] | None = None) -> list[Frame]:
+def frames_of(
+    log: Log, run: str, log_name: str | None = None, t_range_ms: tuple[int, int] | None = None
+) -> list[Frame]:
     """Every frame of ``log`` as a ``common.messages.Frame`` (seq from 0 after the time filter)."""
     from nabrt.common.messages import Frame
 
@@ -125,13 +145,22 @@ def frames_of(log: Log, run: str, log_name: str | None = None,
     for _, t_ms, agents in log.frames():
         if t_range_ms is not None and not (t_range_ms[0] <= int(t_ms) <= t_range_ms[1]):
             continue
-        out.append(Frame(run=run, log=name, seq=seq, timestamp_ms=int(t_ms),
-                         agents=tuple(_agent_msg(a) for a in agents)))
+        out.append(
+            Frame(
+                run=run,
+                log=name,
+                seq=seq,
+                timestamp_ms=int(t_ms),
+                agents=tuple(_agent_msg(a) for a in agents),
+            )
+        )
         seq += 1
     return out
 
 
-def plan_for(log: Log, track_id: int, t_ms: int, horizon_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def plan_for(
+    log: Log, track_id: int, t_ms: int, horizon_s: float, dt_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(times_s, path_xy, speed_mps) of a track's logged motion from ``t_ms`` over ``horizon_s``.
 
     ``None`` when the track has no sample at ``t_ms``. The plan stops where the track ends.
@@ -166,8 +195,18 @@ def plans_for_frame(log: Log, frame: Frame, pairs: Sequence[tuple[int, int]], cf
         if p is None:
             continue
         times_s, path_xy, speed = p
-        out.append(Plan(run=frame.run, log=frame.log, track_id=ego, seq=frame.seq, timestamp_ms=frame.timestamp_ms,
-                        times_s=times_s, path_xy=path_xy, speed_mps=speed))
+        out.append(
+            Plan(
+                run=frame.run,
+                log=frame.log,
+                track_id=ego,
+                seq=frame.seq,
+                timestamp_ms=frame.timestamp_ms,
+                times_s=times_s,
+                path_xy=path_xy,
+                speed_mps=speed,
+            )
+        )
     return out
 
 

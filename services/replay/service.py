@@ -54,18 +54,30 @@ class ReplayResult:
     frame_to_verdict_ms: list[float] = field(default_factory=list)
     missing: list[tuple[str, int, int, int]] = field(default_factory=list)
     wall_s: float = 0.0
-    reason: str = ""       # why the wait ended without every verdict ("" when complete)
+    reason: str = ""  # why the wait ended without every verdict ("" when complete)
 
 
 class Replayer:
     """Publishes one log into one run over an open session."""
 
-    def __init__(self, session: zenoh.Session, cfg: Config, log: Log, run: str, pairs: Sequence[tuple[int, int]], *,
-                 speed: float = float("inf"), window: int = 2048, frames_ahead: int = 20,
-                 log_name: str | None = None,
-                 stall_s: float | None = None, max_resends: int = 5,
-                 t_range_ms: tuple[int, int] | None = None,
-                 progress: Callable[[int, int, int], None] | None = None, mode: str = "new") -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: Config,
+        log: Log,
+        run: str,
+        pairs: Sequence[tuple[int, int]],
+        *,
+        speed: float = float("inf"),
+        window: int = 2048,
+        frames_ahead: int = 20,
+        log_name: str | None = None,
+        stall_s: float | None = None,
+        max_resends: int = 5,
+        t_range_ms: tuple[int, int] | None = None,
+        progress: Callable[[int, int, int], None] | None = None,
+        mode: str = "new",
+    ) -> None:
         from nabrt.common import keys
 
         self.session = session
@@ -74,7 +86,7 @@ class Replayer:
         self.run = keys.check_part(run, "run")
         if mode not in ("new", "overwrite", "append"):
             raise ValueError(f"mode must be new, overwrite or append, got {mode!r}")
-        self.mode = mode   # the verdict store's claim (services/verdicts/client.claim_run)
+        self.mode = mode  # the verdict store's claim (services/verdicts/client.claim_run)
         self.claim_id = uuid.uuid4().hex[:16]
         self.pairs = [(int(e), int(o)) for e, o in pairs]
         self.speed = speed
@@ -88,8 +100,16 @@ class Replayer:
         self._cv = threading.Condition(threading.Lock())
         self.store = RunStore(run)
         self.store.on_control(self.log_name, "start", self.pairs)
-        self.stall_s = stall_s if stall_s is not None else max(
-            5.0, 3.0 * (cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms + cfg.timeouts.lookup_ms) / 1000.0)
+        self.stall_s = (
+            stall_s
+            if stall_s is not None
+            else max(
+                5.0,
+                3.0
+                * (cfg.timeouts.prediction_ms + cfg.timeouts.negotiation_ms + cfg.timeouts.lookup_ms)
+                / 1000.0,
+            )
+        )
         self.max_resends = max_resends
         self.progress = progress
         self._lock = threading.Lock()
@@ -106,8 +126,14 @@ class Replayer:
     def _control(self, kind: str) -> Any:
         from nabrt.common.messages import RunControl
 
-        return RunControl(run=self.run, log=self.log_name, kind=kind, pairs=tuple(self.pairs),
-                          n_frames=len(self.frames), last_seq=len(self.frames) - 1)
+        return RunControl(
+            run=self.run,
+            log=self.log_name,
+            kind=kind,
+            pairs=tuple(self.pairs),
+            n_frames=len(self.frames),
+            last_seq=len(self.frames) - 1,
+        )
 
     def _on_verdict(self, sample: Any) -> None:
         from nabrt.common.messages import MessageError, Verdict
@@ -167,8 +193,11 @@ class Replayer:
         self._pairset = set(self.pairs)
         start_msg = self._control("start")
         self._subs.append(self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict))
-        self._subs.append(zr.declare_safe_queryable(self.session, keys.control(self.run),
-                                                    lambda req: start_msg, None, name="control"))
+        self._subs.append(
+            zr.declare_safe_queryable(
+                self.session, keys.control(self.run), lambda req: start_msg, None, name="control"
+            )
+        )
         try:
             time.sleep(0.05)  # let the subscriber declarations reach the router
             zr.put(self.session, keys.control(self.run), start_msg, zr.QOS_CONTROL)
@@ -203,7 +232,9 @@ class Replayer:
                 time.sleep(0.01)
             zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
             with self._lock:
-                self.store.on_control(self.log_name, "end", self.pairs, len(self.frames), len(self.frames) - 1)
+                self.store.on_control(
+                    self.log_name, "end", self.pairs, len(self.frames), len(self.frames) - 1
+                )
             complete = True
             if wait:
                 complete = self._wait_all(wait_timeout_s)
@@ -219,9 +250,15 @@ class Replayer:
             lat = list(self._latencies)
         summary["frame_to_verdict_ms"] = _pcts(lat)
         summary["resent_frames"] = self._resent
-        return ReplayResult(summary=summary, complete=complete and not missing if wait else complete,
-                            resent_frames=self._resent, frame_to_verdict_ms=lat, missing=missing,
-                            wall_s=time.monotonic() - t_start, reason=self._reason)
+        return ReplayResult(
+            summary=summary,
+            complete=complete and not missing if wait else complete,
+            resent_frames=self._resent,
+            frame_to_verdict_ms=lat,
+            missing=missing,
+            wall_s=time.monotonic() - t_start,
+            reason=self._reason,
+        )
 
     def _publish_with_router(self, frame: Any) -> None:
         if not self._router_connected():
@@ -253,8 +290,12 @@ class Replayer:
         if seqs:
             with self._lock:
                 miss = self.store.missing()
-            _log.warning("resent %d frames with unverified pair-steps (%d steps, e.g. %s)", len(seqs), len(miss),
-                         miss[:5])
+            _log.warning(
+                "resent %d frames with unverified pair-steps (%d steps, e.g. %s)",
+                len(seqs),
+                len(miss),
+                miss[:5],
+            )
         return len(seqs)
 
     def _heal_if_stalled(self) -> None:
@@ -306,5 +347,9 @@ def _pcts(xs: list[float]) -> dict[str, float]:
     if not xs:
         return {}
     a = np.asarray(xs)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }

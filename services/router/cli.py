@@ -13,9 +13,12 @@ from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_a
 
 
 def register(sub) -> None:
-    p = sub.add_parser("router", help="Run a Zenoh router (embedded, no zenohd needed)",
-                       description="Run a Zenoh router on the zenoh.listen endpoints (default "
-                                   "tcp/127.0.0.1:7447) until SIGINT/SIGTERM.")
+    p = sub.add_parser(
+        "router",
+        help="Run a Zenoh router (embedded, no zenohd needed)",
+        description="Run a Zenoh router on the zenoh.listen endpoints (default "
+        "tcp/127.0.0.1:7447) until SIGINT/SIGTERM.",
+    )
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_run)

@@ -16,10 +16,28 @@ KINDS = ("roundabout", "intersection", "t-junction", "merge")  # = networks.KIND
 
 
 def _print_summary(summary: dict) -> None:
-    cols = ("logs", "tracks", "conflicts", "yield_resolved", "collision_resolved", "yields", "collisions",
-            "collisions_sumo_confirmed", "sumo_collisions")
-    heads = ("logs", "tracks", "conflicts", "by yield", "by collision", "yields", "collisions",
-             "SUMO-confirmed", "SUMO reports")
+    cols = (
+        "logs",
+        "tracks",
+        "conflicts",
+        "yield_resolved",
+        "collision_resolved",
+        "yields",
+        "collisions",
+        "collisions_sumo_confirmed",
+        "sumo_collisions",
+    )
+    heads = (
+        "logs",
+        "tracks",
+        "conflicts",
+        "by yield",
+        "by collision",
+        "yields",
+        "collisions",
+        "SUMO-confirmed",
+        "SUMO reports",
+    )
     print(f"{'scenario':<20}" + "".join(f"{h:>15}" for h in heads))
     for name, row in summary["scenarios"].items():
         print(f"{name:<20}" + "".join(f"{row.get(c, 0):>15}" for c in cols))
@@ -32,9 +50,18 @@ def _sumo(args: argparse.Namespace) -> int:
 
     kinds = tuple(dict.fromkeys(args.kind))
     try:
-        doc = generate(GenerateOptions(kinds=kinds, logs=args.logs, seconds=args.seconds, seed=args.seed,
-                                       out=Path(args.out), warmup_s=args.warmup, demand_scale=args.demand_scale,
-                                       keep_sumo=args.keep_sumo))
+        doc = generate(
+            GenerateOptions(
+                kinds=kinds,
+                logs=args.logs,
+                seconds=args.seconds,
+                seed=args.seed,
+                out=Path(args.out),
+                warmup_s=args.warmup,
+                demand_scale=args.demand_scale,
+                keep_sumo=args.keep_sumo,
+            )
+        )
     except (SumoError, ValueError, OSError) as exc:
         print(f"nabrt scenarios sumo: {exc}", file=sys.stderr)
         return 2
@@ -65,29 +92,45 @@ def _positive(kind: type) -> Callable[[str], Any]:
         if val <= 0:
             raise argparse.ArgumentTypeError(f"must be > 0, not {text}")
         return val
+
     return parse
 
 
 def register(sub) -> None:
-    p = sub.add_parser("scenarios", help="Simulated negotiation-rich logs with ground truth (Eclipse SUMO)",
-                       description="Generate INTERACTION-format logs, Lanelet2 maps and ground truth "
-                                   "(conflicts, yields, collisions) with Eclipse SUMO (pip install -e '.[sim]'). "
-                                   "Rules: services/scenarios/SCENARIOS.md.")
+    p = sub.add_parser(
+        "scenarios",
+        help="Simulated negotiation-rich logs with ground truth (Eclipse SUMO)",
+        description="Generate INTERACTION-format logs, Lanelet2 maps and ground truth "
+        "(conflicts, yields, collisions) with Eclipse SUMO (pip install -e '.[sim]'). "
+        "Rules: services/scenarios/SCENARIOS.md.",
+    )
     s = p.add_subparsers(dest="scenarios_command", metavar="SUBCOMMAND")
     s.required = True
-    g = s.add_parser("sumo", help="simulate logs of one or more scenario kinds",
-                     description="Simulate --logs logs of --seconds each per kind, deterministic for --seed and "
-                                 "the SUMO version; writes DIR/recorded_trackfiles/sumo_<kind>/, DIR/maps/ and "
-                                 "DIR/truth.json (merged with the other kinds already there).")
-    g.add_argument("--kind", nargs="+", required=True, choices=KINDS, metavar="KIND",
-                   help=f"scenario kind(s): {', '.join(KINDS)}")
+    g = s.add_parser(
+        "sumo",
+        help="simulate logs of one or more scenario kinds",
+        description="Simulate --logs logs of --seconds each per kind, deterministic for --seed and "
+        "the SUMO version; writes DIR/recorded_trackfiles/sumo_<kind>/, DIR/maps/ and "
+        "DIR/truth.json (merged with the other kinds already there).",
+    )
+    g.add_argument(
+        "--kind",
+        nargs="+",
+        required=True,
+        choices=KINDS,
+        metavar="KIND",
+        help=f"scenario kind(s): {', '.join(KINDS)}",
+    )
     g.add_argument("--logs", type=_positive(int), default=1, help="logs per kind (default 1)")
     g.add_argument("--seconds", type=_positive(float), default=60.0, help="log length in s (default 60)")
     g.add_argument("--seed", type=int, required=True, help="seed of the demand, the drivers and SUMO")
     g.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    g.add_argument("--warmup", type=float, default=30.0, help="simulated s before the log starts (default 30)")
-    g.add_argument("--demand-scale", type=_positive(float), default=1.0,
-                   help="multiply every route's flow (default 1)")
+    g.add_argument(
+        "--warmup", type=float, default=30.0, help="simulated s before the log starts (default 30)"
+    )
+    g.add_argument(
+        "--demand-scale", type=_positive(float), default=1.0, help="multiply every route's flow (default 1)"
+    )
     g.add_argument("--keep-sumo", action="store_true", help="keep SUMO's inputs and outputs under DIR/sumo/")
     g.set_defaults(func=_sumo)
     m = s.add_parser("summary", help="print the counts of a generated set's truth.json")

@@ -22,8 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Trajectory", "Collision", "read_fcd", "read_collisions", "to_trajectories", "write_tracks_csv",
-           "write_meta_csv", "CSV_HEADER", "ConvertError"]
+__all__ = [
+    "Trajectory",
+    "Collision",
+    "read_fcd",
+    "read_collisions",
+    "to_trajectories",
+    "write_tracks_csv",
+    "write_meta_csv",
+    "CSV_HEADER",
+    "ConvertError",
+]
 
 CSV_HEADER = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
 
@@ -71,7 +80,9 @@ def read_fcd(path: str | Path) -> dict[str, dict[str, list]]:
                 t = float(el.attrib["time"])
             elif event == "end" and el.tag == "vehicle":
                 a = el.attrib
-                rec = out.setdefault(a["id"], {"t": [], "x": [], "y": [], "angle": [], "speed": [], "lane": []})
+                rec = out.setdefault(
+                    a["id"], {"t": [], "x": [], "y": [], "angle": [], "speed": [], "lane": []}
+                )
                 rec["t"].append(t)
                 rec["x"].append(float(a["x"]))
                 rec["y"].append(float(a["y"]))
@@ -90,14 +101,27 @@ def read_collisions(path: str | Path) -> list[Collision]:
     path = Path(path)
     try:
         root = ET.parse(path).getroot()
-        return [Collision(float(c.attrib["time"]), c.attrib["collider"], c.attrib["victim"],
-                          c.attrib.get("type", ""), c.attrib.get("lane", "")) for c in root.iter("collision")]
+        return [
+            Collision(
+                float(c.attrib["time"]),
+                c.attrib["collider"],
+                c.attrib["victim"],
+                c.attrib.get("type", ""),
+                c.attrib.get("lane", ""),
+            )
+            for c in root.iter("collision")
+        ]
     except (ET.ParseError, KeyError, ValueError) as e:
         raise ConvertError(f"{path}: not a SUMO collision file: {e}") from None
 
 
-def to_trajectories(fcd: dict[str, dict[str, list]], sizes: dict[str, tuple[float, float]], warmup_s: float,
-                    seconds: float, step_s: float = 0.1) -> list[Trajectory]:
+def to_trajectories(
+    fcd: dict[str, dict[str, list]],
+    sizes: dict[str, tuple[float, float]],
+    warmup_s: float,
+    seconds: float,
+    step_s: float = 0.1,
+) -> list[Trajectory]:
     """Tracks of the log window (rules in the module docstring); ``sizes``: SUMO id -> (length, width)."""
     lo, hi = round(warmup_s / step_s), round((warmup_s + seconds) / step_s)
     step_ms = round(step_s * 1000)
@@ -124,9 +148,20 @@ def to_trajectories(fcd: dict[str, dict[str, list]], sizes: dict[str, tuple[floa
         m = int(sel.sum())
         # at the track file's precision, so that the truth is a function of the file
         x, y, psi = np.round(x, 2), np.round(y, 2), np.round(psi, 3)
-        out.append(Trajectory(n, sid, (k[sel] - lo) * step_ms, x, y, psi,
-                              np.round(np.asarray(rec["speed"], dtype=np.float64)[sel], 2), np.full(m, length),
-                              np.full(m, width), tuple(np.asarray(rec["lane"], dtype=object)[sel].tolist())))
+        out.append(
+            Trajectory(
+                n,
+                sid,
+                (k[sel] - lo) * step_ms,
+                x,
+                y,
+                psi,
+                np.round(np.asarray(rec["speed"], dtype=np.float64)[sel], 2),
+                np.full(m, length),
+                np.full(m, width),
+                tuple(np.asarray(rec["lane"], dtype=object)[sel].tolist()),
+            )
+        )
     return out
 
 
@@ -144,9 +179,14 @@ def write_tracks_csv(path: str | Path, tracks: list[Trajectory]) -> Path:
         vx, vy = tr.v * np.cos(tr.psi), tr.v * np.sin(tr.psi)
         for i in range(tr.t_ms.shape[0]):
             t = int(tr.t_ms[i])
-            rows.append((t, tr.track_id,
-                         f"{tr.track_id},{t // 100 + 1},{t},{tr.agent_type},{_num(tr.x[i], 2)},{_num(tr.y[i], 2)},"
-                         f"{_num(vx[i], 2)},{_num(vy[i], 2)},{_num(tr.psi[i], 3)},{tr.length[i]:.2f},{tr.width[i]:.2f}"))
+            rows.append(
+                (
+                    t,
+                    tr.track_id,
+                    f"{tr.track_id},{t // 100 + 1},{t},{tr.agent_type},{_num(tr.x[i], 2)},{_num(tr.y[i], 2)},"
+                    f"{_num(vx[i], 2)},{_num(vy[i], 2)},{_num(tr.psi[i], 3)},{tr.length[i]:.2f},{tr.width[i]:.2f}",
+                )
+            )
     rows.sort(key=lambda r: (r[0], r[1]))
     path.parent.mkdir(parents=True, exist_ok=True)
     text = CSV_HEADER + "\n" + "".join(r[2] + "\n" for r in rows)
@@ -156,8 +196,18 @@ def write_tracks_csv(path: str | Path, tracks: list[Trajectory]) -> Path:
 
 def write_meta_csv(path: str | Path, rows: Sequence[Mapping[str, object]]) -> Path:
     """``meta_data.csv`` in the TAF-BW layout (``id, frameRate_hz, locationId, ..., originLat, originLon``)."""
-    cols = ["id", "frameRate_hz", "locationId", "speedLimit_kmh", "duration", "originLat", "originLon",
-            "simulated", "simulator", "seed"]
+    cols = [
+        "id",
+        "frameRate_hz",
+        "locationId",
+        "speedLimit_kmh",
+        "duration",
+        "originLat",
+        "originLon",
+        "simulated",
+        "simulator",
+        "seed",
+    ]
     path = Path(path)
     lines = [",".join(cols)] + [",".join(str(r.get(c, "")) for c in cols) for r in rows]
     path.write_text("\n".join(lines) + "\n")

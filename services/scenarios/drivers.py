@@ -25,22 +25,66 @@ __all__ = ["DRIVER_CLASSES", "CLASS_MIX", "Vehicle", "draw_vehicles", "routes_xm
 
 #: per class: SUMO vType attributes (car-following and junction model)
 DRIVER_CLASSES: dict[str, dict[str, float]] = {
-    "cautious": {"accel": 2.0, "decel": 4.0, "emergencyDecel": 8.0, "sigma": 0.2, "tau": 1.5,
-                 "minGap": 3.0, "speedFactor": 0.9, "impatience": 0.0, "jmTimegapMinor": 2.0,
-                 "jmIgnoreFoeProb": 0.0, "jmIgnoreFoeSpeed": 0.0, "jmIgnoreJunctionFoeProb": 0.0,
-                 "actionStepLength": 0.5},
-    "normal": {"accel": 2.6, "decel": 4.5, "emergencyDecel": 8.0, "sigma": 0.5, "tau": 1.0,
-               "minGap": 2.5, "speedFactor": 1.0, "impatience": 0.3, "jmTimegapMinor": 1.0,
-               "jmIgnoreFoeProb": 0.0, "jmIgnoreFoeSpeed": 0.0, "jmIgnoreJunctionFoeProb": 0.1,
-               "actionStepLength": 0.8},
-    "assertive": {"accel": 3.0, "decel": 5.0, "emergencyDecel": 8.0, "sigma": 0.6, "tau": 1.0,
-                  "minGap": 2.0, "speedFactor": 1.1, "impatience": 0.7, "jmTimegapMinor": 0.5,
-                  "jmIgnoreFoeProb": 0.05, "jmIgnoreFoeSpeed": 5.0, "jmIgnoreJunctionFoeProb": 0.2,
-                  "actionStepLength": 1.0},
-    "reckless": {"accel": 3.5, "decel": 6.0, "emergencyDecel": 8.0, "sigma": 0.8, "tau": 1.0,
-                 "minGap": 1.0, "speedFactor": 1.2, "impatience": 1.0, "jmTimegapMinor": 0.2,
-                 "jmIgnoreFoeProb": 0.7, "jmIgnoreFoeSpeed": 20.0, "jmIgnoreJunctionFoeProb": 0.9,
-                 "actionStepLength": 1.0},
+    "cautious": {
+        "accel": 2.0,
+        "decel": 4.0,
+        "emergencyDecel": 8.0,
+        "sigma": 0.2,
+        "tau": 1.5,
+        "minGap": 3.0,
+        "speedFactor": 0.9,
+        "impatience": 0.0,
+        "jmTimegapMinor": 2.0,
+        "jmIgnoreFoeProb": 0.0,
+        "jmIgnoreFoeSpeed": 0.0,
+        "jmIgnoreJunctionFoeProb": 0.0,
+        "actionStepLength": 0.5,
+    },
+    "normal": {
+        "accel": 2.6,
+        "decel": 4.5,
+        "emergencyDecel": 8.0,
+        "sigma": 0.5,
+        "tau": 1.0,
+        "minGap": 2.5,
+        "speedFactor": 1.0,
+        "impatience": 0.3,
+        "jmTimegapMinor": 1.0,
+        "jmIgnoreFoeProb": 0.0,
+        "jmIgnoreFoeSpeed": 0.0,
+        "jmIgnoreJunctionFoeProb": 0.1,
+        "actionStepLength": 0.8,
+    },
+    "assertive": {
+        "accel": 3.0,
+        "decel": 5.0,
+        "emergencyDecel": 8.0,
+        "sigma": 0.6,
+        "tau": 1.0,
+        "minGap": 2.0,
+        "speedFactor": 1.1,
+        "impatience": 0.7,
+        "jmTimegapMinor": 0.5,
+        "jmIgnoreFoeProb": 0.05,
+        "jmIgnoreFoeSpeed": 5.0,
+        "jmIgnoreJunctionFoeProb": 0.2,
+        "actionStepLength": 1.0,
+    },
+    "reckless": {
+        "accel": 3.5,
+        "decel": 6.0,
+        "emergencyDecel": 8.0,
+        "sigma": 0.8,
+        "tau": 1.0,
+        "minGap": 1.0,
+        "speedFactor": 1.2,
+        "impatience": 1.0,
+        "jmTimegapMinor": 0.2,
+        "jmIgnoreFoeProb": 0.7,
+        "jmIgnoreFoeSpeed": 20.0,
+        "jmIgnoreJunctionFoeProb": 0.9,
+        "actionStepLength": 1.0,
+    },
 }
 #: share of each class among the drivers
 CLASS_MIX: dict[str, float] = {"cautious": 0.2, "normal": 0.4, "assertive": 0.2, "reckless": 0.2}
@@ -60,8 +104,13 @@ class Vehicle:
     width_m: float
 
 
-def draw_vehicles(net: Network, seconds: float, rng: np.random.Generator,
-                  mix: dict[str, float] | None = None, demand_scale: float = 1.0) -> list[Vehicle]:
+def draw_vehicles(
+    net: Network,
+    seconds: float,
+    rng: np.random.Generator,
+    mix: dict[str, float] | None = None,
+    demand_scale: float = 1.0,
+) -> list[Vehicle]:
     """Every vehicle departing in [0, seconds), sorted by (departure, route), ids ``v0000``, ..."""
     if seconds <= 0 or demand_scale <= 0:
         raise ValueError("seconds and demand_scale must be > 0")
@@ -102,12 +151,16 @@ def routes_xml(net: Network, vehicles: list[Vehicle]) -> str:
     rows = ["<routes>"]
     for v in vehicles:
         attrs = " ".join(f'{k}="{val:g}"' for k, val in sorted(v.params.items()))
-        rows.append(f'    <vType id="t_{v.id}" vClass="passenger" length="{v.length_m:g}" width="{v.width_m:g}" '
-                    f'{attrs} carFollowModel="Krauss"/>')
+        rows.append(
+            f'    <vType id="t_{v.id}" vClass="passenger" length="{v.length_m:g}" width="{v.width_m:g}" '
+            f'{attrs} carFollowModel="Krauss"/>'
+        )
     for name in sorted(net.routes):
         rows.append(f'    <route id={quoteattr("r_" + name)} edges="{" ".join(net.routes[name])}"/>')
     for v in vehicles:
-        rows.append(f'    <vehicle id="{v.id}" type="t_{v.id}" route={quoteattr("r_" + v.route)} '
-                    f'depart="{v.depart_s:.1f}" departLane="best" departSpeed="max"/>')
+        rows.append(
+            f'    <vehicle id="{v.id}" type="t_{v.id}" route={quoteattr("r_" + v.route)} '
+            f'depart="{v.depart_s:.1f}" departLane="best" departSpeed="max"/>'
+        )
     rows.append("</routes>")
     return "\n".join(rows) + "\n"

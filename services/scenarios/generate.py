@@ -69,7 +69,9 @@ def _round(obj: Any) -> Any:
     return obj
 
 
-def _sumo_collisions(path: Path, ids: dict[str, int], warmup_s: float, seconds: float) -> list[dict[str, Any]]:
+def _sumo_collisions(
+    path: Path, ids: dict[str, int], warmup_s: float, seconds: float
+) -> list[dict[str, Any]]:
     out = []
     for c in read_collisions(path):
         if not warmup_s <= c.time_s < warmup_s + seconds:
@@ -77,8 +79,15 @@ def _sumo_collisions(path: Path, ids: dict[str, int], warmup_s: float, seconds: 
         a, b = ids.get(c.collider), ids.get(c.victim)
         if a is None or b is None:
             continue
-        out.append({"t_ms": int(round((c.time_s - warmup_s) * 1000)), "collider": a, "victim": b,
-                    "type": c.kind, "lane": c.lane})
+        out.append(
+            {
+                "t_ms": int(round((c.time_s - warmup_s) * 1000)),
+                "collider": a,
+                "victim": b,
+                "type": c.kind,
+                "lane": c.lane,
+            }
+        )
     # SUMO may report a lasting contact again: keep the first report of a pair within 5 s
     kept: list[dict[str, Any]] = []
     for rec in sorted(out, key=lambda c: (c["t_ms"], c["collider"], c["victim"])):
@@ -97,16 +106,18 @@ def _build_map(kind: str, work: Path, out: Path) -> Path:
     (work / "net.edg.xml").write_text(edges_xml(net))
     net_file = netconvert(work / "net.nod.xml", work / "net.edg.xml", work / "net.net.xml")
     sumo_net = parse_net(net_file)
-    build = build_lanelets([LaneGeom(ln.id, ln.shape, ln.width_m) for ln in sumo_net.lanes.values()],
-                           sumo_net.links)
+    build = build_lanelets(
+        [LaneGeom(ln.id, ln.shape, ln.width_m) for ln in sumo_net.lanes.values()], sumo_net.links
+    )
     osm = out / "maps" / f"{scenario_name(kind)}.osm"
     osm.parent.mkdir(parents=True, exist_ok=True)
     osm.write_text(to_osm_xml(build, ORIGIN))
     return net_file
 
 
-def _one_log(kind: str, index: int, opts: GenerateOptions, net_file: Path, work: Path,
-             rules: TruthRules) -> tuple[list[Trajectory], dict[str, Any], int]:
+def _one_log(
+    kind: str, index: int, opts: GenerateOptions, net_file: Path, work: Path, rules: TruthRules
+) -> tuple[list[Trajectory], dict[str, Any], int]:
     from nabrt.services.scenarios.sumo import STEP_S, simulate
 
     rng = np.random.default_rng([opts.seed, KINDS.index(kind), index])
@@ -118,25 +129,38 @@ def _one_log(kind: str, index: int, opts: GenerateOptions, net_file: Path, work:
     fcd, col = work / f"log{index:03d}.fcd.xml", work / f"log{index:03d}.collisions.xml"
     simulate(net_file, routes, opts.warmup_s + opts.seconds, sumo_seed, fcd, col)
     by_sumo = {v.id: v for v in vehicles}
-    tracks = to_trajectories(read_fcd(fcd), {v.id: (v.length_m, v.width_m) for v in vehicles},
-                             opts.warmup_s, opts.seconds, STEP_S)
+    tracks = to_trajectories(
+        read_fcd(fcd), {v.id: (v.length_m, v.width_m) for v in vehicles}, opts.warmup_s, opts.seconds, STEP_S
+    )
     truth = extract_truth(tracks, rules)
     ids = {t.sumo_id: t.track_id for t in tracks}
     truth["sumo_collisions"] = _sumo_collisions(col, ids, opts.warmup_s, opts.seconds)
     for c in truth["collisions"]:  # SUMO's own report of the same contact, if it made one
-        seen = [s for s in truth["sumo_collisions"] if {s["collider"], s["victim"]} == set(c["tracks"])
-                and c["start_ms"] - 1000 <= s["t_ms"] <= c["end_ms"] + 1000]
+        seen = [
+            s
+            for s in truth["sumo_collisions"]
+            if {s["collider"], s["victim"]} == set(c["tracks"])
+            and c["start_ms"] - 1000 <= s["t_ms"] <= c["end_ms"] + 1000
+        ]
         c["sumo_type"] = seen[0]["type"] if seen else None
-    truth["tracks"] = {str(t.track_id): {"sumo_id": t.sumo_id, "driver": by_sumo[t.sumo_id].driver,
-                                         "params": by_sumo[t.sumo_id].params, "route": by_sumo[t.sumo_id].route,
-                                         "length_m": by_sumo[t.sumo_id].length_m,
-                                         "width_m": by_sumo[t.sumo_id].width_m}
-                       for t in tracks}
+    truth["tracks"] = {
+        str(t.track_id): {
+            "sumo_id": t.sumo_id,
+            "driver": by_sumo[t.sumo_id].driver,
+            "params": by_sumo[t.sumo_id].params,
+            "route": by_sumo[t.sumo_id].route,
+            "length_m": by_sumo[t.sumo_id].length_m,
+            "width_m": by_sumo[t.sumo_id].width_m,
+        }
+        for t in tracks
+    }
     truth["kind"] = kind
     truth["sumo_seed"] = sumo_seed
     truth["counts"]["tracks"] = len(tracks)
     truth["counts"]["sumo_collisions"] = len(truth["sumo_collisions"])
-    truth["counts"]["collisions_sumo_confirmed"] = sum(c["sumo_type"] is not None for c in truth["collisions"])
+    truth["counts"]["collisions_sumo_confirmed"] = sum(
+        c["sumo_type"] is not None for c in truth["collisions"]
+    )
     return tracks, truth, sumo_seed
 
 
@@ -161,8 +185,11 @@ def generate(opts: GenerateOptions, progress: bool = True) -> dict[str, Any]:
         except json.JSONDecodeError as e:
             raise ValueError(f"{truth_path}: not JSON ({e}); remove it or use another --out") from None
         if old.get("format") == TRUTH_FORMAT and isinstance(old.get("logs"), dict):
-            doc["logs"] = {k: v for k, v in old["logs"].items()
-                           if k.split("/")[0] not in {scenario_name(kind) for kind in opts.kinds}}
+            doc["logs"] = {
+                k: v
+                for k, v in old["logs"].items()
+                if k.split("/")[0] not in {scenario_name(kind) for kind in opts.kinds}
+            }
     doc["sumo_version"] = sumo_version()
     doc["rules"] = rules.as_dict()
     for kind in opts.kinds:
@@ -179,17 +206,36 @@ def generate(opts: GenerateOptions, progress: bool = True) -> dict[str, Any]:
             for i in range(opts.logs):
                 tracks, truth, sumo_seed = _one_log(kind, i, opts, net_file, work, rules)
                 write_tracks_csv(rec_dir / f"vehicle_tracks_{i:03d}.csv", tracks)
-                truth.update(seed=opts.seed, log_index=i, seconds=opts.seconds, warmup_s=opts.warmup_s,
-                             demand_scale=opts.demand_scale)
+                truth.update(
+                    seed=opts.seed,
+                    log_index=i,
+                    seconds=opts.seconds,
+                    warmup_s=opts.warmup_s,
+                    demand_scale=opts.demand_scale,
+                )
                 doc["logs"][f"{scen}/vehicle_tracks_{i:03d}"] = _round(truth)
-                meta.append({"id": f"{i:03d}", "frameRate_hz": 10, "locationId": scen, "speedLimit_kmh": 50,
-                             "duration": f"{opts.seconds:g}", "originLat": ORIGIN[0], "originLon": ORIGIN[1],
-                             "simulated": "yes", "simulator": f"sumo-{doc['sumo_version']}", "seed": sumo_seed})
+                meta.append(
+                    {
+                        "id": f"{i:03d}",
+                        "frameRate_hz": 10,
+                        "locationId": scen,
+                        "speedLimit_kmh": 50,
+                        "duration": f"{opts.seconds:g}",
+                        "originLat": ORIGIN[0],
+                        "originLon": ORIGIN[1],
+                        "simulated": "yes",
+                        "simulator": f"sumo-{doc['sumo_version']}",
+                        "seed": sumo_seed,
+                    }
+                )
                 if progress:
                     c = truth["counts"]
-                    print(f"{scen}/vehicle_tracks_{i:03d}: {c['tracks']} tracks, {c['conflicts']} conflicts, "
-                          f"{c['yield_resolved']} resolved by a yield, {c['collisions']} collisions "
-                          f"({c['sumo_collisions']} reported by SUMO)", flush=True)
+                    print(
+                        f"{scen}/vehicle_tracks_{i:03d}: {c['tracks']} tracks, {c['conflicts']} conflicts, "
+                        f"{c['yield_resolved']} resolved by a yield, {c['collisions']} collisions "
+                        f"({c['sumo_collisions']} reported by SUMO)",
+                        flush=True,
+                    )
             write_meta_csv(rec_dir / "meta_data.csv", meta)
     doc["counts"] = summarize(doc)["total"]
     truth_path.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
@@ -198,8 +244,16 @@ def generate(opts: GenerateOptions, progress: bool = True) -> dict[str, Any]:
 
 def summarize(doc: dict[str, Any]) -> dict[str, Any]:
     """Counts per scenario and in total from truth.json's data."""
-    keys = ("tracks", "conflicts", "yield_resolved", "collision_resolved", "yields", "collisions",
-            "collisions_sumo_confirmed", "sumo_collisions")
+    keys = (
+        "tracks",
+        "conflicts",
+        "yield_resolved",
+        "collision_resolved",
+        "yields",
+        "collisions",
+        "collisions_sumo_confirmed",
+        "sumo_collisions",
+    )
     per: dict[str, dict[str, int]] = {}
     for name, log in sorted(doc.get("logs", {}).items()):
         scen = name.split("/")[0]

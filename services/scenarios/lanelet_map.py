@@ -28,8 +28,15 @@ import numpy as np
 
 from nabrt.common.maps import utm_project
 
-__all__ = ["LaneGeom", "MapBuild", "build_lanelets", "to_osm_xml", "latlon_of", "bound_problems",
-           "MIN_LANE_M"]
+__all__ = [
+    "LaneGeom",
+    "MapBuild",
+    "build_lanelets",
+    "to_osm_xml",
+    "latlon_of",
+    "bound_problems",
+    "MIN_LANE_M",
+]
 
 MIN_LANE_M = 0.5
 _PORT_TOL_M = 1.0
@@ -101,7 +108,9 @@ def _forward(pts: np.ndarray, start: tuple[float, float], end: tuple[float, floa
     return kept
 
 
-def build_lanelets(lanes: list[LaneGeom], links: list[tuple[str, str]] | tuple[tuple[str, str], ...]) -> MapBuild:
+def build_lanelets(
+    lanes: list[LaneGeom], links: list[tuple[str, str]] | tuple[tuple[str, str], ...]
+) -> MapBuild:
     """Shared-node lanelet bounds for ``lanes`` connected by ``links`` (rules in the module docstring)."""
     geo = {}
     for ln in lanes:
@@ -169,8 +178,9 @@ def build_lanelets(lanes: list[LaneGeom], links: list[tuple[str, str]] | tuple[t
         centre = np.mean(pts, axis=0)
         spread = max(float(np.hypot(*(p - centre))) for p in pts)
         if spread > _PORT_TOL_M:
-            raise ValueError(f"lanes {sorted({m[0] for m in members})} are linked but their ends are "
-                             f"{spread:.2f} m apart")
+            raise ValueError(
+                f"lanes {sorted({m[0] for m in members})} are linked but their ends are {spread:.2f} m apart"
+            )
         normal = _left_normal(_unit(np.sum(dirs, axis=0)))
         half = 0.5 * float(np.mean(widths))
         ids = (new_node(centre + half * normal), new_node(centre - half * normal))
@@ -240,8 +250,13 @@ def to_osm_xml(build: MapBuild, origin: tuple[float, float]) -> str:
         rows.append(f"  <relation id='{nid}' visible='true'>")
         rows.append(f"    <member type='way' ref='{wl}' role='left' />")
         rows.append(f"    <member type='way' ref='{wr}' role='right' />")
-        for k, v in (("location", "urban"), ("one_way", "yes"), ("subtype", "road"), ("sumo:lane", lid),
-                     ("type", "lanelet")):
+        for k, v in (
+            ("location", "urban"),
+            ("one_way", "yes"),
+            ("subtype", "road"),
+            ("sumo:lane", lid),
+            ("type", "lanelet"),
+        ):
             rows.append(f"    <tag k='{k}' v={quoteattr(v)} />")
         rows.append("  </relation>")
         nid += 1
@@ -255,7 +270,9 @@ def _segments_cross(p: np.ndarray, q: np.ndarray) -> bool:
     c, d = q[:-1][None, :, :], q[1:][None, :, :]
 
     def orient(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0])
+        return (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (
+            w[..., 0] - u[..., 0]
+        )
 
     o1, o2 = orient(a, b, c), orient(a, b, d)
     o3, o4 = orient(c, d, a), orient(c, d, b)

@@ -83,14 +83,18 @@ def _roundabout(radius_m: float = 20.0, arm_m: float = 40.0, entry_vph: float = 
     names = ("E", "N", "W", "S")
     angles = [0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi]
     ring = [Node(f"R{n}", radius_m * math.cos(a), radius_m * math.sin(a)) for n, a in zip(names, angles)]
-    outer = [Node(n, (radius_m + arm_m) * math.cos(a), (radius_m + arm_m) * math.sin(a), "dead_end")
-             for n, a in zip(names, angles)]
+    outer = [
+        Node(n, (radius_m + arm_m) * math.cos(a), (radius_m + arm_m) * math.sin(a), "dead_end")
+        for n, a in zip(names, angles)
+    ]
     edges = []
     ring_edges = []
     for k in range(4):
         a0, a1 = angles[k], angles[k] + 0.5 * math.pi
-        arc = tuple((radius_m * math.cos(a0 + (a1 - a0) * i / 12), radius_m * math.sin(a0 + (a1 - a0) * i / 12))
-                    for i in range(13))
+        arc = tuple(
+            (radius_m * math.cos(a0 + (a1 - a0) * i / 12), radius_m * math.sin(a0 + (a1 - a0) * i / 12))
+            for i in range(13)
+        )
         eid = f"ring_{names[k]}{names[(k + 1) % 4]}"
         ring_edges.append(eid)
         edges.append(Edge(eid, ring[k].id, ring[(k + 1) % 4].id, 3, 8.33, 1, arc))
@@ -103,17 +107,30 @@ def _roundabout(radius_m: float = 20.0, arm_m: float = 40.0, entry_vph: float = 
             b = names[(i + j) % 4]
             routes[f"{a}{b}"] = (f"{a}_in", *(ring_edges[(i + k) % 4] for k in range(j)), f"{b}_out")
             demand[f"{a}{b}"] = entry_vph * (0.3, 0.45, 0.25)[j - 1]
-    return Network("roundabout", tuple(ring + outer), tuple(edges), routes, demand,
-                   (tuple(r.id for r in ring), tuple(ring_edges)))
+    return Network(
+        "roundabout",
+        tuple(ring + outer),
+        tuple(edges),
+        routes,
+        demand,
+        (tuple(r.id for r in ring), tuple(ring_edges)),
+    )
 
 
 def _merge(main_vph: float = 560.0, ramp_vph: float = 360.0) -> Network:
     # main road along +x; the ramp comes in from the south-west at 15 degrees and joins at M (0, 0)
     ang = math.radians(15.0)
-    nodes = (Node("A", -90.0, 0.0, "dead_end"), Node("M", 0.0, 0.0), Node("B", 60.0, 0.0, "dead_end"),
-             Node("R", -90.0 * math.cos(ang), -90.0 * math.sin(ang), "dead_end"))
-    edges = (Edge("main_in", "A", "M", 3, 16.67), Edge("ramp_in", "R", "M", 1, 13.89),
-             Edge("main_out", "M", "B", 3, 16.67))
+    nodes = (
+        Node("A", -90.0, 0.0, "dead_end"),
+        Node("M", 0.0, 0.0),
+        Node("B", 60.0, 0.0, "dead_end"),
+        Node("R", -90.0 * math.cos(ang), -90.0 * math.sin(ang), "dead_end"),
+    )
+    edges = (
+        Edge("main_in", "A", "M", 3, 16.67),
+        Edge("ramp_in", "R", "M", 1, 13.89),
+        Edge("main_out", "M", "B", 3, 16.67),
+    )
     routes: dict[str, tuple[str, ...]] = {"main": ("main_in", "main_out"), "ramp": ("ramp_in", "main_out")}
     return Network("merge", nodes, edges, routes, {"main": main_vph, "ramp": ramp_vph})
 
@@ -132,8 +149,10 @@ def network(kind: str) -> Network:
 
 
 def nodes_xml(net: Network) -> str:
-    rows = [f'    <node id={quoteattr(n.id)} x="{n.x:.3f}" y="{n.y:.3f}" type={quoteattr(n.type)}/>'
-            for n in net.nodes]
+    rows = [
+        f'    <node id={quoteattr(n.id)} x="{n.x:.3f}" y="{n.y:.3f}" type={quoteattr(n.type)}/>'
+        for n in net.nodes
+    ]
     return "<nodes>\n" + "\n".join(rows) + "\n</nodes>\n"
 
 
@@ -143,8 +162,10 @@ def edges_xml(net: Network) -> str:
         shape = ""
         if e.shape:
             shape = ' shape="' + " ".join(f"{x:.3f},{y:.3f}" for x, y in e.shape) + '"'
-        rows.append(f'    <edge id={quoteattr(e.id)} from={quoteattr(e.src)} to={quoteattr(e.dst)} '
-                    f'priority="{e.priority}" numLanes="{e.lanes}" speed="{e.speed_mps:.2f}"{shape}/>')
+        rows.append(
+            f"    <edge id={quoteattr(e.id)} from={quoteattr(e.src)} to={quoteattr(e.dst)} "
+            f'priority="{e.priority}" numLanes="{e.lanes}" speed="{e.speed_mps:.2f}"{shape}/>'
+        )
     if net.roundabout:
         nodes, edges = net.roundabout
         rows.append(f'    <roundabout nodes="{" ".join(nodes)}" edges="{" ".join(edges)}"/>')

@@ -11,8 +11,16 @@ import os
 import subprocess
 from pathlib import Path
 
-__all__ = ["SumoError", "sumo_home", "sumo_version", "binary", "netconvert", "simulate", "STEP_S",
-           "SUMO_OPTIONS"]
+__all__ = [
+    "SumoError",
+    "sumo_home",
+    "sumo_version",
+    "binary",
+    "netconvert",
+    "simulate",
+    "STEP_S",
+    "SUMO_OPTIONS",
+]
 
 STEP_S = 0.1  # 10 Hz, the INTERACTION frame rate
 
@@ -20,20 +28,34 @@ STEP_S = 0.1  # 10 Hz, the INTERACTION frame rate
 #: vehicles in the simulation, ``stoptime`` holds them at the contact for 3 s; a vehicle blocked for
 #: 40 s, a deadlock, is removed rather than teleported)
 SUMO_OPTIONS: tuple[str, ...] = (
-    "--step-length", f"{STEP_S}",
-    "--collision.action", "warn",
-    "--collision.check-junctions", "true",
-    "--collision.stoptime", "3",
-    "--collision.mingap-factor", "0",
-    "--time-to-teleport", "40",
-    "--time-to-teleport.remove", "true",
-    "--default.action-step-length", f"{STEP_S}",
-    "--threads", "1",
-    "--no-step-log", "true",
-    "--no-warnings", "true",
-    "--xml-validation", "never",
-    "--precision", "3",
-    "--step-method.ballistic", "true",
+    "--step-length",
+    f"{STEP_S}",
+    "--collision.action",
+    "warn",
+    "--collision.check-junctions",
+    "true",
+    "--collision.stoptime",
+    "3",
+    "--collision.mingap-factor",
+    "0",
+    "--time-to-teleport",
+    "40",
+    "--time-to-teleport.remove",
+    "true",
+    "--default.action-step-length",
+    f"{STEP_S}",
+    "--threads",
+    "1",
+    "--no-step-log",
+    "true",
+    "--no-warnings",
+    "true",
+    "--xml-validation",
+    "never",
+    "--precision",
+    "3",
+    "--step-method.ballistic",
+    "true",
 )
 
 
@@ -46,7 +68,9 @@ def sumo_home() -> Path:
     try:
         import sumo  # the eclipse-sumo wheel
     except ImportError:
-        raise SumoError("Eclipse SUMO is not installed: pip install -e '.[sim]' (eclipse-sumo==1.28.0)") from None
+        raise SumoError(
+            "Eclipse SUMO is not installed: pip install -e '.[sim]' (eclipse-sumo==1.28.0)"
+        ) from None
     return Path(sumo.SUMO_HOME)
 
 
@@ -78,15 +102,51 @@ def sumo_version() -> str:
 
 def netconvert(nodes: Path, edges: Path, out: Path) -> Path:
     """``netconvert`` of plain nodes/edges files into ``out`` (coordinates kept as given)."""
-    _run([str(binary("netconvert")), "--node-files", str(nodes), "--edge-files", str(edges),
-          "--output-file", str(out), "--offset.disable-normalization", "true", "--no-turnarounds", "true",
-          "--xml-validation", "never", "--no-warnings", "true"], out.parent)
+    _run(
+        [
+            str(binary("netconvert")),
+            "--node-files",
+            str(nodes),
+            "--edge-files",
+            str(edges),
+            "--output-file",
+            str(out),
+            "--offset.disable-normalization",
+            "true",
+            "--no-turnarounds",
+            "true",
+            "--xml-validation",
+            "never",
+            "--no-warnings",
+            "true",
+        ],
+        out.parent,
+    )
     return out
 
 
 def simulate(net: Path, routes: Path, end_s: float, seed: int, fcd: Path, collisions: Path) -> None:
     """One SUMO run from 0 to ``end_s`` writing floating-car data (10 Hz) and the collision report."""
-    _run([str(binary("sumo")), "--net-file", str(net), "--route-files", str(routes), "--begin", "0",
-          "--end", f"{end_s:.1f}", "--seed", str(int(seed)), "--fcd-output", str(fcd),
-          "--fcd-output.attributes", "x,y,angle,speed,lane", "--collision-output", str(collisions),
-          *SUMO_OPTIONS], fcd.parent)
+    _run(
+        [
+            str(binary("sumo")),
+            "--net-file",
+            str(net),
+            "--route-files",
+            str(routes),
+            "--begin",
+            "0",
+            "--end",
+            f"{end_s:.1f}",
+            "--seed",
+            str(int(seed)),
+            "--fcd-output",
+            str(fcd),
+            "--fcd-output.attributes",
+            "x,y,angle,speed,lane",
+            "--collision-output",
+            str(collisions),
+            *SUMO_OPTIONS,
+        ],
+        fcd.parent,
+    )

@@ -80,7 +80,9 @@ def parse_net(path: str | Path) -> SumoNet:
                 raise NetError(f"{path}: lane {lid}: bad width or speed") from None
             if not width > 0:
                 raise NetError(f"{path}: lane {lid}: width must be > 0")
-            lanes[lid] = SumoLane(lid, _shape(lane.attrib["shape"], f"{path}: lane {lid}"), width, internal, speed)
+            lanes[lid] = SumoLane(
+                lid, _shape(lane.attrib["shape"], f"{path}: lane {lid}"), width, internal, speed
+            )
     links = set()
     for c in root.iter("connection"):
         try:

@@ -44,8 +44,20 @@ from scipy.spatial import cKDTree
 
 from nabrt.common import logs
 
-__all__ = ["TruthRules", "TrackLike", "Path", "Conflict", "Yield", "CollisionEvent", "driven_path",
-           "find_conflicts", "find_yield", "find_collisions", "footprints_overlap", "extract_truth"]
+__all__ = [
+    "TruthRules",
+    "TrackLike",
+    "Path",
+    "Conflict",
+    "Yield",
+    "CollisionEvent",
+    "driven_path",
+    "find_conflicts",
+    "find_yield",
+    "find_collisions",
+    "footprints_overlap",
+    "extract_truth",
+]
 
 
 class TrackLike(logs.TrackLike, Protocol):
@@ -155,8 +167,9 @@ def _approached(dist: np.ndarray, s: np.ndarray, s_star: float, rules: TruthRule
     return bool(np.any(dist[window] > rules.sep_m))
 
 
-def _conflict(ta: TrackLike, pa: Path, tb: TrackLike, pb: Path, rules: TruthRules,
-              contacts_ms: Sequence[int] = ()) -> Conflict | None:
+def _conflict(
+    ta: TrackLike, pa: Path, tb: TrackLike, pb: Path, rules: TruthRules, contacts_ms: Sequence[int] = ()
+) -> Conflict | None:
     d_b, _ = pa.tree.query(pb.xy, distance_upper_bound=rules.approach_m + rules.sep_m)
     near = np.nonzero(d_b <= rules.join_m)[0]
     if near.size == 0:
@@ -177,13 +190,24 @@ def _conflict(ta: TrackLike, pa: Path, tb: TrackLike, pb: Path, rules: TruthRule
         return None
     after = (pb.s >= s_b) & (pb.s <= s_b + rules.merge_m)
     merge = pb.s[-1] >= s_b + rules.merge_m and bool(np.all(d_b[after] <= 1.5 * rules.join_m))
-    return Conflict(int(ta.track_id), int(tb.track_id), "merge" if merge else "cross",
-                    (float(pb.xy[ib, 0]), float(pb.xy[ib, 1])), s_a, s_b, t_a, t_b)
+    return Conflict(
+        int(ta.track_id),
+        int(tb.track_id),
+        "merge" if merge else "cross",
+        (float(pb.xy[ib, 0]), float(pb.xy[ib, 1])),
+        s_a,
+        s_b,
+        t_a,
+        t_b,
+    )
 
 
-def find_conflicts(tracks: Sequence[TrackLike], rules: TruthRules = TruthRules(),
-                   paths: dict[int, Path | None] | None = None,
-                   collisions: Sequence[CollisionEvent] = ()) -> list[Conflict]:
+def find_conflicts(
+    tracks: Sequence[TrackLike],
+    rules: TruthRules = TruthRules(),
+    paths: dict[int, Path | None] | None = None,
+    collisions: Sequence[CollisionEvent] = (),
+) -> list[Conflict]:
     """Every conflicting pair (rules in the module docstring), sorted by (first pass time, a, b).
 
     With ``collisions``, a pair that collided between ``pre_s`` before its first pass and its second
@@ -204,13 +228,17 @@ def find_conflicts(tracks: Sequence[TrackLike], rules: TruthRules = TruthRules()
         pa = paths[int(ta.track_id)]
         if pa is None:
             continue
-        for tb in order[i + 1:]:
+        for tb in order[i + 1 :]:
             pb = paths[int(tb.track_id)]
             if pb is None or ta.t_ms[-1] + slack < tb.t_ms[0] or tb.t_ms[-1] + slack < ta.t_ms[0]:
                 continue
             ba, bb = boxes[int(ta.track_id)], boxes[int(tb.track_id)]
-            if ba[1] + rules.join_m < bb[0] or bb[1] + rules.join_m < ba[0] \
-                    or ba[3] + rules.join_m < bb[2] or bb[3] + rules.join_m < ba[2]:
+            if (
+                ba[1] + rules.join_m < bb[0]
+                or bb[1] + rules.join_m < ba[0]
+                or ba[3] + rules.join_m < bb[2]
+                or bb[3] + rules.join_m < ba[2]
+            ):
                 continue
             key = (min(int(ta.track_id), int(tb.track_id)), max(int(ta.track_id), int(tb.track_id)))
             c = _conflict(ta, pa, tb, pb, rules, contacts.get(key, ()))
@@ -225,8 +253,15 @@ def _sample_at(track: TrackLike, t_ms: int) -> int | None:
     return i if i < track.t_ms.shape[0] and int(track.t_ms[i]) == t_ms else None
 
 
-def _leader_ahead(y: TrackLike, py: Path, i: int, others: Sequence[TrackLike], exclude: int,
-                  rules: TruthRules, s_star: float = math.inf) -> bool:
+def _leader_ahead(
+    y: TrackLike,
+    py: Path,
+    i: int,
+    others: Sequence[TrackLike],
+    exclude: int,
+    rules: TruthRules,
+    s_star: float = math.inf,
+) -> bool:
     """Whether another car (not ``exclude``) is on Y's path ahead of Y's front within leader_m, and before
     the conflict point ``s_star``, at sample i (a car Y queues behind)."""
     t = int(y.t_ms[i])
@@ -246,8 +281,12 @@ def _leader_ahead(y: TrackLike, py: Path, i: int, others: Sequence[TrackLike], e
     return False
 
 
-def find_yield(conflict: Conflict, tracks: dict[int, TrackLike], paths: dict[int, Path | None],
-               rules: TruthRules = TruthRules()) -> Yield | None:
+def find_yield(
+    conflict: Conflict,
+    tracks: dict[int, TrackLike],
+    paths: dict[int, Path | None],
+    rules: TruthRules = TruthRules(),
+) -> Yield | None:
     """The second car's yield to the first in a conflict, or None (rules in the module docstring)."""
     x_id, y_id = conflict.first, conflict.second
     y, py = tracks[y_id], paths[y_id]
@@ -258,8 +297,9 @@ def find_yield(conflict: Conflict, tracks: dict[int, TrackLike], paths: dict[int
     s_star = conflict.s_b if y_id == conflict.b else conflict.s_a
     t = np.asarray(y.t_ms, dtype=np.int64)
     v = np.asarray(y.v, dtype=np.float64)
-    win = np.nonzero((t >= t_x - rules.pre_s * 1000) & (t <= min(t_x + rules.post_s * 1000, t_y))
-                     & (py.s_track < s_star))[0]
+    win = np.nonzero(
+        (t >= t_x - rules.pre_s * 1000) & (t <= min(t_x + rules.post_s * 1000, t_y)) & (py.s_track < s_star)
+    )[0]
     if win.size == 0:
         return None
     i_min = int(win[np.argmin(v[win])])
@@ -287,7 +327,9 @@ def find_yield(conflict: Conflict, tracks: dict[int, TrackLike], paths: dict[int
     return Yield(y_id, x_id, int(t[i_s]), int(t[i_e]), v_min, v_ref, v_min <= rules.stop_mps)
 
 
-def _corners(x: np.ndarray, y: np.ndarray, psi: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+def _corners(
+    x: np.ndarray, y: np.ndarray, psi: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> np.ndarray:
     """(N, 4, 2) footprint corners."""
     c, s = np.cos(psi), np.sin(psi)
     hl, hw = 0.5 * length, 0.5 * width
@@ -314,7 +356,7 @@ def find_collisions(tracks: Sequence[TrackLike], frame_ms: int = 100) -> list[Co
     order = sorted(tracks, key=lambda t: int(t.track_id))
     out = []
     for i, ta in enumerate(order):
-        for tb in order[i + 1:]:
+        for tb in order[i + 1 :]:
             common, ia, ib = np.intersect1d(ta.t_ms, tb.t_ms, assume_unique=True, return_indices=True)
             if common.size == 0:
                 continue
@@ -325,7 +367,8 @@ def find_collisions(tracks: Sequence[TrackLike], frame_ms: int = 100) -> list[Co
             ia, ib, common = ia[close], ib[close], common[close]
             hit = footprints_overlap(
                 _corners(ta.x[ia], ta.y[ia], ta.psi[ia], ta.length[ia], ta.width[ia]),
-                _corners(tb.x[ib], tb.y[ib], tb.psi[ib], tb.length[ib], tb.width[ib]))
+                _corners(tb.x[ib], tb.y[ib], tb.psi[ib], tb.length[ib], tb.width[ib]),
+            )
             times = common[hit]
             if times.size == 0:
                 continue
@@ -338,8 +381,9 @@ def find_collisions(tracks: Sequence[TrackLike], frame_ms: int = 100) -> list[Co
     return out
 
 
-def extract_truth(tracks: Sequence[TrackLike], rules: TruthRules = TruthRules(), frame_ms: int = 100
-                  ) -> dict[str, Any]:
+def extract_truth(
+    tracks: Sequence[TrackLike], rules: TruthRules = TruthRules(), frame_ms: int = 100
+) -> dict[str, Any]:
     """Conflicts (with who passed first and how each was resolved), yields and collisions of a log,
     as plain JSON-ready data (times in ms, speeds in m/s, points in metres)."""
     by_id = {int(t.track_id): t for t in tracks}
@@ -358,24 +402,52 @@ def extract_truth(tracks: Sequence[TrackLike], rules: TruthRules = TruthRules(),
     for idx, c in enumerate(conflicts):
         t_first = min(c.pass_a_ms, c.pass_b_ms)
         t_second = max(c.pass_a_ms, c.pass_b_ms)
-        hit = [k for k, e in enumerate(collisions) if {e.a, e.b} == {c.a, c.b}
-               and t_first - rules.pre_s * 1000 <= e.start_ms <= t_second + rules.time_gap_s * 1000]
+        hit = [
+            k
+            for k, e in enumerate(collisions)
+            if {e.a, e.b} == {c.a, c.b}
+            and t_first - rules.pre_s * 1000 <= e.start_ms <= t_second + rules.time_gap_s * 1000
+        ]
         y = find_yield(c, by_id, paths, rules)
         resolution = "collision" if hit else ("yield" if y is not None else "none")
         if y is not None:
-            yields_out.append({"track": y.track, "for": y.other, "conflict": idx, "start_ms": y.start_ms,
-                               "end_ms": y.end_ms, "min_speed_mps": round(y.min_speed_mps, 3),
-                               "ref_speed_mps": round(y.ref_speed_mps, 3), "stopped": y.stopped})
-        conflicts_out.append({"tracks": [c.a, c.b], "kind": c.kind, "x": round(c.xy[0], 3),
-                              "y": round(c.xy[1], 3), "pass_ms": [c.pass_a_ms, c.pass_b_ms],
-                              "first": c.first, "second": c.second, "gap_s": round(c.gap_s, 3),
-                              "resolution": resolution, "collision": hit[0] if hit else None})
+            yields_out.append(
+                {
+                    "track": y.track,
+                    "for": y.other,
+                    "conflict": idx,
+                    "start_ms": y.start_ms,
+                    "end_ms": y.end_ms,
+                    "min_speed_mps": round(y.min_speed_mps, 3),
+                    "ref_speed_mps": round(y.ref_speed_mps, 3),
+                    "stopped": y.stopped,
+                }
+            )
+        conflicts_out.append(
+            {
+                "tracks": [c.a, c.b],
+                "kind": c.kind,
+                "x": round(c.xy[0], 3),
+                "y": round(c.xy[1], 3),
+                "pass_ms": [c.pass_a_ms, c.pass_b_ms],
+                "first": c.first,
+                "second": c.second,
+                "gap_s": round(c.gap_s, 3),
+                "resolution": resolution,
+                "collision": hit[0] if hit else None,
+            }
+        )
     return {
         "conflicts": conflicts_out,
         "yields": yields_out,
-        "collisions": [{"tracks": [e.a, e.b], "start_ms": e.start_ms, "end_ms": e.end_ms} for e in collisions],
-        "counts": {"conflicts": len(conflicts_out),
-                   "yield_resolved": sum(c["resolution"] == "yield" for c in conflicts_out),
-                   "collision_resolved": sum(c["resolution"] == "collision" for c in conflicts_out),
-                   "yields": len(yields_out), "collisions": len(collisions)},
+        "collisions": [
+            {"tracks": [e.a, e.b], "start_ms": e.start_ms, "end_ms": e.end_ms} for e in collisions
+        ],
+        "counts": {
+            "conflicts": len(conflicts_out),
+            "yield_resolved": sum(c["resolution"] == "yield" for c in conflicts_out),
+            "collision_resolved": sum(c["resolution"] == "collision" for c in conflicts_out),
+            "yields": len(yields_out),
+            "collisions": len(collisions),
+        },
     }

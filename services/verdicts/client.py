@@ -32,13 +32,21 @@ from nabrt.common.identity import MONITORS, parse_pair_id
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["VerdictClient", "RunClaimRefused", "ExportError", "claim_run", "export_rows", "write_export",
-           "check_export_path",
-           "EXPORT_COLUMNS"]
+__all__ = [
+    "VerdictClient",
+    "RunClaimRefused",
+    "ExportError",
+    "claim_run",
+    "export_rows",
+    "write_export",
+    "check_export_path",
+    "EXPORT_COLUMNS",
+]
 
 #: the columns of ``export`` (CSV header, parquet schema), one row per (log, ego, other, seq)
 EXPORT_COLUMNS: tuple[str, ...] = ("run", "log", "ego", "other", "seq", "timestamp_ms", "worker") + tuple(
-    f"{m}_{f}" for m in MONITORS for f in ("value", "breach", "degraded", "reason"))
+    f"{m}_{f}" for m in MONITORS for f in ("value", "breach", "degraded", "reason")
+)
 
 
 class RunClaimRefused(RuntimeError):
@@ -53,8 +61,15 @@ class ExportError(RuntimeError):
     """An export cannot be written (unknown format, pyarrow missing for parquet, an unwritable file)."""
 
 
-def claim_run(session: zenoh.Session, cfg: Config, run: str, log: str, mode: str = "new", claim_id: str | None = None,
-              timeout_s: float | None = None) -> dict[str, Any] | None:
+def claim_run(
+    session: zenoh.Session,
+    cfg: Config,
+    run: str,
+    log: str,
+    mode: str = "new",
+    claim_id: str | None = None,
+    timeout_s: float | None = None,
+) -> dict[str, Any] | None:
     """Claim ``log`` of ``run`` at every verdict store before publishing it (``nabrt/<run>/claim``).
 
     Returns the store's granted reply, or None when no store answers (nothing holds the run to check
@@ -89,8 +104,15 @@ def export_rows(run: str, verdicts: list[Any]) -> list[dict[str, Any]]:
     rows = []
     for k in sorted(last):
         v = last[k]
-        row: dict[str, Any] = {"run": run, "log": v.log, "ego": int(v.ego), "other": int(v.other),
-                               "seq": int(v.seq), "timestamp_ms": int(v.timestamp_ms), "worker": v.worker}
+        row: dict[str, Any] = {
+            "run": run,
+            "log": v.log,
+            "ego": int(v.ego),
+            "other": int(v.other),
+            "seq": int(v.seq),
+            "timestamp_ms": int(v.timestamp_ms),
+            "worker": v.worker,
+        }
         for m in MONITORS:
             mv = v.monitor(m)
             row[f"{m}_value"] = float(mv.value) if mv is not None else None
@@ -111,8 +133,10 @@ def check_export_path(path: str | os.PathLike[str]) -> str:
         try:
             import pyarrow  # type: ignore[import-not-found, unused-ignore]  # noqa: F401
         except ImportError:
-            raise ExportError("parquet export needs pyarrow, which is not installed (pip install pyarrow); "
-                              "CSV works without it (--export FILE.csv)") from None
+            raise ExportError(
+                "parquet export needs pyarrow, which is not installed (pip install pyarrow); "
+                "CSV works without it (--export FILE.csv)"
+            ) from None
     return suffix[1:]
 
 
@@ -143,7 +167,13 @@ def write_export(rows: list[dict[str, Any]], path: str | os.PathLike[str]) -> Pa
 class VerdictClient:
     """Queries against ``nabrt/<run>/verdicts/**``; errors are ``common.zenoh_runtime`` QueryErrors."""
 
-    def __init__(self, cfg: Config, session: zenoh.Session | None = None, timeout_s: float | None = None, wait_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        session: zenoh.Session | None = None,
+        timeout_s: float | None = None,
+        wait_s: float = 10.0,
+    ) -> None:
         self.cfg = cfg
         self.timeout_s = timeout_s if timeout_s is not None else cfg.timeouts.query_ms / 1000.0
         self._own = session is None
@@ -155,7 +185,9 @@ class VerdictClient:
             try:
                 session = zenoh.open(zr.zenoh_config(cfg, wait_s=wait_s))
             except zenoh.ZError as exc:
-                raise zr.RouterUnreachable(f"cannot reach a router at {', '.join(cfg.zenoh.connect)}: {exc}") from None
+                raise zr.RouterUnreachable(
+                    f"cannot reach a router at {', '.join(cfg.zenoh.connect)}: {exc}"
+                ) from None
         self.session = session
         self._subs: list[Any] = []
 
@@ -211,8 +243,11 @@ class VerdictClient:
         from nabrt.common.messages import Verdict
 
         log, ego, other = parse_pair_id(pair)
-        vs = [v for b in self._all(keys.verdict_store_key(run, "latest", log, ego, other))
-              if isinstance(v := Verdict.from_wire(b), Verdict)]
+        vs = [
+            v
+            for b in self._all(keys.verdict_store_key(run, "latest", log, ego, other))
+            if isinstance(v := Verdict.from_wire(b), Verdict)
+        ]
         return max(vs, key=lambda v: v.seq)
 
     def history(self, run: str, pair: str, since: int = -1) -> list[Any]:
@@ -223,8 +258,9 @@ class VerdictClient:
 
         log, ego, other = parse_pair_id(pair)
         best: list[Any] = []
-        for b in self._all(keys.selector(keys.verdict_store_key(run, "history", log, ego, other),
-                                                  since=int(since))):
+        for b in self._all(
+            keys.selector(keys.verdict_store_key(run, "history", log, ego, other), since=int(since))
+        ):
             try:
                 items = msgpack.unpackb(b, raw=False)
             except Exception as exc:

@@ -67,7 +67,7 @@ class LogRow:
     log: str
     claim: str
     mode: str
-    pairs: tuple[tuple[int, int], ...] | None   # None: no start marker seen yet (only claimed)
+    pairs: tuple[tuple[int, int], ...] | None  # None: no start marker seen yet (only claimed)
     ended: bool
     n_frames: int
     last_seq: int
@@ -82,8 +82,9 @@ class RunDB:
         self._dirty = 0
         self._since = 0.0
         try:
-            self.conn = sqlite3.connect(str(self.path), timeout=10.0, check_same_thread=False,
-                                        isolation_level="DEFERRED")
+            self.conn = sqlite3.connect(
+                str(self.path), timeout=10.0, check_same_thread=False, isolation_level="DEFERRED"
+            )
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.conn.execute("PRAGMA synchronous=NORMAL")
             for stmt in _DDL:
@@ -91,7 +92,9 @@ class RunDB:
             with self.conn:
                 self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema', ?)", (str(SCHEMA),))
                 self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('run', ?)", (run,))
-                self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('created_unix', ?)", (repr(time.time()),))
+                self.conn.execute(
+                    "INSERT OR IGNORE INTO meta VALUES ('created_unix', ?)", (repr(time.time()),)
+                )
                 self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('rejected_untrusted', '0')")
             meta = dict(self.conn.execute("SELECT k, v FROM meta").fetchall())
         except sqlite3.DatabaseError as exc:
@@ -111,47 +114,65 @@ class RunDB:
             self._since = time.monotonic()
         self._dirty += 1
 
-    def control(self, log: str, kind: str, pairs: Sequence[tuple[int, int]] | None, n_frames: int = 0,
-                last_seq: int = -1) -> None:
+    def control(
+        self,
+        log: str,
+        kind: str,
+        pairs: Sequence[tuple[int, int]] | None,
+        n_frames: int = 0,
+        last_seq: int = -1,
+    ) -> None:
         self.conn.execute("INSERT OR IGNORE INTO logs(log) VALUES (?)", (log,))
         if pairs is not None:
-            self.conn.execute("UPDATE logs SET pairs = ? WHERE log = ?",
-                              (json.dumps([[int(e), int(o)] for e, o in pairs]), log))
+            self.conn.execute(
+                "UPDATE logs SET pairs = ? WHERE log = ?",
+                (json.dumps([[int(e), int(o)] for e, o in pairs]), log),
+            )
         if kind == "end":
-            self.conn.execute("UPDATE logs SET ended = 1, n_frames = ?, last_seq = ? WHERE log = ?",
-                              (int(n_frames), int(last_seq), log))
+            self.conn.execute(
+                "UPDATE logs SET ended = 1, n_frames = ?, last_seq = ? WHERE log = ?",
+                (int(n_frames), int(last_seq), log),
+            )
         self._touch()
 
     def frame(self, log: str, seq: int, track_ids: Iterable[int]) -> None:
-        self.conn.execute("INSERT OR IGNORE INTO frames VALUES (?, ?, ?)",
-                          (log, int(seq), ",".join(str(int(t)) for t in track_ids)))
+        self.conn.execute(
+            "INSERT OR IGNORE INTO frames VALUES (?, ?, ?)",
+            (log, int(seq), ",".join(str(int(t)) for t in track_ids)),
+        )
         self._touch()
 
     def verdict(self, v: Verdict, wire: bytes) -> None:
         digest = hashlib.blake2b(wire, digest_size=16).digest()
-        self.conn.execute("INSERT OR IGNORE INTO verdicts(log, ego, other, seq, worker, digest, wire, received_unix) "
-                          "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                          (v.log, int(v.ego), int(v.other), int(v.seq), v.worker, digest, wire, time.time()))
+        self.conn.execute(
+            "INSERT OR IGNORE INTO verdicts(log, ego, other, seq, worker, digest, wire, received_unix) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (v.log, int(v.ego), int(v.other), int(v.seq), v.worker, digest, wire, time.time()),
+        )
         self._touch()
 
     def rejected(self, n: int = 1) -> None:
-        self.conn.execute("UPDATE meta SET v = CAST(CAST(v AS INTEGER) + ? AS TEXT) WHERE k = 'rejected_untrusted'",
-                          (int(n),))
+        self.conn.execute(
+            "UPDATE meta SET v = CAST(CAST(v AS INTEGER) + ? AS TEXT) WHERE k = 'rejected_untrusted'",
+            (int(n),),
+        )
         self._touch()
 
     def claim(self, log: str, claim_id: str, mode: str) -> None:
         """Record that ``log`` is claimed by ``claim_id`` (committed at once: a claim is answered after it)."""
         with self.conn:
             self.conn.execute("INSERT OR IGNORE INTO logs(log) VALUES (?)", (log,))
-            self.conn.execute("UPDATE logs SET claim = ?, mode = ?, claimed_unix = ? WHERE log = ?",
-                              (claim_id, mode, time.time(), log))
+            self.conn.execute(
+                "UPDATE logs SET claim = ?, mode = ?, claimed_unix = ? WHERE log = ?",
+                (claim_id, mode, time.time(), log),
+            )
         self._dirty = 0
 
     def clear(self) -> None:
         """Drop every log, frame and verdict of the run (``--overwrite``), committed at once."""
         with self.conn:
             for table in ("logs", "frames", "verdicts"):
-                self.conn.execute(f"DELETE FROM {table}")  # noqa: S608 - fixed table names
+                self.conn.execute(f"DELETE FROM {table}")
             self.conn.execute("UPDATE meta SET v = '0' WHERE k = 'rejected_untrusted'")
         self._dirty = 0
 
@@ -181,7 +202,8 @@ class RunDB:
     def logs(self) -> list[LogRow]:
         out = []
         for log, claim, mode, pairs, ended, n_frames, last_seq in self.conn.execute(
-                "SELECT log, claim, mode, pairs, ended, n_frames, last_seq FROM logs ORDER BY log"):
+            "SELECT log, claim, mode, pairs, ended, n_frames, last_seq FROM logs ORDER BY log"
+        ):
             pl = None if pairs is None else tuple((int(e), int(o)) for e, o in json.loads(pairs))
             out.append(LogRow(log, claim, mode, pl, bool(ended), int(n_frames), int(last_seq)))
         return out
@@ -190,10 +212,12 @@ class RunDB:
         """Rows of the run: ``logs``, ``frames``, ``verdicts``, ``rejected_untrusted``."""
         c = self.conn
         meta = dict(c.execute("SELECT k, v FROM meta").fetchall())
-        return {"logs": int(c.execute("SELECT count(*) FROM logs").fetchone()[0]),
-                "frames": int(c.execute("SELECT count(*) FROM frames").fetchone()[0]),
-                "verdicts": int(c.execute("SELECT count(*) FROM verdicts").fetchone()[0]),
-                "rejected_untrusted": int(meta.get("rejected_untrusted", "0") or 0)}
+        return {
+            "logs": int(c.execute("SELECT count(*) FROM logs").fetchone()[0]),
+            "frames": int(c.execute("SELECT count(*) FROM frames").fetchone()[0]),
+            "verdicts": int(c.execute("SELECT count(*) FROM verdicts").fetchone()[0]),
+            "rejected_untrusted": int(meta.get("rejected_untrusted", "0") or 0),
+        }
 
     def rejected_untrusted(self) -> int:
         row = self.conn.execute("SELECT v FROM meta WHERE k = 'rejected_untrusted'").fetchone()

@@ -57,7 +57,7 @@ __all__ = ["CLAIM_MODES", "StoreCore", "TrustGate", "create_service", "serve"]
 _log = logging.getLogger("nabrt.verdicts")
 
 CLAIM_MODES = ("new", "overwrite", "append")
-MAX_HELD = 100_000   # verdicts waiting for their worker's token; beyond it they are rejected at once
+MAX_HELD = 100_000  # verdicts waiting for their worker's token; beyond it they are rejected at once
 
 
 class StoreCore:
@@ -95,7 +95,9 @@ class StoreCore:
     def on_verdict(self, msg: Verdict, wire: bytes | None = None) -> None:
         with self.lock:
             rs = self._run(msg.run)
-            if not rs.knows_pair(msg.log, msg.ego, msg.other):  # O(1): this was a set of every pair per verdict
+            if not rs.knows_pair(
+                msg.log, msg.ego, msg.other
+            ):  # O(1): this was a set of every pair per verdict
                 raise ValueError(f"verdict for unknown pair {pair_id(msg.log, msg.ego, msg.other)}")
             rs.on_verdict(msg)
             f = self.store.file(msg.run)
@@ -144,19 +146,34 @@ class StoreCore:
                 held = sorted(lg for lg in rs.logs if rs.claims.get(lg) != claim_id)
                 n = _stored_verdicts(rs)
                 if mode == "new" and held:
-                    reason = (f"run {run!r} already holds {len(held)} log(s) ({', '.join(held[:5])}) with {n} "
-                              "verdicts: choose another run id, or --overwrite to replace them, or --append "
-                              "to add another log")
+                    reason = (
+                        f"run {run!r} already holds {len(held)} log(s) ({', '.join(held[:5])}) with {n} "
+                        "verdicts: choose another run id, or --overwrite to replace them, or --append "
+                        "to add another log"
+                    )
                 elif mode == "append" and log in rs.logs:
-                    reason = (f"log {log!r} is already part of run {run!r} ({n} verdicts in the run): a log "
-                              "is counted once; --overwrite replaces the run")
+                    reason = (
+                        f"log {log!r} is already part of run {run!r} ({n} verdicts in the run): a log "
+                        "is counted once; --overwrite replaces the run"
+                    )
                 elif mode == "overwrite" and held:
-                    _log.warning("run %s: overwritten by claim %s (dropped logs %s, %d verdicts)", run, claim_id,
-                                 held, n)
+                    _log.warning(
+                        "run %s: overwritten by claim %s (dropped logs %s, %d verdicts)",
+                        run,
+                        claim_id,
+                        held,
+                        n,
+                    )
                     rs = self.store.reset(run)
             if reason:
-                return {"granted": False, "reason": reason, "run": run, "log": log, "mode": mode,
-                        "logs": sorted(rs.logs) if rs is not None else []}
+                return {
+                    "granted": False,
+                    "reason": reason,
+                    "run": run,
+                    "log": log,
+                    "mode": mode,
+                    "logs": sorted(rs.logs) if rs is not None else [],
+                }
             if rs is None:
                 rs = self._run(run)
             rs.claims[log] = claim_id
@@ -164,7 +181,14 @@ class StoreCore:
             f = self.store.file(run)
             if f is not None:
                 f.claim(log, claim_id, mode)
-            return {"granted": True, "reason": "", "run": run, "log": log, "mode": mode, "logs": sorted(rs.logs)}
+            return {
+                "granted": True,
+                "reason": "",
+                "run": run,
+                "log": log,
+                "mode": mode,
+                "logs": sorted(rs.logs),
+            }
 
     def runs_list(self) -> list[dict[str, Any]]:
         """Every run the store holds, with counts (files are counted, not read back)."""
@@ -174,10 +198,19 @@ class StoreCore:
                 rs = self.store.runs.get(run)
                 if rs is not None:
                     sm = rs.summary()
-                    out.append({"run": run, "logs": sm["logs"], "verdicts": _stored_verdicts(rs),
-                                "frames": sum(len(st.frames_seen) for st in rs.logs.values()),
-                                "steps": sm["steps"], "verified": sm["verified"], "missing": sm["missing"],
-                                "ended": sm["ended"], "rejected_untrusted": sm["rejected_untrusted"]})
+                    out.append(
+                        {
+                            "run": run,
+                            "logs": sm["logs"],
+                            "verdicts": _stored_verdicts(rs),
+                            "frames": sum(len(st.frames_seen) for st in rs.logs.values()),
+                            "steps": sm["steps"],
+                            "verified": sm["verified"],
+                            "missing": sm["missing"],
+                            "ended": sm["ended"],
+                            "rejected_untrusted": sm["rejected_untrusted"],
+                        }
+                    )
                     continue
                 assert self.store.db is not None
                 f = self.store.db.open(run)
@@ -186,8 +219,14 @@ class StoreCore:
                     rows = f.logs()
                 finally:
                     f.close()
-                out.append({"run": run, **counts, "logs": [r.log for r in rows],
-                            "ended": bool(rows) and all(r.ended for r in rows)})
+                out.append(
+                    {
+                        "run": run,
+                        **counts,
+                        "logs": [r.log for r in rows],
+                        "ended": bool(rows) and all(r.ended for r in rows),
+                    }
+                )
         return out
 
     def answer(self, key: str, parameters: str) -> bytes:
@@ -216,7 +255,9 @@ class StoreCore:
                 try:
                     ego, other = int(rest[1]), int(rest[2])
                 except ValueError:
-                    raise ValueError(f"pair must be LOG/EGO/OTHER with integer ids, got {'/'.join(rest)!r}") from None
+                    raise ValueError(
+                        f"pair must be LOG/EGO/OTHER with integer ids, got {'/'.join(rest)!r}"
+                    ) from None
                 if what == "latest":
                     v = rs.latest.get((log, ego, other))
                     if v is None:
@@ -224,11 +265,16 @@ class StoreCore:
                     return v.to_wire()
                 since = _int_param(params, "since", -1)
                 hist = [v.to_wire() for v in rs.history(log, ego, other) if v.seq > since]
-                if not hist and (log, ego, other) not in rs.latest and (ego, other) not in \
-                        {p for st in rs.logs.values() for p in st.pairs}:
+                if (
+                    not hist
+                    and (log, ego, other) not in rs.latest
+                    and (ego, other) not in {p for st in rs.logs.values() for p in st.pairs}
+                ):
                     raise KeyError(f"pair {pair_id(log, ego, other)} is not part of run {run!r}")
                 return msgpack.packb(hist, use_bin_type=True)
-        raise ValueError(f"unknown verdict store query {key!r} (summary, pairs, missing, latest/L/E/O, history/L/E/O)")
+        raise ValueError(
+            f"unknown verdict store query {key!r} (summary, pairs, missing, latest/L/E/O, history/L/E/O)"
+        )
 
 
 def _stored_verdicts(rs: RunStore) -> int:
@@ -294,15 +340,23 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 self.gate.update(self._arbiters.workers())
             # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
             # path busy under load lost its session (and every frame and verdict in flight)
-            self.subscribe_messages(keys.all_runs("control"), messages.RunControl, self.core.on_control,
-                                    name="control", queued=True)
-            self.subscribe_messages(keys.all_runs("frames"), messages.Frame, self.core.on_frame,
-                                    name="frames", queued=True)
+            self.subscribe_messages(
+                keys.all_runs("control"),
+                messages.RunControl,
+                self.core.on_control,
+                name="control",
+                queued=True,
+            )
+            self.subscribe_messages(
+                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames", queued=True
+            )
             self.subscribe(keys.all_runs("verdict"), self._on_verdict, name="verdicts", queued=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
             self.queryable(keys.all_runs("claim"), self._on_claim, name="claim")
             self.queryable(keys.verdict_runs(), self._on_runs, name="runs")
-            self._house = threading.Thread(target=self._housekeeping, name="verdicts-housekeeping", daemon=True)
+            self._house = threading.Thread(
+                target=self._housekeeping, name="verdicts-housekeeping", daemon=True
+            )
             self._house.start()
             if db is not None:
                 _log.info("verdict store %s: databases in %s", self.worker, db.root)
@@ -329,8 +383,12 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
 
         def _reject(self, msg: Verdict) -> None:
             self.stats.incr("rejected_untrusted")
-            _log.warning("verdict of %s in run %s from %r ignored: not a live arbiter",
-                         pair_id(msg.log, msg.ego, msg.other), msg.run, msg.worker)
+            _log.warning(
+                "verdict of %s in run %s from %r ignored: not a live arbiter",
+                pair_id(msg.log, msg.ego, msg.other),
+                msg.run,
+                msg.worker,
+            )
             self.core.reject_untrusted(msg)
 
         def _release_held(self) -> None:
@@ -360,7 +418,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                     if self._held:
                         self._release_held()
                     self.core.flush_if_due(vc.commit_ms)
-                except Exception:  # noqa: BLE001 - counted; the store goes on
+                except Exception:
                     _log.exception("verdict store housekeeping failed")
                     self.stats.incr("housekeeping_errors")
                 self._stop.wait(min(0.05, max(vc.commit_ms / 1000.0, 0.005)))
@@ -391,7 +449,9 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             params = keys.parse_params(req.parameters)
             for name in ("log", "mode", "id"):
                 if not params.get(name):
-                    raise ServiceError(ErrorCode.BAD_REQUEST, f"claim needs ?log=LOG;mode=MODE;id=ID ({name} missing)")
+                    raise ServiceError(
+                        ErrorCode.BAD_REQUEST, f"claim needs ?log=LOG;mode=MODE;id=ID ({name} missing)"
+                    )
             try:
                 doc = self.core.claim(parts[1], params["log"], params["mode"], params["id"])
             except ValueError as exc:
@@ -408,8 +468,11 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             if core is None:
                 return {}
             db = core.store.db
-            return {"runs": list(core.store.runs), "db_dir": str(db.root) if db is not None else None,
-                    "trust": vc.trust}
+            return {
+                "runs": list(core.store.runs),
+                "db_dir": str(db.root) if db is not None else None,
+                "trust": vc.trust,
+            }
 
     return _Svc(cfg, "verdicts", worker, session=session)
 
