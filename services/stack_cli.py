@@ -244,6 +244,11 @@ def profile_cli_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
+#: build time of one entry of the default grid (WENO3/RK3) on the 2-core development VM: the small
+#: profile's 11 entries took 138 s (benchmarks/results/, README "The BRT cache")
+BUILD_S_PER_ENTRY = 12.5
+
+
 def cache_notice(cfg: Config, args: argparse.Namespace) -> tuple[bool, str] | None:
     """None when the configured BRT cache is complete; else ``(refuse, text)``: what will be built
     (profile, entries, estimated disk) or, with ``--no-build``, a refusal with the command to build it."""
@@ -270,9 +275,13 @@ def cache_notice(cfg: Config, args: argparse.Namespace) -> tuple[bool, str] | No
         build += f" --cfg {c}"
     if getattr(args, "no_build", False):
         return True, f"{what}; build it first with `{build}`"
+    from nabrt.common.config import Config
+
+    minutes = entries * BUILD_S_PER_ENTRY * prod(cfg.grid.shape) / prod(Config().grid.shape) / 60.0
     return False, (
-        f"{what}; building it now (profile demo: a few minutes, small: ~12 min, default: "
-        f"about an hour on 2 cores; --no-build refuses instead, `{build}` builds it alone)"
+        f"{what}; building it now (about {max(1.0, minutes):.0f} min on a 2-core CPU at "
+        f"{BUILD_S_PER_ENTRY:.0f} s per entry of the default grid; --no-build refuses instead, "
+        f"`{build}` builds it alone)"
     )
 
 
