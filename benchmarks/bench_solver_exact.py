@@ -31,18 +31,27 @@ def main() -> int:
         for shape in shapes:
             r = exact_check(shape, acc, compile=args.compile, threads=args.threads)
             if prev is not None:
-                r["order_mean_interior"] = math.log(prev["mean_abs_error_interior"] / r["mean_abs_error_interior"]) / \
-                    math.log(prev["spacing_xy_m"] / r["spacing_xy_m"])
+                r["order_mean_interior"] = math.log(
+                    prev["mean_abs_error_interior"] / r["mean_abs_error_interior"]
+                ) / math.log(prev["spacing_xy_m"] / r["spacing_xy_m"])
             prev = r
             rows.append(r)
-            print(f"{acc:6s} {'x'.join(map(str, shape)):14s} dx {r['spacing_xy_m']:.3f} m  sign-wrong "
-                  f"{100 * r['sign_disagreement']:.2f}%  tube/exact {r['tube_size_ratio']:.3f}  missed "
-                  f"{100 * r['missed_unsafe_fraction']:.2f}%  clear: tube/exact {r['tube_size_ratio_clear']:.3f} missed "
-                  f"{100 * r['missed_clear_unsafe_fraction']:.2f}% extra {100 * r['extra_clear_safe_fraction']:.2f}%  mean|err| {r['mean_abs_error_interior']:.4f}  "
-                  f"max|err| {r['max_abs_error_interior']:.3f}  order {r.get('order_mean_interior', float('nan')):.2f}  "
-                  f"({r['wall_s']} s)", flush=True)
-    out = {"machine": platform.platform(), "processor": platform.processor(), "time": time.strftime("%FT%TZ", time.gmtime()),
-           "problem": "zero bounds (pure advection), disc r=3, x,y in [-15,15], v in [0,18], horizon 2 s", "rows": rows}
+            print(
+                f"{acc:6s} {'x'.join(map(str, shape)):14s} dx {r['spacing_xy_m']:.3f} m  sign-wrong "
+                f"{100 * r['sign_disagreement']:.2f}%  tube/exact {r['tube_size_ratio']:.3f}  missed "
+                f"{100 * r['missed_unsafe_fraction']:.2f}%  clear: tube/exact {r['tube_size_ratio_clear']:.3f} missed "
+                f"{100 * r['missed_clear_unsafe_fraction']:.2f}% extra {100 * r['extra_clear_safe_fraction']:.2f}%  mean|err| {r['mean_abs_error_interior']:.4f}  "
+                f"max|err| {r['max_abs_error_interior']:.3f}  order {r.get('order_mean_interior', float('nan')):.2f}  "
+                f"({r['wall_s']} s)",
+                flush=True,
+            )
+    out = {
+        "machine": platform.platform(),
+        "processor": platform.processor(),
+        "time": time.strftime("%FT%TZ", time.gmtime()),
+        "problem": "zero bounds (pure advection), disc r=3, x,y in [-15,15], v in [0,18], horizon 2 s",
+        "rows": rows,
+    }
     with open(args.json, "w") as fh:
         json.dump(out, fh, indent=1)
     print(f"wrote {args.json}")

@@ -63,8 +63,10 @@ def main() -> int:
     t0, c0 = time.perf_counter(), time.process_time()
     brt.lookup(states[:1000], [brt.entries[: max(sizes)]])
     first_call_s, first_call_cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    print(f"import {import_s:.2f} s, first call {first_call_s:.2f} s ({first_call_cpu_s:.2f} s CPU) "
-          f"({'fresh numba cache: compile' if args.fresh_numba_cache else 'compile or numba cache load'})")
+    print(
+        f"import {import_s:.2f} s, first call {first_call_s:.2f} s ({first_call_cpu_s:.2f} s CPU) "
+        f"({'fresh numba cache: compile' if args.fresh_numba_cache else 'compile or numba cache load'})"
+    )
     results = []
     for m in sizes:
         ids = brt.entries[:m]
@@ -76,20 +78,44 @@ def main() -> int:
             cpu.append(time.process_time() - c)
         med, med_cpu = statistics.median(times), statistics.median(cpu)
         load = os.getloadavg()
-        results.append({"entries_in_union": len(ids), "times_s": times, "median_s": med,
-                        "M_states_per_s": n / med / 1e6, "cpu_times_s": cpu, "median_cpu_s": med_cpu,
-                        "M_states_per_cpu_s": n / med_cpu / 1e6, "load_avg_after": load,
-                        "in_grid_fraction": float(r.in_grid.mean())})
-        print(f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
-              f"{n / med / 1e6:.2f} M states/s, {n / med_cpu / 1e6:.2f} M per CPU second "
-              f"(load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})")
-    impl = "numba kernel" if hasattr(sys.modules["nabrt.brt_cache.lookup_kernel"], "_lookup_kernel") else "numpy"
-    out = {"machine": platform.platform(), "cpu_count": os.cpu_count(), "implementation": impl,
-           "cache": str(brt.directory), "grid": list(g.shape), "cache_entries": len(brt.entries),
-           "store_dtype": brt.params["store_dtype"], "states": n, "runs": args.runs, "threads": 1,
-           "import_s": import_s, "first_call_s": first_call_s, "first_call_cpu_s": first_call_cpu_s,
-           "fresh_numba_cache": args.fresh_numba_cache,
-           "results": results}
+        results.append(
+            {
+                "entries_in_union": len(ids),
+                "times_s": times,
+                "median_s": med,
+                "M_states_per_s": n / med / 1e6,
+                "cpu_times_s": cpu,
+                "median_cpu_s": med_cpu,
+                "M_states_per_cpu_s": n / med_cpu / 1e6,
+                "load_avg_after": load,
+                "in_grid_fraction": float(r.in_grid.mean()),
+            }
+        )
+        print(
+            f"union of {len(ids)} entries, {n} states: median {med:.3f} s over {args.runs} runs -> "
+            f"{n / med / 1e6:.2f} M states/s, {n / med_cpu / 1e6:.2f} M per CPU second "
+            f"(load avg {load[0]:.1f} {load[1]:.1f} {load[2]:.1f})"
+        )
+    impl = (
+        "numba kernel" if hasattr(sys.modules["nabrt.brt_cache.lookup_kernel"], "_lookup_kernel") else "numpy"
+    )
+    out = {
+        "machine": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "implementation": impl,
+        "cache": str(brt.directory),
+        "grid": list(g.shape),
+        "cache_entries": len(brt.entries),
+        "store_dtype": brt.params["store_dtype"],
+        "states": n,
+        "runs": args.runs,
+        "threads": 1,
+        "import_s": import_s,
+        "first_call_s": first_call_s,
+        "first_call_cpu_s": first_call_cpu_s,
+        "fresh_numba_cache": args.fresh_numba_cache,
+        "results": results,
+    }
     with open(args.json, "w") as fh:
         json.dump(out, fh, indent=1)
     print(f"wrote {args.json}")

@@ -77,15 +77,28 @@ def cache_params(cfg) -> dict[str, Any]:
         "horizon_s": cfg.grid.horizon_s,
         "car": {"l_r_m": c.l_r_m, "l_f_m": c.l_f_m},
         "target": target,
-        "limits": {"a_r_mps2": list(cfg.limits.a_r_mps2), "delta_f_max_rad": cfg.limits.delta_f_max_rad,
-                   "a_h_mps2": list(cfg.limits.a_h_mps2), "omega_h_max_radps": cfg.limits.omega_h_max_radps,
-                   "v_max_mps": cfg.limits.v_max_mps, "a_lat_max_mps2": cfg.limits.a_lat_max_mps2},
-        "lattice": {"a_points_mps2": list(lat.a_points_mps2), "omega_margin_radps": lat.omega_margin_radps,
-                    "full_a_mps2": list(lat.full_a_mps2), "full_omega_radps": lat.full_omega_radps},
-        "scheme": {"accuracy": cfg.solver.accuracy, **scheme.to_dict(), "cfl": cfg.solver.cfl,
-                   "dissipation": "local Lax-Friedrichs, shared by all entries (widest bound)",
-                   "boundary": "psi periodic, others extrapolate away from zero",
-                   "speed_saturation": True},
+        "limits": {
+            "a_r_mps2": list(cfg.limits.a_r_mps2),
+            "delta_f_max_rad": cfg.limits.delta_f_max_rad,
+            "a_h_mps2": list(cfg.limits.a_h_mps2),
+            "omega_h_max_radps": cfg.limits.omega_h_max_radps,
+            "v_max_mps": cfg.limits.v_max_mps,
+            "a_lat_max_mps2": cfg.limits.a_lat_max_mps2,
+        },
+        "lattice": {
+            "a_points_mps2": list(lat.a_points_mps2),
+            "omega_margin_radps": lat.omega_margin_radps,
+            "full_a_mps2": list(lat.full_a_mps2),
+            "full_omega_radps": lat.full_omega_radps,
+        },
+        "scheme": {
+            "accuracy": cfg.solver.accuracy,
+            **scheme.to_dict(),
+            "cfl": cfg.solver.cfl,
+            "dissipation": "local Lax-Friedrichs, shared by all entries (widest bound)",
+            "boundary": "psi periodic, others extrapolate away from zero",
+            "speed_saturation": True,
+        },
         "store_dtype": cfg.cache.store_dtype,
     }
 
@@ -160,7 +173,9 @@ def read_manifest(directory: Path) -> dict[str, Any]:
     try:
         data = json.loads(p.read_text())
     except FileNotFoundError:
-        raise CacheError(f"no BRT cache at {directory} (no {MANIFEST}); build it with `nabrt brt build`") from None
+        raise CacheError(
+            f"no BRT cache at {directory} (no {MANIFEST}); build it with `nabrt brt build`"
+        ) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CacheError(f"BRT cache manifest {p} is not valid JSON: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT_VERSION or "params" not in data:
@@ -172,8 +187,9 @@ def _write_manifest(directory: Path, manifest: dict[str, Any]) -> None:
     atomic_write_bytes(directory / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True).encode())
 
 
-def _entry_valid(directory: Path, rec: dict[str, Any] | None, shape: tuple[int, ...], dtype: str,
-                 check_sha: bool) -> bool:
+def _entry_valid(
+    directory: Path, rec: dict[str, Any] | None, shape: tuple[int, ...], dtype: str, check_sha: bool
+) -> bool:
     if not rec:
         return False
     p = directory / rec.get("file", "")
@@ -195,8 +211,10 @@ def manifest_is_complete(directory: Path, params: dict[str, Any], check_sha: boo
         return False
     lat = Lattice(**{k: tuple(v) if isinstance(v, list) else v for k, v in params["lattice"].items()})
     shape = tuple(params["grid"]["shape"])
-    return all(_entry_valid(directory, m.get("entries", {}).get(e), shape, params["store_dtype"], check_sha)
-               for e in lat.entries())
+    return all(
+        _entry_valid(directory, m.get("entries", {}).get(e), shape, params["store_dtype"], check_sha)
+        for e in lat.entries()
+    )
 
 
 @contextlib.contextmanager
@@ -212,11 +230,18 @@ def _locked(directory: Path) -> Iterator[None]:
 
 def _lattice_from_params(params: dict[str, Any]) -> Lattice:
     p = params["lattice"]
-    return Lattice(tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"])
+    return Lattice(
+        tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"]
+    )
 
 
-def build_cache(cfg, progress: bool = True, device: str | None = None,
-                on_entry: Callable[[str], None] | None = None, backend: str = "auto") -> Path:
+def build_cache(
+    cfg,
+    progress: bool = True,
+    device: str | None = None,
+    on_entry: Callable[[str], None] | None = None,
+    backend: str = "auto",
+) -> Path:
     """Build (or finish) the configured cache; entries already valid are skipped. ``backend`` is
     ``solve_brt``'s (``auto``: the fused CPU kernel on the CPU); the values do not depend on it beyond
     float32 rounding, so it is not a cache parameter."""
@@ -238,19 +263,29 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         try:
             manifest = read_manifest(directory)
             if manifest.get("params") != params:
-                raise CacheError(f"{directory}: manifest parameters differ from its cache id; delete the directory")
+                raise CacheError(
+                    f"{directory}: manifest parameters differ from its cache id; delete the directory"
+                )
         except CacheError as exc:
             if (directory / MANIFEST).exists():
                 raise
             del exc
-            manifest = {"format": FORMAT_VERSION, "cache_id": cid, "params": params, "entries": {},
-                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            manifest = {
+                "format": FORMAT_VERSION,
+                "cache_id": cid,
+                "params": params,
+                "entries": {},
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            }
             _write_manifest(directory, manifest)
         grid = Grid.from_dict(params["grid"])
         lat = _lattice_from_params(params)
         dtype = params["store_dtype"]
-        todo = [e for e in lat.entries()
-                if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)]
+        todo = [
+            e
+            for e in lat.entries()
+            if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)
+        ]
         if not todo:
             if not manifest.get("complete"):  # killed after its last entry: finish the manifest
                 _finish_manifest(directory, manifest, cfg, params, device or cfg.solver.device, backend)
@@ -258,8 +293,12 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
         humans_all = [HumanBounds.symmetric(lo, hi, om) for (lo, hi), om in bounds.values()]
-        widest = HumanBounds(min(h.a_lo_mps2 for h in humans_all), max(h.a_hi_mps2 for h in humans_all),
-                             min(h.omega_lo_radps for h in humans_all), max(h.omega_hi_radps for h in humans_all))
+        widest = HumanBounds(
+            min(h.a_lo_mps2 for h in humans_all),
+            max(h.a_hi_mps2 for h in humans_all),
+            min(h.omega_lo_radps for h in humans_all),
+            max(h.omega_hi_radps for h in humans_all),
+        )
         humans = [HumanBounds.symmetric(bounds[e][0][0], bounds[e][0][1], bounds[e][1]) for e in todo]
         system = RelativeSystem(grid, cfg.car, robot, humans, cfg.limits.v_max_mps, dissipation_bounds=widest)
         c = params["target"]
@@ -270,8 +309,13 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
 
             # entries as the unit, advanced by fractions of an entry at every step: tqdm's rate and
             # remaining time are then per entry and for the whole build
-            bar = tqdm(total=len(todo), unit="entry", desc=f"BRT cache {cid}", dynamic_ncols=True,
-                       bar_format="{l_bar}{bar}| {n:.2f}/{total} entries [{elapsed}<{remaining}, {rate_fmt}{postfix}]")
+            bar = tqdm(
+                total=len(todo),
+                unit="entry",
+                desc=f"BRT cache {cid}",
+                dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n:.2f}/{total} entries [{elapsed}<{remaining}, {rate_fmt}{postfix}]",
+            )
         t_chunk = [time.perf_counter()]
         written = [0]
 
@@ -289,10 +333,18 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
                 fname = entry_file(e)
                 digest, shape, dt = store_array(directory / fname, arr[k], dtype)
                 (lo, hi), om = bounds[e]
-                manifest["entries"][e] = {"file": fname, "sha256": digest, "shape": shape, "dtype": dt,
-                                          "build_s": round(build_s, 3), "a_h_mps2": [lo, hi], "omega_max_radps": om,
-                                          "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                                          "min": float(arr[k].min()), "unsafe_fraction": float((arr[k] < 0).mean())}
+                manifest["entries"][e] = {
+                    "file": fname,
+                    "sha256": digest,
+                    "shape": shape,
+                    "dtype": dt,
+                    "build_s": round(build_s, 3),
+                    "a_h_mps2": [lo, hi],
+                    "omega_max_radps": om,
+                    "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    "min": float(arr[k].min()),
+                    "unsafe_fraction": float((arr[k] < 0).mean()),
+                }
                 _write_manifest(directory, manifest)
                 written[0] += 1
                 if bar is not None:
@@ -305,18 +357,37 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
         scheme = ACCURACY[cfg.solver.accuracy]
         # Chunks of at most _BUILD_CHUNK entries: a killed build keeps every finished chunk. All chunks
         # share the widest bound's dissipation, so chunking does not change any value.
-        chunk = min(_BUILD_CHUNK, max(1, budget // max(1, estimate_bytes_per_entry(grid, scheme, backend="fused"))))
-        _, stats = solve_brt(system, l_target, cfg.grid.horizon_s, scheme, cfl=cfg.solver.cfl,
-                             device=dev, memory_budget_bytes=budget, progress=step_progress, on_chunk=on_chunk,
-                             compile=cfg.solver.compile, threads=cfg.solver.threads, backend=backend,
-                             batch_size=chunk if device_kind(dev) == "cpu" else None)
+        chunk = min(
+            _BUILD_CHUNK, max(1, budget // max(1, estimate_bytes_per_entry(grid, scheme, backend="fused")))
+        )
+        _, stats = solve_brt(
+            system,
+            l_target,
+            cfg.grid.horizon_s,
+            scheme,
+            cfl=cfg.solver.cfl,
+            device=dev,
+            memory_budget_bytes=budget,
+            progress=step_progress,
+            on_chunk=on_chunk,
+            compile=cfg.solver.compile,
+            threads=cfg.solver.threads,
+            backend=backend,
+            batch_size=chunk if device_kind(dev) == "cpu" else None,
+        )
         if bar is not None:
             bar.close()
         assert isinstance(stats, SolveStats)
-        manifest["solve"] = {"steps": stats.steps, "dt_s": stats.dt_s, "device": stats.device,
-                             "ns_per_node_step": round(stats.ns_per_node_step, 2),
-                             "last_build_wall_s": round(stats.wall_s, 2), "chunks": stats.batch_chunks,
-                             "backend": stats.backend, "threads": stats.threads}
+        manifest["solve"] = {
+            "steps": stats.steps,
+            "dt_s": stats.dt_s,
+            "device": stats.device,
+            "ns_per_node_step": round(stats.ns_per_node_step, 2),
+            "last_build_wall_s": round(stats.wall_s, 2),
+            "chunks": stats.batch_chunks,
+            "backend": stats.backend,
+            "threads": stats.threads,
+        }
         _finish_manifest(directory, manifest, cfg, params, dev, backend)
     return directory
 
@@ -327,8 +398,9 @@ def build_cache(cfg, progress: bool = True, device: str | None = None,
 _BUILD_CHUNK = 1
 
 
-def _finish_manifest(directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device,
-                     backend: str = "auto") -> None:
+def _finish_manifest(
+    directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device, backend: str = "auto"
+) -> None:
     """Every entry is written: add the accuracy check (once) and mark the manifest complete."""
     if "accuracy_check" not in manifest:
         manifest["accuracy_check"] = _accuracy_check(cfg, params, device, backend)
@@ -346,8 +418,11 @@ EXACT_TABLE: dict[str, Any] = {
     "low": [[1.5, 0.0205, 0.829, 0.1707], [1.0, 0.0119, 0.917, 0.0828], [0.75, 0.0068, 0.959, 0.0405]],
     "high": [[1.5, 0.0144, 0.994, 0.0084], [1.0, 0.0095, 1.000, 0.0023], [0.75, 0.0074, 1.004, 0.0002]],
     "order_mean_interior_error": {"low": 0.93, "high": 1.45},
-    "hj_reachability_0.7.0_31x31x15x9x9": {"low_sign_disagreement": 0.018, "very_high_sign_disagreement": 0.003,
-                                           "low_tube_shrink_at_1m": 0.16},
+    "hj_reachability_0.7.0_31x31x15x9x9": {
+        "low_sign_disagreement": 0.018,
+        "very_high_sign_disagreement": 0.003,
+        "low_tube_shrink_at_1m": 0.16,
+    },
 }
 
 
@@ -356,7 +431,9 @@ EXACT_TABLE: dict[str, Any] = {
 _CHECK_EXTENT_M = (15.0, 10.0)
 
 
-def _check_grid(shape: Sequence[int], extent_x_m: float, extent_y_m: float) -> tuple[tuple[int, ...], float, float]:
+def _check_grid(
+    shape: Sequence[int], extent_x_m: float, extent_y_m: float
+) -> tuple[tuple[int, ...], float, float]:
     """(shape, extent_x, extent_y) of the accuracy check: the cache's spacing on at most ±15 m x ±10 m."""
     out = list(shape)
     ext = []
@@ -380,14 +457,26 @@ def _accuracy_check(cfg, params: dict[str, Any], device, backend: str = "auto") 
     # is checked as the disc of the reference table: the check measures the scheme at this spacing
     kind = t["kind"] if t["kind"] in ("disc", "box") else "disc"
     try:
-        own = exact_check(shape, cfg.solver.accuracy, horizon_s=cfg.grid.horizon_s,
-                          extent_m=ex, extent_y_m=ey,
-                          v_max_mps=cfg.limits.v_max_mps, target=kind, radius_m=t.get("radius_m", 3.0),
-                          half_length_m=t.get("half_length_m", 3.5), half_width_m=t.get("half_width_m", 1.5),
-                          compile=cfg.solver.compile, threads=cfg.solver.threads, device=str(device), backend=backend,
-                          car=(cfg.car.l_r_m, cfg.car.l_f_m), cfl=cfg.solver.cfl)
+        own = exact_check(
+            shape,
+            cfg.solver.accuracy,
+            horizon_s=cfg.grid.horizon_s,
+            extent_m=ex,
+            extent_y_m=ey,
+            v_max_mps=cfg.limits.v_max_mps,
+            target=kind,
+            radius_m=t.get("radius_m", 3.0),
+            half_length_m=t.get("half_length_m", 3.5),
+            half_width_m=t.get("half_width_m", 1.5),
+            compile=cfg.solver.compile,
+            threads=cfg.solver.threads,
+            device=str(device),
+            backend=backend,
+            car=(cfg.car.l_r_m, cfg.car.l_f_m),
+            cfl=cfg.solver.cfl,
+        )
         own["extent_xy_m"] = [ex, ey]
-    except Exception as exc:  # noqa: BLE001 - the check documents; it must not lose a finished build
+    except Exception as exc:
         own = {"error": f"{type(exc).__name__}: {exc}"}
     return {"this_grid": own, "reference_table": EXACT_TABLE}
 
@@ -407,8 +496,10 @@ def verify_cache(directory: Path, params: dict[str, Any] | None = None) -> dict[
     m = read_manifest(directory)
     if params is not None and m["params"] != params:
         diff = [k for k in set(params) | set(m["params"]) if params.get(k) != m["params"].get(k)]
-        raise CacheError(f"BRT cache {directory} was built for other parameters (differs in: "
-                         f"{', '.join(sorted(diff))}); rebuild with `nabrt brt build`")
+        raise CacheError(
+            f"BRT cache {directory} was built for other parameters (differs in: "
+            f"{', '.join(sorted(diff))}); rebuild with `nabrt brt build`"
+        )
     if m.get("cache_id") != cache_id(m["params"]):
         raise CacheError(f"BRT cache {directory}: manifest cache id does not match its parameters")
     lat = _lattice_from_params(m["params"])
@@ -416,16 +507,22 @@ def verify_cache(directory: Path, params: dict[str, Any] | None = None) -> dict[
     for e in lat.entries():
         rec = m.get("entries", {}).get(e)
         if rec is None:
-            raise CacheError(f"BRT cache {directory} is incomplete: entry {e!r} missing; run `nabrt brt build`")
+            raise CacheError(
+                f"BRT cache {directory} is incomplete: entry {e!r} missing; run `nabrt brt build`"
+            )
         p = directory / rec["file"]
         if not p.is_file():
             raise CacheError(f"BRT cache {directory}: file {rec['file']} of entry {e!r} is missing")
         if list(rec["shape"]) != list(shape) or rec["dtype"] != m["params"]["store_dtype"]:
-            raise CacheError(f"BRT cache {directory}: entry {e!r} has shape/dtype {rec['shape']}/{rec['dtype']}, "
-                             f"expected {list(shape)}/{m['params']['store_dtype']}")
+            raise CacheError(
+                f"BRT cache {directory}: entry {e!r} has shape/dtype {rec['shape']}/{rec['dtype']}, "
+                f"expected {list(shape)}/{m['params']['store_dtype']}"
+            )
         if _sha256(p) != rec["sha256"]:
-            raise CacheError(f"BRT cache {directory}: checksum of {rec['file']} (entry {e!r}) does not match "
-                             "the manifest; the file is corrupt — delete it and run `nabrt brt build`")
+            raise CacheError(
+                f"BRT cache {directory}: checksum of {rec['file']} (entry {e!r}) does not match "
+                "the manifest; the file is corrupt — delete it and run `nabrt brt build`"
+            )
     return m
 
 

@@ -38,50 +38,77 @@ def _profile_overrides(args) -> dict:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("brt", help="Solve, build and inspect BRT caches",
-                       description="The offline HJ reachability layer: solve BRTs (torch level-set solver), "
-                                   "build the on-disk BRT set, and inspect it.")
+    p = sub.add_parser(
+        "brt",
+        help="Solve, build and inspect BRT caches",
+        description="The offline HJ reachability layer: solve BRTs (torch level-set solver), "
+        "build the on-disk BRT set, and inspect it.",
+    )
     bsub = p.add_subparsers(dest="brt_command", metavar="SUBCOMMAND")
     bsub.required = True
 
-    s = bsub.add_parser("solve", help="solve one BRT and write V at tau = -horizon as float32 .npy",
-                        description="Solve one BRT of the relative car dynamics. Omitted flags come from the "
-                                    "configuration (docs/DESIGN.md §1.1 defaults). Nodes are placed as "
-                                    "hj_reachability places them (both ends on x, y, speeds; psi in [-pi, pi) periodic).")
+    s = bsub.add_parser(
+        "solve",
+        help="solve one BRT and write V at tau = -horizon as float32 .npy",
+        description="Solve one BRT of the relative car dynamics. Omitted flags come from the "
+        "configuration (docs/DESIGN.md §1.1 defaults). Nodes are placed as "
+        "hj_reachability places them (both ends on x, y, speeds; psi in [-pi, pi) periodic).",
+    )
     s.add_argument("--shape", type=_shape, help="grid nodes, e.g. 31,31,15,9,9 (default grid.shape)")
     s.add_argument("--horizon", type=float, help="horizon in seconds (default grid.horizon_s)")
-    s.add_argument("--extent-xy", type=float, help="x_rel and y_rel in [-E, E] (default grid.extent_x_m/extent_y_m)")
+    s.add_argument(
+        "--extent-xy", type=float, help="x_rel and y_rel in [-E, E] (default grid.extent_x_m/extent_y_m)"
+    )
     s.add_argument("--v-max", type=float, help="speeds in [0, V] (default limits.v_max_mps)")
     s.add_argument("--radius", type=float, help="disc target of this radius (default: the configured target)")
     s.add_argument("--a-r", type=_pair, help="robot acceleration LO,HI m/s^2")
     s.add_argument("--delta-f", type=_pair, help="robot steering LO,HI rad (symmetric)")
     s.add_argument("--a-h", type=_pair, help="human acceleration LO,HI m/s^2")
     s.add_argument("--omega-h", type=_pair, help="human yaw rate LO,HI rad/s")
-    s.add_argument("--a-lat-max", type=float,
-                   help="robot lateral-acceleration limit m/s^2, 0 = none (default limits.a_lat_max_mps2)")
-    s.add_argument("--accuracy", choices=("low", "medium", "high"), help="low: first order/RK1; medium: ENO2/RK2; "
-                   "high: WENO3/RK3 (default solver.accuracy)")
+    s.add_argument(
+        "--a-lat-max",
+        type=float,
+        help="robot lateral-acceleration limit m/s^2, 0 = none (default limits.a_lat_max_mps2)",
+    )
+    s.add_argument(
+        "--accuracy",
+        choices=("low", "medium", "high"),
+        help="low: first order/RK1; medium: ENO2/RK2; high: WENO3/RK3 (default solver.accuracy)",
+    )
     s.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default solver.device")
-    s.add_argument("--compile", choices=("auto", "on", "off"),
-                   help="torch.compile the step of the torch path (CUDA; systems without a fused kernel); the CPU "
-                        "default is the fused compiled kernel, which this does not change (default solver.compile)")
+    s.add_argument(
+        "--compile",
+        choices=("auto", "on", "off"),
+        help="torch.compile the step of the torch path (CUDA; systems without a fused kernel); the CPU "
+        "default is the fused compiled kernel, which this does not change (default solver.compile)",
+    )
     s.add_argument("--out", required=True, help="output .npy file")
     add_config_args(s)
     s.set_defaults(func=_solve)
 
-    b = bsub.add_parser("build", help="build (or finish) the configured BRT cache, with a progress bar",
-                        description="Build every lattice entry and the full-bound BRT of the configured cache; "
-                                    "valid entries are skipped, so a killed build resumes.")
+    b = bsub.add_parser(
+        "build",
+        help="build (or finish) the configured BRT cache, with a progress bar",
+        description="Build every lattice entry and the full-bound BRT of the configured cache; "
+        "valid entries are skipped, so a killed build resumes.",
+    )
     b.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default solver.device")
-    b.add_argument("--profile", choices=("default", "small", "demo"), default="default",
-                   help="small: 2 m/s^2 lattice (11 entries); demo: 4 m/s^2 (4 entries) — brt_cache.profiles")
+    b.add_argument(
+        "--profile",
+        choices=("default", "small", "demo"),
+        default="default",
+        help="small: 2 m/s^2 lattice (11 entries); demo: 4 m/s^2 (4 entries) — brt_cache.profiles",
+    )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(b)
     b.set_defaults(func=_build)
 
-    i = bsub.add_parser("info", help="show what a BRT cache holds",
-                        description="Print the cache directory, its parameters and entries. Without --path, "
-                                    "the configured cache.")
+    i = bsub.add_parser(
+        "info",
+        help="show what a BRT cache holds",
+        description="Print the cache directory, its parameters and entries. Without --path, "
+        "the configured cache.",
+    )
     i.add_argument("--path", help="a cache directory (default: the configured cache)")
     i.add_argument("--profile", choices=("default", "small", "demo"), default="default")
     i.add_argument("--verify", action="store_true", help="also verify every checksum")
@@ -144,21 +171,35 @@ def _solve(args) -> int:
     accuracy = args.accuracy or cfg.solver.accuracy
     system = RelativeSystem(grid, cfg.car, robot, [human], v_max)
     try:
-        V, stats = solve_brt(system, l_target, horizon, ACCURACY[accuracy], cfl=cfg.solver.cfl,
-                             device=args.device or cfg.solver.device, compile=args.compile or cfg.solver.compile,
-                             threads=cfg.solver.threads, memory_budget_bytes=int(cfg.solver.memory_budget_gb * 2**30))
+        V, stats = solve_brt(
+            system,
+            l_target,
+            horizon,
+            ACCURACY[accuracy],
+            cfl=cfg.solver.cfl,
+            device=args.device or cfg.solver.device,
+            compile=args.compile or cfg.solver.compile,
+            threads=cfg.solver.threads,
+            memory_budget_bytes=int(cfg.solver.memory_budget_gb * 2**30),
+        )
     except RuntimeError as exc:
         print(f"nabrt brt solve: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     np.save(args.out, V[0].astype(np.float32), allow_pickle=False)
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    print(f"grid {'x'.join(map(str, grid.shape))} ({grid.n_nodes} nodes), accuracy {accuracy}, device {stats.device}")
-    print(f"backend {stats.backend}{f' ({stats.threads} threads)' if stats.threads else ''}, "
-          f"steps {stats.steps} (dt {stats.dt_s:.5f} s), wall {stats.wall_s:.2f} s, "
-          f"{stats.ns_per_node_step:.1f} ns per node-step, peak RSS {rss_gb:.2f} GB")
-    print(f"unsafe fraction {(V[0] < 0).mean():.4f}, min V {V[0].min():.3f}; wrote {args.out} "
-          f"({time.perf_counter() - t0:.2f} s)")
+    print(
+        f"grid {'x'.join(map(str, grid.shape))} ({grid.n_nodes} nodes), accuracy {accuracy}, device {stats.device}"
+    )
+    print(
+        f"backend {stats.backend}{f' ({stats.threads} threads)' if stats.threads else ''}, "
+        f"steps {stats.steps} (dt {stats.dt_s:.5f} s), wall {stats.wall_s:.2f} s, "
+        f"{stats.ns_per_node_step:.1f} ns per node-step, peak RSS {rss_gb:.2f} GB"
+    )
+    print(
+        f"unsafe fraction {(V[0] < 0).mean():.4f}, min V {V[0].min():.3f}; wrote {args.out} "
+        f"({time.perf_counter() - t0:.2f} s)"
+    )
     return 0
 
 
@@ -175,8 +216,10 @@ def _build(args) -> int:
         print(f"nabrt brt build: {exc}", file=sys.stderr)
         return 2
     m = read_manifest(d)
-    print(f"cache {m['cache_id']} at {d}: {len(m['entries'])} entries, "
-          f"{cache_size_bytes(d) / 2**20:.1f} MiB, {time.perf_counter() - t0:.1f} s")
+    print(
+        f"cache {m['cache_id']} at {d}: {len(m['entries'])} entries, "
+        f"{cache_size_bytes(d) / 2**20:.1f} MiB, {time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 
@@ -205,14 +248,24 @@ def _info(args) -> int:
     p = m["params"]
     g = p["grid"]
     print(f"cache {m['cache_id']} at {d}")
-    print(f"  grid {'x'.join(map(str, g['shape']))} over lo {g['lo']} hi {g['hi']} (periodic {g['periodic']})")
-    print(f"  horizon {p['horizon_s']} s, target {p['target']}, scheme {p['scheme']['accuracy']} "
-          f"({p['scheme']['space']}, RK{p['scheme']['rk']}, CFL {p['scheme']['cfl']}), store {p['store_dtype']}")
-    print(f"  lattice points {p['lattice']['a_points_mps2']}, omega margin {p['lattice']['omega_margin_radps']}")
-    print(f"  complete: {bool(m.get('complete'))}; {len(m['entries'])} entries, "
-          f"{cache_size_bytes(d) / 2**20:.1f} MiB{'; checksums verified' if args.verify else ''}")
+    print(
+        f"  grid {'x'.join(map(str, g['shape']))} over lo {g['lo']} hi {g['hi']} (periodic {g['periodic']})"
+    )
+    print(
+        f"  horizon {p['horizon_s']} s, target {p['target']}, scheme {p['scheme']['accuracy']} "
+        f"({p['scheme']['space']}, RK{p['scheme']['rk']}, CFL {p['scheme']['cfl']}), store {p['store_dtype']}"
+    )
+    print(
+        f"  lattice points {p['lattice']['a_points_mps2']}, omega margin {p['lattice']['omega_margin_radps']}"
+    )
+    print(
+        f"  complete: {bool(m.get('complete'))}; {len(m['entries'])} entries, "
+        f"{cache_size_bytes(d) / 2**20:.1f} MiB{'; checksums verified' if args.verify else ''}"
+    )
     for e in sorted(m["entries"]):
         r = m["entries"][e]
-        print(f"    {e:16s} {r['file']:22s} unsafe {r.get('unsafe_fraction', float('nan')):.4f}  "
-              f"built {r['built_at']} in {r['build_s']:.1f} s")
+        print(
+            f"    {e:16s} {r['file']:22s} unsafe {r.get('unsafe_fraction', float('nan')):.4f}  "
+            f"built {r['built_at']} in {r['build_s']:.1f} s"
+        )
     return 0

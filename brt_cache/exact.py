@@ -18,8 +18,15 @@ from nabrt.common.dynamics import HumanBounds, RobotLimits
 __all__ = ["exact_advection_value", "exact_check"]
 
 
-def exact_advection_value(grid: Grid, horizon_s: float, target: str = "disc", radius_m: float = 3.0,
-                          half_length_m: float = 3.5, half_width_m: float = 1.5, n_samples: int = 2001) -> np.ndarray:
+def exact_advection_value(
+    grid: Grid,
+    horizon_s: float,
+    target: str = "disc",
+    radius_m: float = 3.0,
+    half_length_m: float = 3.5,
+    half_width_m: float = 1.5,
+    n_samples: int = 2001,
+) -> np.ndarray:
     """min over t in [0, T] of l(x + t*dx, y + t*dy) at every node (disc: closed form; box: dense in t)."""
     x, y, psi, vr, vh = np.meshgrid(*grid.coordinate_vectors(), indexing="ij", sparse=True)
     dx = vh * np.cos(psi) - vr
@@ -38,11 +45,24 @@ def exact_advection_value(grid: Grid, horizon_s: float, target: str = "disc", ra
     return best
 
 
-def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 15.0, v_max_mps: float = 18.0,
-                target: str = "disc", radius_m: float = 3.0, compile: str = "auto", threads: int = 0,
-                device: str = "cpu", car: Any = (1.738, 1.058), extent_y_m: float | None = None,
-                half_length_m: float = 3.5, half_width_m: float = 1.5, cfl: float = 0.75,
-                backend: str = "auto") -> dict[str, Any]:
+def exact_check(
+    shape,
+    accuracy: str,
+    horizon_s: float = 2.0,
+    extent_m: float = 15.0,
+    v_max_mps: float = 18.0,
+    target: str = "disc",
+    radius_m: float = 3.0,
+    compile: str = "auto",
+    threads: int = 0,
+    device: str = "cpu",
+    car: Any = (1.738, 1.058),
+    extent_y_m: float | None = None,
+    half_length_m: float = 3.5,
+    half_width_m: float = 1.5,
+    cfl: float = 0.75,
+    backend: str = "auto",
+) -> dict[str, Any]:
     """Solve the zero-bound problem and compare with the exact value: sign disagreement, tube size, errors."""
     from nabrt.brt_cache.solver import (
         ACCURACY,
@@ -55,11 +75,24 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
         l_r_m, l_f_m = car
 
     grid = relative_grid(shape, extent_m, extent_m if extent_y_m is None else extent_y_m, v_max_mps)
-    l_target = target_values(grid, target, radius_m=radius_m, half_length_m=half_length_m, half_width_m=half_width_m)
-    system = RelativeSystem(grid, _Car, RobotLimits(0.0, 0.0, 0.0), [HumanBounds(0.0, 0.0, 0.0, 0.0)], v_max_mps)
+    l_target = target_values(
+        grid, target, radius_m=radius_m, half_length_m=half_length_m, half_width_m=half_width_m
+    )
+    system = RelativeSystem(
+        grid, _Car, RobotLimits(0.0, 0.0, 0.0), [HumanBounds(0.0, 0.0, 0.0, 0.0)], v_max_mps
+    )
     t0 = time.perf_counter()
-    V, stats = solve_brt(system, l_target, horizon_s, ACCURACY[accuracy], compile=compile, threads=threads, device=device,
-                         cfl=cfl, backend=backend)
+    V, stats = solve_brt(
+        system,
+        l_target,
+        horizon_s,
+        ACCURACY[accuracy],
+        compile=compile,
+        threads=threads,
+        device=device,
+        cfl=cfl,
+        backend=backend,
+    )
     V = V[0]
     ex = exact_advection_value(grid, horizon_s, target, radius_m, half_length_m, half_width_m, n_samples=801)
     err = np.abs(V - ex)
@@ -71,16 +104,26 @@ def exact_check(shape, accuracy: str, horizon_s: float = 2.0, extent_m: float = 
     band = 0.01 * grid.spacings[0]
     clear_in, clear_out = ex < -band, ex > band
     return {
-        "shape": list(shape), "accuracy": accuracy, "spacing_xy_m": grid.spacings[0], "target": target,
+        "shape": list(shape),
+        "accuracy": accuracy,
+        "spacing_xy_m": grid.spacings[0],
+        "target": target,
         "sign_disagreement": float(((V < 0) != (ex < 0)).mean()),
         "tube_size_ratio": n_v / max(1, n_ex),  # < 1: the numerical tube is smaller than the exact one
         "missed_unsafe_fraction": float(((V >= 0) & (ex < 0)).sum() / max(1, n_ex)),
         "missed_clear_unsafe_fraction": float(((V >= 0) & clear_in).sum() / max(1, int(clear_in.sum()))),
         "extra_clear_safe_fraction": float(((V < 0) & clear_out).sum() / max(1, n_ex)),
-        "tube_size_ratio_clear": float(((V < 0) & ~(~clear_in & ~clear_out)).sum() / max(1, int(clear_in.sum()))),
-        "max_abs_error": float(err.max()), "mean_abs_error": float(err.mean()),
-        "max_abs_error_interior": float(inner.max()), "mean_abs_error_interior": float(inner.mean()),
-        "steps": stats.steps, "backend": stats.backend, "wall_s": round(time.perf_counter() - t0, 2), "ns_per_node_step": stats.ns_per_node_step,
+        "tube_size_ratio_clear": float(
+            ((V < 0) & ~(~clear_in & ~clear_out)).sum() / max(1, int(clear_in.sum()))
+        ),
+        "max_abs_error": float(err.max()),
+        "mean_abs_error": float(err.mean()),
+        "max_abs_error_interior": float(inner.max()),
+        "mean_abs_error_interior": float(inner.mean()),
+        "steps": stats.steps,
+        "backend": stats.backend,
+        "wall_s": round(time.perf_counter() - t0, 2),
+        "ns_per_node_step": stats.ns_per_node_step,
     }
 
 

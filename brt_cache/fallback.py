@@ -69,7 +69,8 @@ def outside_grid_safe(states: np.ndarray, cfg: Any, a_h_max_mps2: Any = None) ->
     finite = np.all(np.isfinite(s), axis=1) & np.isfinite(a_h)
     s = np.where(np.isfinite(s), s, 0.0)
     brake = float(cfg.limits.a_r_mps2[0])
-    close = (saturated_path_m(np.abs(s[:, 3]), brake, T, v_max)
-             + saturated_path_m(np.abs(s[:, 4]), np.where(np.isfinite(a_h), a_h, 0.0), T, v_max))
+    close = saturated_path_m(np.abs(s[:, 3]), brake, T, v_max) + saturated_path_m(
+        np.abs(s[:, 4]), np.where(np.isfinite(a_h), a_h, 0.0), T, v_max
+    )
     safe = np.hypot(s[:, 0], s[:, 1]) - collision_size_m(cfg) > close
     return safe & finite

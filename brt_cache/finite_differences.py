@@ -69,4 +69,3 @@ def one_sided(V: torch.Tensor, dim: int, dx: float, periodic: bool, space: str):
     mean = left + right
     mean.mul_(0.5)
     return mean, right.sub_(left)
-

@@ -74,28 +74,63 @@ class FusedTables:
         n2, n3, n4 = self.vh_cos.shape[0], len(self.vr), self.vh_cos.shape[1]
 
         def per_vr(v: np.ndarray) -> np.ndarray:
-            return np.ascontiguousarray(np.broadcast_to(v[None, :, None], (n2, n3, n4)), np.float32).reshape(-1)
+            return np.ascontiguousarray(np.broadcast_to(v[None, :, None], (n2, n3, n4)), np.float32).reshape(
+                -1
+            )
 
         def per_psi_vh(v: np.ndarray) -> np.ndarray:  # (k, n4) or (n2, n4) -> (k * n2 * n3 * n4,)
-            return np.ascontiguousarray(np.broadcast_to(v[:, None, None, :], (v.shape[0], n2, n3, n4)),
-                                        np.float32).reshape(-1)
+            return np.ascontiguousarray(
+                np.broadcast_to(v[:, None, None, :], (v.shape[0], n2, n3, n4)), np.float32
+            ).reshape(-1)
 
-        vh_cos = np.ascontiguousarray(np.broadcast_to(self.vh_cos[:, None, :], (n2, n3, n4)), np.float32).reshape(-1)
-        vh_sin = np.ascontiguousarray(np.broadcast_to(self.vh_sin[:, None, :], (n2, n3, n4)), np.float32).reshape(-1)
-        over_psi = tuple(np.ascontiguousarray(np.broadcast_to(a, a.shape[:2] + (n2, n3, n4)), np.float32)
-                         for a in self.alphas[:3])
+        vh_cos = np.ascontiguousarray(
+            np.broadcast_to(self.vh_cos[:, None, :], (n2, n3, n4)), np.float32
+        ).reshape(-1)
+        vh_sin = np.ascontiguousarray(
+            np.broadcast_to(self.vh_sin[:, None, :], (n2, n3, n4)), np.float32
+        ).reshape(-1)
+        over_psi = tuple(
+            np.ascontiguousarray(np.broadcast_to(a, a.shape[:2] + (n2, n3, n4)), np.float32)
+            for a in self.alphas[:3]
+        )
         a4t = np.ascontiguousarray(np.swapaxes(self.alphas[4], 3, 4), np.float32)
-        return (per_vr(self.vr), per_vr(self.sm), per_vr(self.cm), per_vr(self.tm), per_vr(self.r_lo),
-                per_vr(self.r_hi), vh_cos, vh_sin, per_psi_vh(self.h_lo), per_psi_vh(self.h_hi),
-                *over_psi, np.ascontiguousarray(self.alphas[3], np.float32), a4t)
+        return (
+            per_vr(self.vr),
+            per_vr(self.sm),
+            per_vr(self.cm),
+            per_vr(self.tm),
+            per_vr(self.r_lo),
+            per_vr(self.r_hi),
+            vh_cos,
+            vh_sin,
+            per_psi_vh(self.h_lo),
+            per_psi_vh(self.h_hi),
+            *over_psi,
+            np.ascontiguousarray(self.alphas[3], np.float32),
+            a4t,
+        )
 
     def select(self, indices: list[int]) -> FusedTables:
         """The tables of some batch members (the dissipation stays shared)."""
         idx = np.asarray(indices, dtype=np.int64)
-        return FusedTables(self.x, self.y, self.vr, self.vh_cos, self.vh_sin, self.sm, self.cm, self.tm,
-                           self.r_lo, self.r_hi, np.ascontiguousarray(self.h_lo[idx]),
-                           np.ascontiguousarray(self.h_hi[idx]), np.ascontiguousarray(self.om_lo[idx]),
-                           np.ascontiguousarray(self.om_hi[idx]), self.inv_lr, self.alphas)
+        return FusedTables(
+            self.x,
+            self.y,
+            self.vr,
+            self.vh_cos,
+            self.vh_sin,
+            self.sm,
+            self.cm,
+            self.tm,
+            self.r_lo,
+            self.r_hi,
+            np.ascontiguousarray(self.h_lo[idx]),
+            np.ascontiguousarray(self.h_hi[idx]),
+            np.ascontiguousarray(self.om_lo[idx]),
+            np.ascontiguousarray(self.om_hi[idx]),
+            self.inv_lr,
+            self.alphas,
+        )
 
 
 def max_threads() -> int:
@@ -106,8 +141,11 @@ def max_threads() -> int:
 def set_threads(threads: int) -> int:
     """Set numba's thread count for the next kernels (0: all it has); returns the previous count."""
     old = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)) if threads > 0
-                          else numba.config.NUMBA_NUM_THREADS)
+    numba.set_num_threads(
+        max(1, min(threads, numba.config.NUMBA_NUM_THREADS))
+        if threads > 0
+        else numba.config.NUMBA_NUM_THREADS
+    )
     return old
 
 
@@ -116,9 +154,13 @@ def _jit(**kw):
         try:
             return numba.njit(cache=True, nogil=True, error_model="numpy", **kw)(fn)
         except RuntimeError as exc:  # no writable cache directory: compile once per process
-            log.warning("solver kernel %s is compiled without a disk cache (%s); set NUMBA_CACHE_DIR",
-                        fn.__name__, exc)
+            log.warning(
+                "solver kernel %s is compiled without a disk cache (%s); set NUMBA_CACHE_DIR",
+                fn.__name__,
+                exc,
+            )
             return numba.njit(nogil=True, error_model="numpy", **kw)(fn)
+
     return wrap
 
 
@@ -138,14 +180,45 @@ def _line(q0, o0, q1, o1, q2, o2, q3, o3, q4, o4, n, inv_dx, space, al, oal, pm,
     ``diss[odiss + e]`` (stored when ``first``). The loops index views from 0 (no negative-index
     wrap-around in the loop body, so the compiler vectorises them)."""
     if space == 0:
-        _line_first(q1[o1:o1 + n], q2[o2:o2 + n], q3[o3:o3 + n], n, inv_dx, al[oal:oal + n], pm[opm:opm + n],
-                    diss[odiss:odiss + n], first)
+        _line_first(
+            q1[o1 : o1 + n],
+            q2[o2 : o2 + n],
+            q3[o3 : o3 + n],
+            n,
+            inv_dx,
+            al[oal : oal + n],
+            pm[opm : opm + n],
+            diss[odiss : odiss + n],
+            first,
+        )
     elif space == 1:
-        _line_eno2(q0[o0:o0 + n], q1[o1:o1 + n], q2[o2:o2 + n], q3[o3:o3 + n], q4[o4:o4 + n], n, inv_dx,
-                   al[oal:oal + n], pm[opm:opm + n], diss[odiss:odiss + n], first)
+        _line_eno2(
+            q0[o0 : o0 + n],
+            q1[o1 : o1 + n],
+            q2[o2 : o2 + n],
+            q3[o3 : o3 + n],
+            q4[o4 : o4 + n],
+            n,
+            inv_dx,
+            al[oal : oal + n],
+            pm[opm : opm + n],
+            diss[odiss : odiss + n],
+            first,
+        )
     else:
-        _line_weno3(q0[o0:o0 + n], q1[o1:o1 + n], q2[o2:o2 + n], q3[o3:o3 + n], q4[o4:o4 + n], n, inv_dx,
-                    al[oal:oal + n], pm[opm:opm + n], diss[odiss:odiss + n], first)
+        _line_weno3(
+            q0[o0 : o0 + n],
+            q1[o1 : o1 + n],
+            q2[o2 : o2 + n],
+            q3[o3 : o3 + n],
+            q4[o4 : o4 + n],
+            n,
+            inv_dx,
+            al[oal : oal + n],
+            pm[opm : opm + n],
+            diss[odiss : odiss + n],
+            first,
+        )
 
 
 @numba.njit(inline="always")
@@ -235,13 +308,45 @@ def _extend_rows(ext, rows, cols, periodic):
 
 @numba.njit(inline="always")
 def _alpha_offset(ash, d, i0, i1, i2):
-    return (((i0 if ash[d, 0] > 1 else 0) * ash[d, 1] + (i1 if ash[d, 1] > 1 else 0)) * ash[d, 2]
-            + (i2 if ash[d, 2] > 1 else 0))
+    return ((i0 if ash[d, 0] > 1 else 0) * ash[d, 1] + (i1 if ash[d, 1] > 1 else 0)) * ash[d, 2] + (
+        i2 if ash[d, 2] > 1 else 0
+    )
 
 
 @_jit(parallel=True)
-def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, periodic, x, y, vr, sm, cm, tm, r_lo,
-                  r_hi, vh_cos, vh_sin, h_lo, h_hi, om_lo, om_hi, inv_lr, a0, a1, a2, a3, a4t, ash):
+def _stage_kernel(
+    src,
+    base,
+    out,
+    c_base,
+    c_new,
+    h,
+    space,
+    shape,
+    inv_dx,
+    periodic,
+    x,
+    y,
+    vr,
+    sm,
+    cm,
+    tm,
+    r_lo,
+    r_hi,
+    vh_cos,
+    vh_sin,
+    h_lo,
+    h_hi,
+    om_lo,
+    om_hi,
+    inv_lr,
+    a0,
+    a1,
+    a2,
+    a3,
+    a4t,
+    ash,
+):
     """One stage over every node of every member: ``out = c_base*base + c_new*(src + h*min(0, H_LF(src)))``.
     Arrays are flat float32 (C order of (B, n0, n1, n2, n3, n4)); the coefficient arrays are
     ``FusedTables.row_tables``; ``ash`` (5, 3) holds each alpha's extents over (x, y, psi).
@@ -293,7 +398,9 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
                     if j < 0:
                         _ghost_plane(src, base_o, base_o + st, -j, L, ghost, ng * L)
                     else:
-                        _ghost_plane(src, base_o + (n - 1) * st, base_o + (n - 2) * st, j - n + 1, L, ghost, ng * L)
+                        _ghost_plane(
+                            src, base_o + (n - 1) * st, base_o + (n - 2) * st, j - n + 1, L, ghost, ng * L
+                        )
                     offs[k] = ng * L
                     use_ghost[k] = True
                     ng += 1
@@ -301,8 +408,28 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
             q1 = ghost if use_ghost[1] else src
             q3 = ghost if use_ghost[3] else src
             q4 = ghost if use_ghost[4] else src
-            _line(q0, offs[0], q1, offs[1], src, offs[2], q3, offs[3], q4, offs[4], L, inv_dx[d], space,
-                  al, _alpha_offset(ash, d, i0, i1, 0) * m, pm, d * L, diss, 0, d == 0)
+            _line(
+                q0,
+                offs[0],
+                q1,
+                offs[1],
+                src,
+                offs[2],
+                q3,
+                offs[3],
+                q4,
+                offs[4],
+                L,
+                inv_dx[d],
+                space,
+                al,
+                _alpha_offset(ash, d, i0, i1, 0) * m,
+                pm,
+                d * L,
+                diss,
+                0,
+                d == 0,
+            )
         # dimension 2 (psi, stride m in the row): the row with two planes on each side, one loop
         for e in range(L):
             ext2[2 * m + e] = src[o + e]
@@ -314,8 +441,28 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
             for k in range(1, 3):
                 _ghost_plane(ext2, 2 * m, 3 * m, k, m, ext2, (2 - k) * m)
                 _ghost_plane(ext2, (n2 + 1) * m, n2 * m, k, m, ext2, (n2 + 1 + k) * m)
-        _line(ext2, 0, ext2, m, ext2, 2 * m, ext2, 3 * m, ext2, 4 * m, L, inv_dx[2], space,
-              a2, _alpha_offset(ash, 2, i0, i1, 0) * m, pm, 2 * L, diss, 0, False)
+        _line(
+            ext2,
+            0,
+            ext2,
+            m,
+            ext2,
+            2 * m,
+            ext2,
+            3 * m,
+            ext2,
+            4 * m,
+            L,
+            inv_dx[2],
+            space,
+            a2,
+            _alpha_offset(ash, 2, i0, i1, 0) * m,
+            pm,
+            2 * L,
+            diss,
+            0,
+            False,
+        )
         for i2 in range(n2):
             op = o + i2 * m
             r2 = i2 * m
@@ -323,15 +470,55 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
             for e in range(m):
                 ext3[2 * n4 + e] = src[op + e]
             _extend_rows(ext3, n3, n4, periodic[3])
-            _line(ext3, 0, ext3, n4, ext3, 2 * n4, ext3, 3 * n4, ext3, 4 * n4, m, inv_dx[3], space,
-                  a3, _alpha_offset(ash, 3, i0, i1, i2) * m, pm, 3 * L + r2, diss, r2, False)
+            _line(
+                ext3,
+                0,
+                ext3,
+                n4,
+                ext3,
+                2 * n4,
+                ext3,
+                3 * n4,
+                ext3,
+                4 * n4,
+                m,
+                inv_dx[3],
+                space,
+                a3,
+                _alpha_offset(ash, 3, i0, i1, i2) * m,
+                pm,
+                3 * L + r2,
+                diss,
+                r2,
+                False,
+            )
             # dimension 4 (v_h, contiguous): the same on the transposed plane, transposed back
             for i3 in range(n3):
                 for i4 in range(n4):
                     ext4[(i4 + 2) * n3 + i3] = src[op + i3 * n4 + i4]
             _extend_rows(ext4, n4, n3, periodic[4])
-            _line(ext4, 0, ext4, n3, ext4, 2 * n3, ext4, 3 * n3, ext4, 4 * n3, m, inv_dx[4], space,
-                  a4t, _alpha_offset(ash, 4, i0, i1, i2) * m, pm4t, 0, diss4t, 0, True)
+            _line(
+                ext4,
+                0,
+                ext4,
+                n3,
+                ext4,
+                2 * n3,
+                ext4,
+                3 * n3,
+                ext4,
+                4 * n3,
+                m,
+                inv_dx[4],
+                space,
+                a4t,
+                _alpha_offset(ash, 4, i0, i1, i2) * m,
+                pm4t,
+                0,
+                diss4t,
+                0,
+                True,
+            )
             for i3 in range(n3):
                 for i4 in range(n4):
                     pm[4 * L + r2 + i3 * n4 + i4] = pm4t[i4 * n3 + i3]
@@ -364,8 +551,18 @@ def _stage_kernel(src, base, out, c_base, c_new, h, space, shape, inv_dx, period
             out[o + e] = c_base * base[o + e] + c_new * (src[o + e] + h * lval)
 
 
-def fused_stage(src: np.ndarray, base: np.ndarray, out: np.ndarray, c_base: float, c_new: float, h: float,
-                space: int, dxs: tuple[float, ...], periodic: tuple[bool, ...], tables: FusedTables) -> None:
+def fused_stage(
+    src: np.ndarray,
+    base: np.ndarray,
+    out: np.ndarray,
+    c_base: float,
+    c_new: float,
+    h: float,
+    space: int,
+    dxs: tuple[float, ...],
+    periodic: tuple[bool, ...],
+    tables: FusedTables,
+) -> None:
     """``out = c_base*base + c_new*(src + h*L(src))`` for value arrays of shape (B, n0, n1, n2, n3, n4)."""
     if src.dtype != np.float32 or out.dtype != np.float32 or base.dtype != np.float32:
         raise TypeError("the fused kernel runs in float32")
@@ -382,7 +579,36 @@ def fused_stage(src: np.ndarray, base: np.ndarray, out: np.ndarray, c_base: floa
     vr, sm, cm, tm, r_lo, r_hi, vh_cos, vh_sin, h_lo, h_hi, a0, a1, a2, a3, a4t = t.row_tables
     ash = np.array([a.shape[:3] for a in (a0, a1, a2, a3, a4t)], dtype=np.int64)
     inv_dx = np.array([1.0 / d for d in dxs], dtype=np.float32)
-    _stage_kernel(src.reshape(-1), base.reshape(-1), out.reshape(-1), _F32(c_base), _F32(c_new), _F32(h),
-                  int(space), shape, inv_dx, np.array(periodic, dtype=np.bool_), t.x, t.y, vr, sm, cm, tm, r_lo,
-                  r_hi, vh_cos, vh_sin, h_lo, h_hi, t.om_lo, t.om_hi, _F32(t.inv_lr), a0.reshape(-1), a1.reshape(-1),
-                  a2.reshape(-1), a3.reshape(-1), a4t.reshape(-1), ash)
+    _stage_kernel(
+        src.reshape(-1),
+        base.reshape(-1),
+        out.reshape(-1),
+        _F32(c_base),
+        _F32(c_new),
+        _F32(h),
+        int(space),
+        shape,
+        inv_dx,
+        np.array(periodic, dtype=np.bool_),
+        t.x,
+        t.y,
+        vr,
+        sm,
+        cm,
+        tm,
+        r_lo,
+        r_hi,
+        vh_cos,
+        vh_sin,
+        h_lo,
+        h_hi,
+        t.om_lo,
+        t.om_hi,
+        _F32(t.inv_lr),
+        a0.reshape(-1),
+        a1.reshape(-1),
+        a2.reshape(-1),
+        a3.reshape(-1),
+        a4t.reshape(-1),
+        ash,
+    )

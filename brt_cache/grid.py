@@ -48,21 +48,28 @@ class Grid:
 
     @property
     def spacings(self) -> tuple[float, ...]:
-        return tuple((b - a) / (n if p else n - 1)
-                     for a, b, n, p in zip(self.lo, self.hi, self.shape, self.periodic))
+        return tuple(
+            (b - a) / (n if p else n - 1) for a, b, n, p in zip(self.lo, self.hi, self.shape, self.periodic)
+        )
 
     def coordinate_vectors(self) -> list[np.ndarray]:
         """Node coordinates per dimension (float64)."""
-        return [np.linspace(a, b, n, endpoint=not p)
-                for a, b, n, p in zip(self.lo, self.hi, self.shape, self.periodic)]
+        return [
+            np.linspace(a, b, n, endpoint=not p)
+            for a, b, n, p in zip(self.lo, self.hi, self.shape, self.periodic)
+        ]
 
     def states(self) -> np.ndarray:
         """Every node's state, shape ``shape + (ndim,)`` (float64; only for small grids)."""
         return np.stack(np.meshgrid(*self.coordinate_vectors(), indexing="ij"), -1)
 
     def to_dict(self) -> dict:
-        return {"lo": list(self.lo), "hi": list(self.hi), "shape": list(self.shape),
-                "periodic": list(self.periodic)}
+        return {
+            "lo": list(self.lo),
+            "hi": list(self.hi),
+            "shape": list(self.shape),
+            "periodic": list(self.periodic),
+        }
 
     @classmethod
     def from_dict(cls, d: dict) -> Grid:
@@ -75,9 +82,12 @@ def relative_grid(shape, extent_x_m: float, extent_y_m: float, v_max_mps: float)
     shape = tuple(int(v) for v in shape)
     if len(shape) != 5:
         raise ValueError(f"the relative grid has 5 dimensions, got shape {shape}")
-    return Grid((-extent_x_m, -extent_y_m, -math.pi, 0.0, 0.0),
-                (extent_x_m, extent_y_m, math.pi, v_max_mps, v_max_mps),
-                shape, (False, False, True, False, False))
+    return Grid(
+        (-extent_x_m, -extent_y_m, -math.pi, 0.0, 0.0),
+        (extent_x_m, extent_y_m, math.pi, v_max_mps, v_max_mps),
+        shape,
+        (False, False, True, False, False),
+    )
 
 
 def grid_from_config(cfg) -> Grid:

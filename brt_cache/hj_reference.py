@@ -24,8 +24,15 @@ def _import():
     return hj, jnp
 
 
-def RelativeDynamicsHJ(l_r: float, l_f: float, a_r: tuple[float, float], delta_max: float,
-                       a_h: tuple[float, float], omega_h: tuple[float, float], v_max: float):
+def RelativeDynamicsHJ(
+    l_r: float,
+    l_f: float,
+    a_r: tuple[float, float],
+    delta_max: float,
+    a_h: tuple[float, float],
+    omega_h: tuple[float, float],
+    v_max: float,
+):
     """An ``hj.Dynamics`` of paper eq. 3 with controls (a_r, beta) and disturbance (a_h, omega_h)."""
     hj, jnp = _import()
     bm = math.atan(l_r / (l_r + l_f) * math.tan(delta_max))
@@ -49,11 +56,15 @@ def RelativeDynamicsHJ(l_r: float, l_f: float, a_r: tuple[float, float], delta_m
             rlo, rhi = sat(vr, a_r[0], a_r[1])
             hlo, hhi = sat(vh, a_h[0], a_h[1])
             sb, cb = jnp.sin(beta), jnp.cos(beta)
-            return jnp.array([vr * y / l_r * sb + vh * jnp.cos(psi) - vr * cb,
-                              -vr * x / l_r * sb + vh * jnp.sin(psi) - vr * sb,
-                              om - vr / l_r * sb,
-                              jnp.clip(ar, rlo, rhi),
-                              jnp.clip(ah, hlo, hhi)])
+            return jnp.array(
+                [
+                    vr * y / l_r * sb + vh * jnp.cos(psi) - vr * cb,
+                    -vr * x / l_r * sb + vh * jnp.sin(psi) - vr * sb,
+                    om - vr / l_r * sb,
+                    jnp.clip(ar, rlo, rhi),
+                    jnp.clip(ah, hlo, hhi),
+                ]
+            )
 
         def optimal_control_and_disturbance(self, state, time, grad_value):
             x, y = state[0], state[1]
@@ -61,7 +72,9 @@ def RelativeDynamicsHJ(l_r: float, l_f: float, a_r: tuple[float, float], delta_m
             A = (p1 * y - p2 * x - p3) / l_r - p2
             B = -p1
             inside = (B > 0) & (jnp.abs(A) <= B * tm)
-            beta = jnp.where(inside, jnp.arctan2(A, jnp.where(inside, B, 1.0)), bm * jnp.where(A >= 0, 1.0, -1.0))
+            beta = jnp.where(
+                inside, jnp.arctan2(A, jnp.where(inside, B, 1.0)), bm * jnp.where(A >= 0, 1.0, -1.0)
+            )
             ar = jnp.where(p4 >= 0, a_r[1], a_r[0])
             ah = jnp.where(p5 >= 0, a_h[0], a_h[1])
             om = jnp.where(p3 >= 0, omega_h[0], omega_h[1])
@@ -79,38 +92,66 @@ def RelativeDynamicsHJ(l_r: float, l_f: float, a_r: tuple[float, float], delta_m
             ap = jnp.maximum(jnp.abs(omega_h[1] + turn), jnp.abs(omega_h[0] - turn))
             rlo, rhi = sat(vr, a_r[0], a_r[1])
             hlo, hhi = sat(vh, a_h[0], a_h[1])
-            return jnp.array([ax, ay, ap, jnp.maximum(jnp.abs(rlo), jnp.abs(rhi)),
-                              jnp.maximum(jnp.abs(hlo), jnp.abs(hhi))])
+            return jnp.array(
+                [ax, ay, ap, jnp.maximum(jnp.abs(rlo), jnp.abs(rhi)), jnp.maximum(jnp.abs(hlo), jnp.abs(hhi))]
+            )
 
     return _Dyn()
 
 
-def hj_solve_relative(shape, horizon_s: float, extent_m: float, v_max: float, radius_m: float, accuracy: str,
-                      a_r=(-4.0, 2.0), delta_max=0.3, a_h=(-4.0, 2.0), omega_h=(-0.4, 0.4),
-                      l_r=1.738, l_f=1.058) -> tuple[np.ndarray, dict[str, Any]]:
+def hj_solve_relative(
+    shape,
+    horizon_s: float,
+    extent_m: float,
+    v_max: float,
+    radius_m: float,
+    accuracy: str,
+    a_r=(-4.0, 2.0),
+    delta_max=0.3,
+    a_h=(-4.0, 2.0),
+    omega_h=(-0.4, 0.4),
+    l_r=1.738,
+    l_f=1.058,
+) -> tuple[np.ndarray, dict[str, Any]]:
     """hj_reachability's BRT (``backwards_reachable_tube``) of the disc problem; (V, timing)."""
     hj, jnp = _import()
     import jax
 
     lo = np.array([-extent_m, -extent_m, -math.pi, 0.0, 0.0])
     hi = np.array([extent_m, extent_m, math.pi, v_max, v_max])
-    grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(hj.sets.Box(lo, hi), tuple(shape), periodic_dims=2)
+    grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
+        hj.sets.Box(lo, hi), tuple(shape), periodic_dims=2
+    )
     l_target = jnp.linalg.norm(grid.states[..., :2], axis=-1) - radius_m
     dyn = RelativeDynamicsHJ(l_r, l_f, a_r, delta_max, a_h, omega_h, v_max)
-    settings = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+    settings = hj.SolverSettings.with_accuracy(
+        accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube
+    )
     t0 = time.perf_counter()
     V = hj.solve(settings, dyn, grid, np.array([0.0, -horizon_s]), l_target, progress_bar=False)[-1]
     V = np.asarray(jax.block_until_ready(V))
     return V, {"wall_s": time.perf_counter() - t0}
 
 
-def hj_solve_air3d(shape, horizon_s: float, accuracy: str, lo=(-6.0, -10.0, 0.0), hi=(20.0, 10.0, 2 * math.pi),
-                   radius_m: float = 5.0) -> np.ndarray:
+def hj_solve_air3d(
+    shape,
+    horizon_s: float,
+    accuracy: str,
+    lo=(-6.0, -10.0, 0.0),
+    hi=(20.0, 10.0, 2 * math.pi),
+    radius_m: float = 5.0,
+) -> np.ndarray:
     """hj_reachability's Air3D BRT on the given box (psi periodic)."""
     hj, jnp = _import()
-    grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(hj.sets.Box(np.array(lo), np.array(hi)),
-                                                                   tuple(shape), periodic_dims=2)
+    grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
+        hj.sets.Box(np.array(lo), np.array(hi)), tuple(shape), periodic_dims=2
+    )
     l_target = jnp.linalg.norm(grid.states[..., :2], axis=-1) - radius_m
-    settings = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
-    return np.asarray(hj.solve(settings, hj.systems.Air3d(), grid, np.array([0.0, -horizon_s]), l_target,
-                               progress_bar=False)[-1])
+    settings = hj.SolverSettings.with_accuracy(
+        accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube
+    )
+    return np.asarray(
+        hj.solve(
+            settings, hj.systems.Air3d(), grid, np.array([0.0, -horizon_s]), l_target, progress_bar=False
+        )[-1]
+    )

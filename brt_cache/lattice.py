@@ -70,8 +70,12 @@ class Lattice:
         pts = [lo + i * step for i in range(n + 1)]
         if hi - pts[-1] > _EPS:
             pts.append(hi)
-        return cls(tuple(round(p, 6) for p in pts), cfg.cache.omega_margin_radps,
-                   tuple(cfg.limits.a_h_mps2), cfg.limits.omega_h_max_radps)
+        return cls(
+            tuple(round(p, 6) for p in pts),
+            cfg.cache.omega_margin_radps,
+            tuple(cfg.limits.a_h_mps2),
+            cfg.limits.omega_h_max_radps,
+        )
 
     def entries(self) -> list[str]:
         """Every lattice entry (all lo < hi pairs of points) followed by ``"full"``."""

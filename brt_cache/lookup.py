@@ -46,8 +46,9 @@ class BRTSet:
         self.params = manifest["params"]
         self.cache_id: str = manifest["cache_id"]
         p = self.params["lattice"]
-        self.lattice = Lattice(tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]),
-                               p["full_omega_radps"])
+        self.lattice = Lattice(
+            tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"]
+        )
         self.grid = Grid.from_dict(self.params["grid"])
         self.entries: tuple[str, ...] = tuple(self.lattice.entries())
         self._arrays: dict[str, np.ndarray] = {}
@@ -55,10 +56,14 @@ class BRTSet:
         for e in self.entries:
             arr = np.load(self.directory / manifest["entries"][e]["file"], mmap_mode="r", allow_pickle=False)
             if arr.shape != self.grid.shape:
-                raise CacheError(f"BRT cache {directory}: entry {e!r} has shape {arr.shape}, grid is {self.grid.shape}")
+                raise CacheError(
+                    f"BRT cache {directory}: entry {e!r} has shape {arr.shape}, grid is {self.grid.shape}"
+                )
             if arr.dtype not in (np.float16, np.float32) or not arr.flags.c_contiguous:
-                raise CacheError(f"BRT cache {directory}: entry {e!r} is {arr.dtype}, "
-                                 f"{'' if arr.flags.c_contiguous else 'not C-ordered, '}expected float16 or float32")
+                raise CacheError(
+                    f"BRT cache {directory}: entry {e!r} is {arr.dtype}, "
+                    f"{'' if arr.flags.c_contiguous else 'not C-ordered, '}expected float16 or float32"
+                )
             self._arrays[e] = arr
             self._flat[e] = arr.reshape(-1)
         if len({a.dtype for a in self._arrays.values()}) > 1:
@@ -88,8 +93,9 @@ class BRTSet:
             if e not in self._arrays:
                 raise KeyError(f"unknown BRT entry {e!r} in cache {self.cache_id}")
 
-    def lookup(self, states: np.ndarray, entry_sets: Sequence[Sequence[str]], set_index: np.ndarray | None = None
-               ) -> LookupResult:
+    def lookup(
+        self, states: np.ndarray, entry_sets: Sequence[Sequence[str]], set_index: np.ndarray | None = None
+    ) -> LookupResult:
         """V and grad V of the union (minimum) of ``entry_sets[set_index[i]]`` at ``states[i]`` (numpy)."""
         states = np.asarray(states, dtype=np.float64)
         if states.ndim != 2 or states.shape[1] != self.grid.ndim:
@@ -113,8 +119,9 @@ class BRTSet:
         set_entries = np.array([self._position[e] for s in sets for e in s], dtype=np.int64)
         return self._kernel_view.run(states, set_start, set_entries, as_int)
 
-    def lookup_torch(self, states, entry_sets: Sequence[Sequence[str]], set_index=None, device: str = "cpu"
-                     ) -> LookupResult:
+    def lookup_torch(
+        self, states, entry_sets: Sequence[Sequence[str]], set_index=None, device: str = "cpu"
+    ) -> LookupResult:
         """The same as :meth:`lookup` in torch (entries copied to ``device`` once and kept)."""
         import torch
 
@@ -154,15 +161,17 @@ class BRTSet:
                 p = torch.clamp(p, 0.0, g.shape[k] - 1)
                 i = torch.clamp(torch.floor(p).long(), max=g.shape[k] - 2)
                 base[:, k], nxt[:, k], frac[:, k] = i, i + 1, p - i
-        strides = [int(np.prod(g.shape[k + 1:])) for k in range(d)]
-        corners = (torch.arange(2 ** d, device=dev)[:, None] >> torch.arange(d - 1, -1, -1, device=dev)[None]) & 1
-        index = torch.zeros((n, 2 ** d), dtype=torch.int64, device=dev)
-        w = torch.ones((n, 2 ** d), dtype=torch.float32, device=dev)
-        dw = torch.ones((n, d, 2 ** d), dtype=torch.float32, device=dev)
+        strides = [int(np.prod(g.shape[k + 1 :])) for k in range(d)]
+        corners = (
+            torch.arange(2**d, device=dev)[:, None] >> torch.arange(d - 1, -1, -1, device=dev)[None]
+        ) & 1
+        index = torch.zeros((n, 2**d), dtype=torch.int64, device=dev)
+        w = torch.ones((n, 2**d), dtype=torch.float32, device=dev)
+        dw = torch.ones((n, d, 2**d), dtype=torch.float32, device=dev)
         for k in range(d):
             b = corners[:, k].bool()[None]
-            index += torch.where(b, nxt[:, k:k + 1], base[:, k:k + 1]) * strides[k]
-            wk = torch.where(b, frac[:, k:k + 1], 1.0 - frac[:, k:k + 1]).float()
+            index += torch.where(b, nxt[:, k : k + 1], base[:, k : k + 1]) * strides[k]
+            wk = torch.where(b, frac[:, k : k + 1], 1.0 - frac[:, k : k + 1]).float()
             dk = torch.where(b, 1.0, -1.0).float() / float(sp[k])
             for j in range(d):
                 dw[:, j] *= dk if j == k else wk
@@ -211,5 +220,10 @@ def safety_control(states: np.ndarray, gradients: np.ndarray, cfg) -> np.ndarray
     """The robot control (a_r, delta_f) maximising grad V · f (common.dynamics.optimal_control), (N,2)."""
     from nabrt.common.dynamics import optimal_control, robot_limits_from_config
 
-    return optimal_control(np.asarray(states, dtype=np.float64), np.asarray(gradients, dtype=np.float64),
-                           robot_limits_from_config(cfg), cfg.car, v_max_mps=cfg.limits.v_max_mps)
+    return optimal_control(
+        np.asarray(states, dtype=np.float64),
+        np.asarray(gradients, dtype=np.float64),
+        robot_limits_from_config(cfg),
+        cfg.car,
+        v_max_mps=cfg.limits.v_max_mps,
+    )

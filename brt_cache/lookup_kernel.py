@@ -35,7 +35,9 @@ __all__ = ["EPS_INDEX", "KernelView", "LookupResult", "interpolate"]
 
 log = logging.getLogger(__name__)
 
-EPS_INDEX = 1e-6  # in index units: how far beyond a clamped dimension's ends a state still counts as in the grid
+EPS_INDEX = (
+    1e-6  # in index units: how far beyond a clamped dimension's ends a state still counts as in the grid
+)
 _EPS = EPS_INDEX
 _NDIM = 5  # the kernel is written for the 5-D relative grid (2**5 corners)
 _BLOCK = 262144  # states sorted by cell together: more reuse of the entries' cache lines per block
@@ -64,8 +66,11 @@ def _compiled(fn):
     try:
         return numba.njit(cache=True, nogil=True)(fn)
     except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
-        log.warning("BRT lookup kernel %s is compiled without a disk cache (%s); set NUMBA_CACHE_DIR",
-                    fn.__name__, exc)
+        log.warning(
+            "BRT lookup kernel %s is compiled without a disk cache (%s); set NUMBA_CACHE_DIR",
+            fn.__name__,
+            exc,
+        )
         return numba.njit(nogil=True)(fn)
 
 
@@ -111,8 +116,9 @@ def _corner_dot(typingctx, data, idx, w):
         for q in range(16):
             k = builder.load(builder.gep(idx_data, [ir.Constant(i64, 2 * q)]), typ=i64)
             at = builder.bitcast(builder.gep(ptr, [k]), pair_t.as_pointer())
-            pairs = builder.insert_element(pairs, builder.load(at, align=2 if half else 4, typ=pair_t),
-                                           ir.Constant(i32, q))
+            pairs = builder.insert_element(
+                pairs, builder.load(at, align=2 if half else 4, typ=pair_t), ir.Constant(i32, q)
+            )
         if half:
             vals = builder.fpext(builder.bitcast(pairs, ir.VectorType(ir.HalfType(), 32)), f32x32)
         else:
@@ -123,7 +129,9 @@ def _corner_dot(typingctx, data, idx, w):
         while width > 1:
             width //= 2
             lo = builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(i32, width), list(range(width))))
-            hi = builder.shuffle_vector(v, v, ir.Constant(ir.VectorType(i32, width), list(range(width, 2 * width))))
+            hi = builder.shuffle_vector(
+                v, v, ir.Constant(ir.VectorType(i32, width), list(range(width, 2 * width)))
+            )
             v = builder.fadd(lo, hi)
         return builder.extract_element(v, ir.Constant(i32, 0))
 
@@ -219,8 +227,22 @@ def _visit_order(states, lo, inv_dx, shape, block):
 
 
 @numba.njit(nogil=True)
-def _lookup_rows(states, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries, set_index,
-                 values, grads, used, in_grid):
+def _lookup_rows(
+    states,
+    lo,
+    inv_dx,
+    shape,
+    periodic,
+    addresses,
+    like,
+    set_start,
+    set_entries,
+    set_index,
+    values,
+    grads,
+    used,
+    in_grid,
+):
     """Union lookup of ``states`` (N,5), row by row; the entries of set s are
     ``set_entries[set_start[s]:set_start[s+1]]`` (positions in ``addresses``). Corner order: dimension 0 slowest."""
     s3 = shape[4]
@@ -237,8 +259,13 @@ def _lookup_rows(states, lo, inv_dx, shape, periodic, addresses, like, set_start
     g4 = np.empty(16, np.float32)
     for i in range(states.shape[0]):
         x0, x1, x2, x3, x4 = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4]
-        finite = (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and math.isfinite(x3)
-                  and math.isfinite(x4))
+        finite = (
+            math.isfinite(x0)
+            and math.isfinite(x1)
+            and math.isfinite(x2)
+            and math.isfinite(x3)
+            and math.isfinite(x4)
+        )
         if not finite:
             x0, x1, x2 = _finite_or_zero(x0), _finite_or_zero(x1), _finite_or_zero(x2)
             x3, x4 = _finite_or_zero(x3), _finite_or_zero(x4)
@@ -305,8 +332,24 @@ def _lookup_rows(states, lo, inv_dx, shape, periodic, addresses, like, set_start
 
 
 @_compiled
-def _lookup_kernel(states, order, block, lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries,
-                   set_index, values, grads, used, in_grid):
+def _lookup_kernel(
+    states,
+    order,
+    block,
+    lo,
+    inv_dx,
+    shape,
+    periodic,
+    addresses,
+    like,
+    set_start,
+    set_entries,
+    set_index,
+    values,
+    grads,
+    used,
+    in_grid,
+):
     """:func:`_lookup_rows` over ``states`` in visit ``order``, a block at a time: the block's rows are
     gathered into small buffers, looked up in order and scattered back (tight loops whose cache misses
     overlap, instead of one miss per row inside the long lookup)."""
@@ -325,8 +368,22 @@ def _lookup_kernel(states, order, block, lo, inv_dx, shape, periodic, addresses,
             for d in range(states.shape[1]):
                 b_states[t, d] = states[i, d]
             b_set[t] = set_index[i]
-        _lookup_rows(b_states[:k], lo, inv_dx, shape, periodic, addresses, like, set_start, set_entries, b_set[:k],
-                     b_values[:k], b_grads[:k], b_used[:k], b_in[:k])
+        _lookup_rows(
+            b_states[:k],
+            lo,
+            inv_dx,
+            shape,
+            periodic,
+            addresses,
+            like,
+            set_start,
+            set_entries,
+            b_set[:k],
+            b_values[:k],
+            b_grads[:k],
+            b_used[:k],
+            b_in[:k],
+        )
         for t in range(k):
             i = order[a + t]
             values[i] = b_values[t]
@@ -341,8 +398,10 @@ class KernelView:
 
     def __init__(self, grid: Grid, arrays: Sequence[np.ndarray]) -> None:
         if grid.ndim != _NDIM or grid.periodic[-1]:
-            raise ValueError(f"the lookup kernel needs a {_NDIM}-D grid whose last dimension is not periodic, "
-                             f"got {grid.ndim}-D, periodic {grid.periodic}")
+            raise ValueError(
+                f"the lookup kernel needs a {_NDIM}-D grid whose last dimension is not periodic, "
+                f"got {grid.ndim}-D, periodic {grid.periodic}"
+            )
         flats = []
         for a in arrays:
             if a.shape != grid.shape:
@@ -361,8 +420,9 @@ class KernelView:
         self.shape = np.array(grid.shape, dtype=np.int64)
         self.periodic = np.array(grid.periodic, dtype=np.bool_)
 
-    def run(self, states: np.ndarray, set_start: np.ndarray, set_entries: np.ndarray, set_index: np.ndarray
-            ) -> LookupResult:
+    def run(
+        self, states: np.ndarray, set_start: np.ndarray, set_entries: np.ndarray, set_index: np.ndarray
+    ) -> LookupResult:
         n = len(states)
         values = np.empty(n, dtype=np.float32)
         grads = np.empty((n, _NDIM), dtype=np.float32)
@@ -370,19 +430,37 @@ class KernelView:
         in_grid = np.empty(n, dtype=np.bool_)
         states = np.require(states, np.float64, ["C", "W"])
         order = _visit_order(states, self.lo, self.inv_dx, self.shape, _BLOCK)
-        _lookup_kernel(states, order, _BLOCK, self.lo, self.inv_dx, self.shape, self.periodic, self.addresses,
-                       self.like, set_start, set_entries, set_index, values, grads, used, in_grid)
+        _lookup_kernel(
+            states,
+            order,
+            _BLOCK,
+            self.lo,
+            self.inv_dx,
+            self.shape,
+            self.periodic,
+            self.addresses,
+            self.like,
+            set_start,
+            set_entries,
+            set_index,
+            values,
+            grads,
+            used,
+            in_grid,
+        )
         return LookupResult(values, grads, in_grid, used)
 
 
-def interpolate(grid: Grid, values: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def interpolate(
+    grid: Grid, values: np.ndarray, states: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multilinear value, exact gradient of the interpolant and in-grid flag of one array at ``states`` (N, d)."""
     states = np.asarray(states, dtype=np.float64)
     if states.ndim != 2 or states.shape[1] != grid.ndim:
         raise ValueError(f"states must have shape (N, {grid.ndim}), got {states.shape}")
     values = values if isinstance(values, np.ndarray) else np.asarray(values)
     n = len(states)
-    r = KernelView(grid, [values]).run(states, np.array([0, 1], dtype=np.int64), np.zeros(1, dtype=np.int64),
-                                  np.zeros(n, dtype=np.int64))
+    r = KernelView(grid, [values]).run(
+        states, np.array([0, 1], dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    )
     return r.values, r.gradients, r.in_grid
-

@@ -103,13 +103,15 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device 'cuda' requested but torch sees no CUDA device (torch "
-                           f"{torch.__version__}); use --device cpu")
+        raise RuntimeError(
+            "device 'cuda' requested but torch sees no CUDA device (torch "
+            f"{torch.__version__}); use --device cpu"
+        )
     return torch.device(name)
 
 
 def device_kind(device: str | torch.device) -> str:
-    """"cpu" or "cuda" for a device name or object, importing torch only where it must: a CPU-only
+    """ "cpu" or "cuda" for a device name or object, importing torch only where it must: a CPU-only
     torch build (no CUDA in ``torch/version.py``) makes "auto" the CPU without loading torch (seconds
     of a command's start); every other case asks torch (``resolve_device``)."""
     if not isinstance(device, str):
@@ -165,8 +167,14 @@ def estimate_bytes_per_entry(grid: Grid, scheme: Scheme, itemsize: int = 4, back
     return per * n * itemsize
 
 
-def _rhs(system: System, V: torch.Tensor, alphas: list[torch.Tensor], dxs: Sequence[float],
-         periodic: Sequence[bool], space: str) -> torch.Tensor:
+def _rhs(
+    system: System,
+    V: torch.Tensor,
+    alphas: list[torch.Tensor],
+    dxs: Sequence[float],
+    periodic: Sequence[bool],
+    space: str,
+) -> torch.Tensor:
     """min(0, H_LF(V)) at every node (the BRT time derivative in tau = -t)."""
     from nabrt.brt_cache.finite_differences import one_sided
 
@@ -186,12 +194,23 @@ def _rhs(system: System, V: torch.Tensor, alphas: list[torch.Tensor], dxs: Seque
     return H.clamp_(max=0.0)
 
 
-def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Scheme, *, cfl: float = 0.75,
-              device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
-              memory_budget_bytes: int | None = None, batch_size: int | None = None,
-              progress: Callable[[int, int], None] | None = None,
-              on_chunk: Callable[[list[int], np.ndarray], None] | None = None,
-              compile: str = "auto", threads: int = 0, backend: str = "auto") -> tuple[np.ndarray | None, SolveStats]:
+def solve_brt(
+    system: System,
+    target: np.ndarray,
+    horizon_s: float,
+    scheme: Scheme,
+    *,
+    cfl: float = 0.75,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    memory_budget_bytes: int | None = None,
+    batch_size: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    on_chunk: Callable[[list[int], np.ndarray], None] | None = None,
+    compile: str = "auto",
+    threads: int = 0,
+    backend: str = "auto",
+) -> tuple[np.ndarray | None, SolveStats]:
     """Solve the BRT of every batch member from ``target`` (l on the grid) over ``horizon_s``.
 
     Returns (values of shape (B, *grid.shape) as float32 — or ``None`` when ``on_chunk`` takes each
@@ -222,11 +241,23 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
     f32 = dtype is None or str(dtype) == "torch.float32"
     fused_ok = kind == "cpu" and f32 and system.grid.ndim == 5 and _has_fused(system)
     if backend == "fused" and not fused_ok:
-        raise RuntimeError(f"the fused solver kernel needs the CPU, float32 and a system with a fused kernel "
-                           f"(got device {kind}, {dtype or 'float32'}, {type(system).__name__}); use backend 'torch'")
+        raise RuntimeError(
+            f"the fused solver kernel needs the CPU, float32 and a system with a fused kernel "
+            f"(got device {kind}, {dtype or 'float32'}, {type(system).__name__}); use backend 'torch'"
+        )
     if backend == "fused" or (backend == "auto" and fused_ok):
-        return _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress,
-                            on_chunk, threads)
+        return _solve_fused(
+            system,
+            target,
+            horizon_s,
+            scheme,
+            cfl,
+            memory_budget_bytes,
+            batch_size,
+            progress,
+            on_chunk,
+            threads,
+        )
     import torch
 
     dev = resolve_device(device) if isinstance(device, str) else device
@@ -235,8 +266,20 @@ def solve_brt(system: System, target: np.ndarray, horizon_s: float, scheme: Sche
     if threads > 0:
         torch.set_num_threads(threads)
     try:
-        return _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_bytes, batch_size,
-                      progress, on_chunk, compile)
+        return _solve(
+            system,
+            target,
+            horizon_s,
+            scheme,
+            cfl,
+            dev,
+            dtype,
+            memory_budget_bytes,
+            batch_size,
+            progress,
+            on_chunk,
+            compile,
+        )
     finally:
         torch.set_num_threads(old_threads)
 
@@ -250,13 +293,17 @@ def _time_step(system: System, horizon_s: float, cfl: float) -> tuple[list[np.nd
     grid = system.grid
     alphas64 = system.dissipation()
     dxs = grid.spacings
-    rate = sum(np.broadcast_to(a, grid.shape) / dx for a, dx in zip(alphas64, dxs)) if grid.n_nodes < 5e6 else None
+    rate = (
+        sum(np.broadcast_to(a, grid.shape) / dx for a, dx in zip(alphas64, dxs))
+        if grid.n_nodes < 5e6
+        else None
+    )
     if rate is None:  # bound memory for large grids: max of a sum <= evaluate slab by slab
         rate_max = 0.0
         for i0 in range(grid.shape[0]):
             acc = 0.0
             for a, dx in zip(alphas64, dxs):
-                ai = a[i0:i0 + 1] if a.shape[0] > 1 else a
+                ai = a[i0 : i0 + 1] if a.shape[0] > 1 else a
                 acc = acc + ai / dx
             rate_max = max(rate_max, float(np.max(acc)))
     else:
@@ -265,8 +312,9 @@ def _time_step(system: System, horizon_s: float, cfl: float) -> tuple[list[np.nd
     return alphas64, dt, math.ceil(horizon_s / dt - 1e-9)
 
 
-def _chunks(B: int, grid: Grid, scheme: Scheme, memory_budget_bytes: int | None, batch_size: int | None,
-            backend: str) -> list[list[int]]:
+def _chunks(
+    B: int, grid: Grid, scheme: Scheme, memory_budget_bytes: int | None, batch_size: int | None, backend: str
+) -> list[list[int]]:
     if batch_size is None:
         budget = memory_budget_bytes or 4 * 2**30
         batch_size = max(1, min(B, budget // max(1, estimate_bytes_per_entry(grid, scheme, backend=backend))))
@@ -274,13 +322,18 @@ def _chunks(B: int, grid: Grid, scheme: Scheme, memory_budget_bytes: int | None,
 
 
 #: Runge–Kutta stages as (c_base, c_new): stage = c_base * V + c_new * (src + h L(src)) (Shu–Osher)
-_RK_STAGES = {1: ((0.0, 1.0),), 2: ((0.0, 1.0), (0.5, 0.5)), 3: ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0))}
+_RK_STAGES = {
+    1: ((0.0, 1.0),),
+    2: ((0.0, 1.0), (0.5, 0.5)),
+    3: ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0)),
+}
 _PROBE_EVERY = 64  # steps between two timings of one thread against all (fused path, threads = 0)
 _ONE_THREAD_MARGIN = 0.85  # one thread is chosen only when its step takes less than this fraction of all's
 
 
-def _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress, on_chunk,
-                 threads):
+def _solve_fused(
+    system, target, horizon_s, scheme, cfl, memory_budget_bytes, batch_size, progress, on_chunk, threads
+):
     from nabrt.brt_cache import fused_kernel as fk
 
     grid = system.grid
@@ -321,20 +374,35 @@ def _solve_fused(system, target, horizon_s, scheme, cfl, memory_budget_bytes, ba
             if on_chunk is not None:
                 on_chunk(idx, V)
             else:
-                out[idx[0]:idx[-1] + 1] = V
+                out[idx[0] : idx[-1] + 1] = V
             del V, work
         used = choice.current if choice is not None else threads
     finally:
         fk.set_threads(old)
     wall = time.perf_counter() - t0
-    stats = SolveStats(steps=n_steps, dt_s=dt, wall_s=wall,
-                       ns_per_node_step=wall * 1e9 / (grid.n_nodes * B * max(1, n_steps)),
-                       device="cpu", batch_chunks=len(chunks), backend="fused", threads=used)
+    stats = SolveStats(
+        steps=n_steps,
+        dt_s=dt,
+        wall_s=wall,
+        ns_per_node_step=wall * 1e9 / (grid.n_nodes * B * max(1, n_steps)),
+        device="cpu",
+        batch_chunks=len(chunks),
+        backend="fused",
+        threads=used,
+    )
     return out, stats
 
 
-def _fused_rk_step(fk, V: np.ndarray, work: list[np.ndarray], h: float, space: int,
-                   stages: tuple[tuple[float, float], ...], grid: Grid, tables) -> np.ndarray:
+def _fused_rk_step(
+    fk,
+    V: np.ndarray,
+    work: list[np.ndarray],
+    h: float,
+    space: int,
+    stages: tuple[tuple[float, float], ...],
+    grid: Grid,
+    tables,
+) -> np.ndarray:
     """One TVD RK step with the fused kernel; returns the array holding the new values (V or a work buffer)."""
     dxs, periodic = grid.spacings, grid.periodic
     a = work[0]
@@ -387,8 +455,20 @@ class ThreadChoice:
             self.current = 1 if one < _ONE_THREAD_MARGIN * most else self.most
 
 
-def _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_bytes, batch_size, progress,
-           on_chunk, compile):
+def _solve(
+    system,
+    target,
+    horizon_s,
+    scheme,
+    cfl,
+    dev,
+    dtype,
+    memory_budget_bytes,
+    batch_size,
+    progress,
+    on_chunk,
+    compile,
+):
     import torch
 
     from nabrt.brt_cache.time_integration import rk_step
@@ -427,19 +507,27 @@ def _solve(system, target, horizon_s, scheme, cfl, dev, dtype, memory_budget_byt
         if on_chunk is not None:
             on_chunk(idx, arr)
         else:
-            out[idx[0]:idx[-1] + 1] = arr
+            out[idx[0] : idx[-1] + 1] = arr
         del V
     if dev.type == "cuda":
         torch.cuda.synchronize()
     wall = time.perf_counter() - t0
-    stats = SolveStats(steps=n_steps, dt_s=dt, wall_s=wall,
-                       ns_per_node_step=wall * 1e9 / (grid.n_nodes * B * max(1, n_steps)),
-                       device=str(dev), batch_chunks=len(chunks), compile_s=compile_s)
+    stats = SolveStats(
+        steps=n_steps,
+        dt_s=dt,
+        wall_s=wall,
+        ns_per_node_step=wall * 1e9 / (grid.n_nodes * B * max(1, n_steps)),
+        device=str(dev),
+        batch_chunks=len(chunks),
+        compile_s=compile_s,
+    )
     return out, stats
 
 
 # Node-stage evaluations above which "auto" compiles (31x31x15x9x9 WENO3: 103 s eager, 35 s compiled incl. 14 s compile).
-_COMPILE_MIN_WORK = 5e8  # break-even measured near 2e8: compiled ~20 ns vs eager ~96 ns per node-stage, 14 s cold compile
+_COMPILE_MIN_WORK = (
+    5e8  # break-even measured near 2e8: compiled ~20 ns vs eager ~96 ns per node-stage, 14 s cold compile
+)
 
 log = logging.getLogger(__name__)
 
@@ -457,6 +545,8 @@ def _make_rhs(system, alphas, dxs, periodic, space, use_compile: bool, V_example
         with torch.no_grad():
             compiled(V_example.clone())  # compile now, so that a failure falls back before the solve
         return compiled
-    except Exception as exc:  # noqa: BLE001 - any backend failure: the eager path computes the same
-        log.warning("torch.compile of the solver step failed (%s: %s); running eagerly", type(exc).__name__, exc)
+    except Exception as exc:
+        log.warning(
+            "torch.compile of the solver step failed (%s: %s); running eagerly", type(exc).__name__, exc
+        )
         return eager

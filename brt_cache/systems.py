@@ -91,8 +91,15 @@ class RelativeSystem(System):
     Lax–Friedrichs coefficients; by default the union of the batch's bounds.
     """
 
-    def __init__(self, grid: Grid, car: CarGeometry, robot: RobotLimits, humans: Sequence[HumanBounds], v_max_mps: float,
-                 dissipation_bounds: HumanBounds | None = None) -> None:
+    def __init__(
+        self,
+        grid: Grid,
+        car: CarGeometry,
+        robot: RobotLimits,
+        humans: Sequence[HumanBounds],
+        v_max_mps: float,
+        dissipation_bounds: HumanBounds | None = None,
+    ) -> None:
         if grid.ndim != 5:
             raise ValueError("RelativeSystem needs a 5-D grid")
         if not humans:
@@ -104,15 +111,24 @@ class RelativeSystem(System):
         self.batch = len(self.humans)
         self.v_max_mps = float(v_max_mps)
         if dissipation_bounds is None:
-            dissipation_bounds = HumanBounds(min(h.a_lo_mps2 for h in humans), max(h.a_hi_mps2 for h in humans),
-                                             min(h.omega_lo_radps for h in humans),
-                                             max(h.omega_hi_radps for h in humans))
+            dissipation_bounds = HumanBounds(
+                min(h.a_lo_mps2 for h in humans),
+                max(h.a_hi_mps2 for h in humans),
+                min(h.omega_lo_radps for h in humans),
+                max(h.omega_hi_radps for h in humans),
+            )
         self.dissipation_bounds = dissipation_bounds
         self._built = False
 
     def select(self, indices: Sequence[int]) -> RelativeSystem:
-        return RelativeSystem(self.grid, self.car, self.robot, [self.humans[i] for i in indices], self.v_max_mps,
-                              self.dissipation_bounds)
+        return RelativeSystem(
+            self.grid,
+            self.car,
+            self.robot,
+            [self.humans[i] for i in indices],
+            self.v_max_mps,
+            self.dissipation_bounds,
+        )
 
     def build(self, device: torch.device, dtype: torch.dtype) -> None:
         import torch
@@ -126,8 +142,10 @@ class RelativeSystem(System):
         vr64 = g.coordinate_vectors()[3]
         # The steering bound may shrink with v_r (lateral-acceleration limit): one value per v_r node.
         bm = beta_max_at(vr64, self.robot, self.car)
-        self.sm, self.cm, self.tm = (torch.as_tensor(f(bm), dtype=dtype, device=device).reshape(1, 1, 1, 1, -1, 1)
-                                     for f in (np.sin, np.cos, np.tan))
+        self.sm, self.cm, self.tm = (
+            torch.as_tensor(f(bm), dtype=dtype, device=device).reshape(1, 1, 1, 1, -1, 1)
+            for f in (np.sin, np.cos, np.tan)
+        )
         vh64 = g.coordinate_vectors()[4]
         rlo, rhi = saturated_accel_bounds(vr64, self.robot.a_lo_mps2, self.robot.a_hi_mps2, self.v_max_mps)
         self.r_lo = torch.as_tensor(rlo, dtype=dtype, device=device).reshape(1, 1, 1, 1, -1, 1)
@@ -140,10 +158,12 @@ class RelativeSystem(System):
         B = self.batch
         self.h_lo = torch.as_tensor(np.stack(hlo), dtype=dtype, device=device).reshape(B, 1, 1, 1, 1, -1)
         self.h_hi = torch.as_tensor(np.stack(hhi), dtype=dtype, device=device).reshape(B, 1, 1, 1, 1, -1)
-        self.om_lo = torch.as_tensor([h.omega_lo_radps for h in self.humans], dtype=dtype,
-                                     device=device).reshape(B, 1, 1, 1, 1, 1)
-        self.om_hi = torch.as_tensor([h.omega_hi_radps for h in self.humans], dtype=dtype,
-                                     device=device).reshape(B, 1, 1, 1, 1, 1)
+        self.om_lo = torch.as_tensor(
+            [h.omega_lo_radps for h in self.humans], dtype=dtype, device=device
+        ).reshape(B, 1, 1, 1, 1, 1)
+        self.om_hi = torch.as_tensor(
+            [h.omega_hi_radps for h in self.humans], dtype=dtype, device=device
+        ).reshape(B, 1, 1, 1, 1, 1)
         self._built = True
 
     def hamiltonian(self, p: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -186,11 +206,23 @@ class RelativeSystem(System):
             return np.ascontiguousarray(v, dtype=f32)
 
         return FusedTables(
-            x=x, y=y, vr=vr, vh_cos=c(vh[None, :] * np.cos(psi)[:, None]), vh_sin=c(vh[None, :] * np.sin(psi)[:, None]),
-            sm=c(np.sin(bm)), cm=c(np.cos(bm)), tm=c(np.tan(bm)), r_lo=c(rlo), r_hi=c(rhi),
-            h_lo=c(np.stack([lo for lo, _ in hb])), h_hi=c(np.stack([hi for _, hi in hb])),
-            om_lo=c([h.omega_lo_radps for h in self.humans]), om_hi=c([h.omega_hi_radps for h in self.humans]),
-            inv_lr=1.0 / float(self.car.l_r_m), alphas=tuple(expanded))
+            x=x,
+            y=y,
+            vr=vr,
+            vh_cos=c(vh[None, :] * np.cos(psi)[:, None]),
+            vh_sin=c(vh[None, :] * np.sin(psi)[:, None]),
+            sm=c(np.sin(bm)),
+            cm=c(np.cos(bm)),
+            tm=c(np.tan(bm)),
+            r_lo=c(rlo),
+            r_hi=c(rhi),
+            h_lo=c(np.stack([lo for lo, _ in hb])),
+            h_hi=c(np.stack([hi for _, hi in hb])),
+            om_lo=c([h.omega_lo_radps for h in self.humans]),
+            om_hi=c([h.omega_hi_radps for h in self.humans]),
+            inv_lr=1.0 / float(self.car.l_r_m),
+            alphas=tuple(expanded),
+        )
 
     def dissipation(self) -> list[np.ndarray]:
         g = self.grid
@@ -199,8 +231,10 @@ class RelativeSystem(System):
         # alpha_i depends on few coordinates; evaluate on the full grid in slabs of x to bound memory.
         full = []
         for i0 in range(len(cv[0])):
-            s = np.stack(np.meshgrid(cv[0][i0:i0 + 1], *cv[1:], indexing="ij"), -1)
-            full.append(partial_max_magnitudes(s, self.robot, self.dissipation_bounds, self.car, self.v_max_mps))
+            s = np.stack(np.meshgrid(cv[0][i0 : i0 + 1], *cv[1:], indexing="ij"), -1)
+            full.append(
+                partial_max_magnitudes(s, self.robot, self.dissipation_bounds, self.car, self.v_max_mps)
+            )
         alpha = np.concatenate(full, axis=0)
         for d in range(5):
             out.append(compress_constant_axes(alpha[..., d]))
@@ -213,8 +247,14 @@ class Air3D(System):
     dx = -v_a + v_b cos(psi) + omega_a*y, dy = v_b sin(psi) - omega_a*x, dpsi = omega_b - omega_a.
     """
 
-    def __init__(self, grid: Grid, v_a: float = 5.0, v_b: float = 5.0, omega_a_max: float = 1.0,
-                 omega_b_max: float = 1.0) -> None:
+    def __init__(
+        self,
+        grid: Grid,
+        v_a: float = 5.0,
+        v_b: float = 5.0,
+        omega_a_max: float = 1.0,
+        omega_b_max: float = 1.0,
+    ) -> None:
         self.grid = grid
         self.batch = 1
         self.v_a, self.v_b, self.wa, self.wb = v_a, v_b, omega_a_max, omega_b_max
@@ -240,4 +280,3 @@ class Air3D(System):
         ay = np.abs(self.v_b * np.sin(psi)) + self.wa * np.abs(x)
         ap = np.full(x.shape, self.wa + self.wb)
         return [compress_constant_axes(a) for a in (ax, ay, ap)]
-

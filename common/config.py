@@ -225,11 +225,18 @@ class SolverConfig(_Section):
     accuracy: str = _spec("high", choices=("low", "medium", "high"), doc="low: 1st order, RK1")
     cfl: float = _spec(0.75, lo=0.05, hi=1.0)
     device: str = _spec("auto", choices=("auto", "cpu", "cuda"))
-    threads: int = _spec(0, lo=0, hi=1024, doc="torch CPU threads; 0 = torch default")
+    threads: int = _spec(
+        0,
+        lo=0,
+        hi=1024,
+        doc="CPU threads of a solve; 0 = chosen by timing the solve's own steps (fused CPU kernel) "
+        "or torch's default (torch path)",
+    )
     compile: str = _spec(
         "auto",
         choices=("auto", "on", "off"),
-        doc="torch.compile the solver step (auto: on for large solves; falls back to eager)",
+        doc="torch path only (CUDA, Air3D cross-checks): torch.compile its step (auto: on for large "
+        "solves; falls back to eager); the CPU default is the fused numba kernel",
     )
     memory_budget_gb: float = _spec(
         4.0, lo=0.1, hi=1024.0, doc="working memory of one solve; sets the batch chunk"

@@ -90,7 +90,8 @@ class Service:
         self._owned_notified: frozenset[int] = frozenset()  # owned shards as of the last hook call
         self._owned_lock = threading.Lock()
         self._last_live: frozenset[str] = frozenset()
-        self._work: queue.SimpleQueue | None = None  # inputs of queued subscribers, in arrival order
+        # inputs of queued subscribers, in arrival order: (endpoint, handler, key, payload)
+        self._work: queue.SimpleQueue[tuple[str, Callable[[str, bytes], None], str, bytes]] | None = None
         self._work_thread: threading.Thread | None = None
 
     # -- hooks for subclasses ------------------------------------------------------------
@@ -322,7 +323,8 @@ class Service:
                 continue
             burst_end = time.monotonic() + 0.02
             while item is not None:  # what has queued up (at most ~20 ms of it), then one batch hook
-                zr.run_sample_handler(*item, self.stats)
+                endpoint, handler, key, payload = item
+                zr.run_sample_handler(endpoint, handler, key, payload, self.stats)
                 if time.monotonic() > burst_end:
                     break
                 try:

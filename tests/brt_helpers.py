@@ -27,5 +27,13 @@ def tiny_config(root, **extra):
 
 def random_states(rng: np.random.Generator, n: int, cfg) -> np.ndarray:
     ex, ey, vm = cfg.grid.extent_x_m, cfg.grid.extent_y_m, cfg.limits.v_max_mps
-    return np.stack([rng.uniform(-ex, ex, n), rng.uniform(-ey, ey, n), rng.uniform(-math.pi, math.pi, n),
-                     rng.uniform(0, vm, n), rng.uniform(0, vm, n)], -1)
+    return np.stack(
+        [
+            rng.uniform(-ex, ex, n),
+            rng.uniform(-ey, ey, n),
+            rng.uniform(-math.pi, math.pi, n),
+            rng.uniform(0, vm, n),
+            rng.uniform(0, vm, n),
+        ],
+        -1,
+    )

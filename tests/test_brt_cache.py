@@ -27,6 +27,7 @@ from nabrt.brt_cache.cache import (
 from nabrt.brt_cache.lattice import Lattice
 from nabrt.brt_cache.lookup import BRTSet
 from nabrt.brt_cache.profiles import small_overrides
+
 from brt_helpers import TINY, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,7 +40,7 @@ def test_manifest_records_everything(tiny_cache):
     assert m["params"] == cache_params(cfg)
     entries = Lattice.from_config(cfg).entries()
     assert sorted(m["entries"]) == sorted(entries) and "full" in entries
-    for e, rec in m["entries"].items():
+    for rec in m["entries"].values():
         arr = np.load(d / rec["file"], mmap_mode="r")
         assert list(arr.shape) == rec["shape"] == list(cfg.grid.shape)
         assert rec["dtype"] == str(arr.dtype) == "float32"
@@ -117,7 +118,7 @@ def test_float16_storage_rounds_down(tmp_path):
     store_array(tmp_path / "x.npy", v, "float16")
     h = np.load(tmp_path / "x.npy")
     assert h.dtype == np.float16 and np.all(h.astype(np.float32) <= v)
-    assert np.all(v - h.astype(np.float32) <= np.abs(v) * 2.0 ** -10 + 1e-7)  # at most one ulp
+    assert np.all(v - h.astype(np.float32) <= np.abs(v) * 2.0**-10 + 1e-7)  # at most one ulp
     assert not np.any((v < 0) & (h >= 0))  # never safe where the solve said unsafe
 
 
@@ -151,14 +152,16 @@ def test_killed_build_process_resumes(tmp_path):
     cfg = tiny_config(tmp_path, **{"grid.shape": [11, 9, 8, 5, 5]})
     d = cache_dir(cfg)
     over = {**TINY, "grid.shape": [11, 9, 8, 5, 5], "cache.dir": str(tmp_path)}
-    code = ("import sys, json; from nabrt.common.config import load_config;"
-            "import nabrt.brt_cache.cache as c;"
-            f"cfg = load_config(env={{}}, overrides=json.loads({json.dumps(json.dumps(over))}));"
-            # the solve streams one entry per chunk; slow it down so the kill lands mid-build
-            "import time; orig = c._write_manifest\n"
-            "def slow(d, m):\n    orig(d, m); time.sleep(0.3 if m.get('entries') else 0)\n"
-            "c._write_manifest = slow\n"
-            "c.build_cache(cfg, progress=False)")
+    code = (
+        "import sys, json; from nabrt.common.config import load_config;"
+        "import nabrt.brt_cache.cache as c;"
+        f"cfg = load_config(env={{}}, overrides=json.loads({json.dumps(json.dumps(over))}));"
+        # the solve streams one entry per chunk; slow it down so the kill lands mid-build
+        "import time; orig = c._write_manifest\n"
+        "def slow(d, m):\n    orig(d, m); time.sleep(0.3 if m.get('entries') else 0)\n"
+        "c._write_manifest = slow\n"
+        "c.build_cache(cfg, progress=False)"
+    )
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     p = subprocess.Popen([sys.executable, "-c", code], env=env, cwd=REPO)
     try:

@@ -25,10 +25,13 @@ def test_exact_value_is_the_minimum_along_the_straight_motion():
         assert Vb.reshape(-1)[i] == pytest.approx(box.min(), abs=2e-2)
 
 
-@pytest.mark.parametrize("accuracy,max_sign_wrong,min_ratio,max_ratio", [
-    ("low", 0.03, 0.70, 1.0),    # first order shrinks the tube (not conservative)
-    ("high", 0.015, 0.97, 1.20),  # WENO3/RK3: never much smaller, over-approximates on coarse grids
-])
+@pytest.mark.parametrize(
+    "accuracy,max_sign_wrong,min_ratio,max_ratio",
+    [
+        ("low", 0.03, 0.70, 1.0),  # first order shrinks the tube (not conservative)
+        ("high", 0.015, 0.97, 1.20),  # WENO3/RK3: never much smaller, over-approximates on coarse grids
+    ],
+)
 def test_solver_against_exact_solution(accuracy, max_sign_wrong, min_ratio, max_ratio):
     r = exact_check((21, 21, 6, 4, 4), accuracy, horizon_s=1.0, compile="off", threads=1)
     assert r["sign_disagreement"] <= max_sign_wrong, r

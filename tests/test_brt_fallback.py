@@ -71,8 +71,13 @@ def test_non_finite_is_never_safe_and_shapes_are_checked():
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.floats(0.0, 60.0), st.floats(0.0, 2 * math.pi), st.floats(0.0, V_MAX), st.floats(0.0, V_MAX),
-       st.floats(0.0, 2 * math.pi))
+@given(
+    st.floats(0.0, 60.0),
+    st.floats(0.0, 2 * math.pi),
+    st.floats(0.0, V_MAX),
+    st.floats(0.0, V_MAX),
+    st.floats(0.0, 2 * math.pi),
+)
 def test_a_proven_state_never_collides_when_the_robot_brakes(dist, bearing, v_r, v_h, heading):
     """Sampled human inputs within the full bound against a braking robot: a state the bound calls
     safe keeps the centres farther apart than the collision size for the whole horizon."""

@@ -14,12 +14,12 @@ import pytest
 import torch
 
 import nabrt.brt_cache.lookup_kernel as lookup_module
-
 from nabrt.brt_cache.grid import Grid, relative_grid
 from nabrt.brt_cache.lookup import BRTSet, interpolate, safety_control
-from brt_helpers import TINY, random_states
 from nabrt.common.config import load_config
 from nabrt.common.dynamics import optimal_control, robot_limits_from_config
+
+from brt_helpers import TINY, random_states
 
 GRID = relative_grid((7, 6, 8, 5, 4), 15.0, 10.0, 18.0)
 
@@ -58,7 +58,9 @@ def reference(grid: Grid, arrays, states, sets, set_index):
             vals[e] += np.prod(fac, axis=0) * c
             for k in range(d):
                 dk = (1.0 if bits[k] else -1.0) / grid.spacings[k]
-                grads[e, :, k] += np.prod([np.full(n, dk) if q == k else fac[q] for q in range(d)], axis=0) * c
+                grads[e, :, k] += (
+                    np.prod([np.full(n, dk) if q == k else fac[q] for q in range(d)], axis=0) * c
+                )
     out_v, out_g = np.empty(n), np.empty((n, d))
     used, gap = np.zeros(n, dtype=np.int64), np.full(n, np.inf)
     for k, ids in enumerate(sets):
@@ -148,7 +150,9 @@ def test_ties_go_to_the_first_entry(f16_cache):
     assert np.all(r.entry_used == 0)
     for k, ids in enumerate(sets):
         one = brt.lookup(s[idx == k], [ids[:1]])
-        assert np.array_equal(r.values[idx == k], one.values) and np.array_equal(r.gradients[idx == k], one.gradients)
+        assert np.array_equal(r.values[idx == k], one.values) and np.array_equal(
+            r.gradients[idx == k], one.gradients
+        )
 
 
 def test_results_do_not_depend_on_the_visit_order(tiny_cache, monkeypatch):
@@ -159,7 +163,9 @@ def test_results_do_not_depend_on_the_visit_order(tiny_cache, monkeypatch):
     a = brt.lookup(s, sets, idx)
     monkeypatch.setattr(lookup_module, "_BLOCK", 1)  # no reordering at all
     b = brt.lookup(s, sets, idx)
-    for x, y in zip((a.values, a.gradients, a.in_grid, a.entry_used), (b.values, b.gradients, b.in_grid, b.entry_used)):
+    for x, y in zip(
+        (a.values, a.gradients, a.in_grid, a.entry_used), (b.values, b.gradients, b.in_grid, b.entry_used)
+    ):
         assert np.array_equal(x, y)
     kv = brt._kernel_view
     order = lookup_module._visit_order(np.ascontiguousarray(s), kv.lo, kv.inv_dx, kv.shape, 1024)
@@ -178,8 +184,16 @@ def test_lookup_reads_the_memory_maps_without_copying(f16_cache):
 def test_huge_and_non_finite_states_never_crash(tiny_cache):
     brt = BRTSet.open(tiny_cache[1])
     # psi whose index overflows to inf cannot be wrapped (not in the grid); any other finite psi wraps
-    s = np.array([[0.0, 0.0, 1.7e308, 5.0, 5.0], [0.0, 0.0, -1.7e308, 5.0, 5.0], [1e308, -1e308, 0.0, 1e308, -1e308],
-                  [np.inf, np.nan, -np.inf, np.nan, np.inf], [0.0, 0.0, 1e17, 5.0, 5.0], [0.0, 0.0, -1e300, 5.0, 5.0]])
+    s = np.array(
+        [
+            [0.0, 0.0, 1.7e308, 5.0, 5.0],
+            [0.0, 0.0, -1.7e308, 5.0, 5.0],
+            [1e308, -1e308, 0.0, 1e308, -1e308],
+            [np.inf, np.nan, -np.inf, np.nan, np.inf],
+            [0.0, 0.0, 1e17, 5.0, 5.0],
+            [0.0, 0.0, -1e300, 5.0, 5.0],
+        ]
+    )
     r = brt.lookup(s, [brt.entries])
     assert r.in_grid.tolist() == [False, False, False, False, True, True]
     assert np.all(np.isfinite(r.values)) and np.all(np.isfinite(r.gradients))
@@ -196,8 +210,14 @@ def test_interpolate_float16_at_nodes_and_against_the_reference():
     s = hard_states(rng, GRID, 3000)
     v, g, ok = interpolate(GRID, f, s)
     ref = reference(GRID, [f.astype(np.float32)], s, [[0]], np.zeros(len(s), dtype=np.int64))
-    assert_matches_reference(type("R", (), {"values": v, "gradients": g, "in_grid": ok,
-                                            "entry_used": np.zeros(len(s), dtype=np.int32)}), ref)
+    assert_matches_reference(
+        type(
+            "R",
+            (),
+            {"values": v, "gradients": g, "in_grid": ok, "entry_used": np.zeros(len(s), dtype=np.int32)},
+        ),
+        ref,
+    )
 
 
 def test_lookup_at_nodes_returns_node_values(tiny_cache):
@@ -294,8 +314,15 @@ def test_torch_lookup_matches_numpy(tiny_cache):
 def test_out_of_grid_states_are_flagged(tiny_cache):
     cfg, d = tiny_cache
     brt = BRTSet.open(d)
-    s = np.array([[0.0, 0.0, 0.0, 5.0, 5.0], [40.0, 0.0, 0.0, 5.0, 5.0], [0.0, 0.0, 0.0, 25.0, 5.0],
-                  [np.nan, 0.0, 0.0, 5.0, 5.0], [0.0, -10.5, 0.0, 5.0, 5.0]])
+    s = np.array(
+        [
+            [0.0, 0.0, 0.0, 5.0, 5.0],
+            [40.0, 0.0, 0.0, 5.0, 5.0],
+            [0.0, 0.0, 0.0, 25.0, 5.0],
+            [np.nan, 0.0, 0.0, 5.0, 5.0],
+            [0.0, -10.5, 0.0, 5.0, 5.0],
+        ]
+    )
     r = brt.lookup(s, [("full",)])
     assert r.in_grid.tolist() == [True, False, False, False, False]
     assert np.all(np.isfinite(r.values))
@@ -332,7 +359,12 @@ def test_safety_control_is_the_maximiser(tiny_cache):
     s = random_states(np.random.default_rng(5), 200, cfg)
     r = brt.lookup(s, [("full",)])
     u = safety_control(s, r.gradients, cfg)
-    ref = optimal_control(s, r.gradients.astype(np.float64), robot_limits_from_config(cfg), cfg.car,
-                          v_max_mps=cfg.limits.v_max_mps)
+    ref = optimal_control(
+        s,
+        r.gradients.astype(np.float64),
+        robot_limits_from_config(cfg),
+        cfg.car,
+        v_max_mps=cfg.limits.v_max_mps,
+    )
     assert u.shape == (200, 2) and np.allclose(u, ref)
     assert np.all(np.abs(u[:, 1]) <= cfg.limits.delta_f_max_rad + 1e-9)

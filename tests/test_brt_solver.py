@@ -21,8 +21,15 @@ L_BOX = target_values(GRID, "box")
 
 def _solve(humans, horizon=1.0, scheme="low", grid=GRID, target=None, robot=ROBOT, widest=None, **kw):
     system = RelativeSystem(grid, CFG.car, robot, humans, 18.0, dissipation_bounds=widest)
-    V, stats = solve_brt(system, L_BOX if target is None else target, horizon, ACCURACY[scheme]
-                         if isinstance(scheme, str) else scheme, threads=1, compile="off", **kw)
+    V, stats = solve_brt(
+        system,
+        L_BOX if target is None else target,
+        horizon,
+        ACCURACY[scheme] if isinstance(scheme, str) else scheme,
+        threads=1,
+        compile="off",
+        **kw,
+    )
     return V, stats
 
 
@@ -79,7 +86,11 @@ def test_batch_equals_one_at_a_time_with_shared_dissipation():
 
 
 def test_on_chunk_streams_every_member():
-    hs = [HumanBounds.symmetric(-5, 3, 0.5), HumanBounds.symmetric(-1, 3, 0.15), HumanBounds.symmetric(-5, 0, 0.1)]
+    hs = [
+        HumanBounds.symmetric(-5, 3, 0.5),
+        HumanBounds.symmetric(-1, 3, 0.15),
+        HumanBounds.symmetric(-5, 0, 0.1),
+    ]
     got = {}
     out, _ = _solve(hs, horizon=0.3, batch_size=2, on_chunk=lambda idx, arr: got.update(zip(idx, arr)))
     assert out is None and sorted(got) == [0, 1, 2]
@@ -156,8 +167,9 @@ def test_fused_stage_refuses_bad_arrays():
     with pytest.raises(ValueError, match="source"):
         fused_stage(V, V, V, 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic, tables)
     with pytest.raises(TypeError):
-        fused_stage(V.astype(np.float64), V, np.empty_like(V), 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic,
-                    tables)
+        fused_stage(
+            V.astype(np.float64), V, np.empty_like(V), 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic, tables
+        )
     with pytest.raises(ValueError, match="members"):
         two = np.ascontiguousarray(np.repeat(V, 2, axis=0))
         fused_stage(two, two, np.empty_like(two), 0.0, 1.0, 0.01, 0, GRID.spacings, GRID.periodic, tables)
