@@ -209,7 +209,7 @@ def manifest_is_complete(directory: Path, params: dict[str, Any], check_sha: boo
         return False
     if m.get("params") != params or not m.get("complete"):
         return False
-    lat = Lattice(**{k: tuple(v) if isinstance(v, list) else v for k, v in params["lattice"].items()})
+    lat = _lattice_from_params(params)
     shape = tuple(params["grid"]["shape"])
     return all(
         _entry_valid(directory, m.get("entries", {}).get(e), shape, params["store_dtype"], check_sha)

@@ -185,6 +185,7 @@ def _solve(args) -> int:
     except RuntimeError as exc:
         print(f"nabrt brt solve: {exc}", file=sys.stderr)
         return 2
+    assert V is not None  # no on_chunk: the values are returned
     t0 = time.perf_counter()
     np.save(args.out, V[0].astype(np.float32), allow_pickle=False)
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20

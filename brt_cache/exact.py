@@ -93,6 +93,7 @@ def exact_check(
         cfl=cfl,
         backend=backend,
     )
+    assert V is not None  # no on_chunk: the values are returned
     V = V[0]
     ex = exact_advection_value(grid, horizon_s, target, radius_m, half_length_m, half_width_m, n_samples=801)
     err = np.abs(V - ex)

@@ -62,7 +62,7 @@ class FusedTables:
     om_lo: np.ndarray
     om_hi: np.ndarray
     inv_lr: float
-    alphas: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    alphas: tuple[np.ndarray, ...]  # one dissipation coefficient array per dimension (five)
 
     @cached_property
     def row_tables(self) -> tuple[np.ndarray, ...]:
@@ -133,19 +133,20 @@ class FusedTables:
         )
 
 
+def _numba_pool_size() -> int:
+    """numba's thread pool size (``numba.config.NUMBA_NUM_THREADS``, set at import; not in its stubs)."""
+    return int(getattr(numba.config, "NUMBA_NUM_THREADS"))  # noqa: B009 - untyped module attribute
+
+
 def max_threads() -> int:
     """The most threads the kernel can use (numba's pool: the CPU count unless NUMBA_NUM_THREADS says less)."""
-    return int(numba.config.NUMBA_NUM_THREADS)
+    return _numba_pool_size()
 
 
 def set_threads(threads: int) -> int:
     """Set numba's thread count for the next kernels (0: all it has); returns the previous count."""
     old = numba.get_num_threads()
-    numba.set_num_threads(
-        max(1, min(threads, numba.config.NUMBA_NUM_THREADS))
-        if threads > 0
-        else numba.config.NUMBA_NUM_THREADS
-    )
+    numba.set_num_threads(max(1, min(threads, _numba_pool_size())) if threads > 0 else _numba_pool_size())
     return old
 
 

@@ -43,7 +43,9 @@ def RelativeDynamicsHJ(
         hi_e = jnp.where(v >= v_max, jnp.minimum(hi, 0.0), jnp.where(v <= 0.0, jnp.maximum(hi, 0.0), hi))
         return lo_e, hi_e
 
-    class _Dyn(hj.Dynamics):
+    dynamics_base: Any = hj.Dynamics  # hj_reachability is imported at run time, untyped
+
+    class _Dyn(dynamics_base):
         def __init__(self):
             control_space = hj.sets.Box(jnp.array([a_r[0], -bm]), jnp.array([a_r[1], bm]))
             disturbance_space = hj.sets.Box(jnp.array([a_h[0], omega_h[0]]), jnp.array([a_h[1], omega_h[1]]))

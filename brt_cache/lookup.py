@@ -184,18 +184,20 @@ class BRTSet:
             if rows.numel() == 0:
                 continue
             idx = index[rows]
-            best_v = best_c = None
+            best_v: torch.Tensor | None = None
+            best_c: torch.Tensor | None = None
             best_e = torch.zeros(rows.numel(), dtype=torch.int32, device=dev)
             for j, e in enumerate(ids):
                 corner = self._torch_flat(e, dev)[idx].float()
                 v = (w[rows] * corner).sum(1)
-                if best_v is None:
+                if best_v is None or best_c is None:
                     best_v, best_c = v, corner
                 else:
                     better = v < best_v
                     best_v = torch.where(better, v, best_v)
                     best_c = torch.where(better[:, None], corner, best_c)
                     best_e = torch.where(better, torch.full_like(best_e, j), best_e)
+            assert best_v is not None and best_c is not None  # every id set holds at least one entry
             values[rows] = best_v
             grads[rows] = torch.einsum("mdc,mc->md", dw[rows], best_c)
             used[rows] = best_e

@@ -190,6 +190,7 @@ def _rhs(
             diss.add_(jump)
     H = system.hamiltonian(grads)
     del grads
+    assert diss is not None  # a grid has at least one dimension
     H.add_(diss, alpha=0.5)
     return H.clamp_(max=0.0)
 
@@ -301,7 +302,7 @@ def _time_step(system: System, horizon_s: float, cfl: float) -> tuple[list[np.nd
     if rate is None:  # bound memory for large grids: max of a sum <= evaluate slab by slab
         rate_max = 0.0
         for i0 in range(grid.shape[0]):
-            acc = 0.0
+            acc: float | np.ndarray = 0.0
             for a, dx in zip(alphas64, dxs):
                 ai = a[i0 : i0 + 1] if a.shape[0] > 1 else a
                 acc = acc + ai / dx

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from nabrt.brt_cache.fused_kernel import FusedTables
 from nabrt.brt_cache.grid import Grid
@@ -34,8 +35,11 @@ __all__ = ["Air3D", "CarGeometry", "RelativeSystem", "System", "compress_constan
 class CarGeometry(Protocol):
     """What the model needs of a car: the rear and front axle distances from the centre of mass."""
 
-    l_r_m: float
-    l_f_m: float
+    @property
+    def l_r_m(self) -> float: ...
+
+    @property
+    def l_f_m(self) -> float: ...
 
 
 class System:
@@ -202,7 +206,7 @@ class RelativeSystem(System):
                 raise ValueError(f"dissipation arrays must be 5-D, got shape {a.shape}")
             expanded.append(np.ascontiguousarray(np.broadcast_to(a, a.shape[:3] + (n3, n4)), dtype=f32))
 
-        def c(v: np.ndarray) -> np.ndarray:
+        def c(v: npt.ArrayLike) -> np.ndarray:
             return np.ascontiguousarray(v, dtype=f32)
 
         return FusedTables(

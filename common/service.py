@@ -317,6 +317,7 @@ class Service:
         work = self._work
         assert work is not None
         while not self._stop.is_set():
+            item: tuple[str, Callable[[str, bytes], None], str, bytes] | None
             try:
                 item = work.get(timeout=0.2)
             except queue.Empty:
