@@ -24,6 +24,7 @@ import hashlib
 import json
 import logging
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -288,7 +289,9 @@ def build_cache(
         ]
         if not todo:
             if not manifest.get("complete"):  # killed after its last entry: finish the manifest
-                _finish_manifest(directory, manifest, cfg, params, device or cfg.solver.device, backend)
+                _finish_manifest(
+                    directory, manifest, cfg, params, device or cfg.solver.device, backend, progress
+                )
             return directory
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
@@ -388,7 +391,7 @@ def build_cache(
             "backend": stats.backend,
             "threads": stats.threads,
         }
-        _finish_manifest(directory, manifest, cfg, params, dev, backend)
+        _finish_manifest(directory, manifest, cfg, params, dev, backend, progress)
     return directory
 
 
@@ -399,11 +402,32 @@ _BUILD_CHUNK = 1
 
 
 def _finish_manifest(
-    directory: Path, manifest: dict[str, Any], cfg, params: dict[str, Any], device, backend: str = "auto"
+    directory: Path,
+    manifest: dict[str, Any],
+    cfg,
+    params: dict[str, Any],
+    device,
+    backend: str = "auto",
+    progress: bool = True,
 ) -> None:
-    """Every entry is written: add the accuracy check (once) and mark the manifest complete."""
+    """Every entry is written: add the accuracy check (once, announced; ``cache.accuracy_check=false``
+    records it as skipped) and mark the manifest complete."""
     if "accuracy_check" not in manifest:
-        manifest["accuracy_check"] = _accuracy_check(cfg, params, device, backend)
+        if not cfg.cache.accuracy_check:
+            manifest["accuracy_check"] = {
+                "skipped": "cache.accuracy_check=false",
+                "reference_table": EXACT_TABLE,
+            }
+        else:
+            if progress:
+                print(
+                    f"BRT cache {directory.name}: every entry written; checking the scheme against the exact "
+                    "advection solution at this spacing (one zero-bound solve; "
+                    "--cfg cache.accuracy_check=false skips it)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            manifest["accuracy_check"] = _accuracy_check(cfg, params, device, backend)
     manifest["complete"] = True
     _write_manifest(directory, manifest)
 

@@ -100,6 +100,11 @@ def register(sub) -> None:
         help="small: 2 m/s^2 lattice (11 entries); demo: 4 m/s^2 (4 entries) — brt_cache.profiles",
     )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--no-accuracy-check",
+        action="store_true",
+        help="skip the exact-solution check after the build (same as --cfg cache.accuracy_check=false)",
+    )
     add_config_args(b)
     b.set_defaults(func=_build)
 
@@ -209,7 +214,10 @@ def _build(args) -> int:
 
     from nabrt.brt_cache.cache import build_cache, cache_size_bytes, read_manifest
 
-    cfg = config_from_args(args, **_profile_overrides(args))
+    extra = _profile_overrides(args)
+    if args.no_accuracy_check:
+        extra["cache.accuracy_check"] = False
+    cfg = config_from_args(args, **extra)
     t0 = time.perf_counter()
     try:
         d = build_cache(cfg, progress=not args.no_progress, device=args.device)

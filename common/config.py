@@ -258,6 +258,11 @@ class CacheConfig(_Section):
         "heading-rate margin (95th pct: 0.495 without map, 0.342 with)",
     )
     store_dtype: str = _spec("float16", choices=("float16", "float32"))
+    accuracy_check: bool = _spec(
+        True,
+        doc="after a build, solve the exact advection test at the cache's spacing and scheme once "
+        "(announced; a fraction of the build) and store the result in the manifest; false skips it",
+    )
 
 
 @dataclass(frozen=True)

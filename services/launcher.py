@@ -68,6 +68,7 @@ __all__ = [
     "read_state",
     "services_without_workers",
     "start_stack",
+    "start_supervised_stack",
     "stop_pids",
     "stop_stack",
     "worker_env",
@@ -594,6 +595,21 @@ def _launch(spec: StackSpec, env: Mapping[str, str] | None) -> Stack:
     return stack
 
 
+def _prepare_state_dir(spec: StackSpec) -> Path:
+    """Create the state dir, refuse one whose stack still runs or a router port in use, and write
+    stack.json; the checks every start makes before anything is spawned."""
+    state_dir = Path(spec.state_dir)
+    state_dir.mkdir(parents=True, exist_ok=True)
+    _refuse_running(state_dir)
+    if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
+        raise RuntimeError(
+            f"cannot start the router: {why}; another stack or router may be running "
+            f"(give another --listen, or --router to join it)"
+        )
+    (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
+    return state_dir
+
+
 def start_stack(
     spec: StackSpec | Path,
     workers: int = 1,
@@ -610,15 +626,7 @@ def start_stack(
     started are stopped. A listen endpoint that is in use is refused before anything starts."""
     if not isinstance(spec, StackSpec):
         spec = StackSpec(Path(spec), workers, router, listen, list(extra_args), services=tuple(services))
-    state_dir = Path(spec.state_dir)
-    state_dir.mkdir(parents=True, exist_ok=True)
-    _refuse_running(state_dir)
-    if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
-        raise RuntimeError(
-            f"cannot start the router: {why}; another stack or router may be running "
-            f"(give another --listen, or --router to join it)"
-        )
-    (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
+    state_dir = _prepare_state_dir(spec)
     stack = _launch(spec, env)
     try:
         state = stack.state(spec.endpoint)
@@ -627,6 +635,36 @@ def start_stack(
         stack.stop()
         raise
     return state
+
+
+def start_supervised_stack(spec: StackSpec) -> dict[str, Any]:
+    """Start ``nabrt supervise`` detached for ``spec`` (``nabrt up --restart``): it starts the stack and
+    restarts workers that exit; returns processes.json once the supervisor wrote it."""
+    state_dir = _prepare_state_dir(spec)
+    (state_dir / "processes.json").unlink(missing_ok=True)
+    log = state_dir / "logs" / "supervisor.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab", buffering=0) as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "nabrt", *spec.global_args, "supervise", "--state-dir", str(state_dir)],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=worker_env(),
+            close_fds=True,
+        )
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:
+        if (state_dir / "processes.json").exists():
+            state = read_state(state_dir)
+            if state.get("supervisor") == proc.pid:
+                return state
+        if proc.poll() is not None:
+            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["(empty log)"]
+            raise RuntimeError(f"the supervisor exited (code {proc.returncode}): {tail[0]} (log {log})")
+        time.sleep(0.05)
+    raise RuntimeError(f"the supervisor wrote no processes.json within 120 s (log {log})")
 
 
 #: restart back-off of the supervisor: first delay, cap, and the run time after which it resets (s)

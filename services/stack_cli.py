@@ -18,7 +18,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
 
@@ -482,7 +482,7 @@ def _default_verdicts_dir(args: argparse.Namespace, cfg: Config, state_dir: Path
 
 
 def _up(args: argparse.Namespace) -> int:
-    from nabrt.services.launcher import StackSpec, start_stack
+    from nabrt.services.launcher import StackSpec, start_stack, start_supervised_stack
 
     cfg = config_from_args(args, **profile_overrides(args))
     if args.workers < 1 or args.workers > 64:
@@ -521,7 +521,7 @@ def _up(args: argparse.Namespace) -> int:
     )
     try:
         if args.restart:
-            state = _start_supervisor(spec)
+            state = start_supervised_stack(spec)
         else:
             state = start_stack(spec)
     except (RuntimeError, OSError, ValueError) as exc:
@@ -545,49 +545,6 @@ def _up(args: argparse.Namespace) -> int:
             print("nabrt up: stopped what was started", file=sys.stderr)
             return 1
     return 0
-
-
-def _start_supervisor(spec: object) -> dict[str, Any]:
-    """Write stack.json, start ``nabrt supervise`` detached, return processes.json once it wrote it."""
-    import subprocess
-    import time
-
-    from nabrt.services.launcher import StackSpec, _refuse_running, endpoint_in_use, read_state, worker_env
-
-    assert isinstance(spec, StackSpec)
-    state_dir = Path(spec.state_dir)
-    state_dir.mkdir(parents=True, exist_ok=True)
-    _refuse_running(state_dir)
-    if spec.router is None and (why := endpoint_in_use(spec.listen)) is not None:
-        raise RuntimeError(
-            f"cannot start the router: {why}; another stack or router may be running "
-            f"(give another --listen, or --router to join it)"
-        )
-    (state_dir / "processes.json").unlink(missing_ok=True)
-    (state_dir / "stack.json").write_text(json.dumps(spec.to_json(), indent=2))
-    log = state_dir / "logs" / "supervisor.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "ab", buffering=0) as fh:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "nabrt", *spec.global_args, "supervise", "--state-dir", str(state_dir)],
-            stdout=fh,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-            env=worker_env(),
-            close_fds=True,
-        )
-    deadline = time.monotonic() + 120.0
-    while time.monotonic() < deadline:
-        if (state_dir / "processes.json").exists():
-            state = read_state(state_dir)
-            if state.get("supervisor") == proc.pid:
-                return state
-        if proc.poll() is not None:
-            tail = log.read_text(errors="replace").strip().splitlines()[-1:] or ["(empty log)"]
-            raise RuntimeError(f"the supervisor exited (code {proc.returncode}): {tail[0]} (log {log})")
-        time.sleep(0.05)
-    raise RuntimeError(f"the supervisor wrote no processes.json within 120 s (log {log})")
 
 
 #: services whose absence the arbiter survives (its monitors degrade): ``nabrt up`` warns, not fails

@@ -221,3 +221,20 @@ def test_a_build_killed_after_its_last_entry_finishes_its_manifest(tmp_path):
     m = read_manifest(d)
     assert m["complete"] is True and "accuracy_check" in m
     assert {p.name: p.stat().st_mtime_ns for p in d.glob("*.npy")} == before
+
+
+def test_accuracy_check_is_announced_and_can_be_skipped(tmp_path, capsys):
+    """The check after the last entry says what it does on stderr; ``cache.accuracy_check=false``
+    records it as skipped (the cache id is the same: the check is no cache parameter)."""
+    cfg = tiny_config(tmp_path / "a")
+    skipped = tiny_config(tmp_path / "b", **{"cache.accuracy_check": False})
+    assert cache_params(cfg) == cache_params(skipped)
+    build_cache(skipped, progress=True)
+    assert "checking the scheme" not in capsys.readouterr().err
+    m = read_manifest(cache_dir(skipped))
+    assert m["complete"] is True and "this_grid" not in m["accuracy_check"]
+    assert m["accuracy_check"]["skipped"] == "cache.accuracy_check=false"
+    build_cache(cfg, progress=True)
+    err = capsys.readouterr().err
+    assert "checking the scheme against the exact advection solution" in err
+    assert "error" not in read_manifest(cache_dir(cfg))["accuracy_check"]["this_grid"]
