@@ -47,12 +47,12 @@ import zenoh
 from nabrt.common import keys
 from nabrt.common import zenoh_runtime as zr
 from nabrt.common.config import Config
-from nabrt.common.messages import Message
+from nabrt.common.messages import Frame, Message, RunControl
 from nabrt.common.zenoh_runtime.router import install_stop_signals, restore_signals
 
 M = TypeVar("M", bound=Message)
 
-__all__ = ["Service", "default_worker_name"]
+__all__ = ["CoreService", "Service", "default_worker_name"]
 
 log = logging.getLogger(__name__)
 
@@ -356,6 +356,15 @@ class Service:
 
         return self.subscribe(key, decoded, name=name, queued=queued)
 
+    def subscribe_control_and_frames(
+        self, on_control: Callable[[RunControl], object], on_frame: Callable[[Frame], object]
+    ) -> None:
+        """Queued :meth:`subscribe_messages` to every run's control markers (``nabrt/*/control``,
+        endpoint ``control``) and frames (``nabrt/*/frames/*``, endpoint ``frames``): the handlers
+        run on the work thread, never on Zenoh's receive path."""
+        self.subscribe_messages(keys.all_runs("control"), RunControl, on_control, name="control", queued=True)
+        self.subscribe_messages(keys.all_runs("frames"), Frame, on_frame, name="frames", queued=True)
+
     def queryable(
         self,
         key: str,
@@ -411,3 +420,19 @@ class Service:
         snap.update(extra)
         json.dumps(snap)  # fail here (INTERNAL reply) rather than send something unreadable
         return snap
+
+
+class CoreService(Service):
+    """A :class:`Service` whose logic is a Zenoh-free ``core`` made in ``setup``: the core publishes
+    through :meth:`publish_output`, and shards gained go to ``core.on_gained`` (once ``setup`` made it)."""
+
+    core: Any
+
+    def publish_output(self, key: str, msg: Message) -> None:
+        """``put`` a result of the core (``QOS_OUTPUT``)."""
+        self.put(key, msg, zr.QOS_OUTPUT)
+
+    def on_shards_gained(self, gained: frozenset[int]) -> None:
+        core = getattr(self, "core", None)
+        if core is not None:
+            core.on_gained(gained)

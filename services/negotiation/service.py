@@ -283,29 +283,19 @@ def create_service(
 ) -> Any:
     """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     from nabrt.common import keys, messages
-    from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.service import Service
+    from nabrt.common.service import CoreService
 
     mdl = model or NegotiationModel(cfg)
 
-    class _Svc(Service):
+    class _Svc(CoreService):
         core: NegotiationCore
 
         def setup(self) -> None:
             # queued subscribers: one thread records the inputs in arrival order, and after each burst
             # negotiates, one batch per frame, what they made ready (flush); Zenoh's receive path
             # never waits for a negotiation
-            self.core = NegotiationCore(self.cfg, mdl, self.owns, self._publish, self.stats, defer=True)
-            self.subscribe_messages(
-                keys.all_runs("control"),
-                messages.RunControl,
-                self.core.on_control,
-                name="control",
-                queued=True,
-            )
-            self.subscribe_messages(
-                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames", queued=True
-            )
+            self.core = NegotiationCore(self.cfg, mdl, self.owns, self.publish_output, self.stats, defer=True)
+            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
             self.subscribe_messages(
                 keys.all_runs("pred"),
                 messages.Prediction,
@@ -319,14 +309,6 @@ def create_service(
 
         def after_queued_batch(self) -> None:
             self.core.flush()
-
-        def _publish(self, key: str, msg: Any) -> None:
-            self.put(key, msg, zr.QOS_OUTPUT)
-
-        def on_shards_gained(self, gained: frozenset[int]) -> None:
-            core = getattr(self, "core", None)
-            if core is not None:
-                core.on_gained(gained)
 
         def extra_stats(self) -> dict[str, Any]:
             out = {"weights": mdl.weights.source, "n_controllers": mdl.n, "delta": mdl.delta}

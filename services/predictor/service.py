@@ -169,9 +169,7 @@ def create_service(
     """The predictor as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
     import torch
 
-    from nabrt.common import messages
-    from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.service import Service
+    from nabrt.common.service import CoreService
 
     torch.set_num_threads(1)
     pred = predictor or Predictor.load(None, cfg)
@@ -180,30 +178,13 @@ def create_service(
 
         lane_maps = lane_maps_from_config(cfg)
 
-    class _Svc(Service):
+    class _Svc(CoreService):
         core: PredictorCore
 
         def setup(self) -> None:
-            self.core = PredictorCore(self.cfg, pred, self.owns, self._publish, self.stats, lane_maps)
+            self.core = PredictorCore(self.cfg, pred, self.owns, self.publish_output, self.stats, lane_maps)
             # queued: inference runs on the service's work thread, never on Zenoh's receive path
-            self.subscribe_messages(
-                keys.all_runs("control"),
-                messages.RunControl,
-                self.core.on_control,
-                name="control",
-                queued=True,
-            )
-            self.subscribe_messages(
-                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames", queued=True
-            )
-
-        def _publish(self, key: str, msg: Prediction) -> None:
-            self.put(key, msg, zr.QOS_OUTPUT)
-
-        def on_shards_gained(self, gained: frozenset[int]) -> None:
-            core = getattr(self, "core", None)
-            if core is not None:
-                core.on_gained(gained)
+            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
 
         def extra_stats(self) -> dict[str, Any]:
             return {
