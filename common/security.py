@@ -261,34 +261,40 @@ def _valid_now(cert: x509.Certificate) -> bool:
     return cert.not_valid_before_utc <= now and now + RENEW_BEFORE < cert.not_valid_after_utc
 
 
-def _ensure_ca(root: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey, bool]:
-    cert_p, key_p = root / "ca.pem", root / "ca.key"
-    if cert_p.exists() and key_p.exists():
-        cert, key = _load_cert(cert_p), _load_key(key_p)
-        if _same_key(cert, key) and _valid_now(cert):
-            return cert, key, False
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name(
+def _subject(common_name: str) -> x509.Name:
+    return x509.Name(
         [
-            x509.NameAttribute(NameOID.COMMON_NAME, "nabrt CA"),
+            x509.NameAttribute(NameOID.COMMON_NAME, common_name),
             x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nabrt"),
         ]
     )
-    now = _now()
-    cert = (
+
+
+def _builder(
+    subject: x509.Name,
+    issuer: x509.Name,
+    key: ec.EllipticCurvePrivateKey,
+    now: _dt.datetime,
+    not_after: _dt.datetime,
+    *,
+    ca: bool,
+) -> x509.CertificateBuilder:
+    """A certificate for ``key``, valid from 5 minutes before ``now``: a CA (no intermediates; it
+    signs certificates and CRLs) or a leaf (it only signs)."""
+    return (
         x509.CertificateBuilder()
-        .subject_name(name)
-        .issuer_name(name)
+        .subject_name(subject)
+        .issuer_name(issuer)
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - _dt.timedelta(minutes=5))
-        .not_valid_after(now + _dt.timedelta(days=CA_DAYS))
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .not_valid_after(not_after)
+        .add_extension(x509.BasicConstraints(ca=ca, path_length=0 if ca else None), critical=True)
         .add_extension(
             x509.KeyUsage(
                 digital_signature=True,
-                key_cert_sign=True,
-                crl_sign=True,
+                key_cert_sign=ca,
+                crl_sign=ca,
                 content_commitment=False,
                 key_encipherment=False,
                 data_encipherment=False,
@@ -298,6 +304,20 @@ def _ensure_ca(root: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey
             ),
             critical=True,
         )
+    )
+
+
+def _ensure_ca(root: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey, bool]:
+    cert_p, key_p = root / "ca.pem", root / "ca.key"
+    if cert_p.exists() and key_p.exists():
+        cert, key = _load_cert(cert_p), _load_key(key_p)
+        if _same_key(cert, key) and _valid_now(cert):
+            return cert, key, False
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = _subject("nabrt CA")
+    now = _now()
+    cert = (
+        _builder(name, name, key, now, now + _dt.timedelta(days=CA_DAYS), ca=True)
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
         .sign(key, hashes.SHA256())
     )
@@ -344,36 +364,9 @@ def _issue(
 ) -> None:
     key = ec.generate_private_key(ec.SECP256R1())
     now = _now()
+    not_after = min(now + _dt.timedelta(days=LEAF_DAYS), ca.not_valid_after_utc)
     builder = (
-        x509.CertificateBuilder()
-        .subject_name(
-            x509.Name(
-                [
-                    x509.NameAttribute(NameOID.COMMON_NAME, name),
-                    x509.NameAttribute(NameOID.ORGANIZATION_NAME, "nabrt"),
-                ]
-            )
-        )
-        .issuer_name(ca.subject)
-        .public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - _dt.timedelta(minutes=5))
-        .not_valid_after(min(now + _dt.timedelta(days=LEAF_DAYS), ca.not_valid_after_utc))
-        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=True,
-                key_cert_sign=False,
-                crl_sign=False,
-                content_commitment=False,
-                key_encipherment=False,
-                data_encipherment=False,
-                key_agreement=False,
-                encipher_only=False,
-                decipher_only=False,
-            ),
-            critical=True,
-        )
+        _builder(_subject(name), ca.subject, key, now, not_after, ca=False)
         # a router is a server to its clients and a client of the other routers
         .add_extension(
             x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
