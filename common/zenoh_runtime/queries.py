@@ -47,6 +47,13 @@ def _reply_error(err: Any, key: str) -> QueryError:
     return RemoteError(ErrorCode.UNAVAILABLE, text[:500])
 
 
+def _query_data(payload: bytes | Message | None, timeout_s: float) -> bytes | None:
+    """The payload of a get (a message encoded), once ``timeout_s`` is checked."""
+    if timeout_s <= 0:
+        raise ValueError("timeout_s must be positive")
+    return payload.to_wire() if isinstance(payload, Message) else payload
+
+
 def get_all(
     session: zenoh.Session,
     key: str,
@@ -56,9 +63,7 @@ def get_all(
     qos: QoS = QOS_QUERY,
 ) -> tuple[list[tuple[str, bytes]], list[QueryError]]:
     """Every reply to a get within ``timeout_s``: ``([(key, payload), ...], [errors])``."""
-    if timeout_s <= 0:
-        raise ValueError("timeout_s must be positive")
-    data = payload.to_wire() if isinstance(payload, Message) else payload
+    data = _query_data(payload, timeout_s)
     replies = session.get(
         key,
         payload=data,
@@ -112,9 +117,7 @@ def get_one(
     matched but did not answer in ``timeout_s``, :class:`RemoteError` for an ErrorReply, and
     MessageError when the reply is not a valid ``expect``.
     """
-    if timeout_s <= 0:
-        raise ValueError("timeout_s must be positive")
-    data = payload.to_wire() if isinstance(payload, Message) else payload
+    data = _query_data(payload, timeout_s)
     replies = session.get(key, payload=data, timeout=timeout_s, **qos.kwargs())
     first_error: QueryError | None = None
     for reply in replies:
