@@ -114,17 +114,11 @@ def history_from_states(
     """
     n_steps = int(round(history_s / dt_s))
     dt_ms = dt_s * 1000.0
-    empty = np.full(n_steps + 1, np.nan)
     note = ""
-    try:
-        arrays = [np.asarray(a, dtype=np.float64).reshape(-1) for a in (t_ms, x, y, psi, v)]
-    except (TypeError, ValueError):
-        arrays = []
-        note = "history samples are not numbers"
-    if arrays and len({a.shape[0] for a in arrays}) != 1:
-        arrays = []
-        note = "history arrays have different lengths"
-    if not arrays or arrays[0].shape[0] == 0:
+
+    def no_samples() -> History:
+        """An all-NaN history (``note`` says why, else "no samples"), at ``t_now_ms`` or 0."""
+        empty = np.full(n_steps + 1, np.nan)
         t_now = int(t_now_ms) if t_now_ms is not None else 0
         return History(
             t_now,
@@ -137,6 +131,17 @@ def history_from_states(
             agent_type,
             note or "no samples",
         )
+
+    try:
+        arrays = [np.asarray(a, dtype=np.float64).reshape(-1) for a in (t_ms, x, y, psi, v)]
+    except (TypeError, ValueError):
+        arrays = []
+        note = "history samples are not numbers"
+    if arrays and len({a.shape[0] for a in arrays}) != 1:
+        arrays = []
+        note = "history arrays have different lengths"
+    if not arrays or arrays[0].shape[0] == 0:
+        return no_samples()
     t, xs, ys, ps, vs = arrays
     finite_t = np.isfinite(t)
     if not finite_t.all():
@@ -149,18 +154,7 @@ def history_from_states(
         keep = np.concatenate([[True], np.diff(t) > 0]) if t.size else np.zeros(0, bool)
         t, xs, ys, ps, vs = (a[keep] for a in (t, xs, ys, ps, vs))
     if t.size == 0:
-        t_now = int(t_now_ms) if t_now_ms is not None else 0
-        return History(
-            t_now,
-            dt_s,
-            empty,
-            empty.copy(),
-            empty.copy(),
-            empty.copy(),
-            track_id,
-            agent_type,
-            note or "no samples",
-        )
+        return no_samples()
     t_now = int(round(t[-1])) if t_now_ms is None else int(t_now_ms)
     grid = t_now - dt_ms * np.arange(n_steps, -1, -1)
     idx = np.clip(np.searchsorted(t, grid), 1, max(t.size - 1, 1))
