@@ -16,17 +16,8 @@ KINDS = ("roundabout", "intersection", "t-junction", "merge")  # = networks.KIND
 
 
 def _print_summary(summary: dict) -> None:
-    cols = (
-        "logs",
-        "tracks",
-        "conflicts",
-        "yield_resolved",
-        "collision_resolved",
-        "yields",
-        "collisions",
-        "collisions_sumo_confirmed",
-        "sumo_collisions",
-    )
+    from nabrt.services.scenarios.generate import SUMMARY_COUNTS
+
     heads = (
         "logs",
         "tracks",
@@ -40,8 +31,8 @@ def _print_summary(summary: dict) -> None:
     )
     print(f"{'scenario':<20}" + "".join(f"{h:>15}" for h in heads))
     for name, row in summary["scenarios"].items():
-        print(f"{name:<20}" + "".join(f"{row.get(c, 0):>15}" for c in cols))
-    print(f"{'total':<20}" + "".join(f"{summary['total'].get(c, 0):>15}" for c in cols))
+        print(f"{name:<20}" + "".join(f"{row.get(c, 0):>15}" for c in SUMMARY_COUNTS))
+    print(f"{'total':<20}" + "".join(f"{summary['total'].get(c, 0):>15}" for c in SUMMARY_COUNTS))
 
 
 def _sumo(args: argparse.Namespace) -> int:

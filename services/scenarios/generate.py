@@ -242,24 +242,29 @@ def generate(opts: GenerateOptions, progress: bool = True) -> dict[str, Any]:
     return doc
 
 
+# the counts of summarize(), in order: the logs, then the sums of each log's truth counts
+SUMMARY_COUNTS = (
+    "logs",
+    "tracks",
+    "conflicts",
+    "yield_resolved",
+    "collision_resolved",
+    "yields",
+    "collisions",
+    "collisions_sumo_confirmed",
+    "sumo_collisions",
+)
+
+
 def summarize(doc: dict[str, Any]) -> dict[str, Any]:
     """Counts per scenario and in total from truth.json's data."""
-    keys = (
-        "tracks",
-        "conflicts",
-        "yield_resolved",
-        "collision_resolved",
-        "yields",
-        "collisions",
-        "collisions_sumo_confirmed",
-        "sumo_collisions",
-    )
+    keys = SUMMARY_COUNTS[1:]
     per: dict[str, dict[str, int]] = {}
     for name, log in sorted(doc.get("logs", {}).items()):
         scen = name.split("/")[0]
-        acc = per.setdefault(scen, {k: 0 for k in ("logs", *keys)})
+        acc = per.setdefault(scen, {k: 0 for k in SUMMARY_COUNTS})
         acc["logs"] += 1
         for k in keys:
             acc[k] += int(log.get("counts", {}).get(k, 0))
-    total = {k: sum(p[k] for p in per.values()) for k in ("logs", *keys)}
+    total = {k: sum(p[k] for p in per.values()) for k in SUMMARY_COUNTS}
     return {"scenarios": per, "total": total}
