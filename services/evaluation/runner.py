@@ -60,6 +60,20 @@ class LogRun:
     wall_s: float = 0.0
     pipeline_summary: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def from_verdicts(
+        cls,
+        log: Log,
+        name: str,
+        pairs: list[tuple[int, int]],
+        verdicts: dict[tuple[int, int], list[Verdict]],
+        **recorded: Any,
+    ) -> LogRun:
+        """The run with its per-pair results (:func:`results_from_verdicts`); ``recorded``: the
+        other fields (stage outputs, wall time, pipeline summary)."""
+        results = results_from_verdicts(log, name, pairs, verdicts)
+        return cls(log=log, name=name, pairs=pairs, verdicts=verdicts, results=results, **recorded)
+
 
 def group_verdicts(verdicts: Sequence[Verdict]) -> dict[tuple[int, int], list[Verdict]]:
     """Verdicts per (ego, other), each list in timestamp order."""
@@ -128,14 +142,11 @@ def evaluate_log_inprocess(
     )
     wall = time.perf_counter() - t0
     name = safe_log_name(log.name)
-    by_pair = group_verdicts(res.verdicts)
-    results = results_from_verdicts(log, name, pair_list, by_pair)
-    return LogRun(
-        log=log,
-        name=name,
-        pairs=pair_list,
-        verdicts=by_pair,
-        results=results,
+    return LogRun.from_verdicts(
+        log,
+        name,
+        pair_list,
+        group_verdicts(res.verdicts),
         predictions=rec_p.out if rec_p else {},
         negotiations=rec_n.out if rec_n else {},
         wall_s=wall,

@@ -180,7 +180,7 @@ class RunningStack:
         from nabrt.common import keys
         from nabrt.common.identity import pair_id
         from nabrt.common.messages import MessageError, NegotiationResult, Prediction
-        from nabrt.services.evaluation.runner import LogRun, results_from_verdicts
+        from nabrt.services.evaluation.runner import LogRun
         from nabrt.services.replay.logic import load_pairs
         from nabrt.services.replay.service import Replayer
         from nabrt.services.verdicts.client import VerdictClient
@@ -275,13 +275,11 @@ class RunningStack:
         for s in subs:
             with contextlib.suppress(Exception):
                 s.undeclare()
-        results = results_from_verdicts(log, name, pair_list, by_pair)
-        return LogRun(
-            log=log,
-            name=name,
-            pairs=pair_list,
-            verdicts=by_pair,
-            results=results,
+        return LogRun.from_verdicts(
+            log,
+            name,
+            pair_list,
+            by_pair,
             predictions=preds,
             negotiations=negos,
             wall_s=wall,
