@@ -8,10 +8,11 @@ the zero-bound (pure advection) problem, the tube's size relative to the exact o
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import time
+
+from _common import write_json
 
 from nabrt.brt_cache.exact import exact_check
 
@@ -52,10 +53,7 @@ def main() -> int:
         "problem": "zero bounds (pure advection), disc r=3, x,y in [-15,15], v in [0,18], horizon 2 s",
         "rows": rows,
     }
-    with open(args.json, "w") as fh:
-        json.dump(out, fh, indent=1)
-    print(f"wrote {args.json}")
-    return 0
+    return write_json(args.json, out)
 
 
 if __name__ == "__main__":

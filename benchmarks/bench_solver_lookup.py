@@ -14,13 +14,14 @@ load average, and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import sys
 import tempfile
 import time
+
+from _common import write_json
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ[_var] = "1"
@@ -116,10 +117,7 @@ def main() -> int:
         "fresh_numba_cache": args.fresh_numba_cache,
         "results": results,
     }
-    with open(args.json, "w") as fh:
-        json.dump(out, fh, indent=1)
-    print(f"wrote {args.json}")
-    return 0
+    return write_json(args.json, out)
 
 
 if __name__ == "__main__":
