@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -35,9 +36,25 @@ def test_packages_list_matches_the_tree() -> None:
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The wheel built from a copy of the files git knows (as a fresh clone has them): a checkout's
+    leftover ``*.egg-info/SOURCES.txt`` would otherwise add files the package-data rules miss."""
     out = tmp_path_factory.mktemp("wheel")
+    listed = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    source = REPO
+    if listed.returncode == 0:
+        source = tmp_path_factory.mktemp("source")
+        for rel in listed.stdout.splitlines():
+            if (REPO / rel).is_file():
+                (source / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(REPO / rel, source / rel)
     built = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(REPO)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(source)],
         capture_output=True,
         text=True,
         timeout=600,
