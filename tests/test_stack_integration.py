@@ -728,11 +728,12 @@ def test_forced_reshard_during_replay_loses_nothing(tmp_path, services_brt):
             )
             assert stopped.is_set()
             assert res.resent_frames == 0
-            assert res.complete and not res.missing, (res.reason, res.missing[:10])
+            arb = stats_of(session, "arbiter")
+            counters = {w: s.get("counters", {}) for w, s in arb.items()}
+            assert res.complete and not res.missing, (res.reason, res.missing[:10], counters)
             assert res.summary["missing"] == 0 and res.summary["steps"] > 100, res.summary
             for m in ("full", "prediction", "negotiation"):
                 assert res.summary["monitors"][m]["verdicts"] == res.summary["steps"]
-            arb = stats_of(session, "arbiter")
             assert arb["arbiter-0"]["counters"].get("pending_handed_over", 0) > 0, (
                 arb
             )  # the re-shard happened
