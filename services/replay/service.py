@@ -44,6 +44,10 @@ __all__ = ["ReplayResult", "Replayer"]
 _log = logging.getLogger("nabrt.replay")
 
 
+class _Stalled(Exception):
+    """The stages stopped answering while frames were still to be published (see ``_heal_if_stalled``)."""
+
+
 @dataclass
 class ReplayResult:
     """What happened: the summary (the store's if reachable, else the replay's own), latencies."""
@@ -121,6 +125,8 @@ class Replayer:
         self._n_steps_of: dict[int, int] = {}
         self._subs: list[Any] = []
         self._reason = ""
+        self._publish_resends = 0  # fruitless resends in a row while publishing waits for room
+        self._verified_at_resend = 0
 
     # -- wire ---------------------------------------------------------------------------------
     def _control(self, kind: str) -> Any:
@@ -238,6 +244,10 @@ class Replayer:
             complete = True
             if wait:
                 complete = self._wait_all(wait_timeout_s)
+        except _Stalled as exc:
+            self._reason = str(exc)
+            complete = False
+            _log.error("replay of %s into run %s: %s", self.log_name, self.run, exc)
         finally:
             for s in self._subs:
                 try:
@@ -299,6 +309,9 @@ class Replayer:
         return len(seqs)
 
     def _heal_if_stalled(self) -> None:
+        """While publishing waits for room: resend after a router outage, and after ``stall_s``
+        without a verdict; past ``max_resends`` fruitless resends, :class:`_Stalled` ends the replay
+        (a dead stage would otherwise keep the window full for ever)."""
         if not self._router_connected():
             while not self._router_connected():
                 time.sleep(0.05)
@@ -307,8 +320,19 @@ class Replayer:
             return
         with self._lock:
             stalled = time.monotonic() - self._last_progress > self.stall_s
-        if stalled:
-            self._resend()
+            verified = self._verified
+        if not stalled:
+            return
+        if verified > self._verified_at_resend:
+            self._publish_resends = 0  # verdicts came after the last resend: it was not fruitless
+        if self._publish_resends >= self.max_resends:
+            raise _Stalled(
+                f"no progress after {self._publish_resends} resends while publishing "
+                f"(window of {self.window.limit} pair-steps full)"
+            )
+        self._publish_resends += 1
+        self._verified_at_resend = verified
+        self._resend()
 
     def _wait_all(self, timeout_s: float | None) -> bool:
         from nabrt.common import keys
