@@ -32,6 +32,8 @@ __all__ = [
     "LaneMap",
     "load_map",
     "load_map_for_log",
+    "map_warnings",
+    "MAP_MISMATCH_M",
     "utm_project",
     "lanelet2_available",
     "VEHICLE_SUBTYPES",
@@ -461,3 +463,43 @@ def load_map_for_log(log_path: str | Path, *, backend: str = "auto") -> LaneMap 
 
     osm = find_map(log_path)
     return None if osm is None else load_map(osm, map_origin(log_path), backend=backend)
+
+
+#: median distance (m) of a log's vehicle positions to the nearest lane centreline above which a map
+#: is reported as not matching the log (vehicles on their lanes: well under 2 m)
+MAP_MISMATCH_M = 5.0
+
+
+def map_warnings(log_path: str | Path, map_path: str | Path, max_points: int = 4000) -> list[str]:
+    """Warnings about using ``map_path`` with the log at ``log_path``: an origin that defaulted to
+    (0, 0) (no ``meta_data.csv`` beside the log), and a map whose lanes are far from the log's tracks
+    (median distance of vehicle positions to the nearest centreline > :data:`MAP_MISMATCH_M`).
+    Raises ``common.maps.MapError`` / ``common.logs.LogError`` for unreadable files."""
+    from nabrt.common.logs import load_log, map_origin, read_meta
+
+    out = []
+    log_path = Path(log_path)
+    if read_meta(log_path) is None:
+        out.append(
+            f"{log_path} has no meta_data.csv beside it: its origin defaulted to (0, 0) (lat, lon), so "
+            f"the map is projected as if the log's frame were centred there"
+        )
+    lane_map = load_map(map_path, map_origin(log_path))
+    log = load_log(log_path)
+    xs = [np.asarray(t.x, dtype=np.float64) for t in log.vehicles()]
+    ys = [np.asarray(t.y, dtype=np.float64) for t in log.vehicles()]
+    if not xs:
+        return out
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    if x.size > max_points:  # an even subsample: the median does not need every sample
+        idx = np.linspace(0, x.size - 1, max_points).astype(np.int64)
+        x, y = x[idx], y[idx]
+    d = lane_map.distance_to_centerlines(x, y)
+    med, p90 = float(np.median(d)), float(np.percentile(d, 90))
+    if med > MAP_MISMATCH_M:
+        out.append(
+            f"map {map_path} does not match {log_path.name}: the median distance of its vehicle positions "
+            f"to the nearest lane centreline is {med:.1f} m (90th percentile {p90:.1f} m, {x.size} "
+            f"positions; above {MAP_MISMATCH_M:g} m): predictions fall back to the full bound (off map)"
+        )
+    return out

@@ -8,7 +8,7 @@ import shutil
 import subprocess
 import sys
 
-from nabrt.services.stack_cli import MAP_MISMATCH_M, map_warnings
+from nabrt.common.maps import MAP_MISMATCH_M, map_warnings
 
 from services_helpers import LOG_007, REPO, free_endpoint
 

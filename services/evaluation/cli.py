@@ -21,8 +21,7 @@ def _eval(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, **profile_overrides(args))
     if args.map is not None:
         from nabrt.common.logs import LogError
-        from nabrt.common.maps import MapError
-        from nabrt.services.stack_cli import map_warnings
+        from nabrt.common.maps import MapError, map_warnings
 
         for track in args.tracks:
             try:

@@ -67,12 +67,25 @@ class LogRun:
         name: str,
         pairs: list[tuple[int, int]],
         verdicts: dict[tuple[int, int], list[Verdict]],
-        **recorded: Any,
+        *,
+        predictions: dict[int, dict[int, Any]],
+        negotiations: dict[int, dict[tuple[int, int], Any]],
+        wall_s: float,
+        pipeline_summary: dict[str, Any],
     ) -> LogRun:
-        """The run with its per-pair results (:func:`results_from_verdicts`); ``recorded``: the
-        other fields (stage outputs, wall time, pipeline summary)."""
-        results = results_from_verdicts(log, name, pairs, verdicts)
-        return cls(log=log, name=name, pairs=pairs, verdicts=verdicts, results=results, **recorded)
+        """The run with its per-pair results (:func:`results_from_verdicts`) beside the recorded
+        stage outputs, the wall time and the pipeline's summary."""
+        return cls(
+            log=log,
+            name=name,
+            pairs=pairs,
+            verdicts=verdicts,
+            results=results_from_verdicts(log, name, pairs, verdicts),
+            predictions=predictions,
+            negotiations=negotiations,
+            wall_s=wall_s,
+            pipeline_summary=pipeline_summary,
+        )
 
 
 def group_verdicts(verdicts: Sequence[Verdict]) -> dict[tuple[int, int], list[Verdict]]:
