@@ -28,12 +28,15 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nabrt.brt_cache.grid import Grid, grid_from_config
 from nabrt.brt_cache.lattice import Lattice
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = [
     "FORMAT_VERSION",
@@ -62,7 +65,7 @@ class CacheError(RuntimeError):
     """A BRT cache is missing, incomplete, corrupt or built for other parameters."""
 
 
-def cache_params(cfg) -> dict[str, Any]:
+def cache_params(cfg: Config) -> dict[str, Any]:
     """Every parameter the values depend on (what the cache id hashes and the manifest records)."""
     from nabrt.brt_cache.solver import ACCURACY, SOLVER_VERSION, target_spec
 
@@ -109,7 +112,7 @@ def cache_id(params: dict[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def cache_dir(cfg) -> Path:
+def cache_dir(cfg: Config) -> Path:
     """Where the configured cache lives (whether or not it is built)."""
     return cfg.cache_root() / cache_id(cache_params(cfg))
 
@@ -505,7 +508,7 @@ def _accuracy_check(cfg, params: dict[str, Any], device, backend: str = "auto") 
     return {"this_grid": own, "reference_table": EXACT_TABLE}
 
 
-def ensure_cache(cfg, progress: bool = True) -> Path:
+def ensure_cache(cfg: Config, progress: bool = True) -> Path:
     """The configured cache's directory, building it on first use; cheap when it is already complete."""
     directory = cache_dir(cfg)
     params = cache_params(cfg)

@@ -20,14 +20,17 @@ the monitor's own model.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = ["collision_size_m", "outside_grid_safe", "saturated_path_m"]
 
 
-def collision_size_m(cfg: Any) -> float:
+def collision_size_m(cfg: Config) -> float:
     """Largest centre distance at which the collision set can be reached (cars: the sum of the two
     boxes' half-diagonals; box: its circumradius; disc: its radius)."""
     from nabrt.brt_cache.targets import target_reach_m, target_spec
@@ -54,7 +57,7 @@ def saturated_path_m(v0_mps: Any, a_mps2: Any, horizon_s: float, v_max_mps: floa
     return np.maximum(path, 0.0)
 
 
-def outside_grid_safe(states: np.ndarray, cfg: Any, a_h_max_mps2: Any = None) -> np.ndarray:
+def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None) -> np.ndarray:
     """True where the distance bound proves a Cartesian state ``(x_rel, y_rel, psi_rel, v_r, v_h)``
     safe for a human whose acceleration is at most ``a_h_max_mps2`` (scalar or per state; default:
     the physical limit ``limits.a_h_mps2[1]``). Non-finite states and bounds are never safe.

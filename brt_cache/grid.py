@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = ["Grid", "grid_from_config", "relative_grid"]
 
@@ -90,6 +94,6 @@ def relative_grid(shape, extent_x_m: float, extent_y_m: float, v_max_mps: float)
     )
 
 
-def grid_from_config(cfg) -> Grid:
+def grid_from_config(cfg: Config) -> Grid:
     """The configured BRT grid (``grid.*`` and ``limits.v_max_mps``)."""
     return relative_grid(cfg.grid.shape, cfg.grid.extent_x_m, cfg.grid.extent_y_m, cfg.limits.v_max_mps)

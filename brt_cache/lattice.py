@@ -16,8 +16,12 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = ["FULL", "Lattice", "entry_id", "parse_entry_id"]
 
@@ -62,7 +66,7 @@ class Lattice:
         object.__setattr__(self, "a_points_mps2", pts)
 
     @classmethod
-    def from_config(cls, cfg) -> Lattice:
+    def from_config(cls, cfg: Config) -> Lattice:
         """Points from ``limits.a_h_mps2`` at ``cache.a_lattice_step_mps2`` spacing (both ends kept)."""
         lo, hi = cfg.limits.a_h_mps2
         step = cfg.cache.a_lattice_step_mps2
@@ -73,7 +77,7 @@ class Lattice:
         return cls(
             tuple(round(p, 6) for p in pts),
             cfg.cache.omega_margin_radps,
-            tuple(cfg.limits.a_h_mps2),
+            (float(lo), float(hi)),
             cfg.limits.omega_h_max_radps,
         )
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +24,9 @@ from nabrt.brt_cache.lookup_kernel import (
     LookupResult,
     interpolate,
 )
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = ["BRTSet", "LookupResult", "interpolate", "safety_control"]
 
@@ -218,7 +221,7 @@ def _read(directory: Path) -> dict[str, Any]:
     return read_manifest(Path(directory))
 
 
-def safety_control(states: np.ndarray, gradients: np.ndarray, cfg) -> np.ndarray:
+def safety_control(states: np.ndarray, gradients: np.ndarray, cfg: Config) -> np.ndarray:
     """The robot control (a_r, delta_f) maximising grad V · f (common.dynamics.optimal_control), (N,2)."""
     from nabrt.common.dynamics import optimal_control, robot_limits_from_config
 

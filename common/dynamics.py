@@ -28,9 +28,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = [
     "RobotLimits",
@@ -122,7 +125,7 @@ def delta_from_beta(beta: Any, l_r: float, l_f: float) -> Any:
     return xp.arctan((l_r + l_f) / l_r * xp.tan(beta))
 
 
-def robot_limits_from_config(cfg) -> RobotLimits:
+def robot_limits_from_config(cfg: Config) -> RobotLimits:
     """The robot's control box from ``limits.*``."""
     lo, hi = cfg.limits.a_r_mps2
     return RobotLimits(
@@ -130,7 +133,7 @@ def robot_limits_from_config(cfg) -> RobotLimits:
     )
 
 
-def human_bounds_full(cfg) -> HumanBounds:
+def human_bounds_full(cfg: Config) -> HumanBounds:
     """The full human bound (``limits.a_h_mps2``, ``|omega_h| <= limits.omega_h_max_radps``)."""
     lo, hi = cfg.limits.a_h_mps2
     return HumanBounds.symmetric(lo, hi, cfg.limits.omega_h_max_radps)

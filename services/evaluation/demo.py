@@ -18,7 +18,10 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 __all__ = [
     "DEMO_LOG",
@@ -90,7 +93,7 @@ def print_pairs(summary: dict[str, Any]) -> None:
 
 
 def run_demo(
-    cfg: Any, out_dir: str | Path = "nabrt-demo", inprocess: bool = False, closed_loop: bool = True
+    cfg: Config, out_dir: str | Path = "nabrt-demo", inprocess: bool = False, closed_loop: bool = True
 ) -> int:
     """Run the demo; returns the exit code."""
     from nabrt.services.evaluation.evaluate import EvalError, print_table, run_evaluation

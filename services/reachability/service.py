@@ -17,11 +17,15 @@ from __future__ import annotations
 import json
 import logging
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from nabrt.common.keys import parse_params
+
+if TYPE_CHECKING:
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.config import Config
 
 __all__ = ["LookupHandler", "ReachabilityService", "serve", "parse_params"]
 
@@ -92,7 +96,7 @@ class LookupHandler:
         ).to_wire()
 
 
-def open_brt(cfg: Any) -> Any:
+def open_brt(cfg: Config) -> BRTSet:
     """The configured BRT set (built on first use), memory-mapped."""
     from nabrt.brt_cache.cache import ensure_cache
     from nabrt.brt_cache.lookup import BRTSet
@@ -104,7 +108,7 @@ class ReachabilityService:
     """Builds the ``Service`` lazily so that importing this module needs no Zenoh."""
 
     @staticmethod
-    def create(cfg: Any, worker: str | None, brt: Any = None, session: Any = None) -> Any:
+    def create(cfg: Config, worker: str | None, brt: Any = None, session: Any = None) -> Any:
         from nabrt.common import keys
         from nabrt.common.messages import ErrorCode, MessageError
         from nabrt.common.service import Service
@@ -167,6 +171,6 @@ class ReachabilityService:
         return _Svc(cfg, "reachability", worker, session=session)
 
 
-def serve(cfg: Any, worker: str | None = None, brt: Any = None) -> int:
+def serve(cfg: Config, worker: str | None = None, brt: BRTSet | None = None) -> int:
     """Run one reachability worker until SIGINT/SIGTERM."""
     return ReachabilityService.create(cfg, worker, brt).run_forever()
