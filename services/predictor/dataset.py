@@ -78,10 +78,22 @@ class Windows:
 
 
 def windows_from_log(
-    log: Log, history_s: float, horizon_s: float, dt_s: float, *, stride: int = 1, vehicles_only: bool = True
+    log: Log,
+    history_s: float,
+    horizon_s: float,
+    dt_s: float,
+    *,
+    stride: int = 1,
+    vehicles_only: bool = True,
+    min_history_s: float | None = None,
 ) -> Windows:
-    """Every window of every (vehicle) track of one :class:`common.logs.Log`, every ``stride`` steps."""
+    """Every window of every (vehicle) track of one :class:`common.logs.Log`, every ``stride`` steps.
+
+    ``min_history_s`` (default: the full ``history_s``) below ``history_s`` also cuts windows at the
+    start of each segment, whose history grid is NaN before the track's first sample: a track that
+    just appeared, as the service sees it."""
     h_steps = int(round(history_s / dt_s))
+    m_steps = h_steps if min_history_s is None else max(0, min(h_steps, int(round(min_history_s / dt_s))))
     f_steps = int(round(horizon_s / dt_s))
     dt_ms = dt_s * 1000.0
     rec = recording_of(log.name)
@@ -91,7 +103,7 @@ def windows_from_log(
     for tr in tracks:
         for a, b in tr.segments:
             t = np.asarray(tr.t_ms[a:b], dtype=np.float64)
-            if b - a < h_steps + f_steps + 1:
+            if b - a < m_steps + f_steps + 1:
                 continue
             if np.any(np.abs(np.diff(t) - dt_ms) > dt_ms / 4):
                 # irregular sampling inside a segment: resample is not worth it for training
@@ -100,10 +112,10 @@ def windows_from_log(
                     continue
             x, y = np.asarray(tr.x[a:b], float), np.asarray(tr.y[a:b], float)
             speed, accel, omega = smooth_kinematics(x, y, dt_s)
-            for i in range(h_steps, (b - a) - f_steps, stride):
+            for i in range(m_steps, (b - a) - f_steps, stride):
                 if abs((t[i + f_steps] - t[i]) - f_steps * dt_ms) > dt_ms / 2:
                     continue
-                lo = i - h_steps
+                lo = max(0, i - h_steps)
                 hs.append(
                     history_from_states(
                         t[lo : i + 1],
