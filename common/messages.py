@@ -617,6 +617,10 @@ class Frame(Message):
             raise MessageError("Frame.agents: duplicate track_id")
 
 
+#: RunControl.pacing values
+PACINGS = ("realtime", "offline")
+
+
 @dataclass(frozen=True, eq=False)
 class RunControl(Message):
     """Start (with the pair list) or end marker of one log's replay in a run."""
@@ -627,6 +631,9 @@ class RunControl(Message):
     pairs: tuple[tuple[int, int], ...]
     n_frames: int
     last_seq: int
+    # "offline" (--speed max): the arbiter waits for every stage that has a live worker instead of
+    # timing a step out, so verdicts do not depend on load; "realtime": deadlines apply
+    pacing: str = "realtime"
 
     _kinds = {
         "run": _ID,
@@ -635,6 +642,7 @@ class RunControl(Message):
         "pairs": _Seq(_Seq(_TRACK, 2, 2), MAX_PAIRS),
         "n_frames": _Int(0),
         "last_seq": _Int(-1),
+        "pacing": _Str(choices=PACINGS),
     }
 
     def _validate(self) -> None:
