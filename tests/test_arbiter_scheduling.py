@@ -2,7 +2,8 @@
 
 Deadlines (prediction from the frame's arrival, negotiation from the prediction's, extended while a
 stage is behind but progressing, none for a stage without workers), handover of lost shards and
-their reclaim after the grace, takeover of gained shards, early frames, pruning, bad input.
+their reclaim after the grace, takeover of gained shards, early frames, pruning, bad input; offline
+pacing (no deadlines while a stage is alive, bounded lookup retries).
 """
 
 from __future__ import annotations
@@ -341,3 +342,132 @@ def test_pruning_keeps_unverified_frames_and_drops_old_verified_ones():
         h.core.on_frame(_frame(3, t_ms=(n + 1) * 100))
     assert h.core.stats.get("frames_stale") == 1
     assert not h.out  # wa never owned the pair
+
+
+# -- offline pacing (RunControl.pacing = "offline": a replay at --speed max) ---------------------
+
+
+def _offline_start(pairs=((1, 2),), run="r", log="L"):
+    return RunControl(
+        run=run, log=log, kind="start", pairs=tuple(pairs), n_frames=0, last_seq=-1, pacing="offline"
+    )
+
+
+def test_offline_pacing_waits_for_a_live_stage_past_every_deadline():
+    h = _core()
+    h.core.on_control(_offline_start())
+    h.core.on_frame(_frame(0))
+    h.clock.advance(100 * (PRED_MS + NEGO_MS) / 1000)  # far past both deadlines and the handover grace
+    assert h.core.step_once() == 0 and h.core.pending
+    h.core.on_prediction(_pred(2, 0))
+    h.clock.advance(100 * NEGO_MS / 1000)
+    assert h.core.step_once() == 0
+    h.core.on_negotiation(_nego(1, 2, 0))
+    assert h.core.step_once() == 1
+    step = h.arb.steps[0]
+    assert step.prediction is not None and step.negotiation is not None
+    # a realtime log beside it still times out
+    h.core.on_control(_start(log="RT"))
+    h.core.on_frame(_frame(0, log="RT"))
+    h.clock.advance(PRED_MS / 1000 + 0.001)
+    assert h.core.step_once() == 1 and h.arb.steps[-1].prediction is None
+
+
+def test_offline_pacing_still_degrades_at_once_when_a_stage_has_no_live_worker():
+    h = _core(alive=False)
+    h.core.on_control(_offline_start())
+    h.core.on_frame(_frame(0))
+    assert h.core.step_once() == 1
+    assert h.arb.steps[0].prediction_note == "predictor not running"
+
+
+def test_offline_pacing_applies_to_steps_already_pending_when_the_marker_comes():
+    h = _core()
+    h.core.on_control(_start())
+    h.core.on_frame(_frame(0))
+    h.core.on_control(_offline_start())  # e.g. a late-joining arbiter asked for the marker
+    h.clock.advance(10 * PRED_MS / 1000)
+    assert h.core.step_once() == 0
+
+
+class FlakyLookup:
+    """Fails the first ``n`` calls (as a timed-out query would), then answers."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.calls = 0
+
+    def __call__(self, states, entry_sets, set_index):
+        self.calls += 1
+        if self.calls <= self.n:
+            raise TimeoutError("query timed out")
+        return None
+
+
+class FailSafeArbiter(RecordingArbiter):
+    """Like ``logic.Arbiter``: a lookup that raises makes every monitor of the batch a breach."""
+
+    def decide(self, steps, lookup):
+        try:
+            return super().decide(steps, lookup)
+        except TimeoutError:
+            self.steps.extend(steps)
+            return [
+                Decision(
+                    s,
+                    tuple(
+                        MonitorDecision(m, -1e9, True, ("full",), True, "lookup failed", (0.0, 0.0))
+                        for m in MONITORS
+                    ),
+                )
+                for s in steps
+            ]
+
+
+def _flaky_core(fails: int):
+    h = _core()
+    h.core.lookup = FlakyLookup(fails)
+    h.core.arbiter = FailSafeArbiter()
+    return h
+
+
+def test_offline_pacing_retries_a_failed_lookup_instead_of_failing_safe():
+    from nabrt.services.arbiter.scheduling import OFFLINE_LOOKUP_RETRY_S
+
+    h = _flaky_core(2)
+    h.core.on_control(_offline_start())
+    h.core.on_frame(_frame(0))
+    h.core.on_prediction(_pred(2, 0))
+    h.core.on_negotiation(_nego(1, 2, 0))
+    assert h.core.step_once() == 1 and not h.out  # decided, but the lookup failed: not published
+    assert h.core.stats.get("offline_lookup_retries") == 1
+    assert h.core.step_once() == 0  # not before the retry time
+    h.clock.advance(OFFLINE_LOOKUP_RETRY_S)
+    assert h.core.step_once() == 1 and not h.out
+    h.clock.advance(OFFLINE_LOOKUP_RETRY_S)
+    assert h.core.step_once() == 1 and len(h.out) == 1 and not h.core.pending
+    assert h.core.lookup.calls == 3 and not h.out[0][1].monitors[0].breach
+
+
+def test_offline_pacing_fails_safe_after_the_last_lookup_try():
+    from nabrt.services.arbiter.scheduling import OFFLINE_LOOKUP_RETRY_S, OFFLINE_LOOKUP_TRIES
+
+    h = _flaky_core(10**6)
+    h.core.on_control(_offline_start())
+    h.core.on_frame(_frame(0))
+    h.core.on_prediction(_pred(2, 0))
+    h.core.on_negotiation(_nego(1, 2, 0))
+    for _ in range(OFFLINE_LOOKUP_TRIES):
+        h.core.step_once()
+        h.clock.advance(OFFLINE_LOOKUP_RETRY_S)
+    assert len(h.out) == 1 and h.core.lookup.calls == OFFLINE_LOOKUP_TRIES and not h.core.pending
+    assert all(m.breach and m.degraded for m in h.out[0][1].monitors)
+
+
+def test_realtime_pacing_does_not_retry_a_failed_lookup():
+    h = _flaky_core(1)
+    h.core.on_control(_start())
+    h.core.on_frame(_frame(0))
+    h.core.on_prediction(_pred(2, 0))
+    h.core.on_negotiation(_nego(1, 2, 0))
+    assert h.core.step_once() == 1 and len(h.out) == 1 and h.out[0][1].monitors[0].breach

@@ -15,6 +15,13 @@ messages and a fake clock.
   with no live worker is not waited for. The fail-safe rules (``logic.Arbiter``) then degrade what is
   missing. Ready steps are decided in batches (at most ``service.max_batch // 3`` steps), with one
   lookup call.
+* Pacing (``RunControl.pacing``, per run and log): ``realtime`` as above; ``offline`` (a replay at
+  ``--speed max``, paced by the replay's window instead of the clock) has no deadlines while the
+  stage has a live worker, so a slow stage never turns into a fail-safe verdict and the same log
+  gives the same verdicts at any load. The safety nets stay: a stage with no live worker is not
+  waited for (degrades at once), the replay resends what gets no verdict and gives up after
+  ``max_resends``, and a failed lookup is retried ``OFFLINE_LOOKUP_TRIES`` times before its steps
+  fail safe.
 * Handover: when the live set changes, the unverified buffered steps of newly owned shards are
   recomputed; pending steps of lost shards are watched until someone's verdict is seen, and decided
   here if none comes within the grace (prediction + negotiation + lookup timeouts).
@@ -46,6 +53,10 @@ _log = logging.getLogger("nabrt.arbiter")
 
 _MIN_FRAMES_KEPT = 512
 _MAX_FRAMES_KEPT = 50_000  # per log: beyond this even frames with unverified steps are dropped
+#: offline pacing: a batch whose lookup failed is tried this many times in all before failing safe
+OFFLINE_LOOKUP_TRIES = 5
+#: offline pacing: seconds between two tries of a failed lookup
+OFFLINE_LOOKUP_RETRY_S = 0.5
 
 #: ``publish(run, shard, verdict)``: send one verdict (the shell puts it on ``keys.verdict``).
 Publish = Callable[[str, int, Verdict], None]
@@ -76,6 +87,9 @@ class PendingStep:
     nego_deadline_s: float | None = None  # set once the prediction arrived
     pred_at_s: float | None = None
     nego_at_s: float | None = None
+    offline: bool = False  # the log's pacing is offline: no deadlines while the stage is alive
+    lookup_tries: int = 0  # failed lookups so far (offline retries)
+    retry_at_s: float = 0.0  # offline: not before this time (after a failed lookup)
 
 
 @dataclass
@@ -93,6 +107,7 @@ class RunState:
     by_ego: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → ego → others
     by_other: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → other → egos
     pairset: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict)
+    offline: set[str] = field(default_factory=set)  # logs whose pacing is offline
 
     def set_pairs(self, log: str, pairs: tuple[tuple[int, int], ...]) -> None:
         self.pairs[log] = pairs
@@ -254,6 +269,14 @@ class ArbiterCore:
     def on_control(self, msg: RunControl) -> None:
         with self.lock:
             rs = self._run(msg.run)
+            # start and end markers of one replay carry the same pacing
+            if getattr(msg, "pacing", "realtime") == "offline":
+                rs.offline.add(msg.log)
+            else:
+                rs.offline.discard(msg.log)
+            for k, p in self.pending.items():
+                if k[0] == msg.run and k[1] == msg.log:
+                    p.offline = msg.log in rs.offline
             if msg.kind == "start" or (msg.pairs and msg.log not in rs.pairs):
                 rs.set_pairs(msg.log, tuple((int(e), int(o)) for e, o in msg.pairs))
                 early = rs.early.pop(msg.log, [])
@@ -334,7 +357,15 @@ class ArbiterCore:
             key = (run, frame.log, ego, other, frame.seq)
             if key[1:] in rs.verified or key in self.pending:
                 continue
-            p = PendingStep(frame.log, ego, other, frame.seq, now, now + self.pred_timeout_s)
+            p = PendingStep(
+                frame.log,
+                ego,
+                other,
+                frame.seq,
+                now,
+                now + self.pred_timeout_s,
+                offline=frame.log in rs.offline,
+            )
             pred = rs.preds.get((frame.log, other, frame.seq))
             if pred is not None:
                 p.pred_at_s = now
@@ -430,6 +461,9 @@ class ArbiterCore:
         nego_alive = self._alive("negotiation")
         if not pred_alive:
             return p.arrived_s, p.pred_at_s if p.pred_at_s is not None else p.arrived_s
+        if p.offline:
+            # paced by the replay's window, not the clock: wait for a live stage however slow
+            return _NEVER, (p.pred_at_s if not nego_alive else _NEVER) if p.pred_at_s is not None else None
         pd = p.pred_deadline_s
         prog = self._pred_progress.get((key[0], key[1]))
         if prog is not None and prog[1] < p.seq:
@@ -471,6 +505,10 @@ class ArbiterCore:
                     else:
                         nxt = min(nxt, nd)
             self._next_scan_s = nxt
+        later = [k for k in ready if self.pending[k].retry_at_s > now]
+        if later:  # offline steps whose lookup failed: not before their retry time
+            ready = [k for k in ready if self.pending[k].retry_at_s <= now]
+            self._next_scan_s = min(self._next_scan_s, min(self.pending[k].retry_at_s for k in later))
         ready = sorted(set(ready), key=lambda k: (k[0], k[1], k[4], k[2], k[3]))
         if len(ready) > self.max_steps_per_batch:
             self._ready_keys.update(ready[self.max_steps_per_batch :])
@@ -558,6 +596,8 @@ class ArbiterCore:
         t1 = time.perf_counter()
         per_lookup_ms = timed.ms
         decide_ms = (t1 - t0) * 1000.0 - per_lookup_ms
+        if timed.error is not None:
+            decisions, meta = self._retry_offline(decisions, meta, timed.error)
         for d, (run, p) in zip(decisions, meta):
             done = self.clock()
             lat = {
@@ -582,6 +622,32 @@ class ArbiterCore:
                 self.stats.record("publish", 0.0, f"cannot publish verdict: {type(exc).__name__}: {exc}")
         return len(steps)
 
+    def _retry_offline(
+        self, decisions: list[Any], meta: list[tuple[str, PendingStep]], error: str
+    ) -> tuple[list[Any], list[tuple[str, PendingStep]]]:
+        """After a failed lookup: offline steps with tries left go back to pending (retried after
+        ``OFFLINE_LOOKUP_RETRY_S``) instead of failing safe; the rest are published as decided."""
+        keep_d: list[Any] = []
+        keep_m: list[tuple[str, PendingStep]] = []
+        retry_at = self.clock() + OFFLINE_LOOKUP_RETRY_S
+        n = 0
+        with self.lock:
+            for d, (run, p) in zip(decisions, meta):
+                if p.offline and p.lookup_tries + 1 < OFFLINE_LOOKUP_TRIES:
+                    p.lookup_tries += 1
+                    p.retry_at_s = retry_at
+                    self.pending.setdefault((run, p.log, p.ego, p.other, p.seq), p)
+                    n += 1
+                else:
+                    keep_d.append(d)
+                    keep_m.append((run, p))
+            if n:
+                self._next_scan_s = min(self._next_scan_s, retry_at)
+        if n:
+            self.stats.incr("offline_lookup_retries", n)
+            _log.warning("%s: lookup failed (%s): %d offline steps retried later", self.worker, error, n)
+        return keep_d, keep_m
+
     def next_deadline(self) -> float | None:
         """When the next deadline scan is due (monotonic seconds)."""
         with self.lock:
@@ -590,14 +656,21 @@ class ArbiterCore:
             return self._next_scan_s if self.pending else None
 
 
+_NEVER = float("inf")
+
+
 class _TimedLookup:
     def __init__(self, inner: LookupFn) -> None:
         self.inner = inner
         self.ms = 0.0
+        self.error: str | None = None  # the lookup raised (the arbiter then fails the steps safe)
 
     def __call__(self, *a: Any) -> Any:
         t0 = time.perf_counter()
         try:
             return self.inner(*a)
+        except Exception as exc:
+            self.error = f"{type(exc).__name__}: {exc}"[:200]
+            raise
         finally:
             self.ms += (time.perf_counter() - t0) * 1000.0
