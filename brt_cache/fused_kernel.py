@@ -17,6 +17,7 @@ from zero, ghost j beyond an end = end + j * sign(end) * |end - neighbour|.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from functools import cached_property
@@ -64,24 +65,35 @@ class FusedTables:
     inv_lr: float
     alphas: tuple[np.ndarray, ...]  # one dissipation coefficient array per dimension (five)
 
-    @cached_property
+    @property
     def row_tables(self) -> tuple[np.ndarray, ...]:
         """The same coefficients laid out per node of a row e = (i2 * n3 + i3) * n4 + i4 (a row: all
         nodes at fixed (b, x, y), contiguous), so that the kernel's Hamiltonian is one loop over a row:
         vr, sm, cm, tm, r_lo, r_hi, vh_cos, vh_sin (n2 * m,), h_lo, h_hi (B * n2 * m,); the x, y and psi
         dissipation expanded over psi (a row's coefficients contiguous), and the v_h dissipation
         transposed to e' = i4 * n3 + i3 within a plane."""
+        st = self._static_rows
+        return (*st[:8], *self._human_rows, *st[8:])
+
+    @cached_property
+    def _human_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        n2, n3, n4 = self.vh_cos.shape[0], len(self.vr), self.vh_cos.shape[1]
+
+        def per_psi_vh(v: np.ndarray) -> np.ndarray:  # (k, n4) -> (k * n2 * n3 * n4,)
+            return np.ascontiguousarray(
+                np.broadcast_to(v[:, None, None, :], (v.shape[0], n2, n3, n4)), np.float32
+            ).reshape(-1)
+
+        return per_psi_vh(self.h_lo), per_psi_vh(self.h_hi)
+
+    @cached_property
+    def _static_rows(self) -> tuple[np.ndarray, ...]:
         n2, n3, n4 = self.vh_cos.shape[0], len(self.vr), self.vh_cos.shape[1]
 
         def per_vr(v: np.ndarray) -> np.ndarray:
             return np.ascontiguousarray(np.broadcast_to(v[None, :, None], (n2, n3, n4)), np.float32).reshape(
                 -1
             )
-
-        def per_psi_vh(v: np.ndarray) -> np.ndarray:  # (k, n4) or (n2, n4) -> (k * n2 * n3 * n4,)
-            return np.ascontiguousarray(
-                np.broadcast_to(v[:, None, None, :], (v.shape[0], n2, n3, n4)), np.float32
-            ).reshape(-1)
 
         vh_cos = np.ascontiguousarray(
             np.broadcast_to(self.vh_cos[:, None, :], (n2, n3, n4)), np.float32
@@ -103,12 +115,21 @@ class FusedTables:
             per_vr(self.r_hi),
             vh_cos,
             vh_sin,
-            per_psi_vh(self.h_lo),
-            per_psi_vh(self.h_hi),
             *over_psi,
             np.ascontiguousarray(self.alphas[3], np.float32),
             a4t,
         )
+
+    def with_human_accel(self, h_lo: np.ndarray, h_hi: np.ndarray) -> FusedTables:
+        """The same tables with other (B, n4) human acceleration bounds: one solver step of a
+        time-varying band. The grid-sized static rows are shared, not rebuilt."""
+        if h_lo.shape != self.h_lo.shape or h_hi.shape != self.h_hi.shape:
+            raise ValueError(f"human bounds of shape {h_lo.shape}, expected {self.h_lo.shape}")
+        new = dataclasses.replace(
+            self, h_lo=np.ascontiguousarray(h_lo, np.float32), h_hi=np.ascontiguousarray(h_hi, np.float32)
+        )
+        new.__dict__["_static_rows"] = self._static_rows  # cached_property's slot: share, do not rebuild
+        return new
 
     def select(self, indices: list[int]) -> FusedTables:
         """The tables of some batch members (the dissipation stays shared)."""

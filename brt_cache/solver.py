@@ -18,6 +18,9 @@ float32, vectorised, threads chosen by timing), about 10–20 times faster than 
 ``time_integration``, optionally ``torch.compile``) serves CUDA and systems without a fused kernel.
 
 A *batch* of value functions (one per human bound of a lattice) is solved together on one grid.
+A member's acceleration bound may vary in time (``systems.AccelBand``: a band that follows a
+controller's profile): over each step the Hamiltonian then uses the band's hull over that step,
+in both backends; the step and the dissipation stay those of the widest bound.
 Their dissipation alpha is shared — computed for the widest bound of the whole lattice — so a
 narrower bound's BRT stays inside the wider one's (NOTES.md: per-entry dissipation broke nesting).
 """
@@ -354,6 +357,7 @@ def _solve_fused(
     try:
         for idx in chunks:
             sub = tables.select(idx)
+            sub_system = system.select(idx)
             V = np.empty((len(idx),) + grid.shape, dtype=np.float32)
             V[:] = target
             work = [np.empty_like(V) for _ in range(min(2, len(stages)))]
@@ -365,7 +369,9 @@ def _solve_fused(
                 if choice is not None:
                     fk.set_threads(choice.next_threads())
                 ts = time.perf_counter()
-                V = _fused_rk_step(fk, V, work, h, space, stages, grid, sub)
+                acc = sub_system.step_accel(t, t + h, horizon_s)  # a time-varying band: this step's bound
+                step_tables = sub if acc is None else sub.with_human_accel(*acc)
+                V = _fused_rk_step(fk, V, work, h, space, stages, grid, step_tables)
                 if choice is not None:
                     choice.record(time.perf_counter() - ts)
                 t += h
@@ -486,6 +492,8 @@ def _solve(
     done = 0
     work = grid.n_nodes * B * n_steps * scheme.rk
     use_compile = compile == "on" or (compile == "auto" and work > _COMPILE_MIN_WORK)
+    # a time-varying band swaps the Hamiltonian's bound tensors every step: a compiled graph would not see it
+    use_compile = use_compile and all(b is None for b in getattr(system, "bands", [None]))
     compile_s = 0.0
     for idx in chunks:
         sub = system.select(idx)
@@ -499,6 +507,9 @@ def _solve(
             h = min(dt, horizon_s - t)
             if h <= 0:
                 break
+            acc = sub.step_accel(t, t + h, horizon_s)  # a time-varying band: this step's bound
+            if acc is not None:
+                sub.set_step_accel(*acc)
             V = rk_step(rhs, V, h, scheme.rk)
             t += h
             done += 1

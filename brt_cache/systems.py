@@ -10,7 +10,9 @@ to cross-check against hj_reachability on a second system. The closed-form optim
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -29,7 +31,15 @@ from nabrt.common.dynamics import (
 if TYPE_CHECKING:  # torch is imported where a tensor is built: the fused CPU path runs without it
     import torch
 
-__all__ = ["Air3D", "CarGeometry", "RelativeSystem", "System", "compress_constant_axes", "grid_coordinates"]
+__all__ = [
+    "AccelBand",
+    "Air3D",
+    "CarGeometry",
+    "RelativeSystem",
+    "System",
+    "compress_constant_axes",
+    "grid_coordinates",
+]
 
 
 class CarGeometry(Protocol):
@@ -40,6 +50,60 @@ class CarGeometry(Protocol):
 
     @property
     def l_f_m(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class AccelBand:
+    """A time-varying human acceleration bound: a_h(t) in [lo[k], hi[k]] for t in [edges[k], edges[k+1]].
+
+    ``t`` is time from now (the controller's own time, 0 at the lookup), so the band of a profile
+    a(t) +- m reads like the profile. The solver integrates in time-to-go tau = T - t and, over
+    each of its steps, uses the hull of the pieces the step overlaps: piecewise constant per
+    step and never narrower than the band (outward, like the lattice's rounding).
+    """
+
+    edges_s: tuple[float, ...]
+    lo_mps2: tuple[float, ...]
+    hi_mps2: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        e = tuple(float(v) for v in self.edges_s)
+        lo = tuple(float(v) for v in self.lo_mps2)
+        hi = tuple(float(v) for v in self.hi_mps2)
+        if len(e) < 2 or len(lo) != len(e) - 1 or len(hi) != len(lo):
+            raise ValueError("a band needs n + 1 edges and n (lo, hi) pieces")
+        if e[0] != 0.0 or any(b <= a for a, b in zip(e, e[1:])):
+            raise ValueError(f"band edges must start at 0 and increase, got {e}")
+        if not all(math.isfinite(v) for v in e + lo + hi) or any(a > b for a, b in zip(lo, hi)):
+            raise ValueError("band pieces must be finite with lo <= hi")
+        object.__setattr__(self, "edges_s", e)
+        object.__setattr__(self, "lo_mps2", lo)
+        object.__setattr__(self, "hi_mps2", hi)
+
+    @property
+    def horizon_s(self) -> float:
+        return self.edges_s[-1]
+
+    @classmethod
+    def constant(cls, lo: float, hi: float, horizon_s: float) -> AccelBand:
+        return cls((0.0, float(horizon_s)), (float(lo),), (float(hi),))
+
+    def hull(self) -> tuple[float, float]:
+        """The smallest interval holding the whole band (what the dissipation must cover)."""
+        return min(self.lo_mps2), max(self.hi_mps2)
+
+    def hull_over(self, t0: float, t1: float) -> tuple[float, float]:
+        """(lo, hi) over every piece that [t0, t1] (time from now) touches; a point takes its pieces."""
+        e = self.edges_s
+        eps = 1e-9 * max(1.0, e[-1])
+        n = len(self.lo_mps2)
+        if t1 - t0 <= eps:  # a point: the pieces it lies in (both at an edge)
+            ks = [k for k in range(n) if e[k] <= t0 + eps and e[k + 1] >= t0 - eps]
+        else:
+            ks = [k for k in range(n) if e[k] < t1 - eps and e[k + 1] > t0 + eps]
+        if not ks:  # outside the band's time range: the nearest end piece
+            ks = [0] if t1 <= e[0] + eps else [n - 1]
+        return min(self.lo_mps2[k] for k in ks), max(self.hi_mps2[k] for k in ks)
 
 
 class System:
@@ -67,6 +131,17 @@ class System:
         """The coefficients of the fused CPU kernel (``fused_kernel``), or None where it has none."""
         return None
 
+    def step_accel(
+        self, tau0_s: float, tau1_s: float, horizon_s: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per member and v_h node the saturated human acceleration bound over the solver step from
+        time-to-go ``tau0_s`` to ``tau1_s``, or ``None`` when the bounds do not vary in time."""
+        return None
+
+    def set_step_accel(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Use ``step_accel``'s bounds in the torch Hamiltonian (after :meth:`build`)."""
+        raise NotImplementedError
+
 
 def grid_coordinates(grid: Grid, device: torch.device, dtype: torch.dtype) -> list[torch.Tensor]:
     """The grid's coordinate vectors as tensors shaped to broadcast over (B, *grid.shape)."""
@@ -93,6 +168,10 @@ class RelativeSystem(System):
 
     ``dissipation_bounds`` is the (widest) human bound whose magnitudes set the shared
     Lax–Friedrichs coefficients; by default the union of the batch's bounds.
+
+    ``bands`` (one per member, ``None`` for a constant one) make a member's acceleration bound vary
+    in time (:class:`AccelBand`, the time-varying Hamiltonian); its ``humans`` entry must hold the
+    band's hull (checked), which sets the dissipation and the omega bound.
     """
 
     def __init__(
@@ -103,6 +182,7 @@ class RelativeSystem(System):
         humans: Sequence[HumanBounds],
         v_max_mps: float,
         dissipation_bounds: HumanBounds | None = None,
+        bands: Sequence[AccelBand | None] | None = None,
     ) -> None:
         if grid.ndim != 5:
             raise ValueError("RelativeSystem needs a 5-D grid")
@@ -122,6 +202,15 @@ class RelativeSystem(System):
                 max(h.omega_hi_radps for h in humans),
             )
         self.dissipation_bounds = dissipation_bounds
+        self.bands: list[AccelBand | None] = [None] * self.batch if bands is None else list(bands)
+        if len(self.bands) != self.batch:
+            raise ValueError(f"{len(self.bands)} bands for {self.batch} human bounds")
+        for h, band in zip(self.humans, self.bands):
+            if band is None:
+                continue
+            lo, hi = band.hull()
+            if lo < h.a_lo_mps2 - 1e-9 or hi > h.a_hi_mps2 + 1e-9:
+                raise ValueError(f"band hull ({lo}, {hi}) is not inside its human bound {h}")
         self._built = False
 
     def select(self, indices: Sequence[int]) -> RelativeSystem:
@@ -132,6 +221,38 @@ class RelativeSystem(System):
             [self.humans[i] for i in indices],
             self.v_max_mps,
             self.dissipation_bounds,
+            [self.bands[i] for i in indices],
+        )
+
+    def step_accel(
+        self, tau0_s: float, tau1_s: float, horizon_s: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        if all(b is None for b in self.bands):
+            return None
+        for b in self.bands:
+            if b is not None and abs(b.horizon_s - horizon_s) > 1e-6:
+                raise ValueError(f"a band over {b.horizon_s} s cannot be solved over a {horizon_s} s horizon")
+        vh64 = self.grid.coordinate_vectors()[4]
+        los, his = [], []
+        for h, band in zip(self.humans, self.bands):
+            if band is None:
+                a_lo, a_hi = h.a_lo_mps2, h.a_hi_mps2
+            else:  # time-to-go [tau0, tau1] is time from now [T - tau1, T - tau0]
+                a_lo, a_hi = band.hull_over(horizon_s - tau1_s, horizon_s - tau0_s)
+            lo, hi = saturated_accel_bounds(vh64, a_lo, a_hi, self.v_max_mps)
+            los.append(lo)
+            his.append(hi)
+        return np.stack(los), np.stack(his)
+
+    def set_step_accel(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        import torch
+
+        B = self.batch
+        self.h_lo = torch.as_tensor(lo, dtype=self.h_lo.dtype, device=self.h_lo.device).reshape(
+            B, 1, 1, 1, 1, -1
+        )
+        self.h_hi = torch.as_tensor(hi, dtype=self.h_hi.dtype, device=self.h_hi.device).reshape(
+            B, 1, 1, 1, 1, -1
         )
 
     def build(self, device: torch.device, dtype: torch.dtype) -> None:

@@ -209,3 +209,71 @@ def test_cache_built_by_either_backend_holds_the_same_values(tmp_path):
     for e, rec in ma["entries"].items():
         va, vb = np.load(da / rec["file"]), np.load(db / mb["entries"][e]["file"])
         assert np.max(np.abs(va - vb)) < 1e-4 and np.array_equal(va < 0, vb < 0)
+
+
+# --------------------------------------------------------------------------------------------
+# time-varying human acceleration bands (issue 19: BRTs that follow a controller's profile)
+
+from nabrt.brt_cache.systems import AccelBand  # noqa: E402
+
+
+def _solve_bands(humans, bands, horizon=1.0, scheme="low", backend="auto", widest=None):
+    system = RelativeSystem(GRID, CFG.car, ROBOT, humans, 18.0, dissipation_bounds=widest, bands=bands)
+    V, _ = solve_brt(system, L_BOX, horizon, ACCURACY[scheme], threads=1, compile="off", backend=backend)
+    return V
+
+
+@pytest.mark.parametrize("backend", ["fused", "torch"])
+def test_constant_band_reproduces_the_interval_brt_exactly(backend):
+    h = HumanBounds.symmetric(-3, 1, 0.3)
+    band = AccelBand((0.0, 0.4, 1.0), (-3.0, -3.0), (1.0, 1.0))  # two pieces, both the interval
+    V = _solve_bands([h, h], [None, band], backend=backend)
+    assert np.array_equal(V[0], V[1])
+
+
+@pytest.mark.parametrize("backend", ["fused", "torch"])
+def test_narrower_band_gives_a_value_at_least_the_wider_ones(backend):
+    wide = HumanBounds.symmetric(-5, 3, 0.3)
+    # braking first, then anything: inside [-5, 3] at every time
+    band = AccelBand((0.0, 0.3, 0.6, 1.0), (-5.0, -4.0, -5.0), (-2.0, 0.0, 3.0))
+    narrow = HumanBounds.symmetric(-5, 3, 0.3)  # its hull is the wide bound: same dissipation
+    for scheme in ("low", "high"):
+        V = _solve_bands([wide, narrow], [None, band], scheme=scheme, backend=backend, horizon=1.0)
+        d = V[1] - V[0]
+        # first order is monotone in the interior (exact nesting); WENO3 is not, within a small error
+        assert d[1:-1, 1:-1, :, 1:-1, 1:-1].min() >= (-1e-5 if scheme == "low" else -2e-2)
+        assert not np.any((V[1] < 0) & (V[0] >= 0))  # never unsafe where the wider one is safe
+        assert (V[1] < 0).sum() < (V[0] < 0).sum()  # and strictly narrower somewhere
+
+
+def test_band_follows_time_to_go_not_solver_time():
+    """The band's early pieces (time from now) act at the end of the backward solve: a band that
+    brakes hard only at first must differ from the same band reversed in time."""
+    h = HumanBounds.symmetric(-5, 3, 0.3)
+    early = AccelBand((0.0, 0.5, 1.0), (-5.0, 2.0), (-4.0, 3.0))
+    late = AccelBand((0.0, 0.5, 1.0), (2.0, -5.0), (3.0, -4.0))
+    V = _solve_bands([h, h, HumanBounds.symmetric(-5, -4, 0.3)], [early, late, None])
+    assert not np.array_equal(V[0], V[1])
+    assert np.all(np.isfinite(V))
+    Vt = _solve_bands([h, h, HumanBounds.symmetric(-5, -4, 0.3)], [early, late, None], backend="torch")
+    assert np.abs(V - Vt).max() < 1e-4  # both backends integrate the same time-varying Hamiltonian
+
+
+def test_band_hull_must_lie_inside_its_bound_and_match_the_horizon():
+    h = HumanBounds.symmetric(-1, 1, 0.3)
+    with pytest.raises(ValueError, match="not inside"):
+        RelativeSystem(GRID, CFG.car, ROBOT, [h], 18.0, bands=[AccelBand.constant(-2, 1, 1.0)])
+    system = RelativeSystem(GRID, CFG.car, ROBOT, [h], 18.0, bands=[AccelBand.constant(-1, 1, 2.0)])
+    with pytest.raises(ValueError, match="horizon"):
+        solve_brt(system, L_BOX, 1.0, ACCURACY["low"], threads=1)
+    with pytest.raises(ValueError):
+        AccelBand((0.0, 1.0), (1.0,), (0.0,))  # lo > hi
+
+
+def test_band_hull_over_takes_every_touched_piece():
+    b = AccelBand((0.0, 0.5, 1.0, 2.0), (-5.0, -1.0, 0.0), (-4.0, 1.0, 2.0))
+    assert b.hull_over(0.0, 0.5) == (-5.0, -4.0)
+    assert b.hull_over(0.4, 0.6) == (-5.0, 1.0)
+    assert b.hull_over(1.0, 1.0) == (-1.0, 2.0)  # a point on an edge: both pieces
+    assert b.hull_over(1.5, 2.0) == (0.0, 2.0)
+    assert b.hull() == (-5.0, 2.0)
