@@ -33,6 +33,13 @@ __all__ = [
     "KeyPartError",
     "frames",
     "frames_all",
+    "frame_shard",
+    "batch",
+    "BATCH_KINDS",
+    "shard_stream",
+    "ego_shard",
+    "pair_shard",
+    "frame_shards",
     "control",
     "plan",
     "plan_all",
@@ -115,7 +122,40 @@ def frames(run: str, log: str) -> str:
 
 
 def frames_all(run: str) -> str:
-    return f"{PREFIX}/{_run(run)}/frames/*"
+    """Every frame key of ``run``: the old per-log ``frames/<log>`` and the routed
+    ``frames/<shard>/<log>/<seq>`` copies."""
+    return f"{PREFIX}/{_run(run)}/frames/**"
+
+
+def frame_shard(run: str, shard: int | str, log: str, seq: int | str) -> str:
+    """``nabrt/<run>/frames/<shard>/<log>/<seq>``: the copy of one full Frame routed to ``shard``.
+
+    The replay puts one copy per active shard of the frame (:func:`frame_shards`), so a worker
+    receives a frame only through the shards it owns; the seq in the key lets it drop a second copy
+    of a frame it already has without decoding it."""
+    return "/".join([PREFIX, _run(run), "frames", *_parts(shard=shard, log=log, seq=seq)])
+
+
+BATCH_KINDS = ("plan", "pred", "nego", "verdict")
+"""Stage outputs sent as one batch message per (run, log, frame, shard)."""
+
+
+def batch(kind: str, run: str, shard: int | str, log: str, seq: int | str) -> str:
+    """``nabrt/<run>/<kind>/<shard>/<log>/<seq>``: the batch of one stage (``plan``: PlanBatch,
+    ``pred``: PredictionBatch, ``nego``: NegotiationBatch, ``verdict``: VerdictBatch) for every pair
+    (or track) of ``shard`` at frame ``seq`` of ``log``."""
+    if kind not in BATCH_KINDS:
+        raise KeyPartError(f"kind: {kind!r} is not one of {', '.join(BATCH_KINDS)}")
+    return "/".join([PREFIX, _run(run), kind, *_parts(shard=shard, log=log, seq=seq)])
+
+
+def shard_stream(kind: str, shard: int | str, run: str = ANY) -> str:
+    """``nabrt/<run>/<kind>/<shard>/**``: what a worker owning ``shard`` subscribes to (every run by
+    default); ``kind`` is ``frames`` or a batch kind."""
+    if kind != "frames" and kind not in BATCH_KINDS:
+        raise KeyPartError(f"kind: {kind!r} is not frames or one of {', '.join(BATCH_KINDS)}")
+    r = ANY if run == ANY else _run(run)
+    return "/".join([PREFIX, r, kind, *_parts(shard=shard), "**"])
 
 
 def control(run: str) -> str:
@@ -186,7 +226,7 @@ def verdict_runs() -> str:
 _ALL_RUNS = {
     "control": "control",
     "claim": "claim",
-    "frames": "frames/*",
+    "frames": "frames/**",
     "plan": "plan/**",
     "pred": "pred/**",
     "nego": "nego/**",
@@ -197,7 +237,7 @@ _ALL_RUNS = {
 
 def all_runs(kind: str) -> str:
     """The subscription (or queryable) pattern of one kind of key over every run, as the services
-    declare it: ``all_runs("frames")`` = ``nabrt/*/frames/*``, ``all_runs("pred")`` =
+    declare it: ``all_runs("frames")`` = ``nabrt/*/frames/**``, ``all_runs("pred")`` =
     ``nabrt/*/pred/**``, ``all_runs("control")`` = ``nabrt/*/control``, ``all_runs("verdicts")`` =
     the verdict store's ``nabrt/*/verdicts/**``."""
     tail = _ALL_RUNS.get(kind)
@@ -280,6 +320,32 @@ def track_key(log: str, track: int) -> str:
     return f"{check_part(log, 'log')}/{check_part(track, 'track')}"
 
 
+def ego_shard(log: str, ego: int, n_shards: int) -> int:
+    """The routing shard of every pair whose ego is ``ego``: ``shard_of(track_key(log, ego))``.
+
+    Why the ego: all pairs of one ego, its plan and the predictions of its others travel in one
+    batch per frame, and a busy log still spreads over workers (one shard per ego), while a fleet
+    of many logs spreads evenly over the fixed ``n_shards``."""
+    return shard_of(track_key(log, ego), n_shards)
+
+
+def pair_shard(log: str, ego: int, other: int, n_shards: int) -> int:
+    """The shard of the pair (ego, other): its ego's (:func:`ego_shard`); ``other`` is checked only."""
+    check_part(other, "other")
+    return ego_shard(log, ego, n_shards)
+
+
+def frame_shards(
+    log: str, track_ids: Iterable[int], pairs: Iterable[tuple[int, int]], n_shards: int
+) -> frozenset[int]:
+    """The *active* shards of a frame: those of the pairs with their ego or their other present.
+
+    Every such shard gets a copy of the frame, so that a worker owning it has the history of every
+    track of its pairs (the predictor and the negotiation need the samples before a pair starts)."""
+    ids = set(track_ids)
+    return frozenset(ego_shard(log, e, n_shards) for e, o in pairs if e in ids or o in ids)
+
+
 def shard_of(key: str, n_shards: int) -> int:
     """Virtual shard of ``key`` in ``[0, n_shards)``: crc32 of its UTF-8 bytes (stable everywhere)."""
     if isinstance(n_shards, bool) or not isinstance(n_shards, int) or n_shards < 1:
@@ -326,6 +392,7 @@ class ParsedKey:
     track: int | None = None
     ego: int | None = None
     other: int | None = None
+    seq: int | None = None
 
 
 def _int(text: str, key: str) -> int:
@@ -335,7 +402,9 @@ def _int(text: str, key: str) -> int:
 
 
 def parse(key: str) -> ParsedKey:
-    """Split a concrete frames/control/plan/pred/nego/verdict key (e.g. a sample's key)."""
+    """Split a concrete frames/control/plan/pred/nego/verdict key (e.g. a sample's key). Keys of three
+    parts after the kind are the routed ones (shard, log, seq); ``nego``/``verdict`` keys of four
+    parts the old per-pair ones (shard, log, ego, other)."""
     parts = str(key).split("/")
     if len(parts) < 3 or parts[0] != PREFIX:
         raise KeyPartError(f"{key!r}: not a nabrt stage key")
@@ -344,8 +413,8 @@ def parse(key: str) -> ParsedKey:
         return ParsedKey(kind, run, log=rest[0])
     if kind == "control" and not rest:
         return ParsedKey(kind, run)
-    if kind in ("plan", "pred") and len(rest) == 3:
-        return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], track=_int(rest[2], key))
+    if (kind == "frames" or kind in BATCH_KINDS) and len(rest) == 3:  # routed copies and batches
+        return ParsedKey(kind, run, shard=_int(rest[0], key), log=rest[1], seq=_int(rest[2], key))
     if kind in ("nego", "verdict") and len(rest) == 4:
         return ParsedKey(
             kind, run, shard=_int(rest[0], key), log=rest[1], ego=_int(rest[2], key), other=_int(rest[3], key)

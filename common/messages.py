@@ -25,6 +25,7 @@ from __future__ import annotations
 import enum
 import math
 import re
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Self, cast
@@ -49,6 +50,13 @@ __all__ = [
     "MonitorVerdict",
     "Verdict",
     "ErrorReply",
+    "PlanBatch",
+    "PredictionBatch",
+    "NegotiationBatch",
+    "VerdictBatch",
+    "BATCH_TYPES",
+    "unbatch",
+    "verdicts_of",
     "MONITORS",
     "MESSAGE_TYPES",
     "MAX_MESSAGE_BYTES",
@@ -445,7 +453,8 @@ class Message:
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
         cls.TYPE = cls.__name__
-        _REGISTRY[cls.TYPE] = cls
+        if not cls.TYPE.startswith("_"):  # abstract bases (``_Batch``) are not wire types
+            _REGISTRY[cls.TYPE] = cls
 
     def __post_init__(self) -> None:
         d = self.__dict__  # frozen dataclass without slots: normalise in place (hot path)
@@ -904,6 +913,168 @@ class ErrorReply(Message):
             raise MessageError(
                 f"ErrorReply.code: {self.code} is not one of {', '.join(str(int(c)) for c in ErrorCode)}"
             ) from None
+
+
+# --------------------------------------------------------------------------------------
+# Batches: one message per (run, log, frame, shard) and stage (docs/INTERFACES.md, keys.batch)
+
+_SHARD = _Int(0, 65535)
+_N_SHARDS = _Int(1, 65536)
+
+
+def _ego_shard(log: str, ego: int, n_shards: int) -> int:
+    # keys.ego_shard without importing keys (keys stays free of messages and the other way round)
+    return zlib.crc32(f"{log}/{ego}".encode()) % n_shards
+
+
+class _Batch(Message):
+    """Items of one stage for every pair (or track) of one shard at one frame.
+
+    The header (run, log, seq, timestamp_ms, shard, n_shards) is repeated in every item on purpose:
+    an item is a complete message a core can take as it is. ``_EGO`` names the item field whose
+    ego shard must be the batch's (None: not checked, e.g. predictions are of the others)."""
+
+    _ITEMS: ClassVar[str]
+    _EGO: ClassVar[str | None]
+    run: str
+    log: str
+    seq: int
+    timestamp_ms: int
+    shard: int
+    n_shards: int
+
+    @property
+    def items(self) -> tuple[Message, ...]:
+        """The batch's items (Plans, Predictions, NegotiationResults or Verdicts)."""
+        return cast(tuple[Message, ...], getattr(self, self._ITEMS))
+
+    def _validate(self) -> None:
+        tag = self.TYPE
+        if self.shard >= self.n_shards:
+            raise MessageError(f"{tag}.shard: {self.shard} not below n_shards {self.n_shards}")
+        seen: set[Any] = set()
+        for i, it in enumerate(self.items):
+            d = it.__dict__
+            if (d["run"], d["log"], d["seq"], d["timestamp_ms"]) != (
+                self.run,
+                self.log,
+                self.seq,
+                self.timestamp_ms,
+            ):
+                raise MessageError(
+                    f"{tag}.{self._ITEMS}[{i}]: run, log, seq or timestamp differ from the batch"
+                )
+            ident = d.get("track_id", (d.get("ego"), d.get("other")))
+            if ident in seen:
+                raise MessageError(f"{tag}.{self._ITEMS}[{i}]: {ident} appears twice")
+            seen.add(ident)
+            if self._EGO is not None and _ego_shard(self.log, d[self._EGO], self.n_shards) != self.shard:
+                raise MessageError(
+                    f"{tag}.{self._ITEMS}[{i}]: {self._EGO} {d[self._EGO]} is not in shard {self.shard}"
+                )
+
+
+_BATCH_HEAD: dict[str, _Kind] = {
+    "run": _ID,
+    "log": _ID,
+    "seq": _SEQ,
+    "timestamp_ms": _TIME_MS,
+    "shard": _SHARD,
+    "n_shards": _N_SHARDS,
+}
+
+
+@dataclass(frozen=True, eq=False)
+class PlanBatch(_Batch):
+    """The plans of the egos of one shard at one frame (the replay's, for the negotiation)."""
+
+    run: str
+    log: str
+    seq: int
+    timestamp_ms: int
+    shard: int
+    n_shards: int
+    plans: tuple[Plan, ...]
+
+    _ITEMS = "plans"
+    _EGO = "track_id"
+    _kinds = {**_BATCH_HEAD, "plans": _Seq(_Msg(Plan), MAX_AGENTS)}
+
+
+@dataclass(frozen=True, eq=False)
+class PredictionBatch(_Batch):
+    """The predictions of the other cars of one shard's pairs at one frame."""
+
+    run: str
+    log: str
+    seq: int
+    timestamp_ms: int
+    shard: int
+    n_shards: int
+    predictions: tuple[Prediction, ...]
+
+    _ITEMS = "predictions"
+    _EGO = None
+    _kinds = {**_BATCH_HEAD, "predictions": _Seq(_Msg(Prediction), MAX_AGENTS)}
+
+
+@dataclass(frozen=True, eq=False)
+class NegotiationBatch(_Batch):
+    """The negotiation results of one shard's pairs at one frame (``a_intervals`` left empty: no
+    consumer reads it, and it was most of the bytes)."""
+
+    run: str
+    log: str
+    seq: int
+    timestamp_ms: int
+    shard: int
+    n_shards: int
+    results: tuple[NegotiationResult, ...]
+
+    _ITEMS = "results"
+    _EGO = "ego"
+    _kinds = {**_BATCH_HEAD, "results": _Seq(_Msg(NegotiationResult), MAX_PAIRS)}
+
+
+@dataclass(frozen=True, eq=False)
+class VerdictBatch(_Batch):
+    """The verdicts of one shard's pairs at one frame (one arbiter's decisions)."""
+
+    run: str
+    log: str
+    seq: int
+    timestamp_ms: int
+    shard: int
+    n_shards: int
+    verdicts: tuple[Verdict, ...]
+
+    _ITEMS = "verdicts"
+    _EGO = "ego"
+    _kinds = {**_BATCH_HEAD, "verdicts": _Seq(_Msg(Verdict), MAX_PAIRS)}
+
+
+BATCH_TYPES: dict[str, type[_Batch]] = {
+    "plan": PlanBatch,
+    "pred": PredictionBatch,
+    "nego": NegotiationBatch,
+    "verdict": VerdictBatch,
+}
+"""Batch message type of each routed key kind (``keys.BATCH_KINDS``)."""
+
+
+def unbatch(msg: Message) -> tuple[Message, ...]:
+    """The items of a batch, or ``(msg,)`` for a single message."""
+    return msg.items if isinstance(msg, _Batch) else (msg,)
+
+
+def verdicts_of(data: Any) -> list[Verdict]:
+    """The verdicts in a payload holding a ``VerdictBatch`` or a single ``Verdict``; MessageError else."""
+    msg = decode(data)
+    if isinstance(msg, VerdictBatch):
+        return list(msg.verdicts)
+    if isinstance(msg, Verdict):
+        return [msg]
+    raise MessageError(f"expected a Verdict or VerdictBatch message, got {msg.TYPE}")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = dict(_REGISTRY)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -182,6 +184,34 @@ def verdict(draw):
     )
 
 
+def _in_batch(item: m.Message, head: dict) -> m.Message:
+    """``item`` moved into a batch's (run, log, seq, timestamp_ms)."""
+    return dataclasses.replace(item, **{k: head[k] for k in ("run", "log", "seq", "timestamp_ms")})
+
+
+@st.composite
+def batch(draw, cls, item, ego_field):
+    """A valid ``cls`` batch: items of ``item`` moved into one header, egos in the batch's shard."""
+    n_shards = draw(st.sampled_from([1, 4, 64]))
+    head = dict(
+        run=draw(ident), log=draw(ident), seq=draw(seq), timestamp_ms=draw(time_ms), n_shards=n_shards
+    )
+    items = [_in_batch(x, head) for x in draw(st.lists(item, max_size=4))]
+    if ego_field is None:
+        head["shard"] = draw(st.integers(0, n_shards - 1))
+    else:
+        shards = [m._ego_shard(head["log"], getattr(x, ego_field), n_shards) for x in items]
+        head["shard"] = shards[0] if shards else 0
+        items = [x for x, sh in zip(items, shards) if sh == head["shard"]]
+    ident_of = (
+        (lambda x: x.track_id)
+        if hasattr(items[0] if items else None, "track_id")
+        else (lambda x: (x.ego, x.other))
+    )
+    uniq = {ident_of(x): x for x in items}
+    return cls(**head, **{cls._ITEMS: tuple(uniq.values())})
+
+
 error_reply = st.builds(m.ErrorReply, code=st.sampled_from(list(m.ErrorCode)), message=text, request=text)
 
 STRATEGIES = {
@@ -196,11 +226,20 @@ STRATEGIES = {
     "MonitorVerdict": monitor_verdict,
     "Verdict": verdict(),
     "ErrorReply": error_reply,
+    "PlanBatch": batch(m.PlanBatch, plan(), "track_id"),
+    "PredictionBatch": batch(m.PredictionBatch, prediction(), None),
+    "NegotiationBatch": batch(m.NegotiationBatch, negotiation(), "ego"),
+    "VerdictBatch": batch(m.VerdictBatch, verdict(), "ego"),
 }
 
 
 def examples() -> dict[str, m.Message]:
     """One fixed, valid instance of every message type."""
+    return {**examples_single(), **_batch_examples()}
+
+
+def examples_single() -> dict[str, m.Message]:
+    """One fixed, valid instance of every non-batch message type."""
     a1 = m.AgentState(
         track_id=1, x_m=1.0, y_m=2.0, psi_rad=0.5, v_mps=3.0, length_m=4.5, width_m=1.8, agent_type="car"
     )
@@ -284,4 +323,17 @@ def examples() -> dict[str, m.Message]:
             worker="arbiter-1",
         ),
         "ErrorReply": m.ErrorReply(code=m.ErrorCode.NOT_FOUND, message="no such cache", request="lookup"),
+    }
+
+
+def _batch_examples() -> dict[str, m.Message]:
+    """One batch of each kind around the single examples (shard of ego 1 of k733_2018 over 64)."""
+    ex = {k: v for k, v in examples_single().items()}
+    head = dict(run="r1", log="k733_2018", seq=7, timestamp_ms=700, n_shards=64)
+    shard = m._ego_shard("k733_2018", 1, 64)
+    return {
+        "PlanBatch": m.PlanBatch(**head, shard=shard, plans=(ex["Plan"],)),
+        "PredictionBatch": m.PredictionBatch(**head, shard=shard, predictions=(ex["Prediction"],)),
+        "NegotiationBatch": m.NegotiationBatch(**head, shard=shard, results=(ex["NegotiationResult"],)),
+        "VerdictBatch": m.VerdictBatch(**head, shard=shard, verdicts=(ex["Verdict"],)),
     }

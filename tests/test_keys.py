@@ -16,7 +16,14 @@ from nabrt.common import keys
 
 def test_layout_matches_design():
     assert keys.frames("r1", "k733") == "nabrt/r1/frames/k733"
-    assert keys.frames_all("r1") == "nabrt/r1/frames/*"
+    assert keys.frames_all("r1") == "nabrt/r1/frames/**"
+    assert keys.frame_shard("r1", 3, "k733", 40) == "nabrt/r1/frames/3/k733/40"
+    for kind in keys.BATCH_KINDS:
+        assert keys.batch(kind, "r1", 3, "k733", 40) == f"nabrt/r1/{kind}/3/k733/40"
+        assert keys.shard_stream(kind, 3) == f"nabrt/*/{kind}/3/**"
+    assert keys.shard_stream("frames", 7, "r1") == "nabrt/r1/frames/7/**"
+    with pytest.raises(keys.KeyPartError):
+        keys.batch("frames", "r1", 3, "k733", 40)  # frames are routed copies, not batches
     assert keys.control("r1") == "nabrt/r1/control"
     assert keys.plan("r1", 3, "k733", 12) == "nabrt/r1/plan/3/k733/12"
     assert keys.pred("r1", 3, "k733", 12) == "nabrt/r1/pred/3/k733/12"
@@ -36,7 +43,7 @@ def test_layout_matches_design():
 
 def test_every_run_patterns_and_selectors():
     assert keys.all_runs("control") == "nabrt/*/control"
-    assert keys.all_runs("frames") == "nabrt/*/frames/*"
+    assert keys.all_runs("frames") == "nabrt/*/frames/**"
     for kind in ("plan", "pred", "nego", "verdict", "verdicts"):
         assert keys.all_runs(kind) == f"nabrt/*/{kind}/**"
     with pytest.raises(keys.KeyPartError):
@@ -86,11 +93,19 @@ def test_reserved_run_and_no_wildcard_run():
 def test_parse_inverts_builders():
     p = keys.parse(keys.nego("r1", 3, "k733", 12, 17))
     assert (p.kind, p.run, p.shard, p.log, p.ego, p.other) == ("nego", "r1", 3, "k733", 12, 17)
-    p = keys.parse(keys.pred("r1", 4, "k733", 9))
-    assert (p.kind, p.shard, p.log, p.track) == ("pred", 4, "k733", 9)
+    p = keys.parse(keys.batch("pred", "r1", 4, "k733", 9))
+    assert (p.kind, p.shard, p.log, p.seq) == ("pred", 4, "k733", 9)
+    p = keys.parse(keys.frame_shard("r1", 5, "k733", 11))
+    assert (p.kind, p.shard, p.log, p.seq) == ("frames", 5, "k733", 11)
     assert keys.parse(keys.frames("r1", "k733")).log == "k733"
     assert keys.parse(keys.control("r1")).kind == "control"
-    for bad in ["other/r1/frames/x", "nabrt/r1/pred/x/k/1", "nabrt/r1/nego/1/k/1", "nabrt/r1/unknown"]:
+    for bad in [
+        "other/r1/frames/x",
+        "nabrt/r1/pred/x/k/1",
+        "nabrt/r1/nego/1/k",
+        "nabrt/r1/frames/1/k/x",
+        "nabrt/r1/unknown",
+    ]:
         with pytest.raises(keys.KeyPartError):
             keys.parse(bad)
 
@@ -142,3 +157,19 @@ def test_rendezvous_balance_and_owned_shards():
     assert min(len(o) for o in owned) > 1024 / 4 * 0.75
     with pytest.raises(ValueError, match="no live workers"):
         keys.owner(0, [])
+
+
+def test_pairs_route_by_their_ego_and_frames_reach_every_shard_of_their_tracks():
+    n = 64
+    # every pair of one ego is in one shard: its batch of a frame is one message
+    assert {keys.pair_shard("k729", 12, o, n) for o in range(1, 40) if o != 12} == {
+        keys.ego_shard("k729", 12, n)
+    }
+    assert keys.ego_shard("k729", 12, n) == keys.shard_of(keys.track_key("k729", 12), n)
+    # a busy log spreads: 200 egos of one log fall into most of the 64 shards
+    assert len({keys.ego_shard("busy", e, n) for e in range(200)}) > 50
+    pairs = [(1, 2), (2, 1), (3, 4), (5, 6)]
+    # a shard is active when its pair's ego OR other is present (so a worker has the track's history)
+    got = keys.frame_shards("L", [2, 4], pairs, n)
+    assert got == {keys.ego_shard("L", 1, n), keys.ego_shard("L", 2, n), keys.ego_shard("L", 3, n)}
+    assert keys.frame_shards("L", [9], pairs, n) == frozenset()

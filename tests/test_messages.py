@@ -239,3 +239,43 @@ def test_error_code_values_match_interfaces():
         _pack({"t": "ErrorReply", "v": 1, "code": 503, "message": "m", "request": "r"})
     )
     assert e.code is m.ErrorCode.UNAVAILABLE
+
+
+def test_batches_round_trip_and_iterate():
+    ex = examples()
+    for name in ("PlanBatch", "PredictionBatch", "NegotiationBatch", "VerdictBatch"):
+        b = ex[name]
+        back = m.decode(b.to_wire())
+        assert back == b and len(back.items) == 1 and m.unbatch(back) == b.items
+    v = ex["Verdict"]
+    assert m.verdicts_of(ex["VerdictBatch"].to_wire()) == [v]
+    assert m.verdicts_of(v.to_wire()) == [v]
+    assert m.unbatch(v) == (v,)
+    with pytest.raises(m.MessageError, match="Verdict or VerdictBatch"):
+        m.verdicts_of(ex["PlanBatch"].to_wire())
+
+
+def test_batches_reject_items_that_do_not_belong():
+    import dataclasses
+
+    ex = examples()
+    b = ex["VerdictBatch"]
+    v = ex["Verdict"]
+    head = {k: getattr(b, k) for k in ("run", "log", "seq", "timestamp_ms", "shard", "n_shards")}
+    with pytest.raises(m.MessageError, match="differ from the batch"):
+        m.VerdictBatch(**head, verdicts=(dataclasses.replace(v, seq=8),))
+    with pytest.raises(m.MessageError, match="appears twice"):
+        m.VerdictBatch(**head, verdicts=(v, v))
+    with pytest.raises(m.MessageError, match="not in shard"):
+        m.VerdictBatch(**{**head, "shard": (b.shard + 1) % 64}, verdicts=(v,))
+    with pytest.raises(m.MessageError, match="not below n_shards"):
+        m.PredictionBatch(**{**head, "shard": 64}, predictions=())
+    # on the wire: an item moved to another frame, and a wrong item type, are refused
+    raw = _raw(b)
+    raw["verdicts"][0]["seq"] = 99
+    with pytest.raises(m.MessageError, match="differ from the batch"):
+        m.decode(_pack(raw))
+    raw = _raw(ex["NegotiationBatch"])
+    raw["results"] = [_raw(ex["Plan"])]
+    with pytest.raises(m.MessageError):
+        m.decode(_pack(raw))

@@ -43,12 +43,14 @@ Processes that open sessions must be started with the ``spawn`` (or forkserver) 
 from __future__ import annotations
 
 from nabrt.common.zenoh_runtime.endpoints import (
+    HANDLER_FAILED,
     Request,
     ServiceError,
     declare_safe_queryable,
     declare_safe_subscriber,
     run_sample_handler,
 )
+from nabrt.common.zenoh_runtime.fanout import FrameFilter, publish_frame
 from nabrt.common.zenoh_runtime.liveliness import LivenessTracker, declare_alive
 from nabrt.common.zenoh_runtime.qos import (
     QOS_CONTROL,
@@ -106,6 +108,9 @@ __all__ = [
     "declare_safe_queryable",
     "declare_safe_subscriber",
     "run_sample_handler",
+    "HANDLER_FAILED",
+    "publish_frame",
+    "FrameFilter",
     "QueryError",
     "NoWorker",
     "QueryTimeout",

@@ -28,6 +28,9 @@ class ServiceError(Exception):
 
 _M = TypeVar("_M", bound=Message)
 
+HANDLER_FAILED = object()
+"""What :func:`run_sample_handler` returns when the handler raised (counted as an error)."""
+
 
 @dataclass(frozen=True)
 class Request:
@@ -122,7 +125,7 @@ def declare_safe_queryable(
 def declare_safe_subscriber(
     session: zenoh.Session,
     key: str,
-    handler: Callable[[str, bytes], None],
+    handler: Callable[[str, bytes], object],
     stats: Stats | None = None,
     *,
     name: str | None = None,
@@ -145,14 +148,16 @@ def declare_safe_subscriber(
 
 
 def run_sample_handler(
-    endpoint: str, handler: Callable[[str, bytes], None], key: str, payload: bytes, stats: Stats
-) -> None:
+    endpoint: str, handler: Callable[[str, bytes], object], key: str, payload: bytes, stats: Stats
+) -> object:
     """``handler(key, payload)`` with the subscribers' error policy: a ``MessageError`` is counted as
-    ``BAD_REQUEST`` and logged at WARNING, anything else as ``INTERNAL`` with a traceback; never raises."""
+    ``BAD_REQUEST`` and logged at WARNING, anything else as ``INTERNAL`` with a traceback; never raises.
+    Returns what the handler returned, or :data:`HANDLER_FAILED` when it raised."""
     started = time.perf_counter()
     error: str | None = None
+    result: object = HANDLER_FAILED
     try:
-        handler(key, payload)
+        result = handler(key, payload)
     except MessageError as exc:
         error = f"BAD_REQUEST: {exc}"
         log.warning("subscriber %s: rejected a sample on %s: %s", endpoint, key, exc)
@@ -160,3 +165,4 @@ def run_sample_handler(
         error = f"INTERNAL: {type(exc).__name__}: {exc}"
         log.exception("subscriber %s: handler failed", endpoint)
     stats.record(endpoint, time.perf_counter() - started, error)
+    return result

@@ -1,0 +1,108 @@
+"""Routing a frame to its shards, and the consumers' side: one copy per (run, log, seq) decoded.
+
+The replay puts each full ``Frame`` once per *active* shard (``keys.frame_shards``) at
+``nabrt/<run>/frames/<shard>/<log>/<seq>`` and the egos' plans as one ``PlanBatch`` per shard, so the
+router delivers a frame to a worker only through the shards it owns (docs/DESIGN.md §3.3). A worker
+owning several active shards gets several copies; :class:`FrameFilter` keeps the first by its key,
+before any decoding, and passes a copy on a shard already seen as a resend (the replay resends frames
+whose steps are unverified).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
+
+from nabrt.common import keys
+from nabrt.common.messages import Frame, Plan, PlanBatch
+from nabrt.common.zenoh_runtime.qos import QOS_OUTPUT, QOS_STREAM
+from nabrt.common.zenoh_runtime.queries import put
+
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = ["FrameFilter", "publish_frame"]
+
+
+def publish_frame(
+    session: zenoh.Session,
+    run: str,
+    frame: Frame,
+    plans: Iterable[Plan],
+    pairs: Sequence[tuple[int, int]],
+    n_shards: int,
+) -> frozenset[int]:
+    """Put the plans (one ``PlanBatch`` per shard, before the frame) and one copy of ``frame`` per
+    active shard; returns the active shards. Encodes the frame once."""
+    ids = [a.track_id for a in frame.agents]
+    shards = keys.frame_shards(frame.log, ids, pairs, n_shards)
+    by_shard: dict[int, list[Plan]] = {}
+    for p in plans:
+        by_shard.setdefault(keys.ego_shard(frame.log, p.track_id, n_shards), []).append(p)
+    for shard, ps in sorted(by_shard.items()):
+        batch = PlanBatch(
+            run=run,
+            log=frame.log,
+            seq=frame.seq,
+            timestamp_ms=frame.timestamp_ms,
+            shard=shard,
+            n_shards=n_shards,
+            plans=tuple(ps),
+        )
+        put(session, keys.batch("plan", run, shard, frame.log, frame.seq), batch, QOS_OUTPUT)
+    wire = frame.to_wire()
+    for shard in sorted(shards):
+        put(session, keys.frame_shard(run, shard, frame.log, frame.seq), wire, QOS_STREAM)
+    return shards
+
+
+class FrameFilter:
+    """Decides, from a routed frame key alone, whether a copy is new, a resend, or a duplicate.
+
+    ``check(key)`` → ``"new"`` (first copy of this (run, log, seq) here), ``"resend"`` (a copy on a
+    shard that already delivered this frame: the replay sent it again; at most one per
+    ``resend_gap_s`` is passed on, since a resend comes on every active shard), or ``None`` (another
+    shard's copy of a frame already taken: drop it undecoded). Old keys (``frames/<log>``) are always
+    ``"new"``. Keeps ``max_seqs`` frames per log and ``max_logs`` logs."""
+
+    def __init__(self, max_seqs: int = 4096, max_logs: int = 256, resend_gap_s: float = 0.5) -> None:
+        self.max_seqs, self.max_logs, self.resend_gap_s = max_seqs, max_logs, resend_gap_s
+        self._seen: OrderedDict[tuple[str, str], OrderedDict[int, tuple[set[int], float]]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def check(self, key: str) -> str | None:
+        parts = key.split("/")
+        if len(parts) != 6 or not parts[3].isdigit() or not parts[5].isdigit():
+            return "new"  # not a routed copy: the caller decodes it (and rejects what is malformed)
+        rl, shard, seq = (parts[1], parts[4]), int(parts[3]), int(parts[5])
+        now = time.monotonic()
+        with self._lock:
+            seqs = self._seen.get(rl)
+            if seqs is None:
+                seqs = self._seen[rl] = OrderedDict()
+                while len(self._seen) > self.max_logs:
+                    self._seen.popitem(last=False)
+            else:
+                self._seen.move_to_end(rl)
+            entry = seqs.get(seq)
+            if entry is None:
+                seqs[seq] = ({shard}, 0.0)
+                while len(seqs) > self.max_seqs:
+                    seqs.popitem(last=False)
+                return "new"
+            shards, last_resend = entry
+            if shard not in shards:
+                shards.add(shard)
+                return None
+            if now - last_resend < self.resend_gap_s:
+                return None
+            seqs[seq] = (shards, now)
+            return "resend"
+
+    def forget(self, run: str, log: str) -> None:
+        """Drop what is known of a log (its end marker came)."""
+        with self._lock:
+            self._seen.pop((run, log), None)
