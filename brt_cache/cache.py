@@ -34,6 +34,7 @@ import numpy as np
 
 from nabrt.brt_cache.grid import Grid, grid_from_config
 from nabrt.brt_cache.lattice import Lattice
+from nabrt.brt_cache.profile_bands import ProfileFamilies, families_from_config
 
 if TYPE_CHECKING:
     from nabrt.common.config import Config
@@ -49,6 +50,8 @@ __all__ = [
     "cache_params",
     "ensure_cache",
     "entry_file",
+    "entry_ids",
+    "families_from_params",
     "manifest_is_complete",
     "read_manifest",
     "store_array",
@@ -104,6 +107,8 @@ def cache_params(cfg: Config) -> dict[str, Any]:
             "speed_saturation": True,
         },
         "store_dtype": cfg.cache.store_dtype,
+        # only with families configured, so a cache without them keeps the id it had before them
+        **({"profile_bands": fam.to_params()} if (fam := families_from_config(cfg)) is not None else {}),
     }
 
 
@@ -213,11 +218,10 @@ def manifest_is_complete(directory: Path, params: dict[str, Any], check_sha: boo
         return False
     if m.get("params") != params or not m.get("complete"):
         return False
-    lat = _lattice_from_params(params)
     shape = tuple(params["grid"]["shape"])
     return all(
         _entry_valid(directory, m.get("entries", {}).get(e), shape, params["store_dtype"], check_sha)
-        for e in lat.entries()
+        for e in entry_ids(params)
     )
 
 
@@ -237,6 +241,19 @@ def _lattice_from_params(params: dict[str, Any]) -> Lattice:
     return Lattice(
         tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"]
     )
+
+
+def families_from_params(params: dict[str, Any]) -> ProfileFamilies | None:
+    """The profile-band family set a manifest records (``None``: a cache without one)."""
+    p = params.get("profile_bands")
+    return None if p is None else ProfileFamilies.from_params(p)
+
+
+def entry_ids(params: dict[str, Any]) -> list[str]:
+    """Every entry a cache with these parameters holds: the lattice's (``"full"`` among them), then the
+    profile-band families' (``brt_cache.profile_bands``)."""
+    fam = families_from_params(params)
+    return _lattice_from_params(params).entries() + ([] if fam is None else fam.entries())
 
 
 def build_cache(
@@ -284,10 +301,11 @@ def build_cache(
             _write_manifest(directory, manifest)
         grid = Grid.from_dict(params["grid"])
         lat = _lattice_from_params(params)
+        fam = families_from_params(params)
         dtype = params["store_dtype"]
         todo = [
             e
-            for e in lat.entries()
+            for e in entry_ids(params)
             if not _entry_valid(directory, manifest["entries"].get(e), grid.shape, dtype, check_sha=True)
         ]
         if not todo:
@@ -298,6 +316,10 @@ def build_cache(
             return directory
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
+        bands = {}  # profile-band entries: the band's hull as the bound, the band itself in time
+        for e in [] if fam is None else fam.entries():
+            bounds[e] = (fam.hull(e), fam.omega_radps)
+            bands[e] = fam.band(fam.parse(e))
         humans_all = [HumanBounds.symmetric(lo, hi, om) for (lo, hi), om in bounds.values()]
         widest = HumanBounds(
             min(h.a_lo_mps2 for h in humans_all),
@@ -306,7 +328,15 @@ def build_cache(
             max(h.omega_hi_radps for h in humans_all),
         )
         humans = [HumanBounds.symmetric(bounds[e][0][0], bounds[e][0][1], bounds[e][1]) for e in todo]
-        system = RelativeSystem(grid, cfg.car, robot, humans, cfg.limits.v_max_mps, dissipation_bounds=widest)
+        system = RelativeSystem(
+            grid,
+            cfg.car,
+            robot,
+            humans,
+            cfg.limits.v_max_mps,
+            dissipation_bounds=widest,
+            bands=[bands.get(e) for e in todo],
+        )
         c = params["target"]
         l_target = target_values(grid, **c)
         bar = None
@@ -347,6 +377,7 @@ def build_cache(
                     "build_s": round(build_s, 3),
                     "a_h_mps2": [lo, hi],
                     "omega_max_radps": om,
+                    **({"profile_band": fam.parse(e)} if fam is not None and e in bands else {}),
                     "built_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                     "min": float(arr[k].min()),
                     "unsafe_fraction": float((arr[k] < 0).mean()),
@@ -529,9 +560,12 @@ def verify_cache(directory: Path, params: dict[str, Any] | None = None) -> dict[
         )
     if m.get("cache_id") != cache_id(m["params"]):
         raise CacheError(f"BRT cache {directory}: manifest cache id does not match its parameters")
-    lat = _lattice_from_params(m["params"])
+    try:
+        ids = entry_ids(m["params"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CacheError(f"BRT cache {directory}: bad profile-band record ({exc})") from None
     shape = tuple(m["params"]["grid"]["shape"])
-    for e in lat.entries():
+    for e in ids:
         rec = m.get("entries", {}).get(e)
         if rec is None:
             raise CacheError(

@@ -15,7 +15,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from nabrt.brt_cache.cache import CacheError, cache_dir, cache_params, verify_cache
+from nabrt.brt_cache.cache import (
+    CacheError,
+    cache_dir,
+    cache_params,
+    entry_ids,
+    families_from_params,
+    verify_cache,
+)
 from nabrt.brt_cache.grid import Grid
 from nabrt.brt_cache.lattice import Lattice
 from nabrt.brt_cache.lookup_kernel import (
@@ -53,7 +60,9 @@ class BRTSet:
             tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"]
         )
         self.grid = Grid.from_dict(self.params["grid"])
-        self.entries: tuple[str, ...] = tuple(self.lattice.entries())
+        # the lattice's entries, then the profile-band families' (``families``; None without them)
+        self.families = families_from_params(self.params)
+        self.entries: tuple[str, ...] = tuple(entry_ids(self.params))
         self._arrays: dict[str, np.ndarray] = {}
         self._flat: dict[str, np.ndarray] = {}
         for e in self.entries:

@@ -257,6 +257,21 @@ class CacheConfig(_Section):
         doc="|omega_h| bound of lattice BRTs: at least the predictor's "
         "heading-rate margin (95th pct: 0.495 without map, 0.342 with)",
     )
+    profile_families: int = _spec(
+        8,
+        lo=0,
+        hi=256,
+        doc="profile-band families covering the fixed controller set (issue 19: BRTs that follow the "
+        "kept controllers in time); 0 = none (the negotiation monitor uses the interval lattice)",
+    )
+    profile_pieces: int = _spec(10, lo=1, hi=200, doc="time pieces of a profile band over the horizon")
+    profile_margin_mps2: float = _spec(
+        1.5,
+        lo=0.0,
+        hi=8.0,
+        doc="+- m around each controller's profile in its band: the human's deviation from its "
+        "best-matching controller (issue 19: 95th percentile of the demonstration-match error)",
+    )
     store_dtype: str = _spec("float16", choices=("float16", "float32"))
     accuracy_check: bool = _spec(
         True,

@@ -19,6 +19,7 @@ from nabrt.brt_cache.cache import (
     cache_dir,
     cache_params,
     ensure_cache,
+    entry_ids,
     manifest_is_complete,
     read_manifest,
     store_array,
@@ -38,7 +39,8 @@ def test_manifest_records_everything(tiny_cache):
     m = read_manifest(d)
     assert m["cache_id"] == d.name and m["complete"] is True
     assert m["params"] == cache_params(cfg)
-    entries = Lattice.from_config(cfg).entries()
+    entries = entry_ids(cache_params(cfg))  # the lattice's, then the profile-band families'
+    assert entries[: len(Lattice.from_config(cfg).entries())] == Lattice.from_config(cfg).entries()
     assert sorted(m["entries"]) == sorted(entries) and "full" in entries
     for rec in m["entries"].values():
         arr = np.load(d / rec["file"], mmap_mode="r")
@@ -124,7 +126,7 @@ def test_float16_storage_rounds_down(tmp_path):
 
 def test_interrupted_build_resumes(tmp_path):
     cfg = tiny_config(tmp_path)
-    n = len(Lattice.from_config(cfg).entries())
+    n = len(entry_ids(cache_params(cfg)))  # lattice and profile-band entries
     seen = []
 
     class Stop(Exception):

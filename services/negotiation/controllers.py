@@ -33,13 +33,14 @@ holds for every tau, not just on the sample grid).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from nabrt.brt_cache.profile_bands import quadratic_range_on as _range_on
+from nabrt.brt_cache.profile_bands import unit_coefficients
 from nabrt.common.config import Config
 
 __all__ = [
@@ -60,62 +61,10 @@ class BoundError(ValueError):
     """An acceleration bound that is not finite or does not intersect the physical limits."""
 
 
-@functools.lru_cache(maxsize=16)
-def unit_coefficients(n: int, horizon_s: float, seed: int) -> np.ndarray:
-    """(n, 3) coefficients of unit profiles u(tau) in [0, 1] on [0, horizon_s] (cached, read-only)."""
-    if n < 2:
-        raise ValueError(f"a controller set needs at least 2 controllers, got {n}")
-    if not (horizon_s > 0 and math.isfinite(horizon_s)):
-        raise ValueError(f"horizon_s must be a positive number, got {horizon_s}")
-    T = float(horizon_s)
-    # canonical ones, written through their values at (0, T/2, T)
-    canon = [
-        (0.0, 0.0, 0.0),
-        (1.0, 1.0, 1.0),
-        (0.5, 0.5, 0.5),
-        (0.0, 0.5, 1.0),
-        (1.0, 0.5, 0.0),
-        (1.0, 0.0, 1.0),
-        (0.0, 1.0, 0.0),
-        (0.625, 0.625, 0.625),
-    ]
-    rng = np.random.default_rng(seed)
-    vals = list(canon[:n])
-    while len(vals) < n:
-        cand = rng.uniform(0.0, 1.0, size=(4 * n, 3))
-        coef = _coef_from_values(cand, T)
-        lo, hi = _range(coef, T)
-        ok = (lo >= -1e-12) & (hi <= 1.0 + 1e-12)
-        vals.extend(map(tuple, cand[ok][: n - len(vals)]))
-    coef = _coef_from_values(np.asarray(vals, dtype=np.float64), T)
-    coef.setflags(write=False)
-    return coef
-
-
-def _coef_from_values(v: np.ndarray, T: float) -> np.ndarray:
-    """Quadratic through (0, v0), (T/2, v1), (T, v2) -> (c0, c1, c2)."""
-    v0, v1, v2 = v[:, 0], v[:, 1], v[:, 2]
-    c2 = 2.0 * (v0 - 2.0 * v1 + v2) / T**2
-    c1 = (v2 - v0) / T - c2 * T
-    return np.stack([v0, c1, c2], axis=1)
-
-
 def _range(coef: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact (min, max) of each quadratic over [0, T]."""
     n = len(coef)
     return _range_on(coef, np.zeros(n), np.full(n, float(T)))
-
-
-def _range_on(coef: np.ndarray, t0: np.ndarray, t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact (min, max) of each quadratic over its own [t0, t1] (ends and, when inside, the vertex)."""
-    c0, c1, c2 = coef[:, 0], coef[:, 1], coef[:, 2]
-    a0 = c0 + c1 * t0 + c2 * t0 * t0
-    a1 = c0 + c1 * t1 + c2 * t1 * t1
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tv = np.where(np.abs(c2) > 1e-15, -c1 / (2.0 * np.where(c2 == 0, 1.0, c2)), t0)
-    inside = (tv > t0) & (tv < t1)
-    av = np.where(inside, c0 + c1 * tv + c2 * tv * tv, a0)
-    return np.minimum(np.minimum(a0, a1), av), np.maximum(np.maximum(a0, a1), av)
 
 
 def clip_bound(
