@@ -4,8 +4,11 @@
   predictor, negotiation (or ``router``: the embedded Zenoh router).
 - ``nabrt up [--workers N] [--router ENDPOINT] [--state-dir DIR]`` starts the router (unless one is
   given) and N workers of every service, each its own process and log; ``nabrt down`` stops them.
-- ``nabrt replay LOG.csv [--map OSM] --run ID [--speed real|max|<factor>]
-  [--pairs auto|interacting|FILE] [--wait]`` publishes a log; ``--wait`` prints the summary.
+- ``nabrt replay LOG.csv|DIR [LOG.csv|DIR ...] [--map OSM] --run ID [--speed real|max|<factor>]
+  [--pairs auto|interacting|FILE] [--concurrency N] [--wait]`` publishes logs into one run (a DIR:
+  every track file under it), all in flight at once with one progress view; ``--wait`` prints the
+  run's summary. ``--speed max`` is offline pacing (flow control, no deadlines: the verdicts do not
+  depend on load); any other speed is real-time pacing with the arbiter's deadlines.
 - ``nabrt verdicts --run ID [--pair LOG/EGO/OTHER] [--follow] [--summary] [--export FILE.csv|.parquet]``
   queries the store; ``nabrt verdicts --list`` lists the runs it holds.
 
@@ -152,14 +155,39 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "replay",
         help="Publish a log as a stream of frames",
-        description="Publish a log's frames, the ego plans and the pair list into a run.",
+        description="Publish logs' frames, the ego plans and the pair lists into one run. Several "
+        "logs (or every track file under a dataset folder) are replayed at once. --speed max is "
+        "offline pacing: flow control only, the arbiter waits for every live stage, so the verdicts "
+        "do not depend on the machine's load; other speeds are real time with the deadlines.",
     )
-    p.add_argument("log", metavar="LOG.csv", help="INTERACTION-format track file")
     p.add_argument(
-        "--map", metavar="OSM", default=None, help="Lanelet2 map of the log (checked; services use their own)"
+        "log",
+        metavar="LOG.csv|DIR",
+        nargs="+",
+        help="INTERACTION-format track files, or dataset folders (every recorded_trackfiles/*/"
+        "vehicle_tracks_*.csv under one; else every CSV but meta_data.csv)",
+    )
+    p.add_argument(
+        "--map",
+        metavar="OSM",
+        default=None,
+        help="Lanelet2 map of a single log (checked; services use their own)",
     )
     p.add_argument("--run", required=True, metavar="ID", help="run id (key part)")
-    p.add_argument("--speed", default="real", metavar="real|max|FACTOR", help="replay speed (default real)")
+    p.add_argument(
+        "--speed",
+        default="real",
+        metavar="real|max|FACTOR",
+        help="replay speed (default real); max = offline pacing (no deadlines)",
+    )
+    p.add_argument(
+        "--concurrency",
+        type=int,
+        default=0,
+        metavar="N",
+        help="logs in flight at once (default 0: all of them; the pair-steps in flight are bounded "
+        "by one window over all logs either way)",
+    )
     p.add_argument(
         "--pairs",
         default="auto",
@@ -759,8 +787,35 @@ def _print_status(doc: dict[str, object]) -> None:
 # -- replay -----------------------------------------------------------------------------------
 
 
+def replay_paths(specs: list[str]) -> list[Path]:
+    """The track files of ``nabrt replay``'s arguments: files as given, every track file under a folder
+    (``common.logs.shipped_logs``), duplicates dropped in order; ``LogError`` naming what is missing."""
+    from nabrt.common.logs import LogError, shipped_logs
+
+    out: list[Path] = []
+    for spec in specs:
+        p = Path(spec)
+        if p.is_dir():
+            found = shipped_logs(p)
+            if not found:
+                raise LogError(f"{spec}: no track files under this folder")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise LogError(f"{spec}: no such file or folder")
+    seen: set[Path] = set()
+    uniq = []
+    for p in out:
+        r = p.resolve()
+        if r not in seen:
+            seen.add(r)
+            uniq.append(p)
+    return uniq
+
+
 def _replay(args: argparse.Namespace) -> int:
-    from nabrt.common.logs import LogError, load_log
+    from nabrt.common.logs import LogError, find_map, load_log
     from nabrt.services.replay.logic import ReplayError, load_pairs, parse_speed
 
     cfg = config_from_args(args)
@@ -774,20 +829,33 @@ def _replay(args: argparse.Namespace) -> int:
         keys.check_part(args.run, "run")
     except ValueError as exc:
         return _err(f"--run: {exc}")
+    if args.concurrency < 0:
+        return _err("--concurrency N must be >= 0 (0: every log at once)")
     try:
-        log = load_log(args.log)
-    except (LogError, OSError) as exc:
-        return _err(f"cannot read {args.log}: {exc}", 1)
+        paths = replay_paths(list(args.log))
+    except LogError as exc:
+        return _err(str(exc), 1)
+    fleet = len(paths) > 1
+    if fleet and args.map is not None:
+        return _err("--map checks a single log's map; with several logs the maps beside them are used")
+    if fleet and args.pairs not in ("auto", "interacting"):
+        return _err("--pairs FILE names one log's tracks: give a single log, or auto|interacting")
+    logs = []
+    for path in paths:
+        try:
+            logs.append(load_log(path))
+        except (LogError, OSError) as exc:
+            return _err(f"cannot read {path}: {exc}", 1)
     if args.map is not None:
         from nabrt.common.maps import map_warnings
 
         try:
-            for warning in map_warnings(args.log, args.map):
+            for warning in map_warnings(paths[0], args.map):
                 print(f"nabrt replay: warning: {warning}", file=sys.stderr)
         except Exception as exc:
             return _err(f"cannot read map {args.map}: {exc}", 1)
     try:
-        pairs = load_pairs(log, args.pairs, cfg)
+        pair_lists = [load_pairs(log, args.pairs, cfg) for log in logs]
     except (ReplayError, OSError) as exc:
         return _err(str(exc))
     if args.timeout is not None and (not args.wait or args.timeout <= 0):
@@ -799,7 +867,7 @@ def _replay(args: argparse.Namespace) -> int:
 
     from nabrt.common import zenoh_runtime as zr
     from nabrt.services.launcher import services_without_workers
-    from nabrt.services.replay.service import Replayer
+    from nabrt.services.replay.service import FleetProgress, FleetReplay
     from nabrt.services.verdicts.client import RunClaimRefused
 
     try:
@@ -819,6 +887,12 @@ def _replay(args: argparse.Namespace) -> int:
             "verdicts",
             file=sys.stderr,
         )
+    if fleet:
+        with_map = sum(1 for p in paths if find_map(p) is not None)
+        print(
+            f"nabrt replay: {len(paths)} logs into run {args.run} ({with_map} with a map beside them)",
+            file=sys.stderr,
+        )
     bar = None
     failed = False
     try:
@@ -833,20 +907,39 @@ def _replay(args: argparse.Namespace) -> int:
 
     seen = {"t": _time.monotonic(), "i": 0, "total": 1}
 
-    def progress(i: int, total: int, verified: int) -> None:
-        seen.update(t=_time.monotonic(), i=i, total=total)
+    def progress(p: FleetProgress) -> None:
+        if p.frames != seen["i"]:
+            seen["t"] = _time.monotonic()
+        seen.update(i=p.frames, total=p.total_frames)
         if bar is not None:
-            bar.total = total
-            bar.n = i
-            bar.set_postfix(verified=verified, refresh=False)
+            bar.total = p.total_frames
+            bar.n = p.frames
+            post = {"verified": f"{p.verified}/{p.total_steps}"}
+            if p.logs > 1:
+                post["logs"] = f"{p.logs_done}/{p.logs}"
+            bar.set_postfix(post, refresh=False)
             bar.refresh()
 
-    rep = Replayer(session, cfg, log, args.run, pairs, speed=speed, progress=progress, mode=mode)
+    try:
+        rep = FleetReplay(
+            session,
+            cfg,
+            list(zip(logs, pair_lists)),
+            args.run,
+            speed=speed,
+            window=4096 if fleet else 2048,
+            concurrency=args.concurrency,
+            progress=progress,
+            mode=mode,
+        )
+    except ValueError as exc:
+        session.close()
+        return _err(str(exc))
     box: dict[str, object] = {}
 
     def run() -> None:
         try:
-            box["result"] = rep.run_replay(wait=args.wait, wait_timeout_s=args.timeout)
+            box["result"] = rep.run_fleet(wait=args.wait, wait_timeout_s=args.timeout)
         except BaseException as exc:
             box["error"] = exc
 
@@ -891,9 +984,9 @@ def _replay(args: argparse.Namespace) -> int:
         assert isinstance(err, BaseException)
         raise err
     result = box["result"]
-    from nabrt.services.replay.service import ReplayResult
+    from nabrt.services.replay.service import FleetResult
 
-    assert isinstance(result, ReplayResult)
+    assert isinstance(result, FleetResult)
     summary = result.summary
     if args.wait:
         store_summary = None
@@ -922,6 +1015,7 @@ def _replay(args: argparse.Namespace) -> int:
             store_summary["frame_to_verdict_ms"] = summary.get("frame_to_verdict_ms", {})
             store_summary["resent_frames"] = summary.get("resent_frames", 0)
             summary = store_summary
+        summary["wall_s"] = round(result.wall_s, 3)
         print(json.dumps(summary, indent=2))
         dead = services_without_workers(session, wait_s=1.0)
         failed = not result.complete or (bool(dead) and int(summary.get("degraded", 0) or 0) > 0)
@@ -947,9 +1041,12 @@ def _replay(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     else:
+        names = [r.log_name for r in rep.replayers]
         print(
-            f"nabrt replay: published {len(rep.frames)} frames of {rep.log_name} into run {args.run} "
-            f"({len(pairs)} pairs, {summary['steps']} pair-steps)"
+            f"nabrt replay: published {rep.total_frames} frames of "
+            + (names[0] if len(names) == 1 else f"{len(names)} logs")
+            + f" into run {args.run} ({sum(len(r.pairs) for r in rep.replayers)} pairs, "
+            f"{summary['steps']} pair-steps)"
         )
     try:
         session.close()

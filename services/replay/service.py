@@ -20,6 +20,7 @@ already holds is refused (``RunClaimRefused``) unless ``mode`` says otherwise.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import uuid
@@ -31,6 +32,7 @@ import numpy as np
 
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
+from nabrt.common.messages import PACINGS
 from nabrt.common.run_store import RunStore
 from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
 
@@ -38,10 +40,27 @@ if TYPE_CHECKING:
     import zenoh
 
     from nabrt.common.logs import Log
+    from nabrt.common.messages import Verdict
 
-__all__ = ["ReplayResult", "Replayer"]
+__all__ = ["Activity", "FleetReplay", "FleetResult", "ReplayResult", "Replayer", "merge_summaries"]
 
 _log = logging.getLogger("nabrt.replay")
+
+
+class Activity:
+    """When a verdict last arrived (monotonic s), shared by the replayers of a fleet.
+
+    A stall is judged on the whole run: while any log's verdicts come, the stages are alive and a log
+    that waits for room in the shared window or behind other logs' steps is not resent."""
+
+    def __init__(self) -> None:
+        self.t = time.monotonic()
+
+    def touch(self, now: float | None = None) -> None:
+        self.t = time.monotonic() if now is None else now
+
+    def idle_s(self) -> float:
+        return time.monotonic() - self.t
 
 
 class _Stalled(Exception):
@@ -73,7 +92,7 @@ class Replayer:
         pairs: Sequence[tuple[int, int]],
         *,
         speed: float = float("inf"),
-        window: int = 2048,
+        window: int | Window = 2048,
         frames_ahead: int = 20,
         log_name: str | None = None,
         stall_s: float | None = None,
@@ -81,6 +100,10 @@ class Replayer:
         t_range_ms: tuple[int, int] | None = None,
         progress: Callable[[int, int, int], None] | None = None,
         mode: str = "new",
+        pacing: str | None = None,
+        claim_id: str | None = None,
+        own_verdict_subscriber: bool = True,
+        activity: Activity | None = None,
     ) -> None:
         from nabrt.common import keys
 
@@ -91,12 +114,22 @@ class Replayer:
         if mode not in ("new", "overwrite", "append"):
             raise ValueError(f"mode must be new, overwrite or append, got {mode!r}")
         self.mode = mode  # the verdict store's claim (services/verdicts/client.claim_run)
-        self.claim_id = uuid.uuid4().hex[:16]
+        # a fleet's replayers share one claim id, so a "new" run is granted to all of its logs
+        self.claim_id = claim_id or uuid.uuid4().hex[:16]
         self.pairs = [(int(e), int(o)) for e, o in pairs]
+        self._pairset = set(self.pairs)
         self.speed = speed
+        # offline (max speed): paced by the window alone, so the arbiter waits for live stages
+        # instead of timing steps out; realtime (any finite speed): the deadlines apply
+        self.pacing = pacing or ("offline" if math.isinf(speed) else "realtime")
+        if self.pacing not in PACINGS:
+            raise ValueError(f"pacing must be one of {', '.join(PACINGS)}, got {self.pacing!r}")
+        # False: a FleetReplay decodes the run's verdicts once and hands this log's to accept()
+        self.own_verdict_subscriber = own_verdict_subscriber
+        self.activity = activity if activity is not None else Activity()
         self.frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
         self.log_name = self.frames[0].log if self.frames else (log_name or "log")
-        self.window = Window(max(1, int(window)))
+        self.window = window if isinstance(window, Window) else Window(max(1, int(window)))
         # Frames whose pair-steps are not all verified yet, at most ``frames_ahead`` (log time runs
         # at most that many frames ahead of the slowest stage, whose buffers are in log time).
         self.frames_ahead = max(1, int(frames_ahead))
@@ -120,7 +153,6 @@ class Replayer:
         self._published_at: dict[int, float] = {}
         self._latencies: list[float] = []
         self._verified = 0
-        self._last_progress = time.monotonic()
         self._resent = 0
         self._n_steps_of: dict[int, int] = {}
         self._subs: list[Any] = []
@@ -139,15 +171,21 @@ class Replayer:
             pairs=tuple(self.pairs),
             n_frames=len(self.frames),
             last_seq=len(self.frames) - 1,
+            pacing=self.pacing,
         )
 
     def _on_verdict(self, sample: Any) -> None:
         from nabrt.common.messages import MessageError, Verdict
 
         try:
-            v = Verdict.from_wire(sample.payload.to_bytes())
+            vs = (Verdict.from_wire(sample.payload.to_bytes()),)
         except MessageError:
             return
+        for v in vs:
+            self.accept(v)
+
+    def accept(self, v: Verdict) -> None:
+        """A verdict of the run: counted when it is one of this log's published pair-steps."""
         if v.log != self.log_name:
             return
         now = time.monotonic()
@@ -158,7 +196,7 @@ class Replayer:
             new = self.store.on_verdict(v)
             if new:
                 self._verified += 1
-                self._last_progress = now
+                self.activity.touch(now)
                 self._latencies.append((now - self._published_at[v.seq]) * 1000.0)
         if new:
             with self._cv:
@@ -196,9 +234,9 @@ class Replayer:
         # refused (RunClaimRefused) when the store holds the run and mode does not allow adding to it
         if claim_run(self.session, self.cfg, self.run, self.log_name, self.mode, self.claim_id) is None:
             _log.warning("no verdict store answered the claim of run %s: the run id is not checked", self.run)
-        self._pairset = set(self.pairs)
         start_msg = self._control("start")
-        self._subs.append(self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict))
+        if self.own_verdict_subscriber:
+            self._subs.append(self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict))
         self._subs.append(
             zr.declare_safe_queryable(
                 self.session, keys.control(self.run), lambda req: start_msg, None, name="control"
@@ -227,15 +265,20 @@ class Replayer:
                     self.store.on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
                     self._published_at[frame.seq] = time.monotonic()
                     if n and self._verified == 0 and i == 0:
-                        self._last_progress = time.monotonic()
+                        self.activity.touch()
                 self._publish_with_router(frame)
                 if self.progress is not None:
                     self.progress(i + 1, total, self._verified)
             # The end marker follows the run's last verdicts when they come within stall_s: services
             # may release a log's state on it while earlier frames still sit in their queues.
+            # (this log's own frames: a fleet's window is shared with other logs, and its verdicts may
+            # come late behind theirs; waiting lasts while any verdict of the run keeps coming)
             drain_until = time.monotonic() + self.stall_s
-            while self.window.in_flight > 0 and time.monotonic() < drain_until:
-                time.sleep(0.01)
+            while time.monotonic() < drain_until or self.activity.idle_s() < self.stall_s:
+                with self._cv:
+                    if not self._remaining:
+                        break
+                    self._cv.wait(0.05)
             zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
             with self._lock:
                 self.store.on_control(
@@ -295,8 +338,7 @@ class Replayer:
             if s in by_seq:
                 self._publish_frame(by_seq[s])
         self._resent += len(seqs)
-        with self._lock:
-            self._last_progress = time.monotonic()
+        self.activity.touch()
         if seqs:
             with self._lock:
                 miss = self.store.missing()
@@ -319,7 +361,7 @@ class Replayer:
             self._resend()
             return
         with self._lock:
-            stalled = time.monotonic() - self._last_progress > self.stall_s
+            stalled = self.activity.idle_s() > self.stall_s
             verified = self._verified
         if not stalled:
             return
@@ -355,8 +397,7 @@ class Replayer:
                 self._resend()
                 zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
                 continue
-            with self._lock:
-                stalled = time.monotonic() - self._last_progress > self.stall_s
+            stalled = self.activity.idle_s() > self.stall_s
             if stalled:
                 if resends >= self.max_resends:
                     self._reason = f"no progress after {resends} resends"
@@ -377,3 +418,216 @@ def _pcts(xs: list[float]) -> dict[str, float]:
         "max": float(a.max()),
         "n": int(a.size),
     }
+
+
+@dataclass
+class FleetResult:
+    """A fleet replay: the merged summary, each log's own result, what is missing overall."""
+
+    summary: dict[str, Any]
+    complete: bool
+    results: dict[str, ReplayResult]  # by log name (as in the frames)
+    missing: list[tuple[str, int, int, int]] = field(default_factory=list)
+    resent_frames: int = 0
+    wall_s: float = 0.0
+    reason: str = ""  # the first log's reason for ending incomplete ("" when complete)
+
+
+@dataclass
+class FleetProgress:
+    """What the fleet's one progress view shows."""
+
+    frames: int  # published so far, all logs
+    total_frames: int
+    verified: int  # pair-steps with verdicts, all logs
+    total_steps: int
+    logs_done: int
+    logs: int
+
+
+def merge_summaries(summaries: Sequence[dict[str, Any]], run: str) -> dict[str, Any]:
+    """One run summary (RunStore.summary's keys) from per-log summaries: counts add up, the log lists
+    join, ``ended`` holds when every log ended. Latency percentiles are left to the caller (they do
+    not add)."""
+    out: dict[str, Any] = {
+        "run": run,
+        "logs": sorted({lg for s in summaries for lg in s.get("logs", [])}),
+        "ended": bool(summaries) and all(bool(s.get("ended")) for s in summaries),
+    }
+    for k in ("pairs", "steps", "verified", "missing", "degraded", "duplicates", "rejected_untrusted"):
+        out[k] = sum(int(s.get(k, 0) or 0) for s in summaries)
+    monitors: dict[str, dict[str, int]] = {}
+    for s in summaries:
+        for m, counts in (s.get("monitors") or {}).items():
+            acc = monitors.setdefault(m, {})
+            for name, n in counts.items():
+                acc[name] = acc.get(name, 0) + int(n)
+    out["monitors"] = monitors
+    return out
+
+
+class FleetReplay:
+    """Many logs into one run at once over one session: one :class:`Replayer` per log, a shared
+    window (pair-steps in flight over all logs), one claim id (a ``new`` run is granted to every log
+    of the fleet), one verdict subscriber decoding each verdict once, and one stall clock
+    (:class:`Activity`), so a log that waits behind the others is not taken for a dead stage.
+
+    ``concurrency`` bounds the logs in flight at once (0: all of them); with ``wait`` a log's slot is
+    held until its verdicts are in, so memory and queues stay bounded by the window either way.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: Config,
+        logs: Sequence[tuple[Log, Sequence[tuple[int, int]]]],
+        run: str,
+        *,
+        speed: float = float("inf"),
+        window: int = 4096,
+        frames_ahead: int = 20,
+        concurrency: int = 0,
+        stall_s: float | None = None,
+        max_resends: int = 5,
+        progress: Callable[[FleetProgress], None] | None = None,
+        mode: str = "new",
+        pacing: str | None = None,
+    ) -> None:
+        if not logs:
+            raise ValueError("a fleet replay needs at least one log")
+        if concurrency < 0:
+            raise ValueError(f"concurrency must be >= 0 (0: every log at once), got {concurrency}")
+        self.session = session
+        self.run = run
+        self.window = Window(max(1, int(window)))
+        self.activity = Activity()
+        self.claim_id = uuid.uuid4().hex[:16]
+        self.progress = progress
+        self._lock = threading.Lock()
+        self._seen: dict[str, tuple[int, int, int]] = {}
+        self._done: set[str] = set()
+        self.replayers: list[Replayer] = []
+        for log, pairs in logs:
+            name = log.name
+            rep = Replayer(
+                session,
+                cfg,
+                log,
+                run,
+                pairs,
+                speed=speed,
+                window=self.window,
+                frames_ahead=frames_ahead,
+                stall_s=stall_s,
+                max_resends=max_resends,
+                progress=self._progress_of(name),
+                mode=mode,
+                pacing=pacing,
+                claim_id=self.claim_id,
+                own_verdict_subscriber=False,
+                activity=self.activity,
+            )
+            self.replayers.append(rep)
+        names = [r.log_name for r in self.replayers]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"two logs of the fleet have the same name: {', '.join(dup[:5])}")
+        self.concurrency = len(self.replayers) if concurrency == 0 else min(concurrency, len(self.replayers))
+        self.by_log = {r.log_name: r for r in self.replayers}
+        self.total_frames = sum(len(r.frames) for r in self.replayers)
+        self.total_steps = sum(
+            len(pair_steps_of_frame((a.track_id for a in f.agents), r.pairs))
+            for r in self.replayers
+            for f in r.frames
+        )
+
+    def _progress_of(self, name: str) -> Callable[[int, int, int], None]:
+        def cb(i: int, total: int, verified: int) -> None:
+            with self._lock:
+                self._seen[name] = (i, total, verified)
+            self._report()
+
+        return cb
+
+    def _report(self) -> None:
+        if self.progress is None:
+            return
+        with self._lock:
+            frames = sum(i for i, _, _ in self._seen.values())
+            done = len(self._done)
+        verified = sum(r._verified for r in self.replayers)
+        self.progress(
+            FleetProgress(frames, self.total_frames, verified, self.total_steps, done, len(self.replayers))
+        )
+
+    def _on_verdict(self, sample: Any) -> None:
+        from nabrt.common.messages import MessageError, Verdict
+
+        try:
+            vs = (Verdict.from_wire(sample.payload.to_bytes()),)
+        except MessageError:
+            return
+        for v in vs:
+            rep = self.by_log.get(v.log)
+            if rep is not None:
+                rep.accept(v)
+
+    def run_fleet(self, wait: bool = False, wait_timeout_s: float | None = None) -> FleetResult:
+        """Replay every log (``concurrency`` at a time); with ``wait``, until each has its verdicts.
+
+        A claim refused by the verdict store (``RunClaimRefused``) is raised after every started
+        log has finished."""
+        from nabrt.common import keys
+
+        t0 = time.monotonic()
+        sub = self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict)
+        slots = threading.Semaphore(self.concurrency)
+        results: dict[str, ReplayResult] = {}
+        errors: list[BaseException] = []
+
+        def one(rep: Replayer) -> None:
+            with slots:
+                if errors:
+                    return
+                try:
+                    results[rep.log_name] = rep.run_replay(wait=wait, wait_timeout_s=wait_timeout_s)
+                except BaseException as exc:  # a refused claim, or a bug: reported after the join
+                    errors.append(exc)
+                finally:
+                    with self._lock:
+                        self._done.add(rep.log_name)
+                    self._report()
+
+        threads = [
+            threading.Thread(target=one, args=(r,), name=f"replay-{i}", daemon=True)
+            for i, r in enumerate(self.replayers)
+        ]
+        try:
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+        finally:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        if errors:
+            raise errors[0]
+        ordered = [results[r.log_name] for r in self.replayers]
+        summary = merge_summaries([r.summary for r in ordered], self.run)
+        lat = [x for r in ordered for x in r.frame_to_verdict_ms]
+        summary["frame_to_verdict_ms"] = _pcts(lat)
+        resent = sum(r.resent_frames for r in ordered)
+        summary["resent_frames"] = resent
+        missing = [m for r in ordered for m in r.missing]
+        reasons = [f"{r.log_name}: {res.reason}" for r, res in zip(self.replayers, ordered) if res.reason]
+        return FleetResult(
+            summary=summary,
+            complete=all(r.complete for r in ordered),
+            results=results,
+            missing=missing,
+            resent_frames=resent,
+            wall_s=time.monotonic() - t0,
+            reason=reasons[0] if reasons else "",
+        )
