@@ -1,0 +1,254 @@
+"""CPU per pair-step of each stage of the in-process pipeline, and its pair-steps per second.
+
+The pipeline (``services.pipeline.run_inprocess``) verifies one shipped log with the default stages
+(predictor, negotiation, arbiter with the local lookup) on the demo cache profile. Each stage's
+``step``/``decide`` is wrapped to take its process CPU time and wall time; the pipeline's own
+throughput is pair-steps over the wall time of the whole run. Run 0 warms up (compiles, loads the
+cache); the median of the other runs is reported.
+
+``--base DIR`` runs the same measurement a second time, in a subprocess, on another checkout of the
+code (e.g. ``git worktree add /tmp/h4-base HEAD`` before a change): the two are printed side by
+side, and their verdicts compared (breach, entries, degraded and reason identical; values within
+1e-4). Both run on the same machine in one invocation, one after the other.
+
+    nice -n 10 .venv/bin/python benchmarks/bench_stages.py [--runs 3] [--base /tmp/h4-base] \
+        [--cache-dir DIR] [--json benchmarks/results/bench_stages.json]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_LOG = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_004.csv"
+STAGES = ("prediction", "negotiation", "arbiter")
+
+
+class _Timed:
+    """A stage whose ``step`` adds its CPU and wall seconds to ``acc[name]``."""
+
+    def __init__(self, inner: Any, name: str, acc: dict[str, list[float]]) -> None:
+        self.inner, self.name, self.acc = inner, name, acc
+
+    def step(self, *args: Any) -> Any:
+        c, t = time.process_time(), time.perf_counter()
+        try:
+            return self.inner.step(*args)
+        finally:
+            self.acc[self.name][0] += time.process_time() - c
+            self.acc[self.name][1] += time.perf_counter() - t
+
+
+def _worker(args: argparse.Namespace) -> dict[str, Any]:
+    """One implementation (whatever ``nabrt`` this interpreter imports), measured ``runs + 1`` times."""
+    import nabrt.services.pipeline as pipeline
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.brt_cache.profiles import demo_overrides
+    from nabrt.common.config import load_config
+    from nabrt.common.logs import load_log
+
+    over = {**demo_overrides()}
+    if args.cache_dir:
+        over["cache.dir"] = args.cache_dir
+    cfg = load_config(env={}, overrides=over)
+    brt = BRTSet.open(ensure_cache(cfg, progress=False))
+    log = load_log(args.log)
+    acc: dict[str, list[float]] = {s: [0.0, 0.0] for s in STAGES}
+
+    base_arbiter = pipeline.Arbiter
+
+    class TimedArbiter(base_arbiter):  # type: ignore[misc, valid-type]
+        def decide(self, steps: Any, lookup: Any) -> Any:
+            c, t = time.process_time(), time.perf_counter()
+            try:
+                return super().decide(steps, lookup)
+            finally:
+                acc["arbiter"][0] += time.process_time() - c
+                acc["arbiter"][1] += time.perf_counter() - t
+
+    pipeline.Arbiter = TimedArbiter  # type: ignore[misc]
+    runs = []
+    verdicts: list[Any] = []
+    for r in range(args.runs + 1):
+        pred, nego = pipeline.default_stages(cfg)
+        if pred is None or nego is None:
+            raise SystemExit(f"a stage failed to load (predictor {pred}, negotiation {nego}): see the log")
+        for s in STAGES:
+            acc[s] = [0.0, 0.0]
+        c, t = time.process_time(), time.perf_counter()
+        res = pipeline.run_inprocess(
+            log,
+            args.pairs,
+            cfg,
+            run=f"bench{r}",
+            predictor=None if pred is None else _Timed(pred, "prediction", acc),
+            negotiator=None if nego is None else _Timed(nego, "negotiation", acc),
+            brt=brt,
+        )
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        n = len(res.verdicts)
+        run = {
+            "pair_steps": n,
+            "wall_s": wall,
+            "cpu_s": cpu,
+            "pair_steps_per_s": n / wall,
+            "cpu_ms_per_pair_step": {s: 1000.0 * acc[s][0] / max(n, 1) for s in STAGES},
+            "wall_ms_per_pair_step": {s: 1000.0 * acc[s][1] / max(n, 1) for s in STAGES},
+        }
+        run["cpu_ms_per_pair_step"]["pipeline_total"] = 1000.0 * cpu / max(n, 1)
+        print(
+            f"  run {r}{' (warm-up)' if r == 0 else ''}: {n} pair-steps, {n / wall:.0f}/s wall, "
+            + ", ".join(f"{s} {v:.3f}" for s, v in run["cpu_ms_per_pair_step"].items())
+            + " CPU ms/pair-step",
+            file=sys.stderr,
+            flush=True,
+        )
+        if r:
+            runs.append(run)
+        verdicts = [
+            [
+                int(v.seq),
+                int(v.ego),
+                int(v.other),
+                [
+                    [m.monitor, bool(m.breach), list(m.entries), bool(m.degraded), m.reason, m.value]
+                    for m in v.monitors
+                ],
+            ]
+            for v in res.verdicts
+        ]
+
+    def med(key: str, sub: str | None = None) -> float:
+        vals = [r[key] if sub is None else r[key][sub] for r in runs]
+        return round(statistics.median(vals), 4)
+
+    return {
+        "pair_steps": runs[0]["pair_steps"],
+        "pair_steps_per_s": med("pair_steps_per_s"),
+        "cpu_ms_per_pair_step": {k: med("cpu_ms_per_pair_step", k) for k in runs[0]["cpu_ms_per_pair_step"]},
+        "wall_ms_per_pair_step": {k: med("wall_ms_per_pair_step", k) for k in STAGES},
+        "runs": runs,
+        "verdicts": verdicts,
+        "code": str(Path(pipeline.__file__).resolve().parents[1]),
+    }
+
+
+def _shim(tree: Path) -> Path:
+    """A folder that imports ``nabrt`` from ``tree`` (a checkout): nabrt.common -> tree/common, etc."""
+    root = Path(tempfile.mkdtemp(prefix="bench-stages-"))
+    pkg = root / "nabrt"
+    pkg.mkdir()
+    for f in (tree / "nabrt").glob("*.py"):
+        (pkg / f.name).symlink_to(f)
+    for sub in ("common", "brt_cache", "services", "data"):
+        (pkg / sub).symlink_to(tree / sub)
+    return root
+
+
+def _run_sub(args: argparse.Namespace, pythonpath: str | None) -> dict[str, Any]:
+    env = dict(os.environ)
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as fh:
+        out = fh.name
+    cmd = [sys.executable, __file__, "--worker", out, "--runs", str(args.runs), "--log", str(args.log)]
+    cmd += ["--pairs", args.pairs] + (["--cache-dir", args.cache_dir] if args.cache_dir else [])
+    subprocess.run(cmd, env=env, check=True, cwd="/")
+    doc = json.loads(Path(out).read_text())
+    os.unlink(out)
+    return doc
+
+
+def _compare(a: list[Any], b: list[Any]) -> dict[str, Any]:
+    """Verdicts of two implementations: same keys; breach/entries/degraded/reason equal; max |dV|."""
+    if [v[:3] for v in a] != [v[:3] for v in b]:
+        return {"same_pair_steps": False}
+    differ, dv = 0, 0.0
+    for va, vb in zip(a, b):
+        for ma, mb in zip(va[3], vb[3]):
+            if ma[:5] != mb[:5]:
+                differ += 1
+            dv = max(dv, abs(ma[5] - mb[5]))
+    return {"same_pair_steps": True, "monitor_verdicts_differing": differ, "max_abs_value_diff": dv}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3, help="measured runs (after one warm-up)")
+    ap.add_argument("--log", default=str(DEFAULT_LOG))
+    ap.add_argument("--pairs", default="auto")
+    ap.add_argument("--cache-dir", default="", help="cache.dir of the demo cache (built if missing)")
+    ap.add_argument("--base", default="", help="another checkout to measure side by side (the 'before')")
+    ap.add_argument("--after", default="", help="the checkout to measure as 'after' (default: this one)")
+    ap.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "bench_stages.json"))
+    ap.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        Path(args.worker).write_text(json.dumps(_worker(args)))
+        return 0
+
+    load0 = os.getloadavg()
+    results: dict[str, Any] = {}
+    if args.base:
+        print(f"before: {args.base}", file=sys.stderr)
+        results["before"] = _run_sub(args, str(_shim(Path(args.base).resolve())))
+    print(f"after: {args.after or REPO}", file=sys.stderr)
+    results["after"] = _run_sub(args, str(_shim(Path(args.after).resolve())) if args.after else None)
+    load1 = os.getloadavg()
+
+    names = list(results)
+    print(
+        f"\n{Path(args.log).name}, pairs={args.pairs}, demo cache, {args.runs} runs (median), CPU ms per pair-step"
+    )
+    print(f"{'':24s}" + "".join(f"{n:>12s}" for n in names))
+    for k in results["after"]["cpu_ms_per_pair_step"]:
+        print(f"{k:24s}" + "".join(f"{results[n]['cpu_ms_per_pair_step'][k]:12.3f}" for n in names))
+    print(f"{'pair-steps/s (wall)':24s}" + "".join(f"{results[n]['pair_steps_per_s']:12.0f}" for n in names))
+    print(f"{'pair-steps':24s}" + "".join(f"{results[n]['pair_steps']:12d}" for n in names))
+    doc: dict[str, Any] = {
+        "benchmark": "in-process pipeline, CPU per pair-step per stage",
+        "log": str(Path(args.log).relative_to(REPO)) if Path(args.log).is_relative_to(REPO) else args.log,
+        "pairs": args.pairs,
+        "checkouts": {n: results[n]["code"] for n in results},
+        "profile": "demo",
+        "runs": args.runs,
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "os_cpu_count": os.cpu_count(),
+            "load_avg_1m_start": load0[0],
+            "load_avg_1m_end": load1[0],
+        },
+    }
+    if "before" in results:
+        cmp = _compare(results["before"]["verdicts"], results["after"]["verdicts"])
+        print(f"verdicts before vs after: {cmp}")
+        doc["verdicts_before_vs_after"] = cmp
+    for n in names:
+        results[n].pop("verdicts")
+    doc.update(results)
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,382 @@
+"""The negotiation game of every pair of one frame in one compiled pass (numba).
+
+Why: per pair the game is a 200 x 200 interaction (human controller k against robot controller m)
+followed by a best response and two quantal responses. Done in numpy it needs a (K, M) float
+slab per time step, written and read back; here one loop per (pair, k) keeps the robot set's
+accumulators (M + 1 floats per feature) in L1 cache, and interaction, best response and the two Q
+vectors of the quantal responses come out of the same pass. Rollouts, path positions and the
+own features are not done here: they depend on one car only and are computed once per car per
+frame by the caller (``NegotiationModel.games``), shared by every pair the car is in.
+
+Inputs, per frame: ``H`` distinct humans and ``E`` distinct egos; pair p plays human ``ph[p]``
+against ego ``pe[p]``.
+
+* ``hx, hy`` (H, N+1, K): human positions on the time grid (x, y, metres, any common frame);
+* ``rx, ry`` (E, N+1, M+1): robot set positions; column M is the robot's plan (the follower's
+  reply is to the plan, the leader's to each BR);
+* ``own_h`` (H, K), ``own_r`` (E, M): the own-feature part of beta Q (theta . phi_own);
+* ``extra_h`` (P, K), ``extra_r`` (P, M): additive per-pair terms of beta Q_h, beta Q_r that depend
+  on one car's controller and the pair (not on both controllers); zeros today;
+* ``th_h``, ``th_r`` (len(INTERACTION_FEATURES),): beta w of the interaction features.
+
+Outputs: ``q_f`` (P, K) = beta Q_h(pi_h, plan), ``q_l`` (P, K) = beta Q_h(pi_h, BR(pi_h)) and
+``br`` (P, K) = argmax_m beta Q_r(pi_h, pi_m) (lowest index on ties, as ``np.argmax``).
+
+Adding an interaction feature (one that depends on both controllers): append its name to
+``INTERACTION_FEATURES`` (in ``rewards.FEATURES`` order after the own features), give it an
+accumulator in ``_accumulate`` (per time, per robot column; branch-free so the loop over columns
+vectorises) and its value in ``_interaction_q``; then the same in the numpy reference
+(``game.interaction_features_tm`` and ``NegotiationModel.games_reference``), which stays the
+oracle of tests/test_negotiation_core.py's parity test. A feature of one car alone goes into
+``rewards.own_features_tm`` (both paths use it as is); one of one car's controller and the pair
+goes into ``extra_h``/``extra_r``. While the kernel's features differ from those of the weights
+(``kernel_matches``), the model runs the reference path.
+
+Pruning is exact: a time at which a human's position is at least R from the bounding box of the
+robot set adds nothing to any feature, and is skipped; a pair whose sets' boxes are R apart at
+every time skips the interaction entirely.
+
+Compiled with ``cache=True`` (the disk cache next to this file, or ``NUMBA_CACHE_DIR``); without
+a writable cache it compiles once per process; without numba ``available()`` is False and the
+model uses the numpy reference.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "INTERACTION_FEATURES",
+    "N_INTERACTION",
+    "NO_CONFLICT",
+    "HUMAN_FIRST",
+    "ROBOT_FIRST",
+    "available",
+    "kernel_matches",
+    "frame_games",
+]
+
+log = logging.getLogger(__name__)
+
+#: the interaction features the kernel computes, in the order of ``rewards.FEATURES`` after the own
+#: ones; the weight vectors it takes always have all of them (a model without the conflict terms
+#: passes zeros there, and ``kernel_matches`` accepts its shorter feature list)
+INTERACTION_FEATURES = ("proximity", "collision", "conflict", "takes_way", "gives_way")
+N_INTERACTION = len(INTERACTION_FEATURES)
+_KERNEL_FEATURE_SETS = (INTERACTION_FEATURES[:2], INTERACTION_FEATURES)
+#: a pair's conflict flag: no conflict point; the human first at constant speeds; the robot first
+NO_CONFLICT, HUMAN_FIRST, ROBOT_FIRST = 0, 1, 2
+
+try:
+    import numba
+
+    _HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - numba is a dependency; the reference path covers this
+    numba = None
+    _HAVE_NUMBA = False
+
+
+def _jit(**kw: Any) -> Any:
+    def wrap(fn: Any) -> Any:
+        if not _HAVE_NUMBA:
+            return None
+        try:
+            return numba.njit(cache=True, nogil=True, error_model="numpy", **kw)(fn)
+        except RuntimeError as exc:  # no writable cache directory: compile once per process
+            log.warning("negotiation kernel %s compiled without a disk cache (%s)", fn.__name__, exc)
+            return numba.njit(nogil=True, error_model="numpy", **kw)(fn)
+
+    return wrap
+
+
+_F32_0 = np.float32(0.0)
+
+
+def _inline(fn: Any) -> Any:
+    return numba.njit(inline="always")(fn) if _HAVE_NUMBA else fn
+
+
+# ------------------------------------------------------------------ the features (extend here)
+@_inline
+def _accumulate(acc, qmax, rxn, ryn, x, y, R2, n_cols):  # pragma: no cover - compiled
+    """One time step of one human controller at (x, y) against every robot column: the proximity
+    hinge ``max(0, R^2 - d^2)`` summed (``acc``) and its maximum (``qmax``, for the collision).
+    Conditional expressions, not ``max()``: so the loop compiles to SIMD code."""
+    for m in range(n_cols):
+        dx = rxn[m] - x
+        dy = ryn[m] - y
+        q = R2 - (dx * dx + dy * dy)
+        q = q if q > 0 else _F32_0
+        acc[m] += q
+        qmax[m] = qmax[m] if qmax[m] > q else q
+
+
+@_inline
+def _interaction_q_all(qr, acc, qmax, th, inv_norm, coll_level, n_cols):  # pragma: no cover - compiled
+    """qr[m] += theta . (proximity, collision) of every column m < n_cols: proximity = mean hinge /
+    R^2; collision = 1 if the centres came within r_c (hinge >= R^2 - r_c^2) at any grid time."""
+    t0 = th[0] * inv_norm
+    t1 = th[1]
+    for m in range(n_cols):
+        qr[m] += t0 * acc[m] + (t1 if qmax[m] >= coll_level else 0.0)
+
+
+@_inline
+def _conflict_q_all(qr, th, t_h, t_r, flag, tau_c, horizon, n_cols):  # pragma: no cover - compiled
+    """qr[m] += theta . (conflict, takes_way, gives_way) from the human's side (``flag`` != 0:
+    the pair has a conflict point; ``t_h`` this human controller's arrival there, ``t_r[m]``
+    column m's): conflict = max(0, 1 - |t_h - t_r| / tau_c); takes_way = 1 if the human passes
+    first though the robot is first at constant speeds (flag 2), gives_way = 1 if it passes second
+    though it is first (flag 1), both only if min(t_h, t_r) <= T (``rewards.conflict_features``)."""
+    inv_tau = 1.0 / tau_c
+    lim = horizon + 1e-9
+    for m in range(n_cols):
+        tr = t_r[m]
+        c = 1.0 - abs(t_h - tr) * inv_tau
+        q = th[2] * (c if c > 0.0 else 0.0)
+        if (t_h if t_h < tr else tr) <= lim:
+            if flag == 2 and t_h < tr:
+                q += th[3]
+            elif flag == 1 and t_h > tr:
+                q += th[4]
+        qr[m] += q
+
+
+# ------------------------------------------------------------------ the game
+@_jit()
+def _frame_games(
+    hx, hy, rx, ry, own_h, own_r, extra_h, extra_r, ph, pe, th_h, th_r, R2, coll_level,
+    flags, t_h, t_r, tau_c, horizon, q_f, q_l, br,
+):  # fmt: skip  # pragma: no cover - compiled
+    H, n1, K = hx.shape
+    M1 = rx.shape[2]
+    M = M1 - 1
+    P = ph.shape[0]
+    R2f = np.float32(R2)
+    inv_norm = 1.0 / (R2 * n1)
+    acc = np.empty(M1, np.float32)
+    qmax = np.empty(M1, np.float32)
+    qr = np.empty(M1)
+    qh = np.empty(M1)
+    bx0 = np.empty(n1, np.float32)
+    bx1 = np.empty(n1, np.float32)
+    by0 = np.empty(n1, np.float32)
+    by1 = np.empty(n1, np.float32)
+    active = np.empty(n1, np.int64)
+    for p in range(P):
+        h = ph[p]
+        e = pe[p]
+        flag = flags[p]
+        # per time: the robot set's box (plan included), and whether the human set's box is near it
+        n_act = 0
+        for n in range(n1):
+            rxn = rx[e, n]
+            ryn = ry[e, n]
+            a0, a1, b0, b1 = rxn[0], rxn[0], ryn[0], ryn[0]
+            for m in range(1, M1):
+                a0 = a0 if a0 < rxn[m] else rxn[m]
+                a1 = a1 if a1 > rxn[m] else rxn[m]
+                b0 = b0 if b0 < ryn[m] else ryn[m]
+                b1 = b1 if b1 > ryn[m] else ryn[m]
+            bx0[n], bx1[n], by0[n], by1[n] = a0, a1, b0, b1
+            hxn = hx[h, n]
+            hyn = hy[h, n]
+            c0, c1, d0, d1 = hxn[0], hxn[0], hyn[0], hyn[0]
+            for k in range(1, K):
+                c0 = c0 if c0 < hxn[k] else hxn[k]
+                c1 = c1 if c1 > hxn[k] else hxn[k]
+                d0 = d0 if d0 < hyn[k] else hyn[k]
+                d1 = d1 if d1 > hyn[k] else hyn[k]
+            gx = max(0.0, max(a0 - c1, c0 - a1))
+            gy = max(0.0, max(b0 - d1, d0 - b1))
+            if gx * gx + gy * gy < R2:
+                active[n_act] = n
+                n_act += 1
+        # the robot's best reply where nothing of the human's controller matters to it
+        best0 = 0
+        for m in range(1, M):
+            if own_r[e, m] + extra_r[p, m] > own_r[e, best0] + extra_r[p, best0]:
+                best0 = m
+        for k in range(K):
+            base = own_h[h, k] + extra_h[p, k]
+            hit = False
+            for m in range(M1):
+                acc[m] = 0.0
+                qmax[m] = 0.0
+            for i in range(n_act):
+                n = active[i]
+                x = hx[h, n, k]
+                y = hy[h, n, k]
+                gx = max(0.0, max(bx0[n] - x, x - bx1[n]))
+                gy = max(0.0, max(by0[n] - y, y - by1[n]))
+                if gx * gx + gy * gy < R2:
+                    hit = True
+                    _accumulate(acc, qmax, rx[e, n], ry[e, n], x, y, R2f, M1)
+            if not hit and flag == 0:  # every feature of this controller is 0 against every column
+                q_f[p, k] = base
+                q_l[p, k] = base
+                br[p, k] = best0
+                continue
+            # the robot's Q over its set (columns < M) and the human's against every column
+            for m in range(M):
+                qr[m] = own_r[e, m] + extra_r[p, m]
+            qr[M] = 0.0
+            for m in range(M1):
+                qh[m] = 0.0
+            _interaction_q_all(qr, acc, qmax, th_r, inv_norm, coll_level, M1)
+            _interaction_q_all(qh, acc, qmax, th_h, inv_norm, coll_level, M1)
+            if flag != 0:
+                _conflict_q_all(qr, th_r, t_h[p, k], t_r[p], flag, tau_c, horizon, M1)
+                _conflict_q_all(qh, th_h, t_h[p, k], t_r[p], flag, tau_c, horizon, M1)
+            best = 0
+            for m in range(1, M):
+                if qr[m] > qr[best]:
+                    best = m
+            br[p, k] = best
+            q_f[p, k] = base + qh[M]
+            q_l[p, k] = base + qh[best]
+
+
+# ------------------------------------------------------------------ rollouts (one car's, shared)
+@_jit()
+def _rollouts(v0, lo, width, unit_tm, dt, v_max, v, s, a):  # pragma: no cover - compiled
+    """``game.speed_profiles_tm`` of the sets ``lo[c] + width[c] * unit_tm`` (one per car c), in
+    the same operations and order, so bit for bit the same: v, s (N+1, C*K), a (N, C*K)."""
+    n1, K = unit_tm.shape
+    C = v0.shape[0]
+    half = 0.5 * dt
+    inv_dt = 1.0 / dt
+    for c in range(C):
+        for k in range(K):
+            col = c * K + k
+            x = v0[c]
+            x = x if x > 0.0 else 0.0
+            x = x if x < v_max else v_max
+            v[0, col] = x
+            s[0, col] = 0.0
+            acc_s = 0.0
+            for n in range(n1 - 1):
+                adt = (unit_tm[n, k] * width[c] + lo[c]) * dt
+                y = x + adt
+                y = y if y > 0.0 else 0.0
+                y = y if y < v_max else v_max
+                v[n + 1, col] = y
+                acc_s = acc_s + (y + x) * half
+                s[n + 1, col] = acc_s
+                a[n, col] = (y - x) * inv_dt
+                x = y
+
+
+def speed_profiles(
+    v0_mps: np.ndarray, lo: np.ndarray, width: np.ndarray, unit_tm: np.ndarray, dt_s: float, v_max_mps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Time-major (v, s (N+1, C*K), a (N, C*K)) of C cars, car c's set ``lo[c] + width[c] * unit_tm``
+    (``unit_tm`` (N+1, K)) from speed ``v0_mps[c]``: ``game.speed_profiles_tm``, compiled."""
+    unit = np.ascontiguousarray(unit_tm, np.float64)
+    n1, K = unit.shape
+    v0 = np.ascontiguousarray(v0_mps, np.float64).reshape(-1)
+    C = v0.shape[0]
+    v, s, a = np.empty((n1, C * K)), np.empty((n1, C * K)), np.empty((n1 - 1, C * K))
+    _rollouts(
+        v0,
+        np.ascontiguousarray(lo, np.float64).reshape(C),
+        np.ascontiguousarray(width, np.float64).reshape(C),
+        unit,
+        float(dt_s),
+        float(v_max_mps),
+        v,
+        s,
+        a,
+    )
+    return v, s, a
+
+
+def available() -> bool:
+    """Whether the compiled kernel can run here (numba importable)."""
+    return _HAVE_NUMBA
+
+
+def kernel_matches(features: tuple[str, ...], n_own: int) -> bool:
+    """Whether the kernel computes exactly the interaction features of ``features[n_own:]``."""
+    return tuple(features[n_own:]) in _KERNEL_FEATURE_SETS
+
+
+def frame_games(
+    hx: np.ndarray,
+    hy: np.ndarray,
+    rx: np.ndarray,
+    ry: np.ndarray,
+    own_h: np.ndarray,
+    own_r: np.ndarray,
+    pair_human: np.ndarray,
+    pair_ego: np.ndarray,
+    th_h: np.ndarray,
+    th_r: np.ndarray,
+    prox_radius_m: float,
+    collision_radius_m: float,
+    extra_h: np.ndarray | None = None,
+    extra_r: np.ndarray | None = None,
+    conflict: tuple[np.ndarray, np.ndarray, np.ndarray, float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q_f, q_l, br), each (P, K), of every pair of one frame; see the module docstring.
+
+    ``th_h``/``th_r``: beta w of ``INTERACTION_FEATURES`` (a shorter vector is padded with zeros),
+    the robot's seen from the human's side (its takes_way and gives_way weights swapped).
+    ``conflict``: (flags (P,), t_h (P, K), t_r (P, M+1), tau_c_s, horizon_s), or None for none.
+    """
+    if not _HAVE_NUMBA:
+        raise RuntimeError("the compiled negotiation kernel needs numba")
+    f64, f32 = np.float64, np.float32
+    # float32 on coordinates centred at the first human's start keeps millimetres within kilometres
+    ox, oy = float(np.asarray(hx).flat[0]), float(np.asarray(hy).flat[0])
+    hx, hy = (np.asarray(hx, f64) - ox).astype(f32), (np.asarray(hy, f64) - oy).astype(f32)
+    rx, ry = (np.asarray(rx, f64) - ox).astype(f32), (np.asarray(ry, f64) - oy).astype(f32)
+    H, n1, K = hx.shape
+    E, n1r, M1 = rx.shape
+    if hy.shape != hx.shape or ry.shape != rx.shape or n1r != n1 or M1 < 2:
+        raise ValueError(
+            f"position arrays disagree: human {hx.shape}/{hy.shape}, robot {rx.shape}/{ry.shape}"
+        )
+    ph = np.ascontiguousarray(pair_human, np.int64)
+    pe = np.ascontiguousarray(pair_ego, np.int64)
+    P = ph.shape[0]
+    if pe.shape != (P,) or (P and (ph.min() < 0 or ph.max() >= H or pe.min() < 0 or pe.max() >= E)):
+        raise ValueError("pair indices out of range")
+    own_h = np.ascontiguousarray(own_h, f64).reshape(H, K)
+    own_r = np.ascontiguousarray(own_r, f64).reshape(E, M1 - 1)
+    ex_h = np.zeros((P, K)) if extra_h is None else np.ascontiguousarray(extra_h, f64).reshape(P, K)
+    ex_r = np.zeros((P, M1 - 1)) if extra_r is None else np.ascontiguousarray(extra_r, f64).reshape(P, M1 - 1)
+    th_h, th_r = _padded(th_h), _padded(th_r)
+    if conflict is None:
+        flags, t_h, t_r = np.zeros(P, np.int64), np.zeros((P, K)), np.zeros((P, M1))
+        tau_c, horizon = 1.0, 0.0
+    else:
+        flags = np.ascontiguousarray(conflict[0], np.int64).reshape(P)
+        t_h = np.ascontiguousarray(conflict[1], f64).reshape(P, K)
+        t_r = np.ascontiguousarray(conflict[2], f64).reshape(P, M1)
+        tau_c, horizon = float(conflict[3]), float(conflict[4])
+        if not tau_c > 0:
+            raise ValueError(f"conflict tau must be > 0, got {tau_c}")
+    R2 = float(prox_radius_m) ** 2
+    coll_level = R2 - float(collision_radius_m) ** 2
+    q_f = np.empty((P, K))
+    q_l = np.empty((P, K))
+    br = np.empty((P, K), np.int64)
+    if P:
+        _frame_games(
+            hx, hy, rx, ry, own_h, own_r, ex_h, ex_r, ph, pe, th_h, th_r, R2, coll_level,
+            flags, t_h, t_r, tau_c, horizon, q_f, q_l, br,
+        )  # fmt: skip
+    return q_f, q_l, br
+
+
+def _padded(th: np.ndarray) -> np.ndarray:
+    v = np.asarray(th, dtype=np.float64).reshape(-1)
+    if v.size > N_INTERACTION:
+        raise ValueError(f"{v.size} interaction weights, the kernel has {N_INTERACTION} features")
+    out = np.zeros(N_INTERACTION)
+    out[: v.size] = v
+    return out
