@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 
 from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.brt_cache.profile_bands import PREFIX as PROFILE_PREFIX
+from nabrt.brt_cache.profile_bands import families_from_config
 from nabrt.common.config import Config
 from nabrt.common.identity import MONITORS
 
@@ -193,6 +195,7 @@ class Arbiter:
         self.cfg = cfg
         self.lattice = lattice or Lattice.from_config(cfg)
         self.known = frozenset(known_entries) if known_entries is not None else None
+        self.families = families_from_config(cfg)  # profile-band entries (pb<k>.<digest>), or None
         if outside_grid_safe is None:
             # the pure bound: no cache needed
             from nabrt.brt_cache.fallback import outside_grid_safe as default_bound
@@ -210,9 +213,15 @@ class Arbiter:
         """The top of the human acceleration bound that a union of entries assumes (NaN: unknown id,
         which the bound then never calls safe)."""
         try:
-            return max(self.lattice.bounds(e)[0][1] for e in entries)
+            return max(self._a_h_top(e) for e in entries)
         except ValueError:
             return math.nan
+
+    def _a_h_top(self, entry: str) -> float:
+        """The top of one entry's acceleration bound: a profile band's hull, else the lattice's."""
+        if self.families is not None and entry.startswith(PROFILE_PREFIX):
+            return self.families.hull(entry)[1]
+        return self.lattice.bounds(entry)[0][1]
 
     def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
         """Relative states (appended to ``rows``) and entry sets of the three monitors."""
