@@ -88,6 +88,19 @@ def k733_log():
     return load_log(K733)
 
 
+K729_004 = (
+    Path(__file__).resolve().parents[1]
+    / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_004.csv"
+)
+
+
+@functools.lru_cache(maxsize=4)
+def _log(path):
+    from nabrt.common.logs import load_log
+
+    return load_log(path)
+
+
 def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     """Real inputs from the k733 recording: (pairs, [(frame, {other: Prediction}, {ego: Plan})]).
 
@@ -95,12 +108,18 @@ def k733_stream(cfg, run: str = "r1", t_range_ms=(30000, 36000)):
     widened by 1 m/s^2 (a stand-in for the learned predictor, whose output has the same fields);
     the plans are the replay's (the ego's logged next T s).
     """
+    return log_stream(cfg, k733_log(), "interacting", run, t_range_ms)
+
+
+def log_stream(cfg, log, pairs_spec: str = "auto", run: str = "r1", t_range_ms=None):
+    """:func:`k733_stream` for any loaded log (a path is loaded) and pairs spec."""
     from nabrt.common.identity import pair_steps_of_frame
     from nabrt.common.messages import Prediction
     from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
 
-    log = k733_log()
-    pairs = load_pairs(log, "interacting", cfg)
+    if isinstance(log, (str, Path)):
+        log = _log(str(log))
+    pairs = load_pairs(log, pairs_spec, cfg)
     out = []
     for frame in frames_of(log, run, t_range_ms=t_range_ms):
         present = pair_steps_of_frame((a.track_id for a in frame.agents), pairs)

@@ -1,0 +1,932 @@
+"""The negotiation model's pure API: one step per (ego, other) pair (paper Sec. III-B, Alg. 1).
+
+Used unchanged by the in-process pipeline, the arbiter and the Zenoh service::
+
+    from nabrt.services.negotiation.logic import (NegotiationModel, HumanInput, RobotPlan, Observation)
+
+    model = NegotiationModel(cfg)                 # weights: cfg.negotiation.weights (shipped card)
+    pair = model.new_pair()                       # PairNegotiation: belief b(leader) = 0.5
+    out = model.step(pair, timestamp_ms,
+                     HumanInput(path_xy, speed_mps, a_bound_mps2, omega_bound_radps,
+                                v0_mps=v_now, heading_rad=psi_now),
+                     RobotPlan(times_s, path_xy, speed_mps),
+                     Observation(t_ms, accel_mps2))   # the human's observed accelerations, last T s
+    out.belief_leader, out.kept, out.kept_mass, out.entries, out.a_intervals, out.degraded
+    msg = out.to_message(run, log, ego, other, seq, timestamp_ms)   # common.messages.NegotiationResult
+
+    outs = model.step_batch([(pair, timestamp_ms, human, plan, obs), ...])   # same, many pairs
+
+What one step does:
+
+1. The human controller set Pi_h: the unit set (:mod:`.controllers`) mapped onto the predictor's
+   widened bound intersected with ``limits.a_h_mps2``. The robot's Pi_r spans ``limits.a_r_mps2``.
+2. Rollouts along the paths (:mod:`.game`): the human from the start of its predicted path
+   (``HumanInput.path_xy[0]``, or the projection of ``position_xy`` when given) at ``v0_mps``
+   (default ``speed_mps[0]``); the robot's plan as given, and Pi_r from the plan's start.
+3. Follower (eqs. 5-6): P_f(pi_h) ∝ exp(beta Q_h(pi_h, plan)). Leader (eq. 7):
+   P_l(pi_h) ∝ exp(beta Q_h(pi_h, BR(pi_h))), BR(pi_h) = argmax over Pi_r of Q_r(pi_h, pi_r).
+4. Role inference (eqs. 8-9): the stored step whose horizon began at or after ``now - T`` (the
+   oldest such, so the longest observed window) is matched to the observations made since it
+   began: the closest of *its* controllers (eq. 9; "s_{t-1}" read as the state when the observed
+   window began, so the controller is one that could have produced the window); its probability
+   under each role updates b (eq. 8), kept within [floor, 1 - floor]. Fewer than two observations
+   in the window: no update. Then this step's P_f, P_l are stored for later updates.
+5. Algorithm 1: P(pi) = b_l P_l + b_f P_f; kept = the most probable controllers until their mass
+   >= ``negotiation.delta`` (minimal); each kept controller's acting range — [min a, max a] over
+   the times its command moves the car (``ControllerSet.acting_intervals``: a car stopped under a
+   braking command stays stopped, in the rollout and in the BRT's speed box alike) — is rounded
+   outward onto the BRT lattice (``Lattice.round_outward``, omega bound = max |omega| of the
+   prediction's bound); entries deduplicated in order of first use.
+
+Bad input (NaN, a path too short to carry a car, an empty plan, a bound outside the limits, time
+going backwards) gives ``degraded`` = the reason, ``kept = ()``, ``entries = ()`` — the arbiter then
+falls back to the prediction-based BRT (docs/DESIGN.md §2) — and never raises nor touches the belief.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.common.config import Config
+from nabrt.common.identity import run_log_key
+from nabrt.services.negotiation import kernel as nego_kernel
+from nabrt.services.negotiation import rewards as _rewards
+from nabrt.services.negotiation.belief import algorithm1, closest_controller, quantal_response, update_belief
+from nabrt.services.negotiation.controllers import BoundError, ControllerSet, clip_bound, controller_set
+from nabrt.services.negotiation.game import (
+    PathError,
+    Polyline,
+    Rollout,
+    interaction_features_tm,
+    plan_rollout,
+    speed_profiles_tm,
+)
+from nabrt.services.negotiation.rewards import (
+    FEATURES,
+    OWN_FEATURES,
+    RewardWeights,
+    load_weights,
+    own_features_tm,
+)
+
+__all__ = [
+    "NegotiationModel",
+    "PairNegotiation",
+    "NegotiationOut",
+    "HumanInput",
+    "RobotPlan",
+    "Observation",
+    "GameOut",
+    "MIN_OBSERVATIONS",
+    "NegotiationStage",
+    "SpeedHistory",
+    "inputs_from_messages",
+    "log_key",
+]
+
+MIN_OBSERVATIONS = 2
+_MIN_PATH_POINTS = 2
+
+
+@dataclass(frozen=True)
+class HumanInput:
+    """What the first layer says about the human-driven car (helper D's PredictionOut fields)."""
+
+    path_xy: np.ndarray  # (N, 2) most-likely path, map frame, starting at (or near) the car
+    speed_mps: np.ndarray  # (N,) predicted speeds (only [0] is used, as v0, unless v0_mps is given)
+    a_bound_mps2: tuple[float, float]  # widened acceleration bound
+    omega_bound_radps: tuple[float, float]  # widened heading-rate bound (its max |.| picks entries)
+    v0_mps: float | None = None  # current speed (from the frame); default speed_mps[0]
+    heading_rad: float | None = None  # current heading: lets a stopped car's zero-length path work
+    position_xy: tuple[float, float] | None = None  # current position: start = its projection
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    """The ego's plan: positions and speeds at ``times_s`` seconds from now (common.messages.Plan)."""
+
+    times_s: np.ndarray
+    path_xy: np.ndarray
+    speed_mps: np.ndarray
+    heading_rad: float | None = None  # the ego's heading: direction of a standing plan
+
+
+@dataclass(frozen=True)
+class Observation:
+    """The human's observed accelerations: absolute times ``t_ms`` (J,), values ``accel_mps2`` (J,)."""
+
+    t_ms: np.ndarray
+    accel_mps2: np.ndarray
+
+    @classmethod
+    def uniform(cls, accel_mps2: Sequence[float], dt_s: float, end_ms: int) -> Observation:
+        """Evenly spaced samples ending at ``end_ms`` (the last one observed now)."""
+        a = np.asarray(accel_mps2, dtype=np.float64)
+        t = end_ms - np.round(np.arange(a.size)[::-1] * dt_s * 1000.0)
+        return cls(t.astype(np.int64), a)
+
+    @classmethod
+    def empty(cls) -> Observation:
+        return cls(np.zeros(0, dtype=np.int64), np.zeros(0))
+
+
+@dataclass(frozen=True)
+class GameOut:
+    """One evaluation of the game (no state): the human set and both role policies over it."""
+
+    controllers: ControllerSet
+    p_follower: np.ndarray  # (K,)
+    p_leader: np.ndarray  # (K,)
+    q_follower: np.ndarray  # (K,) beta Q_h(pi_h, plan)
+    q_leader: np.ndarray  # (K,) beta Q_h(pi_h, BR(pi_h))
+    best_response: np.ndarray  # (K,) robot controller index BR(pi_h)
+    robot_controllers: ControllerSet
+    human_v0_mps: float = 0.0  # the human's speed at the start of its rollouts
+
+
+@dataclass(frozen=True)
+class NegotiationOut:
+    """One pair-step's result; ``to_message`` makes the wire ``NegotiationResult``."""
+
+    belief_leader: float
+    kept: tuple[int, ...]
+    kept_mass: float
+    entries: tuple[str, ...]
+    a_intervals: np.ndarray  # (len(kept), 2) each kept controller's acting range (step 5)
+    degraded: str  # "" when fine, else why (then kept/entries are empty)
+    updated: bool = False  # whether this step's observations updated the belief
+    observed_index: int = -1  # eq. 9's matched controller (of the stored step), -1 if none
+    game: GameOut | None = field(default=None, repr=False)
+
+    def to_message(self, run: str, log: str, ego: int, other: int, seq: int, timestamp_ms: int) -> Any:
+        from nabrt.common.messages import NegotiationResult
+
+        return NegotiationResult(
+            run=run,
+            log=log,
+            ego=int(ego),
+            other=int(other),
+            seq=int(seq),
+            timestamp_ms=int(timestamp_ms),
+            belief_leader=float(min(max(self.belief_leader, 0.0), 1.0)),
+            kept=tuple(int(k) for k in self.kept),
+            kept_mass=float(min(max(self.kept_mass, 0.0), 1.0)),
+            entries=tuple(self.entries),
+            a_intervals=np.asarray(self.a_intervals, dtype=np.float64).reshape(-1, 2),
+            degraded=self.degraded,
+        )
+
+
+@dataclass
+class _Stored:
+    """One past step, compactly: the set is the unit set on ``bound_mps2`` (regenerated for eq. 9),
+    the policies in float32 (about 1.6 kB per step)."""
+
+    timestamp_ms: int
+    bound_mps2: tuple[float, float]
+    p_follower: np.ndarray
+    p_leader: np.ndarray
+
+
+@dataclass
+class PairNegotiation:
+    """Per-pair state: the belief b(leader) and the recent steps' policies (for eq. 9)."""
+
+    belief_leader: float = 0.5
+    history: collections.deque = field(default_factory=collections.deque)
+    last_timestamp_ms: int | None = None
+    n_steps: int = 0
+    n_updates: int = 0
+    n_degraded: int = 0
+    last_degraded: str = ""
+
+
+class NegotiationModel:
+    """Controller sets, rewards and Delta from the configuration; stateless across pairs."""
+
+    def __init__(self, cfg: Config, weights: RewardWeights | None = None, backend: str = "auto") -> None:
+        """``backend``: ``"kernel"`` (the compiled frame kernel, :mod:`.kernel`), ``"numpy"`` (the
+        reference, :meth:`games_reference`) or ``"auto"`` (the kernel where numba is importable and
+        computes the weights' features, else the reference)."""
+        if backend not in ("auto", "kernel", "numpy"):
+            raise ValueError(f"backend must be 'auto', 'kernel' or 'numpy', got {backend!r}")
+        self.cfg = cfg
+        neg = cfg.negotiation
+        self.n = int(neg.n_controllers)
+        self.horizon_s = float(neg.horizon_s)
+        self.dt_s = float(neg.dt_s)
+        self.n_steps = int(round(self.horizon_s / self.dt_s))
+        if abs(self.n_steps * self.dt_s - self.horizon_s) > 1e-6 or self.n_steps < 1:
+            raise ValueError(
+                f"negotiation.horizon_s ({self.horizon_s}) must be a whole number of "
+                f"negotiation.dt_s ({self.dt_s})"
+            )
+        self.delta = float(neg.delta)
+        self.floor = float(neg.belief_floor)
+        self.seed = int(neg.seed)
+        self.v_max = float(cfg.limits.v_max_mps)
+        a_h = cfg.limits.a_h_mps2
+        self.a_h_limits: tuple[float, float] = (a_h[0], a_h[1])
+        self.weights = weights if weights is not None else load_weights(cfg)
+        self.lattice = Lattice.from_config(cfg)
+        self._lattice_pts = np.asarray(self.lattice.a_points_mps2)
+        self._entry_cache: dict[tuple[int, float], str] = {}
+        self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s, self.seed + 1)
+        self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
+        unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
+        self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
+        fits = nego_kernel.available() and nego_kernel.kernel_matches(FEATURES, OWN_FEATURES)
+        if backend == "kernel" and not fits:
+            raise ValueError("the compiled negotiation kernel is unavailable or lacks this model's features")
+        self.backend = "kernel" if backend == "kernel" or (backend == "auto" and fits) else "numpy"
+
+    # ----------------------------------------------------------------- state
+    def new_pair(self) -> PairNegotiation:
+        """A pair's state with the uniform prior over {leader, follower}."""
+        return PairNegotiation()
+
+    # ----------------------------------------------------------------- the game (pure)
+    def human_set(self, a_bound_mps2: tuple[float, float]) -> ControllerSet:
+        """Pi_h within the widened bound and the physical limits."""
+        return controller_set(
+            clip_bound(a_bound_mps2, self.a_h_limits), self.n, self.horizon_s, self.dt_s, self.seed
+        )
+
+    def _human_start(self, human: HumanInput) -> tuple[Polyline, float, float]:
+        """(path, s0, v0) of the human; ``PathError`` on anything unusable."""
+        xy = np.asarray(human.path_xy, dtype=np.float64)
+        if xy.ndim != 2 or xy.shape[-1] != 2 or xy.shape[0] < _MIN_PATH_POINTS:
+            raise PathError(f"human path must be (N >= {_MIN_PATH_POINTS}, 2), got shape {xy.shape}")
+        heading = None if human.heading_rad is None else float(human.heading_rad)
+        path = Polyline.from_xy(xy, heading_rad=heading)
+        if human.v0_mps is not None:
+            v0 = float(human.v0_mps)
+        else:
+            sp = np.asarray(human.speed_mps, dtype=np.float64).reshape(-1)
+            if sp.size == 0:
+                raise PathError("human speed profile is empty and no v0_mps is given")
+            v0 = float(sp[0])
+        if not math.isfinite(v0) or v0 < -1e-6:
+            raise PathError(f"human speed must be finite and >= 0, got {v0}")
+        s0 = 0.0
+        if human.position_xy is not None:
+            p = np.asarray(human.position_xy, dtype=np.float64).reshape(2)
+            if not np.all(np.isfinite(p)):
+                raise PathError("human position is not finite")
+            s0 = path.project_s(p)
+        return path, s0, v0
+
+    def game(self, human: HumanInput, plan: RobotPlan) -> GameOut:
+        """Evaluate both role policies (raises ``PathError``/``BoundError`` on bad input)."""
+        out = self.games([(human, plan)])[0]
+        if isinstance(out, Exception):
+            raise out
+        return out
+
+    def games(self, items: Sequence[tuple[HumanInput, RobotPlan]]) -> list[GameOut | Exception]:
+        """The game for many pairs at once (the pairs of one frame): per item a :class:`GameOut`, or
+        the exception that its input raised. Runs :meth:`games_frame` (the compiled kernel) or
+        :meth:`games_reference` (numpy) as ``backend`` says; both give the same results."""
+        if self.backend == "kernel":
+            return self.games_frame(items)
+        return self.games_reference(items)
+
+    def games_frame(self, items: Sequence[tuple[HumanInput, RobotPlan]]) -> list[GameOut | Exception]:
+        """The kernel path: each distinct human (the same prediction and state: one other car in a
+        frame) and each distinct plan (one ego) is rolled out, placed on its path and given its own
+        features once, shared by every pair it is in; then one kernel call plays all pairs."""
+        w = self.weights
+        th_h, th_r = w.theta_human, w.theta_robot
+        results: list[GameOut | Exception] = [ValueError("not evaluated")] * len(items)
+        h_of: dict[Any, int | Exception] = {}
+        e_of: dict[Any, int | Exception] = {}
+        humans: list[tuple[ControllerSet, Polyline, float, float]] = []
+        egos: list[tuple[Polyline, Rollout]] = []
+        ok: list[tuple[int, int, int]] = []
+        for idx, (human, plan) in enumerate(items):
+            hk = _human_key(human)
+            hi = h_of.get(hk)
+            if hi is None:
+                try:
+                    cs = self.human_set(human.a_bound_mps2)
+                    humans.append((cs, *self._human_start(human)))
+                    hi = h_of[hk] = len(humans) - 1
+                except _INPUT_ERRORS as exc:
+                    hi = h_of[hk] = exc
+            ek = _plan_key(plan)
+            ei = e_of.get(ek)
+            if ei is None:
+                try:
+                    egos.append(
+                        plan_rollout(
+                            plan.times_s,
+                            plan.path_xy,
+                            plan.speed_mps,
+                            self.n_steps,
+                            self.dt_s,
+                            self.v_max,
+                            heading_rad=plan.heading_rad,
+                        )
+                    )
+                    ei = e_of[ek] = len(egos) - 1
+                except _INPUT_ERRORS as exc:
+                    ei = e_of[ek] = exc
+            if isinstance(hi, Exception):
+                results[idx] = hi
+            elif isinstance(ei, Exception):
+                results[idx] = ei
+            else:
+                ok.append((idx, hi, ei))
+        if not ok:
+            return results
+        H, E, K, M, n1 = len(humans), len(egos), self.n, self.robot_set.n, self.n_steps + 1
+        lo = np.array([h[0].bound_mps2[0] for h in humans])
+        width = np.array([h[0].bound_mps2[1] for h in humans]) - lo
+        v0h = np.array([h[3] for h in humans])
+        v_h, s_h, a_h = nego_kernel.speed_profiles(v0h, lo, width, self._unit_tm, self.dt_s, self.v_max)
+        own_h = (own_features_tm(v_h, s_h, a_h, self.horizon_s, self.dt_s) @ th_h[:OWN_FEATURES]).reshape(
+            H, K
+        )
+        v0r = np.array([float(ro.v[0, 0]) for _, ro in egos])
+        v_r, s_r, a_r = nego_kernel.speed_profiles(
+            v0r, np.zeros(E), np.ones(E), self._robot_tm, self.dt_s, self.v_max
+        )
+        own_r = (own_features_tm(v_r, s_r, a_r, self.horizon_s, self.dt_s) @ th_r[:OWN_FEATURES]).reshape(
+            E, M
+        )
+        s_h = s_h.reshape(n1, H, K)
+        s_r = s_r.reshape(n1, E, M)
+        hx = np.empty((H, n1, K))
+        hy = np.empty((H, n1, K))
+        for i, (_, path_h, s0_h, _) in enumerate(humans):
+            z = path_h.positions_complex(s_h[:, i] + s0_h)
+            hx[i], hy[i] = z.real, z.imag
+        rx = np.empty((E, n1, M + 1))
+        ry = np.empty((E, n1, M + 1))
+        for i, (plan_path, ro_plan) in enumerate(egos):
+            z = plan_path.positions_complex(s_r[:, i] + float(ro_plan.s[0, 0]))
+            rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
+            rx[i, :, M], ry[i, :, M] = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
+        conflict = None
+        if self._uses_conflict():
+            v_h, v_r = v_h.reshape(n1, H, K), v_r.reshape(n1, E, M)
+            flags = np.zeros(len(ok), np.int64)
+            t_h = np.zeros((len(ok), K))
+            t_r = np.zeros((len(ok), M + 1))
+            for j, (_, hi, ei) in enumerate(ok):
+                _, path_h, s0_h, _ = humans[hi]
+                plan_path, ro_plan = egos[ei]
+                s_rb = np.empty((n1, M + 1))
+                v_rb = np.empty((n1, M + 1))
+                s_rb[:, :M], s_rb[:, M] = s_r[:, ei] + float(ro_plan.s[0, 0]), ro_plan.s[0]
+                v_rb[:, :M], v_rb[:, M] = v_r[:, ei], ro_plan.v[0]
+                ct = self._conflict_times(path_h, s_h[:, hi] + s0_h, v_h[:, hi], plan_path, s_rb, v_rb)
+                if ct is not None:
+                    flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
+                    t_h[j], t_r[j] = ct[0], ct[1]
+            conflict = (flags, t_h, t_r, float(w.conflict_tau_s), self.horizon_s)
+        ti = [FEATURES.index(f) if f in FEATURES else -1 for f in nego_kernel.INTERACTION_FEATURES]
+        # the robot's weights seen from the human's side: its takes_way weighs the human's gives_way
+        tr_i = ti[:3] + [ti[4], ti[3]]
+        q_f, q_l, br = nego_kernel.frame_games(
+            hx,
+            hy,
+            rx,
+            ry,
+            own_h,
+            own_r,
+            np.array([o[1] for o in ok]),
+            np.array([o[2] for o in ok]),
+            np.array([th_h[i] if i >= 0 else 0.0 for i in ti]),
+            np.array([th_r[i] if i >= 0 else 0.0 for i in tr_i]),
+            w.prox_radius_m,
+            w.collision_radius_m,
+            conflict=conflict,
+        )
+        p_f, p_l = quantal_response(q_f), quantal_response(q_l)
+        for j, (idx, hi, _) in enumerate(ok):
+            cs, _, _, v0 = humans[hi]
+            results[idx] = GameOut(cs, p_f[j], p_l[j], q_f[j], q_l[j], br[j], self.robot_set, float(v0))
+        return results
+
+    def _uses_conflict(self) -> bool:
+        """Whether the conflict terms (rewards.py's conflict, takes_way, gives_way) weigh anything."""
+        return _HAS_CONFLICT and bool(getattr(self.weights, "uses_conflict", False))
+
+    def _conflict_times(
+        self,
+        path_h: Polyline,
+        s_h: np.ndarray,
+        v_h: np.ndarray,
+        path_r: Polyline,
+        s_r: np.ndarray,
+        v_r: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """(t_h (K,), t_r (M+1,), human first at constant speeds) at the pair's conflict point, or
+        None: the inputs of ``rewards.pair_conflict_features`` (time-major absolute arc lengths and
+        speeds, one start per car), computed as it does; the kernel turns them into the features."""
+        w = self.weights
+        s0_h, s0_r = float(s_h[0, 0]), float(s_r[0, 0])
+        tau = float(w.conflict_tau_s)
+        reach_h = float(s_h[-1].max()) - s0_h + tau * float(v_h[-1].max())
+        reach_r = float(s_r[-1].max()) - s0_r + tau * float(v_r[-1].max())
+        cp = _rewards.conflict_point(path_h, s0_h, reach_h, path_r, s0_r, reach_r, w.conflict_eps_m)
+        if cp is None:
+            return None
+        t_h = _rewards.arrival_times(s_h, v_h, cp[0], self.dt_s)
+        t_r = _rewards.arrival_times(s_r, v_r, cp[1], self.dt_s)
+        cv = _rewards._cv_time
+        return t_h, t_r, bool(cv(cp[0] - s0_h, float(v_h[0, 0])) < cv(cp[1] - s0_r, float(v_r[0, 0])))
+
+    def games_reference(self, items: Sequence[tuple[HumanInput, RobotPlan]]) -> list[GameOut | Exception]:
+        """The numpy reference of the game, pair by pair (rollouts vectorised across pairs): the
+        oracle of the kernel's parity test, and the path where numba is missing.
+
+        Per item the result is a :class:`GameOut`, or the exception that its input raised.
+        """
+        w = self.weights
+        th_h, th_r = w.theta_human, w.theta_robot
+        results: list[GameOut | Exception] = [ValueError("not evaluated")] * len(items)
+        ok: list[tuple[int, ControllerSet, Polyline, float, float, Polyline, Rollout]] = []
+        for idx, (human, plan) in enumerate(items):
+            try:
+                cs = self.human_set(human.a_bound_mps2)
+                path_h, s0_h, v0_h = self._human_start(human)
+                plan_path, ro_plan = plan_rollout(
+                    plan.times_s,
+                    plan.path_xy,
+                    plan.speed_mps,
+                    self.n_steps,
+                    self.dt_s,
+                    self.v_max,
+                    heading_rad=plan.heading_rad,
+                )
+            except (PathError, BoundError, ValueError, TypeError, IndexError, AttributeError) as exc:
+                results[idx] = exc
+                continue
+            ok.append((idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan))
+        if not ok:
+            return results
+        B, K, M, n1 = len(ok), self.n, self.robot_set.n, self.n_steps + 1
+        # every pair's human set is the unit set mapped onto its bound: (N+1, B, K), time-major
+        lo = np.array([it[1].bound_mps2[0] for it in ok])
+        width = np.array([it[1].bound_mps2[1] for it in ok]) - lo
+        prof_h = self._unit_tm[:, None, :] * width[None, :, None]
+        prof_h += lo[None, :, None]
+        v0h = np.repeat([it[4] for it in ok], K)
+        v_h, s_h, a_h = speed_profiles_tm(v0h, prof_h.reshape(n1, B * K), self.dt_s, self.v_max)
+        prof_r = np.broadcast_to(self._robot_tm[:, None, :], (n1, B, M)).reshape(n1, B * M)
+        v0r = np.repeat([float(it[6].v[0, 0]) for it in ok], M)
+        v_r, s_r, a_r = speed_profiles_tm(v0r, prof_r, self.dt_s, self.v_max)
+        own_h = (own_features_tm(v_h, s_h, a_h, self.horizon_s, self.dt_s) @ th_h[:OWN_FEATURES]).reshape(
+            B, K
+        )
+        own_r32 = (
+            (own_features_tm(v_r, s_r, a_r, self.horizon_s, self.dt_s) @ th_r[:OWN_FEATURES])
+            .reshape(B, M)
+            .astype(np.float32)
+        )
+        s_h = s_h.reshape(n1, B, K)
+        s_r = s_r.reshape(n1, B, M)
+        v_h, v_r = v_h.reshape(n1, B, K), v_r.reshape(n1, B, M)
+        rows = np.arange(K)
+        ip, ic = _IX_PROX, _IX_COLL
+        conflict = self._uses_conflict()
+        for b, (idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan) in enumerate(ok):
+            z_h = path_h.positions_complex(s_h[:, b] + s0_h)  # (N+1, K), x + i y
+            z_r = np.empty((n1, M + 1), np.complex128)
+            z_r[:, :M] = plan_path.positions_complex(s_r[:, b] + float(ro_plan.s[0, 0]))
+            z_r[:, M] = ro_plan.xy[0, :, 0] + 1j * ro_plan.xy[0, :, 1]
+            # the plan rides along as robot column M: one kernel call serves leader and follower
+            prox, coll = interaction_features_tm(z_h, z_r, w.prox_radius_m, w.collision_radius_m)
+            q_f = own_h[b] + th_h[ip] * prox[:, M] + th_h[ic] * coll[:, M]
+            # robot: Q_r = own_r + th_r . (prox, coll), in float32 and in place
+            q_r = prox[:, :M] * np.float32(th_r[ip])
+            q_r += own_r32[b][None, :]
+            q_r += coll[:, :M].astype(np.float32) * np.float32(th_r[ic])  # (3x faster than where=)
+            qc_h = None
+            if conflict:  # the conflict terms (rewards.pair_conflict_features), plan as column M
+                s_rb = np.empty((n1, M + 1))
+                v_rb = np.empty((n1, M + 1))
+                s_rb[:, :M], s_rb[:, M] = s_r[:, b] + float(ro_plan.s[0, 0]), ro_plan.s[0]
+                v_rb[:, :M], v_rb[:, M] = v_r[:, b], ro_plan.v[0]
+                feats = _rewards.pair_conflict_features(
+                    path_h, s_h[:, b] + s0_h, v_h[:, b], plan_path, s_rb, v_rb, self.horizon_s, self.dt_s, w
+                )
+                if feats is not None:
+                    qc_h, qc_r = _rewards.conflict_q(th_h, th_r, feats)
+                    q_f = q_f + qc_h[:, M]
+                    q_r = q_r + qc_r[:, :M]
+            br = np.argmax(q_r, axis=1)
+            q_l = own_h[b] + th_h[ip] * prox[rows, br] + th_h[ic] * coll[rows, br]
+            if qc_h is not None:
+                q_l = q_l + qc_h[rows, br]
+            results[idx] = GameOut(
+                cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br, self.robot_set, float(v0_h)
+            )
+        return results
+
+    # ----------------------------------------------------------------- Algorithm 1
+    def select(
+        self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None = None
+    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
+        """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept).
+
+        With the human's speed ``v0_mps`` a kept controller's interval is its acting range
+        (``ControllerSet.acting_intervals``: what it commands while the car moves), else its
+        whole range over T.
+        """
+        kept, mass = algorithm1(p, self.delta)
+        iv = cs.intervals()[kept] if v0_mps is None else cs.acting_intervals(v0_mps, kept)
+        return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
+
+    def entries_for(self, intervals: np.ndarray, omega_max_radps: float) -> tuple[str, ...]:
+        """Cache entries for (K, 2) intervals, rounded outward, deduplicated in first-use order.
+
+        The lattice cell containing each interval is found vectorised; the id itself always comes
+        from ``Lattice.round_outward`` on the cell's ends, so the contract's rule decides.
+        """
+        pts = self._lattice_pts
+        eps = 1e-9
+        lo, hi = intervals[:, 0], intervals[:, 1]
+        outside = (lo < pts[0] - eps) | (hi > pts[-1] + eps) | ~np.isfinite(lo) | ~np.isfinite(hi)
+        i = np.clip(np.searchsorted(pts, lo + eps, side="right") - 1, 0, len(pts) - 1)
+        j = np.clip(np.searchsorted(pts, hi - eps, side="left"), 0, len(pts) - 1)
+        degenerate = j <= i
+        j = np.where(degenerate & (i + 1 < len(pts)), i + 1, j)
+        i = np.where(degenerate & (i + 1 >= len(pts)), j - 1, i)
+        key = np.where(outside, -1, i * len(pts) + j)
+        uniq, first = np.unique(key, return_index=True)
+        out: list[str] = []
+        e: str | None
+        for u in uniq[np.argsort(first)]:  # first-use order
+            if u < 0:
+                e = FULL
+            else:
+                ck = (int(u), float(omega_max_radps))
+                e = self._entry_cache.get(ck)
+                if e is None:
+                    a, b = divmod(int(u), len(pts))
+                    e = self.lattice.round_outward(float(pts[a]), float(pts[b]), omega_max_radps)
+                    if len(self._entry_cache) > 4096:
+                        self._entry_cache.clear()
+                    self._entry_cache[ck] = e
+            if e not in out:
+                out.append(e)
+        return tuple(out)
+
+    # ----------------------------------------------------------------- one pair-step
+    def step(
+        self,
+        pair: PairNegotiation,
+        timestamp_ms: int,
+        human: HumanInput,
+        plan: RobotPlan,
+        observed: Observation | None = None,
+    ) -> NegotiationOut:
+        """Update the pair's belief from the observations, then run the game and Algorithm 1."""
+        return self.step_batch([(pair, timestamp_ms, human, plan, observed)])[0]
+
+    def step_batch(
+        self, items: Sequence[tuple[PairNegotiation, int, HumanInput, RobotPlan, Observation | None]]
+    ) -> list[NegotiationOut]:
+        """Many pair-steps at once (the game vectorised across pairs); same results as ``step``.
+
+        A pair may appear once per batch (its steps must be in time order across batches).
+        """
+        outs: list[NegotiationOut | None] = [None] * len(items)
+        todo: list[tuple[int, int, float]] = []
+        seen: set[int] = set()
+        for i, (pair, timestamp_ms, human, _plan, _obs) in enumerate(items):
+            if id(pair) in seen:
+                outs[i] = self._degraded(pair, "pair appears twice in one batch")
+                continue
+            seen.add(id(pair))
+            try:
+                ts = int(timestamp_ms)
+            except (TypeError, ValueError):
+                outs[i] = self._degraded(pair, f"bad timestamp {timestamp_ms!r}")
+                continue
+            if pair.last_timestamp_ms is not None and ts <= pair.last_timestamp_ms:
+                outs[i] = self._degraded(
+                    pair, f"time went backwards or repeated: {ts} ms after {pair.last_timestamp_ms} ms"
+                )
+                continue
+            try:
+                omega = _omega_max(human.omega_bound_radps)
+            except (ValueError, TypeError, AttributeError) as exc:
+                outs[i] = self._degraded(pair, f"bad input: {exc}")
+                continue
+            todo.append((i, ts, omega))
+        games = self.games([(items[i][2], items[i][3]) for i, _, _ in todo]) if todo else []
+        for (i, ts, omega), g in zip(todo, games):
+            pair, _, _, _, observed = items[i]
+            if isinstance(g, Exception):
+                outs[i] = self._degraded(pair, f"bad input: {g}")
+                continue
+            if not (np.all(np.isfinite(g.p_follower)) and np.all(np.isfinite(g.p_leader))):
+                outs[i] = self._degraded(pair, "policies are not finite (check the weights card)")
+                continue
+            updated, k_obs = self._update_belief(pair, ts, observed)
+            self._store(pair, ts, g)
+            b = pair.belief_leader
+            p = b * g.p_leader + (1.0 - b) * g.p_follower
+            kept, mass, entries, iv = self.select(p, g.controllers, omega, g.human_v0_mps)
+            pair.n_steps += 1
+            outs[i] = NegotiationOut(b, kept, mass, entries, iv, "", updated, k_obs, g)
+        return outs  # type: ignore[return-value]
+
+    # ----------------------------------------------------------------- internals
+    def _degraded(self, pair: PairNegotiation, reason: str) -> NegotiationOut:
+        pair.n_degraded += 1
+        pair.last_degraded = reason
+        return NegotiationOut(pair.belief_leader, (), 0.0, (), np.zeros((0, 2)), reason)
+
+    def _store(self, pair: PairNegotiation, ts: int, g: GameOut) -> None:
+        pair.history.append(
+            _Stored(
+                ts, g.controllers.bound_mps2, g.p_follower.astype(np.float32), g.p_leader.astype(np.float32)
+            )
+        )
+        pair.last_timestamp_ms = ts
+        horizon_ms = self.horizon_s * 1000.0
+        # keep what a later window can still start at: steps within the last T
+        while len(pair.history) > 1 and pair.history[0].timestamp_ms < ts - horizon_ms - 1e-6:
+            pair.history.popleft()
+
+    def _update_belief(
+        self, pair: PairNegotiation, ts: int, observed: Observation | None
+    ) -> tuple[bool, int]:
+        if observed is None or not pair.history:
+            return False, -1
+        t = np.asarray(observed.t_ms, dtype=np.float64).reshape(-1)
+        a = np.asarray(observed.accel_mps2, dtype=np.float64).reshape(-1)
+        if t.shape != a.shape or not (np.all(np.isfinite(t)) and np.all(np.isfinite(a))):
+            return False, -1
+        horizon_ms = self.horizon_s * 1000.0
+        start = None
+        for rec in pair.history:  # oldest first: the longest window still within T
+            if rec.timestamp_ms >= ts - horizon_ms - 1e-6:
+                start = rec
+                break
+        if start is None:
+            return False, -1
+        sel = (t >= start.timestamp_ms) & (t <= ts)
+        if int(sel.sum()) < MIN_OBSERVATIONS:
+            return False, -1
+        tau = (t[sel] - start.timestamp_ms) / 1000.0
+        c = controller_set(start.bound_mps2, self.n, self.horizon_s, self.dt_s, self.seed).coeffs_mps2
+        acc = c[:, :1] + c[:, 1:2] * tau[None, :] + c[:, 2:3] * (tau * tau)[None, :]
+        k = closest_controller(acc, a[sel])
+        pair.belief_leader = update_belief(
+            pair.belief_leader, float(start.p_leader[k]), float(start.p_follower[k]), self.floor
+        )
+        pair.n_updates += 1
+        return True, k
+
+
+_IX_PROX = FEATURES.index("proximity")
+_IX_COLL = FEATURES.index("collision")
+_HAS_CONFLICT = all(f in FEATURES for f in ("conflict", "takes_way", "gives_way"))
+_INPUT_ERRORS = (PathError, BoundError, ValueError, TypeError, IndexError, AttributeError)
+
+
+def _array_key(a: Any) -> Any:
+    arr = np.asarray(a, dtype=np.float64)
+    return (arr.shape, arr.tobytes())
+
+
+def _human_key(human: HumanInput) -> Any:
+    """What a human's rollouts depend on: equal keys, equal rollouts (one other car in one frame)."""
+    try:
+        v0 = human.v0_mps if human.v0_mps is not None else _array_key(human.speed_mps)
+        pos = None if human.position_xy is None else _array_key(human.position_xy)
+        return (
+            _array_key(human.path_xy),
+            _array_key(human.a_bound_mps2),
+            v0,
+            human.heading_rad,
+            pos,
+        )
+    except (TypeError, ValueError, AttributeError):
+        return ("unkeyed", id(human))
+
+
+def _plan_key(plan: RobotPlan) -> Any:
+    """What the robot's rollouts depend on (one ego's plan in one frame)."""
+    try:
+        return (
+            _array_key(plan.times_s),
+            _array_key(plan.path_xy),
+            _array_key(plan.speed_mps),
+            plan.heading_rad,
+        )
+    except (TypeError, ValueError, AttributeError):
+        return ("unkeyed", id(plan))
+
+
+def _omega_max(bound: Any) -> float:
+    try:
+        lo, hi = float(bound[0]), float(bound[1])
+    except (TypeError, IndexError, ValueError):
+        raise ValueError(f"omega bound must be (lo, hi), got {bound!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+        raise ValueError(f"omega bound must be finite with lo <= hi, got ({lo}, {hi})")
+    return max(abs(lo), abs(hi))
+
+
+# --------------------------------------------------------------------------------------------
+# frames and messages in, NegotiationResult out: the pipeline stage and the service's core
+
+
+def log_key(frame: Any) -> str:
+    """Speeds and beliefs are kept per (run, log): two runs of one log never mix."""
+    return run_log_key(getattr(frame, "run", "") or "", frame.log)
+
+
+class SpeedHistory:
+    """Recent speeds of every track of every log (from frames), and the accelerations they imply.
+
+    Accelerations are causal two-step differences, ``(v_i - v_{i-2}) / (t_i - t_{i-2})`` placed at
+    the middle time: less noisy than one-step differences, and never looking ahead.
+    """
+
+    def __init__(self, keep_s: float) -> None:
+        self.keep_ms = keep_s * 1000.0
+        self._data: dict[tuple[str, int], collections.deque] = {}
+        self.rejected = 0
+
+    def add(self, log: str, track: int, t_ms: int, v_mps: float) -> None:
+        dq = self._data.setdefault((log, int(track)), collections.deque())
+        if dq and t_ms <= dq[-1][0]:
+            if t_ms < dq[-1][0]:
+                self.rejected += 1
+            return
+        if not math.isfinite(v_mps):
+            self.rejected += 1
+            return
+        dq.append((int(t_ms), float(v_mps)))
+        while dq and dq[0][0] < t_ms - self.keep_ms:
+            dq.popleft()
+
+    def add_frame(self, frame: Any) -> None:
+        lk = log_key(frame)
+        for a in frame.agents:
+            self.add(lk, a.track_id, int(frame.timestamp_ms), float(a.v_mps))
+
+    def drop_log(self, log: str) -> None:
+        for key in [k for k in self._data if k[0] == log]:
+            del self._data[key]
+
+    def prune(self, now_ms: int, log: str | None = None) -> None:
+        """Forget tracks not seen within ``keep_s`` (of one log, or of all)."""
+        for key in [
+            k
+            for k, dq in self._data.items()
+            if (log is None or k[0] == log) and (not dq or dq[-1][0] < now_ms - self.keep_ms)
+        ]:
+            del self._data[key]
+
+    def observation(self, log: str, track: int, t_now_ms: int, window_s: float) -> Observation:
+        dq = self._data.get((log, int(track)))
+        if not dq or len(dq) < 3:
+            return Observation.empty()
+        t = np.fromiter((s[0] for s in dq), dtype=np.float64, count=len(dq))
+        v = np.fromiter((s[1] for s in dq), dtype=np.float64, count=len(dq))
+        keep = (t <= t_now_ms) & (t >= t_now_ms - window_s * 1000.0 - 250.0)
+        t, v = t[keep], v[keep]
+        if t.size < 3:
+            return Observation.empty()
+        a = (v[2:] - v[:-2]) / ((t[2:] - t[:-2]) / 1000.0)
+        tm = 0.5 * (t[2:] + t[:-2])
+        sel = tm >= t_now_ms - window_s * 1000.0
+        return Observation(tm[sel], a[sel])
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+def inputs_from_messages(
+    frame: Any, ego: int, other: int, prediction: Any, plan: Any
+) -> tuple[HumanInput, RobotPlan]:
+    """HumanInput/RobotPlan from the wire ``Prediction`` of ``other`` and ``Plan`` of ``ego``.
+
+    The current speed, heading and position come from the frame (they are measured; the
+    prediction's first sample is a model output). Raises ``ValueError`` if a car is not in the frame.
+    """
+    agents = {a.track_id: a for a in frame.agents}
+    if other not in agents or ego not in agents:
+        raise ValueError(f"pair ({ego}, {other}) is not in frame {frame.seq}")
+    h, r = agents[other], agents[ego]
+    human = HumanInput(
+        np.asarray(prediction.path_xy),
+        np.asarray(prediction.speed_mps),
+        tuple(prediction.a_bound_mps2),
+        tuple(prediction.omega_bound_radps),
+        v0_mps=float(h.v_mps),
+        heading_rad=float(h.psi_rad),
+        position_xy=(float(h.x_m), float(h.y_m)),
+    )
+    robot = RobotPlan(
+        np.asarray(plan.times_s),
+        np.asarray(plan.path_xy),
+        np.asarray(plan.speed_mps),
+        heading_rad=float(r.psi_rad),
+    )
+    return human, robot
+
+
+class NegotiationStage:
+    """Frames, predictions and plans in, ``NegotiationResult`` messages out.
+
+    What the Zenoh service runs and what the in-process pipeline calls
+    (``services.pipeline.NegotiationStage`` protocol), so both negotiate identically. Feed it every
+    frame (``step`` with no pairs still records the speeds); pairs keep their belief across frames.
+    A pair whose prediction or plan is missing gets a degraded result saying so (no entries: the
+    arbiter falls back to the prediction-based BRT).
+    """
+
+    def __init__(self, model: NegotiationModel, run: str = "inprocess", max_pairs: int = 100_000) -> None:
+        self.model = model
+        self.run = run
+        self.history = SpeedHistory(keep_s=model.horizon_s + 1.0)
+        self.pairs: collections.OrderedDict[tuple[str, int, int], PairNegotiation] = collections.OrderedDict()
+        self.max_pairs = max_pairs
+        self.counts = {"steps": 0, "degraded": 0, "updates": 0}
+
+    @classmethod
+    def from_config(cls, cfg: Config, run: str = "inprocess") -> NegotiationStage:
+        return cls(NegotiationModel(cfg), run)
+
+    def pair_state(self, log: str, ego: int, other: int) -> PairNegotiation:
+        key = (log, int(ego), int(other))
+        st = self.pairs.get(key)
+        if st is None:
+            st = self.pairs[key] = self.model.new_pair()
+            while len(self.pairs) > self.max_pairs:
+                self.pairs.popitem(last=False)
+        else:
+            self.pairs.move_to_end(key)
+        return st
+
+    def observe(self, frame: Any) -> None:
+        self.history.add_frame(frame)
+
+    def end_log(self, log: str, run: str = "") -> None:
+        """A log ended: forget its speeds and pairs (``log``/``run`` as in the frames)."""
+        lk = run_log_key(run, log)
+        self.history.drop_log(lk)
+        for key in [k for k in self.pairs if k[0] == lk]:
+            del self.pairs[key]
+
+    def negotiate(
+        self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
+    ) -> dict[tuple[int, int], tuple[NegotiationOut, Any]]:
+        """(NegotiationOut, NegotiationResult) per pair; the frame must have been observed."""
+        items, keys_, out = [], [], {}
+        for ego, other in pairs:
+            ego, other = int(ego), int(other)
+            pair = self.pair_state(log_key(frame), ego, other)
+            pred, plan = predictions.get(other), plans.get(ego)
+            if pred is None or plan is None:
+                missing = "prediction of the other car" if pred is None else "plan of the ego"
+                res = self.model._degraded(pair, f"no {missing} for this step")
+                out[(ego, other)] = (res, None)
+                continue
+            try:
+                human, robot = inputs_from_messages(frame, ego, other, pred, plan)
+            except (ValueError, TypeError, AttributeError) as exc:
+                out[(ego, other)] = (self.model._degraded(pair, f"bad input: {exc}"), None)
+                continue
+            obs = self.history.observation(
+                log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s
+            )
+            items.append((pair, int(frame.timestamp_ms), human, robot, obs))
+            keys_.append((ego, other))
+        for k, res in zip(keys_, self.model.step_batch(items)):
+            out[k] = (res, None)
+        for (ego, other), (res, _) in list(out.items()):
+            self.counts["steps"] += 1
+            self.counts["degraded"] += bool(res.degraded)
+            self.counts["updates"] += bool(res.updated)
+            out[(ego, other)] = (
+                res,
+                res.to_message(frame.run, frame.log, ego, other, frame.seq, frame.timestamp_ms),
+            )
+        return out
+
+    def step(
+        self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
+    ) -> dict[tuple[int, int], Any]:
+        """The pipeline's protocol: observe the frame, then one ``NegotiationResult`` per pair."""
+        self.observe(frame)
+        if not pairs:
+            return {}
+        return {k: msg for k, (_, msg) in self.negotiate(frame, pairs, predictions, plans).items()}
