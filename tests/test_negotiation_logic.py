@@ -23,6 +23,13 @@ def model() -> NegotiationModel:
     return NegotiationModel(load_config(), weights=RewardWeights.defaults(1.0))
 
 
+@pytest.fixture(scope="module")
+def interval_model() -> NegotiationModel:
+    """The paper's interval form (no profile bands): the set mapped onto the bound, lattice entries."""
+    cfg = load_config(overrides={"cache.profile_families": 0})
+    return NegotiationModel(cfg, weights=RewardWeights.defaults(1.0))
+
+
 def _mean_accel(p: np.ndarray, profiles: np.ndarray) -> float:
     return float(p @ profiles.mean(axis=1))
 
@@ -111,7 +118,8 @@ def test_algorithm1_mass_and_minimality(p: list[float], delta: float) -> None:
         assert arr[kept].min() >= arr[rest].max()
 
 
-def test_step_outputs_and_entries_are_conservative(model: NegotiationModel) -> None:
+def test_step_outputs_and_entries_are_conservative(interval_model: NegotiationModel) -> None:
+    model = interval_model
     scen = Merge(dx_m=3.0)
     pair = model.new_pair()
     out = model.step(pair, 1000, scen.human(0.0, 10.0, bound=(-3.2, 1.7)), scen.plan(0.0))

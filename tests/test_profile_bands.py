@@ -139,3 +139,47 @@ def test_cache_holds_the_families_and_a_band_is_never_less_safe_than_full(tmp_pa
     from nabrt.brt_cache.cache import cache_params
 
     assert "profile_bands" not in cache_params(off)
+
+
+# ------------------------------------------------------------------------------------------------
+# the negotiation layer on the fixed set: filter, Algorithm 1 on the filtered set, families as entries
+
+
+def test_negotiation_filters_the_fixed_set_and_returns_the_kept_controllers_families():
+    from nabrt.services.negotiation.logic import HumanInput, NegotiationModel
+    from nabrt.services.negotiation.rewards import RewardWeights
+
+    from negotiation_helpers import Merge
+
+    cfg = load_config(env={})
+    model = NegotiationModel(cfg, weights=RewardWeights.defaults(1.0))
+    fam = model.families
+    assert fam is not None
+    m = cfg.cache.profile_margin_mps2
+    scen = Merge(dx_m=3.0)
+    a = model.human_set((-3.2, 1.7))
+    b = model.human_set((-1.0, 0.5))
+    assert np.array_equal(a.coeffs_mps2, b.coeffs_mps2)  # one fixed Pi, not reshaped per step
+    assert a.bound_mps2 == tuple(cfg.limits.a_h_mps2) and a.filter_bound_mps2 == (-3.2, 1.7)
+    out = model.step(model.new_pair(), 1000, scen.human(0.0, 10.0, bound=(-3.2, 1.7)), scen.plan(0.0))
+    assert out.degraded == "" and out.kept and out.kept_mass >= model.delta - 1e-9
+    assert all(e.startswith("pb") for e in out.entries) and len(set(out.entries)) == len(out.entries)
+    assert np.all(out.a_intervals[:, 0] >= -3.2 - m - 1e-9) and np.all(
+        out.a_intervals[:, 1] <= 1.7 + m + 1e-9
+    )
+    assert {fam.entry_id(int(fam.family_of[k])) for k in out.kept} == set(out.entries)
+    # Algorithm 1 took the most probable of the allowed controllers
+    p = 0.5 * out.game.p_leader + 0.5 * out.game.p_follower
+    iv = out.game.controllers.acting_intervals(10.0)
+    allowed = (iv[:, 0] >= -3.2 - m - 1e-9) & (iv[:, 1] <= 1.7 + m + 1e-9)
+    rest = np.setdiff1d(np.nonzero(allowed)[0], out.kept)
+    if rest.size:
+        assert p[list(out.kept)].min() >= p[rest].max()
+    # omega above the families' level, or nothing of Pi inside the bound: the full BRT
+    wide = HumanInput(**{**scen.human(0.0, 10.0).__dict__, "omega_bound_radps": (-1.0, 1.0)})
+    assert model.step(model.new_pair(), 1000, wide, scen.plan(0.0)).entries == (FULL,)
+    tight = NegotiationModel(
+        load_config(env={}, overrides={"cache.profile_margin_mps2": 0.0}), weights=RewardWeights.defaults(1.0)
+    )
+    out3 = tight.step(tight.new_pair(), 1000, scen.human(0.0, 10.0, bound=(2.95, 2.96)), scen.plan(0.0))
+    assert out3.entries == ("full",) and out3.kept == ()

@@ -3,6 +3,13 @@
 A controller is a second-order polynomial acceleration profile over the horizon T,
 ``a(tau) = c0 + c1 tau + c2 tau^2`` for ``tau in [0, T]``.
 
+Two uses of the unit set. With profile bands (``cache.profile_families`` > 0, issue 19) the set is
+*fixed*: the unit set mapped once onto the full human bound (``brt_cache.profile_bands``), which
+the predictor's bound filters (``ControllerSet.filter_bound_mps2``, applied by
+``NegotiationModel.select``) instead of reshaping, so braking the bound leaves out stays
+representable and every controller has its offline BRT (its family). Without them (the paper's
+interval form):
+
 Why a *unit* set: the set must lie within the predictor's widened bound ``[lo, hi]`` (which
 changes every step) and within the physical limits. We sample once, deterministically
 (``negotiation.seed``), ``n`` profiles ``u(tau)`` whose values stay in ``[0, 1]`` over the whole
@@ -96,6 +103,9 @@ class ControllerSet:
     horizon_s: float
     dt_s: float
     bound_mps2: tuple[float, float]
+    # The fixed set Pi (profile bands, issue 19): the predictor's bound that *filters* it (it is not
+    # mapped onto it); None for a set mapped onto ``bound_mps2``.
+    filter_bound_mps2: tuple[float, float] | None = None
 
     @property
     def n(self) -> int:

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from nabrt.brt_cache.lattice import FULL, Lattice
+from nabrt.brt_cache.profile_bands import families_from_config
 from nabrt.common.config import Config
 from nabrt.common.identity import run_log_key
 from nabrt.services.negotiation import kernel as nego_kernel
@@ -238,6 +239,10 @@ class NegotiationModel:
         self.lattice = Lattice.from_config(cfg)
         self._lattice_pts = np.asarray(self.lattice.a_points_mps2)
         self._entry_cache: dict[tuple[int, float], str] = {}
+        # profile bands (issue 19): the fixed set Pi over the full bound, filtered by the predictor's
+        # bound widened by the band margin; None: the interval lattice as in the paper
+        self.families = families_from_config(cfg)
+        self.filter_margin_mps2 = float(cfg.cache.profile_margin_mps2)
         self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s, self.seed + 1)
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
@@ -254,10 +259,16 @@ class NegotiationModel:
 
     # ----------------------------------------------------------------- the game (pure)
     def human_set(self, a_bound_mps2: tuple[float, float]) -> ControllerSet:
-        """Pi_h within the widened bound and the physical limits."""
-        return controller_set(
-            clip_bound(a_bound_mps2, self.a_h_limits), self.n, self.horizon_s, self.dt_s, self.seed
-        )
+        """Pi_h for the predictor's widened bound (``BoundError`` when it misses the physical limits).
+
+        With profile bands: the fixed set over the full bound, carrying the bound as its filter
+        (``select`` applies it), so the game and eq. 9 see one set Pi at every step. Without: the
+        unit set mapped onto the bound intersected with the limits (the paper's interval form)."""
+        bound = clip_bound(a_bound_mps2, self.a_h_limits)
+        if self.families is None:
+            return controller_set(bound, self.n, self.horizon_s, self.dt_s, self.seed)
+        fixed = controller_set(self.a_h_limits, self.n, self.horizon_s, self.dt_s, self.seed)
+        return ControllerSet(fixed.coeffs_mps2, fixed.horizon_s, fixed.dt_s, fixed.bound_mps2, bound)
 
     def _human_start(self, human: HumanInput) -> tuple[Polyline, float, float]:
         """(path, s0, v0) of the human; ``PathError`` on anything unusable."""
@@ -542,10 +553,35 @@ class NegotiationModel:
         With the human's speed ``v0_mps`` a kept controller's interval is its acting range
         (``ControllerSet.acting_intervals``: what it commands while the car moves), else its
         whole range over T.
+
+        A fixed set with a filter (profile bands): P is conditioned on the controllers whose acting
+        range lies within the predictor's bound widened by the band margin (the first layer filters
+        Pi), Algorithm 1 runs on that, and the entries are the kept controllers' families (each
+        family's band holds its members' whole profiles +- m: outward). No controller consistent
+        with the bound, or an omega bound above the families': ``("full",)``.
         """
+        if cs.filter_bound_mps2 is not None and self.families is not None:
+            return self._select_families(p, cs, omega_max_radps, v0_mps)
         kept, mass = algorithm1(p, self.delta)
         iv = cs.intervals()[kept] if v0_mps is None else cs.acting_intervals(v0_mps, kept)
         return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
+
+    def _select_families(
+        self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None
+    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
+        assert self.families is not None and cs.filter_bound_mps2 is not None
+        iv_all = cs.intervals() if v0_mps is None else cs.acting_intervals(v0_mps)
+        lo, hi = cs.filter_bound_mps2
+        m = self.filter_margin_mps2
+        allowed = (iv_all[:, 0] >= lo - m - 1e-9) & (iv_all[:, 1] <= hi + m + 1e-9)
+        pm = np.where(allowed, np.asarray(p, dtype=np.float64), 0.0)
+        total = float(pm.sum())
+        if not (total > 0.0 and math.isfinite(total)) or len(pm) != len(self.families.family_of):
+            return (), 0.0, (FULL,), np.zeros((0, 2))
+        kept, mass = algorithm1(pm / total, self.delta)
+        kept = kept[allowed[kept]]  # delta = 1 keeps every index; the filtered-out ones stay out
+        entries = self.families.entries_for(kept, omega_max_radps)
+        return tuple(kept.tolist()), float(min(mass, 1.0)), entries, iv_all[kept]
 
     def entries_for(self, intervals: np.ndarray, omega_max_radps: float) -> tuple[str, ...]:
         """Cache entries for (K, 2) intervals, rounded outward, deduplicated in first-use order.
