@@ -223,38 +223,67 @@ class Arbiter:
             return self.families.hull(entry)[1]
         return self.lattice.bounds(entry)[0][1]
 
-    def _plan_step(self, step: PairStep, rows: list[np.ndarray], cart_row: int) -> dict[str, _Plan]:
-        """Relative states (appended to ``rows``) and entry sets of the three monitors."""
+    def _frenet_states(
+        self, steps: Sequence[PairStep], valid: Sequence[bool]
+    ) -> list[tuple[np.ndarray | None, str]]:
+        """Per step: its relative state in the prediction's Frenet frame, or why there is none.
+
+        Why grouped: every pair with the same other car at one step shares that car's prediction,
+        so its frame (``prediction_frame``) is built once per (prediction, other state) and all
+        the pairs' ego states are projected in one vectorised call; a row's result is the same as
+        projecting it alone (each query is computed independently).
+        """
         from nabrt.common.frenet import prediction_frame, relative_state_frenet
 
-        plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
-        pred_reason = ""
-        frenet_row = -1
-        pred = step.prediction
-        if pred is None:
-            pred_reason = "no prediction" + (f" ({step.prediction_note})" if step.prediction_note else "")
-        else:
-            pred_reason = _prediction_problem(pred, step)
-        if not pred_reason:
+        out: list[tuple[np.ndarray | None, str]] = [(None, "")] * len(steps)
+        groups: dict[tuple[int, tuple[float, ...]], list[int]] = {}
+        for i, step in enumerate(steps):
+            if not valid[i]:
+                continue
+            pred = step.prediction
+            if pred is None:
+                note = f" ({step.prediction_note})" if step.prediction_note else ""
+                out[i] = (None, "no prediction" + note)
+                continue
+            reason = _prediction_problem(pred, step)
+            if reason:
+                out[i] = (None, reason)
+                continue
+            groups.setdefault((id(pred), tuple(float(v) for v in step.other_state)), []).append(i)
+        for (_, other), idx in groups.items():
             try:
                 path = prediction_frame(
-                    np.asarray(pred.path_xy, dtype=np.float64), float(step.other_state[2])
+                    np.asarray(steps[idx[0]].prediction.path_xy, dtype=np.float64), other[2]
                 )
                 s = np.asarray(
                     relative_state_frenet(
-                        np.asarray(step.ego_state, dtype=np.float64),
-                        np.asarray(step.other_state, dtype=np.float64),
+                        np.asarray([steps[i].ego_state for i in idx], dtype=np.float64),
+                        np.asarray(other, dtype=np.float64),
                         path,
                     ),
                     dtype=np.float64,
-                ).reshape(-1)
-                if s.shape != (5,) or not np.isfinite(s).all():
-                    pred_reason = "Frenet projection failed"
-                else:
-                    frenet_row = len(rows)
-                    rows.append(s)
+                ).reshape(len(idx), -1)
             except Exception as exc:  # a degenerate path must not take the other monitors down
-                pred_reason = f"Frenet projection failed: {type(exc).__name__}"
+                for i in idx:
+                    out[i] = (None, f"Frenet projection failed: {type(exc).__name__}")
+                continue
+            for j, i in enumerate(idx):
+                ok = s.shape[1] == 5 and bool(np.isfinite(s[j]).all())
+                out[i] = (s[j], "") if ok else (None, "Frenet projection failed")
+        return out
+
+    def _plan_step(
+        self, step: PairStep, rows: list[np.ndarray], cart_row: int, frenet: tuple[np.ndarray | None, str]
+    ) -> dict[str, _Plan]:
+        """Entry sets of the three monitors, and the Frenet state (``frenet``: the state or why
+        there is none, from :meth:`_frenet_states`) appended to ``rows``."""
+        plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
+        pred = step.prediction
+        frenet_row = -1
+        state, pred_reason = frenet
+        if state is not None:
+            frenet_row = len(rows)
+            rows.append(state)
         if pred_reason:
             # docs/DESIGN.md §2: missing prediction → the full BRT (Cartesian state), degraded.
             pp = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
@@ -310,15 +339,16 @@ class Arbiter:
                 ),
                 dtype=np.float64,
             )
+        valid = [bool(finite[i] and np.isfinite(cart[i]).all()) for i in range(len(steps))]
+        frenet = self._frenet_states(steps, valid)
         for i, step in enumerate(steps):
-            s = cart[i]
-            if not finite[i] or not np.isfinite(s).all():
+            if not valid[i]:
                 all_plans.append(None)
                 cart_rows.append(-1)
                 continue
             cart_rows.append(len(rows))
-            rows.append(s)
-            all_plans.append(self._plan_step(step, rows, cart_rows[-1]))
+            rows.append(cart[i])
+            all_plans.append(self._plan_step(step, rows, cart_rows[-1], frenet[i]))
 
         # One lookup: every (state row, entry set) the monitors need, deduplicated.
         set_ids: dict[tuple[str, ...], int] = {}
