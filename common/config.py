@@ -320,6 +320,13 @@ class PairsConfig(_Section):
     _section = "pairs"
     range_m: float = _spec(30.0, lo=1.0, hi=500.0)
     min_overlap_s: float = _spec(2.0, lo=0.0, hi=600.0)
+    contact_m: float = _spec(
+        0.0,
+        lo=0.0,
+        hi=10.0,
+        doc="a pair whose boxes come this close (0 = touch) is always verified, whatever the "
+        "interacting rule says (rear-ends, same-path conflicts) and however short the window",
+    )
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 ``extract_pairs`` keeps the ordered pairs of vehicle tracks that come within ``range_m`` of each
 other for at least ``min_overlap_s``; with ``interacting=True`` only those whose paths cross or merge
-within a few seconds of each other (the rule is in ``_interacting``).
+within a few seconds of each other (the rule is in ``_interacting``) or whose boxes come within
+``contact_m`` of each other (rear-ends and other same-path conflicts: never dropped).
 """
 
 from __future__ import annotations
@@ -34,20 +35,17 @@ class PairSpec(NamedTuple):
 
 def _runs(mask: np.ndarray, t_ms: np.ndarray, gap_ms: float) -> list[tuple[int, int]]:
     """Maximal [start, stop) index runs where mask holds and consecutive times are within gap_ms."""
-    out: list[tuple[int, int]] = []
-    start = None
-    for i in range(mask.shape[0]):
-        if mask[i] and start is not None and t_ms[i] - t_ms[i - 1] > gap_ms:
-            out.append((start, i))
-            start = i
-        elif mask[i] and start is None:
-            start = i
-        elif not mask[i] and start is not None:
-            out.append((start, i))
-            start = None
-    if start is not None:
-        out.append((start, mask.shape[0]))
-    return out
+    m = np.asarray(mask, dtype=bool)
+    if m.size == 0:
+        return []
+    t = np.asarray(t_ms, dtype=np.float64)
+    gap = np.zeros(m.shape[0] + 1, dtype=bool)  # gap[i]: a time gap between samples i-1 and i
+    gap[1:-1] = np.diff(t) > gap_ms
+    before = np.concatenate(([False], m[:-1]))
+    after = np.concatenate((m[1:], [False]))
+    starts = np.flatnonzero(m & (~before | gap[:-1]))
+    stops = np.flatnonzero(m & (~after | gap[1:])) + 1
+    return list(zip(starts.tolist(), stops.tolist()))
 
 
 def driven_path(track: Track, spacing_m: float = 1.0) -> np.ndarray:
@@ -141,6 +139,27 @@ def _interacting(
     return False
 
 
+def _come_close(ta: Track, tb: Track, ia: np.ndarray, ib: np.ndarray, contact_m: float) -> bool:
+    """Whether the two cars' boxes (logged length x width at their heading) come within ``contact_m``
+    of each other at one of the shared samples ``ia``/``ib``: contact is an interaction whatever the
+    paths do (a rear-end is car following until it is not)."""
+    from nabrt.services.evaluation.ttc import box_distance
+
+    if ia.size == 0:
+        return False
+    # only samples where the centres are close enough for the boxes to be within contact_m
+    reach = 0.5 * (np.hypot(ta.length[ia], ta.width[ia]) + np.hypot(tb.length[ib], tb.width[ib])) + contact_m
+    near = np.hypot(ta.x[ia] - tb.x[ib], ta.y[ia] - tb.y[ib]) <= reach
+    if not near.any():
+        return False
+    ja, jb = ia[near], ib[near]
+    d = box_distance(
+        (ta.x[ja], ta.y[ja], ta.psi[ja], ta.length[ja], ta.width[ja]),
+        (tb.x[jb], tb.y[jb], tb.psi[jb], tb.length[jb], tb.width[jb]),
+    )
+    return bool(np.any(d <= contact_m))
+
+
 def _path_or_none(track: Track, min_length_m: float) -> FrenetPath | None:
     from nabrt.common.frenet import FrenetError, FrenetPath
 
@@ -168,13 +187,15 @@ def extract_pairs(
     join_s: float = 0.5,
     approach_s: float = 5.0,
     min_path_m: float = 5.0,
+    contact_m: float = 0.0,
 ) -> list[PairSpec]:
     """Ordered (ego, other) vehicle pairs worth verifying, with the window in which to verify them.
 
     Co-presence: both are vehicles (VEHICLE_TYPES, so no pedestrians or bicycles) and present at the
     same log timestamps with centre distance <= ``range_m``; every maximal run of such timestamps
     (never across a gap in either track) lasting at least ``min_overlap_s`` is one window
-    ``[t_start_ms, t_end_ms]``.
+    ``[t_start_ms, t_end_ms]``; a shorter run is kept only when the boxes come within
+    ``contact_m`` in it.
 
     Interacting (``interacting=True``) means the paths cross or merge, close in time. Take car A's
     whole driven path (its positions thinned to 1 m steps, at least ``min_path_m`` long) as a Frenet
@@ -189,14 +210,17 @@ def extract_pairs(
     (Holding each state for ``join_s`` keeps tracking artefacts, such as hooks where a track starts
     at the border of the sensor view, from counting.)
     The pair interacts if, for A, B or for B, A, there is such a conflict point and A passes it within
-    ``time_gap_s`` of B. Car following (B on A's path all along), queueing in one lane, side-by-side
-    driving in adjacent lanes (never within ``join_m``) and diverging paths are not interactions.
+    ``time_gap_s`` of B. A window in which the two boxes come within ``contact_m`` of each other at
+    a shared timestamp interacts too, whatever the paths do: rear-ends and same-path conflicts are
+    never dropped (a pair whose boxes touch is always verified). Otherwise car following (B on A's
+    path all along), queueing in one lane, side-by-side driving in adjacent lanes (never within
+    ``join_m``) and diverging paths are not interactions.
 
     Each unordered pair yields both orders unless ``ego`` is given (then only pairs with that ego).
     The result is sorted by (t_start_ms, ego, other, t_end_ms): deterministic for a given log.
     """
-    if range_m <= 0 or min_overlap_s < 0:
-        raise ValueError("range_m must be > 0 and min_overlap_s >= 0")
+    if range_m <= 0 or min_overlap_s < 0 or not contact_m >= 0:
+        raise ValueError("range_m must be > 0, min_overlap_s >= 0 and contact_m >= 0")
     vehicles = log.vehicles()
     if ego is not None and (ego not in log.tracks or not log.tracks[ego].is_vehicle):
         raise LogError(f"{log.name}: ego {ego} is not a vehicle track of this log")
@@ -221,9 +245,10 @@ def extract_pairs(
                 cuts = [s, *(np.nonzero(np.diff(seg_key[s:e]) != 0)[0] + s + 1).tolist(), e]
                 for s2, e2 in zip(cuts[:-1], cuts[1:]):
                     t0, t1 = int(common[s2]), int(common[e2 - 1])
-                    if (t1 - t0) / 1000.0 < min_overlap_s:
+                    close = _come_close(ta, tb, ia[s2:e2], ib[s2:e2], contact_m)
+                    if (t1 - t0) / 1000.0 < min_overlap_s and not close:
                         continue
-                    if interacting:
+                    if interacting and not close:
                         for tr in (ta, tb):
                             if tr.track_id not in paths:
                                 paths[tr.track_id] = _path_or_none(tr, min_path_m)

@@ -70,7 +70,18 @@ def test_summary_schema_and_files(tmp_path):
     summary = build_summary(results, meta={"logs": ["synth"], "mode": "inprocess"})
     assert set(summary["monitors"]) == {"full", "prediction", "negotiation"}
     for s in summary["monitors"].values():
-        assert set(s) == {"pairs", "flagged", "mean_rel_distance_m", "mean_rel_speed_mps", "mean_min_ttc_s"}
+        assert set(s) == {
+            "pairs",
+            "flagged",
+            "mean_rel_distance_m",
+            "mean_rel_speed_mps",
+            "mean_min_ttc_s",
+            "median_min_ttc_s",
+            "n_pairs_inf_ttc",
+            "flagged_brt",
+            "flagged_outside_grid_only",
+        }
+        assert s["flagged_brt"] + s["flagged_outside_grid_only"] == s["flagged"]
     assert summary["monitors"]["full"]["flagged"] == 2
     assert summary["monitors"]["prediction"]["flagged"] == 1
     # mean of finite min TTCs of flagged pairs: only the head-on pair's 0.0
@@ -113,3 +124,13 @@ def test_load_summary_rejects_other_json(tmp_path):
     p.write_text(json.dumps({"monitors": {}}))
     with pytest.raises(ValueError):
         load_summary(p)
+
+
+def test_ttc_stats_leave_out_never_and_count_it():
+    from nabrt.services.evaluation.metrics import TTC_CAP_S, ttc_stats
+
+    # a near-parallel pair's constant-velocity TTC of 1e10 s is "never", like inf: not averaged in
+    s = ttc_stats([0.5, 1.5, 2.5, math.inf, 1e10, TTC_CAP_S + 1.0])
+    assert s == {"mean_min_ttc_s": 1.5, "median_min_ttc_s": 1.5, "n_pairs_inf_ttc": 3}
+    assert ttc_stats([math.inf]) == {"mean_min_ttc_s": None, "median_min_ttc_s": None, "n_pairs_inf_ttc": 1}
+    assert ttc_stats([]) == {"mean_min_ttc_s": None, "median_min_ttc_s": None, "n_pairs_inf_ttc": 0}

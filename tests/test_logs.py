@@ -26,8 +26,9 @@ SAMPLE = (
 ALL_FILES = [K733, *K729, SAMPLE]
 
 # golden pair counts on k733 with the default rule (range 30 m, min overlap 2 s); a change in the
-# reader or the rule must show up here and be looked at
-K733_INTERACTING = 34
+# reader or the rule must show up here and be looked at. 50 = the 34 crossing/merging pairs and the
+# 16 of the 20 ordered pairs whose boxes touch that the crossing/merge rule alone dropped (issue 19)
+K733_INTERACTING = 50
 K733_ALL = 922
 
 HEADER = [

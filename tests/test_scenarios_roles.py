@@ -24,7 +24,10 @@ class Nego:
 
 
 def test_cases_from_the_truth():
-    assert role_cases(TRUTH) == [RoleCase(1, 2, "follower", 2000, 6000), RoleCase(2, 1, "leader", 2000, 6000)]
+    assert role_cases(TRUTH) == [
+        RoleCase(1, 2, "follower", 2000, 6000, None, 9000),
+        RoleCase(2, 1, "leader", 2000, 6000, None, 9000),
+    ]
     with pytest.raises(ValueError, match="second car"):
         role_cases({"conflicts": TRUTH["conflicts"], "yields": [{**TRUTH["yields"][0], "track": 1}]})
     with pytest.raises(ValueError, match="lists"):
@@ -55,3 +58,33 @@ def test_metric_over_recorded_negotiations():
     assert f["median_delay_s"] == pytest.approx(1.0)
     assert lead["scored"] == 1 and lead["correct_at_pass"] == 0 and lead["median_lead_s"] is None
     assert out["summary"]["all"]["correct_share"] == pytest.approx(0.5)
+
+
+@dataclass
+class _Track:
+    t_ms: list
+    v: list
+
+
+@dataclass
+class _Log:
+    tracks: dict
+
+
+def test_before_stop_scores_the_belief_when_the_yielding_car_stands():
+    # track 2 stands from 4 s: its role must be known by then, not only when car 1 passes (6 s)
+    log = _Log({2: _Track([1000, 2000, 3000, 4000, 5000, 6000], [8.0, 6.0, 2.0, 0.2, 0.0, 0.0])})
+    cases = role_cases(TRUTH, log=log)
+    assert cases[0].stop_ms == 4000 and cases[0].deadline_ms == 4000
+    follower = cases[0]
+    late = [(2000, 0.6), (3000, 0.6), (4000, 0.6), (5000, 0.2), (6000, 0.2)]  # right only after the stop
+    s = score_case(follower, late)
+    assert s.correct_at_pass and s.correct_before_stop is False
+    early = [(2000, 0.6), (3000, 0.3), (4000, 0.3), (5000, 0.3), (6000, 0.3)]
+    assert score_case(follower, early).correct_before_stop is True
+    # no stop: the deadline is the pass
+    assert role_cases(TRUTH)[0].deadline_ms == 6000
+    nego = {t: {(1, 2): Nego(b)} for t, b in late}
+    out = role_metric(TRUTH, nego, log=log)
+    assert out["summary"]["follower"]["correct_at_pass"] == 1
+    assert out["summary"]["follower"]["correct_before_stop"] == 0

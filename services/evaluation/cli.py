@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from nabrt.common.cli_args import add_config_args, config_from_args
+
+if TYPE_CHECKING:
+    from nabrt.common.config import Config
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -19,6 +23,14 @@ def _eval(args: argparse.Namespace) -> int:
     from nabrt.services.stack_cli import cache_notice, profile_overrides
 
     cfg = config_from_args(args, **profile_overrides(args))
+    if (args.data is None) == (not args.tracks):
+        print("nabrt eval: give either --tracks CSV... or --data DIR", file=sys.stderr)
+        return 2
+    if args.data is not None:
+        return _eval_data(args, cfg)
+    if args.out is None:
+        print("nabrt eval: --out DIR is required with --tracks", file=sys.stderr)
+        return 2
     if args.map is not None:
         from nabrt.common.logs import LogError
         from nabrt.common.maps import MapError, map_warnings
@@ -64,6 +76,50 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_data(args: argparse.Namespace, cfg: Config) -> int:
+    """``--data DIR``: every log of a data set with its own map, and the done measures."""
+    from pathlib import Path
+
+    from nabrt.services.evaluation.dataset import print_done, run_dataset
+    from nabrt.services.stack_cli import cache_notice
+
+    if args.map is not None or args.verify_mode != "inprocess" or args.closed_loop:
+        print(
+            "nabrt eval: --data takes each log's own map and runs in process (no --map/--mode/--closed-loop)",
+            file=sys.stderr,
+        )
+        return 2
+    notice = cache_notice(cfg, args)
+    if notice is not None:
+        refuse, text = notice
+        print(f"nabrt eval: {text}", file=sys.stderr, flush=True)
+        if refuse:
+            return 1
+    if args.out is not None:
+        out = args.out
+    elif args.json is not None:
+        out = str(Path(args.json).with_suffix("")) + "-logs"
+    else:
+        out = f"nabrt-eval-{Path(args.data).resolve().name}"
+    try:
+        doc = run_dataset(
+            args.data,
+            cfg,
+            out,
+            pairs=args.pairs,
+            sample=args.sample,
+            only=args.only or (),
+            lead_in_s=args.lead_in_s,
+            json_path=args.json,
+        )
+    except (ValueError, OSError) as exc:
+        print(f"nabrt eval: {exc}", file=sys.stderr)
+        return 2
+    print_done(doc)
+    print(f"measures: {args.json or Path(out) / 'dataset.json'}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from nabrt.common.config import load_config, parse_overrides
     from nabrt.services.evaluation.demo import demo_overrides, run_demo
@@ -83,7 +139,36 @@ def register(sub) -> None:
         "motion) and write DIR/summary.json, DIR/pairs.csv, DIR/report.md and figures. "
         "Schema: services/evaluation/SCHEMA.md.",
     )
-    p.add_argument("--tracks", nargs="+", required=True, metavar="CSV", help="INTERACTION-format track files")
+    p.add_argument("--tracks", nargs="+", metavar="CSV", help="INTERACTION-format track files")
+    p.add_argument(
+        "--data",
+        metavar="DIR",
+        default=None,
+        help="a whole data set instead (DIR/recorded_trackfiles/*/vehicle_tracks_*.csv, each log with "
+        "DIR/maps/<recording>.osm, DIR/truth.json if present): per-log reports under --out and the "
+        "done measures of services/evaluation/dataset.py",
+    )
+    p.add_argument("--json", metavar="FILE", default=None, help="with --data: also write the measures here")
+    p.add_argument(
+        "--sample",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --data: per log every touching or yield pair plus at most N others (stable hash)",
+    )
+    p.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="TEXT",
+        help="with --data: only the logs whose <recording>/<file> contains one of these",
+    )
+    p.add_argument(
+        "--lead-in-s",
+        type=float,
+        default=1.5,
+        help="with --data: flags also counted only from this long after both tracks begin (default 1.5)",
+    )
     p.add_argument("--map", metavar="OSM", default=None, help="Lanelet2 map for the predictor (optional)")
     p.add_argument(
         "--pairs",
@@ -103,7 +188,7 @@ def register(sub) -> None:
         action="store_true",
         help="also run the closed-loop counterfactual (the ego follows each monitor's safety controller)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder (required with --tracks)")
     from nabrt.services.stack_cli import add_cache_args
 
     add_cache_args(p)

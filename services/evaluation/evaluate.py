@@ -268,7 +268,9 @@ def run_evaluation(
         "negotiation": _stage_state(mode, negotiator, runs, "negotiations"),
     }
     summary = build_summary(results, meta=meta, closed_loop=cl_section)
-    summary["negotiation_narrowing"] = negotiation_narrowing(runs, brt.lattice)
+    summary["negotiation_narrowing"] = negotiation_narrowing(
+        runs, brt.lattice, getattr(brt, "families", None)
+    )
     if figures:
         _say(progress, "drawing figures")
         summary["figures"] = draw_figures(out, summary, runs, cfg, brt)
@@ -349,14 +351,19 @@ def _services_map(cfg: Config, map_path: str | None, logs: Sequence[Log]) -> tup
 def print_table(summary: dict[str, Any], file: Any = None) -> None:
     """The per-monitor verdict table on the terminal."""
     f = file or sys.stdout
-    head = f"{'monitor':<12} {'pairs':>5} {'flagged':>7} {'rel.dist m':>10} {'rel.speed m/s':>13} {'min TTC s':>9}"
+    head = (
+        f"{'monitor':<12} {'pairs':>5} {'flagged':>7} {'by BRT':>6} {'outside':>7} {'rel.dist m':>10} "
+        f"{'rel.speed m/s':>13} {'med TTC s':>9} {'no TTC':>6}"
+    )
     print(head, file=f)
     print("-" * len(head), file=f)
     fmt = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
     for m, s in summary["monitors"].items():
         print(
-            f"{m:<12} {s['pairs']:>5} {s['flagged']:>7} {fmt(s['mean_rel_distance_m']):>10} "
-            f"{fmt(s['mean_rel_speed_mps']):>13} {fmt(s['mean_min_ttc_s']):>9}",
+            f"{m:<12} {s['pairs']:>5} {s['flagged']:>7} {s.get('flagged_brt', '–'):>6} "
+            f"{s.get('flagged_outside_grid_only', '–'):>7} {fmt(s['mean_rel_distance_m']):>10} "
+            f"{fmt(s['mean_rel_speed_mps']):>13} {fmt(s.get('median_min_ttc_s')):>9} "
+            f"{s.get('n_pairs_inf_ttc', '–'):>6}",
             file=f,
         )
     for n in summary.get("notes", [])[:2]:

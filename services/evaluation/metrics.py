@@ -43,6 +43,8 @@ __all__ = [
     "monitor_outcomes",
     "evaluate_pair",
     "summarise_monitors",
+    "ttc_stats",
+    "TTC_CAP_S",
     "diagnostics",
     "reason_categories",
 ]
@@ -297,24 +299,47 @@ def _mean(xs: Sequence[float | None]) -> float | None:
     return float(np.mean(kept)) if kept else None
 
 
+#: A constant-velocity TTC beyond this counts as "never" in the summaries: two cars 30 m apart
+#: (``pairs.range_m``) closing at 0.5 m/s meet within it; a longer TTC only says that two headings are
+#: not exactly parallel (measured: one such pair made a mean of 5.6e9 s on a real recording).
+TTC_CAP_S = 60.0
+
+
+def ttc_stats(ttcs: Sequence[float]) -> dict[str, Any]:
+    """Mean and median of the TTCs that are finite and at most :data:`TTC_CAP_S`, and how many are
+    not (infinite or beyond the cap): a mean is meaningless once one "never" is averaged in."""
+    vals = [float(t) for t in ttcs]
+    finite = [t for t in vals if math.isfinite(t) and t <= TTC_CAP_S]
+    return {
+        "mean_min_ttc_s": _num(float(np.mean(finite))) if finite else None,
+        "median_min_ttc_s": _num(float(np.median(finite))) if finite else None,
+        "n_pairs_inf_ttc": len(vals) - len(finite),
+    }
+
+
 def summarise_monitors(
     results: Sequence[PairResult], monitors: Sequence[str] = MONITORS
 ) -> dict[str, dict[str, Any]]:
     """The ``"monitors"`` section of summary.json.
 
-    ``mean_min_ttc_s`` averages the finite minimal TTCs of the flagged pairs (a flagged pair whose
-    cars never head for contact has no finite TTC and is left out of the mean, and counted in
-    ``flagged_with_finite_ttc`` of the diagnostics).
+    ``mean_min_ttc_s`` and ``median_min_ttc_s`` are over the flagged pairs whose ground-truth minimal
+    TTC is finite and at most :data:`TTC_CAP_S`; ``n_pairs_inf_ttc`` counts the other flagged pairs.
+    ``flagged_brt`` counts the pairs flagged by a breach of the BRT itself (or a failed lookup), and
+    ``flagged_outside_grid_only`` those whose every breach is the outside-grid distance fallback, so
+    the two add up to ``flagged``.
     """
     out: dict[str, dict[str, Any]] = {}
     for name in monitors:
         flagged = [r for r in results if r.monitors.get(name) and r.monitors[name].flagged]
+        brt = sum(1 for r in flagged if r.first_grid_breach_ms.get(name) is not None)
         out[name] = {
             "pairs": len(results),
             "flagged": len(flagged),
             "mean_rel_distance_m": _num(_mean([r.monitors[name].rel_distance_m for r in flagged])),
             "mean_rel_speed_mps": _num(_mean([r.monitors[name].rel_speed_mps for r in flagged])),
-            "mean_min_ttc_s": _num(_mean([r.truth.min_ttc_s for r in flagged])),
+            **ttc_stats([r.truth.min_ttc_s for r in flagged]),
+            "flagged_brt": brt,
+            "flagged_outside_grid_only": len(flagged) - brt,
         }
     return out
 
@@ -334,7 +359,12 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
             "degraded_steps": int(sum(r.degraded_steps.get(name, 0) for r in results)),
             "reasons": dict(reasons.most_common()),
             "flagged_inside_grid": sum(1 for r in results if r.first_grid_breach_ms.get(name) is not None),
-            "flagged_with_finite_ttc": sum(1 for r in flagged if math.isfinite(r.truth.min_ttc_s)),
+            "flagged_with_finite_ttc": sum(
+                1 for r in flagged if math.isfinite(r.truth.min_ttc_s) and r.truth.min_ttc_s <= TTC_CAP_S
+            ),
+            "outside_grid_breach_steps": int(
+                sum(r.reasons.get(name, {}).get("outside grid", 0) for r in results)
+            ),
             "collided_pairs": len(collided),
             "collided_not_flagged": [
                 [r.log, r.ego, r.other] for r in collided if not r.monitors[name].flagged
@@ -348,58 +378,82 @@ def diagnostics(results: Sequence[PairResult], monitors: Sequence[str] = MONITOR
     return out
 
 
-def negotiation_narrowing(runs: Iterable[Any], lattice: Any) -> dict[str, Any]:
+def negotiation_narrowing(runs: Iterable[Any], lattice: Any, families: Any = None) -> dict[str, Any]:
     """How much the negotiation layer narrowed the human's bound beyond the predictor's.
 
-    Over every pair-step of ``runs`` (``runner.LogRun``) where both monitors had a valid lookup: the
-    negotiation union equal to the prediction's entry, narrower (its acceleration hull), or not; how
-    often its upper end (what decides whether the human can reach the ego) lies below the
-    prediction's; and how many controllers Algorithm 1 kept. ``lattice``: the cache's
-    ``brt_cache.lattice.Lattice``, which says what bound each entry id stands for.
+    Over every pair-step of ``runs`` (``runner.LogRun``) where both monitors had a valid lookup, the
+    negotiation-aware *union* (the entries of the step's recorded ``NegotiationResult``: every kept
+    controller's entry; a verdict's ``entries`` holds only the minimising one) against the
+    prediction's entry: equal, narrower (its acceleration hull), or not; how often the union's upper
+    end (what decides whether the human can reach the ego) lies below the prediction's; and how many
+    controllers Algorithm 1 kept. A step whose negotiation result was not recorded, or whose entries
+    neither the ``lattice`` (the cache's ``brt_cache.lattice.Lattice``) nor ``families`` (its
+    ``BRTSet.families``: profile-band entries, read by their acceleration hull) can read, is not
+    compared.
     """
 
+    def bound(e: str) -> tuple[float, float]:
+        try:
+            return tuple(lattice.bounds(e)[0])  # type: ignore[return-value]
+        except ValueError:
+            if families is None:
+                raise
+            lo, hi = families.hull(e)
+            return float(lo), float(hi)
+
     def hull(entries: Iterable[str]) -> tuple[float, float]:
-        bounds = [lattice.bounds(e)[0] for e in entries]
+        bounds = [bound(e) for e in entries]
         return min(b[0] for b in bounds), max(b[1] for b in bounds)
 
     counts: Counter = Counter()
-    below, kept = 0, []
+    below, kept, tops = 0, [], []
     for r in runs:
         for key, verdicts in r.verdicts.items():
             pair = tuple(key)[-2:]
             for v in verdicts:
                 m = {x.monitor: x for x in v.monitors}
                 p, n = m.get("prediction"), m.get("negotiation")
-                if p is None or n is None or p.reason or n.reason or not (p.entries and n.entries):
+                out = r.negotiations.get(v.timestamp_ms, {}).get(pair)
+                union = tuple(out.entries) if out is not None and not out.degraded else ()
+                if p is None or n is None or p.reason or n.reason or not (p.entries and union):
                     counts["not_compared"] += 1
                     continue
-                (lp, hp), (ln, hn) = hull(p.entries), hull(n.entries)
-                if set(p.entries) == set(n.entries):
+                try:
+                    (lp, hp), (ln, hn) = hull(p.entries), hull(union)
+                except ValueError:
+                    counts["not_compared_unknown_entry"] += 1
+                    continue
+                if set(p.entries) == set(union):
                     counts["same"] += 1
                 elif hn - ln < hp - lp - 1e-9:
                     counts["narrower"] += 1
                 else:
                     counts["not_narrower"] += 1
                 below += hn < hp - 1e-9
-                out = r.negotiations.get(v.timestamp_ms, {}).get(pair)
-                if out is not None and len(out.kept):
+                tops.append(hn)
+                if len(out.kept):
                     kept.append(len(out.kept))
     compared = counts["same"] + counts["narrower"] + counts["not_narrower"]
     return {
         "steps_compared": compared,
-        "steps_not_compared": counts["not_compared"],
+        "steps_not_compared": counts["not_compared"] + counts["not_compared_unknown_entry"],
+        "steps_unknown_entry": counts["not_compared_unknown_entry"],
         "same": counts["same"],
         "narrower": counts["narrower"],
         "not_narrower": counts["not_narrower"],
         "upper_end_below_prediction": below,
         "upper_end_below_prediction_share": _num(below / compared) if compared else None,
-        "kept_controllers": (
-            {
-                "median": float(np.median(kept)),
-                "p10": float(np.percentile(kept, 10)),
-                "p90": float(np.percentile(kept, 90)),
-            }
-            if kept
-            else None
-        ),
+        "union_upper_end_mps2": _quantiles(tops),
+        "kept_controllers": _quantiles(kept),
+    }
+
+
+def _quantiles(xs: Sequence[float]) -> dict[str, float] | None:
+    """Median, 10th and 90th percentile, or None for no data."""
+    if not len(xs):
+        return None
+    return {
+        "median": float(np.median(xs)),
+        "p10": float(np.percentile(xs, 10)),
+        "p90": float(np.percentile(xs, 90)),
     }

@@ -16,7 +16,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from nabrt.services.evaluation.metrics import MONITORS, PairResult, diagnostics, summarise_monitors
+from nabrt.services.evaluation.metrics import (
+    MONITORS,
+    TTC_CAP_S,
+    PairResult,
+    diagnostics,
+    summarise_monitors,
+)
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -213,15 +219,23 @@ def write_report_md(path: Path, summary: Mapping[str, Any]) -> None:
     lines += [
         "## Monitors (paper Sec. IV)",
         "",
-        "| monitor | pairs | flagged | mean rel. distance at first breach (m) | "
-        "mean rel. speed at first breach (m/s) | mean ground-truth min TTC of flagged (s) |",
-        "|---|---|---|---|---|---|",
+        "| monitor | pairs | flagged | by the BRT | by the outside-grid fallback only | "
+        "mean rel. distance at first breach (m) | mean rel. speed at first breach (m/s) | "
+        "mean / median ground-truth min TTC of flagged (s) | flagged with no TTC |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for m, s in summary["monitors"].items():
         lines.append(
-            f"| {m} | {s['pairs']} | {s['flagged']} | {_fmt(s['mean_rel_distance_m'])} | "
-            f"{_fmt(s['mean_rel_speed_mps'])} | {_fmt(s['mean_min_ttc_s'])} |"
+            f"| {m} | {s['pairs']} | {s['flagged']} | {_fmt(s.get('flagged_brt'))} | "
+            f"{_fmt(s.get('flagged_outside_grid_only'))} | {_fmt(s['mean_rel_distance_m'])} | "
+            f"{_fmt(s['mean_rel_speed_mps'])} | {_fmt(s['mean_min_ttc_s'])} / "
+            f"{_fmt(s.get('median_min_ttc_s'))} | {_fmt(s.get('n_pairs_inf_ttc'))} |"
         )
+    lines += [
+        "",
+        f"A ground-truth TTC that is infinite or above {TTC_CAP_S:.0f} s (cars that never head for "
+        "contact) is left out of the mean and the median and counted in the last column.",
+    ]
     lines += ["", "## Commentary", ""]
     lines += [f"- {n}" for n in summary.get("notes", [])]
     diag = summary.get("diagnostics", {})

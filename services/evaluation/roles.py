@@ -16,6 +16,15 @@ which the belief stays on the right side up to ``decide_ms``; ``lead_s`` = (deci
 / 1000 is how long before X passed the role was known, ``delay_s`` = (settled_ms - yield start) /
 1000 how long after Y began to yield. A case without beliefs in the window (the pair was not
 negotiated then) is counted as unscored.
+
+Before it stops: given the log, a follower case also carries ``stop_ms``, the first time from the
+yield's start to its end at which the yielding car's speed is below ``stop_mps`` (None when it
+never stops), and ``correct_before_stop`` says whether the last belief at or before
+min(decide_ms, stop_ms) (from the yield's start) is on the right side: the role must be known while
+the negotiation can still matter, before a car that waits is judged as stationary.
+
+For a policy fitted elsewhere (no pipeline run), :func:`role_cases` gives the cases with their
+times and :func:`score_case` scores any ``(timestamp_ms, belief_leader)`` series.
 """
 
 from __future__ import annotations
@@ -37,6 +46,13 @@ class RoleCase:
     role: str  # the human's ("other"'s) true role: "leader" or "follower"
     start_ms: int  # the yield's start
     decide_ms: int  # when the first car passed the conflict point
+    stop_ms: int | None = None  # when the yielding car first stood (below stop_mps) in the yield
+    end_ms: int | None = None  # the yield's end
+
+    @property
+    def deadline_ms(self) -> int:
+        """By when the role must be known: the pass, or the yielding car's stop if earlier."""
+        return self.decide_ms if self.stop_ms is None else min(self.decide_ms, self.stop_ms)
 
 
 @dataclass(frozen=True)
@@ -48,10 +64,12 @@ class RoleScore:
     settled_ms: int | None
     lead_s: float | None
     delay_s: float | None
+    correct_before_stop: bool | None = None
 
 
-def role_cases(truth_log: Mapping[str, Any]) -> list[RoleCase]:
-    """Both cases of every yield-resolved conflict of one log's truth (see the module docstring)."""
+def role_cases(truth_log: Mapping[str, Any], log: Any = None, stop_mps: float = 0.5) -> list[RoleCase]:
+    """Both cases of every yield-resolved conflict of one log's truth (see the module docstring);
+    with ``log`` (a ``common.logs.Log``) each case also carries the yielding car's ``stop_ms``."""
     conflicts = truth_log.get("conflicts")
     yields = truth_log.get("yields")
     if not isinstance(conflicts, list) or not isinstance(yields, list):
@@ -65,13 +83,29 @@ def role_cases(truth_log: Mapping[str, Any]) -> list[RoleCase]:
             first, second = int(c["first"]), int(c["second"])
             decide = int(c["pass_ms"][c["tracks"].index(first)])
             start = int(y["start_ms"])
+            end = int(y["end_ms"]) if y.get("end_ms") is not None else None
         except (KeyError, IndexError, TypeError, ValueError) as e:
             raise ValueError(f"malformed yield or conflict in the truth: {e!r}") from None
         if int(y["track"]) != second:
             raise ValueError(f"yield of track {y['track']} but conflict's second car is {second}")
-        out.append(RoleCase(first, second, "follower", start, decide))
-        out.append(RoleCase(second, first, "leader", start, decide))
+        stop = None if log is None else _stop_ms(log, second, start, end, stop_mps)
+        out.append(RoleCase(first, second, "follower", start, decide, stop, end))
+        out.append(RoleCase(second, first, "leader", start, decide, stop, end))
     return out
+
+
+def _stop_ms(log: Any, track_id: int, start_ms: int, end_ms: int | None, stop_mps: float) -> int | None:
+    """First timestamp in [start_ms, end_ms] at which the track's speed is below stop_mps."""
+    tr = log.tracks.get(track_id)
+    if tr is None:
+        return None
+    t = np.asarray(tr.t_ms, dtype=np.int64)
+    v = np.asarray(tr.v, dtype=np.float64)
+    sel = (t >= start_ms) & (v < stop_mps)
+    if end_ms is not None:
+        sel &= t <= end_ms
+    idx = np.flatnonzero(sel)
+    return int(t[idx[0]]) if idx.size else None
 
 
 def belief_series(
@@ -105,6 +139,11 @@ def score_case(case: RoleCase, series: Sequence[tuple[int, float]], threshold: f
         while k > 0 and ok[k - 1]:
             k -= 1
         settled = pts[k][0]
+    early = [(t, b) for t, b in pts if t <= case.deadline_ms]
+    before_stop = None
+    if early:
+        b_last = early[-1][1]
+        before_stop = bool(b_last > threshold) if case.role == "leader" else bool(b_last < threshold)
     return RoleScore(
         case,
         len(pts),
@@ -113,6 +152,7 @@ def score_case(case: RoleCase, series: Sequence[tuple[int, float]], threshold: f
         settled,
         None if settled is None else (case.decide_ms - settled) / 1000.0,
         None if settled is None else (settled - case.start_ms) / 1000.0,
+        before_stop,
     )
 
 
@@ -120,12 +160,14 @@ def role_metric(
     truth_log: Mapping[str, Any],
     negotiations: Mapping[int, Mapping[tuple[int, int], Any]],
     threshold: float = 0.5,
+    log: Any = None,
 ) -> dict[str, Any]:
     """Scores of every case of one log and their summary per role: cases, scored, correct at the pass
-    (count and share of the scored), mean share of correct steps, median lead and delay (s) of the
-    settled cases."""
+    (count and share of the scored), correct before the yielding car stops (needs ``log``), mean
+    share of correct steps, median lead and delay (s) of the settled cases."""
     scores = [
-        score_case(c, belief_series(negotiations, c.ego, c.other), threshold) for c in role_cases(truth_log)
+        score_case(c, belief_series(negotiations, c.ego, c.other), threshold)
+        for c in role_cases(truth_log, log=log)
     ]
     summary: dict[str, Any] = {}
     for role in ("leader", "follower", "all"):
@@ -137,6 +179,7 @@ def role_metric(
             "scored": len(scored),
             "correct_at_pass": sum(bool(s.correct_at_pass) for s in scored),
             "correct_share": (sum(bool(s.correct_at_pass) for s in scored) / len(scored)) if scored else None,
+            "correct_before_stop": sum(bool(s.correct_before_stop) for s in scored),
             "mean_share_correct": float(np.mean([s.share_correct for s in scored])) if scored else None,
             "median_lead_s": float(np.median([s.lead_s for s in settled])) if settled else None,
             "median_delay_s": float(np.median([s.delay_s for s in settled])) if settled else None,

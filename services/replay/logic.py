@@ -76,6 +76,7 @@ def load_pairs(log: Log, spec: str, cfg: Config) -> list[tuple[int, int]]:
             range_m=cfg.pairs.range_m,
             interacting=(spec == "interacting"),
             min_overlap_s=cfg.pairs.min_overlap_s,
+            contact_m=cfg.pairs.contact_m,
         )
         out = [(int(p.ego), int(p.other)) for p in specs]
         return sorted(set(out))
