@@ -40,6 +40,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import zenoh
@@ -51,6 +52,22 @@ from nabrt.common.messages import Frame, Message, RunControl
 from nabrt.common.zenoh_runtime.router import install_stop_signals, restore_signals
 
 M = TypeVar("M", bound=Message)
+
+DROPPED = False
+"""What a shard-stream handler returns for an input it did not use (counted as ``dropped``)."""
+
+
+@dataclass
+class _ShardStream:
+    """One kind of routed input (``frames``, ``pred``, ...) and its per-shard subscribers."""
+
+    kind: str
+    endpoint: str
+    handler: Callable[[str, bytes], object]
+    linger_s: float
+    subs: dict[int, Any] = field(default_factory=dict)
+    lingering: dict[int, float] = field(default_factory=dict)  # shard -> undeclare at (monotonic s)
+
 
 __all__ = ["CoreService", "Service", "default_worker_name"]
 
@@ -91,8 +108,11 @@ class Service:
         self._owned_lock = threading.Lock()
         self._last_live: frozenset[str] = frozenset()
         # inputs of queued subscribers, in arrival order: (endpoint, handler, key, payload)
-        self._work: queue.SimpleQueue[tuple[str, Callable[[str, bytes], None], str, bytes]] | None = None
+        self._work: queue.SimpleQueue[tuple[str, Callable[[str, bytes], object], str, bytes]] | None = None
         self._work_thread: threading.Thread | None = None
+        self._streams: list[_ShardStream] = []
+        self._streams_lock = threading.RLock()
+        self._cpu0 = time.process_time()
 
     # -- hooks for subclasses ------------------------------------------------------------
     def setup(self) -> None:
@@ -180,6 +200,13 @@ class Service:
                     obj.undeclare()
         self._token = None
         self._declared.clear()
+        with self._streams_lock:
+            for st in self._streams:
+                for sub in st.subs.values():
+                    with contextlib.suppress(Exception):
+                        sub.undeclare()
+                st.subs.clear()
+                st.lingering.clear()
         if self._work_thread is not None:
             self._work_thread.join(timeout=5.0)
             self._work_thread = None
@@ -233,6 +260,8 @@ class Service:
         live = workers | {self.worker}
         before = self.owned_shards()
         owned = self._recompute_owned(live)
+        if owned != before or force:
+            self._sync_streams(owned)
         if not self._ready or (owned == before and not force and live == self._last_live):
             self._last_live = live
             return
@@ -279,7 +308,7 @@ class Service:
     def subscribe(
         self,
         key: str,
-        handler: Callable[[str, bytes], None],
+        handler: Callable[[str, bytes], object],
         *,
         name: str | None = None,
         queued: bool = False,
@@ -296,15 +325,11 @@ class Service:
         """
         endpoint = name or key
         if queued:
-            if self._work is None:
-                self._work = queue.SimpleQueue()
-                self._work_thread = threading.Thread(
-                    target=self._work_loop, name=f"{self.name}-work", daemon=True
-                )
-                self._work_thread.start()
-            work = self._work
+            work = self._ensure_work()
+            stats = self.stats
 
             def enqueue(k: str, payload: bytes) -> None:
+                stats.incr("msgs_received")
                 work.put((endpoint, handler, k, payload))
 
             sub = zr.declare_safe_subscriber(self.session, key, enqueue, zr.Stats(), name=endpoint)
@@ -313,19 +338,36 @@ class Service:
         self._declared.append(sub)
         return sub
 
+    def _ensure_work(self) -> queue.SimpleQueue[tuple[str, Callable[[str, bytes], object], str, bytes]]:
+        """The queue of the service's one work thread (started on first use)."""
+        if self._work is None:
+            self._work = queue.SimpleQueue()
+            self._work_thread = threading.Thread(
+                target=self._work_loop, name=f"{self.name}-work", daemon=True
+            )
+            self._work_thread.start()
+        return self._work
+
     def _work_loop(self) -> None:
         work = self._work
         assert work is not None
+        stats = self.stats
         while not self._stop.is_set():
-            item: tuple[str, Callable[[str, bytes], None], str, bytes] | None
+            item: tuple[str, Callable[[str, bytes], object], str, bytes] | None
             try:
                 item = work.get(timeout=0.2)
             except queue.Empty:
+                self._expire_lingering()
                 continue
+            t0 = time.perf_counter()
             burst_end = time.monotonic() + 0.02
             while item is not None:  # what has queued up (at most ~20 ms of it), then one batch hook
                 endpoint, handler, key, payload = item
-                zr.run_sample_handler(endpoint, handler, key, payload, self.stats)
+                result = zr.run_sample_handler(endpoint, handler, key, payload, stats)
+                if result is DROPPED:
+                    stats.incr("msgs_dropped")
+                elif result is not zr.HANDLER_FAILED:
+                    stats.incr("msgs_processed")
                 if time.monotonic() > burst_end:
                     break
                 try:
@@ -336,7 +378,84 @@ class Service:
                 self.after_queued_batch()
             except Exception:
                 log.exception("service %s: after_queued_batch failed", self.name)
-                self.stats.incr("after_queued_batch_errors")
+                stats.incr("after_queued_batch_errors")
+            stats.incr("busy_s", time.perf_counter() - t0)
+            if self._streams:
+                self._expire_lingering()
+
+    # -- routed inputs: subscribers per owned shard ------------------------------------------------
+    def subscribe_shards(
+        self,
+        kind: str,
+        handler: Callable[[str, bytes], object],
+        *,
+        name: str | None = None,
+        linger_s: float = 0.0,
+    ) -> None:
+        """Subscribe ``handler(key, payload)`` to ``nabrt/*/<kind>/<shard>/**`` for every shard this
+        worker owns, and only those: the router then delivers a routed input only to its owner. The
+        subscribers follow ownership (declared for gained shards, undeclared for lost ones
+        ``linger_s`` later, e.g. to see the verdicts of steps handed over) before
+        :meth:`on_workers_changed` and the takeover run. Handlers run queued on the work thread; one
+        returning :data:`DROPPED` counts the input as dropped. The subscriber callbacks only queue,
+        on Zenoh's thread (no Python thread per shard)."""
+        st = _ShardStream(kind, name or kind, handler, float(linger_s))
+        keys.shard_stream(kind, 0)  # a bad kind fails here
+        self._ensure_work()
+        with self._streams_lock:
+            self._streams.append(st)
+            self._sync_stream(st, self.owned_shards(), time.monotonic())
+
+    def _declare_shard(self, st: _ShardStream, shard: int) -> Any:
+        work = self._ensure_work()
+        stats, endpoint, handler = self.stats, st.endpoint, st.handler
+        put_kind = zenoh.SampleKind.PUT
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != put_kind:
+                return
+            stats.incr("msgs_received")
+            work.put((endpoint, handler, str(sample.key_expr), sample.payload.to_bytes()))
+
+        return self.session.declare_subscriber(
+            keys.shard_stream(st.kind, shard), zenoh.handlers.Callback(on_sample, indirect=False)
+        )
+
+    def _sync_stream(self, st: _ShardStream, owned: frozenset[int], now: float) -> None:
+        for shard in owned:
+            st.lingering.pop(shard, None)
+            if shard not in st.subs:
+                st.subs[shard] = self._declare_shard(st, shard)
+        for shard in [s for s in st.subs if s not in owned]:
+            if st.linger_s > 0:
+                st.lingering.setdefault(shard, now + st.linger_s)
+            else:
+                with contextlib.suppress(Exception):
+                    st.subs.pop(shard).undeclare()
+
+    def _sync_streams(self, owned: frozenset[int]) -> None:
+        if self.session is None:
+            return
+        now = time.monotonic()
+        with self._streams_lock:
+            for st in self._streams:
+                try:
+                    self._sync_stream(st, owned, now)
+                except Exception:
+                    log.exception("service %s: cannot follow the shards of %s", self.name, st.kind)
+                    self.stats.incr("shard_subscribe_errors")
+            self.stats.set("shard_subscribers", sum(len(st.subs) for st in self._streams))
+
+    def _expire_lingering(self) -> None:
+        now = time.monotonic()
+        with self._streams_lock:
+            for st in self._streams:
+                for shard in [s for s, t in st.lingering.items() if t <= now]:
+                    del st.lingering[shard]
+                    sub = st.subs.pop(shard, None)
+                    if sub is not None:
+                        with contextlib.suppress(Exception):
+                            sub.undeclare()
 
     def subscribe_messages(
         self,
@@ -357,13 +476,75 @@ class Service:
         return self.subscribe(key, decoded, name=name, queued=queued)
 
     def subscribe_control_and_frames(
-        self, on_control: Callable[[RunControl], object], on_frame: Callable[[Frame], object]
+        self,
+        on_control: Callable[[RunControl], object],
+        on_frame: Callable[[Frame], object],
+        *,
+        all_shards: bool = False,
     ) -> None:
-        """Queued :meth:`subscribe_messages` to every run's control markers (``nabrt/*/control``,
-        endpoint ``control``) and frames (``nabrt/*/frames/*``, endpoint ``frames``): the handlers
-        run on the work thread, never on Zenoh's receive path."""
-        self.subscribe_messages(keys.all_runs("control"), RunControl, on_control, name="control", queued=True)
-        self.subscribe_messages(keys.all_runs("frames"), Frame, on_frame, name="frames", queued=True)
+        """Queued subscribers to every run's control markers (``nabrt/*/control``, endpoint
+        ``control``) and to the frames of the shards this worker owns (``nabrt/*/frames/<shard>/**``,
+        endpoint ``frames``; every shard with ``all_shards``). Each frame reaches ``on_frame`` once
+        (the other shards' copies are dropped by key, undecoded) and again when the replay resends it
+        (:class:`~common.zenoh_runtime.FrameFilter`). The handlers run on the work thread."""
+        self.frame_filter = zr.FrameFilter()
+        filt = self.frame_filter
+
+        def control(msg: RunControl) -> None:
+            if msg.kind == "end":
+                filt.forget(msg.run, msg.log)
+            on_control(msg)
+
+        def frame(key: str, payload: bytes) -> object:
+            if filt.check(key) is None:
+                return DROPPED
+            on_frame(Frame.from_wire(payload))
+            return True
+
+        self.subscribe_messages(keys.all_runs("control"), RunControl, control, name="control", queued=True)
+        if all_shards:
+            self.subscribe(keys.all_runs("frames"), frame, name="frames", queued=True)
+        else:
+            self.subscribe_shards("frames", frame, name="frames")
+
+    def subscribe_batches(
+        self,
+        kind: str,
+        on_item: Callable[[Any], object],
+        *,
+        name: str | None = None,
+        linger_s: float = 0.0,
+    ) -> None:
+        """:meth:`subscribe_shards` to the ``kind`` batches (``plan``, ``pred``, ``nego``, ``verdict``)
+        of the owned shards, each payload decoded as its batch type and checked against this
+        service's ``n_shards``; ``on_item`` gets every item (a Plan, Prediction, NegotiationResult or
+        Verdict)."""
+        from nabrt.common.messages import BATCH_TYPES, MessageError
+
+        cls = BATCH_TYPES[kind]
+        n_shards = self.cfg.service.n_shards
+
+        stats = self.stats
+
+        def handle(_key: str, payload: bytes) -> object:
+            b = cls.from_wire(payload)
+            if b.n_shards != n_shards:
+                raise MessageError(
+                    f"{cls.TYPE}: n_shards {b.n_shards} differs from this service's {n_shards}"
+                )
+            bad: list[str] = []
+            for item in b.items:  # one bad item never keeps the others of its batch out
+                try:
+                    on_item(item)
+                except MessageError as exc:
+                    bad.append(str(exc))
+            stats.incr(f"{kind}_items", len(b.items))
+            if bad:
+                stats.incr(f"{kind}_items_rejected", len(bad))
+                raise MessageError(f"{len(bad)} of {len(b.items)} items rejected, e.g. {bad[0]}")
+            return True
+
+        self.subscribe_shards(kind, handle, name=name or kind, linger_s=linger_s)
 
     def queryable(
         self,
@@ -413,6 +594,19 @@ class Service:
         )
         if self._work is not None:
             snap["queued_inputs"] = self._work.qsize()
+        c = snap["counters"]
+        with self._streams_lock:
+            streams = {st.kind: sorted(st.subs) for st in self._streams}
+        snap["traffic"] = {
+            "received": int(c.get("msgs_received", 0)),
+            "processed": int(c.get("msgs_processed", 0)),
+            "dropped": int(c.get("msgs_dropped", 0)),
+            "errors": int(snap.get("errors", 0)),
+            "busy_s": float(c.get("busy_s", 0.0)),
+            "cpu_s": time.process_time() - self._cpu0,
+            "owned_shards": sorted(self.owned_shards()),
+            "subscribed_shards": streams,
+        }
         try:
             extra = self.extra_stats()
         except Exception as exc:

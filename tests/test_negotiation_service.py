@@ -60,6 +60,19 @@ def _stage_reference(model, pairs, stream) -> dict:
     return ref
 
 
+def _each(fn):
+    """A core's ``publish(key, NegotiationBatch)`` as ``fn(key, result)`` per result, checking the key."""
+
+    def pub(key, batch):
+        assert isinstance(batch, m.NegotiationBatch)
+        assert key == keys.batch("nego", batch.run, batch.shard, batch.log, batch.seq)
+        assert all(r.a_intervals.shape == (0, 2) for r in batch.results)  # never read downstream
+        for r in batch.results:
+            fn(key, r)
+
+    return pub
+
+
 def _control(run, log, pairs, kind="start"):
     return m.RunControl(run=run, log=log, kind=kind, pairs=tuple(pairs), n_frames=0, last_seq=0)
 
@@ -73,15 +86,15 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
 
     def publisher(name):
         def pub(key, msg):
-            assert key == keys.nego(
-                "r1", keys.shard_of(keys.pair_key(log, msg.ego, msg.other), 16), log, msg.ego, msg.other
-            )
+            assert key == keys.batch("nego", "r1", keys.pair_shard(log, msg.ego, msg.other, 16), log, msg.seq)
             assert (msg.seq, msg.ego, msg.other) not in got, "published twice"
             got[(msg.seq, msg.ego, msg.other)] = (name, msg)
 
         return pub
 
-    cores = [NegotiationCore(cfg, model, (lambda s, r=r: s % 2 == r), publisher(f"w{r}")) for r in (0, 1)]
+    cores = [
+        NegotiationCore(cfg, model, (lambda s, r=r: s % 2 == r), _each(publisher(f"w{r}"))) for r in (0, 1)
+    ]
     for c in cores:
         c.on_control(_control("r1", log, pairs))
     rng = np.random.default_rng(0)
@@ -98,7 +111,7 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
                 {"frame": c.on_frame, "pred": c.on_prediction}[kind](msg)
     assert set(got) == set(ref)
     for k, (worker, msg) in got.items():
-        shard = keys.shard_of(keys.pair_key(log, k[1], k[2]), 16)
+        shard = keys.pair_shard(log, k[1], k[2], 16)
         assert worker == f"w{shard % 2}"
         r = ref[k]
         assert msg.kept == r.kept and msg.entries == r.entries and msg.belief_leader == r.belief_leader
@@ -110,8 +123,8 @@ def test_core_takeover_and_repeated_frames(setup) -> None:
     log = stream[0][0].log
     pub_a, pub_b = [], []
     owned_b = {"shards": frozenset()}
-    a = NegotiationCore(cfg, model, lambda s: True, lambda k, msg: pub_a.append(msg))
-    b = NegotiationCore(cfg, model, lambda s: s in owned_b["shards"], lambda k, msg: pub_b.append(msg))
+    a = NegotiationCore(cfg, model, lambda s: True, _each(lambda k, msg: pub_a.append(msg)))
+    b = NegotiationCore(cfg, model, lambda s: s in owned_b["shards"], _each(lambda k, msg: pub_b.append(msg)))
     for c in (a, b):
         c.on_control(_control("r1", log, pairs))
     half = len(stream) // 2
@@ -165,28 +178,41 @@ def test_service_over_zenoh(setup) -> None:
         assert zr.wait_for_router(client, 5)
         sub = client.declare_subscriber(
             keys.nego_all("r1"),
-            lambda s: received.append(m.NegotiationResult.from_wire(s.payload.to_bytes())),
+            lambda s: received.extend(m.NegotiationBatch.from_wire(s.payload.to_bytes()).results),
         )
         svc = create_service(cfg, "neg-test", model=model).start()
         try:
             # the service's subscriptions known to the client, and the client's results subscriber to it
+            sh = keys.pair_shard(log, pairs[0][0], pairs[0][1], 16)
             for key in (
                 keys.control("r1"),
-                keys.frames("r1", log),
-                keys.plan("r1", 0, log, pairs[0][0]),
-                keys.pred("r1", 0, log, pairs[0][1]),
+                keys.frame_shard("r1", sh, log, 0),
+                keys.batch("plan", "r1", sh, log, 0),
+                keys.batch("pred", "r1", sh, log, 0),
             ):
                 wait_subscribed(client, key)
-            wait_subscribed(svc.session, keys.nego("r1", 0, log, *pairs[0]))
+            wait_subscribed(svc.session, keys.batch("nego", "r1", sh, log, 0))
             zr.put(client, keys.control("r1"), _control("r1", log, pairs), zr.QOS_OUTPUT)
-            zr.put(client, keys.frames("r1", log), b"\x00garbage", zr.QOS_STREAM)  # counted, not fatal
+            zr.put(client, keys.frame_shard("r1", sh, log, 99999), b"\x00garbage", zr.QOS_STREAM)  # counted
             n_expected = 0
             for frame, preds, plans in stream[:10]:
-                for p in plans.values():
-                    zr.put(client, keys.plan("r1", 0, log, p.track_id), p, zr.QOS_OUTPUT)
-                for p in preds.values():
-                    zr.put(client, keys.pred("r1", 0, log, p.track_id), p, zr.QOS_OUTPUT)
-                zr.put(client, keys.frames("r1", log), frame, zr.QOS_STREAM)
+                # the predictions travel as the predictor sends them: one batch per shard of their egos
+                by_shard: dict[int, dict[int, m.Prediction]] = {}
+                for e, o in pairs:
+                    if o in preds:
+                        by_shard.setdefault(keys.pair_shard(log, e, o, 16), {})[o] = preds[o]
+                zr.publish_frame(client, "r1", frame, list(plans.values()), pairs, 16)
+                for shard, ps in by_shard.items():
+                    b = m.PredictionBatch(
+                        run="r1",
+                        log=log,
+                        seq=frame.seq,
+                        timestamp_ms=frame.timestamp_ms,
+                        shard=shard,
+                        n_shards=16,
+                        predictions=tuple(ps.values()),
+                    )
+                    zr.put(client, keys.batch("pred", "r1", shard, log, frame.seq), b, zr.QOS_OUTPUT)
                 present = {a.track_id for a in frame.agents}
                 n_expected += sum(1 for e, o in pairs if o in preds and e in plans and e in present)
             wait_until(lambda: len(received) >= n_expected, what=f"{n_expected} negotiation results")
@@ -208,7 +234,7 @@ def test_core_waits_for_the_plan(setup) -> None:
     cfg, model, pairs, stream = setup
     frame, preds, plans = stream[3]
     got = []
-    core = NegotiationCore(cfg, model, lambda s: True, lambda k, msg: got.append(msg))
+    core = NegotiationCore(cfg, model, lambda s: True, _each(lambda k, msg: got.append(msg)))
     core.on_control(_control("r1", frame.log, pairs))
     for p in preds.values():
         core.on_prediction(p)
@@ -238,7 +264,7 @@ def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
             cfg,
             model,
             lambda s: True,
-            lambda key, msg, got=got: got.setdefault((msg.seq, msg.ego, msg.other), msg),
+            _each(lambda key, msg, got=got: got.setdefault((msg.seq, msg.ego, msg.other), msg)),
             st,
             defer=defer,
         )

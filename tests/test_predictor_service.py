@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from wait_helpers import wait_subscribed, wait_until
 from nabrt.common import keys
 from nabrt.common.config import load_config
 from nabrt.common.logs import load_log
-from nabrt.common.messages import Prediction, RunControl
+from nabrt.common.messages import Prediction, PredictionBatch, RunControl
 from nabrt.services.predictor.logic import Predictor
 from nabrt.services.predictor.service import PredictorCore
 
@@ -43,36 +45,46 @@ def _frames(n=15):
     return _FRAMES[:n]
 
 
+def _control(frames, pairs) -> RunControl:
+    return RunControl(
+        run="r1",
+        log=frames[0].log,
+        kind="start",
+        pairs=tuple(pairs),
+        n_frames=len(frames),
+        last_seq=len(frames) - 1,
+    )
+
+
 def test_core_predicts_owned_others_only(pred):
     cfg = load_config(overrides={"service.n_shards": 8})
     out = []
     frames = _frames()
     ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
-    other = ids[0]
-    owned = {keys.shard_of(keys.track_key(frames[0].log, other), 8)}
-    core = PredictorCore(cfg, pred, lambda s: s in owned, lambda k, m: out.append((k, m)), _Stats())
-    core.on_control(
-        RunControl(
-            run="r1",
-            log=frames[0].log,
-            kind="start",
-            pairs=((ids[-1], other),),
-            n_frames=len(frames),
-            last_seq=len(frames) - 1,
-        )
-    )
+    ego, other = ids[-1], ids[0]
+    shard = keys.ego_shard(frames[0].log, ego, 8)  # a pair lives in its ego's shard
+    core = PredictorCore(cfg, pred, lambda s: s == shard, lambda k, m: out.append((k, m)), _Stats())
+    core.on_control(_control(frames, [(ego, other)]))
     for f in frames:
         core.on_frame(f)
     assert out, "no prediction published"
+    both = [f.seq for f in frames if {ego, other} <= {a.track_id for a in f.agents}]
+    assert [m.seq for _, m in out] == both  # one batch per frame with the pair present, in order
     for k, m in out:
-        assert isinstance(m, Prediction) and m.track_id == other
-        assert k == keys.pred("r1", next(iter(owned)), m.log, other)
-        Prediction.from_wire(m.to_wire())
-    assert [m.seq for _, m in out] == sorted(m.seq for _, m in out)
+        assert isinstance(m, PredictionBatch) and m.shard == shard and m.n_shards == 8
+        assert [p.track_id for p in m.predictions] == [other]
+        assert k == keys.batch("pred", "r1", shard, m.log, m.seq)
+        assert PredictionBatch.from_wire(m.to_wire()) == m
+    # a resent frame republishes its batch, computes nothing new
+    n_before = len(out)
+    resent = next(f for f in frames if f.seq == out[-1][1].seq)
+    assert core.on_frame(resent) == 0 and len(out) == n_before + 1 and out[-1] == out[n_before - 1]
     # nothing owned → nothing published; the history is still buffered for a takeover
     out.clear()
     core.owns = lambda s: False
-    core.on_frame(frames[-1])
+    core.on_frame(
+        dataclasses.replace(frames[-1], seq=frames[-1].seq + 1000, timestamp_ms=frames[-1].timestamp_ms + 100)
+    )
     assert not out
 
 
@@ -82,15 +94,18 @@ def test_core_counts_time_backwards_and_takes_over(pred):
     stats = _Stats()
     core = PredictorCore(cfg, pred, lambda s: False, lambda k, m: out.append(m), stats)
     frames = _frames(12)
+    ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
+    core.on_control(_control(frames, [(a, b) for a in ids for b in ids if a != b]))
     for f in frames:
         core.on_frame(f)
-    core.on_frame(frames[3])  # an old frame again: every sample is rejected, counted
+    # a new seq with an old time: every sample is rejected, counted
+    core.on_frame(dataclasses.replace(frames[3], seq=10_000))
     assert stats.c.get("samples_time_backwards", 0) >= len(frames[3].agents)
     assert not out
     n = core.on_gained(frozenset(range(4)))
     assert n > 0 and out
     assert stats.c["takeover_predictions"] == n
-    # nothing predicted twice for the same (track, seq)
+    # nothing predicted twice for the same (shard, seq)
     assert core.on_gained(frozenset(range(4))) == 0
 
 
@@ -100,6 +115,7 @@ def test_bad_frame_values_give_degraded_prediction(pred):
     core = PredictorCore(cfg, pred, lambda s: True, lambda k, m: out.append(m), _Stats())
     from types import SimpleNamespace as NS
 
+    core.on_control(RunControl(run="r", log="L", kind="start", pairs=((8, 7),), n_frames=11, last_seq=10))
     # the wire rejects NaN already; the core must survive it anyway (duck-typed frames in-process)
     for seq in range(11):
         x = float("nan") if seq == 5 else seq * 0.8
@@ -109,10 +125,14 @@ def test_bad_frame_values_give_degraded_prediction(pred):
                 log="L",
                 seq=seq,
                 timestamp_ms=seq * 100,
-                agents=(NS(track_id=7, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),),
+                agents=(
+                    NS(track_id=7, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),
+                    NS(track_id=8, x_m=seq * 0.8, y_m=5.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),
+                ),
             )
         )
-    assert out[-1].degraded and out[-1].a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
+    last = out[-1].predictions[0]
+    assert last.track_id == 7 and last.degraded and last.a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
 
 
 @pytest.mark.integration
@@ -137,7 +157,7 @@ def test_service_over_real_zenoh(pred):
 
         def on_pred(sample):
             with lock:
-                got.append(Prediction.from_wire(sample.payload.to_bytes()))
+                got.extend(PredictionBatch.from_wire(sample.payload.to_bytes()).predictions)
 
         sub = client.declare_subscriber(keys.pred_all("r1"), on_pred)
         svc = create_service(cfg, "p1", predictor=pred)
@@ -158,12 +178,10 @@ def test_service_over_real_zenoh(pred):
                 ),
                 zr.QOS_STREAM,
             )
-            wait_until(
-                lambda: ("r1", frames[0].log) in svc.core.others, what="the run's pairs at the service"
-            )
+            wait_until(lambda: ("r1", frames[0].log) in svc.core.egos, what="the run's pairs at the service")
             for f in frames:
-                zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
-            want = sum(1 for f in frames if ids[1] in {a.track_id for a in f.agents})
+                zr.publish_frame(client, "r1", f, [], [(ids[0], ids[1])], 8)
+            want = sum(1 for f in frames if {ids[0], ids[1]} <= {a.track_id for a in f.agents})
 
             def arrived() -> bool:
                 with lock:
@@ -220,14 +238,27 @@ def test_nabrt_serve_predictor_process():
         with zr.open_session(cfg) as client:
             assert zr.wait_for_router(client, 10)
             sub = client.declare_subscriber(
-                keys.pred_all("r1"), lambda s: got.append(Prediction.from_wire(s.payload.to_bytes()))
+                keys.pred_all("r1"),
+                lambda s: got.extend(PredictionBatch.from_wire(s.payload.to_bytes()).predictions),
             )
             live = zr.LivenessTracker(client, "predictor")
             assert live.wait_for(lambda w: "pw1" in w, 300), worker.history[-20:]
-            wait_subscribed(client, keys.frames("r1", frames[0].log))
+            cars = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
+            pairs = [(a, b) for a in cars for b in cars if a != b]
+            wait_subscribed(client, keys.control("r1"))
+            zr.put(client, keys.control("r1"), _control(frames, pairs), zr.QOS_STREAM)
+            time.sleep(0.5)  # the control marker goes first (the replay's order)
             for f in frames:
-                zr.put(client, keys.frames("r1", f.log), f, zr.QOS_STREAM)
-            want = sum(1 for f in frames for a in f.agents if a.agent_type == "car")
+                zr.publish_frame(client, "r1", f, [], pairs, 4)
+            # per frame and shard, the distinct others of its present pairs (one batch per shard)
+            want = 0
+            for f in frames:
+                ids = {a.track_id for a in f.agents}
+                per: dict[int, set[int]] = {}
+                for e, o in pairs:
+                    if {e, o} <= ids:
+                        per.setdefault(keys.ego_shard(f.log, e, 4), set()).add(o)
+                want += sum(len(v) for v in per.values())
             wait_until(lambda: len(got) >= want, what=f"{want} predictions from the process")
             live.close()
             sub.undeclare()

@@ -83,7 +83,7 @@ from nabrt.common.zenoh_runtime.session import (
     wait_for_router,
     zenoh_config,
 )
-from nabrt.common.zenoh_runtime.stats import Stats
+from nabrt.common.zenoh_runtime.stats import Stats, collect_traffic
 
 __all__ = [
     "QoS",
@@ -103,6 +103,7 @@ __all__ = [
     "free_endpoint",
     "mp_context",
     "Stats",
+    "collect_traffic",
     "Request",
     "ServiceError",
     "declare_safe_queryable",

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,3 +69,48 @@ class Stats:
             "endpoints": eps,
             "counters": counters,
         }
+
+
+def collect_traffic(session: Any, services: Iterable[str], timeout_s: float = 3.0) -> dict[str, Any]:
+    """Every live worker's traffic figures from its stats queryable, per service and worker:
+    messages received / processed / dropped, errors, busy and CPU seconds, owned and subscribed
+    shards, plus each service's totals and its received-per-worker spread (max / mean), so a user
+    sees where the load goes (``nabrt stats``)."""
+    from nabrt.common import keys
+    from nabrt.common.zenoh_runtime.queries import get_all
+
+    out: dict[str, Any] = {}
+    for svc in services:
+        ok, errors = get_all(session, keys.stats_all(svc), None, timeout_s)
+        workers: dict[str, Any] = {}
+        for key, payload in ok:
+            try:
+                doc = json.loads(payload)
+            except ValueError:
+                continue
+            parts = key.split("/")
+            if len(parts) < 5 or not isinstance(doc, dict):
+                continue
+            t = doc.get("traffic") or {}
+            workers[parts[3]] = {
+                "received": t.get("received", 0),
+                "processed": t.get("processed", 0),
+                "dropped": t.get("dropped", 0),
+                "errors": doc.get("errors", 0),
+                "busy_s": round(float(t.get("busy_s", 0.0)), 3),
+                "cpu_s": round(float(t.get("cpu_s", 0.0)), 3),
+                "owned_shards": len(t.get("owned_shards", [])),
+                "subscribed_shards": {k: len(v) for k, v in (t.get("subscribed_shards") or {}).items()},
+                "queued_inputs": doc.get("queued_inputs", 0),
+                "pid": doc.get("pid"),
+            }
+        rec = [w["received"] for w in workers.values()]
+        out[svc] = {
+            "workers": dict(sorted(workers.items())),
+            "total": {
+                k: sum(w[k] for w in workers.values()) for k in ("received", "processed", "dropped", "errors")
+            },
+            "received_max_over_mean": (max(rec) / (sum(rec) / len(rec))) if rec and sum(rec) else None,
+            "query_errors": [str(e) for e in errors],
+        }
+    return out

@@ -210,7 +210,7 @@ class ArbiterCore:
         k = (log, ego, other)
         s = self._shard_cache.get(k)
         if s is None:
-            s = self._shard_cache[k] = keys.shard_of(keys.pair_key(log, ego, other), self.n_shards)
+            s = self._shard_cache[k] = keys.pair_shard(log, ego, other, self.n_shards)
         return s
 
     def on_workers(self, workers: frozenset[str]) -> None:

@@ -131,6 +131,8 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
         core: ArbiterCore
 
         def setup(self) -> None:
+            self._out: dict[tuple[str, str, int, int], list[messages.Verdict]] = {}
+            self._out_lock = threading.Lock()
             self.lookup = RemoteLookup(self.session, self.cfg)
             self.stage_live = {
                 name: zr.LivenessTracker(self.session, name) for name in ("predictor", "negotiation")
@@ -139,35 +141,42 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core = ArbiterCore(
                 self.cfg, self.worker, self.lookup, self._publish, self.stats, stage_alive=alive
             )
-            self.subscribe_messages(
-                keys.all_runs("control"), messages.RunControl, self.core.on_control, name="control"
-            )
-            self.subscribe_messages(
-                keys.all_runs("frames"), messages.Frame, self.core.on_frame, name="frames"
-            )
-            self.subscribe_messages(
-                keys.all_runs("pred"), messages.Prediction, self.core.on_prediction, name="predictions"
-            )
-            self.subscribe_messages(
-                keys.all_runs("nego"),
-                messages.NegotiationResult,
-                self.core.on_negotiation,
-                name="negotiations",
-            )
-            self.subscribe_messages(
-                keys.all_runs("verdict"), messages.Verdict, self.core.on_verdict, name="verdicts_seen"
+            # routed inputs: only the owned shards' frames, prediction, negotiation and verdict batches
+            # reach this worker; the verdicts of shards it lost are still followed while it watches
+            # their handed-over steps (linger)
+            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
+            self.subscribe_batches("pred", self.core.on_prediction, name="predictions")
+            self.subscribe_batches("nego", self.core.on_negotiation, name="negotiations")
+            self.subscribe_batches(
+                "verdict", self.core.on_verdict, name="verdicts_seen", linger_s=self.core.handover_s + 2.0
             )
             self.core.on_workers(self.live_workers())
             self._thread = threading.Thread(target=self._loop, name="arbiter-decide", daemon=True)
             self._thread.start()
 
         def _publish(self, run: str, shard: int, verdict: messages.Verdict) -> None:
-            zr.put(
-                self.session,
-                keys.verdict(run, shard, verdict.log, verdict.ego, verdict.other),
-                verdict,
-                zr.QOS_VERDICT,
-            )
+            """Collect a verdict; :meth:`_flush` sends one ``VerdictBatch`` per (run, log, seq, shard)."""
+            with self._out_lock:
+                self._out.setdefault((run, verdict.log, verdict.seq, shard), []).append(verdict)
+
+        def _flush(self) -> None:
+            with self._out_lock:
+                out, self._out = self._out, {}
+            for (run, log, seq, shard), vs in out.items():
+                try:
+                    batch = messages.VerdictBatch(
+                        run=run,
+                        log=log,
+                        seq=seq,
+                        timestamp_ms=vs[0].timestamp_ms,
+                        shard=shard,
+                        n_shards=self.cfg.service.n_shards,
+                        verdicts=tuple(vs),
+                    )
+                    zr.put(self.session, keys.batch("verdict", run, shard, log, seq), batch, zr.QOS_VERDICT)
+                    self.stats.incr("verdict_batches")
+                except Exception as exc:
+                    self.stats.record("publish", 0.0, f"cannot publish verdicts: {type(exc).__name__}: {exc}")
 
         def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
             core = getattr(self, "core", None)
@@ -197,11 +206,15 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                     last_fetch = time.monotonic()
                     if any(rs.early for rs in list(core.runs.values())):
                         self._fetch_missing_pairs()
+                t0 = time.perf_counter()
                 try:
                     n = core.step_once()
                 except Exception:
                     _log.exception("arbiter step failed")
                     n = 0
+                self._flush()
+                if n:
+                    self.stats.incr("busy_s", time.perf_counter() - t0)
                 if n:
                     continue
                 dl = core.next_deadline()

@@ -179,7 +179,7 @@ class RunningStack:
         """Replay ``log`` through the stack and return a ``runner.LogRun`` of its verdicts."""
         from nabrt.common import keys
         from nabrt.common.identity import pair_id
-        from nabrt.common.messages import MessageError, NegotiationResult, Prediction
+        from nabrt.common.messages import MessageError, NegotiationResult, Prediction, decode, unbatch
         from nabrt.services.evaluation.runner import LogRun
         from nabrt.services.replay.logic import load_pairs
         from nabrt.services.replay.service import Replayer
@@ -199,19 +199,23 @@ class RunningStack:
 
         def on_pred(sample: zenoh.Sample) -> None:
             try:
-                p = Prediction.from_wire(sample.payload.to_bytes())
+                items = unbatch(decode(sample.payload.to_bytes()))  # PredictionBatch (routed, H3)
             except MessageError:
                 return
             with lock:
-                preds.setdefault(int(p.timestamp_ms), {})[int(p.track_id)] = p
+                for p in items:
+                    if isinstance(p, Prediction):
+                        preds.setdefault(int(p.timestamp_ms), {})[int(p.track_id)] = p
 
         def on_nego(sample: zenoh.Sample) -> None:
             try:
-                n = NegotiationResult.from_wire(sample.payload.to_bytes())
+                items = unbatch(decode(sample.payload.to_bytes()))  # NegotiationBatch (routed, H3)
             except MessageError:
                 return
             with lock:
-                negos.setdefault(int(n.timestamp_ms), {})[(int(n.ego), int(n.other))] = n
+                for n in items:
+                    if isinstance(n, NegotiationResult):
+                        negos.setdefault(int(n.timestamp_ms), {})[(int(n.ego), int(n.other))] = n
 
         subs = [
             self._session.declare_subscriber(keys.pred_all(run), on_pred),

@@ -1,11 +1,12 @@
-"""``nabrt serve negotiation``: frames, predictions and plans in, ``NegotiationResult`` out.
+"""``nabrt serve negotiation``: frames, predictions and plans in, one ``NegotiationBatch`` per shard out.
 
-Subscribes to every run's control markers (``nabrt/*/control``: the pair list), frames
-(``nabrt/*/frames/*``: the observed controls), predictions (``nabrt/*/pred/**``) and the egos' plans
-(``nabrt/*/plan/**``). Work is split by virtual shard of the *pair* (crc32 of
-``keys.pair_key(log, ego, other)``, rendezvous-hashed over the live negotiation workers); a worker
-keeps the belief b(leader) of each pair it owns and publishes each step's result on
-``nabrt/<run>/nego/<shard>/<log>/<ego>/<other>`` (docs/DESIGN.md §3.2).
+Subscribes to every run's control markers (``nabrt/*/control``: the pair list) and, for the shards it
+owns only (rendezvous over the live negotiation workers; a pair's shard is its ego's,
+``keys.pair_shard``), to the frames (``nabrt/*/frames/<shard>/**``: the observed controls), the
+``PredictionBatch``es (``nabrt/*/pred/<shard>/**``) and the egos' ``PlanBatch``es
+(``nabrt/*/plan/<shard>/**``). A worker keeps the belief b(leader) of each pair it owns and publishes
+each step's results of a shard as one batch on ``nabrt/<run>/nego/<shard>/<log>/<seq>``
+(docs/DESIGN.md §3.2), without the kept controllers' intervals (no consumer reads them).
 
 A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
 sequence number are all here (in any order); a step that never gets all three (an ego at the end of
@@ -17,10 +18,11 @@ so that the pairs completed by several predictions of a frame share one call, an
 never holds up Zenoh's receive path. The logic is :class:`~services.negotiation.logic.NegotiationStage`,
 the same object the in-process pipeline calls, so a log gives the same results through either.
 
-Every worker records every track's speeds and buffers the recent frames, predictions and plans
-(``negotiation.horizon_s`` + 1 s), whether it owns them or not. When it gains shards (a worker died
-or left), it replays the buffered steps of those pairs in time order to rebuild their beliefs and
-publishes the latest; a repeated frame (the replay resending after an outage) republishes the
+Every worker records the speeds of the tracks of the frames routed to it and buffers the recent
+frames, predictions and plans (``negotiation.horizon_s`` + 1 s). When it gains shards (a worker died
+or left), it replays the buffered steps of those pairs in time order (it has the frames it got
+through its other shards; the gained shards' predictions and plans come from then on) and publishes
+the latest; a repeated frame (the replay resending after an outage) republishes the
 results already computed for it, without touching the belief. Bad input is counted in
 ``@nabrt/svc/negotiation/<worker>/stats`` and never affects other pairs.
 """
@@ -34,6 +36,8 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from nabrt.common.config import Config
 from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
 
@@ -45,6 +49,19 @@ __all__ = ["NegotiationCore", "create_service", "serve"]
 _log = logging.getLogger("nabrt.negotiation")
 
 _MAX_LOGS = 256
+
+
+_NO_INTERVALS = np.zeros((0, 2), np.float32)
+_NO_INTERVALS.setflags(write=False)
+
+
+def _without_intervals(msg: Any) -> Any:
+    """``msg`` (a NegotiationResult) with an empty ``a_intervals``: the arbiter never reads the kept
+    controllers' intervals, which were most of the message's bytes. A field copy, not a re-validation."""
+    out = object.__new__(type(msg))
+    out.__dict__.update(msg.__dict__)
+    out.__dict__["a_intervals"] = _NO_INTERVALS
+    return out
 
 
 class NegotiationCore:
@@ -86,9 +103,37 @@ class NegotiationCore:
             self.stats.incr(name, n)
 
     def shard(self, log: str, ego: int, other: int) -> int:
+        """The pair's routing shard (its ego's, ``keys.pair_shard``)."""
         from nabrt.common import keys
 
-        return keys.shard_of(keys.pair_key(log, ego, other), self.cfg.service.n_shards)
+        return keys.pair_shard(log, ego, other, self.cfg.service.n_shards)
+
+    def _publish_batches(self, rl: tuple[str, str], seq: int, results: dict[tuple[int, int], Any]) -> int:
+        """One ``NegotiationBatch`` per owned shard of ``results`` (pairs of step ``seq``); returns how many."""
+        from nabrt.common import keys
+        from nabrt.common.messages import NegotiationBatch
+
+        by_shard: dict[int, list[Any]] = {}
+        for (ego, other), msg in sorted(results.items()):
+            sh = self.shard(rl[1], ego, other)
+            if self.owns(sh):
+                by_shard.setdefault(sh, []).append(msg)
+        kept = self.frames.get(rl)
+        frame = kept.get(seq) if kept is not None else None
+        for sh, msgs in by_shard.items():
+            ts = msgs[0].timestamp_ms if frame is None else frame.timestamp_ms
+            batch = NegotiationBatch(
+                run=rl[0],
+                log=rl[1],
+                seq=seq,
+                timestamp_ms=ts,
+                shard=sh,
+                n_shards=self.cfg.service.n_shards,
+                results=tuple(msgs),
+            )
+            self.publish(keys.batch("nego", rl[0], sh, rl[1], seq), batch)
+        self._incr("batches_published", len(by_shard))
+        return len(by_shard)
 
     def _prune(self, rl: tuple[str, str], now_ms: int) -> None:
         fr = self.frames.get(rl)
@@ -186,13 +231,9 @@ class NegotiationCore:
         return res.get(seq, {}) if res is not None else {}
 
     def _republish(self, rl: tuple[str, str], seq: int) -> None:
-        from nabrt.common import keys
-
-        for (ego, other), msg in self._results_at(rl, seq).items():
-            shard = self.shard(rl[1], ego, other)
-            if self.owns(shard):
-                self.publish(keys.nego(rl[0], shard, rl[1], ego, other), msg)
-                self._incr("republished")
+        n = self._publish_batches(rl, seq, self._results_at(rl, seq))
+        if n:
+            self._incr("republished", n)
 
     def _ready(
         self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
@@ -228,8 +269,6 @@ class NegotiationCore:
         only_shards: frozenset[int] | None = None,
         publish: bool = True,
     ) -> int:
-        from nabrt.common import keys
-
         if republish:
             self._republish(rl, seq)
         todo = self._ready(rl, seq, only_shards)
@@ -242,13 +281,16 @@ class NegotiationCore:
         )
         self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
         self._incr("batches")
+        fresh: dict[tuple[int, int], Any] = {}
         for (ego, other), (res, msg) in outs.items():
-            self.results.setdefault(rl, OrderedDict()).setdefault(seq, {})[(ego, other)] = msg
+            slim = _without_intervals(msg)
+            self.results.setdefault(rl, OrderedDict()).setdefault(seq, {})[(ego, other)] = slim
+            fresh[(ego, other)] = slim
             self._incr("results")
             if res.degraded:
                 self._incr("degraded")
-            if publish:
-                self.publish(keys.nego(rl[0], self.shard(rl[1], ego, other), rl[1], ego, other), msg)
+        if publish:
+            self._publish_batches(rl, seq, fresh)
         return len(outs)
 
     def on_gained(self, shards: frozenset[int]) -> int:
@@ -282,7 +324,6 @@ def create_service(
     model: NegotiationModel | None = None,
 ) -> Any:
     """The negotiation model as a ``common.service.Service`` (start/stop, or ``run_forever``)."""
-    from nabrt.common import keys, messages
     from nabrt.common.service import CoreService
 
     mdl = model or NegotiationModel(cfg)
@@ -295,17 +336,10 @@ def create_service(
             # negotiates, one batch per frame, what they made ready (flush); Zenoh's receive path
             # never waits for a negotiation
             self.core = NegotiationCore(self.cfg, mdl, self.owns, self.publish_output, self.stats, defer=True)
+            # only the owned shards' frames, predictions and plans reach this worker (routed keys)
             self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
-            self.subscribe_messages(
-                keys.all_runs("pred"),
-                messages.Prediction,
-                self.core.on_prediction,
-                name="predictions",
-                queued=True,
-            )
-            self.subscribe_messages(
-                keys.all_runs("plan"), messages.Plan, self.core.on_plan, name="plans", queued=True
-            )
+            self.subscribe_batches("pred", self.core.on_prediction, name="predictions")
+            self.subscribe_batches("plan", self.core.on_plan, name="plans")
 
         def after_queued_batch(self) -> None:
             self.core.flush()

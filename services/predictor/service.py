@@ -1,11 +1,10 @@
-"""``nabrt serve predictor``: frames in, ``Prediction`` messages out, per owned track shard.
+"""``nabrt serve predictor``: frames in, one ``PredictionBatch`` per (run, log, frame, owned shard) out.
 
-Subscribes to every run's control markers and frames (``nabrt/*/control``, ``nabrt/*/frames/*``).
-Every worker buffers every agent's recent samples (so a track's history is there the moment its
-shard moves to this worker); for each frame it predicts, in one batch, the tracks whose virtual shard
-(crc32 of ``keys.track_key(log, track)``) it owns among the run's pairs' "other" cars (or every
-vehicle of the frame while the run's pair list is not known), and publishes each on
-``nabrt/<run>/pred/<shard>/<log>/<track>`` (docs/DESIGN.md §3.2).
+Subscribes to every run's control markers (``nabrt/*/control``) and to the frames of the shards it
+owns only (``nabrt/*/frames/<shard>/**``; the replay routes a copy of each frame to each active
+shard, ``keys.frame_shards``). A shard is its pairs' ego's (``keys.ego_shard``); for each frame it
+predicts, in one call, the other cars of the owned shards' pairs present with their ego, and
+publishes per shard ``nabrt/<run>/pred/<shard>/<log>/<seq>`` (docs/DESIGN.md §3.2).
 
 The core wraps the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
 (``observe`` → ``predict_frame`` → ``message``), so a log gives the same predictions through either.
@@ -28,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
 from nabrt.common.config import Config
-from nabrt.common.messages import Frame, Prediction, RunControl
+from nabrt.common.messages import Frame, PredictionBatch, RunControl
 from nabrt.services.predictor.logic import PredictionStage, Predictor, TrackBuffer
 
 if TYPE_CHECKING:
@@ -44,36 +43,40 @@ _log = logging.getLogger("nabrt.predictor")
 
 
 class PredictorCore:
-    """The service's logic without Zenoh: feed it messages, it calls ``publish(key, Prediction)``.
+    """The service's logic without Zenoh: feed it messages, it calls ``publish(key, PredictionBatch)``.
 
     It wraps a :class:`~services.predictor.logic.PredictionStage` (the in-process pipeline's
-    stage): the stage buffers every agent and predicts; the core adds what only a sharded worker
-    needs (which tracks it owns, the recent frames for a takeover, nothing published twice)."""
+    stage): the stage buffers every agent of the frames it gets and predicts; the core adds what only
+    a sharded worker needs: per owned shard (``keys.ego_shard``: the shard of the pairs' egos) the
+    other cars of its pairs present at the frame, predicted once per frame however many shards want
+    them, one ``PredictionBatch`` per shard; the recent frames for a takeover; a resent frame gets
+    its batches again, never recomputed."""
 
     def __init__(
         self,
         cfg: Config,
         predictor: Predictor,
         owns: Callable[[int], bool],
-        publish: Callable[[str, Prediction], None],
+        publish: Callable[[str, PredictionBatch], None],
         stats: Any = None,
         lane_maps: dict[str, LaneMap] | LaneMap | None = None,
     ) -> None:
-        from nabrt.common.logs import VEHICLE_TYPES
-
         self.cfg = cfg
+        self.n_shards = int(cfg.service.n_shards)
         self.predictor = predictor
         self.owns = owns
         self.publish = publish
         self.stats = stats
-        self.vehicle_types = VEHICLE_TYPES
         self.keep_recent_s = max(0.5, cfg.timeouts.prediction_ms / 1000.0)
         # samples are kept long enough for the oldest kept frame's history (a takeover predicts it)
         self.stage = PredictionStage(predictor, lane_maps, run="", keep_s=max(2.0, self.keep_recent_s + 1.0))
-        self.others: dict[tuple[str, str], frozenset[int]] = {}
+        # (run, log) -> ego -> (shard, others of the ego's pairs)
+        self.egos: dict[tuple[str, str], dict[int, tuple[int, tuple[int, ...]]]] = {}
         self.recent: OrderedDict[tuple[str, str], deque[tuple[float, Frame]]] = OrderedDict()
         self.lock = threading.Lock()
-        self.published: OrderedDict[tuple[str, str, int, int], None] = OrderedDict()
+        # (run, log, seq, shard) -> the batch published (a resent frame republishes it)
+        self.published: OrderedDict[tuple[str, str, int, int], PredictionBatch] = OrderedDict()
+        self.seen: OrderedDict[tuple[str, str, int], None] = OrderedDict()
 
     @property
     def buffer(self) -> TrackBuffer:
@@ -89,60 +92,103 @@ class PredictorCore:
             self.stats.incr(name, n)
 
     def on_control(self, msg: RunControl) -> None:
+        rl = (msg.run, msg.log)
+        late: list[Frame] = []
         with self.lock:
-            if msg.kind == "start" or msg.pairs:
-                self.others[(msg.run, msg.log)] = frozenset(int(o) for _, o in msg.pairs)
+            if msg.kind == "start" or (msg.pairs and rl not in self.egos):
+                fresh = rl not in self.egos
+                by_ego: dict[int, list[int]] = {}
+                for e, o in msg.pairs:
+                    by_ego.setdefault(int(e), []).append(int(o))
+                self.egos[rl] = {
+                    e: (keys.ego_shard(msg.log, e, self.n_shards), tuple(os)) for e, os in by_ego.items()
+                }
+                if fresh:  # frames that came before the pair list: predict them now
+                    late = [f for _, f in self.recent.get(rl, ())]
             if msg.kind == "end":
-                self.others.pop((msg.run, msg.log), None)
+                self.egos.pop(rl, None)
                 self.stage.drop_log(msg.run, msg.log)
-                self.recent.pop((msg.run, msg.log), None)
+                self.recent.pop(rl, None)
+        for f in late:
+            with self.lock:
+                self._predict(f, self._wanted(f))
 
-    def _wanted(self, frame: Frame, only_shards: frozenset[int] | None = None) -> list[tuple[int, int]]:
-        others = self.others.get((frame.run, frame.log))
-        out = []
-        for a in frame.agents:
-            if others is not None:
-                if a.track_id not in others:
-                    continue
-            elif a.agent_type not in self.vehicle_types:
+    def _wanted(self, frame: Frame, only_shards: frozenset[int] | None = None) -> dict[int, list[int]]:
+        """Owned (or ``only_shards``) shard -> the others of its pairs with both cars in the frame."""
+        egos = self.egos.get((frame.run, frame.log))
+        if not egos:
+            return {}
+        present = {a.track_id for a in frame.agents}
+        out: dict[int, list[int]] = {}
+        for e in present:
+            ent = egos.get(e)
+            if ent is None:
                 continue
-            shard = keys.shard_of(keys.track_key(frame.log, a.track_id), self.cfg.service.n_shards)
-            if self.owns(shard) if only_shards is None else shard in only_shards:
-                out.append((a.track_id, shard))
+            shard, others = ent
+            if not (self.owns(shard) if only_shards is None else shard in only_shards):
+                continue
+            want = [o for o in others if o in present]
+            if want:
+                out.setdefault(shard, []).extend(want)
         return out
 
-    def _predict(self, frame: Frame, wanted: list[tuple[int, int]]) -> int:
-        todo = [(t, sh) for t, sh in wanted if (frame.run, frame.log, t, frame.seq) not in self.published]
+    def _predict(self, frame: Frame, wanted: dict[int, list[int]]) -> int:
+        todo = {
+            sh: ts for sh, ts in wanted.items() if (frame.run, frame.log, frame.seq, sh) not in self.published
+        }
         if not todo:
             return 0
+        tracks = sorted({t for ts in todo.values() for t in ts})
         t0 = time.perf_counter()
-        outs = self.stage.predict_frame(frame, [t for t, _ in todo])
+        outs = self.stage.predict_frame(frame, tracks)
         self._incr("predict_ms", (time.perf_counter() - t0) * 1000.0)
         self._incr("batches")
-        for (track, shard), out in zip(todo, outs, strict=True):
-            self.publish(keys.pred(frame.run, shard, frame.log, track), self.stage.message(out, frame))
-            self.published[(frame.run, frame.log, track, frame.seq)] = None
-            self._incr("predictions")
-            if out.degraded:
-                self._incr("degraded")
-        while len(self.published) > 200_000:
+        msgs = {t: self.stage.message(out, frame) for t, out in zip(tracks, outs, strict=True)}
+        self._incr("predictions", len(msgs))
+        self._incr("degraded", sum(1 for o in outs if o.degraded))
+        for shard, ts in sorted(todo.items()):
+            batch = PredictionBatch(
+                run=frame.run,
+                log=frame.log,
+                seq=frame.seq,
+                timestamp_ms=frame.timestamp_ms,
+                shard=shard,
+                n_shards=self.n_shards,
+                predictions=tuple(msgs[t] for t in sorted(set(ts))),
+            )
+            self.publish(keys.batch("pred", frame.run, shard, frame.log, frame.seq), batch)
+            self.published[(frame.run, frame.log, frame.seq, shard)] = batch
+            self._incr("prediction_batches")
+        while len(self.published) > 20_000:
             self.published.popitem(last=False)
-        return len(outs)
+        return len(tracks)
 
     def on_frame(self, frame: Frame) -> int:
-        """Buffer the frame's agents; predict and publish the owned tracks. Returns how many."""
+        """Buffer the frame's agents; predict and publish the owned shards' batches. Returns how many
+        tracks were predicted. A frame seen before (a resend) republishes its batches."""
         now = time.monotonic()
+        rl = (frame.run, frame.log)
         with self.lock:
+            self._incr("frames")
+            if (frame.run, frame.log, frame.seq) in self.seen:
+                self._incr("frames_repeated")
+                for (run, log, seq, shard), batch in list(self.published.items()):
+                    if (run, log, seq) == (frame.run, frame.log, frame.seq) and self.owns(shard):
+                        self.publish(keys.batch("pred", run, shard, log, seq), batch)
+                        self._incr("republished")
+                return self._predict(frame, self._wanted(frame))
+            self.seen[(frame.run, frame.log, frame.seq)] = None
+            while len(self.seen) > 100_000:
+                self.seen.popitem(last=False)
             rejected = self.stage.observe(frame)
             if rejected:
                 self._incr("samples_time_backwards", rejected)
-            rec = self.recent.setdefault((frame.run, frame.log), deque())
+            rec = self.recent.setdefault(rl, deque())
             rec.append((now, frame))
             while rec and rec[0][0] < now - self.keep_recent_s:
                 rec.popleft()
             while len(self.recent) > 256:
                 self.recent.popitem(last=False)
-            self._incr("frames")
             return self._predict(frame, self._wanted(frame))
 
     def on_gained(self, shards: frozenset[int]) -> int:

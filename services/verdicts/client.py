@@ -299,19 +299,27 @@ class VerdictClient:
     def follow(self, run: str, callback: Callable[[Any], None], pair: str | None = None) -> Any:
         """Call ``callback(verdict)`` for every new verdict of the run (or one pair); returns the subscriber."""
         from nabrt.common import keys
-        from nabrt.common.messages import MessageError, Verdict
+        from nabrt.common.messages import MessageError, verdicts_of
 
+        want: tuple[str, int, int] | None = None
         if pair is not None:
             log, ego, other = parse_pair_id(pair)
-            key = keys.verdict(run, keys.ANY, log, ego, other)
+            want = (log, ego, other)
+            # a pair's verdicts travel in its ego's shard's batches (keys.pair_shard)
+            key = keys.batch(
+                "verdict", run, keys.pair_shard(log, ego, other, self.cfg.service.n_shards), log, keys.ANY
+            )
         else:
             key = keys.verdict_all(run)
 
         def on_sample(sample: Any) -> None:
             try:
-                callback(Verdict.from_wire(sample.payload.to_bytes()))
+                vs = verdicts_of(sample.payload.to_bytes())
             except MessageError:
-                pass
+                return
+            for v in vs:
+                if want is None or (v.log, v.ego, v.other) == want:
+                    callback(v)
 
         sub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)

@@ -340,7 +340,8 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 self.gate.update(self._arbiters.workers())
             # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
             # path busy under load lost its session (and every frame and verdict in flight)
-            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
+            # every shard (the store is a full replica): frames deduped by key, verdicts in batches
+            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame, all_shards=True)
             self.subscribe(keys.all_runs("verdict"), self._on_verdict, name="verdicts", queued=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
             self.queryable(keys.all_runs("claim"), self._on_claim, name="claim")
@@ -353,9 +354,28 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 _log.info("verdict store %s: databases in %s", self.worker, db.root)
 
         def _on_verdict(self, _key: str, payload: bytes) -> None:
-            msg = messages.Verdict.from_wire(payload)
+            msg = messages.decode(payload)
+            if isinstance(msg, messages.VerdictBatch):  # an arbiter's verdicts of one shard at one frame
+                bad = []
+                for v in msg.verdicts:
+                    try:
+                        self._take(v, None)
+                    except messages.MessageError as exc:
+                        bad.append(str(exc))
+                if bad:
+                    raise messages.MessageError(
+                        f"{len(bad)} of {len(msg.verdicts)} verdicts refused: {bad[0]}"
+                    )
+                return
             if not isinstance(msg, messages.Verdict):
-                raise messages.MessageError(f"not a Verdict: {type(msg).__name__}")
+                raise messages.MessageError(f"not a Verdict or VerdictBatch: {type(msg).__name__}")
+            self._take(msg, payload)
+
+        def _take(self, msg: Verdict, payload: bytes | None) -> None:
+            """Store one verdict (``payload``: its own wire bytes, None to encode it), or hold it
+            while its worker is not a known live arbiter."""
+            if payload is None:
+                payload = msg.to_wire()
             if self._arbiters is not None and not self.gate.trusted(msg.worker):
                 with self._held_lock:
                     if len(self._held) < MAX_HELD:
