@@ -92,12 +92,7 @@ def cache_params(cfg: Config) -> dict[str, Any]:
             "v_max_mps": cfg.limits.v_max_mps,
             "a_lat_max_mps2": cfg.limits.a_lat_max_mps2,
         },
-        "lattice": {
-            "a_points_mps2": list(lat.a_points_mps2),
-            "omega_margin_radps": lat.omega_margin_radps,
-            "full_a_mps2": list(lat.full_a_mps2),
-            "full_omega_radps": lat.full_omega_radps,
-        },
+        "lattice": lat.to_params(),
         "scheme": {
             "accuracy": cfg.solver.accuracy,
             **scheme.to_dict(),
@@ -237,10 +232,7 @@ def _locked(directory: Path) -> Iterator[None]:
 
 
 def _lattice_from_params(params: dict[str, Any]) -> Lattice:
-    p = params["lattice"]
-    return Lattice(
-        tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"]
-    )
+    return Lattice.from_params(params["lattice"])
 
 
 def families_from_params(params: dict[str, Any]) -> ProfileFamilies | None:

@@ -55,10 +55,7 @@ class BRTSet:
         self.manifest = manifest
         self.params = manifest["params"]
         self.cache_id: str = manifest["cache_id"]
-        p = self.params["lattice"]
-        self.lattice = Lattice(
-            tuple(p["a_points_mps2"]), p["omega_margin_radps"], tuple(p["full_a_mps2"]), p["full_omega_radps"]
-        )
+        self.lattice = Lattice.from_params(self.params["lattice"])
         self.grid = Grid.from_dict(self.params["grid"])
         # the lattice's entries, then the profile-band families' (``families``; None without them)
         self.families = families_from_params(self.params)

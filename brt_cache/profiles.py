@@ -1,12 +1,24 @@
 """Named configuration profiles of the BRT cache.
 
-``small``: the default grid and scheme (41x29x16x9x9 over ±30 x ±20 m, WENO3/RK3) with a coarser
-2 m/s^2 lattice (11 entries instead of 37) — for evaluations. ``demo``: the same with a 4 m/s^2
-lattice (4 entries: [-5, -1], [-1, 3], [-5, 3] and full) — what ``nabrt demo`` and the end-to-end
-tests build. Measured on the shared 2-core VM at load 1.5–2.8 with the fused CPU kernel
-(benchmarks/bench_solver_build.py): the demo cache in 37–77 s (119 s on the previous torch path), the
-small one in 138 s; about 12 s of solve per entry, so about 8 minutes for the default (estimated). A first-order coarse grid builds faster but its tube is far too small (a stopped
-car 8 m ahead of an ego at 10 m/s came out safe), so no profile trades the scheme away.
+Both keep the default grid and scheme (41x29x16x9x9 over ±30 x ±20 m, WENO3/RK3); a first-order coarse
+grid builds faster but its tube is far too small (a stopped car 8 m ahead of an ego at 10 m/s came out
+safe), so no profile trades the scheme away. They differ in the lattice (docs/DESIGN.md §1.6):
+
+``small`` (evaluations): a 2 m/s^2 acceleration lattice (10 intervals) at two omega levels, 0.25 and
+0.5 rad/s, plus full — 21 entries. ``demo`` (``nabrt demo``, the end-to-end tests): a 4 m/s^2 lattice
+([-5, -1], [-1, 3], [-5, 3]) at the same two omega levels plus full — 7 entries.
+
+Why these omega levels: on the simulated scenarios (held out from the shipped model's training) the
+conditional heading-rate margins over the 2 s BRT horizon are 0.05–0.21 rad/s for stopped cars (their
+start-up), 0.08–0.29 for new tracks and mostly 0.3–1.0 for moving cars (the 0.5 level or the full
+bound); 0.25 is the level the stopped and new cars reach, 0.5 the old single margin. A 0.1 level (in
+the default lattice) serves only a few cells there, and every level adds a full set of intervals.
+
+Measured builds on the shared 2-core VM (fused CPU kernel, about 12 s of solve per entry at load
+1.5–2.8): the single-level demo cache (4 entries) in 37–77 s, the single-level small one (11) in 138 s;
+see the module's git history and the final report of issue 18 for the two-level numbers. The default
+lattice (1 m/s^2, three omega levels: 36 x 3 + 1 = 109 entries) is about 22 minutes here (estimated
+from the per-entry time).
 """
 
 from __future__ import annotations
@@ -20,6 +32,7 @@ def small_overrides() -> dict[str, Any]:
     """Config overrides of the small cache profile (evaluations on a 2-core machine)."""
     return {
         "cache.a_lattice_step_mps2": 2.0,
+        "cache.omega_levels_radps": [0.25, 0.5],
         "solver.accuracy": "high",
         "solver.compile": "auto",
     }

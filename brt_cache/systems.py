@@ -202,6 +202,8 @@ class RelativeSystem(System):
                 max(h.omega_hi_radps for h in humans),
             )
         self.dissipation_bounds = dissipation_bounds
+        self.h_lo: torch.Tensor  # (B, 1, 1, 1, 1, n4), set by build (and per step by set_step_accel)
+        self.h_hi: torch.Tensor
         self.bands: list[AccelBand | None] = [None] * self.batch if bands is None else list(bands)
         if len(self.bands) != self.batch:
             raise ValueError(f"{len(self.bands)} bands for {self.batch} human bounds")

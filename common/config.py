@@ -254,8 +254,17 @@ class CacheConfig(_Section):
         0.5,
         lo=0.0,
         hi=3.0,
-        doc="|omega_h| bound of lattice BRTs: at least the predictor's "
-        "heading-rate margin (95th pct: 0.495 without map, 0.342 with)",
+        doc="|omega_h| bound of the default omega level (entry ids without a 'w' suffix, the "
+        "form older caches and callers use)",
+    )
+    omega_levels_radps: tuple[float, ...] = _spec(
+        (0.1, 0.25, 0.5),
+        lo=0.0,
+        hi=3.0,
+        ordered=True,
+        doc="the lattice's omega axis: |omega_h| bounds an entry can have; a prediction's heading-rate "
+        "margin rounds up to the next level (above the top: the full BRT); cache.omega_margin_radps "
+        "is always one of them",
     )
     profile_families: int = _spec(
         8,
@@ -288,7 +297,26 @@ class PredictorConfig(_Section):
     history_s: float = _spec(1.0, lo=0.2, hi=10.0)
     horizon_s: float = _spec(3.0, lo=0.5, hi=10.0)
     dt_s: float = _spec(0.1, lo=0.01, hi=1.0)
-    margin_percentile: float = _spec(95.0, lo=50.0, hi=100.0)
+    margin_percentile: float = _spec(
+        95.0, lo=50.0, hi=100.0, doc="global margins (weights without a calibration set) only"
+    )
+    coverage_target: float = _spec(
+        0.95,
+        lo=0.5,
+        hi=0.999,
+        doc="conditional margins: the share of held-out windows whose whole acceleration (and, "
+        "separately, heading-rate) profile over the BRT horizon lies inside the bound",
+    )
+    margin_min_samples: int = _spec(
+        200, lo=20, hi=100000, doc="calibration windows a condition cell needs, else its coarser parent"
+    )
+    speed_bands_mps: tuple[float, ...] = _spec(
+        (0.5, 3.0, 8.0, 14.0),
+        lo=0.01,
+        hi=60.0,
+        ordered=True,
+        doc="speed band edges of the conditional margins; below the first a car is stopped",
+    )
     weights: str = _spec("", doc="safetensors file; empty = the shipped model")
     maps_from: str = _spec(
         "",

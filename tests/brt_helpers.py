@@ -14,6 +14,7 @@ TINY = {
     "grid.extent_x_m": 15.0,  # the tests' states and expectations are written for this domain
     "grid.extent_y_m": 10.0,
     "cache.a_lattice_step_mps2": 4.0,
+    "cache.omega_levels_radps": [0.5],  # one omega level: 4 entries (the lattice's axes: test_lattice.py)
     "solver.accuracy": "low",
     "solver.compile": "off",
     "solver.threads": 1,

@@ -193,7 +193,7 @@ def test_small_profile_is_a_valid_configuration():
 
     cfg = load_config(env={}, overrides=small_overrides())
     assert cfg.solver.accuracy in ("low", "medium", "high")
-    assert len(Lattice.from_config(cfg).entries()) <= 12
+    assert len(Lattice.from_config(cfg).entries()) <= 21  # 10 intervals x 2 omega levels + full
 
 
 def test_accuracy_check_keeps_the_spacing_on_a_smaller_domain():

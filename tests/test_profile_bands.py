@@ -183,3 +183,33 @@ def test_negotiation_filters_the_fixed_set_and_returns_the_kept_controllers_fami
     )
     out3 = tight.step(tight.new_pair(), 1000, scen.human(0.0, 10.0, bound=(2.95, 2.96)), scen.plan(0.0))
     assert out3.entries == ("full",) and out3.kept == ()
+
+
+def test_a_stopped_human_with_a_start_up_bound_is_negotiated_not_sent_to_full():
+    """The paper's Fig. 2 moment: a car waiting at rest with the predictor's start-up bound (here
+    [-0.5, 2.0]: it may stay or move off) gets family entries, and the kept families' bands hold
+    every kept controller's profile over the times it moves the car."""
+    from nabrt.services.negotiation.logic import NegotiationModel
+    from nabrt.services.negotiation.rewards import RewardWeights
+
+    from negotiation_helpers import Merge
+
+    cfg = load_config(env={})
+    model = NegotiationModel(cfg, weights=RewardWeights.defaults(1.0))
+    fam = model.families
+    scen = Merge(dx_m=3.0)
+    human = scen.human(0.0, 0.0, bound=(-0.5, 2.0))
+    out = model.step(model.new_pair(), 1000, human, scen.plan(0.0))
+    assert out.degraded == "" and out.kept
+    assert out.entries and all(e.startswith("pb") for e in out.entries), out.entries
+    m = cfg.cache.profile_margin_mps2
+    assert np.all(out.a_intervals[:, 1] <= 2.0 + m + 1e-9)
+    for k in out.kept:
+        band = fam.band(int(fam.family_of[k]))
+        assert fam.entry_id(int(fam.family_of[k])) in out.entries
+        t = np.linspace(0.0, 2.0, 201)
+        c = out.game.controllers.coeffs_mps2[k]
+        a = c[0] + c[1] * t + c[2] * t * t
+        for tt, aa in zip(t, a):
+            lo, hi = band.hull_over(tt, tt)
+            assert lo - 1e-9 <= aa <= hi + 1e-9

@@ -38,7 +38,7 @@ from nabrt.services.predictor.features import (
     history_from_track,
     smooth_kinematics,
 )
-from nabrt.services.predictor.margins import Margins, full_bound, widen
+from nabrt.services.predictor.margins import ConditionalMargins, Conditions, Margins, full_bound, widen
 
 __all__ = [
     "Predictor",
@@ -145,6 +145,7 @@ class Predictor:
         self.cfg = cfg
         self.model_version = str(card.get("model_version", "unknown"))
         self.margin_version = margins.version
+        self.conditional: ConditionalMargins | None = None  # set by set_calibration
         spec = net.spec
         self.history_steps = spec.history_steps
         self.horizon_steps = spec.horizon_steps
@@ -210,14 +211,69 @@ class Predictor:
             margins_map = margins_from_errors(
                 errs["margin_errors.map_a"].numpy(), errs["margin_errors.map_omega"].numpy(), p
             )
-        return cls(net, card, margins, cfg, margins_map)
+        out = cls(net, card, margins, cfg, margins_map)
+        cs = getattr(out, "calibration", None)
+        if cs is not None:
+            try:
+                out.set_calibration(cs)
+            except ValueError as exc:
+                raise WeightsError(f"{path}: conditional margins cannot be fitted: {exc}") from exc
+        return out
+
+    def set_calibration(self, calibration: Any) -> None:
+        """Bound every later prediction by conditional conformal margins fitted on ``calibration`` (a
+        held-out ``CalibrationSet``) at ``predictor.coverage_target`` over the BRT horizon
+        (``grid.horizon_s``: the bound must hold for as long as the BRTs assume it, no longer)."""
+        from nabrt.services.predictor.margins import fit_conditional_margins
+
+        if abs(float(calibration.dt_s) - self.dt_s) > 1e-9:
+            raise ValueError(f"calibration time step {calibration.dt_s} s, the model's {self.dt_s} s")
+        pc = self.cfg.predictor
+        steps = min(int(round(self.cfg.grid.horizon_s / self.dt_s)), self.horizon_steps)
+        self.conditional = fit_conditional_margins(
+            calibration,
+            pc.coverage_target,
+            steps * self.dt_s,
+            pc.margin_min_samples,
+            tuple(pc.speed_bands_mps),
+        )
+        self.margin_version = self.conditional.version
+
+    def conditions(self, inputs: Inputs, modes_xy: np.ndarray) -> Conditions:
+        """What the conditional margins condition on, for a batch: current speed, map use, observed
+        history (from the first valid sample, as the calibration set counts it) and mode spread at 2 s."""
+        from nabrt.services.predictor.calibration import mode_spread_at
+
+        valid = inputs.hist[:, :, 5] > 0.5
+        first = np.where(valid.any(1), valid.argmax(1), valid.shape[1] - 1)
+        hist_s = (valid.shape[1] - 1 - first) * self.dt_s
+        step = min(self.horizon_steps, int(round(2.0 / self.dt_s))) - 1
+        spread = mode_spread_at(modes_xy, step) if len(valid) else np.zeros(0)
+        return Conditions(
+            np.asarray(inputs.v0, np.float64),
+            np.asarray(inputs.map_flag > 0, bool),
+            hist_s.astype(np.float64),
+            np.asarray(spread, np.float64),
+        )
 
     def bounds(
-        self, accel_mps2: np.ndarray, used_map: np.ndarray
+        self, accel_mps2: np.ndarray, used_map: np.ndarray, conditions: Conditions | None = None
     ) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """Widened (N, 2) D_a and D_omega of (N, T+1) predicted accelerations, each row with the
-        margins of its kind (with or without map features), and the margin version per row."""
+        """Widened (N, 2) D_a and D_omega of (N, T+1) predicted accelerations (t = 0 … horizon), and
+        the margin version per row.
+
+        With conditional margins (``set_calibration``) and ``conditions``: each row's cell's margins
+        over the BRT horizon, version ``"<margins>:<cell>"``; a row without a cell gets the full bound
+        and version ``"<margins>:full"``. Otherwise the global margins of its kind (with or without map
+        features) over the model's whole horizon.
+        """
         lim = self.cfg.limits
+        if self.conditional is not None and conditions is not None:
+            cm = self.conditional
+            d_a, d_om, cells = cm.bounds(
+                np.asarray(accel_mps2, np.float64)[:, 1:], conditions, lim.a_h_mps2, lim.omega_h_max_radps
+            )
+            return d_a, d_om, [f"{cm.version}:{c or 'full'}" for c in cells]
         d_a, d_om = widen(accel_mps2, self.margins, lim.a_h_mps2, lim.omega_h_max_radps)
         versions = [self.margins.version] * len(d_a)
         m = np.asarray(used_map, bool)
@@ -294,7 +350,8 @@ class Predictor:
         future, modes, probs = self.most_likely_xy(inputs)
         speed, accel, _ = self.kinematics(inputs, future)
         lim = self.cfg.limits
-        d_a, d_om, versions = self.bounds(accel, inputs.map_flag > 0)
+        cond = self.conditions(inputs, modes) if self.conditional is not None else None
+        d_a, d_om, versions = self.bounds(accel, inputs.map_flag > 0, cond)
         full_a, full_om = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
         times = np.arange(self.horizon_steps + 1) * self.dt_s
         paths = np.concatenate([inputs.anchor[:, None, :2], future], axis=1)
@@ -310,10 +367,14 @@ class Predictor:
             reason = inputs.reasons[i]
             if bad_out[i]:
                 reason = (reason + "; " if reason else "") + "non-finite model output"
+            if cond is not None:
+                reason = _calibrated_reason(reason, bool(cond.used_map[i]), versions[i])
             path = paths[i]
             sp = speeds[i]
             if reason:
                 a_b, om_b = full_a, full_om
+                if cond is not None:
+                    versions[i] = f"{self.margin_version}:full"
                 log.debug("track %s at %d ms: full bound (%s)", h.track_id, h.t_now_ms, reason)
             else:
                 a_b = (float(d_a[i, 0]), float(d_a[i, 1]))
@@ -343,6 +404,30 @@ class Predictor:
         return history_from_track(
             track, t_now_ms, history_s=(self.history_steps - 1) * self.dt_s, dt_s=self.dt_s
         )
+
+
+#: Reasons the conditional margins calibrate (a stopped car on a mapped lane, a new track); every
+#: other reason (off map, reversing, implausible, not a car, gaps, non-finite output) keeps the full bound.
+_CALIBRATED_REASONS = ("stationary", "short history")
+
+
+def _calibrated_reason(reason: str, used_map: bool, version: str) -> str:
+    """The degraded reason left once conditional margins apply ('' = the calibrated bound stands).
+
+    A stopped car needs map features (its start-up is calibrated along its lane) and a cell must have
+    been found (``version`` ends in ``:full`` otherwise); any other reason stays and the bound is full.
+    """
+    parts = [p.strip() for p in reason.split(";") if p.strip()]
+    if any(not p.startswith(_CALIBRATED_REASONS) for p in parts):
+        return reason
+    cell = version.rsplit(":", 1)[-1]
+    if cell == "full":
+        why = "no calibrated condition (history too short or too few calibration samples)"
+        return (reason + "; " if reason else "") + why
+    stopped = cell.startswith(("v0|", "stopped|")) or any(p.startswith("stationary") for p in parts)
+    if stopped and not used_map:
+        return (reason + "; " if reason else "") + "stopped without map features"
+    return ""
 
 
 # ---------------------------------------------------------------------- streaming (service and pipeline)

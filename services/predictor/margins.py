@@ -18,11 +18,29 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
-__all__ = ["Margins", "margins_from_errors", "widen", "full_bound", "coverage"]
+__all__ = [
+    "Margins",
+    "margins_from_errors",
+    "widen",
+    "full_bound",
+    "coverage",
+    "Conditions",
+    "CellMargins",
+    "ConditionalMargins",
+    "conformal_quantile",
+    "fit_conditional_margins",
+    "window_coverage",
+    "coverage_by_condition",
+    "crossfit_coverage",
+    "SPEED_EDGES_MPS",
+    "HISTORY_EDGES_S",
+]
 
 
 @dataclass(frozen=True)
@@ -105,3 +123,412 @@ def coverage(a_true_mps2: np.ndarray, d_a: np.ndarray) -> float:
     inside = (a >= d_a[:, :1]) & (a <= d_a[:, 1:2]) & ok
     n = int(ok.sum())
     return float(inside.sum()) / n if n else float("nan")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Conditional conformal margins (issue 18): tight where the model is sure, wide where it is not.
+
+#: Speed band edges (m/s) of moving cars; below the first edge a car counts as stopped.
+SPEED_EDGES_MPS = (0.5, 3.0, 8.0, 14.0)
+#: History bands (s): a full history, a new track with at least 0.5 s, one with at least 0.2 s; below
+#: the last edge there is too little history to calibrate and the bound is the full one.
+HISTORY_EDGES_S = (1.0, 0.5, 0.2)
+#: Mode-spread bands: quantiles of the calibration set's spreads (low / middle / high uncertainty).
+SPREAD_QUANTILES = (1.0 / 3.0, 2.0 / 3.0)
+_HIST_TOL_S = 1e-6
+
+
+def conformal_quantile(scores: np.ndarray, target: float) -> float:
+    """Split-conformal quantile: the ceil((n + 1) target)-th smallest score, ``inf`` when n is too
+    small for that order (so a cell with too few samples can never narrow a bound)."""
+    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    n = s.size
+    k = int(math.ceil((n + 1) * float(target) - 1e-12))
+    if n == 0 or k > n:
+        return math.inf
+    return float(s[max(k, 1) - 1])
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """What the predictor knows at run time about each of N predictions (the conditioning variables)."""
+
+    speed0_mps: np.ndarray  # (N,)
+    used_map: np.ndarray  # (N,) bool
+    history_s: np.ndarray  # (N,) observed history (full = the model's history length)
+    mode_spread_m: np.ndarray  # (N,) largest distance between the modes at 2 s
+
+    def __post_init__(self) -> None:
+        n = np.shape(self.speed0_mps)
+        for name in ("used_map", "history_s", "mode_spread_m"):
+            if np.shape(getattr(self, name)) != n:
+                raise ValueError(f"{name} has shape {np.shape(getattr(self, name))}, speed0_mps {n}")
+
+    @classmethod
+    def of(cls, cs: Any) -> Conditions:
+        """The conditions of a calibration set's windows."""
+        return cls(
+            np.asarray(cs.speed0_mps, np.float64),
+            np.asarray(cs.used_map, bool),
+            np.asarray(cs.history_s, np.float64),
+            np.asarray(cs.mode_spread_m, np.float64),
+        )
+
+
+@dataclass(frozen=True)
+class CellMargins:
+    """Margins of one condition cell at every horizon step 1..H (non-decreasing in the step)."""
+
+    n: int
+    a_lo_mps2: tuple[float, ...]
+    a_hi_mps2: tuple[float, ...]
+    omega_radps: tuple[float, ...]
+
+
+def _cummax(a: np.ndarray) -> np.ndarray:
+    return np.maximum.accumulate(a, axis=-1)
+
+
+@dataclass(frozen=True)
+class ConditionalMargins:
+    """Per-condition split-conformal margins over the BRT horizon (docs: margins module docstring).
+
+    Cells are keyed ``"<speed band>|<map>|<history band>|<spread band>"`` with coarser parents
+    ``"<speed>|<map>|<hist>"``, ``"<speed>|<hist>"`` and the root ``"<stopped|moving>|<hist>"``; a
+    prediction takes the finest cell that had at least ``min_samples`` calibration windows. A
+    stopped car or a new track is never pooled with other cars (their roots are their own); with no
+    cell at all the bound is the full one.
+    """
+
+    coverage_target: float
+    horizon_steps: int
+    dt_s: float
+    speed_edges_mps: tuple[float, ...]
+    spread_edges_m: tuple[float, ...]
+    min_samples: int
+    cells: dict[str, CellMargins]
+    n_windows: int
+    recordings: tuple[str, ...] = ()
+
+    @property
+    def version(self) -> str:
+        """Content hash naming these margins (a Prediction carries it with its cell)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return f"cm{100 * self.coverage_target:g}-" + hashlib.sha256(blob).hexdigest()[:10]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["cells"] = {k: asdict(v) for k, v in sorted(self.cells.items())}
+        return d
+
+    # ----------------------------------------------------------------- cells
+    def speed_band(self, v: np.ndarray) -> np.ndarray:
+        """0 = stopped, 1.. = moving bands (``speed_edges_mps``)."""
+        return np.searchsorted(np.asarray(self.speed_edges_mps), np.asarray(v, np.float64), side="right")
+
+    def spread_band(self, s: np.ndarray) -> np.ndarray:
+        s = np.nan_to_num(np.asarray(s, np.float64), nan=np.inf)
+        return np.searchsorted(np.asarray(self.spread_edges_m), s, side="right")
+
+    @staticmethod
+    def history_band(h: np.ndarray) -> np.ndarray:
+        """0 = full history, 1 = at least 0.5 s, 2 = at least 0.2 s, 3 = too short (full bound)."""
+        h = np.nan_to_num(np.asarray(h, np.float64), nan=-1.0)
+        out = np.full(h.shape, len(HISTORY_EDGES_S), dtype=np.int64)
+        for i, edge in reversed(list(enumerate(HISTORY_EDGES_S))):
+            out[h >= edge - _HIST_TOL_S] = i
+        return out
+
+    def cell_keys(self, cond: Conditions) -> list[list[str]]:
+        """Per prediction, its cells from the finest to the root ([] when the history is too short)."""
+        return _cell_keys(
+            self.speed_band(cond.speed0_mps),
+            np.asarray(cond.used_map, bool),
+            self.history_band(cond.history_s),
+            self.spread_band(cond.mode_spread_m),
+        )
+
+    def lookup(self, cond: Conditions) -> list[str]:
+        """The cell each prediction takes ('' = none: the full bound)."""
+        out = []
+        for keys in self.cell_keys(cond):
+            out.append(next((k for k in keys if k in self.cells), ""))
+        return out
+
+    def profile(self, cell: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a_lo(h), a_hi(h), omega(h)) of a cell at horizon steps 1..H (non-decreasing), e.g. for
+        profile bands a(tau) ± m(tau)."""
+        c = self.cells[cell]
+        return np.asarray(c.a_lo_mps2), np.asarray(c.a_hi_mps2), np.asarray(c.omega_radps)
+
+    # ----------------------------------------------------------------- bounds
+    def bounds(
+        self,
+        a_pred_mps2: np.ndarray,
+        cond: Conditions,
+        a_limits_mps2: tuple[float, float],
+        omega_max_radps: float,
+    ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """(N, 2) D_a, (N, 2) D_omega and the cell of each row from (N, >= H) predicted accelerations
+        at steps 1..H (the first H columns are used).
+
+        D_a = [min_h (a_pred(h)) - m_lo(H), max_h a_pred(h) + m_hi(H)] over the BRT horizon, D_omega
+        = ±m_omega(H), both clipped to the physical limits. A row with no cell, a non-finite
+        prediction or non-finite margins gets the full bound and cell ''.
+        """
+        a = np.asarray(a_pred_mps2, dtype=np.float64)
+        if a.ndim != 2 or (a.shape[0] and a.shape[1] < self.horizon_steps):
+            raise ValueError(f"a_pred must be (N, >= {self.horizon_steps}), got {a.shape}")
+        n = a.shape[0]
+        a = a[:, : self.horizon_steps]
+        a_min, a_max = float(a_limits_mps2[0]), float(a_limits_mps2[1])
+        om_max = float(omega_max_radps)
+        cells = self.lookup(cond) if n else []
+        d_a = np.tile([a_min, a_max], (n, 1)).astype(np.float64)
+        d_om = np.tile([-om_max, om_max], (n, 1)).astype(np.float64)
+        for i, key in enumerate(cells):
+            if not key or not np.isfinite(a[i]).all():
+                cells[i] = ""
+                continue
+            c = self.cells[key]
+            m_lo, m_hi, m_om = c.a_lo_mps2[-1], c.a_hi_mps2[-1], c.omega_radps[-1]
+            if not all(math.isfinite(x) for x in (m_lo, m_hi, m_om)):
+                cells[i] = ""
+                continue
+            lo = float(np.clip(a[i].min() - m_lo, a_min, a_max))
+            hi = float(np.clip(a[i].max() + m_hi, a_min, a_max))
+            om = min(float(m_om), om_max)
+            if not lo <= hi:
+                cells[i] = ""
+                continue
+            d_a[i] = (lo, hi)
+            d_om[i] = (-om, om)
+        return d_a, d_om, cells
+
+
+def _cell_keys(
+    speed: np.ndarray, used_map: np.ndarray, hist: np.ndarray, spread: np.ndarray
+) -> list[list[str]]:
+    out: list[list[str]] = []
+    for v, m, h, s in zip(speed.tolist(), used_map.tolist(), hist.tolist(), spread.tolist(), strict=True):
+        if h >= len(HISTORY_EDGES_S):
+            out.append([])
+            continue
+        mm = "map" if m else "nomap"
+        root = f"{'stopped' if v == 0 else 'moving'}|h{h}"
+        out.append([f"v{v}|{mm}|h{h}|s{s}", f"v{v}|{mm}|h{h}", f"v{v}|h{h}", root])
+    return out
+
+
+def _scores(cs: Any, horizon_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Envelope scores (N, H) of every window at every horizon h: how far the true acceleration's
+    max (min) over steps 1..h exceeds (falls below) the predicted one's, and the largest |e_omega|
+    (0 where the car was too slow for a heading rate); plus the rows with finite accelerations."""
+    h = horizon_steps
+    a_p = np.asarray(cs.a_pred, np.float64)[:, :h]
+    a_t = np.asarray(cs.a_true, np.float64)[:, :h]
+    ok = np.isfinite(a_p).all(axis=1) & np.isfinite(a_t).all(axis=1)
+    a_p, a_t = np.where(ok[:, None], a_p, 0.0), np.where(ok[:, None], a_t, 0.0)
+    s_hi = _cummax(a_t) - _cummax(a_p)
+    s_lo = -_cummax(-a_p) + _cummax(-a_t)  # min a_pred - min a_true
+    e_om = np.abs(np.asarray(cs.e_omega, np.float64)[:, :h])
+    s_om = _cummax(np.nan_to_num(e_om, nan=0.0, posinf=np.inf))
+    return s_hi, s_lo, s_om, ok
+
+
+def fit_conditional_margins(
+    cs: Any,
+    coverage_target: float = 0.95,
+    horizon_s: float = 2.0,
+    min_samples: int = 200,
+    speed_edges_mps: tuple[float, ...] = SPEED_EDGES_MPS,
+) -> ConditionalMargins:
+    """Split-conformal margins per condition cell from a held-out :class:`CalibrationSet`.
+
+    Per cell and horizon h the acceleration score is the normalised two-sided envelope excess
+    ``max(s_hi / sigma_hi(h), s_lo / sigma_lo(h))`` (sigma: the root cell's 80th percentile, so one
+    quantile covers both ends jointly) and the heading-rate score the largest |e_omega| up to h; the
+    margins are the finite-sample conformal quantiles at ``coverage_target``, clipped at 0 and made
+    non-decreasing in h (a running maximum: widening never lowers coverage).
+    """
+    if not 0.5 <= coverage_target < 1.0:
+        raise ValueError(f"coverage_target must be in [0.5, 1), got {coverage_target}")
+    if min_samples < 1:
+        raise ValueError(f"min_samples must be positive, got {min_samples}")
+    dt = float(cs.dt_s)
+    t_all = int(cs.horizon_steps)
+    h = int(round(horizon_s / dt))
+    if h < 1 or h > t_all:
+        raise ValueError(f"horizon {horizon_s} s is {h} steps; the calibration set has 1..{t_all}")
+    edges = tuple(float(e) for e in speed_edges_mps)
+    if not edges or any(b <= a for a, b in zip(edges, edges[1:], strict=False)) or edges[0] <= 0:
+        raise ValueError(f"speed edges must be positive and ascending, got {edges}")
+    s_hi, s_lo, s_om, ok = _scores(cs, h)
+    spread = np.asarray(cs.mode_spread_m, np.float64)
+    fin = np.isfinite(spread) & ok
+    spread_edges = (
+        tuple(float(q) for q in np.quantile(spread[fin], SPREAD_QUANTILES)) if fin.any() else (np.inf,)
+    )
+    proto = ConditionalMargins(coverage_target, h, dt, edges, spread_edges, int(min_samples), {}, 0)
+    keys = proto.cell_keys(Conditions.of(cs))
+    groups: dict[str, list[int]] = {}
+    for i, ks in enumerate(keys):
+        if ok[i]:
+            for k in ks:
+                groups.setdefault(k, []).append(i)
+    sigma: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for k, idx in groups.items():
+        if k.startswith(("stopped|", "moving|")):
+            ii = np.asarray(idx)
+            sigma[k] = (
+                np.maximum(np.quantile(np.maximum(s_hi[ii], 0.0), 0.8, axis=0), 0.05),
+                np.maximum(np.quantile(np.maximum(s_lo[ii], 0.0), 0.8, axis=0), 0.05),
+            )
+    cells: dict[str, CellMargins] = {}
+    for i_keys in {tuple(ks) for ks in keys if ks}:
+        root = i_keys[-1]
+        if root not in sigma:
+            continue
+        sig_hi, sig_lo = sigma[root]
+        for k in i_keys:
+            if k in cells or len(groups.get(k, ())) < min_samples:
+                continue
+            ii = np.asarray(groups[k])
+            s_a = np.maximum(s_hi[ii] / sig_hi, s_lo[ii] / sig_lo)
+            qa = np.array([conformal_quantile(s_a[:, j], coverage_target) for j in range(h)])
+            qo = np.array([conformal_quantile(s_om[ii, j], coverage_target) for j in range(h)])
+            lo = _cummax(np.maximum(qa * sig_lo, 0.0))
+            hi = _cummax(np.maximum(qa * sig_hi, 0.0))
+            om = _cummax(np.maximum(qo, 0.0))
+            cells[k] = CellMargins(
+                len(ii),
+                tuple(round(float(x), 6) for x in lo),
+                tuple(round(float(x), 6) for x in hi),
+                tuple(round(float(x), 6) for x in om),
+            )
+    return ConditionalMargins(
+        coverage_target,
+        h,
+        dt,
+        edges,
+        spread_edges,
+        int(min_samples),
+        cells,
+        int(ok.sum()),
+        tuple(getattr(cs, "recordings", ())),
+    )
+
+
+def window_coverage(
+    cm: ConditionalMargins, cs: Any, a_limits_mps2: tuple[float, float], omega_max_radps: float
+) -> dict[str, np.ndarray]:
+    """Per window of ``cs``: whether the whole true profile over the BRT horizon lies in the bound the
+    margins give it (acceleration, heading rate, both), the per-step acceleration coverage, the
+    bound's width and omega margin, and whether the bound was the full one."""
+    h = cm.horizon_steps
+    cond = Conditions.of(cs)
+    a_p = np.asarray(cs.a_pred, np.float64)[:, :h]
+    d_a, d_om, cells = cm.bounds(a_p, cond, a_limits_mps2, omega_max_radps)
+    a_t = np.asarray(cs.a_true, np.float64)[:, :h]
+    fin = np.isfinite(a_t)
+    inside = (a_t >= d_a[:, :1] - 1e-9) & (a_t <= d_a[:, 1:2] + 1e-9)
+    a_ok = np.where(fin, inside, True).all(axis=1)
+    e_om = np.abs(np.asarray(cs.e_omega, np.float64)[:, :h])
+    om_ok = np.where(np.isfinite(e_om), e_om <= d_om[:, 1:2] + 1e-9, True).all(axis=1)
+    step_cov = np.where(fin.any(axis=1), (inside & fin).sum(1) / np.maximum(fin.sum(1), 1), np.nan)
+    return {
+        "a": a_ok,
+        "omega": om_ok,
+        "both": a_ok & om_ok,
+        "a_per_step": step_cov,
+        "a_width": d_a[:, 1] - d_a[:, 0],
+        "omega_margin": d_om[:, 1],
+        "full": np.array([not c for c in cells], bool),
+    }
+
+
+def _summary(cov: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float | int]:
+    n = int(mask.sum())
+    if n == 0:
+        return {"windows": 0}
+    return {
+        "windows": n,
+        "coverage_a": float(cov["a"][mask].mean()),
+        "coverage_omega": float(cov["omega"][mask].mean()),
+        "coverage_both": float(cov["both"][mask].mean()),
+        "coverage_a_per_step": float(np.nanmean(cov["a_per_step"][mask])),
+        "mean_a_width_mps2": float(cov["a_width"][mask].mean()),
+        "mean_omega_margin_radps": float(cov["omega_margin"][mask].mean()),
+        "full_bound_share": float(cov["full"][mask].mean()),
+    }
+
+
+def coverage_by_condition(
+    cm: ConditionalMargins, cs: Any, a_limits_mps2: tuple[float, float], omega_max_radps: float
+) -> dict[str, dict[str, float | int]]:
+    """Coverage of ``cm``'s bounds on ``cs`` overall and per condition: speed bands, stopped, new
+    tracks, map / no map, mode-spread bands (windows are counted once per condition they match)."""
+    cov = window_coverage(cm, cs, a_limits_mps2, omega_max_radps)
+    cond = Conditions.of(cs)
+    sb = cm.speed_band(cond.speed0_mps)
+    hb = cm.history_band(cond.history_s)
+    pb = cm.spread_band(cond.mode_spread_m)
+    edges = (0.0, *cm.speed_edges_mps, math.inf)
+    out: dict[str, dict[str, float | int]] = {"overall": _summary(cov, np.ones(len(sb), bool))}
+    for b in range(len(edges) - 1):
+        name = "stopped" if b == 0 else f"speed {edges[b]:g}-{edges[b + 1]:g} m/s"
+        out[name] = _summary(cov, sb == b)
+    out["new track (history < 1 s)"] = _summary(cov, (hb > 0) & (hb < len(HISTORY_EDGES_S)))
+    out["full history"] = _summary(cov, hb == 0)
+    out["map"] = _summary(cov, np.asarray(cond.used_map, bool))
+    out["no map"] = _summary(cov, ~np.asarray(cond.used_map, bool))
+    for b in range(len(cm.spread_edges_m) + 1):
+        out[f"mode spread band {b}"] = _summary(cov, pb == b)
+    return out
+
+
+def crossfit_coverage(
+    cs: Any,
+    coverage_target: float,
+    horizon_s: float,
+    a_limits_mps2: tuple[float, float],
+    omega_max_radps: float,
+    min_samples: int = 200,
+) -> dict[str, Any]:
+    """Leave one recording out: margins fitted on the other recordings, coverage measured on the one
+    left out; per recording and pooled over all of them (per condition). Windows of a recording are
+    never in the set that calibrates their own bound."""
+    rec = np.asarray(cs.recording)
+    per: dict[str, Any] = {}
+    pooled: list[dict[str, np.ndarray]] = []
+    masks: list[np.ndarray] = []
+    for r in np.unique(rec).tolist():
+        test = rec == r
+        if test.all():
+            raise ValueError("crossfit coverage needs at least two recordings")
+        cm = fit_conditional_margins(cs.subset(~test), coverage_target, horizon_s, min_samples)
+        held = cs.subset(test)
+        per[cs.recordings[r]] = coverage_by_condition(cm, held, a_limits_mps2, omega_max_radps)["overall"]
+        pooled.append(window_coverage(cm, held, a_limits_mps2, omega_max_radps))
+        masks.append(test)
+    order = np.concatenate([np.nonzero(m)[0] for m in masks])
+    cov = {k: np.empty(len(rec), dtype=pooled[0][k].dtype) for k in pooled[0]}
+    for k in cov:
+        cov[k][order] = np.concatenate([p[k] for p in pooled])
+    cm_all = fit_conditional_margins(cs, coverage_target, horizon_s, min_samples)
+    cond = Conditions.of(cs)
+    sb, hb = cm_all.speed_band(cond.speed0_mps), cm_all.history_band(cond.history_s)
+    edges = (0.0, *cm_all.speed_edges_mps, math.inf)
+    by: dict[str, Any] = {"overall": _summary(cov, np.ones(len(rec), bool))}
+    for b in range(len(edges) - 1):
+        by["stopped" if b == 0 else f"speed {edges[b]:g}-{edges[b + 1]:g} m/s"] = _summary(cov, sb == b)
+    by["new track (history < 1 s)"] = _summary(cov, (hb > 0) & (hb < len(HISTORY_EDGES_S)))
+    by["map"] = _summary(cov, np.asarray(cond.used_map, bool))
+    by["no map"] = _summary(cov, ~np.asarray(cond.used_map, bool))
+    return {
+        "coverage_target": coverage_target,
+        "horizon_s": horizon_s,
+        "per_recording": per,
+        "by_condition": by,
+        "margins_version": cm_all.version,
+    }
