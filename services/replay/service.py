@@ -104,6 +104,7 @@ class Replayer:
         claim_id: str | None = None,
         own_verdict_subscriber: bool = True,
         activity: Activity | None = None,
+        max_lead_s: float | None = None,
     ) -> None:
         from nabrt.common import keys
 
@@ -133,6 +134,15 @@ class Replayer:
         # Frames whose pair-steps are not all verified yet, at most ``frames_ahead`` (log time runs
         # at most that many frames ahead of the slowest stage, whose buffers are in log time).
         self.frames_ahead = max(1, int(frames_ahead))
+        # No frame (with pair-steps or not) goes out more than this much log time after the oldest
+        # frame still unverified: the negotiation keeps horizon + 1 s of frames, and a log whose last
+        # pair-steps are followed by step-less frames would otherwise run ahead and push the frames
+        # still waiting for their predictions out of its buffer (they then never get a result)
+        lead = 0.5 * (cfg.negotiation.horizon_s + 1.0) if max_lead_s is None else float(max_lead_s)
+        if not lead > 0:
+            raise ValueError(f"max_lead_s must be > 0, got {max_lead_s!r}")
+        self.max_lead_ms = 1000.0 * lead
+        self._ts_of = {f.seq: int(f.timestamp_ms) for f in self.frames}
         self._remaining: dict[int, int] = {}
         self._cv = threading.Condition(threading.Lock())
         self.store = RunStore(run)
@@ -175,10 +185,10 @@ class Replayer:
         )
 
     def _on_verdict(self, sample: Any) -> None:
-        from nabrt.common.messages import MessageError, verdicts_of
+        from nabrt.common.messages import MessageError, Verdict
 
         try:
-            vs = verdicts_of(sample.payload.to_bytes())  # a VerdictBatch (H3) or a single Verdict
+            vs = (Verdict.from_wire(sample.payload.to_bytes()),)
         except MessageError:
             return
         for v in vs:
@@ -215,12 +225,14 @@ class Replayer:
             return True
 
     def _publish_frame(self, frame: Any) -> None:
+        from nabrt.common import keys
         from nabrt.common import zenoh_runtime as zr
 
         present = pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs)
-        plans = plans_for_frame(self.log, frame, present, self.cfg)
-        # routed (H3): one PlanBatch per shard, then a copy of the frame per active shard
-        zr.publish_frame(self.session, self.run, frame, plans, self.pairs, self.cfg.service.n_shards)
+        for plan in plans_for_frame(self.log, frame, present, self.cfg):
+            shard = keys.shard_of(keys.track_key(frame.log, plan.track_id), self.cfg.service.n_shards)
+            zr.put(self.session, keys.plan(self.run, shard, frame.log, plan.track_id), plan, zr.QOS_OUTPUT)
+        zr.put(self.session, keys.frames(self.run, frame.log), frame, zr.QOS_STREAM)
 
     # -- the replay ---------------------------------------------------------------------------
     def run_replay(self, wait: bool = False, wait_timeout_s: float | None = None) -> ReplayResult:
@@ -249,6 +261,7 @@ class Replayer:
                 n = len(pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs))
                 self._n_steps_of[frame.seq] = n
                 pacer.wait(frame.timestamp_ms)
+                self._wait_for_lead(frame)
                 if n:
                     while not self.window.add(n, timeout_s=0.25):
                         self._heal_if_stalled()
@@ -310,6 +323,16 @@ class Replayer:
             wall_s=time.monotonic() - t_start,
             reason=self._reason,
         )
+
+    def _wait_for_lead(self, frame: Any) -> None:
+        """Until ``frame`` is at most ``max_lead_ms`` of log time after the oldest unverified frame."""
+        t = int(frame.timestamp_ms)
+        while True:
+            with self._cv:
+                if not self._remaining or t - self._ts_of[min(self._remaining)] <= self.max_lead_ms:
+                    return
+                self._cv.wait(0.25)
+            self._heal_if_stalled()
 
     def _publish_with_router(self, frame: Any) -> None:
         if not self._router_connected():
@@ -559,10 +582,10 @@ class FleetReplay:
         )
 
     def _on_verdict(self, sample: Any) -> None:
-        from nabrt.common.messages import MessageError, verdicts_of
+        from nabrt.common.messages import MessageError, Verdict
 
         try:
-            vs = verdicts_of(sample.payload.to_bytes())  # a VerdictBatch (H3) or a single Verdict
+            vs = (Verdict.from_wire(sample.payload.to_bytes()),)
         except MessageError:
             return
         for v in vs:
