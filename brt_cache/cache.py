@@ -309,9 +309,10 @@ def build_cache(
         robot = robot_limits_from_config(cfg)
         bounds = {e: lat.bounds(e) for e in lat.entries()}
         bands = {}  # profile-band entries: the band's hull as the bound, the band itself in time
-        for e in [] if fam is None else fam.entries():
-            bounds[e] = (fam.hull(e), fam.omega_radps)
-            bands[e] = fam.band(fam.parse(e))
+        if fam is not None:
+            for e in fam.entries():
+                bounds[e] = (fam.hull(e), fam.omega_radps)
+                bands[e] = fam.band(fam.parse(e))
         humans_all = [HumanBounds.symmetric(lo, hi, om) for (lo, hi), om in bounds.values()]
         widest = HumanBounds(
             min(h.a_lo_mps2 for h in humans_all),
