@@ -135,6 +135,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=_down)
 
     p = sub.add_parser(
+        "stats",
+        help="Traffic per worker: messages received / processed / dropped, errors, busy time, shards",
+        description="Ask every live worker's stats queryable (@nabrt/svc/<service>/<worker>/stats) "
+        "and print, per service and worker, where the load goes.",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait for replies")
+    add_config_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=_stats)
+
+    p = sub.add_parser(
         "status",
         help="What a stack runs: router, workers, shards, restarts, cache, runs",
         description="Ask the router (liveliness, the workers' stats queryables) and the verdict "
@@ -646,6 +658,33 @@ def _down(args: argparse.Namespace) -> int:
 
 
 # -- status -----------------------------------------------------------------------------------
+
+
+def _stats(args: argparse.Namespace) -> int:
+    """``nabrt stats``: the traffic figures of every live worker (transport, issue 15)."""
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.services.launcher import SERVICES
+
+    cfg = config_from_args(args)
+    try:
+        with zr.open_session(cfg, "client", wait_s=5.0) as session:
+            doc = zr.collect_traffic(session, SERVICES, args.timeout)
+    except zr.RouterUnreachable as exc:
+        print(f"nabrt stats: no router: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(doc, indent=2))
+        return 0
+    print(
+        f"{'service':<13} {'worker':<32} {'recv':>9} {'proc':>9} {'drop':>8} {'err':>5} {'busy_s':>8} {'cpu_s':>8} shards"
+    )
+    for svc, d in doc.items():
+        for w, t in d["workers"].items():
+            print(
+                f"{svc:<13} {w:<32} {t['received']:>9} {t['processed']:>9} {t['dropped']:>8} {t['errors']:>5} "
+                f"{t['busy_s']:>8.2f} {t['cpu_s']:>8.2f} {t['owned_shards']}"
+            )
+    return 0
 
 
 def _status(args: argparse.Namespace) -> int:
