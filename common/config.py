@@ -195,7 +195,10 @@ class LimitsConfig(_Section):
     delta_f_max_rad: float = _spec(0.497, lo=0.0, hi=1.2)
     a_h_mps2: tuple[float, float] = _spec((-5.0, 3.0), lo=-20.0, hi=20.0, length=2, ordered=True)
     omega_h_max_radps: float = _spec(math.pi / 6, lo=0.0, hi=3.0)
-    v_max_mps: float = _spec(18.0, lo=1.0, hi=60.0, doc="speeds are saturated to [0, v_max]")
+    # 20 m/s, not Li et al.'s 18: TAF-BW humans reach 19.2-19.5 m/s (0.09% of k733/k729 pair-steps in
+    # range, 0.06% of the simulated set's), which fell outside the grid's speed axis (issue 19;
+    # benchmarks/grid_coverage.py); none is above 20
+    v_max_mps: float = _spec(20.0, lo=1.0, hi=60.0, doc="speeds are saturated to [0, v_max]")
     a_lat_max_mps2: float = _spec(
         5.0, lo=0.0, hi=50.0, doc="robot lateral-acceleration (friction) limit; 0 = none (paper's model)"
     )

@@ -50,7 +50,7 @@ def test_edge_of_the_proof_and_the_human_bound():
     assert outside_grid_safe(s, CFG).tolist() == [False, True]
     # a human that must brake (top of its bound -2 m/s^2) covers less: the nearer state is proven
     slow = saturated_path_m(8.0, -2.0, T, V_MAX)
-    near = np.array([[0.0, size + brake + slow + 0.01, 0, 10.0, 8.0]])
+    near = np.array([[size + brake + slow + 0.01, 0.0, 0, 10.0, 8.0]])
     assert not outside_grid_safe(near, CFG)[0]
     assert outside_grid_safe(near, CFG, a_h_max_mps2=-2.0)[0]
 
@@ -70,6 +70,54 @@ def test_non_finite_is_never_safe_and_shapes_are_checked():
         outside_grid_safe(np.zeros((3, 4)), CFG)
 
 
+def _old_bound(s):
+    """The first design's certificate: distance - size > robot braking path + longest human path."""
+    close = saturated_path_m(np.abs(s[:, 3]), CFG.limits.a_r_mps2[0], T, V_MAX) + saturated_path_m(
+        np.abs(s[:, 4]), CFG.limits.a_h_mps2[1], T, V_MAX
+    )
+    return np.hypot(s[:, 0], s[:, 1]) - collision_size_m(CFG) > close
+
+
+def test_direction_an_ego_ahead_and_pulling_away_is_proven():
+    # issue 19: the human 30 m behind the ego (in the ego's frame, x_rel = -30), ego at 10 m/s, human 8
+    # m/s: the old bound flagged it (30 - 5.1 < 10 + 22); the ego accelerating away is a proof
+    behind = np.array([[-30.0, 0.0, 0.0, 10.0, 8.0]])
+    assert not _old_bound(behind)[0]
+    assert outside_grid_safe(behind, CFG)[0]
+    # the same distance with the human ahead, head-on: nothing the ego does proves it
+    ahead = np.array([[30.0, 0.0, math.pi, 10.0, 8.0]])
+    assert not outside_grid_safe(ahead, CFG)[0]
+
+
+def test_a_human_faster_than_the_speed_axis_keeps_its_speed():
+    # a human at 19.5 m/s (above v_max = 18) head-on: it covers 39 m in 2 s, not 36
+    size = collision_size_m(CFG)
+    d = size + 39.0 - 0.5  # reachable at 19.5 m/s held, not at 18
+    s = np.array([[d, 0.0, math.pi, 0.0, 19.5]])
+    assert not outside_grid_safe(s, CFG, a_h_max_mps2=0.0)[0]
+    assert outside_grid_safe(np.array([[d + 1.0, 0.0, math.pi, 0.0, 19.5]]), CFG, a_h_max_mps2=0.0)[0]
+
+
+def test_every_state_the_old_bound_proved_is_still_proven():
+    rng = np.random.default_rng(7)
+    n = 20000
+    r = rng.uniform(0.0, 80.0, n)
+    b = rng.uniform(0.0, 2 * math.pi, n)
+    s = np.stack(
+        [
+            r * np.cos(b),
+            r * np.sin(b),
+            rng.uniform(-math.pi, math.pi, n),
+            rng.uniform(0, V_MAX, n),
+            rng.uniform(0, V_MAX, n),
+        ],
+        axis=1,
+    )
+    old, new = _old_bound(s), outside_grid_safe(s, CFG)
+    assert not np.any(old & ~new)
+    assert new.sum() > old.sum()  # and it proves more
+
+
 @settings(max_examples=100, deadline=None)
 @given(
     st.floats(0.0, 60.0),
@@ -78,23 +126,31 @@ def test_non_finite_is_never_safe_and_shapes_are_checked():
     st.floats(0.0, V_MAX),
     st.floats(0.0, 2 * math.pi),
 )
-def test_a_proven_state_never_collides_when_the_robot_brakes(dist, bearing, v_r, v_h, heading):
-    """Sampled human inputs within the full bound against a braking robot: a state the bound calls
-    safe keeps the centres farther apart than the collision size for the whole horizon."""
+def test_a_proven_state_has_a_straight_strategy_that_never_collides(dist, bearing, v_r, v_h, heading):
+    """Sampled human inputs within the full bound against the robot driving straight at its hardest
+    braking, 0 or its top acceleration: for a state the bound calls safe one of these keeps the
+    centres farther apart than the collision size for the whole horizon against every sample."""
     s = np.array([[dist * math.cos(bearing), dist * math.sin(bearing), heading, v_r, v_h]])
     if not outside_grid_safe(s, CFG)[0]:
         return
-    rng = np.random.default_rng(0)
     dt, n = 0.05, int(round(T / 0.05))
     a_lo, a_hi = CFG.limits.a_h_mps2
     w = CFG.limits.omega_h_max_radps
-    for _ in range(20):
-        pr, pv, vr = np.zeros(2), np.array(s[0, :2]), v_r
-        ph, vh = heading, v_h
-        for _k in range(n):
-            vr = max(vr + CFG.limits.a_r_mps2[0] * dt, 0.0)
-            pr = pr + vr * dt * np.array([1.0, 0.0])
-            vh = min(max(vh + rng.uniform(a_lo, a_hi) * dt, 0.0), V_MAX)
-            ph += rng.uniform(-w, w) * dt
-            pv = pv + vh * dt * np.array([math.cos(ph), math.sin(ph)])
-            assert np.hypot(*(pv - pr)) > collision_size_m(CFG) - 1e-6
+    size = collision_size_m(CFG)
+
+    def survives(a_r):
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            pr, pv, vr = np.zeros(2), np.array(s[0, :2]), v_r
+            ph, vh = heading, v_h
+            for _k in range(n):
+                vr = min(max(vr + a_r * dt, 0.0), max(V_MAX, v_r))
+                pr = pr + vr * dt * np.array([1.0, 0.0])
+                vh = min(max(vh + rng.choice([a_lo, a_hi, rng.uniform(a_lo, a_hi)]) * dt, 0.0), V_MAX)
+                ph += rng.uniform(-w, w) * dt
+                pv = pv + vh * dt * np.array([math.cos(ph), math.sin(ph)])
+                if np.hypot(*(pv - pr)) <= size - 1e-6:
+                    return False
+        return True
+
+    assert any(survives(a) for a in (CFG.limits.a_r_mps2[0], 0.0, CFG.limits.a_r_mps2[1]))
