@@ -52,6 +52,7 @@ __all__ = [
     "verdict_store",
     "verdict_store_key",
     "lookup",
+    "lookup_worker",
     "alive",
     "alive_all",
     "stats",
@@ -253,6 +254,15 @@ def lookup(cache_id: str) -> str:
     (``nabrt/*/verdicts/**``, ``nabrt/**``) can reach the lookup queryables, nor a lookup query
     (``@nabrt/brt/*/lookup``) the verdict store."""
     return f"@{PREFIX}/brt/{check_part(cache_id, 'cache_id', wildcard=True)}/lookup"
+
+
+def lookup_worker(cache_id: str, worker: str) -> str:
+    """``@nabrt/brt/<cache_id>/lookup/<worker>``: one reachability worker's own lookup queryable.
+
+    A client picks the worker (round robin over the liveliness tokens) and queries this key, so the
+    router delivers the query to that worker alone; ``lookup(cache_id)`` stays for ``?info`` and as
+    the unaddressed fallback."""
+    return "/".join([lookup(cache_id), check_part(worker, "worker")])
 
 
 def alive(service: str, worker: str) -> str:

@@ -32,6 +32,7 @@ def test_layout_matches_design():
     assert keys.verdict_store("r1") == "nabrt/r1/verdicts/**"
     assert keys.verdict_store_key("r1", "latest", "k733", 12, 17) == "nabrt/r1/verdicts/latest/k733/12/17"
     assert keys.lookup("c0ffee") == "@nabrt/brt/c0ffee/lookup"
+    assert keys.lookup_worker("c0ffee", "reachability-0") == "@nabrt/brt/c0ffee/lookup/reachability-0"
     assert keys.alive("predictor", "w1") == "@nabrt/alive/predictor/w1"
     assert keys.alive_all("predictor") == "@nabrt/alive/predictor/*"
     assert keys.stats("predictor", "w1") == "@nabrt/svc/predictor/w1/stats"

@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 
 import pytest
-from wait_helpers import wait_subscribed, wait_until
+from wait_helpers import wait_queryable, wait_subscribed, wait_until
 
 from nabrt.common import keys
 from nabrt.common import messages as m
@@ -138,3 +138,46 @@ def test_a_frame_on_several_owned_shards_is_decoded_once_and_a_resend_again(loop
             wait_until(lambda: a.stats_reply()["traffic"]["errors"] >= 1, what="the error counted")
         finally:
             a.stop()
+
+
+def test_each_lookup_reaches_one_reachability_worker(loopback_cfg, services_brt):
+    """Two reachability workers: the arbiter's client sends each batch to one worker's own key, so
+    one worker computes it and the other never receives it (their stats)."""
+    import numpy as np
+
+    from nabrt.brt_cache.cache import ensure_cache
+    from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.services.arbiter.service import RemoteLookup
+    from nabrt.services.reachability.service import ReachabilityService
+
+    from brt_helpers import TINY, random_states
+
+    cfg = loopback_cfg(**TINY, **{"cache.dir": str(services_brt)})
+    brt = BRTSet.open(ensure_cache(cfg, progress=False))
+    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as client:
+        assert zr.wait_for_router(client, 10)
+        ws = [ReachabilityService.create(cfg, f"r{i}", brt=brt).start() for i in (0, 1)]
+        try:
+            remote = RemoteLookup(client, cfg)
+            wait_until(lambda: remote.live.workers() == {"r0", "r1"}, what="both reachability workers")
+            for w in ws:
+                wait_queryable(client, keys.lookup_worker(brt.cache_id, w.worker))
+            states = random_states(np.random.default_rng(3), 50, cfg).astype(np.float32)
+            entry = sorted(brt.entries)[0]
+            want = brt.lookup(states, [(entry,)], np.zeros(50, np.int64))
+            for _ in range(6):
+                got = remote(states, [(entry,)], np.zeros(50, np.int32))
+                assert np.allclose(got.values, want.values, atol=1e-3)
+
+            def counts(endpoint: str) -> list[int]:  # recorded just after each reply went out
+                return [w.stats_reply()["endpoints"].get(endpoint, {}).get("requests", 0) for w in ws]
+
+            wait_until(lambda: sum(counts("lookup_own")) >= 6, what="six lookups counted")
+            own, shared = counts("lookup_own"), counts("lookup")
+            assert sum(own) == 6 and min(own) >= 2, own  # round robin, each query computed once
+            assert remote.addressed == 6
+            assert sum(shared) == 1 * 2  # only the one ?info discovery reached both
+        finally:
+            remote.live.close()
+            for w in ws:
+                w.stop()

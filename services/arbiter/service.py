@@ -42,9 +42,10 @@ _log = logging.getLogger("nabrt.arbiter")
 class RemoteLookup:
     """The arbiter's lookup callable over the reachability queryable (same contract as BRTSet.lookup).
 
-    Batches above ``max_batch`` are split. Each query is addressed to one live reachability worker
-    (round robin); if it is gone, the query is repeated unaddressed. Any failure raises, and the
-    arbiter turns it into unsafe verdicts.
+    Batches above ``max_batch`` are split (one call per batch of ready steps, i.e. all the pairs of a
+    frame's shards together). Each query goes to one live reachability worker's own key
+    (``keys.lookup_worker``, round robin), so only that worker receives it; if it is gone, the query
+    is repeated on the shared key. Any failure raises, and the arbiter turns it into unsafe verdicts.
     """
 
     def __init__(self, session: zenoh.Session, cfg: Config, cache_id: str | None = None) -> None:
@@ -58,6 +59,7 @@ class RemoteLookup:
 
         self.live = LivenessTracker(session, "reachability")
         self._rr = 0
+        self.addressed = 0  # queries sent to one worker's own key
 
     def discover(self) -> str:
         """The cache id served by the reachability workers (``?info``)."""
@@ -96,9 +98,12 @@ class RemoteLookup:
             data = None
             if workers:
                 self._rr = (self._rr + 1) % len(workers)
-                try:
-                    data = get_one(self.session, keys.selector(key, w=workers[self._rr]), req, self.timeout_s)
-                except (NoWorker, keys.KeyPartError):  # gone, or a name no selector can carry
+                try:  # the worker's own key: the router delivers the query to it alone
+                    data = get_one(
+                        self.session, keys.lookup_worker(cache_id, workers[self._rr]), req, self.timeout_s
+                    )
+                    self.addressed += 1
+                except (NoWorker, keys.KeyPartError):  # gone (or too old to declare its own key)
                     data = None
             if data is None:
                 data = get_one(self.session, key, req, self.timeout_s)

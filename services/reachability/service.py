@@ -7,8 +7,10 @@ entry) or an ``ErrorReply`` (400: malformed, wrong cache id, unknown entry, NaN,
 kernel keeps one copy of the pages for all of them.
 
 Routing: Zenoh does not balance several queryables on one key (every one computes every query,
-NOTES.md), so a client may address one worker with the selector parameter ``w=<worker>``; the
-others finalise such a query at once without computing. A query without ``w`` is answered by all.
+NOTES.md), so each worker also declares its own key ``@nabrt/brt/<cache-id>/lookup/<worker>``
+(``keys.lookup_worker``): a client picks a live worker (liveliness) and the router delivers the query
+to that worker only. On the shared key, the selector parameter ``w=<worker>`` still addresses one
+worker (the others finalise at once without computing); a query without ``w`` is answered by all.
 ``?info`` answers JSON ``{"cache_id", "entries", "worker", "max_batch"}`` without a payload.
 """
 
@@ -121,6 +123,10 @@ class ReachabilityService:
                 self.stats.set("entries", len(self.handler.entries))
                 self._warm_up()
                 self.queryable(keys.lookup(self.handler.cache_id), self.on_query, name="lookup")
+                # this worker's own key: a client that picks it is routed here alone
+                self.queryable(
+                    keys.lookup_worker(self.handler.cache_id, self.worker), self.on_query, name="lookup_own"
+                )
                 _log.info(
                     "reachability %s serving %s (%d entries)",
                     self.worker,
