@@ -6,7 +6,10 @@ ever happens). All scenes go into one log, 1 km apart, through one in-process ev
 figures). Per scene it reports, for each monitor, whether and when it flags the pair and its minimal
 value V over the steps with a valid lookup (metres-like: V < 0 is a breach); and how far the
 negotiation-aware minimum lies above the prediction's. The summary counts the scenes the full BRT
-flags and, of those, the ones the negotiation-aware BRT never flags, with and without a margin.
+flags and, of those, the ones the negotiation-aware BRT never flags, with and without a margin; and
+the flags counted only from the human's braking start on and only after ``--lead-in-s`` (a track's
+first second goes to the full BRT by the short-history rule, so a flag there measures that rule,
+not the monitors: give scenes a lead-in with ``--brake-at 1.5``).
 Prints a table and the JSON (``--json`` also writes it).
 
     .venv/bin/python benchmarks/yield_scan.py --profile demo --json benchmarks/results/yield_scan_demo.json
@@ -44,17 +47,22 @@ def scan_scenes(args: argparse.Namespace, cfg: Any) -> list[YieldScene]:
     return scenes
 
 
-def scene_row(scene: YieldScene, verdicts: list, margin: float) -> dict[str, Any]:
-    """One scene's per-monitor outcome from its verdict stream."""
+def scene_row(scene: YieldScene, verdicts: list, margin: float, lead_in_s: float = 1.5) -> dict[str, Any]:
+    """One scene's per-monitor outcome from its verdict stream (its tracks start at t = 0)."""
     mins = {m: None for m in MONITORS}
     first = {m: None for m in MONITORS}
+    after_brake = {m: False for m in MONITORS}
+    after_lead = {m: False for m in MONITORS}
     narrowed = 0
     for v in verdicts:
         mv = {x.monitor: x for x in v.monitors}
+        t = int(v.timestamp_ms)
         for m in MONITORS:
             x = mv[m]
             if x.breach and first[m] is None:
-                first[m] = int(v.timestamp_ms)
+                first[m] = t
+            after_brake[m] |= bool(x.breach and t >= scene.brake_at_s * 1000.0)
+            after_lead[m] |= bool(x.breach and t >= lead_in_s * 1000.0)
             if not x.reason:
                 mins[m] = x.value if mins[m] is None else min(mins[m], x.value)
         neg, pred = mv["negotiation"], mv["prediction"]
@@ -63,6 +71,8 @@ def scene_row(scene: YieldScene, verdicts: list, margin: float) -> dict[str, Any
     for m in MONITORS:
         row[m] = {
             "flagged": first[m] is not None,
+            "flagged_from_braking": after_brake[m],
+            "flagged_after_lead_in": after_lead[m],
             "first_breach_ms": first[m],
             "min_value": None if mins[m] is None else round(float(mins[m]), 3),
         }
@@ -79,6 +89,8 @@ def summarize(rows: list[dict[str, Any]], margin: float) -> dict[str, Any]:
     return {
         "scenes": len(rows),
         "flagged": {m: sum(r[m]["flagged"] for r in rows) for m in MONITORS},
+        "flagged_from_braking": {m: sum(r[m]["flagged_from_braking"] for r in rows) for m in MONITORS},
+        "flagged_after_lead_in": {m: sum(r[m]["flagged_after_lead_in"] for r in rows) for m in MONITORS},
         "full_flagged_negotiation_not": len(cleared),
         "full_flagged_negotiation_not_with_margin": len(robust),
         "full_flagged_prediction_not": sum(not r["prediction"]["flagged"] for r in full),
@@ -123,6 +135,12 @@ def main() -> int:
         default=0.25,
         help="a clearance below this minimal value counts as a knife edge (m)",
     )
+    ap.add_argument(
+        "--lead-in-s",
+        type=float,
+        default=1.5,
+        help="flags also counted only from this time on (the short-history rule's first second)",
+    )
     ap.add_argument("--json", default="", help="also write the result here")
     args = ap.parse_args()
     ov = PROFILES[args.profile]()
@@ -155,7 +173,7 @@ def main() -> int:
             figures=False,
         )
     by_pair = {tuple(k)[-2:]: v for k, v in runs[0].verdicts.items()}
-    rows = [scene_row(sc, by_pair[p], args.margin) for sc, p in zip(scenes, ids)]
+    rows = [scene_row(sc, by_pair[p], args.margin, args.lead_in_s) for sc, p in zip(scenes, ids)]
     out = {
         "profile": args.profile,
         "margin_m": args.margin,
