@@ -137,9 +137,10 @@ def test_summary_files_and_ordering(evaluated):
     assert {(int(r["ego"]), int(r["other"])) for r in rows} == {(1, 2), (3, 4), (5, 6)}
     md = (out / "report.md").read_text()
     assert "## Monitors" in md and "## Closed-loop counterfactual" in md
-    nn = s["negotiation_narrowing"]  # the yielding pair narrows at least once (see the test above)
+    nn = s["negotiation_narrowing"]  # read from the recorded unions (tests/test_eval_narrowing.py)
     assert nn["steps_compared"] == nn["same"] + nn["narrower"] + nn["not_narrower"] > 0
-    assert nn["upper_end_below_prediction"] >= 1 and nn["kept_controllers"]["median"] >= 1
+    assert 0 <= nn["upper_end_below_prediction"] <= nn["steps_compared"]
+    assert nn["kept_controllers"]["median"] >= 1 and nn["union_upper_end_mps2"]["median"] <= 3.0
     assert "## Negotiation layer against the predictor" in md
 
 
