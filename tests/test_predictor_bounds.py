@@ -6,6 +6,7 @@ history, no weights file), so they test the bound decisions and not the model.""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -203,3 +204,46 @@ def test_predictor_decisions(calib: CalibrationSet) -> None:
     # without a calibration set: the global margins and the old rule (any reason -> full)
     old = _predictor(None).predict([cruise, new], lane_map=None)
     assert old[0].degraded == "" and old[1].degraded and old[1].a_bound_mps2 == (-5.0, 3.0)
+
+
+K733 = (
+    Path(__file__).resolve().parents[1]
+    / "data/taf-bw/recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
+)
+
+
+@pytest.mark.skipif(not K733.is_file(), reason="shipped k733 log missing")
+def test_stopped_car_waiting_gets_a_start_up_bound_that_holds_its_later_start() -> None:
+    """k733 car 544 waits at the intersection (below 0.3 m/s for 1.5 s) and moves off at 156.7 s.
+    Calibrated on the other cars of the recording (how cars move off here), its bound while it waits
+    is the start-up bound, narrower than the full one, and holds its real start: every waiting window
+    from which it moves off (above 1 m/s) within the 2 s horizon, as far as the physical limits
+    (+3 m/s^2; its last ones launch harder than any bound the BRTs take can hold)."""
+    from nabrt.common.logs import load_log
+    from nabrt.common.maps import load_map_for_log
+    from nabrt.services.predictor.calibration import collect_calibration
+    from nabrt.services.predictor.dataset import windows_from_log
+
+    log = load_log(K733)
+    lane_map = load_map_for_log(K733)
+    assert lane_map is not None
+    pr = _predictor(None)
+    w = windows_from_log(log, 1.0, 3.0, 0.1, stride=2, min_history_s=0.2)
+    others = w.subset(w.track_id != 544)
+    pr.set_calibration(collect_calibration(pr, others, {log.name: lane_map}, [log.name]))
+    wt = windows_from_log(log, 1.0, 3.0, 0.1, stride=1)
+    a_all = wt.true_accel[:, 1:21]
+    idx = np.nonzero(
+        (wt.track_id == 544)
+        & (wt.true_speed[:, 0] < 0.5)
+        & (wt.true_speed[:, 20] > 1.0)
+        & (a_all.max(axis=1) <= 3.0)
+    )[0]
+    assert len(idx) >= 3
+    outs = pr.predict([wt.histories[i] for i in idx], lane_map)
+    for i, out in zip(idx, outs, strict=True):
+        assert out.degraded == "" and ":v0|map|" in out.margin_version, (out.degraded, out.margin_version)
+        lo, hi = out.a_bound_mps2
+        t0, a_true = int(wt.t0_ms[i]), a_all[i]
+        assert lo <= a_true.min() and a_true.max() <= hi, (t0, out.a_bound_mps2, a_true.min(), a_true.max())
+        assert out.omega_bound_radps[1] < math.pi / 6 - 0.1  # narrower than the full heading-rate bound

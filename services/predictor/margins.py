@@ -336,6 +336,18 @@ def _scores(cs: Any, horizon_steps: int) -> tuple[np.ndarray, np.ndarray, np.nda
     return s_hi, s_lo, s_om, ok
 
 
+#: A stopped car "moves off" within the horizon when its speed (current speed plus the integrated true
+#: acceleration) reaches this (the speed above which the predictor's heading is defined).
+MOVE_OFF_MPS = 1.0
+
+
+def _starts(cs: Any, horizon_steps: int, ok: np.ndarray) -> np.ndarray:
+    """(N,) whether each window's car reaches ``MOVE_OFF_MPS`` within the horizon."""
+    a_t = np.where(ok[:, None], np.asarray(cs.a_true, np.float64)[:, :horizon_steps], 0.0)
+    v = np.asarray(cs.speed0_mps, np.float64)[:, None] + np.cumsum(a_t, axis=1) * float(cs.dt_s)
+    return ok & (v.max(axis=1) >= MOVE_OFF_MPS)
+
+
 def fit_conditional_margins(
     cs: Any,
     coverage_target: float = 0.95,
@@ -349,7 +361,9 @@ def fit_conditional_margins(
     ``max(s_hi / sigma_hi(h), s_lo / sigma_lo(h))`` (sigma: the root cell's 80th percentile, so one
     quantile covers both ends jointly) and the heading-rate score the largest |e_omega| up to h; the
     margins are the finite-sample conformal quantiles at ``coverage_target``, clipped at 0 and made
-    non-decreasing in h (a running maximum: widening never lowers coverage).
+    non-decreasing in h (a running maximum: widening never lowers coverage). A stopped cell takes the
+    larger of its quantiles over all its windows and over those in which the car moves off within
+    the horizon (the start-up bound), and exists only with at least ``min_samples // 4`` of those.
     """
     if not 0.5 <= coverage_target < 1.0:
         raise ValueError(f"coverage_target must be in [0.5, 1), got {coverage_target}")
@@ -384,6 +398,7 @@ def fit_conditional_margins(
                 np.maximum(np.quantile(np.maximum(s_hi[ii], 0.0), 0.8, axis=0), 0.05),
                 np.maximum(np.quantile(np.maximum(s_lo[ii], 0.0), 0.8, axis=0), 0.05),
             )
+    starts = _starts(cs, h, ok)
     cells: dict[str, CellMargins] = {}
     for i_keys in {tuple(ks) for ks in keys if ks}:
         root = i_keys[-1]
@@ -394,9 +409,20 @@ def fit_conditional_margins(
             if k in cells or len(groups.get(k, ())) < min_samples:
                 continue
             ii = np.asarray(groups[k])
-            s_a = np.maximum(s_hi[ii] / sig_hi, s_lo[ii] / sig_lo)
-            qa = np.array([conformal_quantile(s_a[:, j], coverage_target) for j in range(h)])
-            qo = np.array([conformal_quantile(s_om[ii, j], coverage_target) for j in range(h)])
+            subsets = [ii]
+            if root.startswith("stopped|"):
+                # a stopped car: the bound must also hold for the windows in which it moves off,
+                # not only on average over the (mostly still) waiting ones
+                moving_off = ii[starts[ii]]
+                if len(moving_off) < max(1, min_samples // 4):
+                    continue
+                subsets.append(moving_off)
+            qa = np.zeros(h)
+            qo = np.zeros(h)
+            for sub in subsets:
+                s_a = np.maximum(s_hi[sub] / sig_hi, s_lo[sub] / sig_lo)
+                qa = np.maximum(qa, [conformal_quantile(s_a[:, j], coverage_target) for j in range(h)])
+                qo = np.maximum(qo, [conformal_quantile(s_om[sub, j], coverage_target) for j in range(h)])
             lo = _cummax(np.maximum(qa * sig_lo, 0.0))
             hi = _cummax(np.maximum(qa * sig_hi, 0.0))
             om = _cummax(np.maximum(qo, 0.0))
