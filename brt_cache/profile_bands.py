@@ -55,6 +55,7 @@ __all__ = [
 
 PREFIX = "pb"
 _SAMPLES_PER_PIECE = 4
+_LATE_WEIGHT = 0.1  # the clustering's weight of an acceleration difference at the horizon (1.1 at t = 0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -140,16 +141,21 @@ def _piece_ranges(coef: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.n
 
 def group_profiles(coef: np.ndarray, horizon_s: float, n_families: int, n_pieces: int) -> np.ndarray:
     """(n,) family of each controller: complete-linkage clustering under the largest pointwise
-    difference of the profiles (sampled over the horizon), so every two members of a family differ
-    by at most the family's diameter at every time — what a band's width is. Deterministic (ties to
-    the lowest index). Families are numbered by their mean acceleration (ascending): 0 brakes hardest.
-    Measured on the default Pi (200, [-5, 3]): mean over families of the widest envelope 5.45 / 4.75 /
-    3.28 / 1.99 m/s^2 for 4 / 8 / 16 / 32 families, against 7.82 / 5.83 / 3.76 / 2.69 for k-means."""
+    difference of the profiles (sampled over the horizon), weighted by (T - t) / T + 0.1, so two
+    members of a family differ by at most the family's diameter at every time, least where it moves
+    the car most. Deterministic (ties to the lowest index). Families are numbered by their mean
+    acceleration (ascending): 0 brakes hardest. Measured on the default Pi (200, [-5, 3], m = 0.5):
+    the band's position spread at the horizon, integral of (T - t) (hi - lo) dt, averages 8.5 m over
+    8 families (10.0 unweighted, 16 for the full bound) and 6.8 m over 16 (7.5); k-means on the
+    profiles left the widest envelope of a family at 5.8 m/s^2 for 8 (complete linkage 4.75)."""
     n = len(coef)
     k = max(1, min(int(n_families), n))
     t = np.linspace(0.0, horizon_s, _SAMPLES_PER_PIECE * n_pieces + 1)
     X = coef[:, :1] + coef[:, 1:2] * t[None, :] + coef[:, 2:3] * (t * t)[None, :]
-    C = np.abs(X[:, None, :] - X[None, :, :]).max(axis=2)
+    # an acceleration difference at time t moves the car by (T - t) per unit of time by the horizon:
+    # weigh the difference by it (plus a floor, so late differences still count)
+    w = (horizon_s - t) / horizon_s + _LATE_WEIGHT
+    C = (np.abs(X[:, None, :] - X[None, :, :]) * w[None, None, :]).max(axis=2)
     np.fill_diagonal(C, np.inf)
     members: list[list[int]] = [[i] for i in range(n)]
     active = list(range(n))
