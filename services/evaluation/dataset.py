@@ -151,13 +151,13 @@ def done_measures(
 
     nc: dict[str, Any] = {m: {"flagged": 0, "flagged_brt": 0, "flagged_after_lead_in": 0} for m in MONITORS}
     n_nc = 0
-    coll = {
+    coll: dict[str, Any] = {
         "pairs": 0,
         "verified": 0,
         "not_verified": [],
         **{m: {"flagged_before_contact": 0, "missed_or_late": []} for m in MONITORS},
     }
-    og = {
+    og: dict[str, dict[str, Any]] = {
         m: {"flagged_pairs": 0, "flagged_outside_grid_only": 0, "outside_grid_breach_steps": 0}
         for m in MONITORS
     }
@@ -244,7 +244,7 @@ def _merge_roles(per_log: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     keys = ("cases", "scored", "correct_at_pass", "correct_before_stop")
     out: dict[str, Any] = {}
     for role in ("follower", "leader"):
-        tot = {k: int(sum(m["summary"][role].get(k, 0) for m in per_log)) for k in keys}
+        tot: dict[str, Any] = {k: int(sum(m["summary"][role].get(k, 0) for m in per_log)) for k in keys}
         tot["correct_at_pass_share"] = _share(tot["correct_at_pass"], tot["scored"])
         tot["correct_before_stop_share"] = _share(tot["correct_before_stop"], tot["scored"])
         out[role] = tot

@@ -394,7 +394,8 @@ def negotiation_narrowing(runs: Iterable[Any], lattice: Any, families: Any = Non
 
     def bound(e: str) -> tuple[float, float]:
         try:
-            return tuple(lattice.bounds(e)[0])  # type: ignore[return-value]
+            lo, hi = lattice.bounds(e)[0]
+            return float(lo), float(hi)
         except ValueError:
             if families is None:
                 raise
