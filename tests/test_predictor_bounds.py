@@ -188,7 +188,10 @@ def test_predictor_decisions(calib: CalibrationSet) -> None:
     too_new = _history(np.full(11, 8.0), n_valid=2)
     stopped = _history(np.zeros(11))
     rev = _history(np.full(11, 3.0), reverse=True)
-    outs = pr.predict([cruise, new, too_new, stopped, rev], lane_map=None)
+    gap = _history(np.full(11, 8.0))
+    gap.x[4] = np.nan  # a dropped sample inside the history: not a new track, stays full
+    outs = pr.predict([cruise, new, too_new, stopped, rev, gap], lane_map=None)
+    assert "gap inside the history" in outs[5].degraded and outs[5].a_bound_mps2 == (-5.0, 3.0)
     full = ((-5.0, 3.0), pytest.approx((-math.pi / 6, math.pi / 6)))
     assert outs[0].degraded == "" and outs[0].a_bound_mps2 != full[0]
     assert outs[1].degraded == "", outs[1].degraded  # a new track: calibrated, not full

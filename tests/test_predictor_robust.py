@@ -44,7 +44,8 @@ def _cases():
     nan_x = x.copy()
     nan_x[4] = np.nan
     return {
-        "short": (history_from_states(t[-3:], x[-3:], y[-3:], psi[-3:], v[-3:]), "short history"),
+        # 0.1 s: too short for any calibrated new-track bound (0.2 s and more get one, not the full)
+        "short": (history_from_states(t[-2:], x[-2:], y[-2:], psi[-2:], v[-2:]), "short history"),
         "nan": (history_from_states(t, nan_x, y, psi, v), "non-finite"),
         "nan_current": (history_from_states(t, x, y, psi, np.r_[v[:-1], np.inf]), "current state"),
         "stationary": (

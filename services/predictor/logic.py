@@ -144,6 +144,7 @@ class Predictor:
         self.margins_map = margins_map or margins  # for predictions with map features
         self.cfg = cfg
         self.model_version = str(card.get("model_version", "unknown"))
+        self.calibration: Any = None  # calibration.CalibrationSet of the weights file, if it has one
         self.margin_version = margins.version
         self.conditional: ConditionalMargins | None = None  # set by set_calibration
         spec = net.spec
@@ -180,6 +181,7 @@ class Predictor:
         except Exception as exc:  # safetensors raises several types for a bad file
             raise WeightsError(f"{path}: not a predictor safetensors file ({exc})") from exc
         errs = {k: state.pop(k) for k in list(state) if k.startswith("margin_errors.")}
+        calib_t = {k: state.pop(k) for k in list(state) if k.startswith("calib.")}
         spec = ModelSpec(**card["spec"])
         want = (
             int(round(cfg.predictor.history_s / cfg.predictor.dt_s)) + 1,
@@ -212,6 +214,13 @@ class Predictor:
                 errs["margin_errors.map_a"].numpy(), errs["margin_errors.map_omega"].numpy(), p
             )
         out = cls(net, card, margins, cfg, margins_map)
+        if calib_t:
+            from nabrt.services.predictor.calibration import CalibrationSet
+
+            try:
+                out.calibration = CalibrationSet.from_tensors(calib_t, meta)
+            except (ValueError, KeyError) as exc:
+                raise WeightsError(f"{path}: malformed calibration set ({exc})") from exc
         cs = getattr(out, "calibration", None)
         if cs is not None:
             try:
@@ -351,6 +360,9 @@ class Predictor:
         speed, accel, _ = self.kinematics(inputs, future)
         lim = self.cfg.limits
         cond = self.conditions(inputs, modes) if self.conditional is not None else None
+        valid = inputs.hist[:, :, 5] > 0.5
+        first = np.where(valid.any(1), valid.argmax(1), valid.shape[1])
+        gaps = valid.sum(1) < valid.shape[1] - first  # a missing sample after the first valid one
         d_a, d_om, versions = self.bounds(accel, inputs.map_flag > 0, cond)
         full_a, full_om = full_bound(lim.a_h_mps2, lim.omega_h_max_radps)
         times = np.arange(self.horizon_steps + 1) * self.dt_s
@@ -368,6 +380,8 @@ class Predictor:
             if bad_out[i]:
                 reason = (reason + "; " if reason else "") + "non-finite model output"
             if cond is not None:
+                if reason and gaps[i]:
+                    reason += "; gap inside the history"  # only a track's start is calibrated
                 reason = _calibrated_reason(reason, bool(cond.used_map[i]), versions[i])
             path = paths[i]
             sp = speeds[i]
