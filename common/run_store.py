@@ -41,6 +41,21 @@ class _LogState:
     n_frames: int = 0
     last_seq: int = -1
     frames_seen: dict[int, tuple[int, ...]] = field(default_factory=dict)  # seq → track ids
+    # kept as the inputs come, so that summaries and the replay's wait never scan every step
+    missing: set[tuple[int, int, int]] = field(default_factory=set)  # (ego, other, seq) expected, unverified
+    n_expected: int = 0
+    n_verified: int = 0  # distinct (pair, seq) with a verdict, expected or not
+
+    def expect(self, pair: tuple[int, int], seq: int) -> bool:
+        """Mark the pair-step expected; False if it already was."""
+        seqs = self.expected.setdefault(pair, set())
+        if seq in seqs:
+            return False
+        seqs.add(seq)
+        self.n_expected += 1
+        if seq not in self.verified.get(pair, {}):
+            self.missing.add((pair[0], pair[1], seq))
+        return True
 
 
 class RunStore:
@@ -84,10 +99,10 @@ class RunStore:
             # frames may have arrived before the marker (separate subscriber threads): count them now
             st.pairs = new_pairs
             st.pairset = frozenset(new_pairs)
-            st.expected = {}
+            st.expected, st.missing, st.n_expected = {}, set(), 0
             for seq, ids in st.frames_seen.items():
                 for pair in pair_steps_of_frame(ids, st.pairs):
-                    st.expected.setdefault(pair, set()).add(seq)
+                    st.expect(pair, seq)
 
     def on_frame(self, log: str, seq: int, track_ids: Iterable[int]) -> int:
         """Record the pair-steps a frame makes expected; returns how many (0 for a repeated frame)."""
@@ -99,8 +114,7 @@ class RunStore:
         track_ids = ids
         n = 0
         for pair in pair_steps_of_frame(track_ids, st.pairs):
-            st.expected.setdefault(pair, set()).add(int(seq))
-            n += 1
+            n += int(st.expect(pair, int(seq)))
         return n
 
     def on_verdict(self, verdict: Verdict) -> bool:
@@ -119,6 +133,8 @@ class RunStore:
         if repeated:
             self.duplicates += 1
             return False
+        st.n_verified += 1
+        st.missing.discard((pair[0], pair[1], int(verdict.seq)))
         any_degraded = False
         for m in verdict.monitors:
             c = self.counts.get(m.monitor)
@@ -136,24 +152,21 @@ class RunStore:
 
     # -- queries ------------------------------------------------------------------------------
     def expected_steps(self) -> int:
-        return sum(len(s) for st in self.logs.values() for s in st.expected.values())
+        return sum(st.n_expected for st in self.logs.values())
 
-    def missing(self) -> list[tuple[str, int, int, int]]:
-        """(log, ego, other, seq) of every expected pair-step without a verdict."""
+    def missing(self, limit: int | None = None) -> list[tuple[str, int, int, int]]:
+        """(log, ego, other, seq) of every expected pair-step without a verdict (logs in arrival order,
+        then by pair and seq; the first ``limit``). Costs what is missing, not what was expected."""
         out: list[tuple[str, int, int, int]] = []
         for log, st in self.logs.items():
-            for pair, seqs in st.expected.items():
-                got = st.verified.get(pair, {})
-                out.extend((log, pair[0], pair[1], s) for s in sorted(seqs) if s not in got)
+            out.extend((log, e, o, s) for e, o, s in sorted(st.missing))
+            if limit is not None and len(out) >= limit:
+                return out[:limit]
         return out
 
     def missing_count(self) -> int:
-        n = 0
-        for st in self.logs.values():
-            for pair, seqs in st.expected.items():
-                got = st.verified.get(pair, {})
-                n += sum(1 for s in seqs if s not in got)
-        return n
+        """How many expected pair-steps lack a verdict (kept as inputs come: O(logs))."""
+        return sum(len(st.missing) for st in self.logs.values())
 
     def complete(self) -> bool:
         """Every log ended, and every expected pair-step has its verdict."""
@@ -181,7 +194,7 @@ class RunStore:
                     "max": float(a.max()),
                     "n": int(a.size),
                 }
-        verified = sum(len(v) for st in self.logs.values() for v in st.verified.values())
+        verified = sum(st.n_verified for st in self.logs.values())
         return {
             "run": self.run,
             "logs": sorted(self.logs),

@@ -248,8 +248,8 @@ class StoreCore:
                 return json.dumps([pair_id(*p) for p in rs.pairs()]).encode()
             if what == "missing" and not rest:
                 limit = _int_param(params, "limit", 10_000)
-                miss = rs.missing()
-                return json.dumps({"count": len(miss), "steps": [list(m) for m in miss[:limit]]}).encode()
+                miss = rs.missing(limit)  # kept as verdicts come: costs what is missing, not the run
+                return json.dumps({"count": rs.missing_count(), "steps": [list(m) for m in miss]}).encode()
             if what in ("latest", "history") and len(rest) == 3:
                 log = rest[0]
                 try:
@@ -278,7 +278,7 @@ class StoreCore:
 
 
 def _stored_verdicts(rs: RunStore) -> int:
-    return sum(len(v) for st in rs.logs.values() for v in st.verified.values()) + rs.duplicates
+    return sum(st.n_verified for st in rs.logs.values()) + rs.duplicates
 
 
 def _int_param(params: dict[str, str], name: str, default: int) -> int:
