@@ -48,3 +48,49 @@ def straight_history(
         track_id=track_id,
         agent_type=agent_type,
     )
+
+
+def synthetic_windows(n: int, recording: str, seed: int = 0, noise_m: float = 0.03):
+    """``n`` windows of cars with constant acceleration and heading rate (drawn per car) over the
+    1 s history and the 3 s future, positions jittered by ``noise_m``; constant velocity is wrong for
+    all of them, so a model that learned anything beats it. ``recording`` names their log."""
+    from nabrt.services.predictor.dataset import Windows
+    from nabrt.services.predictor.features import smooth_kinematics
+
+    rng = np.random.default_rng(seed)
+    h, f, dt = 10, 30, 0.1
+    hs, fut, spd, acc, om = [], [], [], [], []
+    for _ in range(n):
+        v0 = rng.uniform(4.0, 12.0)
+        a = rng.uniform(-2.5, 1.5)
+        w = rng.uniform(-0.3, 0.3)
+        psi0 = rng.uniform(-math.pi, math.pi)
+        t = np.arange(h + f + 1) * dt
+        v = np.clip(v0 + a * t, 0.3, None)
+        psi = psi0 + w * t
+        x = np.concatenate([[0.0], np.cumsum(v[:-1] * np.cos(psi[:-1]) * dt)])
+        y = np.concatenate([[0.0], np.cumsum(v[:-1] * np.sin(psi[:-1]) * dt)])
+        x = x + rng.normal(0, noise_m, x.shape)
+        y = y + rng.normal(0, noise_m, y.shape)
+        speed, accel, omega = smooth_kinematics(x, y, dt)
+        tm = 1000.0 + t * 1000.0
+        hs.append(
+            history_from_states(
+                tm[: h + 1], x[: h + 1], y[: h + 1], psi[: h + 1], v[: h + 1], history_s=h * dt, dt_s=dt
+            )
+        )
+        fut.append(np.stack([x[h + 1 :], y[h + 1 :]], -1))
+        spd.append(speed[h:])
+        acc.append(accel[h:])
+        om.append(omega[h:])
+    return Windows(
+        hs,
+        np.array(fut),
+        np.array(spd),
+        np.array(acc),
+        np.array(om),
+        [recording] * n,
+        np.arange(n, dtype=np.int64),
+        np.full(n, 2000, dtype=np.int64),
+        np.array(["train"] * n, dtype=object),
+    )

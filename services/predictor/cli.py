@@ -29,15 +29,17 @@ def register(sub) -> None:
 
     t = psub.add_parser(
         "train",
-        help="train on the TAF-BW recordings and write safetensors + card",
-        description="Train the model (seeded; split by vehicle, crc32) and write the weights "
+        help="train on the TAF-BW and simulated recordings and write safetensors + card",
+        description="Train the model (seeded; leave-recordings-out cross-validation first, then every "
+        "recording) and write the weights "
         "with a JSON card; by default over the shipped model.",
     )
     t.add_argument(
         "--data",
         metavar="DIR",
         default=None,
-        help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw)",
+        help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw and "
+        "data/sumo-scenarios)",
     )
     t.add_argument(
         "--tracks",
@@ -52,16 +54,40 @@ def register(sub) -> None:
         default=None,
         help="output .safetensors (default: services/predictor/weights/model.safetensors)",
     )
-    t.add_argument("--epochs", type=int, default=60)
+    t.add_argument("--epochs", type=int, default=24)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machines)")
     t.add_argument("--modes", type=int, default=3, help="trajectory modes (default 3)")
-    t.add_argument("--hidden", type=int, default=192, help="width of the trunk (default 192)")
+    t.add_argument("--hidden", type=int, default=128, help="width of the trunk (default 128)")
+    t.add_argument(
+        "--no-loro", action="store_true", help="skip the leave-recordings-out cross-validation (smoke runs)"
+    )
     t.add_argument("--max-windows", type=int, default=None, help="subsample windows (smoke runs)")
     t.add_argument("--no-map", action="store_true", help="train without map features")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(t)
     t.set_defaults(func=_train)
+
+    c = psub.add_parser(
+        "crossval",
+        help="leave-recordings-out cross-validation: per-recording FDE/ADE against CV and CTRV",
+        description="Train one model per fold on every other recording and report on the held-out "
+        "recordings only (folds: dataset.loro_folds; k733 and each simulated scenario held out whole). "
+        "Writes {folds, per_recording, summary} as JSON and prints the moving-car table.",
+    )
+    c.add_argument("--data", metavar="DIR", action="append", default=None, help="dataset root (repeatable)")
+    c.add_argument("--tracks", metavar="CSV", action="append", default=None, help="track files (repeatable)")
+    c.add_argument("--json", metavar="OUT", required=True, help="write the report here")
+    c.add_argument("--epochs", type=int, default=None)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--threads", type=int, default=1)
+    c.add_argument("--sim-stride", type=int, default=None, help="thin simulated logs' windows (default 4)")
+    c.add_argument("--no-map", action="store_true", help="without map features")
+    c.add_argument(
+        "--calibration", metavar="FILE", default=None, help="also write the held-out CalibrationSet"
+    )
+    add_config_args(c)
+    c.set_defaults(func=_crossval)
 
     e = psub.add_parser(
         "eval",
@@ -87,11 +113,11 @@ def register(sub) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from nabrt.common.logs import LogError, track_files
+    from nabrt.common.logs import LogError
     from nabrt.services.predictor.train import TrainSettings, train
 
     try:
-        paths = track_files(args.tracks, args.data)
+        paths = _logs_of(args.tracks, [args.data] if args.data else None)
     except LogError as exc:
         print(f"nabrt predictor train: {exc}", file=sys.stderr)
         return 2
@@ -111,6 +137,7 @@ def _train(args: argparse.Namespace) -> int:
             settings=settings,
             progress=not args.no_progress,
             use_map=not args.no_map,
+            loro=not args.no_loro,
         )
     except (ValueError, FileNotFoundError) as exc:
         print(f"nabrt predictor train: {exc}", file=sys.stderr)
@@ -133,6 +160,74 @@ def _train(args: argparse.Namespace) -> int:
             indent=2,
         )
     )
+    return 0
+
+
+def _logs_of(tracks: list[str] | None, data: list[str] | None) -> list[Path]:
+    """``--tracks`` files, else every log under each ``--data`` root, else the repository's default set
+    (TAF-BW and the simulated scenarios)."""
+    from nabrt.common.logs import LogError, shipped_logs, track_files
+    from nabrt.services.predictor.train import default_logs
+
+    if tracks:
+        return track_files(tracks, None)
+    if data:
+        out: list[Path] = []
+        for d in data:
+            found = shipped_logs(d)
+            if not found:
+                raise LogError(f"no track files under {d}")
+            out.extend(found)
+        return out
+    return default_logs()
+
+
+def _crossval(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    import time
+
+    from nabrt.common.logs import LogError
+    from nabrt.services.predictor.evaluate import format_table
+    from nabrt.services.predictor.train import TrainSettings, crossval, loro_summary, prepare
+
+    try:
+        paths = _logs_of(args.tracks, args.data)
+    except LogError as exc:
+        print(f"nabrt predictor crossval: {exc}", file=sys.stderr)
+        return 2
+    kw = {"seed": args.seed, "threads": args.threads}
+    if args.epochs is not None:
+        kw["epochs"] = args.epochs
+    if args.sim_stride is not None:
+        kw["sim_stride"] = args.sim_stride
+    settings = TrainSettings(**kw)
+    t0 = time.time()
+    try:
+        windows, inputs, maps, noisy = prepare(cfg, paths, settings, use_map=not args.no_map)
+        res = crossval(cfg, windows, inputs, settings, with_map=bool(maps), noisy=noisy)
+    except (ValueError, FileNotFoundError, LogError) as exc:
+        print(f"nabrt predictor crossval: {exc}", file=sys.stderr)
+        return 2
+    report = {
+        "folds": res["folds"],
+        "shrink": res["shrink"],
+        "per_recording": res["per_recording"],
+        "summary": loro_summary(res["per_recording"]),
+        "settings": settings.to_dict(),
+        "wall_time_s": round(time.time() - t0, 1),
+    }
+    for group in ("moving", "stopped", "short"):
+        print(f"== {group} (held out; model / CV)")
+        print(format_table(res["per_recording"], group))
+    print(json.dumps(report["summary"], indent=2))
+    print("shrink:", {k: v for k, v in res["shrink"].items() if k != "grid"})
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    if args.calibration and res["calibration"] is not None:
+        from safetensors.numpy import save_file
+
+        cal = res["calibration"]
+        save_file(cal.to_tensors(), args.calibration, metadata=cal.meta())
     return 0
 
 

@@ -168,3 +168,34 @@ def concat_windows(parts: Sequence[Windows]) -> Windows:
         np.concatenate([p.t0_ms for p in parts]),
         np.concatenate([p.split for p in parts]),
     )
+
+
+#: A location with more track files than this is split into groups of about this many per fold.
+FILES_PER_FOLD = 7
+
+
+def loro_folds(
+    recordings: Sequence[str], files_per_fold: int = FILES_PER_FOLD
+) -> list[tuple[str, tuple[str, ...]]]:
+    """Leave-recordings-out folds: ``[(fold name, held-out recordings), ...]``; every recording (one
+    track file, ``<location>/<stem>``) is held out in exactly one fold.
+
+    A location with at most ``files_per_fold`` files is held out whole (a place the model never saw:
+    k733, each simulated scenario); a larger one is split round-robin over its sorted files into
+    ``ceil(n / files_per_fold)`` groups (k729: 25 files, 4 folds), so the whole cross-validation
+    trains a handful of models, not one per file."""
+    if files_per_fold < 1:
+        raise ValueError(f"files_per_fold must be >= 1, got {files_per_fold}")
+    by_loc: dict[str, list[str]] = {}
+    for r in dict.fromkeys(recordings):
+        by_loc.setdefault(recording_of(r), []).append(r)
+    folds: list[tuple[str, tuple[str, ...]]] = []
+    for loc in sorted(by_loc):
+        files = sorted(by_loc[loc])
+        groups = -(-len(files) // files_per_fold)
+        if groups <= 1:
+            folds.append((loc, tuple(files)))
+            continue
+        for g in range(groups):
+            folds.append((f"{loc}#{g}", tuple(files[g::groups])))
+    return folds

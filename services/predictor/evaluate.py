@@ -233,3 +233,82 @@ def _count_reasons(reasons: list[str]) -> dict[str, int]:
             key = part.split(" (")[0].split(":")[0]
             counts[key] = counts.get(key, 0) + 1
     return counts
+
+
+#: Reasons that exclude a window from the per-recording displacement table (always the full bound).
+_TABLE_EXCLUDED = ("reversing", "implausible", "is not a car", "no finite state")
+
+
+def window_groups(inputs: Inputs) -> dict[str, np.ndarray]:
+    """Boolean masks over windows: ``moving`` (full history, not stationary), ``stopped`` (full
+    history, stationary), ``short`` (a new track: part of the history grid unobserved, not
+    stationary); reversing, implausible and non-car windows are in none."""
+    reasons = inputs.reasons
+    bad = np.array([any(x in r for x in _TABLE_EXCLUDED) for r in reasons], dtype=bool)
+    stationary = np.array(["stationary" in r for r in reasons], dtype=bool)
+    full = inputs.hist[:, :, 5].min(axis=1) > 0.5 if len(reasons) else np.zeros(0, bool)
+    return {
+        "moving": ~bad & full & ~stationary,
+        "stopped": ~bad & full & stationary,
+        "short": ~bad & ~full & ~stationary,
+    }
+
+
+def _row(pred: np.ndarray, cv: np.ndarray, ctrv: np.ndarray, truth: np.ndarray, dt: float) -> dict[str, Any]:
+    m = displacement_metrics(pred, truth, dt)
+    c = displacement_metrics(cv, truth, dt)
+    t = displacement_metrics(ctrv, truth, dt)
+    out: dict[str, Any] = {"n": int(pred.shape[0])}
+    for k in ("fde_1s", "fde_2s", "fde_3s", "ade_3s"):
+        out[k] = {
+            "model": m.get(k, float("nan")),
+            "cv": c.get(k, float("nan")),
+            "ctrv": t.get(k, float("nan")),
+        }
+    cv2 = out["fde_2s"]["cv"]
+    out["ratio_fde_2s"] = (
+        out["fde_2s"]["model"] / cv2 if cv2 and np.isfinite(cv2) and cv2 > 0 else float("nan")
+    )
+    return out
+
+
+def per_recording_table(
+    predictor: Any, windows: Windows, inputs: Inputs, future: np.ndarray | None = None
+) -> dict[str, dict[str, Any]]:
+    """``{recording: {"moving": row, "stopped": row, "short": row}}`` where a row holds ``n``,
+    FDE@1/2/3 s and ADE@3 s of the model (most likely mode), constant velocity and CTRV, and
+    ``ratio_fde_2s`` = model / CV. Groups: :func:`window_groups`; empty groups are left out."""
+    dt, steps = predictor.dt_s, predictor.horizon_steps
+    if future is None:
+        future, _, _ = predictor.most_likely_xy(inputs)
+    cv = baseline_cv(inputs, steps, dt)
+    ctrv = baseline_ctrv(inputs, steps, dt)
+    groups = window_groups(inputs)
+    names = np.array(windows.log_name, dtype=object)
+    table: dict[str, dict[str, Any]] = {}
+    for rec in dict.fromkeys(windows.log_name):
+        in_rec = names == rec
+        rows: dict[str, Any] = {}
+        for g, mask in groups.items():
+            m = in_rec & mask
+            if m.any():
+                rows[g] = _row(future[m], cv[m], ctrv[m], windows.future_xy[m], dt)
+        table[rec] = rows
+    return table
+
+
+def format_table(table: Mapping[str, Mapping[str, Any]], group: str = "moving") -> str:
+    """A plain-text table of one group of :func:`per_recording_table` (one line per recording)."""
+    head = f"{'recording':44s} {'n':>6s} {'FDE1 m/cv':>12s} {'FDE2 m/cv/ctrv':>20s} {'FDE3 m/cv':>12s} {'ADE3 m/cv':>12s} {'ratio2':>7s}"
+    lines = [head]
+    for rec, rows in table.items():
+        r = rows.get(group)
+        if not r:
+            continue
+        f1, f2, f3, a3 = r["fde_1s"], r["fde_2s"], r["fde_3s"], r["ade_3s"]
+        lines.append(
+            f"{rec:44s} {r['n']:6d} {f1['model']:5.2f}/{f1['cv']:5.2f} "
+            f"{f2['model']:5.2f}/{f2['cv']:5.2f}/{f2['ctrv']:6.2f} {f3['model']:5.2f}/{f3['cv']:5.2f} "
+            f"{a3['model']:5.2f}/{a3['cv']:5.2f} {r['ratio_fde_2s']:7.3f}"
+        )
+    return "\n".join(lines)

@@ -22,7 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from nabrt.services.predictor.lanes import LANE_POINTS, LANE_SPACING_M, N_LANES, candidate_lanes
+from nabrt.services.predictor.lanes import (
+    LANE_POINTS,
+    LANE_SPACING_M,
+    N_LANES,
+    candidate_lanes_batch,
+)
 
 __all__ = [
     "History",
@@ -55,7 +60,7 @@ PLAUSIBLE_MPS = 45.0
 MAX_COORD_M = 1.0e7
 #: Agent types the model was trained on (TAF-BW and INTERACTION spell them differently).
 CAR_TYPES = frozenset({"car", "truck", "bus", "van", "vehicle", "truck_bus"})
-#: Per history step: x, y, cos(dpsi), sin(dpsi), v, valid.
+#: Per history step: x, y (smoothed), cos(dpsi), sin(dpsi), v, valid.
 HIST_FEATURES = 6
 
 
@@ -304,6 +309,56 @@ def _motion_reasons(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray
     return reasons
 
 
+def _plausibility_batch(
+    xs: np.ndarray, ys: np.ndarray, v: np.ndarray, check: np.ndarray, dt_s: float, whys: list[list[str]]
+) -> None:
+    """:func:`_plausibility_reasons` for every row where ``check``, in place (reasons appended, the
+    offending positions or speeds replaced the same way as one agent at a time)."""
+    coord = np.maximum(np.abs(xs).max(axis=1), np.abs(ys).max(axis=1)) if xs.size else np.zeros(0)
+    vmax = v.max(axis=1) if v.size else np.zeros(0)
+    if xs.shape[1] > 1:
+        jump = np.hypot(np.diff(xs, axis=1), np.diff(ys, axis=1)).max(axis=1) / dt_s
+    else:
+        jump = np.zeros(xs.shape[0])
+    bad_pos = check & (coord > MAX_COORD_M)
+    bad_v = check & ~bad_pos & (vmax > PLAUSIBLE_MPS)
+    bad_jump = check & ~bad_pos & ~bad_v & (jump > PLAUSIBLE_MPS)
+    for i in np.nonzero(bad_pos)[0]:
+        whys[i].append(f"implausible position (|x| or |y| above {MAX_COORD_M:.0e} m)")
+        xs[i] = np.clip(xs[i, -1], -MAX_COORD_M, MAX_COORD_M)
+        ys[i] = np.clip(ys[i, -1], -MAX_COORD_M, MAX_COORD_M)
+    for i in np.nonzero(bad_v)[0]:
+        whys[i].append(f"implausible speed {float(vmax[i]):.3g} m/s")
+        v[i] = np.clip(v[i], 0.0, PLAUSIBLE_MPS)
+    for i in np.nonzero(bad_jump)[0]:
+        whys[i].append(f"implausible jump ({float(jump[i]):.3g} m/s between samples)")
+        xs[i] = xs[i, -1]
+        ys[i] = ys[i, -1]
+
+
+def _motion_batch(
+    xs: np.ndarray,
+    ys: np.ndarray,
+    psi: np.ndarray,
+    speed: np.ndarray,
+    dt_s: float,
+    check: np.ndarray,
+    whys: list[list[str]],
+) -> None:
+    """:func:`_motion_reasons` for every row where ``check`` (reasons appended in place)."""
+    k = max(1, min(speed.shape[1], int(round(0.5 / dt_s)) + 1))
+    med = np.median(speed[:, -k:], axis=1)
+    stationary = check & (med < STATIONARY_MPS)
+    dx, dy = xs[:, -1] - xs[:, 0], ys[:, -1] - ys[:, 0]
+    along = dx * np.cos(psi[:, -1]) + dy * np.sin(psi[:, -1])
+    chord = np.hypot(dx, dy)
+    reversing = check & ~stationary & (chord > 0.5) & (along < -0.5 * chord)
+    for i in np.nonzero(stationary)[0]:
+        whys[i].append(f"stationary (median speed {float(med[i]):.2f} m/s over 0.5 s)")
+    for i in np.nonzero(reversing)[0]:
+        whys[i].append(f"reversing (moved {float(chord[i]):.1f} m against its heading)")
+
+
 def encode_histories(
     histories: Sequence[History], lane_map: Any = None, *, lane_radius_m: float = 6.0
 ) -> Inputs:
@@ -321,27 +376,28 @@ def encode_histories(
     psi_log = np.zeros((n, steps))
     v_log = np.zeros((n, steps))
     valid_all = np.zeros((n, steps), bool)
-    whys: list[list[str]] = []
+    whys: list[list[str]] = [[] for _ in range(n)]
     dt_s = histories[0].dt_s if n else 0.1
     for i, h in enumerate(histories):
         if h.x.shape[0] != steps:
             raise ValueError(f"history {i} has {h.x.shape[0]} samples, the batch {steps}")
-        x, y, psi, v, valid, why = _fill_history(h)
-        if str(h.agent_type).lower() not in CAR_TYPES:
-            why.append(f"agent type {h.agent_type!r} is not a car")
-        if valid.any():
-            bad = _plausibility_reasons(x, y, v, h.dt_s)
-            why.extend(bad)
-            if bad and bad[0].startswith("implausible position"):
-                x = np.zeros_like(x) + np.clip(x[-1], -MAX_COORD_M, MAX_COORD_M)
-                y = np.zeros_like(y) + np.clip(y[-1], -MAX_COORD_M, MAX_COORD_M)
-            if bad and bad[0].startswith("implausible speed"):
-                v = np.clip(v, 0.0, PLAUSIBLE_MPS)
-            if bad and bad[0].startswith("implausible jump"):
-                x = np.zeros_like(x) + x[-1]
-                y = np.zeros_like(y) + y[-1]
-        xs[i], ys[i], psi_log[i], v_log[i], valid_all[i] = x, y, psi, v, valid
-        whys.append(why)
+    if n:
+        # the common case vectorised: complete, note-free histories need no filling
+        raw = [np.stack([h.x for h in histories]), np.stack([h.y for h in histories])]
+        raw += [np.stack([h.psi for h in histories]), np.stack([h.v for h in histories])]
+        fin = np.isfinite(raw[0]) & np.isfinite(raw[1]) & np.isfinite(raw[2]) & np.isfinite(raw[3])
+        simple = fin.all(axis=1) & np.array([not h.note for h in histories])
+        xs[simple], ys[simple], psi_log[simple] = raw[0][simple], raw[1][simple], raw[2][simple]
+        v_log[simple] = np.clip(raw[3][simple], 0.0, None)
+        valid_all[simple] = True
+        for i in np.nonzero(simple & (raw[3] < 0).any(axis=1))[0]:
+            whys[i].append("negative speed in the history (reversing?)")
+        for i in np.nonzero(~simple)[0]:
+            xs[i], ys[i], psi_log[i], v_log[i], valid_all[i], whys[i] = _fill_history(histories[i])
+        for i, h in enumerate(histories):
+            if str(h.agent_type).lower() not in CAR_TYPES:
+                whys[i].append(f"agent type {h.agent_type!r} is not a car")
+        _plausibility_batch(xs, ys, v_log, valid_all.any(axis=1), dt_s, whys)
     # causal kinematics: Savitzky–Golay derivatives over the history window only (the log's own
     # v and psi may be smoothed with future samples, so the model and the baselines do not use them,
     # except the heading of a car slower than 1 m/s, where motion says nothing about it)
@@ -367,9 +423,14 @@ def encode_histories(
         omega0 = np.zeros(n)
     anchor = np.stack([xs[:, -1], ys[:, -1], psi0], -1) if n else np.zeros((0, 3))
     hist_xy_map = np.stack([xs, ys], -1)
-    reasons: list[str] = []
     if n:
-        u, w = to_agent_frame(xs, ys, anchor[:, 0], anchor[:, 1], anchor[:, 2])
+        # smoothed positions (the same quadratic Savitzky–Golay fit as the speeds and headings): raw
+        # positions carry each recording's tracking noise (k733 jumps by half a metre between samples,
+        # k729 and the simulated logs are smooth), which a model learns as signal and then
+        # misreads on a recording it never saw
+        u, w = to_agent_frame(
+            _savgol(xs, 0, dt_s), _savgol(ys, 0, dt_s), anchor[:, 0], anchor[:, 1], anchor[:, 2]
+        )
         dpsi = wrap_angle(psi_c - anchor[:, 2:3])
         hist[:, :, 0] = u
         hist[:, :, 1] = w
@@ -378,19 +439,21 @@ def encode_histories(
         hist[:, :, 4] = speed
         hist[:, -1, 4] = v0
         hist[:, :, 5] = valid_all
-    for i in range(n):
-        why = whys[i]
-        if valid_all[i].any() and not any(r.startswith("implausible") for r in why):
-            why.extend(_motion_reasons(xs[i], ys[i], psi_log[i], speed[i], dt_s))
-        reasons.append("; ".join(why))
+    if n:
+        check = valid_all.any(axis=1) & np.array(
+            [not any(r.startswith("implausible") for r in why) for why in whys]
+        )
+        _motion_batch(xs, ys, psi_log, speed, dt_s, check, whys)
+    reasons = ["; ".join(why) for why in whys]
     lanes = np.zeros((n, N_LANES, LANE_POINTS, 2), np.float32)
     lane_valid = np.zeros((n, N_LANES), np.float32)
     map_flag = np.zeros(n, np.float32)
     if lane_map is not None and n:
+        pts_all, ok_all = candidate_lanes_batch(
+            lane_map, anchor[:, 0], anchor[:, 1], anchor[:, 2], radius_m=lane_radius_m
+        )
         for i in range(n):
-            pts, ok = candidate_lanes(
-                lane_map, anchor[i, 0], anchor[i, 1], anchor[i, 2], radius_m=lane_radius_m
-            )
+            pts, ok = pts_all[i], ok_all[i]
             if ok.any():
                 lanes[i] = pts
                 lane_valid[i] = ok

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["candidate_lanes", "N_LANES", "LANE_POINTS", "LANE_SPACING_M"]
+__all__ = ["candidate_lanes", "candidate_lanes_batch", "N_LANES", "LANE_POINTS", "LANE_SPACING_M"]
 
 #: Map input: this many candidate lane paths, each sampled at LANE_POINTS points LANE_SPACING_M apart
 #: (the model's input shape; ``features`` and ``model`` take them from here).
@@ -94,4 +94,98 @@ def candidate_lanes(
         pts[k, :, 0] = c * dx + s * dy
         pts[k, :, 1] = -s * dx + c * dy
         ok[k] = 1.0
+    return pts, ok
+
+
+def _segment_index(lane_map: Any) -> dict[str, np.ndarray] | None:
+    """The map's flat centreline-segment arrays (``common.maps.LaneMap``), or None for another map type."""
+    sg = getattr(lane_map, "_seg", None)
+    need = ("ax", "ay", "dx", "dy", "len", "s0", "psi", "lane")
+    if not isinstance(sg, dict) or not all(k in sg for k in need):
+        return None
+    return sg
+
+
+def candidate_lanes_batch(
+    lane_map: Any,
+    x: np.ndarray,
+    y: np.ndarray,
+    psi: np.ndarray,
+    *,
+    radius_m: float = 6.0,
+    max_lanes: int = 4,
+    max_heading_diff_rad: float = math.pi / 3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`candidate_lanes` for N agents at once: (N, N_LANES, LANE_POINTS, 2) and (N, N_LANES).
+
+    The distances from every agent to every centreline segment are one vectorised computation (in
+    chunks), instead of one ``lanes_near`` call per agent: the per-agent cost that made a batch of
+    one take milliseconds. The result is the same as calling :func:`candidate_lanes` per agent (a
+    test checks it); maps without the segment index fall back to that loop."""
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(-1)
+    psi = np.asarray(psi, np.float64).reshape(-1)
+    n = x.shape[0]
+    pts = np.zeros((n, N_LANES, LANE_POINTS, 2), np.float32)
+    ok = np.zeros((n, N_LANES), np.float32)
+    sg = _segment_index(lane_map)
+    if sg is None or sg["ax"].shape[0] == 0:
+        if sg is None:
+            for i in range(n):
+                pts[i], ok[i] = candidate_lanes(
+                    lane_map, x[i], y[i], psi[i], radius_m=radius_m, max_lanes=max_lanes
+                )
+        return pts, ok
+    finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(psi)
+    n_seg = sg["ax"].shape[0]
+    step = max(1, 1_000_000 // n_seg)
+    lane_of = sg["lane"]
+    for lo in range(0, n, step):
+        hi = min(n, lo + step)
+        sel = np.arange(lo, hi)[finite[lo:hi]]
+        if sel.size == 0:
+            continue
+        px = x[sel, None] - sg["ax"][None, :]
+        py = y[sel, None] - sg["ay"][None, :]
+        L = sg["len"][None, :]
+        u = np.clip((px * sg["dx"][None, :] + py * sg["dy"][None, :]) / np.maximum(L * L, 1e-12), 0.0, 1.0)
+        dist = np.hypot(px - u * sg["dx"][None, :], py - u * sg["dy"][None, :])
+        hd = np.abs((sg["psi"][None, :] - psi[sel, None] + math.pi) % (2 * math.pi) - math.pi)
+        good = (dist <= radius_m) & (hd <= max_heading_diff_rad)
+        rows, cols = np.nonzero(good)
+        if rows.size == 0:
+            continue
+        d_sel = dist[rows, cols]
+        s_sel = sg["s0"][cols] + u[rows, cols] * sg["len"][cols]
+        lanes_sel = lane_of[cols]
+        # per (agent, lane) the nearest segment, then per agent nearest lanes first (ties by lane id),
+        # exactly the order of LaneMap.lanes_near
+        order = np.lexsort((lanes_sel, d_sel, rows))
+        rows, d_sel, s_sel, lanes_sel = rows[order], d_sel[order], s_sel[order], lanes_sel[order]
+        key = rows.astype(np.int64) * (int(lane_of.max()) + 1) + lanes_sel
+        _, first = np.unique(key, return_index=True)
+        first = np.sort(first)  # keeps the (row, distance, lane) order
+        rows, d_sel, s_sel, lanes_sel = rows[first], d_sel[first], s_sel[first], lanes_sel[first]
+        bounds = np.searchsorted(rows, np.arange(sel.size + 1))
+        for r in range(sel.size):
+            a, b = bounds[r], bounds[r + 1]
+            if a == b:
+                continue
+            i = sel[r]
+            cands: list[tuple[float, np.ndarray]] = []
+            try:
+                for j in range(a, min(b, a + max_lanes)):
+                    for poly, cum in _branches(lane_map, int(lanes_sel[j])):
+                        cands.append((float(d_sel[j]), _resample(poly, float(s_sel[j]), cum)))
+                    if len(cands) >= N_LANES:
+                        break
+            except (ValueError, TypeError, KeyError, IndexError):
+                continue
+            cands.sort(key=lambda c: c[0])
+            c, s = math.cos(psi[i]), math.sin(psi[i])
+            for k, (_, p) in enumerate(cands[:N_LANES]):
+                dx, dy = p[:, 0] - x[i], p[:, 1] - y[i]
+                pts[i, k, :, 0] = c * dx + s * dy
+                pts[i, k, :, 1] = -s * dx + c * dy
+                ok[i, k] = 1.0
     return pts, ok

@@ -182,7 +182,9 @@ class Predictor:
             raise WeightsError(f"{path}: not a predictor safetensors file ({exc})") from exc
         errs = {k: state.pop(k) for k in list(state) if k.startswith("margin_errors.")}
         calib_t = {k: state.pop(k) for k in list(state) if k.startswith("calib.")}
-        spec = ModelSpec(**card["spec"])
+        spec_d = dict(card["spec"])
+        spec_d.setdefault("output", "residual")  # files written before the kinematic output
+        spec = ModelSpec(**spec_d)
         want = (
             int(round(cfg.predictor.history_s / cfg.predictor.dt_s)) + 1,
             int(round(cfg.predictor.horizon_s / cfg.predictor.dt_s)),
