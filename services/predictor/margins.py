@@ -11,7 +11,19 @@ collected over every step of the horizon. With percentile p:
 
 The bound of one prediction is ``D_a = [min_t a_pred - a_lo_margin, max_t a_pred + a_hi_margin]``
 and ``D_omega = [-omega_margin, omega_margin]``, both intersected with the physical limits
-(``limits.a_h_mps2``, ``limits.omega_h_max_radps``). Every margin is monotone in p.
+(``limits.a_h_mps2``, ``limits.omega_h_max_radps``). Every margin is monotone in p. These global
+margins are what weights without a calibration set get.
+
+**Conditional margins** (:class:`ConditionalMargins`, issue 18) replace them when the weights carry a
+held-out ``CalibrationSet``: split conformal per condition cell — speed band (stopped below 0.5 m/s),
+map features, history band (a new track), mode-spread band — with the finite-sample quantile
+ceil((n+1) target)/n, a coarser parent cell where a cell has too few windows (never across
+stopped/moving or history bands: a stopped car or a new track is never bounded by other cars' errors),
+and no cell at all meaning the full bound. The score is the envelope over the BRT horizon (not the
+model's): the bound [min a_pred - m_lo, max a_pred + m_hi] must hold the whole true profile, which is
+what an interval BRT assumes; per horizon step h the margins are non-decreasing by construction.
+Coverage is reported per condition (:func:`coverage_by_condition`) and leave-one-recording-out
+(:func:`crossfit_coverage`).
 """
 
 from __future__ import annotations
@@ -523,8 +535,12 @@ def crossfit_coverage(
 ) -> dict[str, Any]:
     """Leave one recording out: margins fitted on the other recordings, coverage measured on the one
     left out; per recording and pooled over all of them (per condition). Windows of a recording are
-    never in the set that calibrates their own bound."""
-    rec = np.asarray(cs.recording)
+    never in the set that calibrates their own bound. A recording is the part of a log name before
+    its first "/" (``k729_2022-03-16/vehicle_tracks_003`` belongs to ``k729_2022-03-16``), so the
+    files of one intersection are left out together."""
+    names = [str(r).split("/")[0] for r in cs.recordings]
+    group_names = sorted(set(names))
+    rec = np.asarray([group_names.index(names[i]) for i in np.asarray(cs.recording)], dtype=np.int64)
     per: dict[str, Any] = {}
     pooled: list[dict[str, np.ndarray]] = []
     masks: list[np.ndarray] = []
@@ -534,7 +550,7 @@ def crossfit_coverage(
             raise ValueError("crossfit coverage needs at least two recordings")
         cm = fit_conditional_margins(cs.subset(~test), coverage_target, horizon_s, min_samples)
         held = cs.subset(test)
-        per[cs.recordings[r]] = coverage_by_condition(cm, held, a_limits_mps2, omega_max_radps)["overall"]
+        per[group_names[r]] = coverage_by_condition(cm, held, a_limits_mps2, omega_max_radps)["overall"]
         pooled.append(window_coverage(cm, held, a_limits_mps2, omega_max_radps))
         masks.append(test)
     order = np.concatenate([np.nonzero(m)[0] for m in masks])

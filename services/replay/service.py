@@ -185,10 +185,10 @@ class Replayer:
         )
 
     def _on_verdict(self, sample: Any) -> None:
-        from nabrt.common.messages import MessageError, Verdict
+        from nabrt.common.messages import MessageError, verdicts_of
 
         try:
-            vs = (Verdict.from_wire(sample.payload.to_bytes()),)
+            vs = verdicts_of(sample.payload.to_bytes())  # a VerdictBatch (H3) or a single Verdict
         except MessageError:
             return
         for v in vs:
@@ -225,14 +225,12 @@ class Replayer:
             return True
 
     def _publish_frame(self, frame: Any) -> None:
-        from nabrt.common import keys
         from nabrt.common import zenoh_runtime as zr
 
         present = pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs)
-        for plan in plans_for_frame(self.log, frame, present, self.cfg):
-            shard = keys.shard_of(keys.track_key(frame.log, plan.track_id), self.cfg.service.n_shards)
-            zr.put(self.session, keys.plan(self.run, shard, frame.log, plan.track_id), plan, zr.QOS_OUTPUT)
-        zr.put(self.session, keys.frames(self.run, frame.log), frame, zr.QOS_STREAM)
+        plans = plans_for_frame(self.log, frame, present, self.cfg)
+        # routed (H3): one PlanBatch per shard, then a copy of the frame per active shard
+        zr.publish_frame(self.session, self.run, frame, plans, self.pairs, self.cfg.service.n_shards)
 
     # -- the replay ---------------------------------------------------------------------------
     def run_replay(self, wait: bool = False, wait_timeout_s: float | None = None) -> ReplayResult:
@@ -582,10 +580,10 @@ class FleetReplay:
         )
 
     def _on_verdict(self, sample: Any) -> None:
-        from nabrt.common.messages import MessageError, Verdict
+        from nabrt.common.messages import MessageError, verdicts_of
 
         try:
-            vs = (Verdict.from_wire(sample.payload.to_bytes()),)
+            vs = verdicts_of(sample.payload.to_bytes())  # a VerdictBatch (H3) or a single Verdict
         except MessageError:
             return
         for v in vs:
