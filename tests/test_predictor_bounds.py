@@ -19,6 +19,7 @@ from nabrt.services.predictor.logic import Predictor
 from nabrt.services.predictor.margins import (
     Conditions,
     Margins,
+    _starts,
     conformal_quantile,
     coverage_by_condition,
     crossfit_coverage,
@@ -61,8 +62,15 @@ def test_coverage_within_two_points_overall_and_per_condition(calib: Calibration
     assert report["overall"]["full_bound_share"] == 0.0
     for name, r in report.items():
         assert r["windows"] > 1000, name
+        if name == "stopped":  # the start-up bound also holds the moving-off windows: at least the target
+            assert r["coverage_a"] >= target - 0.02, (name, r)
+            continue
         assert abs(r["coverage_a"] - target) <= 0.02, (name, r)
         assert abs(r["coverage_omega"] - target) <= 0.02 or name.startswith("mode spread"), (name, r)
+    test = synthetic(30000, 1)
+    moving_off = test.subset((test.speed0_mps < 0.5) & _starts(test, 20, np.ones(len(test), bool)))
+    assert len(moving_off) > 500
+    assert coverage_by_condition(cm, moving_off, *WIDE)["overall"]["coverage_a"] >= target - 0.02
     # tight where the model is sure: the noisiest condition gets the widest bound
     assert (
         report["new track (history < 1 s)"]["mean_a_width_mps2"] > report["full history"]["mean_a_width_mps2"]
