@@ -3,7 +3,10 @@
 Histories are real: every vehicle window of the k733 recording (history_s before t0); a batch is
 the first N of them. The timed call is ``Predictor.predict(histories, lane_map)`` — encoding, the
 model, kinematics, bounds and output objects, i.e. what the service does per frame. Each
-(batch size, map) point is run ``--runs`` times after one warm-up; the median is reported.
+(batch size, map) point is run ``--runs`` times after one warm-up; the median is reported, with
+the share of the median call spent encoding (features + lanes) and in the forward pass, so a fixed
+per-call cost shows up at batch 1. The machine's load average is recorded: on a shared machine
+the numbers are lower bounds.
 
     .venv/bin/python benchmarks/bench_predictor.py [--runs 7] [--json benchmarks/results/predictor.json]
 """
@@ -37,6 +40,7 @@ def main() -> int:
     from nabrt.common.logs import load_log
     from nabrt.common.maps import load_map_for_log
     from nabrt.services.predictor.dataset import windows_from_log
+    from nabrt.services.predictor.features import encode_histories
     from nabrt.services.predictor.logic import Predictor
 
     cfg = load_config()
@@ -58,7 +62,17 @@ def main() -> int:
                 pred.predict(batch, m)
                 times.append(time.perf_counter() - t0)
             med = statistics.median(times)
+            enc_t, fwd_t = [], []
+            for _ in range(args.runs):
+                t0 = time.perf_counter()
+                inp = encode_histories(batch, m)
+                t1 = time.perf_counter()
+                pred.run_model(inp)
+                enc_t.append(t1 - t0)
+                fwd_t.append(time.perf_counter() - t1)
             row = {
+                "encode_median_s": statistics.median(enc_t),
+                "forward_median_s": statistics.median(fwd_t),
                 "batch": n,
                 "map": use_map,
                 "median_s": med,
@@ -70,7 +84,8 @@ def main() -> int:
             results.append(row)
             print(
                 f"map={'yes' if use_map else 'no ':3s} batch={n:5d}  median {med * 1000:9.2f} ms  "
-                f"{n / med:9.0f} agents/s  (runs {args.runs}, min {min(times) * 1000:.2f} ms)"
+                f"{n / med:9.0f} agents/s  (runs {args.runs}, min {min(times) * 1000:.2f} ms; encode "
+                f"{row['encode_median_s'] * 1000:.2f} ms, forward {row['forward_median_s'] * 1000:.2f} ms)"
             )
     out = {
         "benchmark": "predictor_batched_inference",
@@ -82,6 +97,7 @@ def main() -> int:
             "torch": torch.__version__,
         },
         "model_version": pred.model_version,
+        "load_average": os.getloadavg(),
         "results": results,
     }
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

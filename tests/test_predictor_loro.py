@@ -122,3 +122,40 @@ def test_short_history_gets_a_real_prediction():
     assert 12.0 < o.path_xy[20, 0] < 20.0 and abs(o.path_xy[20, 1]) < 2.0  # 2 s at ~8 m/s
     groups = window_groups(inp)
     assert groups["moving"].all()
+
+
+def test_calibration_covers_stopped_new_and_off_map_cars_but_not_reversing():
+    from nabrt.common.logs import load_log
+    from nabrt.common.maps import load_map_for_log
+    from nabrt.services.predictor.dataset import windows_from_log
+    from nabrt.services.predictor.model import ModelSpec, TrajectoryNet
+
+    from predictor_helpers import K733
+
+    p = load_config().predictor
+    lg = load_log(K733)
+    w = windows_from_log(lg, p.history_s, p.horizon_s, p.dt_s, stride=5, min_history_s=0.2)
+    maps = {lg.name: load_map_for_log(K733)}
+    inputs = encode_windows(w, maps)
+    cal = collect_calibration(
+        TrajectoryNet(ModelSpec(hidden=16, lane_hidden=8)).eval(), w, maps, inputs=inputs
+    )
+    assert (cal.speed0_mps < 0.5).sum() > 20  # stopped cars: start-up is calibrated
+    assert ((cal.history_s < 1.0) & (cal.history_s >= 0.2 - 1e-9)).sum() > 20  # new tracks
+    assert cal.used_map.any() and (~cal.used_map).any()  # on and off the map
+    assert set(np.round(cal.history_s, 1)) <= {round(0.1 * k, 1) for k in range(2, 11)}
+    excluded = sum(any(x in r for x in ("reversing", "implausible")) for r in inputs.reasons)
+    assert len(cal) == len(w) - excluded
+    # heading-rate errors only where the true speed is at least 1 m/s
+    slow = (
+        w.true_speed[
+            [
+                i
+                for i, r in enumerate(inputs.reasons)
+                if not any(x in r for x in ("reversing", "implausible"))
+            ],
+            1:,
+        ]
+        < 1.0
+    )
+    assert np.isnan(cal.e_omega[slow]).all() and np.isfinite(cal.e_omega[~slow]).all()

@@ -54,7 +54,8 @@ def register(sub) -> None:
         default=None,
         help="output .safetensors (default: services/predictor/weights/model.safetensors)",
     )
-    t.add_argument("--epochs", type=int, default=24)
+    t.add_argument("--epochs", type=int, default=16)
+    t.add_argument("--sim-stride", type=int, default=6, help="thin simulated logs' windows (default 6)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: shared machines)")
     t.add_argument("--modes", type=int, default=3, help="trajectory modes (default 3)")
@@ -81,7 +82,7 @@ def register(sub) -> None:
     c.add_argument("--epochs", type=int, default=None)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--threads", type=int, default=1)
-    c.add_argument("--sim-stride", type=int, default=None, help="thin simulated logs' windows (default 4)")
+    c.add_argument("--sim-stride", type=int, default=None, help="thin simulated logs' windows (default 6)")
     c.add_argument("--no-map", action="store_true", help="without map features")
     c.add_argument(
         "--calibration", metavar="FILE", default=None, help="also write the held-out CalibrationSet"
@@ -128,6 +129,7 @@ def _train(args: argparse.Namespace) -> int:
         n_modes=args.modes,
         hidden=args.hidden,
         max_windows=args.max_windows,
+        sim_stride=args.sim_stride,
     )
     try:
         card = train(

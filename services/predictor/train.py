@@ -53,7 +53,7 @@ class TrainSettings:
     def __init__(
         self,
         *,
-        epochs: int = 24,
+        epochs: int = 16,
         batch: int = 256,
         lr: float = 2e-3,
         weight_decay: float = 1e-4,
@@ -70,7 +70,7 @@ class TrainSettings:
         threads: int = 1,
         max_windows: int | None = None,
         stride: int = 1,
-        sim_stride: int = 4,
+        sim_stride: int = 6,
         min_history_s: float = 0.2,
         ml_weight: float = 1.0,
     ) -> None:
