@@ -339,7 +339,7 @@ def _scores(cs: Any, horizon_steps: int) -> tuple[np.ndarray, np.ndarray, np.nda
     h = horizon_steps
     a_p = np.asarray(cs.a_pred, np.float64)[:, :h]
     a_t = np.asarray(cs.a_true, np.float64)[:, :h]
-    ok = np.isfinite(a_p).all(axis=1) & np.isfinite(a_t).all(axis=1)
+    ok = np.asarray(np.isfinite(a_p).all(axis=1) & np.isfinite(a_t).all(axis=1), dtype=bool)
     a_p, a_t = np.where(ok[:, None], a_p, 0.0), np.where(ok[:, None], a_t, 0.0)
     s_hi = _cummax(a_t) - _cummax(a_p)
     s_lo = -_cummax(-a_p) + _cummax(-a_t)  # min a_pred - min a_true
