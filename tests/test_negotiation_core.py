@@ -252,3 +252,177 @@ def test_polyline_agrees_with_common_frenet() -> None:
     x, y = fp.to_cartesian(s, np.zeros_like(s))
     np.testing.assert_allclose(pl.positions(s), np.stack([x, y], axis=1), atol=1e-9)
     assert pl.length_m == pytest.approx(fp.length)
+
+
+# ------------------------------------------------------------------ the compiled frame kernel
+def _frames(cfg, path, spec, t_range_ms, max_frames):
+    """(frame, [(ego, other)], [(HumanInput, RobotPlan)]) of the first frames with pairs."""
+    from nabrt.common.identity import pair_steps_of_frame
+    from nabrt.services.negotiation.logic import inputs_from_messages
+
+    from negotiation_helpers import log_stream
+
+    pairs, stream = log_stream(cfg, path, spec, t_range_ms=t_range_ms)
+    out = []
+    for frame, preds, plans in stream:
+        present = [
+            (e, o)
+            for e, o in pair_steps_of_frame((a.track_id for a in frame.agents), pairs)
+            if o in preds and e in plans
+        ]
+        if present:
+            out.append(
+                (frame, present, [inputs_from_messages(frame, e, o, preds[o], plans[e]) for e, o in present])
+            )
+    out.sort(key=lambda f: -len(f[1]))  # the busiest frames: cars shared by pairs
+    return pairs, stream, out[:max_frames]
+
+
+def _real_sets():
+    from negotiation_helpers import K729_004, K733
+
+    cfg = load_config(env={})
+    return cfg, [
+        _frames(cfg, K729_004, "auto", None, 25),
+        _frames(cfg, K733, "interacting", (30000, 34000), 25),
+    ]
+
+
+@pytest.fixture(scope="module")
+def real_frames():
+    return _real_sets()
+
+
+def test_kernel_game_equals_reference_on_real_frames(real_frames) -> None:
+    """k729 file 004 (auto pairs) and k733: every pair of each frame through the compiled kernel
+    (per-car rollouts shared) and through the numpy reference, pair by pair."""
+    from nabrt.services.negotiation.logic import NegotiationModel
+
+    cfg, sets = real_frames
+    mk, mn = NegotiationModel(cfg, backend="kernel"), NegotiationModel(cfg, backend="numpy")
+    n = shared = 0
+    for _, _, frames in sets:
+        for _, present, items in frames:
+            shared += 2 * len(items) - len({o for _, o in present}) - len({e for e, _ in present})
+            for a, b in zip(mk.games(items), mn.games(items)):
+                assert type(a) is type(b)
+                if isinstance(a, Exception):
+                    continue
+                n += 1
+                scale = max(1.0, float(np.abs(b.q_follower).max()))
+                np.testing.assert_allclose(a.q_follower, b.q_follower, rtol=0, atol=1e-4 * scale)
+                np.testing.assert_allclose(a.q_leader, b.q_leader, rtol=0, atol=1e-4 * scale)
+                np.testing.assert_allclose(a.p_follower, b.p_follower, rtol=0, atol=1e-6)
+                np.testing.assert_allclose(a.p_leader, b.p_leader, rtol=0, atol=1e-6)
+                assert a.controllers.bound_mps2 == b.controllers.bound_mps2
+                assert a.human_v0_mps == b.human_v0_mps
+    assert n > 150 and shared > 0  # real frames, and some cars in several pairs
+
+
+def test_kernel_stage_beliefs_and_selections_equal_reference(real_frames) -> None:
+    """The whole stage over the k729 stream (beliefs carried across frames): identical kept sets,
+    entries and degradations; beliefs equal to round-off (the stored policies are float32)."""
+    from nabrt.common.identity import pair_steps_of_frame
+    from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
+
+    cfg, sets = real_frames
+    pairs, stream, _ = sets[0]
+    sk = NegotiationStage(NegotiationModel(cfg, backend="kernel"))
+    sn = NegotiationStage(NegotiationModel(cfg, backend="numpy"))
+    n = updated = 0
+    for frame, preds, plans in stream[:120]:
+        present = pair_steps_of_frame((a.track_id for a in frame.agents), pairs)
+        sk.observe(frame)
+        sn.observe(frame)
+        ok = sk.negotiate(frame, present, preds, plans)
+        on = sn.negotiate(frame, present, preds, plans)
+        assert ok.keys() == on.keys()
+        for key, (a, _) in ok.items():
+            b = on[key][0]
+            assert a.kept == b.kept and a.entries == b.entries and a.degraded == b.degraded
+            assert a.belief_leader == pytest.approx(b.belief_leader, abs=1e-6)
+            assert a.updated == b.updated and a.observed_index == b.observed_index
+            n += 1
+            updated += a.updated
+    assert n > 150 and updated > 50
+
+
+def test_kernel_speed_profiles_are_bit_identical() -> None:
+    from nabrt.services.negotiation import kernel
+    from nabrt.services.negotiation.game import speed_profiles_tm
+
+    rng = np.random.default_rng(11)
+    unit = rng.uniform(0.0, 1.0, size=(21, 37))
+    lo, width = np.array([-5.0, -1.0, 0.5]), np.array([8.0, 2.5, 0.0])
+    v0 = np.array([0.0, 3.0, 17.9])
+    v, s, a = kernel.speed_profiles(v0, lo, width, unit, 0.1, 18.0)
+    prof = unit[:, None, :] * width[None, :, None] + lo[None, :, None]
+    rv, rs, ra = speed_profiles_tm(np.repeat(v0, 37), prof.reshape(21, -1), 0.1, 18.0)
+    assert np.array_equal(v, rv) and np.array_equal(s, rs) and np.array_equal(a, ra)
+
+
+def test_frame_kernel_matches_brute_force() -> None:
+    """Random sets near and far (pruned), several pairs sharing cars: q_f, q_l and the best
+    response against a direct float64 computation of every feature."""
+    from nabrt.services.negotiation import kernel
+
+    rng = np.random.default_rng(12)
+    H, E, K, M, n1 = 3, 2, 30, 25, 21
+    base = np.array([2500.0, -1300.0])
+    hxy = base + np.cumsum(rng.normal(0, 0.8, size=(H, n1, K, 2)), axis=1)
+    hxy[:, 0] = hxy[:, 0, :1]
+    rxy = base + np.array([6.0, 1.0]) + np.cumsum(rng.normal(0, 0.8, size=(E, n1, M + 1, 2)), axis=1)
+    rxy[:, 0] = rxy[:, 0, :1]
+    rxy[1] += 400.0  # ego 1 is far from everyone: the whole pair is pruned
+    own_h, own_r = rng.normal(size=(H, K)), rng.normal(size=(E, M))
+    ph, pe = np.array([0, 1, 2, 0, 2]), np.array([0, 0, 0, 1, 1])
+    th_h, th_r = np.array([-40.0, -100.0]), np.array([-30.0, -80.0])
+    q_f, q_l, br = kernel.frame_games(
+        hxy[..., 0], hxy[..., 1], rxy[..., 0], rxy[..., 1], own_h, own_r, ph, pe, th_h, th_r, 6.0, 3.0
+    )
+    for p, (h, e) in enumerate(zip(ph, pe)):
+        d2 = ((hxy[h][:, :, None] - rxy[e][:, None, :]) ** 2).sum(-1)  # (n1, K, M+1)
+        prox = np.maximum(0.0, 1.0 - d2 / 36.0).mean(0)
+        coll = (d2.min(0) <= 9.0).astype(float)
+        ih = th_h[0] * prox + th_h[1] * coll
+        qr = own_r[e][None, :] + th_r[0] * prox[:, :M] + th_r[1] * coll[:, :M]
+        np.testing.assert_allclose(q_f[p], own_h[h] + ih[:, M], atol=1e-4)
+        ref_br = np.argmax(qr, axis=1)
+        top2 = np.sort(qr, axis=1)[:, -2:]
+        clear = top2[:, 1] - top2[:, 0] > 1e-3
+        assert np.array_equal(br[p][clear], ref_br[clear])
+        np.testing.assert_allclose(q_l[p], own_h[h] + ih[np.arange(K), br[p]], atol=1e-4)
+    assert np.array_equal(q_f[3:], own_h[[0, 2]]) and np.array_equal(q_l[3:], own_h[[0, 2]])
+    assert not np.allclose(q_f[:3], own_h)  # the near pairs do interact
+
+
+def test_kernel_conflict_terms_equal_reference(real_frames) -> None:
+    """With the conflict weights (rewards' conflict, takes_way, gives_way) non-zero, the kernel's
+    conflict terms equal the reference's rewards.pair_conflict_features on real frames."""
+    from nabrt.services.negotiation import rewards
+    from nabrt.services.negotiation.logic import NegotiationModel
+
+    if "conflict" not in rewards.FEATURES:
+        pytest.skip("this rewards.py has no conflict features")
+    cfg, sets = real_frames
+    w0 = RewardWeights.defaults(1.0)
+    wh, wr = w0.human.copy(), w0.robot.copy()
+    for f, v in (("conflict", -8.0), ("takes_way", -5.0), ("gives_way", 2.0)):
+        wh[rewards.FEATURES.index(f)] = v
+        wr[rewards.FEATURES.index(f)] = 0.5 * v - 1.0
+    w = RewardWeights(wh, wr, 1.0)
+    assert w.uses_conflict
+    mk, mn = NegotiationModel(cfg, w, backend="kernel"), NegotiationModel(cfg, w, backend="numpy")
+    base = NegotiationModel(cfg, w0, backend="kernel")
+    n = changed = 0
+    for _, _, frames in sets:
+        for _, _, items in frames[:15]:
+            for a, b, c in zip(mk.games(items), mn.games(items), base.games(items)):
+                if isinstance(a, Exception):
+                    continue
+                n += 1
+                np.testing.assert_allclose(a.q_follower, b.q_follower, rtol=0, atol=1e-4)
+                np.testing.assert_allclose(a.q_leader, b.q_leader, rtol=0, atol=1e-4)
+                np.testing.assert_allclose(a.p_leader, b.p_leader, rtol=0, atol=1e-6)
+                changed += not np.allclose(a.q_follower, c.q_follower)
+    assert n > 50 and changed > 0  # some pairs have a conflict point, and it counts

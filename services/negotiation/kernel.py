@@ -63,10 +63,17 @@ log = logging.getLogger(__name__)
 
 #: the interaction features the kernel computes, in the order of ``rewards.FEATURES`` after the own
 #: ones; the weight vectors it takes always have all of them (a model without the conflict terms
-#: passes zeros there, and ``kernel_matches`` accepts its shorter feature list)
-INTERACTION_FEATURES = ("proximity", "collision", "conflict", "takes_way", "gives_way")
+#: passes zeros there); see ``kernel_matches`` for features it lacks
+INTERACTION_FEATURES = (
+    "proximity",
+    "collision",
+    "conflict",
+    "takes_way",
+    "gives_way",
+    "box_proximity",
+    "contact",
+)
 N_INTERACTION = len(INTERACTION_FEATURES)
-_KERNEL_FEATURE_SETS = (INTERACTION_FEATURES[:2], INTERACTION_FEATURES)
 #: a pair's conflict flag: no conflict point; the human first at constant speeds; the robot first
 NO_CONFLICT, HUMAN_FIRST, ROBOT_FIRST = 0, 1, 2
 
@@ -115,13 +122,52 @@ def _accumulate(acc, qmax, rxn, ryn, x, y, R2, n_cols):  # pragma: no cover - co
 
 
 @_inline
-def _interaction_q_all(qr, acc, qmax, th, inv_norm, coll_level, n_cols):  # pragma: no cover - compiled
-    """qr[m] += theta . (proximity, collision) of every column m < n_cols: proximity = mean hinge /
-    R^2; collision = 1 if the centres came within r_c (hinge >= R^2 - r_c^2) at any grid time."""
+def _accumulate_box(
+    bacc, gmin, rxn, ryn, urxn, uryn, x, y, uhx, uhy, L, W, inv_G, n_cols
+):  # pragma: no cover
+    """One time step of the box terms (``rewards.box_features``): the gap g between the cars'
+    boxes in the human's frame (the other's centre and heading rotated by the human's heading),
+    ``clip(1 - g / G, 0, 1)`` summed (``bacc``) and the smallest g (``gmin``, contact if <= 0)."""
+    one = np.float32(1.0)
+    half = np.float32(0.5)
+    for m in range(n_cols):
+        dx = rxn[m] - x
+        dy = ryn[m] - y
+        rel_x = dx * uhx + dy * uhy
+        rel_y = dy * uhx - dx * uhy
+        c = abs(urxn[m] * uhx + uryn[m] * uhy)
+        sn = abs(uryn[m] * uhx - urxn[m] * uhy)
+        ex = half * L + half * (c * L + sn * W)
+        ey = half * W + half * (sn * L + c * W)
+        gx = abs(rel_x) - ex
+        gy = abs(rel_y) - ey
+        g = gx if gx > gy else gy
+        b = one - g * inv_G
+        b = b if b > 0 else _F32_0
+        b = b if b < one else one
+        bacc[m] += b
+        gmin[m] = gmin[m] if gmin[m] < g else g
+
+
+@_inline
+def _interaction_q_all(
+    qr, acc, qmax, bacc, gmin, th, inv_norm, coll_level, inv_n1, n_cols
+):  # pragma: no cover
+    """qr[m] += theta . (proximity, collision, box_proximity, contact) of every column m < n_cols:
+    proximity = mean hinge / R^2; collision = 1 if the centres came within r_c (hinge >= R^2 -
+    r_c^2) at any grid time; box_proximity = mean of the box term; contact = 1 if the boxes
+    touched (g <= 0) at any grid time."""
     t0 = th[0] * inv_norm
     t1 = th[1]
+    t5 = th[5] * inv_n1
+    t6 = th[6]
     for m in range(n_cols):
-        qr[m] += t0 * acc[m] + (t1 if qmax[m] >= coll_level else 0.0)
+        qr[m] += (
+            t0 * acc[m]
+            + (t1 if qmax[m] >= coll_level else 0.0)
+            + t5 * bacc[m]
+            + (t6 if gmin[m] <= 0 else 0.0)
+        )
 
 
 @_inline
@@ -149,7 +195,7 @@ def _conflict_q_all(qr, th, t_h, t_r, flag, tau_c, horizon, n_cols):  # pragma: 
 @_jit()
 def _frame_games(
     hx, hy, rx, ry, own_h, own_r, extra_h, extra_r, ph, pe, th_h, th_r, R2, coll_level,
-    flags, t_h, t_r, tau_c, horizon, q_f, q_l, br,
+    flags, t_h, t_r, tau_c, horizon, uhx, uhy, urx, ury, box, q_f, q_l, br,
 ):  # fmt: skip  # pragma: no cover - compiled
     H, n1, K = hx.shape
     M1 = rx.shape[2]
@@ -159,6 +205,20 @@ def _frame_games(
     inv_norm = 1.0 / (R2 * n1)
     acc = np.empty(M1, np.float32)
     qmax = np.empty(M1, np.float32)
+    bacc = np.zeros(M1, np.float32)
+    gmin = np.full(M1, np.inf, np.float32)
+    # box terms: box = (use, L, W, G); a human point farther than Rb from the robot set's box has
+    # g >= G against every column (g >= max(|dx|, |dy|) - E, E = (L + sqrt(L^2 + W^2)) / 2), so
+    # it adds nothing; the set-level skip is the reference's (boxes L + G apart in x or y)
+    use_box = box[0] != 0.0
+    Lf, Wf = np.float32(box[1]), np.float32(box[2])
+    inv_G = np.float32(1.0 / box[3])
+    Rb = np.sqrt(2.0) * (0.5 * (box[1] + np.sqrt(box[1] ** 2 + box[2] ** 2)) + box[3])
+    Rb2 = Rb * Rb
+    reach_b = box[1] + box[3]
+    inv_n1 = 1.0 / n1
+    prox_on = np.zeros(n1, np.bool_)
+    box_on = np.zeros(n1, np.bool_)
     qr = np.empty(M1)
     qh = np.empty(M1)
     bx0 = np.empty(n1, np.float32)
@@ -192,7 +252,9 @@ def _frame_games(
                 d1 = d1 if d1 > hyn[k] else hyn[k]
             gx = max(0.0, max(a0 - c1, c0 - a1))
             gy = max(0.0, max(b0 - d1, d0 - b1))
-            if gx * gx + gy * gy < R2:
+            prox_on[n] = gx * gx + gy * gy < R2
+            box_on[n] = use_box and not (gx > reach_b or gy > reach_b)
+            if prox_on[n] or box_on[n]:
                 active[n_act] = n
                 n_act += 1
         # the robot's best reply where nothing of the human's controller matters to it
@@ -206,15 +268,26 @@ def _frame_games(
             for m in range(M1):
                 acc[m] = 0.0
                 qmax[m] = 0.0
+            if use_box:
+                for m in range(M1):
+                    bacc[m] = 0.0
+                    gmin[m] = np.inf
             for i in range(n_act):
                 n = active[i]
                 x = hx[h, n, k]
                 y = hy[h, n, k]
                 gx = max(0.0, max(bx0[n] - x, x - bx1[n]))
                 gy = max(0.0, max(by0[n] - y, y - by1[n]))
-                if gx * gx + gy * gy < R2:
+                d2 = gx * gx + gy * gy
+                if prox_on[n] and d2 < R2:
                     hit = True
                     _accumulate(acc, qmax, rx[e, n], ry[e, n], x, y, R2f, M1)
+                if box_on[n] and d2 < Rb2:
+                    hit = True
+                    _accumulate_box(
+                        bacc, gmin, rx[e, n], ry[e, n], urx[e, n], ury[e, n], x, y,
+                        uhx[h, n, k], uhy[h, n, k], Lf, Wf, inv_G, M1,
+                    )  # fmt: skip
             if not hit and flag == 0:  # every feature of this controller is 0 against every column
                 q_f[p, k] = base
                 q_l[p, k] = base
@@ -226,8 +299,8 @@ def _frame_games(
             qr[M] = 0.0
             for m in range(M1):
                 qh[m] = 0.0
-            _interaction_q_all(qr, acc, qmax, th_r, inv_norm, coll_level, M1)
-            _interaction_q_all(qh, acc, qmax, th_h, inv_norm, coll_level, M1)
+            _interaction_q_all(qr, acc, qmax, bacc, gmin, th_r, inv_norm, coll_level, inv_n1, M1)
+            _interaction_q_all(qh, acc, qmax, bacc, gmin, th_h, inv_norm, coll_level, inv_n1, M1)
             if flag != 0:
                 _conflict_q_all(qr, th_r, t_h[p, k], t_r[p], flag, tau_c, horizon, M1)
                 _conflict_q_all(qh, th_h, t_h[p, k], t_r[p], flag, tau_c, horizon, M1)
@@ -299,9 +372,18 @@ def available() -> bool:
     return _HAVE_NUMBA
 
 
-def kernel_matches(features: tuple[str, ...], n_own: int) -> bool:
-    """Whether the kernel computes exactly the interaction features of ``features[n_own:]``."""
-    return tuple(features[n_own:]) in _KERNEL_FEATURE_SETS
+def kernel_matches(
+    features: tuple[str, ...], n_own: int, weights: tuple[np.ndarray, ...] | None = None
+) -> bool:
+    """Whether the kernel computes the game of these features: every interaction feature
+    (``features[n_own:]``) is one of ``INTERACTION_FEATURES``, or weighs 0 in all of ``weights``
+    (then it adds nothing to any Q, and leaving it out is exact)."""
+    extra = [i for i, f in enumerate(features) if i >= n_own and f not in INTERACTION_FEATURES]
+    if not extra:
+        return True
+    if weights is None:
+        return False
+    return all(float(np.asarray(w, dtype=np.float64).reshape(-1)[i]) == 0.0 for w in weights for i in extra)
 
 
 def frame_games(
@@ -320,12 +402,15 @@ def frame_games(
     extra_h: np.ndarray | None = None,
     extra_r: np.ndarray | None = None,
     conflict: tuple[np.ndarray, np.ndarray, np.ndarray, float, float] | None = None,
+    box: tuple[np.ndarray, np.ndarray, float, float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(q_f, q_l, br), each (P, K), of every pair of one frame; see the module docstring.
 
     ``th_h``/``th_r``: beta w of ``INTERACTION_FEATURES`` (a shorter vector is padded with zeros),
     the robot's seen from the human's side (its takes_way and gives_way weights swapped).
     ``conflict``: (flags (P,), t_h (P, K), t_r (P, M+1), tau_c_s, horizon_s), or None for none.
+    ``box``: (u_h (H, N+1, K), u_r (E, N+1, M+1) unit headings as complex ``cos + i sin``,
+    car_length_m, car_width_m, box_gap_m), or None: no box terms.
     """
     if not _HAVE_NUMBA:
         raise RuntimeError("the compiled negotiation kernel needs numba")
@@ -360,6 +445,19 @@ def frame_games(
         tau_c, horizon = float(conflict[3]), float(conflict[4])
         if not tau_c > 0:
             raise ValueError(f"conflict tau must be > 0, got {tau_c}")
+    if box is None:
+        uhx = uhy = np.zeros((1, 1, 1), f32)
+        urx = ury = np.zeros((1, 1, 1), f32)
+        box_p = np.array([0.0, 1.0, 1.0, 1.0])
+    else:
+        uh, ur = np.asarray(box[0]), np.asarray(box[1])
+        if uh.shape != (H, n1, K) or ur.shape != (E, n1, M1):
+            raise ValueError(f"heading arrays {uh.shape}, {ur.shape} do not fit the positions")
+        uhx, uhy = np.ascontiguousarray(uh.real, f32), np.ascontiguousarray(uh.imag, f32)
+        urx, ury = np.ascontiguousarray(ur.real, f32), np.ascontiguousarray(ur.imag, f32)
+        box_p = np.array([1.0, float(box[2]), float(box[3]), float(box[4])])
+        if not (box_p[1:] > 0).all():
+            raise ValueError(f"car length, width and box gap must be > 0, got {box_p[1:]}")
     R2 = float(prox_radius_m) ** 2
     coll_level = R2 - float(collision_radius_m) ** 2
     q_f = np.empty((P, K))
@@ -368,7 +466,7 @@ def frame_games(
     if P:
         _frame_games(
             hx, hy, rx, ry, own_h, own_r, ex_h, ex_r, ph, pe, th_h, th_r, R2, coll_level,
-            flags, t_h, t_r, tau_c, horizon, q_f, q_l, br,
+            flags, t_h, t_r, tau_c, horizon, uhx, uhy, urx, ury, box_p, q_f, q_l, br,
         )  # fmt: skip
     return q_f, q_l, br
 

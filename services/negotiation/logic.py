@@ -247,7 +247,9 @@ class NegotiationModel:
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
         self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
-        fits = nego_kernel.available() and nego_kernel.kernel_matches(FEATURES, OWN_FEATURES)
+        fits = nego_kernel.available() and nego_kernel.kernel_matches(
+            FEATURES, OWN_FEATURES, (self.weights.human, self.weights.robot)
+        )
         if backend == "kernel" and not fits:
             raise ValueError("the compiled negotiation kernel is unavailable or lacks this model's features")
         self.backend = "kernel" if backend == "kernel" or (backend == "auto" and fits) else "numpy"
@@ -403,9 +405,19 @@ class NegotiationModel:
                     flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
                     t_h[j], t_r[j] = ct[0], ct[1]
             conflict = (flags, t_h, t_r, float(w.conflict_tau_s), self.horizon_s)
+        box = None
+        if self._uses_box():  # unit headings along the paths (rewards.path_headings), plan as column M
+            u_h = np.empty((H, n1, K), np.complex128)
+            u_r = np.empty((E, n1, M + 1), np.complex128)
+            for i, (_, path_h, s0_h, _) in enumerate(humans):
+                u_h[i] = _rewards.path_headings(path_h, s_h[:, i] + s0_h)
+            for i, (plan_path, ro_plan) in enumerate(egos):
+                u_r[i, :, :M] = _rewards.path_headings(plan_path, s_r[:, i] + float(ro_plan.s[0, 0]))
+                u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
+            box = (u_h, u_r, float(w.car_length_m), float(w.car_width_m), float(w.box_gap_m))
         ti = [FEATURES.index(f) if f in FEATURES else -1 for f in nego_kernel.INTERACTION_FEATURES]
         # the robot's weights seen from the human's side: its takes_way weighs the human's gives_way
-        tr_i = ti[:3] + [ti[4], ti[3]]
+        tr_i = ti[:3] + [ti[4], ti[3]] + ti[5:]
         q_f, q_l, br = nego_kernel.frame_games(
             hx,
             hy,
@@ -420,12 +432,17 @@ class NegotiationModel:
             w.prox_radius_m,
             w.collision_radius_m,
             conflict=conflict,
+            box=box,
         )
         p_f, p_l = quantal_response(q_f), quantal_response(q_l)
         for j, (idx, hi, _) in enumerate(ok):
             cs, _, _, v0 = humans[hi]
             results[idx] = GameOut(cs, p_f[j], p_l[j], q_f[j], q_l[j], br[j], self.robot_set, float(v0))
         return results
+
+    def _uses_box(self) -> bool:
+        """Whether the box terms (rewards.py's box_proximity, contact) weigh anything."""
+        return _HAS_BOX and bool(getattr(self.weights, "uses_box", False))
 
     def _uses_conflict(self) -> bool:
         """Whether the conflict terms (rewards.py's conflict, takes_way, gives_way) weigh anything."""
@@ -510,6 +527,7 @@ class NegotiationModel:
         rows = np.arange(K)
         ip, ic = _IX_PROX, _IX_COLL
         conflict = self._uses_conflict()
+        box = self._uses_box()
         for b, (idx, cs, path_h, s0_h, v0_h, plan_path, ro_plan) in enumerate(ok):
             z_h = path_h.positions_complex(s_h[:, b] + s0_h)  # (N+1, K), x + i y
             z_r = np.empty((n1, M + 1), np.complex128)
@@ -535,10 +553,21 @@ class NegotiationModel:
                     qc_h, qc_r = _rewards.conflict_q(th_h, th_r, feats)
                     q_f = q_f + qc_h[:, M]
                     q_r = q_r + qc_r[:, :M]
+            qb_h = None
+            if box:  # the box terms (rewards.box_q), headings along the paths, plan as column M
+                u_h = _rewards.path_headings(path_h, s_h[:, b] + s0_h)
+                u_r = np.empty((n1, M + 1), np.complex128)
+                u_r[:, :M] = _rewards.path_headings(plan_path, s_r[:, b] + float(ro_plan.s[0, 0]))
+                u_r[:, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
+                qb_h, qb_r = _rewards.box_q(th_h, th_r, z_h, u_h, z_r, u_r, w)
+                q_f = q_f + qb_h[:, M]
+                q_r = q_r + qb_r[:, :M]
             br = np.argmax(q_r, axis=1)
             q_l = own_h[b] + th_h[ip] * prox[rows, br] + th_h[ic] * coll[rows, br]
             if qc_h is not None:
                 q_l = q_l + qc_h[rows, br]
+            if qb_h is not None:
+                q_l = q_l + qb_h[rows, br]
             results[idx] = GameOut(
                 cs, quantal_response(q_f), quantal_response(q_l), q_f, q_l, br, self.robot_set, float(v0_h)
             )
@@ -731,6 +760,7 @@ class NegotiationModel:
 _IX_PROX = FEATURES.index("proximity")
 _IX_COLL = FEATURES.index("collision")
 _HAS_CONFLICT = all(f in FEATURES for f in ("conflict", "takes_way", "gives_way"))
+_HAS_BOX = all(f in FEATURES for f in ("box_proximity", "contact"))
 _INPUT_ERRORS = (PathError, BoundError, ValueError, TypeError, IndexError, AttributeError)
 
 
