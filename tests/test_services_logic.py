@@ -377,3 +377,47 @@ def test_plan_is_the_logged_future_and_stops_at_track_end():
     assert times[-1] == pytest.approx(0.5)  # track ends at 3000 ms
     assert plan_for(log, 7, 1050, 2.0, 0.1) is None  # no sample at that time
     assert plan_for(log, 8, 1000, 2.0, 0.1) is None
+
+
+def test_frenet_states_once_per_other_equal_one_by_one():
+    """Real k729 file 004 frames (auto pairs, the others' logged futures as predictions): the
+    arbiter's grouped Frenet states (one frame per other car and step, every ego projected in one
+    call) are exactly the per-pair computation; a bad prediction only fails its own pairs."""
+    from nabrt.common.frenet import prediction_frame, relative_state_frenet
+    from nabrt.services.arbiter.logic import step_inputs
+
+    from negotiation_helpers import K729_004, log_stream
+
+    pairs, stream = log_stream(CFG, K729_004, "auto")
+    arb = make_arbiter()
+    n = grouped = 0
+    for frame, preds, _plans in stream[::3]:
+        present = pair_steps_of_frame((a.track_id for a in frame.agents), pairs)
+        if not present:
+            continue
+        steps = step_inputs(frame, present, preds, {})
+        got = arb._frenet_states(steps, [True] * len(steps))
+        grouped += len(steps) - len({s.other for s in steps})
+        for st, (state, reason) in zip(steps, got):
+            if st.prediction is None:
+                assert state is None and reason.startswith("no prediction")
+                continue
+            path = prediction_frame(np.asarray(st.prediction.path_xy, dtype=np.float64), st.other_state[2])
+            ref = relative_state_frenet(np.asarray(st.ego_state), np.asarray(st.other_state), path)
+            assert reason == "" and np.array_equal(state, ref)
+            n += 1
+    assert n > 300 and grouped > 0
+    # one broken prediction: its pairs say why, the others are untouched
+    frame, preds, _ = next(
+        f for f in stream if len(pair_steps_of_frame((a.track_id for a in f[0].agents), pairs)) > 2
+    )
+    present = pair_steps_of_frame((a.track_id for a in frame.agents), pairs)
+    bad_other = present[0][1]
+    bad = dict(preds)
+    bad[bad_other] = SimpleNamespace(**{**vars(preds[bad_other]), "path_xy": np.full((5, 2), np.nan)})
+    steps = step_inputs(frame, present, bad, {})
+    for st, (state, reason) in zip(steps, arb._frenet_states(steps, [True] * len(steps))):
+        if st.other == bad_other:
+            assert state is None and reason == "invalid prediction path"
+        elif st.prediction is not None:
+            assert state is not None and reason == ""
