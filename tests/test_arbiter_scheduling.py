@@ -155,7 +155,7 @@ def test_a_step_with_both_inputs_is_decided_at_once_and_published_on_its_shard()
     h.core.on_negotiation(_nego(1, 2, 0))
     assert h.core.step_once() == 1
     ((shard, v),) = h.out
-    assert shard == keys.shard_of(keys.pair_key("L", 1, 2), 16) and (v.ego, v.other, v.seq) == (1, 2, 0)
+    assert shard == keys.pair_shard("L", 1, 2, 16) and (v.ego, v.other, v.seq) == (1, 2, 0)
     step = h.arb.steps[0]
     assert step.prediction is not None and step.negotiation is not None
     assert step.ego_state == (10.0, 0.0, 0.0, 5.0) and step.other_state == (20.0, 0.0, 0.0, 5.0)
@@ -319,7 +319,7 @@ def test_pruning_keeps_unverified_frames_and_drops_old_verified_ones():
     n = 600
     # wa owns nothing of this pair (wb does): its steps stay unverified until wb's verdicts come
     pair = (1, 2)
-    shard = keys.shard_of(keys.pair_key("L", *pair), 16)
+    shard = keys.pair_shard("L", *pair, 16)
     workers = frozenset({"wa", "wb"})
     owner = keys.owner(shard, workers)
     me = ({"wa", "wb"} - {owner}).pop()
