@@ -390,14 +390,14 @@ def encode_histories(
         xs[simple], ys[simple], psi_log[simple] = raw[0][simple], raw[1][simple], raw[2][simple]
         v_log[simple] = np.clip(raw[3][simple], 0.0, None)
         valid_all[simple] = True
-        for i in np.nonzero(simple & (raw[3] < 0).any(axis=1))[0]:
-            whys[i].append("negative speed in the history (reversing?)")
-        for i in np.nonzero(~simple)[0]:
-            xs[i], ys[i], psi_log[i], v_log[i], valid_all[i], whys[i] = _fill_history(histories[i])
+        for j in np.nonzero(simple & (raw[3] < 0).any(axis=1))[0].tolist():
+            whys[j].append("negative speed in the history (reversing?)")
+        for j in np.nonzero(~simple)[0].tolist():
+            xs[j], ys[j], psi_log[j], v_log[j], valid_all[j], whys[j] = _fill_history(histories[j])
         for i, h in enumerate(histories):
             if str(h.agent_type).lower() not in CAR_TYPES:
                 whys[i].append(f"agent type {h.agent_type!r} is not a car")
-        _plausibility_batch(xs, ys, v_log, valid_all.any(axis=1), dt_s, whys)
+        _plausibility_batch(xs, ys, v_log, np.asarray(valid_all.any(axis=1)), dt_s, whys)
     # causal kinematics: Savitzky–Golay derivatives over the history window only (the log's own
     # v and psi may be smoothed with future samples, so the model and the baselines do not use them,
     # except the heading of a car slower than 1 m/s, where motion says nothing about it)
