@@ -278,11 +278,12 @@ class CacheConfig(_Section):
     )
     profile_pieces: int = _spec(10, lo=1, hi=200, doc="time pieces of a profile band over the horizon")
     profile_margin_mps2: float = _spec(
-        1.5,
+        0.5,
         lo=0.0,
         hi=8.0,
-        doc="+- m around each controller's profile in its band: the human's deviation from its "
-        "best-matching controller (issue 19: 95th percentile of the demonstration-match error)",
+        doc="+- m around each controller's profile in its band and the predictor-bound filter's "
+        "tolerance: the human's deviation from its best-matching controller (issue 19's prototype: "
+        "0.5; the 95th percentile of the demonstration-match error is 1.5)",
     )
     store_dtype: str = _spec("float16", choices=("float16", "float32"))
     accuracy_check: bool = _spec(
