@@ -223,8 +223,11 @@ def test_observation_window_and_batch_equals_step(model: NegotiationModel) -> No
     assert pairs_a[0].belief_leader < 0.1
 
 
-def test_kept_intervals_are_acting_ranges(model: NegotiationModel) -> None:
-    """``select`` with the human's speed gives each kept controller's acting range (never wider)."""
+def test_kept_intervals_are_acting_ranges(interval_model: NegotiationModel) -> None:
+    """``select`` with the human's speed gives each kept controller's acting range (never wider);
+    on the interval form, where the kept set does not depend on the speed (with profile bands the
+    speed's acting ranges decide which controllers are consistent with the bound)."""
+    model = interval_model
     cs = model.human_set((-3.7, 1.2))
     p = np.random.default_rng(2).dirichlet(np.ones(cs.n))
     whole = model.select(p, cs, 0.1)

@@ -323,8 +323,11 @@ class NegotiationModel:
         humans: list[tuple[ControllerSet, Polyline, float, float]] = []
         egos: list[tuple[Polyline, Rollout]] = []
         ok: list[tuple[int, int, int]] = []
+        keys_of: dict[int, Any] = {}  # id -> content key: one object shared by pairs is keyed once
         for idx, (human, plan) in enumerate(items):
-            hk = _human_key(human)
+            hk = keys_of.get(id(human))
+            if hk is None:
+                hk = keys_of[id(human)] = _human_key(human)
             hi = h_of.get(hk)
             if hi is None:
                 try:
@@ -333,7 +336,9 @@ class NegotiationModel:
                     hi = h_of[hk] = len(humans) - 1
                 except _INPUT_ERRORS as exc:
                     hi = h_of[hk] = exc
-            ek = _plan_key(plan)
+            ek = keys_of.get(id(plan))
+            if ek is None:
+                ek = keys_of[id(plan)] = _plan_key(plan)
             ei = e_of.get(ek)
             if ei is None:
                 try:
@@ -880,14 +885,16 @@ class SpeedHistory:
 
 
 def inputs_from_messages(
-    frame: Any, ego: int, other: int, prediction: Any, plan: Any
+    frame: Any, ego: int, other: int, prediction: Any, plan: Any, agents: dict[int, Any] | None = None
 ) -> tuple[HumanInput, RobotPlan]:
     """HumanInput/RobotPlan from the wire ``Prediction`` of ``other`` and ``Plan`` of ``ego``.
 
     The current speed, heading and position come from the frame (they are measured; the
     prediction's first sample is a model output). Raises ``ValueError`` if a car is not in the frame.
+    ``agents``: the frame's agents by track id, when the caller has it (one dict per frame).
     """
-    agents = {a.track_id: a for a in frame.agents}
+    if agents is None:
+        agents = {a.track_id: a for a in frame.agents}
     if other not in agents or ego not in agents:
         raise ValueError(f"pair ({ego}, {other}) is not in frame {frame.seq}")
     h, r = agents[other], agents[ego]
@@ -955,8 +962,15 @@ class NegotiationStage:
     def negotiate(
         self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
     ) -> dict[tuple[int, int], tuple[NegotiationOut, Any]]:
-        """(NegotiationOut, NegotiationResult) per pair; the frame must have been observed."""
+        """(NegotiationOut, NegotiationResult) per pair; the frame must have been observed.
+
+        What depends on one car is built once per frame: the agents by id, each other car's
+        observations and ``HumanInput`` (one object, so the game shares its rollouts at once)."""
         items, keys_, out = [], [], {}
+        agents = {a.track_id: a for a in frame.agents}
+        humans: dict[int, HumanInput] = {}
+        robots: dict[int, RobotPlan] = {}
+        observations: dict[int, Observation] = {}
         for ego, other in pairs:
             ego, other = int(ego), int(other)
             pair = self.pair_state(log_key(frame), ego, other)
@@ -967,13 +981,17 @@ class NegotiationStage:
                 out[(ego, other)] = (res, None)
                 continue
             try:
-                human, robot = inputs_from_messages(frame, ego, other, pred, plan)
+                human, robot = inputs_from_messages(frame, ego, other, pred, plan, agents)
             except (ValueError, TypeError, AttributeError) as exc:
                 out[(ego, other)] = (self.model._degraded(pair, f"bad input: {exc}"), None)
                 continue
-            obs = self.history.observation(
-                log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s
-            )
+            human = humans.setdefault(other, human)
+            robot = robots.setdefault(ego, robot)
+            obs = observations.get(other)
+            if obs is None:
+                obs = observations[other] = self.history.observation(
+                    log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s
+                )
             items.append((pair, int(frame.timestamp_ms), human, robot, obs))
             keys_.append((ego, other))
         for k, res in zip(keys_, self.model.step_batch(items)):
