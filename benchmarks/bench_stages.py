@@ -6,6 +6,10 @@ The pipeline (``services.pipeline.run_inprocess``) verifies one shipped log with
 throughput is pair-steps over the wall time of the whole run. Run 0 warms up (compiles, loads the
 cache); the median of the other runs is reported.
 
+``--compare-backends`` runs the 'after' checkout once more with the negotiation on its numpy
+reference (``NegotiationModel.backend = "numpy"``) and compares the verdicts: what the compiled
+kernel changes, apart from every other change between the checkouts.
+
 ``--base DIR`` runs the same measurement a second time, in a subprocess, on another checkout of the
 code (e.g. ``git worktree add /tmp/h4-base HEAD`` before a change): the two are printed side by
 side, and their verdicts compared (breach, entries, degraded and reason identical; values within
@@ -88,6 +92,8 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
         pred, nego = pipeline.default_stages(cfg)
         if pred is None or nego is None:
             raise SystemExit(f"a stage failed to load (predictor {pred}, negotiation {nego}): see the log")
+        if args.negotiation_backend:  # the model's game path (a checkout without it has no backend)
+            nego.model.backend = args.negotiation_backend
         for s in STAGES:
             acc[s] = [0.0, 0.0]
         c, t = time.process_time(), time.perf_counter()
@@ -145,6 +151,7 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
         "runs": runs,
         "verdicts": verdicts,
         "code": str(Path(pipeline.__file__).resolve().parents[1]),
+        "negotiation_backend": getattr(nego.model, "backend", "numpy (no backend attribute)"),
     }
 
 
@@ -160,7 +167,7 @@ def _shim(tree: Path) -> Path:
     return root
 
 
-def _run_sub(args: argparse.Namespace, pythonpath: str | None) -> dict[str, Any]:
+def _run_sub(args: argparse.Namespace, pythonpath: str | None, backend: str = "") -> dict[str, Any]:
     env = dict(os.environ)
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
@@ -168,6 +175,7 @@ def _run_sub(args: argparse.Namespace, pythonpath: str | None) -> dict[str, Any]
         out = fh.name
     cmd = [sys.executable, __file__, "--worker", out, "--runs", str(args.runs), "--log", str(args.log)]
     cmd += ["--pairs", args.pairs] + (["--cache-dir", args.cache_dir] if args.cache_dir else [])
+    cmd += ["--negotiation-backend", backend] if backend else []
     subprocess.run(cmd, env=env, check=True, cwd="/")
     doc = json.loads(Path(out).read_text())
     os.unlink(out)
@@ -197,6 +205,12 @@ def main() -> int:
     ap.add_argument("--after", default="", help="the checkout to measure as 'after' (default: this one)")
     ap.add_argument("--json", default=str(REPO / "benchmarks" / "results" / "bench_stages.json"))
     ap.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--negotiation-backend", default="", help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--compare-backends",
+        action="store_true",
+        help="also run the 'after' checkout with the numpy negotiation reference, and compare verdicts",
+    )
     args = ap.parse_args()
     if args.worker:
         Path(args.worker).write_text(json.dumps(_worker(args)))
@@ -208,7 +222,11 @@ def main() -> int:
         print(f"before: {args.base}", file=sys.stderr)
         results["before"] = _run_sub(args, str(_shim(Path(args.base).resolve())))
     print(f"after: {args.after or REPO}", file=sys.stderr)
-    results["after"] = _run_sub(args, str(_shim(Path(args.after).resolve())) if args.after else None)
+    after_path = str(_shim(Path(args.after).resolve())) if args.after else None
+    results["after"] = _run_sub(args, after_path)
+    if args.compare_backends:
+        print("after, negotiation on the numpy reference", file=sys.stderr)
+        results["after_numpy"] = _run_sub(args, after_path, "numpy")
     load1 = os.getloadavg()
 
     names = list(results)
@@ -240,6 +258,10 @@ def main() -> int:
         cmp = _compare(results["before"]["verdicts"], results["after"]["verdicts"])
         print(f"verdicts before vs after: {cmp}")
         doc["verdicts_before_vs_after"] = cmp
+    if "after_numpy" in results:
+        cmp = _compare(results["after_numpy"]["verdicts"], results["after"]["verdicts"])
+        print(f"verdicts after (kernel) vs after (numpy reference): {cmp}")
+        doc["verdicts_kernel_vs_numpy"] = cmp
     for n in names:
         results[n].pop("verdicts")
     doc.update(results)
