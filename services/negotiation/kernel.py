@@ -17,24 +17,32 @@ against ego ``pe[p]``.
 * ``own_h`` (H, K), ``own_r`` (E, M): the own-feature part of beta Q (theta . phi_own);
 * ``extra_h`` (P, K), ``extra_r`` (P, M): additive per-pair terms of beta Q_h, beta Q_r that depend
   on one car's controller and the pair (not on both controllers); zeros today;
-* ``th_h``, ``th_r`` (len(INTERACTION_FEATURES),): beta w of the interaction features.
+* ``th_h``, ``th_r`` (len(INTERACTION_FEATURES),): beta w of the interaction features, looked up
+  by name in ``rewards.FEATURES`` (the robot's seen from the human's side: takes_way, gives_way
+  swapped);
+* ``conflict``: per pair a flag (no conflict point / human first / robot first at constant speeds)
+  and the arrival times at the conflict point of every human controller and robot column;
+* ``box``: unit headings along the paths of every human controller and robot column, and the car
+  size and box gap.
 
 Outputs: ``q_f`` (P, K) = beta Q_h(pi_h, plan), ``q_l`` (P, K) = beta Q_h(pi_h, BR(pi_h)) and
 ``br`` (P, K) = argmax_m beta Q_r(pi_h, pi_m) (lowest index on ties, as ``np.argmax``).
 
 Adding an interaction feature (one that depends on both controllers): append its name to
-``INTERACTION_FEATURES`` (in ``rewards.FEATURES`` order after the own features), give it an
-accumulator in ``_accumulate`` (per time, per robot column; branch-free so the loop over columns
-vectorises) and its value in ``_interaction_q``; then the same in the numpy reference
-(``game.interaction_features_tm`` and ``NegotiationModel.games_reference``), which stays the
-oracle of tests/test_negotiation_core.py's parity test. A feature of one car alone goes into
-``rewards.own_features_tm`` (both paths use it as is); one of one car's controller and the pair
-goes into ``extra_h``/``extra_r``. While the kernel's features differ from those of the weights
-(``kernel_matches``), the model runs the reference path.
+``INTERACTION_FEATURES``, give it an accumulator like ``_accumulate``/``_accumulate_box`` (per time,
+per robot column; conditional expressions rather than branches, so the loop over columns compiles
+to SIMD code) or a per-column term like ``_conflict_q_all``, and its weight in
+``_interaction_q_all``; then the same in the numpy reference (``NegotiationModel.games_reference``
+with ``rewards``'s functions), which stays the oracle of tests/test_negotiation_core.py's parity
+tests. A feature of one car alone goes into ``rewards.own_features_tm`` (both paths use it as is);
+one of one car's controller and the pair into ``extra_h``/``extra_r``. While the weights give a
+feature the kernel lacks a non-zero weight (``kernel_matches``), the model runs the reference.
 
-Pruning is exact: a time at which a human's position is at least R from the bounding box of the
-robot set adds nothing to any feature, and is skipped; a pair whose sets' boxes are R apart at
-every time skips the interaction entirely.
+Pruning is exact: a time at which a human controller's position is at least R from the bounding
+box of the robot set adds nothing to proximity or collision, and is skipped; the box terms are
+skipped at the times the reference skips them (the sets' boxes L + G apart along x or y) and for
+a controller farther than sqrt(2) (E + G) from the robot set's box, E = (L + sqrt(L^2 + W^2)) / 2
+(the gap is then at least G against every column, so both box terms are 0).
 
 Compiled with ``cache=True`` (the disk cache next to this file, or ``NUMBA_CACHE_DIR``); without
 a writable cache it compiles once per process; without numba ``available()`` is False and the
