@@ -1,7 +1,8 @@
 """``nabrt negotiation fit|info|controllers|demo``: fit, inspect and try the negotiation model.
 
-* ``fit`` — maximum-entropy IRL of the reward weights and beta on the TAF-BW recordings
-  (interacting pairs), written as a JSON card (default: the shipped one);
+* ``fit`` — maximum-entropy IRL of the reward weights and beta on the TAF-BW recordings and the
+  SUMO scenarios (interacting pairs), held-out log-likelihood by recording (leave one out), written
+  as a JSON card (default: the shipped one);
 * ``info`` — the weights in use, their card (data, log-likelihoods), the controller sets;
 * ``controllers`` — the sampled human controller set on a time grid (the paper's Fig. 1, left) as
   JSON, optionally plotted to PNG;
@@ -33,14 +34,17 @@ def register(sub) -> None:
     f = nsub.add_parser(
         "fit",
         help="learn reward weights and beta from recorded interacting pairs",
-        description="Maximum-entropy IRL on TAF-BW windows (interacting pairs, both orders); "
-        "held-out tracks by crc32; writes the weights card.",
+        description="Maximum-entropy IRL on windows of interacting pairs (both orders) of the "
+        "TAF-BW recordings and the SUMO scenarios; held out by recording (leave one out, against "
+        "the card in use, the defaults and the uniform policy); writes the weights card.",
     )
     f.add_argument(
         "--data",
         metavar="DIR",
+        action="append",
         default=None,
-        help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (default: data/taf-bw)",
+        help="dataset root with recorded_trackfiles/*/vehicle_tracks_*.csv (repeatable; default: "
+        "data/taf-bw and data/sumo-scenarios)",
     )
     f.add_argument(
         "--tracks",
@@ -67,20 +71,19 @@ def register(sub) -> None:
         action="store_true",
         help="use every co-present vehicle pair, not only interacting ones",
     )
-    f.add_argument("--test-mod", type=int, default=3, help="hold out tracks with crc32 %% N == 0 (default 3)")
+    f.add_argument(
+        "--no-cv",
+        action="store_true",
+        help="skip the leave-one-recording-out evaluation (the card then has no held-out figures)",
+    )
     f.add_argument("--l2", type=float, default=1e-3, help="ridge on standardised features (default 1e-3)")
     f.add_argument(
         "--collision-theta",
         type=float,
         default=None,
         metavar="THETA",
-        help="theta of the collision feature, held out of the fit (default: irl.COLLISION_THETA, "
-        "-50: the data cannot identify it)",
-    )
-    f.add_argument(
-        "--learn-collision",
-        action="store_true",
-        help="learn the collision weight with the others instead of holding it",
+        help="hold the collision feature's theta at this value instead of learning it (the SUMO "
+        "scenarios' collisions identify it; TAF-BW alone cannot: then use irl.COLLISION_THETA, -50)",
     )
     add_config_args(f)
     f.set_defaults(func=_fit)
@@ -110,47 +113,61 @@ def register(sub) -> None:
 
 def _fit(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    from nabrt.common.logs import LogError, track_files
-    from nabrt.services.negotiation.irl import COLLISION_THETA, fit_card
-    from nabrt.services.negotiation.rewards import SHIPPED_WEIGHTS
+    from nabrt.common.logs import SHIPPED_DATA, LogError, track_files
+    from nabrt.services.negotiation.irl import fit_card
+    from nabrt.services.negotiation.rewards import SHIPPED_WEIGHTS, WeightsError, load_weights
 
     try:
-        paths = track_files(args.tracks, args.data)
+        if args.tracks:
+            paths = track_files(args.tracks)
+        else:
+            roots = args.data or [SHIPPED_DATA, SHIPPED_DATA.parent / "sumo-scenarios"]
+            paths = [p for r in roots for p in track_files(None, r)]
     except LogError as exc:
         print(f"nabrt negotiation fit: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else SHIPPED_WEIGHTS
     try:
-        collision = (
-            None
-            if args.learn_collision
-            else COLLISION_THETA
-            if args.collision_theta is None
-            else args.collision_theta
+        current = load_weights(cfg)
+    except WeightsError as exc:
+        print(
+            f"nabrt negotiation fit: the card in use cannot be read ({exc}); compared with none",
+            file=sys.stderr,
         )
+        current = None
+    try:
         card = fit_card(
             cfg,
             paths,
             out,
             stride_s=args.stride_s,
-            test_mod=args.test_mod,
             l2=args.l2,
             smooth_s=args.smooth_s,
             interacting=not args.all_pairs,
-            collision_theta=collision,
+            collision_theta=args.collision_theta,
+            baseline=current,
+            cv=not args.no_cv,
         )
     except (ValueError, OSError) as exc:
         print(f"nabrt negotiation fit: {exc}", file=sys.stderr)
         return 2
+    held = card["log_likelihood"]["held_out"]
     print(
         json.dumps(
             {
                 "out": str(out),
                 "human": card["human"],
                 "beta": card["beta"],
-                "n_train": card["data"]["n_train"],
-                "n_test": card["data"]["n_test"],
-                "log_likelihood": card["log_likelihood"],
+                "desired_speed_mps": card["fit"]["desired_speed_mps"],
+                "n_demos": card["data"]["n_demos"],
+                "demos_per_recording": card["data"]["demos_per_recording"],
+                "held_out_pooled": None if held is None else held["pooled"],
+                "held_out_per_recording": None
+                if held is None
+                else {
+                    r: {k: v["per_demo"] for k, v in row.items() if isinstance(v, dict)}
+                    for r, row in held["per_recording"].items()
+                },
             },
             indent=2,
         )

@@ -2,37 +2,40 @@
 
 The demonstrations are windows of T seconds of recorded interacting pairs (``extract_pairs(log,
 interacting=True)``; every car of a pair takes the human's part once, the other car is the
-"robot"): the human's controller set spans the physical limits ``limits.a_h_mps2``; the
-demonstrated controller is the one closest to the human's observed accelerations over the window
-(eq. 9's distance); each controller is rolled out along the human's *driven* path of that window
-(extended straight beyond its end) against the other car's *driven* trajectory, giving a feature
-matrix Phi_i (K, F) (:mod:`.rewards`). The model is the follower's quantal response given the
-other car's actual motion (as in Sadigh et al. 2016's reward learning):
+"robot") from the TAF-BW recordings and the SUMO scenarios (data/sumo-scenarios: thousands of
+windows around real yields and conflicts): the human's controller set spans the physical limits
+``limits.a_h_mps2``; the demonstrated controller is the one closest to the human's observed
+accelerations over the window (eq. 9's distance); each controller is rolled out along the human's
+*driven* path of that window (extended straight beyond its end) against the other car's *driven*
+trajectory, giving a feature matrix Phi_i (K, F) (:mod:`.rewards`, the conflict terms included:
+the other car's driven path and distances give its arrival at the conflict point). The model is the
+follower's quantal response given the other car's actual motion (as in Sadigh et al. 2016's reward
+learning):
 
     P(k | Phi_i) = exp(theta . Phi_i[k]) / sum_j exp(theta . Phi_i[j]),   theta = beta w,
 
 and theta maximises the (convex) log-likelihood with a small ridge on standardised features
-(L-BFGS with the exact gradient ``Phi_i[k_i] - E_P[Phi_i]``). The card stores w = theta / |theta|
-and beta = |theta|; the robot's weights are the same (the recorded "robots" are human drivers).
+(L-BFGS from theta = 0 with the exact gradient ``Phi_i[k_i] - E_P[Phi_i]``: deterministic). The
+card stores w = theta / |theta| and beta = |theta|; the robot's weights are the same (the recorded
+"robots" are human drivers too).
 
-The collision weight is not learned: no recorded window collides, and the colliding candidates are
-the ones that come closest, so proximity already gives them almost no probability and the likelihood
-is flat in the collision weight (on the TAF-BW demonstrations, train log-likelihood -632.021 at the
-fitted theta = -1.33 and -632.017 at -10, -50 or -1000). The fit leaves it wherever it starts, and
-a near-zero value lets a follower "pass" the robot through a collision whenever that is shorter than
-waiting near it. So it is held at ``COLLISION_THETA`` (a collision costs more than any proximity,
-whose theta is about -36): a driver does not choose to crash. ``collision_theta=None`` learns it.
+The collision weight (centre distance <= 3 m) was once held at ``COLLISION_THETA`` (-50): on the
+interacting pairs TAF-BW then gave, it was not identified. It is learned now (``collision_theta=``
+in :func:`fit_card` still holds it): the SUMO scenarios have drivers that ignore a foe and collide,
+and with same-path pairs it fires on TAF-BW windows where cars pass side by side (44 of 322
+demonstrated windows, against 26 for the box contact), so holding it at -50 costs likelihood
+(pooled held-out -5.02 per demo held, -4.34 learned, with the first ten features).
 
 Windows are dropped when the human stands still throughout (a queue at a red light says nothing
 about these features) or when either car's samples do not cover the window without a gap.
-Train/test split: by the human's track (crc32 of ``log/track`` modulo ``test_mod``), so the held-out
-log-likelihood is on tracks never seen in the fit.
+Held out by recording (:func:`recording_folds`, leave one recording out), never by vehicle inside a
+recording: the cars of a recording interact, so any of its tracks in the training set has seen the
+held-out one's behaviour.
 """
 
 from __future__ import annotations
 
 import math
-import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +46,14 @@ import numpy as np
 from nabrt.common.config import Config
 from nabrt.services.negotiation.controllers import controller_set
 from nabrt.services.negotiation.game import PathError, Polyline, pair_interaction, rollout, speed_profiles
-from nabrt.services.negotiation.rewards import FEATURES, RewardWeights, own_features
+from nabrt.services.negotiation.rewards import (
+    FEATURES,
+    RewardWeights,
+    box_features,
+    own_features,
+    pair_conflict_features,
+    path_headings,
+)
 
 if TYPE_CHECKING:
     from nabrt.common.logs import Log
@@ -54,10 +64,12 @@ __all__ = [
     "demos_from_log",
     "features_for",
     "build_dataset",
-    "split_demos",
     "fit_maxent",
     "log_likelihood",
     "fit_card",
+    "recording_folds",
+    "cross_validate",
+    "desired_speed",
     "stack",
 ]
 
@@ -167,7 +179,18 @@ def _demo(
     xy = np.stack([hum.x[ih], hum.y[ih]], axis=1)
     xy_r = np.stack([rob.x[ir], rob.y[ir]], axis=1)
     try:
-        phi = features_for(xy, float(v[0]), xy_r, prof, cfg, w, heading_rad=float(hum.psi[ih[0]]))
+        phi = features_for(
+            xy,
+            float(v[0]),
+            xy_r,
+            prof,
+            cfg,
+            w,
+            heading_rad=float(hum.psi[ih[0]]),
+            other_v_mps=rob.v[ir],
+            other_heading_rad=float(rob.psi[ir[0]]),
+            other_psi_rad=rob.psi[ir],
+        )
     except PathError:
         return None
     return phi, k, float(math.sqrt(dist[k] / n1))
@@ -181,27 +204,68 @@ def features_for(
     cfg: Config,
     weights: RewardWeights,
     heading_rad: float | None = None,
+    other_v_mps: np.ndarray | None = None,
+    other_heading_rad: float | None = None,
+    other_psi_rad: np.ndarray | None = None,
 ) -> np.ndarray:
     """Phi (K, F): every controller profile rolled out along ``path_xy`` from ``v0_mps`` against
     the other car's positions ``other_xy`` (N+1, 2) on the same time grid.
 
-    A path shorter than 1 m (a car creeping) is replaced by a straight line along ``heading_rad``.
+    The other car's path is its driven one (straight beyond its end), its arc lengths the driven
+    distances and its speeds ``other_v_mps`` (N+1,) (default: from the positions); that is what the
+    conflict features (:func:`.rewards.pair_conflict_features`) read. Its box turns with its recorded
+    headings ``other_psi_rad`` (N+1,) (default: its path's tangents, which a creeping car's position
+    noise makes unreliable). A path shorter than 1 m (a car
+    creeping or standing) is replaced by a straight line along its heading.
     """
     dt = cfg.negotiation.dt_s
-    xy = np.asarray(path_xy, dtype=np.float64)
+    path = _path_of(path_xy, heading_rad)
+    ro = rollout(path, 0.0, v0_mps, profiles, dt, cfg.limits.v_max_mps)
+    own = own_features(ro, cfg.negotiation.horizon_s, dt)
+    oxy = np.asarray(other_xy, dtype=np.float64)
+    prox, coll = pair_interaction(ro.xy, oxy[None], weights.prox_radius_m, weights.collision_radius_m)
+    seg = np.hypot(*np.diff(oxy, axis=0).T)
+    s_r = np.concatenate([[0.0], np.cumsum(seg)])
+    if other_v_mps is None:
+        v_r = np.gradient(s_r, dt)
+    else:
+        v_r = np.asarray(other_v_mps, dtype=np.float64).reshape(-1)
+    if other_heading_rad is None and s_r[-1] < _MIN_PATH_M:
+        other_heading_rad = math.atan2(*(oxy[-1] - oxy[0])[::-1]) if s_r[-1] > 0 else 0.0
+    path_r = _path_of(oxy, other_heading_rad)
+    if s_r[-1] < _MIN_PATH_M:  # a standing or creeping car: on its straight line, from its start
+        s_r = np.array([path_r.project_s(p) for p in oxy])
+    conf = pair_conflict_features(
+        path,
+        ro.s.T,
+        ro.v.T,
+        path_r,
+        s_r[:, None],
+        np.maximum(v_r, 0.0)[:, None],
+        cfg.negotiation.horizon_s,
+        dt,
+        weights,
+    )
+    conf = np.zeros((own.shape[0], 1, 3)) if conf is None else conf
+    z_h = (ro.xy[..., 0] + 1j * ro.xy[..., 1]).T
+    u_h = path_headings(path, ro.s).T
+    z_r = (oxy[:, 0] + 1j * oxy[:, 1])[:, None]
+    u_r = (path_headings(path_r, s_r) if other_psi_rad is None else np.exp(1j * np.asarray(other_psi_rad)))[
+        :, None
+    ]
+    box_prox, contact = box_features(z_h, u_h, z_r, u_r, weights)
+    return np.concatenate([own, prox, coll, conf[:, 0, :], box_prox, contact], axis=1)
+
+
+def _path_of(xy: np.ndarray, heading_rad: float | None) -> Polyline:
+    """The driven path, or a straight line along ``heading_rad`` when it is shorter than 1 m."""
+    xy = np.asarray(xy, dtype=np.float64)
     seg = float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0
     if seg < _MIN_PATH_M:
         if heading_rad is None:
             raise PathError("path shorter than 1 m and no heading")
-        path = Polyline.from_xy(np.stack([xy[0], xy[0] + [math.cos(heading_rad), math.sin(heading_rad)]]))
-    else:
-        path = Polyline.from_xy(xy)
-    ro = rollout(path, 0.0, v0_mps, profiles, dt, cfg.limits.v_max_mps)
-    own = own_features(ro, cfg.negotiation.horizon_s, dt)
-    prox, coll = pair_interaction(
-        ro.xy, np.asarray(other_xy, dtype=np.float64)[None], weights.prox_radius_m, weights.collision_radius_m
-    )
-    return np.concatenate([own, prox, coll], axis=1)
+        return Polyline.from_xy(np.stack([xy[0], xy[0] + [math.cos(heading_rad), math.sin(heading_rad)]]))
+    return Polyline.from_xy(xy)
 
 
 def build_dataset(
@@ -224,16 +288,6 @@ def build_dataset(
         )
         demos.extend(demos_from_log(log, cfg, stride_s=stride_s, pairs=pairs, match=match))
     return demos
-
-
-def split_demos(demos: Sequence[Demo], test_mod: int = 3) -> tuple[list[Demo], list[Demo]]:
-    """(train, test): a demo is held out when crc32("log/human") % test_mod == 0."""
-    train: list[Demo] = []
-    test: list[Demo] = []
-    for d in demos:
-        key = f"{d.log}/{d.human}".encode()
-        (test if zlib.crc32(key) % test_mod == 0 else train).append(d)
-    return train, test
 
 
 def stack(demos: Sequence[Demo]) -> tuple[np.ndarray, np.ndarray]:
@@ -305,82 +359,138 @@ def fit_maxent(
     return theta, info
 
 
+def recording_folds(demos: Sequence[Demo]) -> list[tuple[str, list[Demo], list[Demo]]]:
+    """Leave-one-recording-out folds: (held-out recording, train, test) per recording with demos.
+
+    Held out by recording, never by vehicle inside one: the cars of a recording interact, so a
+    track of the same recording in the training set has seen the held-out track's behaviour.
+    """
+    recs = sorted({d.log for d in demos})
+    return [(r, [d for d in demos if d.log != r], [d for d in demos if d.log == r]) for r in recs]
+
+
+def _ll(theta: np.ndarray, phis: np.ndarray, ks: np.ndarray) -> dict[str, float]:
+    tot = log_likelihood(theta, phis, ks)
+    return {"total": round(tot, 4), "per_demo": round(tot / max(len(ks), 1), 4)}
+
+
+def cross_validate(
+    demos: Sequence[Demo],
+    baselines: Mapping[str, np.ndarray],
+    l2: float = 1e-3,
+    fixed: Mapping[int, float] | None = None,
+) -> dict[str, Any]:
+    """Held-out log-likelihood by recording (leave one out): the fit on the other recordings, each
+    of ``baselines`` (name -> theta, fixed) and the uniform policy; per recording and pooled."""
+    names = ["learned", *baselines, "uniform"]
+    per: dict[str, Any] = {}
+    pooled = {n: 0.0 for n in names}
+    n_all = 0
+    for rec, train, test in recording_folds(demos):
+        if not train:
+            continue
+        phi_tr, k_tr = stack(train)
+        phi_te, k_te = stack(test)
+        theta, info = fit_maxent(phi_tr, k_tr, l2=l2, fixed=fixed)
+        thetas = {"learned": theta, **baselines, "uniform": np.zeros(len(FEATURES))}
+        row: dict[str, Any] = {"n_demos": len(test), "converged": info["converged"]}
+        for n in names:
+            row[n] = _ll(thetas[n], phi_te, k_te)
+            pooled[n] += row[n]["total"]
+        row["beta_learned"] = round(float(np.linalg.norm(theta)), 4)
+        per[rec] = row
+        n_all += len(test)
+    return {
+        "folds": "leave one recording out",
+        "n_demos": n_all,
+        "pooled": {
+            n: {"total": round(pooled[n], 4), "per_demo": round(pooled[n] / max(n_all, 1), 4)} for n in names
+        },
+        "per_recording": per,
+    }
+
+
+def desired_speed(theta: np.ndarray) -> float | None:
+    """The desired speed the progress and speed_sq weights imply (-(v - v_des)^2), if they do."""
+    tp, ts = float(theta[FEATURES.index("progress")]), float(theta[FEATURES.index("speed_sq")])
+    return tp / (2.0 * -ts) if ts < 0 and tp > 0 else None
+
+
 def fit_card(
     cfg: Config,
     paths: Sequence[str | Path],
     out_path: str | Path | None = None,
     stride_s: float = 0.5,
-    test_mod: int = 3,
     l2: float = 1e-3,
     data_label: str = "",
     match: str = "accel",
     smooth_s: float = 1.0,
     interacting: bool = True,
-    collision_theta: float | None = COLLISION_THETA,
+    collision_theta: float | None = None,
+    baseline: RewardWeights | None = None,
+    cv: bool = True,
 ) -> dict[str, Any]:
-    """Build the dataset, fit, evaluate on held-out tracks and (optionally) write the card JSON.
+    """Build the dataset, fit on all of it, evaluate held out by recording and (optionally) write
+    the card JSON.
 
     ``collision_theta``: the collision feature's theta, held out of the fit; ``None`` learns it.
+    ``baseline``: weights to compare against in the held-out likelihood (e.g. the card in use).
     """
     import json
 
     demos = build_dataset(
         paths, cfg, stride_s=stride_s, match=match, smooth_s=smooth_s, interacting=interacting
     )
-    train, test = split_demos(demos, test_mod)
-    if not train or not test:
-        raise ValueError(f"need demonstrations in both splits (train {len(train)}, test {len(test)})")
-    phi_tr, k_tr = stack(train)
-    phi_te, k_te = stack(test)
+    recs = sorted({d.log for d in demos})
+    if len(recs) < 2 and cv:
+        raise ValueError(f"need demonstrations from at least 2 recordings to hold one out, got {recs}")
+    if not demos:
+        raise ValueError("no demonstrations in the given logs")
     fixed = {} if collision_theta is None else {FEATURES.index("collision"): float(collision_theta)}
-    theta, info = fit_maxent(phi_tr, k_tr, l2=l2, fixed=fixed)
+    phi, ks = stack(demos)
+    theta, info = fit_maxent(phi, ks, l2=l2, fixed=fixed)
     beta = float(np.linalg.norm(theta))
     w = theta / beta if beta > 0 else theta
     defaults = RewardWeights.defaults(cfg.negotiation.beta)
     learned = RewardWeights(
         w, w.copy(), beta, defaults.prox_radius_m, defaults.collision_radius_m, source="fit"
     )
-    K = phi_tr.shape[1]
-
-    def ll(th: np.ndarray, phis: np.ndarray, ks: np.ndarray) -> dict[str, float]:
-        tot = log_likelihood(th, phis, ks)
-        return {"total": round(tot, 4), "per_demo": round(tot / max(len(ks), 1), 4)}
-
+    baselines = {"defaults": defaults.theta_human}
+    if baseline is not None:
+        baselines = {"current": baseline.theta_human, **baselines}
+    K = phi.shape[1]
+    v_des = desired_speed(theta)
+    counts = {r: sum(d.log == r for d in demos) for r in recs}
     card = learned.to_dict(
         data={
-            "source": data_label or "TAF-BW (data/taf-bw, CC BY-NC-SA 4.0; see ATTRIBUTION.md)",
+            "source": data_label
+            or "TAF-BW (data/taf-bw, CC BY-NC-SA 4.0; see ATTRIBUTION.md) and the SUMO scenarios "
+            "(data/sumo-scenarios, generated by this project)",
             "files": [str(Path(p).as_posix()).split("data/")[-1] for p in paths],
-            "pairs": f"extract_pairs(interacting=True, range_m={cfg.pairs.range_m:g}, "
+            "pairs": f"extract_pairs(interacting={interacting}, range_m={cfg.pairs.range_m:g}, "
             f"min_overlap_s={cfg.pairs.min_overlap_s:g}), both orders",
             "window_s": cfg.negotiation.horizon_s,
             "stride_s": stride_s,
-            "logs_with_demos": sorted({d.log for d in demos}),
+            "smooth_s": smooth_s,
+            "demos_per_recording": counts,
             "n_demos": len(demos),
-            "n_train": len(train),
-            "n_test": len(test),
-            "n_test_tracks": len({(d.log, d.human) for d in test}),
             "n_human_tracks": len({(d.log, d.human) for d in demos}),
-            "split": f"held out: crc32('log/track') % {test_mod} == 0 (by human track)",
             "controllers": f"{K} over limits.a_h_mps2 {list(cfg.limits.a_h_mps2)}, seed {cfg.negotiation.seed}",
+            "seed": cfg.negotiation.seed,
             "demo_match_rms_mps2_median": round(float(np.median([d.rms_mps2 for d in demos])), 4),
         },
         fit={
             **info,
-            "method": "maximum-entropy IRL over the discrete controller set (L-BFGS)",
+            "method": "maximum-entropy IRL over the discrete controller set (L-BFGS from theta = 0, "
+            "deterministic); the weights are the fit on all recordings",
             "theta": [float(t) for t in theta],
+            "desired_speed_mps": None if v_des is None else round(v_des, 3),
             "robot": "same weights as the human",
         },
         log_likelihood={
-            "train": {
-                "learned": ll(theta, phi_tr, k_tr),
-                "defaults": ll(defaults.theta_human, phi_tr, k_tr),
-                "uniform": ll(np.zeros(len(FEATURES)), phi_tr, k_tr),
-            },
-            "test": {
-                "learned": ll(theta, phi_te, k_te),
-                "defaults": ll(defaults.theta_human, phi_te, k_te),
-                "uniform": ll(np.zeros(len(FEATURES)), phi_te, k_te),
-            },
+            "train_all": {n: _ll(t, phi, ks) for n, t in {"learned": theta, **baselines}.items()}
+            | {"uniform": _ll(np.zeros(len(FEATURES)), phi, ks)},
+            "held_out": cross_validate(demos, baselines, l2=l2, fixed=fixed) if cv else None,
         },
     )
     if out_path is not None:
