@@ -148,3 +148,23 @@ def test_sampling_keeps_the_must_pairs_and_is_stable():
     assert some == select_pairs(log, cfg, "interacting", sample=2, keep=keep)
     with pytest.raises(ValueError):
         select_pairs(log, cfg, "interacting", sample=-1)
+
+
+def test_eval_cli_takes_tracks_or_data(tmp_path, capsys):
+    from pathlib import Path
+
+    from nabrt.services.cli import build_parser
+
+    for argv in (["eval"], ["eval", "--tracks", "a.csv", "--data", str(tmp_path)]):
+        args = build_parser().parse_args(argv)
+        assert args.func(args) == 2
+        assert "either --tracks" in capsys.readouterr().err
+    args = build_parser().parse_args(["eval", "--tracks", "a.csv"])
+    assert args.func(args) == 2 and "--out DIR is required" in capsys.readouterr().err
+    args = build_parser().parse_args(["eval", "--data", str(tmp_path), "--closed-loop"])
+    assert args.func(args) == 2 and "--data takes" in capsys.readouterr().err
+    args = build_parser().parse_args(["eval", "--data", str(tmp_path)])
+    assert args.func(args) == 2 and "no recorded_trackfiles" in capsys.readouterr().err
+    data = Path(__file__).resolve().parents[1] / "data/sumo-scenarios"
+    args = build_parser().parse_args(["eval", "--data", str(data), "--only", "no-such-log"])
+    assert args.func(args) == 2 and "matches no log" in capsys.readouterr().err

@@ -80,7 +80,7 @@ def _eval_data(args: argparse.Namespace, cfg: Config) -> int:
     """``--data DIR``: every log of a data set with its own map, and the done measures."""
     from pathlib import Path
 
-    from nabrt.services.evaluation.dataset import print_done, run_dataset
+    from nabrt.services.evaluation.dataset import dataset_logs, print_done, run_dataset
     from nabrt.services.stack_cli import cache_notice
 
     if args.map is not None or args.verify_mode != "inprocess" or args.closed_loop:
@@ -88,6 +88,13 @@ def _eval_data(args: argparse.Namespace, cfg: Config) -> int:
             "nabrt eval: --data takes each log's own map and runs in process (no --map/--mode/--closed-loop)",
             file=sys.stderr,
         )
+        return 2
+    try:
+        if not dataset_logs(args.data, args.only or ()):
+            print(f"nabrt eval: --only {args.only} matches no log of {args.data}", file=sys.stderr)
+            return 2
+    except ValueError as exc:  # no such data set: say so before any cache build
+        print(f"nabrt eval: {exc}", file=sys.stderr)
         return 2
     notice = cache_notice(cfg, args)
     if notice is not None:
