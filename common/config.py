@@ -308,8 +308,14 @@ class PredictorConfig(_Section):
         0.95,
         lo=0.5,
         hi=0.999,
-        doc="conditional margins: the share of held-out windows whose whole acceleration (and, "
-        "separately, heading-rate) profile over the BRT horizon lies inside the bound",
+        doc="conditional margins: the share of held-out samples inside the bound (acceleration and, "
+        "separately, heading rate; see predictor.coverage_over)",
+    )
+    coverage_over: str = _spec(
+        "step",
+        choices=("step", "profile"),
+        doc="what the coverage target counts: 'step' = true acceleration (heading rate) samples of every "
+        "step of the BRT horizon inside the bound; 'profile' = windows whose whole profile is inside (wider)",
     )
     margin_min_samples: int = _spec(
         200, lo=20, hi=100000, doc="calibration windows a condition cell needs, else its coarser parent"

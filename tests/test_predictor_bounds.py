@@ -55,22 +55,32 @@ def calib() -> CalibrationSet:
     return synthetic(30000, 0)
 
 
-@pytest.mark.parametrize("target", [0.9, 0.95])
-def test_coverage_within_two_points_overall_and_per_condition(calib: CalibrationSet, target: float) -> None:
-    cm = fit_conditional_margins(calib, target, 2.0, 200)
+@pytest.mark.parametrize(("target", "over"), [(0.9, "profile"), (0.95, "profile"), (0.95, "step")])
+def test_coverage_within_two_points_overall_and_per_condition(
+    calib: CalibrationSet, target: float, over: str
+) -> None:
+    cm = fit_conditional_margins(calib, target, 2.0, 200, over=over)
     report = coverage_by_condition(cm, synthetic(30000, 1), *WIDE)
+    key_a, key_om = (
+        ("coverage_a", "coverage_omega")
+        if over == "profile"
+        else (
+            "coverage_a_per_step",
+            "coverage_omega_per_step",
+        )
+    )
     assert report["overall"]["full_bound_share"] == 0.0
     for name, r in report.items():
         assert r["windows"] > 1000, name
         if name == "stopped":  # the start-up bound also holds the moving-off windows: at least the target
-            assert r["coverage_a"] >= target - 0.02, (name, r)
+            assert r[key_a] >= target - 0.02, (name, r)
             continue
-        assert abs(r["coverage_a"] - target) <= 0.02, (name, r)
-        assert abs(r["coverage_omega"] - target) <= 0.02 or name.startswith("mode spread"), (name, r)
+        assert abs(r[key_a] - target) <= 0.02, (name, r)
+        assert abs(r[key_om] - target) <= 0.02 or name.startswith("mode spread"), (name, r)
     test = synthetic(30000, 1)
     moving_off = test.subset((test.speed0_mps < 0.5) & _starts(test, 20, np.ones(len(test), bool)))
     assert len(moving_off) > 500
-    assert coverage_by_condition(cm, moving_off, *WIDE)["overall"]["coverage_a"] >= target - 0.02
+    assert coverage_by_condition(cm, moving_off, *WIDE)["overall"][key_a] >= target - 0.02
     # tight where the model is sure: the noisiest condition gets the widest bound
     assert (
         report["new track (history < 1 s)"]["mean_a_width_mps2"] > report["full history"]["mean_a_width_mps2"]
@@ -80,13 +90,13 @@ def test_coverage_within_two_points_overall_and_per_condition(calib: Calibration
 
 def test_crossfit_by_recording(calib: CalibrationSet) -> None:
     rep = crossfit_coverage(calib, 0.95, 2.0, *WIDE)
-    assert set(rep["per_recording"]) == {"r0", "r1", "r2"}
+    assert set(rep["per_recording"]) == {"r0", "r1", "r2"} and rep["coverage_over"] == "step"
     for name, r in rep["by_condition"].items():
-        assert abs(r["coverage_a"] - 0.95) <= 0.02, (name, r)
+        assert abs(r["coverage_a_per_step"] - 0.95) <= 0.02 or name == "stopped", (name, r)
 
 
 def test_margins_monotone_in_horizon_and_only_over_the_brt_horizon(calib: CalibrationSet) -> None:
-    cm = fit_conditional_margins(calib, 0.95, 2.0, 200)
+    cm = fit_conditional_margins(calib, 0.95, 2.0, 200, over="profile")
     assert cm.horizon_steps == 20  # 2 s of the 3 s calibration horizon
     assert len(cm.cells) > 20
     for key in cm.cells:
@@ -94,7 +104,10 @@ def test_margins_monotone_in_horizon_and_only_over_the_brt_horizon(calib: Calibr
             assert prof.shape == (20,)
             assert np.all(np.diff(prof) >= 0), key
             assert np.all(prof >= 0)
-    longer = fit_conditional_margins(calib, 0.95, 3.0, 200)
+    step = fit_conditional_margins(calib, 0.95, 2.0, 200, over="step")
+    assert all(np.all(np.diff(p) >= 0) for key in step.cells for p in step.profile(key))
+    assert step.cells["moving|h0"].a_hi_mps2[-1] < cm.cells["moving|h0"].a_hi_mps2[-1]  # per step: tighter
+    longer = fit_conditional_margins(calib, 0.95, 3.0, 200, over="profile")
     k = "moving|h0"
     assert longer.cells[k].a_hi_mps2[-1] > cm.cells[k].a_hi_mps2[-1]  # the 3 s bound is wider
     assert cm.version != longer.version and cm.version.startswith("cm95-")

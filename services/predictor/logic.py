@@ -247,6 +247,7 @@ class Predictor:
             steps * self.dt_s,
             pc.margin_min_samples,
             tuple(pc.speed_bands_mps),
+            over=pc.coverage_over,
         )
         self.margin_version = self.conditional.version
 

@@ -221,6 +221,7 @@ class ConditionalMargins:
     cells: dict[str, CellMargins]
     n_windows: int
     recordings: tuple[str, ...] = ()
+    over: str = "step"
 
     @property
     def version(self) -> str:
@@ -360,23 +361,72 @@ def _starts(cs: Any, horizon_steps: int, ok: np.ndarray) -> np.ndarray:
     return ok & (v.max(axis=1) >= MOVE_OFF_MPS)
 
 
+#: What the coverage target counts: "step" — (window, step) samples of the true acceleration inside
+#: the bound (the project's bound coverage, ``coverage``); "profile" — windows whose whole profile over
+#: the horizon is inside (what an interval BRT assumes; wider).
+COVERAGE_OVER = ("step", "profile")
+
+
+def _pooled_quantile(values: np.ndarray, n_windows: int, target: float) -> float:
+    """Quantile of pooled per-step scores at the windows' finite-sample level ceil((n+1) target)/n
+    (the exchangeable unit is the window, not the step); ``inf`` when n is too small."""
+    v = np.asarray(values, np.float64).ravel()
+    k_w = int(math.ceil((n_windows + 1) * float(target) - 1e-12))
+    if n_windows == 0 or k_w > n_windows or v.size == 0:
+        return math.inf
+    k = min(v.size, int(math.ceil(v.size * k_w / n_windows - 1e-9))) - 1
+    return float(np.partition(v, max(k, 0))[max(k, 0)])
+
+
+def _cell_quantiles(
+    sub: np.ndarray,
+    h: int,
+    over: str,
+    target: float,
+    scores: tuple[np.ndarray, ...],
+    sig_hi: np.ndarray,
+    sig_lo: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(qa (h,), qo (h,)) normalised acceleration and heading-rate quantiles of windows ``sub``."""
+    s_hi, s_lo, s_om, a_p, a_t, e_om = scores
+    if over == "profile":
+        s_a = np.maximum(s_hi[sub] / sig_hi, s_lo[sub] / sig_lo)
+        qa = np.array([conformal_quantile(s_a[:, j], target) for j in range(h)])
+        qo = np.array([conformal_quantile(s_om[sub, j], target) for j in range(h)])
+        return qa, qo
+    pmax = _cummax(a_p[sub])
+    pmin = -_cummax(-a_p[sub])
+    qa, qo = np.zeros(h), np.zeros(h)
+    for j in range(h):
+        at = a_t[sub, : j + 1]
+        s = np.maximum((at - pmax[:, j : j + 1]) / sig_hi[j], (pmin[:, j : j + 1] - at) / sig_lo[j])
+        qa[j] = _pooled_quantile(s, len(sub), target)
+        qo[j] = _pooled_quantile(e_om[sub, : j + 1], len(sub), target)
+    return qa, qo
+
+
 def fit_conditional_margins(
     cs: Any,
     coverage_target: float = 0.95,
     horizon_s: float = 2.0,
     min_samples: int = 200,
     speed_edges_mps: tuple[float, ...] = SPEED_EDGES_MPS,
+    over: str = "step",
 ) -> ConditionalMargins:
     """Split-conformal margins per condition cell from a held-out :class:`CalibrationSet`.
 
-    Per cell and horizon h the acceleration score is the normalised two-sided envelope excess
-    ``max(s_hi / sigma_hi(h), s_lo / sigma_lo(h))`` (sigma: the root cell's 80th percentile, so one
-    quantile covers both ends jointly) and the heading-rate score the largest |e_omega| up to h; the
-    margins are the finite-sample conformal quantiles at ``coverage_target``, clipped at 0 and made
-    non-decreasing in h (a running maximum: widening never lowers coverage). A stopped cell takes the
-    larger of its quantiles over all its windows and over those in which the car moves off within
-    the horizon (the start-up bound), and exists only with at least ``min_samples // 4`` of those.
+    Per cell and horizon h the acceleration score is the normalised two-sided excess over the
+    predicted envelope, ``max(s_hi / sigma_hi(h), s_lo / sigma_lo(h))`` (sigma: the root cell's 80th
+    percentile of the profile excess, so one quantile covers both ends jointly): of every step up to
+    h (``over="step"``) or of the whole profile up to h (``"profile"``); the heading-rate score is
+    |e_omega| (0 where the car was too slow for a heading rate) likewise. The margins are the
+    finite-sample conformal quantiles at ``coverage_target``, clipped at 0 and made non-decreasing in h
+    (a running maximum: widening never lowers coverage). A stopped cell takes the larger of its
+    quantiles over all its windows and over those in which the car moves off within the horizon (the
+    start-up bound), and exists only with at least ``min_samples // 4`` of those.
     """
+    if over not in COVERAGE_OVER:
+        raise ValueError(f"over must be one of {COVERAGE_OVER}, got {over!r}")
     if not 0.5 <= coverage_target < 1.0:
         raise ValueError(f"coverage_target must be in [0.5, 1), got {coverage_target}")
     if min_samples < 1:
@@ -411,6 +461,10 @@ def fit_conditional_margins(
                 np.maximum(np.quantile(np.maximum(s_lo[ii], 0.0), 0.8, axis=0), 0.05),
             )
     starts = _starts(cs, h, ok)
+    a_p = np.where(ok[:, None], np.asarray(cs.a_pred, np.float64)[:, :h], 0.0)
+    a_t = np.where(ok[:, None], np.asarray(cs.a_true, np.float64)[:, :h], 0.0)
+    e_om = np.nan_to_num(np.abs(np.asarray(cs.e_omega, np.float64)[:, :h]), nan=0.0, posinf=np.inf)
+    scores = (s_hi, s_lo, s_om, a_p, a_t, e_om)
     cells: dict[str, CellMargins] = {}
     for i_keys in {tuple(ks) for ks in keys if ks}:
         root = i_keys[-1]
@@ -432,9 +486,8 @@ def fit_conditional_margins(
             qa = np.zeros(h)
             qo = np.zeros(h)
             for sub in subsets:
-                s_a = np.maximum(s_hi[sub] / sig_hi, s_lo[sub] / sig_lo)
-                qa = np.maximum(qa, [conformal_quantile(s_a[:, j], coverage_target) for j in range(h)])
-                qo = np.maximum(qo, [conformal_quantile(s_om[sub, j], coverage_target) for j in range(h)])
+                qa_s, qo_s = _cell_quantiles(sub, h, over, coverage_target, scores, sig_hi, sig_lo)
+                qa, qo = np.maximum(qa, qa_s), np.maximum(qo, qo_s)
             lo = _cummax(np.maximum(qa * sig_lo, 0.0))
             hi = _cummax(np.maximum(qa * sig_hi, 0.0))
             om = _cummax(np.maximum(qo, 0.0))
@@ -454,6 +507,7 @@ def fit_conditional_margins(
         cells,
         int(ok.sum()),
         tuple(getattr(cs, "recordings", ())),
+        over,
     )
 
 
@@ -472,13 +526,15 @@ def window_coverage(
     inside = (a_t >= d_a[:, :1] - 1e-9) & (a_t <= d_a[:, 1:2] + 1e-9)
     a_ok = np.where(fin, inside, True).all(axis=1)
     e_om = np.abs(np.asarray(cs.e_omega, np.float64)[:, :h])
-    om_ok = np.where(np.isfinite(e_om), e_om <= d_om[:, 1:2] + 1e-9, True).all(axis=1)
+    om_in = np.where(np.isfinite(e_om), e_om <= d_om[:, 1:2] + 1e-9, True)
+    om_ok = om_in.all(axis=1)
     step_cov = np.where(fin.any(axis=1), (inside & fin).sum(1) / np.maximum(fin.sum(1), 1), np.nan)
     return {
         "a": a_ok,
         "omega": om_ok,
         "both": a_ok & om_ok,
         "a_per_step": step_cov,
+        "omega_per_step": om_in.mean(axis=1),
         "a_width": d_a[:, 1] - d_a[:, 0],
         "omega_margin": d_om[:, 1],
         "full": np.array([not c for c in cells], bool),
@@ -495,6 +551,7 @@ def _summary(cov: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float | 
         "coverage_omega": float(cov["omega"][mask].mean()),
         "coverage_both": float(cov["both"][mask].mean()),
         "coverage_a_per_step": float(np.nanmean(cov["a_per_step"][mask])),
+        "coverage_omega_per_step": float(cov["omega_per_step"][mask].mean()),
         "mean_a_width_mps2": float(cov["a_width"][mask].mean()),
         "mean_omega_margin_radps": float(cov["omega_margin"][mask].mean()),
         "full_bound_share": float(cov["full"][mask].mean()),
@@ -532,6 +589,7 @@ def crossfit_coverage(
     a_limits_mps2: tuple[float, float],
     omega_max_radps: float,
     min_samples: int = 200,
+    over: str = "step",
 ) -> dict[str, Any]:
     """Leave one recording out: margins fitted on the other recordings, coverage measured on the one
     left out; per recording and pooled over all of them (per condition). Windows of a recording are
@@ -548,7 +606,7 @@ def crossfit_coverage(
         test = rec == r
         if test.all():
             raise ValueError("crossfit coverage needs at least two recordings")
-        cm = fit_conditional_margins(cs.subset(~test), coverage_target, horizon_s, min_samples)
+        cm = fit_conditional_margins(cs.subset(~test), coverage_target, horizon_s, min_samples, over=over)
         held = cs.subset(test)
         per[group_names[r]] = coverage_by_condition(cm, held, a_limits_mps2, omega_max_radps)["overall"]
         pooled.append(window_coverage(cm, held, a_limits_mps2, omega_max_radps))
@@ -557,7 +615,7 @@ def crossfit_coverage(
     cov = {k: np.empty(len(rec), dtype=pooled[0][k].dtype) for k in pooled[0]}
     for k in cov:
         cov[k][order] = np.concatenate([p[k] for p in pooled])
-    cm_all = fit_conditional_margins(cs, coverage_target, horizon_s, min_samples)
+    cm_all = fit_conditional_margins(cs, coverage_target, horizon_s, min_samples, over=over)
     cond = Conditions.of(cs)
     sb, hb = cm_all.speed_band(cond.speed0_mps), cm_all.history_band(cond.history_s)
     edges = (0.0, *cm_all.speed_edges_mps, math.inf)
@@ -569,6 +627,7 @@ def crossfit_coverage(
     by["no map"] = _summary(cov, ~np.asarray(cond.used_map, bool))
     return {
         "coverage_target": coverage_target,
+        "coverage_over": over,
         "horizon_s": horizon_s,
         "per_recording": per,
         "by_condition": by,
