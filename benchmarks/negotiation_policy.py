@@ -99,16 +99,17 @@ def run(
         plans = {p.track_id: p for p in plans_for_frame(log, frame, present, cfg)}
         for n, st in stages.items():
             st.observe(frame)
-            out = st.negotiate(frame, present, preds, plans)
+            got = st.negotiate(frame, present, preds, plans)
             top = st.model.lattice.a_points_mps2
-            for key, (res, _) in out.items():
+            for key, (res, _) in got.items():
                 negs[n].setdefault(int(frame.timestamp_ms), {})[key] = res
                 if res.degraded or res.game is None:
                     continue
                 g, b = res.game, res.belief_leader
                 p = b * g.p_leader + (1.0 - b) * g.p_follower
-                hi = float(np.max(res.a_intervals[:, 1]))
-                rows[n].append((len(res.kept), _entropy(p), hi > float(top[-2]) + 1e-9, b))
+                iv = np.asarray(res.a_intervals).reshape(-1, 2)
+                at_top = bool(iv.size) and float(iv[:, 1].max()) > float(top[-2]) + 1e-9
+                rows[n].append((len(res.kept), _entropy(p), at_top, b))
     out: dict[str, Any] = {
         "log": log_path,
         "pairs": len(pair_list),
