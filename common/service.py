@@ -111,6 +111,7 @@ class Service:
         self._work: queue.SimpleQueue[tuple[str, Callable[[str, bytes], object], str, bytes]] | None = None
         self._work_thread: threading.Thread | None = None
         self._streams: list[_ShardStream] = []
+        self._inputs: set[str] = set()  # endpoint names of the subscribers (stats: traffic.by_input)
         self._streams_lock = threading.RLock()
         self._cpu0 = time.process_time()
 
@@ -324,6 +325,7 @@ class Service:
         in flight lost). The queue is unbounded; upstream backpressure (the replay's window) bounds it.
         """
         endpoint = name or key
+        self._inputs.add(endpoint)
         if queued:
             work = self._ensure_work()
             stats = self.stats
@@ -400,6 +402,7 @@ class Service:
         returning :data:`DROPPED` counts the input as dropped. The subscriber callbacks only queue,
         on Zenoh's thread (no Python thread per shard)."""
         st = _ShardStream(kind, name or kind, handler, float(linger_s))
+        self._inputs.add(st.endpoint)
         keys.shard_stream(kind, 0)  # a bad kind fails here
         self._ensure_work()
         with self._streams_lock:
@@ -480,13 +483,15 @@ class Service:
         on_control: Callable[[RunControl], object],
         on_frame: Callable[[Frame], object],
         *,
-        all_shards: bool = False,
+        all_shards: bool = True,
     ) -> None:
         """Queued subscribers to every run's control markers (``nabrt/*/control``, endpoint
-        ``control``) and to the frames of the shards this worker owns (``nabrt/*/frames/<shard>/**``,
-        endpoint ``frames``; every shard with ``all_shards``). Each frame reaches ``on_frame`` once
-        (the other shards' copies are dropped by key, undecoded) and again when the replay resends it
-        (:class:`~common.zenoh_runtime.FrameFilter`). The handlers run on the work thread."""
+        ``control``) and frames (``nabrt/*/frames/**``, endpoint ``frames``: every worker needs nearly
+        every frame, so the replay sends each once; ``all_shards=False`` subscribes only the owned
+        shards' routed copies, ``publish_frame(route_frames=True)``). A routed frame reaches
+        ``on_frame`` once (the other shards' copies are dropped by key, undecoded) and again when the
+        replay resends it (:class:`~common.zenoh_runtime.FrameFilter`). The handlers run on the work
+        thread."""
         self.frame_filter = zr.FrameFilter()
         filt = self.frame_filter
 
@@ -606,6 +611,8 @@ class Service:
             "cpu_s": time.process_time() - self._cpu0,
             "owned_shards": sorted(self.owned_shards()),
             "subscribed_shards": streams,
+            # inputs handled per subscriber: frames (every worker) apart from the routed batches
+            "by_input": {n: int(e["requests"]) for n, e in snap["endpoints"].items() if n in self._inputs},
         }
         try:
             extra = self.extra_stats()

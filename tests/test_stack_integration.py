@@ -379,10 +379,14 @@ def test_bad_input_is_rejected_counted_and_harmless(stack):
         track_id=2, x_m=5.0, y_m=0.0, psi_rad=0.0, v_mps=1.0, length_m=4, width_m=2, agent_type="car"
     )
     for seq, t in ((600, 60_000), (601, 59_000)):
-        zr.put(
+        # published as the replay publishes it (zenoh_runtime.publish_frame)
+        zr.publish_frame(
             session,
-            keys.frames("bad2", "L"),
+            "bad2",
             Frame(run="bad2", log="L", seq=seq, timestamp_ms=t, agents=(a, b)),
+            [],
+            ((1, 2),),
+            cfg.service.n_shards,
         )
     # a negotiation result for a pair the run does not have
     zr.put(

@@ -1,11 +1,11 @@
-"""Routing a frame to its shards, and the consumers' side: one copy per (run, log, seq) decoded.
+"""Publishing a frame and its plans, and the consumers' side: one decode per (run, log, seq).
 
-The replay puts each full ``Frame`` once per *active* shard (``keys.frame_shards``) at
-``nabrt/<run>/frames/<shard>/<log>/<seq>`` and the egos' plans as one ``PlanBatch`` per shard, so the
-router delivers a frame to a worker only through the shards it owns (docs/DESIGN.md §3.3). A worker
-owning several active shards gets several copies; :class:`FrameFilter` keeps the first by its key,
-before any decoding, and passes a copy on a shard already seen as a resend (the replay resends frames
-whose steps are unverified).
+The replay puts the egos' plans as one ``PlanBatch`` per shard (routed: only the owner receives it)
+and the frame once on ``nabrt/<run>/frames/<log>`` for every worker (each needs nearly every frame).
+Optionally (``route_frames``) a full copy goes to each *active* shard (``keys.frame_shards``) at
+``nabrt/<run>/frames/<shard>/<log>/<seq>``; a worker owning several active shards then gets several
+copies, and :class:`FrameFilter` keeps the first by its key, before any decoding, and passes a copy
+on a shard already seen as a resend (the replay resends frames whose steps are unverified).
 """
 
 from __future__ import annotations
@@ -34,9 +34,17 @@ def publish_frame(
     plans: Iterable[Plan],
     pairs: Sequence[tuple[int, int]],
     n_shards: int,
+    *,
+    route_frames: bool = False,
 ) -> frozenset[int]:
-    """Put the plans (one ``PlanBatch`` per shard, before the frame) and one copy of ``frame`` per
-    active shard; returns the active shards. Encodes the frame once."""
+    """Put the plans (one ``PlanBatch`` per shard, before the frame), then the frame: once on
+    ``keys.frames(run, log)`` (default), or with ``route_frames`` one copy per active shard on
+    ``keys.frame_shard``. Returns the frame's active shards.
+
+    Why one copy by default: every worker of a stage needs nearly every frame of a log (the histories
+    of its pairs' tracks, and the frames a takeover recomputes), so routing copies per shard only
+    multiplied the frame traffic by the active shards (6.8 copies per frame on k729 file 004: the
+    predictor received 1,862 messages instead of 274, and the stack ran slower)."""
     ids = [a.track_id for a in frame.agents]
     shards = keys.frame_shards(frame.log, ids, pairs, n_shards)
     by_shard: dict[int, list[Plan]] = {}
@@ -53,6 +61,9 @@ def publish_frame(
             plans=tuple(ps),
         )
         put(session, keys.batch("plan", run, shard, frame.log, frame.seq), batch, QOS_OUTPUT)
+    if not route_frames:
+        put(session, keys.frames(run, frame.log), frame, QOS_STREAM)
+        return shards
     wire = frame.to_wire()
     for shard in sorted(shards):
         put(session, keys.frame_shard(run, shard, frame.log, frame.seq), wire, QOS_STREAM)

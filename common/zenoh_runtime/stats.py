@@ -101,6 +101,7 @@ def collect_traffic(session: Any, services: Iterable[str], timeout_s: float = 3.
                 "cpu_s": round(float(t.get("cpu_s", 0.0)), 3),
                 "owned_shards": len(t.get("owned_shards", [])),
                 "subscribed_shards": {k: len(v) for k, v in (t.get("subscribed_shards") or {}).items()},
+                "by_input": t.get("by_input", {}),
                 "queued_inputs": doc.get("queued_inputs", 0),
                 "pid": doc.get("pid"),
             }

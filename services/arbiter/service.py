@@ -1,13 +1,14 @@
 """``nabrt serve arbiter``: the Zenoh shell around the arbiter's scheduling.
 
-Subscribes to every run's control markers, frames, predictions, negotiation results and verdicts
-(``nabrt/*/...``) and hands each decoded message to :class:`~services.arbiter.scheduling.ArbiterCore`,
-which keeps the pending steps, their deadlines, the handover and the pruning (DESIGN.md §3; read that
-module for the rules). A thread decides the ready steps, with one lookup query per batch to the
-reachability service (:class:`RemoteLookup`: ``w=<worker>`` routing over its live workers, failover on
-loss), and puts each verdict on ``nabrt/<run>/verdict/<shard>/<log>/<ego>/<other>``. The live arbiter
-workers (liveliness tokens) decide which pair shards this worker owns; a worker that joined late asks
-the replay for the start markers it missed.
+Subscribes to every run's control markers and frames and, for the pair shards it owns only, to the
+prediction, negotiation and verdict batches (``nabrt/*/<kind>/<shard>/**``), and hands each decoded
+message (each batch's items) to :class:`~services.arbiter.scheduling.ArbiterCore`, which keeps the
+pending steps, their deadlines, the handover and the pruning (DESIGN.md §3; read that module for the
+rules). A thread decides the ready steps, with one lookup query per batch to one reachability worker's
+own key (:class:`RemoteLookup`, round robin over its live workers, failover on loss), and puts one
+``VerdictBatch`` per (run, log, frame, shard) on ``nabrt/<run>/verdict/<shard>/<log>/<seq>``. The live
+arbiter workers (liveliness tokens) decide which pair shards this worker owns; a worker that joined
+late asks the replay for the start markers it missed.
 
 Bad input (undecodable payloads, NaN, unknown pairs, time going backwards, stale steps) is counted
 in the stats (``@nabrt/svc/arbiter/<worker>/stats``) and dropped; it never affects other pairs.
@@ -146,9 +147,9 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core = ArbiterCore(
                 self.cfg, self.worker, self.lookup, self._publish, self.stats, stage_alive=alive
             )
-            # routed inputs: only the owned shards' frames, prediction, negotiation and verdict batches
-            # reach this worker; the verdicts of shards it lost are still followed while it watches
-            # their handed-over steps (linger)
+            # every frame (for takeovers); routed inputs: only the owned shards' prediction, negotiation
+            # and verdict batches reach this worker; the verdicts of shards it lost are still followed
+            # while it watches their handed-over steps (linger)
             self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
             self.subscribe_batches("pred", self.core.on_prediction, name="predictions")
             self.subscribe_batches("nego", self.core.on_negotiation, name="negotiations")

@@ -1,8 +1,8 @@
 """``nabrt serve negotiation``: frames, predictions and plans in, one ``NegotiationBatch`` per shard out.
 
-Subscribes to every run's control markers (``nabrt/*/control``: the pair list) and, for the shards it
-owns only (rendezvous over the live negotiation workers; a pair's shard is its ego's,
-``keys.pair_shard``), to the frames (``nabrt/*/frames/<shard>/**``: the observed controls), the
+Subscribes to every run's control markers (``nabrt/*/control``: the pair list) and frames
+(``nabrt/*/frames/**``: the observed controls) and, for the shards it owns only (rendezvous over the
+live negotiation workers; a pair's shard is its ego's, ``keys.pair_shard``), to the
 ``PredictionBatch``es (``nabrt/*/pred/<shard>/**``) and the egos' ``PlanBatch``es
 (``nabrt/*/plan/<shard>/**``). A worker keeps the belief b(leader) of each pair it owns and publishes
 each step's results of a shard as one batch on ``nabrt/<run>/nego/<shard>/<log>/<seq>``
@@ -18,11 +18,10 @@ so that the pairs completed by several predictions of a frame share one call, an
 never holds up Zenoh's receive path. The logic is :class:`~services.negotiation.logic.NegotiationStage`,
 the same object the in-process pipeline calls, so a log gives the same results through either.
 
-Every worker records the speeds of the tracks of the frames routed to it and buffers the recent
-frames, predictions and plans (``negotiation.horizon_s`` + 1 s). When it gains shards (a worker died
-or left), it replays the buffered steps of those pairs in time order (it has the frames it got
-through its other shards; the gained shards' predictions and plans come from then on) and publishes
-the latest; a repeated frame (the replay resending after an outage) republishes the
+Every worker records every track's speeds and buffers the recent frames, and the predictions and
+plans of its shards (``negotiation.horizon_s`` + 1 s). When it gains shards (a worker died or left),
+it replays the buffered steps of those pairs in time order (the gained shards' predictions and plans
+come from then on) and publishes the latest; a repeated frame (the replay resending after an outage) republishes the
 results already computed for it, without touching the belief. Bad input is counted in
 ``@nabrt/svc/negotiation/<worker>/stats`` and never affects other pairs.
 """

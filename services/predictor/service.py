@@ -1,10 +1,10 @@
 """``nabrt serve predictor``: frames in, one ``PredictionBatch`` per (run, log, frame, owned shard) out.
 
-Subscribes to every run's control markers (``nabrt/*/control``) and to the frames of the shards it
-owns only (``nabrt/*/frames/<shard>/**``; the replay routes a copy of each frame to each active
-shard, ``keys.frame_shards``). A shard is its pairs' ego's (``keys.ego_shard``); for each frame it
-predicts, in one call, the other cars of the owned shards' pairs present with their ego, and
-publishes per shard ``nabrt/<run>/pred/<shard>/<log>/<seq>`` (docs/DESIGN.md §3.2).
+Subscribes to every run's control markers and frames (``nabrt/*/control``, ``nabrt/*/frames/**``:
+every worker buffers the tracks' histories, so a shard that moves here has them). A shard is its
+pairs' ego's (``keys.ego_shard``); for each frame it predicts, in one call, the other cars of the
+owned shards' pairs present with their ego, and publishes per shard
+``nabrt/<run>/pred/<shard>/<log>/<seq>`` (docs/DESIGN.md §3.2), which only that shard's owners receive.
 
 The core wraps the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
 (``observe`` → ``predict_frame`` → ``message``), so a log gives the same predictions through either.

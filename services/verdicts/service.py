@@ -340,8 +340,8 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 self.gate.update(self._arbiters.workers())
             # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
             # path busy under load lost its session (and every frame and verdict in flight)
-            # every shard (the store is a full replica): frames deduped by key, verdicts in batches
-            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame, all_shards=True)
+            # every shard (the store is a full replica): every frame, the verdicts in batches
+            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
             self.subscribe(keys.all_runs("verdict"), self._on_verdict, name="verdicts", queued=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
             self.queryable(keys.all_runs("claim"), self._on_claim, name="claim")

@@ -1,0 +1,240 @@
+"""Transport benchmark (issue 15): pair-steps/s, CPU per pair-step and messages received per worker
+through real service processes on loopback, with W workers per service.
+
+For each W: a router process and W processes of every service (``python -m nabrt serve``), one
+warm-up replay (the first seconds of the log), then the measured replay of the whole log at
+``--speed max`` with its ``auto`` pairs. CPU is read from ``/proc/<pid>/stat`` (user + system) of every
+process before and after the measured replay, the replay's own from ``time.process_time``; messages
+received per worker from the stats queryables (``traffic.received`` where the service reports it,
+else the sum of its subscriber endpoints' requests, which is what it handled). Runs from whatever
+tree ``nabrt`` imports from, so a before/after comparison runs it once from each checkout.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_transport.py --cache-dir DIR --workers 1,2 --out FILE.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # the checkout this script is in (before/after comparisons)
+LOG = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_004.csv"
+SERVICES = ("reachability", "verdicts", "predictor", "negotiation", "arbiter")
+SUBSCRIBER_ENDPOINTS = (
+    "control",
+    "frames",
+    "predictions",
+    "plans",
+    "negotiations",
+    "verdicts_seen",
+    "verdicts",
+)
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def profile(name: str) -> dict[str, Any]:
+    """The cache profile's overrides: ``demo`` (brt_cache.profiles) or ``tiny`` (the tests' grid)."""
+    if name == "tiny":
+        sys.path.insert(0, str(REPO / "tests"))
+        from brt_helpers import TINY
+
+        return dict(TINY)
+    from nabrt.brt_cache.profiles import demo_overrides
+
+    return dict(demo_overrides())
+
+
+def overrides(args: argparse.Namespace, ep: str) -> dict[str, Any]:
+    return {
+        **profile(args.profile),
+        "cache.dir": args.cache_dir,
+        "zenoh.connect": [ep],
+        "zenoh.listen": [ep],
+        "zenoh.retry_period_ms": 50,
+        "verdicts.durable": False,
+    }
+
+
+def cli_cfg(over: dict[str, Any]) -> list[str]:
+    out = []
+    for k, v in over.items():
+        if k in ("zenoh.connect", "zenoh.listen"):
+            continue
+        out += ["--cfg", f"{k}={json.dumps(v) if not isinstance(v, str) else v}"]
+    return out
+
+
+def received(doc: dict[str, Any]) -> int:
+    t = doc.get("traffic")
+    if isinstance(t, dict) and "received" in t:
+        return int(t["received"])
+    eps = doc.get("endpoints", {})
+    return int(sum(e.get("requests", 0) for n, e in eps.items() if n in SUBSCRIBER_ENDPOINTS))
+
+
+def run_w(args: argparse.Namespace, w: int) -> dict[str, Any]:
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+    from nabrt.common.logs import load_log
+    from nabrt.services.replay.logic import load_pairs
+    from nabrt.services.replay.service import Replayer
+
+    ep = zr.free_endpoint()
+    over = overrides(args, ep)
+    cfg = load_config(env={}, overrides=over)
+    env = {**os.environ, "NABRT_CONFIG": ""}
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logdir = Path(args.logs) / f"w{w}"
+    logdir.mkdir(parents=True, exist_ok=True)
+
+    def spawn(name: str, argv: list[str]) -> None:
+        fh = open(logdir / f"{name}.log", "wb")
+        procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "nabrt", *argv],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=os.getcwd(),
+        )
+
+    spawn("router", ["router", "--listen", ep, *cli_cfg(over)])
+    for svc in SERVICES:
+        for i in range(w):
+            spawn(f"{svc}-{i}", ["serve", svc, "--worker", f"{svc}-{i}", "--connect", ep, *cli_cfg(over)])
+    try:
+        with zr.open_session(cfg, "client", wait_s=60.0) as session:
+            for svc in SERVICES:
+                tr = zr.LivenessTracker(session, svc)
+                if not tr.wait_for(lambda ws: len(ws) >= w, 600):
+                    raise RuntimeError(f"{svc}: {len(tr.workers())} of {w} workers came up")
+                tr.close()
+            log = load_log(args.log)
+            pairs = load_pairs(log, "auto", cfg)
+            t_first = int(log.timestamps_ms[0])
+            warm = Replayer(
+                session, cfg, log, f"warm{w}", pairs, t_range_ms=(t_first, t_first + args.warmup_ms)
+            )
+            warm.run_replay(wait=True, wait_timeout_s=600)
+
+            def stats() -> dict[str, dict[str, Any]]:
+                out: dict[str, dict[str, Any]] = {}
+                for svc in SERVICES:
+                    ok, _ = zr.get_all(session, keys.stats_all(svc), None, 5.0)
+                    out[svc] = {k.split("/")[3]: json.loads(p) for k, p in ok}
+                return out
+
+            s0 = stats()
+            c0 = {n: cpu_s(p.pid) for n, p in procs.items()}
+            me0 = time.process_time()
+            t0 = time.perf_counter()
+            rep = Replayer(session, cfg, log, f"bench{w}", pairs)
+            res = rep.run_replay(wait=True, wait_timeout_s=1800)
+            wall = time.perf_counter() - t0
+            me = time.process_time() - me0
+            c1 = {n: cpu_s(p.pid) for n, p in procs.items()}
+            s1 = stats()
+    finally:
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    steps = int(res.summary.get("verified", 0))
+    cpu = {n: c1[n] - c0[n] for n in procs}
+    per_service = {svc: sum(v for n, v in cpu.items() if n.startswith(svc + "-")) for svc in SERVICES}
+    per_service["router"] = cpu["router"]
+    per_service["replay"] = me
+    total = sum(per_service.values())
+    recv = {
+        svc: {wk: received(d) - received(s0[svc].get(wk, {})) for wk, d in s1[svc].items()}
+        for svc in SERVICES
+    }
+
+    def handled(doc: dict[str, Any], name: str) -> int:
+        return int(doc.get("endpoints", {}).get(name, {}).get("requests", 0))
+
+    by_input = {
+        svc: {
+            wk: {
+                n: handled(d, n) - handled(s0[svc].get(wk, {}), n)
+                for n in d.get("endpoints", {})
+                if n in SUBSCRIBER_ENDPOINTS
+            }
+            for wk, d in s1[svc].items()
+        }
+        for svc in SERVICES
+    }
+    return {
+        "workers": w,
+        "complete": res.complete,
+        "steps": int(res.summary.get("steps", 0)),
+        "verified": steps,
+        "missing": int(res.summary.get("missing", 0)),
+        "wall_s": round(wall, 2),
+        "pair_steps_per_s": round(steps / wall, 1) if wall else None,
+        "cpu_ms_per_pair_step": {k: round(1000 * v / max(1, steps), 3) for k, v in per_service.items()},
+        "cpu_ms_per_pair_step_total": round(1000 * total / max(1, steps), 3),
+        "received_per_worker": recv,
+        "received_per_input": by_input,
+        "degraded": {
+            m: res.summary.get("monitors", {}).get(m, {}).get("degraded")
+            for m in ("prediction", "negotiation")
+        },
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache-dir", required=True)
+    ap.add_argument("--profile", default="demo", choices=("demo", "tiny"))
+    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--log", default=str(LOG))
+    ap.add_argument("--warmup-ms", type=int, default=3000, help="log time of the warm-up replay")
+    ap.add_argument("--logs", default="/tmp/bench_transport_logs", help="folder for the processes' logs")
+    ap.add_argument("--label", default="")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    import nabrt
+
+    doc: dict[str, Any] = {
+        "label": args.label,
+        "profile": args.profile,
+        "tree": str(Path(nabrt.__file__).resolve().parents[1]),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "uptime_before": Path("/proc/loadavg").read_text().strip(),
+        "runs": [],
+    }
+    for w in [int(x) for x in args.workers.split(",")]:
+        r = run_w(args, w)
+        print(json.dumps(r), flush=True)
+        doc["runs"].append(r)
+    doc["uptime_after"] = Path("/proc/loadavg").read_text().strip()
+    if args.out:
+        Path(args.out).write_text(json.dumps(doc, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
