@@ -273,14 +273,18 @@ class Arbiter:
         return out
 
     def _plan_step(
-        self, step: PairStep, rows: list[np.ndarray], cart_row: int, frenet: tuple[np.ndarray | None, str]
+        self,
+        step: PairStep,
+        rows: list[np.ndarray],
+        cart_row: int,
+        frenet_state: tuple[np.ndarray | None, str],
     ) -> dict[str, _Plan]:
-        """Entry sets of the three monitors, and the Frenet state (``frenet``: the state or why
+        """Entry sets of the three monitors, and the Frenet state (``frenet_state``: the state or why
         there is none, from :meth:`_frenet_states`) appended to ``rows``."""
         plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
         pred = step.prediction
         frenet_row = -1
-        state, pred_reason = frenet
+        state, pred_reason = frenet_state
         if state is not None:
             frenet_row = len(rows)
             rows.append(state)

@@ -90,7 +90,7 @@ try:
 
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - numba is a dependency; the reference path covers this
-    numba = None
+    numba = None  # type: ignore[assignment]
     _HAVE_NUMBA = False
 
 
