@@ -483,7 +483,9 @@ def part_c(tmp: Path, cfg_path: Path, levels: list[int], seconds: float) -> dict
     return out
 
 
-def part_d(tmp: Path, cfg_path: Path, seconds: float, compare_inprocess: bool) -> dict[str, Any]:
+def part_d(
+    tmp: Path, cfg_path: Path, seconds: float, compare_inprocess: bool, checkpoint: Any = None
+) -> dict[str, Any]:
     paths = truncated_dataset(shipped(), seconds, tmp / "d-fleet")
     out: dict[str, Any] = {"logs": len(paths), "seconds_per_log": seconds or "all", "uptime": [uptime()]}
     with Stack(tmp, cfg_path, 2) as st:
@@ -495,6 +497,8 @@ def part_d(tmp: Path, cfg_path: Path, seconds: float, compare_inprocess: bool) -
         dist = store_verdicts(cfg_path, "bench-d") if compare_inprocess else {}
     out["uptime"].append(uptime())
     print(f"d. fleet: {out['run']['pair_steps']} pair-steps, missing {out['run']['missing']}", flush=True)
+    if checkpoint is not None:
+        checkpoint(out)  # the services' figures are kept even if the in-process comparison is cut short
     if compare_inprocess:
         ip = inprocess(cfg_path, paths)
         out["against_inprocess"] = compare(dist, ip.pop("verdicts"))
@@ -563,6 +567,16 @@ def main(argv: list[str] | None = None) -> int:
 
     doc: dict[str, Any] = {"machine": machine(), "args": vars(args), "uptime_start": uptime(), "parts": {}}
     print(json.dumps(doc["machine"]), "|", doc["uptime_start"], flush=True)
+
+    def save() -> None:
+        doc["uptime_end"] = uptime()
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(doc, indent=1, default=str))
+
+    def checkpoint_d(partial: dict[str, Any]) -> None:
+        doc["parts"]["d"] = partial
+        save()
+
     with tempfile.TemporaryDirectory(prefix="bench_fleet_") as t:
         tmp = Path(t)
         cfg_path = write_config(tmp / "c.toml", Path(args.cache_dir), free_endpoint(), tmp / "verdicts")
@@ -579,12 +593,10 @@ def main(argv: list[str] | None = None) -> int:
                 tmp, cfg_path, [int(n) for n in args.pairs.split(",")], args.latency_seconds
             )
         if "d" in parts:
-            doc["parts"]["d"] = part_d(tmp, cfg_path, args.fleet_seconds, not args.no_compare)
+            doc["parts"]["d"] = part_d(tmp, cfg_path, args.fleet_seconds, not args.no_compare, checkpoint_d)
         if args.soak > 0:
             doc["parts"]["e"] = part_e(tmp, cfg_path, args.fleet_seconds, args.soak)
-    doc["uptime_end"] = uptime()
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(doc, indent=1, default=str))
+    save()
     print(f"wrote {args.out}")
     return 0
 
