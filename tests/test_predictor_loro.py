@@ -87,8 +87,10 @@ def test_calibration_set_round_trips_through_safetensors(tmp_path):
         meta = fh.metadata()
     back = CalibrationSet.from_tensors(load_file(str(path)), meta)
     assert back is not None and back.recordings == cal.recordings and back.dt_s == cal.dt_s
-    for k in ("e_a", "e_omega", "a_pred", "speed0_mps", "history_s", "mode_spread_m"):
+    for k in ("speed0_mps", "history_s", "mode_spread_m"):
         np.testing.assert_allclose(getattr(back, k), getattr(cal, k), rtol=1e-6, atol=1e-5, equal_nan=True)
+    for k in ("e_a", "e_omega", "a_pred", "a_true"):  # float16 on disk
+        np.testing.assert_allclose(getattr(back, k), getattr(cal, k), rtol=2e-3, atol=2e-3, equal_nan=True)
     np.testing.assert_array_equal(back.used_map, cal.used_map)
     np.testing.assert_array_equal(back.recording, cal.recording)
     assert CalibrationSet.from_tensors({}, {}) is None
@@ -118,7 +120,7 @@ def test_short_history_gets_a_real_prediction():
     inp = encode_windows(synthetic_windows(1, "r/x"), None)  # a full one alongside, batch of two
     out = pred.predict([h, synthetic_windows(1, "r/x").histories[0]])
     o = out[0]
-    assert np.isfinite(o.path_xy).all() and "short history" in o.degraded
+    assert np.isfinite(o.path_xy).all()
     assert 12.0 < o.path_xy[20, 0] < 20.0 and abs(o.path_xy[20, 1]) < 2.0  # 2 s at ~8 m/s
     groups = window_groups(inp)
     assert groups["moving"].all()

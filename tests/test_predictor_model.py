@@ -62,14 +62,19 @@ def test_shipped_weights_load_with_card_and_margins():
     pred = Predictor.load(None, cfg)
     card = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     assert pred.model_version == card["model_version"]
-    assert card["split"]["unit"] == "vehicle"
-    for side in ("train", "val"):
-        assert set(card["metrics"][side]) >= {
-            "model",
-            "constant_velocity",
-            "constant_turn_rate",
-            "bound_coverage",
-        }
+    assert card["split"]["unit"] == "recording"
+    assert set(card["metrics"]["train"]) >= {
+        "model",
+        "constant_velocity",
+        "constant_turn_rate",
+        "bound_coverage",
+    }
+    # the held-out (leave-recordings-out) table, one row per recording, k733 and the simulated set included
+    table = card["loro"]["per_recording"]
+    assert "k733_2018-05-02/vehicle_tracks_000" in table
+    assert any(r.startswith("sumo_") for r in table)
+    assert card["calibration"]["cross_fitted"] is True
+    assert pred.calibration is not None and len(pred.calibration) == card["calibration"]["windows"]
     m = pred.margins
     assert m.percentile == cfg.predictor.margin_percentile
     assert m.a_lo_margin_mps2 > 0 and m.a_hi_margin_mps2 > 0 and m.omega_margin_radps > 0
@@ -101,13 +106,17 @@ def test_training_smoke_is_reproducible(tmp_path):
     cfg = load_config()
     s = TrainSettings(epochs=2, batch=64, hidden=32, lane_hidden=16, threads=1, max_windows=300)
     logs = [K729_003]
-    c1 = train(cfg, logs=logs, out=tmp_path / "a.safetensors", settings=s, progress=False, use_map=False)
-    c2 = train(cfg, logs=logs, out=tmp_path / "b.safetensors", settings=s, progress=False, use_map=False)
+    kw = {"settings": s, "progress": False, "use_map": False, "loro": False}
+    c1 = train(cfg, logs=logs, out=tmp_path / "a.safetensors", **kw)
+    c2 = train(cfg, logs=logs, out=tmp_path / "b.safetensors", **kw)
     assert c1["model_version"] == c2["model_version"]
     assert c1["loss_per_epoch"] == c2["loss_per_epoch"]
-    assert c1["data"]["windows"]["train"] > 0 and c1["data"]["windows"]["val"] > 0
+    assert c1["data"]["windows"]["train"] > 0 and "in-sample" in c1["margins_from"]
     pred = Predictor.load(tmp_path / "a.safetensors", cfg)
     assert pred.model_version == c1["model_version"]
+    assert pred.calibration is not None and len(pred.calibration) > 0
+    with pytest.raises(ValueError, match="at least two recordings"):
+        train(cfg, logs=logs, out=tmp_path / "c.safetensors", settings=s, progress=False, use_map=False)
     assert json.loads((tmp_path / "a.json").read_text())["margins"] == c1["margins"]
     assert len(pred.predict([straight_history()])) == 1
 
@@ -119,3 +128,52 @@ def test_encode_shapes():
     # agent frame: the current position is the origin, the past lies behind (negative x)
     np.testing.assert_allclose(inp.hist[:, -1, :2], 0.0, atol=1e-6)
     assert np.all(inp.hist[:, 0, 0] < 0)
+
+
+def test_zero_output_is_constant_velocity_and_paths_are_drivable():
+    """The kinematic output: no profile means constant velocity along the current heading; any profile
+    integrates to a path whose speed never goes negative (no backwards steps)."""
+    spec = ModelSpec(hidden=16, lane_hidden=8)
+    net = TrajectoryNet(spec).eval()
+    with torch.no_grad():
+        net.profile_head.weight.zero_()
+        net.profile_head.bias.zero_()
+    inp = encode_histories([straight_history(v_mps=7.0), straight_history(v_mps=2.0)])
+    with torch.no_grad():
+        modes, _ = net(*(torch.from_numpy(a) for a in (inp.hist, inp.lanes, inp.lane_valid, inp.map_flag)))
+    t = np.arange(1, spec.horizon_steps + 1) * spec.dt_s
+    np.testing.assert_allclose(
+        modes[0, :, :, 0].numpy(), np.broadcast_to(7.0 * t, (spec.n_modes, t.size)), atol=1e-3
+    )
+    np.testing.assert_allclose(modes[..., 1].numpy(), 0.0, atol=1e-6)
+    n = 6
+    with torch.no_grad():
+        accel = torch.full((n, 2, spec.horizon_steps), -6.0)  # harder braking than the speed allows
+        omega = torch.full((n, 2, spec.horizon_steps), 0.4)
+        xy = net.integrate(torch.linspace(0.0, 10.0, n), accel, omega)
+    step = torch.linalg.norm(torch.diff(xy, dim=2), dim=-1)
+    assert torch.isfinite(xy).all() and (step >= 0).all()
+    assert float(xy[0].abs().max()) == 0.0  # a stopped car that brakes stays put
+
+
+def test_batched_lane_candidates_equal_one_agent_at_a_time():
+    from nabrt.common.logs import load_log
+    from nabrt.services.predictor.lanes import candidate_lanes, candidate_lanes_batch
+
+    from predictor_helpers import k729_map
+
+    lane_map = k729_map()
+    lg = load_log(K729_003)
+    xs, ys, ps = [], [], []
+    for tr in lg.vehicles():
+        xs += list(tr.x[::15])
+        ys += list(tr.y[::15])
+        ps += list(tr.psi[::15])
+    x, y, p = np.array(xs), np.array(ys), np.array(ps)
+    x[0] = np.nan  # a non-finite agent has no lanes, like one at a time
+    pts, ok = candidate_lanes_batch(lane_map, x, y, p)
+    assert ok.sum() > 0.5 * len(x)
+    for i in range(len(x)):
+        a, b = candidate_lanes(lane_map, x[i], y[i], p[i])
+        np.testing.assert_array_equal(pts[i], a)
+        np.testing.assert_array_equal(ok[i], b)

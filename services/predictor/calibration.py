@@ -40,6 +40,10 @@ _ARRAYS = (
 )
 
 
+#: Arrays stored as float16 by :meth:`CalibrationSet.to_tensors`.
+_HALF = ("e_a", "e_omega", "a_pred")
+
+
 @dataclass(frozen=True)
 class CalibrationSet:
     """Held-out (by recording) prediction errors with what the model knew at run time."""
@@ -92,11 +96,15 @@ class CalibrationSet:
         return {f"{prefix}meta": json.dumps({"recordings": list(self.recordings), "dt_s": self.dt_s})}
 
     def to_tensors(self, prefix: str = "calib.") -> dict[str, np.ndarray]:
-        """Flat named arrays for safetensors (float32; flags and indices as float32 too, exact for
-        these ranges); :meth:`meta` carries the recordings."""
+        """Flat named arrays for safetensors; :meth:`meta` carries the recordings. The (N, T) errors
+        and predictions are float16 (resolution 0.004 m/s^2 at 8 m/s^2, far below the errors they
+        describe) and ``a_true`` is left out (``a_pred + e_a``): the shipped file stays a few MB."""
         out: dict[str, np.ndarray] = {}
         for k in _ARRAYS:
-            out[prefix + k] = np.ascontiguousarray(np.asarray(getattr(self, k), dtype=np.float32))
+            if k == "a_true":
+                continue
+            dt = np.float16 if k in _HALF else np.float32
+            out[prefix + k] = np.ascontiguousarray(np.asarray(getattr(self, k), dtype=dt))
         return out
 
     @classmethod
@@ -117,14 +125,18 @@ class CalibrationSet:
             v = tensors[prefix + k]
             return np.asarray(v.numpy() if hasattr(v, "numpy") else v)
 
-        missing = [k for k in _ARRAYS if prefix + k not in tensors]
+        missing = [k for k in _ARRAYS if prefix + k not in tensors and k != "a_true"]
         if missing:
             raise ValueError(f"calibration tensors missing: {missing}")
         return cls(
             e_a=arr("e_a").astype(np.float64),
             e_omega=arr("e_omega").astype(np.float64),
             a_pred=arr("a_pred").astype(np.float64),
-            a_true=arr("a_true").astype(np.float64),
+            a_true=(
+                arr("a_true").astype(np.float64)
+                if prefix + "a_true" in tensors
+                else arr("a_pred").astype(np.float64) + arr("e_a").astype(np.float64)
+            ),
             speed0_mps=arr("speed0_mps").astype(np.float64),
             history_s=arr("history_s").astype(np.float64),
             used_map=arr("used_map") > 0.5,

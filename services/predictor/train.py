@@ -537,7 +537,14 @@ def select_shrink(
         "shrink_omega": o,
         "worst_ratio_fde_2s": worst,
         "mean_log_ratio": round(mean_log, 4),
-        "grid": {f"{k[0]:g},{k[1]:g}": {"worst": w, "mean_log": round(ml, 4)} for w, ml, k, _ in scored},
+        "grid": {
+            f"{k[0]:g},{k[1]:g}": {
+                "worst": w,
+                "mean_log": round(ml, 4),
+                "per_recording": {r: round(v, 4) for r, v in sorted(rs.items())},
+            }
+            for w, ml, k, rs in scored
+        },
         "why": f"smallest worst held-out FDE@2s ratio to CV over recordings with >= {SHRINK_MIN_WINDOWS} "
         "moving windows (ties: mean log ratio)",
     }
