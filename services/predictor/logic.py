@@ -254,13 +254,15 @@ class Predictor:
     def conditions(self, inputs: Inputs, modes_xy: np.ndarray) -> Conditions:
         """What the conditional margins condition on, for a batch: current speed, map use, observed
         history (from the first valid sample, as the calibration set counts it) and mode spread at 2 s."""
-        from nabrt.services.predictor.calibration import mode_spread_at
-
         valid = inputs.hist[:, :, 5] > 0.5
         first = np.where(valid.any(1), valid.argmax(1), valid.shape[1] - 1)
         hist_s = (valid.shape[1] - 1 - first) * self.dt_s
         step = min(self.horizon_steps, int(round(2.0 / self.dt_s))) - 1
-        spread = mode_spread_at(modes_xy, step) if len(valid) else np.zeros(0)
+        # the largest distance between two modes at 2 s, as calibration.mode_spread_at measures it
+        # (computed here: calibration imports this module)
+        p = np.asarray(modes_xy, dtype=np.float64)[:, :, step, :]
+        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
+        spread = d.reshape(d.shape[0], -1).max(axis=1) if d.size else np.zeros(len(valid))
         return Conditions(
             np.asarray(inputs.v0, np.float64),
             np.asarray(inputs.map_flag > 0, bool),
