@@ -6,13 +6,11 @@ future positions, and the "true" speed, longitudinal acceleration and heading ra
 horizon, taken with the same Savitzky–Golay filter as the predictions (features.smooth_kinematics)
 over the whole segment.
 
-Split: by vehicle, ``crc32("<recording>:<track_id>") % 5 == 0`` → validation (about 20%), else
-train. Why by vehicle and not by recording: the project's data are two intersections, one of them a
-single 4-minute file (k733) and the other 25 snippets of one morning (k729, track ids unique across
-the snippets); a split by recording would either leave one intersection out of training or give a
-validation set of a few hundred windows. Hashing the vehicle keeps every window of one track on
-one side, puts both intersections on both sides, and is the same in every process (crc32, not
-Python's hash).
+Evaluation and selection are by recording (:func:`loro_folds`, ``nabrt predictor crossval``): a
+split by vehicle inside a recording measured memory of that recording's tracking noise (the old
+model: 40.8% better than constant velocity on its validation vehicles, 15% worse on a recording it
+never saw). :func:`split_of` (``crc32("<recording>:<track_id>") % 5 == 0`` → "val") is kept only
+for ``nabrt predictor eval --split``.
 """
 
 from __future__ import annotations
