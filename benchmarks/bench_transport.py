@@ -143,6 +143,11 @@ def run_w(args: argparse.Namespace, w: int) -> dict[str, Any]:
                     out[svc] = {k.split("/")[3]: json.loads(p) for k, p in ok}
                 return out
 
+            # the stack's idle CPU (polling loops, Zenoh's threads) over a quiet window: a fixed cost
+            # per process and second, apart from what the messages cost
+            i0 = {n: cpu_s(p.pid) for n, p in procs.items()}
+            time.sleep(args.idle_s)
+            idle_rate = {n: (cpu_s(p.pid) - i0[n]) / args.idle_s for n, p in procs.items()}
             s0 = stats()
             c0 = {n: cpu_s(p.pid) for n, p in procs.items()}
             me0 = time.process_time()
@@ -165,6 +170,7 @@ def run_w(args: argparse.Namespace, w: int) -> dict[str, Any]:
     cpu = {n: c1[n] - c0[n] for n in procs}
     per_service = {svc: sum(v for n, v in cpu.items() if n.startswith(svc + "-")) for svc in SERVICES}
     per_service["router"] = cpu["router"]
+    idle = sum(idle_rate.values()) * wall  # what the processes would have used idle meanwhile
     per_service["replay"] = me
     total = sum(per_service.values())
     recv = {
@@ -196,6 +202,8 @@ def run_w(args: argparse.Namespace, w: int) -> dict[str, Any]:
         "pair_steps_per_s": round(steps / wall, 1) if wall else None,
         "cpu_ms_per_pair_step": {k: round(1000 * v / max(1, steps), 3) for k, v in per_service.items()},
         "cpu_ms_per_pair_step_total": round(1000 * total / max(1, steps), 3),
+        "idle_cpu_cores": round(sum(idle_rate.values()), 3),
+        "cpu_ms_per_pair_step_net_of_idle": round(1000 * (total - idle) / max(1, steps), 3),
         "received_per_worker": recv,
         "received_per_input": by_input,
         "degraded": {
@@ -214,6 +222,7 @@ def main() -> int:
     ap.add_argument("--warmup-ms", type=int, default=3000, help="log time of the warm-up replay")
     ap.add_argument("--logs", default="/tmp/bench_transport_logs", help="folder for the processes' logs")
     ap.add_argument("--label", default="")
+    ap.add_argument("--idle-s", type=float, default=5.0, help="quiet window measuring the idle CPU")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     import nabrt
