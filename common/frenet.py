@@ -109,16 +109,7 @@ class FrenetPath:
             raise FrenetError(f"path must have shape (N, 2) with N >= 1, got {pts.shape}")
         if not (np.all(np.isfinite(pts)) and np.isfinite(psi_rad)):
             raise FrenetError("path or heading has non-finite values")
-        keep = [pts[0]]
-        for p in pts[1:]:
-            if np.hypot(*(p - keep[-1])) >= spacing_m:
-                if len(keep) >= 2:
-                    a, b = keep[-1] - keep[-2], p - keep[-1]
-                    turn = abs(math.atan2(a[0] * b[1] - a[1] * b[0], a[0] * b[0] + a[1] * b[1]))
-                    if turn > max_turn_rad:
-                        break
-                keep.append(p)
-        kept = np.array(keep)
+        kept = pts[_thin(np.ascontiguousarray(pts), float(spacing_m), float(max_turn_rad))]
         length = float(np.sum(np.hypot(*np.diff(kept, axis=0).T))) if kept.shape[0] > 1 else 0.0
         if length < min_length_m:
             direction = np.array([math.cos(psi_rad), math.sin(psi_rad)])
@@ -217,6 +208,57 @@ class FrenetPath:
         i = np.searchsorted(self._s_mid, s, side="right") - 1
         inside = (i >= 0) & (i < k.shape[0])
         return np.where(inside, k[np.clip(i, 0, k.shape[0] - 1)], 0.0)
+
+
+def _thin_reference(pts: np.ndarray, spacing_m: float, max_turn_rad: float) -> np.ndarray:
+    """Indices of the points ``FrenetPath.robust`` keeps: each at least ``spacing_m`` from the last
+    kept one, up to the first turn sharper than ``max_turn_rad`` (the plain-Python definition)."""
+    keep = [0]
+    for i in range(1, pts.shape[0]):
+        last = pts[keep[-1]]
+        if math.hypot(pts[i, 0] - last[0], pts[i, 1] - last[1]) >= spacing_m:
+            if len(keep) >= 2:
+                prev = pts[keep[-2]]
+                a0, a1 = last[0] - prev[0], last[1] - prev[1]
+                b0, b1 = pts[i, 0] - last[0], pts[i, 1] - last[1]
+                if abs(math.atan2(a0 * b1 - a1 * b0, a0 * b0 + a1 * b1)) > max_turn_rad:
+                    break
+            keep.append(i)
+    return np.asarray(keep, dtype=np.int64)
+
+
+def _compile_thin() -> Any:
+    """The greedy thinning compiled (numba, disk cache), or the reference where numba is missing."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return _thin_reference
+
+    def thin(pts, spacing_m, max_turn_rad):  # pragma: no cover - compiled
+        keep = np.empty(pts.shape[0], np.int64)
+        keep[0] = 0
+        n = 1
+        for i in range(1, pts.shape[0]):
+            j = keep[n - 1]
+            if math.hypot(pts[i, 0] - pts[j, 0], pts[i, 1] - pts[j, 1]) >= spacing_m:
+                if n >= 2:
+                    k = keep[n - 2]
+                    a0, a1 = pts[j, 0] - pts[k, 0], pts[j, 1] - pts[k, 1]
+                    b0, b1 = pts[i, 0] - pts[j, 0], pts[i, 1] - pts[j, 1]
+                    if abs(math.atan2(a0 * b1 - a1 * b0, a0 * b0 + a1 * b1)) > max_turn_rad:
+                        break
+                keep[n] = i
+                n += 1
+        return keep[:n].copy()
+
+    try:
+        return numba.njit(cache=True, nogil=True)(thin)
+    except RuntimeError:  # no writable cache directory: compile once per process
+        return numba.njit(nogil=True)(thin)
+
+
+#: the greedy point thinning of ``FrenetPath.robust``: one compiled pass, not a Python loop per point
+_thin = _compile_thin()
 
 
 #: the predicted path's frame (``prediction_frame``): points closer than this are merged, and a

@@ -252,3 +252,25 @@ def test_robust_path_for_degenerate_predictions() -> None:
         FrenetPath.robust(np.array([[0.0, np.nan]]), 0.0)
     with pytest.raises(FrenetError):
         FrenetPath.robust(np.zeros((3, 3)), 0.0)
+
+
+def test_compiled_thinning_equals_the_python_loop() -> None:
+    """FrenetPath.robust's point thinning (compiled) keeps exactly the points of the plain loop:
+    jittery stops, sharp turns (cut there), spacing ties and real predicted-path shapes."""
+    from nabrt.common.frenet import _thin, _thin_reference
+
+    rng = np.random.default_rng(21)
+    cases = [np.zeros((1, 2)), np.zeros((7, 2)), np.array([[0.0, 0], [1, 0], [2, 0], [2, 1], [1, 1.1]])]
+    for _ in range(200):
+        n = int(rng.integers(2, 160))
+        step = rng.choice([0.01, 0.3, 1.0, 2.5])
+        heading = np.cumsum(rng.normal(0.0, rng.choice([0.02, 0.3, 1.5]), size=n))
+        xy = np.cumsum(step * np.stack([np.cos(heading), np.sin(heading)], 1), axis=0) + [3000.0, -1200.0]
+        cases.append(xy)
+    for xy in cases:
+        for spacing, turn in ((1.0, 2.0), (0.25, 2.0), (0.5, 0.3)):
+            assert np.array_equal(
+                _thin(np.ascontiguousarray(xy), spacing, turn), _thin_reference(xy, spacing, turn)
+            )
+    assert _thin_reference(cases[2], 0.5, 2.0).tolist() == [0, 1, 2, 3, 4]  # right angles: kept
+    assert _thin_reference(cases[2], 0.5, 1.5).tolist() == [0, 1, 2]  # a turn sharper: cut there
