@@ -142,6 +142,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--json", action="store_true", help="print one JSON document")
     p.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait for replies")
+    p.add_argument(
+        "--service", action="append", default=None, metavar="NAME", help="only this service (repeatable)"
+    )
     add_config_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=_stats)
@@ -668,7 +671,7 @@ def _stats(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     try:
         with zr.open_session(cfg, "client", wait_s=5.0) as session:
-            doc = zr.collect_traffic(session, SERVICES, args.timeout)
+            doc = zr.collect_traffic(session, args.service or SERVICES, args.timeout)
     except zr.RouterUnreachable as exc:
         print(f"nabrt stats: no router: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1

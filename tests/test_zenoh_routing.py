@@ -4,6 +4,10 @@ shards is decoded once (a resend passes again)."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -99,6 +103,34 @@ def test_each_worker_gets_only_its_shards_and_takes_over_a_leavers(loopback_cfg)
             doc = zr.collect_traffic(client, ["probe"])["probe"]
             assert doc["workers"]["pa"]["received"] == 3 * len(own_a)
             assert doc["total"]["received"] == 3 * N
+            assert doc["workers"]["pb"]["by_input"]["pred"] == 3 * len(own_b)
+            # and as a user sees it: `nabrt stats --json` in another process (services of the stack)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "nabrt",
+                    "stats",
+                    "--json",
+                    "--service",
+                    "probe",
+                    "--connect",
+                    cfg.zenoh.connect[0],
+                ],
+                capture_output=True,
+                text=True,
+                timeout=120,
+                env={**os.environ, "NABRT_CONFIG": ""},
+            )
+            assert out.returncode == 0, out.stderr[-2000:]
+            shown = json.loads(out.stdout)["probe"]
+            assert {w: t["received"] for w, t in shown["workers"].items()} == {
+                "pa": 3 * len(own_a),
+                "pb": 3 * len(own_b),
+            }
+            assert (
+                shown["workers"]["pa"]["owned_shards"] == len(own_a) and shown["workers"]["pa"]["errors"] == 0
+            )
 
             # b leaves: a subscribes to b's shards before the next messages come
             b.stop()
