@@ -16,6 +16,25 @@ Pairs: with a truth, the pairs of its yields (both orders); else ``--pairs`` (de
 own logged path over the next 8 s (geometry only: its speed enters as the current one) and the
 physical acceleration limits as its bound: the policy's own sharpness, apart from the predictor's.
 ``--human predictor`` runs the shipped predictor.
+
+Measured 2026-12-17 16:10-16:33 UTC (load 14-17 on 2 cores, tree at b49d3e8 plus the others'
+uncommitted work; "old" = the card before 501b7fc, "new" = the card of 501b7fc):
+
+================================  ===============  ===============
+                                   old              new
+================================  ===============  ===============
+SUMO, 11 logs, oracle (43,438)     kept 109, H 4.79  kept 82, H 4.43
+  follower at the pass / before    125 / 71 of 156   135 / 94 of 156
+  the yielding car stops           (80.1% / 45.5%)   (86.5% / 60.3%)
+  leader at the pass               82 of 156         67 of 156
+k733, oracle (2,690)               kept 109, H 4.63  kept 83, H 4.48
+k733, predictor (2,715)            kept 87, H 4.63   kept 71, H 4.48
+upper end at the lattice top       all steps but 2   all steps
+================================  ===============  ===============
+
+(kept: median of the per-log medians; H: mean entropy, nats.) Sharper is not supported by the
+data: scaling the fitted theta on the held-out recordings gives -4.524 (x0.5), -4.383 (x1),
+-4.465 (x1.5), -4.666 (x2), -5.255 (x3), -11.141 (x10) per demo.
 """
 
 from __future__ import annotations
