@@ -4,6 +4,7 @@ shards is decoded once (a resend passes again)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -213,3 +214,40 @@ def test_each_lookup_reaches_one_reachability_worker(loopback_cfg, services_brt)
             remote.live.close()
             for w in ws:
                 w.stop()
+
+
+def test_a_batch_of_another_shard_count_is_refused_and_one_bad_item_keeps_no_other_out(loopback_cfg):
+    cfg = loopback_cfg(**{"service.n_shards": N})
+    seen: list[int] = []
+
+    class _Picky(Service):
+        def setup(self) -> None:
+            def on_item(p: m.Prediction) -> None:
+                if p.track_id == 99:
+                    raise m.MessageError("track 99 is unknown here")
+                seen.append(p.track_id)
+
+            self.subscribe_batches("pred", on_item)
+
+    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as client:
+        assert zr.wait_for_router(client, 10)
+        svc = _Picky(cfg, "picky", "only").start()
+        try:
+            wait_subscribed(client, keys.batch("pred", "r1", 2, "L", 0))
+            other = dataclasses.replace(_batch(2, 1), n_shards=4)  # a stack configured differently
+            zr.put(client, keys.batch("pred", "r1", 2, "L", 1), other, zr.QOS_OUTPUT)
+            good = _batch(2, 2)
+            items = (
+                dataclasses.replace(good.predictions[0], track_id=99),
+                good.predictions[0],
+                dataclasses.replace(good.predictions[0], track_id=5),
+            )
+            mixed = dataclasses.replace(good, predictions=items)
+            zr.put(client, keys.batch("pred", "r1", 2, "L", 2), mixed, zr.QOS_OUTPUT)
+            wait_until(lambda: svc.stats_reply()["traffic"]["errors"] >= 2, what="both refusals counted")
+            assert seen == [2, 5]  # the good items of the mixed batch, nothing of the other stack's
+            st = svc.stats_reply()
+            assert st["counters"]["pred_items_rejected"] == 1
+            assert st["counters"]["pred_items"] == 3  # the other stack's batch was refused whole
+        finally:
+            svc.stop()
