@@ -9,11 +9,14 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from eval_helpers import TEST_CACHE_OVERRIDES, eval_config, write_scenarios
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(3600)]  # a hang guard for a loaded machine
+
+YIELD_MARGIN_M = 0.1  # the negotiation-aware value's least margin on the yielding scene (V is in metres)
 
 
 @pytest.fixture(scope="module")
@@ -75,33 +78,60 @@ def test_yielding_human_is_inferred_a_follower(evaluated):
 
 
 def test_negotiation_narrows_where_only_hard_braking_avoids_the_ego(evaluated):
-    """While the follower's only non-colliding choice is to keep braking hard, the negotiation-aware
-    BRT is a braking-only entry, clear of a breach where the full BRT is breached (at 1.1 s)."""
+    """Where the full BRT is breached by the yielding human, the negotiation-aware BRT clears it by a
+    margin, and the entry that decides its value (the union's minimiser) is a profile band that
+    brakes over its first piece: the worst case it guards is the follower's braking."""
+    fam = evaluated["brt"].families
+    assert fam is not None, "the evaluation cache has no profile-band families"
     key = next(k for k in evaluated["verdicts"] if tuple(k)[-2:] == (5, 6))
     narrowed = []
     for v in evaluated["verdicts"][key]:
         m = {x.monitor: x for x in v.monitors}
-        neg, pred, full = m["negotiation"], m["prediction"], m["full"]
-        if full.breach and not neg.reason and neg.value > pred.value + 1.0:
-            assert all(e.startswith("a-") and e.endswith(":-1.00") for e in neg.entries), neg.entries
+        neg, full = m["negotiation"], m["full"]
+        if full.breach:
+            assert not neg.breach and neg.value > full.value + YIELD_MARGIN_M, (v.timestamp_ms, neg, full)
+            for e in neg.entries:
+                k = fam.parse(e)
+                assert fam.hi[k][0] <= 0.0, (v.timestamp_ms, e, fam.hi[k])  # brakes over its first piece
             narrowed.append(v.timestamp_ms)
-    assert narrowed, "the negotiation layer never narrowed the yielding human's bound below the predictor's"
+    assert narrowed, "the full BRT never flagged the yielding human"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured, not met by the paper's interval bounds: at 1.1 s the "
-    "follower's only non-colliding choice is the hardest braking and the negotiation-aware value "
-    "is +2.08 where the full BRT is breached (-0.03; the test above), but from 1.2 s 75-86% of the "
-    "follower's mass is on controllers that slow down and speed up again as the ego clears, their "
-    "union rounds to the predictor's entry, and the pair is flagged from 1.3 s like prediction. "
-    "benchmarks/yield_scan.py: 0 of 156 yielding scenes cleared with a margin (demo and 2 m/s^2 "
-    "lattices); why, in services/evaluation/RESULTS.md. strict: it fails loudly once this changes.",
-)
+def test_yielding_human_worst_case_is_its_braking_not_its_maximum_held(evaluated):
+    """Issue 19: an interval BRT lets the human hold the kept controllers' largest acceleration for
+    the whole horizon (their acting ranges' upper end); the profile bands follow the kept profiles in
+    time. On steps after the braking began, every kept family brakes over the first piece while the
+    interval union's upper end is a hard acceleration: the bands hold the braking, not the maximum."""
+    fam = evaluated["brt"].families
+    rows = []
+    for t, outs in sorted(evaluated["negotiations"].items()):
+        out = outs.get((5, 6))
+        if out is None or out.degraded or not out.kept or t < 800:
+            continue
+        if not all(e.startswith("pb") for e in out.entries):
+            continue
+        held = float(np.max(np.asarray(out.a_intervals).reshape(-1, 2)[:, 1]))
+        early = max(float(fam.hi[fam.parse(e)][0]) for e in out.entries)
+        rows.append((t, held, early))
+    braking = [r for r in rows if r[2] <= 0.0 and r[1] >= 1.5]
+    assert len(braking) >= 2, rows
+
+
 def test_yielding_human_full_but_not_negotiation(evaluated):
+    """The paper's claim on the tests' yield (issue 19): the full BRT flags the braking human, the
+    negotiation-aware one does not, with a margin on every step after the first second."""
     p = evaluated["by"][(5, 6)]
     assert p["monitors"]["full"]["flagged"]
     assert not p["monitors"]["negotiation"]["flagged"], p["monitors"]["negotiation"]
+    key = next(k for k in evaluated["verdicts"] if tuple(k)[-2:] == (5, 6))
+    values = [
+        x.value
+        for v in evaluated["verdicts"][key]
+        if v.timestamp_ms >= 1000
+        for x in v.monitors
+        if x.monitor == "negotiation"
+    ]
+    assert values and min(values) >= YIELD_MARGIN_M, min(values)
 
 
 def test_yield_scan_bookkeeping_agrees_with_the_evaluation(evaluated):
