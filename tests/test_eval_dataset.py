@@ -94,7 +94,16 @@ def test_done_measures_count_what_the_issue_asks():
     assert co["pairs"] == 2 and co["verified"] == 1 and co["not_verified"] == [["L", 7, 8]]
     assert [co[m]["flagged_before_contact"] for m in M] == [1, 1, 0]
     assert co["negotiation"]["missed_or_late"] == [["L", 5, 6]]
+    assert co["negotiation"]["missed_or_late_with_history"] == [["L", 5, 6]]
+    assert co["contact_at_first_step"] == 0
     assert co["all_verified_and_flagged_before_contact"] is False
+    assert co["all_with_history_flagged_before_contact"] is False
+    # boxes already touching at the pair's first verified step: counted apart, nothing could flag earlier
+    run.verdicts[(5, 6)] = [v for v in vc if v.timestamp_ms >= 3000]
+    out = done_measures([run], {"L": {(5, 6): 3000}}, None, lead_in_s=1.5)
+    co = out["colliding"]
+    assert co["contact_at_first_step"] == 1 and co["negotiation"]["missed_or_late_with_history"] == []
+    assert co["all_with_history_flagged_before_contact"] is True
     og = out["outside_grid"]["negotiation"]
     assert (
         og["flagged_pairs"] == 2

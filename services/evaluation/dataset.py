@@ -11,7 +11,8 @@ one set of stages per map), and the per-pair results are measured against what i
   after both tracks begin (a track's first second goes to the full BRT by the short-history rule);
 - ``colliding``: every ordered pair of the log whose boxes touch within ``pairs.range_m`` (found from
   the log itself, whatever ``--pairs`` keeps), whether it was verified, and whether each monitor
-  flagged it before contact (lead time > 0);
+  flagged it before contact (lead time > 0); a pair whose boxes already touch at its first verified
+  step (a track that begins overlapping another) is counted apart, since nothing can flag it earlier;
 - ``yields`` (with a truth): the yielding car as the human (ego = the car that passed first), flagged
   at all and flagged from the yield's start (when it begins to brake) on;
 - ``roles`` (with a truth): :func:`roles.role_metric`, including the share of yields where the belief
@@ -155,7 +156,11 @@ def done_measures(
         "pairs": 0,
         "verified": 0,
         "not_verified": [],
-        **{m: {"flagged_before_contact": 0, "missed_or_late": []} for m in MONITORS},
+        "contact_at_first_step": 0,
+        **{
+            m: {"flagged_before_contact": 0, "missed_or_late": [], "missed_or_late_with_history": []}
+            for m in MONITORS
+        },
     }
     og: dict[str, dict[str, Any]] = {
         m: {"flagged_pairs": 0, "flagged_outside_grid_only": 0, "outside_grid_breach_steps": 0}
@@ -173,12 +178,18 @@ def done_measures(
                 coll["not_verified"].append([run.name, *key])
                 continue
             coll["verified"] += 1
+            vs = run.verdicts.get(key, [])
+            # boxes that already touch at the pair's first verified step: no step to flag before
+            at_first = bool(vs) and int(vs[0].timestamp_ms) >= t_contact
+            coll["contact_at_first_step"] += int(at_first)
             for m in MONITORS:
                 o = r.monitors[m]
                 if o.flagged and o.first_breach_ms is not None and o.first_breach_ms < t_contact:
                     coll[m]["flagged_before_contact"] += 1
                 else:
                     coll[m]["missed_or_late"].append([run.name, *key])
+                    if not at_first:
+                        coll[m]["missed_or_late_with_history"].append([run.name, *key])
         for r in run.results:
             for m in MONITORS:
                 if r.monitors[m].flagged:
@@ -229,6 +240,11 @@ def done_measures(
             "all_verified_and_flagged_before_contact": bool(
                 coll["verified"] == coll["pairs"]
                 and all(coll[m]["flagged_before_contact"] == coll["pairs"] for m in MONITORS)
+            ),
+            # the same, leaving out the contacts already there at the pair's first verified step
+            "all_with_history_flagged_before_contact": bool(
+                coll["verified"] == coll["pairs"]
+                and all(not coll[m]["missed_or_late_with_history"] for m in MONITORS)
             ),
         },
         "outside_grid": og,
@@ -395,6 +411,8 @@ def print_done(doc: Mapping[str, Any], file: Any = None) -> None:
         )
     print(
         f"non-colliding target (negotiation <= 1/2 full, prediction between): {nc['target_met']}; "
-        f"every contact verified and flagged before contact: {co['all_verified_and_flagged_before_contact']}",
+        f"every contact verified and flagged before contact: {co['all_verified_and_flagged_before_contact']} "
+        f"({co['contact_at_first_step']} touching at their first verified step; the others: "
+        f"{co['all_with_history_flagged_before_contact']})",
         file=f,
     )
