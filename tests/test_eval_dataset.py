@@ -83,7 +83,8 @@ def test_done_measures_count_what_the_issue_asks():
         {(1, 2): va, (3, 4): vb, (5, 6): vc},
     )
     # (7, 8) touched but was never verified (dropped by the pair filter)
-    out = done_measures([run], {"L": {(5, 6): 3000, (7, 8): 4000}}, None, lead_in_s=1.5)
+    # and a log with a touching pair where nothing was selected at all
+    out = done_measures([run], {"L": {(5, 6): 3000, (7, 8): 4000}, "K": {(1, 9): 100}}, None, lead_in_s=1.5)
     nc = out["non_colliding"]
     assert nc["pairs"] == 2
     assert [nc[m]["flagged"] for m in M] == [2, 1, 1]
@@ -91,7 +92,7 @@ def test_done_measures_count_what_the_issue_asks():
     assert [nc[m]["flagged_brt"] for m in M] == [2, 1, 0]
     assert nc["negotiation"]["share_of_full"] == 0.5 and nc["target_met"] is True
     co = out["colliding"]
-    assert co["pairs"] == 2 and co["verified"] == 1 and co["not_verified"] == [["L", 7, 8]]
+    assert co["pairs"] == 3 and co["verified"] == 1 and co["not_verified"] == [["K", 1, 9], ["L", 7, 8]]
     assert [co[m]["flagged_before_contact"] for m in M] == [1, 1, 0]
     assert co["negotiation"]["missed_or_late"] == [["L", 5, 6]]
     assert co["negotiation"]["missed_or_late_with_history"] == [["L", 5, 6]]

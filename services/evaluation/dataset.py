@@ -145,8 +145,9 @@ def done_measures(
 ) -> dict[str, Any]:
     """The measures of the module docstring from the evaluated runs.
 
-    ``contacts``: per run name, :func:`contact_pairs` of its log; ``truth``: per run name, the log's
-    entry of truth.json (or None for real data).
+    ``contacts``: per log (its run name), :func:`contact_pairs` of the log, also for logs that have
+    no run (nothing selected: their touching pairs count as not verified); ``truth``: per run name,
+    the log's entry of truth.json (or None for real data).
     """
     from nabrt.services.evaluation.roles import role_metric
 
@@ -168,6 +169,11 @@ def done_measures(
     }
     yl: dict[str, Any] = {"pairs": 0, **{m: {"flagged": 0, "flagged_from_yield_start": 0} for m in MONITORS}}
     roles: list[dict[str, Any]] = []
+    seen = {run.name for run in runs}
+    for name, cont in sorted(contacts.items()):  # logs with touching pairs but nothing verified
+        if name not in seen:
+            coll["pairs"] += len(cont)
+            coll["not_verified"] += [[name, *key] for key in sorted(cont)]
     for run in runs:
         by_pair = {(r.ego, r.other): r for r in run.results}
         cont = contacts.get(run.name, {})
@@ -289,6 +295,7 @@ def run_dataset(
     """
     from nabrt.brt_cache.cache import cache_dir, ensure_cache
     from nabrt.brt_cache.lookup import BRTSet
+    from nabrt.common.identity import safe_log_name
     from nabrt.common.logs import load_log
     from nabrt.services.evaluation.evaluate import _default_stages, run_evaluation
     from nabrt.services.evaluation.metrics import negotiation_narrowing
@@ -310,6 +317,7 @@ def run_dataset(
         log = load_log(path)
         tl = truth_all.get(_log_key(path)) if truth_all is not None else None
         cont = contact_pairs(log, cfg)
+        contacts[safe_log_name(log.name)] = cont  # the run's name (runner.LogRun.name)
         chosen = select_pairs(log, cfg, pairs, sample=sample, keep=set(cont) | _yield_pairs(tl))
         n_selected += len(chosen)
         if osm not in stages_by_map:
@@ -337,7 +345,6 @@ def run_dataset(
         )
         for run in kept:
             runs.append(run)
-            contacts[run.name] = cont
             if tl is not None:
                 truth_by_run[run.name] = tl
     results = [r for run in runs for r in run.results]
