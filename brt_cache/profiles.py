@@ -14,11 +14,14 @@ start-up), 0.08–0.29 for new tracks and mostly 0.3–1.0 for moving cars (the 
 bound); 0.25 is the level the stopped and new cars reach, 0.5 the old single margin. A 0.1 level (in
 the default lattice) serves only a few cells there, and every level adds a full set of intervals.
 
-Measured builds on the shared 2-core VM (fused CPU kernel, about 12 s of solve per entry at load
-1.5–2.8): the single-level demo cache (4 entries) in 37–77 s, the single-level small one (11) in 138 s;
-see the module's git history and the final report of issue 18 for the two-level numbers. The default
-lattice (1 m/s^2, three omega levels: 36 x 3 + 1 = 109 entries) is about 22 minutes here (estimated
-from the per-entry time).
+Measured builds on the shared 2-core VM (fused CPU kernel, no profile-band families, no accuracy
+check): at load 1.5–2.8 about 12 s of solve per entry (single-level demo, 4 entries, 37–77 s; small,
+11, 138 s; a three-level demo, 10 entries, 392 s at a higher load); on 17 Dec at load 15–19 the
+single-level demo took 472 s and this two-level demo (7 entries, 20.6 MiB) 584 s — per-entry time
+follows the load, so about 85 s for the demo at the low load. The profile-band families
+(``cache.profile_families``, 8 by default) add their entries to both profiles. The default lattice
+(1 m/s^2, three omega levels: 36 x 3 + 1 = 109 entries) is about 22 minutes at the low load
+(estimated from the per-entry time, not built).
 """
 
 from __future__ import annotations
