@@ -67,10 +67,13 @@ def test_crossval_model_beats_cv_on_held_out_synthetic_recordings():
 
 
 def _calib(n: int = 40, seed: int = 0) -> CalibrationSet:
+    from nabrt.common.config import load_config
     from nabrt.services.predictor.model import ModelSpec, TrajectoryNet
+    from nabrt.services.predictor.train import zero_predictor
 
     w = synthetic_windows(n, "simC/vehicle_tracks_001", seed)
-    return collect_calibration(TrajectoryNet(ModelSpec(hidden=16, lane_hidden=8)).eval(), w, None)
+    net = TrajectoryNet(ModelSpec(hidden=16, lane_hidden=8)).eval()
+    return collect_calibration(zero_predictor(net, load_config(), "test"), w, None)
 
 
 def test_calibration_set_round_trips_through_safetensors(tmp_path):
@@ -139,9 +142,10 @@ def test_calibration_covers_stopped_new_and_off_map_cars_but_not_reversing():
     w = windows_from_log(lg, p.history_s, p.horizon_s, p.dt_s, stride=5, min_history_s=0.2)
     maps = {lg.name: load_map_for_log(K733)}
     inputs = encode_windows(w, maps)
-    cal = collect_calibration(
-        TrajectoryNet(ModelSpec(hidden=16, lane_hidden=8)).eval(), w, maps, inputs=inputs
-    )
+    from nabrt.services.predictor.train import zero_predictor
+
+    net = TrajectoryNet(ModelSpec(hidden=16, lane_hidden=8)).eval()
+    cal = collect_calibration(zero_predictor(net, load_config(), "test"), w, maps, inputs=inputs)
     assert (cal.speed0_mps < 0.5).sum() > 20  # stopped cars: start-up is calibrated
     assert ((cal.history_s < 1.0) & (cal.history_s >= 0.2 - 1e-9)).sum() > 20  # new tracks
     assert cal.used_map.any() and (~cal.used_map).any()  # on and off the map

@@ -181,16 +181,16 @@ def mode_spread_at(modes_xy: np.ndarray, step: int) -> np.ndarray:
 
 
 def _as_predictor(predictor_or_net: Any) -> Any:
-    """A Predictor-like object (``most_likely_xy``, ``kinematics``, ``dt_s``) from a net or predictor."""
-    if hasattr(predictor_or_net, "most_likely_xy"):
-        return predictor_or_net
-    from nabrt.common.config import load_config
-    from nabrt.services.predictor.logic import Predictor
-    from nabrt.services.predictor.margins import Margins
+    """The Predictor-like object (``most_likely_xy``, ``kinematics``, ``dt_s``) to collect errors of.
 
-    cfg = load_config()
-    zero = Margins(cfg.predictor.margin_percentile, 0.0, 0.0, 0.0, 0, 0)
-    return Predictor(predictor_or_net, {"model_version": "calibration"}, zero, cfg)
+    A bare network is refused: wrap it in a ``Predictor`` first (``train.zero_predictor``), so that
+    this module never imports the predictor's logic (which imports this one to load weights)."""
+    if not hasattr(predictor_or_net, "most_likely_xy"):
+        raise TypeError(
+            f"collect_calibration needs a Predictor, got {type(predictor_or_net).__name__}; "
+            "wrap a network with nabrt.services.predictor.train.zero_predictor"
+        )
+    return predictor_or_net
 
 
 def collect_calibration(
@@ -202,7 +202,7 @@ def collect_calibration(
     inputs: Any = None,
     chunk: int = 2048,
 ) -> CalibrationSet:
-    """Errors of ``predictor_or_net`` (a ``Predictor`` or a ``TrajectoryNet``) on ``windows``
+    """Errors of ``predictor_or_net`` (a ``Predictor``) on ``windows``
     (``dataset.Windows``; each window's recording is its ``log_name``), encoded with their log's map
     from ``maps`` (or given as ``inputs``). ``recording_names`` fixes the recordings list (and its
     order); by default the windows' log names in order of appearance."""

@@ -345,7 +345,8 @@ def jitter_windows(windows: Windows, sigma_max_m: float, seed: int) -> Windows:
     return dataclasses.replace(windows, histories=hs)
 
 
-def _zero_predictor(net: Any, cfg: Config, version: str) -> Any:
+def zero_predictor(net: Any, cfg: Config, version: str) -> Any:
+    """A Predictor around ``net`` with zero margins: its errors, not its bounds, are wanted."""
     from nabrt.services.predictor.logic import Predictor
     from nabrt.services.predictor.margins import Margins
 
@@ -433,7 +434,7 @@ def crossval(
         net.spec = dataclasses.replace(
             net.spec, shrink_a=shrink["shrink_a"], shrink_omega=shrink["shrink_omega"]
         )
-        pred = _zero_predictor(net, cfg, f"loro-{fold}")
+        pred = zero_predictor(net, cfg, f"loro-{fold}")
         w_te, in_te = windows.subset(test), subset_inputs(inputs, test)
         future, _, _ = pred.most_likely_xy(in_te)
         table.update(per_recording_table(pred, w_te, in_te, future))
@@ -674,7 +675,7 @@ def train(
     model_version = (
         "traj-kin-" + hashlib.sha256(b"".join(v.numpy().tobytes() for v in state.values())).hexdigest()[:10]
     )
-    pred0 = _zero_predictor(net, cfg, model_version)
+    pred0 = zero_predictor(net, cfg, model_version)
     if cv_res is not None:
         errs = cv_res["errors"]
         margins_from = "held-out recordings (leave-recordings-out cross-validation)"
