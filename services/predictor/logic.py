@@ -287,7 +287,8 @@ class Predictor:
             d_a, d_om, cells = cm.bounds(
                 np.asarray(accel_mps2, np.float64)[:, 1:], conditions, lim.a_h_mps2, lim.omega_h_max_radps
             )
-            return d_a, d_om, [f"{cm.version}:{c or 'full'}" for c in cells]
+            version = self.margin_version  # the content hash, taken once (it hashes every cell)
+            return d_a, d_om, [f"{version}:{c or 'full'}" for c in cells]
         d_a, d_om = widen(accel_mps2, self.margins, lim.a_h_mps2, lim.omega_h_max_radps)
         versions = [self.margins.version] * len(d_a)
         m = np.asarray(used_map, bool)
