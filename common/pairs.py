@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
+from nabrt.common.boxes import box_distance
 from nabrt.common.logs import Log, LogError, Track
 
 if TYPE_CHECKING:
@@ -143,8 +144,6 @@ def _come_close(ta: Track, tb: Track, ia: np.ndarray, ib: np.ndarray, contact_m:
     """Whether the two cars' boxes (logged length x width at their heading) come within ``contact_m``
     of each other at one of the shared samples ``ia``/``ib``: contact is an interaction whatever the
     paths do (a rear-end is car following until it is not)."""
-    from nabrt.services.evaluation.ttc import box_distance
-
     if ia.size == 0:
         return False
     # only samples where the centres are close enough for the boxes to be within contact_m

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from nabrt.services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
+from nabrt.common.boxes import box_distance, boxes_overlap, ttc_const_velocity
 
 L, W = 4.0, 2.0
 

@@ -29,9 +29,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nabrt.common.boxes import box_distance, boxes_overlap
 from nabrt.common.config import Config
 from nabrt.services.evaluation.metrics import MONITORS
-from nabrt.services.evaluation.ttc import box_distance, boxes_overlap
 
 if TYPE_CHECKING:
     from nabrt.common.logs import Log

@@ -4,7 +4,7 @@ Ground truth of a pair (both cars execute their logged motion) over the timestam
 present inside the pair's window:
 
 - ``min_ttc_s``: the minimum over those timestamps of the constant-velocity TTC between the two
-  boxes (:func:`services.evaluation.ttc.ttc_const_velocity`, Jansson 2005); ``inf`` when the
+  boxes (:func:`common.boxes.ttc_const_velocity`, Jansson 2005); ``inf`` when the
   constant-velocity motions never meet at any timestamp;
 - ``min_distance_m``: the minimum Euclidean distance between the two boxes;
 - ``collided``: the boxes overlap at some logged timestamp; ``first_contact_ms`` the first one.
@@ -26,9 +26,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nabrt.common.boxes import box_distance, boxes_overlap, ttc_const_velocity
 from nabrt.common.identity import MONITORS
 from nabrt.common.logs import TrackLike
-from nabrt.services.evaluation.ttc import box_distance, boxes_overlap, ttc_const_velocity
 
 if TYPE_CHECKING:
     from nabrt.common.messages import Verdict

@@ -169,7 +169,7 @@ def brt_projection(
 
 
 def _box(ax, x, y, psi, length, width, color, label=None):
-    from nabrt.services.evaluation.ttc import box_corners
+    from nabrt.common.boxes import box_corners
 
     c = box_corners(x, y, psi, length, width)[0]
     c = np.vstack([c, c[:1]])

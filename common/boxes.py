@@ -1,4 +1,5 @@
-"""Time-to-collision, box overlap and box distance between two cars' oriented rectangles.
+"""Time-to-collision, box overlap and box distance between two cars' oriented rectangles (pure geometry:
+the pair extraction and the evaluation's ground truth both use it).
 
 Definition (Jansson 2005, *Collision avoidance theory with application to automotive collision
 mitigation*, the reference the paper cites for its ground-truth TTC): at time t0 each car keeps its
