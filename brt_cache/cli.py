@@ -97,7 +97,7 @@ def register(sub) -> None:
         "--profile",
         choices=("default", "small", "demo"),
         default="default",
-        help="small: 2 m/s^2 lattice (11 entries); demo: 4 m/s^2 (4 entries) — brt_cache.profiles",
+        help="small: 2 m/s^2 lattice (29 entries); demo: 4 m/s^2 (15 entries) — brt_cache.profiles",
     )
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.add_argument(

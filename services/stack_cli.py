@@ -256,7 +256,8 @@ def add_cache_args(p: argparse.ArgumentParser) -> None:
         "--profile",
         choices=("default", "small", "demo"),
         default="default",
-        help="BRT cache profile (brt_cache.profiles): default 37 entries, small 11, demo 4; "
+        help="BRT cache profile (brt_cache.profiles): default 117 entries, small 29, demo 15 (acceleration "
+        "intervals x omega levels, profile-band families and full); "
         "--cfg keys win over it",
     )
     p.add_argument(
@@ -296,14 +297,14 @@ def cache_notice(cfg: Config, args: argparse.Namespace) -> tuple[bool, str] | No
     (profile, entries, estimated disk) or, with ``--no-build``, a refusal with the command to build it."""
     from math import prod
 
-    from nabrt.brt_cache.cache import cache_dir, cache_params, manifest_is_complete
-    from nabrt.brt_cache.lattice import Lattice
+    from nabrt.brt_cache.cache import cache_dir, cache_params, entry_ids, manifest_is_complete
 
     d = cache_dir(cfg)
-    if manifest_is_complete(d, cache_params(cfg)):
+    params = cache_params(cfg)
+    if manifest_is_complete(d, params):
         return None
     profile = getattr(args, "profile", None) or "default"
-    entries = len(Lattice.from_config(cfg).entries())
+    entries = len(entry_ids(params))  # lattice and profile-band entries
     per = 2 if cfg.cache.store_dtype == "float16" else 4
     mib = prod(cfg.grid.shape) * entries * per / 2**20
     what = (

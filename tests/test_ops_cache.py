@@ -22,6 +22,16 @@ def nabrt(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+def _entries(profile: str = "demo") -> int:
+    """How many entries a profile's cache holds (lattice, profile bands, full)."""
+    from nabrt.brt_cache.cache import cache_params, entry_ids
+    from nabrt.brt_cache.profiles import PROFILES
+    from nabrt.common.config import load_config
+
+    overrides = PROFILES[profile]() if profile != "default" else {}
+    return len(entry_ids(cache_params(load_config(overrides=overrides))))
+
+
 def test_no_build_refuses_with_the_build_command(tmp_path):
     empty = tmp_path / "nocache"
     up = nabrt(
@@ -37,7 +47,7 @@ def test_no_build_refuses_with_the_build_command(tmp_path):
     assert up.returncode == 1
     lines = up.stderr.strip().splitlines()
     assert len(lines) == 1, up.stderr
-    assert "profile demo: 4 entries" in lines[0] and "MiB" in lines[0]
+    assert f"profile demo: {_entries()} entries" in lines[0] and "MiB" in lines[0]
     assert f"nabrt brt build --profile demo --cfg cache.dir={empty}" in lines[0]
     assert not (tmp_path / "s" / "processes.json").exists()
     ev = nabrt(
@@ -52,17 +62,19 @@ def test_no_build_refuses_with_the_build_command(tmp_path):
         "--cfg",
         f"cache.dir={empty}",
     )
-    assert ev.returncode == 1 and "profile small: 11 entries" in ev.stderr, ev.stderr
+    assert ev.returncode == 1 and f"profile small: {_entries('small')} entries" in ev.stderr, ev.stderr
     assert not (tmp_path / "ev").exists()
     serve = nabrt("serve", "reachability", "--no-build", "--cfg", f"cache.dir={empty}")
-    assert serve.returncode == 1 and "profile default: 37 entries" in serve.stderr, serve.stderr
+    assert serve.returncode == 1 and f"profile default: {_entries('default')} entries" in serve.stderr, (
+        serve.stderr
+    )
 
 
 @pytest.mark.integration
 def test_reachability_is_alive_only_once_its_cache_is_open(tmp_path, loopback_cfg):
     """A worker whose (tiny) cache is missing says it builds it, and its liveliness token appears only
     after the cache is complete."""
-    from nabrt.brt_cache.cache import cache_dir, cache_params, manifest_is_complete
+    from nabrt.brt_cache.cache import cache_dir, cache_params, entry_ids, manifest_is_complete
     from nabrt.common import zenoh_runtime as zr
     from nabrt.common.config import load_config
     from nabrt.services.launcher import Stack
@@ -92,4 +104,6 @@ def test_reachability_is_alive_only_once_its_cache_is_open(tmp_path, loopback_cf
             tracker.close()
         log = stack.log_text("reachability-0")
     assert complete_when_alive and complete_when_alive[0] is True
-    assert "is not built; building it now" in log and "4 entries" in log, log[-2000:]
+    assert "is not built; building it now" in log and f"{len(entry_ids(cache_params(cfg)))} entries" in log, (
+        log[-2000:]
+    )

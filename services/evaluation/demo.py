@@ -67,7 +67,7 @@ def _say(text: str) -> None:
 
 
 def demo_overrides() -> dict[str, Any]:
-    """The demo cache profile (``brt_cache.profiles``: 4 entries, a few minutes to build); a user's
+    """The demo cache profile (``brt_cache.profiles``: 15 entries, a few minutes to build); a user's
     ``--cfg`` applies on top. The lattice's omega margin is the configured default
     (``cache.omega_margin_radps``, above the predictor's measured heading-rate margin), so
     predictions map onto lattice entries."""
