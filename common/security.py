@@ -110,6 +110,8 @@ _PUT = ("put", "delete")
 _SUB = ("declare_subscriber",)
 _GET = ("query",)
 _SERVE = ("declare_queryable", "reply")
+#: every reachability worker's own lookup key (``keys.lookup_worker``), where the arbiter sends its batches
+_LOOKUP_WORKERS = f"{keys.lookup(keys.ANY)}/{keys.ANY}"
 
 ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
     "replay": _RUNTIME
@@ -145,9 +147,9 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
                 keys.all_runs("verdict"),
             ),
         ),
-        (_GET, (keys.lookup(keys.ANY), keys.all_runs("control"))),
+        (_GET, (keys.lookup(keys.ANY), _LOOKUP_WORKERS, keys.all_runs("control"))),
     ),
-    "reachability": _RUNTIME + ((_SERVE, (keys.lookup(keys.ANY),)),),
+    "reachability": _RUNTIME + ((_SERVE, (keys.lookup(keys.ANY), _LOOKUP_WORKERS)),),
     "verdicts": _RUNTIME
     + (
         (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("verdict"))),

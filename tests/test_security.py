@@ -174,7 +174,7 @@ def test_access_rules_per_role(tmp_path: Path) -> None:
 
     puts = {role: {k for m, k in ingress(role) if m == "put"} for role in subjects if role != "router"}
     assert puts["arbiter"] == {"nabrt/*/verdict/**"}
-    assert puts["replay"] == {"nabrt/*/frames/*", "nabrt/*/plan/**", "nabrt/*/control"}
+    assert puts["replay"] == {"nabrt/*/frames/**", "nabrt/*/plan/**", "nabrt/*/control"}
     assert puts["predictor"] == {"nabrt/*/pred/**"} and puts["negotiation"] == {"nabrt/*/nego/**"}
     assert puts["reachability"] == set() and puts["verdicts"] == set() and puts["reader"] == set()
     assert ingress("reader") == {
@@ -186,6 +186,9 @@ def test_access_rules_per_role(tmp_path: Path) -> None:
     assert ("declare_queryable", "nabrt/*/claim") in ingress("verdicts")
     assert ("declare_queryable", "nabrt/*/verdicts/**") in ingress("verdicts")
     assert ("declare_queryable", "@nabrt/brt/*/lookup") in ingress("reachability")
+    # each worker's own lookup key (the arbiter addresses one worker per batch)
+    assert ("declare_queryable", "@nabrt/brt/*/lookup/*") in ingress("reachability")
+    assert ("query", "@nabrt/brt/*/lookup/*") in ingress("arbiter")
 
 
 def test_tls_endpoint() -> None:
