@@ -347,6 +347,31 @@ def test_kernel_stage_beliefs_and_selections_equal_reference(real_frames) -> Non
     assert n > 150 and updated > 50
 
 
+def test_kernel_game_of_a_pair_does_not_depend_on_the_batch(real_frames) -> None:
+    """Offline replay is deterministic whatever the sharding: a pair's game through the compiled
+    kernel is bit for bit the same alone, in its frame's batch, and in the batch reversed (the
+    float32 coordinates are each car's own, shifted per pair; no origin shared by the batch)."""
+    from nabrt.services.negotiation.logic import NegotiationModel
+
+    cfg, sets = real_frames
+    mk = NegotiationModel(cfg, backend="kernel")
+    n = 0
+    for _, _, frames in sets:
+        for _, _, items in frames[:6]:
+            together = mk.games(items)
+            reversed_ = mk.games(items[::-1])[::-1]
+            for j, item in enumerate(items):
+                alone = mk.games([item])[0]
+                for other in (together[j], reversed_[j]):
+                    assert type(alone) is type(other)
+                    if isinstance(alone, Exception):
+                        continue
+                    for f in ("q_follower", "q_leader", "p_follower", "p_leader", "best_response"):
+                        np.testing.assert_array_equal(getattr(alone, f), getattr(other, f))
+                    n += 1
+    assert n > 40
+
+
 def test_kernel_speed_profiles_are_bit_identical() -> None:
     from nabrt.services.negotiation import kernel
     from nabrt.services.negotiation.game import speed_profiles_tm

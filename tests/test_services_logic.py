@@ -96,7 +96,10 @@ def step(ego=(0.0, 0.0, 0.0, 5.0), other=(8.0, 0.5, 0.0, 4.0), pred=None, nego=N
     )
 
 
-RADII = {FULL: 10.0, "a-1.00:+1.00": 6.0, "a-1.00:+0.00": 4.0}
+#: the prediction's entry: its bound a in [-1, 0.5] rounds outward onto the 1 m/s^2 lattice and its omega
+#: bound 0 onto the smallest omega level of the default configuration's lattice (0.1 rad/s)
+PRED = "a-1.00:+1.00w0.10"
+RADII = {FULL: 10.0, PRED: 6.0, "a-1.00:+0.00": 4.0}
 
 
 def by_name(decision):
@@ -107,8 +110,9 @@ def test_all_inputs_present_uses_each_monitors_own_entries():
     lk = DiscLookup(RADII)
     d = by_name(make_arbiter().decide([step(pred=prediction(), nego=negotiation())], lk)[0])
     assert d["full"].entries == (FULL,)
-    # prediction bound [-1, 0.5] rounds outward onto the 1 m/s^2 lattice
-    assert d["prediction"].entries == ("a-1.00:+1.00",)
+    # prediction bound a in [-1, 0.5], omega 0 rounds outward onto the lattice (PRED)
+    assert CFG.cache.omega_levels_radps[0] == 0.1 and CFG.cache.omega_margin_radps == 0.5
+    assert d["prediction"].entries == (PRED,)
     assert d["negotiation"].entries == ("a-1.00:+0.00",)
     assert not any(m.degraded for m in d.values())
     assert d["full"].breach and d["full"].value < 0  # inside the radius-10 disc
@@ -118,7 +122,7 @@ def test_all_inputs_present_uses_each_monitors_own_entries():
 
 def test_missing_negotiation_falls_back_to_prediction_brt_and_says_so():
     d = by_name(make_arbiter().decide([step(pred=prediction(), nego=None)], DiscLookup(RADII))[0])
-    assert d["negotiation"].entries == d["prediction"].entries == ("a-1.00:+1.00",)
+    assert d["negotiation"].entries == d["prediction"].entries == (PRED,)
     assert d["negotiation"].degraded and "prediction-based" in d["negotiation"].reason
     assert d["negotiation"].value == pytest.approx(d["prediction"].value)
     assert not d["prediction"].degraded
@@ -149,7 +153,7 @@ def test_unknown_or_stale_negotiation_entries_fall_back():
     arb = make_arbiter(known=list(RADII))
     for nego in (negotiation(entries=("a+9.00:+9.50",)), negotiation(t_ms=1), negotiation(entries=())):
         d = by_name(arb.decide([step(pred=prediction(), nego=nego)], DiscLookup(RADII))[0])
-        assert d["negotiation"].entries == ("a-1.00:+1.00",) and d["negotiation"].degraded
+        assert d["negotiation"].entries == (PRED,) and d["negotiation"].degraded
 
 
 def test_failed_lookup_is_unsafe_everywhere():
@@ -219,25 +223,29 @@ def test_outside_grid_safe_only_with_proof():
 
 
 def test_outside_grid_bound_uses_each_monitors_human_bound():
-    """The real bound: a human 21 m ahead closing at 7 m/s cannot be proven harmless under the full
-    bound (it may accelerate), but it can under a negotiation entry that says it brakes."""
+    """The real bound: a human 22 m ahead, driving head-on at the ego at 7 m/s, cannot be proven
+    harmless under the full bound (it may accelerate; even the ego's hardest braking does not keep
+    it clear), but it can under a negotiation entry that says it brakes (a_h <= -2)."""
+    from nabrt.brt_cache.fallback import outside_grid_safe
+    from nabrt.common.frenet import relative_state_cartesian
+
     seen = []
 
     def record(states, cfg, a_h_max):
-        from nabrt.brt_cache.fallback import outside_grid_safe
-
         seen.append(np.array(a_h_max))
         return outside_grid_safe(states, cfg, a_h_max)
 
-    human = (0.0, -21.0, math.pi / 2, 7.0)  # south of the ego, heading north at 7 m/s
-    st = step(
-        ego=(0.0, 0.0, 0.0, 6.0),
-        other=human,
-        pred=prediction(a=(-4.5, 2.5)),
-        nego=negotiation(entries=("a-5.00:-2.00",)),
-    )
+    ego = (0.0, 0.0, 0.0, 6.0)  # heading east at 6 m/s
+    human = (22.0, 0.5, math.pi, 7.0)  # east of the ego, heading west at 7 m/s
+    # the state is one where the human's bound decides: unprovable up to a_h <= 0, provable at -2
+    cart = relative_state_cartesian(np.asarray(ego), np.asarray(human))[None]
+    assert [bool(outside_grid_safe(cart, CFG, a)[0]) for a in (3.0, 0.0, -2.0)] == [False, False, True]
+    pred = prediction(a=(-4.5, 2.5))
+    pred.path_xy = np.stack([np.linspace(22.0, -18.0, 30), np.full(30, 0.5)], axis=1)  # its way west
+    st = step(ego=ego, other=human, pred=pred, nego=negotiation(entries=("a-5.00:-2.00",)))
     d = by_name(make_arbiter(outside=record).decide([st], DiscLookup(RADII))[0])
     assert d["full"].breach and "outside grid" in d["full"].reason
+    assert d["prediction"].breach and "outside grid" in d["prediction"].reason
     assert not d["negotiation"].breach and "proven safe" in d["negotiation"].reason
     tops = sorted(set(np.concatenate(seen).round(6)))
     assert tops == [-2.0, 3.0]  # the negotiation entry's top and the physical limit (prediction → full)

@@ -202,10 +202,11 @@ def _conflict_q_all(qr, th, t_h, t_r, flag, tau_c, horizon, n_cols):  # pragma: 
 # ------------------------------------------------------------------ the game
 @_jit()
 def _frame_games(
-    hx, hy, rx, ry, own_h, own_r, extra_h, extra_r, ph, pe, th_h, th_r, R2, coll_level,
+    hx, hy, rx, ry, off_x, off_y, own_h, own_r, extra_h, extra_r, ph, pe, th_h, th_r, R2, coll_level,
     flags, t_h, t_r, tau_c, horizon, uhx, uhy, urx, ury, box, q_f, q_l, br,
 ):  # fmt: skip  # pragma: no cover - compiled
     H, n1, K = hx.shape
+    E = rx.shape[0]
     M1 = rx.shape[2]
     M = M1 - 1
     P = ph.shape[0]
@@ -234,15 +235,26 @@ def _frame_games(
     by0 = np.empty(n1, np.float32)
     by1 = np.empty(n1, np.float32)
     active = np.empty(n1, np.int64)
+    # the pair's robot set in its human's frame: each car's positions are relative to its own origin,
+    # shifted here by the pair's offset (float32, from float64 origins), so a pair's numbers depend
+    # on its two cars alone, not on which other pairs share the call
+    rxp = np.empty((n1, M1), np.float32)
+    ryp = np.empty((n1, M1), np.float32)
     for p in range(P):
         h = ph[p]
         e = pe[p]
         flag = flags[p]
+        ox = np.float32(off_x[e] - off_x[E + h])
+        oy = np.float32(off_y[e] - off_y[E + h])
+        for n in range(n1):
+            for m in range(M1):
+                rxp[n, m] = rx[e, n, m] + ox
+                ryp[n, m] = ry[e, n, m] + oy
         # per time: the robot set's box (plan included), and whether the human set's box is near it
         n_act = 0
         for n in range(n1):
-            rxn = rx[e, n]
-            ryn = ry[e, n]
+            rxn = rxp[n]
+            ryn = ryp[n]
             a0, a1, b0, b1 = rxn[0], rxn[0], ryn[0], ryn[0]
             for m in range(1, M1):
                 a0 = a0 if a0 < rxn[m] else rxn[m]
@@ -289,11 +301,11 @@ def _frame_games(
                 d2 = gx * gx + gy * gy
                 if prox_on[n] and d2 < R2:
                     hit = True
-                    _accumulate(acc, qmax, rx[e, n], ry[e, n], x, y, R2f, M1)
+                    _accumulate(acc, qmax, rxp[n], ryp[n], x, y, R2f, M1)
                 if box_on[n] and d2 < Rb2:
                     hit = True
                     _accumulate_box(
-                        bacc, gmin, rx[e, n], ry[e, n], urx[e, n], ury[e, n], x, y,
+                        bacc, gmin, rxp[n], ryp[n], urx[e, n], ury[e, n], x, y,
                         uhx[h, n, k], uhy[h, n, k], Lf, Wf, inv_G, M1,
                     )  # fmt: skip
             if not hit and flag == 0:  # every feature of this controller is 0 against every column
@@ -423,10 +435,21 @@ def frame_games(
     if not _HAVE_NUMBA:
         raise RuntimeError("the compiled negotiation kernel needs numba")
     f64, f32 = np.float64, np.float32
-    # float32 on coordinates centred at the first human's start keeps millimetres within kilometres
-    ox, oy = float(np.asarray(hx).flat[0]), float(np.asarray(hy).flat[0])
-    hx, hy = (np.asarray(hx, f64) - ox).astype(f32), (np.asarray(hy, f64) - oy).astype(f32)
-    rx, ry = (np.asarray(rx, f64) - ox).astype(f32), (np.asarray(ry, f64) - oy).astype(f32)
+    # float32 on coordinates centred at each car's own start (its first position) keeps millimetres
+    # within kilometres; the kernel shifts a pair's robot set by the two origins' difference, so the
+    # result of a pair does not depend on the other pairs of the call (offline replay is
+    # deterministic whatever the batch: a stage over all pairs equals per-shard cores)
+    hx, hy, rx, ry = (np.asarray(a, f64) for a in (hx, hy, rx, ry))
+    if hx.ndim != 3 or rx.ndim != 3 or hy.shape != hx.shape or ry.shape != rx.shape:
+        raise ValueError(
+            f"position arrays disagree: human {hx.shape}/{hy.shape}, robot {rx.shape}/{ry.shape}"
+        )
+    o_hx, o_hy = hx[:, :1, :1], hy[:, :1, :1]
+    o_rx, o_ry = rx[:, :1, :1], ry[:, :1, :1]
+    off_x = np.concatenate([o_rx.reshape(-1), o_hx.reshape(-1)])  # egos first, then humans
+    off_y = np.concatenate([o_ry.reshape(-1), o_hy.reshape(-1)])
+    hx, hy = (hx - o_hx).astype(f32), (hy - o_hy).astype(f32)
+    rx, ry = (rx - o_rx).astype(f32), (ry - o_ry).astype(f32)
     H, n1, K = hx.shape
     E, n1r, M1 = rx.shape
     if hy.shape != hx.shape or ry.shape != rx.shape or n1r != n1 or M1 < 2:
@@ -473,7 +496,7 @@ def frame_games(
     br = np.empty((P, K), np.int64)
     if P:
         _frame_games(
-            hx, hy, rx, ry, own_h, own_r, ex_h, ex_r, ph, pe, th_h, th_r, R2, coll_level,
+            hx, hy, rx, ry, off_x, off_y, own_h, own_r, ex_h, ex_r, ph, pe, th_h, th_r, R2, coll_level,
             flags, t_h, t_r, tau_c, horizon, uhx, uhy, urx, ury, box_p, q_f, q_l, br,
         )  # fmt: skip
     return q_f, q_l, br
