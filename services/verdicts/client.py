@@ -226,6 +226,19 @@ class VerdictClient:
         docs = [json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "summary"))]
         return max(docs, key=lambda d: (d.get("verified", 0), d.get("steps", 0)))
 
+    def wait_complete(self, run: str, timeout_s: float = 30.0, poll_s: float = 0.1) -> dict[str, Any]:
+        """The run's summary once the store holds every expected step (``missing`` 0 and every log
+        ended), or the latest one when ``timeout_s`` runs out: the store takes verdicts on its own
+        subscriber, so right after a replay finishes it may still be writing the last ones."""
+        import time
+
+        deadline = time.monotonic() + float(timeout_s)
+        while True:
+            doc = self.summary(run)
+            if (doc.get("ended") and doc.get("missing") == 0) or time.monotonic() >= deadline:
+                return doc
+            time.sleep(poll_s)
+
     def pairs(self, run: str) -> list[str]:
         from nabrt.common import keys
 
