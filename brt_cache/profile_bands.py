@@ -17,7 +17,11 @@ the exact envelope of its members' quadratics over the piece, widened by
 ``cache.profile_margin_mps2`` (the human's deviation from its best-matching controller) and
 clipped to the limits: every member's whole profile +- m lies inside its family's band, so a
 kept controller maps *outward* onto its family, as an interval rounds outward onto the lattice.
-The omega bound of every family entry is the lattice's default level (``cache.omega_margin_radps``).
+The omega bound of every family entry is the physical limit ``limits.omega_h_max_radps``, the
+largest bound a prediction can carry (the predictor clips its calibrated heading-rate margin to it):
+a family's BRT covers every |omega_h| a fresh prediction allows, and only the acceleration is
+narrowed. (Families at the lattice's default level, 0.5 rad/s, sent every car of a condition cell
+whose calibrated omega margin is above 0.5, e.g. 3-8 m/s at 0.555 -> pi/6, to ``"full"``.)
 
 Entry ids ``pb<k>.<digest>``: ``digest`` (8 hex) hashes the family set's content (bands, members,
 omega), so an id made by a negotiation worker with another family set is unknown to the cache and
@@ -356,5 +360,5 @@ def families_from_config(cfg: Config) -> ProfileFamilies | None:
         int(c.profile_families),
         int(c.profile_pieces),
         float(c.profile_margin_mps2),
-        float(c.omega_margin_radps),
+        float(cfg.limits.omega_h_max_radps),  # covers every prediction's |omega| (module docstring)
     )
