@@ -167,7 +167,18 @@ def test_yield_scan_bookkeeping_agrees_with_the_evaluation(evaluated):
     for m in scan.MONITORS:
         assert row[m]["flagged"] == pair["monitors"][m]["flagged"]
         assert row[m]["first_breach_ms"] == pair["monitors"][m]["first_breach_ms"]
-    assert row["steps_narrowed"] >= 1 and row["full"]["min_value"] < 0
+    # the narrowed-step count as the scan defines it, recounted from the stream (whether the yield is
+    # narrowed at all is the expected failures' claim above, not this bookkeeping's)
+    verdicts = evaluated["verdicts"][key]
+    by_monitor = [{x.monitor: x for x in v.monitors} for v in verdicts]
+    recount = sum(
+        not mv["negotiation"].reason
+        and not mv["prediction"].reason
+        and mv["negotiation"].value > mv["prediction"].value + 0.25
+        for mv in by_monitor
+    )
+    assert row["steps"] == len(verdicts) and row["steps_narrowed"] == recount
+    assert row["full"]["min_value"] < 0
     summary = scan.summarize([row], margin=0.25)
     assert summary["scenes"] == 1 and summary["flagged"]["full"] == 1
     assert summary["full_flagged_negotiation_not"] == int(not row["negotiation"]["flagged"])
