@@ -207,6 +207,7 @@ def collect_calibration(
     from ``maps`` (or given as ``inputs``). ``recording_names`` fixes the recordings list (and its
     order); by default the windows' log names in order of appearance."""
     from nabrt.services.predictor.evaluate import encode_windows, frenet_heading_rate_error
+    from nabrt.services.predictor.features import subset_inputs
 
     pred = _as_predictor(predictor_or_net)
     if inputs is None:
@@ -227,7 +228,7 @@ def collect_calibration(
     idx_all = np.nonzero(keep)[0]
     for start in range(0, len(idx_all), chunk):
         idx = idx_all[start : start + chunk]
-        sub = _subset_inputs(inputs, idx)
+        sub = subset_inputs(inputs, idx)
         future, modes, _ = pred.most_likely_xy(sub)
         speed_p, accel_p, omega_p = pred.kinematics(sub, future)
         path = np.concatenate([sub.anchor[:, None, :2], future], axis=1)
@@ -273,19 +274,3 @@ def collect_calibration(
             dt,
         )
     return CalibrationSet.concat(parts) if len(parts) > 1 else parts[0]
-
-
-def _subset_inputs(inp: Any, idx: np.ndarray) -> Any:
-    from nabrt.services.predictor.features import Inputs
-
-    return Inputs(
-        inp.hist[idx],
-        inp.lanes[idx],
-        inp.lane_valid[idx],
-        inp.map_flag[idx],
-        inp.anchor[idx],
-        inp.v0[idx],
-        inp.hist_xy_map[idx],
-        [inp.reasons[i] for i in idx],
-        None if inp.omega0 is None else inp.omega0[idx],
-    )

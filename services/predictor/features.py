@@ -30,6 +30,7 @@ from nabrt.services.predictor.lanes import (
 )
 
 __all__ = [
+    "subset_inputs",
     "History",
     "history_from_states",
     "history_from_track",
@@ -514,3 +515,19 @@ def smooth_kinematics(x: np.ndarray, y: np.ndarray, dt_s: float) -> tuple[np.nda
     omega = (vx * ay - vy * ax) / np.maximum(speed, 1.0) ** 2
     omega = np.where(speed < 1.0, 0.0, omega)
     return speed, a_long, omega
+
+
+def subset_inputs(inp: Inputs, m: np.ndarray) -> Inputs:
+    """The rows of ``inp`` where the boolean ``m`` is true (or at the indices ``m``)."""
+    idx = np.nonzero(m)[0] if np.asarray(m).dtype == bool else np.asarray(m)
+    return Inputs(
+        inp.hist[idx],
+        inp.lanes[idx],
+        inp.lane_valid[idx],
+        inp.map_flag[idx],
+        inp.anchor[idx],
+        inp.v0[idx],
+        inp.hist_xy_map[idx],
+        [inp.reasons[i] for i in idx],
+        None if inp.omega0 is None else inp.omega0[idx],
+    )

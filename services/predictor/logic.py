@@ -258,11 +258,9 @@ class Predictor:
         first = np.where(valid.any(1), valid.argmax(1), valid.shape[1] - 1)
         hist_s = (valid.shape[1] - 1 - first) * self.dt_s
         step = min(self.horizon_steps, int(round(2.0 / self.dt_s))) - 1
-        # the largest distance between two modes at 2 s, as calibration.mode_spread_at measures it
-        # (computed here: calibration imports this module)
-        p = np.asarray(modes_xy, dtype=np.float64)[:, :, step, :]
-        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
-        spread = d.reshape(d.shape[0], -1).max(axis=1) if d.size else np.zeros(len(valid))
+        from nabrt.services.predictor.calibration import mode_spread_at
+
+        spread = mode_spread_at(modes_xy, step)  # as the calibration set measures it
         return Conditions(
             np.asarray(inputs.v0, np.float64),
             np.asarray(inputs.map_flag > 0, bool),

@@ -28,7 +28,7 @@ import numpy as np
 from nabrt.common.config import Config
 from nabrt.common.logs import shipped_logs
 from nabrt.services.predictor.dataset import Windows, concat_windows, windows_from_log
-from nabrt.services.predictor.features import Inputs
+from nabrt.services.predictor.features import Inputs, subset_inputs
 
 __all__ = [
     "train",
@@ -39,7 +39,6 @@ __all__ = [
     "fit_net",
     "prepare",
     "loro_summary",
-    "subset_inputs",
     "default_logs",
     "is_simulated",
 ]
@@ -255,22 +254,6 @@ def _fit(
         losses.append(total / max(count, 1))
         bar.set_postfix(loss=f"{losses[-1]:.3f}")
     return losses
-
-
-def subset_inputs(inp: Inputs, m: np.ndarray) -> Inputs:
-    """The rows of ``inp`` where the boolean ``m`` is true (or at the indices ``m``)."""
-    idx = np.nonzero(m)[0] if np.asarray(m).dtype == bool else np.asarray(m)
-    return Inputs(
-        inp.hist[idx],
-        inp.lanes[idx],
-        inp.lane_valid[idx],
-        inp.map_flag[idx],
-        inp.anchor[idx],
-        inp.v0[idx],
-        inp.hist_xy_map[idx],
-        [inp.reasons[i] for i in idx],
-        None if inp.omega0 is None else inp.omega0[idx],
-    )
 
 
 def _spec_of(cfg: Config, settings: TrainSettings) -> Any:
