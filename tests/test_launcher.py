@@ -64,7 +64,14 @@ def test_started_worker_is_alive_restartable_and_stopped(tmp_path, loopback_cfg)
             assert ups == ["verdicts"]
             with pytest.raises(StackError, match="still running"):
                 stack.worker("verdicts", "verdicts-0", [ep])
-            assert stack.kill("verdicts-0") != 0  # SIGKILL
+            # the killed worker's token must be gone before the restart: else wait_alive sees the old
+            # token, and the stop below may reach the new process before it handles SIGTERM (exit -15)
+            tracker = zr.LivenessTracker(session, "verdicts")
+            try:
+                assert stack.kill("verdicts-0") != 0  # SIGKILL
+                assert tracker.wait_for(lambda ws: "verdicts-0" not in ws, 60), "the killed token stayed"
+            finally:
+                tracker.close()
             stack.worker("verdicts", "verdicts-0", [ep])  # the same name again, appending to its log
             stack.wait_alive(session, {"verdicts": ["verdicts-0"]}, 300)
             state = stack.state(ep)
