@@ -397,3 +397,31 @@ def test_queued_subscribers_keep_order_count_errors_and_batch(cfg, sessions):
         assert doc["endpoints"]["a"]["requests"] + doc["endpoints"]["b"]["requests"] == 50
     finally:
         s.stop()
+
+
+class _PutRecorder:
+    """A stand-in session: ``publish_frame`` only puts."""
+
+    def __init__(self) -> None:
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, data: bytes, **_qos: object) -> None:
+        self.puts.append((key, bytes(data)))
+
+
+def test_publish_frame_puts_prebuilt_plan_batches_then_the_frame_once():
+    from messages_helpers import examples
+
+    pb = examples()["PlanBatch"]
+    frame = m.Frame(run=pb.run, log=pb.log, seq=pb.seq, timestamp_ms=pb.timestamp_ms, agents=())
+    rec = _PutRecorder()
+    zr.publish_frame(rec, pb.run, frame, [pb], [], pb.n_shards)
+    assert [k for k, _ in rec.puts] == [
+        keys.batch("plan", pb.run, pb.shard, pb.log, pb.seq),
+        keys.frames(pb.run, pb.log),
+    ]
+    assert m.decode(rec.puts[0][1]).to_wire() == pb.to_wire()  # put as it is
+    assert m.Frame.from_wire(rec.puts[1][1]).seq == frame.seq
+    other = m.Frame(run=pb.run, log=pb.log, seq=pb.seq + 1, timestamp_ms=pb.timestamp_ms + 1, agents=())
+    with pytest.raises(ValueError, match="PlanBatch of"):
+        zr.publish_frame(_PutRecorder(), pb.run, other, [pb], [], pb.n_shards)

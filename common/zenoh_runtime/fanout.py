@@ -1,6 +1,6 @@
 """Publishing a frame and its plans, and the consumers' side: one decode per (run, log, seq).
 
-The replay puts the egos' plans as one ``PlanBatch`` per shard (routed: only the owner receives it)
+The replay puts one ``PlanBatch`` per shard with present pairs (routed: only the owner receives it)
 and the frame once on ``nabrt/<run>/frames/<log>`` for every worker (each needs nearly every frame).
 Optionally (``route_frames``) a full copy goes to each *active* shard (``keys.frame_shards``) at
 ``nabrt/<run>/frames/<shard>/<log>/<seq>``; a worker owning several active shards then gets several
@@ -14,7 +14,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
 from nabrt.common.messages import Frame, Plan, PlanBatch
@@ -31,15 +31,21 @@ def publish_frame(
     session: zenoh.Session,
     run: str,
     frame: Frame,
-    plans: Iterable[Plan],
+    plans: Iterable[Plan | PlanBatch],
     pairs: Sequence[tuple[int, int]],
     n_shards: int,
     *,
     route_frames: bool = False,
 ) -> frozenset[int]:
-    """Put the plans (one ``PlanBatch`` per shard, before the frame), then the frame: once on
-    ``keys.frames(run, log)`` (default), or with ``route_frames`` one copy per active shard on
-    ``keys.frame_shard``. Returns the frame's active shards.
+    """Put the plan batches (before the frame), then the frame: once on ``keys.frames(run, log)``
+    (default), or with ``route_frames`` one copy per active shard on ``keys.frame_shard``. Returns the
+    frame's active shards.
+
+    ``plans`` holds prebuilt ``PlanBatch`` messages (what the replay sends: each carries its shard's
+    present pairs, their cars and their histories), each put on ``keys.batch("plan", ...)`` as it is
+    (its run, log and seq must be the frame's, else ``ValueError``); or plain ``Plan`` items, grouped
+    into one ``PlanBatch(plans=...)`` per shard where the batch type can be built from plans alone
+    (``TypeError`` where it needs more).
 
     Why one copy by default: every worker of a stage needs nearly every frame of a log (the histories
     of its pairs' tracks, and the frames a takeover recomputes), so routing copies per shard only
@@ -47,20 +53,30 @@ def publish_frame(
     predictor received 1,862 messages instead of 274, and the stack ran slower)."""
     ids = [a.track_id for a in frame.agents]
     shards = keys.frame_shards(frame.log, ids, pairs, n_shards)
+    batches: list[PlanBatch] = []
     by_shard: dict[int, list[Plan]] = {}
     for p in plans:
-        by_shard.setdefault(keys.ego_shard(frame.log, p.track_id, n_shards), []).append(p)
+        if isinstance(p, PlanBatch):
+            if (p.run, p.log, p.seq) != (run, frame.log, frame.seq):
+                raise ValueError(
+                    f"PlanBatch of {p.run}/{p.log}/{p.seq} given with frame {run}/{frame.log}/{frame.seq}"
+                )
+            batches.append(p)
+        else:
+            by_shard.setdefault(keys.ego_shard(frame.log, p.track_id, n_shards), []).append(p)
     for shard, ps in sorted(by_shard.items()):
-        batch = PlanBatch(
-            run=run,
-            log=frame.log,
-            seq=frame.seq,
-            timestamp_ms=frame.timestamp_ms,
-            shard=shard,
-            n_shards=n_shards,
-            plans=tuple(ps),
-        )
-        put(session, keys.batch("plan", run, shard, frame.log, frame.seq), batch, QOS_OUTPUT)
+        fields: dict[str, Any] = {  # plans only: where the batch type allows it (TypeError else)
+            "run": run,
+            "log": frame.log,
+            "seq": frame.seq,
+            "timestamp_ms": frame.timestamp_ms,
+            "shard": shard,
+            "n_shards": n_shards,
+            "plans": tuple(ps),
+        }
+        batches.append(PlanBatch(**fields))
+    for batch in batches:
+        put(session, keys.batch("plan", run, batch.shard, frame.log, frame.seq), batch, QOS_OUTPUT)
     if not route_frames:
         put(session, keys.frames(run, frame.log), frame, QOS_STREAM)
         return shards
