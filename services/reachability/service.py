@@ -127,6 +127,7 @@ class ReachabilityService:
                 self.queryable(
                     keys.lookup_worker(self.handler.cache_id, self.worker), self.on_query, name="lookup_own"
                 )
+                self._inputs.update(("lookup", "lookup_own"))  # traffic.by_input: the queries per key
                 _log.info(
                     "reachability %s serving %s (%d entries)",
                     self.worker,
@@ -150,14 +151,21 @@ class ReachabilityService:
                 self.stats.set("warm_up_ms", (time.perf_counter() - t0) * 1000.0)
 
             def on_query(self, req: Any) -> bytes | None:
+                # traffic (``nabrt stats``): every query this worker receives counts, like a subscriber's
+                # sample: processed when answered, dropped when addressed to another worker
+                stats = self.stats
+                stats.incr("msgs_received")
                 p = parse_params(req.parameters)
                 if "info" in p:
+                    stats.incr("msgs_processed")
                     return self.handler.info()
                 target = p.get("w")
                 if target and target != self.worker:
+                    stats.incr("msgs_dropped")
                     return None  # addressed to another worker: finalise without computing
                 if req.payload is None:
                     raise MessageError("lookup query without a LookupRequest payload")
+                t0 = time.perf_counter()
                 try:
                     out = self.handler.answer(req.payload)
                 except KeyError as exc:
@@ -165,9 +173,11 @@ class ReachabilityService:
                 except ValueError as exc:
                     if isinstance(exc, MessageError):
                         raise
-                    self.stats.incr("bad_requests")
+                    stats.incr("bad_requests")
                     raise ServiceError(ErrorCode.BAD_REQUEST, str(exc)) from None
-                self.stats.incr("lookups")
+                stats.incr("busy_s", time.perf_counter() - t0)
+                stats.incr("lookups")
+                stats.incr("msgs_processed")
                 return out
 
             def extra_stats(self) -> dict[str, Any]:
