@@ -984,9 +984,27 @@ _BATCH_HEAD: dict[str, _Kind] = {
 }
 
 
+#: the longest history window a PlanBatch may carry (ms)
+MAX_HISTORY_MS = 600_000
+
+
 @dataclass(frozen=True, eq=False)
 class PlanBatch(_Batch):
-    """The plans of the egos of one shard at one frame (the replay's, for the negotiation)."""
+    """Everything the stages read of one shard at one frame (the replay's; version 2).
+
+    * ``plans``: the egos' plans (an ego at the end of its log has none);
+    * ``pairs``: the shard's pairs whose two cars are in the frame, sorted, each ego in the shard;
+    * ``agents``: the state at the frame of every car of ``pairs`` (egos and others), by track id;
+    * the recent history of each of those cars, every sample of the log with
+      ``timestamp_ms - history_ms <= t < timestamp_ms`` (the frame's own sample is ``agents``):
+      ``hist_len[i]`` samples of ``agents[i]`` in order, at times ``timestamp_ms + hist_dt_ms``
+      (strictly increasing per car, in [-history_ms, -1]) with states ``hist_state`` rows
+      ``(x_m, y_m, psi_rad, v_mps)`` (f8, v >= 0).
+
+    With it a worker needs no frame: its histories come from the batch (a takeover needs no
+    buffered frames either)."""
+
+    VERSION = 2
 
     run: str
     log: str
@@ -995,10 +1013,84 @@ class PlanBatch(_Batch):
     shard: int
     n_shards: int
     plans: tuple[Plan, ...]
+    pairs: tuple[tuple[int, int], ...]
+    agents: tuple[AgentState, ...]
+    history_ms: int
+    hist_len: np.ndarray
+    hist_dt_ms: np.ndarray
+    hist_state: np.ndarray
 
     _ITEMS = "plans"
     _EGO = "track_id"
-    _kinds = {**_BATCH_HEAD, "plans": _Seq(_Msg(Plan), MAX_AGENTS)}
+    _kinds = {
+        **_BATCH_HEAD,
+        "plans": _Seq(_Msg(Plan), MAX_AGENTS),
+        "pairs": _Seq(_Seq(_TRACK, 2, 2), MAX_PAIRS),
+        "agents": _Seq(_Msg(AgentState), MAX_AGENTS),
+        "history_ms": _Int(0, MAX_HISTORY_MS),
+        "hist_len": _Array(("i4",), (None,)),
+        "hist_dt_ms": _Array(("i4",), (None,)),
+        "hist_state": _Array(("f8",), (None, 4)),
+    }
+
+    def _validate(self) -> None:
+        super()._validate()
+        tag = "PlanBatch"
+        pairs = self.pairs
+        for i in range(1, len(pairs)):
+            if pairs[i - 1] >= pairs[i]:
+                raise MessageError(f"{tag}.pairs[{i}]: pairs must be sorted and distinct")
+        egos: set[int] = set()
+        cars: set[int] = set()
+        log, n, shard = self.log, self.n_shards, self.shard
+        for i, (ego, other) in enumerate(pairs):
+            if ego == other:
+                raise MessageError(f"{tag}.pairs[{i}]: ego and other are the same track {ego}")
+            if ego not in egos:
+                if _ego_shard(log, ego, n) != shard:
+                    raise MessageError(f"{tag}.pairs[{i}]: ego {ego} is not in shard {shard}")
+                egos.add(ego)
+            cars.add(ego)
+            cars.add(other)
+        ids = [a.track_id for a in self.agents]
+        for i in range(1, len(ids)):
+            if ids[i - 1] >= ids[i]:
+                raise MessageError(f"{tag}.agents[{i}]: agents must be sorted by track_id and distinct")
+        if len(ids) != len(cars) or not cars.issuperset(ids):
+            raise MessageError(f"{tag}.agents: the cars must be exactly those of pairs")
+        for i, p in enumerate(self.plans):
+            if p.track_id not in egos:
+                raise MessageError(f"{tag}.plans[{i}]: track {p.track_id} is not an ego of pairs")
+        lens, dts, st = self.hist_len, self.hist_dt_ms, self.hist_state
+        if lens.shape[0] != len(ids):
+            raise MessageError(f"{tag}.hist_len: {lens.shape[0]} entries for {len(ids)} agents")
+        total = _same_rows(tag, hist_dt_ms=dts, hist_state=st)
+        if lens.size and (lens.min() < 0 or int(lens.sum(dtype=np.int64)) != total):
+            raise MessageError(f"{tag}.hist_len: counts must be >= 0 and add up to {total} samples")
+        if not total:
+            return
+        if lens.size == 0:
+            raise MessageError(f"{tag}.hist_len: {total} samples but no agents")
+        if dts.min() < -self.history_ms or dts.max() >= 0:
+            raise MessageError(
+                f"{tag}.hist_dt_ms: times must lie in [-history_ms, -1] = [{-self.history_ms}, -1]"
+            )
+        if total > 1:
+            step = np.diff(dts)
+            first = np.cumsum(lens[:-1], dtype=np.int64)  # index of each later agent's first sample
+            first = first[(first > 0) & (first < total)]
+            ok = step > 0
+            ok[first - 1] = True  # a new agent's first sample may be earlier than the last one's
+            if not ok.all():
+                raise MessageError(f"{tag}.hist_dt_ms: a car's sample times must increase")
+        if st[:, 3].min() < 0:
+            raise MessageError(f"{tag}.hist_state: negative speed")
+
+    def history_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """``agents[i]``'s window: (absolute times in ms (int64), states (n, 4)), oldest first."""
+        lo = int(self.hist_len[:i].sum(dtype=np.int64))
+        hi = lo + int(self.hist_len[i])
+        return self.timestamp_ms + self.hist_dt_ms[lo:hi].astype(np.int64), self.hist_state[lo:hi]
 
 
 @dataclass(frozen=True, eq=False)

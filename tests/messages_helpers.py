@@ -212,6 +212,45 @@ def batch(draw, cls, item, ego_field):
     return cls(**head, **{cls._ITEMS: tuple(uniq.values())})
 
 
+@st.composite
+def plan_batch(draw):
+    """A valid ``PlanBatch`` (version 2): sorted pairs of one shard's egos, their cars' states and
+    histories, plans of some of the egos."""
+    n_shards = draw(st.sampled_from([1, 4, 64]))
+    head = dict(
+        run=draw(ident), log=draw(ident), seq=draw(seq), timestamp_ms=draw(time_ms), n_shards=n_shards
+    )
+    small = st.integers(0, 50)
+    raw = draw(st.lists(st.tuples(small, small).filter(lambda p: p[0] != p[1]), max_size=5))
+    shard = m._ego_shard(head["log"], raw[0][0], n_shards) if raw else 0
+    pairs = sorted({p for p in raw if m._ego_shard(head["log"], p[0], n_shards) == shard})
+    cars = sorted({t for p in pairs for t in p})
+    agents = tuple(dataclasses.replace(draw(agent), track_id=t) for t in cars)
+    egos = sorted({e for e, _ in pairs})
+    plans = tuple(
+        dataclasses.replace(_in_batch(draw(plan()), head), track_id=e) for e in egos if draw(st.booleans())
+    )
+    history_ms = draw(st.integers(0, 3000))
+    lens, dts = [], []
+    for _ in cars:
+        ts = sorted(draw(st.sets(st.integers(-history_ms, -1), max_size=4))) if history_ms else []
+        lens.append(len(ts))
+        dts.extend(ts)
+    states = draw(farray((len(dts), 4)))
+    states[:, 3] = np.abs(states[:, 3])
+    return m.PlanBatch(
+        **head,
+        shard=shard,
+        plans=plans,
+        pairs=tuple(pairs),
+        agents=agents,
+        history_ms=history_ms,
+        hist_len=np.asarray(lens, np.int32),
+        hist_dt_ms=np.asarray(dts, np.int32),
+        hist_state=states,
+    )
+
+
 error_reply = st.builds(m.ErrorReply, code=st.sampled_from(list(m.ErrorCode)), message=text, request=text)
 
 STRATEGIES = {
@@ -226,7 +265,7 @@ STRATEGIES = {
     "MonitorVerdict": monitor_verdict,
     "Verdict": verdict(),
     "ErrorReply": error_reply,
-    "PlanBatch": batch(m.PlanBatch, plan(), "track_id"),
+    "PlanBatch": plan_batch(),
     "PredictionBatch": batch(m.PredictionBatch, prediction(), None),
     "NegotiationBatch": batch(m.NegotiationBatch, negotiation(), "ego"),
     "VerdictBatch": batch(m.VerdictBatch, verdict(), "ego"),
@@ -332,7 +371,17 @@ def _batch_examples() -> dict[str, m.Message]:
     head = dict(run="r1", log="k733_2018", seq=7, timestamp_ms=700, n_shards=64)
     shard = m._ego_shard("k733_2018", 1, 64)
     return {
-        "PlanBatch": m.PlanBatch(**head, shard=shard, plans=(ex["Plan"],)),
+        "PlanBatch": m.PlanBatch(
+            **head,
+            shard=shard,
+            plans=(ex["Plan"],),
+            pairs=((1, 2),),
+            agents=(ex["AgentState"], dataclasses.replace(ex["AgentState"], track_id=2, x_m=5.0)),
+            history_ms=2250,
+            hist_len=np.array([2, 1], np.int32),
+            hist_dt_ms=np.array([-200, -100, -100], np.int32),
+            hist_state=np.array([[0.0, 1.0, 0.1, 5.0], [0.5, 1.0, 0.1, 5.1], [4.5, 1.0, 0.0, 3.0]]),
+        ),
         "PredictionBatch": m.PredictionBatch(**head, shard=shard, predictions=(ex["Prediction"],)),
         "NegotiationBatch": m.NegotiationBatch(**head, shard=shard, results=(ex["NegotiationResult"],)),
         "VerdictBatch": m.VerdictBatch(**head, shard=shard, verdicts=(ex["Verdict"],)),

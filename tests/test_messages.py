@@ -279,3 +279,63 @@ def test_batches_reject_items_that_do_not_belong():
     raw["results"] = [_raw(ex["Plan"])]
     with pytest.raises(m.MessageError):
         m.decode(_pack(raw))
+
+
+def test_plan_batch_carries_pairs_agents_and_histories():
+    import dataclasses
+
+    b = examples()["PlanBatch"]
+    assert m.PlanBatch.VERSION == 2 and _raw(b)["v"] == 2
+    back = m.decode(b.to_wire())
+    assert back == b and back.pairs == ((1, 2),) and [a.track_id for a in back.agents] == [1, 2]
+    t, s = back.history_of(0)
+    assert t.tolist() == [500, 600] and s.shape == (2, 4)
+    t, s = back.history_of(1)
+    assert t.tolist() == [600] and s[0, 0] == 4.5
+    # a version-1 PlanBatch (plans only) is refused with the version named
+    raw = _raw(b)
+    raw["v"] = 1
+    with pytest.raises(m.MessageError, match="version"):
+        m.decode(_pack(raw))
+    rep = lambda **kw: dataclasses.replace(b, **kw)  # noqa: E731
+    a1, a2 = b.agents
+    with pytest.raises(m.MessageError, match="same track"):
+        rep(pairs=((1, 1),))
+    with pytest.raises(m.MessageError, match="sorted and distinct"):
+        rep(pairs=((1, 2), (1, 2)))
+    with pytest.raises(m.MessageError, match="not in shard"):
+        rep(pairs=((1, 2), (3, 1)), agents=(a1, a2, dataclasses.replace(a1, track_id=3)))
+    with pytest.raises(m.MessageError, match="exactly those of pairs"):
+        rep(agents=(a1,), hist_len=np.array([3], np.int32))
+    with pytest.raises(m.MessageError, match="sorted by track_id"):
+        rep(agents=(a2, a1))
+    with pytest.raises(m.MessageError, match="not an ego"):
+        rep(plans=(dataclasses.replace(b.plans[0], track_id=10),))  # shard of 1, but no pair of it
+    with pytest.raises(m.MessageError, match="entries for 2 agents"):
+        rep(hist_len=np.array([3], np.int32))
+    with pytest.raises(m.MessageError, match="add up"):
+        rep(hist_len=np.array([2, 2], np.int32))
+    with pytest.raises(m.MessageError, match="add up"):
+        rep(hist_len=np.array([4, -1], np.int32))
+    with pytest.raises(m.MessageError, match="must increase"):
+        rep(hist_dt_ms=np.array([-100, -200, -100], np.int32))
+    with pytest.raises(m.MessageError, match="must increase"):
+        rep(hist_dt_ms=np.array([-100, -100, -100], np.int32))
+    with pytest.raises(m.MessageError, match="lie in"):
+        rep(hist_dt_ms=np.array([-200, 0, -100], np.int32))
+    with pytest.raises(m.MessageError, match="lie in"):
+        rep(history_ms=150)
+    with pytest.raises(m.MessageError, match="negative speed"):
+        rep(hist_state=b.hist_state * np.array([1.0, 1.0, 1.0, -1.0]))
+    with pytest.raises(m.MessageError, match="row counts differ"):
+        rep(hist_state=b.hist_state[:2])
+    with pytest.raises(m.MessageError, match="NaN"):
+        rep(hist_state=b.hist_state + np.array([np.nan, 0, 0, 0]))
+    with pytest.raises(m.MessageError, match="dtype"):  # f4 would change the histories
+        raw = _raw(b)
+        raw["hist_state"]["dtype"] = "f4"
+        raw["hist_state"]["bytes"] = b.hist_state.astype("<f4").tobytes()
+        m.decode(_pack(raw))
+    # a shard with one pair and no history is valid; an empty batch too
+    ok = rep(hist_len=np.zeros(2, np.int32), hist_dt_ms=np.zeros(0, np.int32), hist_state=np.zeros((0, 4)))
+    assert m.decode(ok.to_wire()) == ok

@@ -1,8 +1,10 @@
 """``nabrt replay``: publish a log as a stream of frames (with sequence numbers), plans and markers.
 
 Order on the wire: ``RunControl(start)`` with the pair list on ``nabrt/<run>/control`` (also
-answered to late-joining services by a queryable on the same key), then per frame the ego ``Plan``s
-and the ``Frame`` (congestion control BLOCK), then ``RunControl(end)``.
+answered to late-joining services by a queryable on the same key), then per frame one ``PlanBatch``
+per shard with present pairs (``services/replay/history.py``: the shard's pairs, their cars' states
+and history windows, the egos' plans; all a stage worker reads) and the ``Frame`` once for observers
+(congestion control BLOCK), then ``RunControl(end)``.
 
 Nothing is dropped: at any speed a :class:`~services.replay.logic.Window` bounds the pair-steps
 published but not yet verified (the replay listens to the run's verdicts), and ``frames_ahead``
@@ -34,6 +36,7 @@ from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
 from nabrt.common.messages import PACINGS
 from nabrt.common.run_store import RunStore
+from nabrt.services.replay.history import TrackWindows, history_ms_for, plan_batches
 from nabrt.services.replay.logic import Pacer, Window, frames_of, plans_for_frame
 
 if TYPE_CHECKING:
@@ -130,6 +133,9 @@ class Replayer:
         self.activity = activity if activity is not None else Activity()
         self.frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
         self.log_name = self.frames[0].log if self.frames else (log_name or "log")
+        # every track's samples, for the history window each PlanBatch carries
+        self.windows = TrackWindows(self.frames)
+        self.history_ms = history_ms_for(cfg)
         self.window = window if isinstance(window, Window) else Window(max(1, int(window)))
         # Frames whose pair-steps are not all verified yet, at most ``frames_ahead`` (log time runs
         # at most that many frames ahead of the slowest stage, whose buffers are in log time).
@@ -225,12 +231,18 @@ class Replayer:
             return True
 
     def _publish_frame(self, frame: Any) -> None:
+        from nabrt.common import keys
         from nabrt.common import zenoh_runtime as zr
 
         present = pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs)
         plans = plans_for_frame(self.log, frame, present, self.cfg)
-        # routed (H3): one PlanBatch per shard, then a copy of the frame per active shard
-        zr.publish_frame(self.session, self.run, frame, plans, self.pairs, self.cfg.service.n_shards)
+        # routed: one PlanBatch per shard with present pairs (its pairs, their cars' states and
+        # histories, the egos' plans): the stages' workers read nothing else; then the frame, once,
+        # for observers
+        n_shards = self.cfg.service.n_shards
+        for b in plan_batches(frame, plans, present, n_shards, self.windows, self.history_ms, run=self.run):
+            zr.put(self.session, keys.batch("plan", self.run, b.shard, b.log, b.seq), b, zr.QOS_OUTPUT)
+        zr.put(self.session, keys.frames(self.run, frame.log), frame, zr.QOS_STREAM)
 
     # -- the replay ---------------------------------------------------------------------------
     def run_replay(self, wait: bool = False, wait_timeout_s: float | None = None) -> ReplayResult:
