@@ -20,6 +20,15 @@ e. soak (``--soak MINUTES``): the fleet of d replayed in a loop into new runs; e
 Usage::
 
     .venv/bin/python benchmarks/bench_fleet.py --cache-dir DIR [--parts a,b,d] [--out FILE.json]
+    .venv/bin/python benchmarks/bench_fleet.py --cache-dir DIR --quick      # a, b, c in ~6 minutes
+
+a also runs the in-process FLEET pipeline (``run_fleet_inprocess``: every log in lockstep) where it
+exists, beside the per-log loop, and compares their verdicts; ``--runs N`` repeats a's services and
+in-process runs and reports medians. b gives, per service, each worker's received count over 1/W of
+the W = 1 total and passes a service when every worker of every W is within 20% (the routed inputs
+alone beside it). c adds a per-hop breakdown (:class:`HopRecorder`: frame, prediction, negotiation
+and verdict batches as an observer process sees them, the arbiter's own ``latency_ms``, degraded
+reasons) and the cores each process kept busy.
 
 ``--cache-dir`` holds (or gets) the demo-profile cache. Records the machine, ``uptime`` before and
 after every part, git HEAD (and whether the tree had local changes) and each part's runs.
@@ -49,6 +58,7 @@ PY = sys.executable
 TAF = REPO / "data/taf-bw"
 SUMO = REPO / "data/sumo-scenarios"
 K733 = TAF / "recorded_trackfiles/k733_2018-05-02/vehicle_tracks_000.csv"
+K729 = TAF / "recorded_trackfiles/k729_2022-03-16"
 CLK = os.sysconf("SC_CLK_TCK")
 
 
@@ -226,6 +236,7 @@ def stats_received(cfg_path: Path, services: list[str]) -> dict[str, dict[str, A
                 if isinstance(traffic, dict) and "received" in traffic:
                     out.setdefault(svc, {})[worker] = {
                         "received": int(traffic["received"]),
+                        "by_input": {str(k): int(v) for k, v in (traffic.get("by_input") or {}).items()},
                         "source": "traffic",
                     }
                 else:
@@ -275,12 +286,21 @@ def truncated_dataset(paths: list[Path], seconds: float, root: Path) -> list[Pat
     return out
 
 
-def inprocess(cfg_path: Path, paths: list[Path]) -> dict[str, Any]:
-    """The in-process pipeline over ``paths``: pair-steps/s, CPU per pair-step, verdicts by key."""
+def _median(xs: list[float]) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return round(float(np.median(xs)), 3) if xs else None
+
+
+def inprocess(cfg_path: Path, paths: list[Path], fleet: bool = False) -> dict[str, Any]:
+    """The in-process pipeline over ``paths``: pair-steps/s, CPU per pair-step, verdicts by key.
+
+    ``fleet``: every log in one ``run_fleet_inprocess`` call (frame i of every log in one batch;
+    services/pipeline.py, where it exists), else ``run_inprocess`` per log, one after the other."""
     from nabrt.brt_cache.cache import ensure_cache
     from nabrt.brt_cache.lookup import BRTSet
     from nabrt.common.config import load_config
     from nabrt.common.logs import load_log
+    from nabrt.services import pipeline
     from nabrt.services.pipeline import default_stages, run_inprocess
 
     cfg = load_config(cfg_path, env={})
@@ -291,14 +311,19 @@ def inprocess(cfg_path: Path, paths: list[Path]) -> dict[str, Any]:
     # warm-up (first calls compile kernels and load the model's lazy parts); not timed
     run_inprocess(load_log(paths[0]), "auto", cfg, predictor=pred, negotiator=nego, brt=brt, run="warmup")
     pred, nego = default_stages(cfg)  # fresh stages: no state carried over from the warm-up
+    logs = [load_log(p) for p in paths]
     c0, t0 = time.process_time(), time.perf_counter()
-    for p in paths:
-        res = run_inprocess(load_log(p), "auto", cfg, predictor=pred, negotiator=nego, brt=brt)
+    if fleet:
+        results = pipeline.run_fleet_inprocess(logs, "auto", cfg, predictor=pred, negotiator=nego, brt=brt)
+    else:
+        results = [run_inprocess(lg, "auto", cfg, predictor=pred, negotiator=nego, brt=brt) for lg in logs]
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    for res in results:
         steps += len(res.verdicts)
         for v in res.verdicts:
             verdicts[(v.log, v.ego, v.other, v.seq)] = v
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
+        "mode": "run_fleet_inprocess (all logs in lockstep)" if fleet else "run_inprocess per log",
         "logs": len(paths),
         "pair_steps": steps,
         "wall_s": wall,
@@ -384,11 +409,20 @@ def steps_and_cpu(st: Stack, before: dict[str, float], res: dict[str, Any]) -> d
 
 
 # -- parts ---------------------------------------------------------------------------------------
+def part_header() -> dict[str, Any]:
+    """What each part records of where it ran: git HEAD (and local changes), the load before it."""
+    m = machine()
+    return {"git_head": m["git_head"], "git_dirty_files": m["git_dirty_files"], "uptime": [uptime()]}
+
+
 def part_a(tmp: Path, cfg_path: Path, paths: list[Path], runs: int) -> dict[str, Any]:
+    from nabrt.services import pipeline
+
     out: dict[str, Any] = {
+        **part_header(),
         "logs": [_rel(p) for p in paths],
+        "runs": runs,
         "services": [],
-        "uptime": [uptime()],
     }
     with Stack(tmp, cfg_path, 1) as st:
         for i in range(runs):
@@ -396,45 +430,308 @@ def part_a(tmp: Path, cfg_path: Path, paths: list[Path], runs: int) -> dict[str,
             res = st.replay(f"bench-a{i}", [str(p) for p in paths])
             out["services"].append(steps_and_cpu(st, before, res))
             out["uptime"].append(uptime())
-            print(f"a. services run {i}: {out['services'][-1]['pair_steps_per_s']} pair-steps/s", flush=True)
-    ip = inprocess(cfg_path, paths)
-    ip.pop("verdicts")
-    out["inprocess"] = ip
-    out["uptime"].append(uptime())
-    print(f"a. in process: {ip['pair_steps_per_s']:.1f} pair-steps/s", flush=True)
+            print(
+                f"a. services run {i}: {out['services'][-1]['pair_steps_per_s']} pair-steps/s"
+                f" ({out['services'][-1]['cpu_ms_per_pair_step_total']} ms CPU per pair-step) | {uptime()}",
+                flush=True,
+            )
+    sv = out["services"]
+    stages = sorted({k for r in sv for k in r["cpu_ms_per_pair_step"]})
+    out["services_median"] = {
+        "pair_steps_per_s": _median([r["pair_steps_per_s"] for r in sv]),
+        "cpu_ms_per_pair_step_total": _median([r["cpu_ms_per_pair_step_total"] for r in sv]),
+        "cpu_ms_per_pair_step": {k: _median([r["cpu_ms_per_pair_step"].get(k) for r in sv]) for k in stages},
+    }
+    modes = [False] + ([True] if hasattr(pipeline, "run_fleet_inprocess") else [])
+    per_mode: dict[bool, list[dict[str, Any]]] = {m: [] for m in modes}
+    ref: dict[Any, Any] | None = None
+    for i in range(runs):
+        for fleet in modes:
+            ip = inprocess(cfg_path, paths, fleet=fleet)
+            got = ip.pop("verdicts")
+            if not fleet and ref is None:
+                ref = got
+            elif fleet and ref is not None:  # the fleet's verdicts against the per-log loop's
+                c = compare(got, ref)
+                ip["against_per_log"] = {
+                    "per_log": c["inprocess"],
+                    "fleet": c["services"],
+                    "missing_in_fleet": c["missing_in_services"],
+                    "extra_in_fleet": c["extra_in_services"],
+                    "exact": c["exact"],
+                    "same_decision": c["same_decision"],
+                    "examples_differing": c["examples_differing"],
+                }
+            per_mode[fleet].append(ip)
+            out["uptime"].append(uptime())
+            print(
+                f"a. in process ({ip['mode']}) run {i}: {ip['pair_steps_per_s']:.1f} pair-steps/s,"
+                f" {ip['cpu_ms_per_pair_step']:.3f} ms CPU per pair-step | {uptime()}",
+                flush=True,
+            )
+
+    def summarise(rs: list[dict[str, Any]]) -> dict[str, Any]:
+        doc = dict(rs[0])  # the first run's figures (old key layout), medians over the runs beside
+        doc["runs"] = rs
+        doc["median_pair_steps_per_s"] = _median([r["pair_steps_per_s"] for r in rs])
+        doc["median_cpu_ms_per_pair_step"] = _median([r["cpu_ms_per_pair_step"] for r in rs])
+        return doc
+
+    out["inprocess"] = summarise(per_mode[False])
+    if True in per_mode:
+        out["inprocess_fleet"] = summarise(per_mode[True])
+    else:
+        out["inprocess_fleet"] = {"absent": "services.pipeline.run_fleet_inprocess does not exist here"}
     return out
 
 
+UNROUTED_INPUTS = ("frames", "control")
+"""Inputs every worker of a stage takes by design (not routed by shard): left out of the routed figure."""
+
+
 def part_b(tmp: Path, cfg_path: Path, paths: list[Path], ws: list[int]) -> dict[str, Any]:
+    """Per worker, the messages received during one replay (traffic.received of the stats, less the
+    count before), for W = ``ws`` workers per service; each worker against 1/W of the W = 1 total:
+    within 20% (0.8 to 1.2) for every worker and every W passes. The routed inputs alone (by_input
+    without frames and control markers) are reported beside."""
     services = ["reachability", "verdicts", "predictor", "negotiation", "arbiter"]
-    out: dict[str, Any] = {"logs": [_rel(p) for p in paths], "by_workers": {}}
+    out: dict[str, Any] = {**part_header(), "logs": [_rel(p) for p in paths], "by_workers": {}}
     for w in ws:
         with Stack(tmp, cfg_path, w) as st:
             base = stats_received(cfg_path, services)
             before = cpu_of(st.pids)
             res = st.replay(f"bench-b{w}", [str(p) for p in paths])
+            time.sleep(0.5)  # the last inputs are counted
             after = stats_received(cfg_path, services)
             run = steps_and_cpu(st, before, res)
-        per = {
+
+        def delta(svc: str, wk: str, field: str | None = None, after: dict = after, base: dict = base) -> int:
+            a, b = after[svc][wk], base.get(svc, {}).get(wk, {})
+            if field is None:
+                return int(a["received"]) - int(b.get("received", 0))
+            return int(a.get("by_input", {}).get(field, 0)) - int(b.get("by_input", {}).get(field, 0))
+
+        per = {svc: {wk: delta(svc, wk) for wk in after.get(svc, {})} for svc in services}
+        by_input = {
             svc: {
-                wk: after[svc][wk]["received"] - base.get(svc, {}).get(wk, {"received": 0})["received"]
+                wk: {f: delta(svc, wk, f) for f in after[svc][wk].get("by_input", {})}
                 for wk in after.get(svc, {})
             }
             for svc in services
         }
+        routed = {
+            svc: {wk: sum(n for f, n in ins.items() if f not in UNROUTED_INPUTS) for wk, ins in d.items()}
+            for svc, d in by_input.items()
+        }
         src = sorted({d["source"] for s in after.values() for d in s.values()})
-        out["by_workers"][str(w)] = {"received": per, "source": src, "run": run, "uptime": uptime()}
-        print(f"b. W={w}: " + ", ".join(f"{s} {sorted(v.values())}" for s, v in per.items()), flush=True)
+        out["by_workers"][str(w)] = {
+            "received": per,
+            "routed_received": routed,
+            "by_input": by_input,
+            "source": src,
+            "run": run,
+            "uptime": uptime(),
+        }
+        print(
+            f"b. W={w}: {run['pair_steps']} pair-steps, {run['pair_steps_per_s']}/s; received per worker: "
+            + ", ".join(f"{s} {sorted(v.values())}" for s, v in per.items())
+            + f" | {uptime()}",
+            flush=True,
+        )
     one = out["by_workers"].get("1")
     if one:
-        ratios: dict[str, dict[str, float]] = {}
-        for w, doc in out["by_workers"].items():
-            for svc, per in doc["received"].items():
-                ref = sum(one["received"].get(svc, {}).values())
-                if ref and per:
-                    ratios.setdefault(svc, {})[w] = round(max(per.values()) / (ref / int(w)), 3)
-        out["max_worker_over_ideal"] = ratios  # 1.0 = exactly 1/W of the W = 1 figure
+        max_ratio: dict[str, dict[str, float]] = {}
+        spread: dict[str, dict[str, dict[str, Any]]] = {}
+        passed: dict[str, bool] = {}
+        for field, name in (("received", ""), ("routed_received", "routed_")):
+            for w, doc in out["by_workers"].items():
+                for svc, pw in doc[field].items():
+                    ref = sum(one[field].get(svc, {}).values())
+                    if not ref or not pw:
+                        continue
+                    ideal = ref / int(w)
+                    ratios = [n / ideal for n in pw.values()]
+                    ok = len(pw) == int(w) and all(0.8 <= r <= 1.2 for r in ratios)
+                    spread.setdefault(svc, {})[f"{name}W{w}"] = {
+                        "workers": len(pw),
+                        "ideal": round(ideal, 1),
+                        "min_over_ideal": round(min(ratios), 3),
+                        "max_over_ideal": round(max(ratios), 3),
+                        "within_20pct": ok,
+                    }
+                    if not name:
+                        max_ratio.setdefault(svc, {})[w] = round(max(ratios), 3)
+                        passed[svc] = passed.get(svc, True) and ok
+        out["max_worker_over_ideal"] = max_ratio  # 1.0 = exactly 1/W of the W = 1 figure
+        out["per_worker_over_ideal"] = spread
+        out["pass_within_20pct"] = passed
+        for svc in services:
+            if svc in spread:
+                print(
+                    f"b. {svc:12s} pass={passed.get(svc)} "
+                    + " ".join(
+                        f"{k}:{d['min_over_ideal']}-{d['max_over_ideal']}" for k, d in spread[svc].items()
+                    ),
+                    flush=True,
+                )
     return out
+
+
+class HopRecorder:
+    """Notes, in the benchmark's own process, when each message of a run arrives: the frames, the plan,
+    prediction, negotiation and verdict batches (one per (log, frame, shard)). Times are
+    ``time.monotonic()`` (CLOCK_MONOTONIC, one clock for every process of the machine). The callbacks
+    run on Zenoh's thread and only append; decoding waits until :meth:`breakdown`."""
+
+    KINDS = ("plan", "pred", "nego", "verdict")
+
+    def __init__(self, cfg_path: Path, run: str) -> None:
+        import zenoh
+
+        from nabrt.common import keys
+        from nabrt.common.config import load_config
+        from nabrt.common.zenoh_runtime import zenoh_config
+
+        self.run = run
+        self.session = zenoh.open(zenoh_config(load_config(cfg_path, env={}), "client", wait_s=10.0))
+        self.frames: list[tuple[float, str, bytes]] = []
+        self.batches: dict[str, list[tuple[float, str, bytes | None]]] = {k: [] for k in self.KINDS}
+        self._subs = []
+
+        def on_frame(sample: Any) -> None:
+            self.frames.append((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._subs.append(
+            self.session.declare_subscriber(
+                keys.frames_all(run), zenoh.handlers.Callback(on_frame, indirect=False)
+            )
+        )
+        for kind in self.KINDS:
+            box = self.batches[kind]
+            keep = kind == "verdict"  # the verdicts carry the arbiter's own latency figures
+
+            def on_batch(sample: Any, box: list = box, keep: bool = keep) -> None:
+                box.append(
+                    (time.monotonic(), str(sample.key_expr), sample.payload.to_bytes() if keep else None)
+                )
+
+            self._subs.append(
+                self.session.declare_subscriber(
+                    f"nabrt/{run}/{kind}/**", zenoh.handlers.Callback(on_batch, indirect=False)
+                )
+            )
+        time.sleep(0.3)  # the declarations reach the router before the replay starts
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+    def __enter__(self) -> HopRecorder:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def breakdown(self) -> dict[str, Any]:
+        """Per verified pair-step (each verdict of a batch on (log, seq, shard)): the time from the
+        frame's first message (its plan batches go out just before the frame) to its shard's prediction
+        batch, from there to the negotiation batch, from there to the verdict batch (the last two only
+        where the batches came in that order), and frame to verdict, as this observer saw them; how
+        many verdicts came before their prediction or negotiation batch (decided at the deadline); the arbiter's own figures from ``Verdict.latency_ms``
+        (lookup round trip, decide, wait, total from the frame's arrival at the arbiter); the reasons
+        of degraded monitors, counted."""
+        from nabrt.common.messages import Frame, MessageError, verdicts_of
+
+        first: dict[tuple[str, int], float] = {}
+        for t, _key, payload in self.frames:
+            try:
+                f = Frame.from_wire(payload)
+            except MessageError:
+                continue
+            k = (f.log, f.seq)
+            first[k] = min(first.get(k, t), t)
+        frame_t = dict(first)
+        at: dict[str, dict[tuple[str, int, int], float]] = {k: {} for k in self.KINDS}
+        for kind, box in self.batches.items():
+            for t, key, _ in box:
+                parts = key.split("/")  # nabrt/<run>/<kind>/<shard>/<log>/<seq>
+                try:
+                    k3 = (parts[4], int(parts[5]), int(parts[3]))
+                except (IndexError, ValueError):
+                    continue
+                at[kind][k3] = min(at[kind].get(k3, t), t)
+                if kind == "plan":
+                    first[k3[:2]] = min(first.get(k3[:2], t), t)
+        hops: dict[str, list[float]] = {
+            k: [] for k in ("publish_to_frame", "to_prediction", "prediction_to_negotiation",
+                            "negotiation_to_verdict", "frame_to_verdict")
+        }  # fmt: skip
+        arb: dict[str, list[float]] = {}
+        reasons: dict[str, int] = {}
+        late = dict.fromkeys(
+            ("prediction_after_verdict", "negotiation_after_verdict", "no_prediction_batch",
+             "no_negotiation_batch"), 0,
+        )  # fmt: skip
+        n_verdicts = n_degraded = 0
+        for t, key, payload in self.batches["verdict"]:
+            parts = key.split("/")
+            try:
+                shard = int(parts[3])
+                vs = verdicts_of(payload)
+            except (IndexError, ValueError, MessageError):
+                continue
+            for v in vs:
+                n_verdicts += 1
+                k2, k3 = (v.log, v.seq), (v.log, v.seq, shard)
+                t0 = first.get(k2)
+                tp, tn = at["pred"].get(k3), at["nego"].get(k3)
+                if t0 is not None:
+                    hops["frame_to_verdict"].append(1000 * (t - t0))
+                    if k2 in frame_t:
+                        hops["publish_to_frame"].append(1000 * (frame_t[k2] - t0))
+                    if tp is not None:
+                        hops["to_prediction"].append(1000 * (tp - t0))
+                # a batch that came after the verdict: the arbiter decided without it (its deadline)
+                late["prediction_after_verdict"] += tp is not None and tp > t
+                late["negotiation_after_verdict"] += tn is not None and tn > t
+                late["no_prediction_batch"] += tp is None
+                late["no_negotiation_batch"] += tn is None
+                if tp is not None and tn is not None and tp <= tn <= t:
+                    hops["prediction_to_negotiation"].append(1000 * (tn - tp))
+                if tn is not None and tn <= t:
+                    hops["negotiation_to_verdict"].append(1000 * (t - tn))
+                for name, ms in v.latency_ms.items():
+                    arb.setdefault(name, []).append(float(ms))
+                bad = [m for m in v.monitors if m.degraded]
+                n_degraded += bool(bad)
+                for m in bad:
+                    r = " ".join(str(m.reason).split())[:90]
+                    reasons[f"{m.monitor}: {r}"] = reasons.get(f"{m.monitor}: {r}", 0) + 1
+
+        def pct(xs: list[float]) -> dict[str, Any]:
+            if not xs:
+                return {"n": 0}
+            a = np.asarray(xs)
+            return {
+                "n": int(a.size),
+                "p50": round(float(np.percentile(a, 50)), 2),
+                "p99": round(float(np.percentile(a, 99)), 2),
+                "max": round(float(a.max()), 2),
+            }
+
+        return {
+            "observer_ms": {k: pct(v) for k, v in hops.items()},
+            "arbiter_ms": {k: pct(v) for k, v in sorted(arb.items())},
+            "messages": {"frames": len(self.frames), **{k: len(v) for k, v in self.batches.items()}},
+            "verdicts": n_verdicts,
+            "decided_without": late,
+            "degraded": n_degraded,
+            "degraded_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])[:8]),
+        }
 
 
 def part_c(tmp: Path, cfg_path: Path, levels: list[int], seconds: float) -> dict[str, Any]:
@@ -450,11 +747,17 @@ def part_c(tmp: Path, cfg_path: Path, levels: list[int], seconds: float) -> dict
     fr = frames_of(log, "x")
     per_frame = np.mean([len(pair_steps_of_frame([a.track_id for a in f.agents], pl)) for f in fr])
     out: dict[str, Any] = {
+        **part_header(),
         "window_s": seconds,
         "pair_steps_per_frame_one_copy": float(per_frame),
         "levels": [],
     }
     with Stack(tmp, cfg_path, 1) as st:
+        # warm-up, not measured: the workers' first calls compile kernels, load the model's lazy parts
+        # and fault the cache's pages in (else the first level pays for it)
+        t_w = time.monotonic()
+        warm = st.replay("bench-c-warmup", [str(src)], "max")
+        out["warmup"] = {"returncode": warm["returncode"], "wall_s": round(time.monotonic() - t_w, 2)}
         for n in levels:
             copies = max(1, math.ceil(n / per_frame))
             files = []
@@ -463,23 +766,50 @@ def part_c(tmp: Path, cfg_path: Path, levels: list[int], seconds: float) -> dict
                 d.mkdir(parents=True, exist_ok=True)
                 shutil.copy(src, d / src.name)
                 files.append(str(d / src.name))
-            res = st.replay(f"bench-c{n}", files, "real")
+            run = f"bench-c{n}"
+            before = cpu_of(st.pids)
+            with HopRecorder(cfg_path, run) as rec:
+                res = st.replay(run, files, "real")
+                time.sleep(0.2)  # the last verdict batches reach the observer too
+            hops = rec.breakdown()
+            cpu = steps_and_cpu(st, before, res)
             lat = res["summary"].get("frame_to_verdict_ms", {})
             out["levels"].append(
                 {
                     "target_pairs": n,
                     "copies": copies,
-                    "concurrent_pairs": round(copies * per_frame, 1),
+                    "concurrent_pairs": round(float(copies * per_frame), 1),
                     "p50_ms": lat.get("p50"),
                     "p99_ms": lat.get("p99"),
                     "n": lat.get("n"),
                     "missing": res["summary"].get("missing"),
                     "degraded": res["summary"].get("degraded"),
                     "returncode": res["returncode"],
+                    "stderr_tail": res["stderr_tail"],
+                    "hops": hops,
+                    "cpu_ms_per_pair_step": cpu["cpu_ms_per_pair_step"],
+                    "cpu_cores_busy": {
+                        k: round(v * cpu["pair_steps"] / 1000 / cpu["wall_s"], 3)
+                        for k, v in cpu["cpu_ms_per_pair_step"].items()
+                    }
+                    if cpu["wall_s"]
+                    else {},
                     "uptime": uptime(),
                 }
             )
-            print(f"c. {n} pairs: {out['levels'][-1]}", flush=True)
+            lv = out["levels"][-1]
+            print(
+                f"c. {n} pairs ({lv['concurrent_pairs']} concurrent): p50 {lv['p50_ms']} p99 {lv['p99_ms']} ms,"
+                f" n {lv['n']}, missing {lv['missing']}, degraded {lv['degraded']} | {lv['uptime']}",
+                flush=True,
+            )
+            for name, d in hops["observer_ms"].items():
+                print(f"     {name:28s} {d}", flush=True)
+            for name, d in hops["arbiter_ms"].items():
+                print(f"     arbiter {name:20s} {d}", flush=True)
+            print(f"     decided without (batch late or absent) {hops['decided_without']}", flush=True)
+            print(f"     degraded reasons {hops['degraded_reasons']}", flush=True)
+            print(f"     cores busy {lv['cpu_cores_busy']}", flush=True)
     return out
 
 
@@ -487,7 +817,7 @@ def part_d(
     tmp: Path, cfg_path: Path, seconds: float, compare_inprocess: bool, checkpoint: Any = None
 ) -> dict[str, Any]:
     paths = truncated_dataset(shipped(), seconds, tmp / "d-fleet")
-    out: dict[str, Any] = {"logs": len(paths), "seconds_per_log": seconds or "all", "uptime": [uptime()]}
+    out: dict[str, Any] = {**part_header(), "logs": len(paths), "seconds_per_log": seconds or "all"}
     with Stack(tmp, cfg_path, 2) as st:
         before = cpu_of(st.pids)
         res = st.replay("bench-d", [str(tmp / "d-fleet")])
@@ -536,16 +866,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--cache-dir", required=True, help="where the demo-profile BRT cache is (built if missing)"
     )
-    ap.add_argument("--parts", default="a,b,c,d", help="comma-separated subset of a,b,c,d (default all)")
-    ap.add_argument("--runs", type=int, default=1, help="repetitions of part a through the services")
+    ap.add_argument(
+        "--parts", default=None, help="comma-separated subset of a,b,c,d (default all; --quick: a,b,c)"
+    )
+    ap.add_argument(
+        "--runs", type=int, default=1, help="repetitions of part a (services and in process); medians"
+    )
     ap.add_argument(
         "--logs",
-        default="k729",
-        help="logs of parts a and b: k729 (every k729 file), taf (k729 + k733) or a comma-separated list of files",
+        default=None,
+        help="logs of parts a and b: k729 (every k729 file; the default), k729x4 (k729 files 001, 004, "
+        "007, 010), taf (k729 + k733) or a comma-separated list of files",
+    )
+    ap.add_argument(
+        "--logs-b", default=None, help="part b's logs when not --logs (same forms; --quick: k729 file 004)"
     )
     ap.add_argument("--workers", default="1,2,4", help="part b's workers per service")
     ap.add_argument("--pairs", default="10,50,200", help="part c's concurrent pairs")
-    ap.add_argument("--latency-seconds", type=float, default=20.0, help="part c's window of k733 (s)")
+    ap.add_argument(
+        "--latency-seconds", type=float, default=None, help="part c's window of k733 (s; 20, --quick 5)"
+    )
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="a short version of a, b, c for a rerun in about 6 minutes: a on k729x4, b on k729 file 004, "
+        "c on a 5 s window (options given explicitly still win)",
+    )
     ap.add_argument(
         "--fleet-seconds", type=float, default=0.0, help="parts d/e: first S s of each log (0: all)"
     )
@@ -553,16 +899,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--soak", type=float, default=0.0, metavar="MINUTES", help="part e: looped fleet replay")
     ap.add_argument("--out", default=str(REPO / "benchmarks/results/bench_fleet.json"))
     args = ap.parse_args(argv)
+    if args.parts is None:
+        args.parts = "a,b,c" if args.quick else "a,b,c,d"
+    if args.logs is None:
+        args.logs = "k729x4" if args.quick else "k729"
+    if args.logs_b is None and args.quick:
+        args.logs_b = str(K729 / "vehicle_tracks_004.csv")
+    if args.latency_seconds is None:
+        args.latency_seconds = 5.0 if args.quick else 20.0
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     bad = [p for p in parts if p not in "abcd" or len(p) != 1]
     if bad:
         ap.error(f"--parts: unknown part(s) {bad}")
-    if args.logs == "k729":
-        logs = [p for p in shipped(False) if p.parent.name.startswith("k729")]
-    elif args.logs == "taf":
-        logs = shipped(False)
-    else:
-        logs = [Path(p).resolve() for p in args.logs.split(",")]
+
+    def log_set(spec: str) -> list[Path]:
+        if spec == "k729":
+            return [p for p in shipped(False) if p.parent.name.startswith("k729")]
+        if spec == "k729x4":
+            return [K729 / f"vehicle_tracks_{i:03d}.csv" for i in (1, 4, 7, 10)]
+        if spec == "taf":
+            return shipped(False)
+        return [Path(p).resolve() for p in spec.split(",")]
+
+    logs = log_set(args.logs)
+    logs_b = log_set(args.logs_b) if args.logs_b else logs
     from nabrt.common.zenoh_runtime import free_endpoint
 
     doc: dict[str, Any] = {"machine": machine(), "args": vars(args), "uptime_start": uptime(), "parts": {}}
@@ -584,20 +944,25 @@ def main(argv: list[str] | None = None) -> int:
         from nabrt.common.config import load_config
 
         ensure_cache(load_config(cfg_path, env={}), progress=True)
+        t_all = time.monotonic()
         if "a" in parts:
             doc["parts"]["a"] = part_a(tmp, cfg_path, logs, args.runs)
+            save()  # each part's figures are kept even if a later part is cut short
         if "b" in parts:
-            doc["parts"]["b"] = part_b(tmp, cfg_path, logs, [int(w) for w in args.workers.split(",")])
+            doc["parts"]["b"] = part_b(tmp, cfg_path, logs_b, [int(w) for w in args.workers.split(",")])
+            save()
         if "c" in parts:
             doc["parts"]["c"] = part_c(
                 tmp, cfg_path, [int(n) for n in args.pairs.split(",")], args.latency_seconds
             )
+            save()
         if "d" in parts:
             doc["parts"]["d"] = part_d(tmp, cfg_path, args.fleet_seconds, not args.no_compare, checkpoint_d)
         if args.soak > 0:
             doc["parts"]["e"] = part_e(tmp, cfg_path, args.fleet_seconds, args.soak)
+    doc["wall_s"] = round(time.monotonic() - t_all, 1)
     save()
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out} ({doc['wall_s']} s)")
     return 0
 
 
