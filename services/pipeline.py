@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
 from nabrt.common.run_store import RunStore
-from nabrt.services.arbiter.logic import Arbiter, step_inputs, to_verdict
+from nabrt.services.arbiter.logic import Arbiter, PairStep, step_inputs, to_verdict
 from nabrt.services.replay.logic import frames_of, load_pairs, plans_for_frame
 
 if TYPE_CHECKING:
@@ -46,6 +46,7 @@ __all__ = [
     "NegotiationStage",
     "PipelineResult",
     "run_inprocess",
+    "run_fleet_inprocess",
     "default_stages",
     "LocalLookup",
     "step_inputs",
@@ -221,3 +222,156 @@ def run_inprocess(
     store.on_control(name, "end", pair_list, n_frames=len(frames), last_seq=len(frames) - 1)
     verdicts.sort(key=lambda v: (v.seq, v.ego, v.other))
     return PipelineResult(verdicts=verdicts, store=store, summary=store.summary())
+
+
+def _many(stage: Any, items: list[tuple[Any, ...]]) -> list[Any]:
+    """``stage.step_many(items)`` where the stage has it, else ``step`` per item, in order."""
+    many = getattr(stage, "step_many", None)
+    if many is not None:
+        out = list(many(items))
+        if len(out) != len(items):
+            raise ValueError(f"step_many returned {len(out)} results for {len(items)} items")
+        return out
+    return [stage.step(*it) for it in items]
+
+
+def run_fleet_inprocess(
+    logs: Sequence[Log],
+    pairs: str | Sequence[Sequence[tuple[int, int]]],
+    cfg: Config,
+    *,
+    run: str = "inprocess",
+    predictor: PredictionStage | None = None,
+    negotiator: NegotiationStage | None = None,
+    brt: BRTSet | None = None,
+    lookup: Callable | None = None,
+    log_names: Sequence[str] | None = None,
+    t_range_ms: tuple[int, int] | None = None,
+    progress: bool = False,
+    on_verdict: Callable[[Verdict], None] | None = None,
+) -> list[PipelineResult]:
+    """Verify every pair-step of many logs in this process, stepping them in lockstep.
+
+    Frame ``i`` of every log that has one forms one batch: one ``step_many`` of each stage (``step``
+    per item for a stage without it) and one ``Arbiter.decide`` (one lookup) for all the batch's
+    pair-steps, so the per-call costs of the model forward, the negotiation kernel and the lookup
+    are shared by the fleet. The stages keep their state per (run, log), so the logs do not mix,
+    and each log's verdicts are those of :func:`run_inprocess` on it alone (the predictor's and the
+    arbiter's rows do not depend on the batch they are in); only ``latency_ms`` differs (here per
+    pair-step of the batch). ``pairs``: ``"auto"``, ``"interacting"`` or a pairs file for every log,
+    or one pair list per log. ``log_names``: one name per log (default: each log's own). Returns one
+    :class:`PipelineResult` per log, in the order of ``logs``.
+
+    A stage whose ``step_many`` raises is absent for the whole batch (every log's frame ``i``:
+    logged, those verdicts degraded, as ``run_inprocess`` does for the one frame).
+    """
+    logs = list(logs)
+    if log_names is not None and len(log_names) != len(logs):
+        raise ValueError(f"log_names has {len(log_names)} names for {len(logs)} logs")
+    if isinstance(pairs, str):
+        pair_lists = [load_pairs(lg, pairs, cfg) for lg in logs]
+    else:
+        pair_lists = [[(int(e), int(o)) for e, o in pl] for pl in pairs]
+        if len(pair_lists) != len(logs):
+            raise ValueError(f"pairs has {len(pair_lists)} pair lists for {len(logs)} logs")
+    if lookup is None:
+        brt = brt if brt is not None else open_local_brt(cfg)
+        lookup = LocalLookup(brt)
+    lattice = getattr(brt, "lattice", None) if brt is not None else None
+    known = list(getattr(brt, "entries", None) or []) or None if brt is not None else None
+    arbiter = Arbiter(cfg, lattice=lattice, known_entries=known)
+    frames = [
+        frames_of(lg, run, log_name=None if log_names is None else log_names[k], t_range_ms=t_range_ms)
+        for k, lg in enumerate(logs)
+    ]
+    names = [
+        fr[0].log
+        if fr
+        else ((log_names[k] if log_names is not None else None) or str(getattr(lg, "name", "log")))
+        for k, (lg, fr) in enumerate(zip(logs, frames))
+    ]
+    if len(set(names)) != len(names):
+        dup = sorted({nm for nm in names if names.count(nm) > 1})
+        raise ValueError(f"two logs of one fleet run have the same name (their states would mix): {dup}")
+    stores = [RunStore(run) for _ in logs]
+    for store, name, pl in zip(stores, names, pair_lists):
+        store.on_control(name, "start", pl)
+    verdicts: list[list[Verdict]] = [[] for _ in logs]
+    n_max = max((len(fr) for fr in frames), default=0)
+    it: Any = range(n_max)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="verify fleet", unit="frame")
+    for i in it:
+        active = [k for k in range(len(logs)) if i < len(frames[k])]
+        present: dict[int, list[tuple[int, int]]] = {}
+        for k in active:
+            frame = frames[k][i]
+            present[k] = pair_steps_of_frame((a.track_id for a in frame.agents), pair_lists[k])
+            stores[k].on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
+        t0 = time.perf_counter()
+        preds: dict[int, Mapping[int, Any]] = {k: {} for k in active}
+        pred_note = "predictor not running"
+        if predictor is not None:
+            items = [(frames[k][i], sorted({o for _, o in present[k]})) for k in active]
+            try:
+                for k, p in zip(active, _many(predictor, items)):
+                    preds[k] = p if present[k] else {}
+                pred_note = ""
+            except Exception as exc:
+                _log.warning("predictor failed on frame %d of the fleet: %s", i, exc)
+                preds = {k: {} for k in active}
+                pred_note = f"predictor failed: {type(exc).__name__}"
+        t1 = time.perf_counter()
+        negos: dict[int, Mapping[tuple[int, int], Any]] = {k: {} for k in active}
+        nego_note = "negotiation not running"
+        if negotiator is not None:
+            try:
+                n_items = []
+                for k in active:
+                    frame = frames[k][i]
+                    if present[k]:
+                        plans = {p.track_id: p for p in plans_for_frame(logs[k], frame, present[k], cfg)}
+                        n_items.append((frame, present[k], preds[k], plans))
+                    else:
+                        n_items.append((frame, [], {}, {}))
+                for k, r in zip(active, _many(negotiator, n_items)):
+                    negos[k] = r if present[k] else {}
+                nego_note = ""
+            except Exception as exc:
+                _log.warning("negotiation failed on frame %d of the fleet: %s", i, exc)
+                negos = {k: {} for k in active}
+                nego_note = f"negotiation failed: {type(exc).__name__}"
+        t2 = time.perf_counter()
+        steps: list[PairStep] = []
+        owner: list[int] = []
+        for k in active:
+            if present[k]:
+                st = step_inputs(frames[k][i], present[k], preds[k], negos[k], pred_note, nego_note)
+                steps.extend(st)
+                owner.extend([k] * len(st))
+        if not steps:
+            continue
+        decisions = arbiter.decide(steps, lookup)
+        t3 = time.perf_counter()
+        per = 1000.0 / len(steps)
+        lat = {
+            "prediction": (t1 - t0) * per,
+            "negotiation": (t2 - t1) * per,
+            "arbiter": (t3 - t2) * per,
+            "total": (t3 - t0) * per,
+        }
+        for k, d in zip(owner, decisions):
+            v = to_verdict(d, run, lat, "inprocess")
+            stores[k].on_verdict(v)
+            verdicts[k].append(v)
+            if on_verdict is not None:
+                on_verdict(v)
+    out = []
+    for k in range(len(logs)):
+        nf = len(frames[k])
+        stores[k].on_control(names[k], "end", pair_lists[k], n_frames=nf, last_seq=nf - 1)
+        verdicts[k].sort(key=lambda v: (v.seq, v.ego, v.other))
+        out.append(PipelineResult(verdicts=verdicts[k], store=stores[k], summary=stores[k].summary()))
+    return out

@@ -177,3 +177,82 @@ def test_batched_lane_candidates_equal_one_agent_at_a_time():
         a, b = candidate_lanes(lane_map, x[i], y[i], p[i])
         np.testing.assert_array_equal(pts[i], a)
         np.testing.assert_array_equal(ok[i], b)
+
+
+def _same_out(a, b) -> None:
+    """Two PredictionOuts bit for bit (arrays) and field for field."""
+    for f in ("times_s", "path_xy", "speed_mps", "mode_probs", "modes_xy"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    for f in ("track_id", "t_now_ms", "a_bound_mps2", "omega_bound_radps", "margin_version", "used_map"):
+        assert getattr(a, f) == getattr(b, f), f
+    assert a.degraded == b.degraded and a.heading_rad == b.heading_rad
+
+
+def test_a_rows_prediction_does_not_depend_on_its_batch():
+    """Bit-identical whatever else is in the batch (alone, with 3 others, with 80): the fleet
+    pipeline and the services batch agents differently, and must predict them identically."""
+    pred = Predictor.load()
+    g = np.random.default_rng(5)
+    hs = [
+        straight_history(float(g.uniform(0, 14)), float(g.uniform(-np.pi, np.pi)), x0=float(i), y0=-float(i))
+        for i in range(80)
+    ]
+    big = pred.predict(hs)
+    for i in (0, 7, 41, 79):
+        _same_out(pred.predict([hs[i]])[0], big[i])
+        _same_out(pred.predict(hs[max(0, i - 3) : i + 1])[-1], big[i])
+
+
+def test_step_many_equals_step_in_order_on_real_frames():
+    """``PredictionStage.step_many`` over frames of two logs (one with its lane map, the same track
+    ids in both) and consecutive frames of one log returns what ``step`` returns frame by frame."""
+    from nabrt.common.logs import load_log
+    from nabrt.common.maps import load_map_for_log
+    from nabrt.services.predictor.logic import PredictionStage
+    from nabrt.services.replay.logic import frames_of
+
+    from services_helpers import LOG_001, LOG_007
+
+    logs = [load_log(LOG_007), load_log(LOG_001)]
+    frames = [frames_of(lg, "r", t_range_ms=(0, 8000)) for lg in logs]
+    maps = {frames[0][0].log: load_map_for_log(LOG_007)}
+    pred = Predictor.load()
+    one, many = PredictionStage(pred, maps, run="r"), PredictionStage(pred, maps, run="r")
+    items = []
+    for i in range(min(len(f) for f in frames)):
+        for fr in frames:
+            items.append((fr[i], [a.track_id for a in fr[i].agents][::2]))
+    want = [one.step(f, t) for f, t in items]
+    got = []
+    for lo in range(0, len(items), 6):  # 3 consecutive frames of each log per call
+        got.extend(many.step_many(items[lo : lo + 6]))
+    assert sum(len(w) for w in want) > 100 and any(p.used_map for w in want for p in w.values())
+    assert [sorted(w) for w in want] == [sorted(g) for g in got]
+    for w, g in zip(want, got):
+        for t in w:
+            a, b = w[t], g[t]
+            for f in ("path_xy", "speed_mps", "times_s"):
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+            for f in ("a_bound_mps2", "omega_bound_radps", "degraded", "margin_version", "seq", "log"):
+                assert getattr(a, f) == getattr(b, f)
+    assert one.counts == many.counts
+    assert many.step_many([]) == []
+
+
+def test_compiled_monotone_steps_equal_the_numpy_reference():
+    """``monotone_paths``' compiled step rule gives the numpy definition's bits on random paths
+    (jittery, stationary stretches, turning back, any heading)."""
+    from nabrt.services.predictor import logic
+
+    g = np.random.default_rng(0)
+    for trial in range(200):
+        n = int(g.integers(1, 30))
+        p = np.cumsum(g.normal(0, 1, (n, 31, 2)) * g.choice([0.001, 0.01, 0.3, 2.0]), axis=1)
+        if trial % 3 == 0:
+            p[:, 5:9] = p[:, 5:6]
+        psi = g.uniform(-4, 4, n)
+        d = np.stack([np.cos(psi), np.sin(psi)], -1)
+        np.testing.assert_array_equal(
+            logic._monotone_steps(np.ascontiguousarray(p), d, 0.02),
+            logic._monotone_steps_reference(p, d, 0.02),
+        )

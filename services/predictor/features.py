@@ -361,9 +361,14 @@ def _motion_batch(
 
 
 def encode_histories(
-    histories: Sequence[History], lane_map: Any = None, *, lane_radius_m: float = 6.0
+    histories: Sequence[History],
+    lane_map: Any = None,
+    *,
+    lane_radius_m: float = 6.0,
+    lane_maps: Sequence[Any] | None = None,
 ) -> Inputs:
-    """Batch of model inputs for ``histories``; map features when ``lane_map`` is given.
+    """Batch of model inputs for ``histories``; map features when ``lane_map`` is given (or, per
+    history, ``lane_maps[i]``: one batch may then hold agents of different logs and maps).
 
     Agents that are not cars, or whose history is short, non-finite, stationary, reversing or
     (with a map) far from every lane are still encoded — the model still gives a path — but carry
@@ -449,12 +454,23 @@ def encode_histories(
     lanes = np.zeros((n, N_LANES, LANE_POINTS, 2), np.float32)
     lane_valid = np.zeros((n, N_LANES), np.float32)
     map_flag = np.zeros(n, np.float32)
-    if lane_map is not None and n:
+    if lane_maps is not None:
+        if len(lane_maps) != n:
+            raise ValueError(f"lane_maps has {len(lane_maps)} maps for {n} histories")
+        row_maps = list(lane_maps)
+    else:
+        row_maps = [lane_map] * n
+    groups: dict[int, list[int]] = {}
+    for i, m in enumerate(row_maps):
+        if m is not None:
+            groups.setdefault(id(m), []).append(i)
+    for rows in groups.values():
+        sel = np.asarray(rows)
         pts_all, ok_all = candidate_lanes_batch(
-            lane_map, anchor[:, 0], anchor[:, 1], anchor[:, 2], radius_m=lane_radius_m
+            row_maps[rows[0]], anchor[sel, 0], anchor[sel, 1], anchor[sel, 2], radius_m=lane_radius_m
         )
-        for i in range(n):
-            pts, ok = pts_all[i], ok_all[i]
+        for j, i in enumerate(rows):
+            pts, ok = pts_all[j], ok_all[j]
             if ok.any():
                 lanes[i] = pts
                 lane_valid[i] = ok
@@ -485,6 +501,26 @@ def _savgol_matrix(n: int, deriv: int, dt_s: float) -> np.ndarray:
     return m
 
 
+#: BLAS picks a different kernel for few rows, and its results then differ in the last bits from the
+#: same rows in a larger batch (measured with this numpy's OpenBLAS: (N, 41) @ (41, 41) differs for
+#: N <= 16, is the same for every N >= 33). Padding a small batch to this many rows makes every row's
+#: result independent of the batch it is in, so one agent gets the same numbers whether it is
+#: predicted alone, with its frame, or with a fleet's frames (tests/test_predictor_model.py checks it).
+BATCH_INVARIANT_ROWS = 64
+
+
+def _rowwise_matmul(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``a @ m`` over the last axis, every row computed as in a batch of at least
+    ``BATCH_INVARIANT_ROWS`` rows (see there)."""
+    flat = a.reshape(-1, a.shape[-1])
+    rows = flat.shape[0]
+    if rows < BATCH_INVARIANT_ROWS:
+        pad = np.zeros((BATCH_INVARIANT_ROWS, flat.shape[1]), dtype=np.result_type(flat, np.float64))
+        pad[:rows] = flat
+        return (pad @ m)[:rows].reshape(a.shape[:-1] + (m.shape[1],))
+    return (flat @ m).reshape(a.shape[:-1] + (m.shape[1],))
+
+
 def _savgol(a: np.ndarray, deriv: int, dt_s: float, axis: int = -1) -> np.ndarray:
     from scipy.signal import savgol_filter
 
@@ -492,7 +528,7 @@ def _savgol(a: np.ndarray, deriv: int, dt_s: float, axis: int = -1) -> np.ndarra
     if axis in (-1, a.ndim - 1) and 3 <= n <= 128 and a.ndim >= 1:
         window = min(SMOOTH_WINDOW, n if n % 2 == 1 else n - 1)
         if window >= 3:
-            return a @ _savgol_matrix(n, deriv, dt_s).T
+            return _rowwise_matmul(a, _savgol_matrix(n, deriv, dt_s).T)
     window = min(SMOOTH_WINDOW, n if n % 2 == 1 else n - 1)
     if window < 3:
         if deriv == 0:

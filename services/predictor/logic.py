@@ -61,6 +61,19 @@ log = logging.getLogger(__name__)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "model.safetensors"
 
 
+#: torch's CPU matmul (MKL) takes another kernel for a batch of fewer rows, whose results differ in
+#: the last bits from the same rows in a larger batch (measured: N <= 5 differs, every N >= 6 up to
+#: 3,000 is the same). The forward pads a smaller batch with zero rows to this many, so an agent's
+#: prediction does not depend on which other agents (frames, logs) share its batch.
+MODEL_INVARIANT_ROWS = 16
+
+
+def _pad_rows(a: np.ndarray, rows: int) -> np.ndarray:
+    out = np.zeros((rows,) + a.shape[1:], dtype=a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
 class WeightsError(ValueError):
     """A weights file is missing, malformed or does not match the configuration."""
 
@@ -305,15 +318,14 @@ class Predictor:
         if inputs.hist.shape[0] == 0:
             k, t = self.net.spec.n_modes, self.horizon_steps
             return np.zeros((0, k, t, 2), np.float32), np.zeros((0, k), np.float32)
+        n = inputs.hist.shape[0]
+        arrays = [inputs.hist, inputs.lanes, inputs.lane_valid, inputs.map_flag]
+        if n < MODEL_INVARIANT_ROWS:  # see MODEL_INVARIANT_ROWS: zero rows, cut off below
+            arrays = [_pad_rows(a, MODEL_INVARIANT_ROWS) for a in arrays]
         with torch.inference_mode():
-            modes, logits = self.net(
-                torch.from_numpy(inputs.hist),
-                torch.from_numpy(inputs.lanes),
-                torch.from_numpy(inputs.lane_valid),
-                torch.from_numpy(inputs.map_flag),
-            )
+            modes, logits = self.net(*(torch.from_numpy(np.ascontiguousarray(a)) for a in arrays))
             probs = torch.softmax(logits, dim=-1)
-        return modes.numpy(), probs.numpy()
+        return modes.numpy()[:n], probs.numpy()[:n]
 
     def most_likely_xy(self, inputs: Inputs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Most-likely future positions in the map frame (N, T, 2), all modes (N, K, T, 2), probs."""
@@ -345,9 +357,13 @@ class Predictor:
         h = inputs.hist_xy_map.shape[1] - 1
         return speed[:, h:], accel[:, h:], omega[:, h:]
 
-    def predict(self, histories: Sequence[History], lane_map: Any = None) -> list[PredictionOut]:
+    def predict(
+        self, histories: Sequence[History], lane_map: Any = None, *, lane_maps: Sequence[Any] | None = None
+    ) -> list[PredictionOut]:
         """Batched prediction; never raises for bad histories (they come back degraded).
 
+        ``lane_map`` serves every history; ``lane_maps`` (one map or ``None`` per history) lets one
+        batch hold agents of different logs (each row is computed independently of the others).
         Raises ``ValueError`` only when a history's length does not match the model (a caller bug:
         build histories with this predictor's ``history_s`` and ``dt_s``).
         """
@@ -359,7 +375,7 @@ class Predictor:
                     f"history {i} has {h.x.shape[0]} samples; this model takes "
                     f"{self.history_steps} (history_s / dt_s + 1)"
                 )
-        inputs = encode_histories(histories, lane_map)
+        inputs = encode_histories(histories, lane_map, lane_maps=lane_maps)
         future, modes, probs = self.most_likely_xy(inputs)
         speed, accel, _ = self.kinematics(inputs, future)
         lim = self.cfg.limits
@@ -463,9 +479,16 @@ def monotone_paths(paths_xy: np.ndarray, psi0_rad: np.ndarray, min_step_m: float
         q = p.copy()
         q[:, 1:-1] = (p[:, :-2] + p[:, 1:-1] + p[:, 2:]) / 3.0
         p = q
-    out = p.copy()
     psi0 = np.asarray(psi0_rad, dtype=np.float64).reshape(n)
     direction = np.stack([np.cos(psi0), np.sin(psi0)], -1)
+    return _monotone_steps(np.ascontiguousarray(p), direction, float(min_step_m))
+
+
+def _monotone_steps_reference(p: np.ndarray, direction: np.ndarray, min_step_m: float) -> np.ndarray:
+    """The step rule of :func:`monotone_paths` on smoothed paths (N, T, 2) from initial directions
+    (N, 2), vectorised over N with numpy (the definition; ``_monotone_steps`` is it compiled)."""
+    out = p.copy()
+    t = p.shape[1]
     for k in range(1, t):
         d = p[:, k] - out[:, k - 1]
         dist = np.hypot(d[:, 0], d[:, 1])
@@ -475,6 +498,40 @@ def monotone_paths(paths_xy: np.ndarray, psi0_rad: np.ndarray, min_step_m: float
         new_dir = d / np.maximum(dist, 1e-12)[:, None]
         direction = np.where(bad[:, None], direction, new_dir)
     return out
+
+
+def _compile_monotone() -> Any:
+    """The step rule compiled (numba, disk cache): one pass instead of T numpy calls on tiny arrays
+    (the same float operations in the same order, so the same bits; a test checks it)."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return _monotone_steps_reference
+
+    def steps(p, direction, min_step_m):  # pragma: no cover - compiled
+        n, t = p.shape[0], p.shape[1]
+        out = p.copy()
+        for i in range(n):
+            c0, c1 = direction[i, 0], direction[i, 1]
+            for k in range(1, t):
+                d0 = p[i, k, 0] - out[i, k - 1, 0]
+                d1 = p[i, k, 1] - out[i, k - 1, 1]
+                dist = math.hypot(d0, d1)
+                if dist < min_step_m or d0 * c0 + d1 * c1 < 0.0:
+                    out[i, k, 0] = out[i, k - 1, 0] + min_step_m * c0
+                    out[i, k, 1] = out[i, k - 1, 1] + min_step_m * c1
+                else:
+                    m = max(dist, 1e-12)
+                    c0, c1 = d0 / m, d1 / m
+        return out
+
+    try:
+        return numba.njit(cache=True, nogil=True)(steps)
+    except RuntimeError:  # no writable cache directory: compile once per process
+        return numba.njit(nogil=True)(steps)
+
+
+_monotone_steps = _compile_monotone()
 
 
 def monotone_path(path_xy: np.ndarray, psi0_rad: float, min_step_m: float = 0.02) -> np.ndarray:
@@ -668,10 +725,44 @@ class PredictionStage:
 
     def step(self, frame: Any, tracks: Sequence[int]) -> dict[int, Any]:
         """Observe ``frame`` and return ``{track_id: Prediction}`` for the requested tracks present."""
-        self.observe(frame)
-        present = {a.track_id for a in frame.agents}
-        want = [int(t) for t in tracks if int(t) in present]
-        return {o.track_id: self.message(o, frame) for o in self.predict_frame(frame, want)}
+        return self.step_many([(frame, tracks)])[0]
+
+    def step_many(self, items: Sequence[tuple[Any, Sequence[int]]]) -> list[dict[int, Any]]:
+        """:meth:`step` for each ``(frame, tracks)`` in order (frames of different logs, or consecutive
+        frames of one log), with one model forward for all of them.
+
+        Each item's histories are taken right after its frame is observed, so the result is what
+        ``[step(f, t) for f, t in items]`` returns (the model's rows are computed independently).
+        """
+        hs: list[History] = []
+        maps: list[Any] = []
+        spans: list[tuple[int, int]] = []
+        dt = self.predictor.dt_s
+        for frame, tracks in items:
+            self.observe(frame)
+            present = {a.track_id for a in frame.agents}
+            want = [int(t) for t in tracks if int(t) in present]
+            key = run_log_key(self.run_of(frame), frame.log)
+            t_now_ms = int(frame.timestamp_ms)
+            lo = len(hs)
+            hs.extend(self.buffer.history(key, t, t_now_ms, self.history_s, dt) for t in want)
+            maps.extend([self._map_for(frame.log)] * len(want))
+            spans.append((lo, len(hs)))
+        if not hs:
+            return [{} for _ in items]
+        single = all(m is maps[0] for m in maps)
+        if single:
+            outs = self.predictor.predict(hs, maps[0])
+        else:
+            outs = self.predictor.predict(hs, lane_maps=maps)
+        self.counts["predicted"] += len(outs)
+        self.counts["degraded"] += sum(1 for o in outs if o.degraded)
+        result: list[dict[int, Any]] = []
+        for (frame, _), (lo, hi) in zip(items, spans):
+            if hi > lo:
+                self.counts["batches"] += 1
+            result.append({o.track_id: self.message(o, frame) for o in outs[lo:hi]})
+        return result
 
 
 def lane_maps_from_config(cfg: Config) -> dict[str, Any] | None:
