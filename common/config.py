@@ -441,6 +441,14 @@ class VerdictsConfig(_Section):
     hold_s: float = _spec(
         3.0, lo=0.0, hi=600.0, doc="a verdict of a worker not (yet) seen alive waits this long for its token"
     )
+    replicas: int = _spec(
+        1,
+        lo=1,
+        hi=16,
+        doc="store workers keeping each shard (its top-R rendezvous workers): 1 = each worker takes "
+        "1/W of the verdicts and a takeover reads the shard back from the shared verdicts.dir (a kill -9 "
+        "loses at most commit_ms of it); 2 = survives the loss of one worker with nothing lost, at 2/W",
+    )
 
 
 _SECTIONS: dict[str, type] = {

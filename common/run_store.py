@@ -41,6 +41,8 @@ class _LogState:
     n_frames: int = 0
     last_seq: int = -1
     frames_seen: dict[int, tuple[int, ...]] = field(default_factory=dict)  # seq → track ids
+    # seq → pairs present (``on_steps``: a PlanBatch's ``pairs``; the sharded verdict store's input)
+    steps_seen: dict[int, set[tuple[int, int]]] = field(default_factory=dict)
     # kept as the inputs come, so that summaries and the replay's wait never scan every step
     missing: set[tuple[int, int, int]] = field(default_factory=set)  # (ego, other, seq) expected, unverified
     n_expected: int = 0
@@ -103,6 +105,10 @@ class RunStore:
             for seq, ids in st.frames_seen.items():
                 for pair in pair_steps_of_frame(ids, st.pairs):
                     st.expect(pair, seq)
+            for seq, present in st.steps_seen.items():
+                for pair in sorted(present):
+                    if pair in st.pairset:
+                        st.expect(pair, seq)
 
     def on_frame(self, log: str, seq: int, track_ids: Iterable[int]) -> int:
         """Record the pair-steps a frame makes expected; returns how many (0 for a repeated frame)."""
@@ -115,6 +121,28 @@ class RunStore:
         n = 0
         for pair in pair_steps_of_frame(track_ids, st.pairs):
             n += int(st.expect(pair, int(seq)))
+        return n
+
+    def on_steps(self, log: str, seq: int, pairs: Iterable[tuple[int, int]]) -> int:
+        """Record pair-steps known to be expected at ``seq`` (both cars in the frame), e.g. a shard's
+        ``PlanBatch.pairs``, instead of deriving them from the frame; repeats and resends add only
+        what is new. Pairs outside a known pair list are a ValueError (nothing recorded). Returns how
+        many steps became expected (0 while the pair list is not known: counted when it comes)."""
+        st = self._log(log)
+        ps = [(int(e), int(o)) for e, o in pairs]
+        if st.pairs:
+            bad = [p for p in ps if p not in st.pairset]
+            if bad:
+                raise ValueError(f"log {log!r} seq {seq}: pairs {bad[:3]} are not in the run's pair list")
+        seq = int(seq)
+        seen = st.steps_seen.setdefault(seq, set())
+        n = 0
+        for pair in ps:
+            if pair in seen:
+                continue
+            seen.add(pair)
+            if st.pairs:
+                n += int(st.expect(pair, seq))
         return n
 
     def on_verdict(self, verdict: Verdict) -> bool:

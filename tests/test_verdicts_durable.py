@@ -11,10 +11,9 @@ import subprocess
 import sys
 
 import pytest
-from verdicts_helpers import PAIRS, control, frame, verdict
+from verdicts_helpers import PAIRS, control, frame, put_routed, verdict
 from wait_helpers import wait_until
 
-from nabrt.common import keys
 from nabrt.common import zenoh_runtime as zr
 from nabrt.services.verdicts.client import RunClaimRefused, VerdictClient, claim_run
 
@@ -44,6 +43,7 @@ def store(tmp_path):
     st.router("router", cfg_path, ep)
     st.worker("verdicts", "verdicts-0", cfg_path)
     cfg = load_cfg(cfg_path)
+    assert cfg.service.n_shards == N_SHARDS
     session = client_session(cfg)
     try:
         wait_workers(session, {"verdicts": {"verdicts-0"}}, START_S, st)
@@ -55,14 +55,11 @@ def store(tmp_path):
             st.close()
 
 
+N_SHARDS = 16  # services_helpers.write_config's service.n_shards (the fixture checks it)
+
+
 def put(session, msg) -> None:
-    if msg.__class__.__name__ == "Verdict":
-        key = keys.verdict(msg.run, 0, msg.log, msg.ego, msg.other)
-    elif msg.__class__.__name__ == "Frame":
-        key = keys.frames(msg.run, msg.log)
-    else:
-        key = keys.control(msg.run)
-    zr.put(session, key, msg, zr.QOS_CONTROL)
+    put_routed(session, msg, N_SHARDS)
 
 
 def committed(db, run: str) -> int:

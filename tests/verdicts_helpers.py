@@ -82,3 +82,69 @@ def run_messages(run: str, log: str, n_frames: int = 5, breach_every: int = 2) -
             out.append(verdict(run, log, e, o, s, breach=(s % breach_every == 0)))
     out.append(control(run, log, "end", n_frames))
     return out
+
+
+def plan_mode() -> bool:
+    """Whether PlanBatch carries ``pairs`` (version 2): the verdict store then takes its expected
+    pair-steps from the shards' plan batches, not from frames."""
+    import dataclasses
+
+    return "pairs" in {f.name for f in dataclasses.fields(m.PlanBatch)}
+
+
+def plan_batches(
+    run: str, log: str, seq: int, tracks: tuple[int, ...] = (1, 2), pairs=PAIRS, n_shards: int = 64
+) -> list[m.Message]:
+    """What the replay publishes for a frame with ``tracks``, as far as the verdict store reads it: one
+    PlanBatch per shard with present pairs (``pairs``, the cars' states; no plans, no history)."""
+    import numpy as np
+
+    from nabrt.common import keys
+    from nabrt.common.identity import pair_steps_of_frame
+
+    fr = frame(run, log, seq, tracks)
+    by: dict[int, list[tuple[int, int]]] = {}
+    for e, o in pair_steps_of_frame(tracks, pairs):
+        by.setdefault(keys.ego_shard(log, e, n_shards), []).append((e, o))
+    out: list[m.Message] = []
+    for shard, ps in sorted(by.items()):
+        cars = sorted({t for p in ps for t in p})
+        out.append(
+            m.PlanBatch(
+                run=run,
+                log=log,
+                seq=seq,
+                timestamp_ms=fr.timestamp_ms,
+                shard=shard,
+                n_shards=n_shards,
+                plans=(),
+                pairs=tuple(sorted(ps)),
+                agents=tuple(a for a in fr.agents if a.track_id in cars),
+                history_ms=0,
+                hist_len=np.zeros(len(cars), np.int32),
+                hist_dt_ms=np.zeros(0, np.int32),
+                hist_state=np.zeros((0, 4)),
+            )
+        )
+    return out
+
+
+def put_routed(session, msg: m.Message, n_shards: int = 64, pairs=PAIRS) -> None:
+    """Publish ``msg`` where the stack does: a Verdict on its pair's shard, a Frame as the shards'
+    plan batches of the run's ``pairs`` (and the frame itself), a RunControl on the run's control key."""
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
+
+    if isinstance(msg, m.Verdict):
+        shard = keys.pair_shard(msg.log, msg.ego, msg.other, n_shards)
+        zr.put(session, keys.verdict(msg.run, shard, msg.log, msg.ego, msg.other), msg, zr.QOS_CONTROL)
+    elif isinstance(msg, m.Frame):
+        if plan_mode():
+            ids = tuple(a.track_id for a in msg.agents)
+            for b in plan_batches(msg.run, msg.log, msg.seq, ids, pairs, n_shards):
+                assert isinstance(b, m.PlanBatch)
+                zr.put(session, keys.batch("plan", msg.run, b.shard, b.log, b.seq), b, zr.QOS_CONTROL)
+        zr.put(session, keys.frames(msg.run, msg.log), msg, zr.QOS_CONTROL)
+    else:
+        assert isinstance(msg, m.RunControl)
+        zr.put(session, keys.control(msg.run), msg, zr.QOS_CONTROL)

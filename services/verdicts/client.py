@@ -34,6 +34,9 @@ if TYPE_CHECKING:
 
 __all__ = [
     "VerdictClient",
+    "merge_summaries",
+    "merge_missing",
+    "merge_runs",
     "RunClaimRefused",
     "ExportError",
     "claim_run",
@@ -220,22 +223,32 @@ class VerdictClient:
         return [p for _, p in ok]
 
     def summary(self, run: str) -> dict[str, Any]:
-        """The run's summary; with several store replicas, the most complete one."""
+        """The run's summary, merged over the store workers (each stores its shards of the run).
+
+        Counts add up over the shards (for a shard stored by several workers, ``verdicts.replicas``,
+        the most complete copy counts); the latency percentiles come from the workers' merged
+        histograms (exact when one worker answers). Added keys: ``store_workers`` (who answered),
+        ``incomplete_shards`` (shards of the run's pairs that no answering worker holds: their steps
+        are in no count, and ``ended`` is then False, so the run never reads as complete),
+        ``taken_over_shards`` (shards read back from the run file after their worker left)."""
         from nabrt.common import keys
 
-        docs = [json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "summary"))]
-        return max(docs, key=lambda d: (d.get("verified", 0), d.get("steps", 0)))
+        key = keys.selector(keys.verdict_store_key(run, "summary"), by_shard=1)
+        return merge_summaries([json.loads(b.decode()) for b in self._all(key)])
 
     def wait_complete(self, run: str, timeout_s: float = 30.0, poll_s: float = 0.1) -> dict[str, Any]:
-        """The run's summary once the store holds every expected step (``missing`` 0 and every log
-        ended), or the latest one when ``timeout_s`` runs out: the store takes verdicts on its own
-        subscriber, so right after a replay finishes it may still be writing the last ones."""
+        """The run's summary once the stores hold every expected step (``missing`` 0, every log
+        ended, no shard without an answering worker), or the latest one when ``timeout_s`` runs out:
+        the store takes verdicts on its own subscriber, so right after a replay finishes it may still
+        be writing the last ones."""
         import time
 
         deadline = time.monotonic() + float(timeout_s)
         while True:
             doc = self.summary(run)
-            if (doc.get("ended") and doc.get("missing") == 0) or time.monotonic() >= deadline:
+            if (
+                doc.get("ended") and doc.get("missing") == 0 and not doc.get("incomplete_shards")
+            ) or time.monotonic() >= deadline:
                 return doc
             time.sleep(poll_s)
 
@@ -245,11 +258,13 @@ class VerdictClient:
         return max((json.loads(b.decode()) for b in self._all(keys.verdict_store_key(run, "pairs"))), key=len)
 
     def missing(self, run: str, limit: int = 10_000) -> dict[str, Any]:
+        """``{"count", "steps": [[log, ego, other, seq], ...]}`` merged over the store workers (per
+        shard the most complete copy; steps in the order one store lists them: logs in arrival
+        order, then pair and seq), with ``incomplete_shards`` as in :meth:`summary`."""
         from nabrt.common import keys
 
-        key = keys.selector(keys.verdict_store_key(run, "missing"), limit=int(limit))
-        docs = [json.loads(b.decode()) for b in self._all(key)]
-        return min(docs, key=lambda d: d["count"])
+        key = keys.selector(keys.verdict_store_key(run, "missing"), limit=int(limit), by_shard=1)
+        return merge_missing([json.loads(b.decode()) for b in self._all(key)], int(limit))
 
     def latest(self, run: str, pair: str) -> Any:
         from nabrt.common import keys
@@ -286,17 +301,12 @@ class VerdictClient:
         return best
 
     def runs(self) -> list[dict[str, Any]]:
-        """Every run the stores hold (``@nabrt/verdicts/runs``), with counts; per run the most complete
-        replica's entry, sorted by run id."""
+        """Every run the stores hold (``@nabrt/verdicts/runs``), with counts, sorted by run id: a run in
+        the workers' memory adds up their shards' counts, a run only in the (shared) file is counted
+        once, from the most complete reply."""
         from nabrt.common import keys
 
-        best: dict[str, dict[str, Any]] = {}
-        for b in self._all(keys.verdict_runs()):
-            for r in json.loads(b.decode()).get("runs", []):
-                old = best.get(r["run"])
-                if old is None or r.get("verdicts", 0) > old.get("verdicts", 0):
-                    best[r["run"]] = r
-        return [best[k] for k in sorted(best)]
+        return merge_runs([json.loads(b.decode()).get("runs", []) for b in self._all(keys.verdict_runs())])
 
     def export(self, run: str, path: str | os.PathLike[str]) -> int:
         """Write the run's verdicts to ``path`` (.csv, or .parquet with pyarrow): one row per (log, ego,
@@ -337,3 +347,162 @@ class VerdictClient:
         sub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
         return sub
+
+
+# -- merging the store workers' answers --------------------------------------------------------------
+_ADDITIVE = ("steps", "verified", "missing", "degraded", "duplicates", "rejected_untrusted")
+
+
+def _choose_shards(docs: list[dict[str, Any]], rank: Callable[[Any], tuple[Any, ...]]) -> dict[int, int]:
+    """shard -> index of the doc whose copy of it counts: not taken over first, then ``rank``."""
+    best: dict[int, tuple[tuple[Any, ...], int]] = {}
+    for i, d in enumerate(docs):
+        for s, entry in (d.get("by_shard") or {}).items():
+            r = rank(entry)
+            k = int(s)
+            if k not in best or r > best[k][0]:
+                best[k] = (r, i)
+    return {s: i for s, (_, i) in best.items()}
+
+
+def _incomplete(docs: list[dict[str, Any]], chosen: dict[int, int], lost: Callable[[Any], bool]) -> list[int]:
+    """Shards of the run's pairs no answering worker holds, or held only by a worker that took them
+    over with nothing of them in its run file (their earlier steps were on the departed worker)."""
+    wanted = {int(s) for d in docs for s in d.get("pair_shards", ())}
+    gone = {s for s, i in chosen.items() if lost(docs[i]["by_shard"][str(s)])}
+    return sorted((wanted - set(chosen)) | gone)
+
+
+def merge_summaries(docs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One run summary from the store workers' ``summary?by_shard=1`` answers (see
+    :meth:`VerdictClient.summary`); a reply without ``by_shard`` (an unsharded store) is taken whole,
+    the most complete such one."""
+    from nabrt.services.verdicts.store import hist_percentile
+
+    sharded = [d for d in docs if isinstance(d.get("by_shard"), dict)]
+    if not sharded:
+        return max(docs, key=lambda d: (d.get("verified", 0), d.get("steps", 0)))
+    chosen = _choose_shards(
+        sharded,
+        lambda e: (not e.get("lost"), not e.get("taken_over"), e.get("verified", 0), e.get("steps", 0)),
+    )
+    incomplete = _incomplete(sharded, chosen, lambda e: bool(e.get("lost")))
+    first = max(sharded, key=lambda d: (d.get("pairs", 0), len(d.get("logs", ()))))
+    out: dict[str, Any] = {k: v for k, v in first.items() if k not in _SHARD_KEYS}
+    for k in _ADDITIVE:
+        out[k] = 0
+    monitors: dict[str, dict[str, int]] = {
+        m: {"verdicts": 0, "breaches": 0, "degraded": 0, "outside_grid": 0} for m in MONITORS
+    }
+    for s, i in chosen.items():
+        e = sharded[i]["by_shard"][str(s)]
+        for k in _ADDITIVE:
+            out[k] += int(e.get(k, 0))
+        for m, c in (e.get("monitors") or {}).items():
+            acc = monitors.setdefault(m, {})
+            for ck, cv in c.items():
+                acc[ck] = acc.get(ck, 0) + int(cv)
+    out["rejected_untrusted"] += max(int(d.get("rejected_untrusted_unsharded", 0)) for d in sharded)
+    out["monitors"] = monitors
+    out["logs"] = sorted({lg for d in sharded for lg in d.get("logs", ())})
+    out["ended"] = all(bool(d.get("ended")) for d in sharded) and not incomplete
+    if len(sharded) > 1:
+        lat: dict[str, dict[str, Any]] = {}
+        for d in sharded:
+            for stage, h in (d.get("latency_hist") or {}).items():
+                acc2 = lat.setdefault(stage, {"bins": {}, "max": float("-inf"), "n": 0})
+                for b, c in h.get("bins", {}).items():
+                    acc2["bins"][int(b)] = acc2["bins"].get(int(b), 0) + int(c)
+                acc2["max"] = max(acc2["max"], float(h.get("max", float("-inf"))))
+                acc2["n"] += int(h.get("n", 0))
+        out["latency_ms"] = {
+            stage: {
+                "p50": hist_percentile(h["bins"], 50),
+                "p99": hist_percentile(h["bins"], 99),
+                "max": h["max"],
+                "n": h["n"],
+            }
+            for stage, h in lat.items()
+            if h["n"]
+        }
+    out["store_workers"] = sorted(str(d.get("worker", "")) for d in sharded)
+    out["incomplete_shards"] = incomplete
+    out["taken_over_shards"] = sorted(
+        s for s, i in chosen.items() if sharded[i]["by_shard"][str(s)].get("taken_over")
+    )
+    return out
+
+
+_SHARD_KEYS = frozenset(
+    {
+        "by_shard",
+        "latency_hist",
+        "worker",
+        "held_shards",
+        "shards",
+        "log_order",
+        "rejected_untrusted_unsharded",
+    }
+)
+
+
+def merge_missing(docs: list[dict[str, Any]], limit: int = 10_000) -> dict[str, Any]:
+    """One ``missing`` answer from the store workers' ``missing?by_shard=1`` answers (see
+    :meth:`VerdictClient.missing`)."""
+    from nabrt.common import keys
+
+    sharded = [d for d in docs if isinstance(d.get("by_shard"), dict)]
+    if not sharded:
+        return min(docs, key=lambda d: d["count"])
+    # by_shard entries: [missing, verified, steps, taken_over, lost]
+    chosen = _choose_shards(sharded, lambda e: (not e[4], not e[3], e[1], e[2]))
+    incomplete = _incomplete(sharded, chosen, lambda e: bool(e[4]))
+    n_shards = int(sharded[0].get("n_shards", 64))
+    order: dict[str, int] = {}
+    for d in sharded:
+        for lg in d.get("log_order", ()):
+            order.setdefault(lg, len(order))
+    steps = set()
+    for i, d in enumerate(sharded):
+        for st in d.get("steps", ()):
+            log, ego, other, seq = str(st[0]), int(st[1]), int(st[2]), int(st[3])
+            if chosen.get(keys.ego_shard(log, ego, n_shards)) == i:
+                steps.add((log, ego, other, seq))
+    listed = sorted(steps, key=lambda t: (order.get(t[0], len(order)), t[0], t[1], t[2], t[3]))
+    count = sum(int(sharded[i]["by_shard"][str(s)][0]) for s, i in chosen.items())
+    return {
+        "count": count,
+        "steps": [list(t) for t in listed[:limit]],
+        "store_workers": sorted(str(d.get("worker", "")) for d in sharded),
+        "incomplete_shards": incomplete,
+    }
+
+
+def merge_runs(replies: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """One run list from the store workers' ``runs`` answers (see :meth:`VerdictClient.runs`)."""
+    shards_scope: dict[str, list[dict[str, Any]]] = {}
+    best_file: dict[str, dict[str, Any]] = {}
+    for runs in replies:
+        for r in runs:
+            name = r["run"]
+            if r.get("scope") == "shards":
+                shards_scope.setdefault(name, []).append(r)
+            else:
+                old = best_file.get(name)
+                if old is None or r.get("verdicts", 0) > old.get("verdicts", 0):
+                    best_file[name] = r
+    out: dict[str, dict[str, Any]] = dict(best_file)
+    for name, rs in shards_scope.items():
+        if len(rs) == 1:
+            out[name] = rs[0]
+            continue
+        doc = dict(rs[0])
+        for k in ("verdicts", "steps", "verified", "missing", "rejected_untrusted"):
+            doc[k] = sum(int(r.get(k, 0)) for r in rs)
+        doc["frames"] = max(int(r.get("frames", 0)) for r in rs)
+        doc["logs"] = sorted({lg for r in rs for lg in r.get("logs", ())})
+        doc["ended"] = all(bool(r.get("ended")) for r in rs)
+        doc["shards"] = sorted({s for r in rs for s in (r.get("shards") or ())})
+        doc["store_workers"] = len(rs)
+        out[name] = doc
+    return [out[k] for k in sorted(out)]

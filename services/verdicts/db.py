@@ -5,7 +5,11 @@ Layout of ``<dir>/<run>.sqlite`` (schema version :data:`SCHEMA`, in ``meta``)::
     meta(k TEXT PRIMARY KEY, v TEXT)            run, schema, created_unix, rejected_untrusted
     logs(log TEXT PRIMARY KEY, claim TEXT, mode TEXT, pairs TEXT, ended INTEGER, n_frames INTEGER,
          last_seq INTEGER, claimed_unix REAL)   one row per log of the run; pairs as JSON [[e, o], ...]
-    frames(log TEXT, seq INTEGER, tracks TEXT)  the track ids of every frame (what makes steps expected)
+    frames(log TEXT, seq INTEGER, tracks TEXT)  the track ids of a frame (what makes steps expected,
+                                                when the store takes whole frames)
+    steps(log TEXT, seq INTEGER, shard INTEGER, pairs TEXT)
+                                                a shard's present pairs at a frame (its PlanBatch's
+                                                ``pairs``, JSON [[e, o], ...]): the sharded store's input
     verdicts(id INTEGER PRIMARY KEY, log, ego, other, seq, worker, digest BLOB UNIQUE, wire BLOB,
              received_unix REAL)                every accepted Verdict, in arrival order, as its wire bytes
 
@@ -16,7 +20,10 @@ written by two store replicas sharing the directory one row. Writes are batched:
 ``verdicts.commit_ms``), so a kill -9 loses at most the last uncommitted batch.
 
 Everything the summary needs is here, so a new store process recomputes each run's summary,
-pairs, history and missing steps from its file (:meth:`RunDB.load_into`).
+pairs, history and missing steps from its file (:meth:`RunDB.load_into`), and a store worker that
+takes over shards reads those shards back (``load_into(..., shards=...)``). Store workers of one
+stack share the directory, so a run's file holds every shard. The ``steps`` table was added to
+schema 1 in place (``CREATE TABLE IF NOT EXISTS``): older files gain it when opened.
 """
 
 from __future__ import annotations
@@ -27,16 +34,15 @@ import json
 import os
 import sqlite3
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
 
 if TYPE_CHECKING:
     from nabrt.common.messages import Verdict
-    from nabrt.common.run_store import RunStore
 
 __all__ = ["SCHEMA", "SUFFIX", "DBError", "LogRow", "RunDB", "VerdictDB"]
 
@@ -50,6 +56,8 @@ _DDL = (
     "n_frames INTEGER NOT NULL DEFAULT 0, last_seq INTEGER NOT NULL DEFAULT -1, claimed_unix REAL)",
     "CREATE TABLE IF NOT EXISTS frames(log TEXT NOT NULL, seq INTEGER NOT NULL, tracks TEXT NOT NULL, "
     "PRIMARY KEY(log, seq)) WITHOUT ROWID",
+    "CREATE TABLE IF NOT EXISTS steps(log TEXT NOT NULL, seq INTEGER NOT NULL, shard INTEGER NOT NULL, "
+    "pairs TEXT NOT NULL, PRIMARY KEY(log, seq, shard)) WITHOUT ROWID",
     "CREATE TABLE IF NOT EXISTS verdicts(id INTEGER PRIMARY KEY, log TEXT NOT NULL, ego INTEGER NOT NULL, "
     "other INTEGER NOT NULL, seq INTEGER NOT NULL, worker TEXT NOT NULL, digest BLOB NOT NULL UNIQUE, "
     "wire BLOB NOT NULL, received_unix REAL NOT NULL)",
@@ -142,6 +150,23 @@ class RunDB:
         )
         self._touch()
 
+    def steps(self, log: str, seq: int, shard: int, pairs: Iterable[tuple[int, int]]) -> None:
+        """A shard's present pairs at ``seq``; a resend adds its pairs to the stored ones."""
+        ps = sorted({(int(e), int(o)) for e, o in pairs})
+        row = self.conn.execute(
+            "SELECT pairs FROM steps WHERE log = ? AND seq = ? AND shard = ?", (log, int(seq), int(shard))
+        ).fetchone()
+        if row is not None:
+            old = {(int(e), int(o)) for e, o in json.loads(row[0])}
+            if old.issuperset(ps):
+                return
+            ps = sorted(old.union(ps))
+        self.conn.execute(
+            "INSERT OR REPLACE INTO steps VALUES (?, ?, ?, ?)",
+            (log, int(seq), int(shard), json.dumps([[e, o] for e, o in ps])),
+        )
+        self._touch()
+
     def verdict(self, v: Verdict, wire: bytes) -> None:
         digest = hashlib.blake2b(wire, digest_size=16).digest()
         self.conn.execute(
@@ -171,7 +196,7 @@ class RunDB:
     def clear(self) -> None:
         """Drop every log, frame and verdict of the run (``--overwrite``), committed at once."""
         with self.conn:
-            for table in ("logs", "frames", "verdicts"):
+            for table in ("logs", "frames", "steps", "verdicts"):
                 self.conn.execute(f"DELETE FROM {table}")
             self.conn.execute("UPDATE meta SET v = '0' WHERE k = 'rejected_untrusted'")
         self._dirty = 0
@@ -223,22 +248,35 @@ class RunDB:
         row = self.conn.execute("SELECT v FROM meta WHERE k = 'rejected_untrusted'").fetchone()
         return int(row[0]) if row else 0
 
-    def load_into(self, rs: RunStore) -> int:
-        """Replay the file into an empty RunStore (markers, frames, then verdicts in arrival order, then
-        end markers); returns the number of verdicts read. A row that does not decode is a DBError."""
+    def load_into(self, rs: Any, shards: Collection[int] | None = None) -> int:
+        """Replay the file into a ``services.verdicts.store.ShardedRun`` (markers, frames and steps, then verdicts in arrival
+        order, then end markers); with ``shards``, only those shards' steps and verdicts (the markers
+        are already in ``rs``: a takeover). Returns the number of verdicts read. A row that does not
+        decode is a DBError."""
         from nabrt.common.messages import MessageError, Verdict
 
         rows = self.logs()
-        for r in rows:
-            rs.add_log(r.log)
-            if r.pairs is not None:
-                rs.on_control(r.log, "start", r.pairs)
-            if r.claim:
-                rs.claims[r.log] = r.claim
+        if shards is None:
+            for r in rows:
+                rs.add_log(r.log)
+                if r.pairs is not None:
+                    rs.on_control(r.log, "start", r.pairs)
+                if r.claim:
+                    rs.claims[r.log] = r.claim
         for log, seq, tracks in self.conn.execute("SELECT log, seq, tracks FROM frames ORDER BY log, seq"):
-            rs.on_frame(log, int(seq), (int(t) for t in tracks.split(",") if t))
+            rs.on_frame(log, int(seq), (int(t) for t in tracks.split(",") if t), shards)
+        for log, seq, shard, pairs in self.conn.execute(
+            "SELECT log, seq, shard, pairs FROM steps ORDER BY log, seq, shard"
+        ):
+            if shards is None or int(shard) in shards:
+                try:
+                    rs.on_steps(log, int(seq), int(shard), [(int(e), int(o)) for e, o in json.loads(pairs)])
+                except (ValueError, TypeError) as exc:
+                    raise DBError(f"{self.path}: a stored step row does not read ({exc})") from None
         n = 0
-        for (wire,) in self.conn.execute("SELECT wire FROM verdicts ORDER BY id"):
+        for log, ego, wire in self.conn.execute("SELECT log, ego, wire FROM verdicts ORDER BY id"):
+            if shards is not None and rs.shard_of(log, int(ego)) not in shards:
+                continue
             try:
                 v = Verdict.from_wire(bytes(wire))
             except MessageError as exc:
@@ -247,10 +285,11 @@ class RunDB:
                 raise DBError(f"{self.path}: a stored row is a {type(v).__name__}, not a Verdict")
             rs.on_verdict(v)
             n += 1
-        for r in rows:
-            if r.ended:
-                rs.on_control(r.log, "end", (), r.n_frames, r.last_seq)
-        rs.rejected_untrusted = self.rejected_untrusted()
+        if shards is None:
+            for r in rows:
+                if r.ended:
+                    rs.on_control(r.log, "end", (), r.n_frames, r.last_seq)
+            rs.rejected_untrusted_unsharded = self.rejected_untrusted()
         return n
 
     def verdict_wires(self) -> Iterable[bytes]:

@@ -1,17 +1,25 @@
 """``nabrt serve verdicts``: the verdict store, a queryable at ``nabrt/<run>/verdicts/**``.
 
-It listens to every run's control markers, frames (to know which pair-steps are expected) and
-verdicts, and keeps them in :class:`services.verdicts.store.VerdictStore`, written through to one
-SQLite file per run (``services/verdicts/db.py``; ``verdicts.dir``, committed at most
-``verdicts.commit_ms`` after arrival), so a new store process answers for earlier runs. Queries
-(``<run>`` any run id; replies are JSON unless said otherwise):
+Sharded like the other stages: a store worker takes every run's control markers, and only the plan
+and verdict batches of the shards it holds (``nabrt/*/plan/<shard>/**``, ``nabrt/*/verdict/<shard>/**``;
+the shards whose top-``verdicts.replicas`` rendezvous workers among the live store workers include it),
+so each of W workers receives about R/W of the traffic. The expected pair-steps of a shard at a frame
+are its PlanBatch's ``pairs`` (a PlanBatch without them, an older version, leaves the store on the
+frames). It keeps them in :class:`services.verdicts.store.VerdictStore` (one RunStore per shard),
+written through to one SQLite file per run (``services/verdicts/db.py``; ``verdicts.dir``, shared by
+the workers of a stack, committed at most ``verdicts.commit_ms`` after arrival), so a new store
+process answers for earlier runs, and a worker that gains shards (another one left) reads them back
+from the file. Queries (``<run>`` any run id; replies are JSON unless said otherwise):
 
-- ``nabrt/<run>/verdicts/summary`` — the per-run summary (``common/run_store.py``);
+- ``nabrt/<run>/verdicts/summary`` — the per-run summary (``common/run_store.py``) of the shards this
+  worker owns; ``?by_shard=1`` adds what a client merges the workers' answers with: ``by_shard``
+  (each held shard's counts), ``held_shards``, ``shards`` (owned), ``pair_shards`` (the shards of the
+  run's pairs), ``latency_hist``, ``worker`` (``VerdictClient.summary`` merges them);
 - ``nabrt/<run>/verdicts/latest/<log>/<ego>/<other>`` — the latest ``Verdict`` (wire bytes);
 - ``nabrt/<run>/verdicts/history/<log>/<ego>/<other>[?since=SEQ]`` — msgpack list of ``Verdict``
   wire bytes, in arrival order;
 - ``nabrt/<run>/verdicts/pairs`` — the run's pairs as ``LOG/EGO/OTHER``;
-- ``nabrt/<run>/verdicts/missing[?limit=N]`` — expected pair-steps without a verdict;
+- ``nabrt/<run>/verdicts/missing[?limit=N][;by_shard=1]`` — expected pair-steps without a verdict;
 - ``nabrt/<run>/claim?log=LOG;mode=new|overwrite|append;id=ID`` — a replay claims a log of a run
   before it publishes: ``{"granted": bool, "reason": str, "run", "log", "mode", "logs"}``. ``new``
   is refused when the run holds any log of another claim, ``append`` when it holds this log, and
@@ -19,8 +27,10 @@ SQLite file per run (``services/verdicts/db.py``; ``verdicts.dir``, committed at
   again (retries, replicas sharing a directory);
 - ``@nabrt/verdicts/runs`` — ``{"runs": [{"run", "logs", "verdicts", "frames", "ended", ...}]}``.
 
-An unknown run or pair is NOT_FOUND (404), a malformed key or parameter BAD_REQUEST (400). Several
-store workers may run: each keeps everything (replicas), and a client takes the most complete reply.
+An unknown run or pair is NOT_FOUND (404), a malformed key or parameter BAD_REQUEST (400). A client
+asks every store worker and merges (``services/verdicts/client.py``): counts add up over the shards
+(per shard the most complete copy), and a shard of the run that no answering worker holds is named in
+``incomplete_shards`` (the run then never reads as ended).
 
 Trust rule (``verdicts.trust = "live_arbiter"``): a verdict whose ``worker`` is not a live arbiter
 (liveliness ``@nabrt/alive/arbiter/<worker>``; still trusted ``verdicts.trust_grace_s`` after its
@@ -31,43 +41,60 @@ token went) is held up to ``verdicts.hold_s`` for its token, then ignored and co
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_id
 from nabrt.services.verdicts.db import VerdictDB
-from nabrt.services.verdicts.store import VerdictStore
+from nabrt.services.verdicts.store import ShardedRun, VerdictStore
 
 if TYPE_CHECKING:
     import zenoh
 
     from nabrt.common.messages import Frame, RunControl, Verdict
-    from nabrt.common.run_store import RunStore
     from nabrt.common.service import Service
     from nabrt.common.zenoh_runtime import Request
 
-__all__ = ["CLAIM_MODES", "StoreCore", "TrustGate", "create_service", "serve"]
+__all__ = ["CLAIM_MODES", "StoreCore", "TrustGate", "create_service", "replica_shards", "serve"]
 
 _log = logging.getLogger("nabrt.verdicts")
 
 CLAIM_MODES = ("new", "overwrite", "append")
+LINGER_S = 2.0  # a shard handed to another worker is still taken this long (verdicts in flight)
 MAX_HELD = 100_000  # verdicts waiting for their worker's token; beyond it they are rejected at once
 
 
 class StoreCore:
-    """The store and its query answers, independent of Zenoh (thread-safe)."""
+    """The store and its query answers, independent of Zenoh (thread-safe).
 
-    def __init__(self, max_runs: int = 64, db: VerdictDB | None = None) -> None:
-        self.store = VerdictStore(max_runs=max_runs, db=db)
+    ``held``: the shards this worker stores (its top-``verdicts.replicas`` rendezvous shards; None =
+    every shard), ``primary``: those it answers for by default (the shards it owns; None = every
+    shard held). A worker holding every shard answers what one unsharded store did."""
+
+    def __init__(
+        self, max_runs: int = 64, db: VerdictDB | None = None, n_shards: int = 64, worker: str = ""
+    ) -> None:
+        self.store = VerdictStore(max_runs=max_runs, db=db, n_shards=n_shards)
         self.lock = threading.Lock()
+        self.n_shards = int(n_shards)
+        self.worker = worker
+        self.replicas = 1
+        self.held: frozenset[int] | None = None
+        self.primary: frozenset[int] | None = None
 
-    def _run(self, run: str) -> RunStore:
+    def set_shards(self, held: frozenset[int] | None, primary: frozenset[int] | None) -> None:
+        with self.lock:
+            self.held, self.primary = held, primary
+
+    def _run(self, run: str) -> ShardedRun:
         rs = self.store.run(run)
         assert rs is not None  # create=True always gives one
         return rs
@@ -84,13 +111,19 @@ class StoreCore:
         with self.lock:
             rs = self._run(msg.run)
             ids = tuple(a.track_id for a in msg.agents)
-            st = rs.logs.get(msg.log)
-            if st is not None and msg.seq in st.frames_seen:
-                return
             rs.on_frame(msg.log, msg.seq, ids)
             f = self.store.file(msg.run)
             if f is not None:
                 f.frame(msg.log, msg.seq, ids)
+
+    def on_steps(self, run: str, log: str, seq: int, shard: int, pairs: Sequence[tuple[int, int]]) -> None:
+        """A shard's present pairs at ``seq`` (a PlanBatch's ``pairs``): they become expected."""
+        with self.lock:
+            rs = self._run(run)
+            rs.on_steps(log, seq, shard, pairs)  # ValueError: a pair outside the run's or the shard
+            f = self.store.file(run)
+            if f is not None:
+                f.steps(log, seq, shard, pairs)
 
     def on_verdict(self, msg: Verdict, wire: bytes | None = None) -> None:
         with self.lock:
@@ -110,10 +143,15 @@ class StoreCore:
             rs = self.store.run(msg.run, create=False)
             if rs is None:
                 return  # a forged verdict does not create a run
-            rs.rejected_untrusted += 1
+            rs.reject_untrusted(msg.log, msg.ego)
             f = self.store.file(msg.run)
             if f is not None:
                 f.rejected()
+
+    def take_over(self, gained: frozenset[int]) -> int:
+        """Shards newly held: read them back from the run files (see VerdictStore.reload_shards)."""
+        with self.lock:
+            return self.store.reload_shards(gained)
 
     def flush_if_due(self, commit_ms: float) -> int:
         """Commit the database when its oldest uncommitted write is ``commit_ms`` old; returns writes committed."""
@@ -131,6 +169,26 @@ class StoreCore:
         with self.lock:
             self.store.close()
 
+    def _answered(self, rs: ShardedRun) -> frozenset[int] | None:
+        """The shards a default answer covers: the primary ones (None: every shard in memory)."""
+        return self.primary
+
+    def _shard_doc(self, rs: ShardedRun) -> dict[str, Any]:
+        """What a client needs to merge this worker's answer with the others' (``?by_shard=1``)."""
+        pair_shards = rs.pair_shards()
+        held = set(pair_shards) if self.held is None else self.held.intersection(pair_shards)
+        primary = held if self.primary is None else self.primary.intersection(pair_shards)
+        return {
+            "worker": self.worker,
+            "n_shards": self.n_shards,
+            "replicas": self.replicas,
+            "pair_shards": pair_shards,
+            "held_shards": sorted(held),
+            "shards": sorted(primary),
+            "log_order": list(rs.logs),
+            "rejected_untrusted_unsharded": rs.rejected_untrusted_unsharded,
+        }
+
     # -- claims and the run list ---------------------------------------------------------------
     def claim(self, run: str, log: str, mode: str, claim_id: str) -> dict[str, Any]:
         """A replay's claim of ``log`` in ``run`` (see the module doc); the reply document."""
@@ -144,7 +202,7 @@ class StoreCore:
             reason = ""
             if rs is not None and rs.claims.get(log) != claim_id:
                 held = sorted(lg for lg in rs.logs if rs.claims.get(lg) != claim_id)
-                n = _stored_verdicts(rs)
+                n = rs.stored_verdicts()
                 if mode == "new" and held:
                     reason = (
                         f"run {run!r} already holds {len(held)} log(s) ({', '.join(held[:5])}) with {n} "
@@ -191,24 +249,29 @@ class StoreCore:
             }
 
     def runs_list(self) -> list[dict[str, Any]]:
-        """Every run the store holds, with counts (files are counted, not read back)."""
+        """Every run the store holds, with counts (files are counted, not read back). ``scope``:
+        ``shards`` (counts of this worker's primary shards: a client adds the workers' up) or ``file``
+        (the whole run file, shared by the workers: a client takes one)."""
         out = []
         with self.lock:
             for run in self.store.known_runs():
                 rs = self.store.runs.get(run)
                 if rs is not None:
-                    sm = rs.summary()
+                    sel = self._answered(rs)
+                    sm = rs.summary(sel)
                     out.append(
                         {
                             "run": run,
                             "logs": sm["logs"],
-                            "verdicts": _stored_verdicts(rs),
-                            "frames": sum(len(st.frames_seen) for st in rs.logs.values()),
+                            "verdicts": rs.stored_verdicts(sel),
+                            "frames": rs.frames_seen(),
                             "steps": sm["steps"],
                             "verified": sm["verified"],
                             "missing": sm["missing"],
                             "ended": sm["ended"],
                             "rejected_untrusted": sm["rejected_untrusted"],
+                            "scope": "shards",
+                            "shards": sorted(sel) if sel is not None else None,
                         }
                     )
                     continue
@@ -225,6 +288,7 @@ class StoreCore:
                         **counts,
                         "logs": [r.log for r in rows],
                         "ended": bool(rows) and all(r.ended for r in rows),
+                        "scope": "file",
                     }
                 )
         return out
@@ -242,14 +306,30 @@ class StoreCore:
             rs = self.store.run(run, create=False)
             if rs is None:
                 raise KeyError(f"run {run!r} is not known to this store")
+            merge = params.get("by_shard") == "1"
+            sel = self._answered(rs)
             if what == "summary" and not rest:
-                return json.dumps(rs.summary()).encode()
+                doc = rs.summary(sel)
+                if merge:
+                    doc.update(self._shard_doc(rs))
+                    doc["by_shard"] = rs.by_shard(doc["held_shards"])
+                    doc["latency_hist"] = rs.latency_hist(sel)
+                return json.dumps(doc).encode()
             if what == "pairs" and not rest:
                 return json.dumps([pair_id(*p) for p in rs.pairs()]).encode()
             if what == "missing" and not rest:
                 limit = _int_param(params, "limit", 10_000)
-                miss = rs.missing(limit)  # kept as verdicts come: costs what is missing, not the run
-                return json.dumps({"count": rs.missing_count(), "steps": [list(m) for m in miss]}).encode()
+                if merge:  # every held shard's steps, and per shard what chooses among replicas
+                    held = self._shard_doc(rs)
+                    miss = rs.missing(limit, held["held_shards"])
+                    held["by_shard"] = {
+                        s: [d["missing"], d["verified"], d["steps"], d["taken_over"], d["lost"]]
+                        for s, d in rs.by_shard(held["held_shards"]).items()
+                    }
+                    held.update(count=rs.missing_count(sel), steps=[list(m) for m in miss])
+                    return json.dumps(held).encode()
+                miss = rs.missing(limit, sel)  # kept as verdicts come: costs what is missing, not the run
+                return json.dumps({"count": rs.missing_count(sel), "steps": [list(m) for m in miss]}).encode()
             if what in ("latest", "history") and len(rest) == 3:
                 log = rest[0]
                 try:
@@ -259,7 +339,7 @@ class StoreCore:
                         f"pair must be LOG/EGO/OTHER with integer ids, got {'/'.join(rest)!r}"
                     ) from None
                 if what == "latest":
-                    v = rs.latest.get((log, ego, other))
+                    v = rs.latest(log, ego, other)
                     if v is None:
                         raise KeyError(f"no verdict for {pair_id(log, ego, other)} in run {run!r}")
                     return v.to_wire()
@@ -267,7 +347,7 @@ class StoreCore:
                 hist = [v.to_wire() for v in rs.history(log, ego, other) if v.seq > since]
                 if (
                     not hist
-                    and (log, ego, other) not in rs.latest
+                    and rs.latest(log, ego, other) is None
                     and (ego, other) not in {p for st in rs.logs.values() for p in st.pairs}
                 ):
                     raise KeyError(f"pair {pair_id(log, ego, other)} is not part of run {run!r}")
@@ -275,10 +355,6 @@ class StoreCore:
         raise ValueError(
             f"unknown verdict store query {key!r} (summary, pairs, missing, latest/L/E/O, history/L/E/O)"
         )
-
-
-def _stored_verdicts(rs: RunStore) -> int:
-    return sum(st.n_verified for st in rs.logs.values()) + rs.duplicates
 
 
 def _int_param(params: dict[str, str], name: str, default: int) -> int:
@@ -317,6 +393,22 @@ class TrustGate:
             return gone is not None and t - gone <= self.grace_s
 
 
+def replica_shards(worker: str, workers: Iterable[str], n_shards: int, replicas: int) -> frozenset[int]:
+    """The shards ``worker`` stores: those whose top-``replicas`` rendezvous owners among ``workers``
+    (``keys.owner`` order; ``worker`` added if missing) include it. ``replicas`` 1 = the shards it owns."""
+    ws = set(workers) | {worker}
+    out = set()
+    for s in range(n_shards):
+        rest = set(ws)
+        for _ in range(min(int(replicas), len(ws))):
+            o = keys.owner(s, rest)
+            if o == worker:
+                out.add(s)
+                break
+            rest.discard(o)
+    return frozenset(out)
+
+
 def create_service(cfg: Config, worker: str | None = None, session: zenoh.Session | None = None) -> Service:
     """The store as a ``common.service.Service``."""
     from nabrt.common import messages
@@ -330,7 +422,9 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
     class _Svc(Service):
         def setup(self) -> None:
             db = VerdictDB(cfg.verdicts_root()) if vc.durable else None
-            self.core = StoreCore(db=db)
+            self.replicas = max(1, int(getattr(vc, "replicas", 1)))
+            self.core = StoreCore(db=db, n_shards=cfg.service.n_shards, worker=self.worker)
+            self.core.replicas = self.replicas
             self.gate = TrustGate(vc.trust_grace_s)
             self._held: deque[tuple[float, Verdict, bytes]] = deque()
             self._held_lock = threading.Lock()
@@ -338,11 +432,27 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             if vc.trust == "live_arbiter":
                 self._arbiters = zr.LivenessTracker(self.session, "arbiter", on_change=self.gate.update)
                 self.gate.update(self._arbiters.workers())
-            # queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
-            # path busy under load lost its session (and every frame and verdict in flight)
-            # every shard (the store is a full replica): every frame, the verdicts in batches
-            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
-            self.subscribe(keys.all_runs("verdict"), self._on_verdict, name="verdicts", queued=True)
+            # Sharded like the other stages: the plan and verdict batches of the held shards only
+            # (queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
+            # path busy under load lost its session). The expected pair-steps come from the shards'
+            # PlanBatch.pairs; a PlanBatch without them (an older message version) leaves the frames.
+            self.plan_pairs = "pairs" in {f.name for f in dataclasses.fields(messages.PlanBatch)}
+            self._shard_subs: dict[tuple[str, int], Any] = {}
+            self._shard_linger: dict[tuple[str, int], float] = {}
+            self._subs_lock = threading.RLock()
+            self._held_shards: frozenset[int] = frozenset()
+            if self.plan_pairs:
+                self.subscribe_messages(
+                    keys.all_runs("control"),
+                    messages.RunControl,
+                    self.core.on_control,
+                    name="control",
+                    queued=True,
+                )
+            else:
+                self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
+            self._inputs.update(("plan", "verdicts"))  # the base's traffic.by_input names
+            self._follow_shards(self.live_workers(), self.owned_shards(), initial=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
             self.queryable(keys.all_runs("claim"), self._on_claim, name="claim")
             self.queryable(keys.verdict_runs(), self._on_runs, name="runs")
@@ -353,9 +463,99 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             if db is not None:
                 _log.info("verdict store %s: databases in %s", self.worker, db.root)
 
+        # -- the held shards' batches -----------------------------------------------------------
+        def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
+            self._follow_shards(workers, owned)
+
+        def _follow_shards(
+            self, workers: frozenset[str], owned: frozenset[int], initial: bool = False
+        ) -> None:
+            held = replica_shards(self.worker, workers, cfg.service.n_shards, self.replicas)
+            now = time.monotonic()
+            with self._subs_lock:
+                gained = held - self._held_shards
+                self._held_shards = held
+                kinds = ("plan", "verdict") if self.plan_pairs else ("verdict",)
+                for kind in kinds:
+                    for shard in held:
+                        self._shard_linger.pop((kind, shard), None)
+                        if (kind, shard) not in self._shard_subs:
+                            self._shard_subs[(kind, shard)] = self._declare_shard_sub(kind, shard)
+                for k in self._shard_subs:
+                    if k[1] not in held:  # still taken a moment: the verdicts of steps handed over
+                        self._shard_linger.setdefault(k, now + LINGER_S)
+                self.stats.set("held_shards", len(held))
+                self.stats.set("shard_subscribers", len(self._shard_subs))
+            self.core.set_shards(held, owned)
+            if gained and not initial:
+                threading.Thread(
+                    target=self._take_over, args=(gained,), daemon=True, name="verdicts-takeover"
+                ).start()
+
+        def _take_over(self, gained: frozenset[int]) -> None:
+            try:
+                n = self.core.take_over(gained)
+                self.stats.incr("takeover_verdicts_read", n)
+                _log.info(
+                    "verdict store %s: took over shards %s (%d verdicts read back)",
+                    self.worker,
+                    sorted(gained),
+                    n,
+                )
+            except Exception:
+                _log.exception("verdict store %s: takeover of shards %s failed", self.worker, sorted(gained))
+                self.stats.incr("takeover_errors")
+
+        def _declare_shard_sub(self, kind: str, shard: int) -> Any:
+            import zenoh
+
+            work = self._ensure_work()
+            stats = self.stats
+            endpoint, handler = ("plan", self._on_plan) if kind == "plan" else ("verdicts", self._on_verdict)
+            put_kind = zenoh.SampleKind.PUT
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                if sample.kind != put_kind:
+                    return
+                stats.incr("msgs_received")
+                work.put((endpoint, handler, str(sample.key_expr), sample.payload.to_bytes()))
+
+            return self.session.declare_subscriber(
+                keys.shard_stream(kind, shard), zenoh.handlers.Callback(on_sample, indirect=False)
+            )
+
+        def _expire_shard_subs(self) -> None:
+            now = time.monotonic()
+            with self._subs_lock:
+                for k in [k for k, t in self._shard_linger.items() if t <= now]:
+                    del self._shard_linger[k]
+                    sub = self._shard_subs.pop(k, None)
+                    if sub is not None:
+                        try:
+                            sub.undeclare()
+                        except Exception:
+                            pass
+                self.stats.set("shard_subscribers", len(self._shard_subs))
+
+        def _on_plan(self, _key: str, payload: bytes) -> None:
+            b = messages.PlanBatch.from_wire(payload)
+            if b.n_shards != cfg.service.n_shards:
+                raise messages.MessageError(
+                    f"PlanBatch: n_shards {b.n_shards} differs from this store's {cfg.service.n_shards}"
+                )
+            try:
+                self.core.on_steps(b.run, b.log, b.seq, b.shard, b.pairs)
+            except ValueError as exc:
+                self.stats.incr("steps_refused")
+                raise messages.MessageError(str(exc)) from None
+
         def _on_verdict(self, _key: str, payload: bytes) -> None:
             msg = messages.decode(payload)
             if isinstance(msg, messages.VerdictBatch):  # an arbiter's verdicts of one shard at one frame
+                if msg.n_shards != cfg.service.n_shards:
+                    raise messages.MessageError(
+                        f"VerdictBatch: n_shards {msg.n_shards} differs from this store's {cfg.service.n_shards}"
+                    )
                 bad = []
                 for v in msg.verdicts:
                     try:
@@ -429,6 +629,8 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                     if self._held:
                         self._release_held()
                     self.core.flush_if_due(vc.commit_ms)
+                    if self._shard_linger:
+                        self._expire_shard_subs()
                 except Exception:
                     _log.exception("verdict store housekeeping failed")
                     self.stats.incr("housekeeping_errors")
@@ -438,6 +640,14 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core.flush_if_due(vc.commit_ms)
 
         def teardown(self) -> None:
+            with self._subs_lock:
+                for sub in self._shard_subs.values():
+                    try:
+                        sub.undeclare()
+                    except Exception:
+                        pass
+                self._shard_subs.clear()
+                self._shard_linger.clear()
             if self._arbiters is not None:
                 self._arbiters.close()
             self._house.join(timeout=5.0)
@@ -483,6 +693,9 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 "runs": list(core.store.runs),
                 "db_dir": str(db.root) if db is not None else None,
                 "trust": vc.trust,
+                "replicas": self.replicas,
+                "held_shards": sorted(self._held_shards),
+                "expected_from": "plan batches" if self.plan_pairs else "frames",
             }
 
     return _Svc(cfg, "verdicts", worker, session=session)
