@@ -12,6 +12,7 @@ tree ``nabrt`` imports from, so a before/after comparison runs it once from each
 Usage::
 
     .venv/bin/python benchmarks/bench_transport.py --cache-dir DIR --workers 1,2 --out FILE.json
+    .venv/bin/python benchmarks/bench_transport.py --hops --out FILE.json   # put/get latency per QoS
 """
 
 from __future__ import annotations
@@ -213,9 +214,160 @@ def run_w(args: argparse.Namespace, w: int) -> dict[str, Any]:
     }
 
 
+# -- hop latency: one put or one get through the router, per QoS, at a real-time rate ---------------
+HOP_VARIANTS = {
+    # name: (priority, express) with congestion control BLOCK, as the presets of zenoh_runtime.qos
+    "data": ("DATA", False),
+    "data_high": ("DATA_HIGH", False),
+    "data_high_express": ("DATA_HIGH", True),
+    "interactive_high": ("INTERACTIVE_HIGH", False),
+    "interactive_high_express": ("INTERACTIVE_HIGH", True),
+}
+
+
+def _hop_router(ep: str, stop: Any) -> None:
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+
+    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep]})
+    with zr.EmbeddedRouter(cfg):
+        stop.wait()
+
+
+def _hop_peer(ep: str, ready: Any, stop: Any) -> None:
+    """The far side: notes each ping's one-way delay (CLOCK_MONOTONIC, stamped by the sender) and
+    answers gets with their payload; ``bench/hop/results`` gives the delays as JSON."""
+    import struct
+
+    import zenoh
+
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+
+    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep]})
+    got: dict[str, list[float]] = {}
+    with zr.open_session(cfg, "client", wait_s=20) as s:
+
+        def on_ping(sample: Any) -> None:
+            (t,) = struct.unpack_from("d", sample.payload.to_bytes())
+            got.setdefault(str(sample.key_expr).rsplit("/", 1)[1], []).append(time.monotonic() - t)
+
+        def on_query(q: Any) -> None:
+            with q:
+                q.reply(q.key_expr, q.payload.to_bytes() if q.payload is not None else b"")
+
+        def on_results(q: Any) -> None:
+            with q:
+                q.reply(q.key_expr, json.dumps(got))
+
+        subs = [
+            s.declare_subscriber("bench/hop/ping/*", zenoh.handlers.Callback(on_ping, indirect=False)),
+            s.declare_queryable("bench/hop/echo", on_query),
+            s.declare_queryable("bench/hop/results", on_results),
+        ]
+        ready.set()
+        stop.wait()
+        del subs
+
+
+def run_hops(args: argparse.Namespace) -> dict[str, Any]:
+    """One-way put delay (sender → router → subscriber process) and get round trip (client → router →
+    queryable process → back), per QoS variant and payload size, at ``--hop-rate`` Hz (a real-time
+    replay's regime: few messages, latency matters) and in bursts of ``--hop-burst`` back-to-back puts
+    (one frame's batches). Each variant in its own block, the blocks interleaved over ``--hop-rounds``."""
+    import struct
+
+    import numpy as np
+    import zenoh
+
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+
+    ctx = zr.mp_context()
+    ep = zr.free_endpoint()
+    stop, ready = ctx.Event(), ctx.Event()
+    router = ctx.Process(target=_hop_router, args=(ep, stop), daemon=True)
+    router.start()
+    peer = ctx.Process(target=_hop_peer, args=(ep, ready, stop), daemon=True)
+    peer.start()
+    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep]})
+    out: dict[str, Any] = {"rate_hz": args.hop_rate, "burst": args.hop_burst, "rounds": args.hop_rounds}
+    gets: dict[str, list[float]] = {}
+    try:
+        with zr.open_session(cfg, "client", wait_s=20) as s:
+            if not ready.wait(60):
+                raise RuntimeError("the hop peer did not start")
+            time.sleep(0.5)
+            sizes = [int(x) for x in args.hop_sizes.split(",")]
+            pubs = {}
+            for name, (prio, express) in HOP_VARIANTS.items():
+                for size in sizes:
+                    pubs[(name, size)] = s.declare_publisher(
+                        f"bench/hop/ping/{name}-{size}",
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        priority=getattr(zenoh.Priority, prio),
+                        express=express,
+                    )
+            time.sleep(0.5)
+            period = 1.0 / args.hop_rate
+            for _ in range(args.hop_rounds):
+                for (name, size), pub in pubs.items():
+                    pad = b"\0" * max(0, size - 8)
+                    for i in range(args.hop_n):
+                        if i % 2:  # every other tick a burst (one frame's batches), else one put
+                            for _ in range(args.hop_burst):
+                                pub.put(struct.pack("d", time.monotonic()) + pad)
+                        else:
+                            pub.put(struct.pack("d", time.monotonic()) + pad)
+                        prio, express = HOP_VARIANTS[name]
+                        t0 = time.monotonic()
+                        for r in s.get(
+                            "bench/hop/echo",
+                            payload=pad or b"x",
+                            timeout=5.0,
+                            congestion_control=zenoh.CongestionControl.BLOCK,
+                            priority=getattr(zenoh.Priority, prio),
+                            express=express,
+                        ):
+                            if r.ok is None:
+                                raise RuntimeError("echo get failed")
+                        gets.setdefault(f"{name}-{size}", []).append(time.monotonic() - t0)
+                        time.sleep(max(0.0, period - (time.monotonic() - t0)))
+            time.sleep(0.5)
+            (res,) = [r.ok.payload.to_bytes() for r in s.get("bench/hop/results", timeout=5.0)]
+            puts = json.loads(res)
+    finally:
+        stop.set()
+        peer.join(10)
+        router.join(10)
+
+    def pct(xs: list[float]) -> dict[str, Any]:
+        a = 1000 * np.asarray(xs)
+        return {
+            "n": int(a.size),
+            "p50_ms": round(float(np.percentile(a, 50)), 3),
+            "p99_ms": round(float(np.percentile(a, 99)), 3),
+            "max_ms": round(float(a.max()), 3),
+        }
+
+    out["put_one_way"] = {k: pct(v) for k, v in sorted(puts.items())}
+    out["get_round_trip"] = {k: pct(v) for k, v in sorted(gets.items())}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--cache-dir", required=True)
+    ap.add_argument("--cache-dir", default=None, help="the BRT cache (the service runs; not --hops)")
+    ap.add_argument(
+        "--hops",
+        action="store_true",
+        help="only the hop latencies: one put / one get through a router per QoS variant and size",
+    )
+    ap.add_argument("--hop-rate", type=float, default=50.0, help="--hops: ticks per second")
+    ap.add_argument("--hop-n", type=int, default=40, help="--hops: ticks per variant and round")
+    ap.add_argument("--hop-burst", type=int, default=20, help="--hops: puts in a burst tick")
+    ap.add_argument("--hop-rounds", type=int, default=3, help="--hops: interleaved rounds")
+    ap.add_argument("--hop-sizes", default="200,4000", help="--hops: payload bytes")
     ap.add_argument("--profile", default="demo", choices=("demo", "tiny"))
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--log", default=str(LOG))
@@ -235,6 +387,18 @@ def main() -> int:
         "uptime_before": Path("/proc/loadavg").read_text().strip(),
         "runs": [],
     }
+    if args.hops:
+        doc["hops"] = run_hops(args)
+        for kind in ("put_one_way", "get_round_trip"):
+            for k, v in doc["hops"][kind].items():
+                print(f"{kind:15s} {k:32s} {v}", flush=True)
+        doc["uptime_after"] = Path("/proc/loadavg").read_text().strip()
+        print("load", doc["uptime_before"], "->", doc["uptime_after"])
+        if args.out:
+            Path(args.out).write_text(json.dumps(doc, indent=2))
+        return 0
+    if not args.cache_dir:
+        ap.error("--cache-dir is required (except with --hops)")
     for w in [int(x) for x in args.workers.split(",")]:
         r = run_w(args, w)
         print(json.dumps(r), flush=True)
