@@ -152,7 +152,15 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
     "reachability": _RUNTIME + ((_SERVE, (keys.lookup(keys.ANY), _LOOKUP_WORKERS)),),
     "verdicts": _RUNTIME
     + (
-        (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("verdict"))),
+        (
+            _SUB,
+            (
+                keys.all_runs("frames"),
+                keys.all_runs("control"),
+                keys.all_runs("plan"),
+                keys.all_runs("verdict"),
+            ),
+        ),
         (_SERVE, (keys.all_runs("verdicts"), keys.all_runs("claim"), keys.verdict_runs())),
     ),
     "reader": (
