@@ -287,9 +287,13 @@ class ProfileFamilies:
             or np.any((idx < 0) | (idx >= len(self.family_of)))
         ):
             return (FULL,)
-        fams = self.family_of[idx]
-        _, first = np.unique(fams, return_index=True)
-        return tuple(self.entry_id(int(fams[i])) for i in sorted(first))
+        ids = self._entry_ids
+        fams = dict.fromkeys(self.family_of[idx].tolist())  # first-use order
+        return tuple(ids[f] if 0 <= f < len(ids) else self.entry_id(f) for f in fams)
+
+    @functools.cached_property
+    def _entry_ids(self) -> tuple[str, ...]:
+        return tuple(self.entry_id(k) for k in range(self.n_families))
 
 
 def build_families(

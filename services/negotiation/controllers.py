@@ -49,6 +49,7 @@ import numpy as np
 from nabrt.brt_cache.profile_bands import quadratic_range_on as _range_on
 from nabrt.brt_cache.profile_bands import unit_coefficients
 from nabrt.common.config import Config
+from nabrt.services.negotiation import kernel as _kernel
 
 __all__ = [
     "ControllerSet",
@@ -151,31 +152,51 @@ class ControllerSet:
         after it with a positive command, at or before the true one. ``rows`` picks controllers.
         """
         coef = self.coeffs_mps2 if rows is None else self.coeffs_mps2[np.asarray(rows, dtype=np.int64)]
-        T = self.horizon_s
         v0 = max(float(v0_mps), 0.0)
-        lo, hi = _range(coef, T)
-        # speed(tau) >= v0 + tau min(a): a controller with v0 + T min(a) > 0 never stops (its whole range)
-        may_stop = np.nonzero(v0 + T * np.minimum(lo, 0.0) <= 0.0)[0]
-        if may_stop.size == 0:
-            return np.stack([lo, hi], axis=1)
-        c = coef[may_stop]
-        tau = np.linspace(0.0, T, _STOP_GRID)
-        c0, c1, c2 = c[:, :1], c[:, 1:2], c[:, 2:3]
-        speed = v0 + tau * (c0 + tau * (c1 / 2.0 + tau * c2 / 3.0))  # (S, G), before any stop
-        stopped = speed <= 0.0
-        i_stop = np.where(stopped.any(axis=1), stopped.argmax(axis=1), _STOP_GRID - 1)
-        t_stop = tau[i_stop]
-        after = (np.arange(_STOP_GRID)[None, :] >= i_stop[:, None]) & ((c0 + tau * (c1 + tau * c2)) > 0.0)
-        has_go = after.any(axis=1)
-        t_go = np.where(has_go, tau[np.maximum(after.argmax(axis=1) - 1, 0)], T)
-        slo, shi = _range_on(c, np.zeros(len(c)), t_stop)
-        lo_go, hi_go = _range_on(c, t_go, np.full(len(c), T))
-        slo = np.where(has_go, np.minimum(slo, lo_go), slo)
-        shi = np.where(has_go, np.maximum(shi, hi_go), shi)
-        stands = t_go > t_stop + 1e-12  # some time at rest under a braking command
-        lo[may_stop] = np.where(stands, np.minimum(slo, 0.0), slo)
-        hi[may_stop] = shi
+        if _kernel.available():  # the same operations, compiled (tests/test_negotiation_fast.py)
+            return _kernel.acting_intervals(coef, self.horizon_s, v0, _stop_grid(self.horizon_s))
+        return _acting_intervals_reference(coef, self.horizon_s, v0)
+
+
+def _stop_grid(horizon_s: float) -> np.ndarray:
+    """``np.linspace(0, T, _STOP_GRID)``, made once per horizon (read-only)."""
+    g = _STOP_GRIDS.get(horizon_s)
+    if g is None:
+        g = np.linspace(0.0, horizon_s, _STOP_GRID)
+        g.setflags(write=False)
+        _STOP_GRIDS[horizon_s] = g
+    return g
+
+
+_STOP_GRIDS: dict[float, np.ndarray] = {}
+
+
+def _acting_intervals_reference(coef: np.ndarray, T: float, v0: float) -> np.ndarray:
+    """The numpy form of :meth:`ControllerSet.acting_intervals` (``v0`` already >= 0): the oracle
+    of the compiled one, and the path without numba."""
+    lo, hi = _range(coef, T)
+    # speed(tau) >= v0 + tau min(a): a controller with v0 + T min(a) > 0 never stops (its whole range)
+    may_stop = np.nonzero(v0 + T * np.minimum(lo, 0.0) <= 0.0)[0]
+    if may_stop.size == 0:
         return np.stack([lo, hi], axis=1)
+    c = coef[may_stop]
+    tau = np.linspace(0.0, T, _STOP_GRID)
+    c0, c1, c2 = c[:, :1], c[:, 1:2], c[:, 2:3]
+    speed = v0 + tau * (c0 + tau * (c1 / 2.0 + tau * c2 / 3.0))  # (S, G), before any stop
+    stopped = speed <= 0.0
+    i_stop = np.where(stopped.any(axis=1), stopped.argmax(axis=1), _STOP_GRID - 1)
+    t_stop = tau[i_stop]
+    after = (np.arange(_STOP_GRID)[None, :] >= i_stop[:, None]) & ((c0 + tau * (c1 + tau * c2)) > 0.0)
+    has_go = after.any(axis=1)
+    t_go = np.where(has_go, tau[np.maximum(after.argmax(axis=1) - 1, 0)], T)
+    slo, shi = _range_on(c, np.zeros(len(c)), t_stop)
+    lo_go, hi_go = _range_on(c, t_go, np.full(len(c), T))
+    slo = np.where(has_go, np.minimum(slo, lo_go), slo)
+    shi = np.where(has_go, np.maximum(shi, hi_go), shi)
+    stands = t_go > t_stop + 1e-12  # some time at rest under a braking command
+    lo[may_stop] = np.where(stands, np.minimum(slo, 0.0), slo)
+    hi[may_stop] = shi
+    return np.stack([lo, hi], axis=1)
 
 
 def controller_set(

@@ -363,6 +363,81 @@ def _rollouts(v0, lo, width, unit_tm, dt, v_max, v, s, a):  # pragma: no cover -
                 x = y
 
 
+@_inline
+def _range_on1(c0, c1, c2, t0, t1):  # pragma: no cover - compiled
+    """``profile_bands.quadratic_range_on`` of one quadratic, in its operations and order."""
+    a0 = c0 + c1 * t0 + c2 * t0 * t0
+    a1 = c0 + c1 * t1 + c2 * t1 * t1
+    if abs(c2) > 1e-15:
+        tv = -c1 / (2.0 * c2)
+    else:
+        tv = t0
+    if tv > t0 and tv < t1:
+        av = c0 + c1 * tv + c2 * tv * tv
+    else:
+        av = a0
+    lo = a0 if a0 < a1 else a1
+    lo = lo if lo < av else av
+    hi = a0 if a0 > a1 else a1
+    hi = hi if hi > av else av
+    return lo, hi
+
+
+@_jit()
+def _acting_intervals(coef, T, v0, tau, out):  # pragma: no cover - compiled
+    """``controllers.ControllerSet.acting_intervals`` (the numpy reference there), per controller,
+    in the same operations and order: bit for bit the same (no fused multiply-adds: numba leaves
+    them out without fastmath). ``tau`` the stop grid (``np.linspace(0, T, G)``), ``out`` (K, 2)."""
+    K = coef.shape[0]
+    G = tau.shape[0]
+    for k in range(K):
+        c0 = coef[k, 0]
+        c1 = coef[k, 1]
+        c2 = coef[k, 2]
+        lo, hi = _range_on1(c0, c1, c2, 0.0, T)
+        m = lo if lo < 0.0 else 0.0
+        if not (v0 + T * m <= 0.0):  # never stops: the whole range
+            out[k, 0] = lo
+            out[k, 1] = hi
+            continue
+        h1 = c1 / 2.0
+        i_stop = G - 1
+        for g in range(G):
+            t = tau[g]
+            if v0 + t * (c0 + t * (h1 + t * c2 / 3.0)) <= 0.0:
+                i_stop = g
+                break
+        t_stop = tau[i_stop]
+        i_go = -1
+        for g in range(i_stop, G):
+            t = tau[g]
+            if c0 + t * (c1 + t * c2) > 0.0:
+                i_go = g
+                break
+        has_go = i_go >= 0
+        t_go = tau[i_go - 1 if i_go - 1 > 0 else 0] if has_go else T
+        slo, shi = _range_on1(c0, c1, c2, 0.0, t_stop)
+        if has_go:
+            lo_go, hi_go = _range_on1(c0, c1, c2, t_go, T)
+            slo = slo if slo < lo_go else lo_go
+            shi = shi if shi > hi_go else hi_go
+        if t_go > t_stop + 1e-12:  # some time at rest under a braking command
+            slo = slo if slo < 0.0 else 0.0
+        out[k, 0] = slo
+        out[k, 1] = shi
+
+
+def acting_intervals(coef: np.ndarray, horizon_s: float, v0_mps: float, tau: np.ndarray) -> np.ndarray:
+    """(K, 2) acting ranges of the quadratics ``coef`` (K, 3) from speed ``v0_mps`` (already >= 0)
+    on the stop grid ``tau``: ``ControllerSet.acting_intervals``, compiled."""
+    if not _HAVE_NUMBA:
+        raise RuntimeError("the compiled acting intervals need numba")
+    c = np.ascontiguousarray(coef, np.float64)
+    out = np.empty((c.shape[0], 2))
+    _acting_intervals(c, float(horizon_s), float(v0_mps), np.ascontiguousarray(tau, np.float64), out)
+    return out
+
+
 def speed_profiles(
     v0_mps: np.ndarray, lo: np.ndarray, width: np.ndarray, unit_tm: np.ndarray, dt_s: float, v_max_mps: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -246,6 +246,10 @@ class NegotiationModel:
         self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s, self.seed + 1)
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
+        # the fixed set Pi over the full bound (profile bands), made once: every step's set shares it
+        self._fixed = controller_set(self.a_h_limits, self.n, self.horizon_s, self.dt_s, self.seed)
+        self._fixed.coeffs_mps2.setflags(write=False)
+        self._coeffs_by_bound: dict[tuple[float, float], np.ndarray] = {}  # eq. 9's regenerated sets
         self._unit_tm = np.ascontiguousarray(unit.profiles().T)  # (N+1, K): lo + (hi - lo) u
         fits = nego_kernel.available() and nego_kernel.kernel_matches(
             FEATURES, OWN_FEATURES, (self.weights.human, self.weights.robot)
@@ -269,7 +273,7 @@ class NegotiationModel:
         bound = clip_bound(a_bound_mps2, self.a_h_limits)
         if self.families is None:
             return controller_set(bound, self.n, self.horizon_s, self.dt_s, self.seed)
-        fixed = controller_set(self.a_h_limits, self.n, self.horizon_s, self.dt_s, self.seed)
+        fixed = self._fixed
         return ControllerSet(fixed.coeffs_mps2, fixed.horizon_s, fixed.dt_s, fixed.bound_mps2, bound)
 
     def _human_start(self, human: HumanInput) -> tuple[Polyline, float, float]:
@@ -672,46 +676,144 @@ class NegotiationModel:
         A pair may appear once per batch (its steps must be in time order across batches).
         """
         outs: list[NegotiationOut | None] = [None] * len(items)
-        todo: list[tuple[int, int, float]] = []
+        rest: list[int] = []
         seen: set[int] = set()
-        for i, (pair, timestamp_ms, human, _plan, _obs) in enumerate(items):
-            if id(pair) in seen:
+        for i, item in enumerate(items):
+            pair = item[0]
+            if id(pair) in seen:  # before any step of the batch (the belief it reports)
                 outs[i] = self._degraded(pair, "pair appears twice in one batch")
                 continue
             seen.add(id(pair))
+            rest.append(i)
+        for i, out in zip(rest, self.step_sequence([tuple(items[i]) for i in rest])):
+            outs[i] = out
+        return outs  # type: ignore[return-value]
+
+    def step_sequence(self, entries: Sequence[tuple[Any, ...]]) -> list[NegotiationOut]:
+        """Pair-steps in order, a pair any number of times (its steps in time order): each entry
+        ``(pair, timestamp_ms, human, plan, observed)``, or ``(pair, reason)`` for a step already
+        known to be degraded (it still takes its place in the pair's sequence). Same results as
+        ``step`` on each entry in order; the games of all entries are one :meth:`games` call and
+        Algorithm 1 of all of them one vectorised selection."""
+        n = len(entries)
+        outs: list[NegotiationOut | None] = [None] * n
+        pre: list[tuple[int | None, float | None, str]] = [(None, None, "")] * n
+        todo: list[int] = []
+        for i, e in enumerate(entries):
+            if len(e) == 2:
+                pre[i] = (None, None, str(e[1]))
+                continue
+            _pair, timestamp_ms, human = e[0], e[1], e[2]
             try:
                 ts = int(timestamp_ms)
             except (TypeError, ValueError):
-                outs[i] = self._degraded(pair, f"bad timestamp {timestamp_ms!r}")
+                pre[i] = (None, None, f"bad timestamp {timestamp_ms!r}")
                 continue
+            try:
+                omega = _omega_max(human.omega_bound_radps)
+            except (ValueError, TypeError, AttributeError) as exc:
+                pre[i] = (ts, None, f"bad input: {exc}")
+                continue
+            pre[i] = (ts, omega, "")
+            todo.append(i)
+        games = self.games([(entries[i][2], entries[i][3]) for i in todo]) if todo else []
+        game_of: dict[int, GameOut | Exception] = dict(zip(todo, games))
+        chosen: list[tuple[int, float, GameOut, float, bool, int]] = []
+        for i, e in enumerate(entries):  # in order: the checks and beliefs depend on the pair's past
+            pair = e[0]
+            ts_i, omega_i, reason = pre[i]
+            if ts_i is None:
+                outs[i] = self._degraded(pair, reason)
+                continue
+            ts = ts_i
             if pair.last_timestamp_ms is not None and ts <= pair.last_timestamp_ms:
                 outs[i] = self._degraded(
                     pair, f"time went backwards or repeated: {ts} ms after {pair.last_timestamp_ms} ms"
                 )
                 continue
-            try:
-                omega = _omega_max(human.omega_bound_radps)
-            except (ValueError, TypeError, AttributeError) as exc:
-                outs[i] = self._degraded(pair, f"bad input: {exc}")
+            if omega_i is None:
+                outs[i] = self._degraded(pair, reason)
                 continue
-            todo.append((i, ts, omega))
-        games = self.games([(items[i][2], items[i][3]) for i, _, _ in todo]) if todo else []
-        for (i, ts, omega), g in zip(todo, games):
-            pair, _, _, _, observed = items[i]
+            omega = omega_i
+            g = game_of[i]
             if isinstance(g, Exception):
                 outs[i] = self._degraded(pair, f"bad input: {g}")
                 continue
             if not (np.all(np.isfinite(g.p_follower)) and np.all(np.isfinite(g.p_leader))):
                 outs[i] = self._degraded(pair, "policies are not finite (check the weights card)")
                 continue
-            updated, k_obs = self._update_belief(pair, ts, observed)
+            updated, k_obs = self._update_belief(pair, ts, e[4])
             self._store(pair, ts, g)
-            b = pair.belief_leader
-            p = b * g.p_leader + (1.0 - b) * g.p_follower
-            kept, mass, entries, iv = self.select(p, g.controllers, omega, g.human_v0_mps)
             pair.n_steps += 1
-            outs[i] = NegotiationOut(b, kept, mass, entries, iv, "", updated, k_obs, g)
+            chosen.append((i, pair.belief_leader, g, omega, updated, k_obs))
+        for (i, b, g, _, updated, k_obs), (kept, mass, ents, iv) in zip(chosen, self._select_many(chosen)):
+            outs[i] = NegotiationOut(b, kept, mass, ents, iv, "", updated, k_obs, g)
         return outs  # type: ignore[return-value]
+
+    def _select_many(
+        self, chosen: Sequence[tuple[int, float, GameOut, float, bool, int]]
+    ) -> list[tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]]:
+        """``select`` of every chosen step, P = b P_l + (1 - b) P_f: the fixed sets' (profile
+        bands) in one vectorised pass with the same operations per row, the others one by one."""
+        res: list[Any] = [None] * len(chosen)
+        rows: list[int] = []
+        for r, (_, b, g, omega, _, _) in enumerate(chosen):
+            if g.controllers.filter_bound_mps2 is not None and self.families is not None:
+                rows.append(r)
+            else:
+                p = b * g.p_leader + (1.0 - b) * g.p_follower
+                res[r] = self.select(p, g.controllers, omega, g.human_v0_mps)
+        if not rows:
+            return res
+        fam = self.families
+        assert fam is not None
+        R = len(rows)
+        K = chosen[rows[0]][2].p_leader.shape[0]
+        if any(chosen[r][2].p_leader.shape[0] != K for r in rows):  # cannot happen: one model, one K
+            for r in rows:
+                _, b_r, g, omega, _, _ = chosen[r]
+                res[r] = self._select_families(
+                    b_r * g.p_leader + (1.0 - b_r) * g.p_follower, g.controllers, omega, g.human_v0_mps
+                )
+            return res
+        bl = np.array([chosen[r][1] for r in rows])
+        pl = np.stack([chosen[r][2].p_leader for r in rows])
+        pf = np.stack([chosen[r][2].p_follower for r in rows])
+        P = bl[:, None] * pl + (1.0 - bl)[:, None] * pf
+        iv_of: dict[tuple[int, float | None], np.ndarray] = {}
+        IV = np.empty((R, K, 2))
+        lo = np.empty(R)
+        hi = np.empty(R)
+        for j, r in enumerate(rows):
+            cs = chosen[r][2].controllers
+            v0 = chosen[r][2].human_v0_mps
+            key = (id(cs.coeffs_mps2), None if v0 is None else float(v0))
+            iv = iv_of.get(key)
+            if iv is None:
+                iv = iv_of[key] = cs.intervals() if v0 is None else cs.acting_intervals(v0)
+            IV[j] = iv
+            assert cs.filter_bound_mps2 is not None
+            lo[j], hi[j] = cs.filter_bound_mps2
+        m = self.filter_margin_mps2
+        allowed = (IV[:, :, 0] >= (lo - m - 1e-9)[:, None]) & (IV[:, :, 1] <= (hi + m + 1e-9)[:, None])
+        pm = np.where(allowed, P, 0.0)
+        total = np.add.reduce(pm, axis=1)  # per row as pm[j].sum(): pairwise on contiguous rows
+        good = (total > 0.0) & np.isfinite(total) & (K == len(fam.family_of))
+        q = pm / np.where(good, total, 1.0)[:, None]
+        order = np.argsort(-q, axis=1, kind="stable")
+        csum = np.cumsum(np.take_along_axis(q, order, axis=1), axis=1)
+        hit = csum >= self.delta
+        n_kept = np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, K)
+        mass = csum[np.arange(R), n_kept - 1]
+        for j, r in enumerate(rows):
+            if not good[j]:
+                res[r] = ((), 0.0, (FULL,), np.zeros((0, 2)))
+                continue
+            kept = order[j, : n_kept[j]]
+            kept = kept[allowed[j, kept]]  # delta = 1 keeps every index; the filtered-out ones stay out
+            entries = fam.entries_for(kept, chosen[r][3])
+            res[r] = (tuple(kept.tolist()), float(min(float(mass[j]), 1.0)), entries, IV[j][kept])
+        return res
 
     # ----------------------------------------------------------------- internals
     def _degraded(self, pair: PairNegotiation, reason: str) -> NegotiationOut:
@@ -752,7 +854,13 @@ class NegotiationModel:
         if int(sel.sum()) < MIN_OBSERVATIONS:
             return False, -1
         tau = (t[sel] - start.timestamp_ms) / 1000.0
-        c = controller_set(start.bound_mps2, self.n, self.horizon_s, self.dt_s, self.seed).coeffs_mps2
+        c = self._coeffs_by_bound.get(start.bound_mps2)
+        if c is None:
+            c = controller_set(start.bound_mps2, self.n, self.horizon_s, self.dt_s, self.seed).coeffs_mps2
+            c.setflags(write=False)
+            if len(self._coeffs_by_bound) > 4096:
+                self._coeffs_by_bound.clear()
+            self._coeffs_by_bound[start.bound_mps2] = c
         acc = c[:, :1] + c[:, 1:2] * tau[None, :] + c[:, 2:3] * (tau * tau)[None, :]
         k = closest_controller(acc, a[sel])
         pair.belief_leader = update_belief(
@@ -966,37 +1074,61 @@ class NegotiationStage:
 
         What depends on one car is built once per frame: the agents by id, each other car's
         observations and ``HumanInput`` (one object, so the game shares its rollouts at once)."""
-        items, keys_, out = [], [], {}
+        entries: list[tuple[Any, ...]] = []
+        keys_ = self._entries(frame, pairs, predictions, plans, entries)
+        return self._results(frame, keys_, self.model.step_sequence(entries))
+
+    def _entries(
+        self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any, entries: list
+    ) -> list[tuple[int, int, bool]]:
+        """Append the frame's pair-steps to ``entries`` (``step_sequence``'s form: a missing input
+        is a step degraded in its place); the (ego, other, degraded already) of each, in order. A
+        pair listed twice in a frame is stepped once, where it was first listed."""
+        keys_: list[tuple[int, int, bool]] = []
+        at: dict[tuple[int, int], int] = {}
         agents = {a.track_id: a for a in frame.agents}
         humans: dict[int, HumanInput] = {}
         robots: dict[int, RobotPlan] = {}
         observations: dict[int, Observation] = {}
+        lk = log_key(frame)
+        ts = int(frame.timestamp_ms)
         for ego, other in pairs:
             ego, other = int(ego), int(other)
-            pair = self.pair_state(log_key(frame), ego, other)
+            pair = self.pair_state(lk, ego, other)
+            if (ego, other) in at:  # as the dict of results did: the last computation wins, once
+                continue
+            at[(ego, other)] = len(keys_)
             pred, plan = predictions.get(other), plans.get(ego)
             if pred is None or plan is None:
                 missing = "prediction of the other car" if pred is None else "plan of the ego"
-                res = self.model._degraded(pair, f"no {missing} for this step")
-                out[(ego, other)] = (res, None)
+                keys_.append((ego, other, True))
+                entries.append((pair, f"no {missing} for this step"))
                 continue
             try:
                 human, robot = inputs_from_messages(frame, ego, other, pred, plan, agents)
             except (ValueError, TypeError, AttributeError) as exc:
-                out[(ego, other)] = (self.model._degraded(pair, f"bad input: {exc}"), None)
+                keys_.append((ego, other, True))
+                entries.append((pair, f"bad input: {exc}"))
                 continue
+            keys_.append((ego, other, False))
             human = humans.setdefault(other, human)
             robot = robots.setdefault(ego, robot)
             obs = observations.get(other)
             if obs is None:
-                obs = observations[other] = self.history.observation(
-                    log_key(frame), other, int(frame.timestamp_ms), self.model.horizon_s
-                )
-            items.append((pair, int(frame.timestamp_ms), human, robot, obs))
-            keys_.append((ego, other))
-        for k, res in zip(keys_, self.model.step_batch(items)):
-            out[k] = (res, None)
-        for (ego, other), (res, _) in list(out.items()):
+                obs = observations[other] = self.history.observation(lk, other, ts, self.model.horizon_s)
+            entries.append((pair, ts, human, robot, obs))
+        return keys_
+
+    def _results(
+        self, frame: Any, keys_: Sequence[tuple[int, int, bool]], outs: Sequence[NegotiationOut]
+    ) -> dict[tuple[int, int], tuple[NegotiationOut, Any]]:
+        """The results by pair: those degraded for a missing input first, then the others (each in
+        the frame's order), the dict's order since the stage had it."""
+        out: dict[tuple[int, int], tuple[NegotiationOut, Any]] = {}
+        ordered = [j for j, k in enumerate(keys_) if k[2]] + [j for j, k in enumerate(keys_) if not k[2]]
+        for j in ordered:
+            ego, other, _ = keys_[j]
+            res = outs[j]
             self.counts["steps"] += 1
             self.counts["degraded"] += bool(res.degraded)
             self.counts["updates"] += bool(res.updated)
@@ -1005,6 +1137,31 @@ class NegotiationStage:
                 res.to_message(frame.run, frame.log, ego, other, frame.seq, frame.timestamp_ms),
             )
         return out
+
+    def step_many(
+        self, items: Sequence[tuple[Any, Sequence[tuple[int, int]], Any, Any]]
+    ) -> list[dict[tuple[int, int], Any]]:
+        """``step`` of many frames at once: ``items`` = ``(frame, pairs, predictions, plans)`` in
+        order (frames of several logs, or consecutive frames of one log); per item the dict that
+        ``step`` returns, identical to calling ``step`` on each in order. The games of all items are
+        one kernel call and Algorithm 1 one vectorised selection; the speeds, beliefs and checks
+        run in order (each frame is observed before its pairs' observations are read)."""
+        entries: list[tuple[Any, ...]] = []
+        spans: list[tuple[Any, list[tuple[int, int, bool]], int]] = []
+        for frame, pairs, predictions, plans in items:
+            self.observe(frame)
+            start = len(entries)
+            keys_ = self._entries(frame, pairs, predictions, plans, entries) if pairs else []
+            spans.append((frame, keys_, start))
+        outs = self.model.step_sequence(entries) if entries else []
+        result: list[dict[tuple[int, int], Any]] = []
+        for frame, keys_, start in spans:
+            if not keys_:
+                result.append({})
+                continue
+            done = self._results(frame, keys_, outs[start : start + len(keys_)])
+            result.append({k: msg for k, (_, msg) in done.items()})
+        return result
 
     def step(
         self, frame: Any, pairs: Sequence[tuple[int, int]], predictions: Any, plans: Any
