@@ -14,7 +14,9 @@ from wait_helpers import wait_until
 
 from nabrt.common import keys
 from nabrt.common import zenoh_runtime as zr
+from nabrt.common.run_store import RunStore
 from nabrt.services.verdicts.client import VerdictClient, claim_run, merge_summaries
+from nabrt.services.verdicts.db import VerdictDB
 from nabrt.services.verdicts.service import LINGER_S, StoreCore, replica_shards
 
 from services_helpers import Stack, client_session, free_endpoint, load_cfg, stats_of, wait_workers
@@ -49,22 +51,20 @@ def run_msgs(run: str, log: str, skip: set[tuple[int, int, int]] = frozenset()):
 
 
 def reference(msgs) -> dict:
-    """What one store (every shard) answers for these messages: StoreCore fed in process."""
-    core = StoreCore(n_shards=N_SHARDS)
+    """What one unsharded store answers for these messages: a plain RunStore (``common/run_store.py``,
+    the replay's and the pipeline's bookkeeping) fed the frames and verdicts."""
+    rs = RunStore(msgs[0].run)
     for msg in msgs:
         name = type(msg).__name__
         if name == "RunControl":
-            core.on_control(msg)
+            rs.on_control(msg.log, msg.kind, msg.pairs, msg.n_frames, msg.last_seq)
         elif name == "Frame":
-            core.on_frame(msg)
+            rs.on_frame(msg.log, msg.seq, [a.track_id for a in msg.agents])
         else:
-            core.on_verdict(msg, msg.to_wire())
-    import json
-
-    run = msgs[0].run
+            rs.on_verdict(msg)
     return {
-        "summary": json.loads(core.answer(f"nabrt/{run}/verdicts/summary", "")),
-        "missing": json.loads(core.answer(f"nabrt/{run}/verdicts/missing", "")),
+        "summary": rs.summary(),
+        "missing": {"count": rs.missing_count(), "steps": [list(m_) for m_ in rs.missing(10_000)]},
     }
 
 
@@ -258,3 +258,67 @@ def test_merge_reports_a_shard_nobody_answers_for():
     # a replica's copy of shard 1: the more complete copy counts, once
     c = {**b, "worker": "c", "by_shard": {"1": {**entry, "verified": 3, "missing": 1}, "2": entry}}
     assert merge_summaries([a, b, c])["verified"] == 8
+
+
+def _feed(core: StoreCore, msgs, shards=None) -> None:
+    """Feed a core as the service does: markers, the plan batches and verdicts of ``shards`` (None: all)."""
+    from verdicts_helpers import plan_batches
+
+    for msg in msgs:
+        name = type(msg).__name__
+        if name == "RunControl":
+            core.on_control(msg)
+        elif name == "Frame":
+            ids = tuple(a.track_id for a in msg.agents)
+            for b in plan_batches(msg.run, msg.log, msg.seq, ids, PAIRS, N_SHARDS):
+                if shards is None or b.shard in shards:
+                    core.on_steps(b.run, b.log, b.seq, b.shard, b.pairs)
+        elif shards is None or keys.ego_shard(msg.log, msg.ego, N_SHARDS) in shards:
+            core.on_verdict(msg, msg.to_wire())
+
+
+@pytest.mark.skipif(not plan_mode(), reason="needs PlanBatch.pairs (version 2)")
+def test_a_core_on_plan_batches_answers_what_the_unsharded_run_store_does(tmp_path):
+    import json
+
+    msgs = run_msgs("u1", "L", {(1, 2, 3), (3, 1, 5)})
+    want = reference(msgs)
+    core = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS)
+    _feed(core, msgs)
+    # a resent plan batch with a pair already there changes nothing
+    _feed(core, [m_ for m_ in msgs if type(m_).__name__ == "Frame"][:2])
+    got = json.loads(core.answer("nabrt/u1/verdicts/summary", ""))
+    assert got == want["summary"]
+    assert json.loads(core.answer("nabrt/u1/verdicts/missing", "")) == want["missing"]
+    core.close()
+    again = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS)  # read back from the file
+    assert json.loads(again.answer("nabrt/u1/verdicts/summary", "")) == want["summary"]
+
+
+@pytest.mark.skipif(not plan_mode(), reason="needs PlanBatch.pairs (version 2)")
+def test_a_takeover_reads_the_gained_shards_back_from_the_shared_file(tmp_path):
+    import json
+
+    msgs = run_msgs("u2", "L", {(2, 1, 1)})
+    want = reference(msgs)
+    workers = {"verdicts-0", "verdicts-1"}
+    held = {w: replica_shards(w, workers, N_SHARDS, 1) for w in workers}
+    a = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS, worker="verdicts-0")
+    b = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS, worker="verdicts-1")
+    a.set_shards(held["verdicts-0"], held["verdicts-0"])
+    b.set_shards(held["verdicts-1"], held["verdicts-1"])
+    cut = len(msgs) // 2
+    for i in range(cut):  # the two workers take turns at the shared file (each commits within commit_ms)
+        _feed(a, msgs[i : i + 1], held["verdicts-0"])
+        a.flush()
+        _feed(b, msgs[i : i + 1], held["verdicts-1"])
+        b.flush()
+    everything = frozenset(range(N_SHARDS))
+    a.set_shards(everything, everything)
+    assert a.take_over(held["verdicts-1"]) > 0
+    _feed(a, msgs[cut:])
+    got = json.loads(a.answer("nabrt/u2/verdicts/summary", "by_shard=1"))
+    assert {k: got[k] for k in want["summary"]} == want["summary"]
+    pair_shards_b = sorted(held["verdicts-1"] & set(got["pair_shards"]))
+    assert sorted(int(s) for s, d in got["by_shard"].items() if d["taken_over"]) == pair_shards_b
+    assert not any(d["lost"] for d in got["by_shard"].values())

@@ -153,18 +153,22 @@ class RunDB:
     def steps(self, log: str, seq: int, shard: int, pairs: Iterable[tuple[int, int]]) -> None:
         """A shard's present pairs at ``seq``; a resend adds its pairs to the stored ones."""
         ps = sorted({(int(e), int(o)) for e, o in pairs})
-        row = self.conn.execute(
-            "SELECT pairs FROM steps WHERE log = ? AND seq = ? AND shard = ?", (log, int(seq), int(shard))
-        ).fetchone()
-        if row is not None:
-            old = {(int(e), int(o)) for e, o in json.loads(row[0])}
+        key = (log, int(seq), int(shard))
+        cur = self.conn.execute(
+            "INSERT OR IGNORE INTO steps VALUES (?, ?, ?, ?)", (*key, json.dumps([[e, o] for e, o in ps]))
+        )
+        if cur.rowcount == 0:  # a resend: merge with what is stored
+            row = self.conn.execute(
+                "SELECT pairs FROM steps WHERE log = ? AND seq = ? AND shard = ?", key
+            ).fetchone()
+            old = {(int(e), int(o)) for e, o in json.loads(row[0])} if row is not None else set()
             if old.issuperset(ps):
                 return
-            ps = sorted(old.union(ps))
-        self.conn.execute(
-            "INSERT OR REPLACE INTO steps VALUES (?, ?, ?, ?)",
-            (log, int(seq), int(shard), json.dumps([[e, o] for e, o in ps])),
-        )
+            merged = sorted(old.union(ps))
+            self.conn.execute(
+                "UPDATE steps SET pairs = ? WHERE log = ? AND seq = ? AND shard = ?",
+                (json.dumps([[e, o] for e, o in merged]), *key),
+            )
         self._touch()
 
     def verdict(self, v: Verdict, wire: bytes) -> None:
