@@ -262,7 +262,9 @@ def _hop_peer(ep: str, ready: Any, stop: Any) -> None:
 
         subs = [
             s.declare_subscriber("bench/hop/ping/*", zenoh.handlers.Callback(on_ping, indirect=False)),
-            s.declare_queryable("bench/hop/echo", on_query),
+            s.declare_queryable("bench/hop/echo", on_query),  # a Python thread runs it (the default)
+            # on Zenoh's own thread (no hand-over to a Python thread)
+            s.declare_queryable("bench/hop/echo_direct", zenoh.handlers.Callback(on_query, indirect=False)),
             s.declare_queryable("bench/hop/results", on_results),
         ]
         ready.set()
@@ -321,17 +323,20 @@ def run_hops(args: argparse.Namespace) -> dict[str, Any]:
                             pub.put(struct.pack("d", time.monotonic()) + pad)
                         prio, express = HOP_VARIANTS[name]
                         t0 = time.monotonic()
-                        for r in s.get(
-                            "bench/hop/echo",
-                            payload=pad or b"x",
-                            timeout=5.0,
-                            congestion_control=zenoh.CongestionControl.BLOCK,
-                            priority=getattr(zenoh.Priority, prio),
-                            express=express,
-                        ):
-                            if r.ok is None:
-                                raise RuntimeError("echo get failed")
-                        gets.setdefault(f"{name}-{size}", []).append(time.monotonic() - t0)
+                        for echo in ("echo", "echo_direct"):
+                            t0 = time.monotonic()
+                            for r in s.get(
+                                f"bench/hop/{echo}",
+                                payload=pad or b"x",
+                                timeout=5.0,
+                                congestion_control=zenoh.CongestionControl.BLOCK,
+                                priority=getattr(zenoh.Priority, prio),
+                                express=express,
+                            ):
+                                if r.ok is None:
+                                    raise RuntimeError("echo get failed")
+                            tag = "" if echo == "echo" else "-direct"
+                            gets.setdefault(f"{name}-{size}{tag}", []).append(time.monotonic() - t0)
                         time.sleep(max(0.0, period - (time.monotonic() - t0)))
             time.sleep(0.5)
             (res,) = [r.ok.payload.to_bytes() for r in s.get("bench/hop/results", timeout=5.0)]

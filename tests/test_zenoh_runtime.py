@@ -85,7 +85,9 @@ def test_unreachable_router_and_taken_port(cfg, router):
         zr.EmbeddedRouter(cfg).open()
 
 
-def test_queryable_outcomes(sessions):
+@pytest.mark.parametrize("direct", [False, True], ids=["python-thread", "zenoh-thread"])
+def test_queryable_outcomes(sessions, direct):
+    """Every outcome of a safe queryable, its handler on a Python thread or (``direct``) on Zenoh's."""
     a, b = sessions
     stats = zr.Stats()
     release = threading.Event()
@@ -104,7 +106,7 @@ def test_queryable_outcomes(sessions):
             return {"n": 1}
         return req.message(m.ErrorReply)  # echo an ErrorReply message
 
-    q = zr.declare_safe_queryable(a, "t/rt/q", handler, stats, name="q")
+    q = zr.declare_safe_queryable(a, "t/rt/q", handler, stats, name="q", direct=direct)
     try:
         wait_queryable(b, "t/rt/q")
         msg = m.ErrorReply(code=m.ErrorCode.TIMEOUT, message="x", request="y")

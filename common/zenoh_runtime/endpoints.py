@@ -7,7 +7,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -76,6 +76,7 @@ def declare_safe_queryable(
     *,
     name: str | None = None,
     complete: bool = False,
+    direct: bool = False,
 ) -> zenoh.Queryable:
     """Declare a queryable on ``key`` that never leaves a query unanswered or unfinalised.
 
@@ -84,7 +85,10 @@ def declare_safe_queryable(
     with ``reply_err``: :class:`~common.messages.MessageError` → BAD_REQUEST,
     :class:`ServiceError` → its code, anything else → INTERNAL. Each query is counted in
     ``stats`` under ``name`` (default: the key). Handlers run one at a time on a thread of
-    their own.
+    their own; with ``direct`` on Zenoh's receiving thread instead (no hand-over to a Python
+    thread: a get round trip through the router fell from 1.6–2.1 to 0.8–1.1 ms p50 at load 12,
+    ``bench_transport.py --hops``), only for handlers that take well under a millisecond or two:
+    while one runs, that session receives nothing else.
     """
     endpoint = name or key
     stats = stats if stats is not None else Stats()
@@ -119,7 +123,8 @@ def declare_safe_queryable(
                     log.debug("queryable %s: could not send the error reply", key, exc_info=True)
         stats.record(endpoint, time.perf_counter() - started, error)
 
-    return session.declare_queryable(key, on_query, complete=complete)
+    handler_arg: Any = zenoh.handlers.Callback(on_query, indirect=False) if direct else on_query
+    return session.declare_queryable(key, handler_arg, complete=complete)
 
 
 def declare_safe_subscriber(

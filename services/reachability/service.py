@@ -112,6 +112,7 @@ class ReachabilityService:
     @staticmethod
     def create(cfg: Config, worker: str | None, brt: Any = None, session: Any = None) -> Any:
         from nabrt.common import keys
+        from nabrt.common import zenoh_runtime as zr
         from nabrt.common.messages import ErrorCode, MessageError
         from nabrt.common.service import Service
         from nabrt.common.zenoh_runtime import ServiceError
@@ -122,11 +123,19 @@ class ReachabilityService:
                 self.handler = LookupHandler(self.brt, self.worker, self.cfg.service.max_batch)
                 self.stats.set("entries", len(self.handler.entries))
                 self._warm_up()
-                self.queryable(keys.lookup(self.handler.cache_id), self.on_query, name="lookup")
-                # this worker's own key: a client that picks it is routed here alone
-                self.queryable(
-                    keys.lookup_worker(self.handler.cache_id, self.worker), self.on_query, name="lookup_own"
-                )
+                # answered on Zenoh's receiving thread (``direct``): a lookup takes ~0.15–0.25 ms here
+                # (decode, kernel, encode; 6–150 states), less than the hand-over to a Python thread
+                # (~0.8 ms of each round trip at load, bench_transport.py --hops)
+                for key, name in (
+                    (keys.lookup(self.handler.cache_id), "lookup"),
+                    # this worker's own key: a client that picks it is routed here alone
+                    (keys.lookup_worker(self.handler.cache_id, self.worker), "lookup_own"),
+                ):
+                    self._declared.append(
+                        zr.declare_safe_queryable(
+                            self.session, key, self.on_query, self.stats, name=name, direct=True
+                        )
+                    )
                 self._inputs.update(("lookup", "lookup_own"))  # traffic.by_input: the queries per key
                 _log.info(
                     "reachability %s serving %s (%d entries)",
