@@ -322,3 +322,26 @@ def test_a_takeover_reads_the_gained_shards_back_from_the_shared_file(tmp_path):
     pair_shards_b = sorted(held["verdicts-1"] & set(got["pair_shards"]))
     assert sorted(int(s) for s, d in got["by_shard"].items() if d["taken_over"]) == pair_shards_b
     assert not any(d["lost"] for d in got["by_shard"].values())
+
+
+@pytest.mark.skipif(not plan_mode(), reason="needs PlanBatch.pairs (version 2)")
+def test_a_run_read_from_the_file_is_read_again_once_the_other_worker_committed(tmp_path):
+    """A worker that starts (or takes shards) mid-run reads the run file at once, and again a moment
+    later: what the worker that had the shards still wrote in between is not lost to its answers."""
+    import json
+
+    msgs = run_msgs("u3", "L")
+    want = reference(msgs)
+    a = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS, worker="verdicts-0")
+    cut = len(msgs) // 2
+    _feed(a, msgs[:cut])
+    a.flush()
+    b = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS, worker="verdicts-1")
+    early = json.loads(b.answer("nabrt/u3/verdicts/summary", ""))  # b reads the file now
+    assert early["verified"] < want["summary"]["verified"]
+    _feed(a, msgs[cut:])  # a goes on (its handover linger) and commits
+    a.flush()
+    b.on_control(msgs[-1])  # the markers reach every worker
+    assert b.refresh_due() == 0  # not due yet: scheduled refresh_after_s after the read
+    assert b.refresh_due(now=time.monotonic() + b.refresh_after_s + 1) > 0
+    assert json.loads(b.answer("nabrt/u3/verdicts/summary", "")) == want["summary"]

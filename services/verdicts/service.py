@@ -89,6 +89,10 @@ class StoreCore:
         self.replicas = 1
         self.held: frozenset[int] | None = None
         self.primary: frozenset[int] | None = None
+        # a run read from its file, or shards taken over, are read once more this long after: what
+        # the worker that had them still wrote (uncommitted, or in the handover's linger) is then in
+        self.refresh_after_s = 3.0
+        self._refresh: dict[str, tuple[float, frozenset[int] | None]] = {}
 
     def set_shards(self, held: frozenset[int] | None, primary: frozenset[int] | None) -> None:
         with self.lock:
@@ -149,9 +153,33 @@ class StoreCore:
                 f.rejected()
 
     def take_over(self, gained: frozenset[int]) -> int:
-        """Shards newly held: read them back from the run files (see VerdictStore.reload_shards)."""
+        """Shards newly held: read them back from the run files (see VerdictStore.reload_shards), and
+        once more ``refresh_after_s`` later."""
         with self.lock:
-            return self.store.reload_shards(gained)
+            n = self.store.reload_shards(gained)
+            due = time.monotonic() + self.refresh_after_s
+            for run in self.store.runs:
+                prev = self._refresh.get(run)
+                sel = gained if prev is None or prev[1] is None else prev[1] | gained
+                self._refresh[run] = (due, None if prev is not None and prev[1] is None else sel)
+            return n
+
+    def refresh_due(self, now: float | None = None) -> int:
+        """Read again the runs (or shards) whose refresh is due (see ``refresh_after_s``); returns the
+        verdicts read. A run read from its file schedules one (``ShardedRun.read_back``)."""
+        t = time.monotonic() if now is None else now
+        n = 0
+        with self.lock:
+            for run, rs in self.store.runs.items():
+                if rs.read_back:
+                    rs.read_back = False
+                    self._refresh[run] = (t + self.refresh_after_s, None)
+            for run in [r for r, (due, _) in self._refresh.items() if due <= t]:
+                _, shards = self._refresh.pop(run)
+                if shards is None:
+                    shards = self.held if self.held is not None else frozenset(range(self.n_shards))
+                n += self.store.refresh(run, shards)
+        return n
 
     def flush_if_due(self, commit_ms: float) -> int:
         """Commit the database when its oldest uncommitted write is ``commit_ms`` old; returns writes committed."""
@@ -425,6 +453,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.replicas = max(1, int(getattr(vc, "replicas", 1)))
             self.core = StoreCore(db=db, n_shards=cfg.service.n_shards, worker=self.worker)
             self.core.replicas = self.replicas
+            self.core.refresh_after_s = LINGER_S + 2.0 * vc.commit_ms / 1000.0 + 0.5
             self.gate = TrustGate(vc.trust_grace_s)
             self._held: deque[tuple[float, Verdict, bytes]] = deque()
             self._held_lock = threading.Lock()
@@ -629,6 +658,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                     if self._held:
                         self._release_held()
                     self.core.flush_if_due(vc.commit_ms)
+                    self.core.refresh_due()
                     if self._shard_linger:
                         self._expire_shard_subs()
                 except Exception:

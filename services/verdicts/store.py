@@ -73,6 +73,7 @@ class ShardedRun:
         self.rejected_untrusted_unsharded = 0  # untrusted verdicts whose shard cannot be told
         self.taken_over: set[int] = set()  # shards gained (and read back) while a log of the run was open
         self.lost: set[int] = set()  # taken over, but the run file held nothing of them (another dir)
+        self.read_back = False  # made from its file (VerdictStore.run): read again once others committed
         self._shard_pairs: dict[str, dict[int, tuple[tuple[int, int], ...]]] = {}  # log -> shard -> pairs
         self._pending_frames: dict[str, dict[int, tuple[int, ...]]] = {}  # frames before the pair list
         self._frames: dict[str, set[int]] = {}  # seqs seen per log (frames or plan batches)
@@ -340,6 +341,7 @@ class VerdictStore:
                 f.close()
                 raise
             _log.info("run %s: %d verdicts read back from %s", run, n, f.path)
+            st.read_back = True
             self._files[run] = f
         elif create:
             st = self._new(run)
@@ -358,24 +360,42 @@ class VerdictStore:
     def reload_shards(self, shards: frozenset[int]) -> int:
         """Read ``shards`` of every run in memory back from the run files (a takeover: what the worker
         that held them committed, and what this one wrote, uncommitted included); returns the verdicts
-        read. Without a database nothing can be read back."""
+        read. A shard gained while a log of the run is open is marked ``taken_over``, and ``lost`` when
+        the file holds none of its steps. Without a database nothing can be read back."""
         if self.db is None or not shards:
             return 0
         n = 0
         for run, st in self.runs.items():
-            f = self._files.get(run)
-            if f is None:
+            if run not in self._files:
                 continue
-            st.drop_shards(shards)
             mid_run = st.open_logs() and st.frames_seen() > 0
-            n += f.load_into(st, shards=shards)
-            for s in shards:  # a held shard of the run's pairs answers even before its first input
-                if s in st.pair_shards():
-                    rs = st.shard(s)
-                    if mid_run:
+            n += self.refresh(run, shards)
+            if mid_run:
+                for s in shards:
+                    if s in st.shards:
                         st.taken_over.add(s)
+                        rs = st.shards[s]
                         if rs.expected_steps() == 0 and not any(x.steps_seen for x in rs.logs.values()):
                             st.lost.add(s)  # the file holds none of its steps: they were elsewhere
+        return n
+
+    def refresh(self, run: str, shards: Iterable[int]) -> int:
+        """Read ``shards`` of ``run`` again from its file (replacing what memory holds of them: this
+        worker's own writes are in the file too, uncommitted ones included); returns the verdicts read.
+        A shard marked ``lost`` that now has steps in the file is no longer lost (they were committed
+        late)."""
+        f, st = self._files.get(run), self.runs.get(run)
+        if f is None or st is None:
+            return 0
+        sel = frozenset(shards)
+        st.drop_shards(sel)
+        n = f.load_into(st, shards=sel)
+        pair_shards = set(st.pair_shards())
+        for s in sel:  # a held shard of the run's pairs answers even before its first input
+            if s in pair_shards:
+                rs = st.shard(s)
+                if s in st.lost and (rs.expected_steps() or any(x.steps_seen for x in rs.logs.values())):
+                    st.lost.discard(s)
         return n
 
     def file(self, run: str) -> RunDB | None:
