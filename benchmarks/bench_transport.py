@@ -225,16 +225,24 @@ HOP_VARIANTS = {
 }
 
 
-def _hop_router(ep: str, stop: Any) -> None:
-    from nabrt.common import zenoh_runtime as zr
+def _hop_cfg(ep: str, zenoh_file: str) -> Any:
     from nabrt.common.config import load_config
 
-    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep]})
+    over: dict[str, Any] = {"zenoh.connect": [ep], "zenoh.listen": [ep]}
+    if zenoh_file:
+        over["zenoh.config_file"] = zenoh_file
+    return load_config(env={}, overrides=over)
+
+
+def _hop_router(ep: str, stop: Any, zenoh_file: str = "") -> None:
+    from nabrt.common import zenoh_runtime as zr
+
+    cfg = _hop_cfg(ep, zenoh_file)
     with zr.EmbeddedRouter(cfg):
         stop.wait()
 
 
-def _hop_peer(ep: str, ready: Any, stop: Any) -> None:
+def _hop_peer(ep: str, ready: Any, stop: Any, zenoh_file: str = "") -> None:
     """The far side: notes each ping's one-way delay (CLOCK_MONOTONIC, stamped by the sender) and
     answers gets with their payload; ``bench/hop/results`` gives the delays as JSON."""
     import struct
@@ -242,9 +250,8 @@ def _hop_peer(ep: str, ready: Any, stop: Any) -> None:
     import zenoh
 
     from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.config import load_config
 
-    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep]})
+    cfg = _hop_cfg(ep, zenoh_file)
     got: dict[str, list[float]] = {}
     with zr.open_session(cfg, "client", wait_s=20) as s:
 
@@ -283,17 +290,26 @@ def run_hops(args: argparse.Namespace) -> dict[str, Any]:
     import zenoh
 
     from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.config import load_config
 
     ctx = zr.mp_context()
     ep = zr.free_endpoint()
     stop, ready = ctx.Event(), ctx.Event()
-    router = ctx.Process(target=_hop_router, args=(ep, stop), daemon=True)
+    zf = ""
+    if args.hop_zenoh:  # zenoh keys for every process of the test (router, peer, this one)
+        zf = str(Path(args.logs) / "hops_zenoh.json5")
+        Path(zf).parent.mkdir(parents=True, exist_ok=True)
+        Path(zf).write_text(args.hop_zenoh)
+    router = ctx.Process(target=_hop_router, args=(ep, stop, zf), daemon=True)
     router.start()
-    peer = ctx.Process(target=_hop_peer, args=(ep, ready, stop), daemon=True)
+    peer = ctx.Process(target=_hop_peer, args=(ep, ready, stop, zf), daemon=True)
     peer.start()
-    cfg = load_config(env={}, overrides={"zenoh.connect": [ep], "zenoh.listen": [ep]})
-    out: dict[str, Any] = {"rate_hz": args.hop_rate, "burst": args.hop_burst, "rounds": args.hop_rounds}
+    cfg = _hop_cfg(ep, zf)
+    out: dict[str, Any] = {
+        "zenoh_extra": args.hop_zenoh,
+        "rate_hz": args.hop_rate,
+        "burst": args.hop_burst,
+        "rounds": args.hop_rounds,
+    }
     gets: dict[str, list[float]] = {}
     try:
         with zr.open_session(cfg, "client", wait_s=20) as s:
@@ -373,6 +389,12 @@ def main() -> int:
     ap.add_argument("--hop-burst", type=int, default=20, help="--hops: puts in a burst tick")
     ap.add_argument("--hop-rounds", type=int, default=3, help="--hops: interleaved rounds")
     ap.add_argument("--hop-sizes", default="200,4000", help="--hops: payload bytes")
+    ap.add_argument(
+        "--hop-zenoh",
+        default="",
+        help="--hops: zenoh's own config (JSON5 text) under every process of the test, e.g. "
+        "'{transport: {shared_memory: {enabled: false}}}'",
+    )
     ap.add_argument("--profile", default="demo", choices=("demo", "tiny"))
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--log", default=str(LOG))
