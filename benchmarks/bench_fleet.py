@@ -482,6 +482,18 @@ def part_a(tmp: Path, cfg_path: Path, paths: list[Path], runs: int) -> dict[str,
         out["inprocess_fleet"] = summarise(per_mode[True])
     else:
         out["inprocess_fleet"] = {"absent": "services.pipeline.run_fleet_inprocess does not exist here"}
+    # issue 15's bars: >= 1,000 pair-steps/s through the services, >= 2,000 in process (the better mode)
+    best_ip = max(
+        (d.get("median_pair_steps_per_s") or 0.0)
+        for d in (out["inprocess"], out["inprocess_fleet"])
+        if isinstance(d, dict)
+    )
+    sv_rate = out["services_median"]["pair_steps_per_s"] or 0.0
+    out["targets"] = {
+        "services_pair_steps_per_s": {"median": sv_rate, "limit": 1000, "pass": sv_rate >= 1000},
+        "inprocess_pair_steps_per_s": {"median": best_ip, "limit": 2000, "pass": best_ip >= 2000},
+    }
+    print(f"a. targets: {out['targets']}", flush=True)
     return out
 
 
@@ -640,13 +652,15 @@ class HopRecorder:
         """Per verified pair-step (each verdict of a batch on (log, seq, shard)): the time from the
         frame's first message (its plan batches go out just before the frame) to its shard's prediction
         batch, from there to the negotiation batch, from there to the verdict batch (the last two only
-        where the batches came in that order), and frame to verdict, as this observer saw them; how
-        many verdicts came before their prediction or negotiation batch (decided at the deadline); the arbiter's own figures from ``Verdict.latency_ms``
-        (lookup round trip, decide, wait, total from the frame's arrival at the arbiter); the reasons
-        of degraded monitors, counted."""
+        where the batches came in that order), and frame to verdict, as this observer saw them; the
+        frame's lag behind the log's schedule (a replay held back by its window) and schedule to
+        verdict; how many verdicts came before their prediction or negotiation batch (decided at the
+        deadline); the arbiter's own figures from ``Verdict.latency_ms`` (lookup round trip, decide,
+        wait, total from the frame's arrival at the arbiter); the reasons of degraded monitors, counted."""
         from nabrt.common.messages import Frame, MessageError, verdicts_of
 
         first: dict[tuple[str, int], float] = {}
+        ts_of: dict[tuple[str, int], int] = {}
         for t, _key, payload in self.frames:
             try:
                 f = Frame.from_wire(payload)
@@ -654,7 +668,15 @@ class HopRecorder:
                 continue
             k = (f.log, f.seq)
             first[k] = min(first.get(k, t), t)
+            ts_of[k] = f.timestamp_ms
         frame_t = dict(first)
+        # the log's schedule at --speed real: frame k due at anchor + timestamp; the anchor is the
+        # log's least-lagged frame, so a replay held back by its window shows as schedule lag
+        anchor: dict[str, float] = {}
+        for (lg, seq), t in frame_t.items():
+            a = t - ts_of[(lg, seq)] / 1000.0
+            anchor[lg] = min(anchor.get(lg, a), a)
+        due = {k: anchor[k[0]] + ts / 1000.0 for k, ts in ts_of.items()}
         at: dict[str, dict[tuple[str, int, int], float]] = {k: {} for k in self.KINDS}
         for kind, box in self.batches.items():
             for t, key, _ in box:
@@ -668,7 +690,8 @@ class HopRecorder:
                     first[k3[:2]] = min(first.get(k3[:2], t), t)
         hops: dict[str, list[float]] = {
             k: [] for k in ("publish_to_frame", "to_prediction", "prediction_to_negotiation",
-                            "negotiation_to_verdict", "frame_to_verdict")
+                            "negotiation_to_verdict", "frame_to_verdict", "schedule_lag",
+                            "schedule_to_verdict")
         }  # fmt: skip
         arb: dict[str, list[float]] = {}
         reasons: dict[str, int] = {}
@@ -689,6 +712,9 @@ class HopRecorder:
                 k2, k3 = (v.log, v.seq), (v.log, v.seq, shard)
                 t0 = first.get(k2)
                 tp, tn = at["pred"].get(k3), at["nego"].get(k3)
+                if k2 in due:
+                    hops["schedule_lag"].append(1000 * (frame_t[k2] - due[k2]))
+                    hops["schedule_to_verdict"].append(1000 * (t - due[k2]))
                 if t0 is not None:
                     hops["frame_to_verdict"].append(1000 * (t - t0))
                     if k2 in frame_t:
@@ -810,6 +836,17 @@ def part_c(tmp: Path, cfg_path: Path, levels: list[int], seconds: float) -> dict
             print(f"     decided without (batch late or absent) {hops['decided_without']}", flush=True)
             print(f"     degraded reasons {hops['degraded_reasons']}", flush=True)
             print(f"     cores busy {lv['cpu_cores_busy']}", flush=True)
+    # issue 15's bar: 50 concurrent pairs, p99 frame publish -> verdict <= 50 ms (the level nearest 50)
+    near = [lv for lv in out["levels"] if lv["p99_ms"] is not None]
+    if near:
+        lv = min(near, key=lambda x: abs(x["concurrent_pairs"] - 50))
+        out["target"] = {
+            "concurrent_pairs": lv["concurrent_pairs"],
+            "p99_ms": lv["p99_ms"],
+            "limit_ms": 50,
+            "pass": lv["p99_ms"] <= 50 and not lv["missing"],
+        }
+        print(f"c. target (p99 <= 50 ms at ~50 pairs): {out['target']}", flush=True)
     return out
 
 
