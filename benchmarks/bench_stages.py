@@ -10,6 +10,12 @@ cache); the median of the other runs is reported.
 reference (``NegotiationModel.backend = "numpy"``) and compares the verdicts: what the compiled
 kernel changes, apart from every other change between the checkouts.
 
+``--logs a|fleet|PATH,PATH…`` measures a fleet instead of one log: ``a`` = the four k729 files of
+``bench_fleet.py`` part a (001, 004, 007, 010), ``fleet`` = every shipped TAF-BW (k729, k733) and SUMO
+log. A checkout with ``services.pipeline.run_fleet_inprocess`` steps them in lockstep (one
+``step_many`` per stage and one ``decide`` per frame index); one without it (the 'before') runs
+``run_inprocess`` log after log, as ``nabrt eval`` did. ``--per-log`` forces the latter.
+
 ``--base DIR`` runs the same measurement a second time, in a subprocess, on another checkout of the
 code (e.g. ``git worktree add /tmp/h4-base HEAD`` before a change): the two are printed side by
 side, and their verdicts compared (breach, entries, degraded and reason identical; values within
@@ -56,6 +62,31 @@ class _Timed:
             self.acc[self.name][0] += time.process_time() - c
             self.acc[self.name][1] += time.perf_counter() - t
 
+    def __getattr__(self, name: str) -> Any:
+        if name != "step_many" or not hasattr(self.inner, "step_many"):
+            raise AttributeError(name)
+
+        def step_many(items: Any) -> Any:
+            c, t = time.process_time(), time.perf_counter()
+            try:
+                return self.inner.step_many(items)
+            finally:
+                self.acc[self.name][0] += time.process_time() - c
+                self.acc[self.name][1] += time.perf_counter() - t
+
+        return step_many
+
+
+def fleet_paths(spec: str) -> list[Path]:
+    """The logs of ``--logs``: ``a``, ``fleet`` or comma-separated paths."""
+    if spec == "a":
+        k729 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16"
+        return [k729 / f"vehicle_tracks_{i:03d}.csv" for i in (1, 4, 7, 10)]
+    if spec == "fleet":
+        out = sorted((REPO / "data/taf-bw/recorded_trackfiles").glob("k7*/vehicle_tracks_*.csv"))
+        return out + sorted((REPO / "data/sumo-scenarios/recorded_trackfiles").glob("*/vehicle_tracks_*.csv"))
+    return [Path(p) for p in spec.split(",") if p]
+
 
 def _worker(args: argparse.Namespace) -> dict[str, Any]:
     """One implementation (whatever ``nabrt`` this interpreter imports), measured ``runs + 1`` times."""
@@ -71,7 +102,10 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
         over["cache.dir"] = args.cache_dir
     cfg = load_config(env={}, overrides=over)
     brt = BRTSet.open(ensure_cache(cfg, progress=False))
-    log = load_log(args.log)
+    paths = fleet_paths(args.logs) if args.logs else [Path(args.log)]
+    logs = [load_log(p) for p in paths]
+    log = logs[0]
+    fleet = bool(args.logs) and hasattr(pipeline, "run_fleet_inprocess") and not args.per_log
     acc: dict[str, list[float]] = {s: [0.0, 0.0] for s in STAGES}
 
     base_arbiter = pipeline.Arbiter
@@ -96,23 +130,37 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
             nego.model.backend = args.negotiation_backend
         for s in STAGES:
             acc[s] = [0.0, 0.0]
+        tp = None if pred is None else _Timed(pred, "prediction", acc)
+        tn = None if nego is None else _Timed(nego, "negotiation", acc)
         c, t = time.process_time(), time.perf_counter()
-        res = pipeline.run_inprocess(
-            log,
-            args.pairs,
-            cfg,
-            run=f"bench{r}",
-            predictor=None if pred is None else _Timed(pred, "prediction", acc),
-            negotiator=None if nego is None else _Timed(nego, "negotiation", acc),
-            brt=brt,
-        )
+        if r == 0 and args.logs:  # warm-up: the first log only (compiles, loads; not reported)
+            results = [
+                pipeline.run_inprocess(
+                    log, args.pairs, cfg, run="bench0", predictor=tp, negotiator=tn, brt=brt
+                )
+            ]
+        elif fleet:
+            results = pipeline.run_fleet_inprocess(
+                logs, args.pairs, cfg, run=f"bench{r}", predictor=tp, negotiator=tn, brt=brt
+            )
+        else:
+            results = [
+                pipeline.run_inprocess(
+                    lg, args.pairs, cfg, run=f"bench{r}", predictor=tp, negotiator=tn, brt=brt
+                )
+                for lg in (logs if args.logs else [log])
+            ]
         wall, cpu = time.perf_counter() - t, time.process_time() - c
-        n = len(res.verdicts)
+        all_verdicts = sorted(
+            (v for res in results for v in res.verdicts), key=lambda v: (v.log, v.seq, v.ego, v.other)
+        )
+        n = len(all_verdicts)
         run = {
             "pair_steps": n,
             "wall_s": wall,
             "cpu_s": cpu,
             "pair_steps_per_s": n / wall,
+            "pair_steps_per_cpu_s": n / cpu if cpu else None,  # what one free core would do (under load)
             "cpu_ms_per_pair_step": {s: 1000.0 * acc[s][0] / max(n, 1) for s in STAGES},
             "wall_ms_per_pair_step": {s: 1000.0 * acc[s][1] / max(n, 1) for s in STAGES},
         }
@@ -128,7 +176,7 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
             runs.append(run)
         verdicts = [
             [
-                int(v.seq),
+                f"{v.log}/{int(v.seq)}" if args.logs else int(v.seq),
                 int(v.ego),
                 int(v.other),
                 [
@@ -136,7 +184,7 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
                     for m in v.monitors
                 ],
             ]
-            for v in res.verdicts
+            for v in all_verdicts
         ]
 
     def med(key: str, sub: str | None = None) -> float:
@@ -146,11 +194,14 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "pair_steps": runs[0]["pair_steps"],
         "pair_steps_per_s": med("pair_steps_per_s"),
+        "pair_steps_per_cpu_s": med("pair_steps_per_cpu_s"),
         "cpu_ms_per_pair_step": {k: med("cpu_ms_per_pair_step", k) for k in runs[0]["cpu_ms_per_pair_step"]},
         "wall_ms_per_pair_step": {k: med("wall_ms_per_pair_step", k) for k in STAGES},
         "runs": runs,
         "verdicts": verdicts,
         "code": str(Path(pipeline.__file__).resolve().parents[1]),
+        "mode": "fleet (run_fleet_inprocess, lockstep)" if fleet else "run_inprocess, log after log",
+        "logs": [str(p) for p in paths] if args.logs else [str(args.log)],
         "negotiation_backend": getattr(nego.model, "backend", "numpy (no backend attribute)"),
     }
 
@@ -175,6 +226,7 @@ def _run_sub(args: argparse.Namespace, pythonpath: str | None, backend: str = ""
         out = fh.name
     cmd = [sys.executable, __file__, "--worker", out, "--runs", str(args.runs), "--log", str(args.log)]
     cmd += ["--pairs", args.pairs] + (["--cache-dir", args.cache_dir] if args.cache_dir else [])
+    cmd += (["--logs", args.logs] if args.logs else []) + (["--per-log"] if args.per_log else [])
     cmd += ["--negotiation-backend", backend] if backend else []
     subprocess.run(cmd, env=env, check=True, cwd="/")
     doc = json.loads(Path(out).read_text())
@@ -200,6 +252,8 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3, help="measured runs (after one warm-up)")
     ap.add_argument("--log", default=str(DEFAULT_LOG))
     ap.add_argument("--pairs", default="auto")
+    ap.add_argument("--logs", default="", help="a fleet: 'a', 'fleet' or comma-separated paths (see above)")
+    ap.add_argument("--per-log", action="store_true", help="fleet logs one after the other (run_inprocess)")
     ap.add_argument("--cache-dir", default="", help="cache.dir of the demo cache (built if missing)")
     ap.add_argument("--base", default="", help="another checkout to measure side by side (the 'before')")
     ap.add_argument("--after", default="", help="the checkout to measure as 'after' (default: this one)")
@@ -230,17 +284,18 @@ def main() -> int:
     load1 = os.getloadavg()
 
     names = list(results)
-    print(
-        f"\n{Path(args.log).name}, pairs={args.pairs}, demo cache, {args.runs} runs (median), CPU ms per pair-step"
-    )
+    what = f"{len(fleet_paths(args.logs))} logs ({args.logs})" if args.logs else Path(args.log).name
+    print(f"\n{what}, pairs={args.pairs}, demo cache, {args.runs} runs (median), CPU ms per pair-step")
     print(f"{'':24s}" + "".join(f"{n:>12s}" for n in names))
     for k in results["after"]["cpu_ms_per_pair_step"]:
         print(f"{k:24s}" + "".join(f"{results[n]['cpu_ms_per_pair_step'][k]:12.3f}" for n in names))
     print(f"{'pair-steps/s (wall)':24s}" + "".join(f"{results[n]['pair_steps_per_s']:12.0f}" for n in names))
+    print(f"{'pair-steps/CPU-s':24s}" + "".join(f"{results[n]['pair_steps_per_cpu_s']:12.0f}" for n in names))
     print(f"{'pair-steps':24s}" + "".join(f"{results[n]['pair_steps']:12d}" for n in names))
     doc: dict[str, Any] = {
         "benchmark": "in-process pipeline, CPU per pair-step per stage",
-        "log": str(Path(args.log).relative_to(REPO)) if Path(args.log).is_relative_to(REPO) else args.log,
+        "log": args.logs
+        or (str(Path(args.log).relative_to(REPO)) if Path(args.log).is_relative_to(REPO) else args.log),
         "pairs": args.pairs,
         "checkouts": {n: results[n]["code"] for n in results},
         "profile": "demo",

@@ -149,6 +149,19 @@ class FrenetPath:
         qx, qy = x.ravel(), y.ravel()
         if not (np.all(np.isfinite(qx)) and np.all(np.isfinite(qy))):
             raise FrenetError("project() got non-finite coordinates")
+        if _project_compiled is not None:
+            s_out, d_out = _project_compiled(
+                np.ascontiguousarray(qx),
+                np.ascontiguousarray(qy),
+                self._p,
+                self._t,
+                self._n,
+                self._h,
+                self._a0,
+                self._a1,
+                self._s,
+            )
+            return s_out.reshape(shape), d_out.reshape(shape)
         m = self._h.shape[0]
         s_out = np.empty(qx.shape[0])
         d_out = np.empty(qx.shape[0])
@@ -208,6 +221,72 @@ class FrenetPath:
         i = np.searchsorted(self._s_mid, s, side="right") - 1
         inside = (i >= 0) & (i < k.shape[0])
         return np.where(inside, k[np.clip(i, 0, k.shape[0] - 1)], 0.0)
+
+
+def _compile_project() -> Any:
+    """``FrenetPath._project_block`` compiled (numba, disk cache): the same float operations in the
+    same order per query (no fastmath), so the same bits, without the (queries x segments) numpy
+    temporaries; ``None`` where numba is missing (the numpy blocks are used)."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+
+    def project(qx, qy, p, t, n, h, a0, a1, s_cum):  # pragma: no cover - compiled
+        nq, m = qx.shape[0], h.shape[0]
+        s_out = np.empty(nq)
+        d_out = np.empty(nq)
+        for q in range(nq):
+            best, j_best, u_best = np.inf, 0, 0.0
+            for j in range(m):
+                px = qx[q] - p[j, 0]
+                py = qy[q] - p[j, 1]
+                pt = px * t[j, 0] + py * t[j, 1]
+                pn = px * n[j, 0] + py * n[j, 1]
+                den = h[j] + pn * (a1[j] - a0[j])
+                u = (pt - pn * a0[j]) / den
+                ok = den > 1e-9 and u >= 0.0 and u <= 1.0
+                if j == 0:
+                    ue = pt / h[0]
+                    if ue < 0.0:
+                        u, ok = ue, True
+                if j == m - 1:
+                    ue = pt / h[m - 1]
+                    if ue > 1.0:
+                        u, ok = ue, True
+                if ok and abs(pn) < best:
+                    best, j_best, u_best = abs(pn), j, u
+            if best < np.inf:
+                px = qx[q] - p[j_best, 0]
+                py = qy[q] - p[j_best, 1]
+                s_out[q] = s_cum[j_best] + u_best * h[j_best]
+                d_out[q] = px * n[j_best, 0] + py * n[j_best, 1]
+                continue
+            # far from a tight bend: the nearest point (as _project_block's fallback)
+            best, k_best, uc_best = np.inf, 0, 0.0
+            for j in range(m):
+                px = qx[q] - p[j, 0]
+                py = qy[q] - p[j, 1]
+                uc = min(max((px * t[j, 0] + py * t[j, 1]) / h[j], 0.0), 1.0)
+                fx = px - uc * h[j] * t[j, 0]
+                fy = py - uc * h[j] * t[j, 1]
+                dd = fx * fx + fy * fy
+                if dd < best:
+                    best, k_best, uc_best = dd, j, uc
+            px = qx[q] - p[k_best, 0]
+            py = qy[q] - p[k_best, 1]
+            s_out[q] = s_cum[k_best] + uc_best * h[k_best]
+            d_out[q] = px * n[k_best, 0] + py * n[k_best, 1]
+        return s_out, d_out
+
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(project)
+    except RuntimeError:  # no writable cache directory: compile once per process
+        return numba.njit(nogil=True, error_model="numpy")(project)
+
+
+#: the compiled projection (``None``: numpy blocks); tests compare it with ``_project_block``
+_project_compiled = _compile_project()
 
 
 def _thin_reference(pts: np.ndarray, spacing_m: float, max_turn_rad: float) -> np.ndarray:
@@ -320,7 +399,13 @@ def relative_state_frenet(ego: Any, other: Any, path: FrenetPath) -> np.ndarray:
     Both cars become (s, d, heading relative to the path tangent, v); the path is then treated as
     if it were straight (s along x, d along y) and relative_state_cartesian applied (docs/DESIGN.md §1.7).
     """
-    return relative_state_cartesian(to_frenet_state(ego, path), to_frenet_state(other, path))
+    e, o = _as_states(ego, "ego"), _as_states(other, "other")
+    if e.ndim == 2 and o.ndim == 1:
+        # the arbiter's case (many egos, one other car): one projection for all the rows, the
+        # other's last; each row is computed independently, so the result is the same
+        both = to_frenet_state(np.concatenate([e, o[None, :]], axis=0), path)
+        return relative_state_cartesian(both[:-1], both[-1])
+    return relative_state_cartesian(to_frenet_state(e, path), to_frenet_state(o, path))
 
 
 __all__.append("to_frenet_state")

@@ -274,3 +274,67 @@ def test_compiled_thinning_equals_the_python_loop() -> None:
             )
     assert _thin_reference(cases[2], 0.5, 2.0).tolist() == [0, 1, 2, 3, 4]  # right angles: kept
     assert _thin_reference(cases[2], 0.5, 1.5).tolist() == [0, 1, 2]  # a turn sharper: cut there
+
+
+def _numpy_project(path: FrenetPath, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy definition of ``project`` (``_project_block`` on every query at once)."""
+    return path._project_block(np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel())
+
+
+@SETTINGS
+@given(
+    xy=smooth_paths(),
+    seed=st.integers(0, 2**31 - 1),
+    spread=st.sampled_from([0.5, 5.0, 40.0, 400.0]),
+)
+def test_compiled_projection_equals_the_numpy_blocks(xy, seed, spread) -> None:
+    """``project`` (compiled) gives the numpy blocks' bits for points near, far, beside a bend and
+    beyond both ends of random paths (the fallback to the nearest point included)."""
+    from nabrt.common import frenet
+
+    if frenet._project_compiled is None:
+        pytest.skip("numba missing: project() runs the numpy blocks themselves")
+    path = FrenetPath(xy)
+    g = np.random.default_rng(seed)
+    pts = path.points
+    base = pts[g.integers(0, len(pts), 64)]
+    q = base + g.normal(0.0, spread, base.shape)
+    s1, d1 = path.project(q[:, 0], q[:, 1])
+    s2, d2 = _numpy_project(path, q[:, 0], q[:, 1])
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(d1, d2)
+
+
+def test_compiled_projection_fallback_and_tight_bends() -> None:
+    from nabrt.common import frenet
+
+    if frenet._project_compiled is None:
+        pytest.skip("numba missing")
+    # a hairpin-like polyline: points inside the bend have no strip that contains them
+    xy = np.array([[0, 0], [10, 0], [12, 3], [11, 6], [5, 7], [0, 9]], dtype=float)
+    path = FrenetPath(xy)
+    g = np.random.default_rng(1)
+    q = g.uniform(-15, 25, (4000, 2))
+    s1, d1 = path.project(q[:, 0], q[:, 1])
+    s2, d2 = _numpy_project(path, q[:, 0], q[:, 1])
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(d1, d2)
+
+
+@SETTINGS
+@given(xy=smooth_paths(), seed=st.integers(0, 2**31 - 1))
+def test_relative_state_of_many_egos_equals_one_at_a_time(xy, seed) -> None:
+    """The arbiter's call (N egos, one other, one projection for all) equals projecting each row
+    alone, bit for bit."""
+    path = FrenetPath(xy)
+    g = np.random.default_rng(seed)
+    pts = path.points
+    n = int(g.integers(1, 9))
+    egos = np.column_stack(
+        [pts[g.integers(0, len(pts), n)] + g.normal(0, 3, (n, 2)), g.uniform(-4, 4, n), g.uniform(0, 15, n)]
+    )
+    other = np.concatenate([pts[0] + g.normal(0, 1, 2), [0.3, 7.0]])
+    many = relative_state_frenet(egos, other, path)
+    for i in range(n):
+        one = relative_state_cartesian(to_frenet_state(egos[i], path), to_frenet_state(other, path))
+        np.testing.assert_array_equal(many[i], one)

@@ -207,15 +207,23 @@ class Arbiter:
             safety_control = default_control
         self._outside_safe = outside_grid_safe
         self._control = safety_control
+        self._a_h_memo: dict[tuple[str, ...], float] = {}
 
     # -- state and entry selection ------------------------------------------------------------
     def _a_h_max(self, entries: tuple[str, ...]) -> float:
         """The top of the human acceleration bound that a union of entries assumes (NaN: unknown id,
-        which the bound then never calls safe)."""
-        try:
-            return max(self._a_h_top(e) for e in entries)
-        except ValueError:
-            return math.nan
+        which the bound then never calls safe); memoised per union (the lattice and the profile
+        families are fixed for this arbiter's life)."""
+        got = self._a_h_memo.get(entries)
+        if got is None:
+            try:
+                got = max(self._a_h_top(e) for e in entries)
+            except ValueError:
+                got = math.nan
+            if len(self._a_h_memo) > 4096:
+                self._a_h_memo.clear()
+            self._a_h_memo[entries] = got
+        return got
 
     def _a_h_top(self, entry: str) -> float:
         """The top of one entry's acceleration bound: a profile band's hull, else the lattice's."""
@@ -237,6 +245,7 @@ class Arbiter:
 
         out: list[tuple[np.ndarray | None, str]] = [(None, "")] * len(steps)
         groups: dict[tuple[int, tuple[float, ...]], list[int]] = {}
+        problems: dict[tuple[int, int], str] = {}  # one check per (prediction, step time)
         for i, step in enumerate(steps):
             if not valid[i]:
                 continue
@@ -245,7 +254,10 @@ class Arbiter:
                 note = f" ({step.prediction_note})" if step.prediction_note else ""
                 out[i] = (None, "no prediction" + note)
                 continue
-            reason = _prediction_problem(pred, step)
+            pkey = (id(pred), int(step.timestamp_ms))
+            reason = problems.get(pkey)
+            if reason is None:
+                reason = problems[pkey] = _prediction_problem(pred, step)
             if reason:
                 out[i] = (None, reason)
                 continue
