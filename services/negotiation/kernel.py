@@ -438,6 +438,121 @@ def acting_intervals(coef: np.ndarray, horizon_s: float, v0_mps: float, tau: np.
     return out
 
 
+@_jit()
+def _car_points(xp, fre, fim, bounds, s, s0, headings, out_x, out_y, out_u):  # pragma: no cover
+    """Positions (and unit headings) of every rollout of C cars along their own paths, as
+    ``Polyline.positions_complex`` and ``rewards.path_headings`` give them, bit for bit: car c's
+    path is ``xp[bounds[c]:bounds[c+1]]`` (extended arc lengths) with complex vertices
+    ``fre + i fim``; its arc lengths ``s[c] + s0[c]`` (N+1, K) go to ``out_x, out_y`` (and the
+    chord from s - 1 to s + 1 of ``rewards.path_headings`` to ``out_u`` when ``headings``: the
+    caller normalises it with numpy, whose complex ``abs`` is its own), columns < K.
+
+    ``np.interp`` in its precomputed-slopes form (taken when the path has no more vertices than
+    there are queries, which the caller checks): slope = (f[j+1] - f[j]) * (1 / (x[j+1] - x[j])),
+    f = slope (x - x[j]) + f[j] for x[j] <= x < x[j+1], the end values outside and at the last
+    vertex."""
+    C, n1, K = s.shape
+    for c in range(C):
+        a = bounds[c]
+        b = bounds[c + 1]
+        nv = b - a
+        sre = np.empty(nv)
+        sim = np.empty(nv)
+        for i in range(nv - 1):
+            inv_dx = 1.0 / (xp[a + i + 1] - xp[a + i])
+            sre[i] = (fre[a + i + 1] - fre[a + i]) * inv_dx
+            sim[i] = (fim[a + i + 1] - fim[a + i]) * inv_dx
+        j0 = a
+        jp = a
+        jm = a
+        for n in range(n1):
+            for k in range(K):
+                x0 = s[c, n, k] + s0[c]
+                re, im, j0 = _interp1(x0, xp, fre, fim, sre, sim, a, nv, j0)
+                out_x[c, n, k] = re
+                out_y[c, n, k] = im
+                if headings:
+                    pre, pim, jp = _interp1(x0 + 1.0, xp, fre, fim, sre, sim, a, nv, jp)
+                    mre, mim, jm = _interp1(x0 - 1.0, xp, fre, fim, sre, sim, a, nv, jm)
+                    out_u[c, n, k] = complex(pre - mre, pim - mim)
+
+
+@_inline
+def _interp1(x, xp, fre, fim, sre, sim, a, nv, j):  # pragma: no cover - compiled
+    """(re, im, guess): np.interp at x; ``j`` the last segment found (rollouts side by side have
+    close arc lengths: the guess is usually right, else one step off)."""
+    if x != x:  # NaN: as numpy (x, 0)
+        return x, 0.0, j
+    last = a + nv - 1
+    if x < xp[a]:
+        return fre[a], fim[a], j
+    if x >= xp[last]:  # beyond, or at the last vertex: its value
+        return fre[last], fim[last], j
+    if not (xp[j] <= x and x < xp[j + 1]):
+        if xp[j + 1] <= x and x < xp[j + 2]:  # j + 2 <= last here
+            j = j + 1
+        elif j > a and xp[j - 1] <= x and x < xp[j]:
+            j = j - 1
+        else:
+            lo = a
+            hi = last
+            while hi - lo > 1:
+                mid = (lo + hi) >> 1
+                if xp[mid] <= x:
+                    lo = mid
+                else:
+                    hi = mid
+            j = lo
+    if xp[j] == x:
+        return fre[j], fim[j], j
+    d = x - xp[j]
+    return sre[j - a] * d + fre[j], sim[j - a] * d + fim[j], j
+
+
+def unit_headings(chord: np.ndarray) -> np.ndarray:
+    """``rewards.path_headings`` from its chords ``z(s + 1) - z(s - 1)`` (any shape), as it does it."""
+    mag = np.abs(chord)
+    return np.where(mag > 1e-9, chord / np.where(mag > 1e-9, mag, 1.0), 1.0 + 0j)
+
+
+def car_points(
+    paths: list[tuple[np.ndarray, np.ndarray]],
+    s: np.ndarray,
+    s0: np.ndarray,
+    out_x: np.ndarray,
+    out_y: np.ndarray,
+    out_u: np.ndarray | None = None,
+) -> bool:
+    """Fill ``out_x, out_y`` (C, N+1, >= K) (and ``out_u``, complex, when given) with the positions
+    (the heading chords, see :func:`unit_headings`) of the rollouts ``s`` (C, N+1, K) + ``s0`` (C,) along each car's extended path
+    ``paths[c]`` = (arc lengths, complex vertices) (``Polyline._extended``). False, and nothing
+    written, where ``np.interp`` would take its other form for some car (a path with more vertices
+    than N+1 times K queries): the caller then uses numpy."""
+    if not _HAVE_NUMBA:
+        return False
+    C, n1, K = s.shape
+    if not paths or any(len(xp) > n1 * K or len(xp) < 2 for xp, _ in paths):
+        return False
+    xp = np.concatenate([p[0] for p in paths]).astype(np.float64, copy=False)
+    fp = np.concatenate([p[1] for p in paths])
+    bounds = np.zeros(C + 1, np.int64)
+    np.cumsum([len(p[0]) for p in paths], out=bounds[1:])
+    u = out_u if out_u is not None else np.empty((1, 1, 1), np.complex128)
+    _car_points(
+        xp,
+        np.ascontiguousarray(fp.real),
+        np.ascontiguousarray(fp.imag),
+        bounds,
+        np.ascontiguousarray(s, np.float64),
+        np.ascontiguousarray(s0, np.float64),
+        out_u is not None,
+        out_x,
+        out_y,
+        u,
+    )
+    return True
+
+
 def speed_profiles(
     v0_mps: np.ndarray, lo: np.ndarray, width: np.ndarray, unit_tm: np.ndarray, dt_s: float, v_max_mps: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -93,6 +93,7 @@ __all__ = [
 ]
 
 MIN_OBSERVATIONS = 2
+_GAME_CHUNK = 48  # pair-steps per games call in step_sequence (a few frames' worth)
 _MIN_PATH_POINTS = 2
 
 
@@ -385,17 +386,43 @@ class NegotiationModel:
         )
         s_h = s_h.reshape(n1, H, K)
         s_r = s_r.reshape(n1, E, M)
+        use_box = self._uses_box()
+        # positions (and, for the box terms, unit headings along the paths) of every car's set,
+        # all cars in one compiled pass (np.interp's arithmetic), else car by car with numpy
         hx = np.empty((H, n1, K))
         hy = np.empty((H, n1, K))
-        for i, (_, path_h, s0_h, _) in enumerate(humans):
-            z = path_h.positions_complex(s_h[:, i] + s0_h)
-            hx[i], hy[i] = z.real, z.imag
+        u_h = np.empty((H, n1, K), np.complex128) if use_box else None
+        s0_hs = np.array([h[2] for h in humans])
+        if nego_kernel.car_points(
+            [h[1]._extended() for h in humans], s_h.transpose(1, 0, 2), s0_hs, hx, hy, u_h
+        ):
+            if u_h is not None:
+                u_h = nego_kernel.unit_headings(u_h)
+        else:
+            for i, (_, path_h, s0_h, _) in enumerate(humans):
+                z = path_h.positions_complex(s_h[:, i] + s0_h)
+                hx[i], hy[i] = z.real, z.imag
+                if u_h is not None:
+                    u_h[i] = _rewards.path_headings(path_h, s_h[:, i] + s0_h)
         rx = np.empty((E, n1, M + 1))
         ry = np.empty((E, n1, M + 1))
-        for i, (plan_path, ro_plan) in enumerate(egos):
-            z = plan_path.positions_complex(s_r[:, i] + float(ro_plan.s[0, 0]))
-            rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
+        u_r = np.empty((E, n1, M + 1), np.complex128) if use_box else None
+        s0_rs = np.array([float(ro.s[0, 0]) for _, ro in egos])
+        if nego_kernel.car_points(
+            [e[0]._extended() for e in egos], s_r.transpose(1, 0, 2), s0_rs, rx, ry, u_r
+        ):
+            if u_r is not None:
+                u_r[:, :, :M] = nego_kernel.unit_headings(u_r[:, :, :M])
+        else:
+            for i, (plan_path, ro_plan) in enumerate(egos):
+                z = plan_path.positions_complex(s_r[:, i] + float(ro_plan.s[0, 0]))
+                rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
+                if u_r is not None:
+                    u_r[i, :, :M] = _rewards.path_headings(plan_path, s_r[:, i] + float(ro_plan.s[0, 0]))
+        for i, (plan_path, ro_plan) in enumerate(egos):  # the plan itself: column M
             rx[i, :, M], ry[i, :, M] = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
+            if u_r is not None:
+                u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
         conflict = None
         if self._uses_conflict():
             v_h, v_r = v_h.reshape(n1, H, K), v_r.reshape(n1, E, M)
@@ -415,14 +442,7 @@ class NegotiationModel:
                     t_h[j], t_r[j] = ct[0], ct[1]
             conflict = (flags, t_h, t_r, float(w.conflict_tau_s), self.horizon_s)
         box = None
-        if self._uses_box():  # unit headings along the paths (rewards.path_headings), plan as column M
-            u_h = np.empty((H, n1, K), np.complex128)
-            u_r = np.empty((E, n1, M + 1), np.complex128)
-            for i, (_, path_h, s0_h, _) in enumerate(humans):
-                u_h[i] = _rewards.path_headings(path_h, s_h[:, i] + s0_h)
-            for i, (plan_path, ro_plan) in enumerate(egos):
-                u_r[i, :, :M] = _rewards.path_headings(plan_path, s_r[:, i] + float(ro_plan.s[0, 0]))
-                u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
+        if u_h is not None and u_r is not None:  # unit headings along the paths, plan as column M
             box = (u_h, u_r, float(w.car_length_m), float(w.car_width_m), float(w.box_gap_m))
         ti = [FEATURES.index(f) if f in FEATURES else -1 for f in nego_kernel.INTERACTION_FEATURES]
         # the robot's weights seen from the human's side: its takes_way weighs the human's gives_way
@@ -716,7 +736,9 @@ class NegotiationModel:
                 continue
             pre[i] = (ts, omega, "")
             todo.append(i)
-        games = self.games([(entries[i][2], entries[i][3]) for i in todo]) if todo else []
+        games: list[GameOut | Exception] = []
+        for c in range(0, len(todo), _GAME_CHUNK):  # bounded temporaries: (cars, N+1, K) arrays
+            games += self.games([(entries[i][2], entries[i][3]) for i in todo[c : c + _GAME_CHUNK]])
         game_of: dict[int, GameOut | Exception] = dict(zip(todo, games))
         chosen: list[tuple[int, float, GameOut, float, bool, int]] = []
         for i, e in enumerate(entries):  # in order: the checks and beliefs depend on the pair's past
