@@ -126,6 +126,8 @@ class _Int(_Kind):
         self.lo, self.hi = lo, hi
 
     def py(self, v: Any, where: _Where) -> int:
+        if type(v) is int and self.lo <= v <= self.hi:  # hot path (bool is not int by type)
+            return v
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
             raise MessageError(f"{_w(where)}: expected an integer, got {type(v).__name__}")
         v = int(v)
@@ -169,6 +171,8 @@ class _Float(_Kind):
 
 class _Bool(_Kind):
     def py(self, v: Any, where: _Where) -> bool:
+        if v is True or v is False:  # hot path
+            return v
         if not isinstance(v, (bool, np.bool_)):
             raise MessageError(f"{_w(where)}: expected true or false, got {type(v).__name__}")
         return bool(v)
@@ -234,7 +238,15 @@ class _Seq(_Kind):
         if isinstance(v, np.ndarray):
             v = v.tolist()
         self._check_len(v, where)
-        py = self.item.py
+        item = self.item
+        if type(item) is _Msg:  # hot path: nested messages are validated already, check their type
+            cls = item.cls
+            for x in v:
+                if type(x) is not cls:
+                    break
+            else:
+                return v if type(v) is tuple else tuple(v)
+        py = item.py
         return tuple([py(x, (where, i)) for i, x in enumerate(v)])
 
     def enc(self, v: tuple) -> list:
@@ -324,6 +336,7 @@ _DTYPES: dict[str, np.dtype] = {
     "b1": np.dtype("|b1"),
 }
 _DTYPE_CODE = {dt: code for code, dt in _DTYPES.items()}
+_ARRAY_KEYS = frozenset(("dtype", "shape", "bytes"))
 
 
 class _Array(_Kind):
@@ -332,6 +345,7 @@ class _Array(_Kind):
     def __init__(self, codes: tuple[str, ...], shape: tuple[int | None, ...]) -> None:
         self.codes, self.shape = codes, shape
         self.default = _DTYPES[codes[-1]]  # Python-side values are cast to this unless already allowed
+        self._exact = tuple(_DTYPES[c] for c in codes)  # an array of one of these needs no cast
 
     def _check(self, a: np.ndarray, where: _Where) -> np.ndarray:
         if a.ndim != len(self.shape):
@@ -341,7 +355,9 @@ class _Array(_Kind):
                 raise MessageError(f"{_w(where)}: expected shape {self._pattern()}, got {a.shape}")
         if a.shape and a.shape[0] > MAX_ARRAY_ROWS:
             raise MessageError(f"{_w(where)}: {a.shape[0]} rows, at most {MAX_ARRAY_ROWS}")
-        if a.dtype.kind == "f" and a.size and not np.isfinite(a).all():
+        # finite: a finite sum means every element is finite (NaN and infinities propagate); only a
+        # sum that overflows needs the element-wise test
+        if a.dtype.kind == "f" and a.size and not np.isfinite(a.sum()) and not np.isfinite(a).all():
             raise MessageError(f"{_w(where)}: contains NaN or infinity")
         return a
 
@@ -349,6 +365,10 @@ class _Array(_Kind):
         return "(" + ", ".join("N" if d is None else str(d) for d in self.shape) + ")"
 
     def py(self, v: Any, where: _Where) -> np.ndarray:
+        if type(v) is np.ndarray and v.dtype in self._exact:  # hot path: already an allowed dtype
+            a = v.copy(order="C")  # messages are immutable: a copy the caller cannot change
+            a.setflags(write=False)
+            return self._check(a, where)
         try:
             a = np.asarray(v)
         except Exception as exc:  # ragged lists and the like
@@ -382,7 +402,7 @@ class _Array(_Kind):
         return {"dtype": _DTYPE_CODE[a.dtype], "shape": list(a.shape), "bytes": a.tobytes()}
 
     def dec(self, v: Any, where: _Where) -> np.ndarray:
-        if not isinstance(v, dict) or set(v) != {"dtype", "shape", "bytes"}:
+        if type(v) is not dict or v.keys() != _ARRAY_KEYS:
             raise MessageError(f"{_w(where)}: expected an array map with keys dtype, shape, bytes")
         code, shape, buf = v["dtype"], v["shape"], v["bytes"]
         if not isinstance(code, str) or code not in self.codes:
@@ -449,6 +469,8 @@ class Message:
     TYPE: ClassVar[str]
     VERSION: ClassVar[int] = 1
     _kinds: ClassVar[dict[str, _Kind]]
+    _py_plan: ClassVar[tuple[tuple[str, Any, Any], ...]]  # per class, made on first use (_make_plans)
+    _dec_plan: ClassVar[tuple[tuple[str, Any], ...]]
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -458,10 +480,21 @@ class Message:
 
     def __post_init__(self) -> None:
         d = self.__dict__  # frozen dataclass without slots: normalise in place (hot path)
-        tag = self.TYPE
-        for name, kind in self._kinds.items():
-            d[name] = kind.py(d[name], (tag, name))  # the error path is formatted only when raised
+        plan = type(self).__dict__.get("_py_plan")
+        if plan is None:
+            plan = self._make_plans()[0]
+        for name, py, where in plan:
+            d[name] = py(d[name], where)  # the error path is formatted only when raised
         self._validate()
+
+    @classmethod
+    def _make_plans(cls) -> tuple[tuple, tuple]:
+        """Per class, once: (name, kind.py, where) and (name, kind.dec) of every field."""
+        tag = cls.TYPE
+        py_plan = tuple((name, kind.py, (tag, name)) for name, kind in cls._kinds.items())
+        dec_plan = tuple((name, kind.dec) for name, kind in cls._kinds.items())
+        cls._py_plan, cls._dec_plan = py_plan, dec_plan
+        return py_plan, dec_plan
 
     def _validate(self) -> None:
         """Cross-field checks (lengths that must agree, ranges between fields)."""
@@ -497,8 +530,11 @@ class Message:
             raise MessageError(f"{_w(where)}: unknown field(s) {', '.join(extra)[:200]}")
         self = object.__new__(cls)
         d = self.__dict__  # frozen dataclass without slots: fill its dict directly (hot path)
-        for name, kind in kinds.items():
-            d[name] = kind.dec(obj[name], (where, name))
+        plan = cls.__dict__.get("_dec_plan")
+        if plan is None:
+            plan = cls._make_plans()[1]
+        for name, dec in plan:
+            d[name] = dec(obj[name], (where, name))
         self._validate()
         return self
 
@@ -540,8 +576,8 @@ def _dispatch(obj: Any) -> Message:
         raise MessageError(
             f"{tag}: unsupported version {str(version)[:20]!r} (this build reads {cls.VERSION})"
         )
-    body = {k: v for k, v in obj.items() if k not in ("t", "v")}
-    return cls._from_obj(body, tag)
+    del obj["t"], obj["v"]  # a fresh map from msgpack: the rest are the fields
+    return cls._from_obj(obj, tag)
 
 
 def decode(data: Any) -> Message:
@@ -664,9 +700,9 @@ def _check_path(tag: str, times_s: np.ndarray, path_xy: np.ndarray, speed_mps: n
     n = _same_rows(tag, times_s=times_s, path_xy=path_xy, speed_mps=speed_mps)
     if n == 0:
         raise MessageError(f"{tag}: empty trajectory")
-    if n > 1 and np.any(np.diff(times_s) < 0):
+    if n > 1 and (times_s[1:] < times_s[:-1]).any():
         raise MessageError(f"{tag}.times_s: time goes backwards")
-    if np.any(speed_mps < 0):
+    if speed_mps.min() < 0:  # finite already: min is exact
         raise MessageError(f"{tag}.speed_mps: negative speed")
 
 
