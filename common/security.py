@@ -124,7 +124,7 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
     "predictor": _RUNTIME
     + (
         (_PUT, (keys.all_runs("pred"),)),
-        (_SUB, (keys.all_runs("frames"), keys.all_runs("control"))),
+        (_SUB, (keys.all_runs("frames"), keys.all_runs("control"), keys.all_runs("plan"))),
     ),
     "negotiation": _RUNTIME
     + (
@@ -142,6 +142,7 @@ ROLE_RIGHTS: Mapping[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] =
             (
                 keys.all_runs("frames"),
                 keys.all_runs("control"),
+                keys.all_runs("plan"),
                 keys.all_runs("pred"),
                 keys.all_runs("nego"),
                 keys.all_runs("verdict"),
