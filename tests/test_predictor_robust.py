@@ -141,3 +141,41 @@ def test_prediction_uses_positions_not_the_logs_smoothed_state(pred):
     assert a.a_bound_mps2 == pytest.approx(b.a_bound_mps2)
     # and the heading it infers is the direction of motion
     assert a.heading_rad == pytest.approx(0.3, abs=1e-6)
+
+
+def test_buffer_histories_of_many_tracks_equal_one_at_a_time():
+    """``TrackBuffer.histories`` (one compiled resampling pass) gives, field for field and bit for
+    bit, the ``history`` of each track: jittered sample times, gaps, NaN values, rejected
+    backwards samples, a track with one sample, an unknown track, grid times before and after."""
+    from nabrt.services.predictor.logic import TrackBuffer
+
+    g = np.random.default_rng(3)
+    buf = TrackBuffer(keep_s=2.0)
+    for k in range(40):
+        t_ms = 1000 + 100 * k + int(g.integers(-30, 31))
+        for tr in range(12):
+            if g.random() < 0.15:  # a gap
+                continue
+            x = float(g.normal(0, 50)) if g.random() > 0.05 else float("nan")
+            buf.add(
+                "L", tr, t_ms, x, float(g.normal(0, 50)), float(g.uniform(-7, 7)), float(g.uniform(0, 15))
+            )
+        buf.add("L", 99, 1000 + 100 * k - 500, 1.0, 2.0, 0.1, 3.0)  # a track half a second behind
+        if k % 7 == 3:
+            buf.add("L", 5, t_ms - 150, 1.0, 2.0, 0.1, 3.0)  # backwards in time: rejected
+    buf.add("L", 50, 4800, 1.0, 2.0, 0.3, 4.0)  # one sample
+    assert buf.rejected > 0
+    tracks = [*range(12), 50, 77, 99]
+    for t_now in (4000, 4800, 4815, 4990, 5200, 1000):
+        many = buf.histories("L", tracks, t_now, 1.0, 0.1)
+        for tr, h in zip(tracks, many):
+            one = buf.history("L", tr, t_now, 1.0, 0.1)
+            for f in ("x", "y", "psi", "v"):
+                np.testing.assert_array_equal(getattr(h, f), getattr(one, f), err_msg=f"{tr} {f}")
+            assert (h.t_now_ms, h.dt_s, h.track_id, h.agent_type, h.note) == (
+                one.t_now_ms,
+                one.dt_s,
+                one.track_id,
+                one.agent_type,
+                one.note,
+            )

@@ -37,6 +37,7 @@ from nabrt.services.predictor.features import (
     history_from_states,
     history_from_track,
     smooth_kinematics,
+    wrap_angle,
 )
 from nabrt.services.predictor.margins import ConditionalMargins, Conditions, Margins, full_bound, widen
 
@@ -632,8 +633,102 @@ class TrackBuffer:
             agent_type=self._type.get(key, "car"),
         )
 
+    def histories(
+        self, log_name: str, track_ids: Sequence[int], t_now_ms: int, history_s: float, dt_s: float
+    ) -> list[History]:
+        """:meth:`history` of several tracks at one time, with one resampling pass for all.
+
+        The same histories (value for value): a track's buffered samples always have finite,
+        strictly increasing times (``add`` rejects the rest), so only ``history_from_states``' grid
+        step is left, here compiled over every track at once; a track without samples, or whose
+        times are not so (never from ``add``), goes through :meth:`history` itself."""
+        if _grid_gather is None or len(track_ids) < 2:
+            return [self.history(log_name, t, t_now_ms, history_s, dt_s) for t in track_ids]
+        n_steps = int(round(history_s / dt_s))
+        dt_ms = dt_s * 1000.0
+        grid = int(t_now_ms) - dt_ms * np.arange(n_steps, -1, -1)
+        fast: list[int] = []
+        flat: list[list[float]] = []
+        offs = [0]
+        for i, t in enumerate(track_ids):
+            rows = self._data.get((log_name, int(t)))
+            if rows:
+                fast.append(i)
+                flat.extend(rows)
+                offs.append(len(flat))
+        out: list[History | None] = [None] * len(track_ids)
+        if fast:
+            a = np.asarray(flat, dtype=np.float64).reshape(-1, 5)
+            off = np.asarray(offs, dtype=np.int64)
+            tt = np.ascontiguousarray(a[:, 0])
+            inc = np.ones(tt.shape[0], dtype=bool)
+            inc[1:] = np.diff(tt) > 0
+            inc[off[:-1]] = True  # a track's first sample starts its own sequence
+            if np.isfinite(tt).all() and inc.all():
+                best, hit = _grid_gather(tt, off, grid, dt_ms / 4.0)
+                cols = [np.where(hit, a[best, c], np.nan) for c in (1, 2, 3, 4)]
+                psi = wrap_angle(cols[2])
+                for j, i in enumerate(fast):
+                    key = (log_name, int(track_ids[i]))
+                    out[i] = History(
+                        int(t_now_ms),
+                        dt_s,
+                        cols[0][j],
+                        cols[1][j],
+                        psi[j],
+                        cols[3][j],
+                        int(track_ids[i]),
+                        self._type.get(key, "car"),
+                        "",
+                    )
+        return [
+            h if h is not None else self.history(log_name, t, t_now_ms, history_s, dt_s)
+            for h, t in zip(out, track_ids)
+        ]
+
     def __len__(self) -> int:
         return len(self._data)
+
+
+def _compile_grid_gather() -> Any:
+    """``history_from_states``' nearest-sample choice on the history grid for many tracks (numba):
+    per track (samples ``t[off[i]:off[i+1]]``, increasing) and grid time ``g``, the index of the
+    sample chosen (``searchsorted`` left, then the nearer of the two neighbours, ties to the
+    earlier) and whether it lies within ``tol`` of ``g``; ``None`` where numba is missing."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+
+    def gather(t, off, grid, tol):  # pragma: no cover - compiled
+        b, k = off.shape[0] - 1, grid.shape[0]
+        best = np.empty((b, k), np.int64)
+        hit = np.empty((b, k), np.bool_)
+        for i in range(b):
+            lo, size = off[i], off[i + 1] - off[i]
+            for q in range(k):
+                g = grid[q]
+                a, e = 0, size
+                while a < e:  # searchsorted(t, g, side="left")
+                    mid = (a + e) // 2
+                    if t[lo + mid] < g:
+                        a = mid + 1
+                    else:
+                        e = mid
+                idx = min(max(a, 1), max(size - 1, 1))
+                j2 = min(idx, size - 1)
+                bb = idx - 1 if abs(t[lo + idx - 1] - g) <= abs(t[lo + j2] - g) else j2
+                best[i, q] = lo + bb
+                hit[i, q] = abs(t[lo + bb] - g) <= tol
+        return best, hit
+
+    try:
+        return numba.njit(cache=True, nogil=True)(gather)
+    except RuntimeError:  # no writable cache directory: compile once per process
+        return numba.njit(nogil=True)(gather)
+
+
+_grid_gather = _compile_grid_gather()
 
 
 def to_message(out: PredictionOut, run: str, log_name: str, seq: int, timestamp_ms: int) -> Any:
@@ -708,7 +803,7 @@ class PredictionStage:
         (the frame must have been observed; it may be older than the latest one)."""
         key = run_log_key(self.run_of(frame), frame.log)
         t_now_ms = int(frame.timestamp_ms)
-        hs = [self.buffer.history(key, t, t_now_ms, self.history_s, self.predictor.dt_s) for t in tracks]
+        hs = self.buffer.histories(key, list(tracks), t_now_ms, self.history_s, self.predictor.dt_s)
         outs = self.predictor.predict(hs, self._map_for(frame.log)) if hs else []
         self.counts["predicted"] += len(outs)
         self.counts["degraded"] += sum(1 for o in outs if o.degraded)
@@ -745,7 +840,7 @@ class PredictionStage:
             key = run_log_key(self.run_of(frame), frame.log)
             t_now_ms = int(frame.timestamp_ms)
             lo = len(hs)
-            hs.extend(self.buffer.history(key, t, t_now_ms, self.history_s, dt) for t in want)
+            hs.extend(self.buffer.histories(key, want, t_now_ms, self.history_s, dt))
             maps.extend([self._map_for(frame.log)] * len(want))
             spans.append((lo, len(hs)))
         if not hs:
