@@ -512,20 +512,31 @@ class Service:
         else:
             self.subscribe_shards("frames", frame, name="frames")
 
+    def subscribe_control(self, on_control: Callable[[RunControl], object]) -> None:
+        """A queued subscriber to every run's control markers (``nabrt/*/control``, endpoint
+        ``control``): what a worker fed only routed batches still needs from every run (the start
+        marker's pacing and pair list, the end marker to release a log)."""
+        self.subscribe_messages(keys.all_runs("control"), RunControl, on_control, name="control", queued=True)
+
     def subscribe_batches(
         self,
         kind: str,
-        on_item: Callable[[Any], object],
+        on_item: Callable[[Any], object] | None = None,
         *,
+        on_batch: Callable[[Any], object] | None = None,
         name: str | None = None,
         linger_s: float = 0.0,
     ) -> None:
         """:meth:`subscribe_shards` to the ``kind`` batches (``plan``, ``pred``, ``nego``, ``verdict``)
         of the owned shards, each payload decoded as its batch type and checked against this
         service's ``n_shards``; ``on_item`` gets every item (a Plan, Prediction, NegotiationResult or
-        Verdict)."""
+        Verdict), or ``on_batch`` the whole batch (a PlanBatch's pairs, agents and histories are not
+        items). A batch whose shard this worker no longer owns (nor lingers on) still reaches the
+        handler: the handler decides (it may have been queued before the shard moved)."""
         from nabrt.common.messages import BATCH_TYPES, MessageError
 
+        if (on_item is None) == (on_batch is None):
+            raise ValueError("subscribe_batches: give exactly one of on_item and on_batch")
         cls = BATCH_TYPES[kind]
         n_shards = self.cfg.service.n_shards
 
@@ -537,6 +548,10 @@ class Service:
                 raise MessageError(
                     f"{cls.TYPE}: n_shards {b.n_shards} differs from this service's {n_shards}"
                 )
+            if on_batch is not None:
+                stats.incr(f"{kind}_items", len(b.items))
+                return on_batch(b)
+            assert on_item is not None
             bad: list[str] = []
             for item in b.items:  # one bad item never keeps the others of its batch out
                 try:

@@ -471,3 +471,84 @@ def test_realtime_pacing_does_not_retry_a_failed_lookup():
     h.core.on_prediction(_pred(2, 0))
     h.core.on_negotiation(_nego(1, 2, 0))
     assert h.core.step_once() == 1 and len(h.out) == 1 and h.out[0][1].monitors[0].breach
+
+
+def _plan_batches(seq, pairs, n_shards=16, t_ms=None, run="r", log="L"):
+    """The replay's plan batches of one frame (no history, no plans: the arbiter reads neither)."""
+    from nabrt.common.messages import PlanBatch
+
+    by: dict[int, list] = {}
+    for e, o in pairs:
+        by.setdefault(keys.ego_shard(log, e, n_shards), []).append((e, o))
+    out = []
+    for sh, ps in sorted(by.items()):
+        cars = sorted({t for p in ps for t in p})
+        out.append(
+            PlanBatch(
+                run=run,
+                log=log,
+                seq=seq,
+                timestamp_ms=seq * 100 if t_ms is None else t_ms,
+                shard=sh,
+                n_shards=n_shards,
+                plans=(),
+                pairs=tuple(sorted(ps)),
+                agents=tuple(_agent(t, 10.0 * t) for t in cars),
+                history_ms=0,
+                hist_len=np.zeros(len(cars), np.int32),
+                hist_dt_ms=np.zeros(0, np.int32),
+                hist_state=np.zeros((0, 4)),
+            )
+        )
+    return out
+
+
+def test_plan_batches_make_the_steps_of_their_shards_and_merge_into_one_frame():
+    """Fed plan batches instead of frames (what the service receives): each batch's pairs become
+    steps, the batches of one frame merge into one kept frame, a resent batch recomputes its steps,
+    and a batch before the start marker waits for it."""
+    ids, pairs = _many_pairs()
+    h = _core("wa", alive=False)  # no live stage: steps are decided at once (fail-safe)
+    bs = _plan_batches(0, pairs)
+    assert len(bs) > 1
+    h.core.on_plan_batch(bs[0])
+    assert not h.core.pending and h.core.stats.get("frames_before_pairs") == 1
+    h.core.on_control(_start(pairs))  # the early batch is taken now
+    for b in bs[1:]:
+        h.core.on_plan_batch(b)
+    while h.core.step_once():
+        pass
+    assert sorted(_decided(h)) == sorted((e, o, 0) for e, o in pairs)
+    rs = h.core.runs["r"]
+    kept = rs.frame("L", 0)
+    assert sorted(a.track_id for a in kept.agents) == sorted(ids)  # one frame of every batch's cars
+    assert rs.unverified[("L", 0)] == 0
+    # each step's states come from its batch
+    assert all(s.ego_state[0] == 10.0 * s.ego for s in h.arb.steps)
+    # a resent batch: its steps are recomputed, the other shards' are not
+    h.out.clear()
+    h.core.on_plan_batch(bs[1])
+    while h.core.step_once():
+        pass
+    assert sorted(_decided(h)) == sorted((e, o, 0) for e, o in bs[1].pairs)
+    assert h.core.stats.get("repeated_batches") == 1
+    # time going backwards is refused and counted
+    with pytest.raises(Rejected, match="time goes backwards"):
+        h.core.on_plan_batch(_plan_batches(5, pairs, t_ms=-100)[0])
+
+
+def test_a_gained_shard_makes_no_steps_from_the_other_shards_batches():
+    """With plan batches, a worker holds only its shards' pairs: a takeover recomputes nothing from
+    them (the replay resends the steps that got no verdict), and never invents steps of a gained
+    shard from cars another shard's batch carried."""
+    ids, pairs = _many_pairs()
+    h = _core("wa")
+    h.core.on_workers(frozenset({"wa", "wb"}))
+    h.core.on_control(_start(pairs))
+    for b in _plan_batches(0, pairs):
+        if b.shard in h.core.owned:
+            h.core.on_plan_batch(b)
+    mine = len(h.core.pending)
+    assert 0 < mine < len(pairs)
+    h.core.on_workers(frozenset({"wa"}))
+    assert len(h.core.pending) == mine and not h.core.stats.get("takeover_steps")

@@ -77,11 +77,43 @@ def _control(run, log, pairs, kind="start"):
     return m.RunControl(run=run, log=log, kind=kind, pairs=tuple(pairs), n_frames=0, last_seq=0)
 
 
+def _inputs(pairs, stream, n_shards=16):
+    """Per step of ``stream``, what the services send: the replay's plan batches (pairs, cars,
+    histories, plans; services/replay/history.py) and the predictor's batches (per shard, the
+    predictions of its others)."""
+    from nabrt.common.identity import pair_steps_of_frame
+    from nabrt.services.replay.history import TrackWindows, history_ms_for, plan_batches
+
+    cfg = load_config()
+    w = TrackWindows([f for f, _, _ in stream])
+    out = []
+    for frame, preds, plans in stream:
+        present = pair_steps_of_frame((a.track_id for a in frame.agents), pairs)
+        pbs = plan_batches(frame, list(plans.values()), present, n_shards, w, history_ms_for(cfg))
+        prs = []
+        for b in pbs:
+            ps = tuple(preds[o] for o in sorted({o for _, o in b.pairs}) if o in preds)
+            if ps:
+                prs.append(
+                    m.PredictionBatch(
+                        run=frame.run,
+                        log=frame.log,
+                        seq=frame.seq,
+                        timestamp_ms=frame.timestamp_ms,
+                        shard=b.shard,
+                        n_shards=n_shards,
+                        predictions=ps,
+                    )
+                )
+        out.append((frame, pbs, prs))
+    return out
+
+
 def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
     cfg, model, pairs, stream = setup
     log = stream[0][0].log
-    ref = _stage_reference(model, pairs, stream)  # the pipeline's stage, in order
-    # two workers splitting the shards, messages of each step in a scrambled order
+    ref = _stage_reference(model, pairs, stream)  # the pipeline's stage, fed every frame, in order
+    # two workers splitting the shards, the batches of each step in a scrambled order
     got: dict = {}
 
     def publisher(name):
@@ -98,63 +130,58 @@ def test_core_matches_stage_shards_and_out_of_order(setup) -> None:
     for c in cores:
         c.on_control(_control("r1", log, pairs))
     rng = np.random.default_rng(0)
-    for frame, preds, plans in stream:
-        # plans come before their frame (replay order, higher priority); frame and predictions in
-        # any order
-        for p in plans.values():
-            for c in cores:
-                c.on_plan(p)
-        msgs = [("frame", frame)] + [("pred", p) for p in preds.values()]
+    for _, pbs, prs in _inputs(pairs, stream):
+        msgs = [("plan", b) for b in pbs] + [("pred", b) for b in prs]
         for i in rng.permutation(len(msgs)):
-            kind, msg = msgs[i]
-            for c in cores:
-                {"frame": c.on_frame, "pred": c.on_prediction}[kind](msg)
+            kind, b = msgs[i]
+            c = cores[b.shard % 2]  # routed: only the shard's owner receives it
+            {"plan": c.on_plan_batch, "pred": c.on_prediction_batch}[kind](b)
     assert set(got) == set(ref)
     for k, (worker, msg) in got.items():
         shard = keys.pair_shard(log, k[1], k[2], 16)
         assert worker == f"w{shard % 2}"
         r = ref[k]
         assert msg.kept == r.kept and msg.entries == r.entries and msg.belief_leader == r.belief_leader
+        assert msg.kept_mass == r.kept_mass and msg.degraded == r.degraded
     assert any(msg.belief_leader != 0.5 for _, msg in got.values())  # beliefs did move
 
 
-def test_core_takeover_and_repeated_frames(setup) -> None:
+def test_core_repeated_batches_takeover_and_end(setup) -> None:
     cfg, model, pairs, stream = setup
     log = stream[0][0].log
-    pub_a, pub_b = [], []
-    owned_b = {"shards": frozenset()}
-    a = NegotiationCore(cfg, model, lambda s: True, _each(lambda k, msg: pub_a.append(msg)))
-    b = NegotiationCore(cfg, model, lambda s: s in owned_b["shards"], _each(lambda k, msg: pub_b.append(msg)))
-    for c in (a, b):
-        c.on_control(_control("r1", log, pairs))
-    half = len(stream) // 2
-    for frame, preds, plans in stream[:half]:
-        for c in (a, b):
-            for p in preds.values():
-                c.on_prediction(p)
-            for p in plans.values():
-                c.on_plan(p)
-            c.on_frame(frame)
-    assert pub_a and not pub_b
-    # a repeated frame republishes what was computed, without recomputing (beliefs unchanged)
-    n_before = len(pub_a)
+    pub = []
+    from nabrt.common.zenoh_runtime import Stats
+
+    st = Stats()
+    a = NegotiationCore(cfg, model, lambda s: True, _each(lambda k, msg: pub.append(msg)), st)
+    a.on_control(_control("r1", log, pairs))
+    inputs = _inputs(pairs, stream)
+    half = len(inputs) // 2
+    for _, pbs, prs in inputs[:half]:
+        for b in prs:
+            a.on_prediction_batch(b)
+        for b in pbs:
+            a.on_plan_batch(b)
+    assert pub
+    # a repeated plan batch republishes what was computed, without recomputing (beliefs unchanged)
+    n_before = len(pub)
     beliefs = {k: v.belief_leader for k, v in a.stage.pairs.items()}
-    last = stream[half - 1][0]
-    a.on_frame(last)
-    again = pub_a[n_before:]
-    assert again and all(msg.seq == last.seq for msg in again)
+    last_frame, last_pbs, _ = inputs[half - 1]
+    for b in last_pbs:
+        a.on_plan_batch(b)
+    again = pub[n_before:]
+    assert again and all(msg.seq == last_frame.seq for msg in again)
     assert {k: v.belief_leader for k, v in a.stage.pairs.items()} == beliefs
-    # worker a dies; b gains every shard and rebuilds the beliefs from its buffers
-    owned_b["shards"] = frozenset(range(16))
-    n = b.on_gained(owned_b["shards"])
-    assert n > 0 and pub_b and all(msg.seq == last.seq for msg in pub_b)
-    latest_a = {(msg.ego, msg.other): msg for msg in pub_a if msg.seq == last.seq}
-    for msg in pub_b:
-        ra = latest_a[(msg.ego, msg.other)]
-        assert msg.kept == ra.kept and abs(msg.belief_leader - ra.belief_leader) < 1e-12
+    assert st.get("batches_repeated") == len(last_pbs)
+    # a takeover has nothing buffered to replay: the batches carry the histories
+    assert a.on_gained(frozenset(range(16))) == 0
+    # a shard not owned (its batch queued before the shard moved) is dropped and counted
+    a.owns = lambda s: False
+    frame, pbs, _ = inputs[half]
+    assert a.on_plan_batch(pbs[0]) == 0 and st.get("batches_not_owned") == 1
     # the control end marker forgets the log
-    b.on_control(_control("r1", log, pairs, kind="end"))
-    assert b.buffered()["logs"] == 0 and b.buffered()["pairs_with_belief"] == 0
+    a.on_control(_control("r1", log, pairs, kind="end"))
+    assert a.buffered()["logs"] == 0 and a.buffered()["pairs_with_belief"] == 0 and not a.fed
 
 
 @pytest.mark.integration
@@ -186,35 +213,22 @@ def test_service_over_zenoh(setup) -> None:
             sh = keys.pair_shard(log, pairs[0][0], pairs[0][1], 16)
             for key in (
                 keys.control("r1"),
-                keys.frame_shard("r1", sh, log, 0),
                 keys.batch("plan", "r1", sh, log, 0),
                 keys.batch("pred", "r1", sh, log, 0),
             ):
                 wait_subscribed(client, key)
             wait_subscribed(svc.session, keys.batch("nego", "r1", sh, log, 0))
             zr.put(client, keys.control("r1"), _control("r1", log, pairs), zr.QOS_OUTPUT)
-            zr.put(client, keys.frame_shard("r1", sh, log, 99999), b"\x00garbage", zr.QOS_STREAM)  # counted
+            zr.put(client, keys.batch("plan", "r1", sh, log, 99999), b"\x00garbage", zr.QOS_STREAM)  # counted
             n_expected = 0
-            for frame, preds, plans in stream[:10]:
-                # the predictions travel as the predictor sends them: one batch per shard of their egos
-                by_shard: dict[int, dict[int, m.Prediction]] = {}
-                for e, o in pairs:
-                    if o in preds:
-                        by_shard.setdefault(keys.pair_shard(log, e, o, 16), {})[o] = preds[o]
-                zr.publish_frame(client, "r1", frame, list(plans.values()), pairs, 16)
-                for shard, ps in by_shard.items():
-                    b = m.PredictionBatch(
-                        run="r1",
-                        log=log,
-                        seq=frame.seq,
-                        timestamp_ms=frame.timestamp_ms,
-                        shard=shard,
-                        n_shards=16,
-                        predictions=tuple(ps.values()),
-                    )
-                    zr.put(client, keys.batch("pred", "r1", shard, log, frame.seq), b, zr.QOS_OUTPUT)
-                present = {a.track_id for a in frame.agents}
-                n_expected += sum(1 for e, o in pairs if o in preds and e in plans and e in present)
+            for frame, pbs, prs in _inputs(pairs, stream[:10]):
+                for b in pbs:
+                    zr.put(client, keys.batch("plan", "r1", b.shard, log, frame.seq), b, zr.QOS_OUTPUT)
+                for b in prs:
+                    zr.put(client, keys.batch("pred", "r1", b.shard, log, frame.seq), b, zr.QOS_OUTPUT)
+                preds = {p.track_id for b in prs for p in b.predictions}
+                plans = {p.track_id for b in pbs for p in b.plans}
+                n_expected += sum(1 for b in pbs for e, o in b.pairs if o in preds and e in plans)
             wait_until(lambda: len(received) >= n_expected, what=f"{n_expected} negotiation results")
             assert len(received) == n_expected and n_expected > 0
             assert all(r.run == "r1" and r.log == log for r in received)
@@ -222,34 +236,44 @@ def test_service_over_zenoh(setup) -> None:
 
             doc = json.loads(zr.get_one(client, keys.stats("negotiation", "neg-test"), None, 3.0))
             assert doc["counters"]["results"] == n_expected
-            assert doc["errors"] >= 1  # the garbage frame
+            assert doc["errors"] >= 1  # the garbage batch
             assert doc["weights"] == "defaults"
+            assert "frames" not in doc["traffic"]["by_input"]  # no frame reaches it
         finally:
             svc.stop()
             sub.undeclare()
 
 
-def test_core_waits_for_the_plan(setup) -> None:
-    """Zenoh does not order a plan before its frame: a step without its plan waits for it."""
+def test_core_waits_for_the_plan_batch_and_the_prediction(setup) -> None:
+    """Zenoh does not order a plan batch before its predictions: a step waits for both."""
     cfg, model, pairs, stream = setup
-    frame, preds, plans = stream[3]
+    frame, pbs, prs = _inputs(pairs, stream)[3]
     got = []
     core = NegotiationCore(cfg, model, lambda s: True, _each(lambda k, msg: got.append(msg)))
     core.on_control(_control("r1", frame.log, pairs))
-    for p in preds.values():
-        core.on_prediction(p)
-    core.on_frame(frame)
-    assert not got  # no plans yet
-    for p in plans.values():
-        core.on_plan(p)
-    want = {(e, o) for e, o in pairs if o in preds and e in plans}
+    for b in prs:
+        core.on_prediction_batch(b)
+    assert not got  # no plan batch yet
+    for b in pbs:
+        core.on_plan_batch(b)
+    preds = {p.track_id for b in prs for p in b.predictions}
+    want = {(e, o) for b in pbs for e, o in b.pairs if o in preds and e in {p.track_id for p in b.plans}}
     assert {(msg.ego, msg.other) for msg in got} == want and want
     assert all(msg.degraded == "" for msg in got)
+    # and the other way round: plan batches first, each step runs when its prediction comes
+    got.clear()
+    core2 = NegotiationCore(cfg, model, lambda s: True, _each(lambda k, msg: got.append(msg)))
+    for b in pbs:
+        core2.on_plan_batch(b)
+    assert not got
+    for b in prs:
+        core2.on_prediction_batch(b)
+    assert {(msg.ego, msg.other) for msg in got} == want
 
 
-def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
-    """The service's deferred mode: inputs only record, flush() runs each frame's ready pairs in one
-    batch; the results equal the pipeline stage's, in fewer step_batch calls than eager mode."""
+def test_deferred_core_batches_a_burst_and_matches_the_stage(setup) -> None:
+    """The service's deferred mode: inputs only record, flush() runs every ready pair of the burst in
+    one stage call; the results equal the pipeline stage's, in fewer calls than eager mode."""
     cfg, model, pairs, stream = setup
     log = stream[0][0].log
     ref = _stage_reference(model, pairs, stream)
@@ -269,15 +293,16 @@ def test_deferred_core_batches_a_frame_and_matches_the_stage(setup) -> None:
             defer=defer,
         )
         core.on_control(_control("r1", log, pairs))
-        for frame, preds, plans in stream:
-            core.on_frame(frame)
-            for p in plans.values():
-                core.on_plan(p)
-            for p in preds.values():
-                core.on_prediction(p)
+        for i, (frame, pbs, prs) in enumerate(_inputs(pairs, stream)):
+            for b in pbs:
+                core.on_plan_batch(b)
+            for b in prs:
+                core.on_prediction_batch(b)
             if defer:
                 assert not got or max(k[0] for k in got) < frame.seq  # nothing runs before the flush
-                core.flush()
+                if i % 3 == 2:
+                    core.flush()  # a burst of three frames
+        core.flush()
         outs[defer] = got
     assert set(outs[True]) == set(outs[False]) == set(ref)
     for k, msg in outs[True].items():

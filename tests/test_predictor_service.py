@@ -1,8 +1,8 @@
-"""The predictor service: owned shards only, pair filter, bad input counted, takeover, real Zenoh."""
+"""The predictor service: plan batches of owned shards only, the same predictions as the stage fed every
+frame, bad input counted, real Zenoh."""
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 
@@ -45,15 +45,29 @@ def _frames(n=15):
     return _FRAMES[:n]
 
 
-def _control(frames, pairs) -> RunControl:
+def _control(frames, pairs, kind="start") -> RunControl:
     return RunControl(
         run="r1",
         log=frames[0].log,
-        kind="start",
+        kind=kind,
         pairs=tuple(pairs),
         n_frames=len(frames),
         last_seq=len(frames) - 1,
     )
+
+
+def _batches(cfg, frames, pairs, n_shards, history_ms=None):
+    """Per frame, the replay's plan batches (services/replay/history.py; no plans: the predictor
+    reads none)."""
+    from nabrt.common.identity import pair_steps_of_frame
+    from nabrt.services.replay.history import TrackWindows, history_ms_for, plan_batches
+
+    w = TrackWindows(frames)
+    h = history_ms_for(cfg) if history_ms is None else history_ms
+    return [
+        plan_batches(f, [], pair_steps_of_frame((a.track_id for a in f.agents), pairs), n_shards, w, h)
+        for f in frames
+    ]
 
 
 def test_core_predicts_owned_others_only(pred):
@@ -63,10 +77,12 @@ def test_core_predicts_owned_others_only(pred):
     ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
     ego, other = ids[-1], ids[0]
     shard = keys.ego_shard(frames[0].log, ego, 8)  # a pair lives in its ego's shard
-    core = PredictorCore(cfg, pred, lambda s: s == shard, lambda k, m: out.append((k, m)), _Stats())
-    core.on_control(_control(frames, [(ego, other)]))
-    for f in frames:
-        core.on_frame(f)
+    stats = _Stats()
+    core = PredictorCore(cfg, pred, lambda s: s == shard, lambda k, m: out.append((k, m)), stats)
+    per_frame = _batches(cfg, frames, [(ego, other)], 8)
+    for bs in per_frame:
+        for b in bs:
+            core.on_plan_batch(b)
     assert out, "no prediction published"
     both = [f.seq for f in frames if {ego, other} <= {a.track_id for a in f.agents}]
     assert [m.seq for _, m in out] == both  # one batch per frame with the pair present, in order
@@ -75,64 +91,80 @@ def test_core_predicts_owned_others_only(pred):
         assert [p.track_id for p in m.predictions] == [other]
         assert k == keys.batch("pred", "r1", shard, m.log, m.seq)
         assert PredictionBatch.from_wire(m.to_wire()) == m
-    # a resent frame republishes its batch, computes nothing new
+    # a resent batch republishes its predictions, computes nothing new
     n_before = len(out)
-    resent = next(f for f in frames if f.seq == out[-1][1].seq)
-    assert core.on_frame(resent) == 0 and len(out) == n_before + 1 and out[-1] == out[n_before - 1]
-    # nothing owned → nothing published; the history is still buffered for a takeover
+    last = next(b for bs in per_frame for b in bs if b.seq == out[-1][1].seq)
+    assert core.on_plan_batch(last) == 0 and len(out) == n_before + 1 and out[-1] == out[n_before - 1]
+    assert stats.c["republished"] == 1
+    # a shard not owned (a batch queued before its shard moved) is dropped, counted
     out.clear()
     core.owns = lambda s: False
-    core.on_frame(
-        dataclasses.replace(frames[-1], seq=frames[-1].seq + 1000, timestamp_ms=frames[-1].timestamp_ms + 100)
-    )
-    assert not out
+    assert core.on_plan_batch(per_frame[0][0]) == 0 and not out
+    assert stats.c["batches_not_owned"] == 1
+    # the end marker forgets the log
+    core.on_control(_control(frames, [(ego, other)], kind="end"))
+    assert len(core.buffer) == 0 and not core.fed and not core.preds
 
 
-def test_core_counts_time_backwards_and_takes_over(pred):
-    cfg = load_config(overrides={"service.n_shards": 4, "timeouts.prediction_ms": 5000})
-    out = []
-    stats = _Stats()
-    core = PredictorCore(cfg, pred, lambda s: False, lambda k, m: out.append(m), stats)
-    frames = _frames(12)
+def test_core_matches_the_stage_fed_every_frame_and_predicts_a_shared_track_once(pred):
+    """Fed only plan batches (two workers splitting the shards, bursts of several frames), the core
+    predicts exactly what the pipeline's stage fed every frame predicts; a track that two shards of
+    one worker want at one frame is predicted once."""
+    from nabrt.common.identity import pair_steps_of_frame
+    from nabrt.services.predictor.logic import PredictionStage
+
+    cfg = load_config(overrides={"service.n_shards": 4})
+    frames = _frames(15)
     ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
-    core.on_control(_control(frames, [(a, b) for a in ids for b in ids if a != b]))
+    pairs = [(a, b) for a in ids for b in ids if a != b]
+    ref = {}
+    stage = PredictionStage(pred, None, run="r1")
     for f in frames:
-        core.on_frame(f)
-    # a new seq with an old time: every sample is rejected, counted
-    core.on_frame(dataclasses.replace(frames[3], seq=10_000))
-    assert stats.c.get("samples_time_backwards", 0) >= len(frames[3].agents)
-    assert not out
-    n = core.on_gained(frozenset(range(4)))
-    assert n > 0 and out
-    assert stats.c["takeover_predictions"] == n
-    # nothing predicted twice for the same (shard, seq)
+        present = pair_steps_of_frame((a.track_id for a in f.agents), pairs)
+        for t, m in stage.step(f, sorted({o for _, o in present})).items():
+            ref[(f.seq, t)] = m
+    per_frame = _batches(cfg, frames, pairs, 4)
+    assert any(len(bs) > 1 for bs in per_frame)  # several shards share the others of a frame
+    got: dict = {}
+    for half in (0, 1):
+        stats = _Stats()
+        core = PredictorCore(
+            cfg,
+            pred,
+            lambda s, h=half: s % 2 == h,
+            lambda k, b: got.update({(b.seq, p.track_id): p for p in b.predictions}),
+            stats,
+            defer=True,
+        )
+        for i, bs in enumerate(per_frame):
+            for b in bs:
+                core.on_plan_batch(b)
+            if i % 4 == 3:
+                core.flush()  # a burst of 4 frames: one stage call
+        core.flush()
+        owned = [b for bs in per_frame for b in bs if b.shard % 2 == half]
+        wanted = {(b.seq, o) for b in owned for _, o in b.pairs}
+        assert stats.c["predictions"] == len(wanted)  # each (frame, track) once per worker
+        assert stats.c["prediction_batches"] == len(owned)
+    assert set(got) == set(ref)
+    assert all(got[k] == ref[k] for k in ref)  # bit-identical predictions
+    # nothing to recompute on a takeover: the batches carry the histories
     assert core.on_gained(frozenset(range(4))) == 0
 
 
-def test_bad_frame_values_give_degraded_prediction(pred):
+def test_a_batch_without_history_gives_a_degraded_prediction(pred):
     cfg = load_config(overrides={"service.n_shards": 1})
     out = []
-    core = PredictorCore(cfg, pred, lambda s: True, lambda k, m: out.append(m), _Stats())
-    from types import SimpleNamespace as NS
-
-    core.on_control(RunControl(run="r", log="L", kind="start", pairs=((8, 7),), n_frames=11, last_seq=10))
-    # the wire rejects NaN already; the core must survive it anyway (duck-typed frames in-process)
-    for seq in range(11):
-        x = float("nan") if seq == 5 else seq * 0.8
-        core.on_frame(
-            NS(
-                run="r",
-                log="L",
-                seq=seq,
-                timestamp_ms=seq * 100,
-                agents=(
-                    NS(track_id=7, x_m=x, y_m=0.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),
-                    NS(track_id=8, x_m=seq * 0.8, y_m=5.0, psi_rad=0.0, v_mps=8.0, agent_type="car"),
-                ),
-            )
-        )
+    stats = _Stats()
+    core = PredictorCore(cfg, pred, lambda s: True, lambda k, m: out.append(m), stats)
+    frames = _frames(12)
+    ids = sorted({a.track_id for f in frames for a in f.agents if a.agent_type == "car"})
+    # one batch late in the window, carrying no history (history_ms 0): one sample only
+    (b,) = _batches(cfg, frames, [(ids[0], ids[1])], 1, history_ms=0)[-1]
+    core.on_plan_batch(b)
     last = out[-1].predictions[0]
-    assert last.track_id == 7 and last.degraded and last.a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
+    assert last.track_id == ids[1] and last.degraded and last.a_bound_mps2 == tuple(cfg.limits.a_h_mps2)
+    assert stats.c["batches_short_history"] == 1
 
 
 @pytest.mark.integration
@@ -178,9 +210,10 @@ def test_service_over_real_zenoh(pred):
                 ),
                 zr.QOS_STREAM,
             )
-            wait_until(lambda: ("r1", frames[0].log) in svc.core.egos, what="the run's pairs at the service")
-            for f in frames:
-                zr.publish_frame(client, "r1", f, [], [(ids[0], ids[1])], 8)
+            for bs in _batches(cfg, frames, [(ids[0], ids[1])], 8):
+                for b in bs:
+                    wait_subscribed(client, keys.batch("plan", "r1", b.shard, b.log, b.seq))
+                    zr.put(client, keys.batch("plan", "r1", b.shard, b.log, b.seq), b, zr.QOS_OUTPUT)
             want = sum(1 for f in frames if {ids[0], ids[1]} <= {a.track_id for a in f.agents})
 
             def arrived() -> bool:
@@ -248,8 +281,9 @@ def test_nabrt_serve_predictor_process():
             wait_subscribed(client, keys.control("r1"))
             zr.put(client, keys.control("r1"), _control(frames, pairs), zr.QOS_STREAM)
             time.sleep(0.5)  # the control marker goes first (the replay's order)
-            for f in frames:
-                zr.publish_frame(client, "r1", f, [], pairs, 4)
+            for bs in _batches(cfg, frames, pairs, 4):
+                for b in bs:
+                    zr.put(client, keys.batch("plan", "r1", b.shard, b.log, b.seq), b, zr.QOS_OUTPUT)
             # per frame and shard, the distinct others of its present pairs (one batch per shard)
             want = 0
             for f in frames:

@@ -44,7 +44,15 @@ from typing import Any, Protocol
 from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_id
-from nabrt.common.messages import Frame, MessageError, NegotiationResult, Prediction, RunControl, Verdict
+from nabrt.common.messages import (
+    Frame,
+    MessageError,
+    NegotiationResult,
+    PlanBatch,
+    Prediction,
+    RunControl,
+    Verdict,
+)
 from nabrt.services.arbiter.logic import Arbiter, LookupFn, PairStep, step_inputs, to_verdict
 
 __all__ = ["ArbiterCore", "PendingStep", "Publish", "Rejected", "RunState", "StatsSink"]
@@ -103,7 +111,11 @@ class RunState:
     negos: dict[tuple[str, int, int, int], NegotiationResult] = field(default_factory=dict)
     verified: set[tuple[str, int, int, int]] = field(default_factory=set)
     unverified: dict[tuple[str, int], int] = field(default_factory=dict)  # (log, seq) → steps left
-    early: dict[str, list[Frame]] = field(default_factory=dict)  # frames before the pair list
+    early: dict[str, list[Any]] = field(default_factory=dict)  # frames / plan batches before the pair list
+    # from plan batches (each carries one shard's pairs and cars): (log, seq) → the shards seen and
+    # their present pairs (the frame kept holds the cars of those shards only)
+    shards_at: dict[tuple[str, int], set[int]] = field(default_factory=dict)
+    step_pairs: dict[tuple[str, int], set[tuple[int, int]]] = field(default_factory=dict)
     by_ego: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → ego → others
     by_other: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → other → egos
     pairset: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict)
@@ -124,6 +136,14 @@ class RunState:
         """The frame ``seq`` of ``log`` if it is still kept."""
         frames = self.frames.get(log)
         return frames.get(seq) if frames is not None else None
+
+    def present_at(self, frame: Frame) -> list[tuple[int, int]]:
+        """The pairs of a kept frame: those its plan batches carried, else those of the pair list whose
+        two tracks it holds."""
+        sp = self.step_pairs.get((frame.log, frame.seq))
+        if sp is not None:
+            return list(sp)
+        return self.present(frame.log, {a.track_id for a in frame.agents})
 
     def present(self, log: str, ids: set[int]) -> list[tuple[int, int]]:
         """The run's pairs of ``log`` whose two tracks are both in ``ids`` (pair list order not kept)."""
@@ -283,7 +303,102 @@ class ArbiterCore:
             else:
                 early = []
         for f in early:
-            self.on_frame(f)
+            if isinstance(f, PlanBatch):
+                self.on_plan_batch(f)
+            else:
+                self.on_frame(f)
+
+    def on_plan_batch(self, batch: PlanBatch) -> None:
+        """One shard's view of a frame (what the shell receives instead of frames): its present
+        pairs become pending steps here (those of owned shards), with the states of their cars. A
+        shard's batch seen before is a resend: its steps are recomputed even if thought done."""
+        now = self.clock()
+        with self.lock:
+            rs = self._run(batch.run)
+            log, seq = batch.log, batch.seq
+            if log not in rs.pairs:
+                early = rs.early.setdefault(log, [])
+                if len(early) < 10_000:
+                    early.append(batch)
+                self.stats.incr("frames_before_pairs")
+                return
+            frames = rs.frames.setdefault(log, OrderedDict())
+            shards = rs.shards_at.get((log, seq))
+            kept = frames.get(seq)
+            if kept is not None and shards is not None and batch.shard in shards:
+                self.stats.incr("repeated_batches")
+                for ego, other in batch.pairs:
+                    if (log, ego, other, seq) in rs.verified:
+                        rs.verified.discard((log, ego, other, seq))
+                        rs.unverified[(log, seq)] = rs.unverified.get((log, seq), 0) + 1
+                self._add_pending(batch.run, rs, kept, now, pairs=batch.pairs)
+                self.wake.set()
+                return
+            if kept is None:
+                self._check_new(rs, log, seq, batch.timestamp_ms, frames)
+                frame = Frame(
+                    run=batch.run, log=log, seq=seq, timestamp_ms=batch.timestamp_ms, agents=batch.agents
+                )
+                self._keep(rs, frames, frame, now)
+                rs.unverified[(log, seq)] = 0
+            else:
+                if kept.timestamp_ms != batch.timestamp_ms:
+                    self.stats.incr("batches_inconsistent")
+                    raise Rejected(
+                        f"plan batch of {log} seq {seq} at {batch.timestamp_ms} ms, the frame kept is at "
+                        f"{kept.timestamp_ms} ms"
+                    )
+                cars = {a.track_id: a for a in kept.agents}
+                for a in batch.agents:
+                    cars.setdefault(a.track_id, a)
+                frame = Frame(
+                    run=batch.run,
+                    log=log,
+                    seq=seq,
+                    timestamp_ms=kept.timestamp_ms,
+                    agents=tuple(cars.values()),
+                )
+                frames[seq] = frame  # an existing key keeps its place
+            rs.shards_at.setdefault((log, seq), set()).add(batch.shard)
+            rs.step_pairs.setdefault((log, seq), set()).update(batch.pairs)
+            rs.unverified[(log, seq)] += sum(1 for e, o in batch.pairs if (log, e, o, seq) not in rs.verified)
+            self._add_pending(batch.run, rs, frame, now, pairs=batch.pairs)
+            self._prune(rs, log)
+        self.wake.set()
+
+    def _check_new(self, rs: RunState, log: str, seq: int, timestamp_ms: int, frames: OrderedDict) -> None:
+        """Refuse a new frame (or first plan batch of a frame) that is stale or goes back in time."""
+        last_seq = next(reversed(frames)) if frames else -1
+        if frames and seq < next(iter(frames)):
+            # Older than the buffer: a resend of a pruned frame is fine if its time fits the
+            # sequence; one whose time does not is stale or forged.
+            first = frames[next(iter(frames))]
+            if timestamp_ms >= first.timestamp_ms:
+                self.stats.incr("frames_stale")
+                raise Rejected(
+                    f"stale frame seq {seq} of {log} at {timestamp_ms} ms: "
+                    f"the buffer starts at seq {first.seq}, {first.timestamp_ms} ms"
+                )
+            self.stats.incr("frames_older_than_buffer")
+        last_t = rs.last_t_ms.get(log, timestamp_ms)
+        if frames and seq > last_seq and timestamp_ms < last_t:
+            self.stats.incr("frames_time_backwards")
+            raise Rejected(
+                f"time goes backwards in {log}: seq {seq} at {timestamp_ms} ms after {rs.last_t_ms[log]} ms"
+            )
+
+    def _keep(self, rs: RunState, frames: OrderedDict, frame: Frame, now: float) -> None:
+        """Keep a new frame in seq order and note its arrival."""
+        last_seq = next(reversed(frames)) if frames else -1
+        frames[frame.seq] = frame
+        if frame.seq >= last_seq:
+            rs.last_t_ms[frame.log] = frame.timestamp_ms
+        else:
+            # out of order but inside the buffer: keep seq order
+            items = sorted(frames.items())
+            frames.clear()
+            frames.update(items)
+        rs.arrived[(frame.log, frame.seq)] = now
 
     def on_frame(self, frame: Frame) -> None:
         now = self.clock()
@@ -309,34 +424,8 @@ class ArbiterCore:
                 self._add_pending(frame.run, rs, frames[frame.seq], now)
                 self.wake.set()
                 return
-            last_seq = next(reversed(frames)) if frames else -1
-            if frames and frame.seq < next(iter(frames)):
-                # Older than the buffer: a resend of a pruned frame is fine if its time fits the
-                # sequence; one whose time does not is stale or forged.
-                first = frames[next(iter(frames))]
-                if frame.timestamp_ms >= first.timestamp_ms:
-                    self.stats.incr("frames_stale")
-                    raise Rejected(
-                        f"stale frame seq {frame.seq} of {frame.log} at {frame.timestamp_ms} ms: "
-                        f"the buffer starts at seq {first.seq}, {first.timestamp_ms} ms"
-                    )
-                self.stats.incr("frames_older_than_buffer")
-            last_t = rs.last_t_ms.get(frame.log, frame.timestamp_ms)
-            if frames and frame.seq > last_seq and frame.timestamp_ms < last_t:
-                self.stats.incr("frames_time_backwards")
-                raise Rejected(
-                    f"time goes backwards in {frame.log}: seq {frame.seq} at "
-                    f"{frame.timestamp_ms} ms after {rs.last_t_ms[frame.log]} ms"
-                )
-            frames[frame.seq] = frame
-            if frame.seq >= last_seq:
-                rs.last_t_ms[frame.log] = frame.timestamp_ms
-            else:
-                # out of order but inside the buffer: keep seq order
-                items = sorted(frames.items())
-                frames.clear()
-                frames.update(items)
-            rs.arrived[(frame.log, frame.seq)] = now
+            self._check_new(rs, frame.log, frame.seq, frame.timestamp_ms, frames)
+            self._keep(rs, frames, frame, now)
             ids = {a.track_id for a in frame.agents}
             rs.unverified[(frame.log, frame.seq)] = sum(
                 1 for e, o in rs.present(frame.log, ids) if (frame.log, e, o, frame.seq) not in rs.verified
@@ -346,11 +435,18 @@ class ArbiterCore:
         self.wake.set()
 
     def _add_pending(
-        self, run: str, rs: RunState, frame: Frame, now: float, only: frozenset[int] | None = None
+        self,
+        run: str,
+        rs: RunState,
+        frame: Frame,
+        now: float,
+        only: frozenset[int] | None = None,
+        pairs: Any = None,
     ) -> int:
-        ids = {a.track_id for a in frame.agents}
+        """Pending steps for the owned (or ``only``) shards' pairs of ``frame`` (``pairs``: those of
+        one plan batch; default: the frame's, ``RunState.present_at``)."""
         n = 0
-        for ego, other in sorted(rs.present(frame.log, ids)):
+        for ego, other in sorted(rs.present_at(frame) if pairs is None else pairs):
             sh = self.shard(frame.log, ego, other)
             if sh not in self.owned or (only is not None and sh not in only):
                 continue
@@ -453,6 +549,8 @@ class ArbiterCore:
             for s in dropped:
                 rs.arrived.pop((log, s), None)
                 rs.unverified.pop((log, s), None)
+                rs.shards_at.pop((log, s), None)
+                rs.step_pairs.pop((log, s), None)
 
     # -- decisions ----------------------------------------------------------------------------
     def _deadlines(self, key: tuple, p: PendingStep) -> tuple[float, float | None]:

@@ -1,8 +1,9 @@
 """``nabrt serve arbiter``: the Zenoh shell around the arbiter's scheduling.
 
-Subscribes to every run's control markers and frames and, for the pair shards it owns only, to the
-prediction, negotiation and verdict batches (``nabrt/*/<kind>/<shard>/**``), and hands each decoded
-message (each batch's items) to :class:`~services.arbiter.scheduling.ArbiterCore`, which keeps the
+Subscribes to every run's control markers and, for the pair shards it owns only, to the plan,
+prediction, negotiation and verdict batches (``nabrt/*/<kind>/<shard>/**``; no frames: a plan batch
+carries its shard's present pairs and their cars' states), and hands each decoded batch (or each
+batch's items) to :class:`~services.arbiter.scheduling.ArbiterCore`, which keeps the
 pending steps, their deadlines, the handover and the pruning (DESIGN.md §3; read that module for the
 rules). A thread decides the ready steps, with one lookup query per batch to one reachability worker's
 own key (:class:`RemoteLookup`, round robin over its live workers, failover on loss), and puts one
@@ -147,10 +148,11 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core = ArbiterCore(
                 self.cfg, self.worker, self.lookup, self._publish, self.stats, stage_alive=alive
             )
-            # every frame (for takeovers); routed inputs: only the owned shards' prediction, negotiation
-            # and verdict batches reach this worker; the verdicts of shards it lost are still followed
-            # while it watches their handed-over steps (linger)
-            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
+            # routed inputs only (no frames): the owned shards' plan batches (their present pairs and
+            # cars' states), prediction, negotiation and verdict batches; the verdicts of shards it
+            # lost are still followed while it watches their handed-over steps (linger)
+            self.subscribe_control(self.core.on_control)
+            self.subscribe_batches("plan", on_batch=self.core.on_plan_batch, name="plans")
             self.subscribe_batches("pred", self.core.on_prediction, name="predictions")
             self.subscribe_batches("nego", self.core.on_negotiation, name="negotiations")
             self.subscribe_batches(

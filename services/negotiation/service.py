@@ -1,28 +1,29 @@
-"""``nabrt serve negotiation``: frames, predictions and plans in, one ``NegotiationBatch`` per shard out.
+"""``nabrt serve negotiation``: plan and prediction batches in, one ``NegotiationBatch`` per shard out.
 
-Subscribes to every run's control markers (``nabrt/*/control``: the pair list) and frames
-(``nabrt/*/frames/**``: the observed controls) and, for the shards it owns only (rendezvous over the
-live negotiation workers; a pair's shard is its ego's, ``keys.pair_shard``), to the
-``PredictionBatch``es (``nabrt/*/pred/<shard>/**``) and the egos' ``PlanBatch``es
-(``nabrt/*/plan/<shard>/**``). A worker keeps the belief b(leader) of each pair it owns and publishes
-each step's results of a shard as one batch on ``nabrt/<run>/nego/<shard>/<log>/<seq>``
-(docs/DESIGN.md §3.2), without the kept controllers' intervals (no consumer reads them).
+Subscribes to every run's control markers (``nabrt/*/control``: a log's end releases its state) and,
+for the shards it owns only (rendezvous over the live negotiation workers; a pair's shard is its
+ego's, ``keys.pair_shard``), to the replay's ``PlanBatch``es (``nabrt/*/plan/<shard>/**``: the shard's
+present pairs, their cars' states and recent histories, the egos' plans) and the ``PredictionBatch``es
+(``nabrt/*/pred/<shard>/**``), never to frames, so traffic per worker falls as 1/W. A worker keeps the
+belief b(leader) of each pair it owns and publishes each step's results of a shard as one batch on
+``nabrt/<run>/nego/<shard>/<log>/<seq>`` (docs/DESIGN.md §3.2), without the kept controllers'
+intervals (no consumer reads them).
 
-A pair-step runs as soon as its frame, the other car's prediction and the ego's plan for that
-sequence number are all here (in any order); a step that never gets all three (an ego at the end of
-its log has no plan) gets no result, and the arbiter's deadline falls back to the prediction-based
-BRT (the pipeline, which knows no plan will come, says so in a degraded result instead). The
-subscribers only decode and queue; one thread records the queued inputs in arrival order and then
-runs, per frame, every pair-step that became ready in one batch (:meth:`NegotiationModel.step_batch`),
-so that the pairs completed by several predictions of a frame share one call, and a slow negotiation
-never holds up Zenoh's receive path. The logic is :class:`~services.negotiation.logic.NegotiationStage`,
-the same object the in-process pipeline calls, so a log gives the same results through either.
+A pair-step runs as soon as its plan batch (pairs, states, plan) and the other car's prediction for
+that sequence number are both here (in any order); a step that never gets its ego's plan (an ego at
+the end of its log has none) gets no result, and the arbiter's deadline falls back to the
+prediction-based BRT (the pipeline, which knows no plan will come, says so in a degraded result
+instead). The subscribers only decode and queue; one thread records the queued inputs in arrival
+order and then runs every pair-step they made ready, of every frame and log, in one call to the
+stage (``NegotiationStage.step_many``: one kernel call), so a slow negotiation never holds up Zenoh's
+receive path. The logic is :class:`~services.negotiation.logic.NegotiationStage`, the same object the
+in-process pipeline calls: each batch's speed history goes into the stage's ``SpeedHistory`` (the
+samples it does not have yet), so a log gives the same results through either.
 
-Every worker records every track's speeds and buffers the recent frames, and the predictions and
-plans of its shards (``negotiation.horizon_s`` + 1 s). When it gains shards (a worker died or left),
-it replays the buffered steps of those pairs in time order (the gained shards' predictions and plans
-come from then on) and publishes the latest; a repeated frame (the replay resending after an outage) republishes the
-results already computed for it, without touching the belief. Bad input is counted in
+The predictions, plans and states of the owned shards are kept for ``negotiation.horizon_s`` + 1 s.
+A shard that moves here needs no buffered frames (its batches carry the histories; the belief starts
+afresh); a repeated plan batch (the replay resending after an outage) republishes the results already
+computed for it, without touching the belief. Bad input is counted in
 ``@nabrt/svc/negotiation/<worker>/stats`` and never affects other pairs.
 """
 
@@ -33,21 +34,28 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nabrt.common import keys
 from nabrt.common.config import Config
-from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage
+from nabrt.common.identity import run_log_key
+from nabrt.common.messages import NegotiationBatch
+from nabrt.services.negotiation.logic import NegotiationModel, NegotiationStage, SpeedHistory
 
 if TYPE_CHECKING:
     import zenoh
 
-__all__ = ["NegotiationCore", "create_service", "serve"]
+__all__ = ["NegotiationCore", "create_service", "feed_speed_history", "serve"]
 
 _log = logging.getLogger("nabrt.negotiation")
 
 _MAX_LOGS = 256
+#: log time (s) of one log that one stage call may span (a longer burst is split); the speed
+#: history keeps this much beyond what a step reads
+SPAN_S = 4.0
 
 
 _NO_INTERVALS = np.zeros((0, 2), np.float32)
@@ -63,8 +71,52 @@ def _without_intervals(msg: Any) -> Any:
     return out
 
 
+def feed_speed_history(history: SpeedHistory, key: str, batch: Any, fed: dict[tuple[str, int], int]) -> int:
+    """Add to ``history`` (under ``key``) the speeds of ``batch``'s history windows it does not have yet
+    (``fed``: the latest sample time given per (key, track), kept by the caller); the frame's own
+    samples are left to the stage's ``observe``. Returns how many were added."""
+    n = 0
+    ts = batch.timestamp_ms
+    dts = batch.hist_dt_ms
+    v = batch.hist_state[:, 3]
+    lo = 0
+    for a, k in zip(batch.agents, batch.hist_len.tolist(), strict=True):
+        hi = lo + k
+        fk = (key, a.track_id)
+        last = fed.get(fk)
+        if k and (last is None or ts + int(dts[hi - 1]) > last):
+            for dt, vv in zip(dts[lo:hi].tolist(), v[lo:hi].tolist(), strict=True):
+                t = ts + dt
+                if last is None or t > last:
+                    history.add(key, a.track_id, t, vv)
+                    n += 1
+        if last is None or ts > last:
+            fed[fk] = ts
+        lo = hi
+    return n
+
+
+class _Step:
+    """What one worker holds of one (run, log, seq): the owned shards' pairs, cars, plans, predictions."""
+
+    __slots__ = ("frame", "agents", "pairs", "shards", "plans", "preds", "results")
+
+    def __init__(self, run: str, log: str, seq: int, timestamp_ms: int) -> None:
+        self.agents: dict[int, Any] = {}
+        self.frame = SimpleNamespace(run=run, log=log, seq=seq, timestamp_ms=timestamp_ms, agents=())
+        self.pairs: dict[tuple[int, int], int] = {}  # (ego, other) -> shard
+        self.shards: set[int] = set()
+        self.plans: dict[int, Any] = {}
+        self.preds: dict[int, Any] = {}
+        self.results: dict[tuple[int, int], Any] = {}
+
+
 class NegotiationCore:
-    """The service without Zenoh: feed it messages, it calls ``publish(key, NegotiationResult)``."""
+    """The service without Zenoh: feed it batches, it calls ``publish(key, NegotiationBatch)``.
+
+    ``on_plan_batch`` (a ``PlanBatch``: pairs, cars, histories, plans) and ``on_prediction_batch`` (or
+    ``on_prediction`` per item) in any order; ``defer``: inputs only record, and :meth:`flush` runs
+    every ready pair-step in one stage call (the service flushes after each burst)."""
 
     def __init__(
         self,
@@ -77,24 +129,23 @@ class NegotiationCore:
         defer: bool = False,
     ) -> None:
         self.cfg = cfg
-        # defer: inputs only record and mark their step dirty; flush() then runs each dirty frame's
-        # ready pairs in one batch (the service flushes after draining what has queued up, so the
-        # pairs completed by several predictions of one frame share a step_batch call)
         self.defer = defer
         self._dirty: dict[tuple[str, str], set[int]] = {}
         self.stage = NegotiationStage(model)
+        # the speeds are kept SPAN_S longer than a step reads: the inputs of a burst (and steps
+        # waiting for their predictions) may run ahead of the step computed
+        self.stage.history = SpeedHistory(keep_s=model.horizon_s + 1.0 + SPAN_S)
+        self.need_ms = model.horizon_s * 1000.0 + 250.0
+        self.span_ms = SPAN_S * 1000.0
         self.owns = owns
         self.publish = publish
         self.stats = stats
         self.keep_ms = (model.horizon_s + 1.0) * 1000.0
+        self.n_shards = int(cfg.service.n_shards)
         self.lock = threading.RLock()
-        self.pairs: dict[tuple[str, str], tuple[tuple[int, int], ...]] = {}
-        # per (run, log): seq -> frame / {track: Prediction} / {track: Plan}, recent only
-        self.frames: OrderedDict[tuple[str, str], OrderedDict[int, Any]] = OrderedDict()
-        self.preds: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
-        self.plans: dict[tuple[str, str], dict[int, dict[int, Any]]] = {}
-        # per (run, log): seq -> {(ego, other): NegotiationResult}, recent only (for repeated frames)
-        self.results: dict[tuple[str, str], OrderedDict[int, dict[tuple[int, int], Any]]] = {}
+        # per (run, log): seq -> _Step, recent only
+        self.steps: OrderedDict[tuple[str, str], OrderedDict[int, _Step]] = OrderedDict()
+        self.fed: dict[tuple[str, int], int] = {}
 
     # -- helpers -----------------------------------------------------------------------------
     def _incr(self, name: str, n: float = 1) -> None:
@@ -103,216 +154,228 @@ class NegotiationCore:
 
     def shard(self, log: str, ego: int, other: int) -> int:
         """The pair's routing shard (its ego's, ``keys.pair_shard``)."""
-        from nabrt.common import keys
+        return keys.pair_shard(log, ego, other, self.n_shards)
 
-        return keys.pair_shard(log, ego, other, self.cfg.service.n_shards)
+    def _step(self, run: str, log: str, seq: int, timestamp_ms: int) -> _Step:
+        rl = (run, log)
+        per = self.steps.get(rl)
+        if per is None:
+            per = self.steps[rl] = OrderedDict()
+        self.steps.move_to_end(rl)
+        st = per.get(seq)
+        if st is None:
+            st = per[seq] = _Step(run, log, seq, timestamp_ms)
+        return st
 
-    def _publish_batches(self, rl: tuple[str, str], seq: int, results: dict[tuple[int, int], Any]) -> int:
-        """One ``NegotiationBatch`` per owned shard of ``results`` (pairs of step ``seq``); returns how many."""
-        from nabrt.common import keys
-        from nabrt.common.messages import NegotiationBatch
-
+    def _publish_batches(self, rl: tuple[str, str], st: _Step, results: dict[tuple[int, int], Any]) -> int:
+        """One ``NegotiationBatch`` per owned shard of ``results``; returns how many."""
         by_shard: dict[int, list[Any]] = {}
-        for (ego, other), msg in sorted(results.items()):
-            sh = self.shard(rl[1], ego, other)
+        for pair, msg in sorted(results.items()):
+            sh = st.pairs.get(pair)
+            if sh is None:
+                sh = self.shard(rl[1], *pair)
             if self.owns(sh):
                 by_shard.setdefault(sh, []).append(msg)
-        kept = self.frames.get(rl)
-        frame = kept.get(seq) if kept is not None else None
         for sh, msgs in by_shard.items():
-            ts = msgs[0].timestamp_ms if frame is None else frame.timestamp_ms
             batch = NegotiationBatch(
                 run=rl[0],
                 log=rl[1],
-                seq=seq,
-                timestamp_ms=ts,
+                seq=st.frame.seq,
+                timestamp_ms=st.frame.timestamp_ms,
                 shard=sh,
-                n_shards=self.cfg.service.n_shards,
+                n_shards=self.n_shards,
                 results=tuple(msgs),
             )
-            self.publish(keys.batch("nego", rl[0], sh, rl[1], seq), batch)
+            self.publish(keys.batch("nego", rl[0], sh, rl[1], st.frame.seq), batch)
         self._incr("batches_published", len(by_shard))
         return len(by_shard)
 
     def _prune(self, rl: tuple[str, str], now_ms: int) -> None:
-        fr = self.frames.get(rl)
-        if fr is not None:
-            while fr and next(iter(fr.values())).timestamp_ms < now_ms - self.keep_ms:
-                fr.popitem(last=False)
-        if fr:
-            oldest = next(iter(fr))
-            for store in (self.preds.get(rl), self.plans.get(rl)):
-                if store is None:
-                    continue
-                for seq in [s for s in store if s < oldest]:
-                    del store[seq]
-            res = self.results.get(rl)
-            while res and next(iter(res)) < oldest:
-                res.popitem(last=False)
-        while len(self.frames) > _MAX_LOGS:
-            old, _ = self.frames.popitem(last=False)
-            self.preds.pop(old, None)
-            self.plans.pop(old, None)
-            self.results.pop(old, None)
+        per = self.steps.get(rl)
+        if per is not None:
+            for seq in [s for s, st in per.items() if st.frame.timestamp_ms < now_ms - self.keep_ms]:
+                del per[seq]
+        while len(self.steps) > _MAX_LOGS:
+            old, _ = self.steps.popitem(last=False)
+            self._forget_fed(old)
+
+    def _forget_fed(self, rl: tuple[str, str]) -> None:
+        key = run_log_key(*rl)
+        for k in [k for k in self.fed if k[0] == key]:
+            del self.fed[k]
 
     # -- inputs ------------------------------------------------------------------------------
     def on_control(self, msg: Any) -> None:
+        if msg.kind != "end":
+            return
         rl = (msg.run, msg.log)
         with self.lock:
-            if msg.kind == "start" or msg.pairs:
-                self.pairs[rl] = tuple((int(e), int(o)) for e, o in msg.pairs)
-            if msg.kind == "end":
-                self.pairs.pop(rl, None)
-                self.frames.pop(rl, None)
-                self.preds.pop(rl, None)
-                self.plans.pop(rl, None)
-                self.results.pop(rl, None)
-                self.stage.end_log(msg.log, msg.run)
+            self.steps.pop(rl, None)
+            self._dirty.pop(rl, None)
+            self._forget_fed(rl)
+            self.stage.end_log(msg.log, msg.run)
 
-    def on_frame(self, frame: Any) -> int:
-        """Record the frame; run the owned pair-steps whose inputs are complete. Returns how many."""
-        rl = (frame.run, frame.log)
+    def on_plan_batch(self, batch: Any) -> int:
+        """A shard's pairs, cars, histories and plans at one frame; runs (or, deferred, marks) what is
+        ready. Returns how many pair-steps ran. A batch seen before republishes its results."""
+        rl = (batch.run, batch.log)
         with self.lock:
-            fr = self.frames.setdefault(rl, OrderedDict())
-            self.frames.move_to_end(rl)
-            repeated = frame.seq in fr
+            self._incr("plan_batches")
+            if not self.owns(batch.shard):
+                self._incr("batches_not_owned")
+                return 0
+            if batch.history_ms < self.need_ms:
+                self._incr("batches_short_history")
+            st = self._step(batch.run, batch.log, batch.seq, batch.timestamp_ms)
+            if batch.timestamp_ms != st.frame.timestamp_ms:
+                self._incr("batches_inconsistent")
+                return 0
+            repeated = batch.shard in st.shards
             if repeated:
-                self._incr("frames_repeated")
+                self._incr("batches_repeated")
             else:
-                if fr and frame.timestamp_ms <= next(reversed(fr.values())).timestamp_ms:
-                    self._incr("frames_out_of_order")
-                fr[frame.seq] = frame
-                self.stage.observe(frame)
-            self._incr("frames")
+                st.shards.add(batch.shard)
+                key = run_log_key(batch.run, batch.log)
+                self._incr("samples_fed", feed_speed_history(self.stage.history, key, batch, self.fed))
+                for a in batch.agents:
+                    st.agents.setdefault(a.track_id, a)
+                st.frame.agents = tuple(st.agents.values())
+                for pair in batch.pairs:
+                    st.pairs[pair] = batch.shard
+                for p in batch.plans:
+                    st.plans[p.track_id] = p
+                self._incr("plans", len(batch.plans))
             if self.defer:
                 if repeated:
-                    self._republish(rl, frame.seq)
-                self._mark(rl, frame.seq)
+                    self._republish(rl, st)
+                self._dirty.setdefault(rl, set()).add(batch.seq)
                 n = 0
             else:
-                n = self._run_ready(rl, frame.seq, republish=repeated)
-            self._prune(rl, int(frame.timestamp_ms))
+                if repeated:
+                    self._republish(rl, st)
+                n = self._run([(rl, st)])
+            self._prune(rl, int(batch.timestamp_ms))
             return n
 
-    def on_prediction(self, msg: Any) -> int:
-        rl = (msg.run, msg.log)
+    def on_prediction_batch(self, batch: Any) -> int:
+        """The predictions of one shard's others at one frame (see :meth:`on_prediction`)."""
         with self.lock:
-            self.preds.setdefault(rl, {}).setdefault(int(msg.seq), {})[int(msg.track_id)] = msg
-            self._incr("predictions")
-            return self._mark(rl, int(msg.seq)) if self.defer else self._run_ready(rl, int(msg.seq))
+            st = self._step(batch.run, batch.log, batch.seq, batch.timestamp_ms)
+            if batch.timestamp_ms != st.frame.timestamp_ms:
+                self._incr("batches_inconsistent")
+                return 0
+            for p in batch.predictions:
+                st.preds[p.track_id] = p
+            self._incr("predictions", len(batch.predictions))
+            rl = (batch.run, batch.log)
+            if self.defer:
+                self._dirty.setdefault(rl, set()).add(batch.seq)
+                return 0
+            return self._run([(rl, st)])
 
-    def on_plan(self, msg: Any) -> int:
-        rl = (msg.run, msg.log)
+    def on_prediction(self, msg: Any) -> int:
+        """One prediction (of the other car of some pairs at one frame)."""
         with self.lock:
-            self.plans.setdefault(rl, {}).setdefault(int(msg.seq), {})[int(msg.track_id)] = msg
-            self._incr("plans")
-            return self._mark(rl, int(msg.seq)) if self.defer else self._run_ready(rl, int(msg.seq))
+            st = self._step(msg.run, msg.log, msg.seq, msg.timestamp_ms)
+            st.preds[msg.track_id] = msg
+            self._incr("predictions")
+            rl = (msg.run, msg.log)
+            if self.defer:
+                self._dirty.setdefault(rl, set()).add(msg.seq)
+                return 0
+            return self._run([(rl, st)])
 
     # -- work ----------------------------------------------------------------------------------
-    def _mark(self, rl: tuple[str, str], seq: int) -> int:
-        self._dirty.setdefault(rl, set()).add(seq)
-        return 0
-
     def flush(self) -> int:
-        """Deferred mode: run the ready pairs of every dirty step, one batch per frame, in seq order."""
-        n = 0
+        """Deferred mode: run the ready pairs of every dirty step in one stage call, frames of a log
+        in seq order."""
         with self.lock:
             dirty, self._dirty = self._dirty, {}
+            todo = []
             for rl, seqs in dirty.items():
-                if rl in self.frames:
-                    for seq in sorted(seqs):
-                        n += self._run_ready(rl, seq)
-        return n
+                per = self.steps.get(rl)
+                if per is None:
+                    continue
+                for seq in sorted(seqs):
+                    st = per.get(seq)
+                    if st is not None:
+                        todo.append((rl, st))
+            return self._run(todo) if todo else 0
 
-    def _results_at(self, rl: tuple[str, str], seq: int) -> dict[tuple[int, int], Any]:
-        """The results of step ``seq`` of ``rl`` so far ((ego, other) -> message; empty if none)."""
-        res = self.results.get(rl)
-        return res.get(seq, {}) if res is not None else {}
-
-    def _republish(self, rl: tuple[str, str], seq: int) -> None:
-        n = self._publish_batches(rl, seq, self._results_at(rl, seq))
+    def _republish(self, rl: tuple[str, str], st: _Step) -> None:
+        n = self._publish_batches(rl, st, st.results)
         if n:
             self._incr("republished", n)
 
-    def _ready(
-        self, rl: tuple[str, str], seq: int, only_shards: frozenset[int] | None = None
-    ) -> list[tuple[int, int]]:
-        frames = self.frames.get(rl)
-        frame = frames.get(seq) if frames is not None else None
-        pairs = self.pairs.get(rl)
-        if frame is None or not pairs:
-            return []
-        present = {a.track_id for a in frame.agents}
-        preds = self.preds.get(rl, {}).get(seq, {})
-        plans = self.plans.get(rl, {}).get(seq, {})
-        out = []
-        for ego, other in pairs:
-            # all three inputs are needed: Zenoh does not order a plan before its frame (measured in
-            # the stack test: a plan arrived after its frame and prediction), so a step without a
-            # plan waits; if none ever comes (an ego at the end of its log), the arbiter's deadline
-            # falls back to the prediction-based BRT
-            if ego not in present or other not in present or other not in preds or ego not in plans:
-                continue
-            if (ego, other) in self._results_at(rl, seq):
-                continue
-            sh = self.shard(rl[1], ego, other)
-            if (only_shards is None and self.owns(sh)) or (only_shards is not None and sh in only_shards):
-                out.append((ego, other))
-        return out
+    def _ready(self, st: _Step) -> list[tuple[int, int]]:
+        if not st.agents:
+            return []  # no plan batch yet: the pairs and the cars' states are not known
+        preds, plans, results = st.preds, st.plans, st.results
+        # both inputs are needed: Zenoh does not order a prediction after its plan batch, so a step
+        # waits for both; one without a plan waits for ever (an ego at the end of its log) and the
+        # arbiter's deadline falls back to the prediction-based BRT
+        return [
+            (e, o)
+            for (e, o), sh in sorted(st.pairs.items())
+            if o in preds and e in plans and (e, o) not in results and self.owns(sh)
+        ]
 
-    def _run_ready(
-        self,
-        rl: tuple[str, str],
-        seq: int,
-        republish: bool = False,
-        only_shards: frozenset[int] | None = None,
-        publish: bool = True,
-    ) -> int:
-        if republish:
-            self._republish(rl, seq)
-        todo = self._ready(rl, seq, only_shards)
-        if not todo:
-            return 0
-        frame = self.frames[rl][seq]
-        t0 = time.perf_counter()
-        outs = self.stage.negotiate(
-            frame, todo, self.preds.get(rl, {}).get(seq, {}), self.plans.get(rl, {}).get(seq, {})
-        )
-        self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
-        self._incr("batches")
-        fresh: dict[tuple[int, int], Any] = {}
-        for (ego, other), (res, msg) in outs.items():
-            slim = _without_intervals(msg)
-            self.results.setdefault(rl, OrderedDict()).setdefault(seq, {})[(ego, other)] = slim
-            fresh[(ego, other)] = slim
-            self._incr("results")
-            if res.degraded:
-                self._incr("degraded")
-        if publish:
-            self._publish_batches(rl, seq, fresh)
-        return len(outs)
-
-    def on_gained(self, shards: frozenset[int]) -> int:
-        """Shards newly owned: replay their buffered steps in order (beliefs), publish the latest."""
-        if not shards:
+    def _run(self, todo: list[tuple[tuple[str, str], _Step]]) -> int:
+        """Run the ready pairs of ``todo`` (in order), splitting the call where one log would span more
+        than SPAN_S of log time, and publish each step's results."""
+        items: list[tuple[tuple[str, str], _Step, list[tuple[int, int]]]] = []
+        for rl, st in todo:
+            pairs = self._ready(st)
+            if pairs:
+                items.append((rl, st, pairs))
+        if not items:
             return 0
         n = 0
-        with self.lock:
-            for rl, fr in list(self.frames.items()):
-                seqs = list(fr)
-                for i, seq in enumerate(seqs):
-                    n += self._run_ready(rl, seq, only_shards=shards, publish=(i == len(seqs) - 1))
-        if n:
-            self._incr("takeover_steps", n)
+        group: list[tuple[tuple[str, str], _Step, list[tuple[int, int]]]] = []
+        first_t: dict[tuple[str, str], int] = {}
+        for it in items:
+            t0 = first_t.setdefault(it[0], it[1].frame.timestamp_ms)
+            if it[1].frame.timestamp_ms - t0 > self.span_ms:
+                n += self._run_group(group)
+                group, first_t = [], {it[0]: it[1].frame.timestamp_ms}
+            group.append(it)
+        return n + self._run_group(group)
+
+    def _run_group(self, items: list[tuple[tuple[str, str], _Step, list[tuple[int, int]]]]) -> int:
+        t0 = time.perf_counter()
+        step_many = getattr(self.stage, "step_many", None)
+        if step_many is not None:
+            outs = step_many([(st.frame, pairs, st.preds, st.plans) for _, st, pairs in items])
+        else:
+            outs = [self.stage.step(st.frame, pairs, st.preds, st.plans) for _, st, pairs in items]
+        self._incr("negotiate_ms", (time.perf_counter() - t0) * 1000.0)
+        self._incr("batches")
+        n = 0
+        for (rl, st, _), got in zip(items, outs, strict=True):
+            fresh: dict[tuple[int, int], Any] = {}
+            for pair, msg in got.items():
+                slim = _without_intervals(msg)
+                st.results[pair] = slim
+                fresh[pair] = slim
+                if msg.degraded:
+                    self._incr("degraded")
+            self._incr("results", len(fresh))
+            n += len(fresh)
+            self._publish_batches(rl, st, fresh)
         return n
+
+    def on_gained(self, shards: frozenset[int]) -> int:
+        """Shards newly owned: nothing buffered to replay (their batches carry the histories from now
+        on, the replay resends the steps without a verdict; the pairs' beliefs start afresh)."""
+        return 0
 
     def buffered(self) -> dict[str, int]:
         with self.lock:
             return {
-                "logs": len(self.frames),
+                "logs": len(self.steps),
                 "pairs_with_belief": len(self.stage.pairs),
                 "tracks_with_speeds": len(self.stage.history),
-                "results_kept": sum(len(v) for r in self.results.values() for v in r.values()),
+                "results_kept": sum(len(st.results) for per in self.steps.values() for st in per.values()),
             }
 
 
@@ -335,10 +398,11 @@ def create_service(
             # negotiates, one batch per frame, what they made ready (flush); Zenoh's receive path
             # never waits for a negotiation
             self.core = NegotiationCore(self.cfg, mdl, self.owns, self.publish_output, self.stats, defer=True)
-            # only the owned shards' frames, predictions and plans reach this worker (routed keys)
-            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
-            self.subscribe_batches("pred", self.core.on_prediction, name="predictions")
-            self.subscribe_batches("plan", self.core.on_plan, name="plans")
+            # only the owned shards' plan batches (pairs, cars, histories, plans) and predictions
+            # reach this worker (routed keys); no frames
+            self.subscribe_control(self.core.on_control)
+            self.subscribe_batches("pred", on_batch=self.core.on_prediction_batch, name="predictions")
+            self.subscribe_batches("plan", on_batch=self.core.on_plan_batch, name="plans")
 
         def after_queued_batch(self) -> None:
             self.core.flush()

@@ -1,19 +1,24 @@
-"""``nabrt serve predictor``: frames in, one ``PredictionBatch`` per (run, log, frame, owned shard) out.
+"""``nabrt serve predictor``: plan batches in, one ``PredictionBatch`` per (run, log, frame, owned shard) out.
 
-Subscribes to every run's control markers and frames (``nabrt/*/control``, ``nabrt/*/frames/**``:
-every worker buffers the tracks' histories, so a shard that moves here has them). A shard is its
-pairs' ego's (``keys.ego_shard``); for each frame it predicts, in one call, the other cars of the
-owned shards' pairs present with their ego, and publishes per shard
-``nabrt/<run>/pred/<shard>/<log>/<seq>`` (docs/DESIGN.md §3.2), which only that shard's owners receive.
+Subscribes to every run's control markers (``nabrt/*/control``: a log's end releases its state) and,
+for the shards it owns only (rendezvous over the live predictor workers; a shard is its pairs'
+ego's, ``keys.ego_shard``), to the replay's ``PlanBatch``es (``nabrt/*/plan/<shard>/**``), never to
+frames: a batch carries the shard's present pairs, their cars' states and each car's recent history
+(``services/replay/history.py``), so traffic per worker falls as 1/W. For each batch it predicts the
+other cars of the shard's pairs and publishes ``nabrt/<run>/pred/<shard>/<log>/<seq>`` (docs/DESIGN.md
+§3.2), which only that shard's owners receive.
 
-The core wraps the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`
-(``observe`` → ``predict_frame`` → ``message``), so a log gives the same predictions through either.
+The core wraps the in-process pipeline's :class:`~services.predictor.logic.PredictionStage`: the
+batch's history window is fed into the stage's sample buffer (the samples it does not have yet),
+then every batch queued in a burst is predicted in one call (``step_many``: one model forward), so a
+log gives the same predictions through either (a stage fed every frame has the same samples in the
+window the predictor reads). A track wanted by two shards at one frame is predicted once.
 
-Takeover: the last frames of each log are kept for ``timeouts.prediction_ms``; when this worker gains
-shards, the tracks of those shards are predicted for the kept frames at once, so an arbiter still
-waiting for them gets them. Bad input (undecodable payloads, time going backwards, non-finite values)
-is counted in ``@nabrt/svc/predictor/<worker>/stats`` and never affects other tracks; a bad history
-gives a degraded prediction with the full bound.
+Takeover needs no buffered frames: a shard that moves here gets its batches from then on, and the
+replay resends the batches of steps that got no verdict (a resent batch seen before republishes
+its predictions, never recomputed). Bad input (undecodable payloads, a batch of a shard not owned,
+batches of a log out of order) is counted in ``@nabrt/svc/predictor/<worker>/stats`` and never
+affects other tracks.
 """
 
 from __future__ import annotations
@@ -21,13 +26,15 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Callable
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 from nabrt.common import keys
 from nabrt.common.config import Config
-from nabrt.common.messages import Frame, PredictionBatch, RunControl
+from nabrt.common.identity import run_log_key
+from nabrt.common.messages import PlanBatch, Prediction, PredictionBatch, RunControl
 from nabrt.services.predictor.logic import PredictionStage, Predictor, TrackBuffer
 
 if TYPE_CHECKING:
@@ -37,20 +44,56 @@ if TYPE_CHECKING:
     from nabrt.common.service import Service
 
 
-__all__ = ["PredictorCore", "create_service", "serve"]
+__all__ = ["PredictorCore", "create_service", "feed_track_buffer", "serve"]
 
 _log = logging.getLogger("nabrt.predictor")
 
+_MAX_PUBLISHED = 20_000
+#: log time (s) of one log that one stage call may span (a longer burst is split)
+SPAN_S = 4.0
+
+
+def feed_track_buffer(
+    buffer: TrackBuffer, key: str, batch: PlanBatch, fed: dict[tuple[str, int], int]
+) -> int:
+    """Add to ``buffer`` (under ``key``) the samples of ``batch``'s history windows it does not have
+    yet (``fed``: the latest sample time given per (key, track), kept by the caller); the frame's own
+    samples are left to the stage's ``observe``. Returns how many samples were added.
+
+    A stage fed this way holds every sample of the window before each frame it predicts, so its
+    histories are those of a stage fed every frame (``TrackBuffer.history`` reads only that window)."""
+    n = 0
+    ts = batch.timestamp_ms
+    lens = batch.hist_len.tolist()
+    dts = batch.hist_dt_ms
+    st = batch.hist_state
+    lo = 0
+    for a, k in zip(batch.agents, lens, strict=True):
+        hi = lo + k
+        fk = (key, a.track_id)
+        last = fed.get(fk)
+        if k and (last is None or ts + int(dts[hi - 1]) > last):
+            rows = st[lo:hi].tolist()
+            for dt, (x, y, psi, v) in zip(dts[lo:hi].tolist(), rows, strict=True):
+                t = ts + dt
+                if last is None or t > last:
+                    buffer.add(key, a.track_id, t, x, y, psi, v, a.agent_type)
+                    n += 1
+        if last is None or ts > last:
+            fed[fk] = ts
+        lo = hi
+    return n
+
 
 class PredictorCore:
-    """The service's logic without Zenoh: feed it messages, it calls ``publish(key, PredictionBatch)``.
+    """The service's logic without Zenoh: feed it ``PlanBatch``es, it calls ``publish(key, PredictionBatch)``.
 
-    It wraps a :class:`~services.predictor.logic.PredictionStage` (the in-process pipeline's
-    stage): the stage buffers every agent of the frames it gets and predicts; the core adds what only
-    a sharded worker needs: per owned shard (``keys.ego_shard``: the shard of the pairs' egos) the
-    other cars of its pairs present at the frame, predicted once per frame however many shards want
-    them, one ``PredictionBatch`` per shard; the recent frames for a takeover; a resent frame gets
-    its batches again, never recomputed."""
+    It wraps a :class:`~services.predictor.logic.PredictionStage` (the in-process pipeline's stage):
+    each batch's history window goes into the stage's buffer, and the other cars of the batch's
+    pairs are predicted; the core adds what only a sharded worker needs: one ``PredictionBatch`` per
+    input batch, a track wanted by several shards at one frame predicted once, a resent batch
+    republished, never recomputed. ``defer``: batches only queue until :meth:`flush` (the service
+    flushes after each burst, so the burst is one model forward)."""
 
     def __init__(
         self,
@@ -60,6 +103,8 @@ class PredictorCore:
         publish: Callable[[str, PredictionBatch], None],
         stats: Any = None,
         lane_maps: dict[str, LaneMap] | LaneMap | None = None,
+        *,
+        defer: bool = False,
     ) -> None:
         self.cfg = cfg
         self.n_shards = int(cfg.service.n_shards)
@@ -67,20 +112,24 @@ class PredictorCore:
         self.owns = owns
         self.publish = publish
         self.stats = stats
-        self.keep_recent_s = max(0.5, cfg.timeouts.prediction_ms / 1000.0)
-        # samples are kept long enough for the oldest kept frame's history (a takeover predicts it)
-        self.stage = PredictionStage(predictor, lane_maps, run="", keep_s=max(2.0, self.keep_recent_s + 1.0))
-        # (run, log) -> ego -> (shard, others of the ego's pairs)
-        self.egos: dict[tuple[str, str], dict[int, tuple[int, tuple[int, ...]]]] = {}
-        self.recent: OrderedDict[tuple[str, str], deque[tuple[float, Frame]]] = OrderedDict()
+        self.defer = defer
+        # samples are kept SPAN_S beyond the history: one call may predict that much log time of a log
+        self.span_ms = SPAN_S * 1000.0
+        self.stage = PredictionStage(predictor, lane_maps, run="", keep_s=SPAN_S + 1.0)
+        # how far back the stage reads (the batches' windows must cover it)
+        self.need_ms = self.stage.history_s * 1000.0 + predictor.dt_s * 250.0
         self.lock = threading.Lock()
-        # (run, log, seq, shard) -> the batch published (a resent frame republishes it)
+        self._queue: list[PlanBatch] = []
+        # (run, log, seq, shard) -> the batch published (a resent batch republishes it)
         self.published: OrderedDict[tuple[str, str, int, int], PredictionBatch] = OrderedDict()
-        self.seen: OrderedDict[tuple[str, str, int], None] = OrderedDict()
+        # (run, log, seq) -> {track: Prediction} predicted at that frame (another shard may want it)
+        self.preds: OrderedDict[tuple[str, str, int], dict[int, Prediction]] = OrderedDict()
+        self.fed: dict[tuple[str, int], int] = {}
+        self.latest: dict[tuple[str, str], int] = {}  # (run, log) -> newest seq predicted
 
     @property
     def buffer(self) -> TrackBuffer:
-        """The stage's sample buffer (every agent of every (run, log))."""
+        """The stage's sample buffer."""
         return self.stage.buffer
 
     @property
@@ -92,117 +141,123 @@ class PredictorCore:
             self.stats.incr(name, n)
 
     def on_control(self, msg: RunControl) -> None:
-        rl = (msg.run, msg.log)
-        late: list[Frame] = []
+        if msg.kind != "end":
+            return
         with self.lock:
-            if msg.kind == "start" or (msg.pairs and rl not in self.egos):
-                fresh = rl not in self.egos
-                by_ego: dict[int, list[int]] = {}
-                for e, o in msg.pairs:
-                    by_ego.setdefault(int(e), []).append(int(o))
-                self.egos[rl] = {
-                    e: (keys.ego_shard(msg.log, e, self.n_shards), tuple(os)) for e, os in by_ego.items()
-                }
-                if fresh:  # frames that came before the pair list: predict them now
-                    late = [f for _, f in self.recent.get(rl, ())]
-            if msg.kind == "end":
-                self.egos.pop(rl, None)
-                self.stage.drop_log(msg.run, msg.log)
-                self.recent.pop(rl, None)
-        for f in late:
-            with self.lock:
-                self._predict(f, self._wanted(f))
+            self.stage.drop_log(msg.run, msg.log)
+            key = run_log_key(msg.run, msg.log)
+            for fk in [fk for fk in self.fed if fk[0] == key]:
+                del self.fed[fk]
+            self.latest.pop((msg.run, msg.log), None)
+            for pk in [pk for pk in self.preds if pk[:2] == (msg.run, msg.log)]:
+                del self.preds[pk]
 
-    def _wanted(self, frame: Frame, only_shards: frozenset[int] | None = None) -> dict[int, list[int]]:
-        """Owned (or ``only_shards``) shard -> the others of its pairs with both cars in the frame."""
-        egos = self.egos.get((frame.run, frame.log))
-        if not egos:
-            return {}
-        present = {a.track_id for a in frame.agents}
-        out: dict[int, list[int]] = {}
-        for e in present:
-            ent = egos.get(e)
-            if ent is None:
-                continue
-            shard, others = ent
-            if not (self.owns(shard) if only_shards is None else shard in only_shards):
-                continue
-            want = [o for o in others if o in present]
-            if want:
-                out.setdefault(shard, []).extend(want)
-        return out
+    def on_plan_batch(self, batch: PlanBatch) -> int:
+        """Queue (``defer``) or predict a batch; returns how many tracks were predicted (0 when queued).
+        A batch seen before (a resend) republishes its predictions; one of a shard not owned is dropped."""
+        with self.lock:
+            self._incr("plan_batches")
+            if not self.owns(batch.shard):
+                self._incr("batches_not_owned")
+                return 0
+            if batch.history_ms < self.need_ms:
+                self._incr("batches_short_history")  # predicted from what it carries (degraded if too little)
+            self._queue.append(batch)
+            if self.defer:
+                return 0
+        return self.flush()
 
-    def _predict(self, frame: Frame, wanted: dict[int, list[int]]) -> int:
-        todo = {
-            sh: ts for sh, ts in wanted.items() if (frame.run, frame.log, frame.seq, sh) not in self.published
-        }
-        if not todo:
-            return 0
-        tracks = sorted({t for ts in todo.values() for t in ts})
-        t0 = time.perf_counter()
-        outs = self.stage.predict_frame(frame, tracks)
-        self._incr("predict_ms", (time.perf_counter() - t0) * 1000.0)
-        self._incr("batches")
-        msgs = {t: self.stage.message(out, frame) for t, out in zip(tracks, outs, strict=True)}
-        self._incr("predictions", len(msgs))
-        self._incr("degraded", sum(1 for o in outs if o.degraded))
-        for shard, ts in sorted(todo.items()):
-            batch = PredictionBatch(
-                run=frame.run,
-                log=frame.log,
-                seq=frame.seq,
-                timestamp_ms=frame.timestamp_ms,
-                shard=shard,
-                n_shards=self.n_shards,
-                predictions=tuple(msgs[t] for t in sorted(set(ts))),
+    def flush(self) -> int:
+        """Predict every queued batch in one call to the stage (one model forward), publish them in
+        arrival order; returns how many tracks were predicted."""
+        with self.lock:
+            todo, self._queue = self._queue, []
+            n = 0
+            group: list[PlanBatch] = []
+            first_t: dict[tuple[str, str], int] = {}
+            for b in todo:
+                # the buffer keeps SPAN_S beyond the history: a group never feeds a log's samples
+                # further ahead than that of its first frame (which would push that frame's out)
+                t0 = first_t.setdefault((b.run, b.log), b.timestamp_ms)
+                if b.timestamp_ms - t0 > self.span_ms:
+                    n += self._predict_group(group)
+                    group, first_t = [], {(b.run, b.log): b.timestamp_ms}
+                group.append(b)
+            if group:
+                n += self._predict_group(group)
+            while len(self.published) > _MAX_PUBLISHED:
+                self.published.popitem(last=False)
+            while len(self.preds) > _MAX_PUBLISHED:
+                self.preds.popitem(last=False)
+            return n
+
+    def _predict_group(self, todo: list[PlanBatch]) -> int:
+        items: list[tuple[Any, list[int]]] = []
+        plan: list[PlanBatch] = []  # the batches to compute, in items' order
+        wanted: dict[tuple[str, str, int], set[int]] = {}
+        for b in todo:
+            old = self.published.get((b.run, b.log, b.seq, b.shard))
+            if old is not None:
+                self.publish(keys.batch("pred", b.run, b.shard, b.log, b.seq), old)
+                self._incr("republished")
+                continue
+            if b.seq < self.latest.get((b.run, b.log), -1):
+                self._incr("batches_out_of_order")
+            key = run_log_key(b.run, b.log)
+            self._incr("samples_fed", feed_track_buffer(self.stage.buffer, key, b, self.fed))
+            fk = (b.run, b.log, b.seq)
+            have = self.preds.get(fk, {})
+            seen = wanted.setdefault(fk, set())
+            tracks = sorted({o for _, o in b.pairs} - have.keys() - seen)
+            seen.update(tracks)
+            frame = SimpleNamespace(
+                run=b.run, log=b.log, seq=b.seq, timestamp_ms=b.timestamp_ms, agents=b.agents
             )
-            self.publish(keys.batch("pred", frame.run, shard, frame.log, frame.seq), batch)
-            self.published[(frame.run, frame.log, frame.seq, shard)] = batch
+            plan.append(b)
+            items.append((frame, tracks))
+        if not items:
+            return 0
+        t0 = time.perf_counter()
+        outs = self._step_many(items)
+        self._incr("predict_ms", (time.perf_counter() - t0) * 1000.0)
+        n = 0
+        for b, got in zip(plan, outs, strict=True):
+            if got:
+                self.preds.setdefault((b.run, b.log, b.seq), {}).update(got)
+                n += len(got)
+                self._incr("degraded", sum(1 for m in got.values() if m.degraded))
+        if n:
+            self._incr("batches")
+            self._incr("predictions", n)
+        for b in plan:
+            have = self.preds.get((b.run, b.log, b.seq), {})
+            others = sorted({o for _, o in b.pairs})
+            out = PredictionBatch(
+                run=b.run,
+                log=b.log,
+                seq=b.seq,
+                timestamp_ms=b.timestamp_ms,
+                shard=b.shard,
+                n_shards=self.n_shards,
+                predictions=tuple(have[t] for t in others if t in have),
+            )
+            self.publish(keys.batch("pred", b.run, b.shard, b.log, b.seq), out)
+            self.published[(b.run, b.log, b.seq, b.shard)] = out
             self._incr("prediction_batches")
-        while len(self.published) > 20_000:
-            self.published.popitem(last=False)
-        return len(tracks)
+            rl = (b.run, b.log)
+            self.latest[rl] = max(self.latest.get(rl, -1), b.seq)
+        return n
 
-    def on_frame(self, frame: Frame) -> int:
-        """Buffer the frame's agents; predict and publish the owned shards' batches. Returns how many
-        tracks were predicted. A frame seen before (a resend) republishes its batches."""
-        now = time.monotonic()
-        rl = (frame.run, frame.log)
-        with self.lock:
-            self._incr("frames")
-            if (frame.run, frame.log, frame.seq) in self.seen:
-                self._incr("frames_repeated")
-                for (run, log, seq, shard), batch in list(self.published.items()):
-                    if (run, log, seq) == (frame.run, frame.log, frame.seq) and self.owns(shard):
-                        self.publish(keys.batch("pred", run, shard, log, seq), batch)
-                        self._incr("republished")
-                return self._predict(frame, self._wanted(frame))
-            self.seen[(frame.run, frame.log, frame.seq)] = None
-            while len(self.seen) > 100_000:
-                self.seen.popitem(last=False)
-            rejected = self.stage.observe(frame)
-            if rejected:
-                self._incr("samples_time_backwards", rejected)
-            rec = self.recent.setdefault(rl, deque())
-            rec.append((now, frame))
-            while rec and rec[0][0] < now - self.keep_recent_s:
-                rec.popleft()
-            while len(self.recent) > 256:
-                self.recent.popitem(last=False)
-            return self._predict(frame, self._wanted(frame))
+    def _step_many(self, items: list[tuple[Any, list[int]]]) -> list[dict[int, Any]]:
+        step_many = getattr(self.stage, "step_many", None)
+        if step_many is not None:
+            return list(step_many(items))
+        return [self.stage.step(f, ts) for f, ts in items]
 
     def on_gained(self, shards: frozenset[int]) -> int:
-        """Shards newly owned: predict their tracks for the recently kept frames."""
-        if not shards:
-            return 0
-        n = 0
-        with self.lock:
-            for rec in list(self.recent.values()):
-                for _, frame in list(rec):
-                    n += self._predict(frame, self._wanted(frame, only_shards=shards))
-        if n:
-            self._incr("takeover_predictions", n)
-        return n
+        """Shards newly owned: nothing to recompute here (their batches carry their histories; the
+        replay resends the batches of steps without a verdict)."""
+        return 0
 
 
 def create_service(
@@ -228,9 +283,16 @@ def create_service(
         core: PredictorCore
 
         def setup(self) -> None:
-            self.core = PredictorCore(self.cfg, pred, self.owns, self.publish_output, self.stats, lane_maps)
-            # queued: inference runs on the service's work thread, never on Zenoh's receive path
-            self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
+            self.core = PredictorCore(
+                self.cfg, pred, self.owns, self.publish_output, self.stats, lane_maps, defer=True
+            )
+            # queued: inference runs on the service's work thread, never on Zenoh's receive path; only
+            # the owned shards' plan batches reach this worker (no frames: the batches carry histories)
+            self.subscribe_control(self.core.on_control)
+            self.subscribe_batches("plan", on_batch=self.core.on_plan_batch, name="plans")
+
+        def after_queued_batch(self) -> None:
+            self.core.flush()  # every batch of the burst in one model forward
 
         def extra_stats(self) -> dict[str, Any]:
             return {

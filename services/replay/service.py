@@ -66,6 +66,39 @@ class Activity:
         return time.monotonic() - self.t
 
 
+class Membership:
+    """Changes of the live workers of the services that hold per-shard state, shared by a fleet's
+    replayers. Each worker receives only its shards' batches, so what was in flight to a worker that
+    left (or hung past its lease) is lost: after a change (and ``settle_s`` for the new owners'
+    subscriptions), a replayer resends its frames that still have unverified steps, instead of
+    waiting for a stall."""
+
+    SERVICES = ("predictor", "negotiation", "arbiter", "verdicts")
+
+    def __init__(self, session: zenoh.Session, settle_s: float = 0.5) -> None:
+        from nabrt.common.zenoh_runtime import LivenessTracker
+
+        self.settle_s = float(settle_s)
+        self.generation = 0
+        self.changed_at: float | None = None
+        self._lock = threading.Lock()
+        self._trackers = [LivenessTracker(session, name, self._changed) for name in self.SERVICES]
+
+    def _changed(self, workers: frozenset[str]) -> None:
+        with self._lock:
+            self.generation += 1
+            self.changed_at = time.monotonic()
+
+    def latest(self) -> tuple[int, float | None]:
+        """(how many changes so far, when the last one was seen)."""
+        with self._lock:
+            return self.generation, self.changed_at
+
+    def close(self) -> None:
+        for t in self._trackers:
+            t.close()
+
+
 class _Stalled(Exception):
     """The stages stopped answering while frames were still to be published (see ``_heal_if_stalled``)."""
 
@@ -108,6 +141,8 @@ class Replayer:
         own_verdict_subscriber: bool = True,
         activity: Activity | None = None,
         max_lead_s: float | None = None,
+        membership: Membership | None = None,
+        follow_workers: bool = True,
     ) -> None:
         from nabrt.common import keys
 
@@ -131,6 +166,11 @@ class Replayer:
         # False: a FleetReplay decodes the run's verdicts once and hands this log's to accept()
         self.own_verdict_subscriber = own_verdict_subscriber
         self.activity = activity if activity is not None else Activity()
+        # the stages' live workers (a fleet shares one and sets it, follow_workers=False; else the
+        # replayer follows them itself while it runs)
+        self.membership = membership
+        self._own_membership = membership is None and follow_workers
+        self._membership_seen = 0
         self.frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
         self.log_name = self.frames[0].log if self.frames else (log_name or "log")
         # every track's samples, for the history window each PlanBatch carries
@@ -255,6 +295,8 @@ class Replayer:
         if claim_run(self.session, self.cfg, self.run, self.log_name, self.mode, self.claim_id) is None:
             _log.warning("no verdict store answered the claim of run %s: the run id is not checked", self.run)
         start_msg = self._control("start")
+        if self._own_membership:
+            self.membership = Membership(self.session)
         if self.own_verdict_subscriber:
             self._subs.append(self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict))
         self._subs.append(
@@ -287,6 +329,7 @@ class Replayer:
                     self._published_at[frame.seq] = time.monotonic()
                     if n and self._verified == 0 and i == 0:
                         self.activity.touch()
+                self._heal_after_membership_change()
                 self._publish_with_router(frame)
                 if self.progress is not None:
                     self.progress(i + 1, total, self._verified)
@@ -300,6 +343,7 @@ class Replayer:
                     if not self._remaining:
                         break
                     self._cv.wait(0.05)
+                self._heal_after_membership_change()
             zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
             with self._lock:
                 self.store.on_control(
@@ -318,6 +362,9 @@ class Replayer:
                     s.undeclare()
                 except Exception:
                     pass
+            if self._own_membership and self.membership is not None:
+                self.membership.close()
+                self.membership = None
         with self._lock:
             summary = self.store.summary()
             missing = self.store.missing()
@@ -355,8 +402,10 @@ class Replayer:
 
     def _unverified_frames(self) -> list[int]:
         with self._lock:
-            seqs = sorted({m[3] for m in self.store.missing()})
-        return seqs
+            return self._unverified_frames_locked()
+
+    def _unverified_frames_locked(self) -> list[int]:
+        return sorted({m[3] for m in self.store.missing()})
 
     def _resend(self) -> int:
         seqs = self._unverified_frames()
@@ -381,10 +430,35 @@ class Replayer:
             )
         return len(seqs)
 
+    def _heal_after_membership_change(self) -> int:
+        """After the live workers of a stage changed (``Membership``; once the new owners had
+        ``settle_s`` to subscribe): resend the frames published before the change whose steps are
+        still unverified (what was in flight to a worker that left is lost). Returns how many."""
+        m = self.membership
+        if m is None:
+            return 0
+        gen, at = m.latest()
+        if gen == self._membership_seen or at is None or time.monotonic() - at < m.settle_s:
+            return 0
+        self._membership_seen = gen
+        with self._lock:
+            seqs = [s for s in self._unverified_frames_locked() if self._published_at.get(s, math.inf) < at]
+        if not seqs:
+            return 0
+        by_seq = {f.seq: f for f in self.frames}
+        for s in seqs:
+            if s in by_seq:
+                self._publish_frame(by_seq[s])
+        self._resent += len(seqs)
+        _log.warning("workers changed: resent %d frames with unverified pair-steps", len(seqs))
+        return len(seqs)
+
     def _heal_if_stalled(self) -> None:
-        """While publishing waits for room: resend after a router outage, and after ``stall_s``
-        without a verdict; past ``max_resends`` fruitless resends, :class:`_Stalled` ends the replay
-        (a dead stage would otherwise keep the window full for ever)."""
+        """While publishing waits for room: resend after a change of the stages' workers, after a
+        router outage, and after ``stall_s`` without a verdict; past ``max_resends`` fruitless
+        resends, :class:`_Stalled` ends the replay (a dead stage would otherwise keep the window
+        full for ever)."""
+        self._heal_after_membership_change()
         if not self._router_connected():
             while not self._router_connected():
                 time.sleep(0.05)
@@ -418,6 +492,7 @@ class Replayer:
                 done = self.store.missing_count() == 0
             if done:
                 return True
+            self._heal_after_membership_change()
             if deadline is not None and time.monotonic() > deadline:
                 self._reason = f"wait timed out after {timeout_s} s"
                 return False
@@ -532,6 +607,7 @@ class FleetReplay:
         self.run = run
         self.window = Window(max(1, int(window)))
         self.activity = Activity()
+        self.membership: Membership | None = None  # while run_fleet runs
         self.claim_id = uuid.uuid4().hex[:16]
         self.progress = progress
         self._lock = threading.Lock()
@@ -557,6 +633,7 @@ class FleetReplay:
                 claim_id=self.claim_id,
                 own_verdict_subscriber=False,
                 activity=self.activity,
+                follow_workers=False,
             )
             self.replayers.append(rep)
         names = [r.log_name for r in self.replayers]
@@ -612,6 +689,9 @@ class FleetReplay:
 
         t0 = time.monotonic()
         sub = self.session.declare_subscriber(keys.verdict_all(self.run), self._on_verdict)
+        self.membership = Membership(self.session)
+        for r in self.replayers:
+            r.membership = self.membership
         slots = threading.Semaphore(self.concurrency)
         results: dict[str, ReplayResult] = {}
         errors: list[BaseException] = []
@@ -643,6 +723,9 @@ class FleetReplay:
                 sub.undeclare()
             except Exception:
                 pass
+            self.membership.close()
+            for r in self.replayers:
+                r.membership = None
         if errors:
             raise errors[0]
         ordered = [results[r.log_name] for r in self.replayers]
