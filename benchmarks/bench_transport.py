@@ -255,9 +255,12 @@ def _hop_peer(ep: str, ready: Any, stop: Any, zenoh_file: str = "") -> None:
     got: dict[str, list[float]] = {}
     with zr.open_session(cfg, "client", wait_s=20) as s:
 
-        def on_ping(sample: Any) -> None:
+        def on_ping(sample: Any, tag: str = "") -> None:
             (t,) = struct.unpack_from("d", sample.payload.to_bytes())
-            got.setdefault(str(sample.key_expr).rsplit("/", 1)[1], []).append(time.monotonic() - t)
+            got.setdefault(str(sample.key_expr).rsplit("/", 1)[1] + tag, []).append(time.monotonic() - t)
+
+        def on_ping_threaded(sample: Any) -> None:  # a plain function: a Python thread runs it
+            on_ping(sample, "-threaded")
 
         def on_query(q: Any) -> None:
             with q:
@@ -269,6 +272,7 @@ def _hop_peer(ep: str, ready: Any, stop: Any, zenoh_file: str = "") -> None:
 
         subs = [
             s.declare_subscriber("bench/hop/ping/*", zenoh.handlers.Callback(on_ping, indirect=False)),
+            s.declare_subscriber("bench/hop/ping/*", on_ping_threaded),
             s.declare_queryable("bench/hop/echo", on_query),  # a Python thread runs it (the default)
             # on Zenoh's own thread (no hand-over to a Python thread)
             s.declare_queryable("bench/hop/echo_direct", zenoh.handlers.Callback(on_query, indirect=False)),
