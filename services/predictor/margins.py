@@ -299,8 +299,12 @@ class ConditionalMargins:
         cells = self.lookup(cond) if n else []
         d_a = np.tile([a_min, a_max], (n, 1)).astype(np.float64)
         d_om = np.tile([-om_max, om_max], (n, 1)).astype(np.float64)
+        # per-row reductions once for the batch (min/max are exact, so the same values per row)
+        fin = np.isfinite(a).all(axis=1) if n else np.zeros(0, bool)
+        a_lo_row = a.min(axis=1).tolist() if n and a.shape[1] else [math.nan] * n
+        a_hi_row = a.max(axis=1).tolist() if n and a.shape[1] else [math.nan] * n
         for i, key in enumerate(cells):
-            if not key or not np.isfinite(a[i]).all():
+            if not key or not fin[i]:
                 cells[i] = ""
                 continue
             c = self.cells[key]
@@ -308,8 +312,9 @@ class ConditionalMargins:
             if not all(math.isfinite(x) for x in (m_lo, m_hi, m_om)):
                 cells[i] = ""
                 continue
-            lo = float(np.clip(a[i].min() - m_lo, a_min, a_max))
-            hi = float(np.clip(a[i].max() + m_hi, a_min, a_max))
+            # np.clip of finite scalars, without its per-call cost
+            lo = min(max(float(a_lo_row[i] - m_lo), a_min), a_max)
+            hi = min(max(float(a_hi_row[i] + m_hi), a_min), a_max)
             om = min(float(m_om), om_max)
             if not lo <= hi:
                 cells[i] = ""
