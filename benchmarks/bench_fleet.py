@@ -837,8 +837,10 @@ def part_c(tmp: Path, cfg_path: Path, levels: list[int], seconds: float) -> dict
             print(f"     degraded reasons {hops['degraded_reasons']}", flush=True)
             print(f"     cores busy {lv['cpu_cores_busy']}", flush=True)
     # issue 15's bar: 50 concurrent pairs, p99 frame publish -> verdict <= 50 ms (the level nearest 50)
-    near = [lv for lv in out["levels"] if lv["p99_ms"] is not None]
-    if near:
+    near = [lv for lv in out["levels"] if lv["p99_ms"] is not None and abs(lv["concurrent_pairs"] - 50) <= 15]
+    if not near:
+        out["target"] = {"absent": "no measured level within 35-65 concurrent pairs"}
+    else:
         lv = min(near, key=lambda x: abs(x["concurrent_pairs"] - 50))
         out["target"] = {
             "concurrent_pairs": lv["concurrent_pairs"],
@@ -982,17 +984,33 @@ def main(argv: list[str] | None = None) -> int:
 
         ensure_cache(load_config(cfg_path, env={}), progress=True)
         t_all = time.monotonic()
-        if "a" in parts:
-            doc["parts"]["a"] = part_a(tmp, cfg_path, logs, args.runs)
+
+        def run_part(name: str, fn: Any, *a: Any) -> None:
+            """One part; a part that fails is recorded (its error) and the others still run."""
+            t0 = time.monotonic()
+            try:
+                doc["parts"][name] = fn(*a)
+            except Exception as exc:
+                import traceback
+
+                doc["parts"][name] = {
+                    "error": f"{type(exc).__name__}: {exc}",
+                    "traceback": traceback.format_exc()[-3000:],
+                    "uptime": [uptime()],
+                }
+                print(f"{name}. FAILED: {type(exc).__name__}: {exc}", flush=True)
+            if isinstance(doc["parts"][name], dict):
+                doc["parts"][name]["part_wall_s"] = round(time.monotonic() - t0, 1)
             save()  # each part's figures are kept even if a later part is cut short
+
+        if "a" in parts:
+            run_part("a", part_a, tmp, cfg_path, logs, args.runs)
         if "b" in parts:
-            doc["parts"]["b"] = part_b(tmp, cfg_path, logs_b, [int(w) for w in args.workers.split(",")])
-            save()
+            run_part("b", part_b, tmp, cfg_path, logs_b, [int(w) for w in args.workers.split(",")])
         if "c" in parts:
-            doc["parts"]["c"] = part_c(
-                tmp, cfg_path, [int(n) for n in args.pairs.split(",")], args.latency_seconds
+            run_part(
+                "c", part_c, tmp, cfg_path, [int(n) for n in args.pairs.split(",")], args.latency_seconds
             )
-            save()
         if "d" in parts:
             doc["parts"]["d"] = part_d(tmp, cfg_path, args.fleet_seconds, not args.no_compare, checkpoint_d)
         if args.soak > 0:
