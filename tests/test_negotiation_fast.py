@@ -196,38 +196,3 @@ def test_step_batch_still_refuses_a_pair_twice_and_reports_its_prior_belief(cfg,
     t = frame.timestamp_ms
     x, y = model.step_batch([(pair, t + 50, h, r, obs), (pair, t + 60, h, r, obs)])
     assert x.degraded == "" and "twice" in y.degraded and y.belief_leader == b0
-
-
-def test_compiled_path_positions_and_headings_are_bit_identical_to_numpy() -> None:
-    """``kernel.car_points`` (all cars in one pass) against ``Polyline.positions_complex`` and
-    ``rewards.path_headings`` car by car: random paths (centimetre to metre segments, far from
-    the origin, repeated points), rollouts that stand, start at 0 and run beyond both ends."""
-    from nabrt.services.negotiation import rewards
-    from nabrt.services.negotiation.game import Polyline
-
-    rng = np.random.default_rng(0)
-    paths = []
-    for _ in range(120):
-        n = int(rng.integers(2, 60))
-        steps = rng.uniform(0.0, 2.0, (n, 2)) * rng.choice([1e-3, 1.0, 3.0])
-        steps[rng.uniform(size=n) < 0.1] = 0.0  # repeated points, dropped by the polyline
-        xy = rng.uniform(-5000, 5000, 2) + np.cumsum(steps, 0)
-        paths.append(Polyline.from_xy(xy, heading_rad=float(rng.uniform(-3, 3))))
-    C, n1, K = len(paths), 21, 200
-    s = np.cumsum(rng.uniform(0, 1.5, (C, n1, K)) * (rng.uniform(size=(C, 1, K)) > 0.2), axis=1)
-    s[:, :, :3] = 0.0
-    s[:, :, 3] = -3.0  # before the start
-    s0 = rng.uniform(-2, 30, C)
-    s0[:5] = 0.0
-    ox = np.empty((C, n1, K + 1))
-    oy = np.empty_like(ox)
-    ou = np.empty((C, n1, K + 1), np.complex128)
-    assert nego_kernel.car_points([p._extended() for p in paths], s, s0, ox, oy, ou)
-    u = nego_kernel.unit_headings(ou[:, :, :K])
-    for c, p in enumerate(paths):
-        z = p.positions_complex(s[c] + s0[c])
-        assert np.array_equal(z.real, ox[c, :, :K]) and np.array_equal(z.imag, oy[c, :, :K]), c
-        assert np.array_equal(rewards.path_headings(p, s[c] + s0[c]), u[c]), c
-    # a path with more vertices than queries: np.interp's other form, so the caller uses numpy
-    long = Polyline.from_xy(np.stack([np.arange(5000.0), np.zeros(5000)], 1))
-    assert not nego_kernel.car_points([long._extended()], s[:1, :2, :3], s0[:1], ox, oy)

@@ -387,41 +387,25 @@ class NegotiationModel:
         s_h = s_h.reshape(n1, H, K)
         s_r = s_r.reshape(n1, E, M)
         use_box = self._uses_box()
-        # positions (and, for the box terms, unit headings along the paths) of every car's set,
-        # all cars in one compiled pass (np.interp's arithmetic), else car by car with numpy
         hx = np.empty((H, n1, K))
         hy = np.empty((H, n1, K))
         u_h = np.empty((H, n1, K), np.complex128) if use_box else None
-        s0_hs = np.array([h[2] for h in humans])
-        if nego_kernel.car_points(
-            [h[1]._extended() for h in humans], s_h.transpose(1, 0, 2), s0_hs, hx, hy, u_h
-        ):
-            if u_h is not None:
-                u_h = nego_kernel.unit_headings(u_h)
-        else:
-            for i, (_, path_h, s0_h, _) in enumerate(humans):
-                z = path_h.positions_complex(s_h[:, i] + s0_h)
-                hx[i], hy[i] = z.real, z.imag
-                if u_h is not None:
-                    u_h[i] = _rewards.path_headings(path_h, s_h[:, i] + s0_h)
+        for i, (_, path_h, s0_h, _) in enumerate(humans):
+            s_abs = s_h[:, i] + s0_h
+            z = path_h.positions_complex(s_abs)
+            hx[i], hy[i] = z.real, z.imag
+            if u_h is not None:  # unit headings along the paths (rewards.path_headings)
+                u_h[i] = _rewards.path_headings(path_h, s_abs)
         rx = np.empty((E, n1, M + 1))
         ry = np.empty((E, n1, M + 1))
         u_r = np.empty((E, n1, M + 1), np.complex128) if use_box else None
-        s0_rs = np.array([float(ro.s[0, 0]) for _, ro in egos])
-        if nego_kernel.car_points(
-            [e[0]._extended() for e in egos], s_r.transpose(1, 0, 2), s0_rs, rx, ry, u_r
-        ):
-            if u_r is not None:
-                u_r[:, :, :M] = nego_kernel.unit_headings(u_r[:, :, :M])
-        else:
-            for i, (plan_path, ro_plan) in enumerate(egos):
-                z = plan_path.positions_complex(s_r[:, i] + float(ro_plan.s[0, 0]))
-                rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
-                if u_r is not None:
-                    u_r[i, :, :M] = _rewards.path_headings(plan_path, s_r[:, i] + float(ro_plan.s[0, 0]))
-        for i, (plan_path, ro_plan) in enumerate(egos):  # the plan itself: column M
+        for i, (plan_path, ro_plan) in enumerate(egos):  # the robot set, and the plan as column M
+            s_abs = s_r[:, i] + float(ro_plan.s[0, 0])
+            z = plan_path.positions_complex(s_abs)
+            rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
             rx[i, :, M], ry[i, :, M] = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
             if u_r is not None:
+                u_r[i, :, :M] = _rewards.path_headings(plan_path, s_abs)
                 u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
         conflict = None
         if self._uses_conflict():
