@@ -77,6 +77,7 @@ class ShardedRun:
         self._shard_pairs: dict[str, dict[int, tuple[tuple[int, int], ...]]] = {}  # log -> shard -> pairs
         self._pending_frames: dict[str, dict[int, tuple[int, ...]]] = {}  # frames before the pair list
         self._frames: dict[str, set[int]] = {}  # seqs seen per log (frames or plan batches)
+        self._ego_shard: dict[tuple[str, int], int] = {}  # keys.ego_shard, computed once per track
 
     # -- the run level --------------------------------------------------------------------------
     @property
@@ -91,7 +92,13 @@ class ShardedRun:
         self.meta.add_log(log)
 
     def shard_of(self, log: str, ego: int) -> int:
-        return keys.ego_shard(log, int(ego), self.n_shards)
+        k = (log, ego)
+        s = self._ego_shard.get(k)
+        if s is None:
+            s = keys.ego_shard(log, int(ego), self.n_shards)
+            if len(self._ego_shard) < 1_000_000:
+                self._ego_shard[k] = s
+        return s
 
     def _pairs_of(self, log: str, shard: int) -> tuple[tuple[int, int], ...]:
         return self._shard_pairs.get(log, {}).get(shard, ())
