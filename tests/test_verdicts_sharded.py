@@ -345,3 +345,26 @@ def test_a_run_read_from_the_file_is_read_again_once_the_other_worker_committed(
     assert b.refresh_due() == 0  # not due yet: scheduled refresh_after_s after the read
     assert b.refresh_due(now=time.monotonic() + b.refresh_after_s + 1) > 0
     assert json.loads(b.answer("nabrt/u3/verdicts/summary", "")) == want["summary"]
+
+
+def test_replica_shards_put_each_shard_on_its_top_r_workers():
+    ws = {"verdicts-0", "verdicts-1", "verdicts-2"}
+    for r in (1, 2, 3):
+        held = {w: replica_shards(w, ws, N_SHARDS, r) for w in ws}
+        for s in range(N_SHARDS):
+            holders = {w for w in ws if s in held[w]}
+            assert len(holders) == r
+            assert keys.owner(s, ws) in holders  # the owner is always one of them
+    assert replica_shards("verdicts-0", {"verdicts-0"}, N_SHARDS, 2) == frozenset(range(N_SHARDS))
+
+
+def test_merge_runs_adds_the_workers_shards_and_counts_a_shared_file_once():
+    from nabrt.services.verdicts.client import merge_runs
+
+    a = [{"run": "r", "logs": ["L"], "verdicts": 5, "steps": 6, "verified": 5, "missing": 1, "frames": 3,
+          "ended": True, "rejected_untrusted": 0, "scope": "shards", "shards": [1]},
+         {"run": "old", "logs": ["L"], "verdicts": 9, "frames": 2, "ended": True, "scope": "file"}]  # fmt: skip
+    b = [{**a[0], "verdicts": 4, "steps": 4, "verified": 4, "missing": 0, "shards": [2]}, a[1]]
+    got = {r["run"]: r for r in merge_runs([a, b])}
+    assert (got["r"]["verdicts"], got["r"]["steps"], got["r"]["missing"]) == (9, 10, 1)
+    assert got["r"]["shards"] == [1, 2] and got["old"]["verdicts"] == 9
