@@ -303,8 +303,8 @@ def test_a_takeover_reads_the_gained_shards_back_from_the_shared_file(tmp_path):
     want = reference(msgs)
     workers = {"verdicts-0", "verdicts-1"}
     held = {w: replica_shards(w, workers, N_SHARDS, 1) for w in workers}
-    a = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS, worker="verdicts-0")
-    b = StoreCore(db=VerdictDB(tmp_path), n_shards=N_SHARDS, worker="verdicts-1")
+    a = StoreCore(db=VerdictDB(tmp_path, writer="verdicts-0"), n_shards=N_SHARDS, worker="verdicts-0")
+    b = StoreCore(db=VerdictDB(tmp_path, writer="verdicts-1"), n_shards=N_SHARDS, worker="verdicts-1")
     a.set_shards(held["verdicts-0"], held["verdicts-0"])
     b.set_shards(held["verdicts-1"], held["verdicts-1"])
     cut = len(msgs) // 2
@@ -315,13 +315,24 @@ def test_a_takeover_reads_the_gained_shards_back_from_the_shared_file(tmp_path):
         b.flush()
     everything = frozenset(range(N_SHARDS))
     a.set_shards(everything, everything)
-    assert a.take_over(held["verdicts-1"]) > 0
+    assert a.take_over(held["verdicts-1"], frozenset({"verdicts-1"})) > 0
     _feed(a, msgs[cut:])
     got = json.loads(a.answer("nabrt/u2/verdicts/summary", "by_shard=1"))
     assert {k: got[k] for k in want["summary"]} == want["summary"]
     pair_shards_b = sorted(held["verdicts-1"] & set(got["pair_shards"]))
     assert sorted(int(s) for s, d in got["by_shard"].items() if d["taken_over"]) == pair_shards_b
-    assert not any(d["lost"] for d in got["by_shard"].values())
+    assert not any(d["lost"] for d in got["by_shard"].values())  # verdicts-1 wrote this file
+    # had the departed worker written another directory, its shards would be lost, and stay so
+    c = StoreCore(
+        db=VerdictDB(tmp_path / "other", writer="verdicts-0"), n_shards=N_SHARDS, worker="verdicts-0"
+    )
+    _feed(c, msgs[:cut], held["verdicts-0"])
+    c.set_shards(everything, everything)
+    c.take_over(held["verdicts-1"], frozenset({"verdicts-1"}))
+    _feed(c, msgs[cut:])
+    c.refresh_due(now=time.monotonic() + c.refresh_after_s + 1)
+    lost = json.loads(c.answer("nabrt/u2/verdicts/summary", "by_shard=1"))
+    assert sorted(int(s) for s, d in lost["by_shard"].items() if d["lost"]) == pair_shards_b
 
 
 @pytest.mark.skipif(not plan_mode(), reason="needs PlanBatch.pairs (version 2)")

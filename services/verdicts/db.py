@@ -2,7 +2,8 @@
 
 Layout of ``<dir>/<run>.sqlite`` (schema version :data:`SCHEMA`, in ``meta``)::
 
-    meta(k TEXT PRIMARY KEY, v TEXT)            run, schema, created_unix, rejected_untrusted
+    meta(k TEXT PRIMARY KEY, v TEXT)            run, schema, created_unix, rejected_untrusted, and
+                                                writer:<worker> for each store worker writing it
     logs(log TEXT PRIMARY KEY, claim TEXT, mode TEXT, pairs TEXT, ended INTEGER, n_frames INTEGER,
          last_seq INTEGER, claimed_unix REAL)   one row per log of the run; pairs as JSON [[e, o], ...]
     frames(log TEXT, seq INTEGER, tracks TEXT)  the track ids of a frame (what makes steps expected,
@@ -84,7 +85,7 @@ class LogRow:
 class RunDB:
     """One run's SQLite file. Not thread-safe: the caller serialises (the store holds its lock)."""
 
-    def __init__(self, path: Path, run: str) -> None:
+    def __init__(self, path: Path, run: str, writer: str = "") -> None:
         self.path = Path(path)
         self.run = run
         self._dirty = 0
@@ -104,6 +105,10 @@ class RunDB:
                     "INSERT OR IGNORE INTO meta VALUES ('created_unix', ?)", (repr(time.time()),)
                 )
                 self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('rejected_untrusted', '0')")
+                if writer:  # which store workers write this file (a takeover asks: was the departed one?)
+                    self.conn.execute(
+                        "INSERT OR IGNORE INTO meta VALUES (?, ?)", (f"writer:{writer}", repr(time.time()))
+                    )
             meta = dict(self.conn.execute("SELECT k, v FROM meta").fetchall())
         except sqlite3.DatabaseError as exc:
             with contextlib.suppress(Exception):
@@ -248,6 +253,11 @@ class RunDB:
             "rejected_untrusted": int(meta.get("rejected_untrusted", "0") or 0),
         }
 
+    def writers(self) -> frozenset[str]:
+        """The store workers that opened this file to write (``meta`` rows ``writer:<worker>``)."""
+        rows = self.conn.execute("SELECT k FROM meta WHERE k LIKE 'writer:%'").fetchall()
+        return frozenset(k[len("writer:") :] for (k,) in rows)
+
     def rejected_untrusted(self) -> int:
         row = self.conn.execute("SELECT v FROM meta WHERE k = 'rejected_untrusted'").fetchone()
         return int(row[0]) if row else 0
@@ -305,8 +315,9 @@ class RunDB:
 class VerdictDB:
     """The directory of run files."""
 
-    def __init__(self, root: str | os.PathLike[str]) -> None:
+    def __init__(self, root: str | os.PathLike[str], writer: str = "") -> None:
         self.root = Path(root).expanduser()
+        self.writer = writer
         try:
             self.root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -320,7 +331,7 @@ class VerdictDB:
 
     def open(self, run: str) -> RunDB:
         """The run's file, created if missing."""
-        return RunDB(self.path_of(run), run)
+        return RunDB(self.path_of(run), run, self.writer)
 
     def runs(self) -> list[str]:
         """Run ids with a file here, sorted."""

@@ -152,11 +152,11 @@ class StoreCore:
             if f is not None:
                 f.rejected()
 
-    def take_over(self, gained: frozenset[int]) -> int:
-        """Shards newly held: read them back from the run files (see VerdictStore.reload_shards), and
-        once more ``refresh_after_s`` later."""
+    def take_over(self, gained: frozenset[int], departed: frozenset[str] = frozenset()) -> int:
+        """Shards newly held (``departed``: the store workers that left): read them back from the run
+        files (see VerdictStore.reload_shards), and once more ``refresh_after_s`` later."""
         with self.lock:
-            n = self.store.reload_shards(gained)
+            n = self.store.reload_shards(gained, departed)
             due = time.monotonic() + self.refresh_after_s
             for run in self.store.runs:
                 prev = self._refresh.get(run)
@@ -449,7 +449,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
 
     class _Svc(Service):
         def setup(self) -> None:
-            db = VerdictDB(cfg.verdicts_root()) if vc.durable else None
+            db = VerdictDB(cfg.verdicts_root(), writer=self.worker) if vc.durable else None
             self.replicas = max(1, int(getattr(vc, "replicas", 1)))
             self.core = StoreCore(db=db, n_shards=cfg.service.n_shards, worker=self.worker)
             self.core.replicas = self.replicas
@@ -470,6 +470,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self._shard_linger: dict[tuple[str, int], float] = {}
             self._subs_lock = threading.RLock()
             self._held_shards: frozenset[int] = frozenset()
+            self._live_before: frozenset[str] = frozenset()
             if self.plan_pairs:
                 self.subscribe_messages(
                     keys.all_runs("control"),
@@ -504,6 +505,8 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             with self._subs_lock:
                 gained = held - self._held_shards
                 self._held_shards = held
+                departed = self._live_before - frozenset(workers)
+                self._live_before = frozenset(workers) | {self.worker}
                 kinds = ("plan", "verdict") if self.plan_pairs else ("verdict",)
                 for kind in kinds:
                     for shard in held:
@@ -518,12 +521,12 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core.set_shards(held, owned)
             if gained and not initial:
                 threading.Thread(
-                    target=self._take_over, args=(gained,), daemon=True, name="verdicts-takeover"
+                    target=self._take_over, args=(gained, departed), daemon=True, name="verdicts-takeover"
                 ).start()
 
-        def _take_over(self, gained: frozenset[int]) -> None:
+        def _take_over(self, gained: frozenset[int], departed: frozenset[str]) -> None:
             try:
-                n = self.core.take_over(gained)
+                n = self.core.take_over(gained, departed)
                 self.stats.incr("takeover_verdicts_read", n)
                 _log.info(
                     "verdict store %s: took over shards %s (%d verdicts read back)",

@@ -364,33 +364,34 @@ class VerdictStore:
                 f_old.close()
         return st
 
-    def reload_shards(self, shards: frozenset[int]) -> int:
+    def reload_shards(self, shards: frozenset[int], departed: frozenset[str] = frozenset()) -> int:
         """Read ``shards`` of every run in memory back from the run files (a takeover: what the worker
         that held them committed, and what this one wrote, uncommitted included); returns the verdicts
         read. A shard gained while a log of the run is open is marked ``taken_over``, and ``lost`` when
-        the file holds none of its steps. Without a database nothing can be read back."""
+        none of the ``departed`` workers wrote this run's file (their directory was another: what they
+        held of the shard is gone). Without a database nothing can be read back."""
         if self.db is None or not shards:
             return 0
         n = 0
         for run, st in self.runs.items():
-            if run not in self._files:
+            f = self._files.get(run)
+            if f is None:
                 continue
             mid_run = st.open_logs() and st.frames_seen() > 0
+            shared = bool(departed & f.writers())
             n += self.refresh(run, shards)
             if mid_run:
+                pair_shards = set(st.pair_shards())
                 for s in shards:
-                    if s in st.shards:
+                    if s in pair_shards:
                         st.taken_over.add(s)
-                        rs = st.shards[s]
-                        if rs.expected_steps() == 0 and not any(x.steps_seen for x in rs.logs.values()):
-                            st.lost.add(s)  # the file holds none of its steps: they were elsewhere
+                        if not shared:
+                            st.lost.add(s)
         return n
 
     def refresh(self, run: str, shards: Iterable[int]) -> int:
         """Read ``shards`` of ``run`` again from its file (replacing what memory holds of them: this
-        worker's own writes are in the file too, uncommitted ones included); returns the verdicts read.
-        A shard marked ``lost`` that now has steps in the file is no longer lost (they were committed
-        late)."""
+        worker's own writes are in the file too, uncommitted ones included); returns the verdicts read."""
         f, st = self._files.get(run), self.runs.get(run)
         if f is None or st is None:
             return 0
@@ -400,9 +401,7 @@ class VerdictStore:
         pair_shards = set(st.pair_shards())
         for s in sel:  # a held shard of the run's pairs answers even before its first input
             if s in pair_shards:
-                rs = st.shard(s)
-                if s in st.lost and (rs.expected_steps() or any(x.steps_seen for x in rs.logs.values())):
-                    st.lost.discard(s)
+                st.shard(s)
         return n
 
     def file(self, run: str) -> RunDB | None:
