@@ -16,7 +16,8 @@ behaviour (``../shared/NOTES.md`` has the measured facts behind each choice):
   SIGINT/SIGTERM (``nabrt router``); :class:`EmbeddedRouter` runs one inside a process (demo,
   tests).
 - :func:`declare_safe_queryable` always finalises the query, validates through the handler,
-  and turns every exception into an :class:`~common.messages.ErrorReply` with a code;
+  and turns every exception into an :class:`~common.messages.ErrorReply` with a code (``direct``:
+  the handler runs on Zenoh's receiving thread, for fast handlers such as the BRT lookup);
   :func:`get_one` tells :class:`NoWorker` (nobody answers the key) from :class:`QueryTimeout`
   and :class:`RemoteError`.
 - :class:`LivenessTracker` keeps the set of live workers of a service (liveliness tokens
