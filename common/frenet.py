@@ -47,6 +47,17 @@ def wrap_angle(a: Any) -> np.ndarray:
     return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _unwrap(psi: np.ndarray) -> np.ndarray:
+    """``np.unwrap(psi)``, with its common case (no step of pi or more) short-cut: there its phase
+    correction is all zeros, and ``psi[1:] + cumsum(zeros)`` is ``psi[1:] + 0.0``."""
+    dd = np.diff(psi)
+    if psi.ndim != 1 or not bool((np.abs(dd) < np.pi).all()):
+        return np.unwrap(psi)
+    up = psi.copy()
+    up[1:] = psi[1:] + 0.0
+    return up
+
+
 class FrenetPath:
     """The Frenet frame of a polyline ``xy`` (N, 2), N >= 2 distinct consecutive points (m)."""
 
@@ -83,7 +94,7 @@ class FrenetPath:
         self._t, self._n, self._h = t, n, h
         self._a0, self._a1 = a_start, a_end
         self._s = np.concatenate(([0.0], np.cumsum(h)))
-        self._psi_seg = np.unwrap(np.arctan2(t[:, 1], t[:, 0]))
+        self._psi_seg = _unwrap(np.arctan2(t[:, 1], t[:, 0]))
         self._s_mid = self._s[:-1] + h / 2.0
 
     @classmethod
@@ -402,9 +413,21 @@ def relative_state_frenet(ego: Any, other: Any, path: FrenetPath) -> np.ndarray:
     e, o = _as_states(ego, "ego"), _as_states(other, "other")
     if e.ndim == 2 and o.ndim == 1:
         # the arbiter's case (many egos, one other car): one projection for all the rows, the
-        # other's last; each row is computed independently, so the result is the same
+        # other's last; each row is computed independently, so the result is the same (and the
+        # same operations as relative_state_cartesian's, without re-validating and broadcasting)
         both = to_frenet_state(np.concatenate([e, o[None, :]], axis=0), path)
-        return relative_state_cartesian(both[:-1], both[-1])
+        if not np.isfinite(both).all():
+            raise FrenetError("Frenet state has non-finite values")
+        ee, oo = both[:-1], both[-1]
+        dx, dy = oo[0] - ee[:, 0], oo[1] - ee[:, 1]
+        c, sn = np.cos(ee[:, 2]), np.sin(ee[:, 2])
+        out = np.empty((ee.shape[0], 5))
+        out[:, 0] = c * dx + sn * dy
+        out[:, 1] = -sn * dx + c * dy
+        out[:, 2] = wrap_angle(oo[2] - ee[:, 2])
+        out[:, 3] = ee[:, 3]
+        out[:, 4] = oo[3]
+        return out
     return relative_state_cartesian(to_frenet_state(e, path), to_frenet_state(o, path))
 
 

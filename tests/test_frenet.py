@@ -338,3 +338,15 @@ def test_relative_state_of_many_egos_equals_one_at_a_time(xy, seed) -> None:
     for i in range(n):
         one = relative_state_cartesian(to_frenet_state(egos[i], path), to_frenet_state(other, path))
         np.testing.assert_array_equal(many[i], one)
+
+
+def test_unwrap_shortcut_equals_numpy() -> None:
+    from nabrt.common.frenet import _unwrap
+
+    g = np.random.default_rng(2)
+    for scale in (0.01, 0.5, 2.0, 5.0):
+        for n in (1, 2, 3, 17):
+            psi = wrap_angle(np.cumsum(g.normal(0, scale, n)))
+            psi[g.random(n) < 0.1] = -0.0
+            np.testing.assert_array_equal(_unwrap(psi), np.unwrap(psi))
+            assert np.array_equal(np.signbit(_unwrap(psi)), np.signbit(np.unwrap(psi)))
