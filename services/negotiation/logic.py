@@ -15,6 +15,11 @@ Used unchanged by the in-process pipeline, the arbiter and the Zenoh service::
     msg = out.to_message(run, log, ego, other, seq, timestamp_ms)   # common.messages.NegotiationResult
 
     outs = model.step_batch([(pair, timestamp_ms, human, plan, obs), ...])   # same, many pairs
+    outs = model.step_sequence([...])   # same, a pair any number of times (in time order)
+
+    stage = NegotiationStage(model)              # frames + predictions + plans -> NegotiationResult
+    stage.step(frame, pairs, predictions, plans)           # one frame
+    stage.step_many([(frame, pairs, predictions, plans), ...])   # many frames/logs, same results
 
 What one step does:
 
