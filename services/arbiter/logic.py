@@ -120,6 +120,20 @@ def _finite_state(s: Sequence[float]) -> bool:
         return False
 
 
+def _finite_states(steps: Sequence[PairStep]) -> list[bool]:
+    """``_finite_state(ego) and _finite_state(other)`` per step, in one vectorised check when every
+    state is a plain 4-tuple of floats (the common case; anything else is checked one by one)."""
+    try:
+        if all(type(v) is float for st in steps for s in (st.ego_state, st.other_state) for v in s):
+            e = np.array([st.ego_state for st in steps], dtype=np.float64)
+            o = np.array([st.other_state for st in steps], dtype=np.float64)
+            if e.shape == o.shape == (len(steps), 4):
+                return (np.isfinite(e).all(axis=1) & np.isfinite(o).all(axis=1)).tolist()
+    except (TypeError, ValueError):
+        pass
+    return [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps]
+
+
 def _prediction_problem(pred: Any, step: PairStep) -> str:
     """Why a prediction cannot be used for this step ('' when it can)."""
     try:
@@ -290,6 +304,7 @@ class Arbiter:
         rows: list[np.ndarray],
         cart_row: int,
         frenet_state: tuple[np.ndarray | None, str],
+        entries_memo: dict[int, Any] | None = None,
     ) -> dict[str, _Plan]:
         """Entry sets of the three monitors, and the Frenet state (``frenet_state``: the state or why
         there is none, from :meth:`_frenet_states`) appended to ``rows``."""
@@ -306,7 +321,13 @@ class Arbiter:
             np_ = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
             plans["prediction"], plans["negotiation"] = pp, np_
             return plans
-        pred_entries, frenet = lookup_entries(prediction_entries(pred, self.lattice))
+        memo = entries_memo
+        got = memo.get(id(pred)) if memo is not None else None
+        if got is None or got[0] is not pred:
+            got = (pred, lookup_entries(prediction_entries(pred, self.lattice)))
+            if memo is not None:
+                memo[id(pred)] = got
+        pred_entries, frenet = got[1]
         pp = _Plan(state_row=frenet_row if frenet else cart_row, entries=pred_entries)
         if getattr(pred, "degraded", ""):
             pp.reasons.append(f"prediction degraded: {pred.degraded}")
@@ -344,7 +365,7 @@ class Arbiter:
         all_plans: list[dict[str, _Plan] | None] = []
         from nabrt.common.frenet import relative_state_cartesian
 
-        finite = [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps]
+        finite = _finite_states(steps)
         cart = np.zeros((len(steps), 5))
         if any(finite):  # one vectorised call for every valid step
             idx = [i for i, f in enumerate(finite) if f]
@@ -357,6 +378,7 @@ class Arbiter:
             )
         valid = [bool(finite[i] and np.isfinite(cart[i]).all()) for i in range(len(steps))]
         frenet = self._frenet_states(steps, valid)
+        entries_memo: dict[int, Any] = {}  # each prediction's entries, once for the pairs sharing it
         for i, step in enumerate(steps):
             if not valid[i]:
                 all_plans.append(None)
@@ -364,7 +386,7 @@ class Arbiter:
                 continue
             cart_rows.append(len(rows))
             rows.append(cart[i])
-            all_plans.append(self._plan_step(step, rows, cart_rows[-1], frenet[i]))
+            all_plans.append(self._plan_step(step, rows, cart_rows[-1], frenet[i], entries_memo))
 
         # One lookup: every (state row, entry set) the monitors need, deduplicated.
         set_ids: dict[tuple[str, ...], int] = {}
