@@ -379,3 +379,52 @@ def test_merge_runs_adds_the_workers_shards_and_counts_a_shared_file_once():
     got = {r["run"]: r for r in merge_runs([a, b])}
     assert (got["r"]["verdicts"], got["r"]["steps"], got["r"]["missing"]) == (9, 10, 1)
     assert got["r"]["shards"] == [1, 2] and got["old"]["verdicts"] == 9
+
+
+@pytest.mark.skipif(not plan_mode(), reason="needs PlanBatch.pairs (version 2)")
+def test_with_one_copy_and_a_shared_directory_a_killed_workers_shards_are_read_back(tmp_path):
+    """The ``nabrt up`` default (replicas 1, one verdicts.dir): the survivor reads the killed worker's
+    shards back from the run file; nothing committed is lost, the shards are named as taken over."""
+    import sqlite3
+
+    msgs = run_msgs("s4", "L")
+    want = reference(msgs)
+    st, cfg, session = stack(tmp_path, 2, 1, shared_dir=True)
+    client = VerdictClient(cfg, session=session)
+    try:
+        held1 = replica_shards("verdicts-1", {"verdicts-0", "verdicts-1"}, N_SHARDS, 1)
+        assert claim_run(session, cfg, "s4", "L", "new", "c1")["granted"]
+        publish(session, msgs[:1])
+        wait_until(lambda: "L" in client.summary("s4")["logs"], 30, "the start marker")
+        half = len(msgs) // 2
+        publish(session, msgs[1:half])
+        n_first = sum(1 for m_ in msgs[1:half] if type(m_).__name__ == "Verdict")
+
+        def committed() -> int:
+            try:
+                with sqlite3.connect(tmp_path / "db" / "s4.sqlite") as c:
+                    return int(c.execute("SELECT count(*) FROM verdicts").fetchone()[0])
+            except sqlite3.Error:
+                return -1
+
+        wait_until(lambda: committed() == n_first, 30, "the first half committed by both workers")
+        st.kill("verdicts-1", signal.SIGKILL)
+        wait_until(
+            lambda: (
+                stats_of(session, "verdicts").get("verdicts-0", {}).get("counters", {}).get("held_shards")
+                == N_SHARDS
+            ),
+            30,
+            "the survivor holding every shard",
+        )
+        publish(session, msgs[half:])
+        wait_until(lambda: (d := client.summary("s4"))["ended"] and d["missing"] == 0, 60, "the run done")
+        done = client.summary("s4")
+        assert done["store_workers"] == ["verdicts-0"] and done["incomplete_shards"] == []
+        assert strip(done) == strip(want["summary"])
+        pair_shards = {keys.ego_shard("L", e, N_SHARDS) for e, _ in PAIRS}
+        assert done["taken_over_shards"] == sorted(held1 & pair_shards)
+    finally:
+        client.close()
+        session.close()
+        st.close()
