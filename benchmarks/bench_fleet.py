@@ -403,6 +403,7 @@ def steps_and_cpu(st: Stack, before: dict[str, float], res: dict[str, Any]) -> d
         "cpu_ms_per_pair_step_total": round(1000 * sum(per_service.values()) / steps, 3) if steps else None,
         "missing": res["summary"].get("missing"),
         "degraded": res["summary"].get("degraded"),
+        "resent_frames": res["summary"].get("resent_frames"),
         "returncode": res["returncode"],
         "stderr_tail": res["stderr_tail"],
     }
