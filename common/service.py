@@ -110,6 +110,7 @@ class Service:
         # inputs of queued subscribers, in arrival order: (endpoint, handler, key, payload)
         self._work: queue.SimpleQueue[tuple[str, Callable[[str, bytes], object], str, bytes]] | None = None
         self._work_thread: threading.Thread | None = None
+        self._in_burst = False  # the work thread is handling a burst (until after_queued_batch returns)
         self._streams: list[_ShardStream] = []
         self._inputs: set[str] = set()  # endpoint names of the subscribers (stats: traffic.by_input)
         self._streams_lock = threading.RLock()
@@ -141,6 +142,11 @@ class Service:
     def after_queued_batch(self) -> None:
         """Called on the work thread after each burst of queued inputs (see ``subscribe(queued=True)``):
         e.g. compute, in one batch, what those inputs made ready."""
+
+    def inputs_pending(self) -> bool:
+        """Whether queued inputs are waiting or the work thread is in a burst (its
+        :meth:`after_queued_batch` has not returned yet)."""
+        return self._in_burst or (self._work is not None and not self._work.empty())
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> Service:
@@ -362,6 +368,7 @@ class Service:
                 self._expire_lingering()
                 continue
             t0 = time.perf_counter()
+            self._in_burst = True
             burst_end = time.monotonic() + 0.02
             while item is not None:  # what has queued up (at most ~20 ms of it), then one batch hook
                 endpoint, handler, key, payload = item
@@ -381,6 +388,8 @@ class Service:
             except Exception:
                 log.exception("service %s: after_queued_batch failed", self.name)
                 stats.incr("after_queued_batch_errors")
+            finally:
+                self._in_burst = False
             stats.incr("busy_s", time.perf_counter() - t0)
             if self._streams:
                 self._expire_lingering()

@@ -206,6 +206,27 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                     except messages.MessageError:
                         self.stats.incr("control_replies_rejected")
 
+        def after_queued_batch(self) -> None:
+            """After each burst of inputs, on the work thread: decide every step they made ready (and
+            any whose deadline passed) in one batch, so a burst's steps share one lookup and one
+            ``decide`` call (measured on k729 004: 1.32 ms CPU per pair-step deciding after each
+            batch, 0.59 after every 8)."""
+            self._decide_ready()
+
+        def _decide_ready(self) -> int:
+            n = 0  # (busy_s: the work loop counts the whole burst, this included)
+            while True:
+                try:
+                    k = self.core.step_once()
+                except Exception:
+                    _log.exception("arbiter step failed")
+                    k = 0
+                if not k:
+                    break
+                n += k
+            self._flush()
+            return n
+
         def _loop(self) -> None:
             core = self.core
             last_fetch = 0.0
@@ -214,6 +235,12 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                     last_fetch = time.monotonic()
                     if any(rs.early for rs in list(core.runs.values())):
                         self._fetch_missing_pairs()
+                if self.inputs_pending():
+                    # the work thread decides what its burst makes ready (after_queued_batch): one
+                    # batch, instead of this thread deciding each input's step as it comes
+                    core.wake.wait(0.005)
+                    core.wake.clear()
+                    continue
                 t0 = time.perf_counter()
                 try:
                     n = core.step_once()
