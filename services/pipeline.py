@@ -249,6 +249,7 @@ def run_fleet_inprocess(
     t_range_ms: tuple[int, int] | None = None,
     progress: bool = False,
     on_verdict: Callable[[Verdict], None] | None = None,
+    frames_per_batch: int = 1,
 ) -> list[PipelineResult]:
     """Verify every pair-step of many logs in this process, stepping them in lockstep.
 
@@ -262,9 +263,16 @@ def run_fleet_inprocess(
     or one pair list per log. ``log_names``: one name per log (default: each log's own). Returns one
     :class:`PipelineResult` per log, in the order of ``logs``.
 
-    A stage whose ``step_many`` raises is absent for the whole batch (every log's frame ``i``:
+    ``frames_per_batch`` > 1 puts that many consecutive frames of every log in one batch (the
+    stages' ``step_many`` take consecutive frames of a log in order, so the verdicts are the same):
+    a small fleet then still fills the batches, at the cost of latency (in-process, offline).
+
+    A stage whose ``step_many`` raises is absent for the whole batch (every log's frames in it:
     logged, those verdicts degraded, as ``run_inprocess`` does for the one frame).
     """
+    if int(frames_per_batch) < 1:
+        raise ValueError(f"frames_per_batch must be >= 1, got {frames_per_batch}")
+    frames_per_batch = int(frames_per_batch)
     logs = list(logs)
     if log_names is not None and len(log_names) != len(logs):
         raise ValueError(f"log_names has {len(log_names)} names for {len(logs)} logs")
@@ -298,57 +306,60 @@ def run_fleet_inprocess(
         store.on_control(name, "start", pl)
     verdicts: list[list[Verdict]] = [[] for _ in logs]
     n_max = max((len(fr) for fr in frames), default=0)
-    it: Any = range(n_max)
+    it: Any = range(0, n_max, frames_per_batch)
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc="verify fleet", unit="frame")
-    for i in it:
-        active = [k for k in range(len(logs)) if i < len(frames[k])]
-        present: dict[int, list[tuple[int, int]]] = {}
-        for k in active:
+        it = tqdm(it, desc="verify fleet", unit="batch")
+    for b in it:
+        # the batch: frames b … b + frames_per_batch - 1 of every log, each log's in order
+        active = [
+            (k, i) for k in range(len(logs)) for i in range(b, min(b + frames_per_batch, len(frames[k])))
+        ]
+        present: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for k, i in active:
             frame = frames[k][i]
-            present[k] = pair_steps_of_frame((a.track_id for a in frame.agents), pair_lists[k])
+            present[k, i] = pair_steps_of_frame((a.track_id for a in frame.agents), pair_lists[k])
             stores[k].on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
         t0 = time.perf_counter()
-        preds: dict[int, Mapping[int, Any]] = {k: {} for k in active}
+        preds: dict[tuple[int, int], Mapping[int, Any]] = {ki: {} for ki in active}
         pred_note = "predictor not running"
         if predictor is not None:
-            items = [(frames[k][i], sorted({o for _, o in present[k]})) for k in active]
+            items = [(frames[k][i], sorted({o for _, o in present[k, i]})) for k, i in active]
             try:
-                for k, p in zip(active, _many(predictor, items)):
-                    preds[k] = p if present[k] else {}
+                for ki, p in zip(active, _many(predictor, items)):
+                    preds[ki] = p if present[ki] else {}
                 pred_note = ""
             except Exception as exc:
-                _log.warning("predictor failed on frame %d of the fleet: %s", i, exc)
-                preds = {k: {} for k in active}
+                _log.warning("predictor failed on batch %d of the fleet: %s", b, exc)
+                preds = {ki: {} for ki in active}
                 pred_note = f"predictor failed: {type(exc).__name__}"
         t1 = time.perf_counter()
-        negos: dict[int, Mapping[tuple[int, int], Any]] = {k: {} for k in active}
+        negos: dict[tuple[int, int], Mapping[tuple[int, int], Any]] = {ki: {} for ki in active}
         nego_note = "negotiation not running"
         if negotiator is not None:
             try:
                 n_items = []
-                for k in active:
-                    frame = frames[k][i]
-                    if present[k]:
-                        plans = {p.track_id: p for p in plans_for_frame(logs[k], frame, present[k], cfg)}
-                        n_items.append((frame, present[k], preds[k], plans))
+                for k, i in active:
+                    frame, pres = frames[k][i], present[k, i]
+                    if pres:
+                        plans = {p.track_id: p for p in plans_for_frame(logs[k], frame, pres, cfg)}
+                        n_items.append((frame, pres, preds[k, i], plans))
                     else:
                         n_items.append((frame, [], {}, {}))
-                for k, r in zip(active, _many(negotiator, n_items)):
-                    negos[k] = r if present[k] else {}
+                for ki, r in zip(active, _many(negotiator, n_items)):
+                    negos[ki] = r if present[ki] else {}
                 nego_note = ""
             except Exception as exc:
-                _log.warning("negotiation failed on frame %d of the fleet: %s", i, exc)
-                negos = {k: {} for k in active}
+                _log.warning("negotiation failed on batch %d of the fleet: %s", b, exc)
+                negos = {ki: {} for ki in active}
                 nego_note = f"negotiation failed: {type(exc).__name__}"
         t2 = time.perf_counter()
         steps: list[PairStep] = []
         owner: list[int] = []
-        for k in active:
-            if present[k]:
-                st = step_inputs(frames[k][i], present[k], preds[k], negos[k], pred_note, nego_note)
+        for k, i in active:
+            if present[k, i]:
+                st = step_inputs(frames[k][i], present[k, i], preds[k, i], negos[k, i], pred_note, nego_note)
                 steps.extend(st)
                 owner.extend([k] * len(st))
         if not steps:

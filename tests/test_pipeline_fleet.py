@@ -44,7 +44,8 @@ def _stages(cfg):
     return pred, nego
 
 
-def test_fleet_equals_each_log_alone(brt_cfg, logs):
+@pytest.mark.parametrize("frames_per_batch", [1, 5])
+def test_fleet_equals_each_log_alone(brt_cfg, logs, frames_per_batch):
     from nabrt.services.pipeline import run_fleet_inprocess, run_inprocess
 
     cfg, brt = brt_cfg
@@ -56,7 +57,14 @@ def test_fleet_equals_each_log_alone(brt_cfg, logs):
         )
     pred, nego = _stages(cfg)
     fleet = run_fleet_inprocess(
-        logs, "auto", cfg, predictor=pred, negotiator=nego, brt=brt, t_range_ms=T_RANGE_MS
+        logs,
+        "auto",
+        cfg,
+        predictor=pred,
+        negotiator=nego,
+        brt=brt,
+        t_range_ms=T_RANGE_MS,
+        frames_per_batch=frames_per_batch,
     )
     assert len(fleet) == len(logs)
     for a, f in zip(alone, fleet):
@@ -94,3 +102,5 @@ def test_fleet_rejects_two_logs_of_one_name(brt_cfg, logs):
         run_fleet_inprocess([logs[0], logs[0]], "auto", cfg, brt=brt, t_range_ms=(0, 1000))
     with pytest.raises(ValueError, match="pair lists"):
         run_fleet_inprocess(logs, [[(1, 2)]], cfg, brt=brt)
+    with pytest.raises(ValueError, match="frames_per_batch"):
+        run_fleet_inprocess(logs, "auto", cfg, brt=brt, frames_per_batch=0)
