@@ -196,3 +196,39 @@ def test_step_batch_still_refuses_a_pair_twice_and_reports_its_prior_belief(cfg,
     t = frame.timestamp_ms
     x, y = model.step_batch([(pair, t + 50, h, r, obs), (pair, t + 60, h, r, obs)])
     assert x.degraded == "" and "twice" in y.degraded and y.belief_leader == b0
+
+
+def test_headings_only_where_the_kernel_reads_them(cfg, k729_items, monkeypatch) -> None:
+    """games_frame gives headings only at the times some pair's box terms may use (about a third
+    of them on k729 004): the games are bit for bit those with every heading computed."""
+    from nabrt.services.negotiation.logic import NegotiationModel, inputs_from_messages
+
+    model = NegotiationModel(cfg)
+    assert model.backend == "kernel" and model._uses_box()
+    frames = []
+    for frame, pairs, preds, plans in k729_items:
+        ok = [(e, o) for e, o in pairs if o in preds and e in plans]
+        if ok:
+            frames.append([inputs_from_messages(frame, e, o, preds[o], plans[e]) for e, o in ok])
+    lazy = [model.games_frame(items) for items in frames]
+    seen = []
+    real = NegotiationModel._box_times
+
+    def count(self, *a):
+        need_h, need_r = real(self, *a)
+        seen.append((need_h.mean(), need_r.mean()))
+        return np.ones_like(need_h), np.ones_like(need_r)
+
+    monkeypatch.setattr(NegotiationModel, "_box_times", count)
+    full = [model.games_frame(items) for items in frames]
+    n = 0
+    for a_frame, b_frame in zip(lazy, full):
+        for a, b in zip(a_frame, b_frame):
+            assert type(a) is type(b)
+            if isinstance(a, Exception):
+                continue
+            assert np.array_equal(a.q_follower, b.q_follower) and np.array_equal(a.q_leader, b.q_leader)
+            assert np.array_equal(a.best_response, b.best_response)
+            n += 1
+    frac = np.mean([s[0] for s in seen])
+    assert n > 100 and 0.0 < frac < 0.9  # some times skipped, some not

@@ -394,23 +394,28 @@ class NegotiationModel:
         use_box = self._uses_box()
         hx = np.empty((H, n1, K))
         hy = np.empty((H, n1, K))
-        u_h = np.empty((H, n1, K), np.complex128) if use_box else None
+        s_abs_h = []
         for i, (_, path_h, s0_h, _) in enumerate(humans):
-            s_abs = s_h[:, i] + s0_h
-            z = path_h.positions_complex(s_abs)
+            s_abs_h.append(s_h[:, i] + s0_h)
+            z = path_h.positions_complex(s_abs_h[i])
             hx[i], hy[i] = z.real, z.imag
-            if u_h is not None:  # unit headings along the paths (rewards.path_headings)
-                u_h[i] = _rewards.path_headings(path_h, s_abs)
         rx = np.empty((E, n1, M + 1))
         ry = np.empty((E, n1, M + 1))
-        u_r = np.empty((E, n1, M + 1), np.complex128) if use_box else None
+        s_abs_r = []
         for i, (plan_path, ro_plan) in enumerate(egos):  # the robot set, and the plan as column M
-            s_abs = s_r[:, i] + float(ro_plan.s[0, 0])
-            z = plan_path.positions_complex(s_abs)
+            s_abs_r.append(s_r[:, i] + float(ro_plan.s[0, 0]))
+            z = plan_path.positions_complex(s_abs_r[i])
             rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
             rx[i, :, M], ry[i, :, M] = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
-            if u_r is not None:
-                u_r[i, :, :M] = _rewards.path_headings(plan_path, s_abs)
+        u_h = u_r = None
+        if use_box:  # unit headings along the paths (rewards.path_headings), plan as column M
+            need_h, need_r = self._box_times(hx, hy, rx, ry, ok)
+            u_h = np.empty((H, n1, K), np.complex128)
+            u_r = np.empty((E, n1, M + 1), np.complex128)
+            for i, (_, path_h, _, _) in enumerate(humans):
+                _headings_at(u_h[i], path_h, s_abs_h[i], need_h[i])
+            for i, (plan_path, ro_plan) in enumerate(egos):
+                _headings_at(u_r[i, :, :M], plan_path, s_abs_r[i], need_r[i])
                 u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
         conflict = None
         if self._uses_conflict():
@@ -457,6 +462,33 @@ class NegotiationModel:
             cs, _, _, v0 = humans[hi]
             results[idx] = GameOut(cs, p_f[j], p_l[j], q_f[j], q_l[j], br[j], self.robot_set, float(v0))
         return results
+
+    def _box_times(
+        self,
+        hx: np.ndarray,
+        hy: np.ndarray,
+        rx: np.ndarray,
+        ry: np.ndarray,
+        ok: Sequence[tuple[int, int, int]],
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(H, N+1) and (E, N+1): the times at which some pair of each car may add a box term. The
+        kernel skips a time at which the two sets' boxes are more than L + G apart along x or y
+        (and never reads the headings there); this is that test in float64 with 1 m to spare for
+        the kernel's float32 coordinates, so a time it is False at is one the kernel skips."""
+        w = self.weights
+        reach = float(w.car_length_m) + float(w.box_gap_m) + 1.0
+        ph = np.array([o[1] for o in ok], np.int64)
+        pe = np.array([o[2] for o in ok], np.int64)
+        hx0, hx1, hy0, hy1 = hx.min(axis=2), hx.max(axis=2), hy.min(axis=2), hy.max(axis=2)
+        rx0, rx1, ry0, ry1 = rx.min(axis=2), rx.max(axis=2), ry.min(axis=2), ry.max(axis=2)
+        gx = np.maximum(rx0[pe] - hx1[ph], hx0[ph] - rx1[pe])
+        gy = np.maximum(ry0[pe] - hy1[ph], hy0[ph] - ry1[pe])
+        act = ~((gx > reach) | (gy > reach))  # NaN: needed
+        need_h = np.zeros(hx.shape[:2], bool)
+        need_r = np.zeros(rx.shape[:2], bool)
+        np.logical_or.at(need_h, ph, act)
+        np.logical_or.at(need_r, pe, act)
+        return need_h, need_r
 
     def _uses_box(self) -> bool:
         """Whether the box terms (rewards.py's box_proximity, contact) weigh anything."""
@@ -886,6 +918,19 @@ _IX_COLL = FEATURES.index("collision")
 _HAS_CONFLICT = all(f in FEATURES for f in ("conflict", "takes_way", "gives_way"))
 _HAS_BOX = all(f in FEATURES for f in ("box_proximity", "contact"))
 _INPUT_ERRORS = (PathError, BoundError, ValueError, TypeError, IndexError, AttributeError)
+
+
+def _headings_at(out: np.ndarray, path: Polyline, s: np.ndarray, rows: np.ndarray) -> None:
+    """``out[:] = rewards.path_headings(path, s)`` (N+1, K) at the times ``rows`` says are needed
+    (elementwise the same numbers: np.interp's form is kept, so every time when the fewer queries
+    would change it), a unit +x elsewhere (never read: the kernel skips those times)."""
+    n = int(np.count_nonzero(rows))
+    if n == rows.shape[0] or n * s.shape[1] < len(path.s) + 2:
+        out[:] = _rewards.path_headings(path, s)
+        return
+    out[:] = 1.0 + 0j
+    if n:
+        out[rows] = _rewards.path_headings(path, s[rows])
 
 
 def _array_key(a: Any) -> Any:
