@@ -111,6 +111,9 @@ class ReplayResult:
     complete: bool
     resent_frames: int
     frame_to_verdict_ms: list[float] = field(default_factory=list)
+    # real-time pacing: from the frame's due time (the pacer's schedule) to its verdicts, which also
+    # counts the time a frame waited for room in the window (what a car would see); empty at max speed
+    schedule_to_verdict_ms: list[float] = field(default_factory=list)
     missing: list[tuple[str, int, int, int]] = field(default_factory=list)
     wall_s: float = 0.0
     reason: str = ""  # why the wait ended without every verdict ("" when complete)
@@ -207,7 +210,9 @@ class Replayer:
         self.progress = progress
         self._lock = threading.Lock()
         self._published_at: dict[int, float] = {}
+        self._due_at: dict[int, float] = {}  # real-time pacing: when the pacer scheduled the frame
         self._latencies: list[float] = []
+        self._sched_latencies: list[float] = []
         self._verified = 0
         self._resent = 0
         self._n_steps_of: dict[int, int] = {}
@@ -254,6 +259,9 @@ class Replayer:
                 self._verified += 1
                 self.activity.touch(now)
                 self._latencies.append((now - self._published_at[v.seq]) * 1000.0)
+                due = self._due_at.get(v.seq)
+                if due is not None:
+                    self._sched_latencies.append((now - due) * 1000.0)
         if new:
             with self._cv:
                 left = self._remaining.get(v.seq, 0) - 1
@@ -313,6 +321,8 @@ class Replayer:
                 n = len(pair_steps_of_frame((a.track_id for a in frame.agents), self.pairs))
                 self._n_steps_of[frame.seq] = n
                 pacer.wait(frame.timestamp_ms)
+                if math.isfinite(self.speed):
+                    self._due_at[frame.seq] = _due(pacer, frame.timestamp_ms, self.speed)
                 self._wait_for_lead(frame)
                 if n:
                     while not self.window.add(n, timeout_s=0.25):
@@ -369,13 +379,17 @@ class Replayer:
             summary = self.store.summary()
             missing = self.store.missing()
             lat = list(self._latencies)
+            sched = list(self._sched_latencies)
         summary["frame_to_verdict_ms"] = _pcts(lat)
+        if sched:
+            summary["schedule_to_verdict_ms"] = _pcts(sched)
         summary["resent_frames"] = self._resent
         return ReplayResult(
             summary=summary,
             complete=complete and not missing if wait else complete,
             resent_frames=self._resent,
             frame_to_verdict_ms=lat,
+            schedule_to_verdict_ms=sched,
             missing=missing,
             wall_s=time.monotonic() - t_start,
             reason=self._reason,
@@ -512,6 +526,14 @@ class Replayer:
                 self._resend()
                 zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
             time.sleep(0.02)
+
+
+def _due(pacer: Pacer, timestamp_ms: int, speed: float) -> float:
+    """The monotonic time ``pacer`` scheduled a frame of ``timestamp_ms`` for (its first frame's: now)."""
+    t0_wall, t0_log = getattr(pacer, "_t0_wall", None), getattr(pacer, "_t0_log", None)
+    if t0_wall is None or t0_log is None:
+        return time.monotonic()
+    return t0_wall + (int(timestamp_ms) - t0_log) / 1000.0 / speed
 
 
 def _pcts(xs: list[float]) -> dict[str, float]:
@@ -732,6 +754,9 @@ class FleetReplay:
         summary = merge_summaries([r.summary for r in ordered], self.run)
         lat = [x for r in ordered for x in r.frame_to_verdict_ms]
         summary["frame_to_verdict_ms"] = _pcts(lat)
+        sched = [x for r in ordered for x in r.schedule_to_verdict_ms]
+        if sched:
+            summary["schedule_to_verdict_ms"] = _pcts(sched)
         resent = sum(r.resent_frames for r in ordered)
         summary["resent_frames"] = resent
         missing = [m for r in ordered for m in r.missing]
