@@ -423,14 +423,22 @@ class NegotiationModel:
             flags = np.zeros(len(ok), np.int64)
             t_h = np.zeros((len(ok), K))
             t_r = np.zeros((len(ok), M + 1))
+            sides_h: dict[int, tuple[np.ndarray, ...]] = {}  # what depends on one car, once per car
+            sides_r: dict[int, tuple[np.ndarray, ...]] = {}
             for j, (_, hi, ei) in enumerate(ok):
-                _, path_h, s0_h, _ = humans[hi]
-                plan_path, ro_plan = egos[ei]
-                s_rb = np.empty((n1, M + 1))
-                v_rb = np.empty((n1, M + 1))
-                s_rb[:, :M], s_rb[:, M] = s_r[:, ei] + float(ro_plan.s[0, 0]), ro_plan.s[0]
-                v_rb[:, :M], v_rb[:, M] = v_r[:, ei], ro_plan.v[0]
-                ct = self._conflict_times(path_h, s_h[:, hi] + s0_h, v_h[:, hi], plan_path, s_rb, v_rb)
+                side_h = sides_h.get(hi)
+                if side_h is None:
+                    _, path_h, s0_h, _ = humans[hi]
+                    side_h = sides_h[hi] = self._conflict_side(path_h, s_h[:, hi] + s0_h, v_h[:, hi])
+                side_r = sides_r.get(ei)
+                if side_r is None:
+                    plan_path, ro_plan = egos[ei]
+                    s_rb = np.empty((n1, M + 1))
+                    v_rb = np.empty((n1, M + 1))
+                    s_rb[:, :M], s_rb[:, M] = s_r[:, ei] + float(ro_plan.s[0, 0]), ro_plan.s[0]
+                    v_rb[:, :M], v_rb[:, M] = v_r[:, ei], ro_plan.v[0]
+                    side_r = sides_r[ei] = self._conflict_side(plan_path, s_rb, v_rb)
+                ct = self._conflict_times_of(side_h, side_r)
                 if ct is not None:
                     flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
                     t_h[j], t_r[j] = ct[0], ct[1]
@@ -510,14 +518,26 @@ class NegotiationModel:
         """(t_h (K,), t_r (M+1,), human first at constant speeds) at the pair's conflict point, or
         None: the inputs of ``rewards.pair_conflict_features`` (time-major absolute arc lengths and
         speeds, one start per car), computed as it does; the kernel turns them into the features."""
-        w = self.weights
-        s0_h, s0_r = float(s_h[0, 0]), float(s_r[0, 0])
-        tau = float(w.conflict_tau_s)
-        reach_h = float(s_h[-1].max()) - s0_h + tau * float(v_h[-1].max())
-        reach_r = float(s_r[-1].max()) - s0_r + tau * float(v_r[-1].max())
-        cp = _rewards.conflict_point(path_h, s0_h, reach_h, path_r, s0_r, reach_r, w.conflict_eps_m)
+        return self._conflict_times_of(
+            self._conflict_side(path_h, s_h, v_h), self._conflict_side(path_r, s_r, v_r)
+        )
+
+    def _conflict_side(self, path: Polyline, s: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, ...]:
+        """One car's part of :meth:`_conflict_times`: (s, v, its path samples (arc lengths,
+        positions)), the samples reaching as far as ``rewards.conflict_reach`` says."""
+        s0 = float(s[0, 0])
+        reach = float(s[-1].max()) - s0 + float(self.weights.conflict_tau_s) * float(v[-1].max())
+        return (s, v, *_rewards.conflict_samples(path, s0, reach))
+
+    def _conflict_times_of(
+        self, side_h: tuple[np.ndarray, ...], side_r: tuple[np.ndarray, ...]
+    ) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        s_h, v_h, sh, zh = side_h
+        s_r, v_r, sr, zr = side_r
+        cp = _rewards.conflict_point_sampled(sh, zh, sr, zr, self.weights.conflict_eps_m)
         if cp is None:
             return None
+        s0_h, s0_r = float(s_h[0, 0]), float(s_r[0, 0])
         t_h = _rewards.arrival_times(s_h, v_h, cp[0], self.dt_s)
         t_r = _rewards.arrival_times(s_r, v_r, cp[1], self.dt_s)
         cv = _rewards._cv_time

@@ -91,6 +91,8 @@ __all__ = [
     "own_features",
     "own_features_tm",
     "conflict_point",
+    "conflict_point_sampled",
+    "conflict_samples",
     "arrival_times",
     "conflict_features",
     "conflict_q",
@@ -336,13 +338,24 @@ def conflict_point(
     Both paths are sampled every 0.5 m (beyond their ends along the end tangents, as the game's
     positions are); the point on the other's path is the closest sample to the human's one.
     """
+    sh, zh = conflict_samples(path_h, s0_h, reach_h_m)
+    sr, zr = conflict_samples(path_r, s0_r, reach_r_m)
+    return conflict_point_sampled(sh, zh, sr, zr, eps_m)
+
+
+def conflict_samples(path: Polyline, s0_m: float, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """One path's samples for :func:`conflict_point`: arc lengths every 0.5 m from ``s0_m`` over
+    ``reach_m`` (clipped to [0, 120 m]) and their positions (complex); they depend on one car only."""
     step = _CONFLICT_STEP_M
-    rh = min(max(float(reach_h_m), 0.0), _MAX_REACH_M)
-    rr = min(max(float(reach_r_m), 0.0), _MAX_REACH_M)
-    sh = s0_h + np.arange(0.0, rh + step, step)
-    sr = s0_r + np.arange(0.0, rr + step, step)
-    zh = path_h.positions_complex(sh)
-    zr = path_r.positions_complex(sr)
+    r = min(max(float(reach_m), 0.0), _MAX_REACH_M)
+    ss = s0_m + np.arange(0.0, r + step, step)
+    return ss, path.positions_complex(ss)
+
+
+def conflict_point_sampled(
+    sh: np.ndarray, zh: np.ndarray, sr: np.ndarray, zr: np.ndarray, eps_m: float = _DEFAULT_CONFLICT_EPS_M
+) -> tuple[float, float] | None:
+    """:func:`conflict_point` of the two paths' :func:`conflict_samples` (human's first)."""
     # cheap rejection by bounding boxes first
     if (
         zh.real.min() - zr.real.max() > eps_m
