@@ -432,3 +432,184 @@ def relative_state_frenet(ego: Any, other: Any, path: FrenetPath) -> np.ndarray:
 
 
 __all__.append("to_frenet_state")
+
+
+def relative_states_in_prediction_frames(
+    groups: list[tuple[Any, float, Any, Any]],
+) -> list[np.ndarray | Exception]:
+    """``relative_state_frenet(egos, other, prediction_frame(path_xy, heading_rad))`` for many
+    ``(path_xy, heading_rad, egos (k, 4), other (4,))`` groups at once: the arbiter's batch (one
+    group per prediction), with the frames' construction and the relative states vectorised over
+    all groups (element-wise the same float operations, so the same bits; a test compares them).
+
+    Each result is the (k, 5) array or the exception the one-group call raises. A group that is not
+    plain (a malformed path, repeated points, a sharp turn, non-finite values) is computed by that
+    one-group call itself."""
+    out: list[np.ndarray | Exception | None] = [None] * len(groups)
+    kept_list: list[np.ndarray] = []
+    idx: list[int] = []
+    for g, (xy, psi, egos, other) in enumerate(groups):
+        try:
+            pts = np.asarray(xy, dtype=np.float64)
+            e = np.asarray(egos, dtype=np.float64)
+            o = np.asarray(other, dtype=np.float64)
+            psi = float(psi)
+        except (TypeError, ValueError):
+            continue  # the one-group call reports it
+        if (
+            pts.ndim != 2
+            or pts.shape[1] != 2
+            or pts.shape[0] < 1
+            or e.ndim != 2
+            or e.shape[1] != 4
+            or o.shape != (4,)
+            or not math.isfinite(psi)
+            or not (np.isfinite(pts).all() and np.isfinite(e).all() and np.isfinite(o).all())
+        ):
+            continue
+        kept_list.append(pts[_thin(np.ascontiguousarray(pts), PREDICTION_SPACING_M, 2.0)])
+        idx.append(g)
+    if kept_list:
+        m1 = np.array([k.shape[0] for k in kept_list])
+        cat = np.concatenate(kept_list)
+        d1 = np.diff(cat, axis=0)
+        h1 = np.hypot(d1[:, 0], d1[:, 1])
+        o1 = np.concatenate(([0], np.cumsum(m1)))
+        for j, g in enumerate(idx):
+            lo, m = o1[j], m1[j]
+            length = float(np.sum(h1[lo : lo + m - 1])) if m > 1 else 0.0
+            if length < PREDICTION_MIN_LENGTH_M:  # FrenetPath.robust's straight line
+                p0 = kept_list[j][0]
+                psi = float(groups[g][1])
+                direction = np.array([math.cos(psi), math.sin(psi)])
+                kept_list[j] = np.stack([p0, p0 + 20.0 * direction])
+        _frames_batch(groups, idx, kept_list, out)
+    for g, grp in enumerate(groups):
+        if out[g] is None:
+            out[g] = _one_group(*grp)
+    return out  # type: ignore[return-value]
+
+
+def _one_group(xy: Any, psi: float, egos: Any, other: Any) -> np.ndarray | Exception:
+    try:
+        path = prediction_frame(np.asarray(xy, dtype=np.float64), psi)
+        return np.asarray(
+            relative_state_frenet(
+                np.asarray(egos, dtype=np.float64), np.asarray(other, dtype=np.float64), path
+            ),
+            dtype=np.float64,
+        )
+    except Exception as exc:  # the caller reports it per group
+        return exc
+
+
+def _frames_batch(
+    groups: list[tuple[Any, float, Any, Any]],
+    idx: list[int],
+    kept_list: list[np.ndarray],
+    out: list[np.ndarray | Exception | None],
+) -> None:
+    """FrenetPath.__init__ + project + heading + the relative state for the plain groups ``idx``
+    (their final point sets ``kept_list``), results into ``out``; others are left ``None``."""
+    m = np.array([k.shape[0] for k in kept_list])
+    po = np.concatenate(([0], np.cumsum(m)))  # point offsets
+    cat = np.concatenate(kept_list)
+    seg = np.diff(cat, axis=0)  # rows po[j+1]-1 cross from group j to j+1: never used
+    h = np.hypot(seg[:, 0], seg[:, 1])
+    t = seg / h[:, None]
+    nrm = np.stack([-t[:, 1], t[:, 0]], axis=1)
+    cross = t[:-1, 0] * t[1:, 1] - t[:-1, 1] * t[1:, 0]
+    theta = np.arctan2(cross, np.sum(t[:-1] * t[1:], axis=1))
+    half = np.tan(theta / 2.0)
+    psi_raw = np.arctan2(t[:, 1], t[:, 0])
+    dd = np.diff(psi_raw)
+    queries: list[np.ndarray] = []
+    plain: list[tuple[int, int, int, Any]] = []  # (group, first segment, segments, unwrap result)
+    for j, g in enumerate(idx):
+        lo, mj = po[j], m[j]
+        nseg = mj - 1
+        if nseg < 1 or not (h[lo : lo + nseg] > 1e-6).all():
+            continue  # repeated points or too few: the one-group call (it deduplicates / raises)
+        if nseg > 1 and (np.abs(theta[lo : lo + nseg - 1]) > np.pi * 0.95).any():
+            continue  # raises "path reverses direction" there
+        psi_g = psi_raw[lo : lo + nseg]
+        if nseg > 1 and not (np.abs(dd[lo : lo + nseg - 1]) < np.pi).all():
+            psi_seg = np.unwrap(psi_g)
+        else:
+            psi_seg = psi_g.copy()
+            psi_seg[1:] = psi_g[1:] + 0.0  # _unwrap's short-cut
+        plain.append((g, int(lo), int(nseg), psi_seg))
+        queries.append(
+            np.concatenate([np.asarray(groups[g][2], np.float64), np.asarray(groups[g][3], np.float64)[None]])
+        )
+    if not plain:
+        return
+    s_all: list[np.ndarray] = []
+    d_all: list[np.ndarray] = []
+    raw_heading: list[np.ndarray] = []
+    for (_g, lo, nseg, psi_seg), q in zip(plain, queries):
+        hg = h[lo : lo + nseg]
+        a0 = np.zeros(nseg)
+        a1 = np.zeros(nseg)
+        if nseg > 1:
+            a0[1:] = half[lo : lo + nseg - 1]
+            a1[:-1] = -half[lo : lo + nseg - 1]
+        s_cum = np.concatenate(([0.0], np.cumsum(hg)))
+        if _project_compiled is not None:
+            sq, dq = _project_compiled(
+                np.ascontiguousarray(q[:, 0]),
+                np.ascontiguousarray(q[:, 1]),
+                cat[lo : lo + nseg + 1],
+                t[lo : lo + nseg],
+                nrm[lo : lo + nseg],
+                hg,
+                a0,
+                a1,
+                s_cum,
+            )
+        else:  # pragma: no cover - numba is a dependency
+            fp = FrenetPath.__new__(FrenetPath)
+            fp._p, fp._t, fp._n, fp._h, fp._a0, fp._a1, fp._s = (
+                cat[lo : lo + nseg + 1],
+                t[lo : lo + nseg],
+                nrm[lo : lo + nseg],
+                hg,
+                a0,
+                a1,
+                s_cum,
+            )
+            sq, dq = fp.project(q[:, 0], q[:, 1])
+        if nseg == 1:
+            raw_heading.append(np.full(sq.shape, psi_seg[0]))
+        else:
+            raw_heading.append(np.interp(sq, s_cum[:-1] + hg / 2.0, psi_seg))
+        s_all.append(sq)
+        d_all.append(dq)
+    q_all = np.concatenate(queries)
+    s_c, d_c = np.concatenate(s_all), np.concatenate(d_all)
+    head = wrap_angle(np.concatenate(raw_heading))
+    fr = np.stack([s_c, d_c, wrap_angle(q_all[:, 2] - head), q_all[:, 3]], axis=-1)  # to_frenet_state
+    sizes = np.array([q.shape[0] for q in queries])
+    qo = np.concatenate(([0], np.cumsum(sizes)))
+    other_row = np.repeat(qo[1:] - 1, sizes)  # each query's group's other car (its last row)
+    is_ego = np.ones(fr.shape[0], dtype=bool)
+    is_ego[qo[1:] - 1] = False
+    ee, oo = fr[is_ego], fr[other_row[is_ego]]
+    dx, dy = oo[:, 0] - ee[:, 0], oo[:, 1] - ee[:, 1]
+    c, sn = np.cos(ee[:, 2]), np.sin(ee[:, 2])
+    rel = np.empty((ee.shape[0], 5))
+    rel[:, 0] = c * dx + sn * dy
+    rel[:, 1] = -sn * dx + c * dy
+    rel[:, 2] = wrap_angle(oo[:, 2] - ee[:, 2])
+    rel[:, 3] = ee[:, 3]
+    rel[:, 4] = oo[:, 3]
+    fin_rows = np.isfinite(fr).all(axis=1)
+    eo = np.concatenate(([0], np.cumsum(sizes - 1)))
+    for j, (g, *_rest) in enumerate(plain):
+        if not fin_rows[qo[j] : qo[j + 1]].all():
+            out[g] = FrenetError("Frenet state has non-finite values")
+        else:
+            out[g] = rel[eo[j] : eo[j + 1]]
+
+
+__all__.append("relative_states_in_prediction_frames")

@@ -350,3 +350,63 @@ def test_unwrap_shortcut_equals_numpy() -> None:
             psi[g.random(n) < 0.1] = -0.0
             np.testing.assert_array_equal(_unwrap(psi), np.unwrap(psi))
             assert np.array_equal(np.signbit(_unwrap(psi)), np.signbit(np.unwrap(psi)))
+
+
+def _random_groups(g: np.random.Generator, n: int) -> list:
+    """Prediction-like groups: smooth paths, stationary ones, jitter, sharp turns, repeated points,
+    a non-finite value, a wrong shape."""
+    groups = []
+    for k in range(n):
+        t = np.arange(31) * 0.1
+        v = float(g.choice([0.0, 0.05, 0.5, 3.0, 12.0]))
+        psi = float(g.uniform(-np.pi, np.pi))
+        turn = float(g.normal(0, 0.3))
+        ang = psi + turn * t
+        xy = np.cumsum(np.stack([v * 0.1 * np.cos(ang), v * 0.1 * np.sin(ang)], -1), axis=0)
+        xy += g.normal(0, 50, 2) + g.normal(0, float(g.choice([0.0, 0.01, 0.2])), xy.shape)
+        kind = k % 9
+        if kind == 1:
+            xy[10:] = xy[10]  # stops
+        elif kind == 2:
+            xy[15:] = xy[15] - (xy[15:] - xy[15])  # turns back
+        elif kind == 3:
+            xy[5] = np.nan
+        m = int(g.integers(1, 5))
+        egos = np.column_stack([xy[0] + g.normal(0, 8, (m, 2)), g.uniform(-4, 4, m), g.uniform(0, 15, m)])
+        other = (float(xy[0, 0]) if np.isfinite(xy[0, 0]) else 0.0, float(xy[0, 1]), psi, v)
+        if kind == 4:
+            egos = egos[:, :3]  # malformed
+        groups.append((xy, psi, egos, other))
+    return groups
+
+
+def test_batched_prediction_frames_equal_one_group_at_a_time() -> None:
+    """``relative_states_in_prediction_frames`` gives each group what ``prediction_frame`` +
+    ``relative_state_frenet`` give it alone: the same bits, or the same exception type."""
+    from nabrt.common import frenet
+
+    g = np.random.default_rng(11)
+    groups = _random_groups(g, 300)
+    calls = []
+    real_one = frenet._one_group
+
+    def counting(*grp):
+        calls.append(1)
+        return real_one(*grp)
+
+    frenet._one_group = counting
+    try:
+        got = frenet.relative_states_in_prediction_frames(groups)
+    finally:
+        frenet._one_group = real_one
+    assert len(calls) < len(groups) // 2, "the batched path was hardly used"
+    n_err = 0
+    for grp, res in zip(groups, got):
+        want = real_one(*grp)
+        if isinstance(want, Exception):
+            n_err += 1
+            assert type(res) is type(want)
+        else:
+            assert isinstance(res, np.ndarray)
+            np.testing.assert_array_equal(res, want)
+    assert n_err > 0

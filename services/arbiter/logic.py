@@ -253,9 +253,10 @@ class Arbiter:
         Why grouped: every pair with the same other car at one step shares that car's prediction,
         so its frame (``prediction_frame``) is built once per (prediction, other state) and all
         the pairs' ego states are projected in one vectorised call; a row's result is the same as
-        projecting it alone (each query is computed independently).
+        projecting it alone (each query is computed independently). All the groups of the batch go
+        to ``relative_states_in_prediction_frames`` at once (the same results as one group at a time).
         """
-        from nabrt.common.frenet import prediction_frame, relative_state_frenet
+        from nabrt.common.frenet import relative_states_in_prediction_frames
 
         out: list[tuple[np.ndarray | None, str]] = [(None, "")] * len(steps)
         groups: dict[tuple[int, tuple[float, ...]], list[int]] = {}
@@ -276,19 +277,18 @@ class Arbiter:
                 out[i] = (None, reason)
                 continue
             groups.setdefault((id(pred), tuple(float(v) for v in step.other_state)), []).append(i)
-        for (_, other), idx in groups.items():
+        keyed = list(groups.items())
+        results = relative_states_in_prediction_frames(
+            [
+                (steps[idx[0]].prediction.path_xy, other[2], [steps[i].ego_state for i in idx], other)
+                for (_, other), idx in keyed
+            ]
+        )
+        for ((_, _other), idx), res in zip(keyed, results):
             try:
-                path = prediction_frame(
-                    np.asarray(steps[idx[0]].prediction.path_xy, dtype=np.float64), other[2]
-                )
-                s = np.asarray(
-                    relative_state_frenet(
-                        np.asarray([steps[i].ego_state for i in idx], dtype=np.float64),
-                        np.asarray(other, dtype=np.float64),
-                        path,
-                    ),
-                    dtype=np.float64,
-                ).reshape(len(idx), -1)
+                if isinstance(res, Exception):
+                    raise res
+                s = np.asarray(res, dtype=np.float64).reshape(len(idx), -1)
             except Exception as exc:  # a degenerate path must not take the other monitors down
                 for i in idx:
                     out[i] = (None, f"Frenet projection failed: {type(exc).__name__}")
