@@ -321,7 +321,7 @@ def test_pruning_keeps_unverified_frames_and_drops_old_verified_ones():
     pair = (1, 2)
     shard = keys.pair_shard("L", *pair, 16)
     workers = frozenset({"wa", "wb"})
-    owner = keys.owner(shard, workers)
+    owner = keys.owner(shard, workers, 16)
     me = ({"wa", "wb"} - {owner}).pop()
     h = _core(me, alive=False)
     h.core.on_workers(workers)

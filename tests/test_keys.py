@@ -137,27 +137,42 @@ def test_shards_spread_evenly():
 
 @settings(max_examples=50, deadline=None)
 @given(st.sets(st.text("abcdefgh0123", min_size=1, max_size=6), min_size=2, max_size=6), st.data())
-def test_rendezvous_moves_only_the_leavers_shards(workers, data):
+def test_a_leaver_s_shards_move_and_few_others(workers, data):
     leaver = data.draw(st.sampled_from(sorted(workers)))
-    before = {s: keys.owner(s, workers) for s in range(64)}
-    after = {s: keys.owner(s, workers - {leaver}) for s in range(64)}
-    for s in range(64):
-        if before[s] != leaver:
-            assert after[s] == before[s]
-        else:
-            assert after[s] != leaver
+    before = {s: keys.owner(s, workers, 64) for s in range(64)}
+    after = {s: keys.owner(s, workers - {leaver}, 64) for s in range(64)}
+    assert all(after[s] != leaver for s in range(64))
+    kept = [s for s in range(64) if before[s] != leaver]
+    moved = [s for s in kept if after[s] != before[s]]
+    # bounded loads move a few shards besides the leaver's to keep the split even (never most of them)
+    assert len(moved) <= max(2, len(kept) // 4), (len(moved), len(kept))
     # order of the worker collection does not matter
-    assert all(keys.owner(s, sorted(workers, reverse=True)) == before[s] for s in range(64))
+    assert all(keys.owner(s, sorted(workers, reverse=True), 64) == before[s] for s in range(64))
 
 
-def test_rendezvous_balance_and_owned_shards():
-    workers = [f"w{i}" for i in range(4)]
-    owned = [keys.owned_shards(w, workers, 1024) for w in workers]
-    assert sum(len(o) for o in owned) == 1024
-    assert frozenset().union(*owned) == frozenset(range(1024))
-    assert min(len(o) for o in owned) > 1024 / 4 * 0.75
+@settings(max_examples=50, deadline=None)
+@given(
+    st.sets(st.text("abcdefgh0123-", min_size=1, max_size=12), min_size=1, max_size=9),
+    st.sampled_from([1, 7, 16, 64, 256]),
+)
+def test_every_worker_holds_an_even_share_of_the_shards(workers, n_shards):
+    owned = [keys.owned_shards(w, workers, n_shards) for w in workers]
+    assert sum(len(o) for o in owned) == n_shards
+    assert frozenset().union(*owned) == frozenset(range(n_shards))
+    cap = -(-n_shards // len(workers))
+    assert max(len(o) for o in owned) <= cap  # no worker above an even share, rounded up
+    assert all(keys.owner(s, workers, n_shards) in workers for s in range(n_shards))
+
+
+def test_plain_names_split_evenly_where_rendezvous_did_not():
+    # the benchmark's worker names: plain rendezvous gave 15/15/16/18 (predictor-*) and 14/14/17/19
+    for name in ("predictor", "verdicts", "arbiter"):
+        ws = [f"{name}-{i}" for i in range(4)]
+        assert sorted(len(keys.owned_shards(w, ws, 64)) for w in ws) == [16, 16, 16, 16]
     with pytest.raises(ValueError, match="no live workers"):
-        keys.owner(0, [])
+        keys.owner(0, [], 64)
+    with pytest.raises(ValueError, match="not in"):
+        keys.owner(64, ["w0"], 64)
 
 
 def test_pairs_route_by_their_ego_and_frames_reach_every_shard_of_their_tracks():

@@ -365,7 +365,7 @@ def test_replica_shards_put_each_shard_on_its_top_r_workers():
         for s in range(N_SHARDS):
             holders = {w for w in ws if s in held[w]}
             assert len(holders) == r
-            assert keys.owner(s, ws) in holders  # the owner is always one of them
+            assert keys.owner(s, ws, N_SHARDS) in holders  # the owner is always one of them
     assert replica_shards("verdicts-0", {"verdicts-0"}, N_SHARDS, 2) == frozenset(range(N_SHARDS))
 
 

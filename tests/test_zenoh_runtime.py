@@ -229,7 +229,7 @@ def test_service_shards_stats_and_stop(cfg, sessions):
         assert s1.stats.get("on_workers_changed_errors") == 0 == s2.stats.get("on_workers_changed_errors")
         o1, o2 = s1.owned_shards(), s2.owned_shards()
         assert o1 and o2 and not (o1 & o2) and (o1 | o2) == set(range(32))
-        assert all(s1.owns(s) == (keys.owner(s, {"w1", "w2"}) == "w1") for s in range(32))
+        assert all(s1.owns(s) == (keys.owner(s, {"w1", "w2"}, 32) == "w1") for s in range(32))
         assert zr.get_one(client, "t/rt/svc/w2", None, 2.0) == b"w2"
         doc = json.loads(zr.get_one(client, keys.stats("counter", "w1"), None, 2.0))
         assert doc["service"] == "counter" and doc["worker"] == "w1" and doc["extra"] == 42

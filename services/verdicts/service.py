@@ -429,7 +429,7 @@ def replica_shards(worker: str, workers: Iterable[str], n_shards: int, replicas:
     for s in range(n_shards):
         rest = set(ws)
         for _ in range(min(int(replicas), len(ws))):
-            o = keys.owner(s, rest)
+            o = keys.owner(s, rest, n_shards)
             if o == worker:
                 out.add(s)
                 break
