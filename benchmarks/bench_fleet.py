@@ -919,7 +919,10 @@ def main(argv: list[str] | None = None) -> int:
         "007, 010), taf (k729 + k733) or a comma-separated list of files",
     )
     ap.add_argument(
-        "--logs-b", default=None, help="part b's logs when not --logs (same forms; --quick: k729 file 004)"
+        "--logs-b",
+        default=None,
+        help="part b's logs when not --logs (same forms; --quick: k729 file 004, whose 15 egos are too few "
+        "shards for the 20%% band at W = 4: judge the band on every k729 file, the default)",
     )
     ap.add_argument("--workers", default="1,2,4", help="part b's workers per service")
     ap.add_argument("--pairs", default="10,50,200", help="part c's concurrent pairs")
