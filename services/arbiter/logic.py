@@ -128,7 +128,10 @@ def _finite_states(steps: Sequence[PairStep]) -> list[bool]:
             e = np.array([st.ego_state for st in steps], dtype=np.float64)
             o = np.array([st.other_state for st in steps], dtype=np.float64)
             if e.shape == o.shape == (len(steps), 4):
-                return (np.isfinite(e).all(axis=1) & np.isfinite(o).all(axis=1)).tolist()
+                ok = np.asarray(np.isfinite(e).all(axis=1) & np.isfinite(o).all(axis=1), dtype=bool).reshape(
+                    -1
+                )
+                return [bool(x) for x in ok]
     except (TypeError, ValueError):
         pass
     return [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps]

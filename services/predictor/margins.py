@@ -300,7 +300,7 @@ class ConditionalMargins:
         d_a = np.tile([a_min, a_max], (n, 1)).astype(np.float64)
         d_om = np.tile([-om_max, om_max], (n, 1)).astype(np.float64)
         # per-row reductions once for the batch (min/max are exact, so the same values per row)
-        fin = np.isfinite(a).all(axis=1) if n else np.zeros(0, bool)
+        fin = np.asarray(np.isfinite(a).all(axis=1), dtype=bool).reshape(-1) if n else np.zeros(0, bool)
         a_lo_row = a.min(axis=1).tolist() if n and a.shape[1] else [math.nan] * n
         a_hi_row = a.max(axis=1).tolist() if n and a.shape[1] else [math.nan] * n
         for i, key in enumerate(cells):
