@@ -23,7 +23,6 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from nabrt.services.predictor.features import HIST_FEATURES, LANE_POINTS, N_LANES
 
@@ -66,24 +65,6 @@ def hat_basis(n_knots: int, steps: int) -> torch.Tensor:
     t = (torch.arange(steps, dtype=torch.float32) + 0.5) / steps * (n_knots - 1)
     knots = torch.arange(n_knots, dtype=torch.float32)
     return torch.clamp(1.0 - torch.abs(t[None, :] - knots[:, None]), min=0.0)
-
-
-def _run(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``module(x)`` for the net's Linear / ReLU / Sequential-of-them, in inference without the
-    ``nn.Module`` call machinery (hooks, dispatch): the same ``F.linear``/``F.relu`` calls that their
-    ``forward`` makes, so the same numbers, at a fraction of the per-call cost of a small batch.
-    With gradients enabled (training) or any other module, the module is called as usual."""
-    if torch.is_grad_enabled():
-        return module(x)
-    mods = list(module) if type(module) is nn.Sequential else [module]
-    for m in mods:
-        if type(m) is nn.Linear:
-            x = F.linear(x, m.weight, m.bias)
-        elif type(m) is nn.ReLU and not m.inplace:
-            x = F.relu(x)
-        else:
-            x = m(x)
-    return x
 
 
 class TrajectoryNet(nn.Module):
@@ -146,13 +127,13 @@ class TrajectoryNet(nn.Module):
         lane_in = torch.cat(
             [lanes.reshape(n, N_LANES, LANE_POINTS * 2) / self.POS_SCALE_M, lane_valid[..., None]], dim=-1
         )
-        lane_code = _run(self.lane_enc, lane_in) * lane_valid[..., None]
+        lane_code = self.lane_enc(lane_in) * lane_valid[..., None]
         lane_pool = lane_code.max(dim=1).values
         hist_len = hist[:, :, 5].mean(dim=1, keepdim=True)
-        z = _run(self.trunk, torch.cat([h.reshape(n, -1), lane_pool, map_flag[:, None], hist_len], dim=-1))
+        z = self.trunk(torch.cat([h.reshape(n, -1), lane_pool, map_flag[:, None], hist_len], dim=-1))
         k, nk = self.spec.n_modes, self.spec.n_knots
-        c = _run(self.profile_head, z).reshape(n, k, 2, nk)
-        return c @ self.basis, _run(self.logit_head, z)
+        c = self.profile_head(z).reshape(n, k, 2, nk)
+        return c @ self.basis, self.logit_head(z)
 
     @staticmethod
     def scale_profiles(
