@@ -67,6 +67,21 @@ def _run_of_every_pair():
     return frames, pairs, ctl
 
 
+def _two_workers(frames, pairs, n_shards: int = 16) -> tuple[str, str]:
+    """Two worker names that split the shards of the log's pairs (both own some of them): which
+    shards a name owns depends on the ownership hash, and this short log's pairs use few shards."""
+    from nabrt.common import keys
+
+    log = frames[0].log
+    active = {keys.pair_shard(log, e, o, n_shards) for e, o in pairs}
+    for i in range(100):
+        wa, wb = f"wa{i}", f"wb{i}"
+        mine = keys.owned_shards(wa, {wa, wb}, n_shards)
+        if active & mine and active - mine:
+            return wa, wb
+    raise AssertionError("no pair of worker names splits the log's shards")
+
+
 def _drain(core, until_s: float = 0.0) -> None:
     end = time.monotonic() + until_s
     while True:
@@ -85,10 +100,11 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
 
     cfg, brt = brt_cfg
     frames, pairs, ctl = _run_of_every_pair()
-    a, out_a = _core(cfg, brt, "wa")
-    b, out_b = _core(cfg, brt, "wb")
+    wa, wb = _two_workers(frames, pairs)
+    a, out_a = _core(cfg, brt, wa)
+    b, out_b = _core(cfg, brt, wb)
     for core in (a, b):
-        core.on_workers(frozenset({"wa", "wb"}))
+        core.on_workers(frozenset({wa, wb}))
         core.on_control(ctl)
     assert a.owned and b.owned
     half = len(frames) // 2
@@ -102,11 +118,11 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
     for v in out_b:
         a.on_verdict(v)
     # wb is cut off: wa owns everything and receives the second half alone
-    a.on_workers(frozenset({"wa"}))
+    a.on_workers(frozenset({wa}))
     for f in frames[half:]:
         a.on_frame(f)
     # wb is back before wa's pending steps of wb's shards were decided
-    a.on_workers(frozenset({"wa", "wb"}))
+    a.on_workers(frozenset({wa, wb}))
     assert a.stats.get("pending_handed_over") > 0
     _drain(a, a.handover_s + 0.3)
     got = {(v.ego, v.other, v.seq) for v in out_a + out_b}
@@ -120,16 +136,17 @@ def test_shards_moving_back_keep_pending_steps_the_returning_owner_never_saw(brt
 def test_a_verdict_from_the_new_owner_ends_the_watch(brt_cfg):
     cfg, brt = brt_cfg
     frames, pairs, ctl = _run_of_every_pair()
-    a, out_a = _core(cfg, brt, "wa")
-    b, out_b = _core(cfg, brt, "wb")
+    wa, wb = _two_workers(frames, pairs)
+    a, out_a = _core(cfg, brt, wa)
+    b, out_b = _core(cfg, brt, wb)
     a.on_control(ctl)
     b.on_control(ctl)
-    a.on_workers(frozenset({"wa"}))  # wa alone: owns every shard
+    a.on_workers(frozenset({wa}))  # wa alone: owns every shard
     for f in frames:
         a.on_frame(f)
         b.on_frame(f)
-    b.on_workers(frozenset({"wa", "wb"}))
-    a.on_workers(frozenset({"wa", "wb"}))  # wb joins: its shards leave wa while pending there
+    b.on_workers(frozenset({wa, wb}))
+    a.on_workers(frozenset({wa, wb}))  # wb joins: its shards leave wa while pending there
     watched = set(a.handed_over)
     assert watched
     _drain(b, 0.2)
