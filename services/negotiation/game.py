@@ -43,18 +43,20 @@ class Polyline:
         xy = np.asarray(xy, dtype=np.float64)
         if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < 1:
             raise PathError(f"path must be an (N, 2) array with N >= 1, got shape {xy.shape}")
-        if not np.all(np.isfinite(xy)):
+        if not np.isfinite(xy).all():
             raise PathError("path contains NaN or inf")
         seg = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
-        keep = np.concatenate([[True], seg > _MIN_SEG_M])
-        pts = xy[keep]
+        keep_seg = seg > _MIN_SEG_M
+        every = bool(keep_seg.all())
+        pts = xy.copy() if every else xy[np.concatenate([[True], keep_seg])]
         if len(pts) < 2:
             if heading_rad is None or not math.isfinite(heading_rad):
                 raise PathError("path has no length and no heading to extend it along")
             pts = np.stack([pts[0], pts[0] + np.array([math.cos(heading_rad), math.sin(heading_rad)])])
             s = np.array([0.0, 1.0])
             return cls(pts, s)
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+        # no point dropped: the segment lengths are ``seg`` (the same numbers)
+        s = np.concatenate([[0.0], np.cumsum(seg if every else np.hypot(*np.diff(pts, axis=0).T))])
         if s[-1] < min_length_m and heading_rad is None:
             raise PathError(f"path is only {s[-1]:.3f} m long (need {min_length_m} m)")
         return cls(pts, s)
@@ -70,7 +72,13 @@ class Polyline:
 
     def positions_complex(self, s: np.ndarray) -> np.ndarray:
         """Positions ``x + i y`` at arc lengths ``s`` (any shape), linear beyond both ends."""
-        return np.interp(np.asarray(s, dtype=np.float64), *self._extended())
+        s = np.asarray(s, dtype=np.float64)
+        if s.ndim == 2 and s.shape[0] < s.shape[1]:
+            # (times, rollouts): queried rollout by rollout, each one's arc lengths in order, so
+            # np.interp's guess of the segment holds (about 1.5x faster; every value is the same:
+            # each query's segment is the one that contains it, whatever the order)
+            return np.interp(np.ascontiguousarray(s.T), *self._extended()).T
+        return np.interp(s, *self._extended())
 
     def _extended(self) -> tuple[np.ndarray, np.ndarray]:
         """Arc lengths and complex vertices with the end tangents continued for _EXTEND_M: one
@@ -180,11 +188,11 @@ def plan_rollout(
         raise PathError(f"plan arrays disagree: times {t.shape}, path {xy.shape}, speed {sp.shape}")
     if t.size < 2:
         raise PathError(f"plan needs at least 2 samples, got {t.size}")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(xy)) and np.all(np.isfinite(sp))):
+    if not (np.isfinite(t).all() and np.isfinite(xy).all() and np.isfinite(sp).all()):
         raise PathError("plan contains NaN or inf")
-    if np.any(np.diff(t) <= 0):
+    if (np.diff(t) <= 0).any():
         raise PathError("plan times must be strictly increasing")
-    if np.any(sp < -1e-6):
+    if (sp < -1e-6).any():
         raise PathError("plan speeds must be >= 0")
     seg = np.hypot(*np.diff(xy, axis=0).T)
     s_at = np.concatenate([[0.0], np.cumsum(seg)])

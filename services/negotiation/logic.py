@@ -183,7 +183,7 @@ class NegotiationOut:
             seq=int(seq),
             timestamp_ms=int(timestamp_ms),
             belief_leader=float(min(max(self.belief_leader, 0.0), 1.0)),
-            kept=tuple(int(k) for k in self.kept),
+            kept=tuple(map(int, self.kept)),
             kept_mass=float(min(max(self.kept_mass, 0.0), 1.0)),
             entries=tuple(self.entries),
             a_intervals=np.asarray(self.a_intervals, dtype=np.float64).reshape(-1, 2),
@@ -423,8 +423,8 @@ class NegotiationModel:
             flags = np.zeros(len(ok), np.int64)
             t_h = np.zeros((len(ok), K))
             t_r = np.zeros((len(ok), M + 1))
-            sides_h: dict[int, tuple[np.ndarray, ...]] = {}  # what depends on one car, once per car
-            sides_r: dict[int, tuple[np.ndarray, ...]] = {}
+            sides_h: dict[int, tuple[Any, ...]] = {}  # what depends on one car, once per car
+            sides_r: dict[int, tuple[Any, ...]] = {}
             for j, (_, hi, ei) in enumerate(ok):
                 side_h = sides_h.get(hi)
                 if side_h is None:
@@ -522,19 +522,20 @@ class NegotiationModel:
             self._conflict_side(path_h, s_h, v_h), self._conflict_side(path_r, s_r, v_r)
         )
 
-    def _conflict_side(self, path: Polyline, s: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _conflict_side(self, path: Polyline, s: np.ndarray, v: np.ndarray) -> tuple[Any, ...]:
         """One car's part of :meth:`_conflict_times`: (s, v, its path samples (arc lengths,
         positions)), the samples reaching as far as ``rewards.conflict_reach`` says."""
         s0 = float(s[0, 0])
         reach = float(s[-1].max()) - s0 + float(self.weights.conflict_tau_s) * float(v[-1].max())
-        return (s, v, *_rewards.conflict_samples(path, s0, reach))
+        ss, zs = _rewards.conflict_samples(path, s0, reach)
+        return (s, v, ss, zs, _rewards.samples_box(zs))
 
     def _conflict_times_of(
-        self, side_h: tuple[np.ndarray, ...], side_r: tuple[np.ndarray, ...]
+        self, side_h: tuple[Any, ...], side_r: tuple[Any, ...]
     ) -> tuple[np.ndarray, np.ndarray, bool] | None:
-        s_h, v_h, sh, zh = side_h
-        s_r, v_r, sr, zr = side_r
-        cp = _rewards.conflict_point_sampled(sh, zh, sr, zr, self.weights.conflict_eps_m)
+        s_h, v_h, sh, zh, box_h = side_h
+        s_r, v_r, sr, zr, box_r = side_r
+        cp = _rewards.conflict_point_sampled(sh, zh, sr, zr, self.weights.conflict_eps_m, box_h, box_r)
         if cp is None:
             return None
         s0_h, s0_r = float(s_h[0, 0]), float(s_r[0, 0])
@@ -802,7 +803,7 @@ class NegotiationModel:
             if isinstance(g, Exception):
                 outs[i] = self._degraded(pair, f"bad input: {g}")
                 continue
-            if not (np.all(np.isfinite(g.p_follower)) and np.all(np.isfinite(g.p_leader))):
+            if not (np.isfinite(g.p_follower).all() and np.isfinite(g.p_leader).all()):
                 outs[i] = self._degraded(pair, "policies are not finite (check the weights card)")
                 continue
             updated, k_obs = self._update_belief(pair, ts, e[4])
@@ -903,7 +904,7 @@ class NegotiationModel:
             return False, -1
         t = np.asarray(observed.t_ms, dtype=np.float64).reshape(-1)
         a = np.asarray(observed.accel_mps2, dtype=np.float64).reshape(-1)
-        if t.shape != a.shape or not (np.all(np.isfinite(t)) and np.all(np.isfinite(a))):
+        if t.shape != a.shape or not (np.isfinite(t).all() and np.isfinite(a).all()):
             return False, -1
         horizon_ms = self.horizon_s * 1000.0
         start = None
@@ -914,7 +915,7 @@ class NegotiationModel:
         if start is None:
             return False, -1
         sel = (t >= start.timestamp_ms) & (t <= ts)
-        if int(sel.sum()) < MIN_OBSERVATIONS:
+        if np.count_nonzero(sel) < MIN_OBSERVATIONS:
             return False, -1
         tau = (t[sel] - start.timestamp_ms) / 1000.0
         c = self._coeffs_by_bound.get(start.bound_mps2)

@@ -92,6 +92,7 @@ __all__ = [
     "own_features_tm",
     "conflict_point",
     "conflict_point_sampled",
+    "samples_box",
     "conflict_samples",
     "arrival_times",
     "conflict_features",
@@ -352,17 +353,27 @@ def conflict_samples(path: Polyline, s0_m: float, reach_m: float) -> tuple[np.nd
     return ss, path.positions_complex(ss)
 
 
+def samples_box(z: np.ndarray) -> tuple[float, float, float, float]:
+    """(x min, x max, y min, y max) of complex samples: one car's part of the cheap rejection of
+    :func:`conflict_point_sampled` (computed once per car when it meets several others)."""
+    return (float(z.real.min()), float(z.real.max()), float(z.imag.min()), float(z.imag.max()))
+
+
 def conflict_point_sampled(
-    sh: np.ndarray, zh: np.ndarray, sr: np.ndarray, zr: np.ndarray, eps_m: float = _DEFAULT_CONFLICT_EPS_M
+    sh: np.ndarray,
+    zh: np.ndarray,
+    sr: np.ndarray,
+    zr: np.ndarray,
+    eps_m: float = _DEFAULT_CONFLICT_EPS_M,
+    box_h: tuple[float, float, float, float] | None = None,
+    box_r: tuple[float, float, float, float] | None = None,
 ) -> tuple[float, float] | None:
-    """:func:`conflict_point` of the two paths' :func:`conflict_samples` (human's first)."""
+    """:func:`conflict_point` of the two paths' :func:`conflict_samples` (human's first);
+    ``box_h``/``box_r``: their :func:`samples_box` where known already."""
     # cheap rejection by bounding boxes first
-    if (
-        zh.real.min() - zr.real.max() > eps_m
-        or zr.real.min() - zh.real.max() > eps_m
-        or zh.imag.min() - zr.imag.max() > eps_m
-        or zr.imag.min() - zh.imag.max() > eps_m
-    ):
+    hx0, hx1, hy0, hy1 = samples_box(zh) if box_h is None else box_h
+    rx0, rx1, ry0, ry1 = samples_box(zr) if box_r is None else box_r
+    if hx0 - rx1 > eps_m or rx0 - hx1 > eps_m or hy0 - ry1 > eps_m or ry0 - hy1 > eps_m:
         return None
     d = np.abs(zh[:, None] - zr[None, :])
     near = (d <= eps_m).any(axis=1)
@@ -486,7 +497,12 @@ def path_headings(path: Polyline, s: np.ndarray) -> np.ndarray:
     s = np.asarray(s, dtype=np.float64)
     d = path.positions_complex(s + 1.0) - path.positions_complex(s - 1.0)
     mag = np.abs(d)
-    return np.where(mag > 1e-9, d / np.where(mag > 1e-9, mag, 1.0), 1.0 + 0j)
+    ok = mag > 1e-9
+    if ok.all():  # the usual case: no zero chord, the same quotient without the masks
+        return d / mag
+    u = d / np.where(ok, mag, 1.0)
+    u[~ok] = 1.0 + 0j
+    return u
 
 
 def box_features(
