@@ -232,3 +232,28 @@ def test_headings_only_where_the_kernel_reads_them(cfg, k729_items, monkeypatch)
             n += 1
     frac = np.mean([s[0] for s in seen])
     assert n > 100 and 0.0 < frac < 0.9  # some times skipped, some not
+
+
+def test_positions_of_times_by_rollouts_are_np_interp_bit_for_bit() -> None:
+    """Polyline.positions_complex queries (times, rollouts) arc lengths rollout by rollout (faster):
+    every value must be np.interp's in the given order, ends, vertices and beyond included."""
+    from nabrt.services.negotiation.game import Polyline
+
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        n_v = int(rng.integers(2, 60))
+        xy = np.cumsum(rng.normal(size=(n_v, 2)) * rng.uniform(0.1, 5.0), axis=0)
+        path = Polyline.from_xy(xy)
+        n1, k = int(rng.integers(2, 25)), int(rng.integers(26, 300))
+        s0 = rng.uniform(-10.0, path.length_m + 10.0)
+        s = s0 + np.cumsum(rng.uniform(0.0, 3.0, size=(n1, k)), axis=0)
+        s[:, : k // 4] = path.s[rng.integers(0, len(path.s), size=k // 4)]  # exactly at vertices
+        xp, fp = path._extended()
+        want = np.interp(s.reshape(-1), xp, fp).reshape(s.shape)
+        got = path.positions_complex(s)
+        assert got.shape == s.shape
+        bits = np.ascontiguousarray(got).view(np.int64)
+        assert np.array_equal(bits, np.ascontiguousarray(want).view(np.int64)), trial
+        # the other orientation, and 1-D, are queried as given
+        assert np.array_equal(path.positions_complex(s.T), want.T)
+        assert np.array_equal(path.positions_complex(s[0]), want[0])
