@@ -140,8 +140,9 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
                 )
             ]
         elif fleet:
+            extra = {"frames_per_batch": args.frames_per_batch} if args.frames_per_batch > 1 else {}
             results = pipeline.run_fleet_inprocess(
-                logs, args.pairs, cfg, run=f"bench{r}", predictor=tp, negotiator=tn, brt=brt
+                logs, args.pairs, cfg, run=f"bench{r}", predictor=tp, negotiator=tn, brt=brt, **extra
             )
         else:
             results = [
@@ -200,7 +201,9 @@ def _worker(args: argparse.Namespace) -> dict[str, Any]:
         "runs": runs,
         "verdicts": verdicts,
         "code": str(Path(pipeline.__file__).resolve().parents[1]),
-        "mode": "fleet (run_fleet_inprocess, lockstep)" if fleet else "run_inprocess, log after log",
+        "mode": (f"fleet (run_fleet_inprocess, lockstep, {args.frames_per_batch} frame(s) per batch)")
+        if fleet
+        else "run_inprocess, log after log",
         "logs": [str(p) for p in paths] if args.logs else [str(args.log)],
         "negotiation_backend": getattr(nego.model, "backend", "numpy (no backend attribute)"),
     }
@@ -227,6 +230,7 @@ def _run_sub(args: argparse.Namespace, pythonpath: str | None, backend: str = ""
     cmd = [sys.executable, __file__, "--worker", out, "--runs", str(args.runs), "--log", str(args.log)]
     cmd += ["--pairs", args.pairs] + (["--cache-dir", args.cache_dir] if args.cache_dir else [])
     cmd += (["--logs", args.logs] if args.logs else []) + (["--per-log"] if args.per_log else [])
+    cmd += ["--frames-per-batch", str(args.frames_per_batch)]
     cmd += ["--negotiation-backend", backend] if backend else []
     subprocess.run(cmd, env=env, check=True, cwd="/")
     doc = json.loads(Path(out).read_text())
@@ -254,6 +258,12 @@ def main() -> int:
     ap.add_argument("--pairs", default="auto")
     ap.add_argument("--logs", default="", help="a fleet: 'a', 'fleet' or comma-separated paths (see above)")
     ap.add_argument("--per-log", action="store_true", help="fleet logs one after the other (run_inprocess)")
+    ap.add_argument(
+        "--frames-per-batch",
+        type=int,
+        default=1,
+        help="fleet mode: consecutive frames of every log per batch (run_fleet_inprocess; 'after' only)",
+    )
     ap.add_argument("--cache-dir", default="", help="cache.dir of the demo cache (built if missing)")
     ap.add_argument("--base", default="", help="another checkout to measure side by side (the 'before')")
     ap.add_argument("--after", default="", help="the checkout to measure as 'after' (default: this one)")
