@@ -200,6 +200,18 @@ def _conflict_q_all(qr, th, t_h, t_r, flag, tau_c, horizon, n_cols):  # pragma: 
 
 
 # ------------------------------------------------------------------ the game
+@_inline
+def _zero_acc(acc, qmax, bacc, gmin, use_box, M1):  # pragma: no cover - compiled
+    """One controller's accumulators back to nothing seen (box ones only where they are used)."""
+    for m in range(M1):
+        acc[m] = 0.0
+        qmax[m] = 0.0
+    if use_box:
+        for m in range(M1):
+            bacc[m] = 0.0
+            gmin[m] = np.inf
+
+
 @_jit()
 def _frame_games(
     hx, hy, rx, ry, off_x, off_y, own_h, own_r, extra_h, extra_r, ph, pe, th_h, th_r, R2, coll_level,
@@ -284,14 +296,7 @@ def _frame_games(
                 best0 = m
         for k in range(K):
             base = own_h[h, k] + extra_h[p, k]
-            hit = False
-            for m in range(M1):
-                acc[m] = 0.0
-                qmax[m] = 0.0
-            if use_box:
-                for m in range(M1):
-                    bacc[m] = 0.0
-                    gmin[m] = np.inf
+            hit = False  # the accumulators are zeroed at the first hit (most controllers have none)
             for i in range(n_act):
                 n = active[i]
                 x = hx[h, n, k]
@@ -299,11 +304,14 @@ def _frame_games(
                 gx = max(0.0, max(bx0[n] - x, x - bx1[n]))
                 gy = max(0.0, max(by0[n] - y, y - by1[n]))
                 d2 = gx * gx + gy * gy
-                if prox_on[n] and d2 < R2:
+                near_p = prox_on[n] and d2 < R2
+                near_b = box_on[n] and d2 < Rb2
+                if (near_p or near_b) and not hit:
                     hit = True
+                    _zero_acc(acc, qmax, bacc, gmin, use_box, M1)
+                if near_p:
                     _accumulate(acc, qmax, rxp[n], ryp[n], x, y, R2f, M1)
-                if box_on[n] and d2 < Rb2:
-                    hit = True
+                if near_b:
                     _accumulate_box(
                         bacc, gmin, rxp[n], ryp[n], urx[e, n], ury[e, n], x, y,
                         uhx[h, n, k], uhy[h, n, k], Lf, Wf, inv_G, M1,
@@ -313,6 +321,8 @@ def _frame_games(
                 q_l[p, k] = base
                 br[p, k] = best0
                 continue
+            if not hit:
+                _zero_acc(acc, qmax, bacc, gmin, use_box, M1)
             # the robot's Q over its set (columns < M) and the human's against every column
             for m in range(M):
                 qr[m] = own_r[e, m] + extra_r[p, m]
