@@ -149,79 +149,26 @@ def run_inprocess(
     ``brt``: an open ``BRTSet`` (default: the configured cache, built if missing); ``lookup``
     overrides the lookup callable. ``t_range_ms`` keeps only frames in [t0, t1]. A stage that
     raises on a frame is treated as absent for that frame (logged, verdicts degraded).
+    ``batch_frames``: consecutive frames per stage call (the same verdicts; see
+    :func:`run_fleet_inprocess`, which this is for a fleet of one log).
     """
-    pair_list = (
-        load_pairs(log, pairs, cfg) if isinstance(pairs, str) else [(int(e), int(o)) for e, o in pairs]
+    pair_list = pairs if isinstance(pairs, str) else [[(int(e), int(o)) for e, o in pairs]]
+    (result,) = run_fleet_inprocess(
+        [log],
+        pair_list,
+        cfg,
+        run=run,
+        predictor=predictor,
+        negotiator=negotiator,
+        brt=brt,
+        lookup=lookup,
+        log_names=None if log_name is None else [log_name],
+        t_range_ms=t_range_ms,
+        progress=progress,
+        on_verdict=on_verdict,
+        frames_per_batch=batch_frames,
     )
-    if lookup is None:
-        brt = brt if brt is not None else open_local_brt(cfg)
-        lookup = LocalLookup(brt)
-    lattice = getattr(brt, "lattice", None) if brt is not None else None
-    known = list(getattr(brt, "entries", None) or []) or None if brt is not None else None
-    arbiter = Arbiter(cfg, lattice=lattice, known_entries=known)
-    frames = frames_of(log, run, log_name=log_name, t_range_ms=t_range_ms)
-    store = RunStore(run)
-    name = frames[0].log if frames else (log_name or str(getattr(log, "name", "log")))
-    store.on_control(name, "start", pair_list)
-    verdicts: list[Verdict] = []
-    it = frames
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(frames, desc="verify", unit="frame")
-    for frame in it:
-        present = pair_steps_of_frame((a.track_id for a in frame.agents), pair_list)
-        store.on_frame(frame.log, frame.seq, (a.track_id for a in frame.agents))
-        if not present:
-            # the stages still see every frame (their histories must match the services')
-            for stage, args in ((predictor, (frame, [])), (negotiator, (frame, [], {}, {}))):
-                if stage is not None:
-                    try:
-                        stage.step(*args)
-                    except Exception as exc:
-                        _log.warning("stage failed on seq %d: %s", frame.seq, exc)
-            continue
-        t0 = time.perf_counter()
-        preds: Mapping[int, Any] = {}
-        pred_note = "predictor not running"
-        if predictor is not None:
-            try:
-                preds = predictor.step(frame, sorted({o for _, o in present}))
-                pred_note = ""
-            except Exception as exc:
-                _log.warning("predictor failed on seq %d: %s", frame.seq, exc)
-                preds, pred_note = {}, f"predictor failed: {type(exc).__name__}"
-        t1 = time.perf_counter()
-        negos: Mapping[tuple[int, int], Any] = {}
-        nego_note = "negotiation not running"
-        if negotiator is not None:
-            try:
-                plans = {p.track_id: p for p in plans_for_frame(log, frame, present, cfg)}
-                negos = negotiator.step(frame, present, preds, plans)
-                nego_note = ""
-            except Exception as exc:
-                _log.warning("negotiation failed on seq %d: %s", frame.seq, exc)
-                negos, nego_note = {}, f"negotiation failed: {type(exc).__name__}"
-        t2 = time.perf_counter()
-        steps = step_inputs(frame, present, preds, negos, pred_note, nego_note)
-        decisions = arbiter.decide(steps, lookup)
-        t3 = time.perf_counter()
-        per = 1000.0 / max(1, len(steps))
-        lat = {
-            "prediction": (t1 - t0) * per,
-            "negotiation": (t2 - t1) * per,
-            "arbiter": (t3 - t2) * per,
-            "total": (t3 - t0) * per,
-        }
-        for d in decisions:
-            v = to_verdict(d, run, lat, "inprocess")
-            store.on_verdict(v)
-            verdicts.append(v)
-            if on_verdict is not None:
-                on_verdict(v)
-    store.on_control(name, "end", pair_list, n_frames=len(frames), last_seq=len(frames) - 1)
-    verdicts.sort(key=lambda v: (v.seq, v.ego, v.other))
-    return PipelineResult(verdicts=verdicts, store=store, summary=store.summary())
+    return result
 
 
 def _many(stage: Any, items: list[tuple[Any, ...]]) -> list[Any]:
