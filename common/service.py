@@ -105,6 +105,7 @@ class Service:
         self._ready = False  # setup() done: on_workers_changed may run
         self._owned: frozenset[int] = frozenset()
         self._owned_notified: frozenset[int] = frozenset()  # owned shards as of the last hook call
+        self._followed: frozenset[int] | None = None  # shards the routed subscribers follow
         self._owned_lock = threading.Lock()
         self._last_live: frozenset[str] = frozenset()
         # inputs of queued subscribers, in arrival order: (endpoint, handler, key, payload)
@@ -138,6 +139,11 @@ class Service:
     def extra_stats(self) -> dict[str, Any]:
         """Service-specific figures merged into the stats reply."""
         return {}
+
+    def shards_to_follow(self, workers: frozenset[str], owned: frozenset[int]) -> frozenset[int]:
+        """The shards whose routed inputs (:meth:`subscribe_shards`) this worker takes among the live
+        ``workers``: those it owns; a store keeping replicas of other workers' shards takes more."""
+        return owned
 
     def after_queued_batch(self) -> None:
         """Called on the work thread after each burst of queued inputs (see ``subscribe(queued=True)``):
@@ -214,6 +220,7 @@ class Service:
                         sub.undeclare()
                 st.subs.clear()
                 st.lingering.clear()
+            self._followed = None
         if self._work_thread is not None:
             self._work_thread.join(timeout=5.0)
             self._work_thread = None
@@ -267,8 +274,9 @@ class Service:
         live = workers | {self.worker}
         before = self.owned_shards()
         owned = self._recompute_owned(live)
-        if owned != before or force:
-            self._sync_streams(owned)
+        follow = self.shards_to_follow(live, owned)
+        if follow != self._followed or force:
+            self._sync_streams(follow)
         if not self._ready or (owned == before and not force and live == self._last_live):
             self._last_live = live
             return
@@ -404,7 +412,8 @@ class Service:
         linger_s: float = 0.0,
     ) -> None:
         """Subscribe ``handler(key, payload)`` to ``nabrt/*/<kind>/<shard>/**`` for every shard this
-        worker owns, and only those: the router then delivers a routed input only to its owner. The
+        worker owns (:meth:`shards_to_follow`), and only those: the router then delivers a routed input
+        only to its owner. The
         subscribers follow ownership (declared for gained shards, undeclared for lost ones
         ``linger_s`` later, e.g. to see the verdicts of steps handed over) before
         :meth:`on_workers_changed` and the takeover run. Handlers run queued on the work thread; one
@@ -416,7 +425,9 @@ class Service:
         self._ensure_work()
         with self._streams_lock:
             self._streams.append(st)
-            self._sync_stream(st, self.owned_shards(), time.monotonic())
+            if self._followed is None:
+                self._followed = self.shards_to_follow(self.live_workers(), self.owned_shards())
+            self._sync_stream(st, self._followed, time.monotonic())
 
     def _declare_shard(self, st: _ShardStream, shard: int) -> Any:
         work = self._ensure_work()
@@ -450,6 +461,7 @@ class Service:
             return
         now = time.monotonic()
         with self._streams_lock:
+            self._followed = owned
             for st in self._streams:
                 try:
                     self._sync_stream(st, owned, now)

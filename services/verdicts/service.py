@@ -4,8 +4,7 @@ Sharded like the other stages: a store worker takes every run's control markers,
 and verdict batches of the shards it holds (``nabrt/*/plan/<shard>/**``, ``nabrt/*/verdict/<shard>/**``;
 the shards whose top-``verdicts.replicas`` rendezvous workers among the live store workers include it),
 so each of W workers receives about R/W of the traffic. The expected pair-steps of a shard at a frame
-are its PlanBatch's ``pairs`` (a PlanBatch without them, an older version, leaves the store on the
-frames). It keeps them in :class:`services.verdicts.store.VerdictStore` (one RunStore per shard),
+are its PlanBatch's ``pairs`` (version 2; earlier ones are refused). It keeps them in :class:`services.verdicts.store.VerdictStore` (one RunStore per shard),
 written through to one SQLite file per run (``services/verdicts/db.py``; ``verdicts.dir``, shared by
 the workers of a stack, committed at most ``verdicts.commit_ms`` after arrival), so a new store
 process answers for earlier runs, and a worker that gains shards (another one left) reads them back
@@ -41,7 +40,6 @@ token went) is held up to ``verdicts.hold_s`` for its token, then ignored and co
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import threading
@@ -462,26 +460,21 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 self._arbiters = zr.LivenessTracker(self.session, "arbiter", on_change=self.gate.update)
                 self.gate.update(self._arbiters.workers())
             # Sharded like the other stages: the plan and verdict batches of the held shards only
-            # (queued: decoding and storing run on the work thread; a store that kept Zenoh's receive
-            # path busy under load lost its session). The expected pair-steps come from the shards'
-            # PlanBatch.pairs; a PlanBatch without them (an older message version) leaves the frames.
-            self.plan_pairs = "pairs" in {f.name for f in dataclasses.fields(messages.PlanBatch)}
-            self._shard_subs: dict[tuple[str, int], Any] = {}
-            self._shard_linger: dict[tuple[str, int], float] = {}
-            self._subs_lock = threading.RLock()
+            # (shards_to_follow; queued: decoding and storing run on the work thread, since a store that
+            # kept Zenoh's receive path busy under load lost its session). The expected pair-steps come
+            # from the shards' PlanBatch.pairs. A shard no longer held is still followed LINGER_S: the
+            # verdicts of steps handed over.
             self._held_shards: frozenset[int] = frozenset()
             self._live_before: frozenset[str] = frozenset()
-            if self.plan_pairs:
-                self.subscribe_messages(
-                    keys.all_runs("control"),
-                    messages.RunControl,
-                    self.core.on_control,
-                    name="control",
-                    queued=True,
-                )
-            else:
-                self.subscribe_control_and_frames(self.core.on_control, self.core.on_frame)
-            self._inputs.update(("plan", "verdicts"))  # the base's traffic.by_input names
+            self.subscribe_messages(
+                keys.all_runs("control"),
+                messages.RunControl,
+                self.core.on_control,
+                name="control",
+                queued=True,
+            )
+            self.subscribe_shards("plan", self._on_plan, name="plan", linger_s=LINGER_S)
+            self.subscribe_shards("verdict", self._on_verdict, name="verdicts", linger_s=LINGER_S)
             self._follow_shards(self.live_workers(), self.owned_shards(), initial=True)
             self.queryable(keys.all_runs("verdicts"), self._on_query, name="store")
             self.queryable(keys.all_runs("claim"), self._on_claim, name="claim")
@@ -497,27 +490,18 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
         def on_workers_changed(self, workers: frozenset[str], owned: frozenset[int]) -> None:
             self._follow_shards(workers, owned)
 
+        def shards_to_follow(self, workers: frozenset[str], owned: frozenset[int]) -> frozenset[int]:
+            return replica_shards(self.worker, workers, cfg.service.n_shards, self.replicas)
+
         def _follow_shards(
             self, workers: frozenset[str], owned: frozenset[int], initial: bool = False
         ) -> None:
-            held = replica_shards(self.worker, workers, cfg.service.n_shards, self.replicas)
-            now = time.monotonic()
-            with self._subs_lock:
-                gained = held - self._held_shards
-                self._held_shards = held
-                departed = self._live_before - frozenset(workers)
-                self._live_before = frozenset(workers) | {self.worker}
-                kinds = ("plan", "verdict") if self.plan_pairs else ("verdict",)
-                for kind in kinds:
-                    for shard in held:
-                        self._shard_linger.pop((kind, shard), None)
-                        if (kind, shard) not in self._shard_subs:
-                            self._shard_subs[(kind, shard)] = self._declare_shard_sub(kind, shard)
-                for k in self._shard_subs:
-                    if k[1] not in held:  # still taken a moment: the verdicts of steps handed over
-                        self._shard_linger.setdefault(k, now + LINGER_S)
-                self.stats.set("held_shards", len(held))
-                self.stats.set("shard_subscribers", len(self._shard_subs))
+            held = self.shards_to_follow(workers, owned)
+            gained = held - self._held_shards
+            self._held_shards = held
+            departed = self._live_before - frozenset(workers)
+            self._live_before = frozenset(workers) | {self.worker}
+            self.stats.set("held_shards", len(held))
             self.core.set_shards(held, owned)
             if gained and not initial:
                 threading.Thread(
@@ -537,37 +521,6 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             except Exception:
                 _log.exception("verdict store %s: takeover of shards %s failed", self.worker, sorted(gained))
                 self.stats.incr("takeover_errors")
-
-        def _declare_shard_sub(self, kind: str, shard: int) -> Any:
-            import zenoh
-
-            work = self._ensure_work()
-            stats = self.stats
-            endpoint, handler = ("plan", self._on_plan) if kind == "plan" else ("verdicts", self._on_verdict)
-            put_kind = zenoh.SampleKind.PUT
-
-            def on_sample(sample: zenoh.Sample) -> None:
-                if sample.kind != put_kind:
-                    return
-                stats.incr("msgs_received")
-                work.put((endpoint, handler, str(sample.key_expr), sample.payload.to_bytes()))
-
-            return self.session.declare_subscriber(
-                keys.shard_stream(kind, shard), zenoh.handlers.Callback(on_sample, indirect=False)
-            )
-
-        def _expire_shard_subs(self) -> None:
-            now = time.monotonic()
-            with self._subs_lock:
-                for k in [k for k, t in self._shard_linger.items() if t <= now]:
-                    del self._shard_linger[k]
-                    sub = self._shard_subs.pop(k, None)
-                    if sub is not None:
-                        try:
-                            sub.undeclare()
-                        except Exception:
-                            pass
-                self.stats.set("shard_subscribers", len(self._shard_subs))
 
         def _on_plan(self, _key: str, payload: bytes) -> None:
             b = messages.PlanBatch.from_wire(payload)
@@ -662,8 +615,6 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                         self._release_held()
                     self.core.flush_if_due(vc.commit_ms)
                     self.core.refresh_due()
-                    if self._shard_linger:
-                        self._expire_shard_subs()
                 except Exception:
                     _log.exception("verdict store housekeeping failed")
                     self.stats.incr("housekeeping_errors")
@@ -673,14 +624,6 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core.flush_if_due(vc.commit_ms)
 
         def teardown(self) -> None:
-            with self._subs_lock:
-                for sub in self._shard_subs.values():
-                    try:
-                        sub.undeclare()
-                    except Exception:
-                        pass
-                self._shard_subs.clear()
-                self._shard_linger.clear()
             if self._arbiters is not None:
                 self._arbiters.close()
             self._house.join(timeout=5.0)
@@ -728,7 +671,7 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 "trust": vc.trust,
                 "replicas": self.replicas,
                 "held_shards": sorted(self._held_shards),
-                "expected_from": "plan batches" if self.plan_pairs else "frames",
+                "expected_from": "plan batches",
             }
 
     return _Svc(cfg, "verdicts", worker, session=session)
