@@ -39,8 +39,19 @@ class Recorder:
 
     def step(self, frame: Any, *args: Any) -> Mapping[Any, Any]:
         res = self.stage.step(frame, *args)
-        self.out.setdefault(int(frame.timestamp_ms), {}).update(dict(res))
+        self._keep(frame, res)
         return res
+
+    def step_many(self, items: list[tuple[Any, ...]]) -> list[Mapping[Any, Any]]:
+        """The stage's ``step_many`` (``step`` per item without it), every item's outputs kept."""
+        many = getattr(self.stage, "step_many", None)
+        out = list(many(items)) if many is not None else [self.stage.step(*it) for it in items]
+        for it, res in zip(items, out):
+            self._keep(it[0], res)
+        return out
+
+    def _keep(self, frame: Any, res: Mapping[Any, Any]) -> None:
+        self.out.setdefault(int(frame.timestamp_ms), {}).update(dict(res))
 
     def __getattr__(self, name: str) -> Any:  # anything else the pipeline asks of the stage
         return getattr(self.stage, name)
