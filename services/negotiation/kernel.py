@@ -594,3 +594,237 @@ def _padded(th: np.ndarray) -> np.ndarray:
     out = np.zeros(N_INTERACTION)
     out[: v.size] = v
     return out
+
+
+# ------------------------------------------------------------------ positions along paths (one car's)
+# np.interp on complex vertices (numpy's compiled_base.c arr_interp_complex), the same arithmetic:
+# slope = (fp[j+1] - fp[j]) * (1 / (xp[j+1] - xp[j])) per component, value = slope * (x - xp[j]) +
+# fp[j]; a query at a vertex (or the last one) is that vertex; beyond the ends the end values; NaN
+# gives (NaN, 0). Which segment holds a query does not depend on how it is found, so a walking
+# search (a rollout's arc lengths grow with time) gives np.interp's values bit for bit.
+if _HAVE_NUMBA:
+    from numba import types as _nb_types
+    from numba.extending import intrinsic as _nb_intrinsic
+
+    @_nb_intrinsic
+    def _fma(typingctx, a, b, c):  # pragma: no cover - compiled
+        """a * b + c rounded once (llvm.fma): what numpy's SIMD complex absolute uses."""
+        sig = _nb_types.float64(_nb_types.float64, _nb_types.float64, _nb_types.float64)
+
+        def codegen(context, builder, signature, args):
+            return builder.fma(*args)
+
+        return sig, codegen
+else:  # pragma: no cover - numba is a dependency
+    _fma = None  # type: ignore[assignment]
+
+
+@_jit()
+def _interp_seq(xq, nq, xp, fre, fim, sre, sim, ore, oim, jj):  # pragma: no cover - compiled
+    """``ore[i] + 1j oim[i]`` = np.interp(xq[i], xp, fre + 1j fim) for i < nq (``sre``, ``sim``:
+    the slopes, :func:`_slopes`); the search walks from the previous query's segment, the first
+    from ``jj[0]`` (set to the first query's segment: the next sequence's likely start)."""
+    L = xp.shape[0]
+    x_first = xp[0]
+    x_last = xp[L - 1]
+    j = jj[0]
+    for i in range(nq):
+        x = xq[i]
+        if x != x:
+            re = x
+            im = 0.0
+        elif x > x_last:
+            re = fre[L - 1]
+            im = fim[L - 1]
+        elif x < x_first:
+            re = fre[0]
+            im = fim[0]
+        else:
+            while j < L - 1 and xp[j + 1] <= x:
+                j += 1
+            while j > 0 and xp[j] > x:
+                j -= 1
+            if j == L - 1 or xp[j] == x:
+                re = fre[j]
+                im = fim[j]
+            else:
+                re = sre[j] * (x - xp[j]) + fre[j]
+                im = sim[j] * (x - xp[j]) + fim[j]
+                if re != re:  # NaN one way: the other (np.interp's order)
+                    re = sre[j] * (x - xp[j + 1]) + fre[j + 1]
+                    if re != re and fre[j] == fre[j + 1]:
+                        re = fre[j]
+                if im != im:
+                    im = sim[j] * (x - xp[j + 1]) + fim[j + 1]
+                    if im != im and fim[j] == fim[j + 1]:
+                        im = fim[j]
+        if i == 0:
+            jj[0] = j
+        ore[i] = re
+        oim[i] = im
+
+
+@_inline
+def _slopes(xp, fre, fim, sre, sim):  # pragma: no cover - compiled
+    for i in range(xp.shape[0] - 1):
+        inv = 1.0 / (xp[i + 1] - xp[i])
+        sre[i] = (fre[i + 1] - fre[i]) * inv
+        sim[i] = (fim[i + 1] - fim[i]) * inv
+
+
+@_inline
+def _cabs(re, im):  # pragma: no cover - compiled
+    """np.abs of a complex128 (numpy's SIMD loop: larger * sqrt(fma(r, r, 1)), r = smaller / larger)."""
+    a = abs(re)
+    b = abs(im)
+    if a == np.inf or b == np.inf:
+        return np.inf
+    if a != a or b != b:
+        return np.nan
+    big = a if a > b else b
+    small = b if b < a else a
+    if big == 0.0 or small == np.inf:
+        r = 0.0
+    else:
+        r = small / big
+    return np.sqrt(_fma(r, r, 1.0)) * big
+
+
+@_jit()
+def _place(s, c, s0, xp, fre, fim, ox, oy, oi, s_abs):  # pragma: no cover - compiled
+    """Car ``c``'s rollouts ``s[:, c, :]`` (time-major, from its start) moved to ``s0`` along the
+    path ``(xp, fre + 1j fim)`` (``Polyline._extended``): ``s_abs`` (N+1, K) = ``s[:, c] + s0``, and
+    ``ox[oi, :, :K]``, ``oy[oi, :, :K]`` = ``Polyline.positions_complex(s_abs)``, bit for bit."""
+    n1 = s.shape[0]
+    K = s.shape[2]
+    L = xp.shape[0]
+    sre = np.empty(L - 1)
+    sim = np.empty(L - 1)
+    _slopes(xp, fre, fim, sre, sim)
+    q = np.empty(n1)
+    zr = np.empty(n1)
+    zi = np.empty(n1)
+    jj = np.zeros(1, np.int64)
+    for k in range(K):
+        for n in range(n1):
+            x = s[n, c, k] + s0
+            s_abs[n, k] = x
+            q[n] = x
+        _interp_seq(q, n1, xp, fre, fim, sre, sim, zr, zi, jj)
+        for n in range(n1):
+            ox[oi, n, k] = zr[n]
+            oy[oi, n, k] = zi[n]
+
+
+@_jit()
+def _headings(s_abs, rows, xp, fre, fim, u, ui, col0):  # pragma: no cover - compiled
+    """``u[ui, n, col0 + k]`` = ``rewards.path_headings(path, s_abs)[n, k]`` at the times ``rows[n]``
+    (the chord from s - 1 to s + 1 over its np.abs; a chord under 1e-9 m: +x), ``1`` elsewhere;
+    the quotient as numpy's complex division by ``abs + 0j`` (Smith's: times 1 / abs)."""
+    n1, K = s_abs.shape
+    L = xp.shape[0]
+    sre = np.empty(L - 1)
+    sim = np.empty(L - 1)
+    _slopes(xp, fre, fim, sre, sim)
+    at = np.empty(n1, np.int64)
+    nq = 0
+    for n in range(n1):
+        if rows[n]:
+            at[nq] = n
+            nq += 1
+        else:
+            for k in range(K):
+                u[ui, n, col0 + k] = 1.0 + 0j
+    qp = np.empty(nq)
+    qm = np.empty(nq)
+    pre = np.empty(nq)
+    pim = np.empty(nq)
+    mre = np.empty(nq)
+    mim = np.empty(nq)
+    jp = np.zeros(1, np.int64)
+    jm = np.zeros(1, np.int64)
+    for k in range(K):
+        for i in range(nq):
+            x = s_abs[at[i], k]
+            qp[i] = x + 1.0
+            qm[i] = x - 1.0
+        _interp_seq(qp, nq, xp, fre, fim, sre, sim, pre, pim, jp)
+        _interp_seq(qm, nq, xp, fre, fim, sre, sim, mre, mim, jm)
+        for i in range(nq):
+            dre = pre[i] - mre[i]
+            dim = pim[i] - mim[i]
+            mag = _cabs(dre, dim)
+            if mag > 1e-9:
+                rat = 0.0 / mag
+                scl = 1.0 / (mag + 0.0 * rat)
+                u[ui, at[i], col0 + k] = complex((dre + dim * rat) * scl, (dim - dre * rat) * scl)
+            else:
+                u[ui, at[i], col0 + k] = 1.0 + 0j
+
+
+_HEADINGS_EXACT: bool | None = None
+
+
+def headings_exact() -> bool:
+    """Whether the compiled headings reproduce numpy's complex absolute and division here (they
+    follow numpy's SIMD loops; a numpy built or dispatched otherwise may differ): probed once on
+    random chords against ``rewards.path_headings``'s own operations; False: use numpy."""
+    global _HEADINGS_EXACT
+    if _HEADINGS_EXACT is None:
+        if not _HAVE_NUMBA:
+            _HEADINGS_EXACT = False
+            return False
+        rng = np.random.default_rng(12345)
+        ok = True
+        for scale in (1e-3, 1.0, 40.0):
+            xp = np.cumsum(rng.uniform(0.1, 3.0, 64))
+            fp = (rng.normal(size=64) + 1j * rng.normal(size=64)) * scale
+            s = rng.uniform(xp[0] - 5.0, xp[-1] + 5.0, size=(7, 97))
+            d = np.interp(s + 1.0, xp, fp) - np.interp(s - 1.0, xp, fp)
+            mag = np.abs(d)
+            good = mag > 1e-9
+            want = d / np.where(good, mag, 1.0)
+            want[~good] = 1.0 + 0j
+            got = np.empty((1, 7, 97), np.complex128)
+            _headings(s, np.ones(7, np.bool_), xp, fp.real.copy(), fp.imag.copy(), got, 0, 0)
+            ok = ok and bool(np.array_equal(got[0].view(np.int64), want.view(np.int64)))
+        _HEADINGS_EXACT = ok
+        if not ok:
+            log.warning("compiled path headings differ from numpy's here: using numpy's")
+    return _HEADINGS_EXACT
+
+
+def place(
+    s_tm: np.ndarray,
+    car: int,
+    s0: float,
+    path: Any,
+    out_x: np.ndarray,
+    out_y: np.ndarray,
+    index: int,
+    s_abs: np.ndarray,
+) -> None:
+    """Positions of car ``car``'s rollouts ``s_tm`` (N+1, C, K) from arc length ``s0`` along
+    ``path`` (a ``game.Polyline``) into ``out_x[index, :, :K]``, ``out_y[index, :, :K]`` (float64);
+    ``s_abs`` (N+1, K) gets the absolute arc lengths. Bit for bit ``path.positions_complex``."""
+    xp, fre, fim = _path_parts(path)
+    _place(s_tm, int(car), float(s0), xp, fre, fim, out_x, out_y, int(index), s_abs)
+
+
+def headings(
+    s_abs: np.ndarray, rows: np.ndarray, path: Any, out: np.ndarray, index: int, col0: int = 0
+) -> None:
+    """``out[index, :, col0:col0 + K]`` = unit headings along ``path`` at ``s_abs`` (N+1, K) at the
+    times ``rows`` (bool (N+1,)), ``1`` elsewhere: ``rewards.path_headings`` bit for bit."""
+    xp, fre, fim = _path_parts(path)
+    _headings(s_abs, np.ascontiguousarray(rows, np.bool_), xp, fre, fim, out, int(index), int(col0))
+
+
+def _path_parts(path: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arc lengths, x, y) of ``path._extended()``, contiguous, kept on the path (it is immutable)."""
+    parts = path.__dict__.get("_ext_parts")
+    if parts is None:
+        xp, fp = path._extended()
+        parts = (xp, np.ascontiguousarray(fp.real), np.ascontiguousarray(fp.imag))
+        object.__setattr__(path, "_ext_parts", parts)
+    return parts

@@ -394,29 +394,33 @@ class NegotiationModel:
         use_box = self._uses_box()
         hx = np.empty((H, n1, K))
         hy = np.empty((H, n1, K))
-        s_abs_h = []
-        for i, (_, path_h, s0_h, _) in enumerate(humans):
-            s_abs_h.append(s_h[:, i] + s0_h)
-            z = path_h.positions_complex(s_abs_h[i])
-            hx[i], hy[i] = z.real, z.imag
+        s_abs_h = np.empty((H, n1, K))
+        for i, (_, path_h, s0_h, _) in enumerate(humans):  # s_h[:, i] + s0 and its positions
+            nego_kernel.place(s_h, i, s0_h, path_h, hx, hy, i, s_abs_h[i])
         rx = np.empty((E, n1, M + 1))
         ry = np.empty((E, n1, M + 1))
-        s_abs_r = []
+        s_abs_r = np.empty((E, n1, M))
         for i, (plan_path, ro_plan) in enumerate(egos):  # the robot set, and the plan as column M
-            s_abs_r.append(s_r[:, i] + float(ro_plan.s[0, 0]))
-            z = plan_path.positions_complex(s_abs_r[i])
-            rx[i, :, :M], ry[i, :, :M] = z.real, z.imag
+            nego_kernel.place(s_r, i, float(ro_plan.s[0, 0]), plan_path, rx, ry, i, s_abs_r[i])
             rx[i, :, M], ry[i, :, M] = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
         u_h = u_r = None
         if use_box:  # unit headings along the paths (rewards.path_headings), plan as column M
             need_h, need_r = self._box_times(hx, hy, rx, ry, ok)
             u_h = np.empty((H, n1, K), np.complex128)
             u_r = np.empty((E, n1, M + 1), np.complex128)
-            for i, (_, path_h, _, _) in enumerate(humans):
-                _headings_at(u_h[i], path_h, s_abs_h[i], need_h[i])
-            for i, (plan_path, ro_plan) in enumerate(egos):
-                _headings_at(u_r[i, :, :M], plan_path, s_abs_r[i], need_r[i])
-                u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
+            if nego_kernel.headings_exact():
+                every = np.ones(n1, np.bool_)
+                for i, (_, path_h, _, _) in enumerate(humans):
+                    nego_kernel.headings(s_abs_h[i], need_h[i], path_h, u_h, i)
+                for i, (plan_path, ro_plan) in enumerate(egos):
+                    nego_kernel.headings(s_abs_r[i], need_r[i], plan_path, u_r, i)
+                    nego_kernel.headings(ro_plan.s[0][:, None], every, plan_path, u_r, i, M)
+            else:
+                for i, (_, path_h, _, _) in enumerate(humans):
+                    _headings_at(u_h[i], path_h, s_abs_h[i], need_h[i])
+                for i, (plan_path, ro_plan) in enumerate(egos):
+                    _headings_at(u_r[i, :, :M], plan_path, s_abs_r[i], need_r[i])
+                    u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
         conflict = None
         if self._uses_conflict():
             v_h, v_r = v_h.reshape(n1, H, K), v_r.reshape(n1, E, M)

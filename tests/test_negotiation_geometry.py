@@ -1,0 +1,73 @@
+"""The compiled per-car geometry of the negotiation kernel path (issue 15): positions along a path
+and unit headings, bit for bit numpy's (``Polyline.positions_complex``, ``rewards.path_headings``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nabrt.services.negotiation import kernel as nego_kernel
+from nabrt.services.negotiation import rewards
+from nabrt.services.negotiation.game import Polyline
+
+pytestmark = pytest.mark.skipif(not nego_kernel.available(), reason="numba is not importable")
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a).view(np.int64)
+
+
+def _case(rng: np.random.Generator) -> tuple[Polyline, np.ndarray, float]:
+    n_v = int(rng.integers(2, 60))
+    xy = np.cumsum(rng.normal(size=(n_v, 2)) * rng.uniform(0.05, 5.0), axis=0)
+    if rng.uniform() < 0.3:  # a path with a repeated point and a straight run (zero-length chords)
+        xy = np.concatenate([xy[:3], xy[2:3], xy[3:]])
+    path = Polyline.from_xy(xy)
+    n1, cars, k = int(rng.integers(2, 25)), 3, int(rng.integers(1, 260))
+    s = np.cumsum(rng.uniform(0.0, 3.0, size=(n1, cars, k)), axis=0)
+    s[:, 1, : k // 4] = path.s[rng.integers(0, len(path.s), size=k // 4)] - 1.5  # vertices (s0 = 1.5)
+    s[:, 1, k // 4 : k // 3] = 0.0  # standing still
+    s0 = 1.5 if rng.uniform() < 0.5 else float(rng.uniform(-20.0, path.length_m + 20.0))
+    return path, s, s0
+
+
+def test_positions_along_a_path_are_np_interp_bit_for_bit() -> None:
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        path, s, s0 = _case(rng)
+        n1, _, k = s.shape
+        if s0 != 1.5:
+            s[:, 1] = np.cumsum(rng.uniform(0.0, 3.0, size=(n1, k)), axis=0)
+        ox = np.full((2, n1, k + 1), np.nan)
+        oy = np.full((2, n1, k + 1), np.nan)
+        s_abs = np.empty((n1, k))
+        nego_kernel.place(s, 1, s0, path, ox, oy, 1, s_abs)
+        want_s = s[:, 1] + s0
+        want = path.positions_complex(want_s)
+        assert np.array_equal(_bits(s_abs), _bits(want_s)), trial
+        assert np.array_equal(_bits(ox[1, :, :k]), _bits(want.real)), trial
+        assert np.array_equal(_bits(oy[1, :, :k]), _bits(want.imag)), trial
+        assert np.isnan(ox[0]).all() and np.isnan(ox[1, :, k]).all()  # nothing else written
+
+
+def test_headings_along_a_path_are_path_headings_bit_for_bit() -> None:
+    assert nego_kernel.headings_exact()  # numpy's complex absolute and division as probed here
+    rng = np.random.default_rng(12)
+    for trial in range(60):
+        path, s, s0 = _case(rng)
+        s_abs = s[:, 1] + s0
+        n1, k = s_abs.shape
+        rows = rng.uniform(size=n1) < 0.6
+        out = np.full((2, n1, k + 2), np.nan + 0j)
+        nego_kernel.headings(s_abs, rows, path, out, 1, col0=1)
+        want = rewards.path_headings(path, s_abs)
+        got = out[1, :, 1 : k + 1]
+        assert np.array_equal(_bits(got[rows]), _bits(want[rows])), trial
+        assert (got[~rows] == 1.0).all()
+        assert np.isnan(out[1, :, 0]).all() and np.isnan(out[1, :, k + 1]).all() and np.isnan(out[0]).all()
+    # a chord of one point (all of it on a stopped plan's standing path) is +x
+    stand = Polyline(np.array([[3.0, 4.0], [3.0 + np.cos(0.3), 4.0 + np.sin(0.3)]]), np.array([0.0, 1.0]))
+    s_abs = np.zeros((5, 1))
+    out = np.empty((1, 5, 1), np.complex128)
+    nego_kernel.headings(s_abs, np.ones(5, bool), stand, out, 0)
+    assert np.array_equal(_bits(out[0]), _bits(rewards.path_headings(stand, s_abs)))
