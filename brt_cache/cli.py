@@ -31,10 +31,10 @@ def _shape(text: str) -> tuple[int, ...]:
 
 
 def _profile_overrides(args) -> dict:
-    from nabrt.brt_cache.profiles import PROFILES
+    """The ``--profile``'s values less those ``--cfg`` sets (``brt_cache.profiles.profile_overrides``)."""
+    from nabrt.brt_cache.profiles import profile_overrides
 
-    make = PROFILES.get(getattr(args, "profile", "default"))
-    return make() if make is not None else {}
+    return profile_overrides(getattr(args, "profile", None), getattr(args, "cfg", None) or [])
 
 
 def register(sub) -> None:

@@ -26,9 +26,10 @@ follows the load, so about 85 s for the demo at the low load. The profile-band f
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["PROFILES", "demo_overrides", "small_overrides"]
+__all__ = ["PROFILES", "demo_overrides", "profile_overrides", "small_overrides"]
 
 
 def small_overrides() -> dict[str, Any]:
@@ -47,3 +48,19 @@ def demo_overrides() -> dict[str, Any]:
 
 
 PROFILES = {"small": small_overrides, "demo": demo_overrides}
+
+
+def profile_overrides(name: str | None, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """The named profile's config values less the keys that ``--cfg key=value`` sets
+    (``cli_overrides``): on every command a ``--cfg`` wins over the profile, as it wins over the file
+    and the environment. ``None`` or ``"default"`` is the empty profile; an unknown name is a
+    ValueError."""
+    from nabrt.common.config import parse_overrides
+
+    if name in (None, "", "default"):
+        return {}
+    make = PROFILES.get(name)
+    if make is None:
+        raise ValueError(f"unknown cache profile {name!r} (known: default, {', '.join(sorted(PROFILES))})")
+    mine = parse_overrides(list(cli_overrides))
+    return {k: v for k, v in make().items() if k not in mine}

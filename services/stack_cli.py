@@ -269,14 +269,9 @@ def add_cache_args(p: argparse.ArgumentParser) -> None:
 
 def profile_overrides(args: argparse.Namespace) -> dict[str, object]:
     """The ``--profile``'s config values, less those the command line sets with ``--cfg``."""
-    from nabrt.brt_cache.profiles import PROFILES
-    from nabrt.common.config import parse_overrides
+    from nabrt.brt_cache.profiles import profile_overrides as values
 
-    make = PROFILES.get(getattr(args, "profile", None) or "default")
-    if make is None:
-        return {}
-    mine = parse_overrides(getattr(args, "cfg", None) or [])
-    return {k: v for k, v in make().items() if k not in mine}
+    return values(getattr(args, "profile", None), getattr(args, "cfg", None) or [])
 
 
 def profile_cli_args(args: argparse.Namespace) -> list[str]:

@@ -76,3 +76,26 @@ def test_brt_build_then_info(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "complete: True" in text and "checksums verified" in text and "full" in text
     assert main(["brt", "info", "--path", str(tmp_path / "nothing")]) == 1
+
+
+def test_cfg_wins_over_the_profile_on_brt_commands_as_on_the_stack_commands(tmp_path, capsys):
+    """`nabrt brt info --profile demo --cfg k=v` reads the cache that `nabrt eval --profile demo
+    --cfg k=v` uses: a ``--cfg`` beats the profile everywhere (it used to lose on the brt commands)."""
+    from nabrt.brt_cache.cache import cache_dir
+    from nabrt.brt_cache.profiles import demo_overrides, profile_overrides
+    from nabrt.common.config import load_config
+
+    key = "cache.a_lattice_step_mps2"
+    assert key in demo_overrides() and demo_overrides()[key] != 2.0
+    assert profile_overrides("demo", [f"{key}=2"]) == {k: v for k, v in demo_overrides().items() if k != key}
+    assert profile_overrides("default") == {} and profile_overrides(None) == {}
+    with pytest.raises(ValueError, match="unknown cache profile"):
+        profile_overrides("huge")
+    mine = load_config(env={}, overrides={"cache.dir": str(tmp_path), key: 2.0}, profile=demo_overrides())
+    rc = main(
+        ["brt", "info", "--profile", "demo", "--cfg", f"cache.dir={tmp_path}", "--cfg", f"{key}=2", "--json"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 1 and str(cache_dir(mine)) in err, err  # no cache there: the error names the path
+    plain = load_config(env={}, overrides={"cache.dir": str(tmp_path)}, profile=demo_overrides())
+    assert cache_dir(plain) != cache_dir(mine)
