@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -103,14 +103,13 @@ class Decision:
     monitors: tuple[MonitorDecision, ...]
 
 
-@dataclass
-class _Plan:
-    """Which state row and entry set each monitor uses, and why it is degraded (if it is)."""
+_FULL_SET: tuple[str, ...] = (FULL,)
 
-    state_row: int = 0
-    entries: tuple[str, ...] = (FULL,)
-    reasons: list[str] = field(default_factory=list)
-    invalid: str = ""  # non-empty: no lookup possible, the monitor fails unsafe with this reason
+#: the monitors of a step whose states are not finite: no lookup, fail unsafe (immutable, shared)
+_INVALID_STATE = tuple(
+    MonitorDecision(m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)", (0.0, 0.0))
+    for m in MONITORS
+)
 
 
 def _finite_state(s: Sequence[float]) -> bool:
@@ -120,21 +119,22 @@ def _finite_state(s: Sequence[float]) -> bool:
         return False
 
 
-def _finite_states(steps: Sequence[PairStep]) -> list[bool]:
+def _finite_states(steps: Sequence[PairStep]) -> tuple[list[bool], bool]:
     """``_finite_state(ego) and _finite_state(other)`` per step, in one vectorised check when every
-    state is a plain 4-tuple of floats (the common case; anything else is checked one by one)."""
+    state is a plain 4-tuple of floats (the common case; anything else is checked one by one), and
+    whether it was that case (every state a tuple of Python floats)."""
     try:
-        if all(type(v) is float for st in steps for s in (st.ego_state, st.other_state) for v in s):
+        if all(type(st.ego_state) is tuple and type(st.other_state) is tuple for st in steps) and all(
+            type(v) is float for st in steps for s in (st.ego_state, st.other_state) for v in s
+        ):
             e = np.array([st.ego_state for st in steps], dtype=np.float64)
             o = np.array([st.other_state for st in steps], dtype=np.float64)
             if e.shape == o.shape == (len(steps), 4):
-                ok = np.asarray(np.isfinite(e).all(axis=1) & np.isfinite(o).all(axis=1), dtype=bool).reshape(
-                    -1
-                )
-                return [bool(x) for x in ok]
+                ok = np.isfinite(e).all(axis=1) & np.isfinite(o).all(axis=1)
+                return np.asarray(ok, dtype=bool).reshape(-1).tolist(), True
     except (TypeError, ValueError):
         pass
-    return [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps]
+    return [_finite_state(st.ego_state) and _finite_state(st.other_state) for st in steps], False
 
 
 def _prediction_problem(pred: Any, step: PairStep) -> str:
@@ -249,7 +249,7 @@ class Arbiter:
         return self.lattice.bounds(entry)[0][1]
 
     def _frenet_states(
-        self, steps: Sequence[PairStep], valid: Sequence[bool]
+        self, steps: Sequence[PairStep], valid: Sequence[bool], plain: bool = False
     ) -> list[tuple[np.ndarray | None, str]]:
         """Per step: its relative state in the prediction's Frenet frame, or why there is none.
 
@@ -258,6 +258,8 @@ class Arbiter:
         the pairs' ego states are projected in one vectorised call; a row's result is the same as
         projecting it alone (each query is computed independently). All the groups of the batch go
         to ``relative_states_in_prediction_frames`` at once (the same results as one group at a time).
+        ``plain``: every state is a tuple of Python floats (``_finite_states``), so a step's
+        ``other_state`` is its own group key.
         """
         from nabrt.common.frenet import relative_states_in_prediction_frames
 
@@ -279,7 +281,13 @@ class Arbiter:
             if reason:
                 out[i] = (None, reason)
                 continue
-            groups.setdefault((id(pred), tuple(float(v) for v in step.other_state)), []).append(i)
+            other = step.other_state if plain else tuple(float(v) for v in step.other_state)
+            key = (id(pred), other)
+            idx = groups.get(key)
+            if idx is None:
+                groups[key] = [i]
+            else:
+                idx.append(i)
         keyed = list(groups.items())
         results = relative_states_in_prediction_frames(
             [
@@ -296,80 +304,91 @@ class Arbiter:
                 for i in idx:
                     out[i] = (None, f"Frenet projection failed: {type(exc).__name__}")
                 continue
-            for j, i in enumerate(idx):
-                ok = s.shape[1] == 5 and bool(np.isfinite(s[j]).all())
-                out[i] = (s[j], "") if ok else (None, "Frenet projection failed")
+            if s.shape[1] == 5:
+                fin = cast(list[bool], np.isfinite(s).all(axis=1).tolist())
+                for j, i in enumerate(idx):
+                    out[i] = (s[j], "") if fin[j] else (None, "Frenet projection failed")
+            else:
+                for i in idx:
+                    out[i] = (None, "Frenet projection failed")
         return out
+
+    def _negotiation_check(
+        self, nego: Any, step: PairStep, memo: dict[tuple[str, ...], tuple[str, Any]]
+    ) -> tuple[str, Any]:
+        """``(_negotiation_problem, lookup_entries(nego.entries) or None)``, the entry part memoised per
+        entry tuple (many pairs share a union; the check of the ids against the cache is the same)."""
+        try:
+            if int(nego.timestamp_ms) != int(step.timestamp_ms):
+                return f"stale negotiation ({nego.timestamp_ms} ms for step at {step.timestamp_ms} ms)", None
+            ent = nego.entries
+        except (AttributeError, TypeError, ValueError):
+            return "malformed negotiation result", None
+        if type(ent) is tuple and all(type(e) is str for e in ent):
+            got = memo.get(ent)
+            if got is None:
+                reason = _negotiation_problem(nego, step, self.known)  # its timestamp check passed above
+                got = memo[ent] = (reason, None if reason else lookup_entries(ent))
+            return got
+        reason = _negotiation_problem(nego, step, self.known)
+        return reason, (None if reason else lookup_entries(nego.entries))
 
     def _plan_step(
         self,
         step: PairStep,
-        rows: list[np.ndarray],
         cart_row: int,
-        frenet_state: tuple[np.ndarray | None, str],
-        entries_memo: dict[int, Any] | None = None,
-    ) -> dict[str, _Plan]:
-        """Entry sets of the three monitors, and the Frenet state (``frenet_state``: the state or why
-        there is none, from :meth:`_frenet_states`) appended to ``rows``."""
-        plans = {"full": _Plan(state_row=cart_row, entries=(FULL,))}
-        pred = step.prediction
-        frenet_row = -1
-        state, pred_reason = frenet_state
-        if state is not None:
-            frenet_row = len(rows)
-            rows.append(state)
+        frenet_row: int,
+        pred_reason: str,
+        entries_memo: dict[int, Any],
+        nego_memo: dict[tuple[str, ...], tuple[str, Any]],
+    ) -> tuple[tuple[int, tuple[str, ...], tuple[str, ...]], ...]:
+        """``(state row, entry set, reasons it is degraded)`` of the three monitors, in ``MONITORS``
+        order. ``frenet_row``: the row of the step's Frenet state (-1: none, ``pred_reason`` says
+        why, from :meth:`_frenet_states`)."""
+        full = (cart_row, _FULL_SET, ())
         if pred_reason:
             # docs/DESIGN.md §2: missing prediction → the full BRT (Cartesian state), degraded.
-            pp = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
-            np_ = _Plan(state_row=cart_row, entries=(FULL,), reasons=[pred_reason + " → full BRT"])
-            plans["prediction"], plans["negotiation"] = pp, np_
-            return plans
-        memo = entries_memo
-        got = memo.get(id(pred)) if memo is not None else None
+            fb = (cart_row, _FULL_SET, (pred_reason + " → full BRT",))
+            return (full, fb, fb)
+        pred = step.prediction
+        got = entries_memo.get(id(pred))
         if got is None or got[0] is not pred:
-            got = (pred, lookup_entries(prediction_entries(pred, self.lattice)))
-            if memo is not None:
-                memo[id(pred)] = got
+            got = entries_memo[id(pred)] = (pred, lookup_entries(prediction_entries(pred, self.lattice)))
         pred_entries, frenet = got[1]
-        pp = _Plan(state_row=frenet_row if frenet else cart_row, entries=pred_entries)
-        if getattr(pred, "degraded", ""):
-            pp.reasons.append(f"prediction degraded: {pred.degraded}")
-        plans["prediction"] = pp
+        pred_deg = getattr(pred, "degraded", "")
+        pred_reasons = (f"prediction degraded: {pred_deg}",) if pred_deg else ()
+        pp = (frenet_row if frenet else cart_row, pred_entries, pred_reasons)
 
         nego = step.negotiation
         if nego is None:
             nego_reason = "no negotiation result" + (
                 f" ({step.negotiation_note})" if step.negotiation_note else ""
             )
+            looked = None
         else:
-            nego_reason = _negotiation_problem(nego, step, self.known)
-        if nego_reason:
+            nego_reason, looked = self._negotiation_check(nego, step, nego_memo)
+        if nego_reason or looked is None:  # (no reason means the entries were looked up)
             # docs/DESIGN.md §2: missing/late negotiation → the prediction-based BRT, degraded.
-            plans["negotiation"] = _Plan(
-                state_row=pp.state_row,
-                entries=pred_entries,
-                reasons=list(pp.reasons) + [nego_reason + " → prediction-based BRT"],
+            return (
+                full,
+                pp,
+                (pp[0], pred_entries, pred_reasons + (nego_reason + " → prediction-based BRT",)),
             )
-        else:
-            nego_entries, frenet = lookup_entries(nego.entries)
-            npl = _Plan(state_row=frenet_row if frenet else cart_row, entries=nego_entries)
-            if getattr(nego, "degraded", ""):
-                npl.reasons.append(f"negotiation degraded: {nego.degraded}")
-            if getattr(pred, "degraded", ""):
-                npl.reasons.append(f"prediction degraded: {pred.degraded}")
-            plans["negotiation"] = npl
-        return plans
+        nego_entries, frenet = looked
+        nego_deg = getattr(nego, "degraded", "")
+        reasons = ((f"negotiation degraded: {nego_deg}",) if nego_deg else ()) + pred_reasons
+        return (full, pp, (frenet_row if frenet else cart_row, nego_entries, reasons))
 
     # -- the decision -------------------------------------------------------------------------
     def decide(self, steps: Sequence[PairStep], lookup: LookupFn) -> list[Decision]:
         """Decide every step with one batched lookup; never raises for a bad step or a failed lookup."""
-        rows: list[np.ndarray] = []
-        cart_rows: list[int] = []
-        all_plans: list[dict[str, _Plan] | None] = []
         from nabrt.common.frenet import relative_state_cartesian
 
-        finite = _finite_states(steps)
-        cart = np.zeros((len(steps), 5))
+        n = len(steps)
+        if n == 0:
+            return []
+        finite, plain = _finite_states(steps)
+        cart = np.zeros((n, 5))
         if any(finite):  # one vectorised call for every valid step
             idx = [i for i, f in enumerate(finite) if f]
             cart[idx] = np.asarray(
@@ -379,139 +398,159 @@ class Arbiter:
                 ),
                 dtype=np.float64,
             )
-        valid = [bool(finite[i] and np.isfinite(cart[i]).all()) for i in range(len(steps))]
-        frenet = self._frenet_states(steps, valid)
+        valid = (np.asarray(finite, dtype=bool) & np.isfinite(cart).all(axis=1)).tolist()
+        frenet = self._frenet_states(steps, valid, plain)
+        # state rows: row i < n is step i's Cartesian state, row n + k the k-th Frenet state
+        fren_rows: list[np.ndarray] = []
         entries_memo: dict[int, Any] = {}  # each prediction's entries, once for the pairs sharing it
+        nego_memo: dict[tuple[str, ...], tuple[str, Any]] = {}
+        all_plans: list[tuple[tuple[int, tuple[str, ...], tuple[str, ...]], ...] | None] = []
         for i, step in enumerate(steps):
             if not valid[i]:
                 all_plans.append(None)
-                cart_rows.append(-1)
                 continue
-            cart_rows.append(len(rows))
-            rows.append(cart[i])
-            all_plans.append(self._plan_step(step, rows, cart_rows[-1], frenet[i], entries_memo))
+            state, pred_reason = frenet[i]
+            frenet_row = -1
+            if state is not None:
+                frenet_row = n + len(fren_rows)
+                fren_rows.append(state)
+            all_plans.append(self._plan_step(step, i, frenet_row, pred_reason, entries_memo, nego_memo))
 
         # One lookup: every (state row, entry set) the monitors need, deduplicated.
         set_ids: dict[tuple[str, ...], int] = {}
         q_index: dict[tuple[int, int], int] = {}
         q_rows: list[int] = []
         q_sets: list[int] = []
-        for plans in all_plans:
+        q_step: list[int] = []  # the step whose Cartesian state each query's bound takes (rows are per step)
+        plan_q: list[tuple[int, ...] | None] = []
+        for i, plans in enumerate(all_plans):
             if plans is None:
+                plan_q.append(None)
                 continue
-            for name in MONITORS:
-                p = plans[name]
-                sid = set_ids.setdefault(p.entries, len(set_ids))
-                key = (p.state_row, sid)
-                if key not in q_index:
-                    q_index[key] = len(q_rows)
-                    q_rows.append(p.state_row)
+            qs = []
+            for row, entries, _reasons in plans:
+                sid = set_ids.get(entries)
+                if sid is None:
+                    sid = set_ids[entries] = len(set_ids)
+                key = (row, sid)
+                qi = q_index.get(key)
+                if qi is None:
+                    qi = q_index[key] = len(q_rows)
+                    q_rows.append(row)
                     q_sets.append(sid)
+                    q_step.append(i)
+                qs.append(qi)
+            plan_q.append(tuple(qs))
 
+        nq = len(q_rows)
         values: np.ndarray | None = None
         grads: np.ndarray = np.zeros((0, 5))  # grads, in_grid, used: read only where values is not None
         in_grid: np.ndarray = np.zeros(0, dtype=bool)
         used: np.ndarray = np.zeros(0, dtype=np.int64)
         lookup_error = ""
-        states = np.asarray([rows[r] for r in q_rows], dtype=np.float32).reshape(-1, 5)
-        entry_sets = [e for e, _ in sorted(set_ids.items(), key=lambda kv: kv[1])]
-        if q_rows:
+        all_rows = np.concatenate([cart, np.asarray(fren_rows, dtype=np.float64).reshape(-1, 5)])
+        states = all_rows[np.asarray(q_rows, dtype=np.int64)].astype(np.float32)
+        entry_sets = list(set_ids)  # in id order (insertion order)
+        set_index = np.asarray(q_sets, dtype=np.int32)
+        if nq:
             try:
-                res = lookup(states, entry_sets, np.asarray(q_sets, dtype=np.int32))
+                res = lookup(states, entry_sets, set_index)
                 values = np.asarray(res.values, dtype=np.float64).reshape(-1)
                 grads = np.asarray(res.gradients, dtype=np.float64).reshape(-1, 5)
                 in_grid = np.asarray(res.in_grid, dtype=bool).reshape(-1)
                 used = np.asarray(res.entry_used, dtype=np.int64).reshape(-1)
-                n = len(q_rows)
                 if (
-                    values.shape != (n,)
-                    or grads.shape != (n, 5)
-                    or in_grid.shape != (n,)
-                    or used.shape != (n,)
+                    values.shape != (nq,)
+                    or grads.shape != (nq, 5)
+                    or in_grid.shape != (nq,)
+                    or used.shape != (nq,)
                 ):
                     raise ValueError("lookup reply has the wrong shape")
             except Exception as exc:
                 lookup_error = f"lookup failed: {type(exc).__name__}: {exc}"[:200]
                 values = None
 
-        outside_ok = np.zeros(len(q_rows), dtype=bool)
-        controls = np.zeros((len(q_rows), 2), dtype=np.float64)
-        if values is not None and len(q_rows):
+        outside_ok = np.zeros(nq, dtype=bool)
+        controls = np.zeros((nq, 2), dtype=np.float64)
+        if values is not None and nq:
             # The bound is physical: always the Cartesian state of the pair (docs/DESIGN.md §2), with the
-            # human's acceleration capped by the top of the entries the monitor looked up.
-            cart_of_query = np.zeros((len(q_rows), 5), dtype=np.float64)
-            set_a_max = np.array([self._a_h_max(e) for e in entry_sets], dtype=np.float64)
-            a_h_max = set_a_max[np.asarray(q_sets, dtype=np.int64)]
-            owner = {}
-            for i, plans in enumerate(all_plans):
-                if plans is None:
-                    continue
-                for name in MONITORS:
-                    owner[q_index[(plans[name].state_row, set_ids[plans[name].entries])]] = cart_rows[i]
-            for qi, cr in owner.items():
-                cart_of_query[qi] = rows[cr]
+            # human's acceleration capped by the top of the entries the monitor looked up. It is read
+            # only for the queries outside the grid, so only those are bounded (row by row, the same).
+            out_rows = np.flatnonzero(~in_grid)
+            if out_rows.size:
+                set_a_max = np.array([self._a_h_max(e) for e in entry_sets], dtype=np.float64)
+                a_h_max = set_a_max[set_index[out_rows]]
+                cart_of_query = cart[np.asarray(q_step, dtype=np.int64)[out_rows]]
+                try:
+                    got = np.asarray(
+                        self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool
+                    ).reshape(-1)
+                    if got.shape == (out_rows.size,):
+                        outside_ok[out_rows] = got
+                except Exception:
+                    pass  # never proven: outside the grid is a breach
+            # the control is read only for in-grid queries with a finite value (row by row, the same)
             try:
-                outside_ok = np.asarray(
-                    self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool
-                ).reshape(-1)
-                if outside_ok.shape != (len(q_rows),):
-                    outside_ok = np.zeros(len(q_rows), dtype=bool)
-            except Exception:
-                outside_ok = np.zeros(len(q_rows), dtype=bool)
-            try:
-                ok = np.isfinite(grads).all(axis=1)
-                c = np.zeros((len(q_rows), 2))
+                ok = in_grid & np.isfinite(grads).all(axis=1)
+                c = np.zeros((nq, 2))
                 if ok.any():
                     c[ok] = np.asarray(
                         self._control(states[ok].astype(np.float64), grads[ok], self.cfg), dtype=np.float64
                     ).reshape(-1, 2)
                 controls = np.where(np.isfinite(c), c, 0.0)
             except Exception:
-                controls = np.zeros((len(q_rows), 2))
+                controls = np.zeros((nq, 2))
 
         out: list[Decision] = []
-        for step, plans in zip(steps, all_plans):
-            if plans is None:
-                invalid = tuple(
-                    MonitorDecision(
-                        m, NO_LOOKUP_VALUE, True, (), True, "invalid state (non-finite input)", (0.0, 0.0)
+        if values is None:
+            fail = lookup_error or "no lookup"
+            for step, plans in zip(steps, all_plans):
+                if plans is None:
+                    out.append(Decision(step, _INVALID_STATE))
+                    continue
+                out.append(
+                    Decision(
+                        step,
+                        tuple(
+                            MonitorDecision(
+                                name,
+                                NO_LOOKUP_VALUE,
+                                True,
+                                entries,
+                                True,
+                                "; ".join(reasons + (fail,)),
+                                (0.0, 0.0),
+                            )
+                            for name, (_row, entries, reasons) in zip(MONITORS, plans)
+                        ),
                     )
-                    for m in MONITORS
                 )
-                out.append(Decision(step, invalid))
+            return out
+        vals = values.tolist()
+        grid = in_grid.tolist()
+        outside = outside_ok.tolist()
+        ctrl = controls.tolist()
+        usedl = used.tolist()
+        isfinite = math.isfinite
+        for step, plans, step_q in zip(steps, all_plans, plan_q):
+            if plans is None or step_q is None:
+                out.append(Decision(step, _INVALID_STATE))
                 continue
             mons: list[MonitorDecision] = []
-            for name in MONITORS:
-                p = plans[name]
-                qi = q_index[(p.state_row, set_ids[p.entries])]
-                reasons = list(p.reasons)
-                if values is None:
-                    mons.append(
-                        MonitorDecision(
-                            name,
-                            NO_LOOKUP_VALUE,
-                            True,
-                            p.entries,
-                            True,
-                            "; ".join(reasons + [lookup_error or "no lookup"]),
-                            (0.0, 0.0),
-                        )
-                    )
-                    continue
-                v = float(values[qi])
-                control = (float(controls[qi, 0]), float(controls[qi, 1]))
-                u = int(used[qi])
-                entries_used = (p.entries[u],) if 0 <= u < len(p.entries) else p.entries
-                if not bool(in_grid[qi]):
-                    if bool(outside_ok[qi]):
+            for name, (_row, entries, reasons), qi in zip(MONITORS, plans, step_q):
+                v = vals[qi]
+                u = usedl[qi]
+                entries_used = (entries[u],) if 0 <= u < len(entries) else entries
+                if not grid[qi]:
+                    if outside[qi]:
                         mons.append(
                             MonitorDecision(
                                 name,
-                                v if math.isfinite(v) else NO_LOOKUP_VALUE,
+                                v if isfinite(v) else NO_LOOKUP_VALUE,
                                 False,
                                 entries_used,
                                 bool(reasons),
-                                "; ".join(reasons + ["outside grid, proven safe by the distance bound"]),
+                                "; ".join(reasons + ("outside grid, proven safe by the distance bound",)),
                                 (0.0, 0.0),
                             )
                         )
@@ -519,16 +558,16 @@ class Arbiter:
                         mons.append(
                             MonitorDecision(
                                 name,
-                                v if math.isfinite(v) else NO_LOOKUP_VALUE,
+                                v if isfinite(v) else NO_LOOKUP_VALUE,
                                 True,
                                 entries_used,
                                 True,
-                                "; ".join(reasons + ["outside grid"]),
+                                "; ".join(reasons + ("outside grid",)),
                                 (0.0, 0.0),
                             )
                         )
                     continue
-                if not math.isfinite(v):
+                if not isfinite(v):
                     mons.append(
                         MonitorDecision(
                             name,
@@ -536,14 +575,15 @@ class Arbiter:
                             True,
                             entries_used,
                             True,
-                            "; ".join(reasons + ["invalid lookup value"]),
+                            "; ".join(reasons + ("invalid lookup value",)),
                             (0.0, 0.0),
                         )
                     )
                     continue
+                cq = ctrl[qi]
                 mons.append(
                     MonitorDecision(
-                        name, v, v < 0.0, entries_used, bool(reasons), "; ".join(reasons), control
+                        name, v, v < 0.0, entries_used, bool(reasons), "; ".join(reasons), (cq[0], cq[1])
                     )
                 )
             out.append(Decision(step, tuple(mons)))
