@@ -535,6 +535,54 @@ def frame_games(
     off_y = np.concatenate([o_ry.reshape(-1), o_hy.reshape(-1)])
     hx, hy = (hx - o_hx).astype(f32), (hy - o_hy).astype(f32)
     rx, ry = (rx - o_rx).astype(f32), (ry - o_ry).astype(f32)
+    box32 = None
+    if box is not None:
+        uh, ur = np.asarray(box[0]), np.asarray(box[1])
+        box32 = (
+            np.ascontiguousarray(uh.real, f32),
+            np.ascontiguousarray(uh.imag, f32),
+            np.ascontiguousarray(ur.real, f32),
+            np.ascontiguousarray(ur.imag, f32),
+            box[2],
+            box[3],
+            box[4],
+        )
+    return frame_games_f32(
+        hx, hy, rx, ry, off_x, off_y, own_h, own_r, pair_human, pair_ego, th_h, th_r, prox_radius_m,
+        collision_radius_m, extra_h, extra_r, conflict, box32,
+    )  # fmt: skip
+
+
+def frame_games_f32(
+    hx: np.ndarray,
+    hy: np.ndarray,
+    rx: np.ndarray,
+    ry: np.ndarray,
+    off_x: np.ndarray,
+    off_y: np.ndarray,
+    own_h: np.ndarray,
+    own_r: np.ndarray,
+    pair_human: np.ndarray,
+    pair_ego: np.ndarray,
+    th_h: np.ndarray,
+    th_r: np.ndarray,
+    prox_radius_m: float,
+    collision_radius_m: float,
+    extra_h: np.ndarray | None = None,
+    extra_r: np.ndarray | None = None,
+    conflict: tuple[np.ndarray, np.ndarray, np.ndarray, float, float] | None = None,
+    box: tuple[Any, ...] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`frame_games` on positions already made relative: ``hx, hy`` (H, N+1, K) and ``rx, ry``
+    (E, N+1, M+1) float32, each car's positions less its origin, the origins in ``off_x, off_y``
+    (float64, the E egos' first, then the H humans'); ``box``: (uhx, uhy (H, N+1, K), urx, ury
+    (E, N+1, M+1) float32 unit headings, car_length_m, car_width_m, box_gap_m) or None."""
+    if not _HAVE_NUMBA:
+        raise RuntimeError("the compiled negotiation kernel needs numba")
+    f64, f32 = np.float64, np.float32
+    hx, hy, rx, ry = (np.ascontiguousarray(a, f32) for a in (hx, hy, rx, ry))
+    if hx.ndim != 3 or rx.ndim != 3:
+        raise ValueError(f"position arrays must be 3-D, got human {hx.shape}, robot {rx.shape}")
     H, n1, K = hx.shape
     E, n1r, M1 = rx.shape
     if hy.shape != hx.shape or ry.shape != rx.shape or n1r != n1 or M1 < 2:
@@ -546,6 +594,10 @@ def frame_games(
     P = ph.shape[0]
     if pe.shape != (P,) or (P and (ph.min() < 0 or ph.max() >= H or pe.min() < 0 or pe.max() >= E)):
         raise ValueError("pair indices out of range")
+    off_x = np.ascontiguousarray(off_x, f64).reshape(-1)
+    off_y = np.ascontiguousarray(off_y, f64).reshape(-1)
+    if off_x.shape != (E + H,) or off_y.shape != (E + H,):
+        raise ValueError(f"origins {off_x.shape}/{off_y.shape} do not fit {E} egos and {H} humans")
     own_h = np.ascontiguousarray(own_h, f64).reshape(H, K)
     own_r = np.ascontiguousarray(own_r, f64).reshape(E, M1 - 1)
     ex_h = np.zeros((P, K)) if extra_h is None else np.ascontiguousarray(extra_h, f64).reshape(P, K)
@@ -566,12 +618,15 @@ def frame_games(
         urx = ury = np.zeros((1, 1, 1), f32)
         box_p = np.array([0.0, 1.0, 1.0, 1.0])
     else:
-        uh, ur = np.asarray(box[0]), np.asarray(box[1])
-        if uh.shape != (H, n1, K) or ur.shape != (E, n1, M1):
-            raise ValueError(f"heading arrays {uh.shape}, {ur.shape} do not fit the positions")
-        uhx, uhy = np.ascontiguousarray(uh.real, f32), np.ascontiguousarray(uh.imag, f32)
-        urx, ury = np.ascontiguousarray(ur.real, f32), np.ascontiguousarray(ur.imag, f32)
-        box_p = np.array([1.0, float(box[2]), float(box[3]), float(box[4])])
+        uhx, uhy, urx, ury = (np.ascontiguousarray(a, f32) for a in box[:4])
+        if (
+            uhx.shape != (H, n1, K)
+            or uhy.shape != uhx.shape
+            or urx.shape != (E, n1, M1)
+            or ury.shape != urx.shape
+        ):
+            raise ValueError(f"heading arrays {uhx.shape}, {urx.shape} do not fit the positions")
+        box_p = np.array([1.0, float(box[4]), float(box[5]), float(box[6])])
         if not (box_p[1:] > 0).all():
             raise ValueError(f"car length, width and box gap must be > 0, got {box_p[1:]}")
     R2 = float(prox_radius_m) ** 2
@@ -691,10 +746,13 @@ def _cabs(re, im):  # pragma: no cover - compiled
 
 
 @_jit()
-def _place(s, c, s0, xp, fre, fim, ox, oy, oi, s_abs):  # pragma: no cover - compiled
+def _place(s, c, s0, xp, fre, fim, ox, oy, oi, s_abs, relative, bounds):  # pragma: no cover - compiled
     """Car ``c``'s rollouts ``s[:, c, :]`` (time-major, from its start) moved to ``s0`` along the
-    path ``(xp, fre + 1j fim)`` (``Polyline._extended``): ``s_abs`` (N+1, K) = ``s[:, c] + s0``, and
-    ``ox[oi, :, :K]``, ``oy[oi, :, :K]`` = ``Polyline.positions_complex(s_abs)``, bit for bit."""
+    path ``(xp, fre + 1j fim)`` (``Polyline._extended``): ``s_abs`` (N+1, K) = ``s[:, c] + s0``;
+    ``ox[oi, :, :K]``, ``oy[oi, :, :K]`` = ``Polyline.positions_complex(s_abs)`` bit for bit, less
+    the first position (rollout 0 at time 0) when ``relative`` (then in the arrays' dtype: a
+    float32 array gets ``(x - x0).astype(float32)``); ``bounds[oi, n]`` = (min x, max x, min y,
+    max y) over the rollouts at time n, absolute, float64. Returns the first position."""
     n1 = s.shape[0]
     K = s.shape[2]
     L = xp.shape[0]
@@ -705,15 +763,37 @@ def _place(s, c, s0, xp, fre, fim, ox, oy, oi, s_abs):  # pragma: no cover - com
     zr = np.empty(n1)
     zi = np.empty(n1)
     jj = np.zeros(1, np.int64)
+    o_x = 0.0
+    o_y = 0.0
     for k in range(K):
         for n in range(n1):
             x = s[n, c, k] + s0
             s_abs[n, k] = x
             q[n] = x
         _interp_seq(q, n1, xp, fre, fim, sre, sim, zr, zi, jj)
+        if k == 0:
+            if relative:
+                o_x = zr[0]
+                o_y = zi[0]
+            for n in range(n1):
+                bounds[oi, n, 0] = zr[n]
+                bounds[oi, n, 1] = zr[n]
+                bounds[oi, n, 2] = zi[n]
+                bounds[oi, n, 3] = zi[n]
         for n in range(n1):
-            ox[oi, n, k] = zr[n]
-            oy[oi, n, k] = zi[n]
+            x = zr[n]
+            y = zi[n]
+            if x < bounds[oi, n, 0]:
+                bounds[oi, n, 0] = x
+            if x > bounds[oi, n, 1]:
+                bounds[oi, n, 1] = x
+            if y < bounds[oi, n, 2]:
+                bounds[oi, n, 2] = y
+            if y > bounds[oi, n, 3]:
+                bounds[oi, n, 3] = y
+            ox[oi, n, k] = x - o_x
+            oy[oi, n, k] = y - o_y
+    return o_x, o_y
 
 
 @_jit()
@@ -762,6 +842,56 @@ def _headings(s_abs, rows, xp, fre, fim, u, ui, col0):  # pragma: no cover - com
                 u[ui, at[i], col0 + k] = 1.0 + 0j
 
 
+@_jit()
+def _headings_split(s_abs, rows, xp, fre, fim, ux, uy, ui, col0):  # pragma: no cover - compiled
+    """:func:`_headings` into separate x and y arrays (of any float dtype: cast from float64) -
+    ``u[ui, n, col0 + k]`` = ``rewards.path_headings(path, s_abs)[n, k]`` at the times ``rows[n]``
+    (the chord from s - 1 to s + 1 over its np.abs; a chord under 1e-9 m: +x), ``1`` elsewhere;
+    the quotient as numpy's complex division by ``abs + 0j`` (Smith's: times 1 / abs)."""
+    n1, K = s_abs.shape
+    L = xp.shape[0]
+    sre = np.empty(L - 1)
+    sim = np.empty(L - 1)
+    _slopes(xp, fre, fim, sre, sim)
+    at = np.empty(n1, np.int64)
+    nq = 0
+    for n in range(n1):
+        if rows[n]:
+            at[nq] = n
+            nq += 1
+        else:
+            for k in range(K):
+                ux[ui, n, col0 + k] = 1.0
+                uy[ui, n, col0 + k] = 0.0
+    qp = np.empty(nq)
+    qm = np.empty(nq)
+    pre = np.empty(nq)
+    pim = np.empty(nq)
+    mre = np.empty(nq)
+    mim = np.empty(nq)
+    jp = np.zeros(1, np.int64)
+    jm = np.zeros(1, np.int64)
+    for k in range(K):
+        for i in range(nq):
+            x = s_abs[at[i], k]
+            qp[i] = x + 1.0
+            qm[i] = x - 1.0
+        _interp_seq(qp, nq, xp, fre, fim, sre, sim, pre, pim, jp)
+        _interp_seq(qm, nq, xp, fre, fim, sre, sim, mre, mim, jm)
+        for i in range(nq):
+            dre = pre[i] - mre[i]
+            dim = pim[i] - mim[i]
+            mag = _cabs(dre, dim)
+            if mag > 1e-9:
+                rat = 0.0 / mag
+                scl = 1.0 / (mag + 0.0 * rat)
+                ux[ui, at[i], col0 + k] = (dre + dim * rat) * scl
+                uy[ui, at[i], col0 + k] = (dim - dre * rat) * scl
+            else:
+                ux[ui, at[i], col0 + k] = 1.0
+                uy[ui, at[i], col0 + k] = 0.0
+
+
 _HEADINGS_EXACT: bool | None = None
 
 
@@ -803,21 +933,33 @@ def place(
     out_y: np.ndarray,
     index: int,
     s_abs: np.ndarray,
-) -> None:
+    relative: bool = False,
+    bounds: np.ndarray | None = None,
+) -> tuple[float, float]:
     """Positions of car ``car``'s rollouts ``s_tm`` (N+1, C, K) from arc length ``s0`` along
-    ``path`` (a ``game.Polyline``) into ``out_x[index, :, :K]``, ``out_y[index, :, :K]`` (float64);
-    ``s_abs`` (N+1, K) gets the absolute arc lengths. Bit for bit ``path.positions_complex``."""
+    ``path`` (a ``game.Polyline``) into ``out_x[index, :, :K]``, ``out_y[index, :, :K]``;
+    ``s_abs`` (N+1, K) gets the absolute arc lengths. Bit for bit ``path.positions_complex``;
+    ``relative``: less the first position (returned), cast to the outputs' dtype; ``bounds``
+    (any, N+1, 4): at ``index`` the absolute (min x, max x, min y, max y) per time."""
     xp, fre, fim = _path_parts(path)
-    _place(s_tm, int(car), float(s0), xp, fre, fim, out_x, out_y, int(index), s_abs)
+    if bounds is None:
+        bounds = np.empty((index + 1, s_tm.shape[0], 4))
+    o = _place(
+        s_tm, int(car), float(s0), xp, fre, fim, out_x, out_y, int(index), s_abs, bool(relative), bounds
+    )
+    return float(o[0]), float(o[1])
 
 
-def headings(
-    s_abs: np.ndarray, rows: np.ndarray, path: Any, out: np.ndarray, index: int, col0: int = 0
-) -> None:
+def headings(s_abs: np.ndarray, rows: np.ndarray, path: Any, out: Any, index: int, col0: int = 0) -> None:
     """``out[index, :, col0:col0 + K]`` = unit headings along ``path`` at ``s_abs`` (N+1, K) at the
-    times ``rows`` (bool (N+1,)), ``1`` elsewhere: ``rewards.path_headings`` bit for bit."""
+    times ``rows`` (bool (N+1,)), ``1`` elsewhere: ``rewards.path_headings`` bit for bit. ``out``:
+    a complex array, or a pair (x, y) of real ones (float32: the values cast)."""
     xp, fre, fim = _path_parts(path)
-    _headings(s_abs, np.ascontiguousarray(rows, np.bool_), xp, fre, fim, out, int(index), int(col0))
+    r = np.ascontiguousarray(rows, np.bool_)
+    if isinstance(out, tuple):
+        _headings_split(s_abs, r, xp, fre, fim, out[0], out[1], int(index), int(col0))
+    else:
+        _headings(s_abs, r, xp, fre, fim, out, int(index), int(col0))
 
 
 def _path_parts(path: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -392,35 +392,56 @@ class NegotiationModel:
         s_h = s_h.reshape(n1, H, K)
         s_r = s_r.reshape(n1, E, M)
         use_box = self._uses_box()
-        hx = np.empty((H, n1, K))
-        hy = np.empty((H, n1, K))
+        # positions along the paths as the kernel takes them: float32, each car's less its first
+        # position (rollout 0 at time 0; the origins float64), and per time the sets' boxes
+        f32 = np.float32
+        hx = np.empty((H, n1, K), f32)
+        hy = np.empty((H, n1, K), f32)
+        hb = np.empty((H, n1, 4))
+        off_x = np.empty(E + H)  # the egos' origins first, then the humans'
+        off_y = np.empty(E + H)
         s_abs_h = np.empty((H, n1, K))
         for i, (_, path_h, s0_h, _) in enumerate(humans):  # s_h[:, i] + s0 and its positions
-            nego_kernel.place(s_h, i, s0_h, path_h, hx, hy, i, s_abs_h[i])
-        rx = np.empty((E, n1, M + 1))
-        ry = np.empty((E, n1, M + 1))
+            off_x[E + i], off_y[E + i] = nego_kernel.place(
+                s_h, i, s0_h, path_h, hx, hy, i, s_abs_h[i], relative=True, bounds=hb
+            )
+        rx = np.empty((E, n1, M + 1), f32)
+        ry = np.empty((E, n1, M + 1), f32)
+        rb = np.empty((E, n1, 4))
         s_abs_r = np.empty((E, n1, M))
         for i, (plan_path, ro_plan) in enumerate(egos):  # the robot set, and the plan as column M
-            nego_kernel.place(s_r, i, float(ro_plan.s[0, 0]), plan_path, rx, ry, i, s_abs_r[i])
-            rx[i, :, M], ry[i, :, M] = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
-        u_h = u_r = None
+            o = nego_kernel.place(
+                s_r, i, float(ro_plan.s[0, 0]), plan_path, rx, ry, i, s_abs_r[i], relative=True, bounds=rb
+            )
+            off_x[i], off_y[i] = o
+            px, py = ro_plan.xy[0, :, 0], ro_plan.xy[0, :, 1]
+            rx[i, :, M], ry[i, :, M] = px - o[0], py - o[1]
+            np.minimum(rb[i, :, 0], px, out=rb[i, :, 0])
+            np.maximum(rb[i, :, 1], px, out=rb[i, :, 1])
+            np.minimum(rb[i, :, 2], py, out=rb[i, :, 2])
+            np.maximum(rb[i, :, 3], py, out=rb[i, :, 3])
+        box = None
         if use_box:  # unit headings along the paths (rewards.path_headings), plan as column M
-            need_h, need_r = self._box_times(hx, hy, rx, ry, ok)
-            u_h = np.empty((H, n1, K), np.complex128)
-            u_r = np.empty((E, n1, M + 1), np.complex128)
+            need_h, need_r = self._box_times(hb, rb, ok)
+            uh = (np.empty((H, n1, K), f32), np.empty((H, n1, K), f32))
+            ur = (np.empty((E, n1, M + 1), f32), np.empty((E, n1, M + 1), f32))
             if nego_kernel.headings_exact():
                 every = np.ones(n1, np.bool_)
                 for i, (_, path_h, _, _) in enumerate(humans):
-                    nego_kernel.headings(s_abs_h[i], need_h[i], path_h, u_h, i)
+                    nego_kernel.headings(s_abs_h[i], need_h[i], path_h, uh, i)
                 for i, (plan_path, ro_plan) in enumerate(egos):
-                    nego_kernel.headings(s_abs_r[i], need_r[i], plan_path, u_r, i)
-                    nego_kernel.headings(ro_plan.s[0][:, None], every, plan_path, u_r, i, M)
+                    nego_kernel.headings(s_abs_r[i], need_r[i], plan_path, ur, i)
+                    nego_kernel.headings(ro_plan.s[0][:, None], every, plan_path, ur, i, M)
             else:
+                u = np.empty((n1, M + 1), np.complex128)
                 for i, (_, path_h, _, _) in enumerate(humans):
-                    _headings_at(u_h[i], path_h, s_abs_h[i], need_h[i])
+                    _headings_at(u[:, :K], path_h, s_abs_h[i], need_h[i])
+                    uh[0][i], uh[1][i] = u[:, :K].real, u[:, :K].imag
                 for i, (plan_path, ro_plan) in enumerate(egos):
-                    _headings_at(u_r[i, :, :M], plan_path, s_abs_r[i], need_r[i])
-                    u_r[i, :, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
+                    _headings_at(u[:, :M], plan_path, s_abs_r[i], need_r[i])
+                    u[:, M] = _rewards.path_headings(plan_path, ro_plan.s[0])
+                    ur[0][i], ur[1][i] = u.real, u.imag
+            box = (*uh, *ur, float(w.car_length_m), float(w.car_width_m), float(w.box_gap_m))
         conflict = None
         if self._uses_conflict():
             v_h, v_r = v_h.reshape(n1, H, K), v_r.reshape(n1, E, M)
@@ -447,17 +468,16 @@ class NegotiationModel:
                     flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
                     t_h[j], t_r[j] = ct[0], ct[1]
             conflict = (flags, t_h, t_r, float(w.conflict_tau_s), self.horizon_s)
-        box = None
-        if u_h is not None and u_r is not None:  # unit headings along the paths, plan as column M
-            box = (u_h, u_r, float(w.car_length_m), float(w.car_width_m), float(w.box_gap_m))
         ti = [FEATURES.index(f) if f in FEATURES else -1 for f in nego_kernel.INTERACTION_FEATURES]
         # the robot's weights seen from the human's side: its takes_way weighs the human's gives_way
         tr_i = ti[:3] + [ti[4], ti[3]] + ti[5:]
-        q_f, q_l, br = nego_kernel.frame_games(
+        q_f, q_l, br = nego_kernel.frame_games_f32(
             hx,
             hy,
             rx,
             ry,
+            off_x,
+            off_y,
             own_h,
             own_r,
             np.array([o[1] for o in ok]),
@@ -476,28 +496,24 @@ class NegotiationModel:
         return results
 
     def _box_times(
-        self,
-        hx: np.ndarray,
-        hy: np.ndarray,
-        rx: np.ndarray,
-        ry: np.ndarray,
-        ok: Sequence[tuple[int, int, int]],
+        self, hb: np.ndarray, rb: np.ndarray, ok: Sequence[tuple[int, int, int]]
     ) -> tuple[np.ndarray, np.ndarray]:
         """(H, N+1) and (E, N+1): the times at which some pair of each car may add a box term. The
         kernel skips a time at which the two sets' boxes are more than L + G apart along x or y
         (and never reads the headings there); this is that test in float64 with 1 m to spare for
-        the kernel's float32 coordinates, so a time it is False at is one the kernel skips."""
+        the kernel's float32 coordinates, so a time it is False at is one the kernel skips.
+        ``hb`` (H, N+1, 4), ``rb`` (E, N+1, 4): each set's (min x, max x, min y, max y) per time."""
         w = self.weights
         reach = float(w.car_length_m) + float(w.box_gap_m) + 1.0
         ph = np.array([o[1] for o in ok], np.int64)
         pe = np.array([o[2] for o in ok], np.int64)
-        hx0, hx1, hy0, hy1 = hx.min(axis=2), hx.max(axis=2), hy.min(axis=2), hy.max(axis=2)
-        rx0, rx1, ry0, ry1 = rx.min(axis=2), rx.max(axis=2), ry.min(axis=2), ry.max(axis=2)
+        hx0, hx1, hy0, hy1 = hb[..., 0], hb[..., 1], hb[..., 2], hb[..., 3]
+        rx0, rx1, ry0, ry1 = rb[..., 0], rb[..., 1], rb[..., 2], rb[..., 3]
         gx = np.maximum(rx0[pe] - hx1[ph], hx0[ph] - rx1[pe])
         gy = np.maximum(ry0[pe] - hy1[ph], hy0[ph] - ry1[pe])
         act = ~((gx > reach) | (gy > reach))  # NaN: needed
-        need_h = np.zeros(hx.shape[:2], bool)
-        need_r = np.zeros(rx.shape[:2], bool)
+        need_h = np.zeros(hb.shape[:2], bool)
+        need_r = np.zeros(rb.shape[:2], bool)
         np.logical_or.at(need_h, ph, act)
         np.logical_or.at(need_r, pe, act)
         return need_h, need_r
