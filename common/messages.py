@@ -221,12 +221,30 @@ _IDS_SEEN: set[str] = set()
 _IDS_SEEN_MAX = 100_000
 
 
+def _items_fast(item: _Kind) -> Any:
+    """For a sequence of scalars: ``f(items) -> bool``, true when every item passes its kind's hot
+    path unchanged (``py`` and ``dec`` would return each item itself), so the sequence can be kept
+    as it is; ``None`` for other kinds (checked item by item)."""
+    t = type(item)
+    if t is _Str and isinstance(item, _Str) and item.choices is None and not item.ident:
+        s_lo, s_hi = item.min_len, item.max_len
+        return lambda v: all(type(x) is str and s_lo <= len(x) <= s_hi for x in v)
+    if t is _Float and isinstance(item, _Float):
+        f_lo, f_hi = item.lo, item.hi
+        return lambda v: all(type(x) is float and x - x == 0.0 and f_lo <= x <= f_hi for x in v)
+    if t is _Int and isinstance(item, _Int):
+        i_lo, i_hi = item.lo, item.hi
+        return lambda v: all(type(x) is int and i_lo <= x <= i_hi for x in v)
+    return None
+
+
 class _Seq(_Kind):
     """A tuple of items of one kind (on the wire, a msgpack array)."""
 
     def __init__(self, item: _Kind, max_len: int = MAX_LIST, min_len: int = 0) -> None:
         self.item, self.max_len, self.min_len = item, max_len, min_len
         self._plain = type(item).enc is _Kind.enc  # items encode as themselves: enc is list(v)
+        self._fast = _items_fast(item)  # every item on its kind's hot path (kept as it is), or None
 
     def _check_len(self, v: Any, where: _Where) -> None:
         if not isinstance(v, (list, tuple)):
@@ -235,6 +253,9 @@ class _Seq(_Kind):
             raise MessageError(f"{_w(where)}: {len(v)} items, allowed [{self.min_len}, {self.max_len}]")
 
     def py(self, v: Any, where: _Where) -> tuple:
+        fast = self._fast
+        if fast is not None and type(v) is tuple and self.min_len <= len(v) <= self.max_len and fast(v):
+            return v  # hot path: each item is what its kind's py returns for it (the same objects)
         if isinstance(v, np.ndarray):
             v = v.tolist()
         self._check_len(v, where)
@@ -255,6 +276,9 @@ class _Seq(_Kind):
         return [self.item.enc(x) for x in v]
 
     def dec(self, v: Any, where: _Where) -> tuple:
+        fast = self._fast
+        if fast is not None and type(v) is list and self.min_len <= len(v) <= self.max_len and fast(v):
+            return tuple(v)  # hot path: each item is what its kind's dec returns for it
         self._check_len(v, where)
         return tuple([self.item.dec(x, (where, i)) for i, x in enumerate(v)])
 
@@ -425,6 +449,34 @@ class _Array(_Kind):
         return self._check(a, where)
 
 
+def _inline_hot_path(kind: _Kind, k: int, ns: dict[str, Any]) -> str:
+    """The hot-path test of ``kind.py`` as an expression over ``v`` (constants put in ``ns`` under
+    names suffixed ``k``): true exactly where ``py`` would return ``v`` itself; '' for kinds whose
+    ``py`` is always called."""
+    t = type(kind)
+    if t is _Int and isinstance(kind, _Int):
+        ns[f"L{k}"], ns[f"H{k}"] = kind.lo, kind.hi
+        return f"type(v) is int and L{k} <= v <= H{k}"
+    if t is _Float and isinstance(kind, _Float):
+        ns[f"L{k}"], ns[f"H{k}"] = kind.lo, kind.hi
+        return f"type(v) is float and v - v == 0.0 and L{k} <= v <= H{k}"
+    if t is _Bool:
+        return "v is True or v is False"
+    if t is _Str and isinstance(kind, _Str):
+        ns[f"L{k}"], ns[f"H{k}"] = kind.min_len, kind.max_len
+        cond = f"type(v) is str and L{k} <= len(v) <= H{k}"
+        if kind.choices is not None:
+            ns[f"C{k}"] = frozenset(kind.choices)
+            return cond + f" and v in C{k}"
+        if kind.ident:
+            return cond + " and v in _IDS_SEEN"
+        return cond
+    if t is _Seq and isinstance(kind, _Seq) and kind._fast is not None:
+        ns[f"L{k}"], ns[f"H{k}"], ns[f"F{k}"] = kind.min_len, kind.max_len, kind._fast
+        return f"type(v) is tuple and L{k} <= len(v) <= H{k} and F{k}(v)"
+    return ""
+
+
 # --------------------------------------------------------------------------------------
 # Message base
 
@@ -470,6 +522,7 @@ class Message:
     VERSION: ClassVar[int] = 1
     _kinds: ClassVar[dict[str, _Kind]]
     _py_plan: ClassVar[tuple[tuple[str, Any, Any], ...]]  # per class, made on first use (_make_plans)
+    _py_init: ClassVar[Any]  # per class, made on first use (_make_py_init)
     _dec_plan: ClassVar[tuple[tuple[str, Any], ...]]
 
     def __init_subclass__(cls, **kw: Any) -> None:
@@ -479,13 +532,36 @@ class Message:
             _REGISTRY[cls.TYPE] = cls
 
     def __post_init__(self) -> None:
-        d = self.__dict__  # frozen dataclass without slots: normalise in place (hot path)
-        plan = type(self).__dict__.get("_py_plan")
-        if plan is None:
-            plan = self._make_plans()[0]
-        for name, py, where in plan:
-            d[name] = py(d[name], where)  # the error path is formatted only when raised
+        init = type(self).__dict__.get("_py_init")
+        if init is None:
+            init = type(self)._make_py_init()
+        init(self.__dict__)  # frozen dataclass without slots: normalise in place (hot path)
         self._validate()
+
+    @classmethod
+    def _make_py_init(cls) -> Any:
+        """Per class, once: a function that normalises the fields in place, ``d[name] =
+        kind.py(d[name], where)`` for each, except that a value on its kind's hot path (one that
+        ``py`` returns as it is: an exact int, float, bool or str in range, a tuple of such) is
+        recognised inline and left alone, without the call (building messages is hot)."""
+        tag = cls.TYPE
+        ns: dict[str, Any] = {"_IDS_SEEN": _IDS_SEEN}
+        lines = ["def _py_init(d):"]
+        for k, (name, kind) in enumerate(cls._kinds.items()):
+            ns[f"P{k}"], ns[f"W{k}"] = kind.py, (tag, name)
+            cond = _inline_hot_path(kind, k, ns)
+            lines.append(f"    v = d[{name!r}]")
+            if cond:
+                lines.append(f"    if not ({cond}):")
+                lines.append(f"        d[{name!r}] = P{k}(v, W{k})")
+            else:
+                lines.append(f"    d[{name!r}] = P{k}(v, W{k})")
+        if len(lines) == 1:
+            lines.append("    pass")
+        exec("\n".join(lines), ns)  # the source is generated from the class's own field kinds only
+        init = ns["_py_init"]
+        cls._py_init = init
+        return init
 
     @classmethod
     def _make_plans(cls) -> tuple[tuple, tuple]:
@@ -607,6 +683,10 @@ _FLOATS = ("f4", "f8")
 
 
 def _same_rows(where: str, **arrays: np.ndarray) -> int:
+    vals = iter(arrays.values())
+    n = next(vals).shape[0]
+    if all(a.shape[0] == n for a in vals):  # hot path
+        return n
     rows = {name: a.shape[0] for name, a in arrays.items()}
     if len(set(rows.values())) > 1:
         raise MessageError(f"{_w(where)}: row counts differ: {rows}")
