@@ -71,3 +71,47 @@ def test_headings_along_a_path_are_path_headings_bit_for_bit() -> None:
     out = np.empty((1, 5, 1), np.complex128)
     nego_kernel.headings(s_abs, np.ones(5, bool), stand, out, 0)
     assert np.array_equal(_bits(out[0]), _bits(rewards.path_headings(stand, s_abs)))
+
+
+def test_conflict_pair_is_the_numpy_conflict_point_and_arrivals() -> None:
+    """kernel.conflict_pair against NegotiationModel._conflict_times_of on crossing, touching,
+    parallel and distant paths, standing and moving sets: the same flag and times, bit for bit."""
+    from nabrt.common.config import load_config
+    from nabrt.services.negotiation.game import speed_profiles_tm
+    from nabrt.services.negotiation.logic import NegotiationModel
+
+    model = NegotiationModel(load_config(env={}))
+    w = model.weights
+    rng = np.random.default_rng(13)
+    seen = {0: 0, 1: 0, 2: 0}
+    for trial in range(300):
+        sides = []
+        for _car in range(2):
+            n_v = int(rng.integers(2, 30))
+            ang = rng.uniform(0.0, 2 * np.pi)  # towards the origin, mostly: the paths meet there
+            start = -rng.uniform(2.0, 20.0) * np.array([np.cos(ang), np.sin(ang)]) + rng.normal(0.0, 3.0, 2)
+            steps = np.stack(
+                [
+                    np.cos(ang + np.cumsum(rng.normal(0.0, 0.1, n_v))),
+                    np.sin(ang + np.cumsum(rng.normal(0.0, 0.1, n_v))),
+                ],
+                1,
+            )
+            path = Polyline.from_xy(start + np.cumsum(steps * rng.uniform(0.5, 3.0), axis=0))
+            k = int(rng.integers(1, 40))
+            v0 = float(rng.choice([0.0, 0.05, rng.uniform(0.0, 12.0)]))
+            acc = rng.uniform(-5.0, 3.0, size=(model.n_steps + 1, k))
+            v, s, _ = speed_profiles_tm(np.full(k, v0), acc, model.dt_s, model.v_max)
+            sides.append(model._conflict_side(path, s + float(rng.uniform(0.0, 5.0)), v))
+        want = model._conflict_times_of(sides[0], sides[1])
+        t_h, t_r = np.full(sides[0][0].shape[1], -7.0), np.full(sides[1][0].shape[1], -7.0)
+        flag = nego_kernel.conflict_pair(sides[0], sides[1], w.conflict_eps_m, model.dt_s, 0.1, 1e3, t_h, t_r)
+        seen[flag] += 1
+        if want is None:
+            assert flag == nego_kernel.NO_CONFLICT and (t_h == -7.0).all() and (t_r == -7.0).all(), trial
+            continue
+        assert flag == (nego_kernel.HUMAN_FIRST if want[2] else nego_kernel.ROBOT_FIRST), trial
+        assert np.array_equal(_bits(t_h), _bits(want[0])) and np.array_equal(_bits(t_r), _bits(want[1])), (
+            trial
+        )
+    assert min(seen.values()) >= 5, seen  # every outcome exercised

@@ -970,3 +970,124 @@ def _path_parts(path: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         parts = (xp, np.ascontiguousarray(fp.real), np.ascontiguousarray(fp.imag))
         object.__setattr__(path, "_ext_parts", parts)
     return parts
+
+
+# ------------------------------------------------------------------ a pair's conflict point (rewards)
+@_inline
+def _arrival(s, v, s_star, dt, min_speed, never, out):  # pragma: no cover - compiled
+    """``rewards.arrival_times(s, v, s_star, dt)`` into ``out`` (R,), in its operations."""
+    n1, R = s.shape
+    for r in range(R):
+        idx = -1
+        for n in range(n1):
+            if s[n, r] >= s_star:
+                idx = n
+                break
+        if idx == 0:
+            out[r] = 0.0
+        elif idx > 0:
+            sa = s[idx - 1, r]
+            sb = s[idx, r]
+            frac = (s_star - sa) / (sb - sa) if sb > sa else 0.0
+            frac = frac if frac > 0.0 else 0.0
+            frac = frac if frac < 1.0 else 1.0
+            out[r] = (float(idx - 1) + frac) * dt
+        else:
+            vn = v[n1 - 1, r]
+            rest = (s_star - s[n1 - 1, r]) / (vn if vn > min_speed else min_speed)
+            late = (n1 - 1) * dt + rest if vn >= min_speed else never
+            out[r] = late if late < never else never
+
+
+@_inline
+def _cv_time(dist, v0, min_speed, never):  # pragma: no cover - compiled
+    if dist <= 0:
+        return 0.0
+    return dist / v0 if v0 >= min_speed else never
+
+
+@_jit()
+def _conflict_pair(
+    sh, zhr, zhi, box_h, sr, zrr, zri, box_r, eps, s_h, v_h, s_r, v_r, dt, min_speed, never, t_h, t_r
+):  # pragma: no cover - compiled
+    """``NegotiationModel._conflict_times_of``: the first human sample within ``eps`` of the
+    other's samples (``rewards.conflict_point_sampled``: the distance as numpy's np.abs, the
+    other's closest sample the first minimum), then both sets' arrival times there into ``t_h``,
+    ``t_r``. Returns 0 (no conflict point), 1 (human first at constant speeds) or 2 (robot first)."""
+    hx0, hx1, hy0, hy1 = box_h[0], box_h[1], box_h[2], box_h[3]
+    rx0, rx1, ry0, ry1 = box_r[0], box_r[1], box_r[2], box_r[3]
+    if hx0 - rx1 > eps or rx0 - hx1 > eps or hy0 - ry1 > eps or ry0 - hy1 > eps:
+        return 0
+    nh = sh.shape[0]
+    nr = sr.shape[0]
+    hit = -1
+    for i in range(nh):
+        for j in range(nr):
+            dx = zhr[i] - zrr[j]
+            dy = zhi[i] - zri[j]
+            if abs(dx) > eps or abs(dy) > eps:  # |d| >= max(|dx|, |dy|): not within eps
+                continue
+            if _cabs(dx, dy) <= eps:
+                hit = i
+                break
+        if hit >= 0:
+            break
+    if hit < 0:
+        return 0
+    best = 0
+    dbest = np.inf
+    for j in range(nr):
+        d = _cabs(zhr[hit] - zrr[j], zhi[hit] - zri[j])
+        if d < dbest or (d != d and dbest == dbest):  # the first minimum (a NaN first of all)
+            dbest = d
+            best = j
+            if d != d:
+                break
+    cp_h = sh[hit]
+    cp_r = sr[best]
+    _arrival(s_h, v_h, cp_h, dt, min_speed, never, t_h)
+    _arrival(s_r, v_r, cp_r, dt, min_speed, never, t_r)
+    first_h = _cv_time(cp_h - s_h[0, 0], v_h[0, 0], min_speed, never) < _cv_time(
+        cp_r - s_r[0, 0], v_r[0, 0], min_speed, never
+    )
+    return HUMAN_FIRST if first_h else ROBOT_FIRST
+
+
+def conflict_pair(
+    side_h: tuple[Any, ...],
+    side_r: tuple[Any, ...],
+    eps_m: float,
+    dt_s: float,
+    min_speed_mps: float,
+    never_s: float,
+    t_h: np.ndarray,
+    t_r: np.ndarray,
+) -> int:
+    """A pair's conflict flag (``NO_CONFLICT``, ``HUMAN_FIRST``, ``ROBOT_FIRST``) and arrival times
+    (into ``t_h`` (K,), ``t_r`` (M+1,)) from each car's side (``NegotiationModel._conflict_side``:
+    absolute arc lengths and speeds (N+1, R), samples' arc lengths and complex positions, their
+    box); the same numbers as ``_conflict_times_of`` where :func:`headings_exact` holds."""
+    s_h, v_h, sh, zh, box_h = side_h
+    s_r, v_r, sr, zr, box_r = side_r
+    return int(
+        _conflict_pair(
+            sh,
+            np.ascontiguousarray(zh.real),
+            np.ascontiguousarray(zh.imag),
+            np.asarray(box_h, np.float64),
+            sr,
+            np.ascontiguousarray(zr.real),
+            np.ascontiguousarray(zr.imag),
+            np.asarray(box_r, np.float64),
+            float(eps_m),
+            s_h,
+            v_h,
+            s_r,
+            v_r,
+            float(dt_s),
+            float(min_speed_mps),
+            float(never_s),
+            t_h,
+            t_r,
+        )  # fmt: skip
+    )

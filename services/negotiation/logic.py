@@ -450,19 +450,28 @@ class NegotiationModel:
             t_r = np.zeros((len(ok), M + 1))
             sides_h: dict[int, tuple[Any, ...]] = {}  # what depends on one car, once per car
             sides_r: dict[int, tuple[Any, ...]] = {}
+            compiled = nego_kernel.headings_exact()  # the distances as numpy's np.abs gives them
+            eps, never, v_min = float(w.conflict_eps_m), _rewards._NEVER_S, _rewards._MIN_SPEED_MPS
             for j, (_, hi, ei) in enumerate(ok):
                 side_h = sides_h.get(hi)
                 if side_h is None:
-                    _, path_h, s0_h, _ = humans[hi]
-                    side_h = sides_h[hi] = self._conflict_side(path_h, s_h[:, hi] + s0_h, v_h[:, hi])
+                    _, path_h, _, _ = humans[hi]  # s_abs_h[hi] = s_h[:, hi] + s0
+                    side_h = sides_h[hi] = self._conflict_side(
+                        path_h, s_abs_h[hi], np.ascontiguousarray(v_h[:, hi])
+                    )
                 side_r = sides_r.get(ei)
                 if side_r is None:
                     plan_path, ro_plan = egos[ei]
                     s_rb = np.empty((n1, M + 1))
                     v_rb = np.empty((n1, M + 1))
-                    s_rb[:, :M], s_rb[:, M] = s_r[:, ei] + float(ro_plan.s[0, 0]), ro_plan.s[0]
+                    s_rb[:, :M], s_rb[:, M] = s_abs_r[ei], ro_plan.s[0]
                     v_rb[:, :M], v_rb[:, M] = v_r[:, ei], ro_plan.v[0]
                     side_r = sides_r[ei] = self._conflict_side(plan_path, s_rb, v_rb)
+                if compiled:
+                    flags[j] = nego_kernel.conflict_pair(
+                        side_h, side_r, eps, self.dt_s, v_min, never, t_h[j], t_r[j]
+                    )
+                    continue
                 ct = self._conflict_times_of(side_h, side_r)
                 if ct is not None:
                     flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
