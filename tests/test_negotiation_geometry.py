@@ -115,3 +115,21 @@ def test_conflict_pair_is_the_numpy_conflict_point_and_arrivals() -> None:
             trial
         )
     assert min(seen.values()) >= 5, seen  # every outcome exercised
+
+
+def test_rollouts_with_own_features_are_the_numpy_ones() -> None:
+    """kernel.speed_profiles_own = kernel.speed_profiles + rewards.own_features_tm, bit for bit,
+    from speeds at rest, slow, near and above v_max (clipped), with bounds braking to a stop."""
+    from nabrt.services.negotiation.rewards import own_features_tm
+
+    rng = np.random.default_rng(14)
+    for n1 in (2, 3, 21):
+        unit = rng.uniform(size=(n1, 50))
+        for _trial in range(10):
+            v0 = rng.choice([0.0, 0.05, 3.0, 17.9, 25.0], 6) * rng.uniform(0.5, 1.0, 6)
+            lo, width = rng.uniform(-5.0, 0.0, 6), rng.uniform(0.0, 8.0, 6)
+            v, s, a = nego_kernel.speed_profiles(v0, lo, width, unit, 0.1, 18.0)
+            want = own_features_tm(v, s, a, 2.0, 0.1)
+            v2, s2, got = nego_kernel.speed_profiles_own(v0, lo, width, unit, 0.1, 18.0, 2.0)
+            assert np.array_equal(_bits(v2), _bits(v)) and np.array_equal(_bits(s2), _bits(s))
+            assert np.array_equal(_bits(got), _bits(want)), n1

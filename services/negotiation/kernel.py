@@ -1091,3 +1091,87 @@ def conflict_pair(
             t_r,
         )  # fmt: skip
     )
+
+
+# ------------------------------------------------------------------ rollouts with their own features
+@_jit()
+def _rollouts_own(v0, lo, width, unit_tm, dt, v_max, horizon, v, s, feat):  # pragma: no cover
+    """:func:`_rollouts` (v, s) and ``rewards.own_features_tm`` of them (``feat`` (C*K, 5)) in
+    one pass, each in its operations and order: progress (s_N - s_0) / T, the mean squares of
+    the accelerations, of their differences over dt^2, of the speeds after t = 0 and of their
+    change from v_0 (np.einsum's sums: in time order from 0, no fused multiply-adds)."""
+    n1, K = unit_tm.shape
+    C = v0.shape[0]
+    N = n1 - 1
+    half = 0.5 * dt
+    inv_dt = 1.0 / dt
+    jerk_norm = (N - 1) * dt * dt
+    for c in range(C):
+        for k in range(K):
+            col = c * K + k
+            x = v0[c]
+            x = x if x > 0.0 else 0.0
+            x = x if x < v_max else v_max
+            v[0, col] = x
+            s[0, col] = 0.0
+            acc_s = 0.0
+            v_first = x
+            sa = 0.0
+            sj = 0.0
+            sv = 0.0
+            sd = 0.0
+            a_prev = 0.0
+            for n in range(N):
+                adt = (unit_tm[n, k] * width[c] + lo[c]) * dt
+                y = x + adt
+                y = y if y > 0.0 else 0.0
+                y = y if y < v_max else v_max
+                v[n + 1, col] = y
+                acc_s = acc_s + (y + x) * half
+                s[n + 1, col] = acc_s
+                a = (y - x) * inv_dt
+                sa = sa + a * a
+                if n > 0:
+                    jd = a - a_prev
+                    sj = sj + jd * jd
+                a_prev = a
+                sv = sv + y * y
+                dv = y - v_first
+                sd = sd + dv * dv
+                x = y
+            feat[col, 0] = (acc_s - 0.0) / horizon
+            feat[col, 1] = sa / N
+            feat[col, 2] = sj / jerk_norm if N > 1 else 0.0
+            feat[col, 3] = sv / N
+            feat[col, 4] = sd / N
+
+
+def speed_profiles_own(
+    v0_mps: np.ndarray,
+    lo: np.ndarray,
+    width: np.ndarray,
+    unit_tm: np.ndarray,
+    dt_s: float,
+    v_max_mps: float,
+    horizon_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(v, s (N+1, C*K), own features (C*K, 5)): :func:`speed_profiles` and
+    ``rewards.own_features_tm`` of its result, compiled in one pass (the same numbers)."""
+    unit = np.ascontiguousarray(unit_tm, np.float64)
+    n1, K = unit.shape
+    v0 = np.ascontiguousarray(v0_mps, np.float64).reshape(-1)
+    C = v0.shape[0]
+    v, s, feat = np.empty((n1, C * K)), np.empty((n1, C * K)), np.empty((C * K, 5))
+    _rollouts_own(
+        v0,
+        np.ascontiguousarray(lo, np.float64).reshape(C),
+        np.ascontiguousarray(width, np.float64).reshape(C),
+        unit,
+        float(dt_s),
+        float(v_max_mps),
+        float(horizon_s),
+        v,
+        s,
+        feat,
+    )
+    return v, s, feat

@@ -378,17 +378,17 @@ class NegotiationModel:
         lo = np.array([h[0].bound_mps2[0] for h in humans])
         width = np.array([h[0].bound_mps2[1] for h in humans]) - lo
         v0h = np.array([h[3] for h in humans])
-        v_h, s_h, a_h = nego_kernel.speed_profiles(v0h, lo, width, self._unit_tm, self.dt_s, self.v_max)
-        own_h = (own_features_tm(v_h, s_h, a_h, self.horizon_s, self.dt_s) @ th_h[:OWN_FEATURES]).reshape(
-            H, K
+        # rollouts and their own features (rewards.own_features_tm) in one compiled pass
+        T = self.horizon_s
+        v_h, s_h, f_h = nego_kernel.speed_profiles_own(
+            v0h, lo, width, self._unit_tm, self.dt_s, self.v_max, T
         )
+        own_h = (f_h @ th_h[:OWN_FEATURES]).reshape(H, K)
         v0r = np.array([float(ro.v[0, 0]) for _, ro in egos])
-        v_r, s_r, a_r = nego_kernel.speed_profiles(
-            v0r, np.zeros(E), np.ones(E), self._robot_tm, self.dt_s, self.v_max
+        v_r, s_r, f_r = nego_kernel.speed_profiles_own(
+            v0r, np.zeros(E), np.ones(E), self._robot_tm, self.dt_s, self.v_max, T
         )
-        own_r = (own_features_tm(v_r, s_r, a_r, self.horizon_s, self.dt_s) @ th_r[:OWN_FEATURES]).reshape(
-            E, M
-        )
+        own_r = (f_r @ th_r[:OWN_FEATURES]).reshape(E, M)
         s_h = s_h.reshape(n1, H, K)
         s_r = s_r.reshape(n1, E, M)
         use_box = self._uses_box()
