@@ -759,40 +759,62 @@ def _place(s, c, s0, xp, fre, fim, ox, oy, oi, s_abs, relative, bounds):  # prag
     sre = np.empty(L - 1)
     sim = np.empty(L - 1)
     _slopes(xp, fre, fim, sre, sim)
-    q = np.empty(n1)
-    zr = np.empty(n1)
-    zi = np.empty(n1)
-    jj = np.zeros(1, np.int64)
+    x_first = xp[0]
+    x_last = xp[L - 1]
+    js = np.zeros(K, np.int64)  # each rollout's segment: its arc length grows with time
     o_x = 0.0
     o_y = 0.0
-    for k in range(K):
-        for n in range(n1):
+    for n in range(n1):  # time-major: one time of every rollout, contiguous
+        b0 = np.inf
+        b1 = -np.inf
+        b2 = np.inf
+        b3 = -np.inf
+        for k in range(K):
             x = s[n, c, k] + s0
             s_abs[n, k] = x
-            q[n] = x
-        _interp_seq(q, n1, xp, fre, fim, sre, sim, zr, zi, jj)
-        if k == 0:
-            if relative:
-                o_x = zr[0]
-                o_y = zi[0]
-            for n in range(n1):
-                bounds[oi, n, 0] = zr[n]
-                bounds[oi, n, 1] = zr[n]
-                bounds[oi, n, 2] = zi[n]
-                bounds[oi, n, 3] = zi[n]
-        for n in range(n1):
-            x = zr[n]
-            y = zi[n]
-            if x < bounds[oi, n, 0]:
-                bounds[oi, n, 0] = x
-            if x > bounds[oi, n, 1]:
-                bounds[oi, n, 1] = x
-            if y < bounds[oi, n, 2]:
-                bounds[oi, n, 2] = y
-            if y > bounds[oi, n, 3]:
-                bounds[oi, n, 3] = y
-            ox[oi, n, k] = x - o_x
-            oy[oi, n, k] = y - o_y
+            if x != x:  # np.interp's cases, in its order
+                re = x
+                im = 0.0
+            elif x > x_last:
+                re = fre[L - 1]
+                im = fim[L - 1]
+            elif x < x_first:
+                re = fre[0]
+                im = fim[0]
+            else:
+                j = js[k]
+                while j < L - 1 and xp[j + 1] <= x:
+                    j += 1
+                while j > 0 and xp[j] > x:
+                    j -= 1
+                js[k] = j
+                if j == L - 1 or xp[j] == x:
+                    re = fre[j]
+                    im = fim[j]
+                else:
+                    re = sre[j] * (x - xp[j]) + fre[j]
+                    im = sim[j] * (x - xp[j]) + fim[j]
+                    if re != re:  # NaN one way: the other
+                        re = sre[j] * (x - xp[j + 1]) + fre[j + 1]
+                        if re != re and fre[j] == fre[j + 1]:
+                            re = fre[j]
+                    if im != im:
+                        im = sim[j] * (x - xp[j + 1]) + fim[j + 1]
+                        if im != im and fim[j] == fim[j + 1]:
+                            im = fim[j]
+            if n == 0 and k == 0 and relative:
+                o_x = re
+                o_y = im
+            b0 = re if re < b0 else b0
+            b1 = re if re > b1 else b1
+            b2 = im if im < b2 else b2
+            b3 = im if im > b3 else b3
+            ox[oi, n, k] = re - o_x
+            oy[oi, n, k] = im - o_y
+        bounds[oi, n, 0] = b0
+        bounds[oi, n, 1] = b1
+        bounds[oi, n, 2] = b2
+        bounds[oi, n, 3] = b3
     return o_x, o_y
 
 
