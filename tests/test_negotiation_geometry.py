@@ -133,3 +133,63 @@ def test_rollouts_with_own_features_are_the_numpy_ones() -> None:
             v2, s2, got = nego_kernel.speed_profiles_own(v0, lo, width, unit, 0.1, 18.0, 2.0)
             assert np.array_equal(_bits(v2), _bits(v)) and np.array_equal(_bits(s2), _bits(s))
             assert np.array_equal(_bits(got), _bits(want)), n1
+
+
+def _ref(monkeypatch: pytest.MonkeyPatch, fn, *args, **kw):  # the numpy path of game.py
+    from nabrt.services.negotiation import game
+
+    with monkeypatch.context() as m:
+        m.setattr(game, "_COMPILED", False)
+        return fn(*args, **kw)
+
+
+def test_compiled_paths_and_plans_are_the_numpy_ones(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Polyline.from_xy (repeated points dropped), _extended, project_s and plan_rollout: the
+    compiled numbers are game.py's numpy ones bit for bit, on recorded-like and odd inputs."""
+    from nabrt.services.negotiation import game
+
+    assert game._COMPILED
+    rng = np.random.default_rng(15)
+    n_planned = 0
+    for trial in range(200):
+        n = int(rng.integers(2, 40))
+        xy = np.cumsum(rng.normal(size=(n, 2)) * rng.uniform(0.01, 3.0), axis=0) + rng.uniform(-1e3, 1e3, 2)
+        if trial % 5 == 0:
+            xy[n // 2] = xy[n // 2 - 1]  # a repeated point
+        if trial % 7 == 0:
+            xy[:] = xy[0]  # no length: the numpy path (and its errors) decide
+        heading = float(rng.uniform(-3, 3))
+        for kw in ({}, {"heading_rad": heading}):
+            try:
+                want = _ref(monkeypatch, game.Polyline.from_xy, xy, **kw)
+            except game.PathError as exc:
+                with pytest.raises(game.PathError, match=str(exc)[:20]):
+                    game.Polyline.from_xy(xy, **kw)
+                continue
+            got = game.Polyline.from_xy(xy, **kw)
+            assert np.array_equal(_bits(got.xy), _bits(want.xy)) and np.array_equal(
+                _bits(got.s), _bits(want.s)
+            )
+            e_got, e_want = got._extended(), _ref(monkeypatch, game.Polyline(want.xy, want.s)._extended)
+            assert np.array_equal(_bits(e_got[0]), _bits(e_want[0]))
+            assert np.array_equal(e_got[1].view(np.int64), e_want[1].view(np.int64))
+            for p in [xy[0], xy[-1], xy[n // 2] + rng.normal(size=2) * 2.0, rng.uniform(-1e3, 1e3, 2)]:
+                assert got.project_s(p) == _ref(monkeypatch, want.project_s, p)
+        # a plan over these points: times with gaps, speeds at rest to above v_max
+        t = np.cumsum(rng.uniform(0.02, 0.3, n)) - float(rng.choice([0.0, 0.1, 0.5]))
+        sp = rng.uniform(0.0, 20.0, n) * (rng.uniform() < 0.8)
+        args = (t, xy, sp, 20, 0.1, 18.0)
+        try:
+            poly_w, ro_w = _ref(monkeypatch, game.plan_rollout, *args, heading_rad=heading)
+        except game.PathError as exc:
+            with pytest.raises(game.PathError, match=str(exc)[:20]):
+                game.plan_rollout(*args, heading_rad=heading)
+            continue
+        poly_g, ro_g = game.plan_rollout(*args, heading_rad=heading)
+        n_planned += 1
+        assert np.array_equal(_bits(poly_g.xy), _bits(poly_w.xy)) and np.array_equal(
+            _bits(poly_g.s), _bits(poly_w.s)
+        )
+        for f in ("v", "a", "s", "xy"):
+            assert np.array_equal(_bits(getattr(ro_g, f)), _bits(getattr(ro_w, f))), (trial, f)
+    assert n_planned > 100

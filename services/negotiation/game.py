@@ -20,10 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nabrt.services.negotiation import kernel as _kernel
+
 __all__ = ["PathError", "Polyline", "rollout", "Rollout", "pair_interaction", "plan_rollout"]
 
 _MIN_SEG_M = 1e-6
 _EXTEND_M = 1e5  # beyond a path, positions continue straight this far (a car covers < 100 m in T)
+# Polyline.from_xy/_extended/project_s and plan_rollout's grid compiled (kernel: the same numbers)
+_COMPILED = _kernel.available()
 
 
 class PathError(ValueError):
@@ -45,6 +49,12 @@ class Polyline:
             raise PathError(f"path must be an (N, 2) array with N >= 1, got shape {xy.shape}")
         if not np.isfinite(xy).all():
             raise PathError("path contains NaN or inf")
+        if _COMPILED and len(xy) > 1:  # the same numbers, compiled; fewer than 2 points left: below
+            pts = np.empty_like(xy)
+            s = np.empty(len(xy))
+            m = _kernel._polyline(xy, pts, s)
+            if m >= 2:
+                return cls(pts[:m], s[:m])
         seg = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
         keep_seg = seg > _MIN_SEG_M
         every = bool(keep_seg.all())
@@ -84,6 +94,13 @@ class Polyline:
         """Arc lengths and complex vertices with the end tangents continued for _EXTEND_M: one
         complex ``np.interp`` then gives x and y, inside and beyond the path, in a single pass."""
         ext = self.__dict__.get("_ext")
+        if ext is None and _COMPILED:
+            ss = np.empty(len(self.s) + 2)
+            pts = np.empty((len(self.s) + 2, 2))
+            _kernel._extend(np.ascontiguousarray(self.xy, np.float64), np.ascontiguousarray(self.s, np.float64),
+                            _EXTEND_M, ss, pts)  # fmt: skip
+            ext = (ss, pts[:, 0] + 1j * pts[:, 1])
+            object.__setattr__(self, "_ext", ext)
         if ext is None:
             d0 = (self.xy[1] - self.xy[0]) / (self.s[1] - self.s[0])
             d1 = (self.xy[-1] - self.xy[-2]) / (self.s[-1] - self.s[-2])
@@ -95,6 +112,12 @@ class Polyline:
 
     def project_s(self, p: np.ndarray) -> float:
         """Arc length of the path point closest to ``p`` (2,)."""
+        if _COMPILED:
+            p = np.asarray(p, dtype=np.float64).reshape(2)
+            xy = np.ascontiguousarray(self.xy, np.float64)
+            return float(
+                _kernel._project_s(xy, np.ascontiguousarray(self.s, np.float64), float(p[0]), float(p[1]))
+            )
         a, b = self.xy[:-1], self.xy[1:]
         d = b - a
         L2 = np.maximum((d * d).sum(1), 1e-18)
@@ -194,6 +217,18 @@ def plan_rollout(
         raise PathError("plan times must be strictly increasing")
     if (sp < -1e-6).any():
         raise PathError("plan speeds must be >= 0")
+    if _COMPILED:  # the moving plan's grid, compiled (the same numbers); standing: below
+        s_grid = np.empty(n_steps + 1)
+        v_grid = np.empty(n_steps + 1)
+        a_grid = np.empty(n_steps)
+        if (
+            _kernel._plan_grid(t, xy, sp, int(n_steps), float(dt_s), float(v_max_mps), s_grid, v_grid, a_grid)
+            > _MIN_SEG_M
+        ):
+            poly = Polyline.from_xy(xy)
+            return poly, Rollout(
+                v=v_grid[None, :], a=a_grid[None, :], s=s_grid[None, :], xy=poly.positions(s_grid)[None, :, :]
+            )
     seg = np.hypot(*np.diff(xy, axis=0).T)
     s_at = np.concatenate([[0.0], np.cumsum(seg)])
     if s_at[-1] <= _MIN_SEG_M:  # a standing plan: no direction needed, it never moves

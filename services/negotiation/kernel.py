@@ -1197,3 +1197,156 @@ def speed_profiles_own(
         feat,
     )
     return v, s, feat
+
+
+# ------------------------------------------------------------------ paths (game.Polyline, plan_rollout)
+_MIN_SEG_M = 1e-6  # game._MIN_SEG_M
+
+
+@_jit()
+def _polyline(xy, out_pts, out_s):  # pragma: no cover - compiled
+    """``game.Polyline.from_xy`` of finite ``xy`` (N >= 2, 2) with at least two points left: the
+    points (repeats dropped) into ``out_pts``, arc lengths into ``out_s``; returns how many, or 0
+    when fewer than two are left (the caller's numpy path decides)."""
+    N = xy.shape[0]
+    seg = np.empty(N - 1)
+    every = True
+    for i in range(N - 1):
+        seg[i] = np.hypot(xy[i + 1, 0] - xy[i, 0], xy[i + 1, 1] - xy[i, 1])
+        if not seg[i] > _MIN_SEG_M:
+            every = False
+    m = 0
+    for i in range(N):
+        if i == 0 or seg[i - 1] > _MIN_SEG_M:
+            out_pts[m, 0] = xy[i, 0]
+            out_pts[m, 1] = xy[i, 1]
+            m += 1
+    if m < 2:
+        return 0
+    out_s[0] = 0.0
+    acc = 0.0
+    for i in range(m - 1):
+        if every:
+            d = seg[i]
+        else:
+            d = np.hypot(out_pts[i + 1, 0] - out_pts[i, 0], out_pts[i + 1, 1] - out_pts[i, 1])
+        acc = acc + d
+        out_s[i + 1] = acc
+    return m
+
+
+@_jit()
+def _extend(pts, s, ext_m, out_s, out_pts):  # pragma: no cover - compiled
+    """``game.Polyline._extended``'s arc lengths and vertices (before the complex numbers): the
+    end tangents (difference over arc length) continued ``ext_m`` beyond both ends."""
+    m = pts.shape[0]
+    ds0 = s[1] - s[0]
+    ds1 = s[m - 1] - s[m - 2]
+    d0x = (pts[1, 0] - pts[0, 0]) / ds0
+    d0y = (pts[1, 1] - pts[0, 1]) / ds0
+    d1x = (pts[m - 1, 0] - pts[m - 2, 0]) / ds1
+    d1y = (pts[m - 1, 1] - pts[m - 2, 1]) / ds1
+    out_pts[0, 0] = pts[0, 0] - ext_m * d0x
+    out_pts[0, 1] = pts[0, 1] - ext_m * d0y
+    out_s[0] = s[0] - ext_m
+    for i in range(m):
+        out_pts[i + 1, 0] = pts[i, 0]
+        out_pts[i + 1, 1] = pts[i, 1]
+        out_s[i + 1] = s[i]
+    out_pts[m + 1, 0] = pts[m - 1, 0] + ext_m * d1x
+    out_pts[m + 1, 1] = pts[m - 1, 1] + ext_m * d1y
+    out_s[m + 1] = s[m - 1] + ext_m
+
+
+@_jit()
+def _project_s(pts, s, px, py):  # pragma: no cover - compiled
+    """``game.Polyline.project_s``: the arc length of the closest point to (px, py), in its
+    operations (squared lengths floored at 1e-18, the parameter clipped to [0, 1], the first
+    closest segment)."""
+    best = 0
+    dbest = np.inf
+    t_best = 0.0
+    l2_best = 1.0
+    for i in range(pts.shape[0] - 1):
+        ax = pts[i, 0]
+        ay = pts[i, 1]
+        dx = pts[i + 1, 0] - ax
+        dy = pts[i + 1, 1] - ay
+        l2 = dx * dx + dy * dy
+        l2 = l2 if l2 > 1e-18 else 1e-18
+        t = ((px - ax) * dx + (py - ay) * dy) / l2
+        t = t if t > 0.0 else 0.0
+        t = t if t < 1.0 else 1.0
+        qx = ax + t * dx - px
+        qy = ay + t * dy - py
+        d = qx * qx + qy * qy
+        if d < dbest or (d != d and dbest == dbest):
+            dbest = d
+            best = i
+            t_best = t
+            l2_best = l2
+            if d != d:
+                break
+    return s[best] + t_best * np.sqrt(l2_best)
+
+
+@_inline
+def _interp_real(x, xp, fp):  # pragma: no cover - compiled
+    """np.interp(x, xp, fp) of one value (float fp; numpy's arr_interp arithmetic)."""
+    L = xp.shape[0]
+    if x != x:
+        return x
+    if x > xp[L - 1]:
+        return fp[L - 1]
+    if x < xp[0]:
+        return fp[0]
+    lo = 0
+    hi = L
+    while lo < hi:  # the largest j with xp[j] <= x
+        mid = (lo + hi) >> 1
+        if x >= xp[mid]:
+            lo = mid + 1
+        else:
+            hi = mid
+    j = lo - 1
+    if j == L - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    r = slope * (x - xp[j]) + fp[j]
+    if r != r:
+        r = slope * (x - xp[j + 1]) + fp[j + 1]
+        if r != r and fp[j] == fp[j + 1]:
+            r = fp[j]
+    return r
+
+
+@_jit()
+def _plan_grid(t, xy, sp, n_steps, dt, v_max, s_grid, v_grid, a_grid):  # pragma: no cover
+    """``game.plan_rollout``'s numbers for a checked, moving plan: arc length (``s_at``: the
+    cumulative chord lengths, linear between the plan's times, continued at the end speeds
+    outside them) and speed (clipped) on the grid tau_n = n dt, and the accelerations (diff / dt).
+    Returns the plan's length (the caller treats <= 1e-6 m as standing)."""
+    N = t.shape[0]
+    s_at = np.empty(N)
+    s_at[0] = 0.0
+    acc = 0.0
+    for i in range(N - 1):
+        acc = acc + np.hypot(xy[i + 1, 0] - xy[i, 0], xy[i + 1, 1] - xy[i, 1])
+        s_at[i + 1] = acc
+    t0 = t[0]
+    t1 = t[N - 1]
+    for n in range(n_steps + 1):
+        tau = n * dt
+        x = _interp_real(tau, t, s_at)
+        lo = tau - t0
+        lo = lo if lo < 0.0 else 0.0
+        hi = tau - t1
+        hi = hi if hi > 0.0 else 0.0
+        s_grid[n] = x + lo * sp[0] + hi * sp[N - 1]
+        v = _interp_real(tau, t, sp)
+        v = v if v > 0.0 else 0.0
+        v = v if v < v_max else v_max
+        v_grid[n] = v
+    for n in range(n_steps):
+        a_grid[n] = (v_grid[n + 1] - v_grid[n]) / dt
+    return s_at[N - 1]
