@@ -65,6 +65,14 @@ def test_headings_along_a_path_are_path_headings_bit_for_bit() -> None:
         assert np.array_equal(_bits(got[rows]), _bits(want[rows])), trial
         assert (got[~rows] == 1.0).all()
         assert np.isnan(out[1, :, 0]).all() and np.isnan(out[1, :, k + 1]).all() and np.isnan(out[0]).all()
+        for dt in (np.float64, np.float32):  # the split form the stage uses, cast to its dtype
+            ux, uy = np.full((2, n1, k + 1), np.nan, dt), np.full((2, n1, k + 1), np.nan, dt)
+            nego_kernel.headings(s_abs, rows, path, (ux, uy), 1, col0=1)
+            w = np.where(rows[:, None], want, 1.0 + 0j)
+            assert np.array_equal(ux[1, :, 1:], w.real.astype(dt)) and np.array_equal(
+                uy[1, :, 1:], w.imag.astype(dt)
+            )
+            assert np.isnan(ux[1, :, 0]).all() and np.isnan(ux[0]).all()
     # a chord of one point (all of it on a stopped plan's standing path) is +x
     stand = Polyline(np.array([[3.0, 4.0], [3.0 + np.cos(0.3), 4.0 + np.sin(0.3)]]), np.array([0.0, 1.0]))
     s_abs = np.zeros((5, 1))

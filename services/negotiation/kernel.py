@@ -819,99 +819,101 @@ def _place(s, c, s0, xp, fre, fim, ox, oy, oi, s_abs, relative, bounds):  # prag
 
 
 @_jit()
-def _headings(s_abs, rows, xp, fre, fim, u, ui, col0):  # pragma: no cover - compiled
-    """``u[ui, n, col0 + k]`` = ``rewards.path_headings(path, s_abs)[n, k]`` at the times ``rows[n]``
-    (the chord from s - 1 to s + 1 over its np.abs; a chord under 1e-9 m: +x), ``1`` elsewhere;
-    the quotient as numpy's complex division by ``abs + 0j`` (Smith's: times 1 / abs)."""
-    n1, K = s_abs.shape
-    L = xp.shape[0]
-    sre = np.empty(L - 1)
-    sim = np.empty(L - 1)
-    _slopes(xp, fre, fim, sre, sim)
-    at = np.empty(n1, np.int64)
-    nq = 0
-    for n in range(n1):
-        if rows[n]:
-            at[nq] = n
-            nq += 1
-        else:
-            for k in range(K):
-                u[ui, n, col0 + k] = 1.0 + 0j
-    qp = np.empty(nq)
-    qm = np.empty(nq)
-    pre = np.empty(nq)
-    pim = np.empty(nq)
-    mre = np.empty(nq)
-    mim = np.empty(nq)
-    jp = np.zeros(1, np.int64)
-    jm = np.zeros(1, np.int64)
-    for k in range(K):
-        for i in range(nq):
-            x = s_abs[at[i], k]
-            qp[i] = x + 1.0
-            qm[i] = x - 1.0
-        _interp_seq(qp, nq, xp, fre, fim, sre, sim, pre, pim, jp)
-        _interp_seq(qm, nq, xp, fre, fim, sre, sim, mre, mim, jm)
-        for i in range(nq):
-            dre = pre[i] - mre[i]
-            dim = pim[i] - mim[i]
-            mag = _cabs(dre, dim)
-            if mag > 1e-9:
-                rat = 0.0 / mag
-                scl = 1.0 / (mag + 0.0 * rat)
-                u[ui, at[i], col0 + k] = complex((dre + dim * rat) * scl, (dim - dre * rat) * scl)
-            else:
-                u[ui, at[i], col0 + k] = 1.0 + 0j
-
-
-@_jit()
 def _headings_split(s_abs, rows, xp, fre, fim, ux, uy, ui, col0):  # pragma: no cover - compiled
-    """:func:`_headings` into separate x and y arrays (of any float dtype: cast from float64) -
-    ``u[ui, n, col0 + k]`` = ``rewards.path_headings(path, s_abs)[n, k]`` at the times ``rows[n]``
+    """``ux + 1j uy`` at ``[ui, n, col0 + k]`` = ``rewards.path_headings(path, s_abs)[n, k]`` at the times ``rows[n]``
     (the chord from s - 1 to s + 1 over its np.abs; a chord under 1e-9 m: +x), ``1`` elsewhere;
-    the quotient as numpy's complex division by ``abs + 0j`` (Smith's: times 1 / abs)."""
+    the quotient as numpy's complex division by ``abs + 0j`` (Smith's: times 1 / abs). ``ux``,
+    ``uy`` of any float dtype (float32: the float64 values cast)."""
     n1, K = s_abs.shape
     L = xp.shape[0]
     sre = np.empty(L - 1)
     sim = np.empty(L - 1)
     _slopes(xp, fre, fim, sre, sim)
-    at = np.empty(n1, np.int64)
-    nq = 0
+    x_first = xp[0]
+    x_last = xp[L - 1]
+    jp = np.zeros(K, np.int64)  # each rollout's segments at s + 1 and s - 1 (time-major)
+    jm = np.zeros(K, np.int64)
     for n in range(n1):
-        if rows[n]:
-            at[nq] = n
-            nq += 1
-        else:
+        if not rows[n]:
             for k in range(K):
                 ux[ui, n, col0 + k] = 1.0
                 uy[ui, n, col0 + k] = 0.0
-    qp = np.empty(nq)
-    qm = np.empty(nq)
-    pre = np.empty(nq)
-    pim = np.empty(nq)
-    mre = np.empty(nq)
-    mim = np.empty(nq)
-    jp = np.zeros(1, np.int64)
-    jm = np.zeros(1, np.int64)
-    for k in range(K):
-        for i in range(nq):
-            x = s_abs[at[i], k]
-            qp[i] = x + 1.0
-            qm[i] = x - 1.0
-        _interp_seq(qp, nq, xp, fre, fim, sre, sim, pre, pim, jp)
-        _interp_seq(qm, nq, xp, fre, fim, sre, sim, mre, mim, jm)
-        for i in range(nq):
-            dre = pre[i] - mre[i]
-            dim = pim[i] - mim[i]
+            continue
+        for k in range(K):
+            x = s_abs[n, k]
+            qp = x + 1.0
+            qm = x - 1.0
+            if qp != qp:  # np.interp's cases, in its order
+                pre = qp
+                pim = 0.0
+            elif qp > x_last:
+                pre = fre[L - 1]
+                pim = fim[L - 1]
+            elif qp < x_first:
+                pre = fre[0]
+                pim = fim[0]
+            else:
+                j = jp[k]
+                while j < L - 1 and xp[j + 1] <= qp:
+                    j += 1
+                while j > 0 and xp[j] > qp:
+                    j -= 1
+                jp[k] = j
+                if j == L - 1 or xp[j] == qp:
+                    pre = fre[j]
+                    pim = fim[j]
+                else:
+                    pre = sre[j] * (qp - xp[j]) + fre[j]
+                    pim = sim[j] * (qp - xp[j]) + fim[j]
+                    if pre != pre:
+                        pre = sre[j] * (qp - xp[j + 1]) + fre[j + 1]
+                        if pre != pre and fre[j] == fre[j + 1]:
+                            pre = fre[j]
+                    if pim != pim:
+                        pim = sim[j] * (qp - xp[j + 1]) + fim[j + 1]
+                        if pim != pim and fim[j] == fim[j + 1]:
+                            pim = fim[j]
+            if qm != qm:  # np.interp's cases, in its order
+                mre = qm
+                mim = 0.0
+            elif qm > x_last:
+                mre = fre[L - 1]
+                mim = fim[L - 1]
+            elif qm < x_first:
+                mre = fre[0]
+                mim = fim[0]
+            else:
+                j = jm[k]
+                while j < L - 1 and xp[j + 1] <= qm:
+                    j += 1
+                while j > 0 and xp[j] > qm:
+                    j -= 1
+                jm[k] = j
+                if j == L - 1 or xp[j] == qm:
+                    mre = fre[j]
+                    mim = fim[j]
+                else:
+                    mre = sre[j] * (qm - xp[j]) + fre[j]
+                    mim = sim[j] * (qm - xp[j]) + fim[j]
+                    if mre != mre:
+                        mre = sre[j] * (qm - xp[j + 1]) + fre[j + 1]
+                        if mre != mre and fre[j] == fre[j + 1]:
+                            mre = fre[j]
+                    if mim != mim:
+                        mim = sim[j] * (qm - xp[j + 1]) + fim[j + 1]
+                        if mim != mim and fim[j] == fim[j + 1]:
+                            mim = fim[j]
+            dre = pre - mre
+            dim = pim - mim
             mag = _cabs(dre, dim)
             if mag > 1e-9:
                 rat = 0.0 / mag
                 scl = 1.0 / (mag + 0.0 * rat)
-                ux[ui, at[i], col0 + k] = (dre + dim * rat) * scl
-                uy[ui, at[i], col0 + k] = (dim - dre * rat) * scl
+                ux[ui, n, col0 + k] = (dre + dim * rat) * scl
+                uy[ui, n, col0 + k] = (dim - dre * rat) * scl
             else:
-                ux[ui, at[i], col0 + k] = 1.0
-                uy[ui, at[i], col0 + k] = 0.0
+                ux[ui, n, col0 + k] = 1.0
+                uy[ui, n, col0 + k] = 0.0
 
 
 _HEADINGS_EXACT: bool | None = None
@@ -937,9 +939,10 @@ def headings_exact() -> bool:
             good = mag > 1e-9
             want = d / np.where(good, mag, 1.0)
             want[~good] = 1.0 + 0j
-            got = np.empty((1, 7, 97), np.complex128)
-            _headings(s, np.ones(7, np.bool_), xp, fp.real.copy(), fp.imag.copy(), got, 0, 0)
-            ok = ok and bool(np.array_equal(got[0].view(np.int64), want.view(np.int64)))
+            gx, gy = np.empty((1, 7, 97)), np.empty((1, 7, 97))
+            _headings_split(s, np.ones(7, np.bool_), xp, fp.real.copy(), fp.imag.copy(), gx, gy, 0, 0)
+            same = np.array_equal(gx[0].view(np.int64), want.real.view(np.int64))
+            ok = ok and same and bool(np.array_equal(gy[0].view(np.int64), want.imag.view(np.int64)))
         _HEADINGS_EXACT = ok
         if not ok:
             log.warning("compiled path headings differ from numpy's here: using numpy's")
@@ -980,8 +983,12 @@ def headings(s_abs: np.ndarray, rows: np.ndarray, path: Any, out: Any, index: in
     r = np.ascontiguousarray(rows, np.bool_)
     if isinstance(out, tuple):
         _headings_split(s_abs, r, xp, fre, fim, out[0], out[1], int(index), int(col0))
-    else:
-        _headings(s_abs, r, xp, fre, fim, out, int(index), int(col0))
+        return
+    n1, K = s_abs.shape
+    ux, uy = np.empty((1, n1, K)), np.empty((1, n1, K))
+    _headings_split(s_abs, r, xp, fre, fim, ux, uy, 0, 0)
+    view = out[index, :, col0 : col0 + K]
+    view.real, view.imag = ux[0], uy[0]
 
 
 def _path_parts(path: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
