@@ -434,6 +434,12 @@ def relative_state_frenet(ego: Any, other: Any, path: FrenetPath) -> np.ndarray:
 __all__.append("to_frenet_state")
 
 
+def _group_counts(flags: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """How many of ``flags[lo[j]:hi[j]]`` are true, for every j (empty ranges count 0)."""
+    c = np.concatenate(([0], np.cumsum(flags, dtype=np.int64)))
+    return c[hi] - c[lo]
+
+
 def relative_states_in_prediction_frames(
     groups: list[tuple[Any, float, Any, Any]],
 ) -> list[np.ndarray | Exception]:
@@ -446,7 +452,10 @@ def relative_states_in_prediction_frames(
     plain (a malformed path, repeated points, a sharp turn, non-finite values) is computed by that
     one-group call itself."""
     out: list[np.ndarray | Exception | None] = [None] * len(groups)
-    kept_list: list[np.ndarray] = []
+    pts_l: list[np.ndarray] = []
+    ego_l: list[np.ndarray] = []
+    oth_l: list[np.ndarray] = []
+    psi_l: list[float] = []
     idx: list[int] = []
     for g, (xy, psi, egos, other) in enumerate(groups):
         try:
@@ -464,30 +473,70 @@ def relative_states_in_prediction_frames(
             or e.shape[1] != 4
             or o.shape != (4,)
             or not math.isfinite(psi)
-            or not (np.isfinite(pts).all() and np.isfinite(e).all() and np.isfinite(o).all())
         ):
             continue
-        kept_list.append(pts[_thin(np.ascontiguousarray(pts), PREDICTION_SPACING_M, 2.0)])
+        pts_l.append(pts)
+        ego_l.append(e)
+        oth_l.append(o)
+        psi_l.append(psi)
         idx.append(g)
-    if kept_list:
+    if idx:
+        # finite values, checked for all the groups at once (a group with one is left to its own call)
+        n_pts = np.array([p.shape[0] for p in pts_l])
+        n_ego = np.array([e.shape[0] for e in ego_l])
+        p_off = np.concatenate(([0], np.cumsum(n_pts)))
+        e_off = np.concatenate(([0], np.cumsum(n_ego)))
+        pts_cat = np.concatenate(pts_l)
+        bad = _group_counts(~np.isfinite(pts_cat).all(axis=1), p_off[:-1], p_off[1:])
+        bad += _group_counts(~np.isfinite(np.concatenate(ego_l)).all(axis=1), e_off[:-1], e_off[1:])
+        bad += ~np.isfinite(np.stack(oth_l)).all(axis=1)
+        keep = np.flatnonzero(bad == 0).tolist()
+        if len(keep) < len(idx):
+            idx = [idx[j] for j in keep]
+            pts_l = [pts_l[j] for j in keep]
+            ego_l = [ego_l[j] for j in keep]
+            oth_l = [oth_l[j] for j in keep]
+            psi_l = [psi_l[j] for j in keep]
+            n_pts = n_pts[keep]
+            pts_cat = np.concatenate(pts_l) if pts_l else np.zeros((0, 2))
+            p_off = np.concatenate(([0], np.cumsum(n_pts)))
+    if idx:
+        kept_list = _thin_groups(pts_l, pts_cat, p_off)
         m1 = np.array([k.shape[0] for k in kept_list])
         cat = np.concatenate(kept_list)
         d1 = np.diff(cat, axis=0)
         h1 = np.hypot(d1[:, 0], d1[:, 1])
         o1 = np.concatenate(([0], np.cumsum(m1)))
-        for j, g in enumerate(idx):
+        # each kept path's length against PREDICTION_MIN_LENGTH_M: from one running sum, exact (each
+        # path's own np.sum, as FrenetPath.robust takes it) only where the two could fall on either side
+        run = np.concatenate(([0.0], np.cumsum(h1)))
+        last = np.maximum(o1[1:] - 1, o1[:-1])  # a path's segments are h1[o1[j] : o1[j] + m - 1]
+        approx = np.where(m1 > 1, run[last] - run[o1[:-1]], 0.0)
+        near = np.abs(approx - PREDICTION_MIN_LENGTH_M) <= 1e-6
+        for j in np.flatnonzero(near | (approx < PREDICTION_MIN_LENGTH_M)).tolist():
             lo, m = o1[j], m1[j]
             length = float(np.sum(h1[lo : lo + m - 1])) if m > 1 else 0.0
             if length < PREDICTION_MIN_LENGTH_M:  # FrenetPath.robust's straight line
                 p0 = kept_list[j][0]
-                psi = float(groups[g][1])
+                psi = psi_l[j]
                 direction = np.array([math.cos(psi), math.sin(psi)])
                 kept_list[j] = np.stack([p0, p0 + 20.0 * direction])
-        _frames_batch(groups, idx, kept_list, out)
+        _frames_batch(idx, kept_list, ego_l, oth_l, out)
     for g, grp in enumerate(groups):
         if out[g] is None:
             out[g] = _one_group(*grp)
     return out  # type: ignore[return-value]
+
+
+def _thin_groups(pts_l: list[np.ndarray], pts_cat: np.ndarray, p_off: np.ndarray) -> list[np.ndarray]:
+    """``pts[_thin(pts, PREDICTION_SPACING_M, 2.0)]`` of every group (one compiled call for all)."""
+    if _thin_many is not None:
+        cat = np.ascontiguousarray(pts_cat)
+        keep, counts = _thin_many(cat, p_off.astype(np.int64), PREDICTION_SPACING_M, 2.0)
+        k_off = np.concatenate(([0], np.cumsum(counts)))
+        rows = cat[keep]
+        return [rows[k_off[j] : k_off[j + 1]] for j in range(len(pts_l))]
+    return [p[_thin(np.ascontiguousarray(p), PREDICTION_SPACING_M, 2.0)] for p in pts_l]
 
 
 def _one_group(xy: Any, psi: float, egos: Any, other: Any) -> np.ndarray | Exception:
@@ -504,70 +553,88 @@ def _one_group(xy: Any, psi: float, egos: Any, other: Any) -> np.ndarray | Excep
 
 
 def _frames_batch(
-    groups: list[tuple[Any, float, Any, Any]],
     idx: list[int],
     kept_list: list[np.ndarray],
+    ego_l: list[np.ndarray],
+    oth_l: list[np.ndarray],
     out: list[np.ndarray | Exception | None],
 ) -> None:
     """FrenetPath.__init__ + project + heading + the relative state for the plain groups ``idx``
-    (their final point sets ``kept_list``), results into ``out``; others are left ``None``."""
+    (their final point sets ``kept_list``, egos ``ego_l`` and other cars ``oth_l``), results into
+    ``out``; others are left ``None``."""
     m = np.array([k.shape[0] for k in kept_list])
     po = np.concatenate(([0], np.cumsum(m)))  # point offsets
     cat = np.concatenate(kept_list)
     seg = np.diff(cat, axis=0)  # rows po[j+1]-1 cross from group j to j+1: never used
     h = np.hypot(seg[:, 0], seg[:, 1])
-    t = seg / h[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):  # only on the crossing rows, never used
+        t = seg / h[:, None]
     nrm = np.stack([-t[:, 1], t[:, 0]], axis=1)
     cross = t[:-1, 0] * t[1:, 1] - t[:-1, 1] * t[1:, 0]
     theta = np.arctan2(cross, np.sum(t[:-1] * t[1:], axis=1))
     half = np.tan(theta / 2.0)
     psi_raw = np.arctan2(t[:, 1], t[:, 0])
     dd = np.diff(psi_raw)
-    queries: list[np.ndarray] = []
-    plain: list[tuple[int, int, int, Any]] = []  # (group, first segment, segments, unwrap result)
-    for j, g in enumerate(idx):
-        lo, mj = po[j], m[j]
-        nseg = mj - 1
-        if nseg < 1 or not (h[lo : lo + nseg] > 1e-6).all():
-            continue  # repeated points or too few: the one-group call (it deduplicates / raises)
-        if nseg > 1 and (np.abs(theta[lo : lo + nseg - 1]) > np.pi * 0.95).any():
-            continue  # raises "path reverses direction" there
-        psi_g = psi_raw[lo : lo + nseg]
-        if nseg > 1 and not (np.abs(dd[lo : lo + nseg - 1]) < np.pi).all():
-            psi_seg = np.unwrap(psi_g)
-        else:
-            psi_seg = psi_g.copy()
-            psi_seg[1:] = psi_g[1:] + 0.0  # _unwrap's short-cut
-        plain.append((g, int(lo), int(nseg), psi_seg))
-        queries.append(
-            np.concatenate([np.asarray(groups[g][2], np.float64), np.asarray(groups[g][3], np.float64)[None]])
-        )
-    if not plain:
+    # the checks of FrenetPath.__init__ for every group at once: group j's segments are
+    # [lo, lo + nseg), its vertices (and heading steps) [lo, lo + nseg - 1)
+    lo_a = po[:-1]
+    nseg_a = m - 1
+    seg_hi = lo_a + np.maximum(nseg_a, 0)
+    vtx_hi = lo_a + np.maximum(nseg_a - 1, 0)
+    short_h = _group_counts(~(h > 1e-6), lo_a, seg_hi)
+    sharp = _group_counts(np.abs(theta) > np.pi * 0.95, lo_a, vtx_hi)
+    wraps = _group_counts(~(np.abs(dd) < np.pi), lo_a, vtx_hi)
+    # repeated points or too few: the one-group call (it deduplicates / raises); a sharp turn raises
+    # "path reverses direction" there
+    plain_j = np.flatnonzero((nseg_a >= 1) & (short_h == 0) & ((nseg_a <= 1) | (sharp == 0))).tolist()
+    if not plain_j:
         return
+    psi_fix = psi_raw + 0.0  # _unwrap's short-cut: every heading but a path's first gets + 0.0
+    first = lo_a[lo_a < psi_raw.shape[0]]
+    psi_fix[first] = psi_raw[first]
+    q_parts: list[np.ndarray] = []
+    for j in plain_j:
+        q_parts.append(ego_l[j])
+        q_parts.append(oth_l[j][None])
+    q_all = np.concatenate(q_parts)
+    sizes = np.array([ego_l[j].shape[0] + 1 for j in plain_j])
+    qo = np.concatenate(([0], np.cumsum(sizes)))
+    lo_p = lo_a[plain_j].astype(np.int64)
+    ns_p = nseg_a[plain_j].astype(np.int64)
+    if _project_groups is not None:
+        s_c, d_c, s_cum_all = _project_groups(
+            np.ascontiguousarray(q_all[:, 0]),
+            np.ascontiguousarray(q_all[:, 1]),
+            qo.astype(np.int64),
+            cat,
+            t,
+            nrm,
+            h,
+            half,
+            lo_p,
+            ns_p,
+        )
+        c_off = np.concatenate(([0], np.cumsum(ns_p + 1)))
+    raw_heading: list[np.ndarray] = []
     s_all: list[np.ndarray] = []
     d_all: list[np.ndarray] = []
-    raw_heading: list[np.ndarray] = []
-    for (_g, lo, nseg, psi_seg), q in zip(plain, queries):
+    for k, j in enumerate(plain_j):
+        lo, nseg = int(lo_p[k]), int(ns_p[k])
         hg = h[lo : lo + nseg]
-        a0 = np.zeros(nseg)
-        a1 = np.zeros(nseg)
-        if nseg > 1:
-            a0[1:] = half[lo : lo + nseg - 1]
-            a1[:-1] = -half[lo : lo + nseg - 1]
-        s_cum = np.concatenate(([0.0], np.cumsum(hg)))
-        if _project_compiled is not None:
-            sq, dq = _project_compiled(
-                np.ascontiguousarray(q[:, 0]),
-                np.ascontiguousarray(q[:, 1]),
-                cat[lo : lo + nseg + 1],
-                t[lo : lo + nseg],
-                nrm[lo : lo + nseg],
-                hg,
-                a0,
-                a1,
-                s_cum,
-            )
+        if wraps[j] and nseg > 1:
+            psi_seg = np.unwrap(psi_raw[lo : lo + nseg])
+        else:
+            psi_seg = psi_fix[lo : lo + nseg]
+        if _project_groups is not None:
+            sq = s_c[qo[k] : qo[k + 1]]
+            s_cum = s_cum_all[c_off[k] : c_off[k + 1]]
         else:  # pragma: no cover - numba is a dependency
+            a0 = np.zeros(nseg)
+            a1 = np.zeros(nseg)
+            if nseg > 1:
+                a0[1:] = half[lo : lo + nseg - 1]
+                a1[:-1] = -half[lo : lo + nseg - 1]
+            s_cum = np.concatenate(([0.0], np.cumsum(hg)))
             fp = FrenetPath.__new__(FrenetPath)
             fp._p, fp._t, fp._n, fp._h, fp._a0, fp._a1, fp._s = (
                 cat[lo : lo + nseg + 1],
@@ -578,19 +645,18 @@ def _frames_batch(
                 a1,
                 s_cum,
             )
+            q = q_all[qo[k] : qo[k + 1]]
             sq, dq = fp.project(q[:, 0], q[:, 1])
+            s_all.append(sq)
+            d_all.append(dq)
         if nseg == 1:
             raw_heading.append(np.full(sq.shape, psi_seg[0]))
         else:
             raw_heading.append(np.interp(sq, s_cum[:-1] + hg / 2.0, psi_seg))
-        s_all.append(sq)
-        d_all.append(dq)
-    q_all = np.concatenate(queries)
-    s_c, d_c = np.concatenate(s_all), np.concatenate(d_all)
+    if _project_groups is None:  # pragma: no cover - numba is a dependency
+        s_c, d_c = np.concatenate(s_all), np.concatenate(d_all)
     head = wrap_angle(np.concatenate(raw_heading))
     fr = np.stack([s_c, d_c, wrap_angle(q_all[:, 2] - head), q_all[:, 3]], axis=-1)  # to_frenet_state
-    sizes = np.array([q.shape[0] for q in queries])
-    qo = np.concatenate(([0], np.cumsum(sizes)))
     other_row = np.repeat(qo[1:] - 1, sizes)  # each query's group's other car (its last row)
     is_ego = np.ones(fr.shape[0], dtype=bool)
     is_ego[qo[1:] - 1] = False
@@ -603,13 +669,90 @@ def _frames_batch(
     rel[:, 2] = wrap_angle(oo[:, 2] - ee[:, 2])
     rel[:, 3] = ee[:, 3]
     rel[:, 4] = oo[:, 3]
-    fin_rows = np.isfinite(fr).all(axis=1)
-    eo = np.concatenate(([0], np.cumsum(sizes - 1)))
-    for j, (g, *_rest) in enumerate(plain):
-        if not fin_rows[qo[j] : qo[j + 1]].all():
-            out[g] = FrenetError("Frenet state has non-finite values")
+    not_fin = _group_counts(~np.isfinite(fr).all(axis=1), qo[:-1], qo[1:]).tolist()
+    eo = np.concatenate(([0], np.cumsum(sizes - 1))).tolist()
+    for k, j in enumerate(plain_j):
+        if not_fin[k]:
+            out[idx[j]] = FrenetError("Frenet state has non-finite values")
         else:
-            out[g] = rel[eo[j] : eo[j + 1]]
+            out[idx[j]] = rel[eo[k] : eo[k + 1]]
+
+
+def _compile_groups() -> tuple[Any, Any]:
+    """Batch forms of the compiled thinning and projection (numba, disk cache): one call for many
+    groups, each group computed by the very same compiled ``_thin`` / ``_project_compiled`` as alone;
+    ``(None, None)`` where numba (or either of them) is missing."""
+    if _project_compiled is None or _thin is _thin_reference:
+        return None, None
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None, None
+    thin_one, project_one = _thin, _project_compiled
+
+    def thin_many(cat, off, spacing_m, max_turn_rad):  # pragma: no cover - compiled
+        g = off.shape[0] - 1
+        counts = np.empty(g, np.int64)
+        keep = np.empty(cat.shape[0], np.int64)
+        n = 0
+        for j in range(g):
+            k = thin_one(cat[off[j] : off[j + 1]], spacing_m, max_turn_rad)
+            counts[j] = k.shape[0]
+            for i in range(k.shape[0]):
+                keep[n + i] = off[j] + k[i]
+            n += k.shape[0]
+        return keep[:n].copy(), counts
+
+    def project_groups(qx, qy, qo, p, t, nrm, h, half, lo_a, ns_a):  # pragma: no cover - compiled
+        g = lo_a.shape[0]
+        s_out = np.empty(qx.shape[0])
+        d_out = np.empty(qx.shape[0])
+        total = 0
+        for j in range(g):
+            total += ns_a[j] + 1
+        s_cum_all = np.empty(total)
+        c = 0
+        for j in range(g):
+            lo, ns = lo_a[j], ns_a[j]
+            a0 = np.zeros(ns)
+            a1 = np.zeros(ns)
+            for i in range(ns - 1):
+                a0[i + 1] = half[lo + i]
+                a1[i] = -half[lo + i]
+            s_cum = np.empty(ns + 1)
+            s_cum[0] = 0.0
+            acc = 0.0
+            for i in range(ns):  # np.cumsum: a running sum, element by element
+                acc = h[lo + i] if i == 0 else acc + h[lo + i]
+                s_cum[i + 1] = acc
+            sq, dq = project_one(
+                np.ascontiguousarray(qx[qo[j] : qo[j + 1]]),
+                np.ascontiguousarray(qy[qo[j] : qo[j + 1]]),
+                np.ascontiguousarray(p[lo : lo + ns + 1]),
+                np.ascontiguousarray(t[lo : lo + ns]),
+                np.ascontiguousarray(nrm[lo : lo + ns]),
+                np.ascontiguousarray(h[lo : lo + ns]),
+                a0,
+                a1,
+                s_cum,
+            )
+            s_out[qo[j] : qo[j + 1]] = sq
+            d_out[qo[j] : qo[j + 1]] = dq
+            s_cum_all[c : c + ns + 1] = s_cum
+            c += ns + 1
+        return s_out, d_out, s_cum_all
+
+    try:
+        return (
+            numba.njit(cache=True, nogil=True)(thin_many),
+            numba.njit(cache=True, nogil=True, error_model="numpy")(project_groups),
+        )
+    except RuntimeError:  # no writable cache directory: compile once per process
+        return numba.njit(nogil=True)(thin_many), numba.njit(nogil=True, error_model="numpy")(project_groups)
+
+
+#: one compiled call for the thinning / the projections of many groups (``None``: one call per group)
+_thin_many, _project_groups = _compile_groups()
 
 
 __all__.append("relative_states_in_prediction_frames")
