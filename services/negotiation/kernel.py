@@ -1095,30 +1095,27 @@ def conflict_pair(
     """A pair's conflict flag (``NO_CONFLICT``, ``HUMAN_FIRST``, ``ROBOT_FIRST``) and arrival times
     (into ``t_h`` (K,), ``t_r`` (M+1,)) from each car's side (``NegotiationModel._conflict_side``:
     absolute arc lengths and speeds (N+1, R), samples' arc lengths and complex positions, their
-    box); the same numbers as ``_conflict_times_of`` where :func:`headings_exact` holds."""
-    s_h, v_h, sh, zh, box_h = side_h
-    s_r, v_r, sr, zr, box_r = side_r
-    return int(
-        _conflict_pair(
-            sh,
-            np.ascontiguousarray(zh.real),
-            np.ascontiguousarray(zh.imag),
-            np.asarray(box_h, np.float64),
-            sr,
-            np.ascontiguousarray(zr.real),
-            np.ascontiguousarray(zr.imag),
-            np.asarray(box_r, np.float64),
-            float(eps_m),
-            s_h,
-            v_h,
-            s_r,
-            v_r,
-            float(dt_s),
-            float(min_speed_mps),
-            float(never_s),
-            t_h,
-            t_r,
-        )  # fmt: skip
+    box, and optionally their x, y and box as arrays); the same numbers as ``_conflict_times_of``
+    where :func:`headings_exact` holds."""
+    h, r = _side_parts(side_h), _side_parts(side_r)
+    flag = _conflict_pair(
+        h[2], h[5], h[6], h[7], r[2], r[5], r[6], r[7], float(eps_m),
+        h[0], h[1], r[0], r[1], float(dt_s), float(min_speed_mps), float(never_s), t_h, t_r,
+    )  # fmt: skip
+    return int(flag)
+
+
+def _side_parts(side: tuple[Any, ...]) -> tuple[Any, ...]:
+    """A side with its samples' x, y and box as contiguous arrays (indices 5, 6, 7), made here
+    when the caller has not (``NegotiationModel._conflict_side(..., parts=True)`` does)."""
+    if len(side) >= 8:
+        return side
+    zs = side[3]
+    return (
+        *side[:5],
+        np.ascontiguousarray(zs.real),
+        np.ascontiguousarray(zs.imag),
+        np.asarray(side[4], np.float64),
     )
 
 

@@ -322,22 +322,23 @@ class NegotiationModel:
         return self.games_reference(items)
 
     def games_frame(self, items: Sequence[tuple[HumanInput, RobotPlan]]) -> list[GameOut | Exception]:
-        """The kernel path: each distinct human (the same prediction and state: one other car in a
-        frame) and each distinct plan (one ego) is rolled out, placed on its path and given its own
-        features once, shared by every pair it is in; then one kernel call plays all pairs."""
+        """The kernel path: each human (one ``HumanInput`` object: the stage makes one per other car
+        and frame) and each plan (one ``RobotPlan`` object: one ego) is rolled out, placed on its
+        path and given its own features once, shared by every pair it is in; then one kernel call
+        plays all pairs."""
         w = self.weights
         th_h, th_r = w.theta_human, w.theta_robot
         results: list[GameOut | Exception] = [ValueError("not evaluated")] * len(items)
-        h_of: dict[Any, int | Exception] = {}
-        e_of: dict[Any, int | Exception] = {}
+        h_of: dict[int, int | Exception] = {}
+        e_of: dict[int, int | Exception] = {}
         humans: list[tuple[ControllerSet, Polyline, float, float]] = []
         egos: list[tuple[Polyline, Rollout]] = []
         ok: list[tuple[int, int, int]] = []
-        keys_of: dict[int, Any] = {}  # id -> content key: one object shared by pairs is keyed once
+        # one object shared by pairs (the stage makes one per car and frame) is prepared once; a
+        # pair's numbers depend on its two cars alone, so equal inputs in two objects (prepared
+        # twice) give the same results
         for idx, (human, plan) in enumerate(items):
-            hk = keys_of.get(id(human))
-            if hk is None:
-                hk = keys_of[id(human)] = _human_key(human)
+            hk = id(human)
             hi = h_of.get(hk)
             if hi is None:
                 try:
@@ -346,9 +347,7 @@ class NegotiationModel:
                     hi = h_of[hk] = len(humans) - 1
                 except _INPUT_ERRORS as exc:
                     hi = h_of[hk] = exc
-            ek = keys_of.get(id(plan))
-            if ek is None:
-                ek = keys_of[id(plan)] = _plan_key(plan)
+            ek = id(plan)
             ei = e_of.get(ek)
             if ei is None:
                 try:
@@ -457,7 +456,7 @@ class NegotiationModel:
                 if side_h is None:
                     _, path_h, _, _ = humans[hi]  # s_abs_h[hi] = s_h[:, hi] + s0
                     side_h = sides_h[hi] = self._conflict_side(
-                        path_h, s_abs_h[hi], np.ascontiguousarray(v_h[:, hi])
+                        path_h, s_abs_h[hi], np.ascontiguousarray(v_h[:, hi]), compiled
                     )
                 side_r = sides_r.get(ei)
                 if side_r is None:
@@ -466,7 +465,7 @@ class NegotiationModel:
                     v_rb = np.empty((n1, M + 1))
                     s_rb[:, :M], s_rb[:, M] = s_abs_r[ei], ro_plan.s[0]
                     v_rb[:, :M], v_rb[:, M] = v_r[:, ei], ro_plan.v[0]
-                    side_r = sides_r[ei] = self._conflict_side(plan_path, s_rb, v_rb)
+                    side_r = sides_r[ei] = self._conflict_side(plan_path, s_rb, v_rb, compiled)
                 if compiled:
                     flags[j] = nego_kernel.conflict_pair(
                         side_h, side_r, eps, self.dt_s, v_min, never, t_h[j], t_r[j]
@@ -551,19 +550,34 @@ class NegotiationModel:
             self._conflict_side(path_h, s_h, v_h), self._conflict_side(path_r, s_r, v_r)
         )
 
-    def _conflict_side(self, path: Polyline, s: np.ndarray, v: np.ndarray) -> tuple[Any, ...]:
+    def _conflict_side(
+        self, path: Polyline, s: np.ndarray, v: np.ndarray, parts: bool = False
+    ) -> tuple[Any, ...]:
         """One car's part of :meth:`_conflict_times`: (s, v, its path samples (arc lengths,
-        positions)), the samples reaching as far as ``rewards.conflict_reach`` says."""
+        positions), their box), the samples reaching as far as ``rewards.conflict_reach`` says;
+        ``parts``: and the samples' x and y, the box as an array (``kernel.conflict_pair``'s form)."""
         s0 = float(s[0, 0])
         reach = float(s[-1].max()) - s0 + float(self.weights.conflict_tau_s) * float(v[-1].max())
         ss, zs = _rewards.conflict_samples(path, s0, reach)
-        return (s, v, ss, zs, _rewards.samples_box(zs))
+        box = _rewards.samples_box(zs)
+        if not parts:
+            return (s, v, ss, zs, box)
+        return (
+            s,
+            v,
+            ss,
+            zs,
+            box,
+            np.ascontiguousarray(zs.real),
+            np.ascontiguousarray(zs.imag),
+            np.array(box),
+        )
 
     def _conflict_times_of(
         self, side_h: tuple[Any, ...], side_r: tuple[Any, ...]
     ) -> tuple[np.ndarray, np.ndarray, bool] | None:
-        s_h, v_h, sh, zh, box_h = side_h
-        s_r, v_r, sr, zr, box_r = side_r
+        s_h, v_h, sh, zh, box_h = side_h[:5]
+        s_r, v_r, sr, zr, box_r = side_r[:5]
         cp = _rewards.conflict_point_sampled(sh, zh, sr, zr, self.weights.conflict_eps_m, box_h, box_r)
         if cp is None:
             return None
@@ -981,40 +995,6 @@ def _headings_at(out: np.ndarray, path: Polyline, s: np.ndarray, rows: np.ndarra
     out[:] = 1.0 + 0j
     if n:
         out[rows] = _rewards.path_headings(path, s[rows])
-
-
-def _array_key(a: Any) -> Any:
-    arr = np.asarray(a, dtype=np.float64)
-    return (arr.shape, arr.tobytes())
-
-
-def _human_key(human: HumanInput) -> Any:
-    """What a human's rollouts depend on: equal keys, equal rollouts (one other car in one frame)."""
-    try:
-        v0 = human.v0_mps if human.v0_mps is not None else _array_key(human.speed_mps)
-        pos = None if human.position_xy is None else _array_key(human.position_xy)
-        return (
-            _array_key(human.path_xy),
-            _array_key(human.a_bound_mps2),
-            v0,
-            human.heading_rad,
-            pos,
-        )
-    except (TypeError, ValueError, AttributeError):
-        return ("unkeyed", id(human))
-
-
-def _plan_key(plan: RobotPlan) -> Any:
-    """What the robot's rollouts depend on (one ego's plan in one frame)."""
-    try:
-        return (
-            _array_key(plan.times_s),
-            _array_key(plan.path_xy),
-            _array_key(plan.speed_mps),
-            plan.heading_rad,
-        )
-    except (TypeError, ValueError, AttributeError):
-        return ("unkeyed", id(plan))
 
 
 def _omega_max(bound: Any) -> float:
