@@ -688,7 +688,8 @@ def _compile_groups() -> tuple[Any, Any]:
         import numba
     except ImportError:  # pragma: no cover - numba is a dependency
         return None, None
-    thin_one, project_one = _thin, _project_compiled
+    # the compiled _thin and _project_compiled are called as module globals (a closure over them
+    # would defeat numba's disk cache: it would compile, and write a new cache entry, in every process)
 
     def thin_many(cat, off, spacing_m, max_turn_rad):  # pragma: no cover - compiled
         g = off.shape[0] - 1
@@ -696,7 +697,7 @@ def _compile_groups() -> tuple[Any, Any]:
         keep = np.empty(cat.shape[0], np.int64)
         n = 0
         for j in range(g):
-            k = thin_one(cat[off[j] : off[j + 1]], spacing_m, max_turn_rad)
+            k = _thin(cat[off[j] : off[j + 1]], spacing_m, max_turn_rad)
             counts[j] = k.shape[0]
             for i in range(k.shape[0]):
                 keep[n + i] = off[j] + k[i]
@@ -725,7 +726,7 @@ def _compile_groups() -> tuple[Any, Any]:
             for i in range(ns):  # np.cumsum: a running sum, element by element
                 acc = h[lo + i] if i == 0 else acc + h[lo + i]
                 s_cum[i + 1] = acc
-            sq, dq = project_one(
+            sq, dq = _project_compiled(
                 np.ascontiguousarray(qx[qo[j] : qo[j + 1]]),
                 np.ascontiguousarray(qy[qo[j] : qo[j + 1]]),
                 np.ascontiguousarray(p[lo : lo + ns + 1]),
