@@ -911,15 +911,20 @@ class NegotiationModel:
         csum = np.cumsum(np.take_along_axis(q, order, axis=1), axis=1)
         hit = csum >= self.delta
         n_kept = np.where(hit.any(axis=1), hit.argmax(axis=1) + 1, K)
-        mass = csum[np.arange(R), n_kept - 1]
+        mass = np.minimum(csum[np.arange(R), n_kept - 1], 1.0).tolist()
+        allowed_sorted = np.take_along_axis(allowed, order, axis=1)
+        n_kept_l = n_kept.tolist()
+        good_l = good.tolist()
         for j, r in enumerate(rows):
-            if not good[j]:
+            if not good_l[j]:
                 res[r] = ((), 0.0, (FULL,), np.zeros((0, 2)))
                 continue
-            kept = order[j, : n_kept[j]]
-            kept = kept[allowed[j, kept]]  # delta = 1 keeps every index; the filtered-out ones stay out
+            nk = n_kept_l[j]
+            kept = order[j, :nk][
+                allowed_sorted[j, :nk]
+            ]  # delta = 1 keeps every index; the filtered-out ones stay out
             entries = fam.entries_for(kept, chosen[r][3])
-            res[r] = (tuple(kept.tolist()), float(min(float(mass[j]), 1.0)), entries, IV[j][kept])
+            res[r] = (tuple(kept.tolist()), mass[j], entries, IV[j, kept])
         return res
 
     # ----------------------------------------------------------------- internals
