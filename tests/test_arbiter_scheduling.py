@@ -552,3 +552,31 @@ def test_a_gained_shard_makes_no_steps_from_the_other_shards_batches():
     assert 0 < mine < len(pairs)
     h.core.on_workers(frozenset({"wa"}))
     assert len(h.core.pending) == mine and not h.core.stats.get("takeover_steps")
+
+
+def test_pruning_one_log_drops_exactly_its_old_inputs_and_marks():
+    """``RunState.drop_upto`` (the prune's index by seq) removes what the full scan did: the log's
+    predictions, negotiation results and verified marks at seqs <= the cut, every one of them
+    (late arrivals for old seqs included, at the next prune), and nothing of another log."""
+    from nabrt.services.arbiter.scheduling import RunState
+
+    rs = RunState()
+    for log in ("A", "B"):
+        for seq in (5, 1, 3, 2, 4, 9):  # out of order on purpose
+            rs.add_pred(SimpleNamespace(log=log, track_id=7, seq=seq))
+            rs.add_nego(SimpleNamespace(log=log, ego=1, other=7, seq=seq))
+            rs.add_verified((log, 1, 7, seq))
+    rs.add_verified(("A", 1, 7, 3))  # marked twice (a resend): still dropped
+    rs.drop_upto("A", 4)
+
+    def scan(keys_, pos):
+        return sorted(k for k in keys_ if not (k[0] == "A" and k[pos] <= 4))
+
+    full = [(log, 1, 7, s) for log in ("A", "B") for s in (1, 2, 3, 4, 5, 9)]
+    assert sorted(rs.verified) == scan(full, 3)
+    assert sorted(rs.negos) == scan(full, 3)
+    assert sorted(rs.preds) == scan([(log, 7, s) for log in ("A", "B") for s in (1, 2, 3, 4, 5, 9)], 2)
+    rs.add_pred(SimpleNamespace(log="A", track_id=8, seq=2))  # late, for a pruned seq
+    rs.drop_upto("A", 5)
+    assert sorted(k for k in rs.preds if k[0] == "A") == [("A", 7, 9)]
+    assert len([k for k in rs.preds if k[0] == "B"]) == 6

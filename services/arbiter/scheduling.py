@@ -33,6 +33,7 @@ messages and a fake clock.
 
 from __future__ import annotations
 
+import heapq
 import logging
 import threading
 import time
@@ -120,6 +121,52 @@ class RunState:
     by_other: dict[str, dict[int, tuple[int, ...]]] = field(default_factory=dict)  # log → other → egos
     pairset: dict[str, frozenset[tuple[int, int]]] = field(default_factory=dict)
     offline: set[str] = field(default_factory=set)  # logs whose pacing is offline
+    # log → seq → the keys of preds, negos and verified at that seq, and log → a heap of those seqs:
+    # pruning a log's old frames then touches only their keys, not every key of every log of the run
+    seq_keys: dict[str, dict[int, list[tuple[int, tuple]]]] = field(default_factory=dict)
+    seq_heap: dict[str, list[int]] = field(default_factory=dict)
+
+    def _index(self, log: str, seq: int, kind: int, key: tuple) -> None:
+        by_seq = self.seq_keys.get(log)
+        if by_seq is None:
+            by_seq = self.seq_keys[log] = {}
+        bucket = by_seq.get(seq)
+        if bucket is None:
+            bucket = by_seq[seq] = []
+            heapq.heappush(self.seq_heap.setdefault(log, []), seq)
+        bucket.append((kind, key))
+
+    def add_pred(self, msg: Prediction) -> None:
+        key = (msg.log, msg.track_id, msg.seq)
+        if key not in self.preds:
+            self._index(msg.log, msg.seq, 0, key)
+        self.preds[key] = msg
+
+    def add_nego(self, msg: NegotiationResult) -> None:
+        key = (msg.log, msg.ego, msg.other, msg.seq)
+        if key not in self.negos:
+            self._index(msg.log, msg.seq, 1, key)
+        self.negos[key] = msg
+
+    def add_verified(self, key: tuple[str, int, int, int]) -> None:
+        self.verified.add(key)
+        self._index(key[0], key[3], 2, key)
+
+    def drop_upto(self, log: str, cut: int) -> None:
+        """Forget the predictions, negotiation results and verified marks of ``log`` at seqs <= ``cut``."""
+        heap = self.seq_heap.get(log)
+        by_seq = self.seq_keys.get(log)
+        if not heap or by_seq is None:
+            return
+        while heap and heap[0] <= cut:
+            bucket = by_seq.pop(heapq.heappop(heap), None)
+            for kind, key in bucket or ():
+                if kind == 0:
+                    self.preds.pop(key, None)
+                elif kind == 1:
+                    self.negos.pop(key, None)
+                else:
+                    self.verified.discard(key)
 
     def set_pairs(self, log: str, pairs: tuple[tuple[int, int], ...]) -> None:
         self.pairs[log] = pairs
@@ -218,7 +265,7 @@ class ArbiterCore:
     def _mark_verified(rs: RunState, log: str, ego: int, other: int, seq: int) -> None:
         key = (log, ego, other, seq)
         if key not in rs.verified:
-            rs.verified.add(key)
+            rs.add_verified(key)
             if (log, seq) in rs.unverified:
                 rs.unverified[(log, seq)] -= 1
 
@@ -484,7 +531,7 @@ class ArbiterCore:
                 raise Rejected(
                     f"prediction for track {msg.track_id} of {msg.log}, which is no pair's other car"
                 )
-            rs.preds[(msg.log, msg.track_id, msg.seq)] = msg
+            rs.add_pred(msg)
             other = msg.track_id
             for ego in rs.by_other.get(msg.log, {}).get(other, ()):
                 p = self.pending.get((msg.run, msg.log, ego, other, msg.seq))
@@ -505,7 +552,7 @@ class ArbiterCore:
             if pairs is not None and (msg.ego, msg.other) not in rs.pairset.get(msg.log, ()):
                 self.stats.incr("negotiations_unknown_pair")
                 raise Rejected(f"negotiation result for unknown pair {pair_id(msg.log, msg.ego, msg.other)}")
-            rs.negos[(msg.log, msg.ego, msg.other, msg.seq)] = msg
+            rs.add_nego(msg)
             key = (msg.run, msg.log, msg.ego, msg.other, msg.seq)
             p = self.pending.get(key)
             if p is not None:
@@ -540,12 +587,7 @@ class ArbiterCore:
             frames.popitem(last=False)
             dropped.append(seq)
         if dropped:
-            cut = dropped[-1]
-            for kp in [k for k in rs.preds if k[0] == log and k[-1] <= cut]:
-                del rs.preds[kp]
-            for kn in [k for k in rs.negos if k[0] == log and k[-1] <= cut]:
-                del rs.negos[kn]
-            rs.verified = {k for k in rs.verified if not (k[0] == log and k[3] <= cut)}
+            rs.drop_upto(log, dropped[-1])  # the log's inputs and marks at seqs <= the last dropped
             for s in dropped:
                 rs.arrived.pop((log, s), None)
                 rs.unverified.pop((log, s), None)
