@@ -595,10 +595,12 @@ class ArbiterCore:
                 rs.step_pairs.pop((log, s), None)
 
     # -- decisions ----------------------------------------------------------------------------
-    def _deadlines(self, key: tuple, p: PendingStep) -> tuple[float, float | None]:
-        """Effective deadlines: extended while the stage is behind this step but still progressing."""
-        pred_alive = self._alive("predictor")
-        nego_alive = self._alive("negotiation")
+    def _deadlines(
+        self, key: tuple, p: PendingStep, alive: tuple[bool, bool] | None = None
+    ) -> tuple[float, float | None]:
+        """Effective deadlines: extended while the stage is behind this step but still progressing.
+        ``alive``: whether the predictor and the negotiation have live workers (default: asked now)."""
+        pred_alive, nego_alive = alive or (self._alive("predictor"), self._alive("negotiation"))
         if not pred_alive:
             return p.arrived_s, p.pred_at_s if p.pred_at_s is not None else p.arrived_s
         if p.offline:
@@ -625,13 +627,14 @@ class ArbiterCore:
             nxt = now + 0.05
             if self.handed_over:
                 self._reclaim_handed_over(now)
+            alive = (self._alive("predictor"), self._alive("negotiation"))  # once per scan, not per step
             for key, p in self.pending.items():
                 rs = self.runs.get(key[0])
                 if rs is None:
                     continue
                 have_pred = (p.log, p.other, p.seq) in rs.preds
                 have_nego = (p.log, p.ego, p.other, p.seq) in rs.negos
-                pd, nd = self._deadlines(key, p)
+                pd, nd = self._deadlines(key, p, alive)
                 if have_pred and have_nego:
                     ready.append(key)
                 elif not have_pred:
