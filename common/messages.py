@@ -381,7 +381,7 @@ class _Array(_Kind):
             raise MessageError(f"{_w(where)}: {a.shape[0]} rows, at most {MAX_ARRAY_ROWS}")
         # finite: a finite sum means every element is finite (NaN and infinities propagate); only a
         # sum that overflows needs the element-wise test
-        if a.dtype.kind == "f" and a.size and not np.isfinite(a.sum()) and not np.isfinite(a).all():
+        if a.dtype.kind == "f" and a.size and not math.isfinite(a.sum()) and not np.isfinite(a).all():
             raise MessageError(f"{_w(where)}: contains NaN or infinity")
         return a
 
@@ -477,6 +477,20 @@ def _inline_hot_path(kind: _Kind, k: int, ns: dict[str, Any]) -> str:
     return ""
 
 
+def _inline_dec_hot_path(kind: _Kind, k: int, ns: dict[str, Any]) -> tuple[str, str]:
+    """``(test, value)``: the hot-path test of ``kind.dec`` over a decoded ``v`` and what it then
+    returns (``v``, or ``tuple(v)`` for a list of scalars); ``('', '')`` for kinds always called.
+    Only kinds whose ``dec`` is their ``py`` (or ``_Int``/``_Float``'s own, the same test) qualify."""
+    t = type(kind)
+    if t is _Seq and isinstance(kind, _Seq) and kind._fast is not None:
+        ns[f"L{k}"], ns[f"H{k}"], ns[f"F{k}"] = kind.min_len, kind.max_len, kind._fast
+        return f"(type(v) is list and L{k} <= len(v) <= H{k} and F{k}(v))", "tuple(v)"
+    if t in (_Int, _Float, _Bool, _Str):
+        cond = _inline_hot_path(kind, k, ns)
+        return (f"({cond})", "v") if cond else ("", "")
+    return "", ""
+
+
 # --------------------------------------------------------------------------------------
 # Message base
 
@@ -521,9 +535,8 @@ class Message:
     TYPE: ClassVar[str]
     VERSION: ClassVar[int] = 1
     _kinds: ClassVar[dict[str, _Kind]]
-    _py_plan: ClassVar[tuple[tuple[str, Any, Any], ...]]  # per class, made on first use (_make_plans)
     _py_init: ClassVar[Any]  # per class, made on first use (_make_py_init)
-    _dec_plan: ClassVar[tuple[tuple[str, Any], ...]]
+    _dec_init: ClassVar[Any]  # per class, made on first use (_make_dec_init)
 
     def __init_subclass__(cls, **kw: Any) -> None:
         super().__init_subclass__(**kw)
@@ -563,15 +576,6 @@ class Message:
         cls._py_init = init
         return init
 
-    @classmethod
-    def _make_plans(cls) -> tuple[tuple, tuple]:
-        """Per class, once: (name, kind.py, where) and (name, kind.dec) of every field."""
-        tag = cls.TYPE
-        py_plan = tuple((name, kind.py, (tag, name)) for name, kind in cls._kinds.items())
-        dec_plan = tuple((name, kind.dec) for name, kind in cls._kinds.items())
-        cls._py_plan, cls._dec_plan = py_plan, dec_plan
-        return py_plan, dec_plan
-
     def _validate(self) -> None:
         """Cross-field checks (lengths that must agree, ranges between fields)."""
 
@@ -605,14 +609,35 @@ class Message:
             extra = sorted(str(k) for k in obj if k not in kinds)
             raise MessageError(f"{_w(where)}: unknown field(s) {', '.join(extra)[:200]}")
         self = object.__new__(cls)
-        d = self.__dict__  # frozen dataclass without slots: fill its dict directly (hot path)
-        plan = cls.__dict__.get("_dec_plan")
-        if plan is None:
-            plan = cls._make_plans()[1]
-        for name, dec in plan:
-            d[name] = dec(obj[name], (where, name))
+        dec = cls.__dict__.get("_dec_init")
+        if dec is None:
+            dec = cls._make_dec_init()
+        dec(self.__dict__, obj, where)  # frozen dataclass without slots: fill its dict directly (hot path)
         self._validate()
         return self
+
+    @classmethod
+    def _make_dec_init(cls) -> Any:
+        """Per class, once: a function that fills an instance's dict from a decoded map, ``d[name] =
+        kind.dec(obj[name], (where, name))`` field by field, except that a value on its kind's hot
+        path (what ``dec`` returns as it is; a list of such scalars becomes a tuple) is recognised
+        inline, without the call and its error path."""
+        ns: dict[str, Any] = {"_IDS_SEEN": _IDS_SEEN}
+        lines = ["def _dec_init(d, obj, where):"]
+        for k, (name, kind) in enumerate(cls._kinds.items()):
+            ns[f"D{k}"] = kind.dec
+            cond, keep = _inline_dec_hot_path(kind, k, ns)
+            lines.append(f"    v = obj[{name!r}]")
+            if cond:
+                lines.append(f"    d[{name!r}] = {keep} if {cond} else D{k}(v, (where, {name!r}))")
+            else:
+                lines.append(f"    d[{name!r}] = D{k}(v, (where, {name!r}))")
+        if len(lines) == 1:
+            lines.append("    pass")
+        exec("\n".join(lines), ns)  # the source is generated from the class's own field kinds only
+        dec = ns["_dec_init"]
+        cls._dec_init = dec
+        return dec
 
     def to_wire(self) -> bytes:
         """msgpack bytes ``{"t": TYPE, "v": VERSION, ...fields}``; raises MessageError if too large."""

@@ -129,3 +129,45 @@ def test_decoded_sequences_of_scalars_are_checked():
         decode(msgpack.packb(obj, use_bin_type=True))
     obj["monitors"][0]["control"] = [0.1, 2]  # an integer where a float is due: accepted as before
     assert decode(msgpack.packb(obj, use_bin_type=True)).monitors[0].control == (0.1, 2.0)
+
+
+@pytest.mark.parametrize(
+    "path, bad",
+    [
+        (("ego",), True),
+        (("ego",), -1),
+        (("seq",), 1.5),
+        (("run",), "bad id!"),
+        (("worker",), ""),
+        (("monitors", 0, "monitor"), "fully"),
+        (("monitors", 1, "value"), float("nan")),
+        (("monitors", 1, "value"), float("inf")),
+        (("monitors", 2, "breach"), 1),
+        (("monitors", 2, "entries"), ["ok", 3]),
+        (("monitors", 2, "entries"), [""]),
+        (("monitors", 0, "control"), [0.1]),
+        (("monitors", 0, "reason"), "x" * 5000),
+    ],
+)
+def test_decoding_rejects_what_the_kinds_reject(path, bad):
+    import msgpack
+
+    obj = msgpack.unpackb(_verdict().to_wire(), raw=False)
+    target = obj
+    for part in path[:-1]:
+        target = target[part]
+    target[path[-1]] = bad
+    with pytest.raises(MessageError):
+        decode(msgpack.packb(obj, use_bin_type=True))
+
+
+def test_decoded_scalars_are_normalised_as_before():
+    import msgpack
+
+    obj = msgpack.unpackb(_verdict().to_wire(), raw=False)
+    obj["monitors"][0]["value"] = 3  # an integer where a float is due
+    obj["latency_ms"] = {"total": 2}
+    v = decode(msgpack.packb(obj, use_bin_type=True))
+    assert type(v.monitors[0].value) is float and v.monitors[0].value == 3.0
+    assert type(v.latency_ms["total"]) is float
+    assert type(v.monitors[0].entries) is tuple and type(v.monitors[0].control) is tuple
