@@ -73,8 +73,15 @@ def _without_intervals(msg: Any) -> Any:
 
 def feed_speed_history(history: SpeedHistory, key: str, batch: Any, fed: dict[tuple[str, int], int]) -> int:
     """Add to ``history`` (under ``key``) the speeds of ``batch``'s history windows it does not have yet
-    (``fed``: the latest sample time given per (key, track), kept by the caller); the frame's own
-    samples are left to the stage's ``observe``. Returns how many were added."""
+    and each car's speed at the frame itself (``fed``: the latest sample time given per (key, track),
+    kept by the caller). Returns how many were added.
+
+    The frame's own speeds go in here, on the batch's arrival, not only through the stage's
+    ``observe`` when the step runs: plan batches run ahead of their steps (a step waits for its
+    prediction), and a car that skips frames in this worker's shards brings its later speeds in
+    through a later batch's window; fed first, they made the history refuse the earlier frame's own
+    speed (time going backwards), a gap in that car's observed accelerations that depended on the
+    worker count and the timing."""
     n = 0
     ts = batch.timestamp_ms
     dts = batch.hist_dt_ms
@@ -91,6 +98,8 @@ def feed_speed_history(history: SpeedHistory, key: str, batch: Any, fed: dict[tu
                     history.add(key, a.track_id, t, vv)
                     n += 1
         if last is None or ts > last:
+            history.add(key, a.track_id, ts, float(a.v_mps))
+            n += 1
             fed[fk] = ts
         lo = hi
     return n
@@ -320,14 +329,62 @@ class NegotiationCore:
             if o in preds and e in plans and (e, o) not in results and self.owns(sh)
         ]
 
+    def _in_order(self, todo: list[tuple[tuple[str, str], _Step]]) -> list[tuple[tuple[str, str], _Step]]:
+        """The kept steps to look at for ``todo``: every kept step of each of its logs from the
+        earliest step of ``todo`` on, in seq order (a step held back for an earlier one of its pair
+        is not dirty again when that one's prediction comes)."""
+        first: dict[tuple[str, str], int] = {}
+        for rl, st in todo:
+            first[rl] = min(first.get(rl, st.frame.seq), st.frame.seq)
+        out: list[tuple[tuple[str, str], _Step]] = []
+        for rl, lo in first.items():
+            per = self.steps.get(rl)
+            if per is None:
+                continue
+            out.extend((rl, per[seq]) for seq in sorted(s for s in per if s >= lo))
+        return out
+
+    def _held_pairs(self, rl: tuple[str, str], before_seq: int) -> set[tuple[int, int]]:
+        """The owned pairs with a kept step before ``before_seq`` that will run once its prediction comes
+        (plan batch and ego's plan here, no result yet)."""
+        held: set[tuple[int, int]] = set()
+        per = self.steps.get(rl)
+        if per is None:
+            return held
+        for seq, st in per.items():
+            if seq >= before_seq or not st.agents:
+                continue
+            for (e, o), sh in st.pairs.items():
+                if e in st.plans and (e, o) not in st.results and self.owns(sh):
+                    held.add((e, o))
+        return held
+
     def _run(self, todo: list[tuple[tuple[str, str], _Step]]) -> int:
         """Run the ready pairs of ``todo`` (in order), splitting the call where one log would span more
-        than SPAN_S of log time, and publish each step's results."""
+        than SPAN_S of log time, and publish each step's results.
+
+        A pair's steps run in seq order: a ready step waits while an earlier step of its pair still
+        waits for its prediction (it has its plan batch and ego's plan, so it will run). The belief
+        and the time check carry a pair's past, and a step's prediction may come in another shard's
+        batch (the same car is the other of pairs of several egos), from another predictor worker,
+        earlier than its own shard's: run ahead, the earlier step was refused ("time went backwards")
+        and the belief missed its update (k729 file 004 at W = 4: 72 results differed from the
+        pipeline's). Plan batches of a shard come in seq order (one publisher), so an earlier step of
+        the pair is known when a later one is looked at."""
         items: list[tuple[tuple[str, str], _Step, list[tuple[int, int]]]] = []
+        todo = self._in_order(todo)
+        held: dict[tuple[str, str], set[tuple[int, int]]] = {}
         for rl, st in todo:
-            pairs = self._ready(st)
+            hold = held.get(rl)
+            if hold is None:
+                hold = held[rl] = self._held_pairs(rl, st.frame.seq)
+            pairs = [p for p in self._ready(st) if p not in hold]
             if pairs:
                 items.append((rl, st, pairs))
+            # what stays waiting here holds its pair's later steps
+            for (e, o), sh in st.pairs.items():
+                if e in st.plans and (e, o) not in st.results and (e, o) not in pairs and self.owns(sh):
+                    hold.add((e, o))
         if not items:
             return 0
         n = 0

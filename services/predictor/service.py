@@ -57,11 +57,18 @@ def feed_track_buffer(
     buffer: TrackBuffer, key: str, batch: PlanBatch, fed: dict[tuple[str, int], int]
 ) -> int:
     """Add to ``buffer`` (under ``key``) the samples of ``batch``'s history windows it does not have
-    yet (``fed``: the latest sample time given per (key, track), kept by the caller); the frame's own
-    samples are left to the stage's ``observe``. Returns how many samples were added.
+    yet and each car's sample at the frame itself (``fed``: the latest sample time given per (key,
+    track), kept by the caller). Returns how many samples were added.
 
     A stage fed this way holds every sample of the window before each frame it predicts, so its
-    histories are those of a stage fed every frame (``TrackBuffer.history`` reads only that window)."""
+    histories are those of a stage fed every frame (``TrackBuffer.history`` reads only that window).
+    The frame's own samples go in here too, not only through the stage's ``observe`` when the batch
+    is predicted: a burst feeds all its batches before it predicts any, and a car that skips frames
+    in this worker's shards (its pairs' egos owned by another worker meanwhile) brings its later
+    samples in through a later batch's window; fed first, they made the buffer refuse the earlier
+    frame's own sample (time going backwards), a gap inside that car's history, so the prediction
+    depended on the worker count and the burst sizes (k729 file 004 at W = 2: "gap inside the
+    history" where the pipeline had none)."""
     n = 0
     ts = batch.timestamp_ms
     lens = batch.hist_len.tolist()
@@ -80,6 +87,8 @@ def feed_track_buffer(
                     buffer.add(key, a.track_id, t, x, y, psi, v, a.agent_type)
                     n += 1
         if last is None or ts > last:
+            buffer.add(key, a.track_id, ts, a.x_m, a.y_m, a.psi_rad, a.v_mps, a.agent_type)
+            n += 1
             fed[fk] = ts
         lo = hi
     return n
