@@ -5,8 +5,15 @@ followed by a best response and two quantal responses. Done in numpy it needs a 
 slab per time step, written and read back; here one loop per (pair, k) keeps the robot set's
 accumulators (M + 1 floats per feature) in L1 cache, and interaction, best response and the two Q
 vectors of the quantal responses come out of the same pass. Rollouts, path positions and the
-own features are not done here: they depend on one car only and are computed once per car per
-frame by the caller (``NegotiationModel.games``), shared by every pair the car is in.
+own features are not done in that pass: they depend on one car only and are computed once per
+car per frame by the caller (``NegotiationModel.games``), shared by every pair the car is in,
+with the compiled per-car helpers below (``speed_profiles_own``, ``place``, ``headings``,
+``conflict_pair``, and ``game.py``'s paths through ``_polyline``/``_extend``/``_project_s``/
+``_plan_grid``). Each reproduces numpy's arithmetic operation for operation (np.interp's
+complex and float loops, np.einsum's sums, numpy's SIMD complex abs = larger * sqrt(fma(r, r,
+1)), its complex division), so every number is the numpy reference's bit for bit;
+``headings_exact`` probes the abs/division match once per process (else numpy is used), and
+tests/test_negotiation_geometry.py checks each against numpy.
 
 Inputs, per frame: ``H`` distinct humans and ``E`` distinct egos; pair p plays human ``ph[p]``
 against ego ``pe[p]``.

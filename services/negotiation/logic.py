@@ -826,6 +826,7 @@ class NegotiationModel:
             games += self.games([(entries[i][2], entries[i][3]) for i in todo[c : c + _GAME_CHUNK]])
         game_of: dict[int, GameOut | Exception] = dict(zip(todo, games))
         chosen: list[tuple[int, float, GameOut, float, bool, int]] = []
+        seen: dict[int, Any] = {}
         for i, e in enumerate(entries):  # in order: the checks and beliefs depend on the pair's past
             pair = e[0]
             ts_i, omega_i, reason = pre[i]
@@ -849,7 +850,7 @@ class NegotiationModel:
             if not (np.isfinite(g.p_follower).all() and np.isfinite(g.p_leader).all()):
                 outs[i] = self._degraded(pair, "policies are not finite (check the weights card)")
                 continue
-            updated, k_obs = self._update_belief(pair, ts, e[4])
+            updated, k_obs = self._update_belief(pair, ts, e[4], seen)
             self._store(pair, ts, g)
             pair.n_steps += 1
             chosen.append((i, pair.belief_leader, g, omega, updated, k_obs))
@@ -946,13 +947,24 @@ class NegotiationModel:
             pair.history.popleft()
 
     def _update_belief(
-        self, pair: PairNegotiation, ts: int, observed: Observation | None
+        self, pair: PairNegotiation, ts: int, observed: Observation | None, seen: dict | None = None
     ) -> tuple[bool, int]:
+        """Eq. 8-9 on the pair's belief; ``seen``: the checked arrays of observation objects by id
+        (one ``Observation`` is shared by the pairs of one other car in a frame: checked once)."""
         if observed is None or not pair.history:
             return False, -1
-        t = np.asarray(observed.t_ms, dtype=np.float64).reshape(-1)
-        a = np.asarray(observed.accel_mps2, dtype=np.float64).reshape(-1)
-        if t.shape != a.shape or not (np.isfinite(t).all() and np.isfinite(a).all()):
+        got = None if seen is None else seen.get(id(observed))
+        if got is None:
+            t = np.asarray(observed.t_ms, dtype=np.float64).reshape(-1)
+            a = np.asarray(observed.accel_mps2, dtype=np.float64).reshape(-1)
+            usable = t.shape == a.shape and bool(np.isfinite(t).all() and np.isfinite(a).all())
+            got = (t, a, usable)
+            if seen is not None:
+                seen[id(observed)] = (got, observed)  # the object kept: its id stays its own
+        else:
+            got = got[0]
+        t, a, usable = got
+        if not usable:
             return False, -1
         horizon_ms = self.horizon_s * 1000.0
         start = None
