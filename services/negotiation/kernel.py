@@ -1139,44 +1139,59 @@ def _rollouts_own(v0, lo, width, unit_tm, dt, v_max, horizon, v, s, feat):  # pr
     half = 0.5 * dt
     inv_dt = 1.0 / dt
     jerk_norm = (N - 1) * dt * dt
+    # time outer, rollouts inner: every rollout's own chain of operations is unchanged, and the
+    # rollouts of one car are independent, so the inner loop runs across them (SIMD)
+    x = np.empty(K)
+    acc_s = np.empty(K)
+    sa = np.empty(K)
+    sj = np.empty(K)
+    sv = np.empty(K)
+    sd = np.empty(K)
+    a_prev = np.empty(K)
     for c in range(C):
+        c0 = c * K
+        x0 = v0[c]
+        x0 = x0 if x0 > 0.0 else 0.0
+        x0 = x0 if x0 < v_max else v_max
+        w = width[c]
+        lc = lo[c]
         for k in range(K):
-            col = c * K + k
-            x = v0[c]
-            x = x if x > 0.0 else 0.0
-            x = x if x < v_max else v_max
-            v[0, col] = x
-            s[0, col] = 0.0
-            acc_s = 0.0
-            v_first = x
-            sa = 0.0
-            sj = 0.0
-            sv = 0.0
-            sd = 0.0
-            a_prev = 0.0
-            for n in range(N):
-                adt = (unit_tm[n, k] * width[c] + lo[c]) * dt
-                y = x + adt
+            x[k] = x0
+            v[0, c0 + k] = x0
+            s[0, c0 + k] = 0.0
+            acc_s[k] = 0.0
+            sa[k] = 0.0
+            sj[k] = 0.0
+            sv[k] = 0.0
+            sd[k] = 0.0
+            a_prev[k] = 0.0
+        for n in range(N):
+            for k in range(K):
+                xk = x[k]
+                adt = (unit_tm[n, k] * w + lc) * dt
+                y = xk + adt
                 y = y if y > 0.0 else 0.0
                 y = y if y < v_max else v_max
-                v[n + 1, col] = y
-                acc_s = acc_s + (y + x) * half
-                s[n + 1, col] = acc_s
-                a = (y - x) * inv_dt
-                sa = sa + a * a
-                if n > 0:
-                    jd = a - a_prev
-                    sj = sj + jd * jd
-                a_prev = a
-                sv = sv + y * y
-                dv = y - v_first
-                sd = sd + dv * dv
-                x = y
-            feat[col, 0] = (acc_s - 0.0) / horizon
-            feat[col, 1] = sa / N
-            feat[col, 2] = sj / jerk_norm if N > 1 else 0.0
-            feat[col, 3] = sv / N
-            feat[col, 4] = sd / N
+                v[n + 1, c0 + k] = y
+                ak = acc_s[k] + (y + xk) * half
+                acc_s[k] = ak
+                s[n + 1, c0 + k] = ak
+                a = (y - xk) * inv_dt
+                sa[k] = sa[k] + a * a
+                jd = a - a_prev[k]
+                sj[k] = sj[k] + (jd * jd if n > 0 else 0.0)
+                a_prev[k] = a
+                sv[k] = sv[k] + y * y
+                dv = y - x0
+                sd[k] = sd[k] + dv * dv
+                x[k] = y
+        for k in range(K):
+            col = c0 + k
+            feat[col, 0] = (acc_s[k] - 0.0) / horizon
+            feat[col, 1] = sa[k] / N
+            feat[col, 2] = sj[k] / jerk_norm if N > 1 else 0.0
+            feat[col, 3] = sv[k] / N
+            feat[col, 4] = sd[k] / N
 
 
 def speed_profiles_own(
