@@ -201,3 +201,22 @@ def test_compiled_paths_and_plans_are_the_numpy_ones(monkeypatch: pytest.MonkeyP
         for f in ("v", "a", "s", "xy"):
             assert np.array_equal(_bits(getattr(ro_g, f)), _bits(getattr(ro_w, f))), (trial, f)
     assert n_planned > 100
+
+
+def test_conflict_samples_are_rewards_conflict_samples() -> None:
+    """kernel.conflict_samples = rewards.conflict_samples at rewards.conflict_reach (clipped at 0 and
+    120 m) and rewards.samples_box, bit for bit, from standing, slow and fast sets."""
+    rng = np.random.default_rng(16)
+    for trial in range(300):
+        n_v = int(rng.integers(2, 40))
+        path = Polyline.from_xy(np.cumsum(rng.normal(size=(n_v, 2)) * rng.uniform(0.1, 3.0), axis=0))
+        k = int(rng.integers(1, 50))
+        s = np.cumsum(rng.uniform(0.0, rng.choice([0.0, 0.01, 1.0, 10.0]), size=(21, k)), axis=0)
+        s += rng.uniform(-5.0, 50.0) - s[0, 0]
+        v = rng.uniform(0.0, 20.0, size=(21, k)) * (rng.uniform() < 0.8)
+        reach = rewards.conflict_reach(s, v, 2.0)
+        ss, zs = rewards.conflict_samples(path, float(s[0, 0]), reach)
+        got = nego_kernel.conflict_samples(s, v, path, 2.0, rewards._CONFLICT_STEP_M, rewards._MAX_REACH_M)
+        assert np.array_equal(_bits(got[0]), _bits(ss)), trial
+        assert np.array_equal(_bits(got[1]), _bits(zs.real)) and np.array_equal(_bits(got[2]), _bits(zs.imag))
+        assert tuple(got[3].tolist()) == rewards.samples_box(zs)

@@ -1376,3 +1376,54 @@ def _plan_grid(t, xy, sp, n_steps, dt, v_max, s_grid, v_grid, a_grid):  # pragma
     for n in range(n_steps):
         a_grid[n] = (v_grid[n + 1] - v_grid[n]) / dt
     return s_at[N - 1]
+
+
+@_jit()
+def _conflict_samples(s, v, tau_c, step, max_reach, xp, fre, fim):  # pragma: no cover - compiled
+    """``NegotiationModel._conflict_side``'s samples (``rewards.conflict_samples``): the reach
+    (the farthest rollout's distance plus ``tau_c`` at the largest final speed, clipped to
+    [0, max_reach]), arc lengths s0 + i step (np.arange's values) and their positions along the
+    path, and the samples' box. Returns (ss, x, y, box (4,))."""
+    n1, R = s.shape
+    s0 = s[0, 0]
+    s_far = s[n1 - 1, 0]
+    v_far = v[n1 - 1, 0]
+    for r in range(1, R):
+        s_far = s_far if s_far >= s[n1 - 1, r] else s[n1 - 1, r]
+        v_far = v_far if v_far >= v[n1 - 1, r] else v[n1 - 1, r]
+    reach = s_far - s0 + tau_c * v_far
+    rr = reach if reach >= 0.0 else 0.0
+    rr = rr if rr <= max_reach else max_reach
+    m = int(np.ceil((rr + step - 0.0) / step))
+    m = m if m > 0 else 0
+    ss = np.empty(m)
+    for i in range(m):
+        ss[i] = s0 + (0.0 + i * step if i >= 2 else (0.0 if i == 0 else 0.0 + step))
+    L = xp.shape[0]
+    sre = np.empty(L - 1)
+    sim = np.empty(L - 1)
+    _slopes(xp, fre, fim, sre, sim)
+    zr = np.empty(m)
+    zi = np.empty(m)
+    jj = np.zeros(1, np.int64)
+    _interp_seq(ss, m, xp, fre, fim, sre, sim, zr, zi, jj)
+    box = np.empty(4)
+    if m:
+        box[0] = zr.min()
+        box[1] = zr.max()
+        box[2] = zi.min()
+        box[3] = zi.max()
+    return ss, zr, zi, box
+
+
+def conflict_samples(
+    s: np.ndarray, v: np.ndarray, path: Any, tau_c_s: float, step_m: float, max_reach_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(ss, x, y, box) of one car's conflict samples along ``path`` from its rollouts ``s``, ``v``
+    (N+1, R, absolute arc lengths): ``rewards.conflict_samples`` at ``rewards.conflict_reach``,
+    bit for bit, with ``rewards.samples_box``'s box as an array."""
+    xp, fre, fim = _path_parts(path)
+    return _conflict_samples(
+        np.ascontiguousarray(s, np.float64), np.ascontiguousarray(v, np.float64), float(tau_c_s),
+        float(step_m), float(max_reach_m), xp, fre, fim,
+    )  # fmt: skip

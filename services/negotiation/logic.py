@@ -555,23 +555,22 @@ class NegotiationModel:
     ) -> tuple[Any, ...]:
         """One car's part of :meth:`_conflict_times`: (s, v, its path samples (arc lengths,
         positions), their box), the samples reaching as far as ``rewards.conflict_reach`` says;
-        ``parts``: and the samples' x and y, the box as an array (``kernel.conflict_pair``'s form)."""
+        ``parts``: ``kernel.conflict_pair``'s form (the samples' x, y and box as arrays at 5-7, no
+        complex samples at 3), from ``kernel.conflict_samples`` (the same numbers, compiled)."""
+        if parts:
+            ss, zx, zy, box_a = nego_kernel.conflict_samples(
+                s,
+                v,
+                path,
+                float(self.weights.conflict_tau_s),
+                _rewards._CONFLICT_STEP_M,
+                _rewards._MAX_REACH_M,
+            )
+            return (s, v, ss, None, tuple(box_a.tolist()), zx, zy, box_a)
         s0 = float(s[0, 0])
         reach = float(s[-1].max()) - s0 + float(self.weights.conflict_tau_s) * float(v[-1].max())
         ss, zs = _rewards.conflict_samples(path, s0, reach)
-        box = _rewards.samples_box(zs)
-        if not parts:
-            return (s, v, ss, zs, box)
-        return (
-            s,
-            v,
-            ss,
-            zs,
-            box,
-            np.ascontiguousarray(zs.real),
-            np.ascontiguousarray(zs.imag),
-            np.array(box),
-        )
+        return (s, v, ss, zs, _rewards.samples_box(zs))
 
     def _conflict_times_of(
         self, side_h: tuple[Any, ...], side_r: tuple[Any, ...]
