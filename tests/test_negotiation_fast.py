@@ -257,3 +257,31 @@ def test_positions_of_times_by_rollouts_are_np_interp_bit_for_bit() -> None:
         # the other orientation, and 1-D, are queried as given
         assert np.array_equal(path.positions_complex(s.T), want.T)
         assert np.array_equal(path.positions_complex(s[0]), want[0])
+
+
+def test_compiled_geometry_gives_the_numpy_games(cfg, k729_items, monkeypatch) -> None:
+    """games_frame with the compiled per-car geometry (headings, conflict samples and points) and
+    with numpy's (kernel.headings_exact off): every pair's q_f, q_l and best responses bit for bit."""
+    from nabrt.services.negotiation.logic import NegotiationModel, inputs_from_messages
+
+    model = NegotiationModel(cfg)
+    assert model.backend == "kernel" and model._uses_box() and model._uses_conflict()
+    assert nego_kernel.headings_exact()
+    frames = []
+    for frame, pairs, preds, plans in k729_items:
+        ok = [(e, o) for e, o in pairs if o in preds and e in plans]
+        if ok:
+            frames.append([inputs_from_messages(frame, e, o, preds[o], plans[e]) for e, o in ok])
+    fast = [model.games_frame(items) for items in frames]
+    monkeypatch.setattr(nego_kernel, "headings_exact", lambda: False)
+    slow = [model.games_frame(items) for items in frames]
+    n = 0
+    for a_frame, b_frame in zip(fast, slow):
+        for a, b in zip(a_frame, b_frame):
+            assert type(a) is type(b)
+            if isinstance(a, Exception):
+                continue
+            assert np.array_equal(a.q_follower, b.q_follower) and np.array_equal(a.q_leader, b.q_leader)
+            assert np.array_equal(a.best_response, b.best_response)
+            n += 1
+    assert n > 100

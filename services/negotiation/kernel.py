@@ -1427,3 +1427,66 @@ def conflict_samples(
         np.ascontiguousarray(s, np.float64), np.ascontiguousarray(v, np.float64), float(tau_c_s),
         float(step_m), float(max_reach_m), xp, fre, fim,
     )  # fmt: skip
+
+
+@_jit()
+def _conflict_frame(
+    ph, pe, hs, hzx, hzy, ho, hb, SH, VH, rs, rzx, rzy, ro, rb, SR, VR, eps, dt, min_speed, never,
+    flags, t_h, t_r,
+):  # fmt: skip  # pragma: no cover - compiled
+    """:func:`_conflict_pair` of every pair of a frame: pair p's human ``ph[p]`` (samples
+    ``hs[ho[h]:ho[h+1]]`` etc., box ``hb[h]``, arc lengths ``SH[h]`` (N+1, K), speeds ``VH[:, h]``)
+    against its ego ``pe[p]`` (the same with ``r``; ``SR[e]``, ``VR[e]`` (N+1, M+1))."""
+    for p in range(ph.shape[0]):
+        h = ph[p]
+        e = pe[p]
+        a0 = ho[h]
+        a1 = ho[h + 1]
+        b0 = ro[e]
+        b1 = ro[e + 1]
+        flags[p] = _conflict_pair(
+            hs[a0:a1], hzx[a0:a1], hzy[a0:a1], hb[h], rs[b0:b1], rzx[b0:b1], rzy[b0:b1], rb[e], eps,
+            SH[h], VH[:, h], SR[e], VR[e], dt, min_speed, never, t_h[p], t_r[p],
+        )  # fmt: skip
+
+
+def conflict_frame(
+    pair_human: np.ndarray,
+    pair_ego: np.ndarray,
+    samples_h: list[tuple[np.ndarray, ...]],
+    samples_r: list[tuple[np.ndarray, ...]],
+    s_h: np.ndarray,
+    v_h: np.ndarray,
+    s_r: np.ndarray,
+    v_r: np.ndarray,
+    eps_m: float,
+    dt_s: float,
+    min_speed_mps: float,
+    never_s: float,
+    flags: np.ndarray,
+    t_h: np.ndarray,
+    t_r: np.ndarray,
+) -> None:
+    """:func:`conflict_pair` of every pair of a frame in one call: ``samples_h``/``samples_r`` per
+    car :func:`conflict_samples`' (ss, x, y, box); ``s_h`` (H, N+1, K) and ``v_h`` (N+1, H, K) the
+    humans' arc lengths and speeds, ``s_r``, ``v_r`` (E, N+1, M+1) the egos' (plan as column M);
+    writes ``flags`` (P,), ``t_h`` (P, K), ``t_r`` (P, M+1)."""
+
+    def cat(samples: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
+        off = np.zeros(len(samples) + 1, np.int64)
+        np.cumsum([len(x[0]) for x in samples], out=off[1:])
+        return (
+            np.concatenate([x[0] for x in samples]),
+            np.concatenate([x[1] for x in samples]),
+            np.concatenate([x[2] for x in samples]),
+            off,
+            np.stack([x[3] for x in samples]),
+        )
+
+    hs, hzx, hzy, ho, hb = cat(samples_h)
+    rs, rzx, rzy, ro, rb = cat(samples_r)
+    _conflict_frame(
+        np.ascontiguousarray(pair_human, np.int64), np.ascontiguousarray(pair_ego, np.int64),
+        hs, hzx, hzy, ho, hb, s_h, v_h, rs, rzx, rzy, ro, rb, s_r, v_r,
+        float(eps_m), float(dt_s), float(min_speed_mps), float(never_s), flags, t_h, t_r,
+    )  # fmt: skip

@@ -447,34 +447,48 @@ class NegotiationModel:
             flags = np.zeros(len(ok), np.int64)
             t_h = np.zeros((len(ok), K))
             t_r = np.zeros((len(ok), M + 1))
-            sides_h: dict[int, tuple[Any, ...]] = {}  # what depends on one car, once per car
-            sides_r: dict[int, tuple[Any, ...]] = {}
-            compiled = nego_kernel.headings_exact()  # the distances as numpy's np.abs gives them
             eps, never, v_min = float(w.conflict_eps_m), _rewards._NEVER_S, _rewards._MIN_SPEED_MPS
-            for j, (_, hi, ei) in enumerate(ok):
-                side_h = sides_h.get(hi)
-                if side_h is None:
-                    _, path_h, _, _ = humans[hi]  # s_abs_h[hi] = s_h[:, hi] + s0
-                    side_h = sides_h[hi] = self._conflict_side(
-                        path_h, s_abs_h[hi], np.ascontiguousarray(v_h[:, hi]), compiled
-                    )
-                side_r = sides_r.get(ei)
-                if side_r is None:
-                    plan_path, ro_plan = egos[ei]
-                    s_rb = np.empty((n1, M + 1))
-                    v_rb = np.empty((n1, M + 1))
-                    s_rb[:, :M], s_rb[:, M] = s_abs_r[ei], ro_plan.s[0]
-                    v_rb[:, :M], v_rb[:, M] = v_r[:, ei], ro_plan.v[0]
-                    side_r = sides_r[ei] = self._conflict_side(plan_path, s_rb, v_rb, compiled)
-                if compiled:
-                    flags[j] = nego_kernel.conflict_pair(
-                        side_h, side_r, eps, self.dt_s, v_min, never, t_h[j], t_r[j]
-                    )
-                    continue
-                ct = self._conflict_times_of(side_h, side_r)
-                if ct is not None:
-                    flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
-                    t_h[j], t_r[j] = ct[0], ct[1]
+            if nego_kernel.headings_exact():  # compiled, the distances as numpy's np.abs gives them
+                # every car's samples once (kernel.conflict_samples), then every pair in one call
+                tau, step, reach = float(w.conflict_tau_s), _rewards._CONFLICT_STEP_M, _rewards._MAX_REACH_M
+                s_rb = np.empty((E, n1, M + 1))  # the egos' robot sets and plans (column M)
+                v_rb = np.empty((E, n1, M + 1))
+                s_rb[:, :, :M] = s_abs_r
+                v_rb[:, :, :M] = v_r.transpose(1, 0, 2)
+                for i, (_, ro_plan) in enumerate(egos):
+                    s_rb[i, :, M], v_rb[i, :, M] = ro_plan.s[0], ro_plan.v[0]
+                samples_h = [
+                    nego_kernel.conflict_samples(s_abs_h[i], v_h[:, i], humans[i][1], tau, step, reach)
+                    for i in range(H)
+                ]
+                samples_r = [
+                    nego_kernel.conflict_samples(s_rb[i], v_rb[i], egos[i][0], tau, step, reach)
+                    for i in range(E)
+                ]
+                nego_kernel.conflict_frame(
+                    np.array([o[1] for o in ok], np.int64), np.array([o[2] for o in ok], np.int64),
+                    samples_h, samples_r, s_abs_h, v_h, s_rb, v_rb, eps, self.dt_s, v_min, never, flags, t_h, t_r,
+                )  # fmt: skip
+            else:
+                sides_h: dict[int, tuple[Any, ...]] = {}  # what depends on one car, once per car
+                sides_r: dict[int, tuple[Any, ...]] = {}
+                for j, (_, hi, ei) in enumerate(ok):
+                    side_h = sides_h.get(hi)
+                    if side_h is None:
+                        _, path_h, _, _ = humans[hi]  # s_abs_h[hi] = s_h[:, hi] + s0
+                        side_h = sides_h[hi] = self._conflict_side(path_h, s_abs_h[hi], v_h[:, hi])
+                    side_r = sides_r.get(ei)
+                    if side_r is None:
+                        plan_path, ro_plan = egos[ei]
+                        s_1 = np.empty((n1, M + 1))
+                        v_1 = np.empty((n1, M + 1))
+                        s_1[:, :M], s_1[:, M] = s_abs_r[ei], ro_plan.s[0]
+                        v_1[:, :M], v_1[:, M] = v_r[:, ei], ro_plan.v[0]
+                        side_r = sides_r[ei] = self._conflict_side(plan_path, s_1, v_1)
+                    ct = self._conflict_times_of(side_h, side_r)
+                    if ct is not None:
+                        flags[j] = nego_kernel.HUMAN_FIRST if ct[2] else nego_kernel.ROBOT_FIRST
+                        t_h[j], t_r[j] = ct[0], ct[1]
             conflict = (flags, t_h, t_r, float(w.conflict_tau_s), self.horizon_s)
         ti = [FEATURES.index(f) if f in FEATURES else -1 for f in nego_kernel.INTERACTION_FEATURES]
         # the robot's weights seen from the human's side: its takes_way weighs the human's gives_way
