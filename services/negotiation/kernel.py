@@ -59,6 +59,7 @@ model uses the numpy reference.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -1453,8 +1454,8 @@ def _conflict_frame(
 def conflict_frame(
     pair_human: np.ndarray,
     pair_ego: np.ndarray,
-    samples_h: list[tuple[np.ndarray, ...]],
-    samples_r: list[tuple[np.ndarray, ...]],
+    samples_h: Sequence[tuple[np.ndarray, ...]],
+    samples_r: Sequence[tuple[np.ndarray, ...]],
     s_h: np.ndarray,
     v_h: np.ndarray,
     s_r: np.ndarray,
@@ -1472,7 +1473,7 @@ def conflict_frame(
     humans' arc lengths and speeds, ``s_r``, ``v_r`` (E, N+1, M+1) the egos' (plan as column M);
     writes ``flags`` (P,), ``t_h`` (P, K), ``t_r`` (P, M+1)."""
 
-    def cat(samples: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
+    def cat(samples: Sequence[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
         off = np.zeros(len(samples) + 1, np.int64)
         np.cumsum([len(x[0]) for x in samples], out=off[1:])
         return (
