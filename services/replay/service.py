@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
 from nabrt.common.messages import PACINGS
@@ -75,7 +76,7 @@ class Membership:
 
     SERVICES = ("predictor", "negotiation", "arbiter", "verdicts")
 
-    def __init__(self, session: zenoh.Session, settle_s: float = 0.5) -> None:
+    def __init__(self, session: zenoh.Session, settle_s: float = 0.5, baseline_s: float = 2.0) -> None:
         from nabrt.common.zenoh_runtime import LivenessTracker
 
         self.settle_s = float(settle_s)
@@ -83,6 +84,33 @@ class Membership:
         self.changed_at: float | None = None
         self._lock = threading.Lock()
         self._trackers = [LivenessTracker(session, name, self._changed) for name in self.SERVICES]
+        self._baseline(session, float(baseline_s))
+
+    def _baseline(self, session: zenoh.Session, timeout_s: float) -> None:
+        """Start counting from the workers live now. The trackers learn them from the liveliness
+        history, asynchronously: under load that came after a fleet's first frames were out, and
+        counted as a change it made every replayer resend every unverified frame it had published
+        (all shipped logs, 10 s each, W = 2, load 11: 761 frames resent at the start of the run). So
+        wait (at most ``timeout_s`` in all) until each tracker holds the workers a liveliness query
+        finds, then reset the count."""
+        deadline = time.monotonic() + timeout_s
+        for name, tracker in zip(self.SERVICES, self._trackers, strict=True):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            live: set[str] = set()
+            try:
+                for reply in session.liveliness().get(keys.alive_all(name), timeout=left):
+                    ok = getattr(reply, "ok", None)
+                    if ok is not None:
+                        live.add(str(ok.key_expr).rsplit("/", 1)[-1])
+            except Exception:
+                _log.debug("membership: no liveliness answer for %s", name, exc_info=True)
+                continue
+            tracker.wait_for(lambda ws, live=live: live <= ws, max(0.0, deadline - time.monotonic()))
+        with self._lock:
+            self.generation = 0
+            self.changed_at = None
 
     def _changed(self, workers: frozenset[str]) -> None:
         with self._lock:
