@@ -44,7 +44,9 @@ def recordings() -> list[tuple[str, list[Path]]]:
     root = REPO / "data/taf-bw/recorded_trackfiles"
     out = [(f"{p.parent.name}/{p.stem}", [p]) for p in sorted(root.glob("*/vehicle_tracks_*.csv"))]
     for kind in ("intersection", "merge", "roundabout", "t_junction"):
-        paths = sorted(glob.glob(str(REPO / f"data/sumo-scenarios/recorded_trackfiles/sumo_{kind}/vehicle_tracks_*.csv")))
+        paths = sorted(
+            glob.glob(str(REPO / f"data/sumo-scenarios/recorded_trackfiles/sumo_{kind}/vehicle_tracks_*.csv"))
+        )
         if paths:
             out.append((f"sumo_{kind}", [Path(p) for p in paths]))
     return out
