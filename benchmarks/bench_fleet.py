@@ -205,12 +205,17 @@ class Stack:
             summary = json.loads(out.stdout[out.stdout.index("{") :])
         except ValueError:
             summary = {}
+        # why frames were resent (the replay's warnings: a change of the stages' workers, a stall, a
+        # router outage), kept even when the replay succeeds
+        resends = [ln.strip()[-300:] for ln in out.stderr.splitlines() if "resent" in ln or "router" in ln]
         return {
             "returncode": out.returncode,
             "wall_s": wall,
             "replay_cpu_s": (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime),
             "summary": summary,
             "stderr_tail": out.stderr[-1500:] if out.returncode else "",
+            "resend_warnings": resends[:20],
+            "n_resend_warnings": len(resends),
         }
 
 
@@ -404,6 +409,8 @@ def steps_and_cpu(st: Stack, before: dict[str, float], res: dict[str, Any]) -> d
         "missing": res["summary"].get("missing"),
         "degraded": res["summary"].get("degraded"),
         "resent_frames": res["summary"].get("resent_frames"),
+        "resend_warnings": res.get("resend_warnings", []),
+        "n_resend_warnings": res.get("n_resend_warnings", 0),
         "returncode": res["returncode"],
         "stderr_tail": res["stderr_tail"],
     }
