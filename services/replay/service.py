@@ -88,10 +88,9 @@ class Membership:
 
     def _baseline(self, session: zenoh.Session, timeout_s: float) -> None:
         """Start counting from the workers live now. The trackers learn them from the liveliness
-        history, asynchronously: under load that came after a fleet's first frames were out, and
-        counted as a change it made every replayer resend every unverified frame it had published
-        (all shipped logs, 10 s each, W = 2, load 11: 761 frames resent at the start of the run). So
-        wait (at most ``timeout_s`` in all) until each tracker holds the workers a liveliness query
+        history, asynchronously: under load that can come after a fleet's first frames are out, and
+        counted as a change it would make every replayer resend every unverified frame it had
+        published (tests/test_replay_membership_start.py). So wait (at most ``timeout_s`` in all) until each tracker holds the workers a liveliness query
         finds, then reset the count."""
         deadline = time.monotonic() + timeout_s
         for name, tracker in zip(self.SERVICES, self._trackers, strict=True):
@@ -107,7 +106,7 @@ class Membership:
             except Exception:
                 _log.debug("membership: no liveliness answer for %s", name, exc_info=True)
                 continue
-            tracker.wait_for(lambda ws, live=live: live <= ws, max(0.0, deadline - time.monotonic()))
+            tracker.wait_for(live.issubset, max(0.0, deadline - time.monotonic()))
         with self._lock:
             self.generation = 0
             self.changed_at = None
