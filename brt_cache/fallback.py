@@ -22,10 +22,48 @@ ego ahead and pulling away (accelerating) or a human behind a braking ego that c
 proven safe, where the first design's bound (distance - collision size > robot braking path +
 longest human path, which ignores where either car goes) flagged it. Every state that bound proved
 is proven here too (the braking strategy, piece by piece, is never worse).
+
+The human's heading (issue 19, lever 1). The disc ignores where the human points. Under the
+heading-rate bound |omega_h| <= w (``limits.omega_h_max_radps``, the physical limit, used for every
+monitor: a prediction's or negotiation entry's omega level is relative to its predicted path, and
+the physical limit about the human's current heading holds whatever path it follows) the human's
+heading deviates by at most w tau from its start by time tau, so while w t < pi/2 every piece of its
+path, hence its displacement, lies in the cone of half-angle w t about its heading; its length is at
+most L_h(t), and its progress along the heading at least L_min(t) cos(w t), with L_min(t) the
+shortest path (braking at the bottom of the physical bound). On the piece [t_k, t_k+1] the human is
+therefore in the sector {|p| <= L_h(t_k+1), angle within w t_k+1 of the heading, progress >=
+L_min(t_k) cos(w t_k+1)}, over-approximated by a convex polygon (the arc replaced by tangent
+segments), and the exact distance from that polygon to the robot's segment bounds the centre
+distance from below. Per piece the larger of the two lower bounds (disc, sector) is used, so every
+state the disc proves is still proven. A human with a negative speed (not in the model) or a piece
+with w t >= pi/2 (the cone is no longer convex) gets the disc only.
+
+The support bound (tighter where the human turns across the ego's path). The cone lets the human
+be anywhere within w t of its heading at full length, but a car that turns at w sweeps an arc: its
+lateral reach at t is about v (1 - cos w t) / w, not L_h sin w t. Relaxing the dynamics to speed
+v(s) in [v_min(s), v_max(s)] (the saturated profiles at the bottom and top of the bound) and
+heading theta(s) in [-w s, w s], each chosen independently at every instant (a superset of what the
+human can do), the displacement's support function in the direction phi (relative to the heading) is
+
+    h(phi, t) = integral_0^t max over v, theta of v cos(theta - phi) ds
+              = integral_0^t (v_max(s) c(s) if c(s) >= 0 else v_min(s) c(s)) ds,
+    c(s) = cos(max(|phi| - w s, 0)),
+
+bounded from above by a Riemann sum with each sub-step's integrand at its worst end (c is
+non-decreasing in s, v_max and v_min are monotone). For every direction d of a fixed set, every
+human position in the piece has d . p <= d . start + max of h over the piece, and every robot
+position d . q >= min over the segment, so the centre distance is at least their difference
+(a separating-axis lower bound; the largest over the directions is used, beside the disc's and the
+sector's). This needs no w t < pi/2: c handles any angle. Along a direction the two cars' boxes
+must be apart by the sum of their half-extents (the robot's box keeps its heading; the human's is
+within psi +- w t_k+1), not by the circumscribed collision size: a separating axis of the boxes
+proves they do not touch (box and disc targets: the target's own half-extent), which lets a car
+pass in the next lane.
 """
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -83,11 +121,121 @@ def _paths_by(v0: np.ndarray, a: np.ndarray, t: np.ndarray, v_cap: np.ndarray) -
     return np.maximum(path, 0.0)
 
 
+#: tangent segments that replace the arc of the human's sector (the polygon's corners are within a
+#: factor 1 / cos(w t / n) of the disc's radius: 1.5% at w t = 60 degrees)
+_ARC_SEGMENTS = 6
+
+
+def _sector_polygons(
+    x: np.ndarray,
+    y: np.ndarray,
+    psi: np.ndarray,
+    alpha: np.ndarray,
+    l_min: np.ndarray,
+    l_max: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (N, K, M) x and y, counter-clockwise, of the convex polygons that contain the human's
+    sectors: apex at its start (x, y) (N,), axis its heading ``psi`` (N,), half-angles ``alpha`` (K,)
+    (< pi/2), radii ``l_max`` (N, K), cut at progress ``l_min cos(alpha)`` (N, K)."""
+    n = _ARC_SEGMENTS
+    a = alpha[None, :]
+    delta = 2.0 * a / n
+    # local frame: u along the heading, v to its left
+    ang = [-a, -a] + [-a + delta * (j + 0.5) for j in range(n)] + [a, a]
+    rad = [l_min, l_max] + [l_max / np.cos(delta / 2.0)] * n + [l_max, l_min]
+    u = np.stack([np.broadcast_to(r * np.cos(g), l_max.shape) for r, g in zip(rad, ang)], axis=-1)
+    v = np.stack([np.broadcast_to(r * np.sin(g), l_max.shape) for r, g in zip(rad, ang)], axis=-1)
+    c, s = np.cos(psi)[:, None, None], np.sin(psi)[:, None, None]
+    return x[:, None, None] + c * u - s * v, y[:, None, None] + s * u + c * v
+
+
+def _polygon_segment_distance(px: np.ndarray, py: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Exact distance (N, K) between convex polygons (corners ``px``, ``py`` (N, K, M),
+    counter-clockwise) and the segments [lo, hi] x {0} (N, K) of the x axis; 0 where they meet."""
+    lo3, hi3 = lo[..., None], hi[..., None]
+    # corners to the segment
+    gap = np.maximum(np.maximum(lo3 - px, px - hi3), 0.0)
+    d = np.hypot(gap, py).min(axis=-1)
+    # the segment's ends to the edges
+    qx, qy = np.roll(px, -1, axis=-1), np.roll(py, -1, axis=-1)
+    ex, ey = qx - px, qy - py
+    ee = ex * ex + ey * ey
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for end in (lo3, hi3):
+            t = np.where(ee > 0.0, np.clip(((end - px) * ex - py * ey) / ee, 0.0, 1.0), 0.0)
+            d = np.minimum(d, np.hypot(px + t * ex - end, py + t * ey).min(axis=-1))
+        # an edge that crosses the segment, or the segment inside the polygon: they meet
+        x_cross = px + ex * (py / (py - qy))
+        crosses = (py * qy < 0.0) & (x_cross >= lo3) & (x_cross <= hi3)
+    inside = np.all(ex * (0.0 - py) - ey * (lo3 - px) >= 0.0, axis=-1)
+    return np.where(crosses.any(axis=-1) | inside, 0.0, d)
+
+
+#: directions of the separating-axis (support) bound, and Riemann sub-steps per piece of its integral
+_DIRECTIONS = 64
+_SUBSTEPS = 8
+
+
+def _support_by_piece(
+    psi: np.ndarray,
+    v0: np.ndarray,
+    a_top: np.ndarray,
+    a_bot: np.ndarray,
+    v_cap: np.ndarray,
+    w: float,
+    t: np.ndarray,
+    beta: np.ndarray,
+) -> np.ndarray:
+    """(N, D, K) upper bounds, over each piece [t_k, t_k+1] of ``t`` (K+1,), of the support function
+    of the human's displacement from its start in the robot-frame directions ``beta`` (D,), for
+    headings ``psi`` (N,), speeds ``v0`` (N,) held in [0, ``v_cap``], accelerations in
+    [``a_bot``, ``a_top``] (N,) and |omega| <= ``w`` (module docstring)."""
+    k_pieces = len(t) - 1
+    tf = np.linspace(float(t[0]), float(t[-1]), k_pieces * _SUBSTEPS + 1)  # fine times
+    dt = np.diff(tf)  # (F,)
+
+    def speed(a: np.ndarray) -> np.ndarray:  # (N, F+1) the saturated speed profile
+        return np.clip(v0[:, None] + a[:, None] * tf[None, :], 0.0, v_cap[:, None])
+
+    vmax, vmin = speed(a_top), speed(a_bot)
+    vmax_sub = np.maximum(vmax[:, :-1], vmax[:, 1:])[:, None, :]  # (N, 1, F) worst end of each sub-step
+    vmin_sub = np.minimum(vmin[:, :-1], vmin[:, 1:])[:, None, :]
+    phi = np.abs((beta[None, :] - psi[:, None] + np.pi) % (2.0 * np.pi) - np.pi)  # (N, D) in [0, pi]
+    c = np.cos(np.maximum(phi[:, :, None] - w * tf[None, None, 1:], 0.0))  # (N, D, F), at each end
+    g = np.where(c >= 0.0, vmax_sub * c, vmin_sub * c)
+    h = np.concatenate([np.zeros(g.shape[:2] + (1,)), np.cumsum(g * dt, axis=-1)], axis=-1)
+    # the largest over each piece's fine times (h between two of them is below the larger end)
+    return np.stack(
+        [h[:, :, k * _SUBSTEPS : (k + 1) * _SUBSTEPS + 1].max(axis=-1) for k in range(k_pieces)],
+        axis=-1,
+    )
+
+
+def _box_extent(half_len: float, half_wid: float, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The largest half-extent, along a direction at angle gamma to a box's axis, of a box with
+    these half sizes, over gamma in [lo, hi] (elementwise): f = l |cos| + w |sin| is unimodal on each
+    quarter turn, at most hypot(l, w) at gamma* = +-atan2(w, l) (mod pi), so its maximum is at an end
+    or at such a gamma* inside."""
+
+    def f(g: np.ndarray) -> np.ndarray:
+        return half_len * np.abs(np.cos(g)) + half_wid * np.abs(np.sin(g))
+
+    top = math.hypot(half_len, half_wid)
+    g_star = math.atan2(half_wid, half_len)
+    out = np.maximum(f(lo), f(hi))
+    for g0 in (g_star, math.pi - g_star):  # maximisers mod pi
+        # is there an m with lo <= g0 + m pi <= hi?
+        m = np.ceil((lo - g0) / math.pi)
+        out = np.where(g0 + m * math.pi <= hi, top, out)
+    return out
+
+
 def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None) -> np.ndarray:
     """True where the certificate of the module docstring proves a Cartesian state ``(x_rel, y_rel,
     psi_rel, v_r, v_h)`` (the human's position in the robot's frame) safe for a human whose
     acceleration is at most ``a_h_max_mps2`` (scalar or per state; default: the physical limit
-    ``limits.a_h_mps2[1]``). Non-finite states and bounds are never safe.
+    ``limits.a_h_mps2[1]``) and whose heading rate is within ``limits.omega_h_max_radps``.
+    Non-finite states and bounds are never safe.
     """
     s = np.asarray(states, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 5:
@@ -103,17 +251,71 @@ def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None)
     x, y = s[:, 0], s[:, 1]
     v_r, v_h = np.abs(s[:, 3]), np.abs(s[:, 4])
     t = np.linspace(0.0, T, _PIECES + 1)
-    reach_h = _paths_by(v_h, np.where(np.isfinite(a_h), a_h, 0.0), t[1:], np.maximum(v_max, v_h))
+    v_cap_h = np.maximum(v_max, v_h)
+    reach_h = _paths_by(v_h, np.where(np.isfinite(a_h), a_h, 0.0), t[1:], v_cap_h)
     size = collision_size_m(cfg)
-    safe = np.zeros(len(s), dtype=bool)
     a_lo, a_hi = (float(a) for a in cfg.limits.a_r_mps2)
-    for a_r in sorted({a_lo, 0.0, a_hi} if a_lo <= 0.0 <= a_hi else {a_lo, a_hi}):
-        path_r = _paths_by(
-            v_r, np.full(len(s), a_r), t, np.maximum(v_max, v_r)
-        )  # (N, K+1), non-decreasing in t
+    strategies = sorted({a_lo, 0.0, a_hi} if a_lo <= 0.0 <= a_hi else {a_lo, a_hi})
+    robot = [
+        _paths_by(v_r, np.full(len(s), a_r), t, np.maximum(v_max, v_r)) for a_r in strategies
+    ]  # (N, K+1) each, non-decreasing in t
+    safe = np.zeros(len(s), dtype=bool)
+    disc_gap = []
+    for path_r in robot:
         lo, hi = path_r[:, :-1], path_r[:, 1:]
         # distance from the human's start to the robot's segment [lo, hi] on its x axis
         gap_x = np.maximum(np.maximum(lo - x[:, None], x[:, None] - hi), 0.0)
-        dist = np.hypot(gap_x, y[:, None])
-        safe |= np.all(dist - reach_h > size, axis=1)
+        g = np.hypot(gap_x, y[:, None]) - reach_h
+        disc_gap.append(g)
+        safe |= np.all(g > size, axis=1)
+    # per strategy and piece, the best of the lower bounds on the centre distance (disc, sector,
+    # support); only for the states the disc leaves unproven
+    todo = np.flatnonzero(finite & ~safe & (s[:, 4] >= 0.0))
+    w = float(cfg.limits.omega_h_max_radps)
+    if not (len(todo) and math.isfinite(w) and w >= 0.0):
+        return safe & finite
+    best = [g[todo].copy() for g in disc_gap]
+    # the heading cone (pieces with w t < pi/2)
+    alpha = w * t[1:]
+    k = np.flatnonzero(alpha < 0.5 * np.pi)
+    if len(k):
+        a_bot = min(float(cfg.limits.a_h_mps2[0]), 0.0)
+        l_min = _paths_by(v_h[todo], np.full(len(todo), a_bot), t[:-1], v_cap_h[todo])[:, k]
+        l_max = reach_h[todo][:, k]
+        l_min = np.minimum(l_min, l_max)
+        px, py = _sector_polygons(x[todo], y[todo], s[todo, 2], alpha[k], l_min, l_max)
+        for path_r, b in zip(robot, best):
+            lo, hi = path_r[todo, :-1], path_r[todo, 1:]
+            b[:, k] = np.maximum(b[:, k], _polygon_segment_distance(px, py, lo[:, k], hi[:, k]))
+    # the support bound (separating axes)
+    beta = np.linspace(-np.pi, np.pi, _DIRECTIONS, endpoint=False)
+    a_top = np.where(np.isfinite(a_h[todo]), a_h[todo], 0.0)
+    a_low = np.minimum(float(cfg.limits.a_h_mps2[0]), a_top)
+    sup = _support_by_piece(s[todo, 2], v_h[todo], a_top, a_low, v_cap_h[todo], w, t, beta)
+    cb, sb = np.cos(beta), np.sin(beta)
+    human_top = (x[todo, None] * cb[None, :] + y[todo, None] * sb[None, :])[:, :, None] + sup
+    # what the projections must be apart along each direction for the collision set to be out of
+    # reach (separating axes of the two boxes; for a box or disc target around the human's point,
+    # that set's own half-extent)
+    from nabrt.brt_cache.targets import target_spec
+
+    spec = target_spec(cfg.car)
+    if spec["kind"] == "cars":
+        r_robot = 0.5 * (spec["ego_length_m"] * np.abs(cb) + spec["ego_width_m"] * np.abs(sb))
+        turn = w * t[1:]  # the human's heading within psi +- w t_k+1 over the piece
+        rel = beta[None, :, None] - s[todo, 2][:, None, None]  # direction relative to its heading
+        r_human = _box_extent(
+            0.5 * spec["other_length_m"], 0.5 * spec["other_width_m"], rel - turn, rel + turn
+        )
+        need = r_robot[None, :, None] + r_human  # (n, D, K)
+    elif spec["kind"] == "box":
+        need = (spec["half_length_m"] * np.abs(cb) + spec["half_width_m"] * np.abs(sb))[None, :, None]
+    else:
+        need = np.full((1, 1, 1), float(spec["radius_m"]))
+    for path_r, b in zip(robot, best):
+        lo, hi = path_r[todo, :-1], path_r[todo, 1:]
+        robot_min = np.minimum(cb[None, :, None] * lo[:, None, :], cb[None, :, None] * hi[:, None, :])
+        # margin > 0: the piece is proven; the disc and sector distances become margins too
+        margin = np.maximum(b - size, (robot_min - human_top - need).max(axis=1))
+        safe[todo] |= np.all(margin > 0.0, axis=1)
     return safe & finite

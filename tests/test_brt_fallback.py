@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_brt_fallback_heading import boxes_touch
 
 from nabrt.brt_cache.fallback import collision_size_m, outside_grid_safe, saturated_path_m
 from nabrt.common.config import load_config
@@ -45,14 +46,28 @@ def test_edge_of_the_proof_and_the_human_bound():
     assert size == pytest.approx(math.hypot(4.6, 2.1))  # the two default 4.6 m x 2.1 m boxes
     brake = saturated_path_m(10.0, CFG.limits.a_r_mps2[0], T, V_MAX)
     human = saturated_path_m(8.0, CFG.limits.a_h_mps2[1], T, V_MAX)
-    d = size + brake + human
-    s = np.array([[d - 1e-6, 0, 0, 10.0, 8.0], [d + 1e-6, 0, 0, 10.0, 8.0]])
-    assert outside_grid_safe(s, CFG).tolist() == [False, True]
+    # a disc target (no box sides to separate): head-on, the human's sector's tip is exactly as far
+    # as the disc's edge, so the edge is the first design's
+    disc = load_config(overrides={"car.target": "disc"}, env={})
+    r = collision_size_m(disc)
+    d = r + brake + human
+    s = np.array([[d - 1e-6, 0, math.pi, 10.0, 8.0], [d + 1e-6, 0, math.pi, 10.0, 8.0]])
+    assert outside_grid_safe(s, disc).tolist() == [False, True]
     # a human that must brake (top of its bound -2 m/s^2) covers less: the nearer state is proven
     slow = saturated_path_m(8.0, -2.0, T, V_MAX)
-    near = np.array([[size + brake + slow + 0.01, 0.0, 0, 10.0, 8.0]])
-    assert not outside_grid_safe(near, CFG)[0]
-    assert outside_grid_safe(near, CFG, a_h_max_mps2=-2.0)[0]
+    near = np.array([[r + brake + slow + 0.01, 0.0, math.pi, 10.0, 8.0]])
+    assert not outside_grid_safe(near, disc)[0]
+    assert outside_grid_safe(near, disc, a_h_max_mps2=-2.0)[0]
+    # the two cars' boxes head-on: the ego's half length plus the human's largest half-extent along
+    # the axis within its heading range (+-w T = 60 degrees, which holds its half-diagonal), below
+    # the disc's size; proven a Riemann step (< 0.1 m) past that edge, not before it
+    d_box = 2.3 + math.hypot(2.3, 1.05) + brake + human
+    assert d_box < size + brake + human
+    s = np.array([[d_box - 0.01, 0, math.pi, 10.0, 8.0], [d_box + 0.1, 0, math.pi, 10.0, 8.0]])
+    assert outside_grid_safe(s, CFG).tolist() == [False, True]
+    # the same human driving away from the ego (heading 0, ahead of it): its sector points away
+    away = np.array([[d - 1e-6, 0, 0.0, 10.0, 8.0]])
+    assert outside_grid_safe(away, CFG)[0]
 
 
 def test_far_and_slow_is_proven_near_and_fast_is_not():
@@ -128,15 +143,14 @@ def test_every_state_the_old_bound_proved_is_still_proven():
 )
 def test_a_proven_state_has_a_straight_strategy_that_never_collides(dist, bearing, v_r, v_h, heading):
     """Sampled human inputs within the full bound against the robot driving straight at its hardest
-    braking, 0 or its top acceleration: for a state the bound calls safe one of these keeps the
-    centres farther apart than the collision size for the whole horizon against every sample."""
+    braking, 0 or its top acceleration: for a state the bound calls safe one of these keeps the two
+    cars' boxes apart for the whole horizon against every sample."""
     s = np.array([[dist * math.cos(bearing), dist * math.sin(bearing), heading, v_r, v_h]])
     if not outside_grid_safe(s, CFG)[0]:
         return
     dt, n = 0.05, int(round(T / 0.05))
     a_lo, a_hi = CFG.limits.a_h_mps2
     w = CFG.limits.omega_h_max_radps
-    size = collision_size_m(CFG)
 
     def survives(a_r):
         rng = np.random.default_rng(0)
@@ -149,7 +163,7 @@ def test_a_proven_state_has_a_straight_strategy_that_never_collides(dist, bearin
                 vh = min(max(vh + rng.choice([a_lo, a_hi, rng.uniform(a_lo, a_hi)]) * dt, 0.0), V_MAX)
                 ph += rng.uniform(-w, w) * dt
                 pv = pv + vh * dt * np.array([math.cos(ph), math.sin(ph)])
-                if np.hypot(*(pv - pr)) <= size - 1e-6:
+                if boxes_touch(pr[0], pv[0], pv[1], ph):
                     return False
         return True
 
