@@ -450,12 +450,16 @@ class Arbiter:
                     owner[q_index[(plans[name].state_row, set_ids[plans[name].entries])]] = cart_rows[i]
             for qi, cr in owner.items():
                 cart_of_query[qi] = rows[cr]
+            # only the rows outside the grid read it (the heading cone costs ~10-50 us per state)
+            out_rows = np.flatnonzero(~in_grid)
             try:
-                outside_ok = np.asarray(
-                    self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool
-                ).reshape(-1)
-                if outside_ok.shape != (len(q_rows),):
-                    outside_ok = np.zeros(len(q_rows), dtype=bool)
+                if len(out_rows):
+                    got = np.asarray(
+                        self._outside_safe(cart_of_query[out_rows], self.cfg, a_h_max[out_rows]),
+                        dtype=bool,
+                    ).reshape(-1)
+                    if got.shape == (len(out_rows),):
+                        outside_ok[out_rows] = got
             except Exception:
                 outside_ok = np.zeros(len(q_rows), dtype=bool)
             try:
