@@ -23,24 +23,12 @@ proven safe, where the first design's bound (distance - collision size > robot b
 longest human path, which ignores where either car goes) flagged it. Every state that bound proved
 is proven here too (the braking strategy, piece by piece, is never worse).
 
-The human's heading (issue 19, lever 1). The disc ignores where the human points. Under the
+The human's heading (issue 19, lever 1): the disc ignores where the human points. Under the
 heading-rate bound |omega_h| <= w (``limits.omega_h_max_radps``, the physical limit, used for every
 monitor: a prediction's or negotiation entry's omega level is relative to its predicted path, and
-the physical limit about the human's current heading holds whatever path it follows) the human's
-heading deviates by at most w tau from its start by time tau, so while w t < pi/2 every piece of its
-path, hence its displacement, lies in the cone of half-angle w t about its heading; its length is at
-most L_h(t), and its progress along the heading at least L_min(t) cos(w t), with L_min(t) the
-shortest path (braking at the bottom of the physical bound). On the piece [t_k, t_k+1] the human is
-therefore in the sector {|p| <= L_h(t_k+1), angle within w t_k+1 of the heading, progress >=
-L_min(t_k) cos(w t_k+1)}, over-approximated by a convex polygon (the arc replaced by tangent
-segments), and the exact distance from that polygon to the robot's segment bounds the centre
-distance from below. Per piece the larger of the two lower bounds (disc, sector) is used, so every
-state the disc proves is still proven. A human with a negative speed (not in the model) or a piece
-with w t >= pi/2 (the cone is no longer convex) gets the disc only.
-
-The support bound (tighter where the human turns across the ego's path). The cone lets the human
-be anywhere within w t of its heading at full length, but a car that turns at w sweeps an arc: its
-lateral reach at t is about v (1 - cos w t) / w, not L_h sin w t. Relaxing the dynamics to speed
+the physical limit about the human's current heading holds whatever path it follows) its heading is
+within w s of its start at time s; a car that turns at w sweeps an arc, so its lateral reach at t is
+about v (1 - cos w t) / w, far less than the disc's L_h. Relaxing the dynamics to speed
 v(s) in [v_min(s), v_max(s)] (the saturated profiles at the bottom and top of the bound) and
 heading theta(s) in [-w s, w s], each chosen independently at every instant (a superset of what the
 human can do), the displacement's support function in the direction phi (relative to the heading) is
@@ -53,12 +41,14 @@ bounded from above by a Riemann sum with each sub-step's integrand at its worst 
 non-decreasing in s, v_max and v_min are monotone). For every direction d of a fixed set, every
 human position in the piece has d . p <= d . start + max of h over the piece, and every robot
 position d . q >= min over the segment, so the centre distance is at least their difference
-(a separating-axis lower bound; the largest over the directions is used, beside the disc's and the
-sector's). This needs no w t < pi/2: c handles any angle. Along a direction the two cars' boxes
-must be apart by the sum of their half-extents (the robot's box keeps its heading; the human's is
-within psi +- w t_k+1), not by the circumscribed collision size: a separating axis of the boxes
+(a separating-axis lower bound; the largest over the directions is used, beside the disc's).
+Along a direction the two cars' boxes must be apart by the sum of their half-extents (the robot's
+box keeps its heading; the human's is within psi +- w t_k+1), not by the circumscribed collision
+size (the sum of the half-diagonals): a separating axis of the boxes
 proves they do not touch (box and disc targets: the target's own half-extent), which lets a car
-pass in the next lane.
+pass in the next lane. A piece is proven by the disc or by one direction, so every state the disc
+proves is still proven. A human with a negative speed (not in the model) gets the disc only.
+(A cone-and-disc sector polygon was tried first: the support bound proved every state it did.)
 """
 
 from __future__ import annotations
@@ -121,58 +111,8 @@ def _paths_by(v0: np.ndarray, a: np.ndarray, t: np.ndarray, v_cap: np.ndarray) -
     return np.maximum(path, 0.0)
 
 
-#: tangent segments that replace the arc of the human's sector (the polygon's corners are within a
-#: factor 1 / cos(w t / n) of the disc's radius: 1.5% at w t = 60 degrees)
-_ARC_SEGMENTS = 6
-
-
-def _sector_polygons(
-    x: np.ndarray,
-    y: np.ndarray,
-    psi: np.ndarray,
-    alpha: np.ndarray,
-    l_min: np.ndarray,
-    l_max: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Corners (N, K, M) x and y, counter-clockwise, of the convex polygons that contain the human's
-    sectors: apex at its start (x, y) (N,), axis its heading ``psi`` (N,), half-angles ``alpha`` (K,)
-    (< pi/2), radii ``l_max`` (N, K), cut at progress ``l_min cos(alpha)`` (N, K)."""
-    n = _ARC_SEGMENTS
-    a = alpha[None, :]
-    delta = 2.0 * a / n
-    # local frame: u along the heading, v to its left
-    ang = [-a, -a] + [-a + delta * (j + 0.5) for j in range(n)] + [a, a]
-    rad = [l_min, l_max] + [l_max / np.cos(delta / 2.0)] * n + [l_max, l_min]
-    u = np.stack([np.broadcast_to(r * np.cos(g), l_max.shape) for r, g in zip(rad, ang)], axis=-1)
-    v = np.stack([np.broadcast_to(r * np.sin(g), l_max.shape) for r, g in zip(rad, ang)], axis=-1)
-    c, s = np.cos(psi)[:, None, None], np.sin(psi)[:, None, None]
-    return x[:, None, None] + c * u - s * v, y[:, None, None] + s * u + c * v
-
-
-def _polygon_segment_distance(px: np.ndarray, py: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Exact distance (N, K) between convex polygons (corners ``px``, ``py`` (N, K, M),
-    counter-clockwise) and the segments [lo, hi] x {0} (N, K) of the x axis; 0 where they meet."""
-    lo3, hi3 = lo[..., None], hi[..., None]
-    # corners to the segment
-    gap = np.maximum(np.maximum(lo3 - px, px - hi3), 0.0)
-    d = np.hypot(gap, py).min(axis=-1)
-    # the segment's ends to the edges
-    qx, qy = np.roll(px, -1, axis=-1), np.roll(py, -1, axis=-1)
-    ex, ey = qx - px, qy - py
-    ee = ex * ex + ey * ey
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for end in (lo3, hi3):
-            t = np.where(ee > 0.0, np.clip(((end - px) * ex - py * ey) / ee, 0.0, 1.0), 0.0)
-            d = np.minimum(d, np.hypot(px + t * ex - end, py + t * ey).min(axis=-1))
-        # an edge that crosses the segment, or the segment inside the polygon: they meet
-        x_cross = px + ex * (py / (py - qy))
-        crosses = (py * qy < 0.0) & (x_cross >= lo3) & (x_cross <= hi3)
-    inside = np.all(ex * (0.0 - py) - ey * (lo3 - px) >= 0.0, axis=-1)
-    return np.where(crosses.any(axis=-1) | inside, 0.0, d)
-
-
 #: directions of the separating-axis (support) bound, and Riemann sub-steps per piece of its integral
-_DIRECTIONS = 64
+_DIRECTIONS = 32
 _SUBSTEPS = 8
 
 
@@ -268,26 +208,11 @@ def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None)
         g = np.hypot(gap_x, y[:, None]) - reach_h
         disc_gap.append(g)
         safe |= np.all(g > size, axis=1)
-    # per strategy and piece, the best of the lower bounds on the centre distance (disc, sector,
-    # support); only for the states the disc leaves unproven
+    # the support bound (separating axes), for the states the disc leaves unproven
     todo = np.flatnonzero(finite & ~safe & (s[:, 4] >= 0.0))
     w = float(cfg.limits.omega_h_max_radps)
     if not (len(todo) and math.isfinite(w) and w >= 0.0):
         return safe & finite
-    best = [g[todo].copy() for g in disc_gap]
-    # the heading cone (pieces with w t < pi/2)
-    alpha = w * t[1:]
-    k = np.flatnonzero(alpha < 0.5 * np.pi)
-    if len(k):
-        a_bot = min(float(cfg.limits.a_h_mps2[0]), 0.0)
-        l_min = _paths_by(v_h[todo], np.full(len(todo), a_bot), t[:-1], v_cap_h[todo])[:, k]
-        l_max = reach_h[todo][:, k]
-        l_min = np.minimum(l_min, l_max)
-        px, py = _sector_polygons(x[todo], y[todo], s[todo, 2], alpha[k], l_min, l_max)
-        for path_r, b in zip(robot, best):
-            lo, hi = path_r[todo, :-1], path_r[todo, 1:]
-            b[:, k] = np.maximum(b[:, k], _polygon_segment_distance(px, py, lo[:, k], hi[:, k]))
-    # the support bound (separating axes)
     beta = np.linspace(-np.pi, np.pi, _DIRECTIONS, endpoint=False)
     a_top = np.where(np.isfinite(a_h[todo]), a_h[todo], 0.0)
     a_low = np.minimum(float(cfg.limits.a_h_mps2[0]), a_top)
@@ -312,10 +237,10 @@ def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None)
         need = (spec["half_length_m"] * np.abs(cb) + spec["half_width_m"] * np.abs(sb))[None, :, None]
     else:
         need = np.full((1, 1, 1), float(spec["radius_m"]))
-    for path_r, b in zip(robot, best):
+    for path_r, g in zip(robot, disc_gap):
         lo, hi = path_r[todo, :-1], path_r[todo, 1:]
         robot_min = np.minimum(cb[None, :, None] * lo[:, None, :], cb[None, :, None] * hi[:, None, :])
-        # margin > 0: the piece is proven; the disc and sector distances become margins too
-        margin = np.maximum(b - size, (robot_min - human_top - need).max(axis=1))
+        # margin > 0: the piece is proven (by the disc, or along one direction)
+        margin = np.maximum(g[todo] - size, (robot_min - human_top - need).max(axis=1))
         safe[todo] |= np.all(margin > 0.0, axis=1)
     return safe & finite

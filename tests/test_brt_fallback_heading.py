@@ -1,8 +1,8 @@
-"""The outside-grid certificate's heading cone (brt_cache.fallback, issue 19 lever 1): the sector
-polygon contains every position the human can reach, the polygon-to-segment distance is exact, every
-state the disc certificate proves is still proven, and for states only the cone proves, simulated
-human inputs inside the bound (pursuit of the ego at the full heading rate, hard turns, random
-bang-bang) never reach contact against one of the robot's straight strategies."""
+"""The outside-grid certificate's heading-aware support bound (brt_cache.fallback, issue 19 lever 1):
+it bounds every position the human can reach in every direction, every state the disc certificate
+proves is still proven, and for states only the new bound proves, simulated human inputs inside
+the bound (pursuit of the ego at the full heading rate, hard turns, random bang-bang) never make
+the two cars' boxes touch against one of the robot's straight strategies."""
 
 from __future__ import annotations
 
@@ -55,82 +55,44 @@ def _random_states(n: int, seed: int, r_lo: float = 0.0, r_hi: float = 70.0) -> 
     )
 
 
-def _inside_convex(px, py, qx, qy):
-    """Whether points (qx, qy) (N,) lie in the counter-clockwise convex polygons (px, py) (N, M)."""
-    ex, ey = np.roll(px, -1, axis=-1) - px, np.roll(py, -1, axis=-1) - py
-    return np.all(ex * (qy[:, None] - py) - ey * (qx[:, None] - px) >= -1e-9, axis=-1)
-
-
-def test_the_sector_polygon_holds_every_reachable_position():
-    """Positions reached by random heading-rate and acceleration sequences within the bound, at every
-    time of a piece, lie in that piece's polygon."""
+def test_the_support_bound_holds_every_reachable_position():
+    """Positions reached by random heading-rate and acceleration sequences within the bound (hard
+    turns, switching, the ends of the acceleration bound), at every time of a piece, lie below that
+    piece's support bound in every direction."""
     rng = np.random.default_rng(3)
-    n, dt = 400, 0.01
+    n, dt = 400, 0.005
     steps = int(round(T / dt))
     t = np.linspace(0.0, T, fallback._PIECES + 1)
-    v0 = rng.uniform(0.0, V_MAX, n)
+    beta = np.linspace(-np.pi, np.pi, 24, endpoint=False)
+    v0 = rng.uniform(0.0, V_MAX + 2.0, n)  # some above v_max: they keep their speed
     psi0 = rng.uniform(-math.pi, math.pi, n)
-    x0, y0 = rng.uniform(-50, 50, n), rng.uniform(-50, 50, n)
     a_lo, a_hi = CFG.limits.a_h_mps2
-    l_max = fallback._paths_by(v0, np.full(n, a_hi), t[1:], np.maximum(V_MAX, v0))
-    l_min = fallback._paths_by(v0, np.full(n, a_lo), t[:-1], np.maximum(V_MAX, v0))
-    px, py = fallback._sector_polygons(x0, y0, psi0, W * t[1:], l_min, l_max)
-    # controls: piecewise constant over random spans, extremes included
+    top = rng.choice([a_hi, 0.0, -2.0], n)  # the monitor's top of the bound
+    cap = np.maximum(V_MAX, v0)
+    sup = fallback._support_by_piece(psi0, v0, top, np.full(n, a_lo), cap, W, t, beta)  # (n, D, K)
     kind = rng.integers(0, 3, n)
     om = np.where(kind == 0, W, np.where(kind == 1, -W, 0.0))
-    acc = rng.choice([a_lo, a_hi], n)
-    x, y, psi, v = x0.copy(), y0.copy(), psi0.copy(), v0.copy()
-    checked = 0
+    acc = np.where(rng.random(n) < 0.5, top, a_lo)
+    x, y, psi, v = np.zeros(n), np.zeros(n), psi0.copy(), v0.copy()
+    cb, sb = np.cos(beta), np.sin(beta)
+    worst = -np.inf
     for i in range(1, steps + 1):
-        if i % 10 == 0:
+        if i % 20 == 0:
             switch = rng.random(n) < 0.3
-            om = np.where(switch, rng.uniform(-W, W, n), om)
-            acc = np.where(switch, rng.uniform(a_lo, a_hi, n), acc)
-        v1 = np.clip(v + acc * dt, 0.0, np.maximum(V_MAX, v0))
+            om = np.where(switch, rng.choice([-W, 0.0, W], n), om)
+            r = rng.random(n)
+            pick = np.where(r < 0.4, top, np.where(r < 0.8, a_lo, a_lo + (top - a_lo) * rng.random(n)))
+            acc = np.where(switch, pick, acc)
+        v1 = np.clip(v + acc * dt, 0.0, cap)
         psi1 = psi + om * dt
-        # exact enough: the midpoint heading lies within the cone too
         x = x + 0.5 * (v + v1) * dt * np.cos(0.5 * (psi + psi1))
         y = y + 0.5 * (v + v1) * dt * np.sin(0.5 * (psi + psi1))
         v, psi = v1, psi1
-        tau = i * dt
-        k = min(int(np.searchsorted(t, tau - 1e-12)) - 1, fallback._PIECES - 1)
-        assert np.all(_inside_convex(px[:, k], py[:, k], x, y)), f"outside the polygon at {tau:.2f} s"
-        checked += 1
-    assert checked == steps
-
-
-def test_the_polygon_to_segment_distance_is_exact():
-    rng = np.random.default_rng(5)
-    n = 150
-    t = np.linspace(0.0, T, 3)
-    v0 = rng.uniform(0.0, V_MAX, n)
-    l_max = fallback._paths_by(v0, np.full(n, 3.0), t[1:], np.full(n, V_MAX))
-    l_min = fallback._paths_by(v0, np.full(n, -5.0), t[:-1], np.full(n, V_MAX))
-    px, py = fallback._sector_polygons(
-        rng.uniform(-40, 40, n), rng.uniform(-20, 20, n), rng.uniform(-4, 4, n), W * t[1:], l_min, l_max
-    )
-    lo = rng.uniform(-5, 30, (n, 2))
-    hi = lo + rng.uniform(0, 20, (n, 2))
-    got = fallback._polygon_segment_distance(px, py, lo, hi)
-    # brute force: dense points on the polygon's edges and the segment; 0 where the polygon holds a
-    # point of the segment
-    se, ss = np.linspace(0.0, 1.0, 60), np.linspace(0.0, 1.0, 120)
-    qx, qy = np.roll(px, -1, axis=-1), np.roll(py, -1, axis=-1)
-    d = np.zeros((n, 2))
-    edge = 0.0
-    for k in range(2):
-        ex = (px[:, k, :, None] + (qx - px)[:, k, :, None] * se).reshape(n, -1)
-        ey = (py[:, k, :, None] + (qy - py)[:, k, :, None] * se).reshape(n, -1)
-        sx = lo[:, k, None] + (hi - lo)[:, k, None] * ss
-        d[:, k] = np.hypot(ex[:, :, None] - sx[:, None, :], ey[:, :, None]).min(axis=(-1, -2))
-        inside = np.zeros(n, dtype=bool)
-        for j in range(0, 120, 4):
-            inside |= _inside_convex(px[:, k], py[:, k], sx[:, j], np.zeros(n))
-        d[:, k] = np.where(inside, 0.0, d[:, k])
-        edge = max(edge, np.hypot(np.diff(ex), np.diff(ey)).max() + np.diff(sx).max())
-    assert np.all(got <= d + 1e-9)  # never more than a true distance: the bound stays sound
-    assert np.all(got >= d - edge)  # and as large as the sampling can tell
-    assert (got == 0).any() and (got > 0).any()
+        k = min(int(np.searchsorted(t, i * dt - 1e-12)) - 1, fallback._PIECES - 1)
+        proj = x[:, None] * cb[None, :] + y[:, None] * sb[None, :]
+        worst = max(worst, float((proj - sup[:, :, k]).max()))
+    assert worst <= 1e-6, worst
+    assert worst > -0.5  # and it is tight: some sample comes within 0.5 m of it
 
 
 def test_every_state_the_disc_proved_is_still_proven_and_more():
@@ -143,8 +105,8 @@ def test_every_state_the_disc_proved_is_still_proven_and_more():
 
 def test_a_reversing_human_gets_the_disc_only_and_a_wide_heading_bound_no_less():
     s = _random_states(4000, 12)
-    # w t >= pi/2 from the first piece on (t = 10 s / 16): no convex cone; the support bound still
-    # holds (it needs no cone), and proves at least what the disc does
+    # w t >= pi/2 from the first piece on (t = 10 s / 16): the support bound needs no cone, and
+    # proves at least what the disc does
     wide = load_config(overrides={"limits.omega_h_max_radps": 3.0, "grid.horizon_s": 10.0}, env={})
     disc = _disc_certificate(s, cfg=wide)
     assert not np.any(disc & ~outside_grid_safe(s, wide))
@@ -221,7 +183,7 @@ def _simulate(states: np.ndarray, a_r: float, seed: int, dt: float = 0.01) -> np
     return hit
 
 
-def test_states_only_the_cone_proves_survive_simulated_humans():
+def test_states_only_the_new_bound_proves_survive_simulated_humans():
     s = _random_states(16000, 21, 5.0, 60.0)
     new_only = outside_grid_safe(s, CFG) & ~_disc_certificate(s)
     cand = s[new_only]
