@@ -83,12 +83,16 @@ def respawn(st, session, svc, worker, cfg_path):
 
 
 def wait_gone(session, service: str, workers: list[str]) -> None:
-    """Until none of ``workers`` shows a liveliness token (the arbiter then treats the stage as absent)."""
-    from nabrt.common.zenoh_runtime import LivenessTracker
+    """Until none of ``workers`` shows a liveliness token (the arbiter then treats the stage as absent).
+
+    A fresh tracker's view once kept a stopped worker for good (CI); the tracker's reconciliation
+    with the router's token table sets that right within two of its periods."""
+    from nabrt.common.zenoh_runtime import LivenessTracker, live_workers
 
     tracker = LivenessTracker(session, service)
     try:
-        assert tracker.wait_for(lambda ws: not set(workers) & ws, 120), sorted(tracker.workers())
+        ok = tracker.wait_for(lambda ws: not set(workers) & ws, 120)
+        assert ok, (sorted(tracker.workers()), live_workers(session, service))
     finally:
         tracker.close()
 

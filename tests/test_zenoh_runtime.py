@@ -204,6 +204,44 @@ def test_liveness_tracker(sessions):
         tracker.close()
 
 
+def test_liveness_tracker_reconciles_a_stale_view_with_the_router(sessions):
+    """A subscriber's view that went stale (a ghost kept, a live token missed: seen once in CI) is
+    set right by the liveliness query: the ghost after two queries that miss it, the live one at once."""
+    a, b = sessions
+    changes: list[frozenset[str]] = []
+    tracker = zr.LivenessTracker(b, "lr", on_change=changes.append, reconcile_s=None)
+    token = zr.declare_alive(a, "lr", "w1")
+    try:
+        assert tracker.wait_for(lambda w: w == {"w1"}, 3)
+        assert zr.live_workers(b, "lr") == {"w1"}
+        with tracker._lock:  # the two stale states, made by hand (the race itself is rare)
+            tracker._workers = {"ghost"}
+        assert tracker.reconcile()
+        assert tracker.workers() == {"w1", "ghost"}  # found at once; the ghost only suspected
+        assert tracker.reconcile()
+        assert tracker.workers() == {"w1"}
+        assert changes[-1] == frozenset({"w1"})
+        token.undeclare()
+        assert tracker.wait_for(lambda w: not w, 3)
+        assert tracker.reconcile() and not tracker.workers()
+    finally:
+        tracker.close()
+    with pytest.raises(ValueError, match="reconcile_s"):
+        zr.LivenessTracker(b, "lr", reconcile_s=0)
+
+
+def test_liveness_tracker_reconciles_by_itself(sessions):
+    a, b = sessions
+    tracker = zr.LivenessTracker(b, "lp", reconcile_s=0.2)
+    try:
+        assert tracker.wait_for(lambda w: not w, 3)
+        with tracker._lock:
+            tracker._workers = {"ghost"}
+        assert tracker.wait_for(lambda w: not w, 5)  # two periods of the reconciling thread
+    finally:
+        tracker.close()
+
+
 class _Counter(Service):
     def setup(self) -> None:
         self.changes: list[tuple[frozenset[str], frozenset[int]]] = []

@@ -52,7 +52,7 @@ from nabrt.common.zenoh_runtime.endpoints import (
     run_sample_handler,
 )
 from nabrt.common.zenoh_runtime.fanout import FrameFilter, publish_frame
-from nabrt.common.zenoh_runtime.liveliness import LivenessTracker, declare_alive
+from nabrt.common.zenoh_runtime.liveliness import LivenessTracker, declare_alive, live_workers
 from nabrt.common.zenoh_runtime.qos import (
     QOS_CONTROL,
     QOS_OUTPUT,
@@ -122,4 +122,5 @@ __all__ = [
     "put",
     "declare_alive",
     "LivenessTracker",
+    "live_workers",
 ]

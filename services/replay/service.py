@@ -32,7 +32,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_steps_of_frame
 from nabrt.common.messages import PACINGS
@@ -92,19 +91,16 @@ class Membership:
         counted as a change it would make every replayer resend every unverified frame it had
         published (tests/test_replay_membership_start.py). So wait (at most ``timeout_s`` in all) until each tracker holds the workers a liveliness query
         finds, then reset the count."""
+        from nabrt.common.zenoh_runtime import live_workers
+
         deadline = time.monotonic() + timeout_s
         for name, tracker in zip(self.SERVICES, self._trackers, strict=True):
             left = deadline - time.monotonic()
             if left <= 0:
                 break
-            live: set[str] = set()
-            try:
-                for reply in session.liveliness().get(keys.alive_all(name), timeout=left):
-                    ok = getattr(reply, "ok", None)
-                    if ok is not None:
-                        live.add(str(ok.key_expr).rsplit("/", 1)[-1])
-            except Exception:
-                _log.debug("membership: no liveliness answer for %s", name, exc_info=True)
+            live = live_workers(session, name, left)
+            if live is None:
+                _log.debug("membership: no liveliness answer for %s", name)
                 continue
             tracker.wait_for(live.issubset, max(0.0, deadline - time.monotonic()))
         with self._lock:
