@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,24 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 LOG_007 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_007.csv"
 LOG_001 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_001.csv"
+
+#: the environment of a ``nabrt`` command run by a test: the caller's, less NABRT_CONFIG (each
+#: test names its own ``--config``)
+CLI_ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
+
+
+def run_nabrt(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+    """``python -m nabrt ARGS`` from the repository root, output captured as text (never raises on
+    a non-zero exit: the test reads ``returncode``)."""
+    return subprocess.run(
+        [sys.executable, "-m", "nabrt", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=CLI_ENV,
+    )
+
 
 STAGES_AVAILABLE = {}
 for _name, _mod in (

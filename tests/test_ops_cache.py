@@ -4,22 +4,16 @@ reachability worker is alive only once its cache is open."""
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 
 import pytest
 from wait_helpers import wait_until
 
-from services_helpers import LOG_007, REPO, write_config
-
-ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
+from services_helpers import CLI_ENV, LOG_007, run_nabrt, write_config
 
 
-def nabrt(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "nabrt", *args], cwd=REPO, capture_output=True, text=True, timeout=120, env=ENV
-    )
+def nabrt(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return run_nabrt(*args, timeout=timeout)
 
 
 def _entries(profile: str = "demo") -> int:
@@ -86,7 +80,11 @@ def test_reachability_is_alive_only_once_its_cache_is_open(tmp_path, loopback_cf
     d = cache_dir(cfg)
     assert not manifest_is_complete(d, cache_params(cfg))
     complete_when_alive: list[bool] = []
-    with zr.EmbeddedRouter(cfg), zr.open_session(cfg) as session, Stack(tmp_path / "logs", env=ENV) as stack:
+    with (
+        zr.EmbeddedRouter(cfg),
+        zr.open_session(cfg) as session,
+        Stack(tmp_path / "logs", env=CLI_ENV) as stack,
+    ):
         tracker = zr.LivenessTracker(
             session,
             "reachability",

@@ -15,22 +15,13 @@ from pathlib import Path
 import pytest
 from wait_helpers import wait_until
 
-from services_helpers import LOG_001, LOG_007, REPO, free_endpoint, write_config
+from services_helpers import CLI_ENV, LOG_001, LOG_007, REPO, free_endpoint, run_nabrt, write_config
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
-
 
 def nabrt(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "nabrt", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-    )
+    return run_nabrt(*args, timeout=timeout)
 
 
 def arbiter_pid(state: Path) -> int:
@@ -209,7 +200,7 @@ def test_restart_brings_a_killed_arbiter_back_and_the_replay_completes(tmp_path,
                 c,
             ],
             cwd=REPO,
-            env=ENV,
+            env=CLI_ENV,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

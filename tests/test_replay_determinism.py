@@ -10,30 +10,21 @@ runs must agree verdict for verdict, monitor for monitor, and none may say a sta
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from services_helpers import LOG_007, REPO, free_endpoint, write_config
+from services_helpers import LOG_007, free_endpoint, run_nabrt, write_config
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
 DEADLINE_MS = 30
 
 
 def nabrt(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "nabrt", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-    )
+    return run_nabrt(*args, timeout=timeout)
 
 
 def verdicts_of(cfg, run: str) -> dict[tuple[str, int, int, int], tuple]:

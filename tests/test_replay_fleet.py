@@ -4,28 +4,17 @@ run, with nothing missing; the arguments' expansion, the merged summary and name
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from services_helpers import LOG_001, LOG_007, REPO, free_endpoint, write_config
-
-ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
+from services_helpers import LOG_001, LOG_007, free_endpoint, run_nabrt, write_config
 
 
 def nabrt(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "nabrt", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-    )
+    return run_nabrt(*args, timeout=timeout)
 
 
 def dataset(root: Path) -> Path:

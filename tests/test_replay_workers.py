@@ -18,19 +18,16 @@ processes on loopback at W = 1 and W = 2 and compares every verdict with the in-
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from services_helpers import LOG_001, REPO, free_endpoint, write_config
+from services_helpers import LOG_001, REPO, free_endpoint, run_nabrt, write_config
 
 LOG_004 = REPO / "data/taf-bw/recorded_trackfiles/k729_2022-03-16/vehicle_tracks_004.csv"
 N_SHARDS = 16
-ENV = {k: v for k, v in os.environ.items() if k != "NABRT_CONFIG"}
 
 
 @pytest.fixture(scope="module")
@@ -184,14 +181,7 @@ def test_negotiation_core_runs_a_pair_in_order_when_another_shard_brings_its_pre
 
 # -- real processes ------------------------------------------------------------------------------
 def nabrt(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "nabrt", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=ENV,
-    )
+    return run_nabrt(*args, timeout=timeout)
 
 
 def stored(cfg: Any, run: str) -> dict[tuple[str, int, int, int], tuple]:
