@@ -665,6 +665,8 @@ def _padded(th: np.ndarray) -> np.ndarray:
 # fp[j]; a query at a vertex (or the last one) is that vertex; beyond the ends the end values; NaN
 # gives (NaN, 0). Which segment holds a query does not depend on how it is found, so a walking
 # search (a rollout's arc lengths grow with time) gives np.interp's values bit for bit.
+# The search is written out in each kernel on purpose: one shared helper returning (re, im, j),
+# inline="always" or a plain njit call, measured 2.7-4x slower for place + headings (this VM, Dec 2026).
 if _HAVE_NUMBA:
     from numba import types as _nb_types
     from numba.extending import intrinsic as _nb_intrinsic
