@@ -15,7 +15,9 @@ d. fleet: every shipped log (all k729 files, k733, data/sumo-scenarios; ``--flee
    each log's first S seconds) in one run with ``--workers 2``: nothing missing, the verdicts against
    the in-process pipeline's, peak RSS per process.
 e. soak (``--soak MINUTES``): the fleet of d replayed in a loop into new runs; each round's wall
-   time, missing steps and the processes' RSS.
+   time, steps, missing steps, exit code, monitors' counts and the processes' RSS, and a pass/fail
+   line (every round complete with round 0's counts; RSS after round 2 within a bound:
+   ``soak_verdict``).
 
 Usage::
 
@@ -884,28 +886,168 @@ def part_d(
     return out
 
 
+#: part e's memory bound: from round 2 on (warm-up, caches filled) no process may grow by more
+#: than this many MB, or this fraction of its round-2 RSS if larger, by the last round
+SOAK_RSS_BOUND_MB = 64.0
+SOAK_RSS_BOUND_FRAC = 0.15
+#: ... and no process's RSS may rise faster than this over the rounds from 2 on (least squares): a
+#: short soak within the bound but growing steadily still fails
+SOAK_RSS_SLOPE_MB = 3.0
+
+
+def worker_stats(cfg_path: Path, services: list[str], fields: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """worker -> the ``fields`` of its stats document (counters or extra stats) that it reports."""
+    from nabrt.common import keys
+    from nabrt.common import zenoh_runtime as zr
+    from nabrt.common.config import load_config
+
+    cfg = load_config(cfg_path, env={})
+    out: dict[str, dict[str, Any]] = {}
+    with zr.open_session(cfg, "client", wait_s=10.0) as session:
+        for svc in services:
+            ok, _ = zr.get_all(session, keys.stats_all(svc), None, 5.0)
+            for k, payload in ok:
+                try:
+                    doc = json.loads(payload)
+                    worker = k.split("/")[3]
+                except (ValueError, IndexError):
+                    continue
+                if not isinstance(doc, dict):
+                    continue
+                flat = {**doc.get("counters", {}), **doc.get("gauges", {}), **doc}
+                got = {}
+                for f in fields:
+                    v = flat.get(f)
+                    if isinstance(v, list):
+                        v = len(v)
+                    if isinstance(v, (int, float)):
+                        got[f] = v
+                out[worker] = got
+    return out
+
+
+def soak_verdict(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    """Part e's pass/fail: every round complete (exit 0, missing 0, the steps and the monitors'
+    counts of round 0), and no process's RSS grown after round 2 by more than the bound."""
+    bad_rounds = []
+    if rounds:
+        ref = rounds[0]
+        for r in rounds:
+            ok = (
+                r["returncode"] == 0
+                and r["missing"] == 0
+                and r["steps"] is not None
+                and r["steps"] == ref["steps"]
+                and r.get("monitors") == ref.get("monitors")
+            )
+            if not ok:
+                bad_rounds.append(r["round"])
+    growth: dict[str, dict[str, float]] = {}
+    rss_ok = len(rounds) >= 4
+    if len(rounds) >= 4:
+        base, last = rounds[2]["rss_mb"], rounds[-1]["rss_mb"]
+        for w, b in base.items():
+            lv = last.get(w)
+            if not b or not lv:
+                rss_ok = False
+                continue
+            bound = max(SOAK_RSS_BOUND_MB, SOAK_RSS_BOUND_FRAC * b["rss_mb"])
+            g = lv["rss_mb"] - b["rss_mb"]
+            xs = [r["round"] for r in rounds[2:] if r["rss_mb"].get(w)]
+            ys = [r["rss_mb"][w]["rss_mb"] for r in rounds[2:] if r["rss_mb"].get(w)]
+            mx = sum(xs) / len(xs)
+            slope = sum((x - mx) * (y - sum(ys) / len(ys)) for x, y in zip(xs, ys, strict=True)) / max(
+                1e-9, sum((x - mx) ** 2 for x in xs)
+            )
+            growth[w] = {
+                "round2_mb": b["rss_mb"],
+                "last_mb": lv["rss_mb"],
+                "growth_mb": round(g, 1),
+                "bound_mb": round(bound, 1),
+                "slope_mb_per_round": round(slope, 2),
+            }
+            if g > bound or slope > SOAK_RSS_SLOPE_MB:
+                rss_ok = False
+    passed = bool(rounds) and not bad_rounds and rss_ok
+    bound_doc = (
+        f"RSS of every process at the last round <= its round-2 RSS + max({SOAK_RSS_BOUND_MB:.0f} MB, "
+        f"{SOAK_RSS_BOUND_FRAC:.0%} of it), and rising <= {SOAK_RSS_SLOPE_MB:.0f} MB a round from round 2 on; "
+        "needs >= 4 rounds"
+    )
+    line = (
+        f"soak {'PASS' if passed else 'FAIL'}: {len(rounds)} rounds, incomplete rounds {bad_rounds or 'none'}, "
+        f"memory {'bounded' if rss_ok else 'NOT bounded'} ({bound_doc})"
+    )
+    return {
+        "pass": passed,
+        "line": line,
+        "incomplete_rounds": bad_rounds,
+        "rss_bounded": rss_ok,
+        "rss_bound": bound_doc,
+        "rss_growth_after_round2": growth,
+    }
+
+
 def part_e(tmp: Path, cfg_path: Path, seconds: float, minutes: float) -> dict[str, Any]:
+    """The fleet of d replayed in a loop into new runs bench-soak<i> for ``minutes``: per round the
+    wall time, steps, missing, exit code, the monitors' counts, the RSS of every process, and the
+    stateful workers' run counts; then :func:`soak_verdict`'s pass/fail line."""
     paths = truncated_dataset(shipped(), seconds, tmp / "e-fleet")
-    rounds = []
+    rounds: list[dict[str, Any]] = []
     end = time.monotonic() + 60 * minutes
+    out: dict[str, Any] = {**part_header(), "logs": len(paths), "minutes": minutes, "rounds": rounds}
     with Stack(tmp, cfg_path, 2) as st:
         i = 0
         while time.monotonic() < end:
             res = st.replay(f"bench-soak{i}", [str(tmp / "e-fleet")])
+            sm = res["summary"]
+            try:
+                runs_held = worker_stats(
+                    cfg_path,
+                    ["verdicts", "arbiter", "predictor"],
+                    (
+                        "runs_in_memory",
+                        "runs_evicted",
+                        "runs_forgotten",
+                        "runs",
+                        "takeover_verdicts_read",
+                        "py_blocks",
+                        "published_batches",
+                    ),
+                )
+            except Exception as exc:  # the figures of the round are kept without them
+                runs_held = {"error": f"{type(exc).__name__}: {exc}"}
             rounds.append(
                 {
                     "round": i,
                     "wall_s": round(res["wall_s"], 2),
-                    "steps": res["summary"].get("steps"),
-                    "missing": res["summary"].get("missing"),
+                    "steps": sm.get("steps"),
+                    "missing": sm.get("missing"),
                     "returncode": res["returncode"],
+                    "monitors": {
+                        m: {k: c.get(k) for k in ("verdicts", "breaches", "degraded")}
+                        for m, c in (sm.get("monitors") or {}).items()
+                        if isinstance(c, dict)
+                    },
                     "rss_mb": {w: proc_rss_mb(p) for w, p in st.pids.items()},
+                    "workers": runs_held,
+                    "n_resend_warnings": res["n_resend_warnings"],
+                    "stderr_tail": res["stderr_tail"][-600:],
                     "uptime": uptime(),
                 }
             )
-            print(f"e. round {i}: {rounds[-1]['wall_s']} s, missing {rounds[-1]['missing']}", flush=True)
+            r = rounds[-1]
+            rss = " ".join(f"{w}={v['rss_mb']:.0f}" for w, v in r["rss_mb"].items() if v)
+            print(
+                f"e. round {i}: {r['wall_s']} s, steps {r['steps']}, missing {r['missing']}, rc {r['returncode']}, "
+                f"RSS MB {rss}",
+                flush=True,
+            )
             i += 1
-    return {"logs": len(paths), "minutes": minutes, "rounds": rounds}
+    out["uptime"].append(uptime())
+    out["verdict"] = soak_verdict(rounds)
+    print(f"e. {out['verdict']['line']}", flush=True)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

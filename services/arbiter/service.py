@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -30,6 +31,7 @@ import numpy as np
 from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.services.arbiter.scheduling import ArbiterCore, Rejected
+from nabrt.services.run_linger import RunLinger
 
 if TYPE_CHECKING:
     import zenoh
@@ -151,8 +153,10 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             # routed inputs only (no frames): the owned shards' plan batches (their present pairs and
             # cars' states), prediction, negotiation and verdict batches; the verdicts of shards it
             # lost are still followed while it watches their handed-over steps (linger)
-            self.subscribe_control(self.core.on_control)
-            self.subscribe_batches("plan", on_batch=self.core.on_plan_batch, name="plans")
+            # a run's state leaves memory once its logs ended and it had no input for a while
+            self.linger = RunLinger()
+            self.subscribe_control(self._on_control)
+            self.subscribe_batches("plan", on_batch=self._on_plan_batch, name="plans")
             self.subscribe_batches("pred", self.core.on_prediction, name="predictions")
             self.subscribe_batches("nego", self.core.on_negotiation, name="negotiations")
             self.subscribe_batches(
@@ -161,6 +165,27 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.core.on_workers(self.live_workers())
             self._thread = threading.Thread(target=self._loop, name="arbiter-decide", daemon=True)
             self._thread.start()
+
+        def _on_control(self, msg: messages.RunControl) -> None:
+            self.linger.control(msg.run, msg.log, msg.kind)
+            self.core.on_control(msg)
+
+        def _on_plan_batch(self, batch: messages.PlanBatch) -> None:
+            self.linger.touch(batch.run)
+            self.core.on_plan_batch(batch)
+
+        def _forget_ended_runs(self) -> None:
+            """Drop the state of the runs :class:`RunLinger` names (none of their steps pending)."""
+            core = self.core
+            for run in self.linger.due():
+                with core.lock:
+                    if any(k[0] == run for k in core.pending):
+                        continue  # steps still to decide: not yet
+                    core.runs.pop(run, None)
+                    for k in [k for k in core.handed_over if k[0] == run]:
+                        core.handed_over.pop(k, None)
+                self.linger.forget(run)
+                self.stats.incr("runs_forgotten")
 
         def _publish(self, run: str, shard: int, verdict: messages.Verdict) -> None:
             """Collect a verdict; :meth:`_flush` sends one ``VerdictBatch`` per (run, log, seq, shard)."""
@@ -230,7 +255,14 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
         def _loop(self) -> None:
             core = self.core
             last_fetch = 0.0
+            next_forget = time.monotonic() + 1.0
             while not self.stopping:
+                if time.monotonic() >= next_forget:
+                    next_forget = time.monotonic() + 1.0
+                    try:
+                        self._forget_ended_runs()
+                    except Exception:
+                        _log.exception("arbiter: forgetting ended runs failed")
                 if time.monotonic() - last_fetch > 0.5:
                     last_fetch = time.monotonic()
                     if any(rs.early for rs in list(core.runs.values())):
@@ -273,7 +305,12 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             if core is None:
                 return {}
             with core.lock:
-                return {"pending": len(core.pending), "runs": list(core.runs)}
+                return {
+                    "pending": len(core.pending),
+                    "runs": list(core.runs),
+                    "runs_tracked": len(self.linger.runs()),
+                    "py_blocks": sys.getallocatedblocks(),  # the Python heap (RSS beside it: native)
+                }
 
     return _Svc(cfg, "arbiter", worker, session=session)
 

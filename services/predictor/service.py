@@ -24,6 +24,7 @@ affects other tracks.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -36,6 +37,7 @@ from nabrt.common.config import Config
 from nabrt.common.identity import run_log_key
 from nabrt.common.messages import PlanBatch, Prediction, PredictionBatch, RunControl
 from nabrt.services.predictor.logic import PredictionStage, Predictor, TrackBuffer
+from nabrt.services.run_linger import RunLinger
 
 if TYPE_CHECKING:
     import zenoh
@@ -160,6 +162,28 @@ class PredictorCore:
             self.latest.pop((msg.run, msg.log), None)
             for pk in [pk for pk in self.preds if pk[:2] == (msg.run, msg.log)]:
                 del self.preds[pk]
+
+    def forget_run(self, run: str) -> int:
+        """Drop everything kept of ``run`` (its logs ended a while ago: see ``services/run_linger.py``):
+        the batches published (what a resend would republish), predictions, fed marks and buffers.
+        Returns the entries dropped."""
+        with self.lock:
+            logs = {k[1] for k in self.published if k[0] == run} | {k[1] for k in self.preds if k[0] == run}
+            logs |= {lg for r, lg in self.latest if r == run}
+            n = 0
+            for k in [k for k in self.published if k[0] == run]:
+                del self.published[k]
+                n += 1
+            for pk in [pk for pk in self.preds if pk[0] == run]:
+                del self.preds[pk]
+                n += 1
+            for log in logs:
+                self.stage.drop_log(run, log)
+                self.latest.pop((run, log), None)
+                key = run_log_key(run, log)
+                for fk in [fk for fk in self.fed if fk[0] == key]:
+                    del self.fed[fk]
+            return n
 
     def on_plan_batch(self, batch: PlanBatch) -> int:
         """Queue (``defer``) or predict a batch; returns how many tracks were predicted (0 when queued).
@@ -297,17 +321,36 @@ def create_service(
             )
             # queued: inference runs on the service's work thread, never on Zenoh's receive path; only
             # the owned shards' plan batches reach this worker (no frames: the batches carry histories)
-            self.subscribe_control(self.core.on_control)
-            self.subscribe_batches("plan", on_batch=self.core.on_plan_batch, name="plans")
+            # a run's published batches leave memory once its logs ended and no input came a while
+            self.linger = RunLinger()
+            self._next_forget = time.monotonic() + 1.0
+            self.subscribe_control(self._on_control)
+            self.subscribe_batches("plan", on_batch=self._on_plan_batch, name="plans")
+
+        def _on_control(self, msg: RunControl) -> None:
+            self.linger.control(msg.run, msg.log, msg.kind)
+            self.core.on_control(msg)
+
+        def _on_plan_batch(self, batch: PlanBatch) -> int:
+            self.linger.touch(batch.run)
+            return self.core.on_plan_batch(batch)
 
         def after_queued_batch(self) -> None:
             self.core.flush()  # every batch of the burst in one model forward
+            if time.monotonic() >= self._next_forget:  # on the work thread: no input is in flight
+                self._next_forget = time.monotonic() + 1.0
+                for run in self.linger.due():
+                    self.core.forget_run(run)
+                    self.linger.forget(run)
+                    self.stats.incr("runs_forgotten")
 
         def extra_stats(self) -> dict[str, Any]:
             return {
                 "model_version": pred.model_version,
                 "margin_version": pred.margin_version,
                 "tracks_buffered": len(self.core.buffer) if hasattr(self, "core") else 0,
+                "published_batches": len(self.core.published) if hasattr(self, "core") else 0,
+                "py_blocks": sys.getallocatedblocks(),  # the Python heap (RSS beside it: native)
             }
 
     return _Svc(cfg, "predictor", worker, session=session)

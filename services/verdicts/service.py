@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -51,7 +52,7 @@ from typing import TYPE_CHECKING, Any
 from nabrt.common import keys
 from nabrt.common.config import Config
 from nabrt.common.identity import pair_id
-from nabrt.services.verdicts.db import VerdictDB
+from nabrt.services.verdicts.db import DBError, VerdictDB
 from nabrt.services.verdicts.store import ShardedRun, VerdictStore
 
 if TYPE_CHECKING:
@@ -67,6 +68,9 @@ _log = logging.getLogger("nabrt.verdicts")
 
 CLAIM_MODES = ("new", "overwrite", "append")
 LINGER_S = 2.0  # a shard handed to another worker is still taken this long (verdicts in flight)
+#: a run whose logs have all ended leaves memory this long after its last input (with a database: it
+#: is in its file, and is read back whole if asked for again); bounds the store's memory in a soak
+EVICT_AFTER_S = 20.0
 MAX_HELD = 100_000  # verdicts waiting for their worker's token; beyond it they are rejected at once
 
 
@@ -91,17 +95,32 @@ class StoreCore:
         # the worker that had them still wrote (uncommitted, or in the handover's linger) is then in
         self.refresh_after_s = 3.0
         self._refresh: dict[str, tuple[float, frozenset[int] | None]] = {}
+        self.evict_after_s = EVICT_AFTER_S
+        self.evicted = 0  # runs evicted so far
 
     def set_shards(self, held: frozenset[int] | None, primary: frozenset[int] | None) -> None:
         with self.lock:
             self.held, self.primary = held, primary
 
+    def preload(self, run: str) -> None:
+        """Read a run that is not in memory (evicted, or of an earlier store process) from its file
+        WITHOUT the store's lock, then install it: a slow read (a whole run) keeps no input or query
+        of another run waiting. A no-op when the run is in memory or has no file."""
+        if run in self.store.runs or self.store.db is None:
+            return
+        loaded = self.store.load(run)
+        if loaded is not None:
+            with self.lock:
+                self.store.install(run, *loaded)
+
     def _run(self, run: str) -> ShardedRun:
         rs = self.store.run(run)
         assert rs is not None  # create=True always gives one
+        rs.touched = time.monotonic()
         return rs
 
     def on_control(self, msg: RunControl) -> None:
+        self.preload(msg.run)
         with self.lock:
             self._run(msg.run).on_control(msg.log, msg.kind, msg.pairs, msg.n_frames, msg.last_seq)
             f = self.store.file(msg.run)
@@ -110,6 +129,7 @@ class StoreCore:
                 f.control(msg.log, msg.kind, pairs, msg.n_frames, msg.last_seq)
 
     def on_frame(self, msg: Frame) -> None:
+        self.preload(msg.run)
         with self.lock:
             rs = self._run(msg.run)
             ids = tuple(a.track_id for a in msg.agents)
@@ -120,6 +140,7 @@ class StoreCore:
 
     def on_steps(self, run: str, log: str, seq: int, shard: int, pairs: Sequence[tuple[int, int]]) -> None:
         """A shard's present pairs at ``seq`` (a PlanBatch's ``pairs``): they become expected."""
+        self.preload(run)
         with self.lock:
             rs = self._run(run)
             rs.on_steps(log, seq, shard, pairs)  # ValueError: a pair outside the run's or the shard
@@ -128,6 +149,7 @@ class StoreCore:
                 f.steps(log, seq, shard, pairs)
 
     def on_verdict(self, msg: Verdict, wire: bytes | None = None) -> None:
+        self.preload(msg.run)
         with self.lock:
             rs = self._run(msg.run)
             if not rs.knows_pair(
@@ -141,6 +163,7 @@ class StoreCore:
 
     def reject_untrusted(self, msg: Verdict) -> None:
         """Count a verdict the trust rule ignored (against its run, when the store knows the run)."""
+        self.preload(msg.run)
         with self.lock:
             rs = self.store.run(msg.run, create=False)
             if rs is None:
@@ -152,11 +175,14 @@ class StoreCore:
 
     def take_over(self, gained: frozenset[int], departed: frozenset[str] = frozenset()) -> int:
         """Shards newly held (``departed``: the store workers that left): read them back from the run
-        files (see VerdictStore.reload_shards), and once more ``refresh_after_s`` later."""
+        files of the open runs (see VerdictStore.reload_shards; the ended ones leave memory), and once
+        more ``refresh_after_s`` later."""
         with self.lock:
             n = self.store.reload_shards(gained, departed)
+            for run in set(self._refresh) - set(self.store.runs):
+                self._refresh.pop(run, None)
             due = time.monotonic() + self.refresh_after_s
-            for run in self.store.runs:
+            for run in self.store.reloaded:
                 prev = self._refresh.get(run)
                 sel = gained if prev is None or prev[1] is None else prev[1] | gained
                 self._refresh[run] = (due, None if prev is not None and prev[1] is None else sel)
@@ -180,16 +206,44 @@ class StoreCore:
         return n
 
     def flush_if_due(self, commit_ms: float) -> int:
-        """Commit the database when its oldest uncommitted write is ``commit_ms`` old; returns writes committed."""
+        """Commit the database when its oldest uncommitted write is ``commit_ms`` old; returns writes
+        committed. The files are written WITHOUT the store's lock (each file has its own): inputs and
+        queries go on while a batch is written. A file whose batch cannot be written yet (DBError)
+        keeps it for the next call."""
         with self.lock:
             n, age = self.store.pending_writes()
-            if n and age * 1000.0 >= commit_ms:
-                return self.store.flush()
-        return 0
+            if not n or age * 1000.0 < commit_ms:
+                return 0
+            files = self.store.open_files()
+        return self._flush_files(files)
+
+    def _flush_files(self, files: Sequence[Any]) -> int:
+        total = 0
+        for f in files:
+            try:
+                total += f.flush()
+            except DBError as exc:
+                _log.warning("verdict store %s: %s", self.worker, exc)
+        return total
 
     def flush(self) -> int:
         with self.lock:
-            return self.store.flush()
+            files = self.store.open_files()
+        return self._flush_files(files)
+
+    def evict_due(self, now: float | None = None) -> list[str]:
+        """Drop from memory the runs that ended ``evict_after_s`` ago or more (with a database: they
+        are in their files); returns their ids."""
+        out = []
+        with self.lock:
+            for run in self.store.evictable(self.evict_after_s, now):
+                if self.store.evict(run):
+                    self._refresh.pop(run, None)
+                    out.append(run)
+            self.evicted += len(out)
+        if out:
+            _log.info("verdict store %s: runs %s ended; left memory", self.worker, out)
+        return out
 
     def close(self) -> None:
         with self.lock:
@@ -223,6 +277,7 @@ class StoreCore:
         keys.check_part(claim_id, "claim id")
         if mode not in CLAIM_MODES:
             raise ValueError(f"claim mode must be one of {', '.join(CLAIM_MODES)}, got {mode!r}")
+        self.preload(run)
         with self.lock:
             rs = self.store.run(run, create=False)
             reason = ""
@@ -328,6 +383,7 @@ class StoreCore:
             raise ValueError(f"not a verdict store key: {key!r}")
         run, what, rest = q.run, q.what, list(q.rest)
         params = keys.parse_params(parameters)
+        self.preload(run)
         with self.lock:
             rs = self.store.run(run, create=False)
             if rs is None:
@@ -609,19 +665,24 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
             self.stats.set("held_verdicts", len(keep))
 
         def _housekeeping(self) -> None:
+            next_evict = time.monotonic() + 1.0
             while not self.stopping:
                 try:
                     if self._held:
                         self._release_held()
                     self.core.flush_if_due(vc.commit_ms)
                     self.core.refresh_due()
+                    if time.monotonic() >= next_evict:
+                        next_evict = time.monotonic() + 1.0
+                        self.stats.incr("runs_evicted", len(self.core.evict_due()))
+                        self.stats.set("runs_in_memory", len(self.core.store.runs))
                 except Exception:
                     _log.exception("verdict store housekeeping failed")
                     self.stats.incr("housekeeping_errors")
                 self._stop.wait(min(0.05, max(vc.commit_ms / 1000.0, 0.005)))
 
-        def after_queued_batch(self) -> None:
-            self.core.flush_if_due(vc.commit_ms)
+        # (no after_queued_batch flush: the housekeeping thread writes the files, so the work thread
+        # that takes the inputs never waits on the database)
 
         def teardown(self) -> None:
             if self._arbiters is not None:
@@ -672,6 +733,10 @@ def create_service(cfg: Config, worker: str | None = None, session: zenoh.Sessio
                 "replicas": self.replicas,
                 "held_shards": sorted(self._held_shards),
                 "expected_from": "plan batches",
+                "runs_in_memory": len(core.store.runs),
+                "runs_evicted": core.evicted,
+                # Python heap blocks (pymalloc): flat while RSS grows = native memory (Zenoh, malloc)
+                "py_blocks": sys.getallocatedblocks(),
             }
 
     return _Svc(cfg, "verdicts", worker, session=session)

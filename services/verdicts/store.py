@@ -10,13 +10,15 @@ every shard answers exactly what one unsharded store did.
 
 With a database (:class:`services.verdicts.db.VerdictDB`) every input is also written to the run's
 file, a run that is not in memory (evicted, or held by an earlier store process) is read back from
-its file when asked for, and nothing is forgotten; without one, the oldest run beyond ``max_runs``
-is forgotten. The queryable around it is ``services/verdicts/service.py``.
+its file when asked for, and nothing is forgotten: a run that has ended leaves memory
+(:meth:`VerdictStore.evict`, the service's linger after its last input) and is read back if asked
+for again; without one, the oldest run beyond ``max_runs`` is forgotten. The queryable around it is ``services/verdicts/service.py``.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections import OrderedDict
 from collections.abc import Collection, Iterable, Sequence
 from typing import TYPE_CHECKING, Any
@@ -26,7 +28,7 @@ import numpy as np
 from nabrt.common import keys
 from nabrt.common.identity import MONITORS, pair_steps_of_frame
 from nabrt.common.run_store import RunStore
-from nabrt.services.verdicts.db import RunDB, VerdictDB
+from nabrt.services.verdicts.db import DBError, RunDB, VerdictDB
 
 if TYPE_CHECKING:
     from nabrt.common.messages import Verdict
@@ -78,6 +80,7 @@ class ShardedRun:
         self._pending_frames: dict[str, dict[int, tuple[int, ...]]] = {}  # frames before the pair list
         self._frames: dict[str, set[int]] = {}  # seqs seen per log (frames or plan batches)
         self._ego_shard: dict[tuple[str, int], int] = {}  # keys.ego_shard, computed once per track
+        self.touched = time.monotonic()  # the last input (the store's eviction linger counts from it)
 
     # -- the run level --------------------------------------------------------------------------
     @property
@@ -192,6 +195,10 @@ class ShardedRun:
     def open_logs(self) -> bool:
         """Whether a log of the run started and has not ended."""
         return any(not st.ended for st in self.meta.logs.values())
+
+    def ended(self) -> bool:
+        """Whether the run has logs and every one of them has ended."""
+        return bool(self.meta.logs) and not self.open_logs()
 
     # -- queries (over the shards asked for; None = every shard held) ---------------------------
     def _sel(self, shards: Collection[int] | None) -> list[RunStore]:
@@ -329,6 +336,7 @@ class VerdictStore:
         self.n_shards = int(n_shards)
         self.runs: OrderedDict[str, ShardedRun] = OrderedDict()
         self._files: dict[str, RunDB] = {}
+        self.reloaded: list[str] = []  # the runs the last reload_shards read
 
     def _new(self, run: str) -> ShardedRun:
         return ShardedRun(run, self.n_shards, self.max_history)
@@ -339,24 +347,43 @@ class VerdictStore:
         if st is not None:
             self.runs.move_to_end(run)
             return st
-        if self.db is not None and self.db.exists(run):
-            f = self.db.open(run)
-            st = self._new(run)
-            try:
-                n = f.load_into(st)
-            except BaseException:
-                f.close()
-                raise
-            _log.info("run %s: %d verdicts read back from %s", run, n, f.path)
-            st.read_back = True
-            self._files[run] = f
-        elif create:
-            st = self._new(run)
-            if self.db is not None:
-                self._files[run] = self.db.open(run)
-        else:
+        loaded = self.load(run)
+        if loaded is not None:
+            return self.install(run, *loaded)
+        if not create:
             return None
+        st = self._new(run)
+        f = self.db.open(run) if self.db is not None else None
+        return self.install(run, st, f)
+
+    def load(self, run: str) -> tuple[ShardedRun, RunDB] | None:
+        """A run read whole from its file, NOT installed (the caller needs no lock: the file has its
+        own, so a slow read keeps nobody else out); None when it has no file. :meth:`install` it."""
+        if self.db is None or not self.db.exists(run):
+            return None
+        f = self.db.open(run)
+        st = self._new(run)
+        try:
+            n = f.load_into(st)
+        except BaseException:
+            f.close()
+            raise
+        _log.info("run %s: %d verdicts read back from %s", run, n, f.path)
+        st.read_back = True
+        return st, f
+
+    def install(self, run: str, st: ShardedRun, f: RunDB | None) -> ShardedRun:
+        """Put a run (and its open file) in memory; one installed meanwhile wins (``f`` is closed).
+        The oldest runs beyond ``max_runs`` leave memory."""
+        cur = self.runs.get(run)
+        if cur is not None:
+            if f is not None and self._files.get(run) is not f:
+                f.close()
+            self.runs.move_to_end(run)
+            return cur
         self.runs[run] = st
+        if f is not None:
+            self._files[run] = f
         while len(self.runs) > self.max_runs:
             old, _ = self.runs.popitem(last=False)
             f_old = self._files.pop(old, None)
@@ -365,21 +392,31 @@ class VerdictStore:
         return st
 
     def reload_shards(self, shards: frozenset[int], departed: frozenset[str] = frozenset()) -> int:
-        """Read ``shards`` of every run in memory back from the run files (a takeover: what the worker
-        that held them committed, and what this one wrote, uncommitted included); returns the verdicts
-        read. A shard gained while a log of the run is open is marked ``taken_over``, and ``lost`` when
-        none of the ``departed`` workers wrote this run's file (their directory was another: what they
-        held of the shard is gone). Without a database nothing can be read back."""
+        """Read ``shards`` of the OPEN runs in memory back from the run files (a takeover: what the
+        worker that held them committed, and what this one wrote); returns the verdicts read. A run
+        that has ended is not read (the soak of 2026-12-17 read every run ever stored at each
+        takeover): it leaves memory instead (:meth:`evict`), and is read whole from its file if asked
+        for again. A shard gained while a log of the run is open is marked ``taken_over``, and
+        ``lost`` when none of the ``departed`` workers wrote this run's file (their directory was
+        another: what they held of the shard is gone). Without a database nothing can be read back.
+        :attr:`reloaded` names the runs read."""
+        self.reloaded = []
         if self.db is None or not shards:
             return 0
         n = 0
-        for run, st in self.runs.items():
+        for run, st in list(self.runs.items()):
             f = self._files.get(run)
             if f is None:
+                continue
+            if st.ended():
+                if not self.evict(run):
+                    n += self.refresh(run, shards)  # its queued writes could not be written: keep it
+                    self.reloaded.append(run)
                 continue
             mid_run = st.open_logs() and st.frames_seen() > 0
             shared = bool(departed & f.writers())
             n += self.refresh(run, shards)
+            self.reloaded.append(run)
             if mid_run:
                 pair_shards = set(st.pair_shards())
                 for s in shards:
@@ -389,9 +426,35 @@ class VerdictStore:
                             st.lost.add(s)
         return n
 
+    def evict(self, run: str) -> bool:
+        """Drop ``run`` from memory (it is in its file: with a database only), after writing what is
+        queued for it; False (kept) when there is no database or the write failed."""
+        if self.db is None or run not in self.runs:
+            return False
+        f = self._files.get(run)
+        if f is not None:
+            try:
+                f.flush()
+            except DBError as exc:
+                _log.warning("run %s kept in memory: %s", run, exc)
+                return False
+        self.runs.pop(run, None)
+        f = self._files.pop(run, None)
+        if f is not None:
+            f.close()
+        return True
+
+    def evictable(self, linger_s: float, now: float | None = None) -> list[str]:
+        """Runs that have ended and had no input for ``linger_s`` (with a database only)."""
+        if self.db is None:
+            return []
+        t = time.monotonic() if now is None else now
+        return [r for r, st in self.runs.items() if st.ended() and t - st.touched >= linger_s]
+
     def refresh(self, run: str, shards: Iterable[int]) -> int:
         """Read ``shards`` of ``run`` again from its file (replacing what memory holds of them: this
-        worker's own writes are in the file too, uncommitted ones included); returns the verdicts read."""
+        worker's own writes are in the file too: the read writes its queued ones first); returns the
+        verdicts read."""
         f, st = self._files.get(run), self.runs.get(run)
         if f is None or st is None:
             return 0
@@ -437,7 +500,11 @@ class VerdictStore:
 
     def flush(self) -> int:
         """Commit every open file; returns the number of writes committed."""
-        return sum(f.flush() for f in self._files.values())
+        return sum(f.flush() for f in list(self._files.values()))
+
+    def open_files(self) -> list[RunDB]:
+        """The open files (a snapshot: :meth:`RunDB.flush` may then run without the caller's lock)."""
+        return list(self._files.values())
 
     def close(self) -> None:
         for f in self._files.values():
