@@ -926,6 +926,17 @@ def worker_stats(cfg_path: Path, services: list[str], fields: tuple[str, ...]) -
     return out
 
 
+def proc_threads(pid: int) -> int | None:
+    """The number of threads of a live process (None when it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("Threads:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return None
+
+
 def soak_verdict(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     """Part e's pass/fail: every round complete (exit 0, missing 0, the steps and the monitors'
     counts of round 0), and no process's RSS grown after round 2 by more than the bound."""
@@ -1030,6 +1041,7 @@ def part_e(tmp: Path, cfg_path: Path, seconds: float, minutes: float) -> dict[st
                         if isinstance(c, dict)
                     },
                     "rss_mb": {w: proc_rss_mb(p) for w, p in st.pids.items()},
+                    "threads": {w: proc_threads(p) for w, p in st.pids.items()},
                     "workers": runs_held,
                     "n_resend_warnings": res["n_resend_warnings"],
                     "stderr_tail": res["stderr_tail"][-600:],
