@@ -173,3 +173,42 @@ def test_the_store_lock_is_not_held_while_a_file_is_written(tmp_path, monkeypatc
     other.execute("COMMIT")
     t.join(5)
     assert core.store.pending_writes()[0] == 0
+
+
+_OPENER = """
+import sys, time
+from pathlib import Path
+from nabrt.services.verdicts.db import RunDB
+root, w, t0, n = Path(sys.argv[1]), sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+while time.time() < t0:
+    time.sleep(0.001)
+for k in range(n):
+    RunDB(root / f"c{k}.sqlite", f"c{k}", w).close()
+print("ok")
+"""
+
+
+def test_store_workers_creating_one_run_file_at_once_all_open_it(tmp_path):
+    """Both store workers answer a replay's claim, so both may create <run>.sqlite at the same moment
+    (the soak of 2026-12-18: one claim failed with "database is locked" opening the file): separate
+    processes (SQLite's locks are per process) creating the same files at once all open them."""
+    import subprocess
+    import sys
+
+    n, workers = 30, 4
+    t0 = time.time() + 3.0  # after every interpreter started
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _OPENER, str(tmp_path), f"verdicts-{w}", repr(t0), str(n)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for w in range(workers)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0] * workers, [e[-800:] for _, e in outs]
+    for k in range(n):
+        f = RunDB(tmp_path / f"c{k}.sqlite", f"c{k}")
+        assert f.writers() == {f"verdicts-{w}" for w in range(workers)}
+        f.close()

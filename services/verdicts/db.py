@@ -113,10 +113,7 @@ class RunDB:
             self.conn = sqlite3.connect(
                 str(self.path), timeout=self.BUSY_TIMEOUT_S, check_same_thread=False, isolation_level=None
             )
-            self.conn.execute("PRAGMA journal_mode=WAL")
-            self.conn.execute("PRAGMA synchronous=NORMAL")
-            for stmt in _DDL:
-                self.conn.execute(stmt)
+            self._setup_schema()
             with self._txn():
                 self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema', ?)", (str(SCHEMA),))
                 self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('run', ?)", (run,))
@@ -139,6 +136,28 @@ class RunDB:
         if meta.get("run") != run:
             self.conn.close()
             raise DBError(f"{self.path}: holds run {meta.get('run')!r}, not {run!r}")
+
+    def _setup_schema(self) -> None:
+        """WAL mode and the tables. Two store workers creating one run's file at once (both answer a
+        replay's claim) can meet SQLITE_BUSY here WITHOUT the busy handler (changing the journal mode,
+        or the other one's first write): retried for ``BUSY_TIMEOUT_S`` (seen in the soak of
+        2026-12-18: a claim failed with "database is locked")."""
+        deadline = time.monotonic() + self.BUSY_TIMEOUT_S
+        delay = 0.005
+        while True:
+            try:
+                self.conn.execute("PRAGMA journal_mode=WAL")
+                self.conn.execute("PRAGMA synchronous=NORMAL")
+                for stmt in _DDL:
+                    self.conn.execute(stmt)
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) and "busy" not in str(exc):
+                    raise
+                if time.monotonic() + delay > deadline:
+                    raise
+                time.sleep(delay)
+                delay = min(0.1, delay * 2)
 
     @contextlib.contextmanager
     def _txn(self) -> Iterator[None]:
