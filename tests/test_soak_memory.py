@@ -92,6 +92,20 @@ def test_an_ended_run_leaves_the_store_and_reads_back_the_same(tmp_path):
     assert hist  # the history is back too
 
 
+def test_a_run_being_queried_stays_in_memory(tmp_path):
+    """A replay waiting for the store polls the run's summary: the run is not evicted (and read back
+    whole) between polls; the linger counts from the last input or query."""
+    core = StoreCore(db=VerdictDB(tmp_path))
+    feed(core, run_messages("q1", "A", n_frames=3))
+    core.evict_after_s = 0.3
+    for _ in range(4):
+        time.sleep(0.1)
+        _summary(core, "q1")
+        assert core.evict_due() == []
+    time.sleep(0.35)
+    assert core.evict_due() == ["q1"]
+
+
 def test_an_evicted_run_takes_a_late_verdict_without_losing_any(tmp_path):
     core = StoreCore(db=VerdictDB(tmp_path))
     msgs = run_messages("e3", "A", n_frames=3)

@@ -388,6 +388,9 @@ class StoreCore:
             rs = self.store.run(run, create=False)
             if rs is None:
                 raise KeyError(f"run {run!r} is not known to this store")
+            # a run someone is reading (a replay waiting for the last verdicts polls its summary)
+            # stays in memory: evicted, it would be read back whole from its file at every poll
+            rs.touched = time.monotonic()
             merge = params.get("by_shard") == "1"
             sel = self._answered(rs)
             if what == "summary" and not rest:
