@@ -30,12 +30,13 @@ by recording, leave one out, like the card):
 * ``card+bias``: the card's features plus one bias b_k per controller (ridge ``_BIAS_L2`` * D * |b|^2),
   P(k) ∝ exp(b_k + theta . phi_k): the log-measure of controller k's cell (the demonstrated
   controller is the closest of a finite set, so a controller in a sparse part of profile space
-  collects more windows) and any context-free preference the features miss.
+  collects more windows) and any context-free preference the features miss;
+* ``card+bias_by_speed``: the same with one bias row per speed bin of v0 (the bins above).
 
     python benchmarks/negotiation_kept_envelope.py [--out JSON]
 
-Measured 2026-12-18 00:43-00:47 UTC (load 3-12 on 2 cores shared with other sessions; tree 87cb1bf
-plus this script; 7,810 windows, dataset 72 s): benchmarks/results/negotiation_kept_envelope.json,
+Measured 2026-12-18 00:51-01:09 UTC (load 6-12 on 2 cores shared with other sessions; tree 87cb1bf
+plus this script; 7,810 windows): benchmarks/results/negotiation_kept_envelope.json,
 summarised in services/evaluation/RESULTS.md ("Issue 19, lever 2").
 """
 
@@ -90,59 +91,77 @@ def _dataset(cfg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, 
     return phis, ks, np.array([d.log for d in demos]), v, acc
 
 
-def _policy(theta: np.ndarray, phis: np.ndarray) -> np.ndarray:
-    """P (D, K) of theta over phis (D, K, F); a theta longer than F holds the per-controller
-    biases after the feature weights (:func:`fit_with_bias`)."""
-    F = phis.shape[2]
+def _policy(theta: np.ndarray, phis: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+    """P (D, K) of theta over phis (D, K, F); a theta longer than F holds per-controller biases after
+    the feature weights (:func:`fit_with_bias`): one row of K per group, ``groups`` (D,) each
+    window's (all 0 when None)."""
+    D, K, F = phis.shape
     q = phis @ theta[:F]
     if theta.shape[0] > F:
-        q = q + theta[F:][None, :]
+        b = theta[F:].reshape(-1, K)
+        q = q + b[np.zeros(D, dtype=np.int64) if groups is None else groups]
     q -= q.max(axis=1, keepdims=True)
     p = np.exp(q)
     return p / p.sum(axis=1, keepdims=True)
 
 
 def fit_with_bias(
-    phis: np.ndarray, ks: np.ndarray, l2: float = 1e-3, l2_bias: float = _BIAS_L2
+    phis: np.ndarray,
+    ks: np.ndarray,
+    groups: np.ndarray | None = None,
+    n_groups: int = 1,
+    l2: float = 1e-3,
+    l2_bias: float = _BIAS_L2,
 ) -> np.ndarray:
-    """(F + K,) theta (raw feature units) then the per-controller biases b, maximising the
-    log-likelihood of P(k) ∝ exp(b_k + theta . phi_k) with ridges on standardised theta and on b."""
+    """(F + G K,) theta (raw feature units) then the biases b (G, K) flattened, maximising the
+    log-likelihood of P(k) ∝ exp(b[g, k] + theta . phi_k), g = the window's group (``groups`` (D,),
+    default all 0, G = ``n_groups``), with ridges on the standardised theta and on b."""
     from scipy.optimize import minimize
 
     D, K, F = phis.shape
+    g_of = np.zeros(D, dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
+    G = int(n_groups)
     scale = phis.reshape(-1, F).std(axis=0)
     scale = np.where(scale > 1e-12, scale, 1.0)
     z = phis / scale
     demo = z[np.arange(D), ks]
-    cnt = np.bincount(ks, minlength=K)
+    cnt = np.zeros((G, K))
+    np.add.at(cnt, (g_of, ks), 1.0)
 
     def f(x: np.ndarray) -> tuple[float, np.ndarray]:
-        t, b = x[:F], x[F:]
-        q = z @ t + b[None, :]
+        t, b = x[:F], x[F:].reshape(G, K)
+        q = z @ t + b[g_of]
         qm = q.max(axis=1, keepdims=True)
         e = np.exp(q - qm)
         s = e.sum(axis=1, keepdims=True)
         p = e / s
-        ll = float((demo @ t).sum() + b[ks].sum() - (np.log(s[:, 0]) + qm[:, 0]).sum())
-        g = np.concatenate([demo.sum(axis=0) - np.einsum("dk,dkf->f", p, z), cnt - p.sum(axis=0)])
-        val = -ll / D + l2 * float(t @ t) + l2_bias * float(b @ b)
-        return val, -g / D + np.concatenate([2 * l2 * t, 2 * l2_bias * b])
+        ll = float((demo @ t).sum() + b[g_of, ks].sum() - (np.log(s[:, 0]) + qm[:, 0]).sum())
+        pg = np.zeros((G, K))
+        np.add.at(pg, g_of, p)
+        g = np.concatenate([demo.sum(axis=0) - np.einsum("dk,dkf->f", p, z), (cnt - pg).ravel()])
+        val = -ll / D + l2 * float(t @ t) + l2_bias * float((b * b).sum())
+        return val, -g / D + np.concatenate([2 * l2 * t, 2 * l2_bias * b.ravel()])
 
-    r = minimize(f, np.zeros(F + K), jac=True, method="L-BFGS-B", options={"maxiter": 1000})
+    r = minimize(f, np.zeros(F + G * K), jac=True, method="L-BFGS-B", options={"maxiter": 1000})
     return np.concatenate([r.x[:F] / scale, r.x[F:]])
 
 
-def _held_out(phis: np.ndarray, ks: np.ndarray, logs: np.ndarray, bias: bool = False) -> dict[str, Any]:
+def _held_out(
+    phis: np.ndarray, ks: np.ndarray, logs: np.ndarray, groups: np.ndarray | None = None, n_groups: int = 0
+) -> dict[str, Any]:
+    """Leave one recording out; ``n_groups`` > 0 fits biases (:func:`fit_with_bias`), else the card's
+    maximum entropy fit."""
     from nabrt.services.negotiation.irl import fit_maxent
 
     per, tot = {}, 0.0
     for r in sorted(set(logs.tolist())):
         te = logs == r
-        if bias:
-            th = fit_with_bias(phis[~te], ks[~te])
+        gt = None if groups is None else groups[te]
+        if n_groups:
+            th = fit_with_bias(phis[~te], ks[~te], None if groups is None else groups[~te], n_groups)
         else:
             th, _ = fit_maxent(phis[~te], ks[~te])
-        ll = float(np.log(_policy(th, phis[te])[np.arange(int(te.sum())), ks[te]]).sum())
+        ll = float(np.log(_policy(th, phis[te], gt)[np.arange(int(te.sum())), ks[te]]).sum())
         per[r] = round(ll / int(te.sum()), 4)
         tot += ll
     return {"pooled_per_demo": round(tot / len(ks), 4), "per_recording": per}
@@ -173,10 +192,13 @@ def main(argv: list[str] | None = None) -> int:
     hard = prof.min(axis=1) >= 2.0
     card = RewardWeights.load(SHIPPED_WEIGHTS)
     pos4 = (np.maximum(acc, 0.0) ** 4).mean(axis=2)[..., None]
-    cands: dict[str, tuple[np.ndarray, np.ndarray | None]] = {
-        "card": (phis, card.theta_human),
-        "card+pos4": (np.concatenate([phis, pos4], axis=2), None),
-        "card+bias": (phis, None),
+    speed_bin = np.searchsorted(np.array([hi for _, hi in _SPEED_BINS[:-1]]), v0, side="right")
+    # name: (features, theta or None = fit here, bias groups per window, number of groups)
+    cands: dict[str, tuple[np.ndarray, np.ndarray | None, np.ndarray | None, int]] = {
+        "card": (phis, card.theta_human, None, 0),
+        "card+pos4": (np.concatenate([phis, pos4], axis=2), None, None, 0),
+        "card+bias": (phis, None, None, 1),
+        "card+bias_by_speed": (phis, None, speed_bin, len(_SPEED_BINS)),
     }
     coef = fixed_coefficients(neg.n_controllers, neg.horizon_s, neg.seed, lim)
     fams = {
@@ -193,18 +215,17 @@ def main(argv: list[str] | None = None) -> int:
         "policies": {},
     }
     rows = np.arange(len(ks))
-    for name, (P, theta) in cands.items():
-        bias = name == "card+bias"
-        if theta is None and bias:
-            theta = fit_with_bias(P, ks)
+    for name, (P, theta, groups, n_groups) in cands.items():
+        if theta is None and n_groups:
+            theta = fit_with_bias(P, ks, groups, n_groups)
         elif theta is None:
             theta, _ = fit_maxent(P, ks)
-        p = _policy(np.asarray(theta), P)
+        p = _policy(np.asarray(theta), P, groups)
         kept = _kept(p, float(neg.delta))
         nk = np.array([len(k) for k in kept])
         res: dict[str, Any] = {
             "theta": [round(float(x), 5) for x in theta],
-            "held_out": _held_out(P, ks, logs, bias=bias),
+            "held_out": _held_out(P, ks, logs, groups, n_groups),
             "median_kept": float(np.median(nk)),
             "demo_covered": round(float(np.mean([ks[i] in set(kept[i].tolist()) for i in rows])), 4),
             "controller1_kept": round(float(np.mean([1 in set(k.tolist()) for k in kept])), 4),
