@@ -21,7 +21,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from nabrt.common.cli_args import add_config_args, add_zenoh_args, config_from_args
 
@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
     from nabrt.common.config import Config
     from nabrt.common.messages import Verdict
+    from nabrt.services.verdicts.client import VerdictClient
 from nabrt.common.identity import pair_id
 
 __all__ = [
@@ -852,6 +853,24 @@ def replay_paths(specs: list[str]) -> list[Path]:
     return uniq
 
 
+#: resends of the frames of pair-steps the verdict store misses after a replay saw them verified
+STORE_HEALS = 3
+
+
+def _store_summary_when_complete(client: VerdictClient, run: str, timeout_s: float) -> dict[str, Any]:
+    """The store's summary of ``run`` once it misses nothing and the run has ended, or at
+    ``timeout_s``: the store receives the verdicts over the same bus as the replay, possibly later
+    (much later on a busy machine), so one generous deadline rather than a number of tries."""
+    import time as _t
+
+    deadline = _t.monotonic() + timeout_s
+    while True:
+        summary: dict[str, Any] = client.summary(run)
+        if (summary.get("missing", 1) == 0 and summary.get("ended")) or _t.monotonic() > deadline:
+            return summary
+        _t.sleep(0.1)
+
+
 def _replay(args: argparse.Namespace) -> int:
     from nabrt.common.logs import LogError, find_map, load_log
     from nabrt.services.replay.logic import ReplayError, load_pairs, parse_speed
@@ -1028,45 +1047,59 @@ def _replay(args: argparse.Namespace) -> int:
     summary = result.summary
     if args.wait:
         store_summary = None
+        store_heals = 0
         try:
             from nabrt.services.verdicts.client import VerdictClient
 
             with VerdictClient(cfg, session=session) as c:
-                import time as _t
-
-                # the store receives the verdicts over the same bus, possibly later (much later on a busy
-                # machine): one generous deadline, not a fixed number of tries
-                store_deadline = _t.monotonic() + (60.0 if result.complete else 0.0)
-                while True:
-                    store_summary = c.summary(args.run)
-                    if store_summary.get("missing", 1) == 0 and store_summary.get("ended"):
+                store_summary = _store_summary_when_complete(c, args.run, 60.0 if result.complete else 0.0)
+                # the replay saw every verdict but the store misses some (its session dropped for a
+                # moment: what was published meanwhile never reached it, and nobody else resends it):
+                # resend those steps' frames, so the stages recompute them and the store gets them
+                for _ in range(STORE_HEALS if result.complete else 0):
+                    short = int(store_summary.get("missing", 0) or 0)
+                    if short <= 0:
                         break
-                    if _t.monotonic() > store_deadline:
+                    sent = rep.resend_steps(c.missing(args.run).get("steps", []))
+                    if not sent:
                         break
-                    _t.sleep(0.1)
+                    store_heals += 1
+                    print(
+                        f"nabrt replay: the verdict store misses {short} pair-steps the replay saw verified: "
+                        f"resent their {sent} frames",
+                        file=sys.stderr,
+                    )
+                    store_summary = _store_summary_when_complete(c, args.run, 60.0)
         except Exception as exc:
             print(
                 f"nabrt replay: verdict store not reachable ({exc}); printing the replay's own count",
                 file=sys.stderr,
             )
+        store_short = 0
         if store_summary is not None:
             store_summary["frame_to_verdict_ms"] = summary.get("frame_to_verdict_ms", {})
             store_summary["resent_frames"] = summary.get("resent_frames", 0)
+            store_summary["store_heals"] = store_heals
             summary = store_summary
+            store_short = int(store_summary.get("missing", 0) or 0)
         summary["wall_s"] = round(result.wall_s, 3)
         print(json.dumps(summary, indent=2))
         dead = services_without_workers(session, wait_s=1.0)
-        failed = not result.complete or (bool(dead) and int(summary.get("degraded", 0) or 0) > 0)
+        degraded_dead = bool(dead) and int(summary.get("degraded", 0) or 0) > 0
+        failed = not result.complete or store_short > 0 or degraded_dead
         if failed:
             steps = int(result.summary.get("steps", 0) or 0)
-            what = (
-                (
-                    f"{len(result.missing)} of {steps} pair-steps without verdicts"
-                    + (f" ({result.reason})" if result.reason else "")
+            if not result.complete:
+                what = f"{len(result.missing)} of {steps} pair-steps without verdicts" + (
+                    f" ({result.reason})" if result.reason else ""
                 )
-                if not result.complete
-                else f"{summary.get('degraded')} of {steps} pair-steps degraded"
-            )
+            elif store_short > 0:
+                what = (
+                    f"the verdict store misses {store_short} of {steps} pair-steps "
+                    f"(after {store_heals} resends of their frames)"
+                )
+            else:
+                what = f"{summary.get('degraded')} of {steps} pair-steps degraded"
             print(
                 f"nabrt replay: FAILED run {args.run}: {what}; "
                 + (f"no live worker of: {', '.join(dead)}" if dead else "every service has a live worker"),

@@ -142,7 +142,7 @@ def test_claims_timeout_status_and_verdicts_that_survive_down_up(tmp_path, stack
             "--config",
             c,
         )
-        assert nolookup.returncode == 1
+        assert nolookup.returncode == 1, (nolookup.returncode, nolookup.stderr[-3000:])
         head = [ln for ln in nolookup.stderr.splitlines() if "FAILED" in ln]
         assert len(head) == 1 and "degraded" in head[0] and "no live worker of: reachability" in head[0], (
             nolookup.stderr[-3000:]
@@ -165,7 +165,7 @@ def test_claims_timeout_status_and_verdicts_that_survive_down_up(tmp_path, stack
             "--config",
             c,
         )
-        assert dead.returncode == 1
+        assert dead.returncode == 1, (dead.returncode, dead.stderr[-3000:])
         head = [ln for ln in dead.stderr.splitlines() if "FAILED" in ln]
         assert len(head) == 1 and "no live worker of: reachability, arbiter" in head[0], dead.stderr[-3000:]
     finally:

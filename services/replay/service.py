@@ -26,7 +26,7 @@ import math
 import threading
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -444,18 +444,33 @@ class Replayer:
     def _unverified_frames_locked(self) -> list[int]:
         return sorted({m[3] for m in self.store.missing()})
 
-    def _resend(self) -> int:
-        seqs = self._unverified_frames()
-        by_seq = {f.seq: f for f in self.frames}
+    def resend_frames(
+        self, seqs: Sequence[int], *, start_marker: bool = True, end_marker: bool = False
+    ) -> int:
+        """Publish the start marker again (``start_marker``), then the frames ``seqs`` of this log
+        (those it holds), then the end marker (``end_marker``: after the replay, so the stages may
+        free the log again): the stages recompute their pair-steps even where they think them done,
+        and the arbiters publish their verdicts again. Returns how many frames went out."""
         from nabrt.common import keys
         from nabrt.common import zenoh_runtime as zr
 
-        zr.put(self.session, keys.control(self.run), self._control("start"), zr.QOS_CONTROL)
+        by_seq = {f.seq: f for f in self.frames}
+        if start_marker:
+            zr.put(self.session, keys.control(self.run), self._control("start"), zr.QOS_CONTROL)
+        n = 0
         for s in seqs:
             if s in by_seq:
                 self._publish_frame(by_seq[s])
-        self._resent += len(seqs)
+                n += 1
+        if end_marker:
+            zr.put(self.session, keys.control(self.run), self._control("end"), zr.QOS_CONTROL)
+        self._resent += n
         self.activity.touch()
+        return n
+
+    def _resend(self) -> int:
+        seqs = self._unverified_frames()
+        self.resend_frames(seqs)
         if seqs:
             with self._lock:
                 miss = self.store.missing()
@@ -724,6 +739,21 @@ class FleetReplay:
             rep = self.by_log.get(v.log)
             if rep is not None:
                 rep.accept(v)
+
+    def resend_steps(self, steps: Iterable[Sequence[Any]]) -> int:
+        """Resend the frames of ``steps`` (``[log, ego, other, seq]``, as ``VerdictClient.missing``
+        lists them): the heal for verdicts the replay saw but the verdict store did not (a store whose
+        session dropped for a moment misses what was published meanwhile, and nobody else resends
+        it). Steps of logs this fleet does not hold are ignored. Returns how many frames went out."""
+        seqs_of: dict[str, set[int]] = {}
+        for step in steps:
+            log, _ego, _other, seq = step
+            seqs_of.setdefault(str(log), set()).add(int(seq))
+        return sum(
+            r.resend_frames(sorted(seqs_of[r.log_name]), end_marker=True)
+            for r in self.replayers
+            if r.log_name in seqs_of
+        )
 
     def run_fleet(self, wait: bool = False, wait_timeout_s: float | None = None) -> FleetResult:
         """Replay every log (``concurrency`` at a time); with ``wait``, until each has its verdicts.
