@@ -221,15 +221,15 @@ class Stack:
         }
 
 
-def stats_received(cfg_path: Path, services: list[str]) -> dict[str, dict[str, Any]]:
-    """service → worker → {received, source}: ``traffic.received`` where reported, else the sum of the
-    stats' endpoint requests (every subscription and queryable of the worker counts its messages)."""
+def stats_docs(cfg_path: Path, services: list[str]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(service, worker, stats document) of every worker of ``services`` that answers its stats
+    queryable (documents that are not JSON objects are left out)."""
     from nabrt.common import keys
     from nabrt.common import zenoh_runtime as zr
     from nabrt.common.config import load_config
 
     cfg = load_config(cfg_path, env={})
-    out: dict[str, dict[str, Any]] = {}
+    docs: list[tuple[str, str, dict[str, Any]]] = []
     with zr.open_session(cfg, "client", wait_s=10.0) as session:
         for svc in services:
             ok, _ = zr.get_all(session, keys.stats_all(svc), None, 5.0)
@@ -239,17 +239,26 @@ def stats_received(cfg_path: Path, services: list[str]) -> dict[str, dict[str, A
                     worker = k.split("/")[3]
                 except (ValueError, IndexError):
                     continue
-                traffic = doc.get("traffic") if isinstance(doc, dict) else None
-                if isinstance(traffic, dict) and "received" in traffic:
-                    out.setdefault(svc, {})[worker] = {
-                        "received": int(traffic["received"]),
-                        "by_input": {str(k): int(v) for k, v in (traffic.get("by_input") or {}).items()},
-                        "source": "traffic",
-                    }
-                else:
-                    eps = doc.get("endpoints", {}) if isinstance(doc, dict) else {}
-                    n = sum(int(e.get("requests", 0)) for e in eps.values())
-                    out.setdefault(svc, {})[worker] = {"received": n, "source": "endpoint requests"}
+                if isinstance(doc, dict):
+                    docs.append((svc, worker, doc))
+    return docs
+
+
+def stats_received(cfg_path: Path, services: list[str]) -> dict[str, dict[str, Any]]:
+    """service → worker → {received, source}: ``traffic.received`` where reported, else the sum of the
+    stats' endpoint requests (every subscription and queryable of the worker counts its messages)."""
+    out: dict[str, dict[str, Any]] = {}
+    for svc, worker, doc in stats_docs(cfg_path, services):
+        traffic = doc.get("traffic")
+        if isinstance(traffic, dict) and "received" in traffic:
+            out.setdefault(svc, {})[worker] = {
+                "received": int(traffic["received"]),
+                "by_input": {str(k): int(v) for k, v in (traffic.get("by_input") or {}).items()},
+                "source": "traffic",
+            }
+        else:
+            n = sum(int(e.get("requests", 0)) for e in doc.get("endpoints", {}).values())
+            out.setdefault(svc, {})[worker] = {"received": n, "source": "endpoint requests"}
     return out
 
 
@@ -897,32 +906,17 @@ SOAK_RSS_SLOPE_MB = 3.0
 
 def worker_stats(cfg_path: Path, services: list[str], fields: tuple[str, ...]) -> dict[str, dict[str, Any]]:
     """worker -> the ``fields`` of its stats document (counters or extra stats) that it reports."""
-    from nabrt.common import keys
-    from nabrt.common import zenoh_runtime as zr
-    from nabrt.common.config import load_config
-
-    cfg = load_config(cfg_path, env={})
     out: dict[str, dict[str, Any]] = {}
-    with zr.open_session(cfg, "client", wait_s=10.0) as session:
-        for svc in services:
-            ok, _ = zr.get_all(session, keys.stats_all(svc), None, 5.0)
-            for k, payload in ok:
-                try:
-                    doc = json.loads(payload)
-                    worker = k.split("/")[3]
-                except (ValueError, IndexError):
-                    continue
-                if not isinstance(doc, dict):
-                    continue
-                flat = {**doc.get("counters", {}), **doc.get("gauges", {}), **doc}
-                got = {}
-                for f in fields:
-                    v = flat.get(f)
-                    if isinstance(v, list):
-                        v = len(v)
-                    if isinstance(v, (int, float)):
-                        got[f] = v
-                out[worker] = got
+    for _svc, worker, doc in stats_docs(cfg_path, services):
+        flat = {**doc.get("counters", {}), **doc.get("gauges", {}), **doc}
+        got = {}
+        for f in fields:
+            v = flat.get(f)
+            if isinstance(v, list):
+                v = len(v)
+            if isinstance(v, (int, float)):
+                got[f] = v
+        out[worker] = got
     return out
 
 

@@ -134,6 +134,15 @@ class Stack:
     def worker(self, service: str, worker: str, config: Path) -> subprocess.Popen:
         return self.processes.worker(service, worker, (), ["--config", str(config)])
 
+    def workers(self, config: Path, counts: dict[str, int]) -> dict[str, set[str]]:
+        """``counts[svc]`` workers ``<svc>-0``, ``<svc>-1``, ... of each service; returns the worker
+        names by service (for :func:`wait_workers`)."""
+        names = {svc: {f"{svc}-{i}" for i in range(n)} for svc, n in counts.items() if n}
+        for svc, n in counts.items():
+            for i in range(n):
+                self.worker(svc, f"{svc}-{i}", config)
+        return names
+
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         self.processes.kill(name, sig)
 

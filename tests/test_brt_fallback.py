@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_brt_fallback_heading import boxes_touch
+from test_brt_fallback_heading import boxes_touch, random_states
 
 from nabrt.brt_cache.fallback import collision_size_m, outside_grid_safe, saturated_path_m
 from nabrt.common.config import load_config
@@ -114,20 +114,7 @@ def test_a_human_faster_than_the_speed_axis_keeps_its_speed():
 
 
 def test_every_state_the_old_bound_proved_is_still_proven():
-    rng = np.random.default_rng(7)
-    n = 20000
-    r = rng.uniform(0.0, 80.0, n)
-    b = rng.uniform(0.0, 2 * math.pi, n)
-    s = np.stack(
-        [
-            r * np.cos(b),
-            r * np.sin(b),
-            rng.uniform(-math.pi, math.pi, n),
-            rng.uniform(0, V_MAX, n),
-            rng.uniform(0, V_MAX, n),
-        ],
-        axis=1,
-    )
+    s = random_states(20000, seed=7, r_hi=80.0)
     old, new = _old_bound(s), outside_grid_safe(s, CFG)
     assert not np.any(old & ~new)
     assert new.sum() > old.sum()  # and it proves more

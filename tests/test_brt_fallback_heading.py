@@ -39,7 +39,7 @@ def _disc_certificate(s: np.ndarray, a_h_max=None, cfg=CFG) -> np.ndarray:
     return safe
 
 
-def _random_states(n: int, seed: int, r_lo: float = 0.0, r_hi: float = 70.0) -> np.ndarray:
+def random_states(n: int, seed: int, r_lo: float = 0.0, r_hi: float = 70.0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     r = rng.uniform(r_lo, r_hi, n)
     b = rng.uniform(0.0, 2 * math.pi, n)
@@ -96,7 +96,7 @@ def test_the_support_bound_holds_every_reachable_position():
 
 
 def test_every_state_the_disc_proved_is_still_proven_and_more():
-    s = _random_states(20000, 11)
+    s = random_states(20000, 11)
     for a_top in (None, 0.0, -2.0):
         disc, new = _disc_certificate(s, a_top), outside_grid_safe(s, CFG, a_top)
         assert not np.any(disc & ~new)
@@ -104,7 +104,7 @@ def test_every_state_the_disc_proved_is_still_proven_and_more():
 
 
 def test_a_reversing_human_gets_the_disc_only_and_a_wide_heading_bound_no_less():
-    s = _random_states(4000, 12)
+    s = random_states(4000, 12)
     # w t >= pi/2 from the first piece on (t = 10 s / 16): the support bound needs no cone, and
     # proves at least what the disc does
     wide = load_config(overrides={"limits.omega_h_max_radps": 3.0, "grid.horizon_s": 10.0}, env={})
@@ -184,7 +184,7 @@ def _simulate(states: np.ndarray, a_r: float, seed: int, dt: float = 0.01) -> np
 
 
 def test_states_only_the_new_bound_proves_survive_simulated_humans():
-    s = _random_states(16000, 21, 5.0, 60.0)
+    s = random_states(16000, 21, 5.0, 60.0)
     new_only = outside_grid_safe(s, CFG) & ~_disc_certificate(s)
     cand = s[new_only]
     assert len(cand) > 2000
@@ -201,7 +201,7 @@ def test_states_only_the_new_bound_proves_survive_simulated_humans():
 
 
 def test_non_finite_states_and_bounds_are_never_safe():
-    s = _random_states(50, 4, 40.0, 60.0)
+    s = random_states(50, 4, 40.0, 60.0)
     ok = outside_grid_safe(s, CFG)
     assert ok.any()
     bad = s.copy()

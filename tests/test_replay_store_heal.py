@@ -32,12 +32,9 @@ def test_replay_resends_the_frames_of_steps_the_store_lost(tmp_path, services_br
     st = Stack(tmp_path, services_brt)
     cfg_path = st.config("main", [ep], [ep], **{"verdicts.dir": str(vdir)})
     st.router("router", cfg_path, ep)
-    for svc, n in WORKERS.items():
-        for i in range(n):
-            st.worker(svc, f"{svc}-{i}", cfg_path)
+    expected = st.workers(cfg_path, WORKERS)
     cfg = load_cfg(cfg_path)
     session = client_session(cfg)
-    expected = {s: {f"{s}-{i}" for i in range(n)} for s, n in WORKERS.items()}
     try:
         wait_workers(session, expected, START_S, st)
         log = load_log(LOG_001)

@@ -11,9 +11,8 @@ import threading
 import time
 
 import pytest
-from verdicts_helpers import control, frame, run_messages, verdict
+from verdicts_helpers import control, feed, frame, run_messages, verdict
 
-from nabrt.common import messages as m
 from nabrt.services.run_linger import RunLinger
 from nabrt.services.verdicts.db import DBError, RunDB, VerdictDB
 from nabrt.services.verdicts.service import StoreCore
@@ -59,17 +58,6 @@ def test_a_run_whose_markers_never_came_is_forgotten_after_the_idle_limit():
     assert lg.due() == []
     clk.t += 2
     assert lg.due() == ["late"]
-
-
-def feed(core: StoreCore, msgs: list[m.Message]) -> None:
-    """Feed a core as the service does with whole frames (every shard held)."""
-    for msg in msgs:
-        if isinstance(msg, m.RunControl):
-            core.on_control(msg)
-        elif isinstance(msg, m.Frame):
-            core.on_frame(msg)
-        elif isinstance(msg, m.Verdict):
-            core.on_verdict(msg, msg.to_wire())
 
 
 def _summary(core: StoreCore, run: str) -> dict:

@@ -60,15 +60,11 @@ def stack(tmp_path_factory, services_brt):
     st = Stack(tmp, services_brt)
     cfg_path = st.config("main", [ep], [ep])
     st.router("router", cfg_path, ep)
-    for svc, n in WORKERS.items():
-        for i in range(n):
-            st.worker(svc, f"{svc}-{i}", cfg_path)
+    expected = st.workers(cfg_path, WORKERS)
     cfg = load_cfg(cfg_path)
     session = client_session(cfg)
     try:
-        wait_workers(
-            session, {s: {f"{s}-{i}" for i in range(n)} for s, n in WORKERS.items() if n}, START_S, st
-        )
+        wait_workers(session, expected, START_S, st)
         yield st, cfg, cfg_path, session, ep
     finally:
         try:

@@ -10,22 +10,12 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from verdicts_helpers import control, frame, run_messages, verdict
+from verdicts_helpers import control, feed, frame, run_messages, verdict
 
 from nabrt.common import messages as m
 from nabrt.services.verdicts.client import ExportError, export_rows, write_export
 from nabrt.services.verdicts.db import DBError, VerdictDB
 from nabrt.services.verdicts.service import StoreCore, TrustGate
-
-
-def feed(core: StoreCore, msgs: list[m.Message]) -> None:
-    for msg in msgs:
-        if isinstance(msg, m.RunControl):
-            core.on_control(msg)
-        elif isinstance(msg, m.Frame):
-            core.on_frame(msg)
-        elif isinstance(msg, m.Verdict):
-            core.on_verdict(msg, msg.to_wire())
 
 
 def answers(core: StoreCore, run: str) -> dict[str, object]:

@@ -84,6 +84,17 @@ def run_messages(run: str, log: str, n_frames: int = 5, breach_every: int = 2) -
     return out
 
 
+def feed(core, msgs: list[m.Message]) -> None:
+    """Feed a verdict store's ``StoreCore`` as the service does with whole frames (every shard held)."""
+    for msg in msgs:
+        if isinstance(msg, m.RunControl):
+            core.on_control(msg)
+        elif isinstance(msg, m.Frame):
+            core.on_frame(msg)
+        elif isinstance(msg, m.Verdict):
+            core.on_verdict(msg, msg.to_wire())
+
+
 def plan_mode() -> bool:
     """Whether PlanBatch carries ``pairs`` (version 2): the verdict store then takes its expected
     pair-steps from the shards' plan batches, not from frames."""
