@@ -377,6 +377,13 @@ class ZenohConfig(_Section):
     listen: tuple[str, ...] = _spec((DEFAULT_ROUTER_ENDPOINT,), doc="router listen endpoints")
     retry_period_ms: int = _spec(100, lo=10, hi=60000)
     lease_ms: int = _spec(2000, lo=500, hi=60000)
+    shared_memory: bool = _spec(
+        False,
+        doc="zenoh's shared-memory transport (payloads over 3 KB copied into a 16 MiB pool per session, "
+        "mapped by every process on the host that receives them). Off by default: with zenoh 1.10 "
+        "each session that sent such payloads and closed left its pool mapped in the router and in "
+        "every receiver, about 16-19 MB each (benchmarks/zenoh_shm_leak.py)",
+    )
     config_file: str = _spec(
         "",
         doc="zenoh's own configuration file (JSON5/JSON/YAML, as zenoh's tools take "

@@ -103,6 +103,7 @@ def zenoh_config(
     _ins(conf, "scouting/multicast/enabled", False)
     _ins(conf, "scouting/gossip/enabled", False)
     _ins(conf, "transport/link/tx/lease", zc.lease_ms)
+    _ins(conf, "transport/shared_memory/enabled", bool(zc.shared_memory))
     return conf
 
 
