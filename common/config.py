@@ -345,6 +345,15 @@ class NegotiationConfig(_Section):
     horizon_s: float = _spec(2.0, lo=0.2, hi=10.0, doc="controller horizon T")
     dt_s: float = _spec(0.1, lo=0.01, hi=1.0)
     delta: float = _spec(0.9, lo=0.0, hi=1.0, doc="probability mass kept by Algorithm 1")
+    union: str = _spec(
+        "value",
+        choices=("value", "probability"),
+        doc="which profile-band families of probability >= delta form the union: 'value' = the "
+        "least conservative such union at the pair's state (the arbiter takes the families safest "
+        "first, by their BRT value, until their mass reaches delta); 'probability' = the paper's "
+        "Algorithm 1 (the most probable controllers first). Both hold the human's controller with "
+        "probability >= delta under the model; the interval lattice always uses Algorithm 1",
+    )
     beta: float = _spec(1.0, lo=0.0, hi=1000.0, doc="rationality when no fitted weights are given")
     belief_floor: float = _spec(0.02, lo=0.0, hi=0.5)
     seed: int = _spec(0, lo=0, hi=2**31 - 1)

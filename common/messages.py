@@ -881,7 +881,13 @@ class Prediction(Message):
 
 @dataclass(frozen=True, eq=False)
 class NegotiationResult(Message):
-    """Algorithm 1's output for one (ego, other) pair: kept controllers and the BRT entries."""
+    """Algorithm 1's output for one (ego, other) pair: kept controllers and the BRT entries.
+
+    ``entry_mass`` empty: the union is every entry (Algorithm 1 chose them). Else one probability per
+    entry, and the arbiter forms the least conservative union of mass >= delta at the pair's state
+    (``negotiation.union = "value"``, ``belief.credible_union``). Version 2 added it."""
+
+    VERSION = 2
 
     run: str
     log: str
@@ -895,6 +901,7 @@ class NegotiationResult(Message):
     entries: tuple[str, ...]
     a_intervals: np.ndarray
     degraded: str
+    entry_mass: tuple[float, ...] = ()
 
     _kinds = {
         "run": _ID,
@@ -909,11 +916,17 @@ class NegotiationResult(Message):
         "entries": _Seq(_Str(MAX_ID_LEN, min_len=1), MAX_LIST),
         "a_intervals": _Array(_FLOATS, (None, 2)),
         "degraded": _TEXT,
+        "entry_mass": _Seq(_Float(0.0, 1.0), MAX_LIST),
     }
 
     def _validate(self) -> None:
         if self.ego == self.other:
             raise MessageError("NegotiationResult: ego and other are the same track")
+        if self.entry_mass and (len(self.entry_mass) != len(self.entries) or not sum(self.entry_mass) > 0):
+            raise MessageError(
+                "NegotiationResult.entry_mass: needs one probability per entry, not all zero "
+                f"({len(self.entry_mass)} for {len(self.entries)} entries)"
+            )
         if self.a_intervals.size and np.any(self.a_intervals[:, 0] > self.a_intervals[:, 1]):
             raise MessageError("NegotiationResult.a_intervals: a lower bound is above its upper bound")
 

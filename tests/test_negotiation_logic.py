@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from nabrt.brt_cache.lattice import FULL, Lattice, parse_entry_id
 from nabrt.common.config import load_config
-from nabrt.services.negotiation.belief import algorithm1, update_belief
+from nabrt.services.negotiation.belief import algorithm1, credible_union, update_belief
 from nabrt.services.negotiation.logic import HumanInput, NegotiationModel, Observation, RobotPlan
 from nabrt.services.negotiation.rewards import RewardWeights
 
@@ -116,6 +116,48 @@ def test_algorithm1_mass_and_minimality(p: list[float], delta: float) -> None:
     if len(kept) < len(arr):
         rest = np.setdiff1d(np.arange(len(arr)), kept)
         assert arr[kept].min() >= arr[rest].max()
+
+
+@given(
+    vm=st.lists(st.tuples(st.floats(-5.0, 5.0), st.floats(0.0, 1.0)), min_size=1, max_size=12),
+    delta=st.floats(0.0, 1.0),
+)
+@settings(max_examples=300, deadline=None)
+def test_credible_union_is_the_least_conservative_union_of_mass_delta(
+    vm: list[tuple[float, float]], delta: float
+) -> None:
+    """The entry returned decides a union of mass >= delta (the entries at least as safe as it), no
+    safer value has such a union, zero-mass entries never decide, and it is never more conservative
+    than Algorithm 1's union over the same entries (the most probable first)."""
+    v = np.array([x for x, _ in vm])
+    m = np.array([y for _, y in vm])
+    if m.sum() <= 0:
+        m = np.ones_like(m)
+    q = m / m.sum()
+    union = credible_union(v, m, delta)
+    k = int(union[-1])
+    assert (m[union] > 0).all() and (np.diff(v[union]) <= 0).all()  # safest first, the decider last
+    left_out = np.setdiff1d(np.flatnonzero(m > 0), union)
+    assert (v[left_out] <= v[k]).all()  # no safer entry was left out
+    tol = 1e-9
+    assert q[v >= v[k]].sum() >= min(delta, q.sum()) - tol  # a credible union at v[k]
+    safer = np.unique(v[(v > v[k]) & (q > 0)])
+    for x in safer:  # and none at any safer value
+        assert q[v >= x].sum() < delta + tol
+    kept, _ = algorithm1(q, delta)
+    kept = kept[q[kept] > 0] if (q[kept] > 0).any() else kept
+    assert v[k] >= v[kept].min() - tol
+
+
+def test_credible_union_input_and_nan() -> None:
+    # NaN is the least safe: with 0.2 of the mass on it and delta 0.9 the 0.3 entry decides
+    assert credible_union(np.array([1.0, np.nan, 0.3]), np.array([0.5, 0.2, 0.3]), 0.7).tolist() == [0, 2]
+    assert credible_union(np.array([1.0, np.nan, 0.3]), np.array([0.5, 0.2, 0.3]), 0.9).tolist() == [0, 2, 1]
+    assert credible_union(np.array([1.0, -1.0]), np.array([1.0, 0.0]), 1.0).tolist() == [0]
+    with pytest.raises(ValueError, match="one mass per value"):
+        credible_union(np.array([1.0, 2.0]), np.array([1.0]), 0.9)
+    with pytest.raises(ValueError, match="not all zero"):
+        credible_union(np.array([1.0]), np.array([0.0]), 0.9)
 
 
 def test_step_outputs_and_entries_are_conservative(interval_model: NegotiationModel) -> None:
@@ -244,3 +286,27 @@ def test_same_pair_twice_in_a_batch_is_refused(model: NegotiationModel) -> None:
     h, p = scen.human(0.0, 10.0), scen.plan(0.0)
     a, b = model.step_batch([(pair, 100, h, p, None), (pair, 200, h, p, None)])
     assert a.degraded == "" and "twice" in b.degraded and pair.last_timestamp_ms == 100
+
+
+def test_profile_bands_send_every_family_with_its_probability(model: NegotiationModel) -> None:
+    """``negotiation.union = "value"`` (the default): every family of a controller consistent with the
+    predictor's bound goes out, in family order, with its conditioned probability (summing to 1),
+    Algorithm 1's families among them; ``"probability"``: Algorithm 1's families and no masses."""
+    assert model.families is not None and model.union_by_value
+    paper = NegotiationModel(
+        load_config(overrides={"negotiation.union": "probability"}), weights=RewardWeights.defaults(1.0)
+    )
+    scen = Merge(dx_m=3.0)
+    h, p = scen.human(0.0, 10.0, bound=(-3.2, 1.7)), scen.plan(0.0)
+    out = model.step(model.new_pair(), 1000, h, p)
+    ref = paper.step(paper.new_pair(), 1000, h, p)
+    fam = model.families
+    ks = [fam.parse(e) for e in out.entries]
+    assert ks == sorted(ks) and len(out.entry_mass) == len(out.entries)
+    assert sum(out.entry_mass) == pytest.approx(1.0) and min(out.entry_mass) > 0
+    assert set(ref.entries) <= set(out.entries) and ref.entry_mass == ()
+    assert out.kept == ref.kept and out.kept_mass == ref.kept_mass  # Algorithm 1 is still reported
+    msg = out.to_message("r", "L", 1, 2, 3, 1000)
+    assert msg.entry_mass == pytest.approx(out.entry_mass)
+    batch = model.step_batch([(model.new_pair(), 1000, h, p, None)])[0]  # the vectorised selection
+    assert batch.entries == out.entries and batch.entry_mass == pytest.approx(out.entry_mass)

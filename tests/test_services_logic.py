@@ -429,3 +429,38 @@ def test_frenet_states_once_per_other_equal_one_by_one():
             assert state is None and reason == "invalid prediction path"
         elif st.prediction is not None:
             assert state is not None and reason == ""
+
+
+def test_negotiation_with_entry_masses_takes_the_least_conservative_credible_union():
+    """``negotiation.union = "value"``: each entry's own value is looked up and the union is the
+    safest set of mass >= delta (0.9): the 5% entry that alone breaches is left out, as long as the
+    others hold 90%; outside the grid the same rule reads each entry's proof."""
+    hold, brake, go = "a-1.00:+0.00", "a-5.00:-2.00", "a+0.00:+3.00"
+    lk = DiscLookup({FULL: 10.0, PRED: 6.0, hold: 4.0, brake: 7.0, go: 9.5})
+    nego = SimpleNamespace(
+        timestamp_ms=1000, entries=(hold, brake, go), degraded="", entry_mass=(0.5, 0.45, 0.05)
+    )
+    # the prediction frame puts the human 8.0 m ahead: hold +4.0, brake +1.0, go -1.5
+    d = by_name(make_arbiter().decide([step(pred=prediction(), nego=nego)], lk)[0])
+    assert not d["negotiation"].breach and d["negotiation"].entries == (brake, hold)  # decider first
+    assert d["negotiation"].value == pytest.approx(d["prediction"].value + 6.0 - 7.0)
+    assert not d["negotiation"].degraded
+    sets = lk.calls[0][1]
+    assert (hold,) in sets and (brake,) in sets and (go,) in sets  # one query per entry
+    needs_go = SimpleNamespace(**{**vars(nego), "entry_mass": (0.5, 0.3, 0.2)})
+    d = by_name(make_arbiter().decide([step(pred=prediction(), nego=needs_go)], lk)[0])
+    assert d["negotiation"].breach and d["negotiation"].entries == (go, hold, brake)
+    union_of_all = SimpleNamespace(**{**vars(nego), "entry_mass": ()})
+    d = by_name(make_arbiter().decide([step(pred=prediction(), nego=union_of_all)], lk)[0])
+    assert d["negotiation"].breach and d["negotiation"].entries == (go,)
+
+    def proven_up_to_half(states, cfg, a_h_max):  # outside the grid: proven while a_h <= 0.5
+        return np.asarray(a_h_max) <= 0.5
+
+    far = (30.0, 0.5, 0.0, 4.0)
+    arb = make_arbiter(outside=proven_up_to_half)
+    d = by_name(arb.decide([step(other=far, pred=prediction(), nego=nego)], lk)[0])
+    assert not d["negotiation"].breach and "proven safe" in d["negotiation"].reason
+    assert d["full"].breach  # the full bound's top (+3) is not proven
+    d = by_name(arb.decide([step(other=far, pred=prediction(), nego=needs_go)], lk)[0])
+    assert d["negotiation"].breach and d["negotiation"].entries[0] == go

@@ -33,6 +33,7 @@ from nabrt.brt_cache.profile_bands import PREFIX as PROFILE_PREFIX
 from nabrt.brt_cache.profile_bands import families_from_config
 from nabrt.common.config import Config
 from nabrt.common.identity import MONITORS
+from nabrt.services.negotiation.belief import credible_union
 
 __all__ = [
     "MONITORS",
@@ -104,6 +105,9 @@ class Decision:
 
 
 _FULL_SET: tuple[str, ...] = (FULL,)
+
+#: one monitor's plan: (state row, entry set, reasons it is degraded, entry masses or ())
+_Plan = tuple[int, tuple[str, ...], tuple[str, ...], tuple[float, ...]]
 
 #: the monitors of a step whose states are not finite: no lookup, fail unsafe (immutable, shared)
 _INVALID_STATE = tuple(
@@ -225,6 +229,7 @@ class Arbiter:
         self._outside_safe = outside_grid_safe
         self._control = safety_control
         self._a_h_memo: dict[tuple[str, ...], float] = {}
+        self.delta = float(cfg.negotiation.delta)
 
     # -- state and entry selection ------------------------------------------------------------
     def _a_h_max(self, entries: tuple[str, ...]) -> float:
@@ -341,14 +346,16 @@ class Arbiter:
         pred_reason: str,
         entries_memo: dict[int, Any],
         nego_memo: dict[tuple[str, ...], tuple[str, Any]],
-    ) -> tuple[tuple[int, tuple[str, ...], tuple[str, ...]], ...]:
-        """``(state row, entry set, reasons it is degraded)`` of the three monitors, in ``MONITORS``
-        order. ``frenet_row``: the row of the step's Frenet state (-1: none, ``pred_reason`` says
-        why, from :meth:`_frenet_states`)."""
-        full = (cart_row, _FULL_SET, ())
+    ) -> tuple[_Plan, ...]:
+        """``(state row, entry set, reasons it is degraded, entry masses)`` of the three monitors, in
+        ``MONITORS`` order. ``frenet_row``: the row of the step's Frenet state (-1: none,
+        ``pred_reason`` says why, from :meth:`_frenet_states`). Entry masses (the negotiation's,
+        ``negotiation.union = "value"``) make the union the least conservative one of mass >=
+        delta (:func:`credible_union`); empty: the union of every entry."""
+        full = (cart_row, _FULL_SET, (), ())
         if pred_reason:
             # docs/DESIGN.md §2: missing prediction → the full BRT (Cartesian state), degraded.
-            fb = (cart_row, _FULL_SET, (pred_reason + " → full BRT",))
+            fb = (cart_row, _FULL_SET, (pred_reason + " → full BRT",), ())
             return (full, fb, fb)
         pred = step.prediction
         got = entries_memo.get(id(pred))
@@ -357,7 +364,7 @@ class Arbiter:
         pred_entries, frenet = got[1]
         pred_deg = getattr(pred, "degraded", "")
         pred_reasons = (f"prediction degraded: {pred_deg}",) if pred_deg else ()
-        pp = (frenet_row if frenet else cart_row, pred_entries, pred_reasons)
+        pp = (frenet_row if frenet else cart_row, pred_entries, pred_reasons, ())
 
         nego = step.negotiation
         if nego is None:
@@ -372,12 +379,15 @@ class Arbiter:
             return (
                 full,
                 pp,
-                (pp[0], pred_entries, pred_reasons + (nego_reason + " → prediction-based BRT",)),
+                (pp[0], pred_entries, pred_reasons + (nego_reason + " → prediction-based BRT",), ()),
             )
         nego_entries, frenet = looked
         nego_deg = getattr(nego, "degraded", "")
         reasons = ((f"negotiation degraded: {nego_deg}",) if nego_deg else ()) + pred_reasons
-        return (full, pp, (frenet_row if frenet else cart_row, nego_entries, reasons))
+        mass = tuple(getattr(nego, "entry_mass", ()) or ())
+        if FULL in nego_entries or len(mass) != len(nego_entries):
+            mass = ()  # the full BRT (fail-safe), or a union of every entry
+        return (full, pp, (frenet_row if frenet else cart_row, nego_entries, reasons, mass))
 
     # -- the decision -------------------------------------------------------------------------
     def decide(self, steps: Sequence[PairStep], lookup: LookupFn) -> list[Decision]:
@@ -404,7 +414,7 @@ class Arbiter:
         fren_rows: list[np.ndarray] = []
         entries_memo: dict[int, Any] = {}  # each prediction's entries, once for the pairs sharing it
         nego_memo: dict[tuple[str, ...], tuple[str, Any]] = {}
-        all_plans: list[tuple[tuple[int, tuple[str, ...], tuple[str, ...]], ...] | None] = []
+        all_plans: list[tuple[_Plan, ...] | None] = []
         for i, step in enumerate(steps):
             if not valid[i]:
                 all_plans.append(None)
@@ -422,24 +432,29 @@ class Arbiter:
         q_rows: list[int] = []
         q_sets: list[int] = []
         q_step: list[int] = []  # the step whose Cartesian state each query's bound takes (rows are per step)
-        plan_q: list[tuple[int, ...] | None] = []
+        plan_q: list[tuple[int | tuple[int, ...], ...] | None] = []
         for i, plans in enumerate(all_plans):
             if plans is None:
                 plan_q.append(None)
                 continue
-            qs = []
-            for row, entries, _reasons in plans:
-                sid = set_ids.get(entries)
-                if sid is None:
-                    sid = set_ids[entries] = len(set_ids)
-                key = (row, sid)
-                qi = q_index.get(key)
-                if qi is None:
-                    qi = q_index[key] = len(q_rows)
-                    q_rows.append(row)
-                    q_sets.append(sid)
-                    q_step.append(i)
-                qs.append(qi)
+            qs: list[int | tuple[int, ...]] = []
+            for row, entries, _reasons, mass in plans:
+                # a credible union needs each entry's own value: one query per entry
+                sets = [(e,) for e in entries] if mass else [entries]
+                qids = []
+                for es in sets:
+                    sid = set_ids.get(es)
+                    if sid is None:
+                        sid = set_ids[es] = len(set_ids)
+                    key = (row, sid)
+                    qi = q_index.get(key)
+                    if qi is None:
+                        qi = q_index[key] = len(q_rows)
+                        q_rows.append(row)
+                        q_sets.append(sid)
+                        q_step.append(i)
+                    qids.append(qi)
+                qs.append(tuple(qids) if mass else qids[0])
             plan_q.append(tuple(qs))
 
         nq = len(q_rows)
@@ -521,7 +536,7 @@ class Arbiter:
                                 "; ".join(reasons + (fail,)),
                                 (0.0, 0.0),
                             )
-                            for name, (_row, entries, reasons) in zip(MONITORS, plans)
+                            for name, (_row, entries, reasons, _mass) in zip(MONITORS, plans)
                         ),
                     )
                 )
@@ -537,10 +552,23 @@ class Arbiter:
                 out.append(Decision(step, _INVALID_STATE))
                 continue
             mons: list[MonitorDecision] = []
-            for name, (_row, entries, reasons), qi in zip(MONITORS, plans, step_q):
+            for name, (_row, entries, reasons, mass), qis in zip(MONITORS, plans, step_q):
+                entries_used: tuple[str, ...]
+                if isinstance(qis, tuple):  # the credible union: the entry that decides it
+                    score = [
+                        (vals[q] if isfinite(vals[q]) else -math.inf)
+                        if grid[q]
+                        else (math.inf if outside[q] else -math.inf)
+                        for q in qis
+                    ]
+                    union = credible_union(np.asarray(score), np.asarray(mass), self.delta).tolist()
+                    qi = qis[union[-1]]  # the union's least safe entry decides
+                    entries_used = tuple(entries[k] for k in union[-1:] + union[:-1])
+                else:
+                    qi = qis
+                    u = usedl[qi]
+                    entries_used = (entries[u],) if 0 <= u < len(entries) else entries
                 v = vals[qi]
-                u = usedl[qi]
-                entries_used = (entries[u],) if 0 <= u < len(entries) else entries
                 if not grid[qi]:
                     if outside[qi]:
                         mons.append(

@@ -383,7 +383,8 @@ def negotiation_narrowing(runs: Iterable[Any], lattice: Any, families: Any = Non
 
     Over every pair-step of ``runs`` (``runner.LogRun``) where both monitors had a valid lookup, the
     negotiation-aware *union* (the entries of the step's recorded ``NegotiationResult``: every kept
-    controller's entry; a verdict's ``entries`` holds only the minimising one) against the
+    controller's entry; a verdict's ``entries`` holds only the minimising one; with entry masses,
+    ``negotiation.union = "value"``, the verdict's entries: the credible union the arbiter formed) against the
     prediction's entry: equal, narrower (its acceleration hull), or not; how often the union's upper
     end (what decides whether the human can reach the ego) lies below the prediction's; and how many
     controllers Algorithm 1 kept. A step whose negotiation result was not recorded, or whose entries
@@ -416,6 +417,8 @@ def negotiation_narrowing(runs: Iterable[Any], lattice: Any, families: Any = Non
                 p, n = m.get("prediction"), m.get("negotiation")
                 out = r.negotiations.get(v.timestamp_ms, {}).get(pair)
                 union = tuple(out.entries) if out is not None and not out.degraded else ()
+                if union and getattr(out, "entry_mass", ()):
+                    union = tuple(n.entries) if n is not None else ()  # the arbiter's credible union
                 if p is None or n is None or p.reason or n.reason or not (p.entries and union):
                     counts["not_compared"] += 1
                     continue

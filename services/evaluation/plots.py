@@ -117,12 +117,14 @@ def plot_controllers(cfg: Config, path: Path, bound_mps2: tuple[float, float] | 
 
 
 def monitor_entries(
-    monitor: str, prediction: Any, negotiation: Any, lattice: Any
+    monitor: str, prediction: Any, negotiation: Any, lattice: Any, union: Sequence[str] = ()
 ) -> tuple[tuple[str, ...], bool]:
     """The BRT entries a monitor uses and whether it is in the Frenet frame (the arbiter's rule).
 
     Missing prediction: every monitor uses the full BRT in the Cartesian frame; missing
-    negotiation: the negotiation monitor uses the prediction-based entry (docs/DESIGN.md §2).
+    negotiation: the negotiation monitor uses the prediction-based entry (docs/DESIGN.md §2). A
+    negotiation with entry masses (``negotiation.union = "value"``) uses the credible union the
+    arbiter formed at the pair's state, ``union`` (the verdict's entries), when given.
     """
     from nabrt.services.arbiter.logic import lookup_entries, prediction_entries
 
@@ -130,6 +132,8 @@ def monitor_entries(
         return ("full",), False
     if monitor == "prediction" or negotiation is None or not tuple(negotiation.entries):
         return lookup_entries(prediction_entries(prediction, lattice))
+    if getattr(negotiation, "entry_mass", ()) and union:
+        return lookup_entries(tuple(union))
     return lookup_entries(negotiation.entries)
 
 
@@ -142,8 +146,10 @@ def brt_projection(
     negotiation: Any,
     half_width_m: float = 16.0,
     n: int = 81,
+    union: Sequence[str] = (),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World-frame grid (X, Y) of candidate other-car positions and V there (NaN outside the grid)."""
+    """World-frame grid (X, Y) of candidate other-car positions and V there (NaN outside the grid);
+    ``union``: :func:`monitor_entries`'."""
     from nabrt.common.frenet import prediction_frame, relative_state_cartesian, relative_state_frenet
 
     ex, ey = float(ego_state[0]), float(ego_state[1])
@@ -155,7 +161,7 @@ def brt_projection(
         [X.ravel(), Y.ravel(), np.full(m, float(other_state[2])), np.full(m, float(other_state[3]))], axis=1
     )
     egos = np.broadcast_to(np.asarray(ego_state[:4], dtype=np.float64), (m, 4)).copy()
-    entries, frenet = monitor_entries(monitor, prediction, negotiation, brt.lattice)
+    entries, frenet = monitor_entries(monitor, prediction, negotiation, brt.lattice, union)
     if frenet:
         path = prediction_frame(np.asarray(prediction.path_xy, dtype=np.float64), float(other_state[2]))
         states = np.asarray(relative_state_frenet(egos, others, path), dtype=np.float64)
@@ -208,7 +214,9 @@ def plot_scene(
         for row, name in enumerate(monitors):
             ax = axes[row][col]
             try:
-                X, Y, V = brt_projection(brt, name, es, os_, pred, nego)
+                at_t = {m.monitor: m for m in by_t[int(t)].monitors} if int(t) in by_t else {}
+                union = tuple(at_t[name].entries) if name in at_t else ()
+                X, Y, V = brt_projection(brt, name, es, os_, pred, nego, union=union)
                 if np.isfinite(V).any() and np.nanmin(V) < 0:
                     ax.contourf(
                         X,

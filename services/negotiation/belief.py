@@ -1,4 +1,5 @@
-"""Quantal response, the observation model (eq. 9), the belief update (eq. 8) and Algorithm 1.
+"""Quantal response, the observation model (eq. 9), the belief update (eq. 8), Algorithm 1 and the
+least conservative credible union.
 
 Pure functions on arrays; :mod:`services.negotiation.logic` strings them together per pair.
 """
@@ -9,7 +10,7 @@ import math
 
 import numpy as np
 
-__all__ = ["quantal_response", "closest_controller", "update_belief", "algorithm1"]
+__all__ = ["quantal_response", "closest_controller", "update_belief", "algorithm1", "credible_union"]
 
 
 def quantal_response(q: np.ndarray) -> np.ndarray:
@@ -59,3 +60,30 @@ def algorithm1(p: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
     hit = np.nonzero(csum >= delta)[0]
     n = int(hit[0]) + 1 if hit.size else p.size
     return order[:n], float(csum[n - 1]) if n else 0.0
+
+
+def credible_union(values: np.ndarray, mass: np.ndarray, delta: float) -> np.ndarray:
+    """The least conservative union of probability >= ``delta``: its entries, safest first.
+
+    ``values`` (F,) each entry's BRT value at the pair's state (larger = safer; NaN counts as -inf),
+    ``mass`` (F,) the probability that the human's controller lies in each entry (normalised here).
+    Algorithm 1 fills the union with the most probable controllers; any set of mass >= delta holds
+    the human's controller with that probability, and the union's value is its least member's. So
+    the largest union value any such set reaches is got by taking the entries safest first until
+    their mass reaches ``delta``: the indices returned (into ``values``), the last of them the entry
+    that decides the value, never below the value of Algorithm 1's union of the same entries. Ties
+    in value go to the lower index; zero-mass entries are never taken; with ``delta`` above the total
+    (round-off) every entry of positive mass is.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    m = np.asarray(mass, dtype=np.float64).reshape(-1)
+    if v.size == 0 or v.shape != m.shape:
+        raise ValueError(f"need one mass per value, got {v.shape} and {m.shape}")
+    if not (np.isfinite(m).all() and (m >= 0).all() and m.sum() > 0):
+        raise ValueError("masses must be finite, >= 0 and not all zero")
+    live = np.flatnonzero(m > 0)  # an entry the human cannot be in never decides
+    v = np.where(np.isnan(v[live]), -np.inf, v[live])
+    order = live[np.lexsort((live, -v))]  # safest first, ties by index
+    csum = np.cumsum(m[order]) / m.sum()
+    hit = np.nonzero(csum >= delta - 1e-12)[0]
+    return order[: int(hit[0]) + 1 if hit.size else order.size]

@@ -171,6 +171,8 @@ class NegotiationOut:
     updated: bool = False  # whether this step's observations updated the belief
     observed_index: int = -1  # eq. 9's matched controller (of the stored step), -1 if none
     game: GameOut | None = field(default=None, repr=False)
+    # negotiation.union = "value": each entry's probability (the arbiter forms the union); () = all
+    entry_mass: tuple[float, ...] = ()
 
     def to_message(self, run: str, log: str, ego: int, other: int, seq: int, timestamp_ms: int) -> Any:
         from nabrt.common.messages import NegotiationResult
@@ -188,6 +190,7 @@ class NegotiationOut:
             entries=tuple(self.entries),
             a_intervals=np.asarray(self.a_intervals, dtype=np.float64).reshape(-1, 2),
             degraded=self.degraded,
+            entry_mass=tuple(float(min(max(m, 0.0), 1.0)) for m in self.entry_mass),
         )
 
 
@@ -249,6 +252,14 @@ class NegotiationModel:
         # bound widened by the band margin; None: the interval lattice as in the paper
         self.families = families_from_config(cfg)
         self.filter_margin_mps2 = float(cfg.cache.profile_margin_mps2)
+        # "value": every family the human may be in goes out with its probability, and the arbiter
+        # takes the least conservative union of mass >= delta (belief.credible_union)
+        self.union_by_value = str(neg.union) == "value"
+        self._family_onehot = (
+            None
+            if self.families is None
+            else np.eye(self.families.n_families)[np.asarray(self.families.family_of, dtype=np.int64)]
+        )
         self.robot_set = controller_set(cfg.limits.a_r_mps2, self.n, self.horizon_s, self.dt_s, self.seed + 1)
         self._robot_tm = np.ascontiguousarray(self.robot_set.profiles().T)  # (N+1, M)
         unit = controller_set((0.0, 1.0), self.n, self.horizon_s, self.dt_s, self.seed)
@@ -703,8 +714,8 @@ class NegotiationModel:
     # ----------------------------------------------------------------- Algorithm 1
     def select(
         self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None = None
-    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
-        """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept).
+    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray, tuple[float, ...]]:
+        """Algorithm 1 plus the cache entries: (kept, mass, entries, a_intervals of kept, entry masses).
 
         With the human's speed ``v0_mps`` a kept controller's interval is its acting range
         (``ControllerSet.acting_intervals``: what it commands while the car moves), else its
@@ -713,18 +724,20 @@ class NegotiationModel:
         A fixed set with a filter (profile bands): P is conditioned on the controllers whose acting
         range lies within the predictor's bound widened by the band margin (the first layer filters
         Pi), Algorithm 1 runs on that, and the entries are the kept controllers' families (each
-        family's band holds its members' whole profiles +- m: outward). No controller consistent
-        with the bound, or an omega bound above the families': ``("full",)``.
+        family's band holds its members' whole profiles +- m: outward). With ``negotiation.union =
+        "value"`` the entries are every family of an allowed controller instead, each with its
+        conditioned probability (the entry masses; else empty), and the arbiter forms the union. No
+        controller consistent with the bound, or an omega bound above the families': ``("full",)``.
         """
         if cs.filter_bound_mps2 is not None and self.families is not None:
             return self._select_families(p, cs, omega_max_radps, v0_mps)
         kept, mass = algorithm1(p, self.delta)
         iv = cs.intervals()[kept] if v0_mps is None else cs.acting_intervals(v0_mps, kept)
-        return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv
+        return tuple(kept.tolist()), mass, self.entries_for(iv, omega_max_radps), iv, ()
 
     def _select_families(
         self, p: np.ndarray, cs: ControllerSet, omega_max_radps: float, v0_mps: float | None
-    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]:
+    ) -> tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray, tuple[float, ...]]:
         assert self.families is not None and cs.filter_bound_mps2 is not None
         iv_all = cs.intervals() if v0_mps is None else cs.acting_intervals(v0_mps)
         lo, hi = cs.filter_bound_mps2
@@ -733,11 +746,27 @@ class NegotiationModel:
         pm = np.where(allowed, np.asarray(p, dtype=np.float64), 0.0)
         total = float(pm.sum())
         if not (total > 0.0 and math.isfinite(total)) or len(pm) != len(self.families.family_of):
-            return (), 0.0, (FULL,), np.zeros((0, 2))
+            return (), 0.0, (FULL,), np.zeros((0, 2)), ()
         kept, mass = algorithm1(pm / total, self.delta)
         kept = kept[allowed[kept]]  # delta = 1 keeps every index; the filtered-out ones stay out
-        entries = self.families.entries_for(kept, omega_max_radps)
-        return tuple(kept.tolist()), float(min(mass, 1.0)), entries, iv_all[kept]
+        entries, entry_mass = self._family_entries(kept, pm / total, omega_max_radps)
+        return tuple(kept.tolist()), float(min(mass, 1.0)), entries, iv_all[kept], entry_mass
+
+    def _family_entries(
+        self, kept: np.ndarray, q: np.ndarray, omega_max_radps: float
+    ) -> tuple[tuple[str, ...], tuple[float, ...]]:
+        """The entries of one selection: Algorithm 1's kept families, or (``union_by_value``) every
+        family with probability under ``q`` (K,) (the conditioned policy), in family order, with it."""
+        fam = self.families
+        assert fam is not None and self._family_onehot is not None
+        entries = fam.entries_for(kept, omega_max_radps)
+        if not self.union_by_value or entries == (FULL,):
+            return entries, ()
+        fm = q @ self._family_onehot
+        live = np.flatnonzero(fm > 0.0)
+        if live.size == 0:
+            return entries, ()
+        return tuple(fam.entry_id(int(f)) for f in live), tuple(fm[live].tolist())
 
     def entries_for(self, intervals: np.ndarray, omega_max_radps: float) -> tuple[str, ...]:
         """Cache entries for (K, 2) intervals, rounded outward, deduplicated in first-use order.
@@ -867,13 +896,15 @@ class NegotiationModel:
             self._store(pair, ts, g)
             pair.n_steps += 1
             chosen.append((i, pair.belief_leader, g, omega, updated, k_obs))
-        for (i, b, g, _, updated, k_obs), (kept, mass, ents, iv) in zip(chosen, self._select_many(chosen)):
-            outs[i] = NegotiationOut(b, kept, mass, ents, iv, "", updated, k_obs, g)
+        for (i, b, g, _, updated, k_obs), (kept, mass, ents, iv, em) in zip(
+            chosen, self._select_many(chosen)
+        ):
+            outs[i] = NegotiationOut(b, kept, mass, ents, iv, "", updated, k_obs, g, em)
         return outs  # type: ignore[return-value]
 
     def _select_many(
         self, chosen: Sequence[tuple[int, float, GameOut, float, bool, int]]
-    ) -> list[tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray]]:
+    ) -> list[tuple[tuple[int, ...], float, tuple[str, ...], np.ndarray, tuple[float, ...]]]:
         """``select`` of every chosen step, P = b P_l + (1 - b) P_f: the fixed sets' (profile
         bands) in one vectorised pass with the same operations per row, the others one by one."""
         res: list[Any] = [None] * len(chosen)
@@ -931,14 +962,14 @@ class NegotiationModel:
         good_l = good.tolist()
         for j, r in enumerate(rows):
             if not good_l[j]:
-                res[r] = ((), 0.0, (FULL,), np.zeros((0, 2)))
+                res[r] = ((), 0.0, (FULL,), np.zeros((0, 2)), ())
                 continue
             nk = n_kept_l[j]
             kept = order[j, :nk][
                 allowed_sorted[j, :nk]
             ]  # delta = 1 keeps every index; the filtered-out ones stay out
-            entries = fam.entries_for(kept, chosen[r][3])
-            res[r] = (tuple(kept.tolist()), mass[j], entries, IV[j, kept])
+            entries, entry_mass = self._family_entries(kept, q[j], chosen[r][3])
+            res[r] = (tuple(kept.tolist()), mass[j], entries, IV[j, kept], entry_mass)
         return res
 
     # ----------------------------------------------------------------- internals
