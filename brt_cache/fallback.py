@@ -61,7 +61,7 @@ import numpy as np
 if TYPE_CHECKING:
     from nabrt.common.config import Config
 
-__all__ = ["collision_size_m", "outside_grid_safe", "saturated_path_m"]
+__all__ = ["band_top_speeds", "collision_size_m", "outside_grid_safe", "saturated_path_m"]
 
 
 def collision_size_m(cfg: Config) -> float:
@@ -116,6 +116,31 @@ _DIRECTIONS = 32
 _SUBSTEPS = 8
 
 
+def _fine_times(t: np.ndarray) -> np.ndarray:
+    """The Riemann sub-steps' ends over the pieces ``t`` (K+1,): ``_SUBSTEPS`` per piece."""
+    return np.linspace(float(t[0]), float(t[-1]), (len(t) - 1) * _SUBSTEPS + 1)
+
+
+def band_top_speeds(
+    v0: np.ndarray, a_top: np.ndarray, edges_s: np.ndarray, tf: np.ndarray, v_cap: np.ndarray
+) -> np.ndarray:
+    """(N, F+1) an upper bound of the speed at the times ``tf`` of a car starting at ``v0`` (N,)
+    whose acceleration follows, below, a profile band's top: ``a_top`` (N, P) on the pieces
+    ``edges_s`` (P+1,), the speed held in [0, ``v_cap``]. Each sub-step takes the largest top of the
+    pieces it touches, and the clipped integrator is monotone in its input, so the speed of every
+    acceleration under the top is below this one at every time (and between two times below the
+    larger end: the speed is monotone over a sub-step)."""
+    P = a_top.shape[1]
+    first = np.clip(np.searchsorted(edges_s, tf[:-1], side="right") - 1, 0, P - 1)
+    last = np.clip(np.searchsorted(edges_s, tf[1:], side="left") - 1, 0, P - 1)
+    v = np.empty((len(v0), len(tf)))
+    v[:, 0] = np.clip(v0, 0.0, v_cap)
+    for j, dt in enumerate(np.diff(tf)):
+        a = a_top[:, first[j] : max(last[j], first[j]) + 1].max(axis=1)
+        v[:, j + 1] = np.clip(v[:, j] + a * dt, 0.0, v_cap)
+    return v
+
+
 def _support_by_piece(
     psi: np.ndarray,
     v0: np.ndarray,
@@ -125,19 +150,23 @@ def _support_by_piece(
     w: float,
     t: np.ndarray,
     beta: np.ndarray,
+    vmax: np.ndarray | None = None,
 ) -> np.ndarray:
     """(N, D, K) upper bounds, over each piece [t_k, t_k+1] of ``t`` (K+1,), of the support function
     of the human's displacement from its start in the robot-frame directions ``beta`` (D,), for
     headings ``psi`` (N,), speeds ``v0`` (N,) held in [0, ``v_cap``], accelerations in
-    [``a_bot``, ``a_top``] (N,) and |omega| <= ``w`` (module docstring)."""
+    [``a_bot``, ``a_top``] (N,) and |omega| <= ``w`` (module docstring). ``vmax`` (N, F+1): an upper
+    speed profile at :func:`_fine_times` instead of ``a_top``'s (a profile band's,
+    :func:`band_top_speeds`)."""
+    tf = _fine_times(t)
     k_pieces = len(t) - 1
-    tf = np.linspace(float(t[0]), float(t[-1]), k_pieces * _SUBSTEPS + 1)  # fine times
     dt = np.diff(tf)  # (F,)
 
     def speed(a: np.ndarray) -> np.ndarray:  # (N, F+1) the saturated speed profile
         return np.clip(v0[:, None] + a[:, None] * tf[None, :], 0.0, v_cap[:, None])
 
-    vmax, vmin = speed(a_top), speed(a_bot)
+    vmin = speed(a_bot)
+    vmax = speed(a_top) if vmax is None else vmax
     vmax_sub = np.maximum(vmax[:, :-1], vmax[:, 1:])[:, None, :]  # (N, 1, F) worst end of each sub-step
     vmin_sub = np.minimum(vmin[:, :-1], vmin[:, 1:])[:, None, :]
     phi = np.abs((beta[None, :] - psi[:, None] + np.pi) % (2.0 * np.pi) - np.pi)  # (N, D) in [0, pi]
@@ -170,20 +199,35 @@ def _box_extent(half_len: float, half_wid: float, lo: np.ndarray, hi: np.ndarray
     return out
 
 
-def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None) -> np.ndarray:
+def outside_grid_safe(
+    states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None, band_edges_s: Any = None
+) -> np.ndarray:
     """True where the certificate of the module docstring proves a Cartesian state ``(x_rel, y_rel,
     psi_rel, v_r, v_h)`` (the human's position in the robot's frame) safe for a human whose
     acceleration is at most ``a_h_max_mps2`` (scalar or per state; default: the physical limit
     ``limits.a_h_mps2[1]``) and whose heading rate is within ``limits.omega_h_max_radps``.
-    Non-finite states and bounds are never safe.
+    With ``band_edges_s`` (P+1,) over the horizon, ``a_h_max_mps2`` is (N, P): a per-piece top (a
+    profile band's upper end, issue 19), and the human's reach follows it (:func:`band_top_speeds`)
+    instead of the top held throughout. Non-finite states and bounds are never safe.
     """
     s = np.asarray(states, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 5:
         raise ValueError(f"states must have shape (N, 5), got {s.shape}")
     T = float(cfg.grid.horizon_s)
     v_max = float(cfg.limits.v_max_mps)
-    a_h = float(cfg.limits.a_h_mps2[1]) if a_h_max_mps2 is None else a_h_max_mps2
-    a_h = np.broadcast_to(np.asarray(a_h, dtype=np.float64), (len(s),))
+    band_top: np.ndarray | None = None
+    edges = np.zeros(0)
+    if band_edges_s is not None:
+        edges = np.asarray(band_edges_s, dtype=np.float64).reshape(-1)
+        band_top = np.asarray(a_h_max_mps2, dtype=np.float64)
+        if band_top.shape != (len(s), len(edges) - 1) or len(edges) < 2:
+            raise ValueError(f"a band top needs shape (N, P) for {len(edges)} edges, got {band_top.shape}")
+        if abs(edges[0]) > 1e-9 or abs(edges[-1] - T) > 1e-9 or np.any(np.diff(edges) <= 0):
+            raise ValueError(f"band edges must rise from 0 to the horizon {T} s")
+        a_h = np.where(np.isfinite(band_top).all(axis=1), band_top.max(axis=1), np.nan)
+    else:
+        top = float(cfg.limits.a_h_mps2[1]) if a_h_max_mps2 is None else a_h_max_mps2
+        a_h = np.broadcast_to(np.asarray(top, dtype=np.float64), (len(s),))
     finite = np.all(np.isfinite(s), axis=1) & np.isfinite(a_h)
     s = np.where(np.isfinite(s), s, 0.0)
     if len(s) == 0:
@@ -192,7 +236,17 @@ def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None)
     v_r, v_h = np.abs(s[:, 3]), np.abs(s[:, 4])
     t = np.linspace(0.0, T, _PIECES + 1)
     v_cap_h = np.maximum(v_max, v_h)
-    reach_h = _paths_by(v_h, np.where(np.isfinite(a_h), a_h, 0.0), t[1:], v_cap_h)
+    v_top: np.ndarray | None = None
+    if band_top is None:
+        reach_h = _paths_by(v_h, np.where(np.isfinite(a_h), a_h, 0.0), t[1:], v_cap_h)
+    else:  # the band's top: an upper Riemann sum of its upper speed bound, at the pieces' ends
+        tf = _fine_times(t)
+        v_top = band_top_speeds(v_h, np.where(np.isfinite(band_top), band_top, 0.0), edges, tf, v_cap_h)
+        run = np.concatenate(
+            [np.zeros((len(s), 1)), np.cumsum(np.maximum(v_top[:, :-1], v_top[:, 1:]) * np.diff(tf), axis=1)],
+            axis=1,
+        )
+        reach_h = run[:, _SUBSTEPS::_SUBSTEPS]
     size = collision_size_m(cfg)
     a_lo, a_hi = (float(a) for a in cfg.limits.a_r_mps2)
     strategies = sorted({a_lo, 0.0, a_hi} if a_lo <= 0.0 <= a_hi else {a_lo, a_hi})
@@ -216,7 +270,9 @@ def outside_grid_safe(states: np.ndarray, cfg: Config, a_h_max_mps2: Any = None)
     beta = np.linspace(-np.pi, np.pi, _DIRECTIONS, endpoint=False)
     a_top = np.where(np.isfinite(a_h[todo]), a_h[todo], 0.0)
     a_low = np.minimum(float(cfg.limits.a_h_mps2[0]), a_top)
-    sup = _support_by_piece(s[todo, 2], v_h[todo], a_top, a_low, v_cap_h[todo], w, t, beta)
+    sup = _support_by_piece(
+        s[todo, 2], v_h[todo], a_top, a_low, v_cap_h[todo], w, t, beta, None if v_top is None else v_top[todo]
+    )
     cb, sb = np.cos(beta), np.sin(beta)
     human_top = (x[todo, None] * cb[None, :] + y[todo, None] * sb[None, :])[:, :, None] + sup
     # what the projections must be apart along each direction for the collision set to be out of

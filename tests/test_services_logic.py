@@ -464,3 +464,38 @@ def test_negotiation_with_entry_masses_takes_the_least_conservative_credible_uni
     assert d["full"].breach  # the full bound's top (+3) is not proven
     d = by_name(arb.decide([step(other=far, pred=prediction(), nego=needs_go)], lk)[0])
     assert d["negotiation"].breach and d["negotiation"].entries[0] == go
+
+
+def test_outside_the_grid_a_profile_band_bounds_the_human_by_its_top_over_time():
+    """A union holding profile bands goes to the certificate with each band's upper end per piece
+    (and the pieces' edges), the other monitors with their constant tops; a certificate that fails
+    on the band call leaves those rows unproven (fail-safe)."""
+    from nabrt.brt_cache.profile_bands import families_from_config
+
+    fam = families_from_config(CFG)
+    assert fam is not None
+    brake, go = fam.entry_id(0), fam.entry_id(fam.n_families - 1)
+    calls = []
+
+    def recording(states, cfg, a_h_max, band_edges_s=None):
+        calls.append((np.asarray(a_h_max), band_edges_s))
+        return np.ones(len(states), dtype=bool)
+
+    lk = DiscLookup({FULL: 10.0, PRED: 6.0, brake: 4.0, go: 9.5})
+    nego = SimpleNamespace(timestamp_ms=1000, entries=(brake, go), degraded="", entry_mass=(0.95, 0.05))
+    far = step(other=(30.0, 0.5, 0.0, 4.0), pred=prediction(), nego=nego)
+    d = by_name(make_arbiter(outside=recording, known=None).decide([far], lk)[0])
+    assert not d["negotiation"].breach and d["negotiation"].entries == (brake,)
+    (scalars, none), (tops, edges) = calls
+    assert none is None and scalars.ndim == 1  # full and prediction: their constant tops
+    assert tuple(edges) == tuple(fam.edges_s) and tops.shape == (2, fam.hi.shape[1])
+    assert {tuple(r) for r in tops} == {tuple(fam.hi[0]), tuple(fam.hi[-1])}
+
+    def no_bands(states, cfg, a_h_max, band_edges_s=None):
+        if band_edges_s is not None:
+            raise RuntimeError("no band support")
+        return np.ones(len(states), dtype=bool)
+
+    d = by_name(make_arbiter(outside=no_bands).decide([far], lk)[0])
+    assert d["negotiation"].breach and "outside grid" in d["negotiation"].reason
+    assert not d["full"].breach

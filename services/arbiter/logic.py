@@ -199,7 +199,8 @@ class Arbiter:
     """Decides batches of pair-steps against one BRT cache (its lattice and entry ids).
 
     ``lookup`` is the batched lookup (local ``BRTSet.lookup`` or the remote queryable);
-    ``outside_grid_safe(states (N,5), cfg, a_h_max_mps2 (N,)) -> (N,) bool`` and
+    ``outside_grid_safe(states (N,5), cfg, a_h_max_mps2 (N,) or (N, P), band_edges_s=None) -> (N,) bool``
+    (the per-piece form for unions that hold a profile band) and
     ``safety_control(states, gradients, cfg) -> (N,2)`` default to ``brt_cache.fallback``'s and
     ``brt_cache.lookup``'s. ``known_entries`` (the cache's entry ids)
     lets negotiation entries that the cache does not hold be rejected before the lookup.
@@ -210,7 +211,7 @@ class Arbiter:
         cfg: Config,
         lattice: Lattice | None = None,
         known_entries: Sequence[str] | None = None,
-        outside_grid_safe: Callable[[np.ndarray, Any, np.ndarray], np.ndarray] | None = None,
+        outside_grid_safe: Callable[..., np.ndarray] | None = None,
         safety_control: Callable[[np.ndarray, np.ndarray, Any], np.ndarray] | None = None,
     ) -> None:
         self.cfg = cfg
@@ -229,6 +230,7 @@ class Arbiter:
         self._outside_safe = outside_grid_safe
         self._control = safety_control
         self._a_h_memo: dict[tuple[str, ...], float] = {}
+        self._band_memo: dict[tuple[str, ...], np.ndarray] = {}
         self.delta = float(cfg.negotiation.delta)
 
     # -- state and entry selection ------------------------------------------------------------
@@ -245,6 +247,31 @@ class Arbiter:
             if len(self._a_h_memo) > 4096:
                 self._a_h_memo.clear()
             self._a_h_memo[entries] = got
+        return got
+
+    def _a_h_top_band(self, entries: tuple[str, ...]) -> np.ndarray | None:
+        """The per-piece top (on the profile families' pieces) that a union holding a profile band
+        assumes: the largest, piece by piece, of its bands' upper ends and its other entries' tops;
+        ``None`` for a union without a band (its top is constant: :meth:`_a_h_max`)."""
+        fam = self.families
+        if fam is None or not any(e.startswith(PROFILE_PREFIX) for e in entries):
+            return None
+        key = ("band",) + entries
+        got = self._band_memo.get(key)
+        if got is None:
+            try:
+                rows = [
+                    fam.hi[fam.parse(e)]
+                    if e.startswith(PROFILE_PREFIX)
+                    else np.full(fam.hi.shape[1], self._a_h_top(e))
+                    for e in entries
+                ]
+                got = np.max(rows, axis=0)
+            except ValueError:
+                got = np.full(fam.hi.shape[1], math.nan)  # an unknown id: never proven
+            if len(self._band_memo) > 4096:
+                self._band_memo.clear()
+            self._band_memo[key] = got
         return got
 
     def _a_h_top(self, entry: str) -> float:
@@ -491,19 +518,34 @@ class Arbiter:
             # The bound is physical: always the Cartesian state of the pair (docs/DESIGN.md §2), with the
             # human's acceleration capped by the top of the entries the monitor looked up. It is read
             # only for the queries outside the grid, so only those are bounded (row by row, the same).
+            # A union holding a profile band bounds the human by the band's top over time, not its
+            # largest value held throughout (issue 19): those rows go to the certificate apart.
             out_rows = np.flatnonzero(~in_grid)
             if out_rows.size:
+                bands = [self._a_h_top_band(e) for e in entry_sets]
                 set_a_max = np.array([self._a_h_max(e) for e in entry_sets], dtype=np.float64)
-                a_h_max = set_a_max[set_index[out_rows]]
+                banded = np.array([bands[k] is not None for k in set_index[out_rows]], dtype=bool)
                 cart_of_query = cart[np.asarray(q_step, dtype=np.int64)[out_rows]]
-                try:
-                    got = np.asarray(
-                        self._outside_safe(cart_of_query, self.cfg, a_h_max), dtype=bool
-                    ).reshape(-1)
-                    if got.shape == (out_rows.size,):
-                        outside_ok[out_rows] = got
-                except Exception:
-                    pass  # never proven: outside the grid is a breach
+                for part, use_band in ((~banded, False), (banded, True)):
+                    rows = out_rows[part]
+                    if not rows.size:
+                        continue
+                    try:
+                        if use_band:
+                            assert self.families is not None
+                            tops = np.stack([cast(np.ndarray, bands[k]) for k in set_index[rows]])
+                            got = self._outside_safe(
+                                cart_of_query[part], self.cfg, tops, band_edges_s=self.families.edges_s
+                            )
+                        else:
+                            got = self._outside_safe(
+                                cart_of_query[part], self.cfg, set_a_max[set_index[rows]]
+                            )
+                        got = np.asarray(got, dtype=bool).reshape(-1)
+                        if got.shape == (rows.size,):
+                            outside_ok[rows] = got
+                    except Exception:
+                        pass  # never proven: outside the grid is a breach
             # the control is read only for in-grid queries with a finite value (row by row, the same)
             try:
                 ok = in_grid & np.isfinite(grads).all(axis=1)
