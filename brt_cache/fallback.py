@@ -208,8 +208,20 @@ def outside_grid_safe(
     ``limits.a_h_mps2[1]``) and whose heading rate is within ``limits.omega_h_max_radps``.
     With ``band_edges_s`` (P+1,) over the horizon, ``a_h_max_mps2`` is (N, P): a per-piece top (a
     profile band's upper end, issue 19), and the human's reach follows it (:func:`band_top_speeds`)
-    instead of the top held throughout. Non-finite states and bounds are never safe.
+    instead of the top held throughout; a state the band's largest top held throughout proves is
+    proven too (the band's Riemann sums are upper bounds, a little looser than that closed form).
+    Non-finite states and bounds are never safe.
     """
+    safe = _certificate(states, cfg, a_h_max_mps2, band_edges_s)
+    if band_edges_s is not None:
+        top = np.asarray(a_h_max_mps2, dtype=np.float64)
+        held = np.where(np.isfinite(top).all(axis=1), top.max(axis=1), np.nan)
+        safe |= _certificate(states, cfg, held, None)
+    return safe
+
+
+def _certificate(states: np.ndarray, cfg: Config, a_h_max_mps2: Any, band_edges_s: Any) -> np.ndarray:
+    """:func:`outside_grid_safe` for one form of the top (constant, or a band's with its edges)."""
     s = np.asarray(states, dtype=np.float64)
     if s.ndim != 2 or s.shape[1] != 5:
         raise ValueError(f"states must have shape (N, 5), got {s.shape}")

@@ -60,8 +60,9 @@ def test_a_lower_top_never_proves_less_and_a_flat_band_no_more_than_the_top_held
     n, P = len(s), len(EDGES) - 1
     flat = outside_grid_safe(s, CFG, np.full((n, P), 1.0), band_edges_s=EDGES)
     held = outside_grid_safe(s, CFG, 1.0)
-    assert not np.any(flat & ~held)  # the band path's sums are upper bounds of the exact one
-    assert flat.sum() >= 0.97 * held.sum()  # and close to it
+    assert np.array_equal(flat, held)  # the held top's exact proof is part of the band's
+    sums = fallback._certificate(s, CFG, np.full((n, P), 1.0), EDGES)  # the band's sums alone
+    assert not np.any(sums & ~held) and sums.sum() >= 0.97 * held.sum()  # upper bounds, and close
     for k in range(FAM.n_families):
         band = outside_grid_safe(s, CFG, np.tile(FAM.hi[k], (n, 1)), band_edges_s=EDGES)
         top = outside_grid_safe(s, CFG, np.full((n, P), FAM.hi[k].max()), band_edges_s=EDGES)
