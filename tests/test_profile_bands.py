@@ -167,7 +167,6 @@ def test_negotiation_filters_the_fixed_set_and_returns_the_kept_controllers_fami
     assert np.all(out.a_intervals[:, 0] >= -3.2 - m - 1e-9) and np.all(
         out.a_intervals[:, 1] <= 1.7 + m + 1e-9
     )
-    assert {fam.entry_id(int(fam.family_of[k])) for k in out.kept} == set(out.entries)
     # Algorithm 1 took the most probable of the allowed controllers
     p = 0.5 * out.game.p_leader + 0.5 * out.game.p_follower
     iv = out.game.controllers.acting_intervals(10.0)
@@ -175,6 +174,15 @@ def test_negotiation_filters_the_fixed_set_and_returns_the_kept_controllers_fami
     rest = np.setdiff1d(np.nonzero(allowed)[0], out.kept)
     if rest.size:
         assert p[list(out.kept)].min() >= p[rest].max()
+    # the entries (negotiation.union = "value"): every family of an allowed controller, with its
+    # share of the allowed mass; Algorithm 1's kept families are among them
+    kept_families = {fam.entry_id(int(fam.family_of[k])) for k in out.kept}
+    allowed_families = sorted({int(f) for f in fam.family_of[allowed]})
+    assert out.entries == tuple(fam.entry_id(f) for f in allowed_families) and kept_families <= set(
+        out.entries
+    )
+    share = [p[allowed & (fam.family_of == f)].sum() / p[allowed].sum() for f in allowed_families]
+    np.testing.assert_allclose(out.entry_mass, share, rtol=1e-9)
     # omega above the families' level, or nothing of Pi inside the bound: the full BRT
     wide = HumanInput(**{**scen.human(0.0, 10.0).__dict__, "omega_bound_radps": (-1.0, 1.0)})
     assert model.step(model.new_pair(), 1000, wide, scen.plan(0.0)).entries == (FULL,)
