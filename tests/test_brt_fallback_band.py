@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from test_brt_fallback_heading import boxes_touch, random_states
+from test_brt_fallback_heading import boxes_touch, random_states, step_cars
 
 from nabrt.brt_cache import fallback
 from nabrt.brt_cache.fallback import band_top_speeds, outside_grid_safe
@@ -108,13 +108,7 @@ def _drive_the_top(states: np.ndarray, top: np.ndarray, a_r: float, dt: float = 
                 else:
                     om = np.full(n, W if steer == 1 else -W)
                 ac = np.full(n, a_lo) if late and t < 0.5 else _top_at(top, t)
-                vr1 = np.clip(vr + a_r * dt, 0.0, vr_cap)
-                xr, vr = xr + 0.5 * (vr + vr1) * dt, vr1
-                vh1 = np.clip(vh + ac * dt, 0.0, vh_cap)
-                ph1 = ph + om * dt
-                xh = xh + 0.5 * (vh + vh1) * dt * np.cos(0.5 * (ph + ph1))
-                yh = yh + 0.5 * (vh + vh1) * dt * np.sin(0.5 * (ph + ph1))
-                vh, ph = vh1, ph1
+                xr, vr, xh, yh, ph, vh = step_cars(xr, vr, vr_cap, a_r, xh, yh, ph, vh, vh_cap, ac, om, dt)
                 hit |= boxes_touch(xr, xh, yh, ph)
     return hit
 

@@ -171,16 +171,20 @@ def _simulate(states: np.ndarray, a_r: float, seed: int, dt: float = 0.01) -> np
                 ac = np.full(n, a_lo if i * dt < 0.5 else a_hi)
             elif i % 20 == 0:
                 ac = rng.uniform(a_lo, a_hi, n)
-            vr1 = np.clip(vr + a_r * dt, 0.0, vr_cap)
-            xr = xr + 0.5 * (vr + vr1) * dt
-            vr = vr1
-            vh1 = np.clip(vh + ac * dt, 0.0, vh_cap)
-            ph1 = ph + om * dt
-            xh = xh + 0.5 * (vh + vh1) * dt * np.cos(0.5 * (ph + ph1))
-            yh = yh + 0.5 * (vh + vh1) * dt * np.sin(0.5 * (ph + ph1))
-            vh, ph = vh1, ph1
+            xr, vr, xh, yh, ph, vh = step_cars(xr, vr, vr_cap, a_r, xh, yh, ph, vh, vh_cap, ac, om, dt)
             hit |= boxes_touch(xr, xh, yh, ph)
     return hit
+
+
+def step_cars(xr, vr, vr_cap, a_r, xh, yh, ph, vh, vh_cap, ac, om, dt):
+    """One step of the simulated pair: the robot straight along x at ``a_r``, the human a unicycle
+    at acceleration ``ac`` and heading rate ``om``, speeds clipped to [0, cap] (trapezoidal)."""
+    vr1 = np.clip(vr + a_r * dt, 0.0, vr_cap)
+    vh1 = np.clip(vh + ac * dt, 0.0, vh_cap)
+    ph1 = ph + om * dt
+    xh = xh + 0.5 * (vh + vh1) * dt * np.cos(0.5 * (ph + ph1))
+    yh = yh + 0.5 * (vh + vh1) * dt * np.sin(0.5 * (ph + ph1))
+    return xr + 0.5 * (vr + vr1) * dt, vr1, xh, yh, ph1, vh1
 
 
 def test_states_only_the_new_bound_proves_survive_simulated_humans():
