@@ -213,7 +213,8 @@ def test_liveness_tracker_reconciles_a_stale_view_with_the_router(sessions):
     token = zr.declare_alive(a, "lr", "w1")
     try:
         assert tracker.wait_for(lambda w: w == {"w1"}, 3)
-        assert zr.live_workers(b, "lr") == {"w1"}
+        # the router's answer (under heavy load one query answered empty once, in CI beside a soak)
+        assert _eventually(lambda: zr.live_workers(b, "lr") == {"w1"}, 10)
         with tracker._lock:  # the two stale states, made by hand (the race itself is rare)
             tracker._workers = {"ghost"}
         assert tracker.reconcile()
