@@ -175,6 +175,26 @@ def wait_workers(
     processes.wait_alive(session, expected, timeout_s)
 
 
+def start_stack(
+    st: Stack, counts: dict[str, int], timeout_s: float = 60.0, **extra: Any
+) -> tuple[Path, Any, Any, str]:
+    """A router and ``counts`` workers of each service on a fresh loopback endpoint, configured by
+    ``main.toml`` (``extra``: its overrides), and a client session that sees them all:
+    ``(config path, config, session, endpoint)``. The caller closes the session, then ``st``."""
+    ep = free_endpoint()
+    cfg_path = st.config("main", [ep], [ep], **extra)
+    st.router("router", cfg_path, ep)
+    expected = st.workers(cfg_path, counts)
+    cfg = load_cfg(cfg_path)
+    session = client_session(cfg)
+    try:
+        wait_workers(session, expected, timeout_s, st)
+    except BaseException:
+        session.close()
+        raise
+    return cfg_path, cfg, session, ep
+
+
 def stats_of(session, service: str, timeout_s: float = 3.0) -> dict[str, dict]:
     from nabrt.common import keys
     from nabrt.common import zenoh_runtime as zr

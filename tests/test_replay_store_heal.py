@@ -11,7 +11,7 @@ import sqlite3
 import pytest
 from wait_helpers import wait_until
 
-from services_helpers import LOG_001, Stack, client_session, free_endpoint, load_cfg, wait_workers
+from services_helpers import LOG_001, Stack, start_stack, wait_workers
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -27,16 +27,14 @@ def test_replay_resends_the_frames_of_steps_the_store_lost(tmp_path, services_br
     from nabrt.services.replay.service import FleetReplay
     from nabrt.services.verdicts.client import VerdictClient
 
-    ep = free_endpoint()
     vdir = tmp_path / "verdicts"
     st = Stack(tmp_path, services_brt)
-    cfg_path = st.config("main", [ep], [ep], **{"verdicts.dir": str(vdir)})
-    st.router("router", cfg_path, ep)
-    expected = st.workers(cfg_path, WORKERS)
-    cfg = load_cfg(cfg_path)
-    session = client_session(cfg)
     try:
-        wait_workers(session, expected, START_S, st)
+        cfg_path, cfg, session, _ep = start_stack(st, WORKERS, START_S, **{"verdicts.dir": str(vdir)})
+    except BaseException:
+        st.close()
+        raise
+    try:
         log = load_log(LOG_001)
         fleet = FleetReplay(session, cfg, [(log, load_pairs(log, "auto", cfg))], "heal1")
         result = fleet.run_fleet(wait=True, wait_timeout_s=300)

@@ -26,6 +26,7 @@ from services_helpers import (
     free_endpoint,
     load_cfg,
     replay_inprocess,
+    start_stack,
     stats_of,
     wait_workers,
 )
@@ -56,15 +57,13 @@ def expected_steps(cfg, log_path, pairs="auto") -> int:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory, services_brt):
     tmp = tmp_path_factory.mktemp("stack")
-    ep = free_endpoint()
     st = Stack(tmp, services_brt)
-    cfg_path = st.config("main", [ep], [ep])
-    st.router("router", cfg_path, ep)
-    expected = st.workers(cfg_path, WORKERS)
-    cfg = load_cfg(cfg_path)
-    session = client_session(cfg)
     try:
-        wait_workers(session, expected, START_S, st)
+        cfg_path, cfg, session, ep = start_stack(st, WORKERS, START_S)
+    except BaseException:
+        st.close()
+        raise
+    try:
         yield st, cfg, cfg_path, session, ep
     finally:
         try:
